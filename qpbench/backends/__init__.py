@@ -1,0 +1,52 @@
+"""Solver backends and their registry.
+
+Backends register under the entry-point group ``qpbench.backends`` (the built-in ones too, in
+qpbench's own ``pyproject.toml``); :func:`available_backends` lists them and :func:`create_backend`
+builds one by name.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import entry_points
+from typing import Any
+
+from ..errors import UnknownBackendError
+from .base import DIVERGED, FAILED, SOLVED, Backend, Capabilities, Dimensions, Solution, guarded_solve
+
+ENTRY_POINT_GROUP = "qpbench.backends"
+
+__all__ = [
+    "Backend",
+    "Capabilities",
+    "Dimensions",
+    "Solution",
+    "guarded_solve",
+    "available_backends",
+    "create_backend",
+    "SOLVED",
+    "FAILED",
+    "DIVERGED",
+]
+
+
+def available_backends() -> dict[str, str]:
+    """Map of backend name to the ``module:object`` that provides it, from the entry points."""
+    return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def backend_class(name: str) -> type[Backend]:
+    """The class registered under ``name``; raises :class:`UnknownBackendError` listing the known."""
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name == name:
+            return ep.load()
+    known = ", ".join(sorted(available_backends())) or "(none: is qpbench installed?)"
+    raise UnknownBackendError(f"unknown solver {name!r}; available backends: {known}")
+
+
+def create_backend(name: str, **settings: Any) -> Backend:
+    """Create the backend registered under ``name`` with the given settings."""
+    cls = backend_class(name)
+    try:
+        return cls(**settings)
+    except TypeError as exc:
+        raise UnknownBackendError(f"solver {name!r}: bad settings {sorted(settings)}: {exc}") from None

@@ -1,0 +1,100 @@
+"""The exact reference: the KKT system of an equality-constrained QP, solved directly.
+
+For ``minimise 1/2 x'Px + q'x  s.t.  A x = b`` with ``P`` positive definite, the KKT conditions
+``P x + q + A' y = 0``, ``A x = b`` (SCHEME.md, "The equilibrium": ``Gamma zeta = Upsilon``) give
+
+    y = -(A P^{-1} A')^{-1} (b + A P^{-1} q),     x = -P^{-1} (q + A' y).
+
+For scheme (10), ``P = I``, which is ``x* = -c + A'(A A')^{-1}(b + A c)``.
+
+Two independent variants:
+
+- :class:`ExactCholesky` (``exact``): Cholesky of ``P``, then Cholesky of the Schur complement
+  ``S = A P^{-1} A'`` (positive definite when ``A`` has full row rank, Assumption 1).
+- :class:`ExactLU` (``exact-lu``): a dense LU factorisation with partial pivoting of the whole
+  KKT matrix ``[[P, A'], [A, 0]]``.
+
+Both densify the matrices: they are the reference, sized for the paper's teams (tens to a few
+hundred joints).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy
+import scipy.linalg as la
+import scipy.sparse as sp
+
+from ..qp import QPSnapshot
+from .base import FAILED, Backend, Capabilities, Solution
+
+
+def _dense(M) -> np.ndarray:
+    return M.toarray() if sp.issparse(M) else np.asarray(M, dtype=float)
+
+
+class _ExactBase(Backend):
+    capabilities = Capabilities(inequalities=False, warm_start=False, dynamic=False, structure=False)
+
+    def version(self) -> str:
+        return f"scipy {scipy.__version__}"
+
+    def solve(self, qp: QPSnapshot) -> Solution:
+        if qp.has_inequalities:
+            return Solution(
+                None,
+                FAILED,
+                reason=f"{self.name} solves equality-constrained QPs only; this QP has inequalities or bounds",
+            )
+        P = _dense(qp.P)
+        if qp.A is None:
+            c, lower = la.cho_factor(P)
+            return Solution(-la.cho_solve((c, lower), qp.q), y_eq=np.zeros(0))
+        return self._solve_kkt(P, qp.q, _dense(qp.A), qp.b)
+
+    def _solve_kkt(self, P, q, A, b) -> Solution:
+        raise NotImplementedError
+
+
+class ExactCholesky(_ExactBase):
+    """Schur complement with two Cholesky factorisations (the ``exact`` backend)."""
+
+    name = "exact"
+
+    def _solve_kkt(self, P, q, A, b) -> Solution:
+        factor_P = la.cho_factor(P, check_finite=False)
+        Pinv_At = la.cho_solve(factor_P, A.T, check_finite=False)
+        Pinv_q = la.cho_solve(factor_P, q, check_finite=False)
+        S = A @ Pinv_At
+        try:
+            factor_S = la.cho_factor(S, check_finite=False)
+        except la.LinAlgError:
+            return Solution(
+                None,
+                FAILED,
+                reason="the Schur complement A P^-1 A' is not positive definite: A is rank "
+                "deficient (a singular Jacobian, against Assumption 1)",
+            )
+        y = -la.cho_solve(factor_S, b + A @ Pinv_q, check_finite=False)
+        x = -(Pinv_q + Pinv_At @ y)
+        return Solution(x, y_eq=y)
+
+
+class ExactLU(_ExactBase):
+    """Dense LU of the full KKT matrix (the ``exact-lu`` backend), independent of the Schur route."""
+
+    name = "exact-lu"
+
+    def _solve_kkt(self, P, q, A, b) -> Solution:
+        n, p = P.shape[0], A.shape[0]
+        K = np.zeros((n + p, n + p))
+        K[:n, :n] = P
+        K[:n, n:] = A.T
+        K[n:, :n] = A
+        rhs = np.concatenate([-q, b])
+        lu, piv = la.lu_factor(K, check_finite=False)
+        diagonal = np.abs(np.diag(lu))
+        if diagonal.min() <= 1e-13 * max(diagonal.max(), 1.0):
+            return Solution(None, FAILED, reason="the KKT matrix is singular (A is rank deficient)")
+        z = la.lu_solve((lu, piv), rhs, check_finite=False)
+        return Solution(z[:n], y_eq=z[n:])

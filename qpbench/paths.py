@@ -1,0 +1,159 @@
+"""Desired paths ``r_d(t)`` of the command centre, with analytic first and second derivatives.
+
+Every path returns positions in metres, velocities in m/s and accelerations in m/s^2, as
+``(3,)`` arrays. Derivatives are analytic (SCHEME.md, notation: "not finite-differenced").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+class Path:
+    """A desired path ``r_d(t)`` in R^3."""
+
+    kind: str = ""
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return ``(r_d(t), rd_d(t), rdd_d(t))`` in m, m/s, m/s^2."""
+        raise NotImplementedError
+
+    def position(self, t: float) -> np.ndarray:
+        return self.evaluate(t)[0]
+
+    def spec(self) -> dict[str, Any]:
+        """The problem-file table that rebuilds this path."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class FixedPoint(Path):
+    """A point that does not move: ``r_d(t) = p``, ``rd_d = rdd_d = 0`` (the point-to-point task)."""
+
+    point: tuple[float, float, float]
+    kind = "point"
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array(self.point, dtype=float), np.zeros(3), np.zeros(3)
+
+    def spec(self) -> dict[str, Any]:
+        return {"kind": self.kind, "point": list(self.point)}
+
+
+@dataclass(frozen=True)
+class SineTerm:
+    """One term ``amplitude * sin(omega t + phase)`` (amplitude in m per axis, omega in rad/s)."""
+
+    amplitude: tuple[float, float, float]
+    omega: float
+    phase: float = 0.0
+
+
+@dataclass(frozen=True)
+class SumOfSines(Path):
+    """``r_d(t) = centre + sum_k a_k sin(w_k t + phi_k)``, a generic smooth periodic path.
+
+    ``rd_d = sum_k a_k w_k cos(w_k t + phi_k)`` and ``rdd_d = -sum_k a_k w_k^2 sin(w_k t + phi_k)``.
+    """
+
+    centre: tuple[float, float, float]
+    terms: tuple[SineTerm, ...]
+    kind = "sum-of-sines"
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r = np.array(self.centre, dtype=float)
+        rd = np.zeros(3)
+        rdd = np.zeros(3)
+        for term in self.terms:
+            a = np.asarray(term.amplitude, dtype=float)
+            arg = term.omega * t + term.phase
+            s, c = math.sin(arg), math.cos(arg)
+            r += a * s
+            rd += a * (term.omega * c)
+            rdd -= a * (term.omega**2 * s)
+        return r, rd, rdd
+
+    def spec(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "centre": list(self.centre),
+            "terms": [
+                {"amplitude": list(term.amplitude), "omega": term.omega, "phase": term.phase}
+                for term in self.terms
+            ],
+        }
+
+
+def circle(
+    centre: tuple[float, float, float], radius: float, omega: float, phase: float = 0.0
+) -> SumOfSines:
+    """A circle in the X-Y plane: ``[cx + r sin(w t + phi); cy + r cos(w t + phi); cz]``.
+
+    The paper's three-axis task (Sec. V-C) is ``circle((0.1, -0.1, 0.08), 0.1, pi/5)``.
+    """
+    return SumOfSines(
+        centre=tuple(centre),
+        terms=(
+            SineTerm((radius, 0.0, 0.0), omega, phase),
+            SineTerm((0.0, radius, 0.0), omega, phase + math.pi / 2),
+        ),
+    )
+
+
+def pentagram(
+    centre: tuple[float, float, float] = (0.5, -0.2, 0.5), scale: float = 1.0
+) -> SumOfSines:
+    """The pentagram curve of the paper (Sec. V-B), SCHEME.md "The paper's tasks":
+
+    ``r_d = [3cos(pi t/5)/20 + 3cos(3pi t/10)/50 + 1/2;
+             3sin(3pi t/10)/50 - 3sin(pi t/5)/20 - 1/5;  1/2]``  (m), period 20 s.
+
+    ``scale`` multiplies the amplitudes (1 reproduces the paper).
+    """
+    w1, w2 = math.pi / 5, 3 * math.pi / 10
+    half_pi = math.pi / 2
+    return SumOfSines(
+        centre=tuple(centre),
+        terms=(
+            SineTerm((scale * 3 / 20, 0.0, 0.0), w1, half_pi),
+            SineTerm((scale * 3 / 50, 0.0, 0.0), w2, half_pi),
+            SineTerm((0.0, scale * 3 / 50, 0.0), w2, 0.0),
+            SineTerm((0.0, -scale * 3 / 20, 0.0), w1, 0.0),
+        ),
+    )
+
+
+def path_from_spec(spec: dict[str, Any]) -> Path:
+    """Build a path from a validated ``[path]`` table (see :mod:`qpbench.problem`)."""
+    kind = spec["kind"]
+    if kind == "point":
+        return FixedPoint(tuple(float(v) for v in spec["point"]))
+    if kind == "pentagram":
+        return pentagram(tuple(spec.get("centre", (0.5, -0.2, 0.5))), float(spec.get("scale", 1.0)))
+    if kind == "circle":
+        return circle(
+            tuple(spec["centre"]),
+            float(spec["radius"]),
+            float(spec["omega"]),
+            float(spec.get("phase", 0.0)),
+        )
+    if kind == "sum-of-sines":
+        return SumOfSines(
+            centre=tuple(float(v) for v in spec["centre"]),
+            terms=tuple(
+                SineTerm(
+                    tuple(float(v) for v in term["amplitude"]),
+                    float(term["omega"]),
+                    float(term.get("phase", 0.0)),
+                )
+                for term in spec["terms"]
+            ),
+        )
+    raise ValueError(f"unknown path kind {kind!r}")
+
+
+PATH_KINDS = ("point", "pentagram", "circle", "sum-of-sines")

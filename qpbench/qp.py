@@ -1,0 +1,173 @@
+"""The QP of one control step, and its conversion to and from :class:`qpsolvers.Problem`.
+
+A snapshot is the quadratic program
+
+    minimise    1/2 x' P x + q' x
+    subject to  A x = b,   G x <= h,   lb <= x <= ub
+
+exported at step ``step`` (time ``t``, seconds) together with the robot state ``(q, qd)`` it was
+built from and, optionally, the structure a backend may exploit. Matrices are either dense
+``numpy`` arrays or ``scipy.sparse`` CSC matrices; nothing here densifies them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as sp
+
+Matrix = np.ndarray | sp.spmatrix | sp.sparray
+
+
+@dataclass(frozen=True)
+class SchemeStructure:
+    """Structure of the equality constraint of scheme (10), SCHEME.md "The equality constraint".
+
+    ``A = ((L + V) kron I_m) blkdiag(J_1, ..., J_s)``, with ``jacobians[i]`` the ``m x n_i``
+    positional Jacobian ``J_i`` of arm ``i`` (m/rad) and ``consensus`` the ``s x s`` matrix
+    ``L + V`` (dimensionless).
+    """
+
+    jacobians: tuple[np.ndarray, ...]
+    consensus: np.ndarray
+    task_dim: int = 3
+
+    @property
+    def joints_per_arm(self) -> tuple[int, ...]:
+        return tuple(int(J.shape[1]) for J in self.jacobians)
+
+
+@dataclass
+class QPSnapshot:
+    """The quadratic program of one control step.
+
+    Attributes:
+        P, q: objective ``1/2 x'Px + q'x`` (for scheme (10), ``P = I`` and ``q = c``).
+        A, b: equality constraints ``A x = b`` (``None`` when absent).
+        G, h: inequality constraints ``G x <= h`` (``None`` when absent).
+        lb, ub: bounds ``lb <= x <= ub`` (``None`` when absent).
+        t: time of the step (s); ``step``: its index.
+        q_state, qd_state: joint angles (rad) and velocities (rad/s) the QP was built from.
+        structure: structure a backend may exploit, or ``None``.
+    """
+
+    P: Matrix
+    q: np.ndarray
+    A: Matrix | None = None
+    b: np.ndarray | None = None
+    G: Matrix | None = None
+    h: np.ndarray | None = None
+    lb: np.ndarray | None = None
+    ub: np.ndarray | None = None
+    t: float = 0.0
+    step: int = 0
+    q_state: np.ndarray | None = None
+    qd_state: np.ndarray | None = None
+    structure: SchemeStructure | None = field(default=None, repr=False)
+
+    @property
+    def n(self) -> int:
+        """Number of decision variables."""
+        return int(self.q.shape[0])
+
+    @property
+    def n_eq(self) -> int:
+        """Number of equality constraints."""
+        return 0 if self.A is None else int(self.A.shape[0])
+
+    @property
+    def n_ineq(self) -> int:
+        """Number of inequality constraints (bounds not included)."""
+        return 0 if self.G is None else int(self.G.shape[0])
+
+    @property
+    def has_inequalities(self) -> bool:
+        """True when the QP has inequalities or bounds."""
+        return self.G is not None or self.lb is not None or self.ub is not None
+
+    @property
+    def is_sparse(self) -> bool:
+        return sp.issparse(self.P) or (self.A is not None and sp.issparse(self.A))
+
+    def to_qpsolvers(self) -> qpsolvers.Problem:
+        """The same QP as a :class:`qpsolvers.Problem` (matrices are passed as they are)."""
+        return qpsolvers.Problem(
+            P=_as_csc_or_dense(self.P),
+            q=self.q,
+            G=_as_csc_or_dense(self.G),
+            h=self.h,
+            A=_as_csc_or_dense(self.A),
+            b=self.b,
+            lb=self.lb,
+            ub=self.ub,
+        )
+
+    @classmethod
+    def from_qpsolvers(
+        cls,
+        problem: qpsolvers.Problem,
+        *,
+        t: float = 0.0,
+        step: int = 0,
+        q_state: np.ndarray | None = None,
+        qd_state: np.ndarray | None = None,
+        structure: SchemeStructure | None = None,
+    ) -> "QPSnapshot":
+        """Wrap a :class:`qpsolvers.Problem`; ``to_qpsolvers`` gives it back unchanged."""
+        return cls(
+            P=problem.P,
+            q=problem.q,
+            A=problem.A,
+            b=problem.b,
+            G=problem.G,
+            h=problem.h,
+            lb=problem.lb,
+            ub=problem.ub,
+            t=t,
+            step=step,
+            q_state=q_state,
+            qd_state=qd_state,
+            structure=structure,
+        )
+
+    def dense(self) -> "QPSnapshot":
+        """A copy with every matrix dense (for export in the ``qpsolvers.Problem.save`` format)."""
+        return QPSnapshot(
+            P=_to_dense(self.P),
+            q=self.q.copy(),
+            A=_to_dense(self.A),
+            b=None if self.b is None else self.b.copy(),
+            G=_to_dense(self.G),
+            h=None if self.h is None else self.h.copy(),
+            lb=None if self.lb is None else self.lb.copy(),
+            ub=None if self.ub is None else self.ub.copy(),
+            t=self.t,
+            step=self.step,
+            q_state=self.q_state,
+            qd_state=self.qd_state,
+            structure=self.structure,
+        )
+
+    def equality_residual(self, x: np.ndarray) -> float:
+        """``||A x - b||_inf`` (units of ``b``), 0 when there are no equalities."""
+        if self.A is None:
+            return 0.0
+        return float(np.max(np.abs(self.A @ x - self.b)))
+
+
+def _as_csc_or_dense(M: Matrix | None) -> Matrix | None:
+    if M is None:
+        return None
+    if sp.issparse(M):
+        return sp.csc_matrix(M)
+    return np.asarray(M)
+
+
+def _to_dense(M: Matrix | None) -> np.ndarray | None:
+    if M is None:
+        return None
+    if sp.issparse(M):
+        return M.toarray()
+    return np.array(M, dtype=float)

@@ -1,0 +1,171 @@
+"""The closed loop of SCHEME.md ("The robot update"): build the QP, solve it, integrate, record.
+
+Each control step ``k`` (time ``t = k tau``): build the QP of scheme (10) from ``(t, q, qd)``,
+solve it for ``x = qdd`` with the backend (timed around the solve alone), then integrate with
+semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd``. The run solves the ``K + 1`` QPs at
+``t = 0, tau, ..., T``. A backend that fails or returns NaN/inf, or a state whose tracking error
+passes ``simulation.divergence_error``, stops the rollout with a recorded status and step.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .backends import DIVERGED, SOLVED, Backend, Dimensions, guarded_solve
+from .problem import Instance, Problem
+from .qp import QPSnapshot
+
+
+@dataclass
+class Rollout:
+    """The records of one closed-loop run (arrays indexed by step ``k = 0..K``).
+
+    Units: ``t`` s; ``position``, ``translated`` (``A_i = f_i - h_i``), ``desired`` (``r_d``) m;
+    ``ee_velocity`` m/s; ``tracking_error`` m; ``q`` rad, ``qd`` rad/s, ``qdd`` rad/s^2;
+    ``eps`` m, ``epsd`` m/s; times ns. ``qdd`` of a step whose solve failed is NaN.
+    """
+
+    solver: str
+    problem: str
+    problem_hash: str
+    status: str
+    steps_planned: int
+    t: np.ndarray
+    position: np.ndarray  # (K+1, s, 3)
+    translated: np.ndarray  # (K+1, s, 3)
+    desired: np.ndarray  # (K+1, 3)
+    ee_velocity: np.ndarray  # (K+1, s, 3)
+    tracking_error: np.ndarray  # (K+1, s)
+    q: np.ndarray  # (K+1, N)
+    qd: np.ndarray
+    qdd: np.ndarray
+    eps: np.ndarray  # (K+1, m s)
+    epsd: np.ndarray
+    solve_time_ns: np.ndarray  # (K+1,)
+    build_time_ns: np.ndarray
+    iterations: np.ndarray
+    joints_per_arm: list[int]
+    q_desired: np.ndarray
+    setup_time_ns: int = 0
+    failed_step: int | None = None
+    reason: str = ""
+    info: dict = field(default_factory=dict)
+
+    @property
+    def completed(self) -> bool:
+        return self.status == SOLVED
+
+    @property
+    def arms(self) -> int:
+        return len(self.joints_per_arm)
+
+    def arm_slice(self, i: int) -> slice:
+        """Columns of arm ``i`` (0-based) in the stacked joint arrays."""
+        start = sum(self.joints_per_arm[:i])
+        return slice(start, start + self.joints_per_arm[i])
+
+
+def rollout(
+    problem: Problem,
+    backend: Backend,
+    *,
+    instance: Instance | None = None,
+    steps: int | None = None,
+    on_step: Callable[[int], None] | None = None,
+    on_qp: Callable[[QPSnapshot], None] | None = None,
+) -> Rollout:
+    """Run ``problem`` in closed loop with ``backend`` driving the arms.
+
+    Args:
+        problem: the validated problem.
+        backend: a fresh backend (``setup`` is called here, once).
+        instance: a prebuilt instance (arms and builder) to reuse; built from ``problem`` if None.
+        steps: run only the first ``steps + 1`` QPs (default: the whole duration).
+        on_step: called with the step index after each step (progress bars).
+        on_qp: called with each QP snapshot before it is solved (export).
+    """
+    inst = instance or problem.instantiate()
+    builder = inst.builder
+    K = inst.steps if steps is None else min(int(steps), inst.steps)
+    tau = inst.period
+    s, m, N = builder.s, builder.m, builder.N
+    n_rec = K + 1
+    rec = {
+        "t": np.full(n_rec, np.nan),
+        "position": np.full((n_rec, s, m), np.nan),
+        "translated": np.full((n_rec, s, m), np.nan),
+        "desired": np.full((n_rec, m), np.nan),
+        "ee_velocity": np.full((n_rec, s, m), np.nan),
+        "tracking_error": np.full((n_rec, s), np.nan),
+        "q": np.full((n_rec, N), np.nan),
+        "qd": np.full((n_rec, N), np.nan),
+        "qdd": np.full((n_rec, N), np.nan),
+        "eps": np.full((n_rec, m * s), np.nan),
+        "epsd": np.full((n_rec, m * s), np.nan),
+        "solve_time_ns": np.zeros(n_rec, dtype=np.int64),
+        "build_time_ns": np.zeros(n_rec, dtype=np.int64),
+        "iterations": np.full(n_rec, -1, dtype=np.int64),
+    }
+    q, qd = inst.q0.copy(), inst.qd0.copy()
+    h = np.array([arm.h for arm in inst.arms])
+    status, failed_step, reason = SOLVED, None, ""
+    setup_time = 0
+    threshold = problem.resolved["simulation"]["divergence_error"]
+    recorded = 0
+    for k in range(n_rec):
+        t = k * tau
+        start = time.perf_counter_ns()
+        qp, cs = builder.build(t, q, qd, k)
+        rec["build_time_ns"][k] = time.perf_counter_ns() - start
+        if k == 0:
+            start = time.perf_counter_ns()
+            backend.setup(Dimensions.of(qp))
+            setup_time = time.perf_counter_ns() - start
+        r_d = builder.path.position(t)
+        rec["t"][k] = t
+        rec["translated"][k] = cs.translated
+        rec["position"][k] = cs.translated + h
+        rec["desired"][k] = r_d
+        rec["ee_velocity"][k] = cs.velocities
+        error = np.linalg.norm(cs.translated - r_d, axis=1)
+        rec["tracking_error"][k] = error
+        rec["q"][k], rec["qd"][k] = q, qd
+        rec["eps"][k], rec["epsd"][k] = cs.eps, cs.epsd
+        recorded = k + 1
+        if not np.all(np.isfinite(error)) or error.max() > threshold:
+            status, failed_step = DIVERGED, k
+            reason = (f"tracking error {np.nanmax(error):.3g} m passed simulation.divergence_error "
+                      f"= {threshold} m at t = {t:.4g} s")
+            break
+        if on_qp is not None:
+            on_qp(qp)
+        solution = guarded_solve(backend, qp)
+        rec["solve_time_ns"][k] = solution.solve_time_ns
+        if solution.iterations is not None:
+            rec["iterations"][k] = solution.iterations
+        if not solution.ok:
+            status, failed_step, reason = solution.status, k, solution.reason
+            break
+        rec["qdd"][k] = solution.x
+        qd = qd + tau * solution.x
+        q = q + tau * qd
+        if on_step is not None:
+            on_step(k)
+    trimmed = {key: value[:recorded] for key, value in rec.items()}
+    return Rollout(
+        solver=backend.name,
+        problem=problem.name,
+        problem_hash=problem.hash,
+        status=status,
+        steps_planned=K,
+        joints_per_arm=list(builder.sizes),
+        q_desired=builder.q_desired.copy(),
+        setup_time_ns=setup_time,
+        failed_step=failed_step,
+        reason=reason,
+        **trimmed,
+    )
