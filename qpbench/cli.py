@@ -31,6 +31,8 @@ def _load(args) -> Problem:
 
 
 def cmd_run(args) -> int:
+    if args.record_every < 1:
+        raise QPBenchError(f"--record-every must be a positive integer, got {args.record_every}")
     problem = _load(args)
     names = [n.strip() for n in args.solvers.split(",") if n.strip()]
     backends = [create_backend(name) for name in names]  # unknown names fail before any work
@@ -47,7 +49,7 @@ def cmd_run(args) -> int:
             if not result.completed:
                 print(f"qpbench: {name}: {result.status} at step {result.failed_step}: {result.reason}",
                       file=sys.stderr)
-    summary = write_run(out, problem, rollouts, solvers, args.threads)
+    summary = write_run(out, problem, rollouts, solvers, args.threads, args.record_every)
     print(f"problem {problem.name} (hash {problem.hash[:12]}, seed {problem.seed}), {problem.steps + 1} steps")
     print(summary[SUMMARY_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
     print(f"wrote {out}/summary.csv, steps.parquet, run.json, report.md and figures/")
@@ -96,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     common(run)
     run.add_argument("--solvers", default="exact", help="comma-separated backend names (default: exact)")
     run.add_argument("--out", help="output directory (default: reports/<problem>/)")
+    run.add_argument("--record-every", type=int, default=1, metavar="N",
+                     help="keep every N-th step in steps.parquet (default 1: all; summaries use all)")
     run.set_defaults(func=cmd_run)
 
     export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact backend)")

@@ -34,7 +34,7 @@ SECTIONS: dict[str, set[str]] = {
     "initial": {"mode", "q", "spread", "q_desired"},
     "topology": {"graph", "edges", "adjacency", "pinned"},
     "gains": {"gamma", "varrho", "vs", "rho", "mu", "omega", "jdf_rho", "jdf_mu"},
-    "simulation": {"integrator", "divergence_error", "matrix_format"},
+    "simulation": {"integrator", "divergence_error", "divergence_velocity", "matrix_format"},
     "metrics": {"transient"},
 }
 TOP_LEVEL = {"name", "description", "seed", "robots", *SECTIONS}
@@ -284,6 +284,7 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     out["simulation"] = {
         "integrator": ck.choice("simulation", "integrator", INTEGRATORS, "semi-implicit-euler"),
         "divergence_error": ck.number("simulation", "divergence_error", 1.0, positive=True),
+        "divergence_velocity": ck.number("simulation", "divergence_velocity", 100.0, positive=True),
         "matrix_format": ck.choice("simulation", "matrix_format", ("auto", "dense", "sparse"), "auto"),
     }
     del sim

@@ -20,6 +20,8 @@ One row per solver, step and arm. Columns and units:
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 
@@ -27,11 +29,17 @@ from .metrics import arm_norms
 from .simulate import Rollout
 
 
-def steps_frame(rollout: Rollout) -> pd.DataFrame:
-    """The long-format per-step table of one rollout."""
+def steps_frame(rollout: Rollout, every: int = 1) -> pd.DataFrame:
+    """The long-format per-step table of one rollout.
+
+    ``every > 1`` keeps steps ``0, every, 2 every, ...`` and the last one (to keep reference
+    reports small); the summary metrics are always computed from every step.
+    """
+    if every > 1:
+        rollout = _every(rollout, every)
     K, s = rollout.tracking_error.shape
     nmax = max(rollout.joints_per_arm)
-    steps = np.repeat(np.arange(K), s)
+    steps = np.repeat(rollout.step, s)
     columns: dict[str, np.ndarray] = {
         "solver": np.full(K * s, rollout.solver),
         "step": steps.astype(np.int32),
@@ -58,3 +66,12 @@ def steps_frame(rollout: Rollout) -> pd.DataFrame:
         for j in range(nmax):
             columns[f"{name}_{j}"] = padded[:, :, j].ravel()
     return pd.DataFrame(columns)
+
+
+def _every(rollout: Rollout, every: int) -> Rollout:
+    """A view of ``rollout`` with only every ``every``-th step (and the last)."""
+    n = len(rollout.t)
+    keep = np.unique(np.r_[np.arange(0, n, every), n - 1]) if n else np.arange(0)
+    per_step = ("step", "t", "position", "translated", "desired", "ee_velocity", "tracking_error", "q", "qd", "qdd",
+                "eps", "epsd", "solve_time_ns", "build_time_ns", "iterations")
+    return replace(rollout, **{name: getattr(rollout, name)[keep] for name in per_step})

@@ -34,9 +34,11 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
 
 
-def run_metadata(problem: Problem, solvers: dict[str, dict[str, Any]], threads: int) -> dict[str, Any]:
+def run_metadata(problem: Problem, solvers: dict[str, dict[str, Any]], threads: int,
+                 record_every: int = 1) -> dict[str, Any]:
     """The content of ``run.json``: what ran, with which versions, where, from which seed."""
     return {
+        "record_every": record_every,
         "qpbench": __version__,
         "problem": problem.name,
         "problem_source": problem.source,
@@ -104,6 +106,9 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame, figures: list[t
         f"- machine: {m['cpu']}, {m['cpu_count']} cores, {m['memory_gib']} GiB, {m['platform']}; "
         f"Python {m['python']}; BLAS threads: {meta['threads']}",
         f"- solvers: {solvers}",
+        f"- records: `steps.parquet` holds "
+        + ("every step" if meta.get("record_every", 1) == 1 else f"every {meta['record_every']}th step (and the last)")
+        + "; the tables below use every step",
         f"- versions: {versions}",
         "",
         "## Task metrics",
@@ -138,15 +143,18 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame, figures: list[t
 
 
 def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers: dict[str, dict[str, Any]],
-              threads: int) -> pd.DataFrame:
-    """Write every output of a run into ``out_dir``; return the summary table."""
+              threads: int, record_every: int = 1) -> pd.DataFrame:
+    """Write every output of a run into ``out_dir``; return the summary table.
+
+    ``record_every`` thins ``steps.parquet`` to every n-th step; the summary uses every step.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summary_frame(problem, rollouts)
     write_with(out_dir / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False, float_format="%.6g"))
-    steps = pd.concat([steps_frame(r) for r in rollouts], ignore_index=True)
+    steps = pd.concat([steps_frame(r, record_every) for r in rollouts], ignore_index=True)
     write_with(out_dir / "steps.parquet", lambda tmp: steps.to_parquet(tmp, index=False, compression="zstd"))
-    meta = run_metadata(problem, solvers, threads)
+    meta = run_metadata(problem, solvers, threads, record_every)
     write_text(out_dir / "run.json", json.dumps(meta, indent=2, sort_keys=False) + "\n")
     figures = write_figures(problem, rollouts, out_dir / "figures")
     write_text(out_dir / "report.md", render_markdown(meta, summary, figures))

@@ -4,7 +4,8 @@ Each control step ``k`` (time ``t = k tau``): build the QP of scheme (10) from `
 solve it for ``x = qdd`` with the backend (timed around the solve alone), then integrate with
 semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd``. The run solves the ``K + 1`` QPs at
 ``t = 0, tau, ..., T``. A backend that fails or returns NaN/inf, or a state whose tracking error
-passes ``simulation.divergence_error``, stops the rollout with a recorded status and step.
+passes ``simulation.divergence_error`` (m) or whose joint speed passes
+``simulation.divergence_velocity`` (rad/s), stops the rollout with a recorded status and step.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class Rollout:
     problem_hash: str
     status: str
     steps_planned: int
+    step: np.ndarray  # (K+1,) step indices
     t: np.ndarray
     position: np.ndarray  # (K+1, s, 3)
     translated: np.ndarray  # (K+1, s, 3)
@@ -95,6 +97,7 @@ def rollout(
     s, m, N = builder.s, builder.m, builder.N
     n_rec = K + 1
     rec = {
+        "step": np.arange(n_rec, dtype=np.int64),
         "t": np.full(n_rec, np.nan),
         "position": np.full((n_rec, s, m), np.nan),
         "translated": np.full((n_rec, s, m), np.nan),
@@ -115,6 +118,7 @@ def rollout(
     status, failed_step, reason = SOLVED, None, ""
     setup_time = 0
     threshold = problem.resolved["simulation"]["divergence_error"]
+    speed_limit = problem.resolved["simulation"]["divergence_velocity"]
     recorded = 0
     for k in range(n_rec):
         t = k * tau
@@ -140,6 +144,12 @@ def rollout(
             status, failed_step = DIVERGED, k
             reason = (f"tracking error {np.nanmax(error):.3g} m passed simulation.divergence_error "
                       f"= {threshold} m at t = {t:.4g} s")
+            break
+        speed = float(np.max(np.abs(qd))) if qd.size else 0.0
+        if not np.isfinite(speed) or speed > speed_limit:
+            status, failed_step = DIVERGED, k
+            reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
+                      f"= {speed_limit} rad/s at t = {t:.4g} s")
             break
         if on_qp is not None:
             on_qp(qp)

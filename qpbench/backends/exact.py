@@ -20,6 +20,8 @@ hundred joints).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import scipy
 import scipy.linalg as la
@@ -92,7 +94,9 @@ class ExactLU(_ExactBase):
         K[:n, n:] = A.T
         K[n:, :n] = A
         rhs = np.concatenate([-q, b])
-        lu, piv = la.lu_factor(K, check_finite=False)
+        with warnings.catch_warnings():  # a singular K is reported below, not warned about
+            warnings.simplefilter("ignore", la.LinAlgWarning)
+            lu, piv = la.lu_factor(K, check_finite=False)
         diagonal = np.abs(np.diag(lu))
         if diagonal.min() <= 1e-13 * max(diagonal.max(), 1.0):
             return Solution(None, FAILED, reason="the KKT matrix is singular (A is rank deficient)")

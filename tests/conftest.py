@@ -1,0 +1,29 @@
+"""Shared fixtures: closed-loop rollouts of the built-in problems, run once per test session."""
+
+from __future__ import annotations
+
+import pytest
+
+from qpbench.backends import create_backend
+from qpbench.problem import load_problem
+from qpbench.simulate import rollout
+
+
+@pytest.fixture(scope="session")
+def pentagram_run():
+    """The full 20 s pentagram with the exact backend (omega = 0.2, the paper's JDF weight)."""
+    problem = load_problem("pentagram")
+    return problem, rollout(problem, create_backend("exact"))
+
+
+@pytest.fixture(scope="session")
+def pentagram_no_jdf_run():
+    """The same run with the JDF term switched off (omega = 0)."""
+    problem = load_problem("pentagram", ["gains.omega=0"])
+    return problem, rollout(problem, create_backend("exact"))
+
+
+@pytest.fixture(scope="session")
+def point_to_point_run():
+    problem = load_problem("point-to-point")
+    return problem, rollout(problem, create_backend("exact"))

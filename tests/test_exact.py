@@ -1,0 +1,71 @@
+"""The two exact KKT backends agree with each other and with a dense solve, on real QPs."""
+
+import numpy as np
+import pytest
+
+from qpbench.backends import FAILED, SOLVED, create_backend, guarded_solve
+from qpbench.problem import load_problem
+from qpbench.qp import QPSnapshot
+from qpbench.simulate import rollout
+
+
+@pytest.fixture(scope="module")
+def snapshots():
+    """Every 25th QP of the first 0.5 s of the pentagram and point-to-point runs."""
+    collected = []
+    for name in ("pentagram", "point-to-point"):
+        problem = load_problem(name)
+        rollout(problem, create_backend("exact"), steps=500,
+                on_qp=lambda qp: collected.append(qp) if qp.step % 25 == 0 else None)
+    return collected
+
+
+def test_cholesky_lu_and_numpy_agree(snapshots):
+    # Both variants are backward stable on KKT matrices with condition numbers ~1e2-1e3 here, so
+    # they agree to ~1e-13 relative; 1e-10 leaves room for other BLAS builds and still catches any
+    # sign or transposition error (which would be O(1)).
+    for qp in snapshots:
+        chol = create_backend("exact").solve(qp)
+        lu = create_backend("exact-lu").solve(qp)
+        n, p = qp.n, qp.n_eq
+        K = np.block([[qp.P, qp.A.T], [qp.A, np.zeros((p, p))]])
+        z = np.linalg.solve(K, np.concatenate([-qp.q, qp.b]))
+        scale = max(1.0, np.abs(z[:n]).max())
+        np.testing.assert_allclose(chol.x, z[:n], atol=1e-10 * scale)
+        np.testing.assert_allclose(lu.x, z[:n], atol=1e-10 * scale)
+        dual_scale = max(1.0, np.abs(z[n:]).max())
+        np.testing.assert_allclose(chol.y_eq, z[n:], atol=1e-10 * dual_scale)
+        np.testing.assert_allclose(lu.y_eq, z[n:], atol=1e-10 * dual_scale)
+        assert qp.equality_residual(chol.x) < 1e-9 * max(1.0, np.abs(qp.b).max())
+
+
+def test_solve_does_not_modify_its_input(snapshots):
+    qp = snapshots[3]
+    before = [np.copy(qp.P), np.copy(qp.q), np.copy(qp.A), np.copy(qp.b)]
+    for name in ("exact", "exact-lu"):
+        create_backend(name).solve(qp)
+    for old, new in zip(before, [qp.P, qp.q, qp.A, qp.b]):
+        np.testing.assert_array_equal(old, new)
+
+
+def test_inequalities_are_refused_with_a_reason(snapshots):
+    qp = snapshots[0]
+    boxed = QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b, lb=-np.ones(qp.n), ub=np.ones(qp.n))
+    for name in ("exact", "exact-lu"):
+        sol = guarded_solve(create_backend(name), boxed)
+        assert sol.status == FAILED and "equality-constrained" in sol.reason
+
+
+@pytest.mark.parametrize("name", ["exact", "exact-lu"])
+def test_rank_deficient_constraints_fail_cleanly(name):
+    A = np.array([[1.0, 2.0, 0.0], [2.0, 4.0, 0.0]])  # two parallel rows: a singular Jacobian
+    qp = QPSnapshot(P=np.eye(3), q=np.zeros(3), A=A, b=np.array([1.0, 2.0]))
+    sol = guarded_solve(create_backend(name), qp)
+    assert sol.status == FAILED and "rank deficient" in sol.reason
+
+
+def test_unconstrained_qp():
+    qp = QPSnapshot(P=np.diag([2.0, 4.0]), q=np.array([2.0, -4.0]))
+    sol = create_backend("exact").solve(qp)
+    assert sol.status == SOLVED
+    np.testing.assert_allclose(sol.x, [-1.0, 1.0])

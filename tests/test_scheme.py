@@ -1,0 +1,109 @@
+"""Scheme (10) as built by SchemeBuilder, checked against SCHEME.md's formulas computed afresh."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg as la
+
+from qpbench.backends import create_backend
+from qpbench.problem import load_problem
+from qpbench.scheme import psi
+
+
+@pytest.fixture(scope="module")
+def pentagram():
+    problem = load_problem("pentagram")
+    return problem, problem.instantiate()
+
+
+def random_state(inst, seed):
+    rng = np.random.default_rng(seed)
+    return inst.q0 + rng.uniform(-0.2, 0.2, inst.q0.size), rng.uniform(-0.5, 0.5, inst.q0.size)
+
+
+def test_psi_schedule():
+    T = 20.0
+    assert psi(0.0, T) == 1.0
+    assert psi(T / 6 - 1e-9, T) == pytest.approx(0.0, abs=1e-8)  # 1 - 2 sin(pi/6) = 0: continuous
+    assert psi(T / 2, T) == 0.0
+    assert psi(T, T) == pytest.approx(1.0)
+    assert psi(5 * T / 6 + 1e-9, T) == pytest.approx(0.0, abs=1e-8)
+
+
+@pytest.mark.parametrize("t", [0.0, 1.0, 7.5, 18.0])
+def test_snapshot_matches_scheme_formulas(pentagram, t):
+    problem, inst = pentagram
+    b = inst.builder
+    g = problem.gains
+    q, qd = random_state(inst, int(t * 10))
+    qp, cs = b.build(t, q, qd, 3)
+    LV = problem.topology().consensus
+    M = np.kron(LV, np.eye(3))
+    kins = [arm.evaluate(qi, qdi) for arm, qi, qdi in zip(inst.arms, b.split(q), b.split(qd))]
+    Jb = la.block_diag(*[k.jacobian for k in kins])
+    A_i = np.concatenate([k.position - arm.h for k, arm in zip(kins, inst.arms)])
+    Jd_qd = np.concatenate([k.drift for k in kins])
+    r, rd, rdd = problem.path.evaluate(t)
+    ones = np.ones(len(inst.arms))
+    eps = M @ (A_i - np.kron(ones, r))
+    epsd = M @ (Jb @ qd - np.kron(ones, rd))
+    k1, k0 = 1 + g.vs + g.rho + g.mu, g.vs + g.rho * g.mu
+    np.testing.assert_allclose(cs.eps, eps, atol=1e-14)
+    np.testing.assert_allclose(cs.epsd, epsd, atol=1e-13)
+    np.testing.assert_allclose(qp.A, M @ Jb, atol=1e-14)
+    np.testing.assert_allclose(qp.b, M @ (np.kron(ones, rdd) - Jd_qd) - k1 * epsd - k0 * eps, rtol=1e-12, atol=1e-10)
+    hjd = (g.rho + g.mu) * qd + g.rho * g.mu * (q - b.q_desired)
+    c = g.gamma * g.varrho * qd + g.omega * psi(t, problem.duration) * hjd
+    np.testing.assert_allclose(qp.q, c, atol=1e-12)
+    np.testing.assert_array_equal(qp.P, np.eye(b.N))
+    assert qp.t == t and qp.step == 3
+    np.testing.assert_array_equal(qp.q_state, q)
+    # The structure carried for backends reproduces A.
+    st = qp.structure
+    np.testing.assert_allclose(np.kron(st.consensus, np.eye(3)) @ la.block_diag(*st.jacobians), qp.A, atol=1e-14)
+    # The exact solution puts the consensus error on the closed loop of SCHEME.md:
+    # epsdd = M (Jb x + Jd qd - 1 kron rdd) = -(1 + vs + rho + mu) epsd - (vs + rho mu) eps.
+    x = create_backend("exact").solve(qp).x
+    epsdd = M @ (Jb @ x + Jd_qd - np.kron(ones, rdd))
+    np.testing.assert_allclose(epsdd, -k1 * epsd - k0 * eps, rtol=1e-9, atol=1e-8)
+
+
+def test_exact_solution_is_the_equilibrium_of_eq_12(pentagram):
+    """x* = -c + A'(AA')^{-1}(b + A c) solves Gamma zeta = Upsilon (SCHEME.md, "The equilibrium")."""
+    _, inst = pentagram
+    q, qd = random_state(inst, 5)
+    qp, _ = inst.builder.build(2.0, q, qd)
+    A, b, c = qp.A, qp.b, qp.q
+    closed_form = -c + A.T @ np.linalg.solve(A @ A.T, b + A @ c)
+    n, p = A.shape[1], A.shape[0]
+    Gamma = np.block([[np.eye(n), A.T], [A, np.zeros((p, p))]])
+    zeta = np.linalg.solve(Gamma, np.concatenate([-c, b]))
+    sol = create_backend("exact").solve(qp)
+    scale = np.abs(closed_form).max()
+    np.testing.assert_allclose(sol.x, closed_form, atol=1e-10 * scale)
+    np.testing.assert_allclose(zeta[:n], closed_form, atol=1e-10 * scale)
+    np.testing.assert_allclose(sol.y_eq, zeta[n:], atol=1e-10 * np.abs(zeta[n:]).max())
+
+
+def test_sparse_and_dense_builds_agree():
+    dense = load_problem("pentagram", ["simulation.matrix_format=\"dense\""]).instantiate()
+    sparse = load_problem("pentagram", ["simulation.matrix_format=\"sparse\""]).instantiate()
+    q, qd = random_state(dense, 11)
+    qd_, _ = dense.builder.build(0.5, q, qd)
+    qs_, _ = sparse.builder.build(0.5, q, qd)
+    assert not qd_.is_sparse and qs_.is_sparse
+    np.testing.assert_allclose(qs_.A.toarray(), qd_.A, atol=0)
+    np.testing.assert_allclose(qs_.P.toarray(), qd_.P, atol=0)
+    np.testing.assert_array_equal(qs_.b, qd_.b)
+    x_sparse = create_backend("exact").solve(qs_).x
+    x_dense = create_backend("exact").solve(qd_).x
+    np.testing.assert_allclose(x_sparse, x_dense, rtol=1e-12, atol=1e-12)
+
+
+def test_cost_constant_is_the_dropped_term(pentagram):
+    problem, inst = pentagram
+    qd = np.full(inst.builder.N, 0.1)
+    g = problem.gains
+    assert inst.builder.cost_constant(qd) == pytest.approx(0.5 * g.gamma * g.varrho**2 * 0.01 * inst.builder.N)
+    assert math.isfinite(inst.builder.cost_constant(qd))
