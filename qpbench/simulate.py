@@ -127,7 +127,7 @@ def rollout(
         rec["build_time_ns"][k] = time.perf_counter_ns() - start
         if k == 0:
             start = time.perf_counter_ns()
-            backend.setup(Dimensions.of(qp))
+            backend.setup(Dimensions.of(qp, tau), qp)
             setup_time = time.perf_counter_ns() - start
         r_d = builder.path.position(t)
         rec["t"][k] = t

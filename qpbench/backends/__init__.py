@@ -45,8 +45,8 @@ def backend_class(name: str) -> type[Backend]:
 
 def create_backend(name: str, **settings: Any) -> Backend:
     """Create the backend registered under ``name`` with the given settings."""
-    cls = backend_class(name)
-    try:
-        return cls(**settings)
-    except TypeError as exc:
-        raise UnknownBackendError(f"solver {name!r}: bad settings {sorted(settings)}: {exc}") from None
+    family, _, member = name.partition(":")
+    cls = backend_class(family if member else name)
+    if member:
+        return cls(member, **settings)
+    return cls(**settings)

@@ -1,8 +1,10 @@
 """The interface every solver backend implements, and the guarded call the harness makes.
 
-A backend is created from its settings (keyword arguments), told the problem's dimensions once
-(:meth:`Backend.setup`, where allocation and symbolic work belong), then asked for one
-:class:`Solution` per QP snapshot (:meth:`Backend.solve`). It may keep state between steps.
+A backend is created from its settings (keyword arguments), told the problem's dimensions and
+shown the first QP once (:meth:`Backend.setup`, where allocation, symbolic factorisation and a
+solver's own setup belong; timed apart from the solves), then asked for one :class:`Solution` per
+QP snapshot (:meth:`Backend.solve`). It may keep state between steps: a warm start, reused
+factorisations, or the dynamic state of a neural-dynamics solver.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ..errors import UnknownBackendError
 from ..qp import QPSnapshot
 
 #: Statuses a solution may carry.
@@ -33,26 +36,31 @@ class Capabilities:
 
 @dataclass(frozen=True)
 class Dimensions:
-    """Sizes of the QPs of a run: variables, equalities, inequalities, and whether they carry
-    the scheme's structure."""
+    """Sizes of the QPs of a run (variables, equalities, inequalities, bounds), whether they
+    carry the scheme's structure, and the control period ``period`` (s) between them (None when
+    the QPs are not a time sequence)."""
 
     n: int
     n_eq: int
     n_ineq: int = 0
     has_bounds: bool = False
+    structured: bool = False
+    period: float | None = None
 
     @classmethod
-    def of(cls, qp: QPSnapshot) -> "Dimensions":
-        return cls(qp.n, qp.n_eq, qp.n_ineq, qp.lb is not None or qp.ub is not None)
+    def of(cls, qp: QPSnapshot, period: float | None = None) -> "Dimensions":
+        return cls(qp.n, qp.n_eq, qp.n_ineq, qp.lb is not None or qp.ub is not None,
+                   qp.structure is not None, period)
 
 
 @dataclass
 class Solution:
     """What a backend returns for one snapshot.
 
-    ``x`` is the primal solution (rad/s^2 for scheme (10)); ``y_eq`` the equality duals with the
-    sign of qpsolvers (``P x + q + A' y_eq = 0``); ``solve_time_ns`` is set by :func:`guarded_solve`
-    around :meth:`Backend.solve` alone.
+    ``x`` is the primal solution (rad/s^2 for scheme (10)); ``y_eq``, ``y_ineq``, ``y_box`` the
+    duals with the signs of qpsolvers (``P x + q + A' y_eq + G' y_ineq + y_box = 0``);
+    ``solve_time_ns`` and ``convert_time_ns`` are set by :func:`guarded_solve` around
+    :meth:`Backend.solve` and :meth:`Backend.prepare`.
     """
 
     x: np.ndarray | None
@@ -62,6 +70,7 @@ class Solution:
     y_box: np.ndarray | None = None
     iterations: int | None = None
     solve_time_ns: int = 0
+    convert_time_ns: int = 0
     reason: str = ""
     extras: dict[str, Any] = field(default_factory=dict)
 
@@ -73,27 +82,45 @@ class Solution:
 class Backend(ABC):
     """Base class of solver backends.
 
-    Subclasses set :attr:`name` and :attr:`capabilities`, accept their settings as keyword
-    arguments, and implement :meth:`solve`. Override :meth:`setup` when work can be done once
-    per run (it is called before the first solve and timed apart from the solves).
+    Subclasses set :attr:`name`, :attr:`capabilities` and :attr:`DEFAULTS` (their settings and
+    default values), and implement :meth:`solve`. Override :meth:`known_settings` to accept more
+    names (a solver's own options), and :meth:`setup` when work can be done once per run.
     """
 
     name: ClassVar[str] = ""
     capabilities: ClassVar[Capabilities] = Capabilities()
+    DEFAULTS: ClassVar[dict[str, Any]] = {}
 
     def __init__(self, **settings: Any) -> None:
-        if settings:
-            raise TypeError(f"backend {self.name!r} takes no settings, got {sorted(settings)}")
-        self.settings: dict[str, Any] = {}
+        known = self.known_settings()
+        unknown = sorted(set(settings) - set(known))
+        if unknown:
+            raise UnknownBackendError(
+                f"backend {self.name!r}: unknown setting(s) {unknown}; known settings: "
+                f"{sorted(known) if known else 'none'}"
+            )
+        self.settings: dict[str, Any] = {**self.DEFAULTS, **settings}
         self.dims: Dimensions | None = None
 
-    def setup(self, dims: Dimensions) -> None:
-        """Prepare for QPs of these dimensions (called once per run, outside the timed solve)."""
+    @classmethod
+    def known_settings(cls) -> set[str]:
+        """Names of the settings this backend accepts."""
+        return set(cls.DEFAULTS)
+
+    def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
+        """Prepare for QPs of these dimensions; ``qp`` is the first one (called once per run,
+        outside the timed solve)."""
         self.dims = dims
 
+    def prepare(self, qp: QPSnapshot) -> Any:
+        """Convert the snapshot to the solver's own data (timed apart from the solve, as the
+        conversion time); the result is passed to :meth:`solve`. Default: nothing to convert."""
+        return None
+
     @abstractmethod
-    def solve(self, qp: QPSnapshot) -> Solution:
-        """Solve one snapshot; must not modify it."""
+    def solve(self, qp: QPSnapshot, prepared: Any = None) -> Solution:
+        """Solve one snapshot (``prepared`` is what :meth:`prepare` returned); must not modify
+        the snapshot."""
 
     def version(self) -> str:
         """Version string of the solver behind this backend (for ``run.json``)."""
@@ -103,21 +130,33 @@ class Backend(ABC):
 
 
 def guarded_solve(backend: Backend, qp: QPSnapshot) -> Solution:
-    """Call ``backend.solve(qp)``, timing it with ``time.perf_counter_ns`` and never raising.
+    """Call ``backend.prepare(qp)`` then ``backend.solve(qp, prepared)``, timing each with
+    ``time.perf_counter_ns``, and never raise.
 
     An exception or a ``None`` result gives a ``failed`` solution with the reason; a primal with
-    NaN or inf gives a ``diverged`` one. The time covers the backend's solve alone.
+    NaN or inf gives a ``diverged`` one. ``solve_time_ns`` covers the backend's solve alone.
     """
     start = time.perf_counter_ns()
     try:
-        solution = backend.solve(qp)
+        prepared = backend.prepare(qp)
     except Exception as exc:  # a backend must never take the run down
         elapsed = time.perf_counter_ns() - start
-        return Solution(None, FAILED, solve_time_ns=elapsed, reason=f"{type(exc).__name__}: {exc}")
-    elapsed = time.perf_counter_ns() - start
+        return Solution(None, FAILED, convert_time_ns=elapsed, reason=f"while converting the QP: "
+                        f"{type(exc).__name__}: {exc}")
+    converted = time.perf_counter_ns()
+    try:
+        # A backend without a prepare step may define solve(qp) alone.
+        solution = backend.solve(qp) if prepared is None else backend.solve(qp, prepared)
+    except Exception as exc:  # a backend must never take the run down
+        elapsed = time.perf_counter_ns() - converted
+        return Solution(None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start,
+                        reason=f"{type(exc).__name__}: {exc}")
+    elapsed = time.perf_counter_ns() - converted
     if solution is None:
-        return Solution(None, FAILED, solve_time_ns=elapsed, reason="the backend returned None")
+        return Solution(None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start,
+                        reason="the backend returned None")
     solution.solve_time_ns = elapsed
+    solution.convert_time_ns = converted - start
     if solution.status == SOLVED:
         if solution.x is None:
             solution.status, solution.reason = FAILED, "the backend returned no primal solution"

@@ -41,18 +41,22 @@ class _ExactBase(Backend):
     def version(self) -> str:
         return f"scipy {scipy.__version__}"
 
-    def solve(self, qp: QPSnapshot) -> Solution:
+    def prepare(self, qp: QPSnapshot):
+        """Dense copies of ``P`` and ``A`` (the conversion, timed apart)."""
+        return _dense(qp.P), None if qp.A is None else _dense(qp.A)
+
+    def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         if qp.has_inequalities:
             return Solution(
                 None,
                 FAILED,
                 reason=f"{self.name} solves equality-constrained QPs only; this QP has inequalities or bounds",
             )
-        P = _dense(qp.P)
-        if qp.A is None:
+        P, A = prepared if prepared is not None else self.prepare(qp)
+        if A is None:
             c, lower = la.cho_factor(P)
-            return Solution(-la.cho_solve((c, lower), qp.q), y_eq=np.zeros(0))
-        return self._solve_kkt(P, qp.q, _dense(qp.A), qp.b)
+            return Solution(-la.cho_solve((c, lower), qp.q))
+        return self._solve_kkt(P, qp.q, A, qp.b)
 
     def _solve_kkt(self, P, q, A, b) -> Solution:
         raise NotImplementedError

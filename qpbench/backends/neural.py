@@ -1,0 +1,242 @@
+"""The neural-dynamics solvers, in discrete time at the control period ``tau``.
+
+They solve the equilibrium ``Gamma zeta = Upsilon`` of SCHEME.md ("The equilibrium"), with
+``Gamma = [[P, A'], [A, 0]]``, ``zeta = [x; theta]``, ``Upsilon = [-q; b]`` and the error
+``e = Gamma zeta - Upsilon``, as *dynamic* solvers: their state is carried from step to step,
+and the ``x`` they return at step ``k`` is the current estimate ``zeta_k[:n]``, not a converged
+solve. At step ``k`` a solver returns ``zeta_k`` and then advances its state to ``zeta_{k+1}``
+with the derivative ``zeta_dot_k`` of its model:
+
+- ``ntznn``, the noise-tolerant model (14) (SCHEME.md, "The neural-dynamics solver")::
+
+      zeta_dot = Gamma^{-1} (-Gamma_dot zeta + Upsilon_dot - alpha F(e) - beta F(e + alpha I) + n(t)),
+      dI/dt = F(e)
+
+- ``znn``, the original zeroing dynamics ``de/dt = -gamma F(e)``::
+
+      zeta_dot = Gamma^{-1} (-Gamma_dot zeta + Upsilon_dot - gamma F(e) + n(t))
+
+- ``gnn``, the gradient neural network (no inverse, no time derivatives)::
+
+      zeta_dot = -gamma Gamma' F(e)   (+ Gamma^{-1} n(t) when noise is injected)
+
+``n(t)`` is noise injected in error space, where the paper's Theorems 2-4 put it.
+
+Discretisations of ``s_{k+1}`` from ``s_k`` (``s = (zeta, I)``):
+
+- ``euler``: ``s_{k+1} = s_k + tau s_dot_k`` (truncation error ``O(tau^2)`` per step);
+- ``four-instant``, the Zhang-type formula
+  ``s_{k+1} = tau s_dot_k + 3/2 s_k - s_{k-1} + 1/2 s_{k-2}`` (truncation error ``O(tau^3)``;
+  zero-stable: its other roots have modulus ``1/sqrt(2)``); Euler for the first two steps.
+
+``Gamma_dot`` and ``Upsilon_dot`` come from backward differences of the QPs seen so far:
+first order ``(G_k - G_{k-1}) / tau`` (error ``O(tau)``) or second order
+``(3 G_k - 4 G_{k-1} + G_{k-2}) / (2 tau)`` (error ``O(tau^2)``); zero at the first step. A
+first-order difference caps the four-instant formula at ``O(tau^2)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+
+from ..activations import make_activation
+from ..noise import make_noise
+from ..qp import QPSnapshot
+from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+
+DISCRETISATIONS = ("euler", "four-instant")
+
+
+def kkt_matrix(qp: QPSnapshot) -> np.ndarray:
+    """``Gamma = [[P, A'], [A, 0]]`` (dense)."""
+    P = qp.P.toarray() if sp.issparse(qp.P) else np.asarray(qp.P, dtype=float)
+    if qp.A is None:
+        return P
+    A = qp.A.toarray() if sp.issparse(qp.A) else np.asarray(qp.A, dtype=float)
+    p = A.shape[0]
+    return np.block([[P, A.T], [A, np.zeros((p, p))]])
+
+
+def kkt_rhs(qp: QPSnapshot) -> np.ndarray:
+    """``Upsilon = [-q; b]``."""
+    return -qp.q if qp.A is None else np.concatenate([-qp.q, qp.b])
+
+
+class _Dynamic(Backend):
+    """Shared machinery: history, backward differences, the discretisation, noise."""
+
+    capabilities = Capabilities(inequalities=False, warm_start=False, dynamic=True, structure=False)
+    COMMON: dict[str, Any] = {
+        "activation": "linear",
+        "discretisation": "euler",
+        "difference_order": 1,
+        "initial": "zero",
+        "noise": {},
+        "period": None,
+    }
+    uses_derivatives = True
+    uses_inverse = True
+
+    def __init__(self, **settings: Any) -> None:
+        super().__init__(**settings)
+        self.settings = {**self.COMMON, **self.settings}
+        s = self.settings
+        self.activation = make_activation(s["activation"])
+        self.noise = make_noise(s["noise"])
+        if s["discretisation"] not in DISCRETISATIONS:
+            raise ValueError(f"{self.name}: discretisation must be one of {list(DISCRETISATIONS)}, "
+                             f"got {s['discretisation']!r}")
+        if s["difference_order"] not in (1, 2):
+            raise ValueError(f"{self.name}: difference_order must be 1 or 2, got {s['difference_order']!r}")
+        if s["initial"] not in ("zero", "exact"):
+            raise ValueError(f"{self.name}: initial must be 'zero' or 'exact', got {s['initial']!r}")
+        self._reset()
+
+    def _reset(self) -> None:
+        self._states: list[np.ndarray] = []  # s_k, s_{k-1}, s_{k-2} (newest first)
+        self._gammas: list[np.ndarray] = []
+        self._upsilons: list[np.ndarray] = []
+        self._tau: float | None = None
+
+    @classmethod
+    def known_settings(cls) -> set[str]:
+        return set(cls.DEFAULTS) | set(cls.COMMON)
+
+    def version(self) -> str:
+        from .. import __version__
+
+        return f"qpbench {__version__} ({self.settings['discretisation']}, {self.activation.kind})"
+
+    def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
+        super().setup(dims, qp)
+        self._reset()
+        self._tau = dims.period if dims.period is not None else self.settings["period"]
+
+    # -- per-model pieces ---------------------------------------------------------------
+    def _state_size(self, size: int) -> int:
+        return size
+
+    def _rate(self, Gamma, Gamma_dot, Upsilon_dot, state, e, t, step) -> np.ndarray:
+        raise NotImplementedError
+
+    # -- the step --------------------------------------------------------------------------
+    def _difference(self, history: list[np.ndarray], current: np.ndarray, tau: float):
+        order = self.settings["difference_order"]
+        if not history:
+            return np.zeros_like(current)
+        if order == 2 and len(history) >= 2:
+            return (3.0 * current - 4.0 * history[0] + history[1]) / (2.0 * tau)
+        return (current - history[0]) / tau
+
+    def _noise(self, t: float, step: int, size: int) -> np.ndarray | None:
+        return None if self.noise is None else self.noise.sample(t, step, size)
+
+    def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
+        if qp.has_inequalities:
+            return Solution(None, FAILED, reason=f"{self.name} solves equality-constrained QPs only")
+        tau = self._tau
+        if tau is None or tau <= 0:
+            return Solution(None, FAILED, reason=f"{self.name} needs the control period: run it through a "
+                            "rollout or replay, or set its 'period' setting (s)")
+        Gamma, Upsilon = kkt_matrix(qp), kkt_rhs(qp)
+        size = Upsilon.shape[0]
+        if not self._states:
+            zeta0 = np.linalg.solve(Gamma, Upsilon) if self.settings["initial"] == "exact" else np.zeros(size)
+            state = np.zeros(self._state_size(size))
+            state[:size] = zeta0
+            self._states = [state]
+        state = self._states[0]
+        zeta = state[:size]
+        e = Gamma @ zeta - Upsilon
+        if self.uses_derivatives:
+            Gamma_dot = self._difference(self._gammas, Gamma, tau)
+            Upsilon_dot = self._difference(self._upsilons, Upsilon, tau)
+        else:
+            Gamma_dot = Upsilon_dot = None
+        rate = self._rate(Gamma, Gamma_dot, Upsilon_dot, state, e, qp.t, qp.step)
+        if self.settings["discretisation"] == "four-instant" and len(self._states) >= 3:
+            s0, s1, s2 = self._states[:3]
+            new = tau * rate + 1.5 * s0 - s1 + 0.5 * s2
+        else:
+            new = state + tau * rate
+        self._states = [new, *self._states[:2]]
+        self._gammas = [Gamma, *self._gammas[:1]]
+        self._upsilons = [Upsilon, *self._upsilons[:1]]
+        n = qp.n
+        return Solution(zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None,
+                        extras={"residual": float(np.linalg.norm(e)), "residual_inf": float(np.max(np.abs(e)))})
+
+    def _solve_gamma(self, Gamma: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        return la.solve(Gamma, rhs, assume_a="sym", check_finite=False)
+
+
+class NTZNN(_Dynamic):
+    """The noise-tolerant model (14) of the paper (``ntznn``).
+
+    Settings: ``alpha``, ``beta`` (1/s; default 70, the paper's pentagram gains), ``activation``
+    (``linear``, ``projection``, ``bipolar-sigmoid``, ``power-sigmoid``, ``sign-bi-power``, or a
+    table with its parameters), ``discretisation`` (``euler``, ``four-instant``),
+    ``difference_order`` (1 or 2), ``initial`` (``zero`` or ``exact``: the first state),
+    ``noise`` (a table ``{kind, amplitude, seed}`` injected in error space), ``period`` (s; only
+    when not run by qpbench's loops, which give it).
+    """
+
+    name = "ntznn"
+    DEFAULTS = {"alpha": 70.0, "beta": 70.0}
+
+    def _state_size(self, size: int) -> int:
+        return 2 * size  # zeta and the integral I
+
+    def _rate(self, Gamma, Gamma_dot, Upsilon_dot, state, e, t, step):
+        size = e.shape[0]
+        zeta, integral = state[:size], state[size:]
+        alpha, beta = float(self.settings["alpha"]), float(self.settings["beta"])
+        F = self.activation
+        Fe = F(e)
+        bracket = -Gamma_dot @ zeta + Upsilon_dot - alpha * Fe - beta * F(e + alpha * integral)
+        noise = self._noise(t, step, size)
+        if noise is not None:
+            bracket = bracket + noise
+        return np.concatenate([self._solve_gamma(Gamma, bracket), Fe])
+
+
+class ZNN(_Dynamic):
+    """The original zeroing neural network ``de/dt = -gamma F(e)`` (``znn``).
+
+    Settings: ``gamma`` (1/s, default 70) and the settings shared with ``ntznn``.
+    """
+
+    name = "znn"
+    DEFAULTS = {"gamma": 70.0}
+
+    def _rate(self, Gamma, Gamma_dot, Upsilon_dot, state, e, t, step):
+        bracket = -Gamma_dot @ state + Upsilon_dot - float(self.settings["gamma"]) * self.activation(e)
+        noise = self._noise(t, step, e.shape[0])
+        if noise is not None:
+            bracket = bracket + noise
+        return self._solve_gamma(Gamma, bracket)
+
+
+class GNN(_Dynamic):
+    """The gradient neural network ``dzeta/dt = -gamma Gamma' F(e)`` (``gnn``): no inverse and
+    no time derivatives, so it lags a time-varying solution (the classical baseline).
+
+    Its Euler discretisation is stable for ``tau gamma lambda_max(Gamma)^2 < 2``.
+    Settings: ``gamma`` (1/s, default 50) and the settings shared with ``ntznn``
+    (``difference_order`` is unused).
+    """
+
+    name = "gnn"
+    DEFAULTS = {"gamma": 50.0}
+    uses_derivatives = False
+
+    def _rate(self, Gamma, Gamma_dot, Upsilon_dot, state, e, t, step):
+        rate = -float(self.settings["gamma"]) * (Gamma.T @ self.activation(e))
+        noise = self._noise(t, step, e.shape[0])
+        if noise is not None:
+            rate = rate + self._solve_gamma(Gamma, noise)
+        return rate

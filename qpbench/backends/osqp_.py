@@ -1,0 +1,97 @@
+"""OSQP through its native interface (``osqp.OSQP``), set up once per rollout.
+
+The QP is given to OSQP as ``minimise 1/2 x'Px + q'x  s.t.  l <= C x <= u`` with
+``C = [A; G; I]``, ``l = [b; -inf; lb]``, ``u = [b; h; ub]``. :meth:`OSQPBackend.setup` calls
+``OSQP.setup`` on the first QP of the run; every later step passes the new vectors and the new
+nonzero values of ``triu(P)`` and ``C`` to ``OSQP.update`` (the sparsity pattern is fixed from
+the scheme's structure, so it never changes). With ``warm_start = true`` OSQP starts each solve
+from its previous solution (its ``warm_starting`` option); with ``false`` every solve starts cold.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import osqp
+
+from ..qp import QPSnapshot
+from ._layout import FixedPattern, equality_pattern, split_duals, stacked_rows, upper_triangle
+from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+
+_SOLVED = osqp.SolverStatus.OSQP_SOLVED
+
+
+def _osqp_setting_names() -> set[str]:
+    return {k for k in osqp.ext_builtin.OSQPSettings.__dict__ if not k.startswith("_")} - {"device"}
+
+
+class OSQPBackend(Backend):
+    """OSQP (ADMM), native interface, with setup reuse and optional warm start.
+
+    Settings: ``warm_start`` (bool, default true) and any OSQP setting (``eps_abs``, ``eps_rel``,
+    ``max_iter``, ``polishing``, ``adaptive_rho``, ...), at OSQP's own defaults unless given.
+    OSQP's builtin algebra is single-threaded.
+    """
+
+    _solver = None  # built by setup(), or by the first solve without one
+    _fresh = None
+    resetups = 0
+    name = "osqp"
+    capabilities = Capabilities(inequalities=True, warm_start=True)
+    DEFAULTS: dict[str, Any] = {"warm_start": True, "verbose": False}
+
+    @classmethod
+    def known_settings(cls) -> set[str]:
+        return set(cls.DEFAULTS) | (_osqp_setting_names() - {"warm_starting"})
+
+    def version(self) -> str:
+        return f"osqp {osqp.__version__}"
+
+    def _solver_settings(self) -> dict[str, Any]:
+        settings = {k: v for k, v in self.settings.items() if k != "warm_start"}
+        settings["warm_starting"] = bool(self.settings["warm_start"])
+        return settings
+
+    def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
+        super().setup(dims, qp)
+        self._solver = None
+        self._fresh = None
+        self.resetups = 0
+        if qp is not None:
+            self._setup(qp)
+
+    def _setup(self, qp: QPSnapshot) -> None:
+        C, l, u = stacked_rows(qp)
+        P = upper_triangle(qp.P)
+        self._P = FixedPattern.of(P)
+        self._C = equality_pattern(qp, C)
+        self._solver = osqp.OSQP()
+        self._solver.setup(P=self._P.matrix(P), q=qp.q, A=self._C.matrix(C), l=l, u=u,
+                           **self._solver_settings())
+        self._fresh = qp
+
+    def prepare(self, qp: QPSnapshot):
+        """Stacked rows and the new nonzero values on the fixed patterns (None: set up again)."""
+        C, l, u = stacked_rows(qp)
+        P = upper_triangle(qp.P)
+        if self._solver is None or not (self._P.covers(P) and self._C.covers(C)):
+            return None
+        return l, u, self._P.values(P), self._C.values(C)
+
+    def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
+        if prepared is None:
+            if self._solver is not None:
+                self.resetups += 1
+            self._setup(qp)
+        elif qp is not self._fresh:
+            l, u, Px, Ax = prepared
+            self._solver.update(q=qp.q, l=l, u=u, Px=Px, Ax=Ax)
+        self._fresh = None
+        result = self._solver.solve(raise_error=False)
+        info = result.info
+        if info.status_val != _SOLVED:
+            return Solution(None, FAILED, iterations=int(info.iter), reason=f"OSQP status: {info.status}")
+        y_eq, y_ineq, y_box = split_duals(qp, result.y)
+        return Solution(result.x.copy(), y_eq=y_eq, y_ineq=y_ineq, y_box=y_box, iterations=int(info.iter),
+                        extras={"resetups": self.resetups, "osqp_solve_time": info.solve_time})
+

@@ -1,0 +1,60 @@
+"""Additive noise models ``n(t)``, deterministic given their seed.
+
+- ``constant``: ``n(t) = p`` (Theorem 2);
+- ``linear``: ``n(t) = iota t`` (Theorem 3; SCHEME.md's fourth choice reads the paper's noisy
+  pentagram as ``iota = 1`` in every component);
+- ``uniform``: independent draws from ``U(-bound, bound)`` at every step (bounded noise);
+- ``gaussian``: independent ``N(0, sigma^2)`` draws at every step.
+
+The random models draw step ``k``'s sample from ``numpy.random.default_rng([seed, k])``, so the
+noise of a step does not depend on how many steps were drawn before it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+NOISE_KINDS = ("constant", "linear", "uniform", "gaussian")
+
+
+@dataclass(frozen=True)
+class Noise:
+    """One noise model; ``amplitude`` is ``p``, ``iota``, ``bound`` or ``sigma`` by kind (a scalar
+    for every component, in the units of the channel it is added to)."""
+
+    kind: str
+    amplitude: float
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in NOISE_KINDS:
+            raise ValueError(f"unknown noise kind {self.kind!r}; known: {list(NOISE_KINDS)}")
+
+    def sample(self, t: float, step: int, size: int) -> np.ndarray:
+        """The noise vector of length ``size`` at time ``t`` (s), step ``step``."""
+        if self.kind == "constant":
+            return np.full(size, self.amplitude)
+        if self.kind == "linear":
+            return np.full(size, self.amplitude * t)
+        rng = np.random.default_rng([self.seed, step])
+        if self.kind == "uniform":
+            return rng.uniform(-self.amplitude, self.amplitude, size)
+        return rng.normal(0.0, self.amplitude, size)
+
+    def spec(self) -> dict[str, Any]:
+        return {"kind": self.kind, "amplitude": self.amplitude, "seed": self.seed}
+
+
+def make_noise(spec: dict[str, Any] | None) -> Noise | None:
+    """A noise model from a table ``{kind, amplitude, seed}`` (None for no noise)."""
+    if not spec:
+        return None
+    unknown = set(spec) - {"kind", "amplitude", "seed"}
+    if unknown:
+        raise ValueError(f"unknown noise field(s) {sorted(unknown)}; a noise table has kind, amplitude, seed")
+    if "kind" not in spec or "amplitude" not in spec:
+        raise ValueError("a noise table needs kind and amplitude")
+    return Noise(str(spec["kind"]), float(spec["amplitude"]), int(spec.get("seed", 0)))
