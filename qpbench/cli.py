@@ -9,12 +9,13 @@ from pathlib import Path
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
-from .backends import available_backends, create_backend
+from .backends import available_backends
 from .errors import QPBenchError
 from .export import export_sequence
 from .problem import Problem, builtin_problem_names, load_problem
 from .report import write_run
 from .simulate import rollout
+from .solver_config import resolve_solvers, shipped_configs
 
 SUMMARY_PRINT = ["solver", "status", "tracking_error_max", "tracking_error_final", "joint_drift_max",
                  "solve_time_median_us", "solve_time_p95_us"]
@@ -34,18 +35,20 @@ def cmd_run(args) -> int:
     if args.record_every < 1:
         raise QPBenchError(f"--record-every must be a positive integer, got {args.record_every}")
     problem = _load(args)
-    names = [n.strip() for n in args.solvers.split(",") if n.strip()]
-    backends = [create_backend(name) for name in names]  # unknown names fail before any work
+    entries = resolve_solvers(args.solvers, problem.name)  # unknown names fail before any work
     out = Path(args.out) if args.out else Path("reports") / problem.name
     instance = problem.instantiate()
     rollouts, solvers = [], {}
     with threadpool_limits(limits=args.threads):
-        for name, backend in zip(names, backends):
+        for entry in entries:
+            name = entry.label
+            backend = entry.create()
             bar, tick = _progress(problem.steps + 1, f"{problem.name} / {name}", not args.quiet)
             result = rollout(problem, backend, instance=instance, on_step=tick)
             bar.close()
             rollouts.append(result)
-            solvers[name] = {"version": backend.version(), "settings": backend.settings, "threads": args.threads}
+            solvers[name] = {"backend": entry.backend, "version": backend.version(), "settings": backend.settings,
+                             "threads": args.threads}
             if not result.completed:
                 print(f"qpbench: {name}: {result.status} at step {result.failed_step}: {result.reason}",
                       file=sys.stderr)
@@ -80,6 +83,13 @@ def cmd_list(args) -> int:
     print("backends:")
     for name, target in sorted(available_backends().items()):
         print(f"  {name:20s} {target}")
+        if name == "qpsolvers":
+            from .backends.qpsolvers_ import installed_solvers
+
+            print(f"  {'':20s} installed: {', '.join(installed_solvers())}")
+    print("solver configurations (--solvers NAME):")
+    for name in shipped_configs():
+        print(f"  {name}")
     return 0
 
 
@@ -96,7 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run a problem in closed loop with each solver and write a report")
     common(run)
-    run.add_argument("--solvers", default="exact", help="comma-separated backend names (default: exact)")
+    run.add_argument("--solvers", default="exact",
+                     help="a solver configuration (file or shipped name: default, high-accuracy, low-accuracy, "
+                          "paper) or comma-separated backend names (default: exact)")
     run.add_argument("--out", help="output directory (default: reports/<problem>/)")
     run.add_argument("--record-every", type=int, default=1, metavar="N",
                      help="keep every N-th step in steps.parquet (default 1: all; summaries use all)")

@@ -11,6 +11,7 @@ Definitions (``e_i(t) = ||f_i(q_i) - h_i - r_d(t)||`` in m, ``t_0`` the problem'
   ``||qdd_i||_2`` (rad/s^2).
 - ``solve_time_*_us``: median, 95th and 99th percentiles and maximum of the per-step solve time
   (microseconds), timed around the backend's solve alone; ``setup_time_us`` apart from it.
+- ``iterations_mean``: mean iterations per solved step, for solvers that report them (NaN else).
 """
 
 from __future__ import annotations
@@ -67,6 +68,9 @@ def summarize(rollout: Rollout, transient: float) -> dict[str, Any]:
     for label, fn in (("median", np.median), ("p95", lambda v: np.percentile(v, 95)),
                       ("p99", lambda v: np.percentile(v, 99)), ("max", np.max)):
         row[f"solve_time_{label}_us"] = float(fn(times_us)) if times_us.size else math.nan
+    its = rollout.iterations[solved_steps]
+    its = its[its >= 0]
+    row["iterations_mean"] = float(its.mean()) if its.size else math.nan
     row["setup_time_us"] = rollout.setup_time_ns / 1e3
     row["build_time_median_us"] = float(np.median(rollout.build_time_ns) / 1e3)
     return row

@@ -288,10 +288,9 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         "matrix_format": ck.choice("simulation", "matrix_format", ("auto", "dense", "sparse"), "auto"),
     }
     del sim
-    transient = ck.number("metrics", "transient", 0.0)
-    if transient >= duration:
-        ck.fail("metrics.transient", f"({transient} s) must be shorter than the duration ({duration} s)")
-    out["metrics"] = {"transient": transient}
+    # A transient as long as the run leaves the after-transient metrics empty (NaN), which a
+    # shortened run (--set time.duration=...) may want; it is not an error.
+    out["metrics"] = {"transient": ck.number("metrics", "transient", 0.0)}
     out["robots"] = {rname: robots[rname].to_table() for rname in sorted(set(robot_names))}
     return out, robots
 

@@ -150,6 +150,38 @@ class QPSnapshot:
             structure=self.structure,
         )
 
+    def problems(self) -> str | None:
+        """What is malformed about this QP (mismatched shapes, NaN or inf in the data), or None.
+
+        Bounds may be infinite; nothing else may be.
+        """
+        n = self.q.shape[0] if self.q.ndim == 1 else -1
+        if n < 0:
+            return f"q must be a vector, got shape {self.q.shape}"
+        if self.P.shape != (n, n):
+            return f"P has shape {self.P.shape}, expected ({n}, {n})"
+        pairs = (("A", "b", self.A, self.b), ("G", "h", self.G, self.h))
+        for mname, vname, M, v in pairs:
+            if (M is None) != (v is None):
+                return f"{mname} and {vname} must be given together"
+            if M is not None and (M.shape[1] != n or v.shape != (M.shape[0],)):
+                return f"{mname} has shape {M.shape} and {vname} {v.shape}; expected (k, {n}) and (k,)"
+        for vname, v in (("lb", self.lb), ("ub", self.ub)):
+            if v is not None and v.shape != (n,):
+                return f"{vname} has shape {v.shape}, expected ({n},)"
+        for name in ("P", "q", "A", "b", "G", "h"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            data = value.data if sp.issparse(value) else np.asarray(value)
+            if not np.all(np.isfinite(data)):
+                return f"{name} has NaN or inf entries"
+        for name in ("lb", "ub"):
+            value = getattr(self, name)
+            if value is not None and np.any(np.isnan(value)):
+                return f"{name} has NaN entries"
+        return None
+
     def equality_residual(self, x: np.ndarray) -> float:
         """``||A x - b||_inf`` (units of ``b``), 0 when there are no equalities."""
         if self.A is None:

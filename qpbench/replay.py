@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .backends import Backend, Dimensions, Solution, create_backend, guarded_solve
+from .backends import FAILED, Backend, Dimensions, Solution, create_backend, guarded_setup, guarded_solve
 from .problem import Problem
 from .qp import QPSnapshot
 from .simulate import rollout
@@ -87,7 +87,7 @@ def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot],
         x_ref = np.array([s.x for s in sols]) if reference is None else reference
         y_ref = np.array([s.y_eq if s.y_eq is not None else np.zeros(0) for s in sols])
     start = time.perf_counter_ns()
-    backend.setup(Dimensions.of(qps[0], period), qps[0])
+    setup_error = guarded_setup(backend, Dimensions.of(qps[0], period), qps[0])
     setup_time = time.perf_counter_ns() - start
     K = len(qps)
     out = {k: np.full(K, np.nan) for k in ("primal_error", "primal_error_rel", "equality_residual", "dual_error")}
@@ -96,7 +96,7 @@ def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot],
     iterations = np.full(K, -1, dtype=np.int64)
     status, reasons, solutions = [], [], []
     for k, qp in enumerate(qps):
-        sol = guarded_solve(backend, qp)
+        sol = guarded_solve(backend, qp) if setup_error is None else Solution(None, FAILED, reason=setup_error)
         solutions.append(sol)
         status.append(sol.status)
         reasons.append(sol.reason)

@@ -23,7 +23,7 @@ SUMMARY_COLUMNS = [
     "problem", "solver", "status", "failed_step", "steps_solved", "tracking_error_max",
     "tracking_error_rms", "tracking_error_final", "consensus_error_max", "joint_drift_max",
     "qd_norm_max", "qdd_norm_max", "solve_time_median_us", "solve_time_p95_us", "solve_time_p99_us",
-    "solve_time_max_us", "setup_time_us", "build_time_median_us", "reason",
+    "solve_time_max_us", "iterations_mean", "setup_time_us", "build_time_median_us", "reason",
 ]
 
 
@@ -126,7 +126,7 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame, figures: list[t
         "setup once per run.",
         "",
         markdown_table(summary, ["solver", "steps_solved", "solve_time_median_us", "solve_time_p95_us",
-                                 "solve_time_p99_us", "solve_time_max_us", "setup_time_us",
+                                 "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us",
                                  "build_time_median_us"]),
         "",
     ]

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .backends import DIVERGED, SOLVED, Backend, Dimensions, guarded_solve
+from .backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
 from .problem import Instance, Problem
 from .qp import QPSnapshot
 
@@ -125,9 +125,10 @@ def rollout(
         start = time.perf_counter_ns()
         qp, cs = builder.build(t, q, qd, k)
         rec["build_time_ns"][k] = time.perf_counter_ns() - start
+        setup_error = None
         if k == 0:
             start = time.perf_counter_ns()
-            backend.setup(Dimensions.of(qp, tau), qp)
+            setup_error = guarded_setup(backend, Dimensions.of(qp, tau), qp)
             setup_time = time.perf_counter_ns() - start
         r_d = builder.path.position(t)
         rec["t"][k] = t
@@ -150,6 +151,9 @@ def rollout(
             status, failed_step = DIVERGED, k
             reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
                       f"= {speed_limit} rad/s at t = {t:.4g} s")
+            break
+        if setup_error is not None:
+            status, failed_step, reason = FAILED, k, setup_error
             break
         if on_qp is not None:
             on_qp(qp)

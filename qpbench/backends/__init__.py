@@ -11,7 +11,7 @@ from importlib.metadata import entry_points
 from typing import Any
 
 from ..errors import UnknownBackendError
-from .base import DIVERGED, FAILED, SOLVED, Backend, Capabilities, Dimensions, Solution, guarded_solve
+from .base import DIVERGED, FAILED, SOLVED, Backend, Capabilities, Dimensions, Solution, guarded_setup, guarded_solve
 
 ENTRY_POINT_GROUP = "qpbench.backends"
 
@@ -20,6 +20,7 @@ __all__ = [
     "Capabilities",
     "Dimensions",
     "Solution",
+    "guarded_setup",
     "guarded_solve",
     "available_backends",
     "create_backend",

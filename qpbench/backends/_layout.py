@@ -99,8 +99,11 @@ def upper_triangle(M) -> sp.csc_matrix:
 def stacked_rows(qp: QPSnapshot):
     """``C = [A; G; I]`` with ``l = [b; -inf; lb]``, ``u = [b; h; ub]`` (rows absent when empty).
 
-    Returns ``(C, l, u)`` with ``C`` sparse CSC.
+    Returns ``(C, l, u)``; for an equality-only QP ``C`` is ``A`` itself (dense or sparse, not
+    copied), else a sparse CSC stack.
     """
+    if qp.G is None and qp.lb is None and qp.ub is None and qp.A is not None:
+        return qp.A, qp.b, qp.b
     blocks, lower, upper = [], [], []
     if qp.A is not None:
         blocks.append(sp.csc_matrix(qp.A))

@@ -122,6 +122,11 @@ class Backend(ABC):
         """Solve one snapshot (``prepared`` is what :meth:`prepare` returned); must not modify
         the snapshot."""
 
+    def conformance_tolerance(self) -> float | None:
+        """For dynamic backends: the relative primal error (``||x - x*||_inf / max(1, ||x*||_inf)``)
+        their discretisation promises after the transient, or None when they promise none."""
+        return None
+
     def version(self) -> str:
         """Version string of the solver behind this backend (for ``run.json``)."""
         from .. import __version__
@@ -129,14 +134,36 @@ class Backend(ABC):
         return __version__
 
 
+def guarded_setup(backend: Backend, dims: Dimensions, qp: QPSnapshot | None) -> str | None:
+    """Call ``backend.setup(dims, qp)`` without raising; return the reason it failed, or None.
+
+    A malformed first QP is not shown to the backend (``setup(dims, None)``); its solve will be
+    refused by :func:`guarded_solve`.
+    """
+    if qp is not None and qp.problems() is not None:
+        qp = None
+    try:
+        backend.setup(dims, qp)
+    except Exception as exc:  # a backend must never take the run down
+        return f"setup failed: {type(exc).__name__}: {exc}"
+    return None
+
+
 def guarded_solve(backend: Backend, qp: QPSnapshot) -> Solution:
     """Call ``backend.prepare(qp)`` then ``backend.solve(qp, prepared)``, timing each with
     ``time.perf_counter_ns``, and never raise.
 
+    A malformed snapshot (:meth:`QPSnapshot.problems`: mismatched shapes, NaN or inf in the data)
+    is refused before it reaches the backend, since some solvers abort the process on such input.
     An exception or a ``None`` result gives a ``failed`` solution with the reason; a primal with
-    NaN or inf gives a ``diverged`` one. ``solve_time_ns`` covers the backend's solve alone.
+    NaN or inf gives a ``diverged`` one. ``solve_time_ns`` covers the backend's solve alone; the
+    check and the conversion are ``convert_time_ns``.
     """
     start = time.perf_counter_ns()
+    malformed = qp.problems()
+    if malformed is not None:
+        return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start,
+                        reason=f"malformed QP at step {qp.step}: {malformed}")
     try:
         prepared = backend.prepare(qp)
     except Exception as exc:  # a backend must never take the run down

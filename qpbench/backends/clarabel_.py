@@ -31,9 +31,12 @@ def _setting_names() -> set[str]:
 
 def conic_form(qp: QPSnapshot):
     """``(A_c, b_c, cones, layout)`` of the module docstring; ``layout`` records which rows are
-    which so that duals can be split back."""
-    blocks, rhs = [], []
+    which so that duals can be split back. An equality-only QP gives ``A_c = A`` itself."""
     n_eq = qp.n_eq
+    empty = np.zeros(0, dtype=int)
+    if qp.G is None and qp.lb is None and qp.ub is None and qp.A is not None:
+        return qp.A, qp.b, [clarabel.ZeroConeT(n_eq)], (n_eq, 0, empty, empty)
+    blocks, rhs = [], []
     if qp.A is not None:
         blocks.append(sp.csc_matrix(qp.A))
         rhs.append(qp.b)
@@ -73,6 +76,7 @@ class ClarabelBackend(Backend):
 
     _solver = None  # built by setup(), or by the first solve without one
     _fresh = None
+    _P_source = None
     resetups = 0
     name = "clarabel"
     capabilities = Capabilities(inequalities=True, warm_start=False)
@@ -103,6 +107,7 @@ class ClarabelBackend(Backend):
         A_c, b_c, cones, layout = conic_form(qp)
         P = upper_triangle(qp.P)
         self._P = FixedPattern.of(P)
+        self._P_source = qp.P
         self._A = equality_pattern(qp, A_c)
         self._layout_key = (layout[0], layout[1], tuple(layout[2]), tuple(layout[3]))
         self._solver = clarabel.DefaultSolver(self._P.matrix(P), qp.q, self._A.matrix(A_c), b_c, cones,
@@ -110,14 +115,20 @@ class ClarabelBackend(Backend):
         self._fresh = qp
 
     def prepare(self, qp: QPSnapshot):
-        """The conic form and its new values on the fixed patterns (values None: set up again)."""
+        """The conic form and its new values on the fixed patterns (values None: set up again).
+        ``P`` is passed again only when it is another matrix than the previous step's."""
         A_c, b_c, cones, layout = conic_form(qp)
-        P = upper_triangle(qp.P)
         key = (layout[0], layout[1], tuple(layout[2]), tuple(layout[3]))
-        if (self._solver is None or key != self._layout_key or not self._P.covers(P)
-                or not self._A.covers(A_c) or not self._solver.is_data_update_allowed()):
+        if (self._solver is None or key != self._layout_key or not self._A.covers(A_c)
+                or not self._solver.is_data_update_allowed()):
             return layout, None
-        return layout, (self._P.values(P), self._A.values(A_c), b_c)
+        Px = None
+        if qp.P is not self._P_source:
+            P = upper_triangle(qp.P)
+            if not self._P.covers(P):
+                return layout, None
+            Px = self._P.values(P)
+        return layout, (Px, self._A.values(A_c), b_c)
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         layout, values = prepared if prepared is not None else self.prepare(qp)
@@ -127,7 +138,11 @@ class ClarabelBackend(Backend):
             self._setup(qp)
         elif qp is not self._fresh:
             Px, Ax, b_c = values
-            self._solver.update(P=Px, q=qp.q, A=Ax, b=b_c)
+            if Px is None:
+                self._solver.update(q=qp.q, A=Ax, b=b_c)
+            else:
+                self._solver.update(P=Px, q=qp.q, A=Ax, b=b_c)
+                self._P_source = qp.P
         self._fresh = None
         result = self._solver.solve()
         status = str(result.status).split(".")[-1]

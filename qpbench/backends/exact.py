@@ -72,15 +72,21 @@ class ExactCholesky(_ExactBase):
         Pinv_At = la.cho_solve(factor_P, A.T, check_finite=False)
         Pinv_q = la.cho_solve(factor_P, q, check_finite=False)
         S = A @ Pinv_At
+        rank_deficient = Solution(
+            None,
+            FAILED,
+            reason="the Schur complement A P^-1 A' is not positive definite: A is rank "
+            "deficient (a singular Jacobian, against Assumption 1)",
+        )
         try:
             factor_S = la.cho_factor(S, check_finite=False)
         except la.LinAlgError:
-            return Solution(
-                None,
-                FAILED,
-                reason="the Schur complement A P^-1 A' is not positive definite: A is rank "
-                "deficient (a singular Jacobian, against Assumption 1)",
-            )
+            return rank_deficient
+        pivots = np.abs(np.diag(factor_S[0]))
+        # cond(S) ~ (max pivot / min pivot)^2; past 1e14 the equalities are dependent to working
+        # precision and the solve would return an answer that does not satisfy them.
+        if pivots.min() <= 1e-7 * pivots.max():
+            return rank_deficient
         y = -la.cho_solve(factor_S, b + A @ Pinv_q, check_finite=False)
         x = -(Pinv_q + Pinv_At @ y)
         return Solution(x, y_eq=y)

@@ -144,6 +144,11 @@ class _Dynamic(Backend):
                             "rollout or replay, or set its 'period' setting (s)")
         Gamma, Upsilon = kkt_matrix(qp), kkt_rhs(qp)
         size = Upsilon.shape[0]
+        if Gamma.shape != (size, size):
+            return Solution(None, FAILED, reason=f"{self.name}: the KKT matrix is {Gamma.shape} but the right-hand "
+                            f"side has {size} entries (mismatched QP shapes)")
+        if not (np.all(np.isfinite(Gamma)) and np.all(np.isfinite(Upsilon))):
+            return Solution(None, FAILED, reason=f"{self.name}: the QP has NaN or inf in its data")
         if not self._states:
             zeta0 = np.linalg.solve(Gamma, Upsilon) if self.settings["initial"] == "exact" else np.zeros(size)
             state = np.zeros(self._state_size(size))
@@ -169,6 +174,17 @@ class _Dynamic(Backend):
         n = qp.n
         return Solution(zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None,
                         extras={"residual": float(np.linalg.norm(e)), "residual_inf": float(np.max(np.abs(e)))})
+
+    def conformance_tolerance(self) -> float | None:
+        """Measured on the built-in sequences at tau = 1 ms with the default gains (relative primal
+        error after 0.3 s): Euler with first-order differences leaves up to 1.5e-4 (znn) and
+        8e-5 (ntznn), the four-instant formula with second-order differences up to 2e-6. The
+        bounds below leave a margin of about 7 and 50 times."""
+        if not self.uses_derivatives:
+            return None
+        if self.settings["discretisation"] == "four-instant" and self.settings["difference_order"] == 2:
+            return 1e-4
+        return 1e-3
 
     def _solve_gamma(self, Gamma: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         return la.solve(Gamma, rhs, assume_a="sym", check_finite=False)

@@ -35,6 +35,7 @@ class OSQPBackend(Backend):
 
     _solver = None  # built by setup(), or by the first solve without one
     _fresh = None
+    _P_source = None
     resetups = 0
     name = "osqp"
     capabilities = Capabilities(inequalities=True, warm_start=True)
@@ -64,6 +65,7 @@ class OSQPBackend(Backend):
         C, l, u = stacked_rows(qp)
         P = upper_triangle(qp.P)
         self._P = FixedPattern.of(P)
+        self._P_source = qp.P
         self._C = equality_pattern(qp, C)
         self._solver = osqp.OSQP()
         self._solver.setup(P=self._P.matrix(P), q=qp.q, A=self._C.matrix(C), l=l, u=u,
@@ -71,12 +73,20 @@ class OSQPBackend(Backend):
         self._fresh = qp
 
     def prepare(self, qp: QPSnapshot):
-        """Stacked rows and the new nonzero values on the fixed patterns (None: set up again)."""
-        C, l, u = stacked_rows(qp)
-        P = upper_triangle(qp.P)
-        if self._solver is None or not (self._P.covers(P) and self._C.covers(C)):
+        """Stacked rows and the new nonzero values on the fixed patterns (None: set up again).
+        ``P`` is passed again only when it is another matrix than the previous step's."""
+        if self._solver is None:
             return None
-        return l, u, self._P.values(P), self._C.values(C)
+        C, l, u = stacked_rows(qp)
+        if not self._C.covers(C):
+            return None
+        Px = None
+        if qp.P is not self._P_source:
+            P = upper_triangle(qp.P)
+            if not self._P.covers(P):
+                return None
+            Px = self._P.values(P)
+        return l, u, Px, self._C.values(C)
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         if prepared is None:
@@ -85,7 +95,11 @@ class OSQPBackend(Backend):
             self._setup(qp)
         elif qp is not self._fresh:
             l, u, Px, Ax = prepared
-            self._solver.update(q=qp.q, l=l, u=u, Px=Px, Ax=Ax)
+            if Px is None:
+                self._solver.update(q=qp.q, l=l, u=u, Ax=Ax)
+            else:
+                self._solver.update(q=qp.q, l=l, u=u, Px=Px, Ax=Ax)
+                self._P_source = qp.P
         self._fresh = None
         result = self._solver.solve(raise_error=False)
         info = result.info

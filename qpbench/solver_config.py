@@ -1,0 +1,129 @@
+"""Solver configuration files: which backends a run compares, under which labels and settings.
+
+A file is a TOML list of ``[[solver]]`` tables::
+
+    description = "..."
+
+    [[solver]]
+    backend = "osqp"              # a registered backend name (qpbench list)
+    label = "osqp-cold"           # optional; defaults to the backend name; unique in the file
+    settings = { warm_start = false, eps_abs = 1e-9 }
+
+    [solver.problems.point-to-point]   # optional per-problem settings, merged over `settings`
+    alpha = 25.0
+
+Validated on load: an unknown key, an unknown backend or an unknown setting is an error that
+names the file and lists what is known. ``qpbench run --solvers`` takes a file path, the name of a
+shipped file (``default``, ``high-accuracy``, ``low-accuracy``, ``paper``) or a comma-separated
+list of backend names.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .backends import Backend, available_backends, create_backend
+from .errors import QPBenchError, UnknownBackendError
+
+
+class SolverConfigError(QPBenchError):
+    """A solver configuration file is malformed."""
+
+
+@dataclass(frozen=True)
+class SolverEntry:
+    """One solver of a configuration: the label it is reported under, its backend and settings."""
+
+    label: str
+    backend: str
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def create(self) -> Backend:
+        """A fresh backend with these settings, reporting under :attr:`label`."""
+        backend = create_backend(self.backend, **self.settings)
+        backend.name = self.label
+        return backend
+
+
+def shipped_configs() -> list[str]:
+    """Names of the configuration files shipped with qpbench."""
+    files = importlib.resources.files("qpbench.solvers")
+    return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def _read(name_or_path: str) -> tuple[str, dict[str, Any]]:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise SolverConfigError(f"{path}: no such solver configuration file")
+        source, text = str(path), path.read_text()
+    else:
+        resource = importlib.resources.files("qpbench.solvers") / f"{name_or_path}.toml"
+        source, text = f"solver configuration {name_or_path}.toml", resource.read_text()
+    try:
+        return source, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SolverConfigError(f"{source}: is not valid TOML: {exc}") from None
+
+
+def load_solver_config(name_or_path: str, problem: str | None = None) -> list[SolverEntry]:
+    """The entries of a configuration file, with ``problem``'s per-problem settings applied.
+
+    Every entry is checked by creating its backend once, so unknown settings fail here.
+    """
+    source, raw = _read(name_or_path)
+    unknown = set(raw) - {"description", "solver"}
+    if unknown:
+        raise SolverConfigError(f"{source}: unknown key(s) {sorted(unknown)}; a file has description and [[solver]]")
+    tables = raw.get("solver")
+    if not isinstance(tables, list) or not tables:
+        raise SolverConfigError(f"{source}: needs at least one [[solver]] table")
+    entries, labels = [], set()
+    known_backends = available_backends()
+    for k, table in enumerate(tables, start=1):
+        where = f"{source}: solver[{k}]"
+        if not isinstance(table, dict):
+            raise SolverConfigError(f"{where}: must be a table")
+        extra = set(table) - {"backend", "label", "settings", "problems"}
+        if extra:
+            raise SolverConfigError(f"{where}: unknown key(s) {sorted(extra)}; known: backend, label, settings, problems")
+        backend = table.get("backend")
+        if not isinstance(backend, str) or backend.partition(":")[0] not in known_backends:
+            raise SolverConfigError(f"{where}: field 'backend': unknown backend {backend!r}; available: "
+                                    f"{sorted(known_backends)}")
+        settings = dict(table.get("settings", {}))
+        per_problem = table.get("problems", {})
+        if not isinstance(per_problem, dict):
+            raise SolverConfigError(f"{where}: field 'problems' must be a table of per-problem settings")
+        if problem is not None and problem in per_problem:
+            settings.update(per_problem[problem])
+        label = table.get("label", backend)
+        if label in labels:
+            raise SolverConfigError(f"{where}: label {label!r} is used twice; give each solver its own label")
+        labels.add(label)
+        entry = SolverEntry(str(label), backend, settings)
+        try:
+            entry.create()
+        except (UnknownBackendError, ValueError, TypeError) as exc:
+            raise SolverConfigError(f"{where} ({label}): {exc}") from None
+        entries.append(entry)
+    return entries
+
+
+def resolve_solvers(spec: str, problem: str | None = None) -> list[SolverEntry]:
+    """``--solvers``: a configuration file or shipped name, else comma-separated backend names."""
+    if spec.endswith(".toml") or Path(spec).is_file() or spec in shipped_configs():
+        return load_solver_config(spec, problem)
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    if not names:
+        raise SolverConfigError("--solvers names no solver")
+    entries = []
+    for name in names:
+        entry = SolverEntry(name, name, {})
+        entry.create()  # unknown names fail here, before any work
+        entries.append(entry)
+    return entries

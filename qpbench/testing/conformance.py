@@ -1,0 +1,163 @@
+"""The standard checks every backend should pass, on recorded QP sequences of the built-in problems.
+
+Tolerances (all relative, ``||v||`` being the infinity norm):
+
+- static backends: ``||x - x*|| <= tol max(1, ||x*||)``, ``||A x - b|| <= tol max(1, ||b||)``,
+  and, where duals are returned, ``||y - y*|| <= 10 tol max(1, ||y*||)`` (duals of first-order
+  methods converge an order slower); ``tol`` defaults to 1e-6, which every built-in solver meets
+  with the ``high-accuracy`` settings while a wrong sign or a stale matrix misses it by orders
+  of magnitude;
+- dynamic backends: the same primal check after a transient of ``transient_steps`` steps, with
+  the tolerance the backend's discretisation predicts (:meth:`Backend.conformance_tolerance`).
+
+``x*`` and ``y*`` are the exact KKT solutions (``exact-lu``) of the same snapshots.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..backends import SOLVED, Backend, Dimensions, Solution, guarded_setup, guarded_solve
+from ..problem import load_problem
+from ..qp import QPSnapshot
+from ..replay import ReferenceSequence, reference_sequence, replay
+
+BUILTIN_SEQUENCES = ("pentagram", "point-to-point", "three-axis-circle")
+BackendFactory = Callable[[], Backend]
+
+
+class NotApplicable(Exception):
+    """A check that does not apply to this backend (the reason says why)."""
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    primal: float = 1e-6
+    dual_factor: float = 10.0
+    transient_steps: int = 300
+
+
+@functools.lru_cache(maxsize=None)
+def recorded_sequence(problem: str, steps: int = 400) -> ReferenceSequence:
+    """The first ``steps + 1`` QPs of a built-in problem in closed loop with the exact backend."""
+    return reference_sequence(load_problem(problem), steps)
+
+
+def _scale(v: np.ndarray) -> float:
+    return max(1.0, float(np.max(np.abs(v)))) if v.size else 1.0
+
+
+def _check_solution(sol, qp: QPSnapshot, x_ref, y_ref, tol: float, dual_factor: float, where: str) -> None:
+    assert sol.status == SOLVED, f"{where}: status {sol.status}: {sol.reason}"
+    err = float(np.max(np.abs(sol.x - x_ref)))
+    assert err <= tol * _scale(x_ref), f"{where}: primal error {err:.3g} > {tol:g} x {_scale(x_ref):.3g}"
+    if qp.A is not None:
+        res = qp.equality_residual(sol.x)
+        assert res <= tol * _scale(qp.b), f"{where}: equality residual {res:.3g} > {tol:g} x {_scale(qp.b):.3g}"
+        if sol.y_eq is not None:
+            derr = float(np.max(np.abs(sol.y_eq - y_ref)))
+            bound = dual_factor * tol * _scale(y_ref)
+            assert derr <= bound, f"{where}: dual error {derr:.3g} > {bound:.3g}"
+
+
+def check_cold_solves(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances, every: int = 25) -> None:
+    """A fresh backend per QP (set up on it, then solved) agrees with the exact solution."""
+    probe = factory()
+    if probe.capabilities.dynamic:
+        raise NotApplicable(f"{probe.name} is dynamic: it has no one-shot solve to check")
+    for k in range(0, len(sequence), every):
+        qp = sequence.qps[k]
+        backend, sol = _single(factory, qp, sequence.period)
+        _check_solution(sol, qp, sequence.x[k], sequence.y[k], tol.primal, tol.dual_factor,
+                        f"{backend.name} on {sequence.problem} step {qp.step} (cold)")
+
+
+def check_along_sequence(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances) -> None:
+    """One backend fed the whole sequence in order (warm-started, or dynamic, as its settings
+    say) agrees at every step (after the transient, for dynamic backends)."""
+    backend = factory()
+    result = replay(backend, sequence)
+    dynamic = backend.capabilities.dynamic
+    bound = tol.primal
+    start = 0
+    if dynamic:
+        bound = backend.conformance_tolerance()
+        if bound is None:
+            raise NotApplicable(f"{backend.name} declares no accuracy bound for time-varying QPs")
+        start = tol.transient_steps
+    for k in range(start, len(sequence)):
+        sol, qp = result.solutions[k], sequence.qps[k]
+        where = f"{backend.name} on {sequence.problem} step {qp.step} (sequence)"
+        if dynamic:
+            assert sol.status == SOLVED, f"{where}: status {sol.status}: {sol.reason}"
+            err = result.primal_error_rel[k]
+            assert err <= bound, f"{where}: relative primal error {err:.3g} > {bound:g}"
+        else:
+            _check_solution(sol, qp, sequence.x[k], sequence.y[k], tol.primal, tol.dual_factor, where)
+
+
+def _single(factory: BackendFactory, qp: QPSnapshot, period: float = 0.001):
+    backend = factory()
+    error = guarded_setup(backend, Dimensions.of(qp, period), qp)
+    if error is not None:
+        return backend, Solution(None, "failed", reason=error)
+    return backend, guarded_solve(backend, qp)
+
+
+def infeasible_qp() -> QPSnapshot:
+    """Two contradictory equalities, ``x_0 + x_1 = 0`` and ``x_0 + x_1 = 1``."""
+    return QPSnapshot(P=np.eye(3), q=np.ones(3), A=np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]]), b=np.array([0.0, 1.0]))
+
+
+def check_reports_infeasible(factory: BackendFactory) -> None:
+    """An infeasible QP gives a failure, not a 'solved' wrong answer."""
+    if factory().capabilities.dynamic:
+        raise NotApplicable("a dynamic solver returns its current estimate; one step cannot detect infeasibility")
+    backend, sol = _single(factory, infeasible_qp())
+    assert sol.status != SOLVED, f"{backend.name} reported an infeasible QP as solved (x = {sol.x})"
+
+
+def check_reports_malformed(factory: BackendFactory, sequence: ReferenceSequence) -> None:
+    """A QP with NaN in its data, or with mismatched shapes, gives a failure, not an answer."""
+    qp = sequence.qps[0]
+    nan_q = copy.copy(qp)
+    nan_q.q = qp.q.copy()
+    nan_q.q[0] = np.nan
+    backend, sol = _single(factory, nan_q, sequence.period)
+    assert sol.status != SOLVED, f"{backend.name} solved a QP with NaN in q"
+    bad_shape = copy.copy(qp)
+    bad_shape.b = qp.b[:-1].copy()
+    backend, sol = _single(factory, bad_shape, sequence.period)
+    assert sol.status != SOLVED, f"{backend.name} solved a QP whose b is one entry short"
+
+
+def check_does_not_modify_input(factory: BackendFactory, sequence: ReferenceSequence, steps: int = 5) -> None:
+    """Solving leaves every array of the snapshots as it was."""
+    backend = factory()
+    qps = sequence.qps[:steps]
+    backend.setup(Dimensions.of(qps[0], sequence.period), qps[0])
+    for qp in qps:
+        before = {name: copy.deepcopy(getattr(qp, name)) for name in ("P", "q", "A", "b", "G", "h", "lb", "ub")}
+        guarded_solve(backend, qp)
+        for name, value in before.items():
+            now = getattr(qp, name)
+            if value is None:
+                assert now is None, f"{backend.name} set {name}"
+                continue
+            a = value.toarray() if hasattr(value, "toarray") else value
+            b = now.toarray() if hasattr(now, "toarray") else now
+            assert np.array_equal(a, b, equal_nan=True), f"{backend.name} modified {name} of step {qp.step}"
+
+
+CHECKS = {
+    "cold_solves": check_cold_solves,
+    "along_sequence": check_along_sequence,
+    "reports_infeasible": check_reports_infeasible,
+    "reports_malformed": check_reports_malformed,
+    "does_not_modify_input": check_does_not_modify_input,
+}
