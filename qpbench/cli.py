@@ -1,4 +1,4 @@
-"""The ``qpbench`` command line: ``run``, ``export`` and ``list``."""
+"""The ``qpbench`` command line: ``run``, ``export``, ``robustness``, ``sweep``, ``report``, ``list``."""
 
 from __future__ import annotations
 
@@ -12,23 +12,47 @@ from tqdm import tqdm
 from .backends import available_backends
 from .errors import QPBenchError
 from .export import export_sequence
+from .harness import closed_loop, open_loop, timer_overhead_ns
 from .problem import Problem, builtin_problem_names, load_problem
-from .report import write_run
-from .simulate import rollout
+from .report import render, write_run
 from .solver_config import resolve_solvers, shipped_configs
 
 SUMMARY_PRINT = ["solver", "status", "tracking_error_max", "tracking_error_final", "joint_drift_max",
                  "solve_time_median_us", "solve_time_p95_us"]
+OPEN_PRINT = ["solver", "success_rate", "primal_error_rel_median", "solve_time_median_us", "iterations_mean",
+              "rank_accuracy", "rank_runtime"]
+MODES = ("closed-loop", "open-loop", "both")
 
 
-def _progress(total: int, label: str, enabled: bool):
-    bar = tqdm(total=total, desc=label, unit="step", file=sys.stderr, disable=not enabled,
-               mininterval=0.5, leave=False)
-    return bar, (lambda k: bar.update(1))
+def _bar(total: int, label: str, enabled: bool):
+    return tqdm(total=total, desc=label, unit="step", file=sys.stderr, disable=not enabled, mininterval=0.5,
+                leave=False)
 
 
 def _load(args) -> Problem:
     return load_problem(args.problem, args.set or [])
+
+
+def _theory(problem: Problem, entries, rollouts, instance):
+    """Theory-vs-measured rows for ntznn/znn (linear activation) when the problem has noise in
+    the dynamics channel: each is compared with a noise-free twin rollout."""
+    import pandas as pd
+
+    from .robustness import _linear
+    from .simulate import rollout
+    from .theory import theory_row
+
+    noise = problem.noise
+    if noise is None or noise.channel != "dynamics" or noise.model.kind not in ("constant", "linear"):
+        return None
+    rows = []
+    for entry, run in zip(entries, rollouts):
+        backend = entry.create()
+        if not _linear(entry, backend):
+            continue
+        clean = rollout(problem, backend, instance=instance, noise=None)
+        rows.append(theory_row(entry.backend, backend.settings, noise.model.kind, noise.model.amplitude, run, clean))
+    return pd.DataFrame(rows) if rows else None
 
 
 def cmd_run(args) -> int:
@@ -38,33 +62,55 @@ def cmd_run(args) -> int:
     entries = resolve_solvers(args.solvers, problem.name)  # unknown names fail before any work
     out = Path(args.out) if args.out else Path("reports") / problem.name
     instance = problem.instantiate()
-    rollouts, solvers = [], {}
+    show = not args.quiet
+    rollouts, open_runs, theory = [], [], None
     with threadpool_limits(limits=args.threads):
-        for entry in entries:
-            name = entry.label
-            backend = entry.create()
-            bar, tick = _progress(problem.steps + 1, f"{problem.name} / {name}", not args.quiet)
-            result = rollout(problem, backend, instance=instance, on_step=tick)
-            bar.close()
-            rollouts.append(result)
-            solvers[name] = {"backend": entry.backend, "version": backend.version(), "settings": backend.settings,
-                             "threads": args.threads}
-            if not result.completed:
-                print(f"qpbench: {name}: {result.status} at step {result.failed_step}: {result.reason}",
-                      file=sys.stderr)
-    summary = write_run(out, problem, rollouts, solvers, args.threads, args.record_every)
+        overhead = timer_overhead_ns()
+        if args.mode in ("closed-loop", "both"):
+            bars = {}
+
+            def progress(label, total):
+                bars[label] = _bar(total, f"{problem.name} / {label}", show)
+                return lambda k: bars[label].close() if k < 0 else bars[label].update(1)
+
+            rollouts = closed_loop(problem, entries, instance, progress)
+            for run in rollouts:
+                if not run.completed:
+                    where = f" at step {run.failed_step}" if run.failed_step is not None else ""
+                    print(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}", file=sys.stderr)
+            theory = _theory(problem, entries, rollouts, instance)
+        if args.mode in ("open-loop", "both"):
+            if show:
+                print(f"open loop: replaying the reference sequence of {problem.name} through {len(entries)} "
+                      "solver(s)", file=sys.stderr)
+            open_runs = open_loop(problem, entries, steps=args.steps, cache_dir=args.cache)
+    solvers = {}
+    for entry in entries:
+        backend = entry.create()
+        solvers[entry.label] = {"backend": entry.backend, "version": backend.version(),
+                                "settings": backend.settings, "threads": args.threads}
+    summary = write_run(out, problem, rollouts, solvers, args.threads, args.record_every, open_runs, theory,
+                        overhead)
     print(f"problem {problem.name} (hash {problem.hash[:12]}, seed {problem.seed}), {problem.steps + 1} steps")
-    print(summary[SUMMARY_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-    print(f"wrote {out}/summary.csv, steps.parquet, run.json, report.md and figures/")
-    return 0 if all(r.completed for r in rollouts) else 3
+    if rollouts:
+        print("closed loop:")
+        print(summary[SUMMARY_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    if open_runs:
+        import pandas as pd
+
+        table = pd.read_csv(out / "open_loop.csv")
+        print("open loop:")
+        print(table[OPEN_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    print(f"wrote {out}/report.md with its tables, records and figures")
+    return 0 if all(r.completed or r.status == "not-applicable" for r in rollouts) else 3
 
 
 def cmd_export(args) -> int:
     problem = _load(args)
     total = problem.steps if args.steps is None else min(args.steps, problem.steps)
-    bar, tick = _progress(total + 1, f"export {problem.name}", not args.quiet)
+    bar = _bar(total + 1, f"export {problem.name}", not args.quiet)
     with threadpool_limits(limits=args.threads):
-        manifest = export_sequence(problem, args.out, steps=args.steps, on_step=tick)
+        manifest = export_sequence(problem, args.out, steps=args.steps, on_step=lambda k: bar.update(1))
     bar.close()
     print(f"wrote {manifest['steps']} QPs ({manifest['variables']} variables, {manifest['equalities']} "
           f"equalities) and manifest.json to {args.out}")
@@ -72,6 +118,82 @@ def cmd_export(args) -> int:
         print(f"qpbench: the exact backend stopped: {manifest['status']} at step {manifest['failed_step']}: "
               f"{manifest['reason']}", file=sys.stderr)
         return 3
+    return 0
+
+
+def _floats(text: str, name: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise QPBenchError(f"--{name} must be comma-separated numbers, got {text!r}") from None
+
+
+def cmd_robustness(args) -> int:
+    from .noise import NOISE_CHANNELS, NOISE_KINDS
+    from .robustness import sweep_noise, write_robustness
+
+    problem = _load(args)
+    entries = resolve_solvers(args.solvers, problem.name)
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    channels = [c.strip() for c in args.channels.split(",") if c.strip()]
+    for model in models:
+        if model not in NOISE_KINDS:
+            raise QPBenchError(f"unknown noise model {model!r}; known: {list(NOISE_KINDS)}")
+    for channel in channels:
+        if channel not in NOISE_CHANNELS:
+            raise QPBenchError(f"unknown noise channel {channel!r}; known: {list(NOISE_CHANNELS)}")
+    amplitudes = _floats(args.amplitudes, "amplitudes")
+    total = len(models) * len(channels) * len(amplitudes) * len(entries)
+    bar = tqdm(total=total, desc=f"robustness {problem.name}", unit="run", file=sys.stderr, disable=args.quiet)
+    with threadpool_limits(limits=args.threads):
+        table, theory = sweep_noise(problem, entries, models, channels, amplitudes, progress=lambda: bar.update(1))
+    bar.close()
+    out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-robustness"
+    solvers = {e.label: {"backend": e.backend, "settings": e.create().settings, "version": e.create().version(),
+                         "threads": args.threads} for e in entries}
+    write_robustness(out, problem, table, theory, solvers, args.threads)
+    print(table[["solver", "model", "channel", "amplitude", "status", "tracking_error_max"]].to_string(
+        index=False, float_format=lambda v: f"{v:.3g}"))
+    if len(theory):
+        print(theory.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    print(f"wrote {out}/report.md, robustness.csv and figures/")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .sweep import load_sweep, pending_cells, run_sweep
+
+    sweep = load_sweep(args.sweep)
+    out = Path(args.out) if args.out else Path("reports") / f"sweep-{sweep.name}"
+    todo = pending_cells(sweep, out)
+    print(f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.cells) - len(todo)} already done, "
+          f"{len(todo)} to run ({args.executor})", file=sys.stderr)
+    bar = tqdm(total=len(todo), desc=f"sweep {sweep.name}", unit="cell", file=sys.stderr, disable=args.quiet)
+    results = run_sweep(sweep, out, args.executor, args.workers, args.scheduler, on_cell=lambda c: bar.update(1))
+    bar.close()
+    failed = int((results["status"] == "cell-failed").sum()) if len(results) else 0
+    print(f"wrote {out}/results.csv ({len(results)} rows, {failed} failed cell(s)) and report.md")
+    return 0 if failed == 0 else 3
+
+
+def cmd_report(args) -> int:
+    path = Path(args.results)
+    if (path / "sweep.json").is_file():
+        import json
+
+        from .sweep import Sweep, Cell, finish
+
+        manifest = json.loads((path / "sweep.json").read_text())
+        cells = [Cell(c["problem"], c["solvers"], c["seed"], c["noise"], tuple(c["overrides"]))
+                 for c in manifest["cells"]]
+        finish(Sweep(manifest["name"], cells, manifest["source"], manifest["spec"]), path, manifest["executor"])
+        print(f"re-rendered {path}/report.md")
+        return 0
+    try:
+        report = render(path)
+    except FileNotFoundError as exc:
+        raise QPBenchError(str(exc)) from None
+    print(f"re-rendered {report}")
     return 0
 
 
@@ -101,17 +223,20 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("problem", help="a built-in problem name or a problem file (.toml)")
         p.add_argument("--set", action="append", metavar="KEY=VALUE",
                        help="override a problem field, e.g. --set arms.count=16 (repeatable)")
-        p.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads (default 1; recorded)")
+        p.add_argument("--threads", type=int, default=1, help="solver and BLAS threads (default 1; recorded)")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    run = sub.add_parser("run", help="run a problem in closed loop with each solver and write a report")
+    solvers_help = ("a solver configuration (file or shipped name: default, high-accuracy, low-accuracy, paper) or "
+                    "comma-separated backend names")
+    run = sub.add_parser("run", help="compare solvers on a problem (closed loop and open-loop replay) and write a report")
     common(run)
-    run.add_argument("--solvers", default="exact",
-                     help="a solver configuration (file or shipped name: default, high-accuracy, low-accuracy, "
-                          "paper) or comma-separated backend names (default: exact)")
+    run.add_argument("--solvers", default="exact", help=solvers_help + " (default: exact)")
+    run.add_argument("--mode", choices=MODES, default="both", help="closed-loop, open-loop or both (default)")
     run.add_argument("--out", help="output directory (default: reports/<problem>/)")
     run.add_argument("--record-every", type=int, default=1, metavar="N",
-                     help="keep every N-th step in steps.parquet (default 1: all; summaries use all)")
+                     help="keep every N-th step in the .parquet records (default 1: all; summaries use all)")
+    run.add_argument("--steps", type=int, help="open loop: replay steps 0..K of the reference sequence only")
+    run.add_argument("--cache", default=None, help="cache directory of reference sequences (default: none)")
     run.set_defaults(func=cmd_run)
 
     export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact backend)")
@@ -120,13 +245,37 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--steps", type=int, help="export steps 0..K only")
     export.set_defaults(func=cmd_export)
 
-    lst = sub.add_parser("list", help="list the built-in problems and the available backends")
+    rob = sub.add_parser("robustness", help="task metrics against noise amplitude, per model and channel")
+    common(rob)
+    rob.add_argument("--solvers", default="paper", help=solvers_help + " (default: paper)")
+    rob.add_argument("--models", default="constant,linear", help="noise models (constant, linear, uniform, gaussian)")
+    rob.add_argument("--channels", default="dynamics,acceleration", help="dynamics, acceleration, measurement")
+    rob.add_argument("--amplitudes", default="0.1,1,10", help="comma-separated amplitudes")
+    rob.add_argument("--out", help="output directory (default: reports/<problem>-robustness/)")
+    rob.set_defaults(func=cmd_robustness)
+
+    sw = sub.add_parser("sweep", help="run the cross product of a sweep file; resumes where it stopped")
+    sw.add_argument("sweep", help="the sweep file (.toml)")
+    sw.add_argument("--out", help="output directory (default: reports/sweep-<name>/)")
+    sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
+    sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
+    sw.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT (implies dask)")
+    sw.add_argument("--quiet", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
+
+    rep = sub.add_parser("report", help="re-render report.md and the figures from saved results")
+    rep.add_argument("results", help="a run, robustness or sweep output directory")
+    rep.set_defaults(func=cmd_report)
+
+    lst = sub.add_parser("list", help="list the built-in problems, backends and solver configurations")
     lst.set_defaults(func=cmd_list)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "scheduler", None):
+        args.executor = "dask"
     try:
         return args.func(args)
     except QPBenchError as exc:

@@ -135,3 +135,77 @@ def performance_figure(rollout: Rollout, target: Path) -> None:
     ax.legend(fontsize=6, ncol=2)
     fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
     _save(fig, target)
+
+
+def runtime_ecdf_figure(times: dict[str, np.ndarray], target: Path, title: str) -> None:
+    """Empirical CDF of per-step solve times (microseconds, log axis), one line per solver."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for (label, values), colour in zip(sorted(times.items()), _colours(len(times))):
+        values = np.sort(np.asarray(values, dtype=float))
+        values = values[np.isfinite(values) & (values > 0)]
+        if not values.size:
+            continue
+        ax.step(values, np.arange(1, values.size + 1) / values.size, where="post", label=label, color=colour, lw=1.2)
+    ax.set_xscale("log")
+    ax.set_xlabel("solve time per step (µs)")
+    ax.set_ylabel("fraction of steps")
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+    _save(fig, target)
+
+
+def accuracy_runtime_figure(points: list[tuple[str, float, float]], target: Path, title: str) -> None:
+    """Median solve time (µs) against median relative primal error, one point per solver."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    for (label, time_us, error), colour in zip(points, _colours(len(points))):
+        if not (np.isfinite(time_us) and np.isfinite(error)):
+            continue
+        ax.scatter(time_us, max(error, 1e-17), color=colour, s=36, label=label)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("median solve time per step (µs)")
+    ax.set_ylabel("median relative primal error ||x - x*|| / max(1, ||x*||)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="best")
+    _save(fig, target)
+
+
+def performance_profile_figure(profile: dict[str, tuple[np.ndarray, np.ndarray]], target: Path, title: str) -> None:
+    """Dolan-More performance profiles: fraction of problems solved within a factor tau of the
+    best solver, against tau (log axis)."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for (label, (taus, rho)), colour in zip(sorted(profile.items()), _colours(len(profile))):
+        ax.step(taus, rho, where="post", label=label, color=colour, lw=1.3)
+    ax.set_xscale("log")
+    ax.set_xlabel("performance ratio tau (time / best time on the problem)")
+    ax.set_ylabel("fraction of problems within tau")
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+    _save(fig, target)
+
+
+def robustness_figure(frame, metric: str, ylabel: str, target: Path, title: str) -> None:
+    """Robustness curves: ``metric`` against noise amplitude, one line per solver, one panel per
+    noise model and channel."""
+    groups = list(frame.groupby(["model", "channel"]))
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.2), squeeze=False)
+    for ax, ((model, channel), sub) in zip(axes[0], groups):
+        solvers = sorted(sub["solver"].unique())
+        for solver, colour in zip(solvers, _colours(len(solvers))):
+            line = sub[sub["solver"] == solver].sort_values("amplitude")
+            ax.plot(line["amplitude"], np.maximum(line[metric].to_numpy(dtype=float), 1e-16), "o-", color=colour,
+                    label=solver, lw=1.2, ms=4)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"{model} noise amplitude")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{model} noise, {channel} channel", fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=11)
+    _save(fig, target)

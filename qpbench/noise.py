@@ -19,6 +19,12 @@ import numpy as np
 
 NOISE_KINDS = ("constant", "linear", "uniform", "gaussian")
 
+#: Where noise enters a closed-loop run:
+#: ``dynamics``: inside the dynamics of the dynamic solvers, in error space (Theorems 2-4);
+#: ``acceleration``: added to the joint accelerations applied to the arms (rad/s^2);
+#: ``measurement``: added to the joint angles (rad) and velocities (rad/s) the QP is built from.
+NOISE_CHANNELS = ("dynamics", "acceleration", "measurement")
+
 
 @dataclass(frozen=True)
 class Noise:
@@ -58,3 +64,30 @@ def make_noise(spec: dict[str, Any] | None) -> Noise | None:
     if "kind" not in spec or "amplitude" not in spec:
         raise ValueError("a noise table needs kind and amplitude")
     return Noise(str(spec["kind"]), float(spec["amplitude"]), int(spec.get("seed", 0)))
+
+
+@dataclass(frozen=True)
+class NoiseSetting:
+    """A noise model on a channel (see :data:`NOISE_CHANNELS`)."""
+
+    channel: str
+    model: Noise
+
+    def __post_init__(self) -> None:
+        if self.channel not in NOISE_CHANNELS:
+            raise ValueError(f"unknown noise channel {self.channel!r}; known: {list(NOISE_CHANNELS)}")
+
+    def applies_to(self, capabilities) -> bool:
+        """The dynamics channel exists only in dynamic solvers; the others apply to every backend."""
+        return self.channel != "dynamics" or capabilities.dynamic
+
+    @classmethod
+    def from_table(cls, table: dict[str, Any]) -> "NoiseSetting":
+        return cls(str(table["channel"]), Noise(str(table["kind"]), float(table["amplitude"]), int(table.get("seed", 0))))
+
+    def spec(self) -> dict[str, Any]:
+        return {"channel": self.channel, **self.model.spec()}
+
+    @property
+    def label(self) -> str:
+        return f"{self.model.kind} {self.model.amplitude:g} ({self.channel})"

@@ -35,7 +35,8 @@ SECTIONS: dict[str, set[str]] = {
     "topology": {"graph", "edges", "adjacency", "pinned"},
     "gains": {"gamma", "varrho", "vs", "rho", "mu", "omega", "jdf_rho", "jdf_mu"},
     "simulation": {"integrator", "divergence_error", "divergence_velocity", "matrix_format"},
-    "metrics": {"transient"},
+    "metrics": {"transient", "warmup_steps", "success_error"},
+    "noise": {"channel", "kind", "amplitude", "seed"},
 }
 TOP_LEVEL = {"name", "description", "seed", "robots", *SECTIONS}
 PATH_FIELDS = {
@@ -290,7 +291,21 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     del sim
     # A transient as long as the run leaves the after-transient metrics empty (NaN), which a
     # shortened run (--set time.duration=...) may want; it is not an error.
-    out["metrics"] = {"transient": ck.number("metrics", "transient", 0.0)}
+    out["metrics"] = {
+        "transient": ck.number("metrics", "transient", 0.0),
+        "warmup_steps": ck.integer("metrics", "warmup_steps", 10),
+        "success_error": ck.number("metrics", "success_error", 1e-3, positive=True),
+    }
+    noise = raw.get("noise", {})
+    if noise:
+        from .noise import NOISE_KINDS, NOISE_CHANNELS
+
+        out["noise"] = {
+            "channel": ck.choice("noise", "channel", NOISE_CHANNELS),
+            "kind": ck.choice("noise", "kind", NOISE_KINDS),
+            "amplitude": ck.number("noise", "amplitude"),
+            "seed": ck.integer("noise", "seed", out["seed"]),
+        }
     out["robots"] = {rname: robots[rname].to_table() for rname in sorted(set(robot_names))}
     return out, robots
 
@@ -418,6 +433,13 @@ class Problem:
     @property
     def path(self) -> Path:
         return path_from_spec(self.resolved["path"])
+
+    @property
+    def noise(self):
+        """The problem's noise setting (:class:`qpbench.noise.NoiseSetting`), or None."""
+        from .noise import NoiseSetting
+
+        return NoiseSetting.from_table(self.resolved["noise"]) if "noise" in self.resolved else None
 
     @property
     def gains(self) -> Gains:

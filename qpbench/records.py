@@ -13,6 +13,7 @@ One row per solver, step and arm. Columns and units:
 ``consensus_error``       ``||eps_i||``, the arm's block of the consensus error (m)
 ``qd_norm``, ``qdd_norm`` ``||qd_i||`` (rad/s), ``||qdd_i||`` (rad/s^2)
 ``solve_time_us``         the step's solve time (microseconds), same on every arm's row
+``kkt_residual``          ``||Gamma zeta - Upsilon||_2`` of the step's solution (NaN without duals)
 ``q_j, qd_j, qdd_j``      joint ``j`` (0-based) of the arm: rad, rad/s, rad/s^2; NaN past the
                           arm's own joint count
 ========================  =====================================================================
@@ -38,6 +39,8 @@ def steps_frame(rollout: Rollout, every: int = 1) -> pd.DataFrame:
     if every > 1:
         rollout = _every(rollout, every)
     K, s = rollout.tracking_error.shape
+    if K == 0:
+        return pd.DataFrame({"solver": pd.Series(dtype=str), "step": pd.Series(dtype=np.int32)})
     nmax = max(rollout.joints_per_arm)
     steps = np.repeat(rollout.step, s)
     columns: dict[str, np.ndarray] = {
@@ -58,6 +61,7 @@ def steps_frame(rollout: Rollout, every: int = 1) -> pd.DataFrame:
     columns["qd_norm"] = arm_norms(rollout, rollout.qd).ravel()
     columns["qdd_norm"] = arm_norms(rollout, rollout.qdd).ravel()
     columns["solve_time_us"] = np.repeat(rollout.solve_time_ns / 1e3, s)
+    columns["kkt_residual"] = np.repeat(rollout.kkt_residual, s)
     for name, data in (("q", rollout.q), ("qd", rollout.qd), ("qdd", rollout.qdd)):
         padded = np.full((K, s, nmax), np.nan)
         for i in range(s):
@@ -73,5 +77,64 @@ def _every(rollout: Rollout, every: int) -> Rollout:
     n = len(rollout.t)
     keep = np.unique(np.r_[np.arange(0, n, every), n - 1]) if n else np.arange(0)
     per_step = ("step", "t", "position", "translated", "desired", "ee_velocity", "tracking_error", "q", "qd", "qdd",
-                "eps", "epsd", "solve_time_ns", "build_time_ns", "iterations")
+                "eps", "epsd", "solve_time_ns", "build_time_ns", "iterations", "kkt_residual", "kkt_residual_mean")
     return replace(rollout, **{name: getattr(rollout, name)[keep] for name in per_step})
+
+
+def open_loop_frame(runs) -> pd.DataFrame:
+    """Long-format per-step table of open-loop replays (``open_loop.parquet``): ``solver``,
+    ``backend``, ``warm_start``, ``step``, ``t`` (s), ``status``, ``solve_time_us``,
+    ``convert_time_us``, ``iterations`` and the accuracy metrics of :mod:`qpbench.accuracy`."""
+    frames = []
+    for run in runs:
+        r = run.result
+        K = len(r.status)
+        columns = {
+            "solver": np.full(K, run.label), "backend": np.full(K, run.backend), "warm_start": np.full(K, run.mode),
+            "step": r.step.astype(np.int32), "t": r.t, "status": np.array(r.status),
+            "solve_time_us": r.solve_time_ns / 1e3, "convert_time_us": r.convert_time_ns / 1e3,
+            "iterations": r.iterations,
+        }
+        columns.update(r.metrics)
+        frames.append(pd.DataFrame(columns))
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def rollout_from_frame(frame: pd.DataFrame, summary_row: dict, q_desired: np.ndarray, problem: str = "",
+                       joints_per_arm: list[int] | None = None) -> Rollout:
+    """Rebuild the arrays of a rollout from its rows of ``steps.parquet`` (for re-rendering)."""
+    frame = frame.sort_values(["step", "arm"])
+    steps = np.sort(frame["step"].unique())
+    s = int(frame["arm"].max())
+    K = len(steps)
+
+    def grid(column):
+        return frame[column].to_numpy(dtype=float).reshape(K, s)
+
+    def joints(prefix):
+        names = sorted((c for c in frame.columns if c.startswith(prefix + "_") and c[len(prefix) + 1:].isdigit()),
+                       key=lambda c: int(c.rsplit("_", 1)[1]))
+        cube = np.stack([grid(c) for c in names], axis=2)  # (K, s, nmax)
+        return np.concatenate([cube[:, i, : joints_per_arm[i]] for i in range(s)], axis=1)
+
+    if joints_per_arm is None:
+        q_cols = [c for c in frame.columns if c.startswith("q_") and c[2:].isdigit()]
+        first = frame[frame["step"] == steps[0]].sort_values("arm")
+        joints_per_arm = [int(np.isfinite(first[q_cols].to_numpy(dtype=float)[i]).sum()) for i in range(s)]
+    position = np.stack([grid(c) for c in ("x", "y", "z")], axis=2)
+    translated = np.stack([grid(c) for c in ("ax", "ay", "az")], axis=2)
+    desired = np.stack([grid(c)[:, 0] for c in ("rd_x", "rd_y", "rd_z")], axis=1)
+    speed = grid("ee_speed")
+    nan_steps = np.full(K, np.nan)
+    return Rollout(
+        solver=str(frame["solver"].iloc[0]), problem=problem, problem_hash="", status=str(summary_row["status"]),
+        steps_planned=int(steps[-1]), step=steps, t=grid("t")[:, 0], position=position, translated=translated,
+        desired=desired, ee_velocity=np.stack([speed, np.zeros_like(speed), np.zeros_like(speed)], axis=2),
+        tracking_error=grid("tracking_error"), q=joints("q"), qd=joints("qd"), qdd=joints("qdd"),
+        eps=np.repeat(grid("consensus_error"), 3, axis=1) / np.sqrt(3), epsd=np.zeros((K, 3 * s)),
+        solve_time_ns=(grid("solve_time_us")[:, 0] * 1e3).astype(np.int64), build_time_ns=np.zeros(K, dtype=np.int64),
+        iterations=np.full(K, -1, dtype=np.int64), kkt_residual=nan_steps, kkt_residual_mean=nan_steps,
+        joints_per_arm=list(joints_per_arm), q_desired=np.asarray(q_desired, dtype=float),
+        failed_step=None if int(summary_row.get("failed_step", -1)) < 0 else int(summary_row["failed_step"]),
+        reason=str(summary_row.get("reason", "")),
+    )

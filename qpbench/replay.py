@@ -1,21 +1,33 @@
-"""Open-loop replay: one backend fed a fixed QP sequence in order, each step compared with the
+"""Open-loop replay: every backend fed the same QP sequence in order, each step compared with the
 exact solution.
 
-Every backend sees the same QPs (those the exact backend met in closed loop), so accuracy and
-runtime compare directly. The backend is set up once, on the first QP, as in a rollout.
+The reference sequence is the QPs the exact backend met in closed loop. It is cached on disk,
+keyed by the resolved problem's hash: the cache holds the states ``(t, q, qd)`` and the exact
+solutions, and the QPs are rebuilt from the states (building is deterministic, so they are the
+same to the bit). Each backend is set up once, on the first QP, as in a rollout.
 """
 
 from __future__ import annotations
 
+import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from .accuracy import METRICS, accuracy
+from .atomic import write_with
 from .backends import FAILED, Backend, Dimensions, Solution, create_backend, guarded_setup, guarded_solve
 from .problem import Problem
 from .qp import QPSnapshot
 from .simulate import rollout
+
+
+def default_cache_dir() -> Path:
+    """``$QPBENCH_CACHE``, else ``~/.cache/qpbench``."""
+    return Path(os.environ.get("QPBENCH_CACHE", Path.home() / ".cache" / "qpbench"))
 
 
 @dataclass
@@ -33,83 +45,111 @@ class ReferenceSequence:
         return len(self.qps)
 
 
-def reference_sequence(problem: Problem, steps: int | None = None) -> ReferenceSequence:
-    """The QPs of steps ``0..steps`` of ``problem`` in closed loop with ``exact``, with their
-    exact solutions."""
-    qps: list[QPSnapshot] = []
-    xs, ys = [], []
-    exact = create_backend("exact")
-
-    def keep(qp: QPSnapshot) -> None:
-        qps.append(qp)
-
-    run = rollout(problem, exact, steps=steps, on_qp=keep)
-    if not run.completed:
-        raise RuntimeError(f"{problem.name}: the exact backend stopped at step {run.failed_step}: {run.reason}")
+def _exact_solutions(qps: list[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
     checker = create_backend("exact-lu")
+    xs, ys = [], []
     for qp in qps:
         sol = checker.solve(qp, checker.prepare(qp))
         xs.append(sol.x)
         ys.append(sol.y_eq if sol.y_eq is not None else np.zeros(0))
-    return ReferenceSequence(problem.name, problem.hash, problem.period, qps, np.array(xs), np.array(ys))
+    return np.array(xs), np.array(ys)
+
+
+def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: str | Path | None = None,
+                       ) -> ReferenceSequence:
+    """The QPs of steps ``0..steps`` of ``problem`` in closed loop with ``exact``, with their
+    exact solutions (``exact-lu``); read from / written to ``cache_dir`` when given."""
+    cache_file = None
+    if cache_dir is not None:
+        cache_file = Path(cache_dir) / "sequences" / f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz"
+        if cache_file.is_file():
+            try:
+                return _load_cached(problem, cache_file)
+            except (OSError, ValueError, KeyError):
+                pass  # a damaged cache entry is rebuilt below
+    qps: list[QPSnapshot] = []
+    run = rollout(problem, create_backend("exact"), steps=steps, on_qp=qps.append, noise=None)
+    if not run.completed:
+        raise RuntimeError(f"{problem.name}: the exact backend stopped at step {run.failed_step}: {run.reason}")
+    x, y = _exact_solutions(qps)
+    sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y)
+    if cache_file is not None:
+        def writer(tmp: Path) -> None:
+            with open(tmp, "wb") as handle:
+                np.savez(handle, hash=np.array(problem.hash), step=np.array([qp.step for qp in qps]),
+                         t=np.array([qp.t for qp in qps]), q=np.array([qp.q_state for qp in qps]),
+                         qd=np.array([qp.qd_state for qp in qps]), x=x, y=y)
+
+        write_with(cache_file, writer)
+    return sequence
+
+
+def _load_cached(problem: Problem, path: Path) -> ReferenceSequence:
+    with np.load(path) as data:
+        if str(data["hash"]) != problem.hash:
+            raise ValueError("hash mismatch")
+        builder = problem.instantiate().builder
+        qps = [builder.build(float(t), q, qd, int(k))[0]
+               for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"])]
+        return ReferenceSequence(problem.name, problem.hash, problem.period, qps, data["x"].copy(), data["y"].copy())
 
 
 @dataclass
 class ReplayResult:
-    """Per-step outcome of a replay (arrays of length K)."""
+    """Per-step outcome of a replay (arrays of length K); see :mod:`qpbench.accuracy` for the
+    accuracy metrics, each an attribute of the same name."""
 
     solver: str
     status: list[str]
     reasons: list[str]
-    primal_error: np.ndarray  # ||x - x*||_inf
-    primal_error_rel: np.ndarray  # ||x - x*||_inf / max(1, ||x*||_inf)
-    equality_residual: np.ndarray  # ||A x - b||_inf
-    dual_error: np.ndarray  # ||y - y*||_inf (NaN when the backend returns no duals)
+    metrics: dict[str, np.ndarray]
     solve_time_ns: np.ndarray
     convert_time_ns: np.ndarray
     iterations: np.ndarray
     setup_time_ns: int
     solutions: list[Solution]
+    step: np.ndarray
+    t: np.ndarray
+
+    def __getattr__(self, name: str):
+        metrics = self.__dict__.get("metrics", {})
+        if name in metrics:
+            return metrics[name]
+        raise AttributeError(name)
+
+    @property
+    def equality_residual(self) -> np.ndarray:
+        return self.metrics["primal_residual"]
 
 
 def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot], period: float | None = None,
-           reference: np.ndarray | None = None) -> ReplayResult:
-    """Feed ``sequence`` to ``backend`` in order (setup on the first QP) and compare each step
-    with the exact solution."""
-    import time
-
+           keep_solutions: bool = True) -> ReplayResult:
+    """Feed ``sequence`` to ``backend`` in order (set up on the first QP) and measure each step
+    against the exact solution."""
     if isinstance(sequence, ReferenceSequence):
-        qps, period, x_ref, y_ref = sequence.qps, sequence.period, sequence.x, sequence.y
+        qps, period, x_ref = sequence.qps, sequence.period, sequence.x
     else:
         qps = list(sequence)
-        exact = create_backend("exact")
-        sols = [exact.solve(qp, exact.prepare(qp)) for qp in qps]
-        x_ref = np.array([s.x for s in sols]) if reference is None else reference
-        y_ref = np.array([s.y_eq if s.y_eq is not None else np.zeros(0) for s in sols])
+        x_ref, _ = _exact_solutions(qps)
     start = time.perf_counter_ns()
     setup_error = guarded_setup(backend, Dimensions.of(qps[0], period), qps[0])
     setup_time = time.perf_counter_ns() - start
     K = len(qps)
-    out = {k: np.full(K, np.nan) for k in ("primal_error", "primal_error_rel", "equality_residual", "dual_error")}
+    metrics = {name: np.full(K, np.nan) for name in METRICS}
     solve_ns = np.zeros(K, dtype=np.int64)
     convert_ns = np.zeros(K, dtype=np.int64)
     iterations = np.full(K, -1, dtype=np.int64)
     status, reasons, solutions = [], [], []
     for k, qp in enumerate(qps):
         sol = guarded_solve(backend, qp) if setup_error is None else Solution(None, FAILED, reason=setup_error)
-        solutions.append(sol)
+        if keep_solutions:
+            solutions.append(sol)
         status.append(sol.status)
         reasons.append(sol.reason)
         solve_ns[k], convert_ns[k] = sol.solve_time_ns, sol.convert_time_ns
         if sol.iterations is not None:
             iterations[k] = sol.iterations
-        if sol.x is None or not sol.ok:
-            continue
-        err = float(np.max(np.abs(sol.x - x_ref[k])))
-        out["primal_error"][k] = err
-        out["primal_error_rel"][k] = err / max(1.0, float(np.max(np.abs(x_ref[k]))))
-        out["equality_residual"][k] = qp.equality_residual(sol.x)
-        if sol.y_eq is not None and y_ref[k].size:
-            out["dual_error"][k] = float(np.max(np.abs(sol.y_eq - y_ref[k])))
-    return ReplayResult(backend.name, status, reasons, solve_time_ns=solve_ns, convert_time_ns=convert_ns,
-                        iterations=iterations, setup_time_ns=setup_time, solutions=solutions, **out)
+        for name, value in accuracy(qp, sol, x_ref[k]).items():
+            metrics[name][k] = value
+    return ReplayResult(backend.name, status, reasons, metrics, solve_ns, convert_ns, iterations, setup_time,
+                        solutions, np.array([qp.step for qp in qps]), np.array([qp.t for qp in qps]))

@@ -1,5 +1,16 @@
-"""The outputs of ``qpbench run``: ``summary.csv``, ``steps.parquet``, ``run.json``, the figures
-and ``report.md``. Every file is written atomically (a temporary file moved into place)."""
+"""The outputs of a run and their rendering into ``report.md``.
+
+A run directory holds the raw records and the tables (written atomically, each file whole or
+absent):
+
+- ``summary.csv`` (closed loop, one row per solver) and ``steps.parquet`` (per step and arm);
+- ``open_loop.csv`` (one row per solver and warm/cold mode) and ``open_loop.parquet`` (per step);
+- ``theory.csv`` (noisy problems: predicted against measured residuals);
+- ``run.json`` (problem, hash, seed, versions, machine, threads, timer overhead, warm-up).
+
+:func:`render` draws the figures and writes ``report.md`` from those files alone, so
+``qpbench report DIR`` re-renders a report without re-running anything.
+"""
 
 from __future__ import annotations
 
@@ -8,43 +19,63 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from . import __version__
 from .atomic import write_text, write_with
 from .environment import machine, package_versions
-from .figures import performance_figure, point_to_point_figure, tracking_figure
-from .metrics import summarize
+from .figures import (
+    accuracy_runtime_figure,
+    performance_figure,
+    point_to_point_figure,
+    runtime_ecdf_figure,
+    tracking_figure,
+)
+from .metrics import open_loop_summary, summarize
 from .problem import Problem
-from .records import steps_frame
+from .records import open_loop_frame, rollout_from_frame, steps_frame
 from .simulate import Rollout
 
 SUMMARY_COLUMNS = [
-    "problem", "solver", "status", "failed_step", "steps_solved", "tracking_error_max",
+    "problem", "solver", "status", "failed_step", "success", "steps_solved", "tracking_error_max",
     "tracking_error_rms", "tracking_error_final", "consensus_error_max", "joint_drift_max",
-    "qd_norm_max", "qdd_norm_max", "solve_time_median_us", "solve_time_p95_us", "solve_time_p99_us",
-    "solve_time_max_us", "iterations_mean", "setup_time_us", "build_time_median_us", "reason",
+    "qd_norm_max", "qd_norm_rms", "qdd_norm_max", "qdd_norm_rms", "solve_time_median_us", "solve_time_p95_us",
+    "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us", "build_time_median_us", "reason",
 ]
+TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 
 
 def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
     """One row per rollout, with the columns of :data:`SUMMARY_COLUMNS`."""
-    transient = problem.resolved["metrics"]["transient"]
-    rows = [summarize(r, transient) for r in rollouts]
+    m = problem.resolved["metrics"]
+    rows = [summarize(r, m["transient"], m["warmup_steps"], m["success_error"]) for r in rollouts]
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
 
 
-def run_metadata(problem: Problem, solvers: dict[str, dict[str, Any]], threads: int,
-                 record_every: int = 1) -> dict[str, Any]:
+def open_loop_table(problem: Problem, runs) -> pd.DataFrame:
+    """One row per open-loop run, ranked by accuracy and by runtime."""
+    frame = pd.DataFrame([open_loop_summary(run, problem.resolved["metrics"]["warmup_steps"]) for run in runs])
+    if len(frame):
+        frame["rank_accuracy"] = frame["primal_error_rel_median"].rank(method="min", na_option="bottom").astype(int)
+        frame["rank_runtime"] = frame["solve_time_median_us"].rank(method="min", na_option="bottom").astype(int)
+    return frame
+
+
+def run_metadata(problem: Problem, solvers: dict[str, dict[str, Any]], threads: int, record_every: int = 1,
+                 timer_overhead_ns: float | None = None, modes: tuple[str, ...] = ("closed-loop",)) -> dict[str, Any]:
     """The content of ``run.json``: what ran, with which versions, where, from which seed."""
     return {
-        "record_every": record_every,
         "qpbench": __version__,
         "problem": problem.name,
         "problem_source": problem.source,
         "problem_hash": problem.hash,
         "seed": problem.seed,
+        "modes": list(modes),
         "threads": threads,
+        "record_every": record_every,
+        "warmup_steps": problem.resolved["metrics"]["warmup_steps"],
+        "timer_overhead_ns": timer_overhead_ns,
         "solvers": solvers,
         "packages": package_versions(),
         "machine": machine(),
@@ -53,7 +84,9 @@ def run_metadata(problem: Problem, solvers: dict[str, dict[str, Any]], threads: 
 
 
 def _fmt(value: Any) -> str:
-    if isinstance(value, float):
+    if isinstance(value, (bool, np.bool_)):
+        return "yes" if value else "no"
+    if isinstance(value, (float, np.floating)):
         if math.isnan(value):
             return "–"
         return f"{value:.3g}"
@@ -62,39 +95,130 @@ def _fmt(value: Any) -> str:
 
 def markdown_table(frame: pd.DataFrame, columns: list[str]) -> str:
     """A GitHub-flavoured Markdown table of ``frame[columns]``."""
+    columns = [c for c in columns if c in frame.columns]
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for _, row in frame[columns].iterrows():
         lines.append("| " + " | ".join(_fmt(row[c]).replace("|", "/") for c in columns) + " |")
     return "\n".join(lines)
 
 
-def write_figures(problem: Problem, rollouts: list[Rollout], figures_dir: Path) -> list[tuple[str, str]]:
-    """Draw the paper's figures for each rollout; return ``(caption, relative path)`` pairs."""
+def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers: dict[str, dict[str, Any]],
+              threads: int, record_every: int = 1, open_runs=None, theory: pd.DataFrame | None = None,
+              timer_overhead_ns: float | None = None) -> pd.DataFrame:
+    """Write the records and tables of a run into ``out_dir``, then :func:`render` the report.
+
+    ``record_every`` thins ``steps.parquet`` to every n-th step; the summaries use every step.
+    Returns the closed-loop summary table.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    modes = []
+    summary = summary_frame(problem, rollouts)
+    if rollouts:
+        modes.append("closed-loop")
+        write_with(out_dir / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False, float_format="%.6g"))
+        steps = pd.concat([steps_frame(r, record_every) for r in rollouts], ignore_index=True)
+        write_with(out_dir / "steps.parquet", lambda tmp: steps.to_parquet(tmp, index=False, compression="zstd"))
+    if open_runs:
+        modes.append("open-loop")
+        table = open_loop_table(problem, open_runs)
+        write_with(out_dir / "open_loop.csv", lambda tmp: table.to_csv(tmp, index=False, float_format="%.6g"))
+        frame = open_loop_frame(open_runs)
+        if record_every > 1:
+            frame = frame[(frame["step"] % record_every == 0) | (frame["step"] == frame["step"].max())]
+        write_with(out_dir / "open_loop.parquet", lambda tmp: frame.to_parquet(tmp, index=False, compression="zstd"))
+    if theory is not None and len(theory):
+        write_with(out_dir / "theory.csv", lambda tmp: theory.to_csv(tmp, index=False, float_format="%.6g"))
+    meta = run_metadata(problem, solvers, threads, record_every, timer_overhead_ns, tuple(modes))
+    meta["q_desired"] = rollouts[0].q_desired.tolist() if rollouts and rollouts[0].q_desired.size else None
+    meta["joints_per_arm"] = problem.resolved["arms"].get("joints") or (
+        rollouts[0].joints_per_arm if rollouts and rollouts[0].joints_per_arm else None)
+    write_text(out_dir / "run.json", json.dumps(meta, indent=2) + "\n")
+    render(out_dir)
+    return summary
+
+
+def _read(out_dir: Path, name: str):
+    path = out_dir / name
+    if not path.exists():
+        return None
+    return pd.read_parquet(path) if name.endswith(".parquet") else pd.read_csv(path, keep_default_na=True)
+
+
+def render(out_dir: str | Path) -> Path:
+    """Draw the figures and write ``report.md`` from the files of a run directory."""
+    out_dir = Path(out_dir)
+    meta_path = out_dir / "run.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{out_dir}: no run.json here; is this the output directory of a qpbench run?")
+    meta = json.loads(meta_path.read_text())
+    summary, steps = _read(out_dir, "summary.csv"), _read(out_dir, "steps.parquet")
+    table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
+    theory = _read(out_dir, "theory.csv")
+    figures_dir = out_dir / "figures"
+    figures: list[tuple[str, str]] = []
+    if summary is not None and steps is not None:
+        figures += _closed_loop_figures(meta, summary, steps, figures_dir)
+    if table is not None and replays is not None:
+        figures += _open_loop_figures(meta, table, replays, figures_dir)
+    text = render_markdown(meta, summary, table, theory, figures)
+    write_text(out_dir / "report.md", text)
+    return out_dir / "report.md"
+
+
+def _closed_loop_figures(meta, summary, steps, figures_dir: Path) -> list[tuple[str, str]]:
     made = []
-    point_task = problem.resolved["path"]["kind"] == "point"
-    for r in rollouts:
-        if len(r.t) < 2:
+    point_task = meta["resolved_problem"]["path"]["kind"] == "point"
+    q_desired = np.array(meta.get("q_desired") or [])
+    times = {}
+    for _, row in summary.iterrows():
+        label = row["solver"]
+        rows = steps[steps["solver"] == label]
+        if rows.empty or rows["step"].nunique() < 2:
             continue
+        r = rollout_from_frame(rows, row.to_dict(), q_desired, meta["problem"], meta.get("joints_per_arm"))
+        safe = label.replace(":", "-").replace(" ", "_").replace("(", "").replace(")", "")
         if point_task:
-            name = f"fig1_{r.solver}.png"
-            point_to_point_figure(r, figures_dir / name)
-            made.append((f"Fig. 1 ({r.solver}): paths, distance to the point, joint accelerations", name))
+            point_to_point_figure(r, figures_dir / f"fig1_{safe}.png")
+            made.append((f"Fig. 1 ({label}): paths, distance to the point, joint accelerations", f"fig1_{safe}.png"))
         else:
-            name = f"fig3_{r.solver}.png"
-            tracking_figure(r, figures_dir / name)
-            made.append((f"Fig. 3 ({r.solver}): X-Y paths, tracking errors, end-effector speed, joints", name))
-        name = f"fig4_{r.solver}.png"
-        performance_figure(r, figures_dir / name)
-        made.append((f"Fig. 4 ({r.solver}): ||qd_i||, ||qdd_i||, joint drift", name))
+            tracking_figure(r, figures_dir / f"fig3_{safe}.png")
+            made.append((f"Fig. 3 ({label}): X-Y paths, tracking errors, end-effector speed, joints", f"fig3_{safe}.png"))
+        performance_figure(r, figures_dir / f"fig4_{safe}.png")
+        made.append((f"Fig. 4 ({label}): ||qd_i||, ||qdd_i||, joint drift", f"fig4_{safe}.png"))
+        per_step = rows.drop_duplicates("step")
+        times[label] = per_step["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0):]
+    if times:
+        runtime_ecdf_figure(times, figures_dir / "runtime_closed_loop.png",
+                            f"{meta['problem']}, closed loop: per-step solve time")
+        made.append(("Closed-loop runtime distribution (ECDF)", "runtime_closed_loop.png"))
     return made
 
 
-def render_markdown(meta: dict[str, Any], summary: pd.DataFrame, figures: list[tuple[str, str]]) -> str:
+def _open_loop_figures(meta, table, replays, figures_dir: Path) -> list[tuple[str, str]]:
+    times = {}
+    for label, rows in replays.groupby("solver"):
+        solved = rows[rows["status"] == "solved"].sort_values("step")
+        times[label] = solved["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0):]
+    runtime_ecdf_figure(times, figures_dir / "runtime_open_loop.png",
+                        f"{meta['problem']}, open loop (same QPs for every solver): per-step solve time")
+    points = [(row["solver"], row["solve_time_median_us"], row["primal_error_rel_median"])
+              for _, row in table.iterrows()]
+    accuracy_runtime_figure(points, figures_dir / "accuracy_runtime.png",
+                            f"{meta['problem']}, open loop: accuracy against runtime")
+    return [("Open-loop runtime distribution (ECDF)", "runtime_open_loop.png"),
+            ("Open-loop accuracy against runtime", "accuracy_runtime.png")]
+
+
+def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: pd.DataFrame | None,
+                    theory: pd.DataFrame | None, figures: list[tuple[str, str]]) -> str:
     """``report.md``: header, comparison tables, figures."""
     m = meta["machine"]
     versions = ", ".join(f"{k} {v}" for k, v in meta["packages"].items() if v)
     solvers = ", ".join(f"{name} ({info.get('version', '?')})" for name, info in meta["solvers"].items())
     resolved = meta["resolved_problem"]
+    every = meta.get("record_every", 1)
+    overhead = meta.get("timer_overhead_ns")
     lines = [
         f"# qpbench report: {meta['problem']}",
         "",
@@ -102,60 +226,84 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame, figures: list[t
         "",
         f"- problem hash: `{meta['problem_hash']}`",
         f"- seed: {meta['seed']}; duration {resolved['time']['duration']} s at a period of "
-        f"{resolved['time']['period']} s; {resolved['arms']['count']} arms ({', '.join(sorted(set(resolved['arms']['robot'])))})",
+        f"{resolved['time']['period']} s; {resolved['arms']['count']} arms "
+        f"({', '.join(sorted(set(resolved['arms']['robot'])))})",
+        f"- noise: {resolved['noise']}" if "noise" in resolved else "- noise: none",
         f"- machine: {m['cpu']}, {m['cpu_count']} cores, {m['memory_gib']} GiB, {m['platform']}; "
-        f"Python {m['python']}; BLAS threads: {meta['threads']}",
+        f"Python {m['python']}; solver and BLAS threads: {meta['threads']}",
         f"- solvers: {solvers}",
-        f"- records: `steps.parquet` holds "
-        + ("every step" if meta.get("record_every", 1) == 1 else f"every {meta['record_every']}th step (and the last)")
-        + "; the tables below use every step",
         f"- versions: {versions}",
-        "",
-        "## Task metrics",
-        "",
-        "Tracking error `||f_i(q_i) - h_i - r_d(t)||` in m, maximum and RMS over every arm for "
-        f"`t >= {resolved['metrics']['transient']}` s; joint drift `max |q(T) - q_d|` in rad.",
-        "",
-        markdown_table(summary, ["solver", "status", "failed_step", "tracking_error_max", "tracking_error_rms",
-                                 "tracking_error_final", "consensus_error_max", "joint_drift_max",
-                                 "qd_norm_max", "qdd_norm_max"]),
-        "",
-        "## Runtime",
-        "",
-        "Per-step solve time in microseconds, timed around the solve alone (QP building apart); "
-        "setup once per run.",
-        "",
-        markdown_table(summary, ["solver", "steps_solved", "solve_time_median_us", "solve_time_p95_us",
-                                 "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us",
-                                 "build_time_median_us"]),
+        f"- runtime: per-step solve times, timed with `time.perf_counter_ns` around the solve alone; the "
+        f"first {meta.get('warmup_steps', 0)} steps of each run are warm-up and left out"
+        + (f"; one timer reading costs {overhead:.0f} ns (included in every time)" if overhead else ""),
+        "- records: `steps.parquet` holds " + ("every step" if every == 1 else
+                                                f"every {every}th step (and the last)")
+        + "; the tables use every step",
         "",
     ]
-    failures = summary[summary["status"] != "solved"]
-    if len(failures):
-        lines += ["## Failures", ""]
-        for _, row in failures.iterrows():
-            lines.append(f"- {row['solver']}: {row['status']} at step {row['failed_step']}: {row['reason']}")
-        lines.append("")
+    if summary is not None:
+        lines += [
+            "## Closed loop: task metrics",
+            "",
+            "Each solver drives the arms itself. Tracking error `||f_i(q_i) - h_i - r_d(t)||` in m, maximum and "
+            f"RMS over every arm for `t >= {resolved['metrics']['transient']}` s; `success`: completed with "
+            f"`tracking_error_max <= {resolved['metrics']['success_error']}` m; joint drift `max |q(T) - q_d|` in rad.",
+            "",
+            markdown_table(summary, ["solver", "status", "success", "tracking_error_max", "tracking_error_rms",
+                                     "tracking_error_final", "consensus_error_max", "joint_drift_max", "qd_norm_max",
+                                     "qdd_norm_max", "qdd_norm_rms"]),
+            "",
+            "## Closed loop: runtime",
+            "",
+            "Per-step solve time in microseconds; setup once per run.",
+            "",
+            markdown_table(summary, ["solver", "steps_solved", "solve_time_median_us", "solve_time_p95_us",
+                                     "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us",
+                                     "build_time_median_us"]),
+            "",
+        ]
+        failures = summary[summary["status"] != "solved"]
+        if len(failures):
+            lines += ["### Failures and labels", ""]
+            for _, row in failures.iterrows():
+                where = f" at step {row['failed_step']}" if row["failed_step"] >= 0 else ""
+                lines.append(f"- {row['solver']}: {row['status']}{where}: {row['reason']}")
+            lines.append("")
+    if table is not None:
+        lines += [
+            "## Open loop: every solver on the same QPs",
+            "",
+            "The QP sequence of the exact backend's closed-loop run, fed to every solver in order; solvers that "
+            "warm start run warm and cold. Accuracy against the exact KKT solution (see `qpbench.accuracy`): "
+            "relative primal error `||x - x*|| / max(1, ||x*||)`, primal and dual residuals and duality gap as "
+            "qpbenchmark defines them, medians over the steps.",
+            "",
+            "### Ranked by accuracy",
+            "",
+            markdown_table(table.sort_values(["rank_accuracy", "solver"]),
+                           ["rank_accuracy", "solver", "success_rate", "primal_error_rel_median", "primal_error_rel_max",
+                            "primal_residual_median", "dual_residual_median", "duality_gap_median",
+                            "objective_gap_rel_median", "kkt_residual_median"]),
+            "",
+            "### Ranked by runtime",
+            "",
+            markdown_table(table.sort_values(["rank_runtime", "solver"]),
+                           ["rank_runtime", "solver", "warm_start", "solve_time_median_us", "solve_time_p95_us",
+                            "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us",
+                            "convert_time_median_us"]),
+            "",
+        ]
+    if theory is not None:
+        lines += [
+            "## Noise: theory against measurement",
+            "",
+            "Noise-induced residual per component of `e = Gamma zeta - Upsilon` (mean over the last second), "
+            "predicted by Theorems 2-3 and the classical ZNN result against the measured one (see `qpbench.theory`).",
+            "",
+            markdown_table(theory, ["solver", "model", "amplitude", "predicted", "measured", "ratio", "note"]),
+            "",
+        ]
     lines += ["## Figures", ""]
     for caption, name in figures:
         lines += [f"### {caption}", "", f"![{caption}](figures/{name})", ""]
     return "\n".join(lines)
-
-
-def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers: dict[str, dict[str, Any]],
-              threads: int, record_every: int = 1) -> pd.DataFrame:
-    """Write every output of a run into ``out_dir``; return the summary table.
-
-    ``record_every`` thins ``steps.parquet`` to every n-th step; the summary uses every step.
-    """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    summary = summary_frame(problem, rollouts)
-    write_with(out_dir / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False, float_format="%.6g"))
-    steps = pd.concat([steps_frame(r, record_every) for r in rollouts], ignore_index=True)
-    write_with(out_dir / "steps.parquet", lambda tmp: steps.to_parquet(tmp, index=False, compression="zstd"))
-    meta = run_metadata(problem, solvers, threads, record_every)
-    write_text(out_dir / "run.json", json.dumps(meta, indent=2, sort_keys=False) + "\n")
-    figures = write_figures(problem, rollouts, out_dir / "figures")
-    write_text(out_dir / "report.md", render_markdown(meta, summary, figures))
-    return summary

@@ -172,6 +172,18 @@ class SchemeBuilder:
         )
         return snapshot, ConsensusState(eps, epsd, translated, velocities)
 
+    def consensus_state(self, t: float, q: np.ndarray, qd: np.ndarray) -> ConsensusState:
+        """``eps``, ``epsd`` and the translated positions at a state, without building the QP."""
+        r, rd, _ = self.path.evaluate(t)
+        translated = np.empty((self.s, self.m))
+        velocities = np.empty((self.s, self.m))
+        for i, (arm, qi, qdi) in enumerate(zip(self.arms, self.split(q), self.split(qd))):
+            kin = arm.evaluate(qi, qdi)
+            translated[i] = kin.position - arm.h
+            velocities[i] = kin.jacobian @ qdi
+        LV = self.consensus
+        return ConsensusState((LV @ (translated - r)).ravel(), (LV @ (velocities - rd)).ravel(), translated, velocities)
+
     def _equality_matrix(self, jacobians: list[np.ndarray]):
         """``A_eq = ((L + V) kron I_m) blkdiag(J_1..J_s)``: block (i, k) is ``(L+V)_ik J_k``."""
         if self.sparse:

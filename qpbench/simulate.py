@@ -17,8 +17,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
+from .noise import NoiseSetting
 from .problem import Instance, Problem
 from .qp import QPSnapshot
+
+#: Status of a rollout whose noise channel does not exist in its backend (labelled, not run).
+NOT_APPLICABLE = "not-applicable"
 
 
 @dataclass
@@ -50,11 +54,14 @@ class Rollout:
     solve_time_ns: np.ndarray  # (K+1,)
     build_time_ns: np.ndarray
     iterations: np.ndarray
+    kkt_residual: np.ndarray  # (K+1,) ||Gamma zeta - Upsilon||_2 from the returned x and duals
+    kkt_residual_mean: np.ndarray  # (K+1,) mean of the components of Gamma zeta - Upsilon
     joints_per_arm: list[int]
     q_desired: np.ndarray
     setup_time_ns: int = 0
     failed_step: int | None = None
     reason: str = ""
+    noise: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
 
     @property
@@ -79,6 +86,7 @@ def rollout(
     steps: int | None = None,
     on_step: Callable[[int], None] | None = None,
     on_qp: Callable[[QPSnapshot], None] | None = None,
+    noise: NoiseSetting | None | str = "problem",
 ) -> Rollout:
     """Run ``problem`` in closed loop with ``backend`` driving the arms.
 
@@ -89,7 +97,17 @@ def rollout(
         steps: run only the first ``steps + 1`` QPs (default: the whole duration).
         on_step: called with the step index after each step (progress bars).
         on_qp: called with each QP snapshot before it is solved (export).
+        noise: a noise setting, None for none, or ``"problem"`` for the problem's own ``[noise]``.
+            On the ``dynamics`` channel it is handed to the (dynamic) backend; a backend without
+            that channel gives a rollout with status ``not-applicable`` and no steps.
     """
+    if noise == "problem":
+        noise = problem.noise
+    if noise is not None and not noise.applies_to(backend.capabilities):
+        return _not_applicable(problem, backend, noise)
+    if noise is not None and noise.channel == "dynamics":
+        backend.noise = noise.model
+        backend.settings["noise"] = noise.model.spec()
     inst = instance or problem.instantiate()
     builder = inst.builder
     K = inst.steps if steps is None else min(int(steps), inst.steps)
@@ -112,7 +130,11 @@ def rollout(
         "solve_time_ns": np.zeros(n_rec, dtype=np.int64),
         "build_time_ns": np.zeros(n_rec, dtype=np.int64),
         "iterations": np.full(n_rec, -1, dtype=np.int64),
+        "kkt_residual": np.full(n_rec, np.nan),
+        "kkt_residual_mean": np.full(n_rec, np.nan),
     }
+    acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
+    measurement_noise = noise if noise is not None and noise.channel == "measurement" else None
     q, qd = inst.q0.copy(), inst.qd0.copy()
     h = np.array([arm.h for arm in inst.arms])
     status, failed_step, reason = SOLVED, None, ""
@@ -123,8 +145,14 @@ def rollout(
     for k in range(n_rec):
         t = k * tau
         start = time.perf_counter_ns()
-        qp, cs = builder.build(t, q, qd, k)
+        if measurement_noise is None:
+            qp, cs = builder.build(t, q, qd, k)
+        else:
+            n = measurement_noise.model.sample(t, k, 2 * N)
+            qp, _ = builder.build(t, q + n[:N], qd + n[N:], k)
         rec["build_time_ns"][k] = time.perf_counter_ns() - start
+        if measurement_noise is not None:
+            cs = builder.consensus_state(t, q, qd)  # the true state, for the records
         setup_error = None
         if k == 0:
             start = time.perf_counter_ns()
@@ -165,7 +193,14 @@ def rollout(
             status, failed_step, reason = solution.status, k, solution.reason
             break
         rec["qdd"][k] = solution.x
-        qd = qd + tau * solution.x
+        if solution.y_eq is not None and qp.A is not None:
+            e = np.concatenate([qp.P @ solution.x + qp.q + qp.A.T @ solution.y_eq, qp.A @ solution.x - qp.b])
+            rec["kkt_residual"][k] = float(np.linalg.norm(e))
+            rec["kkt_residual_mean"][k] = float(e.mean())
+        applied = solution.x
+        if acceleration_noise is not None:
+            applied = applied + acceleration_noise.model.sample(t, k, N)
+        qd = qd + tau * applied
         q = q + tau * qd
         if on_step is not None:
             on_step(k)
@@ -181,5 +216,23 @@ def rollout(
         setup_time_ns=setup_time,
         failed_step=failed_step,
         reason=reason,
+        noise={} if noise is None else noise.spec(),
         **trimmed,
+    )
+
+
+def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> Rollout:
+    """The labelled empty rollout of a backend that has no such noise channel."""
+    empty = np.zeros(0)
+    sizes = problem.resolved["arms"]["count"]
+    return Rollout(
+        solver=backend.name, problem=problem.name, problem_hash=problem.hash, status=NOT_APPLICABLE,
+        steps_planned=problem.steps, step=np.zeros(0, dtype=np.int64), t=empty, position=np.zeros((0, sizes, 3)),
+        translated=np.zeros((0, sizes, 3)), desired=np.zeros((0, 3)), ee_velocity=np.zeros((0, sizes, 3)),
+        tracking_error=np.zeros((0, sizes)), q=np.zeros((0, 0)), qd=np.zeros((0, 0)), qdd=np.zeros((0, 0)),
+        eps=np.zeros((0, 3 * sizes)), epsd=np.zeros((0, 3 * sizes)), solve_time_ns=np.zeros(0, dtype=np.int64),
+        build_time_ns=np.zeros(0, dtype=np.int64), iterations=np.zeros(0, dtype=np.int64), kkt_residual=empty,
+        kkt_residual_mean=empty, joints_per_arm=[], q_desired=empty,
+        reason=f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.name} has none",
+        noise=noise.spec(),
     )
