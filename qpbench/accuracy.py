@@ -58,8 +58,11 @@ def accuracy(qp: QPSnapshot, sol: Solution, x_ref: np.ndarray) -> dict[str, floa
     f, f_ref = objective(qp, x), objective(qp, x_ref)
     out["objective_gap"] = f - f_ref
     out["objective_gap_rel"] = abs(f - f_ref) / max(1.0, abs(f_ref))
-    has_duals = (qp.A is None or sol.y_eq is not None) and (qp.G is None or sol.y_ineq is not None) and (
-        (qp.lb is None and qp.ub is None) or sol.y_box is not None)
+    def given(y, size):
+        return y is not None and np.shape(y) == (size,)
+
+    has_duals = (qp.A is None or given(sol.y_eq, qp.n_eq)) and (qp.G is None or given(sol.y_ineq, qp.n_ineq)) and (
+        (qp.lb is None and qp.ub is None) or given(sol.y_box, qp.n))
     if not has_duals:
         return out
     Px = qp.P @ x
@@ -71,7 +74,7 @@ def accuracy(qp: QPSnapshot, sol: Solution, x_ref: np.ndarray) -> dict[str, floa
     if qp.G is not None:
         stationarity = stationarity + qp.G.T @ sol.y_ineq
         gap += float(qp.h @ sol.y_ineq)
-    if sol.y_box is not None:
+    if given(sol.y_box, qp.n):
         stationarity = stationarity + sol.y_box
         if qp.lb is not None:
             lower = np.minimum(sol.y_box, 0.0)

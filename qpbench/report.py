@@ -130,9 +130,9 @@ def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers:
     if theory is not None and len(theory):
         write_with(out_dir / "theory.csv", lambda tmp: theory.to_csv(tmp, index=False, float_format="%.6g"))
     meta = run_metadata(problem, solvers, threads, record_every, timer_overhead_ns, tuple(modes))
-    meta["q_desired"] = rollouts[0].q_desired.tolist() if rollouts and rollouts[0].q_desired.size else None
-    meta["joints_per_arm"] = problem.resolved["arms"].get("joints") or (
-        rollouts[0].joints_per_arm if rollouts and rollouts[0].joints_per_arm else None)
+    ran = [r for r in rollouts if r.q_desired.size]
+    meta["q_desired"] = ran[0].q_desired.tolist() if ran else None
+    meta["joints_per_arm"] = ran[0].joints_per_arm if ran else None
     write_text(out_dir / "run.json", json.dumps(meta, indent=2) + "\n")
     render(out_dir)
     return summary

@@ -70,7 +70,12 @@ class QPSolversBackend(Backend):
             return Solution(None, FAILED, reason=f"{self.name} found no solution")
         self._previous = np.array(result.x)
         iterations = result.extras.get("iter") if isinstance(result.extras, dict) else None
-        return Solution(np.array(result.x), y_eq=result.y, y_ineq=result.z, y_box=result.z_box,
+        def dual(y, present):  # qpsolvers gives empty arrays for absent constraints
+            return np.asarray(y) if present and y is not None and np.size(y) else None
+
+        return Solution(np.array(result.x), y_eq=dual(result.y, qp.A is not None),
+                        y_ineq=dual(result.z, qp.G is not None),
+                        y_box=dual(result.z_box, qp.lb is not None or qp.ub is not None),
                         iterations=int(iterations) if isinstance(iterations, (int, np.integer)) else None)
 
 
