@@ -266,7 +266,7 @@ def render_sweep(sweep: Sweep, results: pd.DataFrame, out: Path) -> str:
         lines += ["## Failed cells", ""] + [f"- {r.cell}: {r.reason}" for r in failed.itertuples()] + [""]
     if len(done):
         done = done.copy()
-        done["instance"] = done["problem"].astype(str) + " / seed " + done["seed"].astype(str) + done["noise"].fillna("").map(
+        done["instance"] = done["problem"].astype(str) + " / seed " + done["seed"].astype(str) + done["noise"].astype("string").fillna("").map(
             lambda n: f" / {n}" if n else "")
         success = done.pivot_table(index="instance", columns="solver", values="success", aggfunc="first")
         cost = done.assign(cost=done["solve_time_median_us"].where(done["success"].astype(bool))).pivot_table(
