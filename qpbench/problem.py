@@ -25,14 +25,14 @@ from .kinematics import Arm, placement
 from .paths import PATH_KINDS, Path, path_from_spec
 from .robot import RobotDescription, builtin_robot_names, description_from_table, load_builtin_robot
 from .scheme import Gains, SchemeBuilder
-from .topology import GRAPHS, Topology, from_edges
+from .topology import GRAPHS, Topology, from_edges, random_geometric
 
 SECTIONS: dict[str, set[str]] = {
     "time": {"duration", "period"},
     "path": {"kind", "point", "centre", "scale", "radius", "omega", "phase", "terms"},
     "arms": {"count", "robot", "layout", "spacing", "base_rpy", "offset", "bases", "h"},
     "initial": {"mode", "q", "spread", "q_desired"},
-    "topology": {"graph", "edges", "adjacency", "pinned"},
+    "topology": {"graph", "edges", "adjacency", "pinned", "radius"},
     "gains": {"gamma", "varrho", "vs", "rho", "mu", "omega", "jdf_rho", "jdf_mu"},
     "simulation": {"integrator", "divergence_error", "divergence_velocity", "matrix_format"},
     "metrics": {"transient", "warmup_steps", "success_error"},
@@ -239,7 +239,7 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
 
     # topology
     topo = raw.get("topology", {})
-    graph = ck.choice("topology", "graph", (*GRAPHS, "edges", "adjacency"), "chain")
+    graph = ck.choice("topology", "graph", (*GRAPHS, "random-geometric", "edges", "adjacency"), "chain")
     topo_out: dict[str, Any] = {"graph": graph}
     if graph == "edges":
         edges = topo.get("edges")
@@ -256,6 +256,9 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         if not np.allclose(adjacency, adjacency.T) or np.any(np.diag(adjacency) != 0) or np.any(adjacency < 0):
             ck.fail("topology.adjacency", "must be symmetric, non-negative, with a zero diagonal")
         topo_out["adjacency"] = matrix
+    elif graph == "random-geometric":
+        topo_out["radius"] = ck.number("topology", "radius", positive=True)
+        adjacency = random_geometric(count, topo_out["radius"], out["seed"])
     else:
         adjacency = GRAPHS[graph](count)
     pinned = topo.get("pinned", [1])
@@ -451,6 +454,8 @@ class Problem:
             W = from_edges(count, t["edges"])
         elif t["graph"] == "adjacency":
             W = np.array(t["adjacency"], dtype=float)
+        elif t["graph"] == "random-geometric":
+            W = random_geometric(count, t["radius"], self.seed)
         else:
             W = GRAPHS[t["graph"]](count)
         v = np.zeros(count)

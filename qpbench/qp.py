@@ -38,6 +38,10 @@ class SchemeStructure:
     def joints_per_arm(self) -> tuple[int, ...]:
         return tuple(int(J.shape[1]) for J in self.jacobians)
 
+    def stacked(self, n: int, arms: np.ndarray) -> np.ndarray:
+        """The Jacobians of ``arms`` (all with ``n`` joints) as one ``(len(arms), m, n)`` array."""
+        return np.stack([self.jacobians[i] for i in arms])
+
 
 @dataclass
 class QPSnapshot:

@@ -24,6 +24,7 @@ Objective ("The objective"): ``minimise 1/2 x'x + c'x`` with::
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,6 +132,8 @@ class SchemeBuilder:
         self.sparse = matrix_format == "sparse"
         self._M_sparse = sp.kron(sp.csr_matrix(self.consensus), sp.eye(self.m), format="csr")
         self._P = sp.eye(self.N, format="csc") if self.sparse else np.eye(self.N)
+        self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
+        self.assembly_ns = 0  # time spent assembling the QP from the kinematics
 
     def split(self, v: np.ndarray) -> list[np.ndarray]:
         """Split a stacked joint vector into per-arm pieces."""
@@ -140,6 +143,7 @@ class SchemeBuilder:
         """The QP of the step at time ``t`` (s) and state ``(q, qd)``, and the consensus error."""
         g = self.gains
         m, s = self.m, self.s
+        start = time.perf_counter_ns()
         r, rd, rdd = self.path.evaluate(t)
         translated = np.empty((s, m))
         velocities = np.empty((s, m))
@@ -151,6 +155,7 @@ class SchemeBuilder:
             velocities[i] = kin.jacobian @ qdi
             drifts[i] = kin.drift
             jacobians.append(kin.jacobian)
+        kinematics_done = time.perf_counter_ns()
         LV = self.consensus
         eps = (LV @ (translated - r)).ravel()
         epsd = (LV @ (velocities - rd)).ravel()
@@ -170,6 +175,9 @@ class SchemeBuilder:
             qd_state=qd.copy(),
             structure=SchemeStructure(tuple(jacobians), LV, m),
         )
+        end = time.perf_counter_ns()
+        self.kinematics_ns += kinematics_done - start
+        self.assembly_ns += end - kinematics_done
         return snapshot, ConsensusState(eps, epsd, translated, velocities)
 
     def consensus_state(self, t: float, q: np.ndarray, qd: np.ndarray) -> ConsensusState:

@@ -98,4 +98,27 @@ def from_edges(s: int, edges: list[list[int]]) -> np.ndarray:
     return W
 
 
-GRAPHS = {"chain": chain, "ring": ring, "star": star, "complete": complete}
+def grid(s: int) -> np.ndarray:
+    """A square lattice, row by row, ``ceil(sqrt(s))`` arms a row: each arm talks to its left,
+    right, upper and lower neighbours (matching ``arms.layout = "grid"``)."""
+    side = int(np.ceil(np.sqrt(s)))
+    W = np.zeros((s, s))
+    for i in range(s):
+        r, c = divmod(i, side)
+        for j in (i + 1 if c + 1 < side else None, i + side):
+            if j is not None and j < s:
+                W[i, j] = W[j, i] = 1.0
+    return W
+
+
+def random_geometric(s: int, radius: float, seed: int) -> np.ndarray:
+    """Arms at uniform random points of the unit square (from ``seed``); two arms talk when
+    they are closer than ``radius``."""
+    points = np.random.default_rng(seed).uniform(0.0, 1.0, (s, 2))
+    distance = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
+    W = (distance < radius).astype(float)
+    np.fill_diagonal(W, 0.0)
+    return W
+
+
+GRAPHS = {"chain": chain, "ring": ring, "star": star, "complete": complete, "grid": grid}

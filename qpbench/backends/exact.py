@@ -112,3 +112,35 @@ class ExactLU(_ExactBase):
             return Solution(None, FAILED, reason="the KKT matrix is singular (A is rank deficient)")
         z = la.lu_solve((lu, piv), rhs, check_finite=False)
         return Solution(z[:n], y_eq=z[n:])
+
+
+class ExactSparseLU(_ExactBase):
+    """A general sparse LU (SuperLU, ``scipy.sparse.linalg.splu``) of the KKT matrix
+    ``[[P, A'], [A, 0]]`` (the ``exact-sparse`` backend): the exact solution without forming a
+    dense matrix, for large teams; it exploits sparsity but not the scheme's structure."""
+
+    name = "exact-sparse"
+
+    def prepare(self, qp: QPSnapshot):
+        """The sparse KKT matrix (CSC)."""
+        if qp.A is None:
+            return sp.csc_matrix(qp.P), None
+        K = sp.bmat([[sp.csc_matrix(qp.P), sp.csc_matrix(qp.A).T], [sp.csc_matrix(qp.A), None]], format="csc")
+        return K, True
+
+    def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
+        import scipy.sparse.linalg as spla
+
+        if qp.has_inequalities:
+            return Solution(None, FAILED, reason=f"{self.name} solves equality-constrained QPs only; this QP has "
+                            "inequalities or bounds")
+        K, constrained = prepared if prepared is not None else self.prepare(qp)
+        rhs = -qp.q if not constrained else np.concatenate([-qp.q, qp.b])
+        try:
+            z = spla.splu(K).solve(rhs)
+        except RuntimeError as exc:  # SuperLU reports an exactly singular factor this way
+            return Solution(None, FAILED, reason=f"the KKT matrix is singular (A is rank deficient): {exc}")
+        if not np.all(np.isfinite(z)):
+            return Solution(None, FAILED, reason="the KKT matrix is singular (A is rank deficient)")
+        n = qp.n
+        return Solution(z[:n], y_eq=z[n:] if constrained else None)

@@ -29,7 +29,10 @@ Discretisations of ``s_{k+1}`` from ``s_k`` (``s = (zeta, I)``):
   ``s_{k+1} = tau s_dot_k + 3/2 s_k - s_{k-1} + 1/2 s_{k-2}`` (truncation error ``O(tau^3)``;
   zero-stable: its other roots have modulus ``1/sqrt(2)``); Euler for the first two steps.
 
-``Gamma_dot`` and ``Upsilon_dot`` come from backward differences of the QPs seen so far:
+``Gamma`` is never formed when the snapshot carries the scheme's structure: products are
+``[P x + A' theta; A x]`` and solves use the structure as ``exact-structured`` does (a dense
+symmetric solve otherwise). ``Gamma_dot zeta`` and ``Upsilon_dot`` come from backward differences
+of the QPs seen so far:
 first order ``(G_k - G_{k-1}) / tau`` (error ``O(tau)``) or second order
 ``(3 G_k - 4 G_{k-1} + G_{k-2}) / (2 tau)`` (error ``O(tau^2)``); zero at the first step. A
 first-order difference caps the four-instant formula at ``O(tau^2)``.
@@ -66,10 +69,20 @@ def kkt_rhs(qp: QPSnapshot) -> np.ndarray:
     return -qp.q if qp.A is None else np.concatenate([-qp.q, qp.b])
 
 
+def kkt_apply(qp: QPSnapshot, zeta: np.ndarray) -> np.ndarray:
+    """``Gamma zeta = [P x + A' theta; A x]`` without forming ``Gamma``."""
+    n = qp.n
+    x = zeta[:n]
+    if qp.A is None:
+        return qp.P @ x
+    theta = zeta[n:]
+    return np.concatenate([qp.P @ x + qp.A.T @ theta, qp.A @ x])
+
+
 class _Dynamic(Backend):
     """Shared machinery: history, backward differences, the discretisation, noise."""
 
-    capabilities = Capabilities(inequalities=False, warm_start=False, dynamic=True, structure=False)
+    capabilities = Capabilities(inequalities=False, warm_start=False, dynamic=True, structure=True)
     COMMON: dict[str, Any] = {
         "activation": "linear",
         "discretisation": "euler",
@@ -98,9 +111,10 @@ class _Dynamic(Backend):
 
     def _reset(self) -> None:
         self._states: list[np.ndarray] = []  # s_k, s_{k-1}, s_{k-2} (newest first)
-        self._gammas: list[np.ndarray] = []
+        self._previous: list[QPSnapshot] = []  # the QPs of steps k-1, k-2 (their Gamma)
         self._upsilons: list[np.ndarray] = []
         self._tau: float | None = None
+        self._structured = None
 
     @classmethod
     def known_settings(cls) -> set[str]:
@@ -120,17 +134,40 @@ class _Dynamic(Backend):
     def _state_size(self, size: int) -> int:
         return size
 
-    def _rate(self, Gamma, Gamma_dot, Upsilon_dot, state, e, t, step) -> np.ndarray:
+    def _rate(self, qp, Gamma_dot_zeta, Upsilon_dot, state, e, t, step) -> np.ndarray:
         raise NotImplementedError
 
     # -- the step --------------------------------------------------------------------------
     def _difference(self, history: list[np.ndarray], current: np.ndarray, tau: float):
+        """Backward difference of a sequence (newest value ``current``, then ``history``)."""
         order = self.settings["difference_order"]
         if not history:
             return np.zeros_like(current)
         if order == 2 and len(history) >= 2:
             return (3.0 * current - 4.0 * history[0] + history[1]) / (2.0 * tau)
         return (current - history[0]) / tau
+
+    def _gamma_dot_times(self, qp: QPSnapshot, zeta: np.ndarray, tau: float) -> np.ndarray:
+        """``Gamma_dot zeta`` by the backward difference of ``Gamma_j zeta`` over the last QPs."""
+        current = kkt_apply(qp, zeta)
+        history = [kkt_apply(old, zeta) for old in self._previous]
+        return self._difference(history, current, tau)
+
+    def _solve_gamma(self, qp: QPSnapshot, rhs: np.ndarray) -> np.ndarray:
+        """``Gamma^{-1} rhs``: through the scheme's structure when the QP carries it (the same
+        algebra as ``exact-structured``), else a dense symmetric solve."""
+        from .structured import ExactStructured
+
+        if self._structured is None:
+            self._structured = ExactStructured()
+        if self._structured._applies(qp):
+            st = qp.structure
+            backend = self._structured
+            if backend._factor is None or not backend._factor.matches(st.consensus) or backend._sizes != st.joints_per_arm:
+                backend._prepare_structure(qp)
+            u, w = backend.solve_kkt(qp, rhs[: qp.n], rhs[qp.n :])
+            return np.concatenate([u, w])
+        return la.solve(kkt_matrix(qp), rhs, assume_a="sym", check_finite=False)
 
     def _noise(self, t: float, step: int, size: int) -> np.ndarray | None:
         return None if self.noise is None else self.noise.sample(t, step, size)
@@ -142,34 +179,32 @@ class _Dynamic(Backend):
         if tau is None or tau <= 0:
             return Solution(None, FAILED, reason=f"{self.name} needs the control period: run it through a "
                             "rollout or replay, or set its 'period' setting (s)")
-        Gamma, Upsilon = kkt_matrix(qp), kkt_rhs(qp)
+        malformed = qp.problems()
+        if malformed is not None:
+            return Solution(None, FAILED, reason=f"{self.name}: malformed QP: {malformed}")
+        Upsilon = kkt_rhs(qp)
         size = Upsilon.shape[0]
-        if Gamma.shape != (size, size):
-            return Solution(None, FAILED, reason=f"{self.name}: the KKT matrix is {Gamma.shape} but the right-hand "
-                            f"side has {size} entries (mismatched QP shapes)")
-        if not (np.all(np.isfinite(Gamma)) and np.all(np.isfinite(Upsilon))):
-            return Solution(None, FAILED, reason=f"{self.name}: the QP has NaN or inf in its data")
         if not self._states:
-            zeta0 = np.linalg.solve(Gamma, Upsilon) if self.settings["initial"] == "exact" else np.zeros(size)
+            zeta0 = self._solve_gamma(qp, Upsilon) if self.settings["initial"] == "exact" else np.zeros(size)
             state = np.zeros(self._state_size(size))
             state[:size] = zeta0
             self._states = [state]
         state = self._states[0]
         zeta = state[:size]
-        e = Gamma @ zeta - Upsilon
+        e = kkt_apply(qp, zeta) - Upsilon
         if self.uses_derivatives:
-            Gamma_dot = self._difference(self._gammas, Gamma, tau)
+            Gamma_dot_zeta = self._gamma_dot_times(qp, zeta, tau)
             Upsilon_dot = self._difference(self._upsilons, Upsilon, tau)
         else:
-            Gamma_dot = Upsilon_dot = None
-        rate = self._rate(Gamma, Gamma_dot, Upsilon_dot, state, e, qp.t, qp.step)
+            Gamma_dot_zeta = Upsilon_dot = None
+        rate = self._rate(qp, Gamma_dot_zeta, Upsilon_dot, state, e, qp.t, qp.step)
         if self.settings["discretisation"] == "four-instant" and len(self._states) >= 3:
             s0, s1, s2 = self._states[:3]
             new = tau * rate + 1.5 * s0 - s1 + 0.5 * s2
         else:
             new = state + tau * rate
         self._states = [new, *self._states[:2]]
-        self._gammas = [Gamma, *self._gammas[:1]]
+        self._previous = [qp, *self._previous[:1]]
         self._upsilons = [Upsilon, *self._upsilons[:1]]
         n = qp.n
         return Solution(zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None,
@@ -186,8 +221,6 @@ class _Dynamic(Backend):
             return 1e-4
         return 1e-3
 
-    def _solve_gamma(self, Gamma: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        return la.solve(Gamma, rhs, assume_a="sym", check_finite=False)
 
 
 class NTZNN(_Dynamic):
@@ -207,17 +240,17 @@ class NTZNN(_Dynamic):
     def _state_size(self, size: int) -> int:
         return 2 * size  # zeta and the integral I
 
-    def _rate(self, Gamma, Gamma_dot, Upsilon_dot, state, e, t, step):
+    def _rate(self, qp, Gamma_dot_zeta, Upsilon_dot, state, e, t, step):
         size = e.shape[0]
-        zeta, integral = state[:size], state[size:]
+        integral = state[size:]
         alpha, beta = float(self.settings["alpha"]), float(self.settings["beta"])
         F = self.activation
         Fe = F(e)
-        bracket = -Gamma_dot @ zeta + Upsilon_dot - alpha * Fe - beta * F(e + alpha * integral)
+        bracket = -Gamma_dot_zeta + Upsilon_dot - alpha * Fe - beta * F(e + alpha * integral)
         noise = self._noise(t, step, size)
         if noise is not None:
             bracket = bracket + noise
-        return np.concatenate([self._solve_gamma(Gamma, bracket), Fe])
+        return np.concatenate([self._solve_gamma(qp, bracket), Fe])
 
 
 class ZNN(_Dynamic):
@@ -229,12 +262,12 @@ class ZNN(_Dynamic):
     name = "znn"
     DEFAULTS = {"gamma": 70.0}
 
-    def _rate(self, Gamma, Gamma_dot, Upsilon_dot, state, e, t, step):
-        bracket = -Gamma_dot @ state + Upsilon_dot - float(self.settings["gamma"]) * self.activation(e)
+    def _rate(self, qp, Gamma_dot_zeta, Upsilon_dot, state, e, t, step):
+        bracket = -Gamma_dot_zeta + Upsilon_dot - float(self.settings["gamma"]) * self.activation(e)
         noise = self._noise(t, step, e.shape[0])
         if noise is not None:
             bracket = bracket + noise
-        return self._solve_gamma(Gamma, bracket)
+        return self._solve_gamma(qp, bracket)
 
 
 class GNN(_Dynamic):
@@ -250,9 +283,9 @@ class GNN(_Dynamic):
     DEFAULTS = {"gamma": 50.0}
     uses_derivatives = False
 
-    def _rate(self, Gamma, Gamma_dot, Upsilon_dot, state, e, t, step):
-        rate = -float(self.settings["gamma"]) * (Gamma.T @ self.activation(e))
+    def _rate(self, qp, Gamma_dot_zeta, Upsilon_dot, state, e, t, step):
+        rate = -float(self.settings["gamma"]) * kkt_apply(qp, self.activation(e))  # Gamma' = Gamma
         noise = self._noise(t, step, e.shape[0])
         if noise is not None:
-            rate = rate + self._solve_gamma(Gamma, noise)
+            rate = rate + self._solve_gamma(qp, noise)
         return rate

@@ -1,0 +1,83 @@
+"""``exact-structured`` gives the exact KKT solution from the scheme's structure, on every
+built-in problem and on large sparse teams, and its cost grows linearly with the team."""
+
+import time
+
+import numpy as np
+import pytest
+
+from qpbench.backends import Dimensions, create_backend
+from qpbench.problem import builtin_problem_names, load_problem
+from qpbench.testing.conformance import recorded_sequence
+
+PROBLEMS = [name for name in builtin_problem_names() if name != "pentagram-noisy"]
+
+
+@pytest.mark.parametrize("name", PROBLEMS)
+def test_matches_the_full_kkt_solution(name):
+    """Relative agreement 1e-10 (primal and duals) with the LU of the whole KKT matrix: both are
+    direct methods, so anything above round-off (~1e-13 here) would be an error in the algebra."""
+    sequence = recorded_sequence(name, 120)
+    backend = create_backend("exact-structured")
+    backend.setup(Dimensions.of(sequence.qps[0], sequence.period), sequence.qps[0])
+    for k, qp in enumerate(sequence.qps):
+        sol = backend.solve(qp)
+        assert "fallback" not in sol.extras
+        x_ref, y_ref = sequence.x[k], sequence.y[k]
+        assert np.abs(sol.x - x_ref).max() <= 1e-10 * max(1.0, np.abs(x_ref).max())
+        assert np.abs(sol.y_eq - y_ref).max() <= 1e-10 * max(1.0, np.abs(y_ref).max())
+
+
+@pytest.mark.parametrize("overrides", [
+    ["arms.count=256", "topology.pinned=[1, 256]"],
+    ["arms.count=200", 'topology.graph="random-geometric"', "topology.radius=0.2", "seed=4"],
+    ["arms.count=6", 'arms.robot=["ur5", "three-axis", "ur5", "three-axis", "ur5", "three-axis"]',
+     'path.kind="circle"', "path.centre=[0.1, -0.1, 0.08]", "path.radius=0.05", "path.omega=0.6",
+     "arms.base_rpy=[0, 0, 0]", "arms.offset=[0.05, 0.1, 0.0]"],
+], ids=["grid-256 (sparse L+V)", "random-geometric-200", "mixed UR5 and three-axis"])
+def test_matches_on_large_and_mixed_teams(overrides):
+    problem = load_problem("swarm", overrides)
+    inst = problem.instantiate()
+    rng = np.random.default_rng(0)
+    qp, _ = inst.builder.build(0.3, inst.q0, rng.uniform(-0.3, 0.3, inst.q0.size))
+    structured = create_backend("exact-structured")
+    structured.setup(Dimensions.of(qp), qp)
+    sol = structured.solve(qp)
+    lu = create_backend("exact-lu")
+    ref = lu.solve(qp, lu.prepare(qp))
+    # On large grids L + V is ill-conditioned (cond ~ 1e3-1e4), and a forward error of
+    # ~cond x 1e-16 per unit is all any direct method can promise: agreement to
+    # 1e-12 cond(L+V). The structured solve never forms A A' (whose condition is the square),
+    # so its residual is the smallest: below 1e-11 relative, against ~1e-10 for the others.
+    cond = np.linalg.cond(problem.topology().consensus)
+    assert np.abs(sol.x - ref.x).max() <= 1e-12 * cond * max(1.0, np.abs(ref.x).max())
+    assert qp.equality_residual(sol.x) <= 1e-11 * max(1.0, np.abs(qp.b).max())
+
+
+def test_falls_back_without_structure():
+    qp = recorded_sequence("pentagram", 5).qps[2]
+    bare = type(qp)(P=qp.P, q=qp.q, A=qp.A, b=qp.b)
+    sol = create_backend("exact-structured").solve(bare)
+    assert sol.extras["fallback"].startswith("exact")
+    np.testing.assert_allclose(sol.x, create_backend("exact").solve(qp).x, rtol=1e-12, atol=1e-12)
+
+
+def test_cost_grows_linearly_with_the_team():
+    """A generous complexity check (not a time bound): from 64 to 1024 arms on a grid, the
+    median per-step time of exact-structured grows with an exponent below 1.5 (the benchmark
+    reports the fitted value; a dense KKT factorisation would grow as s^3)."""
+    sizes, times = [64, 256, 1024], []
+    for s in sizes:
+        problem = load_problem("swarm", [f"arms.count={s}"])
+        inst = problem.instantiate()
+        qp, _ = inst.builder.build(0.0, inst.q0, inst.qd0)
+        backend = create_backend("exact-structured")
+        backend.setup(Dimensions.of(qp), qp)
+        samples = []
+        for _ in range(15):
+            start = time.perf_counter_ns()
+            backend.solve(qp)
+            samples.append(time.perf_counter_ns() - start)
+        times.append(np.median(samples))
+    exponent = np.polyfit(np.log(sizes), np.log(times), 1)[0]
+    assert exponent < 1.5, (sizes, times, exponent)
