@@ -197,6 +197,16 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    out = Path(args.out)
+    results = run_bench(out, quick=args.quick)
+    print((out.with_suffix(".md")).read_text())
+    print(f"wrote {out.with_suffix('.md')} and {out.with_suffix('.json')}")
+    return 0 if results else 1
+
+
 def cmd_list(args) -> int:
     print("built-in problems:")
     for name in builtin_problem_names():
@@ -266,6 +276,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="re-render report.md and the figures from saved results")
     rep.add_argument("results", help="a run, robustness or sweep output directory")
     rep.set_defaults(func=cmd_report)
+
+    bench = sub.add_parser("bench", help="measure qpbench's own speed and its backends' (medians, ratios)")
+    bench.add_argument("--out", default="reports/bench", help="output stem: writes STEM.md and STEM.json")
+    bench.add_argument("--quick", action="store_true", help="fewer steps and sizes (a smoke run)")
+    bench.set_defaults(func=cmd_bench)
 
     lst = sub.add_parser("list", help="list the built-in problems, backends and solver configurations")
     lst.set_defaults(func=cmd_list)

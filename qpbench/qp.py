@@ -33,6 +33,9 @@ class SchemeStructure:
     jacobians: tuple[np.ndarray, ...]
     consensus: np.ndarray
     task_dim: int = 3
+    #: optional: for each joint count n, ``(arm indices, (g, m, n) array of their Jacobians)``;
+    #: ``jacobians[i]`` may be views into these arrays.
+    groups: dict | None = None
 
     @property
     def joints_per_arm(self) -> tuple[int, ...]:
@@ -40,6 +43,10 @@ class SchemeStructure:
 
     def stacked(self, n: int, arms: np.ndarray) -> np.ndarray:
         """The Jacobians of ``arms`` (all with ``n`` joints) as one ``(len(arms), m, n)`` array."""
+        if self.groups is not None and n in self.groups:
+            indices, array = self.groups[n]
+            if len(indices) == len(arms) and np.array_equal(indices, arms):
+                return array
         return np.stack([self.jacobians[i] for i in arms])
 
 

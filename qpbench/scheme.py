@@ -132,6 +132,10 @@ class SchemeBuilder:
         self.sparse = matrix_format == "sparse"
         self._M_sparse = sp.kron(sp.csr_matrix(self.consensus), sp.eye(self.m), format="csr")
         self._P = sp.eye(self.N, format="csc") if self.sparse else np.eye(self.N)
+        sizes = np.array(self.sizes)
+        self._groups = {int(n): np.flatnonzero(sizes == n) for n in np.unique(sizes)}
+        self._slot = {int(i): (int(sizes[i]), int(np.flatnonzero(self._groups[int(sizes[i])] == i)[0]))
+                      for i in range(self.s)}
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
 
@@ -148,13 +152,16 @@ class SchemeBuilder:
         translated = np.empty((s, m))
         velocities = np.empty((s, m))
         drifts = np.empty((s, m))
+        stacks = {n: np.empty((len(arms), m, n)) for n, arms in self._groups.items()}
         jacobians = []
         for i, (arm, qi, qdi) in enumerate(zip(self.arms, self.split(q), self.split(qd))):
             kin = arm.evaluate(qi, qdi)
             translated[i] = kin.position - arm.h
             velocities[i] = kin.jacobian @ qdi
             drifts[i] = kin.drift
-            jacobians.append(kin.jacobian)
+            n, slot = self._slot[i]
+            stacks[n][slot] = kin.jacobian
+            jacobians.append(stacks[n][slot])
         kinematics_done = time.perf_counter_ns()
         LV = self.consensus
         eps = (LV @ (translated - r)).ravel()
@@ -173,7 +180,8 @@ class SchemeBuilder:
             step=int(step),
             q_state=q.copy(),
             qd_state=qd.copy(),
-            structure=SchemeStructure(tuple(jacobians), LV, m),
+            structure=SchemeStructure(tuple(jacobians), LV, m,
+                                      {n: (self._groups[n], stacks[n]) for n in stacks}),
         )
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start

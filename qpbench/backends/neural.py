@@ -161,9 +161,8 @@ class _Dynamic(Backend):
         if self._structured is None:
             self._structured = ExactStructured()
         if self._structured._applies(qp):
-            st = qp.structure
             backend = self._structured
-            if backend._factor is None or not backend._factor.matches(st.consensus) or backend._sizes != st.joints_per_arm:
+            if not backend._ready_for(qp.structure):
                 backend._prepare_structure(qp)
             u, w = backend.solve_kkt(qp, rhs[: qp.n], rhs[qp.n :])
             return np.concatenate([u, w])

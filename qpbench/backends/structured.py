@@ -32,7 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import lapack
+from scipy.linalg import cho_solve_banded, cholesky_banded, lapack
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 import scipy.sparse.linalg as spla
 
 from ..qp import QPSnapshot
@@ -43,30 +44,57 @@ DENSE_LIMIT = 64  # arms; above this L + V is factorised as a sparse matrix
 
 
 class ConsensusFactor:
-    """A factorisation of ``L + V`` (and so of its transpose) reused for every step."""
+    """A factorisation of ``L + V`` (and so of its transpose) reused for every step.
+
+    Small teams: LAPACK's LU (``getrf`` once, ``getrs`` per solve). Large teams: ``L + V`` is
+    symmetric positive definite (a connected, pinned graph), so it is reordered by reverse
+    Cuthill-McKee to a small bandwidth and factorised by a banded Cholesky: a solve then costs
+    ``O(s * bandwidth)``, for a grid ``O(s^1.5)`` at worst and far less in practice; a general
+    sparse LU is the fallback for an unsymmetric or wide-band matrix.
+    """
 
     def __init__(self, consensus: np.ndarray) -> None:
+        self._source = consensus
         self.matrix = np.array(consensus, dtype=float)
-        self.sparse = self.matrix.shape[0] > DENSE_LIMIT
-        if self.sparse:
-            self._lu = spla.splu(sp.csc_matrix(self.matrix))
-        else:
+        s = self.matrix.shape[0]
+        self.kind = "dense"
+        if s <= DENSE_LIMIT:
             # LAPACK's getrf/getrs directly: the per-step solve is a few microseconds of work,
             # which scipy.linalg.lu_solve's argument handling would multiply.
             lu, piv, info = lapack.dgetrf(self.matrix)
             if info != 0:
                 raise np.linalg.LinAlgError("L + V is singular")
             self._lu = (lu, piv)
+            return
+        csr = sp.csr_matrix(self.matrix)
+        if (abs(csr - csr.T) > 0).nnz == 0:
+            perm = reverse_cuthill_mckee(csr, symmetric_mode=True)
+            permuted = self.matrix[np.ix_(perm, perm)]
+            rows, cols = np.nonzero(permuted)
+            bandwidth = int(np.max(np.abs(rows - cols)))
+            if bandwidth < s // 4:
+                banded = np.zeros((bandwidth + 1, s))
+                for k in range(bandwidth + 1):  # upper form: banded[bw - k, j] = M[j - k, j]
+                    banded[bandwidth - k, k:] = np.diagonal(permuted, k)
+                self._chol = cholesky_banded(banded, lower=False, check_finite=False)
+                self._perm = perm
+                self._inverse = np.argsort(perm)
+                self.kind = "banded-cholesky"
+                return
+        self._splu = spla.splu(sp.csc_matrix(self.matrix))
+        self.kind = "sparse-lu"
 
     def solve(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
         """``(L+V)^{-1} rhs`` or ``(L+V)'^{-1} rhs`` for an ``s x k`` right-hand side."""
-        if self.sparse:
-            return self._lu.solve(rhs, trans="T" if transpose else "N")
-        x, info = lapack.dgetrs(self._lu[0], self._lu[1], rhs, trans=1 if transpose else 0)
-        return x
+        if self.kind == "dense":
+            x, info = lapack.dgetrs(self._lu[0], self._lu[1], rhs, trans=1 if transpose else 0)
+            return x
+        if self.kind == "banded-cholesky":  # symmetric: the transpose is the same matrix
+            return cho_solve_banded((self._chol, False), rhs[self._perm], check_finite=False)[self._inverse]
+        return self._splu.solve(rhs, trans="T" if transpose else "N")
 
     def matches(self, consensus: np.ndarray) -> bool:
-        return consensus is self.matrix or np.array_equal(consensus, self.matrix)
+        return consensus is self._source or np.array_equal(consensus, self.matrix)
 
 
 class ExactStructured(Backend):
@@ -106,6 +134,12 @@ class ExactStructured(Backend):
         self._groups = groups
         self._sizes = tuple(st.joints_per_arm)
 
+    def _ready_for(self, st) -> bool:
+        """The factorisation and the arm groups fit this structure (same L + V, same arms)."""
+        if self._factor is None or not self._factor.matches(st.consensus) or len(st.jacobians) != len(self._sizes):
+            return False
+        return all(st.jacobians[i].shape[1] == self._sizes[i] for i in (0, len(self._sizes) - 1))
+
     def _applies(self, qp: QPSnapshot) -> bool:
         if qp.structure is None or qp.has_inequalities or qp.A is None:
             return False
@@ -124,8 +158,7 @@ class ExactStructured(Backend):
             sol = fallback.solve(qp, fallback.prepare(qp))
             sol.extras["fallback"] = "exact (no structure, P != I or inequalities)"
             return sol
-        st = qp.structure
-        if self._factor is None or not self._factor.matches(st.consensus) or self._sizes != st.joints_per_arm:
+        if not self._ready_for(qp.structure):
             self._prepare_structure(qp)
         try:
             x, theta = self.solve_kkt(qp, -qp.q, qp.b)

@@ -1,0 +1,235 @@
+"""``qpbench bench``: how fast qpbench's own machinery and its backends are, on this machine.
+
+Every figure is a median (with p95) over repeated, warmed-up measurements, and every comparison
+is a ratio against a baseline timed in the same process, on the same QP snapshots:
+
+1. per-step solve time of each backend on the pentagram sequence against the same solver called
+   through ``qpsolvers.solve_problem`` (ratio at most 1.0 means the harness adds no overhead);
+2. the exact backends against ``numpy.linalg.solve`` on the assembled KKT matrix;
+3. the wall time of a full closed-loop pentagram rollout, split into kinematics (pinocchio),
+   QP assembly, solving and the rest of the loop (integration and recording);
+4. per-step time against the number of arms on the grid ``swarm`` family, with the fitted growth
+   exponent ``d log(time) / d log(arms)``.
+
+BLAS and every solver run single-threaded (recorded in ``bench.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
+
+from .atomic import write_text
+from .backends import Dimensions, create_backend, guarded_solve
+from .environment import machine, package_versions
+from .harness import timer_overhead_ns
+from .problem import load_problem
+from .qp import QPSnapshot
+from .replay import reference_sequence
+from .simulate import rollout
+from .solver_config import load_solver_config
+
+#: Our backend label -> the qpsolvers solver it wraps.
+QPSOLVERS_TWIN = {"osqp": "osqp", "osqp-cold": "osqp", "clarabel": "clarabel", "proxsuite": "proxqp",
+                  "proxsuite-cold": "proxqp", "proxsuite-sparse": "proxqp"}
+
+
+def _stats(ns: list[int] | np.ndarray) -> dict[str, float]:
+    us = np.asarray(ns, dtype=float) / 1e3
+    return {"median_us": float(np.median(us)), "p95_us": float(np.percentile(us, 95)), "samples": int(us.size)}
+
+
+def _time_backend(backend, qps: list[QPSnapshot], period: float, warmup: int) -> dict[str, float]:
+    backend.setup(Dimensions.of(qps[0], period), qps[0])
+    solve, total = [], []
+    for k, qp in enumerate(qps):
+        sol = guarded_solve(backend, qp)
+        if k >= warmup:
+            solve.append(sol.solve_time_ns)
+            total.append(sol.solve_time_ns + sol.convert_time_ns)
+        if not sol.ok:
+            raise RuntimeError(f"{backend.name} failed at step {qp.step}: {sol.reason}")
+    return {**_stats(solve), "with_conversion_median_us": _stats(total)["median_us"]}
+
+
+def _qpsolvers_problem(qp: QPSnapshot, solver: str) -> qpsolvers.Problem:
+    dense = solver in qpsolvers.dense_solvers and solver not in qpsolvers.sparse_solvers
+    conv = (lambda M: None if M is None else (M.toarray() if sp.issparse(M) else np.asarray(M))) if dense else (
+        lambda M: None if M is None else sp.csc_matrix(M))
+    return qpsolvers.Problem(conv(qp.P), qp.q, conv(qp.G), qp.h, conv(qp.A), qp.b, qp.lb, qp.ub)
+
+
+def _time_qpsolvers(solver: str, settings: dict, qps: list[QPSnapshot], warmup: int) -> dict[str, float]:
+    problems = [_qpsolvers_problem(qp, solver) for qp in qps]
+    kwargs = {k: v for k, v in settings.items() if k not in ("warm_start", "verbose")}
+    times = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for k, problem in enumerate(problems):
+            start = time.perf_counter_ns()
+            qpsolvers.solve_problem(problem, solver, **kwargs)
+            if k >= warmup:
+                times.append(time.perf_counter_ns() - start)
+    return _stats(times)
+
+
+def solver_ratios(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
+    """Measurement 1."""
+    sequence = reference_sequence(load_problem("pentagram"), steps)
+    rows = []
+    for entry in load_solver_config("high-accuracy", "pentagram"):
+        ours = _time_backend(entry.create(), sequence.qps, sequence.period, warmup)
+        row = {"solver": entry.label, **{f"ours_{k}": v for k, v in ours.items()}}
+        twin = QPSOLVERS_TWIN.get(entry.label) or (entry.backend.split(":", 1)[1] if entry.backend.startswith("qpsolvers:") else None)
+        if twin is not None:
+            base = _time_qpsolvers(twin, entry.create().settings, sequence.qps, warmup)
+            row.update({"qpsolvers": twin, "qpsolvers_median_us": base["median_us"],
+                        "qpsolvers_p95_us": base["p95_us"], "ratio": ours["median_us"] / base["median_us"]})
+        rows.append(row)
+    exact = next(r for r in rows if r["solver"] == "exact")["ours_median_us"]
+    structured = next(r for r in rows if r["solver"] == "exact-structured")["ours_median_us"]
+    for row in rows:
+        row["vs_exact"] = row["ours_median_us"] / exact
+        row["vs_exact_structured"] = row["ours_median_us"] / structured
+    return rows
+
+
+def exact_vs_numpy(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
+    """Measurement 2: each exact backend against ``numpy.linalg.solve`` on the assembled KKT."""
+    sequence = reference_sequence(load_problem("pentagram"), steps)
+    qps = sequence.qps
+    systems = []
+    for qp in qps:
+        P = np.asarray(qp.P)
+        A = np.asarray(qp.A)
+        p = A.shape[0]
+        systems.append((np.block([[P, A.T], [A, np.zeros((p, p))]]), np.concatenate([-qp.q, qp.b])))
+    times = []
+    for k, (K, rhs) in enumerate(systems):
+        start = time.perf_counter_ns()
+        np.linalg.solve(K, rhs)
+        if k >= warmup:
+            times.append(time.perf_counter_ns() - start)
+    base = _stats(times)
+    rows = [{"solver": "numpy.linalg.solve (KKT)", "median_us": base["median_us"], "p95_us": base["p95_us"], "speedup": 1.0}]
+    for name in ("exact", "exact-lu", "exact-sparse", "exact-structured"):
+        ours = _time_backend(create_backend(name), qps, sequence.period, warmup)
+        rows.append({"solver": name, "median_us": ours["median_us"], "p95_us": ours["p95_us"],
+                     "speedup": base["median_us"] / ours["median_us"]})
+    return rows
+
+
+def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured")) -> list[dict[str, Any]]:
+    """Measurement 3: a full 20 s pentagram rollout, wall time and where it goes."""
+    problem = load_problem("pentagram")
+    rows = []
+    for name in backends:
+        instance = problem.instantiate()
+        builder = instance.builder
+        start = time.perf_counter_ns()
+        run = rollout(problem, create_backend(name), instance=instance)
+        wall = time.perf_counter_ns() - start
+        solving = int(run.solve_time_ns.sum())
+        kin, asm = builder.kinematics_ns, builder.assembly_ns
+        rows.append({"solver": name, "steps": len(run.t), "wall_s": wall / 1e9, "kinematics_s": kin / 1e9,
+                     "assembly_s": asm / 1e9, "solving_s": solving / 1e9,
+                     "loop_and_recording_s": (wall - kin - asm - solving) / 1e9,
+                     "per_step_us": wall / len(run.t) / 1e3})
+    return rows
+
+
+def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
+            backends: tuple[str, ...] = ("exact-structured", "exact-sparse", "osqp", "proxsuite-sparse"),
+            fit_from: int = 64) -> dict[str, Any]:
+    """Measurement 4: per-step time against the number of arms (grid graph), fitted exponents."""
+    table = []
+    for s in sizes:
+        problem = load_problem("swarm", [f"arms.count={s}", 'simulation.matrix_format="sparse"'])
+        inst = problem.instantiate()
+        rng = np.random.default_rng(0)
+        qps = [inst.builder.build(0.001 * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0]
+               for k in range(repeats + 1)]
+        row = {"arms": s, "joints": inst.builder.N, "equalities": 3 * s}
+        for name in backends:
+            settings = {"osqp": {"eps_abs": 1e-6, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 20000},
+                        "proxsuite-sparse": {"eps_abs": 1e-6, "eps_rel": 0.0}}.get(name, {})
+            row[name] = _time_backend(create_backend(name, **settings), qps, problem.period, 1)["median_us"]
+        table.append(row)
+    exponents = {}
+    for name in backends:
+        pts = [(r["arms"], r[name]) for r in table if r["arms"] >= fit_from]
+        if len(pts) >= 2:
+            exponents[name] = float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0])
+    return {"table": table, "exponents": exponents, "fit_from": fit_from}
+
+
+def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
+    """Run every measurement, write ``bench.json`` and ``bench.md``; return the results."""
+    steps, warm = (300, 50) if quick else (2000, 200)
+    with threadpool_limits(limits=1):
+        results = {
+            "timer_overhead_ns": timer_overhead_ns(),
+            "solver_ratios": solver_ratios(steps, warm),
+            "exact_vs_numpy": exact_vs_numpy(steps, warm),
+            "rollout": rollout_split(),
+            "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
+            "threads": 1,
+            "packages": package_versions(),
+            "machine": machine(),
+        }
+    out = Path(out)
+    write_text(out.with_suffix(".json"), json.dumps(results, indent=2) + "\n")
+    write_text(out.with_suffix(".md"), render_bench(results))
+    return results
+
+
+def render_bench(results: dict[str, Any]) -> str:
+    import pandas as pd
+
+    from .report import markdown_table
+
+    m = results["machine"]
+    sc = results["scaling"]
+    ratios = pd.DataFrame(results["solver_ratios"])
+    lines = [
+        "# qpbench bench", "",
+        f"Machine: {m['cpu']}, {m['cpu_count']} cores, {m['memory_gib']} GiB; Python {m['python']}; one thread for "
+        f"BLAS and every solver; timer overhead {results['timer_overhead_ns']:.0f} ns per reading. Medians and "
+        "95th percentiles in microseconds over warmed-up repeats; ratios against baselines timed in the same process.",
+        "",
+        "## 1. Per-step solve time on the pentagram sequence, against qpsolvers",
+        "",
+        "`ratio` = our median solve / the median of `qpsolvers.solve_problem` with the same solver and settings on "
+        "the same snapshots (at most 1.0: the harness adds no overhead; native setup reuse and warm starts make it "
+        "smaller). `with_conversion` adds our QP conversion, timed apart. `vs_exact`, `vs_exact_structured`: "
+        "ratio to those backends' medians.",
+        "",
+        markdown_table(ratios, ["solver", "ours_median_us", "ours_p95_us", "ours_with_conversion_median_us",
+                                "qpsolvers", "qpsolvers_median_us", "ratio", "vs_exact", "vs_exact_structured"]),
+        "",
+        "## 2. Exact backends against numpy.linalg.solve on the assembled KKT matrix",
+        "",
+        markdown_table(pd.DataFrame(results["exact_vs_numpy"]), ["solver", "median_us", "p95_us", "speedup"]),
+        "",
+        "## 3. A full closed-loop pentagram rollout (20 s at 1 ms, 8 arms)",
+        "",
+        markdown_table(pd.DataFrame(results["rollout"]), ["solver", "steps", "wall_s", "kinematics_s", "assembly_s",
+                                                          "solving_s", "loop_and_recording_s", "per_step_us"]),
+        "",
+        "## 4. Per-step time against the number of arms (grid graph)",
+        "",
+        markdown_table(pd.DataFrame(sc["table"]), list(sc["table"][0].keys())),
+        "",
+        f"Fitted growth exponents from {sc['fit_from']} arms up: "
+        + ", ".join(f"{k} {v:.2f}" for k, v in sc["exponents"].items()),
+        "",
+    ]
+    return "\n".join(lines)
