@@ -146,14 +146,19 @@ def runtime_ecdf_figure(times: dict[str, np.ndarray], target: Path, title: str) 
         if not values.size:
             continue
         ax.step(values, np.arange(1, values.size + 1) / values.size, where="post", label=label, color=colour, lw=1.2)
+    _fraction_axes(ax, "solve time per step (µs)", "fraction of steps", title)
+    _save(fig, target)
+
+
+def _fraction_axes(ax, xlabel: str, ylabel: str, title: str) -> None:
+    """A log x axis against a fraction in [0, 1], as ECDFs and performance profiles use."""
     ax.set_xscale("log")
-    ax.set_xlabel("solve time per step (µs)")
-    ax.set_ylabel("fraction of steps")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1.02)
     ax.grid(True, which="both", alpha=0.3)
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, loc="lower right")
-    _save(fig, target)
 
 
 def accuracy_runtime_figure(points: list[tuple[str, float, float]], target: Path, title: str) -> None:
@@ -179,13 +184,8 @@ def performance_profile_figure(profile: dict[str, tuple[np.ndarray, np.ndarray]]
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     for (label, (taus, rho)), colour in zip(sorted(profile.items()), _colours(len(profile))):
         ax.step(taus, rho, where="post", label=label, color=colour, lw=1.3)
-    ax.set_xscale("log")
-    ax.set_xlabel("performance ratio tau (time / best time on the problem)")
-    ax.set_ylabel("fraction of problems within tau")
-    ax.set_ylim(0, 1.02)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7, loc="lower right")
+    _fraction_axes(ax, "performance ratio tau (time / best time on the problem)", "fraction of problems within tau",
+                   title)
     _save(fig, target)
 
 

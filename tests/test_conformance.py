@@ -10,7 +10,6 @@ import pytest
 from qpbench.solver_config import load_solver_config
 from qpbench.testing.conformance import (
     BUILTIN_SEQUENCES,
-    NotApplicable,
     Tolerances,
     check_along_sequence,
     check_cold_solves,
@@ -18,6 +17,7 @@ from qpbench.testing.conformance import (
     check_reports_infeasible,
     check_reports_malformed,
     recorded_sequence,
+    run_or_skip,
 )
 
 ENTRIES = load_solver_config("high-accuracy")
@@ -32,13 +32,6 @@ GNN_LAGS = pytest.mark.xfail(
 
 def _ids(entries):
     return [e.label for e in entries]
-
-
-def _run(check, *args):
-    try:
-        check(*args)
-    except NotApplicable as exc:
-        pytest.skip(f"does not apply: {exc}")
 
 
 @pytest.mark.parametrize("problem", BUILTIN_SEQUENCES)
@@ -67,7 +60,7 @@ def test_along_sequence(entry, problem):
 
 @pytest.mark.parametrize("entry", ENTRIES, ids=_ids(ENTRIES))
 def test_reports_infeasible(entry):
-    _run(check_reports_infeasible, entry.create)
+    run_or_skip(check_reports_infeasible, entry.create)
 
 
 @pytest.mark.parametrize("entry", ENTRIES, ids=_ids(ENTRIES))

@@ -134,6 +134,26 @@ class Backend(ABC):
         return __version__
 
 
+class SetupOnce(Backend):
+    """A backend whose solver is built on the run's first QP (in :meth:`setup`, or on the first
+    solve without one) and then updated in place; subclasses implement :meth:`_build`."""
+
+    _solver = None  # the solver object, built by _build
+    _fresh = None  # the QP the solver was just built on (its first solve needs no update)
+    resetups = 0  # how often the solver had to be built again (a sparsity pattern changed)
+
+    def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
+        super().setup(dims, qp)
+        self._solver = None
+        self._fresh = None
+        self.resetups = 0
+        if qp is not None:
+            self._build(qp)
+
+    def _build(self, qp: QPSnapshot) -> None:
+        raise NotImplementedError
+
+
 def guarded_setup(backend: Backend, dims: Dimensions, qp: QPSnapshot | None) -> str | None:
     """Call ``backend.setup(dims, qp)`` without raising; return the reason it failed, or None.
 

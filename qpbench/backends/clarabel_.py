@@ -19,7 +19,7 @@ import scipy.sparse as sp
 
 from ..qp import QPSnapshot
 from ._layout import FixedPattern, equality_pattern, upper_triangle
-from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+from .base import FAILED, Capabilities, SetupOnce, Solution
 
 _SOLVED = {"Solved"}
 _FORCED = {"presolve_enable": False, "input_sparse_dropzeros": False}
@@ -65,7 +65,7 @@ def conic_form(qp: QPSnapshot):
     return A_c, b_c, cones, (n_eq, n_in, upper, lower)
 
 
-class ClarabelBackend(Backend):
+class ClarabelBackend(SetupOnce):
     """Clarabel, native interface, set up once per run and updated in place.
 
     Settings: any ``clarabel.DefaultSettings`` attribute (``tol_gap_abs``, ``tol_gap_rel``,
@@ -74,10 +74,7 @@ class ClarabelBackend(Backend):
     change).
     """
 
-    _solver = None  # built by setup(), or by the first solve without one
-    _fresh = None
     _P_source = None
-    resetups = 0
     name = "clarabel"
     capabilities = Capabilities(inequalities=True, warm_start=False)
     DEFAULTS: dict[str, Any] = {"verbose": False, "max_threads": 1}
@@ -89,21 +86,13 @@ class ClarabelBackend(Backend):
     def version(self) -> str:
         return f"clarabel {clarabel.__version__}"
 
-    def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
-        super().setup(dims, qp)
-        self._solver = None
-        self._fresh = None
-        self.resetups = 0
-        if qp is not None:
-            self._setup(qp)
-
     def _settings(self):
         settings = clarabel.DefaultSettings()
         for key, value in {**self.settings, **_FORCED}.items():
             setattr(settings, key, value)
         return settings
 
-    def _setup(self, qp: QPSnapshot) -> None:
+    def _build(self, qp: QPSnapshot) -> None:
         A_c, b_c, cones, layout = conic_form(qp)
         P = upper_triangle(qp.P)
         self._P = FixedPattern.of(P)
@@ -135,7 +124,7 @@ class ClarabelBackend(Backend):
         if values is None:
             if self._solver is not None:
                 self.resetups += 1
-            self._setup(qp)
+            self._build(qp)
         elif qp is not self._fresh:
             Px, Ax, b_c = values
             if Px is None:

@@ -16,7 +16,7 @@ import osqp
 
 from ..qp import QPSnapshot
 from ._layout import FixedPattern, equality_pattern, split_duals, stacked_rows, upper_triangle
-from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+from .base import FAILED, Capabilities, SetupOnce, Solution
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 
@@ -25,7 +25,7 @@ def _osqp_setting_names() -> set[str]:
     return {k for k in osqp.ext_builtin.OSQPSettings.__dict__ if not k.startswith("_")} - {"device"}
 
 
-class OSQPBackend(Backend):
+class OSQPBackend(SetupOnce):
     """OSQP (ADMM), native interface, with setup reuse and optional warm start.
 
     Settings: ``warm_start`` (bool, default true) and any OSQP setting (``eps_abs``, ``eps_rel``,
@@ -33,10 +33,7 @@ class OSQPBackend(Backend):
     OSQP's builtin algebra is single-threaded.
     """
 
-    _solver = None  # built by setup(), or by the first solve without one
-    _fresh = None
     _P_source = None
-    resetups = 0
     name = "osqp"
     capabilities = Capabilities(inequalities=True, warm_start=True)
     DEFAULTS: dict[str, Any] = {"warm_start": True, "verbose": False}
@@ -53,15 +50,7 @@ class OSQPBackend(Backend):
         settings["warm_starting"] = bool(self.settings["warm_start"])
         return settings
 
-    def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
-        super().setup(dims, qp)
-        self._solver = None
-        self._fresh = None
-        self.resetups = 0
-        if qp is not None:
-            self._setup(qp)
-
-    def _setup(self, qp: QPSnapshot) -> None:
+    def _build(self, qp: QPSnapshot) -> None:
         C, l, u = stacked_rows(qp)
         P = upper_triangle(qp.P)
         self._P = FixedPattern.of(P)
@@ -92,7 +81,7 @@ class OSQPBackend(Backend):
         if prepared is None:
             if self._solver is not None:
                 self.resetups += 1
-            self._setup(qp)
+            self._build(qp)
         elif qp is not self._fresh:
             l, u, Px, Ax = prepared
             if Px is None:

@@ -17,7 +17,7 @@ import scipy.sparse as sp
 
 from ..qp import QPSnapshot
 from ._layout import FixedPattern, structural_pattern
-from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+from .base import FAILED, Capabilities, SetupOnce, Solution
 
 _proxqp = proxsuite.proxqp
 _SOLVED = {_proxqp.QPSolverOutput.PROXQP_SOLVED}
@@ -44,10 +44,7 @@ def inequality_rows(qp: QPSnapshot):
     return sp.vstack(blocks, format="csc"), np.concatenate(lower), np.concatenate(upper)
 
 
-class _ProxQPBackend(Backend):
-    _solver = None  # built by setup(), or by the first solve without one
-    _fresh = None
-    resetups = 0
+class _ProxQPBackend(SetupOnce):
     capabilities = Capabilities(inequalities=True, warm_start=True)
     DEFAULTS: dict[str, Any] = {"warm_start": True, "verbose": False}
     sparse: bool = False
@@ -59,13 +56,6 @@ class _ProxQPBackend(Backend):
     def version(self) -> str:
         return f"proxsuite {proxsuite.__version__}"
 
-    def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
-        super().setup(dims, qp)
-        self._solver = None
-        self._fresh = None
-        if qp is not None:
-            self._init(qp)
-
     def _matrix(self, M, pattern: FixedPattern | None):
         if M is None:
             return None
@@ -73,7 +63,7 @@ class _ProxQPBackend(Backend):
             return pattern.matrix(M)
         return M.toarray() if sp.issparse(M) else np.asarray(M, dtype=float)
 
-    def _init(self, qp: QPSnapshot) -> None:
+    def _build(self, qp: QPSnapshot) -> None:
         C, l, u = inequality_rows(qp)
         module = _proxqp.sparse if self.sparse else _proxqp.dense
         solver = module.QP(qp.n, qp.n_eq, 0 if C is None else C.shape[0])
@@ -114,7 +104,7 @@ class _ProxQPBackend(Backend):
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         if prepared is None:
-            self._init(qp)
+            self._build(qp)
         elif qp is not self._fresh:
             H, A, C, l, u = prepared
             self._solver.update(H=H, g=qp.q, A=A, b=qp.b, C=C, l=l, u=u)

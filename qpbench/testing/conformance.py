@@ -154,6 +154,16 @@ def check_does_not_modify_input(factory: BackendFactory, sequence: ReferenceSequ
             assert np.array_equal(a, b, equal_nan=True), f"{backend.name} modified {name} of step {qp.step}"
 
 
+def run_or_skip(check, *args) -> None:
+    """Run a check under pytest, turning :class:`NotApplicable` into a skip with its reason."""
+    import pytest
+
+    try:
+        check(*args)
+    except NotApplicable as exc:
+        pytest.skip(f"does not apply: {exc}")
+
+
 CHECKS = {
     "cold_solves": check_cold_solves,
     "along_sequence": check_along_sequence,
