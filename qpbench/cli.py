@@ -189,6 +189,11 @@ def cmd_report(args) -> int:
         finish(Sweep(manifest["name"], cells, manifest["source"], manifest["spec"]), path, manifest["executor"])
         print(f"re-rendered {path}/report.md")
         return 0
+    if (path / "robustness.csv").is_file():
+        from .robustness import render_robustness
+
+        print(f"re-rendered {render_robustness(path)}")
+        return 0
     try:
         report = render(path)
     except FileNotFoundError as exc:

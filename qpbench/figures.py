@@ -194,9 +194,11 @@ def robustness_figure(frame, metric: str, ylabel: str, target: Path, title: str)
     noise model and channel."""
     groups = list(frame.groupby(["model", "channel"]))
     fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.2), squeeze=False)
+    everyone = sorted(frame["solver"].unique())
+    colour_of = dict(zip(everyone, _colours(len(everyone))))  # one colour per solver in every panel
     for ax, ((model, channel), sub) in zip(axes[0], groups):
-        solvers = sorted(sub["solver"].unique())
-        for solver, colour in zip(solvers, _colours(len(solvers))):
+        for solver in sorted(sub["solver"].unique()):
+            colour = colour_of[solver]
             line = sub[sub["solver"] == solver].sort_values("amplitude")
             ax.plot(line["amplitude"], np.maximum(line[metric].to_numpy(dtype=float), 1e-16), "o-", color=colour,
                     label=solver, lw=1.2, ms=4)

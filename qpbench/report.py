@@ -155,6 +155,8 @@ def render(out_dir: str | Path) -> Path:
     summary, steps = _read(out_dir, "summary.csv"), _read(out_dir, "steps.parquet")
     table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
     theory = _read(out_dir, "theory.csv")
+    if theory is not None and "note" in theory:
+        theory["note"] = theory["note"].fillna("")
     figures_dir = out_dir / "figures"
     figures: list[tuple[str, str]] = []
     if summary is not None and steps is not None:

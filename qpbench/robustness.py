@@ -73,20 +73,32 @@ def write_robustness(out_dir: Path, problem: Problem, table: pd.DataFrame, theor
         write_with(out_dir / "theory.csv", lambda tmp: theory.to_csv(tmp, index=False, float_format="%.6g"))
     meta = run_metadata(problem, solvers, threads, modes=("robustness",))
     write_text(out_dir / "run.json", json.dumps(meta, indent=2) + "\n")
+    render_robustness(out_dir)
+
+
+def render_robustness(out_dir: Path) -> Path:
+    """Draw the figure and write ``report.md`` of a robustness directory from its files."""
+    out_dir = Path(out_dir)
+    meta = json.loads((out_dir / "run.json").read_text())
+    table = pd.read_csv(out_dir / "robustness.csv")
+    theory = pd.read_csv(out_dir / "theory.csv") if (out_dir / "theory.csv").is_file() else pd.DataFrame()
+    if "note" in theory:
+        theory["note"] = theory["note"].fillna("")
+    name, resolved, threads = meta["problem"], meta["resolved_problem"], meta["threads"]
     applicable = table[table["status"] != "not-applicable"]
     robustness_figure(applicable, "tracking_error_max", "max tracking error after the transient (m)",
-                      out_dir / "figures" / "robustness_tracking.png", f"{problem.name}: robustness to noise")
+                      out_dir / "figures" / "robustness_tracking.png", f"{name}: robustness to noise")
     labelled = table[table["status"] == "not-applicable"][["solver", "model", "channel"]].drop_duplicates()
     lines = [
-        f"# qpbench robustness: {problem.name}",
+        f"# qpbench robustness: {name}",
         "",
-        f"- problem hash: `{problem.hash}`; seed {problem.seed}",
+        f"- problem hash: `{meta['problem_hash']}`; seed {meta['seed']}",
         f"- machine: {meta['machine']['cpu']}, {meta['machine']['cpu_count']} cores; threads {threads}",
         "",
         "## Tracking error against noise amplitude",
         "",
         "Closed loop, each solver driving the arms with the noise on its channel. `tracking_error_max` in m "
-        f"after {problem.resolved['metrics']['transient']} s.",
+        f"after {resolved['metrics']['transient']} s.",
         "",
         markdown_table(applicable, ["solver", "model", "channel", "amplitude", "status", "tracking_error_max",
                                     "tracking_error_final", "joint_drift_max", "qdd_norm_max"]),
@@ -101,3 +113,4 @@ def write_robustness(out_dir: Path, problem: Problem, table: pd.DataFrame, theor
             theory, ["solver", "model", "amplitude", "predicted", "measured", "ratio", "note"]), ""]
     lines += ["## Figure", "", "![robustness curves](figures/robustness_tracking.png)", ""]
     write_text(out_dir / "report.md", "\n".join(lines))
+    return out_dir / "report.md"

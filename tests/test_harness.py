@@ -195,3 +195,14 @@ def test_robustness_command(tmp_path):
     assert set(theory["solver"]) == {"ntznn", "znn"} and len(theory) == 2 * 2 * 2
     assert (out / "figures" / "robustness_tracking.png").stat().st_size > 10_000
     assert "Not applicable" in (out / "report.md").read_text()
+
+
+def test_robustness_report_rerenders(tmp_path):
+    out = tmp_path / "rob"
+    assert main(["robustness", "three-axis-circle", "--solvers", "exact,znn", "--quiet", "--models", "constant",
+                 "--channels", "dynamics", "--amplitudes", "1", "--set", "time.duration=0.5",
+                 "--set", "metrics.transient=0.2", "--out", str(out)]) == 0
+    first = (out / "report.md").read_text()
+    (out / "report.md").unlink()
+    assert main(["report", str(out)]) == 0
+    assert (out / "report.md").read_text() == first
