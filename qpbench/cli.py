@@ -83,7 +83,10 @@ def cmd_run(args) -> int:
             if show:
                 print(f"open loop: replaying the reference sequence of {problem.name} through {len(entries)} "
                       "solver(s)", file=sys.stderr)
-            open_runs = open_loop(problem, entries, steps=args.steps, cache_dir=args.cache)
+            from .replay import default_cache_dir
+
+            cache = None if args.no_cache else (args.cache or default_cache_dir())
+            open_runs = open_loop(problem, entries, steps=args.steps, cache_dir=cache)
     solvers = {}
     for entry in entries:
         backend = entry.create()
@@ -251,7 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--record-every", type=int, default=1, metavar="N",
                      help="keep every N-th step in the .parquet records (default 1: all; summaries use all)")
     run.add_argument("--steps", type=int, help="open loop: replay steps 0..K of the reference sequence only")
-    run.add_argument("--cache", default=None, help="cache directory of reference sequences (default: none)")
+    run.add_argument("--cache", default=None,
+                     help="cache directory of the open loop's reference sequences, keyed by the problem's hash "
+                          "(default: $QPBENCH_CACHE or ~/.cache/qpbench)")
+    run.add_argument("--no-cache", action="store_true", help="rebuild the reference sequence, read and write no cache")
     run.set_defaults(func=cmd_run)
 
     export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact backend)")

@@ -15,6 +15,14 @@ from qpbench.simulate import rollout
 _LIMITS = threadpool_limits(limits=1)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _private_cache(tmp_path_factory):
+    """Reference sequences cached by the CLI go to a temporary directory, not the user's."""
+    import os
+
+    os.environ["QPBENCH_CACHE"] = str(tmp_path_factory.mktemp("qpbench-cache"))
+
+
 @pytest.fixture(scope="session")
 def pentagram_run():
     """The full 20 s pentagram with the exact backend (omega = 0.2, the paper's JDF weight)."""
