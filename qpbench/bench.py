@@ -150,7 +150,7 @@ def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
             backends: tuple[str, ...] = ("exact-structured", "exact-sparse", "osqp", "proxsuite-sparse"),
             fit_from: int = 64) -> dict[str, Any]:
     """Measurement 4: per-step time against the number of arms (grid graph), fitted exponents."""
-    table = []
+    table, failures = [], []
     for s in sizes:
         problem = load_problem("swarm", [f"arms.count={s}", 'simulation.matrix_format="sparse"'])
         inst = problem.instantiate()
@@ -161,14 +161,18 @@ def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
         for name in backends:
             settings = {"osqp": {"eps_abs": 1e-6, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 20000},
                         "proxsuite-sparse": {"eps_abs": 1e-6, "eps_rel": 0.0}}.get(name, {})
-            row[name] = _time_backend(create_backend(name, **settings), qps, problem.period, 1)["median_us"]
+            try:
+                row[name] = _time_backend(create_backend(name, **settings), qps, problem.period, 1)["median_us"]
+            except RuntimeError as exc:  # a solver that fails at a size is recorded, not fatal
+                row[name] = float("nan")
+                failures.append(f"{name} at {s} arms: {exc}")
         table.append(row)
     exponents = {}
     for name in backends:
-        pts = [(r["arms"], r[name]) for r in table if r["arms"] >= fit_from]
+        pts = [(r["arms"], r[name]) for r in table if r["arms"] >= fit_from and np.isfinite(r[name])]
         if len(pts) >= 2:
             exponents[name] = float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0])
-    return {"table": table, "exponents": exponents, "fit_from": fit_from}
+    return {"table": table, "exponents": exponents, "fit_from": fit_from, "failures": failures}
 
 
 def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
@@ -232,4 +236,6 @@ def render_bench(results: dict[str, Any]) -> str:
         + ", ".join(f"{k} {v:.2f}" for k, v in sc["exponents"].items()),
         "",
     ]
+    if sc.get("failures"):
+        lines += ["Failures (– in the table):", ""] + [f"- {f}" for f in sc["failures"]] + [""]
     return "\n".join(lines)
