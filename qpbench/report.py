@@ -154,9 +154,7 @@ def render(out_dir: str | Path) -> Path:
     meta = json.loads(meta_path.read_text())
     summary, steps = _read(out_dir, "summary.csv"), _read(out_dir, "steps.parquet")
     table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
-    theory = _read(out_dir, "theory.csv")
-    if theory is not None and "note" in theory:
-        theory["note"] = theory["note"].fillna("")
+    theory = pd.read_csv(out_dir / "theory.csv", converters={"note": str}) if (out_dir / "theory.csv").is_file() else None
     figures_dir = out_dir / "figures"
     figures: list[tuple[str, str]] = []
     if summary is not None and steps is not None:

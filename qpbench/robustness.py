@@ -81,9 +81,8 @@ def render_robustness(out_dir: Path) -> Path:
     out_dir = Path(out_dir)
     meta = json.loads((out_dir / "run.json").read_text())
     table = pd.read_csv(out_dir / "robustness.csv")
-    theory = pd.read_csv(out_dir / "theory.csv") if (out_dir / "theory.csv").is_file() else pd.DataFrame()
-    if "note" in theory:
-        theory["note"] = theory["note"].fillna("")
+    path = out_dir / "theory.csv"
+    theory = pd.read_csv(path, converters={"note": str}) if path.is_file() else pd.DataFrame()
     name, resolved, threads = meta["problem"], meta["resolved_problem"], meta["threads"]
     applicable = table[table["status"] != "not-applicable"]
     robustness_figure(applicable, "tracking_error_max", "max tracking error after the transient (m)",
