@@ -178,10 +178,7 @@ class _Dynamic(Backend):
         if tau is None or tau <= 0:
             return Solution(None, FAILED, reason=f"{self.name} needs the control period: run it through a "
                             "rollout or replay, or set its 'period' setting (s)")
-        malformed = qp.problems()
-        if malformed is not None:
-            return Solution(None, FAILED, reason=f"{self.name}: malformed QP: {malformed}")
-        Upsilon = kkt_rhs(qp)
+        Upsilon = kkt_rhs(qp)  # (malformed QPs are refused by guarded_solve before they get here)
         size = Upsilon.shape[0]
         if not self._states:
             zeta0 = self._solve_gamma(qp, Upsilon) if self.settings["initial"] == "exact" else np.zeros(size)

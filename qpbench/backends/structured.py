@@ -140,16 +140,21 @@ class ExactStructured(Backend):
             return False
         return all(st.jacobians[i].shape[1] == self._sizes[i] for i in (0, len(self._sizes) - 1))
 
+    _identity_P = None  # the last P found to be the identity (the builder reuses one object)
+
     def _applies(self, qp: QPSnapshot) -> bool:
         if qp.structure is None or qp.has_inequalities or qp.A is None:
             return False
         P = qp.P
+        if P is self._identity_P:
+            return True
         n = qp.n
         if sp.issparse(P):
             if P.nnz != n or not np.all(P.diagonal() == 1.0):
                 return False
         elif not (P.shape == (n, n) and np.array_equal(P, np.eye(n))):
             return False
+        self._identity_P = P
         return True
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
