@@ -58,8 +58,7 @@ def warm_cold_variants(entry: SolverEntry) -> list[tuple[str, str, SolverEntry]]
 
 
 def open_loop(problem: Problem, entries: list[SolverEntry], sequence: ReferenceSequence | None = None,
-              steps: int | None = None, cache_dir=None,
-              progress: Callable[[str], Callable[[int], None]] | None = None) -> list[OpenLoopRun]:
+              steps: int | None = None, cache_dir=None) -> list[OpenLoopRun]:
     """Replay the reference sequence through every solver (warm and cold where it applies)."""
     if sequence is None:
         sequence = reference_sequence(problem, steps, cache_dir)

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from qpbench.cli import main
-from qpbench.harness import closed_loop, open_loop, warm_cold_variants
+from qpbench.harness import open_loop, warm_cold_variants
 from qpbench.noise import Noise, NoiseSetting
 from qpbench.problem import builtin_problem_names, load_problem
 from qpbench.replay import reference_sequence

@@ -9,7 +9,6 @@ factorisations, or the dynamic state of a neural-dynamics solver.
 
 from __future__ import annotations
 
-import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -216,6 +215,3 @@ def guarded_solve(backend: Backend, qp: QPSnapshot) -> Solution:
             solution.reason = f"the primal has {bad} NaN or inf entr{'y' if bad == 1 else 'ies'}"
     return solution
 
-
-def finite_or_nan(value: float | None) -> float:
-    return math.nan if value is None else float(value)

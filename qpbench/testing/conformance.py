@@ -163,11 +163,3 @@ def run_or_skip(check, *args) -> None:
     except NotApplicable as exc:
         pytest.skip(f"does not apply: {exc}")
 
-
-CHECKS = {
-    "cold_solves": check_cold_solves,
-    "along_sequence": check_along_sequence,
-    "reports_infeasible": check_reports_infeasible,
-    "reports_malformed": check_reports_malformed,
-    "does_not_modify_input": check_does_not_modify_input,
-}
