@@ -37,8 +37,15 @@ class FixedPoint(Path):
     point: tuple[float, float, float]
     kind = "point"
 
+    def __post_init__(self) -> None:
+        values = np.zeros((3, 3))
+        values[0] = self.point
+        values.flags.writeable = False  # shared by every call
+        object.__setattr__(self, "_values", values)
+
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return np.array(self.point, dtype=float), np.zeros(3), np.zeros(3)
+        r, rd, rdd = self._values
+        return r, rd, rdd
 
     def spec(self) -> dict[str, Any]:
         return {"kind": self.kind, "point": list(self.point)}
@@ -64,17 +71,28 @@ class SumOfSines(Path):
     terms: tuple[SineTerm, ...]
     kind = "sum-of-sines"
 
+    def __post_init__(self) -> None:
+        # Every term k contributes sin(w_k t + phi_k) and cos(w_k t + phi_k) = sin(w_k t + phi_k
+        # + pi/2): one np.sin over 2K arguments, weighted per output row, then one product with
+        # the amplitudes gives the rows r_d - centre, rd_d, rdd_d.
+        w = np.array([term.omega for term in self.terms], dtype=float)
+        phase = np.array([term.phase for term in self.terms], dtype=float)
+        amplitudes = np.array([term.amplitude for term in self.terms], dtype=float).reshape(-1, 3)
+        zero = np.zeros_like(w)
+        weights = np.array([np.concatenate([np.ones_like(w), zero]),  # r:   a sin
+                            np.concatenate([zero, w]),  # rd:  a w cos
+                            np.concatenate([-w * w, zero])])  # rdd: -a w^2 sin
+        offset = np.zeros((3, 3))
+        offset[0] = self.centre
+        object.__setattr__(self, "_omega", np.concatenate([w, w]))
+        object.__setattr__(self, "_phase", np.concatenate([phase, phase + math.pi / 2]))
+        object.__setattr__(self, "_weights", weights)
+        object.__setattr__(self, "_amplitudes", np.concatenate([amplitudes, amplitudes]))
+        object.__setattr__(self, "_offset", offset)
+
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        r = np.array(self.centre, dtype=float)
-        rd = np.zeros(3)
-        rdd = np.zeros(3)
-        for term in self.terms:
-            a = np.asarray(term.amplitude, dtype=float)
-            arg = term.omega * t + term.phase
-            s, c = math.sin(arg), math.cos(arg)
-            r += a * s
-            rd += a * (term.omega * c)
-            rdd -= a * (term.omega**2 * s)
+        trig = np.sin(self._omega * t + self._phase)
+        r, rd, rdd = (trig * self._weights) @ self._amplitudes + self._offset
         return r, rd, rdd
 
     def spec(self) -> dict[str, Any]:

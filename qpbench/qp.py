@@ -12,7 +12,9 @@ built from and, optionally, the structure a backend may exploit. Matrices are ei
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import qpsolvers
@@ -25,29 +27,39 @@ Matrix = np.ndarray | sp.spmatrix | sp.sparray
 class SchemeStructure:
     """Structure of the equality constraint of scheme (10), SCHEME.md "The equality constraint".
 
-    ``A = ((L + V) kron I_m) blkdiag(J_1, ..., J_s)``, with ``jacobians[i]`` the ``m x n_i``
-    positional Jacobian ``J_i`` of arm ``i`` (m/rad) and ``consensus`` the ``s x s`` matrix
-    ``L + V`` (dimensionless).
+    ``A = ((L + V) kron I_m) blkdiag(J_1, ..., J_s)``, with ``consensus`` the ``s x s`` matrix
+    ``L + V`` (dimensionless) and the positional Jacobians ``J_i`` (``m x n_i``, m/rad) kept by
+    joint count: ``groups[n] = (arm indices, (g, m, n) array of their Jacobians)``.
     """
 
-    jacobians: tuple[np.ndarray, ...]
     consensus: np.ndarray
+    groups: dict[int, tuple[np.ndarray, np.ndarray]]
+    joints_per_arm: tuple[int, ...]
     task_dim: int = 3
-    #: optional: for each joint count n, ``(arm indices, (g, m, n) array of their Jacobians)``;
-    #: ``jacobians[i]`` may be views into these arrays.
-    groups: dict | None = None
+
+    @classmethod
+    def from_jacobians(cls, jacobians: Sequence[np.ndarray], consensus: np.ndarray,
+                       task_dim: int = 3) -> "SchemeStructure":
+        """The structure of ``A`` from the list of per-arm Jacobians ``J_1..J_s``."""
+        sizes = tuple(int(J.shape[1]) for J in jacobians)
+        groups = {}
+        for n in sorted(set(sizes)):
+            members = np.array([i for i, size in enumerate(sizes) if size == n])
+            groups[n] = (members, np.stack([np.asarray(jacobians[i], dtype=float) for i in members]))
+        return cls(np.asarray(consensus, dtype=float), groups, sizes, task_dim)
+
+    @cached_property
+    def jacobians(self) -> tuple[np.ndarray, ...]:
+        """``(J_1, ..., J_s)``, views into :attr:`groups`."""
+        out: list[np.ndarray | None] = [None] * len(self.joints_per_arm)
+        for members, stack in self.groups.values():
+            for slot, i in enumerate(members):
+                out[int(i)] = stack[slot]
+        return tuple(out)
 
     @property
-    def joints_per_arm(self) -> tuple[int, ...]:
-        return tuple(int(J.shape[1]) for J in self.jacobians)
-
-    def stacked(self, n: int, arms: np.ndarray) -> np.ndarray:
-        """The Jacobians of ``arms`` (all with ``n`` joints) as one ``(len(arms), m, n)`` array."""
-        if self.groups is not None and n in self.groups:
-            indices, array = self.groups[n]
-            if len(indices) == len(arms) and np.array_equal(indices, arms):
-                return array
-        return np.stack([self.jacobians[i] for i in arms])
+    def arms(self) -> int:
+        return len(self.joints_per_arm)
 
 
 @dataclass

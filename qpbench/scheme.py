@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .kinematics import Arm
+from .kinematics import Arm, TeamKinematics
 from .paths import Path
 from .qp import QPSnapshot, SchemeStructure
 from .topology import Topology
@@ -130,12 +130,12 @@ class SchemeBuilder:
         if matrix_format not in ("dense", "sparse"):
             raise ValueError(f"matrix_format must be dense, sparse or auto, got {matrix_format!r}")
         self.sparse = matrix_format == "sparse"
-        self._M_sparse = sp.kron(sp.csr_matrix(self.consensus), sp.eye(self.m), format="csr")
+        self.team = TeamKinematics(arms)
+        self._sizes = tuple(self.sizes)
+        self._h = np.array([arm.h for arm in arms])
         self._P = sp.eye(self.N, format="csc") if self.sparse else np.eye(self.N)
-        sizes = np.array(self.sizes)
-        self._groups = {int(n): np.flatnonzero(sizes == n) for n in np.unique(sizes)}
-        self._slot = {int(i): (int(sizes[i]), int(np.flatnonzero(self._groups[int(sizes[i])] == i)[0]))
-                      for i in range(self.s)}
+        self._mvn = self.gains.gamma * self.gains.varrho
+        self._assembly = _SparseAssembly(self) if self.sparse else _DenseAssembly(self)
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
 
@@ -146,73 +146,101 @@ class SchemeBuilder:
     def build(self, t: float, q: np.ndarray, qd: np.ndarray, step: int = 0) -> tuple[QPSnapshot, ConsensusState]:
         """The QP of the step at time ``t`` (s) and state ``(q, qd)``, and the consensus error."""
         g = self.gains
-        m, s = self.m, self.s
         start = time.perf_counter_ns()
-        r, rd, rdd = self.path.evaluate(t)
-        translated = np.empty((s, m))
-        velocities = np.empty((s, m))
-        drifts = np.empty((s, m))
-        stacks = {n: np.empty((len(arms), m, n)) for n, arms in self._groups.items()}
-        jacobians = []
-        for i, (arm, qi, qdi) in enumerate(zip(self.arms, self.split(q), self.split(qd))):
-            kin = arm.evaluate(qi, qdi)
-            translated[i] = kin.position - arm.h
-            velocities[i] = kin.jacobian @ qdi
-            drifts[i] = kin.drift
-            n, slot = self._slot[i]
-            stacks[n][slot] = kin.jacobian
-            jacobians.append(stacks[n][slot])
+        kin = self.team.evaluate(q, qd)
         kinematics_done = time.perf_counter_ns()
+        r, rd, rdd = self.path.evaluate(t)
         LV = self.consensus
+        translated = kin.positions - self._h
         eps = (LV @ (translated - r)).ravel()
-        epsd = (LV @ (velocities - rd)).ravel()
-        b = (LV @ (rdd - drifts)).ravel() - g.damping * epsd - g.stiffness * eps
-        A = self._equality_matrix(jacobians)
-        jr, jm = g.jdf_gains
-        hjd = (jr + jm) * qd + jr * jm * (q - self.q_desired)
-        c = g.gamma * g.varrho * qd + g.omega * psi(t, self.duration) * hjd
-        snapshot = QPSnapshot(
-            P=self._P,
-            q=c,
-            A=A,
-            b=b,
-            t=float(t),
-            step=int(step),
-            q_state=q.copy(),
-            qd_state=qd.copy(),
-            structure=SchemeStructure(tuple(jacobians), LV, m,
-                                      {n: (self._groups[n], stacks[n]) for n in stacks}),
-        )
+        epsd = (LV @ (kin.velocities - rd)).ravel()
+        b = (LV @ (rdd - kin.drifts)).ravel() - g.damping * epsd - g.stiffness * eps
+        A = self._assembly.matrix(kin.jacobians)
+        c = self._mvn * qd
+        weight = g.omega * psi(t, self.duration)
+        if weight != 0.0:  # the JDF term (SCHEME.md, "The objective"); psi vanishes mid-task
+            jr, jm = g.jdf_gains
+            c = c + weight * ((jr + jm) * qd + jr * jm * (q - self.q_desired))
+        groups = {n: (members, kin.jacobians[n]) for n, (members, _) in self.team.groups.items()}
+        snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=float(t), step=int(step), q_state=q.copy(),
+                              qd_state=qd.copy(), structure=SchemeStructure(LV, groups, self._sizes, self.m))
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start
         self.assembly_ns += end - kinematics_done
-        return snapshot, ConsensusState(eps, epsd, translated, velocities)
+        return snapshot, ConsensusState(eps, epsd, translated, kin.velocities)
 
     def consensus_state(self, t: float, q: np.ndarray, qd: np.ndarray) -> ConsensusState:
         """``eps``, ``epsd`` and the translated positions at a state, without building the QP."""
         r, rd, _ = self.path.evaluate(t)
-        translated = np.empty((self.s, self.m))
-        velocities = np.empty((self.s, self.m))
-        for i, (arm, qi, qdi) in enumerate(zip(self.arms, self.split(q), self.split(qd))):
-            kin = arm.evaluate(qi, qdi)
-            translated[i] = kin.position - arm.h
-            velocities[i] = kin.jacobian @ qdi
+        kin = self.team.evaluate(q, qd)
+        translated = kin.positions - self._h
         LV = self.consensus
-        return ConsensusState((LV @ (translated - r)).ravel(), (LV @ (velocities - rd)).ravel(), translated, velocities)
-
-    def _equality_matrix(self, jacobians: list[np.ndarray]):
-        """``A_eq = ((L + V) kron I_m) blkdiag(J_1..J_s)``: block (i, k) is ``(L+V)_ik J_k``."""
-        if self.sparse:
-            return (self._M_sparse @ sp.block_diag(jacobians, format="csr")).tocsc()
-        m = self.m
-        A = np.zeros((m * self.s, self.N))
-        LV = self.consensus
-        for i in range(self.s):
-            for k in np.flatnonzero(LV[i]):
-                A[m * i : m * (i + 1), self.offsets[k] : self.offsets[k + 1]] = LV[i, k] * jacobians[k]
-        return A
+        return ConsensusState((LV @ (translated - r)).ravel(), (LV @ (kin.velocities - rd)).ravel(), translated,
+                              kin.velocities)
 
     def cost_constant(self, qd: np.ndarray) -> float:
         """``gamma varrho^2 qd'qd / 2``: the constant of the paper's cost left out of the QP
         (SCHEME.md, "The objective"); add it to reported objective values."""
         return 0.5 * self.gains.gamma * self.gains.varrho**2 * float(qd @ qd)
+
+
+class _DenseAssembly:
+    """``A_eq = ((L + V) kron I_m) Jb`` as a dense array: the Jacobians are scattered into a
+    block-diagonal ``Jb`` kept between steps (its zeros never change), then one product."""
+
+    def __init__(self, builder: SchemeBuilder) -> None:
+        m, N = builder.m, builder.N
+        self._M = np.kron(builder.consensus, np.eye(m))
+        self._Jb = np.zeros((m * builder.s, N))
+        self._slots = {}
+        for n, (members, columns) in builder.team.groups.items():
+            rows = m * members[:, None] + np.arange(m)[None, :]  # (g, m)
+            self._slots[n] = (rows[:, :, None] * N + columns[:, None, :]).ravel()  # (g, m, n) flat
+
+    def matrix(self, jacobians: dict[int, np.ndarray]) -> np.ndarray:
+        for n, slots in self._slots.items():
+            self._Jb.flat[slots] = jacobians[n].ravel()
+        return self._M @ self._Jb
+
+
+class _SparseAssembly:
+    """``A_eq`` as a CSC matrix on a pattern fixed for the run: block ``(i, k)`` is dense where
+    ``(L + V)_ik != 0``. Each stored entry is ``(L + V)_ik [J_k]_rj``, so one gather and one
+    product give the values; no dense ``m s x N`` array is formed."""
+
+    def __init__(self, builder: SchemeBuilder) -> None:
+        m, N, s = builder.m, builder.N, builder.s
+        LV = builder.consensus
+        offsets = builder.offsets
+        # Flat positions of each arm's Jacobian entries in the concatenation of the groups'
+        # (g, m, n) arrays, in the order the groups are iterated.
+        base, position = 0, {}
+        self._order = []
+        for n, (members, _) in builder.team.groups.items():
+            for slot, k in enumerate(members):
+                position[int(k)] = base + slot * m * n
+            base += len(members) * m * n
+            self._order.append(n)
+        indptr, indices, coefficient, source = [0], [], [], []
+        for k in range(s):
+            n = builder.sizes[k]
+            talkers = np.flatnonzero(LV[:, k])  # rows i with (L + V)_ik != 0
+            rows = (m * talkers[:, None] + np.arange(m)[None, :]).ravel()  # sorted
+            for j in range(n):
+                indices.append(rows)
+                coefficient.append(np.repeat(LV[talkers, k], m))
+                source.append(position[k] + np.tile(np.arange(m) * n + j, len(talkers)))
+                indptr.append(indptr[-1] + len(rows))
+        self._indices = np.concatenate(indices).astype(np.int32)
+        self._indptr = np.array(indptr, dtype=np.int32)
+        self._coefficient = np.concatenate(coefficient)
+        self._source = np.concatenate(source)
+        self._shape = (m * s, N)
+        assert self._indptr[-1] == len(self._indices) and len(self._indptr) == offsets[-1] + 1
+
+    def matrix(self, jacobians: dict[int, np.ndarray]) -> sp.csc_matrix:
+        values = np.concatenate([jacobians[n].ravel() for n in self._order])
+        A = sp.csc_matrix((self._coefficient * values[self._source], self._indices, self._indptr),
+                          shape=self._shape, copy=False)
+        A.has_sorted_indices = True
+        return A

@@ -9,8 +9,9 @@ For scheme (10), ``P = I``, which is ``x* = -c + A'(A A')^{-1}(b + A c)``.
 
 Two independent variants:
 
-- :class:`ExactCholesky` (``exact``): Cholesky of ``P``, then Cholesky of the Schur complement
-  ``S = A P^{-1} A'`` (positive definite when ``A`` has full row rank, Assumption 1).
+- :class:`ExactCholesky` (``exact``): Cholesky of ``P`` (a division when ``P`` is diagonal, as
+  in scheme (10)), then Cholesky of the Schur complement ``S = A P^{-1} A'`` (positive definite
+  when ``A`` has full row rank, Assumption 1).
 - :class:`ExactLU` (``exact-lu``): a dense LU factorisation with partial pivoting of the whole
   KKT matrix ``[[P, A'], [A, 0]]``.
 
@@ -26,6 +27,7 @@ import numpy as np
 import scipy
 import scipy.linalg as la
 import scipy.sparse as sp
+from scipy.linalg import lapack
 
 from ..qp import QPSnapshot
 from .base import FAILED, Backend, Capabilities, Solution
@@ -68,9 +70,20 @@ class ExactCholesky(_ExactBase):
     name = "exact"
 
     def _solve_kkt(self, P, q, A, b) -> Solution:
-        factor_P = la.cho_factor(P, check_finite=False)
-        Pinv_At = la.cho_solve(factor_P, A.T, check_finite=False)
-        Pinv_q = la.cho_solve(factor_P, q, check_finite=False)
+        # LAPACK's potrf/potrs directly (scipy.linalg.cho_factor/cho_solve check and copy their
+        # arguments, which costs more than the factorisations at the paper's sizes).
+        d = np.diagonal(P)
+        if np.count_nonzero(P) == np.count_nonzero(d):  # P diagonal (scheme (10): P = I)
+            if not np.all(d > 0):
+                return Solution(None, FAILED, reason="P is not positive definite")
+            Pinv_At = A.T / d[:, None]
+            Pinv_q = q / d
+        else:
+            factor_P, info = lapack.dpotrf(P, lower=1, clean=0)
+            if info != 0:
+                return Solution(None, FAILED, reason="P is not positive definite")
+            Pinv_At, _ = lapack.dpotrs(factor_P, A.T, lower=1)
+            Pinv_q, _ = lapack.dpotrs(factor_P, q, lower=1)
         S = A @ Pinv_At
         rank_deficient = Solution(
             None,
@@ -78,16 +91,16 @@ class ExactCholesky(_ExactBase):
             reason="the Schur complement A P^-1 A' is not positive definite: A is rank "
             "deficient (a singular Jacobian, against Assumption 1)",
         )
-        try:
-            factor_S = la.cho_factor(S, check_finite=False)
-        except la.LinAlgError:
+        factor_S, info = lapack.dpotrf(S, lower=1, clean=0)
+        if info != 0:
             return rank_deficient
-        pivots = np.abs(np.diag(factor_S[0]))
+        pivots = np.abs(np.diag(factor_S))
         # cond(S) ~ (max pivot / min pivot)^2; past 1e14 the equalities are dependent to working
         # precision and the solve would return an answer that does not satisfy them.
         if pivots.min() <= 1e-7 * pivots.max():
             return rank_deficient
-        y = -la.cho_solve(factor_S, b + A @ Pinv_q, check_finite=False)
+        y, _ = lapack.dpotrs(factor_S, b + A @ Pinv_q, lower=1)
+        y = -y
         x = -(Pinv_q + Pinv_At @ y)
         return Solution(x, y_eq=y)
 

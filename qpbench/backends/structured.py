@@ -46,7 +46,7 @@ DENSE_LIMIT = 64  # arms; above this L + V is factorised as a sparse matrix
 class ConsensusFactor:
     """A factorisation of ``L + V`` (and so of its transpose) reused for every step.
 
-    Small teams: LAPACK's LU (``getrf`` once, ``getrs`` per solve). Large teams: ``L + V`` is
+    Small teams: the explicit inverse (LAPACK ``getrf``, ``getri`` once; a product per solve). Large teams: ``L + V`` is
     symmetric positive definite (a connected, pinned graph), so it is reordered by reverse
     Cuthill-McKee to a small bandwidth and factorised by a banded Cholesky: a solve then costs
     ``O(s * bandwidth)``, for a grid ``O(s^1.5)`` at worst and far less in practice; a general
@@ -59,12 +59,16 @@ class ConsensusFactor:
         s = self.matrix.shape[0]
         self.kind = "dense"
         if s <= DENSE_LIMIT:
-            # LAPACK's getrf/getrs directly: the per-step solve is a few microseconds of work,
-            # which scipy.linalg.lu_solve's argument handling would multiply.
+            # The explicit inverse, from LAPACK's LU once per run: each solve is then one small
+            # matrix product, cheaper than any solver call's overhead at this size; L + V is well
+            # conditioned (a pinned Laplacian: cond grows like s^2 on a chain), so the product is
+            # as accurate as a triangular solve to a few ulps times that.
             lu, piv, info = lapack.dgetrf(self.matrix)
             if info != 0:
                 raise np.linalg.LinAlgError("L + V is singular")
-            self._lu = (lu, piv)
+            inverse, info = lapack.dgetri(lu, piv)
+            self._inverse_dense = inverse
+            self._inverse_dense_t = np.ascontiguousarray(inverse.T)
             return
         csr = sp.csr_matrix(self.matrix)
         if (abs(csr - csr.T) > 0).nnz == 0:
@@ -87,14 +91,80 @@ class ConsensusFactor:
     def solve(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
         """``(L+V)^{-1} rhs`` or ``(L+V)'^{-1} rhs`` for an ``s x k`` right-hand side."""
         if self.kind == "dense":
-            x, info = lapack.dgetrs(self._lu[0], self._lu[1], rhs, trans=1 if transpose else 0)
-            return x
+            return (self._inverse_dense_t if transpose else self._inverse_dense) @ rhs
         if self.kind == "banded-cholesky":  # symmetric: the transpose is the same matrix
             return cho_solve_banded((self._chol, False), rhs[self._perm], check_finite=False)[self._inverse]
         return self._splu.solve(rhs, trans="T" if transpose else "N")
 
     def matches(self, consensus: np.ndarray) -> bool:
         return consensus is self._source or np.array_equal(consensus, self.matrix)
+
+
+#: from this many arms on, the 3 x 3 solves use the closed-form Cholesky below (numpy's batched
+#: solve costs about 0.15 us per 3 x 3 system; the closed form about 0.03 us at 1000 arms, but
+#: its thirty array operations cost more than one batched call for a few arms).
+CLOSED_FORM_FROM = 32
+
+
+class SPDBlocks:
+    """Solves ``matrices[g] v[g] = rhs[g]`` for a stack of ``G`` symmetric positive definite
+    ``m x m`` matrices (the ``J_i J_i'`` of one group of arms), the cheapest way for its size:
+
+    - up to 96 unknowns in all: one LAPACK ``dposv`` on the block-diagonal matrix (a buffer whose
+      off-diagonal blocks stay zero), one call instead of numpy's per-call overhead;
+    - ``m = 3`` and at least :data:`CLOSED_FORM_FROM` blocks: the closed-form Cholesky of
+      :func:`_cholesky3_solve`, thirty array operations whatever ``G``;
+    - otherwise numpy's batched solve.
+
+    Raises ``LinAlgError`` when a block is not positive definite.
+    """
+
+    def __init__(self, count: int, m: int) -> None:
+        self.count, self.m = count, m
+        self.mode = "batched"
+        if count * m <= 96:
+            self.mode = "block-diagonal"
+            size = count * m
+            blocks = np.arange(count)[:, None, None] * m
+            rows = blocks + np.arange(m)[None, :, None]
+            cols = blocks + np.arange(m)[None, None, :]
+            self._slots = (rows * size + cols).ravel()
+            self._buffer = np.zeros((size, size))
+        elif m == 3 and count >= CLOSED_FORM_FROM:
+            self.mode = "closed-form"
+
+    def solve(self, matrices: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        if self.mode == "block-diagonal":
+            self._buffer.flat[self._slots] = matrices.ravel()
+            _, v, info = lapack.dposv(self._buffer, rhs.ravel())
+            if info != 0:
+                raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")
+            return v.reshape(self.count, self.m)
+        if self.mode == "closed-form":
+            return _cholesky3_solve(matrices, rhs)
+        return np.linalg.solve(matrices, rhs[:, :, None])[:, :, 0]
+
+
+def _cholesky3_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a = L L'`` by the Cholesky recurrences written out for ``3 x 3`` (``L`` lower, rows
+    ``l00; l10 l11; l20 l21 l22``), then ``L y = b`` and ``L' x = y``, for every matrix at once."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l00 = np.sqrt(a[:, 0, 0])
+        l10 = a[:, 0, 1] / l00
+        l20 = a[:, 0, 2] / l00
+        l11 = np.sqrt(a[:, 1, 1] - l10 * l10)
+        l21 = (a[:, 1, 2] - l20 * l10) / l11
+        l22 = np.sqrt(a[:, 2, 2] - l20 * l20 - l21 * l21)
+        y0 = b[:, 0] / l00
+        y1 = (b[:, 1] - l10 * y0) / l11
+        y2 = (b[:, 2] - l20 * y0 - l21 * y1) / l22
+        x = np.empty_like(b)
+        x[:, 2] = y2 / l22
+        x[:, 1] = (y1 - l21 * x[:, 2]) / l11
+        x[:, 0] = (y0 - l10 * x[:, 1] - l20 * x[:, 2]) / l00
+    if not (np.min(l00) > 0 and np.min(l11) > 0 and np.min(l22) > 0):  # also catches NaN
+        raise np.linalg.LinAlgError("a 3 x 3 block is not positive definite")
+    return x
 
 
 class ExactStructured(Backend):
@@ -124,21 +194,21 @@ class ExactStructured(Backend):
     def _prepare_structure(self, qp: QPSnapshot) -> None:
         st = qp.structure
         self._factor = ConsensusFactor(st.consensus)
-        sizes = np.array(st.joints_per_arm)
+        self._sizes = st.joints_per_arm
+        sizes = np.array(self._sizes)
         offsets = np.concatenate([[0], np.cumsum(sizes)])
-        groups = {}
-        for n in np.unique(sizes):
-            arms = np.flatnonzero(sizes == n)
-            columns = (offsets[arms][:, None] + np.arange(n)[None, :])  # (arms, n)
-            groups[int(n)] = (arms, columns)
-        self._groups = groups
-        self._sizes = tuple(st.joints_per_arm)
+        self._groups = {n: (members, offsets[members][:, None] + np.arange(n)[None, :])
+                        for n, (members, _) in st.groups.items()}
+        self._blocks = {n: SPDBlocks(len(members), st.task_dim) for n, (members, _) in st.groups.items()}
+        # One group holding every arm in order: the joint vector reshapes to (s, n) in place.
+        self._uniform = len(st.groups) == 1 and np.array_equal(next(iter(st.groups.values()))[0],
+                                                                np.arange(len(sizes)))
 
     def _ready_for(self, st) -> bool:
         """The factorisation and the arm groups fit this structure (same L + V, same arms)."""
-        if self._factor is None or not self._factor.matches(st.consensus) or len(st.jacobians) != len(self._sizes):
+        if self._factor is None or not self._factor.matches(st.consensus):
             return False
-        return all(st.jacobians[i].shape[1] == self._sizes[i] for i in (0, len(self._sizes) - 1))
+        return st.joints_per_arm is self._sizes or st.joints_per_arm == self._sizes
 
     _identity_P = None  # the last P found to be the identity (the builder reuses one object)
 
@@ -182,17 +252,21 @@ class ExactStructured(Backend):
         """
         st = qp.structure
         m = st.task_dim
-        s = len(st.jacobians)
+        s = len(self._sizes)
         W = self._factor.solve(r2.reshape(s, m))  # M^{-1} r2 as (s, m)
-        u = np.empty_like(r1)
-        V = np.empty((s, m))
-        for n, (arms, columns) in self._groups.items():
-            J = st.stacked(n, arms)  # (g, m, n)
-            ri = r1[columns]
-            rhs = np.einsum("gmn,gn->gm", J, ri) - W[arms]
-            JJt = np.einsum("gmn,gkn->gmk", J, J)
-            v = np.linalg.solve(JJt, rhs[..., None])[..., 0]
-            V[arms] = v
-            u[columns] = ri - np.einsum("gmn,gm->gn", J, v)
+        if self._uniform:
+            ((n, (_, J)),) = st.groups.items()  # J: (s, m, n)
+            R = r1.reshape(s, -1, 1)
+            V = self._blocks[n].solve(J @ J.transpose(0, 2, 1), (J @ R)[:, :, 0] - W)
+            u = r1 - (V[:, None, :] @ J).ravel()
+        else:
+            u = np.empty_like(r1)
+            V = np.empty((s, m))
+            for n, (members, columns) in self._groups.items():
+                J = st.groups[n][1]  # (g, m, n)
+                R = r1[columns][:, :, None]
+                v = self._blocks[n].solve(J @ J.transpose(0, 2, 1), (J @ R)[:, :, 0] - W[members])
+                V[members] = v
+                u[columns] = R[:, :, 0] - (v[:, None, :] @ J)[:, 0]
         w = self._factor.solve(V, transpose=True).ravel()
         return u, w
