@@ -12,6 +12,7 @@ built from and, optionally, the structure a backend may exploit. Matrices are ei
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -197,7 +198,7 @@ class QPSnapshot:
             if value is None:
                 continue
             data = value.data if sp.issparse(value) else np.asarray(value)
-            if not np.all(np.isfinite(data)):
+            if not all_finite(data):
                 return f"{name} has NaN or inf entries"
         for name in ("lb", "ub"):
             value = getattr(self, name)
@@ -210,6 +211,15 @@ class QPSnapshot:
         if self.A is None:
             return 0.0
         return float(np.max(np.abs(self.A @ x - self.b)))
+
+
+def all_finite(values: np.ndarray) -> bool:
+    """True when no entry of a float array is NaN or inf. A finite sum of squares proves it in one
+    BLAS pass; only a sum that overflows (entries past 1e154) needs the entry-by-entry test."""
+    flat = values.ravel()
+    if math.isfinite(flat @ flat):  # a sum of squares: NaN or inf with any NaN or inf entry
+        return True
+    return bool(np.all(np.isfinite(flat)))
 
 
 def _as_csc_or_dense(M: Matrix | None) -> Matrix | None:

@@ -81,12 +81,13 @@ def psi(t: float, duration: float) -> float:
 
 @dataclass
 class ConsensusState:
-    """``eps`` (m) and ``epsd`` (m/s), each of length ``m s``, and the per-arm ``A_i``."""
+    """``eps`` (m) and ``epsd`` (m/s), each of length ``m s``, the per-arm ``A_i``, and ``r_d``."""
 
     eps: np.ndarray
     epsd: np.ndarray
     translated: np.ndarray  # (s, m): A_i = f_i(q_i) - h_i
     velocities: np.ndarray  # (s, m): J_i qd_i
+    desired: np.ndarray  # (m,): r_d(t), m
 
 
 class SchemeBuilder:
@@ -167,7 +168,7 @@ class SchemeBuilder:
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start
         self.assembly_ns += end - kinematics_done
-        return snapshot, ConsensusState(eps, epsd, translated, kin.velocities)
+        return snapshot, ConsensusState(eps, epsd, translated, kin.velocities, r)
 
     def consensus_state(self, t: float, q: np.ndarray, qd: np.ndarray) -> ConsensusState:
         """``eps``, ``epsd`` and the translated positions at a state, without building the QP."""
@@ -176,7 +177,7 @@ class SchemeBuilder:
         translated = kin.positions - self._h
         LV = self.consensus
         return ConsensusState((LV @ (translated - r)).ravel(), (LV @ (kin.velocities - rd)).ravel(), translated,
-                              kin.velocities)
+                              kin.velocities, r)
 
     def cost_constant(self, qd: np.ndarray) -> float:
         """``gamma varrho^2 qd'qd / 2``: the constant of the paper's cost left out of the QP

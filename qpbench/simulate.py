@@ -10,6 +10,7 @@ passes ``simulation.divergence_error`` (m) or whose joint speed passes
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -117,11 +118,9 @@ def rollout(
     rec = {
         "step": np.arange(n_rec, dtype=np.int64),
         "t": np.full(n_rec, np.nan),
-        "position": np.full((n_rec, s, m), np.nan),
         "translated": np.full((n_rec, s, m), np.nan),
         "desired": np.full((n_rec, m), np.nan),
         "ee_velocity": np.full((n_rec, s, m), np.nan),
-        "tracking_error": np.full((n_rec, s), np.nan),
         "q": np.full((n_rec, N), np.nan),
         "qd": np.full((n_rec, N), np.nan),
         "qdd": np.full((n_rec, N), np.nan),
@@ -136,74 +135,83 @@ def rollout(
     acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
     measurement_noise = noise if noise is not None and noise.channel == "measurement" else None
     q, qd = inst.q0.copy(), inst.qd0.copy()
-    h = np.array([arm.h for arm in inst.arms])
     status, failed_step, reason = SOLVED, None, ""
     setup_time = 0
     threshold = problem.resolved["simulation"]["divergence_error"]
     speed_limit = problem.resolved["simulation"]["divergence_velocity"]
+    # The hot loop writes each step's values into the preallocated records (bound to locals) and
+    # derives positions and tracking errors once at the end.
+    r_t, r_translated, r_desired, r_velocity = rec["t"], rec["translated"], rec["desired"], rec["ee_velocity"]
+    r_q, r_qd, r_qdd, r_eps, r_epsd = rec["q"], rec["qd"], rec["qdd"], rec["eps"], rec["epsd"]
+    r_solve, r_build, r_iterations = rec["solve_time_ns"], rec["build_time_ns"], rec["iterations"]
+    r_residual, r_residual_mean = rec["kkt_residual"], rec["kkt_residual_mean"]
+    clock = time.perf_counter_ns
     recorded = 0
     for k in range(n_rec):
         t = k * tau
-        start = time.perf_counter_ns()
+        start = clock()
         if measurement_noise is None:
             qp, cs = builder.build(t, q, qd, k)
         else:
             n = measurement_noise.model.sample(t, k, 2 * N)
             qp, _ = builder.build(t, q + n[:N], qd + n[N:], k)
-        rec["build_time_ns"][k] = time.perf_counter_ns() - start
+        r_build[k] = clock() - start
         if measurement_noise is not None:
             cs = builder.consensus_state(t, q, qd)  # the true state, for the records
         setup_error = None
         if k == 0:
-            start = time.perf_counter_ns()
+            start = clock()
             setup_error = guarded_setup(backend, Dimensions.of(qp, tau), qp)
-            setup_time = time.perf_counter_ns() - start
-        r_d = builder.path.position(t)
-        rec["t"][k] = t
-        rec["translated"][k] = cs.translated
-        rec["position"][k] = cs.translated + h
-        rec["desired"][k] = r_d
-        rec["ee_velocity"][k] = cs.velocities
-        error = np.linalg.norm(cs.translated - r_d, axis=1)
-        rec["tracking_error"][k] = error
-        rec["q"][k], rec["qd"][k] = q, qd
-        rec["eps"][k], rec["epsd"][k] = cs.eps, cs.epsd
+            setup_time = clock() - start
+        r_t[k] = t
+        r_translated[k] = cs.translated
+        r_desired[k] = cs.desired
+        r_velocity[k] = cs.velocities
+        r_q[k] = q
+        r_qd[k] = qd
+        r_eps[k] = cs.eps
+        r_epsd[k] = cs.epsd
         recorded = k + 1
-        if not np.all(np.isfinite(error)) or error.max() > threshold:
-            status, failed_step = DIVERGED, k
-            reason = (f"tracking error {np.nanmax(error):.3g} m passed simulation.divergence_error "
-                      f"= {threshold} m at t = {t:.4g} s")
-            break
-        speed = float(np.max(np.abs(qd))) if qd.size else 0.0
-        if not np.isfinite(speed) or speed > speed_limit:
-            status, failed_step = DIVERGED, k
-            reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
-                      f"= {speed_limit} rad/s at t = {t:.4g} s")
-            break
+        miss = (cs.translated - cs.desired).ravel()
+        if not miss @ miss <= threshold**2:  # the sum over arms bounds each arm's error (and is NaN with it)
+            error = np.linalg.norm(cs.translated - cs.desired, axis=1)
+            if not np.all(np.isfinite(error)) or error.max() > threshold:
+                status, failed_step = DIVERGED, k
+                reason = (f"tracking error {np.nanmax(error):.3g} m passed simulation.divergence_error "
+                          f"= {threshold} m at t = {t:.4g} s")
+                break
+        if not qd @ qd <= speed_limit**2:
+            speed = float(np.max(np.abs(qd))) if qd.size else 0.0
+            if not np.isfinite(speed) or speed > speed_limit:
+                status, failed_step = DIVERGED, k
+                reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
+                          f"= {speed_limit} rad/s at t = {t:.4g} s")
+                break
         if setup_error is not None:
             status, failed_step, reason = FAILED, k, setup_error
             break
         if on_qp is not None:
             on_qp(qp)
         solution = guarded_solve(backend, qp)
-        rec["solve_time_ns"][k] = solution.solve_time_ns
+        r_solve[k] = solution.solve_time_ns
         if solution.iterations is not None:
-            rec["iterations"][k] = solution.iterations
+            r_iterations[k] = solution.iterations
         if not solution.ok:
             status, failed_step, reason = solution.status, k, solution.reason
             break
-        rec["qdd"][k] = solution.x
+        x = solution.x
+        r_qdd[k] = x
         if solution.y_eq is not None and qp.A is not None:
-            e = np.concatenate([qp.P @ solution.x + qp.q + qp.A.T @ solution.y_eq, qp.A @ solution.x - qp.b])
-            rec["kkt_residual"][k] = float(np.linalg.norm(e))
-            rec["kkt_residual_mean"][k] = float(e.mean())
-        applied = solution.x
+            r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
         if acceleration_noise is not None:
-            applied = applied + acceleration_noise.model.sample(t, k, N)
-        qd = qd + tau * applied
+            x = x + acceleration_noise.model.sample(t, k, N)
+        qd = qd + tau * x
         q = q + tau * qd
         if on_step is not None:
             on_step(k)
+    h = np.array([arm.h for arm in inst.arms])
+    rec["position"] = rec["translated"] + h
+    rec["tracking_error"] = np.linalg.norm(rec["translated"] - rec["desired"][:, None, :], axis=2)
     trimmed = {key: value[:recorded] for key, value in rec.items()}
     return Rollout(
         solver=backend.name,
@@ -219,6 +227,16 @@ def rollout(
         noise={} if noise is None else noise.spec(),
         **trimmed,
     )
+
+
+def kkt_residual(qp: QPSnapshot, x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """The 2-norm and the mean of ``Gamma zeta - Upsilon = [P x + q + A'y; A x - b]`` (the
+    residual of the equilibrium, SCHEME.md "The equilibrium"), for an equality-only QP."""
+    stationarity = qp.P @ x + qp.q + qp.A.T @ y
+    feasibility = qp.A @ x - qp.b
+    squares = float(stationarity @ stationarity + feasibility @ feasibility)
+    mean = (float(stationarity.sum()) + float(feasibility.sum())) / (len(stationarity) + len(feasibility))
+    return math.sqrt(squares), mean
 
 
 def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> Rollout:

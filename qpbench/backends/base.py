@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..errors import UnknownBackendError
-from ..qp import QPSnapshot
+from ..qp import QPSnapshot, all_finite
 
 #: Statuses a solution may carry.
 SOLVED, FAILED, DIVERGED = "solved", "failed", "diverged"
@@ -209,7 +209,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot) -> Solution:
         elif solution.x.shape != (qp.n,):
             solution.status = FAILED
             solution.reason = f"the primal has shape {solution.x.shape}, expected ({qp.n},)"
-        elif not np.all(np.isfinite(solution.x)):
+        elif not all_finite(solution.x):
             solution.status = DIVERGED
             bad = int(np.count_nonzero(~np.isfinite(solution.x)))
             solution.reason = f"the primal has {bad} NaN or inf entr{'y' if bad == 1 else 'ies'}"

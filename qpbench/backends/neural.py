@@ -40,6 +40,7 @@ first-order difference caps the four-instant formula at ``O(tau^2)``.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,7 @@ from ..activations import make_activation
 from ..noise import make_noise
 from ..qp import QPSnapshot
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+from .structured import ExactStructured
 
 DISCRETISATIONS = ("euler", "four-instant")
 
@@ -77,6 +79,20 @@ def kkt_apply(qp: QPSnapshot, zeta: np.ndarray) -> np.ndarray:
         return qp.P @ x
     theta = zeta[n:]
     return np.concatenate([qp.P @ x + qp.A.T @ theta, qp.A @ x])
+
+
+def kkt_error(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.ndarray:
+    """``e = Gamma zeta - Upsilon = [P x + A' theta + q; A x - b]`` in one pass (``P x = x`` when
+    the caller knows ``P = I``)."""
+    n = qp.n
+    x = zeta[:n]
+    Px = x if identity_P else qp.P @ x
+    if qp.A is None:
+        return Px + qp.q
+    e = np.empty_like(zeta)
+    e[:n] = Px + qp.A.T @ zeta[n:] + qp.q
+    e[n:] = qp.A @ x - qp.b
+    return e
 
 
 class _Dynamic(Backend):
@@ -112,7 +128,6 @@ class _Dynamic(Backend):
     def _reset(self) -> None:
         self._states: list[np.ndarray] = []  # s_k, s_{k-1}, s_{k-2} (newest first)
         self._previous: list[QPSnapshot] = []  # the QPs of steps k-1, k-2 (their Gamma)
-        self._upsilons: list[np.ndarray] = []
         self._tau: float | None = None
         self._structured = None
 
@@ -134,39 +149,51 @@ class _Dynamic(Backend):
     def _state_size(self, size: int) -> int:
         return size
 
-    def _rate(self, qp, Gamma_dot_zeta, Upsilon_dot, state, e, t, step) -> np.ndarray:
+    def _rate(self, qp, feedforward, state, e, t, step) -> np.ndarray:
+        """The model's ``s_dot``; ``feedforward`` is ``-Gamma_dot zeta + Upsilon_dot`` (None for a
+        model without time derivatives)."""
         raise NotImplementedError
 
+    @property
+    def _identity_P(self):
+        """The ``P`` object last found to be the identity by the structured solves (the scheme's
+        builder hands the same identity to every snapshot), or None."""
+        return None if self._structured is None else self._structured._identity_P
+
     # -- the step --------------------------------------------------------------------------
-    def _difference(self, history: list[np.ndarray], current: np.ndarray, tau: float):
-        """Backward difference of a sequence (newest value ``current``, then ``history``)."""
-        order = self.settings["difference_order"]
-        if not history:
-            return np.zeros_like(current)
-        if order == 2 and len(history) >= 2:
-            return (3.0 * current - 4.0 * history[0] + history[1]) / (2.0 * tau)
-        return (current - history[0]) / tau
+    def _feedforward(self, e: np.ndarray, zeta: np.ndarray, tau: float) -> np.ndarray:
+        """``-Gamma_dot zeta + Upsilon_dot`` by a backward difference over the QPs seen so far.
 
-    def _gamma_dot_times(self, qp: QPSnapshot, zeta: np.ndarray, tau: float) -> np.ndarray:
-        """``Gamma_dot zeta`` by the backward difference of ``Gamma_j zeta`` over the last QPs."""
-        current = kkt_apply(qp, zeta)
-        history = [kkt_apply(old, zeta) for old in self._previous]
-        return self._difference(history, current, tau)
+        Both derivatives come from the same difference, so with ``e_j = Gamma_{k-j} zeta -
+        Upsilon_{k-j}`` (the current ``zeta`` against the QP of step ``k - j``; ``e_0 = e``) the
+        term is ``-(e_0 - e_1) / tau`` (first order) or ``-(3 e_0 - 4 e_1 + e_2) / (2 tau)``
+        (second order); zero at the first step.
+        """
+        if not self._previous:
+            return np.zeros_like(e)
+        e1 = kkt_error(self._previous[0], zeta, self._previous[0].P is self._identity_P)
+        if self.settings["difference_order"] == 2 and len(self._previous) >= 2:
+            e2 = kkt_error(self._previous[1], zeta, self._previous[1].P is self._identity_P)
+            return (4.0 * e1 - 3.0 * e - e2) / (2.0 * tau)
+        return (e1 - e) / tau
 
-    def _solve_gamma(self, qp: QPSnapshot, rhs: np.ndarray) -> np.ndarray:
+    def _solve_gamma(self, qp: QPSnapshot, rhs: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``Gamma^{-1} rhs``: through the scheme's structure when the QP carries it (the same
-        algebra as ``exact-structured``), else a dense symmetric solve."""
-        from .structured import ExactStructured
-
-        if self._structured is None:
-            self._structured = ExactStructured()
-        if self._structured._applies(qp):
-            backend = self._structured
-            if not backend._ready_for(qp.structure):
-                backend._prepare_structure(qp)
-            u, w = backend.solve_kkt(qp, rhs[: qp.n], rhs[qp.n :])
-            return np.concatenate([u, w])
-        return la.solve(kkt_matrix(qp), rhs, assume_a="sym", check_finite=False)
+        algebra as ``exact-structured``), else a dense symmetric solve; written into the head of
+        ``out`` when given."""
+        structured = self._structured
+        if structured is None:
+            structured = self._structured = ExactStructured()
+        if out is None:
+            out = np.empty(len(rhs))
+        n = qp.n
+        if structured._applies(qp):
+            if not structured._ready_for(qp.structure):
+                structured._prepare_structure(qp)
+            out[:n], out[n : len(rhs)] = structured.solve_kkt(qp, rhs[:n], rhs[n:])
+        else:
+            out[: len(rhs)] = la.solve(kkt_matrix(qp), rhs, assume_a="sym", check_finite=False)
+        return out
 
     def _noise(self, t: float, step: int, size: int) -> np.ndarray | None:
         return None if self.noise is None else self.noise.sample(t, step, size)
@@ -178,22 +205,18 @@ class _Dynamic(Backend):
         if tau is None or tau <= 0:
             return Solution(None, FAILED, reason=f"{self.name} needs the control period: run it through a "
                             "rollout or replay, or set its 'period' setting (s)")
-        Upsilon = kkt_rhs(qp)  # (malformed QPs are refused by guarded_solve before they get here)
-        size = Upsilon.shape[0]
+        size = qp.n + qp.n_eq  # (malformed QPs are refused by guarded_solve before they get here)
         if not self._states:
-            zeta0 = self._solve_gamma(qp, Upsilon) if self.settings["initial"] == "exact" else np.zeros(size)
+            exact = self.settings["initial"] == "exact"
+            zeta0 = self._solve_gamma(qp, kkt_rhs(qp)) if exact else np.zeros(size)
             state = np.zeros(self._state_size(size))
             state[:size] = zeta0
             self._states = [state]
         state = self._states[0]
         zeta = state[:size]
-        e = kkt_apply(qp, zeta) - Upsilon
-        if self.uses_derivatives:
-            Gamma_dot_zeta = self._gamma_dot_times(qp, zeta, tau)
-            Upsilon_dot = self._difference(self._upsilons, Upsilon, tau)
-        else:
-            Gamma_dot_zeta = Upsilon_dot = None
-        rate = self._rate(qp, Gamma_dot_zeta, Upsilon_dot, state, e, qp.t, qp.step)
+        e = kkt_error(qp, zeta, qp.P is self._identity_P)
+        feedforward = self._feedforward(e, zeta, tau) if self.uses_derivatives else None
+        rate = self._rate(qp, feedforward, state, e, qp.t, qp.step)
         if self.settings["discretisation"] == "four-instant" and len(self._states) >= 3:
             s0, s1, s2 = self._states[:3]
             new = tau * rate + 1.5 * s0 - s1 + 0.5 * s2
@@ -201,10 +224,9 @@ class _Dynamic(Backend):
             new = state + tau * rate
         self._states = [new, *self._states[:2]]
         self._previous = [qp, *self._previous[:1]]
-        self._upsilons = [Upsilon, *self._upsilons[:1]]
         n = qp.n
         return Solution(zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None,
-                        extras={"residual": float(np.linalg.norm(e)), "residual_inf": float(np.max(np.abs(e)))})
+                        extras={"residual": math.sqrt(e @ e)})
 
     def conformance_tolerance(self) -> float | None:
         """Measured on the built-in sequences at tau = 1 ms with the default gains (relative primal
@@ -236,17 +258,19 @@ class NTZNN(_Dynamic):
     def _state_size(self, size: int) -> int:
         return 2 * size  # zeta and the integral I
 
-    def _rate(self, qp, Gamma_dot_zeta, Upsilon_dot, state, e, t, step):
+    def _rate(self, qp, feedforward, state, e, t, step):
         size = e.shape[0]
         integral = state[size:]
         alpha, beta = float(self.settings["alpha"]), float(self.settings["beta"])
         F = self.activation
         Fe = F(e)
-        bracket = -Gamma_dot_zeta + Upsilon_dot - alpha * Fe - beta * F(e + alpha * integral)
+        bracket = feedforward - alpha * Fe - beta * F(e + alpha * integral)
         noise = self._noise(t, step, size)
         if noise is not None:
             bracket = bracket + noise
-        return np.concatenate([self._solve_gamma(qp, bracket), Fe])
+        rate = np.empty(2 * size)
+        rate[size:] = Fe
+        return self._solve_gamma(qp, bracket, rate)
 
 
 class ZNN(_Dynamic):
@@ -258,8 +282,8 @@ class ZNN(_Dynamic):
     name = "znn"
     DEFAULTS = {"gamma": 70.0}
 
-    def _rate(self, qp, Gamma_dot_zeta, Upsilon_dot, state, e, t, step):
-        bracket = -Gamma_dot_zeta + Upsilon_dot - float(self.settings["gamma"]) * self.activation(e)
+    def _rate(self, qp, feedforward, state, e, t, step):
+        bracket = feedforward - float(self.settings["gamma"]) * self.activation(e)
         noise = self._noise(t, step, e.shape[0])
         if noise is not None:
             bracket = bracket + noise
@@ -279,7 +303,7 @@ class GNN(_Dynamic):
     DEFAULTS = {"gamma": 50.0}
     uses_derivatives = False
 
-    def _rate(self, qp, Gamma_dot_zeta, Upsilon_dot, state, e, t, step):
+    def _rate(self, qp, feedforward, state, e, t, step):
         rate = -float(self.settings["gamma"]) * kkt_apply(qp, self.activation(e))  # Gamma' = Gamma
         noise = self._noise(t, step, e.shape[0])
         if noise is not None:
