@@ -7,7 +7,8 @@ is a ratio against a baseline timed in the same process, on the same QP snapshot
    through ``qpsolvers.solve_problem`` (ratio at most 1.0 means the harness adds no overhead);
 2. the exact backends against ``numpy.linalg.solve`` on the assembled KKT matrix;
 3. the wall time of a full closed-loop pentagram rollout, split into kinematics (pinocchio),
-   QP assembly, solving and the rest of the loop (integration and recording);
+   QP assembly, solving and the rest of the loop (integration and recording); and one step's
+   kinematics by the team model against a loop over the arms;
 4. per-step time against the number of arms on the grid ``swarm`` family, with the fitted growth
    exponent ``d log(time) / d log(arms)``.
 
@@ -67,18 +68,28 @@ def _qpsolvers_problem(qp: QPSnapshot, solver: str) -> qpsolvers.Problem:
     return qpsolvers.Problem(conv(qp.P), qp.q, conv(qp.G), qp.h, conv(qp.A), qp.b, qp.lb, qp.ub)
 
 
-def _time_qpsolvers(solver: str, settings: dict, qps: list[QPSnapshot], warmup: int) -> dict[str, float]:
+def _time_paired(backend, solver: str, settings: dict, qps: list[QPSnapshot], period: float,
+                 warmup: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Our backend and ``qpsolvers.solve_problem`` with ``solver``, alternating on each snapshot so
+    that both see the same machine state (a slow spell of the machine hits both alike)."""
     problems = [_qpsolvers_problem(qp, solver) for qp in qps]
     kwargs = {k: v for k, v in settings.items() if k not in ("warm_start", "verbose")}
-    times = []
+    backend.setup(Dimensions.of(qps[0], period), qps[0])
+    solve, total, base = [], [], []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for k, problem in enumerate(problems):
+        for k, (qp, problem) in enumerate(zip(qps, problems)):
+            sol = guarded_solve(backend, qp)
+            if not sol.ok:
+                raise RuntimeError(f"{backend.name} failed at step {qp.step}: {sol.reason}")
             start = time.perf_counter_ns()
             qpsolvers.solve_problem(problem, solver, **kwargs)
+            elapsed = time.perf_counter_ns() - start
             if k >= warmup:
-                times.append(time.perf_counter_ns() - start)
-    return _stats(times)
+                solve.append(sol.solve_time_ns)
+                total.append(sol.solve_time_ns + sol.convert_time_ns)
+                base.append(elapsed)
+    return {**_stats(solve), "with_conversion_median_us": _stats(total)["median_us"]}, _stats(base)
 
 
 def solver_ratios(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
@@ -86,14 +97,16 @@ def solver_ratios(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
     sequence = reference_sequence(load_problem("pentagram"), steps)
     rows = []
     for entry in load_solver_config("high-accuracy", "pentagram"):
-        ours = _time_backend(entry.create(), sequence.qps, sequence.period, warmup)
-        row = {"solver": entry.label, **{f"ours_{k}": v for k, v in ours.items()}}
         twin = QPSOLVERS_TWIN.get(entry.label) or (entry.backend.split(":", 1)[1] if entry.backend.startswith("qpsolvers:") else None)
-        if twin is not None:
-            base = _time_qpsolvers(twin, entry.create().settings, sequence.qps, warmup)
-            row.update({"qpsolvers": twin, "qpsolvers_median_us": base["median_us"],
-                        "qpsolvers_p95_us": base["p95_us"], "ratio": ours["median_us"] / base["median_us"]})
-        rows.append(row)
+        if twin is None:
+            ours = _time_backend(entry.create(), sequence.qps, sequence.period, warmup)
+            rows.append({"solver": entry.label, **{f"ours_{k}": v for k, v in ours.items()}})
+            continue
+        backend = entry.create()
+        ours, base = _time_paired(backend, twin, backend.settings, sequence.qps, sequence.period, warmup)
+        rows.append({"solver": entry.label, **{f"ours_{k}": v for k, v in ours.items()}, "qpsolvers": twin,
+                     "qpsolvers_median_us": base["median_us"], "qpsolvers_p95_us": base["p95_us"],
+                     "ratio": ours["median_us"] / base["median_us"]})
     exact = next(r for r in rows if r["solver"] == "exact")["ours_median_us"]
     structured = next(r for r in rows if r["solver"] == "exact-structured")["ours_median_us"]
     for row in rows:
@@ -146,6 +159,45 @@ def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured")) -> 
     return rows
 
 
+#: Settings of the iterative solvers in measurement 4. Their default infeasibility tolerances
+#: (OSQP eps_prim_inf 1e-4, ProxQP eps_primal_inf 1e-4) certify the feasible 1024-arm grid QPs
+#: "primal infeasible" after a few iterations; with 1e-9 / 1e-12 they solve them.
+SCALING_SETTINGS = {
+    "osqp": {"eps_abs": 1e-6, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 20000,
+             "eps_prim_inf": 1e-9, "eps_dual_inf": 1e-9},
+    "proxsuite-sparse": {"eps_abs": 1e-6, "eps_rel": 0.0, "eps_primal_inf": 1e-12, "eps_dual_inf": 1e-12},
+}
+
+
+def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int = 200) -> list[dict[str, Any]]:
+    """Part of measurement 3: one step's kinematics for the whole team (the builder's
+    :class:`~qpbench.kinematics.TeamKinematics`) against a Python loop over the arms' own
+    pinocchio models, alternating on the same states; the figure that decides which one builds."""
+    rows = []
+    for s in sizes:
+        problem = load_problem("swarm", [f"arms.count={s}"])
+        inst = problem.instantiate()
+        builder = inst.builder
+        rng = np.random.default_rng(0)
+        team_ns, loop_ns = [], []
+        for _ in range(repeats):
+            q = inst.q0 + rng.uniform(-0.1, 0.1, inst.q0.size)
+            qd = rng.uniform(-0.5, 0.5, inst.q0.size)
+            start = time.perf_counter_ns()
+            builder.team.evaluate(q, qd)
+            middle = time.perf_counter_ns()
+            for arm, qi, qdi in zip(inst.arms, builder.split(q), builder.split(qd)):
+                arm.evaluate(qi, qdi)
+            end = time.perf_counter_ns()
+            team_ns.append(middle - start)
+            loop_ns.append(end - middle)
+        team, loop = _stats(team_ns[repeats // 10:]), _stats(loop_ns[repeats // 10:])
+        rows.append({"arms": s, "team_median_us": team["median_us"], "team_p95_us": team["p95_us"],
+                     "per_arm_loop_median_us": loop["median_us"], "per_arm_loop_p95_us": loop["p95_us"],
+                     "speedup": loop["median_us"] / team["median_us"]})
+    return rows
+
+
 def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
             backends: tuple[str, ...] = ("exact-structured", "exact-sparse", "osqp", "proxsuite-sparse"),
             fit_from: int = 64) -> dict[str, Any]:
@@ -159,8 +211,7 @@ def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
                for k in range(repeats + 1)]
         row = {"arms": s, "joints": inst.builder.N, "equalities": 3 * s}
         for name in backends:
-            settings = {"osqp": {"eps_abs": 1e-6, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 20000},
-                        "proxsuite-sparse": {"eps_abs": 1e-6, "eps_rel": 0.0}}.get(name, {})
+            settings = SCALING_SETTINGS.get(name, {})
             try:
                 row[name] = _time_backend(create_backend(name, **settings), qps, problem.period, 1)["median_us"]
             except RuntimeError as exc:  # a solver that fails at a size is recorded, not fatal
@@ -184,6 +235,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "solver_ratios": solver_ratios(steps, warm),
             "exact_vs_numpy": exact_vs_numpy(steps, warm),
             "rollout": rollout_split(),
+            "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
             "threads": 1,
             "packages": package_versions(),
@@ -227,6 +279,14 @@ def render_bench(results: dict[str, Any]) -> str:
         "",
         markdown_table(pd.DataFrame(results["rollout"]), ["solver", "steps", "wall_s", "kinematics_s", "assembly_s",
                                                           "solving_s", "loop_and_recording_s", "per_step_us"]),
+        "",
+        "Kinematics of one step (positions, Jacobians, drifts of every arm): the team evaluation the builder "
+        "uses (`appendModel`, a few arms per pinocchio model, batched algebra) against a loop over each arm's "
+        "own model, alternating on the same states (swarm family, grid).",
+        "",
+        markdown_table(pd.DataFrame(results["kinematics"]), ["arms", "team_median_us", "team_p95_us",
+                                                             "per_arm_loop_median_us", "per_arm_loop_p95_us",
+                                                             "speedup"]),
         "",
         "## 4. Per-step time against the number of arms (grid graph)",
         "",

@@ -113,7 +113,8 @@ def cmd_export(args) -> int:
     total = problem.steps if args.steps is None else min(args.steps, problem.steps)
     bar = _bar(total + 1, f"export {problem.name}", not args.quiet)
     with threadpool_limits(limits=args.threads):
-        manifest = export_sequence(problem, args.out, steps=args.steps, on_step=lambda k: bar.update(1))
+        manifest = export_sequence(problem, args.out, steps=args.steps, on_step=lambda k: bar.update(1),
+                                   qp_format=args.qp_format)
     bar.close()
     print(f"wrote {manifest['steps']} QPs ({manifest['variables']} variables, {manifest['equalities']} "
           f"equalities) and manifest.json to {args.out}")
@@ -260,10 +261,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-cache", action="store_true", help="rebuild the reference sequence, read and write no cache")
     run.set_defaults(func=cmd_run)
 
-    export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact backend)")
+    export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact solution)")
     common(export)
     export.add_argument("--out", required=True, help="output directory")
     export.add_argument("--steps", type=int, help="export steps 0..K only")
+    export.add_argument("--qp-format", choices=["auto", "dense", "sparse"], default="auto",
+                        help="QP files: dense (qpsolvers' Problem.save), sparse (CSC arrays), or auto "
+                             "(sparse for sparse snapshots; default)")
     export.set_defaults(func=cmd_export)
 
     rob = sub.add_parser("robustness", help="task metrics against noise amplitude, per model and channel")

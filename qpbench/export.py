@@ -1,10 +1,17 @@
-"""``qpbench export``: the QP sequence of a closed-loop run with the exact backend, on disk.
+"""``qpbench export``: the QP sequence of a closed-loop run with the exact solution, on disk.
 
 Layout of the export directory:
 
-- ``step_000000.npz``, ...: one QP per step, written by :meth:`qpsolvers.Problem.save` (dense
-  matrices, as that format stores them), so :meth:`qpsolvers.Problem.load` reads each back
-  unchanged;
+- ``step_000000.npz``, ...: one QP per step, in one of two formats (``qp_file_format`` in the
+  manifest; :func:`load_step` reads both):
+
+  - ``dense``: written by :meth:`qpsolvers.Problem.save`, which stores dense matrices, so
+    :meth:`qpsolvers.Problem.load` reads each back unchanged (the default for teams below the
+    builder's sparse threshold);
+  - ``sparse``: the same vectors, and each matrix ``M`` of ``P, A, G`` as its CSC arrays
+    ``M_data``, ``M_indices``, ``M_indptr``, ``M_shape`` (numpy ``.npz``, no pickles), so that no
+    dense ``N x N`` matrix is ever formed for a large team; a key ``qpbench_format`` names the
+    format. (qpsolvers' own ``save`` densifies, hence this format.)
 - ``states.npz``: arrays ``step``, ``t`` (s), ``q`` (rad) and ``qd`` (rad/s), one row per step, the
   state each QP was built from;
 - ``manifest.json``: the resolved problem (every parameter, the robot descriptions inline, the
@@ -19,10 +26,12 @@ from typing import Any
 
 import numpy as np
 import qpsolvers
+import scipy.sparse as sp
 
 from . import __version__
 from .atomic import write_text, write_with
 from .backends import create_backend
+from .replay import reference_backend
 from .problem import Problem, problem_from_dict
 from .qp import QPSnapshot
 from .simulate import rollout
@@ -36,25 +45,87 @@ def step_file(k: int) -> str:
     return f"step_{k:06d}.npz"
 
 
+#: Value of the ``qpbench_format`` key of a sparse QP file.
+SPARSE_FORMAT = "qpbench-csc-qp/1"
+QP_FILE_FORMATS = ("auto", "dense", "sparse")
+
+
+def save_qp_sparse(qp: QPSnapshot, handle) -> None:
+    """Write ``qp`` in the sparse format (CSC arrays per matrix) to an open binary file."""
+    arrays: dict[str, np.ndarray] = {"qpbench_format": np.array(SPARSE_FORMAT)}
+    for name in ("P", "A", "G"):
+        M = getattr(qp, name)
+        if M is None:
+            continue
+        csc = sp.csc_matrix(M)
+        arrays.update({f"{name}_data": csc.data, f"{name}_indices": csc.indices, f"{name}_indptr": csc.indptr,
+                       f"{name}_shape": np.array(csc.shape, dtype=np.int64)})
+    for name in ("q", "b", "h", "lb", "ub"):
+        value = getattr(qp, name)
+        if value is not None:
+            arrays[name] = np.asarray(value)
+    np.savez(handle, **arrays)
+
+
+def load_qp_file(path: str | Path) -> qpsolvers.Problem:
+    """A QP file of either format as a :class:`qpsolvers.Problem` (CSC matrices for the sparse
+    format). Raises ``ValueError`` naming the file when it is neither."""
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as data:
+        if "qpbench_format" not in data.files:
+            if "P" not in data.files:
+                raise ValueError(f"{path}: not a QP file (no 'P' and no 'qpbench_format' key)")
+            return qpsolvers.Problem.load(str(path))
+        found = str(data["qpbench_format"])
+        if found != SPARSE_FORMAT:
+            raise ValueError(f"{path}: unknown QP file format {found!r}; this qpbench reads {SPARSE_FORMAT!r}")
+
+        def matrix(name):
+            if f"{name}_data" not in data.files:
+                return None
+            shape = tuple(int(v) for v in data[f"{name}_shape"])
+            return sp.csc_matrix((data[f"{name}_data"], data[f"{name}_indices"], data[f"{name}_indptr"]), shape=shape)
+
+        def vector(name):
+            return data[name].copy() if name in data.files else None
+
+        return qpsolvers.Problem(matrix("P"), vector("q"), matrix("G"), vector("h"), matrix("A"), vector("b"),
+                                 vector("lb"), vector("ub"))
+
+
 def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = None,
-                    on_step=None) -> dict[str, Any]:
-    """Run ``problem`` in closed loop with the ``exact`` backend and write every QP it solves.
+                    on_step=None, qp_format: str = "auto") -> dict[str, Any]:
+    """Run ``problem`` in closed loop with the exact solution and write every QP it solves (the
+    ``exact`` backend, or ``exact-structured`` for sparse snapshots, which ``exact`` would
+    densify).
 
     Args:
         steps: export the QPs of steps ``0..steps`` only (default: the whole run).
+        qp_format: ``dense`` (qpsolvers' ``Problem.save``), ``sparse`` (CSC arrays), or ``auto``:
+            sparse when the problem's snapshots are sparse (above the builder's threshold).
     Returns:
         the manifest written.
     """
+    if qp_format not in QP_FILE_FORMATS:
+        raise ValueError(f"qp_format must be one of {list(QP_FILE_FORMATS)}, got {qp_format!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     states: dict[str, list] = {"step": [], "t": [], "q": [], "qd": []}
+    chosen: list[str] = []
 
     def save(qp: QPSnapshot) -> None:
-        exported = qp.dense().to_qpsolvers()
+        if not chosen:
+            chosen.append(("sparse" if qp.is_sparse else "dense") if qp_format == "auto" else qp_format)
+        if chosen[0] == "sparse":
+            def writer(tmp: Path) -> None:
+                with open(tmp, "wb") as handle:
+                    save_qp_sparse(qp, handle)
+        else:
+            exported = qp.dense().to_qpsolvers()
 
-        def writer(tmp: Path) -> None:
-            with open(tmp, "wb") as handle:
-                exported.save(handle)
+            def writer(tmp: Path) -> None:
+                with open(tmp, "wb") as handle:
+                    exported.save(handle)
 
         write_with(out_dir / step_file(qp.step), writer)
         states["step"].append(qp.step)
@@ -62,7 +133,9 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
         states["q"].append(qp.q_state.copy())
         states["qd"].append(qp.qd_state.copy())
 
-    result = rollout(problem, create_backend("exact"), steps=steps, on_qp=save, on_step=on_step)
+    instance = problem.instantiate()
+    result = rollout(problem, create_backend(reference_backend(instance.builder)), instance=instance, steps=steps,
+                     on_qp=save, on_step=on_step)
 
     def write_states(tmp: Path) -> None:
         with open(tmp, "wb") as handle:
@@ -73,7 +146,8 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
     manifest = {
         "format": "qpbench-qp-sequence/1",
         "qpbench": __version__,
-        "qp_file_format": "qpsolvers.Problem.save (numpy .npz)",
+        "qp_file_format": (f"sparse: {SPARSE_FORMAT} (CSC arrays, numpy .npz)" if chosen and chosen[0] == "sparse"
+                           else "dense: qpsolvers.Problem.save (numpy .npz)"),
         "problem": problem.resolved,
         "problem_hash": problem.hash,
         "seed": problem.seed,
@@ -98,8 +172,8 @@ def load_manifest(export_dir: str | Path) -> dict[str, Any]:
 
 
 def load_step(export_dir: str | Path, k: int) -> qpsolvers.Problem:
-    """Step ``k``'s QP as :meth:`qpsolvers.Problem.load` reads it."""
-    return qpsolvers.Problem.load(str(Path(export_dir) / step_file(k)))
+    """Step ``k``'s QP (either file format) as a :class:`qpsolvers.Problem`."""
+    return load_qp_file(Path(export_dir) / step_file(k))
 
 
 def load_states(export_dir: str | Path) -> dict[str, np.ndarray]:

@@ -73,8 +73,8 @@ class SumOfSines(Path):
 
     def __post_init__(self) -> None:
         # Every term k contributes sin(w_k t + phi_k) and cos(w_k t + phi_k) = sin(w_k t + phi_k
-        # + pi/2): one np.sin over 2K arguments, weighted per output row, then one product with
-        # the amplitudes gives the rows r_d - centre, rd_d, rdd_d.
+        # + pi/2): one np.sin over 2K arguments and one product with a (2K, 9) matrix of
+        # coefficients give r_d - centre, rd_d and rdd_d side by side.
         w = np.array([term.omega for term in self.terms], dtype=float)
         phase = np.array([term.phase for term in self.terms], dtype=float)
         amplitudes = np.array([term.amplitude for term in self.terms], dtype=float).reshape(-1, 3)
@@ -82,18 +82,19 @@ class SumOfSines(Path):
         weights = np.array([np.concatenate([np.ones_like(w), zero]),  # r:   a sin
                             np.concatenate([zero, w]),  # rd:  a w cos
                             np.concatenate([-w * w, zero])])  # rdd: -a w^2 sin
-        offset = np.zeros((3, 3))
-        offset[0] = self.centre
+        stacked = np.concatenate([amplitudes, amplitudes])  # (2K, 3)
+        # coefficients[j, 3 row + axis] = weights[row, j] * stacked[j, axis]
+        coefficients = (weights.T[:, :, None] * stacked[:, None, :]).reshape(len(stacked), 9)
+        offset = np.zeros(9)
+        offset[:3] = self.centre
         object.__setattr__(self, "_omega", np.concatenate([w, w]))
         object.__setattr__(self, "_phase", np.concatenate([phase, phase + math.pi / 2]))
-        object.__setattr__(self, "_weights", weights)
-        object.__setattr__(self, "_amplitudes", np.concatenate([amplitudes, amplitudes]))
+        object.__setattr__(self, "_coefficients", coefficients)
         object.__setattr__(self, "_offset", offset)
 
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        trig = np.sin(self._omega * t + self._phase)
-        r, rd, rdd = (trig * self._weights) @ self._amplitudes + self._offset
-        return r, rd, rdd
+        values = np.sin(self._omega * t + self._phase) @ self._coefficients + self._offset
+        return values[:3], values[3:6], values[6:]
 
     def spec(self) -> dict[str, Any]:
         return {

@@ -45,8 +45,16 @@ class ReferenceSequence:
         return len(self.qps)
 
 
+def reference_backend(builder) -> str:
+    """The backend that drives reference runs: ``exact``, or ``exact-structured`` when the
+    builder makes sparse snapshots (``exact`` densifies its matrices)."""
+    return "exact-structured" if builder.sparse else "exact"
+
+
 def _exact_solutions(qps: list[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
-    checker = create_backend("exact-lu")
+    """The exact solutions by an LU of the KKT matrix, independent of the rollout's Schur route:
+    dense (``exact-lu``) for dense snapshots, SuperLU (``exact-sparse``) for sparse ones."""
+    checker = create_backend("exact-sparse" if qps and qps[0].is_sparse else "exact-lu")
     xs, ys = [], []
     for qp in qps:
         sol = checker.solve(qp, checker.prepare(qp))
@@ -57,8 +65,8 @@ def _exact_solutions(qps: list[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
 
 def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: str | Path | None = None,
                        ) -> ReferenceSequence:
-    """The QPs of steps ``0..steps`` of ``problem`` in closed loop with ``exact``, with their
-    exact solutions (``exact-lu``); read from / written to ``cache_dir`` when given."""
+    """The QPs of steps ``0..steps`` of ``problem`` in closed loop with the exact solution
+    (:func:`reference_backend`), with their exact solutions (``exact-lu``); read from / written to ``cache_dir`` when given."""
     cache_file = None
     if cache_dir is not None:
         cache_file = Path(cache_dir) / "sequences" / f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz"
@@ -68,7 +76,9 @@ def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: st
             except (OSError, ValueError, KeyError):
                 pass  # a damaged cache entry is rebuilt below
     qps: list[QPSnapshot] = []
-    run = rollout(problem, create_backend("exact"), steps=steps, on_qp=qps.append, noise=None)
+    instance = problem.instantiate()
+    run = rollout(problem, create_backend(reference_backend(instance.builder)), instance=instance, steps=steps,
+                  on_qp=qps.append, noise=None)
     if not run.completed:
         raise RuntimeError(f"{problem.name}: the exact backend stopped at step {run.failed_step}: {run.reason}")
     x, y = _exact_solutions(qps)

@@ -136,7 +136,9 @@ class SchemeBuilder:
         self._h = np.array([arm.h for arm in arms])
         self._P = sp.eye(self.N, format="csc") if self.sparse else np.eye(self.N)
         self._mvn = self.gains.gamma * self.gains.varrho
-        self._assembly = _SparseAssembly(self) if self.sparse else _DenseAssembly(self)
+        # L + V as the product operand: sparse for large teams (a few nonzeros per row)
+        self._LV = sp.csr_matrix(self.consensus) if self.s > 64 else self.consensus
+        self._assembly = _Assembly(self, self.sparse)
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
 
@@ -151,11 +153,16 @@ class SchemeBuilder:
         kin = self.team.evaluate(q, qd)
         kinematics_done = time.perf_counter_ns()
         r, rd, rdd = self.path.evaluate(t)
-        LV = self.consensus
         translated = kin.positions - self._h
-        eps = (LV @ (translated - r)).ravel()
-        epsd = (LV @ (kin.velocities - rd)).ravel()
-        b = (LV @ (rdd - kin.drifts)).ravel() - g.damping * epsd - g.stiffness * eps
+        # One product with L + V for the three stacked differences (s, 3 x m).
+        stacked = np.empty((self.s, 3, self.m))
+        stacked[:, 0] = translated - r
+        stacked[:, 1] = kin.velocities - rd
+        stacked[:, 2] = rdd - kin.drifts
+        errors = (self._LV @ stacked.reshape(self.s, -1)).reshape(self.s, 3, self.m)
+        eps = errors[:, 0].ravel()
+        epsd = errors[:, 1].ravel()
+        b = errors[:, 2].ravel() - g.damping * epsd - g.stiffness * eps
         A = self._assembly.matrix(kin.jacobians)
         c = self._mvn * qd
         weight = g.omega * psi(t, self.duration)
@@ -164,7 +171,7 @@ class SchemeBuilder:
             c = c + weight * ((jr + jm) * qd + jr * jm * (q - self.q_desired))
         groups = {n: (members, kin.jacobians[n]) for n, (members, _) in self.team.groups.items()}
         snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=float(t), step=int(step), q_state=q.copy(),
-                              qd_state=qd.copy(), structure=SchemeStructure(LV, groups, self._sizes, self.m))
+                              qd_state=qd.copy(), structure=SchemeStructure(self.consensus, groups, self._sizes, self.m))
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start
         self.assembly_ns += end - kinematics_done
@@ -185,34 +192,16 @@ class SchemeBuilder:
         return 0.5 * self.gains.gamma * self.gains.varrho**2 * float(qd @ qd)
 
 
-class _DenseAssembly:
-    """``A_eq = ((L + V) kron I_m) Jb`` as a dense array: the Jacobians are scattered into a
-    block-diagonal ``Jb`` kept between steps (its zeros never change), then one product."""
+class _Assembly:
+    """``A_eq = ((L + V) kron I_m) Jb`` from the Jacobians, on the pattern of the run: block
+    ``(i, k)`` is dense where ``(L + V)_ik != 0``, and each of its entries is one product
+    ``(L + V)_ik [J_k]_rj``. The pattern is computed once; each step is one gather and one
+    product (and, for a dense matrix, one scatter into zeros). Sparse matrices are CSC with sorted
+    indices; no dense ``m s x N`` array is formed for them."""
 
-    def __init__(self, builder: SchemeBuilder) -> None:
-        m, N = builder.m, builder.N
-        self._M = np.kron(builder.consensus, np.eye(m))
-        self._Jb = np.zeros((m * builder.s, N))
-        self._slots = {}
-        for n, (members, columns) in builder.team.groups.items():
-            rows = m * members[:, None] + np.arange(m)[None, :]  # (g, m)
-            self._slots[n] = (rows[:, :, None] * N + columns[:, None, :]).ravel()  # (g, m, n) flat
-
-    def matrix(self, jacobians: dict[int, np.ndarray]) -> np.ndarray:
-        for n, slots in self._slots.items():
-            self._Jb.flat[slots] = jacobians[n].ravel()
-        return self._M @ self._Jb
-
-
-class _SparseAssembly:
-    """``A_eq`` as a CSC matrix on a pattern fixed for the run: block ``(i, k)`` is dense where
-    ``(L + V)_ik != 0``. Each stored entry is ``(L + V)_ik [J_k]_rj``, so one gather and one
-    product give the values; no dense ``m s x N`` array is formed."""
-
-    def __init__(self, builder: SchemeBuilder) -> None:
+    def __init__(self, builder: SchemeBuilder, sparse: bool) -> None:
         m, N, s = builder.m, builder.N, builder.s
         LV = builder.consensus
-        offsets = builder.offsets
         # Flat positions of each arm's Jacobian entries in the concatenation of the groups'
         # (g, m, n) arrays, in the order the groups are iterated.
         base, position = 0, {}
@@ -223,7 +212,7 @@ class _SparseAssembly:
             base += len(members) * m * n
             self._order.append(n)
         indptr, indices, coefficient, source = [0], [], [], []
-        for k in range(s):
+        for k in range(s):  # columns of arm k, in CSC order
             n = builder.sizes[k]
             talkers = np.flatnonzero(LV[:, k])  # rows i with (L + V)_ik != 0
             rows = (m * talkers[:, None] + np.arange(m)[None, :]).ravel()  # sorted
@@ -232,16 +221,28 @@ class _SparseAssembly:
                 coefficient.append(np.repeat(LV[talkers, k], m))
                 source.append(position[k] + np.tile(np.arange(m) * n + j, len(talkers)))
                 indptr.append(indptr[-1] + len(rows))
-        self._indices = np.concatenate(indices).astype(np.int32)
-        self._indptr = np.array(indptr, dtype=np.int32)
+        self.sparse = sparse
         self._coefficient = np.concatenate(coefficient)
         self._source = np.concatenate(source)
         self._shape = (m * s, N)
-        assert self._indptr[-1] == len(self._indices) and len(self._indptr) == offsets[-1] + 1
+        indices_all = np.concatenate(indices)
+        if sparse:
+            self._indices = indices_all.astype(np.int32)
+            self._indptr = np.array(indptr, dtype=np.int32)
+            self._indices.flags.writeable = False  # shared by every step's matrix
+            self._indptr.flags.writeable = False
+        else:
+            columns = np.repeat(np.arange(N), np.diff(indptr))
+            self._flat = indices_all * N + columns
 
-    def matrix(self, jacobians: dict[int, np.ndarray]) -> sp.csc_matrix:
-        values = np.concatenate([jacobians[n].ravel() for n in self._order])
-        A = sp.csc_matrix((self._coefficient * values[self._source], self._indices, self._indptr),
-                          shape=self._shape, copy=False)
+    def matrix(self, jacobians: dict[int, np.ndarray]):
+        stacked = jacobians[self._order[0]].ravel() if len(self._order) == 1 else np.concatenate(
+            [jacobians[n].ravel() for n in self._order])
+        values = self._coefficient * stacked[self._source]
+        if not self.sparse:
+            A = np.zeros(self._shape)
+            A.flat[self._flat] = values
+            return A
+        A = sp.csc_matrix((values, self._indices, self._indptr), shape=self._shape, copy=False)
         A.has_sorted_indices = True
         return A

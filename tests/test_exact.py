@@ -69,3 +69,39 @@ def test_unconstrained_qp():
     sol = create_backend("exact").solve(qp)
     assert sol.status == SOLVED
     np.testing.assert_allclose(sol.x, [-1.0, 1.0])
+
+
+@pytest.mark.parametrize("diagonal", [True, False], ids=["diagonal P (division)", "full P (Cholesky)"])
+def test_schur_route_with_any_positive_definite_P(diagonal):
+    """Both routes of ``exact`` for ``P^{-1}`` (a division when P is diagonal, potrf/potrs
+    otherwise) give the LU solution of the whole KKT matrix to 1e-12 relative."""
+    rng = np.random.default_rng(7)
+    n, p = 30, 12
+    if diagonal:
+        P = np.diag(rng.uniform(0.5, 3.0, n))
+    else:
+        B = rng.normal(size=(n, n))
+        P = B @ B.T + n * np.eye(n)
+    qp = QPSnapshot(P=P, q=rng.normal(size=n), A=rng.normal(size=(p, n)), b=rng.normal(size=p))
+    x = create_backend("exact").solve(qp).x
+    lu = create_backend("exact-lu")
+    ref = lu.solve(qp, lu.prepare(qp)).x
+    np.testing.assert_allclose(x, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
+def test_a_negative_diagonal_P_is_refused():
+    qp = QPSnapshot(P=np.diag([1.0, -1.0]), q=np.zeros(2), A=np.ones((1, 2)), b=np.ones(1))
+    sol = create_backend("exact").solve(qp)
+    assert sol.status == "failed" and "positive definite" in sol.reason
+
+
+@pytest.mark.parametrize("values, finite", [
+    ([1.0, 2.0], True), ([1.0, np.nan], False), ([np.inf, 1.0], False), ([-np.inf, np.inf], False),
+    ([1e200, -1e200], True),  # the sum of squares overflows: decided entry by entry
+    ([], True),
+])
+def test_all_finite(values, finite):
+    from qpbench.qp import all_finite
+
+    assert all_finite(np.array(values, dtype=float)) is finite
+    assert all_finite(np.array(values, dtype=float).reshape(-1, 1)) is finite

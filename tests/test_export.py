@@ -87,3 +87,35 @@ def test_qp_solvers_agree_with_the_exact_backend(exported, solver):
             solution = qpsolvers.solve_problem(problem, solver, **SOLVERS[solver])
         assert solution.found, f"{solver} found no solution at step {k}"
         assert np.abs(solution.x - reference).max() <= 1e-6, (solver, k)
+
+
+def test_sparse_export_round_trip(tmp_path):
+    """A sparse team exports CSC arrays (no dense N x N matrix) that load back as the same QP:
+    the matrices equal the rebuilt step's exactly, and the manifest names the format."""
+    import scipy.sparse as sp
+
+    from qpbench.export import SPARSE_FORMAT
+
+    problem = load_problem("swarm", ["arms.count=36"])
+    manifest = export_sequence(problem, tmp_path, steps=2)
+    assert SPARSE_FORMAT in manifest["qp_file_format"]
+    with np.load(tmp_path / step_file(1)) as data:
+        assert "P" not in data.files and "A_data" in data.files
+    loaded = load_step(tmp_path, 1)
+    rebuilt = rebuild_step(tmp_path, 1)
+    assert sp.issparse(loaded.P) and sp.issparse(loaded.A)
+    assert (loaded.A != rebuilt.A).nnz == 0 and (loaded.P != rebuilt.P).nnz == 0
+    np.testing.assert_array_equal(loaded.q, rebuilt.q)
+    np.testing.assert_array_equal(loaded.b, rebuilt.b)
+
+
+def test_a_file_that_is_not_a_qp_is_named(tmp_path):
+    from qpbench.export import load_qp_file
+
+    bad = tmp_path / "step_000000.npz"
+    np.savez(bad, something=np.zeros(2))
+    with pytest.raises(ValueError, match="step_000000.npz: not a QP file"):
+        load_qp_file(bad)
+    np.savez(bad, qpbench_format=np.array("other/9"))
+    with pytest.raises(ValueError, match="unknown QP file format 'other/9'"):
+        load_qp_file(bad)

@@ -81,3 +81,31 @@ def test_cost_grows_linearly_with_the_team():
         times.append(np.median(samples))
     exponent = np.polyfit(np.log(sizes), np.log(times), 1)[0]
     assert exponent < 1.5, (sizes, times, exponent)
+
+
+@pytest.mark.parametrize("count, m", [(8, 3), (20, 4), (64, 3), (300, 3), (40, 4)])
+def test_block_solves_agree_with_numpy(count, m):
+    """Every way SPDBlocks solves (block-diagonal dposv, the closed-form 3 x 3 Cholesky,
+    numpy's batched solve) agrees with numpy.linalg.solve to 1e-12 relative on well-conditioned
+    blocks like J_i J_i' (a rank-deficient Jacobian's block is singular), and reports a singular
+    block as LinAlgError."""
+    from qpbench.backends.structured import SPDBlocks
+
+    rng = np.random.default_rng(count)
+    J = rng.normal(size=(count, m, 6))
+    matrices = J @ J.transpose(0, 2, 1)
+    rhs = rng.normal(size=(count, m))
+    blocks = SPDBlocks(count, m)
+    expected = np.linalg.solve(matrices, rhs[:, :, None])[:, :, 0]
+    np.testing.assert_allclose(blocks.solve(matrices, rhs), expected, rtol=1e-12, atol=1e-12)
+    singular = matrices.copy()
+    singular[count // 2] = 0.0  # the block of a Jacobian that lost every direction
+    with pytest.raises(np.linalg.LinAlgError):
+        blocks.solve(singular, rhs)
+
+
+def test_every_block_solver_mode_is_used():
+    from qpbench.backends.structured import SPDBlocks
+
+    assert {SPDBlocks(8, 3).mode, SPDBlocks(64, 3).mode, SPDBlocks(40, 4).mode} == {
+        "block-diagonal", "closed-form", "batched"}

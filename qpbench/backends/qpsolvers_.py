@@ -1,4 +1,4 @@
-"""Any solver qpsolvers finds installed, through ``qpsolvers.solve_problem``: ``qpsolvers:<name>``.
+"""Any solver qpsolvers finds installed, as ``qpsolvers.solve_problem`` calls it: ``qpsolvers:<name>``.
 
 This is the breadth backend: one uniform call per step, no setup reuse (qpsolvers sets each
 solver up per call, as its users would). With ``warm_start = true`` the previous primal is passed
@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import qpsolvers
 import scipy.sparse as sp
+from qpsolvers.solvers import solve_function
 
 from ..errors import UnknownBackendError
 from ..qp import QPSnapshot
@@ -45,6 +46,8 @@ class QPSolversBackend(Backend):
         self.solver = solver
         self.name = f"qpsolvers:{solver}"
         self._solver_options = {k: v for k, v in settings.items() if k != "warm_start"}
+        self._verbose = bool(self._solver_options.get("verbose", False))
+        self._call_options = {k: v for k, v in self._solver_options.items() if k != "verbose"}
         super().__init__(**{k: v for k, v in settings.items() if k == "warm_start"})
         self.settings.update(self._solver_options)
         self._previous: np.ndarray | None = None
@@ -58,25 +61,34 @@ class QPSolversBackend(Backend):
         return f"qpsolvers {qpsolvers.__version__}, {dist} {solver_version}"
 
     def prepare(self, qp: QPSnapshot) -> qpsolvers.Problem:
+        """The :class:`qpsolvers.Problem` in the solver's format, checked as ``solve_problem``
+        checks it (``Problem.check_constraints``): the conversion, timed apart from the solve."""
         dense = self.solver in qpsolvers.dense_solvers and self.solver not in qpsolvers.sparse_solvers
         convert = _dense if dense else _csc
-        return qpsolvers.Problem(convert(qp.P), qp.q, convert(qp.G), qp.h, convert(qp.A), qp.b, qp.lb, qp.ub)
+        problem = qpsolvers.Problem(convert(qp.P), qp.q, convert(qp.G), qp.h, convert(qp.A), qp.b, qp.lb, qp.ub)
+        problem.check_constraints()
+        return problem
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         problem = prepared if prepared is not None else self.prepare(qp)
         initvals = self._previous if self.settings["warm_start"] else None
-        result = qpsolvers.solve_problem(problem, self.solver, initvals=initvals, **self._solver_options)
-        if not result.found or result.x is None:
+        # What qpsolvers.solve_problem does after its check (done in prepare): the solver's own
+        # <solver>_solve_problem function, from qpsolvers' table of them.
+        result = solve_function[self.solver](problem, initvals=initvals, verbose=self._verbose, **self._call_options)
+        x = result.x
+        if x is None or not result.found:
             return Solution(None, FAILED, reason=f"{self.name} found no solution")
-        self._previous = np.array(result.x)
-        iterations = result.extras.get("iter") if isinstance(result.extras, dict) else None
-        def dual(y, present):  # qpsolvers gives empty arrays for absent constraints
-            return np.asarray(y) if present and y is not None and np.size(y) else None
-
-        return Solution(np.array(result.x), y_eq=dual(result.y, qp.A is not None),
-                        y_ineq=dual(result.z, qp.G is not None),
-                        y_box=dual(result.z_box, qp.lb is not None or qp.ub is not None),
+        self._previous = x
+        extras = result.extras
+        iterations = extras.get("iter") if isinstance(extras, dict) else None
+        return Solution(x.copy(), y_eq=_dual(result.y, qp.A is not None), y_ineq=_dual(result.z, qp.G is not None),
+                        y_box=_dual(result.z_box, qp.lb is not None or qp.ub is not None),
                         iterations=int(iterations) if isinstance(iterations, (int, np.integer)) else None)
+
+
+def _dual(y, present: bool):
+    """A dual vector, or None for absent constraints (qpsolvers gives empty arrays for them)."""
+    return y if present and y is not None and y.size else None
 
 
 def _dense(M):

@@ -116,7 +116,8 @@ class SPDBlocks:
       :func:`_cholesky3_solve`, thirty array operations whatever ``G``;
     - otherwise numpy's batched solve.
 
-    Raises ``LinAlgError`` when a block is not positive definite.
+    Raises ``LinAlgError`` when a block is singular (the two Cholesky modes: not positive
+    definite).
     """
 
     def __init__(self, count: int, m: int) -> None:

@@ -1,0 +1,71 @@
+"""The whole-team pinocchio evaluation (one model per few arms, batched Jacobians and drifts)
+against the per-arm evaluation, and the fixed-pattern assembly of ``A_eq`` against the dense one."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from qpbench.kinematics import TeamKinematics
+from qpbench.problem import builtin_problem_names, load_problem
+
+MIXED = ["arms.count=6", 'arms.robot=["ur5", "three-axis", "ur5", "three-axis", "three-axis", "ur5"]',
+         'path.kind="circle"', "path.centre=[0.1, -0.1, 0.08]", "path.radius=0.05", "path.omega=0.6",
+         "arms.base_rpy=[0, 0, 0]", "arms.offset=[0.05, 0.1, 0.0]"]
+CASES = [(name, []) for name in builtin_problem_names()] + [("swarm", MIXED)]
+IDS = [name for name in builtin_problem_names()] + ["swarm-mixed"]
+
+
+@pytest.mark.parametrize("name, overrides", CASES, ids=IDS)
+def test_team_matches_each_arm(name, overrides):
+    """Positions, Jacobians, ``J qd`` and drifts ``Jd qd`` of every arm agree with the arm's own
+    pinocchio model (frame Jacobian and classical acceleration in LOCAL_WORLD_ALIGNED) to 1e-12
+    of their scale: the batched formulas are exact, so only round-off may differ."""
+    inst = load_problem(name, overrides).instantiate()
+    team = inst.builder.team
+    rng = np.random.default_rng(3)
+    q = inst.q0 + rng.uniform(-0.4, 0.4, inst.q0.size)
+    qd = rng.uniform(-2.0, 2.0, inst.q0.size)
+    state = team.evaluate(q, qd)
+    split_q, split_qd = inst.builder.split(q), inst.builder.split(qd)
+    slots = {int(i): (n, k) for n, (members, _) in team.groups.items() for k, i in enumerate(members)}
+    for i, arm in enumerate(inst.arms):
+        ref = arm.evaluate(split_q[i], split_qd[i])
+        n, k = slots[i]
+        scale = max(1.0, np.abs(ref.drift).max())
+        np.testing.assert_allclose(state.positions[i], ref.position, atol=1e-12)
+        np.testing.assert_allclose(state.jacobians[n][k], ref.jacobian, atol=1e-12)
+        np.testing.assert_allclose(state.velocities[i], ref.jacobian @ split_qd[i], atol=1e-12)
+        np.testing.assert_allclose(state.drifts[i], ref.drift, atol=1e-12 * scale)
+
+
+def test_large_teams_are_split_into_bounded_models():
+    """pinocchio's Data holds dense nv x nv matrices, so 64 UR5s (384 joints) become models of
+    at most CHUNK_JOINTS joints, whose joints tile the team's in order."""
+    inst = load_problem("swarm").instantiate()
+    team = inst.builder.team
+    assert len(team.chunks) > 1
+    assert all(model.nv <= TeamKinematics.CHUNK_JOINTS for model, *_ in team.chunks)
+    starts = [joints.start for *_, joints, _ in team.chunks]
+    stops = [joints.stop for *_, joints, _ in team.chunks]
+    assert starts[0] == 0 and stops[-1] == inst.builder.N and starts[1:] == stops[:-1]
+
+
+@pytest.mark.parametrize("overrides", [[], MIXED], ids=["grid-64", "mixed"])
+def test_sparse_assembly_equals_the_dense_one(overrides):
+    """The CSC ``A_eq`` on its fixed pattern has the dense ``((L+V) kron I) Jb`` values exactly
+    (each entry is one product), sorted indices, and no dense matrix behind it."""
+    problem_sparse = load_problem("swarm", overrides + ['simulation.matrix_format="sparse"'])
+    problem_dense = load_problem("swarm", overrides + ['simulation.matrix_format="dense"'])
+    sparse_inst, dense_inst = problem_sparse.instantiate(), problem_dense.instantiate()
+    rng = np.random.default_rng(0)
+    qd = rng.uniform(-0.5, 0.5, sparse_inst.q0.size)
+    qp_s, _ = sparse_inst.builder.build(0.2, sparse_inst.q0, qd)
+    qp_d, _ = dense_inst.builder.build(0.2, dense_inst.q0, qd)
+    assert sp.issparse(qp_s.A) and sp.issparse(qp_s.P) and not sp.issparse(qp_d.A)
+    assert qp_s.A.format == "csc" and qp_s.A.has_sorted_indices
+    np.testing.assert_array_equal(qp_s.A.toarray(), qp_d.A)
+    np.testing.assert_array_equal(qp_s.b, qp_d.b)
+    np.testing.assert_array_equal(qp_s.q, qp_d.q)
+    # the stored pattern is the structural one: blocks (i, k) with (L + V)_ik != 0
+    LV = problem_sparse.topology().consensus
+    assert qp_s.A.nnz == sum(3 * sparse_inst.builder.sizes[k] for i, k in zip(*np.nonzero(LV)))
