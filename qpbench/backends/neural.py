@@ -128,6 +128,8 @@ class _Dynamic(Backend):
     def _reset(self) -> None:
         self._states: list[np.ndarray] = []  # s_k, s_{k-1}, s_{k-2} (newest first)
         self._previous: list[QPSnapshot] = []  # the QPs of steps k-1, k-2 (their Gamma)
+        self._last_error: np.ndarray | None = None  # e_{k-1}
+        self._last_image: np.ndarray | None = None  # Gamma_{k-1} zeta_dot_{k-1} after an Euler step
         self._tau: float | None = None
         self._structured = None
 
@@ -149,9 +151,10 @@ class _Dynamic(Backend):
     def _state_size(self, size: int) -> int:
         return size
 
-    def _rate(self, qp, feedforward, state, e, t, step) -> np.ndarray:
-        """The model's ``s_dot``; ``feedforward`` is ``-Gamma_dot zeta + Upsilon_dot`` (None for a
-        model without time derivatives)."""
+    def _rate(self, qp, feedforward, state, e, t, step) -> tuple[np.ndarray, np.ndarray | None]:
+        """The model's ``s_dot`` and ``Gamma zeta_dot`` (the bracket it solved with, None when the
+        model does not solve with ``Gamma``); ``feedforward`` is ``-Gamma_dot zeta + Upsilon_dot``
+        (None for a model without time derivatives)."""
         raise NotImplementedError
 
     @property
@@ -167,12 +170,18 @@ class _Dynamic(Backend):
         Both derivatives come from the same difference, so with ``e_j = Gamma_{k-j} zeta -
         Upsilon_{k-j}`` (the current ``zeta`` against the QP of step ``k - j``; ``e_0 = e``) the
         term is ``-(e_0 - e_1) / tau`` (first order) or ``-(3 e_0 - 4 e_1 + e_2) / (2 tau)``
-        (second order); zero at the first step.
+        (second order); zero at the first step. After an Euler step ``zeta = zeta_{k-1} + tau
+        zeta_dot_{k-1}``, so ``e_1 = e_{k-1} + tau Gamma_{k-1} zeta_dot_{k-1}``, and ``Gamma_{k-1}
+        zeta_dot_{k-1}`` is the bracket the last step solved with: no product with the old QP.
         """
         if not self._previous:
             return np.zeros_like(e)
-        e1 = kkt_error(self._previous[0], zeta, self._previous[0].P is self._identity_P)
-        if self.settings["difference_order"] == 2 and len(self._previous) >= 2:
+        order = self.settings["difference_order"]
+        if order == 1 and self._last_image is not None and len(self._last_image) == len(e):
+            e1 = self._last_error + tau * self._last_image
+        else:
+            e1 = kkt_error(self._previous[0], zeta, self._previous[0].P is self._identity_P)
+        if order == 2 and len(self._previous) >= 2:
             e2 = kkt_error(self._previous[1], zeta, self._previous[1].P is self._identity_P)
             return (4.0 * e1 - 3.0 * e - e2) / (2.0 * tau)
         return (e1 - e) / tau
@@ -216,12 +225,14 @@ class _Dynamic(Backend):
         zeta = state[:size]
         e = kkt_error(qp, zeta, qp.P is self._identity_P)
         feedforward = self._feedforward(e, zeta, tau) if self.uses_derivatives else None
-        rate = self._rate(qp, feedforward, state, e, qp.t, qp.step)
+        rate, image = self._rate(qp, feedforward, state, e, qp.t, qp.step)
+        self._last_error, self._last_image = e, None
         if self.settings["discretisation"] == "four-instant" and len(self._states) >= 3:
             s0, s1, s2 = self._states[:3]
             new = tau * rate + 1.5 * s0 - s1 + 0.5 * s2
         else:
             new = state + tau * rate
+            self._last_image = image  # Gamma_k (zeta_{k+1} - zeta_k) / tau, for the next step
         self._states = [new, *self._states[:2]]
         self._previous = [qp, *self._previous[:1]]
         n = qp.n
@@ -270,7 +281,7 @@ class NTZNN(_Dynamic):
             bracket = bracket + noise
         rate = np.empty(2 * size)
         rate[size:] = Fe
-        return self._solve_gamma(qp, bracket, rate)
+        return self._solve_gamma(qp, bracket, rate), bracket
 
 
 class ZNN(_Dynamic):
@@ -287,7 +298,7 @@ class ZNN(_Dynamic):
         noise = self._noise(t, step, e.shape[0])
         if noise is not None:
             bracket = bracket + noise
-        return self._solve_gamma(qp, bracket)
+        return self._solve_gamma(qp, bracket), bracket
 
 
 class GNN(_Dynamic):
@@ -308,4 +319,4 @@ class GNN(_Dynamic):
         noise = self._noise(t, step, e.shape[0])
         if noise is not None:
             rate = rate + self._solve_gamma(qp, noise)
-        return rate
+        return rate, None

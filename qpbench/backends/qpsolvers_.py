@@ -18,7 +18,7 @@ from qpsolvers.solvers import solve_function
 
 from ..errors import UnknownBackendError
 from ..qp import QPSnapshot
-from .base import FAILED, Backend, Capabilities, Solution
+from .base import FAILED, SOLVED, Backend, Capabilities, Solution
 
 #: The distribution behind each qpsolvers solver name, for version records.
 DISTRIBUTIONS = {"proxqp": "proxsuite", "highs": "highspy", "jaxopt_osqp": "jaxopt", "pyqpmad": "pyqpmad",
@@ -78,17 +78,18 @@ class QPSolversBackend(Backend):
         x = result.x
         if x is None or not result.found:
             return Solution(None, FAILED, reason=f"{self.name} found no solution")
-        self._previous = x
+        self._previous = x  # (the solver's own array: nothing writes into a solution's x)
         extras = result.extras
-        iterations = extras.get("iter") if isinstance(extras, dict) else None
-        return Solution(x.copy(), y_eq=_dual(result.y, qp.A is not None), y_ineq=_dual(result.z, qp.G is not None),
-                        y_box=_dual(result.z_box, qp.lb is not None or qp.ub is not None),
-                        iterations=int(iterations) if isinstance(iterations, (int, np.integer)) else None)
+        iterations = extras.get("iter") if extras else None
+        return Solution(x, SOLVED, _dual(result.y, qp.A), _dual(result.z, qp.G),
+                        None if qp.lb is None and qp.ub is None else _dual(result.z_box, True),
+                        int(iterations) if isinstance(iterations, (int, np.integer)) else None)
 
 
-def _dual(y, present: bool):
-    """A dual vector, or None for absent constraints (qpsolvers gives empty arrays for them)."""
-    return y if present and y is not None and y.size else None
+def _dual(y, constraint) -> np.ndarray | None:
+    """A dual vector, or None when its constraint is absent (``constraint is None``; qpsolvers
+    gives empty arrays for those)."""
+    return y if constraint is not None and y is not None and y.size else None
 
 
 def _dense(M):
