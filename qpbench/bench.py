@@ -38,6 +38,9 @@ from .replay import reference_sequence
 from .simulate import rollout
 from .solver_config import load_solver_config
 
+#: The dynamic solvers, timed with the high-accuracy settings and with their defaults.
+DYNAMIC = ("ntznn", "znn", "gnn")
+
 #: Our backend label -> the qpsolvers solver it wraps.
 QPSOLVERS_TWIN = {"osqp": "osqp", "osqp-cold": "osqp", "clarabel": "clarabel", "proxsuite": "proxqp",
                   "proxsuite-cold": "proxqp", "proxsuite-sparse": "proxqp"}
@@ -107,6 +110,9 @@ def solver_ratios(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
         rows.append({"solver": entry.label, **{f"ours_{k}": v for k, v in ours.items()}, "qpsolvers": twin,
                      "qpsolvers_median_us": base["median_us"], "qpsolvers_p95_us": base["p95_us"],
                      "ratio": ours["median_us"] / base["median_us"]})
+    for name in DYNAMIC:  # the paper's discretisation (Euler, first-order differences) as well
+        ours = _time_backend(create_backend(name), sequence.qps, sequence.period, warmup)
+        rows.append({"solver": f"{name} (defaults)", **{f"ours_{k}": v for k, v in ours.items()}})
     exact = next(r for r in rows if r["solver"] == "exact")["ours_median_us"]
     structured = next(r for r in rows if r["solver"] == "exact-structured")["ours_median_us"]
     for row in rows:
@@ -140,23 +146,25 @@ def exact_vs_numpy(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]
     return rows
 
 
-def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured")) -> list[dict[str, Any]]:
-    """Measurement 3: a full 20 s pentagram rollout, wall time and where it goes."""
+def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), repeats: int = 3) -> list[dict[str, Any]]:
+    """Measurement 3: a full 20 s pentagram rollout, wall time and where it goes (the run with the
+    median wall time of ``repeats``, the backends taking turns)."""
     problem = load_problem("pentagram")
-    rows = []
-    for name in backends:
-        instance = problem.instantiate()
-        builder = instance.builder
-        start = time.perf_counter_ns()
-        run = rollout(problem, create_backend(name), instance=instance)
-        wall = time.perf_counter_ns() - start
-        solving = int(run.solve_time_ns.sum())
-        kin, asm = builder.kinematics_ns, builder.assembly_ns
-        rows.append({"solver": name, "steps": len(run.t), "wall_s": wall / 1e9, "kinematics_s": kin / 1e9,
-                     "assembly_s": asm / 1e9, "solving_s": solving / 1e9,
-                     "loop_and_recording_s": (wall - kin - asm - solving) / 1e9,
-                     "per_step_us": wall / len(run.t) / 1e3})
-    return rows
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in backends}
+    for _ in range(repeats):
+        for name in backends:
+            instance = problem.instantiate()
+            builder = instance.builder
+            start = time.perf_counter_ns()
+            run = rollout(problem, create_backend(name), instance=instance)
+            wall = time.perf_counter_ns() - start
+            solving = int(run.solve_time_ns.sum())
+            kin, asm = builder.kinematics_ns, builder.assembly_ns
+            runs[name].append({"solver": name, "steps": len(run.t), "wall_s": wall / 1e9, "kinematics_s": kin / 1e9,
+                               "assembly_s": asm / 1e9, "solving_s": solving / 1e9,
+                               "loop_and_recording_s": (wall - kin - asm - solving) / 1e9,
+                               "per_step_us": wall / len(run.t) / 1e3, "repeats": repeats})
+    return [sorted(rows, key=lambda r: r["wall_s"])[len(rows) // 2] for rows in runs.values()]
 
 
 #: Settings of the iterative solvers in measurement 4. Their default infeasibility tolerances
@@ -234,7 +242,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "timer_overhead_ns": timer_overhead_ns(),
             "solver_ratios": solver_ratios(steps, warm),
             "exact_vs_numpy": exact_vs_numpy(steps, warm),
-            "rollout": rollout_split(),
+            "rollout": rollout_split(repeats=1 if quick else 3),
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
             "threads": 1,
@@ -245,6 +253,42 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
     write_text(out.with_suffix(".json"), json.dumps(results, indent=2) + "\n")
     write_text(out.with_suffix(".md"), render_bench(results))
     return results
+
+
+def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The speed targets of qpbench's own machinery, each with the figure measured and whether it
+    is met (from the results, so that a re-run updates them)."""
+    solves = {r["solver"]: r for r in results["solver_ratios"]}
+    numpy_rows = {r["solver"]: r for r in results["exact_vs_numpy"]}
+    rollout_exact = next(r for r in results["rollout"] if r["solver"] == "exact")
+    table = results["scaling"]["table"]
+    at_1024 = next((r.get("exact-structured") for r in table if r["arms"] == 1024), None)
+    exponent = results["scaling"]["exponents"].get("exact-structured")
+    rows = [
+        ("exact-structured per step, 8-arm pentagram", "<= 10 us", solves["exact-structured"]["ours_median_us"],
+         "us", lambda v: v <= 10.0),
+        ("exact-structured speed-up over numpy.linalg.solve on the KKT", ">= 4", numpy_rows["exact-structured"]["speedup"],
+         "x", lambda v: v >= 4.0),
+        ("full 20 s pentagram rollout, exact backend, recording included", "<= 0.5 s", rollout_exact["wall_s"], "s",
+         lambda v: v <= 0.5),
+        ("exact-structured per step at 1024 arms", "<= 1 ms", None if at_1024 is None else at_1024 / 1e3, "ms",
+         lambda v: v <= 1.0),
+        (f"exact-structured growth exponent from {results['scaling']['fit_from']} arms", "<= 1.1", exponent, "",
+         lambda v: v <= 1.1),
+    ]
+    for name, row in solves.items():
+        if name.split(" ")[0] in DYNAMIC:
+            rows.append((f"{name} per step against exact", "<= 1.5x", row["vs_exact"], "x", lambda v: v <= 1.5))
+    for name, row in solves.items():
+        if row.get("ratio") is not None and np.isfinite(row["ratio"]):
+            rows.append((f"{name} against qpsolvers.solve_problem ({row['qpsolvers']})", "<= 1.0", row["ratio"], "x",
+                         lambda v: v <= 1.0))
+    out = []
+    for what, target, value, unit, check in rows:
+        measured = "not measured" if value is None else f"{value:.3g} {unit}".strip()
+        out.append({"target": what, "wanted": target, "measured": measured,
+                    "met": "–" if value is None else ("yes" if check(value) else "no")})
+    return out
 
 
 def render_bench(results: dict[str, Any]) -> str:
@@ -261,12 +305,18 @@ def render_bench(results: dict[str, Any]) -> str:
         f"BLAS and every solver; timer overhead {results['timer_overhead_ns']:.0f} ns per reading. Medians and "
         "95th percentiles in microseconds over warmed-up repeats; ratios against baselines timed in the same process.",
         "",
+        "## Targets",
+        "",
+        markdown_table(pd.DataFrame(targets(results)), ["target", "wanted", "measured", "met"]),
+        "",
         "## 1. Per-step solve time on the pentagram sequence, against qpsolvers",
         "",
         "`ratio` = our median solve / the median of `qpsolvers.solve_problem` with the same solver and settings on "
         "the same snapshots (at most 1.0: the harness adds no overhead; native setup reuse and warm starts make it "
         "smaller). `with_conversion` adds our QP conversion, timed apart. `vs_exact`, `vs_exact_structured`: "
-        "ratio to those backends' medians.",
+        "ratio to those backends' medians. Every backend runs with the high-accuracy configuration (for the "
+        "dynamic solvers: the four-instant formula with second-order differences); the `(defaults)` rows are "
+        "the dynamic solvers with their defaults (Euler, first-order differences: the paper's model).",
         "",
         markdown_table(ratios, ["solver", "ours_median_us", "ours_p95_us", "ours_with_conversion_median_us",
                                 "qpsolvers", "qpsolvers_median_us", "ratio", "vs_exact", "vs_exact_structured"]),
@@ -276,6 +326,8 @@ def render_bench(results: dict[str, Any]) -> str:
         markdown_table(pd.DataFrame(results["exact_vs_numpy"]), ["solver", "median_us", "p95_us", "speedup"]),
         "",
         "## 3. A full closed-loop pentagram rollout (20 s at 1 ms, 8 arms)",
+        "",
+        f"The run with the median wall time of {results['rollout'][0].get('repeats', 1)}, the backends taking turns.",
         "",
         markdown_table(pd.DataFrame(results["rollout"]), ["solver", "steps", "wall_s", "kinematics_s", "assembly_s",
                                                           "solving_s", "loop_and_recording_s", "per_step_us"]),

@@ -55,3 +55,18 @@ def test_one_second_pentagram_rollout(benchmark):
     instance = problem.instantiate()
     benchmark.group = "rollout"
     benchmark.pedantic(lambda: rollout(problem, create_backend("exact"), instance=instance), rounds=3, iterations=1)
+
+
+@pytest.mark.parametrize("arms", [8, 64, 256])
+@pytest.mark.parametrize("how", ["team", "per-arm"])
+def test_kinematics(benchmark, arms, how):
+    """One step's kinematics of every arm: the builder's team model against the arms' own models."""
+    inst = load_problem("swarm", [f"arms.count={arms}"]).instantiate()
+    builder = inst.builder
+    q, qd = inst.q0, np.full(inst.q0.size, 0.1)
+    benchmark.group = f"kinematics, {arms} arms"
+    if how == "team":
+        benchmark(builder.team.evaluate, q, qd)
+    else:
+        pairs = list(zip(inst.arms, builder.split(q), builder.split(qd)))
+        benchmark(lambda: [arm.evaluate(qi, qdi) for arm, qi, qdi in pairs])

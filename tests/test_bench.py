@@ -1,0 +1,50 @@
+"""``qpbench bench``: it runs end to end and writes its tables, and its targets table follows the
+figures it measured (nothing here asserts a time)."""
+
+import json
+
+from qpbench.bench import kinematics_comparison, render_bench, run_bench, targets
+
+
+def _results(structured_us=9.0, rollout_s=0.4, at_1024_us=900.0, exponent=1.05, ntznn=1.2, ratio=0.98):
+    return {
+        "solver_ratios": [
+            {"solver": "exact", "ours_median_us": 20.0, "vs_exact": 1.0},
+            {"solver": "exact-structured", "ours_median_us": structured_us, "vs_exact": structured_us / 20},
+            {"solver": "ntznn", "ours_median_us": 20 * ntznn, "vs_exact": ntznn},
+            {"solver": "qpsolvers:daqp", "ours_median_us": 25.0, "vs_exact": 1.25, "qpsolvers": "daqp",
+             "ratio": ratio},
+        ],
+        "exact_vs_numpy": [{"solver": "exact-structured", "speedup": 40.0 / structured_us}],
+        "rollout": [{"solver": "exact", "wall_s": rollout_s}],
+        "scaling": {"table": [{"arms": 64, "exact-structured": 60.0}]
+                    + ([{"arms": 1024, "exact-structured": at_1024_us}] if at_1024_us else []),
+                    "exponents": {"exact-structured": exponent}, "fit_from": 64},
+    }
+
+
+def test_targets_are_judged_from_the_measurements():
+    met = {row["target"]: row["met"] for row in targets(_results())}
+    assert set(met.values()) == {"yes"}
+    missed = {row["target"]: row for row in targets(_results(structured_us=14.0, rollout_s=2.4, at_1024_us=None,
+                                                              exponent=1.3, ntznn=1.9, ratio=1.03))}
+    assert missed["exact-structured per step, 8-arm pentagram"]["measured"] == "14 us"
+    assert missed["exact-structured per step at 1024 arms"]["met"] == "–"
+    assert [row["met"] for name, row in missed.items() if "1024" not in name] == ["no"] * (len(missed) - 1)
+
+
+def test_kinematics_comparison_measures_both_ways():
+    (row,) = kinematics_comparison((4,), repeats=10)
+    assert row["arms"] == 4 and row["team_median_us"] > 0 and row["per_arm_loop_median_us"] > 0
+
+
+def test_quick_bench_writes_its_tables(tmp_path):
+    results = run_bench(tmp_path / "bench", quick=True)
+    text = (tmp_path / "bench.md").read_text()
+    for heading in ("## Targets", "## 1.", "## 2.", "## 3.", "## 4."):
+        assert heading in text
+    saved = json.loads((tmp_path / "bench.json").read_text())
+    assert saved["threads"] == 1 and "numpy" in saved["packages"] and saved["machine"]["cpu_count"] >= 1
+    assert render_bench(saved) == text
+    assert {row["solver"] for row in results["rollout"]} == {"exact", "exact-structured"}
+    assert all(row["steps"] == 20001 for row in results["rollout"])
