@@ -285,7 +285,10 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                          lambda v: v <= 1.0))
     out = []
     for what, target, value, unit, check in rows:
-        measured = "not measured" if value is None else f"{value:.3g} {unit}".strip()
+        if value is None:
+            measured = "not measured"
+        else:  # ratios near their bound need the third decimal
+            measured = f"{value:.3f} x" if unit == "x" else f"{value:.3g} {unit}".strip()
         out.append({"target": what, "wanted": target, "measured": measured,
                     "met": "–" if value is None else ("yes" if check(value) else "no")})
     return out

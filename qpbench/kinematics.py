@@ -133,11 +133,12 @@ class TeamKinematicsState:
 
 
 class TeamKinematics:
-    """Every arm of the team in one pinocchio model (``pin.appendModel``), evaluated in one call.
+    """The arms of the team in a few pinocchio models (``pin.appendModel``), evaluated together.
 
     Each arm's model is appended to the world at its base placement with its joint and frame
-    names prefixed by ``arm<i>/``, so the team model's joints are the stacked ``q`` of SCHEME.md.
-    One ``pin.computeJointJacobiansTimeVariation(q, qd)`` gives the world-frame joint Jacobian
+    names prefixed by ``arm<i>/``, a few arms per model (:attr:`CHUNK_JOINTS`), so that the
+    models' joints in order are the stacked ``q`` of SCHEME.md. Per model, one
+    ``pin.computeJointJacobiansTimeVariation(q, qd)`` gives the world-frame joint Jacobian
     ``J^W = [J_v; J_w]`` (``6 x N``, the spatial velocity at the world origin) and its time
     derivative ``dJ^W``; ``pin.updateFramePlacements`` gives the end-effector positions ``p_i``.
     The positional Jacobian and the drift of SCHEME.md follow for all arms at once, with ``x``
@@ -150,7 +151,8 @@ class TeamKinematics:
     (the derivative of ``J_v - [p]x J_w`` along the motion, applied to ``qd``; this equals
     pinocchio's classical acceleration of the frame with ``qdd = 0``, which the tests check
     against :meth:`Arm.evaluate`). A Python loop over arms is left only for reading the ``s``
-    frame placements.
+    frame placements. ``qpbench bench`` compares it with a loop over the arms' own models: about
+    equal at 8 arms, twice as fast from 64.
     """
 
     #: joints per pinocchio model: ``pin.Data`` holds several dense ``nv x nv`` matrices (the

@@ -29,6 +29,7 @@ def test_targets_are_judged_from_the_measurements():
     missed = {row["target"]: row for row in targets(_results(structured_us=14.0, rollout_s=2.4, at_1024_us=None,
                                                               exponent=1.3, ntznn=1.9, ratio=1.03))}
     assert missed["exact-structured per step, 8-arm pentagram"]["measured"] == "14 us"
+    assert missed["qpsolvers:daqp against qpsolvers.solve_problem (daqp)"]["measured"] == "1.030 x"
     assert missed["exact-structured per step at 1024 arms"]["met"] == "–"
     assert [row["met"] for name, row in missed.items() if "1024" not in name] == ["no"] * (len(missed) - 1)
 

@@ -42,8 +42,9 @@ class FixedPattern:
         self.indices = pattern.indices.copy()
         self.cols = np.repeat(np.arange(self.shape[1]), np.diff(self.indptr))
         self.rows = self.indices
-        self._mask = np.zeros(self.shape, dtype=bool)
-        self._mask[self.rows, self.cols] = True
+        # Column-major linear positions, ascending (CSC with sorted indices): membership by
+        # binary search, with no dense mask of the matrix's shape.
+        self._keys = self.cols.astype(np.int64) * self.shape[0] + self.rows
 
     @classmethod
     def of(cls, M, structural: sp.csc_matrix | None = None) -> "FixedPattern":
@@ -60,10 +61,22 @@ class FixedPattern:
         if M.shape != self.shape:
             return False
         if sp.issparse(M):
-            coo = sp.coo_matrix(M)
+            csc = sp.csc_matrix(M)
+            if csc.has_sorted_indices and np.array_equal(csc.indptr, self.indptr) and np.array_equal(
+                    csc.indices, self.indices):
+                return True
+            coo = csc.tocoo()
             nz = coo.data != 0
-            return bool(self._mask[coo.row[nz], coo.col[nz]].all())
-        return not np.any(np.asarray(M)[~self._mask])
+            keys = coo.col[nz].astype(np.int64) * self.shape[0] + coo.row[nz]
+        else:
+            rows, cols = np.nonzero(np.asarray(M).T)[::-1]  # column-major order
+            keys = cols.astype(np.int64) * self.shape[0] + rows
+        if keys.size == 0:
+            return True
+        if self._keys.size == 0:
+            return False
+        found = np.searchsorted(self._keys, keys)
+        return bool(np.all(self._keys[np.minimum(found, self._keys.size - 1)] == keys))
 
     def values(self, M) -> np.ndarray:
         """``M``'s entries at the pattern's positions, in CSC order."""
