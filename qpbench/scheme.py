@@ -135,6 +135,8 @@ class SchemeBuilder:
         self._sizes = tuple(self.sizes)
         self._h = np.array([arm.h for arm in arms])
         self._P = sp.eye(self.N, format="csc") if self.sparse else np.eye(self.N)
+        # Every snapshot shares this identity (exact-structured and the dynamic solvers recognise
+        # it once by identity). It stays writable: some solvers (DAQP) refuse read-only buffers.
         self._mvn = self.gains.gamma * self.gains.varrho
         # L + V as the product operand: sparse for large teams (a few nonzeros per row)
         self._LV = sp.csr_matrix(self.consensus) if self.s > 64 else self.consensus
@@ -182,7 +184,7 @@ class SchemeBuilder:
         r, rd, _ = self.path.evaluate(t)
         kin = self.team.evaluate(q, qd)
         translated = kin.positions - self._h
-        LV = self.consensus
+        LV = self._LV
         return ConsensusState((LV @ (translated - r)).ravel(), (LV @ (kin.velocities - rd)).ravel(), translated,
                               kin.velocities, r)
 
@@ -196,8 +198,9 @@ class _Assembly:
     """``A_eq = ((L + V) kron I_m) Jb`` from the Jacobians, on the pattern of the run: block
     ``(i, k)`` is dense where ``(L + V)_ik != 0``, and each of its entries is one product
     ``(L + V)_ik [J_k]_rj``. The pattern is computed once; each step is one gather and one
-    product (and, for a dense matrix, one scatter into zeros). Sparse matrices are CSC with sorted
-    indices; no dense ``m s x N`` array is formed for them."""
+    product (and, for a dense matrix, one scatter into zeros, for a sparse one a copy of the index
+    arrays). Sparse matrices are CSC with sorted indices; no dense ``m s x N`` array is formed for
+    them."""
 
     def __init__(self, builder: SchemeBuilder, sparse: bool) -> None:
         m, N, s = builder.m, builder.N, builder.s
@@ -229,8 +232,6 @@ class _Assembly:
         if sparse:
             self._indices = indices_all.astype(np.int32)
             self._indptr = np.array(indptr, dtype=np.int32)
-            self._indices.flags.writeable = False  # shared by every step's matrix
-            self._indptr.flags.writeable = False
         else:
             columns = np.repeat(np.arange(N), np.diff(indptr))
             self._flat = indices_all * N + columns
@@ -243,6 +244,7 @@ class _Assembly:
             A = np.zeros(self._shape)
             A.flat[self._flat] = values
             return A
-        A = sp.csc_matrix((values, self._indices, self._indptr), shape=self._shape, copy=False)
+        # Each matrix owns its index arrays (a solver may write into what it is given).
+        A = sp.csc_matrix((values, self._indices.copy(), self._indptr.copy()), shape=self._shape, copy=False)
         A.has_sorted_indices = True
         return A

@@ -109,3 +109,29 @@ def test_every_block_solver_mode_is_used():
 
     assert {SPDBlocks(8, 3).mode, SPDBlocks(64, 3).mode, SPDBlocks(40, 4).mode} == {
         "block-diagonal", "closed-form", "batched"}
+
+
+@pytest.mark.parametrize("name", ["qpsolvers:piqp", "qpsolvers:osqp", "osqp", "clarabel", "proxsuite-sparse"])
+def test_sparse_snapshots_reach_sparse_solvers(name):
+    """A sparse team's CSC snapshots go to the sparse interfaces as they are (qpsolvers' and the
+    native ones) and the solutions agree with exact-structured to 1e-5 relative: the solvers'
+    tolerances (1e-8 absolute residuals) on x* of order 10 rad/s^2."""
+    problem = load_problem("swarm", ["arms.count=36"])
+    inst = problem.instantiate()
+    rng = np.random.default_rng(1)
+    qps = [inst.builder.build(0.001 * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0] for k in range(3)]
+    assert qps[0].is_sparse
+    reference = create_backend("exact-structured")
+    reference.setup(Dimensions.of(qps[0], 0.001), qps[0])
+    settings = {"qpsolvers:piqp": {"eps_abs": 1e-9, "eps_rel": 0.0}, "qpsolvers:osqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 100000},
+                "osqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 100000},
+                "clarabel": {}, "proxsuite-sparse": {"eps_abs": 1e-9, "eps_rel": 0.0}}[name]
+    backend = create_backend(name, **settings)
+    backend.setup(Dimensions.of(qps[0], 0.001), qps[0])
+    from qpbench.backends import guarded_solve
+
+    for qp in qps:
+        sol = guarded_solve(backend, qp)
+        assert sol.ok, sol.reason
+        x_ref = reference.solve(qp).x
+        assert np.abs(sol.x - x_ref).max() <= 1e-5 * max(1.0, np.abs(x_ref).max())

@@ -16,16 +16,17 @@ Proof that the steps below give the same ``x*``. Since ``A A' = M (Jb Jb') M'`` 
 So, with ``u = M^{-1} b + Jb c`` and ``v = (Jb Jb')^{-1} u``:
 
 1. ``M^{-1} b``: one solve with the ``s x s`` matrix ``L + V`` for the ``m`` columns of ``b``
-   reshaped to ``s x m`` (``M^{-1} = (L + V)^{-1} kron I_m``); its factorisation is computed once
-   per run (sparse LU for large teams);
+   reshaped to ``s x m`` (``M^{-1} = (L + V)^{-1} kron I_m``); it is factorised once per run
+   (:class:`ConsensusFactor`: the inverse for small teams, a banded Cholesky for large ones);
 2. per arm ``i``: ``u_i = [(L+V)^{-1} B]_i + J_i c_i`` and ``v_i = (J_i J_i')^{-1} u_i``, an
-   ``m x m`` solve;
+   ``m x m`` solve (all arms at once, :class:`SPDBlocks`);
 3. ``x*_i = -c_i + J_i' v_i``.
 
 The equality duals (qpsolvers' sign, ``x + c + A'y = 0``) are ``y = -M'^{-1} v``: one more solve
 with ``(L + V)'``. :meth:`ExactStructured.solve_kkt` does the same for any right-hand side of
-``Gamma``, which the neural-dynamics solvers use for their ``Gamma^{-1}`` at every step. Every step is a batched numpy operation over the arms with the same joint
-count; the cost grows linearly with the number of arms for a sparse graph.
+``Gamma``, which the neural-dynamics solvers use for their ``Gamma^{-1}`` at every step. Every
+step is a batched numpy operation over the arms with the same joint count; the cost grows
+linearly with the number of arms for a sparse graph.
 """
 
 from __future__ import annotations
@@ -46,11 +47,11 @@ DENSE_LIMIT = 64  # arms; above this L + V is factorised as a sparse matrix
 class ConsensusFactor:
     """A factorisation of ``L + V`` (and so of its transpose) reused for every step.
 
-    Small teams: the explicit inverse (LAPACK ``getrf``, ``getri`` once; a product per solve). Large teams: ``L + V`` is
-    symmetric positive definite (a connected, pinned graph), so it is reordered by reverse
-    Cuthill-McKee to a small bandwidth and factorised by a banded Cholesky: a solve then costs
-    ``O(s * bandwidth)``, for a grid ``O(s^1.5)`` at worst and far less in practice; a general
-    sparse LU is the fallback for an unsymmetric or wide-band matrix.
+    Small teams: the explicit inverse (LAPACK ``getrf``, ``getri`` once; a product per solve).
+    Large teams: ``L + V`` is symmetric positive definite (a connected, pinned graph), so it is
+    reordered by reverse Cuthill-McKee to a small bandwidth and factorised by a banded Cholesky: a
+    solve then costs ``O(s * bandwidth)``, for a grid ``O(s^1.5)`` at worst and far less in
+    practice; a general sparse LU is the fallback for an unsymmetric or wide-band matrix.
     """
 
     def __init__(self, consensus: np.ndarray) -> None:
@@ -211,7 +212,7 @@ class ExactStructured(Backend):
             return False
         return st.joints_per_arm is self._sizes or st.joints_per_arm == self._sizes
 
-    _identity_P = None  # the last P found to be the identity (the builder reuses one object)
+    _identity_P = None  # the last P found to be the identity (the builder shares one object)
 
     def _applies(self, qp: QPSnapshot) -> bool:
         if qp.structure is None or qp.has_inequalities or qp.A is None:
