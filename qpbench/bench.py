@@ -25,13 +25,14 @@ from typing import Any
 
 import numpy as np
 import qpsolvers
-import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from .atomic import write_text
 from .backends import Dimensions, create_backend, guarded_solve
 from .environment import machine, package_versions
+from .backends.qpsolvers_ import solver_problem
 from .harness import timer_overhead_ns
+from .kkt import kkt_matrix, kkt_rhs
 from .problem import load_problem
 from .qp import QPSnapshot
 from .replay import reference_sequence
@@ -64,18 +65,11 @@ def _time_backend(backend, qps: list[QPSnapshot], period: float, warmup: int) ->
     return {**_stats(solve), "with_conversion_median_us": _stats(total)["median_us"]}
 
 
-def _qpsolvers_problem(qp: QPSnapshot, solver: str) -> qpsolvers.Problem:
-    dense = solver in qpsolvers.dense_solvers and solver not in qpsolvers.sparse_solvers
-    conv = (lambda M: None if M is None else (M.toarray() if sp.issparse(M) else np.asarray(M))) if dense else (
-        lambda M: None if M is None else sp.csc_matrix(M))
-    return qpsolvers.Problem(conv(qp.P), qp.q, conv(qp.G), qp.h, conv(qp.A), qp.b, qp.lb, qp.ub)
-
-
 def _time_paired(backend, solver: str, settings: dict, qps: list[QPSnapshot], period: float,
                  warmup: int) -> tuple[dict[str, float], dict[str, float]]:
     """Our backend and ``qpsolvers.solve_problem`` with ``solver``, alternating on each snapshot so
     that both see the same machine state (a slow spell of the machine hits both alike)."""
-    problems = [_qpsolvers_problem(qp, solver) for qp in qps]
+    problems = [solver_problem(qp, solver) for qp in qps]
     kwargs = {k: v for k, v in settings.items() if k not in ("warm_start", "verbose")}
     backend.setup(Dimensions.of(qps[0], period), qps[0])
     solve, total, base = [], [], []
@@ -125,12 +119,7 @@ def exact_vs_numpy(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]
     """Measurement 2: each exact backend against ``numpy.linalg.solve`` on the assembled KKT."""
     sequence = reference_sequence(load_problem("pentagram"), steps)
     qps = sequence.qps
-    systems = []
-    for qp in qps:
-        P = np.asarray(qp.P)
-        A = np.asarray(qp.A)
-        p = A.shape[0]
-        systems.append((np.block([[P, A.T], [A, np.zeros((p, p))]]), np.concatenate([-qp.q, qp.b])))
+    systems = [(kkt_matrix(qp.P, qp.A), kkt_rhs(qp)) for qp in qps]
     times = []
     for k, (K, rhs) in enumerate(systems):
         start = time.perf_counter_ns()
@@ -167,16 +156,6 @@ def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), rep
     return [sorted(rows, key=lambda r: r["wall_s"])[len(rows) // 2] for rows in runs.values()]
 
 
-#: Settings of the iterative solvers in measurement 4. Their default infeasibility tolerances
-#: (OSQP eps_prim_inf 1e-4, ProxQP eps_primal_inf 1e-4) certify the feasible 1024-arm grid QPs
-#: "primal infeasible" after a few iterations; with 1e-9 / 1e-12 they solve them.
-SCALING_SETTINGS = {
-    "osqp": {"eps_abs": 1e-6, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 20000,
-             "eps_prim_inf": 1e-9, "eps_dual_inf": 1e-9},
-    "proxsuite-sparse": {"eps_abs": 1e-6, "eps_rel": 0.0, "eps_primal_inf": 1e-12, "eps_dual_inf": 1e-12},
-}
-
-
 def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int = 200) -> list[dict[str, Any]]:
     """Part of measurement 3: one step's kinematics for the whole team (the builder's
     :class:`~qpbench.kinematics.TeamKinematics`) against a Python loop over the arms' own
@@ -209,7 +188,11 @@ def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int
 def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
             backends: tuple[str, ...] = ("exact-structured", "exact-sparse", "osqp", "proxsuite-sparse"),
             fit_from: int = 64) -> dict[str, Any]:
-    """Measurement 4: per-step time against the number of arms (grid graph), fitted exponents."""
+    """Measurement 4: per-step time against the number of arms (grid graph), fitted exponents.
+
+    The backends take the settings of the shipped ``large-teams`` configuration (OSQP and ProxQP
+    with the infeasibility tolerances these sizes need)."""
+    large_team_settings = {entry.backend: entry.settings for entry in load_solver_config("large-teams")}
     table, failures = [], []
     for s in sizes:
         problem = load_problem("swarm", [f"arms.count={s}", 'simulation.matrix_format="sparse"'])
@@ -219,7 +202,7 @@ def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
                for k in range(repeats + 1)]
         row = {"arms": s, "joints": inst.builder.N, "equalities": 3 * s}
         for name in backends:
-            settings = SCALING_SETTINGS.get(name, {})
+            settings = large_team_settings.get(name, {})
             try:
                 row[name] = _time_backend(create_backend(name, **settings), qps, problem.period, 1)["median_us"]
             except RuntimeError as exc:  # a solver that fails at a size is recorded, not fatal

@@ -16,6 +16,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import UnreachableTargetError
+from .qp import arm_groups
 from .robot import EE_FRAME, RobotDescription
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -181,10 +182,7 @@ class TeamKinematics:
                                 slice(int(offsets[first]), int(offsets[last])), first))
             first = last
         #: for each joint count n: (indices of its arms, (g, n) columns of their joints)
-        self.groups: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for n in np.unique(sizes):
-            members = np.flatnonzero(sizes == n)
-            self.groups[int(n)] = (members, offsets[members][:, None] + np.arange(n)[None, :])
+        self.groups: dict[int, tuple[np.ndarray, np.ndarray]] = arm_groups(sizes)
         self.uniform = len(self.groups) == 1
         self._Jt = np.empty((self.N, 6))
         self._dJt = np.empty((self.N, 6))

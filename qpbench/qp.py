@@ -62,6 +62,35 @@ class SchemeStructure:
     def arms(self) -> int:
         return len(self.joints_per_arm)
 
+    def pattern(self) -> sp.csc_matrix:
+        """The structural pattern of ``A`` (:func:`equality_pattern`)."""
+        return equality_pattern(self.consensus, self.joints_per_arm, self.task_dim)
+
+
+def arm_groups(joints_per_arm: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The arms grouped by joint count: ``{n: (indices of the arms with n joints, (g, n) array
+    of their columns in the stacked joint vector)}``, in increasing ``n``."""
+    sizes = np.asarray(joints_per_arm, dtype=int)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+    groups = {}
+    for n in np.unique(sizes):
+        members = np.flatnonzero(sizes == n)
+        groups[int(n)] = (members, offsets[members][:, None] + np.arange(n)[None, :])
+    return groups
+
+
+def equality_pattern(consensus: np.ndarray, joints_per_arm: Sequence[int], m: int = 3) -> sp.csc_matrix:
+    """The pattern of ``A = ((L + V) kron I_m) blkdiag(J_1..J_s)`` whatever the Jacobians' values:
+    block ``(i, k)`` (``m x n_k``) is stored where ``(L + V)_ik != 0``. CSC with sorted indices and
+    every stored value 1: ``((L + V != 0) kron 1_m) E``, with ``E`` (``s x N``) the arms' columns."""
+    sizes = np.asarray(joints_per_arm, dtype=int)
+    talks = sp.kron(sp.csr_matrix(np.asarray(consensus) != 0, dtype=float), np.ones((m, 1)), format="csr")
+    owner = np.repeat(np.arange(len(sizes)), sizes)
+    columns = sp.csr_matrix((np.ones(owner.size), (owner, np.arange(owner.size))), shape=(len(sizes), owner.size))
+    pattern = (talks @ columns).tocsc()
+    pattern.sort_indices()
+    return pattern
+
 
 @dataclass
 class QPSnapshot:
@@ -159,11 +188,11 @@ class QPSnapshot:
     def dense(self) -> "QPSnapshot":
         """A copy with every matrix dense (for export in the ``qpsolvers.Problem.save`` format)."""
         return QPSnapshot(
-            P=_to_dense(self.P),
+            P=dense(self.P, copy=True),
             q=self.q.copy(),
-            A=_to_dense(self.A),
+            A=dense(self.A, copy=True),
             b=None if self.b is None else self.b.copy(),
-            G=_to_dense(self.G),
+            G=dense(self.G, copy=True),
             h=None if self.h is None else self.h.copy(),
             lb=None if self.lb is None else self.lb.copy(),
             ub=None if self.ub is None else self.ub.copy(),
@@ -230,9 +259,15 @@ def _as_csc_or_dense(M: Matrix | None) -> Matrix | None:
     return np.asarray(M)
 
 
-def _to_dense(M: Matrix | None) -> np.ndarray | None:
+def dense(M: Matrix | None, copy: bool = False) -> np.ndarray | None:
+    """``M`` as a dense float array (None stays None); a copy when ``copy`` or when ``M`` is sparse."""
     if M is None:
         return None
     if sp.issparse(M):
         return M.toarray()
-    return np.array(M, dtype=float)
+    return np.array(M, dtype=float) if copy else np.asarray(M, dtype=float)
+
+
+def csc(M: Matrix | None) -> sp.csc_matrix | None:
+    """``M`` as a CSC matrix (None stays None)."""
+    return None if M is None else sp.csc_matrix(M)

@@ -32,7 +32,7 @@ import scipy.sparse as sp
 
 from .kinematics import Arm, TeamKinematics
 from .paths import Path
-from .qp import QPSnapshot, SchemeStructure
+from .qp import QPSnapshot, SchemeStructure, equality_pattern
 from .topology import Topology
 
 
@@ -203,38 +203,32 @@ class _Assembly:
     them."""
 
     def __init__(self, builder: SchemeBuilder, sparse: bool) -> None:
-        m, N, s = builder.m, builder.N, builder.s
+        m, N = builder.m, builder.N
         LV = builder.consensus
-        # Flat positions of each arm's Jacobian entries in the concatenation of the groups'
-        # (g, m, n) arrays, in the order the groups are iterated.
-        base, position = 0, {}
+        sizes = np.asarray(builder.sizes)
+        # Where each arm's (m, n) Jacobian starts in the concatenation of the groups' (g, m, n)
+        # arrays, in the order the groups are iterated.
+        start = np.empty(builder.s, dtype=np.int64)
+        base = 0
         self._order = []
         for n, (members, _) in builder.team.groups.items():
-            for slot, k in enumerate(members):
-                position[int(k)] = base + slot * m * n
+            start[members] = base + np.arange(len(members)) * m * n
             base += len(members) * m * n
             self._order.append(n)
-        indptr, indices, coefficient, source = [0], [], [], []
-        for k in range(s):  # columns of arm k, in CSC order
-            n = builder.sizes[k]
-            talkers = np.flatnonzero(LV[:, k])  # rows i with (L + V)_ik != 0
-            rows = (m * talkers[:, None] + np.arange(m)[None, :]).ravel()  # sorted
-            for j in range(n):
-                indices.append(rows)
-                coefficient.append(np.repeat(LV[talkers, k], m))
-                source.append(position[k] + np.tile(np.arange(m) * n + j, len(talkers)))
-                indptr.append(indptr[-1] + len(rows))
+        pattern = equality_pattern(LV, builder.sizes, m)
+        rows = pattern.indices
+        columns = np.repeat(np.arange(N), np.diff(pattern.indptr))
+        arm = np.repeat(np.arange(builder.s), sizes)[columns]  # k, the arm owning the column
+        joint = columns - builder.offsets[arm]  # j
+        self._coefficient = LV[rows // m, arm]  # (L + V)_ik
+        self._source = start[arm] + (rows % m) * sizes[arm] + joint  # [J_k]_rj
+        self._shape = (m * builder.s, N)
         self.sparse = sparse
-        self._coefficient = np.concatenate(coefficient)
-        self._source = np.concatenate(source)
-        self._shape = (m * s, N)
-        indices_all = np.concatenate(indices)
         if sparse:
-            self._indices = indices_all.astype(np.int32)
-            self._indptr = np.array(indptr, dtype=np.int32)
+            self._indices = pattern.indices.astype(np.int32)
+            self._indptr = pattern.indptr.astype(np.int32)
         else:
-            columns = np.repeat(np.arange(N), np.diff(indptr))
-            self._flat = indices_all * N + columns
+            self._flat = rows * N + columns
 
     def matrix(self, jacobians: dict[int, np.ndarray]):
         stacked = jacobians[self._order[0]].ravel() if len(self._order) == 1 else np.concatenate(

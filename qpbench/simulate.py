@@ -10,7 +10,6 @@ passes ``simulation.divergence_error`` (m) or whose joint speed passes
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
+from .kkt import kkt_residual
 from .noise import NoiseSetting
 from .problem import Instance, Problem
 from .qp import QPSnapshot
@@ -227,16 +227,6 @@ def rollout(
         noise={} if noise is None else noise.spec(),
         **trimmed,
     )
-
-
-def kkt_residual(qp: QPSnapshot, x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """The 2-norm and the mean of ``Gamma zeta - Upsilon = [P x + q + A'y; A x - b]`` (the
-    residual of the equilibrium, SCHEME.md "The equilibrium"), for an equality-only QP."""
-    stationarity = qp.P @ x + qp.q + qp.A.T @ y
-    feasibility = qp.A @ x - qp.b
-    squares = float(stationarity @ stationarity + feasibility @ feasibility)
-    mean = (float(stationarity.sum()) + float(feasibility.sum())) / (len(stationarity) + len(feasibility))
-    return math.sqrt(squares), mean
 
 
 def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> Rollout:

@@ -8,20 +8,11 @@ of the three built-in problems.
 import pytest
 
 from qpbench.solver_config import load_solver_config
-from qpbench.testing.conformance import (
-    BUILTIN_SEQUENCES,
-    Tolerances,
-    check_along_sequence,
-    check_cold_solves,
-    check_does_not_modify_input,
-    check_reports_infeasible,
-    check_reports_malformed,
-    recorded_sequence,
-    run_or_skip,
-)
+from qpbench.testing import conformance as suite
+from qpbench.testing.conformance import BUILTIN_SEQUENCES, recorded_sequence
 
 ENTRIES = load_solver_config("high-accuracy")
-TOL = Tolerances()
+TOL = suite.Tolerances()
 GNN_LAGS = pytest.mark.xfail(
     strict=True,
     reason="the gradient network has no time-derivative feedforward: on these QPs the slowest mode "
@@ -38,7 +29,7 @@ def _ids(entries):
 @pytest.mark.parametrize("entry", [e for e in ENTRIES if e.backend not in ("ntznn", "znn", "gnn")],
                          ids=_ids([e for e in ENTRIES if e.backend not in ("ntznn", "znn", "gnn")]))
 def test_cold_solves(entry, problem):
-    check_cold_solves(entry.create, recorded_sequence(problem), TOL)
+    suite.check_cold_solves(entry.create, recorded_sequence(problem), TOL)
 
 
 @pytest.mark.parametrize("problem", BUILTIN_SEQUENCES)
@@ -55,22 +46,22 @@ def test_along_sequence(entry, problem):
         result = replay(entry.create(), recorded_sequence(problem))
         assert result.primal_error_rel[TOL.transient_steps :].max() <= 1e-4
         return
-    check_along_sequence(entry.create, recorded_sequence(problem), TOL)
+    suite.check_along_sequence(entry.create, recorded_sequence(problem), TOL)
 
 
 @pytest.mark.parametrize("entry", ENTRIES, ids=_ids(ENTRIES))
 def test_reports_infeasible(entry):
-    run_or_skip(check_reports_infeasible, entry.create)
+    suite.run_or_skip(suite.check_reports_infeasible, entry.create)
 
 
 @pytest.mark.parametrize("entry", ENTRIES, ids=_ids(ENTRIES))
 def test_reports_malformed(entry):
-    check_reports_malformed(entry.create, recorded_sequence("pentagram"))
+    suite.check_reports_malformed(entry.create, recorded_sequence("pentagram"))
 
 
 @pytest.mark.parametrize("entry", ENTRIES, ids=_ids(ENTRIES))
 def test_does_not_modify_input(entry):
-    check_does_not_modify_input(entry.create, recorded_sequence("pentagram"))
+    suite.check_does_not_modify_input(entry.create, recorded_sequence("pentagram"))
 
 
 def test_a_wrong_backend_fails_the_checks():
@@ -86,6 +77,6 @@ def test_a_wrong_backend_fails_the_checks():
             return Solution(sol.x * (1 + 1e-4), y_eq=sol.y_eq)
 
     with pytest.raises(AssertionError, match="primal error"):
-        check_cold_solves(Sloppy, recorded_sequence("pentagram"), TOL)
+        suite.check_cold_solves(Sloppy, recorded_sequence("pentagram"), TOL)
     with pytest.raises(AssertionError, match="primal error"):
-        check_along_sequence(Sloppy, recorded_sequence("point-to-point"), TOL)
+        suite.check_along_sequence(Sloppy, recorded_sequence("point-to-point"), TOL)

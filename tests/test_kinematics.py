@@ -139,28 +139,3 @@ def test_unreachable_target_names_the_arm_and_the_miss():
     assert 0.70 - 1e-9 <= info.value.miss < 0.71
     assert "arm 3" in str(info.value) and "misses it by 0.7" in str(info.value)
 
-
-def test_team_of_urdf_and_dh_arms(tmp_path):
-    """URDF models bring their own link and joint frames: the team model prefixes every name, and
-    each arm's quantities match its own model."""
-    from qpbench.kinematics import TeamKinematics
-
-    (tmp_path / "planar2.urdf").write_text(URDF)
-    planar = description_from_table({"urdf": "planar2.urdf", "ee_frame": "tip"}, "planar2", "test", tmp_path)
-    ur5 = load_builtin_robot("ur5")
-    arms = [Arm(1, planar, placement([0, 0, 0], [0, 0, 0.3]), np.zeros(3)),
-            Arm(2, ur5, placement([1.0, 0, 0], [0, 0, math.pi]), np.zeros(3)),
-            Arm(3, planar, placement([0, 1.0, 0.2], [0.1, 0, 0]), np.zeros(3))]
-    team = TeamKinematics(arms)
-    rng = np.random.default_rng(5)
-    q, qd = rng.uniform(-1, 1, 10), rng.uniform(-1, 1, 10)
-    state = team.evaluate(q, qd)
-    offsets = [0, 2, 8, 10]
-    slots = {int(i): (n, k) for n, (members, _) in team.groups.items() for k, i in enumerate(members)}
-    for i, arm in enumerate(arms):
-        qi, qdi = q[offsets[i]:offsets[i + 1]], qd[offsets[i]:offsets[i + 1]]
-        ref = arm.evaluate(qi, qdi)
-        n, k = slots[i]
-        np.testing.assert_allclose(state.positions[i], ref.position, atol=1e-12)
-        np.testing.assert_allclose(state.jacobians[n][k], ref.jacobian, atol=1e-12)
-        np.testing.assert_allclose(state.drifts[i], ref.drift, atol=1e-12)

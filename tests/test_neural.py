@@ -6,7 +6,7 @@ import pytest
 
 from qpbench.activations import make_activation
 from qpbench.backends import create_backend
-from qpbench.backends.neural import kkt_matrix, kkt_rhs
+from qpbench.kkt import kkt_matrix, kkt_rhs
 from qpbench.qp import QPSnapshot
 from qpbench.replay import replay
 from qpbench.testing.conformance import recorded_sequence
@@ -20,7 +20,7 @@ def pentagram_sequence():
 
 def residuals(result, qps):
     """``e_k = Gamma_k zeta_k - Upsilon_k`` of every step (rows), from the returned x and duals."""
-    return np.array([kkt_matrix(qp) @ np.concatenate([s.x, s.y_eq]) - kkt_rhs(qp)
+    return np.array([kkt_matrix(qp.P, qp.A) @ np.concatenate([s.x, s.y_eq]) - kkt_rhs(qp)
                      for s, qp in zip(result.solutions, qps)])
 
 

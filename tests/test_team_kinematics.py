@@ -25,17 +25,43 @@ def test_team_matches_each_arm(name, overrides):
     rng = np.random.default_rng(3)
     q = inst.q0 + rng.uniform(-0.4, 0.4, inst.q0.size)
     qd = rng.uniform(-2.0, 2.0, inst.q0.size)
+    assert_team_matches_arms(team, inst.arms, q, qd, relative_drift=True)
+
+
+def assert_team_matches_arms(team, arms, q, qd, relative_drift=False):
+    """Every arm's position, Jacobian, ``J qd`` and drift from ``team`` equal its own model's to
+    1e-12 (the drift to 1e-12 of its scale when ``relative_drift``)."""
     state = team.evaluate(q, qd)
-    split_q, split_qd = inst.builder.split(q), inst.builder.split(qd)
+    offsets = np.concatenate([[0], np.cumsum([arm.nq for arm in arms])])
     slots = {int(i): (n, k) for n, (members, _) in team.groups.items() for k, i in enumerate(members)}
-    for i, arm in enumerate(inst.arms):
-        ref = arm.evaluate(split_q[i], split_qd[i])
+    for i, arm in enumerate(arms):
+        qi, qdi = q[offsets[i]:offsets[i + 1]], qd[offsets[i]:offsets[i + 1]]
+        ref = arm.evaluate(qi, qdi)
         n, k = slots[i]
-        scale = max(1.0, np.abs(ref.drift).max())
+        scale = max(1.0, np.abs(ref.drift).max()) if relative_drift else 1.0
         np.testing.assert_allclose(state.positions[i], ref.position, atol=1e-12)
         np.testing.assert_allclose(state.jacobians[n][k], ref.jacobian, atol=1e-12)
-        np.testing.assert_allclose(state.velocities[i], ref.jacobian @ split_qd[i], atol=1e-12)
+        np.testing.assert_allclose(state.velocities[i], ref.jacobian @ qdi, atol=1e-12)
         np.testing.assert_allclose(state.drifts[i], ref.drift, atol=1e-12 * scale)
+
+
+def test_team_of_urdf_and_dh_arms(tmp_path):
+    """URDF models bring their own link and joint frames: the team model prefixes every name, and
+    each arm's quantities match its own model."""
+    import math
+
+    from qpbench.kinematics import Arm, placement
+    from qpbench.robot import description_from_table, load_builtin_robot
+    from test_kinematics import URDF
+
+    (tmp_path / "planar2.urdf").write_text(URDF)
+    planar = description_from_table({"urdf": "planar2.urdf", "ee_frame": "tip"}, "planar2", "test", tmp_path)
+    ur5 = load_builtin_robot("ur5")
+    arms = [Arm(1, planar, placement([0, 0, 0], [0, 0, 0.3]), np.zeros(3)),
+            Arm(2, ur5, placement([1.0, 0, 0], [0, 0, math.pi]), np.zeros(3)),
+            Arm(3, planar, placement([0, 1.0, 0.2], [0.1, 0, 0]), np.zeros(3))]
+    rng = np.random.default_rng(5)
+    assert_team_matches_arms(TeamKinematics(arms), arms, rng.uniform(-1, 1, 10), rng.uniform(-1, 1, 10))
 
 
 def test_large_teams_are_split_into_bounded_models():

@@ -16,15 +16,9 @@ from ..qp import QPSnapshot
 
 
 def structural_pattern(qp: QPSnapshot) -> sp.csc_matrix | None:
-    """The pattern of ``A = ((L+V) kron I_m) blkdiag(J_i)`` from the snapshot's structure: block
-    ``(i, k)`` is dense where ``(L+V)_ik != 0``, whatever the values of ``J_k``."""
-    st = qp.structure
-    if st is None:
-        return None
-    m = st.task_dim
-    blocks = [[sp.csc_matrix(np.ones((m, J.shape[1]))) if st.consensus[i, k] != 0 else None
-               for k, J in enumerate(st.jacobians)] for i in range(len(st.jacobians))]
-    return sp.bmat(blocks, format="csc")
+    """The pattern of ``A = ((L+V) kron I_m) blkdiag(J_i)`` from the snapshot's structure (None
+    without one): block ``(i, k)`` is dense where ``(L+V)_ik != 0``, whatever the values of ``J_k``."""
+    return None if qp.structure is None else qp.structure.pattern()
 
 
 class FixedPattern:

@@ -14,16 +14,11 @@ from typing import Any
 
 import cvxpy as cp
 import numpy as np
-import scipy.sparse as sp
 
-from ..qp import QPSnapshot
+from ..qp import QPSnapshot, dense
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
 
 _OK = {cp.OPTIMAL}
-
-
-def _dense(M) -> np.ndarray:
-    return M.toarray() if sp.issparse(M) else np.asarray(M, dtype=float)
 
 
 class CvxpyBackend(Backend):
@@ -52,7 +47,7 @@ class CvxpyBackend(Backend):
         n = qp.n
         x = cp.Variable(n)
         params: dict[str, cp.Parameter] = {"q": cp.Parameter(n)}
-        P = _dense(qp.P)
+        P = dense(qp.P)
         identity = np.array_equal(P, np.eye(n))
         if identity:
             objective = 0.5 * cp.sum_squares(x) + params["q"] @ x
@@ -86,7 +81,7 @@ class CvxpyBackend(Backend):
         _, _, _, identity, n, n_eq, n_in, has_lb, has_ub = self._model
         if (n, n_eq, n_in, has_lb, has_ub) != (qp.n, qp.n_eq, qp.n_ineq, qp.lb is not None, qp.ub is not None):
             return False
-        return not identity or np.array_equal(_dense(qp.P), np.eye(qp.n))
+        return not identity or np.array_equal(dense(qp.P), np.eye(qp.n))
 
     def prepare(self, qp: QPSnapshot) -> dict[str, np.ndarray]:
         """The parameter values of this step."""
@@ -94,11 +89,11 @@ class CvxpyBackend(Backend):
         if self._model is None or not self._fits(qp):
             self._build(qp)
         if not self._model[3]:
-            values["F"] = np.linalg.cholesky(_dense(qp.P)).T
+            values["F"] = np.linalg.cholesky(dense(qp.P)).T
         if qp.A is not None:
-            values["A"], values["b"] = _dense(qp.A), qp.b
+            values["A"], values["b"] = dense(qp.A), qp.b
         if qp.G is not None:
-            values["G"], values["h"] = _dense(qp.G), qp.h
+            values["G"], values["h"] = dense(qp.G), qp.h
         if qp.lb is not None:
             values["lb"] = qp.lb
         if qp.ub is not None:

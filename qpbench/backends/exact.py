@@ -29,12 +29,9 @@ import scipy.linalg as la
 import scipy.sparse as sp
 from scipy.linalg import lapack
 
-from ..qp import QPSnapshot
+from ..kkt import kkt_matrix
+from ..qp import QPSnapshot, dense
 from .base import FAILED, Backend, Capabilities, Solution
-
-
-def _dense(M) -> np.ndarray:
-    return M.toarray() if sp.issparse(M) else np.asarray(M, dtype=float)
 
 
 class _ExactBase(Backend):
@@ -45,7 +42,7 @@ class _ExactBase(Backend):
 
     def prepare(self, qp: QPSnapshot):
         """Dense copies of ``P`` and ``A`` (the conversion, timed apart)."""
-        return _dense(qp.P), None if qp.A is None else _dense(qp.A)
+        return dense(qp.P), dense(qp.A)
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         if qp.has_inequalities:
@@ -111,11 +108,8 @@ class ExactLU(_ExactBase):
     name = "exact-lu"
 
     def _solve_kkt(self, P, q, A, b) -> Solution:
-        n, p = P.shape[0], A.shape[0]
-        K = np.zeros((n + p, n + p))
-        K[:n, :n] = P
-        K[:n, n:] = A.T
-        K[n:, :n] = A
+        n = P.shape[0]
+        K = kkt_matrix(P, A)
         rhs = np.concatenate([-q, b])
         with warnings.catch_warnings():  # a singular K is reported below, not warned about
             warnings.simplefilter("ignore", la.LinAlgWarning)

@@ -45,54 +45,15 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as la
-import scipy.sparse as sp
 
 from ..activations import make_activation
 from ..noise import make_noise
+from ..kkt import kkt_apply, kkt_error, kkt_matrix, kkt_rhs
 from ..qp import QPSnapshot
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
 from .structured import ExactStructured
 
 DISCRETISATIONS = ("euler", "four-instant")
-
-
-def kkt_matrix(qp: QPSnapshot) -> np.ndarray:
-    """``Gamma = [[P, A'], [A, 0]]`` (dense)."""
-    P = qp.P.toarray() if sp.issparse(qp.P) else np.asarray(qp.P, dtype=float)
-    if qp.A is None:
-        return P
-    A = qp.A.toarray() if sp.issparse(qp.A) else np.asarray(qp.A, dtype=float)
-    p = A.shape[0]
-    return np.block([[P, A.T], [A, np.zeros((p, p))]])
-
-
-def kkt_rhs(qp: QPSnapshot) -> np.ndarray:
-    """``Upsilon = [-q; b]``."""
-    return -qp.q if qp.A is None else np.concatenate([-qp.q, qp.b])
-
-
-def kkt_apply(qp: QPSnapshot, zeta: np.ndarray) -> np.ndarray:
-    """``Gamma zeta = [P x + A' theta; A x]`` without forming ``Gamma``."""
-    n = qp.n
-    x = zeta[:n]
-    if qp.A is None:
-        return qp.P @ x
-    theta = zeta[n:]
-    return np.concatenate([qp.P @ x + qp.A.T @ theta, qp.A @ x])
-
-
-def kkt_error(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.ndarray:
-    """``e = Gamma zeta - Upsilon = [P x + A' theta + q; A x - b]`` in one pass (``P x = x`` when
-    the caller knows ``P = I``)."""
-    n = qp.n
-    x = zeta[:n]
-    Px = x if identity_P else qp.P @ x
-    if qp.A is None:
-        return Px + qp.q
-    e = np.empty_like(zeta)
-    e[:n] = Px + qp.A.T @ zeta[n:] + qp.q
-    e[n:] = qp.A @ x - qp.b
-    return e
 
 
 class _Dynamic(Backend):
@@ -201,7 +162,7 @@ class _Dynamic(Backend):
                 structured._prepare_structure(qp)
             out[:n], out[n : len(rhs)] = structured.solve_kkt(qp, rhs[:n], rhs[n:])
         else:
-            out[: len(rhs)] = la.solve(kkt_matrix(qp), rhs, assume_a="sym", check_finite=False)
+            out[: len(rhs)] = la.solve(kkt_matrix(qp.P, qp.A), rhs, assume_a="sym", check_finite=False)
         return out
 
     def _noise(self, t: float, step: int, size: int) -> np.ndarray | None:

@@ -15,7 +15,7 @@ import numpy as np
 import proxsuite
 import scipy.sparse as sp
 
-from ..qp import QPSnapshot
+from ..qp import QPSnapshot, dense
 from ._layout import FixedPattern, structural_pattern
 from .base import FAILED, Capabilities, SetupOnce, Solution
 
@@ -61,7 +61,7 @@ class _ProxQPBackend(SetupOnce):
             return None
         if self.sparse:
             return pattern.matrix(M)
-        return M.toarray() if sp.issparse(M) else np.asarray(M, dtype=float)
+        return dense(M)
 
     def _build(self, qp: QPSnapshot) -> None:
         C, l, u = inequality_rows(qp)

@@ -13,11 +13,10 @@ from typing import Any
 
 import numpy as np
 import qpsolvers
-import scipy.sparse as sp
 from qpsolvers.solvers import solve_function
 
 from ..errors import UnknownBackendError
-from ..qp import QPSnapshot
+from ..qp import QPSnapshot, csc, dense
 from .base import FAILED, SOLVED, Backend, Capabilities, Solution
 
 #: The distribution behind each qpsolvers solver name, for version records.
@@ -63,9 +62,7 @@ class QPSolversBackend(Backend):
     def prepare(self, qp: QPSnapshot) -> qpsolvers.Problem:
         """The :class:`qpsolvers.Problem` in the solver's format, checked as ``solve_problem``
         checks it (``Problem.check_constraints``): the conversion, timed apart from the solve."""
-        dense = self.solver in qpsolvers.dense_solvers and self.solver not in qpsolvers.sparse_solvers
-        convert = _dense if dense else _csc
-        problem = qpsolvers.Problem(convert(qp.P), qp.q, convert(qp.G), qp.h, convert(qp.A), qp.b, qp.lb, qp.ub)
+        problem = solver_problem(qp, self.solver)
         problem.check_constraints()
         return problem
 
@@ -92,16 +89,12 @@ def _dual(y, constraint) -> np.ndarray | None:
     return y if constraint is not None and y is not None and y.size else None
 
 
-def _dense(M):
-    if M is None:
-        return None
-    return M.toarray() if sp.issparse(M) else np.asarray(M, dtype=float)
-
-
-def _csc(M):
-    if M is None:
-        return None
-    return sp.csc_matrix(M)
+def solver_problem(qp: QPSnapshot, solver: str) -> qpsolvers.Problem:
+    """``qp`` as a :class:`qpsolvers.Problem` with its matrices in the format ``solver`` takes:
+    dense arrays for a dense-only solver, CSC matrices otherwise."""
+    dense_only = solver in qpsolvers.dense_solvers and solver not in qpsolvers.sparse_solvers
+    convert = dense if dense_only else csc
+    return qpsolvers.Problem(convert(qp.P), qp.q, convert(qp.G), qp.h, convert(qp.A), qp.b, qp.lb, qp.ub)
 
 
 def installed_solvers() -> list[str]:
