@@ -81,12 +81,16 @@ def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error
         row[f"{name}_norm_rms"] = float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan
     row["success"] = bool(rollout.completed and row["tracking_error_max"] <= success_error)
     row.update(runtime_stats(rollout.solve_time_ns[solved_steps], warmup))
-    its = rollout.iterations[solved_steps]
-    its = its[its >= 0]
-    row["iterations_mean"] = float(its.mean()) if its.size else math.nan
+    row["iterations_mean"] = _iterations_mean(rollout.iterations[solved_steps])
     row["setup_time_us"] = rollout.setup_time_ns / 1e3
     row["build_time_median_us"] = float(np.median(rollout.build_time_ns) / 1e3) if len(rollout.t) else math.nan
     return row
+
+
+def _iterations_mean(iterations: np.ndarray) -> float:
+    """Mean iteration count over the steps that report one (``-1`` marks a solver that does not)."""
+    reported = iterations[iterations >= 0]
+    return float(reported.mean()) if reported.size else math.nan
 
 
 def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
@@ -106,9 +110,7 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
         row[f"{name}_median"] = float(np.median(values)) if values.size else math.nan
         row[f"{name}_max"] = float(values.max()) if values.size else math.nan
     row.update(runtime_stats(r.solve_time_ns[solved], warmup))
-    its = r.iterations[solved]
-    its = its[its >= 0]
-    row["iterations_mean"] = float(its.mean()) if its.size else math.nan
+    row["iterations_mean"] = _iterations_mean(r.iterations[solved])
     row["setup_time_us"] = r.setup_time_ns / 1e3
     row["convert_time_median_us"] = float(np.median(r.convert_time_ns[solved]) / 1e3) if solved.any() else math.nan
     return row
