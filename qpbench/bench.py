@@ -1,7 +1,8 @@
 """``qpbench bench``: how fast qpbench's own machinery and its backends are, on this machine.
 
 Every figure is a median (with p95) over repeated, warmed-up measurements, and every comparison
-is a ratio against a baseline timed in the same process, on the same QP snapshots:
+is a ratio against a baseline timed in the same process, on the same QP snapshots, the
+contenders taking turns of 100 snapshots (a slow spell of the machine hits all of them alike):
 
 1. per-step solve time of each backend on the pentagram sequence against the same solver called
    through ``qpsolvers.solve_problem`` (ratio at most 1.0 means the harness adds no overhead);
@@ -28,7 +29,7 @@ import qpsolvers
 from threadpoolctl import threadpool_limits
 
 from .atomic import write_text
-from .backends import Dimensions, create_backend, guarded_solve
+from .backends import Backend, Dimensions, create_backend, guarded_solve
 from .environment import machine, package_versions
 from .backends.qpsolvers_ import solver_problem
 from .harness import timer_overhead_ns
@@ -65,50 +66,91 @@ def _time_backend(backend, qps: list[QPSnapshot], period: float, warmup: int) ->
     return {**_stats(solve), "with_conversion_median_us": _stats(total)["median_us"]}
 
 
-def _time_paired(backend, solver: str, settings: dict, qps: list[QPSnapshot], period: float,
-                 warmup: int) -> tuple[dict[str, float], dict[str, float]]:
-    """Our backend and ``qpsolvers.solve_problem`` with ``solver``, alternating on each snapshot so
-    that both see the same machine state (a slow spell of the machine hits both alike)."""
-    problems = [solver_problem(qp, solver) for qp in qps]
-    kwargs = {k: v for k, v in settings.items() if k not in ("warm_start", "verbose")}
-    backend.setup(Dimensions.of(qps[0], period), qps[0])
-    solve, total, base = [], [], []
+def _round_robin(contenders: dict[str, Any], qps: list[QPSnapshot], period: float,
+                 warmup: int, chunk: int = 100) -> dict[str, dict[str, float]]:
+    """Time the contenders in turns of ``chunk`` consecutive snapshots each: every contender sees
+    the whole sequence in order (warm starts and dynamic states carry on) with its caches warm
+    within a turn, and a slow spell of the machine, which lasts longer than a round of turns, hits
+    all of them alike. (Turns of one snapshot evict each contender's caches between its calls and
+    double every time; one contender after the other lets the machine's drift into the ratios.)
+    A contender is a backend (set up on the first snapshot; its solve and its conversion timed by
+    :func:`guarded_solve`) or a callable ``f(k) -> ns`` (a baseline timing its own call on
+    snapshot ``k``). Returns each one's statistics over the steps after ``warmup``."""
+    backends = {key: c for key, c in contenders.items() if isinstance(c, Backend)}
+    for backend in backends.values():
+        backend.setup(Dimensions.of(qps[0], period), qps[0])
+    solve: dict[str, list[int]] = {key: [] for key in contenders}
+    total: dict[str, list[int]] = {key: [] for key in backends}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for k, (qp, problem) in enumerate(zip(qps, problems)):
-            sol = guarded_solve(backend, qp)
-            if not sol.ok:
-                raise RuntimeError(f"{backend.name} failed at step {qp.step}: {sol.reason}")
-            start = time.perf_counter_ns()
-            qpsolvers.solve_problem(problem, solver, **kwargs)
-            elapsed = time.perf_counter_ns() - start
-            if k >= warmup:
-                solve.append(sol.solve_time_ns)
-                total.append(sol.solve_time_ns + sol.convert_time_ns)
-                base.append(elapsed)
-    return {**_stats(solve), "with_conversion_median_us": _stats(total)["median_us"]}, _stats(base)
+        for first in range(0, len(qps), chunk):
+            for key, contender in contenders.items():
+                for k in range(first, min(first + chunk, len(qps))):
+                    _time_one(key, contender, k, qps[k], key in backends, warmup, solve, total)
+    out = {}
+    for key in contenders:
+        out[key] = _stats(solve[key])
+        if key in backends:
+            out[key]["with_conversion_median_us"] = _stats(total[key])["median_us"]
+    return out
+
+
+def _time_one(key, contender, k: int, qp: QPSnapshot, is_backend: bool, warmup: int,
+              solve: dict[str, list[int]], total: dict[str, list[int]]) -> None:
+    if is_backend:
+        sol = guarded_solve(contender, qp)
+        if not sol.ok:
+            raise RuntimeError(f"{contender.name} failed at step {qp.step}: {sol.reason}")
+        elapsed, converted = sol.solve_time_ns, sol.solve_time_ns + sol.convert_time_ns
+    else:
+        elapsed = converted = contender(k)
+    if k >= warmup:
+        solve[key].append(elapsed)
+        if is_backend:
+            total[key].append(converted)
+
+
+def _qpsolvers_baseline(solver: str, settings: dict, qps: list[QPSnapshot]):
+    """``f(k)``: the time of ``qpsolvers.solve_problem(solver)`` on snapshot ``k`` (ns)."""
+    problems = [solver_problem(qp, solver) for qp in qps]
+    kwargs = {k: v for k, v in settings.items() if k not in ("warm_start", "verbose")}
+
+    def timed(k: int) -> int:
+        start = time.perf_counter_ns()
+        qpsolvers.solve_problem(problems[k], solver, **kwargs)
+        return time.perf_counter_ns() - start
+
+    return timed
 
 
 def solver_ratios(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
-    """Measurement 1."""
+    """Measurement 1: every backend of the high-accuracy configuration, the dynamic solvers at
+    their defaults, and the qpsolvers twins, round-robin on the same snapshots."""
     sequence = reference_sequence(load_problem("pentagram"), steps)
-    rows = []
+    contenders: dict[str, Any] = {}
+    twins: dict[str, str] = {}
     for entry in load_solver_config("high-accuracy", "pentagram"):
+        backend = contenders[entry.label] = entry.create()
         twin = QPSOLVERS_TWIN.get(entry.label) or (entry.backend.split(":", 1)[1] if entry.backend.startswith("qpsolvers:") else None)
-        if twin is None:
-            ours = _time_backend(entry.create(), sequence.qps, sequence.period, warmup)
-            rows.append({"solver": entry.label, **{f"ours_{k}": v for k, v in ours.items()}})
-            continue
-        backend = entry.create()
-        ours, base = _time_paired(backend, twin, backend.settings, sequence.qps, sequence.period, warmup)
-        rows.append({"solver": entry.label, **{f"ours_{k}": v for k, v in ours.items()}, "qpsolvers": twin,
-                     "qpsolvers_median_us": base["median_us"], "qpsolvers_p95_us": base["p95_us"],
-                     "ratio": ours["median_us"] / base["median_us"]})
+        if twin is not None:
+            twins[entry.label] = twin
+            contenders[f"qpsolvers.solve_problem:{entry.label}"] = _qpsolvers_baseline(twin, backend.settings, sequence.qps)
     for name in DYNAMIC:  # the paper's discretisation (Euler, first-order differences) as well
-        ours = _time_backend(create_backend(name), sequence.qps, sequence.period, warmup)
-        rows.append({"solver": f"{name} (defaults)", **{f"ours_{k}": v for k, v in ours.items()}})
-    exact = next(r for r in rows if r["solver"] == "exact")["ours_median_us"]
-    structured = next(r for r in rows if r["solver"] == "exact-structured")["ours_median_us"]
+        contenders[f"{name} (defaults)"] = create_backend(name)
+    timed = _round_robin(contenders, sequence.qps, sequence.period, warmup)
+    rows = []
+    for label, contender in contenders.items():
+        if not isinstance(contender, Backend):
+            continue
+        ours = timed[label]
+        row = {"solver": label, **{f"ours_{k}": v for k, v in ours.items()}}
+        if label in twins:
+            base = timed[f"qpsolvers.solve_problem:{label}"]
+            row.update({"qpsolvers": twins[label], "qpsolvers_median_us": base["median_us"],
+                        "qpsolvers_p95_us": base["p95_us"], "ratio": ours["median_us"] / base["median_us"]})
+        rows.append(row)
+    exact = timed["exact"]["median_us"]
+    structured = timed["exact-structured"]["median_us"]
     for row in rows:
         row["vs_exact"] = row["ours_median_us"] / exact
         row["vs_exact_structured"] = row["ours_median_us"] / structured
@@ -116,22 +158,27 @@ def solver_ratios(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
 
 
 def exact_vs_numpy(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
-    """Measurement 2: each exact backend against ``numpy.linalg.solve`` on the assembled KKT."""
+    """Measurement 2: each exact backend against ``numpy.linalg.solve`` on the assembled KKT
+    matrix (assembled beforehand), round-robin on the same snapshots."""
     sequence = reference_sequence(load_problem("pentagram"), steps)
     qps = sequence.qps
     systems = [(kkt_matrix(qp.P, qp.A), kkt_rhs(qp)) for qp in qps]
-    times = []
-    for k, (K, rhs) in enumerate(systems):
+
+    def numpy_solve(k: int) -> int:
+        K, rhs = systems[k]
         start = time.perf_counter_ns()
         np.linalg.solve(K, rhs)
-        if k >= warmup:
-            times.append(time.perf_counter_ns() - start)
-    base = _stats(times)
-    rows = [{"solver": "numpy.linalg.solve (KKT)", "median_us": base["median_us"], "p95_us": base["p95_us"], "speedup": 1.0}]
-    for name in ("exact", "exact-lu", "exact-sparse", "exact-structured"):
-        ours = _time_backend(create_backend(name), qps, sequence.period, warmup)
-        rows.append({"solver": name, "median_us": ours["median_us"], "p95_us": ours["p95_us"],
-                     "speedup": base["median_us"] / ours["median_us"]})
+        return time.perf_counter_ns() - start
+
+    names = ("exact", "exact-lu", "exact-sparse", "exact-structured")
+    timed = _round_robin({"numpy": numpy_solve, **{name: create_backend(name) for name in names}}, qps,
+                         sequence.period, warmup)
+    base = timed["numpy"]
+    rows = [{"solver": "numpy.linalg.solve (KKT)", "median_us": base["median_us"], "p95_us": base["p95_us"],
+             "speedup": 1.0}]
+    for name in names:
+        rows.append({"solver": name, "median_us": timed[name]["median_us"], "p95_us": timed[name]["p95_us"],
+                     "speedup": base["median_us"] / timed[name]["median_us"]})
     return rows
 
 
@@ -289,7 +336,8 @@ def render_bench(results: dict[str, Any]) -> str:
         "# qpbench bench", "",
         f"Machine: {m['cpu']}, {m['cpu_count']} cores, {m['memory_gib']} GiB; Python {m['python']}; one thread for "
         f"BLAS and every solver; timer overhead {results['timer_overhead_ns']:.0f} ns per reading. Medians and "
-        "95th percentiles in microseconds over warmed-up repeats; ratios against baselines timed in the same process.",
+        "95th percentiles in microseconds over warmed-up repeats; ratios against baselines timed in the same process, "
+        "the contenders of a table taking turns of 100 snapshots.",
         "",
         "## Targets",
         "",
