@@ -1,6 +1,9 @@
 """Activation functions ``F`` of the neural-dynamics solvers, applied element by element.
 
 Each is monotonically increasing and odd, as Theorem 1 of the paper requires of ``F_Omega``.
+Each formula is written once, in :func:`activate` (compiled, one element), which both an
+activation's ``__call__`` and the dynamic solvers' compiled step use; an activation names its
+formula by :attr:`Activation.code` and its two parameters by :attr:`Activation.parameters`.
 """
 
 from __future__ import annotations
@@ -10,14 +13,27 @@ from typing import Any
 
 import numpy as np
 
+from ._jit import kernel
+
+LINEAR, PROJECTION, BIPOLAR_SIGMOID, POWER_SIGMOID, SIGN_BI_POWER = range(5)
+
 
 class Activation:
     """An element-wise activation ``F: R^n -> R^n``."""
 
     kind: str = ""
+    code: int = -1  # which formula of :func:`activate`
+
+    @property
+    def parameters(self) -> tuple[float, float]:
+        """The two parameters :func:`activate` takes for this formula."""
+        return (0.0, 0.0)
 
     def __call__(self, e: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+        e = np.asarray(e, dtype=float)
+        out = np.empty_like(e)
+        _activate_all(self.code, *self.parameters, e.reshape(-1), out.reshape(-1))
+        return out
 
     def spec(self) -> dict[str, Any]:
         return {"kind": self.kind, **{k: v for k, v in self.__dict__.items()}}
@@ -28,6 +44,7 @@ class Linear(Activation):
     """``F(e) = e``: the linear activation of Theorems 3 and 4."""
 
     kind = "linear"
+    code = LINEAR
 
     def __call__(self, e: np.ndarray) -> np.ndarray:
         return e
@@ -40,9 +57,11 @@ class Projection(Activation):
 
     bound: float = 10.0
     kind = "projection"
+    code = PROJECTION
 
-    def __call__(self, e: np.ndarray) -> np.ndarray:
-        return np.clip(e, -self.bound, self.bound)
+    @property
+    def parameters(self) -> tuple[float, float]:
+        return (float(self.bound), 0.0)
 
 
 @dataclass(frozen=True)
@@ -51,9 +70,11 @@ class BipolarSigmoid(Activation):
 
     xi: float = 4.0
     kind = "bipolar-sigmoid"
+    code = BIPOLAR_SIGMOID
 
-    def __call__(self, e: np.ndarray) -> np.ndarray:
-        return np.tanh(0.5 * self.xi * e)
+    @property
+    def parameters(self) -> tuple[float, float]:
+        return (float(self.xi), 0.0)
 
 
 @dataclass(frozen=True)
@@ -64,11 +85,11 @@ class PowerSigmoid(Activation):
     p: int = 3
     xi: float = 4.0
     kind = "power-sigmoid"
+    code = POWER_SIGMOID
 
-    def __call__(self, e: np.ndarray) -> np.ndarray:
-        scale = (1 + np.exp(-self.xi)) / (1 - np.exp(-self.xi))
-        inner = scale * np.tanh(0.5 * self.xi * e)
-        return np.where(np.abs(e) >= 1.0, e**self.p, inner)
+    @property
+    def parameters(self) -> tuple[float, float]:
+        return (float(self.p), float(self.xi))
 
 
 @dataclass(frozen=True)
@@ -77,10 +98,37 @@ class SignBiPower(Activation):
 
     r: float = 0.5
     kind = "sign-bi-power"
+    code = SIGN_BI_POWER
 
-    def __call__(self, e: np.ndarray) -> np.ndarray:
-        a = np.abs(e)
-        return 0.5 * (a**self.r + a ** (1.0 / self.r)) * np.sign(e)
+    @property
+    def parameters(self) -> tuple[float, float]:
+        return (float(self.r), 0.0)
+
+
+@kernel
+def activate(code, a, b, v):  # pragma: no cover
+    """``F(v)`` for one element ``v``, by the formula ``code`` with parameters ``a``, ``b`` (the
+    classes' docstrings): ``v``; ``min(max(v, -a), a)``; ``tanh(a v / 2)``; ``v^a`` for
+    ``|v| >= 1`` else ``tanh(b v / 2) (1 + exp(-b)) / (1 - exp(-b))``;
+    ``(|v|^a + |v|^(1/a)) sign(v) / 2``."""
+    if code == PROJECTION:
+        return min(max(v, -a), a) if v == v else v
+    if code == BIPOLAR_SIGMOID:
+        return np.tanh(0.5 * a * v)
+    if code == POWER_SIGMOID:
+        if abs(v) >= 1.0:
+            return v**a
+        return (1.0 + np.exp(-b)) / (1.0 - np.exp(-b)) * np.tanh(0.5 * b * v)
+    if code == SIGN_BI_POWER:
+        magnitude = abs(v)
+        return 0.5 * (magnitude**a + magnitude ** (1.0 / a)) * np.sign(v)
+    return v
+
+
+@kernel
+def _activate_all(code, a, b, e, out):  # pragma: no cover
+    for i in range(e.size):
+        out[i] = activate(code, a, b, e[i])
 
 
 ACTIVATIONS: dict[str, type[Activation]] = {

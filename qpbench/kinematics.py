@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from ._jit import kernel
 from .errors import UnreachableTargetError
 from .qp import arm_groups
 from .robot import EE_FRAME, RobotDescription
@@ -122,15 +123,17 @@ class TeamKinematicsState:
     """Kinematic quantities of the whole team at one state, stacked by arm.
 
     ``positions`` ``f_i(q_i)`` (m), ``velocities`` ``J_i qd_i`` (m/s) and ``drifts``
-    ``Jd_i qd_i`` (m/s^2) are ``(s, 3)``; ``jacobians`` maps each joint count ``n`` to the
-    ``(g, 3, n)`` positional Jacobians (m/rad) of the ``g`` arms with ``n`` joints, in the order of
-    :attr:`TeamKinematics.groups`.
+    ``Jd_i qd_i`` (m/s^2) are ``(s, 3)``; ``stacked`` holds the positional Jacobians (m/rad) arm
+    after arm, each ``3 x n_i`` row-major from ``3 * offsets[i]``; ``jacobians`` maps each joint
+    count ``n`` to the ``(g, 3, n)`` Jacobians of the ``g`` arms with ``n`` joints, in the order
+    of :attr:`TeamKinematics.groups` (views of ``stacked`` when every arm has ``n`` joints).
     """
 
     positions: np.ndarray
     velocities: np.ndarray
     drifts: np.ndarray
     jacobians: dict[int, np.ndarray]
+    stacked: np.ndarray
 
 
 class TeamKinematics:
@@ -142,8 +145,8 @@ class TeamKinematics:
     ``pin.computeJointJacobiansTimeVariation(q, qd)`` gives the world-frame joint Jacobian
     ``J^W = [J_v; J_w]`` (``6 x N``, the spatial velocity at the world origin) and its time
     derivative ``dJ^W``; ``pin.updateFramePlacements`` gives the end-effector positions ``p_i``.
-    The positional Jacobian and the drift of SCHEME.md follow for all arms at once, with ``x``
-    the cross product and the columns of arm ``i``:
+    The positional Jacobian and the drift of SCHEME.md follow, with ``x`` the cross product and
+    the columns of arm ``i``:
 
         J_i       = J_v - [p_i]x J_w                           (m/rad)
         J_i qd_i  = pd_i,    w_i = J_w qd_i                     (m/s, rad/s)
@@ -151,9 +154,9 @@ class TeamKinematics:
 
     (the derivative of ``J_v - [p]x J_w`` along the motion, applied to ``qd``; this equals
     pinocchio's classical acceleration of the frame with ``qdd = 0``, which the tests check
-    against :meth:`Arm.evaluate`). A Python loop over arms is left only for reading the ``s``
-    frame placements. ``qpbench bench`` compares it with a loop over the arms' own models: about
-    equal at 8 arms, twice as fast from 64.
+    against :meth:`Arm.evaluate`). ``J^W``, ``dJ^W`` and the frame translations are read through
+    the arrays pinocchio exposes on its ``Data`` (views that follow each evaluation), and the
+    algebra above is one compiled loop over the arms (:func:`_team_terms`).
     """
 
     #: joints per pinocchio model: ``pin.Data`` holds several dense ``nv x nv`` matrices (the
@@ -164,69 +167,107 @@ class TeamKinematics:
     def __init__(self, arms: list[Arm]) -> None:
         self.s = len(arms)
         sizes = np.array([arm.nq for arm in arms])
-        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
-        self.N = int(offsets[-1])
-        #: the pinocchio models: (model, data, end-effector frame ids, their arms' joint slice,
-        #: their first arm)
-        self.chunks: list[tuple[pin.Model, pin.Data, list[int], slice, int]] = []
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self.N = int(self.offsets[-1])
+        #: the pinocchio models, each with its arms: see :class:`_Chunk`
+        self.chunks: list[_Chunk] = []
         first = 0
         while first < self.s:
             last = first + 1
-            while last < self.s and offsets[last + 1] - offsets[first] <= self.CHUNK_JOINTS:
+            while last < self.s and self.offsets[last + 1] - self.offsets[first] <= self.CHUNK_JOINTS:
                 last += 1
-            model, frames = pin.Model(), []
-            for arm in arms[first:last]:
-                model = pin.appendModel(model, _prefixed_model(arm), 0, arm.base)
-                frames.append(f"arm{arm.index}/{EE_FRAME}")
-            self.chunks.append((model, model.createData(), [model.getFrameId(f) for f in frames],
-                                slice(int(offsets[first]), int(offsets[last])), first))
+            self.chunks.append(_Chunk(arms[first:last], first, self.offsets))
             first = last
         #: for each joint count n: (indices of its arms, (g, n) columns of their joints)
         self.groups: dict[int, tuple[np.ndarray, np.ndarray]] = arm_groups(sizes)
         self.uniform = len(self.groups) == 1
-        self._Jt = np.empty((self.N, 6))
-        self._dJt = np.empty((self.N, 6))
+        # entries of ``stacked`` of each group's (g, 3, n) Jacobians, for mixed teams
+        self._group_entries = {n: (3 * self.offsets[members][:, None] + np.arange(3 * n)[None, :]).reshape(-1, 3, n)
+                               for n, (members, _) in self.groups.items()}
 
     def evaluate(self, q: np.ndarray, qd: np.ndarray) -> TeamKinematicsState:
         """Positions, positional Jacobians, velocities and drifts of every arm at ``(q, qd)``."""
         positions = np.empty((self.s, 3))
-        for model, data, frames, joints, first in self.chunks:
-            pin.computeJointJacobiansTimeVariation(model, data, q[joints], qd[joints])
-            pin.updateFramePlacements(model, data)
-            oMf = data.oMf
-            for i, frame in enumerate(frames, first):
-                positions[i] = oMf[frame].translation
-            if len(self.chunks) == 1:
-                Jt, dJt = data.J.T, data.dJ.T
-            else:
-                Jt, dJt = self._Jt, self._dJt
-                Jt[joints] = data.J.T
-                dJt[joints] = data.dJ.T
-        # J' and dJ' are (N, 6) C-ordered views; arm i's joints are rows, so each group is a
-        # (g, n, 6) array and the algebra below is the docstring's, transposed (``[p]x' = -[p]x``).
         velocities = np.empty((self.s, 3))
         drifts = np.empty((self.s, 3))
-        jacobians = {}
-        for n, (members, columns) in self.groups.items():
-            g = len(members)
-            if self.uniform:
-                Jg, dJg, qdg, p = Jt.reshape(g, n, 6), dJt.reshape(g, n, 6), qd.reshape(g, 1, n), positions
-            else:
-                Jg, dJg, qdg, p = Jt[columns], dJt[columns], qd[columns][:, None, :], positions[members]
-            skew_p = _skew(p)
-            jac_t = Jg[:, :, :3] + Jg[:, :, 3:] @ skew_p  # (g, n, 3): J_i'
-            vw = qdg @ Jg  # (g, 1, 6): [v_o; w_i]', v_o the velocity at the world origin
-            dv = qdg @ dJg  # (g, 1, 6): [dJ_v qd; dJ_w qd]'
-            pd = vw[:, :, :3] + vw[:, :, 3:] @ skew_p  # pd_i' = (J_i qd_i)'
-            # drift' = (dJ_v qd - p x (dJ_w qd) - pd x w)', with (p x a)' = -a' [p]x
-            drift = (dv[:, :, :3] + dv[:, :, 3:] @ skew_p - pd @ _skew(vw[:, 0, 3:]))[:, 0]
-            if self.uniform:
-                velocities, drifts = pd[:, 0], drift
-            else:
-                velocities[members] = pd[:, 0]
-                drifts[members] = drift
-            jacobians[n] = jac_t.transpose(0, 2, 1)
-        return TeamKinematicsState(positions, velocities, drifts, jacobians)
+        stacked = np.empty(3 * self.N)
+        for chunk in self.chunks:
+            joints = chunk.joints
+            pin.computeJointJacobiansTimeVariation(chunk.model, chunk.data, q[joints], qd[joints])
+            pin.updateFramePlacements(chunk.model, chunk.data)
+            for i, translation in enumerate(chunk.translations, chunk.first):
+                positions[i] = translation
+            _team_terms(chunk.J, chunk.dJ, qd, self.offsets, chunk.first, chunk.last, positions, stacked,
+                        velocities, drifts)
+        if self.uniform:
+            ((n, _),) = self.groups.items()
+            jacobians = {n: stacked.reshape(self.s, 3, n)}
+        else:
+            jacobians = {n: stacked[entries] for n, entries in self._group_entries.items()}
+        return TeamKinematicsState(positions, velocities, drifts, jacobians, stacked)
+
+
+class _Chunk:
+    """One pinocchio model holding the arms ``first .. last - 1`` of the team (joints ``joints``
+    of the stacked ``q``), its ``Data``, and the views of ``Data`` read after each evaluation:
+    ``J`` and ``dJ`` (``6 x n``, world frame) and each end effector's translation."""
+
+    def __init__(self, arms: list[Arm], first: int, offsets: np.ndarray) -> None:
+        model, frames = pin.Model(), []
+        for arm in arms:
+            model = pin.appendModel(model, _prefixed_model(arm), 0, arm.base)
+            frames.append(f"arm{arm.index}/{EE_FRAME}")
+        self.model, self.data = model, model.createData()
+        self.first, self.last = first, first + len(arms)
+        self.joints = slice(int(offsets[self.first]), int(offsets[self.last]))
+        self.frames = [model.getFrameId(f) for f in frames]
+        # pinocchio returns these as arrays over the Data's own memory (sized once, at
+        # createData), so they show every later evaluation; the tests check that they do.
+        self.J, self.dJ = self.data.J, self.data.dJ
+        self.translations = [self.data.oMf[f].translation for f in self.frames]
+
+
+@kernel
+def _team_terms(J, dJ, qd, offsets, first, last, positions, stacked, velocities, drifts):  # pragma: no cover
+    """The formulas of :class:`TeamKinematics` for the arms ``first .. last - 1``, whose joints
+    are the columns of ``J`` and ``dJ`` (``6 x n``, world frame, the chunk's model) from column
+    0: writes ``J_i`` (row-major, from ``stacked[3 * offsets[i]]``), ``J_i qd_i`` into
+    ``velocities[i]`` and ``Jd_i qd_i`` into ``drifts[i]``."""
+    base = offsets[first]
+    for i in range(first, last):
+        px, py, pz = positions[i, 0], positions[i, 1], positions[i, 2]
+        start, n = offsets[i], offsets[i + 1] - offsets[i]
+        entry = 3 * start
+        vx = vy = vz = wx = wy = wz = 0.0
+        ax = ay = az = bx = by = bz = 0.0
+        for j in range(n):
+            c = start - base + j
+            jvx, jvy, jvz, jwx, jwy, jwz = J[0, c], J[1, c], J[2, c], J[3, c], J[4, c], J[5, c]
+            # column j of J_v - [p]x J_w
+            stacked[entry + j] = jvx - (py * jwz - pz * jwy)
+            stacked[entry + n + j] = jvy - (pz * jwx - px * jwz)
+            stacked[entry + 2 * n + j] = jvz - (px * jwy - py * jwx)
+            rate = qd[start + j]
+            vx += jvx * rate
+            vy += jvy * rate
+            vz += jvz * rate
+            wx += jwx * rate
+            wy += jwy * rate
+            wz += jwz * rate
+            ax += dJ[0, c] * rate
+            ay += dJ[1, c] * rate
+            az += dJ[2, c] * rate
+            bx += dJ[3, c] * rate
+            by += dJ[4, c] * rate
+            bz += dJ[5, c] * rate
+        # pd = v_o - p x w ;  drift = dJ_v qd - p x (dJ_w qd) - pd x w
+        pdx = vx - (py * wz - pz * wy)
+        pdy = vy - (pz * wx - px * wz)
+        pdz = vz - (px * wy - py * wx)
+        velocities[i, 0], velocities[i, 1], velocities[i, 2] = pdx, pdy, pdz
+        drifts[i, 0] = ax - (py * bz - pz * by) - (pdy * wz - pdz * wy)
+        drifts[i, 1] = ay - (pz * bx - px * bz) - (pdz * wx - pdx * wz)
+        drifts[i, 2] = az - (px * by - py * bx) - (pdx * wy - pdy * wx)
 
 
 def _prefixed_model(arm: Arm) -> pin.Model:
@@ -241,14 +282,3 @@ def _prefixed_model(arm: Arm) -> pin.Model:
         frame.name = prefix + frame.name
         model.frames[f] = frame
     return model
-
-
-#: ``[p]x`` is linear in ``p``: row ``c`` holds the flattened ``[e_c]x``.
-_SKEW_BASIS = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0],
-                        [0, 0, 1, 0, 0, 0, -1, 0, 0],
-                        [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=float)
-
-
-def _skew(p: np.ndarray) -> np.ndarray:
-    """``[p]x`` for each row of ``p`` (g, 3): ``(g, 3, 3)`` with ``[p]x v = p x v``."""
-    return (p @ _SKEW_BASIS).reshape(-1, 3, 3)

@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from ._jit import kernel
 from .qp import Matrix, QPSnapshot, dense
 
 
@@ -37,24 +38,34 @@ def kkt_rhs(qp: QPSnapshot) -> np.ndarray:
     return -qp.q if qp.A is None else np.concatenate([-qp.q, qp.b])
 
 
-def kkt_apply(qp: QPSnapshot, zeta: np.ndarray) -> np.ndarray:
-    """``Gamma zeta = [P x + A' theta; A x]`` without forming ``Gamma``."""
+def kkt_apply(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.ndarray:
+    """``Gamma zeta = [P x + A' theta; A x]`` without forming ``Gamma`` (``P x = x`` when the
+    caller knows ``P = I``)."""
     n = qp.n
     x = zeta[:n]
+    if _dense_pair(qp):
+        out = np.empty_like(zeta)
+        _dense_kkt_error(qp.P, qp.A, qp.q, qp.b, x, zeta[n:], identity_P, 0.0, out)
+        return out
+    Px = x if identity_P else qp.P @ x
     if qp.A is None:
-        return qp.P @ x
-    return np.concatenate([qp.P @ x + qp.A.T @ zeta[n:], qp.A @ x])
+        return Px
+    return np.concatenate([Px + qp.A.T @ zeta[n:], qp.A @ x])
 
 
 def kkt_error(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.ndarray:
     """``e = Gamma zeta - Upsilon = [P x + A' theta + q; A x - b]`` in one pass (``P x = x`` when
-    the caller knows ``P = I``)."""
-    n = qp.n
+    the caller knows ``P = I``); one compiled loop (:func:`_dense_kkt_error`) when ``P`` and
+    ``A`` are dense."""
+    n = len(qp.q)
+    e = np.empty_like(zeta)
+    if _dense_pair(qp):
+        _dense_kkt_error(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], identity_P, 1.0, e)
+        return e
     x = zeta[:n]
     Px = x if identity_P else qp.P @ x
     if qp.A is None:
         return Px + qp.q
-    e = np.empty_like(zeta)
     e[:n] = Px + qp.A.T @ zeta[n:] + qp.q
     e[n:] = qp.A @ x - qp.b
     return e
@@ -62,5 +73,43 @@ def kkt_error(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.
 
 def kkt_residual(qp: QPSnapshot, x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """The 2-norm and the mean of ``Gamma zeta - Upsilon`` at ``zeta = [x; y]``."""
-    e = kkt_error(qp, np.concatenate([x, y]))
-    return math.sqrt(e @ e), float(e.mean())
+    if _dense_pair(qp):
+        e = np.empty(x.size + y.size)
+        squares, total = _dense_kkt_error(qp.P, qp.A, qp.q, qp.b, x, y, False, 1.0, e)
+    else:
+        e = kkt_error(qp, np.concatenate([x, y]))
+        squares, total = float(e @ e), float(e.sum())
+    return math.sqrt(squares), total / e.size
+
+
+def _dense_pair(qp: QPSnapshot) -> bool:
+    """``P`` and ``A`` are row-major numpy arrays (what the compiled loop takes)."""
+    P, A = qp.P, qp.A
+    return type(A) is np.ndarray and type(P) is np.ndarray and A.flags.c_contiguous and P.flags.c_contiguous
+
+
+@kernel
+def _dense_kkt_error(P, A, q, b, x, theta, identity_P, rhs, e):  # pragma: no cover
+    """``e = Gamma zeta - rhs Upsilon`` for dense row-major ``P`` (``n x n``) and ``A``
+    (``k x n``): :func:`kkt_error` with ``rhs = 1``, :func:`kkt_apply` with ``rhs = 0``; returns
+    ``(sum e_i^2, sum e_i)``."""
+    n, k = P.shape[0], A.shape[0]
+    for j in range(n):
+        e[j] = rhs * q[j] + (x[j] if identity_P else 0.0)
+    if not identity_P:
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += P[i, j] * x[j]
+            e[i] += acc
+    for r in range(k):
+        dual, acc = theta[r], 0.0
+        for j in range(n):
+            e[j] += A[r, j] * dual
+            acc += A[r, j] * x[j]
+        e[n + r] = acc - rhs * b[r]
+    squares = total = 0.0
+    for v in e:
+        squares += v * v
+        total += v
+    return squares, total

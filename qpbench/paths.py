@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from ._jit import kernel
+
 
 class Path:
     """A desired path ``r_d(t)`` in R^3."""
@@ -73,8 +75,8 @@ class SumOfSines(Path):
 
     def __post_init__(self) -> None:
         # Every term k contributes sin(w_k t + phi_k) and cos(w_k t + phi_k) = sin(w_k t + phi_k
-        # + pi/2): one np.sin over 2K arguments and one product with a (2K, 9) matrix of
-        # coefficients give r_d - centre, rd_d and rdd_d side by side.
+        # + pi/2): 2K sines and a product with a (2K, 9) matrix of coefficients give r_d - centre,
+        # rd_d and rdd_d side by side (one compiled loop, _sum_of_sines).
         w = np.array([term.omega for term in self.terms], dtype=float)
         phase = np.array([term.phase for term in self.terms], dtype=float)
         amplitudes = np.array([term.amplitude for term in self.terms], dtype=float).reshape(-1, 3)
@@ -93,7 +95,7 @@ class SumOfSines(Path):
         object.__setattr__(self, "_offset", offset)
 
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        values = np.sin(self._omega * t + self._phase) @ self._coefficients + self._offset
+        values = _sum_of_sines(self._omega, self._phase, self._coefficients, self._offset, t)
         return values[:3], values[3:6], values[6:]
 
     def spec(self) -> dict[str, Any]:
@@ -176,3 +178,15 @@ def path_from_spec(spec: dict[str, Any]) -> Path:
 
 
 PATH_KINDS = ("point", "pentagram", "circle", "sum-of-sines")
+
+
+@kernel
+def _sum_of_sines(omega, phase, coefficients, offset, t):  # pragma: no cover
+    """``offset + sum_j sin(omega_j t + phase_j) coefficients[j]``: ``r_d``, ``rd_d`` and
+    ``rdd_d`` side by side (see :class:`SumOfSines`)."""
+    values = offset.copy()
+    for j in range(omega.size):
+        sine = np.sin(omega[j] * t + phase[j])
+        for c in range(values.size):
+            values[c] += sine * coefficients[j, c]
+    return values

@@ -12,7 +12,6 @@ built from and, optionally, the structure a backend may exploit. Matrices are ei
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -20,6 +19,8 @@ from functools import cached_property
 import numpy as np
 import qpsolvers
 import scipy.sparse as sp
+
+from ._jit import kernel
 
 Matrix = np.ndarray | sp.spmatrix | sp.sparray
 
@@ -30,13 +31,16 @@ class SchemeStructure:
 
     ``A = ((L + V) kron I_m) blkdiag(J_1, ..., J_s)``, with ``consensus`` the ``s x s`` matrix
     ``L + V`` (dimensionless) and the positional Jacobians ``J_i`` (``m x n_i``, m/rad) kept by
-    joint count: ``groups[n] = (arm indices, (g, m, n) array of their Jacobians)``.
+    joint count: ``groups[n] = (arm indices, (g, m, n) array of their Jacobians)``, and, when the
+    builder has them so, ``flat``: the same Jacobians arm after arm, each ``m x n_i`` row-major
+    (:attr:`stacked` derives it from ``groups`` otherwise).
     """
 
     consensus: np.ndarray
     groups: dict[int, tuple[np.ndarray, np.ndarray]]
     joints_per_arm: tuple[int, ...]
     task_dim: int = 3
+    flat: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_jacobians(cls, jacobians: Sequence[np.ndarray], consensus: np.ndarray,
@@ -57,6 +61,18 @@ class SchemeStructure:
             for slot, i in enumerate(members):
                 out[int(i)] = stack[slot]
         return tuple(out)
+
+    @cached_property
+    def stacked(self) -> np.ndarray:
+        """The Jacobians arm after arm, each ``m x n_i`` row-major (length ``m N``)."""
+        if self.flat is not None:
+            return self.flat
+        return np.concatenate([np.ravel(J) for J in self.jacobians]) if self.jacobians else np.zeros(0)
+
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """``[0, n_1, n_1 + n_2, ..., N]``: where each arm's joints start (int64)."""
+        return np.concatenate([[0], np.cumsum(self.joints_per_arm)]).astype(np.int64)
 
     @property
     def arms(self) -> int:
@@ -208,12 +224,22 @@ class QPSnapshot:
 
         Bounds may be infinite; nothing else may be.
         """
-        n = self.q.shape[0] if self.q.ndim == 1 else -1
+        P, q, A, b = self.P, self.q, self.A, self.b
+        if (type(P) is np.ndarray and type(q) is np.ndarray and type(A) is np.ndarray and type(b) is np.ndarray
+                and self.G is None and self.h is None and self.lb is None and self.ub is None):
+            # The closed loop's case, checked in one compiled pass (the general code below says
+            # what is wrong).
+            n = q.shape[0] if q.ndim == 1 else -1
+            if (n >= 0 and P.shape == (n, n) and A.ndim == 2 and A.shape[1] == n and b.shape == (A.shape[0],)
+                    and P.dtype.kind == q.dtype.kind == A.dtype.kind == b.dtype.kind == "f"
+                    and _finite_qp(P, q, A, b)):
+                return None
+        n = q.shape[0] if q.ndim == 1 else -1
         if n < 0:
-            return f"q must be a vector, got shape {self.q.shape}"
-        if self.P.shape != (n, n):
-            return f"P has shape {self.P.shape}, expected ({n}, {n})"
-        pairs = (("A", "b", self.A, self.b), ("G", "h", self.G, self.h))
+            return f"q must be a vector, got shape {q.shape}"
+        if P.shape != (n, n):
+            return f"P has shape {P.shape}, expected ({n}, {n})"
+        pairs = (("A", "b", A, b), ("G", "h", self.G, self.h))
         for mname, vname, M, v in pairs:
             if (M is None) != (v is None):
                 return f"{mname} and {vname} must be given together"
@@ -243,12 +269,27 @@ class QPSnapshot:
 
 
 def all_finite(values: np.ndarray) -> bool:
-    """True when no entry of a float array is NaN or inf. A finite sum of squares proves it in one
-    BLAS pass; only a sum that overflows (entries past 1e154) needs the entry-by-entry test."""
-    flat = values.ravel()
-    if math.isfinite(flat @ flat):  # a sum of squares: NaN or inf with any NaN or inf entry
-        return True
-    return bool(np.all(np.isfinite(flat)))
+    """True when no entry of a numeric array is NaN or inf (one compiled pass for floats)."""
+    values = np.asarray(values)
+    if values.dtype.kind != "f":
+        return bool(np.all(np.isfinite(values)))
+    return _finite(values.reshape(-1))
+
+
+@kernel
+def _finite_qp(P, q, A, b):  # pragma: no cover
+    """:func:`_finite` of the four arrays of an equality-constrained QP, in one call."""
+    return _finite(P.ravel()) and _finite(q) and _finite(A.ravel()) and _finite(b)
+
+
+@kernel
+def _finite(flat):  # pragma: no cover
+    """``sum(v * 0) == 0``: ``v * 0`` is 0 for a finite ``v`` and NaN for NaN or inf, and the
+    sum has no branch to stop the loop from being vectorised."""
+    acc = 0.0
+    for v in flat:
+        acc += v * 0.0
+    return acc == 0.0
 
 
 def _as_csc_or_dense(M: Matrix | None) -> Matrix | None:
@@ -261,6 +302,8 @@ def _as_csc_or_dense(M: Matrix | None) -> Matrix | None:
 
 def dense(M: Matrix | None, copy: bool = False) -> np.ndarray | None:
     """``M`` as a dense float array (None stays None); a copy when ``copy`` or when ``M`` is sparse."""
+    if type(M) is np.ndarray and M.dtype == np.float64 and not copy:
+        return M
     if M is None:
         return None
     if sp.issparse(M):

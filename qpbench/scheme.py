@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ._jit import kernel
 from .kinematics import Arm, TeamKinematics
 from .paths import Path
 from .qp import QPSnapshot, SchemeStructure, equality_pattern
@@ -81,13 +82,15 @@ def psi(t: float, duration: float) -> float:
 
 @dataclass
 class ConsensusState:
-    """``eps`` (m) and ``epsd`` (m/s), each of length ``m s``, the per-arm ``A_i``, and ``r_d``."""
+    """``eps`` (m) and ``epsd`` (m/s), each of length ``m s``, the per-arm ``A_i``, ``r_d``, and
+    the largest tracking error."""
 
     eps: np.ndarray
     epsd: np.ndarray
     translated: np.ndarray  # (s, m): A_i = f_i(q_i) - h_i
     velocities: np.ndarray  # (s, m): J_i qd_i
     desired: np.ndarray  # (m,): r_d(t), m
+    worst_error: float  # max_i ||A_i - r_d|| (m), the largest tracking error; NaN when any is
 
 
 class SchemeBuilder:
@@ -140,7 +143,13 @@ class SchemeBuilder:
         self._mvn = self.gains.gamma * self.gains.varrho
         # L + V as the product operand: sparse for large teams (a few nonzeros per row)
         self._LV = sp.csr_matrix(self.consensus) if self.s > 64 else self.consensus
+        lv = sp.csr_matrix(self.consensus)
+        self._lv_indptr, self._lv_indices = lv.indptr.astype(np.int64), lv.indices.astype(np.int64)
+        self._lv_data = lv.data.astype(float)
         self._assembly = _Assembly(self, self.sparse)
+        jr, jm = self.gains.jdf_gains
+        self._jdf_sum, self._jdf_product = jr + jm, jr * jm  # the gains of hjd
+        self._members = [(n, members) for n, (members, _) in self.team.groups.items()]
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
 
@@ -155,29 +164,26 @@ class SchemeBuilder:
         kin = self.team.evaluate(q, qd)
         kinematics_done = time.perf_counter_ns()
         r, rd, rdd = self.path.evaluate(t)
-        translated = kin.positions - self._h
-        # One product with L + V for the three stacked differences (s, 3 x m).
-        stacked = np.empty((self.s, 3, self.m))
-        stacked[:, 0] = translated - r
-        stacked[:, 1] = kin.velocities - rd
-        stacked[:, 2] = rdd - kin.drifts
-        errors = (self._LV @ stacked.reshape(self.s, -1)).reshape(self.s, 3, self.m)
-        eps = errors[:, 0].ravel()
-        epsd = errors[:, 1].ravel()
-        b = errors[:, 2].ravel() - g.damping * epsd - g.stiffness * eps
-        A = self._assembly.matrix(kin.jacobians)
-        c = self._mvn * qd
-        weight = g.omega * psi(t, self.duration)
-        if weight != 0.0:  # the JDF term (SCHEME.md, "The objective"); psi vanishes mid-task
-            jr, jm = g.jdf_gains
-            c = c + weight * ((jr + jm) * qd + jr * jm * (q - self.q_desired))
-        groups = {n: (members, kin.jacobians[n]) for n, (members, _) in self.team.groups.items()}
-        snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=float(t), step=int(step), q_state=q.copy(),
-                              qd_state=qd.copy(), structure=SchemeStructure(self.consensus, groups, self._sizes, self.m))
+        weight = g.omega * psi(t, self.duration)  # the JDF term's weight; psi vanishes mid-task
+        s, m = self.s, self.m
+        eps, epsd, b = np.empty(m * s), np.empty(m * s), np.empty(m * s)
+        translated, c = np.empty((s, m)), np.empty(self.N)
+        assembly = self._assembly
+        A, values = assembly.new_matrix()
+        worst = _scheme_terms(kin.positions, self._h, kin.velocities, kin.drifts, r, rd, rdd, self._lv_indptr,
+                              self._lv_indices, self._lv_data, g.damping, g.stiffness, q, qd, self.q_desired,
+                              self._mvn, weight * self._jdf_sum, weight * self._jdf_product, kin.stacked,
+                              assembly.coefficient, assembly.source, assembly.flat, values, translated, eps, epsd,
+                              b, c)
+        jacobians = kin.jacobians
+        structure = SchemeStructure(self.consensus, {n: (members, jacobians[n]) for n, members in self._members},
+                                    self._sizes, m, kin.stacked)
+        snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(),
+                              structure=structure)
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start
         self.assembly_ns += end - kinematics_done
-        return snapshot, ConsensusState(eps, epsd, translated, kin.velocities, r)
+        return snapshot, ConsensusState(eps, epsd, translated, kin.velocities, r, worst)
 
     def consensus_state(self, t: float, q: np.ndarray, qd: np.ndarray) -> ConsensusState:
         """``eps``, ``epsd`` and the translated positions at a state, without building the QP."""
@@ -185,8 +191,10 @@ class SchemeBuilder:
         kin = self.team.evaluate(q, qd)
         translated = kin.positions - self._h
         LV = self._LV
+        errors = np.linalg.norm(translated - r, axis=1)
+        worst = math.nan if np.isnan(errors).any() else float(errors.max(initial=0.0))
         return ConsensusState((LV @ (translated - r)).ravel(), (LV @ (kin.velocities - rd)).ravel(), translated,
-                              kin.velocities, r)
+                              kin.velocities, r, worst)
 
     def cost_constant(self, qd: np.ndarray) -> float:
         """``gamma varrho^2 qd'qd / 2``: the constant of the paper's cost left out of the QP
@@ -197,48 +205,86 @@ class SchemeBuilder:
 class _Assembly:
     """``A_eq = ((L + V) kron I_m) Jb`` from the Jacobians, on the pattern of the run: block
     ``(i, k)`` is dense where ``(L + V)_ik != 0``, and each of its entries is one product
-    ``(L + V)_ik [J_k]_rj``. The pattern is computed once; each step is one gather and one
-    product (and, for a dense matrix, one scatter into zeros, for a sparse one a copy of the index
-    arrays). Sparse matrices are CSC with sorted indices; no dense ``m s x N`` array is formed for
-    them."""
+    ``(L + V)_ik [J_k]_rj`` (entry ``e``: ``coefficient[e] * stacked[source[e]]``, with
+    ``stacked`` the Jacobians arm after arm, row-major). The pattern is computed once; each step
+    fills a new matrix (:meth:`new_matrix`; :func:`_scheme_terms` writes the values): dense, into
+    zeros at the flat positions ``flat``; sparse, as the data of a CSC matrix with sorted
+    indices, so that no dense ``m s x N`` array is formed."""
 
     def __init__(self, builder: SchemeBuilder, sparse: bool) -> None:
         m, N = builder.m, builder.N
         LV = builder.consensus
         sizes = np.asarray(builder.sizes)
-        # Where each arm's (m, n) Jacobian starts in the concatenation of the groups' (g, m, n)
-        # arrays, in the order the groups are iterated.
-        start = np.empty(builder.s, dtype=np.int64)
-        base = 0
-        self._order = []
-        for n, (members, _) in builder.team.groups.items():
-            start[members] = base + np.arange(len(members)) * m * n
-            base += len(members) * m * n
-            self._order.append(n)
         pattern = equality_pattern(LV, builder.sizes, m)
         rows = pattern.indices
         columns = np.repeat(np.arange(N), np.diff(pattern.indptr))
         arm = np.repeat(np.arange(builder.s), sizes)[columns]  # k, the arm owning the column
         joint = columns - builder.offsets[arm]  # j
-        self._coefficient = LV[rows // m, arm]  # (L + V)_ik
-        self._source = start[arm] + (rows % m) * sizes[arm] + joint  # [J_k]_rj
+        self.coefficient = np.ascontiguousarray(LV[rows // m, arm], dtype=float)  # (L + V)_ik
+        self.source = (m * builder.offsets[arm] + (rows % m) * sizes[arm] + joint).astype(np.int64)  # [J_k]_rj
         self._shape = (m * builder.s, N)
         self.sparse = sparse
         if sparse:
             self._indices = pattern.indices.astype(np.int32)
             self._indptr = pattern.indptr.astype(np.int32)
+            self.flat = np.zeros(0, dtype=np.int64)  # values are the CSC data, in pattern order
         else:
-            self._flat = rows * N + columns
+            self.flat = (rows * N + columns).astype(np.int64)
 
-    def matrix(self, jacobians: dict[int, np.ndarray]):
-        stacked = jacobians[self._order[0]].ravel() if len(self._order) == 1 else np.concatenate(
-            [jacobians[n].ravel() for n in self._order])
-        values = self._coefficient * stacked[self._source]
+    def new_matrix(self):
+        """A fresh ``A_eq`` for one step and the array its values go into (the dense matrix
+        itself, raveled, or the CSC data)."""
         if not self.sparse:
             A = np.zeros(self._shape)
-            A.flat[self._flat] = values
-            return A
+            return A, A.reshape(-1)
         # Each matrix owns its index arrays (a solver may write into what it is given).
+        values = np.empty(self.coefficient.size)
         A = sp.csc_matrix((values, self._indices.copy(), self._indptr.copy()), shape=self._shape, copy=False)
         A.has_sorted_indices = True
-        return A
+        return A, values
+
+
+@kernel
+def _scheme_terms(positions, h, velocities, drifts, r, rd, rdd, lv_indptr, lv_indices, lv_data, damping, stiffness,
+                  q, qd, q_desired, mvn, jdf_velocity, jdf_position, stacked, coefficient, source, flat, values,
+                  translated, eps, epsd, b, c):  # pragma: no cover
+    """The step's terms of scheme (10) (the module docstring's formulas), written into the
+    output arrays: ``translated = f - h`` (s, m); ``eps``, ``epsd`` and ``b`` (m s) from one
+    sweep over the rows of ``L + V`` (CSR); ``c = gamma varrho qd + omega psi hjd`` with
+    ``jdf_velocity = omega psi (rho_j + mu_j)`` and ``jdf_position = omega psi rho_j mu_j``; the
+    values of ``A_eq`` (:class:`_Assembly`), at ``values[flat[e]]`` if ``flat`` is given, else at
+    ``values[e]``. Returns the largest tracking error ``max_i ||f_i - h_i - r_d||`` (m), NaN
+    when any of them is NaN."""
+    s, m = positions.shape
+    worst, has_nan = 0.0, False
+    for i in range(s):
+        squares = 0.0
+        for d in range(m):
+            translated[i, d] = positions[i, d] - h[i, d]
+            squares += (translated[i, d] - r[d]) ** 2
+        if squares > worst:
+            worst = squares
+        has_nan |= squares != squares
+    for i in range(s):
+        for d in range(m):
+            e = ed = ebd = 0.0
+            for k in range(lv_indptr[i], lv_indptr[i + 1]):
+                j, w = lv_indices[k], lv_data[k]
+                e += w * (translated[j, d] - r[d])
+                ed += w * (velocities[j, d] - rd[d])
+                ebd += w * (rdd[d] - drifts[j, d])
+            row = m * i + d
+            eps[row], epsd[row] = e, ed
+            b[row] = ebd - damping * ed - stiffness * e
+    for j in range(qd.size):
+        c[j] = mvn * qd[j]
+    if jdf_velocity != 0.0 or jdf_position != 0.0:
+        for j in range(qd.size):
+            c[j] += jdf_velocity * qd[j] + jdf_position * (q[j] - q_desired[j])
+    if flat.size:
+        for e in range(source.size):
+            values[flat[e]] = coefficient[e] * stacked[source[e]]
+    else:
+        for e in range(source.size):
+            values[e] = coefficient[e] * stacked[source[e]]
+    return np.nan if has_nan else np.sqrt(worst)

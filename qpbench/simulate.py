@@ -10,12 +10,14 @@ passes ``simulation.divergence_error`` (m) or whose joint speed passes
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._jit import kernel
 from .backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
 from .kkt import kkt_residual
 from .noise import NoiseSetting
@@ -134,13 +136,15 @@ def rollout(
     }
     acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
     measurement_noise = noise if noise is not None and noise.channel == "measurement" else None
-    q, qd = inst.q0.copy(), inst.qd0.copy()
+    q, qd = inst.q0.copy(), inst.qd0.copy()  # advanced in place
+    speed = _largest_magnitude(qd)
     status, failed_step, reason = SOLVED, None, ""
     setup_time = 0
     threshold = problem.resolved["simulation"]["divergence_error"]
     speed_limit = problem.resolved["simulation"]["divergence_velocity"]
     # The hot loop writes each step's values into the preallocated records (bound to locals) and
-    # derives positions and tracking errors once at the end.
+    # derives positions and tracking errors once at the end; q and qd are advanced in place (the
+    # records and the snapshots keep copies).
     r_t, r_translated, r_desired, r_velocity = rec["t"], rec["translated"], rec["desired"], rec["ee_velocity"]
     r_q, r_qd, r_qdd, r_eps, r_epsd = rec["q"], rec["qd"], rec["qdd"], rec["eps"], rec["epsd"]
     r_solve, r_build, r_iterations = rec["solve_time_ns"], rec["build_time_ns"], rec["iterations"]
@@ -172,21 +176,16 @@ def rollout(
         r_eps[k] = cs.eps
         r_epsd[k] = cs.epsd
         recorded = k + 1
-        miss = (cs.translated - cs.desired).ravel()
-        if not miss @ miss <= threshold**2:  # the sum over arms bounds each arm's error (and is NaN with it)
-            error = np.linalg.norm(cs.translated - cs.desired, axis=1)
-            if not np.all(np.isfinite(error)) or error.max() > threshold:
-                status, failed_step = DIVERGED, k
-                reason = (f"tracking error {np.nanmax(error):.3g} m passed simulation.divergence_error "
-                          f"= {threshold} m at t = {t:.4g} s")
-                break
-        if not qd @ qd <= speed_limit**2:
-            speed = float(np.max(np.abs(qd))) if qd.size else 0.0
-            if not np.isfinite(speed) or speed > speed_limit:
-                status, failed_step = DIVERGED, k
-                reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
-                          f"= {speed_limit} rad/s at t = {t:.4g} s")
-                break
+        if not cs.worst_error <= threshold:  # also NaN
+            status, failed_step = DIVERGED, k
+            reason = (f"tracking error {cs.worst_error:.3g} m passed simulation.divergence_error "
+                      f"= {threshold} m at t = {t:.4g} s")
+            break
+        if not speed <= speed_limit:  # also NaN
+            status, failed_step = DIVERGED, k
+            reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
+                      f"= {speed_limit} rad/s at t = {t:.4g} s")
+            break
         if setup_error is not None:
             status, failed_step, reason = FAILED, k, setup_error
             break
@@ -205,8 +204,7 @@ def rollout(
             r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
         if acceleration_noise is not None:
             x = x + acceleration_noise.model.sample(t, k, N)
-        qd = qd + tau * x
-        q = q + tau * qd
+        speed = _semi_implicit_euler(q, qd, x, tau)
         if on_step is not None:
             on_step(k)
     h = np.array([arm.h for arm in inst.arms])
@@ -227,6 +225,26 @@ def rollout(
         noise={} if noise is None else noise.spec(),
         **trimmed,
     )
+
+
+@kernel
+def _semi_implicit_euler(q, qd, x, tau):  # pragma: no cover
+    """``qd <- qd + tau x``, then ``q <- q + tau qd``, in place; returns ``max_j |qd_j|`` (rad/s)
+    of the new velocities, NaN when one is NaN."""
+    speed, has_nan = 0.0, False
+    for j in range(q.size):
+        qd[j] += tau * x[j]
+        q[j] += tau * qd[j]
+        magnitude = abs(qd[j])
+        if magnitude > speed:
+            speed = magnitude
+        has_nan |= magnitude != magnitude
+    return np.nan if has_nan else speed
+
+
+def _largest_magnitude(v: np.ndarray) -> float:
+    """``max_j |v_j|``, NaN when one is NaN, 0 for an empty ``v``."""
+    return float(np.max(np.abs(v), initial=0.0)) if not np.isnan(v).any() else math.nan
 
 
 def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> Rollout:

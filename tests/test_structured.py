@@ -83,32 +83,34 @@ def test_cost_grows_linearly_with_the_team():
     assert exponent < 1.5, (sizes, times, exponent)
 
 
-@pytest.mark.parametrize("count, m", [(8, 3), (20, 4), (64, 3), (300, 3), (40, 4)])
-def test_block_solves_agree_with_numpy(count, m):
-    """Every way SPDBlocks solves (block-diagonal dposv, the closed-form 3 x 3 Cholesky,
-    numpy's batched solve) agrees with numpy.linalg.solve to 1e-12 relative on well-conditioned
-    blocks like J_i J_i' (a rank-deficient Jacobian's block is singular), and reports a singular
-    block as LinAlgError."""
-    from qpbench.backends.structured import SPDBlocks
+@pytest.mark.parametrize("count, m", [(1, 3), (8, 3), (20, 4), (300, 3), (7, 1)])
+def test_arm_solves_agree_with_numpy(count, m):
+    """The compiled per-arm step (J_i J_i' Cholesky solves on arms of mixed joint counts, then
+    u_i = r1_i - J_i' v_i) agrees with numpy.linalg.solve on each block to 1e-14 cond(J_i J_i')
+    relative (both are backward stable: their forward errors are a few ulps times the
+    condition number), and reports a singular block (a Jacobian that lost every direction) by
+    returning False."""
+    from qpbench.backends.structured import _arm_solves
 
     rng = np.random.default_rng(count)
-    J = rng.normal(size=(count, m, 6))
-    matrices = J @ J.transpose(0, 2, 1)
-    rhs = rng.normal(size=(count, m))
-    blocks = SPDBlocks(count, m)
-    expected = np.linalg.solve(matrices, rhs[:, :, None])[:, :, 0]
-    np.testing.assert_allclose(blocks.solve(matrices, rhs), expected, rtol=1e-12, atol=1e-12)
-    singular = matrices.copy()
-    singular[count // 2] = 0.0  # the block of a Jacobian that lost every direction
-    with pytest.raises(np.linalg.LinAlgError):
-        blocks.solve(singular, rhs)
-
-
-def test_every_block_solver_mode_is_used():
-    from qpbench.backends.structured import SPDBlocks
-
-    assert {SPDBlocks(8, 3).mode, SPDBlocks(64, 3).mode, SPDBlocks(40, 4).mode} == {
-        "block-diagonal", "closed-form", "batched"}
+    sizes = rng.integers(m, m + 4, size=count)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    Js = [rng.normal(size=(m, n)) for n in sizes]
+    stacked = np.concatenate([J.ravel() for J in Js])
+    r1, W = rng.normal(size=offsets[-1]), rng.normal(size=(count, m))
+    u, V = np.empty_like(r1), np.empty((count, m))
+    assert _arm_solves(stacked, offsets, r1, W, u, V)
+    for i, J in enumerate(Js):
+        block = slice(offsets[i], offsets[i + 1])
+        v = np.linalg.solve(J @ J.T, J @ r1[block] - W[i])
+        tolerance = 1e-14 * np.linalg.cond(J @ J.T)
+        np.testing.assert_allclose(V[i], v, rtol=0, atol=tolerance * np.abs(v).max())
+        expected = r1[block] - J.T @ v
+        np.testing.assert_allclose(u[block], expected, rtol=0, atol=tolerance * np.abs(expected).max())
+    stacked[m * offsets[count // 2]: m * offsets[count // 2 + 1]] = 0.0
+    assert not _arm_solves(stacked, offsets, r1, W, u, V)
+    stacked[0] = np.nan
+    assert not _arm_solves(stacked, offsets, r1, W, u, V)
 
 
 @pytest.mark.parametrize("name", ["qpsolvers:piqp", "qpsolvers:osqp", "osqp", "clarabel", "proxsuite-sparse"])

@@ -2,6 +2,7 @@
 against the per-arm evaluation, and the fixed-pattern assembly of ``A_eq`` against the dense one."""
 
 import numpy as np
+import pinocchio as pin
 import pytest
 import scipy.sparse as sp
 
@@ -70,10 +71,29 @@ def test_large_teams_are_split_into_bounded_models():
     inst = load_problem("swarm").instantiate()
     team = inst.builder.team
     assert len(team.chunks) > 1
-    assert all(model.nv <= TeamKinematics.CHUNK_JOINTS for model, *_ in team.chunks)
-    starts = [joints.start for *_, joints, _ in team.chunks]
-    stops = [joints.stop for *_, joints, _ in team.chunks]
+    assert all(chunk.model.nv <= TeamKinematics.CHUNK_JOINTS for chunk in team.chunks)
+    starts = [chunk.joints.start for chunk in team.chunks]
+    stops = [chunk.joints.stop for chunk in team.chunks]
     assert starts[0] == 0 and stops[-1] == inst.builder.N and starts[1:] == stops[:-1]
+    assert [chunk.first for chunk in team.chunks][1:] == [chunk.last for chunk in team.chunks][:-1]
+
+
+def test_the_views_of_pinocchio_data_follow_each_evaluation():
+    """The team reads J, dJ and the end-effector translations through arrays over pinocchio's
+    Data, taken once: after an evaluation at another state they hold that state's values."""
+    inst = load_problem("pentagram").instantiate()
+    team = inst.builder.team
+    chunk = team.chunks[0]
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        q, qd = rng.uniform(-1, 1, team.N), rng.uniform(-1, 1, team.N)
+        state = team.evaluate(q, qd)
+        pin.computeJointJacobiansTimeVariation(chunk.model, chunk.data, q, qd)
+        pin.updateFramePlacements(chunk.model, chunk.data)
+        np.testing.assert_array_equal(chunk.J, chunk.data.J)
+        np.testing.assert_array_equal(chunk.dJ, chunk.data.dJ)
+        fresh = np.array([chunk.data.oMf[f].translation for f in chunk.frames])
+        np.testing.assert_array_equal(state.positions, fresh)
 
 
 @pytest.mark.parametrize("overrides", [[], MIXED], ids=["grid-64", "mixed"])

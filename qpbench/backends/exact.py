@@ -10,8 +10,9 @@ For scheme (10), ``P = I``, which is ``x* = -c + A'(A A')^{-1}(b + A c)``.
 Two independent variants:
 
 - :class:`ExactCholesky` (``exact``): Cholesky of ``P`` (a division when ``P`` is diagonal, as
-  in scheme (10)), then Cholesky of the Schur complement ``S = A P^{-1} A'`` (positive definite
-  when ``A`` has full row rank, Assumption 1).
+  in scheme (10): then the whole solve is one compiled function, :func:`_diagonal_schur_solve`),
+  then Cholesky of the Schur complement ``S = A P^{-1} A'`` (positive definite when ``A`` has
+  full row rank, Assumption 1).
 - :class:`ExactLU` (``exact-lu``): a dense LU factorisation with partial pivoting of the whole
   KKT matrix ``[[P, A'], [A, 0]]``.
 
@@ -29,6 +30,7 @@ import scipy.linalg as la
 import scipy.sparse as sp
 from scipy.linalg import lapack
 
+from .._jit import kernel
 from ..kkt import kkt_matrix
 from ..qp import QPSnapshot, dense
 from .base import FAILED, Backend, Capabilities, Solution
@@ -67,39 +69,107 @@ class ExactCholesky(_ExactBase):
     name = "exact"
 
     def _solve_kkt(self, P, q, A, b) -> Solution:
-        # LAPACK's potrf/potrs directly (scipy.linalg.cho_factor/cho_solve check and copy their
-        # arguments, which costs more than the factorisations at the paper's sizes).
-        d = np.diagonal(P)
-        if np.count_nonzero(P) == np.count_nonzero(d):  # P diagonal (scheme (10): P = I)
-            if not np.all(d > 0):
+        if P.flags.c_contiguous and A.flags.c_contiguous:
+            x, y = np.empty(P.shape[0]), np.empty(A.shape[0])
+            try:
+                outcome = _diagonal_schur_solve(P, A, q, b, x, y)
+            except np.linalg.LinAlgError:  # numpy's Cholesky, compiled: S not positive definite
+                return _rank_deficient()
+            if outcome == _SOLVED:
+                return Solution(x, y_eq=y)
+            if outcome == _NOT_POSITIVE:
                 return Solution(None, FAILED, reason="P is not positive definite")
-            Pinv_At = A.T / d[:, None]
-            Pinv_q = q / d
-        else:
-            factor_P, info = lapack.dpotrf(P, lower=1, clean=0)
-            if info != 0:
-                return Solution(None, FAILED, reason="P is not positive definite")
-            Pinv_At, _ = lapack.dpotrs(factor_P, A.T, lower=1)
-            Pinv_q, _ = lapack.dpotrs(factor_P, q, lower=1)
+            if outcome == _RANK_DEFICIENT:
+                return _rank_deficient()
+        # A P that is not diagonal: LAPACK's potrf/potrs directly (scipy.linalg.cho_factor and
+        # cho_solve check and copy their arguments, which costs more than the factorisations at
+        # the paper's sizes).
+        factor_P, info = lapack.dpotrf(P, lower=1, clean=0)
+        if info != 0:
+            return Solution(None, FAILED, reason="P is not positive definite")
+        Pinv_At, _ = lapack.dpotrs(factor_P, A.T, lower=1)
+        Pinv_q, _ = lapack.dpotrs(factor_P, q, lower=1)
         S = A @ Pinv_At
-        rank_deficient = Solution(
-            None,
-            FAILED,
-            reason="the Schur complement A P^-1 A' is not positive definite: A is rank "
-            "deficient (a singular Jacobian, against Assumption 1)",
-        )
         factor_S, info = lapack.dpotrf(S, lower=1, clean=0)
         if info != 0:
-            return rank_deficient
+            return _rank_deficient()
         pivots = np.abs(np.diag(factor_S))
-        # cond(S) ~ (max pivot / min pivot)^2; past 1e14 the equalities are dependent to working
-        # precision and the solve would return an answer that does not satisfy them.
-        if pivots.min() <= 1e-7 * pivots.max():
-            return rank_deficient
+        if pivots.min() <= PIVOT_RATIO * pivots.max():
+            return _rank_deficient()
         y, _ = lapack.dpotrs(factor_S, b + A @ Pinv_q, lower=1)
         y = -y
         x = -(Pinv_q + Pinv_At @ y)
         return Solution(x, y_eq=y)
+
+
+def _rank_deficient() -> Solution:
+    return Solution(None, FAILED, reason="the Schur complement A P^-1 A' is not positive definite: A is rank "
+                    "deficient (a singular Jacobian, against Assumption 1)")
+
+
+#: cond(S) ~ (max pivot / min pivot)^2 for the Cholesky factor of the Schur complement; past 1e14
+#: the equalities are dependent to working precision and the solve would return an answer that
+#: does not satisfy them, so a pivot ratio below this is reported as rank deficiency.
+PIVOT_RATIO = 1e-7
+
+_SOLVED, _NOT_DIAGONAL, _NOT_POSITIVE, _RANK_DEFICIENT = 0, 1, 2, 3
+
+
+@kernel
+def _diagonal_schur_solve(P, A, q, b, x, y):  # pragma: no cover
+    """The module docstring's formulas for a diagonal ``P = D``, into ``x`` and ``y``:
+    ``S = A D^{-1} A'`` (a BLAS product), ``S = L L'`` (numpy's Cholesky, LAPACK), then
+    ``L L' y = -(b + A D^{-1} q)`` by two triangular substitutions and ``x = -D^{-1}(q + A'y)``.
+    Returns ``_SOLVED``, ``_NOT_DIAGONAL`` (``P`` has an off-diagonal entry: nothing written),
+    ``_NOT_POSITIVE`` (a diagonal entry is not positive) or ``_RANK_DEFICIENT`` (a pivot of
+    ``L`` below :data:`PIVOT_RATIO` times the largest); a Schur complement that is not positive
+    definite raises ``LinAlgError`` from the Cholesky."""
+    n, k = P.shape[0], A.shape[0]
+    off_diagonal = 0.0  # sum of |P_ij|, i != j (branch-free loops over each side of the diagonal)
+    for i in range(n):
+        for j in range(i):
+            off_diagonal += abs(P[i, j])
+        for j in range(i + 1, n):
+            off_diagonal += abs(P[i, j])
+    if off_diagonal != 0.0:
+        return _NOT_DIAGONAL
+    d = np.empty(n)
+    for i in range(n):
+        d[i] = P[i, i]
+    for i in range(n):
+        if not d[i] > 0.0:
+            return _NOT_POSITIVE
+    scaled = np.empty((k, n))  # A D^{-1}
+    for r in range(k):
+        for j in range(n):
+            scaled[r, j] = A[r, j] / d[j]
+    L = np.linalg.cholesky(scaled @ A.T)
+    largest, smallest = 0.0, np.inf
+    for r in range(k):
+        pivot = abs(L[r, r])
+        largest, smallest = max(largest, pivot), min(smallest, pivot)
+    if not smallest > PIVOT_RATIO * largest:
+        return _RANK_DEFICIENT
+    # L z = -(b + A D^{-1} q), L' y = z
+    for r in range(k):
+        acc = b[r]
+        for j in range(n):
+            acc += scaled[r, j] * q[j]
+        acc = -acc
+        for c in range(r):
+            acc -= L[r, c] * y[c]
+        y[r] = acc / L[r, r]
+    for r in range(k - 1, -1, -1):
+        acc = y[r]
+        for c in range(r + 1, k):
+            acc -= L[c, r] * y[c]
+        y[r] = acc / L[r, r]
+    for j in range(n):
+        acc = q[j]
+        for r in range(k):
+            acc += A[r, j] * y[r]
+        x[j] = -acc / d[j]
+    return _SOLVED
 
 
 class ExactLU(_ExactBase):

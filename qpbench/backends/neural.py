@@ -46,7 +46,8 @@ from typing import Any
 import numpy as np
 import scipy.linalg as la
 
-from ..activations import make_activation
+from .._jit import kernel
+from ..activations import activate, make_activation
 from ..noise import make_noise
 from ..kkt import kkt_apply, kkt_error, kkt_matrix, kkt_rhs
 from ..qp import QPSnapshot
@@ -112,10 +113,10 @@ class _Dynamic(Backend):
     def _state_size(self, size: int) -> int:
         return size
 
-    def _rate(self, qp, feedforward, state, e, t, step) -> tuple[np.ndarray, np.ndarray | None]:
-        """The model's ``s_dot`` and ``Gamma zeta_dot`` (the bracket it solved with, None when the
-        model does not solve with ``Gamma``); ``feedforward`` is ``-Gamma_dot zeta + Upsilon_dot``
-        (None for a model without time derivatives)."""
+    def _rate(self, qp, state, e, tau) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """The model's ``s_dot``, ``Gamma zeta_dot`` (the bracket it solved with, None when the
+        model does not solve with ``Gamma``) and ``e'e``, at the state ``state`` whose error is
+        ``e``."""
         raise NotImplementedError
 
     @property
@@ -125,27 +126,28 @@ class _Dynamic(Backend):
         return None if self._structured is None else self._structured._identity_P
 
     # -- the step --------------------------------------------------------------------------
-    def _feedforward(self, e: np.ndarray, zeta: np.ndarray, tau: float) -> np.ndarray:
-        """``-Gamma_dot zeta + Upsilon_dot`` by a backward difference over the QPs seen so far.
+    def _differences(self, zeta: np.ndarray, size: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """What the compiled step needs for ``-Gamma_dot zeta + Upsilon_dot`` by a backward
+        difference over the QPs seen so far: ``(mode, e1, image, e2)`` for :func:`_bracket`.
 
         Both derivatives come from the same difference, so with ``e_j = Gamma_{k-j} zeta -
         Upsilon_{k-j}`` (the current ``zeta`` against the QP of step ``k - j``; ``e_0 = e``) the
         term is ``-(e_0 - e_1) / tau`` (first order) or ``-(3 e_0 - 4 e_1 + e_2) / (2 tau)``
         (second order); zero at the first step. After an Euler step ``zeta = zeta_{k-1} + tau
         zeta_dot_{k-1}``, so ``e_1 = e_{k-1} + tau Gamma_{k-1} zeta_dot_{k-1}``, and ``Gamma_{k-1}
-        zeta_dot_{k-1}`` is the bracket the last step solved with: no product with the old QP.
+        zeta_dot_{k-1}`` is the bracket the last step solved with (``image``): no product with
+        the old QP.
         """
         if not self._previous:
-            return np.zeros_like(e)
+            return _NO_DIFFERENCE, zeta, zeta, zeta
         order = self.settings["difference_order"]
-        if order == 1 and self._last_image is not None and len(self._last_image) == len(e):
-            e1 = self._last_error + tau * self._last_image
-        else:
-            e1 = kkt_error(self._previous[0], zeta, self._previous[0].P is self._identity_P)
+        if order == 1 and self._last_image is not None and len(self._last_image) == size:
+            return _FIRST_ORDER_AFTER_EULER, self._last_error, self._last_image, zeta
+        e1 = kkt_error(self._previous[0], zeta, self._previous[0].P is self._identity_P)
         if order == 2 and len(self._previous) >= 2:
             e2 = kkt_error(self._previous[1], zeta, self._previous[1].P is self._identity_P)
-            return (4.0 * e1 - 3.0 * e - e2) / (2.0 * tau)
-        return (e1 - e) / tau
+            return _SECOND_ORDER, e1, e1, e2
+        return _FIRST_ORDER, e1, e1, e1
 
     def _solve_gamma(self, qp: QPSnapshot, rhs: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``Gamma^{-1} rhs``: through the scheme's structure when the QP carries it (the same
@@ -156,11 +158,11 @@ class _Dynamic(Backend):
             structured = self._structured = ExactStructured()
         if out is None:
             out = np.empty(len(rhs))
-        n = qp.n
+        n = len(qp.q)
         if structured._applies(qp):
             if not structured._ready_for(qp.structure):
                 structured._prepare_structure(qp)
-            out[:n], out[n : len(rhs)] = structured.solve_kkt(qp, rhs[:n], rhs[n:])
+            structured.solve_kkt(qp, rhs[:n], rhs[n:], out[:n], out[n : len(rhs)])
         else:
             out[: len(rhs)] = la.solve(kkt_matrix(qp.P, qp.A), rhs, assume_a="sym", check_finite=False)
         return out
@@ -175,7 +177,8 @@ class _Dynamic(Backend):
         if tau is None or tau <= 0:
             return Solution(None, FAILED, reason=f"{self.name} needs the control period: run it through a "
                             "rollout or replay, or set its 'period' setting (s)")
-        size = qp.n + qp.n_eq  # (malformed QPs are refused by guarded_solve before they get here)
+        n = len(qp.q)
+        size = n if qp.A is None else n + qp.A.shape[0]  # (guarded_solve refuses malformed QPs)
         if not self._states:
             exact = self.settings["initial"] == "exact"
             zeta0 = self._solve_gamma(qp, kkt_rhs(qp)) if exact else np.zeros(size)
@@ -185,20 +188,35 @@ class _Dynamic(Backend):
         state = self._states[0]
         zeta = state[:size]
         e = kkt_error(qp, zeta, qp.P is self._identity_P)
-        feedforward = self._feedforward(e, zeta, tau) if self.uses_derivatives else None
-        rate, image = self._rate(qp, feedforward, state, e, qp.t, qp.step)
+        rate, image, squares = self._rate(qp, state, e, tau)
         self._last_error, self._last_image = e, None
-        if self.settings["discretisation"] == "four-instant" and len(self._states) >= 3:
-            s0, s1, s2 = self._states[:3]
-            new = tau * rate + 1.5 * s0 - s1 + 0.5 * s2
+        four_instant = self.settings["discretisation"] == "four-instant" and len(self._states) >= 3
+        new = np.empty_like(state)
+        if four_instant:
+            _advance(tau, rate, self._states[0], self._states[1], self._states[2], True, new)
         else:
-            new = state + tau * rate
+            _advance(tau, rate, state, state, state, False, new)
             self._last_image = image  # Gamma_k (zeta_{k+1} - zeta_k) / tau, for the next step
         self._states = [new, *self._states[:2]]
         self._previous = [qp, *self._previous[:1]]
-        n = qp.n
         return Solution(zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None,
-                        extras={"residual": math.sqrt(e @ e)})
+                        extras={"residual": math.sqrt(squares)})
+
+    def _bracket(self, qp: QPSnapshot, state: np.ndarray, e: np.ndarray, tau: float, model: int,
+                 gains: tuple[float, float], integral_rate: np.ndarray) -> tuple[np.ndarray, float]:
+        """The bracket of :func:`_bracket` (the noise added), and ``e'e``."""
+        size = e.shape[0]
+        mode, e1, image, e2 = self._differences(state[:size], size) if self.uses_derivatives else (
+            _NO_DIFFERENCE, e, e, e)
+        bracket = np.empty(size)
+        F = self.activation
+        integral = state[size:] if model == _NTZNN else e
+        squares = _bracket(e, e1, image, e2, mode, tau, model, gains[0], gains[1], integral, F.code,
+                           *F.parameters, bracket, integral_rate)
+        noise = self._noise(qp.t, qp.step, size)
+        if noise is not None:
+            bracket += noise
+        return bracket, squares
 
     def conformance_tolerance(self) -> float | None:
         """Measured on the built-in sequences at tau = 1 ms with the default gains (relative primal
@@ -230,19 +248,12 @@ class NTZNN(_Dynamic):
     def _state_size(self, size: int) -> int:
         return 2 * size  # zeta and the integral I
 
-    def _rate(self, qp, feedforward, state, e, t, step):
+    def _rate(self, qp, state, e, tau):
         size = e.shape[0]
-        integral = state[size:]
-        alpha, beta = float(self.settings["alpha"]), float(self.settings["beta"])
-        F = self.activation
-        Fe = F(e)
-        bracket = feedforward - alpha * Fe - beta * F(e + alpha * integral)
-        noise = self._noise(t, step, size)
-        if noise is not None:
-            bracket = bracket + noise
-        rate = np.empty(2 * size)
-        rate[size:] = Fe
-        return self._solve_gamma(qp, bracket, rate), bracket
+        rate = np.empty(2 * size)  # [zeta_dot; dI/dt = F(e)]
+        gains = (float(self.settings["alpha"]), float(self.settings["beta"]))
+        bracket, squares = self._bracket(qp, state, e, tau, _NTZNN, gains, rate[size:])
+        return self._solve_gamma(qp, bracket, rate), bracket, squares
 
 
 class ZNN(_Dynamic):
@@ -254,12 +265,9 @@ class ZNN(_Dynamic):
     name = "znn"
     DEFAULTS = {"gamma": 70.0}
 
-    def _rate(self, qp, feedforward, state, e, t, step):
-        bracket = feedforward - float(self.settings["gamma"]) * self.activation(e)
-        noise = self._noise(t, step, e.shape[0])
-        if noise is not None:
-            bracket = bracket + noise
-        return self._solve_gamma(qp, bracket), bracket
+    def _rate(self, qp, state, e, tau):
+        bracket, squares = self._bracket(qp, state, e, tau, _ZNN, (float(self.settings["gamma"]), 0.0), e)
+        return self._solve_gamma(qp, bracket), bracket, squares
 
 
 class GNN(_Dynamic):
@@ -275,9 +283,60 @@ class GNN(_Dynamic):
     DEFAULTS = {"gamma": 50.0}
     uses_derivatives = False
 
-    def _rate(self, qp, feedforward, state, e, t, step):
-        rate = -float(self.settings["gamma"]) * kkt_apply(qp, self.activation(e))  # Gamma' = Gamma
-        noise = self._noise(t, step, e.shape[0])
+    def _rate(self, qp, state, e, tau):
+        rate = kkt_apply(qp, self.activation(e), qp.P is self._identity_P)  # Gamma' = Gamma
+        rate *= -float(self.settings["gamma"])
+        noise = self._noise(qp.t, qp.step, e.shape[0])
         if noise is not None:
-            rate = rate + self._solve_gamma(qp, noise)
-        return rate, None
+            rate += self._solve_gamma(qp, noise)
+        return rate, None, float(e @ e)
+
+
+_NTZNN, _ZNN = 0, 1
+_NO_DIFFERENCE, _FIRST_ORDER_AFTER_EULER, _FIRST_ORDER, _SECOND_ORDER = range(4)
+
+
+@kernel
+def _bracket(e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a, b, out, integral_rate):  # pragma: no cover
+    """The right-hand side the models solve ``Gamma zeta_dot = bracket`` with, element by
+    element, and ``e'e``:
+
+    - ``ntznn`` (``gain1, gain2 = alpha, beta``): ``d - alpha F(e) - beta F(e + alpha I)``, and
+      ``integral_rate = F(e)`` (``dI/dt``);
+    - ``znn`` (``gain1 = gamma``): ``d - gamma F(e)``;
+
+    with ``F`` the activation ``code`` (:func:`~qpbench.activations.activate`) and ``d =
+    -Gamma_dot zeta + Upsilon_dot`` by ``mode`` (:meth:`_Dynamic._differences`): 0 at the first
+    step; ``(e1 + tau image - e) / tau`` (first order after an Euler step, with ``e1`` the last
+    step's error); ``(e1 - e) / tau`` (first order); ``(4 e1 - 3 e - e2) / (2 tau)`` (second
+    order)."""
+    squares = 0.0
+    for i in range(e.size):
+        v = e[i]
+        squares += v * v
+        if mode == _NO_DIFFERENCE:
+            d = 0.0
+        elif mode == _FIRST_ORDER_AFTER_EULER:
+            d = (e1[i] + tau * image[i] - v) / tau
+        elif mode == _FIRST_ORDER:
+            d = (e1[i] - v) / tau
+        else:
+            d = (4.0 * e1[i] - 3.0 * v - e2[i]) / (2.0 * tau)
+        Fe = activate(code, a, b, v)
+        if model == _NTZNN:
+            out[i] = d - gain1 * Fe - gain2 * activate(code, a, b, v + gain1 * integral[i])
+            integral_rate[i] = Fe
+        else:
+            out[i] = d - gain1 * Fe
+    return squares
+
+
+@kernel
+def _advance(tau, rate, s0, s1, s2, four_instant, out):  # pragma: no cover
+    """The discretisations of the module docstring: ``out = s0 + tau rate`` (Euler) or
+    ``out = tau rate + 3/2 s0 - s1 + 1/2 s2`` (four-instant)."""
+    for i in range(out.size):
+        if four_instant:
+            out[i] = tau * rate[i] + 1.5 * s0[i] - s1[i] + 0.5 * s2[i]
+        else:
+            out[i] = s0[i] + tau * rate[i]

@@ -19,14 +19,15 @@ So, with ``u = M^{-1} b + Jb c`` and ``v = (Jb Jb')^{-1} u``:
    reshaped to ``s x m`` (``M^{-1} = (L + V)^{-1} kron I_m``); it is factorised once per run
    (:class:`ConsensusFactor`: the inverse for small teams, a banded Cholesky for large ones);
 2. per arm ``i``: ``u_i = [(L+V)^{-1} B]_i + J_i c_i`` and ``v_i = (J_i J_i')^{-1} u_i``, an
-   ``m x m`` solve (all arms at once, :class:`SPDBlocks`);
+   ``m x m`` Cholesky solve;
 3. ``x*_i = -c_i + J_i' v_i``.
 
 The equality duals (qpsolvers' sign, ``x + c + A'y = 0``) are ``y = -M'^{-1} v``: one more solve
 with ``(L + V)'``. :meth:`ExactStructured.solve_kkt` does the same for any right-hand side of
-``Gamma``, which the neural-dynamics solvers use for their ``Gamma^{-1}`` at every step. Every
-step is a batched numpy operation over the arms with the same joint count; the cost grows
-linearly with the number of arms for a sparse graph.
+``Gamma``, which the neural-dynamics solvers use for their ``Gamma^{-1}`` at every step. Steps 2
+and 3 are one compiled loop over the arms (:func:`_arm_solves`; for small teams, with the two
+products by ``(L + V)^{-1}``, :func:`_structured_dense`); the cost grows linearly with the number
+of arms for a sparse graph.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from scipy.linalg import cho_solve_banded, cholesky_banded, lapack
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 import scipy.sparse.linalg as spla
 
+from .._jit import kernel
 from ..qp import QPSnapshot
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
 from .exact import ExactCholesky
@@ -68,8 +70,8 @@ class ConsensusFactor:
             if info != 0:
                 raise np.linalg.LinAlgError("L + V is singular")
             inverse, info = lapack.dgetri(lu, piv)
-            self._inverse_dense = inverse
-            self._inverse_dense_t = np.ascontiguousarray(inverse.T)
+            self.inverse = inverse
+            self._inverse_t = np.ascontiguousarray(inverse.T)
             return
         csr = sp.csr_matrix(self.matrix)
         if (abs(csr - csr.T) > 0).nnz == 0:
@@ -92,81 +94,13 @@ class ConsensusFactor:
     def solve(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
         """``(L+V)^{-1} rhs`` or ``(L+V)'^{-1} rhs`` for an ``s x k`` right-hand side."""
         if self.kind == "dense":
-            return (self._inverse_dense_t if transpose else self._inverse_dense) @ rhs
+            return (self._inverse_t if transpose else self.inverse) @ rhs
         if self.kind == "banded-cholesky":  # symmetric: the transpose is the same matrix
             return cho_solve_banded((self._chol, False), rhs[self._perm], check_finite=False)[self._inverse]
         return self._splu.solve(rhs, trans="T" if transpose else "N")
 
     def matches(self, consensus: np.ndarray) -> bool:
         return consensus is self._source or np.array_equal(consensus, self.matrix)
-
-
-#: from this many arms on, the 3 x 3 solves use the closed-form Cholesky below (numpy's batched
-#: solve costs about 0.15 us per 3 x 3 system; the closed form about 0.03 us at 1000 arms, but
-#: its thirty array operations cost more than one batched call for a few arms).
-CLOSED_FORM_FROM = 32
-
-
-class SPDBlocks:
-    """Solves ``matrices[g] v[g] = rhs[g]`` for a stack of ``G`` symmetric positive definite
-    ``m x m`` matrices (the ``J_i J_i'`` of one group of arms), the cheapest way for its size:
-
-    - up to 96 unknowns in all: one LAPACK ``dposv`` on the block-diagonal matrix (a buffer whose
-      off-diagonal blocks stay zero), one call instead of numpy's per-call overhead;
-    - ``m = 3`` and at least :data:`CLOSED_FORM_FROM` blocks: the closed-form Cholesky of
-      :func:`_cholesky3_solve`, thirty array operations whatever ``G``;
-    - otherwise numpy's batched solve.
-
-    Raises ``LinAlgError`` when a block is singular (the two Cholesky modes: not positive
-    definite).
-    """
-
-    def __init__(self, count: int, m: int) -> None:
-        self.count, self.m = count, m
-        self.mode = "batched"
-        if count * m <= 96:
-            self.mode = "block-diagonal"
-            size = count * m
-            blocks = np.arange(count)[:, None, None] * m
-            rows = blocks + np.arange(m)[None, :, None]
-            cols = blocks + np.arange(m)[None, None, :]
-            self._slots = (rows * size + cols).ravel()
-            self._buffer = np.zeros((size, size))
-        elif m == 3 and count >= CLOSED_FORM_FROM:
-            self.mode = "closed-form"
-
-    def solve(self, matrices: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        if self.mode == "block-diagonal":
-            self._buffer.flat[self._slots] = matrices.ravel()
-            _, v, info = lapack.dposv(self._buffer, rhs.ravel())
-            if info != 0:
-                raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")
-            return v.reshape(self.count, self.m)
-        if self.mode == "closed-form":
-            return _cholesky3_solve(matrices, rhs)
-        return np.linalg.solve(matrices, rhs[:, :, None])[:, :, 0]
-
-
-def _cholesky3_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a = L L'`` by the Cholesky recurrences written out for ``3 x 3`` (``L`` lower, rows
-    ``l00; l10 l11; l20 l21 l22``), then ``L y = b`` and ``L' x = y``, for every matrix at once."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        l00 = np.sqrt(a[:, 0, 0])
-        l10 = a[:, 0, 1] / l00
-        l20 = a[:, 0, 2] / l00
-        l11 = np.sqrt(a[:, 1, 1] - l10 * l10)
-        l21 = (a[:, 1, 2] - l20 * l10) / l11
-        l22 = np.sqrt(a[:, 2, 2] - l20 * l20 - l21 * l21)
-        y0 = b[:, 0] / l00
-        y1 = (b[:, 1] - l10 * y0) / l11
-        y2 = (b[:, 2] - l20 * y0 - l21 * y1) / l22
-        x = np.empty_like(b)
-        x[:, 2] = y2 / l22
-        x[:, 1] = (y1 - l21 * x[:, 2]) / l11
-        x[:, 0] = (y0 - l10 * x[:, 1] - l20 * x[:, 2]) / l00
-    if not (np.min(l00) > 0 and np.min(l11) > 0 and np.min(l22) > 0):  # also catches NaN
-        raise np.linalg.LinAlgError("a 3 x 3 block is not positive definite")
-    return x
 
 
 class ExactStructured(Backend):
@@ -197,14 +131,7 @@ class ExactStructured(Backend):
         st = qp.structure
         self._factor = ConsensusFactor(st.consensus)
         self._sizes = st.joints_per_arm
-        sizes = np.array(self._sizes)
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
-        self._groups = {n: (members, offsets[members][:, None] + np.arange(n)[None, :])
-                        for n, (members, _) in st.groups.items()}
-        self._blocks = {n: SPDBlocks(len(members), st.task_dim) for n, (members, _) in st.groups.items()}
-        # One group holding every arm in order: the joint vector reshapes to (s, n) in place.
-        self._uniform = len(st.groups) == 1 and np.array_equal(next(iter(st.groups.values()))[0],
-                                                                np.arange(len(sizes)))
+        self._offsets = st.offsets
 
     def _ready_for(self, st) -> bool:
         """The factorisation and the arm groups fit this structure (same L + V, same arms)."""
@@ -244,8 +171,10 @@ class ExactStructured(Backend):
                             "against Assumption 1")
         return Solution(x, y_eq=theta)
 
-    def solve_kkt(self, qp: QPSnapshot, r1: np.ndarray, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Solve ``Gamma [u; w] = [r1; r2]`` with ``Gamma = [[I, A'], [A, 0]]``, ``A = M Jb``.
+    def solve_kkt(self, qp: QPSnapshot, r1: np.ndarray, r2: np.ndarray, u: np.ndarray | None = None,
+                  w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Solve ``Gamma [u; w] = [r1; r2]`` with ``Gamma = [[I, A'], [A, 0]]``, ``A = M Jb``
+        (into ``u`` and ``w`` when given: contiguous vectors).
 
         ``u = r1 - A'w`` and ``A u = r2`` give ``w = (A A')^{-1} (A r1 - r2)
         = M'^{-1} (Jb Jb')^{-1} (Jb r1 - M^{-1} r2)``, so ``u = r1 - Jb' v`` with
@@ -255,20 +184,102 @@ class ExactStructured(Backend):
         st = qp.structure
         m = st.task_dim
         s = len(self._sizes)
-        W = self._factor.solve(r2.reshape(s, m))  # M^{-1} r2 as (s, m)
-        if self._uniform:
-            ((n, (_, J)),) = st.groups.items()  # J: (s, m, n)
-            R = r1.reshape(s, -1, 1)
-            V = self._blocks[n].solve(J @ J.transpose(0, 2, 1), (J @ R)[:, :, 0] - W)
-            u = r1 - (V[:, None, :] @ J).ravel()
+        given_u, given_w = u, w
+        u = u if u is not None and u.flags.c_contiguous else np.empty_like(r1)
+        w = w if w is not None and w.flags.c_contiguous else np.empty(s * m)
+        V = np.empty((s, m))
+        factor = self._factor
+        if factor.kind == "dense":
+            ok = _structured_dense(factor.inverse, st.stacked, self._offsets, r1, r2.reshape(s, m), u, V,
+                                   w.reshape(s, m))
         else:
-            u = np.empty_like(r1)
-            V = np.empty((s, m))
-            for n, (members, columns) in self._groups.items():
-                J = st.groups[n][1]  # (g, m, n)
-                R = r1[columns][:, :, None]
-                v = self._blocks[n].solve(J @ J.transpose(0, 2, 1), (J @ R)[:, :, 0] - W[members])
-                V[members] = v
-                u[columns] = R[:, :, 0] - (v[:, None, :] @ J)[:, 0]
-        w = self._factor.solve(V, transpose=True).ravel()
+            ok = _arm_solves(st.stacked, self._offsets, r1, factor.solve(r2.reshape(s, m)), u, V)
+            w[:] = factor.solve(V, transpose=True).ravel()
+        if not ok:
+            raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")
+        if given_u is not None and given_u is not u:
+            given_u[:] = u
+        if given_w is not None and given_w is not w:
+            given_w[:] = w
         return u, w
+
+
+@kernel
+def _arm_solves(stacked, offsets, r1, W, u, V):  # pragma: no cover
+    """Steps 2 and 3 of the module docstring for every arm ``i``, with ``J_i`` the ``m x n_i``
+    row-major block of ``stacked`` from ``m * offsets[i]`` and ``W = M^{-1} r2`` as ``(s, m)``:
+    ``V[i] = (J_i J_i')^{-1} (J_i r1_i - W[i])`` by a Cholesky factorisation of the ``m x m``
+    ``J_i J_i'``, and ``u_i = r1_i - J_i' V[i]``. Returns False when a ``J_i J_i'`` is not
+    positive definite (a pivot is not positive, or NaN)."""
+    s, m = W.shape
+    G = np.empty((m, m))
+    rhs = np.empty(m)
+    for i in range(s):
+        start, n = offsets[i], offsets[i + 1] - offsets[i]
+        base = m * start
+        for a in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += stacked[base + a * n + j] * r1[start + j]
+            rhs[a] = acc - W[i, a]
+            for b in range(a + 1):
+                acc = 0.0
+                for j in range(n):
+                    acc += stacked[base + a * n + j] * stacked[base + b * n + j]
+                G[a, b] = acc
+        # G = L L' in place (lower triangle), then L y = rhs and L' v = y
+        for a in range(m):
+            for b in range(a + 1):
+                acc = G[a, b]
+                for k in range(b):
+                    acc -= G[a, k] * G[b, k]
+                if a == b:
+                    if not acc > 0.0:  # also NaN
+                        return False
+                    G[a, a] = np.sqrt(acc)
+                else:
+                    G[a, b] = acc / G[b, b]
+        for a in range(m):
+            acc = rhs[a]
+            for k in range(a):
+                acc -= G[a, k] * rhs[k]
+            rhs[a] = acc / G[a, a]
+        for a in range(m - 1, -1, -1):
+            acc = rhs[a]
+            for k in range(a + 1, m):
+                acc -= G[k, a] * rhs[k]
+            rhs[a] = acc / G[a, a]
+        for a in range(m):
+            V[i, a] = rhs[a]
+        for j in range(n):
+            acc = r1[start + j]
+            for a in range(m):
+                acc -= stacked[base + a * n + j] * rhs[a]
+            u[start + j] = acc
+    return True
+
+
+@kernel
+def _structured_dense(inverse, stacked, offsets, r1, R2, u, V, w):  # pragma: no cover
+    """:func:`_arm_solves` with ``W = (L + V)^{-1} R2`` and ``w = (L + V)'^{-1} V`` (both
+    ``(s, m)``) as products with the explicit inverse (:class:`ConsensusFactor`, small teams)."""
+    s, m = R2.shape
+    W = np.zeros((s, m))
+    for i in range(s):
+        for k in range(s):
+            a = inverse[i, k]
+            if a != 0.0:
+                for d in range(m):
+                    W[i, d] += a * R2[k, d]
+    if not _arm_solves(stacked, offsets, r1, W, u, V):
+        return False
+    for i in range(s):
+        for d in range(m):
+            w[i, d] = 0.0
+    for k in range(s):
+        for i in range(s):
+            a = inverse[k, i]  # (L + V)'_ik
+            if a != 0.0:
+                for d in range(m):
+                    w[i, d] += a * V[k, d]
+    return True
