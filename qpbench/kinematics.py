@@ -187,13 +187,15 @@ class TeamKinematics:
 
     def evaluate(self, q: np.ndarray, qd: np.ndarray) -> TeamKinematicsState:
         """Positions, positional Jacobians, velocities and drifts of every arm at ``(q, qd)``."""
-        positions = np.empty((self.s, 3))
-        velocities = np.empty((self.s, 3))
-        drifts = np.empty((self.s, 3))
+        positions, velocities, drifts = np.empty((3, self.s, 3))
         stacked = np.empty(3 * self.N)
+        whole = len(self.chunks) == 1
         for chunk in self.chunks:
             joints = chunk.joints
-            pin.computeJointJacobiansTimeVariation(chunk.model, chunk.data, q[joints], qd[joints])
+            if whole:
+                pin.computeJointJacobiansTimeVariation(chunk.model, chunk.data, q, qd)
+            else:
+                pin.computeJointJacobiansTimeVariation(chunk.model, chunk.data, q[joints], qd[joints])
             pin.updateFramePlacements(chunk.model, chunk.data)
             for i, translation in enumerate(chunk.translations, chunk.first):
                 positions[i] = translation

@@ -231,7 +231,7 @@ class QPSnapshot:
             # what is wrong).
             n = q.shape[0] if q.ndim == 1 else -1
             if (n >= 0 and P.shape == (n, n) and A.ndim == 2 and A.shape[1] == n and b.shape == (A.shape[0],)
-                    and P.dtype.kind == q.dtype.kind == A.dtype.kind == b.dtype.kind == "f"
+                    and P.dtype == q.dtype == A.dtype == b.dtype == np.float64
                     and _finite_qp(P, q, A, b)):
                 return None
         n = q.shape[0] if q.ndim == 1 else -1
@@ -269,9 +269,10 @@ class QPSnapshot:
 
 
 def all_finite(values: np.ndarray) -> bool:
-    """True when no entry of a numeric array is NaN or inf (one compiled pass for floats)."""
+    """True when no entry of a numeric array is NaN or inf (one compiled pass for float64 and
+    float32)."""
     values = np.asarray(values)
-    if values.dtype.kind != "f":
+    if values.dtype != np.float64 and values.dtype != np.float32:
         return bool(np.all(np.isfinite(values)))
     return _finite(values.reshape(-1))
 

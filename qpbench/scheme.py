@@ -166,7 +166,7 @@ class SchemeBuilder:
         r, rd, rdd = self.path.evaluate(t)
         weight = g.omega * psi(t, self.duration)  # the JDF term's weight; psi vanishes mid-task
         s, m = self.s, self.m
-        eps, epsd, b = np.empty(m * s), np.empty(m * s), np.empty(m * s)
+        eps, epsd, b = np.empty((3, m * s))
         translated, c = np.empty((s, m)), np.empty(self.N)
         assembly = self._assembly
         A, values = assembly.new_matrix()

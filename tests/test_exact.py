@@ -97,7 +97,7 @@ def test_a_negative_diagonal_P_is_refused():
 
 @pytest.mark.parametrize("values, finite", [
     ([1.0, 2.0], True), ([1.0, np.nan], False), ([np.inf, 1.0], False), ([-np.inf, np.inf], False),
-    ([1e200, -1e200], True),  # the sum of squares overflows: decided entry by entry
+    ([1e200, -1e200], True), ([np.finfo(float).max] * 3, True),  # whose squares would overflow
     ([], True),
 ])
 def test_all_finite(values, finite):
@@ -105,3 +105,17 @@ def test_all_finite(values, finite):
 
     assert all_finite(np.array(values, dtype=float)) is finite
     assert all_finite(np.array(values, dtype=float).reshape(-1, 1)) is finite
+    assert all_finite(np.array(values, dtype=float)[::-1]) is finite  # not contiguous either
+    assert all_finite(np.array(values, dtype=np.longdouble)) is finite  # another float type
+
+
+def test_exact_takes_any_memory_layout(snapshots):
+    """Column-major P and A (not what the compiled path takes) go through LAPACK's route and give
+    the same solution to 1e-10 of its scale, the bound the two exact backends are held to above
+    (both routes are backward stable; they differ by round-off times the condition number)."""
+    exact = create_backend("exact")
+    for qp in snapshots:
+        reference = exact.solve(qp).x
+        other = QPSnapshot(P=np.asfortranarray(qp.P), q=qp.q, A=np.asfortranarray(qp.A), b=qp.b)
+        scale = max(1.0, np.abs(reference).max())
+        np.testing.assert_allclose(exact.solve(other).x, reference, rtol=0, atol=1e-10 * scale)

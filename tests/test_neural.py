@@ -137,6 +137,18 @@ def test_activation_formulas(spec, values):
     np.testing.assert_allclose(make_activation(spec)(e), values, rtol=1e-12)
 
 
+@pytest.mark.parametrize("kind", ["linear", "projection", "bipolar-sigmoid", "power-sigmoid", "sign-bi-power"])
+def test_activations_keep_shape_and_nan(kind):
+    """Applied to any array, an activation keeps its shape, is odd, and passes NaN through (so a
+    diverging solver shows as NaN, not as a clipped value)."""
+    F = make_activation(kind)
+    e = np.array([[-2.0, -0.3, np.nan], [0.0, 0.7, 3.0]])
+    out = F(e)
+    assert out.shape == e.shape and np.isnan(out[0, 2]) and np.all(np.isfinite(np.delete(out.ravel(), 2)))
+    finite = np.array([-2.0, -0.3, 0.0, 0.7, 3.0])
+    np.testing.assert_allclose(F(-finite), -F(finite), rtol=1e-15, atol=0)
+
+
 def test_power_sigmoid_is_continuous_and_odd():
     F = make_activation({"kind": "power-sigmoid", "p": 3, "xi": 4.0})
     np.testing.assert_allclose(F(np.array([1.0 - 1e-12, 1.0])), [1.0, 1.0], atol=1e-9)

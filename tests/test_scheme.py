@@ -50,6 +50,8 @@ def test_snapshot_matches_scheme_formulas(pentagram, t):
     epsd = M @ (Jb @ qd - np.kron(ones, rd))
     k1, k0 = 1 + g.vs + g.rho + g.mu, g.vs + g.rho * g.mu
     np.testing.assert_allclose(cs.eps, eps, atol=1e-14)
+    errors = np.linalg.norm(A_i.reshape(-1, 3) - r, axis=1)
+    assert cs.worst_error == pytest.approx(errors.max(), rel=1e-12)
     np.testing.assert_allclose(cs.epsd, epsd, atol=1e-13)
     np.testing.assert_allclose(qp.A, M @ Jb, atol=1e-14)
     np.testing.assert_allclose(qp.b, M @ (np.kron(ones, rdd) - Jd_qd) - k1 * epsd - k0 * eps, rtol=1e-12, atol=1e-10)

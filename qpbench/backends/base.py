@@ -206,7 +206,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot) -> Solution:
     if solution.status == SOLVED:
         if solution.x is None:
             solution.status, solution.reason = FAILED, "the backend returned no primal solution"
-        elif solution.x.shape != (qp.n,):
+        elif solution.x.shape != qp.q.shape:
             solution.status = FAILED
             solution.reason = f"the primal has shape {solution.x.shape}, expected ({qp.n},)"
         elif not all_finite(solution.x):

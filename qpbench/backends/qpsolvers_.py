@@ -76,11 +76,17 @@ class QPSolversBackend(Backend):
         if x is None or not result.found:
             return Solution(None, FAILED, reason=f"{self.name} found no solution")
         self._previous = x  # (the solver's own array: nothing writes into a solution's x)
+        solution = Solution(x, SOLVED, _dual(result.y, qp.A))
+        if qp.G is not None:
+            solution.y_ineq = _dual(result.z, qp.G)
+        if qp.lb is not None or qp.ub is not None:
+            solution.y_box = _dual(result.z_box, True)
         extras = result.extras
-        iterations = extras.get("iter") if extras else None
-        return Solution(x, SOLVED, _dual(result.y, qp.A), _dual(result.z, qp.G),
-                        None if qp.lb is None and qp.ub is None else _dual(result.z_box, True),
-                        int(iterations) if isinstance(iterations, (int, np.integer)) else None)
+        if extras:
+            iterations = extras.get("iter")
+            if isinstance(iterations, (int, np.integer)):
+                solution.iterations = int(iterations)
+        return solution
 
 
 def _dual(y, constraint) -> np.ndarray | None:
