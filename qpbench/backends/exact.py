@@ -33,6 +33,7 @@ from scipy.linalg import lapack
 from .._jit import kernel
 from ..kkt import kkt_matrix
 from ..qp import QPSnapshot, dense
+from ._cholesky import substitute
 from .base import FAILED, Backend, Capabilities, Solution
 
 
@@ -119,7 +120,8 @@ _SOLVED, _NOT_DIAGONAL, _NOT_POSITIVE, _RANK_DEFICIENT = 0, 1, 2, 3
 def _diagonal_schur_solve(P, A, q, b, x, y):  # pragma: no cover
     """The module docstring's formulas for a diagonal ``P = D``, into ``x`` and ``y``:
     ``S = A D^{-1} A'`` (a BLAS product), ``S = L L'`` (numpy's Cholesky, LAPACK), then
-    ``L L' y = -(b + A D^{-1} q)`` by two triangular substitutions and ``x = -D^{-1}(q + A'y)``.
+    ``L L' y = -(b + A D^{-1} q)`` by two triangular substitutions (:func:`substitute`) and
+    ``x = -D^{-1}(q + A'y)``.
     Returns ``_SOLVED``, ``_NOT_DIAGONAL`` (``P`` has an off-diagonal entry: nothing written),
     ``_NOT_POSITIVE`` (a diagonal entry is not positive) or ``_RANK_DEFICIENT`` (a pivot of
     ``L`` below :data:`PIVOT_RATIO` times the largest); a Schur complement that is not positive
@@ -150,20 +152,12 @@ def _diagonal_schur_solve(P, A, q, b, x, y):  # pragma: no cover
         largest, smallest = max(largest, pivot), min(smallest, pivot)
     if not smallest > PIVOT_RATIO * largest:
         return _RANK_DEFICIENT
-    # L z = -(b + A D^{-1} q), L' y = z
-    for r in range(k):
+    for r in range(k):  # y = -(L L')^{-1} (b + A D^{-1} q)
         acc = b[r]
         for j in range(n):
             acc += scaled[r, j] * q[j]
-        acc = -acc
-        for c in range(r):
-            acc -= L[r, c] * y[c]
-        y[r] = acc / L[r, r]
-    for r in range(k - 1, -1, -1):
-        acc = y[r]
-        for c in range(r + 1, k):
-            acc -= L[c, r] * y[c]
-        y[r] = acc / L[r, r]
+        y[r] = -acc
+    substitute(L, y)
     for j in range(n):
         acc = q[j]
         for r in range(k):

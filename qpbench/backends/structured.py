@@ -40,6 +40,7 @@ import scipy.sparse.linalg as spla
 
 from .._jit import kernel
 from ..qp import QPSnapshot
+from ._cholesky import factor_in_place, substitute
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
 from .exact import ExactCholesky
 
@@ -227,28 +228,9 @@ def _arm_solves(stacked, offsets, r1, W, u, V):  # pragma: no cover
                 for j in range(n):
                     acc += stacked[base + a * n + j] * stacked[base + b * n + j]
                 G[a, b] = acc
-        # G = L L' in place (lower triangle), then L y = rhs and L' v = y
-        for a in range(m):
-            for b in range(a + 1):
-                acc = G[a, b]
-                for k in range(b):
-                    acc -= G[a, k] * G[b, k]
-                if a == b:
-                    if not acc > 0.0:  # also NaN
-                        return False
-                    G[a, a] = np.sqrt(acc)
-                else:
-                    G[a, b] = acc / G[b, b]
-        for a in range(m):
-            acc = rhs[a]
-            for k in range(a):
-                acc -= G[a, k] * rhs[k]
-            rhs[a] = acc / G[a, a]
-        for a in range(m - 1, -1, -1):
-            acc = rhs[a]
-            for k in range(a + 1, m):
-                acc -= G[k, a] * rhs[k]
-            rhs[a] = acc / G[a, a]
+        if not factor_in_place(G):
+            return False
+        substitute(G, rhs)
         for a in range(m):
             V[i, a] = rhs[a]
         for j in range(n):
