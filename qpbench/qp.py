@@ -274,7 +274,7 @@ def all_finite(values: np.ndarray) -> bool:
     values = np.asarray(values)
     if values.dtype != np.float64 and values.dtype != np.float32:
         return bool(np.all(np.isfinite(values)))
-    return _finite(values.reshape(-1))
+    return bool(_finite(values.reshape(-1)))
 
 
 @kernel
