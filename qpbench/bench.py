@@ -73,6 +73,9 @@ def _round_robin(contenders: dict[str, Any], qps: list[QPSnapshot], period: floa
     within a turn, and a slow spell of the machine, which lasts longer than a round of turns, hits
     all of them alike. (Turns of one snapshot evict each contender's caches between its calls and
     double every time; one contender after the other lets the machine's drift into the ratios.)
+    The order of the turns is reversed every other round: a turn finds the caches warm from the
+    turn before it when the two share the snapshots' arrays (a backend and its qpsolvers twin),
+    so no contender may always come second.
     A contender is a backend (set up on the first snapshot; its solve and its conversion timed by
     :func:`guarded_solve`) or a callable ``f(k) -> ns`` (a baseline timing its own call on
     snapshot ``k``). Returns each one's statistics over the steps after ``warmup``."""
@@ -83,8 +86,9 @@ def _round_robin(contenders: dict[str, Any], qps: list[QPSnapshot], period: floa
     total: dict[str, list[int]] = {key: [] for key in backends}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for first in range(0, len(qps), chunk):
-            for key, contender in contenders.items():
+        order = list(contenders.items())
+        for round_, first in enumerate(range(0, len(qps), chunk)):
+            for key, contender in order if round_ % 2 == 0 else order[::-1]:
                 for k in range(first, min(first + chunk, len(qps))):
                     _time_one(key, contender, k, qps[k], key in backends, warmup, solve, total)
     out = {}

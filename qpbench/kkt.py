@@ -43,9 +43,9 @@ def kkt_apply(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.
     caller knows ``P = I``)."""
     n = qp.n
     x = zeta[:n]
-    if _dense_pair(qp):
+    if has_dense_operands(qp):
         out = np.empty_like(zeta)
-        _dense_kkt_error(qp.P, qp.A, qp.q, qp.b, x, zeta[n:], identity_P, 0.0, out)
+        dense_kkt_error(qp.P, qp.A, qp.q, qp.b, x, zeta[n:], identity_P, 0.0, out)
         return out
     Px = x if identity_P else qp.P @ x
     if qp.A is None:
@@ -55,12 +55,12 @@ def kkt_apply(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.
 
 def kkt_error(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.ndarray:
     """``e = Gamma zeta - Upsilon = [P x + A' theta + q; A x - b]`` in one pass (``P x = x`` when
-    the caller knows ``P = I``); one compiled loop (:func:`_dense_kkt_error`) when ``P`` and
+    the caller knows ``P = I``); one compiled loop (:func:`dense_kkt_error`) when ``P`` and
     ``A`` are dense."""
     n = len(qp.q)
     e = np.empty_like(zeta)
-    if _dense_pair(qp):
-        _dense_kkt_error(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], identity_P, 1.0, e)
+    if has_dense_operands(qp):
+        dense_kkt_error(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], identity_P, 1.0, e)
         return e
     x = zeta[:n]
     Px = x if identity_P else qp.P @ x
@@ -73,23 +73,23 @@ def kkt_error(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.
 
 def kkt_residual(qp: QPSnapshot, x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """The 2-norm and the mean of ``Gamma zeta - Upsilon`` at ``zeta = [x; y]``."""
-    if _dense_pair(qp):
+    if has_dense_operands(qp):
         e = np.empty(x.size + y.size)
-        squares, total = _dense_kkt_error(qp.P, qp.A, qp.q, qp.b, x, y, False, 1.0, e)
+        squares, total = dense_kkt_error(qp.P, qp.A, qp.q, qp.b, x, y, False, 1.0, e)
     else:
         e = kkt_error(qp, np.concatenate([x, y]))
         squares, total = float(e @ e), float(e.sum())
     return math.sqrt(squares), total / e.size
 
 
-def _dense_pair(qp: QPSnapshot) -> bool:
+def has_dense_operands(qp: QPSnapshot) -> bool:
     """``P`` and ``A`` are row-major numpy arrays (what the compiled loop takes)."""
     P, A = qp.P, qp.A
     return type(A) is np.ndarray and type(P) is np.ndarray and A.flags.c_contiguous and P.flags.c_contiguous
 
 
 @kernel
-def _dense_kkt_error(P, A, q, b, x, theta, identity_P, rhs, e):  # pragma: no cover
+def dense_kkt_error(P, A, q, b, x, theta, identity_P, rhs, e):  # pragma: no cover
     """``e = Gamma zeta - rhs Upsilon`` for dense row-major ``P`` (``n x n``) and ``A``
     (``k x n``): :func:`kkt_error` with ``rhs = 1``, :func:`kkt_apply` with ``rhs = 0``; returns
     ``(sum e_i^2, sum e_i)``."""

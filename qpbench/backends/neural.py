@@ -49,7 +49,7 @@ import scipy.linalg as la
 from .._jit import kernel
 from ..activations import activate, make_activation
 from ..noise import make_noise
-from ..kkt import kkt_apply, kkt_error, kkt_matrix, kkt_rhs
+from ..kkt import dense_kkt_error, has_dense_operands, kkt_apply, kkt_error, kkt_matrix, kkt_rhs
 from ..qp import QPSnapshot
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
 from .structured import ExactStructured
@@ -113,10 +113,10 @@ class _Dynamic(Backend):
     def _state_size(self, size: int) -> int:
         return size
 
-    def _rate(self, qp, state, e, tau) -> tuple[np.ndarray, np.ndarray | None, float]:
-        """The model's ``s_dot``, ``Gamma zeta_dot`` (the bracket it solved with, None when the
-        model does not solve with ``Gamma``) and ``e'e``, at the state ``state`` whose error is
-        ``e``."""
+    def _rate(self, qp, state, size, tau) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, float]:
+        """At ``state`` (``zeta = state[:size]``): the model's ``s_dot``, ``Gamma zeta_dot`` (the
+        bracket it solved with, None when the model does not solve with ``Gamma``), the error
+        ``e = Gamma zeta - Upsilon`` and ``e'e``."""
         raise NotImplementedError
 
     @property
@@ -187,8 +187,7 @@ class _Dynamic(Backend):
             self._states = [state]
         state = self._states[0]
         zeta = state[:size]
-        e = kkt_error(qp, zeta, qp.P is self._identity_P)
-        rate, image, squares = self._rate(qp, state, e, tau)
+        rate, image, e, squares = self._rate(qp, state, size, tau)
         self._last_error, self._last_image = e, None
         four_instant = self.settings["discretisation"] == "four-instant" and len(self._states) >= 3
         new = np.empty_like(state)
@@ -202,21 +201,33 @@ class _Dynamic(Backend):
         return Solution(zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None,
                         extras={"residual": math.sqrt(squares)})
 
-    def _bracket(self, qp: QPSnapshot, state: np.ndarray, e: np.ndarray, tau: float, model: int,
-                 gains: tuple[float, float], integral_rate: np.ndarray) -> tuple[np.ndarray, float]:
-        """The bracket of :func:`_bracket` (the noise added), and ``e'e``."""
-        size = e.shape[0]
-        mode, e1, image, e2 = self._differences(state[:size], size) if self.uses_derivatives else (
-            _NO_DIFFERENCE, e, e, e)
+    def _bracket(self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float, model: int,
+                 gains: tuple[float, float], integral_rate: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """The bracket of :func:`_bracket` (the noise added), the error ``e`` at ``state`` and
+        ``e'e``; for a dense QP the error and the bracket are one compiled call."""
+        zeta = state[:size]
+        mode, e1, image, e2 = self._differences(zeta, size) if self.uses_derivatives else (
+            _NO_DIFFERENCE, zeta, zeta, zeta)
         bracket = np.empty(size)
         F = self.activation
-        integral = state[size:] if model == _NTZNN else e
-        squares = _bracket(e, e1, image, e2, mode, tau, model, gains[0], gains[1], integral, F.code,
-                           *F.parameters, bracket, integral_rate)
+        code, (a, b) = F.code, F.parameters
+        identity = qp.P is self._identity_P
+        if has_dense_operands(qp):
+            e = np.empty(size)
+            n = len(qp.q)
+            integral = state[size:] if model == _NTZNN else e
+            squares = _dense_error_and_bracket(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], identity, e, e1, image,
+                                               e2, mode, tau, model, gains[0], gains[1], integral, code, a, b,
+                                               bracket, integral_rate)
+        else:
+            e = kkt_error(qp, zeta, identity)
+            integral = state[size:] if model == _NTZNN else e
+            squares = _bracket(e, e1, image, e2, mode, tau, model, gains[0], gains[1], integral, code, a, b,
+                               bracket, integral_rate)
         noise = self._noise(qp.t, qp.step, size)
         if noise is not None:
             bracket += noise
-        return bracket, squares
+        return bracket, e, squares
 
     def conformance_tolerance(self) -> float | None:
         """Measured on the built-in sequences at tau = 1 ms with the default gains (relative primal
@@ -248,12 +259,11 @@ class NTZNN(_Dynamic):
     def _state_size(self, size: int) -> int:
         return 2 * size  # zeta and the integral I
 
-    def _rate(self, qp, state, e, tau):
-        size = e.shape[0]
+    def _rate(self, qp, state, size, tau):
         rate = np.empty(2 * size)  # [zeta_dot; dI/dt = F(e)]
         gains = (float(self.settings["alpha"]), float(self.settings["beta"]))
-        bracket, squares = self._bracket(qp, state, e, tau, _NTZNN, gains, rate[size:])
-        return self._solve_gamma(qp, bracket, rate), bracket, squares
+        bracket, e, squares = self._bracket(qp, state, size, tau, _NTZNN, gains, rate[size:])
+        return self._solve_gamma(qp, bracket, rate), bracket, e, squares
 
 
 class ZNN(_Dynamic):
@@ -265,9 +275,10 @@ class ZNN(_Dynamic):
     name = "znn"
     DEFAULTS = {"gamma": 70.0}
 
-    def _rate(self, qp, state, e, tau):
-        bracket, squares = self._bracket(qp, state, e, tau, _ZNN, (float(self.settings["gamma"]), 0.0), e)
-        return self._solve_gamma(qp, bracket), bracket, squares
+    def _rate(self, qp, state, size, tau):
+        unused = state[:0]  # znn has no integral
+        bracket, e, squares = self._bracket(qp, state, size, tau, _ZNN, (float(self.settings["gamma"]), 0.0), unused)
+        return self._solve_gamma(qp, bracket), bracket, e, squares
 
 
 class GNN(_Dynamic):
@@ -283,13 +294,15 @@ class GNN(_Dynamic):
     DEFAULTS = {"gamma": 50.0}
     uses_derivatives = False
 
-    def _rate(self, qp, state, e, tau):
-        rate = kkt_apply(qp, self.activation(e), qp.P is self._identity_P)  # Gamma' = Gamma
+    def _rate(self, qp, state, size, tau):
+        identity = qp.P is self._identity_P
+        e = kkt_error(qp, state[:size], identity)
+        rate = kkt_apply(qp, self.activation(e), identity)  # Gamma' = Gamma
         rate *= -float(self.settings["gamma"])
-        noise = self._noise(qp.t, qp.step, e.shape[0])
+        noise = self._noise(qp.t, qp.step, size)
         if noise is not None:
             rate += self._solve_gamma(qp, noise)
-        return rate, None, float(e @ e)
+        return rate, None, e, float(e @ e)
 
 
 _NTZNN, _ZNN = 0, 1
@@ -329,6 +342,15 @@ def _bracket(e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a
         else:
             out[i] = d - gain1 * Fe
     return squares
+
+
+@kernel
+def _dense_error_and_bracket(P, A, q, b, x, theta, identity_P, e, e1, image, e2, mode, tau, model, gain1, gain2,
+                             integral, code, a, b_, out, integral_rate):  # pragma: no cover
+    """``e = Gamma zeta - Upsilon`` of a dense QP (:func:`~qpbench.kkt.dense_kkt_error`), then
+    :func:`_bracket` at that ``e``, in one call."""
+    dense_kkt_error(P, A, q, b, x, theta, identity_P, 1.0, e)
+    return _bracket(e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a, b_, out, integral_rate)
 
 
 @kernel
