@@ -187,7 +187,8 @@ class TeamKinematics:
 
     def evaluate(self, q: np.ndarray, qd: np.ndarray) -> TeamKinematicsState:
         """Positions, positional Jacobians, velocities and drifts of every arm at ``(q, qd)``."""
-        positions, velocities, drifts = np.empty((3, self.s, 3))
+        terms = np.empty((3, self.s, 3))
+        positions, velocities, drifts = terms[0], terms[1], terms[2]
         stacked = np.empty(3 * self.N)
         whole = len(self.chunks) == 1
         for chunk in self.chunks:
@@ -197,8 +198,11 @@ class TeamKinematics:
             else:
                 pin.computeJointJacobiansTimeVariation(chunk.model, chunk.data, q[joints], qd[joints])
             pin.updateFramePlacements(chunk.model, chunk.data)
-            for i, translation in enumerate(chunk.translations, chunk.first):
-                positions[i] = translation
+            if chunk.all_translations is not None:
+                _gather_rows(chunk.all_translations, chunk.frame_ids, positions[chunk.first : chunk.last])
+            else:
+                for i, translation in enumerate(chunk.translations, chunk.first):
+                    positions[i] = translation
             _team_terms(chunk.J, chunk.dJ, qd, self.offsets, chunk.first, chunk.last, positions, stacked,
                         velocities, drifts)
         if self.uniform:
@@ -212,7 +216,8 @@ class TeamKinematics:
 class _Chunk:
     """One pinocchio model holding the arms ``first .. last - 1`` of the team (joints ``joints``
     of the stacked ``q``), its ``Data``, and the views of ``Data`` read after each evaluation:
-    ``J`` and ``dJ`` (``6 x n``, world frame) and each end effector's translation."""
+    ``J`` and ``dJ`` (``6 x n``, world frame), each end effector's translation, and (when the
+    layout allows, :func:`_translations_of`) one view over every frame's translation."""
 
     def __init__(self, arms: list[Arm], first: int, offsets: np.ndarray) -> None:
         model, frames = pin.Model(), []
@@ -227,6 +232,36 @@ class _Chunk:
         # createData), so they show every later evaluation; the tests check that they do.
         self.J, self.dJ = self.data.J, self.data.dJ
         self.translations = [self.data.oMf[f].translation for f in self.frames]
+        self.frame_ids = np.array(self.frames, dtype=np.int64)
+        self.all_translations = _translations_of(self.data)
+
+
+def _translations_of(data: pin.Data) -> np.ndarray | None:
+    """One ``(nframes, 3)`` array over the translations of all of ``data.oMf``, or None.
+
+    ``data.oMf`` is a ``std::vector`` of placements, one block of memory; the translation of
+    each frame is an array over its place in that block, so when those places are equally
+    spaced (checked here, frame by frame, against the arrays pinocchio returns) one strided
+    view reads them all, and the team gathers its end effectors in one compiled call instead of
+    one Python assignment per arm."""
+    views = [data.oMf[f].translation for f in range(len(data.oMf))]
+    if len(views) < 2:
+        return None
+    addresses = [view.__array_interface__["data"][0] for view in views]
+    stride = addresses[1] - addresses[0]
+    if stride <= 0 or any(a != addresses[0] + k * stride for k, a in enumerate(addresses)) or any(
+            view.strides != (8,) for view in views):
+        return None
+    strided = np.lib.stride_tricks.as_strided(views[0], shape=(len(views), 3), strides=(stride, 8), writeable=False)
+    return strided if all(np.array_equal(strided[k], view) for k, view in enumerate(views)) else None
+
+
+@kernel
+def _gather_rows(source, rows, out):  # pragma: no cover
+    """``out[i] = source[rows[i]]``."""
+    for i in range(rows.size):
+        for d in range(out.shape[1]):
+            out[i, d] = source[rows[i], d]
 
 
 @kernel

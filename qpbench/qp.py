@@ -272,9 +272,12 @@ def all_finite(values: np.ndarray) -> bool:
     """True when no entry of a numeric array is NaN or inf (one compiled pass for float64 and
     float32)."""
     values = np.asarray(values)
-    if values.dtype != np.float64 and values.dtype != np.float32:
+    if values.dtype is not _FLOAT64 and values.dtype is not _FLOAT32:  # (the builtin dtype objects)
         return bool(np.all(np.isfinite(values)))
     return bool(_finite(values.reshape(-1)))
+
+
+_FLOAT64, _FLOAT32 = np.dtype(np.float64), np.dtype(np.float32)
 
 
 @kernel

@@ -166,7 +166,8 @@ class SchemeBuilder:
         r, rd, rdd = self.path.evaluate(t)
         weight = g.omega * psi(t, self.duration)  # the JDF term's weight; psi vanishes mid-task
         s, m = self.s, self.m
-        eps, epsd, b = np.empty((3, m * s))
+        errors = np.empty((3, m * s))
+        eps, epsd, b = errors[0], errors[1], errors[2]
         translated, c = np.empty((s, m)), np.empty(self.N)
         assembly = self._assembly
         A, values = assembly.new_matrix()

@@ -94,6 +94,10 @@ def test_the_views_of_pinocchio_data_follow_each_evaluation():
         np.testing.assert_array_equal(chunk.dJ, chunk.data.dJ)
         fresh = np.array([chunk.data.oMf[f].translation for f in chunk.frames])
         np.testing.assert_array_equal(state.positions, fresh)
+        # the one view over every frame's translation is used here, and is the frames' own
+        assert chunk.all_translations is not None
+        np.testing.assert_array_equal(chunk.all_translations,
+                                      [chunk.data.oMf[f].translation for f in range(len(chunk.data.oMf))])
 
 
 @pytest.mark.parametrize("overrides", [[], MIXED], ids=["grid-64", "mixed"])
