@@ -26,3 +26,8 @@ F = TypeVar("F", bound=Callable)
 def kernel(function: F) -> F:
     """``function`` compiled in nopython mode, cached on disk, releasing the GIL."""
     return numba.njit(cache=True, nogil=True, error_model="numpy")(function)
+
+
+def compiler_version() -> str:
+    """``numba X.Y.Z``: for the version records of the backends whose solve is compiled."""
+    return f"numba {numba.__version__}"

@@ -10,8 +10,8 @@ from typing import Any
 
 #: Distributions whose versions every ``run.json`` records (when installed).
 RECORDED_PACKAGES = (
-    "qpbench", "numpy", "scipy", "pin", "qpsolvers", "osqp", "clarabel", "proxsuite", "pandas",
-    "pyarrow", "matplotlib", "threadpoolctl",
+    "qpbench", "numpy", "scipy", "numba", "llvmlite", "pin", "qpsolvers", "osqp", "clarabel", "proxsuite",
+    "pandas", "pyarrow", "matplotlib", "threadpoolctl",
 )
 
 

@@ -30,7 +30,7 @@ import scipy.linalg as la
 import scipy.sparse as sp
 from scipy.linalg import lapack
 
-from .._jit import kernel
+from .._jit import compiler_version, kernel
 from ..kkt import kkt_matrix
 from ..qp import QPSnapshot, dense
 from ._cholesky import substitute
@@ -44,7 +44,7 @@ class _ExactBase(Backend):
         return f"scipy {scipy.__version__}"
 
     def prepare(self, qp: QPSnapshot):
-        """Dense copies of ``P`` and ``A`` (the conversion, timed apart)."""
+        """``P`` and ``A`` as dense arrays (the conversion, timed apart)."""
         return dense(qp.P), dense(qp.A)
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
@@ -68,6 +68,9 @@ class ExactCholesky(_ExactBase):
     """Schur complement with two Cholesky factorisations (the ``exact`` backend)."""
 
     name = "exact"
+
+    def version(self) -> str:
+        return f"scipy {scipy.__version__}, {compiler_version()}"
 
     def _solve_kkt(self, P, q, A, b) -> Solution:
         if P.flags.c_contiguous and A.flags.c_contiguous:

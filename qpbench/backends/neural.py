@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg as la
 
-from .._jit import kernel
+from .._jit import compiler_version, kernel
 from ..activations import activate, make_activation
 from ..noise import make_noise
 from ..kkt import dense_kkt_error, has_dense_operands, kkt_apply, kkt_error, kkt_matrix, kkt_rhs
@@ -102,7 +102,8 @@ class _Dynamic(Backend):
     def version(self) -> str:
         from .. import __version__
 
-        return f"qpbench {__version__} ({self.settings['discretisation']}, {self.activation.kind})"
+        return (f"qpbench {__version__} ({self.settings['discretisation']}, {self.activation.kind}), "
+                f"{compiler_version()}")
 
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         super().setup(dims, qp)

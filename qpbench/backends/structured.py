@@ -38,7 +38,7 @@ from scipy.linalg import cho_solve_banded, cholesky_banded, lapack
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 import scipy.sparse.linalg as spla
 
-from .._jit import kernel
+from .._jit import compiler_version, kernel
 from ..qp import QPSnapshot
 from ._cholesky import factor_in_place, substitute
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
@@ -119,7 +119,7 @@ class ExactStructured(Backend):
     def version(self) -> str:
         import scipy
 
-        return f"scipy {scipy.__version__}"
+        return f"scipy {scipy.__version__}, {compiler_version()}"
 
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         super().setup(dims, qp)
