@@ -94,6 +94,15 @@ class _Dynamic(Backend):
         self._last_image: np.ndarray | None = None  # Gamma_{k-1} zeta_dot_{k-1} after an Euler step
         self._tau: float | None = None
         self._structured = None
+        # the settings as the compiled step takes them (read again at each setup)
+        self._four_instant = self.settings["discretisation"] == "four-instant"
+        self._order = int(self.settings["difference_order"])
+        self._activation_args = (self.activation.code, *self.activation.parameters)
+        self._gains = self._model_gains()
+
+    def _model_gains(self) -> tuple[float, float]:
+        """The model's two gains as :func:`_bracket` takes them."""
+        return (0.0, 0.0)
 
     @classmethod
     def known_settings(cls) -> set[str]:
@@ -141,7 +150,7 @@ class _Dynamic(Backend):
         """
         if not self._previous:
             return _NO_DIFFERENCE, zeta, zeta, zeta
-        order = self.settings["difference_order"]
+        order = self._order
         if order == 1 and self._last_image is not None and len(self._last_image) == size:
             return _FIRST_ORDER_AFTER_EULER, self._last_error, self._last_image, zeta
         e1 = kkt_error(self._previous[0], zeta, self._previous[0].P is self._identity_P)
@@ -190,7 +199,7 @@ class _Dynamic(Backend):
         zeta = state[:size]
         rate, image, e, squares = self._rate(qp, state, size, tau)
         self._last_error, self._last_image = e, None
-        four_instant = self.settings["discretisation"] == "four-instant" and len(self._states) >= 3
+        four_instant = self._four_instant and len(self._states) >= 3
         new = np.empty_like(state)
         if four_instant:
             _advance(tau, rate, self._states[0], self._states[1], self._states[2], True, new)
@@ -203,15 +212,15 @@ class _Dynamic(Backend):
                         extras={"residual": math.sqrt(squares)})
 
     def _bracket(self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float, model: int,
-                 gains: tuple[float, float], integral_rate: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+                 integral_rate: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """The bracket of :func:`_bracket` (the noise added), the error ``e`` at ``state`` and
         ``e'e``; for a dense QP the error and the bracket are one compiled call."""
         zeta = state[:size]
         mode, e1, image, e2 = self._differences(zeta, size) if self.uses_derivatives else (
             _NO_DIFFERENCE, zeta, zeta, zeta)
         bracket = np.empty(size)
-        F = self.activation
-        code, (a, b) = F.code, F.parameters
+        code, a, b = self._activation_args
+        gains = self._gains
         identity = qp.P is self._identity_P
         if has_dense_operands(qp):
             e = np.empty(size)
@@ -260,10 +269,12 @@ class NTZNN(_Dynamic):
     def _state_size(self, size: int) -> int:
         return 2 * size  # zeta and the integral I
 
+    def _model_gains(self) -> tuple[float, float]:
+        return (float(self.settings["alpha"]), float(self.settings["beta"]))
+
     def _rate(self, qp, state, size, tau):
         rate = np.empty(2 * size)  # [zeta_dot; dI/dt = F(e)]
-        gains = (float(self.settings["alpha"]), float(self.settings["beta"]))
-        bracket, e, squares = self._bracket(qp, state, size, tau, _NTZNN, gains, rate[size:])
+        bracket, e, squares = self._bracket(qp, state, size, tau, _NTZNN, rate[size:])
         return self._solve_gamma(qp, bracket, rate), bracket, e, squares
 
 
@@ -276,9 +287,12 @@ class ZNN(_Dynamic):
     name = "znn"
     DEFAULTS = {"gamma": 70.0}
 
+    def _model_gains(self) -> tuple[float, float]:
+        return (float(self.settings["gamma"]), 0.0)
+
     def _rate(self, qp, state, size, tau):
         unused = state[:0]  # znn has no integral
-        bracket, e, squares = self._bracket(qp, state, size, tau, _ZNN, (float(self.settings["gamma"]), 0.0), unused)
+        bracket, e, squares = self._bracket(qp, state, size, tau, _ZNN, unused)
         return self._solve_gamma(qp, bracket), bracket, e, squares
 
 
@@ -295,11 +309,14 @@ class GNN(_Dynamic):
     DEFAULTS = {"gamma": 50.0}
     uses_derivatives = False
 
+    def _model_gains(self) -> tuple[float, float]:
+        return (float(self.settings["gamma"]), 0.0)
+
     def _rate(self, qp, state, size, tau):
         identity = qp.P is self._identity_P
         e = kkt_error(qp, state[:size], identity)
         rate = kkt_apply(qp, self.activation(e), identity)  # Gamma' = Gamma
-        rate *= -float(self.settings["gamma"])
+        rate *= -self._gains[0]
         noise = self._noise(qp.t, qp.step, size)
         if noise is not None:
             rate += self._solve_gamma(qp, noise)
