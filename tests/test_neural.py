@@ -174,3 +174,33 @@ def test_bad_settings_are_clear_errors():
         create_backend("znn", discretisation="rk4")
     with pytest.raises(UnknownBackendError, match=r"unknown setting\(s\) \['alpha'\].*known settings"):
         create_backend("znn", alpha=3.0)
+
+
+@pytest.mark.parametrize("name", ["ntznn", "znn", "gnn"])
+@pytest.mark.parametrize("discretisation, order", [("euler", 1), ("euler", 2), ("four-instant", 1), ("four-instant", 2)])
+@pytest.mark.parametrize("activation", ["linear", "power-sigmoid"])
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning")  # gnn's four-instant iterates blow up: alike
+def test_the_compiled_step_is_the_piecewise_step(pentagram_sequence, name, discretisation, order, activation):
+    """The whole step as one compiled call (error, differences, bracket, structured solve,
+    update) gives bit for bit the iterates of the same step taken piece by piece (the path of
+    sparse QPs, large teams and injected noise): both run the same kernels in the same order."""
+    qps = pentagram_sequence.qps[:120]
+    settings = {"discretisation": discretisation, "difference_order": order, "activation": activation}
+    whole = create_backend(name, **settings)
+    taken = []
+    compiled = whole._whole_step
+
+    def spy(*args):
+        result = compiled(*args)
+        taken.append(result is not None)
+        return result
+
+    whole._whole_step = spy
+    piecewise = create_backend(name, **settings)
+    piecewise._whole_step = lambda *args: None
+    a = replay(whole, qps, period=pentagram_sequence.period)
+    b = replay(piecewise, qps, period=pentagram_sequence.period)
+    assert len(taken) == len(qps) and all(taken)  # the compiled path was the one taken
+    for one, other in zip(a.solutions, b.solutions):
+        np.testing.assert_array_equal(one.x, other.x)
+        np.testing.assert_array_equal(one.y_eq, other.y_eq)

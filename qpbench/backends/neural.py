@@ -52,9 +52,12 @@ from ..noise import make_noise
 from ..kkt import dense_kkt_error, has_dense_operands, kkt_apply, kkt_error, kkt_matrix, kkt_rhs
 from ..qp import QPSnapshot
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
-from .structured import ExactStructured
+from .structured import ExactStructured, solve_structured_dense
 
 DISCRETISATIONS = ("euler", "four-instant")
+
+_NTZNN, _ZNN = 0, 1  # the models of the compiled bracket
+_NO_DIFFERENCE, _FIRST_ORDER_AFTER_EULER, _FIRST_ORDER, _SECOND_ORDER = range(4)  # its difference modes
 
 
 class _Dynamic(Backend):
@@ -197,19 +200,92 @@ class _Dynamic(Backend):
             self._states = [state]
         state = self._states[0]
         zeta = state[:size]
-        rate, image, e, squares = self._rate(qp, state, size, tau)
-        self._last_error, self._last_image = e, None
         four_instant = self._four_instant and len(self._states) >= 3
-        new = np.empty_like(state)
-        if four_instant:
-            _advance(tau, rate, self._states[0], self._states[1], self._states[2], True, new)
+        s0, s1, s2 = self._states[:3] if four_instant else (state, state, state)
+        whole = self._whole_step(qp, state, size, tau, s0, s1, s2, four_instant)
+        if whole is not None:
+            new, image, e, squares = whole
         else:
-            _advance(tau, rate, state, state, state, False, new)
-            self._last_image = image  # Gamma_k (zeta_{k+1} - zeta_k) / tau, for the next step
+            rate, image, e, squares = self._rate(qp, state, size, tau)
+            new = np.empty_like(state)
+            _advance(tau, rate, s0, s1, s2, four_instant, new)
+        # After an Euler step, Gamma_k (zeta_{k+1} - zeta_k) / tau is the bracket, for the next step.
+        self._last_error, self._last_image = e, None if four_instant else image
         self._states = [new, *self._states[:2]]
         self._previous = [qp, *self._previous[:1]]
         return Solution(zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None,
                         extras={"residual": math.sqrt(squares)})
+
+    #: the model's code for the compiled step (None: a model without one, taken piece by piece)
+    _MODEL: int | None = None
+
+    def _whole_step(self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float, s0: np.ndarray, s1: np.ndarray,
+                    s2: np.ndarray, four_instant: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+        """The whole step (error, bracket, ``Gamma^{-1}`` through the structure, update) as one
+        compiled call (:func:`_compiled_step`), when it can be: a model that has it, no injected
+        noise, a dense QP carrying the scheme's structure with ``P = I``, and a team small enough
+        for the explicit inverse of ``L + V``. Returns the new state, the bracket, the error and
+        ``e'e``, or None (the step is then taken piece by piece, with the same arithmetic)."""
+        model = self._MODEL
+        if model is None or self.noise is not None or not has_dense_operands(qp):
+            return None
+        structured = self._structured
+        if structured is None:
+            structured = self._structured = ExactStructured()
+        if not structured._applies(qp):
+            return None
+        if not structured._ready_for(qp.structure):
+            structured._prepare_structure(qp)
+        factor = structured._factor
+        if factor.kind != "dense":
+            return None
+        zeta = state[:size]
+        old = self._old_dense_qps(size)
+        from_old = old is not None  # e1 (and e2) from the old QPs, inside the compiled step
+        if old is None:
+            mode, e1, image, e2 = self._differences(zeta, size)
+            q1 = q2 = qp  # unread
+        else:
+            mode, q1, q2 = old
+            e1 = image = np.empty(size)
+            e2 = np.empty(size) if mode == _SECOND_ORDER else e1
+        n = len(qp.q)
+        code, a, b = self._activation_args
+        gain1, gain2 = self._gains
+        e, bracket, rate, new = np.empty(size), np.empty(size), np.empty(state.size), np.empty(state.size)
+        integral = state[size:] if model == _NTZNN else e
+        m = qp.structure.task_dim
+        if from_old:
+            squares, ok = _compiled_step_from_old(
+                q1.P, q1.A, q1.q, q1.b, q1.P is self._identity_P, q2.P, q2.A, q2.q, q2.b, q2.P is self._identity_P,
+                qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], e, e1, e2, mode, tau, model, gain1, gain2, integral, code,
+                a, b, bracket, factor.inverse, qp.structure.stacked, structured._offsets, m, s0, s1, s2, four_instant,
+                rate, new)
+        else:
+            squares, ok = _compiled_step(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], e, e1, image, e2, mode, tau,
+                                         model, gain1, gain2, integral, code, a, b, bracket, factor.inverse,
+                                         qp.structure.stacked, structured._offsets, m, s0, s1, s2, four_instant, rate,
+                                         new)
+        if not ok:
+            raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")
+        return new, bracket, e, squares
+
+    def _old_dense_qps(self, size: int) -> tuple[int, QPSnapshot, QPSnapshot] | None:
+        """The difference mode and the QPs of steps ``k-1`` and ``k-2`` (the first one twice for
+        a first-order difference) when the step's difference needs products with them (as
+        :meth:`_differences` decides: not at the first step, not after an Euler step with a
+        first-order difference) and they are dense, so that the compiled step computes ``e1``
+        and ``e2`` itself."""
+        previous = self._previous
+        if not previous:
+            return None
+        if self._order == 1 and self._last_image is not None and len(self._last_image) == size:
+            return None  # the Euler shortcut: no product with the old QP
+        second = self._order == 2 and len(previous) >= 2
+        older = previous[1] if second else previous[0]
+        if not (has_dense_operands(previous[0]) and has_dense_operands(older)):
+            return None
+        return (_SECOND_ORDER if second else _FIRST_ORDER), previous[0], older
 
     def _bracket(self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float, model: int,
                  integral_rate: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -265,6 +341,7 @@ class NTZNN(_Dynamic):
 
     name = "ntznn"
     DEFAULTS = {"alpha": 70.0, "beta": 70.0}
+    _MODEL = _NTZNN
 
     def _state_size(self, size: int) -> int:
         return 2 * size  # zeta and the integral I
@@ -286,6 +363,7 @@ class ZNN(_Dynamic):
 
     name = "znn"
     DEFAULTS = {"gamma": 70.0}
+    _MODEL = _ZNN
 
     def _model_gains(self) -> tuple[float, float]:
         return (float(self.settings["gamma"]), 0.0)
@@ -312,6 +390,19 @@ class GNN(_Dynamic):
     def _model_gains(self) -> tuple[float, float]:
         return (float(self.settings["gamma"]), 0.0)
 
+    def _whole_step(self, qp, state, size, tau, s0, s1, s2, four_instant):
+        """The whole step as one compiled call (:func:`_compiled_gradient_step`) for a dense QP
+        without injected noise."""
+        if self.noise is not None or not has_dense_operands(qp):
+            return None
+        n = len(qp.q)
+        zeta = state[:size]
+        e, work, rate, new = np.empty(size), np.empty(size), np.empty(size), np.empty(state.size)
+        code, a, b = self._activation_args
+        squares = _compiled_gradient_step(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], qp.P is self._identity_P, e,
+                                          work, code, a, b, self._gains[0], tau, rate, s0, s1, s2, four_instant, new)
+        return new, None, e, squares
+
     def _rate(self, qp, state, size, tau):
         identity = qp.P is self._identity_P
         e = kkt_error(qp, state[:size], identity)
@@ -321,10 +412,6 @@ class GNN(_Dynamic):
         if noise is not None:
             rate += self._solve_gamma(qp, noise)
         return rate, None, e, float(e @ e)
-
-
-_NTZNN, _ZNN = 0, 1
-_NO_DIFFERENCE, _FIRST_ORDER_AFTER_EULER, _FIRST_ORDER, _SECOND_ORDER = range(4)
 
 
 @kernel
@@ -369,6 +456,56 @@ def _dense_error_and_bracket(P, A, q, b, x, theta, identity_P, e, e1, image, e2,
     :func:`_bracket` at that ``e``, in one call."""
     dense_kkt_error(P, A, q, b, x, theta, identity_P, 1.0, e)
     return _bracket(e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a, b_, out, integral_rate)
+
+
+@kernel
+def _compiled_step_from_old(P1, A1, q1, b1, identity1, P2, A2, q2, b2, identity2, P, A, q, b, x, theta, e, e1, e2,
+                            mode, tau, model, gain1, gain2, integral, code, a, b_, bracket, inverse, stacked, offsets,
+                            m, s0, s1, s2, four_instant, rate, new):  # pragma: no cover
+    """:func:`_compiled_step` for a difference with the old QPs: first ``e1`` (and ``e2`` for a
+    second-order difference), the errors of the current ``zeta`` against the QPs
+    ``(P1, A1, q1, b1)`` of step ``k-1`` and ``(P2, ...)`` of step ``k-2``."""
+    dense_kkt_error(P1, A1, q1, b1, x, theta, identity1, 1.0, e1)
+    if mode == _SECOND_ORDER:
+        dense_kkt_error(P2, A2, q2, b2, x, theta, identity2, 1.0, e2)
+    return _compiled_step(P, A, q, b, x, theta, e, e1, e1, e2, mode, tau, model, gain1, gain2, integral, code, a, b_,
+                          bracket, inverse, stacked, offsets, m, s0, s1, s2, four_instant, rate, new)
+
+
+@kernel
+def _compiled_step(P, A, q, b, x, theta, e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a, b_,
+                   bracket, inverse, stacked, offsets, m, s0, s1, s2, four_instant, rate, new):  # pragma: no cover
+    """One whole step of ``ntznn`` or ``znn`` on a dense QP with ``P = I`` and the scheme's
+    structure: :func:`_dense_error_and_bracket`, then ``zeta_dot = Gamma^{-1} bracket`` by
+    :func:`~qpbench.backends.structured.solve_structured_dense` into the head of ``rate`` (with
+    ``dI/dt = F(e)`` in its tail for ``ntznn``), then :func:`_advance` into ``new``. Returns
+    ``(e'e, False)`` when a ``J_i J_i'`` block is not positive definite."""
+    n, size = x.size, e.size
+    squares = _dense_error_and_bracket(P, A, q, b, x, theta, True, e, e1, image, e2, mode, tau, model, gain1, gain2,
+                                       integral, code, a, b_, bracket, rate[size:])
+    s = (size - n) // m
+    V = np.empty((s, m))
+    if not solve_structured_dense(inverse, stacked, offsets, bracket[:n], bracket[n:size].reshape((s, m)), rate[:n], V,
+                             rate[n:size].reshape((s, m))):
+        return squares, False
+    _advance(tau, rate, s0, s1, s2, four_instant, new)
+    return squares, True
+
+
+@kernel
+def _compiled_gradient_step(P, A, q, b, x, theta, identity_P, e, Fe, code, a, b_, gamma, tau, rate, s0, s1, s2,
+                            four_instant, new):  # pragma: no cover
+    """One whole step of ``gnn`` on a dense QP: ``e = Gamma zeta - Upsilon``, ``rate = -gamma
+    Gamma F(e)`` (``Gamma' = Gamma``), then :func:`_advance` into ``new``; returns ``e'e``."""
+    n = x.size
+    squares, _ = dense_kkt_error(P, A, q, b, x, theta, identity_P, 1.0, e)
+    for i in range(e.size):
+        Fe[i] = activate(code, a, b_, e[i])
+    dense_kkt_error(P, A, q, b, Fe[:n], Fe[n:], identity_P, 0.0, rate)
+    for i in range(rate.size):
+        rate[i] *= -gamma
+    _advance(tau, rate, s0, s1, s2, four_instant, new)
+    return squares
 
 
 @kernel

@@ -26,7 +26,7 @@ The equality duals (qpsolvers' sign, ``x + c + A'y = 0``) are ``y = -M'^{-1} v``
 with ``(L + V)'``. :meth:`ExactStructured.solve_kkt` does the same for any right-hand side of
 ``Gamma``, which the neural-dynamics solvers use for their ``Gamma^{-1}`` at every step. Steps 2
 and 3 are one compiled loop over the arms (:func:`_arm_solves`; for small teams, with the two
-products by ``(L + V)^{-1}``, :func:`_structured_dense`); the cost grows linearly with the number
+products by ``(L + V)^{-1}``, :func:`solve_structured_dense`); the cost grows linearly with the number
 of arms for a sparse graph.
 """
 
@@ -191,7 +191,7 @@ class ExactStructured(Backend):
         V = np.empty((s, m))
         factor = self._factor
         if factor.kind == "dense":
-            ok = _structured_dense(factor.inverse, st.stacked, self._offsets, r1, r2.reshape(s, m), u, V,
+            ok = solve_structured_dense(factor.inverse, st.stacked, self._offsets, r1, r2.reshape(s, m), u, V,
                                    w.reshape(s, m))
         else:
             ok = _arm_solves(st.stacked, self._offsets, r1, factor.solve(r2.reshape(s, m)), u, V)
@@ -242,7 +242,7 @@ def _arm_solves(stacked, offsets, r1, W, u, V):  # pragma: no cover
 
 
 @kernel
-def _structured_dense(inverse, stacked, offsets, r1, R2, u, V, w):  # pragma: no cover
+def solve_structured_dense(inverse, stacked, offsets, r1, R2, u, V, w):  # pragma: no cover
     """:func:`_arm_solves` with ``W = (L + V)^{-1} R2`` and ``w = (L + V)'^{-1} V`` (both
     ``(s, m)``) as products with the explicit inverse (:class:`ConsensusFactor`, small teams)."""
     s, m = R2.shape
