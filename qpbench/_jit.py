@@ -8,6 +8,12 @@ formula its docstring gives. Compiled code is cached on disk beside the module (
 so only the first run on a machine pays for the compilation; ``NUMBA_DISABLE_JIT=1`` runs the
 same functions as Python, for debugging.
 
+numba invalidates a cached kernel when the file that defines it changes, but not when a kernel
+it calls from another file does (a documented limitation of its cache), which would leave a
+stale copy of the callee in the caller's cache. So at import, when any of qpbench's sources has
+changed since the cache was written, every cached kernel of the package is dropped
+(:func:`drop_stale_cache`) and compiled afresh on first use.
+
 Division follows numpy (``error_model="numpy"``: ``x / 0`` is ``inf`` or ``nan``, not an
 exception), so the kernels report a singular block through their return value, as the numpy
 code they replace did.
@@ -15,12 +21,19 @@ code they replace did.
 
 from __future__ import annotations
 
+import hashlib
+import os
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
 import numba
 
 F = TypeVar("F", bound=Callable)
+
+#: the marker, in the package's own ``__pycache__``, of the sources the cached kernels came from
+MARKER = "numba-sources.sha256"
 
 
 def kernel(function: F) -> F:
@@ -31,3 +44,42 @@ def kernel(function: F) -> F:
 def compiler_version() -> str:
     """``numba X.Y.Z``: for the version records of the backends whose solve is compiled."""
     return f"numba {numba.__version__}"
+
+
+def sources_fingerprint(package: Path) -> str:
+    """A digest of the name, size and modification time of every ``.py`` file under
+    ``package``: it changes whenever one of them does."""
+    digest = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        stat = path.stat()
+        digest.update(f"{path.relative_to(package).as_posix()}:{stat.st_size}:{stat.st_mtime_ns}\n".encode())
+    return digest.hexdigest()
+
+
+def drop_stale_cache(package: Path) -> bool:
+    """Delete numba's cache files (``*.nbi``, ``*.nbc``) under ``package`` unless they were
+    written for its current sources, and record the sources they will be written for. Returns
+    whether anything was dropped. An installation that cannot be written (numba then caches
+    elsewhere, and such a tree does not change file by file) is left alone."""
+    marker = package / "__pycache__" / MARKER
+    fingerprint = sources_fingerprint(package)
+    try:
+        if marker.read_text() == fingerprint:
+            return False
+    except OSError:
+        pass
+    try:
+        stale = list(package.rglob("__pycache__/*.nbi")) + list(package.rglob("__pycache__/*.nbc"))
+        for path in stale:
+            path.unlink(missing_ok=True)
+        marker.parent.mkdir(exist_ok=True)
+        handle, temporary = tempfile.mkstemp(dir=marker.parent, prefix=MARKER, suffix=".tmp")
+        with os.fdopen(handle, "w") as out:
+            out.write(fingerprint)
+        os.replace(temporary, marker)
+    except OSError:
+        return False
+    return bool(stale)
+
+
+drop_stale_cache(Path(__file__).resolve().parent)
