@@ -371,7 +371,7 @@ def render_bench(results: dict[str, Any]) -> str:
                                                           "solving_s", "loop_and_recording_s", "per_step_us"]),
         "",
         "Kinematics of one step (positions, Jacobians, drifts of every arm): the team evaluation the builder "
-        "uses (`appendModel`, a few arms per pinocchio model, batched algebra) against a loop over each arm's "
+        "uses (`appendModel`, a few arms per pinocchio model, one compiled loop for the algebra) against a loop over each arm's "
         "own model, alternating on the same states (swarm family, grid).",
         "",
         markdown_table(pd.DataFrame(results["kinematics"]), ["arms", "team_median_us", "team_p95_us",
