@@ -53,19 +53,6 @@ def _stats(ns: list[int] | np.ndarray) -> dict[str, float]:
     return {"median_us": float(np.median(us)), "p95_us": float(np.percentile(us, 95)), "samples": int(us.size)}
 
 
-def _time_backend(backend, qps: list[QPSnapshot], period: float, warmup: int) -> dict[str, float]:
-    backend.setup(Dimensions.of(qps[0], period), qps[0])
-    solve, total = [], []
-    for k, qp in enumerate(qps):
-        sol = guarded_solve(backend, qp)
-        if k >= warmup:
-            solve.append(sol.solve_time_ns)
-            total.append(sol.solve_time_ns + sol.convert_time_ns)
-        if not sol.ok:
-            raise RuntimeError(f"{backend.name} failed at step {qp.step}: {sol.reason}")
-    return {**_stats(solve), "with_conversion_median_us": _stats(total)["median_us"]}
-
-
 def _round_robin(contenders: dict[str, Any], qps: list[QPSnapshot], period: float,
                  warmup: int, chunk: int = 100) -> dict[str, dict[str, float]]:
     """Time the contenders in turns of ``chunk`` consecutive snapshots each: every contender sees
@@ -255,7 +242,8 @@ def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
         for name in backends:
             settings = large_team_settings.get(name, {})
             try:
-                row[name] = _time_backend(create_backend(name, **settings), qps, problem.period, 1)["median_us"]
+                timed = _round_robin({name: create_backend(name, **settings)}, qps, problem.period, 1)
+                row[name] = timed[name]["median_us"]
             except RuntimeError as exc:  # a solver that fails at a size is recorded, not fatal
                 row[name] = float("nan")
                 failures.append(f"{name} at {s} arms: {exc}")

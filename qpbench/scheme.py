@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._jit import kernel
-from .kinematics import Arm, TeamKinematics
+from .kinematics import Arm, TeamKinematics, TeamKinematicsState
 from .paths import Path
 from .qp import QPSnapshot, SchemeStructure, equality_pattern
 from .topology import Topology
@@ -141,9 +141,7 @@ class SchemeBuilder:
         # Every snapshot shares this identity (exact-structured and the dynamic solvers recognise
         # it once by identity). It stays writable: some solvers (DAQP) refuse read-only buffers.
         self._mvn = self.gains.gamma * self.gains.varrho
-        # L + V as the product operand: sparse for large teams (a few nonzeros per row)
-        self._LV = sp.csr_matrix(self.consensus) if self.s > 64 else self.consensus
-        lv = sp.csr_matrix(self.consensus)
+        lv = sp.csr_matrix(self.consensus)  # L + V, row by row, for the compiled pass
         self._lv_indptr, self._lv_indices = lv.indptr.astype(np.int64), lv.indices.astype(np.int64)
         self._lv_data = lv.data.astype(float)
         self._assembly = _Assembly(self, self.sparse)
@@ -159,10 +157,30 @@ class SchemeBuilder:
 
     def build(self, t: float, q: np.ndarray, qd: np.ndarray, step: int = 0) -> tuple[QPSnapshot, ConsensusState]:
         """The QP of the step at time ``t`` (s) and state ``(q, qd)``, and the consensus error."""
-        g = self.gains
         start = time.perf_counter_ns()
         kin = self.team.evaluate(q, qd)
         kinematics_done = time.perf_counter_ns()
+        A, b, c, cs = self._terms(t, q, qd, kin)
+        jacobians = kin.jacobians
+        structure = SchemeStructure(self.consensus, {n: (members, jacobians[n]) for n, members in self._members},
+                                    self._sizes, self.m, kin.stacked)
+        snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(),
+                              structure=structure)
+        end = time.perf_counter_ns()
+        self.kinematics_ns += kinematics_done - start
+        self.assembly_ns += end - kinematics_done
+        return snapshot, cs
+
+    def consensus_state(self, t: float, q: np.ndarray, qd: np.ndarray) -> ConsensusState:
+        """``eps``, ``epsd``, the translated positions and the largest tracking error at a state
+        (the terms of :meth:`build`, without the QP)."""
+        return self._terms(t, q, qd, self.team.evaluate(q, qd))[3]
+
+    def _terms(self, t: float, q: np.ndarray, qd: np.ndarray,
+               kin: TeamKinematicsState) -> tuple[np.ndarray | sp.csc_matrix, np.ndarray, np.ndarray, ConsensusState]:
+        """``A_eq``, ``b_eq``, ``c`` and the consensus state from the kinematics ``kin`` at
+        ``(q, qd)``: one pass of :func:`_scheme_terms`."""
+        g = self.gains
         r, rd, rdd = self.path.evaluate(t)
         weight = g.omega * psi(t, self.duration)  # the JDF term's weight; psi vanishes mid-task
         s, m = self.s, self.m
@@ -176,26 +194,7 @@ class SchemeBuilder:
                               self._mvn, weight * self._jdf_sum, weight * self._jdf_product, kin.stacked,
                               assembly.coefficient, assembly.source, assembly.flat, values, translated, eps, epsd,
                               b, c)
-        jacobians = kin.jacobians
-        structure = SchemeStructure(self.consensus, {n: (members, jacobians[n]) for n, members in self._members},
-                                    self._sizes, m, kin.stacked)
-        snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(),
-                              structure=structure)
-        end = time.perf_counter_ns()
-        self.kinematics_ns += kinematics_done - start
-        self.assembly_ns += end - kinematics_done
-        return snapshot, ConsensusState(eps, epsd, translated, kin.velocities, r, worst)
-
-    def consensus_state(self, t: float, q: np.ndarray, qd: np.ndarray) -> ConsensusState:
-        """``eps``, ``epsd`` and the translated positions at a state, without building the QP."""
-        r, rd, _ = self.path.evaluate(t)
-        kin = self.team.evaluate(q, qd)
-        translated = kin.positions - self._h
-        LV = self._LV
-        errors = np.linalg.norm(translated - r, axis=1)
-        worst = math.nan if np.isnan(errors).any() else float(errors.max(initial=0.0))
-        return ConsensusState((LV @ (translated - r)).ravel(), (LV @ (kin.velocities - rd)).ravel(), translated,
-                              kin.velocities, r, worst)
+        return A, b, c, ConsensusState(eps, epsd, translated, kin.velocities, r, worst)
 
     def cost_constant(self, qd: np.ndarray) -> float:
         """``gamma varrho^2 qd'qd / 2``: the constant of the paper's cost left out of the QP

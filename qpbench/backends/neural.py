@@ -101,11 +101,11 @@ class _Dynamic(Backend):
         self._four_instant = self.settings["discretisation"] == "four-instant"
         self._order = int(self.settings["difference_order"])
         self._activation_args = (self.activation.code, *self.activation.parameters)
-        self._gains = self._model_gains()
+        gains = [float(self.settings[name]) for name in self._GAINS]
+        self._gains = (*gains, 0.0, 0.0)[:2]  # as the compiled bracket takes them
 
-    def _model_gains(self) -> tuple[float, float]:
-        """The model's two gains as :func:`_bracket` takes them."""
-        return (0.0, 0.0)
+    #: the settings that are the model's gains, in the order :func:`_bracket` takes them
+    _GAINS: tuple[str, ...] = ()
 
     @classmethod
     def known_settings(cls) -> set[str]:
@@ -129,8 +129,11 @@ class _Dynamic(Backend):
     def _rate(self, qp, state, size, tau) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, float]:
         """At ``state`` (``zeta = state[:size]``): the model's ``s_dot``, ``Gamma zeta_dot`` (the
         bracket it solved with, None when the model does not solve with ``Gamma``), the error
-        ``e = Gamma zeta - Upsilon`` and ``e'e``."""
-        raise NotImplementedError
+        ``e = Gamma zeta - Upsilon`` and ``e'e``. Here for the models of :func:`_bracket`:
+        ``zeta_dot = Gamma^{-1} bracket``, followed (``ntznn``) by ``dI/dt = F(e)``."""
+        rate = np.empty(state.size)
+        bracket, e, squares = self._bracket(qp, state, size, tau, rate[size:])
+        return self._solve_gamma(qp, bracket, rate), bracket, e, squares
 
     @property
     def _identity_P(self):
@@ -151,34 +154,52 @@ class _Dynamic(Backend):
         zeta_dot_{k-1}`` is the bracket the last step solved with (``image``): no product with
         the old QP.
         """
-        if not self._previous:
-            return _NO_DIFFERENCE, zeta, zeta, zeta
-        order = self._order
-        if order == 1 and self._last_image is not None and len(self._last_image) == size:
-            return _FIRST_ORDER_AFTER_EULER, self._last_error, self._last_image, zeta
-        e1 = kkt_error(self._previous[0], zeta, self._previous[0].P is self._identity_P)
-        if order == 2 and len(self._previous) >= 2:
-            e2 = kkt_error(self._previous[1], zeta, self._previous[1].P is self._identity_P)
-            return _SECOND_ORDER, e1, e1, e2
-        return _FIRST_ORDER, e1, e1, e1
+        mode, q1, q2 = self._difference_plan(size)
+        if mode == _NO_DIFFERENCE:
+            return mode, zeta, zeta, zeta
+        if mode == _FIRST_ORDER_AFTER_EULER:
+            return mode, self._last_error, self._last_image, zeta
+        e1 = kkt_error(q1, zeta, q1.P is self._identity_P)
+        e2 = kkt_error(q2, zeta, q2.P is self._identity_P) if mode == _SECOND_ORDER else e1
+        return mode, e1, e1, e2
+
+    def _difference_plan(self, size: int) -> tuple[int, QPSnapshot | None, QPSnapshot | None]:
+        """The difference mode of this step and the old QPs it needs products with: those of
+        steps ``k-1`` and ``k-2`` (``k-1`` twice for a first-order difference; None for none)."""
+        previous = self._previous
+        if not previous:
+            return _NO_DIFFERENCE, None, None
+        if self._order == 1 and self._last_image is not None and len(self._last_image) == size:
+            return _FIRST_ORDER_AFTER_EULER, None, None
+        if self._order == 2 and len(previous) >= 2:
+            return _SECOND_ORDER, previous[0], previous[1]
+        return _FIRST_ORDER, previous[0], previous[0]
 
     def _solve_gamma(self, qp: QPSnapshot, rhs: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``Gamma^{-1} rhs``: through the scheme's structure when the QP carries it (the same
         algebra as ``exact-structured``), else a dense symmetric solve; written into the head of
         ``out`` when given."""
-        structured = self._structured
-        if structured is None:
-            structured = self._structured = ExactStructured()
         if out is None:
             out = np.empty(len(rhs))
         n = len(qp.q)
-        if structured._applies(qp):
-            if not structured._ready_for(qp.structure):
-                structured._prepare_structure(qp)
+        structured = self._structure_for(qp)
+        if structured is not None:
             structured.solve_kkt(qp, rhs[:n], rhs[n:], out[:n], out[n : len(rhs)])
         else:
             out[: len(rhs)] = la.solve(kkt_matrix(qp.P, qp.A), rhs, assume_a="sym", check_finite=False)
         return out
+
+    def _structure_for(self, qp: QPSnapshot) -> ExactStructured | None:
+        """The structured solver, ready for ``qp``, when ``qp`` carries the scheme's structure
+        with ``P = I`` and no inequalities (else None)."""
+        structured = self._structured
+        if structured is None:
+            structured = self._structured = ExactStructured()
+        if not structured._applies(qp):
+            return None
+        if not structured._ready_for(qp.structure):
+            structured._prepare_structure(qp)
+        return structured
 
     def _noise(self, t: float, step: int, size: int) -> np.ndarray | None:
         return None if self.noise is None else self.noise.sample(t, step, size)
@@ -229,26 +250,20 @@ class _Dynamic(Backend):
         model = self._MODEL
         if model is None or self.noise is not None or not has_dense_operands(qp):
             return None
-        structured = self._structured
-        if structured is None:
-            structured = self._structured = ExactStructured()
-        if not structured._applies(qp):
+        structured = self._structure_for(qp)
+        if structured is None or structured._factor.kind != "dense":
             return None
-        if not structured._ready_for(qp.structure):
-            structured._prepare_structure(qp)
         factor = structured._factor
-        if factor.kind != "dense":
-            return None
         zeta = state[:size]
-        old = self._old_dense_qps(size)
-        from_old = old is not None  # e1 (and e2) from the old QPs, inside the compiled step
-        if old is None:
-            mode, e1, image, e2 = self._differences(zeta, size)
-            q1 = q2 = qp  # unread
-        else:
-            mode, q1, q2 = old
+        mode, q1, q2 = self._difference_plan(size)
+        # e1 (and e2) from the old QPs inside the compiled step when they are dense
+        from_old = q1 is not None and has_dense_operands(q1) and has_dense_operands(q2)
+        if from_old:
             e1 = image = np.empty(size)
             e2 = np.empty(size) if mode == _SECOND_ORDER else e1
+        else:
+            mode, e1, image, e2 = self._differences(zeta, size)
+            q1 = q2 = qp  # unread
         n = len(qp.q)
         code, a, b = self._activation_args
         gain1, gain2 = self._gains
@@ -270,27 +285,11 @@ class _Dynamic(Backend):
             raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")
         return new, bracket, e, squares
 
-    def _old_dense_qps(self, size: int) -> tuple[int, QPSnapshot, QPSnapshot] | None:
-        """The difference mode and the QPs of steps ``k-1`` and ``k-2`` (the first one twice for
-        a first-order difference) when the step's difference needs products with them (as
-        :meth:`_differences` decides: not at the first step, not after an Euler step with a
-        first-order difference) and they are dense, so that the compiled step computes ``e1``
-        and ``e2`` itself."""
-        previous = self._previous
-        if not previous:
-            return None
-        if self._order == 1 and self._last_image is not None and len(self._last_image) == size:
-            return None  # the Euler shortcut: no product with the old QP
-        second = self._order == 2 and len(previous) >= 2
-        older = previous[1] if second else previous[0]
-        if not (has_dense_operands(previous[0]) and has_dense_operands(older)):
-            return None
-        return (_SECOND_ORDER if second else _FIRST_ORDER), previous[0], older
-
-    def _bracket(self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float, model: int,
+    def _bracket(self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float,
                  integral_rate: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """The bracket of :func:`_bracket` (the noise added), the error ``e`` at ``state`` and
         ``e'e``; for a dense QP the error and the bracket are one compiled call."""
+        model = self._MODEL
         zeta = state[:size]
         mode, e1, image, e2 = self._differences(zeta, size) if self.uses_derivatives else (
             _NO_DIFFERENCE, zeta, zeta, zeta)
@@ -342,17 +341,11 @@ class NTZNN(_Dynamic):
     name = "ntznn"
     DEFAULTS = {"alpha": 70.0, "beta": 70.0}
     _MODEL = _NTZNN
+    _GAINS = ("alpha", "beta")
 
     def _state_size(self, size: int) -> int:
         return 2 * size  # zeta and the integral I
 
-    def _model_gains(self) -> tuple[float, float]:
-        return (float(self.settings["alpha"]), float(self.settings["beta"]))
-
-    def _rate(self, qp, state, size, tau):
-        rate = np.empty(2 * size)  # [zeta_dot; dI/dt = F(e)]
-        bracket, e, squares = self._bracket(qp, state, size, tau, _NTZNN, rate[size:])
-        return self._solve_gamma(qp, bracket, rate), bracket, e, squares
 
 
 class ZNN(_Dynamic):
@@ -364,14 +357,8 @@ class ZNN(_Dynamic):
     name = "znn"
     DEFAULTS = {"gamma": 70.0}
     _MODEL = _ZNN
+    _GAINS = ("gamma",)
 
-    def _model_gains(self) -> tuple[float, float]:
-        return (float(self.settings["gamma"]), 0.0)
-
-    def _rate(self, qp, state, size, tau):
-        unused = state[:0]  # znn has no integral
-        bracket, e, squares = self._bracket(qp, state, size, tau, _ZNN, unused)
-        return self._solve_gamma(qp, bracket), bracket, e, squares
 
 
 class GNN(_Dynamic):
@@ -386,9 +373,7 @@ class GNN(_Dynamic):
     name = "gnn"
     DEFAULTS = {"gamma": 50.0}
     uses_derivatives = False
-
-    def _model_gains(self) -> tuple[float, float]:
-        return (float(self.settings["gamma"]), 0.0)
+    _GAINS = ("gamma",)
 
     def _whole_step(self, qp, state, size, tau, s0, s1, s2, four_instant):
         """The whole step as one compiled call (:func:`_compiled_gradient_step`) for a dense QP

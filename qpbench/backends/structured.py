@@ -72,7 +72,6 @@ class ConsensusFactor:
                 raise np.linalg.LinAlgError("L + V is singular")
             inverse, info = lapack.dgetri(lu, piv)
             self.inverse = inverse
-            self._inverse_t = np.ascontiguousarray(inverse.T)
             return
         csr = sp.csr_matrix(self.matrix)
         if (abs(csr - csr.T) > 0).nnz == 0:
@@ -95,7 +94,7 @@ class ConsensusFactor:
     def solve(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
         """``(L+V)^{-1} rhs`` or ``(L+V)'^{-1} rhs`` for an ``s x k`` right-hand side."""
         if self.kind == "dense":
-            return (self._inverse_t if transpose else self.inverse) @ rhs
+            return (self.inverse.T if transpose else self.inverse) @ rhs
         if self.kind == "banded-cholesky":  # symmetric: the transpose is the same matrix
             return cho_solve_banded((self._chol, False), rhs[self._perm], check_finite=False)[self._inverse]
         return self._splu.solve(rhs, trans="T" if transpose else "N")
