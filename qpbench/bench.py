@@ -11,7 +11,8 @@ contenders taking turns of 100 snapshots (a slow spell of the machine hits all o
    QP assembly, solving and the rest of the loop (integration and recording); and one step's
    kinematics by the team model against a loop over the arms;
 4. per-step time against the number of arms on the grid ``swarm`` family, with the fitted growth
-   exponent ``d log(time) / d log(arms)``.
+   exponent ``d log(time) / d log(arms)``;
+5. the cost of process isolation (``--isolate``): a rollout in a forked worker against in-process.
 
 BLAS and every solver run single-threaded (recorded in ``bench.json``).
 """
@@ -194,6 +195,29 @@ def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), rep
     return [sorted(rows, key=lambda r: r["wall_s"])[len(rows) // 2] for rows in runs.values()]
 
 
+def isolation_overhead(duration: float = 2.0, repeats: int = 3) -> list[dict[str, Any]]:
+    """Measurement 5: what process isolation (``--isolate``) costs: the same closed-loop pentagram
+    rollout (``duration`` s, exact backend) in-process and in a forked worker (start, run, the
+    result pickled back), alternating; medians of ``repeats``."""
+    from .isolation import run_isolated
+
+    problem = load_problem("pentagram", [f"time.duration={duration}"])
+    instance = problem.instantiate()
+    rollout(problem, create_backend("exact"), instance=instance, steps=10)  # compiled kernels warm
+    walls: dict[str, list[float]] = {"in-process": [], "isolated": []}
+    for _ in range(repeats):
+        start = time.perf_counter()
+        rollout(problem, create_backend("exact"), instance=instance)
+        walls["in-process"].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        run_isolated(lambda tick: rollout(problem, create_backend("exact"), instance=instance, on_step=tick))
+        walls["isolated"].append(time.perf_counter() - start)
+    base = float(np.median(walls["in-process"]))
+    return [{"mode": mode, "steps": problem.steps + 1, "wall_s": float(np.median(values)),
+             "per_step_us": float(np.median(values)) / (problem.steps + 1) * 1e6,
+             "ratio": float(np.median(values)) / base, "repeats": repeats} for mode, values in walls.items()]
+
+
 def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int = 200) -> list[dict[str, Any]]:
     """Part of measurement 3: one step's kinematics for the whole team (the builder's
     :class:`~qpbench.kinematics.TeamKinematics`) against a Python loop over the arms' own
@@ -266,6 +290,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "exact_vs_numpy": exact_vs_numpy(steps, warm),
             "rollout": rollout_split(repeats=1 if quick else 3),
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
+            "isolation": isolation_overhead(duration=0.5 if quick else 2.0, repeats=1 if quick else 3),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
             "threads": 1,
             "packages": package_versions(),
@@ -376,4 +401,14 @@ def render_bench(results: dict[str, Any]) -> str:
     ]
     if sc.get("failures"):
         lines += ["Failures (– in the table):", ""] + [f"- {f}" for f in sc["failures"]] + [""]
+    if results.get("isolation"):
+        lines += [
+            "## 5. Process isolation (`--isolate`)",
+            "",
+            "The same closed-loop pentagram rollout (exact backend) in-process and in a forked worker process "
+            "(start, run, result pickled back through a pipe), alternating; `ratio` against in-process.",
+            "",
+            markdown_table(pd.DataFrame(results["isolation"]), ["mode", "steps", "wall_s", "per_step_us", "ratio"]),
+            "",
+        ]
     return "\n".join(lines)

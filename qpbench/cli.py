@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -12,7 +13,8 @@ from tqdm import tqdm
 from .backends import available_backends
 from .errors import QPBenchError
 from .export import export_sequence
-from .harness import closed_loop, open_loop, timer_overhead_ns
+from .budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET, TimeBudget
+from .harness import Guard, closed_loop, open_loop, timer_overhead_ns
 from .problem import Problem, builtin_problem_names, load_problem
 from .report import render, write_run
 from .solver_config import resolve_solvers, shipped_configs
@@ -22,6 +24,7 @@ SUMMARY_PRINT = ["solver", "status", "tracking_error_max", "tracking_error_final
 OPEN_PRINT = ["solver", "success_rate", "primal_error_rel_median", "solve_time_median_us", "iterations_mean",
               "rank_accuracy", "rank_runtime"]
 MODES = ("closed-loop", "open-loop", "both")
+INTERRUPTED = "interrupted"
 
 
 def _bar(total: int, label: str, enabled: bool):
@@ -55,46 +58,108 @@ def _theory(problem: Problem, entries, rollouts, instance):
     return pd.DataFrame(rows) if rows else None
 
 
+def _guard(args) -> Guard:
+    try:
+        budget = TimeBudget(args.step_budget, args.run_budget)
+    except ValueError as exc:
+        raise QPBenchError(f"--step-budget / --run-budget: {exc}") from None
+    return Guard(budget, bool(args.isolate))
+
+
+def _cache_dir(args) -> Path | None:
+    """The reference-sequence cache, or None; an unwritable cache is a warning, not an error."""
+    from .replay import default_cache_dir
+
+    if args.no_cache:
+        return None
+    cache = Path(args.cache) if args.cache else default_cache_dir()
+    try:
+        (cache / "sequences").mkdir(parents=True, exist_ok=True)
+        probe = cache / "sequences" / f".probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        print(f"qpbench: warning: the cache {cache} is not writable ({exc.strerror or exc}); running without it "
+              "(--cache DIR to choose another, --no-cache to silence this)", file=sys.stderr)
+        return None
+    return cache
+
+
 def cmd_run(args) -> int:
+    from .replay import NoReferenceError
+    from .rundir import Checkpoints, OutputDirectory
+    from .simulate import failed_rollout
+
     if args.record_every < 1:
         raise QPBenchError(f"--record-every must be a positive integer, got {args.record_every}")
     problem = _load(args)
     entries = resolve_solvers(args.solvers, problem.name)  # unknown names fail before any work
+    guard = _guard(args)
     out = Path(args.out) if args.out else Path("reports") / problem.name
-    instance = problem.instantiate()
+    output = OutputDirectory(out, "run", problem.hash, force=args.force)  # checked before any work
+    cache = _cache_dir(args) if args.mode in ("open-loop", "both") else None
+    # What determines the finished results a resumed run may reuse (time budgets and isolation
+    # do not change a result that finished).
+    key = {"problem": problem.hash, "entries": [(e.label, e.backend, e.settings) for e in entries],
+           "steps": args.steps, "threads": args.threads}
+    checkpoints = Checkpoints(out, key)
+    resumed = checkpoints.count()
+    if resumed:
+        print(f"qpbench: resuming: {resumed} finished rollout(s) or replay(s) kept from an interrupted run",
+              file=sys.stderr)
     show = not args.quiet
-    rollouts, open_runs, theory = [], [], None
+    rollouts, open_runs, theory, notes = [], [], None, []
+    interrupted = False
     with threadpool_limits(limits=args.threads):
         overhead = timer_overhead_ns()
-        if args.mode in ("closed-loop", "both"):
-            bars = {}
+        try:
+            if args.mode in ("closed-loop", "both"):
+                bars = {}
 
-            def progress(label, total):
-                bars[label] = _bar(total, f"{problem.name} / {label}", show)
-                return lambda k: bars[label].close() if k < 0 else bars[label].update(1)
+                def progress(label, total):
+                    bars[label] = _bar(total, f"{problem.name} / {label}", show)
+                    return lambda k: bars[label].close() if k < 0 else bars[label].update(1)
 
-            rollouts = closed_loop(problem, entries, instance, progress)
-            for run in rollouts:
-                if not run.completed:
-                    where = f" at step {run.failed_step}" if run.failed_step is not None else ""
-                    print(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}", file=sys.stderr)
-            theory = _theory(problem, entries, rollouts, instance)
-        if args.mode in ("open-loop", "both"):
-            if show:
-                print(f"open loop: replaying the reference sequence of {problem.name} through {len(entries)} "
-                      "solver(s)", file=sys.stderr)
-            from .replay import default_cache_dir
-
-            cache = None if args.no_cache else (args.cache or default_cache_dir())
-            open_runs = open_loop(problem, entries, steps=args.steps, cache_dir=cache)
+                instance = problem.instantiate()
+                rollouts = closed_loop(problem, entries, instance, progress, guard, checkpoints)
+                for run in rollouts:
+                    if not run.completed:
+                        where = f" at step {run.failed_step}" if run.failed_step is not None else ""
+                        print(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}", file=sys.stderr)
+                theory = _theory(problem, entries, rollouts, instance)
+            if args.mode in ("open-loop", "both"):
+                if show:
+                    print(f"open loop: replaying the reference sequence of {problem.name} through {len(entries)} "
+                          "solver(s)", file=sys.stderr)
+                try:
+                    open_runs = open_loop(problem, entries, steps=args.steps, cache_dir=cache, guard=guard,
+                                          checkpoints=checkpoints)
+                except NoReferenceError as exc:
+                    notes.append(f"no open loop: {exc}")
+                    print(f"qpbench: {exc}", file=sys.stderr)
+        except KeyboardInterrupt:
+            interrupted = True
+            rollouts, open_runs = _finished(problem, entries, args.mode, checkpoints, failed_rollout)
+            notes.append("interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
+                         "again to resume from the finished ones")
     solvers = {}
     for entry in entries:
         backend = entry.create()
         solvers[entry.label] = {"backend": entry.backend, "version": backend.version(),
                                 "settings": backend.settings, "threads": args.threads}
-    summary = write_run(out, problem, rollouts, solvers, args.threads, args.record_every, open_runs, theory,
-                        overhead)
-    print(f"problem {problem.name} (hash {problem.hash[:12]}, seed {problem.seed}), {problem.steps + 1} steps")
+    try:
+        summary = write_run(output.staging, problem, rollouts, solvers, args.threads, args.record_every, open_runs,
+                            theory, overhead, run_id=output.run_id,
+                            extra={"guard": guard.spec(), "notes": notes, "resumed": resumed})
+        output.commit()
+    except BaseException:
+        output.discard()
+        raise
+    if not interrupted:
+        checkpoints.clear()
+    steps_run = problem.steps + 1 if args.steps is None else min(args.steps, problem.steps) + 1
+    print(f"problem {problem.name} (hash {problem.hash[:12]}, seed {problem.seed}), {problem.steps + 1} steps in "
+          f"closed loop" + (f", {steps_run} in open loop" if args.mode != "closed-loop" else ""))
     if rollouts:
         print("closed loop:")
         print(summary[SUMMARY_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
@@ -104,18 +169,56 @@ def cmd_run(args) -> int:
         table = pd.read_csv(out / "open_loop.csv")
         print("open loop:")
         print(table[OPEN_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    for note in notes:
+        print(f"qpbench: note: {note}", file=sys.stderr)
     print(f"wrote {out}/report.md with its tables, records and figures")
-    return 0 if all(r.completed or r.status == "not-applicable" for r in rollouts) else 3
+    if interrupted:
+        return 130
+    closed_ok = all(r.completed or r.status == "not-applicable" for r in rollouts)
+    open_ok = all(all(status == "solved" for status in run.result.status) for run in open_runs)
+    reference_ok = not any(note.startswith("no open loop") for note in notes)
+    return 0 if closed_ok and open_ok and reference_ok else 3
+
+
+def _finished(problem, entries, mode, checkpoints, failed_rollout):
+    """The rollouts and replays an interrupted run finished (from its checkpoints), the others
+    recorded as ``interrupted``."""
+    from .harness import warm_cold_variants
+
+    rollouts, open_runs = [], []
+    if mode in ("closed-loop", "both"):
+        for entry in entries:
+            run = checkpoints.load(f"closed-loop/{entry.label}")
+            if run is None:
+                run = failed_rollout(problem, entry.create(), "interrupted before it finished (Ctrl-C)",
+                                     status=INTERRUPTED)
+            rollouts.append(run)
+    if mode in ("open-loop", "both"):
+        for entry in entries:
+            for label, _, _ in warm_cold_variants(entry):
+                run = checkpoints.load(f"open-loop/{label}")
+                if run is not None:
+                    open_runs.append(run)
+    return rollouts, open_runs
 
 
 def cmd_export(args) -> int:
+    from .rundir import OutputDirectory
+
     problem = _load(args)
+    output = OutputDirectory(args.out, "export", problem.hash, force=args.force)  # checked before any work
     total = problem.steps if args.steps is None else min(args.steps, problem.steps)
     bar = _bar(total + 1, f"export {problem.name}", not args.quiet)
-    with threadpool_limits(limits=args.threads):
-        manifest = export_sequence(problem, args.out, steps=args.steps, on_step=lambda k: bar.update(1),
-                                   qp_format=args.qp_format)
-    bar.close()
+    try:
+        with threadpool_limits(limits=args.threads):
+            manifest = export_sequence(problem, output.staging, steps=args.steps, on_step=lambda k: bar.update(1),
+                                       qp_format=args.qp_format, run_id=output.run_id)
+        output.commit()
+    except BaseException:
+        output.discard()
+        raise
+    finally:
+        bar.close()
     print(f"wrote {manifest['steps']} QPs ({manifest['variables']} variables, {manifest['equalities']} "
           f"equalities) and manifest.json to {args.out}")
     if manifest["status"] != "solved":
@@ -135,6 +238,7 @@ def _floats(text: str, name: str) -> list[float]:
 def cmd_robustness(args) -> int:
     from .noise import NOISE_CHANNELS, NOISE_KINDS
     from .robustness import sweep_noise, write_robustness
+    from .rundir import OutputDirectory
 
     problem = _load(args)
     entries = resolve_solvers(args.solvers, problem.name)
@@ -147,21 +251,34 @@ def cmd_robustness(args) -> int:
         if channel not in NOISE_CHANNELS:
             raise QPBenchError(f"unknown noise channel {channel!r}; known: {list(NOISE_CHANNELS)}")
     amplitudes = _floats(args.amplitudes, "amplitudes")
+    guard = _guard(args)
+    out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-robustness"
+    output = OutputDirectory(out, "robustness", problem.hash, force=args.force)  # checked before any work
     total = len(models) * len(channels) * len(amplitudes) * len(entries)
     bar = tqdm(total=total, desc=f"robustness {problem.name}", unit="run", file=sys.stderr, disable=args.quiet)
-    with threadpool_limits(limits=args.threads):
-        table, theory = sweep_noise(problem, entries, models, channels, amplitudes, progress=lambda: bar.update(1))
-    bar.close()
-    out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-robustness"
-    solvers = {e.label: {"backend": e.backend, "settings": e.create().settings, "version": e.create().version(),
-                         "threads": args.threads} for e in entries}
-    write_robustness(out, problem, table, theory, solvers, args.threads)
+    try:
+        with threadpool_limits(limits=args.threads):
+            table, theory = sweep_noise(problem, entries, models, channels, amplitudes, progress=lambda: bar.update(1),
+                                        budget=guard.budget)
+        bar.close()
+        solvers = {e.label: {"backend": e.backend, "settings": e.create().settings, "version": e.create().version(),
+                             "threads": args.threads} for e in entries}
+        write_robustness(output.staging, problem, table, theory, solvers, args.threads, run_id=output.run_id,
+                         extra={"guard": guard.spec()})
+        output.commit()
+    except BaseException:
+        output.discard()
+        raise
     print(table[["solver", "model", "channel", "amplitude", "status", "tracking_error_max"]].to_string(
         index=False, float_format=lambda v: f"{v:.3g}"))
     if len(theory):
         print(theory.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
     print(f"wrote {out}/report.md, robustness.csv and figures/")
-    return 0
+    failed = table[table["status"].isin(["failed", "diverged"])]
+    for _, row in failed.iterrows():
+        print(f"qpbench: {row['solver']} ({row['model']} noise of amplitude {row['amplitude']:g} on the "
+              f"{row['channel']} channel): {row['status']}: {row['reason']}", file=sys.stderr)
+    return 3 if len(failed) else 0
 
 
 def cmd_sweep(args) -> int:
@@ -234,6 +351,17 @@ def cmd_list(args) -> int:
     return 0
 
 
+def guard_options(p: argparse.ArgumentParser) -> None:
+    """``--isolate``, ``--step-budget``, ``--run-budget``."""
+    p.add_argument("--isolate", action="store_true",
+                   help="run each backend in its own worker process, so that a crash or hang in native code "
+                        "becomes a failed run with its reason")
+    p.add_argument("--step-budget", type=float, default=DEFAULT_STEP_BUDGET, metavar="SECONDS",
+                   help=f"longest one solve may take (default {DEFAULT_STEP_BUDGET:g} s; recorded)")
+    p.add_argument("--run-budget", type=float, default=DEFAULT_RUN_BUDGET, metavar="SECONDS",
+                   help=f"longest one backend's rollout or replay may take (default {DEFAULT_RUN_BUDGET:g} s; recorded)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qpbench", description="Benchmark solvers of time-varying QPs.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -259,12 +387,17 @@ def build_parser() -> argparse.ArgumentParser:
                      help="cache directory of the open loop's reference sequences, keyed by the problem's hash "
                           "(default: $QPBENCH_CACHE or ~/.cache/qpbench)")
     run.add_argument("--no-cache", action="store_true", help="rebuild the reference sequence, read and write no cache")
+    run.add_argument("--force", action="store_true",
+                     help="replace --out even when it holds another problem's output or files qpbench did not write")
+    guard_options(run)
     run.set_defaults(func=cmd_run)
 
     export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact solution)")
     common(export)
     export.add_argument("--out", required=True, help="output directory")
     export.add_argument("--steps", type=int, help="export steps 0..K only")
+    export.add_argument("--force", action="store_true",
+                        help="replace --out even when it holds another problem's export or other files")
     export.add_argument("--qp-format", choices=["auto", "dense", "sparse"], default="auto",
                         help="QP files: dense (qpsolvers' Problem.save), sparse (CSC arrays), or auto "
                              "(sparse for sparse snapshots; default)")
@@ -277,6 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--channels", default="dynamics,acceleration", help="dynamics, acceleration, measurement")
     rob.add_argument("--amplitudes", default="0.1,1,10", help="comma-separated amplitudes")
     rob.add_argument("--out", help="output directory (default: reports/<problem>-robustness/)")
+    rob.add_argument("--force", action="store_true",
+                     help="replace --out even when it holds another problem's output or other files")
+    guard_options(rob)
     rob.set_defaults(func=cmd_robustness)
 
     sw = sub.add_parser("sweep", help="run the cross product of a sweep file; resumes where it stopped")
@@ -311,6 +447,9 @@ def main(argv: list[str] | None = None) -> int:
     except QPBenchError as exc:
         print(f"qpbench: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("qpbench: interrupted (Ctrl-C); what was finished is kept", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

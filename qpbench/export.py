@@ -94,13 +94,15 @@ def load_qp_file(path: str | Path) -> qpsolvers.Problem:
 
 
 def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = None,
-                    on_step=None, qp_format: str = "auto") -> dict[str, Any]:
+                    on_step=None, qp_format: str = "auto", run_id: str | None = None) -> dict[str, Any]:
     """Run ``problem`` in closed loop with the exact solution and write every QP it solves (the
     ``exact`` backend, or ``exact-structured`` for sparse snapshots, which ``exact`` would
     densify).
 
     Args:
         steps: export the QPs of steps ``0..steps`` only (default: the whole run).
+        run_id: recorded in the manifest (``qpbench export`` writes into a staging directory,
+            :class:`qpbench.rundir.OutputDirectory`, and gives its id).
         qp_format: ``dense`` (qpsolvers' ``Problem.save``), ``sparse`` (CSC arrays), or ``auto``:
             sparse when the problem's snapshots are sparse (above the builder's threshold).
     Returns:
@@ -145,6 +147,9 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
     write_with(out_dir / STATES, write_states)
     manifest = {
         "format": "qpbench-qp-sequence/1",
+        "kind": "export",
+        "run_id": run_id,
+        "problem_name": problem.name,
         "qpbench": __version__,
         "qp_file_format": (f"sparse: {SPARSE_FORMAT} (CSC arrays, numpy .npz)" if chosen and chosen[0] == "sparse"
                            else "dense: qpsolvers.Problem.save (numpy .npz)"),

@@ -17,9 +17,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .accuracy import METRICS
+from .backends import FAILED
+from .budget import TimeBudget
+from .isolation import WorkerFailure, run_isolated
 from .problem import Problem
 from .replay import ReferenceSequence, ReplayResult, reference_sequence, replay
-from .simulate import Rollout, rollout
+from .rundir import Checkpoints
+from .simulate import Rollout, failed_rollout, rollout
 from .solver_config import SolverEntry
 
 
@@ -57,33 +62,110 @@ def warm_cold_variants(entry: SolverEntry) -> list[tuple[str, str, SolverEntry]]
     return [(entry.label, "-", entry)]
 
 
+@dataclass(frozen=True)
+class Guard:
+    """How the harness protects a run from its backends: time budgets (:mod:`qpbench.budget`)
+    and process isolation (:mod:`qpbench.isolation`, one worker process per backend run)."""
+
+    budget: TimeBudget = TimeBudget()
+    isolate: bool = False
+
+    def spec(self) -> dict:
+        """As recorded in ``run.json``."""
+        return {**self.budget.spec(), "isolate": self.isolate}
+
+
+def _noise_into(backend, problem: Problem) -> None:
+    """Hand the problem's dynamics-channel noise to a dynamic backend (where Theorems 2-4 put it)."""
+    if problem.noise is not None and problem.noise.channel == "dynamics" and backend.capabilities.dynamic:
+        backend.noise = problem.noise.model
+        backend.settings["noise"] = problem.noise.model.spec()
+
+
+def _failed_replay(label: str, sequence: ReferenceSequence, failure: WorkerFailure) -> ReplayResult:
+    """The replay of a worker that produced no result: every step failed with the reason."""
+    K = len(sequence)
+    metrics = {name: np.full(K, np.nan) for name in METRICS}
+    return ReplayResult(label, [FAILED] * K, [failure.reason] * K, metrics, np.zeros(K, dtype=np.int64),
+                        np.zeros(K, dtype=np.int64), np.full(K, -1, dtype=np.int64), 0, [],
+                        np.array([qp.step for qp in sequence.qps]), np.array([qp.t for qp in sequence.qps]))
+
+
 def open_loop(problem: Problem, entries: list[SolverEntry], sequence: ReferenceSequence | None = None,
-              steps: int | None = None, cache_dir=None) -> list[OpenLoopRun]:
-    """Replay the reference sequence through every solver (warm and cold where it applies)."""
-    if sequence is None:
-        sequence = reference_sequence(problem, steps, cache_dir)
+              steps: int | None = None, cache_dir=None, guard: Guard | None = None,
+              checkpoints: Checkpoints | None = None) -> list[OpenLoopRun]:
+    """Replay the reference sequence through every solver (warm and cold where it applies).
+
+    Each replay is guarded (``guard``: time budgets, optional process isolation) and, with
+    ``checkpoints``, saved as it finishes and reused when the run is resumed. No backend can
+    change what the next one sees: the snapshots are read-only, and any a backend changed anyway
+    are rebuilt after its replay (:meth:`ReferenceSequence.restore`).
+    """
+    guard = guard or Guard()
     runs = []
     for entry in entries:
         for label, mode, variant in warm_cold_variants(entry):
+            saved = checkpoints.load(f"open-loop/{label}") if checkpoints is not None else None
+            if saved is not None:
+                runs.append(saved)
+                continue
+            if sequence is None:
+                sequence = reference_sequence(problem, steps, cache_dir)
             backend = variant.create()
             backend.name = label
-            if problem.noise is not None and problem.noise.channel == "dynamics" and backend.capabilities.dynamic:
-                backend.noise = problem.noise.model
-                backend.settings["noise"] = problem.noise.model.spec()
-            result = replay(backend, sequence, keep_solutions=False)
-            runs.append(OpenLoopRun(label, variant.backend, mode, result, dict(backend.settings)))
+            _noise_into(backend, problem)
+            if guard.isolate:
+                result = run_isolated(
+                    lambda tick, backend=backend: replay(backend, sequence, keep_solutions=False,
+                                                         budget=guard.budget, on_step=tick), guard.budget)
+                if isinstance(result, WorkerFailure):
+                    result = _failed_replay(label, sequence, result)
+                # (the worker's snapshots are its own: the parent's sequence is untouched)
+            else:
+                result = replay(backend, sequence, keep_solutions=False, budget=guard.budget)
+            run = OpenLoopRun(label, variant.backend, mode, result, dict(backend.settings))
+            if checkpoints is not None:
+                checkpoints.save(f"open-loop/{label}", run)
+            runs.append(run)
     return runs
 
 
 def closed_loop(problem: Problem, entries: list[SolverEntry], instance=None,
-                progress: Callable[[str, int], Callable[[int], None]] | None = None) -> list[Rollout]:
-    """One rollout per solver, every solver from the same initial state."""
+                progress: Callable[[str, int], Callable[[int], None]] | None = None, guard: Guard | None = None,
+                checkpoints: Checkpoints | None = None) -> list[Rollout]:
+    """One rollout per solver, every solver from the same initial state.
+
+    Each rollout is guarded (``guard``) and, with ``checkpoints``, saved as it finishes and
+    reused when the run is resumed. A backend that wrote into the data every snapshot shares
+    (around numpy's read-only flags) fails its rollout, and the next solver gets a fresh
+    instance.
+    """
+    guard = guard or Guard()
     instance = instance or problem.instantiate()
     runs = []
     for entry in entries:
+        saved = checkpoints.load(f"closed-loop/{entry.label}") if checkpoints is not None else None
+        if saved is not None:
+            runs.append(saved)
+            continue
         backend = entry.create()
         tick = progress(entry.label, problem.steps + 1) if progress else None
-        runs.append(rollout(problem, backend, instance=instance, on_step=tick))
+        shared = instance.builder.shared_digest()
+        if guard.isolate:
+            run = run_isolated(lambda report, backend=backend: rollout(
+                problem, backend, instance=instance, on_step=report, budget=guard.budget), guard.budget)
+            if isinstance(run, WorkerFailure):
+                run = failed_rollout(problem, backend, run.reason, run.step + 1)
+        else:
+            run = rollout(problem, backend, instance=instance, on_step=tick, budget=guard.budget)
+        if instance.builder.shared_digest() != shared:
+            run.status, run.failed_step = FAILED, run.failed_step if run.failed_step is not None else 0
+            run.reason = ("the backend wrote into the QP data shared by every step (P, L + V) around numpy's "
+                          "read-only flags; its results are void")
+            instance = problem.instantiate()
         if progress:
             tick(-1)
+        if checkpoints is not None:
+            checkpoints.save(f"closed-loop/{entry.label}", run)
+        runs.append(run)
     return runs

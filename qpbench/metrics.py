@@ -93,6 +93,19 @@ def _iterations_mean(iterations: np.ndarray) -> float:
     return float(reported.mean()) if reported.size else math.nan
 
 
+def _commonest_reason(result, solved: np.ndarray) -> str:
+    """The most frequent reason among the failed steps of a replay, with its first step and
+    count (``""`` when every step was solved)."""
+    failed = np.flatnonzero(~solved)
+    if not failed.size:
+        return ""
+    reasons = [result.reasons[k] or result.status[k] for k in failed]
+    values, counts = np.unique(reasons, return_counts=True)
+    best = values[int(np.argmax(counts))]
+    first = int(result.step[failed[reasons.index(best)]])
+    return f"{best} ({int(counts.max())} of {len(solved)} steps, first at step {first})"
+
+
 def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
     """The summary row of an open-loop replay (:class:`qpbench.harness.OpenLoopRun`).
 
@@ -102,7 +115,8 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
     r = run.result
     solved = np.array([s == "solved" for s in r.status])
     row: dict[str, Any] = {"solver": run.label, "backend": run.backend, "warm_start": run.mode,
-                           "steps": len(r.status), "success_rate": float(solved.mean()) if solved.size else math.nan}
+                           "steps": len(r.status), "success_rate": float(solved.mean()) if solved.size else math.nan,
+                           "failed_steps": int((~solved).sum()), "failure_reason": _commonest_reason(r, solved)}
     for name in ("primal_error_rel", "primal_residual", "dual_residual", "duality_gap", "objective_gap_rel",
                  "kkt_residual"):
         values = r.metrics[name][solved]

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
+import zlib
 
 import numpy as np
 import qpsolvers
@@ -261,6 +262,68 @@ class QPSnapshot:
                 return f"{name} has NaN entries"
         return None
 
+    def arrays(self) -> list[np.ndarray]:
+        """Every array a backend is handed with this snapshot: the QP's data (sparse matrices by
+        their ``data``, ``indices`` and ``indptr``), the state and the structure."""
+        out: list[np.ndarray] = []
+        ndarray = np.ndarray
+        for value in (self.P, self.q, self.A, self.b, self.G, self.h, self.lb, self.ub, self.q_state, self.qd_state):
+            if type(value) is ndarray:
+                out.append(value)
+            elif value is not None and sp.issparse(value):
+                out += [value.data, value.indices, value.indptr]
+        structure = self.structure
+        if structure is not None:
+            out.append(structure.consensus)
+            if structure.flat is not None:
+                out.append(structure.flat)
+            for members, stack in structure.groups.values():
+                out += [members, stack]
+        return out
+
+    def freeze(self) -> "QPSnapshot":
+        """Make every array of the snapshot read-only, so that a backend that writes into what
+        it is handed fails (numpy raises), and remember which arrays they are, so that one that
+        makes them writable again or swaps a field is found out (:meth:`tampered`). Returns the
+        snapshot. A solver that needs writable arrays copies them in its ``prepare``."""
+        arrays = self.arrays()
+        for array in arrays:
+            array.flags.writeable = False
+        self._frozen = (self._identity(), arrays)
+        return self
+
+    @property
+    def frozen(self) -> bool:
+        return getattr(self, "_frozen", None) is not None
+
+    def digest(self) -> int:
+        """CRC-32 of the bytes of every array of :meth:`arrays`, with their sizes: it changes
+        when any value, size or array of the snapshot does (content check of a whole sequence,
+        :meth:`qpbench.replay.ReferenceSequence.verify`)."""
+        crc = 0
+        for array in self.arrays():
+            crc = zlib.crc32(np.ascontiguousarray(array), zlib.crc32(array.size.to_bytes(8, "little"), crc))
+        return crc
+
+    def tampered(self) -> str | None:
+        """None when the snapshot is as :meth:`freeze` left it (or was never frozen); otherwise
+        what changed: a field given another array, or an array made writable again. (A change
+        of content made through memory a solver reached around numpy shows in :meth:`digest`.)"""
+        frozen = getattr(self, "_frozen", None)
+        if frozen is None:
+            return None
+        identity, arrays = frozen
+        if self._identity() != identity:
+            return "a field of the QP snapshot was replaced"
+        for array in arrays:
+            if array.flags.writeable:
+                return "an array of the QP snapshot was made writable again (the QP's arrays are read-only)"
+        return None
+
+    def _identity(self) -> tuple[int, ...]:
+        return (id(self.P), id(self.q), id(self.A), id(self.b), id(self.G), id(self.h), id(self.lb), id(self.ub),
+                id(self.q_state), id(self.qd_state), id(self.structure))
+
     def equality_residual(self, x: np.ndarray) -> float:
         """``||A x - b||_inf`` (units of ``b``), 0 when there are no equalities."""
         if self.A is None:
@@ -278,6 +341,8 @@ def all_finite(values: np.ndarray) -> bool:
 
 
 _FLOAT64, _FLOAT32 = np.dtype(np.float64), np.dtype(np.float32)
+
+
 
 
 @kernel

@@ -83,7 +83,8 @@ def _every(rollout: Rollout, every: int) -> Rollout:
 
 def open_loop_frame(runs) -> pd.DataFrame:
     """Long-format per-step table of open-loop replays (``open_loop.parquet``): ``solver``,
-    ``backend``, ``warm_start``, ``step``, ``t`` (s), ``status``, ``solve_time_us``,
+    ``backend``, ``warm_start``, ``step``, ``t`` (s), ``status``, ``reason`` (why a step failed),
+    ``solve_time_us``,
     ``convert_time_us``, ``iterations`` and the accuracy metrics of :mod:`qpbench.accuracy`."""
     frames = []
     for run in runs:
@@ -91,7 +92,7 @@ def open_loop_frame(runs) -> pd.DataFrame:
         K = len(r.status)
         columns = {
             "solver": np.full(K, run.label), "backend": np.full(K, run.backend), "warm_start": np.full(K, run.mode),
-            "step": r.step.astype(np.int32), "t": r.t, "status": np.array(r.status),
+            "step": r.step.astype(np.int32), "t": r.t, "status": np.array(r.status), "reason": np.array(r.reasons),
             "solve_time_us": r.solve_time_ns / 1e3, "convert_time_us": r.convert_time_ns / 1e3,
             "iterations": r.iterations,
         }

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,8 @@ import numpy as np
 from .accuracy import METRICS, accuracy
 from .atomic import write_with
 from .backends import FAILED, Backend, Dimensions, Solution, create_backend, guarded_setup, guarded_solve
+from .budget import TimeBudget, Watchdog
+from .errors import QPBenchError
 from .problem import Problem
 from .qp import QPSnapshot
 from .simulate import rollout
@@ -30,9 +33,18 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("QPBENCH_CACHE", Path.home() / ".cache" / "qpbench"))
 
 
+class NoReferenceError(QPBenchError):
+    """The open loop has no reference sequence: the exact backend's closed-loop run stopped."""
+
+
 @dataclass
 class ReferenceSequence:
-    """QP snapshots of a closed-loop run with the exact backend, and their exact solutions."""
+    """QP snapshots of a closed-loop run with the exact backend, and their exact solutions.
+
+    Every backend of an open loop is fed these same snapshots: they are read-only
+    (:meth:`qpbench.qp.QPSnapshot.freeze`), and :meth:`verify` finds any a backend changed
+    anyway, so that :meth:`restore` rebuilds them before the next backend sees them.
+    """
 
     problem: str
     problem_hash: str
@@ -40,9 +52,36 @@ class ReferenceSequence:
     qps: list[QPSnapshot]
     x: np.ndarray  # (K, n) exact primal
     y: np.ndarray  # (K, p) exact equality duals
+    source: Problem | None = None  # the problem, to rebuild a snapshot from its state
+    digests: list[int] | None = None
 
     def __len__(self) -> int:
         return len(self.qps)
+
+    def seal(self) -> None:
+        """Record the content digest of every snapshot (:meth:`QPSnapshot.digest`)."""
+        if self.digests is None:
+            self.digests = [qp.digest() for qp in self.qps]
+
+    def verify(self) -> list[int]:
+        """Indices of the snapshots whose content changed since :meth:`seal`, or whose arrays
+        were made writable again."""
+        self.seal()
+        return [k for k, qp in enumerate(self.qps) if qp.tampered() is not None or qp.digest() != self.digests[k]]
+
+    def restore(self, indices: list[int]) -> None:
+        """Rebuild the snapshots at ``indices`` from the states they were built from (building
+        is deterministic: the same QP to the bit), with the builder of a fresh instance of the
+        problem: the arrays the old builder shares between snapshots may be what was changed."""
+        if not indices:
+            return
+        if self.source is None:
+            raise RuntimeError("this reference sequence has no problem to rebuild its snapshots from")
+        builder = self.source.instantiate().builder
+        for k in indices:
+            qp = self.qps[k]
+            self.qps[k] = builder.build(qp.t, np.array(qp.q_state), np.array(qp.qd_state), qp.step)[0]
+            self.digests[k] = self.qps[k].digest()
 
 
 def reference_backend(builder) -> str:
@@ -77,12 +116,14 @@ def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: st
                 pass  # a damaged cache entry is rebuilt below
     qps: list[QPSnapshot] = []
     instance = problem.instantiate()
-    run = rollout(problem, create_backend(reference_backend(instance.builder)), instance=instance, steps=steps,
-                  on_qp=qps.append, noise=None)
+    reference = reference_backend(instance.builder)
+    run = rollout(problem, create_backend(reference), instance=instance, steps=steps, on_qp=qps.append, noise=None)
     if not run.completed:
-        raise RuntimeError(f"{problem.name}: the exact backend stopped at step {run.failed_step}: {run.reason}")
+        raise NoReferenceError(
+            f"{problem.name}: the open loop has no reference sequence: the {reference} backend's closed-loop run "
+            f"stopped at step {run.failed_step} ({run.status}: {run.reason}); the QPs after it do not exist")
     x, y = _exact_solutions(qps)
-    sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y)
+    sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y, problem)
     if cache_file is not None:
         def writer(tmp: Path) -> None:
             with open(tmp, "wb") as handle:
@@ -90,7 +131,11 @@ def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: st
                          t=np.array([qp.t for qp in qps]), q=np.array([qp.q_state for qp in qps]),
                          qd=np.array([qp.qd_state for qp in qps]), x=x, y=y)
 
-        write_with(cache_file, writer)
+        try:
+            write_with(cache_file, writer)
+        except OSError as exc:
+            warnings.warn(f"could not write the reference-sequence cache {cache_file} ({exc.strerror or exc}); "
+                          "the run goes on without it (--cache DIR or --no-cache)", stacklevel=2)
     return sequence
 
 
@@ -101,7 +146,8 @@ def _load_cached(problem: Problem, path: Path) -> ReferenceSequence:
         builder = problem.instantiate().builder
         qps = [builder.build(float(t), q, qd, int(k))[0]
                for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"])]
-        return ReferenceSequence(problem.name, problem.hash, problem.period, qps, data["x"].copy(), data["y"].copy())
+        return ReferenceSequence(problem.name, problem.hash, problem.period, qps, data["x"].copy(), data["y"].copy(),
+                                 problem)
 
 
 @dataclass
@@ -133,9 +179,17 @@ class ReplayResult:
 
 
 def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot], period: float | None = None,
-           keep_solutions: bool = True) -> ReplayResult:
+           keep_solutions: bool = True, budget: TimeBudget | None = None,
+           on_step: Callable[[int], None] | None = None) -> ReplayResult:
     """Feed ``sequence`` to ``backend`` in order (set up on the first QP) and measure each step
-    against the exact solution."""
+    against the exact solution.
+
+    With a ``budget`` (:mod:`qpbench.budget`), a solve over the step budget fails that step and
+    a replay over the run budget stops, its remaining steps recorded as failed. After the
+    replay, a step whose snapshot the backend changed (read-only arrays made writable, or data
+    changed around them) is recorded as failed; the snapshots of a
+    :class:`ReferenceSequence` are then rebuilt (:meth:`ReferenceSequence.restore`) so that no
+    backend changes what the next one sees."""
     if isinstance(sequence, ReferenceSequence):
         qps, period, x_ref = sequence.qps, sequence.period, sequence.x
     else:
@@ -150,16 +204,39 @@ def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot],
     convert_ns = np.zeros(K, dtype=np.int64)
     iterations = np.full(K, -1, dtype=np.int64)
     status, reasons, solutions = [], [], []
-    for k, qp in enumerate(qps):
-        sol = guarded_solve(backend, qp) if setup_error is None else Solution(None, FAILED, reason=setup_error)
-        if keep_solutions:
-            solutions.append(sol)
-        status.append(sol.status)
-        reasons.append(sol.reason)
-        solve_ns[k], convert_ns[k] = sol.solve_time_ns, sol.convert_time_ns
-        if sol.iterations is not None:
-            iterations[k] = sol.iterations
-        for name, value in accuracy(qp, sol, x_ref[k]).items():
-            metrics[name][k] = value
+    watchdog = Watchdog(budget)
+    if isinstance(sequence, ReferenceSequence):
+        sequence.seal()
+    stopped: str | None = None
+    with watchdog:
+        for k, qp in enumerate(qps):
+            if stopped is None and k and watchdog.expired():
+                stopped = watchdog.budget.run_message(k)
+            if stopped is not None:
+                sol = Solution(None, FAILED, reason=stopped)
+            elif setup_error is not None:
+                sol = Solution(None, FAILED, reason=setup_error)
+            else:
+                sol = guarded_solve(backend, qp, watchdog)
+            if keep_solutions:
+                solutions.append(sol)
+            status.append(sol.status)
+            reasons.append(sol.reason)
+            solve_ns[k], convert_ns[k] = sol.solve_time_ns, sol.convert_time_ns
+            if sol.iterations is not None:
+                iterations[k] = sol.iterations
+            for name, value in accuracy(qp, sol, x_ref[k]).items():
+                metrics[name][k] = value
+            if on_step is not None:
+                on_step(k)
+    if isinstance(sequence, ReferenceSequence):
+        changed = sequence.verify()
+        for k in changed:
+            status[k] = FAILED
+            reasons[k] = "the backend changed this step's QP in place (found after the replay; the QP was rebuilt)"
+            for name in metrics:
+                metrics[name][k] = np.nan
+        sequence.restore(changed)
     return ReplayResult(backend.name, status, reasons, metrics, solve_ns, convert_ns, iterations, setup_time,
                         solutions, np.array([qp.step for qp in qps]), np.array([qp.t for qp in qps]))
+

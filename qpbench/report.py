@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +37,7 @@ from .figures import (
 from .metrics import open_loop_summary, summarize
 from .problem import Problem
 from .records import open_loop_frame, rollout_from_frame, steps_frame
+from .rundir import check_files, file_digests
 from .simulate import Rollout
 
 SUMMARY_COLUMNS = [
@@ -54,12 +57,26 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
 
 
 def open_loop_table(problem: Problem, runs) -> pd.DataFrame:
-    """One row per open-loop run, ranked by accuracy and by runtime."""
+    """One row per open-loop run, ranked by accuracy and by runtime.
+
+    A ranking counts the failures first: solvers are ordered by success rate (more solved steps
+    first), and only among equal success rates by the median relative primal error
+    (``rank_accuracy``) or the median solve time (``rank_runtime``); the medians cover the solved
+    steps only, so a solver that fails most steps cannot rank first on the few it solved.
+    """
     frame = pd.DataFrame([open_loop_summary(run, problem.resolved["metrics"]["warmup_steps"]) for run in runs])
     if len(frame):
-        frame["rank_accuracy"] = frame["primal_error_rel_median"].rank(method="min", na_option="bottom").astype(int)
-        frame["rank_runtime"] = frame["solve_time_median_us"].rank(method="min", na_option="bottom").astype(int)
+        frame["rank_accuracy"] = _rank(frame, "primal_error_rel_median")
+        frame["rank_runtime"] = _rank(frame, "solve_time_median_us")
     return frame
+
+
+def _rank(frame: pd.DataFrame, column: str) -> pd.Series:
+    """``min`` ranks by ``(-success_rate, column)``, missing values last."""
+    keys = pd.DataFrame({"failures": -frame["success_rate"].fillna(0.0),
+                         "value": frame[column].fillna(np.inf)})
+    order = keys.apply(tuple, axis=1)
+    return order.rank(method="min").astype(int)
 
 
 def run_metadata(problem: Problem, solvers: dict[str, dict[str, Any]], threads: int, record_every: int = 1,
@@ -102,13 +119,21 @@ def markdown_table(frame: pd.DataFrame, columns: list[str]) -> str:
     return "\n".join(lines)
 
 
+#: The data files of a run directory, checked against ``run.json`` before a report is rendered.
+DATA_FILES = ["summary.csv", "steps.parquet", "open_loop.csv", "open_loop.parquet", "theory.csv"]
+
+
 def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers: dict[str, dict[str, Any]],
               threads: int, record_every: int = 1, open_runs=None, theory: pd.DataFrame | None = None,
-              timer_overhead_ns: float | None = None) -> pd.DataFrame:
+              timer_overhead_ns: float | None = None, run_id: str | None = None,
+              extra: dict[str, Any] | None = None) -> pd.DataFrame:
     """Write the records and tables of a run into ``out_dir``, then :func:`render` the report.
 
     ``record_every`` thins ``steps.parquet`` to every n-th step; the summaries use every step.
-    Returns the closed-loop summary table.
+    ``run.json`` records ``run_id``, the SHA-256 of each data file (so that :func:`render`
+    refuses files of another run) and the entries of ``extra`` (the guard, notes). Returns the
+    closed-loop summary table. ``out_dir`` is meant to be a fresh staging directory
+    (:class:`qpbench.rundir.OutputDirectory`).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -133,7 +158,11 @@ def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers:
     ran = [r for r in rollouts if r.q_desired.size]
     meta["q_desired"] = ran[0].q_desired.tolist() if ran else None
     meta["joints_per_arm"] = ran[0].joints_per_arm if ran else None
-    write_text(out_dir / "run.json", json.dumps(meta, indent=2) + "\n")
+    meta["kind"] = "run"
+    meta["run_id"] = run_id
+    meta.update(extra or {})
+    meta["files"] = file_digests(out_dir, DATA_FILES)
+    write_text(out_dir / "run.json", json.dumps(meta, indent=2, default=str) + "\n")
     render(out_dir)
     return summary
 
@@ -152,15 +181,28 @@ def render(out_dir: str | Path) -> Path:
     if not meta_path.is_file():
         raise FileNotFoundError(f"{out_dir}: no run.json here; is this the output directory of a qpbench run?")
     meta = json.loads(meta_path.read_text())
+    check_files(out_dir, meta, DATA_FILES)
     summary, steps = _read(out_dir, "summary.csv"), _read(out_dir, "steps.parquet")
     table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
     theory = pd.read_csv(out_dir / "theory.csv", converters={"note": str}) if (out_dir / "theory.csv").is_file() else None
-    figures_dir = out_dir / "figures"
+    # The figures are drawn into a fresh folder that replaces the old one whole: no figure of
+    # an earlier rendering (another solver set, another problem) survives beside the new ones.
+    figures_dir = out_dir / f".figures-{os.getpid()}"
+    shutil.rmtree(figures_dir, ignore_errors=True)
+    figures_dir.mkdir()
     figures: list[tuple[str, str]] = []
-    if summary is not None and steps is not None:
-        figures += _closed_loop_figures(meta, summary, steps, figures_dir)
-    if table is not None and replays is not None:
-        figures += _open_loop_figures(meta, table, replays, figures_dir)
+    try:
+        if summary is not None and steps is not None:
+            figures += _closed_loop_figures(meta, summary, steps, figures_dir)
+        if table is not None and replays is not None:
+            figures += _open_loop_figures(meta, table, replays, figures_dir)
+        old = out_dir / f".figures-old-{os.getpid()}"
+        if (out_dir / "figures").exists():
+            os.replace(out_dir / "figures", old)
+        os.replace(figures_dir, out_dir / "figures")
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(figures_dir, ignore_errors=True)
     text = render_markdown(meta, summary, table, theory, figures)
     write_text(out_dir / "report.md", text)
     return out_dir / "report.md"
@@ -239,8 +281,14 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
         "- records: `steps.parquet` holds " + ("every step" if every == 1 else
                                                 f"every {every}th step (and the last)")
         + "; the tables use every step",
-        "",
     ]
+    guard = meta.get("guard")
+    if guard:
+        lines.append(f"- guard: per-step time budget {guard.get('step_s')} s, per-run {guard.get('run_s')} s; "
+                     + ("each backend in its own worker process" if guard.get("isolate") else "in-process"))
+    for note in meta.get("notes", []):
+        lines.append(f"- **note:** {note}")
+    lines.append("")
     if summary is not None:
         lines += [
             "## Closed loop: task metrics",
@@ -293,6 +341,14 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
                             "convert_time_median_us"]),
             "",
         ]
+        if "failure_reason" in table.columns:
+            reasons = table["failure_reason"]
+            failing = table[reasons.notna() & (reasons.astype(str) != "")]
+            if len(failing):
+                lines += ["### Open-loop failures", ""]
+                for _, row in failing.iterrows():
+                    lines.append(f"- {row['solver']}: {row['failure_reason']}")
+                lines.append("")
     if theory is not None:
         lines += [
             "## Noise: theory against measurement",

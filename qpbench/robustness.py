@@ -19,9 +19,14 @@ from .figures import robustness_figure
 from .noise import Noise, NoiseSetting
 from .problem import Problem
 from .report import markdown_table, run_metadata, summary_frame
+from .rundir import check_files, file_digests
 from .simulate import rollout
 from .solver_config import SolverEntry
 from .theory import theory_row
+
+
+#: The data files of a robustness directory, checked against ``run.json`` before rendering.
+DATA_FILES = ["robustness.csv", "theory.csv"]
 
 
 def _linear(entry: SolverEntry, backend) -> bool:
@@ -31,15 +36,16 @@ def _linear(entry: SolverEntry, backend) -> bool:
 
 
 def sweep_noise(problem: Problem, entries: list[SolverEntry], models: list[str], channels: list[str],
-                amplitudes: list[float], seed: int | None = None, progress=None):
-    """Run every (model, channel, amplitude, solver); return the robustness and theory tables."""
+                amplitudes: list[float], seed: int | None = None, progress=None, budget=None):
+    """Run every (model, channel, amplitude, solver); return the robustness and theory tables.
+    ``budget`` (:class:`qpbench.budget.TimeBudget`) bounds each rollout's steps and run."""
     seed = problem.seed if seed is None else seed
     instance = problem.instantiate()
     rows, theory_rows, clean = [], [], {}
     for entry in entries:
         backend = entry.create()
         if _linear(entry, backend) and "dynamics" in channels:
-            clean[entry.label] = rollout(problem, backend, instance=instance, noise=None)
+            clean[entry.label] = rollout(problem, backend, instance=instance, noise=None, budget=budget)
     for model in models:
         for channel in channels:
             for amplitude in amplitudes:
@@ -47,7 +53,7 @@ def sweep_noise(problem: Problem, entries: list[SolverEntry], models: list[str],
                 runs = []
                 for entry in entries:
                     backend = entry.create()
-                    run = rollout(problem, backend, instance=instance, noise=setting)
+                    run = rollout(problem, backend, instance=instance, noise=setting, budget=budget)
                     run.solver = entry.label
                     runs.append(run)
                     if channel == "dynamics" and entry.label in clean and model in ("constant", "linear"):
@@ -64,15 +70,18 @@ def sweep_noise(problem: Problem, entries: list[SolverEntry], models: list[str],
 
 
 def write_robustness(out_dir: Path, problem: Problem, table: pd.DataFrame, theory: pd.DataFrame,
-                     solvers: dict, threads: int) -> None:
-    """``robustness.csv``, ``theory.csv``, ``run.json``, the figure and ``report.md``."""
+                     solvers: dict, threads: int, run_id: str | None = None, extra: dict | None = None) -> None:
+    """``robustness.csv``, ``theory.csv``, ``run.json`` (with ``run_id``, the digests of the
+    tables and ``extra``), the figure and ``report.md``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_with(out_dir / "robustness.csv", lambda tmp: table.to_csv(tmp, index=False, float_format="%.6g"))
     if len(theory):
         write_with(out_dir / "theory.csv", lambda tmp: theory.to_csv(tmp, index=False, float_format="%.6g"))
     meta = run_metadata(problem, solvers, threads, modes=("robustness",))
-    write_text(out_dir / "run.json", json.dumps(meta, indent=2) + "\n")
+    meta.update({"kind": "robustness", "run_id": run_id, **(extra or {})})
+    meta["files"] = file_digests(out_dir, DATA_FILES)
+    write_text(out_dir / "run.json", json.dumps(meta, indent=2, default=str) + "\n")
     render_robustness(out_dir)
 
 
@@ -80,6 +89,7 @@ def render_robustness(out_dir: Path) -> Path:
     """Draw the figure and write ``report.md`` of a robustness directory from its files."""
     out_dir = Path(out_dir)
     meta = json.loads((out_dir / "run.json").read_text())
+    check_files(out_dir, meta, DATA_FILES)
     table = pd.read_csv(out_dir / "robustness.csv")
     path = out_dir / "theory.csv"
     theory = pd.read_csv(path, converters={"note": str}) if path.is_file() else pd.DataFrame()

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,7 +140,8 @@ class SchemeBuilder:
         self._h = np.array([arm.h for arm in arms])
         self._P = sp.eye(self.N, format="csc") if self.sparse else np.eye(self.N)
         # Every snapshot shares this identity (exact-structured and the dynamic solvers recognise
-        # it once by identity). It stays writable: some solvers (DAQP) refuse read-only buffers.
+        # it once by identity). Like every array a backend is handed, it is read-only
+        # (QPSnapshot.freeze); backends whose solver wants writable buffers copy in prepare.
         self._mvn = self.gains.gamma * self.gains.varrho
         lv = sp.csr_matrix(self.consensus)  # L + V, row by row, for the compiled pass
         self._lv_indptr, self._lv_indices = lv.indptr.astype(np.int64), lv.indices.astype(np.int64)
@@ -150,6 +152,17 @@ class SchemeBuilder:
         self._members = [(n, members) for n, (members, _) in self.team.groups.items()]
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
+
+    def shared_digest(self) -> int:
+        """CRC-32 of the arrays every snapshot of this builder shares (``P``, ``L + V``, the arm
+        groups): unchanged over a rollout unless a backend wrote into them around numpy's
+        read-only flags (:meth:`qpbench.qp.QPSnapshot.freeze`)."""
+        crc = 0
+        P = self._P
+        shared = [P.data, P.indices, P.indptr] if sp.issparse(P) else [P]
+        for array in shared + [self.consensus] + [members for _, members in self._members]:
+            crc = zlib.crc32(np.ascontiguousarray(array), crc)
+        return crc
 
     def split(self, v: np.ndarray) -> list[np.ndarray]:
         """Split a stacked joint vector into per-arm pieces."""
@@ -165,7 +178,7 @@ class SchemeBuilder:
         structure = SchemeStructure(self.consensus, {n: (members, jacobians[n]) for n, members in self._members},
                                     self._sizes, self.m, kin.stacked)
         snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(),
-                              structure=structure)
+                              structure=structure).freeze()
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start
         self.assembly_ns += end - kinematics_done

@@ -19,6 +19,7 @@ import numpy as np
 
 from ._jit import kernel
 from .backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
+from .budget import TimeBudget, Watchdog
 from .kkt import kkt_residual
 from .noise import NoiseSetting
 from .problem import Instance, Problem
@@ -90,6 +91,7 @@ def rollout(
     on_step: Callable[[int], None] | None = None,
     on_qp: Callable[[QPSnapshot], None] | None = None,
     noise: NoiseSetting | None | str = "problem",
+    budget: TimeBudget | None = None,
 ) -> Rollout:
     """Run ``problem`` in closed loop with ``backend`` driving the arms.
 
@@ -103,6 +105,8 @@ def rollout(
         noise: a noise setting, None for none, or ``"problem"`` for the problem's own ``[noise]``.
             On the ``dynamics`` channel it is handed to the (dynamic) backend; a backend without
             that channel gives a rollout with status ``not-applicable`` and no steps.
+        budget: per-step and per-run time budgets (:mod:`qpbench.budget`); a solve over the
+            step budget, or a run over the run budget, stops the rollout as ``failed``.
     """
     if noise == "problem":
         noise = problem.noise
@@ -151,62 +155,67 @@ def rollout(
     r_residual, r_residual_mean = rec["kkt_residual"], rec["kkt_residual_mean"]
     clock = time.perf_counter_ns
     recorded = 0
-    for k in range(n_rec):
-        t = k * tau
-        start = clock()
-        if measurement_noise is None:
-            qp, cs = builder.build(t, q, qd, k)
-        else:
-            n = measurement_noise.model.sample(t, k, 2 * N)
-            qp, _ = builder.build(t, q + n[:N], qd + n[N:], k)
-        r_build[k] = clock() - start
-        if measurement_noise is not None:
-            cs = builder.consensus_state(t, q, qd)  # the true state, for the records
-        setup_error = None
-        if k == 0:
+    watchdog = Watchdog(budget)
+    with watchdog:
+        for k in range(n_rec):
+            t = k * tau
             start = clock()
-            setup_error = guarded_setup(backend, Dimensions.of(qp, tau), qp)
-            setup_time = clock() - start
-        r_t[k] = t
-        r_translated[k] = cs.translated
-        r_desired[k] = cs.desired
-        r_velocity[k] = cs.velocities
-        r_q[k] = q
-        r_qd[k] = qd
-        r_eps[k] = cs.eps
-        r_epsd[k] = cs.epsd
-        recorded = k + 1
-        if not cs.worst_error <= threshold:  # also NaN
-            status, failed_step = DIVERGED, k
-            reason = (f"tracking error {cs.worst_error:.3g} m passed simulation.divergence_error "
-                      f"= {threshold} m at t = {t:.4g} s")
-            break
-        if not speed <= speed_limit:  # also NaN
-            status, failed_step = DIVERGED, k
-            reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
-                      f"= {speed_limit} rad/s at t = {t:.4g} s")
-            break
-        if setup_error is not None:
-            status, failed_step, reason = FAILED, k, setup_error
-            break
-        if on_qp is not None:
-            on_qp(qp)
-        solution = guarded_solve(backend, qp)
-        r_solve[k] = solution.solve_time_ns
-        if solution.iterations is not None:
-            r_iterations[k] = solution.iterations
-        if not solution.ok:
-            status, failed_step, reason = solution.status, k, solution.reason
-            break
-        x = solution.x
-        r_qdd[k] = x
-        if solution.y_eq is not None and qp.A is not None:
-            r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
-        if acceleration_noise is not None:
-            x = x + acceleration_noise.model.sample(t, k, N)
-        speed = _semi_implicit_euler(q, qd, x, tau)
-        if on_step is not None:
-            on_step(k)
+            if measurement_noise is None:
+                qp, cs = builder.build(t, q, qd, k)
+            else:
+                n = measurement_noise.model.sample(t, k, 2 * N)
+                qp, _ = builder.build(t, q + n[:N], qd + n[N:], k)
+            r_build[k] = clock() - start
+            if measurement_noise is not None:
+                cs = builder.consensus_state(t, q, qd)  # the true state, for the records
+            setup_error = None
+            if k == 0:
+                start = clock()
+                setup_error = guarded_setup(backend, Dimensions.of(qp, tau), qp)
+                setup_time = clock() - start
+            r_t[k] = t
+            r_translated[k] = cs.translated
+            r_desired[k] = cs.desired
+            r_velocity[k] = cs.velocities
+            r_q[k] = q
+            r_qd[k] = qd
+            r_eps[k] = cs.eps
+            r_epsd[k] = cs.epsd
+            recorded = k + 1
+            if not cs.worst_error <= threshold:  # also NaN
+                status, failed_step = DIVERGED, k
+                reason = (f"tracking error {cs.worst_error:.3g} m passed simulation.divergence_error "
+                          f"= {threshold} m at t = {t:.4g} s")
+                break
+            if not speed <= speed_limit:  # also NaN
+                status, failed_step = DIVERGED, k
+                reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
+                          f"= {speed_limit} rad/s at t = {t:.4g} s")
+                break
+            if setup_error is not None:
+                status, failed_step, reason = FAILED, k, setup_error
+                break
+            if on_qp is not None:
+                on_qp(qp)
+            solution = guarded_solve(backend, qp, watchdog)
+            r_solve[k] = solution.solve_time_ns
+            if solution.iterations is not None:
+                r_iterations[k] = solution.iterations
+            if not solution.ok:
+                status, failed_step, reason = solution.status, k, solution.reason
+                break
+            x = solution.x
+            r_qdd[k] = x
+            if solution.y_eq is not None and qp.A is not None:
+                r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
+            if acceleration_noise is not None:
+                x = x + acceleration_noise.model.sample(t, k, N)
+            speed = _semi_implicit_euler(q, qd, x, tau)
+            if on_step is not None:
+                on_step(k)
+            if k + 1 < n_rec and watchdog.expired():
+                status, failed_step, reason = FAILED, k + 1, watchdog.budget.run_message(k + 1)
+                break
     h = np.array([arm.h for arm in inst.arms])
     rec["position"] = rec["translated"] + h
     rec["tracking_error"] = np.linalg.norm(rec["translated"] - rec["desired"][:, None, :], axis=2)
@@ -247,18 +256,25 @@ def _largest_magnitude(v: np.ndarray) -> float:
     return float(np.max(np.abs(v), initial=0.0)) if not np.isnan(v).any() else math.nan
 
 
-def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> Rollout:
-    """The labelled empty rollout of a backend that has no such noise channel."""
+def failed_rollout(problem: Problem, backend: Backend, reason: str, failed_step: int | None = None,
+                   status: str = FAILED, noise: NoiseSetting | None = None) -> Rollout:
+    """A rollout with no records: a backend that was not run (``status`` ``not-applicable``) or
+    whose run left nothing (an isolated worker that crashed, a run interrupted), with the reason."""
     empty = np.zeros(0)
     sizes = problem.resolved["arms"]["count"]
     return Rollout(
-        solver=backend.name, problem=problem.name, problem_hash=problem.hash, status=NOT_APPLICABLE,
+        solver=backend.name, problem=problem.name, problem_hash=problem.hash, status=status,
         steps_planned=problem.steps, step=np.zeros(0, dtype=np.int64), t=empty, position=np.zeros((0, sizes, 3)),
         translated=np.zeros((0, sizes, 3)), desired=np.zeros((0, 3)), ee_velocity=np.zeros((0, sizes, 3)),
         tracking_error=np.zeros((0, sizes)), q=np.zeros((0, 0)), qd=np.zeros((0, 0)), qdd=np.zeros((0, 0)),
         eps=np.zeros((0, 3 * sizes)), epsd=np.zeros((0, 3 * sizes)), solve_time_ns=np.zeros(0, dtype=np.int64),
         build_time_ns=np.zeros(0, dtype=np.int64), iterations=np.zeros(0, dtype=np.int64), kkt_residual=empty,
-        kkt_residual_mean=empty, joints_per_arm=[], q_desired=empty,
-        reason=f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.name} has none",
-        noise=noise.spec(),
+        kkt_residual_mean=empty, joints_per_arm=[], q_desired=empty, failed_step=failed_step, reason=reason,
+        noise={} if noise is None else noise.spec(),
     )
+
+
+def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> Rollout:
+    """The labelled empty rollout of a backend that has no such noise channel."""
+    return failed_rollout(problem, backend, f"the {noise.channel} noise channel exists only in dynamic solvers; "
+                          f"{backend.name} has none", status=NOT_APPLICABLE, noise=noise)

@@ -73,12 +73,12 @@ class FixedPattern:
         return bool(np.all(self._keys[np.minimum(found, self._keys.size - 1)] == keys))
 
     def values(self, M) -> np.ndarray:
-        """``M``'s entries at the pattern's positions, in CSC order."""
+        """``M``'s entries at the pattern's positions, in CSC order (a new, writable array)."""
         if sp.issparse(M):
             csc = sp.csc_matrix(M)
             if (csc.nnz == len(self.indices) and np.array_equal(csc.indptr, self.indptr)
                     and np.array_equal(csc.indices, self.indices)):
-                return np.asarray(csc.data, dtype=float)
+                return np.array(csc.data, dtype=float)  # a copy: the snapshot's data are read-only
             return np.asarray(csc.tocsr()[self.rows, self.cols], dtype=float).ravel()
         return np.asarray(M, dtype=float)[self.rows, self.cols]
 

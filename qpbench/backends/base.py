@@ -16,6 +16,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ..budget import BudgetExceeded, Watchdog
 from ..errors import UnknownBackendError
 from ..qp import QPSnapshot, all_finite
 
@@ -153,65 +154,163 @@ class SetupOnce(Backend):
         raise NotImplementedError
 
 
+#: Solution statuses a backend may return.
+STATUSES = (SOLVED, FAILED, DIVERGED)
+
+
+def _caught(exc: BaseException) -> bool:
+    """Whether the guard turns ``exc`` into a failed step: everything a backend may raise
+    (``SystemExit`` and ``GeneratorExit`` included) except Ctrl-C and the time budget's
+    interruption, which stop the run as they should."""
+    return not isinstance(exc, (KeyboardInterrupt, BudgetExceeded))
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
 def guarded_setup(backend: Backend, dims: Dimensions, qp: QPSnapshot | None) -> str | None:
     """Call ``backend.setup(dims, qp)`` without raising; return the reason it failed, or None.
 
     A malformed first QP is not shown to the backend (``setup(dims, None)``); its solve will be
-    refused by :func:`guarded_solve`.
+    refused by :func:`guarded_solve`. A setup that changes the QP it is shown fails.
     """
     if qp is not None and qp.problems() is not None:
         qp = None
     try:
         backend.setup(dims, qp)
-    except Exception as exc:  # a backend must never take the run down
-        return f"setup failed: {type(exc).__name__}: {exc}"
+    except BaseException as exc:  # a backend must never take the run down
+        if not _caught(exc):
+            raise
+        return f"setup failed: {_describe(exc)}"
+    tampered = qp.tampered() if qp is not None else None
+    if tampered is not None:
+        return f"setup failed: the backend changed the QP it was shown: {tampered}"
     return None
 
 
-def guarded_solve(backend: Backend, qp: QPSnapshot) -> Solution:
+def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = None) -> Solution:
     """Call ``backend.prepare(qp)`` then ``backend.solve(qp, prepared)``, timing each with
-    ``time.perf_counter_ns``, and never raise.
+    ``time.perf_counter_ns``, and never raise (but on Ctrl-C).
 
     A malformed snapshot (:meth:`QPSnapshot.problems`: mismatched shapes, NaN or inf in the data)
     is refused before it reaches the backend, since some solvers abort the process on such input.
-    An exception or a ``None`` result gives a ``failed`` solution with the reason; a primal with
-    NaN or inf gives a ``diverged`` one. ``solve_time_ns`` covers the backend's solve alone; the
-    check and the conversion are ``convert_time_ns``.
+    Whatever the backend does gives a :class:`Solution` whose status says what happened:
+
+    - an exception of any kind (``SystemExit`` included), a return value that is not a
+      :class:`Solution`, an unknown status, a primal that is not a real vector of the QP's size,
+      duals of the wrong size, or a non-integer iteration count: ``failed``, with the reason;
+    - a primal with NaN or inf: ``diverged``;
+    - a snapshot changed by the backend (:meth:`QPSnapshot.tampered`: its arrays are read-only,
+      and a backend that makes them writable again or swaps a field is found out): ``failed``;
+    - with a ``watchdog`` (:mod:`qpbench.budget`), a solve over the per-step budget: ``failed``
+      (interrupted, when the watchdog can reach it).
+
+    ``solve_time_ns`` covers the backend's solve alone; the check and the conversion are
+    ``convert_time_ns``.
     """
     start = time.perf_counter_ns()
     malformed = qp.problems()
     if malformed is not None:
         return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start,
                         reason=f"malformed QP at step {qp.step}: {malformed}")
+    if watchdog is not None:
+        watchdog.begin()
     try:
-        prepared = backend.prepare(qp)
-    except Exception as exc:  # a backend must never take the run down
-        elapsed = time.perf_counter_ns() - start
-        return Solution(None, FAILED, convert_time_ns=elapsed, reason=f"while converting the QP: "
-                        f"{type(exc).__name__}: {exc}")
-    converted = time.perf_counter_ns()
-    try:
-        # A backend without a prepare step may define solve(qp) alone.
-        solution = backend.solve(qp) if prepared is None else backend.solve(qp, prepared)
-    except Exception as exc:  # a backend must never take the run down
+        try:
+            prepared = backend.prepare(qp)
+        except BaseException as exc:  # a backend must never take the run down
+            if isinstance(exc, BudgetExceeded):
+                return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start, reason=exc.message)
+            if not _caught(exc):
+                raise
+            return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start,
+                            reason=f"while converting the QP: {_describe(exc)}")
+        converted = time.perf_counter_ns()
+        try:
+            # A backend without a prepare step may define solve(qp) alone.
+            solution = backend.solve(qp) if prepared is None else backend.solve(qp, prepared)
+        except BaseException as exc:  # a backend must never take the run down
+            elapsed = time.perf_counter_ns() - converted
+            if isinstance(exc, BudgetExceeded):
+                return Solution(None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start,
+                                reason=exc.message)
+            if not _caught(exc):
+                raise
+            return Solution(None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start,
+                            reason=_describe(exc))
         elapsed = time.perf_counter_ns() - converted
-        return Solution(None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start,
-                        reason=f"{type(exc).__name__}: {exc}")
-    elapsed = time.perf_counter_ns() - converted
-    if solution is None:
-        return Solution(None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start,
-                        reason="the backend returned None")
+    finally:
+        if watchdog is not None:
+            watchdog.end()
+    solution = checked_solution(solution, qp)
     solution.solve_time_ns = elapsed
     solution.convert_time_ns = converted - start
-    if solution.status == SOLVED:
-        if solution.x is None:
-            solution.status, solution.reason = FAILED, "the backend returned no primal solution"
-        elif solution.x.shape != qp.q.shape:
-            solution.status = FAILED
-            solution.reason = f"the primal has shape {solution.x.shape}, expected ({qp.n},)"
-        elif not all_finite(solution.x):
-            solution.status = DIVERGED
-            bad = int(np.count_nonzero(~np.isfinite(solution.x)))
-            solution.reason = f"the primal has {bad} NaN or inf entr{'y' if bad == 1 else 'ies'}"
+    tampered = qp.tampered()
+    if tampered is not None:
+        solution.status, solution.reason = FAILED, f"the backend changed the QP it was given: {tampered}"
+    elif watchdog is not None and watchdog.budget.step is not None:
+        seconds = (time.perf_counter_ns() - start) / 1e9
+        if seconds > watchdog.budget.step:
+            solution.status, solution.reason = FAILED, watchdog.budget.step_message(seconds)
     return solution
 
+
+def checked_solution(solution: Any, qp: QPSnapshot) -> Solution:
+    """``solution`` if it is a well-formed answer to ``qp``, else a ``failed`` (or, for a
+    non-finite primal, ``diverged``) :class:`Solution` saying what is wrong with it. A primal
+    given as a sequence of numbers is taken as a float vector."""
+    if solution is None:
+        return Solution(None, FAILED, reason="the backend returned None")
+    if not isinstance(solution, Solution):
+        return Solution(None, FAILED, reason=f"the backend returned a {type(solution).__name__}, not a "
+                                             "qpbench Solution")
+    if solution.status not in STATUSES:
+        return Solution(None, FAILED, reason=f"the backend returned the unknown status {solution.status!r} "
+                                             f"(known: {', '.join(STATUSES)})")
+    if not isinstance(solution.reason, str):
+        solution.reason = str(solution.reason)
+    iterations = solution.iterations
+    if iterations is not None:
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+            return Solution(None, FAILED, reason=f"the backend returned the iteration count {iterations!r}, not a "
+                                                 "non-negative integer")
+        solution.iterations = int(iterations)
+    if solution.status != SOLVED:
+        return solution
+    x = solution.x
+    if x is None:
+        return _failed(solution, "the backend returned no primal solution")
+    if not isinstance(x, np.ndarray):
+        try:
+            x = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            return _failed(solution, f"the primal is a {type(solution.x).__name__}, not an array of numbers")
+        solution.x = x
+    if x.dtype.kind not in "fiu":
+        return _failed(solution, f"the primal has dtype {x.dtype}, not a real number type")
+    if x.shape != qp.q.shape:
+        return _failed(solution, f"the primal has shape {x.shape}, expected ({qp.n},)")
+    if x.dtype != np.float64:
+        solution.x = x = x.astype(np.float64)
+    for name, size in (("y_eq", qp.n_eq), ("y_ineq", qp.n_ineq), ("y_box", qp.n)):
+        y = getattr(solution, name)
+        if y is None:
+            continue
+        if not isinstance(y, np.ndarray):
+            try:
+                y = np.asarray(y, dtype=float)
+            except (TypeError, ValueError):
+                return _failed(solution, f"{name} is a {type(y).__name__}, not an array of numbers")
+            setattr(solution, name, y)
+        if y.shape != (size,):
+            return _failed(solution, f"{name} has shape {y.shape}, expected ({size},)")
+    if not all_finite(x):
+        solution.status = DIVERGED
+        bad = int(np.count_nonzero(~np.isfinite(x)))
+        solution.reason = f"the primal has {bad} NaN or inf entr{'y' if bad == 1 else 'ies'}"
+    return solution
+
+
+def _failed(solution: Solution, reason: str) -> Solution:
+    return Solution(None, FAILED, iterations=solution.iterations, reason=reason)

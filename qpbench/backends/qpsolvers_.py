@@ -97,10 +97,21 @@ def _dual(y, constraint) -> np.ndarray | None:
 
 def solver_problem(qp: QPSnapshot, solver: str) -> qpsolvers.Problem:
     """``qp`` as a :class:`qpsolvers.Problem` with its matrices in the format ``solver`` takes:
-    dense arrays for a dense-only solver, CSC matrices otherwise."""
+    dense arrays for a dense-only solver, CSC matrices otherwise. Every array is a private,
+    writable copy: the snapshot's are read-only, and some solvers (DAQP, quadprog) take only
+    writable buffers (and may write into them)."""
     dense_only = solver in qpsolvers.dense_solvers and solver not in qpsolvers.sparse_solvers
-    convert = dense if dense_only else csc
-    return qpsolvers.Problem(convert(qp.P), qp.q, convert(qp.G), qp.h, convert(qp.A), qp.b, qp.lb, qp.ub)
+
+    def matrix(M):
+        if M is None:
+            return None
+        return dense(M, copy=True) if dense_only else csc(M).copy()
+
+    def vector(v):
+        return None if v is None else np.array(v, dtype=float)
+
+    return qpsolvers.Problem(matrix(qp.P), vector(qp.q), matrix(qp.G), vector(qp.h), matrix(qp.A), vector(qp.b),
+                             vector(qp.lb), vector(qp.ub))
 
 
 def installed_solvers() -> list[str]:

@@ -1,0 +1,115 @@
+"""Hostile qpbench backends: each misbehaves in one way a real solver or plugin can.
+
+The test suite puts this folder on ``PYTHONPATH`` (its ``.dist-info`` registers the entry
+points), so that ``qpbench run --solvers hostile-...`` finds them as it finds any plugin. Each
+backend solves like ``exact`` except where it misbehaves, at ``at_step`` (setting, default 3).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import time
+
+import numpy as np
+
+from qpbench.backends import Backend, Capabilities, Solution, create_backend
+
+
+class _Hostile(Backend):
+    capabilities = Capabilities()
+    DEFAULTS = {"at_step": 3}
+
+    def __init__(self, **settings):
+        super().__init__(**settings)
+        self._exact = create_backend("exact")
+
+    def honest(self, qp) -> Solution:
+        return self._exact.solve(qp, self._exact.prepare(qp))
+
+    def solve(self, qp, prepared=None):
+        if qp.step == self.settings["at_step"]:
+            return self.misbehave(qp)
+        return self.honest(qp)
+
+    def misbehave(self, qp):
+        raise NotImplementedError
+
+
+class Aborts(_Hostile):
+    """``os.abort()``: the native crash of a solver (SIGABRT)."""
+
+    name = "hostile-abort"
+
+    def misbehave(self, qp):
+        os.abort()
+
+
+class NativeHang(_Hostile):
+    """A native call that does not return for an hour and that no signal reaches (libc ``sleep``
+    with the signals blocked, as native code that masks them): only killing the process ends it."""
+
+    name = "hostile-native-hang"
+
+    def misbehave(self, qp):
+        signal.pthread_sigmask(signal.SIG_BLOCK, set(signal.Signals) - {signal.SIGKILL, signal.SIGSTOP})
+        ctypes.CDLL(None).sleep(3600)
+        return self.honest(qp)
+
+
+class Sleeps(_Hostile):
+    """A Python-level hang (``time.sleep`` for an hour)."""
+
+    name = "hostile-sleep"
+
+    def misbehave(self, qp):
+        time.sleep(3600)
+        return self.honest(qp)
+
+
+class Exits(_Hostile):
+    """``sys.exit`` from inside a solve."""
+
+    name = "hostile-exit"
+
+    def misbehave(self, qp):
+        raise SystemExit(4)
+
+
+class WritesQ(_Hostile):
+    """Makes the QP's ``q`` and ``b`` writable again and changes them at every step, then solves
+    the changed QP (which, unchecked, would make its answer look exact)."""
+
+    name = "hostile-writes-q"
+
+    def solve(self, qp, prepared=None):
+        for array in (qp.q, qp.b):
+            array.flags.writeable = True
+            array *= 1.5
+        return self.honest(qp)
+
+
+class NativeWriteP(_Hostile):
+    """Writes into the memory of ``P`` through ctypes, around numpy's read-only flag, as native
+    code that scales its input in place would (at every step from ``at_step`` on)."""
+
+    name = "hostile-native-write"
+
+    def solve(self, qp, prepared=None):
+        if qp.step >= self.settings["at_step"]:
+            P = qp.P
+            scaled = np.ascontiguousarray(P) * 2.0
+            ctypes.memmove(P.ctypes.data, scaled.ctypes.data, scaled.nbytes)
+        return self.honest(qp)
+
+
+class MostlyFails(_Hostile):
+    """Fails 94 % of the steps (solves one in seventeen, exactly)."""
+
+    name = "hostile-mostly-fails"
+
+    def solve(self, qp, prepared=None):
+        if qp.step % 17:
+            return Solution(None, "failed", reason="gave up")
+        return self.honest(qp)
