@@ -154,6 +154,11 @@ def render(out_dir: str | Path) -> Path:
     meta = json.loads(meta_path.read_text())
     summary, steps = _read(out_dir, "summary.csv"), _read(out_dir, "steps.parquet")
     table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
+    pairs = (("summary.csv", "steps.parquet", steps), ("open_loop.csv", "open_loop.parquet", replays))
+    for table_name, records, got in pairs:
+        if got is None and (out_dir / table_name).is_file():  # a pruned reference report (qpbench.reference)
+            raise FileNotFoundError(f"{out_dir}: {records} is not here ({table_name} is), and the figures are "
+                                    f"drawn from it; regenerate the run (the command is in {out_dir / 'report.md'})")
     theory = pd.read_csv(out_dir / "theory.csv", converters={"note": str}) if (out_dir / "theory.csv").is_file() else None
     figures_dir = out_dir / "figures"
     figures: list[tuple[str, str]] = []

@@ -1,0 +1,80 @@
+"""The committed reference reports are lean and consistent: each report.md links only to files
+that are in the tree, the step records and per-solver figure sets are left out
+(:mod:`qpbench.reference`), and re-rendering a pruned report says what is missing."""
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from qpbench.cli import main
+from qpbench.reference import NOTE_HEADING, headline_figures, prune
+from qpbench.sweep import load_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+REPORTS = ROOT / "reports"
+LINK = re.compile(r"\]\((?P<target>[^)#\s]+)\)")
+
+
+def _tracked(folder: Path) -> list[Path] | None:
+    """The files of ``folder`` under version control (None outside a git checkout)."""
+    if shutil.which("git") is None:
+        return None
+    listing = subprocess.run(["git", "ls-files", "-z", str(folder)], cwd=ROOT, capture_output=True)
+    if listing.returncode != 0:
+        return None
+    return [ROOT / name for name in listing.stdout.decode().split("\0") if name]
+
+
+def _links(report: Path) -> list[str]:
+    return [m["target"] for m in LINK.finditer(report.read_text()) if "://" not in m["target"]]
+
+
+@pytest.mark.skipif(not REPORTS.is_dir(), reason="no reports/ folder (not a source checkout)")
+def test_committed_reports_link_only_committed_files():
+    tracked = _tracked(REPORTS)
+    if tracked is None:
+        pytest.skip("not a git checkout")
+    tracked_set = set(tracked)
+    reports = [p for p in tracked if p.name == "report.md"]
+    assert len(reports) >= 6
+    for report in reports:
+        for target in _links(report):
+            assert (report.parent / target).resolve() in tracked_set, f"{report}: links {target}, not committed"
+    assert not [p for p in tracked if p.suffix == ".parquet"], "step records are not committed"
+    assert not [p for p in tracked if p.suffix == ".toml"], "inputs (sweep files) live outside reports/"
+    size = sum(p.stat().st_size for p in tracked)
+    assert size < 3_000_000, f"reports/ holds {size / 1e6:.1f} MB; keep it under 3 MB"
+
+
+def test_sweep_file_lives_in_sweeps():
+    sweep = load_sweep(ROOT / "sweeps" / "paper-tasks.toml")
+    assert len(sweep.cells) == 3 * 2 * 2
+
+
+def test_prune_keeps_the_headline_and_report_says_what_is_missing(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "pentagram", "--solvers", "exact,osqp", "--out", str(out), "--quiet", "--no-cache",
+                 "--set", "time.duration=0.05"]) == 0
+    figures = {p.name for p in (out / "figures").iterdir()}
+    assert {"fig3_osqp.png", "fig4_osqp.png", "fig3_exact.png"} <= figures
+    before = set(_links(out / "report.md"))
+    removed = prune(out, command="qpbench run pentagram --solvers exact,osqp")
+    assert {p.name for p in removed} == {"steps.parquet", "open_loop.parquet", "fig3_osqp.png", "fig4_osqp.png"}
+    kept = headline_figures(out)
+    assert kept == {"fig3_exact.png", "fig4_exact.png", "runtime_closed_loop.png", "runtime_open_loop.png",
+                    "accuracy_runtime.png"}
+    text = (out / "report.md").read_text()
+    links = set(_links(out / "report.md"))
+    assert links == before - {"figures/fig3_osqp.png", "figures/fig4_osqp.png"}
+    assert all((out / target).is_file() for target in links)
+    assert NOTE_HEADING in text and "`qpbench run pentagram --solvers exact,osqp`" in text
+    assert "| osqp |" in text  # the tables keep every solver
+    assert prune(out) == [] and (out / "report.md").read_text() == text  # idempotent
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "steps.parquet is not here" in err and "Traceback" not in err
+    assert (out / "report.md").read_text() == text  # the committed form is left as it was
