@@ -110,8 +110,11 @@ def _rewrite(text: str, kept: set[str], removed: list[str], command: str | None)
         matches = [m for name in figures if (m := PAPER_FIGURE.match(name))]
         kinds = sorted({name.split("_", 1)[0] for name in figures})
         solvers = sorted({m["solver"] for m in matches})
-        parts.append("the figures " + ", ".join(f"`figures/{kind}_*.png`" for kind in kinds)
-                     + (" of " + ", ".join(solvers) if len(matches) == len(figures) else ""))
+        parts.append(
+            "the figures "
+            + ", ".join(f"`figures/{kind}_*.png`" for kind in kinds)
+            + (" of " + ", ".join(solvers) if len(matches) == len(figures) else "")
+        )
     note = [
         NOTE_HEADING,
         "",

@@ -56,16 +56,36 @@ def test_sweep_file_lives_in_sweeps():
 
 def test_prune_keeps_the_headline_and_report_says_what_is_missing(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["run", "pentagram", "--solvers", "exact,osqp", "--out", str(out), "--quiet", "--no-cache",
-                 "--set", "time.duration=0.05"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "pentagram",
+                "--solvers",
+                "exact,osqp",
+                "--out",
+                str(out),
+                "--quiet",
+                "--no-cache",
+                "--set",
+                "time.duration=0.05",
+            ]
+        )
+        == 0
+    )
     figures = {p.name for p in (out / "figures").iterdir()}
     assert {"fig3_osqp.png", "fig4_osqp.png", "fig3_exact.png"} <= figures
     before = set(_links(out / "report.md"))
     removed = prune(out, command="qpbench run pentagram --solvers exact,osqp")
     assert {p.name for p in removed} == {"steps.parquet", "open_loop.parquet", "fig3_osqp.png", "fig4_osqp.png"}
     kept = headline_figures(out)
-    assert kept == {"fig3_exact.png", "fig4_exact.png", "runtime_closed_loop.png", "runtime_open_loop.png",
-                    "accuracy_runtime.png"}
+    assert kept == {
+        "fig3_exact.png",
+        "fig4_exact.png",
+        "runtime_closed_loop.png",
+        "runtime_open_loop.png",
+        "accuracy_runtime.png",
+    }
     text = (out / "report.md").read_text()
     links = set(_links(out / "report.md"))
     assert links == before - {"figures/fig3_osqp.png", "figures/fig4_osqp.png"}
