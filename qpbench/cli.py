@@ -1,4 +1,5 @@
-"""The ``qpbench`` command line: ``run``, ``export``, ``robustness``, ``sweep``, ``report``, ``list``."""
+"""The ``qpbench`` command line: ``run``, ``export``, ``robustness``, ``sweep``, ``report``, ``list``,
+``conformance`` (defined in :mod:`qpbench.testing.runner`)."""
 
 from __future__ import annotations
 
@@ -299,6 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     lst = sub.add_parser("list", help="list the built-in problems, backends and solver configurations")
     lst.set_defaults(func=cmd_list)
+
+    from .testing.runner import add_parser as add_conformance_parser  # qpbench conformance BACKEND
+
+    add_conformance_parser(sub)
     return parser
 
 

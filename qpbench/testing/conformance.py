@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -52,53 +53,123 @@ def _scale(v: np.ndarray) -> float:
     return max(1.0, float(np.max(np.abs(v)))) if v.size else 1.0
 
 
-def _check_solution(sol, qp: QPSnapshot, x_ref, y_ref, tol: float, dual_factor: float, where: str) -> None:
-    assert sol.status == SOLVED, f"{where}: status {sol.status}: {sol.reason}"
+@dataclass(frozen=True)
+class StepFailure:
+    """One step that misses the checks: its step number, its worst relative error (``inf`` when
+    the solver did not return a solved status) and the message that says what missed."""
+
+    step: int
+    error: float
+    message: str
+
+
+@dataclass(frozen=True)
+class SequenceCheck:
+    """The outcome of a check over the steps of a recorded sequence."""
+
+    backend: str
+    problem: str
+    checked: int
+    failures: tuple[StepFailure, ...]
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures
+
+    def summary(self) -> str:
+        """``passed (K steps)``, or ``N of K steps fail, worst at step k (error e)``."""
+        if self.passed:
+            return f"passed ({self.checked} steps)"
+        worst = max(self.failures, key=lambda f: f.error)
+        return (f"{len(self.failures)} of {self.checked} steps fail, worst at step {worst.step} "
+                f"(error {worst.error:.3g}): {worst.message}")
+
+
+def _step_failure(sol, qp: QPSnapshot, x_ref, y_ref, tol: float, dual_factor: float, where: str) -> StepFailure | None:
+    """The step's failure, if it has one: a status other than solved, or a relative error
+    (primal, equality residual, dual over ``dual_factor``) above ``tol``. The error reported is
+    the largest of those relative errors."""
+    if sol.status != SOLVED:
+        return StepFailure(qp.step, math.inf, f"{where}: status {sol.status}: {sol.reason}")
+    misses, worst = [], 0.0
     err = float(np.max(np.abs(sol.x - x_ref)))
-    assert err <= tol * _scale(x_ref), f"{where}: primal error {err:.3g} > {tol:g} x {_scale(x_ref):.3g}"
+    worst = max(worst, err / _scale(x_ref))
+    if err > tol * _scale(x_ref):
+        misses.append(f"primal error {err:.3g} > {tol:g} x {_scale(x_ref):.3g}")
     if qp.A is not None:
         res = qp.equality_residual(sol.x)
-        assert res <= tol * _scale(qp.b), f"{where}: equality residual {res:.3g} > {tol:g} x {_scale(qp.b):.3g}"
+        worst = max(worst, res / _scale(qp.b))
+        if res > tol * _scale(qp.b):
+            misses.append(f"equality residual {res:.3g} > {tol:g} x {_scale(qp.b):.3g}")
         if sol.y_eq is not None:
             derr = float(np.max(np.abs(sol.y_eq - y_ref)))
             bound = dual_factor * tol * _scale(y_ref)
-            assert derr <= bound, f"{where}: dual error {derr:.3g} > {bound:.3g}"
+            worst = max(worst, derr / (dual_factor * _scale(y_ref)))
+            if derr > bound:
+                misses.append(f"dual error {derr:.3g} > {bound:.3g}")
+    return StepFailure(qp.step, worst, f"{where}: " + "; ".join(misses)) if misses else None
 
 
-def check_cold_solves(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances, every: int = 25) -> None:
-    """A fresh backend per QP (set up on it, then solved) agrees with the exact solution."""
+def cold_solves(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances, every: int = 25) -> SequenceCheck:
+    """A fresh backend per QP (set up on it, then solved), every ``every``-th step, against the
+    exact solution. Raises :class:`NotApplicable` for a dynamic backend."""
     probe = factory()
     if probe.capabilities.dynamic:
         raise NotApplicable(f"{probe.name} is dynamic: it has no one-shot solve to check")
-    for k in range(0, len(sequence), every):
+    failures = []
+    steps = range(0, len(sequence), every)
+    for k in steps:
         qp = sequence.qps[k]
         backend, sol = _single(factory, qp, sequence.period)
-        _check_solution(sol, qp, sequence.x[k], sequence.y[k], tol.primal, tol.dual_factor,
-                        f"{backend.name} on {sequence.problem} step {qp.step} (cold)")
+        failure = _step_failure(sol, qp, sequence.x[k], sequence.y[k], tol.primal, tol.dual_factor,
+                                f"{backend.name} on {sequence.problem} step {qp.step} (cold)")
+        if failure is not None:
+            failures.append(failure)
+    return SequenceCheck(probe.name, sequence.problem, len(steps), tuple(failures))
 
 
-def check_along_sequence(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances) -> None:
+def along_sequence(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances) -> SequenceCheck:
     """One backend fed the whole sequence in order (warm-started, or dynamic, as its settings
-    say) agrees at every step (after the transient, for dynamic backends)."""
+    say) against the exact solution at every step (after the transient, for dynamic backends,
+    with the bound they declare). Raises :class:`NotApplicable` for a dynamic backend that
+    declares no bound."""
     backend = factory()
-    result = replay(backend, sequence)
     dynamic = backend.capabilities.dynamic
-    bound = tol.primal
-    start = 0
+    bound, start = tol.primal, 0
     if dynamic:
         bound = backend.conformance_tolerance()
         if bound is None:
             raise NotApplicable(f"{backend.name} declares no accuracy bound for time-varying QPs")
         start = tol.transient_steps
+    result = replay(backend, sequence)
+    failures = []
     for k in range(start, len(sequence)):
         sol, qp = result.solutions[k], sequence.qps[k]
         where = f"{backend.name} on {sequence.problem} step {qp.step} (sequence)"
         if dynamic:
-            assert sol.status == SOLVED, f"{where}: status {sol.status}: {sol.reason}"
-            err = result.primal_error_rel[k]
-            assert err <= bound, f"{where}: relative primal error {err:.3g} > {bound:g}"
+            err = float(result.primal_error_rel[k])
+            if sol.status != SOLVED:
+                failures.append(StepFailure(qp.step, math.inf, f"{where}: status {sol.status}: {sol.reason}"))
+            elif not err <= bound:
+                failures.append(StepFailure(qp.step, err, f"{where}: relative primal error {err:.3g} > {bound:g}"))
         else:
-            _check_solution(sol, qp, sequence.x[k], sequence.y[k], tol.primal, tol.dual_factor, where)
+            failure = _step_failure(sol, qp, sequence.x[k], sequence.y[k], tol.primal, tol.dual_factor, where)
+            if failure is not None:
+                failures.append(failure)
+    return SequenceCheck(backend.name, sequence.problem, len(sequence) - start, tuple(failures))
+
+
+def check_cold_solves(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances, every: int = 25) -> None:
+    """A fresh backend per QP (set up on it, then solved) agrees with the exact solution."""
+    outcome = cold_solves(factory, sequence, tol, every)
+    assert outcome.passed, outcome.failures[0].message
+
+
+def check_along_sequence(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances) -> None:
+    """One backend fed the whole sequence in order (warm-started, or dynamic, as its settings
+    say) agrees at every step (after the transient, for dynamic backends)."""
+    outcome = along_sequence(factory, sequence, tol)
+    assert outcome.passed, outcome.failures[0].message
 
 
 def _single(factory: BackendFactory, qp: QPSnapshot, period: float = 0.001):
