@@ -3,6 +3,8 @@ figures it measured (nothing here asserts a time)."""
 
 import json
 
+import pytest
+
 from qpbench.bench import kinematics_comparison, render_bench, run_bench, targets
 
 
@@ -39,6 +41,7 @@ def test_kinematics_comparison_measures_both_ways():
     assert row["arms"] == 4 and row["team_median_us"] > 0 and row["per_arm_loop_median_us"] > 0
 
 
+@pytest.mark.slow  # a quick bench still rolls the 20 s pentagram out twice and times every backend
 def test_quick_bench_writes_its_tables(tmp_path):
     results = run_bench(tmp_path / "bench", quick=True)
     text = (tmp_path / "bench.md").read_text()

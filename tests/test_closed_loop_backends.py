@@ -11,6 +11,12 @@ from qpbench.solver_config import load_solver_config
 from qpbench.testing.conformance import recorded_sequence
 
 ENTRIES = load_solver_config("high-accuracy", "pentagram")
+SHORT = 2.5  # s: the default run's horizon, past the 2 s after which the claim is made
+ENTRY_PARAMS = [
+    pytest.param(e, marks=pytest.mark.xfail(strict=True, reason="GNN lags the moving solution (see "
+                                            "test_conformance.py): the arms leave the path"))
+    if e.backend == "gnn" else e for e in ENTRIES
+]
 
 
 @pytest.fixture(scope="module")
@@ -19,19 +25,31 @@ def pentagram():
     return problem, problem.instantiate()
 
 
-@pytest.mark.parametrize(
-    "entry",
-    [pytest.param(e, marks=pytest.mark.xfail(strict=True, reason="GNN lags the moving solution (see "
-                                             "test_conformance.py): the arms leave the path"))
-     if e.backend == "gnn" else e for e in ENTRIES],
-    ids=[e.label for e in ENTRIES],
-)
-def test_every_backend_tracks_the_pentagram(pentagram, entry):
-    """Tracking error below 1e-4 m for every arm after the first 2 s, the full 20 s."""
-    problem, instance = pentagram
+@pytest.fixture(scope="module")
+def pentagram_short():
+    problem = load_problem("pentagram", [f"time.duration={SHORT}"])
+    return problem, problem.instantiate()
+
+
+def _tracks(problem, instance, entry):
     run = rollout(problem, entry.create(), instance=instance)
     assert run.completed, f"{entry.label}: {run.status} at step {run.failed_step}: {run.reason}"
+    assert len(run.t) == problem.steps + 1
     assert run.tracking_error[run.t >= 2.0].max() < 1e-4
+
+
+@pytest.mark.parametrize("entry", ENTRY_PARAMS, ids=[e.label for e in ENTRIES])
+def test_every_backend_tracks_the_pentagram(pentagram_short, entry):
+    """Tracking error below 1e-4 m for every arm after the first 2 s, on the first 2.5 s (the
+    full 20 s run is test_every_backend_tracks_the_whole_pentagram, marked slow)."""
+    _tracks(*pentagram_short, entry)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("entry", ENTRY_PARAMS, ids=[e.label for e in ENTRIES])
+def test_every_backend_tracks_the_whole_pentagram(pentagram, entry):
+    """Tracking error below 1e-4 m for every arm after the first 2 s, the full 20 s."""
+    _tracks(*pentagram, entry)
 
 
 @pytest.mark.parametrize("warm,cold", [("osqp", "osqp-cold"), ("proxsuite", "proxsuite-cold")])

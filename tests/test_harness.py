@@ -63,10 +63,13 @@ def test_reference_sequence_cache_is_keyed_by_hash_and_exact(tmp_path):
     assert len(list((tmp_path / "sequences").glob("*.npz"))) == 2
 
 
-@pytest.fixture(scope="module")
-def noisy_pentagram():
-    """ntznn and znn on the paper's noisy pentagram, and their noise-free twins (20 s each)."""
-    problem = load_problem("pentagram-noisy")
+@pytest.fixture(scope="module", params=[pytest.param(4.0, id="4s"),
+                                        pytest.param(None, id="20s", marks=pytest.mark.slow)])
+def noisy_pentagram(request):
+    """ntznn and znn on the paper's noisy pentagram, and their noise-free twins: the first 4 s
+    in the default run (past the 2 s the tracking claims start at; the theory's steady residuals
+    are measured over the last second), the full 20 s under ``-m slow``."""
+    problem = load_problem("pentagram-noisy", [] if request.param is None else [f"time.duration={request.param}"])
     instance = problem.instantiate()
     out = {}
     for name in ("ntznn", "znn"):
