@@ -4,4 +4,6 @@
 plugin (entry point ``pytest11``) that runs them on any registered backend::
 
     pytest --qpbench-backend NAME [--qpbench-backend NAME2 ...] [--qpbench-config FILE.toml]
+
+:mod:`qpbench.testing.runner` runs the same checks without pytest (``qpbench conformance NAME``).
 """
