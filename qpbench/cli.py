@@ -94,10 +94,17 @@ def cmd_run(args) -> int:
                                 "settings": backend.settings, "threads": args.threads}
     summary = write_run(out, problem, rollouts, solvers, args.threads, args.record_every, open_runs, theory,
                         overhead)
-    print(f"problem {problem.name} (hash {problem.hash[:12]}, seed {problem.seed}), {problem.steps + 1} steps")
+    ran = []
+    if rollouts:
+        ran.append(f"closed loop {problem.steps + 1} steps")
+    if open_runs:
+        ran.append(f"open loop {len(open_runs[0].result.status)} steps")
+    print(f"problem {problem.name} (hash {problem.hash[:12]}, seed {problem.seed}), {', '.join(ran) or 'no steps'}")
     if rollouts:
         print("closed loop:")
         print(summary[SUMMARY_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+        for warning in dict.fromkeys(w for w in summary["warnings"] if w):
+            print(f"qpbench: warning: {warning}", file=sys.stderr)
     if open_runs:
         import pandas as pd
 
@@ -234,6 +241,22 @@ def cmd_list(args) -> int:
     return 0
 
 
+def _count(minimum: int, what: str):
+    """An argparse type: an integer >= ``minimum`` (a clear usage error otherwise, exit 2)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be {what} (>= {minimum}), got {value}")
+        return value
+
+    parse.__name__ = what  # argparse names the type in its messages
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qpbench", description="Benchmark solvers of time-varying QPs.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -242,7 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("problem", help="a built-in problem name or a problem file (.toml)")
         p.add_argument("--set", action="append", metavar="KEY=VALUE",
                        help="override a problem field, e.g. --set arms.count=16 (repeatable)")
-        p.add_argument("--threads", type=int, default=1, help="solver and BLAS threads (default 1; recorded)")
+        p.add_argument("--threads", type=_count(1, "a positive integer"), default=1,
+                       help="solver and BLAS threads (default 1; recorded)")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     solvers_help = ("a solver configuration (file or shipped name: default, high-accuracy, low-accuracy, paper) or "
@@ -254,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", help="output directory (default: reports/<problem>/)")
     run.add_argument("--record-every", type=int, default=1, metavar="N",
                      help="keep every N-th step in the .parquet records (default 1: all; summaries use all)")
-    run.add_argument("--steps", type=int, help="open loop: replay steps 0..K of the reference sequence only")
+    run.add_argument("--steps", type=_count(0, "a non-negative integer"), metavar="K",
+                     help="open loop: replay steps 0..K of the reference sequence only")
     run.add_argument("--cache", default=None,
                      help="cache directory of the open loop's reference sequences, keyed by the problem's hash "
                           "(default: $QPBENCH_CACHE or ~/.cache/qpbench)")
@@ -264,7 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact solution)")
     common(export)
     export.add_argument("--out", required=True, help="output directory")
-    export.add_argument("--steps", type=int, help="export steps 0..K only")
+    export.add_argument("--steps", type=_count(0, "a non-negative integer"), metavar="K",
+                        help="export steps 0..K only")
     export.add_argument("--qp-format", choices=["auto", "dense", "sparse"], default="auto",
                         help="QP files: dense (qpsolvers' Problem.save), sparse (CSC arrays), or auto "
                              "(sparse for sparse snapshots; default)")

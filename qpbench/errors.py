@@ -47,3 +47,13 @@ class UnknownBackendError(QPBenchError):
 
 class RobotDescriptionError(QPBenchError):
     """A robot description (DH table or URDF) is malformed or missing."""
+
+
+class BackendSettingError(QPBenchError, TypeError):
+    """A backend setting of the wrong type (``warm_start = "no"``): names the backend, the
+    setting, the value and the type expected."""
+
+
+class RecordFileError(QPBenchError, ValueError):
+    """A file qpbench wrote earlier (a run directory's tables, an export's QP files) is missing,
+    truncated or not what it should be: the message names the file and what to do."""

@@ -29,6 +29,7 @@ import qpsolvers
 import scipy.sparse as sp
 
 from . import __version__
+from .errors import RecordFileError
 from .atomic import write_text, write_with
 from .backends import create_backend
 from .replay import reference_backend
@@ -168,17 +169,63 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
 
 
 def load_manifest(export_dir: str | Path) -> dict[str, Any]:
-    return json.loads((Path(export_dir) / MANIFEST).read_text())
+    """The export's ``manifest.json``; :class:`RecordFileError` naming it when it is missing or
+    not a manifest."""
+    path = Path(export_dir) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RecordFileError(f"{path}: no manifest here; is {export_dir} a directory written by qpbench "
+                              "export?") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RecordFileError(f"{path}: cannot be read as JSON ({exc}); export the sequence again") from None
+    if not isinstance(manifest, dict) or not {"problem", "steps"} <= set(manifest):
+        raise RecordFileError(f"{path}: is not a qpbench export manifest (no 'problem' and 'steps'); export the "
+                              "sequence again")
+    return manifest
+
+
+def _exported_range(export_dir: Path) -> str:
+    """``"steps 0..K"`` of an export, from its manifest, for messages (``"?"`` when unreadable)."""
+    try:
+        count = int(load_manifest(export_dir)["steps"])
+    except (RecordFileError, TypeError, ValueError):
+        return "steps 0..? (the manifest is unreadable)"
+    return f"steps 0..{count - 1}" if count > 0 else "no steps"
 
 
 def load_step(export_dir: str | Path, k: int) -> qpsolvers.Problem:
-    """Step ``k``'s QP (either file format) as a :class:`qpsolvers.Problem`."""
-    return load_qp_file(Path(export_dir) / step_file(k))
+    """Step ``k``'s QP (either file format) as a :class:`qpsolvers.Problem`.
+
+    Raises :class:`RecordFileError` naming the file when it is absent (with the range the export
+    holds) or unreadable (truncated, not a QP file)."""
+    export_dir = Path(export_dir)
+    path = export_dir / step_file(k)
+    if not path.is_file():
+        raise RecordFileError(f"{path}: no such step file; the export {export_dir} holds "
+                              f"{_exported_range(export_dir)}")
+    try:
+        return load_qp_file(path)
+    except RecordFileError:
+        raise
+    except Exception as exc:  # a truncated or foreign file: zipfile, numpy and qpsolvers errors
+        raise RecordFileError(f"{path}: unreadable QP file ({type(exc).__name__}: {exc}); export the sequence "
+                              "again, or rebuild this step from the manifest (qpbench.export.rebuild_step)") from None
 
 
 def load_states(export_dir: str | Path) -> dict[str, np.ndarray]:
-    with np.load(Path(export_dir) / STATES) as data:
-        return {key: data[key] for key in data.files}
+    path = Path(export_dir) / STATES
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            states = {key: data[key] for key in data.files}
+    except FileNotFoundError:
+        raise RecordFileError(f"{path}: no states file; export the sequence again") from None
+    except Exception as exc:  # truncated or foreign file
+        raise RecordFileError(f"{path}: unreadable ({type(exc).__name__}: {exc}); export the sequence again") from None
+    missing = {"step", "t", "q", "qd"} - set(states)
+    if missing:
+        raise RecordFileError(f"{path}: lacks the array(s) {sorted(missing)}; export the sequence again")
+    return states
 
 
 def rebuild_step(export_dir: str | Path, k: int) -> QPSnapshot:
@@ -186,7 +233,12 @@ def rebuild_step(export_dir: str | Path, k: int) -> QPSnapshot:
     manifest = load_manifest(export_dir)
     problem = problem_from_dict(manifest["problem"], f"{export_dir}/{MANIFEST}")
     states = load_states(export_dir)
-    row = int(np.flatnonzero(states["step"] == k)[0])
+    rows = np.flatnonzero(states["step"] == k)
+    if not rows.size:
+        held = (f"steps {int(states['step'].min())}..{int(states['step'].max())}" if states["step"].size
+                else "no steps")
+        raise RecordFileError(f"{export_dir}: step {k} is not in this export, which holds {held}")
+    row = int(rows[0])
     builder = problem.instantiate().builder
     qp, _ = builder.build(float(states["t"][row]), states["q"][row], states["qd"][row], k)
     return qp

@@ -14,6 +14,11 @@ Definitions (``e_i(t) = ||f_i(q_i) - h_i - r_d(t)||`` in m, ``t_0`` the problem'
   (microseconds), timed around the backend's solve alone, leaving out the first
   ``metrics.warmup_steps`` steps; ``setup_time_us`` apart from it.
 - ``iterations_mean``: mean iterations per solved step, for solvers that report them (NaN else).
+- ``warnings``: what the row's numbers should be read with (empty when nothing): a transient
+  ``t_0`` not shorter than the run's duration ``T`` (a run shortened with ``--set
+  time.duration=...`` under a problem's 2 s transient) is clipped to ``T / 2``, so that the
+  after-transient metrics cover the second half of the run instead of being empty (NaN), and
+  the clip is said here.
 """
 
 from __future__ import annotations
@@ -55,8 +60,22 @@ def runtime_stats(times_ns: np.ndarray, warmup: int = 0, prefix: str = "solve_ti
     return stats
 
 
-def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error: float = 1e-3) -> dict[str, Any]:
-    """The summary row of one rollout (see the module docstring for each column)."""
+def clipped_transient(transient: float, duration: float | None) -> tuple[float, str]:
+    """The transient the after-transient metrics use, and the warning when it was clipped: a
+    transient not shorter than the run (``duration``, s) is clipped to half the run."""
+    if duration is None or transient < duration:
+        return transient, ""
+    used = duration / 2
+    return used, (f"metrics.transient = {transient:g} s is not shorter than the run ({duration:g} s): the "
+                  f"after-transient metrics (tracking_error_max, _rms, consensus_error_max) use t >= {used:g} s "
+                  "(the second half of the run); set metrics.transient below time.duration to choose")
+
+
+def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error: float = 1e-3,
+              duration: float | None = None) -> dict[str, Any]:
+    """The summary row of one rollout (see the module docstring for each column); ``duration``
+    (s), the run's planned length, lets a transient longer than the run be clipped."""
+    transient, warning = clipped_transient(transient, duration)
     after = rollout.t >= transient
     errors = rollout.tracking_error[after]
     eps_norm = np.linalg.norm(rollout.eps[after], axis=1) if after.any() else np.array([])
@@ -84,6 +103,7 @@ def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error
     row["iterations_mean"] = _iterations_mean(rollout.iterations[solved_steps])
     row["setup_time_us"] = rollout.setup_time_ns / 1e3
     row["build_time_median_us"] = float(np.median(rollout.build_time_ns) / 1e3) if len(rollout.t) else math.nan
+    row["warnings"] = warning
     return row
 
 

@@ -292,8 +292,8 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         "matrix_format": ck.choice("simulation", "matrix_format", ("auto", "dense", "sparse"), "auto"),
     }
     del sim
-    # A transient as long as the run leaves the after-transient metrics empty (NaN), which a
-    # shortened run (--set time.duration=...) may want; it is not an error.
+    # A transient as long as the run (a run shortened with --set time.duration=...) is not an
+    # error: the metrics clip it to half the run and say so (qpbench.metrics.clipped_transient).
     out["metrics"] = {
         "transient": ck.number("metrics", "transient", 0.0),
         "warmup_steps": ck.integer("metrics", "warmup_steps", 10),

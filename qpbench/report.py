@@ -25,6 +25,7 @@ import pandas as pd
 from . import __version__
 from .atomic import write_text, write_with
 from .environment import machine, package_versions
+from .errors import RecordFileError
 from .figures import (
     accuracy_runtime_figure,
     performance_figure,
@@ -42,6 +43,7 @@ SUMMARY_COLUMNS = [
     "tracking_error_rms", "tracking_error_final", "consensus_error_max", "joint_drift_max",
     "qd_norm_max", "qd_norm_rms", "qdd_norm_max", "qdd_norm_rms", "solve_time_median_us", "solve_time_p95_us",
     "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us", "build_time_median_us", "reason",
+    "warnings",
 ]
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 
@@ -49,7 +51,7 @@ TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
     """One row per rollout, with the columns of :data:`SUMMARY_COLUMNS`."""
     m = problem.resolved["metrics"]
-    rows = [summarize(r, m["transient"], m["warmup_steps"], m["success_error"]) for r in rollouts]
+    rows = [summarize(r, m["transient"], m["warmup_steps"], m["success_error"], problem.duration) for r in rollouts]
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
 
 
@@ -138,30 +140,79 @@ def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers:
     return summary
 
 
+#: The columns (and ``run.json`` keys) :func:`render` reads from each file of a run directory.
+REQUIRED_COLUMNS = {
+    "summary.csv": ("solver", "status", "failed_step", "reason"),
+    "steps.parquet": ("solver", "step", "arm", "t"),
+    "open_loop.csv": ("solver", "solve_time_median_us", "primal_error_rel_median", "rank_accuracy", "rank_runtime"),
+    "open_loop.parquet": ("solver", "step", "status", "solve_time_us"),
+    "theory.csv": ("solver",),
+    "run.json": ("problem", "problem_hash", "seed", "threads", "machine", "packages", "solvers",
+                 "resolved_problem"),
+}
+_REDO = "run the command that wrote this directory again (or delete the file to leave its part out)"
+
+
 def _read(out_dir: Path, name: str):
+    """A table of the run directory (None when absent); :class:`RecordFileError` naming the file
+    when it cannot be read or lacks a column the report needs."""
     path = out_dir / name
     if not path.exists():
         return None
-    return pd.read_parquet(path) if name.endswith(".parquet") else pd.read_csv(path, keep_default_na=True)
+    try:
+        if name.endswith(".parquet"):
+            frame = pd.read_parquet(path)
+        elif name == "theory.csv":
+            frame = pd.read_csv(path, converters={"note": str})
+        else:
+            frame = pd.read_csv(path, keep_default_na=True)
+    except Exception as exc:  # truncated or foreign files: pyarrow, pandas, OS and decoding errors
+        raise RecordFileError(f"{path}: unreadable ({type(exc).__name__}: {str(exc)[:200]}); {_REDO}") from None
+    missing = [c for c in REQUIRED_COLUMNS.get(name, ()) if c not in frame.columns]
+    if missing:
+        raise RecordFileError(f"{path}: lacks the column(s) {missing}; is it a file of a qpbench run? {_REDO}")
+    return frame
 
 
-def render(out_dir: str | Path) -> Path:
-    """Draw the figures and write ``report.md`` from the files of a run directory."""
-    out_dir = Path(out_dir)
+def _read_meta(out_dir: Path) -> dict[str, Any]:
     meta_path = out_dir / "run.json"
     if not meta_path.is_file():
         raise FileNotFoundError(f"{out_dir}: no run.json here; is this the output directory of a qpbench run?")
-    meta = json.loads(meta_path.read_text())
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RecordFileError(f"{meta_path}: cannot be read as JSON ({exc}); {_REDO}") from None
+    missing = [k for k in REQUIRED_COLUMNS["run.json"] if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise RecordFileError(f"{meta_path}: lacks the key(s) {missing}; is it the run.json of a qpbench run? {_REDO}")
+    return meta
+
+
+def render(out_dir: str | Path) -> Path:
+    """Draw the figures and write ``report.md`` from the files of a run directory.
+
+    A file that is unreadable, or whose content does not fit the others (a value of the wrong
+    kind, a solver of the summary without records), is a :class:`RecordFileError` naming the
+    directory and the file."""
+    out_dir = Path(out_dir)
+    meta = _read_meta(out_dir)
     summary, steps = _read(out_dir, "summary.csv"), _read(out_dir, "steps.parquet")
     table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
-    theory = pd.read_csv(out_dir / "theory.csv", converters={"note": str}) if (out_dir / "theory.csv").is_file() else None
+    theory = _read(out_dir, "theory.csv")
     figures_dir = out_dir / "figures"
     figures: list[tuple[str, str]] = []
-    if summary is not None and steps is not None:
-        figures += _closed_loop_figures(meta, summary, steps, figures_dir)
-    if table is not None and replays is not None:
-        figures += _open_loop_figures(meta, table, replays, figures_dir)
-    text = render_markdown(meta, summary, table, theory, figures)
+    stage = "summary.csv with steps.parquet and run.json"
+    try:
+        if summary is not None and steps is not None:
+            figures += _closed_loop_figures(meta, summary, steps, figures_dir)
+        stage = "open_loop.csv with open_loop.parquet and run.json"
+        if table is not None and replays is not None:
+            figures += _open_loop_figures(meta, table, replays, figures_dir)
+        stage = "run.json with the tables"
+        text = render_markdown(meta, summary, table, theory, figures)
+    except (KeyError, ValueError, TypeError, IndexError, AttributeError) as exc:
+        raise RecordFileError(f"{out_dir}: the records do not fit together ({stage}: {type(exc).__name__}: "
+                              f"{str(exc)[:200]}); {_REDO}") from None
     write_text(out_dir / "report.md", text)
     return out_dir / "report.md"
 
@@ -262,6 +313,10 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
                                      "build_time_median_us"]),
             "",
         ]
+        if "warnings" in summary.columns:
+            said = [w for w in dict.fromkeys(summary["warnings"].fillna("").astype(str)) if w]
+            if said:
+                lines += ["### Warnings", "", *(f"- {w}" for w in said), ""]
         failures = summary[summary["status"] != "solved"]
         if len(failures):
             lines += ["### Failures and labels", ""]

@@ -162,6 +162,9 @@ def description_from_table(
         raise RobotDescriptionError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
     home = table.get("home")
     if home is not None:
+        if not isinstance(home, list) or not all(_finite_number(v) for v in home):
+            raise RobotDescriptionError(f"{where}: field 'home' must be a list of finite joint values (rad or m), "
+                                        f"one per joint, got {home!r}")
         home = tuple(float(v) for v in home)
     if "urdf" in table or "urdf_xml" in table:
         if "ee_frame" not in table:
@@ -203,6 +206,11 @@ def description_from_table(
             raise RobotDescriptionError(
                 f"{where}: rows[{k}].joint must be one of {list(JOINT_TYPES)}, got {joint!r}"
             )
+        bad = [key for key in ("a", "alpha", "d", "theta") if key in raw and not _finite_number(raw[key])]
+        if bad:
+            raise RobotDescriptionError(
+                f"{where}: rows[{k}].{bad[0]} must be a finite number (m or rad), got {raw[bad[0]]!r}"
+            )
         try:
             rows.append(
                 DHRow(
@@ -229,6 +237,11 @@ def description_from_table(
             f"{where}: field 'home' has {len(home)} values but the arm has {n_joints} joints"
         )
     return description
+
+
+def _finite_number(value: Any) -> bool:
+    """A TOML number that is neither a boolean nor NaN nor infinite."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
 
 
 def builtin_robot_names() -> list[str]:

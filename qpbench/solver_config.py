@@ -95,17 +95,23 @@ def load_solver_config(name_or_path: str, problem: str | None = None) -> list[So
         if not isinstance(backend, str) or backend.partition(":")[0] not in known_backends:
             raise SolverConfigError(f"{where}: field 'backend': unknown backend {backend!r}; available: "
                                     f"{sorted(known_backends)}")
+        if not isinstance(table.get("settings", {}), dict):
+            raise SolverConfigError(f"{where}: field 'settings' must be a table, got {table['settings']!r}")
         settings = dict(table.get("settings", {}))
         per_problem = table.get("problems", {})
-        if not isinstance(per_problem, dict):
+        if not isinstance(per_problem, dict) or not all(isinstance(v, dict) for v in per_problem.values()):
             raise SolverConfigError(f"{where}: field 'problems' must be a table of per-problem settings")
         if problem is not None and problem in per_problem:
             settings.update(per_problem[problem])
         label = table.get("label", backend)
+        # Labels name the solver in every table and figure file: strings only, so that 7 and "7"
+        # cannot both be given and then collide once written out.
+        if not isinstance(label, str) or not label.strip():
+            raise SolverConfigError(f"{where}: field 'label' must be a non-empty string, got {label!r}")
         if label in labels:
             raise SolverConfigError(f"{where}: label {label!r} is used twice; give each solver its own label")
         labels.add(label)
-        entry = SolverEntry(str(label), backend, settings)
+        entry = SolverEntry(label, backend, settings)
         try:
             entry.create()
         except (UnknownBackendError, ValueError, TypeError) as exc:
@@ -121,6 +127,13 @@ def resolve_solvers(spec: str, problem: str | None = None) -> list[SolverEntry]:
     names = [n.strip() for n in spec.split(",") if n.strip()]
     if not names:
         raise SolverConfigError("--solvers names no solver")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise SolverConfigError(
+            f"--solvers lists {', '.join(map(repr, twice))} more than once; each solver is reported under its "
+            "name, so name each once (to compare one backend under several settings, write a solver file "
+            "with a label per entry)"
+        )
     entries = []
     for name in names:
         entry = SolverEntry(name, name, {})

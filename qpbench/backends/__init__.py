@@ -39,7 +39,15 @@ def backend_class(name: str) -> type[Backend]:
     """The class registered under ``name``; raises :class:`UnknownBackendError` listing the known."""
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         if ep.name == name:
-            return ep.load()
+            try:
+                return ep.load()
+            except Exception as exc:  # a broken plugin is named, not a traceback
+                dist = ep.dist.name if ep.dist is not None else "an unknown distribution"
+                raise UnknownBackendError(
+                    f"backend {name!r} (entry point {ep.name} = {ep.value!r} of the distribution {dist!r}, "
+                    f"group {ENTRY_POINT_GROUP!r}) fails to import: {type(exc).__name__}: {exc}; reinstall "
+                    f"or fix {dist}, or leave {name!r} out of --solvers"
+                ) from None
     known = ", ".join(sorted(available_backends())) or "(none: is qpbench installed?)"
     raise UnknownBackendError(f"unknown solver {name!r}; available backends: {known}")
 

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..errors import UnknownBackendError
+from ..errors import BackendSettingError, UnknownBackendError
 from ..qp import QPSnapshot, all_finite
 
 #: Statuses a solution may carry.
@@ -98,13 +98,34 @@ class Backend(ABC):
                 f"backend {self.name!r}: unknown setting(s) {unknown}; known settings: "
                 f"{sorted(known) if known else 'none'}"
             )
+        defaults = self.setting_defaults()
+        for key, value in settings.items():
+            expected = self.SETTING_TYPES.get(key)
+            if expected is None and key in defaults:
+                expected = setting_types(defaults[key])
+            if expected is not None and not _has_type(value, expected):
+                raise BackendSettingError(
+                    f"backend {self.name!r}: setting {key!r} = {value!r} ({type(value).__name__}) must be "
+                    f"{_type_names(expected)} (its default is {defaults.get(key)!r})"
+                )
         self.settings: dict[str, Any] = {**self.DEFAULTS, **settings}
         self.dims: Dimensions | None = None
+
+    #: Accepted types of settings whose type is not that of their default (a setting that takes
+    #: a name or a table, a default of None); ``type(None)`` admits None.
+    SETTING_TYPES: ClassVar[dict[str, tuple[type, ...]]] = {}
 
     @classmethod
     def known_settings(cls) -> set[str]:
         """Names of the settings this backend accepts."""
         return set(cls.DEFAULTS)
+
+    @classmethod
+    def setting_defaults(cls) -> dict[str, Any]:
+        """Default value of each setting whose type is checked (:meth:`__init__` accepts for a
+        setting only the type of its default, :func:`setting_types`); a solver's own options may
+        be added by overriding this. Default: :attr:`DEFAULTS`."""
+        return dict(cls.DEFAULTS)
 
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         """Prepare for QPs of these dimensions; ``qp`` is the first one (called once per run,
@@ -131,6 +152,38 @@ class Backend(ABC):
         from .. import __version__
 
         return __version__
+
+
+def setting_types(default: Any) -> tuple[type, ...] | None:
+    """The types a setting with this default accepts: a bool only from a bool (``"no"`` is not
+    false), an int from an int, a float from an int or a float, a str from a str, a table from
+    a dict, a list from a list; None when the default says nothing (None)."""
+    if default is None:
+        return None
+    if isinstance(default, bool):
+        return (bool,)
+    if isinstance(default, int):
+        return (int,)
+    if isinstance(default, float):
+        return (int, float)
+    if isinstance(default, (list, tuple)):
+        return (list, tuple)
+    return (type(default),)
+
+
+def _has_type(value: Any, expected: tuple[type, ...]) -> bool:
+    if isinstance(value, bool) and bool not in expected:
+        return False  # True is an int to Python, not to a settings file
+    return isinstance(value, expected)
+
+
+def _type_names(expected: tuple[type, ...]) -> str:
+    names = {bool: "a boolean (true or false)", int: "an integer", float: "a number", str: "a string",
+             dict: "a table", list: "a list", tuple: "a list", type(None): "none"}
+    unique = [names.get(t, t.__name__) for t in expected if t is not tuple or list not in expected]
+    if int in expected and float in expected:
+        unique = [n for n in unique if n != "an integer"]
+    return " or ".join(dict.fromkeys(unique))
 
 
 class SetupOnce(Backend):

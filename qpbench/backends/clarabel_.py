@@ -83,6 +83,12 @@ class ClarabelBackend(SetupOnce):
     def known_settings(cls) -> set[str]:
         return set(cls.DEFAULTS) | _setting_names()
 
+    @classmethod
+    def setting_defaults(cls) -> dict[str, Any]:
+        """Clarabel's own defaults (``DefaultSettings``), for the type check of the settings."""
+        native = clarabel.DefaultSettings()
+        return {**{k: getattr(native, k) for k in _setting_names()}, **cls.DEFAULTS}
+
     def version(self) -> str:
         return f"clarabel {clarabel.__version__}"
 

@@ -107,9 +107,15 @@ class _Dynamic(Backend):
     #: the settings that are the model's gains, in the order :func:`_bracket` takes them
     _GAINS: tuple[str, ...] = ()
 
+    SETTING_TYPES = {"activation": (str, dict), "period": (int, float, type(None))}
+
     @classmethod
     def known_settings(cls) -> set[str]:
         return set(cls.DEFAULTS) | set(cls.COMMON)
+
+    @classmethod
+    def setting_defaults(cls) -> dict[str, Any]:
+        return {**cls.COMMON, **cls.DEFAULTS}
 
     def version(self) -> str:
         from .. import __version__

@@ -42,6 +42,22 @@ class OSQPBackend(SetupOnce):
     def known_settings(cls) -> set[str]:
         return set(cls.DEFAULTS) | (_osqp_setting_names() - {"warm_starting"})
 
+    @classmethod
+    def setting_defaults(cls) -> dict[str, Any]:
+        """OSQP's own defaults (``osqp_set_default_settings``; its C flags read as booleans),
+        the numbers and flags among them, for the type check of the settings."""
+        native = osqp.ext_builtin.OSQPSettings()
+        osqp.ext_builtin.osqp_set_default_settings(native)
+        flags = {"verbose", "polishing", "adaptive_rho", "rho_is_vec", "scaled_termination", "check_dualgap"}
+        defaults = {}
+        for key in _osqp_setting_names():
+            value = getattr(native, key)
+            if key in flags:
+                defaults[key] = bool(value)
+            elif type(value) in (int, float):
+                defaults[key] = value
+        return {**defaults, **cls.DEFAULTS}
+
     def version(self) -> str:
         return f"osqp {osqp.__version__}"
 

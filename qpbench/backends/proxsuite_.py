@@ -53,6 +53,14 @@ class _ProxQPBackend(SetupOnce):
     def known_settings(cls) -> set[str]:
         return set(cls.DEFAULTS) | _setting_names()
 
+    @classmethod
+    def setting_defaults(cls) -> dict[str, Any]:
+        """ProxQP's own defaults (its numbers and flags; enumerations unchecked), for the type
+        check of the settings."""
+        native = _proxqp.dense.QP(1, 0, 0).settings
+        values = {k: getattr(native, k) for k in _setting_names()}
+        return {**{k: v for k, v in values.items() if type(v) in (bool, int, float, str)}, **cls.DEFAULTS}
+
     def version(self) -> str:
         return f"proxsuite {proxsuite.__version__}"
 

@@ -90,9 +90,13 @@ class QPSolversBackend(Backend):
 
 
 def _dual(y, constraint) -> np.ndarray | None:
-    """A dual vector, or None when its constraint is absent (``constraint is None``; qpsolvers
-    gives empty arrays for those)."""
-    return y if constraint is not None and y is not None and y.size else None
+    """A dual vector as a float array, or None when its constraint is absent (``constraint is
+    None``; qpsolvers gives empty arrays for those). Some solvers' duals come as lists
+    (qpsolvers' Clarabel interface), hence the conversion."""
+    if constraint is None or y is None:
+        return None
+    y = np.asarray(y, dtype=float).ravel()
+    return y if y.size else None
 
 
 def solver_problem(qp: QPSnapshot, solver: str) -> qpsolvers.Problem:
