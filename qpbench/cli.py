@@ -15,6 +15,7 @@ from .export import export_sequence
 from .harness import closed_loop, open_loop, timer_overhead_ns
 from .problem import Problem, builtin_problem_names, load_problem
 from .report import render, write_run
+from .resources import check_run_memory
 from .solver_config import resolve_solvers, shipped_configs
 
 SUMMARY_PRINT = ["solver", "status", "tracking_error_max", "tracking_error_final", "joint_drift_max",
@@ -60,6 +61,8 @@ def cmd_run(args) -> int:
         raise QPBenchError(f"--record-every must be a positive integer, got {args.record_every}")
     problem = _load(args)
     entries = resolve_solvers(args.solvers, problem.name)  # unknown names fail before any work
+    check_run_memory(problem, len(entries), args.record_every, args.mode != "open-loop", args.mode != "closed-loop",
+                     args.steps)  # refuses, with the way out, a run that would not fit in memory
     out = Path(args.out) if args.out else Path("reports") / problem.name
     instance = problem.instantiate()
     show = not args.quiet

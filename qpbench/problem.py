@@ -23,9 +23,11 @@ import numpy as np
 from .errors import ProblemFileError, RobotDescriptionError, TopologyError
 from .kinematics import Arm, placement
 from .paths import PATH_KINDS, Path, path_from_spec
+from .resources import RunSize, check_problem_memory, graph_edges
 from .robot import RobotDescription, builtin_robot_names, description_from_table, load_builtin_robot
 from .scheme import Gains, SchemeBuilder
-from .topology import GRAPHS, Topology, from_edges, random_geometric
+from .topology import GRAPHS, SPARSE_GRAPHS, Topology, from_edges, random_geometric, sparse_from_edges, \
+    sparse_random_geometric
 
 SECTIONS: dict[str, set[str]] = {
     "time": {"duration", "period"},
@@ -204,7 +206,7 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     else:
         ck.fail("arms.robot", "is required: a robot name or a list of names, one per arm")
     robots: dict[str, RobotDescription] = {}
-    for rname in robot_names:
+    for rname in dict.fromkeys(robot_names):  # each robot once, not once per arm
         if rname in local_robots:
             robots[rname] = local_robots[rname]
         elif rname in builtin_robot_names():
@@ -212,7 +214,8 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         else:
             ck.fail("arms.robot", f"unknown robot {rname!r}; built-in robots are {builtin_robot_names()}, "
                     f"or define [robots.{rname}] in this file")
-    joints = [robots[r].build_model().nq for r in robot_names]
+    model_joints = {r: robots[r].build_model().nq for r in robots}  # one model per robot, not per arm
+    joints = [model_joints[r] for r in robot_names]
     layout = ck.choice("arms", "layout", LAYOUTS, "line")
     spacing = ck.number("arms", "spacing", 1.0, positive=True)
     base_rpy = ck.vector("arms.base_rpy", arms.get("base_rpy", [0.0, 0.0, 0.0]), 3)
@@ -240,6 +243,11 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     # topology
     topo = raw.get("topology", {})
     graph = ck.choice("topology", "graph", (*GRAPHS, "random-geometric", "edges", "adjacency"), "chain")
+    # Before any graph or array is built: would a run of this problem fit in memory?
+    fmt = raw.get("simulation", {}).get("matrix_format", "auto")
+    check_problem_memory(RunSize(int(round(steps)) + 1, count, sum(joints), max(joints),
+                                 graph_edges(graph, count, topo), fmt == "sparse" or (fmt != "dense" and sum(joints) > 200)),
+                         source)
     topo_out: dict[str, Any] = {"graph": graph}
     if graph == "edges":
         edges = topo.get("edges")
@@ -249,7 +257,7 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         ):
             ck.fail("topology.edges", f"must be a list of pairs [i, k] of distinct arm numbers in 1..{count}")
         topo_out["edges"] = [list(e) for e in edges]
-        adjacency = from_edges(count, edges)
+        adjacency = sparse_from_edges(count, edges)
     elif graph == "adjacency":
         matrix = ck.vectors("topology.adjacency", topo.get("adjacency"), count, count)
         adjacency = np.array(matrix)
@@ -258,9 +266,9 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         topo_out["adjacency"] = matrix
     elif graph == "random-geometric":
         topo_out["radius"] = ck.number("topology", "radius", positive=True)
-        adjacency = random_geometric(count, topo_out["radius"], out["seed"])
+        adjacency = sparse_random_geometric(count, topo_out["radius"], out["seed"])
     else:
-        adjacency = GRAPHS[graph](count)
+        adjacency = SPARSE_GRAPHS[graph](count)  # validation builds no s x s array
     pinned = topo.get("pinned", [1])
     if not isinstance(pinned, list) or not pinned or not all(
         isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= count for i in pinned

@@ -314,7 +314,7 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
             "",
         ]
         if "warnings" in summary.columns:
-            said = [w for w in dict.fromkeys(summary["warnings"].fillna("").astype(str)) if w]
+            said = [w for w in dict.fromkeys(summary["warnings"]) if isinstance(w, str) and w]
             if said:
                 lines += ["### Warnings", "", *(f"- {w}" for w in said), ""]
         failures = summary[summary["status"] != "solved"]

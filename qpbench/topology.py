@@ -8,10 +8,12 @@ SCHEME.md, notation: ``W`` is the ``s x s`` adjacency between arms, ``v`` the pi
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from .errors import TopologyError
 
@@ -29,28 +31,28 @@ class Topology:
 
     @property
     def laplacian(self) -> np.ndarray:
-        """``L = diag(W 1) - W``."""
+        """``L = diag(W 1) - W`` (sparse CSR when ``W`` is sparse)."""
         W = self.adjacency
+        if sp.issparse(W):
+            return (sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W).tocsr()
         return np.diag(W.sum(axis=1)) - W
 
     @property
     def consensus(self) -> np.ndarray:
-        """``L + V`` (s x s)."""
+        """``L + V`` (s x s; sparse CSR when ``W`` is sparse)."""
+        if sp.issparse(self.adjacency):
+            return (self.laplacian + sp.diags(np.asarray(self.pinning, dtype=float))).tocsr()
         return self.laplacian + np.diag(self.pinning)
 
     def unreachable_arms(self) -> list[int]:
-        """Arms (1-based) with no path in the graph to an arm that hears the command centre."""
-        s = self.size
-        seen = np.zeros(s, dtype=bool)
-        queue = deque(int(i) for i in np.flatnonzero(self.pinning > 0))
-        seen[list(queue)] = True
-        while queue:
-            i = queue.popleft()
-            for k in np.flatnonzero(self.adjacency[i] > 0):
-                if not seen[k]:
-                    seen[k] = True
-                    queue.append(int(k))
-        return [int(i) + 1 for i in np.flatnonzero(~seen)]
+        """Arms (1-based) with no path in the graph to an arm that hears the command centre (the
+        connected components of the graph, :func:`scipy.sparse.csgraph.connected_components`;
+        ``adjacency`` may be dense or sparse)."""
+        graph = sp.csr_matrix(self.adjacency) if not sp.issparse(self.adjacency) else self.adjacency.tocsr()
+        graph = (graph > 0).astype(np.int8)
+        _, component = connected_components(graph, directed=False)
+        heard = np.unique(component[np.asarray(self.pinning) > 0])
+        return [int(i) + 1 for i in np.flatnonzero(~np.isin(component, heard))]
 
     def validate(self) -> None:
         """Raise :class:`TopologyError` when ``L + V`` is singular, naming the arms cut off."""
@@ -62,27 +64,83 @@ class Topology:
             )
 
 
+def _symmetric(s: int, i: np.ndarray, k: np.ndarray) -> sp.csr_matrix:
+    """The ``s x s`` 0/1 adjacency (CSR) with the undirected edges ``(i_e, k_e)`` (0-based)."""
+    rows = np.concatenate([i, k]).astype(np.int64)
+    cols = np.concatenate([k, i]).astype(np.int64)
+    W = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(s, s))
+    W.sum_duplicates()
+    W.data[:] = 1.0  # an edge listed twice is one edge
+    return W
+
+
+def sparse_chain(s: int) -> sp.csr_matrix:
+    """A chain, sparse: ``W_ik = 1`` for ``|i - k| = 1`` (the paper's Sec. V)."""
+    i = np.arange(s - 1)
+    return _symmetric(s, i, i + 1)
+
+
+def sparse_ring(s: int) -> sp.csr_matrix:
+    """A chain closed into a ring (``s >= 3``), sparse."""
+    i = np.arange(s - 1)
+    if s < 3:
+        return _symmetric(s, i, i + 1)
+    return _symmetric(s, np.append(i, 0), np.append(i + 1, s - 1))
+
+
+def sparse_star(s: int) -> sp.csr_matrix:
+    """Arm 1 talks to every other arm, sparse."""
+    return _symmetric(s, np.zeros(s - 1, dtype=np.int64), np.arange(1, s))
+
+
+def sparse_complete(s: int) -> sp.csr_matrix:
+    """Every arm talks to every other arm (``s (s - 1)`` entries: dense in all but format)."""
+    i, k = np.triu_indices(s, 1)
+    return _symmetric(s, i, k)
+
+
+def sparse_grid(s: int) -> sp.csr_matrix:
+    """A square lattice, row by row, ``ceil(sqrt(s))`` arms a row: each arm talks to its left,
+    right, upper and lower neighbours (matching ``arms.layout = "grid"``), sparse."""
+    side = int(np.ceil(np.sqrt(s)))
+    i = np.arange(s)
+    right = i[(i % side + 1 < side) & (i + 1 < s)]
+    down = i[i + side < s]
+    return _symmetric(s, np.concatenate([right, down]), np.concatenate([right + 1, down + side]))
+
+
+def sparse_from_edges(s: int, edges: list[list[int]]) -> sp.csr_matrix:
+    """Adjacency from a list of 1-based arm pairs ``[i, k]`` (undirected), sparse."""
+    pairs = np.array(edges, dtype=np.int64).reshape(-1, 2) - 1
+    return _symmetric(s, pairs[:, 0], pairs[:, 1])
+
+
+def sparse_random_geometric(s: int, radius: float, seed: int) -> sp.csr_matrix:
+    """Arms at uniform random points of the unit square (from ``seed``); two arms talk when
+    they are closer than ``radius``. The pairs come from a k-d tree (no ``s x s`` distance
+    matrix); each is kept when its distance, computed as the dense form computes it, is below
+    ``radius``, so both forms give the same graph."""
+    points = np.random.default_rng(seed).uniform(0.0, 1.0, (s, 2))
+    pairs = cKDTree(points).query_pairs(radius * (1 + 1e-9), output_type="ndarray")
+    if pairs.size:
+        pairs = pairs[np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1) < radius]
+    pairs = pairs.reshape(-1, 2)
+    return _symmetric(s, pairs[:, 0], pairs[:, 1])
+
+
 def chain(s: int) -> np.ndarray:
     """Adjacency of a chain: ``W_ik = 1`` for ``|i - k| = 1`` (the paper's Sec. V)."""
-    W = np.zeros((s, s))
-    for i in range(s - 1):
-        W[i, i + 1] = W[i + 1, i] = 1.0
-    return W
+    return sparse_chain(s).toarray()
 
 
 def ring(s: int) -> np.ndarray:
     """A chain closed into a ring (``s >= 3``)."""
-    W = chain(s)
-    if s >= 3:
-        W[0, s - 1] = W[s - 1, 0] = 1.0
-    return W
+    return sparse_ring(s).toarray()
 
 
 def star(s: int) -> np.ndarray:
     """Arm 1 talks to every other arm."""
-    W = np.zeros((s, s))
-    W[0, 1:] = W[1:, 0] = 1.0
-    return W
+    return sparse_star(s).toarray()
 
 
 def complete(s: int) -> np.ndarray:
@@ -92,33 +150,22 @@ def complete(s: int) -> np.ndarray:
 
 def from_edges(s: int, edges: list[list[int]]) -> np.ndarray:
     """Adjacency from a list of 1-based arm pairs ``[i, k]`` (undirected)."""
-    W = np.zeros((s, s))
-    for i, k in edges:
-        W[i - 1, k - 1] = W[k - 1, i - 1] = 1.0
-    return W
+    return sparse_from_edges(s, edges).toarray()
 
 
 def grid(s: int) -> np.ndarray:
     """A square lattice, row by row, ``ceil(sqrt(s))`` arms a row: each arm talks to its left,
     right, upper and lower neighbours (matching ``arms.layout = "grid"``)."""
-    side = int(np.ceil(np.sqrt(s)))
-    W = np.zeros((s, s))
-    for i in range(s):
-        r, c = divmod(i, side)
-        for j in (i + 1 if c + 1 < side else None, i + side):
-            if j is not None and j < s:
-                W[i, j] = W[j, i] = 1.0
-    return W
+    return sparse_grid(s).toarray()
 
 
 def random_geometric(s: int, radius: float, seed: int) -> np.ndarray:
     """Arms at uniform random points of the unit square (from ``seed``); two arms talk when
     they are closer than ``radius``."""
-    points = np.random.default_rng(seed).uniform(0.0, 1.0, (s, 2))
-    distance = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
-    W = (distance < radius).astype(float)
-    np.fill_diagonal(W, 0.0)
-    return W
+    return sparse_random_geometric(s, radius, seed).toarray()
 
 
 GRAPHS = {"chain": chain, "ring": ring, "star": star, "complete": complete, "grid": grid}
+#: The same graphs as sparse CSR matrices (what validation builds: no ``s x s`` array).
+SPARSE_GRAPHS = {"chain": sparse_chain, "ring": sparse_ring, "star": sparse_star, "complete": sparse_complete,
+                 "grid": sparse_grid}

@@ -1,0 +1,119 @@
+"""The memory a run needs is estimated before anything is allocated, and a run that would not fit
+is refused with the estimate and the way out; validation builds graphs sparse and one pinocchio
+model per robot kind."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from qpbench.backends import create_backend
+from qpbench.cli import main
+from qpbench.problem import load_problem
+from qpbench.resources import (BUDGET_VARIABLE, MemoryBudgetError, check_run_memory, problem_estimate, run_estimate,
+                               size_of)
+from qpbench.simulate import rollout
+from qpbench.topology import Topology, sparse_chain, sparse_from_edges
+
+
+def test_two_hundred_thousand_arms_are_refused_before_any_graph_is_built(monkeypatch):
+    """It used to hang in validation (a pinocchio model and a robot file parsed per arm) and then
+    form a dense 298 GiB adjacency."""
+    import qpbench.topology as topology
+
+    def dense(*args, **kwargs):
+        raise AssertionError("validation built a dense graph")
+
+    for name in ("chain", "grid", "ring", "star", "complete"):
+        monkeypatch.setitem(topology.GRAPHS, name, dense)
+    with pytest.raises(MemoryBudgetError) as info:
+        load_problem("swarm", ["arms.count=200000"])
+    message = str(info.value)
+    assert message.startswith("built-in problem swarm: field 'arms.count': the run needs about")
+    assert "graph matrices 1.19e+03 GiB" in message and "nothing was run" in message and "fewer arms" in message
+
+
+def test_a_microsecond_period_is_refused_naming_the_period(monkeypatch):
+    """time.period = 1e-6 makes 2e7 steps of records (45 GiB for the pentagram); refused on any
+    machine below that, here under an 8 GiB budget."""
+    monkeypatch.setenv(BUDGET_VARIABLE, "8")
+    with pytest.raises(MemoryBudgetError) as info:
+        load_problem("pentagram", ["time.period=1e-6"])
+    message = str(info.value)
+    assert "field 'time.period'" in message and "records 45.4 GiB (20000001 steps" in message
+    assert "more than the 8 GiB available" in message and "fewer steps" in message
+
+
+def test_run_refuses_with_the_record_every_way_out(monkeypatch, tmp_path, capsys):
+    """Two solvers on the 10 s three-axis task: 19 MiB of records and 62 MiB of steps tables,
+    against a 40 MiB budget."""
+    monkeypatch.setenv(BUDGET_VARIABLE, str(40 / 1024))
+    out = tmp_path / "out"
+    assert main(["run", "three-axis-circle", "--solvers", "exact,exact-lu", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "steps tables" in err and "--record-every N" in err and "more than the 40 MiB available" in err
+    assert not out.exists()  # refused before any work
+    problem = load_problem("three-axis-circle")
+    with pytest.raises(MemoryBudgetError):
+        check_run_memory(problem, 2, record_every=1)
+    # the way out the message gives fits
+    estimate = check_run_memory(problem, 2, record_every=10)
+    assert estimate.total < 40 * 1024**2
+
+
+def test_the_open_loop_sequence_counts_only_the_replayed_steps():
+    problem = load_problem("pentagram")
+    whole = check_run_memory(problem, 1, closed_loop=False, open_loop=True, steps=None)
+    short = check_run_memory(problem, 1, closed_loop=False, open_loop=True, steps=99)
+    ratio = whole.parts["reference sequence"] / short.parts["reference sequence"]
+    assert ratio == pytest.approx(20001 / 100)
+
+
+def test_the_records_estimate_matches_what_a_rollout_allocates():
+    """The estimate's records part against the arrays of an actual rollout (mixed team: UR5 and
+    three-axis arms): within 10 %, never below."""
+    problem = load_problem("swarm", ["arms.count=4", "time.duration=0.02", "arms.robot=['ur5', 'ur5', 'three-axis', 'three-axis']",
+                                     "path.kind='point'", "path.point=[0.2, 0.2, 0.3]", "initial.mode='given'",
+                                     "initial.q=[[0,-1,1,0,1,0],[0,-1,1,0,1,0],[0,0.5,0.5],[0,0.5,0.5]]"])
+    run = rollout(problem, create_backend("exact"))
+    arrays = [v for v in vars(run).values() if isinstance(v, np.ndarray) and v.shape[:1] == (len(run.t),)]
+    allocated = sum(a.nbytes for a in arrays)
+    estimated = problem_estimate(size_of(problem)).parts["records"]
+    assert allocated <= estimated <= 1.1 * allocated
+
+
+def test_sparse_validation_finds_the_arms_cut_off_in_a_large_graph():
+    s = 100_000
+    edges = [[i, i + 1] for i in range(1, s) if i not in (40_000, 70_000)]
+    topology = Topology(sparse_from_edges(s, edges), np.r_[1.0, np.zeros(s - 1)])
+    cut = topology.unreachable_arms()
+    assert cut == list(range(40_001, s + 1))
+    pinned = np.zeros(s)
+    pinned[[0, 40_000, 70_000]] = 1.0
+    assert Topology(sparse_from_edges(s, edges), pinned).unreachable_arms() == []
+    assert sp.issparse(Topology(sparse_chain(s), pinned).consensus)
+
+
+def test_validation_builds_one_model_per_robot_kind(monkeypatch):
+    from qpbench.robot import RobotDescription
+
+    built = []
+    original = RobotDescription.build_model
+
+    def counting(self):
+        built.append(self.name)
+        return original(self)
+
+    monkeypatch.setattr(RobotDescription, "build_model", counting)
+    load_problem("swarm", ["arms.count=256"])
+    assert built == ["ur5"]
+
+
+def test_estimate_parts_follow_the_options():
+    size = size_of(load_problem("pentagram"))
+    one = run_estimate(size, 1, 1)
+    thin = run_estimate(size, 1, 50)
+    assert thin.parts["steps tables"] < one.parts["steps tables"] / 40
+    assert run_estimate(size, 3, 1).parts["records"] == 3 * one.parts["records"]
+    assert "reference sequence" not in one.parts and "reference sequence" in run_estimate(size, 1, 1, True, True).parts
