@@ -18,7 +18,8 @@ Definitions (``e_i(t) = ||f_i(q_i) - h_i - r_d(t)||`` in m, ``t_0`` the problem'
   ``t_0`` not shorter than the run's duration ``T`` (a run shortened with ``--set
   time.duration=...`` under a problem's 2 s transient) is clipped to ``T / 2``, so that the
   after-transient metrics cover the second half of the run instead of being empty (NaN), and
-  the clip is said here.
+  the clip is said here; so is a warm-up ``metrics.warmup_steps`` that would leave out every
+  solved step (it is clipped to half of them).
 """
 
 from __future__ import annotations
@@ -71,6 +72,16 @@ def clipped_transient(transient: float, duration: float | None) -> tuple[float, 
                   "(the second half of the run); set metrics.transient below time.duration to choose")
 
 
+def clipped_warmup(warmup: int, solved: int) -> tuple[int, str]:
+    """The warm-up the runtime statistics leave out, and the warning when it was clipped: a
+    warm-up that would leave out every one of the ``solved`` steps is clipped to half of them."""
+    if solved == 0 or warmup < solved:
+        return warmup, ""
+    used = solved // 2
+    return used, (f"metrics.warmup_steps = {warmup} would leave out all {solved} solved step(s): the runtime "
+                  f"statistics leave out the first {used}")
+
+
 def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error: float = 1e-3,
               duration: float | None = None) -> dict[str, Any]:
     """The summary row of one rollout (see the module docstring for each column); ``duration``
@@ -99,6 +110,8 @@ def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error
         finite = norms[np.isfinite(norms)]
         row[f"{name}_norm_rms"] = float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan
     row["success"] = bool(rollout.completed and row["tracking_error_max"] <= success_error)
+    warmup, warmup_warning = clipped_warmup(warmup, int(solved_steps.sum()))
+    warning = "; ".join(w for w in (warning, warmup_warning) if w)
     row.update(runtime_stats(rollout.solve_time_ns[solved_steps], warmup))
     row["iterations_mean"] = _iterations_mean(rollout.iterations[solved_steps])
     row["setup_time_us"] = rollout.setup_time_ns / 1e3
@@ -129,6 +142,7 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
         values = values[np.isfinite(values)]
         row[f"{name}_median"] = float(np.median(values)) if values.size else math.nan
         row[f"{name}_max"] = float(values.max()) if values.size else math.nan
+    warmup, row["warnings"] = clipped_warmup(warmup, int(solved.sum()))
     row.update(runtime_stats(r.solve_time_ns[solved], warmup))
     row["iterations_mean"] = _iterations_mean(r.iterations[solved])
     row["setup_time_us"] = r.setup_time_ns / 1e3

@@ -261,6 +261,12 @@ def _open_loop_figures(meta, table, replays, figures_dir: Path) -> list[tuple[st
             ("Open-loop accuracy against runtime", "accuracy_runtime.png")]
 
 
+def _warnings(frame: pd.DataFrame) -> list[str]:
+    """A "Warnings" list of a table's distinct ``warnings`` (what its numbers are read with)."""
+    said = [w for w in dict.fromkeys(frame["warnings"]) if isinstance(w, str) and w] if "warnings" in frame else []
+    return ["### Warnings", "", *(f"- {w}" for w in said), ""] if said else []
+
+
 def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: pd.DataFrame | None,
                     theory: pd.DataFrame | None, figures: list[tuple[str, str]]) -> str:
     """``report.md``: header, comparison tables, figures."""
@@ -313,10 +319,7 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
                                      "build_time_median_us"]),
             "",
         ]
-        if "warnings" in summary.columns:
-            said = [w for w in dict.fromkeys(summary["warnings"]) if isinstance(w, str) and w]
-            if said:
-                lines += ["### Warnings", "", *(f"- {w}" for w in said), ""]
+        lines += _warnings(summary)
         failures = summary[summary["status"] != "solved"]
         if len(failures):
             lines += ["### Failures and labels", ""]
@@ -340,6 +343,7 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
                             "primal_residual_median", "dual_residual_median", "duality_gap_median",
                             "objective_gap_rel_median", "kkt_residual_median"]),
             "",
+            *_warnings(table),
             "### Ranked by runtime",
             "",
             markdown_table(table.sort_values(["rank_runtime", "solver"]),

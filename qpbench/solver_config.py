@@ -70,6 +70,32 @@ def _read(name_or_path: str) -> tuple[str, dict[str, Any]]:
         raise SolverConfigError(f"{source}: is not valid TOML: {exc}") from None
 
 
+#: Suffixes the open loop gives the warm- and cold-started runs of a solver.
+_MODE_SUFFIXES = (" (warm)", " (cold)")
+
+
+def _file_stem(label: str) -> str:
+    """The name a label's figure files get (as ``qpbench.report`` writes them), folded to lower
+    case (case-insensitive file systems)."""
+    return label.replace(":", "-").replace(" ", "_").replace("(", "").replace(")", "").lower()
+
+
+def _check_label(label: str, labels: set[str], where: str) -> None:
+    """A label must name one solver in every table and figure file: no path separator, no
+    open-loop suffix, no figure file name shared with another label."""
+    if any(c in label for c in "/\\") or any(ord(c) < 32 for c in label):
+        raise SolverConfigError(f"{where}: field 'label' {label!r} has a path separator or control character; "
+                                "labels name figure files")
+    if label.endswith(_MODE_SUFFIXES):
+        raise SolverConfigError(f"{where}: field 'label' {label!r} ends like the open loop's warm/cold runs; "
+                                "choose another label")
+    for other in labels:
+        if _file_stem(other) == _file_stem(label):
+            raise SolverConfigError(f"{where}: label {label!r} and label {other!r} would write the same figure "
+                                    f"files ({_file_stem(label)}); give them labels that differ in more than "
+                                    "case, ':', ' ' or parentheses")
+
+
 def load_solver_config(name_or_path: str, problem: str | None = None) -> list[SolverEntry]:
     """The entries of a configuration file, with ``problem``'s per-problem settings applied.
 
@@ -110,6 +136,7 @@ def load_solver_config(name_or_path: str, problem: str | None = None) -> list[So
             raise SolverConfigError(f"{where}: field 'label' must be a non-empty string, got {label!r}")
         if label in labels:
             raise SolverConfigError(f"{where}: label {label!r} is used twice; give each solver its own label")
+        _check_label(label, labels, where)
         labels.add(label)
         entry = SolverEntry(label, backend, settings)
         try:

@@ -337,3 +337,31 @@ def test_the_clipped_window_is_the_second_half_of_the_run():
     explicit = summarize(run, 0.025, duration=problem.duration)
     assert clipped["tracking_error_max"] == explicit["tracking_error_max"] and explicit["warnings"] == ""
     assert clipped["tracking_error_max"] == run.tracking_error[run.t >= 0.025].max()
+
+
+def test_a_warm_up_longer_than_the_run_is_clipped_with_a_warning(tmp_path):
+    """metrics.warmup_steps = 10 on a 6-step run used to blank every solve time."""
+    import pandas as pd
+
+    out = tmp_path / "run"
+    assert main(["run", "three-axis-circle", "--set", "time.duration=0.005", "--out", str(out), "--quiet",
+                 "--no-cache"]) == 0
+    for name in ("summary.csv", "open_loop.csv"):
+        row = pd.read_csv(out / name, keep_default_na=False).iloc[0]
+        assert math.isfinite(float(row["solve_time_median_us"])), name
+        assert "metrics.warmup_steps = 10 would leave out all 6 solved step(s)" in row["warnings"], name
+    report = (out / "report.md").read_text()
+    assert report.count("metrics.warmup_steps = 10 would leave out all 6") == 2
+
+
+@pytest.mark.parametrize("labels,message", [
+    (["osqp:1", "osqp-1"], "would write the same figure files"),
+    (["Exact", "exact"], "would write the same figure files"),
+    (["a/b"], "path separator"),
+    (["osqp (warm)"], "ends like the open loop's warm/cold runs"),
+])
+def test_labels_that_would_share_figure_files_are_rejected(tmp_path, labels, message):
+    path = tmp_path / "solvers.toml"
+    path.write_text("".join(f'[[solver]]\nbackend = "exact"\nlabel = "{label}"\n' for label in labels))
+    with pytest.raises(SolverConfigError, match=message):
+        load_solver_config(str(path))
