@@ -140,6 +140,9 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     duration = ck.number("time", "duration", positive=True)
     period = ck.number("time", "period", 0.001, positive=True)
     steps = duration / period
+    if not steps < 2**53:  # also inf: no whole number of steps to check, nor to run
+        ck.fail("time.period", f"{period} s makes {steps:.3g} steps of the duration {duration} s; a run has at "
+                "most 2^53")
     if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         ck.fail("time.period", f"{period} s does not divide the duration {duration} s into whole steps")
     out["time"] = {"duration": duration, "period": period}
@@ -196,6 +199,9 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     # arms
     arms = raw.get("arms", {})
     count = ck.integer("arms", "count", minimum=1)
+    # A lower bound (one joint per arm, no edge) before any per-arm list is built; the whole
+    # estimate follows once the robots are known.
+    check_problem_memory(RunSize(int(round(steps)) + 1, count, count, 1, 0, True), source, lower_bound=True)
     robot_field = arms.get("robot")
     if isinstance(robot_field, str):
         robot_names = [robot_field] * count

@@ -72,6 +72,7 @@ class MemoryEstimate:
     parts: dict[str, int] = field(default_factory=dict)
     causes: dict[str, str] = field(default_factory=dict)
     sparse: bool = False  # the QP matrices are sparse (CSC)
+    lower_bound: bool = False  # from sizes known so far (one joint per arm, no edge)
 
     @property
     def total(self) -> int:
@@ -82,9 +83,10 @@ class MemoryEstimate:
         self.causes[part] = cause
 
     def describe(self) -> str:
-        """``about X GiB: part Y GiB (cause), ...``, largest part first."""
+        """``about X GiB: part Y GiB (cause), ...``, largest part first (``at least`` for a
+        lower bound)."""
         order = sorted(self.parts, key=self.parts.get, reverse=True)
-        return f"about {gib(self.total)}: " + "; ".join(f"{part} {gib(self.parts[part])} ({self.causes[part]})"
+        return f"{'at least' if self.lower_bound else 'about'} {gib(self.total)}: " + "; ".join(f"{part} {gib(self.parts[part])} ({self.causes[part]})"
                                                        for part in order if self.parts[part])
 
 
@@ -229,10 +231,12 @@ def _field_of(estimate: MemoryEstimate) -> str:
     return {"records": "time.period", "graph matrices": "arms.count"}.get(largest, "time.period")
 
 
-def check_problem_memory(size: RunSize, source: str) -> None:
+def check_problem_memory(size: RunSize, source: str, lower_bound: bool = False) -> None:
     """The hook of problem validation: refuse a problem whose :func:`problem_estimate` does not
-    fit, naming the field behind its largest part."""
+    fit, naming the field behind its largest part; ``lower_bound``: ``size`` is a lower bound
+    (the check before the per-arm tables are built)."""
     estimate = problem_estimate(size)
+    estimate.lower_bound = lower_bound
     check_memory(estimate, source, _field_of(estimate))
 
 

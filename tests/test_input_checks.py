@@ -365,3 +365,10 @@ def test_labels_that_would_share_figure_files_are_rejected(tmp_path, labels, mes
     path.write_text("".join(f'[[solver]]\nbackend = "exact"\nlabel = "{label}"\n' for label in labels))
     with pytest.raises(SolverConfigError, match=message):
         load_solver_config(str(path))
+
+
+@pytest.mark.parametrize("period", ["1e-320", "1e-300"])
+def test_a_vanishing_period_is_a_field_error(period):
+    """duration / period overflowed to inf and round(inf) raised OverflowError."""
+    with pytest.raises(ProblemFileError, match=r"field 'time.period': .* steps of the duration"):
+        load_problem("pentagram", [f"time.period={period}"])

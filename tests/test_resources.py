@@ -30,8 +30,9 @@ def test_two_hundred_thousand_arms_are_refused_before_any_graph_is_built(monkeyp
     with pytest.raises(MemoryBudgetError) as info:
         load_problem("swarm", ["arms.count=200000"])
     message = str(info.value)
-    assert message.startswith("built-in problem swarm: field 'arms.count': the run needs about")
+    assert message.startswith("built-in problem swarm: field 'arms.count': the run needs at least")
     assert "graph matrices 1.19e+03 GiB" in message and "nothing was run" in message and "fewer arms" in message
+    assert "needs at least" in message  # refused before the per-arm tables are built
 
 
 def test_a_microsecond_period_is_refused_naming_the_period(monkeypatch):
@@ -41,7 +42,8 @@ def test_a_microsecond_period_is_refused_naming_the_period(monkeypatch):
     with pytest.raises(MemoryBudgetError) as info:
         load_problem("pentagram", ["time.period=1e-6"])
     message = str(info.value)
-    assert "field 'time.period'" in message and "records 45.4 GiB (20000001 steps" in message
+    # refused by the lower bound (one joint per arm) before the per-arm tables are built
+    assert "field 'time.period'" in message and "needs at least 27.6 GiB: records 27.6 GiB (20000001 steps" in message
     assert "more than the 8 GiB available" in message and "fewer steps" in message
 
 
@@ -117,3 +119,8 @@ def test_estimate_parts_follow_the_options():
     assert thin.parts["steps tables"] < one.parts["steps tables"] / 40
     assert run_estimate(size, 3, 1).parts["records"] == 3 * one.parts["records"]
     assert "reference sequence" not in one.parts and "reference sequence" in run_estimate(size, 1, 1, True, True).parts
+
+
+def test_a_billion_arms_are_refused_before_any_per_arm_list():
+    with pytest.raises(MemoryBudgetError, match=r"field 'arms.count'.*s = arms.count = 1000000000"):
+        load_problem("swarm", ["arms.count=1000000000"])
