@@ -147,6 +147,7 @@ REQUIRED_COLUMNS = {
     "open_loop.csv": ("solver", "solve_time_median_us", "primal_error_rel_median", "rank_accuracy", "rank_runtime"),
     "open_loop.parquet": ("solver", "step", "status", "solve_time_us"),
     "theory.csv": ("solver",),
+    "robustness.csv": ("solver", "model", "channel", "amplitude", "status", "tracking_error_max"),
     "run.json": ("problem", "problem_hash", "seed", "threads", "machine", "packages", "solvers",
                  "resolved_problem"),
 }

@@ -79,10 +79,12 @@ def write_robustness(out_dir: Path, problem: Problem, table: pd.DataFrame, theor
 def render_robustness(out_dir: Path) -> Path:
     """Draw the figure and write ``report.md`` of a robustness directory from its files."""
     out_dir = Path(out_dir)
-    meta = json.loads((out_dir / "run.json").read_text())
-    table = pd.read_csv(out_dir / "robustness.csv")
-    path = out_dir / "theory.csv"
-    theory = pd.read_csv(path, converters={"note": str}) if path.is_file() else pd.DataFrame()
+    from .report import _read, _read_meta  # named errors for a corrupt file (qpbench.report)
+
+    meta = _read_meta(out_dir)
+    table = _read(out_dir, "robustness.csv")
+    theory = _read(out_dir, "theory.csv")
+    theory = pd.DataFrame() if theory is None else theory
     name, resolved, threads = meta["problem"], meta["resolved_problem"], meta["threads"]
     applicable = table[table["status"] != "not-applicable"]
     robustness_figure(applicable, "tracking_error_max", "max tracking error after the transient (m)",

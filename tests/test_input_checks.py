@@ -372,3 +372,18 @@ def test_a_vanishing_period_is_a_field_error(period):
     """duration / period overflowed to inf and round(inf) raised OverflowError."""
     with pytest.raises(ProblemFileError, match=r"field 'time.period': .* steps of the duration"):
         load_problem("pentagram", [f"time.period={period}"])
+
+
+@pytest.mark.parametrize("content,message", [
+    (b"solver,model\nntznn,constant\n", r"robustness.csv: lacks the column\(s\) \['channel'"),
+    (b"\xff\xfe\x00\x00garbage", r"robustness.csv: (unreadable|lacks the column)"),
+])
+def test_report_names_a_corrupt_robustness_table(run_dir, tmp_path, capsys, content, message):
+    import re
+
+    copy = tmp_path / "robustness"
+    shutil.copytree(run_dir, copy)
+    (copy / "robustness.csv").write_bytes(content)
+    assert main(["report", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err), err
