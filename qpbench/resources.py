@@ -16,7 +16,12 @@ With ``n = K + 1`` steps (``K = time.duration / time.period``), ``s`` arms, ``N`
   bytes), three times at its peak (the frames, their concatenation, the Arrow table written);
 - for the open loop: the **reference sequence**, every QP of the run kept with its exact
   solution: per step one ``A_eq``, the vectors ``c``, ``b``, ``q``, ``qd``, the stacked Jacobians
-  (``m N``) and ``x*``, ``y*``.
+  (``m N``) and ``x*``, ``y*``;
+- the **report**: the steps table read back and one rollout rebuilt from it at ``record_every``
+  for the figures, and a fixed :data:`REPORT_BYTES` for matplotlib's figures and the readers'
+  buffers (measured: the peak resident memory of ``qpbench run pentagram --solvers exact,exact-lu
+  --mode closed-loop`` grows by 595 MiB against an estimate of 687 MiB, 235 against 244 MiB at
+  ``--record-every 20``; ``--solvers exact,osqp --mode open-loop``: 376 against 409 MiB).
 
 It is an estimate (Python objects, pinocchio's data and the solvers' own workspaces are left
 out), accurate to the leading terms; :func:`check_memory` refuses a run whose estimate exceeds the
@@ -34,6 +39,8 @@ from typing import Any
 from .errors import ProblemFileError
 
 GIB = 1024**3
+#: The report's fixed share (figures, table readers), measured on the pentagram's report.
+REPORT_BYTES = 128 * 1024**2
 #: Environment variable: a memory budget in GiB below what the machine has (shared machines, tests).
 BUDGET_VARIABLE = "QPBENCH_MEMORY_GIB"
 
@@ -155,8 +162,13 @@ def run_estimate(size: RunSize, solvers: int = 1, record_every: int = 1, closed_
         estimate.add("records", per_rollout * (max(solvers, 1) - 1),
                      f"{n} steps x {s} arms, {N} joints, for each of {solvers} solver(s)")
         rows = math.ceil(n / max(record_every, 1)) * s
-        estimate.add("steps tables", 3 * max(solvers, 1) * rows * (8 * (17 + 3 * size.max_arm_joints) + 64),
+        table = rows * (8 * (17 + 3 * size.max_arm_joints) + 64)
+        estimate.add("steps tables", 3 * max(solvers, 1) * table,
                      f"steps.parquet: {rows} rows per solver at --record-every {record_every}")
+        estimate.add("report", max(solvers, 1) * table + per_rollout / max(record_every, 1),
+                     f"the steps tables read back for the figures, at --record-every {record_every}")
+    if closed_loop or open_loop:
+        estimate.add("report", REPORT_BYTES, estimate.causes.get("report", "figures and table readers"))
     if open_loop:
         vectors = 8 * (N + m * s + 2 * N + m * N + N + m * s)
         estimate.add("reference sequence", n * (size.a_eq_bytes + vectors),
@@ -199,6 +211,7 @@ WAYS_OUT = {
     "QP matrices": "sparse QP matrices (--set simulation.matrix_format='\"sparse\"')",
     "steps tables": "--record-every N (keep every N-th step in steps.parquet; the summary uses every step)",
     "reference sequence": "--mode closed-loop, or --steps K to replay steps 0..K only, or sparse QP matrices",
+    "report": "--record-every N (the figures are drawn from the thinned records)",
 }
 
 

@@ -48,20 +48,20 @@ def test_a_microsecond_period_is_refused_naming_the_period(monkeypatch):
 
 
 def test_run_refuses_with_the_record_every_way_out(monkeypatch, tmp_path, capsys):
-    """Two solvers on the 10 s three-axis task: 19 MiB of records and 62 MiB of steps tables,
-    against a 40 MiB budget."""
-    monkeypatch.setenv(BUDGET_VARIABLE, str(40 / 1024))
+    """Two solvers on the 10 s three-axis task: about 240 MiB (19 MiB of records, 62 MiB of steps
+    tables, the report's share) against a 200 MiB budget; 156 MiB at --record-every 10."""
+    monkeypatch.setenv(BUDGET_VARIABLE, str(200 / 1024))
     out = tmp_path / "out"
     assert main(["run", "three-axis-circle", "--solvers", "exact,exact-lu", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "steps tables" in err and "--record-every N" in err and "more than the 40 MiB available" in err
+    assert "steps tables" in err and "--record-every N" in err and "more than the 0.195 GiB available" in err
     assert not out.exists()  # refused before any work
     problem = load_problem("three-axis-circle")
     with pytest.raises(MemoryBudgetError):
         check_run_memory(problem, 2, record_every=1)
     # the way out the message gives fits
     estimate = check_run_memory(problem, 2, record_every=10)
-    assert estimate.total < 40 * 1024**2
+    assert estimate.total < 200 * 1024**2
 
 
 def test_the_open_loop_sequence_counts_only_the_replayed_steps():
