@@ -18,6 +18,7 @@ from .budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET, TimeBudget
 from .harness import Guard, closed_loop, open_loop, timer_overhead_ns
 from .problem import Problem, builtin_problem_names, load_problem
 from .report import render, write_run
+from .resources import check_run_memory
 from .solver_config import resolve_solvers, shipped_configs
 
 SUMMARY_PRINT = ["solver", "status", "tracking_error_max", "tracking_error_final", "joint_drift_max",
@@ -96,6 +97,8 @@ def cmd_run(args) -> int:
     problem = _load(args)
     entries = resolve_solvers(args.solvers, problem.name)  # unknown names fail before any work
     guard = _guard(args)
+    check_run_memory(problem, len(entries), args.record_every, args.mode != "open-loop", args.mode != "closed-loop",
+                     args.steps)  # refuses, with the way out, a run that would not fit in memory
     out = Path(args.out) if args.out else Path("reports") / problem.name
     output = OutputDirectory(out, "run", problem.hash, force=args.force)  # checked before any work
     cache = _cache_dir(args) if args.mode in ("open-loop", "both") else None
@@ -158,12 +161,17 @@ def cmd_run(args) -> int:
         raise
     if not interrupted:
         checkpoints.clear()
-    steps_run = problem.steps + 1 if args.steps is None else min(args.steps, problem.steps) + 1
-    print(f"problem {problem.name} (hash {problem.hash[:12]}, seed {problem.seed}), {problem.steps + 1} steps in "
-          f"closed loop" + (f", {steps_run} in open loop" if args.mode != "closed-loop" else ""))
+    ran = []
+    if rollouts:
+        ran.append(f"closed loop {problem.steps + 1} steps")
+    if open_runs:
+        ran.append(f"open loop {len(open_runs[0].result.status)} steps")
+    print(f"problem {problem.name} (hash {problem.hash[:12]}, seed {problem.seed}), {', '.join(ran) or 'no steps'}")
     if rollouts:
         print("closed loop:")
         print(summary[SUMMARY_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+        for warning in dict.fromkeys(w for w in summary["warnings"] if w):
+            print(f"qpbench: warning: {warning}", file=sys.stderr)
     if open_runs:
         import pandas as pd
 
@@ -363,6 +371,22 @@ def guard_options(p: argparse.ArgumentParser) -> None:
                    help=f"longest one backend's rollout or replay may take (default {DEFAULT_RUN_BUDGET:g} s; recorded)")
 
 
+def _count(minimum: int, what: str):
+    """An argparse type: an integer >= ``minimum`` (a clear usage error otherwise, exit 2)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be {what} (>= {minimum}), got {value}")
+        return value
+
+    parse.__name__ = what  # argparse names the type in its messages
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="qpbench", description="Benchmark solvers of time-varying QPs.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -371,7 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("problem", help="a built-in problem name or a problem file (.toml)")
         p.add_argument("--set", action="append", metavar="KEY=VALUE",
                        help="override a problem field, e.g. --set arms.count=16 (repeatable)")
-        p.add_argument("--threads", type=int, default=1, help="solver and BLAS threads (default 1; recorded)")
+        p.add_argument("--threads", type=_count(1, "a positive integer"), default=1,
+                       help="solver and BLAS threads (default 1; recorded)")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     solvers_help = ("a solver configuration (file or shipped name: default, high-accuracy, low-accuracy, paper) or "
@@ -383,7 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", help="output directory (default: reports/<problem>/)")
     run.add_argument("--record-every", type=int, default=1, metavar="N",
                      help="keep every N-th step in the .parquet records (default 1: all; summaries use all)")
-    run.add_argument("--steps", type=int, help="open loop: replay steps 0..K of the reference sequence only")
+    run.add_argument("--steps", type=_count(0, "a non-negative integer"), metavar="K",
+                     help="open loop: replay steps 0..K of the reference sequence only")
     run.add_argument("--cache", default=None,
                      help="cache directory of the open loop's reference sequences, keyed by the problem's hash "
                           "(default: $QPBENCH_CACHE or ~/.cache/qpbench)")
@@ -396,7 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact solution)")
     common(export)
     export.add_argument("--out", required=True, help="output directory")
-    export.add_argument("--steps", type=int, help="export steps 0..K only")
+    export.add_argument("--steps", type=_count(0, "a non-negative integer"), metavar="K",
+                        help="export steps 0..K only")
     export.add_argument("--force", action="store_true",
                         help="replace --out even when it holds another problem's export or other files")
     export.add_argument("--qp-format", choices=["auto", "dense", "sparse"], default="auto",

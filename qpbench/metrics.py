@@ -14,6 +14,12 @@ Definitions (``e_i(t) = ||f_i(q_i) - h_i - r_d(t)||`` in m, ``t_0`` the problem'
   (microseconds), timed around the backend's solve alone, leaving out the first
   ``metrics.warmup_steps`` steps; ``setup_time_us`` apart from it.
 - ``iterations_mean``: mean iterations per solved step, for solvers that report them (NaN else).
+- ``warnings``: what the row's numbers should be read with (empty when nothing): a transient
+  ``t_0`` not shorter than the run's duration ``T`` (a run shortened with ``--set
+  time.duration=...`` under a problem's 2 s transient) is clipped to ``T / 2``, so that the
+  after-transient metrics cover the second half of the run instead of being empty (NaN), and
+  the clip is said here; so is a warm-up ``metrics.warmup_steps`` that would leave out every
+  solved step (it is clipped to half of them).
 """
 
 from __future__ import annotations
@@ -55,8 +61,32 @@ def runtime_stats(times_ns: np.ndarray, warmup: int = 0, prefix: str = "solve_ti
     return stats
 
 
-def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error: float = 1e-3) -> dict[str, Any]:
-    """The summary row of one rollout (see the module docstring for each column)."""
+def clipped_transient(transient: float, duration: float | None) -> tuple[float, str]:
+    """The transient the after-transient metrics use, and the warning when it was clipped: a
+    transient not shorter than the run (``duration``, s) is clipped to half the run."""
+    if duration is None or transient < duration:
+        return transient, ""
+    used = duration / 2
+    return used, (f"metrics.transient = {transient:g} s is not shorter than the run ({duration:g} s): the "
+                  f"after-transient metrics (tracking_error_max, _rms, consensus_error_max) use t >= {used:g} s "
+                  "(the second half of the run); set metrics.transient below time.duration to choose")
+
+
+def clipped_warmup(warmup: int, solved: int) -> tuple[int, str]:
+    """The warm-up the runtime statistics leave out, and the warning when it was clipped: a
+    warm-up that would leave out every one of the ``solved`` steps is clipped to half of them."""
+    if solved == 0 or warmup < solved:
+        return warmup, ""
+    used = solved // 2
+    return used, (f"metrics.warmup_steps = {warmup} would leave out all {solved} solved step(s): the runtime "
+                  f"statistics leave out the first {used}")
+
+
+def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error: float = 1e-3,
+              duration: float | None = None) -> dict[str, Any]:
+    """The summary row of one rollout (see the module docstring for each column); ``duration``
+    (s), the run's planned length, lets a transient longer than the run be clipped."""
+    transient, warning = clipped_transient(transient, duration)
     after = rollout.t >= transient
     errors = rollout.tracking_error[after]
     eps_norm = np.linalg.norm(rollout.eps[after], axis=1) if after.any() else np.array([])
@@ -80,10 +110,13 @@ def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error
         finite = norms[np.isfinite(norms)]
         row[f"{name}_norm_rms"] = float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan
     row["success"] = bool(rollout.completed and row["tracking_error_max"] <= success_error)
+    warmup, warmup_warning = clipped_warmup(warmup, int(solved_steps.sum()))
+    warning = "; ".join(w for w in (warning, warmup_warning) if w)
     row.update(runtime_stats(rollout.solve_time_ns[solved_steps], warmup))
     row["iterations_mean"] = _iterations_mean(rollout.iterations[solved_steps])
     row["setup_time_us"] = rollout.setup_time_ns / 1e3
     row["build_time_median_us"] = float(np.median(rollout.build_time_ns) / 1e3) if len(rollout.t) else math.nan
+    row["warnings"] = warning
     return row
 
 
@@ -123,6 +156,7 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
         values = values[np.isfinite(values)]
         row[f"{name}_median"] = float(np.median(values)) if values.size else math.nan
         row[f"{name}_max"] = float(values.max()) if values.size else math.nan
+    warmup, row["warnings"] = clipped_warmup(warmup, int(solved.sum()))
     row.update(runtime_stats(r.solve_time_ns[solved], warmup))
     row["iterations_mean"] = _iterations_mean(r.iterations[solved])
     row["setup_time_us"] = r.setup_time_ns / 1e3

@@ -27,6 +27,7 @@ import pandas as pd
 from . import __version__
 from .atomic import write_text, write_with
 from .environment import machine, package_versions
+from .errors import RecordFileError
 from .figures import (
     accuracy_runtime_figure,
     performance_figure,
@@ -45,6 +46,7 @@ SUMMARY_COLUMNS = [
     "tracking_error_rms", "tracking_error_final", "consensus_error_max", "joint_drift_max",
     "qd_norm_max", "qd_norm_rms", "qdd_norm_max", "qdd_norm_rms", "solve_time_median_us", "solve_time_p95_us",
     "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us", "build_time_median_us", "reason",
+    "warnings",
 ]
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 
@@ -52,7 +54,7 @@ TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
     """One row per rollout, with the columns of :data:`SUMMARY_COLUMNS`."""
     m = problem.resolved["metrics"]
-    rows = [summarize(r, m["transient"], m["warmup_steps"], m["success_error"]) for r in rollouts]
+    rows = [summarize(r, m["transient"], m["warmup_steps"], m["success_error"], problem.duration) for r in rollouts]
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
 
 
@@ -167,20 +169,65 @@ def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers:
     return summary
 
 
+#: The columns (and ``run.json`` keys) :func:`render` reads from each file of a run directory.
+REQUIRED_COLUMNS = {
+    "summary.csv": ("solver", "status", "failed_step", "reason"),
+    "steps.parquet": ("solver", "step", "arm", "t"),
+    "open_loop.csv": ("solver", "solve_time_median_us", "primal_error_rel_median", "rank_accuracy", "rank_runtime"),
+    "open_loop.parquet": ("solver", "step", "status", "solve_time_us"),
+    "theory.csv": ("solver",),
+    "robustness.csv": ("solver", "model", "channel", "amplitude", "status", "tracking_error_max"),
+    "run.json": ("problem", "problem_hash", "seed", "threads", "machine", "packages", "solvers",
+                 "resolved_problem"),
+}
+_REDO = "run the command that wrote this directory again (or delete the file to leave its part out)"
+
+
 def _read(out_dir: Path, name: str):
+    """A table of the run directory (None when absent); :class:`RecordFileError` naming the file
+    when it cannot be read or lacks a column the report needs."""
     path = out_dir / name
     if not path.exists():
         return None
-    return pd.read_parquet(path) if name.endswith(".parquet") else pd.read_csv(path, keep_default_na=True)
+    try:
+        if name.endswith(".parquet"):
+            frame = pd.read_parquet(path)
+        elif name == "theory.csv":
+            frame = pd.read_csv(path, converters={"note": str})
+        else:
+            frame = pd.read_csv(path, keep_default_na=True)
+    except Exception as exc:  # truncated or foreign files: pyarrow, pandas, OS and decoding errors
+        raise RecordFileError(f"{path}: unreadable ({type(exc).__name__}: {str(exc)[:200]}); {_REDO}") from None
+    missing = [c for c in REQUIRED_COLUMNS.get(name, ()) if c not in frame.columns]
+    if missing:
+        raise RecordFileError(f"{path}: lacks the column(s) {missing}; is it a file of a qpbench run? {_REDO}")
+    return frame
 
 
-def render(out_dir: str | Path) -> Path:
-    """Draw the figures and write ``report.md`` from the files of a run directory."""
-    out_dir = Path(out_dir)
+def _read_meta(out_dir: Path) -> dict[str, Any]:
     meta_path = out_dir / "run.json"
     if not meta_path.is_file():
         raise FileNotFoundError(f"{out_dir}: no run.json here; is this the output directory of a qpbench run?")
-    meta = json.loads(meta_path.read_text())
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RecordFileError(f"{meta_path}: cannot be read as JSON ({exc}); {_REDO}") from None
+    missing = [k for k in REQUIRED_COLUMNS["run.json"] if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise RecordFileError(f"{meta_path}: lacks the key(s) {missing}; is it the run.json of a qpbench run? {_REDO}")
+    return meta
+
+
+def render(out_dir: str | Path) -> Path:
+    """Draw the figures and write ``report.md`` from the files of a run directory.
+
+    Every data file must be the one the run recorded in ``run.json`` (:func:`check_files`). A
+    file that is unreadable, or whose content does not fit the others (a value of the wrong
+    kind, a solver of the summary without records), is a :class:`RecordFileError` naming the
+    directory and the file. The figures are drawn into a fresh folder that replaces the old one
+    whole: no figure of an earlier rendering (another solver set, another problem) survives."""
+    out_dir = Path(out_dir)
+    meta = _read_meta(out_dir)
     check_files(out_dir, meta, DATA_FILES)
     summary, steps = _read(out_dir, "summary.csv"), _read(out_dir, "steps.parquet")
     table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
@@ -189,26 +236,30 @@ def render(out_dir: str | Path) -> Path:
         if got is None and (out_dir / table_name).is_file():  # a pruned reference report (qpbench.reference)
             raise FileNotFoundError(f"{out_dir}: {records} is not here ({table_name} is), and the figures are "
                                     f"drawn from it; regenerate the run (the command is in {out_dir / 'report.md'})")
-    theory = pd.read_csv(out_dir / "theory.csv", converters={"note": str}) if (out_dir / "theory.csv").is_file() else None
-    # The figures are drawn into a fresh folder that replaces the old one whole: no figure of
-    # an earlier rendering (another solver set, another problem) survives beside the new ones.
+    theory = _read(out_dir, "theory.csv")
     figures_dir = out_dir / f".figures-{os.getpid()}"
     shutil.rmtree(figures_dir, ignore_errors=True)
     figures_dir.mkdir()
     figures: list[tuple[str, str]] = []
+    stage = "summary.csv with steps.parquet and run.json"
     try:
         if summary is not None and steps is not None:
             figures += _closed_loop_figures(meta, summary, steps, figures_dir)
+        stage = "open_loop.csv with open_loop.parquet and run.json"
         if table is not None and replays is not None:
             figures += _open_loop_figures(meta, table, replays, figures_dir)
+        stage = "run.json with the tables"
+        text = render_markdown(meta, summary, table, theory, figures)
         old = out_dir / f".figures-old-{os.getpid()}"
         if (out_dir / "figures").exists():
             os.replace(out_dir / "figures", old)
         os.replace(figures_dir, out_dir / "figures")
         shutil.rmtree(old, ignore_errors=True)
+    except (KeyError, ValueError, TypeError, IndexError, AttributeError) as exc:
+        raise RecordFileError(f"{out_dir}: the records do not fit together ({stage}: {type(exc).__name__}: "
+                              f"{str(exc)[:200]}); {_REDO}") from None
     finally:
         shutil.rmtree(figures_dir, ignore_errors=True)
-    text = render_markdown(meta, summary, table, theory, figures)
     write_text(out_dir / "report.md", text)
     return out_dir / "report.md"
 
@@ -255,6 +306,12 @@ def _open_loop_figures(meta, table, replays, figures_dir: Path) -> list[tuple[st
                             f"{meta['problem']}, open loop: accuracy against runtime")
     return [("Open-loop runtime distribution (ECDF)", "runtime_open_loop.png"),
             ("Open-loop accuracy against runtime", "accuracy_runtime.png")]
+
+
+def _warnings(frame: pd.DataFrame) -> list[str]:
+    """A "Warnings" list of a table's distinct ``warnings`` (what its numbers are read with)."""
+    said = [w for w in dict.fromkeys(frame["warnings"]) if isinstance(w, str) and w] if "warnings" in frame else []
+    return ["### Warnings", "", *(f"- {w}" for w in said), ""] if said else []
 
 
 def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: pd.DataFrame | None,
@@ -315,6 +372,7 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
                                      "build_time_median_us"]),
             "",
         ]
+        lines += _warnings(summary)
         failures = summary[summary["status"] != "solved"]
         if len(failures):
             lines += ["### Failures and labels", ""]
@@ -338,6 +396,7 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
                             "primal_residual_median", "dual_residual_median", "duality_gap_median",
                             "objective_gap_rel_median", "kkt_residual_median"]),
             "",
+            *_warnings(table),
             "### Ranked by runtime",
             "",
             markdown_table(table.sort_values(["rank_runtime", "solver"]),
