@@ -267,12 +267,28 @@ def test_report_names_the_corrupt_file(run_dir, tmp_path, capsys, name, content,
     copy = tmp_path / "run"
     shutil.copytree(run_dir, copy)
     (copy / name).write_bytes(content)
+    if name != "run.json":
+        # run.json records each data file's digest: the changed file is named as not the run's
+        assert main(["report", str(copy)]) == 2
+        err = capsys.readouterr().err
+        assert f"{copy / name}: this file differs from the one run" in err, err
+    # without the digests (a run.json written before they existed), the reader names the damage
+    _forget_digests(copy)
     assert main(["report", str(copy)]) == 2
     err = capsys.readouterr().err
     assert str(copy) in err
     import re
 
     assert re.search(message, err), err
+
+
+def _forget_digests(directory):
+    try:
+        meta = json.loads((directory / "run.json").read_text())
+    except ValueError:
+        return  # (the damaged file is run.json itself)
+    meta.pop("files", None)
+    (directory / "run.json").write_text(json.dumps(meta))
 
 
 def test_report_names_records_that_do_not_fit(run_dir, tmp_path, capsys):
@@ -384,6 +400,10 @@ def test_report_names_a_corrupt_robustness_table(run_dir, tmp_path, capsys, cont
     copy = tmp_path / "robustness"
     shutil.copytree(run_dir, copy)
     (copy / "robustness.csv").write_bytes(content)
+    assert main(["report", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert "robustness.csv: this file is not part of run" in err or "differs from the one run" in err, err
+    _forget_digests(copy)
     assert main(["report", str(copy)]) == 2
     err = capsys.readouterr().err
     assert re.search(message, err), err
