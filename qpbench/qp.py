@@ -41,6 +41,9 @@ class SchemeStructure:
     joints_per_arm: tuple[int, ...]
     task_dim: int = 3
     flat: np.ndarray | None = field(default=None, repr=False, compare=False)
+    #: the per-arm terms of SCHEME.md "The per-arm (distributed) form" when the builder has them
+    #: (:class:`qpbench.distributed.terms.LocalTerms`), for the distributed backends
+    local: object | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_jacobians(cls, jacobians: Sequence[np.ndarray], consensus: np.ndarray,

@@ -91,6 +91,8 @@ class ConsensusState:
     velocities: np.ndarray  # (s, m): J_i qd_i
     desired: np.ndarray  # (m,): r_d(t), m
     worst_error: float  # max_i ||A_i - r_d|| (m), the largest tracking error; NaN when any is
+    drifts: np.ndarray | None = None  # (s, m): Jd_i qd_i (m/s^2)
+    desired_rates: tuple[np.ndarray, np.ndarray] | None = None  # rd_d (m/s), rdd_d (m/s^2)
 
 
 class SchemeBuilder:
@@ -148,6 +150,7 @@ class SchemeBuilder:
         jr, jm = self.gains.jdf_gains
         self._jdf_sum, self._jdf_product = jr + jm, jr * jm  # the gains of hjd
         self._members = [(n, members) for n, (members, _) in self.team.groups.items()]
+        self.communication: dict | None = None  # the problem's [communication] table, for the local terms
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
 
@@ -163,7 +166,7 @@ class SchemeBuilder:
         A, b, c, cs = self._terms(t, q, qd, kin)
         jacobians = kin.jacobians
         structure = SchemeStructure(self.consensus, {n: (members, jacobians[n]) for n, members in self._members},
-                                    self._sizes, self.m, kin.stacked)
+                                    self._sizes, self.m, kin.stacked, local=self._local_terms(cs))
         snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(),
                               structure=structure)
         end = time.perf_counter_ns()
@@ -194,7 +197,17 @@ class SchemeBuilder:
                               self._mvn, weight * self._jdf_sum, weight * self._jdf_product, kin.stacked,
                               assembly.coefficient, assembly.source, assembly.flat, values, translated, eps, epsd,
                               b, c)
-        return A, b, c, ConsensusState(eps, epsd, translated, kin.velocities, r, worst)
+        return A, b, c, ConsensusState(eps, epsd, translated, kin.velocities, r, worst, kin.drifts, (rd, rdd))
+
+    def _local_terms(self, cs: ConsensusState):
+        """The per-arm terms of SCHEME.md "The per-arm (distributed) form", from this step's pass
+        (:class:`qpbench.distributed.terms.LocalTerms`; no copies)."""
+        from .distributed.terms import LocalTerms
+
+        rd, rdd = cs.desired_rates
+        g = self.gains
+        return LocalTerms(cs.translated, cs.velocities, cs.drifts, cs.desired, rd, rdd, self.topology.adjacency,
+                          self.topology.pinning, g.damping, g.stiffness, self.communication)
 
     def cost_constant(self, qd: np.ndarray) -> float:
         """``gamma varrho^2 qd'qd / 2``: the constant of the paper's cost left out of the QP

@@ -1,0 +1,118 @@
+"""The communication channel between the arms: delay, loss, quantisation, rounds per step.
+
+A message is posted by arm ``i`` in round ``r`` of control step ``k`` to each of its neighbours
+(one message per directed edge). The channel
+
+- delays it by ``delay`` whole control steps: it reaches the inbox in round ``r`` of step
+  ``k + delay``;
+- loses it with probability ``loss`` (each directed edge drawn on its own, from
+  ``default_rng([seed, k, r, phase])``, so a run is reproducible from the recorded seed); a
+  receiver keeps the last message it got from that sender (hold);
+- quantises every value it carries to a multiple of ``quantisation`` (``round(v / q) q``, in the
+  units of the value: m, m/s, m/s^2; 0 for none).
+
+``rounds`` is the number of synchronous rounds per control step. The settings come from a
+problem's ``[communication]`` table and a solver's ``channel`` setting (the solver's keys win),
+and are recorded with the results (the resolved problem and the solver's settings).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+#: the keys of a channel table, with defaults
+CHANNEL_DEFAULTS = {"delay": 0, "loss": 0.0, "quantisation": 0.0, "rounds": 1, "seed": 0}
+
+
+@dataclass(frozen=True)
+class ChannelSettings:
+    """``delay`` (control steps, >= 0), ``loss`` (probability per message, in [0, 1)),
+    ``quantisation`` (step of the uniform quantiser, >= 0, 0 for none), ``rounds`` (per control
+    step, >= 1), ``seed`` (of the loss draws)."""
+
+    delay: int = 0
+    loss: float = 0.0
+    quantisation: float = 0.0
+    rounds: int = 1
+    seed: int = 0
+
+    @classmethod
+    def from_tables(cls, *tables: dict | None, where: str = "channel") -> "ChannelSettings":
+        """Merge tables left to right (later keys win) and validate; a bad key or value raises
+        ``ValueError`` naming ``where`` and the field."""
+        merged = dict(CHANNEL_DEFAULTS)
+        for table in tables:
+            if not table:
+                continue
+            unknown = sorted(set(table) - set(CHANNEL_DEFAULTS))
+            if unknown:
+                raise ValueError(f"{where}.{unknown[0]}: unknown key; known keys: {sorted(CHANNEL_DEFAULTS)}")
+            merged.update(table)
+        for key in ("delay", "rounds", "seed"):
+            value = merged[key]
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{where}.{key}: must be an integer, got {value!r}")
+        for key in ("loss", "quantisation"):
+            value = merged[key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+                raise ValueError(f"{where}.{key}: must be a finite number, got {value!r}")
+        if merged["delay"] < 0:
+            raise ValueError(f"{where}.delay: must be >= 0 control steps, got {merged['delay']!r}")
+        if merged["rounds"] < 1:
+            raise ValueError(f"{where}.rounds: must be >= 1, got {merged['rounds']!r}")
+        if not 0.0 <= merged["loss"] < 1.0:
+            raise ValueError(f"{where}.loss: must be a probability in [0, 1), got {merged['loss']!r}")
+        if merged["quantisation"] < 0:
+            raise ValueError(f"{where}.quantisation: must be >= 0, got {merged['quantisation']!r}")
+        return cls(int(merged["delay"]), float(merged["loss"]), float(merged["quantisation"]),
+                   int(merged["rounds"]), int(merged["seed"]))
+
+    def spec(self) -> dict:
+        return asdict(self)
+
+
+class Channel:
+    """Carries messages along the directed edges of the graph (see the module docstring).
+
+    ``inboxes[i]`` is arm ``i``'s inbox: ``{sender: payload}``, the latest payload received from
+    each neighbour. Counters: ``posted``, ``delivered``, ``lost`` (messages, one per directed
+    edge)."""
+
+    def __init__(self, neighbours: list[tuple[int, ...]], settings: ChannelSettings) -> None:
+        self.neighbours = neighbours
+        self.settings = settings
+        self.inboxes: list[dict[int, np.ndarray]] = [{} for _ in neighbours]
+        self._pending: dict[tuple[int, int, int], list[tuple[int, int, np.ndarray]]] = defaultdict(list)
+        self.posted = self.delivered = self.lost = 0
+
+    def post(self, step: int, round_: int, sender: int, payload: np.ndarray, phase: int = 0) -> None:
+        """Send ``payload`` from ``sender`` to each neighbour (see :meth:`deliver`)."""
+        st = self.settings
+        receivers = self.neighbours[sender]
+        self.posted += len(receivers)
+        if st.quantisation > 0:
+            payload = np.round(payload / st.quantisation) * st.quantisation
+        else:
+            payload = payload.copy()
+        if st.loss > 0:
+            draws = np.random.default_rng([st.seed, step, round_, phase, sender]).random(len(receivers))
+            kept = [k for k, u in zip(receivers, draws) if u >= st.loss]
+            self.lost += len(receivers) - len(kept)
+        else:
+            kept = receivers
+        slot = self._pending[(step + st.delay, round_, phase)]
+        for k in kept:
+            slot.append((sender, k, payload))
+
+    def deliver(self, step: int, round_: int, phase: int = 0) -> None:
+        """Put every message due in round ``round_`` (and ``phase``) of step ``step`` into the
+        receivers' inboxes."""
+        due = self._pending.pop((step, round_, phase), None)
+        if not due:
+            return
+        for sender, receiver, payload in due:
+            self.inboxes[receiver][sender] = payload
+        self.delivered += len(due)

@@ -1,0 +1,150 @@
+"""The distributed backends: locality by construction, reproduction of the centralised solution
+with enough rounds, and the graph's effect with one round per step."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from qpbench.backends import Dimensions, create_backend
+from qpbench.distributed.best_response import BestResponseAgent
+from qpbench.distributed.terms import LocalTerms, agent_view, neighbourhoods
+from qpbench.problem import load_problem
+from qpbench.qp import QPSnapshot, SchemeStructure
+from qpbench.simulate import rollout
+
+
+class Poison:
+    """Raises on any use: an agent that reads it fails loudly."""
+
+    def _raise(self, *args, **kwargs):
+        raise AssertionError("read data the agent must not see")
+
+    __getattr__ = __getitem__ = __array__ = __add__ = __radd__ = __sub__ = __rsub__ = __mul__ = __rmul__ = _raise
+    __matmul__ = __rmatmul__ = __float__ = __iter__ = __len__ = _raise
+
+
+def first_qp(overrides=()):
+    problem = load_problem("pentagram", ["time.duration=0.2", *overrides])
+    inst = problem.instantiate()
+    # a moving state, so that every term (velocities, drifts, consensus errors) is non-zero
+    rng = np.random.default_rng(3)
+    q = inst.q0 + 0.01 * rng.standard_normal(inst.q0.size)
+    qd = 0.05 * rng.standard_normal(inst.q0.size)
+    qp, _ = inst.builder.build(0.3, q, qd)
+    return problem, qp
+
+
+def poisoned(qp: QPSnapshot, arm: int, rd_poison) -> QPSnapshot:
+    """The snapshot with every datum arm ``arm`` must not read replaced: the states, Jacobians
+    and costs of its non-neighbours (NaN) and the command centre's path (``rd_poison``)."""
+    st, terms = qp.structure, qp.structure.local
+    nbrs = set(neighbourhoods(terms.adjacency)[arm][0]) | {arm}
+    others = [k for k in range(st.arms) if k not in nbrs]
+    rows = {name: getattr(terms, name).copy() for name in ("translated", "velocities", "drifts")}
+    for value in rows.values():
+        value[others] = np.nan
+    bad = dataclasses.replace(terms, **rows, desired=rd_poison, rate=rd_poison, acceleration=rd_poison)
+    jac = [np.full_like(J, np.nan) if k in others else J for k, J in enumerate(st.jacobians)]
+    c = qp.q.copy()
+    for k in others:
+        c[st.offsets[k]:st.offsets[k + 1]] = np.nan
+    structure = dataclasses.replace(SchemeStructure.from_jacobians(jac, st.consensus), local=bad)
+    return dataclasses.replace(qp, q=c, structure=structure)
+
+
+def test_agent_view_reads_only_its_own_data():
+    """An unpinned arm's view and response are the same when everything it must not read is
+    poisoned: non-neighbours' states (NaN) and r_d, rd_d, rdd_d (objects that raise on use)."""
+    _, qp = first_qp()
+    terms, st = qp.structure.local, qp.structure
+    arm = 2  # arm 3 of the chain, unpinned (arms 1 and 6 are)
+    assert terms.pinning[arm] == 0
+    bad = poisoned(qp, arm, Poison())
+    views = []
+    for snapshot in (qp, bad):
+        t, s = snapshot.structure.local, snapshot.structure
+        views.append(agent_view(t, s.jacobians[arm], snapshot.q[s.offsets[arm]:s.offsets[arm + 1]], arm))
+    clean, dirty = views
+    assert dirty.command is None and dirty.neighbours == (1, 3)
+    inbox_rows = {k: np.stack([terms.translated[k], terms.velocities[k], terms.drifts[k] + 0.1 * k])
+                  for k in clean.neighbours}
+    results = []
+    for view in (clean, dirty):
+        agent = BestResponseAgent(arm, view.neighbours, dict(inbox_rows))
+        agent.begin(view, 0)
+        agent.update(0)
+        results.append(agent.action())
+    np.testing.assert_array_equal(results[0], results[1])
+    assert np.all(np.isfinite(results[1]))
+    # a pinned arm does hear the command centre
+    pinned = agent_view(terms, st.jacobians[0], qp.q[:6], 0)
+    assert pinned.command is not None
+    view = agent_view(poisoned(qp, 0, Poison()).structure.local, st.jacobians[0], qp.q[:6], 0)
+    agent = BestResponseAgent(0, view.neighbours, {1: inbox_rows[1]})
+    agent.begin(view, 0)
+    with pytest.raises(AssertionError, match="must not see"):  # the poison is live
+        agent.update(0)
+
+
+@pytest.mark.parametrize("backend", ["best-response", "distributed-ntznn"])
+def test_runtime_step_is_local(backend):
+    """In the runtime, one round: arm 3's action is unchanged when its non-neighbours' data and
+    r_d are NaN; with two rounds its neighbours relay the poison (so the test can fail)."""
+    problem, qp = first_qp()
+    arm = 2
+    bad = poisoned(qp, arm, np.full(3, np.nan))
+    columns = slice(int(qp.structure.offsets[arm]), int(qp.structure.offsets[arm + 1]))
+    outs = {}
+    for rounds in (1, 2):
+        for name, snapshot in (("clean", qp), ("bad", bad)):
+            b = create_backend(backend, channel={"rounds": rounds})
+            b.setup(Dimensions.of(qp, problem.period), qp)
+            outs[rounds, name] = b.solve(snapshot).x[columns]
+    np.testing.assert_array_equal(outs[1, "clean"], outs[1, "bad"])
+    assert np.all(np.isfinite(outs[1, "bad"]))
+    if backend == "best-response":
+        assert not np.all(np.isfinite(outs[2, "bad"]))
+
+
+def test_best_response_reproduces_the_centralised_solution():
+    """With enough Jacobi rounds (400 at rho((D + V)^-1 W) = 0.917 on the paper's chain: the
+    warm-start error times 0.917^400 ~ 1e-15) every step's x equals the exact KKT solution of
+    the same QP to 1e-9 (relative to max(1, ||x*||)), along a closed loop; Gauss-Seidel needs
+    fewer rounds."""
+    problem = load_problem("pentagram", ["time.duration=0.01"])
+    exact = create_backend("exact")
+    worst = []
+
+    def check(qp):
+        exact.setup(Dimensions.of(qp, problem.period), qp)
+        x_star = exact.solve(qp).x
+        worst.append((qp, x_star))
+
+    for settings in ({"channel": {"rounds": 400}}, {"channel": {"rounds": 150}, "order": "gauss-seidel"}):
+        worst.clear()
+        backend = create_backend("best-response", **settings)
+        run = rollout(problem, backend, on_qp=check)
+        assert run.completed
+        errors = [np.abs(run.qdd[k] - x_star).max() / max(1.0, np.abs(x_star).max())
+                  for k, (_, x_star) in enumerate(worst)]
+        assert max(errors) < 1e-9, (settings, max(errors))
+
+
+def test_one_round_per_step_the_graph_shapes_the_result():
+    """Centralised, the graph cancels: exact gives the same joints for a chain and a complete
+    graph. With one best-response round per step they differ measurably."""
+    runs = {}
+    for graph, pinned in (("chain", "[1,2,3,4,5,6,7,8]"), ("complete", "[1]")):
+        problem = load_problem("pentagram", ["time.duration=0.3", f'topology.graph="{graph}"',
+                                             f"topology.pinned={pinned}"])
+        for backend in ("exact", "best-response"):
+            runs[graph, backend] = rollout(problem, create_backend(backend))
+    assert all(r.completed for r in runs.values())
+    np.testing.assert_allclose(runs["chain", "exact"].q, runs["complete", "exact"].q, atol=1e-10)
+    chain, full = runs["chain", "best-response"], runs["complete", "best-response"]
+    e_chain, e_full = chain.tracking_error[150:].max(), full.tracking_error[150:].max()
+    assert e_full > 3 * e_chain, (e_chain, e_full)
+    assert np.abs(chain.q - full.q).max() > 1e-5
