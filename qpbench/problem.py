@@ -37,6 +37,7 @@ SECTIONS: dict[str, set[str]] = {
     "simulation": {"integrator", "divergence_error", "divergence_velocity", "matrix_format"},
     "metrics": {"transient", "warmup_steps", "success_error"},
     "noise": {"channel", "kind", "amplitude", "seed"},
+    "communication": {"delay", "loss", "quantisation", "rounds", "seed"},
 }
 TOP_LEVEL = {"name", "description", "seed", "robots", *SECTIONS}
 PATH_FIELDS = {
@@ -309,6 +310,16 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
             "amplitude": ck.number("noise", "amplitude"),
             "seed": ck.integer("noise", "seed", out["seed"]),
         }
+    if raw.get("communication"):  # the distributed backends' channel (qpbench.distributed.channel)
+        out["communication"] = {
+            "delay": ck.integer("communication", "delay", 0),
+            "loss": ck.number("communication", "loss", 0.0),
+            "quantisation": ck.number("communication", "quantisation", 0.0),
+            "rounds": ck.integer("communication", "rounds", 1, minimum=1),
+            "seed": ck.integer("communication", "seed", out["seed"]),
+        }
+        if out["communication"]["loss"] >= 1.0:
+            ck.fail("communication.loss", f"must be a probability below 1, got {out['communication']['loss']!r}")
     out["robots"] = {rname: robots[rname].to_table() for rname in sorted(set(robot_names))}
     return out, robots
 
@@ -493,4 +504,5 @@ class Problem:
             arms, self.topology(), self.path, self.gains, self.duration, q_desired,
             self.resolved["simulation"]["matrix_format"],
         )
+        builder.communication = self.resolved.get("communication")
         return Instance(arms, builder, q0, np.zeros_like(q0), self.steps, self.period)

@@ -148,3 +148,45 @@ def test_one_round_per_step_the_graph_shapes_the_result():
     e_chain, e_full = chain.tracking_error[150:].max(), full.tracking_error[150:].max()
     assert e_full > 3 * e_chain, (e_chain, e_full)
     assert np.abs(chain.q - full.q).max() > 1e-5
+
+
+def test_communication_section_is_validated():
+    from qpbench.errors import ProblemFileError
+
+    ok = load_problem("pentagram", ["communication.delay=2", "communication.loss=0.1"])
+    assert ok.resolved["communication"] == {"delay": 2, "loss": 0.1, "quantisation": 0.0, "rounds": 1,
+                                            "seed": ok.seed}
+    assert "communication" not in load_problem("pentagram").resolved  # old hashes unchanged
+    for override, field in (("communication.loss=1.5", "communication.loss"),
+                            ("communication.rounds=0", "communication.rounds"),
+                            ("communication.delay=-1", "communication.delay"),
+                            ("communication.bandwidth=3", "communication.bandwidth")):
+        with pytest.raises(ProblemFileError, match=field.replace(".", r"\.")):
+            load_problem("pentagram", [override])
+    with pytest.raises(ValueError, match="channel.loss"):
+        create_backend("best-response", channel={"loss": 2.0})
+
+
+def test_channel_settings_reach_the_agents_and_are_recorded():
+    """The problem's [communication] table, under the solver's channel setting; delay and loss
+    change the run, a loss run is reproducible from its seed, quantisation rounds messages."""
+    base = ["time.duration=0.1", "topology.pinned=[1,2,3,4,5,6,7,8]"]
+    problem = load_problem("pentagram", [*base, "communication.rounds=2", "communication.delay=1"])
+    backend = create_backend("best-response", channel={"loss": 0.2, "seed": 5})
+    run = rollout(problem, backend)
+    assert run.completed
+    assert backend.settings["channel"] == {"delay": 1, "loss": 0.2, "quantisation": 0.0, "rounds": 2, "seed": 5}
+    channel = backend.network.channel
+    assert channel.posted == 2 * 14 * 101  # 2 rounds x 14 directed edges x 101 steps
+    assert 0.15 < channel.lost / channel.posted < 0.25
+    again = rollout(problem, create_backend("best-response", channel={"loss": 0.2, "seed": 5}))
+    np.testing.assert_array_equal(run.q, again.q)
+    other = rollout(problem, create_backend("best-response", channel={"loss": 0.2, "seed": 6}))
+    assert np.abs(other.q - run.q).max() > 0
+    plain = load_problem("pentagram", [*base, "communication.rounds=2"])
+    no_delay = rollout(plain, create_backend("best-response"))
+    assert np.abs(no_delay.q - run.q).max() > 1e-9
+    coarse = create_backend("best-response", channel={"quantisation": 0.01})
+    rollout(plain, coarse, steps=3)
+    payload = next(iter(coarse.network.channel.inboxes[0].values()))
+    np.testing.assert_allclose(payload / 0.01, np.round(payload / 0.01), atol=1e-9)
