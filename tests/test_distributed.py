@@ -110,8 +110,8 @@ def test_runtime_step_is_local(backend):
 
 
 def test_best_response_reproduces_the_centralised_solution():
-    """With enough Jacobi rounds (400 at rho((D + V)^-1 W) = 0.917 on the paper's chain: the
-    warm-start error times 0.917^400 ~ 1e-15) every step's x equals the exact KKT solution of
+    """With enough Jacobi rounds (300 at rho((D + V)^-1 W) = 0.917 on the paper's chain: the
+    warm-start error times 0.917^300 ~ 5e-12; Gauss-Seidel 150 at 0.841) every step's x equals the exact KKT solution of
     the same QP to 1e-9 (relative to max(1, ||x*||)), along a closed loop; Gauss-Seidel needs
     fewer rounds."""
     problem = load_problem("pentagram", ["time.duration=0.01"])
@@ -123,7 +123,7 @@ def test_best_response_reproduces_the_centralised_solution():
         x_star = exact.solve(qp).x
         worst.append((qp, x_star))
 
-    for settings in ({"channel": {"rounds": 400}}, {"channel": {"rounds": 150}, "order": "gauss-seidel"}):
+    for settings in ({"channel": {"rounds": 300}}, {"channel": {"rounds": 150}, "order": "gauss-seidel"}):
         worst.clear()
         backend = create_backend("best-response", **settings)
         run = rollout(problem, backend, on_qp=check)
@@ -190,3 +190,43 @@ def test_channel_settings_reach_the_agents_and_are_recorded():
     rollout(plain, coarse, steps=3)
     payload = next(iter(coarse.network.channel.inboxes[0].values()))
     np.testing.assert_allclose(payload / 0.01, np.round(payload / 0.01), atol=1e-9)
+
+
+@pytest.mark.parametrize("model", ["ntznn", "znn"])
+def test_distributed_neural_reproduces_the_centralised_model(model):
+    """With 300 Jacobi rounds per step (0.917^300 ~ 1e-11 of the warm-start error) the
+    block-Jacobi dynamics take the centralised model's steps: the same accelerations to 1e-9
+    (relative to the largest) along 20 ms of the pentagram's closed loop."""
+    problem = load_problem("pentagram", ["time.duration=0.02"])
+    central = rollout(problem, create_backend(model))
+    distributed = rollout(problem, create_backend(f"distributed-{model}", channel={"rounds": 300}))
+    assert central.completed and distributed.completed
+    scale = np.abs(central.qdd).max()
+    assert np.abs(distributed.qdd - central.qdd).max() < 1e-9 * scale
+    few = rollout(problem, create_backend(f"distributed-{model}", channel={"rounds": 2}))
+    assert np.abs(few.qdd - central.qdd).max() > 1e-4 * scale  # (so the comparison can fail)
+
+
+@pytest.mark.parametrize("graph, pinned, model, rounds", [
+    ("chain", "[1,6]", "ntznn", 1), ("chain", "[1,6]", "znn", 1), ("ring", "[1]", "ntznn", 3),
+    ("star", "[1]", "znn", 3)])
+def test_neural_convergence_condition_matches_the_measured_rate(graph, pinned, model, rounds):
+    """On a frozen QP, the measured per-step rate of the KKT error equals the predicted spectral
+    radius (qpbench.distributed.theory.neural_factor) to 1e-3, stable (< 1) or not."""
+    from qpbench.distributed import theory
+
+    problem, qp = first_qp([f'topology.graph="{graph}"', f"topology.pinned={pinned}"])
+    gains = (70.0, 70.0) if model == "ntznn" else (70.0,)
+    predicted = theory.neural_factor(problem.topology(), rounds, problem.period, model, gains)
+    backend = create_backend(f"distributed-{model}", channel={"rounds": rounds})
+    backend.setup(Dimensions.of(qp, problem.period), qp)
+    norms = []
+    for _ in range(300):
+        backend.solve(qp)
+        norms.append(np.sqrt(sum(float(a.e @ a.e) for a in backend.network.agents)))
+    norms = np.array(norms)
+    usable = np.flatnonzero(norms > 1e-7 * norms[0])  # above the rounding floor
+    end = min(usable[-1], 299)
+    start = end - 100
+    measured = (norms[end] / norms[start]) ** (1 / (end - start))
+    assert measured == pytest.approx(predicted, abs=1e-3)
