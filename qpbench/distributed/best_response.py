@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..backends.base import Capabilities
+from .._jit import kernel
 from .base import DistributedBackend
 from .runtime import Agent
 from .terms import AgentView
@@ -34,19 +35,23 @@ POSITION, VELOCITY, ACTION = 0, 1, 2
 class ArmQP:
     """Arm ``i``'s QP ``min 1/2 x'x + c'x  s.t.  J x = t`` (``x`` rad/s^2, ``t`` m/s^2).
 
-    Equality-only: ``x = -c + J'y``, ``(J J') y = t + J c``. Per-arm bounds
-    ``lb_i <= x_i <= ub_i`` would enter here (an active-set solve of this same small QP); the
-    callers only use :meth:`solve`.
+    Equality-only: ``x = -c + J'y``, ``(J J') y = t + J c`` (:func:`_arm_qp`, a Cholesky of the
+    ``m x m`` ``J J'``). Per-arm bounds ``lb_i <= x_i <= ub_i`` would enter here (an active-set
+    solve of this same small QP); the agent only calls :meth:`solve`.
     """
 
     cost: np.ndarray
     jacobian: np.ndarray
     target: np.ndarray
 
-    def solve(self) -> np.ndarray:
-        J = self.jacobian
-        y = np.linalg.solve(J @ J.T, self.target + J @ self.cost)
-        return J.T @ y - self.cost
+    def solve(self, out: np.ndarray | None = None) -> np.ndarray:
+        out = np.empty(self.jacobian.shape[1]) if out is None else out
+        if not _arm_qp(self.jacobian, self.cost, self.target, out):
+            raise np.linalg.LinAlgError(f"J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
+        return out
+
+
+_NO_COMMAND = np.zeros(3)
 
 
 class BestResponseAgent(Agent):
@@ -57,34 +62,111 @@ class BestResponseAgent(Agent):
         self.view: AgentView | None = None
         self.a: np.ndarray | None = None
         self.x: np.ndarray | None = None
+        self._message: np.ndarray | None = None
 
     def begin(self, view: AgentView, step: int) -> None:
         self.view = view
+        m = view.position.size
         if self.a is None:
             self.a = view.drift.copy()  # x_i = 0 before the first response
             self.x = np.zeros(view.jacobian.shape[1])
+            self._message = np.empty((3, m))
+        self._message[POSITION] = view.position
+        self._message[VELOCITY] = view.velocity
+        self._message[ACTION] = self.a
 
     def message(self, phase: int) -> np.ndarray:
-        v = self.view
-        return np.stack([v.position, v.velocity, self.a])
-
-    def neighbour_rows(self) -> np.ndarray:
-        """``(3, deg, m)``: the neighbours' ``A_k``, ``Ad_k``, ``a_k`` from the inbox (own values
-        for a neighbour not yet heard from)."""
-        own = self.message(0)
-        return np.stack([self.inbox.get(k, own) for k in self.neighbours], axis=1) if self.neighbours else \
-            np.zeros((3, 0, own.shape[1]))
+        return self._message
 
     def update(self, phase: int) -> None:
         v = self.view
-        rows = self.neighbour_rows()
-        eps, epsd = v.consensus_errors(rows[POSITION], rows[VELOCITY])
-        target = (v.offset(eps, epsd) + v.weights @ rows[ACTION]) / v.diagonal
-        self.x = ArmQP(v.cost, v.jacobian, target - v.drift).solve()
-        self.a = v.jacobian @ self.x + v.drift
+        m = v.position.size
+        command = v.command
+        if command is None:
+            r = rd = rdd = _NO_COMMAND
+        else:
+            r, rd, rdd = command.desired, command.rate, command.acceleration
+        rows = self.inbox.rows(3, m)
+        target = np.empty(m)
+        _target(v.position, v.velocity, v.drift, self.a, v.weights, rows, self.inbox.heard(3), v.pinned, r, rd, rdd,
+                v.diagonal, v.damping, v.stiffness, target)
+        ArmQP(v.cost, v.jacobian, target).solve(self.x)
+        self.a = target + v.drift  # = J_i x_i + Jd_i qd_i
+        self._message[ACTION] = self.a
 
     def action(self) -> np.ndarray:
-        return self.x
+        return self.x.copy()
+
+
+@kernel
+def _target(position, velocity, drift, a_own, weights, rows, heard, pinned, r, rd, rdd, diagonal, damping, stiffness,
+            out):  # pragma: no cover
+    """``a_i^target - Jd_i qd_i`` (module docstring) into ``out``, from the neighbours' rows
+    ``[A_k; Ad_k; a_k]`` (a neighbour not heard from counts as equal to arm ``i``)."""
+    m = position.size
+    for d in range(m):
+        e = ed = acc = 0.0
+        for j in range(weights.size):
+            w = weights[j]
+            if heard[j]:
+                e += w * (position[d] - rows[j, 0, d])
+                ed += w * (velocity[d] - rows[j, 1, d])
+                acc += w * rows[j, 2, d]
+            else:
+                acc += w * a_own[d]
+        g = 0.0
+        if pinned > 0:
+            e += pinned * (position[d] - r[d])
+            ed += pinned * (velocity[d] - rd[d])
+            g = pinned * rdd[d]
+        out[d] = (g - damping * ed - stiffness * e + acc) / diagonal - drift[d]
+
+
+@kernel
+def _arm_qp(J, c, t, x):  # pragma: no cover
+    """``x = -c + J'y`` with ``(J J') y = t + J c`` by a Cholesky of ``J J'``; False when it is
+    not positive definite."""
+    m, n = J.shape
+    G = np.empty((m, m))
+    y = np.empty(m)
+    for i in range(m):
+        acc = t[i]
+        for k in range(n):
+            acc += J[i, k] * c[k]
+        y[i] = acc
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(n):
+                acc += J[i, k] * J[j, k]
+            G[i, j] = acc
+    for j in range(m):  # G = L L', L in the lower triangle
+        acc = G[j, j]
+        for k in range(j):
+            acc -= G[j, k] * G[j, k]
+        if acc <= 0.0:  # (NaN data gives NaN, reported by the caller's finiteness check)
+            return False
+        G[j, j] = np.sqrt(acc)
+        for i in range(j + 1, m):
+            acc = G[i, j]
+            for k in range(j):
+                acc -= G[i, k] * G[j, k]
+            G[i, j] = acc / G[j, j]
+    for i in range(m):
+        acc = y[i]
+        for k in range(i):
+            acc -= G[i, k] * y[k]
+        y[i] = acc / G[i, i]
+    for i in range(m - 1, -1, -1):
+        acc = y[i]
+        for k in range(i + 1, m):
+            acc -= G[k, i] * y[k]
+        y[i] = acc / G[i, i]
+    for k in range(n):
+        acc = -c[k]
+        for i in range(m):
+            acc += J[i, k] * y[i]
+        x[k] = acc
+    return True
 
 
 class BestResponse(DistributedBackend):

@@ -74,17 +74,54 @@ class ChannelSettings:
         return asdict(self)
 
 
+class Inbox:
+    """One arm's inbox: the latest payload received from each neighbour, kept in one array per
+    payload shape (``rows(F)``: ``(deg, F, m)``, neighbours in order) with a mask of the
+    neighbours heard from (``heard(F)``)."""
+
+    def __init__(self, neighbours: tuple[int, ...]) -> None:
+        self.neighbours = neighbours
+        self._slot = {k: j for j, k in enumerate(neighbours)}
+        self._rows: dict[int, np.ndarray] = {}
+        self._heard: dict[int, np.ndarray] = {}
+
+    def put(self, sender: int, payload: np.ndarray) -> None:
+        F = payload.shape[0]
+        rows = self._rows.get(F)
+        if rows is None:
+            rows = self._rows[F] = np.zeros((len(self.neighbours), F, payload.shape[1]))
+            self._heard[F] = np.zeros(len(self.neighbours), dtype=np.bool_)
+        j = self._slot[sender]
+        rows[j] = payload
+        self._heard[F][j] = True
+
+    def rows(self, F: int, m: int) -> np.ndarray:
+        if F not in self._rows:
+            self._rows[F] = np.zeros((len(self.neighbours), F, m))
+            self._heard[F] = np.zeros(len(self.neighbours), dtype=np.bool_)
+        return self._rows[F]
+
+    def heard(self, F: int) -> np.ndarray:
+        return self._heard[F]
+
+    def get(self, sender: int, F: int, default=None):
+        """The latest ``F``-row payload from ``sender``, or ``default``."""
+        if F not in self._rows or not self._heard[F][self._slot[sender]]:
+            return default
+        return self._rows[F][self._slot[sender]]
+
+
 class Channel:
     """Carries messages along the directed edges of the graph (see the module docstring).
 
-    ``inboxes[i]`` is arm ``i``'s inbox: ``{sender: payload}``, the latest payload received from
-    each neighbour. Counters: ``posted``, ``delivered``, ``lost`` (messages, one per directed
+    ``inboxes[i]`` is arm ``i``'s :class:`Inbox`: the latest payload received from each
+    neighbour. Counters: ``posted``, ``delivered``, ``lost`` (messages, one per directed
     edge)."""
 
     def __init__(self, neighbours: list[tuple[int, ...]], settings: ChannelSettings) -> None:
         self.neighbours = neighbours
         self.settings = settings
-        self.inboxes: list[dict[int, np.ndarray]] = [{} for _ in neighbours]
+        self.inboxes = [Inbox(nbrs) for nbrs in neighbours]
         self._pending: dict[tuple[int, int, int], list[tuple[int, int, np.ndarray]]] = defaultdict(list)
         self.posted = self.delivered = self.lost = 0
 
@@ -95,8 +132,8 @@ class Channel:
         self.posted += len(receivers)
         if st.quantisation > 0:
             payload = np.round(payload / st.quantisation) * st.quantisation
-        else:
-            payload = payload.copy()
+        elif st.delay > 0:
+            payload = payload.copy()  # (delivered now, it is copied into the inboxes at once)
         if st.loss > 0:
             draws = np.random.default_rng([st.seed, step, round_, phase, sender]).random(len(receivers))
             kept = [k for k, u in zip(receivers, draws) if u >= st.loss]
@@ -114,5 +151,5 @@ class Channel:
         if not due:
             return
         for sender, receiver, payload in due:
-            self.inboxes[receiver][sender] = payload
+            self.inboxes[receiver].put(sender, payload)
         self.delivered += len(due)

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from .._jit import kernel
 from ..activations import make_activation
 from ..backends.base import Capabilities
 from ..noise import make_noise
@@ -84,15 +85,19 @@ class NeuralAgent(Agent):
         return self.w[None, :]
 
     def _rows(self, own: np.ndarray) -> np.ndarray:
-        if not self.neighbours:
-            return np.zeros((own.shape[0], 0, own.shape[1]))
-        return np.stack([self.inbox.get(k, own) for k in self.neighbours], axis=1)
+        """``(F, deg, m)``: the neighbours' latest ``F``-row payloads (own values for a neighbour
+        not heard from)."""
+        F, m = own.shape
+        rows = self.inbox.rows(F, m)
+        heard = self.inbox.heard(F)
+        out = np.where(heard[:, None, None], rows, own[None, :, :])
+        return out.transpose(1, 0, 2)
 
     def update(self, phase: int) -> None:
         v = self.view
         if phase == 1:
-            rows = self._rows(self.w[None, :])
-            self.w = (self.r2 + v.weights @ rows[0]) / v.diagonal
+            m = self.w.size
+            self.w = _jacobi_round(self.r2, v.weights, self.inbox.rows(1, m), self.inbox.heard(1), self.w, v.diagonal)
             return
         rows = self._rows(self.message(0))
         eps, epsd = v.consensus_errors(rows[POSITION], rows[VELOCITY])
@@ -128,6 +133,18 @@ class NeuralAgent(Agent):
         if self.model == "ntznn":
             self.integral = self.integral + tau * self.Fe
         return out
+
+
+@kernel
+def _jacobi_round(r2, weights, rows, heard, w, diagonal):  # pragma: no cover
+    """``(r2_i + sum_k W_ik w_k) / (d_i + v_i)`` (a neighbour not heard from counts as ``w_i``)."""
+    out = np.empty(w.size)
+    for d in range(w.size):
+        acc = r2[d]
+        for j in range(weights.size):
+            acc += weights[j] * (rows[j, 0, d] if heard[j] else w[d])
+        out[d] = acc / diagonal
+    return out
 
 
 class _DistributedNeural(DistributedBackend):

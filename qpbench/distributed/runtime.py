@@ -10,7 +10,7 @@ later colours in the same round (so it needs a channel without delay). Finally e
 returns its joint accelerations (:meth:`Agent.action`).
 
 Locality is by construction: an agent is built with its index, its neighbours and a handle on
-its own inbox (a dict ``{sender: payload}``), and is handed its own view each step; it never
+its own inbox (:class:`~.channel.Inbox`), and is handed its own view each step; it never
 gets the runtime, the channel, another agent or team-wide data.
 """
 
@@ -28,12 +28,12 @@ ORDERS = (JACOBI, GAUSS_SEIDEL)
 
 
 class Agent(ABC):
-    """One arm's computation. ``inbox`` maps each neighbour to the latest payload received from
-    it (absent until the first one arrives). ``phases`` is the number of phases per step."""
+    """One arm's computation. ``inbox`` (:class:`~.channel.Inbox`) holds the latest payload
+    received from each neighbour. ``phases`` is the number of phases per step."""
 
     phases: int = 1
 
-    def __init__(self, index: int, neighbours: tuple[int, ...], inbox: dict[int, np.ndarray]) -> None:
+    def __init__(self, index: int, neighbours: tuple[int, ...], inbox) -> None:
         self.index = index
         self.neighbours = neighbours
         self.inbox = inbox
@@ -88,10 +88,6 @@ class Network:
         self.order = order
         self.colours = greedy_colouring(neighbours) if order == GAUSS_SEIDEL else [list(range(len(agents)))]
 
-    @staticmethod
-    def inboxes(count: int) -> list[dict[int, np.ndarray]]:
-        return [{} for _ in range(count)]
-
     def step(self, step: int, views: list[AgentView]) -> list[np.ndarray]:
         """One control step: the views in, the rounds, the actions out."""
         agents, channel = self.agents, self.channel
@@ -116,7 +112,7 @@ class Network:
         return [agent.action() for agent in agents]
 
 
-def make_channel(neighbours: list[tuple[int, ...]], settings: ChannelSettings) -> tuple[Channel, list[dict]]:
+def make_channel(neighbours: list[tuple[int, ...]], settings: ChannelSettings) -> tuple[Channel, list]:
     """A channel over the graph and the inboxes it fills (one per arm)."""
     channel = Channel(neighbours, settings)
     return channel, channel.inboxes
