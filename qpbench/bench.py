@@ -39,6 +39,7 @@ from .qp import QPSnapshot
 from .replay import reference_sequence
 from .simulate import rollout
 from .solver_config import load_solver_config
+from .distributed.bench import distributed_step, render as render_distributed
 
 #: The dynamic solvers, timed with the high-accuracy settings and with their defaults.
 DYNAMIC = ("ntznn", "znn", "gnn")
@@ -267,6 +268,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "rollout": rollout_split(repeats=1 if quick else 3),
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
+            "distributed": distributed_step(sizes=(8, 64) if quick else (8, 64, 256, 1024), steps=steps),
             "threads": 1,
             "packages": package_versions(),
             "machine": machine(),
@@ -376,4 +378,5 @@ def render_bench(results: dict[str, Any]) -> str:
     ]
     if sc.get("failures"):
         lines += ["Failures (– in the table):", ""] + [f"- {f}" for f in sc["failures"]] + [""]
+    lines += render_distributed(results.get("distributed", {}), markdown_table)
     return "\n".join(lines)

@@ -238,3 +238,41 @@ def test_neural_convergence_condition_matches_the_measured_rate(graph, pinned, m
     start = end - 100
     measured = (norms[end] / norms[start]) ** (1 / (end - start))
     assert measured == pytest.approx(predicted, abs=1e-3)
+
+
+def test_graph_factors():
+    """rho((D + V)^-1 W) < 1 on every validated graph (random geometric graphs of several seeds);
+    on a bipartite chain Gauss-Seidel in the red-black order is the square of Jacobi."""
+    from qpbench.distributed import theory
+    from qpbench.topology import Topology, chain, random_geometric
+
+    for seed in range(5):
+        W = random_geometric(12, 0.5, seed)
+        v = np.zeros(12)
+        v[0] = 1.0
+        top = Topology(W, v)
+        if top.unreachable_arms():
+            continue
+        lam = theory.graph_eigenvalues(top)
+        assert -1 < lam[0] and lam[-1] < 1
+        S = np.linalg.solve(np.diag(W.sum(1) + v), W)
+        assert theory.jacobi_factor(top) == pytest.approx(np.max(np.abs(np.linalg.eigvals(S))), rel=1e-10)
+    v = np.zeros(8)
+    v[[0, 5]] = 1.0
+    paper = Topology(chain(8), v)
+    assert theory.gauss_seidel_factor(paper) == pytest.approx(theory.jacobi_factor(paper) ** 2, rel=1e-9)
+
+
+def test_closed_loop_factor_predicts_divergence():
+    """On the paper's chain the predicted closed-loop factor of best responses is above 1 with
+    one round per step and below with two; the runs diverge and complete accordingly."""
+    from qpbench.distributed import theory
+
+    problem = load_problem("pentagram", ["time.duration=0.3"])
+    g, top = problem.gains, problem.topology()
+    factors = {R: theory.closed_loop_factor(top, R, problem.period, g.damping, g.stiffness) for R in (1, 2)}
+    assert factors[1] > 1 > factors[2]
+    one = rollout(problem, create_backend("best-response", channel={"rounds": 1}))
+    two = rollout(problem, create_backend("best-response", channel={"rounds": 2}))
+    assert one.status == "diverged" and two.completed
+    assert two.tracking_error[100:].max() < 1e-4

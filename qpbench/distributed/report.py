@@ -34,13 +34,17 @@ def theory_table(study: dict[str, Any], frame: pd.DataFrame) -> pd.DataFrame:
                                    [*task.get("overrides", []), *topology_overrides(tops[r.topology])])
             topology = problem.topology()
             graphs[key] = (theory.jacobi_factor(topology), theory.gauss_seidel_factor(topology),
-                           theory.graph_eigenvalues(topology))
-        rho, gs, lam = graphs[key]
+                           theory.graph_eigenvalues(topology), topology, problem)
+        rho, gs, lam, topology, problem = graphs[key]
+        closed = math.nan
+        if r.backend == "best-response" and r.order == "jacobi":
+            g = problem.gains
+            closed = theory.closed_loop_factor(topology, int(r.rounds), problem.period, g.damping, g.stiffness)
         rows.append({"task": r.task, "topology": r.topology, "pinned": r.pinned, "backend": r.backend,
                      "order": r.order, "rounds": r.rounds, "jacobi_factor": rho, "gauss_seidel_factor": gs,
                      "lambda_min": lam[0], "lambda_max": lam[-1],
                      "predicted_contraction": r.predicted_contraction,
-                     "stable_predicted": bool(r.predicted_contraction < 1), "status": r.status,
+                     "predicted_closed_loop": closed, "status": r.status,
                      "tracking_error_max": r.tracking_error_max,
                      "consensus_error_max": r.consensus_error_max,
                      "exact_tracking_error_max": exact.tracking_error_max.get(key, math.nan),
@@ -52,7 +56,7 @@ def _fmt(value: Any, column: str = "") -> str:
     if isinstance(value, float):
         if math.isnan(value):
             return "-"
-        return f"{value:.5g}" if column == "predicted_contraction" else f"{value:.3g}"
+        return f"{value:.5g}" if column.startswith("predicted") else f"{value:.3g}"
     return str(value)
 
 
@@ -63,39 +67,42 @@ def _table(frame: pd.DataFrame, columns: list[str]) -> str:
     return "\n".join(lines)
 
 
-def headline_figure(frame: pd.DataFrame, path: Path, task: str = "pentagram") -> None:
-    """Tracking and consensus error (log) against the Jacobi factor, per rounds per step; runs
-    that diverged are drawn as crosses at the top; the centralised exact backend as a band."""
+def headline_figure(frame: pd.DataFrame, table: pd.DataFrame, path: Path, task: str = "pentagram") -> None:
+    """Left: tracking error (log) against the Jacobi factor, per rounds per step, diverged runs as
+    crosses at the top, the centralised exact backend as a band. Right: the same runs against
+    the predicted closed-loop factor (:func:`~.theory.closed_loop_factor`; 1 is the line)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     base = frame[(frame.task == task) & (frame.delay == 0) & (frame.loss == 0)]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
     exact = base[base.backend == "exact"]
-    series = base[(base.backend == "best-response") & (base.order == "jacobi")]
+    runs = table[(table.task == task) & (table.backend == "best-response") & (table.order == "jacobi")]
     colours = {1: "tab:red", 2: "tab:orange", 5: "tab:blue"}
-    for ax, column, label in ((axes[0], "tracking_error_max", "max tracking error after the transient (m)"),
-                              (axes[1], "consensus_error_max", "max consensus error ||eps|| (m)")):
-        values = base[column].replace([np.inf], np.nan)
-        top = np.nanmax(values) * 3 if np.isfinite(values).any() else 1.0
-        for R, group in series.groupby("rounds"):
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    values = runs.tracking_error_max[np.isfinite(runs.tracking_error_max)]
+    top = float(values.max()) * 5 if len(values) else 1.0
+    for ax, x, xlabel in ((axes[0], "jacobi_factor", r"Jacobi factor $\rho((D+V)^{-1}W)$ of the graph"),
+                          (axes[1], "predicted_closed_loop", "predicted closed-loop factor per step")):
+        for R, group in runs.groupby("rounds"):
             ok = group[group.status == "solved"]
             bad = group[group.status != "solved"]
-            ax.scatter(ok.jacobi_factor, ok[column], color=colours.get(R, "k"), label=f"best-response, {R} round(s)/step")
-            if len(bad):
-                ax.scatter(bad.jacobi_factor, np.full(len(bad), top), marker="x", color=colours.get(R, "k"), s=60)
+            ax.scatter(ok[x], ok.tracking_error_max, color=colours.get(R, "k"), label=f"best-response, {R} round(s)/step")
+            ax.scatter(bad[x], np.full(len(bad), top), marker="x", s=70, color=colours.get(R, "k"))
         if len(exact):
-            ax.axhspan(exact[column].min(), exact[column].max() * 1.05, color="0.6", alpha=0.4,
-                       label="centralised exact (every graph)")
+            ax.axhspan(exact.tracking_error_max.min() * 0.9, exact.tracking_error_max.max() * 1.1, color="0.6",
+                       alpha=0.5, label="centralised exact (same for every graph)")
+        ax.axhline(top, color="0.8", lw=0.8)
         ax.set_yscale("log")
-        ax.set_xlabel(r"Jacobi factor $\rho((D+V)^{-1}W)$ of the graph")
-        ax.set_ylabel(label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("max tracking error after the transient (m)")
         ax.grid(True, which="both", alpha=0.3)
-    axes[0].set_title(f"{task}, 8 arms: crosses = diverged")
-    axes[0].legend(fontsize=8, loc="center left")
-    fig.savefig(path, dpi=110)
+    axes[1].axvline(1.0, color="k", lw=1, ls="--")
+    axes[0].set_title(f"{task}, 8 UR5 arms, 2 s (crosses at the top: diverged)", fontsize=10)
+    axes[1].set_title("diverged exactly where the predicted factor exceeds 1", fontsize=10)
+    axes[0].legend(fontsize=8, loc="upper left")
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
@@ -104,7 +111,7 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
     table.to_csv(out / "theory.csv", index=False, float_format="%.6g")
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
-    headline_figure(frame, figures / "error-vs-jacobi-factor.png")
+    headline_figure(frame, table, figures / "error-vs-jacobi-factor.png")
     exact = frame[frame.backend == "exact"]
     lines = [f"# Distributed study: {study.get('name', '')}", "",
              f"`python -m qpbench.distributed.study {source}`: {len(frame)} closed-loop runs of 8 UR5 arms "
@@ -130,6 +137,15 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
             if len(diverged):
                 text += f"; diverged on {', '.join(diverged.topology)}"
             lines.append(text + ".")
+    judged = table[np.isfinite(table.predicted_closed_loop)]
+    if len(judged):
+        stable = judged.predicted_closed_loop < 1
+        completed = judged.status == "solved"
+        lines.append(f"- Best responses (Jacobi, no delay or loss): {int((stable & completed).sum())} runs predicted "
+                     f"stable (closed-loop factor < 1) completed, {int((~stable & ~completed).sum())} predicted "
+                     f"unstable diverged; {int((stable & ~completed).sum())} predicted stable diverged and "
+                     f"{int((~stable & completed).sum())} predicted unstable completed "
+                     "(within the run's 2 s, before passing the 1 m divergence bound).")
     lines += ["", "Each arm computes only from its own state and its neighbours' messages "
               "(`qpbench.distributed`): with enough rounds the team reproduces the centralised solution "
               "(tested to 1e-9), and with the real-time budget of a few rounds per step the graph's Jacobi "
@@ -141,11 +157,11 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
               "`qpbench.distributed.theory.neural_factor`, below 1 is its convergence condition), next to "
               "the measured errors (delay 0, no loss). `theory.csv` holds every column.", "",
               _table(table, ["task", "topology", "backend", "order", "rounds", "jacobi_factor",
-                             "predicted_contraction", "status", "tracking_error_max", "consensus_error_max",
+                             "predicted_contraction", "predicted_closed_loop", "status", "tracking_error_max", "consensus_error_max",
                              "exact_tracking_error_max", "messages_per_step"]), "",
               "## Delays and losses", "",
               _table(frame[(frame.delay > 0) | (frame.loss > 0)],
-                     ["task", "topology", "rounds", "delay", "loss", "status", "tracking_error_max",
+                     ["task", "topology", "jacobi_factor", "rounds", "delay", "loss", "status", "tracking_error_max",
                       "consensus_error_max", "lost_fraction"]), "",
               "## Every run", "", "`results.csv`; the status of a run that stopped says why (`failed_step`).", ""]
     (out / "report.md").write_text("\n".join(lines))

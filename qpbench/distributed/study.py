@@ -174,7 +174,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m qpbench.distributed.study", description=__doc__.split("\n")[0])
     parser.add_argument("study")
     parser.add_argument("--out", default="reports/distributed")
+    parser.add_argument("--report-only", action="store_true", help="re-render the report from OUT/results.csv")
     args = parser.parse_args(argv)
+    if args.report_only:
+        from .report import write_report
+
+        write_report(load_study(args.study), pd.read_csv(Path(args.out) / "results.csv", keep_default_na=True),
+                     Path(args.out), source=args.study)
+        return 0
     run_study(args.study, args.out)
     return 0
 

@@ -20,6 +20,11 @@ With ``D = diag(W 1)``, ``V = diag(v)`` and ``S = (D + V)^{-1} W``:
   stationarity rows evolve as in the centralised model (``1 - tau gamma``, or the 2 x 2 of
   ``alpha, beta``). The distributed dynamics converge when the largest spectral radius of these
   matrices (:func:`neural_factor`) is below 1.
+- The closed loop of ``best-response`` (the arms moving while the rounds run):
+  :func:`closed_loop_factor`, the per-step spectral radius of the consensus error's dynamics
+  with ``R`` warm Jacobi rounds per step, per mode of ``S``. An odd ``R`` keeps the sign of a
+  negative ``lambda`` (``lambda^R < 0``: on a bipartite graph ``lambda_min = -rho``), which can
+  destabilise the loop where an even ``R`` does not.
 """
 
 from __future__ import annotations
@@ -96,3 +101,33 @@ def neural_factor(topology: Topology, rounds: int, tau: float, model: str, gains
 def centralised_neural_factor(tau: float, model: str, gains: tuple[float, ...]) -> float:
     """The same for the centralised model (every mode as with infinitely many rounds)."""
     return local_factor(tau, model, gains)
+
+
+def closed_loop_mode_matrix(lam: float, rounds: int, tau: float, damping: float, stiffness: float) -> np.ndarray:
+    """The closed loop of ``best-response`` in one mode of ``S`` (eigenvalue ``lambda``).
+
+    Each arm's translated trajectory obeys ``A_i'' = a_i`` (``a_i = J_i qdd_i + Jd_i qd_i``), and
+    the scheme asks ``a* = 1 rdd_d - kappa_1 delta' - kappa_2 delta`` (``delta = A - 1 r_d``: ``M``
+    cancels at the fixed point). ``R`` warm Jacobi rounds per step give
+    ``a_k - a*_k = S^R (a_{k-1} - a*_k)``, so with ``a~ = a - 1 rdd_d`` (``rdd_d`` slow) and the
+    semi-implicit Euler step (in task space, to first order in ``tau``)::
+
+        a~_k        = lambda^R a~_{k-1} - (1 - lambda^R) (kappa_1 delta'_k + kappa_2 delta_k)
+        delta'_{k+1} = delta'_k + tau a~_k,     delta_{k+1} = delta_k + tau delta'_{k+1}
+
+    the map of ``(delta, delta', a~_{k-1})`` returned here."""
+    L = lam**rounds
+    c = 1.0 - L
+    a = np.array([-c * stiffness, -c * damping, L])
+    velocity = np.array([0.0, 1.0, 0.0]) + tau * a
+    position = np.array([1.0, 0.0, 0.0]) + tau * velocity
+    return np.array([position, velocity, a])
+
+
+def closed_loop_factor(topology: Topology, rounds: int, tau: float, damping: float, stiffness: float) -> float:
+    """The largest spectral radius of :func:`closed_loop_mode_matrix` over the graph's modes: the
+    closed loop of ``best-response`` with ``R`` Jacobi rounds per step is predicted stable when
+    it is below 1 (the centralised loop's own factor, ``lambda = 0``, is the floor)."""
+    return max(float(np.max(np.abs(np.linalg.eigvals(closed_loop_mode_matrix(lam, rounds, tau, damping,
+                                                                               stiffness)))))
+               for lam in [0.0, *graph_eigenvalues(topology)])
