@@ -47,6 +47,7 @@ def theory_table(study: dict[str, Any], frame: pd.DataFrame) -> pd.DataFrame:
                      "predicted_closed_loop": closed, "status": r.status,
                      "tracking_error_max": r.tracking_error_max,
                      "consensus_error_max": r.consensus_error_max,
+                     "deviation_from_centralised_max": r.deviation_from_centralised_max,
                      "exact_tracking_error_max": exact.tracking_error_max.get(key, math.nan),
                      "messages_per_step": r.messages_per_step})
     return pd.DataFrame(rows)
@@ -100,10 +101,40 @@ def headline_figure(frame: pd.DataFrame, table: pd.DataFrame, path: Path, task: 
         ax.grid(True, which="both", alpha=0.3)
     axes[1].axvline(1.0, color="k", lw=1, ls="--")
     axes[0].set_title(f"{task}, 8 UR5 arms, 2 s (crosses at the top: diverged)", fontsize=10)
-    axes[1].set_title("diverged exactly where the predicted factor exceeds 1", fontsize=10)
+    judged = runs[np.isfinite(runs.predicted_closed_loop)]
+    agree = int(((judged.predicted_closed_loop < 1) == (judged.status == "solved")).sum())
+    axes[1].set_title(f"{agree} of {len(judged)} runs on the side of 1 their status says (dashed: 1)", fontsize=10)
     axes[0].legend(fontsize=8, loc="upper left")
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _delay_table(frame: pd.DataFrame, table: pd.DataFrame) -> str:
+    delayed = frame[(frame.delay > 0) & (frame.loss == 0)]
+    if not len(delayed):
+        return "(no delay in this study)"
+    delays = sorted(set(delayed.delay))
+    columns = ["task", "topology", "rounds", "jacobi_factor", "predicted_closed_loop", "delay 0",
+               *[f"delay {d}" for d in delays]]
+    rows = []
+    for (task, topology, rounds), _ in delayed.groupby(["task", "topology", "rounds"]):
+        same = frame[(frame.task == task) & (frame.topology == topology) & (frame.rounds == rounds) &
+                     (frame.loss == 0) & (frame.backend == "best-response") & (frame.order == "jacobi")]
+        theory_row = table[(table.task == task) & (table.topology == topology) & (table.rounds == rounds) &
+                           (table.backend == "best-response") & (table.order == "jacobi")]
+        row = {"task": task, "topology": topology, "rounds": rounds,
+               "jacobi_factor": float(same.jacobi_factor.iloc[0]),
+               "predicted_closed_loop": float(theory_row.predicted_closed_loop.iloc[0]) if len(theory_row) else math.nan}
+        for d in [0, *delays]:
+            cell = same[same.delay == d]
+            if not len(cell):
+                row[f"delay {d}"] = "-"
+            elif cell.status.iloc[0] != "solved":
+                row[f"delay {d}"] = f"diverged (step {int(cell.failed_step.iloc[0])})"
+            else:
+                row[f"delay {d}"] = f"{float(cell.tracking_error_max.iloc[0]):.3g}"
+        rows.append(row)
+    return _table(pd.DataFrame(rows), columns)
 
 
 def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: str = "") -> None:
@@ -158,10 +189,15 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
               "the measured errors (delay 0, no loss). `theory.csv` holds every column.", "",
               _table(table, ["task", "topology", "backend", "order", "rounds", "jacobi_factor",
                              "predicted_contraction", "predicted_closed_loop", "status", "tracking_error_max", "consensus_error_max",
-                             "exact_tracking_error_max", "messages_per_step"]), "",
+                             "deviation_from_centralised_max", "exact_tracking_error_max", "messages_per_step"]), "",
               "## Delays and losses", "",
               _table(frame[(frame.delay > 0) | (frame.loss > 0)],
                      ["task", "topology", "jacobi_factor", "rounds", "delay", "loss", "status", "tracking_error_max",
-                      "consensus_error_max", "lost_fraction"]), "",
+                      "consensus_error_max", "deviation_from_centralised_max", "lost_fraction"]), "",
+              "## Closing note: topology and delay against the predicted factors", "",
+              "Per topology of the delay series, at the same rounds per step: the Jacobi factor, the predicted "
+              "closed-loop factor without delay (the model has no delay), and the measured max tracking error "
+              "(m) with no delay and with each delay (`diverged`: the run passed the divergence bound).", "",
+              _delay_table(frame, table), "",
               "## Every run", "", "`results.csv`; the status of a run that stopped says why (`failed_step`).", ""]
     (out / "report.md").write_text("\n".join(lines))

@@ -26,7 +26,10 @@ Each cell is one closed-loop rollout (``qpbench.simulate.rollout``) summarised b
 ``rho((D + V)^{-1} W)``, ``predicted_contraction`` (``rho^R`` per step for Jacobi best responses,
 the Gauss-Seidel factor to the ``R`` for that order, and the per-step spectral radius of
 :func:`~.theory.neural_factor` for the neural backends), ``messages_per_step`` (per directed
-edge and round, over the team) and ``lost_fraction``. Loss draws come from the recorded seed.
+edge and round, over the team), ``lost_fraction``, and ``deviation_from_centralised_max``: the
+largest distance (m) of an arm's translated position from where the centralised ``exact`` run
+of the task puts it at the same time (the graph's effect even where the task itself has not
+converged yet). Loss draws come from the recorded seed.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from . import theory
 
 COLUMNS = ["task", "topology", "graph", "pinned", "backend", "order", "rounds", "delay", "loss", "status",
            "failed_step", "tracking_error_max", "tracking_error_rms", "tracking_error_final", "consensus_error_max",
-           "jacobi_factor", "predicted_contraction", "messages_per_step", "lost_fraction", "wall_s"]
+           "deviation_from_centralised_max", "jacobi_factor", "predicted_contraction", "messages_per_step", "lost_fraction", "wall_s"]
 GAINS = {"best-response": None, "distributed-ntznn": ("alpha", "beta"), "distributed-znn": ("gamma",)}
 
 
@@ -100,6 +103,28 @@ def topology_overrides(top: dict[str, Any]) -> list[str]:
     return over
 
 
+_REFERENCES: dict[str, Any] = {}
+
+
+def centralised_reference(study: dict[str, Any], task_name: str):
+    """The task's closed loop with the centralised ``exact`` backend (the same for every graph:
+    ``M`` cancels), run once per task and process."""
+    if task_name not in _REFERENCES:
+        task = study["tasks"][task_name]
+        problem = load_problem(task.get("problem", task_name), task.get("overrides", []))
+        _REFERENCES[task_name] = rollout(problem, create_backend("exact"), noise=None)
+    return _REFERENCES[task_name]
+
+
+def deviation(run, reference) -> float:
+    """``max_{k, i} ||A_i(t_k) - A_i^exact(t_k)||`` (m) over the steps both recorded."""
+    k = min(len(run.t), len(reference.t))
+    if k == 0:
+        return math.nan
+    difference = np.linalg.norm(run.translated[:k] - reference.translated[:k], axis=2)
+    return float(np.nanmax(difference)) if np.isfinite(difference).any() else math.nan
+
+
 def run_cell(study: dict[str, Any], cell: dict[str, Any]) -> dict[str, Any]:
     """One rollout and its row."""
     top = next(t for t in study["topology"] if t["name"] == cell["topology"])
@@ -136,7 +161,9 @@ def run_cell(study: dict[str, Any], cell: dict[str, Any]) -> dict[str, Any]:
            "status": run.status, "failed_step": -1 if run.failed_step is None else run.failed_step,
            "tracking_error_max": summary["tracking_error_max"], "tracking_error_rms": summary["tracking_error_rms"],
            "tracking_error_final": summary["tracking_error_final"],
-           "consensus_error_max": summary["consensus_error_max"], "jacobi_factor": rho,
+           "consensus_error_max": summary["consensus_error_max"],
+           "deviation_from_centralised_max": deviation(run, centralised_reference(study, cell["task"])),
+           "jacobi_factor": rho,
            "predicted_contraction": predicted, "wall_s": wall}
     if distributed and backend.network is not None:
         steps = max(1, len(run.t))
