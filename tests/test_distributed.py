@@ -276,3 +276,23 @@ def test_closed_loop_factor_predicts_divergence():
     two = rollout(problem, create_backend("best-response", channel={"rounds": 2}))
     assert one.status == "diverged" and two.completed
     assert two.tracking_error[100:].max() < 1e-4
+
+
+@pytest.mark.parametrize("name, overrides", [
+    ("point-to-point", ["time.duration=0.3"]),
+    ("three-axis-circle", ["time.duration=0.3"]),
+    ("swarm", ["time.duration=0.2", "arms.count=16"]),
+])
+def test_closed_loop_on_the_tasks(name, overrides):
+    """Best responses (4 rounds per step) and distributed-ntznn (16 rounds) in closed loop on the
+    paper's tasks and the swarm family stay within 1 mm (point-to-point: within 1 mm of where
+    the centralised run puts each arm) of the centralised exact run."""
+    problem = load_problem(name, overrides)
+    exact = rollout(problem, create_backend("exact"))
+    assert exact.completed
+    for backend in (create_backend("best-response", channel={"rounds": 4}),
+                    create_backend("distributed-ntznn", channel={"rounds": 16})):
+        run = rollout(problem, backend)
+        assert run.completed, (backend.name, run.reason)
+        deviation = np.linalg.norm(run.translated - exact.translated, axis=2)
+        assert deviation[len(deviation) // 2:].max() < 1e-3, (backend.name, deviation.max())

@@ -165,6 +165,9 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
             text = (f"- {task}, best responses with {R} round(s) per step: max tracking error "
                     f"{solved.tracking_error_max.min():.3g} m to {solved.tracking_error_max.max():.3g} m "
                     f"over {len(solved)} graphs" if len(solved) else f"- {task}, {R} round(s): no graph completed")
+            if len(solved):
+                text += (f", largest distance from the centralised run {solved.deviation_from_centralised_max.min():.3g}"
+                         f" m to {solved.deviation_from_centralised_max.max():.3g} m")
             if len(diverged):
                 text += f"; diverged on {', '.join(diverged.topology)}"
             lines.append(text + ".")
@@ -177,6 +180,20 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
                      f"unstable diverged; {int((stable & ~completed).sum())} predicted stable diverged and "
                      f"{int((~stable & completed).sum())} predicted unstable completed "
                      "(within the run's 2 s, before passing the 1 m divergence bound).")
+    jac = table[(table.backend == "best-response") & (table.order == "jacobi")]
+    flips = []
+    for (task, topology), g in jac.groupby(["task", "topology"]):
+        by_r = dict(zip(g.rounds, g.predicted_closed_loop))
+        status = dict(zip(g.rounds, g.status))
+        if by_r.get(2, 2) < 1 < by_r.get(5, 0):
+            flips.append((f"{task}/{topology}", status.get(2) == "solved" and status.get(5) != "solved"))
+    if flips:
+        followed = all(ok for _, ok in flips)
+        lines.append(f"- More rounds are not always better: on {', '.join(n for n, _ in flips)} the predicted "
+                     "closed-loop factor is below 1 with 2 rounds per step and above 1 with 5 (an odd number of "
+                     "Jacobi rounds keeps the sign of the graph's negative eigenvalues, `lambda^R < 0`); "
+                     + ("each of these runs completed with 2 rounds and diverged with 5." if followed else
+                        "the runs do not all follow it: " + ", ".join(n for n, ok in flips if not ok) + "."))
     lines += ["", "Each arm computes only from its own state and its neighbours' messages "
               "(`qpbench.distributed`): with enough rounds the team reproduces the centralised solution "
               "(tested to 1e-9), and with the real-time budget of a few rounds per step the graph's Jacobi "
