@@ -162,6 +162,8 @@ def render(out_dir: str | Path) -> Path:
     if table is not None and replays is not None:
         figures += _open_loop_figures(meta, table, replays, figures_dir)
     text = render_markdown(meta, summary, table, theory, figures)
+    from .distributed.report import run_section  # the distributed solvers' theory table, when any ran
+    text += run_section(out_dir, meta, summary)
     write_text(out_dir / "report.md", text)
     return out_dir / "report.md"
 

@@ -296,3 +296,19 @@ def test_closed_loop_on_the_tasks(name, overrides):
         assert run.completed, (backend.name, run.reason)
         deviation = np.linalg.norm(run.translated - exact.translated, axis=2)
         assert deviation[len(deviation) // 2:].max() < 1e-3, (backend.name, deviation.max())
+
+
+def test_run_report_has_the_distributed_table(tmp_path):
+    """`qpbench run` with a distributed solver writes distributed.csv and its report section,
+    with the effective channel (the problem's [communication] under the solver's setting)."""
+    import pandas as pd
+
+    from qpbench.cli import main
+
+    code = main(["run", "pentagram", "--solvers", "best-response", "--mode", "closed-loop", "--quiet",
+                 "--set", "time.duration=0.05", "--set", "communication.rounds=3", "--out", str(tmp_path)])
+    assert code == 0
+    table = pd.read_csv(tmp_path / "distributed.csv")
+    assert table.rounds.tolist() == [3]
+    assert table.predicted_contraction.iloc[0] == pytest.approx(table.jacobi_factor.iloc[0] ** 3)
+    assert "## Distributed solvers" in (tmp_path / "report.md").read_text()

@@ -218,3 +218,67 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
               _delay_table(frame, table), "",
               "## Every run", "", "`results.csv`; the status of a run that stopped says why (`failed_step`).", ""]
     (out / "report.md").write_text("\n".join(lines))
+
+
+#: the distributed backends, and the model and gains of the neural ones
+_NEURAL = {"distributed-ntznn": ("ntznn", ("alpha", "beta")), "distributed-znn": ("znn", ("gamma",))}
+DISTRIBUTED_BACKENDS = ("best-response", *_NEURAL)
+
+
+def run_rows(meta: dict[str, Any], summary: pd.DataFrame | None) -> pd.DataFrame:
+    """For a ``qpbench run``: one row per distributed solver, with the effective channel (the
+    problem's ``[communication]`` under the solver's ``channel``), the graph's factors and what
+    they predict for its rounds, next to the measured errors of its closed loop."""
+    from ..problem import Problem
+    from .channel import ChannelSettings
+
+    resolved = meta.get("resolved_problem") or {}
+    rows = []
+    for label, entry in (meta.get("solvers") or {}).items():
+        backend = entry.get("backend")
+        if backend not in DISTRIBUTED_BACKENDS or "topology" not in resolved:
+            continue
+        settings = entry.get("settings", {})
+        channel = ChannelSettings.from_tables(resolved.get("communication"), settings.get("channel") or {})
+        problem = Problem(resolved, {}, "run.json")
+        topology, gains, tau = problem.topology(), problem.gains, problem.period
+        R = channel.rounds
+        rho = theory.jacobi_factor(topology)
+        row = {"solver": label, "rounds": R, "delay": channel.delay, "loss": channel.loss,
+               "quantisation": channel.quantisation, "jacobi_factor": rho,
+               "gauss_seidel_factor": theory.gauss_seidel_factor(topology)}
+        if backend == "best-response":
+            gs = settings.get("order") == "gauss-seidel"
+            row["predicted_contraction"] = (row["gauss_seidel_factor"] if gs else rho) ** R
+            row["predicted_closed_loop"] = math.nan if gs else theory.closed_loop_factor(
+                topology, R, tau, gains.damping, gains.stiffness)
+        else:
+            model, names = _NEURAL[backend]
+            defaults = {"alpha": 70.0, "beta": 70.0, "gamma": 70.0}
+            values = tuple(float(settings.get(n, defaults[n])) for n in names)
+            row["predicted_contraction"] = theory.neural_factor(topology, R, tau, model, values)
+            row["predicted_closed_loop"] = math.nan
+        measured = summary[summary.solver == label] if summary is not None and "solver" in summary else None
+        for column in ("status", "tracking_error_max", "consensus_error_max"):
+            row[column] = measured[column].iloc[0] if measured is not None and len(measured) else math.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def run_section(out_dir: Path, meta: dict[str, Any], summary: pd.DataFrame | None) -> str:
+    """The report section of a run's distributed solvers (and ``distributed.csv``); empty when
+    none ran."""
+    from ..atomic import write_with
+
+    table = run_rows(meta, summary)
+    if not len(table):
+        return ""
+    write_with(Path(out_dir) / "distributed.csv", lambda tmp: table.to_csv(tmp, index=False, float_format="%.6g"))
+    return "\n".join(["", "## Distributed solvers: the graph's prediction against the run", "",
+                      "Per distributed solver, its channel and the graph's factors (`qpbench.distributed.theory`): "
+                      "`predicted_contraction` is `rho((D + V)^-1 W)^R` per step for Jacobi best responses (the "
+                      "Gauss-Seidel factor for that order) and the neural dynamics' per-step spectral radius for "
+                      "the neural ones (below 1: they converge on a frozen QP); `predicted_closed_loop` is the "
+                      "closed loop's factor for Jacobi best responses (above 1: predicted to diverge); next to "
+                      "the run's closed-loop errors (m). `distributed.csv` holds the table.", "",
+                      _table(table, list(table.columns)), ""])
