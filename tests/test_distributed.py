@@ -97,8 +97,9 @@ def test_agent_view_reads_only_its_own_data():
         agent.update(0)
 
 
-@pytest.mark.parametrize("backend", ["best-response", "distributed-ntznn"])
-def test_runtime_step_is_local(backend):
+@pytest.mark.parametrize("backend, compiled", [("best-response", False), ("best-response", True),
+                                               ("distributed-ntznn", None)])
+def test_runtime_step_is_local(backend, compiled):
     """In the runtime, one round: arm 3's action is unchanged when its non-neighbours' data and
     r_d are NaN; with two rounds its neighbours relay the poison (so the test can fail)."""
     problem, qp = first_qp()
@@ -108,7 +109,8 @@ def test_runtime_step_is_local(backend):
     outs = {}
     for rounds in (1, 2):
         for name, snapshot in (("clean", qp), ("bad", bad)):
-            b = create_backend(backend, channel={"rounds": rounds})
+            extra = {} if compiled is None else {"compiled": compiled}
+            b = create_backend(backend, channel={"rounds": rounds}, **extra)
             b.setup(Dimensions.of(qp, problem.period), qp)
             outs[rounds, name] = b.solve(snapshot).x[columns]
     np.testing.assert_array_equal(outs[1, "clean"], outs[1, "bad"])
@@ -312,3 +314,15 @@ def test_run_report_has_the_distributed_table(tmp_path):
     assert table.rounds.tolist() == [3]
     assert table.predicted_contraction.iloc[0] == pytest.approx(table.jacobi_factor.iloc[0] ** 3)
     assert "## Distributed solvers" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.parametrize("overrides, rounds", [([], 1), ([], 3), (['topology.graph="complete"', "topology.pinned=[1]"], 2),
+                                               (['topology.graph="random-geometric"', "topology.radius=0.65"], 1)])
+def test_compiled_rounds_equal_the_agents(overrides, rounds):
+    """The compiled Jacobi rounds give the object runtime's accelerations bit for bit along a
+    closed loop (diverging or not)."""
+    problem = load_problem("pentagram", ["time.duration=0.15", *overrides])
+    fast = rollout(problem, create_backend("best-response", channel={"rounds": rounds}))
+    slow = rollout(problem, create_backend("best-response", channel={"rounds": rounds}, compiled=False))
+    assert fast.status == slow.status and len(fast.t) == len(slow.t)
+    np.testing.assert_array_equal(fast.qdd, slow.qdd)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backends.base import Capabilities
+from ..backends.base import Capabilities, Solution
 from .._jit import kernel
 from .base import DistributedBackend
 from .runtime import Agent
@@ -170,11 +170,98 @@ def _arm_qp(J, c, t, x):  # pragma: no cover
 
 
 class BestResponse(DistributedBackend):
-    """Distributed best responses (module docstring); settings: ``channel``, ``order``."""
+    """Distributed best responses (module docstring); settings: ``channel``, ``order``,
+    ``compiled``.
+
+    With ``compiled`` (the default) and a perfect channel (Jacobi order, no delay, loss or
+    quantisation), the rounds run as one compiled call (:func:`_jacobi_rounds`) that performs, arm
+    after arm, the same arithmetic as :class:`BestResponseAgent` from the same data: arm ``i``
+    reads its own row of the team's terms, its own ``J_i`` and ``c_i``, its neighbours' rows of
+    the last round (the messages) and ``r_d`` only when ``v_i > 0``. The tests check it bit for bit
+    against the object runtime; ``compiled = false`` runs the agents as objects always.
+    """
 
     name = "best-response"
     capabilities = Capabilities(inequalities=False, warm_start=False, dynamic=False, structure=True)
-    DEFAULTS: dict = {}
+    DEFAULTS: dict = {"compiled": True}
 
     def _agent(self, index, neighbours, inbox):
         return BestResponseAgent(index, neighbours, inbox)
+
+    def _build(self, qp) -> None:
+        super()._build(qp)
+        ch = self.channel_settings
+        self._fast = (bool(self.settings["compiled"]) and self.settings["order"] == "jacobi" and ch.delay == 0
+                      and ch.loss == 0 and ch.quantisation == 0)
+        if self._fast:
+            terms = qp.structure.local
+            W = np.asarray(terms.adjacency, dtype=float)
+            nbrs = [h[0] for h in self._hoods]
+            self._indptr = np.concatenate([[0], np.cumsum([len(n) for n in nbrs])]).astype(np.int64)
+            self._indices = np.array([k for n in nbrs for k in n], dtype=np.int64)
+            self._weights = np.array([w for h in self._hoods for w in h[1]], dtype=float)
+            self._a = None
+            self._edges = int(self._indices.size)
+
+    def solve(self, qp, prepared=None):
+        if not getattr(self, "_fast", False) or self.network is None or qp.structure is None \
+                or qp.structure.local is None or qp.has_inequalities:
+            return super().solve(qp, prepared)
+        st, terms = qp.structure, qp.structure.local
+        if self._a is None:
+            self._a = np.array(terms.drifts, dtype=float)  # x_i = 0 before the first response
+        x = np.empty(qp.n)
+        ok = _jacobi_rounds(terms.translated, terms.velocities, terms.drifts, st.stacked, st.offsets, qp.q,
+                            self._indptr, self._indices, self._weights, terms.pinning, terms.desired, terms.rate,
+                            terms.acceleration, terms.damping, terms.stiffness, self._a,
+                            self.channel_settings.rounds, x)
+        if not ok:
+            raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
+        messages = self.channel_settings.rounds * self._edges
+        self.network.channel.posted += messages
+        self._step += 1
+        return Solution(x, iterations=self.channel_settings.rounds, extras={"messages": messages, "lost": 0})
+
+
+@kernel
+def _jacobi_rounds(positions, velocities, drifts, stacked, offsets, c, indptr, indices, weights, pinning, r, rd, rdd,
+                   damping, stiffness, a, rounds, x):  # pragma: no cover
+    """``rounds`` synchronous Jacobi rounds of every arm's best response (the arithmetic of
+    :class:`BestResponseAgent`: :func:`_target`, then :func:`_arm_qp`), with the perfect
+    channel: in each round arm ``i`` reads its own rows, its neighbours' ``[A_k; Ad_k; a_k]``
+    (``indices[indptr[i]:indptr[i + 1]]``, weights ``W_ik``) and ``r_d`` only when pinned.
+    ``a`` (s, m) is updated in place; ``x`` receives the last round's accelerations."""
+    s, m = positions.shape
+    new = np.empty_like(a)
+    target = np.empty(m)
+    zero = np.zeros(m)
+    for _ in range(rounds):
+        for i in range(s):
+            start, stop = indptr[i], indptr[i + 1]
+            degree = 0.0
+            for j in range(start, stop):
+                degree += weights[j]
+            pinned = pinning[i]
+            diagonal = degree + pinned
+            for d in range(m):
+                e = ed = acc = 0.0
+                for j in range(start, stop):
+                    k, w = indices[j], weights[j]
+                    e += w * (positions[i, d] - positions[k, d])
+                    ed += w * (velocities[i, d] - velocities[k, d])
+                    acc += w * a[k, d]
+                g = 0.0
+                if pinned > 0:
+                    e += pinned * (positions[i, d] - r[d])
+                    ed += pinned * (velocities[i, d] - rd[d])
+                    g = pinned * rdd[d]
+                target[d] = (g - damping * ed - stiffness * e + acc) / diagonal - drifts[i, d]
+            lo, hi = offsets[i], offsets[i + 1]
+            n = hi - lo
+            J = stacked[m * lo:m * hi].reshape((m, n))
+            if not _arm_qp(J, c[lo:hi], target, x[lo:hi]):
+                return False
+            for d in range(m):
+                new[i, d] = target[d] + drifts[i, d]
+        a[:, :] = new
+    return True
