@@ -64,9 +64,10 @@ def render(results: dict[str, Any], markdown_table) -> list[str]:
         return []
     return [
         "## 5. The distributed step (one round, all agents)", "",
-        "Per-step time (median, us) of the distributed backends with one round per step: every arm's view, its "
-        "message to each neighbour through the channel, its update and its action, in Python with compiled per-arm "
-        "kernels (swarm family, grid graph).", "",
+        "Per-step time (median, us) of the distributed backends with one round per step (swarm family, grid "
+        "graph): `best-response` runs the round of a perfect channel as one compiled call doing each arm's update "
+        "from its own and its neighbours' rows (bit for bit the agents' arithmetic); `distributed-ntznn` runs its "
+        "agents as Python objects (each arm's view, its messages through the channel, its update and action).", "",
         markdown_table(pd.DataFrame(results["table"]), list(results["table"][0].keys())), "",
         f"Fitted growth exponents from {results['fit_from']} arms up: "
         + ", ".join(f"{k} {v:.2f}" for k, v in results["exponents"].items()), "",
