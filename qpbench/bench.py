@@ -40,6 +40,7 @@ from .qp import QPSnapshot
 from .replay import reference_sequence
 from .simulate import rollout
 from .solver_config import load_solver_config
+from .distributed.bench import distributed_step, render as render_distributed
 
 #: The dynamic solvers, timed with the high-accuracy settings and with their defaults.
 DYNAMIC = ("ntznn", "znn", "gnn")
@@ -292,6 +293,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "isolation": isolation_overhead(duration=0.5 if quick else 2.0, repeats=1 if quick else 3),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
+            "distributed": distributed_step(sizes=(8, 64) if quick else (8, 64, 256, 1024), steps=steps),
             "threads": 1,
             "packages": package_versions(),
             "machine": machine(),
@@ -411,4 +413,5 @@ def render_bench(results: dict[str, Any]) -> str:
             markdown_table(pd.DataFrame(results["isolation"]), ["mode", "steps", "wall_s", "per_step_us", "ratio"]),
             "",
         ]
+    lines += render_distributed(results.get("distributed", {}), markdown_table)
     return "\n".join(lines)

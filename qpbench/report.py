@@ -250,6 +250,9 @@ def render(out_dir: str | Path) -> Path:
             figures += _open_loop_figures(meta, table, replays, figures_dir)
         stage = "run.json with the tables"
         text = render_markdown(meta, summary, table, theory, figures)
+        from .distributed.report import run_section  # the distributed solvers' theory table, when any ran
+
+        text += run_section(out_dir, meta, summary)
         old = out_dir / f".figures-old-{os.getpid()}"
         if (out_dir / "figures").exists():
             os.replace(out_dir / "figures", old)
