@@ -84,6 +84,23 @@ def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error
     row["iterations_mean"] = _iterations_mean(rollout.iterations[solved_steps])
     row["setup_time_us"] = rollout.setup_time_ns / 1e3
     row["build_time_median_us"] = float(np.median(rollout.build_time_ns) / 1e3) if len(rollout.t) else math.nan
+    row.update(plant_summary(rollout))
+    return row
+
+
+def plant_summary(rollout: Rollout) -> dict[str, Any]:
+    """The plant's columns: ``plant``; for the MuJoCo plant ``saturation_fraction`` (the share
+    of (step, joint) pairs whose commanded torque passed its limit), ``saturated_steps`` (steps
+    with any joint saturated) and ``torque_max`` (the largest applied ``|tau_j|``, N m)."""
+    row: dict[str, Any] = {"plant": rollout.plant.get("plant", "kinematic")}
+    if rollout.torque is not None and rollout.saturated is not None:
+        solved = np.isfinite(rollout.torque).all(axis=1)
+        sat = rollout.saturated[solved]
+        row["saturation_fraction"] = float(sat.mean()) if sat.size else math.nan
+        row["saturated_steps"] = int(sat.any(axis=1).sum())
+        row["torque_max"] = float(np.abs(rollout.torque[solved]).max()) if solved.any() else math.nan
+    else:
+        row.update(saturation_fraction=math.nan, saturated_steps=0, torque_max=math.nan)
     return row
 
 

@@ -22,8 +22,11 @@ NOISE_KINDS = ("constant", "linear", "uniform", "gaussian")
 #: Where noise enters a closed-loop run:
 #: ``dynamics``: inside the dynamics of the dynamic solvers, in error space (Theorems 2-4);
 #: ``acceleration``: added to the joint accelerations applied to the arms (rad/s^2);
-#: ``measurement``: added to the joint angles (rad) and velocities (rad/s) the QP is built from.
-NOISE_CHANNELS = ("dynamics", "acceleration", "measurement")
+#: ``measurement``: added to the joint angles (rad) and velocities (rad/s) the QP is built from;
+#: ``actuator`` (MuJoCo plant only): added to the joint torques the motors are commanded (N m);
+#: ``sensor`` (MuJoCo plant only): added to the joint angles (rad) and velocities (rad/s) the
+#: controller measures, so both the QP and the computed torque see it (:mod:`qpbench.plants`).
+NOISE_CHANNELS = ("dynamics", "acceleration", "measurement", "actuator", "sensor")
 
 
 @dataclass(frozen=True)

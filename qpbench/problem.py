@@ -34,7 +34,7 @@ SECTIONS: dict[str, set[str]] = {
     "initial": {"mode", "q", "spread", "q_desired"},
     "topology": {"graph", "edges", "adjacency", "pinned", "radius"},
     "gains": {"gamma", "varrho", "vs", "rho", "mu", "omega", "jdf_rho", "jdf_mu"},
-    "simulation": {"integrator", "divergence_error", "divergence_velocity", "matrix_format"},
+    "simulation": {"integrator", "divergence_error", "divergence_velocity", "matrix_format", "plant", "mujoco"},
     "metrics": {"transient", "warmup_steps", "success_error"},
     "noise": {"channel", "kind", "amplitude", "seed"},
 }
@@ -291,6 +291,7 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         "divergence_velocity": ck.number("simulation", "divergence_velocity", 100.0, positive=True),
         "matrix_format": ck.choice("simulation", "matrix_format", ("auto", "dense", "sparse"), "auto"),
     }
+    out["simulation"].update(_plant_settings(ck, sim))
     del sim
     # A transient as long as the run leaves the after-transient metrics empty (NaN), which a
     # shortened run (--set time.duration=...) may want; it is not an error.
@@ -309,8 +310,47 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
             "amplitude": ck.number("noise", "amplitude"),
             "seed": ck.integer("noise", "seed", out["seed"]),
         }
+        from .plants import PLANT_CHANNELS
+
+        if out["noise"]["channel"] in PLANT_CHANNELS and out["simulation"]["plant"] != "mujoco":
+            ck.fail("noise.channel", f"{out['noise']['channel']!r} noise exists only in the MuJoCo plant; set "
+                    "simulation.plant = \"mujoco\" (or use the 'measurement' or 'acceleration' channel)")
     out["robots"] = {rname: robots[rname].to_table() for rname in sorted(set(robot_names))}
     return out, robots
+
+
+def _plant_settings(ck: _Checker, sim: dict[str, Any]) -> dict[str, Any]:
+    """``simulation.plant`` and, for the MuJoCo plant, the ``[simulation.mujoco]`` table (see
+    :mod:`qpbench.plants.settings`), defaults filled in."""
+    from .plants.settings import KEYS, MUJOCO_INTEGRATORS, PLANTS, MujocoSettings
+
+    plant = ck.choice("simulation", "plant", PLANTS, "kinematic")
+    table = sim.get("mujoco", {})
+    if not isinstance(table, dict):
+        ck.fail("simulation.mujoco", f"must be a table ([simulation.mujoco]), got {type(table).__name__}")
+    unknown = set(table) - KEYS
+    if unknown:
+        ck.fail(f"simulation.mujoco.{sorted(unknown)[0]}", f"unknown key; known keys of [simulation.mujoco]: {sorted(KEYS)}")
+    if plant != "mujoco":
+        if table:
+            ck.fail("simulation.mujoco", "is set but simulation.plant is \"kinematic\"; set simulation.plant = "
+                    "\"mujoco\" to use it")
+        return {"plant": plant}
+    sub = _Checker(ck.source, {"simulation.mujoco": table})
+    defaults = MujocoSettings()
+    saturation = table.get("saturation", defaults.saturation)
+    if not isinstance(saturation, bool):
+        ck.fail("simulation.mujoco.saturation", f"must be true or false, got {saturation!r}")
+    settings = MujocoSettings(
+        integrator=sub.choice("simulation.mujoco", "integrator", MUJOCO_INTEGRATORS, defaults.integrator),
+        substeps=sub.integer("simulation.mujoco", "substeps", defaults.substeps, minimum=1),
+        saturation=saturation,
+        payload=sub.number("simulation.mujoco", "payload", defaults.payload),
+        mass_scale=sub.number("simulation.mujoco", "mass_scale", defaults.mass_scale, positive=True),
+        friction=sub.number("simulation.mujoco", "friction", defaults.friction),
+        damping=sub.number("simulation.mujoco", "damping", defaults.damping),
+    )
+    return {"plant": plant, "mujoco": settings.to_table()}
 
 
 def _layout(layout: str, count: int, spacing: float) -> list[list[float]]:

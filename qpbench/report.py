@@ -42,6 +42,7 @@ SUMMARY_COLUMNS = [
     "tracking_error_rms", "tracking_error_final", "consensus_error_max", "joint_drift_max",
     "qd_norm_max", "qd_norm_rms", "qdd_norm_max", "qdd_norm_rms", "solve_time_median_us", "solve_time_p95_us",
     "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us", "build_time_median_us", "reason",
+    "plant", "saturation_fraction", "saturated_steps", "torque_max",  # qpbench.metrics.plant_summary
 ]
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 

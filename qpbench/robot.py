@@ -9,11 +9,19 @@ A DH row holds ``a`` (m), ``alpha`` (rad), ``d`` (m), ``theta`` (rad, a constant
   each row then holds ``(alpha_{i-1}, a_{i-1}, d_i, theta_i)``, as in the paper's Table II.
 
 The end effector is the frame after the last row. Kinematic quantities are computed by pinocchio.
+
+Dynamics: a DH row may carry its link's ``mass`` (kg), centre of mass ``com`` (m) and rotational
+inertia ``inertia = [ixx, iyy, izz, ixy, ixz, iyz]`` (kg m^2, about the centre of mass), both in
+the row's DH frame ``i`` (the frame at the end of the row's transform); they become the
+inertias of the pinocchio model (a fixed row's mass joins the link before it). A URDF robot
+takes its own ``<inertial>`` elements. ``[limits] torque`` gives each joint's torque limit (N m);
+a URDF robot without it takes its ``<limit effort>`` (pinocchio's ``effortLimit``).
 """
 
 from __future__ import annotations
 
 import importlib.resources
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +46,15 @@ class DHRow:
     d: float = 0.0
     theta: float = 0.0
     joint: str = "revolute"
+    mass: float = 0.0  # kg
+    com: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m, in DH frame i
+    inertia: tuple[float, ...] = (0.0,) * 6  # kg m^2 about the CoM: ixx, iyy, izz, ixy, ixz, iyz
+
+    def spatial_inertia(self) -> pin.Inertia:
+        """The link's inertia in its DH frame (pinocchio: mass, lever, rotational inertia at the CoM)."""
+        ixx, iyy, izz, ixy, ixz, iyz = self.inertia
+        rotational = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+        return pin.Inertia(self.mass, np.array(self.com, dtype=float), rotational)
 
 
 @dataclass(frozen=True)
@@ -51,6 +68,7 @@ class RobotDescription:
     ee_frame: str | None = None
     home: tuple[float, ...] | None = None
     description: str = ""
+    torque: tuple[float, ...] | None = None  # N m per joint ([limits] torque)
     source: str = field(default="", compare=False)
 
     @property
@@ -69,9 +87,22 @@ class RobotDescription:
             table["convention"] = self.convention
             table["rows"] = [
                 {"a": r.a, "alpha": r.alpha, "d": r.d, "theta": r.theta, "joint": r.joint}
+                | ({"mass": r.mass, "com": list(r.com), "inertia": list(r.inertia)} if r.mass else {})
                 for r in self.rows
             ]
+        if self.torque is not None:
+            table.setdefault("limits", {})["torque"] = list(self.torque)
         return table
+
+    def torque_limits(self) -> np.ndarray:
+        """Each joint's torque limit (N m): ``[limits] torque``, else a URDF's ``effort``; inf
+        where none is given."""
+        if self.torque is not None:
+            return np.array(self.torque, dtype=float)
+        if self.is_urdf:
+            effort = np.array(self.build_model().effortLimit, dtype=float)
+            return np.where((effort > 0) & (effort < 1e30), effort, np.inf)
+        return np.full(sum(r.joint != "fixed" for r in self.rows), np.inf)
 
     def build_model(self) -> pin.Model:
         """The arm's pinocchio model in its own base frame, with the end-effector frame
@@ -137,10 +168,13 @@ def _model_from_dh(name: str, convention: str, rows: tuple[DHRow, ...]) -> pin.M
         before, after = _row_transforms(convention, row)
         if row.joint == "fixed":
             pending = pending * before * after
+            if row.mass and parent != 0:  # a fixed link rides on the joint before it
+                model.appendBodyToJoint(parent, row.spatial_inertia(), pending)
             continue
         joint = pin.JointModelRZ() if row.joint == "revolute" else pin.JointModelPZ()
         parent = model.addJoint(parent, joint, pending * before, f"joint{k}")
-        model.appendBodyToJoint(parent, pin.Inertia.Zero(), pin.SE3.Identity())
+        # DH frame i is the joint's frame followed by the rest of the row's transform
+        model.appendBodyToJoint(parent, row.spatial_inertia(), after)
         pending = after
     if parent == 0:
         raise RobotDescriptionError(f"{name}: the DH table has no moving joint")
@@ -156,13 +190,14 @@ def description_from_table(
     Relative ``urdf`` paths are taken relative to ``base_dir``.
     """
     where = f"{source}: robot '{name}'"
-    known = {"name", "description", "convention", "rows", "home", "urdf", "urdf_xml", "ee_frame"}
+    known = {"name", "description", "convention", "rows", "home", "urdf", "urdf_xml", "ee_frame", "limits"}
     unknown = set(table) - known
     if unknown:
         raise RobotDescriptionError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
     home = table.get("home")
     if home is not None:
         home = tuple(float(v) for v in home)
+    torque = _torque_limits(table, where)
     if "urdf" in table or "urdf_xml" in table:
         if "ee_frame" not in table:
             raise RobotDescriptionError(f"{where}: a URDF robot needs 'ee_frame', the end-effector frame")
@@ -182,6 +217,7 @@ def description_from_table(
             home=home,
             description=str(table.get("description", "")),
             source=source,
+            torque=torque,
         )
     convention = table.get("convention")
     if convention not in CONVENTIONS:
@@ -195,7 +231,7 @@ def description_from_table(
     for k, raw in enumerate(raw_rows, start=1):
         if not isinstance(raw, dict):
             raise RobotDescriptionError(f"{where}: rows[{k}] must be a table with a, alpha, d, theta, joint")
-        extra = set(raw) - {"a", "alpha", "d", "theta", "joint"}
+        extra = set(raw) - {"a", "alpha", "d", "theta", "joint", "mass", "com", "inertia"}
         if extra:
             raise RobotDescriptionError(f"{where}: rows[{k}] has unknown key(s) {sorted(extra)}")
         joint = raw.get("joint", "revolute")
@@ -211,6 +247,7 @@ def description_from_table(
                     d=float(raw.get("d", 0.0)),
                     theta=float(raw.get("theta", 0.0)),
                     joint=joint,
+                    **_row_inertial(raw, f"{where}: rows[{k}]"),
                 )
             )
         except (TypeError, ValueError) as exc:
@@ -222,13 +259,55 @@ def description_from_table(
         home=home,
         description=str(table.get("description", "")),
         source=source,
+        torque=torque,
     )
     n_joints = sum(r.joint != "fixed" for r in rows)
     if home is not None and len(home) != n_joints:
         raise RobotDescriptionError(
             f"{where}: field 'home' has {len(home)} values but the arm has {n_joints} joints"
         )
+    if torque is not None and len(torque) != n_joints:
+        raise RobotDescriptionError(
+            f"{where}: field 'limits.torque' has {len(torque)} values but the arm has {n_joints} joints"
+        )
     return description
+
+
+def _row_inertial(raw: dict[str, Any], where: str) -> dict[str, Any]:
+    """The ``mass``, ``com`` and ``inertia`` of a DH row, checked (a mass needs a positive-definite
+    rotational inertia, which the MuJoCo plant requires of every moving body)."""
+    if "mass" not in raw:
+        if "com" in raw or "inertia" in raw:
+            raise RobotDescriptionError(f"{where}: 'com' and 'inertia' need the link's 'mass' (kg)")
+        return {}
+    mass = float(raw["mass"])
+    com = tuple(float(v) for v in raw.get("com", (0.0, 0.0, 0.0)))
+    inertia = tuple(float(v) for v in raw.get("inertia", ()))
+    if not math.isfinite(mass) or mass < 0 or len(com) != 3 or len(inertia) != 6:
+        raise RobotDescriptionError(
+            f"{where}: 'mass' must be a non-negative number (kg), 'com' 3 numbers (m) and 'inertia' "
+            "6 numbers [ixx, iyy, izz, ixy, ixz, iyz] (kg m^2)"
+        )
+    ixx, iyy, izz, ixy, ixz, iyz = inertia
+    matrix = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    if mass > 0 and not np.all(np.linalg.eigvalsh(matrix) > 0):
+        raise RobotDescriptionError(f"{where}: 'inertia' {list(inertia)} is not positive definite")
+    return {"mass": mass, "com": com, "inertia": inertia}
+
+
+def _torque_limits(table: dict[str, Any], where: str) -> tuple[float, ...] | None:
+    """``[limits] torque`` (N m per joint, positive), or None."""
+    limits = table.get("limits", {})
+    if not isinstance(limits, dict):
+        raise RobotDescriptionError(f"{where}: 'limits' must be a table")
+    if "torque" not in limits:
+        return None
+    torque = limits["torque"]
+    if not isinstance(torque, list) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in torque
+    ):
+        raise RobotDescriptionError(f"{where}: 'limits.torque' must be a list of positive numbers (N m), one per joint")
+    return tuple(float(v) for v in torque)
 
 
 def builtin_robot_names() -> list[str]:

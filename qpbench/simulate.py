@@ -2,7 +2,8 @@
 
 Each control step ``k`` (time ``t = k tau``): build the QP of scheme (10) from ``(t, q, qd)``,
 solve it for ``x = qdd`` with the backend (timed around the solve alone), then integrate with
-semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd``. The run solves the ``K + 1`` QPs at
+semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd`` (the plant, ``simulation.plant``:
+:mod:`qpbench.plants`; the MuJoCo plant drives the arms' dynamics instead). The run solves the ``K + 1`` QPs at
 ``t = 0, tau, ..., T``. A backend that fails or returns NaN/inf, or a state whose tracking error
 passes ``simulation.divergence_error`` (m) or whose joint speed passes
 ``simulation.divergence_velocity`` (rad/s), stops the rollout with a recorded status and step.
@@ -17,10 +18,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._jit import kernel
 from .backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
 from .kkt import kkt_residual
 from .noise import NoiseSetting
+from .plants import channel_applies, make_plant, plant_settings
 from .problem import Instance, Problem
 from .qp import QPSnapshot
 
@@ -66,6 +67,9 @@ class Rollout:
     reason: str = ""
     noise: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    plant: dict = field(default_factory=lambda: {"plant": "kinematic"})  # the plant's settings
+    torque: np.ndarray | None = None  # (K+1, N) applied joint torques (N m), MuJoCo plant only
+    saturated: np.ndarray | None = None  # (K+1, N) joints whose commanded torque passed its limit
 
     @property
     def completed(self) -> bool:
@@ -108,6 +112,9 @@ def rollout(
         noise = problem.noise
     if noise is not None and not noise.applies_to(backend.capabilities):
         return _not_applicable(problem, backend, noise)
+    if noise is not None and not channel_applies(plant_settings(problem.resolved)[0], noise.channel):
+        return _not_applicable(problem, backend, noise, f"the {noise.channel} noise channel exists only in "
+                               "the mujoco plant (simulation.plant)")
     if noise is not None and noise.channel == "dynamics":
         backend.noise = noise.model
         backend.settings["noise"] = noise.model.spec()
@@ -135,8 +142,10 @@ def rollout(
         "kkt_residual_mean": np.full(n_rec, np.nan),
     }
     acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
-    measurement_noise = noise if noise is not None and noise.channel == "measurement" else None
+    measurement_noise = noise if noise is not None and noise.channel in ("measurement", "sensor") else None
     q, qd = inst.q0.copy(), inst.qd0.copy()  # advanced in place
+    plant = make_plant(problem, inst, n_rec, noise)
+    plant.reset(q, qd)
     speed = _largest_magnitude(qd)
     status, failed_step, reason = SOLVED, None, ""
     setup_time = 0
@@ -204,13 +213,14 @@ def rollout(
             r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
         if acceleration_noise is not None:
             x = x + acceleration_noise.model.sample(t, k, N)
-        speed = _semi_implicit_euler(q, qd, x, tau)
+        speed = plant.step(k, t, q, qd, x)
         if on_step is not None:
             on_step(k)
     h = np.array([arm.h for arm in inst.arms])
     rec["position"] = rec["translated"] + h
     rec["tracking_error"] = np.linalg.norm(rec["translated"] - rec["desired"][:, None, :], axis=2)
     trimmed = {key: value[:recorded] for key, value in rec.items()}
+    plant_records = plant.records(recorded)
     return Rollout(
         solver=backend.name,
         problem=problem.name,
@@ -223,23 +233,11 @@ def rollout(
         failed_step=failed_step,
         reason=reason,
         noise={} if noise is None else noise.spec(),
+        plant=plant.spec(),
+        torque=plant_records.get("torque"),
+        saturated=plant_records.get("saturated"),
         **trimmed,
     )
-
-
-@kernel
-def _semi_implicit_euler(q, qd, x, tau):  # pragma: no cover
-    """``qd <- qd + tau x``, then ``q <- q + tau qd``, in place; returns ``max_j |qd_j|`` (rad/s)
-    of the new velocities, NaN when one is NaN."""
-    speed, has_nan = 0.0, False
-    for j in range(q.size):
-        qd[j] += tau * x[j]
-        q[j] += tau * qd[j]
-        magnitude = abs(qd[j])
-        if magnitude > speed:
-            speed = magnitude
-        has_nan |= magnitude != magnitude
-    return np.nan if has_nan else speed
 
 
 def _largest_magnitude(v: np.ndarray) -> float:
@@ -247,7 +245,7 @@ def _largest_magnitude(v: np.ndarray) -> float:
     return float(np.max(np.abs(v), initial=0.0)) if not np.isnan(v).any() else math.nan
 
 
-def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> Rollout:
+def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting, reason: str = "") -> Rollout:
     """The labelled empty rollout of a backend that has no such noise channel."""
     empty = np.zeros(0)
     sizes = problem.resolved["arms"]["count"]
@@ -259,6 +257,6 @@ def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> 
         eps=np.zeros((0, 3 * sizes)), epsd=np.zeros((0, 3 * sizes)), solve_time_ns=np.zeros(0, dtype=np.int64),
         build_time_ns=np.zeros(0, dtype=np.int64), iterations=np.zeros(0, dtype=np.int64), kkt_residual=empty,
         kkt_residual_mean=empty, joints_per_arm=[], q_desired=empty,
-        reason=f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.name} has none",
+        reason=reason or f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.name} has none",
         noise=noise.spec(),
     )
