@@ -11,7 +11,10 @@ contenders taking turns of 100 snapshots (a slow spell of the machine hits all o
    QP assembly, solving and the rest of the loop (integration and recording); and one step's
    kinematics by the team model against a loop over the arms;
 4. per-step time against the number of arms on the grid ``swarm`` family, with the fitted growth
-   exponent ``d log(time) / d log(arms)``.
+   exponent ``d log(time) / d log(arms)``;
+5. the MuJoCo plant (:mod:`qpbench.plants`): the 20 s pentagram rollout with it against the
+   kinematic plant, and its share of a closed-loop step at 8 arms (computed torque and MuJoCo's
+   integration, timed apart on the rollout's own states).
 
 BLAS and every solver run single-threaded (recorded in ``bench.json``).
 """
@@ -256,6 +259,54 @@ def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
     return {"table": table, "exponents": exponents, "fit_from": fit_from, "failures": failures}
 
 
+def plant_comparison(backend: str = "exact-structured", repeats: int = 3, duration: float | None = None) -> dict[str, Any]:
+    """Measurement 5: the 8-arm pentagram rollout on the kinematic and the MuJoCo plant (the
+    problem's defaults for MuJoCo: RK4, 4 substeps), taking turns, the run with the median wall
+    time of each; then the MuJoCo plant alone, stepped on the states and accelerations of its own
+    rollout, per step: the computed torque (pinocchio RNEA, 8 arms) and MuJoCo's ``mj_step``."""
+    from .plants import make_plant
+
+    over = [] if duration is None else [f"time.duration={duration}"]
+    problems = {"kinematic": load_problem("pentagram", over),
+                "mujoco": load_problem("pentagram", over + ['simulation.plant="mujoco"'])}
+    walls: dict[str, list[float]] = {name: [] for name in problems}
+    for problem in problems.values():  # warm-up: compiled kernels, MuJoCo's first model
+        rollout(problem, create_backend(backend), steps=20)
+    last = None
+    for _ in range(repeats):
+        for name, problem in problems.items():
+            instance = problem.instantiate()
+            start = time.perf_counter_ns()
+            run = rollout(problem, create_backend(backend), instance=instance)
+            walls[name].append((time.perf_counter_ns() - start) / 1e9)
+            if name == "mujoco":
+                last = (run, instance)
+    run, instance = last
+    steps = len(run.t) - 1
+    plant = make_plant(problems["mujoco"], instance, steps + 1)
+    plant.reset(run.q[0].copy(), run.qd[0].copy())
+    control, physics = np.zeros(steps, dtype=np.int64), np.zeros(steps, dtype=np.int64)
+    for k in range(steps):
+        q, qd = run.q[k].copy(), run.qd[k].copy()
+        plant.data.qpos[:], plant.data.qvel[:] = q, qd
+        before_c, before_p = plant.control_time_ns, plant.physics_time_ns
+        plant.step(k, run.t[k], q, qd, run.qdd[k])
+        control[k], physics[k] = plant.control_time_ns - before_c, plant.physics_time_ns - before_p
+    kin_s, mj_s = float(np.median(walls["kinematic"])), float(np.median(walls["mujoco"]))
+    step_us = mj_s / len(run.t) * 1e6
+    plant_us = float(np.median(control + physics) / 1e3)
+    return {
+        "backend": backend, "arms": len(instance.arms), "steps": len(run.t), "repeats": repeats,
+        "substeps": plant.settings.substeps, "integrator": plant.settings.integrator,
+        "kinematic_wall_s": kin_s, "mujoco_wall_s": mj_s, "mujoco_over_kinematic": mj_s / kin_s,
+        "closed_loop_step_us": step_us, "plant_step_median_us": plant_us,
+        "computed_torque_median_us": float(np.median(control) / 1e3),
+        "mj_step_median_us": float(np.median(physics) / 1e3),
+        "mj_step_per_substep_us": float(np.median(physics) / 1e3 / plant.settings.substeps),
+        "plant_share_of_step": plant_us / step_us,
+    }
+
+
 def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
     """Run every measurement, write ``bench.json`` and ``bench.md``; return the results."""
     steps, warm = (300, 50) if quick else (2000, 200)
@@ -267,6 +318,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "rollout": rollout_split(repeats=1 if quick else 3),
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
+            "plant": plant_comparison(repeats=1, duration=2.0) if quick else plant_comparison(),
             "threads": 1,
             "packages": package_versions(),
             "machine": machine(),
@@ -376,4 +428,23 @@ def render_bench(results: dict[str, Any]) -> str:
     ]
     if sc.get("failures"):
         lines += ["Failures (– in the table):", ""] + [f"- {f}" for f in sc["failures"]] + [""]
+    if "plant" in results:
+        pl = results["plant"]
+        lines += [
+            "## 5. The MuJoCo plant against the kinematic plant",
+            "",
+            f"The {pl['arms']}-arm pentagram ({pl['steps']} steps) closed loop with `{pl['backend']}`, the two plants "
+            f"taking turns, the median of {pl['repeats']} runs each; then the MuJoCo plant ({pl['integrator']}, "
+            f"{pl['substeps']} substeps per control period) stepped alone on its rollout's own states, per step: the "
+            "computed torque (pinocchio RNEA, one call per arm) and MuJoCo's `mj_step`.",
+            "",
+            markdown_table(pd.DataFrame([pl]), ["kinematic_wall_s", "mujoco_wall_s", "mujoco_over_kinematic",
+                                                "closed_loop_step_us", "plant_step_median_us",
+                                                "computed_torque_median_us", "mj_step_median_us",
+                                                "mj_step_per_substep_us", "plant_share_of_step"]),
+            "",
+            "What bounds it: MuJoCo's integration, linear in the substeps (RK4 evaluates the dynamics four times per "
+            "substep); the computed torque is one RNEA per arm.",
+            "",
+        ]
     return "\n".join(lines)

@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(rob)
     rob.add_argument("--solvers", default="paper", help=solvers_help + " (default: paper)")
     rob.add_argument("--models", default="constant,linear", help="noise models (constant, linear, uniform, gaussian)")
-    rob.add_argument("--channels", default="dynamics,acceleration", help="dynamics, acceleration, measurement")
+    rob.add_argument("--channels", default="dynamics,acceleration", help="dynamics, acceleration, measurement; actuator, sensor (mujoco plant)")
     rob.add_argument("--amplitudes", default="0.1,1,10", help="comma-separated amplitudes")
     rob.add_argument("--out", help="output directory (default: reports/<problem>-robustness/)")
     rob.set_defaults(func=cmd_robustness)

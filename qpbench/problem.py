@@ -345,6 +345,7 @@ def _plant_settings(ck: _Checker, sim: dict[str, Any]) -> dict[str, Any]:
         integrator=sub.choice("simulation.mujoco", "integrator", MUJOCO_INTEGRATORS, defaults.integrator),
         substeps=sub.integer("simulation.mujoco", "substeps", defaults.substeps, minimum=1),
         saturation=saturation,
+        torque_scale=sub.number("simulation.mujoco", "torque_scale", defaults.torque_scale, positive=True),
         payload=sub.number("simulation.mujoco", "payload", defaults.payload),
         mass_scale=sub.number("simulation.mujoco", "mass_scale", defaults.mass_scale, positive=True),
         friction=sub.number("simulation.mujoco", "friction", defaults.friction),

@@ -16,6 +16,8 @@ One row per solver, step and arm. Columns and units:
 ``kkt_residual``          ``||Gamma zeta - Upsilon||_2`` of the step's solution (NaN without duals)
 ``q_j, qd_j, qdd_j``      joint ``j`` (0-based) of the arm: rad, rad/s, rad/s^2; NaN past the
                           arm's own joint count
+``tau_j``, ``sat_j``      MuJoCo plant only: the applied torque of joint ``j`` (N m) and whether
+                          its commanded torque passed the limit (1) or not (0)
 ========================  =====================================================================
 """
 
@@ -62,7 +64,10 @@ def steps_frame(rollout: Rollout, every: int = 1) -> pd.DataFrame:
     columns["qdd_norm"] = arm_norms(rollout, rollout.qdd).ravel()
     columns["solve_time_us"] = np.repeat(rollout.solve_time_ns / 1e3, s)
     columns["kkt_residual"] = np.repeat(rollout.kkt_residual, s)
-    for name, data in (("q", rollout.q), ("qd", rollout.qd), ("qdd", rollout.qdd)):
+    joint_data = [("q", rollout.q), ("qd", rollout.qd), ("qdd", rollout.qdd)]
+    if rollout.torque is not None:
+        joint_data += [("tau", rollout.torque), ("sat", rollout.saturated.astype(float))]
+    for name, data in joint_data:
         padded = np.full((K, s, nmax), np.nan)
         for i in range(s):
             sl = rollout.arm_slice(i)
@@ -78,6 +83,8 @@ def _every(rollout: Rollout, every: int) -> Rollout:
     keep = np.unique(np.r_[np.arange(0, n, every), n - 1]) if n else np.arange(0)
     per_step = ("step", "t", "position", "translated", "desired", "ee_velocity", "tracking_error", "q", "qd", "qdd",
                 "eps", "epsd", "solve_time_ns", "build_time_ns", "iterations", "kkt_residual", "kkt_residual_mean")
+    if rollout.torque is not None:
+        per_step += ("torque", "saturated")
     return replace(rollout, **{name: getattr(rollout, name)[keep] for name in per_step})
 
 

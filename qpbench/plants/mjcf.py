@@ -10,7 +10,7 @@ base) becomes a chain of MuJoCo bodies under the world body, joint for joint:
 - a site ``arm{i}_ee`` at the end-effector frame ``qpbench_ee``, and the payload there (a solid
   sphere of ``payload`` kg and radius 0.03 m, inertia ``2/5 m r^2``) when there is one;
 - a motor ``arm{i}_m{j}`` on each joint (``gear = 1``: the control is the joint torque, N m)
-  with ``ctrlrange`` the joint's torque limit when ``saturation`` is on;
+  with ``ctrlrange`` the joint's torque limit (times ``torque_scale``) when ``saturation`` is on;
 - ``damping`` (N m s/rad) and ``frictionloss`` (N m) on every joint, no armature.
 
 The model has no geoms and contacts are disabled: the arms do not touch each other or anything
@@ -109,7 +109,7 @@ def team_mjcf(arms: Sequence[Arm], period: float, settings: MujocoSettings) -> s
                 lines += body(child, depth + 1)
             lines.append(f"{pad}</body>")
             k = model.joints[j].idx_v
-            limit = float(limits[k])
+            limit = float(limits[k]) * settings.torque_scale
             ctrl = f' ctrlrange="{-limit!r} {limit!r}"' if settings.saturation and np.isfinite(limit) else ""
             motors.append(f'    <motor name="arm{arm.index}_m{j}" joint="{name}" gear="1"{ctrl}/>')
             return lines

@@ -66,7 +66,7 @@ class MujocoPlant(Plant):
         if self.model.nv != N or self.model.nu != N:
             raise RobotDescriptionError(f"the MuJoCo model has {self.model.nv} dofs and {self.model.nu} motors "
                                         f"for {N} joints")
-        self.limit = np.concatenate([arm.robot.torque_limits() for arm in arms])
+        self.limit = np.concatenate([arm.robot.torque_limits() for arm in arms]) * settings.torque_scale
         if not settings.saturation:
             self.limit = np.full(N, np.inf)
         self.actuator_noise = noise if noise is not None and noise.channel == "actuator" else None

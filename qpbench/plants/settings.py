@@ -3,20 +3,21 @@
 ``simulation.plant`` is ``"kinematic"`` (the default) or ``"mujoco"``. The ``[simulation.mujoco]``
 table (validated in :mod:`qpbench.problem`; every key optional):
 
-==============  ==========  ========================================================================
-key             default     meaning
-==============  ==========  ========================================================================
-``integrator``  ``"RK4"``   MuJoCo's integrator: ``RK4``, ``Euler`` (semi-implicit), ``implicit``,
-                            ``implicitfast``
-``substeps``    4           MuJoCo steps per control period: ``timestep = tau / substeps`` (s)
-``saturation``  true        clamp each joint torque to its robot's ``[limits] torque`` (N m)
-``payload``     0.0         mass (kg) at every tool (a solid sphere of radius 0.03 m at the
-                            end-effector frame), in the plant only
-``mass_scale``  1.0         factor on every link's mass and rotational inertia, in the plant only
-``friction``    0.0         Coulomb friction torque of every joint (N m; MuJoCo ``frictionloss``),
-                            in the plant only
-``damping``     0.0         viscous damping of every joint (N m s/rad), in the plant only
-==============  ==========  ========================================================================
+================  ==========  ======================================================================
+key               default     meaning
+================  ==========  ======================================================================
+``integrator``    ``"RK4"``   MuJoCo's integrator: ``RK4``, ``Euler`` (semi-implicit), ``implicit``,
+                              ``implicitfast``
+``substeps``      4           MuJoCo steps per control period: ``timestep = tau / substeps`` (s)
+``saturation``    true        clamp each joint torque to its robot's ``[limits] torque`` (N m)
+``torque_scale``  1.0         factor on every torque limit (weaker or stronger motors)
+``payload``       0.0         mass (kg) at every tool (a solid sphere of radius 0.03 m at the
+                              end-effector frame), in the plant only
+``mass_scale``    1.0         factor on every link's mass and rotational inertia, in the plant only
+``friction``      0.0         Coulomb friction torque of every joint (N m; MuJoCo ``frictionloss``),
+                              in the plant only
+``damping``       0.0         viscous damping of every joint (N m s/rad), in the plant only
+================  ==========  ======================================================================
 
 The controller's model (computed torque) always has the robots' own inertias and no friction or
 damping: the last four keys are the model mismatch between controller and plant.
@@ -41,6 +42,7 @@ class MujocoSettings:
     integrator: str = "RK4"
     substeps: int = 4
     saturation: bool = True
+    torque_scale: float = 1.0
     payload: float = 0.0
     mass_scale: float = 1.0
     friction: float = 0.0
