@@ -318,7 +318,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "rollout": rollout_split(repeats=1 if quick else 3),
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
-            "plant": plant_comparison(repeats=1, duration=2.0) if quick else plant_comparison(),
+            "plant": plant_comparison(repeats=1, duration=0.5) if quick else plant_comparison(),
             "threads": 1,
             "packages": package_versions(),
             "machine": machine(),

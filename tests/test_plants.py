@@ -263,3 +263,28 @@ def test_massless_robot_is_rejected_by_the_mujoco_plant(tmp_path):
     arm = Arm(1, robot, placement([0, 0, 0], [0, 0, 0]), np.zeros(3))
     with pytest.raises(RobotDescriptionError, match="needs every moving link's inertial parameters"):
         MujocoPlant([arm], 0.001, MujocoSettings(), 10)
+
+
+def test_plant_study_writes_its_report(tmp_path):
+    from qpbench.plants.study import SETTINGS, run_study, write_study
+    from qpbench.solver_config import resolve_solvers
+
+    problem = load_problem("pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.05",
+                                                "metrics.transient=0.0"])
+    chosen = [SETTINGS[0], SETTINGS[1], ("weak motors", {"torque_scale": 0.1})]  # 15 N m shoulder < gravity
+    table, traces = run_study(problem, resolve_solvers("exact"), chosen, every=5)
+    assert list(table["setting"]) == [label for label, _ in chosen]
+    assert list(table["plant"]) == ["kinematic", "mujoco", "mujoco"]
+    assert table["saturation_fraction"].iloc[2] > 0  # weak motors saturate
+    report = write_study(tmp_path, problem, table, traces, {"exact": {}}, 1, "test", chosen).read_text()
+    assert "Which solvers keep tracking" in report and "weak motors" in report
+    for name in ("xy_paths", "tracking_error", "joint_drift", "snapshots_3d"):
+        assert (tmp_path / "figures" / f"{name}.png").is_file()
+
+
+def test_bench_times_the_mujoco_plant():
+    from qpbench.bench import plant_comparison
+
+    row = plant_comparison(repeats=1, duration=0.02)
+    assert row["arms"] == 8 and row["steps"] == 21
+    assert 0 < row["plant_share_of_step"] and row["mj_step_median_us"] > 0 and row["computed_torque_median_us"] > 0

@@ -234,13 +234,13 @@ def _verdict(table: pd.DataFrame, success_error: float) -> list[str]:
 
 
 def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[Trace], solvers: dict, threads: int,
-                command: str) -> Path:
+                command: str, settings=SETTINGS) -> Path:
     """``study.csv``, ``run.json``, the figures and ``report.md``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_with(out / "study.csv", lambda tmp: table.to_csv(tmp, index=False, float_format="%.6g"))
     meta = run_metadata(problem, solvers, threads, modes=("plant-study",))
-    meta["settings"] = [{"setting": label, "mujoco": plant} for label, plant in SETTINGS
+    meta["settings"] = [{"setting": label, "mujoco": plant} for label, plant in settings
                         if label in set(table["setting"])]
     write_text(out / "run.json", json.dumps(meta, indent=2, default=str) + "\n")
     focus = next((s for s in ("ntznn", "exact") if s in set(table["solver"])), table["solver"].iloc[0])
@@ -267,7 +267,7 @@ def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[T
     lines += [f"- **{label}**: " + ("the accelerations integrated exactly (semi-implicit Euler)" if plant is None
                                     else ("MuJoCo, " + (", ".join(f"`{k} = {v}`" for k, v in plant.items())
                                                         or "the controller's own model")))
-              for label, plant in SETTINGS if label in set(table["setting"])]
+              for label, plant in settings if label in set(table["setting"])]
     lines += [
         "",
         "## Tracking and drift per setting and solver",
@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     solvers = {e.label: {"backend": e.backend, "settings": e.create().settings, "threads": args.threads}
                for e in entries}
     command = "python -m qpbench.plants.study " + " ".join(argv if argv is not None else sys.argv[1:])
-    path = write_study(out, problem, table, traces, solvers, args.threads, command)
+    path = write_study(out, problem, table, traces, solvers, args.threads, command, chosen)
     print(table[COLUMNS].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
     print(f"wrote {path}")
     return 0
