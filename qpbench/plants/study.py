@@ -40,7 +40,8 @@ SETTINGS: list[tuple[str, dict[str, Any] | None]] = [
     ("payload 2 kg", {"payload": 2.0}),
     ("link masses +30%", {"mass_scale": 1.3}),
     ("friction 1 N m, damping 1 N m s/rad", {"friction": 1.0, "damping": 1.0}),
-    ("torque limits x0.3", {"torque_scale": 0.3}),
+    ("payload 2 kg, torque limits x0.3", {"payload": 2.0, "torque_scale": 0.3}),
+    ("torque limits x0.2", {"torque_scale": 0.2}),
 ]
 COLUMNS = ["setting", "solver", "status", "tracking_error_max", "tracking_error_final", "joint_drift_max",
            "saturation_fraction", "torque_max", "solve_time_median_us"]
@@ -233,6 +234,17 @@ def _verdict(table: pd.DataFrame, success_error: float) -> list[str]:
     return lines
 
 
+def _pivot(table: pd.DataFrame) -> list[str]:
+    """Solvers down, settings across, ``tracking / drift`` in each cell (Markdown)."""
+    settings = list(dict.fromkeys(table["setting"]))
+    lines = ["| solver | " + " | ".join(settings) + " |", "|" + "---|" * (len(settings) + 1)]
+    for solver, group in table.groupby("solver", sort=False):
+        cells = {r.setting: f"{r.tracking_error_max:.3g} / {r.joint_drift_max:.3g}" + ("" if r.status == "solved" else f" ({r.status})")
+                 for r in group.itertuples()}
+        lines.append(f"| {solver} | " + " | ".join(cells.get(s, "–") for s in settings) + " |")
+    return lines
+
+
 def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[Trace], solvers: dict, threads: int,
                 command: str, settings=SETTINGS) -> Path:
     """``study.csv``, ``run.json``, the figures and ``report.md``."""
@@ -249,6 +261,9 @@ def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[T
     mujoco = problem.resolved["simulation"].get("mujoco", {})
     lines = [
         f"# qpbench plant study: {problem.name}",
+        "",
+        "The paper's Fig. 5 (UR5 arms on the pentagram, Sec. V-B parameters) with the arms driven through their "
+        "dynamics in MuJoCo, against the kinematic plant, and the same task under model mismatch and weak motors.",
         "",
         f"`{command}`",
         "",
@@ -281,6 +296,12 @@ def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[T
         "## Which solvers keep tracking",
         "",
         *_verdict(table, metrics["success_error"]),
+        "",
+        "## Closing note: tracking and drift per solver and plant",
+        "",
+        "`tracking_error_max` (m) / `joint_drift_max` (rad), from the table above.",
+        "",
+        *_pivot(table),
         "",
         "## Figures",
         "",
