@@ -288,3 +288,19 @@ def test_bench_times_the_mujoco_plant():
     row = plant_comparison(repeats=1, duration=0.02)
     assert row["arms"] == 8 and row["steps"] == 21
     assert 0 < row["plant_share_of_step"] and row["mj_step_median_us"] > 0 and row["computed_torque_median_us"] > 0
+
+
+def test_robustness_sweeps_the_plant_channels():
+    from qpbench.robustness import sweep_noise
+    from qpbench.solver_config import resolve_solvers
+
+    problem = load_problem("pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.1",
+                                                "metrics.transient=0.05"])
+    for channel, amplitude in (("actuator", 1.0), ("sensor", 1e-3)):  # N m; rad and rad/s
+        table, _ = sweep_noise(problem, resolve_solvers("exact"), ["gaussian"], [channel], [0.0, amplitude])
+        assert list(table["status"]) == ["solved"] * 2 and set(table["channel"]) == {channel}
+        errors = table["tracking_error_max"].to_numpy()
+        assert errors[1] > 3 * errors[0], channel
+    kinematic = load_problem("pentagram", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.1"])
+    table, _ = sweep_noise(kinematic, resolve_solvers("exact"), ["gaussian"], ["actuator"], [1.0])
+    assert list(table["status"]) == ["not-applicable"]
