@@ -2,9 +2,9 @@
 
 Each control step ``k`` (time ``t = k tau``): build the QP of scheme (10) from ``(t, q, qd)``,
 solve it for ``x = qdd`` with the backend (timed around the solve alone), then integrate with
-semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd`` (the plant, ``simulation.plant``:
-:mod:`qpbench.plants`; the MuJoCo plant drives the arms' dynamics instead). The run solves the ``K + 1`` QPs at
-``t = 0, tau, ..., T``. A backend that fails or returns NaN/inf, or a state whose tracking error
+semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd`` (the default plant of
+``simulation.plant``, :mod:`qpbench.plants`; the MuJoCo plant drives the arms' dynamics instead).
+The run solves the ``K + 1`` QPs at ``t = 0, tau, ..., T``. A backend that fails or returns NaN/inf, or a state whose tracking error
 passes ``simulation.divergence_error`` (m) or whose joint speed passes
 ``simulation.divergence_velocity`` (rad/s), stops the rollout with a recorded status and step.
 """
