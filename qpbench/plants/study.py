@@ -123,7 +123,7 @@ def link_points(problem: Problem, q: np.ndarray) -> list[np.ndarray]:
     return lines
 
 
-def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> list[tuple[str, str]]:
+def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -134,7 +134,6 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> li
     settings = list(dict.fromkeys(t.setting for t in traces))
     solvers = list(dict.fromkeys(t.solver for t in traces))
     by = {(t.setting, t.solver): t for t in traces}
-    written = []
 
     # X-Y paths of the focus solver, one panel per setting
     cols = min(3, len(settings))
@@ -157,7 +156,6 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> li
     fig.tight_layout()
     fig.savefig(figs / "xy_paths.png", dpi=80)
     plt.close(fig)
-    written.append(("X-Y paths", "figures/xy_paths.png"))
 
     # tracking error against time, one panel per setting, one line per solver
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.2 * rows), squeeze=False, sharey=True)
@@ -176,7 +174,6 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> li
     fig.tight_layout()
     fig.savefig(figs / "tracking_error.png", dpi=80)
     plt.close(fig)
-    written.append(("Tracking error", "figures/tracking_error.png"))
 
     # joint drift per setting and solver (worst arm), grouped bars
     fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(settings)), 3.6))
@@ -193,7 +190,6 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> li
     fig.tight_layout()
     fig.savefig(figs / "joint_drift.png", dpi=80)
     plt.close(fig)
-    written.append(("Joint drift", "figures/joint_drift.png"))
 
     # 3-D snapshots of the team (focus solver, perfect-model MuJoCo plant when it ran)
     setting = next((s for s in settings if s.startswith("mujoco")), settings[0])
@@ -213,8 +209,6 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> li
         fig.tight_layout()
         fig.savefig(figs / "snapshots_3d.png", dpi=80)
         plt.close(fig)
-        written.append(("The team at the start, middle and end", "figures/snapshots_3d.png"))
-    return written
 
 
 def _verdict(table: pd.DataFrame, success_error: float) -> list[str]:
@@ -245,6 +239,11 @@ def _pivot(table: pd.DataFrame) -> list[str]:
     return lines
 
 
+FIGURES = [("X-Y paths", "figures/xy_paths.png"), ("Tracking error", "figures/tracking_error.png"),
+           ("Joint drift", "figures/joint_drift.png"),
+           ("The team at the start, middle and end", "figures/snapshots_3d.png")]
+
+
 def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[Trace], solvers: dict, threads: int,
                 command: str, settings=SETTINGS) -> Path:
     """``study.csv``, ``run.json``, the figures and ``report.md``."""
@@ -254,35 +253,46 @@ def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[T
     meta = run_metadata(problem, solvers, threads, modes=("plant-study",))
     meta["settings"] = [{"setting": label, "mujoco": plant} for label, plant in settings
                         if label in set(table["setting"])]
+    meta["command"] = command
     write_text(out / "run.json", json.dumps(meta, indent=2, default=str) + "\n")
     focus = next((s for s in ("ntznn", "exact") if s in set(table["solver"])), table["solver"].iloc[0])
-    figures = _figures(out, problem, traces, focus)
-    metrics = problem.resolved["metrics"]
-    mujoco = problem.resolved["simulation"].get("mujoco", {})
+    _figures(out, problem, traces, focus)
+    return render_study(out)
+
+
+def render_study(out: Path) -> Path:
+    """Write ``report.md`` of a study directory from its ``study.csv``, ``run.json`` and figures."""
+    out = Path(out)
+    meta = json.loads((out / "run.json").read_text())
+    table = pd.read_csv(out / "study.csv", keep_default_na=True)
+    table["reason"] = table["reason"].fillna("")
+    resolved = meta["resolved_problem"]
+    metrics, mujoco = resolved["metrics"], resolved["simulation"].get("mujoco", {})
     lines = [
-        f"# qpbench plant study: {problem.name}",
+        f"# qpbench plant study: {meta['problem']}",
         "",
         "The paper's Fig. 5 (UR5 arms on the pentagram, Sec. V-B parameters) with the arms driven through their "
         "dynamics in MuJoCo, against the kinematic plant, and the same task under model mismatch and weak motors.",
         "",
-        f"`{command}`",
+        f"`{meta.get('command', 'python -m qpbench.plants.study')}`",
         "",
-        f"- problem hash: `{meta['problem_hash']}`; seed {meta['seed']}; {problem.resolved['arms']['count']} arms, "
-        f"{problem.duration:g} s at tau = {problem.period:g} s",
+        f"- problem hash: `{meta['problem_hash']}`; seed {meta['seed']}; {resolved['arms']['count']} arms, "
+        f"{resolved['time']['duration']:g} s at tau = {resolved['time']['period']:g} s",
         f"- MuJoCo plant: integrator {mujoco.get('integrator', 'RK4')}, {mujoco.get('substeps', 4)} substeps per "
         "control period, computed torque `tau = M(q) qdd + n(q, qd)` from the controller's pinocchio model, "
         "torque limits from the robot files",
-        f"- machine: {meta['machine']['cpu']}, {meta['machine']['cpu_count']} cores; threads {threads}",
+        f"- machine: {meta['machine']['cpu']}, {meta['machine']['cpu_count']} cores; threads {meta['threads']}",
         "",
         "## Settings",
         "",
         "Each setting changes only the plant; the controller (the QP and its computed torque) is the same.",
         "",
     ]
-    lines += [f"- **{label}**: " + ("the accelerations integrated exactly (semi-implicit Euler)" if plant is None
-                                    else ("MuJoCo, " + (", ".join(f"`{k} = {v}`" for k, v in plant.items())
-                                                        or "the controller's own model")))
-              for label, plant in settings if label in set(table["setting"])]
+    lines += [f"- **{s['setting']}**: " + ("the accelerations integrated exactly (semi-implicit Euler)"
+                                          if s["mujoco"] is None else
+                                          ("MuJoCo, " + (", ".join(f"`{k} = {v}`" for k, v in s["mujoco"].items())
+                                                         or "the controller's own model")))
+              for s in meta["settings"]]
     lines += [
         "",
         "## Tracking and drift per setting and solver",
@@ -293,6 +303,15 @@ def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[T
         "",
         markdown_table(table, COLUMNS),
         "",
+    ]
+    stopped = table[table["status"] != "solved"]
+    if len(stopped):
+        lines += ["Runs that stopped early (the metrics of a stopped run cover the steps it ran; its drift is not "
+                  "measured):", ""]
+        lines += [f"- {r.setting} / {r.solver}: {r.status} at step {r.failed_step}: {r.reason}"
+                  for r in stopped.itertuples()]
+        lines.append("")
+    lines += [
         "## Which solvers keep tracking",
         "",
         *_verdict(table, metrics["success_error"]),
@@ -306,8 +325,9 @@ def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[T
         "## Figures",
         "",
     ]
-    for title, path in figures:
-        lines += [f"### {title}", "", f"![{title}]({path})", ""]
+    for title, path in FIGURES:
+        if (out / path).is_file():
+            lines += [f"### {title}", "", f"![{title}]({path})", ""]
     write_text(out / "report.md", "\n".join(lines))
     return out / "report.md"
 
@@ -320,7 +340,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], dest="overrides", help="key=value problem overrides")
     parser.add_argument("--out", help="output directory (default: reports/<problem>-plants/)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--render", action="store_true", help="only rewrite report.md of --out from its files")
     args = parser.parse_args(argv)
+    if args.render:
+        print(f"wrote {render_study(Path(args.out) if args.out else Path('reports') / f'{args.problem}-plants')}")
+        return 0
     from threadpoolctl import threadpool_limits
 
     problem = load_problem(args.problem, args.overrides)
