@@ -293,17 +293,18 @@ def plant_comparison(backend: str = "exact-structured", repeats: int = 3, durati
         plant.step(k, run.t[k], q, qd, run.qdd[k])
         control[k], physics[k] = plant.control_time_ns - before_c, plant.physics_time_ns - before_p
     kin_s, mj_s = float(np.median(walls["kinematic"])), float(np.median(walls["mujoco"]))
-    step_us = mj_s / len(run.t) * 1e6
-    plant_us = float(np.median(control + physics) / 1e3)
+    step_us = mj_s / len(run.t) * 1e6  # mean closed-loop step with the MuJoCo plant
+    total = (control + physics) / 1e3
     return {
         "backend": backend, "arms": len(instance.arms), "steps": len(run.t), "repeats": repeats,
         "substeps": plant.settings.substeps, "integrator": plant.settings.integrator,
         "kinematic_wall_s": kin_s, "mujoco_wall_s": mj_s, "mujoco_over_kinematic": mj_s / kin_s,
-        "closed_loop_step_us": step_us, "plant_step_median_us": plant_us,
+        "kinematic_step_mean_us": kin_s / len(run.t) * 1e6, "mujoco_step_mean_us": step_us,
+        "plant_step_median_us": float(np.median(total)), "plant_step_mean_us": float(total.mean()),
         "computed_torque_median_us": float(np.median(control) / 1e3),
-        "mj_step_median_us": float(np.median(physics) / 1e3),
+        "mj_step_median_us": float(np.median(physics) / 1e3), "mj_step_mean_us": float(physics.mean() / 1e3),
         "mj_step_per_substep_us": float(np.median(physics) / 1e3 / plant.settings.substeps),
-        "plant_share_of_step": plant_us / step_us,
+        "plant_share_of_step": float(total.mean()) / step_us,
     }
 
 
@@ -439,12 +440,15 @@ def render_bench(results: dict[str, Any]) -> str:
             "computed torque (pinocchio RNEA, one call per arm) and MuJoCo's `mj_step`.",
             "",
             markdown_table(pd.DataFrame([pl]), ["kinematic_wall_s", "mujoco_wall_s", "mujoco_over_kinematic",
-                                                "closed_loop_step_us", "plant_step_median_us",
-                                                "computed_torque_median_us", "mj_step_median_us",
+                                                "kinematic_step_mean_us", "mujoco_step_mean_us"]),
+            "",
+            markdown_table(pd.DataFrame([pl]), ["plant_step_median_us", "plant_step_mean_us",
+                                                "computed_torque_median_us", "mj_step_median_us", "mj_step_mean_us",
                                                 "mj_step_per_substep_us", "plant_share_of_step"]),
             "",
+            "`plant_share_of_step`: the plant's mean step over the mean closed-loop step with it (wall time / steps). "
             "What bounds it: MuJoCo's integration, linear in the substeps (RK4 evaluates the dynamics four times per "
-            "substep); the computed torque is one RNEA per arm.",
+            "substep); the computed torque is one RNEA per arm. Means above medians are the machine's slow spells.",
             "",
         ]
     return "\n".join(lines)

@@ -264,8 +264,7 @@ def render_study(out: Path) -> Path:
     """Write ``report.md`` of a study directory from its ``study.csv``, ``run.json`` and figures."""
     out = Path(out)
     meta = json.loads((out / "run.json").read_text())
-    table = pd.read_csv(out / "study.csv", keep_default_na=True)
-    table["reason"] = table["reason"].fillna("")
+    table = pd.read_csv(out / "study.csv", converters={"reason": str})
     resolved = meta["resolved_problem"]
     metrics, mujoco = resolved["metrics"], resolved["simulation"].get("mujoco", {})
     lines = [
