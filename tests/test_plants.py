@@ -304,3 +304,17 @@ def test_robustness_sweeps_the_plant_channels():
     kinematic = load_problem("pentagram", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.1"])
     table, _ = sweep_noise(kinematic, resolve_solvers("exact"), ["gaussian"], ["actuator"], [1.0])
     assert list(table["status"]) == ["not-applicable"]
+
+
+@pytest.mark.slow
+def test_fig5_in_mujoco_tracks_like_the_kinematic_plant():
+    """The whole 20 s, 8-arm task: with the perfect model the MuJoCo plant tracks the pentagram to
+    micrometres after the transient and returns the joints to q_d, as the kinematic plant does."""
+    from qpbench.metrics import summarize
+
+    for name in ("pentagram", "pentagram-mujoco"):
+        problem = load_problem(name)
+        row = summarize(rollout(problem, create_backend("exact-structured")), 2.0)
+        assert row["status"] == "solved" and row["tracking_error_max"] < 1e-5 and row["joint_drift_max"] < 1e-4, name
+        if name == "pentagram-mujoco":
+            assert row["saturation_fraction"] == 0 and 20 < row["torque_max"] < 150  # holds the arms, within limits
