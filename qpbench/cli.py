@@ -165,33 +165,52 @@ def cmd_robustness(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .sweep import load_sweep, pending_cells, run_sweep
+    import signal
 
-    sweep = load_sweep(args.sweep)
-    out = Path(args.out) if args.out else Path("reports") / f"sweep-{sweep.name}"
-    todo = pending_cells(sweep, out)
-    print(f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.cells) - len(todo)} already done, "
-          f"{len(todo)} to run ({args.executor})", file=sys.stderr)
-    bar = tqdm(total=len(todo), desc=f"sweep {sweep.name}", unit="cell", file=sys.stderr, disable=args.quiet)
-    results = run_sweep(sweep, out, args.executor, args.workers, args.scheduler, on_cell=lambda c: bar.update(1))
-    bar.close()
-    failed = int((results["status"] == "cell-failed").sum()) if len(results) else 0
-    print(f"wrote {out}/results.csv ({len(results)} rows, {failed} failed cell(s)) and report.md")
-    return 0 if failed == 0 else 3
+    from .sweep import SweepInterrupted, count, load_sweep, pending_cells, run_sweep
+
+    received = [signal.SIGINT]
+
+    def stop(signum, frame):  # SIGTERM stops the sweep as Ctrl-C does
+        received[0] = signum
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        sweep = load_sweep(args.sweep)
+        out = Path(args.out) if args.out else Path("reports") / f"sweep-{sweep.name}"
+        todo = pending_cells(sweep, out)
+        print(f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.cells) - len(todo)} already done, "
+              f"{len(todo)} to run ({args.executor})", file=sys.stderr)
+        bar = tqdm(total=len(todo), desc=f"sweep {sweep.name}", unit="cell", file=sys.stderr, disable=args.quiet)
+        interrupted = False
+        try:
+            results = run_sweep(sweep, out, args.executor, args.workers, args.scheduler,
+                                on_cell=lambda c: bar.update(1), cells=todo, connect_timeout=args.connect_timeout)
+        except SweepInterrupted as exc:
+            results, interrupted = exc.results, True
+        finally:
+            bar.close()
+    except KeyboardInterrupt:
+        print("qpbench: sweep interrupted before any cell ran", file=sys.stderr)
+        return 128 + received[0]
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    counts = count(results)
+    print(f"wrote {out}/results.csv ({len(results)} rows; {counts.describe()}) and report.md")
+    if interrupted:
+        print(f"qpbench: sweep interrupted: {counts.done + counts.failed_cells} finished cell(s) kept, "
+              f"{counts.interrupted} marked interrupted; run the same command again to finish", file=sys.stderr)
+        return 128 + received[0]
+    return 0 if counts.ok else 3
 
 
 def cmd_report(args) -> int:
     path = Path(args.results)
     if (path / "sweep.json").is_file():
-        import json
+        from .sweep import rerender
 
-        from .sweep import Sweep, Cell, finish
-
-        manifest = json.loads((path / "sweep.json").read_text())
-        cells = [Cell(c["problem"], c["solvers"], c["seed"], c["noise"], tuple(c["overrides"]))
-                 for c in manifest["cells"]]
-        finish(Sweep(manifest["name"], cells, manifest["source"], manifest["spec"]), path, manifest["executor"])
-        print(f"re-rendered {path}/report.md")
+        print(f"re-rendered {rerender(path)}")
         return 0
     if (path / "robustness.csv").is_file():
         from .robustness import render_robustness
@@ -285,6 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
     sw.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT (implies dask)")
+    sw.add_argument("--connect-timeout", type=float, default=10.0, metavar="SECONDS",
+                    help="seconds to wait for the --scheduler (default 10)")
     sw.add_argument("--quiet", action="store_true")
     sw.set_defaults(func=cmd_sweep)
 
