@@ -391,14 +391,25 @@ def _execute(cells: list[Cell], executor: str, workers: int | None, scheduler: s
                 rows = _crash_rows(cell, f"{rows.reason} while running the cell (a crash in native code?)")
             yield cell, rows
         return
+    from collections import deque
+
     from distributed import as_completed
 
     client, cluster = _dask_client(workers, scheduler, connect_timeout)
-    futures = {}
+    queue, running = deque(cells), {}
+    finished = as_completed()
     try:
-        futures = {client.submit(run_cell, cell, pure=False): cell for cell in cells}
-        for future in as_completed(futures):
-            cell = futures[future]
+        while queue or running:
+            # No more cells in flight than the cluster has threads: a worker that dies then takes
+            # no queued cell with it.
+            capacity = max(1, sum(client.nthreads().values()))
+            while queue and len(running) < capacity:
+                cell = queue.popleft()
+                future = client.submit(run_cell, cell, pure=False)
+                running[future] = cell
+                finished.add(future)
+            future = next(finished)
+            cell = running.pop(future)
             try:
                 rows = future.result()
             except Exception as exc:  # noqa: BLE001 - KilledWorker, a lost worker, a deserialisation error
@@ -406,7 +417,7 @@ def _execute(cells: list[Cell], executor: str, workers: int | None, scheduler: s
             yield cell, rows
     finally:
         try:
-            client.cancel(list(futures))
+            client.cancel(list(running))
         except Exception:  # noqa: BLE001 - closing must go on
             pass
         client.close()

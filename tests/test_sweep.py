@@ -1,12 +1,18 @@
 """Sweeps: the cross product runs on every executor with the same results, resumes after being
 killed half-way without losing or duplicating a cell, and records a failing cell."""
 
+import json
+import os
+import shutil
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
 import time
+import tomllib
 from importlib.resources import files
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -120,3 +126,254 @@ def test_bad_sweep_file_is_a_clear_error(tmp_path):
     path.write_text('name = "x"\nproblems = ["pentagram"]\nsolvers = ["exact"]\nseeds = [-1]\n')
     with pytest.raises(SweepFileError, match="field 'seeds'"):
         load_sweep(path)
+
+
+# --- Results you can trust: hostile backends (tests/hostile_plugin) and hostile files ---------
+
+HOSTILE = Path(__file__).with_name("hostile_plugin")
+TINY = textwrap.dedent("""
+    name = "hostile"
+    problems = ["pentagram"]
+    solvers = {solvers}
+    seeds = {seeds}
+    overrides = ["time.duration=0.05", "metrics.transient=0"]
+""")
+
+
+@pytest.fixture(scope="module")
+def hostile(tmp_path_factory):
+    """The hostile backends registered as a plugin: a copy of the package and its .dist-info
+    (entry points from its pyproject.toml) on PYTHONPATH."""
+    site = tmp_path_factory.mktemp("hostile-site")
+    shutil.copytree(HOSTILE / "qpbench_hostile", site / "qpbench_hostile")
+    project = tomllib.loads((HOSTILE / "pyproject.toml").read_text())["project"]
+    dist = site / f"qpbench_hostile-{project['version']}.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {project['name']}\nVersion: {project['version']}\n")
+    points = project["entry-points"]["qpbench.backends"]
+    (dist / "entry_points.txt").write_text("[qpbench.backends]\n" + "".join(f"{k} = {v}\n" for k, v in points.items()))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]))
+    return site, env
+
+
+@pytest.fixture
+def with_hostile(hostile, monkeypatch):
+    """The hostile plugin visible to this process and to the processes it starts."""
+    site, env = hostile
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.setenv("PYTHONPATH", env["PYTHONPATH"])
+    return site
+
+
+def sweep_cli(args, env, cwd=None, **kwargs):
+    return subprocess.Popen([sys.executable, "-m", "qpbench.cli", "sweep", *map(str, args), "--quiet"], env=env,
+                            cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def wait_until(condition, timeout=60.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_cell_id_hashes_what_determines_the_result_not_paths(tmp_path, monkeypatch):
+    """An edited solver file gives new cells (its stale results are not reused); the same sweep
+    loaded from another directory keeps its ids (its finished cells are found)."""
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "cfg.toml").write_text('[[solver]]\nbackend = "osqp"\nsettings = { eps_abs = 1e-5 }\n')
+    (home / "s.toml").write_text(TINY.format(solvers='["cfg.toml"]', seeds="[0]"))
+    monkeypatch.chdir(tmp_path)
+    first = [c.id for c in load_sweep("home/s.toml").cells]
+    monkeypatch.chdir(home)
+    assert [c.id for c in load_sweep("s.toml").cells] == first
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(home, moved)
+    assert [c.id for c in load_sweep(moved / "s.toml").cells] == first
+    out = tmp_path / "out"
+    ran = []
+    run_sweep(load_sweep("s.toml"), out, executor="inprocess", on_cell=ran.append)
+    (home / "cfg.toml").write_text('[[solver]]\nbackend = "osqp"\nsettings = { eps_abs = 1e-9 }\n')
+    edited = load_sweep("s.toml")
+    assert [c.id for c in edited.cells] != first
+    assert len(pending_cells(edited, out)) == 1
+    again = run_sweep(edited, out, executor="inprocess", on_cell=ran.append)
+    assert len(ran) == 2 and again["cell"].tolist() == [edited.cells[0].id]
+
+
+def test_failed_and_diverged_solver_runs_count(hostile, tmp_path):
+    """Failed and diverged solver runs inside cells give exit 3 and are counted and listed; every
+    random draw's seed is recorded with the results, the versions of every solver and the machine
+    once in sweep.json."""
+    _, env = hostile
+    path = tmp_path / "s.toml"
+    path.write_text(TINY.format(solvers='["exact,hostile-fail,hostile-diverge"]', seeds="[0]")
+                    + '[[noise]]\nchannel = "acceleration"\nkind = "gaussian"\namplitude = 1e-4\nseed = 7\n')
+    proc = sweep_cli([path, "--out", tmp_path / "out", "--executor", "inprocess"], env)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 3, stderr
+    assert "3 solver runs in the done cells: 1 solved, 1 failed, 1 diverged" in stdout
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "## Failed or diverged solver runs" in report and "hostile-fail refuses step 2" in report
+    results = pd.read_csv(tmp_path / "out" / "results.csv")
+    assert results.set_index("solver")["status"].to_dict() == {
+        "exact": "solved", "hostile-fail": "failed", "hostile-diverge": "diverged"}
+    assert (results["seed"] == 0).all() and (results["noise_seed"] == 7).all()
+    manifest = json.loads((tmp_path / "out" / "sweep.json").read_text())
+    assert set(manifest["solvers"]) == {"exact", "hostile-fail", "hostile-diverge"}
+    assert manifest["distributions"] == {"qpbench": manifest["qpbench"], "qpbench-hostile": "0.1"}
+    assert manifest["packages"]["qpbench-hostile"] == "0.1" and manifest["machine"]["cpu_count"] >= 1
+
+
+def test_crashing_cells_fail_alone_with_local_processes(hostile, tmp_path):
+    """A native abort and a SystemExit in a backend fail their cells only: the pool survives
+    (no BrokenProcessPool), every other cell runs, and the exit status is 3."""
+    _, env = hostile
+    path = tmp_path / "s.toml"
+    path.write_text(TINY.format(solvers='["hostile-abort", "exact", "hostile-exit"]', seeds="[0, 1]"))
+    proc = sweep_cli([path, "--out", tmp_path / "out", "--executor", "processes", "--workers", "2"], env)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 3, stderr
+    assert "Traceback" not in stderr, stderr
+    results = pd.read_csv(tmp_path / "out" / "results.csv")
+    assert len(results) == 6
+    aborted = results[results["solvers_spec"] == "hostile-abort"]
+    assert (aborted["status"] == "cell-failed").all()
+    assert aborted["reason"].str.contains("worker process killed by SIGABRT").all()
+    exited = results[results["solvers_spec"] == "hostile-exit"]
+    assert (~exited["status"].isin(["solved", "pending"])).all() and exited["reason"].str.contains("SystemExit").all()
+    assert (results[results["solvers_spec"] == "exact"]["status"] == "solved").all()
+    assert "6 cells: 2 done, " in stdout
+
+
+def test_a_killed_dask_worker_fails_its_cell(with_hostile, tmp_path):
+    sweep_path = tmp_path / "s.toml"
+    sweep_path.write_text(TINY.format(solvers='["hostile-abort", "exact"]', seeds="[0]"))
+    results = run_sweep(load_sweep(sweep_path), tmp_path / "out", executor="dask", workers=1)
+    status = results.set_index("solvers_spec")["status"]
+    assert status["exact"] == "solved" and status["hostile-abort"] == "cell-failed"
+    assert "KilledWorker" in results.set_index("solvers_spec").loc["hostile-abort", "reason"]
+
+
+def _slow_sweep(tmp_path, cells: int, delay: float) -> Path:
+    """``cells`` cells (seeds) of the tiny pentagram with ``hostile-slow`` sleeping ``delay`` s a step."""
+    config = tmp_path / "slow.toml"
+    config.write_text(f'[[solver]]\nbackend = "hostile-slow"\nsettings = {{ delay = {delay} }}\n')
+    path = tmp_path / "sweep.toml"
+    path.write_text(TINY.format(solvers=f'["{config}"]', seeds=list(range(cells))))
+    return path
+
+
+def test_ctrl_c_keeps_finished_cells_and_stops_the_rest(hostile, tmp_path):
+    """SIGINT to `qpbench sweep` (local processes): finished cells are kept, no cell starts after
+    it, the workers are terminated, results.csv and report.md are written with the rest marked
+    interrupted, and the exit status is 130."""
+    _, env = hostile
+    log = tmp_path / "started.log"
+    env = dict(env, QPBENCH_HOSTILE_LOG=str(log))
+    path = _slow_sweep(tmp_path, 6, 0.02)  # 51 steps: about 1 s a cell
+    out = tmp_path / "out"
+    proc = sweep_cli([path, "--out", out, "--executor", "processes", "--workers", "2"], env)
+    assert wait_until(lambda: len(list((out / "cells").glob("*.csv"))) >= 1, 240), proc.stderr.read() if proc.poll() else ""
+    workers = children(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    started = len(log.read_text().split())
+    assert proc.returncode == 130, stderr
+    assert "sweep interrupted" in stderr and "Traceback" not in stderr
+    done = len(list((out / "cells").glob("*.csv")))
+    assert 1 <= done < 6
+    results = pd.read_csv(out / "results.csv")
+    cells = results.groupby("cell")["status"].first()
+    assert len(cells) == 6 and (cells == "interrupted").sum() == 6 - done
+    assert "interrupted" in (out / "report.md").read_text()
+    assert json.loads((out / "sweep.json").read_text())["state"] == "interrupted"
+    assert workers and wait_until(lambda: not any(alive(p) for p in workers), 10)
+    time.sleep(1.0)
+    assert len(list((out / "cells").glob("*.csv"))) == done and len(log.read_text().split()) == started
+    assert started <= done + 2  # at most the two cells running at the interrupt were started and not finished
+
+
+def test_killed_sweep_leaves_no_orphan_workers(hostile, tmp_path):
+    """SIGKILL to `qpbench sweep` (local processes): its workers die with it."""
+    _, env = hostile
+    log = tmp_path / "started.log"
+    env = dict(env, QPBENCH_HOSTILE_LOG=str(log))
+    path = _slow_sweep(tmp_path, 4, 0.05)
+    proc = sweep_cli([path, "--out", tmp_path / "out", "--executor", "processes", "--workers", "2"], env)
+    assert wait_until(lambda: log.exists() and len(log.read_text().split()) >= 2, 240)
+    workers = children(proc.pid)
+    assert len(workers) == 2
+    proc.kill()
+    proc.wait()
+    assert wait_until(lambda: not any(alive(p) for p in workers), 10), [p for p in workers if alive(p)]
+
+
+def test_empty_or_corrupt_cell_files(tmp_path, capsys):
+    """Under `sweep` an empty or corrupt cell file is reported by name and its cell run again;
+    under `report` a corrupt cell file or sweep.json is an error naming the file."""
+    from qpbench.cli import main
+    from qpbench.sweep import load_sweep_dir
+
+    path = tmp_path / "s.toml"
+    path.write_text(TINY.format(solvers='["exact"]', seeds="[0, 1, 2]"))
+    out = tmp_path / "out"
+    sweep = load_sweep(path)
+    run_sweep(sweep, out, executor="inprocess")
+    assert [c.id for c in load_sweep_dir(out)[0].cells] == [c.id for c in sweep.cells]
+    empty, garbled, foreign = (out / "cells" / f"{c.id}.csv" for c in sweep.cells)
+    empty.write_text("")
+    garbled.write_bytes(b"\x00\xff\xfe not,a\ncell")
+    foreign.write_text(empty.with_name("x").as_posix() + "\n")
+    capsys.readouterr()
+    ran = []
+    results = run_sweep(load_sweep(path), out, executor="inprocess", on_cell=ran.append)
+    warned = capsys.readouterr().err
+    assert len(ran) == 3 and (results["status"] == "solved").all() and len(results) == 3
+    for file in (empty, garbled, foreign):
+        assert f"{file}: " in warned
+    garbled.write_text("cell,solver,status\nsomething-else,exact,solved\n")
+    assert main(["report", str(out)]) == 2
+    assert f"{garbled}: does not hold the rows of cell" in capsys.readouterr().err
+    (out / "sweep.json").write_text('{"name": "s", "cells": [')
+    assert main(["report", str(out)]) == 2
+    assert f"{out / 'sweep.json'}: is not a readable sweep manifest" in capsys.readouterr().err
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
+    from qpbench.cli import main
+
+    path = tmp_path / "s.toml"
+    path.write_text(TINY.format(solvers='["exact"]', seeds="[0]"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    start = time.time()
+    code = main(["sweep", str(path), "--out", str(tmp_path / "out"), "--scheduler", f"tcp://127.0.0.1:{port}",
+                 "--connect-timeout", "1", "--quiet"])
+    assert code == 2 and time.time() - start < 60
+    err = capsys.readouterr().err
+    assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port} within 1 s" in err and "dask scheduler" in err
