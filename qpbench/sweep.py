@@ -209,16 +209,18 @@ def load_sweep(path: str | Path) -> Sweep:
     base = path.parent.resolve()
     problems = [str(base / p) if p.endswith(".toml") and not Path(p).is_absolute() else p for p in problems]
     solvers = [str(base / s) if s.endswith(".toml") and not Path(s).is_absolute() else s for s in solvers]
-    cells, versions, distributions = [], {}, {}
+    cells, versions, distributions, seen = [], {}, {}, set()
     for p, s, n, seed in itertools.product(problems, solvers, noises, seeds):
         cell = Cell(p, s, seed, n, overrides)
         problem, entries, backends = _resolve(cell)
         cells.append(Cell(p, s, seed, n, overrides, fingerprint(problem, entries, backends, n)))
         for entry, backend in zip(entries, backends):
             versions[entry.backend] = backend.version()
-            dist = _distribution(entry.backend)
-            if dist:
-                distributions[dist[0]] = dist[1]
+            if entry.backend not in seen:
+                seen.add(entry.backend)
+                dist = _distribution(entry.backend)
+                if dist:
+                    distributions[dist[0]] = dist[1]
     duplicates = len(cells) - len({c.id for c in cells})
     if duplicates:
         raise SweepFileError(f"{path}: {duplicates} cell(s) repeat another cell exactly (same problem, "

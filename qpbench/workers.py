@@ -53,9 +53,21 @@ def describe_exit(exitcode: int | None) -> str:
     return f"exited with code {exitcode}"
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _die_with_parent(parent: int) -> None:
-    """Make this process exit when ``parent`` does (kernel signal where available, and a
-    watchdog thread everywhere)."""
+    """Make this process exit when ``parent`` (the pool's process) dies: the kernel's
+    parent-death signal where available, and everywhere a watchdog thread that checks once a
+    second that this process was not re-parented and that ``parent`` still exists (with a
+    ``forkserver`` start the direct parent is the fork server, which exits with ``parent``)."""
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -64,13 +76,18 @@ def _die_with_parent(parent: int) -> None:
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
         except (OSError, AttributeError):
             pass
-    if os.getppid() != parent:  # the parent died before the request took effect
+    direct = os.getppid()
+
+    def orphaned() -> bool:
+        return os.getppid() != direct or not _alive(parent)
+
+    if orphaned():  # the parent died before the request took effect
         os._exit(1)
 
     def watch() -> None:
         while True:
             time.sleep(PARENT_CHECK_SECONDS)
-            if os.getppid() != parent:
+            if orphaned():
                 os._exit(1)
 
     threading.Thread(target=watch, name="qpbench-parent-watch", daemon=True).start()

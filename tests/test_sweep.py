@@ -215,13 +215,19 @@ def test_cell_id_hashes_what_determines_the_result_not_paths(tmp_path, monkeypat
     assert [c.id for c in load_sweep(moved / "s.toml").cells] == first
     out = tmp_path / "out"
     ran = []
-    run_sweep(load_sweep("s.toml"), out, executor="inprocess", on_cell=ran.append)
+    loaded = load_sweep("s.toml")
+    run_sweep(loaded, out, executor="inprocess", on_cell=ran.append)
     (home / "cfg.toml").write_text('[[solver]]\nbackend = "osqp"\nsettings = { eps_abs = 1e-9 }\n')
     edited = load_sweep("s.toml")
     assert [c.id for c in edited.cells] != first
     assert len(pending_cells(edited, out)) == 1
     again = run_sweep(edited, out, executor="inprocess", on_cell=ran.append)
     assert len(ran) == 2 and again["cell"].tolist() == [edited.cells[0].id]
+    # a cell loaded before its file was edited is not run with the edited file
+    (home / "cfg.toml").write_text('[[solver]]\nbackend = "osqp"\nsettings = { eps_abs = 1e-7 }\n')
+    stale = run_sweep(loaded, tmp_path / "stale", executor="inprocess")
+    assert stale["status"].tolist() == ["cell-failed"]
+    assert "inputs changed since the sweep was loaded" in stale["reason"].iloc[0]
 
 
 def test_failed_and_diverged_solver_runs_count(hostile, tmp_path):
