@@ -163,7 +163,7 @@ class WorkerPool:
                     if worker.conn in ready:
                         try:
                             _, result = worker.conn.recv()
-                        except (EOFError, OSError):  # died mid-message
+                        except Exception:  # noqa: BLE001 - died mid-message, or an unreadable one
                             pass
                         else:
                             worker.task = None

@@ -383,3 +383,21 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
     assert code == 2 and time.time() - start < 60
     err = capsys.readouterr().err
     assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port} within 1 s" in err and "dask scheduler" in err
+
+
+def _double_or_abort(item):
+    if item == "abort":
+        os.abort()
+    return 2 * item
+
+
+def test_worker_pool_survives_a_crashing_item():
+    """The pool behind `--executor processes`: an item whose worker aborts yields a WorkerCrash
+    naming the signal; a fresh worker runs the others; no worker is left when it ends."""
+    from qpbench.workers import WorkerCrash, WorkerPool
+
+    before = set(children(os.getpid()))
+    results = dict(WorkerPool(_double_or_abort, 2).imap_unordered([1, "abort", 3, 4]))
+    assert results["abort"] == WorkerCrash("worker process killed by SIGABRT")
+    assert {k: v for k, v in results.items() if k != "abort"} == {1: 2, 3: 6, 4: 8}
+    assert not {p for p in children(os.getpid()) if alive(p)} - before
