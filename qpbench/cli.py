@@ -169,6 +169,10 @@ def cmd_sweep(args) -> int:
 
     from .sweep import SweepInterrupted, count, load_sweep, pending_cells, run_sweep
 
+    if args.workers is not None and args.workers < 1:
+        raise QPBenchError(f"--workers must be a positive integer, got {args.workers}")
+    if not args.connect_timeout > 0:
+        raise QPBenchError(f"--connect-timeout must be a positive number of seconds, got {args.connect_timeout}")
     received = [signal.SIGINT]
 
     def stop(signum, frame):  # SIGTERM stops the sweep as Ctrl-C does

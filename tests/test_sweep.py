@@ -383,6 +383,7 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
     assert code == 2 and time.time() - start < 60
     err = capsys.readouterr().err
     assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port} within 1 s" in err and "dask scheduler" in err
+    assert main(["sweep", str(path), "--workers", "0"]) == 2 and "--workers must be a positive" in capsys.readouterr().err
 
 
 def _double_or_abort(item):
