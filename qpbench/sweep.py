@@ -64,7 +64,7 @@ import pandas as pd
 
 from .aggregate import performance_profiles, shifted_geometric_means, success_rates
 from .atomic import write_text, write_with
-from .environment import machine, package_versions
+from .environment import blas_threads, machine, package_versions
 from .errors import QPBenchError
 from .workers import WorkerCrash, WorkerPool
 
@@ -548,7 +548,7 @@ def finish(sweep: Sweep, out: Path, executor: str, interrupted: bool = False, st
                 "solvers": sweep.versions.get("solvers", {}),
                 "distributions": sweep.versions.get("distributions", {}),
                 "packages": package_versions(tuple(sweep.versions.get("distributions", {}))),
-                "machine": machine()}
+                "threads": 1, "blas": blas_threads(), "machine": machine()}
     write_text(manifest_path(out), json.dumps(manifest, indent=2, default=str) + "\n")
     write_text(out / "report.md", render_sweep(sweep, results, out))
     return results

@@ -252,6 +252,7 @@ def test_failed_and_diverged_solver_runs_count(hostile, tmp_path):
     assert set(manifest["solvers"]) == {"exact", "hostile-fail", "hostile-diverge"}
     assert manifest["distributions"] == {"qpbench": manifest["qpbench"], "qpbench-hostile": "0.1"}
     assert manifest["packages"]["qpbench-hostile"] == "0.1" and manifest["machine"]["cpu_count"] >= 1
+    assert manifest["threads"] == 1 and isinstance(manifest["blas"], list)
 
 
 def test_crashing_cells_fail_alone_with_local_processes(hostile, tmp_path):
