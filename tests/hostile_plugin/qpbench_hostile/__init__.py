@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import time
 
@@ -31,6 +32,7 @@ class Abort(_Hostile):
     name = "hostile-abort"
 
     def misbehave(self, qp, prepared):
+        faulthandler.disable()  # no stack dump in the test logs: the abort is the point
         os.abort()
 
 
