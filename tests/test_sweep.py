@@ -128,9 +128,9 @@ def test_bad_sweep_file_is_a_clear_error(tmp_path):
         load_sweep(path)
 
 
-# --- Results you can trust: hostile backends (tests/hostile_plugin) and hostile files ---------
+# --- Results you can trust: hostile backends (tests/sweep_plugin) and hostile files ---------
 
-HOSTILE = Path(__file__).with_name("hostile_plugin")
+HOSTILE = Path(__file__).with_name("sweep_plugin")
 TINY = textwrap.dedent("""
     name = "hostile"
     problems = ["pentagram"]
@@ -145,9 +145,9 @@ def hostile(tmp_path_factory):
     """The hostile backends registered as a plugin: a copy of the package and its .dist-info
     (entry points from its pyproject.toml) on PYTHONPATH."""
     site = tmp_path_factory.mktemp("hostile-site")
-    shutil.copytree(HOSTILE / "qpbench_hostile", site / "qpbench_hostile")
+    shutil.copytree(HOSTILE / "qpbench_sweep_hostile", site / "qpbench_sweep_hostile")
     project = tomllib.loads((HOSTILE / "pyproject.toml").read_text())["project"]
-    dist = site / f"qpbench_hostile-{project['version']}.dist-info"
+    dist = site / f"qpbench_sweep_hostile-{project['version']}.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {project['name']}\nVersion: {project['version']}\n")
     points = project["entry-points"]["qpbench.backends"]
@@ -236,22 +236,22 @@ def test_failed_and_diverged_solver_runs_count(hostile, tmp_path):
     once in sweep.json."""
     _, env = hostile
     path = tmp_path / "s.toml"
-    path.write_text(TINY.format(solvers='["exact,hostile-fail,hostile-diverge"]', seeds="[0]")
+    path.write_text(TINY.format(solvers='["exact,sweep-fail,sweep-diverge"]', seeds="[0]")
                     + '[[noise]]\nchannel = "acceleration"\nkind = "gaussian"\namplitude = 1e-4\nseed = 7\n')
     proc = sweep_cli([path, "--out", tmp_path / "out", "--executor", "inprocess"], env)
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 3, stderr
     assert "3 solver runs in the done cells: 1 solved, 1 failed, 1 diverged" in stdout
     report = (tmp_path / "out" / "report.md").read_text()
-    assert "## Failed or diverged solver runs" in report and "hostile-fail refuses step 2" in report
+    assert "## Failed or diverged solver runs" in report and "sweep-fail refuses step 2" in report
     results = pd.read_csv(tmp_path / "out" / "results.csv")
     assert results.set_index("solver")["status"].to_dict() == {
-        "exact": "solved", "hostile-fail": "failed", "hostile-diverge": "diverged"}
+        "exact": "solved", "sweep-fail": "failed", "sweep-diverge": "diverged"}
     assert (results["seed"] == 0).all() and (results["noise_seed"] == 7).all()
     manifest = json.loads((tmp_path / "out" / "sweep.json").read_text())
-    assert set(manifest["solvers"]) == {"exact", "hostile-fail", "hostile-diverge"}
-    assert manifest["distributions"] == {"qpbench": manifest["qpbench"], "qpbench-hostile": "0.1"}
-    assert manifest["packages"]["qpbench-hostile"] == "0.1" and manifest["machine"]["cpu_count"] >= 1
+    assert set(manifest["solvers"]) == {"exact", "sweep-fail", "sweep-diverge"}
+    assert manifest["distributions"] == {"qpbench": manifest["qpbench"], "qpbench-sweep-hostile": "0.1"}
+    assert manifest["packages"]["qpbench-sweep-hostile"] == "0.1" and manifest["machine"]["cpu_count"] >= 1
     assert manifest["threads"] == 1 and isinstance(manifest["blas"], list)
 
 
@@ -260,17 +260,17 @@ def test_crashing_cells_fail_alone_with_local_processes(hostile, tmp_path):
     (no BrokenProcessPool), every other cell runs, and the exit status is 3."""
     _, env = hostile
     path = tmp_path / "s.toml"
-    path.write_text(TINY.format(solvers='["hostile-abort", "exact", "hostile-exit"]', seeds="[0, 1]"))
+    path.write_text(TINY.format(solvers='["sweep-abort", "exact", "sweep-exit"]', seeds="[0, 1]"))
     proc = sweep_cli([path, "--out", tmp_path / "out", "--executor", "processes", "--workers", "2"], env)
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 3, stderr
     assert "Traceback" not in stderr, stderr
     results = pd.read_csv(tmp_path / "out" / "results.csv")
     assert len(results) == 6
-    aborted = results[results["solvers_spec"] == "hostile-abort"]
+    aborted = results[results["solvers_spec"] == "sweep-abort"]
     assert (aborted["status"] == "cell-failed").all()
     assert aborted["reason"].str.contains("worker process killed by SIGABRT").all()
-    exited = results[results["solvers_spec"] == "hostile-exit"]
+    exited = results[results["solvers_spec"] == "sweep-exit"]
     assert (~exited["status"].isin(["solved", "pending"])).all() and exited["reason"].str.contains("SystemExit").all()
     assert (results[results["solvers_spec"] == "exact"]["status"] == "solved").all()
     assert "6 cells: 2 done, " in stdout
@@ -278,17 +278,17 @@ def test_crashing_cells_fail_alone_with_local_processes(hostile, tmp_path):
 
 def test_a_killed_dask_worker_fails_its_cell(with_hostile, tmp_path):
     sweep_path = tmp_path / "s.toml"
-    sweep_path.write_text(TINY.format(solvers='["hostile-abort", "exact"]', seeds="[0]"))
+    sweep_path.write_text(TINY.format(solvers='["sweep-abort", "exact"]', seeds="[0]"))
     results = run_sweep(load_sweep(sweep_path), tmp_path / "out", executor="dask", workers=1)
     status = results.set_index("solvers_spec")["status"]
-    assert status["exact"] == "solved" and status["hostile-abort"] == "cell-failed"
-    assert "KilledWorker" in results.set_index("solvers_spec").loc["hostile-abort", "reason"]
+    assert status["exact"] == "solved" and status["sweep-abort"] == "cell-failed"
+    assert "KilledWorker" in results.set_index("solvers_spec").loc["sweep-abort", "reason"]
 
 
 def _slow_sweep(tmp_path, cells: int, delay: float) -> Path:
-    """``cells`` cells (seeds) of the tiny pentagram with ``hostile-slow`` sleeping ``delay`` s a step."""
+    """``cells`` cells (seeds) of the tiny pentagram with ``sweep-slow`` sleeping ``delay`` s a step."""
     config = tmp_path / "slow.toml"
-    config.write_text(f'[[solver]]\nbackend = "hostile-slow"\nsettings = {{ delay = {delay} }}\n')
+    config.write_text(f'[[solver]]\nbackend = "sweep-slow"\nsettings = {{ delay = {delay} }}\n')
     path = tmp_path / "sweep.toml"
     path.write_text(TINY.format(solvers=f'["{config}"]', seeds=list(range(cells))))
     return path
@@ -300,7 +300,7 @@ def test_ctrl_c_keeps_finished_cells_and_stops_the_rest(hostile, tmp_path):
     interrupted, and the exit status is 130."""
     _, env = hostile
     log = tmp_path / "started.log"
-    env = dict(env, QPBENCH_HOSTILE_LOG=str(log))
+    env = dict(env, QPBENCH_SWEEP_HOSTILE_LOG=str(log))
     path = _slow_sweep(tmp_path, 6, 0.02)  # 51 steps: about 1 s a cell
     out = tmp_path / "out"
     proc = sweep_cli([path, "--out", out, "--executor", "processes", "--workers", "2"], env)
@@ -328,7 +328,7 @@ def test_killed_sweep_leaves_no_orphan_workers(hostile, tmp_path):
     """SIGKILL to `qpbench sweep` (local processes): its workers die with it."""
     _, env = hostile
     log = tmp_path / "started.log"
-    env = dict(env, QPBENCH_HOSTILE_LOG=str(log))
+    env = dict(env, QPBENCH_SWEEP_HOSTILE_LOG=str(log))
     path = _slow_sweep(tmp_path, 4, 0.05)
     proc = sweep_cli([path, "--out", tmp_path / "out", "--executor", "processes", "--workers", "2"], env)
     assert wait_until(lambda: log.exists() and len(log.read_text().split()) >= 2, 240)

@@ -29,7 +29,7 @@ class _Hostile(ExactCholesky):
 
 
 class Abort(_Hostile):
-    name = "hostile-abort"
+    name = "sweep-abort"
 
     def misbehave(self, qp, prepared):
         faulthandler.disable()  # no stack dump in the test logs: the abort is the point
@@ -37,21 +37,21 @@ class Abort(_Hostile):
 
 
 class Exit(_Hostile):
-    name = "hostile-exit"
+    name = "sweep-exit"
 
     def misbehave(self, qp, prepared):
         raise SystemExit(3)
 
 
 class Fail(_Hostile):
-    name = "hostile-fail"
+    name = "sweep-fail"
 
     def misbehave(self, qp, prepared):
-        return Solution(None, "failed", reason=f"hostile-fail refuses step {self.step - 1}")
+        return Solution(None, "failed", reason=f"sweep-fail refuses step {self.step - 1}")
 
 
 class Diverge(_Hostile):
-    name = "hostile-diverge"
+    name = "sweep-diverge"
 
     def misbehave(self, qp, prepared):
         solution = ExactCholesky.solve(self, qp, prepared)
@@ -60,12 +60,12 @@ class Diverge(_Hostile):
 
 
 class Slow(_Hostile):
-    name = "hostile-slow"
+    name = "sweep-slow"
     DEFAULTS = {**ExactCholesky.DEFAULTS, "at_step": 0, "delay": 0.02}
 
     def setup(self, dims, qp=None):
         super().setup(dims, qp)
-        log = os.environ.get("QPBENCH_HOSTILE_LOG")
+        log = os.environ.get("QPBENCH_SWEEP_HOSTILE_LOG")
         if log:
             with open(log, "a") as handle:
                 handle.write(f"{os.getpid()}\n")
