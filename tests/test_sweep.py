@@ -273,7 +273,9 @@ def test_crashing_cells_fail_alone_with_local_processes(hostile, tmp_path):
     exited = results[results["solvers_spec"] == "sweep-exit"]
     assert (~exited["status"].isin(["solved", "pending"])).all() and exited["reason"].str.contains("SystemExit").all()
     assert (results[results["solvers_spec"] == "exact"]["status"] == "solved").all()
-    assert "6 cells: 2 done, " in stdout
+    # the abort fails its cells; the SystemExit is caught by the guard around the solve, so its
+    # cells finish with a failed solver run
+    assert "6 cells: 4 done, 2 failed; 4 solver runs in the done cells: 2 solved, 2 failed" in stdout
 
 
 def test_a_killed_dask_worker_fails_its_cell(with_hostile, tmp_path):
