@@ -37,6 +37,7 @@ SECTIONS: dict[str, set[str]] = {
     "simulation": {"integrator", "divergence_error", "divergence_velocity", "matrix_format"},
     "metrics": {"transient", "warmup_steps", "success_error"},
     "noise": {"channel", "kind", "amplitude", "seed"},
+    "limits": {"apply", "task", "weight", "position_stiffness", "position_damping", "velocity_gain", "overrides"},
 }
 TOP_LEVEL = {"name", "description", "seed", "robots", *SECTIONS}
 PATH_FIELDS = {
@@ -309,6 +310,10 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
             "amplitude": ck.number("noise", "amplitude"),
             "seed": ck.integer("noise", "seed", out["seed"]),
         }
+    if "limits" in raw:  # joint limits (qpbench.limits.config)
+        from .limits import validate_limits
+
+        out["limits"] = validate_limits(ck, raw, [robots[r].joint_limits() for r in robot_names], period)
     out["robots"] = {rname: robots[rname].to_table() for rname in sorted(set(robot_names))}
     return out, robots
 
@@ -493,4 +498,9 @@ class Problem:
             arms, self.topology(), self.path, self.gains, self.duration, q_desired,
             self.resolved["simulation"]["matrix_format"],
         )
+        if "limits" in self.resolved:  # the builder's hook for joint limits (qpbench.limits)
+            from .limits import build_limit_set
+
+            builder.limits = build_limit_set(self.resolved["limits"], [arm.robot.joint_limits() for arm in arms],
+                                             builder.consensus)
         return Instance(arms, builder, q0, np.zeros_like(q0), self.steps, self.period)

@@ -52,6 +52,8 @@ class RobotDescription:
     home: tuple[float, ...] | None = None
     description: str = ""
     source: str = field(default="", compare=False)
+    #: The ``[limits]`` table as given (``LIMIT_KEYS``, one value per joint); see :meth:`joint_limits`.
+    limits: dict[str, tuple[float, ...]] | None = field(default=None, compare=False)
 
     @property
     def is_urdf(self) -> bool:
@@ -62,6 +64,8 @@ class RobotDescription:
         table: dict[str, Any] = {"name": self.name, "description": self.description}
         if self.home is not None:
             table["home"] = list(self.home)
+        if self.limits:
+            table["limits"] = {key: list(values) for key, values in self.limits.items()}
         if self.is_urdf:
             table["urdf_xml"] = self.urdf_xml
             table["ee_frame"] = self.ee_frame
@@ -98,6 +102,59 @@ class RobotDescription:
                 f"(nq={model.nq} differs from nv={model.nv})"
             )
         return model
+
+
+    def joint_limits(self) -> dict[str, np.ndarray]:
+        """The joint limits, one array of length ``nq`` per key of :data:`LIMIT_KEYS`: position
+        bounds (rad, or m for a prismatic joint), speed (rad/s) and acceleration (rad/s^2)
+        magnitudes; ``inf`` (or ``-inf`` below) where none is known. A URDF robot takes position
+        and velocity limits from the URDF (pinocchio's ``lowerPositionLimit``,
+        ``upperPositionLimit`` and ``velocityLimit``; a URDF has no acceleration limit); a
+        ``[limits]`` table overrides them key by key."""
+        model = self.build_model()
+        n = model.nq
+        out = {"position_lower": np.full(n, -np.inf), "position_upper": np.full(n, np.inf),
+               "velocity": np.full(n, np.inf), "acceleration": np.full(n, np.inf)}
+        if self.is_urdf:
+            lower, upper = np.array(model.lowerPositionLimit), np.array(model.upperPositionLimit)
+            velocity = np.array(model.velocityLimit)
+            huge = 1e10  # pinocchio's stand-in for "no limit" is the largest float
+            out["position_lower"] = np.where(np.abs(lower) < huge, lower, -np.inf)
+            out["position_upper"] = np.where(np.abs(upper) < huge, upper, np.inf)
+            out["velocity"] = np.where((velocity > 0) & (velocity < huge), velocity, np.inf)
+        for key, values in (self.limits or {}).items():
+            if key in out:
+                out[key] = np.array(values, dtype=float)
+        return out
+
+
+#: The keys of a robot's ``[limits]`` table (one list per key, one value per joint).
+LIMIT_KEYS = ("position_lower", "position_upper", "velocity", "acceleration")
+
+
+def _limits_from_table(raw: Any, where: str, n_joints: int | None) -> dict[str, tuple[float, ...]] | None:
+    """Validate a robot's ``[limits]`` table: lists of ``n_joints`` numbers (``inf`` allowed via
+    TOML's ``inf``), lower below upper, speeds and accelerations positive."""
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        raise RobotDescriptionError(f"{where}: field 'limits' must be a table with keys {list(LIMIT_KEYS)}")
+    unknown = set(raw) - set(LIMIT_KEYS)
+    if unknown:
+        raise RobotDescriptionError(f"{where}: limits has unknown key(s) {sorted(unknown)}; known: {list(LIMIT_KEYS)}")
+    out = {}
+    for key, values in raw.items():
+        if (not isinstance(values, list) or (n_joints is not None and len(values) != n_joints)
+                or any(isinstance(v, bool) or not isinstance(v, (int, float)) or v != v for v in values)):
+            size = "one per joint" if n_joints is None else f"{n_joints}, one per joint"
+            raise RobotDescriptionError(f"{where}: limits.{key} must be a list of numbers ({size})")
+        if key in ("velocity", "acceleration") and any(v <= 0 for v in values):
+            raise RobotDescriptionError(f"{where}: limits.{key} must be positive (a magnitude)")
+        out[key] = tuple(float(v) for v in values)
+    if "position_lower" in out and "position_upper" in out and any(
+            lo >= hi for lo, hi in zip(out["position_lower"], out["position_upper"])):
+        raise RobotDescriptionError(f"{where}: limits.position_lower must be below limits.position_upper")
+    return out
 
 
 def _rx(angle: float) -> pin.SE3:
@@ -156,7 +213,7 @@ def description_from_table(
     Relative ``urdf`` paths are taken relative to ``base_dir``.
     """
     where = f"{source}: robot '{name}'"
-    known = {"name", "description", "convention", "rows", "home", "urdf", "urdf_xml", "ee_frame"}
+    known = {"name", "description", "convention", "rows", "home", "urdf", "urdf_xml", "ee_frame", "limits"}
     unknown = set(table) - known
     if unknown:
         raise RobotDescriptionError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
@@ -182,6 +239,7 @@ def description_from_table(
             home=home,
             description=str(table.get("description", "")),
             source=source,
+            limits=_limits_from_table(table.get("limits"), where, None),
         )
     convention = table.get("convention")
     if convention not in CONVENTIONS:
@@ -215,6 +273,7 @@ def description_from_table(
             )
         except (TypeError, ValueError) as exc:
             raise RobotDescriptionError(f"{where}: rows[{k}] has a non-numeric value ({exc})") from None
+    n_joints = sum(r.joint != "fixed" for r in rows)
     description = RobotDescription(
         name=name,
         convention=convention,
@@ -222,8 +281,8 @@ def description_from_table(
         home=home,
         description=str(table.get("description", "")),
         source=source,
+        limits=_limits_from_table(table.get("limits"), where, n_joints),
     )
-    n_joints = sum(r.joint != "fixed" for r in rows)
     if home is not None and len(home) != n_joints:
         raise RobotDescriptionError(
             f"{where}: field 'home' has {len(home)} values but the arm has {n_joints} joints"

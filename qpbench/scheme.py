@@ -148,6 +148,7 @@ class SchemeBuilder:
         jr, jm = self.gains.jdf_gains
         self._jdf_sum, self._jdf_product = jr + jm, jr * jm  # the gains of hjd
         self._members = [(n, members) for n, (members, _) in self.team.groups.items()]
+        self.limits = None  # a qpbench.limits.LimitSet: joint limits as bounds (set by the problem)
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
 
@@ -166,6 +167,8 @@ class SchemeBuilder:
                                     self._sizes, self.m, kin.stacked)
         snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(),
                               structure=structure)
+        if self.limits is not None:
+            snapshot = self.limits.constrain(snapshot)
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start
         self.assembly_ns += end - kinematics_done

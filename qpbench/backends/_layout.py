@@ -91,8 +91,8 @@ def equality_pattern(qp: QPSnapshot, C: sp.csc_matrix) -> FixedPattern:
     """A fixed pattern for the stacked ``C = [A; ...]`` (equalities first): the nonzeros of this
     ``C`` united with the structural pattern of ``A`` when the snapshot carries one, so that
     later steps whose Jacobians have other (numerical) zeros still fit."""
-    structural = structural_pattern(qp)
-    if structural is not None and qp.A is not None:
+    structural = structural_pattern(qp) if qp.A is not None else None  # (no A: a soft limited step)
+    if structural is not None:
         rest = sp.csc_matrix((C.shape[0] - structural.shape[0], C.shape[1]))
         structural = sp.vstack([structural, rest], format="csc")
     return FixedPattern.of(C, structural)

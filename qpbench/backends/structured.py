@@ -28,6 +28,12 @@ with ``(L + V)'``. :meth:`ExactStructured.solve_kkt` does the same for any right
 and 3 are one compiled loop over the arms (:func:`_arm_solves`; for small teams, with the two
 products by ``(L + V)^{-1}``, :func:`solve_structured_dense`); the cost grows linearly with the number
 of arms for a sparse graph.
+
+**Limited steps** (joint limits as bounds, :mod:`qpbench.limits`; the snapshot carries a
+:class:`~qpbench.limits.task.LimitedStructure`): the bounded QP splits into one small QP per arm,
+hard or soft task, each solved exactly by a certified active set (proof and method in
+:mod:`qpbench.backends._bounded`); the arm's active set is kept from step to step as the next
+step's first guess. A hard step that some arm cannot meet is reported ``infeasible``.
 """
 
 from __future__ import annotations
@@ -40,8 +46,13 @@ import scipy.sparse.linalg as spla
 
 from .._jit import compiler_version, kernel
 from ..qp import QPSnapshot
+from ..limits.task import LimitedStructure
+from ._bounded import bounded_arm_solves
 from ._cholesky import factor_in_place, substitute
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+
+#: Status of a QP a backend has found infeasible (a recorded outcome of a hard limited task).
+INFEASIBLE = "infeasible"
 from .exact import ExactCholesky
 
 DENSE_LIMIT = 64  # arms; above this L + V is factorised as a sparse matrix
@@ -112,7 +123,8 @@ class ExactStructured(Backend):
     """
 
     name = "exact-structured"
-    capabilities = Capabilities(inequalities=False, structure=True)
+    # inequalities: the bounds of limited steps (LimitedStructure); general G x <= h is refused
+    capabilities = Capabilities(inequalities=True, structure=True)
     _factor: ConsensusFactor | None = None
 
     def version(self) -> str:
@@ -122,6 +134,7 @@ class ExactStructured(Backend):
 
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         super().setup(dims, qp)
+        self._active = None
         self._factor = None
         self._groups = None
         if qp is not None and qp.structure is not None:
@@ -157,6 +170,8 @@ class ExactStructured(Backend):
         return True
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
+        if isinstance(qp.structure, LimitedStructure) and qp.has_inequalities:
+            return self._solve_limited(qp)
         if not self._applies(qp):
             fallback = ExactCholesky()
             sol = fallback.solve(qp, fallback.prepare(qp))
@@ -170,6 +185,39 @@ class ExactStructured(Backend):
             return Solution(None, FAILED, reason="a Jacobian J_i is rank deficient (J_i J_i' singular), "
                             "against Assumption 1")
         return Solution(x, y_eq=theta)
+
+    _active = None  # the per-joint active set of the previous limited step (0 free, 1 lower, 2 upper)
+
+    def _solve_limited(self, qp: QPSnapshot) -> Solution:
+        """A limited step: one exact QP per arm (:mod:`qpbench.backends._bounded`)."""
+        st = qp.structure
+        if qp.G is not None:
+            return Solution(None, FAILED, reason=f"{self.name} solves the bounds of limited steps; this QP has "
+                            "general inequalities G x <= h")
+        if not self._ready_for(st):
+            self._prepare_structure(qp)
+        s, m, n = st.arms, st.task_dim, qp.n
+        lb = qp.lb if qp.lb is not None else np.full(n, -np.inf)
+        ub = qp.ub if qp.ub is not None else np.full(n, np.inf)
+        if self._active is None or self._active.size != n:
+            self._active = np.zeros(n, dtype=np.int8)
+        x, Lam, z, violation = np.empty(n), np.empty((s, m)), np.empty(n), np.empty(s)
+        if st.task == "hard":
+            D = self._factor.solve(qp.b.reshape(s, m))
+            bad = bounded_arm_solves(st.stacked, self._offsets, qp.q, np.ascontiguousarray(D), lb, ub, 0.0,
+                                     self._active, x, Lam, z, violation)
+        else:
+            bad = bounded_arm_solves(st.stacked, self._offsets, qp.q, np.zeros((s, m)), lb, ub, 1.0 / st.weight,
+                                     self._active, x, Lam, z, violation)
+        active = int(np.count_nonzero(self._active))
+        extras = {"active_set_size": active, "kkt_violation": float(np.max(violation, initial=0.0))}
+        if bad:
+            arms = [int(i) + 1 for i in np.flatnonzero(~(violation <= 1e-7))]
+            self._active[:] = 0
+            return Solution(None, INFEASIBLE, reason=f"step {qp.step}: the hard task is infeasible within the "
+                            f"bounds for arm(s) {arms}", extras=extras)
+        y = self._factor.solve(Lam, transpose=True).ravel() if st.task == "hard" else None
+        return Solution(x, y_eq=y, y_box=z, extras=extras)
 
     def solve_kkt(self, qp: QPSnapshot, r1: np.ndarray, r2: np.ndarray, u: np.ndarray | None = None,
                   w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,53 @@
+"""Joint limits of the arms as constraints of the QP of each step (pink-style: one small class per
+limit, in :mod:`qpbench.limits.joint`).
+
+- :mod:`.joint`: position, velocity and acceleration limits as bounds on ``qdd`` (the
+  acceleration-level conversion, with its discrete-time proof);
+- :mod:`.config`: the validated ``[limits]`` section of a problem file;
+- :mod:`.task`: the limited QP of a step, hard or soft task (:class:`LimitSet`, the builder's hook);
+- :mod:`.reference`: the reference solution of an inequality-constrained QP (an interior point
+  cross-checked by an active set), with duals and active sets;
+- :mod:`.violations`: constraint violations and the check that catches a backend ignoring bounds.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .config import team_limits, validate_limits
+from .joint import AccelerationLimit, JointLimits, PositionLimit, VelocityLimit
+from .task import LimitedStructure, LimitSet, task_residual
+
+__all__ = ["AccelerationLimit", "JointLimits", "LimitSet", "LimitedStructure", "PositionLimit", "VelocityLimit",
+           "build_limit_set", "task_residual", "team_limits", "validate_limits"]
+
+
+def stacked_limits(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The team's limits after the overrides, stacked over the arms (length ``N`` each), with
+    the kinds not in ``apply`` left out (infinite)."""
+    arms = team_limits(resolved, robot_limits)
+    out = {key: np.concatenate([arm[key] for arm in arms]) for key in arms[0]}
+    if "position" not in resolved["apply"]:
+        out["position_lower"], out["position_upper"] = -np.inf * np.ones_like(out["velocity"]), np.inf * np.ones_like(out["velocity"])
+    for kind in ("velocity", "acceleration"):
+        if kind not in resolved["apply"]:
+            out[kind] = np.full_like(out[kind], np.inf)
+    return out
+
+
+def build_limit_set(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]],
+                    consensus: np.ndarray) -> LimitSet:
+    """The builder's :class:`LimitSet` from a resolved ``[limits]`` section and each arm's robot
+    limits."""
+    team = stacked_limits(resolved, robot_limits)
+    limits = []
+    if "acceleration" in resolved["apply"]:
+        limits.append(AccelerationLimit(team["acceleration"]))
+    if "velocity" in resolved["apply"]:
+        limits.append(VelocityLimit(team["velocity"], resolved["velocity_gain"]))
+    if "position" in resolved["apply"]:
+        limits.append(PositionLimit(team["position_lower"], team["position_upper"], resolved["position_stiffness"],
+                                    resolved["position_damping"]))
+    return LimitSet(JointLimits(tuple(limits)), resolved["task"], resolved.get("weight", np.inf), consensus)

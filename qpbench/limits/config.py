@@ -1,0 +1,121 @@
+"""The ``[limits]`` section of a problem file: which joint limits apply, per-joint overrides, the
+gains of the conversion and the task form. Validated in the style of :mod:`qpbench.problem`
+(every error names the file and the field).
+
+```toml
+[limits]
+apply = ["position", "velocity", "acceleration"]   # which of the robots' limits bind
+task = "hard"                 # "hard": A x = b kept; "soft": the task becomes a penalty
+weight = 1.0e4                # soft task only: w of the penalty (rad^2/m^2)
+position_stiffness = 25.0     # kp (1/s^2) of the position conversion
+position_damping = 10.0       # kd (1/s)
+velocity_gain = 1000.0        # kv (1/s); default 1/period
+overrides = [{ joint = 3, position_upper = 2.0 }]   # optional `arm` (1-based): else every arm
+```
+
+An override may only narrow a robot's limit (a scenario makes a limit bind by narrowing it).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ..robot import LIMIT_KEYS
+from .joint import position_gains_problem
+
+KINDS = ("position", "velocity", "acceleration")
+TASKS = ("hard", "soft")
+KEYS = {"apply", "task", "weight", "position_stiffness", "position_damping", "velocity_gain", "overrides"}
+OVERRIDE_KEYS = {"arm", "joint", *LIMIT_KEYS}
+DEFAULTS = {"position_stiffness": 25.0, "position_damping": 10.0}
+
+
+def validate_limits(ck, raw: dict[str, Any], robot_limits: list[dict[str, np.ndarray]], period: float) -> dict[str, Any]:
+    """The resolved ``[limits]`` section (defaults filled in), checked against the arms' robot
+    limits ``robot_limits`` (one :meth:`~qpbench.robot.RobotDescription.joint_limits` per arm)
+    and the control period; ``ck`` is the problem loader's checker (its ``fail`` raises
+    :class:`~qpbench.errors.ProblemFileError`)."""
+    table = raw.get("limits")
+    if not isinstance(table, dict):
+        ck.fail("limits", f"must be a table ([limits]) with keys {sorted(KEYS)}")
+    unknown = set(table) - KEYS
+    if unknown:
+        ck.fail(f"limits.{sorted(unknown)[0]}", f"unknown key; known keys of [limits]: {sorted(KEYS)}")
+    apply = table.get("apply", list(KINDS))
+    if not isinstance(apply, list) or not apply or any(k not in KINDS for k in apply) or len(set(apply)) != len(apply):
+        ck.fail("limits.apply", f"must be a non-empty list of distinct names from {list(KINDS)}, got {apply!r}")
+    out: dict[str, Any] = {"apply": [k for k in KINDS if k in apply]}
+    out["task"] = ck.choice("limits", "task", TASKS, "hard")
+    if out["task"] == "soft":
+        out["weight"] = ck.number("limits", "weight", positive=True)
+    elif "weight" in table:
+        ck.fail("limits.weight", "applies to task = \"soft\" only")
+    out["position_stiffness"] = ck.number("limits", "position_stiffness", DEFAULTS["position_stiffness"], positive=True)
+    out["position_damping"] = ck.number("limits", "position_damping", DEFAULTS["position_damping"], positive=True)
+    out["velocity_gain"] = ck.number("limits", "velocity_gain", 1.0 / period, positive=True)
+    if "position" in out["apply"]:
+        why = position_gains_problem(out["position_stiffness"], out["position_damping"], period)
+        if why is not None:
+            ck.fail("limits.position_damping", f"{why} (time.period = {period} s)")
+    if "velocity" in out["apply"] and out["velocity_gain"] * period > 1 + 1e-12:
+        ck.fail("limits.velocity_gain", f"velocity_gain * period = {out['velocity_gain'] * period:.4g} must be at "
+                "most 1 (the bound is exact for the integrator only then)")
+    overrides = table.get("overrides", [])
+    if not isinstance(overrides, list):
+        ck.fail("limits.overrides", "must be a list of tables {arm?, joint, position_lower?, position_upper?, "
+                "velocity?, acceleration?}")
+    count = len(robot_limits)
+    resolved_overrides = []
+    for k, item in enumerate(overrides, start=1):
+        field = f"limits.overrides[{k}]"
+        if not isinstance(item, dict) or "joint" not in item:
+            ck.fail(field, "must be a table with `joint` (1-based) and the limits it narrows")
+        extra = set(item) - OVERRIDE_KEYS
+        if extra:
+            ck.fail(f"{field}.{sorted(extra)[0]}", f"unknown key; an override takes {sorted(OVERRIDE_KEYS)}")
+        arms = [item["arm"]] if "arm" in item else list(range(1, count + 1))
+        for arm in arms:
+            if isinstance(arm, bool) or not isinstance(arm, int) or not 1 <= arm <= count:
+                ck.fail(f"{field}.arm", f"must be an arm number in 1..{count}, got {arm!r}")
+            joint = item["joint"]
+            n = robot_limits[arm - 1]["velocity"].size
+            if isinstance(joint, bool) or not isinstance(joint, int) or not 1 <= joint <= n:
+                ck.fail(f"{field}.joint", f"must be a joint number in 1..{n} (arm {arm}), got {joint!r}")
+            for key in LIMIT_KEYS:
+                if key not in item:
+                    continue
+                value = item[key]
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                    ck.fail(f"{field}.{key}", f"must be a finite number, got {value!r}")
+                current = robot_limits[arm - 1][key][joint - 1]
+                narrower = value >= current if key == "position_lower" else value <= current
+                if not narrower:
+                    ck.fail(f"{field}.{key}", f"{value} is not narrower than the robot's limit {current} "
+                            f"(arm {arm}, joint {joint}); an override may only narrow a limit")
+                if key in ("velocity", "acceleration") and value <= 0:
+                    ck.fail(f"{field}.{key}", f"must be positive, got {value}")
+        entry = {key: item[key] for key in item}
+        resolved_overrides.append(entry)
+    out["overrides"] = resolved_overrides
+    # the resulting ranges must stay non-empty
+    for arm, limits in enumerate(team_limits(out, robot_limits), start=1):
+        bad = np.flatnonzero(limits["position_lower"] >= limits["position_upper"])
+        if bad.size:
+            ck.fail("limits.overrides", f"arm {arm}, joint {int(bad[0]) + 1}: position_lower is not below "
+                    "position_upper after the overrides")
+    return out
+
+
+def team_limits(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
+    """Each arm's limits after the overrides (copies; the kinds not in ``apply`` stay as given)."""
+    out = [{key: np.array(values, dtype=float) for key, values in limits.items()} for limits in robot_limits]
+    for item in resolved["overrides"]:
+        arms = [item["arm"]] if "arm" in item else range(1, len(out) + 1)
+        for arm in arms:
+            for key in LIMIT_KEYS:
+                if key in item:
+                    out[arm - 1][key][item["joint"] - 1] = float(item[key])
+    return out

@@ -1,0 +1,139 @@
+"""The reference solution of an inequality-constrained step: there is no closed form, so it is a
+high-accuracy interior-point solve (Clarabel, ``tol_feas = tol_gap_abs = 1e-12``, relative gap 0)
+cross-checked by an active-set solve (DAQP, primal and dual tolerances 1e-12) at every step.
+
+Of the two solutions, the reference is the one with the smaller KKT error (the largest of the
+primal residual, the dual residual and the complementarity ``max |z_j| dist_j``, qpbenchmark's
+definitions, :mod:`qpbench.accuracy`), and ``chosen`` records which per step: on the soft task's
+ill-conditioned Hessians (``I + w J'J``) Clarabel stops at a few 1e-9 of the optimum while the
+active-set solution is exact to round-off, and on degenerate steps it may be the other way
+round. The active set is read from DAQP's duals (a bound or row is active where its multiplier is
+nonzero, which an active-set method reports exactly), and ``disagreement = ||x_clarabel -
+x_daqp||_inf / max(1, ||x_ref||_inf)`` is recorded per step. A step that both solvers report
+infeasible is recorded ``infeasible``; one that a single solver fails is ``disputed`` and takes
+the other's solution. Equality-only steps keep the exact KKT solution (``exact-lu``) of
+:mod:`qpbench.replay`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..backends import Dimensions, create_backend
+from ..qp import QPSnapshot
+
+#: the solvers behind the reference, and their settings
+INTERIOR_POINT = ("clarabel", {"tol_feas": 1e-12, "tol_gap_abs": 1e-12, "tol_gap_rel": 0.0, "max_iter": 400})
+ACTIVE_SET = ("qpsolvers:daqp", {"primal_tol": 1e-12, "dual_tol": 1e-12})
+NAME = "clarabel (1e-12) cross-checked by daqp (1e-12)"
+
+
+@dataclass
+class InequalityReference:
+    """Reference solutions of a sequence of steps (row ``k`` for step ``k``).
+
+    ``x`` (K, n) primal; ``y_eq`` (K, p) equality duals (qpsolvers' sign); ``y_box`` (K, n) bound
+    duals (``> 0`` at an upper bound, ``< 0`` at a lower one); ``y_ineq`` (K, r) duals of
+    ``G x <= h``; ``active_box`` (K, n) int8: 0 free, -1 at the lower bound, +1 at the upper one;
+    ``active_ineq`` (K, r) bool; ``disagreement`` (K,); ``status`` per step (``solved``,
+    ``infeasible``, ``disputed``, ``failed``).
+    """
+
+    x: np.ndarray
+    y_eq: np.ndarray
+    y_box: np.ndarray
+    y_ineq: np.ndarray
+    active_box: np.ndarray
+    active_ineq: np.ndarray
+    disagreement: np.ndarray
+    status: list[str]
+    chosen: list[str]
+    name: str = NAME
+
+    @property
+    def active_set_size(self) -> np.ndarray:
+        """Active bounds and rows per step."""
+        return np.count_nonzero(self.active_box, axis=1) + np.count_nonzero(self.active_ineq, axis=1)
+
+    @property
+    def active_set_changes(self) -> np.ndarray:
+        """Constraints entering or leaving the active set between step ``k - 1`` and ``k``
+        (0 at the first step)."""
+        changes = np.zeros(len(self.x), dtype=np.int64)
+        if len(self.x) > 1:
+            changes[1:] = (np.count_nonzero(np.diff(self.active_box, axis=0), axis=1)
+                           + np.count_nonzero(np.diff(self.active_ineq.astype(np.int8), axis=0), axis=1))
+        return changes
+
+
+def _active(y: np.ndarray | None, size: int, scale: float) -> np.ndarray:
+    if y is None:
+        return np.zeros(size, dtype=np.int8)
+    threshold = 1e-9 * max(1.0, scale)
+    return np.where(y > threshold, 1, np.where(y < -threshold, -1, 0)).astype(np.int8)
+
+
+def inequality_reference(qps: list[QPSnapshot]) -> InequalityReference:
+    """Solve each step with both solvers (cold, so that no step depends on another) and record the
+    reference of the module docstring."""
+    ipm = create_backend(INTERIOR_POINT[0], **INTERIOR_POINT[1])
+    ase = create_backend(ACTIVE_SET[0], **ACTIVE_SET[1])
+    K = len(qps)
+    n = qps[0].n if qps else 0
+    p, r = (qps[0].n_eq, qps[0].n_ineq) if qps else (0, 0)
+    x, y_eq, y_box = np.full((K, n), np.nan), np.full((K, p), np.nan), np.zeros((K, n))
+    y_ineq, active_box = np.zeros((K, r)), np.zeros((K, n), dtype=np.int8)
+    active_ineq, disagreement, status, chosen = np.zeros((K, r), dtype=bool), np.full(K, np.nan), [], []
+    if qps:
+        ipm.setup(Dimensions.of(qps[0]), qps[0])
+        ase.setup(Dimensions.of(qps[0]), qps[0])
+    for k, qp in enumerate(qps):
+        a = ipm.solve(qp, ipm.prepare(qp))
+        b = ase.solve(qp, ase.prepare(qp))
+        if not a.ok and not b.ok:
+            status.append("infeasible")
+            chosen.append("-")
+            continue
+        status.append("solved" if a.ok and b.ok else "disputed")
+        best = a if not b.ok or (a.ok and kkt_error(qp, a) <= kkt_error(qp, b)) else b
+        chosen.append(INTERIOR_POINT[0] if best is a else ACTIVE_SET[0])
+        x[k] = best.x
+        if p and best.y_eq is not None:
+            y_eq[k] = best.y_eq
+        scale = float(np.max(np.abs(qp.q), initial=1.0))
+        if not b.ok:
+            if a.y_box is not None:
+                y_box[k] = a.y_box
+            continue
+        if b.y_box is not None:
+            y_box[k] = b.y_box
+            active_box[k] = _active(b.y_box, n, scale)
+        if r and b.y_ineq is not None:
+            y_ineq[k] = b.y_ineq
+            active_ineq[k] = _active(b.y_ineq, r, scale) != 0
+        if a.ok:
+            disagreement[k] = float(np.max(np.abs(a.x - b.x))) / max(1.0, float(np.max(np.abs(best.x))))
+    return InequalityReference(x, y_eq, y_box, y_ineq, active_box, active_ineq, disagreement, status, chosen)
+
+
+def kkt_error(qp: QPSnapshot, sol) -> float:
+    """The largest of the primal residual, the dual residual and the complementarity of the
+    bounds and rows (``max_j |z_j| * distance of x_j to the bound z_j acts on``); inf without
+    duals."""
+    from ..accuracy import accuracy
+
+    metrics = accuracy(qp, sol, sol.x)
+    worst = max(metrics["primal_residual"], metrics["dual_residual"])
+    if not worst == worst:
+        return np.inf
+    x = sol.x
+    if sol.y_box is not None:
+        lb = qp.lb if qp.lb is not None else np.full(qp.n, -np.inf)
+        ub = qp.ub if qp.ub is not None else np.full(qp.n, np.inf)
+        gap = np.where(sol.y_box > 0, ub - x, np.where(sol.y_box < 0, x - lb, 0.0))
+        worst = max(worst, float(np.max(np.abs(sol.y_box * np.nan_to_num(gap)), initial=0.0)))
+    if qp.G is not None and sol.y_ineq is not None:
+        worst = max(worst, float(np.max(np.abs(sol.y_ineq * (qp.h - qp.G @ x)), initial=0.0)))
+    return worst
