@@ -11,7 +11,11 @@ With ``f(x) = 1/2 x'Px + q'x``, the solution ``(x, y, z, z_box)`` and the exact 
   numbers compare with its reports (NaN when the backend returns no duals);
 - ``objective_gap`` ``f(x) - f(x*)`` and ``objective_gap_rel`` ``|f(x) - f(x*)| / max(1, |f(x*)|)``;
 - ``kkt_residual`` ``||Gamma zeta - Upsilon||_2`` for an equality-constrained QP, with
-  ``zeta = [x; y]`` (SCHEME.md, "The equilibrium"); NaN without duals.
+  ``zeta = [x; y]`` (SCHEME.md, "The equilibrium"); NaN without duals;
+- ``bound_violation``, ``inequality_violation``, ``equality_violation``: each constraint family's
+  largest violation (:mod:`qpbench.limits.violations`), and ``task_residual``
+  ``||A_eq x - b_eq||`` of scheme (10) for limited steps, hard or soft (m/s^2;
+  :func:`qpbench.limits.task.task_residual`; for other QPs the equality residual).
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ from .backends import Solution
 from .qp import QPSnapshot
 
 METRICS = ("primal_error", "primal_error_rel", "primal_residual", "dual_residual", "duality_gap",
-           "objective_gap", "objective_gap_rel", "kkt_residual")
+           "objective_gap", "objective_gap_rel", "kkt_residual", "bound_violation", "inequality_violation",
+           "equality_violation", "task_residual")
 
 
 def objective(qp: QPSnapshot, x: np.ndarray) -> float:
@@ -55,6 +60,15 @@ def accuracy(qp: QPSnapshot, sol: Solution, x_ref: np.ndarray) -> dict[str, floa
     if qp.ub is not None:
         parts.append(float(np.max(np.maximum(x - qp.ub, 0.0), initial=0.0)))
     out["primal_residual"] = max(parts)
+    if qp.has_inequalities:  # the limits' metrics (qpbench.limits)
+        from .limits import task_residual
+        from .limits.violations import violations
+
+        out.update(violations(qp, x))
+        out["task_residual"] = task_residual(qp, x)
+    else:
+        out["bound_violation"] = out["inequality_violation"] = 0.0
+        out["equality_violation"] = out["task_residual"] = parts[1] if qp.A is not None else 0.0
     f, f_ref = objective(qp, x), objective(qp, x_ref)
     out["objective_gap"] = f - f_ref
     out["objective_gap_rel"] = abs(f - f_ref) / max(1.0, abs(f_ref))

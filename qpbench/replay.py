@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +41,7 @@ class ReferenceSequence:
     qps: list[QPSnapshot]
     x: np.ndarray  # (K, n) exact primal
     y: np.ndarray  # (K, p) exact equality duals
+    limits: Any = None  # steps with bounds: their qpbench.limits.reference.InequalityReference
 
     def __len__(self) -> int:
         return len(self.qps)
@@ -47,13 +49,17 @@ class ReferenceSequence:
 
 def reference_backend(builder) -> str:
     """The backend that drives reference runs: ``exact``, or ``exact-structured`` when the
-    builder makes sparse snapshots (``exact`` densifies its matrices)."""
-    return "exact-structured" if builder.sparse else "exact"
+    builder makes sparse snapshots (``exact`` densifies its matrices) or bounded ones (joint
+    limits: its exact per-arm solve)."""
+    return "exact-structured" if builder.sparse or getattr(builder, "limits", None) is not None else "exact"
 
 
 def _exact_solutions(qps: list[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
     """The exact solutions by an LU of the KKT matrix, independent of the rollout's Schur route:
     dense (``exact-lu``) for dense snapshots, SuperLU (``exact-sparse``) for sparse ones."""
+    if qps and qps[0].has_inequalities:  # no closed form: qpbench.limits.reference
+        reference = _inequality_reference(qps)
+        return reference.x, reference.y_eq
     checker = create_backend("exact-sparse" if qps and qps[0].is_sparse else "exact-lu")
     xs, ys = [], []
     for qp in qps:
@@ -61,6 +67,12 @@ def _exact_solutions(qps: list[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
         xs.append(sol.x)
         ys.append(sol.y_eq if sol.y_eq is not None else np.zeros(0))
     return np.array(xs), np.array(ys)
+
+
+def _inequality_reference(qps: list[QPSnapshot]):
+    from .limits.reference import inequality_reference
+
+    return inequality_reference(qps)
 
 
 def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: str | Path | None = None,
@@ -81,14 +93,16 @@ def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: st
                   on_qp=qps.append, noise=None)
     if not run.completed:
         raise RuntimeError(f"{problem.name}: the exact backend stopped at step {run.failed_step}: {run.reason}")
-    x, y = _exact_solutions(qps)
-    sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y)
+    limits = _inequality_reference(qps) if qps and qps[0].has_inequalities else None
+    x, y = (limits.x, limits.y_eq) if limits is not None else _exact_solutions(qps)
+    sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y, limits)
     if cache_file is not None:
         def writer(tmp: Path) -> None:
             with open(tmp, "wb") as handle:
                 np.savez(handle, hash=np.array(problem.hash), step=np.array([qp.step for qp in qps]),
                          t=np.array([qp.t for qp in qps]), q=np.array([qp.q_state for qp in qps]),
-                         qd=np.array([qp.qd_state for qp in qps]), x=x, y=y)
+                         qd=np.array([qp.qd_state for qp in qps]), x=x, y=y,
+                         **({} if limits is None else limits.arrays()))
 
         write_with(cache_file, writer)
     return sequence
@@ -101,7 +115,13 @@ def _load_cached(problem: Problem, path: Path) -> ReferenceSequence:
         builder = problem.instantiate().builder
         qps = [builder.build(float(t), q, qd, int(k))[0]
                for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"])]
-        return ReferenceSequence(problem.name, problem.hash, problem.period, qps, data["x"].copy(), data["y"].copy())
+        limits = None
+        if qps and qps[0].has_inequalities:
+            from .limits.reference import InequalityReference
+
+            limits = InequalityReference.from_arrays(data)
+        return ReferenceSequence(problem.name, problem.hash, problem.period, qps, data["x"].copy(), data["y"].copy(),
+                                 limits)
 
 
 @dataclass
@@ -141,6 +161,14 @@ def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot],
     else:
         qps = list(sequence)
         x_ref, _ = _exact_solutions(qps)
+    if qps and qps[0].has_inequalities and not backend.capabilities.inequalities:  # labelled, not run
+        from .simulate import NOT_APPLICABLE
+
+        K = len(qps)
+        return ReplayResult(backend.name, [NOT_APPLICABLE] * K, [f"{backend.name} cannot take bounds or "
+                            "inequalities"] * K, {name: np.full(K, np.nan) for name in METRICS},
+                            np.zeros(K, dtype=np.int64), np.zeros(K, dtype=np.int64), np.full(K, -1, dtype=np.int64),
+                            0, [], np.array([qp.step for qp in qps]), np.array([qp.t for qp in qps]))
     start = time.perf_counter_ns()
     setup_error = guarded_setup(backend, Dimensions.of(qps[0], period), qps[0])
     setup_time = time.perf_counter_ns() - start

@@ -108,6 +108,9 @@ def rollout(
         noise = problem.noise
     if noise is not None and not noise.applies_to(backend.capabilities):
         return _not_applicable(problem, backend, noise)
+    if "limits" in problem.resolved and not backend.capabilities.inequalities:  # qpbench.limits
+        return _not_applicable(problem, backend, noise, f"{backend.name} cannot take bounds or inequalities "
+                               "(capabilities.inequalities is false); the problem has joint limits")
     if noise is not None and noise.channel == "dynamics":
         backend.noise = noise.model
         backend.settings["noise"] = noise.model.spec()
@@ -247,8 +250,9 @@ def _largest_magnitude(v: np.ndarray) -> float:
     return float(np.max(np.abs(v), initial=0.0)) if not np.isnan(v).any() else math.nan
 
 
-def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> Rollout:
-    """The labelled empty rollout of a backend that has no such noise channel."""
+def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting | None, reason: str = "") -> Rollout:
+    """The labelled empty rollout of a backend that has no such noise channel (or, with
+    ``reason``, that lacks another capability the problem needs)."""
     empty = np.zeros(0)
     sizes = problem.resolved["arms"]["count"]
     return Rollout(
@@ -259,6 +263,6 @@ def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting) -> 
         eps=np.zeros((0, 3 * sizes)), epsd=np.zeros((0, 3 * sizes)), solve_time_ns=np.zeros(0, dtype=np.int64),
         build_time_ns=np.zeros(0, dtype=np.int64), iterations=np.zeros(0, dtype=np.int64), kkt_residual=empty,
         kkt_residual_mean=empty, joints_per_arm=[], q_desired=empty,
-        reason=f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.name} has none",
-        noise=noise.spec(),
+        reason=reason or f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.name} has none",
+        noise={} if noise is None else noise.spec(),
     )

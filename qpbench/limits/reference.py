@@ -52,6 +52,20 @@ class InequalityReference:
     chosen: list[str]
     name: str = NAME
 
+    FIELDS = ("x", "y_eq", "y_box", "y_ineq", "active_box", "active_ineq", "disagreement")
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays, prefixed ``ref_`` (for ``.npz`` files; statuses and choices as strings)."""
+        out = {f"ref_{name}": getattr(self, name) for name in self.FIELDS}
+        out["ref_status"], out["ref_chosen"] = np.array(self.status), np.array(self.chosen)
+        return out
+
+    @classmethod
+    def from_arrays(cls, data) -> "InequalityReference":
+        """Inverse of :meth:`arrays` (from an open ``.npz`` or a dict)."""
+        return cls(*(np.array(data[f"ref_{name}"]) for name in cls.FIELDS), [str(v) for v in data["ref_status"]],
+                   [str(v) for v in data["ref_chosen"]])
+
     @property
     def active_set_size(self) -> np.ndarray:
         """Active bounds and rows per step."""

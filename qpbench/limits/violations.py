@@ -1,0 +1,90 @@
+"""Constraint violations of a solution, and the check that catches a backend that ignores bounds.
+
+For a step ``lb <= x <= ub``, ``G x <= h``, ``A x = b`` (infinity norms; ``v^+ = max(v, 0)``):
+``bound_violation = max(||(lb - x)^+||, ||(x - ub)^+||)`` (rad/s^2 for scheme (10)),
+``inequality_violation = ||(G x - h)^+||`` and ``equality_violation = ||A x - b||`` (units of
+``b``); 0 where the QP has no such constraint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..qp import QPSnapshot
+
+
+def violations(qp: QPSnapshot, x: np.ndarray) -> dict[str, float]:
+    """The three violations of the module docstring."""
+    bound = 0.0
+    if qp.lb is not None:
+        bound = max(bound, float(np.max(qp.lb - x, initial=0.0)))
+    if qp.ub is not None:
+        bound = max(bound, float(np.max(x - qp.ub, initial=0.0)))
+    inequality = float(np.max(qp.G @ x - qp.h, initial=0.0)) if qp.G is not None else 0.0
+    equality = float(np.max(np.abs(qp.A @ x - qp.b), initial=0.0)) if qp.A is not None else 0.0
+    return {"bound_violation": bound, "inequality_violation": inequality, "equality_violation": equality}
+
+
+def describe_violation(qp: QPSnapshot, x: np.ndarray, tolerance: float) -> str | None:
+    """The worst constraint ``x`` violates by more than ``tolerance`` (scaled by ``max(1, |bound|)``),
+    named with the step, or None."""
+    worst, message = tolerance, None
+
+    def consider(excess: np.ndarray, scale: np.ndarray, text) -> None:
+        nonlocal worst, message
+        relative = excess / np.maximum(1.0, np.abs(np.nan_to_num(scale, posinf=1.0, neginf=1.0)))
+        if relative.size and np.max(relative) > worst:
+            j = int(np.argmax(relative))
+            worst, message = float(relative[j]), text(j)
+
+    joints = _joint_names(qp)
+    if qp.ub is not None:
+        consider(x - qp.ub, qp.ub, lambda j: f"step {qp.step}: x[{j}] = {x[j]:.6g} is above its upper bound "
+                 f"ub[{j}] = {qp.ub[j]:.6g}{joints(j)}")
+    if qp.lb is not None:
+        consider(qp.lb - x, qp.lb, lambda j: f"step {qp.step}: x[{j}] = {x[j]:.6g} is below its lower bound "
+                 f"lb[{j}] = {qp.lb[j]:.6g}{joints(j)}")
+    if qp.G is not None:
+        Gx = qp.G @ x
+        consider(Gx - qp.h, qp.h, lambda r: f"step {qp.step}: inequality row {r}: G x = {Gx[r]:.6g} > h = {qp.h[r]:.6g}")
+    if qp.A is not None:
+        Ax = qp.A @ x
+        consider(np.abs(Ax - qp.b), qp.b, lambda r: f"step {qp.step}: equality row {r}: A x = {Ax[r]:.6g} != b = "
+                 f"{qp.b[r]:.6g}")
+    return message
+
+
+def _joint_names(qp: QPSnapshot):
+    st = qp.structure
+    if st is None:
+        return lambda j: ""
+    offsets = st.offsets
+
+    def name(j: int) -> str:
+        arm = int(np.searchsorted(offsets, j, side="right")) - 1
+        return f" (arm {arm + 1}, joint {j - int(offsets[arm]) + 1})"
+
+    return name
+
+
+def check_bounded_sequence(backend, qps: Sequence[QPSnapshot], tolerance: float = 1e-6) -> list[str]:
+    """Feed ``qps`` to ``backend`` in order (set up on the first) and return one message per step
+    whose solution violates a constraint by more than ``tolerance`` (relative to ``max(1,
+    |bound|)``), or whose solve failed; empty when every step satisfies its constraints."""
+    from ..backends import Dimensions, guarded_setup, guarded_solve
+
+    problems = []
+    error = guarded_setup(backend, Dimensions.of(qps[0]), qps[0])
+    if error is not None:
+        return [f"setup: {error}"]
+    for qp in qps:
+        sol = guarded_solve(backend, qp)
+        if not sol.ok:
+            problems.append(f"step {qp.step}: {sol.status}: {sol.reason}")
+            continue
+        message = describe_violation(qp, sol.x, tolerance)
+        if message is not None:
+            problems.append(message)
+    return problems

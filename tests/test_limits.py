@@ -1,0 +1,293 @@
+"""Joint limits (qpbench.limits): the conversion, the [limits] section, the limited QPs, the exact
+per-arm bounded solve against the reference, and whole closed-loop runs that respect the limits.
+
+Tolerances: the conversions are exact for the integrator (proofs in qpbench.limits.joint), so a
+closed loop whose solver meets each bound to round-off keeps every joint within its limits to
+round-off; ``LIMIT_TOL = 1e-9`` (rad, rad/s, rad/s^2) leaves room for the accumulated rounding of
+20001 steps and nothing more. The exact per-arm solve must agree with the reference to 1e-9
+relative (the issue's bar); iterative solvers at tolerances of 1e-9 in their own terms are held to
+the conformance suite's 1e-6 relative.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from qpbench.backends import Backend, Capabilities, Solution, create_backend
+from qpbench.errors import ProblemFileError
+from qpbench.limits import PositionLimit, VelocityLimit
+from qpbench.limits.joint import invariance_rate, position_gains_problem
+from qpbench.limits.reference import inequality_reference
+from qpbench.limits.violations import check_bounded_sequence
+from qpbench.problem import load_problem
+from qpbench.qp import QPSnapshot
+from qpbench.replay import replay
+from qpbench.robot import description_from_table, load_builtin_robot
+from qpbench.simulate import rollout
+
+LIMIT_TOL = 1e-9
+TAU = 0.001
+
+
+@pytest.fixture(scope="module")
+def pentagram_limited():
+    """The shipped pentagram-limited (hard task), in full, with exact-structured; its QPs kept."""
+    problem = load_problem("pentagram-limited")
+    qps: list[QPSnapshot] = []
+    run = rollout(problem, create_backend("exact-structured"), on_qp=qps.append)
+    return problem, run, qps
+
+
+@pytest.fixture(scope="module")
+def point_to_point_limited():
+    problem = load_problem("point-to-point-limited")
+    qps: list[QPSnapshot] = []
+    run = rollout(problem, create_backend("exact-structured"), on_qp=qps.append)
+    return problem, run, qps
+
+
+def binding_share(run, qps) -> float:
+    """The share of steps at which the applied acceleration sits on a bound of its QP."""
+    active = [np.any((qp.ub - x <= 1e-9 * np.maximum(1, np.abs(qp.ub))) | (x - qp.lb <= 1e-9 * np.maximum(1, np.abs(qp.lb))))
+              for qp, x in zip(qps, run.qdd)]
+    return float(np.mean(active))
+
+
+# ---------------------------------------------------------------- the conversion
+
+
+def test_position_conversion_is_the_documented_formula():
+    limit = PositionLimit(np.array([-1.0]), np.array([2.0]), 25.0, 10.0)
+    lb, ub = limit.bounds(np.array([1.5]), np.array([0.3]))
+    assert ub[0] == pytest.approx(25 * (2.0 - 1.5) - 10 * 0.3)
+    assert lb[0] == pytest.approx(25 * (-1.0 - 1.5) - 10 * 0.3)
+
+
+@pytest.mark.parametrize("kp, kd", [(25.0, 10.0), (100.0, 20.0), (4.0, 5.0)])
+def test_position_bound_keeps_the_joint_within_its_limit_under_the_integrator(kp, kd):
+    """The discrete-time proof of PositionLimit: driving at the upper bound every step (the
+    worst case), or anywhere below it, never passes q_max; with the invariant qd <= beta (q_max - q)."""
+    assert position_gains_problem(kp, kd, TAU) is None
+    beta = invariance_rate(kp, kd, TAU)
+    limit = PositionLimit(np.array([-np.inf]), np.array([2.0]), kp, kd)
+    rng = np.random.default_rng(3)
+    for trial in range(5):
+        q, qd = np.array([1.0 + 0.9 * rng.random()]), np.zeros(1)
+        worst = -np.inf
+        for k in range(3000):
+            _, ub = limit.bounds(q, qd)
+            x = ub if trial == 0 or rng.random() < 0.7 else ub - 5 * rng.random()
+            qd = qd + TAU * x
+            q = q + TAU * qd
+            worst = max(worst, float(q[0]))
+            assert qd[0] <= beta * (2.0 - q[0]) + 1e-12
+        assert worst <= 2.0 + 1e-12
+
+
+def test_velocity_bound_is_exact_for_the_integrator():
+    limit = VelocityLimit(np.array([0.6]), 1.0 / TAU)
+    qd = np.array([0.0])
+    for _ in range(100):
+        _, ub = limit.bounds(None, qd)
+        qd = qd + TAU * ub
+        assert qd[0] <= 0.6 + 1e-15
+    assert qd[0] == pytest.approx(0.6)
+
+
+def test_gains_without_the_guarantee_are_named():
+    assert "below 1" in position_gains_problem(25.0, 2000.0, TAU)
+    assert "critically damped" in position_gains_problem(100.0, 1.0, TAU)
+
+
+# ---------------------------------------------------------------- robot and problem files
+
+
+def test_robot_limits_from_the_files():
+    ur5 = load_builtin_robot("ur5").joint_limits()
+    assert np.allclose(ur5["position_upper"], 2 * np.pi) and np.allclose(ur5["velocity"], np.pi)
+    three = load_builtin_robot("three-axis").joint_limits()
+    assert three["acceleration"].shape == (3,)
+
+
+URDF = """<robot name="one">
+  <link name="base"/><link name="l1"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0.1"/><axis xyz="0 0 1"/>
+    <limit lower="-1.5" upper="1.25" effort="1" velocity="0.75"/></joint>
+</robot>"""
+
+
+def test_urdf_robot_takes_its_limits_from_the_urdf(tmp_path):
+    (tmp_path / "one.urdf").write_text(URDF)
+    robot = description_from_table({"urdf": "one.urdf", "ee_frame": "l1", "limits": {"acceleration": [4.0]}},
+                                    "one", "test", tmp_path)
+    limits = robot.joint_limits()
+    assert limits["position_lower"][0] == -1.5 and limits["position_upper"][0] == 1.25
+    assert limits["velocity"][0] == 0.75 and limits["acceleration"][0] == 4.0
+
+
+@pytest.mark.parametrize("override, field, words", [
+    ("limits.overrides=[{joint = 3, position_upper = 7.0}]", "limits.overrides[1].position_upper", "not narrower"),
+    ("limits.overrides=[{joint = 9, velocity = 1.0}]", "limits.overrides[1].joint", "1..6"),
+    ("limits.position_damping=1.0", "limits.position_damping", "critically damped"),
+    ("limits.velocity_gain=5000.0", "limits.velocity_gain", "at most 1"),
+    ("limits.apply=[\"torque-ish\"]", "limits.apply", "distinct names"),
+    ("limits.weight=3.0", "limits.weight", "soft"),
+    ("limits.bogus=1", "limits.bogus", "unknown key"),
+])
+def test_bad_limits_section_names_the_field(override, field, words):
+    with pytest.raises(ProblemFileError) as err:
+        load_problem("pentagram-limited", [override])
+    assert f"field '{field}'" in str(err.value) and words in str(err.value)
+
+
+def test_soft_task_needs_its_weight():
+    with pytest.raises(ProblemFileError, match="limits.weight"):
+        load_problem("pentagram-limited", ["limits.task=\"soft\""])
+
+
+# ---------------------------------------------------------------- the limited QPs and their solves
+
+
+def test_soft_form_is_the_per_arm_penalty(point_to_point_limited):
+    """P = I + w Jb'Jb is block diagonal (the arms stay split) and q = c - w Jb' M^-1 b."""
+    problem, _, qps = point_to_point_limited
+    qp = qps[100]
+    st = qp.structure
+    w = problem.resolved["limits"]["weight"]
+    assert qp.A is None and st.task == "soft" and st.weight == w
+    offsets = st.offsets
+    for i, J in enumerate(st.jacobians):
+        a, b = offsets[i], offsets[i + 1]
+        assert np.allclose(qp.P[a:b, a:b], np.eye(b - a) + w * J.T @ J)
+        assert np.all(qp.P[a:b, b:] == 0)
+    x = create_backend("exact-structured").solve(qp).x
+    # the task residual is M times the per-arm residual
+    r = np.concatenate([J @ x[offsets[i]:offsets[i + 1]] for i, J in enumerate(st.jacobians)]) - st.task_rhs
+    assert np.allclose(st.task_A @ x - st.task_b, np.kron(st.consensus, np.eye(3)) @ r, atol=1e-9)
+
+
+def window(qps, start, count):
+    return qps[start:start + count]
+
+
+@pytest.fixture(scope="module")
+def bounded_windows(pentagram_limited, point_to_point_limited):
+    """Two bounded sequences with active-set changes: the pentagram where the elbow reaches its
+    limit (step 1769), and the start of the limited point-to-point; with their references."""
+    seqs = {"pentagram-limited": window(pentagram_limited[2], 1740, 60),
+            "point-to-point-limited": window(point_to_point_limited[2], 0, 60)}
+    return {name: (qps, inequality_reference(qps)) for name, qps in seqs.items()}
+
+
+def test_reference_records_active_sets_and_agreement(bounded_windows):
+    for name, (qps, ref) in bounded_windows.items():
+        assert ref.status.count("infeasible") == 0
+        assert np.any(ref.active_set_size > 0), name
+        assert ref.active_set_changes.sum() > 0, name
+        assert np.nanmax(ref.disagreement) < 1e-6, name
+
+
+def test_exact_structured_agrees_with_the_reference_to_1e_9(bounded_windows):
+    for name, (qps, ref) in bounded_windows.items():
+        result = replay(create_backend("exact-structured"), qps)
+        assert all(s == "solved" for s in result.status)
+        errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
+        assert max(errors) <= 1e-9, name
+        # its duals satisfy the KKT conditions of the bounded QP
+        assert np.nanmax(result.metrics["dual_residual"] / np.maximum(1, [np.max(np.abs(qp.q)) for qp in qps])) < 1e-9
+
+
+TIGHT = {
+    "osqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 100000},
+    "clarabel": {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 0.0},
+    "proxsuite": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
+    "proxsuite-sparse": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
+    "qpsolvers:daqp": {"primal_tol": 1e-9, "dual_tol": 1e-9},
+    "qpsolvers:piqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
+    "qpsolvers:quadprog": {},
+    "cvxpy": {"solver": "CLARABEL", "solver_options": {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 0.0}},
+}
+
+
+@pytest.mark.parametrize("backend", sorted(TIGHT))
+def test_every_inequality_backend_agrees_with_the_reference(backend, bounded_windows):
+    for name, (qps, ref) in bounded_windows.items():
+        result = replay(create_backend(backend, **TIGHT[backend]), qps)
+        assert all(s == "solved" for s in result.status), (name, set(result.reasons))
+        errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
+        assert max(errors) <= 1e-6, (name, max(errors))
+        assert np.nanmax(result.metrics["bound_violation"]) <= 1e-6
+
+
+class DropsBounds(Backend):
+    """A backend that ignores bounds: the equality-constrained solution of the same QP."""
+
+    name = "drops-bounds"
+    capabilities = Capabilities(inequalities=True)
+
+    def solve(self, qp, prepared=None):
+        inner = QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b)
+        return create_backend("exact").solve(inner)
+
+
+def test_a_backend_that_ignores_bounds_is_caught(bounded_windows):
+    qps, _ = bounded_windows["pentagram-limited"]
+    problems = check_bounded_sequence(DropsBounds(), qps)
+    assert problems, "the bound-ignoring backend passed"
+    assert "upper bound" in problems[0] and "joint 3)" in problems[0] and problems[0].startswith("step ")
+    assert check_bounded_sequence(create_backend("exact-structured"), qps) == []
+
+
+def test_backends_without_inequalities_are_not_applicable(bounded_windows):
+    problem = load_problem("point-to-point-limited")
+    for name in ("exact", "ntznn"):
+        run = rollout(problem, create_backend(name), steps=5)
+        assert run.status == "not-applicable" and "inequalities" in run.reason
+        result = replay(create_backend(name), bounded_windows["point-to-point-limited"][0][:3])
+        assert set(result.status) == {"not-applicable"}
+
+
+def test_an_infeasible_hard_step_is_reported_infeasible(pentagram_limited):
+    """Arm 1's joints all held at zero acceleration while its task asks it to move: no x meets
+    both; exact-structured and both reference solvers say so."""
+    qp = pentagram_limited[2][1780]
+    lb, ub = qp.lb.copy(), qp.ub.copy()
+    lb[:6] = ub[:6] = 0.0
+    bad = QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b, lb=lb, ub=ub, step=qp.step, structure=qp.structure)
+    sol = create_backend("exact-structured").solve(bad)
+    assert sol.status == "infeasible" and "arm(s) [1]" in sol.reason
+    assert inequality_reference([bad]).status == ["infeasible"]
+
+
+# ---------------------------------------------------------------- whole closed-loop runs
+
+
+def test_pentagram_limited_binds_and_keeps_the_limit_by_redundancy(pentagram_limited):
+    problem, run, qps = pentagram_limited
+    assert run.completed
+    share = binding_share(run, qps)
+    assert share >= 0.05, share
+    elbow = run.q[:, 2::6]
+    assert elbow.max() <= 2.0 + LIMIT_TOL and elbow.max() > 2.0 - 1e-3  # reaches it, never passes it
+    assert np.abs(run.qd).max() <= np.pi + LIMIT_TOL
+    assert np.abs(run.qdd).max() <= 15.0 + LIMIT_TOL
+    # the hard task holds: tracking after the transient as without the limit (a few micrometres)
+    assert run.tracking_error[run.t >= 2.0].max() < 1e-5
+
+
+def test_point_to_point_limited_respects_speed_and_acceleration(point_to_point_limited):
+    problem, run, qps = point_to_point_limited
+    assert run.completed
+    assert binding_share(run, qps) >= 0.05
+    assert np.abs(run.qd).max() <= 0.6 + LIMIT_TOL
+    assert np.abs(run.qdd).max() <= 3.0 + LIMIT_TOL
+    assert run.tracking_error[-1].max() <= problem.resolved["metrics"]["success_error"]
+
+
+def test_another_bounded_solver_in_closed_loop_respects_the_limits():
+    problem = load_problem("point-to-point-limited")
+    run = rollout(problem, create_backend("qpsolvers:daqp", primal_tol=1e-12, dual_tol=1e-12))
+    assert run.completed
+    assert np.abs(run.qd).max() <= 0.6 + 1e-9 and np.abs(run.qdd).max() <= 3.0 + 1e-9
