@@ -103,6 +103,9 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
     solved = np.array([s == "solved" for s in r.status])
     row: dict[str, Any] = {"solver": run.label, "backend": run.backend, "warm_start": run.mode,
                            "steps": len(r.status), "success_rate": float(solved.mean()) if solved.size else math.nan}
+    if r.status and all(s == "not-applicable" for s in r.status):  # e.g. no inequalities (qpbench.limits)
+        row["success_rate"] = math.nan
+        row["status"] = "not-applicable"
     for name in ("primal_error_rel", "primal_residual", "dual_residual", "duality_gap", "objective_gap_rel",
                  "kkt_residual"):
         values = r.metrics[name][solved]

@@ -45,7 +45,8 @@ def write(tmp_path, text, name="p.toml"):
 
 
 def test_builtin_problems_load():
-    assert builtin_problem_names() == ["pentagram", "pentagram-noisy", "point-to-point", "swarm", "three-axis-circle"]
+    assert builtin_problem_names() == ["pentagram", "pentagram-limited", "pentagram-noisy", "point-to-point",
+                                       "point-to-point-limited", "swarm", "three-axis-circle"]
     for name in builtin_problem_names():
         problem = load_problem(name)
         assert problem.name == name and len(problem.hash) == 64

@@ -10,7 +10,8 @@ from qpbench.backends import Dimensions, create_backend
 from qpbench.problem import builtin_problem_names, load_problem
 from qpbench.testing.conformance import recorded_sequence
 
-PROBLEMS = [name for name in builtin_problem_names() if name != "pentagram-noisy"]
+# (the limited problems have bounds: their per-arm solve is checked in test_limits.py)
+PROBLEMS = [name for name in builtin_problem_names() if name != "pentagram-noisy" and not name.endswith("-limited")]
 
 
 @pytest.mark.parametrize("name", PROBLEMS)
