@@ -107,7 +107,7 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
         row["success_rate"] = math.nan
         row["status"] = "not-applicable"
     for name in ("primal_error_rel", "primal_residual", "dual_residual", "duality_gap", "objective_gap_rel",
-                 "kkt_residual"):
+                 "kkt_residual", "bound_violation", "inequality_violation", "equality_violation", "task_residual"):
         values = r.metrics[name][solved]
         values = values[np.isfinite(values)]
         row[f"{name}_median"] = float(np.median(values)) if values.size else math.nan
@@ -117,3 +117,19 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
     row["setup_time_us"] = r.setup_time_ns / 1e3
     row["convert_time_median_us"] = float(np.median(r.convert_time_ns[solved]) / 1e3) if solved.any() else math.nan
     return row
+
+
+#: Relative primal errors at or below this are "exact" for the accuracy ranking: the bar the exact
+#: backends meet against the reference (1e-9 relative), far above round-off (~1e-13) and far below
+#: any iterative solver's tolerance in its own terms that a benchmark would compare.
+RANK_TOLERANCE = 1e-9
+
+
+def accuracy_rank(errors) -> "np.ndarray":
+    """Ranks (1 = most accurate, ties share the lowest rank, NaN last) of relative primal errors,
+    with every error at or below :data:`RANK_TOLERANCE` counted as equal to it, so that solvers
+    within the comparison tolerance tie instead of being ordered by round-off."""
+    import pandas as pd
+
+    values = pd.Series(np.asarray(errors, dtype=float))
+    return values.clip(lower=RANK_TOLERANCE).rank(method="min", na_option="bottom").astype(int).to_numpy()

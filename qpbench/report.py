@@ -32,7 +32,7 @@ from .figures import (
     runtime_ecdf_figure,
     tracking_figure,
 )
-from .metrics import open_loop_summary, summarize
+from .metrics import accuracy_rank, open_loop_summary, summarize
 from .problem import Problem
 from .records import open_loop_frame, rollout_from_frame, steps_frame
 from .simulate import Rollout
@@ -57,7 +57,7 @@ def open_loop_table(problem: Problem, runs) -> pd.DataFrame:
     """One row per open-loop run, ranked by accuracy and by runtime."""
     frame = pd.DataFrame([open_loop_summary(run, problem.resolved["metrics"]["warmup_steps"]) for run in runs])
     if len(frame):
-        frame["rank_accuracy"] = frame["primal_error_rel_median"].rank(method="min", na_option="bottom").astype(int)
+        frame["rank_accuracy"] = accuracy_rank(frame["primal_error_rel_median"])  # ties within the tolerance
         frame["rank_runtime"] = frame["solve_time_median_us"].rank(method="min", na_option="bottom").astype(int)
     return frame
 

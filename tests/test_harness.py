@@ -31,7 +31,7 @@ def test_open_loop_ranks_consistently_with_the_conformance_suite():
     runs = open_loop(problem, entries, steps=600)
     table = open_loop_table(problem, runs).set_index("solver")
     assert set(table.index) >= {"exact", "exact-lu", "osqp (warm)", "osqp (cold)", "proxsuite (warm)",
-                                "proxsuite (cold)", "clarabel", "qpsolvers:daqp (warm)", "ntznn"}
+                                "proxsuite (cold)", "clarabel", "qpsolvers:daqp", "ntznn"}
     assert (table.loc[["exact", "exact-lu"], "primal_error_rel_max"] <= 1e-11).all()
     static = [s for s in table.index if s != "ntznn"]
     assert (table.loc[static, "primal_error_rel_max"] <= 1e-6).all()
@@ -47,6 +47,9 @@ def test_warm_cold_variants_follow_capabilities():
     assert labels("osqp") == ["osqp (warm)", "osqp (cold)"]
     assert labels("clarabel") == ["clarabel"]  # no warm start to compare
     assert labels("ntznn") == ["ntznn"]
+    # qpsolvers' DAQP and quadprog interfaces ignore initvals; its OSQP interface uses them
+    assert labels("qpsolvers:daqp") == ["qpsolvers:daqp"] and labels("qpsolvers:quadprog") == ["qpsolvers:quadprog"]
+    assert labels("qpsolvers:osqp") == ["qpsolvers:osqp (warm)", "qpsolvers:osqp (cold)"]
 
 
 def test_reference_sequence_cache_is_keyed_by_hash_and_exact(tmp_path):

@@ -291,3 +291,32 @@ def test_another_bounded_solver_in_closed_loop_respects_the_limits():
     run = rollout(problem, create_backend("qpsolvers:daqp", primal_tol=1e-12, dual_tol=1e-12))
     assert run.completed
     assert np.abs(run.qd).max() <= 0.6 + 1e-9 and np.abs(run.qdd).max() <= 3.0 + 1e-9
+
+
+# ---------------------------------------------------------------- metrics
+
+
+def test_accuracy_rank_ties_solvers_within_the_tolerance():
+    from qpbench.metrics import accuracy_rank
+
+    assert list(accuracy_rank([1e-13, 3e-12, 1e-6, np.nan, 2e-10])) == [1, 1, 4, 5, 1]
+
+
+def test_open_loop_on_a_limited_problem_labels_ranks_and_measures_violations():
+    from qpbench.harness import open_loop
+    from qpbench.report import open_loop_table
+    from qpbench.solver_config import SolverEntry
+
+    problem = load_problem("point-to-point-limited")
+    entries = [SolverEntry(name, name, settings) for name, settings in (
+        ("exact-structured", {}), ("qpsolvers:daqp", TIGHT["qpsolvers:daqp"]),
+        ("osqp", {"eps_abs": 1e-3, "eps_rel": 1e-3}), ("exact", {}), ("ntznn", {}))]
+    runs = open_loop(problem, entries, steps=60)
+    table = open_loop_table(problem, runs).set_index("solver")
+    assert (table.loc[["exact", "ntznn"], "status"] == "not-applicable").all()
+    assert table.loc["exact-structured", "rank_accuracy"] == table.loc["qpsolvers:daqp", "rank_accuracy"] == 1
+    loose = table.loc[["osqp (warm)", "osqp (cold)"]]
+    assert (loose["primal_error_rel_max"] > 1e-6).all() and (loose["rank_accuracy"] > 1).all()
+    assert table.loc["exact-structured", "bound_violation_max"] <= 1e-12
+    assert (loose["bound_violation_max"] > table.loc["exact-structured", "bound_violation_max"]).all()
+    assert table.loc["exact-structured", "task_residual_max"] > 0  # the soft task gives way to the limits

@@ -24,6 +24,13 @@ DISTRIBUTIONS = {"proxqp": "proxsuite", "highs": "highspy", "jaxopt_osqp": "jaxo
                  "sip": "sip-qp-python"}
 
 
+#: qpsolvers solvers whose interface ignores ``initvals`` (it says so in a warning or its docstring;
+#: read from qpsolvers 4.x's ``solvers/*.py``): for these a warm start is no warm start, so the
+#: backend declares ``capabilities.warm_start = False`` and the open loop runs them once.
+IGNORES_INITVALS = frozenset({"clarabel", "copt", "daqp", "ecos", "gurobi", "jaxopt_osqp", "piqp", "qpax", "qpoases",
+                              "qpswift", "qtqp", "quadprog"})
+
+
 class QPSolversBackend(Backend):
     """``qpsolvers:<solver>``: one :func:`qpsolvers.solve_problem` call per step.
 
@@ -44,6 +51,8 @@ class QPSolversBackend(Backend):
             )
         self.solver = solver
         self.name = f"qpsolvers:{solver}"
+        if solver in IGNORES_INITVALS:  # per instance: the warm start is real for some members only
+            self.capabilities = Capabilities(inequalities=True, warm_start=False)
         self._solver_options = {k: v for k, v in settings.items() if k != "warm_start"}
         self._verbose = bool(self._solver_options.get("verbose", False))
         self._call_options = {k: v for k, v in self._solver_options.items() if k != "verbose"}
