@@ -12,6 +12,11 @@ Layout of the export directory:
     ``M_data``, ``M_indices``, ``M_indptr``, ``M_shape`` (numpy ``.npz``, no pickles), so that no
     dense ``N x N`` matrix is ever formed for a large team; a key ``qpbench_format`` names the
     format. (qpsolvers' own ``save`` densifies, hence this format.)
+  Both formats also hold the step's reference solution (``ref_x``, the duals ``ref_y_eq``,
+  ``ref_y_box``, ``ref_y_ineq``, the active set ``ref_active_box``/``ref_active_ineq``, the
+  cross-check ``ref_disagreement``, ``ref_status`` and ``ref_solver``; :func:`load_reference`;
+  :mod:`qpbench.limits.reference`), for equality-only steps (the exact KKT solution) and for steps
+  with bounds alike.
 - ``states.npz``: arrays ``step``, ``t`` (s), ``q`` (rad) and ``qd`` (rad/s), one row per step, the
   state each QP was built from;
 - ``manifest.json``: the resolved problem (every parameter, the robot descriptions inline, the
@@ -35,6 +40,7 @@ from .replay import reference_backend
 from .problem import Problem, problem_from_dict
 from .qp import QPSnapshot
 from .simulate import rollout
+from .limits.reference import StepReference, step_arrays
 
 MANIFEST = "manifest.json"
 STATES = "states.npz"
@@ -50,9 +56,10 @@ SPARSE_FORMAT = "qpbench-csc-qp/1"
 QP_FILE_FORMATS = ("auto", "dense", "sparse")
 
 
-def save_qp_sparse(qp: QPSnapshot, handle) -> None:
-    """Write ``qp`` in the sparse format (CSC arrays per matrix) to an open binary file."""
-    arrays: dict[str, np.ndarray] = {"qpbench_format": np.array(SPARSE_FORMAT)}
+def save_qp_sparse(qp: QPSnapshot, handle, extra: dict[str, np.ndarray] | None = None) -> None:
+    """Write ``qp`` in the sparse format (CSC arrays per matrix) to an open binary file, with the
+    ``extra`` arrays (the step's reference solution)."""
+    arrays: dict[str, np.ndarray] = {"qpbench_format": np.array(SPARSE_FORMAT), **(extra or {})}
     for name in ("P", "A", "G"):
         M = getattr(qp, name)
         if M is None:
@@ -113,19 +120,24 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
     states: dict[str, list] = {"step": [], "t": [], "q": [], "qd": []}
     chosen: list[str] = []
 
+    reference = StepReference()
+
     def save(qp: QPSnapshot) -> None:
         if not chosen:
             chosen.append(("sparse" if qp.is_sparse else "dense") if qp_format == "auto" else qp_format)
+        solution = step_arrays(reference.solve(qp))  # the step's reference: primal, duals, active set
         if chosen[0] == "sparse":
             def writer(tmp: Path) -> None:
                 with open(tmp, "wb") as handle:
-                    save_qp_sparse(qp, handle)
+                    save_qp_sparse(qp, handle, solution)
         else:
             exported = qp.dense().to_qpsolvers()
 
             def writer(tmp: Path) -> None:
-                with open(tmp, "wb") as handle:
-                    exported.save(handle)
+                with open(tmp, "wb") as handle:  # the keys of qpsolvers.Problem.save, and the reference
+                    np.savez(handle, P=exported.P, q=exported.q, G=np.array(exported.G), h=np.array(exported.h),
+                             A=np.array(exported.A), b=np.array(exported.b), lb=np.array(exported.lb),
+                             ub=np.array(exported.ub), **solution)
 
         write_with(out_dir / step_file(qp.step), writer)
         states["step"].append(qp.step)
@@ -174,6 +186,14 @@ def load_manifest(export_dir: str | Path) -> dict[str, Any]:
 def load_step(export_dir: str | Path, k: int) -> qpsolvers.Problem:
     """Step ``k``'s QP (either file format) as a :class:`qpsolvers.Problem`."""
     return load_qp_file(Path(export_dir) / step_file(k))
+
+
+def load_reference(export_dir: str | Path, k: int) -> dict[str, np.ndarray]:
+    """Step ``k``'s reference solution from its step file: ``x``, ``y_eq``, ``y_box``,
+    ``y_ineq``, ``active_box``, ``active_ineq``, ``disagreement``, ``status``, ``solver``
+    (:func:`qpbench.limits.reference.step_arrays`)."""
+    with np.load(Path(export_dir) / step_file(k), allow_pickle=False) as data:
+        return {key[4:]: data[key].copy() for key in data.files if key.startswith("ref_")}
 
 
 def load_states(export_dir: str | Path) -> dict[str, np.ndarray]:

@@ -320,3 +320,29 @@ def test_open_loop_on_a_limited_problem_labels_ranks_and_measures_violations():
     assert table.loc["exact-structured", "bound_violation_max"] <= 1e-12
     assert (loose["bound_violation_max"] > table.loc["exact-structured", "bound_violation_max"]).all()
     assert table.loc["exact-structured", "task_residual_max"] > 0  # the soft task gives way to the limits
+
+
+# ---------------------------------------------------------------- export
+
+
+def test_step_files_carry_bounds_and_the_reference(tmp_path):
+    import qpsolvers
+
+    from qpbench.export import export_sequence, load_reference, step_file
+
+    export_sequence(load_problem("point-to-point-limited"), tmp_path / "limited", steps=20)
+    for k in (0, 20):
+        problem = qpsolvers.Problem.load(str(tmp_path / "limited" / step_file(k)))  # still qpsolvers' format
+        assert problem.lb is not None and problem.ub is not None and problem.A is None
+        ref = load_reference(tmp_path / "limited", k)
+        assert str(ref["status"]) == "solved" and ref["active_box"].shape == problem.lb.shape
+        assert np.count_nonzero(ref["active_box"]) > 0  # the acceleration limit binds at the start
+        sol = qpsolvers.solve_problem(problem, solver="daqp")
+        assert np.max(np.abs(sol.x - ref["x"])) <= 1e-9 * max(1, np.max(np.abs(ref["x"])))
+        assert np.all(ref["active_box"][ref["x"] >= problem.ub - 1e-9] == 1)
+    export_sequence(load_problem("three-axis-circle"), tmp_path / "plain", steps=3)
+    ref = load_reference(tmp_path / "plain", 3)
+    problem = qpsolvers.Problem.load(str(tmp_path / "plain" / step_file(3)))
+    x = qpsolvers.solve_problem(problem, solver="quadprog").x
+    assert str(ref["solver"]) == "exact-lu" and np.max(np.abs(x - ref["x"])) < 1e-10
+    assert ref["y_eq"].shape == problem.b.shape and not np.any(ref["active_box"])

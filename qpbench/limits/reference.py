@@ -89,47 +89,75 @@ def _active(y: np.ndarray | None, size: int, scale: float) -> np.ndarray:
     return np.where(y > threshold, 1, np.where(y < -threshold, -1, 0)).astype(np.int8)
 
 
+class StepReference:
+    """The reference of one step at a time (the solvers are set up on the first step and kept):
+    for a step with bounds or inequalities, the cross-checked solve of the module docstring; for
+    an equality-only step, the exact KKT solution (``exact-lu``) cross-checked by the Schur
+    complement (``exact``). :meth:`solve` returns a dict with the fields of
+    :class:`InequalityReference` for that step (``x``, ``y_eq``, ``y_box``, ``y_ineq``,
+    ``active_box``, ``active_ineq``, ``disagreement``, ``status``, ``chosen``)."""
+
+    def __init__(self) -> None:
+        self._ipm = self._ase = None
+
+    def solve(self, qp: QPSnapshot) -> dict:
+        n, p, r = qp.n, qp.n_eq, qp.n_ineq
+        out = {"x": np.full(n, np.nan), "y_eq": np.full(p, np.nan), "y_box": np.zeros(n), "y_ineq": np.zeros(r),
+               "active_box": np.zeros(n, dtype=np.int8), "active_ineq": np.zeros(r, dtype=bool),
+               "disagreement": np.nan, "status": "failed", "chosen": "-"}
+        if not qp.has_inequalities:
+            a = create_backend("exact-lu").solve(qp)
+            b = create_backend("exact").solve(qp)
+            if a.ok:
+                out.update(x=a.x, y_eq=a.y_eq if a.y_eq is not None else out["y_eq"], status="solved", chosen="exact-lu")
+                if b.ok:
+                    out["disagreement"] = float(np.max(np.abs(a.x - b.x), initial=0.0)) / max(
+                        1.0, float(np.max(np.abs(a.x), initial=0.0)))
+            return out
+        if self._ipm is None:
+            self._ipm = create_backend(INTERIOR_POINT[0], **INTERIOR_POINT[1])
+            self._ase = create_backend(ACTIVE_SET[0], **ACTIVE_SET[1])
+            self._ipm.setup(Dimensions.of(qp), qp)
+            self._ase.setup(Dimensions.of(qp), qp)
+        a = self._ipm.solve(qp, self._ipm.prepare(qp))
+        b = self._ase.solve(qp, self._ase.prepare(qp))
+        if not a.ok and not b.ok:
+            out["status"] = "infeasible"
+            return out
+        best = a if not b.ok or (a.ok and kkt_error(qp, a) <= kkt_error(qp, b)) else b
+        out.update(status="solved" if a.ok and b.ok else "disputed",
+                   chosen=INTERIOR_POINT[0] if best is a else ACTIVE_SET[0], x=best.x)
+        if p and best.y_eq is not None:
+            out["y_eq"] = best.y_eq
+        scale = float(np.max(np.abs(qp.q), initial=1.0))
+        duals = b if b.ok else a  # the active set from the active-set solver when it solved
+        if duals.y_box is not None:
+            out["y_box"] = duals.y_box
+            out["active_box"] = _active(duals.y_box, n, scale)
+        if r and duals.y_ineq is not None:
+            out["y_ineq"] = duals.y_ineq
+            out["active_ineq"] = _active(duals.y_ineq, r, scale) != 0
+        if a.ok and b.ok:
+            out["disagreement"] = float(np.max(np.abs(a.x - b.x))) / max(1.0, float(np.max(np.abs(best.x))))
+        return out
+
+
 def inequality_reference(qps: list[QPSnapshot]) -> InequalityReference:
-    """Solve each step with both solvers (cold, so that no step depends on another) and record the
-    reference of the module docstring."""
-    ipm = create_backend(INTERIOR_POINT[0], **INTERIOR_POINT[1])
-    ase = create_backend(ACTIVE_SET[0], **ACTIVE_SET[1])
-    K = len(qps)
+    """Solve each step with both solvers (each step on its own: no warm start carries from one
+    step to the next) and record the reference of the module docstring."""
+    solver = StepReference()
+    steps = [solver.solve(qp) for qp in qps]
     n = qps[0].n if qps else 0
     p, r = (qps[0].n_eq, qps[0].n_ineq) if qps else (0, 0)
-    x, y_eq, y_box = np.full((K, n), np.nan), np.full((K, p), np.nan), np.zeros((K, n))
-    y_ineq, active_box = np.zeros((K, r)), np.zeros((K, n), dtype=np.int8)
-    active_ineq, disagreement, status, chosen = np.zeros((K, r), dtype=bool), np.full(K, np.nan), [], []
-    if qps:
-        ipm.setup(Dimensions.of(qps[0]), qps[0])
-        ase.setup(Dimensions.of(qps[0]), qps[0])
-    for k, qp in enumerate(qps):
-        a = ipm.solve(qp, ipm.prepare(qp))
-        b = ase.solve(qp, ase.prepare(qp))
-        if not a.ok and not b.ok:
-            status.append("infeasible")
-            chosen.append("-")
-            continue
-        status.append("solved" if a.ok and b.ok else "disputed")
-        best = a if not b.ok or (a.ok and kkt_error(qp, a) <= kkt_error(qp, b)) else b
-        chosen.append(INTERIOR_POINT[0] if best is a else ACTIVE_SET[0])
-        x[k] = best.x
-        if p and best.y_eq is not None:
-            y_eq[k] = best.y_eq
-        scale = float(np.max(np.abs(qp.q), initial=1.0))
-        if not b.ok:
-            if a.y_box is not None:
-                y_box[k] = a.y_box
-            continue
-        if b.y_box is not None:
-            y_box[k] = b.y_box
-            active_box[k] = _active(b.y_box, n, scale)
-        if r and b.y_ineq is not None:
-            y_ineq[k] = b.y_ineq
-            active_ineq[k] = _active(b.y_ineq, r, scale) != 0
-        if a.ok:
-            disagreement[k] = float(np.max(np.abs(a.x - b.x))) / max(1.0, float(np.max(np.abs(best.x))))
-    return InequalityReference(x, y_eq, y_box, y_ineq, active_box, active_ineq, disagreement, status, chosen)
+
+    def stack(key, shape, dtype=float):
+        return np.array([step[key] for step in steps], dtype=dtype).reshape(shape)
+
+    K = len(steps)
+    return InequalityReference(stack("x", (K, n)), stack("y_eq", (K, p)), stack("y_box", (K, n)),
+                               stack("y_ineq", (K, r)), stack("active_box", (K, n), np.int8),
+                               stack("active_ineq", (K, r), bool), stack("disagreement", (K,)),
+                               [step["status"] for step in steps], [step["chosen"] for step in steps])
 
 
 def kkt_error(qp: QPSnapshot, sol) -> float:
@@ -151,3 +179,15 @@ def kkt_error(qp: QPSnapshot, sol) -> float:
     if qp.G is not None and sol.y_ineq is not None:
         worst = max(worst, float(np.max(np.abs(sol.y_ineq * (qp.h - qp.G @ x)), initial=0.0)))
     return worst
+
+
+def step_arrays(step: dict) -> dict[str, np.ndarray]:
+    """One step's reference (:meth:`StepReference.solve`) as ``ref_*`` arrays for a step file:
+    ``ref_x``, ``ref_y_eq``, ``ref_y_box``, ``ref_y_ineq``, ``ref_active_box`` (int8: -1 lower,
+    0 free, +1 upper), ``ref_active_ineq`` (bool), ``ref_disagreement``, ``ref_status`` and
+    ``ref_solver`` (strings)."""
+    out = {f"ref_{key}": np.asarray(step[key]) for key in ("x", "y_eq", "y_box", "y_ineq", "active_box",
+                                                          "active_ineq", "disagreement")}
+    out["ref_status"] = np.array(step["status"])
+    out["ref_solver"] = np.array(step["chosen"] if step["chosen"] != "-" else "none")
+    return out
