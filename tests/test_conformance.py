@@ -80,3 +80,25 @@ def test_a_wrong_backend_fails_the_checks():
         suite.check_cold_solves(Sloppy, recorded_sequence("pentagram"), TOL)
     with pytest.raises(AssertionError, match="primal error"):
         suite.check_along_sequence(Sloppy, recorded_sequence("point-to-point"), TOL)
+
+
+@pytest.mark.parametrize("problem", sorted(suite.BOUNDED_SEQUENCES))
+@pytest.mark.parametrize("entry", ENTRIES, ids=_ids(ENTRIES))
+def test_respects_bounds(entry, problem):
+    suite.run_or_skip(suite.check_respects_bounds, entry.create, suite.bounded_sequence(problem), TOL)
+
+
+def test_a_backend_that_ignores_bounds_fails_naming_step_and_constraint():
+    from qpbench.backends import Capabilities
+    from qpbench.backends.exact import ExactCholesky
+    from qpbench.qp import QPSnapshot
+
+    class IgnoresBounds(ExactCholesky):
+        name = "ignores-bounds"
+        capabilities = Capabilities(inequalities=True)
+
+        def solve(self, qp, prepared=None):
+            return super().solve(QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b))
+
+    with pytest.raises(AssertionError, match=r"step \d+: x\[\d+\] = .* (above|below) its (upper|lower) bound"):
+        suite.check_respects_bounds(IgnoresBounds, suite.bounded_sequence("pentagram-limited"), TOL)

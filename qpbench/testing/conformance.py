@@ -10,7 +10,9 @@ Tolerances (all relative, ``||v||`` being the infinity norm):
 - dynamic backends: the same primal check after a transient of ``transient_steps`` steps, with
   the tolerance the backend's discretisation predicts (:meth:`Backend.conformance_tolerance`).
 
-``x*`` and ``y*`` are the exact KKT solutions (``exact-lu``) of the same snapshots.
+``x*`` and ``y*`` are the exact KKT solutions (``exact-lu``) of the same snapshots. On the
+bound-constrained sequences (:data:`BOUNDED_SEQUENCES`) ``x*`` is the reference of
+:mod:`qpbench.limits.reference` and every bound must hold to ``tol`` (:func:`check_respects_bounds`).
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ from ..qp import QPSnapshot
 from ..replay import ReferenceSequence, reference_sequence, replay
 
 BUILTIN_SEQUENCES = ("pentagram", "point-to-point", "three-axis-circle")
+#: Bound-constrained sequences (joint limits, qpbench.limits): (problem, first step, steps), windows
+#: where the bounds enter the active set (the pentagram's elbow reaches its limit at step 1769; the
+#: limited point-to-point starts on its acceleration limits).
+BOUNDED_SEQUENCES = {"pentagram-limited": (1740, 60), "point-to-point-limited": (0, 60)}
 BackendFactory = Callable[[], Backend]
 
 
@@ -46,6 +52,47 @@ class Tolerances:
 def recorded_sequence(problem: str, steps: int = 400) -> ReferenceSequence:
     """The first ``steps + 1`` QPs of a built-in problem in closed loop with the exact backend."""
     return reference_sequence(load_problem(problem), steps)
+
+
+@functools.lru_cache(maxsize=None)
+def bounded_sequence(problem: str) -> ReferenceSequence:
+    """The window :data:`BOUNDED_SEQUENCES` names of a limited built-in problem (closed loop with
+    ``exact-structured``), with its reference (:mod:`qpbench.limits.reference`)."""
+    from ..backends import create_backend
+    from ..limits.reference import inequality_reference
+    from ..simulate import rollout
+
+    start, count = BOUNDED_SEQUENCES[problem]
+    resolved = load_problem(problem)
+    qps: list[QPSnapshot] = []
+    rollout(resolved, create_backend("exact-structured"), steps=start + count - 1, on_qp=qps.append, noise=None)
+    qps = qps[start:]
+    reference = inequality_reference(qps)
+    return ReferenceSequence(resolved.name, resolved.hash, resolved.period, qps, reference.x, reference.y_eq,
+                             reference)
+
+
+def check_respects_bounds(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances) -> None:
+    """On a bound-constrained sequence, fed in order: every step solved, every bound and
+    inequality met to ``tol`` (relative to ``max(1, |bound|)``; the message names the step and the
+    constraint), and the primal within ``tol`` of the reference."""
+    from ..limits.violations import describe_violation
+
+    backend = factory()
+    if not backend.capabilities.inequalities:
+        raise NotApplicable(f"{backend.name} declares no inequalities (capabilities.inequalities is false)")
+    if backend.capabilities.dynamic:
+        raise NotApplicable(f"{backend.name} is dynamic")
+    result = replay(backend, sequence)
+    for k, (sol, qp) in enumerate(zip(result.solutions, sequence.qps)):
+        where = f"{backend.name} on {sequence.problem}"
+        assert sol.status == SOLVED, f"{where} step {qp.step}: status {sol.status}: {sol.reason}"
+        violated = describe_violation(qp, sol.x, tol.primal)
+        assert violated is None, f"{where}: {violated}"
+        err = float(np.max(np.abs(sol.x - sequence.x[k])))
+        assert err <= tol.primal * _scale(sequence.x[k]), (
+            f"{where} step {qp.step}: primal error {err:.3g} against the reference > {tol.primal:g} x "
+            f"{_scale(sequence.x[k]):.3g}")
 
 
 def _scale(v: np.ndarray) -> float:

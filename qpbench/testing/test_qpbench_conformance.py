@@ -3,7 +3,10 @@
 import pytest
 
 from qpbench.testing.conformance import (
+    BOUNDED_SEQUENCES,
     BUILTIN_SEQUENCES,
+    bounded_sequence,
+    check_respects_bounds,
     check_along_sequence,
     check_cold_solves,
     check_does_not_modify_input,
@@ -36,3 +39,8 @@ def test_reports_malformed(qpbench_entry, qpbench_steps):
 
 def test_does_not_modify_input(qpbench_entry, qpbench_steps):
     run_or_skip(check_does_not_modify_input, qpbench_entry.create, recorded_sequence("pentagram", qpbench_steps))
+
+
+@pytest.mark.parametrize("problem", sorted(BOUNDED_SEQUENCES))
+def test_respects_bounds(qpbench_entry, qpbench_tolerances, problem):
+    run_or_skip(check_respects_bounds, qpbench_entry.create, bounded_sequence(problem), qpbench_tolerances)
