@@ -346,3 +346,32 @@ def test_step_files_carry_bounds_and_the_reference(tmp_path):
     x = qpsolvers.solve_problem(problem, solver="quadprog").x
     assert str(ref["solver"]) == "exact-lu" and np.max(np.abs(x - ref["x"])) < 1e-10
     assert ref["y_eq"].shape == problem.b.shape and not np.any(ref["active_box"])
+
+
+# ---------------------------------------------------------------- infeasibility
+
+
+def test_an_infeasible_hard_task_is_a_recorded_outcome_and_solvers_are_scored():
+    """The three-axis arm (n = m = 3) with its shoulder stopped at -0.6 rad (it starts at -0.92 and peaks at -0.56), which the circle passes:
+    the hard task has no redundancy to hold the limit, so the closed loop meets an infeasible step,
+    records it, and the reference certifies it."""
+    from qpbench.limits.infeasibility import outcome, score
+
+    problem = load_problem("three-axis-circle", ["time.duration=3.0", "limits.apply=[\"position\"]",
+                                                 "limits.overrides=[{joint = 2, position_upper = -0.6}]"])
+    qps: list[QPSnapshot] = []
+    run = rollout(problem, create_backend("exact-structured"), on_qp=qps.append)
+    # (its start already is: the circle asks ~100 rad/s^2 of resting arms, more than the conversion
+    # allows any joint 25 (q_max - q) from its limit)
+    assert run.status == "infeasible" and f"step {run.failed_step}" in run.reason
+    step = qps[-1]
+    assert step.step == run.failed_step
+    assert inequality_reference([step]).status == ["infeasible"]
+    outcomes = {}
+    for name, settings in (("exact-structured", {}), ("osqp", {}), ("clarabel", {}), ("qpsolvers:daqp", {})):
+        backend = create_backend(name, **settings)
+        outcomes[name] = outcome(backend.solve(step, backend.prepare(step)))
+    assert outcomes["exact-structured"] == outcomes["osqp"] == outcomes["clarabel"] == "detected"
+    assert outcomes["qpsolvers:daqp"] == "failed"  # qpsolvers reports "found no solution" only
+    table = score([(step, DropsBounds().solve(step))])
+    assert table["wrong-point"] == 1 and "bound" in table["wrong_point_example"]
