@@ -201,3 +201,41 @@ def bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox
         if not best_v <= ACCEPT * scale:
             infeasible += 1
     return infeasible
+
+
+@kernel
+def solve_limited(inverse, stacked, offsets, c, B, lb, ub, eps, active, x, Lam, zbox, violation, y):  # pragma: no cover
+    """A whole limited step for a small team (``inverse`` = ``(L + V)^{-1}``, explicit): the
+    targets ``D = (L + V)^{-1} B`` (hard task; ``B`` = ``b`` as ``(s, m)``, ignored for the soft
+    task, ``eps > 0``), :func:`bounded_arm_solves`, and the equality duals ``y = (L + V)'^{-1}
+    Lam`` (as ``(s, m)``; zeros for the soft task). Returns ``(arms infeasible, active bounds,
+    largest relative KKT violation)``."""
+    s, m = B.shape
+    D = np.zeros((s, m))
+    if eps == 0.0:
+        for i in range(s):
+            for k in range(s):
+                a = inverse[i, k]
+                if a != 0.0:
+                    for d in range(m):
+                        D[i, d] += a * B[k, d]
+    bad = bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox, violation)
+    for i in range(s):
+        for d in range(m):
+            y[i, d] = 0.0
+    if eps == 0.0:
+        for k in range(s):
+            for i in range(s):
+                a = inverse[k, i]
+                if a != 0.0:
+                    for d in range(m):
+                        y[i, d] += a * Lam[k, d]
+    count = 0
+    for j in range(active.size):
+        if active[j] != 0:
+            count += 1
+    worst = 0.0
+    for i in range(s):
+        if violation[i] > worst or violation[i] != violation[i]:
+            worst = violation[i]
+    return bad, count, worst

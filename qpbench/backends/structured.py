@@ -47,7 +47,7 @@ import scipy.sparse.linalg as spla
 from .._jit import compiler_version, kernel
 from ..qp import QPSnapshot
 from ..limits.task import LimitedStructure
-from ._bounded import bounded_arm_solves
+from ._bounded import bounded_arm_solves, solve_limited
 from ._cholesky import factor_in_place, substitute
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
 
@@ -202,6 +202,17 @@ class ExactStructured(Backend):
         if self._active is None or self._active.size != n:
             self._active = np.zeros(n, dtype=np.int8)
         x, Lam, z, violation = np.empty(n), np.empty((s, m)), np.empty(n), np.empty(s)
+        if self._factor.kind == "dense":  # small teams: the whole step in one compiled call
+            y = np.empty(s * m)
+            hard = st.task == "hard"
+            bad, active, worst = solve_limited(self._factor.inverse, st.stacked, self._offsets, qp.q,
+                                               qp.b.reshape(s, m) if hard else np.zeros((s, m)), lb, ub,
+                                               0.0 if hard else 1.0 / st.weight, self._active, x, Lam, z, violation,
+                                               y.reshape(s, m))
+            extras = {"active_set_size": active, "kkt_violation": worst}
+            if bad:
+                return self._infeasible(qp, violation, extras)
+            return Solution(x, y_eq=y if hard else None, y_box=z, extras=extras)
         if st.task == "hard":
             D = self._factor.solve(qp.b.reshape(s, m))
             bad = bounded_arm_solves(st.stacked, self._offsets, qp.q, np.ascontiguousarray(D), lb, ub, 0.0,
@@ -212,12 +223,15 @@ class ExactStructured(Backend):
         active = int(np.count_nonzero(self._active))
         extras = {"active_set_size": active, "kkt_violation": float(np.max(violation, initial=0.0))}
         if bad:
-            arms = [int(i) + 1 for i in np.flatnonzero(~(violation <= 1e-7))]
-            self._active[:] = 0
-            return Solution(None, INFEASIBLE, reason=f"step {qp.step}: the hard task is infeasible within the "
-                            f"bounds for arm(s) {arms}", extras=extras)
+            return self._infeasible(qp, violation, extras)
         y = self._factor.solve(Lam, transpose=True).ravel() if st.task == "hard" else None
         return Solution(x, y_eq=y, y_box=z, extras=extras)
+
+    def _infeasible(self, qp: QPSnapshot, violation: np.ndarray, extras: dict) -> Solution:
+        arms = [int(i) + 1 for i in np.flatnonzero(~(violation <= 1e-7))]
+        self._active[:] = 0
+        return Solution(None, INFEASIBLE, reason=f"step {qp.step}: the hard task is infeasible within the "
+                        f"bounds for arm(s) {arms}", extras=extras)
 
     def solve_kkt(self, qp: QPSnapshot, r1: np.ndarray, r2: np.ndarray, u: np.ndarray | None = None,
                   w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
