@@ -267,6 +267,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "rollout": rollout_split(repeats=1 if quick else 3),
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
+            "bounded": _bounded(quick),  # qpbench.limits.bench
             "threads": 1,
             "packages": package_versions(),
             "machine": machine(),
@@ -275,6 +276,13 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
     write_text(out.with_suffix(".json"), json.dumps(results, indent=2) + "\n")
     write_text(out.with_suffix(".md"), render_bench(results))
     return results
+
+
+def _bounded(quick: bool) -> dict[str, Any]:
+    from .limits.bench import bounded_scaling, bounded_solvers
+
+    return {"solvers": bounded_solvers(*((100, 10) if quick else (1000, 100))),
+            "scaling": bounded_scaling(sizes=(8, 64) if quick else (8, 64, 256, 1024), repeats=3 if quick else 5)}
 
 
 def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -376,4 +384,7 @@ def render_bench(results: dict[str, Any]) -> str:
     ]
     if sc.get("failures"):
         lines += ["Failures (– in the table):", ""] + [f"- {f}" for f in sc["failures"]] + [""]
+    from .limits.bench import render as render_bounded
+
+    lines += render_bounded(results)
     return "\n".join(lines)

@@ -42,7 +42,7 @@ def test_kinematics_comparison_measures_both_ways():
 def test_quick_bench_writes_its_tables(tmp_path):
     results = run_bench(tmp_path / "bench", quick=True)
     text = (tmp_path / "bench.md").read_text()
-    for heading in ("## Targets", "## 1.", "## 2.", "## 3.", "## 4."):
+    for heading in ("## Targets", "## 1.", "## 2.", "## 3.", "## 4.", "## 5."):
         assert heading in text
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["threads"] == 1 and "numpy" in saved["packages"] and saved["machine"]["cpu_count"] >= 1

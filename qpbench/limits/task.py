@@ -42,7 +42,8 @@ class LimitedStructure(SchemeStructure):
     ``task``: ``"hard"`` or ``"soft"``; ``weight``: ``w`` of the soft task (inf for the hard
     one); ``task_A``, ``task_b``: ``A_eq``, ``b_eq`` of scheme (10); ``task_rhs``: ``d = M^{-1}
     b_eq`` (``m s``, m/s^2); ``fallbacks``: joints where a converted interval missed the
-    acceleration limit (:class:`~qpbench.limits.joint.JointLimits`).
+    acceleration limit (:class:`~qpbench.limits.joint.JointLimits`); ``cost``: the linear term
+    ``c`` of scheme (10) (the soft QP's ``q`` is ``c - w Jb'd``).
     """
 
     task: str = "hard"
@@ -51,6 +52,7 @@ class LimitedStructure(SchemeStructure):
     task_b: np.ndarray | None = field(default=None, repr=False, compare=False)
     task_rhs: np.ndarray | None = field(default=None, repr=False, compare=False)
     fallbacks: int = 0
+    cost: np.ndarray | None = field(default=None, repr=False, compare=False)  # c of scheme (10)
 
 
 class LimitSet:
@@ -79,7 +81,7 @@ class LimitSet:
         d = (self._inverse @ qp.b.reshape(s, m)).ravel()
         structure = LimitedStructure(st.consensus, st.groups, st.joints_per_arm, st.task_dim, st.stacked,
                                      task=self.task, weight=self.weight, task_A=qp.A, task_b=qp.b, task_rhs=d,
-                                     fallbacks=fallbacks)
+                                     fallbacks=fallbacks, cost=qp.q)
         if self.task == "hard":
             return replace(qp, lb=lb, ub=ub, structure=structure)
         w = self.weight
