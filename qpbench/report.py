@@ -162,6 +162,10 @@ def render(out_dir: str | Path) -> Path:
     if table is not None and replays is not None:
         figures += _open_loop_figures(meta, table, replays, figures_dir)
     text = render_markdown(meta, summary, table, theory, figures)
+    if "limits" in meta["resolved_problem"]:  # joint limits: their section (qpbench.limits.report)
+        from .limits.report import limits_section
+
+        text = text.rstrip("\n") + "\n\n" + limits_section(meta, summary, steps, table, replays, figures_dir) + "\n"
     write_text(out_dir / "report.md", text)
     return out_dir / "report.md"
 

@@ -88,3 +88,13 @@ def check_bounded_sequence(backend, qps: Sequence[QPSnapshot], tolerance: float 
         if message is not None:
             problems.append(message)
     return problems
+
+
+def active_bounds(qp: QPSnapshot, x: np.ndarray) -> int:
+    """How many bounds ``x`` sits on (within ``1e-9 max(1, |bound|)``)."""
+    count = 0
+    for bound in (qp.lb, qp.ub):
+        if bound is not None:
+            finite = np.isfinite(bound)
+            count += int(np.count_nonzero(np.abs(x[finite] - bound[finite]) <= 1e-9 * np.maximum(1.0, np.abs(bound[finite]))))
+    return count
