@@ -375,3 +375,30 @@ def test_an_infeasible_hard_task_is_a_recorded_outcome_and_solvers_are_scored():
     assert outcomes["qpsolvers:daqp"] == "failed"  # qpsolvers reports "found no solution" only
     table = score([(step, DropsBounds().solve(step))])
     assert table["wrong-point"] == 1 and "bound" in table["wrong_point_example"]
+
+
+# ---------------------------------------------------------------- the projection neural network
+
+
+def test_projection_network_converges_to_the_bounded_solution_of_a_fixed_qp():
+    """pdnn (Zhang-Wang projection network) held on one bounded QP (one UR5, elbow on its limit)
+    converges to the exact solution, active bound included: its equilibrium is the QP's KKT point."""
+    from qpbench.backends import Dimensions
+
+    problem = load_problem("pentagram-limited", ["arms.count=1", "topology.pinned=[1]"])
+    qps: list[QPSnapshot] = []
+    rollout(problem, create_backend("exact-structured"), steps=1900, on_qp=qps.append)
+    qp = qps[-1]
+    exact = create_backend("exact-structured").solve(qp)
+    assert exact.extras["active_set_size"] == 1
+    network = create_backend("pdnn", gamma=1e4, substeps=100)
+    network.setup(Dimensions.of(qp, 1e-3), qp)
+    errors = [np.max(np.abs(network.solve(qp).x - exact.x)) for _ in range(1000)]
+    assert errors[0] > 1.0 and errors[-1] <= 1e-9 * max(1.0, np.max(np.abs(exact.x)))
+    sol = network.solve(qp)
+    assert np.allclose(sol.y_box, exact.y_box, atol=1e-6) and np.allclose(sol.y_eq, exact.y_eq, atol=1e-6)
+
+
+def test_projection_network_refuses_general_inequalities():
+    qp = QPSnapshot(P=np.eye(2), q=np.ones(2), G=np.ones((1, 2)), h=np.zeros(1))
+    assert create_backend("pdnn").solve(qp).status == "failed"
