@@ -348,6 +348,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
             "distributed": distributed_step(sizes=(8, 64) if quick else (8, 64, 256, 1024), steps=steps),
             "plant": plant_comparison(repeats=1, duration=0.5) if quick else plant_comparison(),
+            "bounded": _bounded(quick),  # qpbench.limits.bench
             "threads": 1,
             "packages": package_versions(),
             "machine": machine(),
@@ -356,6 +357,13 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
     write_text(out.with_suffix(".json"), json.dumps(results, indent=2) + "\n")
     write_text(out.with_suffix(".md"), render_bench(results))
     return results
+
+
+def _bounded(quick: bool) -> dict[str, Any]:
+    from .limits.bench import bounded_scaling, bounded_solvers
+
+    return {"solvers": bounded_solvers(*((100, 10) if quick else (1000, 100))),
+            "scaling": bounded_scaling(sizes=(8, 64) if quick else (8, 64, 256, 1024), repeats=3 if quick else 5)}
 
 
 def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -490,4 +498,7 @@ def render_bench(results: dict[str, Any]) -> str:
             "substep); the computed torque is one RNEA per arm. Means above medians are the machine's slow spells.",
             "",
         ]
+    from .limits.bench import render as render_bounded
+
+    lines += render_bounded(results)
     return "\n".join(lines)

@@ -167,8 +167,12 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
     row: dict[str, Any] = {"solver": run.label, "backend": run.backend, "warm_start": run.mode,
                            "steps": len(r.status), "success_rate": float(solved.mean()) if solved.size else math.nan,
                            "failed_steps": int((~solved).sum()), "failure_reason": _commonest_reason(r, solved)}
+    if r.status and all(s == "not-applicable" for s in r.status):  # e.g. no inequalities (qpbench.limits)
+        row["success_rate"] = math.nan
+        row["status"] = "not-applicable"
+        row["failed_steps"], row["failure_reason"] = 0, ""
     for name in ("primal_error_rel", "primal_residual", "dual_residual", "duality_gap", "objective_gap_rel",
-                 "kkt_residual"):
+                 "kkt_residual", "bound_violation", "inequality_violation", "equality_violation", "task_residual"):
         values = r.metrics[name][solved]
         values = values[np.isfinite(values)]
         row[f"{name}_median"] = float(np.median(values)) if values.size else math.nan
@@ -179,3 +183,9 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
     row["setup_time_us"] = r.setup_time_ns / 1e3
     row["convert_time_median_us"] = float(np.median(r.convert_time_ns[solved]) / 1e3) if solved.any() else math.nan
     return row
+
+
+#: Relative primal errors at or below this are "exact" for the accuracy ranking: the bar the exact
+#: backends meet against the reference (1e-9 relative), far above round-off (~1e-13) and far below
+#: any iterative solver's tolerance in its own terms that a benchmark would compare.
+RANK_TOLERANCE = 1e-9

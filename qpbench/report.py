@@ -35,7 +35,7 @@ from .figures import (
     runtime_ecdf_figure,
     tracking_figure,
 )
-from .metrics import open_loop_summary, summarize
+from .metrics import RANK_TOLERANCE, open_loop_summary, summarize
 from .problem import Problem
 from .records import open_loop_frame, rollout_from_frame, steps_frame
 from .rundir import check_files, file_digests
@@ -69,15 +69,17 @@ def open_loop_table(problem: Problem, runs) -> pd.DataFrame:
     """
     frame = pd.DataFrame([open_loop_summary(run, problem.resolved["metrics"]["warmup_steps"]) for run in runs])
     if len(frame):
-        frame["rank_accuracy"] = _rank(frame, "primal_error_rel_median")
+        frame["rank_accuracy"] = _rank(frame, "primal_error_rel_median", tolerance=RANK_TOLERANCE)
         frame["rank_runtime"] = _rank(frame, "solve_time_median_us")
     return frame
 
 
-def _rank(frame: pd.DataFrame, column: str) -> pd.Series:
-    """``min`` ranks by ``(-success_rate, column)``, missing values last."""
+def _rank(frame: pd.DataFrame, column: str, tolerance: float = 0.0) -> pd.Series:
+    """``min`` ranks by ``(-success_rate, column)``, missing values last; values at or below
+    ``tolerance`` count as equal to it (solvers within the comparison tolerance tie instead of
+    being ordered by round-off, :data:`qpbench.metrics.RANK_TOLERANCE`)."""
     keys = pd.DataFrame({"failures": -frame["success_rate"].fillna(0.0),
-                         "value": frame[column].fillna(np.inf)})
+                         "value": frame[column].clip(lower=tolerance).fillna(np.inf)})
     order = keys.apply(tuple, axis=1)
     return order.rank(method="min").astype(int)
 
@@ -251,6 +253,10 @@ def render(out_dir: str | Path) -> Path:
             figures += _open_loop_figures(meta, table, replays, figures_dir)
         stage = "run.json with the tables"
         text = render_markdown(meta, summary, table, theory, figures)
+        if "limits" in meta["resolved_problem"]:  # joint limits: their section (qpbench.limits.report)
+            from .limits.report import limits_section
+
+            text = text.rstrip("\n") + "\n\n" + limits_section(meta, summary, steps, table, replays, figures_dir) + "\n"
         from .distributed.report import run_section  # the distributed solvers' theory table, when any ran
 
         text += run_section(out_dir, meta, summary)

@@ -153,6 +153,7 @@ class SchemeBuilder:
         self._jdf_sum, self._jdf_product = jr + jm, jr * jm  # the gains of hjd
         self._members = [(n, members) for n, (members, _) in self.team.groups.items()]
         self.communication: dict | None = None  # the problem's [communication] table, for the local terms
+        self.limits = None  # a qpbench.limits.LimitSet: joint limits as bounds (set by the problem)
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
 
@@ -181,7 +182,10 @@ class SchemeBuilder:
         structure = SchemeStructure(self.consensus, {n: (members, jacobians[n]) for n, members in self._members},
                                     self._sizes, self.m, kin.stacked, local=self._local_terms(cs))
         snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(),
-                              structure=structure).freeze()
+                              structure=structure)
+        if self.limits is not None:
+            snapshot = self.limits.constrain(snapshot)
+        snapshot.freeze()  # read-only for the backends (qpbench.qp.QPSnapshot.freeze)
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start
         self.assembly_ns += end - kinematics_done

@@ -119,6 +119,9 @@ def rollout(
     if noise is not None and not channel_applies(plant_settings(problem.resolved)[0], noise.channel):
         return _not_applicable(problem, backend, noise, f"the {noise.channel} noise channel exists only in "
                                "the mujoco plant (simulation.plant)")
+    if "limits" in problem.resolved and not backend.capabilities.inequalities:  # qpbench.limits
+        return _not_applicable(problem, backend, noise, f"{backend.name} cannot take bounds or inequalities "
+                               "(capabilities.inequalities is false); the problem has joint limits")
     if noise is not None and noise.channel == "dynamics":
         backend.noise = noise.model
         backend.settings["noise"] = noise.model.spec()
@@ -272,7 +275,8 @@ def failed_rollout(problem: Problem, backend: Backend, reason: str, failed_step:
     )
 
 
-def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting, reason: str = "") -> Rollout:
-    """The labelled empty rollout of a backend (or plant) that has no such noise channel."""
+def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting | None, reason: str = "") -> Rollout:
+    """The labelled empty rollout of a backend that lacks what the problem needs (a noise channel,
+    or, with ``reason``, another capability such as inequalities)."""
     reason = reason or f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.name} has none"
     return failed_rollout(problem, backend, reason, status=NOT_APPLICABLE, noise=noise)
