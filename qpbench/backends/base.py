@@ -20,8 +20,9 @@ from ..budget import BudgetExceeded, Watchdog
 from ..errors import BackendSettingError, UnknownBackendError
 from ..qp import QPSnapshot, all_finite
 
-#: Statuses a solution may carry.
-SOLVED, FAILED, DIVERGED = "solved", "failed", "diverged"
+#: Statuses a solution may carry (``infeasible``: the backend proved the QP has no feasible
+#: point, as a hard task under joint limits can make it; :mod:`qpbench.limits`).
+SOLVED, FAILED, DIVERGED, INFEASIBLE = "solved", "failed", "diverged", "infeasible"
 
 
 @dataclass(frozen=True)
@@ -208,7 +209,7 @@ class SetupOnce(Backend):
 
 
 #: Solution statuses a backend may return.
-STATUSES = (SOLVED, FAILED, DIVERGED)
+STATUSES = (SOLVED, FAILED, DIVERGED, INFEASIBLE)
 
 
 def _caught(exc: BaseException) -> bool:

@@ -49,10 +49,7 @@ from ..qp import QPSnapshot
 from ..limits.task import LimitedStructure
 from ._bounded import bounded_arm_solves, solve_limited
 from ._cholesky import factor_in_place, substitute
-from .base import FAILED, Backend, Capabilities, Dimensions, Solution
-
-#: Status of a QP a backend has found infeasible (a recorded outcome of a hard limited task).
-INFEASIBLE = "infeasible"
+from .base import FAILED, INFEASIBLE, Backend, Capabilities, Dimensions, Solution
 from .exact import ExactCholesky
 
 DENSE_LIMIT = 64  # arms; above this L + V is factorised as a sparse matrix
