@@ -28,9 +28,21 @@ import numpy as np
 from .backends import Solution
 from .qp import QPSnapshot
 
-METRICS = ("primal_error", "primal_error_rel", "primal_residual", "dual_residual", "duality_gap",
-           "objective_gap", "objective_gap_rel", "kkt_residual", "bound_violation", "inequality_violation",
-           "equality_violation", "task_residual", "active_bounds")
+METRICS = (
+    "primal_error",
+    "primal_error_rel",
+    "primal_residual",
+    "dual_residual",
+    "duality_gap",
+    "objective_gap",
+    "objective_gap_rel",
+    "kkt_residual",
+    "bound_violation",
+    "inequality_violation",
+    "equality_violation",
+    "task_residual",
+    "active_bounds",
+)
 
 
 def objective(qp: QPSnapshot, x: np.ndarray) -> float:
@@ -75,11 +87,15 @@ def accuracy(qp: QPSnapshot, sol: Solution, x_ref: np.ndarray) -> dict[str, floa
     f, f_ref = objective(qp, x), objective(qp, x_ref)
     out["objective_gap"] = f - f_ref
     out["objective_gap_rel"] = abs(f - f_ref) / max(1.0, abs(f_ref))
+
     def given(y, size):
         return y is not None and np.shape(y) == (size,)
 
-    has_duals = (qp.A is None or given(sol.y_eq, qp.n_eq)) and (qp.G is None or given(sol.y_ineq, qp.n_ineq)) and (
-        (qp.lb is None and qp.ub is None) or given(sol.y_box, qp.n))
+    has_duals = (
+        (qp.A is None or given(sol.y_eq, qp.n_eq))
+        and (qp.G is None or given(sol.y_ineq, qp.n_ineq))
+        and ((qp.lb is None and qp.ub is None) or given(sol.y_box, qp.n))
+    )
     if not has_duals:
         return out
     Px = qp.P @ x

@@ -35,8 +35,10 @@ from threadpoolctl import threadpool_limits
 
 from .atomic import write_text
 from .backends import Backend, Dimensions, create_backend, guarded_solve
-from .environment import machine, package_versions
 from .backends.qpsolvers_ import solver_problem
+from .distributed.bench import distributed_step
+from .distributed.bench import render as render_distributed
+from .environment import machine, package_versions
 from .harness import timer_overhead_ns
 from .kkt import kkt_matrix, kkt_rhs
 from .problem import load_problem
@@ -44,14 +46,19 @@ from .qp import QPSnapshot
 from .replay import reference_sequence
 from .simulate import rollout
 from .solver_config import load_solver_config
-from .distributed.bench import distributed_step, render as render_distributed
 
 #: The dynamic solvers, timed with the high-accuracy settings and with their defaults.
 DYNAMIC = ("ntznn", "znn", "gnn")
 
 #: Our backend label -> the qpsolvers solver it wraps.
-QPSOLVERS_TWIN = {"osqp": "osqp", "osqp-cold": "osqp", "clarabel": "clarabel", "proxsuite": "proxqp",
-                  "proxsuite-cold": "proxqp", "proxsuite-sparse": "proxqp"}
+QPSOLVERS_TWIN = {
+    "osqp": "osqp",
+    "osqp-cold": "osqp",
+    "clarabel": "clarabel",
+    "proxsuite": "proxqp",
+    "proxsuite-cold": "proxqp",
+    "proxsuite-sparse": "proxqp",
+}
 
 
 def _stats(ns: list[int] | np.ndarray) -> dict[str, float]:
@@ -59,8 +66,9 @@ def _stats(ns: list[int] | np.ndarray) -> dict[str, float]:
     return {"median_us": float(np.median(us)), "p95_us": float(np.percentile(us, 95)), "samples": int(us.size)}
 
 
-def _round_robin(contenders: dict[str, Any], qps: list[QPSnapshot], period: float,
-                 warmup: int, chunk: int = 100) -> dict[str, dict[str, float]]:
+def _round_robin(
+    contenders: dict[str, Any], qps: list[QPSnapshot], period: float, warmup: int, chunk: int = 100
+) -> dict[str, dict[str, float]]:
     """Time the contenders in turns of ``chunk`` consecutive snapshots each: every contender sees
     the whole sequence in order (warm starts and dynamic states carry on) with its caches warm
     within a turn, and a slow spell of the machine, which lasts longer than a round of turns, hits
@@ -92,8 +100,16 @@ def _round_robin(contenders: dict[str, Any], qps: list[QPSnapshot], period: floa
     return out
 
 
-def _time_one(key, contender, k: int, qp: QPSnapshot, is_backend: bool, warmup: int,
-              solve: dict[str, list[int]], total: dict[str, list[int]]) -> None:
+def _time_one(
+    key,
+    contender,
+    k: int,
+    qp: QPSnapshot,
+    is_backend: bool,
+    warmup: int,
+    solve: dict[str, list[int]],
+    total: dict[str, list[int]],
+) -> None:
     if is_backend:
         sol = guarded_solve(contender, qp)
         if not sol.ok:
@@ -128,10 +144,14 @@ def solver_ratios(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
     twins: dict[str, str] = {}
     for entry in load_solver_config("high-accuracy", "pentagram"):
         backend = contenders[entry.label] = entry.create()
-        twin = QPSOLVERS_TWIN.get(entry.label) or (entry.backend.split(":", 1)[1] if entry.backend.startswith("qpsolvers:") else None)
+        twin = QPSOLVERS_TWIN.get(entry.label) or (
+            entry.backend.split(":", 1)[1] if entry.backend.startswith("qpsolvers:") else None
+        )
         if twin is not None:
             twins[entry.label] = twin
-            contenders[f"qpsolvers.solve_problem:{entry.label}"] = _qpsolvers_baseline(twin, backend.settings, sequence.qps)
+            contenders[f"qpsolvers.solve_problem:{entry.label}"] = _qpsolvers_baseline(
+                twin, backend.settings, sequence.qps
+            )
     for name in DYNAMIC:  # the paper's discretisation (Euler, first-order differences) as well
         contenders[f"{name} (defaults)"] = create_backend(name)
     timed = _round_robin(contenders, sequence.qps, sequence.period, warmup)
@@ -143,8 +163,14 @@ def solver_ratios(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
         row = {"solver": label, **{f"ours_{k}": v for k, v in ours.items()}}
         if label in twins:
             base = timed[f"qpsolvers.solve_problem:{label}"]
-            row.update({"qpsolvers": twins[label], "qpsolvers_median_us": base["median_us"],
-                        "qpsolvers_p95_us": base["p95_us"], "ratio": ours["median_us"] / base["median_us"]})
+            row.update(
+                {
+                    "qpsolvers": twins[label],
+                    "qpsolvers_median_us": base["median_us"],
+                    "qpsolvers_p95_us": base["p95_us"],
+                    "ratio": ours["median_us"] / base["median_us"],
+                }
+            )
         rows.append(row)
     exact = timed["exact"]["median_us"]
     structured = timed["exact-structured"]["median_us"]
@@ -168,14 +194,22 @@ def exact_vs_numpy(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]
         return time.perf_counter_ns() - start
 
     names = ("exact", "exact-lu", "exact-sparse", "exact-structured")
-    timed = _round_robin({"numpy": numpy_solve, **{name: create_backend(name) for name in names}}, qps,
-                         sequence.period, warmup)
+    timed = _round_robin(
+        {"numpy": numpy_solve, **{name: create_backend(name) for name in names}}, qps, sequence.period, warmup
+    )
     base = timed["numpy"]
-    rows = [{"solver": "numpy.linalg.solve (KKT)", "median_us": base["median_us"], "p95_us": base["p95_us"],
-             "speedup": 1.0}]
+    rows = [
+        {"solver": "numpy.linalg.solve (KKT)", "median_us": base["median_us"], "p95_us": base["p95_us"], "speedup": 1.0}
+    ]
     for name in names:
-        rows.append({"solver": name, "median_us": timed[name]["median_us"], "p95_us": timed[name]["p95_us"],
-                     "speedup": base["median_us"] / timed[name]["median_us"]})
+        rows.append(
+            {
+                "solver": name,
+                "median_us": timed[name]["median_us"],
+                "p95_us": timed[name]["p95_us"],
+                "speedup": base["median_us"] / timed[name]["median_us"],
+            }
+        )
     return rows
 
 
@@ -193,10 +227,19 @@ def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), rep
             wall = time.perf_counter_ns() - start
             solving = int(run.solve_time_ns.sum())
             kin, asm = builder.kinematics_ns, builder.assembly_ns
-            runs[name].append({"solver": name, "steps": len(run.t), "wall_s": wall / 1e9, "kinematics_s": kin / 1e9,
-                               "assembly_s": asm / 1e9, "solving_s": solving / 1e9,
-                               "loop_and_recording_s": (wall - kin - asm - solving) / 1e9,
-                               "per_step_us": wall / len(run.t) / 1e3, "repeats": repeats})
+            runs[name].append(
+                {
+                    "solver": name,
+                    "steps": len(run.t),
+                    "wall_s": wall / 1e9,
+                    "kinematics_s": kin / 1e9,
+                    "assembly_s": asm / 1e9,
+                    "solving_s": solving / 1e9,
+                    "loop_and_recording_s": (wall - kin - asm - solving) / 1e9,
+                    "per_step_us": wall / len(run.t) / 1e3,
+                    "repeats": repeats,
+                }
+            )
     return [sorted(rows, key=lambda r: r["wall_s"])[len(rows) // 2] for rows in runs.values()]
 
 
@@ -218,9 +261,17 @@ def isolation_overhead(duration: float = 2.0, repeats: int = 3) -> list[dict[str
         run_isolated(lambda tick: rollout(problem, create_backend("exact"), instance=instance, on_step=tick))
         walls["isolated"].append(time.perf_counter() - start)
     base = float(np.median(walls["in-process"]))
-    return [{"mode": mode, "steps": problem.steps + 1, "wall_s": float(np.median(values)),
-             "per_step_us": float(np.median(values)) / (problem.steps + 1) * 1e6,
-             "ratio": float(np.median(values)) / base, "repeats": repeats} for mode, values in walls.items()]
+    return [
+        {
+            "mode": mode,
+            "steps": problem.steps + 1,
+            "wall_s": float(np.median(values)),
+            "per_step_us": float(np.median(values)) / (problem.steps + 1) * 1e6,
+            "ratio": float(np.median(values)) / base,
+            "repeats": repeats,
+        }
+        for mode, values in walls.items()
+    ]
 
 
 def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int = 200) -> list[dict[str, Any]]:
@@ -245,16 +296,26 @@ def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int
             end = time.perf_counter_ns()
             team_ns.append(middle - start)
             loop_ns.append(end - middle)
-        team, loop = _stats(team_ns[repeats // 10:]), _stats(loop_ns[repeats // 10:])
-        rows.append({"arms": s, "team_median_us": team["median_us"], "team_p95_us": team["p95_us"],
-                     "per_arm_loop_median_us": loop["median_us"], "per_arm_loop_p95_us": loop["p95_us"],
-                     "speedup": loop["median_us"] / team["median_us"]})
+        team, loop = _stats(team_ns[repeats // 10 :]), _stats(loop_ns[repeats // 10 :])
+        rows.append(
+            {
+                "arms": s,
+                "team_median_us": team["median_us"],
+                "team_p95_us": team["p95_us"],
+                "per_arm_loop_median_us": loop["median_us"],
+                "per_arm_loop_p95_us": loop["p95_us"],
+                "speedup": loop["median_us"] / team["median_us"],
+            }
+        )
     return rows
 
 
-def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
-            backends: tuple[str, ...] = ("exact-structured", "exact-sparse", "osqp", "proxsuite-sparse"),
-            fit_from: int = 64) -> dict[str, Any]:
+def scaling(
+    sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048),
+    repeats: int = 5,
+    backends: tuple[str, ...] = ("exact-structured", "exact-sparse", "osqp", "proxsuite-sparse"),
+    fit_from: int = 64,
+) -> dict[str, Any]:
     """Measurement 4: per-step time against the number of arms (grid graph), fitted exponents.
 
     The backends take the settings of the shipped ``large-teams`` configuration (OSQP and ProxQP
@@ -265,8 +326,10 @@ def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
         problem = load_problem("swarm", [f"arms.count={s}", 'simulation.matrix_format="sparse"'])
         inst = problem.instantiate()
         rng = np.random.default_rng(0)
-        qps = [inst.builder.build(0.001 * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0]
-               for k in range(repeats + 1)]
+        qps = [
+            inst.builder.build(0.001 * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0]
+            for k in range(repeats + 1)
+        ]
         row = {"arms": s, "joints": inst.builder.N, "equalities": 3 * s}
         for name in backends:
             settings = large_team_settings.get(name, {})
@@ -285,7 +348,9 @@ def scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048), repeats: int = 5,
     return {"table": table, "exponents": exponents, "fit_from": fit_from, "failures": failures}
 
 
-def plant_comparison(backend: str = "exact-structured", repeats: int = 3, duration: float | None = None) -> dict[str, Any]:
+def plant_comparison(
+    backend: str = "exact-structured", repeats: int = 3, duration: float | None = None
+) -> dict[str, Any]:
     """Measurement 5: the 8-arm pentagram rollout on the kinematic and the MuJoCo plant (the
     problem's defaults for MuJoCo: RK4, 4 substeps), taking turns, the run with the median wall
     time of each; then the MuJoCo plant alone, stepped on the states and accelerations of its own
@@ -293,8 +358,10 @@ def plant_comparison(backend: str = "exact-structured", repeats: int = 3, durati
     from .plants import make_plant
 
     over = [] if duration is None else [f"time.duration={duration}"]
-    problems = {"kinematic": load_problem("pentagram", over),
-                "mujoco": load_problem("pentagram", over + ['simulation.plant="mujoco"'])}
+    problems = {
+        "kinematic": load_problem("pentagram", over),
+        "mujoco": load_problem("pentagram", over + ['simulation.plant="mujoco"']),
+    }
     walls: dict[str, list[float]] = {name: [] for name in problems}
     for problem in problems.values():  # warm-up: compiled kernels, MuJoCo's first model
         rollout(problem, create_backend(backend), steps=20)
@@ -322,13 +389,22 @@ def plant_comparison(backend: str = "exact-structured", repeats: int = 3, durati
     step_us = mj_s / len(run.t) * 1e6  # mean closed-loop step with the MuJoCo plant
     total = (control + physics) / 1e3
     return {
-        "backend": backend, "arms": len(instance.arms), "steps": len(run.t), "repeats": repeats,
-        "substeps": plant.settings.substeps, "integrator": plant.settings.integrator,
-        "kinematic_wall_s": kin_s, "mujoco_wall_s": mj_s, "mujoco_over_kinematic": mj_s / kin_s,
-        "kinematic_step_mean_us": kin_s / len(run.t) * 1e6, "mujoco_step_mean_us": step_us,
-        "plant_step_median_us": float(np.median(total)), "plant_step_mean_us": float(total.mean()),
+        "backend": backend,
+        "arms": len(instance.arms),
+        "steps": len(run.t),
+        "repeats": repeats,
+        "substeps": plant.settings.substeps,
+        "integrator": plant.settings.integrator,
+        "kinematic_wall_s": kin_s,
+        "mujoco_wall_s": mj_s,
+        "mujoco_over_kinematic": mj_s / kin_s,
+        "kinematic_step_mean_us": kin_s / len(run.t) * 1e6,
+        "mujoco_step_mean_us": step_us,
+        "plant_step_median_us": float(np.median(total)),
+        "plant_step_mean_us": float(total.mean()),
         "computed_torque_median_us": float(np.median(control) / 1e3),
-        "mj_step_median_us": float(np.median(physics) / 1e3), "mj_step_mean_us": float(physics.mean() / 1e3),
+        "mj_step_median_us": float(np.median(physics) / 1e3),
+        "mj_step_mean_us": float(physics.mean() / 1e3),
         "mj_step_per_substep_us": float(np.median(physics) / 1e3 / plant.settings.substeps),
         "plant_share_of_step": float(total.mean()) / step_us,
     }
@@ -362,8 +438,10 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
 def _bounded(quick: bool) -> dict[str, Any]:
     from .limits.bench import bounded_scaling, bounded_solvers
 
-    return {"solvers": bounded_solvers(*((100, 10) if quick else (1000, 100))),
-            "scaling": bounded_scaling(sizes=(8, 64) if quick else (8, 64, 256, 1024), repeats=3 if quick else 5)}
+    return {
+        "solvers": bounded_solvers(*((100, 10) if quick else (1000, 100))),
+        "scaling": bounded_scaling(sizes=(8, 64) if quick else (8, 64, 256, 1024), repeats=3 if quick else 5),
+    }
 
 
 def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -376,32 +454,70 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     at_1024 = next((r.get("exact-structured") for r in table if r["arms"] == 1024), None)
     exponent = results["scaling"]["exponents"].get("exact-structured")
     rows = [
-        ("exact-structured per step, 8-arm pentagram", "<= 10 us", solves["exact-structured"]["ours_median_us"],
-         "us", lambda v: v <= 10.0),
-        ("exact-structured speed-up over numpy.linalg.solve on the KKT", ">= 4", numpy_rows["exact-structured"]["speedup"],
-         "x", lambda v: v >= 4.0),
-        ("full 20 s pentagram rollout, exact backend, recording included", "<= 0.5 s", rollout_exact["wall_s"], "s",
-         lambda v: v <= 0.5),
-        ("exact-structured per step at 1024 arms", "<= 1 ms", None if at_1024 is None else at_1024 / 1e3, "ms",
-         lambda v: v <= 1.0),
-        (f"exact-structured growth exponent from {results['scaling']['fit_from']} arms", "<= 1.1", exponent, "",
-         lambda v: v <= 1.1),
+        (
+            "exact-structured per step, 8-arm pentagram",
+            "<= 10 us",
+            solves["exact-structured"]["ours_median_us"],
+            "us",
+            lambda v: v <= 10.0,
+        ),
+        (
+            "exact-structured speed-up over numpy.linalg.solve on the KKT",
+            ">= 4",
+            numpy_rows["exact-structured"]["speedup"],
+            "x",
+            lambda v: v >= 4.0,
+        ),
+        (
+            "full 20 s pentagram rollout, exact backend, recording included",
+            "<= 0.5 s",
+            rollout_exact["wall_s"],
+            "s",
+            lambda v: v <= 0.5,
+        ),
+        (
+            "exact-structured per step at 1024 arms",
+            "<= 1 ms",
+            None if at_1024 is None else at_1024 / 1e3,
+            "ms",
+            lambda v: v <= 1.0,
+        ),
+        (
+            f"exact-structured growth exponent from {results['scaling']['fit_from']} arms",
+            "<= 1.1",
+            exponent,
+            "",
+            lambda v: v <= 1.1,
+        ),
     ]
     for name, row in solves.items():
         if name.split(" ")[0] in DYNAMIC:
             rows.append((f"{name} per step against exact", "<= 1.5x", row["vs_exact"], "x", lambda v: v <= 1.5))
     for name, row in solves.items():
         if row.get("ratio") is not None and np.isfinite(row["ratio"]):
-            rows.append((f"{name} against qpsolvers.solve_problem ({row['qpsolvers']})", "<= 1.0", row["ratio"], "x",
-                         lambda v: v <= 1.0))
+            rows.append(
+                (
+                    f"{name} against qpsolvers.solve_problem ({row['qpsolvers']})",
+                    "<= 1.0",
+                    row["ratio"],
+                    "x",
+                    lambda v: v <= 1.0,
+                )
+            )
     out = []
     for what, target, value, unit, check in rows:
         if value is None:
             measured = "not measured"
         else:  # ratios near their bound need the third decimal
             measured = f"{value:.3f} x" if unit == "x" else f"{value:.3g} {unit}".strip()
-        out.append({"target": what, "wanted": target, "measured": measured,
-                    "met": "–" if value is None else ("yes" if check(value) else "no")})
+        out.append(
+            {
+                "target": what,
+                "wanted": target,
+                "measured": measured,
+                "met": "–" if value is None else ("yes" if check(value) else "no"),
+            }
+        )
     return out
 
 
@@ -414,7 +530,8 @@ def render_bench(results: dict[str, Any]) -> str:
     sc = results["scaling"]
     ratios = pd.DataFrame(results["solver_ratios"])
     lines = [
-        "# qpbench bench", "",
+        "# qpbench bench",
+        "",
         f"Machine: {m['cpu']}, {m['cpu_count']} cores, {m['memory_gib']} GiB; Python {m['python']}; one thread for "
         f"BLAS and every solver; timer overhead {results['timer_overhead_ns']:.0f} ns per reading. Medians and "
         "95th percentiles in microseconds over warmed-up repeats; ratios against baselines timed in the same process, "
@@ -433,8 +550,20 @@ def render_bench(results: dict[str, Any]) -> str:
         "dynamic solvers: the four-instant formula with second-order differences); the `(defaults)` rows are "
         "the dynamic solvers with their defaults (Euler, first-order differences: the paper's model).",
         "",
-        markdown_table(ratios, ["solver", "ours_median_us", "ours_p95_us", "ours_with_conversion_median_us",
-                                "qpsolvers", "qpsolvers_median_us", "ratio", "vs_exact", "vs_exact_structured"]),
+        markdown_table(
+            ratios,
+            [
+                "solver",
+                "ours_median_us",
+                "ours_p95_us",
+                "ours_with_conversion_median_us",
+                "qpsolvers",
+                "qpsolvers_median_us",
+                "ratio",
+                "vs_exact",
+                "vs_exact_structured",
+            ],
+        ),
         "",
         "## 2. Exact backends against numpy.linalg.solve on the assembled KKT matrix",
         "",
@@ -444,16 +573,28 @@ def render_bench(results: dict[str, Any]) -> str:
         "",
         f"The run with the median wall time of {results['rollout'][0].get('repeats', 1)}, the backends taking turns.",
         "",
-        markdown_table(pd.DataFrame(results["rollout"]), ["solver", "steps", "wall_s", "kinematics_s", "assembly_s",
-                                                          "solving_s", "loop_and_recording_s", "per_step_us"]),
+        markdown_table(
+            pd.DataFrame(results["rollout"]),
+            [
+                "solver",
+                "steps",
+                "wall_s",
+                "kinematics_s",
+                "assembly_s",
+                "solving_s",
+                "loop_and_recording_s",
+                "per_step_us",
+            ],
+        ),
         "",
         "Kinematics of one step (positions, Jacobians, drifts of every arm): the team evaluation the builder "
         "uses (`appendModel`, a few arms per pinocchio model, one compiled loop for the algebra) against a loop over each arm's "
         "own model, alternating on the same states (swarm family, grid).",
         "",
-        markdown_table(pd.DataFrame(results["kinematics"]), ["arms", "team_median_us", "team_p95_us",
-                                                             "per_arm_loop_median_us", "per_arm_loop_p95_us",
-                                                             "speedup"]),
+        markdown_table(
+            pd.DataFrame(results["kinematics"]),
+            ["arms", "team_median_us", "team_p95_us", "per_arm_loop_median_us", "per_arm_loop_p95_us", "speedup"],
+        ),
         "",
         "## 4. Per-step time against the number of arms (grid graph)",
         "",
@@ -486,12 +627,29 @@ def render_bench(results: dict[str, Any]) -> str:
             f"{pl['substeps']} substeps per control period) stepped alone on its rollout's own states, per step: the "
             "computed torque (pinocchio RNEA, one call per arm) and MuJoCo's `mj_step`.",
             "",
-            markdown_table(pd.DataFrame([pl]), ["kinematic_wall_s", "mujoco_wall_s", "mujoco_over_kinematic",
-                                                "kinematic_step_mean_us", "mujoco_step_mean_us"]),
+            markdown_table(
+                pd.DataFrame([pl]),
+                [
+                    "kinematic_wall_s",
+                    "mujoco_wall_s",
+                    "mujoco_over_kinematic",
+                    "kinematic_step_mean_us",
+                    "mujoco_step_mean_us",
+                ],
+            ),
             "",
-            markdown_table(pd.DataFrame([pl]), ["plant_step_median_us", "plant_step_mean_us",
-                                                "computed_torque_median_us", "mj_step_median_us", "mj_step_mean_us",
-                                                "mj_step_per_substep_us", "plant_share_of_step"]),
+            markdown_table(
+                pd.DataFrame([pl]),
+                [
+                    "plant_step_median_us",
+                    "plant_step_mean_us",
+                    "computed_torque_median_us",
+                    "mj_step_median_us",
+                    "mj_step_mean_us",
+                    "mj_step_per_substep_us",
+                    "plant_share_of_step",
+                ],
+            ),
             "",
             "`plant_share_of_step`: the plant's mean step over the mean closed-loop step with it (wall time / steps). "
             "What bounds it: MuJoCo's integration, linear in the substeps (RK4 evaluates the dynamics four times per "

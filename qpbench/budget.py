@@ -56,12 +56,13 @@ class TimeBudget:
         return {"step_s": self.step, "run_s": self.run}
 
     def step_message(self, seconds: float) -> str:
-        return (f"the solve took {seconds:.3g} s, over the per-step time budget of {self.step:g} s "
-                "(--step-budget)")
+        return f"the solve took {seconds:.3g} s, over the per-step time budget of {self.step:g} s (--step-budget)"
 
     def run_message(self, step: int) -> str:
-        return (f"the run passed its time budget of {self.run:g} s (--run-budget) at step {step}; "
-                "the remaining steps were not run")
+        return (
+            f"the run passed its time budget of {self.run:g} s (--run-budget) at step {step}; "
+            "the remaining steps were not run"
+        )
 
 
 class Watchdog:
@@ -87,7 +88,7 @@ class Watchdog:
         self._previous = None
         self._main = threading.main_thread().ident
 
-    def __enter__(self) -> "Watchdog":
+    def __enter__(self) -> Watchdog:
         self.run_start = time.perf_counter()
         self.run_deadline = math.inf if self.budget.run is None else self.run_start + self.budget.run
         active = self.budget.step is not None or self.budget.run is not None

@@ -12,26 +12,41 @@ from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from .backends import available_backends
+from .budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET, TimeBudget
 from .errors import QPBenchError
 from .export import export_sequence
-from .budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET, TimeBudget
 from .harness import Guard, closed_loop, open_loop, timer_overhead_ns
 from .problem import Problem, builtin_problem_names, load_problem
 from .report import render, write_run
 from .resources import check_run_memory
 from .solver_config import resolve_solvers, shipped_configs
 
-SUMMARY_PRINT = ["solver", "status", "tracking_error_max", "tracking_error_final", "joint_drift_max",
-                 "solve_time_median_us", "solve_time_p95_us"]
-OPEN_PRINT = ["solver", "success_rate", "primal_error_rel_median", "solve_time_median_us", "iterations_mean",
-              "rank_accuracy", "rank_runtime"]
+SUMMARY_PRINT = [
+    "solver",
+    "status",
+    "tracking_error_max",
+    "tracking_error_final",
+    "joint_drift_max",
+    "solve_time_median_us",
+    "solve_time_p95_us",
+]
+OPEN_PRINT = [
+    "solver",
+    "success_rate",
+    "primal_error_rel_median",
+    "solve_time_median_us",
+    "iterations_mean",
+    "rank_accuracy",
+    "rank_runtime",
+]
 MODES = ("closed-loop", "open-loop", "both")
 INTERRUPTED = "interrupted"
 
 
 def _bar(total: int, label: str, enabled: bool):
-    return tqdm(total=total, desc=label, unit="step", file=sys.stderr, disable=not enabled, mininterval=0.5,
-                leave=False)
+    return tqdm(
+        total=total, desc=label, unit="step", file=sys.stderr, disable=not enabled, mininterval=0.5, leave=False
+    )
 
 
 def _load(args) -> Problem:
@@ -81,8 +96,11 @@ def _cache_dir(args) -> Path | None:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
-        print(f"qpbench: warning: the cache {cache} is not writable ({exc.strerror or exc}); running without it "
-              "(--cache DIR to choose another, --no-cache to silence this)", file=sys.stderr)
+        print(
+            f"qpbench: warning: the cache {cache} is not writable ({exc.strerror or exc}); running without it "
+            "(--cache DIR to choose another, --no-cache to silence this)",
+            file=sys.stderr,
+        )
         return None
     return cache
 
@@ -97,20 +115,27 @@ def cmd_run(args) -> int:
     problem = _load(args)
     entries = resolve_solvers(args.solvers, problem.name)  # unknown names fail before any work
     guard = _guard(args)
-    check_run_memory(problem, len(entries), args.record_every, args.mode != "open-loop", args.mode != "closed-loop",
-                     args.steps)  # refuses, with the way out, a run that would not fit in memory
+    check_run_memory(
+        problem, len(entries), args.record_every, args.mode != "open-loop", args.mode != "closed-loop", args.steps
+    )  # refuses, with the way out, a run that would not fit in memory
     out = Path(args.out) if args.out else Path("reports") / problem.name
     output = OutputDirectory(out, "run", problem.hash, force=args.force)  # checked before any work
     cache = _cache_dir(args) if args.mode in ("open-loop", "both") else None
     # What determines the finished results a resumed run may reuse (time budgets and isolation
     # do not change a result that finished).
-    key = {"problem": problem.hash, "entries": [(e.label, e.backend, e.settings) for e in entries],
-           "steps": args.steps, "threads": args.threads}
+    key = {
+        "problem": problem.hash,
+        "entries": [(e.label, e.backend, e.settings) for e in entries],
+        "steps": args.steps,
+        "threads": args.threads,
+    }
     checkpoints = Checkpoints(out, key)
     resumed = checkpoints.count()
     if resumed:
-        print(f"qpbench: resuming: {resumed} finished rollout(s) or replay(s) kept from an interrupted run",
-              file=sys.stderr)
+        print(
+            f"qpbench: resuming: {resumed} finished rollout(s) or replay(s) kept from an interrupted run",
+            file=sys.stderr,
+        )
     show = not args.quiet
     rollouts, open_runs, theory, notes = [], [], None, []
     interrupted = False
@@ -133,28 +158,48 @@ def cmd_run(args) -> int:
                 theory = _theory(problem, entries, rollouts, instance)
             if args.mode in ("open-loop", "both"):
                 if show:
-                    print(f"open loop: replaying the reference sequence of {problem.name} through {len(entries)} "
-                          "solver(s)", file=sys.stderr)
+                    print(
+                        f"open loop: replaying the reference sequence of {problem.name} through {len(entries)} "
+                        "solver(s)",
+                        file=sys.stderr,
+                    )
                 try:
-                    open_runs = open_loop(problem, entries, steps=args.steps, cache_dir=cache, guard=guard,
-                                          checkpoints=checkpoints)
+                    open_runs = open_loop(
+                        problem, entries, steps=args.steps, cache_dir=cache, guard=guard, checkpoints=checkpoints
+                    )
                 except NoReferenceError as exc:
                     notes.append(f"no open loop: {exc}")
                     print(f"qpbench: {exc}", file=sys.stderr)
         except KeyboardInterrupt:
             interrupted = True
             rollouts, open_runs = _finished(problem, entries, args.mode, checkpoints, failed_rollout)
-            notes.append("interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
-                         "again to resume from the finished ones")
+            notes.append(
+                "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
+                "again to resume from the finished ones"
+            )
     solvers = {}
     for entry in entries:
         backend = entry.create()
-        solvers[entry.label] = {"backend": entry.backend, "version": backend.version(),
-                                "settings": backend.settings, "threads": args.threads}
+        solvers[entry.label] = {
+            "backend": entry.backend,
+            "version": backend.version(),
+            "settings": backend.settings,
+            "threads": args.threads,
+        }
     try:
-        summary = write_run(output.staging, problem, rollouts, solvers, args.threads, args.record_every, open_runs,
-                            theory, overhead, run_id=output.run_id,
-                            extra={"guard": guard.spec(), "notes": notes, "resumed": resumed})
+        summary = write_run(
+            output.staging,
+            problem,
+            rollouts,
+            solvers,
+            args.threads,
+            args.record_every,
+            open_runs,
+            theory,
+            overhead,
+            run_id=output.run_id,
+            extra={"guard": guard.spec(), "notes": notes, "resumed": resumed},
+        )
         output.commit()
     except BaseException:
         output.discard()
@@ -199,8 +244,9 @@ def _finished(problem, entries, mode, checkpoints, failed_rollout):
         for entry in entries:
             run = checkpoints.load(f"closed-loop/{entry.label}")
             if run is None:
-                run = failed_rollout(problem, entry.create(), "interrupted before it finished (Ctrl-C)",
-                                     status=INTERRUPTED)
+                run = failed_rollout(
+                    problem, entry.create(), "interrupted before it finished (Ctrl-C)", status=INTERRUPTED
+                )
             rollouts.append(run)
     if mode in ("open-loop", "both"):
         for entry in entries:
@@ -220,19 +266,30 @@ def cmd_export(args) -> int:
     bar = _bar(total + 1, f"export {problem.name}", not args.quiet)
     try:
         with threadpool_limits(limits=args.threads):
-            manifest = export_sequence(problem, output.staging, steps=args.steps, on_step=lambda k: bar.update(1),
-                                       qp_format=args.qp_format, run_id=output.run_id)
+            manifest = export_sequence(
+                problem,
+                output.staging,
+                steps=args.steps,
+                on_step=lambda k: bar.update(1),
+                qp_format=args.qp_format,
+                run_id=output.run_id,
+            )
         output.commit()
     except BaseException:
         output.discard()
         raise
     finally:
         bar.close()
-    print(f"wrote {manifest['steps']} QPs ({manifest['variables']} variables, {manifest['equalities']} "
-          f"equalities) and manifest.json to {args.out}")
+    print(
+        f"wrote {manifest['steps']} QPs ({manifest['variables']} variables, {manifest['equalities']} "
+        f"equalities) and manifest.json to {args.out}"
+    )
     if manifest["status"] != "solved":
-        print(f"qpbench: the exact backend stopped: {manifest['status']} at step {manifest['failed_step']}: "
-              f"{manifest['reason']}", file=sys.stderr)
+        print(
+            f"qpbench: the exact backend stopped: {manifest['status']} at step {manifest['failed_step']}: "
+            f"{manifest['reason']}",
+            file=sys.stderr,
+        )
         return 3
     return 0
 
@@ -267,26 +324,48 @@ def cmd_robustness(args) -> int:
     bar = tqdm(total=total, desc=f"robustness {problem.name}", unit="run", file=sys.stderr, disable=args.quiet)
     try:
         with threadpool_limits(limits=args.threads):
-            table, theory = sweep_noise(problem, entries, models, channels, amplitudes, progress=lambda: bar.update(1),
-                                        budget=guard.budget)
+            table, theory = sweep_noise(
+                problem, entries, models, channels, amplitudes, progress=lambda: bar.update(1), budget=guard.budget
+            )
         bar.close()
-        solvers = {e.label: {"backend": e.backend, "settings": e.create().settings, "version": e.create().version(),
-                             "threads": args.threads} for e in entries}
-        write_robustness(output.staging, problem, table, theory, solvers, args.threads, run_id=output.run_id,
-                         extra={"guard": guard.spec()})
+        solvers = {
+            e.label: {
+                "backend": e.backend,
+                "settings": e.create().settings,
+                "version": e.create().version(),
+                "threads": args.threads,
+            }
+            for e in entries
+        }
+        write_robustness(
+            output.staging,
+            problem,
+            table,
+            theory,
+            solvers,
+            args.threads,
+            run_id=output.run_id,
+            extra={"guard": guard.spec()},
+        )
         output.commit()
     except BaseException:
         output.discard()
         raise
-    print(table[["solver", "model", "channel", "amplitude", "status", "tracking_error_max"]].to_string(
-        index=False, float_format=lambda v: f"{v:.3g}"))
+    print(
+        table[["solver", "model", "channel", "amplitude", "status", "tracking_error_max"]].to_string(
+            index=False, float_format=lambda v: f"{v:.3g}"
+        )
+    )
     if len(theory):
         print(theory.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
     print(f"wrote {out}/report.md, robustness.csv and figures/")
     failed = table[table["status"].isin(["failed", "diverged"])]
     for _, row in failed.iterrows():
-        print(f"qpbench: {row['solver']} ({row['model']} noise of amplitude {row['amplitude']:g} on the "
-              f"{row['channel']} channel): {row['status']}: {row['reason']}", file=sys.stderr)
+        print(
+            f"qpbench: {row['solver']} ({row['model']} noise of amplitude {row['amplitude']:g} on the "
+            f"{row['channel']} channel): {row['status']}: {row['reason']}",
+            file=sys.stderr,
+        )
     return 3 if len(failed) else 0
 
 
@@ -310,13 +389,24 @@ def cmd_sweep(args) -> int:
         sweep = load_sweep(args.sweep)
         out = Path(args.out) if args.out else Path("reports") / f"sweep-{sweep.name}"
         todo = pending_cells(sweep, out)
-        print(f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.cells) - len(todo)} already done, "
-              f"{len(todo)} to run ({args.executor})", file=sys.stderr)
+        print(
+            f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.cells) - len(todo)} already done, "
+            f"{len(todo)} to run ({args.executor})",
+            file=sys.stderr,
+        )
         bar = tqdm(total=len(todo), desc=f"sweep {sweep.name}", unit="cell", file=sys.stderr, disable=args.quiet)
         interrupted = False
         try:
-            results = run_sweep(sweep, out, args.executor, args.workers, args.scheduler,
-                                on_cell=lambda c: bar.update(1), cells=todo, connect_timeout=args.connect_timeout)
+            results = run_sweep(
+                sweep,
+                out,
+                args.executor,
+                args.workers,
+                args.scheduler,
+                on_cell=lambda c: bar.update(1),
+                cells=todo,
+                connect_timeout=args.connect_timeout,
+            )
         except SweepInterrupted as exc:
             results, interrupted = exc.results, True
         finally:
@@ -329,8 +419,11 @@ def cmd_sweep(args) -> int:
     counts = count(results)
     print(f"wrote {out}/results.csv ({len(results)} rows; {counts.describe()}) and report.md")
     if interrupted:
-        print(f"qpbench: sweep interrupted: {counts.done + counts.failed_cells} finished cell(s) kept, "
-              f"{counts.interrupted} marked interrupted; run the same command again to finish", file=sys.stderr)
+        print(
+            f"qpbench: sweep interrupted: {counts.done + counts.failed_cells} finished cell(s) kept, "
+            f"{counts.interrupted} marked interrupted; run the same command again to finish",
+            file=sys.stderr,
+        )
         return 128 + received[0]
     return 0 if counts.ok else 3
 
@@ -385,13 +478,26 @@ def cmd_list(args) -> int:
 
 def guard_options(p: argparse.ArgumentParser) -> None:
     """``--isolate``, ``--step-budget``, ``--run-budget``."""
-    p.add_argument("--isolate", action="store_true",
-                   help="run each backend in its own worker process, so that a crash or hang in native code "
-                        "becomes a failed run with its reason")
-    p.add_argument("--step-budget", type=float, default=DEFAULT_STEP_BUDGET, metavar="SECONDS",
-                   help=f"longest one solve may take (default {DEFAULT_STEP_BUDGET:g} s; recorded)")
-    p.add_argument("--run-budget", type=float, default=DEFAULT_RUN_BUDGET, metavar="SECONDS",
-                   help=f"longest one backend's rollout or replay may take (default {DEFAULT_RUN_BUDGET:g} s; recorded)")
+    p.add_argument(
+        "--isolate",
+        action="store_true",
+        help="run each backend in its own worker process, so that a crash or hang in native code "
+        "becomes a failed run with its reason",
+    )
+    p.add_argument(
+        "--step-budget",
+        type=float,
+        default=DEFAULT_STEP_BUDGET,
+        metavar="SECONDS",
+        help=f"longest one solve may take (default {DEFAULT_STEP_BUDGET:g} s; recorded)",
+    )
+    p.add_argument(
+        "--run-budget",
+        type=float,
+        default=DEFAULT_RUN_BUDGET,
+        metavar="SECONDS",
+        help=f"longest one backend's rollout or replay may take (default {DEFAULT_RUN_BUDGET:g} s; recorded)",
+    )
 
 
 def _count(minimum: int, what: str):
@@ -416,53 +522,89 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(p):
         p.add_argument("problem", help="a built-in problem name or a problem file (.toml)")
-        p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                       help="override a problem field, e.g. --set arms.count=16 (repeatable)")
-        p.add_argument("--threads", type=_count(1, "a positive integer"), default=1,
-                       help="solver and BLAS threads (default 1; recorded)")
+        p.add_argument(
+            "--set",
+            action="append",
+            metavar="KEY=VALUE",
+            help="override a problem field, e.g. --set arms.count=16 (repeatable)",
+        )
+        p.add_argument(
+            "--threads",
+            type=_count(1, "a positive integer"),
+            default=1,
+            help="solver and BLAS threads (default 1; recorded)",
+        )
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    solvers_help = ("a solver configuration (file or shipped name: default, high-accuracy, low-accuracy, paper) or "
-                    "comma-separated backend names")
-    run = sub.add_parser("run", help="compare solvers on a problem (closed loop and open-loop replay) and write a report")
+    solvers_help = (
+        "a solver configuration (file or shipped name: default, high-accuracy, low-accuracy, paper) or "
+        "comma-separated backend names"
+    )
+    run = sub.add_parser(
+        "run", help="compare solvers on a problem (closed loop and open-loop replay) and write a report"
+    )
     common(run)
     run.add_argument("--solvers", default="exact", help=solvers_help + " (default: exact)")
     run.add_argument("--mode", choices=MODES, default="both", help="closed-loop, open-loop or both (default)")
     run.add_argument("--out", help="output directory (default: reports/<problem>/)")
-    run.add_argument("--record-every", type=int, default=1, metavar="N",
-                     help="keep every N-th step in the .parquet records (default 1: all; summaries use all)")
-    run.add_argument("--steps", type=_count(0, "a non-negative integer"), metavar="K",
-                     help="open loop: replay steps 0..K of the reference sequence only")
-    run.add_argument("--cache", default=None,
-                     help="cache directory of the open loop's reference sequences, keyed by the problem's hash "
-                          "(default: $QPBENCH_CACHE or ~/.cache/qpbench)")
+    run.add_argument(
+        "--record-every",
+        type=int,
+        default=1,
+        metavar="N",
+        help="keep every N-th step in the .parquet records (default 1: all; summaries use all)",
+    )
+    run.add_argument(
+        "--steps",
+        type=_count(0, "a non-negative integer"),
+        metavar="K",
+        help="open loop: replay steps 0..K of the reference sequence only",
+    )
+    run.add_argument(
+        "--cache",
+        default=None,
+        help="cache directory of the open loop's reference sequences, keyed by the problem's hash "
+        "(default: $QPBENCH_CACHE or ~/.cache/qpbench)",
+    )
     run.add_argument("--no-cache", action="store_true", help="rebuild the reference sequence, read and write no cache")
-    run.add_argument("--force", action="store_true",
-                     help="replace --out even when it holds another problem's output or files qpbench did not write")
+    run.add_argument(
+        "--force",
+        action="store_true",
+        help="replace --out even when it holds another problem's output or files qpbench did not write",
+    )
     guard_options(run)
     run.set_defaults(func=cmd_run)
 
     export = sub.add_parser("export", help="write the QP sequence of a closed-loop run (exact solution)")
     common(export)
     export.add_argument("--out", required=True, help="output directory")
-    export.add_argument("--steps", type=_count(0, "a non-negative integer"), metavar="K",
-                        help="export steps 0..K only")
-    export.add_argument("--force", action="store_true",
-                        help="replace --out even when it holds another problem's export or other files")
-    export.add_argument("--qp-format", choices=["auto", "dense", "sparse"], default="auto",
-                        help="QP files: dense (qpsolvers' Problem.save), sparse (CSC arrays), or auto "
-                             "(sparse for sparse snapshots; default)")
+    export.add_argument("--steps", type=_count(0, "a non-negative integer"), metavar="K", help="export steps 0..K only")
+    export.add_argument(
+        "--force", action="store_true", help="replace --out even when it holds another problem's export or other files"
+    )
+    export.add_argument(
+        "--qp-format",
+        choices=["auto", "dense", "sparse"],
+        default="auto",
+        help="QP files: dense (qpsolvers' Problem.save), sparse (CSC arrays), or auto "
+        "(sparse for sparse snapshots; default)",
+    )
     export.set_defaults(func=cmd_export)
 
     rob = sub.add_parser("robustness", help="task metrics against noise amplitude, per model and channel")
     common(rob)
     rob.add_argument("--solvers", default="paper", help=solvers_help + " (default: paper)")
     rob.add_argument("--models", default="constant,linear", help="noise models (constant, linear, uniform, gaussian)")
-    rob.add_argument("--channels", default="dynamics,acceleration", help="dynamics, acceleration, measurement; actuator, sensor (mujoco plant)")
+    rob.add_argument(
+        "--channels",
+        default="dynamics,acceleration",
+        help="dynamics, acceleration, measurement; actuator, sensor (mujoco plant)",
+    )
     rob.add_argument("--amplitudes", default="0.1,1,10", help="comma-separated amplitudes")
     rob.add_argument("--out", help="output directory (default: reports/<problem>-robustness/)")
-    rob.add_argument("--force", action="store_true",
-                     help="replace --out even when it holds another problem's output or other files")
+    rob.add_argument(
+        "--force", action="store_true", help="replace --out even when it holds another problem's output or other files"
+    )
     guard_options(rob)
     rob.set_defaults(func=cmd_robustness)
 
@@ -472,8 +614,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
     sw.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT (implies dask)")
-    sw.add_argument("--connect-timeout", type=float, default=10.0, metavar="SECONDS",
-                    help="seconds to wait for the --scheduler (default 10)")
+    sw.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="seconds to wait for the --scheduler (default 10)",
+    )
     sw.add_argument("--quiet", action="store_true")
     sw.set_defaults(func=cmd_sweep)
 

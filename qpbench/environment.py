@@ -10,8 +10,20 @@ from typing import Any
 
 #: Distributions whose versions every ``run.json`` records (when installed).
 RECORDED_PACKAGES = (
-    "qpbench", "numpy", "scipy", "numba", "llvmlite", "pin", "qpsolvers", "osqp", "clarabel", "proxsuite",
-    "pandas", "pyarrow", "matplotlib", "threadpoolctl",
+    "qpbench",
+    "numpy",
+    "scipy",
+    "numba",
+    "llvmlite",
+    "pin",
+    "qpsolvers",
+    "osqp",
+    "clarabel",
+    "proxsuite",
+    "pandas",
+    "pyarrow",
+    "matplotlib",
+    "threadpoolctl",
 )
 
 
@@ -58,6 +70,5 @@ def blas_threads() -> list[dict[str, Any]]:
     from threadpoolctl import threadpool_info
 
     return [
-        {k: info.get(k) for k in ("internal_api", "num_threads", "version", "filepath")}
-        for info in threadpool_info()
+        {k: info.get(k) for k in ("internal_api", "num_threads", "version", "filepath")} for info in threadpool_info()
     ]

@@ -34,14 +34,14 @@ import qpsolvers
 import scipy.sparse as sp
 
 from . import __version__
-from .errors import RecordFileError
 from .atomic import write_text, write_with
 from .backends import create_backend
-from .replay import reference_backend
+from .errors import RecordFileError
+from .limits.reference import StepReference, step_arrays
 from .problem import Problem, problem_from_dict
 from .qp import QPSnapshot
+from .replay import reference_backend
 from .simulate import rollout
-from .limits.reference import StepReference, step_arrays
 
 MANIFEST = "manifest.json"
 STATES = "states.npz"
@@ -66,8 +66,14 @@ def save_qp_sparse(qp: QPSnapshot, handle, extra: dict[str, np.ndarray] | None =
         if M is None:
             continue
         csc = sp.csc_matrix(M)
-        arrays.update({f"{name}_data": csc.data, f"{name}_indices": csc.indices, f"{name}_indptr": csc.indptr,
-                       f"{name}_shape": np.array(csc.shape, dtype=np.int64)})
+        arrays.update(
+            {
+                f"{name}_data": csc.data,
+                f"{name}_indices": csc.indices,
+                f"{name}_indptr": csc.indptr,
+                f"{name}_shape": np.array(csc.shape, dtype=np.int64),
+            }
+        )
     for name in ("q", "b", "h", "lb", "ub"):
         value = getattr(qp, name)
         if value is not None:
@@ -97,12 +103,19 @@ def load_qp_file(path: str | Path) -> qpsolvers.Problem:
         def vector(name):
             return data[name].copy() if name in data.files else None
 
-        return qpsolvers.Problem(matrix("P"), vector("q"), matrix("G"), vector("h"), matrix("A"), vector("b"),
-                                 vector("lb"), vector("ub"))
+        return qpsolvers.Problem(
+            matrix("P"), vector("q"), matrix("G"), vector("h"), matrix("A"), vector("b"), vector("lb"), vector("ub")
+        )
 
 
-def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = None,
-                    on_step=None, qp_format: str = "auto", run_id: str | None = None) -> dict[str, Any]:
+def export_sequence(
+    problem: Problem,
+    out_dir: str | Path,
+    steps: int | None = None,
+    on_step=None,
+    qp_format: str = "auto",
+    run_id: str | None = None,
+) -> dict[str, Any]:
     """Run ``problem`` in closed loop with the exact solution and write every QP it solves (the
     ``exact`` backend, or ``exact-structured`` for sparse snapshots, which ``exact`` would
     densify).
@@ -130,6 +143,7 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
             chosen.append(("sparse" if qp.is_sparse else "dense") if qp_format == "auto" else qp_format)
         solution = step_arrays(reference.solve(qp))  # the step's reference: primal, duals, active set
         if chosen[0] == "sparse":
+
             def writer(tmp: Path) -> None:
                 with open(tmp, "wb") as handle:
                     save_qp_sparse(qp, handle, solution)
@@ -138,9 +152,18 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
 
             def writer(tmp: Path) -> None:
                 with open(tmp, "wb") as handle:  # the keys of qpsolvers.Problem.save, and the reference
-                    np.savez(handle, P=exported.P, q=exported.q, G=np.array(exported.G), h=np.array(exported.h),
-                             A=np.array(exported.A), b=np.array(exported.b), lb=np.array(exported.lb),
-                             ub=np.array(exported.ub), **solution)
+                    np.savez(
+                        handle,
+                        P=exported.P,
+                        q=exported.q,
+                        G=np.array(exported.G),
+                        h=np.array(exported.h),
+                        A=np.array(exported.A),
+                        b=np.array(exported.b),
+                        lb=np.array(exported.lb),
+                        ub=np.array(exported.ub),
+                        **solution,
+                    )
 
         write_with(out_dir / step_file(qp.step), writer)
         states["step"].append(qp.step)
@@ -149,13 +172,24 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
         states["qd"].append(qp.qd_state.copy())
 
     instance = problem.instantiate()
-    result = rollout(problem, create_backend(reference_backend(instance.builder)), instance=instance, steps=steps,
-                     on_qp=save, on_step=on_step)
+    result = rollout(
+        problem,
+        create_backend(reference_backend(instance.builder)),
+        instance=instance,
+        steps=steps,
+        on_qp=save,
+        on_step=on_step,
+    )
 
     def write_states(tmp: Path) -> None:
         with open(tmp, "wb") as handle:
-            np.savez(handle, step=np.array(states["step"], dtype=np.int64), t=np.array(states["t"]),
-                     q=np.array(states["q"]), qd=np.array(states["qd"]))
+            np.savez(
+                handle,
+                step=np.array(states["step"], dtype=np.int64),
+                t=np.array(states["t"]),
+                q=np.array(states["q"]),
+                qd=np.array(states["qd"]),
+            )
 
     write_with(out_dir / STATES, write_states)
     manifest = {
@@ -164,8 +198,11 @@ def export_sequence(problem: Problem, out_dir: str | Path, steps: int | None = N
         "run_id": run_id,
         "problem_name": problem.name,
         "qpbench": __version__,
-        "qp_file_format": (f"sparse: {SPARSE_FORMAT} (CSC arrays, numpy .npz)" if chosen and chosen[0] == "sparse"
-                           else "dense: qpsolvers.Problem.save (numpy .npz)"),
+        "qp_file_format": (
+            f"sparse: {SPARSE_FORMAT} (CSC arrays, numpy .npz)"
+            if chosen and chosen[0] == "sparse"
+            else "dense: qpsolvers.Problem.save (numpy .npz)"
+        ),
         "problem": problem.resolved,
         "problem_hash": problem.hash,
         "seed": problem.seed,
@@ -192,13 +229,15 @@ def load_manifest(export_dir: str | Path) -> dict[str, Any]:
     try:
         manifest = json.loads(path.read_text())
     except FileNotFoundError:
-        raise RecordFileError(f"{path}: no manifest here; is {export_dir} a directory written by qpbench "
-                              "export?") from None
+        raise RecordFileError(
+            f"{path}: no manifest here; is {export_dir} a directory written by qpbench export?"
+        ) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RecordFileError(f"{path}: cannot be read as JSON ({exc}); export the sequence again") from None
     if not isinstance(manifest, dict) or not {"problem", "steps"} <= set(manifest):
-        raise RecordFileError(f"{path}: is not a qpbench export manifest (no 'problem' and 'steps'); export the "
-                              "sequence again")
+        raise RecordFileError(
+            f"{path}: is not a qpbench export manifest (no 'problem' and 'steps'); export the sequence again"
+        )
     return manifest
 
 
@@ -219,15 +258,16 @@ def load_step(export_dir: str | Path, k: int) -> qpsolvers.Problem:
     export_dir = Path(export_dir)
     path = export_dir / step_file(k)
     if not path.is_file():
-        raise RecordFileError(f"{path}: no such step file; the export {export_dir} holds "
-                              f"{_exported_range(export_dir)}")
+        raise RecordFileError(f"{path}: no such step file; the export {export_dir} holds {_exported_range(export_dir)}")
     try:
         return load_qp_file(path)
     except RecordFileError:
         raise
     except Exception as exc:  # a truncated or foreign file: zipfile, numpy and qpsolvers errors
-        raise RecordFileError(f"{path}: unreadable QP file ({type(exc).__name__}: {exc}); export the sequence "
-                              "again, or rebuild this step from the manifest (qpbench.export.rebuild_step)") from None
+        raise RecordFileError(
+            f"{path}: unreadable QP file ({type(exc).__name__}: {exc}); export the sequence "
+            "again, or rebuild this step from the manifest (qpbench.export.rebuild_step)"
+        ) from None
 
 
 def load_reference(export_dir: str | Path, k: int) -> dict[str, np.ndarray]:
@@ -260,8 +300,7 @@ def rebuild_step(export_dir: str | Path, k: int) -> QPSnapshot:
     states = load_states(export_dir)
     rows = np.flatnonzero(states["step"] == k)
     if not rows.size:
-        held = (f"steps {int(states['step'].min())}..{int(states['step'].max())}" if states["step"].size
-                else "no steps")
+        held = f"steps {int(states['step'].min())}..{int(states['step'].max())}" if states["step"].size else "no steps"
         raise RecordFileError(f"{export_dir}: step {k} is not in this export, which holds {held}")
     row = int(rows[0])
     builder = problem.instantiate().builder

@@ -79,8 +79,9 @@ def point_to_point_figure(rollout: Rollout, target: Path) -> None:
     ax.set_zlabel("z (m)")
     ax.set_title("(a) translated end-effector paths A_i", fontsize=10)
     ax.legend(loc="upper left", fontsize=8)
-    _per_arm_panel(fig.add_subplot(1, 3, 2), rollout, rollout.tracking_error, "distance (m)",
-                   "(b) distance to the preset point")
+    _per_arm_panel(
+        fig.add_subplot(1, 3, 2), rollout, rollout.tracking_error, "distance (m)", "(b) distance to the preset point"
+    )
     fig.axes[-1].legend(fontsize=7, ncol=2)
     _joint_panel(fig.add_subplot(1, 3, 3), rollout, rollout.qdd, "qdd (rad/s²)", "(c) joint accelerations")
     fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
@@ -93,19 +94,32 @@ def tracking_figure(rollout: Rollout, target: Path) -> None:
     ax = axes[0, 0]
     k = _stride(len(rollout.t))
     for i, colour in enumerate(_colours(rollout.arms)):
-        ax.plot(rollout.translated[::k, i, 0], rollout.translated[::k, i, 1], color=colour, lw=1.6,
-                label=f"arm {i + 1}")
-    ax.plot(rollout.desired[::k, 0], rollout.desired[::k, 1], "k+", ms=4, markevery=max(1, len(rollout.t[::k]) // 60),
-            label="r_d")
+        ax.plot(
+            rollout.translated[::k, i, 0], rollout.translated[::k, i, 1], color=colour, lw=1.6, label=f"arm {i + 1}"
+        )
+    ax.plot(
+        rollout.desired[::k, 0],
+        rollout.desired[::k, 1],
+        "k+",
+        ms=4,
+        markevery=max(1, len(rollout.t[::k]) // 60),
+        label="r_d",
+    )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("(a) X-Y paths A_i = f_i - h_i", fontsize=10)
     ax.legend(fontsize=6, ncol=3)
-    _per_arm_panel(axes[0, 1], rollout, rollout.tracking_error, "error (m)", "(b) tracking error ||A_i - r_d||",
-                   log=True)
-    _per_arm_panel(axes[0, 2], rollout, np.linalg.norm(rollout.ee_velocity, axis=2), "speed (m/s)",
-                   "(c) end-effector speed ||J_i qd_i||")
+    _per_arm_panel(
+        axes[0, 1], rollout, rollout.tracking_error, "error (m)", "(b) tracking error ||A_i - r_d||", log=True
+    )
+    _per_arm_panel(
+        axes[0, 2],
+        rollout,
+        np.linalg.norm(rollout.ee_velocity, axis=2),
+        "speed (m/s)",
+        "(c) end-effector speed ||J_i qd_i||",
+    )
     _joint_panel(axes[1, 0], rollout, rollout.q, "q (rad)", "(d) joint angles")
     _joint_panel(axes[1, 1], rollout, rollout.qd, "qd (rad/s)", "(e) joint velocities")
     _joint_panel(axes[1, 2], rollout, rollout.qdd, "qdd (rad/s²)", "(f) joint accelerations")
@@ -123,10 +137,15 @@ def performance_figure(rollout: Rollout, target: Path) -> None:
     nmax = max(rollout.joints_per_arm)
     width = 0.8 / nmax
     for j in range(nmax):
-        values = [drift[rollout.arm_slice(i)][j] if j < rollout.joints_per_arm[i] else np.nan
-                  for i in range(rollout.arms)]
-        ax.bar(np.arange(1, rollout.arms + 1) + (j - (nmax - 1) / 2) * width, np.maximum(values, 1e-16),
-               width=width, label=f"joint {j + 1}")
+        values = [
+            drift[rollout.arm_slice(i)][j] if j < rollout.joints_per_arm[i] else np.nan for i in range(rollout.arms)
+        ]
+        ax.bar(
+            np.arange(1, rollout.arms + 1) + (j - (nmax - 1) / 2) * width,
+            np.maximum(values, 1e-16),
+            width=width,
+            label=f"joint {j + 1}",
+        )
     ax.set_yscale("log")
     ax.set_xlabel("arm")
     ax.set_ylabel("|q_i(T) - q_d| (rad)")
@@ -184,8 +203,9 @@ def performance_profile_figure(profile: dict[str, tuple[np.ndarray, np.ndarray]]
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     for (label, (taus, rho)), colour in zip(sorted(profile.items()), _colours(len(profile))):
         ax.step(taus, rho, where="post", label=label, color=colour, lw=1.3)
-    _fraction_axes(ax, "performance ratio tau (time / best time on the problem)", "fraction of problems within tau",
-                   title)
+    _fraction_axes(
+        ax, "performance ratio tau (time / best time on the problem)", "fraction of problems within tau", title
+    )
     _save(fig, target)
 
 
@@ -200,8 +220,15 @@ def robustness_figure(frame, metric: str, ylabel: str, target: Path, title: str)
         for solver in sorted(sub["solver"].unique()):
             colour = colour_of[solver]
             line = sub[sub["solver"] == solver].sort_values("amplitude")
-            ax.plot(line["amplitude"], np.maximum(line[metric].to_numpy(dtype=float), 1e-16), "o-", color=colour,
-                    label=solver, lw=1.2, ms=4)
+            ax.plot(
+                line["amplitude"],
+                np.maximum(line[metric].to_numpy(dtype=float), 1e-16),
+                "o-",
+                color=colour,
+                label=solver,
+                lw=1.2,
+                ms=4,
+            )
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel(f"{model} noise amplitude")

@@ -86,14 +86,30 @@ def _failed_replay(label: str, sequence: ReferenceSequence, failure: WorkerFailu
     """The replay of a worker that produced no result: every step failed with the reason."""
     K = len(sequence)
     metrics = {name: np.full(K, np.nan) for name in METRICS}
-    return ReplayResult(label, [FAILED] * K, [failure.reason] * K, metrics, np.zeros(K, dtype=np.int64),
-                        np.zeros(K, dtype=np.int64), np.full(K, -1, dtype=np.int64), 0, [],
-                        np.array([qp.step for qp in sequence.qps]), np.array([qp.t for qp in sequence.qps]))
+    return ReplayResult(
+        label,
+        [FAILED] * K,
+        [failure.reason] * K,
+        metrics,
+        np.zeros(K, dtype=np.int64),
+        np.zeros(K, dtype=np.int64),
+        np.full(K, -1, dtype=np.int64),
+        0,
+        [],
+        np.array([qp.step for qp in sequence.qps]),
+        np.array([qp.t for qp in sequence.qps]),
+    )
 
 
-def open_loop(problem: Problem, entries: list[SolverEntry], sequence: ReferenceSequence | None = None,
-              steps: int | None = None, cache_dir=None, guard: Guard | None = None,
-              checkpoints: Checkpoints | None = None) -> list[OpenLoopRun]:
+def open_loop(
+    problem: Problem,
+    entries: list[SolverEntry],
+    sequence: ReferenceSequence | None = None,
+    steps: int | None = None,
+    cache_dir=None,
+    guard: Guard | None = None,
+    checkpoints: Checkpoints | None = None,
+) -> list[OpenLoopRun]:
     """Replay the reference sequence through every solver (warm and cold where it applies).
 
     Each replay is guarded (``guard``: time budgets, optional process isolation) and, with
@@ -116,8 +132,11 @@ def open_loop(problem: Problem, entries: list[SolverEntry], sequence: ReferenceS
             _noise_into(backend, problem)
             if guard.isolate:
                 result = run_isolated(
-                    lambda tick, backend=backend: replay(backend, sequence, keep_solutions=False,
-                                                         budget=guard.budget, on_step=tick), guard.budget)
+                    lambda tick, backend=backend, sequence=sequence: replay(
+                        backend, sequence, keep_solutions=False, budget=guard.budget, on_step=tick
+                    ),
+                    guard.budget,
+                )
                 if isinstance(result, WorkerFailure):
                     result = _failed_replay(label, sequence, result)
                 # (the worker's snapshots are its own: the parent's sequence is untouched)
@@ -130,9 +149,14 @@ def open_loop(problem: Problem, entries: list[SolverEntry], sequence: ReferenceS
     return runs
 
 
-def closed_loop(problem: Problem, entries: list[SolverEntry], instance=None,
-                progress: Callable[[str, int], Callable[[int], None]] | None = None, guard: Guard | None = None,
-                checkpoints: Checkpoints | None = None) -> list[Rollout]:
+def closed_loop(
+    problem: Problem,
+    entries: list[SolverEntry],
+    instance=None,
+    progress: Callable[[str, int], Callable[[int], None]] | None = None,
+    guard: Guard | None = None,
+    checkpoints: Checkpoints | None = None,
+) -> list[Rollout]:
     """One rollout per solver, every solver from the same initial state.
 
     Each rollout is guarded (``guard``) and, with ``checkpoints``, saved as it finishes and
@@ -152,16 +176,22 @@ def closed_loop(problem: Problem, entries: list[SolverEntry], instance=None,
         tick = progress(entry.label, problem.steps + 1) if progress else None
         shared = instance.builder.shared_digest()
         if guard.isolate:
-            run = run_isolated(lambda report, backend=backend: rollout(
-                problem, backend, instance=instance, on_step=report, budget=guard.budget), guard.budget)
+            run = run_isolated(
+                lambda report, backend=backend, instance=instance: rollout(
+                    problem, backend, instance=instance, on_step=report, budget=guard.budget
+                ),
+                guard.budget,
+            )
             if isinstance(run, WorkerFailure):
                 run = failed_rollout(problem, backend, run.reason, run.step + 1)
         else:
             run = rollout(problem, backend, instance=instance, on_step=tick, budget=guard.budget)
         if instance.builder.shared_digest() != shared:
             run.status, run.failed_step = FAILED, run.failed_step if run.failed_step is not None else 0
-            run.reason = ("the backend wrote into the QP data shared by every step (P, L + V) around numpy's "
-                          "read-only flags; its results are void")
+            run.reason = (
+                "the backend wrote into the QP data shared by every step (P, L + V) around numpy's "
+                "read-only flags; its results are void"
+            )
             instance = problem.instantiate()
         if progress:
             tick(-1)

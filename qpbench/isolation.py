@@ -50,6 +50,7 @@ def _child(work: Callable[[Callable[[int], None]], Any], progress, connection) -
     text), exit without running the parent's exit handlers."""
     status = 0
     try:
+
         def tick(k: int) -> None:
             progress.value = k
 
@@ -65,8 +66,9 @@ def _child(work: Callable[[Callable[[int], None]], Any], progress, connection) -
     os._exit(status)
 
 
-def run_isolated(work: Callable[[Callable[[int], None]], Any], budget: TimeBudget | None = None,
-                 poll: float = 0.05) -> Any:
+def run_isolated(
+    work: Callable[[Callable[[int], None]], Any], budget: TimeBudget | None = None, poll: float = 0.05
+) -> Any:
     """``work(tick)`` in a worker process (``tick(k)`` reports that step ``k`` finished); its
     return value, or a :class:`WorkerFailure` when the worker crashed, raised, or passed its
     time budget (it is then killed). Ctrl-C kills the worker and propagates."""
@@ -98,20 +100,29 @@ def run_isolated(work: Callable[[Callable[[int], None]], Any], budget: TimeBudge
                 last_step, last_change = step, now
             if budget.step is not None and now - last_change > budget.step:
                 _kill(process)
-                return WorkerFailure(f"step {step + 1} made no progress for {budget.step:g} s (the per-step time "
-                                     "budget, --step-budget); the worker process was killed", step)
+                return WorkerFailure(
+                    f"step {step + 1} made no progress for {budget.step:g} s (the per-step time "
+                    "budget, --step-budget); the worker process was killed",
+                    step,
+                )
             if budget.run is not None and now - start > budget.run:
                 _kill(process)
-                return WorkerFailure(f"the run passed its time budget of {budget.run:g} s (--run-budget) at step "
-                                     f"{step + 1}; the worker process was killed", step)
+                return WorkerFailure(
+                    f"the run passed its time budget of {budget.run:g} s (--run-budget) at step "
+                    f"{step + 1}; the worker process was killed",
+                    step,
+                )
     except BaseException:
         _kill(process)
         raise
     finally:
         receiver.close()
     process.join()
-    return WorkerFailure(f"the worker process {_death(process.exitcode)} after step {int(progress.value)} "
-                         "(a crash in the solver's native code?)", int(progress.value))
+    return WorkerFailure(
+        f"the worker process {_death(process.exitcode)} after step {int(progress.value)} "
+        "(a crash in the solver's native code?)",
+        int(progress.value),
+    )
 
 
 def _kill(process) -> None:

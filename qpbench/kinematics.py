@@ -182,8 +182,10 @@ class TeamKinematics:
         self.groups: dict[int, tuple[np.ndarray, np.ndarray]] = arm_groups(sizes)
         self.uniform = len(self.groups) == 1
         # entries of ``stacked`` of each group's (g, 3, n) Jacobians, for mixed teams
-        self._group_entries = {n: (3 * self.offsets[members][:, None] + np.arange(3 * n)[None, :]).reshape(-1, 3, n)
-                               for n, (members, _) in self.groups.items()}
+        self._group_entries = {
+            n: (3 * self.offsets[members][:, None] + np.arange(3 * n)[None, :]).reshape(-1, 3, n)
+            for n, (members, _) in self.groups.items()
+        }
 
     def evaluate(self, q: np.ndarray, qd: np.ndarray) -> TeamKinematicsState:
         """Positions, positional Jacobians, velocities and drifts of every arm at ``(q, qd)``."""
@@ -203,8 +205,9 @@ class TeamKinematics:
             else:
                 for i, translation in enumerate(chunk.translations, chunk.first):
                     positions[i] = translation
-            _team_terms(chunk.J, chunk.dJ, qd, self.offsets, chunk.first, chunk.last, positions, stacked,
-                        velocities, drifts)
+            _team_terms(
+                chunk.J, chunk.dJ, qd, self.offsets, chunk.first, chunk.last, positions, stacked, velocities, drifts
+            )
         if self.uniform:
             ((n, _),) = self.groups.items()
             jacobians = {n: stacked.reshape(self.s, 3, n)}
@@ -249,8 +252,11 @@ def _translations_of(data: pin.Data) -> np.ndarray | None:
         return None
     addresses = [view.__array_interface__["data"][0] for view in views]
     stride = addresses[1] - addresses[0]
-    if stride <= 0 or any(a != addresses[0] + k * stride for k, a in enumerate(addresses)) or any(
-            view.strides != (8,) for view in views):
+    if (
+        stride <= 0
+        or any(a != addresses[0] + k * stride for k, a in enumerate(addresses))
+        or any(view.strides != (8,) for view in views)
+    ):
         return None
     strided = np.lib.stride_tricks.as_strided(views[0], shape=(len(views), 3), strides=(stride, 8), writeable=False)
     return strided if all(np.array_equal(strided[k], view) for k, view in enumerate(views)) else None

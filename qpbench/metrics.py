@@ -34,9 +34,7 @@ from .simulate import Rollout
 
 def arm_norms(rollout: Rollout, joints: np.ndarray) -> np.ndarray:
     """Per-arm Euclidean norms of a stacked joint array ``(steps, N)`` -> ``(steps, s)``."""
-    return np.stack(
-        [np.linalg.norm(joints[:, rollout.arm_slice(i)], axis=1) for i in range(rollout.arms)], axis=1
-    )
+    return np.stack([np.linalg.norm(joints[:, rollout.arm_slice(i)], axis=1) for i in range(rollout.arms)], axis=1)
 
 
 def joint_drift(rollout: Rollout) -> np.ndarray:
@@ -55,8 +53,12 @@ def runtime_stats(times_ns: np.ndarray, warmup: int = 0, prefix: str = "solve_ti
     """Median, p95, p99 and max (microseconds) of per-step times, the first ``warmup`` left out."""
     times_us = np.asarray(times_ns, dtype=float)[warmup:] / 1e3
     stats = {}
-    for label, fn in (("median", np.median), ("p95", lambda v: np.percentile(v, 95)),
-                      ("p99", lambda v: np.percentile(v, 99)), ("max", np.max)):
+    for label, fn in (
+        ("median", np.median),
+        ("p95", lambda v: np.percentile(v, 95)),
+        ("p99", lambda v: np.percentile(v, 99)),
+        ("max", np.max),
+    ):
         stats[f"{prefix}_{label}_us"] = float(fn(times_us)) if times_us.size else math.nan
     return stats
 
@@ -67,9 +69,11 @@ def clipped_transient(transient: float, duration: float | None) -> tuple[float, 
     if duration is None or transient < duration:
         return transient, ""
     used = duration / 2
-    return used, (f"metrics.transient = {transient:g} s is not shorter than the run ({duration:g} s): the "
-                  f"after-transient metrics (tracking_error_max, _rms, consensus_error_max) use t >= {used:g} s "
-                  "(the second half of the run); set metrics.transient below time.duration to choose")
+    return used, (
+        f"metrics.transient = {transient:g} s is not shorter than the run ({duration:g} s): the "
+        f"after-transient metrics (tracking_error_max, _rms, consensus_error_max) use t >= {used:g} s "
+        "(the second half of the run); set metrics.transient below time.duration to choose"
+    )
 
 
 def clipped_warmup(warmup: int, solved: int) -> tuple[int, str]:
@@ -78,12 +82,15 @@ def clipped_warmup(warmup: int, solved: int) -> tuple[int, str]:
     if solved == 0 or warmup < solved:
         return warmup, ""
     used = solved // 2
-    return used, (f"metrics.warmup_steps = {warmup} would leave out all {solved} solved step(s): the runtime "
-                  f"statistics leave out the first {used}")
+    return used, (
+        f"metrics.warmup_steps = {warmup} would leave out all {solved} solved step(s): the runtime "
+        f"statistics leave out the first {used}"
+    )
 
 
-def summarize(rollout: Rollout, transient: float, warmup: int = 0, success_error: float = 1e-3,
-              duration: float | None = None) -> dict[str, Any]:
+def summarize(
+    rollout: Rollout, transient: float, warmup: int = 0, success_error: float = 1e-3, duration: float | None = None
+) -> dict[str, Any]:
     """The summary row of one rollout (see the module docstring for each column); ``duration``
     (s), the run's planned length, lets a transient longer than the run be clipped."""
     transient, warning = clipped_transient(transient, duration)
@@ -164,15 +171,31 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
     """
     r = run.result
     solved = np.array([s == "solved" for s in r.status])
-    row: dict[str, Any] = {"solver": run.label, "backend": run.backend, "warm_start": run.mode,
-                           "steps": len(r.status), "success_rate": float(solved.mean()) if solved.size else math.nan,
-                           "failed_steps": int((~solved).sum()), "failure_reason": _commonest_reason(r, solved)}
+    row: dict[str, Any] = {
+        "solver": run.label,
+        "backend": run.backend,
+        "warm_start": run.mode,
+        "steps": len(r.status),
+        "success_rate": float(solved.mean()) if solved.size else math.nan,
+        "failed_steps": int((~solved).sum()),
+        "failure_reason": _commonest_reason(r, solved),
+    }
     if r.status and all(s == "not-applicable" for s in r.status):  # e.g. no inequalities (qpbench.limits)
         row["success_rate"] = math.nan
         row["status"] = "not-applicable"
         row["failed_steps"], row["failure_reason"] = 0, ""
-    for name in ("primal_error_rel", "primal_residual", "dual_residual", "duality_gap", "objective_gap_rel",
-                 "kkt_residual", "bound_violation", "inequality_violation", "equality_violation", "task_residual"):
+    for name in (
+        "primal_error_rel",
+        "primal_residual",
+        "dual_residual",
+        "duality_gap",
+        "objective_gap_rel",
+        "kkt_residual",
+        "bound_violation",
+        "inequality_violation",
+        "equality_violation",
+        "task_residual",
+    ):
         values = r.metrics[name][solved]
         values = values[np.isfinite(values)]
         row[f"{name}_median"] = float(np.median(values)) if values.size else math.nan

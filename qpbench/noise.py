@@ -85,8 +85,10 @@ class NoiseSetting:
         return self.channel != "dynamics" or capabilities.dynamic
 
     @classmethod
-    def from_table(cls, table: dict[str, Any]) -> "NoiseSetting":
-        return cls(str(table["channel"]), Noise(str(table["kind"]), float(table["amplitude"]), int(table.get("seed", 0))))
+    def from_table(cls, table: dict[str, Any]) -> NoiseSetting:
+        return cls(
+            str(table["channel"]), Noise(str(table["kind"]), float(table["amplitude"]), int(table.get("seed", 0)))
+        )
 
     def spec(self) -> dict[str, Any]:
         return {"channel": self.channel, **self.model.spec()}

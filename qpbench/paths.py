@@ -81,9 +81,13 @@ class SumOfSines(Path):
         phase = np.array([term.phase for term in self.terms], dtype=float)
         amplitudes = np.array([term.amplitude for term in self.terms], dtype=float).reshape(-1, 3)
         zero = np.zeros_like(w)
-        weights = np.array([np.concatenate([np.ones_like(w), zero]),  # r:   a sin
-                            np.concatenate([zero, w]),  # rd:  a w cos
-                            np.concatenate([-w * w, zero])])  # rdd: -a w^2 sin
+        weights = np.array(
+            [
+                np.concatenate([np.ones_like(w), zero]),  # r:   a sin
+                np.concatenate([zero, w]),  # rd:  a w cos
+                np.concatenate([-w * w, zero]),
+            ]
+        )  # rdd: -a w^2 sin
         stacked = np.concatenate([amplitudes, amplitudes])  # (2K, 3)
         # coefficients[j, 3 row + axis] = weights[row, j] * stacked[j, axis]
         coefficients = (weights.T[:, :, None] * stacked[:, None, :]).reshape(len(stacked), 9)
@@ -103,15 +107,12 @@ class SumOfSines(Path):
             "kind": self.kind,
             "centre": list(self.centre),
             "terms": [
-                {"amplitude": list(term.amplitude), "omega": term.omega, "phase": term.phase}
-                for term in self.terms
+                {"amplitude": list(term.amplitude), "omega": term.omega, "phase": term.phase} for term in self.terms
             ],
         }
 
 
-def circle(
-    centre: tuple[float, float, float], radius: float, omega: float, phase: float = 0.0
-) -> SumOfSines:
+def circle(centre: tuple[float, float, float], radius: float, omega: float, phase: float = 0.0) -> SumOfSines:
     """A circle in the X-Y plane: ``[cx + r sin(w t + phi); cy + r cos(w t + phi); cz]``.
 
     The paper's three-axis task (Sec. V-C) is ``circle((0.1, -0.1, 0.08), 0.1, pi/5)``.
@@ -125,9 +126,7 @@ def circle(
     )
 
 
-def pentagram(
-    centre: tuple[float, float, float] = (0.5, -0.2, 0.5), scale: float = 1.0
-) -> SumOfSines:
+def pentagram(centre: tuple[float, float, float] = (0.5, -0.2, 0.5), scale: float = 1.0) -> SumOfSines:
     """The pentagram curve of the paper (Sec. V-B), SCHEME.md "The paper's tasks":
 
     ``r_d = [3cos(pi t/5)/20 + 3cos(3pi t/10)/50 + 1/2;

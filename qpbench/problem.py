@@ -26,8 +26,15 @@ from .paths import PATH_KINDS, Path, path_from_spec
 from .resources import RunSize, check_problem_memory, graph_edges
 from .robot import RobotDescription, builtin_robot_names, description_from_table, load_builtin_robot
 from .scheme import Gains, SchemeBuilder
-from .topology import GRAPHS, SPARSE_GRAPHS, Topology, from_edges, random_geometric, sparse_from_edges, \
-    sparse_random_geometric
+from .topology import (
+    GRAPHS,
+    SPARSE_GRAPHS,
+    Topology,
+    from_edges,
+    random_geometric,
+    sparse_from_edges,
+    sparse_random_geometric,
+)
 
 SECTIONS: dict[str, set[str]] = {
     "time": {"duration", "period"},
@@ -73,8 +80,15 @@ class _Checker:
             self.fail(f"{name}.{sorted(unknown)[0]}", f"unknown key; known keys of [{name}]: {sorted(SECTIONS[name])}")
         return value
 
-    def number(self, section: str, key: str, default: float | None = None, *, minimum: float | None = 0.0,
-               positive: bool = False) -> float:
+    def number(
+        self,
+        section: str,
+        key: str,
+        default: float | None = None,
+        *,
+        minimum: float | None = 0.0,
+        positive: bool = False,
+    ) -> float:
         field = f"{section}.{key}"
         value = self.data.get(section, {}).get(key, default)
         if value is None:
@@ -84,7 +98,10 @@ class _Checker:
         if positive and value <= 0:
             self.fail(field, f"must be positive, got {value!r}")
         if minimum is not None and value < minimum:
-            self.fail(field, f"must be non-negative, got {value!r}" if minimum == 0 else f"must be >= {minimum}, got {value!r}")
+            self.fail(
+                field,
+                f"must be non-negative, got {value!r}" if minimum == 0 else f"must be >= {minimum}, got {value!r}",
+            )
         return float(value)
 
     def integer(self, section: str | None, key: str, default: int | None = None, *, minimum: int = 0) -> int:
@@ -123,7 +140,9 @@ class _Checker:
         return [self.vector(f"{field}[{k + 1}]", v, sizes[k]) for k, v in enumerate(value)]
 
 
-def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tuple[dict[str, Any], dict[str, RobotDescription]]:
+def _validate(
+    raw: dict[str, Any], source: str, base_dir: FilePath | None
+) -> tuple[dict[str, Any], dict[str, RobotDescription]]:
     """Check every field of a raw problem table; return the resolved table (defaults filled in)
     and the robot descriptions it uses."""
     ck = _Checker(source, raw)
@@ -135,16 +154,20 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         ck.fail("name", "is required and must be a non-empty string")
     for section in SECTIONS:
         ck.table(section)
-    out: dict[str, Any] = {"name": name, "description": str(raw.get("description", "")),
-                           "seed": ck.integer(None, "seed", 0)}
+    out: dict[str, Any] = {
+        "name": name,
+        "description": str(raw.get("description", "")),
+        "seed": ck.integer(None, "seed", 0),
+    }
 
     # time
     duration = ck.number("time", "duration", positive=True)
     period = ck.number("time", "period", 0.001, positive=True)
     steps = duration / period
     if not steps < 2**53:  # also inf: no whole number of steps to check, nor to run
-        ck.fail("time.period", f"{period} s makes {steps:.3g} steps of the duration {duration} s; a run has at "
-                "most 2^53")
+        ck.fail(
+            "time.period", f"{period} s makes {steps:.3g} steps of the duration {duration} s; a run has at most 2^53"
+        )
     if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         ck.fail("time.period", f"{period} s does not divide the duration {duration} s into whole steps")
     out["time"] = {"duration": duration, "period": period}
@@ -155,7 +178,9 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     required, optional = PATH_FIELDS[kind]
     extra = set(path) - required - optional - {"kind"}
     if extra:
-        ck.fail(f"path.{sorted(extra)[0]}", f"is not a field of a {kind!r} path; it takes {sorted(required | optional)}")
+        ck.fail(
+            f"path.{sorted(extra)[0]}", f"is not a field of a {kind!r} path; it takes {sorted(required | optional)}"
+        )
     for key in sorted(required - set(path)):
         ck.fail(f"path.{key}", f"is required for a {kind!r} path")
     path_out: dict[str, Any] = {"kind": kind}
@@ -175,14 +200,21 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
             ck.fail("path.terms", "must be a non-empty list of tables {amplitude, omega, phase}")
         path_out["terms"] = []
         for k, term in enumerate(terms, start=1):
-            if not isinstance(term, dict) or set(term) - {"amplitude", "omega", "phase"} or "amplitude" not in term or "omega" not in term:
+            if (
+                not isinstance(term, dict)
+                or set(term) - {"amplitude", "omega", "phase"}
+                or "amplitude" not in term
+                or "omega" not in term
+            ):
                 ck.fail(f"path.terms[{k}]", "must be a table with amplitude (3 numbers), omega and optional phase")
             sub = _Checker(source, {"t": term})
-            path_out["terms"].append({
-                "amplitude": ck.vector(f"path.terms[{k}].amplitude", term["amplitude"], 3),
-                "omega": sub.number("t", "omega", minimum=None),
-                "phase": sub.number("t", "phase", 0.0, minimum=None),
-            })
+            path_out["terms"].append(
+                {
+                    "amplitude": ck.vector(f"path.terms[{k}].amplitude", term["amplitude"], 3),
+                    "omega": sub.number("t", "omega", minimum=None),
+                    "phase": sub.number("t", "phase", 0.0, minimum=None),
+                }
+            )
     out["path"] = path_out
 
     # robots
@@ -220,8 +252,11 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         elif rname in builtin_robot_names():
             robots[rname] = load_builtin_robot(rname)
         else:
-            ck.fail("arms.robot", f"unknown robot {rname!r}; built-in robots are {builtin_robot_names()}, "
-                    f"or define [robots.{rname}] in this file")
+            ck.fail(
+                "arms.robot",
+                f"unknown robot {rname!r}; built-in robots are {builtin_robot_names()}, "
+                f"or define [robots.{rname}] in this file",
+            )
     model_joints = {r: robots[r].build_model().nq for r in robots}  # one model per robot, not per arm
     joints = [model_joints[r] for r in robot_names]
     layout = ck.choice("arms", "layout", LAYOUTS, "line")
@@ -229,10 +264,21 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     base_rpy = ck.vector("arms.base_rpy", arms.get("base_rpy", [0.0, 0.0, 0.0]), 3)
     offset = ck.vector("arms.offset", arms.get("offset", [0.0, 0.0, 0.0]), 3)
     bases = ck.vectors("arms.bases", arms["bases"], count, 3) if "bases" in arms else _layout(layout, count, spacing)
-    h = ck.vectors("arms.h", arms["h"], count, 3) if "h" in arms else [
-        [b + o for b, o in zip(base, offset)] for base in bases]
-    out["arms"] = {"count": count, "robot": robot_names, "layout": layout, "spacing": spacing,
-                   "base_rpy": base_rpy, "offset": offset, "bases": bases, "h": h}
+    h = (
+        ck.vectors("arms.h", arms["h"], count, 3)
+        if "h" in arms
+        else [[b + o for b, o in zip(base, offset)] for base in bases]
+    )
+    out["arms"] = {
+        "count": count,
+        "robot": robot_names,
+        "layout": layout,
+        "spacing": spacing,
+        "base_rpy": base_rpy,
+        "offset": offset,
+        "bases": bases,
+        "h": h,
+    }
 
     # initial state
     initial = raw.get("initial", {})
@@ -253,14 +299,25 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     graph = ck.choice("topology", "graph", (*GRAPHS, "random-geometric", "edges", "adjacency"), "chain")
     # Before any graph or array is built: would a run of this problem fit in memory?
     fmt = raw.get("simulation", {}).get("matrix_format", "auto")
-    check_problem_memory(RunSize(int(round(steps)) + 1, count, sum(joints), max(joints),
-                                 graph_edges(graph, count, topo), fmt == "sparse" or (fmt != "dense" and sum(joints) > 200)),
-                         source)
+    check_problem_memory(
+        RunSize(
+            int(round(steps)) + 1,
+            count,
+            sum(joints),
+            max(joints),
+            graph_edges(graph, count, topo),
+            fmt == "sparse" or (fmt != "dense" and sum(joints) > 200),
+        ),
+        source,
+    )
     topo_out: dict[str, Any] = {"graph": graph}
     if graph == "edges":
         edges = topo.get("edges")
         if not isinstance(edges, list) or not all(
-            isinstance(e, list) and len(e) == 2 and all(isinstance(i, int) and 1 <= i <= count for i in e) and e[0] != e[1]
+            isinstance(e, list)
+            and len(e) == 2
+            and all(isinstance(i, int) and 1 <= i <= count for i in e)
+            and e[0] != e[1]
             for e in edges
         ):
             ck.fail("topology.edges", f"must be a list of pairs [i, k] of distinct arm numbers in 1..{count}")
@@ -278,8 +335,10 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     else:
         adjacency = SPARSE_GRAPHS[graph](count)  # validation builds no s x s array
     pinned = topo.get("pinned", [1])
-    if not isinstance(pinned, list) or not pinned or not all(
-        isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= count for i in pinned
+    if (
+        not isinstance(pinned, list)
+        or not pinned
+        or not all(isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= count for i in pinned)
     ):
         ck.fail("topology.pinned", f"must be a non-empty list of arm numbers in 1..{count}, got {pinned!r}")
     topo_out["pinned"] = sorted(set(pinned))
@@ -318,7 +377,7 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
     }
     noise = raw.get("noise", {})
     if noise:
-        from .noise import NOISE_KINDS, NOISE_CHANNELS
+        from .noise import NOISE_CHANNELS, NOISE_KINDS
 
         out["noise"] = {
             "channel": ck.choice("noise", "channel", NOISE_CHANNELS),
@@ -329,8 +388,11 @@ def _validate(raw: dict[str, Any], source: str, base_dir: FilePath | None) -> tu
         from .plants import PLANT_CHANNELS
 
         if out["noise"]["channel"] in PLANT_CHANNELS and out["simulation"]["plant"] != "mujoco":
-            ck.fail("noise.channel", f"{out['noise']['channel']!r} noise exists only in the MuJoCo plant; set "
-                    "simulation.plant = \"mujoco\" (or use the 'measurement' or 'acceleration' channel)")
+            ck.fail(
+                "noise.channel",
+                f"{out['noise']['channel']!r} noise exists only in the MuJoCo plant; set "
+                "simulation.plant = \"mujoco\" (or use the 'measurement' or 'acceleration' channel)",
+            )
     if raw.get("communication"):  # the distributed backends' channel (qpbench.distributed.channel)
         out["communication"] = {
             "delay": ck.integer("communication", "delay", 0),
@@ -360,11 +422,15 @@ def _plant_settings(ck: _Checker, sim: dict[str, Any]) -> dict[str, Any]:
         ck.fail("simulation.mujoco", f"must be a table ([simulation.mujoco]), got {type(table).__name__}")
     unknown = set(table) - KEYS
     if unknown:
-        ck.fail(f"simulation.mujoco.{sorted(unknown)[0]}", f"unknown key; known keys of [simulation.mujoco]: {sorted(KEYS)}")
+        ck.fail(
+            f"simulation.mujoco.{sorted(unknown)[0]}", f"unknown key; known keys of [simulation.mujoco]: {sorted(KEYS)}"
+        )
     if plant != "mujoco":
         if table:
-            ck.fail("simulation.mujoco", "is set but simulation.plant is \"kinematic\"; set simulation.plant = "
-                    "\"mujoco\" to use it")
+            ck.fail(
+                "simulation.mujoco",
+                'is set but simulation.plant is "kinematic"; set simulation.plant = "mujoco" to use it',
+            )
         return {"plant": plant}
     sub = _Checker(ck.source, {"simulation.mujoco": table})
     defaults = MujocoSettings()
@@ -391,8 +457,10 @@ def _layout(layout: str, count: int, spacing: float) -> list[list[float]]:
         return [[0.0, spacing * i, 0.0] for i in range(count)]
     if layout == "ring":
         radius = count * spacing / (2 * math.pi) if count > 1 else 0.0
-        return [[radius * math.cos(2 * math.pi * i / count), radius * math.sin(2 * math.pi * i / count), 0.0]
-                for i in range(count)]
+        return [
+            [radius * math.cos(2 * math.pi * i / count), radius * math.sin(2 * math.pi * i / count), 0.0]
+            for i in range(count)
+        ]
     side = math.ceil(math.sqrt(count))
     return [[spacing * (i // side), spacing * (i % side), 0.0] for i in range(count)]
 
@@ -427,7 +495,7 @@ def builtin_problem_names() -> list[str]:
     return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
 
 
-def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = None) -> "Problem":
+def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = None) -> Problem:
     """Load and validate a problem by built-in name or file path, applying ``overrides``."""
     path = FilePath(name_or_path)
     if path.suffix == ".toml" or path.exists():
@@ -439,7 +507,8 @@ def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = Non
         source, text, base_dir = f"built-in problem {name_or_path}", resource.read_text(), None
     else:
         raise ProblemFileError(
-            str(name_or_path), None,
+            str(name_or_path),
+            None,
             f"neither a problem file nor a built-in problem; built-in problems are {builtin_problem_names()}",
         )
     try:
@@ -449,8 +518,9 @@ def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = Non
     return problem_from_dict(raw, source, overrides or [], base_dir)
 
 
-def problem_from_dict(raw: dict[str, Any], source: str = "<problem>", overrides: list[str] | None = None,
-                      base_dir: FilePath | None = None) -> "Problem":
+def problem_from_dict(
+    raw: dict[str, Any], source: str = "<problem>", overrides: list[str] | None = None, base_dir: FilePath | None = None
+) -> Problem:
     """Validate a raw problem table (as parsed from TOML)."""
     raw = apply_overrides(raw, overrides or [], source)
     resolved, robots = _validate(raw, source, base_dir)
@@ -561,13 +631,19 @@ class Problem:
         else:
             q_desired = q0.copy()
         builder = SchemeBuilder(
-            arms, self.topology(), self.path, self.gains, self.duration, q_desired,
+            arms,
+            self.topology(),
+            self.path,
+            self.gains,
+            self.duration,
+            q_desired,
             self.resolved["simulation"]["matrix_format"],
         )
         builder.communication = self.resolved.get("communication")
         if "limits" in self.resolved:  # the builder's hook for joint limits (qpbench.limits)
             from .limits import build_limit_set
 
-            builder.limits = build_limit_set(self.resolved["limits"], [arm.robot.joint_limits() for arm in arms],
-                                             builder.consensus)
+            builder.limits = build_limit_set(
+                self.resolved["limits"], [arm.robot.joint_limits() for arm in arms], builder.consensus
+            )
         return Instance(arms, builder, q0, np.zeros_like(q0), self.steps, self.period)

@@ -12,10 +12,10 @@ built from and, optionally, the structure a backend may exploit. Matrices are ei
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-import zlib
 
 import numpy as np
 import qpsolvers
@@ -47,8 +47,9 @@ class SchemeStructure:
     local: object | None = field(default=None, repr=False, compare=False)
 
     @classmethod
-    def from_jacobians(cls, jacobians: Sequence[np.ndarray], consensus: np.ndarray,
-                       task_dim: int = 3) -> "SchemeStructure":
+    def from_jacobians(
+        cls, jacobians: Sequence[np.ndarray], consensus: np.ndarray, task_dim: int = 3
+    ) -> SchemeStructure:
         """The structure of ``A`` from the list of per-arm Jacobians ``J_1..J_s``."""
         sizes = tuple(int(J.shape[1]) for J in jacobians)
         groups = {}
@@ -187,7 +188,7 @@ class QPSnapshot:
         q_state: np.ndarray | None = None,
         qd_state: np.ndarray | None = None,
         structure: SchemeStructure | None = None,
-    ) -> "QPSnapshot":
+    ) -> QPSnapshot:
         """Wrap a :class:`qpsolvers.Problem`; ``to_qpsolvers`` gives it back unchanged."""
         return cls(
             P=problem.P,
@@ -205,7 +206,7 @@ class QPSnapshot:
             structure=structure,
         )
 
-    def dense(self) -> "QPSnapshot":
+    def dense(self) -> QPSnapshot:
         """A copy with every matrix dense (for export in the ``qpsolvers.Problem.save`` format)."""
         return QPSnapshot(
             P=dense(self.P, copy=True),
@@ -229,14 +230,28 @@ class QPSnapshot:
         Bounds may be infinite; nothing else may be.
         """
         P, q, A, b = self.P, self.q, self.A, self.b
-        if (type(P) is np.ndarray and type(q) is np.ndarray and type(A) is np.ndarray and type(b) is np.ndarray
-                and self.G is None and self.h is None and self.lb is None and self.ub is None):
+        if (
+            type(P) is np.ndarray
+            and type(q) is np.ndarray
+            and type(A) is np.ndarray
+            and type(b) is np.ndarray
+            and self.G is None
+            and self.h is None
+            and self.lb is None
+            and self.ub is None
+        ):
             # The closed loop's case, checked in one compiled pass (the general code below says
             # what is wrong).
             n = q.shape[0] if q.ndim == 1 else -1
-            if (n >= 0 and P.shape == (n, n) and A.ndim == 2 and A.shape[1] == n and b.shape == (A.shape[0],)
-                    and P.dtype == q.dtype == A.dtype == b.dtype == np.float64
-                    and _finite_qp(P, q, A, b)):
+            if (
+                n >= 0
+                and P.shape == (n, n)
+                and A.ndim == 2
+                and A.shape[1] == n
+                and b.shape == (A.shape[0],)
+                and P.dtype == q.dtype == A.dtype == b.dtype == np.float64
+                and _finite_qp(P, q, A, b)
+            ):
                 return None
         n = q.shape[0] if q.ndim == 1 else -1
         if n < 0:
@@ -284,7 +299,7 @@ class QPSnapshot:
                 out += [members, stack]
         return out
 
-    def freeze(self) -> "QPSnapshot":
+    def freeze(self) -> QPSnapshot:
         """Make every array of the snapshot read-only, so that a backend that writes into what
         it is handed fails (numpy raises), and remember which arrays they are, so that one that
         makes them writable again or swaps a field is found out (:meth:`tampered`). Returns the
@@ -324,8 +339,19 @@ class QPSnapshot:
         return None
 
     def _identity(self) -> tuple[int, ...]:
-        return (id(self.P), id(self.q), id(self.A), id(self.b), id(self.G), id(self.h), id(self.lb), id(self.ub),
-                id(self.q_state), id(self.qd_state), id(self.structure))
+        return (
+            id(self.P),
+            id(self.q),
+            id(self.A),
+            id(self.b),
+            id(self.G),
+            id(self.h),
+            id(self.lb),
+            id(self.ub),
+            id(self.q_state),
+            id(self.qd_state),
+            id(self.structure),
+        )
 
     def equality_residual(self, x: np.ndarray) -> float:
         """``||A x - b||_inf`` (units of ``b``), 0 when there are no equalities."""
@@ -344,8 +370,6 @@ def all_finite(values: np.ndarray) -> bool:
 
 
 _FLOAT64, _FLOAT32 = np.dtype(np.float64), np.dtype(np.float32)
-
-
 
 
 @kernel

@@ -81,8 +81,25 @@ def _every(rollout: Rollout, every: int) -> Rollout:
     """A view of ``rollout`` with only every ``every``-th step (and the last)."""
     n = len(rollout.t)
     keep = np.unique(np.r_[np.arange(0, n, every), n - 1]) if n else np.arange(0)
-    per_step = ("step", "t", "position", "translated", "desired", "ee_velocity", "tracking_error", "q", "qd", "qdd",
-                "eps", "epsd", "solve_time_ns", "build_time_ns", "iterations", "kkt_residual", "kkt_residual_mean")
+    per_step = (
+        "step",
+        "t",
+        "position",
+        "translated",
+        "desired",
+        "ee_velocity",
+        "tracking_error",
+        "q",
+        "qd",
+        "qdd",
+        "eps",
+        "epsd",
+        "solve_time_ns",
+        "build_time_ns",
+        "iterations",
+        "kkt_residual",
+        "kkt_residual_mean",
+    )
     if rollout.torque is not None:
         per_step += ("torque", "saturated")
     return replace(rollout, **{name: getattr(rollout, name)[keep] for name in per_step})
@@ -98,9 +115,15 @@ def open_loop_frame(runs) -> pd.DataFrame:
         r = run.result
         K = len(r.status)
         columns = {
-            "solver": np.full(K, run.label), "backend": np.full(K, run.backend), "warm_start": np.full(K, run.mode),
-            "step": r.step.astype(np.int32), "t": r.t, "status": np.array(r.status), "reason": np.array(r.reasons),
-            "solve_time_us": r.solve_time_ns / 1e3, "convert_time_us": r.convert_time_ns / 1e3,
+            "solver": np.full(K, run.label),
+            "backend": np.full(K, run.backend),
+            "warm_start": np.full(K, run.mode),
+            "step": r.step.astype(np.int32),
+            "t": r.t,
+            "status": np.array(r.status),
+            "reason": np.array(r.reasons),
+            "solve_time_us": r.solve_time_ns / 1e3,
+            "convert_time_us": r.convert_time_ns / 1e3,
             "iterations": r.iterations,
         }
         columns.update(r.metrics)
@@ -108,8 +131,13 @@ def open_loop_frame(runs) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
 
-def rollout_from_frame(frame: pd.DataFrame, summary_row: dict, q_desired: np.ndarray, problem: str = "",
-                       joints_per_arm: list[int] | None = None) -> Rollout:
+def rollout_from_frame(
+    frame: pd.DataFrame,
+    summary_row: dict,
+    q_desired: np.ndarray,
+    problem: str = "",
+    joints_per_arm: list[int] | None = None,
+) -> Rollout:
     """Rebuild the arrays of a rollout from its rows of ``steps.parquet`` (for re-rendering)."""
     frame = frame.sort_values(["step", "arm"])
     steps = np.sort(frame["step"].unique())
@@ -120,8 +148,10 @@ def rollout_from_frame(frame: pd.DataFrame, summary_row: dict, q_desired: np.nda
         return frame[column].to_numpy(dtype=float).reshape(K, s)
 
     def joints(prefix):
-        names = sorted((c for c in frame.columns if c.startswith(prefix + "_") and c[len(prefix) + 1:].isdigit()),
-                       key=lambda c: int(c.rsplit("_", 1)[1]))
+        names = sorted(
+            (c for c in frame.columns if c.startswith(prefix + "_") and c[len(prefix) + 1 :].isdigit()),
+            key=lambda c: int(c.rsplit("_", 1)[1]),
+        )
         cube = np.stack([grid(c) for c in names], axis=2)  # (K, s, nmax)
         return np.concatenate([cube[:, i, : joints_per_arm[i]] for i in range(s)], axis=1)
 
@@ -135,14 +165,30 @@ def rollout_from_frame(frame: pd.DataFrame, summary_row: dict, q_desired: np.nda
     speed = grid("ee_speed")
     nan_steps = np.full(K, np.nan)
     return Rollout(
-        solver=str(frame["solver"].iloc[0]), problem=problem, problem_hash="", status=str(summary_row["status"]),
-        steps_planned=int(steps[-1]), step=steps, t=grid("t")[:, 0], position=position, translated=translated,
-        desired=desired, ee_velocity=np.stack([speed, np.zeros_like(speed), np.zeros_like(speed)], axis=2),
-        tracking_error=grid("tracking_error"), q=joints("q"), qd=joints("qd"), qdd=joints("qdd"),
-        eps=np.repeat(grid("consensus_error"), 3, axis=1) / np.sqrt(3), epsd=np.zeros((K, 3 * s)),
-        solve_time_ns=(grid("solve_time_us")[:, 0] * 1e3).astype(np.int64), build_time_ns=np.zeros(K, dtype=np.int64),
-        iterations=np.full(K, -1, dtype=np.int64), kkt_residual=nan_steps, kkt_residual_mean=nan_steps,
-        joints_per_arm=list(joints_per_arm), q_desired=np.asarray(q_desired, dtype=float),
+        solver=str(frame["solver"].iloc[0]),
+        problem=problem,
+        problem_hash="",
+        status=str(summary_row["status"]),
+        steps_planned=int(steps[-1]),
+        step=steps,
+        t=grid("t")[:, 0],
+        position=position,
+        translated=translated,
+        desired=desired,
+        ee_velocity=np.stack([speed, np.zeros_like(speed), np.zeros_like(speed)], axis=2),
+        tracking_error=grid("tracking_error"),
+        q=joints("q"),
+        qd=joints("qd"),
+        qdd=joints("qdd"),
+        eps=np.repeat(grid("consensus_error"), 3, axis=1) / np.sqrt(3),
+        epsd=np.zeros((K, 3 * s)),
+        solve_time_ns=(grid("solve_time_us")[:, 0] * 1e3).astype(np.int64),
+        build_time_ns=np.zeros(K, dtype=np.int64),
+        iterations=np.full(K, -1, dtype=np.int64),
+        kkt_residual=nan_steps,
+        kkt_residual_mean=nan_steps,
+        joints_per_arm=list(joints_per_arm),
+        q_desired=np.asarray(q_desired, dtype=float),
         failed_step=None if int(summary_row.get("failed_step", -1)) < 0 else int(summary_row["failed_step"]),
         reason=str(summary_row.get("reason", "")),
     )

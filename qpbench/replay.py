@@ -114,13 +114,20 @@ def _inequality_reference(qps: list[QPSnapshot]):
     return inequality_reference(qps)
 
 
-def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: str | Path | None = None,
-                       ) -> ReferenceSequence:
+def reference_sequence(
+    problem: Problem,
+    steps: int | None = None,
+    cache_dir: str | Path | None = None,
+) -> ReferenceSequence:
     """The QPs of steps ``0..steps`` of ``problem`` in closed loop with the exact solution
     (:func:`reference_backend`), with their exact solutions (``exact-lu``); read from / written to ``cache_dir`` when given."""
     cache_file = None
     if cache_dir is not None:
-        cache_file = Path(cache_dir) / "sequences" / f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz"
+        cache_file = (
+            Path(cache_dir)
+            / "sequences"
+            / f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz"
+        )
         if cache_file.is_file():
             try:
                 return _load_cached(problem, cache_file)
@@ -133,24 +140,35 @@ def reference_sequence(problem: Problem, steps: int | None = None, cache_dir: st
     if not run.completed:
         raise NoReferenceError(
             f"{problem.name}: the open loop has no reference sequence: the {reference} backend's closed-loop run "
-            f"stopped at step {run.failed_step} ({run.status}: {run.reason}); the QPs after it do not exist")
+            f"stopped at step {run.failed_step} ({run.status}: {run.reason}); the QPs after it do not exist"
+        )
     limits = _inequality_reference(qps) if qps and qps[0].has_inequalities else None
     x, y = (limits.x, limits.y_eq) if limits is not None else _exact_solutions(qps)
-    sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y, source=problem,
-                                 limits=limits)
+    sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y, source=problem, limits=limits)
     if cache_file is not None:
+
         def writer(tmp: Path) -> None:
             with open(tmp, "wb") as handle:
-                np.savez(handle, hash=np.array(problem.hash), step=np.array([qp.step for qp in qps]),
-                         t=np.array([qp.t for qp in qps]), q=np.array([qp.q_state for qp in qps]),
-                         qd=np.array([qp.qd_state for qp in qps]), x=x, y=y,
-                         **({} if limits is None else limits.arrays()))
+                np.savez(
+                    handle,
+                    hash=np.array(problem.hash),
+                    step=np.array([qp.step for qp in qps]),
+                    t=np.array([qp.t for qp in qps]),
+                    q=np.array([qp.q_state for qp in qps]),
+                    qd=np.array([qp.qd_state for qp in qps]),
+                    x=x,
+                    y=y,
+                    **({} if limits is None else limits.arrays()),
+                )
 
         try:
             write_with(cache_file, writer)
         except OSError as exc:
-            warnings.warn(f"could not write the reference-sequence cache {cache_file} ({exc.strerror or exc}); "
-                          "the run goes on without it (--cache DIR or --no-cache)", stacklevel=2)
+            warnings.warn(
+                f"could not write the reference-sequence cache {cache_file} ({exc.strerror or exc}); "
+                "the run goes on without it (--cache DIR or --no-cache)",
+                stacklevel=2,
+            )
     return sequence
 
 
@@ -159,15 +177,25 @@ def _load_cached(problem: Problem, path: Path) -> ReferenceSequence:
         if str(data["hash"]) != problem.hash:
             raise ValueError("hash mismatch")
         builder = problem.instantiate().builder
-        qps = [builder.build(float(t), q, qd, int(k))[0]
-               for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"])]
+        qps = [
+            builder.build(float(t), q, qd, int(k))[0]
+            for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"])
+        ]
         limits = None
         if qps and qps[0].has_inequalities:
             from .limits.reference import InequalityReference
 
             limits = InequalityReference.from_arrays(data)
-        return ReferenceSequence(problem.name, problem.hash, problem.period, qps, data["x"].copy(), data["y"].copy(),
-                                 source=problem, limits=limits)
+        return ReferenceSequence(
+            problem.name,
+            problem.hash,
+            problem.period,
+            qps,
+            data["x"].copy(),
+            data["y"].copy(),
+            source=problem,
+            limits=limits,
+        )
 
 
 @dataclass
@@ -198,9 +226,14 @@ class ReplayResult:
         return self.metrics["primal_residual"]
 
 
-def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot], period: float | None = None,
-           keep_solutions: bool = True, budget: TimeBudget | None = None,
-           on_step: Callable[[int], None] | None = None) -> ReplayResult:
+def replay(
+    backend: Backend,
+    sequence: ReferenceSequence | Sequence[QPSnapshot],
+    period: float | None = None,
+    keep_solutions: bool = True,
+    budget: TimeBudget | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> ReplayResult:
     """Feed ``sequence`` to ``backend`` in order (set up on the first QP) and measure each step
     against the exact solution.
 
@@ -219,10 +252,19 @@ def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot],
         from .simulate import NOT_APPLICABLE
 
         K = len(qps)
-        return ReplayResult(backend.name, [NOT_APPLICABLE] * K, [f"{backend.name} cannot take bounds or "
-                            "inequalities"] * K, {name: np.full(K, np.nan) for name in METRICS},
-                            np.zeros(K, dtype=np.int64), np.zeros(K, dtype=np.int64), np.full(K, -1, dtype=np.int64),
-                            0, [], np.array([qp.step for qp in qps]), np.array([qp.t for qp in qps]))
+        return ReplayResult(
+            backend.name,
+            [NOT_APPLICABLE] * K,
+            [f"{backend.name} cannot take bounds or inequalities"] * K,
+            {name: np.full(K, np.nan) for name in METRICS},
+            np.zeros(K, dtype=np.int64),
+            np.zeros(K, dtype=np.int64),
+            np.full(K, -1, dtype=np.int64),
+            0,
+            [],
+            np.array([qp.step for qp in qps]),
+            np.array([qp.t for qp in qps]),
+        )
     start = time.perf_counter_ns()
     setup_error = guarded_setup(backend, Dimensions.of(qps[0], period), qps[0])
     setup_time = time.perf_counter_ns() - start
@@ -265,6 +307,16 @@ def replay(backend: Backend, sequence: ReferenceSequence | Sequence[QPSnapshot],
             for name in metrics:
                 metrics[name][k] = np.nan
         sequence.restore(changed)
-    return ReplayResult(backend.name, status, reasons, metrics, solve_ns, convert_ns, iterations, setup_time,
-                        solutions, np.array([qp.step for qp in qps]), np.array([qp.t for qp in qps]))
-
+    return ReplayResult(
+        backend.name,
+        status,
+        reasons,
+        metrics,
+        solve_ns,
+        convert_ns,
+        iterations,
+        setup_time,
+        solutions,
+        np.array([qp.step for qp in qps]),
+        np.array([qp.t for qp in qps]),
+    )

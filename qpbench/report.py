@@ -42,12 +42,34 @@ from .rundir import check_files, file_digests
 from .simulate import Rollout
 
 SUMMARY_COLUMNS = [
-    "problem", "solver", "status", "failed_step", "success", "steps_solved", "tracking_error_max",
-    "tracking_error_rms", "tracking_error_final", "consensus_error_max", "joint_drift_max",
-    "qd_norm_max", "qd_norm_rms", "qdd_norm_max", "qdd_norm_rms", "solve_time_median_us", "solve_time_p95_us",
-    "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us", "build_time_median_us", "reason",
+    "problem",
+    "solver",
+    "status",
+    "failed_step",
+    "success",
+    "steps_solved",
+    "tracking_error_max",
+    "tracking_error_rms",
+    "tracking_error_final",
+    "consensus_error_max",
+    "joint_drift_max",
+    "qd_norm_max",
+    "qd_norm_rms",
+    "qdd_norm_max",
+    "qdd_norm_rms",
+    "solve_time_median_us",
+    "solve_time_p95_us",
+    "solve_time_p99_us",
+    "solve_time_max_us",
+    "iterations_mean",
+    "setup_time_us",
+    "build_time_median_us",
+    "reason",
     "warnings",
-    "plant", "saturation_fraction", "saturated_steps", "torque_max",  # qpbench.metrics.plant_summary
+    "plant",
+    "saturation_fraction",
+    "saturated_steps",
+    "torque_max",  # qpbench.metrics.plant_summary
 ]
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 
@@ -78,14 +100,21 @@ def _rank(frame: pd.DataFrame, column: str, tolerance: float = 0.0) -> pd.Series
     """``min`` ranks by ``(-success_rate, column)``, missing values last; values at or below
     ``tolerance`` count as equal to it (solvers within the comparison tolerance tie instead of
     being ordered by round-off, :data:`qpbench.metrics.RANK_TOLERANCE`)."""
-    keys = pd.DataFrame({"failures": -frame["success_rate"].fillna(0.0),
-                         "value": frame[column].clip(lower=tolerance).fillna(np.inf)})
+    keys = pd.DataFrame(
+        {"failures": -frame["success_rate"].fillna(0.0), "value": frame[column].clip(lower=tolerance).fillna(np.inf)}
+    )
     order = keys.apply(tuple, axis=1)
     return order.rank(method="min").astype(int)
 
 
-def run_metadata(problem: Problem, solvers: dict[str, dict[str, Any]], threads: int, record_every: int = 1,
-                 timer_overhead_ns: float | None = None, modes: tuple[str, ...] = ("closed-loop",)) -> dict[str, Any]:
+def run_metadata(
+    problem: Problem,
+    solvers: dict[str, dict[str, Any]],
+    threads: int,
+    record_every: int = 1,
+    timer_overhead_ns: float | None = None,
+    modes: tuple[str, ...] = ("closed-loop",),
+) -> dict[str, Any]:
     """The content of ``run.json``: what ran, with which versions, where, from which seed."""
     return {
         "qpbench": __version__,
@@ -128,10 +157,19 @@ def markdown_table(frame: pd.DataFrame, columns: list[str]) -> str:
 DATA_FILES = ["summary.csv", "steps.parquet", "open_loop.csv", "open_loop.parquet", "theory.csv"]
 
 
-def write_run(out_dir: Path, problem: Problem, rollouts: list[Rollout], solvers: dict[str, dict[str, Any]],
-              threads: int, record_every: int = 1, open_runs=None, theory: pd.DataFrame | None = None,
-              timer_overhead_ns: float | None = None, run_id: str | None = None,
-              extra: dict[str, Any] | None = None) -> pd.DataFrame:
+def write_run(
+    out_dir: Path,
+    problem: Problem,
+    rollouts: list[Rollout],
+    solvers: dict[str, dict[str, Any]],
+    threads: int,
+    record_every: int = 1,
+    open_runs=None,
+    theory: pd.DataFrame | None = None,
+    timer_overhead_ns: float | None = None,
+    run_id: str | None = None,
+    extra: dict[str, Any] | None = None,
+) -> pd.DataFrame:
     """Write the records and tables of a run into ``out_dir``, then :func:`render` the report.
 
     ``record_every`` thins ``steps.parquet`` to every n-th step; the summaries use every step.
@@ -180,8 +218,7 @@ REQUIRED_COLUMNS = {
     "open_loop.parquet": ("solver", "step", "status", "solve_time_us"),
     "theory.csv": ("solver",),
     "robustness.csv": ("solver", "model", "channel", "amplitude", "status", "tracking_error_max"),
-    "run.json": ("problem", "problem_hash", "seed", "threads", "machine", "packages", "solvers",
-                 "resolved_problem"),
+    "run.json": ("problem", "problem_hash", "seed", "threads", "machine", "packages", "solvers", "resolved_problem"),
 }
 _REDO = "run the command that wrote this directory again (or delete the file to leave its part out)"
 
@@ -237,8 +274,10 @@ def render(out_dir: str | Path) -> Path:
     pairs = (("summary.csv", "steps.parquet", steps), ("open_loop.csv", "open_loop.parquet", replays))
     for table_name, records, got in pairs:
         if got is None and (out_dir / table_name).is_file():  # a pruned reference report (qpbench.reference)
-            raise FileNotFoundError(f"{out_dir}: {records} is not here ({table_name} is), and the figures are "
-                                    f"drawn from it; regenerate the run (the command is in {out_dir / 'report.md'})")
+            raise FileNotFoundError(
+                f"{out_dir}: {records} is not here ({table_name} is), and the figures are "
+                f"drawn from it; regenerate the run (the command is in {out_dir / 'report.md'})"
+            )
     theory = _read(out_dir, "theory.csv")
     figures_dir = out_dir / f".figures-{os.getpid()}"
     shutil.rmtree(figures_dir, ignore_errors=True)
@@ -266,8 +305,9 @@ def render(out_dir: str | Path) -> Path:
         os.replace(figures_dir, out_dir / "figures")
         shutil.rmtree(old, ignore_errors=True)
     except (KeyError, ValueError, TypeError, IndexError, AttributeError) as exc:
-        raise RecordFileError(f"{out_dir}: the records do not fit together ({stage}: {type(exc).__name__}: "
-                              f"{str(exc)[:200]}); {_REDO}") from None
+        raise RecordFileError(
+            f"{out_dir}: the records do not fit together ({stage}: {type(exc).__name__}: {str(exc)[:200]}); {_REDO}"
+        ) from None
     finally:
         shutil.rmtree(figures_dir, ignore_errors=True)
     write_text(out_dir / "report.md", text)
@@ -291,14 +331,17 @@ def _closed_loop_figures(meta, summary, steps, figures_dir: Path) -> list[tuple[
             made.append((f"Fig. 1 ({label}): paths, distance to the point, joint accelerations", f"fig1_{safe}.png"))
         else:
             tracking_figure(r, figures_dir / f"fig3_{safe}.png")
-            made.append((f"Fig. 3 ({label}): X-Y paths, tracking errors, end-effector speed, joints", f"fig3_{safe}.png"))
+            made.append(
+                (f"Fig. 3 ({label}): X-Y paths, tracking errors, end-effector speed, joints", f"fig3_{safe}.png")
+            )
         performance_figure(r, figures_dir / f"fig4_{safe}.png")
         made.append((f"Fig. 4 ({label}): ||qd_i||, ||qdd_i||, joint drift", f"fig4_{safe}.png"))
         per_step = rows.drop_duplicates("step")
-        times[label] = per_step["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0):]
+        times[label] = per_step["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0) :]
     if times:
-        runtime_ecdf_figure(times, figures_dir / "runtime_closed_loop.png",
-                            f"{meta['problem']}, closed loop: per-step solve time")
+        runtime_ecdf_figure(
+            times, figures_dir / "runtime_closed_loop.png", f"{meta['problem']}, closed loop: per-step solve time"
+        )
         made.append(("Closed-loop runtime distribution (ECDF)", "runtime_closed_loop.png"))
     return made
 
@@ -307,15 +350,22 @@ def _open_loop_figures(meta, table, replays, figures_dir: Path) -> list[tuple[st
     times = {}
     for label, rows in replays.groupby("solver"):
         solved = rows[rows["status"] == "solved"].sort_values("step")
-        times[label] = solved["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0):]
-    runtime_ecdf_figure(times, figures_dir / "runtime_open_loop.png",
-                        f"{meta['problem']}, open loop (same QPs for every solver): per-step solve time")
-    points = [(row["solver"], row["solve_time_median_us"], row["primal_error_rel_median"])
-              for _, row in table.iterrows()]
-    accuracy_runtime_figure(points, figures_dir / "accuracy_runtime.png",
-                            f"{meta['problem']}, open loop: accuracy against runtime")
-    return [("Open-loop runtime distribution (ECDF)", "runtime_open_loop.png"),
-            ("Open-loop accuracy against runtime", "accuracy_runtime.png")]
+        times[label] = solved["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0) :]
+    runtime_ecdf_figure(
+        times,
+        figures_dir / "runtime_open_loop.png",
+        f"{meta['problem']}, open loop (same QPs for every solver): per-step solve time",
+    )
+    points = [
+        (row["solver"], row["solve_time_median_us"], row["primal_error_rel_median"]) for _, row in table.iterrows()
+    ]
+    accuracy_runtime_figure(
+        points, figures_dir / "accuracy_runtime.png", f"{meta['problem']}, open loop: accuracy against runtime"
+    )
+    return [
+        ("Open-loop runtime distribution (ECDF)", "runtime_open_loop.png"),
+        ("Open-loop accuracy against runtime", "accuracy_runtime.png"),
+    ]
 
 
 def _warnings(frame: pd.DataFrame) -> list[str]:
@@ -324,8 +374,13 @@ def _warnings(frame: pd.DataFrame) -> list[str]:
     return ["### Warnings", "", *(f"- {w}" for w in said), ""] if said else []
 
 
-def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: pd.DataFrame | None,
-                    theory: pd.DataFrame | None, figures: list[tuple[str, str]]) -> str:
+def render_markdown(
+    meta: dict[str, Any],
+    summary: pd.DataFrame | None,
+    table: pd.DataFrame | None,
+    theory: pd.DataFrame | None,
+    figures: list[tuple[str, str]],
+) -> str:
     """``report.md``: header, comparison tables, figures."""
     m = meta["machine"]
     versions = ", ".join(f"{k} {v}" for k, v in meta["packages"].items() if v)
@@ -350,14 +405,16 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
         f"- runtime: per-step solve times, timed with `time.perf_counter_ns` around the solve alone; the "
         f"first {meta.get('warmup_steps', 0)} steps of each run are warm-up and left out"
         + (f"; one timer reading costs {overhead:.0f} ns (included in every time)" if overhead else ""),
-        "- records: `steps.parquet` holds " + ("every step" if every == 1 else
-                                                f"every {every}th step (and the last)")
+        "- records: `steps.parquet` holds "
+        + ("every step" if every == 1 else f"every {every}th step (and the last)")
         + "; the tables use every step",
     ]
     guard = meta.get("guard")
     if guard:
-        lines.append(f"- guard: per-step time budget {guard.get('step_s')} s, per-run {guard.get('run_s')} s; "
-                     + ("each backend in its own worker process" if guard.get("isolate") else "in-process"))
+        lines.append(
+            f"- guard: per-step time budget {guard.get('step_s')} s, per-run {guard.get('run_s')} s; "
+            + ("each backend in its own worker process" if guard.get("isolate") else "in-process")
+        )
     for note in meta.get("notes", []):
         lines.append(f"- **note:** {note}")
     lines.append("")
@@ -369,17 +426,41 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
             f"RMS over every arm for `t >= {resolved['metrics']['transient']}` s; `success`: completed with "
             f"`tracking_error_max <= {resolved['metrics']['success_error']}` m; joint drift `max |q(T) - q_d|` in rad.",
             "",
-            markdown_table(summary, ["solver", "status", "success", "tracking_error_max", "tracking_error_rms",
-                                     "tracking_error_final", "consensus_error_max", "joint_drift_max", "qd_norm_max",
-                                     "qdd_norm_max", "qdd_norm_rms"]),
+            markdown_table(
+                summary,
+                [
+                    "solver",
+                    "status",
+                    "success",
+                    "tracking_error_max",
+                    "tracking_error_rms",
+                    "tracking_error_final",
+                    "consensus_error_max",
+                    "joint_drift_max",
+                    "qd_norm_max",
+                    "qdd_norm_max",
+                    "qdd_norm_rms",
+                ],
+            ),
             "",
             "## Closed loop: runtime",
             "",
             "Per-step solve time in microseconds; setup once per run.",
             "",
-            markdown_table(summary, ["solver", "steps_solved", "solve_time_median_us", "solve_time_p95_us",
-                                     "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us",
-                                     "build_time_median_us"]),
+            markdown_table(
+                summary,
+                [
+                    "solver",
+                    "steps_solved",
+                    "solve_time_median_us",
+                    "solve_time_p95_us",
+                    "solve_time_p99_us",
+                    "solve_time_max_us",
+                    "iterations_mean",
+                    "setup_time_us",
+                    "build_time_median_us",
+                ],
+            ),
             "",
         ]
         lines += _warnings(summary)
@@ -401,18 +482,40 @@ def render_markdown(meta: dict[str, Any], summary: pd.DataFrame | None, table: p
             "",
             "### Ranked by accuracy",
             "",
-            markdown_table(table.sort_values(["rank_accuracy", "solver"]),
-                           ["rank_accuracy", "solver", "success_rate", "primal_error_rel_median", "primal_error_rel_max",
-                            "primal_residual_median", "dual_residual_median", "duality_gap_median",
-                            "objective_gap_rel_median", "kkt_residual_median"]),
+            markdown_table(
+                table.sort_values(["rank_accuracy", "solver"]),
+                [
+                    "rank_accuracy",
+                    "solver",
+                    "success_rate",
+                    "primal_error_rel_median",
+                    "primal_error_rel_max",
+                    "primal_residual_median",
+                    "dual_residual_median",
+                    "duality_gap_median",
+                    "objective_gap_rel_median",
+                    "kkt_residual_median",
+                ],
+            ),
             "",
             *_warnings(table),
             "### Ranked by runtime",
             "",
-            markdown_table(table.sort_values(["rank_runtime", "solver"]),
-                           ["rank_runtime", "solver", "warm_start", "solve_time_median_us", "solve_time_p95_us",
-                            "solve_time_p99_us", "solve_time_max_us", "iterations_mean", "setup_time_us",
-                            "convert_time_median_us"]),
+            markdown_table(
+                table.sort_values(["rank_runtime", "solver"]),
+                [
+                    "rank_runtime",
+                    "solver",
+                    "warm_start",
+                    "solve_time_median_us",
+                    "solve_time_p95_us",
+                    "solve_time_p99_us",
+                    "solve_time_max_us",
+                    "iterations_mean",
+                    "setup_time_us",
+                    "convert_time_median_us",
+                ],
+            ),
             "",
         ]
         if "failure_reason" in table.columns:

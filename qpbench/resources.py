@@ -93,8 +93,9 @@ class MemoryEstimate:
         """``about X GiB: part Y GiB (cause), ...``, largest part first (``at least`` for a
         lower bound)."""
         order = sorted(self.parts, key=self.parts.get, reverse=True)
-        return f"{'at least' if self.lower_bound else 'about'} {gib(self.total)}: " + "; ".join(f"{part} {gib(self.parts[part])} ({self.causes[part]})"
-                                                       for part in order if self.parts[part])
+        return f"{'at least' if self.lower_bound else 'about'} {gib(self.total)}: " + "; ".join(
+            f"{part} {gib(self.parts[part])} ({self.causes[part]})" for part in order if self.parts[part]
+        )
 
 
 def gib(nbytes: float) -> str:
@@ -138,20 +139,31 @@ def problem_estimate(size: RunSize) -> MemoryEstimate:
     matrices and the builder's QP matrices."""
     n, s, N, m = size.steps, size.arms, size.joints, size.m
     estimate = MemoryEstimate()
-    estimate.add("records", 8 * n * (6 + m + 6 * s * m + 3 * N + s),
-                 f"{n} steps (time.duration / time.period) x {s} arms, {N} joints")
-    estimate.add("graph matrices", 16 * 2 * size.edges + 4 * 8 * s * s,
-                 f"dense s x s matrices of the consensus operator, s = arms.count = {s}; {size.edges} edges")
+    estimate.add(
+        "records",
+        8 * n * (6 + m + 6 * s * m + 3 * N + s),
+        f"{n} steps (time.duration / time.period) x {s} arms, {N} joints",
+    )
+    estimate.add(
+        "graph matrices",
+        16 * 2 * size.edges + 4 * 8 * s * s,
+        f"dense s x s matrices of the consensus operator, s = arms.count = {s}; {size.edges} edges",
+    )
     dense_p = 0 if size.sparse else 8 * N * N
-    estimate.add("QP matrices", dense_p + size.a_eq_bytes,
-                 f"dense P and A_eq of {N} variables (simulation.matrix_format)" if not size.sparse else
-                 f"sparse A_eq of {N} variables on a graph of {size.edges} edges (topology.graph)")
+    estimate.add(
+        "QP matrices",
+        dense_p + size.a_eq_bytes,
+        f"dense P and A_eq of {N} variables (simulation.matrix_format)"
+        if not size.sparse
+        else f"sparse A_eq of {N} variables on a graph of {size.edges} edges (topology.graph)",
+    )
     estimate.sparse = size.sparse
     return estimate
 
 
-def run_estimate(size: RunSize, solvers: int = 1, record_every: int = 1, closed_loop: bool = True,
-                 open_loop: bool = False) -> MemoryEstimate:
+def run_estimate(
+    size: RunSize, solvers: int = 1, record_every: int = 1, closed_loop: bool = True, open_loop: bool = False
+) -> MemoryEstimate:
     """What ``qpbench run`` allocates: :func:`problem_estimate` with the records of every
     solver's rollout (closed loop), the steps tables written at ``record_every``, and the open
     loop's reference sequence."""
@@ -159,20 +171,32 @@ def run_estimate(size: RunSize, solvers: int = 1, record_every: int = 1, closed_
     n, s, N, m = size.steps, size.arms, size.joints, size.m
     if closed_loop:
         per_rollout = estimate.parts["records"]
-        estimate.add("records", per_rollout * (max(solvers, 1) - 1),
-                     f"{n} steps x {s} arms, {N} joints, for each of {solvers} solver(s)")
+        estimate.add(
+            "records",
+            per_rollout * (max(solvers, 1) - 1),
+            f"{n} steps x {s} arms, {N} joints, for each of {solvers} solver(s)",
+        )
         rows = math.ceil(n / max(record_every, 1)) * s
         table = rows * (8 * (17 + 3 * size.max_arm_joints) + 64)
-        estimate.add("steps tables", 3 * max(solvers, 1) * table,
-                     f"steps.parquet: {rows} rows per solver at --record-every {record_every}")
-        estimate.add("report", max(solvers, 1) * table + per_rollout / max(record_every, 1),
-                     f"the steps tables read back for the figures, at --record-every {record_every}")
+        estimate.add(
+            "steps tables",
+            3 * max(solvers, 1) * table,
+            f"steps.parquet: {rows} rows per solver at --record-every {record_every}",
+        )
+        estimate.add(
+            "report",
+            max(solvers, 1) * table + per_rollout / max(record_every, 1),
+            f"the steps tables read back for the figures, at --record-every {record_every}",
+        )
     if closed_loop or open_loop:
         estimate.add("report", REPORT_BYTES, estimate.causes.get("report", "figures and table readers"))
     if open_loop:
         vectors = 8 * (N + m * s + 2 * N + m * N + N + m * s)
-        estimate.add("reference sequence", n * (size.a_eq_bytes + vectors),
-                     f"every one of the {n} QPs of the open loop kept with its exact solution")
+        estimate.add(
+            "reference sequence",
+            n * (size.a_eq_bytes + vectors),
+            f"every one of the {n} QPs of the open loop kept with its exact solution",
+        )
     return estimate
 
 
@@ -206,7 +230,7 @@ def available_memory() -> int | None:
 #: What to do about each part of an estimate that does not fit.
 WAYS_OUT = {
     "records": "fewer steps (a shorter time.duration or a longer time.period, --set time.duration=...), "
-               "fewer arms, or fewer solvers per run",
+    "fewer arms, or fewer solvers per run",
     "graph matrices": "fewer arms (the builder forms dense s x s matrices of L + V)",
     "QP matrices": "sparse QP matrices (--set simulation.matrix_format='\"sparse\"')",
     "steps tables": "--record-every N (keep every N-th step in steps.parquet; the summary uses every step)",
@@ -218,18 +242,21 @@ WAYS_OUT = {
 SPARSE_QP_WAY_OUT = "fewer arms or a sparser graph (topology.graph; A_eq has a dense block per edge)"
 
 
-def check_memory(estimate: MemoryEstimate, source: str, field: str | None = None,
-                 available: int | None = None) -> None:
+def check_memory(estimate: MemoryEstimate, source: str, field: str | None = None, available: int | None = None) -> None:
     """Raise :class:`MemoryBudgetError` (naming ``source`` and ``field``) when ``estimate``
     exceeds the memory available (:func:`available_memory` unless given)."""
     available = available_memory() if available is None else available
     if available is None or estimate.total <= available:
         return
     order = sorted(estimate.parts, key=estimate.parts.get, reverse=True)
-    ways = [(SPARSE_QP_WAY_OUT if p == "QP matrices" and estimate.sparse else WAYS_OUT[p])
-            for p in order if estimate.parts[p] >= 0.1 * estimate.total and p in WAYS_OUT]
+    ways = [
+        (SPARSE_QP_WAY_OUT if p == "QP matrices" and estimate.sparse else WAYS_OUT[p])
+        for p in order
+        if estimate.parts[p] >= 0.1 * estimate.total and p in WAYS_OUT
+    ]
     raise MemoryBudgetError(
-        source, field,
+        source,
+        field,
         f"the run needs {estimate.describe()}, more than the {gib(available)} available; nothing was run. "
         f"To fit: {'; or '.join(ways)}"
         + (f" (${BUDGET_VARIABLE} caps the budget below the machine's)" if os.environ.get(BUDGET_VARIABLE) else ""),
@@ -262,13 +289,24 @@ def size_of(problem) -> RunSize:
     joints = [per_robot[name] for name in names]
     topo = resolved["topology"]
     fmt = resolved["simulation"]["matrix_format"]
-    return RunSize(steps=problem.steps + 1, arms=len(names), joints=sum(joints), max_arm_joints=max(joints),
-                   edges=graph_edges(topo["graph"], len(names), topo),
-                   sparse=fmt == "sparse" or (fmt == "auto" and sum(joints) > 200))
+    return RunSize(
+        steps=problem.steps + 1,
+        arms=len(names),
+        joints=sum(joints),
+        max_arm_joints=max(joints),
+        edges=graph_edges(topo["graph"], len(names), topo),
+        sparse=fmt == "sparse" or (fmt == "auto" and sum(joints) > 200),
+    )
 
 
-def check_run_memory(problem, solvers: int, record_every: int = 1, closed_loop: bool = True,
-                     open_loop: bool = False, steps: int | None = None) -> MemoryEstimate:
+def check_run_memory(
+    problem,
+    solvers: int,
+    record_every: int = 1,
+    closed_loop: bool = True,
+    open_loop: bool = False,
+    steps: int | None = None,
+) -> MemoryEstimate:
     """The hook of ``qpbench run``: refuse a run whose :func:`run_estimate` does not fit (the
     open loop's sequence counted over steps ``0..steps`` when given); returns the estimate."""
     size = size_of(problem)
@@ -277,7 +315,6 @@ def check_run_memory(problem, solvers: int, record_every: int = 1, closed_loop: 
         replayed = size.steps if steps is None else min(size.steps, steps + 1)
         short = RunSize(replayed, size.arms, size.joints, size.max_arm_joints, size.edges, size.sparse, size.m)
         sequence = run_estimate(short, 1, record_every, False, True)
-        estimate.add("reference sequence", sequence.parts["reference sequence"],
-                     sequence.causes["reference sequence"])
+        estimate.add("reference sequence", sequence.parts["reference sequence"], sequence.causes["reference sequence"])
     check_memory(estimate, problem.source, _field_of(estimate))
     return estimate

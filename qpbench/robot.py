@@ -120,11 +120,7 @@ class RobotDescription:
                     f"URDF; frames are {known}"
                 )
             parent = model.frames[model.getFrameId(self.ee_frame)]
-            model.addFrame(
-                pin.Frame(
-                    EE_FRAME, parent.parentJoint, parent.placement, pin.FrameType.OP_FRAME
-                )
-            )
+            model.addFrame(pin.Frame(EE_FRAME, parent.parentJoint, parent.placement, pin.FrameType.OP_FRAME))
         else:
             model = _model_from_dh(self.name, self.convention, self.rows)
         if model.nq != model.nv:
@@ -143,8 +139,12 @@ class RobotDescription:
         ``[limits]`` table overrides them key by key."""
         model = self.build_model()
         n = model.nq
-        out = {"position_lower": np.full(n, -np.inf), "position_upper": np.full(n, np.inf),
-               "velocity": np.full(n, np.inf), "acceleration": np.full(n, np.inf)}
+        out = {
+            "position_lower": np.full(n, -np.inf),
+            "position_upper": np.full(n, np.inf),
+            "velocity": np.full(n, np.inf),
+            "acceleration": np.full(n, np.inf),
+        }
         if self.is_urdf:
             lower, upper = np.array(model.lowerPositionLimit), np.array(model.upperPositionLimit)
             velocity = np.array(model.velocityLimit)
@@ -173,19 +173,26 @@ def _limits_from_table(raw: Any, where: str, n_joints: int | None) -> dict[str, 
     raw = {key: value for key, value in raw.items() if key != "torque"}
     unknown = set(raw) - set(LIMIT_KEYS)
     if unknown:
-        raise RobotDescriptionError(f"{where}: limits has unknown key(s) {sorted(unknown)}; known: "
-                                    f"{[*LIMIT_KEYS, 'torque']}")
+        raise RobotDescriptionError(
+            f"{where}: limits has unknown key(s) {sorted(unknown)}; known: {[*LIMIT_KEYS, 'torque']}"
+        )
     out = {}
     for key, values in raw.items():
-        if (not isinstance(values, list) or (n_joints is not None and len(values) != n_joints)
-                or any(isinstance(v, bool) or not isinstance(v, (int, float)) or v != v for v in values)):
+        if (
+            not isinstance(values, list)
+            or (n_joints is not None and len(values) != n_joints)
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) or v != v for v in values)
+        ):
             size = "one per joint" if n_joints is None else f"{n_joints}, one per joint"
             raise RobotDescriptionError(f"{where}: limits.{key} must be a list of numbers ({size})")
         if key in ("velocity", "acceleration") and any(v <= 0 for v in values):
             raise RobotDescriptionError(f"{where}: limits.{key} must be positive (a magnitude)")
         out[key] = tuple(float(v) for v in values)
-    if "position_lower" in out and "position_upper" in out and any(
-            lo >= hi for lo, hi in zip(out["position_lower"], out["position_upper"])):
+    if (
+        "position_lower" in out
+        and "position_upper" in out
+        and any(lo >= hi for lo, hi in zip(out["position_lower"], out["position_upper"]))
+    ):
         raise RobotDescriptionError(f"{where}: limits.position_lower must be below limits.position_upper")
     return out
 
@@ -256,8 +263,9 @@ def description_from_table(
     home = table.get("home")
     if home is not None:
         if not isinstance(home, list) or not all(_finite_number(v) for v in home):
-            raise RobotDescriptionError(f"{where}: field 'home' must be a list of finite joint values (rad or m), "
-                                        f"one per joint, got {home!r}")
+            raise RobotDescriptionError(
+                f"{where}: field 'home' must be a list of finite joint values (rad or m), one per joint, got {home!r}"
+            )
         home = tuple(float(v) for v in home)
     torque = _torque_limits(table, where)
     if "urdf" in table or "urdf_xml" in table:
@@ -299,9 +307,7 @@ def description_from_table(
             raise RobotDescriptionError(f"{where}: rows[{k}] has unknown key(s) {sorted(extra)}")
         joint = raw.get("joint", "revolute")
         if joint not in JOINT_TYPES:
-            raise RobotDescriptionError(
-                f"{where}: rows[{k}].joint must be one of {list(JOINT_TYPES)}, got {joint!r}"
-            )
+            raise RobotDescriptionError(f"{where}: rows[{k}].joint must be one of {list(JOINT_TYPES)}, got {joint!r}")
         bad = [key for key in ("a", "alpha", "d", "theta") if key in raw and not _finite_number(raw[key])]
         if bad:
             raise RobotDescriptionError(
@@ -332,9 +338,7 @@ def description_from_table(
         limits=_limits_from_table(table.get("limits"), where, n_joints),
     )
     if home is not None and len(home) != n_joints:
-        raise RobotDescriptionError(
-            f"{where}: field 'home' has {len(home)} values but the arm has {n_joints} joints"
-        )
+        raise RobotDescriptionError(f"{where}: field 'home' has {len(home)} values but the arm has {n_joints} joints")
     if torque is not None and len(torque) != n_joints:
         raise RobotDescriptionError(
             f"{where}: field 'limits.torque' has {len(torque)} values but the arm has {n_joints} joints"

@@ -24,7 +24,6 @@ from .simulate import rollout
 from .solver_config import SolverEntry
 from .theory import theory_row
 
-
 #: The data files of a robustness directory, checked against ``run.json`` before rendering.
 DATA_FILES = ["robustness.csv", "theory.csv"]
 
@@ -35,8 +34,16 @@ def _linear(entry: SolverEntry, backend) -> bool:
     return entry.backend in ("ntznn", "znn") and kind == "linear"
 
 
-def sweep_noise(problem: Problem, entries: list[SolverEntry], models: list[str], channels: list[str],
-                amplitudes: list[float], seed: int | None = None, progress=None, budget=None):
+def sweep_noise(
+    problem: Problem,
+    entries: list[SolverEntry],
+    models: list[str],
+    channels: list[str],
+    amplitudes: list[float],
+    seed: int | None = None,
+    progress=None,
+    budget=None,
+):
     """Run every (model, channel, amplitude, solver); return the robustness and theory tables.
     ``budget`` (:class:`qpbench.budget.TimeBudget`) bounds each rollout's steps and run."""
     seed = problem.seed if seed is None else seed
@@ -57,8 +64,11 @@ def sweep_noise(problem: Problem, entries: list[SolverEntry], models: list[str],
                     run.solver = entry.label
                     runs.append(run)
                     if channel == "dynamics" and entry.label in clean and model in ("constant", "linear"):
-                        theory_rows.append(theory_row(entry.backend, backend.settings, model, float(amplitude), run,
-                                                      clean[entry.label]))
+                        theory_rows.append(
+                            theory_row(
+                                entry.backend, backend.settings, model, float(amplitude), run, clean[entry.label]
+                            )
+                        )
                     if progress:
                         progress()
                 table = summary_frame(problem, runs)
@@ -69,8 +79,16 @@ def sweep_noise(problem: Problem, entries: list[SolverEntry], models: list[str],
     return pd.concat(rows, ignore_index=True), pd.DataFrame(theory_rows)
 
 
-def write_robustness(out_dir: Path, problem: Problem, table: pd.DataFrame, theory: pd.DataFrame,
-                     solvers: dict, threads: int, run_id: str | None = None, extra: dict | None = None) -> None:
+def write_robustness(
+    out_dir: Path,
+    problem: Problem,
+    table: pd.DataFrame,
+    theory: pd.DataFrame,
+    solvers: dict,
+    threads: int,
+    run_id: str | None = None,
+    extra: dict | None = None,
+) -> None:
     """``robustness.csv``, ``theory.csv``, ``run.json`` (with ``run_id``, the digests of the
     tables and ``extra``), the figure and ``report.md``."""
     out_dir = Path(out_dir)
@@ -97,8 +115,13 @@ def render_robustness(out_dir: Path) -> Path:
     theory = pd.DataFrame() if theory is None else theory
     name, resolved, threads = meta["problem"], meta["resolved_problem"], meta["threads"]
     applicable = table[table["status"] != "not-applicable"]
-    robustness_figure(applicable, "tracking_error_max", "max tracking error after the transient (m)",
-                      out_dir / "figures" / "robustness_tracking.png", f"{name}: robustness to noise")
+    robustness_figure(
+        applicable,
+        "tracking_error_max",
+        "max tracking error after the transient (m)",
+        out_dir / "figures" / "robustness_tracking.png",
+        f"{name}: robustness to noise",
+    )
     labelled = table[table["status"] == "not-applicable"][["solver", "model", "channel"]].drop_duplicates()
     lines = [
         f"# qpbench robustness: {name}",
@@ -111,8 +134,20 @@ def render_robustness(out_dir: Path) -> Path:
         "Closed loop, each solver driving the arms with the noise on its channel. `tracking_error_max` in m "
         f"after {resolved['metrics']['transient']} s.",
         "",
-        markdown_table(applicable, ["solver", "model", "channel", "amplitude", "status", "tracking_error_max",
-                                    "tracking_error_final", "joint_drift_max", "qdd_norm_max"]),
+        markdown_table(
+            applicable,
+            [
+                "solver",
+                "model",
+                "channel",
+                "amplitude",
+                "status",
+                "tracking_error_max",
+                "tracking_error_final",
+                "joint_drift_max",
+                "qdd_norm_max",
+            ],
+        ),
         "",
     ]
     if len(labelled):
@@ -120,8 +155,12 @@ def render_robustness(out_dir: Path) -> Path:
         lines += [f"- {r.solver}: {r.model} noise on the {r.channel} channel" for r in labelled.itertuples()]
         lines.append("")
     if len(theory):
-        lines += ["## Theory against measurement", "", markdown_table(
-            theory, ["solver", "model", "amplitude", "predicted", "measured", "ratio", "note"]), ""]
+        lines += [
+            "## Theory against measurement",
+            "",
+            markdown_table(theory, ["solver", "model", "amplitude", "predicted", "measured", "ratio", "note"]),
+            "",
+        ]
     lines += ["## Figure", "", "![robustness curves](figures/robustness_tracking.png)", ""]
     write_text(out_dir / "report.md", "\n".join(lines))
     return out_dir / "report.md"

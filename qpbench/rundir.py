@@ -84,7 +84,8 @@ class OutputDirectory:
         if manifest is None:
             raise OutputDirectoryError(
                 f"{target}: --out is not empty and is not the output of a qpbench {self.kind}; choose another "
-                "--out, empty it, or pass --force to replace it")
+                "--out, empty it, or pass --force to replace it"
+            )
         if manifest.get("problem_hash") != problem_hash or manifest.get("kind", self.kind) != self.kind:
             name = manifest.get("problem_name", manifest.get("problem", "?"))
             if isinstance(name, dict):
@@ -92,7 +93,8 @@ class OutputDirectory:
             raise OutputDirectoryError(
                 f"{target}: --out holds the {manifest.get('kind', self.kind)} output of another problem "
                 f"({name}, hash {str(manifest.get('problem_hash', '?'))[:12]}); its files would be replaced: "
-                "choose another --out, or pass --force to replace it")
+                "choose another --out, or pass --force to replace it"
+            )
 
     def commit(self) -> Path:
         """Move the complete staging directory into place (the old output, if any, goes)."""
@@ -143,11 +145,13 @@ def check_files(directory: Path, manifest: dict[str, Any], names: list[str]) -> 
         if name not in recorded:
             raise OutputDirectoryError(
                 f"{path}: this file is not part of run {run} recorded in run.json (left by another run?); remove it "
-                "or re-run into an empty --out")
+                "or re-run into an empty --out"
+            )
         if _sha256(path) != recorded[name]:
             raise OutputDirectoryError(
                 f"{path}: this file differs from the one run {run} wrote (written by another run, or changed "
-                "since); re-run to regenerate it")
+                "since); re-run to regenerate it"
+            )
 
 
 class Checkpoints:
@@ -161,8 +165,9 @@ class Checkpoints:
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise OutputDirectoryError(f"{self.directory}: cannot write the run's checkpoints "
-                                       f"({exc.strerror or exc}); choose a writable --out") from None
+            raise OutputDirectoryError(
+                f"{self.directory}: cannot write the run's checkpoints ({exc.strerror or exc}); choose a writable --out"
+            ) from None
 
     def _path(self, name: str) -> Path:
         return self.directory / (hashlib.sha256(name.encode()).hexdigest()[:20] + ".pickle")

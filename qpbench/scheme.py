@@ -179,10 +179,17 @@ class SchemeBuilder:
         kinematics_done = time.perf_counter_ns()
         A, b, c, cs = self._terms(t, q, qd, kin)
         jacobians = kin.jacobians
-        structure = SchemeStructure(self.consensus, {n: (members, jacobians[n]) for n, members in self._members},
-                                    self._sizes, self.m, kin.stacked, local=self._local_terms(cs))
-        snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(),
-                              structure=structure)
+        structure = SchemeStructure(
+            self.consensus,
+            {n: (members, jacobians[n]) for n, members in self._members},
+            self._sizes,
+            self.m,
+            kin.stacked,
+            local=self._local_terms(cs),
+        )
+        snapshot = QPSnapshot(
+            P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(), structure=structure
+        )
         if self.limits is not None:
             snapshot = self.limits.constrain(snapshot)
         snapshot.freeze()  # read-only for the backends (qpbench.qp.QPSnapshot.freeze)
@@ -196,8 +203,9 @@ class SchemeBuilder:
         (the terms of :meth:`build`, without the QP)."""
         return self._terms(t, q, qd, self.team.evaluate(q, qd))[3]
 
-    def _terms(self, t: float, q: np.ndarray, qd: np.ndarray,
-               kin: TeamKinematicsState) -> tuple[np.ndarray | sp.csc_matrix, np.ndarray, np.ndarray, ConsensusState]:
+    def _terms(
+        self, t: float, q: np.ndarray, qd: np.ndarray, kin: TeamKinematicsState
+    ) -> tuple[np.ndarray | sp.csc_matrix, np.ndarray, np.ndarray, ConsensusState]:
         """``A_eq``, ``b_eq``, ``c`` and the consensus state from the kinematics ``kin`` at
         ``(q, qd)``: one pass of :func:`_scheme_terms`."""
         g = self.gains
@@ -209,11 +217,36 @@ class SchemeBuilder:
         translated, c = np.empty((s, m)), np.empty(self.N)
         assembly = self._assembly
         A, values = assembly.new_matrix()
-        worst = _scheme_terms(kin.positions, self._h, kin.velocities, kin.drifts, r, rd, rdd, self._lv_indptr,
-                              self._lv_indices, self._lv_data, g.damping, g.stiffness, q, qd, self.q_desired,
-                              self._mvn, weight * self._jdf_sum, weight * self._jdf_product, kin.stacked,
-                              assembly.coefficient, assembly.source, assembly.flat, values, translated, eps, epsd,
-                              b, c)
+        worst = _scheme_terms(
+            kin.positions,
+            self._h,
+            kin.velocities,
+            kin.drifts,
+            r,
+            rd,
+            rdd,
+            self._lv_indptr,
+            self._lv_indices,
+            self._lv_data,
+            g.damping,
+            g.stiffness,
+            q,
+            qd,
+            self.q_desired,
+            self._mvn,
+            weight * self._jdf_sum,
+            weight * self._jdf_product,
+            kin.stacked,
+            assembly.coefficient,
+            assembly.source,
+            assembly.flat,
+            values,
+            translated,
+            eps,
+            epsd,
+            b,
+            c,
+        )
         return A, b, c, ConsensusState(eps, epsd, translated, kin.velocities, r, worst, kin.drifts, (rd, rdd))
 
     def _local_terms(self, cs: ConsensusState):
@@ -223,8 +256,19 @@ class SchemeBuilder:
 
         rd, rdd = cs.desired_rates
         g = self.gains
-        return LocalTerms(cs.translated, cs.velocities, cs.drifts, cs.desired, rd, rdd, self.topology.adjacency,
-                          self.topology.pinning, g.damping, g.stiffness, self.communication)
+        return LocalTerms(
+            cs.translated,
+            cs.velocities,
+            cs.drifts,
+            cs.desired,
+            rd,
+            rdd,
+            self.topology.adjacency,
+            self.topology.pinning,
+            g.damping,
+            g.stiffness,
+            self.communication,
+        )
 
     def cost_constant(self, qd: np.ndarray) -> float:
         """``gamma varrho^2 qd'qd / 2``: the constant of the paper's cost left out of the QP
@@ -275,9 +319,36 @@ class _Assembly:
 
 
 @kernel
-def _scheme_terms(positions, h, velocities, drifts, r, rd, rdd, lv_indptr, lv_indices, lv_data, damping, stiffness,
-                  q, qd, q_desired, mvn, jdf_velocity, jdf_position, stacked, coefficient, source, flat, values,
-                  translated, eps, epsd, b, c):  # pragma: no cover
+def _scheme_terms(
+    positions,
+    h,
+    velocities,
+    drifts,
+    r,
+    rd,
+    rdd,
+    lv_indptr,
+    lv_indices,
+    lv_data,
+    damping,
+    stiffness,
+    q,
+    qd,
+    q_desired,
+    mvn,
+    jdf_velocity,
+    jdf_position,
+    stacked,
+    coefficient,
+    source,
+    flat,
+    values,
+    translated,
+    eps,
+    epsd,
+    b,
+    c,
+):  # pragma: no cover
     """The step's terms of scheme (10) (the module docstring's formulas), written into the
     output arrays: ``translated = f - h`` (s, m); ``eps``, ``epsd`` and ``b`` (m s) from one
     sweep over the rows of ``L + V`` (CSR); ``c = gamma varrho qd + omega psi hjd`` with

@@ -4,9 +4,10 @@ Each control step ``k`` (time ``t = k tau``): build the QP of scheme (10) from `
 solve it for ``x = qdd`` with the backend (timed around the solve alone), then integrate with
 semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd`` (the default plant of
 ``simulation.plant``, :mod:`qpbench.plants`; the MuJoCo plant drives the arms' dynamics instead).
-The run solves the ``K + 1`` QPs at ``t = 0, tau, ..., T``. A backend that fails or returns NaN/inf, or a state whose tracking error
-passes ``simulation.divergence_error`` (m) or whose joint speed passes
-``simulation.divergence_velocity`` (rad/s), stops the rollout with a recorded status and step.
+The run solves the ``K + 1`` QPs at ``t = 0, tau, ..., T``. A backend that fails or returns
+NaN/inf, or a state whose tracking error passes ``simulation.divergence_error`` (m) or whose
+joint speed passes ``simulation.divergence_velocity`` (rad/s), stops the rollout with a recorded
+status and step.
 """
 
 from __future__ import annotations
@@ -117,11 +118,20 @@ def rollout(
     if noise is not None and not noise.applies_to(backend.capabilities):
         return _not_applicable(problem, backend, noise)
     if noise is not None and not channel_applies(plant_settings(problem.resolved)[0], noise.channel):
-        return _not_applicable(problem, backend, noise, f"the {noise.channel} noise channel exists only in "
-                               "the mujoco plant (simulation.plant)")
+        return _not_applicable(
+            problem,
+            backend,
+            noise,
+            f"the {noise.channel} noise channel exists only in the mujoco plant (simulation.plant)",
+        )
     if "limits" in problem.resolved and not backend.capabilities.inequalities:  # qpbench.limits
-        return _not_applicable(problem, backend, noise, f"{backend.name} cannot take bounds or inequalities "
-                               "(capabilities.inequalities is false); the problem has joint limits")
+        return _not_applicable(
+            problem,
+            backend,
+            noise,
+            f"{backend.name} cannot take bounds or inequalities "
+            "(capabilities.inequalities is false); the problem has joint limits",
+        )
     if noise is not None and noise.channel == "dynamics":
         backend.noise = noise.model
         backend.settings["noise"] = noise.model.spec()
@@ -196,13 +206,17 @@ def rollout(
             recorded = k + 1
             if not cs.worst_error <= threshold:  # also NaN
                 status, failed_step = DIVERGED, k
-                reason = (f"tracking error {cs.worst_error:.3g} m passed simulation.divergence_error "
-                          f"= {threshold} m at t = {t:.4g} s")
+                reason = (
+                    f"tracking error {cs.worst_error:.3g} m passed simulation.divergence_error "
+                    f"= {threshold} m at t = {t:.4g} s"
+                )
                 break
             if not speed <= speed_limit:  # also NaN
                 status, failed_step = DIVERGED, k
-                reason = (f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
-                          f"= {speed_limit} rad/s at t = {t:.4g} s")
+                reason = (
+                    f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
+                    f"= {speed_limit} rad/s at t = {t:.4g} s"
+                )
                 break
             if setup_error is not None:
                 status, failed_step, reason = FAILED, k, setup_error
@@ -257,20 +271,45 @@ def _largest_magnitude(v: np.ndarray) -> float:
     return float(np.max(np.abs(v), initial=0.0)) if not np.isnan(v).any() else math.nan
 
 
-def failed_rollout(problem: Problem, backend: Backend, reason: str, failed_step: int | None = None,
-                   status: str = FAILED, noise: NoiseSetting | None = None) -> Rollout:
+def failed_rollout(
+    problem: Problem,
+    backend: Backend,
+    reason: str,
+    failed_step: int | None = None,
+    status: str = FAILED,
+    noise: NoiseSetting | None = None,
+) -> Rollout:
     """A rollout with no records: a backend that was not run (``status`` ``not-applicable``) or
     whose run left nothing (an isolated worker that crashed, a run interrupted), with the reason."""
     empty = np.zeros(0)
     sizes = problem.resolved["arms"]["count"]
     return Rollout(
-        solver=backend.name, problem=problem.name, problem_hash=problem.hash, status=status,
-        steps_planned=problem.steps, step=np.zeros(0, dtype=np.int64), t=empty, position=np.zeros((0, sizes, 3)),
-        translated=np.zeros((0, sizes, 3)), desired=np.zeros((0, 3)), ee_velocity=np.zeros((0, sizes, 3)),
-        tracking_error=np.zeros((0, sizes)), q=np.zeros((0, 0)), qd=np.zeros((0, 0)), qdd=np.zeros((0, 0)),
-        eps=np.zeros((0, 3 * sizes)), epsd=np.zeros((0, 3 * sizes)), solve_time_ns=np.zeros(0, dtype=np.int64),
-        build_time_ns=np.zeros(0, dtype=np.int64), iterations=np.zeros(0, dtype=np.int64), kkt_residual=empty,
-        kkt_residual_mean=empty, joints_per_arm=[], q_desired=empty, failed_step=failed_step, reason=reason,
+        solver=backend.name,
+        problem=problem.name,
+        problem_hash=problem.hash,
+        status=status,
+        steps_planned=problem.steps,
+        step=np.zeros(0, dtype=np.int64),
+        t=empty,
+        position=np.zeros((0, sizes, 3)),
+        translated=np.zeros((0, sizes, 3)),
+        desired=np.zeros((0, 3)),
+        ee_velocity=np.zeros((0, sizes, 3)),
+        tracking_error=np.zeros((0, sizes)),
+        q=np.zeros((0, 0)),
+        qd=np.zeros((0, 0)),
+        qdd=np.zeros((0, 0)),
+        eps=np.zeros((0, 3 * sizes)),
+        epsd=np.zeros((0, 3 * sizes)),
+        solve_time_ns=np.zeros(0, dtype=np.int64),
+        build_time_ns=np.zeros(0, dtype=np.int64),
+        iterations=np.zeros(0, dtype=np.int64),
+        kkt_residual=empty,
+        kkt_residual_mean=empty,
+        joints_per_arm=[],
+        q_desired=empty,
+        failed_step=failed_step,
+        reason=reason,
         noise={} if noise is None else noise.spec(),
     )
 

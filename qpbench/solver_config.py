@@ -84,16 +84,20 @@ def _check_label(label: str, labels: set[str], where: str) -> None:
     """A label must name one solver in every table and figure file: no path separator, no
     open-loop suffix, no figure file name shared with another label."""
     if any(c in label for c in "/\\") or any(ord(c) < 32 for c in label):
-        raise SolverConfigError(f"{where}: field 'label' {label!r} has a path separator or control character; "
-                                "labels name figure files")
+        raise SolverConfigError(
+            f"{where}: field 'label' {label!r} has a path separator or control character; labels name figure files"
+        )
     if label.endswith(_MODE_SUFFIXES):
-        raise SolverConfigError(f"{where}: field 'label' {label!r} ends like the open loop's warm/cold runs; "
-                                "choose another label")
+        raise SolverConfigError(
+            f"{where}: field 'label' {label!r} ends like the open loop's warm/cold runs; choose another label"
+        )
     for other in labels:
         if _file_stem(other) == _file_stem(label):
-            raise SolverConfigError(f"{where}: label {label!r} and label {other!r} would write the same figure "
-                                    f"files ({_file_stem(label)}); give them labels that differ in more than "
-                                    "case, ':', ' ' or parentheses")
+            raise SolverConfigError(
+                f"{where}: label {label!r} and label {other!r} would write the same figure "
+                f"files ({_file_stem(label)}); give them labels that differ in more than "
+                "case, ':', ' ' or parentheses"
+            )
 
 
 def load_solver_config(name_or_path: str, problem: str | None = None) -> list[SolverEntry]:
@@ -116,11 +120,14 @@ def load_solver_config(name_or_path: str, problem: str | None = None) -> list[So
             raise SolverConfigError(f"{where}: must be a table")
         extra = set(table) - {"backend", "label", "settings", "problems"}
         if extra:
-            raise SolverConfigError(f"{where}: unknown key(s) {sorted(extra)}; known: backend, label, settings, problems")
+            raise SolverConfigError(
+                f"{where}: unknown key(s) {sorted(extra)}; known: backend, label, settings, problems"
+            )
         backend = table.get("backend")
         if not isinstance(backend, str) or backend.partition(":")[0] not in known_backends:
-            raise SolverConfigError(f"{where}: field 'backend': unknown backend {backend!r}; available: "
-                                    f"{sorted(known_backends)}")
+            raise SolverConfigError(
+                f"{where}: field 'backend': unknown backend {backend!r}; available: {sorted(known_backends)}"
+            )
         if not isinstance(table.get("settings", {}), dict):
             raise SolverConfigError(f"{where}: field 'settings' must be a table, got {table['settings']!r}")
         settings = dict(table.get("settings", {}))

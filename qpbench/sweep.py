@@ -69,8 +69,14 @@ from .errors import QPBenchError
 from .workers import WorkerCrash, WorkerPool
 
 EXECUTORS = ("inprocess", "processes", "dask")
-TIMING = ("solve_time_median_us", "solve_time_p95_us", "solve_time_p99_us", "solve_time_max_us", "setup_time_us",
-          "build_time_median_us")
+TIMING = (
+    "solve_time_median_us",
+    "solve_time_p95_us",
+    "solve_time_p99_us",
+    "solve_time_max_us",
+    "setup_time_us",
+    "build_time_median_us",
+)
 #: Statuses of a whole cell (its one row in the results), as opposed to a solver run's status.
 CELL_FAILED, INTERRUPTED, PENDING = "cell-failed", "interrupted", "pending"
 CELL_STATUSES = (CELL_FAILED, INTERRUPTED, PENDING)
@@ -155,8 +161,10 @@ def fingerprint(problem, entries, backends, noise: dict[str, Any] | None) -> str
     content = {
         "qpbench": __version__,
         "problem_hash": problem.hash,
-        "solvers": [{"label": e.label, "backend": e.backend, "settings": b.settings, "version": b.version()}
-                    for e, b in zip(entries, backends)],
+        "solvers": [
+            {"label": e.label, "backend": e.backend, "settings": b.settings, "version": b.version()}
+            for e, b in zip(entries, backends)
+        ],
         "noise": noise,
     }
     text = json.dumps(content, sort_keys=True, separators=(",", ":"), default=repr)
@@ -200,8 +208,11 @@ def load_sweep(path: str | Path) -> Sweep:
     problems, solvers = strings("problems"), strings("solvers")
     overrides = tuple(strings("overrides", required=False))
     seeds = raw.get("seeds", [0])
-    if not isinstance(seeds, list) or not seeds or not all(
-            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+    ):
         raise SweepFileError(f"{path}: field 'seeds' must be a non-empty list of non-negative integers")
     noises = raw.get("noise", [None])
     if not isinstance(noises, list) or not all(n is None or isinstance(n, dict) for n in noises):
@@ -223,10 +234,17 @@ def load_sweep(path: str | Path) -> Sweep:
                     distributions[dist[0]] = dist[1]
     duplicates = len(cells) - len({c.id for c in cells})
     if duplicates:
-        raise SweepFileError(f"{path}: {duplicates} cell(s) repeat another cell exactly (same problem, "
-                             "solvers, seed and noise); list each problem, configuration, seed and noise once")
-    return Sweep(str(raw.get("name", path.stem)), cells, str(path.resolve()), raw,
-                 {"solvers": versions, "distributions": distributions})
+        raise SweepFileError(
+            f"{path}: {duplicates} cell(s) repeat another cell exactly (same problem, "
+            "solvers, seed and noise); list each problem, configuration, seed and noise once"
+        )
+    return Sweep(
+        str(raw.get("name", path.stem)),
+        cells,
+        str(path.resolve()),
+        raw,
+        {"solvers": versions, "distributions": distributions},
+    )
 
 
 def _cell_overrides(cell: Cell) -> list[str]:
@@ -238,8 +256,13 @@ def _cell_overrides(cell: Cell) -> list[str]:
 
 
 def _base_row(cell: Cell) -> dict[str, Any]:
-    return {"cell": cell.id, "problem_spec": cell.problem, "solvers_spec": cell.solvers, "seed": cell.seed,
-            "noise": json.dumps(cell.noise) if cell.noise else ""}
+    return {
+        "cell": cell.id,
+        "problem_spec": cell.problem,
+        "solvers_spec": cell.solvers,
+        "seed": cell.seed,
+        "noise": json.dumps(cell.noise) if cell.noise else "",
+    }
 
 
 def _cell_row(cell: Cell, status: str, reason: str, **extra: Any) -> dict[str, Any]:
@@ -264,10 +287,15 @@ def run_cell(cell: Cell) -> list[dict[str, Any]]:
             problem, entries, backends = _resolve(cell)
             found = fingerprint(problem, entries, backends, cell.noise)
             if cell.key and found != cell.key:
-                return [_cell_row(cell, CELL_FAILED,
-                                  f"the cell's inputs changed since the sweep was loaded (fingerprint {found[:16]}, "
-                                  f"expected {cell.key[:16]}): a problem or solver file was edited, or this worker "
-                                  "runs other versions of qpbench or a solver; load the sweep again")]
+                return [
+                    _cell_row(
+                        cell,
+                        CELL_FAILED,
+                        f"the cell's inputs changed since the sweep was loaded (fingerprint {found[:16]}, "
+                        f"expected {cell.key[:16]}): a problem or solver file was edited, or this worker "
+                        "runs other versions of qpbench or a solver; load the sweep again",
+                    )
+                ]
             runs = closed_loop(problem, entries)
             table = summary_frame(problem, runs)
         table.insert(0, "problem_hash", problem.hash)
@@ -276,8 +304,7 @@ def run_cell(cell: Cell) -> list[dict[str, Any]]:
     except KeyboardInterrupt:
         raise
     except BaseException as exc:  # noqa: BLE001 - a failing cell is recorded, not fatal
-        return [_cell_row(cell, CELL_FAILED, f"{type(exc).__name__}: {exc}",
-                          traceback=traceback.format_exc(limit=5))]
+        return [_cell_row(cell, CELL_FAILED, f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=5))]
 
 
 def _cells_dir(out: Path) -> Path:
@@ -312,8 +339,10 @@ def _read_failed(path: Path, cell: Cell) -> dict[str, Any]:
 def _stored(out: Path, cell: Cell, strict: bool) -> pd.DataFrame | None:
     """The cell's stored rows, or None when it has none. A corrupt file raises when ``strict``,
     else is reported (the cell counts as not run)."""
-    for path, read in ((_cells_dir(out) / f"{cell.id}.csv", _read_cell),
-                       (_cells_dir(out) / f"{cell.id}.failed.json", _read_failed)):
+    for path, read in (
+        (_cells_dir(out) / f"{cell.id}.csv", _read_cell),
+        (_cells_dir(out) / f"{cell.id}.failed.json", _read_failed),
+    ):
         if not path.exists():
             continue
         try:
@@ -372,17 +401,24 @@ def _dask_client(workers: int | None, scheduler: str | None, connect_timeout: fl
                 f"cannot reach the Dask scheduler at {scheduler} within {connect_timeout:g} s "
                 f"({type(exc).__name__}: {exc}); check the address and port, start a scheduler there "
                 f"(`dask scheduler`, then `dask worker {scheduler}` on each machine), or leave out "
-                "--scheduler to run on a local cluster") from None
+                "--scheduler to run on a local cluster"
+            ) from None
     # A task whose worker dies is not retried on another (the default retries it 3 times,
     # killing a worker each time): it fails its cell.
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        cluster = LocalCluster(n_workers=workers or os.cpu_count(), threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+        cluster = LocalCluster(
+            n_workers=workers or os.cpu_count(), threads_per_worker=1, processes=True, dashboard_address=None
+        )
     return Client(cluster), cluster
 
 
-def _execute(cells: list[Cell], executor: str, workers: int | None, scheduler: str | None,
-             connect_timeout: float = CONNECT_TIMEOUT) -> Iterable[tuple[Cell, list]]:
+def _execute(
+    cells: list[Cell],
+    executor: str,
+    workers: int | None,
+    scheduler: str | None,
+    connect_timeout: float = CONNECT_TIMEOUT,
+) -> Iterable[tuple[Cell, list]]:
     if executor == "inprocess":
         for cell in cells:
             yield cell, run_cell(cell)
@@ -427,10 +463,17 @@ def _execute(cells: list[Cell], executor: str, workers: int | None, scheduler: s
             cluster.close()
 
 
-def run_sweep(sweep: Sweep, out: str | Path, executor: str = "processes", workers: int | None = None,
-              scheduler: str | None = None, on_cell: Callable[[Cell], None] | None = None,
-              limit: int | None = None, cells: list[Cell] | None = None,
-              connect_timeout: float = CONNECT_TIMEOUT) -> pd.DataFrame:
+def run_sweep(
+    sweep: Sweep,
+    out: str | Path,
+    executor: str = "processes",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    on_cell: Callable[[Cell], None] | None = None,
+    limit: int | None = None,
+    cells: list[Cell] | None = None,
+    connect_timeout: float = CONNECT_TIMEOUT,
+) -> pd.DataFrame:
     """Run the pending cells of ``sweep`` (``cells`` when given, at most ``limit``), storing each
     as it finishes; then write the results, the manifest and the report. Returns ``results.csv``'s
     table. On ``KeyboardInterrupt`` the cells not finished are not started or are stopped, the
@@ -467,9 +510,21 @@ def collect(sweep: Sweep, out: Path, strict: bool = False, missing: str = PENDIN
     frames = []
     for cell in sweep.cells:
         stored = _stored(Path(out), cell, strict)
-        frames.append(stored if stored is not None else pd.DataFrame(
-            [_cell_row(cell, missing, "the sweep was interrupted before this cell finished" if missing == INTERRUPTED
-                       else "not run yet")]))
+        frames.append(
+            stored
+            if stored is not None
+            else pd.DataFrame(
+                [
+                    _cell_row(
+                        cell,
+                        missing,
+                        "the sweep was interrupted before this cell finished"
+                        if missing == INTERRUPTED
+                        else "not run yet",
+                    )
+                ]
+            )
+        )
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
 
@@ -494,13 +549,15 @@ class SweepCounts:
         return self.failed_cells == 0 and self.failed_runs == 0
 
     def describe(self) -> str:
-        text = (f"{self.cells} cells: {self.done} done, {self.failed_cells} failed")
+        text = f"{self.cells} cells: {self.done} done, {self.failed_cells} failed"
         if self.interrupted:
             text += f", {self.interrupted} interrupted"
         if self.pending:
             text += f", {self.pending} not run"
-        text += (f"; {self.runs} solver runs in the done cells: {self.solved} solved, "
-                 f"{self.failed_runs - self.diverged} failed, {self.diverged} diverged")
+        text += (
+            f"; {self.runs} solver runs in the done cells: {self.solved} solved, "
+            f"{self.failed_runs - self.diverged} failed, {self.diverged} diverged"
+        )
         return text
 
 
@@ -537,18 +594,32 @@ def finish(sweep: Sweep, out: Path, executor: str, interrupted: bool = False, st
     write_with(out / "results.csv", lambda tmp: results.to_csv(tmp, index=False, float_format="%.17g"))
     state = results.groupby("cell", sort=False)["status"].first() if len(results) else pd.Series(dtype=str)
     counts = count(results)
-    manifest = {"name": sweep.name, "source": sweep.source, "spec": sweep.spec, "executor": executor,
-                "state": "interrupted" if interrupted else ("complete" if counts.pending == 0 else "partial"),
-                "counts": asdict(counts), "qpbench": __version__,
-                "cells": [asdict(c) | {"id": c.id, "done": state.get(c.id) not in CELL_STATUSES,
-                                       "state": state.get(c.id) if state.get(c.id) in CELL_STATUSES else "done"}
-                          for c in sweep.cells],
-                "seeds": "each cell's `seed` drives its random draws (initial configurations, random graphs); "
-                         "`noise_seed` in results.csv its noise samples",
-                "solvers": sweep.versions.get("solvers", {}),
-                "distributions": sweep.versions.get("distributions", {}),
-                "packages": package_versions(tuple(sweep.versions.get("distributions", {}))),
-                "threads": 1, "blas": blas_threads(), "machine": machine()}
+    manifest = {
+        "name": sweep.name,
+        "source": sweep.source,
+        "spec": sweep.spec,
+        "executor": executor,
+        "state": "interrupted" if interrupted else ("complete" if counts.pending == 0 else "partial"),
+        "counts": asdict(counts),
+        "qpbench": __version__,
+        "cells": [
+            asdict(c)
+            | {
+                "id": c.id,
+                "done": state.get(c.id) not in CELL_STATUSES,
+                "state": state.get(c.id) if state.get(c.id) in CELL_STATUSES else "done",
+            }
+            for c in sweep.cells
+        ],
+        "seeds": "each cell's `seed` drives its random draws (initial configurations, random graphs); "
+        "`noise_seed` in results.csv its noise samples",
+        "solvers": sweep.versions.get("solvers", {}),
+        "distributions": sweep.versions.get("distributions", {}),
+        "packages": package_versions(tuple(sweep.versions.get("distributions", {}))),
+        "threads": 1,
+        "blas": blas_threads(),
+        "machine": machine(),
+    }
     write_text(manifest_path(out), json.dumps(manifest, indent=2, default=str) + "\n")
     write_text(out / "report.md", render_sweep(sweep, results, out))
     return results
@@ -563,19 +634,25 @@ def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
     except FileNotFoundError:
         raise SweepFileError(f"{target}: no such file; is {path} the output directory of a qpbench sweep?") from None
     except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
-        raise SweepFileError(f"{target}: is not a readable sweep manifest ({type(exc).__name__}: {exc}); "
-                             "run `qpbench sweep` on the sweep file again to rewrite it") from None
+        raise SweepFileError(
+            f"{target}: is not a readable sweep manifest ({type(exc).__name__}: {exc}); "
+            "run `qpbench sweep` on the sweep file again to rewrite it"
+        ) from None
     try:
-        cells = [Cell(c["problem"], c["solvers"], int(c["seed"]), c["noise"], tuple(c["overrides"]), c["key"])
-                 for c in manifest["cells"]]
+        cells = [
+            Cell(c["problem"], c["solvers"], int(c["seed"]), c["noise"], tuple(c["overrides"]), c["key"])
+            for c in manifest["cells"]
+        ]
         versions = {"solvers": manifest.get("solvers", {}), "distributions": manifest.get("distributions", {})}
         sweep = Sweep(manifest["name"], cells, manifest["source"], manifest["spec"], versions)
         for cell in cells:
             if not cell.key:
                 raise KeyError("key")
     except (KeyError, TypeError, ValueError) as exc:
-        raise SweepFileError(f"{target}: is not a sweep manifest of this qpbench (field {exc} missing or "
-                             "malformed); run `qpbench sweep` on the sweep file again to rewrite it") from None
+        raise SweepFileError(
+            f"{target}: is not a sweep manifest of this qpbench (field {exc} missing or "
+            "malformed); run `qpbench sweep` on the sweep file again to rewrite it"
+        ) from None
     return sweep, manifest
 
 
@@ -583,8 +660,13 @@ def rerender(path: str | Path) -> Path:
     """``qpbench report DIR`` on a sweep directory: rewrite its results, manifest and report from
     the stored cells. A corrupt cell file is an error naming the file."""
     sweep, manifest = load_sweep_dir(path)
-    finish(sweep, Path(path), manifest.get("executor", "?"), interrupted=manifest.get("state") == "interrupted",
-           strict=True)
+    finish(
+        sweep,
+        Path(path),
+        manifest.get("executor", "?"),
+        interrupted=manifest.get("state") == "interrupted",
+        strict=True,
+    )
     return Path(path) / "report.md"
 
 
@@ -602,32 +684,76 @@ def render_sweep(sweep: Sweep, results: pd.DataFrame, out: Path) -> str:
         lines += ["## Failed cells", ""] + [f"- {r.cell}: {r.reason}" for r in failed.itertuples()] + [""]
     not_run = results[status.isin((INTERRUPTED, PENDING))] if len(results) else results
     if len(not_run):
-        lines += ["## Cells without results", "",
-                  f"{len(not_run)} cell(s) {'interrupted' if counts.interrupted else 'not run yet'}; "
-                  "`qpbench sweep` on the same file runs them (finished cells are kept).", ""]
+        lines += [
+            "## Cells without results",
+            "",
+            f"{len(not_run)} cell(s) {'interrupted' if counts.interrupted else 'not run yet'}; "
+            "`qpbench sweep` on the same file runs them (finished cells are kept).",
+            "",
+        ]
         lines += [f"- {r.cell}: {r.status}" for r in not_run.itertuples()] + [""]
     done = results[~status.isin(CELL_STATUSES)] if len(results) else results
     bad_runs = done[~done["status"].astype(str).isin(RUN_OK)] if len(done) else done
     if len(bad_runs):
-        lines += ["## Failed or diverged solver runs", "",
-                  markdown_table(bad_runs, ["cell", "solver", "status", "failed_step", "reason"]), ""]
+        lines += [
+            "## Failed or diverged solver runs",
+            "",
+            markdown_table(bad_runs, ["cell", "solver", "status", "failed_step", "reason"]),
+            "",
+        ]
     if len(done):
         done = done.copy()
-        done["instance"] = done["problem"].astype(str) + " / seed " + done["seed"].astype(str) + done["noise"].astype("string").fillna("").map(
-            lambda n: f" / {n}" if n else "")
+        done["instance"] = (
+            done["problem"].astype(str)
+            + " / seed "
+            + done["seed"].astype(str)
+            + done["noise"].astype("string").fillna("").map(lambda n: f" / {n}" if n else "")
+        )
         success = done.pivot_table(index="instance", columns="solver", values="success", aggfunc="first")
         cost = done.assign(cost=done["solve_time_median_us"].where(done["success"].astype(bool))).pivot_table(
-            index="instance", columns="solver", values="cost", aggfunc="first", dropna=False)
-        table = pd.DataFrame({"success_rate": success_rates(success.fillna(False)),
-                              "shifted_geomean_time": shifted_geometric_means(cost)}).reset_index(names="solver")
-        lines += ["## Across cells", "",
-                  "`success_rate`: fraction of instances (problem, seed, noise) solved; `shifted_geomean_time`: "
-                  "shifted geometric mean of the median solve time (shift 10 µs, failures at 10 times the worst), "
-                  "relative to the best solver (see `qpbench.aggregate`).", "",
-                  markdown_table(table, ["solver", "success_rate", "shifted_geomean_time"]), ""]
-        performance_profile_figure(performance_profiles(cost), out / "figures" / "performance_profile.png",
-                                   f"{sweep.name}: performance profiles (median solve time)")
-        lines += ["![performance profiles](figures/performance_profile.png)", "", "## Every cell", "",
-                  markdown_table(done, ["problem", "seed", "noise_seed", "noise", "solver", "status", "success",
-                                        "tracking_error_max", "joint_drift_max", "solve_time_median_us"]), ""]
+            index="instance", columns="solver", values="cost", aggfunc="first", dropna=False
+        )
+        table = pd.DataFrame(
+            {
+                "success_rate": success_rates(success.fillna(False)),
+                "shifted_geomean_time": shifted_geometric_means(cost),
+            }
+        ).reset_index(names="solver")
+        lines += [
+            "## Across cells",
+            "",
+            "`success_rate`: fraction of instances (problem, seed, noise) solved; `shifted_geomean_time`: "
+            "shifted geometric mean of the median solve time (shift 10 µs, failures at 10 times the worst), "
+            "relative to the best solver (see `qpbench.aggregate`).",
+            "",
+            markdown_table(table, ["solver", "success_rate", "shifted_geomean_time"]),
+            "",
+        ]
+        performance_profile_figure(
+            performance_profiles(cost),
+            out / "figures" / "performance_profile.png",
+            f"{sweep.name}: performance profiles (median solve time)",
+        )
+        lines += [
+            "![performance profiles](figures/performance_profile.png)",
+            "",
+            "## Every cell",
+            "",
+            markdown_table(
+                done,
+                [
+                    "problem",
+                    "seed",
+                    "noise_seed",
+                    "noise",
+                    "solver",
+                    "status",
+                    "success",
+                    "tracking_error_max",
+                    "joint_drift_max",
+                    "solve_time_median_us",
+                ],
+            ),
+            "",
+        ]
     return "\n".join(lines)

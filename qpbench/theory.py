@@ -49,8 +49,9 @@ def predicted(solver: str, settings: dict, model: str, amplitude: float, t_windo
     return None
 
 
-def theory_row(solver: str, settings: dict, model: str, amplitude: float, noisy: Rollout, clean: Rollout,
-               window: float = 1.0) -> dict:
+def theory_row(
+    solver: str, settings: dict, model: str, amplitude: float, noisy: Rollout, clean: Rollout, window: float = 1.0
+) -> dict:
     """One row of the theory-vs-measured table from a noisy rollout and its noise-free twin."""
     row = {"solver": solver, "model": model, "amplitude": amplitude}
     if not (noisy.completed and clean.completed):

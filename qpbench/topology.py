@@ -167,5 +167,10 @@ def random_geometric(s: int, radius: float, seed: int) -> np.ndarray:
 
 GRAPHS = {"chain": chain, "ring": ring, "star": star, "complete": complete, "grid": grid}
 #: The same graphs as sparse CSR matrices (what validation builds: no ``s x s`` array).
-SPARSE_GRAPHS = {"chain": sparse_chain, "ring": sparse_ring, "star": sparse_star, "complete": sparse_complete,
-                 "grid": sparse_grid}
+SPARSE_GRAPHS = {
+    "chain": sparse_chain,
+    "ring": sparse_ring,
+    "star": sparse_star,
+    "complete": sparse_complete,
+    "grid": sparse_grid,
+}

@@ -111,8 +111,9 @@ def _worker_main(function: Callable[[Any], Any], conn, parent: int) -> None:
 class _Worker:
     def __init__(self, context, function: Callable[[Any], Any]) -> None:
         self.conn, child = context.Pipe(duplex=True)
-        self.process = context.Process(target=_worker_main, args=(function, child, os.getpid()),
-                                       name="qpbench-worker", daemon=True)
+        self.process = context.Process(
+            target=_worker_main, args=(function, child, os.getpid()), name="qpbench-worker", daemon=True
+        )
         self.process.start()
         child.close()
         self.task: tuple[int, Any] | None = None

@@ -9,7 +9,6 @@ from qpbench.backends import create_backend
 from qpbench.problem import load_problem
 from qpbench.simulate import rollout
 
-
 # One BLAS thread per test process: the QPs here are small, and with two pytest-xdist workers on
 # two cores a multi-threaded BLAS only oversubscribes them (the CLI does the same with --threads).
 _LIMITS = threadpool_limits(limits=1)

@@ -17,8 +17,19 @@ from qpbench.qp import QPSnapshot
 from qpbench.solver_config import SolverConfigError, load_solver_config, resolve_solvers, shipped_configs
 from qpbench.testing.conformance import recorded_sequence
 
-BUILTIN = ["exact", "exact-lu", "osqp", "clarabel", "proxsuite", "proxsuite-sparse", "qpsolvers", "cvxpy",
-           "ntznn", "znn", "gnn"]
+BUILTIN = [
+    "exact",
+    "exact-lu",
+    "osqp",
+    "clarabel",
+    "proxsuite",
+    "proxsuite-sparse",
+    "qpsolvers",
+    "cvxpy",
+    "ntznn",
+    "znn",
+    "gnn",
+]
 
 
 def test_builtin_backends_are_registered_as_entry_points():
@@ -52,15 +63,32 @@ def test_capabilities_are_declared():
 
 def box_qp():
     """min 1/2||x||^2 + q'x with q = (-2, 1, 0), x_0 + x_2 = 1 and -0.5 <= x <= 0.5."""
-    return QPSnapshot(P=np.eye(3), q=np.array([-2.0, 1.0, 0.0]), A=np.array([[1.0, 0.0, 1.0]]),
-                      b=np.array([1.0]), lb=np.full(3, -0.5), ub=np.full(3, 0.5))
+    return QPSnapshot(
+        P=np.eye(3),
+        q=np.array([-2.0, 1.0, 0.0]),
+        A=np.array([[1.0, 0.0, 1.0]]),
+        b=np.array([1.0]),
+        lb=np.full(3, -0.5),
+        ub=np.full(3, 0.5),
+    )
 
 
 HIGH = {e.label: e for e in load_solver_config("high-accuracy")}
 
 
-@pytest.mark.parametrize("name", ["osqp", "clarabel", "proxsuite", "proxsuite-sparse", "qpsolvers:quadprog",
-                                  "qpsolvers:daqp", "qpsolvers:piqp", "cvxpy"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "osqp",
+        "clarabel",
+        "proxsuite",
+        "proxsuite-sparse",
+        "qpsolvers:quadprog",
+        "qpsolvers:daqp",
+        "qpsolvers:piqp",
+        "cvxpy",
+    ],
+)
 def test_inequality_capable_backends_solve_a_box_qp(name):
     """The solution is x = (0.5, -0.5, 0.5): x_0 at its upper bound, x_1 at its lower bound.
     KKT: x + q + A'y + z_box = 0 with z_box = (z0, -z1, 0), y = -0.5 from the third row.
@@ -136,13 +164,19 @@ def test_solver_configuration_files():
     assert [e.label for e in resolve_solvers("exact,osqp")] == ["exact", "osqp"]
 
 
-@pytest.mark.parametrize("text,message", [
-    ('[[solver]]\nbackend = "gurobi"\n', r"solver\[1\]: field 'backend': unknown backend 'gurobi'; available"),
-    ('[[solver]]\nbackend = "osqp"\nsettings = { eps = 1 }\n', r"solver\[1\] \(osqp\): .*unknown setting\(s\) \['eps'\]"),
-    ('[[solver]]\nbackend = "osqp"\n[[solver]]\nbackend = "osqp"\n', "label 'osqp' is used twice"),
-    ('[[solver]]\nbackend = "osqp"\ncolour = 1\n', r"unknown key\(s\) \['colour'\]"),
-    ('title = "x"\n', r"unknown key\(s\) \['title'\]"),
-])
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        ('[[solver]]\nbackend = "gurobi"\n', r"solver\[1\]: field 'backend': unknown backend 'gurobi'; available"),
+        (
+            '[[solver]]\nbackend = "osqp"\nsettings = { eps = 1 }\n',
+            r"solver\[1\] \(osqp\): .*unknown setting\(s\) \['eps'\]",
+        ),
+        ('[[solver]]\nbackend = "osqp"\n[[solver]]\nbackend = "osqp"\n', "label 'osqp' is used twice"),
+        ('[[solver]]\nbackend = "osqp"\ncolour = 1\n', r"unknown key\(s\) \['colour'\]"),
+        ('title = "x"\n', r"unknown key\(s\) \['title'\]"),
+    ],
+)
 def test_bad_solver_configuration_names_file_and_field(tmp_path, text, message):
     path = tmp_path / "solvers.toml"
     path.write_text(text)

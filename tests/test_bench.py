@@ -14,22 +14,28 @@ def _results(structured_us=9.0, rollout_s=0.4, at_1024_us=900.0, exponent=1.05, 
             {"solver": "exact", "ours_median_us": 20.0, "vs_exact": 1.0},
             {"solver": "exact-structured", "ours_median_us": structured_us, "vs_exact": structured_us / 20},
             {"solver": "ntznn", "ours_median_us": 20 * ntznn, "vs_exact": ntznn},
-            {"solver": "qpsolvers:daqp", "ours_median_us": 25.0, "vs_exact": 1.25, "qpsolvers": "daqp",
-             "ratio": ratio},
+            {"solver": "qpsolvers:daqp", "ours_median_us": 25.0, "vs_exact": 1.25, "qpsolvers": "daqp", "ratio": ratio},
         ],
         "exact_vs_numpy": [{"solver": "exact-structured", "speedup": 40.0 / structured_us}],
         "rollout": [{"solver": "exact", "wall_s": rollout_s}],
-        "scaling": {"table": [{"arms": 64, "exact-structured": 60.0}]
-                    + ([{"arms": 1024, "exact-structured": at_1024_us}] if at_1024_us else []),
-                    "exponents": {"exact-structured": exponent}, "fit_from": 64},
+        "scaling": {
+            "table": [{"arms": 64, "exact-structured": 60.0}]
+            + ([{"arms": 1024, "exact-structured": at_1024_us}] if at_1024_us else []),
+            "exponents": {"exact-structured": exponent},
+            "fit_from": 64,
+        },
     }
 
 
 def test_targets_are_judged_from_the_measurements():
     met = {row["target"]: row["met"] for row in targets(_results())}
     assert set(met.values()) == {"yes"}
-    missed = {row["target"]: row for row in targets(_results(structured_us=14.0, rollout_s=2.4, at_1024_us=None,
-                                                              exponent=1.3, ntznn=1.9, ratio=1.03))}
+    missed = {
+        row["target"]: row
+        for row in targets(
+            _results(structured_us=14.0, rollout_s=2.4, at_1024_us=None, exponent=1.3, ntznn=1.9, ratio=1.03)
+        )
+    }
     assert missed["exact-structured per step, 8-arm pentagram"]["measured"] == "14 us"
     assert missed["qpsolvers:daqp against qpsolvers.solve_problem (daqp)"]["measured"] == "1.030 x"
     assert missed["exact-structured per step at 1024 arms"]["met"] == "–"

@@ -9,16 +9,34 @@ import pytest
 
 from qpbench.cli import main
 
-REQUIRED_SUMMARY = ["solver", "status", "tracking_error_max", "tracking_error_final", "joint_drift_max",
-                    "solve_time_median_us", "solve_time_p95_us"]
+REQUIRED_SUMMARY = [
+    "solver",
+    "status",
+    "tracking_error_max",
+    "tracking_error_final",
+    "joint_drift_max",
+    "solve_time_median_us",
+    "solve_time_p95_us",
+]
 REQUIRED_STEPS = ["solver", "step", "t", "arm", "tracking_error"]
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    code = main(["run", "three-axis-circle", "--solvers", "exact,exact-lu", "--out", str(out), "--quiet",
-                 "--set", "time.duration=2.5"])
+    code = main(
+        [
+            "run",
+            "three-axis-circle",
+            "--solvers",
+            "exact,exact-lu",
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "time.duration=2.5",
+        ]
+    )
     assert code == 0
     return out
 
@@ -75,8 +93,24 @@ def test_export_command(tmp_path):
 
 
 def test_record_every_thins_the_records_not_the_summary(tmp_path, run_dir):
-    assert main(["run", "three-axis-circle", "--solvers", "exact", "--out", str(tmp_path), "--quiet",
-                 "--set", "time.duration=2.5", "--record-every", "10"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--solvers",
+                "exact",
+                "--out",
+                str(tmp_path),
+                "--quiet",
+                "--set",
+                "time.duration=2.5",
+                "--record-every",
+                "10",
+            ]
+        )
+        == 0
+    )
     steps = pd.read_parquet(tmp_path / "steps.parquet")
     assert sorted(steps["step"].unique()) == list(range(0, 2501, 10))
     thin = pd.read_csv(tmp_path / "summary.csv").iloc[0]

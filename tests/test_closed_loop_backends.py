@@ -13,9 +13,15 @@ from qpbench.testing.conformance import recorded_sequence
 ENTRIES = load_solver_config("high-accuracy", "pentagram")
 SHORT = 2.5  # s: the default run's horizon, past the 2 s after which the claim is made
 ENTRY_PARAMS = [
-    pytest.param(e, marks=pytest.mark.xfail(strict=True, reason="GNN lags the moving solution (see "
-                                            "test_conformance.py): the arms leave the path"))
-    if e.backend == "gnn" else e for e in ENTRIES
+    pytest.param(
+        e,
+        marks=pytest.mark.xfail(
+            strict=True, reason="GNN lags the moving solution (see test_conformance.py): the arms leave the path"
+        ),
+    )
+    if e.backend == "gnn"
+    else e
+    for e in ENTRIES
 ]
 
 

@@ -26,8 +26,11 @@ def _ids(entries):
 
 
 @pytest.mark.parametrize("problem", BUILTIN_SEQUENCES)
-@pytest.mark.parametrize("entry", [e for e in ENTRIES if e.backend not in ("ntznn", "znn", "gnn")],
-                         ids=_ids([e for e in ENTRIES if e.backend not in ("ntznn", "znn", "gnn")]))
+@pytest.mark.parametrize(
+    "entry",
+    [e for e in ENTRIES if e.backend not in ("ntznn", "znn", "gnn")],
+    ids=_ids([e for e in ENTRIES if e.backend not in ("ntznn", "znn", "gnn")]),
+)
 def test_cold_solves(entry, problem):
     suite.check_cold_solves(entry.create, recorded_sequence(problem), TOL)
 

@@ -11,7 +11,7 @@ import pytest
 from qpbench.backends import Dimensions, create_backend
 from qpbench.distributed.best_response import BestResponseAgent
 from qpbench.distributed.channel import Inbox
-from qpbench.distributed.terms import LocalTerms, agent_view, neighbourhoods
+from qpbench.distributed.terms import agent_view, neighbourhoods
 from qpbench.problem import load_problem
 from qpbench.qp import QPSnapshot, SchemeStructure
 from qpbench.simulate import rollout
@@ -51,7 +51,7 @@ def poisoned(qp: QPSnapshot, arm: int, rd_poison) -> QPSnapshot:
     jac = [np.full_like(J, np.nan) if k in others else J for k, J in enumerate(st.jacobians)]
     c = qp.q.copy()
     for k in others:
-        c[st.offsets[k]:st.offsets[k + 1]] = np.nan
+        c[st.offsets[k] : st.offsets[k + 1]] = np.nan
     structure = dataclasses.replace(SchemeStructure.from_jacobians(jac, st.consensus), local=bad)
     return dataclasses.replace(qp, q=c, structure=structure)
 
@@ -67,11 +67,12 @@ def test_agent_view_reads_only_its_own_data():
     views = []
     for snapshot in (qp, bad):
         t, s = snapshot.structure.local, snapshot.structure
-        views.append(agent_view(t, s.jacobians[arm], snapshot.q[s.offsets[arm]:s.offsets[arm + 1]], arm))
+        views.append(agent_view(t, s.jacobians[arm], snapshot.q[s.offsets[arm] : s.offsets[arm + 1]], arm))
     clean, dirty = views
     assert dirty.command is None and dirty.neighbours == (1, 3)
-    inbox_rows = {k: np.stack([terms.translated[k], terms.velocities[k], terms.drifts[k] + 0.1 * k])
-                  for k in clean.neighbours}
+    inbox_rows = {
+        k: np.stack([terms.translated[k], terms.velocities[k], terms.drifts[k] + 0.1 * k]) for k in clean.neighbours
+    }
 
     def inbox(neighbours):
         box = Inbox(neighbours)
@@ -93,12 +94,13 @@ def test_agent_view_reads_only_its_own_data():
     view = agent_view(poisoned(qp, 0, Poison()).structure.local, st.jacobians[0], qp.q[:6], 0)
     agent = BestResponseAgent(0, view.neighbours, inbox((1,)))
     agent.begin(view, 0)
-    with pytest.raises(Exception):  # the poison is live
+    with pytest.raises((AssertionError, TypeError)):  # the poison is live
         agent.update(0)
 
 
-@pytest.mark.parametrize("backend, compiled", [("best-response", False), ("best-response", True),
-                                               ("distributed-ntznn", None)])
+@pytest.mark.parametrize(
+    "backend, compiled", [("best-response", False), ("best-response", True), ("distributed-ntznn", None)]
+)
 def test_runtime_step_is_local(backend, compiled):
     """In the runtime, one round: arm 3's action is unchanged when its non-neighbours' data and
     r_d are NaN; with two rounds its neighbours relay the poison (so the test can fail)."""
@@ -138,8 +140,9 @@ def test_best_response_reproduces_the_centralised_solution():
         backend = create_backend("best-response", **settings)
         run = rollout(problem, backend, on_qp=check)
         assert run.completed
-        errors = [np.abs(run.qdd[k] - x_star).max() / max(1.0, np.abs(x_star).max())
-                  for k, (_, x_star) in enumerate(worst)]
+        errors = [
+            np.abs(run.qdd[k] - x_star).max() / max(1.0, np.abs(x_star).max()) for k, (_, x_star) in enumerate(worst)
+        ]
         assert max(errors) < 1e-9, (settings, max(errors))
 
 
@@ -148,8 +151,9 @@ def test_one_round_per_step_the_graph_shapes_the_result():
     graph. With one best-response round per step they differ measurably."""
     runs = {}
     for graph, pinned in (("chain", "[1,2,3,4,5,6,7,8]"), ("complete", "[1]")):
-        problem = load_problem("pentagram", ["time.duration=0.3", f'topology.graph="{graph}"',
-                                             f"topology.pinned={pinned}"])
+        problem = load_problem(
+            "pentagram", ["time.duration=0.3", f'topology.graph="{graph}"', f"topology.pinned={pinned}"]
+        )
         for backend in ("exact", "best-response"):
             runs[graph, backend] = rollout(problem, create_backend(backend))
     assert all(r.completed for r in runs.values())
@@ -164,13 +168,14 @@ def test_communication_section_is_validated():
     from qpbench.errors import ProblemFileError
 
     ok = load_problem("pentagram", ["communication.delay=2", "communication.loss=0.1"])
-    assert ok.resolved["communication"] == {"delay": 2, "loss": 0.1, "quantisation": 0.0, "rounds": 1,
-                                            "seed": ok.seed}
+    assert ok.resolved["communication"] == {"delay": 2, "loss": 0.1, "quantisation": 0.0, "rounds": 1, "seed": ok.seed}
     assert "communication" not in load_problem("pentagram").resolved  # old hashes unchanged
-    for override, field in (("communication.loss=1.5", "communication.loss"),
-                            ("communication.rounds=0", "communication.rounds"),
-                            ("communication.delay=-1", "communication.delay"),
-                            ("communication.bandwidth=3", "communication.bandwidth")):
+    for override, field in (
+        ("communication.loss=1.5", "communication.loss"),
+        ("communication.rounds=0", "communication.rounds"),
+        ("communication.delay=-1", "communication.delay"),
+        ("communication.bandwidth=3", "communication.bandwidth"),
+    ):
         with pytest.raises(ProblemFileError, match=field.replace(".", r"\.")):
             load_problem("pentagram", [override])
     with pytest.raises(ValueError, match="channel.loss"):
@@ -217,9 +222,15 @@ def test_distributed_neural_reproduces_the_centralised_model(model):
     assert np.abs(few.qdd - central.qdd).max() > 1e-4 * scale  # (so the comparison can fail)
 
 
-@pytest.mark.parametrize("graph, pinned, model, rounds", [
-    ("chain", "[1,6]", "ntznn", 1), ("chain", "[1,6]", "znn", 1), ("ring", "[1]", "ntznn", 3),
-    ("star", "[1]", "znn", 3)])
+@pytest.mark.parametrize(
+    "graph, pinned, model, rounds",
+    [
+        ("chain", "[1,6]", "ntznn", 1),
+        ("chain", "[1,6]", "znn", 1),
+        ("ring", "[1]", "ntznn", 3),
+        ("star", "[1]", "znn", 3),
+    ],
+)
 def test_neural_convergence_condition_matches_the_measured_rate(graph, pinned, model, rounds):
     """On a frozen QP, the measured per-step rate of the KKT error equals the predicted spectral
     radius (qpbench.distributed.theory.neural_factor) to 1e-3, stable (< 1) or not."""
@@ -280,11 +291,14 @@ def test_closed_loop_factor_predicts_divergence():
     assert two.tracking_error[100:].max() < 1e-4
 
 
-@pytest.mark.parametrize("name, overrides", [
-    ("point-to-point", ["time.duration=0.3"]),
-    ("three-axis-circle", ["time.duration=0.3"]),
-    ("swarm", ["time.duration=0.2", "arms.count=16"]),
-])
+@pytest.mark.parametrize(
+    "name, overrides",
+    [
+        ("point-to-point", ["time.duration=0.3"]),
+        ("three-axis-circle", ["time.duration=0.3"]),
+        ("swarm", ["time.duration=0.2", "arms.count=16"]),
+    ],
+)
 def test_closed_loop_on_the_tasks(name, overrides):
     """Best responses (4 rounds per step) and distributed-ntznn (16 rounds) in closed loop on the
     paper's tasks and the swarm family stay within 1 mm (point-to-point: within 1 mm of where
@@ -292,12 +306,14 @@ def test_closed_loop_on_the_tasks(name, overrides):
     problem = load_problem(name, overrides)
     exact = rollout(problem, create_backend("exact"))
     assert exact.completed
-    for backend in (create_backend("best-response", channel={"rounds": 4}),
-                    create_backend("distributed-ntznn", channel={"rounds": 16})):
+    for backend in (
+        create_backend("best-response", channel={"rounds": 4}),
+        create_backend("distributed-ntznn", channel={"rounds": 16}),
+    ):
         run = rollout(problem, backend)
         assert run.completed, (backend.name, run.reason)
         deviation = np.linalg.norm(run.translated - exact.translated, axis=2)
-        assert deviation[len(deviation) // 2:].max() < 1e-3, (backend.name, deviation.max())
+        assert deviation[len(deviation) // 2 :].max() < 1e-3, (backend.name, deviation.max())
 
 
 def test_run_report_has_the_distributed_table(tmp_path):
@@ -307,8 +323,23 @@ def test_run_report_has_the_distributed_table(tmp_path):
 
     from qpbench.cli import main
 
-    code = main(["run", "pentagram", "--solvers", "best-response", "--mode", "closed-loop", "--quiet",
-                 "--set", "time.duration=0.05", "--set", "communication.rounds=3", "--out", str(tmp_path)])
+    code = main(
+        [
+            "run",
+            "pentagram",
+            "--solvers",
+            "best-response",
+            "--mode",
+            "closed-loop",
+            "--quiet",
+            "--set",
+            "time.duration=0.05",
+            "--set",
+            "communication.rounds=3",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0
     table = pd.read_csv(tmp_path / "distributed.csv")
     assert table.rounds.tolist() == [3]
@@ -316,8 +347,15 @@ def test_run_report_has_the_distributed_table(tmp_path):
     assert "## Distributed solvers" in (tmp_path / "report.md").read_text()
 
 
-@pytest.mark.parametrize("overrides, rounds", [([], 1), ([], 3), (['topology.graph="complete"', "topology.pinned=[1]"], 2),
-                                               (['topology.graph="random-geometric"', "topology.radius=0.65"], 1)])
+@pytest.mark.parametrize(
+    "overrides, rounds",
+    [
+        ([], 1),
+        ([], 3),
+        (['topology.graph="complete"', "topology.pinned=[1]"], 2),
+        (['topology.graph="random-geometric"', "topology.radius=0.65"], 1),
+    ],
+)
 def test_compiled_rounds_equal_the_agents(overrides, rounds):
     """The compiled Jacobi rounds give the object runtime's accelerations bit for bit along a
     closed loop (diverging or not)."""

@@ -15,8 +15,12 @@ def snapshots():
     collected = []
     for name in ("pentagram", "point-to-point"):
         problem = load_problem(name)
-        rollout(problem, create_backend("exact"), steps=500,
-                on_qp=lambda qp: collected.append(qp) if qp.step % 25 == 0 else None)
+        rollout(
+            problem,
+            create_backend("exact"),
+            steps=500,
+            on_qp=lambda qp: collected.append(qp) if qp.step % 25 == 0 else None,
+        )
     return collected
 
 
@@ -95,11 +99,18 @@ def test_a_negative_diagonal_P_is_refused():
     assert sol.status == "failed" and "positive definite" in sol.reason
 
 
-@pytest.mark.parametrize("values, finite", [
-    ([1.0, 2.0], True), ([1.0, np.nan], False), ([np.inf, 1.0], False), ([-np.inf, np.inf], False),
-    ([1e200, -1e200], True), ([np.finfo(float).max] * 3, True),  # whose squares would overflow
-    ([], True),
-])
+@pytest.mark.parametrize(
+    "values, finite",
+    [
+        ([1.0, 2.0], True),
+        ([1.0, np.nan], False),
+        ([np.inf, 1.0], False),
+        ([-np.inf, np.inf], False),
+        ([1e200, -1e200], True),
+        ([np.finfo(float).max] * 3, True),  # whose squares would overflow
+        ([], True),
+    ],
+)
 def test_all_finite(values, finite):
     from qpbench.qp import all_finite
 

@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from qpbench.backends import create_backend
 from qpbench.cli import main
 from qpbench.harness import open_loop, warm_cold_variants
 from qpbench.noise import Noise, NoiseSetting
@@ -17,8 +18,6 @@ from qpbench.simulate import NOT_APPLICABLE, rollout
 from qpbench.solver_config import SolverEntry, load_solver_config
 from qpbench.theory import theory_row
 
-from qpbench.backends import create_backend
-
 
 def test_open_loop_ranks_consistently_with_the_conformance_suite():
     """On the pentagram replay the exact backends are at round-off, every static backend with
@@ -26,12 +25,24 @@ def test_open_loop_ranks_consistently_with_the_conformance_suite():
     the dynamic ntznn (whose transient from a zero state is part of its record), and warm OSQP
     needs fewer iterations than cold OSQP on the very same QPs."""
     problem = load_problem("pentagram")
-    entries = [e for e in load_solver_config("high-accuracy") if e.label in
-               ("exact", "exact-lu", "osqp", "clarabel", "proxsuite", "qpsolvers:daqp", "ntznn")]
+    entries = [
+        e
+        for e in load_solver_config("high-accuracy")
+        if e.label in ("exact", "exact-lu", "osqp", "clarabel", "proxsuite", "qpsolvers:daqp", "ntznn")
+    ]
     runs = open_loop(problem, entries, steps=600)
     table = open_loop_table(problem, runs).set_index("solver")
-    assert set(table.index) >= {"exact", "exact-lu", "osqp (warm)", "osqp (cold)", "proxsuite (warm)",
-                                "proxsuite (cold)", "clarabel", "qpsolvers:daqp", "ntznn"}
+    assert set(table.index) >= {
+        "exact",
+        "exact-lu",
+        "osqp (warm)",
+        "osqp (cold)",
+        "proxsuite (warm)",
+        "proxsuite (cold)",
+        "clarabel",
+        "qpsolvers:daqp",
+        "ntznn",
+    }
     assert (table.loc[["exact", "exact-lu"], "primal_error_rel_max"] <= 1e-11).all()
     static = [s for s in table.index if s != "ntznn"]
     assert (table.loc[static, "primal_error_rel_max"] <= 1e-6).all()
@@ -66,8 +77,9 @@ def test_reference_sequence_cache_is_keyed_by_hash_and_exact(tmp_path):
     assert len(list((tmp_path / "sequences").glob("*.npz"))) == 2
 
 
-@pytest.fixture(scope="module", params=[pytest.param(4.0, id="4s"),
-                                        pytest.param(None, id="20s", marks=pytest.mark.slow)])
+@pytest.fixture(
+    scope="module", params=[pytest.param(4.0, id="4s"), pytest.param(None, id="20s", marks=pytest.mark.slow)]
+)
 def noisy_pentagram(request):
     """ntznn and znn on the paper's noisy pentagram, and their noise-free twins: the first 4 s
     in the default run (past the 2 s the tracking claims start at; the theory's steady residuals
@@ -76,8 +88,10 @@ def noisy_pentagram(request):
     instance = problem.instantiate()
     out = {}
     for name in ("ntznn", "znn"):
-        out[name] = (rollout(problem, create_backend(name), instance=instance),
-                     rollout(problem, create_backend(name), instance=instance, noise=None))
+        out[name] = (
+            rollout(problem, create_backend(name), instance=instance),
+            rollout(problem, create_backend(name), instance=instance, noise=None),
+        )
     return problem, instance, out
 
 
@@ -96,15 +110,19 @@ def test_theory_against_measurement_within_10_percent(noisy_pentagram):
     """Linear noise: ntznn settles at iota/(alpha beta); constant noise: znn at p/gamma and ntznn
     back at its noise-free level; znn under linear noise follows iota (t - 1/gamma)/gamma."""
     problem, instance, runs = noisy_pentagram
-    rows = [theory_row("ntznn", create_backend("ntznn").settings, "linear", 1.0, *runs["ntznn"]),
-            theory_row("znn", create_backend("znn").settings, "linear", 1.0, *runs["znn"])]
+    rows = [
+        theory_row("ntznn", create_backend("ntznn").settings, "linear", 1.0, *runs["ntznn"]),
+        theory_row("znn", create_backend("znn").settings, "linear", 1.0, *runs["znn"]),
+    ]
     constant = NoiseSetting("dynamics", Noise("constant", 1.0))
     for name in ("ntznn", "znn"):
         noisy = rollout(problem, create_backend(name), instance=instance, noise=constant)
         rows.append(theory_row(name, create_backend(name).settings, "constant", 1.0, noisy, runs[name][1]))
     table = pd.DataFrame(rows)
     assert np.all(np.abs(table["ratio"] - 1.0) < 0.1), table
-    assert table.loc[(table.solver == "ntznn") & (table.model == "linear"), "predicted"].item() == pytest.approx(1 / 4900)
+    assert table.loc[(table.solver == "ntznn") & (table.model == "linear"), "predicted"].item() == pytest.approx(
+        1 / 4900
+    )
 
 
 def test_a_channel_a_backend_lacks_is_labelled(noisy_pentagram):
@@ -134,8 +152,21 @@ def _strip_timings(frame: pd.DataFrame) -> pd.DataFrame:
 def test_same_problem_settings_and_seed_give_identical_results(tmp_path):
     """Bit for bit, apart from timings: the random initial configurations, a random noise model
     and every solver's output are reproducible from the recorded seed."""
-    args = ["run", "point-to-point", "--solvers", "exact,osqp,ntznn", "--quiet", "--set", "time.duration=0.3",
-            "--set", 'noise.channel="acceleration"', "--set", 'noise.kind="uniform"', "--set", "noise.amplitude=0.1"]
+    args = [
+        "run",
+        "point-to-point",
+        "--solvers",
+        "exact,osqp,ntznn",
+        "--quiet",
+        "--set",
+        "time.duration=0.3",
+        "--set",
+        'noise.channel="acceleration"',
+        "--set",
+        'noise.kind="uniform"',
+        "--set",
+        "noise.amplitude=0.1",
+    ]
     assert main(args + ["--out", str(tmp_path / "a")]) == 0
     assert main(args + ["--out", str(tmp_path / "b")]) == 0
     for name in ("steps.parquet", "open_loop.parquet"):
@@ -154,8 +185,21 @@ def test_same_problem_settings_and_seed_give_identical_results(tmp_path):
 def test_report_renders_completely_for_every_builtin_problem(tmp_path, name):
     """Every figure the report links exists and is a real picture; no table is empty."""
     out = tmp_path / name
-    assert main(["run", name, "--solvers", "exact,osqp,ntznn", "--quiet", "--set", "time.duration=0.25",
-                 "--set", "metrics.transient=0.1", "--out", str(out)]) in (0, 3)
+    assert main(
+        [
+            "run",
+            name,
+            "--solvers",
+            "exact,osqp,ntznn",
+            "--quiet",
+            "--set",
+            "time.duration=0.25",
+            "--set",
+            "metrics.transient=0.1",
+            "--out",
+            str(out),
+        ]
+    ) in (0, 3)
     report = (out / "report.md").read_text()
     linked = [line.split("](figures/")[1].rstrip(")") for line in report.splitlines() if "](figures/" in line]
     assert len(linked) >= 5
@@ -171,8 +215,22 @@ def test_report_renders_completely_for_every_builtin_problem(tmp_path, name):
 
 def test_report_rerenders_from_saved_records(tmp_path):
     out = tmp_path / "run"
-    assert main(["run", "three-axis-circle", "--solvers", "exact,osqp", "--quiet", "--set", "time.duration=0.3",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--solvers",
+                "exact,osqp",
+                "--quiet",
+                "--set",
+                "time.duration=0.3",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     first = (out / "report.md").read_text()
     (out / "report.md").unlink()
     for fig in (out / "figures").iterdir():
@@ -189,9 +247,30 @@ def test_report_of_a_directory_without_results_is_a_clear_error(tmp_path, capsys
 
 def test_robustness_command(tmp_path):
     out = tmp_path / "rob"
-    assert main(["robustness", "three-axis-circle", "--solvers", "exact,ntznn,znn", "--quiet", "--models",
-                 "constant,linear", "--channels", "dynamics,acceleration", "--amplitudes", "0.1,1",
-                 "--set", "time.duration=1.5", "--set", "metrics.transient=0.5", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "robustness",
+                "three-axis-circle",
+                "--solvers",
+                "exact,ntznn,znn",
+                "--quiet",
+                "--models",
+                "constant,linear",
+                "--channels",
+                "dynamics,acceleration",
+                "--amplitudes",
+                "0.1,1",
+                "--set",
+                "time.duration=1.5",
+                "--set",
+                "metrics.transient=0.5",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     table = pd.read_csv(out / "robustness.csv")
     assert len(table) == 2 * 2 * 2 * 3
     labelled = table[(table.channel == "dynamics") & (table.solver == "exact")]
@@ -205,9 +284,30 @@ def test_robustness_command(tmp_path):
 
 def test_robustness_report_rerenders(tmp_path):
     out = tmp_path / "rob"
-    assert main(["robustness", "three-axis-circle", "--solvers", "exact,znn", "--quiet", "--models", "constant",
-                 "--channels", "dynamics", "--amplitudes", "1", "--set", "time.duration=0.5",
-                 "--set", "metrics.transient=0.2", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "robustness",
+                "three-axis-circle",
+                "--solvers",
+                "exact,znn",
+                "--quiet",
+                "--models",
+                "constant",
+                "--channels",
+                "dynamics",
+                "--amplitudes",
+                "1",
+                "--set",
+                "time.duration=0.5",
+                "--set",
+                "metrics.transient=0.2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     first = (out / "report.md").read_text()
     (out / "report.md").unlink()
     assert main(["report", str(out)]) == 0

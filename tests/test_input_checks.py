@@ -15,7 +15,7 @@ import pytest
 
 from qpbench.backends import create_backend
 from qpbench.cli import main
-from qpbench.errors import BackendSettingError, ProblemFileError, QPBenchError, RecordFileError, UnknownBackendError
+from qpbench.errors import BackendSettingError, ProblemFileError, RecordFileError, UnknownBackendError
 from qpbench.problem import load_problem
 from qpbench.solver_config import SolverConfigError, load_solver_config, resolve_solvers
 
@@ -49,22 +49,26 @@ SETTINGS_PLUGIN = """
 
 @pytest.fixture
 def typed_plugin(tmp_path, monkeypatch):
-    install_plugin(tmp_path, monkeypatch, "qpbench_typed_plugin", SETTINGS_PLUGIN,
-                   {"typed": "qpbench_typed_plugin:Typed"})
+    install_plugin(
+        tmp_path, monkeypatch, "qpbench_typed_plugin", SETTINGS_PLUGIN, {"typed": "qpbench_typed_plugin:Typed"}
+    )
 
 
-@pytest.mark.parametrize("settings,expected", [
-    ({"flag": "no"}, "a boolean"),  # bool("no") is True: it used to run with the flag on
-    ({"flag": 0}, "a boolean"),
-    ({"count": 2.5}, "an integer"),
-    ({"count": True}, "an integer"),
-    ({"scale": "1.0"}, "a number"),
-    ({"scale": False}, "a number"),
-    ({"mode": 1}, "a string"),
-    ({"table": [1, 2]}, "a table"),
-])
+@pytest.mark.parametrize(
+    "settings,expected",
+    [
+        ({"flag": "no"}, "a boolean"),  # bool("no") is True: it used to run with the flag on
+        ({"flag": 0}, "a boolean"),
+        ({"count": 2.5}, "an integer"),
+        ({"count": True}, "an integer"),
+        ({"scale": "1.0"}, "a number"),
+        ({"scale": False}, "a number"),
+        ({"mode": 1}, "a string"),
+        ({"table": [1, 2]}, "a table"),
+    ],
+)
 def test_plugin_setting_of_the_wrong_type_is_named(typed_plugin, settings, expected):
-    (key, value), = settings.items()
+    ((key, value),) = settings.items()
     with pytest.raises(BackendSettingError) as info:
         create_backend("typed", **settings)
     message = str(info.value)
@@ -77,17 +81,20 @@ def test_plugin_settings_of_the_right_type_are_kept(typed_plugin):
     assert backend.settings == {"flag": True, "count": 4, "scale": 2, "mode": "slow", "table": {"a": 1}, "seed": 7}
 
 
-@pytest.mark.parametrize("name,settings", [
-    ("osqp", {"warm_start": "no"}),
-    ("osqp", {"eps_abs": "1e-6"}),  # OSQP's own setting, against OSQP's default
-    ("osqp", {"polishing": 1}),
-    ("clarabel", {"max_iter": 2.5}),
-    ("proxsuite", {"eps_abs": True}),
-    ("qpsolvers:daqp", {"warm_start": "yes"}),
-    ("ntznn", {"alpha": "70"}),
-    ("ntznn", {"activation": 3}),
-    ("cvxpy", {"solver_options": []}),
-])
+@pytest.mark.parametrize(
+    "name,settings",
+    [
+        ("osqp", {"warm_start": "no"}),
+        ("osqp", {"eps_abs": "1e-6"}),  # OSQP's own setting, against OSQP's default
+        ("osqp", {"polishing": 1}),
+        ("clarabel", {"max_iter": 2.5}),
+        ("proxsuite", {"eps_abs": True}),
+        ("qpsolvers:daqp", {"warm_start": "yes"}),
+        ("ntznn", {"alpha": "70"}),
+        ("ntznn", {"activation": 3}),
+        ("cvxpy", {"solver_options": []}),
+    ],
+)
 def test_builtin_backend_setting_of_the_wrong_type(name, settings):
     with pytest.raises(BackendSettingError, match=rf"backend '{name}': setting '{next(iter(settings))}'"):
         create_backend(name, **settings)
@@ -102,16 +109,24 @@ def test_warm_start_no_in_a_solver_file_names_the_file(tmp_path):
 
 # -- labels --------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("text,message", [
-    # 7 and "7" were two labels that became one in every table and figure file
-    ('[[solver]]\nbackend = "exact"\nlabel = 7\n[[solver]]\nbackend = "exact-lu"\nlabel = "7"\n',
-     r"solver\[1\]: field 'label' must be a non-empty string, got 7"),
-    ('[[solver]]\nbackend = "exact"\nlabel = ""\n', r"field 'label' must be a non-empty string"),
-    ('[[solver]]\nbackend = "exact"\nlabel = "a"\n[[solver]]\nbackend = "exact-lu"\nlabel = "a"\n',
-     r"solver\[2\]: label 'a' is used twice"),
-    ('[[solver]]\nbackend = "exact"\nsettings = "fast"\n', r"field 'settings' must be a table"),
-    ('[[solver]]\nbackend = "ntznn"\n[solver.problems]\npentagram = 3\n', r"field 'problems' must be a table"),
-])
+
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        # 7 and "7" were two labels that became one in every table and figure file
+        (
+            '[[solver]]\nbackend = "exact"\nlabel = 7\n[[solver]]\nbackend = "exact-lu"\nlabel = "7"\n',
+            r"solver\[1\]: field 'label' must be a non-empty string, got 7",
+        ),
+        ('[[solver]]\nbackend = "exact"\nlabel = ""\n', r"field 'label' must be a non-empty string"),
+        (
+            '[[solver]]\nbackend = "exact"\nlabel = "a"\n[[solver]]\nbackend = "exact-lu"\nlabel = "a"\n',
+            r"solver\[2\]: label 'a' is used twice",
+        ),
+        ('[[solver]]\nbackend = "exact"\nsettings = "fast"\n', r"field 'settings' must be a table"),
+        ('[[solver]]\nbackend = "ntznn"\n[solver.problems]\npentagram = 3\n', r"field 'problems' must be a table"),
+    ],
+)
 def test_bad_labels_and_tables_name_the_file(tmp_path, text, message):
     path = tmp_path / "solvers.toml"
     path.write_text(text)
@@ -136,15 +151,21 @@ def test_unknown_solver_lists_the_known(capsys):
 
 # -- command-line numbers ------------------------------------------------------------------------
 
-@pytest.mark.parametrize("argv,message", [
-    (["run", "three-axis-circle", "--threads", "0"], "--threads: must be a positive integer (>= 1), got 0"),
-    (["run", "three-axis-circle", "--threads", "-2"], "--threads: must be a positive integer (>= 1), got -2"),
-    (["export", "three-axis-circle", "--out", "x", "--threads", "0"], "--threads: must be a positive integer"),
-    (["run", "three-axis-circle", "--steps", "-3"], "--steps: must be a non-negative integer (>= 0), got -3"),
-    (["export", "three-axis-circle", "--out", "x", "--steps", "-1"],
-     "--steps: must be a non-negative integer (>= 0), got -1"),
-    (["run", "three-axis-circle", "--steps", "ten"], "--steps: must be an integer, got 'ten'"),
-])
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["run", "three-axis-circle", "--threads", "0"], "--threads: must be a positive integer (>= 1), got 0"),
+        (["run", "three-axis-circle", "--threads", "-2"], "--threads: must be a positive integer (>= 1), got -2"),
+        (["export", "three-axis-circle", "--out", "x", "--threads", "0"], "--threads: must be a positive integer"),
+        (["run", "three-axis-circle", "--steps", "-3"], "--steps: must be a non-negative integer (>= 0), got -3"),
+        (
+            ["export", "three-axis-circle", "--out", "x", "--steps", "-1"],
+            "--steps: must be a non-negative integer (>= 0), got -1",
+        ),
+        (["run", "three-axis-circle", "--steps", "ten"], "--steps: must be an integer, got 'ten'"),
+    ],
+)
 def test_bad_counts_are_usage_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as info:
@@ -190,13 +211,16 @@ rows = [{{ a = {a}, alpha = 0.0 }}, {{ a = 0.2, alpha = 0.0 }}]
 """
 
 
-@pytest.mark.parametrize("a,extra,field", [
-    ("0.3", 'home = "up"', "field 'home' must be a list of finite joint values"),
-    ("0.3", "home = [0.0, nan]", "field 'home' must be a list of finite joint values"),
-    ("nan", "", "rows[1].a must be a finite number (m or rad), got nan"),
-    ("inf", "", "rows[1].a must be a finite number"),
-    ('"x"', "", "rows[1].a must be a finite number"),
-])
+@pytest.mark.parametrize(
+    "a,extra,field",
+    [
+        ("0.3", 'home = "up"', "field 'home' must be a list of finite joint values"),
+        ("0.3", "home = [0.0, nan]", "field 'home' must be a list of finite joint values"),
+        ("nan", "", "rows[1].a must be a finite number (m or rad), got nan"),
+        ("inf", "", "rows[1].a must be a finite number"),
+        ('"x"', "", "rows[1].a must be a finite number"),
+    ],
+)
 def test_bad_dh_values_name_the_file_and_field(tmp_path, a, extra, field):
     path = tmp_path / "custom.toml"
     path.write_text(ROBOT_PROBLEM.format(a=a, extra=extra))
@@ -208,11 +232,16 @@ def test_bad_dh_values_name_the_file_and_field(tmp_path, a, extra, field):
 
 # -- exports: load_step and rebuild_step ----------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def export_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("export")
-    assert main(["export", "three-axis-circle", "--out", str(out), "--steps", "3", "--quiet",
-                 "--set", "time.duration=0.05"]) == 0
+    assert (
+        main(
+            ["export", "three-axis-circle", "--out", str(out), "--steps", "3", "--quiet", "--set", "time.duration=0.05"]
+        )
+        == 0
+    )
     return out
 
 
@@ -247,6 +276,7 @@ def test_rebuild_step_in_range_still_works(export_dir):
 
 # -- qpbench report on corrupt run directories --------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
@@ -254,15 +284,18 @@ def run_dir(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("name,content,message", [
-    ("steps.parquet", b"PAR1 garbage", r"steps.parquet: unreadable"),
-    ("summary.csv", b"\x00\xff\xfe\x00", r"summary.csv: (unreadable|lacks the column)"),
-    ("summary.csv", b"a,b\n1,2\n", r"summary.csv: lacks the column\(s\) \['solver'"),
-    ("run.json", b'{"problem": "three-axis-ci', r"run.json: cannot be read as JSON"),
-    ("run.json", b'{"problem": "x"}', r"run.json: lacks the key\(s\) \['problem_hash'"),
-    ("open_loop.parquet", b"", r"open_loop.parquet: unreadable"),
-    ("open_loop.csv", b"solver\nexact\n", r"open_loop.csv: lacks the column\(s\)"),
-])
+@pytest.mark.parametrize(
+    "name,content,message",
+    [
+        ("steps.parquet", b"PAR1 garbage", r"steps.parquet: unreadable"),
+        ("summary.csv", b"\x00\xff\xfe\x00", r"summary.csv: (unreadable|lacks the column)"),
+        ("summary.csv", b"a,b\n1,2\n", r"summary.csv: lacks the column\(s\) \['solver'"),
+        ("run.json", b'{"problem": "three-axis-ci', r"run.json: cannot be read as JSON"),
+        ("run.json", b'{"problem": "x"}', r"run.json: lacks the key\(s\) \['problem_hash'"),
+        ("open_loop.parquet", b"", r"open_loop.parquet: unreadable"),
+        ("open_loop.csv", b"solver\nexact\n", r"open_loop.csv: lacks the column\(s\)"),
+    ],
+)
 def test_report_names_the_corrupt_file(run_dir, tmp_path, capsys, name, content, message):
     copy = tmp_path / "run"
     shutil.copytree(run_dir, copy)
@@ -309,10 +342,15 @@ def test_report_of_an_intact_directory_still_renders(run_dir, capsys):
 
 # -- plugins that fail to import ----------------------------------------------------------------
 
+
 def test_entry_point_that_fails_to_import_names_the_distribution(tmp_path, monkeypatch, capsys):
-    install_plugin(tmp_path, monkeypatch, "qpbench_broken_plugin",
-                   "import qpbench_no_such_dependency\n", {"broken": "qpbench_broken_plugin:Solver",
-                                                             "missing": "qpbench_broken_plugin_nowhere:Solver"})
+    install_plugin(
+        tmp_path,
+        monkeypatch,
+        "qpbench_broken_plugin",
+        "import qpbench_no_such_dependency\n",
+        {"broken": "qpbench_broken_plugin:Solver", "missing": "qpbench_broken_plugin_nowhere:Solver"},
+    )
     with pytest.raises(UnknownBackendError) as info:
         create_backend("broken")
     message = str(info.value)
@@ -326,6 +364,7 @@ def test_entry_point_that_fails_to_import_names_the_distribution(tmp_path, monke
 
 
 # -- a transient not shorter than the run --------------------------------------------------------
+
 
 def test_a_transient_longer_than_the_run_is_clipped_with_a_warning(run_dir):
     """three-axis-circle sets metrics.transient = 2 s; the run is shortened to 0.05 s. The
@@ -360,8 +399,10 @@ def test_a_warm_up_longer_than_the_run_is_clipped_with_a_warning(tmp_path):
     import pandas as pd
 
     out = tmp_path / "run"
-    assert main(["run", "three-axis-circle", "--set", "time.duration=0.005", "--out", str(out), "--quiet",
-                 "--no-cache"]) == 0
+    assert (
+        main(["run", "three-axis-circle", "--set", "time.duration=0.005", "--out", str(out), "--quiet", "--no-cache"])
+        == 0
+    )
     for name in ("summary.csv", "open_loop.csv"):
         row = pd.read_csv(out / name, keep_default_na=False).iloc[0]
         assert math.isfinite(float(row["solve_time_median_us"])), name
@@ -370,12 +411,15 @@ def test_a_warm_up_longer_than_the_run_is_clipped_with_a_warning(tmp_path):
     assert report.count("metrics.warmup_steps = 10 would leave out all 6") == 2
 
 
-@pytest.mark.parametrize("labels,message", [
-    (["osqp:1", "osqp-1"], "would write the same figure files"),
-    (["Exact", "exact"], "would write the same figure files"),
-    (["a/b"], "path separator"),
-    (["osqp (warm)"], "ends like the open loop's warm/cold runs"),
-])
+@pytest.mark.parametrize(
+    "labels,message",
+    [
+        (["osqp:1", "osqp-1"], "would write the same figure files"),
+        (["Exact", "exact"], "would write the same figure files"),
+        (["a/b"], "path separator"),
+        (["osqp (warm)"], "ends like the open loop's warm/cold runs"),
+    ],
+)
 def test_labels_that_would_share_figure_files_are_rejected(tmp_path, labels, message):
     path = tmp_path / "solvers.toml"
     path.write_text("".join(f'[[solver]]\nbackend = "exact"\nlabel = "{label}"\n' for label in labels))
@@ -390,10 +434,13 @@ def test_a_vanishing_period_is_a_field_error(period):
         load_problem("pentagram", [f"time.period={period}"])
 
 
-@pytest.mark.parametrize("content,message", [
-    (b"solver,model\nntznn,constant\n", r"robustness.csv: lacks the column\(s\) \['channel'"),
-    (b"\xff\xfe\x00\x00garbage", r"robustness.csv: (unreadable|lacks the column)"),
-])
+@pytest.mark.parametrize(
+    "content,message",
+    [
+        (b"solver,model\nntznn,constant\n", r"robustness.csv: lacks the column\(s\) \['channel'"),
+        (b"\xff\xfe\x00\x00garbage", r"robustness.csv: (unreadable|lacks the column)"),
+    ],
+)
 def test_report_names_a_corrupt_robustness_table(run_dir, tmp_path, capsys, content, message):
     import re
 

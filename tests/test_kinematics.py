@@ -138,4 +138,3 @@ def test_unreachable_target_names_the_arm_and_the_miss():
     # so the reported miss is at least that and close to it.
     assert 0.70 - 1e-9 <= info.value.miss < 0.71
     assert "arm 3" in str(info.value) and "misses it by 0.7" in str(info.value)
-

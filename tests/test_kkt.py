@@ -40,8 +40,7 @@ def test_error_product_and_residual_match_the_assembled_matrix(sparse, identity)
     scale = np.abs(Gamma).sum(axis=1) * np.abs(zeta).max() + np.abs(Upsilon)
     expected = Gamma @ zeta - Upsilon
     np.testing.assert_allclose(kkt_error(qp, zeta, identity_P=identity), expected, rtol=0, atol=1e-13 * scale.max())
-    np.testing.assert_allclose(kkt_apply(qp, zeta, identity_P=identity), Gamma @ zeta, rtol=0,
-                               atol=1e-13 * scale.max())
+    np.testing.assert_allclose(kkt_apply(qp, zeta, identity_P=identity), Gamma @ zeta, rtol=0, atol=1e-13 * scale.max())
     norm, mean = kkt_residual(qp, zeta[: qp.n], zeta[qp.n :])
     assert norm == pytest.approx(np.linalg.norm(expected), rel=1e-12)
     assert mean == pytest.approx(expected.mean(), rel=1e-9, abs=1e-13 * scale.max())

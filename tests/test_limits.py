@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qpbench.backends import Backend, Capabilities, Solution, create_backend
+from qpbench.backends import Backend, Capabilities, create_backend
 from qpbench.errors import ProblemFileError
 from qpbench.limits import PositionLimit, VelocityLimit
 from qpbench.limits.joint import invariance_rate, position_gains_problem
@@ -49,8 +49,10 @@ def point_to_point_limited():
 
 def binding_share(run, qps) -> float:
     """The share of steps at which the applied acceleration sits on a bound of its QP."""
-    active = [np.any((qp.ub - x <= 1e-9 * np.maximum(1, np.abs(qp.ub))) | (x - qp.lb <= 1e-9 * np.maximum(1, np.abs(qp.lb))))
-              for qp, x in zip(qps, run.qdd)]
+    active = [
+        np.any((qp.ub - x <= 1e-9 * np.maximum(1, np.abs(qp.ub))) | (x - qp.lb <= 1e-9 * np.maximum(1, np.abs(qp.lb))))
+        for qp, x in zip(qps, run.qdd)
+    ]
     return float(np.mean(active))
 
 
@@ -75,7 +77,7 @@ def test_position_bound_keeps_the_joint_within_its_limit_under_the_integrator(kp
     for trial in range(5):
         q, qd = np.array([1.0 + 0.9 * rng.random()]), np.zeros(1)
         worst = -np.inf
-        for k in range(3000):
+        for _ in range(3000):
             _, ub = limit.bounds(q, qd)
             x = ub if trial == 0 or rng.random() < 0.7 else ub - 5 * rng.random()
             qd = qd + TAU * x
@@ -120,22 +122,26 @@ URDF = """<robot name="one">
 
 def test_urdf_robot_takes_its_limits_from_the_urdf(tmp_path):
     (tmp_path / "one.urdf").write_text(URDF)
-    robot = description_from_table({"urdf": "one.urdf", "ee_frame": "l1", "limits": {"acceleration": [4.0]}},
-                                    "one", "test", tmp_path)
+    robot = description_from_table(
+        {"urdf": "one.urdf", "ee_frame": "l1", "limits": {"acceleration": [4.0]}}, "one", "test", tmp_path
+    )
     limits = robot.joint_limits()
     assert limits["position_lower"][0] == -1.5 and limits["position_upper"][0] == 1.25
     assert limits["velocity"][0] == 0.75 and limits["acceleration"][0] == 4.0
 
 
-@pytest.mark.parametrize("override, field, words", [
-    ("limits.overrides=[{joint = 3, position_upper = 7.0}]", "limits.overrides[1].position_upper", "not narrower"),
-    ("limits.overrides=[{joint = 9, velocity = 1.0}]", "limits.overrides[1].joint", "1..6"),
-    ("limits.position_damping=1.0", "limits.position_damping", "critically damped"),
-    ("limits.velocity_gain=5000.0", "limits.velocity_gain", "at most 1"),
-    ("limits.apply=[\"torque-ish\"]", "limits.apply", "distinct names"),
-    ("limits.weight=3.0", "limits.weight", "soft"),
-    ("limits.bogus=1", "limits.bogus", "unknown key"),
-])
+@pytest.mark.parametrize(
+    "override, field, words",
+    [
+        ("limits.overrides=[{joint = 3, position_upper = 7.0}]", "limits.overrides[1].position_upper", "not narrower"),
+        ("limits.overrides=[{joint = 9, velocity = 1.0}]", "limits.overrides[1].joint", "1..6"),
+        ("limits.position_damping=1.0", "limits.position_damping", "critically damped"),
+        ("limits.velocity_gain=5000.0", "limits.velocity_gain", "at most 1"),
+        ('limits.apply=["torque-ish"]', "limits.apply", "distinct names"),
+        ("limits.weight=3.0", "limits.weight", "soft"),
+        ("limits.bogus=1", "limits.bogus", "unknown key"),
+    ],
+)
 def test_bad_limits_section_names_the_field(override, field, words):
     with pytest.raises(ProblemFileError) as err:
         load_problem("pentagram-limited", [override])
@@ -144,7 +150,7 @@ def test_bad_limits_section_names_the_field(override, field, words):
 
 def test_soft_task_needs_its_weight():
     with pytest.raises(ProblemFileError, match="limits.weight"):
-        load_problem("pentagram-limited", ["limits.task=\"soft\""])
+        load_problem("pentagram-limited", ['limits.task="soft"'])
 
 
 # ---------------------------------------------------------------- the limited QPs and their solves
@@ -164,25 +170,27 @@ def test_soft_form_is_the_per_arm_penalty(point_to_point_limited):
         assert np.all(qp.P[a:b, b:] == 0)
     x = create_backend("exact-structured").solve(qp).x
     # the task residual is M times the per-arm residual
-    r = np.concatenate([J @ x[offsets[i]:offsets[i + 1]] for i, J in enumerate(st.jacobians)]) - st.task_rhs
+    r = np.concatenate([J @ x[offsets[i] : offsets[i + 1]] for i, J in enumerate(st.jacobians)]) - st.task_rhs
     assert np.allclose(st.task_A @ x - st.task_b, np.kron(st.consensus, np.eye(3)) @ r, atol=1e-9)
 
 
 def window(qps, start, count):
-    return qps[start:start + count]
+    return qps[start : start + count]
 
 
 @pytest.fixture(scope="module")
 def bounded_windows(pentagram_limited, point_to_point_limited):
     """Two bounded sequences with active-set changes: the pentagram where the elbow reaches its
     limit (step 1769), and the start of the limited point-to-point; with their references."""
-    seqs = {"pentagram-limited": window(pentagram_limited[2], 1740, 60),
-            "point-to-point-limited": window(point_to_point_limited[2], 0, 60)}
+    seqs = {
+        "pentagram-limited": window(pentagram_limited[2], 1740, 60),
+        "point-to-point-limited": window(point_to_point_limited[2], 0, 60),
+    }
     return {name: (qps, inequality_reference(qps)) for name, qps in seqs.items()}
 
 
 def test_reference_records_active_sets_and_agreement(bounded_windows):
-    for name, (qps, ref) in bounded_windows.items():
+    for name, (_qps, ref) in bounded_windows.items():
         assert ref.status.count("infeasible") == 0
         assert np.any(ref.active_set_size > 0), name
         assert ref.active_set_changes.sum() > 0, name
@@ -302,8 +310,9 @@ def test_accuracy_rank_ties_solvers_within_the_tolerance():
     from qpbench.metrics import RANK_TOLERANCE
     from qpbench.report import _rank
 
-    frame = pd.DataFrame({"success_rate": [1.0, 1.0, 1.0, 1.0, 1.0, 0.5],
-                          "error": [1e-13, 3e-12, 1e-6, np.nan, 2e-10, 1e-15]})
+    frame = pd.DataFrame(
+        {"success_rate": [1.0, 1.0, 1.0, 1.0, 1.0, 0.5], "error": [1e-13, 3e-12, 1e-6, np.nan, 2e-10, 1e-15]}
+    )
     # within the tolerance: tied; NaN last among equal success rates; fewer solved steps after
     assert list(_rank(frame, "error", tolerance=RANK_TOLERANCE)) == [1, 1, 4, 5, 1, 6]
 
@@ -314,9 +323,16 @@ def test_open_loop_on_a_limited_problem_labels_ranks_and_measures_violations():
     from qpbench.solver_config import SolverEntry
 
     problem = load_problem("point-to-point-limited")
-    entries = [SolverEntry(name, name, settings) for name, settings in (
-        ("exact-structured", {}), ("qpsolvers:daqp", TIGHT["qpsolvers:daqp"]),
-        ("osqp", {"eps_abs": 1e-3, "eps_rel": 1e-3}), ("exact", {}), ("ntznn", {}))]
+    entries = [
+        SolverEntry(name, name, settings)
+        for name, settings in (
+            ("exact-structured", {}),
+            ("qpsolvers:daqp", TIGHT["qpsolvers:daqp"]),
+            ("osqp", {"eps_abs": 1e-3, "eps_rel": 1e-3}),
+            ("exact", {}),
+            ("ntznn", {}),
+        )
+    ]
     runs = open_loop(problem, entries, steps=60)
     table = open_loop_table(problem, runs).set_index("solver")
     assert (table.loc[["exact", "ntznn"], "status"] == "not-applicable").all()
@@ -358,13 +374,16 @@ def test_step_files_carry_bounds_and_the_reference(tmp_path):
 
 
 def test_an_infeasible_hard_task_is_a_recorded_outcome_and_solvers_are_scored():
-    """The three-axis arm (n = m = 3) with its shoulder stopped at -0.6 rad (it starts at -0.92 and peaks at -0.56), which the circle passes:
+    """The three-axis arm (n = m = 3) with its shoulder stopped at -0.6 rad (it starts at -0.92 and
+    peaks at -0.56), which the circle passes:
     the hard task has no redundancy to hold the limit, so the closed loop meets an infeasible step,
     records it, and the reference certifies it."""
     from qpbench.limits.infeasibility import outcome, score
 
-    problem = load_problem("three-axis-circle", ["time.duration=3.0", "limits.apply=[\"position\"]",
-                                                 "limits.overrides=[{joint = 2, position_upper = -0.6}]"])
+    problem = load_problem(
+        "three-axis-circle",
+        ["time.duration=3.0", 'limits.apply=["position"]', "limits.overrides=[{joint = 2, position_upper = -0.6}]"],
+    )
     qps: list[QPSnapshot] = []
     run = rollout(problem, create_backend("exact-structured"), on_qp=qps.append)
     # (its start already is: the circle asks ~100 rad/s^2 of resting arms, more than the conversion

@@ -20,8 +20,9 @@ def pentagram_sequence():
 
 def residuals(result, qps):
     """``e_k = Gamma_k zeta_k - Upsilon_k`` of every step (rows), from the returned x and duals."""
-    return np.array([kkt_matrix(qp.P, qp.A) @ np.concatenate([s.x, s.y_eq]) - kkt_rhs(qp)
-                     for s, qp in zip(result.solutions, qps)])
+    return np.array(
+        [kkt_matrix(qp.P, qp.A) @ np.concatenate([s.x, s.y_eq]) - kkt_rhs(qp) for s, qp in zip(result.solutions, qps)]
+    )
 
 
 def noise_response(sequence, name, noise, **settings):
@@ -51,8 +52,9 @@ def test_ntznn_settles_at_iota_over_alpha_beta(pentagram_sequence):
     iota / (alpha beta) in each component (2.04e-4 for the paper's alpha = beta = 70)."""
     alpha = beta = 70.0
     iota = 1.0
-    shift, _, _ = noise_response(pentagram_sequence, "ntznn", {"kind": "linear", "amplitude": iota},
-                                 alpha=alpha, beta=beta)
+    shift, _, _ = noise_response(
+        pentagram_sequence, "ntznn", {"kind": "linear", "amplitude": iota}, alpha=alpha, beta=beta
+    )
     np.testing.assert_allclose(shift, iota / (alpha * beta), rtol=2e-2)
 
 
@@ -68,8 +70,12 @@ def smooth_sequence(tau: float, duration: float = 4.0) -> list[QPSnapshot]:
     qps = []
     for k in range(int(round(duration / tau)) + 1):
         t = k * tau
-        A = np.array([[1.0 + 0.3 * np.sin(t), 0.5 * np.cos(t), 0.2, 0.1 * np.sin(2 * t)],
-                      [0.1 * np.cos(1.3 * t), 1.0, 0.4 * np.sin(0.7 * t), 0.3]])
+        A = np.array(
+            [
+                [1.0 + 0.3 * np.sin(t), 0.5 * np.cos(t), 0.2, 0.1 * np.sin(2 * t)],
+                [0.1 * np.cos(1.3 * t), 1.0, 0.4 * np.sin(0.7 * t), 0.3],
+            ]
+        )
         b = np.array([np.sin(t), np.cos(0.5 * t)])
         q = np.array([0.2 * np.cos(t), np.sin(0.8 * t), 0.1, -0.3 * np.cos(1.1 * t)])
         qps.append(QPSnapshot(P=np.eye(4), q=q, A=A, b=b, t=t, step=k))
@@ -84,7 +90,7 @@ def steady_residuals(name, h, taus, **settings):
         gains = {"gamma": h / tau} if name == "znn" else {"alpha": h / tau, "beta": h / tau}
         result = replay(create_backend(name, initial="exact", **gains, **settings), qps, period=tau)
         e = np.linalg.norm(residuals(result, qps), axis=1)
-        out.append(e[len(e) // 2:].max())
+        out.append(e[len(e) // 2 :].max())
     return np.array(out)
 
 
@@ -125,13 +131,18 @@ def test_gnn_converges_on_a_frozen_qp_and_lags_a_moving_one():
     assert lag > 100 * tracked
 
 
-@pytest.mark.parametrize("spec,values", [
-    ("linear", [-2.0, -0.5, 0.0, 0.5, 2.0]),
-    ({"kind": "projection", "bound": 1.0}, [-1.0, -0.5, 0.0, 0.5, 1.0]),
-    ({"kind": "bipolar-sigmoid", "xi": 4.0}, np.tanh(2.0 * np.array([-2.0, -0.5, 0.0, 0.5, 2.0]))),
-    ({"kind": "sign-bi-power", "r": 0.5}, [-0.5 * (2**0.5 + 4), -0.5 * (0.5**0.5 + 0.25), 0.0,
-                                          0.5 * (0.5**0.5 + 0.25), 0.5 * (2**0.5 + 4)]),
-])
+@pytest.mark.parametrize(
+    "spec,values",
+    [
+        ("linear", [-2.0, -0.5, 0.0, 0.5, 2.0]),
+        ({"kind": "projection", "bound": 1.0}, [-1.0, -0.5, 0.0, 0.5, 1.0]),
+        ({"kind": "bipolar-sigmoid", "xi": 4.0}, np.tanh(2.0 * np.array([-2.0, -0.5, 0.0, 0.5, 2.0]))),
+        (
+            {"kind": "sign-bi-power", "r": 0.5},
+            [-0.5 * (2**0.5 + 4), -0.5 * (0.5**0.5 + 0.25), 0.0, 0.5 * (0.5**0.5 + 0.25), 0.5 * (2**0.5 + 4)],
+        ),
+    ],
+)
 def test_activation_formulas(spec, values):
     e = np.array([-2.0, -0.5, 0.0, 0.5, 2.0])
     np.testing.assert_allclose(make_activation(spec)(e), values, rtol=1e-12)
@@ -177,7 +188,9 @@ def test_bad_settings_are_clear_errors():
 
 
 @pytest.mark.parametrize("name", ["ntznn", "znn", "gnn"])
-@pytest.mark.parametrize("discretisation, order", [("euler", 1), ("euler", 2), ("four-instant", 1), ("four-instant", 2)])
+@pytest.mark.parametrize(
+    "discretisation, order", [("euler", 1), ("euler", 2), ("four-instant", 1), ("four-instant", 2)]
+)
 @pytest.mark.parametrize("activation", ["linear", "power-sigmoid"])
 @pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning")  # gnn's four-instant iterates blow up: alike
 def test_the_compiled_step_is_the_piecewise_step(pentagram_sequence, name, discretisation, order, activation):

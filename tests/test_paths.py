@@ -10,11 +10,13 @@ from qpbench.paths import FixedPoint, SineTerm, SumOfSines, circle, path_from_sp
 
 def paper_pentagram(t):
     """Sec. V-B, as printed (SCHEME.md, "The paper's tasks")."""
-    return np.array([
-        3 * math.cos(math.pi * t / 5) / 20 + 3 * math.cos(3 * math.pi * t / 10) / 50 + 1 / 2,
-        3 * math.sin(3 * math.pi * t / 10) / 50 - 3 * math.sin(math.pi * t / 5) / 20 - 1 / 5,
-        1 / 2,
-    ])
+    return np.array(
+        [
+            3 * math.cos(math.pi * t / 5) / 20 + 3 * math.cos(3 * math.pi * t / 10) / 50 + 1 / 2,
+            3 * math.sin(3 * math.pi * t / 10) / 50 - 3 * math.sin(math.pi * t / 5) / 20 - 1 / 5,
+            1 / 2,
+        ]
+    )
 
 
 def paper_circle(t):

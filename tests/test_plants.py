@@ -161,8 +161,9 @@ def test_kinematic_plant_is_the_semi_implicit_euler():
 
 def test_perfect_model_euler_matches_kinematic_plant():
     kinematic = rollout(load_problem("pentagram", SHORT), create_backend("exact"))
-    euler = load_problem("pentagram", SHORT + [MUJOCO, 'simulation.mujoco.integrator="Euler"',
-                                               "simulation.mujoco.substeps=1"])
+    euler = load_problem(
+        "pentagram", SHORT + [MUJOCO, 'simulation.mujoco.integrator="Euler"', "simulation.mujoco.substeps=1"]
+    )
     run = rollout(euler, create_backend("exact"))
     assert run.status == "solved" and run.plant["plant"] == "mujoco"
     assert np.abs(run.q - kinematic.q).max() < 1e-10
@@ -177,7 +178,9 @@ def test_perfect_model_rk4_converges_to_kinematic_plant_at_first_order():
     for period in (0.001, 0.0005):
         over = base + [f"time.period={period}"]
         kinematic = rollout(load_problem("pentagram", over), create_backend("exact"))
-        run = rollout(load_problem("pentagram", over + [MUJOCO, "simulation.mujoco.substeps=4"]), create_backend("exact"))
+        run = rollout(
+            load_problem("pentagram", over + [MUJOCO, "simulation.mujoco.substeps=4"]), create_backend("exact")
+        )
         gaps.append(np.abs(run.q - kinematic.q).max())
         tracking.append((kinematic.tracking_error[-1].max(), run.tracking_error[-1].max()))
     assert 1.6 < gaps[0] / gaps[1] < 2.4, gaps
@@ -200,7 +203,9 @@ def _weak_ur5_problem(extra):
     table = load_builtin_robot("ur5").to_table()
     table["limits"] = {"torque": [150.0, 20.0, 150.0, 28.0, 28.0, 28.0]}  # below the shoulder's gravity load
     raw = {
-        "name": "weak", "time": {"duration": 0.2}, "path": {"kind": "pentagram"},
+        "name": "weak",
+        "time": {"duration": 0.2},
+        "path": {"kind": "pentagram"},
         "robots": {"weak": {k: v for k, v in table.items() if k != "name"}},
         "arms": {"count": 1, "robot": "weak", "base_rpy": [0, 0, math.pi], "offset": [-0.05, 0.3, -0.2]},
         "gains": {"gamma": 0.5, "varrho": 100, "vs": 70, "rho": 70, "mu": 70, "omega": 0.2},
@@ -235,23 +240,32 @@ def test_actuator_and_sensor_noise_are_seeded_channels():
         assert np.array_equal(a.q, b.q)  # seeded
         late = a.t >= 0.25
         assert a.tracking_error[late].max() > 2 * clean.tracking_error[late].max(), channel
-    kinematic = rollout(load_problem("pentagram", SHORT), create_backend("exact"),
-                        noise=NoiseSetting("actuator", Noise("gaussian", 0.5, 7)))
+    kinematic = rollout(
+        load_problem("pentagram", SHORT),
+        create_backend("exact"),
+        noise=NoiseSetting("actuator", Noise("gaussian", 0.5, 7)),
+    )
     assert kinematic.status == "not-applicable" and "mujoco plant" in kinematic.reason
 
 
-@pytest.mark.parametrize("overrides, field, message", [
-    (['simulation.plant="bullet"'], "simulation.plant", "must be one of"),
-    ([MUJOCO, "simulation.mujoco.substeps=0"], "simulation.mujoco.substeps", ">= 1"),
-    ([MUJOCO, 'simulation.mujoco.integrator="leapfrog"'], "simulation.mujoco.integrator", "must be one of"),
-    ([MUJOCO, "simulation.mujoco.mass_scale=0"], "simulation.mujoco.mass_scale", "positive"),
-    ([MUJOCO, "simulation.mujoco.payload=-1"], "simulation.mujoco.payload", "non-negative"),
-    ([MUJOCO, "simulation.mujoco.saturation=1"], "simulation.mujoco.saturation", "true or false"),
-    ([MUJOCO, "simulation.mujoco.gravity=1"], "simulation.mujoco.gravity", "unknown key"),
-    (["simulation.mujoco.payload=1.0"], "simulation.mujoco", 'simulation.plant is "kinematic"'),
-    (['noise.channel="actuator"', 'noise.kind="gaussian"', "noise.amplitude=1.0"], "noise.channel",
-     "exists only in the MuJoCo plant"),
-])
+@pytest.mark.parametrize(
+    "overrides, field, message",
+    [
+        (['simulation.plant="bullet"'], "simulation.plant", "must be one of"),
+        ([MUJOCO, "simulation.mujoco.substeps=0"], "simulation.mujoco.substeps", ">= 1"),
+        ([MUJOCO, 'simulation.mujoco.integrator="leapfrog"'], "simulation.mujoco.integrator", "must be one of"),
+        ([MUJOCO, "simulation.mujoco.mass_scale=0"], "simulation.mujoco.mass_scale", "positive"),
+        ([MUJOCO, "simulation.mujoco.payload=-1"], "simulation.mujoco.payload", "non-negative"),
+        ([MUJOCO, "simulation.mujoco.saturation=1"], "simulation.mujoco.saturation", "true or false"),
+        ([MUJOCO, "simulation.mujoco.gravity=1"], "simulation.mujoco.gravity", "unknown key"),
+        (["simulation.mujoco.payload=1.0"], "simulation.mujoco", 'simulation.plant is "kinematic"'),
+        (
+            ['noise.channel="actuator"', 'noise.kind="gaussian"', "noise.amplitude=1.0"],
+            "noise.channel",
+            "exists only in the MuJoCo plant",
+        ),
+    ],
+)
 def test_bad_plant_settings_name_the_field(overrides, field, message):
     with pytest.raises(ProblemFileError, match=message) as info:
         load_problem("pentagram", overrides)
@@ -269,8 +283,9 @@ def test_plant_study_writes_its_report(tmp_path):
     from qpbench.plants.study import SETTINGS, run_study, write_study
     from qpbench.solver_config import resolve_solvers
 
-    problem = load_problem("pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.05",
-                                                "metrics.transient=0.0"])
+    problem = load_problem(
+        "pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.05", "metrics.transient=0.0"]
+    )
     chosen = [SETTINGS[0], SETTINGS[1], ("weak motors", {"torque_scale": 0.1})]  # 15 N m shoulder < gravity
     table, traces = run_study(problem, resolve_solvers("exact"), chosen, every=5)
     assert list(table["setting"]) == [label for label, _ in chosen]
@@ -294,8 +309,9 @@ def test_robustness_sweeps_the_plant_channels():
     from qpbench.robustness import sweep_noise
     from qpbench.solver_config import resolve_solvers
 
-    problem = load_problem("pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.1",
-                                                "metrics.transient=0.05"])
+    problem = load_problem(
+        "pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.1", "metrics.transient=0.05"]
+    )
     for channel, amplitude in (("actuator", 1.0), ("sensor", 1e-3)):  # N m; rad and rad/s
         table, _ = sweep_noise(problem, resolve_solvers("exact"), ["gaussian"], [channel], [0.0, amplitude])
         assert list(table["status"]) == ["solved"] * 2 and set(table["channel"]) == {channel}

@@ -20,8 +20,22 @@ def plugin_env(tmp_path_factory):
     source = work / "src"
     shutil.copytree(PLUGIN, source)
     target = work / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-index",
-                    "--no-build-isolation", "--target", str(target), str(source)], check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-index",
+            "--no-build-isolation",
+            "--target",
+            str(target),
+            str(source),
+        ],
+        check=True,
+    )
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(target), env.get("PYTHONPATH", "")])
     return work, env
@@ -37,8 +51,23 @@ def test_listed_and_usable_by_name(plugin_env):
     assert listed.returncode == 0, listed.stderr
     assert "example-nullspace" in listed.stdout and "qpbench_example_plugin:NullSpaceBackend" in listed.stdout
     out = work / "report"
-    ran = run(["-m", "qpbench.cli", "run", "three-axis-circle", "--solvers", "exact,example-nullspace",
-               "--set", "time.duration=0.3", "--out", str(out), "--quiet"], env, work)
+    ran = run(
+        [
+            "-m",
+            "qpbench.cli",
+            "run",
+            "three-axis-circle",
+            "--solvers",
+            "exact,example-nullspace",
+            "--set",
+            "time.duration=0.3",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        env,
+        work,
+    )
     assert ran.returncode == 0, ran.stderr
     summary = (out / "summary.csv").read_text()
     assert "example-nullspace,solved" in summary
@@ -46,8 +75,21 @@ def test_listed_and_usable_by_name(plugin_env):
 
 def test_conformance_plugin_checks_it(plugin_env):
     work, env = plugin_env
-    result = run(["-m", "pytest", "-q", "-p", "no:cacheprovider", "--qpbench-backend", "example-nullspace",
-                  "--qpbench-steps", "120"], env, work)
+    result = run(
+        [
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "--qpbench-backend",
+            "example-nullspace",
+            "--qpbench-steps",
+            "120",
+        ],
+        env,
+        work,
+    )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     assert "passed" in result.stdout and "failed" not in result.stdout.splitlines()[-1]
     # every standard check ran on it: 3 problems x 2 agreement checks + 3 input checks
@@ -75,7 +117,10 @@ def test_conformance_plugin_fails_a_wrong_backend(plugin_env, tmp_path):
     (dist / "entry_points.txt").write_text("[qpbench.backends]\nbiased = badsolver:Biased\n")
     env = dict(env)
     env["PYTHONPATH"] = os.pathsep.join([str(bad), env["PYTHONPATH"]])
-    result = run(["-m", "pytest", "-q", "-p", "no:cacheprovider", "--qpbench-backend", "biased",
-                  "--qpbench-steps", "60"], env, work)
+    result = run(
+        ["-m", "pytest", "-q", "-p", "no:cacheprovider", "--qpbench-backend", "biased", "--qpbench-steps", "60"],
+        env,
+        work,
+    )
     assert result.returncode == 1
     assert "primal error" in result.stdout and "6 failed" in result.stdout.splitlines()[-1]

@@ -45,8 +45,16 @@ def write(tmp_path, text, name="p.toml"):
 
 
 def test_builtin_problems_load():
-    assert builtin_problem_names() == ["pentagram", "pentagram-limited", "pentagram-mujoco", "pentagram-noisy",
-                                       "point-to-point", "point-to-point-limited", "swarm", "three-axis-circle"]
+    assert builtin_problem_names() == [
+        "pentagram",
+        "pentagram-limited",
+        "pentagram-mujoco",
+        "pentagram-noisy",
+        "point-to-point",
+        "point-to-point-limited",
+        "swarm",
+        "three-axis-circle",
+    ]
     for name in builtin_problem_names():
         problem = load_problem(name)
         assert problem.name == name and len(problem.hash) == 64
@@ -73,25 +81,54 @@ def test_arms_count_override_scales_a_builtin_problem():
 BAD = [
     ("unknown top-level key", "colour = 'red'\n" + GOOD, "colour", "unknown key"),
     ("unknown gain", GOOD + "zeta = 1.0\n", "gains.zeta", "unknown key"),
-    ("unknown key in a section", GOOD.replace("seed = 3", "seed = 3\n[metrics]\nwarmup = 1"), "metrics.warmup", "unknown key"),
-    ("wrong shape", GOOD.replace("centre = [0.1, -0.1, 0.08]", "centre = [0.1, -0.1]"), "path.centre",
-     "must be a list of 3 finite numbers"),
+    (
+        "unknown key in a section",
+        GOOD.replace("seed = 3", "seed = 3\n[metrics]\nwarmup = 1"),
+        "metrics.warmup",
+        "unknown key",
+    ),
+    (
+        "wrong shape",
+        GOOD.replace("centre = [0.1, -0.1, 0.08]", "centre = [0.1, -0.1]"),
+        "path.centre",
+        "must be a list of 3 finite numbers",
+    ),
     ("negative gain", GOOD.replace("vs = 70.0", "vs = -1.0"), "gains.vs", "must be non-negative"),
-    ("period not dividing the duration", GOOD.replace("period = 0.001", "period = 0.003"), "time.period",
-     "does not divide the duration"),
+    (
+        "period not dividing the duration",
+        GOOD.replace("period = 0.001", "period = 0.003"),
+        "time.period",
+        "does not divide the duration",
+    ),
     ("non-positive period", GOOD.replace("period = 0.001", "period = 0.0"), "time.period", "must be positive"),
     ("missing gain", GOOD.replace("gamma = 0.5\n", ""), "gains.gamma", "is required"),
-    ("singular topology", GOOD.replace('graph = "chain"', 'graph = "edges"\nedges = [[1, 2]]'), "topology",
-     r"arm\(s\) \[3\] cannot hear the command centre"),
+    (
+        "singular topology",
+        GOOD.replace('graph = "chain"', 'graph = "edges"\nedges = [[1, 2]]'),
+        "topology",
+        r"arm\(s\) \[3\] cannot hear the command centre",
+    ),
     ("pinned arm out of range", GOOD.replace("pinned = [1]", "pinned = [4]"), "topology.pinned", "1..3"),
     ("unknown robot", GOOD.replace('robot = "three-axis"', 'robot = "r2d2"'), "arms.robot", "unknown robot 'r2d2'"),
     ("unknown path kind", GOOD.replace('kind = "circle"', 'kind = "spiral"'), "path.kind", "must be one of"),
-    ("path field of another kind", GOOD.replace("radius = 0.1", "radius = 0.1\npoint = [0, 0, 0]"), "path.point",
-     "is not a field of a 'circle' path"),
-    ("bad initial q", GOOD.replace("[topology]", "[initial]\nmode = 'given'\nq = [[0, 0, 0], [0, 0], [0, 0, 0]]\n[topology]"),
-     r"initial.q\[2\]", "must be a list of 3 finite numbers"),
-    ("bad DH table", GOOD.replace('robot = "three-axis"', 'robot = "mine"') + "[robots.mine]\nconvention = 'sideways'\n",
-     "robots.mine", "convention"),
+    (
+        "path field of another kind",
+        GOOD.replace("radius = 0.1", "radius = 0.1\npoint = [0, 0, 0]"),
+        "path.point",
+        "is not a field of a 'circle' path",
+    ),
+    (
+        "bad initial q",
+        GOOD.replace("[topology]", "[initial]\nmode = 'given'\nq = [[0, 0, 0], [0, 0], [0, 0, 0]]\n[topology]"),
+        r"initial.q\[2\]",
+        "must be a list of 3 finite numbers",
+    ),
+    (
+        "bad DH table",
+        GOOD.replace('robot = "three-axis"', 'robot = "mine"') + "[robots.mine]\nconvention = 'sideways'\n",
+        "robots.mine",
+        "convention",
+    ),
 ]
 
 

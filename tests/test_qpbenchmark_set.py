@@ -20,13 +20,19 @@ def test_qpbenchmark_runs_an_exported_sequence(tmp_path):
     problems = list(test_set)
     assert [p.name for p in problems] == [f"point-to-point-limited_step_{k:06d}" for k in range(5)]
     assert all(p.lb is not None and p.ub is not None for p in problems)
-    path = subprocess.run([sys.executable, "-m", "qpbench.testing.qpbench_sequence"], capture_output=True,
-                          text=True, check=True).stdout.strip()
+    path = subprocess.run(
+        [sys.executable, "-m", "qpbench.testing.qpbench_sequence"], capture_output=True, text=True, check=True
+    ).stdout.strip()
     results = tmp_path / "results.csv"
     env = {**os.environ, "QPBENCH_EXPORT": str(tmp_path / "seq")}
-    run = subprocess.run(["qpbenchmark", path, "--results-path", str(results), "run", "--solver", "daqp",
-                          "--author", "qpbench-tests"], env=env, cwd=tmp_path,
-                         capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        ["qpbenchmark", path, "--results-path", str(results), "run", "--solver", "daqp", "--author", "qpbench-tests"],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     table = pd.read_csv(results)
     high = table[table["settings"] == "high_accuracy"]

@@ -39,8 +39,10 @@ def test_every_installed_qpsolvers_solver_meets_the_exact_solution(sequence, sol
     backend = create_backend(f"qpsolvers:{solver}", **SETTINGS.get(solver, {}))
     result = replay(backend, sequence, keep_solutions=True)
     assert list(result.status) == ["solved"] * len(sequence), sorted(set(result.reasons))
-    worst = max(np.max(np.abs(x - xs)) / max(1.0, np.max(np.abs(xs)))
-                for x, xs in zip((s.x for s in result.solutions), sequence.x))
+    worst = max(
+        np.max(np.abs(x - xs)) / max(1.0, np.max(np.abs(xs)))
+        for x, xs in zip((s.x for s in result.solutions), sequence.x)
+    )
     assert worst <= TOLERANCE, f"qpsolvers:{solver}: relative primal error {worst:.3g}"
 
 

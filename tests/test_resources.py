@@ -11,8 +11,14 @@ import scipy.sparse as sp
 from qpbench.backends import create_backend
 from qpbench.cli import main
 from qpbench.problem import load_problem
-from qpbench.resources import (BUDGET_VARIABLE, MemoryBudgetError, check_run_memory, problem_estimate, run_estimate,
-                               size_of)
+from qpbench.resources import (
+    BUDGET_VARIABLE,
+    MemoryBudgetError,
+    check_run_memory,
+    problem_estimate,
+    run_estimate,
+    size_of,
+)
 from qpbench.simulate import rollout
 from qpbench.topology import Topology, sparse_chain, sparse_from_edges
 
@@ -75,9 +81,18 @@ def test_the_open_loop_sequence_counts_only_the_replayed_steps():
 def test_the_records_estimate_matches_what_a_rollout_allocates():
     """The estimate's records part against the arrays of an actual rollout (mixed team: UR5 and
     three-axis arms): within 10 %, never below."""
-    problem = load_problem("swarm", ["arms.count=4", "time.duration=0.02", "arms.robot=['ur5', 'ur5', 'three-axis', 'three-axis']",
-                                     "path.kind='point'", "path.point=[0.2, 0.2, 0.3]", "initial.mode='given'",
-                                     "initial.q=[[0,-1,1,0,1,0],[0,-1,1,0,1,0],[0,0.5,0.5],[0,0.5,0.5]]"])
+    problem = load_problem(
+        "swarm",
+        [
+            "arms.count=4",
+            "time.duration=0.02",
+            "arms.robot=['ur5', 'ur5', 'three-axis', 'three-axis']",
+            "path.kind='point'",
+            "path.point=[0.2, 0.2, 0.3]",
+            "initial.mode='given'",
+            "initial.q=[[0,-1,1,0,1,0],[0,-1,1,0,1,0],[0,0.5,0.5],[0,0.5,0.5]]",
+        ],
+    )
     run = rollout(problem, create_backend("exact"))
     arrays = [v for v in vars(run).values() if isinstance(v, np.ndarray) and v.shape[:1] == (len(run.t),)]
     allocated = sum(a.nbytes for a in arrays)

@@ -89,8 +89,8 @@ def test_exact_solution_is_the_equilibrium_of_eq_12(pentagram):
 
 
 def test_sparse_and_dense_builds_agree():
-    dense = load_problem("pentagram", ["simulation.matrix_format=\"dense\""]).instantiate()
-    sparse = load_problem("pentagram", ["simulation.matrix_format=\"sparse\""]).instantiate()
+    dense = load_problem("pentagram", ['simulation.matrix_format="dense"']).instantiate()
+    sparse = load_problem("pentagram", ['simulation.matrix_format="sparse"']).instantiate()
     q, qd = random_state(dense, 11)
     qd_, _ = dense.builder.build(0.5, q, qd)
     qs_, _ = sparse.builder.build(0.5, q, qd)

@@ -29,13 +29,24 @@ def test_matches_the_full_kkt_solution(name):
         assert np.abs(sol.y_eq - y_ref).max() <= 1e-10 * max(1.0, np.abs(y_ref).max())
 
 
-@pytest.mark.parametrize("overrides", [
-    ["arms.count=256", "topology.pinned=[1, 256]"],
-    ["arms.count=200", 'topology.graph="random-geometric"', "topology.radius=0.2", "seed=4"],
-    ["arms.count=6", 'arms.robot=["ur5", "three-axis", "ur5", "three-axis", "ur5", "three-axis"]',
-     'path.kind="circle"', "path.centre=[0.1, -0.1, 0.08]", "path.radius=0.05", "path.omega=0.6",
-     "arms.base_rpy=[0, 0, 0]", "arms.offset=[0.05, 0.1, 0.0]"],
-], ids=["grid-256 (sparse L+V)", "random-geometric-200", "mixed UR5 and three-axis"])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["arms.count=256", "topology.pinned=[1, 256]"],
+        ["arms.count=200", 'topology.graph="random-geometric"', "topology.radius=0.2", "seed=4"],
+        [
+            "arms.count=6",
+            'arms.robot=["ur5", "three-axis", "ur5", "three-axis", "ur5", "three-axis"]',
+            'path.kind="circle"',
+            "path.centre=[0.1, -0.1, 0.08]",
+            "path.radius=0.05",
+            "path.omega=0.6",
+            "arms.base_rpy=[0, 0, 0]",
+            "arms.offset=[0.05, 0.1, 0.0]",
+        ],
+    ],
+    ids=["grid-256 (sparse L+V)", "random-geometric-200", "mixed UR5 and three-axis"],
+)
 def test_matches_on_large_and_mixed_teams(overrides):
     problem = load_problem("swarm", overrides)
     inst = problem.instantiate()
@@ -108,7 +119,7 @@ def test_arm_solves_agree_with_numpy(count, m):
         np.testing.assert_allclose(V[i], v, rtol=0, atol=tolerance * np.abs(v).max())
         expected = r1[block] - J.T @ v
         np.testing.assert_allclose(u[block], expected, rtol=0, atol=tolerance * np.abs(expected).max())
-    stacked[m * offsets[count // 2]: m * offsets[count // 2 + 1]] = 0.0
+    stacked[m * offsets[count // 2] : m * offsets[count // 2 + 1]] = 0.0
     assert not _arm_solves(stacked, offsets, r1, W, u, V)
     stacked[0] = np.nan
     assert not _arm_solves(stacked, offsets, r1, W, u, V)
@@ -126,9 +137,13 @@ def test_sparse_snapshots_reach_sparse_solvers(name):
     assert qps[0].is_sparse
     reference = create_backend("exact-structured")
     reference.setup(Dimensions.of(qps[0], 0.001), qps[0])
-    settings = {"qpsolvers:piqp": {"eps_abs": 1e-9, "eps_rel": 0.0}, "qpsolvers:osqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 100000},
-                "osqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 100000},
-                "clarabel": {}, "proxsuite-sparse": {"eps_abs": 1e-9, "eps_rel": 0.0}}[name]
+    settings = {
+        "qpsolvers:piqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
+        "qpsolvers:osqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 100000},
+        "osqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "check_dualgap": False, "max_iter": 100000},
+        "clarabel": {},
+        "proxsuite-sparse": {"eps_abs": 1e-9, "eps_rel": 0.0},
+    }[name]
     backend = create_backend(name, **settings)
     backend.setup(Dimensions.of(qps[0], 0.001), qps[0])
     from qpbench.backends import guarded_solve

@@ -26,13 +26,22 @@ SWEEP = textwrap.dedent("""
     seeds = [0, 1]
     overrides = ["time.duration=0.05", "metrics.transient=0"]
 """)
-TIMINGS = ["solve_time_median_us", "solve_time_p95_us", "solve_time_p99_us", "solve_time_max_us", "setup_time_us",
-           "build_time_median_us"]
+TIMINGS = [
+    "solve_time_median_us",
+    "solve_time_p95_us",
+    "solve_time_p99_us",
+    "solve_time_max_us",
+    "setup_time_us",
+    "build_time_median_us",
+]
 
 
 def comparable(results: pd.DataFrame) -> pd.DataFrame:
-    return results.drop(columns=[c for c in TIMINGS if c in results.columns]).sort_values(
-        ["cell", "solver"]).reset_index(drop=True)
+    return (
+        results.drop(columns=[c for c in TIMINGS if c in results.columns])
+        .sort_values(["cell", "solver"])
+        .reset_index(drop=True)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -80,8 +89,22 @@ def test_killed_sweep_resumes_where_it_stopped(tmp_path):
     path = tmp_path / "slow.toml"
     path.write_text(SWEEP.replace("time.duration=0.05", "time.duration=0.4"))
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "qpbench.cli", "sweep", str(path), "--out", str(out),
-                             "--executor", "inprocess", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "qpbench.cli",
+            "sweep",
+            str(path),
+            "--out",
+            str(out),
+            "--executor",
+            "inprocess",
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and len(list((out / "cells").glob("*.csv"))) < 3:
         time.sleep(0.05)
@@ -104,11 +127,17 @@ def test_a_failing_cell_is_recorded_not_fatal(tmp_path):
     """A problem whose path is out of the arms' reach fails in inverse kinematics: its cells are
     recorded with the reason, and every other cell still runs."""
     path = tmp_path / "bad.toml"
-    path.write_text(SWEEP.replace('solvers = ["exact,osqp", "ntznn"]', 'solvers = ["exact"]').replace(
-        '"three-axis-circle"]', f'"{tmp_path / "unreachable.toml"}"]'))
+    path.write_text(
+        SWEEP.replace('solvers = ["exact,osqp", "ntznn"]', 'solvers = ["exact"]').replace(
+            '"three-axis-circle"]', f'"{tmp_path / "unreachable.toml"}"]'
+        )
+    )
     (tmp_path / "unreachable.toml").write_text(
-        (files("qpbench.problems") / "three-axis-circle.toml").read_text().replace("centre = [0.1, -0.1, 0.08]", "centre = [0.1, -0.1, 1.08]").replace(
-            'name = "three-axis-circle"', 'name = "unreachable"'))
+        (files("qpbench.problems") / "three-axis-circle.toml")
+        .read_text()
+        .replace("centre = [0.1, -0.1, 0.08]", "centre = [0.1, -0.1, 1.08]")
+        .replace('name = "three-axis-circle"', 'name = "unreachable"')
+    )
     results = run_sweep(load_sweep(path), tmp_path / "out", executor="inprocess")
     failed = results[results["status"] == "cell-failed"]
     assert len(failed) == 2  # both seeds of the unreachable problem
@@ -166,8 +195,15 @@ def with_hostile(hostile, monkeypatch):
 
 
 def sweep_cli(args, env, cwd=None, **kwargs):
-    return subprocess.Popen([sys.executable, "-m", "qpbench.cli", "sweep", *map(str, args), "--quiet"], env=env,
-                            cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+    return subprocess.Popen(
+        [sys.executable, "-m", "qpbench.cli", "sweep", *map(str, args), "--quiet"],
+        env=env,
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kwargs,
+    )
 
 
 def children(pid: int) -> list[int]:
@@ -236,8 +272,10 @@ def test_failed_and_diverged_solver_runs_count(hostile, tmp_path):
     once in sweep.json."""
     _, env = hostile
     path = tmp_path / "s.toml"
-    path.write_text(TINY.format(solvers='["exact,sweep-fail,sweep-diverge"]', seeds="[0]")
-                    + '[[noise]]\nchannel = "acceleration"\nkind = "gaussian"\namplitude = 1e-4\nseed = 7\n')
+    path.write_text(
+        TINY.format(solvers='["exact,sweep-fail,sweep-diverge"]', seeds="[0]")
+        + '[[noise]]\nchannel = "acceleration"\nkind = "gaussian"\namplitude = 1e-4\nseed = 7\n'
+    )
     proc = sweep_cli([path, "--out", tmp_path / "out", "--executor", "inprocess"], env)
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 3, stderr
@@ -246,7 +284,10 @@ def test_failed_and_diverged_solver_runs_count(hostile, tmp_path):
     assert "## Failed or diverged solver runs" in report and "sweep-fail refuses step 2" in report
     results = pd.read_csv(tmp_path / "out" / "results.csv")
     assert results.set_index("solver")["status"].to_dict() == {
-        "exact": "solved", "sweep-fail": "failed", "sweep-diverge": "diverged"}
+        "exact": "solved",
+        "sweep-fail": "failed",
+        "sweep-diverge": "diverged",
+    }
     assert (results["seed"] == 0).all() and (results["noise_seed"] == 7).all()
     manifest = json.loads((tmp_path / "out" / "sweep.json").read_text())
     assert set(manifest["solvers"]) == {"exact", "sweep-fail", "sweep-diverge"}
@@ -306,7 +347,9 @@ def test_ctrl_c_keeps_finished_cells_and_stops_the_rest(hostile, tmp_path):
     path = _slow_sweep(tmp_path, 6, 0.02)  # 51 steps: about 1 s a cell
     out = tmp_path / "out"
     proc = sweep_cli([path, "--out", out, "--executor", "processes", "--workers", "2"], env)
-    assert wait_until(lambda: len(list((out / "cells").glob("*.csv"))) >= 1, 240), proc.stderr.read() if proc.poll() else ""
+    assert wait_until(lambda: len(list((out / "cells").glob("*.csv"))) >= 1, 240), (
+        proc.stderr.read() if proc.poll() else ""
+    )
     workers = children(proc.pid)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
@@ -381,12 +424,25 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     start = time.time()
-    code = main(["sweep", str(path), "--out", str(tmp_path / "out"), "--scheduler", f"tcp://127.0.0.1:{port}",
-                 "--connect-timeout", "1", "--quiet"])
+    code = main(
+        [
+            "sweep",
+            str(path),
+            "--out",
+            str(tmp_path / "out"),
+            "--scheduler",
+            f"tcp://127.0.0.1:{port}",
+            "--connect-timeout",
+            "1",
+            "--quiet",
+        ]
+    )
     assert code == 2 and time.time() - start < 60
     err = capsys.readouterr().err
     assert f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port} within 1 s" in err and "dask scheduler" in err
-    assert main(["sweep", str(path), "--workers", "0"]) == 2 and "--workers must be a positive" in capsys.readouterr().err
+    assert (
+        main(["sweep", str(path), "--workers", "0"]) == 2 and "--workers must be a positive" in capsys.readouterr().err
+    )
 
 
 def _double_or_abort(item):

@@ -9,9 +9,16 @@ import scipy.sparse as sp
 from qpbench.kinematics import TeamKinematics
 from qpbench.problem import builtin_problem_names, load_problem
 
-MIXED = ["arms.count=6", 'arms.robot=["ur5", "three-axis", "ur5", "three-axis", "three-axis", "ur5"]',
-         'path.kind="circle"', "path.centre=[0.1, -0.1, 0.08]", "path.radius=0.05", "path.omega=0.6",
-         "arms.base_rpy=[0, 0, 0]", "arms.offset=[0.05, 0.1, 0.0]"]
+MIXED = [
+    "arms.count=6",
+    'arms.robot=["ur5", "three-axis", "ur5", "three-axis", "three-axis", "ur5"]',
+    'path.kind="circle"',
+    "path.centre=[0.1, -0.1, 0.08]",
+    "path.radius=0.05",
+    "path.omega=0.6",
+    "arms.base_rpy=[0, 0, 0]",
+    "arms.offset=[0.05, 0.1, 0.0]",
+]
 CASES = [(name, []) for name in builtin_problem_names()] + [("swarm", MIXED)]
 IDS = [name for name in builtin_problem_names()] + ["swarm-mixed"]
 
@@ -36,7 +43,7 @@ def assert_team_matches_arms(team, arms, q, qd, relative_drift=False):
     offsets = np.concatenate([[0], np.cumsum([arm.nq for arm in arms])])
     slots = {int(i): (n, k) for n, (members, _) in team.groups.items() for k, i in enumerate(members)}
     for i, arm in enumerate(arms):
-        qi, qdi = q[offsets[i]:offsets[i + 1]], qd[offsets[i]:offsets[i + 1]]
+        qi, qdi = q[offsets[i] : offsets[i + 1]], qd[offsets[i] : offsets[i + 1]]
         ref = arm.evaluate(qi, qdi)
         n, k = slots[i]
         scale = max(1.0, np.abs(ref.drift).max()) if relative_drift else 1.0
@@ -51,16 +58,19 @@ def test_team_of_urdf_and_dh_arms(tmp_path):
     each arm's quantities match its own model."""
     import math
 
+    from test_kinematics import URDF
+
     from qpbench.kinematics import Arm, placement
     from qpbench.robot import description_from_table, load_builtin_robot
-    from test_kinematics import URDF
 
     (tmp_path / "planar2.urdf").write_text(URDF)
     planar = description_from_table({"urdf": "planar2.urdf", "ee_frame": "tip"}, "planar2", "test", tmp_path)
     ur5 = load_builtin_robot("ur5")
-    arms = [Arm(1, planar, placement([0, 0, 0], [0, 0, 0.3]), np.zeros(3)),
-            Arm(2, ur5, placement([1.0, 0, 0], [0, 0, math.pi]), np.zeros(3)),
-            Arm(3, planar, placement([0, 1.0, 0.2], [0.1, 0, 0]), np.zeros(3))]
+    arms = [
+        Arm(1, planar, placement([0, 0, 0], [0, 0, 0.3]), np.zeros(3)),
+        Arm(2, ur5, placement([1.0, 0, 0], [0, 0, math.pi]), np.zeros(3)),
+        Arm(3, planar, placement([0, 1.0, 0.2], [0.1, 0, 0]), np.zeros(3)),
+    ]
     rng = np.random.default_rng(5)
     assert_team_matches_arms(TeamKinematics(arms), arms, rng.uniform(-1, 1, 10), rng.uniform(-1, 1, 10))
 
@@ -96,8 +106,9 @@ def test_the_views_of_pinocchio_data_follow_each_evaluation():
         np.testing.assert_array_equal(state.positions, fresh)
         # the one view over every frame's translation is used here, and is the frames' own
         assert chunk.all_translations is not None
-        np.testing.assert_array_equal(chunk.all_translations,
-                                      [chunk.data.oMf[f].translation for f in range(len(chunk.data.oMf))])
+        np.testing.assert_array_equal(
+            chunk.all_translations, [chunk.data.oMf[f].translation for f in range(len(chunk.data.oMf))]
+        )
 
 
 @pytest.mark.parametrize("overrides", [[], MIXED], ids=["grid-64", "mixed"])

@@ -24,7 +24,7 @@ import pytest
 from qpbench.backends import FAILED, SOLVED, Backend, Solution, create_backend, guarded_solve
 from qpbench.budget import TimeBudget
 from qpbench.cli import main
-from qpbench.harness import Guard, closed_loop, open_loop
+from qpbench.harness import closed_loop, open_loop
 from qpbench.problem import load_problem
 from qpbench.replay import reference_sequence, replay
 from qpbench.report import open_loop_table
@@ -50,8 +50,9 @@ def cli(args, cwd, timeout=240):
     """``qpbench ARGS`` in a subprocess that finds the hostile plugins."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(HOSTILE), env.get("PYTHONPATH", "")])
-    return subprocess.run([sys.executable, "-m", "qpbench.cli", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "qpbench.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
 
 
 # --- the guard around a solve: every return shape, every exception ---------------------------
@@ -81,18 +82,21 @@ class Raises(Backend):
         raise self.exc
 
 
-@pytest.mark.parametrize("value, expected", [
-    (None, "returned None"),
-    ((1, 2), "returned a tuple, not a qpbench Solution"),
-    ("x", "returned a str"),
-    (lambda qp: Solution(list(range(qp.n + 1))), "the primal has shape"),
-    (lambda qp: Solution("abc"), "the primal is a str, not an array of numbers"),
-    (lambda qp: Solution(object()), "not an array of numbers"),
-    (lambda qp: Solution(np.zeros(qp.n, dtype=complex)), "not a real number type"),
-    (lambda qp: Solution(np.zeros(qp.n), status="great"), "unknown status 'great'"),
-    (lambda qp: Solution(np.zeros(qp.n), iterations=2.5), "iteration count 2.5"),
-    (lambda qp: Solution(np.zeros(qp.n), y_eq=np.zeros(qp.n_eq + 1)), "y_eq has shape"),
-])
+@pytest.mark.parametrize(
+    "value, expected",
+    [
+        (None, "returned None"),
+        ((1, 2), "returned a tuple, not a qpbench Solution"),
+        ("x", "returned a str"),
+        (lambda qp: Solution(list(range(qp.n + 1))), "the primal has shape"),
+        (lambda qp: Solution("abc"), "the primal is a str, not an array of numbers"),
+        (lambda qp: Solution(object()), "not an array of numbers"),
+        (lambda qp: Solution(np.zeros(qp.n, dtype=complex)), "not a real number type"),
+        (lambda qp: Solution(np.zeros(qp.n), status="great"), "unknown status 'great'"),
+        (lambda qp: Solution(np.zeros(qp.n), iterations=2.5), "iteration count 2.5"),
+        (lambda qp: Solution(np.zeros(qp.n), y_eq=np.zeros(qp.n_eq + 1)), "y_eq has shape"),
+    ],
+)
 def test_every_return_shape_is_a_recorded_failure(qp, value, expected):
     sol = guarded_solve(Returns(value), qp)
     assert sol.status == FAILED and expected in sol.reason, sol.reason
@@ -296,8 +300,23 @@ def test_budgets_are_validated():
 
 def test_isolation_turns_a_native_abort_into_a_failed_rollout(tmp_path):
     out = tmp_path / "out"
-    result = cli(["run", "three-axis-circle", *SHORT, "--solvers", "hostile-abort,exact", "--isolate",
-                  "--mode", "both", "--out", str(out), "--quiet", "--no-cache"], tmp_path)
+    result = cli(
+        [
+            "run",
+            "three-axis-circle",
+            *SHORT,
+            "--solvers",
+            "hostile-abort,exact",
+            "--isolate",
+            "--mode",
+            "both",
+            "--out",
+            str(out),
+            "--quiet",
+            "--no-cache",
+        ],
+        tmp_path,
+    )
     assert result.returncode == 3, result.stderr
     summary = pd.read_csv(out / "summary.csv").set_index("solver")
     assert summary.loc["hostile-abort", "status"] == "failed"
@@ -312,8 +331,24 @@ def test_isolation_turns_a_native_abort_into_a_failed_rollout(tmp_path):
 def test_isolation_kills_a_native_hang_at_the_step_budget(tmp_path):
     out = tmp_path / "out"
     start = time.perf_counter()
-    result = cli(["run", "three-axis-circle", *SHORT, "--solvers", "hostile-native-hang,exact", "--isolate",
-                  "--step-budget", "2", "--mode", "closed-loop", "--out", str(out), "--quiet"], tmp_path)
+    result = cli(
+        [
+            "run",
+            "three-axis-circle",
+            *SHORT,
+            "--solvers",
+            "hostile-native-hang,exact",
+            "--isolate",
+            "--step-budget",
+            "2",
+            "--mode",
+            "closed-loop",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        tmp_path,
+    )
     assert time.perf_counter() - start < 200
     assert result.returncode == 3, result.stderr
     summary = pd.read_csv(out / "summary.csv").set_index("solver")
@@ -323,8 +358,23 @@ def test_isolation_kills_a_native_hang_at_the_step_budget(tmp_path):
 
 def test_in_process_sys_exit_and_python_hang_are_failed_rollouts(tmp_path):
     out = tmp_path / "out"
-    result = cli(["run", "three-axis-circle", *SHORT, "--solvers", "hostile-exit,hostile-sleep,exact",
-                  "--step-budget", "1", "--mode", "closed-loop", "--out", str(out), "--quiet"], tmp_path)
+    result = cli(
+        [
+            "run",
+            "three-axis-circle",
+            *SHORT,
+            "--solvers",
+            "hostile-exit,hostile-sleep,exact",
+            "--step-budget",
+            "1",
+            "--mode",
+            "closed-loop",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        tmp_path,
+    )
     assert result.returncode == 3, result.stderr
     summary = pd.read_csv(out / "summary.csv").set_index("solver")
     assert "SystemExit" in summary.loc["hostile-exit", "reason"]
@@ -369,8 +419,18 @@ def test_an_unwritable_out_fails_before_any_work(tmp_path, capsys):
 def test_an_unwritable_cache_is_a_warning(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("")
-    code = main(["run", "three-axis-circle", *SHORT, "--out", str(tmp_path / "out"), "--quiet", "--cache",
-                 str(blocker / "cache")])
+    code = main(
+        [
+            "run",
+            "three-axis-circle",
+            *SHORT,
+            "--out",
+            str(tmp_path / "out"),
+            "--quiet",
+            "--cache",
+            str(blocker / "cache"),
+        ]
+    )
     assert code == 0
     assert "warning: the cache" in capsys.readouterr().err
 
@@ -394,8 +454,24 @@ def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch):
 def test_report_refuses_a_file_of_another_run(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["run", "three-axis-circle", *SHORT, "--mode", "closed-loop", "--out", str(a), "--quiet"]) == 0
-    assert main(["run", "three-axis-circle", "--set", "time.duration=0.08", "--set", "metrics.transient=0",
-                 "--mode", "closed-loop", "--out", str(b), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--set",
+                "time.duration=0.08",
+                "--set",
+                "metrics.transient=0",
+                "--mode",
+                "closed-loop",
+                "--out",
+                str(b),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert main(["report", str(a)]) == 0
     shutil.copy(b / "summary.csv", a / "summary.csv")
     assert main(["report", str(a)]) == 2
@@ -406,8 +482,23 @@ def test_export_refuses_another_problems_directory(tmp_path):
     assert main(["export", "three-axis-circle", *SHORT, "--out", str(out), "--quiet"]) == 0
     steps = sorted(p.name for p in out.glob("step_*.npz"))
     assert main(["export", "point-to-point", *SHORT, "--out", str(out), "--quiet"]) == 2
-    assert main(["export", "three-axis-circle", "--set", "time.duration=0.02", "--set", "metrics.transient=0",
-                 "--out", str(out), "--quiet", "--force"]) == 0
+    assert (
+        main(
+            [
+                "export",
+                "three-axis-circle",
+                "--set",
+                "time.duration=0.02",
+                "--set",
+                "metrics.transient=0",
+                "--out",
+                str(out),
+                "--quiet",
+                "--force",
+            ]
+        )
+        == 0
+    )
     assert len(list(out.glob("step_*.npz"))) == 21 < len(steps)
 
 
@@ -415,8 +506,22 @@ def test_export_refuses_another_problems_directory(tmp_path):
 
 
 def test_open_loop_failures_give_exit_3(tmp_path):
-    result = cli(["run", "three-axis-circle", *SHORT, "--solvers", "exact,hostile-mostly-fails", "--mode",
-                  "open-loop", "--out", str(tmp_path / "out"), "--quiet", "--no-cache"], tmp_path)
+    result = cli(
+        [
+            "run",
+            "three-axis-circle",
+            *SHORT,
+            "--solvers",
+            "exact,hostile-mostly-fails",
+            "--mode",
+            "open-loop",
+            "--out",
+            str(tmp_path / "out"),
+            "--quiet",
+            "--no-cache",
+        ],
+        tmp_path,
+    )
     assert result.returncode == 3, result.stderr
     report = (tmp_path / "out" / "report.md").read_text()
     assert "### Open-loop failures" in report and "gave up" in report
@@ -424,8 +529,19 @@ def test_open_loop_failures_give_exit_3(tmp_path):
 
 def test_a_diverging_reference_keeps_the_closed_loop(tmp_path):
     out = tmp_path / "out"
-    code = main(["run", "three-axis-circle", *SHORT, "--set", "simulation.divergence_error=1e-12", "--out",
-                 str(out), "--quiet", "--no-cache"])
+    code = main(
+        [
+            "run",
+            "three-axis-circle",
+            *SHORT,
+            "--set",
+            "simulation.divergence_error=1e-12",
+            "--out",
+            str(out),
+            "--quiet",
+            "--no-cache",
+        ]
+    )
     assert code == 3
     summary = pd.read_csv(out / "summary.csv")
     assert summary.loc[0, "status"] == "diverged"
@@ -434,9 +550,25 @@ def test_a_diverging_reference_keeps_the_closed_loop(tmp_path):
 
 
 def test_robustness_failures_give_exit_3(tmp_path):
-    result = cli(["robustness", "three-axis-circle", *SHORT, "--solvers", "exact,hostile-exit", "--models",
-                  "constant", "--channels", "acceleration", "--amplitudes", "0.1", "--out", str(tmp_path / "r"),
-                  "--quiet"], tmp_path)
+    result = cli(
+        [
+            "robustness",
+            "three-axis-circle",
+            *SHORT,
+            "--solvers",
+            "exact,hostile-exit",
+            "--models",
+            "constant",
+            "--channels",
+            "acceleration",
+            "--amplitudes",
+            "0.1",
+            "--out",
+            str(tmp_path / "r"),
+            "--quiet",
+        ],
+        tmp_path,
+    )
     assert result.returncode == 3, result.stderr
     assert "hostile-exit" in result.stderr and "SystemExit" in result.stderr
 
@@ -446,12 +578,31 @@ def test_robustness_failures_give_exit_3(tmp_path):
 
 def test_ctrl_c_keeps_finished_rollouts_and_the_run_resumes(tmp_path):
     out = tmp_path / "out"
-    args = ["run", "three-axis-circle", "--set", "time.duration=0.05", "--set", "metrics.transient=0",
-            "--solvers", "exact,hostile-sleep", "--mode", "closed-loop", "--out", str(out), "--quiet"]
+    args = [
+        "run",
+        "three-axis-circle",
+        "--set",
+        "time.duration=0.05",
+        "--set",
+        "metrics.transient=0",
+        "--solvers",
+        "exact,hostile-sleep",
+        "--mode",
+        "closed-loop",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(HOSTILE), env.get("PYTHONPATH", "")])
-    process = subprocess.Popen([sys.executable, "-m", "qpbench.cli", *args], cwd=tmp_path, env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "qpbench.cli", *args],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     partial = list(tmp_path.glob(".out.partial-*"))
     deadline = time.time() + 120
     while time.time() < deadline and not any(d.glob("*.pickle") for d in partial):

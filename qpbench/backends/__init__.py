@@ -11,7 +11,18 @@ from importlib.metadata import entry_points
 from typing import Any
 
 from ..errors import UnknownBackendError
-from .base import DIVERGED, FAILED, INFEASIBLE, SOLVED, Backend, Capabilities, Dimensions, Solution, guarded_setup, guarded_solve
+from .base import (
+    DIVERGED,
+    FAILED,
+    INFEASIBLE,
+    SOLVED,
+    Backend,
+    Capabilities,
+    Dimensions,
+    Solution,
+    guarded_setup,
+    guarded_solve,
+)
 
 ENTRY_POINT_GROUP = "qpbench.backends"
 

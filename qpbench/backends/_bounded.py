@@ -167,7 +167,7 @@ def bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox
                 break
         if not done:
             total = 1
-            for j in range(n):
+            for _ in range(n):
                 total *= 3
             for code in range(total):
                 rest, free = code, 0
@@ -178,7 +178,9 @@ def bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox
                     state[j] = digit
                     if digit == 0:
                         free += 1
-                    elif (digit == 1 and not abs(lb[start + j]) < np.inf) or (digit == 2 and not abs(ub[start + j]) < np.inf):
+                    elif (digit == 1 and not abs(lb[start + j]) < np.inf) or (
+                        digit == 2 and not abs(ub[start + j]) < np.inf
+                    ):
                         skip = True
                 if skip or (eps == 0.0 and free < m):
                     continue

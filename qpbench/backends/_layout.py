@@ -41,7 +41,7 @@ class FixedPattern:
         self._keys = self.cols.astype(np.int64) * self.shape[0] + self.rows
 
     @classmethod
-    def of(cls, M, structural: sp.csc_matrix | None = None) -> "FixedPattern":
+    def of(cls, M, structural: sp.csc_matrix | None = None) -> FixedPattern:
         """The pattern of ``M``'s nonzeros, united with ``structural`` when given."""
         base = sp.csc_matrix(M) if sp.issparse(M) else sp.csc_matrix(np.asarray(M) != 0, dtype=float)
         base = sp.csc_matrix((np.ones(base.nnz), base.indices, base.indptr), shape=base.shape)
@@ -56,8 +56,11 @@ class FixedPattern:
             return False
         if sp.issparse(M):
             csc = sp.csc_matrix(M)
-            if csc.has_sorted_indices and np.array_equal(csc.indptr, self.indptr) and np.array_equal(
-                    csc.indices, self.indices):
+            if (
+                csc.has_sorted_indices
+                and np.array_equal(csc.indptr, self.indptr)
+                and np.array_equal(csc.indices, self.indices)
+            ):
                 return True
             coo = csc.tocoo()
             nz = coo.data != 0
@@ -76,8 +79,11 @@ class FixedPattern:
         """``M``'s entries at the pattern's positions, in CSC order (a new, writable array)."""
         if sp.issparse(M):
             csc = sp.csc_matrix(M)
-            if (csc.nnz == len(self.indices) and np.array_equal(csc.indptr, self.indptr)
-                    and np.array_equal(csc.indices, self.indices)):
+            if (
+                csc.nnz == len(self.indices)
+                and np.array_equal(csc.indptr, self.indptr)
+                and np.array_equal(csc.indices, self.indices)
+            ):
                 return np.array(csc.data, dtype=float)  # a copy: the snapshot's data are read-only
             return np.asarray(csc.tocsr()[self.rows, self.cols], dtype=float).ravel()
         return np.asarray(M, dtype=float)[self.rows, self.cols]

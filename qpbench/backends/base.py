@@ -49,9 +49,8 @@ class Dimensions:
     period: float | None = None
 
     @classmethod
-    def of(cls, qp: QPSnapshot, period: float | None = None) -> "Dimensions":
-        return cls(qp.n, qp.n_eq, qp.n_ineq, qp.lb is not None or qp.ub is not None,
-                   qp.structure is not None, period)
+    def of(cls, qp: QPSnapshot, period: float | None = None) -> Dimensions:
+        return cls(qp.n, qp.n_eq, qp.n_ineq, qp.lb is not None or qp.ub is not None, qp.structure is not None, period)
 
 
 @dataclass
@@ -180,8 +179,16 @@ def _has_type(value: Any, expected: tuple[type, ...]) -> bool:
 
 
 def _type_names(expected: tuple[type, ...]) -> str:
-    names = {bool: "a boolean (true or false)", int: "an integer", float: "a number", str: "a string",
-             dict: "a table", list: "a list", tuple: "a list", type(None): "none"}
+    names = {
+        bool: "a boolean (true or false)",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        dict: "a table",
+        list: "a list",
+        tuple: "a list",
+        type(None): "none",
+    }
     unique = [names.get(t, t.__name__) for t in expected if t is not tuple or list not in expected]
     if int in expected and float in expected:
         unique = [n for n in unique if n != "an integer"]
@@ -266,8 +273,12 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
     start = time.perf_counter_ns()
     malformed = qp.problems()
     if malformed is not None:
-        return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start,
-                        reason=f"malformed QP at step {qp.step}: {malformed}")
+        return Solution(
+            None,
+            FAILED,
+            convert_time_ns=time.perf_counter_ns() - start,
+            reason=f"malformed QP at step {qp.step}: {malformed}",
+        )
     if watchdog is not None:
         watchdog.begin()
     try:
@@ -278,8 +289,12 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
                 return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start, reason=exc.message)
             if not _caught(exc):
                 raise
-            return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start,
-                            reason=f"while converting the QP: {_describe(exc)}")
+            return Solution(
+                None,
+                FAILED,
+                convert_time_ns=time.perf_counter_ns() - start,
+                reason=f"while converting the QP: {_describe(exc)}",
+            )
         converted = time.perf_counter_ns()
         try:
             # A backend without a prepare step may define solve(qp) alone.
@@ -287,12 +302,14 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
         except BaseException as exc:  # a backend must never take the run down
             elapsed = time.perf_counter_ns() - converted
             if isinstance(exc, BudgetExceeded):
-                return Solution(None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start,
-                                reason=exc.message)
+                return Solution(
+                    None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start, reason=exc.message
+                )
             if not _caught(exc):
                 raise
-            return Solution(None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start,
-                            reason=_describe(exc))
+            return Solution(
+                None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start, reason=_describe(exc)
+            )
         elapsed = time.perf_counter_ns() - converted
     finally:
         if watchdog is not None:
@@ -317,18 +334,25 @@ def checked_solution(solution: Any, qp: QPSnapshot) -> Solution:
     if solution is None:
         return Solution(None, FAILED, reason="the backend returned None")
     if not isinstance(solution, Solution):
-        return Solution(None, FAILED, reason=f"the backend returned a {type(solution).__name__}, not a "
-                                             "qpbench Solution")
+        return Solution(
+            None, FAILED, reason=f"the backend returned a {type(solution).__name__}, not a qpbench Solution"
+        )
     if solution.status not in STATUSES:
-        return Solution(None, FAILED, reason=f"the backend returned the unknown status {solution.status!r} "
-                                             f"(known: {', '.join(STATUSES)})")
+        return Solution(
+            None,
+            FAILED,
+            reason=f"the backend returned the unknown status {solution.status!r} (known: {', '.join(STATUSES)})",
+        )
     if not isinstance(solution.reason, str):
         solution.reason = str(solution.reason)
     iterations = solution.iterations
     if iterations is not None:
         if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
-            return Solution(None, FAILED, reason=f"the backend returned the iteration count {iterations!r}, not a "
-                                                 "non-negative integer")
+            return Solution(
+                None,
+                FAILED,
+                reason=f"the backend returned the iteration count {iterations!r}, not a non-negative integer",
+            )
         solution.iterations = int(iterations)
     if solution.status != SOLVED:
         return solution

@@ -105,8 +105,9 @@ class ClarabelBackend(SetupOnce):
         self._P_source = qp.P
         self._A = equality_pattern(qp, A_c)
         self._layout_key = (layout[0], layout[1], tuple(layout[2]), tuple(layout[3]))
-        self._solver = clarabel.DefaultSolver(self._P.matrix(P), qp.q, self._A.matrix(A_c), b_c, cones,
-                                              self._settings())
+        self._solver = clarabel.DefaultSolver(
+            self._P.matrix(P), qp.q, self._A.matrix(A_c), b_c, cones, self._settings()
+        )
         self._fresh = qp
 
     def prepare(self, qp: QPSnapshot):
@@ -114,8 +115,12 @@ class ClarabelBackend(SetupOnce):
         ``P`` is passed again only when it is another matrix than the previous step's."""
         A_c, b_c, cones, layout = conic_form(qp)
         key = (layout[0], layout[1], tuple(layout[2]), tuple(layout[3]))
-        if (self._solver is None or key != self._layout_key or not self._A.covers(A_c)
-                or not self._solver.is_data_update_allowed()):
+        if (
+            self._solver is None
+            or key != self._layout_key
+            or not self._A.covers(A_c)
+            or not self._solver.is_data_update_allowed()
+        ):
             return layout, None
         Px = None
         if qp.P is not self._P_source:
@@ -153,5 +158,11 @@ class ClarabelBackend(SetupOnce):
             k = n_eq + n_in
             y_box[upper] += z[k : k + upper.size]
             y_box[lower] -= z[k + upper.size : k + upper.size + lower.size]
-        return Solution(np.asarray(result.x).copy(), y_eq=y_eq, y_ineq=y_ineq, y_box=y_box,
-                        iterations=int(result.iterations), extras={"resetups": self.resetups})
+        return Solution(
+            np.asarray(result.x).copy(),
+            y_eq=y_eq,
+            y_ineq=y_ineq,
+            y_box=y_box,
+            iterations=int(result.iterations),
+            extras={"resetups": self.resetups},
+        )

@@ -106,8 +106,11 @@ class CvxpyBackend(Backend):
         for key, value in values.items():
             params[key].value = value
         try:
-            problem.solve(solver=self.settings["solver"], warm_start=bool(self.settings["warm_start"]),
-                          **dict(self.settings["solver_options"]))
+            problem.solve(
+                solver=self.settings["solver"],
+                warm_start=bool(self.settings["warm_start"]),
+                **dict(self.settings["solver_options"]),
+            )
         except cp.error.SolverError as exc:
             return Solution(None, FAILED, reason=f"cvxpy ({self.settings['solver']}): {exc}")
         if problem.status not in _OK or x.value is None:

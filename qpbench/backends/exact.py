@@ -107,8 +107,12 @@ class ExactCholesky(_ExactBase):
 
 
 def _rank_deficient() -> Solution:
-    return Solution(None, FAILED, reason="the Schur complement A P^-1 A' is not positive definite: A is rank "
-                    "deficient (a singular Jacobian, against Assumption 1)")
+    return Solution(
+        None,
+        FAILED,
+        reason="the Schur complement A P^-1 A' is not positive definite: A is rank "
+        "deficient (a singular Jacobian, against Assumption 1)",
+    )
 
 
 #: cond(S) ~ (max pivot / min pivot)^2 for the Cholesky factor of the Schur complement; past 1e14
@@ -206,8 +210,11 @@ class ExactSparseLU(_ExactBase):
         import scipy.sparse.linalg as spla
 
         if qp.has_inequalities:
-            return Solution(None, FAILED, reason=f"{self.name} solves equality-constrained QPs only; this QP has "
-                            "inequalities or bounds")
+            return Solution(
+                None,
+                FAILED,
+                reason=f"{self.name} solves equality-constrained QPs only; this QP has inequalities or bounds",
+            )
         K, constrained = prepared if prepared is not None else self.prepare(qp)
         rhs = -qp.q if not constrained else np.concatenate([-qp.q, qp.b])
         try:

@@ -48,8 +48,8 @@ import scipy.linalg as la
 
 from .._jit import compiler_version, kernel
 from ..activations import activate, make_activation
-from ..noise import make_noise
 from ..kkt import dense_kkt_error, has_dense_operands, kkt_apply, kkt_error, kkt_matrix, kkt_rhs
+from ..noise import make_noise
 from ..qp import QPSnapshot
 from .base import FAILED, Backend, Capabilities, Dimensions, Solution
 from .structured import ExactStructured, solve_structured_dense
@@ -82,8 +82,9 @@ class _Dynamic(Backend):
         self.activation = make_activation(s["activation"])
         self.noise = make_noise(s["noise"])
         if s["discretisation"] not in DISCRETISATIONS:
-            raise ValueError(f"{self.name}: discretisation must be one of {list(DISCRETISATIONS)}, "
-                             f"got {s['discretisation']!r}")
+            raise ValueError(
+                f"{self.name}: discretisation must be one of {list(DISCRETISATIONS)}, got {s['discretisation']!r}"
+            )
         if s["difference_order"] not in (1, 2):
             raise ValueError(f"{self.name}: difference_order must be 1 or 2, got {s['difference_order']!r}")
         if s["initial"] not in ("zero", "exact"):
@@ -120,8 +121,9 @@ class _Dynamic(Backend):
     def version(self) -> str:
         from .. import __version__
 
-        return (f"qpbench {__version__} ({self.settings['discretisation']}, {self.activation.kind}), "
-                f"{compiler_version()}")
+        return (
+            f"qpbench {__version__} ({self.settings['discretisation']}, {self.activation.kind}), {compiler_version()}"
+        )
 
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         super().setup(dims, qp)
@@ -215,8 +217,12 @@ class _Dynamic(Backend):
             return Solution(None, FAILED, reason=f"{self.name} solves equality-constrained QPs only")
         tau = self._tau
         if tau is None or tau <= 0:
-            return Solution(None, FAILED, reason=f"{self.name} needs the control period: run it through a "
-                            "rollout or replay, or set its 'period' setting (s)")
+            return Solution(
+                None,
+                FAILED,
+                reason=f"{self.name} needs the control period: run it through a "
+                "rollout or replay, or set its 'period' setting (s)",
+            )
         n = len(qp.q)
         size = n if qp.A is None else n + qp.A.shape[0]  # (guarded_solve refuses malformed QPs)
         if not self._states:
@@ -240,14 +246,24 @@ class _Dynamic(Backend):
         self._last_error, self._last_image = e, None if four_instant else image
         self._states = [new, *self._states[:2]]
         self._previous = [qp, *self._previous[:1]]
-        return Solution(zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None,
-                        extras={"residual": math.sqrt(squares)})
+        return Solution(
+            zeta[:n].copy(), y_eq=zeta[n:].copy() if qp.A is not None else None, extras={"residual": math.sqrt(squares)}
+        )
 
     #: the model's code for the compiled step (None: a model without one, taken piece by piece)
     _MODEL: int | None = None
 
-    def _whole_step(self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float, s0: np.ndarray, s1: np.ndarray,
-                    s2: np.ndarray, four_instant: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+    def _whole_step(
+        self,
+        qp: QPSnapshot,
+        state: np.ndarray,
+        size: int,
+        tau: float,
+        s0: np.ndarray,
+        s1: np.ndarray,
+        s2: np.ndarray,
+        four_instant: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
         """The whole step (error, bracket, ``Gamma^{-1}`` through the structure, update) as one
         compiled call (:func:`_compiled_step`), when it can be: a model that has it, no injected
         noise, a dense QP carrying the scheme's structure with ``P = I``, and a team small enough
@@ -278,27 +294,93 @@ class _Dynamic(Backend):
         m = qp.structure.task_dim
         if from_old:
             squares, ok = _compiled_step_from_old(
-                q1.P, q1.A, q1.q, q1.b, q1.P is self._identity_P, q2.P, q2.A, q2.q, q2.b, q2.P is self._identity_P,
-                qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], e, e1, e2, mode, tau, model, gain1, gain2, integral, code,
-                a, b, bracket, factor.inverse, qp.structure.stacked, structured._offsets, m, s0, s1, s2, four_instant,
-                rate, new)
+                q1.P,
+                q1.A,
+                q1.q,
+                q1.b,
+                q1.P is self._identity_P,
+                q2.P,
+                q2.A,
+                q2.q,
+                q2.b,
+                q2.P is self._identity_P,
+                qp.P,
+                qp.A,
+                qp.q,
+                qp.b,
+                zeta[:n],
+                zeta[n:],
+                e,
+                e1,
+                e2,
+                mode,
+                tau,
+                model,
+                gain1,
+                gain2,
+                integral,
+                code,
+                a,
+                b,
+                bracket,
+                factor.inverse,
+                qp.structure.stacked,
+                structured._offsets,
+                m,
+                s0,
+                s1,
+                s2,
+                four_instant,
+                rate,
+                new,
+            )
         else:
-            squares, ok = _compiled_step(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], e, e1, image, e2, mode, tau,
-                                         model, gain1, gain2, integral, code, a, b, bracket, factor.inverse,
-                                         qp.structure.stacked, structured._offsets, m, s0, s1, s2, four_instant, rate,
-                                         new)
+            squares, ok = _compiled_step(
+                qp.P,
+                qp.A,
+                qp.q,
+                qp.b,
+                zeta[:n],
+                zeta[n:],
+                e,
+                e1,
+                image,
+                e2,
+                mode,
+                tau,
+                model,
+                gain1,
+                gain2,
+                integral,
+                code,
+                a,
+                b,
+                bracket,
+                factor.inverse,
+                qp.structure.stacked,
+                structured._offsets,
+                m,
+                s0,
+                s1,
+                s2,
+                four_instant,
+                rate,
+                new,
+            )
         if not ok:
             raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")
         return new, bracket, e, squares
 
-    def _bracket(self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float,
-                 integral_rate: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    def _bracket(
+        self, qp: QPSnapshot, state: np.ndarray, size: int, tau: float, integral_rate: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float]:
         """The bracket of :func:`_bracket` (the noise added), the error ``e`` at ``state`` and
         ``e'e``; for a dense QP the error and the bracket are one compiled call."""
         model = self._MODEL
         zeta = state[:size]
-        mode, e1, image, e2 = self._differences(zeta, size) if self.uses_derivatives else (
-            _NO_DIFFERENCE, zeta, zeta, zeta)
+        mode, e1, image, e2 = (
+            self._differences(zeta, size) if self.uses_derivatives else (_NO_DIFFERENCE, zeta, zeta, zeta)
+        )
         bracket = np.empty(size)
         code, a, b = self._activation_args
         gains = self._gains
@@ -307,14 +389,36 @@ class _Dynamic(Backend):
             e = np.empty(size)
             n = len(qp.q)
             integral = state[size:] if model == _NTZNN else e
-            squares = _dense_error_and_bracket(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], identity, e, e1, image,
-                                               e2, mode, tau, model, gains[0], gains[1], integral, code, a, b,
-                                               bracket, integral_rate)
+            squares = _dense_error_and_bracket(
+                qp.P,
+                qp.A,
+                qp.q,
+                qp.b,
+                zeta[:n],
+                zeta[n:],
+                identity,
+                e,
+                e1,
+                image,
+                e2,
+                mode,
+                tau,
+                model,
+                gains[0],
+                gains[1],
+                integral,
+                code,
+                a,
+                b,
+                bracket,
+                integral_rate,
+            )
         else:
             e = kkt_error(qp, zeta, identity)
             integral = state[size:] if model == _NTZNN else e
-            squares = _bracket(e, e1, image, e2, mode, tau, model, gains[0], gains[1], integral, code, a, b,
-                               bracket, integral_rate)
+            squares = _bracket(
+                e, e1, image, e2, mode, tau, model, gains[0], gains[1], integral, code, a, b, bracket, integral_rate
+            )
         noise = self._noise(qp.t, qp.step, size)
         if noise is not None:
             bracket += noise
@@ -330,7 +434,6 @@ class _Dynamic(Backend):
         if self.settings["discretisation"] == "four-instant" and self.settings["difference_order"] == 2:
             return 1e-4
         return 1e-3
-
 
 
 class NTZNN(_Dynamic):
@@ -353,7 +456,6 @@ class NTZNN(_Dynamic):
         return 2 * size  # zeta and the integral I
 
 
-
 class ZNN(_Dynamic):
     """The original zeroing neural network ``de/dt = -gamma F(e)`` (``znn``).
 
@@ -364,7 +466,6 @@ class ZNN(_Dynamic):
     DEFAULTS = {"gamma": 70.0}
     _MODEL = _ZNN
     _GAINS = ("gamma",)
-
 
 
 class GNN(_Dynamic):
@@ -390,8 +491,28 @@ class GNN(_Dynamic):
         zeta = state[:size]
         e, work, rate, new = np.empty(size), np.empty(size), np.empty(size), np.empty(state.size)
         code, a, b = self._activation_args
-        squares = _compiled_gradient_step(qp.P, qp.A, qp.q, qp.b, zeta[:n], zeta[n:], qp.P is self._identity_P, e,
-                                          work, code, a, b, self._gains[0], tau, rate, s0, s1, s2, four_instant, new)
+        squares = _compiled_gradient_step(
+            qp.P,
+            qp.A,
+            qp.q,
+            qp.b,
+            zeta[:n],
+            zeta[n:],
+            qp.P is self._identity_P,
+            e,
+            work,
+            code,
+            a,
+            b,
+            self._gains[0],
+            tau,
+            rate,
+            s0,
+            s1,
+            s2,
+            four_instant,
+            new,
+        )
         return new, None, e, squares
 
     def _rate(self, qp, state, size, tau):
@@ -406,7 +527,9 @@ class GNN(_Dynamic):
 
 
 @kernel
-def _bracket(e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a, b, out, integral_rate):  # pragma: no cover
+def _bracket(
+    e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a, b, out, integral_rate
+):  # pragma: no cover
     """The right-hand side the models solve ``Gamma zeta_dot = bracket`` with, element by
     element, and ``e'e``:
 
@@ -441,8 +564,30 @@ def _bracket(e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a
 
 
 @kernel
-def _dense_error_and_bracket(P, A, q, b, x, theta, identity_P, e, e1, image, e2, mode, tau, model, gain1, gain2,
-                             integral, code, a, b_, out, integral_rate):  # pragma: no cover
+def _dense_error_and_bracket(
+    P,
+    A,
+    q,
+    b,
+    x,
+    theta,
+    identity_P,
+    e,
+    e1,
+    image,
+    e2,
+    mode,
+    tau,
+    model,
+    gain1,
+    gain2,
+    integral,
+    code,
+    a,
+    b_,
+    out,
+    integral_rate,
+):  # pragma: no cover
     """``e = Gamma zeta - Upsilon`` of a dense QP (:func:`~qpbench.kkt.dense_kkt_error`), then
     :func:`_bracket` at that ``e``, in one call."""
     dense_kkt_error(P, A, q, b, x, theta, identity_P, 1.0, e)
@@ -450,42 +595,171 @@ def _dense_error_and_bracket(P, A, q, b, x, theta, identity_P, e, e1, image, e2,
 
 
 @kernel
-def _compiled_step_from_old(P1, A1, q1, b1, identity1, P2, A2, q2, b2, identity2, P, A, q, b, x, theta, e, e1, e2,
-                            mode, tau, model, gain1, gain2, integral, code, a, b_, bracket, inverse, stacked, offsets,
-                            m, s0, s1, s2, four_instant, rate, new):  # pragma: no cover
+def _compiled_step_from_old(
+    P1,
+    A1,
+    q1,
+    b1,
+    identity1,
+    P2,
+    A2,
+    q2,
+    b2,
+    identity2,
+    P,
+    A,
+    q,
+    b,
+    x,
+    theta,
+    e,
+    e1,
+    e2,
+    mode,
+    tau,
+    model,
+    gain1,
+    gain2,
+    integral,
+    code,
+    a,
+    b_,
+    bracket,
+    inverse,
+    stacked,
+    offsets,
+    m,
+    s0,
+    s1,
+    s2,
+    four_instant,
+    rate,
+    new,
+):  # pragma: no cover
     """:func:`_compiled_step` for a difference with the old QPs: first ``e1`` (and ``e2`` for a
     second-order difference), the errors of the current ``zeta`` against the QPs
     ``(P1, A1, q1, b1)`` of step ``k-1`` and ``(P2, ...)`` of step ``k-2``."""
     dense_kkt_error(P1, A1, q1, b1, x, theta, identity1, 1.0, e1)
     if mode == _SECOND_ORDER:
         dense_kkt_error(P2, A2, q2, b2, x, theta, identity2, 1.0, e2)
-    return _compiled_step(P, A, q, b, x, theta, e, e1, e1, e2, mode, tau, model, gain1, gain2, integral, code, a, b_,
-                          bracket, inverse, stacked, offsets, m, s0, s1, s2, four_instant, rate, new)
+    return _compiled_step(
+        P,
+        A,
+        q,
+        b,
+        x,
+        theta,
+        e,
+        e1,
+        e1,
+        e2,
+        mode,
+        tau,
+        model,
+        gain1,
+        gain2,
+        integral,
+        code,
+        a,
+        b_,
+        bracket,
+        inverse,
+        stacked,
+        offsets,
+        m,
+        s0,
+        s1,
+        s2,
+        four_instant,
+        rate,
+        new,
+    )
 
 
 @kernel
-def _compiled_step(P, A, q, b, x, theta, e, e1, image, e2, mode, tau, model, gain1, gain2, integral, code, a, b_,
-                   bracket, inverse, stacked, offsets, m, s0, s1, s2, four_instant, rate, new):  # pragma: no cover
+def _compiled_step(
+    P,
+    A,
+    q,
+    b,
+    x,
+    theta,
+    e,
+    e1,
+    image,
+    e2,
+    mode,
+    tau,
+    model,
+    gain1,
+    gain2,
+    integral,
+    code,
+    a,
+    b_,
+    bracket,
+    inverse,
+    stacked,
+    offsets,
+    m,
+    s0,
+    s1,
+    s2,
+    four_instant,
+    rate,
+    new,
+):  # pragma: no cover
     """One whole step of ``ntznn`` or ``znn`` on a dense QP with ``P = I`` and the scheme's
     structure: :func:`_dense_error_and_bracket`, then ``zeta_dot = Gamma^{-1} bracket`` by
     :func:`~qpbench.backends.structured.solve_structured_dense` into the head of ``rate`` (with
     ``dI/dt = F(e)`` in its tail for ``ntznn``), then :func:`_advance` into ``new``. Returns
     ``(e'e, False)`` when a ``J_i J_i'`` block is not positive definite."""
     n, size = x.size, e.size
-    squares = _dense_error_and_bracket(P, A, q, b, x, theta, True, e, e1, image, e2, mode, tau, model, gain1, gain2,
-                                       integral, code, a, b_, bracket, rate[size:])
+    squares = _dense_error_and_bracket(
+        P,
+        A,
+        q,
+        b,
+        x,
+        theta,
+        True,
+        e,
+        e1,
+        image,
+        e2,
+        mode,
+        tau,
+        model,
+        gain1,
+        gain2,
+        integral,
+        code,
+        a,
+        b_,
+        bracket,
+        rate[size:],
+    )
     s = (size - n) // m
     V = np.empty((s, m))
-    if not solve_structured_dense(inverse, stacked, offsets, bracket[:n], bracket[n:size].reshape((s, m)), rate[:n], V,
-                             rate[n:size].reshape((s, m))):
+    if not solve_structured_dense(
+        inverse,
+        stacked,
+        offsets,
+        bracket[:n],
+        bracket[n:size].reshape((s, m)),
+        rate[:n],
+        V,
+        rate[n:size].reshape((s, m)),
+    ):
         return squares, False
     _advance(tau, rate, s0, s1, s2, four_instant, new)
     return squares, True
 
 
 @kernel
-def _compiled_gradient_step(P, A, q, b, x, theta, identity_P, e, Fe, code, a, b_, gamma, tau, rate, s0, s1, s2,
-                            four_instant, new):  # pragma: no cover
+def _compiled_gradient_step(
+    P, A, q, b, x, theta, identity_P, e, Fe, code, a, b_, gamma, tau, rate, s0, s1, s2, four_instant, new
+):  # pragma: no cover
     """One whole step of ``gnn`` on a dense QP: ``e = Gamma zeta - Upsilon``, ``rate = -gamma
     Gamma F(e)`` (``Gamma' = Gamma``), then :func:`_advance` into ``new``; returns ``e'e``."""
     n = x.size

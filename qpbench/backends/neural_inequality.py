@@ -94,13 +94,24 @@ class ProjectionNetwork(Backend):
             self._u = self._start(qp, n, m)
         steps = int(self.settings["substeps"])
         gain = float(self.settings["gamma"]) * getattr(self, "_period", 1e-3) / steps
-        _integrate(H, p, np.ascontiguousarray(lower, dtype=float), np.ascontiguousarray(upper, dtype=float),
-                   self._u, gain, steps)
+        _integrate(
+            H,
+            p,
+            np.ascontiguousarray(lower, dtype=float),
+            np.ascontiguousarray(upper, dtype=float),
+            self._u,
+            gain,
+            steps,
+        )
         x = self._u[:n].copy()
         lam = self._u[n:]
         z = -(P @ x + qp.q + (H[:n, n:] @ lam if m else 0.0))  # H[:n, n:] = -A'
-        return Solution(x, y_eq=-lam.copy() if m else None, y_box=z if (qp.lb is not None or qp.ub is not None) else None,
-                        iterations=steps)
+        return Solution(
+            x,
+            y_eq=-lam.copy() if m else None,
+            y_box=z if (qp.lb is not None or qp.ub is not None) else None,
+            iterations=steps,
+        )
 
     def _start(self, qp: QPSnapshot, n: int, m: int) -> np.ndarray:
         if self.settings["initial"] == "zero":

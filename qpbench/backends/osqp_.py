@@ -73,8 +73,7 @@ class OSQPBackend(SetupOnce):
         self._P_source = qp.P
         self._C = equality_pattern(qp, C)
         self._solver = osqp.OSQP()
-        self._solver.setup(P=self._P.matrix(P), q=qp.q, A=self._C.matrix(C), l=l, u=u,
-                           **self._solver_settings())
+        self._solver.setup(P=self._P.matrix(P), q=qp.q, A=self._C.matrix(C), l=l, u=u, **self._solver_settings())
         self._fresh = qp
 
     def prepare(self, qp: QPSnapshot):
@@ -111,6 +110,11 @@ class OSQPBackend(SetupOnce):
         if info.status_val != _SOLVED:
             return Solution(None, FAILED, iterations=int(info.iter), reason=f"OSQP status: {info.status}")
         y_eq, y_ineq, y_box = split_duals(qp, result.y)
-        return Solution(result.x.copy(), y_eq=y_eq, y_ineq=y_ineq, y_box=y_box, iterations=int(info.iter),
-                        extras={"resetups": self.resetups, "osqp_solve_time": info.solve_time})
-
+        return Solution(
+            result.x.copy(),
+            y_eq=y_eq,
+            y_ineq=y_ineq,
+            y_box=y_box,
+            iterations=int(info.iter),
+            extras={"resetups": self.resetups, "osqp_solve_time": info.solve_time},
+        )

@@ -79,7 +79,8 @@ class _ProxQPBackend(SetupOnce):
             if key != "warm_start":
                 setattr(solver.settings, key, value)
         solver.settings.initial_guess = (
-            _proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT if self.settings["warm_start"]
+            _proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            if self.settings["warm_start"]
             else _proxqp.InitialGuess.NO_INITIAL_GUESS
         )
         self._patterns = {}
@@ -89,8 +90,15 @@ class _ProxQPBackend(SetupOnce):
                 "A": FixedPattern.of(qp.A, structural_pattern(qp)) if qp.A is not None else None,
                 "C": FixedPattern.of(C) if C is not None else None,
             }
-        solver.init(self._matrix(qp.P, self._patterns.get("H")), qp.q, self._matrix(qp.A, self._patterns.get("A")),
-                    qp.b, self._matrix(C, self._patterns.get("C")), l, u)
+        solver.init(
+            self._matrix(qp.P, self._patterns.get("H")),
+            qp.q,
+            self._matrix(qp.A, self._patterns.get("A")),
+            qp.b,
+            self._matrix(C, self._patterns.get("C")),
+            l,
+            u,
+        )
         self._solver = solver
         self._fresh = qp
 
@@ -98,8 +106,9 @@ class _ProxQPBackend(SetupOnce):
         if not self.sparse:
             return True
         pats = self._patterns
-        return (pats["H"].covers(qp.P) and (qp.A is None or pats["A"].covers(qp.A))
-                and (C is None or pats["C"].covers(C)))
+        return (
+            pats["H"].covers(qp.P) and (qp.A is None or pats["A"].covers(qp.A)) and (C is None or pats["C"].covers(C))
+        )
 
     def prepare(self, qp: QPSnapshot):
         """ProxQP's matrices (dense arrays or CSC on the fixed patterns); None: initialise again."""
@@ -107,8 +116,13 @@ class _ProxQPBackend(SetupOnce):
         if self._solver is None or not self._fits(qp, C):
             return None
         pats = self._patterns
-        return (self._matrix(qp.P, pats.get("H")), self._matrix(qp.A, pats.get("A")),
-                self._matrix(C, pats.get("C")), l, u)
+        return (
+            self._matrix(qp.P, pats.get("H")),
+            self._matrix(qp.A, pats.get("A")),
+            self._matrix(C, pats.get("C")),
+            l,
+            u,
+        )
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         if prepared is None:
@@ -125,8 +139,13 @@ class _ProxQPBackend(SetupOnce):
         z = np.asarray(results.z)
         y_ineq = z[: qp.n_ineq] if qp.G is not None else None
         y_box = z[qp.n_ineq :] if (qp.lb is not None or qp.ub is not None) else None
-        return Solution(np.array(results.x), y_eq=np.array(results.y) if qp.A is not None else None,
-                        y_ineq=y_ineq, y_box=y_box, iterations=int(info.iter))
+        return Solution(
+            np.array(results.x),
+            y_eq=np.array(results.y) if qp.A is not None else None,
+            y_ineq=y_ineq,
+            y_box=y_box,
+            iterations=int(info.iter),
+        )
 
 
 class ProxQPDense(_ProxQPBackend):

@@ -20,15 +20,34 @@ from ..qp import QPSnapshot, csc, dense
 from .base import FAILED, SOLVED, Backend, Capabilities, Solution
 
 #: The distribution behind each qpsolvers solver name, for version records.
-DISTRIBUTIONS = {"proxqp": "proxsuite", "highs": "highspy", "jaxopt_osqp": "jaxopt", "pyqpmad": "pyqpmad",
-                 "sip": "sip-qp-python"}
+DISTRIBUTIONS = {
+    "proxqp": "proxsuite",
+    "highs": "highspy",
+    "jaxopt_osqp": "jaxopt",
+    "pyqpmad": "pyqpmad",
+    "sip": "sip-qp-python",
+}
 
 
 #: qpsolvers solvers whose interface ignores ``initvals`` (it says so in a warning or its docstring;
 #: read from qpsolvers 4.x's ``solvers/*.py``): for these a warm start is no warm start, so the
 #: backend declares ``capabilities.warm_start = False`` and the open loop runs them once.
-IGNORES_INITVALS = frozenset({"clarabel", "copt", "daqp", "ecos", "gurobi", "jaxopt_osqp", "piqp", "qpax", "qpoases",
-                              "qpswift", "qtqp", "quadprog"})
+IGNORES_INITVALS = frozenset(
+    {
+        "clarabel",
+        "copt",
+        "daqp",
+        "ecos",
+        "gurobi",
+        "jaxopt_osqp",
+        "piqp",
+        "qpax",
+        "qpoases",
+        "qpswift",
+        "qtqp",
+        "quadprog",
+    }
+)
 
 
 class QPSolversBackend(Backend):
@@ -123,8 +142,9 @@ def solver_problem(qp: QPSnapshot, solver: str) -> qpsolvers.Problem:
     def vector(v):
         return None if v is None else np.array(v, dtype=float)
 
-    return qpsolvers.Problem(matrix(qp.P), vector(qp.q), matrix(qp.G), vector(qp.h), matrix(qp.A), vector(qp.b),
-                             vector(qp.lb), vector(qp.ub))
+    return qpsolvers.Problem(
+        matrix(qp.P), vector(qp.q), matrix(qp.G), vector(qp.h), matrix(qp.A), vector(qp.b), vector(qp.lb), vector(qp.ub)
+    )
 
 
 def installed_solvers() -> list[str]:

@@ -40,13 +40,13 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.linalg import cho_solve_banded, cholesky_banded, lapack
 from scipy.sparse.csgraph import reverse_cuthill_mckee
-import scipy.sparse.linalg as spla
 
 from .._jit import compiler_version, kernel
-from ..qp import QPSnapshot
 from ..limits.task import LimitedStructure
+from ..qp import QPSnapshot
 from ._bounded import bounded_arm_solves, solve_limited
 from ._cholesky import factor_in_place, substitute
 from .base import FAILED, INFEASIBLE, Backend, Capabilities, Dimensions, Solution
@@ -179,8 +179,9 @@ class ExactStructured(Backend):
         try:
             x, theta = self.solve_kkt(qp, -qp.q, qp.b)
         except np.linalg.LinAlgError:
-            return Solution(None, FAILED, reason="a Jacobian J_i is rank deficient (J_i J_i' singular), "
-                            "against Assumption 1")
+            return Solution(
+                None, FAILED, reason="a Jacobian J_i is rank deficient (J_i J_i' singular), against Assumption 1"
+            )
         return Solution(x, y_eq=theta)
 
     _active = None  # the per-joint active set of the previous limited step (0 free, 1 lower, 2 upper)
@@ -189,8 +190,11 @@ class ExactStructured(Backend):
         """A limited step: one exact QP per arm (:mod:`qpbench.backends._bounded`)."""
         st = qp.structure
         if qp.G is not None:
-            return Solution(None, FAILED, reason=f"{self.name} solves the bounds of limited steps; this QP has "
-                            "general inequalities G x <= h")
+            return Solution(
+                None,
+                FAILED,
+                reason=f"{self.name} solves the bounds of limited steps; this QP has general inequalities G x <= h",
+            )
         if not self._ready_for(st):
             self._prepare_structure(qp)
         s, m, n = st.arms, st.task_dim, qp.n
@@ -202,21 +206,57 @@ class ExactStructured(Backend):
         if self._factor.kind == "dense":  # small teams: the whole step in one compiled call
             y = np.empty(s * m)
             hard = st.task == "hard"
-            bad, active, worst = solve_limited(self._factor.inverse, st.stacked, self._offsets, qp.q,
-                                               qp.b.reshape(s, m) if hard else np.zeros((s, m)), lb, ub,
-                                               0.0 if hard else 1.0 / st.weight, self._active, x, Lam, z, violation,
-                                               y.reshape(s, m))
+            bad, active, worst = solve_limited(
+                self._factor.inverse,
+                st.stacked,
+                self._offsets,
+                qp.q,
+                qp.b.reshape(s, m) if hard else np.zeros((s, m)),
+                lb,
+                ub,
+                0.0 if hard else 1.0 / st.weight,
+                self._active,
+                x,
+                Lam,
+                z,
+                violation,
+                y.reshape(s, m),
+            )
             extras = {"active_set_size": active, "kkt_violation": worst}
             if bad:
                 return self._infeasible(qp, violation, extras)
             return Solution(x, y_eq=y if hard else None, y_box=z, extras=extras)
         if st.task == "hard":
             D = self._factor.solve(qp.b.reshape(s, m))
-            bad = bounded_arm_solves(st.stacked, self._offsets, qp.q, np.ascontiguousarray(D), lb, ub, 0.0,
-                                     self._active, x, Lam, z, violation)
+            bad = bounded_arm_solves(
+                st.stacked,
+                self._offsets,
+                qp.q,
+                np.ascontiguousarray(D),
+                lb,
+                ub,
+                0.0,
+                self._active,
+                x,
+                Lam,
+                z,
+                violation,
+            )
         else:
-            bad = bounded_arm_solves(st.stacked, self._offsets, qp.q, np.zeros((s, m)), lb, ub, 1.0 / st.weight,
-                                     self._active, x, Lam, z, violation)
+            bad = bounded_arm_solves(
+                st.stacked,
+                self._offsets,
+                qp.q,
+                np.zeros((s, m)),
+                lb,
+                ub,
+                1.0 / st.weight,
+                self._active,
+                x,
+                Lam,
+                z,
+                violation,
+            )
         active = int(np.count_nonzero(self._active))
         extras = {"active_set_size": active, "kkt_violation": float(np.max(violation, initial=0.0))}
         if bad:
@@ -227,11 +267,16 @@ class ExactStructured(Backend):
     def _infeasible(self, qp: QPSnapshot, violation: np.ndarray, extras: dict) -> Solution:
         arms = [int(i) + 1 for i in np.flatnonzero(~(violation <= 1e-7))]
         self._active[:] = 0
-        return Solution(None, INFEASIBLE, reason=f"step {qp.step}: the hard task is infeasible within the "
-                        f"bounds for arm(s) {arms}", extras=extras)
+        return Solution(
+            None,
+            INFEASIBLE,
+            reason=f"step {qp.step}: the hard task is infeasible within the bounds for arm(s) {arms}",
+            extras=extras,
+        )
 
-    def solve_kkt(self, qp: QPSnapshot, r1: np.ndarray, r2: np.ndarray, u: np.ndarray | None = None,
-                  w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def solve_kkt(
+        self, qp: QPSnapshot, r1: np.ndarray, r2: np.ndarray, u: np.ndarray | None = None, w: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Solve ``Gamma [u; w] = [r1; r2]`` with ``Gamma = [[I, A'], [A, 0]]``, ``A = M Jb``
         (into ``u`` and ``w`` when given: contiguous vectors).
 
@@ -249,8 +294,9 @@ class ExactStructured(Backend):
         V = np.empty((s, m))
         factor = self._factor
         if factor.kind == "dense":
-            ok = solve_structured_dense(factor.inverse, st.stacked, self._offsets, r1, r2.reshape(s, m), u, V,
-                                   w.reshape(s, m))
+            ok = solve_structured_dense(
+                factor.inverse, st.stacked, self._offsets, r1, r2.reshape(s, m), u, V, w.reshape(s, m)
+            )
         else:
             ok = _arm_solves(st.stacked, self._offsets, r1, factor.solve(r2.reshape(s, m)), u, V)
             w[:] = factor.solve(V, transpose=True).ravel()

@@ -49,15 +49,17 @@ class DistributedBackend(Backend):
     def _build(self, qp: QPSnapshot) -> None:
         terms = qp.structure.local
         problem_table = terms.communication
-        self.channel_settings = ChannelSettings.from_tables(problem_table, self._given_channel,
-                                                            where=f"{self.name}: channel")
+        self.channel_settings = ChannelSettings.from_tables(
+            problem_table, self._given_channel, where=f"{self.name}: channel"
+        )
         self.settings["channel"] = self.channel_settings.spec()
         self._hoods = neighbourhoods(terms.adjacency)
         neighbours = [h[0] for h in self._hoods]
         channel, inboxes = make_channel(neighbours, self.channel_settings)
         agents = [self._agent(i, neighbours[i], inboxes[i]) for i in range(len(neighbours))]
-        self.network = Network(agents, neighbours, channel, self._phase_rounds(self.channel_settings.rounds),
-                               self.settings["order"])
+        self.network = Network(
+            agents, neighbours, channel, self._phase_rounds(self.channel_settings.rounds), self.settings["order"]
+        )
         self._step = 0
 
     def _agent(self, index: int, neighbours: tuple[int, ...], inbox: dict) -> Agent:
@@ -67,20 +69,30 @@ class DistributedBackend(Backend):
         """Each arm's view of the snapshot (:func:`~.terms.agent_view`)."""
         st = qp.structure
         terms, off, q = st.local, st.offsets, qp.q
-        return [agent_view(terms, J, q[off[i]:off[i + 1]], i, self._hoods[i]) for i, J in enumerate(st.jacobians)]
+        return [agent_view(terms, J, q[off[i] : off[i + 1]], i, self._hoods[i]) for i, J in enumerate(st.jacobians)]
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         if qp.has_inequalities:
-            return Solution(None, FAILED, reason=f"{self.name} solves equality-constrained QPs only (per-arm "
-                            "bounds are not implemented yet)")
+            return Solution(
+                None,
+                FAILED,
+                reason=f"{self.name} solves equality-constrained QPs only (per-arm bounds are not implemented yet)",
+            )
         if qp.structure is None or qp.structure.local is None:
-            return Solution(None, FAILED, reason=f"{self.name} needs the per-arm terms of the scheme's builder "
-                            "(QPSnapshot.structure.local); a QP without them cannot be distributed")
+            return Solution(
+                None,
+                FAILED,
+                reason=f"{self.name} needs the per-arm terms of the scheme's builder "
+                "(QPSnapshot.structure.local); a QP without them cannot be distributed",
+            )
         if self.network is None:
             self._build(qp)
         channel = self.network.channel
         posted, lost = channel.posted, channel.lost
         x = np.concatenate(self.network.step(self._step, self.views(qp)))
         self._step += 1
-        return Solution(x, iterations=sum(self.network.rounds),
-                        extras={"messages": channel.posted - posted, "lost": channel.lost - lost})
+        return Solution(
+            x,
+            iterations=sum(self.network.rounds),
+            extras={"messages": channel.posted - posted, "lost": channel.lost - lost},
+        )

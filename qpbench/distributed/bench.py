@@ -22,12 +22,15 @@ DISTRIBUTED = ("best-response", "distributed-ntznn")
 def _snapshots(problem, count: int):
     inst = problem.instantiate()
     rng = np.random.default_rng(0)
-    return [inst.builder.build(problem.period * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0]
-            for k in range(count)]
+    return [
+        inst.builder.build(problem.period * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0]
+        for k in range(count)
+    ]
 
 
-def distributed_step(sizes: tuple[int, ...] = (8, 64, 256, 1024), repeats: int = 20, steps: int = 2000,
-                     fit_from: int = 64) -> dict[str, Any]:
+def distributed_step(
+    sizes: tuple[int, ...] = (8, 64, 256, 1024), repeats: int = 20, steps: int = 2000, fit_from: int = 64
+) -> dict[str, Any]:
     """Section 5 (module docstring)."""
     from ..bench import _round_robin
 
@@ -51,8 +54,15 @@ def distributed_step(sizes: tuple[int, ...] = (8, 64, 256, 1024), repeats: int =
     contenders.update({name: create_backend(name, channel={"rounds": 1}) for name in DISTRIBUTED})
     timed = _round_robin(contenders, qps, problem.period, min(100, steps // 10))
     base = timed["exact-structured"]["median_us"]
-    at8 = [{"solver": key, "median_us": v["median_us"], "p95_us": v["p95_us"], "vs_exact_structured": v["median_us"] / base}
-           for key, v in timed.items()]
+    at8 = [
+        {
+            "solver": key,
+            "median_us": v["median_us"],
+            "p95_us": v["p95_us"],
+            "vs_exact_structured": v["median_us"] / base,
+        }
+        for key, v in timed.items()
+    ]
     return {"table": table, "exponents": exponents, "fit_from": fit_from, "pentagram": at8}
 
 
@@ -63,15 +73,20 @@ def render(results: dict[str, Any], markdown_table) -> list[str]:
     if not results:
         return []
     return [
-        "## 6. The distributed step (one round, all agents)", "",
+        "## 6. The distributed step (one round, all agents)",
+        "",
         "Per-step time (median, us) of the distributed backends with one round per step (swarm family, grid "
         "graph): `best-response` runs the round of a perfect channel as one compiled call doing each arm's update "
         "from its own and its neighbours' rows (bit for bit the agents' arithmetic); `distributed-ntznn` runs its "
-        "agents as Python objects (each arm's view, its messages through the channel, its update and action).", "",
-        markdown_table(pd.DataFrame(results["table"]), list(results["table"][0].keys())), "",
+        "agents as Python objects (each arm's view, its messages through the channel, its update and action).",
+        "",
+        markdown_table(pd.DataFrame(results["table"]), list(results["table"][0].keys())),
+        "",
         f"Fitted growth exponents from {results['fit_from']} arms up: "
-        + ", ".join(f"{k} {v:.2f}" for k, v in results["exponents"].items()), "",
-        "At 8 arms, on the pentagram snapshots, against the centralised structured exact step:", "",
+        + ", ".join(f"{k} {v:.2f}" for k, v in results["exponents"].items()),
+        "",
+        "At 8 arms, on the pentagram snapshots, against the centralised structured exact step:",
+        "",
         markdown_table(pd.DataFrame(results["pentagram"]), ["solver", "median_us", "p95_us", "vs_exact_structured"]),
         "",
     ]

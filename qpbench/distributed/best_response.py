@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backends.base import Capabilities, Solution
 from .._jit import kernel
+from ..backends.base import Capabilities, Solution
 from .base import DistributedBackend
 from .runtime import Agent
 from .terms import AgentView
@@ -47,7 +47,7 @@ class ArmQP:
     def solve(self, out: np.ndarray | None = None) -> np.ndarray:
         out = np.empty(self.jacobian.shape[1]) if out is None else out
         if not _arm_qp(self.jacobian, self.cost, self.target, out):
-            raise np.linalg.LinAlgError(f"J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
+            raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
         return out
 
 
@@ -88,8 +88,23 @@ class BestResponseAgent(Agent):
             r, rd, rdd = command.desired, command.rate, command.acceleration
         rows = self.inbox.rows(3, m)
         target = np.empty(m)
-        _target(v.position, v.velocity, v.drift, self.a, v.weights, rows, self.inbox.heard(3), v.pinned, r, rd, rdd,
-                v.diagonal, v.damping, v.stiffness, target)
+        _target(
+            v.position,
+            v.velocity,
+            v.drift,
+            self.a,
+            v.weights,
+            rows,
+            self.inbox.heard(3),
+            v.pinned,
+            r,
+            rd,
+            rdd,
+            v.diagonal,
+            v.damping,
+            v.stiffness,
+            target,
+        )
         ArmQP(v.cost, v.jacobian, target).solve(self.x)
         self.a = target + v.drift  # = J_i x_i + Jd_i qd_i
         self._message[ACTION] = self.a
@@ -99,8 +114,9 @@ class BestResponseAgent(Agent):
 
 
 @kernel
-def _target(position, velocity, drift, a_own, weights, rows, heard, pinned, r, rd, rdd, diagonal, damping, stiffness,
-            out):  # pragma: no cover
+def _target(
+    position, velocity, drift, a_own, weights, rows, heard, pinned, r, rd, rdd, diagonal, damping, stiffness, out
+):  # pragma: no cover
     """``a_i^target - Jd_i qd_i`` (module docstring) into ``out``, from the neighbours' rows
     ``[A_k; Ad_k; a_k]`` (a neighbour not heard from counts as equal to arm ``i``)."""
     m = position.size
@@ -191,11 +207,14 @@ class BestResponse(DistributedBackend):
     def _build(self, qp) -> None:
         super()._build(qp)
         ch = self.channel_settings
-        self._fast = (bool(self.settings["compiled"]) and self.settings["order"] == "jacobi" and ch.delay == 0
-                      and ch.loss == 0 and ch.quantisation == 0)
+        self._fast = (
+            bool(self.settings["compiled"])
+            and self.settings["order"] == "jacobi"
+            and ch.delay == 0
+            and ch.loss == 0
+            and ch.quantisation == 0
+        )
         if self._fast:
-            terms = qp.structure.local
-            W = np.asarray(terms.adjacency, dtype=float)
             nbrs = [h[0] for h in self._hoods]
             self._indptr = np.concatenate([[0], np.cumsum([len(n) for n in nbrs])]).astype(np.int64)
             self._indices = np.array([k for n in nbrs for k in n], dtype=np.int64)
@@ -204,17 +223,38 @@ class BestResponse(DistributedBackend):
             self._edges = int(self._indices.size)
 
     def solve(self, qp, prepared=None):
-        if not getattr(self, "_fast", False) or self.network is None or qp.structure is None \
-                or qp.structure.local is None or qp.has_inequalities:
+        if (
+            not getattr(self, "_fast", False)
+            or self.network is None
+            or qp.structure is None
+            or qp.structure.local is None
+            or qp.has_inequalities
+        ):
             return super().solve(qp, prepared)
         st, terms = qp.structure, qp.structure.local
         if self._a is None:
             self._a = np.array(terms.drifts, dtype=float)  # x_i = 0 before the first response
         x = np.empty(qp.n)
-        ok = _jacobi_rounds(terms.translated, terms.velocities, terms.drifts, st.stacked, st.offsets, qp.q,
-                            self._indptr, self._indices, self._weights, terms.pinning, terms.desired, terms.rate,
-                            terms.acceleration, terms.damping, terms.stiffness, self._a,
-                            self.channel_settings.rounds, x)
+        ok = _jacobi_rounds(
+            terms.translated,
+            terms.velocities,
+            terms.drifts,
+            st.stacked,
+            st.offsets,
+            qp.q,
+            self._indptr,
+            self._indices,
+            self._weights,
+            terms.pinning,
+            terms.desired,
+            terms.rate,
+            terms.acceleration,
+            terms.damping,
+            terms.stiffness,
+            self._a,
+            self.channel_settings.rounds,
+            x,
+        )
         if not ok:
             raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
         messages = self.channel_settings.rounds * self._edges
@@ -224,8 +264,26 @@ class BestResponse(DistributedBackend):
 
 
 @kernel
-def _jacobi_rounds(positions, velocities, drifts, stacked, offsets, c, indptr, indices, weights, pinning, r, rd, rdd,
-                   damping, stiffness, a, rounds, x):  # pragma: no cover
+def _jacobi_rounds(
+    positions,
+    velocities,
+    drifts,
+    stacked,
+    offsets,
+    c,
+    indptr,
+    indices,
+    weights,
+    pinning,
+    r,
+    rd,
+    rdd,
+    damping,
+    stiffness,
+    a,
+    rounds,
+    x,
+):  # pragma: no cover
     """``rounds`` synchronous Jacobi rounds of every arm's best response (the arithmetic of
     :class:`BestResponseAgent`: :func:`_target`, then :func:`_arm_qp`), with the perfect
     channel: in each round arm ``i`` reads its own rows, its neighbours' ``[A_k; Ad_k; a_k]``
@@ -234,7 +292,6 @@ def _jacobi_rounds(positions, velocities, drifts, stacked, offsets, c, indptr, i
     s, m = positions.shape
     new = np.empty_like(a)
     target = np.empty(m)
-    zero = np.zeros(m)
     for _ in range(rounds):
         for i in range(s):
             start, stop = indptr[i], indptr[i + 1]
@@ -258,7 +315,7 @@ def _jacobi_rounds(positions, velocities, drifts, stacked, offsets, c, indptr, i
                 target[d] = (g - damping * ed - stiffness * e + acc) / diagonal - drifts[i, d]
             lo, hi = offsets[i], offsets[i + 1]
             n = hi - lo
-            J = stacked[m * lo:m * hi].reshape((m, n))
+            J = stacked[m * lo : m * hi].reshape((m, n))
             if not _arm_qp(J, c[lo:hi], target, x[lo:hi]):
                 return False
             for d in range(m):

@@ -40,7 +40,7 @@ class ChannelSettings:
     seed: int = 0
 
     @classmethod
-    def from_tables(cls, *tables: dict | None, where: str = "channel") -> "ChannelSettings":
+    def from_tables(cls, *tables: dict | None, where: str = "channel") -> ChannelSettings:
         """Merge tables left to right (later keys win) and validate; a bad key or value raises
         ``ValueError`` naming ``where`` and the field."""
         merged = dict(CHANNEL_DEFAULTS)
@@ -67,8 +67,13 @@ class ChannelSettings:
             raise ValueError(f"{where}.loss: must be a probability in [0, 1), got {merged['loss']!r}")
         if merged["quantisation"] < 0:
             raise ValueError(f"{where}.quantisation: must be >= 0, got {merged['quantisation']!r}")
-        return cls(int(merged["delay"]), float(merged["loss"]), float(merged["quantisation"]),
-                   int(merged["rounds"]), int(merged["seed"]))
+        return cls(
+            int(merged["delay"]),
+            float(merged["loss"]),
+            float(merged["quantisation"]),
+            int(merged["rounds"]),
+            int(merged["seed"]),
+        )
 
     def spec(self) -> dict:
         return asdict(self)

@@ -108,8 +108,9 @@ class NeuralAgent(Agent):
             difference = np.zeros_like(e)
         else:
             J0, c0, _, g0 = self.previous
-            old = np.concatenate([x + J0.T @ p + c0, v.diagonal * (self.a - self.da)
-                                  - v.weights @ (rows[ACTION] - rows[CHANGE]) - g0])
+            old = np.concatenate(
+                [x + J0.T @ p + c0, v.diagonal * (self.a - self.da) - v.weights @ (rows[ACTION] - rows[CHANGE]) - g0]
+            )
             difference = (old - e) / self.tau
         Fe = self.F(e)
         if self.model == "ntznn":
@@ -168,15 +169,18 @@ class _DistributedNeural(DistributedBackend):
     def _build(self, qp) -> None:
         tau = self.dims.period if self.dims is not None and self.dims.period else self.settings["period"]
         if not tau or tau <= 0:
-            raise ValueError(f"{self.name} needs the control period: run it through a rollout or replay, or set "
-                             "its 'period' setting (s)")
+            raise ValueError(
+                f"{self.name} needs the control period: run it through a rollout or replay, or set "
+                "its 'period' setting (s)"
+            )
         self._tau = float(tau)
         super()._build(qp)
 
     def _agent(self, index, neighbours, inbox):
         gains = tuple(float(self.settings[g]) for g in self._GAINS)
-        return NeuralAgent(index, neighbours, inbox, model=self._MODEL, gains=gains, activation=self.activation,
-                           tau=self._tau)
+        return NeuralAgent(
+            index, neighbours, inbox, model=self._MODEL, gains=gains, activation=self.activation, tau=self._tau
+        )
 
     def solve(self, qp, prepared=None):
         if self.network is None and qp.structure is not None and qp.structure.local is not None:
@@ -186,8 +190,9 @@ class _DistributedNeural(DistributedBackend):
             N, m = int(st.offsets[-1]), st.task_dim
             noise = self.noise.sample(qp.t, qp.step, N + m * st.arms)
             for i, agent in enumerate(self.network.agents):
-                agent.disturbance = np.concatenate([noise[st.offsets[i]:st.offsets[i + 1]],
-                                                    noise[N + m * i:N + m * (i + 1)]])
+                agent.disturbance = np.concatenate(
+                    [noise[st.offsets[i] : st.offsets[i + 1]], noise[N + m * i : N + m * (i + 1)]]
+                )
         return super().solve(qp, prepared)
 
     def setup(self, dims, qp=None) -> None:

@@ -30,26 +30,44 @@ def theory_table(study: dict[str, Any], frame: pd.DataFrame) -> pd.DataFrame:
         key = (r.task, r.topology)
         if key not in graphs:
             task = study["tasks"][r.task]
-            problem = load_problem(task.get("problem", r.task),
-                                   [*task.get("overrides", []), *topology_overrides(tops[r.topology])])
+            problem = load_problem(
+                task.get("problem", r.task), [*task.get("overrides", []), *topology_overrides(tops[r.topology])]
+            )
             topology = problem.topology()
-            graphs[key] = (theory.jacobi_factor(topology), theory.gauss_seidel_factor(topology),
-                           theory.graph_eigenvalues(topology), topology, problem)
+            graphs[key] = (
+                theory.jacobi_factor(topology),
+                theory.gauss_seidel_factor(topology),
+                theory.graph_eigenvalues(topology),
+                topology,
+                problem,
+            )
         rho, gs, lam, topology, problem = graphs[key]
         closed = math.nan
         if r.backend == "best-response" and r.order == "jacobi":
             g = problem.gains
             closed = theory.closed_loop_factor(topology, int(r.rounds), problem.period, g.damping, g.stiffness)
-        rows.append({"task": r.task, "topology": r.topology, "pinned": r.pinned, "backend": r.backend,
-                     "order": r.order, "rounds": r.rounds, "jacobi_factor": rho, "gauss_seidel_factor": gs,
-                     "lambda_min": lam[0], "lambda_max": lam[-1],
-                     "predicted_contraction": r.predicted_contraction,
-                     "predicted_closed_loop": closed, "status": r.status,
-                     "tracking_error_max": r.tracking_error_max,
-                     "consensus_error_max": r.consensus_error_max,
-                     "deviation_from_centralised_max": r.deviation_from_centralised_max,
-                     "exact_tracking_error_max": exact.tracking_error_max.get(key, math.nan),
-                     "messages_per_step": r.messages_per_step})
+        rows.append(
+            {
+                "task": r.task,
+                "topology": r.topology,
+                "pinned": r.pinned,
+                "backend": r.backend,
+                "order": r.order,
+                "rounds": r.rounds,
+                "jacobi_factor": rho,
+                "gauss_seidel_factor": gs,
+                "lambda_min": lam[0],
+                "lambda_max": lam[-1],
+                "predicted_contraction": r.predicted_contraction,
+                "predicted_closed_loop": closed,
+                "status": r.status,
+                "tracking_error_max": r.tracking_error_max,
+                "consensus_error_max": r.consensus_error_max,
+                "deviation_from_centralised_max": r.deviation_from_centralised_max,
+                "exact_tracking_error_max": exact.tracking_error_max.get(key, math.nan),
+                "messages_per_step": r.messages_per_step,
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -84,16 +102,25 @@ def headline_figure(frame: pd.DataFrame, table: pd.DataFrame, path: Path, task: 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     values = runs.tracking_error_max[np.isfinite(runs.tracking_error_max)]
     top = float(values.max()) * 5 if len(values) else 1.0
-    for ax, x, xlabel in ((axes[0], "jacobi_factor", r"Jacobi factor $\rho((D+V)^{-1}W)$ of the graph"),
-                          (axes[1], "predicted_closed_loop", "predicted closed-loop factor per step")):
+    for ax, x, xlabel in (
+        (axes[0], "jacobi_factor", r"Jacobi factor $\rho((D+V)^{-1}W)$ of the graph"),
+        (axes[1], "predicted_closed_loop", "predicted closed-loop factor per step"),
+    ):
         for R, group in runs.groupby("rounds"):
             ok = group[group.status == "solved"]
             bad = group[group.status != "solved"]
-            ax.scatter(ok[x], ok.tracking_error_max, color=colours.get(R, "k"), label=f"best-response, {R} round(s)/step")
+            ax.scatter(
+                ok[x], ok.tracking_error_max, color=colours.get(R, "k"), label=f"best-response, {R} round(s)/step"
+            )
             ax.scatter(bad[x], np.full(len(bad), top), marker="x", s=70, color=colours.get(R, "k"))
         if len(exact):
-            ax.axhspan(exact.tracking_error_max.min() * 0.9, exact.tracking_error_max.max() * 1.1, color="0.6",
-                       alpha=0.5, label="centralised exact (same for every graph)")
+            ax.axhspan(
+                exact.tracking_error_max.min() * 0.9,
+                exact.tracking_error_max.max() * 1.1,
+                color="0.6",
+                alpha=0.5,
+                label="centralised exact (same for every graph)",
+            )
         ax.axhline(top, color="0.8", lw=0.8)
         ax.set_yscale("log")
         ax.set_xlabel(xlabel)
@@ -114,17 +141,39 @@ def _delay_table(frame: pd.DataFrame, table: pd.DataFrame) -> str:
     if not len(delayed):
         return "(no delay in this study)"
     delays = sorted(set(delayed.delay))
-    columns = ["task", "topology", "rounds", "jacobi_factor", "predicted_closed_loop", "delay 0",
-               *[f"delay {d}" for d in delays]]
+    columns = [
+        "task",
+        "topology",
+        "rounds",
+        "jacobi_factor",
+        "predicted_closed_loop",
+        "delay 0",
+        *[f"delay {d}" for d in delays],
+    ]
     rows = []
     for (task, topology, rounds), _ in delayed.groupby(["task", "topology", "rounds"]):
-        same = frame[(frame.task == task) & (frame.topology == topology) & (frame.rounds == rounds) &
-                     (frame.loss == 0) & (frame.backend == "best-response") & (frame.order == "jacobi")]
-        theory_row = table[(table.task == task) & (table.topology == topology) & (table.rounds == rounds) &
-                           (table.backend == "best-response") & (table.order == "jacobi")]
-        row = {"task": task, "topology": topology, "rounds": rounds,
-               "jacobi_factor": float(same.jacobi_factor.iloc[0]),
-               "predicted_closed_loop": float(theory_row.predicted_closed_loop.iloc[0]) if len(theory_row) else math.nan}
+        same = frame[
+            (frame.task == task)
+            & (frame.topology == topology)
+            & (frame.rounds == rounds)
+            & (frame.loss == 0)
+            & (frame.backend == "best-response")
+            & (frame.order == "jacobi")
+        ]
+        theory_row = table[
+            (table.task == task)
+            & (table.topology == topology)
+            & (table.rounds == rounds)
+            & (table.backend == "best-response")
+            & (table.order == "jacobi")
+        ]
+        row = {
+            "task": task,
+            "topology": topology,
+            "rounds": rounds,
+            "jacobi_factor": float(same.jacobi_factor.iloc[0]),
+            "predicted_closed_loop": float(theory_row.predicted_closed_loop.iloc[0]) if len(theory_row) else math.nan,
+        }
         for d in [0, *delays]:
             cell = same[same.delay == d]
             if not len(cell):
@@ -144,30 +193,43 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
     figures.mkdir(exist_ok=True)
     headline_figure(frame, table, figures / "error-vs-jacobi-factor.png")
     exact = frame[frame.backend == "exact"]
-    lines = [f"# Distributed study: {study.get('name', '')}", "",
-             f"`python -m qpbench.distributed.study {source}`: {len(frame)} closed-loop runs of 8 UR5 arms "
-             "(short durations; the tasks' overrides are in the study file). Every random draw (point-to-point's "
-             "initial configurations, message losses) comes from the recorded seeds.", "",
-             "![error against the Jacobi factor](figures/error-vs-jacobi-factor.png)", "",
-             "## What the centralised solvers cannot show", ""]
+    lines = [
+        f"# Distributed study: {study.get('name', '')}",
+        "",
+        f"`python -m qpbench.distributed.study {source}`: {len(frame)} closed-loop runs of 8 UR5 arms "
+        "(short durations; the tasks' overrides are in the study file). Every random draw (point-to-point's "
+        "initial configurations, message losses) comes from the recorded seeds.",
+        "",
+        "![error against the Jacobi factor](figures/error-vs-jacobi-factor.png)",
+        "",
+        "## What the centralised solvers cannot show",
+        "",
+    ]
     for task, group in exact.groupby("task"):
         spread = group.tracking_error_max.max() - group.tracking_error_max.min()
-        lines.append(f"- {task}: the centralised `exact` backend gives a max tracking error of "
-                     f"{group.tracking_error_max.min():.4g} m to {group.tracking_error_max.max():.4g} m over the "
-                     f"{len(group)} graphs (spread {spread:.2g} m): `M = (L + V) kron I_m` cancels, so the graph, "
-                     "the pinned set and the communication budget have no effect on it.")
-    br = frame[(frame.backend == "best-response") & (frame.delay == 0) & (frame.loss == 0) &
-               (frame.order == "jacobi")]
+        lines.append(
+            f"- {task}: the centralised `exact` backend gives a max tracking error of "
+            f"{group.tracking_error_max.min():.4g} m to {group.tracking_error_max.max():.4g} m over the "
+            f"{len(group)} graphs (spread {spread:.2g} m): `M = (L + V) kron I_m` cancels, so the graph, "
+            "the pinned set and the communication budget have no effect on it."
+        )
+    br = frame[(frame.backend == "best-response") & (frame.delay == 0) & (frame.loss == 0) & (frame.order == "jacobi")]
     for task, group in br.groupby("task"):
         for R, g in group.groupby("rounds"):
             solved = g[g.status == "solved"]
             diverged = g[g.status != "solved"]
-            text = (f"- {task}, best responses with {R} round(s) per step: max tracking error "
-                    f"{solved.tracking_error_max.min():.3g} m to {solved.tracking_error_max.max():.3g} m "
-                    f"over {len(solved)} graphs" if len(solved) else f"- {task}, {R} round(s): no graph completed")
+            text = (
+                f"- {task}, best responses with {R} round(s) per step: max tracking error "
+                f"{solved.tracking_error_max.min():.3g} m to {solved.tracking_error_max.max():.3g} m "
+                f"over {len(solved)} graphs"
+                if len(solved)
+                else f"- {task}, {R} round(s): no graph completed"
+            )
             if len(solved):
-                text += (f", largest distance from the centralised run {solved.deviation_from_centralised_max.min():.3g}"
-                         f" m to {solved.deviation_from_centralised_max.max():.3g} m")
+                text += (
+                    f", largest distance from the centralised run {solved.deviation_from_centralised_max.min():.3g}"
+                    f" m to {solved.deviation_from_centralised_max.max():.3g} m"
+                )
             if len(diverged):
                 text += f"; diverged on {', '.join(diverged.topology)}"
             lines.append(text + ".")
@@ -175,11 +237,13 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
     if len(judged):
         stable = judged.predicted_closed_loop < 1
         completed = judged.status == "solved"
-        lines.append(f"- Best responses (Jacobi, no delay or loss): {int((stable & completed).sum())} runs predicted "
-                     f"stable (closed-loop factor < 1) completed, {int((~stable & ~completed).sum())} predicted "
-                     f"unstable diverged; {int((stable & ~completed).sum())} predicted stable diverged and "
-                     f"{int((~stable & completed).sum())} predicted unstable completed "
-                     "(within the run's 2 s, before passing the 1 m divergence bound).")
+        lines.append(
+            f"- Best responses (Jacobi, no delay or loss): {int((stable & completed).sum())} runs predicted "
+            f"stable (closed-loop factor < 1) completed, {int((~stable & ~completed).sum())} predicted "
+            f"unstable diverged; {int((stable & ~completed).sum())} predicted stable diverged and "
+            f"{int((~stable & completed).sum())} predicted unstable completed "
+            "(within the run's 2 s, before passing the 1 m divergence bound)."
+        )
     jac = table[(table.backend == "best-response") & (table.order == "jacobi")]
     flips = []
     for (task, topology), g in jac.groupby(["task", "topology"]):
@@ -189,34 +253,83 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
             flips.append((f"{task}/{topology}", status.get(2) == "solved" and status.get(5) != "solved"))
     if flips:
         followed = all(ok for _, ok in flips)
-        lines.append(f"- More rounds are not always better: on {', '.join(n for n, _ in flips)} the predicted "
-                     "closed-loop factor is below 1 with 2 rounds per step and above 1 with 5 (an odd number of "
-                     "Jacobi rounds keeps the sign of the graph's negative eigenvalues, `lambda^R < 0`); "
-                     + ("each of these runs completed with 2 rounds and diverged with 5." if followed else
-                        "the runs do not all follow it: " + ", ".join(n for n, ok in flips if not ok) + "."))
-    lines += ["", "Each arm computes only from its own state and its neighbours' messages "
-              "(`qpbench.distributed`): with enough rounds the team reproduces the centralised solution "
-              "(tested to 1e-9), and with the real-time budget of a few rounds per step the graph's Jacobi "
-              "factor, the pinned set and the channel decide whether and how well the team tracks.", "",
-              "## Theory against measurement", "",
-              "Per topology, the Jacobi factor `rho((D + V)^-1 W)` (Gauss-Seidel's in its colour order), the "
-              "contraction per control step it predicts for the rounds used (`rho^R` for best responses on a "
-              "frozen QP; for `distributed-ntznn`, the spectral radius of the per-mode map of "
-              "`qpbench.distributed.theory.neural_factor`, below 1 is its convergence condition), next to "
-              "the measured errors (delay 0, no loss). `theory.csv` holds every column.", "",
-              _table(table, ["task", "topology", "backend", "order", "rounds", "jacobi_factor",
-                             "predicted_contraction", "predicted_closed_loop", "status", "tracking_error_max", "consensus_error_max",
-                             "deviation_from_centralised_max", "exact_tracking_error_max", "messages_per_step"]), "",
-              "## Delays and losses", "",
-              _table(frame[(frame.delay > 0) | (frame.loss > 0)],
-                     ["task", "topology", "jacobi_factor", "rounds", "delay", "loss", "status", "tracking_error_max",
-                      "consensus_error_max", "deviation_from_centralised_max", "lost_fraction"]), "",
-              "## Closing note: topology and delay against the predicted factors", "",
-              "Per topology of the delay series, at the same rounds per step: the Jacobi factor, the predicted "
-              "closed-loop factor without delay (the model has no delay), and the measured max tracking error "
-              "(m) with no delay and with each delay (`diverged`: the run passed the divergence bound).", "",
-              _delay_table(frame, table), "",
-              "## Every run", "", "`results.csv`; the status of a run that stopped says why (`failed_step`).", ""]
+        lines.append(
+            f"- More rounds are not always better: on {', '.join(n for n, _ in flips)} the predicted "
+            "closed-loop factor is below 1 with 2 rounds per step and above 1 with 5 (an odd number of "
+            "Jacobi rounds keeps the sign of the graph's negative eigenvalues, `lambda^R < 0`); "
+            + (
+                "each of these runs completed with 2 rounds and diverged with 5."
+                if followed
+                else "the runs do not all follow it: " + ", ".join(n for n, ok in flips if not ok) + "."
+            )
+        )
+    lines += [
+        "",
+        "Each arm computes only from its own state and its neighbours' messages "
+        "(`qpbench.distributed`): with enough rounds the team reproduces the centralised solution "
+        "(tested to 1e-9), and with the real-time budget of a few rounds per step the graph's Jacobi "
+        "factor, the pinned set and the channel decide whether and how well the team tracks.",
+        "",
+        "## Theory against measurement",
+        "",
+        "Per topology, the Jacobi factor `rho((D + V)^-1 W)` (Gauss-Seidel's in its colour order), the "
+        "contraction per control step it predicts for the rounds used (`rho^R` for best responses on a "
+        "frozen QP; for `distributed-ntznn`, the spectral radius of the per-mode map of "
+        "`qpbench.distributed.theory.neural_factor`, below 1 is its convergence condition), next to "
+        "the measured errors (delay 0, no loss). `theory.csv` holds every column.",
+        "",
+        _table(
+            table,
+            [
+                "task",
+                "topology",
+                "backend",
+                "order",
+                "rounds",
+                "jacobi_factor",
+                "predicted_contraction",
+                "predicted_closed_loop",
+                "status",
+                "tracking_error_max",
+                "consensus_error_max",
+                "deviation_from_centralised_max",
+                "exact_tracking_error_max",
+                "messages_per_step",
+            ],
+        ),
+        "",
+        "## Delays and losses",
+        "",
+        _table(
+            frame[(frame.delay > 0) | (frame.loss > 0)],
+            [
+                "task",
+                "topology",
+                "jacobi_factor",
+                "rounds",
+                "delay",
+                "loss",
+                "status",
+                "tracking_error_max",
+                "consensus_error_max",
+                "deviation_from_centralised_max",
+                "lost_fraction",
+            ],
+        ),
+        "",
+        "## Closing note: topology and delay against the predicted factors",
+        "",
+        "Per topology of the delay series, at the same rounds per step: the Jacobi factor, the predicted "
+        "closed-loop factor without delay (the model has no delay), and the measured max tracking error "
+        "(m) with no delay and with each delay (`diverged`: the run passed the divergence bound).",
+        "",
+        _delay_table(frame, table),
+        "",
+        "## Every run",
+        "",
+        "`results.csv`; the status of a run that stopped says why (`failed_step`).",
+        "",
+    ]
     (out / "report.md").write_text("\n".join(lines))
 
 
@@ -244,14 +357,21 @@ def run_rows(meta: dict[str, Any], summary: pd.DataFrame | None) -> pd.DataFrame
         topology, gains, tau = problem.topology(), problem.gains, problem.period
         R = channel.rounds
         rho = theory.jacobi_factor(topology)
-        row = {"solver": label, "rounds": R, "delay": channel.delay, "loss": channel.loss,
-               "quantisation": channel.quantisation, "jacobi_factor": rho,
-               "gauss_seidel_factor": theory.gauss_seidel_factor(topology)}
+        row = {
+            "solver": label,
+            "rounds": R,
+            "delay": channel.delay,
+            "loss": channel.loss,
+            "quantisation": channel.quantisation,
+            "jacobi_factor": rho,
+            "gauss_seidel_factor": theory.gauss_seidel_factor(topology),
+        }
         if backend == "best-response":
             gs = settings.get("order") == "gauss-seidel"
             row["predicted_contraction"] = (row["gauss_seidel_factor"] if gs else rho) ** R
-            row["predicted_closed_loop"] = math.nan if gs else theory.closed_loop_factor(
-                topology, R, tau, gains.damping, gains.stiffness)
+            row["predicted_closed_loop"] = (
+                math.nan if gs else theory.closed_loop_factor(topology, R, tau, gains.damping, gains.stiffness)
+            )
         else:
             model, names = _NEURAL[backend]
             defaults = {"alpha": 70.0, "beta": 70.0, "gamma": 70.0}
@@ -274,11 +394,19 @@ def run_section(out_dir: Path, meta: dict[str, Any], summary: pd.DataFrame | Non
     if not len(table):
         return ""
     write_with(Path(out_dir) / "distributed.csv", lambda tmp: table.to_csv(tmp, index=False, float_format="%.6g"))
-    return "\n".join(["", "## Distributed solvers: the graph's prediction against the run", "",
-                      "Per distributed solver, its channel and the graph's factors (`qpbench.distributed.theory`): "
-                      "`predicted_contraction` is `rho((D + V)^-1 W)^R` per step for Jacobi best responses (the "
-                      "Gauss-Seidel factor for that order) and the neural dynamics' per-step spectral radius for "
-                      "the neural ones (below 1: they converge on a frozen QP); `predicted_closed_loop` is the "
-                      "closed loop's factor for Jacobi best responses (above 1: predicted to diverge); next to "
-                      "the run's closed-loop errors (m). `distributed.csv` holds the table.", "",
-                      _table(table, list(table.columns)), ""])
+    return "\n".join(
+        [
+            "",
+            "## Distributed solvers: the graph's prediction against the run",
+            "",
+            "Per distributed solver, its channel and the graph's factors (`qpbench.distributed.theory`): "
+            "`predicted_contraction` is `rho((D + V)^-1 W)^R` per step for Jacobi best responses (the "
+            "Gauss-Seidel factor for that order) and the neural dynamics' per-step spectral radius for "
+            "the neural ones (below 1: they converge on a frozen QP); `predicted_closed_loop` is the "
+            "closed loop's factor for Jacobi best responses (above 1: predicted to diverge); next to "
+            "the run's closed-loop errors (m). `distributed.csv` holds the table.",
+            "",
+            _table(table, list(table.columns)),
+            "",
+        ]
+    )

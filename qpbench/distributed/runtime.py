@@ -75,13 +75,21 @@ class Network:
     ``gauss-seidel``.
     """
 
-    def __init__(self, agents: list[Agent], neighbours: list[tuple[int, ...]], channel: Channel,
-                 rounds: list[int], order: str = JACOBI) -> None:
+    def __init__(
+        self,
+        agents: list[Agent],
+        neighbours: list[tuple[int, ...]],
+        channel: Channel,
+        rounds: list[int],
+        order: str = JACOBI,
+    ) -> None:
         if order not in ORDERS:
             raise ValueError(f"order must be one of {list(ORDERS)}, got {order!r}")
         if order == GAUSS_SEIDEL and channel.settings.delay > 0:
-            raise ValueError("gauss-seidel order needs a channel without delay (channel.delay = 0): its later "
-                             "colours read the earlier colours' messages of the same round")
+            raise ValueError(
+                "gauss-seidel order needs a channel without delay (channel.delay = 0): its later "
+                "colours read the earlier colours' messages of the same round"
+            )
         self.agents = agents
         self.channel = channel
         self.rounds = rounds

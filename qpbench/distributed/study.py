@@ -52,9 +52,29 @@ from ..problem import load_problem
 from ..simulate import rollout
 from . import theory
 
-COLUMNS = ["task", "topology", "graph", "pinned", "backend", "order", "rounds", "delay", "loss", "status",
-           "failed_step", "tracking_error_max", "tracking_error_rms", "tracking_error_final", "consensus_error_max",
-           "deviation_from_centralised_max", "jacobi_factor", "predicted_contraction", "messages_per_step", "lost_fraction", "wall_s"]
+COLUMNS = [
+    "task",
+    "topology",
+    "graph",
+    "pinned",
+    "backend",
+    "order",
+    "rounds",
+    "delay",
+    "loss",
+    "status",
+    "failed_step",
+    "tracking_error_max",
+    "tracking_error_rms",
+    "tracking_error_final",
+    "consensus_error_max",
+    "deviation_from_centralised_max",
+    "jacobi_factor",
+    "predicted_contraction",
+    "messages_per_step",
+    "lost_fraction",
+    "wall_s",
+]
 GAINS = {"best-response": None, "distributed-ntznn": ("alpha", "beta"), "distributed-znn": ("gamma",)}
 
 
@@ -67,7 +87,7 @@ def load_study(path: str | Path) -> dict[str, Any]:
     names = [t["name"] for t in raw["topology"]]
     for k, series in enumerate(raw["series"]):
         tops = series.get("topologies", "all")
-        for name in ([] if tops == "all" else tops):
+        for name in [] if tops == "all" else tops:
             if name not in names:
                 raise ValueError(f"{path}: series[{k + 1}].topologies: unknown topology {name!r}; known: {names}")
         for task in series["tasks"]:
@@ -83,12 +103,24 @@ def cells(study: dict[str, Any]) -> list[dict[str, Any]]:
     for series in study["series"]:
         names = list(tops) if series.get("topologies", "all") == "all" else series["topologies"]
         for task, backend, name, rounds, delay, loss in itertools.product(
-                series["tasks"], series["backends"], names, series.get("rounds", [1]), series.get("delays", [0]),
-                series.get("losses", [0.0])):
+            series["tasks"],
+            series["backends"],
+            names,
+            series.get("rounds", [1]),
+            series.get("delays", [0]),
+            series.get("losses", [0.0]),
+        ):
             centralised = backend not in GAINS
-            cell = {"task": task, "backend": backend, "topology": name, "rounds": 0 if centralised else rounds,
-                    "delay": 0 if centralised else delay, "loss": 0.0 if centralised else loss,
-                    "order": "-" if centralised else series.get("order", "jacobi"), "seed": study.get("seed", 0)}
+            cell = {
+                "task": task,
+                "backend": backend,
+                "topology": name,
+                "rounds": 0 if centralised else rounds,
+                "delay": 0 if centralised else delay,
+                "loss": 0.0 if centralised else loss,
+                "order": "-" if centralised else series.get("order", "jacobi"),
+                "seed": study.get("seed", 0),
+            }
             if cell not in out:
                 out.append(cell)
     return out
@@ -136,8 +168,12 @@ def run_cell(study: dict[str, Any], cell: dict[str, Any]) -> dict[str, Any]:
     backend_name = cell["backend"]
     distributed = backend_name in GAINS
     if distributed:
-        settings["channel"] = {"rounds": cell["rounds"], "delay": cell["delay"], "loss": cell["loss"],
-                               "seed": cell["seed"]}
+        settings["channel"] = {
+            "rounds": cell["rounds"],
+            "delay": cell["delay"],
+            "loss": cell["loss"],
+            "seed": cell["seed"],
+        }
         settings["order"] = cell["order"]
     for key, value in task.get("settings", {}).get(backend_name, {}).items():
         settings[key] = value
@@ -157,14 +193,21 @@ def run_cell(study: dict[str, Any], cell: dict[str, Any]) -> dict[str, Any]:
         names = GAINS[backend_name]
         gains = tuple(float(backend.settings[g]) for g in names)
         predicted = theory.neural_factor(topology, R, problem.period, backend_name.split("-", 1)[1], gains)
-    row = {**cell, "graph": top["graph"], "pinned": " ".join(str(p) for p in top["pinned"]),
-           "status": run.status, "failed_step": -1 if run.failed_step is None else run.failed_step,
-           "tracking_error_max": summary["tracking_error_max"], "tracking_error_rms": summary["tracking_error_rms"],
-           "tracking_error_final": summary["tracking_error_final"],
-           "consensus_error_max": summary["consensus_error_max"],
-           "deviation_from_centralised_max": deviation(run, centralised_reference(study, cell["task"])),
-           "jacobi_factor": rho,
-           "predicted_contraction": predicted, "wall_s": wall}
+    row = {
+        **cell,
+        "graph": top["graph"],
+        "pinned": " ".join(str(p) for p in top["pinned"]),
+        "status": run.status,
+        "failed_step": -1 if run.failed_step is None else run.failed_step,
+        "tracking_error_max": summary["tracking_error_max"],
+        "tracking_error_rms": summary["tracking_error_rms"],
+        "tracking_error_final": summary["tracking_error_final"],
+        "consensus_error_max": summary["consensus_error_max"],
+        "deviation_from_centralised_max": deviation(run, centralised_reference(study, cell["task"])),
+        "jacobi_factor": rho,
+        "predicted_contraction": predicted,
+        "wall_s": wall,
+    }
     if distributed and backend.network is not None:
         steps = max(1, len(run.t))
         channel = backend.network.channel
@@ -186,9 +229,12 @@ def run_study(path: str | Path, out: str | Path, progress: bool = True) -> pd.Da
         rows.append(run_cell(study, cell))
         if progress:
             r = rows[-1]
-            print(f"[{k + 1}/{len(todo)}] {r['task']} {r['topology']} {r['backend']} R={r['rounds']} "
-                  f"delay={r['delay']} loss={r['loss']}: {r['status']} e_max={r['tracking_error_max']:.3g} "
-                  f"({r['wall_s']:.1f} s)", flush=True)
+            print(
+                f"[{k + 1}/{len(todo)}] {r['task']} {r['topology']} {r['backend']} R={r['rounds']} "
+                f"delay={r['delay']} loss={r['loss']}: {r['status']} e_max={r['tracking_error_max']:.3g} "
+                f"({r['wall_s']:.1f} s)",
+                flush=True,
+            )
     frame = pd.DataFrame(rows)[COLUMNS]
     frame.to_csv(out / "results.csv", index=False, float_format="%.6g")
     from .report import write_report
@@ -206,8 +252,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.report_only:
         from .report import write_report
 
-        write_report(load_study(args.study), pd.read_csv(Path(args.out) / "results.csv", keep_default_na=True),
-                     Path(args.out), source=args.study)
+        write_report(
+            load_study(args.study),
+            pd.read_csv(Path(args.out) / "results.csv", keep_default_na=True),
+            Path(args.out),
+            source=args.study,
+        )
         return 0
     run_study(args.study, args.out)
     return 0

@@ -123,8 +123,13 @@ def neighbourhoods(adjacency: np.ndarray) -> list[tuple[tuple[int, ...], np.ndar
     return out
 
 
-def agent_view(terms: LocalTerms, jacobian: np.ndarray, cost: np.ndarray, index: int,
-               neighbourhood: tuple[tuple[int, ...], np.ndarray] | None = None) -> AgentView:
+def agent_view(
+    terms: LocalTerms,
+    jacobian: np.ndarray,
+    cost: np.ndarray,
+    index: int,
+    neighbourhood: tuple[tuple[int, ...], np.ndarray] | None = None,
+) -> AgentView:
     """Arm ``index``'s view: row ``index`` of the team's terms, its own ``J_i`` and ``c_i``, its
     row of ``W`` (neighbours only) and the command only when it is pinned. Nothing of another
     arm is read (``neighbourhood`` may be given precomputed from :func:`neighbourhoods`)."""
@@ -137,8 +142,21 @@ def agent_view(terms: LocalTerms, jacobian: np.ndarray, cost: np.ndarray, index:
         nbrs, weights = neighbourhood
     pinned = float(terms.pinning[i])
     command = Command(terms.desired, terms.rate, terms.acceleration) if pinned > 0 else None
-    return AgentView(i, terms.translated[i], terms.velocities[i], terms.drifts[i], jacobian, cost, nbrs, weights,
-                     float(weights.sum()), pinned, terms.damping, terms.stiffness, command)
+    return AgentView(
+        i,
+        terms.translated[i],
+        terms.velocities[i],
+        terms.drifts[i],
+        jacobian,
+        cost,
+        nbrs,
+        weights,
+        float(weights.sum()),
+        pinned,
+        terms.damping,
+        terms.stiffness,
+        command,
+    )
 
 
 def team_views(qp) -> list[AgentView]:
@@ -149,4 +167,4 @@ def team_views(qp) -> list[AgentView]:
     terms = st.local
     hoods = neighbourhoods(terms.adjacency)
     off = st.offsets
-    return [agent_view(terms, J, qp.q[off[i]:off[i + 1]], i, hoods[i]) for i, J in enumerate(st.jacobians)]
+    return [agent_view(terms, J, qp.q[off[i] : off[i + 1]], i, hoods[i]) for i, J in enumerate(st.jacobians)]

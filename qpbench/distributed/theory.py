@@ -75,9 +75,9 @@ def neural_mode_matrix(lam: float, rounds: int, tau: float, model: str, gains: t
         return np.array([[lr, -gamma * c], [tau * mu * lr, 1.0 - tau * mu * gamma * c]])
     alpha, beta = gains
     k1, k2 = alpha + beta, alpha * beta
-    return np.array([[lr, -k1 * c, -k2 * c],
-                     [tau * mu * lr, 1.0 - tau * mu * k1 * c, -tau * mu * k2 * c],
-                     [0.0, tau, 1.0]])
+    return np.array(
+        [[lr, -k1 * c, -k2 * c], [tau * mu * lr, 1.0 - tau * mu * k1 * c, -tau * mu * k2 * c], [0.0, tau, 1.0]]
+    )
 
 
 def local_factor(tau: float, model: str, gains: tuple[float, ...]) -> float:
@@ -85,16 +85,19 @@ def local_factor(tau: float, model: str, gains: tuple[float, ...]) -> float:
     if model == "znn":
         return abs(1.0 - tau * gains[0])
     alpha, beta = gains
-    return float(np.max(np.abs(np.linalg.eigvals(np.array([[1.0 - tau * (alpha + beta), -tau * alpha * beta],
-                                                             [tau, 1.0]])))))
+    return float(
+        np.max(np.abs(np.linalg.eigvals(np.array([[1.0 - tau * (alpha + beta), -tau * alpha * beta], [tau, 1.0]]))))
+    )
 
 
 def neural_factor(topology: Topology, rounds: int, tau: float, model: str, gains: tuple[float, ...]) -> float:
     """The largest per-step spectral radius over the graph's modes and the stationarity rows;
     below 1 is the convergence condition of the distributed neural dynamics (frozen QP, linear
     activation)."""
-    radii = [float(np.max(np.abs(np.linalg.eigvals(neural_mode_matrix(lam, rounds, tau, model, gains)))))
-             for lam in graph_eigenvalues(topology)]
+    radii = [
+        float(np.max(np.abs(np.linalg.eigvals(neural_mode_matrix(lam, rounds, tau, model, gains)))))
+        for lam in graph_eigenvalues(topology)
+    ]
     return max([local_factor(tau, model, gains), *radii])
 
 
@@ -128,6 +131,7 @@ def closed_loop_factor(topology: Topology, rounds: int, tau: float, damping: flo
     """The largest spectral radius of :func:`closed_loop_mode_matrix` over the graph's modes: the
     closed loop of ``best-response`` with ``R`` Jacobi rounds per step is predicted stable when
     it is below 1 (the centralised loop's own factor, ``lambda = 0``, is the floor)."""
-    return max(float(np.max(np.abs(np.linalg.eigvals(closed_loop_mode_matrix(lam, rounds, tau, damping,
-                                                                               stiffness)))))
-               for lam in [0.0, *graph_eigenvalues(topology)])
+    return max(
+        float(np.max(np.abs(np.linalg.eigvals(closed_loop_mode_matrix(lam, rounds, tau, damping, stiffness)))))
+        for lam in [0.0, *graph_eigenvalues(topology)]
+    )

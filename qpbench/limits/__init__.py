@@ -20,8 +20,18 @@ from .config import team_limits, validate_limits
 from .joint import AccelerationLimit, JointLimits, PositionLimit, VelocityLimit
 from .task import LimitedStructure, LimitSet, task_residual
 
-__all__ = ["AccelerationLimit", "JointLimits", "LimitSet", "LimitedStructure", "PositionLimit", "VelocityLimit",
-           "build_limit_set", "task_residual", "team_limits", "validate_limits"]
+__all__ = [
+    "AccelerationLimit",
+    "JointLimits",
+    "LimitSet",
+    "LimitedStructure",
+    "PositionLimit",
+    "VelocityLimit",
+    "build_limit_set",
+    "task_residual",
+    "team_limits",
+    "validate_limits",
+]
 
 
 def stacked_limits(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -30,15 +40,19 @@ def stacked_limits(resolved: dict[str, Any], robot_limits: list[dict[str, np.nda
     arms = team_limits(resolved, robot_limits)
     out = {key: np.concatenate([arm[key] for arm in arms]) for key in arms[0]}
     if "position" not in resolved["apply"]:
-        out["position_lower"], out["position_upper"] = -np.inf * np.ones_like(out["velocity"]), np.inf * np.ones_like(out["velocity"])
+        out["position_lower"], out["position_upper"] = (
+            -np.inf * np.ones_like(out["velocity"]),
+            np.inf * np.ones_like(out["velocity"]),
+        )
     for kind in ("velocity", "acceleration"):
         if kind not in resolved["apply"]:
             out[kind] = np.full_like(out[kind], np.inf)
     return out
 
 
-def build_limit_set(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]],
-                    consensus: np.ndarray) -> LimitSet:
+def build_limit_set(
+    resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]], consensus: np.ndarray
+) -> LimitSet:
     """The builder's :class:`LimitSet` from a resolved ``[limits]`` section and each arm's robot
     limits."""
     team = stacked_limits(resolved, robot_limits)
@@ -48,6 +62,12 @@ def build_limit_set(resolved: dict[str, Any], robot_limits: list[dict[str, np.nd
     if "velocity" in resolved["apply"]:
         limits.append(VelocityLimit(team["velocity"], resolved["velocity_gain"]))
     if "position" in resolved["apply"]:
-        limits.append(PositionLimit(team["position_lower"], team["position_upper"], resolved["position_stiffness"],
-                                    resolved["position_damping"]))
+        limits.append(
+            PositionLimit(
+                team["position_lower"],
+                team["position_upper"],
+                resolved["position_stiffness"],
+                resolved["position_damping"],
+            )
+        )
     return LimitSet(JointLimits(tuple(limits)), resolved["task"], resolved.get("weight", np.inf), consensus)

@@ -48,33 +48,70 @@ def bounded_solvers(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]
         timed = _round_robin(contenders, qps, period, warmup)
         base = timed["exact-structured"]["median_us"]
         for label, stats in timed.items():
-            rows.append({"problem": problem, "solver": label, "median_us": stats["median_us"], "p95_us": stats["p95_us"],
-                         "vs_exact_structured": stats["median_us"] / base})
+            rows.append(
+                {
+                    "problem": problem,
+                    "solver": label,
+                    "median_us": stats["median_us"],
+                    "p95_us": stats["p95_us"],
+                    "vs_exact_structured": stats["median_us"] / base,
+                }
+            )
     return rows
 
 
-def bounded_scaling(sizes: tuple[int, ...] = (8, 64, 256, 1024), repeats: int = 5, fit_from: int = 64) -> dict[str, Any]:
+def bounded_scaling(
+    sizes: tuple[int, ...] = (8, 64, 256, 1024), repeats: int = 5, fit_from: int = 64
+) -> dict[str, Any]:
     from ..bench import _round_robin
 
     table = []
     for s in sizes:
-        problem = load_problem("swarm", [f"arms.count={s}", 'limits.apply=["velocity", "acceleration"]',
-                                         "limits.velocity_gain=100.0", 'limits.task="soft"', "limits.weight=1000.0"])
+        problem = load_problem(
+            "swarm",
+            [
+                f"arms.count={s}",
+                'limits.apply=["velocity", "acceleration"]',
+                "limits.velocity_gain=100.0",
+                'limits.task="soft"',
+                "limits.weight=1000.0",
+            ],
+        )
         inst = problem.instantiate()
         rng = np.random.default_rng(0)
-        qps = [inst.builder.build(0.001 * k, inst.q0, rng.uniform(-2.0, 2.0, inst.q0.size), k)[0]
-               for k in range(repeats + 1)]
-        st = [qp.structure for qp in qps]
-        plain = [QPSnapshot(P=inst.builder._P, q=qp.structure.cost, A=qp.structure.task_A, b=qp.structure.task_b,
-                            t=qp.t, step=qp.step, structure=qp.structure) for qp in qps]
+        qps = [
+            inst.builder.build(0.001 * k, inst.q0, rng.uniform(-2.0, 2.0, inst.q0.size), k)[0]
+            for k in range(repeats + 1)
+        ]
+        plain = [
+            QPSnapshot(
+                P=inst.builder._P,
+                q=qp.structure.cost,
+                A=qp.structure.task_A,
+                b=qp.structure.task_b,
+                t=qp.t,
+                step=qp.step,
+                structure=qp.structure,
+            )
+            for qp in qps
+        ]
         bounded = _round_robin({"bounded": create_backend("exact-structured")}, qps, problem.period, 1)["bounded"]
         unconstrained = _round_robin({"plain": create_backend("exact-structured")}, plain, problem.period, 1)["plain"]
         active = np.mean([create_backend("exact-structured").solve(qp).extras["active_set_size"] / qp.n for qp in qps])
-        table.append({"arms": s, "joints": inst.builder.N, "bounded_us": bounded["median_us"],
-                      "unconstrained_us": unconstrained["median_us"],
-                      "ratio": bounded["median_us"] / unconstrained["median_us"], "active_share": float(active)})
+        table.append(
+            {
+                "arms": s,
+                "joints": inst.builder.N,
+                "bounded_us": bounded["median_us"],
+                "unconstrained_us": unconstrained["median_us"],
+                "ratio": bounded["median_us"] / unconstrained["median_us"],
+                "active_share": float(active),
+            }
+        )
     pts = [(r["arms"], r["bounded_us"]) for r in table if r["arms"] >= fit_from]
-    exponent = float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]) if len(pts) >= 2 else None
+    exponent = (
+        float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]) if len(pts) >= 2 else None
+    )
     return {"table": table, "exponent": exponent, "fit_from": fit_from}
 
 
@@ -95,15 +132,17 @@ def render(results: dict[str, Any]) -> list[str]:
         "sequences (pentagram-limited from step 1700, where the elbows reach their limit; point-to-point-limited "
         "from its start, soft task); `vs_exact_structured` is the ratio to the structured exact solve.",
         "",
-        markdown_table(pd.DataFrame(bounded["solvers"]), ["problem", "solver", "median_us", "p95_us",
-                                                          "vs_exact_structured"]),
+        markdown_table(
+            pd.DataFrame(bounded["solvers"]), ["problem", "solver", "median_us", "p95_us", "vs_exact_structured"]
+        ),
         "",
         "`exact-structured` with the UR5's velocity and acceleration limits (soft task, w = 1000) against the "
         "unconstrained QP of the same states, swarm family (grid graph), random joint speeds so that bounds bind "
         "(`active_share`: share of joints on a bound).",
         "",
-        markdown_table(pd.DataFrame(sc["table"]), ["arms", "joints", "bounded_us", "unconstrained_us", "ratio",
-                                                   "active_share"]),
+        markdown_table(
+            pd.DataFrame(sc["table"]), ["arms", "joints", "bounded_us", "unconstrained_us", "ratio", "active_share"]
+        ),
         "",
         f"Fitted growth exponent of the bounded solve from {sc['fit_from']} arms up: "
         + ("–" if sc["exponent"] is None else f"{sc['exponent']:.2f}"),

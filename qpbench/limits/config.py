@@ -33,7 +33,9 @@ OVERRIDE_KEYS = {"arm", "joint", *LIMIT_KEYS}
 DEFAULTS = {"position_stiffness": 25.0, "position_damping": 10.0}
 
 
-def validate_limits(ck, raw: dict[str, Any], robot_limits: list[dict[str, np.ndarray]], period: float) -> dict[str, Any]:
+def validate_limits(
+    ck, raw: dict[str, Any], robot_limits: list[dict[str, np.ndarray]], period: float
+) -> dict[str, Any]:
     """The resolved ``[limits]`` section (defaults filled in), checked against the arms' robot
     limits ``robot_limits`` (one :meth:`~qpbench.robot.RobotDescription.joint_limits` per arm)
     and the control period; ``ck`` is the problem loader's checker (its ``fail`` raises
@@ -52,7 +54,7 @@ def validate_limits(ck, raw: dict[str, Any], robot_limits: list[dict[str, np.nda
     if out["task"] == "soft":
         out["weight"] = ck.number("limits", "weight", positive=True)
     elif "weight" in table:
-        ck.fail("limits.weight", "applies to task = \"soft\" only")
+        ck.fail("limits.weight", 'applies to task = "soft" only')
     out["position_stiffness"] = ck.number("limits", "position_stiffness", DEFAULTS["position_stiffness"], positive=True)
     out["position_damping"] = ck.number("limits", "position_damping", DEFAULTS["position_damping"], positive=True)
     out["velocity_gain"] = ck.number("limits", "velocity_gain", 1.0 / period, positive=True)
@@ -61,12 +63,17 @@ def validate_limits(ck, raw: dict[str, Any], robot_limits: list[dict[str, np.nda
         if why is not None:
             ck.fail("limits.position_damping", f"{why} (time.period = {period} s)")
     if "velocity" in out["apply"] and out["velocity_gain"] * period > 1 + 1e-12:
-        ck.fail("limits.velocity_gain", f"velocity_gain * period = {out['velocity_gain'] * period:.4g} must be at "
-                "most 1 (the bound is exact for the integrator only then)")
+        ck.fail(
+            "limits.velocity_gain",
+            f"velocity_gain * period = {out['velocity_gain'] * period:.4g} must be at "
+            "most 1 (the bound is exact for the integrator only then)",
+        )
     overrides = table.get("overrides", [])
     if not isinstance(overrides, list):
-        ck.fail("limits.overrides", "must be a list of tables {arm?, joint, position_lower?, position_upper?, "
-                "velocity?, acceleration?}")
+        ck.fail(
+            "limits.overrides",
+            "must be a list of tables {arm?, joint, position_lower?, position_upper?, velocity?, acceleration?}",
+        )
     count = len(robot_limits)
     resolved_overrides = []
     for k, item in enumerate(overrides, start=1):
@@ -93,8 +100,11 @@ def validate_limits(ck, raw: dict[str, Any], robot_limits: list[dict[str, np.nda
                 current = robot_limits[arm - 1][key][joint - 1]
                 narrower = value >= current if key == "position_lower" else value <= current
                 if not narrower:
-                    ck.fail(f"{field}.{key}", f"{value} is not narrower than the robot's limit {current} "
-                            f"(arm {arm}, joint {joint}); an override may only narrow a limit")
+                    ck.fail(
+                        f"{field}.{key}",
+                        f"{value} is not narrower than the robot's limit {current} "
+                        f"(arm {arm}, joint {joint}); an override may only narrow a limit",
+                    )
                 if key in ("velocity", "acceleration") and value <= 0:
                     ck.fail(f"{field}.{key}", f"must be positive, got {value}")
         entry = {key: item[key] for key in item}
@@ -104,8 +114,10 @@ def validate_limits(ck, raw: dict[str, Any], robot_limits: list[dict[str, np.nda
     for arm, limits in enumerate(team_limits(out, robot_limits), start=1):
         bad = np.flatnonzero(limits["position_lower"] >= limits["position_upper"])
         if bad.size:
-            ck.fail("limits.overrides", f"arm {arm}, joint {int(bad[0]) + 1}: position_lower is not below "
-                    "position_upper after the overrides")
+            ck.fail(
+                "limits.overrides",
+                f"arm {arm}, joint {int(bad[0]) + 1}: position_lower is not below position_upper after the overrides",
+            )
     return out
 
 

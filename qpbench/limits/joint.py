@@ -96,8 +96,10 @@ def position_gains_problem(stiffness: float, damping: float, period: float) -> s
     if kd <= tau * kp:
         return f"position_damping ({kd}) must exceed position_stiffness * period ({tau * kp:.3g})"
     if (kd + tau * kp) ** 2 < 4 * kp:
-        return (f"(position_damping + period * position_stiffness)^2 = {(kd + tau * kp) ** 2:.4g} must be at "
-                f"least 4 * position_stiffness = {4 * kp:.4g} (critically damped or overdamped)")
+        return (
+            f"(position_damping + period * position_stiffness)^2 = {(kd + tau * kp) ** 2:.4g} must be at "
+            f"least 4 * position_stiffness = {4 * kp:.4g} (critically damped or overdamped)"
+        )
     return None
 
 

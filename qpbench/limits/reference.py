@@ -61,10 +61,13 @@ class InequalityReference:
         return out
 
     @classmethod
-    def from_arrays(cls, data) -> "InequalityReference":
+    def from_arrays(cls, data) -> InequalityReference:
         """Inverse of :meth:`arrays` (from an open ``.npz`` or a dict)."""
-        return cls(*(np.array(data[f"ref_{name}"]) for name in cls.FIELDS), [str(v) for v in data["ref_status"]],
-                   [str(v) for v in data["ref_chosen"]])
+        return cls(
+            *(np.array(data[f"ref_{name}"]) for name in cls.FIELDS),
+            [str(v) for v in data["ref_status"]],
+            [str(v) for v in data["ref_chosen"]],
+        )
 
     @property
     def active_set_size(self) -> np.ndarray:
@@ -77,8 +80,9 @@ class InequalityReference:
         (0 at the first step)."""
         changes = np.zeros(len(self.x), dtype=np.int64)
         if len(self.x) > 1:
-            changes[1:] = (np.count_nonzero(np.diff(self.active_box, axis=0), axis=1)
-                           + np.count_nonzero(np.diff(self.active_ineq.astype(np.int8), axis=0), axis=1))
+            changes[1:] = np.count_nonzero(np.diff(self.active_box, axis=0), axis=1) + np.count_nonzero(
+                np.diff(self.active_ineq.astype(np.int8), axis=0), axis=1
+            )
         return changes
 
 
@@ -102,17 +106,28 @@ class StepReference:
 
     def solve(self, qp: QPSnapshot) -> dict:
         n, p, r = qp.n, qp.n_eq, qp.n_ineq
-        out = {"x": np.full(n, np.nan), "y_eq": np.full(p, np.nan), "y_box": np.zeros(n), "y_ineq": np.zeros(r),
-               "active_box": np.zeros(n, dtype=np.int8), "active_ineq": np.zeros(r, dtype=bool),
-               "disagreement": np.nan, "status": "failed", "chosen": "-"}
+        out = {
+            "x": np.full(n, np.nan),
+            "y_eq": np.full(p, np.nan),
+            "y_box": np.zeros(n),
+            "y_ineq": np.zeros(r),
+            "active_box": np.zeros(n, dtype=np.int8),
+            "active_ineq": np.zeros(r, dtype=bool),
+            "disagreement": np.nan,
+            "status": "failed",
+            "chosen": "-",
+        }
         if not qp.has_inequalities:
             a = create_backend("exact-lu").solve(qp)
             b = create_backend("exact").solve(qp)
             if a.ok:
-                out.update(x=a.x, y_eq=a.y_eq if a.y_eq is not None else out["y_eq"], status="solved", chosen="exact-lu")
+                out.update(
+                    x=a.x, y_eq=a.y_eq if a.y_eq is not None else out["y_eq"], status="solved", chosen="exact-lu"
+                )
                 if b.ok:
                     out["disagreement"] = float(np.max(np.abs(a.x - b.x), initial=0.0)) / max(
-                        1.0, float(np.max(np.abs(a.x), initial=0.0)))
+                        1.0, float(np.max(np.abs(a.x), initial=0.0))
+                    )
             return out
         if self._ipm is None:
             self._ipm = create_backend(INTERIOR_POINT[0], **INTERIOR_POINT[1])
@@ -125,8 +140,11 @@ class StepReference:
             out["status"] = "infeasible"
             return out
         best = a if not b.ok or (a.ok and kkt_error(qp, a) <= kkt_error(qp, b)) else b
-        out.update(status="solved" if a.ok and b.ok else "disputed",
-                   chosen=INTERIOR_POINT[0] if best is a else ACTIVE_SET[0], x=best.x)
+        out.update(
+            status="solved" if a.ok and b.ok else "disputed",
+            chosen=INTERIOR_POINT[0] if best is a else ACTIVE_SET[0],
+            x=best.x,
+        )
         if p and best.y_eq is not None:
             out["y_eq"] = best.y_eq
         scale = float(np.max(np.abs(qp.q), initial=1.0))
@@ -154,10 +172,17 @@ def inequality_reference(qps: list[QPSnapshot]) -> InequalityReference:
         return np.array([step[key] for step in steps], dtype=dtype).reshape(shape)
 
     K = len(steps)
-    return InequalityReference(stack("x", (K, n)), stack("y_eq", (K, p)), stack("y_box", (K, n)),
-                               stack("y_ineq", (K, r)), stack("active_box", (K, n), np.int8),
-                               stack("active_ineq", (K, r), bool), stack("disagreement", (K,)),
-                               [step["status"] for step in steps], [step["chosen"] for step in steps])
+    return InequalityReference(
+        stack("x", (K, n)),
+        stack("y_eq", (K, p)),
+        stack("y_box", (K, n)),
+        stack("y_ineq", (K, r)),
+        stack("active_box", (K, n), np.int8),
+        stack("active_ineq", (K, r), bool),
+        stack("disagreement", (K,)),
+        [step["status"] for step in steps],
+        [step["chosen"] for step in steps],
+    )
 
 
 def kkt_error(qp: QPSnapshot, sol) -> float:
@@ -186,8 +211,10 @@ def step_arrays(step: dict) -> dict[str, np.ndarray]:
     ``ref_x``, ``ref_y_eq``, ``ref_y_box``, ``ref_y_ineq``, ``ref_active_box`` (int8: -1 lower,
     0 free, +1 upper), ``ref_active_ineq`` (bool), ``ref_disagreement``, ``ref_status`` and
     ``ref_solver`` (strings)."""
-    out = {f"ref_{key}": np.asarray(step[key]) for key in ("x", "y_eq", "y_box", "y_ineq", "active_box",
-                                                          "active_ineq", "disagreement")}
+    out = {
+        f"ref_{key}": np.asarray(step[key])
+        for key in ("x", "y_eq", "y_box", "y_ineq", "active_box", "active_ineq", "disagreement")
+    }
     out["ref_status"] = np.array(step["status"])
     out["ref_solver"] = np.array(step["chosen"] if step["chosen"] != "-" else "none")
     return out

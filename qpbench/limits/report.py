@@ -25,8 +25,10 @@ from .config import team_limits
 
 def _team(resolved: dict[str, Any]) -> list[dict[str, np.ndarray]]:
     """Each arm's limits after the problem's overrides (the kinds not applied set to inf)."""
-    robots = {name: description_from_table({k: v for k, v in table.items() if k != "name"}, name, "run.json")
-              for name, table in resolved["robots"].items()}
+    robots = {
+        name: description_from_table({k: v for k, v in table.items() if k != "name"}, name, "run.json")
+        for name, table in resolved["robots"].items()
+    }
     arms = team_limits(resolved["limits"], [robots[name].joint_limits() for name in resolved["arms"]["robot"]])
     applied = resolved["limits"]["apply"]
     for arm in arms:
@@ -74,8 +76,14 @@ def usage(rows: pd.DataFrame, arms: list[dict[str, np.ndarray]]) -> dict[str, np
     return out
 
 
-def limits_section(meta: dict[str, Any], summary: pd.DataFrame | None, steps: pd.DataFrame | None,
-                   table: pd.DataFrame | None, replays: pd.DataFrame | None, figures_dir: Path) -> str:
+def limits_section(
+    meta: dict[str, Any],
+    summary: pd.DataFrame | None,
+    steps: pd.DataFrame | None,
+    table: pd.DataFrame | None,
+    replays: pd.DataFrame | None,
+    figures_dir: Path,
+) -> str:
     """The Markdown of the section (figures written into ``figures_dir``)."""
     import matplotlib.pyplot as plt
 
@@ -84,25 +92,39 @@ def limits_section(meta: dict[str, Any], summary: pd.DataFrame | None, steps: pd
 
     resolved = meta["resolved_problem"]
     spec = resolved["limits"]
-    lines = ["## Joint limits", "",
-             f"Limits applied: {', '.join(spec['apply'])}; task: {spec['task']}"
-             + (f" (penalty weight w = {spec['weight']:g})" if spec["task"] == "soft" else "")
-             + f"; conversion gains kp = {spec['position_stiffness']:g} 1/s^2, kd = {spec['position_damping']:g} 1/s, "
-             f"kv = {spec['velocity_gain']:g} 1/s; overrides: {_overrides(spec['overrides'])} "
-             "(see the README, \"Joint limits\").", ""]
+    lines = [
+        "## Joint limits",
+        "",
+        f"Limits applied: {', '.join(spec['apply'])}; task: {spec['task']}"
+        + (f" (penalty weight w = {spec['weight']:g})" if spec["task"] == "soft" else "")
+        + f"; conversion gains kp = {spec['position_stiffness']:g} 1/s^2, kd = {spec['position_damping']:g} 1/s, "
+        f"kv = {spec['velocity_gain']:g} 1/s; overrides: {_overrides(spec['overrides'])} "
+        '(see the README, "Joint limits").',
+        "",
+    ]
     if summary is not None and steps is not None and len(steps):
         arms = _team(resolved)
         solvers = [row["solver"] for _, row in summary.iterrows() if (steps["solver"] == row["solver"]).any()]
         if solvers:
             usages = {label: usage(steps[steps["solver"] == label], arms) for label in solvers}
-            kinds = [k for k in ("position", "velocity", "acceleration")
-                     if any(np.isfinite(u[k]).any() for u in usages.values())]
+            kinds = [
+                k
+                for k in ("position", "velocity", "acceleration")
+                if any(np.isfinite(u[k]).any() for u in usages.values())
+            ]
             fig, axes = plt.subplots(len(kinds), 1, figsize=(9, 2.7 * len(kinds)), sharex=True, squeeze=False)
             axes = axes[:, 0]
             peaks = []
             for label, u in usages.items():
-                peaks.append({"solver": label, **{f"{k}_usage_max": float(np.nanmax(u[k])) if np.isfinite(u[k]).any()
-                                                  else np.nan for k in ("position", "velocity", "acceleration")}})
+                peaks.append(
+                    {
+                        "solver": label,
+                        **{
+                            f"{k}_usage_max": float(np.nanmax(u[k])) if np.isfinite(u[k]).any() else np.nan
+                            for k in ("position", "velocity", "acceleration")
+                        },
+                    }
+                )
                 for ax, key in zip(axes, kinds):
                     ax.plot(u["t"], u[key], label=label, lw=1)
             for ax, key in zip(axes, kinds):
@@ -115,15 +137,26 @@ def limits_section(meta: dict[str, Any], summary: pd.DataFrame | None, steps: pd
             axes[-1].set_xlabel("t (s)")
             fig.suptitle(f"{meta['problem']}: limited joints against their limits (largest over joints; 1 = limit)")
             _save(fig, figures_dir / "limits_usage.png")
-            lines += ["### The limited joints against their limits", "",
-                      "Largest normalised usage over the joints and the run (1: on the limit; the test suite holds "
-                      "every joint to its limits to 1e-9):", "",
-                      markdown_table(pd.DataFrame(peaks), ["solver", "position_usage_max", "velocity_usage_max",
-                                                           "acceleration_usage_max"]), "",
-                      "![limits](figures/limits_usage.png)", ""]
+            lines += [
+                "### The limited joints against their limits",
+                "",
+                "Largest normalised usage over the joints and the run (1: on the limit; the test suite holds "
+                "every joint to its limits to 1e-9):",
+                "",
+                markdown_table(
+                    pd.DataFrame(peaks),
+                    ["solver", "position_usage_max", "velocity_usage_max", "acceleration_usage_max"],
+                ),
+                "",
+                "![limits](figures/limits_usage.png)",
+                "",
+            ]
     if table is not None and replays is not None and "active_bounds" in replays.columns:
-        applicable = table[table.get("status", pd.Series(index=table.index, dtype=object)).fillna("") != "not-applicable"] \
-            if "status" in table.columns else table
+        applicable = (
+            table[table.get("status", pd.Series(index=table.index, dtype=object)).fillna("") != "not-applicable"]
+            if "status" in table.columns
+            else table
+        )
         fig, ax = plt.subplots(figsize=(9, 3.5))
         shares = []
         for label, rows in replays.groupby("solver"):
@@ -131,25 +164,59 @@ def limits_section(meta: dict[str, Any], summary: pd.DataFrame | None, steps: pd
             if (rows["status"] != "solved").all():
                 continue
             ax.plot(rows["t"], rows["active_bounds"], lw=1, label=label)
-            shares.append({"solver": label, "steps_with_active_bounds": float((rows["active_bounds"] > 0).mean()),
-                           "active_bounds_max": float(rows["active_bounds"].max())})
+            shares.append(
+                {
+                    "solver": label,
+                    "steps_with_active_bounds": float((rows["active_bounds"] > 0).mean()),
+                    "active_bounds_max": float(rows["active_bounds"].max()),
+                }
+            )
         ax.set_xlabel("t (s)")
         ax.set_ylabel("active bounds")
         ax.legend(fontsize=7, ncol=2)
         ax.set_title(f"{meta['problem']}, open loop: active-set timeline")
         _save(fig, figures_dir / "active_set_timeline.png")
-        lines += ["### Active set (open loop)", "",
-                  markdown_table(pd.DataFrame(shares), ["solver", "steps_with_active_bounds", "active_bounds_max"]),
-                  "", "![active set](figures/active_set_timeline.png)", "",
-                  "### Violations (open loop)", "",
-                  "Largest violation over the steps of each constraint family and the task residual "
-                  "`||A_eq x - b_eq||` (m/s^2).", "",
-                  markdown_table(applicable, ["solver", "bound_violation_max", "equality_violation_max",
-                                              "task_residual_median", "task_residual_max", "primal_error_rel_max"]),
-                  ""]
+        lines += [
+            "### Active set (open loop)",
+            "",
+            markdown_table(pd.DataFrame(shares), ["solver", "steps_with_active_bounds", "active_bounds_max"]),
+            "",
+            "![active set](figures/active_set_timeline.png)",
+            "",
+            "### Violations (open loop)",
+            "",
+            "Largest violation over the steps of each constraint family and the task residual "
+            "`||A_eq x - b_eq||` (m/s^2).",
+            "",
+            markdown_table(
+                applicable,
+                [
+                    "solver",
+                    "bound_violation_max",
+                    "equality_violation_max",
+                    "task_residual_median",
+                    "task_residual_max",
+                    "primal_error_rel_max",
+                ],
+            ),
+            "",
+        ]
         warm = table[table["warm_start"].isin(["warm", "cold"])]
         if len(warm):
-            lines += ["### Warm against cold (solvers that use a warm start)", "",
-                      markdown_table(warm, ["solver", "warm_start", "iterations_mean", "solve_time_median_us",
-                                            "solve_time_p95_us", "primal_error_rel_max"]), ""]
+            lines += [
+                "### Warm against cold (solvers that use a warm start)",
+                "",
+                markdown_table(
+                    warm,
+                    [
+                        "solver",
+                        "warm_start",
+                        "iterations_mean",
+                        "solve_time_median_us",
+                        "solve_time_p95_us",
+                        "primal_error_rel_max",
+                    ],
+                ),
+                "",
+            ]
     return "\n".join(lines)

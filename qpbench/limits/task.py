@@ -79,14 +79,25 @@ class LimitSet:
         st = qp.structure
         s, m = st.arms, st.task_dim
         d = (self._inverse @ qp.b.reshape(s, m)).ravel()
-        structure = LimitedStructure(st.consensus, st.groups, st.joints_per_arm, st.task_dim, st.stacked,
-                                     task=self.task, weight=self.weight, task_A=qp.A, task_b=qp.b, task_rhs=d,
-                                     fallbacks=fallbacks, cost=qp.q)
+        structure = LimitedStructure(
+            st.consensus,
+            st.groups,
+            st.joints_per_arm,
+            st.task_dim,
+            st.stacked,
+            task=self.task,
+            weight=self.weight,
+            task_A=qp.A,
+            task_b=qp.b,
+            task_rhs=d,
+            fallbacks=fallbacks,
+            cost=qp.q,
+        )
         if self.task == "hard":
             return replace(qp, lb=lb, ub=ub, structure=structure)
         w = self.weight
         blocks = [w * (J.T @ J) for J in st.jacobians]
-        jtd = np.concatenate([J.T @ d[m * i: m * (i + 1)] for i, J in enumerate(st.jacobians)])
+        jtd = np.concatenate([J.T @ d[m * i : m * (i + 1)] for i, J in enumerate(st.jacobians)])
         if sp.issparse(qp.P):
             P = (sp.eye(qp.n, format="csc") + sp.block_diag(blocks, format="csc")).tocsc()
         else:

@@ -41,18 +41,33 @@ def describe_violation(qp: QPSnapshot, x: np.ndarray, tolerance: float) -> str |
 
     joints = _joint_names(qp)
     if qp.ub is not None:
-        consider(x - qp.ub, qp.ub, lambda j: f"step {qp.step}: x[{j}] = {x[j]:.6g} is above its upper bound "
-                 f"ub[{j}] = {qp.ub[j]:.6g}{joints(j)}")
+        consider(
+            x - qp.ub,
+            qp.ub,
+            lambda j: (
+                f"step {qp.step}: x[{j}] = {x[j]:.6g} is above its upper bound ub[{j}] = {qp.ub[j]:.6g}{joints(j)}"
+            ),
+        )
     if qp.lb is not None:
-        consider(qp.lb - x, qp.lb, lambda j: f"step {qp.step}: x[{j}] = {x[j]:.6g} is below its lower bound "
-                 f"lb[{j}] = {qp.lb[j]:.6g}{joints(j)}")
+        consider(
+            qp.lb - x,
+            qp.lb,
+            lambda j: (
+                f"step {qp.step}: x[{j}] = {x[j]:.6g} is below its lower bound lb[{j}] = {qp.lb[j]:.6g}{joints(j)}"
+            ),
+        )
     if qp.G is not None:
         Gx = qp.G @ x
-        consider(Gx - qp.h, qp.h, lambda r: f"step {qp.step}: inequality row {r}: G x = {Gx[r]:.6g} > h = {qp.h[r]:.6g}")
+        consider(
+            Gx - qp.h, qp.h, lambda r: f"step {qp.step}: inequality row {r}: G x = {Gx[r]:.6g} > h = {qp.h[r]:.6g}"
+        )
     if qp.A is not None:
         Ax = qp.A @ x
-        consider(np.abs(Ax - qp.b), qp.b, lambda r: f"step {qp.step}: equality row {r}: A x = {Ax[r]:.6g} != b = "
-                 f"{qp.b[r]:.6g}")
+        consider(
+            np.abs(Ax - qp.b),
+            qp.b,
+            lambda r: f"step {qp.step}: equality row {r}: A x = {Ax[r]:.6g} != b = {qp.b[r]:.6g}",
+        )
     return message
 
 
@@ -96,5 +111,7 @@ def active_bounds(qp: QPSnapshot, x: np.ndarray) -> int:
     for bound in (qp.lb, qp.ub):
         if bound is not None:
             finite = np.isfinite(bound)
-            count += int(np.count_nonzero(np.abs(x[finite] - bound[finite]) <= 1e-9 * np.maximum(1.0, np.abs(bound[finite]))))
+            count += int(
+                np.count_nonzero(np.abs(x[finite] - bound[finite]) <= 1e-9 * np.maximum(1.0, np.abs(bound[finite])))
+            )
     return count

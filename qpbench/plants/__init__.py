@@ -17,8 +17,17 @@ from .base import Plant
 from .kinematic import KinematicPlant
 from .settings import MUJOCO_INTEGRATORS, PLANT_CHANNELS, PLANTS, MujocoSettings
 
-__all__ = ["Plant", "KinematicPlant", "MujocoSettings", "PLANTS", "PLANT_CHANNELS", "MUJOCO_INTEGRATORS",
-           "make_plant", "plant_settings", "channel_applies"]
+__all__ = [
+    "Plant",
+    "KinematicPlant",
+    "MujocoSettings",
+    "PLANTS",
+    "PLANT_CHANNELS",
+    "MUJOCO_INTEGRATORS",
+    "make_plant",
+    "plant_settings",
+    "channel_applies",
+]
 
 
 def plant_settings(resolved: dict[str, Any]) -> tuple[str, MujocoSettings]:

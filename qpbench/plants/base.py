@@ -28,7 +28,7 @@ class Plant(ABC):
     def __init__(self, period: float) -> None:
         self.period = float(period)
 
-    def reset(self, q: np.ndarray, qd: np.ndarray) -> None:
+    def reset(self, q: np.ndarray, qd: np.ndarray) -> None:  # noqa: B027 (optional: most plants keep no state)
         """Put the arms at ``(q, qd)`` (rad, rad/s) before step 0."""
 
     @abstractmethod

@@ -65,8 +65,7 @@ def _inertial(inertia: pin.Inertia, scale: float, where: str) -> str:
             "moving link's inertial parameters (DH rows' mass, com and inertia; a URDF's <inertial>)"
         )
     full = [rotational[0, 0], rotational[1, 1], rotational[2, 2], rotational[0, 1], rotational[0, 2], rotational[1, 2]]
-    return (f'<inertial pos="{_numbers(inertia.lever)}" mass="{mass!r}" '
-            f'fullinertia="{_numbers(full)}"/>')
+    return f'<inertial pos="{_numbers(inertia.lever)}" mass="{mass!r}" fullinertia="{_numbers(full)}"/>'
 
 
 def team_mjcf(arms: Sequence[Arm], period: float, settings: MujocoSettings) -> str:
@@ -95,8 +94,10 @@ def team_mjcf(arms: Sequence[Arm], period: float, settings: MujocoSettings) -> s
                 f"{pad}  {_inertial(model.inertias[j], settings.mass_scale, where)}",
             ]
             if ee.parentJoint == j:
-                lines.append(f'{pad}  <site name="arm{arm.index}_ee" pos="{_numbers(ee.placement.translation)}" '
-                             f'quat="{_numbers(_quaternion(ee.placement.rotation))}"/>')
+                lines.append(
+                    f'{pad}  <site name="arm{arm.index}_ee" pos="{_numbers(ee.placement.translation)}" '
+                    f'quat="{_numbers(_quaternion(ee.placement.rotation))}"/>'
+                )
                 if settings.payload > 0:
                     inertia = 0.4 * settings.payload * PAYLOAD_RADIUS**2
                     lines += [
@@ -120,21 +121,23 @@ def team_mjcf(arms: Sequence[Arm], period: float, settings: MujocoSettings) -> s
     # so put them back in joint order
     motors.sort(key=lambda line: _motor_key(line))
     timestep = period / settings.substeps
-    return "\n".join([
-        '<mujoco model="qpbench-team">',
-        '  <compiler angle="radian" autolimits="true" inertiafromgeom="false"/>',
-        f'  <option timestep="{timestep!r}" integrator="{settings.integrator}" gravity="0 0 -9.81">',
-        '    <flag contact="disable"/>',
-        "  </option>",
-        "  <worldbody>",
-        *bodies,
-        "  </worldbody>",
-        "  <actuator>",
-        *motors,
-        "  </actuator>",
-        "</mujoco>",
-        "",
-    ])
+    return "\n".join(
+        [
+            '<mujoco model="qpbench-team">',
+            '  <compiler angle="radian" autolimits="true" inertiafromgeom="false"/>',
+            f'  <option timestep="{timestep!r}" integrator="{settings.integrator}" gravity="0 0 -9.81">',
+            '    <flag contact="disable"/>',
+            "  </option>",
+            "  <worldbody>",
+            *bodies,
+            "  </worldbody>",
+            "  <actuator>",
+            *motors,
+            "  </actuator>",
+            "</mujoco>",
+            "",
+        ]
+    )
 
 
 def _motor_key(line: str) -> tuple[int, int]:

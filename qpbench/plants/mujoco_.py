@@ -51,8 +51,14 @@ class MujocoPlant(Plant):
 
     name = "mujoco"
 
-    def __init__(self, arms: Sequence[Arm], period: float, settings: MujocoSettings, steps: int,
-                 noise: NoiseSetting | None = None) -> None:
+    def __init__(
+        self,
+        arms: Sequence[Arm],
+        period: float,
+        settings: MujocoSettings,
+        steps: int,
+        noise: NoiseSetting | None = None,
+    ) -> None:
         super().__init__(period)
         self.settings = settings
         self.controller = TeamDynamics(arms)
@@ -64,8 +70,9 @@ class MujocoPlant(Plant):
         self.data = mujoco.MjData(self.model)
         N = self.controller.N
         if self.model.nv != N or self.model.nu != N:
-            raise RobotDescriptionError(f"the MuJoCo model has {self.model.nv} dofs and {self.model.nu} motors "
-                                        f"for {N} joints")
+            raise RobotDescriptionError(
+                f"the MuJoCo model has {self.model.nv} dofs and {self.model.nu} motors for {N} joints"
+            )
         self.limit = np.concatenate([arm.robot.torque_limits() for arm in arms]) * settings.torque_scale
         if not settings.saturation:
             self.limit = np.full(N, np.inf)
@@ -111,8 +118,12 @@ class MujocoPlant(Plant):
         return float(speed.max(initial=0.0)) if not np.isnan(speed).any() else float("nan")
 
     def records(self, steps: int) -> dict[str, Any]:
-        return {"torque": self.torque[:steps], "torque_commanded": self.commanded[:steps],
-                "saturated": self.saturated[:steps], "torque_limit": self.limit.copy()}
+        return {
+            "torque": self.torque[:steps],
+            "torque_commanded": self.commanded[:steps],
+            "saturated": self.saturated[:steps],
+            "torque_limit": self.limit.copy(),
+        }
 
     def spec(self) -> dict[str, Any]:
         return {"plant": self.name, **self.settings.to_table(), "timestep": self.model.opt.timestep}

@@ -43,8 +43,17 @@ SETTINGS: list[tuple[str, dict[str, Any] | None]] = [
     ("payload 2 kg, torque limits x0.3", {"payload": 2.0, "torque_scale": 0.3}),
     ("torque limits x0.2", {"torque_scale": 0.2}),
 ]
-COLUMNS = ["setting", "solver", "status", "tracking_error_max", "tracking_error_final", "joint_drift_max",
-           "saturation_fraction", "torque_max", "solve_time_median_us"]
+COLUMNS = [
+    "setting",
+    "solver",
+    "status",
+    "tracking_error_max",
+    "tracking_error_final",
+    "joint_drift_max",
+    "saturation_fraction",
+    "torque_max",
+    "solve_time_median_us",
+]
 
 
 def variant(problem: Problem, plant: dict[str, Any] | None) -> Problem:
@@ -77,18 +86,30 @@ class Trace:
 
 def _trace(setting: str, label: str, run: Rollout, every: int) -> Trace:
     keep = np.unique(np.r_[np.arange(0, len(run.t), every), len(run.t) - 1]) if len(run.t) else np.arange(0)
-    drift = np.array([np.abs(run.q[-1, run.arm_slice(i)] - run.q_desired[run.arm_slice(i)]).max()
-                      for i in range(run.arms)]) if len(run.t) else np.zeros(0)
+    drift = (
+        np.array([np.abs(run.q[-1, run.arm_slice(i)] - run.q_desired[run.arm_slice(i)]).max() for i in range(run.arms)])
+        if len(run.t)
+        else np.zeros(0)
+    )
     snapshots = {}
     if len(run.t):
         for k in (0, len(run.t) // 2, len(run.t) - 1):
             snapshots[float(run.t[k])] = run.q[k].copy()
-    return Trace(setting, label, run.t[keep], run.translated[keep], run.desired[keep],
-                 run.tracking_error[keep].max(axis=1), drift, snapshots)
+    return Trace(
+        setting,
+        label,
+        run.t[keep],
+        run.translated[keep],
+        run.desired[keep],
+        run.tracking_error[keep].max(axis=1),
+        drift,
+        snapshots,
+    )
 
 
-def run_study(problem: Problem, entries: list[SolverEntry], settings=SETTINGS, every: int = 20,
-              progress=None) -> tuple[pd.DataFrame, list[Trace]]:
+def run_study(
+    problem: Problem, entries: list[SolverEntry], settings=SETTINGS, every: int = 20, progress=None
+) -> tuple[pd.DataFrame, list[Trace]]:
     """Every (setting, solver) rollout; the summary table and the decimated traces."""
     rows, traces = [], []
     for label, plant in settings:
@@ -113,7 +134,7 @@ def link_points(problem: Problem, q: np.ndarray) -> list[np.ndarray]:
     lines, start = [], 0
     for arm in problem.build_arms():
         model, data = arm.model, arm.model.createData()
-        qi = q[start:start + model.nq]
+        qi = q[start : start + model.nq]
         start += model.nq
         pin.forwardKinematics(model, data, qi)
         pin.updateFramePlacements(model, data)
@@ -150,7 +171,7 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal", adjustable="datalim")
-    for ax in axes.ravel()[len(settings):]:
+    for ax in axes.ravel()[len(settings) :]:
         ax.axis("off")
     fig.suptitle(f"{problem.name}: X-Y paths A_i = f_i - h_i of every arm ({focus}) against r_d (dashed)")
     fig.tight_layout()
@@ -167,7 +188,7 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
         ax.set_title(setting, fontsize=9)
         ax.set_xlabel("t (s)")
         ax.set_ylabel("max_i tracking error (m)")
-    for ax in axes.ravel()[len(settings):]:
+    for ax in axes.ravel()[len(settings) :]:
         ax.axis("off")
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(f"{problem.name}: tracking error ||A_i - r_d||, worst arm")
@@ -179,8 +200,10 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
     fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(settings)), 3.6))
     width = 0.8 / max(1, len(solvers))
     for k, solver in enumerate(solvers):
-        values = [by[(s, solver)].drift.max() if (s, solver) in by and by[(s, solver)].drift.size else np.nan
-                  for s in settings]
+        values = [
+            by[(s, solver)].drift.max() if (s, solver) in by and by[(s, solver)].drift.size else np.nan
+            for s in settings
+        ]
         ax.bar(np.arange(len(settings)) + k * width, np.maximum(values, 1e-12), width, label=solver)
     ax.set_yscale("log")
     ax.set_xticks(np.arange(len(settings)) + 0.4 - width / 2, settings, rotation=20, ha="right", fontsize=8)
@@ -233,26 +256,41 @@ def _pivot(table: pd.DataFrame) -> list[str]:
     settings = list(dict.fromkeys(table["setting"]))
     lines = ["| solver | " + " | ".join(settings) + " |", "|" + "---|" * (len(settings) + 1)]
     for solver, group in table.groupby("solver", sort=False):
-        cells = {r.setting: f"{r.tracking_error_max:.3g} / {r.joint_drift_max:.3g}" + ("" if r.status == "solved" else f" ({r.status})")
-                 for r in group.itertuples()}
+        cells = {
+            r.setting: f"{r.tracking_error_max:.3g} / {r.joint_drift_max:.3g}"
+            + ("" if r.status == "solved" else f" ({r.status})")
+            for r in group.itertuples()
+        }
         lines.append(f"| {solver} | " + " | ".join(cells.get(s, "–") for s in settings) + " |")
     return lines
 
 
-FIGURES = [("X-Y paths", "figures/xy_paths.png"), ("Tracking error", "figures/tracking_error.png"),
-           ("Joint drift", "figures/joint_drift.png"),
-           ("The team at the start, middle and end", "figures/snapshots_3d.png")]
+FIGURES = [
+    ("X-Y paths", "figures/xy_paths.png"),
+    ("Tracking error", "figures/tracking_error.png"),
+    ("Joint drift", "figures/joint_drift.png"),
+    ("The team at the start, middle and end", "figures/snapshots_3d.png"),
+]
 
 
-def write_study(out: Path, problem: Problem, table: pd.DataFrame, traces: list[Trace], solvers: dict, threads: int,
-                command: str, settings=SETTINGS) -> Path:
+def write_study(
+    out: Path,
+    problem: Problem,
+    table: pd.DataFrame,
+    traces: list[Trace],
+    solvers: dict,
+    threads: int,
+    command: str,
+    settings=SETTINGS,
+) -> Path:
     """``study.csv``, ``run.json``, the figures and ``report.md``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_with(out / "study.csv", lambda tmp: table.to_csv(tmp, index=False, float_format="%.6g"))
     meta = run_metadata(problem, solvers, threads, modes=("plant-study",))
-    meta["settings"] = [{"setting": label, "mujoco": plant} for label, plant in settings
-                        if label in set(table["setting"])]
+    meta["settings"] = [
+        {"setting": label, "mujoco": plant} for label, plant in settings if label in set(table["setting"])
+    ]
     meta["command"] = command
     write_text(out / "run.json", json.dumps(meta, indent=2, default=str) + "\n")
     focus = next((s for s in ("ntznn", "exact") if s in set(table["solver"])), table["solver"].iloc[0])
@@ -287,11 +325,17 @@ def render_study(out: Path) -> Path:
         "Each setting changes only the plant; the controller (the QP and its computed torque) is the same.",
         "",
     ]
-    lines += [f"- **{s['setting']}**: " + ("the accelerations integrated exactly (semi-implicit Euler)"
-                                          if s["mujoco"] is None else
-                                          ("MuJoCo, " + (", ".join(f"`{k} = {v}`" for k, v in s["mujoco"].items())
-                                                         or "the controller's own model")))
-              for s in meta["settings"]]
+    lines += [
+        f"- **{s['setting']}**: "
+        + (
+            "the accelerations integrated exactly (semi-implicit Euler)"
+            if s["mujoco"] is None
+            else (
+                "MuJoCo, " + (", ".join(f"`{k} = {v}`" for k, v in s["mujoco"].items()) or "the controller's own model")
+            )
+        )
+        for s in meta["settings"]
+    ]
     lines += [
         "",
         "## Tracking and drift per setting and solver",
@@ -305,10 +349,13 @@ def render_study(out: Path) -> Path:
     ]
     stopped = table[table["status"] != "solved"]
     if len(stopped):
-        lines += ["Runs that stopped early (the metrics of a stopped run cover the steps it ran; its drift is not "
-                  "measured):", ""]
-        lines += [f"- {r.setting} / {r.solver}: {r.status} at step {r.failed_step}: {r.reason}"
-                  for r in stopped.itertuples()]
+        lines += [
+            "Runs that stopped early (the metrics of a stopped run cover the steps it ran; its drift is not measured):",
+            "",
+        ]
+        lines += [
+            f"- {r.setting} / {r.solver}: {r.status} at step {r.failed_step}: {r.reason}" for r in stopped.itertuples()
+        ]
         lines.append("")
     lines += [
         "## Which solvers keep tracking",
@@ -350,11 +397,13 @@ def main(argv: list[str] | None = None) -> int:
     entries = resolve_solvers(args.solvers, problem.name)
     chosen = SETTINGS if args.settings == "all" else [SETTINGS[int(i)] for i in args.settings.split(",")]
     with threadpool_limits(limits=args.threads):
-        table, traces = run_study(problem, entries, chosen,
-                                  progress=lambda s, e: print(f"  {s} / {e}", file=sys.stderr, flush=True))
+        table, traces = run_study(
+            problem, entries, chosen, progress=lambda s, e: print(f"  {s} / {e}", file=sys.stderr, flush=True)
+        )
     out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-plants"
-    solvers = {e.label: {"backend": e.backend, "settings": e.create().settings, "threads": args.threads}
-               for e in entries}
+    solvers = {
+        e.label: {"backend": e.backend, "settings": e.create().settings, "threads": args.threads} for e in entries
+    }
     command = "python -m qpbench.plants.study " + " ".join(argv if argv is not None else sys.argv[1:])
     path = write_study(out, problem, table, traces, solvers, args.threads, command, chosen)
     print(table[COLUMNS].to_string(index=False, float_format=lambda v: f"{v:.3g}"))

@@ -49,13 +49,13 @@ class Tolerances:
     transient_steps: int = 300
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def recorded_sequence(problem: str, steps: int = 400) -> ReferenceSequence:
     """The first ``steps + 1`` QPs of a built-in problem in closed loop with the exact backend."""
     return reference_sequence(load_problem(problem), steps)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def bounded_sequence(problem: str) -> ReferenceSequence:
     """The window :data:`BOUNDED_SEQUENCES` names of a limited built-in problem (closed loop with
     ``exact-structured``), with its reference (:mod:`qpbench.limits.reference`)."""
@@ -69,8 +69,7 @@ def bounded_sequence(problem: str) -> ReferenceSequence:
     rollout(resolved, create_backend("exact-structured"), steps=start + count - 1, on_qp=qps.append, noise=None)
     qps = qps[start:]
     reference = inequality_reference(qps)
-    return ReferenceSequence(resolved.name, resolved.hash, resolved.period, qps, reference.x, reference.y_eq,
-                             reference)
+    return ReferenceSequence(resolved.name, resolved.hash, resolved.period, qps, reference.x, reference.y_eq, reference)
 
 
 def check_respects_bounds(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances) -> None:
@@ -93,7 +92,8 @@ def check_respects_bounds(factory: BackendFactory, sequence: ReferenceSequence, 
         err = float(np.max(np.abs(sol.x - sequence.x[k])))
         assert err <= tol.primal * _scale(sequence.x[k]), (
             f"{where} step {qp.step}: primal error {err:.3g} against the reference > {tol.primal:g} x "
-            f"{_scale(sequence.x[k]):.3g}")
+            f"{_scale(sequence.x[k]):.3g}"
+        )
 
 
 def _scale(v: np.ndarray) -> float:
@@ -128,8 +128,10 @@ class SequenceCheck:
         if self.passed:
             return f"passed ({self.checked} steps)"
         worst = max(self.failures, key=lambda f: f.error)
-        return (f"{len(self.failures)} of {self.checked} steps fail, worst at step {worst.step} "
-                f"(error {worst.error:.3g}): {worst.message}")
+        return (
+            f"{len(self.failures)} of {self.checked} steps fail, worst at step {worst.step} "
+            f"(error {worst.error:.3g}): {worst.message}"
+        )
 
 
 def _step_failure(sol, qp: QPSnapshot, x_ref, y_ref, tol: float, dual_factor: float, where: str) -> StepFailure | None:
@@ -157,7 +159,9 @@ def _step_failure(sol, qp: QPSnapshot, x_ref, y_ref, tol: float, dual_factor: fl
     return StepFailure(qp.step, worst, f"{where}: " + "; ".join(misses)) if misses else None
 
 
-def cold_solves(factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances, every: int = 25) -> SequenceCheck:
+def cold_solves(
+    factory: BackendFactory, sequence: ReferenceSequence, tol: Tolerances, every: int = 25
+) -> SequenceCheck:
     """A fresh backend per QP (set up on it, then solved), every ``every``-th step, against the
     exact solution. Raises :class:`NotApplicable` for a dynamic backend."""
     probe = factory()
@@ -168,8 +172,15 @@ def cold_solves(factory: BackendFactory, sequence: ReferenceSequence, tol: Toler
     for k in steps:
         qp = sequence.qps[k]
         backend, sol = _single(factory, qp, sequence.period)
-        failure = _step_failure(sol, qp, sequence.x[k], sequence.y[k], tol.primal, tol.dual_factor,
-                                f"{backend.name} on {sequence.problem} step {qp.step} (cold)")
+        failure = _step_failure(
+            sol,
+            qp,
+            sequence.x[k],
+            sequence.y[k],
+            tol.primal,
+            tol.dual_factor,
+            f"{backend.name} on {sequence.problem} step {qp.step} (cold)",
+        )
         if failure is not None:
             failures.append(failure)
     return SequenceCheck(probe.name, sequence.problem, len(steps), tuple(failures))
@@ -280,4 +291,3 @@ def run_or_skip(check, *args) -> None:
         check(*args)
     except NotApplicable as exc:
         pytest.skip(f"does not apply: {exc}")
-

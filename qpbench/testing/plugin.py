@@ -23,14 +23,29 @@ SUITE = Path(__file__).with_name("test_qpbench_conformance.py")
 
 def pytest_addoption(parser) -> None:
     group = parser.getgroup("qpbench", "qpbench conformance checks")
-    group.addoption("--qpbench-backend", action="append", default=[], metavar="NAME",
-                    help="check this registered backend (repeatable)")
-    group.addoption("--qpbench-config", default=None, metavar="FILE",
-                    help="check every solver of this configuration file, with its settings")
-    group.addoption("--qpbench-tolerance", type=float, default=1e-6, metavar="TOL",
-                    help="relative agreement with the exact solution required of static backends")
-    group.addoption("--qpbench-steps", type=int, default=400, metavar="K",
-                    help="steps of each recorded built-in sequence")
+    group.addoption(
+        "--qpbench-backend",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="check this registered backend (repeatable)",
+    )
+    group.addoption(
+        "--qpbench-config",
+        default=None,
+        metavar="FILE",
+        help="check every solver of this configuration file, with its settings",
+    )
+    group.addoption(
+        "--qpbench-tolerance",
+        type=float,
+        default=1e-6,
+        metavar="TOL",
+        help="relative agreement with the exact solution required of static backends",
+    )
+    group.addoption(
+        "--qpbench-steps", type=int, default=400, metavar="K", help="steps of each recorded built-in sequence"
+    )
 
 
 def _entries(config):

@@ -45,8 +45,10 @@ class QpbenchSequence(TestSet):
 
     @property
     def description(self) -> str:
-        return (f"The QPs of a closed-loop run of qpbench's {self.manifest['problem']['name']} "
-                f"(problem hash {self.manifest['problem_hash'][:12]}), one per control step.")
+        return (
+            f"The QPs of a closed-loop run of qpbench's {self.manifest['problem']['name']} "
+            f"(problem hash {self.manifest['problem_hash'][:12]}), one per control step."
+        )
 
     @property
     def sparse_only(self) -> bool:

@@ -6,12 +6,12 @@ from qpbench.testing.conformance import (
     BOUNDED_SEQUENCES,
     BUILTIN_SEQUENCES,
     bounded_sequence,
-    check_respects_bounds,
     check_along_sequence,
     check_cold_solves,
     check_does_not_modify_input,
     check_reports_infeasible,
     check_reports_malformed,
+    check_respects_bounds,
     recorded_sequence,
     run_or_skip,
 )
@@ -26,7 +26,9 @@ def test_cold_solves_agree_with_exact(qpbench_entry, qpbench_tolerances, qpbench
 
 @pytest.mark.parametrize("problem", BUILTIN_SEQUENCES)
 def test_agrees_along_the_sequence(qpbench_entry, qpbench_tolerances, qpbench_steps, problem):
-    run_or_skip(check_along_sequence, qpbench_entry.create, recorded_sequence(problem, qpbench_steps), qpbench_tolerances)
+    run_or_skip(
+        check_along_sequence, qpbench_entry.create, recorded_sequence(problem, qpbench_steps), qpbench_tolerances
+    )
 
 
 def test_reports_infeasible(qpbench_entry):

@@ -20,8 +20,9 @@ def snapshot():
     return recorded_sequence("pentagram", 200).qps[150]
 
 
-@pytest.mark.parametrize("name", ["exact", "exact-lu", "exact-structured", "exact-sparse", "osqp", "clarabel",
-                                  "proxsuite", "ntznn"])
+@pytest.mark.parametrize(
+    "name", ["exact", "exact-lu", "exact-structured", "exact-sparse", "osqp", "clarabel", "proxsuite", "ntznn"]
+)
 def test_per_step_solve(benchmark, snapshot, name):
     backend = create_backend(name)
     backend.setup(Dimensions.of(snapshot, 0.001), snapshot)
