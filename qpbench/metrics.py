@@ -29,7 +29,13 @@ from typing import Any
 
 import numpy as np
 
+from .accuracy import METRICS
 from .simulate import Rollout
+
+#: The accuracy metrics (:data:`qpbench.accuracy.METRICS`) an open-loop summary gives medians
+#: and maxima of: all but the absolute primal error and objective gap (their relative forms
+#: are summarised) and the active-bound count (reported by the limits section).
+SUMMARISED_METRICS = tuple(m for m in METRICS if m not in ("primal_error", "objective_gap", "active_bounds"))
 
 
 def arm_norms(rollout: Rollout, joints: np.ndarray) -> np.ndarray:
@@ -184,18 +190,7 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
         row["success_rate"] = math.nan
         row["status"] = "not-applicable"
         row["failed_steps"], row["failure_reason"] = 0, ""
-    for name in (
-        "primal_error_rel",
-        "primal_residual",
-        "dual_residual",
-        "duality_gap",
-        "objective_gap_rel",
-        "kkt_residual",
-        "bound_violation",
-        "inequality_violation",
-        "equality_violation",
-        "task_residual",
-    ):
+    for name in SUMMARISED_METRICS:
         values = r.metrics[name][solved]
         values = values[np.isfinite(values)]
         row[f"{name}_median"] = float(np.median(values)) if values.size else math.nan
