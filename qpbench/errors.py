@@ -57,3 +57,7 @@ class BackendSettingError(QPBenchError, TypeError):
 class RecordFileError(QPBenchError, ValueError):
     """A file qpbench wrote earlier (a run directory's tables, an export's QP files) is missing,
     truncated or not what it should be: the message names the file and what to do."""
+
+
+class BackendCreationError(QPBenchError):
+    """A backend's constructor failed (a plugin's own error): named, not a traceback."""

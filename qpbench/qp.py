@@ -307,21 +307,43 @@ class QPSnapshot:
         arrays = self.arrays()
         for array in arrays:
             array.flags.writeable = False
-        self._frozen = (self._identity(), arrays)
+        skip = self._shared_ids()
+        self._frozen = (self._identity(), arrays, [array for array in arrays if id(array) not in skip])
         return self
 
     @property
     def frozen(self) -> bool:
         return getattr(self, "_frozen", None) is not None
 
-    def digest(self) -> int:
+    def digest(self, shared: bool = True) -> int:
         """CRC-32 of the bytes of every array of :meth:`arrays`, with their sizes: it changes
         when any value, size or array of the snapshot does (content check of a whole sequence,
-        :meth:`qpbench.replay.ReferenceSequence.verify`)."""
+        :meth:`qpbench.replay.ReferenceSequence.verify`). ``shared = False`` leaves out the
+        arrays a builder shares between its snapshots (``P``, ``L + V``, the arm groups), which
+        :meth:`qpbench.scheme.SchemeBuilder.shared_digest` checks once per rollout (the
+        closed loop's per-step check: the list of the others is kept from :meth:`freeze`)."""
+        if shared:
+            arrays = self.arrays()
+        else:
+            frozen = getattr(self, "_frozen", None)
+            if frozen is not None and len(frozen) > 2:
+                arrays = frozen[2]
+            else:
+                skip = self._shared_ids()
+                arrays = [array for array in self.arrays() if id(array) not in skip]
         crc = 0
-        for array in self.arrays():
-            crc = zlib.crc32(np.ascontiguousarray(array), zlib.crc32(array.size.to_bytes(8, "little"), crc))
+        for array in arrays:
+            crc = zlib.crc32(array if array.flags.c_contiguous else np.ascontiguousarray(array), crc)
         return crc
+
+    def _shared_ids(self) -> set[int]:
+        ids = {id(self.P)}
+        if sp.issparse(self.P):
+            ids |= {id(self.P.data), id(self.P.indices), id(self.P.indptr)}
+        if self.structure is not None:
+            ids.add(id(self.structure.consensus))
+            ids |= {id(members) for members, _ in self.structure.groups.values()}
+        return ids
 
     def tampered(self) -> str | None:
         """None when the snapshot is as :meth:`freeze` left it (or was never frozen); otherwise
@@ -330,7 +352,7 @@ class QPSnapshot:
         frozen = getattr(self, "_frozen", None)
         if frozen is None:
             return None
-        identity, arrays = frozen
+        identity, arrays = frozen[0], frozen[1]
         if self._identity() != identity:
             return "a field of the QP snapshot was replaced"
         for array in arrays:

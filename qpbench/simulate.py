@@ -223,7 +223,14 @@ def rollout(
                 break
             if on_qp is not None:
                 on_qp(qp)
+            before = qp.digest(shared=False)  # (outside the timed solve)
             solution = guarded_solve(backend, qp, watchdog)
+            if solution.ok and qp.digest(shared=False) != before:
+                solution.status = FAILED
+                solution.reason = (
+                    "the backend changed the QP it was given in place, around numpy's read-only "
+                    "flags (q, A, b or the state): its answer is to another QP"
+                )
             r_solve[k] = solution.solve_time_ns
             if solution.iterations is not None:
                 r_iterations[k] = solution.iterations

@@ -625,3 +625,60 @@ def test_ctrl_c_keeps_finished_rollouts_and_the_run_resumes(tmp_path):
     summary = pd.read_csv(out / "summary.csv").set_index("solver")
     assert summary.loc["exact", "status"] == "solved" and summary.loc["hostile-sleep", "status"] == "failed"
     assert not list(tmp_path.glob(".out.partial-*"))
+
+
+class NativeWriteQ(Backend):
+    """Scales q and b through ctypes, around the read-only flags, then solves the changed QP
+    (its tracking looked better than exact's when the closed loop did not check per step)."""
+
+    name = "native-write-q"
+
+    def solve(self, qp, prepared=None):
+        import ctypes
+
+        for array in (qp.q, qp.b):
+            scaled = np.ascontiguousarray(array) * 1.5
+            ctypes.memmove(array.ctypes.data, scaled.ctypes.data, scaled.nbytes)
+        return create_backend("exact").solve(qp)
+
+
+def test_closed_loop_finds_a_native_write_into_the_step_qp(problem):
+    run = rollout(problem, NativeWriteQ())
+    assert run.status == FAILED and run.failed_step == 0
+    assert "changed the QP it was given in place" in run.reason
+
+
+def test_a_plugin_constructor_that_raises_is_a_clear_error(tmp_path, capsys):
+    import qpbench.backends as backends
+
+    class Refuses(Backend):
+        name = "refuses"
+
+        def __init__(self, **settings):
+            raise RuntimeError("constructor refuses")
+
+        def solve(self, qp, prepared=None):
+            return None
+
+    real = backends.backend_class
+    try:
+        backends.backend_class = lambda name: Refuses if name == "refuses" else real(name)
+        code = main(
+            [
+                "run",
+                "three-axis-circle",
+                *SHORT,
+                "--solvers",
+                "exact,refuses",
+                "--mode",
+                "closed-loop",
+                "--out",
+                str(tmp_path / "out"),
+                "--quiet",
+            ]
+        )
+    finally:
+        backends.backend_class = real
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "backend 'refuses'" in err and "constructor raised RuntimeError: constructor refuses" in err

@@ -10,7 +10,7 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 from typing import Any
 
-from ..errors import UnknownBackendError
+from ..errors import BackendCreationError, QPBenchError, UnknownBackendError
 from .base import (
     DIVERGED,
     FAILED,
@@ -65,9 +65,17 @@ def backend_class(name: str) -> type[Backend]:
 
 
 def create_backend(name: str, **settings: Any) -> Backend:
-    """Create the backend registered under ``name`` with the given settings."""
+    """Create the backend registered under ``name`` with the given settings. A constructor that
+    raises anything but a qpbench error (a plugin's own bug) is reported as a
+    :class:`BackendCreationError` naming the backend, not a traceback."""
     family, _, member = name.partition(":")
     cls = backend_class(family if member else name)
-    if member:
-        return cls(member, **settings)
-    return cls(**settings)
+    try:
+        return cls(member, **settings) if member else cls(**settings)
+    except QPBenchError:
+        raise
+    except Exception as exc:
+        raise BackendCreationError(
+            f"backend {name!r} ({cls.__module__}:{cls.__qualname__}) could not be created with the settings "
+            f"{settings}: its constructor raised {type(exc).__name__}: {exc}"
+        ) from exc
