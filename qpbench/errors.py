@@ -59,5 +59,6 @@ class RecordFileError(QPBenchError, ValueError):
     truncated or not what it should be: the message names the file and what to do."""
 
 
-class BackendCreationError(QPBenchError):
-    """A backend's constructor failed (a plugin's own error): named, not a traceback."""
+class BackendCreationError(QPBenchError, ValueError):
+    """A backend's constructor failed (a bad setting, or a plugin's own error): named, not a
+    traceback. A ``ValueError`` too, as the built-in backends' own checks of a setting are."""
