@@ -119,7 +119,11 @@ def cmd_run(args) -> int:
         problem, len(entries), args.record_every, args.mode != "open-loop", args.mode != "closed-loop", args.steps
     )  # refuses, with the way out, a run that would not fit in memory
     out = Path(args.out) if args.out else Path("reports") / problem.name
-    output = OutputDirectory(out, "run", problem.hash, force=args.force)  # checked before any work
+    output = OutputDirectory(
+        out, "run", problem.hash, force=args.force, problem_name=problem.name
+    )  # checked before any work
+    if output.replaces:
+        print(f"qpbench: note: {output.replaces}", file=sys.stderr)
     cache = _cache_dir(args) if args.mode in ("open-loop", "both") else None
     # What determines the finished results a resumed run may reuse (time budgets and isolation
     # do not change a result that finished).
@@ -261,7 +265,11 @@ def cmd_export(args) -> int:
     from .rundir import OutputDirectory
 
     problem = _load(args)
-    output = OutputDirectory(args.out, "export", problem.hash, force=args.force)  # checked before any work
+    output = OutputDirectory(
+        args.out, "export", problem.hash, force=args.force, problem_name=problem.name
+    )  # checked before any work
+    if output.replaces:
+        print(f"qpbench: note: {output.replaces}", file=sys.stderr)
     total = problem.steps if args.steps is None else min(args.steps, problem.steps)
     bar = _bar(total + 1, f"export {problem.name}", not args.quiet)
     try:
@@ -319,7 +327,11 @@ def cmd_robustness(args) -> int:
     amplitudes = _floats(args.amplitudes, "amplitudes")
     guard = _guard(args)
     out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-robustness"
-    output = OutputDirectory(out, "robustness", problem.hash, force=args.force)  # checked before any work
+    output = OutputDirectory(
+        out, "robustness", problem.hash, force=args.force, problem_name=problem.name
+    )  # checked before any work
+    if output.replaces:
+        print(f"qpbench: note: {output.replaces}", file=sys.stderr)
     total = len(models) * len(channels) * len(amplitudes) * len(entries)
     bar = tqdm(total=total, desc=f"robustness {problem.name}", unit="run", file=sys.stderr, disable=args.quiet)
     try:

@@ -7,9 +7,10 @@ or the new one, never a mix. ``run.json`` (``manifest.json`` for an export) reco
 the SHA-256 of every data file (:func:`file_digests`), so :func:`check_files` can tell a file
 that does not belong to the run.
 
-``--out`` may already hold a previous output of the same command for the same problem (same
-hash): it is replaced as a whole. Anything else that is not empty (another problem's run, files
-qpbench did not write) is refused unless ``force``.
+``--out`` may already hold a previous output of the same command for the same problem (the same
+name; another hash, from other settings or another version of qpbench, is replaced with a
+note): it is replaced as a whole. Anything else that is not empty (another problem's output,
+files qpbench did not write) is refused unless ``force``.
 
 The finished rollouts and replays of a run are checkpointed one by one (:class:`Checkpoints`,
 in ``.<out>.partial-<key>/`` beside ``--out``, the key hashing everything that determines the
@@ -55,11 +56,19 @@ class OutputDirectory:
     parent is writable (by creating the staging directory :attr:`staging`).
     """
 
-    def __init__(self, target: str | os.PathLike, kind: str, problem_hash: str, force: bool = False) -> None:
+    def __init__(
+        self,
+        target: str | os.PathLike,
+        kind: str,
+        problem_hash: str,
+        force: bool = False,
+        problem_name: str | None = None,
+    ) -> None:
         self.target = Path(target)
         self.kind = kind
         self.run_id = uuid.uuid4().hex
-        self._check(problem_hash, force)
+        self.replaces: str | None = None  # a note when an earlier output of the problem is replaced
+        self._check(problem_hash, problem_name, force)
         parent = self.target.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
@@ -70,7 +79,7 @@ class OutputDirectory:
                 f"{self.target}: cannot write the output here ({exc.strerror or exc}); choose a writable --out"
             ) from None
 
-    def _check(self, problem_hash: str, force: bool) -> None:
+    def _check(self, problem_hash: str, problem_name: str | None, force: bool) -> None:
         target = self.target
         if not target.exists():
             return
@@ -86,14 +95,19 @@ class OutputDirectory:
                 f"{target}: --out is not empty and is not the output of a qpbench {self.kind}; choose another "
                 "--out, empty it, or pass --force to replace it"
             )
-        if manifest.get("problem_hash") != problem_hash or manifest.get("kind", self.kind) != self.kind:
-            name = manifest.get("problem_name", manifest.get("problem", "?"))
-            if isinstance(name, dict):
-                name = name.get("name", "?")
+        name = manifest.get("problem_name", manifest.get("problem", "?"))
+        if isinstance(name, dict):
+            name = name.get("name", "?")
+        if manifest.get("kind", self.kind) != self.kind or name != problem_name:
             raise OutputDirectoryError(
                 f"{target}: --out holds the {manifest.get('kind', self.kind)} output of another problem "
                 f"({name}, hash {str(manifest.get('problem_hash', '?'))[:12]}); its files would be replaced: "
                 "choose another --out, or pass --force to replace it"
+            )
+        if manifest.get("problem_hash") != problem_hash:
+            self.replaces = (
+                f"{target}: replacing the earlier output of {name} (problem hash "
+                f"{str(manifest.get('problem_hash', '?'))[:12]}, now {problem_hash[:12]})"
             )
 
     def commit(self) -> Path:

@@ -399,6 +399,35 @@ def test_out_of_another_problem_is_refused_and_force_leaves_no_stale_file(tmp_pa
     assert not any(name.startswith("runtime_open_loop") for name in os.listdir(out / "figures"))
 
 
+def test_an_earlier_output_of_the_same_problem_is_replaced_with_a_note(tmp_path, capsys):
+    """Other settings of the same problem (another hash) replace its output whole, with a note:
+    the default --out reports/<problem> stays usable (the README's first command)."""
+    out = tmp_path / "out"
+    assert main(["run", "three-axis-circle", *SHORT, "--mode", "closed-loop", "--out", str(out), "--quiet"]) == 0
+    first = json.loads((out / "run.json").read_text())["problem_hash"]
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--set",
+                "time.duration=0.03",
+                "--set",
+                "metrics.transient=0",
+                "--mode",
+                "closed-loop",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert f"replacing the earlier output of three-axis-circle (problem hash {first[:12]}" in capsys.readouterr().err
+    assert json.loads((out / "run.json").read_text())["problem_hash"] != first
+
+
 def test_a_foreign_non_empty_out_is_refused(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
