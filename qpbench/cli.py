@@ -476,7 +476,16 @@ def cmd_list(args) -> int:
         problem = load_problem(name)
         print(f"  {name:20s} {problem.resolved['description']}")
     print("backends:")
+    from .backends import backend_class
+
+    broken = 0
     for name, target in sorted(available_backends().items()):
+        try:
+            backend_class(name)
+        except QPBenchError as exc:  # a plugin whose module does not import: say so, and which
+            broken += 1
+            print(f"  {name:20s} {target}  [does not load: {exc}]")
+            continue
         print(f"  {name:20s} {target}")
         if name == "qpsolvers":
             from .backends.qpsolvers_ import installed_solvers
@@ -485,6 +494,8 @@ def cmd_list(args) -> int:
     print("solver configurations (--solvers NAME):")
     for name in shipped_configs():
         print(f"  {name}")
+    if broken:
+        print(f"qpbench: warning: {broken} backend(s) do not load (see above)", file=sys.stderr)
     return 0
 
 

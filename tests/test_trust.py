@@ -711,3 +711,26 @@ def test_a_plugin_constructor_that_raises_is_a_clear_error(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "backend 'refuses'" in err and "constructor raised RuntimeError: constructor refuses" in err
+
+
+def test_list_names_a_backend_that_does_not_load(tmp_path):
+    broken = tmp_path / "broken"
+    dist = broken / "qpbench_broken-0.1.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: qpbench-broken\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[qpbench.backends]\nbroken-one = qpbench_no_such_module:Nothing\n")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(broken), env.get("PYTHONPATH", "")])
+    result = subprocess.run(
+        [sys.executable, "-m", "qpbench.cli", "list"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    line = next(line for line in result.stdout.splitlines() if "broken-one" in line)
+    assert "does not load" in line and "qpbench-broken" in line
+    assert "1 backend(s) do not load" in result.stderr
+    assert "exact " in result.stdout  # the others are still listed
