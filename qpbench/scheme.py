@@ -152,6 +152,9 @@ class SchemeBuilder:
         jr, jm = self.gains.jdf_gains
         self._jdf_sum, self._jdf_product = jr + jm, jr * jm  # the gains of hjd
         self._members = [(n, members) for n, (members, _) in self.team.groups.items()]
+        for array in (topology.adjacency, topology.pinning):  # seen by the agents (structure.local)
+            if isinstance(array, np.ndarray):
+                array.flags.writeable = False
         self.communication: dict | None = None  # the problem's [communication] table, for the local terms
         self.limits = None  # a qpbench.limits.LimitSet: joint limits as bounds (set by the problem)
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls

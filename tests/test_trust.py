@@ -734,3 +734,13 @@ def test_list_names_a_backend_that_does_not_load(tmp_path):
     assert "does not load" in line and "qpbench-broken" in line
     assert "1 backend(s) do not load" in result.stderr
     assert "exact " in result.stdout  # the others are still listed
+
+
+def test_the_graph_the_agents_see_is_read_only(qp):
+    """The distributed backends read W and v from the snapshot (structure.local), shared by every
+    step and every backend: they are read-only like the QP's own arrays."""
+    local = qp.structure.local
+    for array in (local.adjacency, local.pinning):
+        assert not array.flags.writeable
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = 5.0
