@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from shared import COMPUTATIONS, SharedResults
 from threadpoolctl import threadpool_limits
 
 from qpbench.backends import create_backend
@@ -20,6 +21,28 @@ def _private_cache(tmp_path_factory):
     import os
 
     os.environ["QPBENCH_CACHE"] = str(tmp_path_factory.mktemp("qpbench-cache"))
+
+
+@pytest.fixture(scope="session")
+def shared_results(request, tmp_path_factory) -> SharedResults:
+    """The session's expensive deterministic results (``tests/shared.py``): under pytest-xdist in
+    the directory the workers share (the parent of each worker's basetemp), else in-process."""
+    if not hasattr(request.config, "workerinput"):
+        return SharedResults(None)
+    root = tmp_path_factory.getbasetemp().parent / "shared-results"
+    root.mkdir(exist_ok=True)
+    return SharedResults(root)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _prepare_shared_results(request, shared_results):
+    """The first xdist worker computes, before its first test, every shared result a selected
+    test uses, while the other worker runs tests; the others load them when they need them."""
+    if getattr(request.config, "workerinput", {}).get("workerid") != "gw0":
+        return
+    wanted = {name for item in request.session.items for name in item.fixturenames if name in COMPUTATIONS}
+    for name in sorted(wanted):
+        shared_results.prepare(name)
 
 
 @pytest.fixture(scope="session")

@@ -16,6 +16,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from shared import computation
 from test_limits import TIGHT
 
 from qpbench.backends import Capabilities, create_backend
@@ -26,19 +27,46 @@ from qpbench.limits.reference import inequality_reference
 from qpbench.limits.violations import check_bounded_sequence
 from qpbench.problem import load_problem
 from qpbench.qp import QPSnapshot
-from qpbench.replay import replay
+from qpbench.replay import ReferenceSequence, replay
 from qpbench.simulate import rollout
 
 ACTIVE_TOL = 1e-9
 
 
-@pytest.fixture(scope="module")
-def pentagram_torque():
-    """The shipped pentagram-torque in full with exact-structured, its QPs kept."""
+@computation("torque_records")
+def _torque_records():
+    """The shipped pentagram-torque in full with exact-structured (computed once per session,
+    ``tests/shared.py``): its records, the QPs the default tests read (steps 50, 100 and 4000 and
+    those of :func:`torque_sequences`) by step, and the steps and reference of each sequence."""
     problem = load_problem("pentagram-torque")
     qps: list[QPSnapshot] = []
     run = rollout(problem, create_backend("exact-structured"), on_qp=qps.append)
-    return problem, run, qps
+    windows = {"onset": torque_window(run, problem, len(qps)), "every-25th": range(0, len(qps), 25)}
+    sequences = {name: (list(steps), inequality_reference([qps[k] for k in steps])) for name, steps in windows.items()}
+    kept = {50, 100, 4000}.union(*windows.values())
+    return run, {k: qps[k] for k in sorted(kept)}, sequences
+
+
+@pytest.fixture(scope="module")
+def torque_records(shared_results):
+    run, qps, sequences = shared_results.get("torque_records")
+    for qp in qps.values():
+        qp.freeze()  # (again: a snapshot loaded from a pickle is not the object freeze recorded)
+    return run, qps, sequences
+
+
+@pytest.fixture(scope="module")
+def pentagram_torque(torque_records):
+    """The shipped pentagram-torque in full with exact-structured, its QPs kept (by step: those the
+    tests read)."""
+    run, qps, _ = torque_records
+    return load_problem("pentagram-torque"), run, qps
+
+
+def with_reference(problem, qps: list[QPSnapshot], ref, period: float) -> ReferenceSequence:
+    """``qps`` with the reference ``ref`` computed for them (``inequality_reference``): what
+    :func:`replay` computes for a plain list, handed to it instead of computed again per backend."""
+    return ReferenceSequence(problem.name, problem.hash, period, qps, ref.x, ref.y_eq, source=problem, limits=ref)
 
 
 def applied_torques(problem, run) -> tuple[np.ndarray, np.ndarray]:
@@ -159,22 +187,31 @@ def _problem_text() -> str:
 # ---------------------------------------------------------------- the solves against the reference
 
 
-def torque_window(qps, run, problem, before: int = 30, count: int = 120):
-    """The steps around the first torque row entering the active set of the run."""
+def torque_window(run, problem, steps: int, before: int = 30, count: int = 120) -> range:
+    """The steps around the first torque row entering the active set of the run (of ``steps``)."""
     tau, limit = applied_torques(problem, run)
     active = np.abs(tau) >= limit * (1 - ACTIVE_TOL)
     first = int(np.argmax(np.any(active[1:], axis=1) & ~np.any(active[:-1], axis=1))) + 1
     start = max(0, first - before)
-    return qps[start : start + count]
+    return range(start, min(start + count, steps))
+
+
+#: the spacing (steps) of each sequence's QPs
+STRIDE = {"onset": 1, "every-25th": 25}
 
 
 @pytest.fixture(scope="module")
-def torque_sequences(pentagram_torque):
+def torque_sequences(torque_records):
     """Two windows with the reference: the first binding of a torque row after the start, and the
     whole run every 25th step (large changes between consecutive QPs: a harder warm start)."""
-    problem, run, qps = pentagram_torque
-    seqs = {"onset": torque_window(qps, run, problem), "every-25th": qps[::25]}
-    return {name: (seq, inequality_reference(seq)) for name, seq in seqs.items()}
+    _, qps, sequences = torque_records
+    return {name: ([qps[k] for k in steps], ref) for name, (steps, ref) in sequences.items()}
+
+
+def replay_sequence(backend, name: str, qps: list[QPSnapshot], ref):
+    """``replay(backend, qps)`` with the sequence's reference handed over (not computed again)."""
+    problem = load_problem("pentagram-torque")
+    return replay(backend, with_reference(problem, qps, ref, STRIDE[name] * problem.period))
 
 
 def test_reference_sees_torque_rows_enter_and_leave(torque_sequences):
@@ -187,7 +224,7 @@ def test_reference_sees_torque_rows_enter_and_leave(torque_sequences):
 
 def test_exact_structured_with_torque_rows_agrees_with_the_reference_to_1e_9(torque_sequences):
     for name, (qps, ref) in torque_sequences.items():
-        result = replay(create_backend("exact-structured"), qps)
+        result = replay_sequence(create_backend("exact-structured"), name, qps, ref)
         assert all(s == "solved" for s in result.status), name
         errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
         assert max(errors) <= 1e-9, (name, max(errors))
@@ -211,7 +248,7 @@ ROWS = {"proxsuite": {"eps_primal_inf": 1e-12}, "proxsuite-sparse": {"eps_primal
 )
 def test_every_inequality_backend_takes_the_torque_rows(backend, torque_sequences):
     for name, (qps, ref) in torque_sequences.items():
-        result = replay(create_backend(backend, **TIGHT[backend], **ROWS.get(backend, {})), qps)
+        result = replay_sequence(create_backend(backend, **TIGHT[backend], **ROWS.get(backend, {})), name, qps, ref)
         assert all(s == "solved" for s in result.status), (name, set(result.reasons))
         errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
         assert max(errors) <= 1e-6, (name, max(errors))
@@ -289,9 +326,10 @@ def test_pentagram_torque_binds_and_holds_the_task(pentagram_torque):
 
 
 @pytest.mark.slow
-def test_exact_structured_agrees_with_the_reference_on_every_step(pentagram_torque):
+def test_exact_structured_agrees_with_the_reference_on_every_step():
     """Every step of the whole pentagram-torque run, replayed in order: 1e-9 against the reference."""
-    _, _, qps = pentagram_torque
+    qps: list[QPSnapshot] = []
+    rollout(load_problem("pentagram-torque"), create_backend("exact-structured"), on_qp=qps.append)
     ref = inequality_reference(qps)
     result = replay(create_backend("exact-structured"), qps)
     assert all(s == "solved" for s in result.status)

@@ -1,0 +1,70 @@
+"""Expensive deterministic test data computed once per test session, not once per xdist worker.
+
+A module fixture that rolls out a whole problem (pentagram-torque's 20 s run: about 11 s) is
+otherwise computed by each of the two workers that run its module's tests. A function registered
+here with :func:`computation` under the name of the fixture that uses it is computed by the first
+process that asks, under an exclusive lock (``fcntl.flock``) on a file in the directory every
+worker of the session shares (the parent of each worker's ``basetemp``, as pytest-xdist documents
+for session data shared between workers), and pickled there; the other workers wait for the lock
+and load the pickle. Without xdist the function is simply called.
+
+The first worker (``gw0``) computes every registered result its session's selected tests use
+before its first test (``tests/conftest.py``), while the other worker runs tests: by the time the
+other worker reaches those tests the result is on disk.
+
+Cache results (records, arrays, snapshots), not objects holding pinocchio data.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import pickle
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+#: fixture name -> the function computing the result it is built from
+COMPUTATIONS: dict[str, Callable[[], Any]] = {}
+
+
+def computation(fixture: str) -> Callable[[Callable[[], Any]], Callable[[], Any]]:
+    """Register ``function`` as the shared computation behind the fixture named ``fixture``."""
+
+    def register(function: Callable[[], Any]) -> Callable[[], Any]:
+        COMPUTATIONS[fixture] = function
+        return function
+
+    return register
+
+
+class SharedResults:
+    """The registered computations' results, in ``root`` (None: computed in this process, not
+    shared)."""
+
+    def __init__(self, root: Path | None) -> None:
+        self.root = root
+
+    def get(self, fixture: str) -> Any:
+        """The result of the computation registered for ``fixture``: loaded when another process
+        of the session computed it, else computed (and saved for the others)."""
+        if self.root is None:
+            return COMPUTATIONS[fixture]()
+        return self._compute_or_load(fixture, load=True)
+
+    def prepare(self, fixture: str) -> None:
+        """Compute and save the result for ``fixture`` unless it is on disk already."""
+        if self.root is not None:
+            self._compute_or_load(fixture, load=False)
+
+    def _compute_or_load(self, fixture: str, load: bool) -> Any:
+        path = self.root / f"{fixture}.pickle"
+        with open(self.root / f"{fixture}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or the process dies
+            if path.exists():
+                return pickle.loads(path.read_bytes()) if load else None
+            value = COMPUTATIONS[fixture]()
+            temporary = path.with_suffix(f".{os.getpid()}.tmp")
+            temporary.write_bytes(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
+            os.replace(temporary, path)
+            return value
