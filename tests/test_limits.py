@@ -22,7 +22,7 @@ from qpbench.limits.reference import inequality_reference
 from qpbench.limits.violations import check_bounded_sequence
 from qpbench.problem import load_problem
 from qpbench.qp import QPSnapshot
-from qpbench.replay import replay
+from qpbench.replay import ReferenceSequence, replay
 from qpbench.robot import description_from_table, load_builtin_robot
 from qpbench.simulate import rollout
 
@@ -178,6 +178,14 @@ def window(qps, start, count):
     return qps[start : start + count]
 
 
+def with_reference(problem, qps: list[QPSnapshot], ref, period: float | None = None) -> ReferenceSequence:
+    """``qps`` (of ``problem``, ``period`` s apart: the problem's period by default) with the
+    reference ``ref`` computed for them (``inequality_reference``): what :func:`replay` computes for
+    a plain list, handed to it instead of computed again for every backend."""
+    period = problem.period if period is None else period
+    return ReferenceSequence(problem.name, problem.hash, period, qps, ref.x, ref.y_eq, source=problem, limits=ref)
+
+
 @pytest.fixture(scope="module")
 def bounded_windows(pentagram_limited, point_to_point_limited):
     """Two bounded sequences with active-set changes: the pentagram where the elbow reaches its
@@ -199,7 +207,7 @@ def test_reference_records_active_sets_and_agreement(bounded_windows):
 
 def test_exact_structured_agrees_with_the_reference_to_1e_9(bounded_windows):
     for name, (qps, ref) in bounded_windows.items():
-        result = replay(create_backend("exact-structured"), qps)
+        result = replay(create_backend("exact-structured"), with_reference(load_problem(name), qps, ref))
         assert all(s == "solved" for s in result.status)
         errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
         assert max(errors) <= 1e-9, name
@@ -222,7 +230,7 @@ TIGHT = {
 @pytest.mark.parametrize("backend", sorted(TIGHT))
 def test_every_inequality_backend_agrees_with_the_reference(backend, bounded_windows):
     for name, (qps, ref) in bounded_windows.items():
-        result = replay(create_backend(backend, **TIGHT[backend]), qps)
+        result = replay(create_backend(backend, **TIGHT[backend]), with_reference(load_problem(name), qps, ref))
         assert all(s == "solved" for s in result.status), (name, set(result.reasons))
         errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
         assert max(errors) <= 1e-6, (name, max(errors))

@@ -17,7 +17,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from shared import computation
-from test_limits import TIGHT
+from test_limits import TIGHT, with_reference
 
 from qpbench.backends import Capabilities, create_backend
 from qpbench.backends.exact import ExactCholesky
@@ -27,7 +27,7 @@ from qpbench.limits.reference import inequality_reference
 from qpbench.limits.violations import check_bounded_sequence
 from qpbench.problem import load_problem
 from qpbench.qp import QPSnapshot
-from qpbench.replay import ReferenceSequence, replay
+from qpbench.replay import replay
 from qpbench.simulate import rollout
 
 ACTIVE_TOL = 1e-9
@@ -61,12 +61,6 @@ def pentagram_torque(torque_records):
     tests read)."""
     run, qps, _ = torque_records
     return load_problem("pentagram-torque"), run, qps
-
-
-def with_reference(problem, qps: list[QPSnapshot], ref, period: float) -> ReferenceSequence:
-    """``qps`` with the reference ``ref`` computed for them (``inequality_reference``): what
-    :func:`replay` computes for a plain list, handed to it instead of computed again per backend."""
-    return ReferenceSequence(problem.name, problem.hash, period, qps, ref.x, ref.y_eq, source=problem, limits=ref)
 
 
 def applied_torques(problem, run) -> tuple[np.ndarray, np.ndarray]:
@@ -266,7 +260,7 @@ def test_soft_task_with_torque_rows_agrees_with_the_reference():
     assert run.completed
     ref = inequality_reference(qps)
     assert np.any(ref.active_ineq)
-    result = replay(create_backend("exact-structured"), qps)
+    result = replay(create_backend("exact-structured"), with_reference(problem, qps, ref))
     errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
     assert max(errors) <= 1e-9
 
