@@ -48,6 +48,13 @@ def kernel(function: F) -> F:
     return numba.njit(cache=True, nogil=True, error_model="numpy")(function)
 
 
+def reduction_kernel(function: F) -> F:
+    """:func:`kernel` allowed to reassociate floating-point sums (LLVM's ``reassoc`` flag alone,
+    so that a reduction loop is vectorised): for sums whose value does not depend on the order,
+    such as a sum of zeros and NaNs. NaN and inf keep their IEEE meaning (no ``nnan``/``ninf``)."""
+    return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})(function)
+
+
 class WorkspaceType(types.StructRef):
     """The numba type of a workspace: a record whose fields are typed by the values it is made
     with (literal values as their plain type). Each workspace subclasses it (registered with

@@ -212,19 +212,29 @@ def exact_vs_numpy(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]
 
 def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), repeats: int = 3) -> list[dict[str, Any]]:
     """Measurement 3: a full 20 s pentagram rollout, wall time and where it goes (the run with the
-    median wall time of ``repeats``, the backends taking turns): kinematics (pinocchio and the
-    team's compiled algebra), assembly of the QP, solving (the backend's timed solve), the rest
-    of the loop and the records; ``inside_s`` is the time inside pinocchio and the solver
-    (kinematics and solving) and ``overhead_ratio`` the wall time over it."""
+    median wall time of ``repeats``, the backends and :func:`bare_loop` taking turns): kinematics
+    (pinocchio and the team's compiled algebra), assembly of the QP, solving (the backend's timed
+    solve), the rest of the loop and the records; ``inside_s`` is the time inside pinocchio and
+    the solver (kinematics and solving) and ``overhead_ratio`` the wall time over it. The bare
+    loop's row says whether it reached the final state of the rollout with ``exact``
+    (``same_final_state``)."""
     problem = load_problem("pentagram")
-    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in backends}
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in (*backends, BARE_LOOP)}
+    bare_loop(problem, steps=50)  # (every kernel compiled, or loaded, before the timed runs)
+    for name in backends:
+        rollout(problem, create_backend(name), steps=50)
+    exact_final = None
     for _ in range(repeats):
+        row, bare_final = bare_loop(problem)
+        runs[BARE_LOOP].append(row)
         for name in backends:
             instance = problem.instantiate()
             builder = instance.builder
             start = time.perf_counter_ns()
             run = rollout(problem, create_backend(name), instance=instance)
             wall = time.perf_counter_ns() - start
+            if name == "exact" and run.completed:
+                exact_final = run.q[-1]
             solving = int(run.solve_time_ns.sum())
             kin, asm = builder.kinematics_ns, builder.assembly_ns
             runs[name].append(
@@ -242,7 +252,68 @@ def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), rep
                     "repeats": repeats,
                 }
             )
+        if exact_final is None:
+            exact_final = rollout(problem, create_backend("exact")).q[-1]
+        row["same_final_state"] = bool(np.array_equal(exact_final, bare_final))
     return [sorted(rows, key=lambda r: r["wall_s"])[len(rows) // 2] for rows in runs.values()]
+
+
+#: the label of :func:`bare_loop`'s row in the rollout split
+BARE_LOOP = "exact, bare loop"
+
+
+def bare_loop(problem, steps: int | None = None) -> tuple[dict[str, Any], np.ndarray]:
+    """The floor of measurement 3: the same closed loop with nothing but what a step needs,
+    written out here: the team's kinematics (pinocchio and its compiled algebra), the assembly
+    kernel of the QP, ``exact``'s compiled KKT solve (``_diagonal_schur_solve`` of
+    :mod:`qpbench.backends.exact`, timed alone) and the semi-implicit Euler step; no snapshot, no
+    guard or tamper check, no records. ``steps``: the first ``steps + 1`` only (default: all).
+    Returns the row of the split and the joint angles of the last step (rad), which are those of
+    the rollout with ``exact`` bit for bit (the same kernels on the same inputs). Its
+    ``overhead_ratio`` is the least any loop around these calls can reach from Python."""
+    from .backends.exact import _SOLVED, _diagonal_schur_solve
+    from .plants.kinematic import semi_implicit_euler
+
+    instance = problem.instantiate()
+    builder = instance.builder
+    team, P, tau, N = builder.team, builder._P, instance.period, builder.N
+    q, qd = instance.q0.copy(), instance.qd0.copy()
+    clock = time.perf_counter_ns
+    kin_ns = asm_ns = solve_ns = 0
+    steps = (instance.steps if steps is None else min(int(steps), instance.steps)) + 1
+    start = clock()
+    for k in range(steps):
+        t = k * tau
+        a = clock()
+        kin = team.evaluate(q, qd)
+        b = clock()
+        A, rhs, c, _ = builder._terms(t, q, qd, kin)
+        x, y = np.empty(N), np.empty(A.shape[0])
+        s0 = clock()
+        outcome = _diagonal_schur_solve(P, A, c, rhs, x, y)
+        s1 = clock()
+        if outcome != _SOLVED:
+            raise RuntimeError(f"the bare loop's solve failed at step {k} (outcome {outcome})")
+        if k == steps - 1:
+            final = q.copy()  # the state of the last step, as the rollout records it
+        semi_implicit_euler(q, qd, x, tau)
+        kin_ns += b - a
+        asm_ns += s0 - b
+        solve_ns += s1 - s0
+    wall = clock() - start
+    row = {
+        "solver": BARE_LOOP,
+        "steps": steps,
+        "wall_s": wall / 1e9,
+        "kinematics_s": kin_ns / 1e9,
+        "assembly_s": asm_ns / 1e9,
+        "solving_s": solve_ns / 1e9,
+        "loop_and_recording_s": (wall - kin_ns - asm_ns - solve_ns) / 1e9,
+        "inside_s": (kin_ns + solve_ns) / 1e9,
+        "overhead_ratio": wall / (kin_ns + solve_ns),
+        "per_step_us": wall / steps / 1e3,
+    }
+    return row, final
 
 
 def isolation_overhead(duration: float = 2.0, repeats: int = 3) -> list[dict[str, Any]]:

@@ -20,7 +20,7 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as sp
 
-from ._jit import kernel
+from ._jit import kernel, reduction_kernel
 from .structure import SchemeStructure, arm_groups, equality_pattern  # noqa: F401 (their old import path)
 
 Matrix = np.ndarray | sp.spmatrix | sp.sparray
@@ -227,6 +227,18 @@ class QPSnapshot:
         self._frozen = (self._identity(), arrays, [array for array in arrays if id(array) not in skip])
         return self
 
+    def freeze_known(self, shared: list[np.ndarray], own: list[np.ndarray]) -> QPSnapshot:
+        """:meth:`freeze` for a builder that knows the snapshot's arrays, without walking it:
+        ``shared`` the arrays it shares between its snapshots and ``own`` the step's own, which
+        together must be :meth:`arrays` (in any order; the tests check that they are). Returns
+        the snapshot."""
+        for array in shared:
+            array.setflags(write=False)
+        for array in own:
+            array.setflags(write=False)
+        self._frozen = (self._identity(), [*shared, *own], own)
+        return self
+
     @property
     def frozen(self) -> bool:
         return getattr(self, "_frozen", None) is not None
@@ -343,13 +355,13 @@ def _finite_qp(P, q, A, b):  # pragma: no cover
     return _finite(P.ravel()) and _finite(q) and _finite(A.ravel()) and _finite(b)
 
 
-@kernel
+@reduction_kernel
 def _finite(flat):  # pragma: no cover
-    """``sum(v * 0) == 0``: ``v * 0`` is 0 for a finite ``v`` and NaN for NaN or inf, and the
-    sum has no branch to stop the loop from being vectorised."""
+    """``sum(v * 0) == 0``: ``v * 0`` is 0 for a finite ``v`` and NaN for NaN or inf, in any
+    order (so the sum is vectorised), and the sum has no branch to stop the loop."""
     acc = 0.0
-    for v in flat:
-        acc += v * 0.0
+    for i in range(flat.size):  # (an indexed loop: numba's array iterator is not vectorised)
+        acc += flat[i] * 0.0
     return acc == 0.0
 
 

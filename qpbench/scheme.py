@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -177,6 +177,9 @@ class SchemeBuilder:
         P = self._P
         shared = [P, P.data, P.indices, P.indptr] if sp.issparse(P) else [P]
         self._shared_ids = frozenset(id(a) for a in [*shared, self.consensus, *(m for _, m in self._members)])
+        self._shared_arrays = shared  # P's arrays: those of a snapshot without structure it shares
+        self._shared_structured = [*shared, self.consensus, *(m for _, m in self._members)]  # with structure
+        self._dense = not self.sparse
 
     def shared_digest(self) -> int:
         """CRC-32 of the arrays every snapshot of this builder shares (``P``, ``L + V``, the arm
@@ -193,27 +196,51 @@ class SchemeBuilder:
         """Split a stacked joint vector into per-arm pieces."""
         return [v[self.offsets[i] : self.offsets[i + 1]] for i in range(self.s)]
 
-    def build(self, t: float, q: np.ndarray, qd: np.ndarray, step: int = 0) -> tuple[QPSnapshot, ConsensusState]:
-        """The QP of the step at time ``t`` (s) and state ``(q, qd)``, and the consensus error."""
+    def build(
+        self, t: float, q: np.ndarray, qd: np.ndarray, step: int = 0, *, structured: bool = True
+    ) -> tuple[QPSnapshot, ConsensusState]:
+        """The QP of the step at time ``t`` (s) and state ``(q, qd)``, and the consensus error.
+
+        ``structured = False`` leaves out the scheme's structure (what a backend without
+        ``capabilities.structure`` is handed; the same QP as
+        :meth:`~qpbench.qp.QPSnapshot.without_structure` of the structured one, made without
+        it). A problem with limits always builds it: its limited QP is made from it."""
         start = time.perf_counter_ns()
         kin = self.team.evaluate(q, qd)
         kinematics_done = time.perf_counter_ns()
         A, b, c, cs = self._terms(t, q, qd, kin)
-        jacobians = kin.jacobians
-        structure = _BuiltStructure(
-            self.consensus,
-            {n: (members, jacobians[n]) for n, members in self._members},
-            self._sizes,
-            self.m,
-            kin.stacked,
-        )
-        structure.__dict__["_local_source"] = (self, cs)  # structure.local, made when first read
-        snapshot = QPSnapshot(
-            P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q.copy(), qd_state=qd.copy(), structure=structure
-        )
-        if self.limits is not None:
-            snapshot = self.limits.constrain(snapshot)
-        snapshot.freeze(self._shared_ids)  # read-only for the backends (qpbench.qp.QPSnapshot.freeze)
+        q_state, qd_state = q.copy(), qd.copy()
+        if structured or self.limits is not None:
+            jacobians = kin.jacobians
+            structure = _BuiltStructure(
+                self.consensus,
+                {n: (members, jacobians[n]) for n, members in self._members},
+                self._sizes,
+                self.m,
+                kin.stacked,
+            )
+            structure.__dict__["_local_source"] = (self, cs)  # structure.local, made when first read
+            snapshot = QPSnapshot(
+                P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q_state, qd_state=qd_state, structure=structure
+            )
+            if self.limits is not None:
+                snapshot = self.limits.constrain(snapshot)
+                if not structured:
+                    snapshot = replace(snapshot, structure=None)
+                snapshot.freeze(self._shared_ids)  # read-only for the backends (qpbench.qp.QPSnapshot.freeze)
+            elif self._dense:  # the step's own arrays are known here: frozen without walking the snapshot
+                own = [c, A, b, q_state, qd_state, kin.stacked]
+                for _, stack in structure.groups.values():
+                    own.append(stack)
+                snapshot.freeze_known(self._shared_structured, own)
+            else:
+                snapshot.freeze(self._shared_ids)
+        else:  # the closed loop's case for a backend without structure
+            snapshot = QPSnapshot(P=self._P, q=c, A=A, b=b, t=t, step=step, q_state=q_state, qd_state=qd_state)
+            if self._dense:
+                snapshot.freeze_known(self._shared_arrays, [c, A, b, q_state, qd_state])
+            else:
+                snapshot.freeze(self._shared_ids)
         end = time.perf_counter_ns()
         self.kinematics_ns += kinematics_done - start
         self.assembly_ns += end - kinematics_done

@@ -141,6 +141,7 @@ def rollout(
             "(capabilities.inequalities is false); the problem has joint limits",
         )
     structured = backend.capabilities.structure  # else each QP is handed without its structure
+    build_structured = structured or on_qp is not None  # (on_qp sees the structured QP)
     inst = instance or problem.instantiate()
     builder = inst.builder
     K = inst.steps if steps is None else min(int(steps), inst.steps)
@@ -194,10 +195,10 @@ def rollout(
             t = k * tau
             start = clock()
             if measurement_noise is None:
-                qp, cs = builder.build(t, q, qd, k)
+                qp, cs = builder.build(t, q, qd, k, structured=build_structured)
             else:
                 n = measurement_noise.model.sample(t, k, 2 * N)
-                qp, _ = builder.build(t, q + n[:N], qd + n[N:], k)
+                qp, _ = builder.build(t, q + n[:N], qd + n[N:], k, structured=build_structured)
             r_build[k] = clock() - start
             if measurement_noise is not None:
                 cs = builder.consensus_state(t, q, qd)  # the true state, for the records

@@ -3,12 +3,14 @@ figures it measured (nothing here asserts a time)."""
 
 import json
 
+import numpy as np
 import pytest
 
-from qpbench.bench import kinematics_comparison, render_bench, run_bench, targets
+from qpbench import create_backend, load_problem, rollout
+from qpbench.bench import BARE_LOOP, bare_loop, kinematics_comparison, render_bench, run_bench, targets
 
 
-def _results(structured_us=9.0, rollout_s=0.4, at_1024_us=900.0, exponent=1.05, ntznn=1.2, ratio=0.98):
+def _results(structured_us=9.0, rollout_s=0.4, at_1024_us=900.0, exponent=1.05, ntznn=1.2, ratio=0.98, overhead=1.15):
     return {
         "solver_ratios": [
             {"solver": "exact", "ours_median_us": 20.0, "vs_exact": 1.0},
@@ -17,7 +19,7 @@ def _results(structured_us=9.0, rollout_s=0.4, at_1024_us=900.0, exponent=1.05, 
             {"solver": "qpsolvers:daqp", "ours_median_us": 25.0, "vs_exact": 1.25, "qpsolvers": "daqp", "ratio": ratio},
         ],
         "exact_vs_numpy": [{"solver": "exact-structured", "speedup": 40.0 / structured_us}],
-        "rollout": [{"solver": "exact", "wall_s": rollout_s}],
+        "rollout": [{"solver": "exact", "wall_s": rollout_s, "overhead_ratio": overhead}],
         "scaling": {
             "table": [{"arms": 64, "exact-structured": 60.0}]
             + ([{"arms": 1024, "exact-structured": at_1024_us}] if at_1024_us else []),
@@ -33,12 +35,16 @@ def test_targets_are_judged_from_the_measurements():
     missed = {
         row["target"]: row
         for row in targets(
-            _results(structured_us=14.0, rollout_s=2.4, at_1024_us=None, exponent=1.3, ntznn=1.9, ratio=1.03)
+            _results(
+                structured_us=14.0, rollout_s=2.4, at_1024_us=None, exponent=1.3, ntznn=1.9, ratio=1.03, overhead=2.8
+            )
         )
     }
     assert missed["exact-structured per step, 8-arm pentagram"]["measured"] == "14 us"
     assert missed["qpsolvers:daqp against qpsolvers.solve_problem (daqp)"]["measured"] == "1.030 x"
     assert missed["exact-structured per step at 1024 arms"]["met"] == "–"
+    overhead = "full 20 s pentagram rollout, exact backend: wall time over the time inside pinocchio and the solver"
+    assert missed[overhead]["measured"] == "2.800 x"
     assert [row["met"] for name, row in missed.items() if "1024" not in name] == ["no"] * (len(missed) - 1)
 
 
@@ -56,5 +62,20 @@ def test_quick_bench_writes_its_tables(tmp_path):
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["threads"] == 1 and "numpy" in saved["packages"] and saved["machine"]["cpu_count"] >= 1
     assert render_bench(saved) == text
-    assert {row["solver"] for row in results["rollout"]} == {"exact", "exact-structured"}
+    assert {row["solver"] for row in results["rollout"]} == {"exact", "exact-structured", BARE_LOOP}
     assert all(row["steps"] == 20001 for row in results["rollout"])
+    (bare,) = [row for row in results["rollout"] if row["solver"] == BARE_LOOP]
+    assert bare["same_final_state"] is True
+
+
+def test_the_bare_loop_is_the_rollout_with_exact():
+    """The floor of the rollout split computes what the rollout computes: after 300 steps its
+    joint angles are the exact rollout's, bit for bit, and its split adds up to its wall time."""
+    problem = load_problem("pentagram")
+    row, final = bare_loop(problem, steps=300)
+    run = rollout(problem, create_backend("exact"), steps=300)
+    assert row["steps"] == len(run.t) == 301
+    np.testing.assert_array_equal(final, run.q[-1])
+    parts = row["kinematics_s"] + row["assembly_s"] + row["solving_s"] + row["loop_and_recording_s"]
+    assert parts == pytest.approx(row["wall_s"], rel=1e-9)
+    assert row["inside_s"] == pytest.approx(row["kinematics_s"] + row["solving_s"])

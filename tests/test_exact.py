@@ -130,3 +130,21 @@ def test_exact_takes_any_memory_layout(snapshots):
         other = QPSnapshot(P=np.asfortranarray(qp.P), q=qp.q, A=np.asfortranarray(qp.A), b=qp.b)
         scale = max(1.0, np.abs(reference).max())
         np.testing.assert_allclose(exact.solve(other).x, reference, rtol=0, atol=1e-10 * scale)
+
+
+def test_all_finite_in_every_lane_of_the_vectorised_sum():
+    """The finiteness check sums ``v * 0`` in any order (vectorised): a NaN or an inf is found at
+    every position of arrays of lengths around the vector width, and finite values whose sum
+    would overflow are still finite (the sum is of zeros, never of the values)."""
+    from qpbench.qp import all_finite
+
+    huge = np.full(4099, 1.7e308)
+    huge[::2] *= -1.0
+    assert all_finite(huge) and all_finite(np.full(5000, 1.7e308))
+    for size in (1, 3, 7, 8, 9, 16, 17, 33, 64, 65):
+        for k in range(size):
+            for bad in (np.nan, np.inf, -np.inf):
+                values = np.ones(size)
+                values[k] = bad
+                assert not all_finite(values), (size, k, bad)
+        assert all_finite(np.ones(size))

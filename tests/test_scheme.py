@@ -13,6 +13,8 @@ from qpbench.backends import create_backend
 from qpbench.problem import load_problem
 from qpbench.scheme import psi
 
+from test_team_kinematics import MIXED
+
 
 @pytest.fixture(scope="module")
 def pentagram():
@@ -158,3 +160,39 @@ def test_the_closed_loop_content_check_sees_a_native_write(pentagram, field):
     finally:
         ctypes.memmove(array.ctypes.data, original.ctypes.data, original.nbytes)
     assert qp.content() == before
+
+
+
+
+@pytest.mark.parametrize("structured", [True, False])
+@pytest.mark.parametrize("variant", ["pentagram", "mixed-team", "sparse"])
+def test_a_built_snapshot_is_frozen_as_freeze_would_freeze_it(variant, structured):
+    """The builder freezes its snapshots from the arrays it knows (QPSnapshot.freeze_known): the
+    same arrays, read-only, and the same own arrays in the same order (what the content check
+    compares) as QPSnapshot.freeze finds by walking the snapshot; without structure, the snapshot
+    is the structured one's QP (without_structure)."""
+    overrides = {
+        "pentagram": [],
+        "mixed-team": MIXED,  # (tests/test_team_kinematics.py: UR5 and three-axis arms)
+        "sparse": ['simulation.matrix_format="sparse"'],
+    }[variant]
+    problem = load_problem("swarm" if variant == "mixed-team" else "pentagram", overrides)
+    builder = problem.instantiate().builder
+    inst = problem.instantiate()
+    qp, _ = builder.build(0.3, inst.q0, inst.qd0 + 0.1, 3, structured=structured)
+    assert (qp.structure is not None) == structured
+    identity, arrays, own = qp._frozen
+    walked = dataclasses.replace(qp)  # the same fields, not frozen: freeze walks them
+    walked.freeze(builder._shared_ids)
+    assert sorted(map(id, arrays)) == sorted(map(id, walked._frozen[1]))
+    assert [id(a) for a in own] == [id(a) for a in walked._frozen[2]]
+    assert identity == walked._frozen[0]
+    assert not any(a.flags.writeable for a in arrays)
+    assert qp.tampered() is None
+    plain = builder.build(0.3, inst.q0, inst.qd0 + 0.1, 3)[0].without_structure()
+    for name in ("P", "q", "A", "b", "q_state", "qd_state"):
+        left, right = getattr(qp, name), getattr(plain, name)
+        left, right = (left.toarray(), right.toarray()) if hasattr(left, "toarray") else (left, right)
+        np.testing.assert_array_equal(left, right)
+    if not structured:
+        assert qp.content() == plain.content()

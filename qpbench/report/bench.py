@@ -46,6 +46,13 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             lambda v: v <= 0.5,
         ),
         (
+            "full 20 s pentagram rollout, exact backend: wall time over the time inside pinocchio and the solver",
+            "<= 1.2",
+            rollout_exact.get("overhead_ratio"),
+            "x",
+            lambda v: v <= 1.2,
+        ),
+        (
             "exact-structured per step at 1024 arms",
             "<= 1 ms",
             None if at_1024 is None else at_1024 / 1e3,
@@ -139,7 +146,12 @@ def render_bench(results: dict[str, Any]) -> str:
         "",
         "## 3. A full closed-loop pentagram rollout (20 s at 1 ms, 8 arms)",
         "",
-        f"The run with the median wall time of {results['rollout'][0].get('repeats', 1)}, the backends taking turns.",
+        f"The run with the median wall time of {results['rollout'][0].get('repeats', 1)}, the backends taking turns. "
+        "`inside_s` is the time inside pinocchio and the solver (kinematics and solving), `overhead_ratio` the wall "
+        "time over it. The row `exact, bare loop` is the floor: the same steps with nothing but the kinematics, the "
+        "assembly kernel, exact's compiled solve and the Euler step (no snapshot, guard, tamper check or record)"
+        + _bare_loop_note(results["rollout"])
+        + ".",
         "",
         markdown_table(
             pd.DataFrame(results["rollout"]),
@@ -230,3 +242,13 @@ def render_bench(results: dict[str, Any]) -> str:
 
     lines += render_bounded(results)
     return "\n".join(lines)
+
+
+def _bare_loop_note(rows: list[dict]) -> str:
+    """``; it reached the rollout's final state`` (or says it did not) when the bare loop was run."""
+    bare = [row for row in rows if "same_final_state" in row]
+    if not bare:
+        return ""
+    if bare[0]["same_final_state"]:
+        return "; it drove the arms to the exact rollout's final state, bit for bit"
+    return "; **it did not reach the exact rollout's final state** (the floor is not the same computation)"
