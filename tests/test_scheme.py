@@ -8,12 +8,11 @@ import pickle
 import numpy as np
 import pytest
 import scipy.linalg as la
+from test_team_kinematics import MIXED
 
 from qpbench.backends import create_backend
 from qpbench.problem import load_problem
 from qpbench.scheme import psi
-
-from test_team_kinematics import MIXED
 
 
 @pytest.fixture(scope="module")
