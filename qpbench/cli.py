@@ -18,7 +18,6 @@ from .harness import Guard
 from .limits.infeasibility import COLUMNS as INFEASIBLE_COLUMNS
 from .orchestrate import MODES
 from .problem import Problem, builtin_problem_names, load_problem
-from .report import render
 from .solver_config import resolve_solvers, shipped_configs
 
 SUMMARY_PRINT = [
@@ -300,22 +299,9 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_report(args) -> int:
-    path = Path(args.results)
-    if (path / "sweep.json").is_file():
-        from .sweep import rerender
+    from .report.directory import rerender
 
-        print(f"re-rendered {rerender(path)}")
-        return 0
-    if (path / "robustness.csv").is_file():
-        from .report.robustness import render_robustness
-
-        print(f"re-rendered {render_robustness(path)}")
-        return 0
-    try:
-        report = render(path)
-    except FileNotFoundError as exc:
-        raise QPBenchError(str(exc)) from None
-    print(f"re-rendered {report}")
+    print(f"re-rendered {rerender(args.results)}")
     return 0
 
 

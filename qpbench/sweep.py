@@ -535,9 +535,32 @@ def manifest_path(out: str | Path) -> Path:
     return Path(out) / "sweep.json"
 
 
-def finish(sweep: Sweep, out: Path, executor: str, interrupted: bool = False, strict: bool = False) -> pd.DataFrame:
-    """Write ``results.csv``, ``sweep.json`` and ``report.md`` from the stored cells."""
+#: the fields of ``sweep.json`` that describe where the sweep ran (kept as they are by a re-render)
+ENVIRONMENT_FIELDS = ("qpbench", "packages", "threads", "blas", "machine")
+
+
+def finish(
+    sweep: Sweep,
+    out: Path,
+    executor: str,
+    interrupted: bool = False,
+    strict: bool = False,
+    environment: dict[str, Any] | None = None,
+) -> pd.DataFrame:
+    """Write ``results.csv``, ``sweep.json`` and ``report.md`` from the stored cells.
+
+    ``environment``: the :data:`ENVIRONMENT_FIELDS` of the run the cells came from, which a
+    re-render (:func:`rerender`) keeps; by default those of this process (a sweep being run)."""
     from . import __version__
+
+    if environment is None:
+        environment = {
+            "qpbench": __version__,
+            "packages": package_versions(tuple(sweep.versions.get("distributions", {}))),
+            "threads": 1,
+            "blas": blas_threads(),
+            "machine": machine(),
+        }
 
     out = Path(out)
     results = collect(sweep, out, strict=strict, missing=INTERRUPTED if interrupted else PENDING)
@@ -551,7 +574,7 @@ def finish(sweep: Sweep, out: Path, executor: str, interrupted: bool = False, st
         "executor": executor,
         "state": "interrupted" if interrupted else ("complete" if counts.pending == 0 else "partial"),
         "counts": asdict(counts),
-        "qpbench": __version__,
+        "qpbench": environment["qpbench"],
         "cells": [
             asdict(c)
             | {
@@ -565,10 +588,7 @@ def finish(sweep: Sweep, out: Path, executor: str, interrupted: bool = False, st
         "`noise_seed` in results.csv its noise samples",
         "solvers": sweep.versions.get("solvers", {}),
         "distributions": sweep.versions.get("distributions", {}),
-        "packages": package_versions(tuple(sweep.versions.get("distributions", {}))),
-        "threads": 1,
-        "blas": blas_threads(),
-        "machine": machine(),
+        **{name: environment[name] for name in ENVIRONMENT_FIELDS if name != "qpbench"},
     }
     write_text(manifest_path(out), json.dumps(manifest, indent=2, default=str) + "\n")
     write_text(out / "report.md", render_sweep(sweep, results, out))
@@ -608,13 +628,16 @@ def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
 
 def rerender(path: str | Path) -> Path:
     """``qpbench report DIR`` on a sweep directory: rewrite its results, manifest and report from
-    the stored cells. A corrupt cell file is an error naming the file."""
+    the stored cells, keeping the environment the sweep recorded (versions, BLAS, machine: those
+    of the run, not of the re-render). A corrupt cell file is an error naming the file."""
     sweep, manifest = load_sweep_dir(path)
+    recorded = all(name in manifest for name in ENVIRONMENT_FIELDS)
     finish(
         sweep,
         Path(path),
         manifest.get("executor", "?"),
         interrupted=manifest.get("state") == "interrupted",
         strict=True,
+        environment={name: manifest[name] for name in ENVIRONMENT_FIELDS} if recorded else None,
     )
     return Path(path) / "report.md"

@@ -461,3 +461,29 @@ def test_worker_pool_survives_a_crashing_item():
     assert results["abort"] == WorkerCrash("worker process killed by SIGABRT")
     assert {k: v for k, v in results.items() if k != "abort"} == {1: 2, 3: 6, 4: 8}
     assert not {p for p in children(os.getpid()) if alive(p)} - before
+
+
+def test_report_keeps_the_environment_the_sweep_recorded(tmp_path, capsys):
+    """`qpbench report` on a sweep directory rewrites its tables from the cells but keeps the
+    versions, BLAS and machine the sweep ran with (not the re-rendering process's)."""
+    from qpbench.cli import main
+    from qpbench.report.directory import directory_kind
+    from qpbench.sweep import ENVIRONMENT_FIELDS
+
+    path = tmp_path / "s.toml"
+    path.write_text(TINY.format(solvers='["exact"]', seeds="[0]"))
+    out = tmp_path / "out"
+    run_sweep(load_sweep(path), out, executor="inprocess")
+    assert directory_kind(out) == "sweep" and directory_kind(tmp_path) == "run"
+    manifest = json.loads((out / "sweep.json").read_text())
+    recorded = {name: manifest[name] for name in ENVIRONMENT_FIELDS}
+    manifest["machine"] = {"node": "the machine the sweep ran on", "cpu_count": 64}
+    manifest["blas"] = [{"internal_api": "recorded", "num_threads": 1}]
+    (out / "sweep.json").write_text(json.dumps(manifest))
+    assert main(["report", str(out)]) == 0
+    again = json.loads((out / "sweep.json").read_text())
+    assert again["machine"] == manifest["machine"] and again["blas"] == manifest["blas"]
+    assert again["packages"] == recorded["packages"] and again["cells"] == manifest["cells"]
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere: no such directory" in capsys.readouterr().err
