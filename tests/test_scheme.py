@@ -161,8 +161,6 @@ def test_the_closed_loop_content_check_sees_a_native_write(pentagram, field):
     assert qp.content() == before
 
 
-
-
 @pytest.mark.parametrize("structured", [True, False])
 @pytest.mark.parametrize("variant", ["pentagram", "mixed-team", "sparse"])
 def test_a_built_snapshot_is_frozen_as_freeze_would_freeze_it(variant, structured):

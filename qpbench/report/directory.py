@@ -29,7 +29,9 @@ def rerender(path: str | Path) -> Path:
     raises a :class:`~qpbench.errors.QPBenchError` naming the directory or the file."""
     path = Path(path)
     if not path.is_dir():
-        raise QPBenchError(f"{path}: no such directory; give the output directory of a qpbench run, robustness or sweep")
+        raise QPBenchError(
+            f"{path}: no such directory; give the output directory of a qpbench run, robustness or sweep"
+        )
     kind = directory_kind(path)
     if kind == "sweep":
         from ..sweep import rerender as rerender_sweep
