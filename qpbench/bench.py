@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 import qpsolvers
 from threadpoolctl import threadpool_limits
 
@@ -350,14 +351,16 @@ def isolation_overhead(duration: float = 2.0, repeats: int = 3) -> list[dict[str
 def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int = 200) -> list[dict[str, Any]]:
     """Part of measurement 3: one step's kinematics for the whole team (the builder's
     :class:`~qpbench.kinematics.TeamKinematics`) against a Python loop over the arms' own
-    pinocchio models, alternating on the same states; the figure that decides which one builds."""
+    pinocchio models, and against the same team read through pinocchio's accessors each step
+    (:func:`team_by_reads`) instead of the views over its ``Data`` it keeps, alternating on the
+    same states; the figures that decide which one builds, and whether the views are kept."""
     rows = []
     for s in sizes:
         problem = load_problem("swarm", [f"arms.count={s}"])
         inst = problem.instantiate()
         builder = inst.builder
         rng = np.random.default_rng(0)
-        team_ns, loop_ns = [], []
+        team_ns, loop_ns, reads_ns = [], [], []
         for _ in range(repeats):
             q = inst.q0 + rng.uniform(-0.1, 0.1, inst.q0.size)
             qd = rng.uniform(-0.5, 0.5, inst.q0.size)
@@ -367,9 +370,12 @@ def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int
             for arm, qi, qdi in zip(inst.arms, builder.split(q), builder.split(qd)):
                 arm.evaluate(qi, qdi)
             end = time.perf_counter_ns()
+            team_by_reads(builder.team, q, qd)
             team_ns.append(middle - start)
             loop_ns.append(end - middle)
+            reads_ns.append(time.perf_counter_ns() - end)
         team, loop = _stats(team_ns[repeats // 10 :]), _stats(loop_ns[repeats // 10 :])
+        reads = _stats(reads_ns[repeats // 10 :])
         rows.append(
             {
                 "arms": s,
@@ -378,9 +384,38 @@ def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int
                 "per_arm_loop_median_us": loop["median_us"],
                 "per_arm_loop_p95_us": loop["p95_us"],
                 "speedup": loop["median_us"] / team["median_us"],
+                "team_by_reads_median_us": reads["median_us"],
+                "views_speedup": reads["median_us"] / team["median_us"],
             }
         )
     return rows
+
+
+def team_by_reads(team, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`qpbench.kinematics.TeamKinematics.evaluate` without the views it keeps over
+    pinocchio's ``Data`` (``J``, ``dJ`` and the frames' translations): each step reads them
+    through pinocchio's accessors (``data.J``, ``data.dJ``, ``data.oMf[f].translation``, one
+    Python assignment per arm), then the same compiled algebra. Returns the positions (m),
+    velocities (m/s), drifts (m/s^2) and stacked Jacobians, equal to the team's (the tests check
+    it): what the views save is the bench's ``views_speedup``."""
+    from .kinematics import _team_terms
+
+    terms = np.empty((3, team.s, 3))
+    positions, velocities, drifts = terms[0], terms[1], terms[2]
+    stacked = np.empty(3 * team.N)
+    whole = len(team.chunks) == 1
+    for chunk in team.chunks:
+        model, data = chunk.model, chunk.data
+        if whole:
+            pin.computeJointJacobiansTimeVariation(model, data, q, qd)
+        else:
+            pin.computeJointJacobiansTimeVariation(model, data, q[chunk.joints], qd[chunk.joints])
+        pin.updateFramePlacements(model, data)
+        frames = data.oMf
+        for i, frame in enumerate(chunk.frames, chunk.first):
+            positions[i] = frames[frame].translation
+        _team_terms(data.J, data.dJ, qd, team.offsets, chunk.first, chunk.last, positions, stacked, velocities, drifts)
+    return positions, velocities, drifts, stacked
 
 
 def scaling(

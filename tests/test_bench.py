@@ -7,7 +7,15 @@ import numpy as np
 import pytest
 
 from qpbench import create_backend, load_problem, rollout
-from qpbench.bench import BARE_LOOP, bare_loop, kinematics_comparison, render_bench, run_bench, targets
+from qpbench.bench import (
+    BARE_LOOP,
+    bare_loop,
+    kinematics_comparison,
+    render_bench,
+    run_bench,
+    targets,
+    team_by_reads,
+)
 
 
 def _results(structured_us=9.0, rollout_s=0.4, at_1024_us=900.0, exponent=1.05, ntznn=1.2, ratio=0.98, overhead=1.15):
@@ -51,6 +59,26 @@ def test_targets_are_judged_from_the_measurements():
 def test_kinematics_comparison_measures_both_ways():
     (row,) = kinematics_comparison((4,), repeats=10)
     assert row["arms"] == 4 and row["team_median_us"] > 0 and row["per_arm_loop_median_us"] > 0
+    assert row["team_by_reads_median_us"] > 0 and row["views_speedup"] > 0
+
+
+@pytest.mark.parametrize("arms", [8, 40])  # one pinocchio model; several (TeamKinematics.CHUNK_JOINTS)
+def test_the_team_read_through_accessors_is_the_team(arms):
+    """The bench's comparison of the views over pinocchio's Data: the team read through the
+    accessors each step gives the team's kinematics, bit for bit, on successive states."""
+    problem = load_problem("swarm", [f"arms.count={arms}"])
+    inst = problem.instantiate()
+    team = inst.builder.team
+    assert (len(team.chunks) > 1) == (arms == 40)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        q = inst.q0 + rng.uniform(-0.2, 0.2, inst.q0.size)
+        qd = rng.uniform(-0.5, 0.5, inst.q0.size)
+        positions, velocities, drifts, stacked = team_by_reads(team, q, qd)
+        kin = team.evaluate(q, qd)
+        for ours, theirs in ((positions, kin.positions), (velocities, kin.velocities), (drifts, kin.drifts)):
+            np.testing.assert_array_equal(ours, theirs)
+        np.testing.assert_array_equal(stacked, kin.stacked)
 
 
 @pytest.mark.slow  # a quick bench still rolls the 20 s pentagram out twice and times every backend

@@ -171,11 +171,21 @@ def render_bench(results: dict[str, Any]) -> str:
         "",
         "Kinematics of one step (positions, Jacobians, drifts of every arm): the team evaluation the builder "
         "uses (`appendModel`, a few arms per pinocchio model, one compiled loop for the algebra) against a loop over each arm's "
-        "own model, alternating on the same states (swarm family, grid).",
+        "own model, alternating on the same states (swarm family, grid); `team_by_reads` is the same team reading "
+        "pinocchio's `Data` through its accessors each step instead of the views over its memory the team keeps "
+        "(`views_speedup`: what the views save).",
         "",
         markdown_table(
             pd.DataFrame(results["kinematics"]),
-            ["arms", "team_median_us", "team_p95_us", "per_arm_loop_median_us", "per_arm_loop_p95_us", "speedup"],
+            [
+                "arms",
+                "team_median_us",
+                "team_p95_us",
+                "per_arm_loop_median_us",
+                "per_arm_loop_p95_us",
+                "speedup",
+                *(["team_by_reads_median_us", "views_speedup"] if "views_speedup" in results["kinematics"][0] else []),
+            ],
         ),
         "",
         "## 4. Per-step time against the number of arms (grid graph)",
