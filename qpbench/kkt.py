@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.sparse as sp
 
 from ._jit import kernel
 from .qp import Matrix, QPSnapshot, dense
@@ -72,14 +73,53 @@ def kkt_error(qp: QPSnapshot, zeta: np.ndarray, identity_P: bool = False) -> np.
 
 
 def kkt_residual(qp: QPSnapshot, x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """The 2-norm and the mean of ``Gamma zeta - Upsilon`` at ``zeta = [x; y]``."""
+    """The 2-norm and the mean of ``Gamma zeta - Upsilon`` at ``zeta = [x; y]``; one compiled
+    pass when ``P`` and ``A`` are dense (:func:`dense_kkt_error`) or both CSC
+    (:func:`csc_kkt_error`)."""
     if has_dense_operands(qp):
         e = np.empty(x.size + y.size)
         squares, total = dense_kkt_error(qp.P, qp.A, qp.q, qp.b, x, y, False, 1.0, e)
+    elif _csc(qp.P) and _csc(qp.A):
+        P, A = qp.P, qp.A
+        e = np.empty(x.size + y.size)
+        squares, total = csc_kkt_error(P.data, P.indices, P.indptr, A.data, A.indices, A.indptr, qp.q, qp.b, x, y, e)
     else:
         e = kkt_error(qp, np.concatenate([x, y]))
         squares, total = float(e @ e), float(e.sum())
     return math.sqrt(squares), total / e.size
+
+
+def _csc(M) -> bool:
+    """``M`` is a scipy CSC matrix or array of float64 values."""
+    return M is not None and sp.issparse(M) and M.format == "csc" and M.dtype == np.float64
+
+
+@kernel
+def csc_kkt_error(P_data, P_indices, P_indptr, A_data, A_indices, A_indptr, q, b, x, y, e):  # pragma: no cover
+    """``e = Gamma zeta - Upsilon = [P x + A' y + q; A x - b]`` for ``P`` (``n x n``) and ``A``
+    (``k x n``) in CSC form (their ``data``, ``indices``, ``indptr``), column by column:
+    column ``j`` adds ``P[:, j] x_j`` to the head, ``A[:, j] x_j`` to the tail and
+    ``A[:, j]' y`` to ``e_j``. Returns ``(sum e_i^2, sum e_i)``."""
+    n, k = q.size, b.size
+    for j in range(n):
+        e[j] = q[j]
+    for r in range(k):
+        e[n + r] = -b[r]
+    for j in range(n):
+        xj = x[j]
+        for p in range(P_indptr[j], P_indptr[j + 1]):
+            e[P_indices[p]] += P_data[p] * xj
+        acc = 0.0
+        for p in range(A_indptr[j], A_indptr[j + 1]):
+            r, value = A_indices[p], A_data[p]
+            e[n + r] += value * xj
+            acc += value * y[r]
+        e[j] += acc
+    squares, total = 0.0, 0.0
+    for i in range(n + k):
+        squares += e[i] * e[i]
+        total += e[i]
+    return squares, total
 
 
 def has_dense_operands(qp: QPSnapshot) -> bool:

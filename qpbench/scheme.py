@@ -23,6 +23,7 @@ Objective ("The objective"): ``minimise 1/2 x'x + c'x`` with::
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 import zlib
@@ -368,6 +369,12 @@ class _Assembly:
             self._indices = pattern.indices.astype(np.int32)
             self._indptr = pattern.indptr.astype(np.int32)
             self.flat = np.zeros(0, dtype=np.int64)  # values are the CSC data, in pattern order
+            # the pattern as a CSC matrix, validated by scipy once; each step's matrix is a
+            # shallow copy of it given its own arrays (scipy's constructor checks them each time)
+            self._template = sp.csc_matrix(
+                (np.zeros(self.coefficient.size), self._indices, self._indptr), shape=self._shape
+            )
+            self._template.has_sorted_indices = True
         else:
             self.flat = (rows * N + columns).astype(np.int64)
 
@@ -379,8 +386,8 @@ class _Assembly:
             return A, A.reshape(-1)
         # Each matrix owns its index arrays (a solver may write into what it is given).
         values = np.empty(self.coefficient.size)
-        A = sp.csc_matrix((values, self._indices.copy(), self._indptr.copy()), shape=self._shape, copy=False)
-        A.has_sorted_indices = True
+        A = copy.copy(self._template)
+        A.data, A.indices, A.indptr = values, self._indices.copy(), self._indptr.copy()
         return A, values
 
 
