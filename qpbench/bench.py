@@ -237,22 +237,8 @@ def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), rep
             if name == "exact" and run.completed:
                 exact_final = run.q[-1]
             solving = int(run.solve_time_ns.sum())
-            kin, asm = builder.kinematics_ns, builder.assembly_ns
-            runs[name].append(
-                {
-                    "solver": name,
-                    "steps": len(run.t),
-                    "wall_s": wall / 1e9,
-                    "kinematics_s": kin / 1e9,
-                    "assembly_s": asm / 1e9,
-                    "solving_s": solving / 1e9,
-                    "loop_and_recording_s": (wall - kin - asm - solving) / 1e9,
-                    "inside_s": (kin + solving) / 1e9,
-                    "overhead_ratio": wall / (kin + solving),
-                    "per_step_us": wall / len(run.t) / 1e3,
-                    "repeats": repeats,
-                }
-            )
+            split = _split(name, len(run.t), wall, builder.kinematics_ns, builder.assembly_ns, solving)
+            runs[name].append({**split, "repeats": repeats})
         if exact_final is None:
             exact_final = rollout(problem, create_backend("exact")).q[-1]
         row["same_final_state"] = bool(np.array_equal(exact_final, bare_final))
@@ -302,19 +288,24 @@ def bare_loop(problem, steps: int | None = None) -> tuple[dict[str, Any], np.nda
         asm_ns += s0 - b
         solve_ns += s1 - s0
     wall = clock() - start
-    row = {
-        "solver": BARE_LOOP,
+    return _split(BARE_LOOP, steps, wall, kin_ns, asm_ns, solve_ns), final
+
+
+def _split(solver: str, steps: int, wall: int, kinematics: int, assembly: int, solving: int) -> dict[str, Any]:
+    """A row of the rollout split from its times (ns): seconds, the rest of the loop, the time
+    inside pinocchio and the solver, and the wall time over it."""
+    return {
+        "solver": solver,
         "steps": steps,
         "wall_s": wall / 1e9,
-        "kinematics_s": kin_ns / 1e9,
-        "assembly_s": asm_ns / 1e9,
-        "solving_s": solve_ns / 1e9,
-        "loop_and_recording_s": (wall - kin_ns - asm_ns - solve_ns) / 1e9,
-        "inside_s": (kin_ns + solve_ns) / 1e9,
-        "overhead_ratio": wall / (kin_ns + solve_ns),
+        "kinematics_s": kinematics / 1e9,
+        "assembly_s": assembly / 1e9,
+        "solving_s": solving / 1e9,
+        "loop_and_recording_s": (wall - kinematics - assembly - solving) / 1e9,
+        "inside_s": (kinematics + solving) / 1e9,
+        "overhead_ratio": wall / (kinematics + solving),
         "per_step_us": wall / steps / 1e3,
     }
-    return row, final
 
 
 def isolation_overhead(duration: float = 2.0, repeats: int = 3) -> list[dict[str, Any]]:
