@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 import qpsolvers
 from threadpoolctl import threadpool_limits
 
@@ -212,37 +213,99 @@ def exact_vs_numpy(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]
 
 def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), repeats: int = 3) -> list[dict[str, Any]]:
     """Measurement 3: a full 20 s pentagram rollout, wall time and where it goes (the run with the
-    median wall time of ``repeats``, the backends taking turns): kinematics (pinocchio and the
-    team's compiled algebra), assembly of the QP, solving (the backend's timed solve), the rest
-    of the loop and the records; ``inside_s`` is the time inside pinocchio and the solver
-    (kinematics and solving) and ``overhead_ratio`` the wall time over it."""
+    median wall time of ``repeats``, the backends and :func:`bare_loop` taking turns): kinematics
+    (pinocchio and the team's compiled algebra), assembly of the QP, solving (the backend's timed
+    solve), the rest of the loop and the records; ``inside_s`` is the time inside pinocchio and
+    the solver (kinematics and solving) and ``overhead_ratio`` the wall time over it. The bare
+    loop's row says whether it reached the final state of the rollout with ``exact``
+    (``same_final_state``)."""
     problem = load_problem("pentagram")
-    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in backends}
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in (*backends, BARE_LOOP)}
+    bare_loop(problem, steps=50)  # (every kernel compiled, or loaded, before the timed runs)
+    for name in backends:
+        rollout(problem, create_backend(name), steps=50)
+    exact_final = None
     for _ in range(repeats):
+        row, bare_final = bare_loop(problem)
+        runs[BARE_LOOP].append(row)
         for name in backends:
             instance = problem.instantiate()
             builder = instance.builder
             start = time.perf_counter_ns()
             run = rollout(problem, create_backend(name), instance=instance)
             wall = time.perf_counter_ns() - start
+            if name == "exact" and run.completed:
+                exact_final = run.q[-1]
             solving = int(run.solve_time_ns.sum())
-            kin, asm = builder.kinematics_ns, builder.assembly_ns
-            runs[name].append(
-                {
-                    "solver": name,
-                    "steps": len(run.t),
-                    "wall_s": wall / 1e9,
-                    "kinematics_s": kin / 1e9,
-                    "assembly_s": asm / 1e9,
-                    "solving_s": solving / 1e9,
-                    "loop_and_recording_s": (wall - kin - asm - solving) / 1e9,
-                    "inside_s": (kin + solving) / 1e9,
-                    "overhead_ratio": wall / (kin + solving),
-                    "per_step_us": wall / len(run.t) / 1e3,
-                    "repeats": repeats,
-                }
-            )
+            split = _split(name, len(run.t), wall, builder.kinematics_ns, builder.assembly_ns, solving)
+            runs[name].append({**split, "repeats": repeats})
+        if exact_final is None:
+            exact_final = rollout(problem, create_backend("exact")).q[-1]
+        row["same_final_state"] = bool(np.array_equal(exact_final, bare_final))
     return [sorted(rows, key=lambda r: r["wall_s"])[len(rows) // 2] for rows in runs.values()]
+
+
+#: the label of :func:`bare_loop`'s row in the rollout split
+BARE_LOOP = "exact, bare loop"
+
+
+def bare_loop(problem, steps: int | None = None) -> tuple[dict[str, Any], np.ndarray]:
+    """The floor of measurement 3: the same closed loop with nothing but what a step needs,
+    written out here: the team's kinematics (pinocchio and its compiled algebra), the assembly
+    kernel of the QP, ``exact``'s compiled KKT solve (``_diagonal_schur_solve`` of
+    :mod:`qpbench.backends.exact`, timed alone) and the semi-implicit Euler step; no snapshot, no
+    guard or tamper check, no records. ``steps``: the first ``steps + 1`` only (default: all).
+    Returns the row of the split and the joint angles of the last step (rad), which are those of
+    the rollout with ``exact`` bit for bit (the same kernels on the same inputs). Its
+    ``overhead_ratio`` is the least any loop around these calls can reach from Python."""
+    from .backends.exact import _SOLVED, _diagonal_schur_solve
+    from .plants.kinematic import semi_implicit_euler
+
+    instance = problem.instantiate()
+    builder = instance.builder
+    team, P, tau, N = builder.team, builder._P, instance.period, builder.N
+    q, qd = instance.q0.copy(), instance.qd0.copy()
+    clock = time.perf_counter_ns
+    kin_ns = asm_ns = solve_ns = 0
+    steps = (instance.steps if steps is None else min(int(steps), instance.steps)) + 1
+    start = clock()
+    for k in range(steps):
+        t = k * tau
+        a = clock()
+        kin = team.evaluate(q, qd)
+        b = clock()
+        A, rhs, c, _ = builder._terms(t, q, qd, kin)
+        x, y = np.empty(N), np.empty(A.shape[0])
+        s0 = clock()
+        outcome = _diagonal_schur_solve(P, A, c, rhs, x, y)
+        s1 = clock()
+        if outcome != _SOLVED:
+            raise RuntimeError(f"the bare loop's solve failed at step {k} (outcome {outcome})")
+        if k == steps - 1:
+            final = q.copy()  # the state of the last step, as the rollout records it
+        semi_implicit_euler(q, qd, x, tau)
+        kin_ns += b - a
+        asm_ns += s0 - b
+        solve_ns += s1 - s0
+    wall = clock() - start
+    return _split(BARE_LOOP, steps, wall, kin_ns, asm_ns, solve_ns), final
+
+
+def _split(solver: str, steps: int, wall: int, kinematics: int, assembly: int, solving: int) -> dict[str, Any]:
+    """A row of the rollout split from its times (ns): seconds, the rest of the loop, the time
+    inside pinocchio and the solver, and the wall time over it."""
+    return {
+        "solver": solver,
+        "steps": steps,
+        "wall_s": wall / 1e9,
+        "kinematics_s": kinematics / 1e9,
+        "assembly_s": assembly / 1e9,
+        "solving_s": solving / 1e9,
+        "loop_and_recording_s": (wall - kinematics - assembly - solving) / 1e9,
+        "inside_s": (kinematics + solving) / 1e9,
+        "overhead_ratio": wall / (kinematics + solving),
+        "per_step_us": wall / steps / 1e3,
+    }
 
 
 def isolation_overhead(duration: float = 2.0, repeats: int = 3) -> list[dict[str, Any]]:
@@ -279,14 +342,16 @@ def isolation_overhead(duration: float = 2.0, repeats: int = 3) -> list[dict[str
 def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int = 200) -> list[dict[str, Any]]:
     """Part of measurement 3: one step's kinematics for the whole team (the builder's
     :class:`~qpbench.kinematics.TeamKinematics`) against a Python loop over the arms' own
-    pinocchio models, alternating on the same states; the figure that decides which one builds."""
+    pinocchio models, and against the same team read through pinocchio's accessors each step
+    (:func:`team_by_reads`) instead of the views over its ``Data`` it keeps, alternating on the
+    same states; the figures that decide which one builds, and whether the views are kept."""
     rows = []
     for s in sizes:
         problem = load_problem("swarm", [f"arms.count={s}"])
         inst = problem.instantiate()
         builder = inst.builder
         rng = np.random.default_rng(0)
-        team_ns, loop_ns = [], []
+        team_ns, loop_ns, reads_ns = [], [], []
         for _ in range(repeats):
             q = inst.q0 + rng.uniform(-0.1, 0.1, inst.q0.size)
             qd = rng.uniform(-0.5, 0.5, inst.q0.size)
@@ -296,9 +361,12 @@ def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int
             for arm, qi, qdi in zip(inst.arms, builder.split(q), builder.split(qd)):
                 arm.evaluate(qi, qdi)
             end = time.perf_counter_ns()
+            team_by_reads(builder.team, q, qd)
             team_ns.append(middle - start)
             loop_ns.append(end - middle)
+            reads_ns.append(time.perf_counter_ns() - end)
         team, loop = _stats(team_ns[repeats // 10 :]), _stats(loop_ns[repeats // 10 :])
+        reads = _stats(reads_ns[repeats // 10 :])
         rows.append(
             {
                 "arms": s,
@@ -307,9 +375,38 @@ def kinematics_comparison(sizes: tuple[int, ...] = (4, 8, 64, 256), repeats: int
                 "per_arm_loop_median_us": loop["median_us"],
                 "per_arm_loop_p95_us": loop["p95_us"],
                 "speedup": loop["median_us"] / team["median_us"],
+                "team_by_reads_median_us": reads["median_us"],
+                "views_speedup": reads["median_us"] / team["median_us"],
             }
         )
     return rows
+
+
+def team_by_reads(team, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`qpbench.kinematics.TeamKinematics.evaluate` without the views it keeps over
+    pinocchio's ``Data`` (``J``, ``dJ`` and the frames' translations): each step reads them
+    through pinocchio's accessors (``data.J``, ``data.dJ``, ``data.oMf[f].translation``, one
+    Python assignment per arm), then the same compiled algebra. Returns the positions (m),
+    velocities (m/s), drifts (m/s^2) and stacked Jacobians, equal to the team's (the tests check
+    it): what the views save is the bench's ``views_speedup``."""
+    from .kinematics import _team_terms
+
+    terms = np.empty((3, team.s, 3))
+    positions, velocities, drifts = terms[0], terms[1], terms[2]
+    stacked = np.empty(3 * team.N)
+    whole = len(team.chunks) == 1
+    for chunk in team.chunks:
+        model, data = chunk.model, chunk.data
+        if whole:
+            pin.computeJointJacobiansTimeVariation(model, data, q, qd)
+        else:
+            pin.computeJointJacobiansTimeVariation(model, data, q[chunk.joints], qd[chunk.joints])
+        pin.updateFramePlacements(model, data)
+        frames = data.oMf
+        for i, frame in enumerate(chunk.frames, chunk.first):
+            positions[i] = frames[frame].translation
+        _team_terms(data.J, data.dJ, qd, team.offsets, chunk.first, chunk.last, positions, stacked, velocities, drifts)
+    return positions, velocities, drifts, stacked
 
 
 def scaling(
