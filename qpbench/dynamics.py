@@ -24,6 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 import pinocchio as pin
 
+from ._jit import kernel
 from .kinematics import Arm
 from .structure import joint_offsets
 
@@ -54,18 +55,13 @@ class TeamDynamics:
         """The team's joint-space inertia matrix ``M(q)``, ``N x N`` block diagonal (CRBA)."""
         M = np.zeros((self.N, self.N))
         for model, data, sl in self._slices():
-            block = pin.crba(model, data, q[sl])
-            M[sl, sl] = np.triu(block) + np.triu(block, 1).T
+            M[sl, sl] = symmetric_from_upper(pin.crba(model, data, q[sl]))
         return M
 
     def mass_blocks(self, q: np.ndarray) -> list[np.ndarray]:
         """Each arm's ``M_i(q_i)`` (``n_i x n_i``, kg m^2; CRBA, symmetrised): the diagonal blocks
         of :meth:`mass_matrix`, without the ``N x N`` matrix (for large teams)."""
-        out = []
-        for model, data, sl in self._slices():
-            block = pin.crba(model, data, q[sl])
-            out.append(np.triu(block) + np.triu(block, 1).T)
-        return out
+        return [symmetric_from_upper(pin.crba(model, data, q[sl])) for model, data, sl in self._slices()]
 
     def nonlinear_effects(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """``n(q, qd) = C(q, qd) qd + g(q)`` (N m), stacked (RNEA with ``qdd = 0``)."""
@@ -94,3 +90,16 @@ class TeamDynamics:
         for model, data, sl in self._slices():
             out[sl] = pin.aba(model, data, q[sl], qd[sl], tau[sl])
         return out
+
+
+@kernel
+def symmetric_from_upper(upper):  # pragma: no cover
+    """The symmetric matrix whose upper triangle (diagonal included) is that of ``upper``, a new
+    array: what ``pinocchio.crba`` fills in (its strictly lower triangle is not written)."""
+    n = upper.shape[0]
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            out[i, j] = upper[i, j]
+            out[j, i] = upper[i, j]
+    return out

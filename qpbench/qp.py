@@ -239,6 +239,21 @@ class QPSnapshot:
         self._frozen = (self._identity(), [*shared, *own], own)
         return self
 
+    def __getstate__(self) -> dict:
+        """Pickled without what :meth:`freeze` recorded (the ids of this process's objects, which
+        another process's copy would read as replaced fields): only whether it was frozen, so
+        that the copy is frozen again when it is loaded (:meth:`__setstate__`)."""
+        state = dict(self.__dict__)
+        state["_frozen"] = state.get("_frozen") is not None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        frozen = state.pop("_frozen", False)
+        self.__dict__.update(state)
+        if frozen:
+            self.freeze()
+
     @property
     def frozen(self) -> bool:
         return getattr(self, "_frozen", None) is not None

@@ -193,3 +193,20 @@ def test_a_built_snapshot_is_frozen_as_freeze_would_freeze_it(variant, structure
         np.testing.assert_array_equal(left, right)
     if not structured:
         assert qp.content() == plain.content()
+
+
+def test_a_pickled_snapshot_is_frozen_again_not_tampered(pentagram):
+    """A frozen snapshot sent to another process (pickled) is not read as tampered there: it is
+    frozen again on loading, its arrays read-only, its content and the check's arrays the same;
+    an unfrozen one stays unfrozen."""
+    _, inst = pentagram
+    for structured in (True, False):
+        qp, _ = inst.builder.build(0.4, inst.q0, inst.qd0, 2, structured=structured)
+        back = pickle.loads(pickle.dumps(qp))
+        assert back.frozen and back.tampered() is None
+        assert not any(a.flags.writeable for a in back.arrays())
+        assert back.content() == qp.content() and back.digest() == qp.digest()
+        back.q.setflags(write=True)
+        assert back.tampered() is not None  # the check still works on the copy
+    plain = pickle.loads(pickle.dumps(dataclasses.replace(qp)))
+    assert not plain.frozen and plain.tampered() is None
