@@ -50,8 +50,7 @@ def _torque_records():
 @pytest.fixture(scope="module")
 def torque_records(shared_results):
     run, qps, sequences = shared_results.get("torque_records")
-    for qp in qps.values():
-        qp.freeze()  # (again: a snapshot loaded from a pickle is not the object freeze recorded)
+    assert all(qp.frozen and qp.tampered() is None for qp in qps.values())  # (frozen again when loaded)
     return run, qps, sequences
 
 
