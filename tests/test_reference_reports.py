@@ -138,3 +138,29 @@ def test_prune_keeps_the_limits_figures_and_stores_palette_pngs(tmp_path):
         error = np.abs(after - before[name])
         assert error.mean() < 1.0 and error.max() <= 64  # 256 of the picture's colours: edges move a little
     assert not compact_png(run / "figures" / names[0])  # already a palette: left as it is
+
+
+#: the reference reports made from a built-in problem with overrides (README, "Reference reports")
+REPORT_OVERRIDES = {"pentagram-mujoco-robustness": ["time.duration=5"]}
+
+
+@pytest.mark.parametrize("run_json", sorted(REPORTS.glob("*/run.json")), ids=lambda path: path.parent.name)
+def test_committed_reports_are_of_the_shipped_problems(run_json):
+    """Each committed reference report is of the problem qpbench ships today: the problem it
+    recorded (``resolved_problem``) reads back to the hash it recorded, and that hash is the
+    built-in problem's (with the overrides its command names). A problem file or format that
+    changed without the report being regenerated fails here, naming the directory."""
+    import json
+
+    from qpbench.problem import load_problem, problem_from_dict
+
+    meta = json.loads(run_json.read_text())
+    recorded = meta["problem_hash"]
+    assert problem_from_dict(meta["resolved_problem"], source=str(run_json)).hash == recorded, (
+        f"{run_json.parent}: its recorded problem no longer reads to its hash; regenerate the report"
+    )
+    shipped = load_problem(meta["problem"], REPORT_OVERRIDES.get(run_json.parent.name)).hash
+    assert shipped == recorded, (
+        f"{run_json.parent} is of problem hash {recorded[:12]}, the shipped {meta['problem']} is {shipped[:12]}: "
+        "regenerate it with the command its report.md names"
+    )
