@@ -70,6 +70,8 @@ def render(results: dict[str, Any], markdown_table) -> list[str]:
     """The section's lines of ``bench.md``."""
     import pandas as pd
 
+    from ..report.run import growth_sentence
+
     if not results:
         return []
     return [
@@ -82,8 +84,7 @@ def render(results: dict[str, Any], markdown_table) -> list[str]:
         "",
         markdown_table(pd.DataFrame(results["table"]), list(results["table"][0].keys())),
         "",
-        f"Fitted growth exponents from {results['fit_from']} arms up: "
-        + ", ".join(f"{k} {v:.2f}" for k, v in results["exponents"].items()),
+        growth_sentence(results["fit_from"], results["exponents"]),
         "",
         "At 8 arms, on the pentagram snapshots, against the centralised structured exact step:",
         "",

@@ -121,7 +121,7 @@ def render(results: dict[str, Any]) -> list[str]:
     """The bench report's section on the bounded problems (Markdown lines)."""
     import pandas as pd
 
-    from ..report import markdown_table
+    from ..report.run import growth_sentence, markdown_table
 
     bounded = results.get("bounded")
     if not bounded:
@@ -147,7 +147,6 @@ def render(results: dict[str, Any]) -> list[str]:
             pd.DataFrame(sc["table"]), ["arms", "joints", "bounded_us", "unconstrained_us", "ratio", "active_share"]
         ),
         "",
-        f"Fitted growth exponent of the bounded solve from {sc['fit_from']} arms up: "
-        + ("–" if sc["exponent"] is None else f"{sc['exponent']:.2f}"),
+        growth_sentence(sc["fit_from"], {"": sc["exponent"]}, " of the bounded solve"),
         "",
     ]

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ..distributed.bench import render as render_distributed
-from .run import markdown_table
+from .run import growth_sentence, markdown_table
 
 #: The dynamic solvers, timed with the high-accuracy settings and with their defaults.
 DYNAMIC = ("ntznn", "znn", "gnn")
@@ -192,8 +192,7 @@ def render_bench(results: dict[str, Any]) -> str:
         "",
         markdown_table(pd.DataFrame(sc["table"]), list(sc["table"][0].keys())),
         "",
-        f"Fitted growth exponents from {sc['fit_from']} arms up: "
-        + ", ".join(f"{k} {v:.2f}" for k, v in sc["exponents"].items()),
+        growth_sentence(sc["fit_from"], sc["exponents"]),
         "",
     ]
     if sc.get("failures"):

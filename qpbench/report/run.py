@@ -152,6 +152,13 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def growth_sentence(fit_from: int, exponents: dict[str, float | None], what: str = "") -> str:
+    """The bench's sentence under a scaling table: the per-step time's fitted growth exponents
+    (``time ~ arms^p``) from ``fit_from`` arms up, one per contender (– where none was fitted)."""
+    fitted = ", ".join((f"{k} " if k else "") + ("–" if v is None else f"{v:.2f}") for k, v in exponents.items())
+    return f"Fitted growth exponent{'s' if len(exponents) > 1 else ''}{what} from {fit_from} arms up: {fitted}"
+
+
 def markdown_table(frame: pd.DataFrame, columns: list[str]) -> str:
     """A GitHub-flavoured Markdown table of ``frame[columns]``."""
     columns = [c for c in columns if c in frame.columns]
