@@ -5,14 +5,9 @@ Scheme for Controlling Multi-Manipulator System: A Game-Theoretic Perspective", 
 control step from the arms' live kinematics (see ``SCHEME.md`` for the formulation).
 """
 
-from importlib.metadata import PackageNotFoundError, version
+from importlib import import_module
 
-try:
-    __version__ = version("qpbench")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0+unknown"
-
-from .errors import (  # noqa: E402
+from qpbench.core.errors import (
     ProblemFileError,
     QPBenchError,
     RobotDescriptionError,
@@ -20,16 +15,17 @@ from .errors import (  # noqa: E402
     UnknownBackendError,
     UnreachableTargetError,
 )
-from .qp import QPSnapshot  # noqa: E402
-from .structure import SchemeStructure  # noqa: E402
+from qpbench.core.qp import QPSnapshot
+from qpbench.core.structure import SchemeStructure
+from qpbench.core.version import __version__
 
 #: The library's public names, imported on first use (``import qpbench`` stays cheap): name ->
-#: the module that defines it. The replay function stays ``qpbench.replay.replay``: ``qpbench.replay``
+#: the module that defines it. The replay function stays ``qpbench.engine.replay.replay``: ``qpbench.engine.replay``
 #: is its module, and importing a submodule sets the package's attribute of that name to it.
 _LAZY = {
-    "load_problem": "qpbench.problem",
-    "builtin_problem_names": "qpbench.problem",
-    "Problem": "qpbench.problem",
+    "load_problem": "qpbench.spec.problem",
+    "builtin_problem_names": "qpbench.spec.problem",
+    "Problem": "qpbench.spec.problem",
     "create_backend": "qpbench.backends",
     "available_backends": "qpbench.backends",
     "Backend": "qpbench.backends",
@@ -39,20 +35,20 @@ _LAZY = {
     "SOLVED": "qpbench.backends",
     "FAILED": "qpbench.backends",
     "DIVERGED": "qpbench.backends",
-    "load_solver_config": "qpbench.solver_config",
-    "run": "qpbench.orchestrate",
-    "execute": "qpbench.orchestrate",
-    "RunSpec": "qpbench.orchestrate",
-    "RunResult": "qpbench.orchestrate",
-    "rollout": "qpbench.simulate",
-    "Rollout": "qpbench.simulate",
-    "reference_sequence": "qpbench.replay",
-    "ReferenceSequence": "qpbench.replay",
-    "ReplayResult": "qpbench.replay",
-    "recorded_sequence": "qpbench.testing.conformance",
-    "export_sequence": "qpbench.export",
-    "load_step": "qpbench.export",
-    "rebuild_step": "qpbench.export",
+    "load_solver_config": "qpbench.engine.solver_config",
+    "run": "qpbench.apps.orchestrate",
+    "execute": "qpbench.apps.orchestrate",
+    "RunSpec": "qpbench.apps.orchestrate",
+    "RunResult": "qpbench.apps.orchestrate",
+    "rollout": "qpbench.engine.simulate",
+    "Rollout": "qpbench.engine.simulate",
+    "reference_sequence": "qpbench.engine.replay",
+    "ReferenceSequence": "qpbench.engine.replay",
+    "ReplayResult": "qpbench.engine.replay",
+    "recorded_sequence": "qpbench.apps.testing.conformance",
+    "export_sequence": "qpbench.apps.export",
+    "load_step": "qpbench.apps.export",
+    "rebuild_step": "qpbench.apps.export",
 }
 
 
@@ -60,7 +56,6 @@ def __getattr__(name: str):
     module = _LAZY.get(name)
     if module is None:
         raise AttributeError(f"module 'qpbench' has no attribute {name!r}")
-    from importlib import import_module
 
     value = getattr(import_module(module), name)
     globals()[name] = value  # later look-ups skip this function

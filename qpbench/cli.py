@@ -1,5 +1,5 @@
 """The ``qpbench`` command line: ``run``, ``export``, ``robustness``, ``sweep``, ``report``, ``list``,
-``conformance`` (defined in :mod:`qpbench.testing.runner`)."""
+``conformance`` (defined in :mod:`qpbench.apps.testing.runner`)."""
 
 from __future__ import annotations
 
@@ -10,15 +10,15 @@ from pathlib import Path
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
-from .backends import available_backends
-from .budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET, TimeBudget
-from .errors import QPBenchError
-from .export import export_sequence
-from .harness import Guard
-from .limits.infeasibility import COLUMNS as INFEASIBLE_COLUMNS
-from .orchestrate import MODES
-from .problem import Problem, builtin_problem_names, load_problem
-from .solver_config import resolve_solvers, shipped_configs
+from qpbench.analysis.infeasibility import COLUMNS as INFEASIBLE_COLUMNS
+from qpbench.apps.export import export_sequence
+from qpbench.apps.orchestrate import MODES
+from qpbench.backends import available_backends
+from qpbench.core.budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET, TimeBudget
+from qpbench.core.errors import QPBenchError
+from qpbench.engine.harness import Guard
+from qpbench.engine.solver_config import resolve_solvers, shipped_configs
+from qpbench.spec.problem import Problem, builtin_problem_names, load_problem
 
 SUMMARY_PRINT = [
     "solver",
@@ -31,9 +31,9 @@ SUMMARY_PRINT = [
     "solve_time_p95_us",
     "infeasibility",
 ]
-#: Columns of SUMMARY_PRINT printed only when a row has them (limited problems, qpbench.limits)
+#: Columns of SUMMARY_PRINT printed only when a row has them (limited problems, qpbench.model.limits)
 OPTIONAL_PRINT = ("task_residual_max", "infeasibility")
-#: The open-loop infeasibility scores printed for a hard task (qpbench.limits.infeasibility.COLUMNS)
+#: The open-loop infeasibility scores printed for a hard task (qpbench.analysis.infeasibility.COLUMNS)
 INFEASIBLE_PRINT = ["solver", *INFEASIBLE_COLUMNS]
 OPEN_PRINT = [
     "solver",
@@ -65,14 +65,14 @@ def _guard(args) -> Guard:
 
 
 def _cache(args) -> str | Path | None:
-    """``--cache`` / ``--no-cache`` as :attr:`qpbench.orchestrate.RunSpec.cache`."""
-    from .orchestrate import DEFAULT_CACHE
+    """``--cache`` / ``--no-cache`` as :attr:`qpbench.apps.orchestrate.RunSpec.cache`."""
+    from qpbench.apps.orchestrate import DEFAULT_CACHE
 
     return None if args.no_cache else (Path(args.cache) if args.cache else DEFAULT_CACHE)
 
 
 def _progress(name: str, show: bool):
-    """One progress bar per rollout (:data:`qpbench.orchestrate.Progress`), or None when quiet."""
+    """One progress bar per rollout (:data:`qpbench.apps.orchestrate.Progress`), or None when quiet."""
     if not show:
         return None
     bars = {}
@@ -89,7 +89,7 @@ def _say(message: str) -> None:
 
 
 def cmd_run(args) -> int:
-    from .orchestrate import RunSpec, execute
+    from qpbench.apps.orchestrate import RunSpec, execute
 
     problem = _load(args)
     spec = RunSpec(
@@ -110,7 +110,7 @@ def cmd_run(args) -> int:
 
 
 def _print_run(result) -> None:
-    """What ``qpbench run`` prints of a :class:`qpbench.orchestrate.RunResult`."""
+    """What ``qpbench run`` prints of a :class:`qpbench.apps.orchestrate.RunResult`."""
     problem = result.spec.problem
     ran = []
     if result.rollouts:
@@ -147,7 +147,7 @@ def _filled(frame, column: str) -> bool:
 
 
 def cmd_export(args) -> int:
-    from .rundir import OutputDirectory
+    from qpbench.engine.rundir import OutputDirectory
 
     problem = _load(args)
     output = OutputDirectory(
@@ -195,7 +195,7 @@ def _floats(text: str, name: str) -> list[float]:
 
 
 def cmd_robustness(args) -> int:
-    from .robustness import run_robustness
+    from qpbench.apps.robustness import run_robustness
 
     problem = _load(args)
     entries = resolve_solvers(args.solvers, problem.name)
@@ -242,7 +242,7 @@ def cmd_robustness(args) -> int:
 def cmd_sweep(args) -> int:
     import signal
 
-    from .sweep import SweepInterrupted, count, load_sweep, pending_cells, run_sweep
+    from qpbench.apps.sweep import SweepInterrupted, count, load_sweep, pending_cells, run_sweep
 
     if args.workers is not None and args.workers < 1:
         raise QPBenchError(f"--workers must be a positive integer, got {args.workers}")
@@ -299,14 +299,14 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report.directory import rerender
+    from qpbench.apps.rerender import rerender
 
     print(f"re-rendered {rerender(args.results)}")
     return 0
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_bench
+    from qpbench.apps.bench.suite import run_bench
 
     out = Path(args.out)
     results = run_bench(out, quick=args.quick)
@@ -321,7 +321,7 @@ def cmd_list(args) -> int:
         problem = load_problem(name)
         print(f"  {name:20s} {problem.description}")
     print("backends:")
-    from .backends import backend_class
+    from qpbench.backends import backend_class
 
     broken = 0
     for name, target in sorted(available_backends().items()):
@@ -333,7 +333,7 @@ def cmd_list(args) -> int:
             continue
         print(f"  {name:20s} {target}")
         if name == "qpsolvers":
-            from .backends.qpsolvers_ import installed_solvers
+            from qpbench.backends.qpsolvers_ import installed_solvers
 
             print(f"  {'':20s} installed: {', '.join(installed_solvers())}")
     print("solver configurations (--solvers NAME):")
@@ -504,7 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     lst = sub.add_parser("list", help="list the built-in problems, backends and solver configurations")
     lst.set_defaults(func=cmd_list)
 
-    from .testing.runner import add_parser as add_conformance_parser  # qpbench conformance BACKEND
+    from qpbench.apps.testing.runner import add_parser as add_conformance_parser  # qpbench conformance BACKEND
 
     add_conformance_parser(sub)
     return parser

@@ -7,8 +7,8 @@ from shared import COMPUTATIONS, SharedResults
 from threadpoolctl import threadpool_limits
 
 from qpbench.backends import create_backend
-from qpbench.problem import load_problem
-from qpbench.simulate import rollout
+from qpbench.engine.simulate import rollout
+from qpbench.spec.problem import load_problem
 
 # One BLAS thread per test process: the QPs here are small, and with two pytest-xdist workers on
 # two cores a multi-threaded BLAS only oversubscribes them (the CLI does the same with --threads).

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from qpbench.apps.testing.conformance import recorded_sequence
 from qpbench.backends import (
     FAILED,
     SOLVED,
@@ -12,10 +13,9 @@ from qpbench.backends import (
     guarded_setup,
     guarded_solve,
 )
-from qpbench.errors import UnknownBackendError
-from qpbench.qp import QPSnapshot
-from qpbench.solver_config import SolverConfigError, load_solver_config, resolve_solvers, shipped_configs
-from qpbench.testing.conformance import recorded_sequence
+from qpbench.core.errors import UnknownBackendError
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.solver_config import SolverConfigError, load_solver_config, resolve_solvers, shipped_configs
 
 BUILTIN = [
     "exact",

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from qpbench import create_backend, load_problem, rollout
-from qpbench.bench import (
+from qpbench.apps.bench.suite import (
     BARE_LOOP,
     bare_loop,
     kinematics_comparison,
@@ -16,6 +16,7 @@ from qpbench.bench import (
     targets,
     team_by_reads,
 )
+from qpbench.model.instance import instantiate
 
 
 def _results(structured_us=9.0, rollout_s=0.4, at_1024_us=900.0, exponent=1.05, ntznn=1.2, ratio=0.98, overhead=1.15):
@@ -67,7 +68,7 @@ def test_the_team_read_through_accessors_is_the_team(arms):
     """The bench's comparison of the views over pinocchio's Data: the team read through the
     accessors each step gives the team's kinematics, bit for bit, on successive states."""
     problem = load_problem("swarm", [f"arms.count={arms}"])
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     team = inst.builder.team
     assert (len(team.chunks) > 1) == (arms == 40)
     rng = np.random.default_rng(3)

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from qpbench.analysis.metrics import joint_drift, summarize
 from qpbench.backends import create_backend
-from qpbench.metrics import joint_drift, summarize
-from qpbench.problem import load_problem
-from qpbench.simulate import rollout
+from qpbench.engine.simulate import rollout
+from qpbench.spec.problem import load_problem
 
 
 def test_pentagram_tracks_to_1e_5_after_2_s(pentagram_run):

@@ -4,11 +4,12 @@ starts pay on the pentagram's QP sequence."""
 import numpy as np
 import pytest
 
-from qpbench.problem import load_problem
-from qpbench.replay import replay
-from qpbench.simulate import rollout
-from qpbench.solver_config import load_solver_config
-from qpbench.testing.conformance import recorded_sequence
+from qpbench.apps.testing.conformance import recorded_sequence
+from qpbench.engine.replay import replay
+from qpbench.engine.simulate import rollout
+from qpbench.engine.solver_config import load_solver_config
+from qpbench.model.instance import instantiate
+from qpbench.spec.problem import load_problem
 
 ENTRIES = load_solver_config("high-accuracy", "pentagram")
 SHORT = 2.5  # s: the default run's horizon, past the 2 s after which the claim is made
@@ -28,13 +29,13 @@ ENTRY_PARAMS = [
 @pytest.fixture(scope="module")
 def pentagram():
     problem = load_problem("pentagram")
-    return problem, problem.instantiate()
+    return problem, instantiate(problem)
 
 
 @pytest.fixture(scope="module")
 def pentagram_short():
     problem = load_problem("pentagram", [f"time.duration={SHORT}"])
-    return problem, problem.instantiate()
+    return problem, instantiate(problem)
 
 
 def _tracks(problem, instance, entry):

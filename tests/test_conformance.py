@@ -7,9 +7,9 @@ of the three built-in problems.
 
 import pytest
 
-from qpbench.solver_config import load_solver_config
-from qpbench.testing import conformance as suite
-from qpbench.testing.conformance import BUILTIN_SEQUENCES, recorded_sequence
+from qpbench.apps.testing import conformance as suite
+from qpbench.apps.testing.conformance import BUILTIN_SEQUENCES, recorded_sequence
+from qpbench.engine.solver_config import load_solver_config
 
 ENTRIES = load_solver_config("high-accuracy")
 TOL = suite.Tolerances()
@@ -44,7 +44,7 @@ def test_cold_solves(entry, problem):
 def test_along_sequence(entry, problem):
     if entry.backend == "gnn":
         # GNN promises no bound; hold it to the bound of the other dynamic solvers (1e-4).
-        from qpbench.replay import replay
+        from qpbench.engine.replay import replay
 
         result = replay(entry.create(), recorded_sequence(problem))
         assert result.primal_error_rel[TOL.transient_steps :].max() <= 1e-4
@@ -94,7 +94,7 @@ def test_respects_bounds(entry, problem):
 def test_a_backend_that_ignores_bounds_fails_naming_step_and_constraint():
     from qpbench.backends import Capabilities
     from qpbench.backends.exact import ExactCholesky
-    from qpbench.qp import QPSnapshot
+    from qpbench.core.qp import QPSnapshot
 
     class IgnoresBounds(ExactCholesky):
         name = "ignores-bounds"
@@ -133,7 +133,7 @@ def test_bounded_sequences_carry_their_inequality_reference_and_can_be_restored(
     """A bounded conformance sequence keeps its reference as ``limits`` and its problem as
     ``source`` (it had handed the reference in the problem's place: ``limits`` was None and a
     snapshot changed by a backend could not be rebuilt)."""
-    from qpbench.limits.reference import InequalityReference
+    from qpbench.analysis.inequality_reference import InequalityReference
 
     sequence = suite.bounded_sequence("pentagram-limited")
     assert isinstance(sequence.limits, InequalityReference)

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from qpbench.backends import Dimensions, create_backend
-from qpbench.distributed.best_response import BestResponseAgent
-from qpbench.distributed.channel import Inbox
-from qpbench.distributed.terms import agent_view, neighbourhoods
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot, SchemeStructure
-from qpbench.simulate import rollout
+from qpbench.backends.distributed.best_response import BestResponseAgent
+from qpbench.core.channel import Inbox
+from qpbench.core.qp import QPSnapshot, SchemeStructure
+from qpbench.engine.simulate import rollout
+from qpbench.model.instance import instantiate
+from qpbench.model.terms import agent_view, neighbourhoods
+from qpbench.spec.problem import load_problem
 
 
 class Poison:
@@ -29,7 +30,7 @@ class Poison:
 
 def first_qp(overrides=()):
     problem = load_problem("pentagram", ["time.duration=0.2", *overrides])
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     # a moving state, so that every term (velocities, drifts, consensus errors) is non-zero
     rng = np.random.default_rng(3)
     q = inst.q0 + 0.01 * rng.standard_normal(inst.q0.size)
@@ -165,7 +166,7 @@ def test_one_round_per_step_the_graph_shapes_the_result():
 
 
 def test_communication_section_is_validated():
-    from qpbench.errors import ProblemFileError
+    from qpbench.core.errors import ProblemFileError
 
     ok = load_problem("pentagram", ["communication.delay=2", "communication.loss=0.1"])
     assert ok.resolved["communication"] == {"delay": 2, "loss": 0.1, "quantisation": 0.0, "rounds": 1, "seed": ok.seed}
@@ -233,8 +234,8 @@ def test_distributed_neural_reproduces_the_centralised_model(model):
 )
 def test_neural_convergence_condition_matches_the_measured_rate(graph, pinned, model, rounds):
     """On a frozen QP, the measured per-step rate of the KKT error equals the predicted spectral
-    radius (qpbench.distributed.theory.neural_factor) to 1e-3, stable (< 1) or not."""
-    from qpbench.distributed import theory
+    radius (qpbench.analysis.graph_theory.neural_factor) to 1e-3, stable (< 1) or not."""
+    from qpbench.analysis import graph_theory as theory
 
     problem, qp = first_qp([f'topology.graph="{graph}"', f"topology.pinned={pinned}"])
     gains = (70.0, 70.0) if model == "ntznn" else (70.0,)
@@ -256,8 +257,8 @@ def test_neural_convergence_condition_matches_the_measured_rate(graph, pinned, m
 def test_graph_factors():
     """rho((D + V)^-1 W) < 1 on every validated graph (random geometric graphs of several seeds);
     on a bipartite chain Gauss-Seidel in the red-black order is the square of Jacobi."""
-    from qpbench.distributed import theory
-    from qpbench.topology import Topology, chain, random_geometric
+    from qpbench.analysis import graph_theory as theory
+    from qpbench.core.topology import Topology, chain, random_geometric
 
     for seed in range(5):
         W = random_geometric(12, 0.5, seed)
@@ -279,7 +280,7 @@ def test_graph_factors():
 def test_closed_loop_factor_predicts_divergence():
     """On the paper's chain the predicted closed-loop factor of best responses is above 1 with
     one round per step and below with two; the runs diverge and complete accordingly."""
-    from qpbench.distributed import theory
+    from qpbench.analysis import graph_theory as theory
 
     problem = load_problem("pentagram", ["time.duration=0.3"])
     g, top = problem.gains, problem.topology()

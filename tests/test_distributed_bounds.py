@@ -1,5 +1,5 @@
-"""``best-response`` with per-arm bounds (qpbench.distributed.best_response, "Per-arm bounds")
-against the inequality reference (qpbench.limits.reference) on recorded limited sequences.
+"""``best-response`` with per-arm bounds (qpbench.backends.distributed.best_response, "Per-arm bounds")
+against the inequality reference (qpbench.analysis.inequality_reference) on recorded limited sequences.
 
 Tolerance: 1e-9 relative to ``max(1, ||x*||)``, the bar the exact solvers meet on these steps.
 The Jacobi rounds converge at ``rho((D + V)^-1 W) = 0.917`` on the paper's chain (Gauss-Seidel
@@ -15,13 +15,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from qpbench.analysis.infeasibility import outcome
+from qpbench.apps.testing.conformance import bounded_sequence
 from qpbench.backends import create_backend
-from qpbench.limits.infeasibility import outcome
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot
-from qpbench.replay import replay
-from qpbench.simulate import rollout
-from qpbench.testing.conformance import bounded_sequence
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.replay import replay
+from qpbench.engine.simulate import rollout
+from qpbench.spec.problem import load_problem
 
 TOL = 1e-9
 CONVERGED = (
@@ -35,7 +35,7 @@ CONVERGED = (
 def test_bounded_best_response_agrees_with_the_reference(problem):
     """pentagram-limited (hard task, the elbows on their limit) and point-to-point-limited (soft
     task, the acceleration limits active from the start), 60 steps each, fed in order."""
-    sequence = bounded_sequence(problem)  # x: the reference's primal (qpbench.limits.reference)
+    sequence = bounded_sequence(problem)  # x: the reference's primal (qpbench.analysis.inequality_reference)
     results = {}
     for settings in CONVERGED:
         result = replay(create_backend("best-response", **settings), sequence)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from qpbench.backends import FAILED, SOLVED, create_backend, guarded_solve
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot
-from qpbench.simulate import rollout
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.simulate import rollout
+from qpbench.spec.problem import load_problem
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +112,7 @@ def test_a_negative_diagonal_P_is_refused():
     ],
 )
 def test_all_finite(values, finite):
-    from qpbench.qp import all_finite
+    from qpbench.core.qp import all_finite
 
     assert all_finite(np.array(values, dtype=float)) is finite
     assert all_finite(np.array(values, dtype=float).reshape(-1, 1)) is finite
@@ -136,7 +136,7 @@ def test_all_finite_in_every_lane_of_the_vectorised_sum():
     """The finiteness check sums ``v * 0`` in any order (vectorised): a NaN or an inf is found at
     every position of arrays of lengths around the vector width, and finite values whose sum
     would overflow are still finite (the sum is of zeros, never of the values)."""
-    from qpbench.qp import all_finite
+    from qpbench.core.qp import all_finite
 
     huge = np.full(4099, 1.7e308)
     huge[::2] *= -1.0

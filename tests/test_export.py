@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import qpsolvers
 
+from qpbench.apps.export import export_sequence, load_manifest, load_states, load_step, rebuild_step, step_file
 from qpbench.backends import create_backend
-from qpbench.export import export_sequence, load_manifest, load_states, load_step, rebuild_step, step_file
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot
-from qpbench.simulate import rollout
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.simulate import rollout
+from qpbench.spec.problem import load_problem
 
 STEPS = 60
 
@@ -94,7 +94,7 @@ def test_sparse_export_round_trip(tmp_path):
     the matrices equal the rebuilt step's exactly, and the manifest names the format."""
     import scipy.sparse as sp
 
-    from qpbench.export import SPARSE_FORMAT
+    from qpbench.apps.export import SPARSE_FORMAT
 
     problem = load_problem("swarm", ["arms.count=36"])
     manifest = export_sequence(problem, tmp_path, steps=2)
@@ -110,7 +110,7 @@ def test_sparse_export_round_trip(tmp_path):
 
 
 def test_a_file_that_is_not_a_qp_is_named(tmp_path):
-    from qpbench.export import load_qp_file
+    from qpbench.apps.export import load_qp_file
 
     bad = tmp_path / "step_000000.npz"
     np.savez(bad, something=np.zeros(2))

@@ -6,9 +6,10 @@ import pandas as pd
 import pytest
 
 from qpbench.backends import DIVERGED, FAILED, Backend, Capabilities, Solution, create_backend, guarded_solve
-from qpbench.problem import load_problem
-from qpbench.report import write_run
-from qpbench.simulate import rollout
+from qpbench.engine.simulate import rollout
+from qpbench.model.instance import instantiate
+from qpbench.report.run import write_run
+from qpbench.spec.problem import load_problem
 
 
 class Raising(Backend):
@@ -67,7 +68,7 @@ def test_nan_is_recorded_as_diverged(short_problem):
 
 
 def test_none_is_a_failure(short_problem):
-    sol = guarded_solve(ReturnsNone(), short_problem.instantiate().builder.build(0.0, *[np.zeros(12)] * 2)[0])
+    sol = guarded_solve(ReturnsNone(), instantiate(short_problem).builder.build(0.0, *[np.zeros(12)] * 2)[0])
     assert sol.status == FAILED and "returned None" in sol.reason
 
 

@@ -7,16 +7,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from qpbench.analysis.theory import theory_row
 from qpbench.backends import backend_capabilities, create_backend
 from qpbench.cli import main
-from qpbench.harness import open_loop, warm_cold_variants
-from qpbench.noise import Noise, NoiseSetting
-from qpbench.problem import builtin_problem_names, load_problem
-from qpbench.replay import reference_sequence
-from qpbench.report import open_loop_table
-from qpbench.simulate import NOT_APPLICABLE, rollout
-from qpbench.solver_config import SolverEntry, load_solver_config
-from qpbench.theory import theory_row
+from qpbench.core.noise import Noise, NoiseSetting
+from qpbench.engine.harness import open_loop, warm_cold_variants
+from qpbench.engine.replay import reference_sequence
+from qpbench.engine.simulate import NOT_APPLICABLE, rollout
+from qpbench.engine.solver_config import SolverEntry, load_solver_config
+from qpbench.model.instance import instantiate
+from qpbench.report.run import open_loop_table
+from qpbench.spec.problem import builtin_problem_names, load_problem
 
 
 def test_open_loop_ranks_consistently_with_the_conformance_suite():
@@ -85,7 +86,7 @@ def noisy_pentagram(request):
     in the default run (past the 2 s the tracking claims start at; the theory's steady residuals
     are measured over the last second), the full 20 s under ``-m slow``."""
     problem = load_problem("pentagram-noisy", [] if request.param is None else [f"time.duration={request.param}"])
-    instance = problem.instantiate()
+    instance = instantiate(problem)
     out = {}
     for name in ("ntznn", "znn"):
         out[name] = (

@@ -1,4 +1,4 @@
-"""Scoring solvers on infeasible steps (qpbench.limits.infeasibility), from actual runs.
+"""Scoring solvers on infeasible steps (qpbench.analysis.infeasibility), from actual runs.
 
 The workload: the three-axis circle (``n_i = m = 3``: no redundancy) with the shoulder stopped at
 -0.6 rad, which the circle passes, for 1 s. Its hard task is infeasible wherever the limit binds,
@@ -14,13 +14,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from qpbench.harness import open_loop
-from qpbench.limits.infeasibility import DRIVER_WEIGHT, driving_problem, outcome_of
-from qpbench.problem import load_problem
-from qpbench.records import open_loop_frame
-from qpbench.replay import reference_sequence
-from qpbench.report import open_loop_table, summary_frame, write_run
-from qpbench.solver_config import SolverEntry
+from qpbench.analysis.infeasibility import DRIVER_WEIGHT, outcome_of
+from qpbench.core.records import open_loop_frame
+from qpbench.engine.harness import open_loop
+from qpbench.engine.replay import driving_problem, reference_sequence
+from qpbench.engine.solver_config import SolverEntry
+from qpbench.model.instance import instantiate
+from qpbench.report.run import open_loop_table, summary_frame, write_run
+from qpbench.spec.problem import load_problem
 
 OVERRIDES = [
     "time.duration=1.0",
@@ -90,11 +91,11 @@ def test_outcomes_from_the_records():
 
 
 def test_report_and_summary_show_the_scores(scored, tmp_path):
-    from qpbench.harness import closed_loop
+    from qpbench.engine.harness import closed_loop
 
     problem, _, runs, table = scored
     entries = [SolverEntry(name, name, {}) for name in ("exact-structured", "qpsolvers:daqp")]
-    rollouts = closed_loop(problem, entries, problem.instantiate())
+    rollouts = closed_loop(problem, entries, instantiate(problem))
     summary = summary_frame(problem, rollouts).set_index("solver")
     # the circle asks ~100 rad/s^2 of resting arms at t = 0: the first step is infeasible
     assert (summary["failed_step"] == 0).all()

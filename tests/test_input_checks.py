@@ -15,9 +15,9 @@ import pytest
 
 from qpbench.backends import create_backend
 from qpbench.cli import main
-from qpbench.errors import BackendSettingError, ProblemFileError, RecordFileError, UnknownBackendError
-from qpbench.problem import load_problem
-from qpbench.solver_config import SolverConfigError, load_solver_config, resolve_solvers
+from qpbench.core.errors import BackendSettingError, ProblemFileError, RecordFileError, UnknownBackendError
+from qpbench.engine.solver_config import SolverConfigError, load_solver_config, resolve_solvers
+from qpbench.spec.problem import load_problem
 
 TINY = ["--set", "time.duration=0.05", "--quiet", "--no-cache"]
 
@@ -246,7 +246,7 @@ def export_dir(tmp_path_factory):
 
 
 def test_corrupt_step_file_is_named(export_dir, tmp_path):
-    from qpbench.export import load_step, step_file
+    from qpbench.apps.export import load_step, step_file
 
     copy = tmp_path / "export"
     shutil.copytree(export_dir, copy)
@@ -262,14 +262,14 @@ def test_corrupt_step_file_is_named(export_dir, tmp_path):
 
 @pytest.mark.parametrize("k", [-1, 4, 100])
 def test_rebuild_step_outside_the_range_names_the_range(export_dir, k):
-    from qpbench.export import rebuild_step
+    from qpbench.apps.export import rebuild_step
 
     with pytest.raises(RecordFileError, match=rf"step {k} is not in this export, which holds steps 0\.\.3"):
         rebuild_step(export_dir, k)
 
 
 def test_rebuild_step_in_range_still_works(export_dir):
-    from qpbench.export import load_step, rebuild_step
+    from qpbench.apps.export import load_step, rebuild_step
 
     np.testing.assert_array_equal(rebuild_step(export_dir, 3).q, load_step(export_dir, 3).q)
 
@@ -382,9 +382,9 @@ def test_a_transient_longer_than_the_run_is_clipped_with_a_warning(run_dir):
 
 
 def test_the_clipped_window_is_the_second_half_of_the_run():
+    from qpbench.analysis.metrics import summarize
     from qpbench.backends import create_backend
-    from qpbench.metrics import summarize
-    from qpbench.simulate import rollout
+    from qpbench.engine.simulate import rollout
 
     problem = load_problem("three-axis-circle", ["time.duration=0.05"])
     run = rollout(problem, create_backend("exact"))

@@ -1,6 +1,6 @@
 """The guard against numba's cache keeping a stale copy of a kernel called from another file."""
 
-from qpbench._jit import MARKER, drop_stale_cache, sources_fingerprint
+from qpbench.core._jit import MARKER, drop_stale_cache, sources_fingerprint
 
 
 def _cached(package, name):

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from qpbench.errors import RobotDescriptionError, UnreachableTargetError
-from qpbench.kinematics import Arm, placement
-from qpbench.robot import description_from_table, load_builtin_robot
+from qpbench.core.errors import RobotDescriptionError, UnreachableTargetError
+from qpbench.core.kinematics import Arm, placement
+from qpbench.core.robot import description_from_table, load_builtin_robot
 
 
 def rot(axis, a):

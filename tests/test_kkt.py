@@ -1,19 +1,20 @@
-"""The KKT system of qpbench.kkt (error, product, residual) against the assembled matrix
+"""The KKT system of qpbench.core.kkt (error, product, residual) against the assembled matrix
 ``Gamma = [[P, A'], [A, 0]]``, for the compiled dense path and the sparse path alike."""
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from qpbench.kkt import kkt_apply, kkt_error, kkt_matrix, kkt_residual, kkt_rhs
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot
+from qpbench.core.kkt import kkt_apply, kkt_error, kkt_matrix, kkt_residual, kkt_rhs
+from qpbench.core.qp import QPSnapshot
+from qpbench.model.instance import instantiate
+from qpbench.spec.problem import load_problem
 
 
 def _snapshot(sparse: bool, identity: bool, seed: int = 0) -> QPSnapshot:
     """A QP of the pentagram (dense) or a 36-arm swarm (CSC), with P = I or a random SPD P."""
     problem = load_problem("swarm", ["arms.count=36"]) if sparse else load_problem("pentagram")
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     rng = np.random.default_rng(seed)
     qp, _ = inst.builder.build(0.01, inst.q0, rng.uniform(-0.3, 0.3, inst.q0.size), 10)
     assert qp.is_sparse == sparse

@@ -1,7 +1,7 @@
-"""Joint limits (qpbench.limits): the conversion, the [limits] section, the limited QPs, the exact
+"""Joint limits (qpbench.model.limits): the conversion, the [limits] section, the limited QPs, the exact
 per-arm bounded solve against the reference, and whole closed-loop runs that respect the limits.
 
-Tolerances: the conversions are exact for the integrator (proofs in qpbench.limits.joint), so a
+Tolerances: the conversions are exact for the integrator (proofs in qpbench.model.joint_limits), so a
 closed loop whose solver meets each bound to round-off keeps every joint within its limits to
 round-off; ``LIMIT_TOL = 1e-9`` (rad, rad/s, rad/s^2) leaves room for the accumulated rounding of
 20001 steps and nothing more. The exact per-arm solve must agree with the reference to 1e-9
@@ -14,17 +14,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from qpbench.analysis.inequality_reference import inequality_reference
+from qpbench.analysis.violations import check_bounded_sequence
 from qpbench.backends import Backend, Capabilities, create_backend
-from qpbench.errors import ProblemFileError
-from qpbench.limits import PositionLimit, VelocityLimit
-from qpbench.limits.joint import invariance_rate, position_gains_problem
-from qpbench.limits.reference import inequality_reference
-from qpbench.limits.violations import check_bounded_sequence
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot
-from qpbench.replay import ReferenceSequence, replay
-from qpbench.robot import description_from_table, load_builtin_robot
-from qpbench.simulate import rollout
+from qpbench.core.errors import ProblemFileError
+from qpbench.core.qp import QPSnapshot
+from qpbench.core.robot import description_from_table, load_builtin_robot
+from qpbench.engine.replay import ReferenceSequence, replay
+from qpbench.engine.simulate import rollout
+from qpbench.model.joint_limits import invariance_rate
+from qpbench.model.limits import PositionLimit, VelocityLimit
+from qpbench.spec.limits import position_gains_problem
+from qpbench.spec.problem import load_problem
 
 LIMIT_TOL = 1e-9
 TAU = 0.001
@@ -315,8 +316,8 @@ def test_another_bounded_solver_in_closed_loop_respects_the_limits():
 def test_accuracy_rank_ties_solvers_within_the_tolerance():
     import pandas as pd
 
-    from qpbench.metrics import RANK_TOLERANCE
-    from qpbench.report import _rank
+    from qpbench.analysis.metrics import RANK_TOLERANCE
+    from qpbench.report.run import _rank
 
     frame = pd.DataFrame(
         {"success_rate": [1.0, 1.0, 1.0, 1.0, 1.0, 0.5], "error": [1e-13, 3e-12, 1e-6, np.nan, 2e-10, 1e-15]}
@@ -326,9 +327,9 @@ def test_accuracy_rank_ties_solvers_within_the_tolerance():
 
 
 def test_open_loop_on_a_limited_problem_labels_ranks_and_measures_violations():
-    from qpbench.harness import open_loop
-    from qpbench.report import open_loop_table
-    from qpbench.solver_config import SolverEntry
+    from qpbench.engine.harness import open_loop
+    from qpbench.engine.solver_config import SolverEntry
+    from qpbench.report.run import open_loop_table
 
     problem = load_problem("point-to-point-limited")
     entries = [
@@ -358,7 +359,7 @@ def test_open_loop_on_a_limited_problem_labels_ranks_and_measures_violations():
 def test_step_files_carry_bounds_and_the_reference(tmp_path):
     import qpsolvers
 
-    from qpbench.export import export_sequence, load_reference, step_file
+    from qpbench.apps.export import export_sequence, load_reference, step_file
 
     export_sequence(load_problem("point-to-point-limited"), tmp_path / "limited", steps=20)
     for k in (0, 20):
@@ -386,7 +387,7 @@ def test_an_infeasible_hard_task_is_a_recorded_outcome_and_solvers_are_scored():
     peaks at -0.56), which the circle passes:
     the hard task has no redundancy to hold the limit, so the closed loop meets an infeasible step,
     records it, and the reference certifies it."""
-    from qpbench.limits.infeasibility import outcome, score
+    from qpbench.analysis.infeasibility import outcome, score
 
     problem = load_problem(
         "three-axis-circle",

@@ -4,12 +4,12 @@ numerically, the discretisation orders, and the activation functions."""
 import numpy as np
 import pytest
 
-from qpbench.activations import make_activation
+from qpbench.apps.testing.conformance import recorded_sequence
 from qpbench.backends import create_backend
-from qpbench.kkt import kkt_matrix, kkt_rhs
-from qpbench.qp import QPSnapshot
-from qpbench.replay import replay
-from qpbench.testing.conformance import recorded_sequence
+from qpbench.core.activations import make_activation
+from qpbench.core.kkt import kkt_matrix, kkt_rhs
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.replay import replay
 
 
 @pytest.fixture(scope="module")
@@ -191,7 +191,7 @@ def test_every_activation_converges_on_a_moving_qp(activation):
 
 
 def test_bad_settings_are_clear_errors():
-    from qpbench.errors import UnknownBackendError
+    from qpbench.core.errors import UnknownBackendError
 
     with pytest.raises(ValueError, match="unknown activation 'relu'"):
         create_backend("ntznn", activation="relu")
@@ -238,8 +238,8 @@ def test_the_kernels_run_as_python_give_the_same_iterates(
     same IEEE operations in the same order); with ``tanh`` in the activation to 1e-11 relative,
     as numpy's and the C library's ``tanh`` may differ in the last bit (measured: 1.6e-14 after
     40 steps, the structured solve amplifying the ulps)."""
-    from qpbench import kkt
     from qpbench.backends import neural, structured
+    from qpbench.core import kkt
 
     qps = pentagram_sequence.qps[:40]
     settings = {"discretisation": discretisation, "difference_order": order, "activation": activation}

@@ -8,7 +8,7 @@ Tolerances and where they come from (module docstring of qpbench.backends.neural
   e_k - D2 y*_k``, so its lag is at most ``max ||D2 x*|| / (gamma tau)`` (``D2``: the second
   difference along the sequence; the first difference at the first step, which has no feed-forward);
 - a solver that meets an acceleration bound only to ``delta`` lets the joint pass its position
-  limit by at most ``delta / kp`` (qpbench.limits.joint.PositionLimit with ``q_max + delta / kp``).
+  limit by at most ``delta / kp`` (qpbench.model.joint_limits.PositionLimit with ``q_max + delta / kp``).
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from qpbench.analysis.inequality_reference import inequality_reference
 from qpbench.backends import Dimensions, create_backend, guarded_setup, guarded_solve
 from qpbench.backends.neural_fb import Rows, fischer_burmeister, fischer_burmeister_slopes, smoothed_zero
-from qpbench.limits.reference import inequality_reference
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot
-from qpbench.simulate import rollout
-from qpbench.solver_config import load_solver_config
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.simulate import rollout
+from qpbench.engine.solver_config import load_solver_config
+from qpbench.spec.problem import load_problem
 
 TAU = 0.001
 WINDOW = (1700, 1900)  # pentagram-limited: the elbows' upper bounds become active at step 1769

@@ -1,4 +1,4 @@
-"""One run as data (:mod:`qpbench.orchestrate`): the command line, the robustness cells and the
+"""One run as data (:mod:`qpbench.apps.orchestrate`): the command line, the robustness cells and the
 library reach the backends through the same ``execute``, and its result is what each writes."""
 
 import contextlib
@@ -11,14 +11,14 @@ import pandas as pd
 import pytest
 
 import qpbench
+from qpbench.apps.orchestrate import RunSpec, execute
+from qpbench.apps.robustness import sweep_noise
 from qpbench.cli import main
-from qpbench.errors import QPBenchError
-from qpbench.noise import Noise, NoiseSetting
-from qpbench.orchestrate import RunSpec, execute
-from qpbench.report import summary_frame
-from qpbench.robustness import sweep_noise
-from qpbench.simulate import rollout
-from qpbench.solver_config import resolve_solvers
+from qpbench.core.errors import QPBenchError
+from qpbench.core.noise import Noise, NoiseSetting
+from qpbench.engine.simulate import rollout
+from qpbench.engine.solver_config import resolve_solvers
+from qpbench.report.run import summary_frame
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 SHORT = ["time.duration=0.2", "metrics.transient=0"]

@@ -4,8 +4,8 @@
 from pathlib import Path
 
 import qpbench
-from qpbench.problem import builtin_problem_names
-from qpbench.solver_config import shipped_configs
+from qpbench.engine.solver_config import shipped_configs
+from qpbench.spec.problem import builtin_problem_names
 
 ROOT = Path(__file__).resolve().parents[1]
 

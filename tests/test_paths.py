@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from qpbench.paths import FixedPoint, SineTerm, SumOfSines, circle, path_from_spec, pentagram
+from qpbench.core.paths import FixedPoint, SineTerm, SumOfSines, circle, path_from_spec, pentagram
 
 
 def paper_pentagram(t):

@@ -25,17 +25,17 @@ import mujoco
 import numpy as np
 import pytest
 
+from qpbench.analysis.metrics import summarize
 from qpbench.backends import create_backend
-from qpbench.dynamics import TeamDynamics
-from qpbench.errors import ProblemFileError, RobotDescriptionError
-from qpbench.kinematics import Arm, placement
-from qpbench.metrics import summarize
-from qpbench.plants import MujocoSettings
-from qpbench.plants.mjcf import team_mjcf
-from qpbench.plants.mujoco_ import MujocoPlant
-from qpbench.problem import load_problem, problem_from_dict
-from qpbench.robot import description_from_table, load_builtin_robot
-from qpbench.simulate import rollout
+from qpbench.core.dynamics import TeamDynamics
+from qpbench.core.errors import ProblemFileError, RobotDescriptionError
+from qpbench.core.kinematics import Arm, placement
+from qpbench.core.robot import description_from_table, load_builtin_robot
+from qpbench.engine.simulate import rollout
+from qpbench.model.plants import MujocoSettings
+from qpbench.model.plants.mjcf import team_mjcf
+from qpbench.model.plants.mujoco_ import MujocoPlant
+from qpbench.spec.problem import load_problem, problem_from_dict
 
 SHORT = ["arms.count=2", "topology.pinned=[1]", "time.duration=0.5", "metrics.transient=0.0"]
 MUJOCO = 'simulation.plant="mujoco"'
@@ -228,7 +228,7 @@ def test_torque_saturation_is_recorded_per_step_and_joint():
 
 
 def test_actuator_and_sensor_noise_are_seeded_channels():
-    from qpbench.noise import Noise, NoiseSetting
+    from qpbench.core.noise import Noise, NoiseSetting
 
     problem = load_problem("pentagram", SHORT + [MUJOCO])
     clean = rollout(problem, create_backend("exact"), noise=None)
@@ -280,8 +280,8 @@ def test_massless_robot_is_rejected_by_the_mujoco_plant(tmp_path):
 
 
 def test_plant_study_writes_its_report(tmp_path):
-    from qpbench.plants.study import SETTINGS, run_study, write_study
-    from qpbench.solver_config import resolve_solvers
+    from qpbench.apps.studies.plants import SETTINGS, run_study, write_study
+    from qpbench.engine.solver_config import resolve_solvers
 
     problem = load_problem(
         "pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.05", "metrics.transient=0.0"]
@@ -298,7 +298,7 @@ def test_plant_study_writes_its_report(tmp_path):
 
 
 def test_bench_times_the_mujoco_plant():
-    from qpbench.bench import plant_comparison
+    from qpbench.apps.bench.suite import plant_comparison
 
     row = plant_comparison(repeats=1, duration=0.02)
     assert row["arms"] == 8 and row["steps"] == 21
@@ -306,8 +306,8 @@ def test_bench_times_the_mujoco_plant():
 
 
 def test_robustness_sweeps_the_plant_channels():
-    from qpbench.robustness import sweep_noise
-    from qpbench.solver_config import resolve_solvers
+    from qpbench.apps.robustness import sweep_noise
+    from qpbench.engine.solver_config import resolve_solvers
 
     problem = load_problem(
         "pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.1", "metrics.transient=0.05"]
@@ -326,7 +326,7 @@ def test_robustness_sweeps_the_plant_channels():
 def test_fig5_in_mujoco_tracks_like_the_kinematic_plant():
     """The whole 20 s, 8-arm task: with the perfect model the MuJoCo plant tracks the pentagram to
     micrometres after the transient and returns the joints to q_d, as the kinematic plant does."""
-    from qpbench.metrics import summarize
+    from qpbench.analysis.metrics import summarize
 
     for name in ("pentagram", "pentagram-mujoco"):
         problem = load_problem(name)

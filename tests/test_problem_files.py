@@ -6,8 +6,9 @@ import textwrap
 
 import pytest
 
-from qpbench.errors import ProblemFileError, UnreachableTargetError
-from qpbench.problem import builtin_problem_names, load_problem
+from qpbench.core.errors import ProblemFileError, UnreachableTargetError
+from qpbench.model.instance import instantiate
+from qpbench.spec.problem import builtin_problem_names, load_problem
 
 GOOD = textwrap.dedent("""
     name = "tiny"
@@ -75,7 +76,7 @@ def test_a_good_file_loads_and_overrides_apply(tmp_path):
 
 def test_arms_count_override_scales_a_builtin_problem():
     problem = load_problem("pentagram", ["arms.count=16"])
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     assert len(inst.arms) == 16 and inst.builder.N == 96
 
 
@@ -168,4 +169,4 @@ def test_unreachable_initial_target_names_the_arm(tmp_path):
     path = write(tmp_path, GOOD.replace("centre = [0.1, -0.1, 0.08]", "centre = [0.1, -0.1, 1.08]"))
     problem = load_problem(path)
     with pytest.raises(UnreachableTargetError, match=r"arm 1: .* misses it by 0\.7"):
-        problem.instantiate()
+        instantiate(problem)

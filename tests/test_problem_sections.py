@@ -1,6 +1,6 @@
-"""The typed problem (qpbench.problem): each section a frozen dataclass with its own validator,
+"""The typed problem (qpbench.spec.problem): each section a frozen dataclass with its own validator,
 the resolved table their serialised form (the same hash as before the sections existed), the
-graph built once, and the structure types of scheme (10) in qpbench.structure."""
+graph built once, and the structure types of scheme (10) in qpbench.core.structure."""
 
 import json
 
@@ -8,8 +8,12 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-import qpbench.problem as problem_module
-from qpbench.problem import (
+import qpbench.spec.problem as problem_module
+from qpbench.core.resources import MemoryBudgetError
+from qpbench.core.topology import GRAPHS, from_edges, random_geometric
+from qpbench.model.instance import instantiate
+from qpbench.model.scheme import Gains
+from qpbench.spec.problem import (
     ArmsSection,
     GainsSection,
     LimitsSection,
@@ -23,9 +27,6 @@ from qpbench.problem import (
     load_problem,
     problem_from_dict,
 )
-from qpbench.resources import MemoryBudgetError
-from qpbench.scheme import Gains
-from qpbench.topology import GRAPHS, from_edges, random_geometric
 
 #: Problem hashes computed on main before the sections existed (commit 22af494), for the
 #: built-in problems and variants that reach every optional field (random-geometric, edges and
@@ -221,8 +222,8 @@ def test_topology_is_built_once(monkeypatch):
     assert len(calls) == 1  # validation's
     first = problem.topology()
     assert problem.topology() is first
-    inst = problem.instantiate()
-    assert inst.builder.topology is first and problem.instantiate().builder.topology is first
+    inst = instantiate(problem)
+    assert inst.builder.topology is first and instantiate(problem).builder.topology is first
     assert len(calls) == 1
     # validation keeps the graph sparse (no s x s array until a builder needs one)
     assert sp.issparse(problem.spec.topology.graph_built.adjacency)
@@ -239,11 +240,11 @@ def test_from_resolved_skips_the_memory_check(monkeypatch):
 
 def test_structure_types_have_their_own_module_and_old_paths():
     import qpbench
-    import qpbench.qp
-    import qpbench.structure as structure
+    import qpbench.core.qp
+    import qpbench.core.structure as structure
 
     for name in ("SchemeStructure", "equality_pattern", "arm_groups"):
-        assert getattr(qpbench.qp, name) is getattr(structure, name)
+        assert getattr(qpbench.core.qp, name) is getattr(structure, name)
     assert qpbench.SchemeStructure is structure.SchemeStructure
     offsets = structure.joint_offsets([6, 3, 6])
     assert offsets.dtype == np.int64 and offsets.tolist() == [0, 6, 9, 15]
@@ -253,7 +254,7 @@ def test_structure_types_have_their_own_module_and_old_paths():
     assert groups[3][1].tolist() == [[6, 7, 8]]
     # the builder, the team kinematics and the snapshot's structure agree on the offsets
     problem = load_problem("three-axis-circle", ['arms.robot=["ur5","three-axis","ur5","three-axis"]'])
-    builder = problem.instantiate().builder
+    builder = instantiate(problem).builder
     snapshot, _ = builder.build(0.0, np.zeros(builder.N), np.zeros(builder.N))
     expected = structure.joint_offsets(problem.arms.joints)
     assert np.array_equal(builder.offsets, expected) and np.array_equal(builder.team.offsets, expected)
@@ -263,7 +264,7 @@ def test_structure_types_have_their_own_module_and_old_paths():
 def test_rebuild_step_needs_no_room_for_a_whole_run(tmp_path, monkeypatch):
     """Rebuilding one exported step validates the manifest's problem without the run's memory
     estimate (Problem.from_resolved), and gives the exported QP back."""
-    from qpbench.export import export_sequence, load_step, rebuild_step
+    from qpbench.apps.export import export_sequence, load_step, rebuild_step
 
     export_sequence(load_problem("pentagram", ["time.duration=0.01"]), tmp_path, steps=3)
     monkeypatch.setenv("QPBENCH_MEMORY_GIB", "1e-6")

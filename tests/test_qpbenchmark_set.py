@@ -8,9 +8,9 @@ import sys
 import pandas as pd
 import pytest
 
-from qpbench.export import export_sequence
-from qpbench.problem import load_problem
-from qpbench.testing import qpbench_sequence
+from qpbench.apps.export import export_sequence
+from qpbench.apps.testing import qpbench_sequence
+from qpbench.spec.problem import load_problem
 
 
 @pytest.mark.slow  # about a minute: qpbenchmark runs its four settings groups in a fresh process
@@ -21,7 +21,7 @@ def test_qpbenchmark_runs_an_exported_sequence(tmp_path):
     assert [p.name for p in problems] == [f"point-to-point-limited_step_{k:06d}" for k in range(5)]
     assert all(p.lb is not None and p.ub is not None for p in problems)
     path = subprocess.run(
-        [sys.executable, "-m", "qpbench.testing.qpbench_sequence"], capture_output=True, text=True, check=True
+        [sys.executable, "-m", "qpbench.apps.testing.qpbench_sequence"], capture_output=True, text=True, check=True
     ).stdout.strip()
     results = tmp_path / "results.csv"
     env = {**os.environ, "QPBENCH_EXPORT": str(tmp_path / "seq")}

@@ -15,8 +15,8 @@ import pytest
 import qpsolvers
 
 from qpbench.backends import create_backend
-from qpbench.problem import load_problem
-from qpbench.replay import reference_sequence, replay
+from qpbench.engine.replay import reference_sequence, replay
+from qpbench.spec.problem import load_problem
 
 TOLERANCE = 1e-6
 #: Solver-specific stopping tolerances, in each solver's own terms, for the two whose defaults

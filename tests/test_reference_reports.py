@@ -1,6 +1,6 @@
 """The committed reference reports are lean and consistent: each report.md links only to files
 that are in the tree, the step records and per-solver figure sets are left out
-(:mod:`qpbench.reference`), and re-rendering a pruned report says what is missing."""
+(:mod:`qpbench.report.reference`), and re-rendering a pruned report says what is missing."""
 
 import re
 import shutil
@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from qpbench.apps.sweep import load_sweep
 from qpbench.cli import main
-from qpbench.reference import NOTE_HEADING, headline_figures, prune
-from qpbench.sweep import load_sweep
+from qpbench.report.reference import NOTE_HEADING, headline_figures, prune
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORTS = ROOT / "reports"
@@ -111,7 +111,7 @@ def test_prune_keeps_the_limits_figures_and_stores_palette_pngs(tmp_path):
     import numpy as np
     from PIL import Image
 
-    from qpbench.reference import compact_png
+    from qpbench.report.reference import compact_png
 
     run = tmp_path / "run"
     (run / "figures").mkdir(parents=True)
@@ -152,7 +152,7 @@ def test_committed_reports_are_of_the_shipped_problems(run_json):
     changed without the report being regenerated fails here, naming the directory."""
     import json
 
-    from qpbench.problem import load_problem, problem_from_dict
+    from qpbench.spec.problem import load_problem, problem_from_dict
 
     meta = json.loads(run_json.read_text())
     recorded = meta["problem_hash"]

@@ -10,8 +10,7 @@ import scipy.sparse as sp
 
 from qpbench.backends import create_backend
 from qpbench.cli import main
-from qpbench.problem import load_problem
-from qpbench.resources import (
+from qpbench.core.resources import (
     BUDGET_VARIABLE,
     MemoryBudgetError,
     check_run_memory,
@@ -19,14 +18,15 @@ from qpbench.resources import (
     run_estimate,
     size_of,
 )
-from qpbench.simulate import rollout
-from qpbench.topology import Topology, sparse_chain, sparse_from_edges
+from qpbench.core.topology import Topology, sparse_chain, sparse_from_edges
+from qpbench.engine.simulate import rollout
+from qpbench.spec.problem import load_problem
 
 
 def test_two_hundred_thousand_arms_are_refused_before_any_graph_is_built(monkeypatch):
     """It used to hang in validation (a pinocchio model and a robot file parsed per arm) and then
     form a dense 298 GiB adjacency."""
-    import qpbench.topology as topology
+    import qpbench.core.topology as topology
 
     def dense(*args, **kwargs):
         raise AssertionError("validation built a dense graph")
@@ -113,7 +113,7 @@ def test_sparse_validation_finds_the_arms_cut_off_in_a_large_graph():
 
 
 def test_validation_builds_one_model_per_robot_kind(monkeypatch):
-    from qpbench.robot import RobotDescription
+    from qpbench.core.robot import RobotDescription
 
     built = []
     original = RobotDescription.build_model

@@ -11,14 +11,15 @@ import scipy.linalg as la
 from test_team_kinematics import MIXED
 
 from qpbench.backends import create_backend
-from qpbench.problem import load_problem
-from qpbench.scheme import psi
+from qpbench.model.instance import instantiate
+from qpbench.model.scheme import psi
+from qpbench.spec.problem import load_problem
 
 
 @pytest.fixture(scope="module")
 def pentagram():
     problem = load_problem("pentagram")
-    return problem, problem.instantiate()
+    return problem, instantiate(problem)
 
 
 def random_state(inst, seed):
@@ -93,8 +94,8 @@ def test_exact_solution_is_the_equilibrium_of_eq_12(pentagram):
 
 
 def test_sparse_and_dense_builds_agree():
-    dense = load_problem("pentagram", ['simulation.matrix_format="dense"']).instantiate()
-    sparse = load_problem("pentagram", ['simulation.matrix_format="sparse"']).instantiate()
+    dense = instantiate(load_problem("pentagram", ['simulation.matrix_format="dense"']))
+    sparse = instantiate(load_problem("pentagram", ['simulation.matrix_format="sparse"']))
     q, qd = random_state(dense, 11)
     qd_, _ = dense.builder.build(0.5, q, qd)
     qs_, _ = sparse.builder.build(0.5, q, qd)
@@ -174,8 +175,8 @@ def test_a_built_snapshot_is_frozen_as_freeze_would_freeze_it(variant, structure
         "sparse": ['simulation.matrix_format="sparse"'],
     }[variant]
     problem = load_problem("swarm" if variant == "mixed-team" else "pentagram", overrides)
-    builder = problem.instantiate().builder
-    inst = problem.instantiate()
+    builder = instantiate(problem).builder
+    inst = instantiate(problem)
     qp, _ = builder.build(0.3, inst.q0, inst.qd0 + 0.1, 3, structured=structured)
     assert (qp.structure is not None) == structured
     identity, arrays, own = qp._frozen

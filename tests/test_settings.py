@@ -11,20 +11,20 @@ import numpy as np
 import pytest
 
 import qpbench.backends as backends
+from qpbench.apps.robustness import sweep_noise
 from qpbench.backends import Backend, backend_capabilities, create_backend
 from qpbench.backends.exact import ExactCholesky
 from qpbench.backends.neural import NTZNN
 from qpbench.backends.structured import ExactStructured
-from qpbench.budget import TimeBudget
-from qpbench.errors import BackendCreationError, BackendSettingError, UnknownBackendError
-from qpbench.harness import Guard, closed_loop, open_loop, warm_cold_variants
-from qpbench.noise import Noise, NoiseSetting
-from qpbench.problem import load_problem
-from qpbench.qp import SchemeStructure
-from qpbench.replay import reference_sequence, replay
-from qpbench.robustness import sweep_noise
-from qpbench.simulate import NOT_APPLICABLE, rollout
-from qpbench.solver_config import SolverConfigError, SolverEntry, load_solver_config
+from qpbench.core.budget import TimeBudget
+from qpbench.core.errors import BackendCreationError, BackendSettingError, UnknownBackendError
+from qpbench.core.noise import Noise, NoiseSetting
+from qpbench.core.qp import SchemeStructure
+from qpbench.engine.harness import Guard, closed_loop, open_loop, warm_cold_variants
+from qpbench.engine.replay import reference_sequence, replay
+from qpbench.engine.simulate import NOT_APPLICABLE, rollout
+from qpbench.engine.solver_config import SolverConfigError, SolverEntry, load_solver_config
+from qpbench.spec.problem import load_problem
 
 SHORT = ["time.duration=0.05", "metrics.transient=0"]
 

@@ -6,9 +6,10 @@ import time
 import numpy as np
 import pytest
 
+from qpbench.apps.testing.conformance import recorded_sequence
 from qpbench.backends import Dimensions, create_backend
-from qpbench.problem import builtin_problem_names, load_problem
-from qpbench.testing.conformance import recorded_sequence
+from qpbench.model.instance import instantiate
+from qpbench.spec.problem import builtin_problem_names, load_problem
 
 # (the limited problems have bounds: their per-arm solve is checked in test_limits.py)
 PROBLEMS = [name for name in builtin_problem_names() if name != "pentagram-noisy" and not name.endswith("-limited")]
@@ -49,7 +50,7 @@ def test_matches_the_full_kkt_solution(name):
 )
 def test_matches_on_large_and_mixed_teams(overrides):
     problem = load_problem("swarm", overrides)
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     rng = np.random.default_rng(0)
     qp, _ = inst.builder.build(0.3, inst.q0, rng.uniform(-0.3, 0.3, inst.q0.size))
     structured = create_backend("exact-structured")
@@ -81,7 +82,7 @@ def test_cost_grows_linearly_with_the_team():
     sizes, times = [64, 256, 1024], []
     for s in sizes:
         problem = load_problem("swarm", [f"arms.count={s}"])
-        inst = problem.instantiate()
+        inst = instantiate(problem)
         qp, _ = inst.builder.build(0.0, inst.q0, inst.qd0)
         backend = create_backend("exact-structured")
         backend.setup(Dimensions.of(qp), qp)
@@ -131,7 +132,7 @@ def test_sparse_snapshots_reach_sparse_solvers(name):
     native ones) and the solutions agree with exact-structured to 1e-5 relative: the solvers'
     tolerances (1e-8 absolute residuals) on x* of order 10 rad/s^2."""
     problem = load_problem("swarm", ["arms.count=36"])
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     rng = np.random.default_rng(1)
     qps = [inst.builder.build(0.001 * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0] for k in range(3)]
     assert qps[0].is_sparse

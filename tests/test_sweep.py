@@ -17,7 +17,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from qpbench.sweep import SweepFileError, load_sweep, pending_cells, run_sweep
+from qpbench.apps.sweep import SweepFileError, load_sweep, pending_cells, run_sweep
 
 SWEEP = textwrap.dedent("""
     name = "small"
@@ -387,8 +387,8 @@ def test_killed_sweep_leaves_no_orphan_workers(hostile, tmp_path):
 def test_empty_or_corrupt_cell_files(tmp_path, capsys):
     """Under `sweep` an empty or corrupt cell file is reported by name and its cell run again;
     under `report` a corrupt cell file or sweep.json is an error naming the file."""
+    from qpbench.apps.sweep import load_sweep_dir
     from qpbench.cli import main
-    from qpbench.sweep import load_sweep_dir
 
     path = tmp_path / "s.toml"
     path.write_text(TINY.format(solvers='["exact"]', seeds="[0, 1, 2]"))
@@ -454,7 +454,7 @@ def _double_or_abort(item):
 def test_worker_pool_survives_a_crashing_item():
     """The pool behind `--executor processes`: an item whose worker aborts yields a WorkerCrash
     naming the signal; a fresh worker runs the others; no worker is left when it ends."""
-    from qpbench.workers import WorkerCrash, WorkerPool
+    from qpbench.engine.workers import WorkerCrash, WorkerPool
 
     before = set(children(os.getpid()))
     results = dict(WorkerPool(_double_or_abort, 2).imap_unordered([1, "abort", 3, 4]))
@@ -466,9 +466,9 @@ def test_worker_pool_survives_a_crashing_item():
 def test_report_keeps_the_environment_the_sweep_recorded(tmp_path, capsys):
     """`qpbench report` on a sweep directory rewrites its tables from the cells but keeps the
     versions, BLAS and machine the sweep ran with (not the re-rendering process's)."""
+    from qpbench.apps.rerender import directory_kind
+    from qpbench.apps.sweep import ENVIRONMENT_FIELDS
     from qpbench.cli import main
-    from qpbench.report.directory import directory_kind
-    from qpbench.sweep import ENVIRONMENT_FIELDS
 
     path = tmp_path / "s.toml"
     path.write_text(TINY.format(solvers='["exact"]', seeds="[0]"))

@@ -10,11 +10,11 @@ import numpy as np
 import pandas as pd
 
 from qpbench.backends import create_backend
-from qpbench.limits import task_residual
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot
-from qpbench.report import summary_frame, write_run
-from qpbench.simulate import rollout
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.simulate import rollout
+from qpbench.model.limits import task_residual
+from qpbench.report.run import summary_frame, write_run
+from qpbench.spec.problem import load_problem
 
 
 def _run(name: str, overrides: list[str]):

@@ -6,8 +6,9 @@ import pinocchio as pin
 import pytest
 import scipy.sparse as sp
 
-from qpbench.kinematics import TeamKinematics
-from qpbench.problem import builtin_problem_names, load_problem
+from qpbench.core.kinematics import TeamKinematics
+from qpbench.model.instance import instantiate
+from qpbench.spec.problem import builtin_problem_names, load_problem
 
 MIXED = [
     "arms.count=6",
@@ -28,7 +29,7 @@ def test_team_matches_each_arm(name, overrides):
     """Positions, Jacobians, ``J qd`` and drifts ``Jd qd`` of every arm agree with the arm's own
     pinocchio model (frame Jacobian and classical acceleration in LOCAL_WORLD_ALIGNED) to 1e-12
     of their scale: the batched formulas are exact, so only round-off may differ."""
-    inst = load_problem(name, overrides).instantiate()
+    inst = instantiate(load_problem(name, overrides))
     team = inst.builder.team
     rng = np.random.default_rng(3)
     q = inst.q0 + rng.uniform(-0.4, 0.4, inst.q0.size)
@@ -60,8 +61,8 @@ def test_team_of_urdf_and_dh_arms(tmp_path):
 
     from test_kinematics import URDF
 
-    from qpbench.kinematics import Arm, placement
-    from qpbench.robot import description_from_table, load_builtin_robot
+    from qpbench.core.kinematics import Arm, placement
+    from qpbench.core.robot import description_from_table, load_builtin_robot
 
     (tmp_path / "planar2.urdf").write_text(URDF)
     planar = description_from_table({"urdf": "planar2.urdf", "ee_frame": "tip"}, "planar2", "test", tmp_path)
@@ -78,7 +79,7 @@ def test_team_of_urdf_and_dh_arms(tmp_path):
 def test_large_teams_are_split_into_bounded_models():
     """pinocchio's Data holds dense nv x nv matrices, so 64 UR5s (384 joints) become models of
     at most CHUNK_JOINTS joints, whose joints tile the team's in order."""
-    inst = load_problem("swarm").instantiate()
+    inst = instantiate(load_problem("swarm"))
     team = inst.builder.team
     assert len(team.chunks) > 1
     assert all(chunk.model.nv <= TeamKinematics.CHUNK_JOINTS for chunk in team.chunks)
@@ -91,7 +92,7 @@ def test_large_teams_are_split_into_bounded_models():
 def test_the_views_of_pinocchio_data_follow_each_evaluation():
     """The team reads J, dJ and the end-effector translations through arrays over pinocchio's
     Data, taken once: after an evaluation at another state they hold that state's values."""
-    inst = load_problem("pentagram").instantiate()
+    inst = instantiate(load_problem("pentagram"))
     team = inst.builder.team
     chunk = team.chunks[0]
     rng = np.random.default_rng(3)
@@ -117,7 +118,7 @@ def test_sparse_assembly_equals_the_dense_one(overrides):
     (each entry is one product), sorted indices, and no dense matrix behind it."""
     problem_sparse = load_problem("swarm", overrides + ['simulation.matrix_format="sparse"'])
     problem_dense = load_problem("swarm", overrides + ['simulation.matrix_format="dense"'])
-    sparse_inst, dense_inst = problem_sparse.instantiate(), problem_dense.instantiate()
+    sparse_inst, dense_inst = instantiate(problem_sparse), instantiate(problem_dense)
     rng = np.random.default_rng(0)
     qd = rng.uniform(-0.5, 0.5, sparse_inst.q0.size)
     qp_s, _ = sparse_inst.builder.build(0.2, sparse_inst.q0, qd)

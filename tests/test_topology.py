@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from qpbench.errors import TopologyError
-from qpbench.topology import Topology, chain, from_edges, ring, star
+from qpbench.core.errors import TopologyError
+from qpbench.core.topology import Topology, chain, from_edges, ring, star
 
 
 def test_laplacian_of_a_chain():

@@ -1,4 +1,4 @@
-"""Torque limits (qpbench.limits.torque): the rows G x <= h are the inverse dynamics, the [limits]
+"""Torque limits (qpbench.model.torque_limits): the rows G x <= h are the inverse dynamics, the [limits]
 section is validated, the structured exact backend's per-arm solve with torque rows agrees with the
 reference, every inequality backend takes G through its own API, and pentagram-torque binds.
 
@@ -19,16 +19,17 @@ import pytest
 from shared import computation
 from test_limits import TIGHT, with_reference
 
+from qpbench.analysis.inequality_reference import inequality_reference
+from qpbench.analysis.violations import check_bounded_sequence
 from qpbench.backends import Capabilities, create_backend
 from qpbench.backends.exact import ExactCholesky
-from qpbench.dynamics import TeamDynamics
-from qpbench.errors import ProblemFileError
-from qpbench.limits.reference import inequality_reference
-from qpbench.limits.violations import check_bounded_sequence
-from qpbench.problem import load_problem
-from qpbench.qp import QPSnapshot
-from qpbench.replay import replay
-from qpbench.simulate import rollout
+from qpbench.core.dynamics import TeamDynamics
+from qpbench.core.errors import ProblemFileError
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.replay import replay
+from qpbench.engine.simulate import rollout
+from qpbench.model.instance import instantiate
+from qpbench.spec.problem import load_problem
 
 ACTIVE_TOL = 1e-9
 
@@ -65,7 +66,7 @@ def pentagram_torque(torque_records):
 def applied_torques(problem, run) -> tuple[np.ndarray, np.ndarray]:
     """``tau = M(q) qdd + n(q, qd)`` of every step (RNEA, independent of the QP's rows) and the
     problem's ``tau_max`` per stacked joint."""
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     dyn = TeamDynamics(inst.arms)
     tau = np.array([dyn.inverse_dynamics(q, qd, qdd) for q, qd, qdd in zip(run.q, run.qd, run.qdd)])
     return tau, inst.builder.limits.torque.limit
@@ -76,7 +77,7 @@ def test_rows_are_the_inverse_dynamics(pentagram_torque):
     with tau from RNEA; G is block diagonal per arm; the sparse rows equal the dense ones."""
     problem, _, qps = pentagram_torque
     qp = qps[4000]
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     dyn = TeamDynamics(inst.arms)
     torque = inst.builder.limits.torque
     st = qp.structure
@@ -97,14 +98,14 @@ def test_rows_are_the_inverse_dynamics(pentagram_torque):
 
 def test_torque_limits_from_the_robot_overrides_and_scale():
     problem = load_problem("pentagram-torque")
-    limits = problem.instantiate().builder.limits.torque.limit.reshape(8, 6)
+    limits = instantiate(problem).builder.limits.torque.limit.reshape(8, 6)
     expected = np.array([150.0, 150.0, 150.0, 28.0, 28.0, 28.0])  # the UR5's ratings (robots/ur5.toml)
     for narrowed in problem.resolved["limits"]["overrides"]:
         expected[narrowed["joint"] - 1] = narrowed["torque"]
     assert expected[1] == 31.9 and expected[2] == 16.4
     np.testing.assert_array_equal(limits, np.tile(expected, (8, 1)))
     scaled = load_problem("pentagram-torque", ["limits.torque_scale=0.5"])
-    np.testing.assert_array_equal(scaled.instantiate().builder.limits.torque.limit.reshape(8, 6)[0], 0.5 * expected)
+    np.testing.assert_array_equal(instantiate(scaled).builder.limits.torque.limit.reshape(8, 6)[0], 0.5 * expected)
 
 
 @pytest.mark.parametrize(
@@ -131,12 +132,12 @@ def test_torque_settings_need_torque_true():
         load_problem("pentagram-limited", ["limits.apply=[]"])
     # torque limits alone (no bounds) are a valid section
     alone = load_problem("pentagram-torque", ["limits.apply=[]"])
-    qp, _ = alone.instantiate().builder.build(0.0, *_rest(alone))
+    qp, _ = instantiate(alone).builder.build(0.0, *_rest(alone))
     assert alone.resolved["limits"]["apply"] == [] and qp.lb is None and qp.ub is None and qp.G is not None
 
 
 def _rest(problem):
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     return inst.q0, np.zeros_like(inst.q0)
 
 
@@ -356,8 +357,8 @@ def test_the_active_rows_metric_counts_the_torque_rows_on_their_limit():
     """``active_rows`` (open-loop metric, the limits report's active-set table) counts the rows of
     ``G x <= h`` at their limit: on pentagram-torque's conformance window the torque rows bind
     for exact-structured, matching the rows its reference leaves active, and no bound does."""
-    from qpbench.replay import replay
-    from qpbench.testing.conformance import bounded_sequence
+    from qpbench.apps.testing.conformance import bounded_sequence
+    from qpbench.engine.replay import replay
 
     sequence = bounded_sequence("pentagram-torque")
     result = replay(create_backend("exact-structured"), sequence)

@@ -22,14 +22,15 @@ import pandas as pd
 import pytest
 
 from qpbench.backends import FAILED, SOLVED, Backend, Solution, create_backend, guarded_solve
-from qpbench.budget import TimeBudget
 from qpbench.cli import main
-from qpbench.harness import closed_loop, open_loop
-from qpbench.problem import load_problem
-from qpbench.replay import reference_sequence, replay
-from qpbench.report import open_loop_table
-from qpbench.simulate import rollout
-from qpbench.solver_config import SolverEntry
+from qpbench.core.budget import TimeBudget
+from qpbench.engine.harness import closed_loop, open_loop
+from qpbench.engine.replay import reference_sequence, replay
+from qpbench.engine.simulate import rollout
+from qpbench.engine.solver_config import SolverEntry
+from qpbench.model.instance import instantiate
+from qpbench.report.run import open_loop_table
+from qpbench.spec.problem import load_problem
 
 HOSTILE = Path(__file__).with_name("hostile_plugin")
 SHORT = ["--set", "time.duration=0.05", "--set", "metrics.transient=0"]
@@ -42,7 +43,7 @@ def problem():
 
 @pytest.fixture(scope="module")
 def qp(problem):
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     return inst.builder.build(0.0, inst.q0, inst.qd0)[0]
 
 
@@ -171,7 +172,7 @@ def test_snapshots_are_read_only(qp):
 
 
 def test_unfreezing_a_snapshot_fails_the_step(problem):
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     snapshot = inst.builder.build(0.0, inst.q0, inst.qd0)[0]
     sol = guarded_solve(UnfreezesQ(), snapshot)
     assert sol.status == FAILED and "writable again" in sol.reason
@@ -188,7 +189,7 @@ def test_open_loop_backends_see_the_same_qps(problem, hostile):
         pass
 
     entries = [SolverEntry("hostile", "exact"), SolverEntry("exact", "exact")]
-    import qpbench.harness as harness
+    import qpbench.engine.harness as harness
 
     real_create = SolverEntry.create
 
@@ -470,7 +471,7 @@ def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch):
     out = tmp_path / "out"
     assert main(["run", "three-axis-circle", *SHORT, "--mode", "closed-loop", "--out", str(out), "--quiet"]) == 0
     before = (out / "run.json").read_text()
-    import qpbench.orchestrate as orchestrate_module
+    import qpbench.apps.orchestrate as orchestrate_module
 
     def broken(*args, **kwargs):
         raise OSError("disk full")

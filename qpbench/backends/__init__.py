@@ -10,8 +10,7 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 from typing import Any
 
-from ..errors import BackendCreationError, QPBenchError, UnknownBackendError
-from .base import (
+from qpbench.backends.base import (
     DIVERGED,
     FAILED,
     INFEASIBLE,
@@ -24,6 +23,7 @@ from .base import (
     guarded_setup,
     guarded_solve,
 )
+from qpbench.core.errors import BackendCreationError, QPBenchError, UnknownBackendError
 
 ENTRY_POINT_GROUP = "qpbench.backends"
 
@@ -79,7 +79,7 @@ def create_backend(name: str, **settings: Any) -> Backend:
     """Create the backend registered under ``name`` with the given settings: the one way a backend
     is configured. Besides its own settings, every backend takes ``label`` (the name it is
     reported under, default ``name``) and ``budget`` (its time budgets,
-    :class:`qpbench.budget.TimeBudget` or a table of ``step`` and ``run`` in s), and a dynamic
+    :class:`qpbench.core.budget.TimeBudget` or a table of ``step`` and ``run`` in s), and a dynamic
     one ``noise`` (the noise of its dynamics, a table ``{kind, amplitude, seed}``); an unknown
     setting is an error naming the known ones. A constructor that raises anything but a qpbench
     error (a plugin's own bug) is reported as a :class:`BackendCreationError` naming the backend,

@@ -1,7 +1,7 @@
 """The per-arm QPs of a limited step of scheme (10), solved exactly (compiled; used by
 ``exact-structured``, :mod:`qpbench.backends.structured`).
 
-**The split.** A limited step (:mod:`qpbench.limits.task`) is, with ``P = I`` for the hard task,
+**The split.** A limited step (:mod:`qpbench.model.limited_task`) is, with ``P = I`` for the hard task,
 
     minimise 1/2 x'x + c'x  s.t.  M Jb x = b,  lb <= x <= ub                     (hard)
     minimise 1/2 x'(I + w Jb'Jb) x + q'x  s.t.  lb <= x <= ub                    (soft)
@@ -39,7 +39,7 @@ finite bounds, inf norms); when none certifies, the set with the least KKT viola
 that violation is below ``1e-7 * scale`` (a degenerate step where round-off decides), and
 otherwise the arm's QP is declared infeasible (hard task: no active set is feasible).
 
-**With torque rows** ``G x <= h`` (:mod:`qpbench.limits.torque`) the split still holds: each row
+**With torque rows** ``G x <= h`` (:mod:`qpbench.model.torque_limits`) the split still holds: each row
 of ``G`` involves the joints of one arm only (``G = blkdiag(G_1, ..., G_s)`` up to the order of
 the rows, the arms' dynamics being independent; the backend checks it), so the feasible set is
 the product over the arms of ``{x_i : J_i x_i = d_i, lb_i <= x_i <= ub_i, G_i x_i <= h_i}``
@@ -56,8 +56,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import kernel
-from ._cholesky import factor_in_place, substitute
+from qpbench.backends._cholesky import factor_in_place, substitute
+from qpbench.core._jit import kernel
 
 CERTIFY, ACCEPT = 1e-11, 1e-7
 

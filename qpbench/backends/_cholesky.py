@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import kernel
+from qpbench.core._jit import kernel
 
 
 @kernel

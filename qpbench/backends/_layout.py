@@ -1,4 +1,4 @@
-"""Shared conversions from a :class:`~qpbench.qp.QPSnapshot` to the layouts solvers take.
+"""Shared conversions from a :class:`~qpbench.core.qp.QPSnapshot` to the layouts solvers take.
 
 - :class:`FixedPattern` keeps one CSC sparsity pattern for a matrix that changes value every
   step, so that solvers whose setup is symbolic (OSQP, Clarabel, sparse ProxQP) can be updated
@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from ..qp import QPSnapshot
+from qpbench.core.qp import QPSnapshot
 
 
 def structural_pattern(qp: QPSnapshot) -> sp.csc_matrix | None:

@@ -8,9 +8,9 @@ factorisations, or the dynamic state of a neural-dynamics solver.
 
 Settings are the only way into a backend: besides its own, every backend is created with the run
 settings ``label`` (the name its results are reported under) and ``budget`` (its time budgets,
-:class:`qpbench.budget.TimeBudget`), which :class:`BackendType` takes before the backend's own
+:class:`qpbench.core.budget.TimeBudget`), which :class:`BackendType` takes before the backend's own
 ``__init__`` sees its settings (:class:`RunSettings`), and a dynamic backend with ``noise`` (the
-noise of its dynamics, :mod:`qpbench.noise`). Nothing outside a backend assigns its attributes.
+noise of its dynamics, :mod:`qpbench.core.noise`). Nothing outside a backend assigns its attributes.
 """
 
 from __future__ import annotations
@@ -23,14 +23,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..budget import BudgetExceeded, TimeBudget, Watchdog
-from ..errors import BackendCreationError, BackendSettingError, UnknownBackendError
-from ..noise import Noise, make_noise
-from ..qp import QPSnapshot, all_finite
-
-#: Statuses a solution may carry (``infeasible``: the backend proved the QP has no feasible
-#: point, as a hard task under joint limits can make it; :mod:`qpbench.limits`).
-SOLVED, FAILED, DIVERGED, INFEASIBLE = "solved", "failed", "diverged", "infeasible"
+from qpbench.core.budget import BudgetExceeded, TimeBudget, Watchdog
+from qpbench.core.errors import BackendCreationError, BackendSettingError, UnknownBackendError
+from qpbench.core.noise import Noise, make_noise
+from qpbench.core.qp import QPSnapshot, all_finite
+from qpbench.core.status import DIVERGED, FAILED, INFEASIBLE, SOLVED, STATUSES  # noqa: F401 (re-exported by qpbench.backends)
+from qpbench.core.version import __version__
 
 
 @dataclass(frozen=True)
@@ -44,9 +42,9 @@ class Capabilities:
     - ``dynamic``: it carries a state from step to step (a neural-dynamics solver); it has the
       ``dynamics`` noise channel (its ``noise`` setting, which the harness fills from the
       problem), the open loop runs it once as ``dynamic`` mode;
-    - ``structure``: it reads :attr:`qpbench.qp.QPSnapshot.structure` (the scheme's structure:
+    - ``structure``: it reads :attr:`qpbench.core.qp.QPSnapshot.structure` (the scheme's structure:
       arm groups, Jacobians, the equality pattern, per-arm terms); without it, the harness hands
-      it each QP without the structure (:meth:`qpbench.qp.QPSnapshot.without_structure`), so a
+      it each QP without the structure (:meth:`qpbench.core.qp.QPSnapshot.without_structure`), so a
       backend that says it does not use the structure cannot.
 
     Capabilities are known from the class before a backend is created (a family of backends
@@ -68,7 +66,7 @@ class RunSettings:
     Attributes:
         label: the name the backend's results are reported under (default: its registered name).
         budget: its time budgets (s per solve, s per run; None: unbounded), enforced by the
-            harness's watchdog around each solve (:mod:`qpbench.budget`).
+            harness's watchdog around each solve (:mod:`qpbench.core.budget`).
     """
 
     label: str | None = None
@@ -98,7 +96,7 @@ class RunSettings:
         elif not isinstance(budget, TimeBudget):
             raise BackendSettingError(
                 f"backend {backend!r}: setting 'budget' = {budget!r} must be a table of step and run (s) "
-                "or a qpbench.budget.TimeBudget"
+                "or a qpbench.core.budget.TimeBudget"
             )
         return cls(label, budget)
 
@@ -171,7 +169,7 @@ class Backend(metaclass=BackendType):
     A backend is configured only by what it is created with: its own settings
     (:attr:`settings`), the run settings :attr:`label` and :attr:`budget` (:class:`RunSettings`)
     and, for a dynamic backend, the noise of its dynamics (:attr:`noise`, the setting ``noise``,
-    a table ``{kind, amplitude, seed}`` of :func:`qpbench.noise.make_noise`). The harness never
+    a table ``{kind, amplitude, seed}`` of :func:`qpbench.core.noise.make_noise`). The harness never
     assigns a backend's attributes.
     """
 
@@ -237,7 +235,7 @@ class Backend(metaclass=BackendType):
     @property
     def budget(self) -> TimeBudget:
         """Its time budgets (its ``budget`` setting; unbounded by default), enforced around each
-        solve by the harness (:class:`qpbench.budget.Watchdog`)."""
+        solve by the harness (:class:`qpbench.core.budget.Watchdog`)."""
         run = getattr(self, "_run", None)
         return run.budget if run is not None else RunSettings().budget
 
@@ -282,7 +280,6 @@ class Backend(metaclass=BackendType):
 
     def version(self) -> str:
         """Version string of the solver behind this backend (for ``run.json``)."""
-        from .. import __version__
 
         return __version__
 
@@ -347,10 +344,6 @@ class SetupOnce(Backend):
         raise NotImplementedError
 
 
-#: Solution statuses a backend may return.
-STATUSES = (SOLVED, FAILED, DIVERGED, INFEASIBLE)
-
-
 def _caught(exc: BaseException) -> bool:
     """Whether the guard turns ``exc`` into a failed step: everything a backend may raise
     (``SystemExit`` and ``GeneratorExit`` included) except Ctrl-C and the time budget's
@@ -396,7 +389,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
     - a primal with NaN or inf: ``diverged``;
     - a snapshot changed by the backend (:meth:`QPSnapshot.tampered`: its arrays are read-only,
       and a backend that makes them writable again or swaps a field is found out): ``failed``;
-    - with a ``watchdog`` (:mod:`qpbench.budget`), a solve over the per-step budget: ``failed``
+    - with a ``watchdog`` (:mod:`qpbench.core.budget`), a solve over the per-step budget: ``failed``
       (interrupted, when the watchdog can reach it).
 
     ``solve_time_ns`` covers the backend's solve alone; the check and the conversion are

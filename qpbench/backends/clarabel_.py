@@ -17,9 +17,9 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from ..qp import QPSnapshot
-from ._layout import FixedPattern, equality_pattern, upper_triangle
-from .base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.backends._layout import FixedPattern, equality_pattern, upper_triangle
+from qpbench.backends.base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.core.qp import QPSnapshot
 
 _SOLVED = {"Solved"}
 _FORCED = {"presolve_enable": False, "input_sparse_dropzeros": False}

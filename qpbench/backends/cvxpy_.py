@@ -15,8 +15,8 @@ from typing import Any
 import cvxpy as cp
 import numpy as np
 
-from ..qp import QPSnapshot, dense
-from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+from qpbench.backends.base import FAILED, Backend, Capabilities, Dimensions, Solution
+from qpbench.core.qp import QPSnapshot, dense
 
 _OK = {cp.OPTIMAL}
 

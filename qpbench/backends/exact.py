@@ -28,13 +28,14 @@ import numpy as np
 import scipy
 import scipy.linalg as la
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 
-from .._jit import compiler_version, kernel
-from ..kkt import kkt_matrix
-from ..qp import QPSnapshot, dense
-from ._cholesky import substitute
-from .base import FAILED, Backend, Capabilities, Solution
+from qpbench.backends._cholesky import substitute
+from qpbench.backends.base import FAILED, Backend, Capabilities, Solution
+from qpbench.core._jit import compiler_version, kernel
+from qpbench.core.kkt import kkt_matrix
+from qpbench.core.qp import QPSnapshot, dense
 
 
 class _ExactBase(Backend):
@@ -207,7 +208,6 @@ class ExactSparseLU(_ExactBase):
         return K, True
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
-        import scipy.sparse.linalg as spla
 
         if qp.has_inequalities:
             return Solution(

@@ -47,12 +47,13 @@ import numpy as np
 import scipy.linalg as la
 from numba.experimental import structref
 
-from .._jit import Workspace, WorkspaceType, compiler_version, define_workspace, kernel
-from ..activations import activate, make_activation
-from ..kkt import dense_kkt_error, has_dense_operands, kkt_apply, kkt_error, kkt_matrix, kkt_rhs
-from ..qp import QPSnapshot
-from .base import FAILED, Backend, Capabilities, Dimensions, Solution
-from .structured import ExactStructured, solve_structured_dense
+from qpbench.backends.base import FAILED, Backend, Capabilities, Dimensions, Solution
+from qpbench.backends.structured import ExactStructured, solve_structured_dense
+from qpbench.core._jit import Workspace, WorkspaceType, compiler_version, define_workspace, kernel
+from qpbench.core.activations import activate, make_activation
+from qpbench.core.kkt import dense_kkt_error, has_dense_operands, kkt_apply, kkt_error, kkt_matrix, kkt_rhs
+from qpbench.core.qp import QPSnapshot
+from qpbench.core.version import __version__
 
 DISCRETISATIONS = ("euler", "four-instant")
 
@@ -136,7 +137,6 @@ class _Dynamic(Backend):
         return {**cls.COMMON, **cls.DEFAULTS}
 
     def version(self) -> str:
-        from .. import __version__
 
         return (
             f"qpbench {__version__} ({self.settings['discretisation']}, {self.activation.kind}), {compiler_version()}"
@@ -462,9 +462,9 @@ class _DynamicWorkspaceType(WorkspaceType):
 
 class DynamicWorkspace(Workspace):
     """The constants of a dynamic solver's run, as its kernels take them (numba structref,
-    :mod:`qpbench._jit`): ``model`` (``ntznn`` 0, ``znn`` 1), ``gain1``, ``gain2`` (``alpha,
+    :mod:`qpbench.core._jit`): ``model`` (``ntznn`` 0, ``znn`` 1), ``gain1``, ``gain2`` (``alpha,
     beta`` or ``gamma, 0``; 1/s), the activation's ``code`` and parameters ``a``, ``b``
-    (:func:`~qpbench.activations.activate`), the period ``tau`` (s); and for the structured solve
+    (:func:`~qpbench.core.activations.activate`), the period ``tau`` (s); and for the structured solve
     (:class:`~qpbench.backends.structured.ExactStructured`) ``inverse`` ``(L + V)^{-1}``
     (row-major), ``offsets`` (where each arm's joints start) and the task dimension ``m``."""
 
@@ -488,7 +488,7 @@ def _bracket(ws, e, e1, image, e2, mode, integral, out, integral_rate):  # pragm
       ``integral_rate = F(e)`` (``dI/dt``);
     - ``znn`` (``gain1 = gamma``): ``d - gamma F(e)``;
 
-    with ``F`` the activation (:func:`~qpbench.activations.activate`) and ``d = -Gamma_dot zeta
+    with ``F`` the activation (:func:`~qpbench.core.activations.activate`) and ``d = -Gamma_dot zeta
     + Upsilon_dot`` by ``mode`` (:meth:`_Dynamic._differences`): 0 at the first step; ``(e1 +
     tau image - e) / tau`` (first order after an Euler step, with ``e1`` the last step's error);
     ``(e1 - e) / tau`` (first order); ``(4 e1 - 3 e - e2) / (2 tau)`` (second order)."""
@@ -516,7 +516,7 @@ def _bracket(ws, e, e1, image, e2, mode, integral, out, integral_rate):  # pragm
 
 @kernel
 def _dense_error_and_bracket(ws, P, A, q, b, identity_P, state, e1, image, e2, mode, integral_rate):  # pragma: no cover
-    """``e = Gamma zeta - Upsilon`` of a dense QP (:func:`~qpbench.kkt.dense_kkt_error`) at
+    """``e = Gamma zeta - Upsilon`` of a dense QP (:func:`~qpbench.core.kkt.dense_kkt_error`) at
     ``zeta = state[:size]``, then :func:`_bracket` at that ``e`` (the integral ``I =
     state[size:]`` for ``ntznn``), in one call; returns ``(bracket, e, e'e)``."""
     n, size = q.size, q.size + b.size

@@ -73,11 +73,14 @@ import math
 from typing import Any
 
 import numpy as np
+import scipy
 import scipy.linalg as la
 
-from ..qp import QPSnapshot, dense
-from .base import Backend, Capabilities, Dimensions, Solution
-from .neural import _advance, _Dynamic, check_common_settings, missing_period
+from qpbench.backends import create_backend
+from qpbench.backends.base import Backend, Capabilities, Dimensions, Solution
+from qpbench.backends.neural import _advance, _Dynamic, check_common_settings, missing_period
+from qpbench.core.qp import QPSnapshot, dense
+from qpbench.core.version import __version__
 
 
 class Rows:
@@ -228,9 +231,6 @@ class _FischerBurmeisterDynamics(Backend):
     setting_defaults = _Dynamic.__dict__["setting_defaults"]
 
     def version(self) -> str:
-        import scipy
-
-        from .. import __version__
 
         return f"qpbench {__version__} ({self.settings['discretisation']}), scipy {scipy.__version__}"
 
@@ -250,8 +250,6 @@ class _FischerBurmeisterDynamics(Backend):
     def _start(self, qp: QPSnapshot, rows: Rows, eps: float) -> np.ndarray:
         y = np.zeros(rows.size)
         if self.settings["initial"] == "exact":
-            from . import create_backend
-
             name = "exact-structured" if qp.structure is not None and qp.G is None else "qpsolvers:daqp"
             backend = create_backend(name)
             sol = backend.solve(qp, backend.prepare(qp))

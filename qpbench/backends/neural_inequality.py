@@ -25,9 +25,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jit import kernel
-from ..qp import QPSnapshot, dense
-from .base import FAILED, Backend, Capabilities, Dimensions, Solution
+from qpbench.backends import create_backend
+from qpbench.backends.base import FAILED, Backend, Capabilities, Dimensions, Solution
+from qpbench.core._jit import kernel
+from qpbench.core.qp import QPSnapshot, dense
 
 
 @kernel
@@ -120,7 +121,6 @@ class ProjectionNetwork(Backend):
     def _start(self, qp: QPSnapshot, n: int, m: int) -> np.ndarray:
         if self.settings["initial"] == "zero":
             return np.zeros(n + m)
-        from . import create_backend
 
         sol = create_backend("exact-structured" if qp.structure is not None else "qpsolvers:daqp").solve(qp)
         u = np.zeros(n + m)

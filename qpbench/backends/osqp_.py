@@ -14,9 +14,9 @@ from typing import Any
 
 import osqp
 
-from ..qp import QPSnapshot
-from ._layout import FixedPattern, equality_pattern, split_duals, stacked_rows, upper_triangle
-from .base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.backends._layout import FixedPattern, equality_pattern, split_duals, stacked_rows, upper_triangle
+from qpbench.backends.base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.core.qp import QPSnapshot
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 

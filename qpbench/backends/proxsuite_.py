@@ -15,9 +15,9 @@ import numpy as np
 import proxsuite
 import scipy.sparse as sp
 
-from ..qp import QPSnapshot, dense
-from ._layout import FixedPattern, structural_pattern
-from .base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.backends._layout import FixedPattern, structural_pattern
+from qpbench.backends.base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.core.qp import QPSnapshot, dense
 
 _proxqp = proxsuite.proxqp
 _SOLVED = {_proxqp.QPSolverOutput.PROXQP_SOLVED}

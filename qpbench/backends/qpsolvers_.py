@@ -15,9 +15,9 @@ import numpy as np
 import qpsolvers
 from qpsolvers.solvers import solve_function
 
-from ..errors import UnknownBackendError
-from ..qp import QPSnapshot, csc, dense
-from .base import FAILED, SOLVED, Backend, Capabilities, Solution
+from qpbench.backends.base import FAILED, SOLVED, Backend, Capabilities, Solution
+from qpbench.core.errors import UnknownBackendError
+from qpbench.core.qp import QPSnapshot, csc, dense
 
 #: The distribution behind each qpsolvers solver name, for version records.
 DISTRIBUTIONS = {

@@ -29,12 +29,12 @@ and 3 are one compiled loop over the arms (:func:`_arm_solves`; for small teams,
 products by ``(L + V)^{-1}``, :func:`solve_structured_dense`); the cost grows linearly with the number
 of arms for a sparse graph.
 
-**Limited steps** (joint limits as bounds, :mod:`qpbench.limits`; the snapshot carries a
-:class:`~qpbench.limits.task.LimitedStructure`): the bounded QP splits into one small QP per arm,
+**Limited steps** (joint limits as bounds, :mod:`qpbench.model.limits`; the snapshot carries a
+:class:`~qpbench.model.limited_task.LimitedStructure`): the bounded QP splits into one small QP per arm,
 hard or soft task, each solved exactly by a certified active set (proof and method in
 :mod:`qpbench.backends._bounded`); the arm's active set is kept from step to step as the next
 step's first guess. A hard step that some arm cannot meet is reported ``infeasible``. Torque
-limits add rows ``G x <= h`` that are block diagonal per arm (:mod:`qpbench.limits.torque`;
+limits add rows ``G x <= h`` that are block diagonal per arm (:mod:`qpbench.model.torque_limits`;
 checked on each step): the split holds with each arm's rows in its own QP, solved by a
 warm-started dual active set certified by its KKT conditions (:mod:`qpbench.backends._bounded`).
 """
@@ -42,18 +42,19 @@ warm-started dual active set certified by its KKT conditions (:mod:`qpbench.back
 from __future__ import annotations
 
 import numpy as np
+import scipy
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.linalg import cho_solve_banded, cholesky_banded, lapack
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-from .._jit import compiler_version, kernel
-from ..limits.task import LimitedStructure
-from ..qp import QPSnapshot
-from ._bounded import bounded_arm_solves, bounded_torque_arm_solves, solve_limited
-from ._cholesky import factor_in_place, substitute
-from .base import FAILED, INFEASIBLE, Backend, Capabilities, Dimensions, Solution
-from .exact import ExactCholesky
+from qpbench.backends._bounded import bounded_arm_solves, bounded_torque_arm_solves, solve_limited
+from qpbench.backends._cholesky import factor_in_place, substitute
+from qpbench.backends.base import FAILED, INFEASIBLE, Backend, Capabilities, Dimensions, Solution
+from qpbench.backends.exact import ExactCholesky
+from qpbench.core._jit import compiler_version, kernel
+from qpbench.core.qp import QPSnapshot
+from qpbench.model.limited_task import LimitedStructure
 
 DENSE_LIMIT = 64  # arms; above this L + V is factorised as a sparse matrix
 
@@ -129,7 +130,6 @@ class ExactStructured(Backend):
     _factor: ConsensusFactor | None = None
 
     def version(self) -> str:
-        import scipy
 
         return f"scipy {scipy.__version__}, {compiler_version()}"
 

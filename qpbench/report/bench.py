@@ -1,14 +1,14 @@
 """``bench.md``: the speed targets of qpbench's own machinery and the sections of
-``qpbench bench`` (:mod:`qpbench.bench` measures; this module renders its results)."""
+``qpbench bench`` (:mod:`qpbench.apps.bench.suite` measures; this module renders its results)."""
 
 from __future__ import annotations
 
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
-from ..distributed.bench import render as render_distributed
-from .run import growth_sentence, markdown_table
+from qpbench.report.markdown import growth_sentence, markdown_table
 
 #: The dynamic solvers, timed with the high-accuracy settings and with their defaults.
 DYNAMIC = ("ntznn", "znn", "gnn")
@@ -99,7 +99,6 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def render_bench(results: dict[str, Any]) -> str:
-    import pandas as pd
 
     m = results["machine"]
     sc = results["scaling"]
@@ -207,7 +206,7 @@ def render_bench(results: dict[str, Any]) -> str:
             markdown_table(pd.DataFrame(results["isolation"]), ["mode", "steps", "wall_s", "per_step_us", "ratio"]),
             "",
         ]
-    lines += render_distributed(results.get("distributed", {}), markdown_table)
+    lines += distributed_section(results.get("distributed", {}))
     if "plant" in results:
         pl = results["plant"]
         lines += [
@@ -247,9 +246,7 @@ def render_bench(results: dict[str, Any]) -> str:
             "substep); the computed torque is one RNEA per arm. Means above medians are the machine's slow spells.",
             "",
         ]
-    from ..limits.bench import render as render_bounded
-
-    lines += render_bounded(results)
+    lines += bounded_section(results)
     return "\n".join(lines)
 
 
@@ -261,3 +258,57 @@ def _bare_loop_note(rows: list[dict]) -> str:
     if bare[0]["same_final_state"]:
         return "; it drove the arms to the exact rollout's final state, bit for bit"
     return "; **it did not reach the exact rollout's final state** (the floor is not the same computation)"
+
+
+def distributed_section(results: dict[str, Any]) -> list[str]:
+    """The section's lines of ``bench.md``."""
+    if not results:
+        return []
+    return [
+        "## 6. The distributed step (one round, all agents)",
+        "",
+        "Per-step time (median, us) of the distributed backends with one round per step (swarm family, grid "
+        "graph): `best-response` runs the round of a perfect channel as one compiled call doing each arm's update "
+        "from its own and its neighbours' rows (bit for bit the agents' arithmetic); `distributed-ntznn` runs its "
+        "agents as Python objects (each arm's view, its messages through the channel, its update and action).",
+        "",
+        markdown_table(pd.DataFrame(results["table"]), list(results["table"][0].keys())),
+        "",
+        growth_sentence(results["fit_from"], results["exponents"]),
+        "",
+        "At 8 arms, on the pentagram snapshots, against the centralised structured exact step:",
+        "",
+        markdown_table(pd.DataFrame(results["pentagram"]), ["solver", "median_us", "p95_us", "vs_exact_structured"]),
+        "",
+    ]
+
+
+def bounded_section(results: dict[str, Any]) -> list[str]:
+    """The bench report's section on the bounded problems (Markdown lines)."""
+    bounded = results.get("bounded")
+    if not bounded:
+        return []
+    sc = bounded["scaling"]
+    return [
+        "## 8. The bounded problems (joint and torque limits)",
+        "",
+        "Every backend of the high-accuracy configuration that takes bounds, round-robin on the bounded "
+        "sequences (pentagram-limited from step 1700, where the elbows reach their limit; point-to-point-limited "
+        "from its start, soft task; pentagram-torque from step 2840, where the elbows' torque rows G x <= h enter "
+        "the active set); `vs_exact_structured` is the ratio to the structured exact solve.",
+        "",
+        markdown_table(
+            pd.DataFrame(bounded["solvers"]), ["problem", "solver", "median_us", "p95_us", "vs_exact_structured"]
+        ),
+        "",
+        "`exact-structured` with the UR5's velocity and acceleration limits (soft task, w = 1000) against the "
+        "unconstrained QP of the same states, swarm family (grid graph), random joint speeds so that bounds bind "
+        "(`active_share`: share of joints on a bound).",
+        "",
+        markdown_table(
+            pd.DataFrame(sc["table"]), ["arms", "joints", "bounded_us", "unconstrained_us", "ratio", "active_share"]
+        ),
+        "",
+        growth_sentence(sc["fit_from"], {"": sc["exponent"]}, " of the bounded solve"),
+        "",
+    ]

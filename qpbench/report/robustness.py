@@ -9,11 +9,16 @@ from pathlib import Path
 
 import pandas as pd
 
-from ..atomic import write_text, write_with
-from ..figures import robustness_figure
-from ..problem import Problem
-from ..rundir import check_files, file_digests
-from .run import markdown_table, run_metadata
+from qpbench.core.atomic import write_text, write_with
+from qpbench.engine.rundir import check_files, file_digests
+from qpbench.report.figures import robustness_figure
+from qpbench.report.run import (  # named errors for a corrupt file (qpbench.report.run)
+    _read,
+    _read_meta,
+    markdown_table,
+    run_metadata,
+)
+from qpbench.spec.problem import Problem
 
 #: The data files of a robustness directory, checked against ``run.json`` before rendering.
 DATA_FILES = ["robustness.csv", "theory.csv"]
@@ -46,7 +51,6 @@ def write_robustness(
 def render_robustness(out_dir: Path) -> Path:
     """Draw the figure and write ``report.md`` of a robustness directory from its files."""
     out_dir = Path(out_dir)
-    from .run import _read, _read_meta  # named errors for a corrupt file (qpbench.report.run)
 
     meta = _read_meta(out_dir)
     check_files(out_dir, meta, DATA_FILES)

@@ -15,7 +15,6 @@ absent):
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 from pathlib import Path
@@ -24,22 +23,25 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .. import __version__
-from ..atomic import write_text, write_with
-from ..environment import machine, package_versions
-from ..errors import RecordFileError
-from ..figures import (
+from qpbench.analysis.infeasibility import closed_loop_stop
+from qpbench.analysis.metrics import RANK_TOLERANCE, open_loop_summary, summarize
+from qpbench.core.atomic import write_text, write_with
+from qpbench.core.environment import machine, package_versions
+from qpbench.core.errors import RecordFileError
+from qpbench.core.records import Rollout, open_loop_frame, rollout_from_frame, steps_frame
+from qpbench.core.version import __version__
+from qpbench.engine.rundir import check_files, file_digests
+from qpbench.report.distributed import run_section  # the distributed solvers' theory table, when any ran
+from qpbench.report.figures import (
     accuracy_runtime_figure,
     performance_figure,
     point_to_point_figure,
     runtime_ecdf_figure,
     tracking_figure,
 )
-from ..metrics import RANK_TOLERANCE, open_loop_summary, summarize
-from ..problem import Problem
-from ..records import open_loop_frame, rollout_from_frame, steps_frame
-from ..rundir import check_files, file_digests
-from ..simulate import Rollout
+from qpbench.report.limits import limits_section
+from qpbench.report.markdown import markdown_table
+from qpbench.spec.problem import Problem
 
 SUMMARY_COLUMNS = [
     "problem",
@@ -71,8 +73,8 @@ SUMMARY_COLUMNS = [
     "plant",
     "saturation_fraction",
     "saturated_steps",
-    "torque_max",  # qpbench.metrics.plant_summary
-    "infeasibility",  # hard limited tasks: qpbench.limits.infeasibility.closed_loop_stop
+    "torque_max",  # qpbench.analysis.metrics.plant_summary
+    "infeasibility",  # hard limited tasks: qpbench.analysis.infeasibility.closed_loop_stop
 ]
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 
@@ -81,9 +83,7 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
     """One row per rollout, with the columns of :data:`SUMMARY_COLUMNS`."""
     m = problem.metrics
     rows = [summarize(r, m.transient, m.warmup_steps, m.success_error, problem.duration) for r in rollouts]
-    if problem.limits is not None and problem.limits.task == "hard":  # qpbench.limits.infeasibility
-        from ..limits.infeasibility import closed_loop_stop
-
+    if problem.limits is not None and problem.limits.task == "hard":  # qpbench.analysis.infeasibility
         for row, r in zip(rows, rollouts):
             row["infeasibility"] = closed_loop_stop(problem, r)
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
@@ -107,7 +107,7 @@ def open_loop_table(problem: Problem, runs) -> pd.DataFrame:
 def _rank(frame: pd.DataFrame, column: str, tolerance: float = 0.0) -> pd.Series:
     """``min`` ranks by ``(-success_rate, column)``, missing values last; values at or below
     ``tolerance`` count as equal to it (solvers within the comparison tolerance tie instead of
-    being ordered by round-off, :data:`qpbench.metrics.RANK_TOLERANCE`)."""
+    being ordered by round-off, :data:`qpbench.analysis.metrics.RANK_TOLERANCE`)."""
     keys = pd.DataFrame(
         {"failures": -frame["success_rate"].fillna(0.0), "value": frame[column].clip(lower=tolerance).fillna(np.inf)}
     )
@@ -142,32 +142,6 @@ def run_metadata(
     }
 
 
-def _fmt(value: Any) -> str:
-    if isinstance(value, (bool, np.bool_)):
-        return "yes" if value else "no"
-    if isinstance(value, (float, np.floating)):
-        if math.isnan(value):
-            return "–"
-        return f"{value:.3g}"
-    return str(value)
-
-
-def growth_sentence(fit_from: int, exponents: dict[str, float | None], what: str = "") -> str:
-    """The bench's sentence under a scaling table: the per-step time's fitted growth exponents
-    (``time ~ arms^p``) from ``fit_from`` arms up, one per contender (– where none was fitted)."""
-    fitted = ", ".join((f"{k} " if k else "") + ("–" if v is None else f"{v:.2f}") for k, v in exponents.items())
-    return f"Fitted growth exponent{'s' if len(exponents) > 1 else ''}{what} from {fit_from} arms up: {fitted}"
-
-
-def markdown_table(frame: pd.DataFrame, columns: list[str]) -> str:
-    """A GitHub-flavoured Markdown table of ``frame[columns]``."""
-    columns = [c for c in columns if c in frame.columns]
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    for _, row in frame[columns].iterrows():
-        lines.append("| " + " | ".join(_fmt(row[c]).replace("|", "/") for c in columns) + " |")
-    return "\n".join(lines)
-
-
 #: The data files of a run directory, checked against ``run.json`` before a report is rendered.
 DATA_FILES = ["summary.csv", "steps.parquet", "open_loop.csv", "open_loop.parquet", "theory.csv"]
 
@@ -191,7 +165,7 @@ def write_run(
     ``run.json`` records ``run_id``, the SHA-256 of each data file (so that :func:`render`
     refuses files of another run) and the entries of ``extra`` (the guard, notes). Returns the
     closed-loop summary table. ``out_dir`` is meant to be a fresh staging directory
-    (:class:`qpbench.rundir.OutputDirectory`).
+    (:class:`qpbench.engine.rundir.OutputDirectory`).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -288,7 +262,7 @@ def render(out_dir: str | Path) -> Path:
     table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
     pairs = (("summary.csv", "steps.parquet", steps), ("open_loop.csv", "open_loop.parquet", replays))
     for table_name, records, got in pairs:
-        if got is None and (out_dir / table_name).is_file():  # a pruned reference report (qpbench.reference)
+        if got is None and (out_dir / table_name).is_file():  # a pruned reference report (qpbench.report.reference)
             raise FileNotFoundError(
                 f"{out_dir}: {records} is not here ({table_name} is), and the figures are "
                 f"drawn from it; regenerate the run (the command is in {out_dir / 'report.md'})"
@@ -307,11 +281,8 @@ def render(out_dir: str | Path) -> Path:
             figures += _open_loop_figures(meta, table, replays, figures_dir)
         stage = "run.json with the tables"
         text = render_markdown(meta, summary, table, theory, figures)
-        if "limits" in meta["resolved_problem"]:  # joint limits: their section (qpbench.limits.report)
-            from ..limits.report import limits_section
-
+        if "limits" in meta["resolved_problem"]:  # joint limits: their section (qpbench.report.limits)
             text = text.rstrip("\n") + "\n\n" + limits_section(meta, summary, steps, table, replays, figures_dir) + "\n"
-        from ..distributed.report import run_section  # the distributed solvers' theory table, when any ran
 
         text += run_section(out_dir, meta, summary)
         old = out_dir / f".figures-old-{os.getpid()}"
@@ -504,7 +475,7 @@ def render_markdown(
             "## Open loop: every solver on the same QPs",
             "",
             "The QP sequence of the exact backend's closed-loop run, fed to every solver in order; solvers that "
-            "warm start run warm and cold. Accuracy against the exact KKT solution (see `qpbench.accuracy`): "
+            "warm start run warm and cold. Accuracy against the exact KKT solution (see `qpbench.analysis.accuracy`): "
             "relative primal error `||x - x*|| / max(1, ||x*||)`, primal and dual residuals and duality gap as "
             "qpbenchmark defines them, medians over the steps.",
             "",
@@ -559,7 +530,7 @@ def render_markdown(
             "## Noise: theory against measurement",
             "",
             "Noise-induced residual per component of `e = Gamma zeta - Upsilon` (mean over the last second), "
-            "predicted by Theorems 2-3 and the classical ZNN result against the measured one (see `qpbench.theory`).",
+            "predicted by Theorems 2-3 and the classical ZNN result against the measured one (see `qpbench.analysis.theory`).",
             "",
             markdown_table(theory, ["solver", "model", "amplitude", "predicted", "measured", "ratio", "note"]),
             "",

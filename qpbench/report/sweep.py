@@ -4,11 +4,10 @@ success rates, shifted geometric means and performance profiles across cells."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import pandas as pd
 
-from ..aggregate import (
+from qpbench.analysis.aggregate import (
     CELL_FAILED,
     CELL_STATUSES,
     INTERRUPTED,
@@ -19,20 +18,17 @@ from ..aggregate import (
     shifted_geometric_means,
     success_rates,
 )
-from .run import markdown_table
-
-if TYPE_CHECKING:
-    from ..sweep import Sweep
+from qpbench.report.figures import performance_profile_figure
+from qpbench.report.markdown import markdown_table
 
 
-def render_sweep(sweep: Sweep, results: pd.DataFrame, out: Path) -> str:
-    """The sweep's report: counts, failed cells and solver runs, success rates, shifted geometric
+def render_sweep(name: str, results: pd.DataFrame, out: Path) -> str:
+    """The report of the sweep ``name``: counts, failed cells and solver runs, success rates, shifted geometric
     means, performance profiles."""
-    from ..figures import performance_profile_figure
 
     status = results["status"].astype(str) if len(results) else pd.Series(dtype=str)
     counts = count(results)
-    lines = [f"# qpbench sweep: {sweep.name}", "", counts.describe() + ".", ""]
+    lines = [f"# qpbench sweep: {name}", "", counts.describe() + ".", ""]
     failed = results[status == CELL_FAILED] if len(results) else results
     if len(failed):
         lines += ["## Failed cells", ""] + [f"- {r.cell}: {r.reason}" for r in failed.itertuples()] + [""]
@@ -78,7 +74,7 @@ def render_sweep(sweep: Sweep, results: pd.DataFrame, out: Path) -> str:
             "",
             "`success_rate`: fraction of instances (problem, seed, noise) solved; `shifted_geomean_time`: "
             "shifted geometric mean of the median solve time (shift 10 µs, failures at 10 times the worst), "
-            "relative to the best solver (see `qpbench.aggregate`).",
+            "relative to the best solver (see `qpbench.analysis.aggregate`).",
             "",
             markdown_table(table, ["solver", "success_rate", "shifted_geomean_time"]),
             "",
@@ -86,7 +82,7 @@ def render_sweep(sweep: Sweep, results: pd.DataFrame, out: Path) -> str:
         performance_profile_figure(
             performance_profiles(cost),
             out / "figures" / "performance_profile.png",
-            f"{sweep.name}: performance profiles (median solve time)",
+            f"{name}: performance profiles (median solve time)",
         )
         lines += [
             "![performance profiles](figures/performance_profile.png)",

@@ -7,10 +7,11 @@ in the same session so that the ratios can be read from one table. Nothing here 
 import numpy as np
 import pytest
 
+from qpbench.apps.testing.conformance import recorded_sequence
 from qpbench.backends import Dimensions, create_backend
-from qpbench.problem import load_problem
-from qpbench.simulate import rollout
-from qpbench.testing.conformance import recorded_sequence
+from qpbench.engine.simulate import rollout
+from qpbench.model.instance import instantiate
+from qpbench.spec.problem import load_problem
 
 pytestmark = pytest.mark.slow
 
@@ -43,7 +44,7 @@ def test_numpy_kkt_baseline(benchmark, snapshot):
 @pytest.mark.parametrize("arms", [64, 256, 1024])
 def test_structured_scaling(benchmark, arms):
     problem = load_problem("swarm", [f"arms.count={arms}", 'simulation.matrix_format="sparse"'])
-    inst = problem.instantiate()
+    inst = instantiate(problem)
     qp, _ = inst.builder.build(0.0, inst.q0, inst.qd0)
     backend = create_backend("exact-structured")
     backend.setup(Dimensions.of(qp), qp)
@@ -53,7 +54,7 @@ def test_structured_scaling(benchmark, arms):
 
 def test_one_second_pentagram_rollout(benchmark):
     problem = load_problem("pentagram", ["time.duration=1.0"])
-    instance = problem.instantiate()
+    instance = instantiate(problem)
     benchmark.group = "rollout"
     benchmark.pedantic(lambda: rollout(problem, create_backend("exact"), instance=instance), rounds=3, iterations=1)
 
@@ -62,7 +63,7 @@ def test_one_second_pentagram_rollout(benchmark):
 @pytest.mark.parametrize("how", ["team", "per-arm"])
 def test_kinematics(benchmark, arms, how):
     """One step's kinematics of every arm: the builder's team model against the arms' own models."""
-    inst = load_problem("swarm", [f"arms.count={arms}"]).instantiate()
+    inst = instantiate(load_problem("swarm", [f"arms.count={arms}"]))
     builder = inst.builder
     q, qd = inst.q0, np.full(inst.q0.size, 0.1)
     benchmark.group = f"kinematics, {arms} arms"

@@ -1,0 +1,141 @@
+"""Constraint violations of a solution, and the check that catches a backend that ignores bounds.
+
+For a step ``lb <= x <= ub``, ``G x <= h``, ``A x = b`` (infinity norms; ``v^+ = max(v, 0)``):
+``bound_violation = max(||(lb - x)^+||, ||(x - ub)^+||)`` (rad/s^2 for scheme (10)),
+``inequality_violation = ||(G x - h)^+||`` and ``equality_violation = ||A x - b||`` (units of
+``b``); 0 where the QP has no such constraint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from qpbench.backends import Dimensions, guarded_setup, guarded_solve
+from qpbench.core.qp import QPSnapshot
+from qpbench.model.torque_limits import describe_row
+
+
+def violations(qp: QPSnapshot, x: np.ndarray) -> dict[str, float]:
+    """The three violations of the module docstring."""
+    bound = 0.0
+    if qp.lb is not None:
+        bound = max(bound, float(np.max(qp.lb - x, initial=0.0)))
+    if qp.ub is not None:
+        bound = max(bound, float(np.max(x - qp.ub, initial=0.0)))
+    inequality = float(np.max(qp.G @ x - qp.h, initial=0.0)) if qp.G is not None else 0.0
+    equality = float(np.max(np.abs(qp.A @ x - qp.b), initial=0.0)) if qp.A is not None else 0.0
+    return {"bound_violation": bound, "inequality_violation": inequality, "equality_violation": equality}
+
+
+def describe_violation(qp: QPSnapshot, x: np.ndarray, tolerance: float) -> str | None:
+    """The worst constraint ``x`` violates by more than ``tolerance`` (scaled by ``max(1, |bound|)``),
+    named with the step, or None."""
+    worst, message = tolerance, None
+
+    def consider(excess: np.ndarray, scale: np.ndarray, text) -> None:
+        nonlocal worst, message
+        relative = excess / np.maximum(1.0, np.abs(np.nan_to_num(scale, posinf=1.0, neginf=1.0)))
+        if relative.size and np.max(relative) > worst:
+            j = int(np.argmax(relative))
+            worst, message = float(relative[j]), text(j)
+
+    joints = _joint_names(qp)
+    if qp.ub is not None:
+        consider(
+            x - qp.ub,
+            qp.ub,
+            lambda j: (
+                f"step {qp.step}: x[{j}] = {x[j]:.6g} is above its upper bound ub[{j}] = {qp.ub[j]:.6g}{joints(j)}"
+            ),
+        )
+    if qp.lb is not None:
+        consider(
+            qp.lb - x,
+            qp.lb,
+            lambda j: (
+                f"step {qp.step}: x[{j}] = {x[j]:.6g} is below its lower bound lb[{j}] = {qp.lb[j]:.6g}{joints(j)}"
+            ),
+        )
+    if qp.G is not None:
+        Gx = qp.G @ x
+        rows = _row_names(qp)
+        consider(
+            Gx - qp.h,
+            qp.h,
+            lambda r: f"step {qp.step}: inequality row {r}{rows(r)}: G x = {Gx[r]:.6g} > h = {qp.h[r]:.6g}",
+        )
+    if qp.A is not None:
+        Ax = qp.A @ x
+        consider(
+            np.abs(Ax - qp.b),
+            qp.b,
+            lambda r: f"step {qp.step}: equality row {r}: A x = {Ax[r]:.6g} != b = {qp.b[r]:.6g}",
+        )
+    return message
+
+
+def _joint_names(qp: QPSnapshot):
+    st = qp.structure
+    if st is None:
+        return lambda j: ""
+    offsets = st.offsets
+
+    def name(j: int) -> str:
+        arm = int(np.searchsorted(offsets, j, side="right")) - 1
+        return f" (arm {arm + 1}, joint {j - int(offsets[arm]) + 1})"
+
+    return name
+
+
+def _row_names(qp: QPSnapshot):
+    """`` (torque upper limit of arm i, joint j)`` for a torque row of ``G`` (the structure of a
+    limited step says which rows are torque rows, :mod:`qpbench.model.torque_limits`), else ``""``."""
+    st = qp.structure
+    joint, side = getattr(st, "torque_joint", None), getattr(st, "torque_side", None)
+    if joint is None or side is None or len(joint) != qp.n_ineq:
+        return lambda r: ""
+
+    return lambda r: f" ({describe_row(joint, side, st.offsets, r)})"
+
+
+def check_bounded_sequence(backend, qps: Sequence[QPSnapshot], tolerance: float = 1e-6) -> list[str]:
+    """Feed ``qps`` to ``backend`` in order (set up on the first) and return one message per step
+    whose solution violates a constraint by more than ``tolerance`` (relative to ``max(1,
+    |bound|)``), or whose solve failed; empty when every step satisfies its constraints."""
+
+    problems = []
+    error = guarded_setup(backend, Dimensions.of(qps[0]), qps[0])
+    if error is not None:
+        return [f"setup: {error}"]
+    for qp in qps:
+        sol = guarded_solve(backend, qp)
+        if not sol.ok:
+            problems.append(f"step {qp.step}: {sol.status}: {sol.reason}")
+            continue
+        message = describe_violation(qp, sol.x, tolerance)
+        if message is not None:
+            problems.append(message)
+    return problems
+
+
+def active_rows(qp: QPSnapshot, x: np.ndarray) -> int:
+    """How many rows of ``G x <= h`` ``x`` sits on (``G_r x >= h_r - 1e-9 max(1, |h_r|)``; 0
+    without ``G``)."""
+    if qp.G is None:
+        return 0
+    h = np.asarray(qp.h)
+    return int(np.count_nonzero(qp.G @ x >= h - 1e-9 * np.maximum(1.0, np.abs(h))))
+
+
+def active_bounds(qp: QPSnapshot, x: np.ndarray) -> int:
+    """How many bounds ``x`` sits on (within ``1e-9 max(1, |bound|)``)."""
+    count = 0
+    for bound in (qp.lb, qp.ub):
+        if bound is not None:
+            finite = np.isfinite(bound)
+            count += int(
+                np.count_nonzero(np.abs(x[finite] - bound[finite]) <= 1e-9 * np.maximum(1.0, np.abs(bound[finite])))
+            )
+    return count

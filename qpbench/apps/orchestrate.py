@@ -1,0 +1,428 @@
+"""One run of qpbench as data: a :class:`RunSpec` goes in, :func:`execute` runs it, a
+:class:`RunResult` comes out.
+
+Every front end runs through :func:`execute`: ``qpbench run`` (one spec, written to its output
+directory), each cell of ``qpbench robustness`` (one spec per noise model, channel and amplitude,
+closed loop) and of ``qpbench sweep`` (one spec per cell, closed loop), and the library
+(:func:`run`, exported as ``qpbench.run``). The loop is one plain function, in the manner of
+qpbenchmark's ``run``: for each solver of the spec, its closed-loop rollout
+(:func:`qpbench.engine.harness.closed_loop`) and its open-loop replays
+(:func:`qpbench.engine.harness.open_loop`), each guarded and, with an output directory, checkpointed so
+that an interrupted run resumes; then the theory-vs-measured rows of the noise-tolerant solvers,
+the solvers' metadata, and, with an output directory, the report (:mod:`qpbench.report`).
+
+The walk from ``--solvers`` to a backend is a straight line down the layers:
+:mod:`qpbench.cli` -> :mod:`qpbench.engine.solver_config` (the entries) -> :mod:`qpbench.apps.orchestrate`
+-> :mod:`qpbench.engine.harness` -> :mod:`qpbench.engine.solver_config` (``SolverEntry.create``) ->
+:mod:`qpbench.backends` -> the backend's module.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from threadpoolctl import threadpool_limits
+
+from qpbench.analysis.theory import theory_row
+from qpbench.core.errors import QPBenchError
+from qpbench.core.records import NOT_APPLICABLE, Rollout
+from qpbench.core.resources import check_run_memory
+from qpbench.engine.harness import Guard, OpenLoopRun, closed_loop, open_loop, timer_overhead_ns, warm_cold_variants
+from qpbench.engine.replay import NoReferenceError, default_cache_dir
+from qpbench.engine.rundir import Checkpoints, OutputDirectory
+from qpbench.engine.simulate import failed_rollout, rollout
+from qpbench.engine.solver_config import SolverEntry, resolve_solvers
+from qpbench.model.instance import instantiate
+from qpbench.report.run import open_loop_table, summary_frame, write_run
+from qpbench.spec.problem import Problem, load_problem
+
+MODES = ("closed-loop", "open-loop", "both")
+#: Status of a rollout an interrupt (Ctrl-C) stopped before it finished.
+INTERRUPTED = "interrupted"
+#: ``RunSpec.cache``: the reference-sequence cache of :func:`qpbench.engine.replay.default_cache_dir`.
+DEFAULT_CACHE = "default"
+#: Statuses of a closed-loop rollout that are not failures.
+CLOSED_OK = ("solved", "not-applicable")
+
+#: ``progress(label, total)`` -> ``tick(k)``: called once per rollout with its number of steps;
+#: ``tick(k)`` after each step, ``tick(-1)`` when the rollout ends.
+Progress = Callable[[str, int], Callable[[int], None]]
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that determines one run.
+
+    Attributes:
+        problem: the problem (:func:`qpbench.load_problem`), overrides and seed applied.
+        solvers: the solver entries (:func:`qpbench.engine.solver_config.resolve_solvers`), in order.
+        mode: ``closed-loop``, ``open-loop`` or ``both``.
+        guard: time budgets and process isolation of every rollout and replay.
+        threads: BLAS/OpenMP threads (threadpoolctl) and the thread count recorded per solver.
+        steps: open loop only: replay steps ``0..steps`` of the reference sequence (None: all).
+        record_every: keep every n-th step in ``steps.parquet`` (the summaries use every step).
+        cache: the open loop's reference-sequence cache directory, :data:`DEFAULT_CACHE`
+            (``$QPBENCH_CACHE`` or ``~/.cache/qpbench``), or None for none.
+        out: the output directory (records, tables, ``report.md``), or None to write nothing.
+        force: replace ``out`` even when it holds another problem's output or foreign files.
+        noise: the closed loop's noise: ``"problem"`` (the problem's own ``[noise]``), a
+            :class:`qpbench.core.noise.NoiseSetting` (a robustness cell), or None.
+        theory: compute the theory-vs-measured rows (:mod:`qpbench.analysis.theory`) of the ``ntznn`` and
+            ``znn`` solvers with linear activation when the noise is on the dynamics channel.
+
+    The seeds of every random draw are the problem's (``problem.seed``; the noise model's own
+    ``seed``), recorded in the result's metadata.
+    """
+
+    problem: Problem
+    solvers: tuple[SolverEntry, ...]
+    mode: str = "both"
+    guard: Guard = field(default_factory=Guard)
+    threads: int = 1
+    steps: int | None = None
+    record_every: int = 1
+    cache: str | Path | None = DEFAULT_CACHE
+    out: Path | None = None
+    force: bool = False
+    noise: Any = "problem"
+    theory: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "solvers", tuple(self.solvers))
+        if self.out is not None:
+            object.__setattr__(self, "out", Path(self.out))
+        if self.mode not in MODES:
+            raise QPBenchError(f"mode must be one of {list(MODES)}, got {self.mode!r}")
+        if not isinstance(self.record_every, int) or self.record_every < 1:
+            raise QPBenchError(f"--record-every must be a positive integer, got {self.record_every}")
+        if not isinstance(self.threads, int) or self.threads < 1:
+            raise QPBenchError(f"--threads must be a positive integer, got {self.threads}")
+        if self.steps is not None and self.steps < 0:
+            raise QPBenchError(f"--steps must be a non-negative integer, got {self.steps}")
+        if not self.solvers:
+            raise QPBenchError("a run needs at least one solver")
+
+    @property
+    def closed(self) -> bool:
+        """Whether the run has a closed loop."""
+        return self.mode in ("closed-loop", "both")
+
+    @property
+    def open(self) -> bool:
+        """Whether the run has an open loop."""
+        return self.mode in ("open-loop", "both")
+
+    def resume_key(self) -> dict[str, Any]:
+        """What determines the finished results a resumed run may reuse (time budgets and
+        isolation do not change a result that finished)."""
+        return {
+            "problem": self.problem.hash,
+            "entries": [(e.label, e.backend, e.settings) for e in self.solvers],
+            "steps": self.steps,
+            "threads": self.threads,
+        }
+
+
+@dataclass
+class RunResult:
+    """What a run produced.
+
+    Attributes:
+        spec: the run's :class:`RunSpec`.
+        rollouts: one closed-loop :class:`qpbench.engine.simulate.Rollout` per solver (empty without a
+            closed loop); an interrupted run has the unfinished ones with status ``interrupted``.
+        replays: the open-loop runs (:class:`qpbench.engine.harness.OpenLoopRun`; warm and cold where
+            a backend warm starts).
+        theory: the theory-vs-measured table, or None.
+        timer_overhead_ns: the cost of one timer reading, included in every time.
+        notes: what the report says about the run (no open loop, interrupted).
+        resumed: the rollouts and replays kept from an interrupted earlier run.
+        interrupted: whether Ctrl-C stopped the run.
+        out: the output directory written, or None.
+    """
+
+    spec: RunSpec
+    rollouts: list[Rollout] = field(default_factory=list)
+    replays: list[OpenLoopRun] = field(default_factory=list)
+    theory: pd.DataFrame | None = None
+    timer_overhead_ns: float | None = None
+    notes: list[str] = field(default_factory=list)
+    resumed: int = 0
+    interrupted: bool = False
+    out: Path | None = None
+    _summary: pd.DataFrame | None = field(default=None, repr=False)
+    _solvers: dict[str, dict[str, Any]] | None = field(default=None, repr=False)
+
+    @property
+    def solvers(self) -> dict[str, dict[str, Any]]:
+        """Per label, as recorded in ``run.json``: backend, version, settings, threads
+        (:func:`solver_metadata`, made on first use: a robustness cell never needs it)."""
+        if self._solvers is None:
+            self._solvers = solver_metadata(self.spec.solvers, self.spec.threads)
+        return self._solvers
+
+    @property
+    def summary(self) -> pd.DataFrame:
+        """The closed-loop summary, one row per rollout (:func:`qpbench.report.summary_frame`)."""
+        if self._summary is None:
+            self._summary = summary_frame(self.spec.problem, self.rollouts)
+        return self._summary
+
+    @property
+    def open_loop_table(self) -> pd.DataFrame:
+        """The open-loop table, ranked (:func:`qpbench.report.open_loop_table`)."""
+        return open_loop_table(self.spec.problem, self.replays)
+
+    @property
+    def reference_missing(self) -> bool:
+        """The open loop had no reference sequence (the exact backend's closed loop stopped)."""
+        return any(note.startswith("no open loop") for note in self.notes)
+
+    @property
+    def ok(self) -> bool:
+        """Every rollout completed (or was not applicable), every open-loop step was solved (or
+        the backend was not applicable to the sequence), and the open loop had its reference."""
+        closed = all(r.completed or r.status == NOT_APPLICABLE for r in self.rollouts)
+        replayed = all(
+            all(status in ("solved", NOT_APPLICABLE) for status in run.result.status) for run in self.replays
+        )
+        return closed and replayed and not self.reference_missing
+
+    @property
+    def exit_status(self) -> int:
+        """``qpbench run``'s exit status: 130 when interrupted, 0 when :attr:`ok`, else 3."""
+        if self.interrupted:
+            return 130
+        return 0 if self.ok else 3
+
+
+def solver_metadata(entries: Sequence[SolverEntry], threads: int) -> dict[str, dict[str, Any]]:
+    """Per label: backend, version, full settings (defaults filled in) and threads, from one
+    fresh backend per entry (``run.json``'s ``solvers``)."""
+    solvers = {}
+    for entry in entries:
+        backend = entry.create()
+        solvers[entry.label] = {
+            "backend": entry.backend,
+            "version": backend.version(),
+            "settings": backend.settings,
+            "threads": threads,
+        }
+    return solvers
+
+
+def linear_activation(entry: SolverEntry, backend) -> bool:
+    """Whether ``entry`` is ``ntznn`` or ``znn`` with linear activation: the solvers whose
+    noise-induced residual Theorems 2-3 and the classical ZNN result predict."""
+    activation = backend.settings.get("activation", "linear")
+    kind = activation if isinstance(activation, str) else activation.get("kind")
+    return entry.backend in ("ntznn", "znn") and kind == "linear"
+
+
+def _theory(
+    spec: RunSpec, noise, rollouts: list[Rollout], instance, twins: dict[str, Rollout] | None
+) -> pd.DataFrame | None:
+    """Theory-vs-measured rows when the noise is on the dynamics channel (constant or linear):
+    each linear-activation ``ntznn``/``znn`` rollout against its noise-free twin, rolled out here
+    or taken from ``twins`` (the cache a robustness sweep shares across its cells)."""
+
+    if noise is None or noise.channel != "dynamics" or noise.model.kind not in ("constant", "linear"):
+        return None
+    twins = {} if twins is None else twins
+    rows = []
+    for entry, run in zip(spec.solvers, rollouts):
+        backend = entry.create(budget=spec.guard.budget)
+        if not linear_activation(entry, backend):
+            continue
+        if entry.label not in twins:
+            twins[entry.label] = rollout(spec.problem, backend, instance=instance, noise=None)
+        rows.append(
+            theory_row(
+                entry.backend, backend.settings, noise.model.kind, noise.model.amplitude, run, twins[entry.label]
+            )
+        )
+    return pd.DataFrame(rows) if rows else None
+
+
+def _cache(spec: RunSpec, say: Callable[[str], None]) -> Path | None:
+    """The reference-sequence cache, or None; an unwritable cache is a warning, not an error."""
+
+    if spec.cache is None or not spec.open:
+        return None
+    cache = default_cache_dir() if spec.cache == DEFAULT_CACHE else Path(spec.cache)
+    try:
+        (cache / "sequences").mkdir(parents=True, exist_ok=True)
+        probe = cache / "sequences" / f".probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        say(
+            f"qpbench: warning: the cache {cache} is not writable ({exc.strerror or exc}); running without it "
+            "(--cache DIR to choose another, --no-cache to silence this)"
+        )
+        return None
+    return cache
+
+
+def _finished(spec: RunSpec, checkpoints) -> tuple[list[Rollout], list[OpenLoopRun]]:
+    """The rollouts and replays an interrupted run finished (from its checkpoints), the others
+    recorded as ``interrupted``."""
+
+    rollouts, replays = [], []
+    for entry in spec.solvers if spec.closed else ():
+        run = checkpoints.load(f"closed-loop/{entry.label}") if checkpoints is not None else None
+        if run is None:
+            run = failed_rollout(
+                spec.problem, entry.create(), "interrupted before it finished (Ctrl-C)", status=INTERRUPTED
+            )
+        rollouts.append(run)
+    for entry in spec.solvers if spec.open else ():
+        for label, _, _ in warm_cold_variants(entry):
+            run = checkpoints.load(f"open-loop/{label}") if checkpoints is not None else None
+            if run is not None:
+                replays.append(run)
+    return rollouts, replays
+
+
+def execute(
+    spec: RunSpec,
+    progress: Progress | None = None,
+    say: Callable[[str], None] = _stderr,
+    twins: dict[str, Rollout] | None = None,
+    instance=None,
+) -> RunResult:
+    """Run ``spec``: the closed loop, the open loop, the theory rows, the metadata and, when
+    ``spec.out`` is set, the output directory (checked before any work, written atomically).
+
+    ``progress`` (:data:`Progress`) follows each rollout; ``say`` receives what the command line
+    prints as it happens (a rollout that failed, a replaced output, a resumed run). ``twins``
+    caches the noise-free twin rollouts of the theory rows across runs of one problem;
+    ``instance`` is the problem's instance to start every rollout from (built when None).
+
+    A run whose open loop has no reference, or whose rollouts fail, still returns its result
+    (see :attr:`RunResult.ok`). With ``spec.out``, Ctrl-C ends the run with what was finished
+    (:attr:`RunResult.interrupted`), written so that the same spec resumes from its checkpoints;
+    without it, ``KeyboardInterrupt`` propagates. Bad input raises
+    :class:`qpbench.core.errors.QPBenchError` before any work.
+    """
+
+    problem = spec.problem
+    output = checkpoints = None
+    result = RunResult(spec)
+    if spec.out is not None:
+        # refuses, with the way out, a run that would not fit in memory
+        check_run_memory(problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps)
+        output = OutputDirectory(spec.out, "run", problem.hash, force=spec.force, problem_name=problem.name)
+        if output.replaces:
+            say(f"qpbench: note: {output.replaces}")
+    cache = _cache(spec, say)
+    if output is not None:
+        checkpoints = Checkpoints(spec.out, spec.resume_key())
+        result.resumed = checkpoints.count()
+        if result.resumed:
+            say(f"qpbench: resuming: {result.resumed} finished rollout(s) or replay(s) kept from an interrupted run")
+    noise = problem.noise if spec.noise == "problem" else spec.noise
+    with threadpool_limits(limits=spec.threads):
+        result.timer_overhead_ns = timer_overhead_ns()
+        try:
+            if spec.closed:
+                instance = instance or instantiate(problem)
+                result.rollouts = closed_loop(
+                    problem, list(spec.solvers), instance, progress, spec.guard, checkpoints, noise=spec.noise
+                )
+                for run in result.rollouts:
+                    if not run.completed:
+                        where = f" at step {run.failed_step}" if run.failed_step is not None else ""
+                        say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
+                if spec.theory:
+                    result.theory = _theory(spec, noise, result.rollouts, instance, twins)
+            if spec.open:
+                if progress is not None:
+                    say(
+                        f"open loop: replaying the reference sequence of {problem.name} through "
+                        f"{len(spec.solvers)} solver(s)"
+                    )
+                try:
+                    result.replays = open_loop(
+                        problem,
+                        list(spec.solvers),
+                        steps=spec.steps,
+                        cache_dir=cache,
+                        guard=spec.guard,
+                        checkpoints=checkpoints,
+                    )
+                except NoReferenceError as exc:
+                    result.notes.append(f"no open loop: {exc}")
+                    say(f"qpbench: {exc}")
+        except KeyboardInterrupt:
+            if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
+                raise
+            result.interrupted = True
+            result.rollouts, result.replays = _finished(spec, checkpoints)
+            result.notes.append(
+                "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
+                "again to resume from the finished ones"
+            )
+    if output is not None:
+        _write(result, output)
+        if not result.interrupted:
+            checkpoints.clear()
+    return result
+
+
+def _write(result: RunResult, output) -> None:
+    """The run's records, tables, ``run.json`` and ``report.md`` in ``output``'s staging
+    directory, then the staging directory in place of the output (discarded on any error)."""
+    spec = result.spec
+    try:
+        result._summary = write_run(
+            output.staging,
+            spec.problem,
+            result.rollouts,
+            result.solvers,
+            spec.threads,
+            spec.record_every,
+            result.replays,
+            result.theory,
+            result.timer_overhead_ns,
+            run_id=output.run_id,
+            extra={"guard": spec.guard.spec(), "notes": result.notes, "resumed": result.resumed},
+        )
+        output.commit()
+    except BaseException:
+        output.discard()
+        raise
+    result.out = spec.out
+
+
+def run(
+    problem: str | Path | Problem,
+    solvers: str | Sequence[SolverEntry] = "exact",
+    overrides: Sequence[str] = (),
+    **spec: Any,
+) -> RunResult:
+    """The library's entry point: load ``problem`` (a built-in name, a problem file or a
+    :class:`qpbench.spec.problem.Problem`) with ``overrides`` (``"arms.count=16"``, as ``--set``),
+    resolve ``solvers`` (a configuration name or file, comma-separated backend names, or
+    entries), and :func:`execute` the :class:`RunSpec` made with the other keyword arguments
+    (``mode``, ``guard``, ``threads``, ``steps``, ``record_every``, ``cache``, ``out``, ...).
+    Nothing is written unless ``out`` is given; nothing is printed unless ``say`` is given."""
+
+    if not isinstance(problem, Problem):
+        problem = load_problem(str(problem), list(overrides))
+    elif overrides:
+        raise QPBenchError("overrides apply to a problem loaded by name or file, not to a loaded Problem")
+    entries = resolve_solvers(solvers, problem.name) if isinstance(solvers, str) else list(solvers)
+    say = spec.pop("say", lambda message: None)
+    progress = spec.pop("progress", None)
+    return execute(RunSpec(problem, tuple(entries), **spec), progress=progress, say=say)

@@ -1,0 +1,629 @@
+"""``qpbench sweep SWEEP.toml``: the cross product of problems, solver configurations, noise
+settings and seeds, each cell an independent closed-loop comparison.
+
+A sweep file::
+
+    name = "small"
+    problems = ["pentagram", "three-axis-circle"]     # built-in names or problem files
+    solvers = ["paper", "exact,osqp"]                  # configurations or backend lists
+    seeds = [0, 1]
+    overrides = ["time.duration=2.0"]                  # --set applied to every problem
+    [[noise]]                                          # optional; each entry is one noise setting
+    channel = "dynamics"
+    kind = "linear"
+    amplitude = 1.0
+
+A cell's id ends in a digest of everything that determines its result (:func:`fingerprint`): the
+resolved problem's hash (overrides, seed and noise applied), the resolved solver entries (label,
+backend, every setting, the solver's version) and qpbench's version; never a file's path. An
+edited problem or solver file gives new cells; the same sweep started from another directory
+finds its finished cells. A worker recomputes the fingerprint before running a cell and fails the
+cell if it differs (a file edited since the sweep was loaded, or a worker with other versions).
+
+Results are kept per cell in ``DIR/cells/<cell>.csv``, each written atomically when its cell
+finishes, so an interrupted sweep resumes where it stopped (cells already written are not run
+again) and a completed cell is never corrupted. A cell file that is empty or unreadable (not
+written by qpbench) is reported and its cell run again. A cell that raises, or whose worker
+process dies (a native abort, a kill), is recorded in ``DIR/cells/<cell>.failed.json`` and in the
+results (``status = cell-failed``, with the reason); it is retried on the next run. Failed or
+diverged solver runs inside cells are counted with the failed cells: the command exits with 3
+when there is any. ``results.csv`` (every cell's rows), ``sweep.json`` (the cells, the versions of
+qpbench, of every solver and package, the machine) and ``report.md`` (counts, success rates,
+shifted geometric means and performance profiles across cells) are written at the end, also when
+the sweep is interrupted (Ctrl-C: the cells not finished are marked ``interrupted``).
+
+Executors:
+
+- ``inprocess``: cells run one after the other in the sweep's own process. A cell that aborts in
+  native code (``abort()``, a segmentation fault) ends the whole sweep (the finished cells are
+  kept); use ``processes`` for backends that may crash.
+- ``processes`` (default; as many as there are cores): :class:`qpbench.engine.workers.WorkerPool`, where a
+  crashing worker fails its cell only and is replaced, and workers die with the sweep.
+- ``dask``: a Dask distributed cluster at ``--scheduler tcp://HOST:PORT`` (connected within
+  ``connect_timeout`` seconds, else an error naming the address), or a
+  ``distributed.LocalCluster`` when no scheduler is given (there a task whose worker dies is not
+  retried: it fails its cell). Cell results travel back to the client, which writes them, so
+  workers need no shared file system.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import sys
+import tomllib
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any
+
+import dask
+import pandas as pd
+from distributed import Client, LocalCluster, as_completed
+from threadpoolctl import threadpool_limits
+
+from qpbench.analysis.aggregate import CELL_FAILED, CELL_STATUSES, INTERRUPTED, PENDING, count
+from qpbench.apps.orchestrate import RunSpec, execute
+from qpbench.backends import ENTRY_POINT_GROUP
+from qpbench.core.atomic import write_text, write_with
+from qpbench.core.environment import blas_threads, machine, package_versions
+from qpbench.core.errors import QPBenchError
+from qpbench.core.version import __version__
+from qpbench.engine.solver_config import resolve_solvers
+from qpbench.engine.workers import WorkerCrash, WorkerPool
+from qpbench.report.sweep import render_sweep
+from qpbench.spec.problem import load_problem
+
+EXECUTORS = ("inprocess", "processes", "dask")
+TIMING = (
+    "solve_time_median_us",
+    "solve_time_p95_us",
+    "solve_time_p99_us",
+    "solve_time_max_us",
+    "setup_time_us",
+    "build_time_median_us",
+)
+#: Seconds to wait for a Dask scheduler given with ``--scheduler``.
+CONNECT_TIMEOUT = 10.0
+
+
+class SweepFileError(QPBenchError):
+    """A sweep file or a sweep directory's file is malformed."""
+
+
+class SweepError(QPBenchError):
+    """A sweep cannot run (for example its Dask scheduler is unreachable)."""
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """Raised by :func:`run_sweep` after an interrupt, once the finished cells' results, the
+    manifest and the report are written; ``results`` is the table written to ``results.csv``."""
+
+    def __init__(self, results: pd.DataFrame) -> None:
+        super().__init__("sweep interrupted")
+        self.results = results
+
+
+def _warn(message: str) -> None:
+    print(f"qpbench: warning: {message}", file=sys.stderr)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One cell of a sweep: its specification, and ``key``, the :func:`fingerprint` of what
+    determines its result (computed by :func:`load_sweep`)."""
+
+    problem: str
+    solvers: str
+    seed: int
+    noise: dict[str, Any] | None = None
+    overrides: tuple[str, ...] = ()
+    key: str = ""
+
+    @property
+    def id(self) -> str:
+        """A readable stem (problem, solvers, seed, noise) and the first 16 hex digits of ``key``."""
+        if not self.key:
+            raise ValueError("a cell's id needs its fingerprint: build cells with load_sweep")
+        stem = Path(self.problem).stem
+        solvers = Path(self.solvers).stem if self.solvers.endswith(".toml") else self.solvers.replace(",", "+")
+        noise = "" if not self.noise else f"-{self.noise['kind']}{self.noise['amplitude']:g}-{self.noise['channel']}"
+        return f"{stem}-{solvers.replace(':', '_')}-s{self.seed}{noise}-{self.key[:16]}"
+
+
+@dataclass
+class Sweep:
+    """A loaded sweep: its cells, the file it came from and its raw table; ``versions`` holds the
+    version of every solver the cells use and the distributions that provide them."""
+
+    name: str
+    cells: list[Cell]
+    source: str
+    spec: dict[str, Any] = field(default_factory=dict)
+    versions: dict[str, Any] = field(default_factory=dict)
+
+
+def _resolve(cell: Cell):
+    """The cell's problem and solver entries, with every backend created once."""
+
+    problem = load_problem(cell.problem, _cell_overrides(cell))
+    entries = resolve_solvers(cell.solvers, problem.name)
+    return problem, entries, [entry.create() for entry in entries]
+
+
+def fingerprint(problem, entries, backends, noise: dict[str, Any] | None) -> str:
+    """SHA-256 of what determines a cell's result: the resolved problem's hash, each solver's
+    label, backend, full settings (defaults filled in) and version, the noise setting and
+    qpbench's version. File paths are not part of it."""
+
+    content = {
+        "qpbench": __version__,
+        "problem_hash": problem.hash,
+        "solvers": [
+            {"label": e.label, "backend": e.backend, "settings": b.settings, "version": b.version()}
+            for e, b in zip(entries, backends)
+        ],
+        "noise": noise,
+    }
+    text = json.dumps(content, sort_keys=True, separators=(",", ":"), default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _distribution(backend: str) -> tuple[str, str | None] | None:
+    """The distribution (name, version) that registers ``backend``'s entry point."""
+
+    family = backend.partition(":")[0]
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name == family and ep.dist is not None:
+            return ep.dist.name, ep.dist.version
+    return None
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file; resolve every cell's problem and solvers (so a bad one
+    fails here, before any work) and compute its fingerprint."""
+    path = Path(path)
+    if not path.is_file():
+        raise SweepFileError(f"{path}: no such sweep file")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SweepFileError(f"{path}: is not valid TOML: {exc}") from None
+    known = {"name", "problems", "solvers", "seeds", "overrides", "noise", "description"}
+    unknown = set(raw) - known
+    if unknown:
+        raise SweepFileError(f"{path}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+
+    def strings(key: str, required: bool = True) -> list[str]:
+        value = raw.get(key, [] if not required else None)
+        if not isinstance(value, list) or (required and not value) or not all(isinstance(v, str) for v in value):
+            raise SweepFileError(f"{path}: field '{key}' must be a non-empty list of strings")
+        return value
+
+    problems, solvers = strings("problems"), strings("solvers")
+    overrides = tuple(strings("overrides", required=False))
+    seeds = raw.get("seeds", [0])
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+    ):
+        raise SweepFileError(f"{path}: field 'seeds' must be a non-empty list of non-negative integers")
+    noises = raw.get("noise", [None])
+    if not isinstance(noises, list) or not all(n is None or isinstance(n, dict) for n in noises):
+        raise SweepFileError(f"{path}: field 'noise' must be a list of [[noise]] tables")
+    base = path.parent.resolve()
+    problems = [str(base / p) if p.endswith(".toml") and not Path(p).is_absolute() else p for p in problems]
+    solvers = [str(base / s) if s.endswith(".toml") and not Path(s).is_absolute() else s for s in solvers]
+    cells, versions, distributions, seen = [], {}, {}, set()
+    for p, s, n, seed in itertools.product(problems, solvers, noises, seeds):
+        cell = Cell(p, s, seed, n, overrides)
+        problem, entries, backends = _resolve(cell)
+        cells.append(Cell(p, s, seed, n, overrides, fingerprint(problem, entries, backends, n)))
+        for entry, backend in zip(entries, backends):
+            versions[entry.backend] = backend.version()
+            if entry.backend not in seen:
+                seen.add(entry.backend)
+                dist = _distribution(entry.backend)
+                if dist:
+                    distributions[dist[0]] = dist[1]
+    duplicates = len(cells) - len({c.id for c in cells})
+    if duplicates:
+        raise SweepFileError(
+            f"{path}: {duplicates} cell(s) repeat another cell exactly (same problem, "
+            "solvers, seed and noise); list each problem, configuration, seed and noise once"
+        )
+    return Sweep(
+        str(raw.get("name", path.stem)),
+        cells,
+        str(path.resolve()),
+        raw,
+        {"solvers": versions, "distributions": distributions},
+    )
+
+
+def _cell_overrides(cell: Cell) -> list[str]:
+    overrides = list(cell.overrides) + [f"seed={cell.seed}"]
+    if cell.noise:
+        for key, value in cell.noise.items():
+            overrides.append(f"noise.{key}={json.dumps(value)}")
+    return overrides
+
+
+def _base_row(cell: Cell) -> dict[str, Any]:
+    return {
+        "cell": cell.id,
+        "problem_spec": cell.problem,
+        "solvers_spec": cell.solvers,
+        "seed": cell.seed,
+        "noise": json.dumps(cell.noise) if cell.noise else "",
+    }
+
+
+def _cell_row(cell: Cell, status: str, reason: str, **extra: Any) -> dict[str, Any]:
+    return {**_base_row(cell), "status": status, "reason": reason, **extra}
+
+
+def run_cell(cell: Cell) -> list[dict[str, Any]]:
+    """Run one cell (every solver of its configuration in closed loop); return its summary rows.
+
+    Never raises but on ``KeyboardInterrupt``: any other exception (``SystemExit`` from a backend
+    included) becomes one ``cell-failed`` row with the exception and a short traceback. Each row
+    records the seeds of every random draw: ``seed`` (initial configurations, random graphs) and
+    ``noise_seed`` (the noise samples; empty without noise)."""
+    base = _base_row(cell)
+    try:
+        with threadpool_limits(limits=1):
+            problem, entries, backends = _resolve(cell)
+            found = fingerprint(problem, entries, backends, cell.noise)
+            if cell.key and found != cell.key:
+                return [
+                    _cell_row(
+                        cell,
+                        CELL_FAILED,
+                        f"the cell's inputs changed since the sweep was loaded (fingerprint {found[:16]}, "
+                        f"expected {cell.key[:16]}): a problem or solver file was edited, or this worker "
+                        "runs other versions of qpbench or a solver; load the sweep again",
+                    )
+                ]
+            spec = RunSpec(problem, tuple(entries), "closed-loop", threads=1, theory=False)
+            table = execute(spec, say=lambda message: None).summary
+        table.insert(0, "problem_hash", problem.hash)
+        table.insert(1, "noise_seed", None if problem.spec.noise is None else problem.spec.noise.seed)
+        return [{**base, **row} for row in table.to_dict("records")]
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - a failing cell is recorded, not fatal
+        return [_cell_row(cell, CELL_FAILED, f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=5))]
+
+
+def _cells_dir(out: Path) -> Path:
+    return out / "cells"
+
+
+def _read_cell(path: Path, cell: Cell) -> pd.DataFrame:
+    """A stored cell's rows; raises :class:`SweepFileError` naming the file if it is empty,
+    unreadable or not this cell's."""
+    try:
+        frame = pd.read_csv(path)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError, OSError) as exc:
+        raise SweepFileError(f"{path}: is not a readable cell file ({type(exc).__name__}: {exc})") from None
+    missing = {"cell", "solver", "status"} - set(frame.columns)
+    if missing:
+        raise SweepFileError(f"{path}: is not a cell file: no column(s) {sorted(missing)}")
+    if not len(frame) or not (frame["cell"].astype(str) == cell.id).all():
+        raise SweepFileError(f"{path}: does not hold the rows of cell {cell.id}")
+    return frame
+
+
+def _read_failed(path: Path, cell: Cell) -> dict[str, Any]:
+    try:
+        row = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+        raise SweepFileError(f"{path}: is not a readable failed-cell record ({type(exc).__name__}: {exc})") from None
+    if not isinstance(row, dict) or row.get("status") != CELL_FAILED or row.get("cell") != cell.id:
+        raise SweepFileError(f"{path}: is not the failed-cell record of cell {cell.id}")
+    return row
+
+
+def _stored(out: Path, cell: Cell, strict: bool) -> pd.DataFrame | None:
+    """The cell's stored rows, or None when it has none. A corrupt file raises when ``strict``,
+    else is reported (the cell counts as not run)."""
+    for path, read in (
+        (_cells_dir(out) / f"{cell.id}.csv", _read_cell),
+        (_cells_dir(out) / f"{cell.id}.failed.json", _read_failed),
+    ):
+        if not path.exists():
+            continue
+        try:
+            found = read(path, cell)
+        except SweepFileError as exc:
+            if strict:
+                raise SweepFileError(f"{exc}; run `qpbench sweep` on this sweep again to recompute the cell") from None
+            _warn(f"{exc}; the cell is run again")
+            continue
+        return found if isinstance(found, pd.DataFrame) else pd.DataFrame([found])
+    return None
+
+
+def _done(out: Path, cell: Cell, warn: bool = True) -> bool:
+    path = _cells_dir(out) / f"{cell.id}.csv"
+    if not path.exists():
+        return False
+    try:
+        _read_cell(path, cell)
+    except SweepFileError as exc:
+        if warn:
+            _warn(f"{exc}; the cell is run again")
+        return False
+    return True
+
+
+def pending_cells(sweep: Sweep, out: Path) -> list[Cell]:
+    """The cells with no valid result file yet (failed cells and corrupt files count as
+    pending; each corrupt file is reported on stderr)."""
+    return [c for c in sweep.cells if not _done(Path(out), c)]
+
+
+def _store(out: Path, cell: Cell, rows: list[dict[str, Any]]) -> None:
+    frame = pd.DataFrame(rows)
+    failed = _cells_dir(out) / f"{cell.id}.failed.json"
+    if len(rows) == 1 and rows[0].get("status") == CELL_FAILED:
+        write_text(failed, json.dumps(rows[0], indent=2, default=str) + "\n")
+        return
+    write_with(_cells_dir(out) / f"{cell.id}.csv", lambda tmp: frame.to_csv(tmp, index=False, float_format="%.17g"))
+    failed.unlink(missing_ok=True)
+
+
+def _crash_rows(cell: Cell, reason: str) -> list[dict[str, Any]]:
+    return [_cell_row(cell, CELL_FAILED, reason)]
+
+
+def _dask_client(workers: int | None, scheduler: str | None, connect_timeout: float):
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout=connect_timeout), None
+        except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, ValueError for a bad address
+            raise SweepError(
+                f"cannot reach the Dask scheduler at {scheduler} within {connect_timeout:g} s "
+                f"({type(exc).__name__}: {exc}); check the address and port, start a scheduler there "
+                f"(`dask scheduler`, then `dask worker {scheduler}` on each machine), or leave out "
+                "--scheduler to run on a local cluster"
+            ) from None
+    # A task whose worker dies is not retried on another (the default retries it 3 times,
+    # killing a worker each time): it fails its cell.
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        cluster = LocalCluster(
+            n_workers=workers or os.cpu_count(), threads_per_worker=1, processes=True, dashboard_address=None
+        )
+    return Client(cluster), cluster
+
+
+def _execute(
+    cells: list[Cell],
+    executor: str,
+    workers: int | None,
+    scheduler: str | None,
+    connect_timeout: float = CONNECT_TIMEOUT,
+) -> Iterable[tuple[Cell, list]]:
+    if executor == "inprocess":
+        for cell in cells:
+            yield cell, run_cell(cell)
+        return
+    if executor == "processes":
+        for cell, rows in WorkerPool(run_cell, workers).imap_unordered(cells):
+            if isinstance(rows, WorkerCrash):
+                rows = _crash_rows(cell, f"{rows.reason} while running the cell (a crash in native code?)")
+            yield cell, rows
+        return
+
+    client, cluster = _dask_client(workers, scheduler, connect_timeout)
+    queue, running = deque(cells), {}
+    finished = as_completed()
+    try:
+        while queue or running:
+            # No more cells in flight than the cluster has threads: a worker that dies then takes
+            # no queued cell with it.
+            capacity = max(1, sum(client.nthreads().values()))
+            while queue and len(running) < capacity:
+                cell = queue.popleft()
+                future = client.submit(run_cell, cell, pure=False)
+                running[future] = cell
+                finished.add(future)
+            future = next(finished)
+            cell = running.pop(future)
+            try:
+                rows = future.result()
+            except Exception as exc:  # noqa: BLE001 - KilledWorker, a lost worker, a deserialisation error
+                rows = _crash_rows(cell, f"{type(exc).__name__}: {exc}")
+            yield cell, rows
+    finally:
+        try:
+            client.cancel(list(running))
+        except Exception:  # noqa: BLE001 - closing must go on
+            pass
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_sweep(
+    sweep: Sweep,
+    out: str | Path,
+    executor: str = "processes",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    on_cell: Callable[[Cell], None] | None = None,
+    limit: int | None = None,
+    cells: list[Cell] | None = None,
+    connect_timeout: float = CONNECT_TIMEOUT,
+) -> pd.DataFrame:
+    """Run the pending cells of ``sweep`` (``cells`` when given, at most ``limit``), storing each
+    as it finishes; then write the results, the manifest and the report. Returns ``results.csv``'s
+    table. On ``KeyboardInterrupt`` the cells not finished are not started or are stopped, the
+    files are written with them marked ``interrupted``, and :class:`SweepInterrupted` is raised."""
+    if executor not in EXECUTORS:
+        raise SweepFileError(f"unknown executor {executor!r}; known: {list(EXECUTORS)}")
+    out = Path(out)
+    try:
+        _cells_dir(out).mkdir(parents=True, exist_ok=True)
+        probe = _cells_dir(out) / ".qpbench-write-check"
+        write_text(probe, "")
+        probe.unlink()
+    except OSError as exc:
+        raise SweepError(f"{out}: cannot write the sweep's results there ({exc}); choose another --out") from None
+    todo = pending_cells(sweep, out) if cells is None else cells
+    if limit is not None:
+        todo = todo[:limit]
+    running = _execute(todo, executor, workers, scheduler, connect_timeout)
+    try:
+        for cell, rows in running:
+            _store(out, cell, rows)
+            if on_cell:
+                on_cell(cell)
+    except KeyboardInterrupt:
+        running.close()  # stops the workers and cancels the cells not finished
+        raise SweepInterrupted(finish(sweep, out, executor, interrupted=True)) from None
+    return finish(sweep, out, executor)
+
+
+def collect(sweep: Sweep, out: Path, strict: bool = False, missing: str = PENDING) -> pd.DataFrame:
+    """Every cell's rows in the sweep's cell order: its results, its failure, or one row with
+    status ``missing`` (``pending`` or ``interrupted``) when it has neither. A corrupt cell file
+    raises :class:`SweepFileError` when ``strict``, else is reported and counts as missing."""
+    frames = []
+    for cell in sweep.cells:
+        stored = _stored(Path(out), cell, strict)
+        frames.append(
+            stored
+            if stored is not None
+            else pd.DataFrame(
+                [
+                    _cell_row(
+                        cell,
+                        missing,
+                        "the sweep was interrupted before this cell finished"
+                        if missing == INTERRUPTED
+                        else "not run yet",
+                    )
+                ]
+            )
+        )
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def manifest_path(out: str | Path) -> Path:
+    return Path(out) / "sweep.json"
+
+
+#: the fields of ``sweep.json`` that describe where the sweep ran (kept as they are by a re-render)
+ENVIRONMENT_FIELDS = ("qpbench", "packages", "threads", "blas", "machine")
+
+
+def finish(
+    sweep: Sweep,
+    out: Path,
+    executor: str,
+    interrupted: bool = False,
+    strict: bool = False,
+    environment: dict[str, Any] | None = None,
+) -> pd.DataFrame:
+    """Write ``results.csv``, ``sweep.json`` and ``report.md`` from the stored cells.
+
+    ``environment``: the :data:`ENVIRONMENT_FIELDS` of the run the cells came from, which a
+    re-render (:func:`rerender`) keeps; by default those of this process (a sweep being run)."""
+
+    if environment is None:
+        environment = {
+            "qpbench": __version__,
+            "packages": package_versions(tuple(sweep.versions.get("distributions", {}))),
+            "threads": 1,
+            "blas": blas_threads(),
+            "machine": machine(),
+        }
+
+    out = Path(out)
+    results = collect(sweep, out, strict=strict, missing=INTERRUPTED if interrupted else PENDING)
+    write_with(out / "results.csv", lambda tmp: results.to_csv(tmp, index=False, float_format="%.17g"))
+    state = results.groupby("cell", sort=False)["status"].first() if len(results) else pd.Series(dtype=str)
+    counts = count(results)
+    manifest = {
+        "name": sweep.name,
+        "source": sweep.source,
+        "spec": sweep.spec,
+        "executor": executor,
+        "state": "interrupted" if interrupted else ("complete" if counts.pending == 0 else "partial"),
+        "counts": asdict(counts),
+        "qpbench": environment["qpbench"],
+        "cells": [
+            asdict(c)
+            | {
+                "id": c.id,
+                "done": state.get(c.id) not in CELL_STATUSES,
+                "state": state.get(c.id) if state.get(c.id) in CELL_STATUSES else "done",
+            }
+            for c in sweep.cells
+        ],
+        "seeds": "each cell's `seed` drives its random draws (initial configurations, random graphs); "
+        "`noise_seed` in results.csv its noise samples",
+        "solvers": sweep.versions.get("solvers", {}),
+        "distributions": sweep.versions.get("distributions", {}),
+        **{name: environment[name] for name in ENVIRONMENT_FIELDS if name != "qpbench"},
+    }
+    write_text(manifest_path(out), json.dumps(manifest, indent=2, default=str) + "\n")
+    write_text(out / "report.md", render_sweep(sweep.name, results, out))
+    return results
+
+
+def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
+    """The sweep of an output directory, from its ``sweep.json``, and the manifest itself;
+    raises :class:`SweepFileError` naming the file when it is missing or malformed."""
+    target = manifest_path(path)
+    try:
+        manifest = json.loads(target.read_text())
+    except FileNotFoundError:
+        raise SweepFileError(f"{target}: no such file; is {path} the output directory of a qpbench sweep?") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+        raise SweepFileError(
+            f"{target}: is not a readable sweep manifest ({type(exc).__name__}: {exc}); "
+            "run `qpbench sweep` on the sweep file again to rewrite it"
+        ) from None
+    try:
+        cells = [
+            Cell(c["problem"], c["solvers"], int(c["seed"]), c["noise"], tuple(c["overrides"]), c["key"])
+            for c in manifest["cells"]
+        ]
+        versions = {"solvers": manifest.get("solvers", {}), "distributions": manifest.get("distributions", {})}
+        sweep = Sweep(manifest["name"], cells, manifest["source"], manifest["spec"], versions)
+        for cell in cells:
+            if not cell.key:
+                raise KeyError("key")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SweepFileError(
+            f"{target}: is not a sweep manifest of this qpbench (field {exc} missing or "
+            "malformed); run `qpbench sweep` on the sweep file again to rewrite it"
+        ) from None
+    return sweep, manifest
+
+
+def rerender(path: str | Path) -> Path:
+    """``qpbench report DIR`` on a sweep directory: rewrite its results, manifest and report from
+    the stored cells, keeping the environment the sweep recorded (versions, BLAS, machine: those
+    of the run, not of the re-render). A corrupt cell file is an error naming the file."""
+    sweep, manifest = load_sweep_dir(path)
+    recorded = all(name in manifest for name in ENVIRONMENT_FIELDS)
+    finish(
+        sweep,
+        Path(path),
+        manifest.get("executor", "?"),
+        interrupted=manifest.get("state") == "interrupted",
+        strict=True,
+        environment={name: manifest[name] for name in ENVIRONMENT_FIELDS} if recorded else None,
+    )
+    return Path(path) / "report.md"

@@ -1,0 +1,84 @@
+"""pytest plugin: ``pytest --qpbench-backend NAME`` runs the conformance checks on a backend.
+
+Registered as the ``pytest11`` entry point ``qpbench``. With no ``--qpbench-*`` option it adds
+nothing to a test run.
+
+Options:
+
+- ``--qpbench-backend NAME`` (repeatable): a registered backend, at its default settings;
+- ``--qpbench-config FILE``: a solver configuration file (every entry is checked with its
+  settings; see :mod:`qpbench.engine.solver_config`);
+- ``--qpbench-tolerance TOL``: the relative agreement required of static backends (1e-6);
+- ``--qpbench-steps K``: length of the recorded sequences (400 steps of each built-in problem).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from qpbench.apps.testing.conformance import Tolerances
+from qpbench.engine.solver_config import SolverEntry, load_solver_config
+
+SUITE = Path(__file__).with_name("test_qpbench_conformance.py")
+
+
+def pytest_addoption(parser) -> None:
+    group = parser.getgroup("qpbench", "qpbench conformance checks")
+    group.addoption(
+        "--qpbench-backend",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="check this registered backend (repeatable)",
+    )
+    group.addoption(
+        "--qpbench-config",
+        default=None,
+        metavar="FILE",
+        help="check every solver of this configuration file, with its settings",
+    )
+    group.addoption(
+        "--qpbench-tolerance",
+        type=float,
+        default=1e-6,
+        metavar="TOL",
+        help="relative agreement with the exact solution required of static backends",
+    )
+    group.addoption(
+        "--qpbench-steps", type=int, default=400, metavar="K", help="steps of each recorded built-in sequence"
+    )
+
+
+def _entries(config):
+
+    entries = [SolverEntry(name, name, {}) for name in config.getoption("qpbench_backend")]
+    path = config.getoption("qpbench_config")
+    if path:
+        entries += load_solver_config(path)
+    return entries
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", "qpbench_conformance: a qpbench conformance check")
+    if config.getoption("qpbench_backend") or config.getoption("qpbench_config"):
+        if str(SUITE) not in config.args:
+            config.args.append(str(SUITE))
+
+
+def pytest_generate_tests(metafunc) -> None:
+    if "qpbench_entry" in metafunc.fixturenames:
+        entries = _entries(metafunc.config)
+        metafunc.parametrize("qpbench_entry", entries, ids=[e.label for e in entries])
+
+
+@pytest.fixture
+def qpbench_tolerances(request):
+
+    return Tolerances(primal=request.config.getoption("qpbench_tolerance"))
+
+
+@pytest.fixture
+def qpbench_steps(request) -> int:
+    return request.config.getoption("qpbench_steps")

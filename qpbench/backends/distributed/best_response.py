@@ -1,0 +1,489 @@
+"""``best-response``: each arm answers its neighbours' latest actions with its own small QP
+(SCHEME.md, "The per-arm (distributed) form").
+
+Arm ``i``'s best response to its neighbours' task-space accelerations ``a_k`` is
+
+    min 1/2 x_i'x_i + c_i'x_i   s.t.   J_i x_i = a_i^target - Jd_i qd_i,
+    a_i^target = (v_i rdd_d + sum_k W_ik a_k - kappa_1 epsd_i - kappa_2 eps_i) / (d_i + v_i),
+
+(:class:`ArmQP`), after which its action is ``a_i = J_i x_i + Jd_i qd_i = a_i^target``. Jacobi
+rounds iterate ``a <- (D + V)^{-1} (W a + g)`` (per task component), which converges at the rate
+``rho((D + V)^{-1} W) < 1`` whenever every arm is reachable from a pinned one; its fixed point
+solves ``(L + V) a = g``, row block ``i`` of ``A_eq x = b_eq``, so the per-arm QPs then give the
+centralised ``x*`` (the cost is separable and ``M`` is nonsingular). Gauss-Seidel rounds update
+colour after colour. The iterate is warm from the previous control step; an arm that has not yet
+heard from a neighbour takes that neighbour's ``A_k``, ``Ad_k``, ``a_k`` equal to its own (no
+relative term). Messages: ``[A_i; Ad_i; a_i]`` (3 x m floats).
+
+**Per-arm bounds** (joint limits, :mod:`qpbench.model.limits`; every limit in qpbench is per arm). On a
+limited step arm ``i``'s best response to the target ``t_i = a_i^target - Jd_i qd_i`` is its
+bounded QP, solved exactly by the per-arm active set of :mod:`qpbench.backends._bounded`:
+
+    hard:  min 1/2 x_i'x_i + c_i'x_i                     s.t.  J_i x_i = t_i,  lb_i <= x_i <= ub_i
+    soft:  min 1/2 x_i'x_i + c_i'x_i + w/2 ||J_i x_i - t_i||^2   s.t.  lb_i <= x_i <= ub_i
+
+(``c_i`` the arm's block of the cost ``c`` of scheme (10); ``lb_i``, ``ub_i`` from the arm's own
+state and limits). *Claim: the fixed point still solves the bounded scheme, whenever the hard
+step is feasible.* Proof. (1) The iteration does not involve the ``x_i``: the action an arm
+announces is ``a_i = t_i + Jd_i qd_i``, computed from the neighbours' actions before its QP is
+solved, so ``a <- (D + V)^{-1} (W a + g)`` is the same linear iteration with or without bounds,
+converges at the same rate ``rho((D + V)^{-1} W)``, and its fixed point solves ``(L + V) a = g``,
+i.e. ``t = d = M^{-1} b_eq`` (per arm; SCHEME.md, :mod:`qpbench.model.limited_task`). (2) At ``t = d``,
+arm ``i``'s QP above is exactly factor ``i`` of the split of the centralised bounded QP (hard and
+soft; proof in :mod:`qpbench.backends._bounded`: separable cost, feasible set a product over the
+arms, ``Jb'Jb`` block diagonal), so the arms' responses together are its unique minimiser ``x*``.
+(3) After ``R`` rounds ``||t - d|| <= C rho^R`` (warm start), and the minimiser of a strongly
+convex QP is a Lipschitz function of the right-hand side of its linear constraints on the set where
+it is feasible (it is piecewise affine there), so ``||x - x*|| <= L_i C rho^R``: the same geometric
+convergence as the equality-only case, with a constant. What it needs: the hard step feasible
+(``d_i`` in the reachable set ``{J_i x : lb_i <= x <= ub_i}`` of every arm), and the truncated
+target ``t_i`` feasible too; where ``d_i`` lies on the boundary of that set a truncated ``t_i``
+may fall outside it, and the step is reported ``infeasible`` naming the arms (as it is when the
+step itself is infeasible). For the soft task the arm's QP is always feasible and there is no
+condition. In the soft form the announced ``a_i`` is the task acceleration the arm aims at, not
+the one it achieves (they differ by the residual the limits force): ``d`` depends only on the
+states, so that is what the arms must agree on. General inequalities (torque rows ``G x <= h``)
+are not handled (their per-arm active set is not in :mod:`qpbench.backends._bounded`): such a step
+fails with that reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from qpbench.backends._bounded import bounded_arm_solves
+from qpbench.backends.base import FAILED, INFEASIBLE, Capabilities, Solution
+from qpbench.backends.distributed.base import DistributedBackend
+from qpbench.backends.distributed.runtime import Agent
+from qpbench.core._jit import kernel
+from qpbench.model.terms import AgentView
+
+POSITION, VELOCITY, ACTION = 0, 1, 2
+
+
+@dataclass
+class ArmQP:
+    """Arm ``i``'s QP ``min 1/2 x'x + c'x  s.t.  J x = t`` (``x`` rad/s^2, ``t`` m/s^2), with the
+    arm's bounds ``lower <= x <= upper`` when given (hard task, ``eps = 0``), or the soft task's
+    ``min 1/2 x'x + c'x + 1/(2 eps) ||J x - t||^2`` over the bounds (``eps = 1/w``).
+
+    Equality-only: ``x = -c + J'y``, ``(J J') y = t + J c`` (:func:`_arm_qp`, a Cholesky of the
+    ``m x m`` ``J J'``). With bounds: the exact per-arm active set of
+    :func:`qpbench.backends._bounded.bounded_arm_solves` (``active``: the arm's active set, read
+    as the warm start and updated).
+    """
+
+    cost: np.ndarray
+    jacobian: np.ndarray
+    target: np.ndarray
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    eps: float = 0.0
+    active: np.ndarray | None = None
+
+    def solve(self, out: np.ndarray | None = None) -> np.ndarray:
+        out = np.empty(self.jacobian.shape[1]) if out is None else out
+        if self.lower is not None:
+            if not self.solve_bounded(out):
+                raise np.linalg.LinAlgError("the arm's bounded QP is infeasible at this target")
+            return out
+        if not _arm_qp(self.jacobian, self.cost, self.target, out):
+            raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
+        return out
+
+    def solve_bounded(self, out: np.ndarray) -> bool:
+        """The bounded QP into ``out``; False when it is infeasible (``out`` then holds the
+        candidate of least KKT violation)."""
+        m, n = self.jacobian.shape
+        if self.active is None:
+            self.active = np.zeros(n, dtype=np.int8)
+        bad = bounded_arm_solves(
+            np.ascontiguousarray(self.jacobian, dtype=float).ravel(),
+            np.array([0, n], dtype=np.int64),
+            np.ascontiguousarray(self.cost, dtype=float),
+            np.ascontiguousarray(self.target, dtype=float).reshape(1, m),
+            np.ascontiguousarray(self.lower, dtype=float),
+            np.ascontiguousarray(self.upper, dtype=float),
+            float(self.eps),
+            self.active,
+            out,
+            np.empty((1, m)),
+            np.empty(n),
+            np.empty(1),
+        )
+        return bad == 0
+
+
+@dataclass(frozen=True)
+class BoundedView(AgentView):
+    """Arm ``i``'s view of a limited step: the :class:`~.terms.AgentView` with the arm's own
+    bounds ``lower``, ``upper`` (rad/s^2, from its own state and limits) and ``eps = 1/w`` of the
+    soft task (0 for the hard one); ``cost`` is the arm's block of the scheme's ``c`` (for the soft
+    task not the QP's ``q = c - w Jb'd``, which holds the team's ``d``)."""
+
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    eps: float = 0.0
+
+
+_NO_COMMAND = np.zeros(3)
+
+
+class BestResponseAgent(Agent):
+    """One arm of ``best-response``: its action ``a_i`` (m/s^2) and joint accelerations ``x_i``."""
+
+    def __init__(self, index, neighbours, inbox) -> None:
+        super().__init__(index, neighbours, inbox)
+        self.view: AgentView | None = None
+        self.a: np.ndarray | None = None
+        self.x: np.ndarray | None = None
+        self._message: np.ndarray | None = None
+        self.active: np.ndarray | None = None  # the arm's active set (bounded steps), kept across steps
+        self.infeasible = False  # the last response's bounded QP was infeasible at its target
+
+    def begin(self, view: AgentView, step: int) -> None:
+        self.view = view
+        m = view.position.size
+        if self.a is None:
+            self.a = view.drift.copy()  # x_i = 0 before the first response
+            self.x = np.zeros(view.jacobian.shape[1])
+            self._message = np.empty((3, m))
+        self._message[POSITION] = view.position
+        self._message[VELOCITY] = view.velocity
+        self._message[ACTION] = self.a
+
+    def message(self, phase: int) -> np.ndarray:
+        return self._message
+
+    def update(self, phase: int) -> None:
+        v = self.view
+        m = v.position.size
+        command = v.command
+        if command is None:
+            r = rd = rdd = _NO_COMMAND
+        else:
+            r, rd, rdd = command.desired, command.rate, command.acceleration
+        rows = self.inbox.rows(3, m)
+        target = np.empty(m)
+        _target(
+            v.position,
+            v.velocity,
+            v.drift,
+            self.a,
+            v.weights,
+            rows,
+            self.inbox.heard(3),
+            v.pinned,
+            r,
+            rd,
+            rdd,
+            v.diagonal,
+            v.damping,
+            v.stiffness,
+            target,
+        )
+        if isinstance(v, BoundedView) and v.lower is not None:  # per-arm bounds (module docstring)
+            arm = ArmQP(v.cost, v.jacobian, target, v.lower, v.upper, v.eps, self.active)
+            self.infeasible = not arm.solve_bounded(self.x)
+            self.active = arm.active
+        else:
+            ArmQP(v.cost, v.jacobian, target).solve(self.x)
+        self.a = target + v.drift  # = J_i x_i + Jd_i qd_i (hard task, feasible target)
+        self._message[ACTION] = self.a
+
+    def action(self) -> np.ndarray:
+        return self.x.copy()
+
+
+@kernel
+def _target(
+    position, velocity, drift, a_own, weights, rows, heard, pinned, r, rd, rdd, diagonal, damping, stiffness, out
+):  # pragma: no cover
+    """``a_i^target - Jd_i qd_i`` (module docstring) into ``out``, from the neighbours' rows
+    ``[A_k; Ad_k; a_k]`` (a neighbour not heard from counts as equal to arm ``i``)."""
+    m = position.size
+    for d in range(m):
+        e = ed = acc = 0.0
+        for j in range(weights.size):
+            w = weights[j]
+            if heard[j]:
+                e += w * (position[d] - rows[j, 0, d])
+                ed += w * (velocity[d] - rows[j, 1, d])
+                acc += w * rows[j, 2, d]
+            else:
+                acc += w * a_own[d]
+        g = 0.0
+        if pinned > 0:
+            e += pinned * (position[d] - r[d])
+            ed += pinned * (velocity[d] - rd[d])
+            g = pinned * rdd[d]
+        out[d] = (g - damping * ed - stiffness * e + acc) / diagonal - drift[d]
+
+
+@kernel
+def _arm_qp(J, c, t, x):  # pragma: no cover
+    """``x = -c + J'y`` with ``(J J') y = t + J c`` by a Cholesky of ``J J'``; False when it is
+    not positive definite."""
+    m, n = J.shape
+    G = np.empty((m, m))
+    y = np.empty(m)
+    for i in range(m):
+        acc = t[i]
+        for k in range(n):
+            acc += J[i, k] * c[k]
+        y[i] = acc
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(n):
+                acc += J[i, k] * J[j, k]
+            G[i, j] = acc
+    for j in range(m):  # G = L L', L in the lower triangle
+        acc = G[j, j]
+        for k in range(j):
+            acc -= G[j, k] * G[j, k]
+        if acc <= 0.0:  # (NaN data gives NaN, reported by the caller's finiteness check)
+            return False
+        G[j, j] = np.sqrt(acc)
+        for i in range(j + 1, m):
+            acc = G[i, j]
+            for k in range(j):
+                acc -= G[i, k] * G[j, k]
+            G[i, j] = acc / G[j, j]
+    for i in range(m):
+        acc = y[i]
+        for k in range(i):
+            acc -= G[i, k] * y[k]
+        y[i] = acc / G[i, i]
+    for i in range(m - 1, -1, -1):
+        acc = y[i]
+        for k in range(i + 1, m):
+            acc -= G[k, i] * y[k]
+        y[i] = acc / G[i, i]
+    for k in range(n):
+        acc = -c[k]
+        for i in range(m):
+            acc += J[i, k] * y[i]
+        x[k] = acc
+    return True
+
+
+class BestResponse(DistributedBackend):
+    """Distributed best responses (module docstring); settings: ``channel``, ``order``,
+    ``compiled``.
+
+    With ``compiled`` (the default) and a perfect channel (Jacobi order, no delay, loss or
+    quantisation), the rounds run as one compiled call (:func:`_jacobi_rounds`) that performs, arm
+    after arm, the same arithmetic as :class:`BestResponseAgent` from the same data: arm ``i``
+    reads its own row of the team's terms, its own ``J_i`` and ``c_i``, its neighbours' rows of
+    the last round (the messages) and ``r_d`` only when ``v_i > 0``. The tests check it bit for bit
+    against the object runtime; ``compiled = false`` runs the agents as objects always.
+    """
+
+    name = "best-response"
+    #: per-arm bounds (joint limits) yes; general inequalities G x <= h fail the step with the reason
+    capabilities = Capabilities(inequalities=True, warm_start=False, dynamic=False, structure=True)
+    DEFAULTS: dict = {"compiled": True}
+
+    def _agent(self, index, neighbours, inbox):
+        return BestResponseAgent(index, neighbours, inbox)
+
+    def _build(self, qp) -> None:
+        super()._build(qp)
+        self._active = None
+        ch = self.channel_settings
+        self._fast = (
+            bool(self.settings["compiled"])
+            and self.settings["order"] == "jacobi"
+            and ch.delay == 0
+            and ch.loss == 0
+            and ch.quantisation == 0
+        )
+        if self._fast:
+            nbrs = [h[0] for h in self._hoods]
+            self._indptr = np.concatenate([[0], np.cumsum([len(n) for n in nbrs])]).astype(np.int64)
+            self._indices = np.array([k for n in nbrs for k in n], dtype=np.int64)
+            self._weights = np.array([w for h in self._hoods for w in h[1]], dtype=float)
+            self._a = None
+            self._edges = int(self._indices.size)
+
+    def views(self, qp) -> list:
+        """Each arm's view; on a limited step with its bounds (:class:`BoundedView`)."""
+        views = super().views(qp)
+        if not qp.has_inequalities:
+            return views
+        off = qp.structure.offsets
+        lb, ub, c, eps = _bounds(qp)
+        return [
+            BoundedView(
+                **{**{f.name: getattr(v, f.name) for f in fields(AgentView)}, "cost": c[off[i] : off[i + 1]]},
+                lower=lb[off[i] : off[i + 1]],
+                upper=ub[off[i] : off[i + 1]],
+                eps=eps,
+            )
+            for i, v in enumerate(views)
+        ]
+
+    def solve(self, qp, prepared=None):
+        if qp.has_inequalities and qp.G is not None:
+            return Solution(
+                None,
+                FAILED,
+                reason=f"{self.name} takes per-arm bounds; general inequalities G x <= h (torque rows) are not "
+                "implemented",
+            )
+        if (
+            not getattr(self, "_fast", False)
+            or self.network is None
+            or qp.structure is None
+            or qp.structure.local is None
+        ):
+            sol = super().solve(qp, prepared)
+            if sol.ok and qp.has_inequalities and self.network is not None:
+                arms = [a.index + 1 for a in self.network.agents if a.infeasible]
+                if arms:
+                    return _infeasible(self.name, qp, arms, sol)
+            return sol
+        st, terms = qp.structure, qp.structure.local
+        if self._a is None:
+            self._a = np.array(terms.drifts, dtype=float)  # x_i = 0 before the first response
+        x = np.empty(qp.n)
+        ok = _jacobi_rounds(
+            terms.translated,
+            terms.velocities,
+            terms.drifts,
+            st.stacked,
+            st.offsets,
+            qp.q,
+            self._indptr,
+            self._indices,
+            self._weights,
+            terms.pinning,
+            terms.desired,
+            terms.rate,
+            terms.acceleration,
+            terms.damping,
+            terms.stiffness,
+            self._a,
+            self.channel_settings.rounds,
+            x,
+        )
+        if not ok:
+            raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
+        messages = self.channel_settings.rounds * self._edges
+        self.network.channel.posted += messages
+        self._step += 1
+        sol = Solution(x, iterations=self.channel_settings.rounds, extras={"messages": messages, "lost": 0})
+        if qp.has_inequalities:  # the last round's responses with the arms' bounds (module docstring)
+            lb, ub, c, eps = _bounds(qp)
+            if self._active is None or self._active.size != qp.n:
+                self._active = np.zeros(qp.n, dtype=np.int8)
+            s, m = st.arms, st.task_dim
+            violation = np.empty(s)
+            bounded_arm_solves(
+                st.stacked,
+                st.offsets,
+                c,
+                np.ascontiguousarray(self._a - terms.drifts),  # the targets t_i of the last round
+                lb,
+                ub,
+                eps,
+                self._active,
+                x,
+                np.empty((s, m)),
+                np.empty(qp.n),
+                violation,
+            )
+            arms = [int(i) + 1 for i in np.flatnonzero(~(violation <= 1e-7))]  # _bounded's ACCEPT
+            if arms:
+                self._active[:] = 0
+                return _infeasible(self.name, qp, arms, sol)
+        return sol
+
+    _active = None  # the per-joint active set of the last bounded step (compiled path)
+
+
+def _bounds(qp) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """``lb``, ``ub`` (infinite where absent), the scheme's cost ``c`` and ``eps = 1/w`` (0 for
+    the hard task) of a limited step (:class:`qpbench.model.limited_task.LimitedStructure`)."""
+    st = qp.structure
+    lb = qp.lb if qp.lb is not None else np.full(qp.n, -np.inf)
+    ub = qp.ub if qp.ub is not None else np.full(qp.n, np.inf)
+    soft = getattr(st, "task", "hard") == "soft"
+    cost = getattr(st, "cost", None)
+    if soft and cost is None:
+        raise ValueError("a soft limited step without the scheme's cost c (LimitedStructure.cost)")
+    return lb, ub, (cost if cost is not None else qp.q), (1.0 / st.weight if soft else 0.0)
+
+
+def _infeasible(name: str, qp, arms: list[int], sol: Solution) -> Solution:
+    return Solution(
+        None,
+        INFEASIBLE,
+        reason=f"step {qp.step}: {name}: the best response of arm(s) {arms} is infeasible within the arm's bounds "
+        "at the last round's target (the step itself, or a target not yet converged: module docstring)",
+        iterations=sol.iterations,
+        extras=sol.extras,
+    )
+
+
+@kernel
+def _jacobi_rounds(
+    positions,
+    velocities,
+    drifts,
+    stacked,
+    offsets,
+    c,
+    indptr,
+    indices,
+    weights,
+    pinning,
+    r,
+    rd,
+    rdd,
+    damping,
+    stiffness,
+    a,
+    rounds,
+    x,
+):  # pragma: no cover
+    """``rounds`` synchronous Jacobi rounds of every arm's best response (the arithmetic of
+    :class:`BestResponseAgent`: :func:`_target`, then :func:`_arm_qp`), with the perfect
+    channel: in each round arm ``i`` reads its own rows, its neighbours' ``[A_k; Ad_k; a_k]``
+    (``indices[indptr[i]:indptr[i + 1]]``, weights ``W_ik``) and ``r_d`` only when pinned.
+    ``a`` (s, m) is updated in place; ``x`` receives the last round's accelerations."""
+    s, m = positions.shape
+    new = np.empty_like(a)
+    target = np.empty(m)
+    for _ in range(rounds):
+        for i in range(s):
+            start, stop = indptr[i], indptr[i + 1]
+            degree = 0.0
+            for j in range(start, stop):
+                degree += weights[j]
+            pinned = pinning[i]
+            diagonal = degree + pinned
+            for d in range(m):
+                e = ed = acc = 0.0
+                for j in range(start, stop):
+                    k, w = indices[j], weights[j]
+                    e += w * (positions[i, d] - positions[k, d])
+                    ed += w * (velocities[i, d] - velocities[k, d])
+                    acc += w * a[k, d]
+                g = 0.0
+                if pinned > 0:
+                    e += pinned * (positions[i, d] - r[d])
+                    ed += pinned * (velocities[i, d] - rd[d])
+                    g = pinned * rdd[d]
+                target[d] = (g - damping * ed - stiffness * e + acc) / diagonal - drifts[i, d]
+            lo, hi = offsets[i], offsets[i + 1]
+            n = hi - lo
+            J = stacked[m * lo : m * hi].reshape((m, n))
+            if not _arm_qp(J, c[lo:hi], target, x[lo:hi]):
+                return False
+            for d in range(m):
+                new[i, d] = target[d] + drifts[i, d]
+        a[:, :] = new
+    return True

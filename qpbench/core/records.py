@@ -1,0 +1,273 @@
+"""The per-step records of rollouts as a long-format table (``steps.parquet``).
+
+One row per solver, step and arm. Columns and units:
+
+========================  =====================================================================
+``solver``, ``step``,     backend name, step index ``k``, time ``t = k tau`` (s), arm number
+``t``, ``arm``            (1-based)
+``x``, ``y``, ``z``       end-effector position ``f_i(q_i)`` in the world frame (m)
+``ax``, ``ay``, ``az``    translated position ``A_i = f_i - h_i`` (m)
+``rd_x/y/z``              desired path ``r_d(t)`` (m)
+``tracking_error``        ``||A_i - r_d(t)||`` (m)
+``ee_speed``              ``||J_i qd_i||`` (m/s)
+``consensus_error``       ``||eps_i||``, the arm's block of the consensus error (m)
+``qd_norm``, ``qdd_norm`` ``||qd_i||`` (rad/s), ``||qdd_i||`` (rad/s^2)
+``solve_time_us``         the step's solve time (microseconds), same on every arm's row
+``kkt_residual``          ``||Gamma zeta - Upsilon||_2`` of the step's solution (NaN without duals)
+``q_j, qd_j, qdd_j``      joint ``j`` (0-based) of the arm: rad, rad/s, rad/s^2; NaN past the
+                          arm's own joint count
+``tau_j``, ``sat_j``      MuJoCo plant only: the applied torque of joint ``j`` (N m) and whether
+                          its commanded torque passed the limit (1) or not (0)
+========================  =====================================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pandas as pd
+
+from qpbench.core.status import NOT_APPLICABLE, SOLVED
+
+__all__ = ["NOT_APPLICABLE", "Rollout", "arm_norms", "steps_frame", "open_loop_frame", "rollout_from_frame"]
+
+
+@dataclass
+class Rollout:
+    """The records of one closed-loop run (arrays indexed by step ``k = 0..K``).
+
+    Units: ``t`` s; ``position``, ``translated`` (``A_i = f_i - h_i``), ``desired`` (``r_d``) m;
+    ``ee_velocity`` m/s; ``tracking_error`` m; ``q`` rad, ``qd`` rad/s, ``qdd`` rad/s^2;
+    ``eps`` m, ``epsd`` m/s; times ns. ``qdd`` of a step whose solve failed is NaN.
+    """
+
+    solver: str
+    problem: str
+    problem_hash: str
+    status: str
+    steps_planned: int
+    step: np.ndarray  # (K+1,) step indices
+    t: np.ndarray
+    position: np.ndarray  # (K+1, s, 3)
+    translated: np.ndarray  # (K+1, s, 3)
+    desired: np.ndarray  # (K+1, 3)
+    ee_velocity: np.ndarray  # (K+1, s, 3)
+    tracking_error: np.ndarray  # (K+1, s)
+    q: np.ndarray  # (K+1, N)
+    qd: np.ndarray
+    qdd: np.ndarray
+    eps: np.ndarray  # (K+1, m s)
+    epsd: np.ndarray
+    solve_time_ns: np.ndarray  # (K+1,)
+    build_time_ns: np.ndarray
+    iterations: np.ndarray
+    kkt_residual: np.ndarray  # (K+1,) ||Gamma zeta - Upsilon||_2 from the returned x and duals
+    kkt_residual_mean: np.ndarray  # (K+1,) mean of the components of Gamma zeta - Upsilon
+    joints_per_arm: list[int]
+    q_desired: np.ndarray
+    setup_time_ns: int = 0
+    failed_step: int | None = None
+    reason: str = ""
+    noise: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+    plant: dict = field(default_factory=lambda: {"plant": "kinematic"})  # the plant's settings
+    torque: np.ndarray | None = None  # (K+1, N) applied joint torques (N m), MuJoCo plant only
+    saturated: np.ndarray | None = None  # (K+1, N) joints whose commanded torque passed its limit
+    #: (K+1,) ``||A_eq x - b_eq||_inf`` (m/s^2) of each step's task, hard or soft, for problems with
+    #: joint limits (:func:`qpbench.model.limits.task_residual`; NaN where the solve failed), else None
+    task_residual: np.ndarray | None = None
+
+    @property
+    def completed(self) -> bool:
+        return self.status == SOLVED
+
+    @property
+    def arms(self) -> int:
+        return len(self.joints_per_arm)
+
+    def arm_slice(self, i: int) -> slice:
+        """Columns of arm ``i`` (0-based) in the stacked joint arrays."""
+        start = sum(self.joints_per_arm[:i])
+        return slice(start, start + self.joints_per_arm[i])
+
+
+def arm_norms(rollout: Rollout, joints: np.ndarray) -> np.ndarray:
+    """Per-arm Euclidean norms of a stacked joint array ``(steps, N)`` -> ``(steps, s)``."""
+    return np.stack([np.linalg.norm(joints[:, rollout.arm_slice(i)], axis=1) for i in range(rollout.arms)], axis=1)
+
+
+def steps_frame(rollout: Rollout, every: int = 1) -> pd.DataFrame:
+    """The long-format per-step table of one rollout.
+
+    ``every > 1`` keeps steps ``0, every, 2 every, ...`` and the last one (to keep reference
+    reports small); the summary metrics are always computed from every step.
+    """
+    if every > 1:
+        rollout = _every(rollout, every)
+    K, s = rollout.tracking_error.shape
+    if K == 0:
+        # (a rollout stopped before its first step, e.g. interrupted: no rows, but the columns a
+        # report reads, so that a run of such rollouts only is still a readable run directory)
+        return pd.DataFrame(
+            {
+                "solver": pd.Series(dtype=str),
+                "step": pd.Series(dtype=np.int32),
+                "t": pd.Series(dtype=float),
+                "arm": pd.Series(dtype=np.int16),
+            }
+        )
+    nmax = max(rollout.joints_per_arm)
+    steps = np.repeat(rollout.step, s)
+    columns: dict[str, np.ndarray] = {
+        "solver": np.full(K * s, rollout.solver),
+        "step": steps.astype(np.int32),
+        "t": np.repeat(rollout.t, s),
+        "arm": np.tile(np.arange(1, s + 1), K).astype(np.int16),
+    }
+    for axis, label in enumerate("xyz"):
+        columns[label] = rollout.position[:, :, axis].ravel()
+    for axis, label in enumerate(("ax", "ay", "az")):
+        columns[label] = rollout.translated[:, :, axis].ravel()
+    for axis, label in enumerate(("rd_x", "rd_y", "rd_z")):
+        columns[label] = np.repeat(rollout.desired[:, axis], s)
+    columns["tracking_error"] = rollout.tracking_error.ravel()
+    columns["ee_speed"] = np.linalg.norm(rollout.ee_velocity, axis=2).ravel()
+    columns["consensus_error"] = np.linalg.norm(rollout.eps.reshape(K, s, -1), axis=2).ravel()
+    columns["qd_norm"] = arm_norms(rollout, rollout.qd).ravel()
+    columns["qdd_norm"] = arm_norms(rollout, rollout.qdd).ravel()
+    columns["solve_time_us"] = np.repeat(rollout.solve_time_ns / 1e3, s)
+    columns["kkt_residual"] = np.repeat(rollout.kkt_residual, s)
+    joint_data = [("q", rollout.q), ("qd", rollout.qd), ("qdd", rollout.qdd)]
+    if rollout.torque is not None:
+        joint_data += [("tau", rollout.torque), ("sat", rollout.saturated.astype(float))]
+    for name, data in joint_data:
+        padded = np.full((K, s, nmax), np.nan)
+        for i in range(s):
+            sl = rollout.arm_slice(i)
+            padded[:, i, : sl.stop - sl.start] = data[:, sl]
+        for j in range(nmax):
+            columns[f"{name}_{j}"] = padded[:, :, j].ravel()
+    return pd.DataFrame(columns)
+
+
+def _every(rollout: Rollout, every: int) -> Rollout:
+    """A view of ``rollout`` with only every ``every``-th step (and the last)."""
+    n = len(rollout.t)
+    keep = np.unique(np.r_[np.arange(0, n, every), n - 1]) if n else np.arange(0)
+    per_step = (
+        "step",
+        "t",
+        "position",
+        "translated",
+        "desired",
+        "ee_velocity",
+        "tracking_error",
+        "q",
+        "qd",
+        "qdd",
+        "eps",
+        "epsd",
+        "solve_time_ns",
+        "build_time_ns",
+        "iterations",
+        "kkt_residual",
+        "kkt_residual_mean",
+    )
+    if rollout.torque is not None:
+        per_step += ("torque", "saturated")
+    if getattr(rollout, "task_residual", None) is not None:
+        per_step += ("task_residual",)
+    return replace(rollout, **{name: getattr(rollout, name)[keep] for name in per_step})
+
+
+def open_loop_frame(runs) -> pd.DataFrame:
+    """Long-format per-step table of open-loop replays (``open_loop.parquet``): ``solver``,
+    ``backend``, ``warm_start``, ``step``, ``t`` (s), ``status``, ``reason`` (why a step failed),
+    ``solve_time_us``,
+    ``convert_time_us``, ``iterations``, the accuracy metrics of :mod:`qpbench.analysis.accuracy` and, for
+    sequences with bounds, ``reference_status`` (the reference's status of the step)."""
+    frames = []
+    for run in runs:
+        r = run.result
+        K = len(r.status)
+        columns = {
+            "solver": np.full(K, run.label),
+            "backend": np.full(K, run.backend),
+            "warm_start": np.full(K, run.mode),
+            "step": r.step.astype(np.int32),
+            "t": r.t,
+            "status": np.array(r.status),
+            "reason": np.array(r.reasons),
+            "solve_time_us": r.solve_time_ns / 1e3,
+            "convert_time_us": r.convert_time_ns / 1e3,
+            "iterations": r.iterations,
+        }
+        columns.update(r.metrics)
+        if getattr(r, "reference_status", None) is not None:  # bounded steps (qpbench.analysis.infeasibility)
+            columns["reference_status"] = np.array(r.reference_status)
+        frames.append(pd.DataFrame(columns))
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def rollout_from_frame(
+    frame: pd.DataFrame,
+    summary_row: dict,
+    q_desired: np.ndarray,
+    problem: str = "",
+    joints_per_arm: list[int] | None = None,
+) -> Rollout:
+    """Rebuild the arrays of a rollout from its rows of ``steps.parquet`` (for re-rendering)."""
+    frame = frame.sort_values(["step", "arm"])
+    steps = np.sort(frame["step"].unique())
+    s = int(frame["arm"].max())
+    K = len(steps)
+
+    def grid(column):
+        return frame[column].to_numpy(dtype=float).reshape(K, s)
+
+    def joints(prefix):
+        names = sorted(
+            (c for c in frame.columns if c.startswith(prefix + "_") and c[len(prefix) + 1 :].isdigit()),
+            key=lambda c: int(c.rsplit("_", 1)[1]),
+        )
+        cube = np.stack([grid(c) for c in names], axis=2)  # (K, s, nmax)
+        return np.concatenate([cube[:, i, : joints_per_arm[i]] for i in range(s)], axis=1)
+
+    if joints_per_arm is None:
+        q_cols = [c for c in frame.columns if c.startswith("q_") and c[2:].isdigit()]
+        first = frame[frame["step"] == steps[0]].sort_values("arm")
+        joints_per_arm = [int(np.isfinite(first[q_cols].to_numpy(dtype=float)[i]).sum()) for i in range(s)]
+    position = np.stack([grid(c) for c in ("x", "y", "z")], axis=2)
+    translated = np.stack([grid(c) for c in ("ax", "ay", "az")], axis=2)
+    desired = np.stack([grid(c)[:, 0] for c in ("rd_x", "rd_y", "rd_z")], axis=1)
+    speed = grid("ee_speed")
+    nan_steps = np.full(K, np.nan)
+    return Rollout(
+        solver=str(frame["solver"].iloc[0]),
+        problem=problem,
+        problem_hash="",
+        status=str(summary_row["status"]),
+        steps_planned=int(steps[-1]),
+        step=steps,
+        t=grid("t")[:, 0],
+        position=position,
+        translated=translated,
+        desired=desired,
+        ee_velocity=np.stack([speed, np.zeros_like(speed), np.zeros_like(speed)], axis=2),
+        tracking_error=grid("tracking_error"),
+        q=joints("q"),
+        qd=joints("qd"),
+        qdd=joints("qdd"),
+        eps=np.repeat(grid("consensus_error"), 3, axis=1) / np.sqrt(3),
+        epsd=np.zeros((K, 3 * s)),
+        solve_time_ns=(grid("solve_time_us")[:, 0] * 1e3).astype(np.int64),
+        build_time_ns=np.zeros(K, dtype=np.int64),
+        iterations=np.full(K, -1, dtype=np.int64),
+        kkt_residual=nan_steps,
+        kkt_residual_mean=nan_steps,
+        joints_per_arm=list(joints_per_arm),
+        q_desired=np.asarray(q_desired, dtype=float),
+        failed_step=None if int(summary_row.get("failed_step", -1)) < 0 else int(summary_row["failed_step"]),
+        reason=str(summary_row.get("reason", "")),
+    )

@@ -1,0 +1,317 @@
+"""The memory a run needs, estimated from the problem's sizes before anything is allocated, and
+the refusal of a run that would not fit in the machine.
+
+With ``n = K + 1`` steps (``K = time.duration / time.period``), ``s`` arms, ``N`` joints in all,
+``n_max`` the most joints of one arm, ``m = 3`` and 8-byte numbers, the estimate adds (bytes):
+
+- **records** of each rollout (the arrays :func:`qpbench.engine.simulate.rollout` preallocates, and the
+  positions and tracking errors it derives at the end): ``8 n (6 + m + 6 s m + 3 N + s)``;
+- **graph matrices**: the validation's sparse graph (``16`` bytes per stored entry, ``2 E`` for
+  ``E`` edges) and the dense ``s x s`` matrices the builder forms (``W``, the degree diagonal,
+  ``L`` and ``L + V`` at once: ``4 x 8 s^2``);
+- **QP matrices** of the builder: the identity ``P`` (``8 N^2`` when dense) and one ``A_eq``
+  (dense ``8 m s N``, or CSC: 12 bytes per entry, ``m N (1 + 2 E / s)`` entries);
+- with ``--record-every`` ``e`` for ``qpbench run``: the **steps table** (``steps.parquet``) of
+  each rollout, ``ceil(n / e) s`` rows of ``17 + 3 n_max`` numbers and the solver's name (64
+  bytes), three times at its peak (the frames, their concatenation, the Arrow table written);
+- for the open loop: the **reference sequence**, every QP of the run kept with its exact
+  solution: per step one ``A_eq``, the vectors ``c``, ``b``, ``q``, ``qd``, the stacked Jacobians
+  (``m N``) and ``x*``, ``y*``;
+- the **report**: the steps table read back and one rollout rebuilt from it at ``record_every``
+  for the figures, and a fixed :data:`REPORT_BYTES` for matplotlib's figures and the readers'
+  buffers (measured: the peak resident memory of ``qpbench run pentagram --solvers exact,exact-lu
+  --mode closed-loop`` grows by 595 MiB against an estimate of 687 MiB, 235 against 244 MiB at
+  ``--record-every 20``; ``--solvers exact,osqp --mode open-loop``: 376 against 409 MiB).
+
+It is an estimate (Python objects, pinocchio's data and the solvers' own workspaces are left
+out), accurate to the leading terms; :func:`check_memory` refuses a run whose estimate exceeds the
+memory available (``MemAvailable`` of ``/proc/meminfo``; ``$QPBENCH_MEMORY_GIB`` sets a lower
+budget), with the estimate by part and the way out.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+from qpbench.core.errors import ProblemFileError
+
+GIB = 1024**3
+#: The report's fixed share (figures, table readers), measured on the pentagram's report.
+REPORT_BYTES = 128 * 1024**2
+#: Environment variable: a memory budget in GiB below what the machine has (shared machines, tests).
+BUDGET_VARIABLE = "QPBENCH_MEMORY_GIB"
+
+
+class MemoryBudgetError(ProblemFileError):
+    """A run would need more memory than the machine has; the message gives the estimate by
+    part and the way out."""
+
+
+@dataclass(frozen=True)
+class RunSize:
+    """The sizes that decide a run's memory: steps ``n = K + 1``, arms ``s``, joints ``N`` (and
+    ``n_max`` of one arm), graph edges ``E``, and whether the QP matrices are sparse."""
+
+    steps: int
+    arms: int
+    joints: int
+    max_arm_joints: int
+    edges: int
+    sparse: bool
+    m: int = 3
+
+    @property
+    def a_eq_bytes(self) -> int:
+        """One ``A_eq`` (``m s x N``): dense, or CSC with its block pattern ``(L + V) kron I_m``."""
+        if not self.sparse:
+            return 8 * self.m * self.arms * self.joints
+        entries = self.m * self.joints * (1 + 2 * self.edges / max(self.arms, 1))
+        return int(12 * entries + 8 * (self.joints + 1))
+
+
+@dataclass
+class MemoryEstimate:
+    """Bytes by part (see the module docstring), and the fields or options that set each part."""
+
+    parts: dict[str, int] = field(default_factory=dict)
+    causes: dict[str, str] = field(default_factory=dict)
+    sparse: bool = False  # the QP matrices are sparse (CSC)
+    lower_bound: bool = False  # from sizes known so far (one joint per arm, no edge)
+
+    @property
+    def total(self) -> int:
+        return sum(self.parts.values())
+
+    def add(self, part: str, nbytes: float, cause: str) -> None:
+        self.parts[part] = self.parts.get(part, 0) + int(nbytes)
+        self.causes[part] = cause
+
+    def describe(self) -> str:
+        """``about X GiB: part Y GiB (cause), ...``, largest part first (``at least`` for a
+        lower bound)."""
+        order = sorted(self.parts, key=self.parts.get, reverse=True)
+        return f"{'at least' if self.lower_bound else 'about'} {gib(self.total)}: " + "; ".join(
+            f"{part} {gib(self.parts[part])} ({self.causes[part]})" for part in order if self.parts[part]
+        )
+
+
+def gib(nbytes: float) -> str:
+    """A byte count in GiB (three significant digits), or MiB below 0.1 GiB."""
+    if nbytes < 0.1 * GIB:
+        return f"{nbytes / 1024**2:.3g} MiB"
+    return f"{nbytes / GIB:.3g} GiB"
+
+
+def graph_edges(kind: str, arms: int, topology: dict[str, Any]) -> int:
+    """The number of edges ``E`` of a graph of the problem file's ``topology`` table, counted
+    without building it (the expected count for a random geometric graph: ``pi r^2`` of the
+    pairs, the unit square's edges neglected)."""
+    pairs = arms * (arms - 1) // 2
+    if kind in ("chain", "star"):
+        return max(arms - 1, 0)
+    if kind == "ring":
+        return arms if arms >= 3 else max(arms - 1, 0)
+    if kind == "grid":
+        return 2 * arms
+    if kind == "complete":
+        return pairs
+    if kind == "edges":
+        edges = topology.get("edges")
+        return len(edges) if isinstance(edges, list) else 0
+    if kind == "adjacency":
+        matrix = topology.get("adjacency")
+        if isinstance(matrix, list):
+            return sum(1 for row in matrix if isinstance(row, list) for v in row if v) // 2
+        return 0
+    if kind == "random-geometric":
+        radius = topology.get("radius")
+        if isinstance(radius, (int, float)) and not isinstance(radius, bool) and radius > 0:
+            return int(pairs * min(1.0, math.pi * float(radius) ** 2))
+        return 0
+    return 0
+
+
+def problem_estimate(size: RunSize) -> MemoryEstimate:
+    """What every command that runs the problem allocates: one rollout's records, the graph
+    matrices and the builder's QP matrices."""
+    n, s, N, m = size.steps, size.arms, size.joints, size.m
+    estimate = MemoryEstimate()
+    estimate.add(
+        "records",
+        8 * n * (6 + m + 6 * s * m + 3 * N + s),
+        f"{n} steps (time.duration / time.period) x {s} arms, {N} joints",
+    )
+    estimate.add(
+        "graph matrices",
+        16 * 2 * size.edges + 4 * 8 * s * s,
+        f"dense s x s matrices of the consensus operator, s = arms.count = {s}; {size.edges} edges",
+    )
+    dense_p = 0 if size.sparse else 8 * N * N
+    estimate.add(
+        "QP matrices",
+        dense_p + size.a_eq_bytes,
+        f"dense P and A_eq of {N} variables (simulation.matrix_format)"
+        if not size.sparse
+        else f"sparse A_eq of {N} variables on a graph of {size.edges} edges (topology.graph)",
+    )
+    estimate.sparse = size.sparse
+    return estimate
+
+
+def run_estimate(
+    size: RunSize, solvers: int = 1, record_every: int = 1, closed_loop: bool = True, open_loop: bool = False
+) -> MemoryEstimate:
+    """What ``qpbench run`` allocates: :func:`problem_estimate` with the records of every
+    solver's rollout (closed loop), the steps tables written at ``record_every``, and the open
+    loop's reference sequence."""
+    estimate = problem_estimate(size)
+    n, s, N, m = size.steps, size.arms, size.joints, size.m
+    if closed_loop:
+        per_rollout = estimate.parts["records"]
+        estimate.add(
+            "records",
+            per_rollout * (max(solvers, 1) - 1),
+            f"{n} steps x {s} arms, {N} joints, for each of {solvers} solver(s)",
+        )
+        rows = math.ceil(n / max(record_every, 1)) * s
+        table = rows * (8 * (17 + 3 * size.max_arm_joints) + 64)
+        estimate.add(
+            "steps tables",
+            3 * max(solvers, 1) * table,
+            f"steps.parquet: {rows} rows per solver at --record-every {record_every}",
+        )
+        estimate.add(
+            "report",
+            max(solvers, 1) * table + per_rollout / max(record_every, 1),
+            f"the steps tables read back for the figures, at --record-every {record_every}",
+        )
+    if closed_loop or open_loop:
+        estimate.add("report", REPORT_BYTES, estimate.causes.get("report", "figures and table readers"))
+    if open_loop:
+        vectors = 8 * (N + m * s + 2 * N + m * N + N + m * s)
+        estimate.add(
+            "reference sequence",
+            n * (size.a_eq_bytes + vectors),
+            f"every one of the {n} QPs of the open loop kept with its exact solution",
+        )
+    return estimate
+
+
+def available_memory() -> int | None:
+    """The memory a run may take (bytes): ``MemAvailable`` of ``/proc/meminfo`` (or the free
+    physical pages), capped by ``$QPBENCH_MEMORY_GIB``; None when neither is known."""
+    found = None
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    found = int(line.split()[1]) * 1024
+                    break
+    except OSError:
+        pass
+    if found is None:
+        try:
+            found = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            found = None
+    budget = os.environ.get(BUDGET_VARIABLE)
+    if budget:
+        try:
+            limit = int(float(budget) * GIB)
+        except ValueError:
+            raise ProblemFileError(f"${BUDGET_VARIABLE}", None, f"must be a number of GiB, got {budget!r}") from None
+        found = limit if found is None else min(found, limit)
+    return found
+
+
+#: What to do about each part of an estimate that does not fit.
+WAYS_OUT = {
+    "records": "fewer steps (a shorter time.duration or a longer time.period, --set time.duration=...), "
+    "fewer arms, or fewer solvers per run",
+    "graph matrices": "fewer arms (the builder forms dense s x s matrices of L + V)",
+    "QP matrices": "sparse QP matrices (--set simulation.matrix_format='\"sparse\"')",
+    "steps tables": "--record-every N (keep every N-th step in steps.parquet; the summary uses every step)",
+    "reference sequence": "--mode closed-loop, or --steps K to replay steps 0..K only, or sparse QP matrices",
+    "report": "--record-every N (the figures are drawn from the thinned records)",
+}
+
+
+SPARSE_QP_WAY_OUT = "fewer arms or a sparser graph (topology.graph; A_eq has a dense block per edge)"
+
+
+def check_memory(estimate: MemoryEstimate, source: str, field: str | None = None, available: int | None = None) -> None:
+    """Raise :class:`MemoryBudgetError` (naming ``source`` and ``field``) when ``estimate``
+    exceeds the memory available (:func:`available_memory` unless given)."""
+    available = available_memory() if available is None else available
+    if available is None or estimate.total <= available:
+        return
+    order = sorted(estimate.parts, key=estimate.parts.get, reverse=True)
+    ways = [
+        (SPARSE_QP_WAY_OUT if p == "QP matrices" and estimate.sparse else WAYS_OUT[p])
+        for p in order
+        if estimate.parts[p] >= 0.1 * estimate.total and p in WAYS_OUT
+    ]
+    raise MemoryBudgetError(
+        source,
+        field,
+        f"the run needs {estimate.describe()}, more than the {gib(available)} available; nothing was run. "
+        f"To fit: {'; or '.join(ways)}"
+        + (f" (${BUDGET_VARIABLE} caps the budget below the machine's)" if os.environ.get(BUDGET_VARIABLE) else ""),
+    )
+
+
+def _field_of(estimate: MemoryEstimate) -> str:
+    """The problem field that sets the estimate's largest part."""
+    largest = max(estimate.parts, key=estimate.parts.get)
+    if largest == "QP matrices":
+        return "topology.graph" if estimate.sparse else "simulation.matrix_format"
+    return {"records": "time.period", "graph matrices": "arms.count"}.get(largest, "time.period")
+
+
+def check_problem_memory(size: RunSize, source: str, lower_bound: bool = False) -> None:
+    """The hook of problem validation: refuse a problem whose :func:`problem_estimate` does not
+    fit, naming the field behind its largest part; ``lower_bound``: ``size`` is a lower bound
+    (the check before the per-arm tables are built)."""
+    estimate = problem_estimate(size)
+    estimate.lower_bound = lower_bound
+    check_memory(estimate, source, _field_of(estimate))
+
+
+def size_of(problem) -> RunSize:
+    """The :class:`RunSize` of a validated :class:`qpbench.spec.problem.Problem` (one pinocchio model
+    per robot kind, not per arm)."""
+    joints = problem.arms.joints  # counted on validation (ArmsSection)
+    topology = problem.spec.topology
+    fmt = problem.simulation.matrix_format
+    return RunSize(
+        steps=problem.steps + 1,
+        arms=len(joints),
+        joints=sum(joints),
+        max_arm_joints=max(joints),
+        edges=graph_edges(topology.graph, len(joints), topology.to_table()),
+        sparse=fmt == "sparse" or (fmt == "auto" and sum(joints) > 200),
+    )
+
+
+def check_run_memory(
+    problem,
+    solvers: int,
+    record_every: int = 1,
+    closed_loop: bool = True,
+    open_loop: bool = False,
+    steps: int | None = None,
+) -> MemoryEstimate:
+    """The hook of ``qpbench run``: refuse a run whose :func:`run_estimate` does not fit (the
+    open loop's sequence counted over steps ``0..steps`` when given); returns the estimate."""
+    size = size_of(problem)
+    estimate = run_estimate(size, solvers, record_every, closed_loop, False)
+    if open_loop:
+        replayed = size.steps if steps is None else min(size.steps, steps + 1)
+        short = RunSize(replayed, size.arms, size.joints, size.max_arm_joints, size.edges, size.sparse, size.m)
+        sequence = run_estimate(short, 1, record_every, False, True)
+        estimate.add("reference sequence", sequence.parts["reference sequence"], sequence.causes["reference sequence"])
+    check_memory(estimate, problem.source, _field_of(estimate))
+    return estimate

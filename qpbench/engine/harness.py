@@ -1,0 +1,210 @@
+"""The two comparison modes, over the solvers of a configuration.
+
+- :func:`closed_loop`: each backend drives its own rollout (its errors feed back into the arms).
+- :func:`open_loop`: each backend is fed the same reference QP sequence; backends that can warm
+  start are run both warm (from their own previous solution) and cold, labelled
+  ``<label> (warm)`` and ``<label> (cold)``.
+
+Runtime statistics leave out the first ``metrics.warmup_steps`` steps of each run (declared in
+the report), and the timer's own overhead is measured and reported with them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from qpbench.analysis.accuracy import METRICS
+from qpbench.backends import FAILED
+from qpbench.core.budget import TimeBudget
+from qpbench.core.records import Rollout
+from qpbench.engine.isolation import WorkerFailure, run_isolated
+from qpbench.engine.replay import ReferenceSequence, ReplayResult, reference_sequence, replay
+from qpbench.engine.rundir import Checkpoints
+from qpbench.engine.simulate import failed_rollout, rollout
+from qpbench.engine.solver_config import SolverEntry
+from qpbench.model.instance import instantiate
+from qpbench.spec.problem import Problem
+
+
+def timer_overhead_ns(samples: int = 20000) -> float:
+    """Median cost of one ``time.perf_counter_ns()`` reading (ns), from back-to-back calls."""
+    counter = time.perf_counter_ns
+    diffs = np.empty(samples, dtype=np.int64)
+    for i in range(samples):
+        a = counter()
+        diffs[i] = counter() - a
+    return float(np.median(diffs))
+
+
+@dataclass
+class OpenLoopRun:
+    """A replay with its label and warm-start mode (``warm``, ``cold``, ``dynamic`` or ``-``)."""
+
+    label: str
+    backend: str
+    mode: str
+    result: ReplayResult
+    settings: dict
+
+
+def warm_cold_variants(entry: SolverEntry) -> list[tuple[str, str, SolverEntry]]:
+    """``(label, mode, entry)`` pairs from the backend's capabilities: a dynamic backend once
+    (``dynamic``), a warm-startable one (``capabilities.warm_start``, which promises a
+    ``warm_start`` setting) warm and cold, any other once (``-``)."""
+    caps = entry.capabilities
+    if caps.dynamic:
+        return [(entry.label, "dynamic", entry)]
+    if caps.warm_start:
+        warm = SolverEntry(f"{entry.label} (warm)", entry.backend, {**entry.settings, "warm_start": True})
+        cold = SolverEntry(f"{entry.label} (cold)", entry.backend, {**entry.settings, "warm_start": False})
+        return [(warm.label, "warm", warm), (cold.label, "cold", cold)]
+    return [(entry.label, "-", entry)]
+
+
+@dataclass(frozen=True)
+class Guard:
+    """How the harness protects a run from its backends: time budgets (:mod:`qpbench.core.budget`)
+    and process isolation (:mod:`qpbench.engine.isolation`, one worker process per backend run)."""
+
+    budget: TimeBudget = TimeBudget()
+    isolate: bool = False
+
+    def spec(self) -> dict:
+        """As recorded in ``run.json``."""
+        return {**self.budget.spec(), "isolate": self.isolate}
+
+
+def run_settings(entry: SolverEntry, problem: Problem, guard: Guard, noise="problem") -> dict:
+    """The run settings ``entry``'s backend is created with for ``problem`` under ``guard``: its
+    time budget, and the noise (the problem's own for ``"problem"``, else the
+    :class:`qpbench.core.noise.NoiseSetting` given, or None) where its channel is the backend's own
+    (:meth:`qpbench.core.noise.NoiseSetting.backend_settings`: the dynamics of a dynamic backend)."""
+    setting = problem.noise if noise == "problem" else noise
+    extra = {} if setting is None else setting.backend_settings(entry.capabilities)
+    return {"budget": guard.budget, **extra}
+
+
+def _failed_replay(label: str, sequence: ReferenceSequence, failure: WorkerFailure) -> ReplayResult:
+    """The replay of a worker that produced no result: every step failed with the reason."""
+    K = len(sequence)
+    metrics = {name: np.full(K, np.nan) for name in METRICS}
+    return ReplayResult(
+        label,
+        [FAILED] * K,
+        [failure.reason] * K,
+        metrics,
+        np.zeros(K, dtype=np.int64),
+        np.zeros(K, dtype=np.int64),
+        np.full(K, -1, dtype=np.int64),
+        0,
+        [],
+        np.array([qp.step for qp in sequence.qps]),
+        np.array([qp.t for qp in sequence.qps]),
+        list(sequence.limits.status) if sequence.limits is not None else None,
+    )
+
+
+def open_loop(
+    problem: Problem,
+    entries: list[SolverEntry],
+    sequence: ReferenceSequence | None = None,
+    steps: int | None = None,
+    cache_dir=None,
+    guard: Guard | None = None,
+    checkpoints: Checkpoints | None = None,
+) -> list[OpenLoopRun]:
+    """Replay the reference sequence through every solver (warm and cold where it applies).
+
+    Each replay is guarded (``guard``: time budgets, optional process isolation) and, with
+    ``checkpoints``, saved as it finishes and reused when the run is resumed. No backend can
+    change what the next one sees: the snapshots are read-only, and any a backend changed anyway
+    are rebuilt after its replay (:meth:`ReferenceSequence.restore`).
+    """
+    guard = guard or Guard()
+    runs = []
+    for entry in entries:
+        for label, mode, variant in warm_cold_variants(entry):
+            saved = checkpoints.load(f"open-loop/{label}") if checkpoints is not None else None
+            if saved is not None:
+                runs.append(saved)
+                continue
+            if sequence is None:
+                sequence = reference_sequence(problem, steps, cache_dir)
+            backend = variant.create(**run_settings(variant, problem, guard))
+            if guard.isolate:
+                result = run_isolated(
+                    lambda tick, backend=backend, sequence=sequence: replay(
+                        backend, sequence, keep_solutions=False, on_step=tick
+                    ),
+                    backend.budget,
+                )
+                if isinstance(result, WorkerFailure):
+                    result = _failed_replay(label, sequence, result)
+                # (the worker's snapshots are its own: the parent's sequence is untouched)
+            else:
+                result = replay(backend, sequence, keep_solutions=False)
+            run = OpenLoopRun(label, variant.backend, mode, result, dict(backend.settings))
+            if checkpoints is not None:
+                checkpoints.save(f"open-loop/{label}", run)
+            runs.append(run)
+    return runs
+
+
+def closed_loop(
+    problem: Problem,
+    entries: list[SolverEntry],
+    instance=None,
+    progress: Callable[[str, int], Callable[[int], None]] | None = None,
+    guard: Guard | None = None,
+    checkpoints: Checkpoints | None = None,
+    noise="problem",
+) -> list[Rollout]:
+    """One rollout per solver, every solver from the same initial state.
+
+    ``noise`` is handed to :func:`qpbench.engine.simulate.rollout`: the problem's own ``[noise]``
+    (``"problem"``), a :class:`qpbench.core.noise.NoiseSetting`, or None.
+
+    Each rollout is guarded (``guard``) and, with ``checkpoints``, saved as it finishes and
+    reused when the run is resumed. A backend that wrote into the data every snapshot shares
+    (around numpy's read-only flags) fails its rollout, and the next solver gets a fresh
+    instance.
+    """
+    guard = guard or Guard()
+    instance = instance or instantiate(problem)
+    runs = []
+    for entry in entries:
+        saved = checkpoints.load(f"closed-loop/{entry.label}") if checkpoints is not None else None
+        if saved is not None:
+            runs.append(saved)
+            continue
+        backend = entry.create(**run_settings(entry, problem, guard, noise))
+        tick = progress(entry.label, problem.steps + 1) if progress else None
+        shared = instance.builder.shared_digest()
+        if guard.isolate:
+            run = run_isolated(
+                lambda report, backend=backend, instance=instance: rollout(
+                    problem, backend, instance=instance, on_step=report, noise=noise
+                ),
+                backend.budget,
+            )
+            if isinstance(run, WorkerFailure):
+                run = failed_rollout(problem, backend, run.reason, run.step + 1)
+        else:
+            run = rollout(problem, backend, instance=instance, on_step=tick, noise=noise)
+        if instance.builder.shared_digest() != shared:
+            run.status, run.failed_step = FAILED, run.failed_step if run.failed_step is not None else 0
+            run.reason = (
+                "the backend wrote into the QP data shared by every step (P, L + V) around numpy's "
+                "read-only flags; its results are void"
+            )
+            instance = instantiate(problem)
+        if progress:
+            tick(-1)
+        if checkpoints is not None:
+            checkpoints.save(f"closed-loop/{entry.label}", run)
+        runs.append(run)
+    return runs

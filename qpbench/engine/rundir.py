@@ -1,0 +1,212 @@
+"""Output directories as consistent units, and the finished work of a run kept across Ctrl-C.
+
+A run (``qpbench run``, ``export``, ``robustness``) writes its whole output into a fresh staging
+directory beside ``--out`` and moves it into place only when it is complete
+(:meth:`OutputDirectory.commit`): ``--out`` is at every moment either the previous run's output
+or the new one, never a mix. ``run.json`` (``manifest.json`` for an export) records a run id and
+the SHA-256 of every data file (:func:`file_digests`), so :func:`check_files` can tell a file
+that does not belong to the run.
+
+``--out`` may already hold a previous output of the same command for the same problem (the same
+name; another hash, from other settings or another version of qpbench, is replaced with a
+note): it is replaced as a whole. Anything else that is not empty (another problem's output,
+files qpbench did not write) is refused unless ``force``.
+
+The finished rollouts and replays of a run are checkpointed one by one (:class:`Checkpoints`,
+in ``.<out>.partial-<key>/`` beside ``--out``, the key hashing everything that determines the
+results): after Ctrl-C, a crash or a kill, the same command resumes from them, and they are
+removed once the run is committed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+from qpbench.core.atomic import write_with
+from qpbench.core.errors import QPBenchError
+
+#: The file that identifies each kind of output directory.
+MANIFESTS = {"run": "run.json", "robustness": "run.json", "export": "manifest.json"}
+
+
+class OutputDirectoryError(QPBenchError):
+    """``--out`` cannot be written, or holds something this run must not replace."""
+
+
+def _manifest(path: Path, kind: str) -> dict[str, Any] | None:
+    """The manifest of an output directory of ``kind``, or None when it has none (or an
+    unreadable one)."""
+    try:
+        return json.loads((path / MANIFESTS[kind]).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class OutputDirectory:
+    """The output directory ``target`` of one run of ``kind`` for the problem ``problem_hash``.
+
+    Checks at creation, before any computation, that ``target`` may be replaced and that its
+    parent is writable (by creating the staging directory :attr:`staging`).
+    """
+
+    def __init__(
+        self,
+        target: str | os.PathLike,
+        kind: str,
+        problem_hash: str,
+        force: bool = False,
+        problem_name: str | None = None,
+    ) -> None:
+        self.target = Path(target)
+        self.kind = kind
+        self.run_id = uuid.uuid4().hex
+        self.replaces: str | None = None  # a note when an earlier output of the problem is replaced
+        self._check(problem_hash, problem_name, force)
+        parent = self.target.parent
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+            self.staging = parent / f".{self.target.name}.staging-{self.run_id[:12]}"
+            self.staging.mkdir()
+        except OSError as exc:
+            raise OutputDirectoryError(
+                f"{self.target}: cannot write the output here ({exc.strerror or exc}); choose a writable --out"
+            ) from None
+
+    def _check(self, problem_hash: str, problem_name: str | None, force: bool) -> None:
+        target = self.target
+        if not target.exists():
+            return
+        if not target.is_dir():
+            raise OutputDirectoryError(f"{target}: --out is a file, not a directory; choose another --out")
+        if not os.access(target, os.W_OK) or not os.access(target.parent, os.W_OK):
+            raise OutputDirectoryError(f"{target}: --out is not writable; choose a writable --out")
+        if force or not any(target.iterdir()):
+            return
+        manifest = _manifest(target, self.kind)
+        if manifest is None:
+            raise OutputDirectoryError(
+                f"{target}: --out is not empty and is not the output of a qpbench {self.kind}; choose another "
+                "--out, empty it, or pass --force to replace it"
+            )
+        name = manifest.get("problem_name", manifest.get("problem", "?"))
+        if isinstance(name, dict):
+            name = name.get("name", "?")
+        if manifest.get("kind", self.kind) != self.kind or name != problem_name:
+            raise OutputDirectoryError(
+                f"{target}: --out holds the {manifest.get('kind', self.kind)} output of another problem "
+                f"({name}, hash {str(manifest.get('problem_hash', '?'))[:12]}); its files would be replaced: "
+                "choose another --out, or pass --force to replace it"
+            )
+        if manifest.get("problem_hash") != problem_hash:
+            self.replaces = (
+                f"{target}: replacing the earlier output of {name} (problem hash "
+                f"{str(manifest.get('problem_hash', '?'))[:12]}, now {problem_hash[:12]})"
+            )
+
+    def commit(self) -> Path:
+        """Move the complete staging directory into place (the old output, if any, goes)."""
+        old = None
+        if self.target.exists():
+            old = self.target.parent / f".{self.target.name}.old-{self.run_id[:12]}"
+            os.replace(self.target, old)
+        os.replace(self.staging, self.target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.target
+
+    def discard(self) -> None:
+        """Remove the staging directory (the run wrote nothing to keep)."""
+        shutil.rmtree(self.staging, ignore_errors=True)
+
+
+def file_digests(directory: Path, names: list[str]) -> dict[str, str]:
+    """SHA-256 of each file of ``names`` present in ``directory``."""
+    digests = {}
+    for name in names:
+        path = directory / name
+        if path.is_file():
+            digests[name] = _sha256(path)
+    return digests
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def check_files(directory: Path, manifest: dict[str, Any], names: list[str]) -> None:
+    """Raise :class:`OutputDirectoryError` when a data file of ``names`` in ``directory`` is not
+    the one the run recorded in ``manifest["files"]`` (written by another run, or changed
+    since). A recorded file that is absent is fine (reference reports keep only their tables)."""
+    recorded = manifest.get("files")
+    if recorded is None:
+        return  # written before run ids existed: nothing to check against
+    run = manifest.get("run_id", "?")
+    for name in names:
+        path = directory / name
+        if not path.is_file():
+            continue
+        if name not in recorded:
+            raise OutputDirectoryError(
+                f"{path}: this file is not part of run {run} recorded in run.json (left by another run?); remove it "
+                "or re-run into an empty --out"
+            )
+        if _sha256(path) != recorded[name]:
+            raise OutputDirectoryError(
+                f"{path}: this file differs from the one run {run} wrote (written by another run, or changed "
+                "since); re-run to regenerate it"
+            )
+
+
+class Checkpoints:
+    """The finished pieces of a run, each pickled atomically under a name, in a work directory
+    keyed by everything that determines the results (``key``): a later run with the same key
+    resumes from them."""
+
+    def __init__(self, target: Path, key: dict[str, Any]) -> None:
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        self.directory = target.parent / f".{target.name}.partial-{digest}"
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputDirectoryError(
+                f"{self.directory}: cannot write the run's checkpoints ({exc.strerror or exc}); choose a writable --out"
+            ) from None
+
+    def _path(self, name: str) -> Path:
+        return self.directory / (hashlib.sha256(name.encode()).hexdigest()[:20] + ".pickle")
+
+    def load(self, name: str) -> Any | None:
+        """The piece saved under ``name``, or None (also for an unreadable file, recomputed)."""
+        path = self._path(name)
+        if not path.is_file():
+            return None
+        try:
+            with open(path, "rb") as handle:
+                saved_name, value = pickle.load(handle)
+        except Exception:  # a damaged checkpoint is recomputed
+            return None
+        return value if saved_name == name else None
+
+    def save(self, name: str, value: Any) -> None:
+        def writer(tmp: Path) -> None:
+            with open(tmp, "wb") as handle:
+                pickle.dump((name, value), handle, protocol=pickle.HIGHEST_PROTOCOL)
+
+        write_with(self._path(name), writer)
+
+    def count(self) -> int:
+        return len(list(self.directory.glob("*.pickle")))
+
+    def clear(self) -> None:
+        shutil.rmtree(self.directory, ignore_errors=True)

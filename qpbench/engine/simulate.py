@@ -1,0 +1,305 @@
+"""The closed loop of SCHEME.md ("The robot update"): build the QP, solve it, integrate, record.
+
+Each control step ``k`` (time ``t = k tau``): build the QP of scheme (10) from ``(t, q, qd)``,
+solve it for ``x = qdd`` with the backend (timed around the solve alone), then integrate with
+semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd`` (the default plant of
+``simulation.plant``, :mod:`qpbench.model.plants`; the MuJoCo plant drives the arms' dynamics instead).
+The run solves the ``K + 1`` QPs at ``t = 0, tau, ..., T``. A backend that fails or returns
+NaN/inf, or a state whose tracking error passes ``simulation.divergence_error`` (m) or whose
+joint speed passes ``simulation.divergence_velocity`` (rad/s), stops the rollout with a recorded
+status and step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
+from qpbench.core.budget import Watchdog
+from qpbench.core.kkt import kkt_residual
+from qpbench.core.noise import NoiseSetting
+from qpbench.core.qp import QPSnapshot
+from qpbench.core.records import NOT_APPLICABLE, Rollout
+from qpbench.model.instance import Instance, instantiate
+from qpbench.model.limits import task_residual
+from qpbench.model.plants import channel_applies, make_plant
+from qpbench.spec.problem import Problem
+
+
+def rollout(
+    problem: Problem,
+    backend: Backend,
+    *,
+    instance: Instance | None = None,
+    steps: int | None = None,
+    on_step: Callable[[int], None] | None = None,
+    on_qp: Callable[[QPSnapshot], None] | None = None,
+    noise: NoiseSetting | None | str = "problem",
+) -> Rollout:
+    """Run ``problem`` in closed loop with ``backend`` driving the arms.
+
+    Args:
+        problem: the validated problem.
+        backend: a fresh backend (``setup`` is called here, once), created with every setting of
+            the run (:func:`qpbench.backends.create_backend`): its label, its time budget
+            (``budget``: a solve over its step budget, or a run over its run budget, stops the
+            rollout as ``failed``) and, for dynamics noise, its ``noise``. Without
+            ``capabilities.structure`` it is handed each QP without the scheme's structure.
+        instance: a prebuilt instance (arms and builder) to reuse; built from ``problem`` if None.
+        steps: run only the first ``steps + 1`` QPs (default: the whole duration).
+        on_step: called with the step index after each step (progress bars).
+        on_qp: called with each QP snapshot before it is solved (export).
+        noise: a noise setting, None for none, or ``"problem"`` for the problem's own ``[noise]``.
+            On the ``dynamics`` channel it is the (dynamic) backend's own: it must have been
+            created with it (``create_backend(name, noise=setting.model.spec())``, which
+            :meth:`qpbench.core.noise.NoiseSetting.backend_settings` gives), and a backend created with
+            a ``noise`` is a run with that dynamics noise; a backend without that channel gives a
+            rollout with status ``not-applicable`` and no steps.
+    """
+    if noise == "problem":
+        noise = problem.noise
+    noise = _run_noise(backend, noise)
+    if noise is not None and not noise.applies_to(backend.capabilities):
+        return _not_applicable(problem, backend, noise)
+    if noise is not None and not channel_applies(problem.simulation.plant, noise.channel):
+        return _not_applicable(
+            problem,
+            backend,
+            noise,
+            f"the {noise.channel} noise channel exists only in the mujoco plant (simulation.plant)",
+        )
+    if problem.limits is not None and not backend.capabilities.inequalities:  # qpbench.model.limits
+        return _not_applicable(
+            problem,
+            backend,
+            noise,
+            f"{backend.label} cannot take bounds or inequalities "
+            "(capabilities.inequalities is false); the problem has joint limits",
+        )
+    structured = backend.capabilities.structure  # else each QP is handed without its structure
+    build_structured = structured or on_qp is not None  # (on_qp sees the structured QP)
+    inst = instance or instantiate(problem)
+    builder = inst.builder
+    K = inst.steps if steps is None else min(int(steps), inst.steps)
+    tau = inst.period
+    s, m, N = builder.s, builder.m, builder.N
+    n_rec = K + 1
+    rec = {
+        "step": np.arange(n_rec, dtype=np.int64),
+        "t": np.full(n_rec, np.nan),
+        "translated": np.full((n_rec, s, m), np.nan),
+        "desired": np.full((n_rec, m), np.nan),
+        "ee_velocity": np.full((n_rec, s, m), np.nan),
+        "q": np.full((n_rec, N), np.nan),
+        "qd": np.full((n_rec, N), np.nan),
+        "qdd": np.full((n_rec, N), np.nan),
+        "eps": np.full((n_rec, m * s), np.nan),
+        "epsd": np.full((n_rec, m * s), np.nan),
+        "solve_time_ns": np.zeros(n_rec, dtype=np.int64),
+        "build_time_ns": np.zeros(n_rec, dtype=np.int64),
+        "iterations": np.full(n_rec, -1, dtype=np.int64),
+        "kkt_residual": np.full(n_rec, np.nan),
+        "kkt_residual_mean": np.full(n_rec, np.nan),
+    }
+    limited = getattr(builder, "limits", None) is not None  # joint limits: the task residual per step
+    if limited:
+        rec["task_residual"] = np.full(n_rec, np.nan)
+    acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
+    measurement_noise = noise if noise is not None and noise.channel in ("measurement", "sensor") else None
+    q, qd = inst.q0.copy(), inst.qd0.copy()  # advanced in place
+    plant = make_plant(problem, inst, n_rec, noise)
+    plant.reset(q, qd)
+    speed = _largest_magnitude(qd)
+    status, failed_step, reason = SOLVED, None, ""
+    setup_time = 0
+    threshold = problem.simulation.divergence_error
+    speed_limit = problem.simulation.divergence_velocity
+    # The hot loop writes each step's values into the preallocated records (bound to locals) and
+    # derives positions and tracking errors once at the end; q and qd are advanced in place (the
+    # records and the snapshots keep copies).
+    r_t, r_translated, r_desired, r_velocity = rec["t"], rec["translated"], rec["desired"], rec["ee_velocity"]
+    r_q, r_qd, r_qdd, r_eps, r_epsd = rec["q"], rec["qd"], rec["qdd"], rec["eps"], rec["epsd"]
+    r_solve, r_build, r_iterations = rec["solve_time_ns"], rec["build_time_ns"], rec["iterations"]
+    r_residual, r_residual_mean = rec["kkt_residual"], rec["kkt_residual_mean"]
+    clock = time.perf_counter_ns
+    recorded = 0
+    watchdog = Watchdog(backend.budget)
+    with watchdog:
+        for k in range(n_rec):
+            t = k * tau
+            start = clock()
+            if measurement_noise is None:
+                qp, cs = builder.build(t, q, qd, k, structured=build_structured)
+            else:
+                n = measurement_noise.model.sample(t, k, 2 * N)
+                qp, _ = builder.build(t, q + n[:N], qd + n[N:], k, structured=build_structured)
+            r_build[k] = clock() - start
+            if measurement_noise is not None:
+                cs = builder.consensus_state(t, q, qd)  # the true state, for the records
+            handed = qp if structured else qp.without_structure()
+            setup_error = None
+            if k == 0:
+                start = clock()
+                setup_error = guarded_setup(backend, Dimensions.of(handed, tau), handed)
+                setup_time = clock() - start
+            r_t[k] = t
+            r_translated[k] = cs.translated
+            r_desired[k] = cs.desired
+            r_velocity[k] = cs.velocities
+            r_q[k] = q
+            r_qd[k] = qd
+            r_eps[k] = cs.eps
+            r_epsd[k] = cs.epsd
+            recorded = k + 1
+            if not cs.worst_error <= threshold:  # also NaN
+                status, failed_step = DIVERGED, k
+                reason = (
+                    f"tracking error {cs.worst_error:.3g} m passed simulation.divergence_error "
+                    f"= {threshold} m at t = {t:.4g} s"
+                )
+                break
+            if not speed <= speed_limit:  # also NaN
+                status, failed_step = DIVERGED, k
+                reason = (
+                    f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
+                    f"= {speed_limit} rad/s at t = {t:.4g} s"
+                )
+                break
+            if setup_error is not None:
+                status, failed_step, reason = FAILED, k, setup_error
+                break
+            if on_qp is not None:
+                on_qp(qp)
+            before = handed.content()  # the step's own arrays, compared after the solve (outside its timing)
+            solution = guarded_solve(backend, handed, watchdog)
+            if solution.ok and handed.content() != before:
+                solution.status = FAILED
+                solution.reason = (
+                    "the backend changed the QP it was given in place, around numpy's read-only "
+                    "flags (q, A, b or the state): its answer is to another QP"
+                )
+            r_solve[k] = solution.solve_time_ns
+            if solution.iterations is not None:
+                r_iterations[k] = solution.iterations
+            if not solution.ok:
+                status, failed_step, reason = solution.status, k, solution.reason
+                break
+            x = solution.x
+            r_qdd[k] = x
+            if limited:
+                rec["task_residual"][k] = task_residual(qp, x)
+            if solution.y_eq is not None and qp.A is not None:
+                r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
+            if acceleration_noise is not None:
+                x = x + acceleration_noise.model.sample(t, k, N)
+            speed = plant.step(k, t, q, qd, x)
+            if on_step is not None:
+                on_step(k)
+            if k + 1 < n_rec and watchdog.expired():
+                status, failed_step, reason = FAILED, k + 1, watchdog.budget.run_message(k + 1)
+                break
+    h = np.array([arm.h for arm in inst.arms])
+    rec["position"] = rec["translated"] + h
+    rec["tracking_error"] = np.linalg.norm(rec["translated"] - rec["desired"][:, None, :], axis=2)
+    trimmed = {key: value[:recorded] for key, value in rec.items()}
+    plant_records = plant.records(recorded)
+    return Rollout(
+        solver=backend.label,
+        problem=problem.name,
+        problem_hash=problem.hash,
+        status=status,
+        steps_planned=K,
+        joints_per_arm=list(builder.sizes),
+        q_desired=builder.q_desired.copy(),
+        setup_time_ns=setup_time,
+        failed_step=failed_step,
+        reason=reason,
+        noise={} if noise is None else noise.spec(),
+        plant=plant.spec(),
+        torque=plant_records.get("torque"),
+        saturated=plant_records.get("saturated"),
+        **trimmed,
+    )
+
+
+def _run_noise(backend: Backend, noise: NoiseSetting | None) -> NoiseSetting | None:
+    """The noise of a rollout of ``backend`` asked to run under ``noise``: on the dynamics channel
+    of a dynamic backend, the noise it was created with (its ``noise`` setting), which must be
+    ``noise`` when one is asked for; a clear error when they differ (the harness gives a backend
+    no setting after it is created)."""
+    own = backend.noise if backend.capabilities.dynamic else None
+    if own is None:
+        if noise is not None and noise.channel == "dynamics" and backend.capabilities.dynamic:
+            raise ValueError(
+                f"{backend.label}: the run's noise is on the dynamics channel ({noise.label}), which is the "
+                f"backend's own: create it with that noise, create_backend({backend.name!r}, "
+                f"noise={noise.model.spec()!r}) (NoiseSetting.backend_settings), or run with noise=None"
+            )
+        return noise
+    if noise is None:
+        return NoiseSetting("dynamics", own)
+    if noise.channel != "dynamics" or noise.model != own:
+        raise ValueError(
+            f"{backend.label}: it was created with the dynamics noise {own.spec()} but the run asks for "
+            f"{noise.label}; a rollout has one noise: create the backend with the run's noise or without one"
+        )
+    return noise
+
+
+def _largest_magnitude(v: np.ndarray) -> float:
+    """``max_j |v_j|``, NaN when one is NaN, 0 for an empty ``v``."""
+    return float(np.max(np.abs(v), initial=0.0)) if not np.isnan(v).any() else math.nan
+
+
+def failed_rollout(
+    problem: Problem,
+    backend: Backend,
+    reason: str,
+    failed_step: int | None = None,
+    status: str = FAILED,
+    noise: NoiseSetting | None = None,
+) -> Rollout:
+    """A rollout with no records: a backend that was not run (``status`` ``not-applicable``) or
+    whose run left nothing (an isolated worker that crashed, a run interrupted), with the reason."""
+    empty = np.zeros(0)
+    sizes = problem.arms.count
+    return Rollout(
+        solver=backend.label,
+        problem=problem.name,
+        problem_hash=problem.hash,
+        status=status,
+        steps_planned=problem.steps,
+        step=np.zeros(0, dtype=np.int64),
+        t=empty,
+        position=np.zeros((0, sizes, 3)),
+        translated=np.zeros((0, sizes, 3)),
+        desired=np.zeros((0, 3)),
+        ee_velocity=np.zeros((0, sizes, 3)),
+        tracking_error=np.zeros((0, sizes)),
+        q=np.zeros((0, 0)),
+        qd=np.zeros((0, 0)),
+        qdd=np.zeros((0, 0)),
+        eps=np.zeros((0, 3 * sizes)),
+        epsd=np.zeros((0, 3 * sizes)),
+        solve_time_ns=np.zeros(0, dtype=np.int64),
+        build_time_ns=np.zeros(0, dtype=np.int64),
+        iterations=np.zeros(0, dtype=np.int64),
+        kkt_residual=empty,
+        kkt_residual_mean=empty,
+        joints_per_arm=[],
+        q_desired=empty,
+        failed_step=failed_step,
+        reason=reason,
+        noise={} if noise is None else noise.spec(),
+    )
+
+
+def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting | None, reason: str = "") -> Rollout:
+    """The labelled empty rollout of a backend that lacks what the problem needs (a noise channel,
+    or, with ``reason``, another capability such as inequalities)."""
+    reason = reason or f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.label} has none"
+    return failed_rollout(problem, backend, reason, status=NOT_APPLICABLE, noise=noise)

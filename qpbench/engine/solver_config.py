@@ -1,0 +1,197 @@
+"""Solver configuration files: which backends a run compares, under which labels and settings.
+
+A file is a TOML list of ``[[solver]]`` tables::
+
+    description = "..."
+
+    [[solver]]
+    backend = "osqp"              # a registered backend name (qpbench list)
+    label = "osqp-cold"           # optional; defaults to the backend name; unique in the file
+    settings = { warm_start = false, eps_abs = 1e-9 }
+
+    [solver.problems.point-to-point]   # optional per-problem settings, merged over `settings`
+    alpha = 25.0
+
+Validated on load: an unknown key, an unknown backend or an unknown setting is an error that
+names the file and lists what is known. ``qpbench run --solvers`` takes a file path, the name of a
+shipped file (``default``, ``high-accuracy``, ``low-accuracy``, ``paper``) or a comma-separated
+list of backend names.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from qpbench.backends import Backend, Capabilities, available_backends, backend_capabilities, create_backend
+from qpbench.core.errors import QPBenchError, UnknownBackendError
+from qpbench.core.noise import make_noise
+
+
+class SolverConfigError(QPBenchError):
+    """A solver configuration file is malformed."""
+
+
+@dataclass(frozen=True)
+class SolverEntry:
+    """One solver of a configuration: the label it is reported under, its backend and settings."""
+
+    label: str
+    backend: str
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def capabilities(self) -> Capabilities:
+        """The capabilities of its backend, known before it is created."""
+        return backend_capabilities(self.backend)
+
+    def create(self, **run: Any) -> Backend:
+        """A fresh backend with these settings, reporting under :attr:`label`, created once through
+        :func:`qpbench.backends.create_backend` with the run settings ``run`` the harness gives
+        (``budget``, and ``noise`` for a dynamic backend under dynamics noise). The entry's own
+        ``budget`` setting, if any, is kept over the run's; a ``noise`` given both by the entry and
+        by the run must be the same noise."""
+        if "label" in self.settings:
+            raise SolverConfigError(
+                f"solver {self.label!r}: 'label' is not a setting; give it as the solver table's label field"
+            )
+        if (
+            "noise" in run
+            and "noise" in self.settings
+            and make_noise(run["noise"]) != make_noise(self.settings["noise"])
+        ):
+            raise SolverConfigError(
+                f"solver {self.label!r}: its setting noise = {self.settings['noise']!r} and the run's noise on the "
+                f"dynamics channel {run['noise']!r} differ; give the dynamics noise in one place"
+            )
+        return create_backend(self.backend, **{**run, **self.settings, "label": self.label})
+
+
+def shipped_configs() -> list[str]:
+    """Names of the configuration files shipped with qpbench."""
+    files = importlib.resources.files("qpbench.solvers")
+    return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def _read(name_or_path: str) -> tuple[str, dict[str, Any]]:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise SolverConfigError(f"{path}: no such solver configuration file")
+        source, text = str(path), path.read_text()
+    else:
+        resource = importlib.resources.files("qpbench.solvers") / f"{name_or_path}.toml"
+        source, text = f"solver configuration {name_or_path}.toml", resource.read_text()
+    try:
+        return source, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SolverConfigError(f"{source}: is not valid TOML: {exc}") from None
+
+
+#: Suffixes the open loop gives the warm- and cold-started runs of a solver.
+_MODE_SUFFIXES = (" (warm)", " (cold)")
+
+
+def _file_stem(label: str) -> str:
+    """The name a label's figure files get (as ``qpbench.report`` writes them), folded to lower
+    case (case-insensitive file systems)."""
+    return label.replace(":", "-").replace(" ", "_").replace("(", "").replace(")", "").lower()
+
+
+def _check_label(label: str, labels: set[str], where: str) -> None:
+    """A label must name one solver in every table and figure file: no path separator, no
+    open-loop suffix, no figure file name shared with another label."""
+    if any(c in label for c in "/\\") or any(ord(c) < 32 for c in label):
+        raise SolverConfigError(
+            f"{where}: field 'label' {label!r} has a path separator or control character; labels name figure files"
+        )
+    if label.endswith(_MODE_SUFFIXES):
+        raise SolverConfigError(
+            f"{where}: field 'label' {label!r} ends like the open loop's warm/cold runs; choose another label"
+        )
+    for other in labels:
+        if _file_stem(other) == _file_stem(label):
+            raise SolverConfigError(
+                f"{where}: label {label!r} and label {other!r} would write the same figure "
+                f"files ({_file_stem(label)}); give them labels that differ in more than "
+                "case, ':', ' ' or parentheses"
+            )
+
+
+def load_solver_config(name_or_path: str, problem: str | None = None) -> list[SolverEntry]:
+    """The entries of a configuration file, with ``problem``'s per-problem settings applied.
+
+    Every entry is checked by creating its backend once, so unknown settings fail here.
+    """
+    source, raw = _read(name_or_path)
+    unknown = set(raw) - {"description", "solver"}
+    if unknown:
+        raise SolverConfigError(f"{source}: unknown key(s) {sorted(unknown)}; a file has description and [[solver]]")
+    tables = raw.get("solver")
+    if not isinstance(tables, list) or not tables:
+        raise SolverConfigError(f"{source}: needs at least one [[solver]] table")
+    entries, labels = [], set()
+    known_backends = available_backends()
+    for k, table in enumerate(tables, start=1):
+        where = f"{source}: solver[{k}]"
+        if not isinstance(table, dict):
+            raise SolverConfigError(f"{where}: must be a table")
+        extra = set(table) - {"backend", "label", "settings", "problems"}
+        if extra:
+            raise SolverConfigError(
+                f"{where}: unknown key(s) {sorted(extra)}; known: backend, label, settings, problems"
+            )
+        backend = table.get("backend")
+        if not isinstance(backend, str) or backend.partition(":")[0] not in known_backends:
+            raise SolverConfigError(
+                f"{where}: field 'backend': unknown backend {backend!r}; available: {sorted(known_backends)}"
+            )
+        if not isinstance(table.get("settings", {}), dict):
+            raise SolverConfigError(f"{where}: field 'settings' must be a table, got {table['settings']!r}")
+        settings = dict(table.get("settings", {}))
+        per_problem = table.get("problems", {})
+        if not isinstance(per_problem, dict) or not all(isinstance(v, dict) for v in per_problem.values()):
+            raise SolverConfigError(f"{where}: field 'problems' must be a table of per-problem settings")
+        if problem is not None and problem in per_problem:
+            settings.update(per_problem[problem])
+        label = table.get("label", backend)
+        # Labels name the solver in every table and figure file: strings only, so that 7 and "7"
+        # cannot both be given and then collide once written out.
+        if not isinstance(label, str) or not label.strip():
+            raise SolverConfigError(f"{where}: field 'label' must be a non-empty string, got {label!r}")
+        if label in labels:
+            raise SolverConfigError(f"{where}: label {label!r} is used twice; give each solver its own label")
+        _check_label(label, labels, where)
+        labels.add(label)
+        entry = SolverEntry(label, backend, settings)
+        try:
+            entry.create()
+        except (UnknownBackendError, ValueError, TypeError) as exc:
+            raise SolverConfigError(f"{where} ({label}): {exc}") from None
+        entries.append(entry)
+    return entries
+
+
+def resolve_solvers(spec: str, problem: str | None = None) -> list[SolverEntry]:
+    """``--solvers``: a configuration file or shipped name, else comma-separated backend names."""
+    if spec.endswith(".toml") or Path(spec).is_file() or spec in shipped_configs():
+        return load_solver_config(spec, problem)
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    if not names:
+        raise SolverConfigError("--solvers names no solver")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise SolverConfigError(
+            f"--solvers lists {', '.join(map(repr, twice))} more than once; each solver is reported under its "
+            "name, so name each once (to compare one backend under several settings, write a solver file "
+            "with a label per entry)"
+        )
+    entries = []
+    for name in names:
+        entry = SolverEntry(name, name, {})
+        entry.create()  # unknown names fail here, before any work
+        entries.append(entry)
+    return entries

@@ -1,0 +1,60 @@
+"""A validated problem made concrete: the arms, the QP builder with its limits, the initial state.
+
+:func:`instantiate` is the one place a :class:`qpbench.spec.problem.Problem` (the problem file's
+sections, validated) becomes the objects the closed loop runs: the arms' pinocchio models, the
+:class:`~qpbench.model.scheme.SchemeBuilder` with the problem's joint limits
+(:func:`qpbench.model.limits.build_limit_set`) and channel, and ``q(0)``, ``qd(0) = 0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from qpbench.core.kinematics import Arm
+from qpbench.model.limits import build_limit_set
+from qpbench.model.scheme import SchemeBuilder
+from qpbench.spec.problem import Problem
+
+
+@dataclass
+class Instance:
+    """A problem made concrete: the arms, the QP builder, and the initial state."""
+
+    arms: list[Arm]
+    builder: SchemeBuilder
+    q0: np.ndarray
+    qd0: np.ndarray
+    steps: int
+    period: float
+
+
+def instantiate(problem: Problem) -> Instance:
+    """The arms, the builder (with the problem's limits and channel) and ``(q(0), qd(0) = 0)`` of
+    ``problem``; ``q_d`` is the problem's ``initial.q_desired`` or ``q(0)``."""
+    arms = problem.build_arms()
+    q0 = problem.initial_configuration(arms)
+    init = problem.spec.initial
+    if init.q_desired is not None:
+        q_desired = np.concatenate([np.array(q, dtype=float) for q in init.q_desired])
+    else:
+        q_desired = q0.copy()
+    topology = problem.topology()
+    limits = None
+    if problem.limits is not None:
+        limits = build_limit_set(
+            problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms], topology.consensus, arms
+        )
+    builder = SchemeBuilder(
+        arms,
+        topology,
+        problem.path,
+        problem.gains,
+        problem.duration,
+        q_desired,
+        problem.simulation.matrix_format,
+        limits=limits,
+        communication=None if problem.communication is None else problem.communication.to_table(),
+    )
+    return Instance(arms, builder, q0, np.zeros_like(q0), problem.steps, problem.period)

@@ -1,0 +1,51 @@
+"""Plants: what the closed loop drives with the QP's accelerations (``simulation.plant``).
+
+- :class:`~qpbench.model.plants.kinematic.KinematicPlant` (``"kinematic"``, the default): the
+  accelerations integrated exactly (semi-implicit Euler);
+- :class:`~qpbench.model.plants.mujoco_.MujocoPlant` (``"mujoco"``): the arms in MuJoCo, driven by
+  computed torque ``tau = M(q) qdd + n(q, qd)`` through torque-limited motors, with optional model
+  mismatch and actuator and sensor noise (:mod:`qpbench.spec.simulation`).
+
+:func:`make_plant` builds the plant a problem asks for.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from qpbench.model.plants.base import Plant
+from qpbench.model.plants.kinematic import KinematicPlant
+from qpbench.model.plants.mujoco_ import MujocoPlant
+from qpbench.spec.simulation import MUJOCO_INTEGRATORS, PLANT_CHANNELS, PLANTS, MujocoSettings
+
+__all__ = [
+    "Plant",
+    "KinematicPlant",
+    "MujocoSettings",
+    "PLANTS",
+    "PLANT_CHANNELS",
+    "MUJOCO_INTEGRATORS",
+    "make_plant",
+    "plant_settings",
+    "channel_applies",
+]
+
+
+def plant_settings(resolved: dict[str, Any]) -> tuple[str, MujocoSettings]:
+    """The plant name and MuJoCo settings of a resolved problem table."""
+    simulation = resolved["simulation"]
+    return simulation.get("plant", "kinematic"), MujocoSettings(**simulation.get("mujoco", {}))
+
+
+def channel_applies(plant: str, channel: str) -> bool:
+    """The ``actuator`` and ``sensor`` noise channels exist only in the MuJoCo plant."""
+    return channel not in PLANT_CHANNELS or plant == "mujoco"
+
+
+def make_plant(problem, instance, steps: int, noise=None) -> Plant:
+    """The plant of ``problem`` for a rollout of ``steps`` recorded steps (``K + 1``)."""
+    simulation = problem.simulation
+    if simulation.plant == "kinematic":
+        return KinematicPlant(instance.period)
+
+    return MujocoPlant(instance.arms, instance.period, simulation.mujoco or MujocoSettings(), steps, noise)

@@ -1,0 +1,240 @@
+"""The paper's figures, redrawn from a rollout's records (PNG, matplotlib's Agg backend).
+
+- :func:`point_to_point_figure`: Fig. 1, (a) end-effector paths and the preset point, (b)
+  distance to the point, (c) joint accelerations.
+- :func:`tracking_figure`: Fig. 3, (a) X-Y paths ``A_i`` against ``r_d``, (b) tracking errors,
+  (c) end-effector speed, (d) joint angles, (e) joint velocities, (f) joint accelerations.
+- :func:`performance_figure`: Fig. 4, (a) ``||qd_i||``, (b) ``||qdd_i||``, (c) joint drift
+  ``|q_i(T) - q_d|`` per arm and joint.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from qpbench.analysis.metrics import arm_norms, joint_drift  # noqa: E402
+from qpbench.core.atomic import write_with  # noqa: E402
+from qpbench.core.records import Rollout  # noqa: E402
+
+MAX_POINTS = 2000
+
+
+def _stride(n: int) -> int:
+    return max(1, n // MAX_POINTS)
+
+
+def _colours(s: int):
+    cmap = plt.get_cmap("tab10" if s <= 10 else "viridis")
+    return [cmap(i % 10) if s <= 10 else cmap(i / max(1, s - 1)) for i in range(s)]
+
+
+def _save(fig, target: Path) -> None:
+    fig.tight_layout()
+    write_with(target, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+
+
+def _joint_panel(ax, rollout: Rollout, data: np.ndarray, ylabel: str, title: str) -> None:
+    k = _stride(len(rollout.t))
+    colours = _colours(rollout.arms)
+    for i in range(rollout.arms):
+        ax.plot(rollout.t[::k], data[::k, rollout.arm_slice(i)], color=colours[i], lw=0.7)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+
+
+def _per_arm_panel(ax, rollout: Rollout, data: np.ndarray, ylabel: str, title: str, log: bool = False) -> None:
+    k = _stride(len(rollout.t))
+    for i, colour in enumerate(_colours(rollout.arms)):
+        values = data[::k, i]
+        if log:
+            values = np.maximum(values, 1e-16)
+        ax.plot(rollout.t[::k], values, color=colour, lw=0.8, label=f"arm {i + 1}")
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+
+
+def point_to_point_figure(rollout: Rollout, target: Path) -> None:
+    """Fig. 1 of the paper for one rollout."""
+    fig = plt.figure(figsize=(14, 4.2))
+    ax = fig.add_subplot(1, 3, 1, projection="3d")
+    k = _stride(len(rollout.t))
+    for i, colour in enumerate(_colours(rollout.arms)):
+        path = rollout.translated[::k, i]
+        ax.plot(path[:, 0], path[:, 1], path[:, 2], color=colour, lw=1.0)
+        ax.scatter(*rollout.translated[0, i], color=colour, marker="o", s=18)
+    ax.scatter(*rollout.desired[0], color="k", marker="*", s=120, label="preset point")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title("(a) translated end-effector paths A_i", fontsize=10)
+    ax.legend(loc="upper left", fontsize=8)
+    _per_arm_panel(
+        fig.add_subplot(1, 3, 2), rollout, rollout.tracking_error, "distance (m)", "(b) distance to the preset point"
+    )
+    fig.axes[-1].legend(fontsize=7, ncol=2)
+    _joint_panel(fig.add_subplot(1, 3, 3), rollout, rollout.qdd, "qdd (rad/s²)", "(c) joint accelerations")
+    fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
+    _save(fig, target)
+
+
+def tracking_figure(rollout: Rollout, target: Path) -> None:
+    """Fig. 3 of the paper for one rollout."""
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
+    ax = axes[0, 0]
+    k = _stride(len(rollout.t))
+    for i, colour in enumerate(_colours(rollout.arms)):
+        ax.plot(
+            rollout.translated[::k, i, 0], rollout.translated[::k, i, 1], color=colour, lw=1.6, label=f"arm {i + 1}"
+        )
+    ax.plot(
+        rollout.desired[::k, 0],
+        rollout.desired[::k, 1],
+        "k+",
+        ms=4,
+        markevery=max(1, len(rollout.t[::k]) // 60),
+        label="r_d",
+    )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("(a) X-Y paths A_i = f_i - h_i", fontsize=10)
+    ax.legend(fontsize=6, ncol=3)
+    _per_arm_panel(
+        axes[0, 1], rollout, rollout.tracking_error, "error (m)", "(b) tracking error ||A_i - r_d||", log=True
+    )
+    _per_arm_panel(
+        axes[0, 2],
+        rollout,
+        np.linalg.norm(rollout.ee_velocity, axis=2),
+        "speed (m/s)",
+        "(c) end-effector speed ||J_i qd_i||",
+    )
+    _joint_panel(axes[1, 0], rollout, rollout.q, "q (rad)", "(d) joint angles")
+    _joint_panel(axes[1, 1], rollout, rollout.qd, "qd (rad/s)", "(e) joint velocities")
+    _joint_panel(axes[1, 2], rollout, rollout.qdd, "qdd (rad/s²)", "(f) joint accelerations")
+    fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
+    _save(fig, target)
+
+
+def performance_figure(rollout: Rollout, target: Path) -> None:
+    """Fig. 4 of the paper for one rollout."""
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.0))
+    _per_arm_panel(axes[0], rollout, arm_norms(rollout, rollout.qd), "||qd_i|| (rad/s)", "(a) ||qd_i||")
+    _per_arm_panel(axes[1], rollout, arm_norms(rollout, rollout.qdd), "||qdd_i|| (rad/s²)", "(b) ||qdd_i||")
+    ax = axes[2]
+    drift = joint_drift(rollout)
+    nmax = max(rollout.joints_per_arm)
+    width = 0.8 / nmax
+    for j in range(nmax):
+        values = [
+            drift[rollout.arm_slice(i)][j] if j < rollout.joints_per_arm[i] else np.nan for i in range(rollout.arms)
+        ]
+        ax.bar(
+            np.arange(1, rollout.arms + 1) + (j - (nmax - 1) / 2) * width,
+            np.maximum(values, 1e-16),
+            width=width,
+            label=f"joint {j + 1}",
+        )
+    ax.set_yscale("log")
+    ax.set_xlabel("arm")
+    ax.set_ylabel("|q_i(T) - q_d| (rad)")
+    title = "(c) joint drift" if rollout.completed else "(c) joint drift (run stopped early: none)"
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=6, ncol=2)
+    fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
+    _save(fig, target)
+
+
+def runtime_ecdf_figure(times: dict[str, np.ndarray], target: Path, title: str) -> None:
+    """Empirical CDF of per-step solve times (microseconds, log axis), one line per solver."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for (label, values), colour in zip(sorted(times.items()), _colours(len(times))):
+        values = np.sort(np.asarray(values, dtype=float))
+        values = values[np.isfinite(values) & (values > 0)]
+        if not values.size:
+            continue
+        ax.step(values, np.arange(1, values.size + 1) / values.size, where="post", label=label, color=colour, lw=1.2)
+    _fraction_axes(ax, "solve time per step (µs)", "fraction of steps", title)
+    _save(fig, target)
+
+
+def _fraction_axes(ax, xlabel: str, ylabel: str, title: str) -> None:
+    """A log x axis against a fraction in [0, 1], as ECDFs and performance profiles use."""
+    ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+
+
+def accuracy_runtime_figure(points: list[tuple[str, float, float]], target: Path, title: str) -> None:
+    """Median solve time (µs) against median relative primal error, one point per solver."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    for (label, time_us, error), colour in zip(points, _colours(len(points))):
+        if not (np.isfinite(time_us) and np.isfinite(error)):
+            continue
+        ax.scatter(time_us, max(error, 1e-17), color=colour, s=36, label=label)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("median solve time per step (µs)")
+    ax.set_ylabel("median relative primal error ||x - x*|| / max(1, ||x*||)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="best")
+    _save(fig, target)
+
+
+def performance_profile_figure(profile: dict[str, tuple[np.ndarray, np.ndarray]], target: Path, title: str) -> None:
+    """Dolan-More performance profiles: fraction of problems solved within a factor tau of the
+    best solver, against tau (log axis)."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for (label, (taus, rho)), colour in zip(sorted(profile.items()), _colours(len(profile))):
+        ax.step(taus, rho, where="post", label=label, color=colour, lw=1.3)
+    _fraction_axes(
+        ax, "performance ratio tau (time / best time on the problem)", "fraction of problems within tau", title
+    )
+    _save(fig, target)
+
+
+def robustness_figure(frame, metric: str, ylabel: str, target: Path, title: str) -> None:
+    """Robustness curves: ``metric`` against noise amplitude, one line per solver, one panel per
+    noise model and channel."""
+    groups = list(frame.groupby(["model", "channel"]))
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.2), squeeze=False)
+    everyone = sorted(frame["solver"].unique())
+    colour_of = dict(zip(everyone, _colours(len(everyone))))  # one colour per solver in every panel
+    for ax, ((model, channel), sub) in zip(axes[0], groups):
+        for solver in sorted(sub["solver"].unique()):
+            colour = colour_of[solver]
+            line = sub[sub["solver"] == solver].sort_values("amplitude")
+            ax.plot(
+                line["amplitude"],
+                np.maximum(line[metric].to_numpy(dtype=float), 1e-16),
+                "o-",
+                color=colour,
+                label=solver,
+                lw=1.2,
+                ms=4,
+            )
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"{model} noise amplitude")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{model} noise, {channel} channel", fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=11)
+    _save(fig, target)

@@ -1,0 +1,282 @@
+"""The joint-limits section of a run's ``report.md`` (problems with a ``[limits]`` section), drawn
+from the run's saved records alone:
+
+- the limited joints against their limits over time, per closed-loop solver: position as the
+  fraction of the range used, ``(q - mid) / half-range`` (``±1`` on a limit), speed
+  ``|qd_j| / v_j`` and acceleration ``|qdd_j| / a_j`` (1 on the limit), the largest over the
+  joints that carry that limit;
+- the active-set timeline of the open loop: bounds and rows of ``G x <= h`` (the torque limits)
+  active per step (``active_bounds``, ``active_rows``, within ``1e-9 max(1, |bound|)``), per
+  solver, and the share of steps with any bound or row active;
+- the violation table (largest bound, inequality-row and equality violation, task residual), the infeasibility
+  tables of a hard task (open loop and closed loop, :mod:`qpbench.analysis.infeasibility`) and the
+  warm/cold table (for solvers that really warm start).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from qpbench.analysis.infeasibility import COLUMNS
+from qpbench.core.robot import description_from_table
+from qpbench.report.figures import _save
+from qpbench.report.markdown import markdown_table
+from qpbench.spec.limits import team_limits
+
+
+def _team(resolved: dict[str, Any]) -> list[dict[str, np.ndarray]]:
+    """Each arm's limits after the problem's overrides (the kinds not applied set to inf)."""
+    robots = {
+        name: description_from_table({k: v for k, v in table.items() if k != "name"}, name, "run.json")
+        for name, table in resolved["robots"].items()
+    }
+    arms = team_limits(resolved["limits"], [robots[name].joint_limits() for name in resolved["arms"]["robot"]])
+    applied = resolved["limits"]["apply"]
+    for arm in arms:
+        if "position" not in applied:
+            arm["position_lower"][:], arm["position_upper"][:] = -np.inf, np.inf
+        for kind in ("velocity", "acceleration"):
+            if kind not in applied:
+                arm[kind][:] = np.inf
+    return arms
+
+
+def _overrides(items: list[dict[str, Any]]) -> str:
+    """``arm 2 joint 3: position_upper 2`` per override (every arm when no arm is named)."""
+    if not items:
+        return "none"
+    parts = []
+    for item in items:
+        where = (f"arm {item['arm']} " if "arm" in item else "") + f"joint {item['joint']}"
+        values = ", ".join(f"{k} {v:g}" for k, v in item.items() if k not in ("arm", "joint"))
+        parts.append(f"{where}: {values}")
+    return "; ".join(parts)
+
+
+def usage(rows: pd.DataFrame, arms: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Per step (sorted), the largest normalised usage of each limit over the joints and arms
+    (module docstring), NaN where no joint carries that limit."""
+    steps = np.sort(rows["step"].unique())
+    out = {key: np.full(steps.size, np.nan) for key in ("position", "velocity", "acceleration")}
+    for arm_no, limits in enumerate(arms, start=1):
+        frame = rows[rows["arm"] == arm_no].sort_values("step")
+        if frame.empty:
+            continue
+        for j in range(limits["velocity"].size):
+            lo, hi = limits["position_lower"][j], limits["position_upper"][j]
+            series = {}
+            if np.isfinite(lo) and np.isfinite(hi):
+                series["position"] = np.abs(frame[f"q_{j}"].to_numpy() - (lo + hi) / 2) / ((hi - lo) / 2)
+            if np.isfinite(limits["velocity"][j]):
+                series["velocity"] = np.abs(frame[f"qd_{j}"].to_numpy()) / limits["velocity"][j]
+            if np.isfinite(limits["acceleration"][j]):
+                series["acceleration"] = np.abs(frame[f"qdd_{j}"].to_numpy()) / limits["acceleration"][j]
+            for key, values in series.items():
+                out[key] = np.fmax(out[key], values)
+    out["t"] = rows.drop_duplicates("step").sort_values("step")["t"].to_numpy()
+    return out
+
+
+def limits_section(
+    meta: dict[str, Any],
+    summary: pd.DataFrame | None,
+    steps: pd.DataFrame | None,
+    table: pd.DataFrame | None,
+    replays: pd.DataFrame | None,
+    figures_dir: Path,
+) -> str:
+    """The Markdown of the section (figures written into ``figures_dir``)."""
+
+    resolved = meta["resolved_problem"]
+    spec = resolved["limits"]
+    lines = [
+        "## Joint limits",
+        "",
+        f"Limits applied: {', '.join(spec['apply'])}; task: {spec['task']}"
+        + (f" (penalty weight w = {spec['weight']:g})" if spec["task"] == "soft" else "")
+        + f"; conversion gains kp = {spec['position_stiffness']:g} 1/s^2, kd = {spec['position_damping']:g} 1/s, "
+        f"kv = {spec['velocity_gain']:g} 1/s; overrides: {_overrides(spec['overrides'])} "
+        '(see the README, "Joint limits").',
+        "",
+    ]
+    if summary is not None and steps is not None and len(steps):
+        arms = _team(resolved)
+        solvers = [row["solver"] for _, row in summary.iterrows() if (steps["solver"] == row["solver"]).any()]
+        if solvers:
+            usages = {label: usage(steps[steps["solver"] == label], arms) for label in solvers}
+            kinds = [
+                k
+                for k in ("position", "velocity", "acceleration")
+                if any(np.isfinite(u[k]).any() for u in usages.values())
+            ]
+            fig, axes = plt.subplots(len(kinds), 1, figsize=(9, 2.7 * len(kinds)), sharex=True, squeeze=False)
+            axes = axes[:, 0]
+            peaks = []
+            for label, u in usages.items():
+                peaks.append(
+                    {
+                        "solver": label,
+                        **{
+                            f"{k}_usage_max": float(np.nanmax(u[k])) if np.isfinite(u[k]).any() else np.nan
+                            for k in ("position", "velocity", "acceleration")
+                        },
+                    }
+                )
+                for ax, key in zip(axes, kinds):
+                    ax.plot(u["t"], u[key], label=label, lw=1)
+            for ax, key in zip(axes, kinds):
+                ax.axhline(1.0, color="k", ls="--", lw=0.8)
+                ax.set_ylabel(f"{key} / limit")
+            for ax in axes:
+                if any(not line.get_label().startswith("_") for line in ax.lines):
+                    ax.legend(fontsize=7, ncol=2)
+                    break
+            axes[-1].set_xlabel("t (s)")
+            fig.suptitle(f"{meta['problem']}: limited joints against their limits (largest over joints; 1 = limit)")
+            _save(fig, figures_dir / "limits_usage.png")
+            lines += [
+                "### The limited joints against their limits",
+                "",
+                "Largest normalised usage over the joints and the run (1: on the limit; the test suite holds "
+                "every joint to its limits to 1e-9):",
+                "",
+                markdown_table(
+                    pd.DataFrame(peaks),
+                    ["solver", "position_usage_max", "velocity_usage_max", "acceleration_usage_max"],
+                ),
+                "",
+                "![limits](figures/limits_usage.png)",
+                "",
+            ]
+    if table is not None and replays is not None and "active_bounds" in replays.columns:
+        applicable = (
+            table[table.get("status", pd.Series(index=table.index, dtype=object)).fillna("") != "not-applicable"]
+            if "status" in table.columns
+            else table
+        )
+        has_rows = "active_rows" in replays.columns and bool((replays["active_rows"].fillna(0) > 0).any())
+        fig, ax = plt.subplots(figsize=(9, 3.5))
+        shares = []
+        for label, rows in replays.groupby("solver"):
+            rows = rows.sort_values("step")
+            if (rows["status"] != "solved").all():
+                continue
+            rows_on = rows["active_rows"] if "active_rows" in rows.columns else pd.Series(0.0, index=rows.index)
+            ax.plot(rows["t"], rows["active_bounds"] + rows_on, lw=1, label=label)
+            shares.append(
+                {
+                    "solver": label,
+                    "steps_with_active_bounds": float((rows["active_bounds"] > 0).mean()),
+                    "active_bounds_max": float(rows["active_bounds"].max()),
+                    "steps_with_active_rows": float((rows_on > 0).mean()),
+                    "active_rows_max": float(rows_on.max()),
+                }
+            )
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("active bounds and rows")
+        ax.legend(fontsize=7, ncol=2)
+        ax.set_title(f"{meta['problem']}, open loop: active-set timeline")
+        _save(fig, figures_dir / "active_set_timeline.png")
+        lines += [
+            "### Active set (open loop)",
+            "",
+            "Share of the steps with a bound (or a row of `G x <= h`, the torque limits) active at the "
+            "solver's point, and the most active at once.",
+            "",
+            markdown_table(
+                pd.DataFrame(shares),
+                ["solver", "steps_with_active_bounds", "active_bounds_max"]
+                + (["steps_with_active_rows", "active_rows_max"] if has_rows else []),
+            ),
+            "",
+            "![active set](figures/active_set_timeline.png)",
+            "",
+            "### Violations (open loop)",
+            "",
+            "Largest violation over the steps of each constraint family and the task residual "
+            "`||A_eq x - b_eq||` (m/s^2).",
+            "",
+            markdown_table(
+                applicable,
+                [
+                    "solver",
+                    "bound_violation_max",
+                    *(["inequality_violation_max"] if has_rows else []),
+                    "equality_violation_max",
+                    "task_residual_median",
+                    "task_residual_max",
+                    "primal_error_rel_max",
+                ],
+            ),
+            "",
+        ]
+        lines += infeasibility_lines(applicable)
+        warm = table[table["warm_start"].isin(["warm", "cold"])]
+        if len(warm):
+            lines += [
+                "### Warm against cold (solvers that use a warm start)",
+                "",
+                markdown_table(
+                    warm,
+                    [
+                        "solver",
+                        "warm_start",
+                        "iterations_mean",
+                        "solve_time_median_us",
+                        "solve_time_p95_us",
+                        "primal_error_rel_max",
+                    ],
+                ),
+                "",
+            ]
+    lines += closed_loop_infeasibility_lines(summary)
+    return "\n".join(lines)
+
+
+def infeasibility_lines(table: pd.DataFrame) -> list[str]:
+    """The open-loop infeasibility table (:mod:`qpbench.analysis.infeasibility`), when the
+    reference certified steps infeasible (empty otherwise)."""
+
+    if "infeasible_steps" not in table.columns or not (table["infeasible_steps"].fillna(0) > 0).any():
+        return []
+    return [
+        "### Infeasible steps (open loop)",
+        "",
+        "Steps the reference certifies infeasible (both the interior-point and the active-set solver report "
+        "it), and what each solver made of them: reported them infeasible (`detected`), returned a point "
+        "(`wrong_point`, with the largest violation of a bound, inequality or equality such a point made, "
+        "and its step) or failed without saying why (`failed`). The hard task's closed loop stops at its first "
+        "infeasible step, so this sequence holds the hard QPs along the states of the task's soft form "
+        "(`qpbench.analysis.infeasibility`).",
+        "",
+        markdown_table(table, ["solver", *COLUMNS]),
+        "",
+    ]
+
+
+def closed_loop_infeasibility_lines(summary: pd.DataFrame | None) -> list[str]:
+    """The closed-loop infeasibility table of a hard task (``infeasibility`` column of the
+    summary, :func:`qpbench.analysis.infeasibility.closed_loop_stop`), when any rollout stopped."""
+
+    if summary is None or "infeasibility" not in summary.columns:
+        return []
+    said = summary["infeasibility"].map(lambda v: v if isinstance(v, str) else "")  # NaN in a float column
+    if not (said.ne("") & said.ne("completed")).any():
+        return []
+    return [
+        "### Infeasible steps (closed loop)",
+        "",
+        "Each solver meets its own states; a rollout stops at the first step its solver does not solve, and "
+        "that step is certified with the reference: `detected` (reported infeasible, and it is), "
+        "`false-alarm` (reported infeasible, the reference solves it), `failed` (failed at an infeasible "
+        "step without saying so), `failed-feasible`; `completed`: the rollout met no step its solver "
+        "refused (the steps it met are not certified).",
+        "",
+        markdown_table(summary, ["solver", "status", "failed_step", "infeasibility"]),
+        "",
+    ]
