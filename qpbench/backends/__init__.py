@@ -14,6 +14,7 @@ from qpbench.backends.base import (
     DIVERGED,
     FAILED,
     INFEASIBLE,
+    ITERATION_LIMIT,
     SOLVED,
     Backend,
     Capabilities,
@@ -42,6 +43,7 @@ __all__ = [
     "FAILED",
     "DIVERGED",
     "INFEASIBLE",
+    "ITERATION_LIMIT",
 ]
 
 

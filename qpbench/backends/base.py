@@ -27,7 +27,14 @@ from qpbench.core.budget import BudgetExceeded, TimeBudget, Watchdog
 from qpbench.core.errors import BackendCreationError, BackendSettingError, UnknownBackendError
 from qpbench.core.noise import Noise, make_noise
 from qpbench.core.qp import QPSnapshot, all_finite
-from qpbench.core.status import DIVERGED, FAILED, INFEASIBLE, SOLVED, STATUSES  # noqa: F401 (re-exported by qpbench.backends)
+from qpbench.core.status import (  # noqa: F401 (re-exported by qpbench.backends)
+    DIVERGED,
+    FAILED,
+    INFEASIBLE,
+    ITERATION_LIMIT,
+    SOLVED,
+    STATUSES,
+)
 from qpbench.core.version import __version__
 
 
@@ -176,6 +183,11 @@ class Backend(metaclass=BackendType):
     name: ClassVar[str] = ""
     capabilities: ClassVar[Capabilities] = Capabilities()
     DEFAULTS: ClassVar[dict[str, Any]] = {}
+    #: The backend's own setting that caps the iterations of one solve (``"max_iter"`` for OSQP,
+    #: ProxQP and Clarabel), or None when it has none. The real-time loop's per-step budget
+    #: (``[realtime] iterations``) is passed through it; a backend stopped by it returns its current
+    #: iterate with status ``iteration-limit``.
+    iteration_setting: ClassVar[str | None] = None
 
     #: The noise of a dynamic backend's dynamics (None: none), from its ``noise`` setting.
     noise: Noise | None = None
