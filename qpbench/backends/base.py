@@ -165,6 +165,12 @@ class Solution:
     def ok(self) -> bool:
         return self.status == SOLVED
 
+    @property
+    def has_iterate(self) -> bool:
+        """A checked primal the loop can apply: solved, or the iterate of a solve its iteration
+        budget stopped (``iteration-limit``)."""
+        return self.status in (SOLVED, ITERATION_LIMIT) and self.x is not None
+
 
 class Backend(metaclass=BackendType):
     """Base class of solver backends.
@@ -491,7 +497,7 @@ def checked_solution(solution: Any, qp: QPSnapshot) -> Solution:
                 reason=f"the backend returned the iteration count {iterations!r}, not a non-negative integer",
             )
         solution.iterations = int(iterations)
-    if solution.status != SOLVED:
+    if solution.status not in (SOLVED, ITERATION_LIMIT):  # an iterate stopped by its budget is checked too
         return solution
     x = solution.x
     if x is None:
