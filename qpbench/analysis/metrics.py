@@ -106,6 +106,8 @@ def summarize(
     errors = rollout.tracking_error[after]
     eps_norm = np.linalg.norm(rollout.eps[after], axis=1) if after.any() else np.array([])
     solved_steps = np.isfinite(rollout.qdd).all(axis=1) if rollout.qdd.size else np.zeros(len(rollout.t), bool)
+    if rollout.realtime is not None:  # the steps whose QP was solved (the others held a command)
+        solved_steps &= rollout.realtime.solved
     row: dict[str, Any] = {
         "problem": rollout.problem,
         "solver": rollout.solver,
@@ -137,7 +139,56 @@ def summarize(
     row["build_time_median_us"] = float(np.median(rollout.build_time_ns) / 1e3) if len(rollout.t) else math.nan
     row["warnings"] = warning
     row.update(plant_summary(rollout))
+    row.update(realtime_summary(rollout))
     return row
+
+
+#: The real-time columns of a summary row (:func:`realtime_summary`).
+REALTIME_COLUMNS = (
+    "latency",
+    "deadline_miss_rate",
+    "latency_p50",
+    "latency_p99",
+    "budget_hit_rate",
+    "solves",
+    "solves_skipped",
+    "busy_steps",
+)
+
+
+def realtime_summary(rollout: Rollout) -> dict[str, Any]:
+    """The real-time columns (:class:`qpbench.core.records.RealtimeTrace`): ``latency`` (the
+    model, ``none`` for the ideal loop); over the solves that started, ``deadline_miss_rate`` (the
+    share whose latency passed the deadline), ``latency_p50`` and ``latency_p99`` (in periods;
+    under measured latency step 0, the start-up, is left out) and ``budget_hit_rate`` (the share
+    stopped by the iteration budget); ``solves`` (solves started), ``solves_skipped`` (steps the
+    event trigger skipped) and ``busy_steps`` (steps the solver was still busy)."""
+    trace = rollout.realtime
+    if trace is None:
+        return {
+            "latency": "none",
+            "deadline_miss_rate": 0.0 if len(rollout.t) else math.nan,
+            "latency_p50": 0.0 if len(rollout.t) else math.nan,
+            "latency_p99": 0.0 if len(rollout.t) else math.nan,
+            "budget_hit_rate": 0.0 if len(rollout.t) else math.nan,
+            "solves": int(len(rollout.t)),
+            "solves_skipped": 0,
+            "busy_steps": 0,
+        }
+    started = trace.solved & np.isfinite(trace.latency)
+    latencies = trace.latency[started]
+    if trace.settings.get("latency") == "measured":
+        latencies = trace.latency[started & (np.arange(trace.solved.size) > 0)]
+    return {
+        "latency": str(trace.settings.get("latency", "?")),
+        "deadline_miss_rate": float(trace.miss[started].mean()) if started.any() else math.nan,
+        "latency_p50": float(np.percentile(latencies, 50)) if latencies.size else math.nan,
+        "latency_p99": float(np.percentile(latencies, 99)) if latencies.size else math.nan,
+        "budget_hit_rate": float(trace.budget_hit[started].mean()) if started.any() else math.nan,
+        "solves": int(trace.solved.sum()),
+        "solves_skipped": int((trace.skip == 1).sum()),
+        "busy_steps": int((trace.skip == 2).sum()),
+    }
 
 
 def plant_summary(rollout: Rollout) -> dict[str, Any]:

@@ -139,3 +139,33 @@ def active_bounds(qp: QPSnapshot, x: np.ndarray) -> int:
                 np.count_nonzero(np.abs(x[finite] - bound[finite]) <= 1e-9 * np.maximum(1.0, np.abs(bound[finite])))
             )
     return count
+
+
+#: The relative tolerance of :func:`trajectory_violations`: a joint is over its limit when it passes
+#: it by more than ``1e-6 max(1, |limit|)``, a thousand times the bound residual the reference
+#: solves reach (1e-9) and far below any physical effect (1e-6 rad on a 2 rad bound).
+TRAJECTORY_TOLERANCE = 1e-6
+
+
+def trajectory_violations(
+    q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, team: dict[str, np.ndarray], tolerance: float = TRAJECTORY_TOLERANCE
+) -> dict[str, np.ndarray]:
+    """Per step, whether the recorded trajectory passes each joint limit of ``team``
+    (:func:`qpbench.model.limits.stacked_limits`: ``position_lower``, ``position_upper`` (rad),
+    ``velocity`` (rad/s), ``acceleration`` (rad/s^2), stacked over the arms): ``position``
+    (``q < lower`` or ``q > upper``), ``velocity`` (``|qd| > velocity``), ``acceleration`` (the applied
+    ``|qdd| > acceleration``), each by more than ``tolerance max(1, |limit|)``; and ``any``. Steps with
+    NaN (after a failure) count as within."""
+
+    def over(excess: np.ndarray, limit: np.ndarray) -> np.ndarray:
+        scale = np.maximum(1.0, np.abs(np.nan_to_num(limit, posinf=1.0, neginf=1.0)))
+        return (np.nan_to_num(excess, nan=-np.inf) > tolerance * scale).any(axis=1)
+
+    out = {
+        "position": over(team["position_lower"] - q, team["position_lower"])
+        | over(q - team["position_upper"], team["position_upper"]),
+        "velocity": over(np.abs(qd) - team["velocity"], team["velocity"]),
+        "acceleration": over(np.abs(qdd) - team["acceleration"], team["acceleration"]),
+    }
+    out["any"] = out["position"] | out["velocity"] | out["acceleration"]
+    return out

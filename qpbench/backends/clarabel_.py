@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from qpbench.backends._layout import FixedPattern, equality_pattern, upper_triangle
-from qpbench.backends.base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.backends.base import FAILED, ITERATION_LIMIT, SOLVED, Capabilities, SetupOnce, Solution
 from qpbench.core.qp import QPSnapshot
 
 _SOLVED = {"Solved"}
@@ -76,6 +76,7 @@ class ClarabelBackend(SetupOnce):
 
     _P_source = None
     name = "clarabel"
+    iteration_setting = "max_iter"  # the real-time loop's per-step budget (qpbench.engine.realtime)
     capabilities = Capabilities(inequalities=True, warm_start=False, structure=True)  # the equality pattern
     DEFAULTS: dict[str, Any] = {"verbose": False, "max_threads": 1}
 
@@ -146,7 +147,8 @@ class ClarabelBackend(SetupOnce):
         self._fresh = None
         result = self._solver.solve()
         status = str(result.status).split(".")[-1]
-        if status not in _SOLVED:
+        stopped = status == "MaxIterations"  # the current iterate, at max_iter
+        if status not in _SOLVED and not stopped:
             return Solution(None, FAILED, iterations=int(result.iterations), reason=f"Clarabel status: {status}")
         z = np.asarray(result.z)
         n_eq, n_in, upper, lower = layout
@@ -160,6 +162,8 @@ class ClarabelBackend(SetupOnce):
             y_box[lower] -= z[k + upper.size : k + upper.size + lower.size]
         return Solution(
             np.asarray(result.x).copy(),
+            ITERATION_LIMIT if stopped else SOLVED,
+            reason=f"Clarabel status: {status}" if stopped else "",
             y_eq=y_eq,
             y_ineq=y_ineq,
             y_box=y_box,

@@ -15,10 +15,12 @@ from typing import Any
 import osqp
 
 from qpbench.backends._layout import FixedPattern, equality_pattern, split_duals, stacked_rows, upper_triangle
-from qpbench.backends.base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.backends.base import FAILED, ITERATION_LIMIT, SOLVED, Capabilities, SetupOnce, Solution
 from qpbench.core.qp import QPSnapshot
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
+_MAX_ITER = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
+_INACCURATE = osqp.SolverStatus.OSQP_SOLVED_INACCURATE
 
 
 def _osqp_setting_names() -> set[str]:
@@ -35,6 +37,7 @@ class OSQPBackend(SetupOnce):
 
     _P_source = None
     name = "osqp"
+    iteration_setting = "max_iter"  # the real-time loop's per-step budget (qpbench.engine.realtime)
     capabilities = Capabilities(inequalities=True, warm_start=True, structure=True)  # the equality pattern
     DEFAULTS: dict[str, Any] = {"warm_start": True, "verbose": False}
 
@@ -107,11 +110,19 @@ class OSQPBackend(SetupOnce):
         self._fresh = None
         result = self._solver.solve(raise_error=False)
         info = result.info
-        if info.status_val != _SOLVED:
+        # at max_iter OSQP returns its current iterate, as "maximum iterations reached" or, when it
+        # meets the relaxed tolerances, "solved inaccurate": both are an iterate stopped by the budget
+        limit = self.settings.get("max_iter")
+        stopped = info.status_val == _MAX_ITER or (
+            info.status_val == _INACCURATE and limit is not None and int(info.iter) >= limit
+        )
+        if info.status_val != _SOLVED and not stopped:
             return Solution(None, FAILED, iterations=int(info.iter), reason=f"OSQP status: {info.status}")
         y_eq, y_ineq, y_box = split_duals(qp, result.y)
         return Solution(
             result.x.copy(),
+            ITERATION_LIMIT if stopped else SOLVED,
+            reason=f"OSQP status: {info.status}" if stopped else "",
             y_eq=y_eq,
             y_ineq=y_ineq,
             y_box=y_box,

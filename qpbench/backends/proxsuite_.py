@@ -16,11 +16,12 @@ import proxsuite
 import scipy.sparse as sp
 
 from qpbench.backends._layout import FixedPattern, structural_pattern
-from qpbench.backends.base import FAILED, Capabilities, SetupOnce, Solution
+from qpbench.backends.base import FAILED, ITERATION_LIMIT, SOLVED, Capabilities, SetupOnce, Solution
 from qpbench.core.qp import QPSnapshot, dense
 
 _proxqp = proxsuite.proxqp
 _SOLVED = {_proxqp.QPSolverOutput.PROXQP_SOLVED}
+_MAX_ITER = _proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
 
 
 def _setting_names() -> set[str]:
@@ -45,6 +46,7 @@ def inequality_rows(qp: QPSnapshot):
 
 
 class _ProxQPBackend(SetupOnce):
+    iteration_setting = "max_iter"  # the real-time loop's per-step budget (qpbench.engine.realtime)
     capabilities = Capabilities(inequalities=True, warm_start=True, structure=True)  # the equality pattern
     DEFAULTS: dict[str, Any] = {"warm_start": True, "verbose": False}
     sparse: bool = False
@@ -134,13 +136,16 @@ class _ProxQPBackend(SetupOnce):
         self._solver.solve()
         results = self._solver.results
         info = results.info
-        if info.status not in _SOLVED:
+        stopped = info.status == _MAX_ITER  # the current iterate, at max_iter
+        if info.status not in _SOLVED and not stopped:
             return Solution(None, FAILED, iterations=int(info.iter), reason=f"ProxQP status: {info.status.name}")
         z = np.asarray(results.z)
         y_ineq = z[: qp.n_ineq] if qp.G is not None else None
         y_box = z[qp.n_ineq :] if (qp.lb is not None or qp.ub is not None) else None
         return Solution(
             np.array(results.x),
+            ITERATION_LIMIT if stopped else SOLVED,
+            reason=f"ProxQP status: {info.status.name}" if stopped else "",
             y_eq=np.array(results.y) if qp.A is not None else None,
             y_ineq=y_ineq,
             y_box=y_box,

@@ -30,7 +30,53 @@ import pandas as pd
 
 from qpbench.core.status import NOT_APPLICABLE, SOLVED
 
-__all__ = ["NOT_APPLICABLE", "Rollout", "arm_norms", "steps_frame", "open_loop_frame", "rollout_from_frame"]
+__all__ = [
+    "NOT_APPLICABLE",
+    "RealtimeTrace",
+    "Rollout",
+    "arm_norms",
+    "steps_frame",
+    "open_loop_frame",
+    "rollout_from_frame",
+]
+
+
+@dataclass
+class RealtimeTrace:
+    """The real-time records of a closed loop under ``[realtime]`` (arrays indexed by step ``k``).
+
+    - ``solved``: a solve of step ``k``'s QP started at ``t_k`` (False where the event trigger
+      skipped it, ``skip == 1``, or where the solver was still busy with an earlier step,
+      ``skip == 2``; 0 where it solved);
+    - ``latency``: that solve's latency in periods (measured: its conversion and solve time, plus
+      the QP's build when ``count_build``, over ``speed``, divided by the period; fixed: the
+      delay; NaN where no solve started);
+    - ``delay``: the whole periods after which its answer arrives (``ceil(latency)``; -1 where no
+      solve started);
+    - ``miss``: its latency passed the deadline (``on_miss = "hold"`` dropped it);
+    - ``budget_hit``: it stopped at its iteration budget (status ``iteration-limit``) and its
+      iterate was applied;
+    - ``applied_from``: the step whose answer drives the arms at step ``k`` (-1 before the first
+      arrives: zero acceleration).
+
+    ``settings`` is the resolved ``[realtime]`` table the run used.
+    """
+
+    settings: dict
+    solved: np.ndarray  # (K+1,) bool
+    skip: np.ndarray  # (K+1,) int8: 0 solved, 1 trigger, 2 busy
+    latency: np.ndarray  # (K+1,) float, periods
+    delay: np.ndarray  # (K+1,) int64, periods
+    miss: np.ndarray  # (K+1,) bool
+    budget_hit: np.ndarray  # (K+1,) bool
+    applied_from: np.ndarray  # (K+1,) int64
+
+    #: The per-step arrays, in the order of :func:`steps_frame`'s ``rt_*`` columns.
+    ARRAYS = ("solved", "skip", "latency", "delay", "miss", "budget_hit", "applied_from")
+
+    def sliced(self, keep: np.ndarray | slice) -> RealtimeTrace:
+        """The trace at the steps ``keep`` (an index array or a slice)."""
+        return RealtimeTrace(self.settings, *(getattr(self, name)[keep] for name in self.ARRAYS))
 
 
 @dataclass
@@ -77,6 +123,9 @@ class Rollout:
     #: (K+1,) ``||A_eq x - b_eq||_inf`` (m/s^2) of each step's task, hard or soft, for problems with
     #: joint limits (:func:`qpbench.model.limits.task_residual`; NaN where the solve failed), else None
     task_residual: np.ndarray | None = None
+    #: the real-time records (:class:`RealtimeTrace`) of a run under ``[realtime]``; None for the
+    #: ideal loop (every answer acting at once)
+    realtime: RealtimeTrace | None = None
 
     @property
     def completed(self) -> bool:
@@ -138,6 +187,9 @@ def steps_frame(rollout: Rollout, every: int = 1) -> pd.DataFrame:
     columns["qdd_norm"] = arm_norms(rollout, rollout.qdd).ravel()
     columns["solve_time_us"] = np.repeat(rollout.solve_time_ns / 1e3, s)
     columns["kkt_residual"] = np.repeat(rollout.kkt_residual, s)
+    if rollout.realtime is not None:  # the real-time trace: rt_solved, rt_skip, rt_latency, ...
+        for name in RealtimeTrace.ARRAYS:
+            columns[f"rt_{name}"] = np.repeat(getattr(rollout.realtime, name), s)
     joint_data = [("q", rollout.q), ("qd", rollout.qd), ("qdd", rollout.qdd)]
     if rollout.torque is not None:
         joint_data += [("tau", rollout.torque), ("sat", rollout.saturated.astype(float))]
@@ -178,7 +230,10 @@ def _every(rollout: Rollout, every: int) -> Rollout:
         per_step += ("torque", "saturated")
     if getattr(rollout, "task_residual", None) is not None:
         per_step += ("task_residual",)
-    return replace(rollout, **{name: getattr(rollout, name)[keep] for name in per_step})
+    thinned = {name: getattr(rollout, name)[keep] for name in per_step}
+    if rollout.realtime is not None:
+        thinned["realtime"] = rollout.realtime.sliced(keep)
+    return replace(rollout, **thinned)
 
 
 def open_loop_frame(runs) -> pd.DataFrame:
@@ -216,8 +271,11 @@ def rollout_from_frame(
     q_desired: np.ndarray,
     problem: str = "",
     joints_per_arm: list[int] | None = None,
+    realtime_settings: dict | None = None,
 ) -> Rollout:
-    """Rebuild the arrays of a rollout from its rows of ``steps.parquet`` (for re-rendering)."""
+    """Rebuild the arrays of a rollout from its rows of ``steps.parquet`` (for re-rendering); the
+    real-time trace from its ``rt_*`` columns when it has them, with ``realtime_settings`` (the
+    run's resolved ``[realtime]`` table)."""
     frame = frame.sort_values(["step", "arm"])
     steps = np.sort(frame["step"].unique())
     s = int(frame["arm"].max())
@@ -243,6 +301,12 @@ def rollout_from_frame(
     desired = np.stack([grid(c)[:, 0] for c in ("rd_x", "rd_y", "rd_z")], axis=1)
     speed = grid("ee_speed")
     nan_steps = np.full(K, np.nan)
+    trace = None
+    if "rt_solved" in frame.columns:
+        dtypes = {"solved": bool, "skip": np.int8, "latency": float, "delay": np.int64, "miss": bool}
+        dtypes.update(budget_hit=bool, applied_from=np.int64)
+        arrays = [grid(f"rt_{name}")[:, 0].astype(dtypes[name]) for name in RealtimeTrace.ARRAYS]
+        trace = RealtimeTrace(dict(realtime_settings or {}), *arrays)
     return Rollout(
         solver=str(frame["solver"].iloc[0]),
         problem=problem,
@@ -270,4 +334,5 @@ def rollout_from_frame(
         q_desired=np.asarray(q_desired, dtype=float),
         failed_step=None if int(summary_row.get("failed_step", -1)) < 0 else int(summary_row["failed_step"]),
         reason=str(summary_row.get("reason", "")),
+        realtime=trace,
     )

@@ -22,6 +22,7 @@ from qpbench.backends import FAILED
 from qpbench.core.budget import TimeBudget
 from qpbench.core.records import Rollout
 from qpbench.engine.isolation import WorkerFailure, run_isolated
+from qpbench.engine.realtime import budget_applies, budget_settings
 from qpbench.engine.replay import ReferenceSequence, ReplayResult, reference_sequence, replay
 from qpbench.engine.rundir import Checkpoints
 from qpbench.engine.simulate import failed_rollout, rollout
@@ -82,9 +83,15 @@ def run_settings(entry: SolverEntry, problem: Problem, guard: Guard, noise="prob
     """The run settings ``entry``'s backend is created with for ``problem`` under ``guard``: its
     time budget, and the noise (the problem's own for ``"problem"``, else the
     :class:`qpbench.core.noise.NoiseSetting` given, or None) where its channel is the backend's own
-    (:meth:`qpbench.core.noise.NoiseSetting.backend_settings`: the dynamics of a dynamic backend)."""
+    (:meth:`qpbench.core.noise.NoiseSetting.backend_settings`: the dynamics of a dynamic backend),
+    and the problem's per-step iteration budget (``[realtime] iterations``) through the backend's
+    own setting (:func:`qpbench.engine.realtime.budget_settings`)."""
     setting = problem.noise if noise == "problem" else noise
     extra = {} if setting is None else setting.backend_settings(entry.capabilities)
+    if budget_applies(entry.backend, problem.realtime) is None:  # else the rollout is labelled not applicable
+        overrides = budget_settings(entry.backend, entry.settings, problem.realtime)
+        if overrides:
+            extra["overrides"] = overrides
     return {"budget": guard.budget, **extra}
 
 

@@ -24,6 +24,8 @@ from qpbench.core.kkt import kkt_residual
 from qpbench.core.noise import NoiseSetting
 from qpbench.core.qp import QPSnapshot
 from qpbench.core.records import NOT_APPLICABLE, Rollout
+from qpbench.core.status import ITERATION_LIMIT
+from qpbench.engine.realtime import Scheduler, budget_applies, check_budget, realtime_active
 from qpbench.model.instance import Instance, instantiate
 from qpbench.model.limits import task_residual
 from qpbench.model.plants import channel_applies, make_plant
@@ -80,6 +82,10 @@ def rollout(
             f"{backend.label} cannot take bounds or inequalities "
             "(capabilities.inequalities is false); the problem has joint limits",
         )
+    why = budget_applies(backend.name, problem.realtime)
+    if why is not None:
+        return _not_applicable(problem, backend, noise, why)
+    check_budget(backend, problem.realtime)
     structured = backend.capabilities.structure  # else each QP is handed without its structure
     build_structured = structured or on_qp is not None  # (on_qp sees the structured QP)
     inst = instance or instantiate(problem)
@@ -127,6 +133,12 @@ def rollout(
     r_residual, r_residual_mean = rec["kkt_residual"], rec["kkt_residual_mean"]
     clock = time.perf_counter_ns
     recorded = 0
+    # The real-time loop (qpbench.engine.realtime): which steps are solved, when each answer acts.
+    # Without it (the ideal loop) every step is solved and its answer acts at once.
+    realtime = problem.realtime
+    scheduler = Scheduler(realtime, tau, N, n_rec) if realtime_active(realtime) else None
+    budgeted = scheduler is not None and realtime.iterations > 0
+    count_build = scheduler is not None and realtime.count_build
     watchdog = Watchdog(backend.budget)
     with watchdog:
         for k in range(n_rec):
@@ -172,28 +184,34 @@ def rollout(
             if setup_error is not None:
                 status, failed_step, reason = FAILED, k, setup_error
                 break
-            if on_qp is not None:
-                on_qp(qp)
-            before = handed.content()  # the step's own arrays, compared after the solve (outside its timing)
-            solution = guarded_solve(backend, handed, watchdog)
-            if solution.ok and handed.content() != before:
-                solution.status = FAILED
-                solution.reason = (
-                    "the backend changed the QP it was given in place, around numpy's read-only "
-                    "flags (q, A, b or the state): its answer is to another QP"
-                )
-            r_solve[k] = solution.solve_time_ns
-            if solution.iterations is not None:
-                r_iterations[k] = solution.iterations
-            if not solution.ok:
-                status, failed_step, reason = solution.status, k, solution.reason
-                break
-            x = solution.x
+            if scheduler is None or scheduler.wants_solve(k, cs.worst_error, cs.translated):
+                if on_qp is not None:
+                    on_qp(qp)
+                before = handed.content()  # the step's own arrays, compared after the solve (outside its timing)
+                solution = guarded_solve(backend, handed, watchdog)
+                if solution.has_iterate and handed.content() != before:
+                    solution.status = FAILED
+                    solution.reason = (
+                        "the backend changed the QP it was given in place, around numpy's read-only "
+                        "flags (q, A, b or the state): its answer is to another QP"
+                    )
+                r_solve[k] = solution.solve_time_ns
+                if solution.iterations is not None:
+                    r_iterations[k] = solution.iterations
+                if not (solution.ok or budgeted and solution.has_iterate):
+                    status, failed_step, reason = solution.status, k, solution.reason
+                    break
+                x = solution.x
+                if limited:
+                    rec["task_residual"][k] = task_residual(qp, x)
+                if solution.y_eq is not None and qp.A is not None:
+                    r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
+                if scheduler is not None:
+                    latency = solution.convert_time_ns + solution.solve_time_ns + (r_build[k] if count_build else 0)
+                    scheduler.submit(k, x, latency, solution.status == ITERATION_LIMIT)
+            if scheduler is not None:
+                x = scheduler.command(k)  # the newest answer that has arrived, else the last one
             r_qdd[k] = x
-            if limited:
-                rec["task_residual"][k] = task_residual(qp, x)
-            if solution.y_eq is not None and qp.A is not None:
-                r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
             if acceleration_noise is not None:
                 x = x + acceleration_noise.model.sample(t, k, N)
             speed = plant.step(k, t, q, qd, x)
@@ -222,6 +240,7 @@ def rollout(
         plant=plant.spec(),
         torque=plant_records.get("torque"),
         saturated=plant_records.get("saturated"),
+        realtime=None if scheduler is None else scheduler.trimmed(recorded),
         **trimmed,
     )
 

@@ -48,12 +48,14 @@ class SolverEntry:
         """The capabilities of its backend, known before it is created."""
         return backend_capabilities(self.backend)
 
-    def create(self, **run: Any) -> Backend:
+    def create(self, *, overrides: dict[str, Any] | None = None, **run: Any) -> Backend:
         """A fresh backend with these settings, reporting under :attr:`label`, created once through
         :func:`qpbench.backends.create_backend` with the run settings ``run`` the harness gives
         (``budget``, and ``noise`` for a dynamic backend under dynamics noise). The entry's own
         ``budget`` setting, if any, is kept over the run's; a ``noise`` given both by the entry and
-        by the run must be the same noise."""
+        by the run must be the same noise. ``overrides`` take precedence over the entry's own
+        settings: the real-time loop's per-step iteration budget
+        (:func:`qpbench.engine.realtime.budget_settings`) caps a configuration's ``max_iter``."""
         if "label" in self.settings:
             raise SolverConfigError(
                 f"solver {self.label!r}: 'label' is not a setting; give it as the solver table's label field"
@@ -67,7 +69,7 @@ class SolverEntry:
                 f"solver {self.label!r}: its setting noise = {self.settings['noise']!r} and the run's noise on the "
                 f"dynamics channel {run['noise']!r} differ; give the dynamics noise in one place"
             )
-        return create_backend(self.backend, **{**run, **self.settings, "label": self.label})
+        return create_backend(self.backend, **{**run, **self.settings, **(overrides or {}), "label": self.label})
 
 
 def shipped_configs() -> list[str]:

@@ -24,13 +24,15 @@ import numpy as np
 import pandas as pd
 
 from qpbench.analysis.infeasibility import closed_loop_stop
-from qpbench.analysis.metrics import RANK_TOLERANCE, open_loop_summary, summarize
+from qpbench.analysis.metrics import RANK_TOLERANCE, REALTIME_COLUMNS, open_loop_summary, summarize
+from qpbench.analysis.violations import trajectory_violations
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import machine, package_versions
 from qpbench.core.errors import RecordFileError
 from qpbench.core.records import Rollout, open_loop_frame, rollout_from_frame, steps_frame
 from qpbench.core.version import __version__
 from qpbench.engine.rundir import check_files, file_digests
+from qpbench.model.limits import stacked_limits
 from qpbench.report.distributed import run_section  # the distributed solvers' theory table, when any ran
 from qpbench.report.figures import (
     accuracy_runtime_figure,
@@ -75,6 +77,8 @@ SUMMARY_COLUMNS = [
     "saturated_steps",
     "torque_max",  # qpbench.analysis.metrics.plant_summary
     "infeasibility",  # hard limited tasks: qpbench.analysis.infeasibility.closed_loop_stop
+    *REALTIME_COLUMNS,  # qpbench.analysis.metrics.realtime_summary
+    "limit_violation_steps",  # problems with limits: qpbench.analysis.violations.trajectory_violations
 ]
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 
@@ -86,6 +90,13 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
     if problem.limits is not None and problem.limits.task == "hard":  # qpbench.analysis.infeasibility
         for row, r in zip(rows, rollouts):
             row["infeasibility"] = closed_loop_stop(problem, r)
+    if problem.limits is not None:  # the recorded trajectory against the joint limits, whatever drove it
+        team = stacked_limits(
+            problem.limits.to_table(), [problem.robots[name].joint_limits() for name in problem.arms.robot]
+        )
+        for row, r in zip(rows, rollouts):
+            over = trajectory_violations(r.q, r.qd, r.qdd, team) if r.q.size else {"any": np.zeros(0, bool)}
+            row["limit_violation_steps"] = int(over["any"].sum())
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
 
 

@@ -34,9 +34,12 @@ from qpbench.core.paths import PATH_KINDS, Path, path_from_spec
 from qpbench.core.resources import RunSize, check_problem_memory, graph_edges
 from qpbench.core.robot import RobotDescription, builtin_robot_names, description_from_table, load_builtin_robot
 from qpbench.core.topology import GRAPHS, SPARSE_GRAPHS, Topology, sparse_from_edges, sparse_random_geometric
+from qpbench.spec.checker import Checker
 from qpbench.spec.gains import Gains
 from qpbench.spec.limits import KEYS as LIMITS_KEYS
 from qpbench.spec.limits import validate_limits
+from qpbench.spec.realtime import KEYS as REALTIME_KEYS
+from qpbench.spec.realtime import RealtimeSection
 from qpbench.spec.simulation import KEYS, MUJOCO_INTEGRATORS, PLANT_CHANNELS, PLANTS, MujocoSettings
 
 SECTIONS: dict[str, set[str]] = {
@@ -51,6 +54,7 @@ SECTIONS: dict[str, set[str]] = {
     "noise": {"channel", "kind", "amplitude", "seed"},
     "communication": {"delay", "loss", "quantisation", "rounds", "seed"},
     "limits": LIMITS_KEYS,  # qpbench.spec.limits
+    "realtime": REALTIME_KEYS,  # qpbench.spec.realtime
 }
 TOP_LEVEL = {"name", "description", "seed", "robots", *SECTIONS}
 PATH_FIELDS = {
@@ -62,88 +66,6 @@ PATH_FIELDS = {
 LAYOUTS = ("line", "ring", "grid")
 INITIAL_MODES = ("ik", "random", "given")
 INTEGRATORS = ("semi-implicit-euler",)
-
-
-class _Checker:
-    """Typed access to a raw table, raising :class:`ProblemFileError` with file and field;
-    ``check_memory``: whether the sections check that a run fits in memory
-    (:func:`qpbench.core.resources.check_problem_memory`; not for a problem that already ran)."""
-
-    def __init__(self, source: str, data: dict[str, Any], check_memory: bool = True) -> None:
-        self.source = source
-        self.data = data
-        self.check_memory = check_memory
-
-    def fail(self, field: str | None, message: str) -> None:
-        raise ProblemFileError(self.source, field, message)
-
-    def table(self, name: str) -> dict[str, Any]:
-        value = self.data.get(name, {})
-        if not isinstance(value, dict):
-            self.fail(name, f"must be a table ([{name}]), got {type(value).__name__}")
-        unknown = set(value) - SECTIONS.get(name, set(value))
-        if unknown:
-            self.fail(f"{name}.{sorted(unknown)[0]}", f"unknown key; known keys of [{name}]: {sorted(SECTIONS[name])}")
-        return value
-
-    def number(
-        self,
-        section: str,
-        key: str,
-        default: float | None = None,
-        *,
-        minimum: float | None = 0.0,
-        positive: bool = False,
-    ) -> float:
-        field = f"{section}.{key}"
-        value = self.data.get(section, {}).get(key, default)
-        if value is None:
-            self.fail(field, "is required")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            self.fail(field, f"must be a finite number, got {value!r}")
-        if positive and value <= 0:
-            self.fail(field, f"must be positive, got {value!r}")
-        if minimum is not None and value < minimum:
-            self.fail(
-                field,
-                f"must be non-negative, got {value!r}" if minimum == 0 else f"must be >= {minimum}, got {value!r}",
-            )
-        return float(value)
-
-    def integer(self, section: str | None, key: str, default: int | None = None, *, minimum: int = 0) -> int:
-        where = self.data if section is None else self.data.get(section, {})
-        field = key if section is None else f"{section}.{key}"
-        value = where.get(key, default)
-        if value is None:
-            self.fail(field, "is required")
-        if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(field, f"must be an integer, got {value!r}")
-        if value < minimum:
-            self.fail(field, f"must be >= {minimum}, got {value!r}")
-        return int(value)
-
-    def choice(self, section: str, key: str, options: tuple[str, ...], default: str | None = None) -> str:
-        value = self.data.get(section, {}).get(key, default)
-        if value not in options:
-            self.fail(f"{section}.{key}", f"must be one of {list(options)}, got {value!r}")
-        return str(value)
-
-    def vector(self, field: str, value: Any, length: int) -> list[float]:
-        if (
-            not isinstance(value, list)
-            or len(value) != length
-            or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in value)
-        ):
-            shape = f"a list of {len(value)} items" if isinstance(value, list) else repr(value)
-            self.fail(field, f"must be a list of {length} finite numbers, got {shape}")
-        return [float(v) for v in value]
-
-    def vectors(self, field: str, value: Any, count: int, lengths: list[int] | int) -> list[list[float]]:
-        if not isinstance(value, list) or len(value) != count:
-            got = f"{len(value)} entries" if isinstance(value, list) else repr(value)
-            self.fail(field, f"must be a list of {count} entries (one per arm), got {got}")
-        sizes = lengths if isinstance(lengths, list) else [lengths] * count
-        return [self.vector(f"{field}[{k + 1}]", v, sizes[k]) for k, v in enumerate(value)]
 
 
 def _plain(value: Any) -> Any:
@@ -196,7 +118,7 @@ class TimeSection(_Section):
         return int(round(self.duration / self.period))
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any]) -> TimeSection:
+    def from_table(cls, ck: Checker, table: dict[str, Any]) -> TimeSection:
         duration = ck.number("time", "duration", positive=True)
         period = ck.number("time", "period", 0.001, positive=True)
         steps = duration / period
@@ -219,7 +141,7 @@ class PathTerm(_Section):
     phase: float = 0.0
 
     @classmethod
-    def from_table(cls, ck: _Checker, k: int, term: Any) -> PathTerm:
+    def from_table(cls, ck: Checker, k: int, term: Any) -> PathTerm:
         """``path.terms[k]`` (1-based)."""
         if (
             not isinstance(term, dict)
@@ -228,7 +150,7 @@ class PathTerm(_Section):
             or "omega" not in term
         ):
             ck.fail(f"path.terms[{k}]", "must be a table with amplitude (3 numbers), omega and optional phase")
-        sub = _Checker(ck.source, {"t": term})
+        sub = Checker(ck.source, {"t": term})
         return cls(
             tuple(ck.vector(f"path.terms[{k}].amplitude", term["amplitude"], 3)),
             sub.number("t", "omega", minimum=None),
@@ -255,7 +177,7 @@ class PathSection(_Section):
         return path_from_spec(self.to_table())
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any]) -> PathSection:
+    def from_table(cls, ck: Checker, table: dict[str, Any]) -> PathSection:
         kind = ck.choice("path", "kind", PATH_KINDS)
         required, optional = PATH_FIELDS[kind]
         extra = set(table) - required - optional - {"kind"}
@@ -306,7 +228,7 @@ class ArmsSection(_Section):
     @classmethod
     def from_table(
         cls,
-        ck: _Checker,
+        ck: Checker,
         table: dict[str, Any],
         robots_table: Any,
         base_dir: FilePath | None,
@@ -393,7 +315,7 @@ class InitialSection(_Section):
     q_desired: tuple[tuple[float, ...], ...] | None = None
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any], arms: ArmsSection) -> InitialSection:
+    def from_table(cls, ck: Checker, table: dict[str, Any], arms: ArmsSection) -> InitialSection:
         mode = ck.choice("initial", "mode", INITIAL_MODES, "ik")
         joints = list(arms.joints)
         q = spread = q_desired = None
@@ -425,7 +347,7 @@ class TopologySection(_Section):
 
     @classmethod
     def from_table(
-        cls, ck: _Checker, table: dict[str, Any], arms: ArmsSection, seed: int, steps: int, matrix_format: Any
+        cls, ck: Checker, table: dict[str, Any], arms: ArmsSection, seed: int, steps: int, matrix_format: Any
     ) -> TopologySection:
         """Validate ``[topology]``; first (once the graph's kind is known, before any graph or array
         is built) check that a run of ``steps`` steps fits in memory (``matrix_format``: the file's
@@ -491,7 +413,7 @@ class GainsSection(Gains, _Section):
     their meaning and units); ``jdf_rho`` and ``jdf_mu`` only when the file sets them."""
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any]) -> GainsSection:
+    def from_table(cls, ck: Checker, table: dict[str, Any]) -> GainsSection:
         values = {key: ck.number("gains", key) for key in ("gamma", "varrho", "vs", "rho", "mu", "omega")}
         for key in ("jdf_rho", "jdf_mu"):
             if key in table:
@@ -514,7 +436,7 @@ class SimulationSection(_Section):
     mujoco: MujocoSettings | None = None
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any]) -> SimulationSection:
+    def from_table(cls, ck: Checker, table: dict[str, Any]) -> SimulationSection:
         integrator = ck.choice("simulation", "integrator", INTEGRATORS, "semi-implicit-euler")
         divergence_error = ck.number("simulation", "divergence_error", 1.0, positive=True)
         divergence_velocity = ck.number("simulation", "divergence_velocity", 100.0, positive=True)
@@ -523,7 +445,7 @@ class SimulationSection(_Section):
         return cls(integrator, divergence_error, divergence_velocity, matrix_format, plant, mujoco)
 
 
-def _plant_settings(ck: _Checker, sim: dict[str, Any]) -> tuple[str, MujocoSettings | None]:
+def _plant_settings(ck: Checker, sim: dict[str, Any]) -> tuple[str, MujocoSettings | None]:
     """``simulation.plant`` and, for the MuJoCo plant, the ``[simulation.mujoco]`` table (see
     :mod:`qpbench.spec.simulation`), defaults filled in."""
 
@@ -543,7 +465,7 @@ def _plant_settings(ck: _Checker, sim: dict[str, Any]) -> tuple[str, MujocoSetti
                 'is set but simulation.plant is "kinematic"; set simulation.plant = "mujoco" to use it',
             )
         return plant, None
-    sub = _Checker(ck.source, {"simulation.mujoco": table})
+    sub = Checker(ck.source, {"simulation.mujoco": table})
     defaults = MujocoSettings()
     saturation = table.get("saturation", defaults.saturation)
     if not isinstance(saturation, bool):
@@ -573,7 +495,7 @@ class MetricsSection(_Section):
     success_error: float = 1e-3
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any]) -> MetricsSection:
+    def from_table(cls, ck: Checker, table: dict[str, Any]) -> MetricsSection:
         return cls(
             ck.number("metrics", "transient", 0.0),
             ck.integer("metrics", "warmup_steps", 10),
@@ -597,7 +519,7 @@ class NoiseSection(_Section):
         return NoiseSetting.from_table(self.to_table())
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any], seed: int, plant: str) -> NoiseSection:
+    def from_table(cls, ck: Checker, table: dict[str, Any], seed: int, plant: str) -> NoiseSection:
         """Validate ``[noise]``; ``plant`` (``simulation.plant``) decides whether the plant's
         channels exist."""
 
@@ -624,7 +546,7 @@ class CommunicationSection(ChannelSettings, _Section):
     ``rounds`` per control step, losses drawn from ``seed``, by default the problem's)."""
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any], seed: int) -> CommunicationSection:
+    def from_table(cls, ck: Checker, table: dict[str, Any], seed: int) -> CommunicationSection:
         section = cls(
             ck.integer("communication", "delay", 0),
             ck.number("communication", "loss", 0.0),
@@ -656,7 +578,7 @@ class LimitsSection(_Section):
     @classmethod
     def from_table(
         cls,
-        ck: _Checker,
+        ck: Checker,
         raw: dict[str, Any],
         robot_limits: list[dict[str, np.ndarray]],
         period: float,
@@ -674,7 +596,7 @@ class LimitsSection(_Section):
 class ProblemSpec(_Section):
     """A validated problem file, section by section (every default filled in): what
     :class:`Problem` exposes, and, by :meth:`to_table`, the resolved table its hash is taken of.
-    The optional sections (``noise``, ``communication``, ``limits``) are None when the file has
+    The optional sections (``noise``, ``communication``, ``limits``, ``realtime``) are None when the file has
     none."""
 
     name: str
@@ -691,6 +613,7 @@ class ProblemSpec(_Section):
     noise: NoiseSection | None = None
     communication: CommunicationSection | None = None
     limits: LimitsSection | None = None
+    realtime: RealtimeSection | None = None
 
     def to_table(self) -> dict[str, Any]:
         """The resolved table: every section's table, and ``robots``, each robot used as a table."""
@@ -703,7 +626,7 @@ class ProblemSpec(_Section):
         """Validate a raw problem table (as parsed from TOML), section by section: each error
         names the file and the field (:class:`~qpbench.core.errors.ProblemFileError`); with
         ``check_memory``, a problem whose run would not fit in memory is refused."""
-        ck = _Checker(source, raw, check_memory)
+        ck = Checker(source, raw, check_memory, SECTIONS)
         unknown = set(raw) - TOP_LEVEL
         if unknown:
             ck.fail(sorted(unknown)[0], f"unknown key; known top-level keys: {sorted(TOP_LEVEL)}")
@@ -730,6 +653,7 @@ class ProblemSpec(_Section):
             robot_limits = [arms.descriptions[r].joint_limits() for r in arms.robot]
             robots = [arms.descriptions[r] for r in arms.robot]
             limits = LimitsSection.from_table(ck, raw, robot_limits, time.period, robots)
+        realtime = RealtimeSection.from_table(ck, tables["realtime"], time.period) if "realtime" in raw else None
         return cls(
             name,
             str(raw.get("description", "")),
@@ -745,6 +669,7 @@ class ProblemSpec(_Section):
             noise,
             communication,
             limits,
+            realtime,
         )
 
 
@@ -901,6 +826,11 @@ class Problem:
     def limits(self) -> LimitsSection | None:
         """The ``[limits]`` section, or None (no joint limits)."""
         return self.spec.limits
+
+    @property
+    def realtime(self) -> RealtimeSection | None:
+        """The ``[realtime]`` section, or None (the ideal loop: every answer acts at once)."""
+        return self.spec.realtime
 
     @property
     def duration(self) -> float:
