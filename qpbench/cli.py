@@ -30,9 +30,12 @@ SUMMARY_PRINT = [
     "solve_time_median_us",
     "solve_time_p95_us",
     "infeasibility",
+    "limit_violation_steps",
 ]
+#: The real-time columns printed for a problem with a [realtime] section (qpbench.engine.realtime)
+REALTIME_PRINT = ["deadline_miss_rate", "latency_p50", "latency_p99", "budget_hit_rate", "solves", "solves_skipped"]
 #: Columns of SUMMARY_PRINT printed only when a row has them (limited problems, qpbench.model.limits)
-OPTIONAL_PRINT = ("task_residual_max", "infeasibility")
+OPTIONAL_PRINT = ("task_residual_max", "infeasibility", "limit_violation_steps")
 #: The open-loop infeasibility scores printed for a hard task (qpbench.analysis.infeasibility.COLUMNS)
 INFEASIBLE_PRINT = ["solver", *INFEASIBLE_COLUMNS]
 OPEN_PRINT = [
@@ -122,6 +125,8 @@ def _print_run(result) -> None:
         summary = result.summary
         print("closed loop:")
         shown = [c for c in SUMMARY_PRINT if c not in OPTIONAL_PRINT or _filled(summary, c)]
+        if problem.realtime is not None:
+            shown += REALTIME_PRINT
         print(summary[shown].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
         for warning in dict.fromkeys(w for w in summary["warnings"] if w):
             print(f"qpbench: warning: {warning}", file=sys.stderr)

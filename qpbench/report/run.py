@@ -473,6 +473,7 @@ def render_markdown(
             ),
             "",
         ]
+        lines += _realtime_lines(resolved, summary)
         lines += _warnings(summary)
         failures = summary[summary["status"] != "solved"]
         if len(failures):
@@ -550,3 +551,49 @@ def render_markdown(
     for caption, name in figures:
         lines += [f"### {caption}", "", f"![{caption}](figures/{name})", ""]
     return "\n".join(lines)
+
+
+def _realtime_lines(resolved: dict[str, Any], summary: pd.DataFrame) -> list[str]:
+    """The real-time section of ``report.md`` (problems with a ``[realtime]`` section): the model
+    the loop ran under and, per solver, misses, latencies, budget hits and skipped solves beside
+    the task metrics and the limit violations (:mod:`qpbench.engine.realtime`)."""
+    rt = resolved.get("realtime")
+    if rt is None:
+        return []
+    period = resolved["time"]["period"]
+    model = {
+        "none": "no latency (every answer acts at the step it was computed for)",
+        "fixed": f"a fixed transport delay of {rt['delay_steps']} periods ({rt['delay_steps'] * period:g} s)",
+        "measured": (
+            f"the measured latency of each solve (conversion and solve{', and the QP build' if rt['count_build'] else ''})"
+            f" divided by speed = {rt['speed']:g}, rounded up to whole periods; one solver, busy until it answers"
+        ),
+    }[rt["latency"]]
+    lines = [
+        "## Closed loop in real time",
+        "",
+        f"Latency model: {model}. Deadline {rt['deadline']:g} s ({rt['deadline'] / period:g} periods); a late answer is "
+        + ("dropped (the arms keep the last command)" if rt["on_miss"] == "hold" else "applied when it arrives")
+        + (f"; per-step iteration budget {rt['iterations']}" if rt["iterations"] else "; no iteration budget")
+        + (
+            f"; event-triggered solves (threshold {rt['threshold']:g} m on the tracking error and the end-effector "
+            "displacement since the last solve)"
+            if rt["trigger"] == "error"
+            else "; every step solved"
+        )
+        + ". `latency_p50`/`latency_p99` in periods over the solves that started; `deadline_miss_rate` and "
+        "`budget_hit_rate` are shares of them; `solves_skipped`: steps the trigger skipped; `busy_steps`: steps the "
+        "solver was still busy; `limit_violation_steps`: steps whose recorded trajectory passed a joint limit.",
+        "",
+    ]
+    if rt["latency"] == "measured":
+        lines += [
+            "**A measured run is not bit-reproducible**: its latencies are this machine's timings during the run "
+            "(recorded per step in `steps.parquet`, columns `rt_*`), so the same command gives another trajectory "
+            "on another machine or another load.",
+            "",
+        ]
+    columns = ["solver", "status", "tracking_error_max", "tracking_error_final", *REALTIME_COLUMNS[1:]]
+    if "limit_violation_steps" in summary and summary["limit_violation_steps"].notna().any():
+        columns.append("limit_violation_steps")
+    return lines + [markdown_table(summary, columns), ""]
