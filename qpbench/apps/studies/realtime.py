@@ -1,0 +1,241 @@
+"""The real-time study: time, latency and compute budgets acting on the arms, solver by solver.
+
+Run it as ``python -m qpbench.apps.studies.realtime sweeps/realtime.toml --out reports/realtime``.
+The study file names the solvers, the problems (with their overrides) and one table per sweep;
+each sweep varies one field of the problem (``time.period``, or one of ``[realtime]``, see
+:mod:`qpbench.spec.realtime`) and runs every solver in closed loop at each value:
+
+- ``[period]``: the **control-rate frontier**, the ideal loop at each control period (the horizon
+  rounded down to whole periods);
+- ``[budget]``: the **budget frontier**, ``realtime.iterations`` per step;
+- ``[speed]``: measured latency at each ``realtime.speed`` (where each solver stops meeting its
+  deadline, one period);
+- ``[trigger]``: event-triggered solving at each ``realtime.threshold`` (solves saved against
+  tracking error);
+- ``[precision]``: the **work-precision diagram**, the open loop replayed by each solver at each of
+  its tolerance settings (median solve time against median relative primal error).
+
+Rows are written to one CSV per sweep as each cell finishes; :mod:`qpbench.report.realtime`
+renders ``report.md`` and the figures from those files alone (``--render``). A measured-latency
+sweep depends on this machine's timings and its load: it is not bit-reproducible (the report says
+so and records the machine); the other sweeps are deterministic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tomllib
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from threadpoolctl import threadpool_limits
+
+from qpbench.backends import create_backend
+from qpbench.core.atomic import write_text, write_with
+from qpbench.core.environment import machine, package_versions
+from qpbench.core.errors import QPBenchError
+from qpbench.core.version import __version__
+from qpbench.engine.harness import closed_loop
+from qpbench.engine.replay import reference_sequence, replay
+from qpbench.engine.solver_config import SolverEntry
+from qpbench.report.realtime import FILES, render_study
+from qpbench.report.run import summary_frame
+from qpbench.spec.problem import load_problem
+
+#: The columns of a closed-loop sweep's rows (beyond the sweep's own ``value``).
+CLOSED_COLUMNS = [
+    "problem",
+    "solver",
+    "status",
+    "reason",
+    "success",
+    "steps_solved",
+    "tracking_error_max",
+    "tracking_error_final",
+    "limit_violation_steps",
+    "deadline_miss_rate",
+    "latency_p50",
+    "latency_p99",
+    "budget_hit_rate",
+    "solves",
+    "solves_skipped",
+    "busy_steps",
+    "solve_time_median_us",
+    "iterations_mean",
+]
+SWEEPS = ("period", "budget", "speed", "trigger")
+
+
+class StudyFileError(QPBenchError):
+    """A study file that cannot be read or does not say what the study needs."""
+
+
+def load_study(path: str | Path) -> dict[str, Any]:
+    """The study file at ``path``, checked: ``solvers`` (backend names), ``problems`` (name ->
+    overrides) and the sweep tables, each with its values."""
+    path = Path(path)
+    try:
+        study = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise StudyFileError(f"{path}: cannot be read as TOML: {exc}") from None
+    for key, kind in (("solvers", list), ("problems", dict)):
+        if not isinstance(study.get(key), kind) or not study[key]:
+            raise StudyFileError(f"{path}: '{key}' must be a non-empty {kind.__name__}")
+    values = {"period": "periods_ms", "budget": "iterations", "speed": "speeds", "trigger": "thresholds"}
+    for sweep, key in values.items():
+        table = study.get(sweep)
+        if table is None:
+            continue
+        if not isinstance(table.get(key), list) or not table[key]:
+            raise StudyFileError(f"{path}: [{sweep}] needs a non-empty list '{key}'")
+        for name in table.get("problems", []):
+            if name not in study["problems"]:
+                raise StudyFileError(f"{path}: [{sweep}] names the problem {name!r}, not in [problems]")
+    return study
+
+
+def _override(sweep: str, value: float) -> list[str]:
+    """The problem overrides of one value of a sweep."""
+    if sweep == "period":
+        return [f"time.period={value / 1000.0!r}"]
+    if sweep == "budget":
+        return [f"realtime.iterations={int(value)}"]
+    if sweep == "speed":
+        return ['realtime.latency="measured"', f"realtime.speed={float(value)!r}"]
+    return ['realtime.trigger="error"', f"realtime.threshold={float(value)!r}"]
+
+
+def closed_loop_sweep(study: dict[str, Any], sweep: str, say: Callable[[str], None] | None = None) -> pd.DataFrame:
+    """Every solver in closed loop at each value of ``sweep`` on each of its problems: one row per
+    (problem, value, solver) with :data:`CLOSED_COLUMNS`."""
+    table = study[sweep]
+    key = {"period": "periods_ms", "budget": "iterations", "speed": "speeds", "trigger": "thresholds"}[sweep]
+    solvers = table.get("solvers", study["solvers"])
+    rows = []
+    for name in table.get("problems", list(study["problems"])):
+        for value in table[key]:
+            overrides = [*study["problems"][name], *table.get("overrides", [])]
+            if sweep == "period":  # the horizon rounded down to whole periods of this value
+                duration = load_problem(name, overrides).duration
+                steps = max(1, math.floor(duration / (value / 1000.0) + 1e-9))
+                overrides.append(f"time.duration={steps * value / 1000.0!r}")
+            problem = load_problem(name, [*overrides, *_override(sweep, value)])
+            if say:
+                say(f"{sweep} {value} on {name}")
+            runs = closed_loop(problem, [SolverEntry(s, s) for s in solvers])
+            frame = summary_frame(problem, runs)
+            frame["value"] = value
+            frame["period_ms"] = problem.period * 1000.0
+            rows.append(frame[["value", "period_ms", *CLOSED_COLUMNS]])
+    return pd.concat(rows, ignore_index=True)
+
+
+def work_precision(study: dict[str, Any], say: Callable[[str], None] | None = None) -> pd.DataFrame:
+    """The open loop of ``[precision]``'s problem (its first ``steps`` steps) replayed by each
+    solver at each of its settings: one row per (solver, settings) with the median solve time
+    (us), its 95th percentile, the median and largest relative primal error
+    ``||x - x*|| / max(1, ||x*||)`` (rad/s^2 over rad/s^2) and the share of steps solved."""
+    table = study["precision"]
+    problem = load_problem(table["problem"], study["problems"].get(table["problem"], []))
+    sequence = reference_sequence(problem, int(table["steps"]))
+    rows = []
+    for solver, grid in table["settings"].items():
+        for settings in grid:
+            if say:
+                say(f"precision {solver} {settings}")
+            backend = create_backend(solver, **settings)
+            result = replay(backend, sequence, problem.period, keep_solutions=False)
+            ok = np.array([s == "solved" for s in result.status])
+            error = result.metrics["primal_error_rel"][ok]
+            times = result.solve_time_ns[ok] / 1e3
+            rows.append(
+                {
+                    "solver": solver,
+                    "settings": ", ".join(f"{k}={v}" for k, v in settings.items()) or "defaults",
+                    "solved_share": float(ok.mean()),
+                    "solve_time_median_us": float(np.median(times)) if times.size else np.nan,
+                    "solve_time_p95_us": float(np.percentile(times, 95)) if times.size else np.nan,
+                    "primal_error_rel_median": float(np.median(error)) if error.size else np.nan,
+                    "primal_error_rel_max": float(np.max(error)) if error.size else np.nan,
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def run_study(study: dict[str, Any], out: Path, say: Callable[[str], None] | None = None) -> None:
+    """Run every sweep the study file has, writing each sweep's CSV into ``out`` as it finishes
+    with its record in ``study.json`` (the sweep's table, the solvers and problems, when it
+    finished, the machine, its load average then, the versions), then the report. A sweep run
+    again replaces its own file and record only."""
+    out.mkdir(parents=True, exist_ok=True)
+    meta_path = out / "study.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    meta.setdefault("sweeps", {})
+    for sweep in (*SWEEPS, "precision"):
+        if sweep not in study:
+            continue
+        frame = work_precision(study, say) if sweep == "precision" else closed_loop_sweep(study, sweep, say)
+        write_with(out / FILES[sweep], lambda p, f=frame: f.to_csv(p, index=False))
+        meta["sweeps"][sweep] = {
+            "table": study[sweep],
+            "solvers": study[sweep].get("solvers", study["solvers"]),
+            "problems": study["problems"],
+            "overrides": study[sweep].get("overrides", []),
+            "threads": study.get("threads", 1),
+            "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+            "load": round(os.getloadavg()[0], 2),
+            "machine": machine(),
+            "qpbench": __version__,
+            "packages": package_versions(),
+        }
+        write_text(meta_path, json.dumps(meta, indent=1, default=str))
+    render_study(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m qpbench.apps.studies.realtime", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("study", help="the study file (sweeps/realtime.toml)")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument(
+        "--only", default="", help="comma-separated sweeps to run (period, budget, speed, trigger, precision)"
+    )
+    parser.add_argument(
+        "--render", action="store_true", help="only rewrite report.md and the figures from --out's files"
+    )
+    parser.add_argument("--threads", type=int, default=1, help="BLAS and solver threads (recorded)")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    if args.render:
+        print(f"wrote {render_study(out)}")
+        return 0
+    try:
+        study = load_study(args.study)
+    except StudyFileError as exc:
+        print(f"qpbench: error: {exc}", file=sys.stderr)
+        return 2
+    if args.only:
+        keep = set(args.only.split(","))
+        unknown = keep - {*SWEEPS, "precision"}
+        if unknown:
+            print(f"qpbench: error: --only: unknown sweep(s) {sorted(unknown)}", file=sys.stderr)
+            return 2
+        study = {k: v for k, v in study.items() if k not in {*SWEEPS, "precision"} or k in keep}
+    study["threads"] = args.threads
+    with threadpool_limits(limits=args.threads):
+        run_study(study, out, say=lambda text: print(f"  {text}", file=sys.stderr, flush=True))
+    print(f"wrote {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,362 @@
+"""The real-time study's report (:mod:`qpbench.apps.studies.realtime`), rendered from its files alone.
+
+The files of the study directory: ``period.csv`` (the control-rate frontier), ``budget.csv``
+(tracking against the per-step iteration budget), ``speed.csv`` (measured latency against the
+slowdown ``speed``), ``trigger.csv`` (event-triggered solving), ``precision.csv`` (the
+work-precision diagram of the open loop) and ``study.json`` (the study file, versions and
+machine of each sweep). ``report.md`` gives, per solver, the largest stable period, the smallest
+iteration budget that tracks within 1e-3 m, the largest slowdown at which it still meets 99 % of
+its deadlines, the work-precision table ranked within accuracy classes, and the solves saved by
+event triggering at their tracking cost; each with its figure.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import pandas as pd
+
+from qpbench.core.atomic import write_text
+from qpbench.report.figures import _save
+from qpbench.report.markdown import markdown_table
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+FILES = {
+    "period": "period.csv",
+    "budget": "budget.csv",
+    "speed": "speed.csv",
+    "trigger": "trigger.csv",
+    "precision": "precision.csv",
+}
+#: The tracking error (m) a run must stay within to "track" (the problems' metrics.success_error).
+TRACKS = 1e-3
+#: The share of deadlines a solver must meet at a slowdown to "meet 1 kHz".
+MEETS = 0.99
+#: Accuracy classes of the work-precision table: median relative primal error at most ...
+CLASSES = ((1e-9, "<= 1e-9"), (1e-6, "<= 1e-6"), (1e-3, "<= 1e-3"), (math.inf, "> 1e-3"))
+
+
+def _read(out: Path, sweep: str) -> pd.DataFrame | None:
+    path = out / FILES[sweep]
+    return pd.read_csv(path, keep_default_na=True) if path.is_file() else None
+
+
+def _tracks(frame: pd.DataFrame) -> pd.Series:
+    return (frame["status"] == "solved") & (frame["tracking_error_max"] <= TRACKS)
+
+
+def largest_stable_period(frame: pd.DataFrame) -> pd.DataFrame:
+    """Per problem and solver, the largest period (ms) whose run completed, and the largest whose
+    run tracked within :data:`TRACKS` with no step over a joint limit ("–": none)."""
+    rows = []
+    for (problem, solver), group in frame.groupby(["problem", "solver"], sort=False):
+        if (group["status"] == "not-applicable").all():
+            continue
+        done = group[group["status"] == "solved"]
+        limits_ok = group["limit_violation_steps"].fillna(0) == 0
+        good = group[_tracks(group) & limits_ok]
+        rows.append(
+            {
+                "problem": problem,
+                "solver": solver,
+                "largest_completed_ms": done["period_ms"].max() if len(done) else math.nan,
+                "largest_tracking_ms": good["period_ms"].max() if len(good) else math.nan,
+                "diverged_from_ms": group[group["status"] == "diverged"]["period_ms"].min(),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def smallest_budget(frame: pd.DataFrame) -> pd.DataFrame:
+    """Per problem and solver, the smallest iteration budget whose run tracked within
+    :data:`TRACKS`, and the budget-hit rate there."""
+    rows = []
+    for (problem, solver), group in frame.groupby(["problem", "solver"], sort=False):
+        if (group["status"] == "not-applicable").all():
+            continue
+        good = group[_tracks(group)].sort_values("value")
+        rows.append(
+            {
+                "problem": problem,
+                "solver": solver,
+                "smallest_tracking_budget": good["value"].iloc[0] if len(good) else math.nan,
+                "budget_hit_rate_there": good["budget_hit_rate"].iloc[0] if len(good) else math.nan,
+                "tracking_error_at_1": group[group["value"] == group["value"].min()]["tracking_error_max"].iloc[0],
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def largest_slowdown(frame: pd.DataFrame) -> pd.DataFrame:
+    """Per problem and solver, the largest slowdown ``1 / speed`` at which it met at least
+    :data:`MEETS` of its deadlines (and the tracking error there)."""
+    rows = []
+    for (problem, solver), group in frame.groupby(["problem", "solver"], sort=False):
+        if (group["status"] == "not-applicable").all():
+            continue
+        met = group[(group["deadline_miss_rate"] <= 1 - MEETS) & (group["status"] == "solved")]
+        slowest = met.sort_values("value").iloc[0] if len(met) else None
+        rows.append(
+            {
+                "problem": problem,
+                "solver": solver,
+                "largest_slowdown": 1.0 / slowest["value"] if slowest is not None else math.nan,
+                "miss_rate_there": slowest["deadline_miss_rate"] if slowest is not None else math.nan,
+                "latency_p99_there": slowest["latency_p99"] if slowest is not None else math.nan,
+                "tracking_error_there": slowest["tracking_error_max"] if slowest is not None else math.nan,
+                "miss_rate_at_speed_1": group[group["value"] == group["value"].max()]["deadline_miss_rate"].iloc[0],
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def accuracy_classes(frame: pd.DataFrame) -> pd.DataFrame:
+    """The work-precision rows with their accuracy class (median relative primal error) and the
+    runtime rank within it (1 = fastest median solve)."""
+    frame = frame.copy()
+    error = frame["primal_error_rel_median"].fillna(math.inf)
+    frame["accuracy_class"] = [next(label for bound, label in CLASSES if e <= bound) for e in error]
+    order = {label: i for i, (_, label) in enumerate(CLASSES)}
+    frame["class_order"] = frame["accuracy_class"].map(order)
+    frame["rank_in_class"] = frame.groupby("accuracy_class")["solve_time_median_us"].rank(method="min")
+    return frame.sort_values(["class_order", "rank_in_class", "solver"]).drop(columns="class_order")
+
+
+def _frontier_figure(frame: pd.DataFrame, x: str, xlabel: str, y: str, ylabel: str, target: Path, title: str) -> None:
+    problems = list(dict.fromkeys(frame["problem"]))
+    solvers = list(dict.fromkeys(frame["solver"]))
+    colours = {s: plt.get_cmap("tab10")(i % 10) for i, s in enumerate(solvers)}
+    fig, axes = plt.subplots(1, len(problems), figsize=(4.2 * len(problems), 3.8), squeeze=False)
+    drawn: dict[str, Any] = {}
+    for ax, problem in zip(axes[0], problems):
+        sub = frame[(frame["problem"] == problem) & (frame["status"] != "not-applicable")]
+        for solver, group in sub.groupby("solver", sort=False):
+            group = group.sort_values(x)
+            values = group[y].where(group["status"] == "solved")  # nothing drawn for a run that stopped
+            (drawn[solver],) = ax.plot(group[x], values, marker="o", ms=3, color=colours[solver], label=solver)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ticks = sorted(frame[x].unique())
+        ax.set_xticks(ticks)
+        ax.set_xticklabels([f"{v:g}" for v in ticks], fontsize=7)
+        ax.minorticks_off()
+        ax.axhline(TRACKS, color="grey", lw=0.8, ls="--")
+        ax.set_xlabel(xlabel)
+        ax.set_title(problem, fontsize=9)
+        ax.grid(True, which="major", alpha=0.3)
+    axes[0][0].set_ylabel(ylabel)
+    fig.legend([drawn[s] for s in solvers if s in drawn], [s for s in solvers if s in drawn], fontsize=7,
+               loc="lower center", ncol=min(len(drawn), 8), frameon=False)  # fmt: skip
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    _save(fig, target)
+
+
+def _precision_figure(frame: pd.DataFrame, target: Path) -> None:
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for solver, group in frame.groupby("solver", sort=False):
+        group = group.sort_values("primal_error_rel_median")
+        ax.plot(
+            group["primal_error_rel_median"].clip(lower=1e-17), group["solve_time_median_us"], marker="o", label=solver
+        )
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("median relative primal error ||x - x*|| / max(1, ||x*||)")
+    ax.set_ylabel("median solve time (us)")
+    ax.set_title("Work-precision diagram (open loop, pentagram)", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _save(fig, target)
+
+
+def _trigger_figure(frame: pd.DataFrame, target: Path) -> None:
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for solver, group in frame[frame["status"] == "solved"].groupby("solver", sort=False):
+        group = group.sort_values("value")
+        saved = group["solves_skipped"] / (group["solves"] + group["solves_skipped"])
+        ax.plot(saved, group["tracking_error_max"], marker="o", label=solver)
+    ax.set_yscale("log")
+    ax.set_xlabel("share of solves saved by the event trigger")
+    ax.set_ylabel("tracking error max (m)")
+    ax.set_title("Event-triggered solving: solves saved against tracking", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _save(fig, target)
+
+
+def _meta(out: Path) -> dict[str, Any]:
+    path = out / "study.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def render_study(out: str | Path) -> Path:
+    """``report.md`` and the figures of a real-time study directory, from its files."""
+    out = Path(out)
+    figures = out / "figures"
+    figures.mkdir(exist_ok=True)
+    meta = _meta(out)
+    lines = [
+        "# qpbench real-time study",
+        "",
+        "Time, latency and compute budgets acting on the arms (`[realtime]`, `qpbench.engine.realtime`). "
+        "Each sweep changes one field of the problem and runs every solver in closed loop; the work-precision "
+        "diagram replays the open loop. Regenerate with "
+        "`python -m qpbench.apps.studies.realtime sweeps/realtime.toml --out reports/realtime`.",
+        "",
+    ]
+    for sweep, info in meta.get("sweeps", {}).items():
+        m = info.get("machine", {})
+        lines.append(
+            f"- {sweep}: run {info.get('finished', '?')} on {m.get('cpu', '?')}, {m.get('cpu_count', '?')} cores, "
+            f"load {info.get('load', '?')}; qpbench {info.get('qpbench', '?')}; overrides {info.get('overrides', [])}"
+        )
+    lines.append("")
+    period = _read(out, "period")
+    if period is not None:
+        _frontier_figure(
+            period, "period_ms", "control period (ms)", "tracking_error_max", "tracking error max (m)",
+            figures / "period_frontier.png", "Control-rate frontier (ideal loop, no latency)",
+        )  # fmt: skip
+        lines += [
+            "## The control-rate frontier",
+            "",
+            "The ideal loop (every answer acting at once) at each control period; `largest_completed_ms`: the "
+            "largest period whose run completed (no divergence), `largest_tracking_ms`: the largest whose run also "
+            f"tracked within {TRACKS:g} m with no step past a joint limit, `diverged_from_ms`: the smallest period "
+            "at which it diverged.",
+            "",
+            markdown_table(
+                largest_stable_period(period),
+                ["problem", "solver", "largest_completed_ms", "largest_tracking_ms", "diverged_from_ms"],
+            ),
+            "",
+            "![control-rate frontier](figures/period_frontier.png)",
+            "",
+        ]
+    budget = _read(out, "budget")
+    if budget is not None:
+        _frontier_figure(
+            budget, "value", "iterations per step (realtime.iterations)", "tracking_error_max",
+            "tracking error max (m)", figures / "budget_frontier.png", "Budget frontier (1 kHz, no latency)",
+        )  # fmt: skip
+        lines += [
+            "## The budget frontier",
+            "",
+            "Each step's solve capped at `realtime.iterations` through the solver's own setting (OSQP, ProxQP, "
+            "Clarabel `max_iter`; best-response's rounds), its iterate applied when the cap stops it; the dynamic "
+            "solvers make one update per step and the direct solves have no iterations (their rows are the "
+            f"reference). `smallest_tracking_budget`: the smallest budget that tracked within {TRACKS:g} m.",
+            "",
+            markdown_table(
+                smallest_budget(budget),
+                ["problem", "solver", "smallest_tracking_budget", "budget_hit_rate_there", "tracking_error_at_1"],
+            ),
+            "",
+            "![budget frontier](figures/budget_frontier.png)",
+            "",
+        ]
+    speed = _read(out, "speed")
+    if speed is not None:
+        speed = speed.assign(slowdown=1.0 / speed["value"])
+        _frontier_figure(
+            speed.assign(deadline_miss_rate=speed["deadline_miss_rate"].clip(lower=1e-4)), "slowdown",
+            "slowdown 1 / speed", "deadline_miss_rate", "deadline miss rate (clipped at 1e-4)",
+            figures / "speed_frontier.png", "Measured latency at 1 kHz against the controller's slowdown",
+        )  # fmt: skip
+        lines += [
+            "## Measured latency: where each solver stops meeting 1 kHz",
+            "",
+            "Each solve's measured time (conversion, solve and the QP's build) divided by `speed` is its latency, "
+            "rounded up to whole periods; one solver, busy until it answers; a late answer is dropped. "
+            f"`largest_slowdown`: the largest `1 / speed` at which it still met {MEETS:.0%} of its 1 ms deadlines. "
+            "**Not bit-reproducible**: the latencies are this machine's timings under its load at the time (above).",
+            "",
+            markdown_table(
+                largest_slowdown(speed),
+                [
+                    "problem",
+                    "solver",
+                    "largest_slowdown",
+                    "miss_rate_there",
+                    "latency_p99_there",
+                    "tracking_error_there",
+                    "miss_rate_at_speed_1",
+                ],
+            ),
+            "",
+            "![speed frontier](figures/speed_frontier.png)",
+            "",
+        ]
+    precision = _read(out, "precision")
+    if precision is not None:
+        _precision_figure(precision, figures / "work_precision.png")
+        ranked = accuracy_classes(precision)
+        lines += [
+            "## Work-precision diagram (open loop)",
+            "",
+            "The exact backend's closed-loop QPs of the pentagram, replayed by each solver at each of its tolerance "
+            "settings: median solve time against median relative primal error. Speed compares within an accuracy "
+            "class only (`rank_in_class`, 1 = fastest). The reference reports under `reports/` use each solver's "
+            "own defaults (`solvers/default.toml`: OSQP eps_abs = eps_rel = 1e-3, ProxQP eps_abs = 1e-5, Clarabel "
+            "tol_gap = tol_feas = 1e-8), so their runtime tables mix these classes.",
+            "",
+            markdown_table(
+                ranked,
+                [
+                    "accuracy_class",
+                    "rank_in_class",
+                    "solver",
+                    "settings",
+                    "solve_time_median_us",
+                    "solve_time_p95_us",
+                    "primal_error_rel_median",
+                    "primal_error_rel_max",
+                    "solved_share",
+                ],
+            ),
+            "",
+            "![work-precision diagram](figures/work_precision.png)",
+            "",
+        ]
+    trigger = _read(out, "trigger")
+    if trigger is not None:
+        _trigger_figure(trigger, figures / "trigger_trade.png")
+        table = trigger.assign(
+            solves_saved=trigger["solves_skipped"] / (trigger["solves"] + trigger["solves_skipped"]),
+            threshold_m=trigger["value"],
+        )
+        lines += [
+            "## Event-triggered solving",
+            "",
+            'With `realtime.trigger = "error"` a step is solved only when the worst tracking error or the worst '
+            "end-effector displacement since the last solve reaches `threshold` (m); otherwise the last command is "
+            "kept. Threshold 0 solves every step (the ideal loop, bit for bit).",
+            "",
+            markdown_table(
+                table,
+                [
+                    "problem",
+                    "solver",
+                    "threshold_m",
+                    "status",
+                    "solves",
+                    "solves_saved",
+                    "tracking_error_max",
+                    "tracking_error_final",
+                ],
+            ),  # fmt: skip
+            "",
+            "![event-triggered trade](figures/trigger_trade.png)",
+            "",
+        ]
+    path = out / "report.md"
+    write_text(path, "\n".join(lines))
+    return path
