@@ -3,6 +3,8 @@ budgets and event triggering acting on the arms, each checked from actual runs."
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -98,8 +100,6 @@ class SlowExact(Backend):
     DEFAULTS = {"wait_s": 0.003}
 
     def solve(self, qp):
-        import time  # noqa: PLC0415 (a test backend, kept beside its use)
-
         end = time.perf_counter() + self.settings["wait_s"]
         while time.perf_counter() < end:
             pass

@@ -36,6 +36,7 @@ import numpy as np
 from qpbench.analysis.accuracy import METRICS
 from qpbench.analysis.infeasibility import COLUMNS, score_steps, step_violation
 from qpbench.core.records import Rollout, arm_norms
+from qpbench.core.status import ITERATION_LIMIT
 
 #: The accuracy metrics (:data:`qpbench.analysis.accuracy.METRICS`) an open-loop summary gives medians
 #: and maxima of: all but the absolute primal error and objective gap (their relative forms
@@ -229,8 +230,10 @@ def _commonest_reason(result, solved: np.ndarray) -> str:
 def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
     """The summary row of an open-loop replay (:class:`qpbench.engine.harness.OpenLoopRun`).
 
-    Accuracy columns are medians and maxima over the solved steps of the metrics of
-    :mod:`qpbench.analysis.accuracy`; ``success_rate`` is the fraction of steps solved. When the
+    Accuracy columns are medians and maxima over the steps with an answer (solved, or stopped at
+    the real-time iteration budget with its iterate, ``iteration-limit``) of the metrics of
+    :mod:`qpbench.analysis.accuracy`; ``success_rate`` is the fraction of steps solved,
+    ``budget_hit_steps`` the number stopped at the budget. When the
     reference certifies steps infeasible, the row has the scores of
     :data:`qpbench.analysis.infeasibility.COLUMNS` (steps, detected, wrong point with the largest
     violation and its step, failed).
@@ -245,13 +248,15 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
         "success_rate": float(solved.mean()) if solved.size else math.nan,
         "failed_steps": int((~solved).sum()),
         "failure_reason": _commonest_reason(r, solved),
+        "budget_hit_steps": int(sum(s == ITERATION_LIMIT for s in r.status)),
     }
+    answered = solved | np.array([s == ITERATION_LIMIT for s in r.status], dtype=bool)
     if r.status and all(s == "not-applicable" for s in r.status):  # e.g. no inequalities (qpbench.model.limits)
         row["success_rate"] = math.nan
         row["status"] = "not-applicable"
         row["failed_steps"], row["failure_reason"] = 0, ""
     for name in SUMMARISED_METRICS:
-        values = r.metrics[name][solved]
+        values = r.metrics[name][answered]
         values = values[np.isfinite(values)]
         row[f"{name}_median"] = float(np.median(values)) if values.size else math.nan
         row[f"{name}_max"] = float(values.max()) if values.size else math.nan

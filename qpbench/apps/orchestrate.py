@@ -33,6 +33,7 @@ from qpbench.analysis.theory import theory_row
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import NOT_APPLICABLE, Rollout
 from qpbench.core.resources import check_run_memory
+from qpbench.core.status import ITERATION_LIMIT
 from qpbench.engine.harness import Guard, OpenLoopRun, closed_loop, open_loop, timer_overhead_ns, warm_cold_variants
 from qpbench.engine.replay import NoReferenceError, default_cache_dir
 from qpbench.engine.rundir import Checkpoints, OutputDirectory
@@ -191,11 +192,12 @@ class RunResult:
     @property
     def ok(self) -> bool:
         """Every rollout completed (or was not applicable), every open-loop step was solved (or
-        the backend was not applicable to the sequence), and the open loop had its reference."""
+        the backend was not applicable to the sequence, or, under a real-time iteration budget,
+        stopped at it with its iterate), and the open loop had its reference."""
         closed = all(r.completed or r.status == NOT_APPLICABLE for r in self.rollouts)
-        replayed = all(
-            all(status in ("solved", NOT_APPLICABLE) for status in run.result.status) for run in self.replays
-        )
+        realtime = self.spec.problem.realtime
+        answered = ("solved", NOT_APPLICABLE, *((ITERATION_LIMIT,) if realtime and realtime.iterations else ()))
+        replayed = all(all(status in answered for status in run.result.status) for run in self.replays)
         return closed and replayed and not self.reference_missing
 
     @property
