@@ -159,9 +159,9 @@ REALTIME_COLUMNS = (
 
 def realtime_summary(rollout: Rollout) -> dict[str, Any]:
     """The real-time columns (:class:`qpbench.core.records.RealtimeTrace`): ``latency`` (the
-    model, ``none`` for the ideal loop); over the solves that started, ``deadline_miss_rate`` (the
-    share whose latency passed the deadline), ``latency_p50`` and ``latency_p99`` (in periods;
-    under measured latency step 0, the start-up, is left out) and ``budget_hit_rate`` (the share
+    model, ``none`` for the ideal loop); over the solves that started (under measured latency
+    after step 0, the start-up), ``deadline_miss_rate`` (the share whose latency passed the
+    deadline), ``latency_p50`` and ``latency_p99`` (in periods) and ``budget_hit_rate`` (the share
     stopped by the iteration budget); ``solves`` (solves started), ``solves_skipped`` (steps the
     event trigger skipped) and ``busy_steps`` (steps the solver was still busy)."""
     trace = rollout.realtime
@@ -177,9 +177,9 @@ def realtime_summary(rollout: Rollout) -> dict[str, Any]:
             "busy_steps": 0,
         }
     started = trace.solved & np.isfinite(trace.latency)
+    if trace.settings.get("latency") == "measured":  # step 0, the start-up, acts at once by definition
+        started &= np.arange(trace.solved.size) > 0
     latencies = trace.latency[started]
-    if trace.settings.get("latency") == "measured":
-        latencies = trace.latency[started & (np.arange(trace.solved.size) > 0)]
     return {
         "latency": str(trace.settings.get("latency", "?")),
         "deadline_miss_rate": float(trace.miss[started].mean()) if started.any() else math.nan,

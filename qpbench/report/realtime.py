@@ -304,9 +304,16 @@ def render_study(out: str | Path) -> Path:
             "",
             "The exact backend's closed-loop QPs of the pentagram, replayed by each solver at each of its tolerance "
             "settings: median solve time against median relative primal error. Speed compares within an accuracy "
-            "class only (`rank_in_class`, 1 = fastest). The reference reports under `reports/` use each solver's "
-            "own defaults (`solvers/default.toml`: OSQP eps_abs = eps_rel = 1e-3, ProxQP eps_abs = 1e-5, Clarabel "
-            "tol_gap = tol_feas = 1e-8), so their runtime tables mix these classes.",
+            "class only (`rank_in_class`, 1 = fastest). The runs and reference reports that give a solver no "
+            "tolerance (`solvers/default.toml`, the default of `qpbench run`) use its own defaults: "
+            + (
+                "; ".join(
+                    f"{name} " + ", ".join(f"{k} = {v:g}" for k, v in values.items())
+                    for name, values in meta.get("default_tolerances", {}).items()
+                )
+                or "(not recorded)"
+            )
+            + ", so their runtime tables mix these classes; each report's `run.json` records every setting.",
             "",
             markdown_table(
                 ranked,

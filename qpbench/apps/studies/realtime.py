@@ -34,8 +34,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import clarabel
 import numpy as np
+import osqp
 import pandas as pd
+import proxsuite
+import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from qpbench.backends import create_backend
@@ -170,6 +174,21 @@ def work_precision(study: dict[str, Any], say: Callable[[str], None] | None = No
     return pd.DataFrame(rows)
 
 
+def default_tolerances() -> dict[str, dict[str, float]]:
+    """The tolerances each iterative solver uses at its own defaults, read from the installed
+    libraries (what the runs and reference reports that give no tolerance ran with)."""
+    solver = osqp.OSQP()
+    one = sp.csc_matrix(np.eye(1))
+    solver.setup(P=one, q=np.zeros(1), A=one, l=np.zeros(1), u=np.ones(1), verbose=False)
+    prox = proxsuite.proxqp.dense.QP(1, 0, 0).settings
+    cl = clarabel.DefaultSettings()
+    return {
+        "osqp": {"eps_abs": solver.settings.eps_abs, "eps_rel": solver.settings.eps_rel},
+        "proxsuite": {"eps_abs": prox.eps_abs, "eps_rel": prox.eps_rel},
+        "clarabel": {"tol_gap_abs": cl.tol_gap_abs, "tol_gap_rel": cl.tol_gap_rel, "tol_feas": cl.tol_feas},
+    }
+
+
 def run_study(study: dict[str, Any], out: Path, say: Callable[[str], None] | None = None) -> None:
     """Run every sweep the study file has, writing each sweep's CSV into ``out`` as it finishes
     with its record in ``study.json`` (the sweep's table, the solvers and problems, when it
@@ -196,6 +215,7 @@ def run_study(study: dict[str, Any], out: Path, say: Callable[[str], None] | Non
             "qpbench": __version__,
             "packages": package_versions(),
         }
+        meta["default_tolerances"] = default_tolerances()
         write_text(meta_path, json.dumps(meta, indent=1, default=str))
     render_study(out)
 

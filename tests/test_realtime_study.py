@@ -1,0 +1,119 @@
+"""The real-time study (qpbench.apps.studies.realtime): a small study file run end to end, its
+report rendered from the files alone, and the frontiers computed from the rows."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from qpbench.apps.studies.realtime import StudyFileError, load_study, main
+from qpbench.report.realtime import accuracy_classes, largest_slowdown, largest_stable_period, smallest_budget
+
+STUDY = """
+name = "small"
+solvers = ["exact-structured", "osqp", "qpsolvers:daqp"]
+[problems]
+pentagram = ["time.duration=0.08"]
+[period]
+periods_ms = [1, 16]
+[budget]
+iterations = [1, 50]
+[speed]
+speeds = [1.0, 1e-6]
+[trigger]
+solvers = ["exact-structured"]
+thresholds = [0.0, 1e-4]
+[precision]
+problem = "pentagram"
+steps = 20
+[precision.settings]
+osqp = [{ eps_abs = 1e-3, eps_rel = 1e-3 }, { eps_abs = 1e-9, eps_rel = 0.0, check_dualgap = false, max_iter = 100000 }]
+exact-structured = [{}]
+"""
+
+
+def test_a_small_study_runs_and_renders_from_its_files(tmp_path):
+    path = tmp_path / "study.toml"
+    path.write_text(STUDY)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out)]) == 0
+    for name in ("period.csv", "budget.csv", "speed.csv", "trigger.csv", "precision.csv", "study.json", "report.md"):
+        assert (out / name).is_file(), name
+    period = pd.read_csv(out / "period.csv")
+    assert set(period["period_ms"]) == {1.0, 16.0}
+    budget = pd.read_csv(out / "budget.csv")
+    daqp = budget[budget["solver"] == "qpsolvers:daqp"]
+    assert (daqp["status"] == "not-applicable").all()  # no iteration setting: labelled, not run
+    osqp = budget[(budget["solver"] == "osqp") & (budget["value"] == 1)].iloc[0]
+    assert osqp["budget_hit_rate"] == 1.0
+    speed = pd.read_csv(out / "speed.csv")
+    slow = speed[speed["value"] == 1e-6]
+    assert (slow["deadline_miss_rate"] == 1.0).all()  # 1e-6: every solve past its 1 ms deadline
+    meta = json.loads((out / "study.json").read_text())
+    assert set(meta["sweeps"]) == {"period", "budget", "speed", "trigger", "precision"}
+    assert meta["default_tolerances"]["osqp"]["eps_abs"] > 0
+    report = (out / "report.md").read_text()
+    for heading in (
+        "control-rate frontier",
+        "budget frontier",
+        "Measured latency",
+        "Work-precision",
+        "Event-triggered",
+    ):
+        assert heading in report
+    assert "Not bit-reproducible" in report
+    before = report
+    (out / "report.md").unlink()
+    assert main([str(path), "--out", str(out), "--render"]) == 0
+    assert (out / "report.md").read_text() == before  # from the files alone
+    precision = accuracy_classes(pd.read_csv(out / "precision.csv"))
+    tight = precision[precision["settings"].str.contains("1e-09")].iloc[0]
+    loose = precision[precision["settings"].str.contains("0.001")].iloc[0]
+    assert tight["primal_error_rel_median"] < loose["primal_error_rel_median"]
+
+
+def test_the_frontiers_are_read_from_the_rows():
+    rows = pd.DataFrame(
+        {
+            "problem": ["p"] * 6,
+            "solver": ["a", "a", "a", "b", "b", "b"],
+            "value": [1, 4, 16, 1, 4, 16],
+            "period_ms": [1, 4, 16, 1, 4, 16],
+            "status": ["solved", "solved", "diverged", "solved", "diverged", "diverged"],
+            "tracking_error_max": [1e-6, 2e-3, 1.0, 1e-5, 1.0, 1.0],
+            "limit_violation_steps": [0, 0, 0, 3, 0, 0],
+            "budget_hit_rate": [1.0, 0.5, 0.0, 0.0, 0.0, 0.0],
+            "deadline_miss_rate": [0.0, 0.005, 0.5, 0.2, 0.9, 1.0],
+            "latency_p99": [0.5, 0.9, 3.0, 2.0, 5.0, 9.0],
+        }
+    )
+    stable = largest_stable_period(rows).set_index("solver")
+    assert stable.loc["a", "largest_completed_ms"] == 4 and stable.loc["a", "largest_tracking_ms"] == 1
+    assert stable.loc["a", "diverged_from_ms"] == 16
+    assert np.isnan(stable.loc["b", "largest_tracking_ms"])  # its one completed run broke a limit
+    budget = smallest_budget(rows).set_index("solver")
+    assert budget.loc["a", "smallest_tracking_budget"] == 1 and budget.loc["a", "budget_hit_rate_there"] == 1.0
+    slowdown = largest_slowdown(rows).set_index("solver")
+    # speeds 1, 4, 16 read as values: a meets 99 % of its deadlines at 1 and 4 (0.5 % missed)
+    assert slowdown.loc["a", "largest_slowdown"] == pytest.approx(1.0)
+    assert np.isnan(slowdown.loc["b", "largest_slowdown"])
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("solvers = []\n[problems]\np = []", "solvers"),
+        ('solvers = ["exact"]\n[problems]\npentagram = []\n[period]\nperiods_ms = []', "periods_ms"),
+        ('solvers = ["exact"]\n[problems]\npentagram = []\n[budget]\niterations = [1]\nproblems = ["nope"]', "nope"),
+        ("solvers = [", "TOML"),
+    ],
+)
+def test_a_bad_study_file_is_named(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(StudyFileError, match=message):
+        load_study(path)
+    assert main([str(path), "--out", str(tmp_path / "out")]) == 2
