@@ -51,69 +51,66 @@ def _tracks(frame: pd.DataFrame) -> pd.Series:
     return (frame["status"] == "solved") & (frame["tracking_error_max"] <= TRACKS)
 
 
+def _per_solver(frame: pd.DataFrame, summarise) -> pd.DataFrame:
+    """One row per (problem, solver) that ran (not labelled not applicable at every value):
+    ``summarise(group)``'s columns after the problem and the solver."""
+    rows = []
+    for (problem, solver), group in frame.groupby(["problem", "solver"], sort=False):
+        if not (group["status"] == "not-applicable").all():
+            rows.append({"problem": problem, "solver": solver, **summarise(group)})
+    return pd.DataFrame(rows)
+
+
+def _first(group: pd.DataFrame, column: str) -> float:
+    return group[column].iloc[0] if len(group) else math.nan
+
+
 def largest_stable_period(frame: pd.DataFrame) -> pd.DataFrame:
     """Per problem and solver, the largest period (ms) whose run completed, and the largest whose
     run tracked within :data:`TRACKS` with no step over a joint limit ("–": none)."""
-    rows = []
-    for (problem, solver), group in frame.groupby(["problem", "solver"], sort=False):
-        if (group["status"] == "not-applicable").all():
-            continue
+
+    def summarise(group: pd.DataFrame) -> dict[str, float]:
         done = group[group["status"] == "solved"]
-        limits_ok = group["limit_violation_steps"].fillna(0) == 0
-        good = group[_tracks(group) & limits_ok]
-        rows.append(
-            {
-                "problem": problem,
-                "solver": solver,
-                "largest_completed_ms": done["period_ms"].max() if len(done) else math.nan,
-                "largest_tracking_ms": good["period_ms"].max() if len(good) else math.nan,
-                "diverged_from_ms": group[group["status"] == "diverged"]["period_ms"].min(),
-            }
-        )
-    return pd.DataFrame(rows)
+        good = group[_tracks(group) & (group["limit_violation_steps"].fillna(0) == 0)]
+        return {
+            "largest_completed_ms": done["period_ms"].max() if len(done) else math.nan,
+            "largest_tracking_ms": good["period_ms"].max() if len(good) else math.nan,
+            "diverged_from_ms": group[group["status"] == "diverged"]["period_ms"].min(),
+        }
+
+    return _per_solver(frame, summarise)
 
 
 def smallest_budget(frame: pd.DataFrame) -> pd.DataFrame:
     """Per problem and solver, the smallest iteration budget whose run tracked within
     :data:`TRACKS`, and the budget-hit rate there."""
-    rows = []
-    for (problem, solver), group in frame.groupby(["problem", "solver"], sort=False):
-        if (group["status"] == "not-applicable").all():
-            continue
+
+    def summarise(group: pd.DataFrame) -> dict[str, float]:
         good = group[_tracks(group)].sort_values("value")
-        rows.append(
-            {
-                "problem": problem,
-                "solver": solver,
-                "smallest_tracking_budget": good["value"].iloc[0] if len(good) else math.nan,
-                "budget_hit_rate_there": good["budget_hit_rate"].iloc[0] if len(good) else math.nan,
-                "tracking_error_at_1": group[group["value"] == group["value"].min()]["tracking_error_max"].iloc[0],
-            }
-        )
-    return pd.DataFrame(rows)
+        return {
+            "smallest_tracking_budget": _first(good, "value"),
+            "budget_hit_rate_there": _first(good, "budget_hit_rate"),
+            "tracking_error_at_1": _first(group[group["value"] == group["value"].min()], "tracking_error_max"),
+        }
+
+    return _per_solver(frame, summarise)
 
 
 def largest_slowdown(frame: pd.DataFrame) -> pd.DataFrame:
     """Per problem and solver, the largest slowdown ``1 / speed`` at which it met at least
     :data:`MEETS` of its deadlines (and the tracking error there)."""
-    rows = []
-    for (problem, solver), group in frame.groupby(["problem", "solver"], sort=False):
-        if (group["status"] == "not-applicable").all():
-            continue
-        met = group[(group["deadline_miss_rate"] <= 1 - MEETS) & (group["status"] == "solved")]
-        slowest = met.sort_values("value").iloc[0] if len(met) else None
-        rows.append(
-            {
-                "problem": problem,
-                "solver": solver,
-                "largest_slowdown": 1.0 / slowest["value"] if slowest is not None else math.nan,
-                "miss_rate_there": slowest["deadline_miss_rate"] if slowest is not None else math.nan,
-                "latency_p99_there": slowest["latency_p99"] if slowest is not None else math.nan,
-                "tracking_error_there": slowest["tracking_error_max"] if slowest is not None else math.nan,
-                "miss_rate_at_speed_1": group[group["value"] == group["value"].max()]["deadline_miss_rate"].iloc[0],
-            }
-        )
-    return pd.DataFrame(rows)
+
+    def summarise(group: pd.DataFrame) -> dict[str, float]:
+        met = group[(group["deadline_miss_rate"] <= 1 - MEETS) & (group["status"] == "solved")].sort_values("value")
+        return {
+            "largest_slowdown": 1.0 / _first(met, "value"),
+            "miss_rate_there": _first(met, "deadline_miss_rate"),
+            "latency_p99_there": _first(met, "latency_p99"),
+            "tracking_error_there": _first(met, "tracking_error_max"),
+            "miss_rate_at_speed_1": _first(group[group["value"] == group["value"].max()], "deadline_miss_rate"),
+        }
+
+    return _per_solver(frame, summarise)
 
 
 def accuracy_classes(frame: pd.DataFrame) -> pd.DataFrame:
@@ -192,6 +189,11 @@ def _trigger_figure(frame: pd.DataFrame, target: Path) -> None:
     _save(fig, target)
 
 
+def _section(title: str, text: str, table: pd.DataFrame, columns: list[str], figure: str) -> list[str]:
+    """A report section: its heading, its text, its table and its figure (``figures/<figure>.png``)."""
+    return [f"## {title}", "", text, "", markdown_table(table, columns), "", f"![{title}](figures/{figure}.png)", ""]
+
+
 def _meta(out: Path) -> dict[str, Any]:
     path = out / "study.json"
     return json.loads(path.read_text()) if path.is_file() else {}
@@ -225,44 +227,32 @@ def render_study(out: str | Path) -> Path:
             period, "period_ms", "control period (ms)", "tracking_error_max", "tracking error max (m)",
             figures / "period_frontier.png", "Control-rate frontier (ideal loop, no latency)",
         )  # fmt: skip
-        lines += [
-            "## The control-rate frontier",
-            "",
+        lines += _section(
+            "The control-rate frontier",
             "The ideal loop (every answer acting at once) at each control period; `largest_completed_ms`: the "
             "largest period whose run completed (no divergence), `largest_tracking_ms`: the largest whose run also "
             f"tracked within {TRACKS:g} m with no step past a joint limit, `diverged_from_ms`: the smallest period "
             "at which it diverged.",
-            "",
-            markdown_table(
-                largest_stable_period(period),
-                ["problem", "solver", "largest_completed_ms", "largest_tracking_ms", "diverged_from_ms"],
-            ),
-            "",
-            "![control-rate frontier](figures/period_frontier.png)",
-            "",
-        ]
+            largest_stable_period(period),
+            ["problem", "solver", "largest_completed_ms", "largest_tracking_ms", "diverged_from_ms"],
+            "period_frontier",
+        )
     budget = _read(out, "budget")
     if budget is not None:
         _frontier_figure(
             budget, "value", "iterations per step (realtime.iterations)", "tracking_error_max",
             "tracking error max (m)", figures / "budget_frontier.png", "Budget frontier (1 kHz, no latency)",
         )  # fmt: skip
-        lines += [
-            "## The budget frontier",
-            "",
+        lines += _section(
+            "The budget frontier",
             "Each step's solve capped at `realtime.iterations` through the solver's own setting (OSQP, ProxQP, "
             "Clarabel `max_iter`; best-response's rounds), its iterate applied when the cap stops it; the dynamic "
             "solvers make one update per step and the direct solves have no iterations (their rows are the "
             f"reference). `smallest_tracking_budget`: the smallest budget that tracked within {TRACKS:g} m.",
-            "",
-            markdown_table(
-                smallest_budget(budget),
-                ["problem", "solver", "smallest_tracking_budget", "budget_hit_rate_there", "tracking_error_at_1"],
-            ),
-            "",
-            "![budget frontier](figures/budget_frontier.png)",
-            "",
-        ]
+            smallest_budget(budget),
+            ["problem", "solver", "smallest_tracking_budget", "budget_hit_rate_there", "tracking_error_at_1"],
+            "budget_frontier",
+        )
     speed = _read(out, "speed")
     if speed is not None:
         speed = speed.assign(slowdown=1.0 / speed["value"])
@@ -271,37 +261,30 @@ def render_study(out: str | Path) -> Path:
             "slowdown 1 / speed", "deadline_miss_rate", "deadline miss rate (clipped at 1e-4)",
             figures / "speed_frontier.png", "Measured latency at 1 kHz against the controller's slowdown",
         )  # fmt: skip
-        lines += [
-            "## Measured latency: where each solver stops meeting 1 kHz",
-            "",
+        lines += _section(
+            "Measured latency: where each solver stops meeting 1 kHz",
             "Each solve's measured time (conversion, solve and the QP's build) divided by `speed` is its latency, "
             "rounded up to whole periods; one solver, busy until it answers; a late answer is dropped. "
             f"`largest_slowdown`: the largest `1 / speed` at which it still met {MEETS:.0%} of its 1 ms deadlines. "
             "**Not bit-reproducible**: the latencies are this machine's timings under its load at the time (above).",
-            "",
-            markdown_table(
-                largest_slowdown(speed),
-                [
-                    "problem",
-                    "solver",
-                    "largest_slowdown",
-                    "miss_rate_there",
-                    "latency_p99_there",
-                    "tracking_error_there",
-                    "miss_rate_at_speed_1",
-                ],
-            ),
-            "",
-            "![speed frontier](figures/speed_frontier.png)",
-            "",
-        ]
+            largest_slowdown(speed),
+            [
+                "problem",
+                "solver",
+                "largest_slowdown",
+                "miss_rate_there",
+                "latency_p99_there",
+                "tracking_error_there",
+                "miss_rate_at_speed_1",
+            ],
+            "speed_frontier",
+        )
     precision = _read(out, "precision")
     if precision is not None:
         _precision_figure(precision, figures / "work_precision.png")
         ranked = accuracy_classes(precision)
-        lines += [
-            "## Work-precision diagram (open loop)",
-            "",
+        lines += _section(
+            "Work-precision diagram (open loop)",
             "The exact backend's closed-loop QPs of the pentagram, replayed by each solver at each of its tolerance "
             "settings: median solve time against median relative primal error. Speed compares within an accuracy "
             "class only (`rank_in_class`, 1 = fastest). The runs and reference reports that give a solver no "
@@ -314,25 +297,20 @@ def render_study(out: str | Path) -> Path:
                 or "(not recorded)"
             )
             + ", so their runtime tables mix these classes; each report's `run.json` records every setting.",
-            "",
-            markdown_table(
-                ranked,
-                [
-                    "accuracy_class",
-                    "rank_in_class",
-                    "solver",
-                    "settings",
-                    "solve_time_median_us",
-                    "solve_time_p95_us",
-                    "primal_error_rel_median",
-                    "primal_error_rel_max",
-                    "solved_share",
-                ],
-            ),
-            "",
-            "![work-precision diagram](figures/work_precision.png)",
-            "",
-        ]
+            ranked,
+            [
+                "accuracy_class",
+                "rank_in_class",
+                "solver",
+                "settings",
+                "solve_time_median_us",
+                "solve_time_p95_us",
+                "primal_error_rel_median",
+                "primal_error_rel_max",
+                "solved_share",
+            ],
+            "work_precision",
+        )
     trigger = _read(out, "trigger")
     if trigger is not None:
         _trigger_figure(trigger, figures / "trigger_trade.png")
@@ -340,30 +318,24 @@ def render_study(out: str | Path) -> Path:
             solves_saved=trigger["solves_skipped"] / (trigger["solves"] + trigger["solves_skipped"]),
             threshold_m=trigger["value"],
         )
-        lines += [
-            "## Event-triggered solving",
-            "",
+        lines += _section(
+            "Event-triggered solving",
             'With `realtime.trigger = "error"` a step is solved only when the worst tracking error or the worst '
             "end-effector displacement since the last solve reaches `threshold` (m); otherwise the last command is "
             "kept. Threshold 0 solves every step (the ideal loop, bit for bit).",
-            "",
-            markdown_table(
-                table,
-                [
-                    "problem",
-                    "solver",
-                    "threshold_m",
-                    "status",
-                    "solves",
-                    "solves_saved",
-                    "tracking_error_max",
-                    "tracking_error_final",
-                ],
-            ),  # fmt: skip
-            "",
-            "![event-triggered trade](figures/trigger_trade.png)",
-            "",
-        ]
+            table,
+            [
+                "problem",
+                "solver",
+                "threshold_m",
+                "status",
+                "solves",
+                "solves_saved",
+                "tracking_error_max",
+                "tracking_error_final",
+            ],
+            "trigger_trade",
+        )
     path = out / "report.md"
     write_text(path, "\n".join(lines))
     return path

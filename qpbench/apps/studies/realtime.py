@@ -42,6 +42,7 @@ import proxsuite
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
+from qpbench.analysis.metrics import REALTIME_COLUMNS
 from qpbench.backends import create_backend
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import machine, package_versions
@@ -65,13 +66,7 @@ CLOSED_COLUMNS = [
     "tracking_error_max",
     "tracking_error_final",
     "limit_violation_steps",
-    "deadline_miss_rate",
-    "latency_p50",
-    "latency_p99",
-    "budget_hit_rate",
-    "solves",
-    "solves_skipped",
-    "busy_steps",
+    *REALTIME_COLUMNS[1:],
     "solve_time_median_us",
     "iterations_mean",
 ]
