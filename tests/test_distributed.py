@@ -122,6 +122,53 @@ def test_runtime_step_is_local(backend, compiled):
         assert not np.all(np.isfinite(outs[2, "bad"]))
 
 
+def perturbed_solve(inst, q, qd, arm, backend, **settings) -> np.ndarray:
+    """One step's x of a fresh ``backend`` on the QP built at ``t = 0.3`` s from ``(q, qd)`` with
+    arm ``arm``'s joints moved by 0.02 rad and 0.03 rad/s (``arm = None``: unmoved)."""
+    q, qd = q.copy(), qd.copy()
+    if arm is not None:
+        offsets = inst.builder.build(0.3, q, qd)[0].structure.offsets
+        q[offsets[arm] : offsets[arm + 1]] += 0.02
+        qd[offsets[arm] : offsets[arm + 1]] += 0.03
+    qp, _ = inst.builder.build(0.3, q, qd)
+    b = create_backend(backend, **settings)
+    b.setup(Dimensions.of(qp, 0.001), qp)
+    return b.solve(qp).x
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_jacobi_rounds_have_a_light_cone(compiled):
+    """Locality at a fixed small number of Jacobi rounds R = 1, 2, 3, where it can fail: on the
+    paper's chain of 8 arms, moving arm k's joints changes arm 3's x (bit for bit) only when k is
+    within R hops of it; at the edge of that cone (k = 3 +- R) it does change (by more than 1e-6
+    rad/s^2), so that neither a leak nor a message lost goes unseen. Solved to convergence (300
+    rounds) locality cannot be tested: every arm's equilibrium is independent of the others (M
+    cancels, SCHEME.md), and a move of any other arm leaves arm 3's x unchanged to 1e-8."""
+    problem = load_problem("pentagram", ["time.duration=0.2"])
+    inst = instantiate(problem)
+    rng = np.random.default_rng(3)
+    q = inst.q0 + 0.01 * rng.standard_normal(inst.q0.size)
+    qd = 0.05 * rng.standard_normal(inst.q0.size)
+    offsets = inst.builder.build(0.3, q, qd)[0].structure.offsets
+    arm, own = 2, slice(int(offsets[2]), int(offsets[3]))
+    for rounds in (1, 2, 3):
+        settings = {"channel": {"rounds": rounds}, "compiled": compiled}
+        base = perturbed_solve(inst, q, qd, None, "best-response", **settings)[own]
+        for k in range(8):
+            if k == arm:
+                continue
+            change = np.abs(perturbed_solve(inst, q, qd, k, "best-response", **settings)[own] - base).max()
+            if abs(k - arm) > rounds:
+                assert change == 0.0, (rounds, k, change)
+            elif abs(k - arm) == rounds:
+                assert change > 1e-6, (rounds, k, change)
+    settings = {"channel": {"rounds": 300}, "compiled": compiled}
+    base = perturbed_solve(inst, q, qd, None, "best-response", **settings)[own]
+    for k in (0, 1, 3, 7):
+        change = np.abs(perturbed_solve(inst, q, qd, k, "best-response", **settings)[own] - base).max()
+        assert change < 1e-8 * max(1.0, np.abs(base).max()), (k, change)
+
+
 def test_best_response_reproduces_the_centralised_solution():
     """With enough Jacobi rounds (300 at rho((D + V)^-1 W) = 0.917 on the paper's chain: the
     warm-start error times 0.917^300 ~ 5e-12; Gauss-Seidel 150 at 0.841) every step's x equals the exact KKT solution of

@@ -297,6 +297,92 @@ def test_plant_study_writes_its_report(tmp_path):
         assert (tmp_path / "figures" / f"{name}.png").is_file()
 
 
+def test_commanded_acceleration_and_torque_rms_from_a_run():
+    """``qdd_rms`` and ``torque_rms`` are the RMS over every (step, joint) pair of the commanded
+    accelerations and the applied torques, computed here again from the rollout's arrays; a 2 kg
+    payload the controller does not know makes the commanded accelerations grow by far more
+    than the tracking error would suggest (here from 0.43 to 44 rad/s^2, asserted > 30x), and
+    the kinematic plant has no torque RMS."""
+    perfect = rollout(load_problem("pentagram", SHORT + [MUJOCO]), create_backend("exact"))
+    payload = rollout(
+        load_problem("pentagram", SHORT + [MUJOCO, "simulation.mujoco.payload=2.0"]), create_backend("exact")
+    )
+    rows = {}
+    for name, run in (("perfect", perfect), ("payload", payload)):
+        row = summarize(run, 0.0)
+        assert row["qdd_rms"] == pytest.approx(math.sqrt(np.mean(run.qdd**2)), rel=1e-12)
+        assert row["torque_rms"] == pytest.approx(math.sqrt(np.mean(run.torque**2)), rel=1e-12)
+        # per joint: the per-arm norm's RMS over the square root of the joints per arm (6 for the UR5)
+        assert row["qdd_rms"] == pytest.approx(row["qdd_norm_rms"] / math.sqrt(6), rel=1e-12)
+        rows[name] = row
+    assert rows["payload"]["qdd_rms"] > 30 * rows["perfect"]["qdd_rms"]
+    assert rows["payload"]["torque_rms"] > rows["perfect"]["torque_rms"]
+    kinematic = summarize(rollout(load_problem("pentagram", SHORT), create_backend("exact")), 0.0)
+    assert math.isnan(kinematic["torque_rms"]) and kinematic["qdd_rms"] > 0
+
+
+def test_plant_study_draws_nothing_for_what_it_does_not_measure(tmp_path, monkeypatch):
+    """A run that stopped early has no joint drift: the table says so (NaN, rendered –), its
+    trace carries none, the drift figure draws no bar for it (one bar per measured run) and
+    marks it "n/m"; the 3-D drawing of the team has equal axes; the text calls the study an
+    analogue of the paper's Fig. 5 and gives the commanded qdd RMS and the torque RMS."""
+    import matplotlib.pyplot as plt
+
+    from qpbench.apps.studies.plants import COLUMNS, run_study, write_study
+    from qpbench.engine.solver_config import resolve_solvers
+
+    problem = load_problem(
+        "pentagram-mujoco", ["arms.count=1", "topology.pinned=[1]", "time.duration=0.05", "metrics.transient=0.0"]
+    )
+    # the 2 kg payload pulls the arm off the path by more than 5e-4 m within 0.05 s (the perfect
+    # model stays within 1.4e-4 m): its runs stop early
+    chosen = [("mujoco (perfect model)", {}), ("payload 2 kg", {"payload": 2.0})]
+    strict = load_problem(
+        "pentagram-mujoco",
+        [
+            "arms.count=1",
+            "topology.pinned=[1]",
+            "time.duration=0.05",
+            "metrics.transient=0.0",
+            "simulation.divergence_error=5e-4",
+        ],
+    )
+    table, traces = run_study(strict, resolve_solvers("exact,znn"), chosen, every=5)
+    stopped = table["status"] != "solved"
+    assert list(stopped) == [False, False, True, True], table[["setting", "solver", "status"]]
+    assert table.loc[stopped, "joint_drift_max"].isna().all() and table.loc[~stopped, "joint_drift_max"].gt(0).all()
+    by = {(t.setting, t.solver): t for t in traces}
+    assert np.isnan(by["payload 2 kg", "exact"].drift).all()
+    assert np.isfinite(by["mujoco (perfect model)", "exact"].drift).all()
+
+    figures = {}
+    close = plt.close
+
+    def keep(fig=None):
+        figures[fig.axes[0].get_title() if fig is not None and fig.axes else None] = fig
+
+    monkeypatch.setattr(plt, "close", keep)
+    report = write_study(tmp_path, problem, table, traces, {"exact": {}, "znn": {}}, 1, "test", chosen).read_text()
+    monkeypatch.setattr(plt, "close", close)
+    drift = next(f for title, f in figures.items() if title and "joint drift at T" in title)
+    bars = drift.axes[0].patches
+    assert len(bars) == int((~stopped).sum()) == 2 and all(np.isfinite(b.get_height()) for b in bars)
+    assert sorted(b.get_height() for b in bars) == pytest.approx(sorted(table.loc[~stopped, "joint_drift_max"]))
+    assert [t.get_text() for t in drift.axes[0].texts].count("n/m") == int(stopped.sum())
+    team = next(f for f in figures.values() if f is not None and f.axes and f.axes[0].name == "3d")
+    team.canvas.draw()
+    for ax in team.axes:
+        spans = np.array([np.ptp(ax.get_xlim()), np.ptp(ax.get_ylim()), np.ptp(ax.get_zlim())])
+        scale = spans / np.array(ax.get_box_aspect())
+        np.testing.assert_allclose(scale, scale[0], rtol=1e-9)
+    for f in figures.values():
+        close(f)
+    assert "An analogue of the paper's Fig. 5, not a reproduction" in report and "CoppeliaSim" in report
+    assert "qdd_rms" in COLUMNS and "torque_rms" in COLUMNS
+    perfect = table[(table["setting"] == "mujoco (perfect model)") & (table["solver"] == "exact")].iloc[0]
+    assert f"{perfect['qdd_rms']:.3g}" in report and "no run completed" in report
+
+
 def test_bench_times_the_mujoco_plant():
     from qpbench.apps.bench.suite import plant_comparison
 

@@ -13,6 +13,13 @@ Definitions (``e_i(t) = ||f_i(q_i) - h_i - r_d(t)||`` in m, ``t_0`` the problem'
   the hard task); NaN for other problems.
 - ``qd_norm_max`` / ``qdd_norm_max``: the largest per-arm ``||qd_i||_2`` (rad/s) and
   ``||qdd_i||_2`` (rad/s^2); ``qd_norm_rms`` / ``qdd_norm_rms``: their RMS over arms and steps.
+- ``qdd_rms``: the RMS of the commanded joint accelerations over every (solved step, joint) pair,
+  ``sqrt(mean_{k, j} qdd_j(k)^2)`` (rad/s^2), the per-joint scale of what the controller asks
+  for (``qdd_norm_rms / sqrt(n)`` for ``n`` joints per arm).
+- MuJoCo plant only: ``torque_rms``, the RMS of the applied joint torques over every (solved
+  step, joint) pair, ``sqrt(mean_{k, j} tau_j(k)^2)`` (N m); ``torque_max``, the largest
+  ``|tau_j(k)|`` (N m); ``saturation_fraction`` and ``saturated_steps``
+  (:func:`plant_summary`). NaN for the kinematic plant.
 - ``success``: the run completed and ``tracking_error_max <= metrics.success_error`` (m).
 - ``solve_time_*_us``: median, 95th and 99th percentiles and maximum of the per-step solve time
   (microseconds), timed around the backend's solve alone, leaving out the first
@@ -50,6 +57,17 @@ def joint_drift(rollout: Rollout) -> np.ndarray:
     if not rollout.completed or not len(rollout.t):
         return np.full(rollout.q_desired.shape, np.nan)
     return np.abs(rollout.q[-1] - rollout.q_desired)
+
+
+def joint_rms(values: np.ndarray) -> float:
+    """``sqrt(mean_{k, j} v_j(k)^2)`` over the steps ``k`` (rows) whose every entry is finite
+    and every joint ``j`` (columns) of a ``(steps, N)`` array, in the array's units; NaN when no
+    row is finite."""
+    values = np.asarray(values, dtype=float)
+    if values.ndim != 2:
+        raise ValueError(f"joint_rms: values must be a (steps, joints) array, got shape {values.shape}")
+    rows = values[np.isfinite(values).all(axis=1)] if values.size else values
+    return float(np.sqrt(np.mean(rows**2))) if rows.size else math.nan
 
 
 def _nanmax(values: np.ndarray) -> float:
@@ -128,6 +146,7 @@ def summarize(
         row[f"{name}_norm_max"] = _nanmax(norms)
         finite = norms[np.isfinite(norms)]
         row[f"{name}_norm_rms"] = float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan
+    row["qdd_rms"] = joint_rms(rollout.qdd) if len(rollout.t) else math.nan
     row["success"] = bool(rollout.completed and row["tracking_error_max"] <= success_error)
     warmup, warmup_warning = clipped_warmup(warmup, int(solved_steps.sum()))
     warning = "; ".join(w for w in (warning, warmup_warning) if w)
@@ -143,7 +162,8 @@ def summarize(
 def plant_summary(rollout: Rollout) -> dict[str, Any]:
     """The plant's columns: ``plant``; for the MuJoCo plant ``saturation_fraction`` (the share
     of (step, joint) pairs whose commanded torque passed its limit), ``saturated_steps`` (steps
-    with any joint saturated) and ``torque_max`` (the largest applied ``|tau_j|``, N m)."""
+    with any joint saturated), ``torque_max`` (the largest applied ``|tau_j|``, N m) and
+    ``torque_rms`` (:func:`joint_rms` of the applied torques, N m)."""
     row: dict[str, Any] = {"plant": rollout.plant.get("plant", "kinematic")}
     if rollout.torque is not None and rollout.saturated is not None:
         solved = np.isfinite(rollout.torque).all(axis=1)
@@ -151,8 +171,9 @@ def plant_summary(rollout: Rollout) -> dict[str, Any]:
         row["saturation_fraction"] = float(sat.mean()) if sat.size else math.nan
         row["saturated_steps"] = int(sat.any(axis=1).sum())
         row["torque_max"] = float(np.abs(rollout.torque[solved]).max()) if solved.any() else math.nan
+        row["torque_rms"] = joint_rms(rollout.torque)
     else:
-        row.update(saturation_fraction=math.nan, saturated_steps=0, torque_max=math.nan)
+        row.update(saturation_fraction=math.nan, saturated_steps=0, torque_max=math.nan, torque_rms=math.nan)
     return row
 
 

@@ -6,6 +6,8 @@
   (c) end-effector speed, (d) joint angles, (e) joint velocities, (f) joint accelerations.
 - :func:`performance_figure`: Fig. 4, (a) ``||qd_i||``, (b) ``||qdd_i||``, (c) joint drift
   ``|q_i(T) - q_d|`` per arm and joint.
+
+Every 3-D panel has equal axes (:func:`equal_axes_3d`): one metre is as long along x, y and z.
 """
 
 from __future__ import annotations
@@ -38,6 +40,16 @@ def _save(fig, target: Path) -> None:
     fig.tight_layout()
     write_with(target, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
+
+
+def equal_axes_3d(ax) -> None:
+    """Give a 3-D axes (``projection="3d"``) equal axes: one data unit (m) is drawn as long along
+    x, y and z, ``range_x / box_x = range_y / box_y = range_z / box_z``, by widening the data
+    limits around the data (matplotlib's ``set_aspect("equal", adjustable="datalim")``) while
+    the box keeps its shape. A TypeError names an axes that is not 3-D."""
+    if getattr(ax, "name", None) != "3d":
+        raise TypeError(f"equal_axes_3d: needs a 3-D axes (projection='3d'), got {type(ax).__name__}")
+    ax.set_aspect("equal", adjustable="datalim")
 
 
 def _joint_panel(ax, rollout: Rollout, data: np.ndarray, ylabel: str, title: str) -> None:
@@ -79,6 +91,7 @@ def point_to_point_figure(rollout: Rollout, target: Path) -> None:
     ax.set_zlabel("z (m)")
     ax.set_title("(a) translated end-effector paths A_i", fontsize=10)
     ax.legend(loc="upper left", fontsize=8)
+    equal_axes_3d(ax)
     _per_arm_panel(
         fig.add_subplot(1, 3, 2), rollout, rollout.tracking_error, "distance (m)", "(b) distance to the preset point"
     )

@@ -61,6 +61,7 @@ SUMMARY_COLUMNS = [
     "qd_norm_rms",
     "qdd_norm_max",
     "qdd_norm_rms",
+    "qdd_rms",
     "solve_time_median_us",
     "solve_time_p95_us",
     "solve_time_p99_us",
@@ -74,6 +75,7 @@ SUMMARY_COLUMNS = [
     "saturation_fraction",
     "saturated_steps",
     "torque_max",  # qpbench.analysis.metrics.plant_summary
+    "torque_rms",
     "infeasibility",  # hard limited tasks: qpbench.analysis.infeasibility.closed_loop_stop
 ]
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")

@@ -1,15 +1,22 @@
 """The plant study: every solver in closed loop on the kinematic plant, the perfect-model MuJoCo
-plant and MuJoCo plants with model mismatch and weak motors; the paper's Fig. 5 redrawn.
+plant and MuJoCo plants with model mismatch and weak motors; an analogue of the paper's Fig. 5.
+
+The paper's Fig. 5 is an experiment in CoppeliaSim with UR5 arms; this study is an analogue of
+it, not a reproduction: the same task and gains, with the arms driven through their dynamics in
+MuJoCo by computed torque (another simulator, another controller between the QP and the motors).
 
 Run it as ``python -m qpbench.apps.studies.plants PROBLEM [--solvers paper] [--out DIR]``. Each
 setting changes only the plant (``simulation.plant`` and ``[simulation.mujoco]``, see
 :mod:`qpbench.spec.simulation`) of the problem; the controller (the QP and its computed torque)
 is the same in all. The report (``report.md``) gives per setting and solver the status, the
-tracking error after the transient (m), the final tracking error (m), the joint drift
-``max |q(T) - q_d|`` (rad), the share of (step, joint) pairs in torque saturation and the
-largest applied torque (N m), in ``study.csv``; and the figures: X-Y paths of the arms against
-``r_d`` per setting, tracking error against time, joint drift, and a 3-D drawing of the team
-from its link frames at the start, the middle and the end of the task.
+tracking error after the transient (m), the final tracking error (m), beside them the RMS of the
+commanded joint accelerations ``qdd_rms`` (rad/s^2) and of the applied torques ``torque_rms``
+(N m) (:func:`qpbench.analysis.metrics.joint_rms`: what the tracking costs), the joint drift
+``max |q(T) - q_d|`` (rad; not measured for a run that stopped early), the share of (step, joint)
+pairs in torque saturation and the largest applied torque (N m), in ``study.csv``; and the
+figures: X-Y paths of the arms against ``r_d`` per setting, tracking error against time, joint
+drift (nothing drawn where it is not measured), and a 3-D drawing of the team from its link
+frames at the start, the middle and the end of the task (equal axes).
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,11 +37,13 @@ import pandas as pd
 import pinocchio as pin
 from threadpoolctl import threadpool_limits
 
+from qpbench.analysis.metrics import joint_drift
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.records import Rollout
 from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
 from qpbench.model.instance import instantiate
+from qpbench.report.figures import equal_axes_3d
 from qpbench.report.markdown import markdown_table
 from qpbench.report.run import run_metadata, summary_frame
 from qpbench.spec.problem import Problem, load_problem, problem_from_dict
@@ -55,6 +65,8 @@ COLUMNS = [
     "status",
     "tracking_error_max",
     "tracking_error_final",
+    "qdd_rms",
+    "torque_rms",
     "joint_drift_max",
     "saturation_fraction",
     "torque_max",
@@ -86,17 +98,16 @@ class Trace:
     translated: np.ndarray  # (k, s, 3) m
     desired: np.ndarray  # (k, 3) m
     tracking_error: np.ndarray  # (k,) worst arm, m
-    drift: np.ndarray  # (s,) max_j |q_ij(T) - q_d,ij| per arm, rad
+    drift: np.ndarray  # (s,) max_j |q_ij(T) - q_d,ij| per arm, rad; NaN when the run stopped early
     snapshots: dict[float, np.ndarray] = field(default_factory=dict)  # t -> q (rad)
 
 
 def _trace(setting: str, label: str, run: Rollout, every: int) -> Trace:
     keep = np.unique(np.r_[np.arange(0, len(run.t), every), len(run.t) - 1]) if len(run.t) else np.arange(0)
-    drift = (
-        np.array([np.abs(run.q[-1, run.arm_slice(i)] - run.q_desired[run.arm_slice(i)]).max() for i in range(run.arms)])
-        if len(run.t)
-        else np.zeros(0)
-    )
+    # the drift the table reports (qpbench.analysis.metrics.joint_drift): NaN for a run that
+    # stopped before T, whose last q is not q(T)
+    per_joint = joint_drift(run)
+    drift = np.array([per_joint[run.arm_slice(i)].max() for i in range(run.arms)]) if len(run.t) else np.zeros(0)
     snapshots = {}
     if len(run.t):
         for k in (0, len(run.t) // 2, len(run.t) - 1):
@@ -200,20 +211,25 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
     fig.savefig(figs / "tracking_error.png", dpi=80)
     plt.close(fig)
 
-    # joint drift per setting and solver (worst arm), grouped bars
+    # joint drift per setting and solver (worst arm), grouped bars; a run that stopped early has
+    # no drift (the table says "not measured"): no bar, a marker saying so
     fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(settings)), 3.6))
     width = 0.8 / max(1, len(solvers))
+    missing = []
     for k, solver in enumerate(solvers):
-        values = [
-            by[(s, solver)].drift.max() if (s, solver) in by and by[(s, solver)].drift.size else np.nan
-            for s in settings
-        ]
-        ax.bar(np.arange(len(settings)) + k * width, np.maximum(values, 1e-12), width, label=solver)
+        values = np.array([_drift_value(by.get((s, solver))) for s in settings])
+        where = np.arange(len(settings)) + k * width
+        measured = np.isfinite(values)
+        ax.bar(where[measured], np.maximum(values[measured], 1e-12), width, label=solver, color=f"C{k}")
+        missing += [(x, f"C{k}") for x in where[~measured]]
     ax.set_yscale("log")
+    for x, colour in missing:
+        ax.annotate("n/m", (x, 0.02), xycoords=("data", "axes fraction"), ha="center", fontsize=6, color=colour)
     ax.set_xticks(np.arange(len(settings)) + 0.4 - width / 2, settings, rotation=20, ha="right", fontsize=8)
     ax.set_ylabel("max |q(T) - q_d| (rad)")
     ax.legend(fontsize=7)
-    ax.set_title(f"{problem.name}: joint drift at T")
+    title = f"{problem.name}: joint drift at T"
+    ax.set_title(title + ("; n/m: not measured (the run stopped early)" if missing else ""), fontsize=9)
     fig.tight_layout()
     fig.savefig(figs / "joint_drift.png", dpi=80)
     plt.close(fig)
@@ -232,10 +248,56 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
             ax.set_ylabel("y (m)")
             ax.set_zlabel("z (m)")
             ax.view_init(elev=25, azim=-60)
+            equal_axes_3d(ax)
         fig.suptitle(f"{problem.name}: the team ({focus}, {setting}) from its link frames")
         fig.tight_layout()
         fig.savefig(figs / "snapshots_3d.png", dpi=80)
         plt.close(fig)
+
+
+def _drift_value(trace: Trace | None) -> float:
+    """The worst arm's joint drift (rad) of a trace, NaN when it is not measured (no trace, no
+    step, or a run that stopped early)."""
+    if trace is None or not trace.drift.size or not np.isfinite(trace.drift).all():
+        return math.nan
+    return float(trace.drift.max())
+
+
+def _effort(table: pd.DataFrame) -> list[str]:
+    """What the tracking costs: per MuJoCo setting, the range over the solvers whose run
+    completed of the commanded ``qdd_rms`` (rad/s^2) and the applied ``torque_rms`` (N m),
+    against the perfect model's (Markdown lines; none when the table has no such columns or no
+    completed perfect-model run). A run that stopped early is left out: its numbers are those
+    of a blow-up."""
+    if not {"qdd_rms", "torque_rms"} <= set(table.columns):
+        return []
+    done = table[table["status"] == "solved"]
+    perfect = done[done["setting"] == "mujoco (perfect model)"]
+    if not len(perfect):
+        return []
+
+    def span(values: pd.Series) -> str:
+        low, high = float(values.min()), float(values.max())
+        return f"{low:.3g}" if f"{low:.3g}" == f"{high:.3g}" else f"{low:.3g}-{high:.3g}"
+
+    lines = [
+        "What the tracking costs: the commanded joint accelerations (`qdd_rms`, rad/s^2) and the applied torques "
+        f"(`torque_rms`, N m), over the solvers whose run completed, against {span(perfect['qdd_rms'])} rad/s^2 "
+        f"and {span(perfect['torque_rms'])} N m with the perfect model:",
+        "",
+    ]
+    for setting, group in table.groupby("setting", sort=False):
+        if setting == "mujoco (perfect model)" or group["torque_rms"].isna().all():
+            continue  # the perfect model is the reference; the kinematic plant has no torques
+        completed = group[group["status"] == "solved"]
+        if not len(completed):
+            lines.append(f"- **{setting}**: no run completed")
+            continue
+        lines.append(
+            f"- **{setting}**: qdd RMS {span(completed['qdd_rms'])} rad/s^2, "
+            f"torque RMS {span(completed['torque_rms'])} N m"
+        )
+    return [*lines, ""]
 
 
 def _verdict(table: pd.DataFrame, success_error: float) -> list[str]:
@@ -273,7 +335,7 @@ FIGURES = [
     ("X-Y paths", "figures/xy_paths.png"),
     ("Tracking error", "figures/tracking_error.png"),
     ("Joint drift", "figures/joint_drift.png"),
-    ("The team at the start, middle and end", "figures/snapshots_3d.png"),
+    ("The team at the start, middle and end (an analogue of Fig. 5(a); equal axes)", "figures/snapshots_3d.png"),
 ]
 
 
@@ -312,8 +374,10 @@ def render_study(out: Path) -> Path:
     lines = [
         f"# qpbench plant study: {meta['problem']}",
         "",
-        "The paper's Fig. 5 (UR5 arms on the pentagram, Sec. V-B parameters) with the arms driven through their "
-        "dynamics in MuJoCo, against the kinematic plant, and the same task under model mismatch and weak motors.",
+        "An analogue of the paper's Fig. 5, not a reproduction: the paper runs UR5 arms on the pentagram (Sec. V-B "
+        "parameters) in CoppeliaSim (Sec. V-C); here the same task and gains drive the arms through their dynamics "
+        "in MuJoCo by computed torque, against the kinematic plant, and the same task under model mismatch and weak "
+        "motors.",
         "",
         f"`{meta.get('command', 'python -m qpbench.apps.studies.plants')}`",
         "",
@@ -345,11 +409,15 @@ def render_study(out: Path) -> Path:
         "## Tracking and drift per setting and solver",
         "",
         f"`tracking_error_max` (m) after {metrics['transient']:g} s, `tracking_error_final` (m, worst arm at T), "
-        "`joint_drift_max` = max |q(T) - q_d| (rad), `saturation_fraction`: the share of (step, joint) pairs whose "
-        "commanded torque passed its limit, `torque_max` (N m): the largest applied joint torque.",
+        "`qdd_rms` (rad/s^2): the RMS of the commanded joint accelerations over every step and joint, "
+        "`torque_rms` (N m): the RMS of the applied joint torques over every step and joint, "
+        "`joint_drift_max` = max |q(T) - q_d| (rad; – where not measured), `saturation_fraction`: the share of "
+        "(step, joint) pairs whose commanded torque passed its limit, `torque_max` (N m): the largest applied joint "
+        "torque.",
         "",
-        markdown_table(table, COLUMNS),
+        markdown_table(table, [c for c in COLUMNS if c in table.columns]),
         "",
+        *_effort(table),
     ]
     stopped = table[table["status"] != "solved"]
     if len(stopped):
