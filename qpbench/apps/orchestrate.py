@@ -29,7 +29,7 @@ from typing import Any
 import pandas as pd
 from threadpoolctl import threadpool_limits
 
-from qpbench.analysis.theory import theory_row
+from qpbench.analysis.theory import RANDOM_MODELS, theory_row
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import NOT_APPLICABLE, Rollout
 from qpbench.core.resources import check_run_memory
@@ -47,6 +47,8 @@ MODES = ("closed-loop", "open-loop", "both")
 INTERRUPTED = "interrupted"
 #: ``RunSpec.cache``: the reference-sequence cache of :func:`qpbench.engine.replay.default_cache_dir`.
 DEFAULT_CACHE = "default"
+#: The noise models with a theory row: the closed forms (Theorems 2-3) and the bound (Theorem 4).
+THEORY_MODELS = ("constant", "linear", *RANDOM_MODELS)
 #: Statuses of a closed-loop rollout that are not failures.
 CLOSED_OK = ("solved", "not-applicable")
 
@@ -223,7 +225,7 @@ def solver_metadata(entries: Sequence[SolverEntry], threads: int) -> dict[str, d
 
 def linear_activation(entry: SolverEntry, backend) -> bool:
     """Whether ``entry`` is ``ntznn`` or ``znn`` with linear activation: the solvers whose
-    noise-induced residual Theorems 2-3 and the classical ZNN result predict."""
+    noise-induced residual Theorems 2-4 and the classical ZNN result predict or bound."""
     activation = backend.settings.get("activation", "linear")
     kind = activation if isinstance(activation, str) else activation.get("kind")
     return entry.backend in ("ntznn", "znn") and kind == "linear"
@@ -232,11 +234,12 @@ def linear_activation(entry: SolverEntry, backend) -> bool:
 def _theory(
     spec: RunSpec, noise, rollouts: list[Rollout], instance, twins: dict[str, Rollout] | None
 ) -> pd.DataFrame | None:
-    """Theory-vs-measured rows when the noise is on the dynamics channel (constant or linear):
-    each linear-activation ``ntznn``/``znn`` rollout against its noise-free twin, rolled out here
-    or taken from ``twins`` (the cache a robustness sweep shares across its cells)."""
+    """Theory-vs-measured rows when the noise is on the dynamics channel (constant and linear: the
+    closed forms of Theorems 2-3; uniform and Gaussian: the bound of Theorem 4): each
+    linear-activation ``ntznn``/``znn`` rollout against its noise-free twin, rolled out here or
+    taken from ``twins`` (the cache a robustness sweep shares across its cells)."""
 
-    if noise is None or noise.channel != "dynamics" or noise.model.kind not in ("constant", "linear"):
+    if noise is None or noise.channel != "dynamics" or noise.model.kind not in THEORY_MODELS:
         return None
     twins = {} if twins is None else twins
     rows = []

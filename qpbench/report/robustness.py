@@ -17,6 +17,7 @@ from qpbench.report.run import (  # named errors for a corrupt file (qpbench.rep
     _read_meta,
     markdown_table,
     run_metadata,
+    theory_section,
 )
 from qpbench.spec.problem import Problem
 
@@ -99,12 +100,7 @@ def render_robustness(out_dir: Path) -> Path:
         lines += [f"- {r.solver}: {r.model} noise on the {r.channel} channel" for r in labelled.itertuples()]
         lines.append("")
     if len(theory):
-        lines += [
-            "## Theory against measurement",
-            "",
-            markdown_table(theory, ["solver", "model", "amplitude", "predicted", "measured", "ratio", "note"]),
-            "",
-        ]
+        lines += ["## Theory against measurement", "", *theory_section(theory)]
     lines += ["## Figure", "", "![robustness curves](figures/robustness_tracking.png)", ""]
     write_text(out_dir / "report.md", "\n".join(lines))
     return out_dir / "report.md"

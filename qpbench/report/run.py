@@ -25,6 +25,7 @@ import pandas as pd
 
 from qpbench.analysis.infeasibility import closed_loop_stop
 from qpbench.analysis.metrics import RANK_TOLERANCE, open_loop_summary, summarize
+from qpbench.analysis.theory import GAUSSIAN_CONFIDENCE
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import machine, package_versions
 from qpbench.core.errors import RecordFileError
@@ -368,6 +369,36 @@ def _warnings(frame: pd.DataFrame) -> list[str]:
     return ["### Warnings", "", *(f"- {w}" for w in said), ""] if said else []
 
 
+#: The columns of the theory-vs-measured table a report shows (those its ``theory.csv`` has: a
+#: directory written before Theorem 4's rows has no ``holds``, ``measured_median``).
+THEORY_COLUMNS = ["solver", "model", "amplitude", "predicted", "measured", "ratio", "holds", "measured_median", "note"]
+
+
+def theory_section(theory: pd.DataFrame) -> list[str]:
+    """The theory-vs-measured table (:mod:`qpbench.analysis.theory`) as Markdown lines, with the
+    sentence that says what its numbers are: closed forms (constant and linear noise) against the
+    mean noise-induced residual per component, bounds (uniform and Gaussian noise, Theorem 4)
+    against the largest rise of ``||e||_2``."""
+    models = set(theory["model"]) if "model" in theory.columns else set()
+    text = []
+    if models & {"constant", "linear"}:
+        text.append(
+            "Constant and linear noise: the noise-induced residual per component of `e = Gamma zeta - Upsilon` "
+            "(mean over the last second), predicted by Theorems 2-3 and the classical ZNN result, against the "
+            "measured one."
+        )
+    if models & {"uniform", "gaussian"}:
+        text.append(
+            "Uniform and Gaussian noise: the bound of Theorem 4 on `||e||_2` (n = N + m s components; ZNN: "
+            "sigma sqrt(n) / gamma), against the largest rise of `||e||_2` over the noise-free twin's in the last "
+            "second (`measured`; `measured_median` its median); `holds`: measured <= bound. Uniform noise: sigma is "
+            "its bound; Gaussian noise is unbounded: sigma is the level every draw of the run stays within with "
+            f"probability {GAUSSIAN_CONFIDENCE:g} (union bound)."
+        )
+    text.append("See `qpbench.analysis.theory`.")
+    return [" ".join(text), "", markdown_table(theory, [c for c in THEORY_COLUMNS if c in theory.columns]), ""]
+
+
 def render_markdown(
     meta: dict[str, Any],
     summary: pd.DataFrame | None,
@@ -528,15 +559,7 @@ def render_markdown(
                     lines.append(f"- {row['solver']}: {row['failure_reason']}")
                 lines.append("")
     if theory is not None:
-        lines += [
-            "## Noise: theory against measurement",
-            "",
-            "Noise-induced residual per component of `e = Gamma zeta - Upsilon` (mean over the last second), "
-            "predicted by Theorems 2-3 and the classical ZNN result against the measured one (see `qpbench.analysis.theory`).",
-            "",
-            markdown_table(theory, ["solver", "model", "amplitude", "predicted", "measured", "ratio", "note"]),
-            "",
-        ]
+        lines += ["## Noise: theory against measurement", "", *theory_section(theory)]
     lines += ["## Figures", ""]
     for caption, name in figures:
         lines += [f"### {caption}", "", f"![{caption}](figures/{name})", ""]

@@ -415,7 +415,7 @@ def render_study(out: Path) -> Path:
         "(step, joint) pairs whose commanded torque passed its limit, `torque_max` (N m): the largest applied joint "
         "torque.",
         "",
-        markdown_table(table, [c for c in COLUMNS if c in table.columns]),
+        markdown_table(table, COLUMNS),
         "",
         *_effort(table),
     ]
