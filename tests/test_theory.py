@@ -145,9 +145,10 @@ def pentagram_second():
     "name, settings, model",
     [
         ("ntznn", {"alpha": 70.0, "beta": 70.0}, "uniform"),
-        ("ntznn", {"alpha": 70.0, "beta": 70.0}, "gaussian"),
-        ("ntznn", {"alpha": 70.0, "beta": 20.0}, "uniform"),
-        ("znn", {"gamma": 70.0}, "uniform"),
+        pytest.param("ntznn", {"alpha": 70.0, "beta": 70.0}, "gaussian", marks=pytest.mark.slow),
+        ("ntznn", {"alpha": 70.0, "beta": 20.0}, "gaussian"),
+        pytest.param("ntznn", {"alpha": 70.0, "beta": 20.0}, "uniform", marks=pytest.mark.slow),
+        pytest.param("znn", {"gamma": 70.0}, "uniform", marks=pytest.mark.slow),
         ("znn", {"gamma": 70.0}, "gaussian"),
     ],
 )
@@ -156,7 +157,8 @@ def test_theorem4_bound_holds_on_real_runs(pentagram_second, name, settings, mod
     amplitude 10 in their dynamics: the largest rise of ||e||_2 over the noise-free twin's stays
     under the bound (the paper's gains: bound 3.0 for uniform noise, the median residual about
     0.1), and its median is the noise's own response: within 25% of the scalar error dynamics
-    simulated with the same noise draws."""
+    simulated with the same noise draws. Three cases by default (alpha = beta, alpha != beta, the
+    ZNN; both noise models), all six under ``-m slow``."""
     problem, instance = pentagram_second
     noise = NoiseSetting("dynamics", Noise(model, 10.0, 5))
     backend = create_backend(name, **settings, noise=noise.model.spec())

@@ -409,9 +409,13 @@ def render_study(out: Path) -> Path:
         "## Tracking and drift per setting and solver",
         "",
         f"`tracking_error_max` (m) after {metrics['transient']:g} s, `tracking_error_final` (m, worst arm at T), "
-        "`qdd_rms` (rad/s^2): the RMS of the commanded joint accelerations over every step and joint, "
-        "`torque_rms` (N m): the RMS of the applied joint torques over every step and joint, "
-        "`joint_drift_max` = max |q(T) - q_d| (rad; – where not measured), `saturation_fraction`: the share of "
+        + (
+            "`qdd_rms` (rad/s^2): the RMS of the commanded joint accelerations over every step and joint, "
+            "`torque_rms` (N m): the RMS of the applied joint torques over every step and joint, "
+            if {"qdd_rms", "torque_rms"} <= set(table.columns)
+            else "(this study predates the `qdd_rms` and `torque_rms` columns) "
+        )
+        + "`joint_drift_max` = max |q(T) - q_d| (rad; – where not measured), `saturation_fraction`: the share of "
         "(step, joint) pairs whose commanded torque passed its limit, `torque_max` (N m): the largest applied joint "
         "torque.",
         "",
