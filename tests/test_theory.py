@@ -67,7 +67,8 @@ def test_theorem4_gain_is_the_papers_bound(alpha, beta):
 def test_exact_worst_case_gain_is_under_the_bound(alpha, beta):
     """||h||_1 from the matrix exponential (trapezoid, 4e4 steps over 40 slowest time constants)
     equals impulse_response_l1 and stays under Theorem 4's bound; a simulation driven by the
-    worst-case noise w(nu) = sigma sign(h(T - nu)) reaches sigma ||h||_1 at T."""
+    worst-case noise w(nu) = sigma sign(h(T - nu)) reaches sigma ||h||_1 at T; so does, to 5%,
+    the discrete-time gain of the Euler step the solvers take."""
     horizon = 40.0 / min(alpha, beta)
     t = np.linspace(0.0, horizon, 40001)
     h = impulse_response(alpha, beta, t)
@@ -83,6 +84,13 @@ def test_exact_worst_case_gain_is_under_the_bound(alpha, beta):
         e, integral = e + dt * (-(alpha + beta) * e_mid - alpha * beta * i_mid + w), integral + dt * e_mid
     assert e == pytest.approx(sigma * l1, rel=2e-3)
     assert e <= sigma * theorem4_gain(alpha, beta)
+    # the solvers' own discrete time (Euler at tau = 1 ms): its worst-case gain tau sum_k |h_k|
+    # is within 5% of the continuous one (alpha tau, beta tau <= 0.1), still under the bound
+    tau, e, integral, discrete = 1e-3, 1.0, 0.0, 0.0  # the response to one step's draw 1 / tau
+    for _ in range(int(horizon / tau)):
+        discrete += tau * abs(e)
+        e, integral = e + tau * (-(alpha + beta) * e - alpha * beta * integral), integral + tau * e
+    assert discrete == pytest.approx(l1, rel=0.05) and discrete < theorem4_gain(alpha, beta)
 
 
 def test_gaussian_level_is_a_high_probability_bound():

@@ -4,7 +4,10 @@ For each noise model (constant, linear, uniform, Gaussian), channel (dynamics, a
 measurement) and amplitude, every solver drives the problem with that noise; a channel that does
 not exist in a backend (the dynamics channel outside the dynamic solvers) is recorded as
 ``not-applicable``, never silently skipped. With the dynamics channel, the ``ntznn`` and ``znn``
-solvers with linear activation also get a theory-vs-measured row (:mod:`qpbench.analysis.theory`).
+solvers with linear activation also get a theory-vs-measured row (:mod:`qpbench.analysis.theory`):
+the closed forms of Theorems 2-3 for constant and linear noise, the bound of Theorem 4 on the
+residual's 2-norm for uniform and Gaussian noise (Gaussian: at 0.99 confidence over the run's
+draws).
 """
 
 from __future__ import annotations
