@@ -40,8 +40,9 @@ def test_a_small_study_runs_and_renders_from_its_files(tmp_path):
     path.write_text(STUDY)
     out = tmp_path / "out"
     assert main([str(path), "--out", str(out)]) == 0
-    for name in ("period.csv", "budget.csv", "speed.csv", "trigger.csv", "precision.csv", "study.json", "report.md"):
-        assert (out / name).is_file(), name
+    for sweep in ("period", "budget", "speed", "trigger", "precision"):
+        assert (out / f"{sweep}.csv").is_file() and (out / f"{sweep}.json").is_file(), sweep
+    assert (out / "report.md").is_file()
     period = pd.read_csv(out / "period.csv")
     assert set(period["period_ms"]) == {1.0, 16.0}
     budget = pd.read_csv(out / "budget.csv")
@@ -52,9 +53,13 @@ def test_a_small_study_runs_and_renders_from_its_files(tmp_path):
     speed = pd.read_csv(out / "speed.csv")
     slow = speed[speed["value"] == 1e-6]
     assert (slow["deadline_miss_rate"] == 1.0).all()  # 1e-6: every solve past its 1 ms deadline
-    meta = json.loads((out / "study.json").read_text())
-    assert set(meta["sweeps"]) == {"period", "budget", "speed", "trigger", "precision"}
-    assert meta["default_tolerances"]["osqp"]["eps_abs"] > 0
+    record = json.loads((out / "budget.json").read_text())
+    assert len(record["loads"]) == 2 and record["finished"]  # one load average per cell
+    assert json.loads((out / "precision.json").read_text())["default_tolerances"]["osqp"]["eps_abs"] > 0
+    # a rerun of a finished sweep with the same configuration resumes: no cell is run again
+    rows = (out / "period.csv").read_text()
+    assert main([str(path), "--out", str(out), "--only", "period"]) == 0
+    assert (out / "period.csv").read_text() == rows
     report = (out / "report.md").read_text()
     for heading in (
         "control-rate frontier",

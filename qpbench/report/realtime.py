@@ -195,8 +195,13 @@ def _section(title: str, text: str, table: pd.DataFrame, columns: list[str], fig
 
 
 def _meta(out: Path) -> dict[str, Any]:
-    path = out / "study.json"
-    return json.loads(path.read_text()) if path.is_file() else {}
+    """The records of the sweeps in ``out`` (``<sweep>.json``), by sweep."""
+    sweeps = {}
+    for sweep in FILES:
+        path = out / f"{sweep}.json"
+        if path.is_file():
+            sweeps[sweep] = json.loads(path.read_text())
+    return sweeps
 
 
 def render_study(out: str | Path) -> Path:
@@ -214,11 +219,12 @@ def render_study(out: str | Path) -> Path:
         "`python -m qpbench.apps.studies.realtime sweeps/realtime.toml --out reports/realtime`.",
         "",
     ]
-    for sweep, info in meta.get("sweeps", {}).items():
-        m = info.get("machine", {})
+    for sweep, info in meta.items():
+        m, loads = info.get("machine", {}), info.get("loads") or [math.nan]
         lines.append(
-            f"- {sweep}: run {info.get('finished', '?')} on {m.get('cpu', '?')}, {m.get('cpu_count', '?')} cores, "
-            f"load {info.get('load', '?')}; qpbench {info.get('qpbench', '?')}; overrides {info.get('overrides', [])}"
+            f"- {sweep}: finished {info.get('finished', 'not yet (interrupted)')} on {m.get('cpu', '?')}, "
+            f"{m.get('cpu_count', '?')} cores, load average {min(loads):.1f} to {max(loads):.1f} over its cells; "
+            f"qpbench {info.get('qpbench', '?')}; problems and overrides {info.get('config', {}).get('problems', {})}"
         )
     lines.append("")
     period = _read(out, "period")
@@ -292,7 +298,7 @@ def render_study(out: str | Path) -> Path:
             + (
                 "; ".join(
                     f"{name} " + ", ".join(f"{k} = {v:g}" for k, v in values.items())
-                    for name, values in meta.get("default_tolerances", {}).items()
+                    for name, values in meta.get("precision", {}).get("default_tolerances", {}).items()
                 )
                 or "(not recorded)"
             )

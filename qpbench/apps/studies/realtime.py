@@ -15,8 +15,10 @@ each sweep varies one field of the problem (``time.period``, or one of ``[realti
 - ``[precision]``: the **work-precision diagram**, the open loop replayed by each solver at each of
   its tolerance settings (median solve time against median relative primal error).
 
-Rows are written to one CSV per sweep as each cell finishes; :mod:`qpbench.report.realtime`
-renders ``report.md`` and the figures from those files alone (``--render``). A measured-latency
+Rows are written to one CSV per sweep as each cell finishes, with the sweep's record
+(``<sweep>.json``); an interrupted sweep resumes where it stopped. Sweeps write separate files, so
+two can run at once (``--only``). :mod:`qpbench.report.realtime` renders ``report.md`` and the
+figures from those files alone (``--render``). A measured-latency
 sweep depends on this machine's timings and its load: it is not bit-reproducible (the report says
 so and records the machine); the other sweeps are deterministic.
 """
@@ -112,29 +114,28 @@ def _override(sweep: str, value: float) -> list[str]:
     return ['realtime.trigger="error"', f"realtime.threshold={float(value)!r}"]
 
 
-def closed_loop_sweep(study: dict[str, Any], sweep: str, say: Callable[[str], None] | None = None) -> pd.DataFrame:
-    """Every solver in closed loop at each value of ``sweep`` on each of its problems: one row per
-    (problem, value, solver) with :data:`CLOSED_COLUMNS`."""
+def _cells(study: dict[str, Any], sweep: str) -> list[tuple[str, Any]]:
+    """The (problem, value) cells of a closed-loop sweep, in order."""
     table = study[sweep]
     key = {"period": "periods_ms", "budget": "iterations", "speed": "speeds", "trigger": "thresholds"}[sweep]
-    solvers = table.get("solvers", study["solvers"])
-    rows = []
-    for name in table.get("problems", list(study["problems"])):
-        for value in table[key]:
-            overrides = [*study["problems"][name], *table.get("overrides", [])]
-            if sweep == "period":  # the horizon rounded down to whole periods of this value
-                duration = load_problem(name, overrides).duration
-                steps = max(1, math.floor(duration / (value / 1000.0) + 1e-9))
-                overrides.append(f"time.duration={steps * value / 1000.0!r}")
-            problem = load_problem(name, [*overrides, *_override(sweep, value)])
-            if say:
-                say(f"{sweep} {value} on {name}")
-            runs = closed_loop(problem, [SolverEntry(s, s) for s in solvers])
-            frame = summary_frame(problem, runs)
-            frame["value"] = value
-            frame["period_ms"] = problem.period * 1000.0
-            rows.append(frame[["value", "period_ms", *CLOSED_COLUMNS]])
-    return pd.concat(rows, ignore_index=True)
+    return [(name, value) for name in table.get("problems", list(study["problems"])) for value in table[key]]
+
+
+def closed_loop_cell(study: dict[str, Any], sweep: str, name: str, value: Any) -> pd.DataFrame:
+    """Every solver of ``sweep`` in closed loop on problem ``name`` at ``value``: one row per
+    solver with ``value``, ``period_ms`` and :data:`CLOSED_COLUMNS`."""
+    table = study[sweep]
+    overrides = [*study["problems"][name], *table.get("overrides", [])]
+    if sweep == "period":  # the horizon rounded down to whole periods of this value
+        duration = load_problem(name, overrides).duration
+        steps = max(1, math.floor(duration / (value / 1000.0) + 1e-9))
+        overrides.append(f"time.duration={steps * value / 1000.0!r}")
+    problem = load_problem(name, [*overrides, *_override(sweep, value)])
+    runs = closed_loop(problem, [SolverEntry(s, s) for s in table.get("solvers", study["solvers"])])
+    frame = summary_frame(problem, runs)
+    frame["value"] = value
+    frame["period_ms"] = problem.period * 1000.0
+    return frame[["value", "period_ms", *CLOSED_COLUMNS]]
 
 
 def work_precision(study: dict[str, Any], say: Callable[[str], None] | None = None) -> pd.DataFrame:
@@ -184,34 +185,58 @@ def default_tolerances() -> dict[str, dict[str, float]]:
     }
 
 
-def run_study(study: dict[str, Any], out: Path, say: Callable[[str], None] | None = None) -> None:
-    """Run every sweep the study file has, writing each sweep's CSV into ``out`` as it finishes
-    with its record in ``study.json`` (the sweep's table, the solvers and problems, when it
-    finished, the machine, its load average then, the versions), then the report. A sweep run
-    again replaces its own file and record only."""
+def _config(study: dict[str, Any], sweep: str) -> dict[str, Any]:
+    """What a sweep's rows depend on: its table, solvers and problems (a resumed sweep must match)."""
+    table = study[sweep]
+    return {"table": table, "solvers": table.get("solvers", study["solvers"]), "problems": study["problems"]}
+
+
+def run_sweep(study: dict[str, Any], sweep: str, out: Path, say: Callable[[str], None] | None = None) -> None:
+    """One sweep into ``out``: its CSV (:data:`qpbench.report.realtime.FILES`) rewritten whole
+    after each cell, and its record ``<sweep>.json`` (its configuration, the cells done, the load
+    average at each, the machine, the versions, the solvers' default tolerances). A sweep whose
+    record has the same configuration resumes: the cells already in its CSV are kept, not rerun."""
     out.mkdir(parents=True, exist_ok=True)
-    meta_path = out / "study.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    meta.setdefault("sweeps", {})
+    csv, record_path = out / FILES[sweep], out / f"{sweep}.json"
+    config = _config(study, sweep)
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    resumed = record.get("config") == json.loads(json.dumps(config)) and csv.is_file()
+    frame = pd.read_csv(csv) if resumed else pd.DataFrame()
+    record = {
+        "config": config,
+        "loads": record.get("loads", []) if resumed else [],
+        "machine": machine(),
+        "qpbench": __version__,
+        "packages": package_versions(),
+        "threads": study.get("threads", 1),
+        "default_tolerances": default_tolerances(),
+    }
+    if sweep == "precision":
+        if say:
+            say("precision")
+        frame = work_precision(study, say)
+        write_with(csv, lambda p, f=frame: f.to_csv(p, index=False))
+        record["loads"] = [round(os.getloadavg()[0], 2)]
+    else:
+        done = set(zip(frame["problem"], frame["value"])) if len(frame) else set()
+        for name, value in _cells(study, sweep):
+            if (name, value) in done:
+                continue
+            if say:
+                say(f"{sweep} {value} on {name}")
+            frame = pd.concat([frame, closed_loop_cell(study, sweep, name, value)], ignore_index=True)
+            write_with(csv, lambda p, f=frame: f.to_csv(p, index=False))
+            record["loads"].append(round(os.getloadavg()[0], 2))
+            write_text(record_path, json.dumps(record, indent=1, default=str))
+    record["finished"] = datetime.now(UTC).isoformat(timespec="seconds")
+    write_text(record_path, json.dumps(record, indent=1, default=str))
+
+
+def run_study(study: dict[str, Any], out: Path, say: Callable[[str], None] | None = None) -> None:
+    """Run (or resume) every sweep the study file has (:func:`run_sweep`), then the report."""
     for sweep in (*SWEEPS, "precision"):
-        if sweep not in study:
-            continue
-        frame = work_precision(study, say) if sweep == "precision" else closed_loop_sweep(study, sweep, say)
-        write_with(out / FILES[sweep], lambda p, f=frame: f.to_csv(p, index=False))
-        meta["sweeps"][sweep] = {
-            "table": study[sweep],
-            "solvers": study[sweep].get("solvers", study["solvers"]),
-            "problems": study["problems"],
-            "overrides": study[sweep].get("overrides", []),
-            "threads": study.get("threads", 1),
-            "finished": datetime.now(UTC).isoformat(timespec="seconds"),
-            "load": round(os.getloadavg()[0], 2),
-            "machine": machine(),
-            "qpbench": __version__,
-            "packages": package_versions(),
-        }
-        meta["default_tolerances"] = default_tolerances()
-        write_text(meta_path, json.dumps(meta, indent=1, default=str))
+        if sweep in study:
+            run_sweep(study, sweep, out, say)
     render_study(out)
 
 
