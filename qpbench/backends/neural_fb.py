@@ -75,12 +75,18 @@ from typing import Any
 import numpy as np
 import scipy
 import scipy.linalg as la
+import scipy.sparse as sp
 
 from qpbench.backends import create_backend
+from qpbench.backends._cholesky import factor_in_place, substitute
 from qpbench.backends.base import Backend, Capabilities, Dimensions, Solution
 from qpbench.backends.neural import _advance, _Dynamic, check_common_settings, missing_period
+from qpbench.backends.structured import ConsensusFactor
+from qpbench.core._jit import compiler_version, kernel
 from qpbench.core.qp import QPSnapshot, dense
 from qpbench.core.version import __version__
+
+_NO_NOISE = np.zeros(0)  # the noise of the compiled step when none is injected
 
 
 class Rows:
@@ -211,6 +217,7 @@ class _FischerBurmeisterDynamics(Backend):
         "initial": "zero",
         "noise": {},
         "period": None,
+        "compiled": True,
     }
     SETTING_TYPES = {"period": (int, float, type(None))}
     _integral = False  # fb-ntznn carries the integral I of F
@@ -231,13 +238,46 @@ class _FischerBurmeisterDynamics(Backend):
     setting_defaults = _Dynamic.__dict__["setting_defaults"]
 
     def version(self) -> str:
-
-        return f"qpbench {__version__} ({self.settings['discretisation']}), scipy {scipy.__version__}"
+        return (
+            f"qpbench {__version__} ({self.settings['discretisation']}), scipy {scipy.__version__}, "
+            f"{compiler_version()}"
+        )
 
     def _reset(self) -> None:
         self._states: list[np.ndarray] = []  # s_k, s_{k-1}, s_{k-2}, newest first (one row layout)
-        self._previous: list[Rows] = []  # the rows of the QPs of steps k-1, k-2 (same layout)
+        self._previous: list[Rows | StructuredRows] = []  # the rows of the QPs of steps k-1, k-2 (same layout)
         self._tau: float | None = None
+        self._consensus = None  # (L + V as given, its ConsensusFactor, its CSR rows) of the compiled path
+        self._identity_P = None  # the last P found to be the identity (the builder shares one object)
+
+    def _structured_rows(self, qp: QPSnapshot) -> StructuredRows | None:
+        """The QP's rows for the compiled step (:class:`StructuredRows`), when it applies: the
+        ``compiled`` setting, the scheme's structure, ``P = I``, equality rows and no ``G``."""
+        st = qp.structure
+        if not self.settings["compiled"] or st is None or qp.G is not None or qp.A is None:
+            return None
+        if not hasattr(st, "stacked") or qp.n_eq != st.arms * st.task_dim or qp.n != st.offsets[-1]:
+            return None
+        P = qp.P
+        if P is not self._identity_P:
+            n = qp.n
+            if sp.issparse(P):
+                if P.shape != (n, n) or P.nnz != n or not np.all(P.diagonal() == 1.0):
+                    return None
+            elif not (P.shape == (n, n) and np.array_equal(P, np.eye(n))):
+                return None
+            self._identity_P = P
+        cached = self._consensus
+        if cached is None or not cached[1].matches(st.consensus):
+            factor = ConsensusFactor(st.consensus)
+            csr = sp.csr_matrix(factor.matrix)
+            csr.sort_indices()
+            cached = self._consensus = (
+                st.consensus,
+                factor,
+                (csr.indptr.astype(np.int64), csr.indices.astype(np.int64), csr.data.astype(float)),
+            )
+        return StructuredRows(qp, cached[2])
 
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         super().setup(dims, qp)
@@ -275,7 +315,7 @@ class _FischerBurmeisterDynamics(Backend):
         if failed is not None:
             return failed
         eps = float(self.settings["epsilon"])
-        rows = Rows(qp)
+        rows = self._structured_rows(qp) or Rows(qp)
         size = rows.size
         if self._previous and self._previous[0].key != rows.key:
             # the rows changed: carry x (and mu), restart lam, the differences and the history
@@ -289,6 +329,14 @@ class _FischerBurmeisterDynamics(Backend):
             state = np.zeros(self._state_size(size))
             state[:size] = self._start(qp, rows, eps)
             self._states = [state]
+        if isinstance(rows, StructuredRows):
+            if all(isinstance(r, StructuredRows) for r in self._previous):
+                sol = self._compiled_solve(qp, rows, eps, tau)
+                if sol is not None:
+                    return sol
+            # after a QP of the other kind, or a block J_i H_i^-1 J_i' not positive definite in
+            # floating point (H's entries overflow on a diverging state): the dense step
+            rows = Rows(qp)
         state = self._states[0]
         y = state[:size]
         F = rows.residual(y, eps)
@@ -335,6 +383,75 @@ class _FischerBurmeisterDynamics(Backend):
     def _state_size(self, size: int) -> int:
         return 2 * size if self._integral else size
 
+    def _compiled_solve(self, qp: QPSnapshot, rows: StructuredRows, eps: float, tau: float) -> Solution | None:
+        """The step of :meth:`solve` through the structure (module docstring, "The compiled
+        step"): one compiled call for a small team (:func:`_fb_dense_step`), the same kernels
+        around the consensus factor's solves for a large one. None (nothing changed) when a
+        block ``J_i H_i^{-1} J_i'`` is not positive definite in floating point."""
+        state, previous = self._states[0], self._previous
+        if not previous:
+            mode, r1, r2 = 0, rows, rows
+        elif self.settings["difference_order"] == 2 and len(previous) >= 2:
+            mode, r1, r2 = 2, previous[0], previous[1]
+        else:
+            mode, r1, r2 = 1, previous[0], previous[0]
+        gamma, lam_gain = self._gains()
+        four_instant = self.settings["discretisation"] == "four-instant" and len(self._states) >= 3
+        s0, s1, s2 = self._states[:3] if four_instant else (state, state, state)
+        noise = self.noise.sample(qp.t, qp.step, rows.size) if self.noise is not None else _NO_NOISE
+        n, m = rows.n, rows.m
+        y_box = np.empty(n if rows.k else 0)
+        ptr, idx, val = rows.consensus
+        factor = self._consensus[1]
+        common = (rows.upper, rows.lower, eps, rows.q, rows.b, rows.ht)
+        old = (r1.stacked, r1.q, r1.b, r1.ht, r2.stacked, r2.q, r2.b, r2.ht, mode, tau, gamma, lam_gain)
+        if factor.kind == "dense":
+            new, norm, gap, ok = _fb_dense_step(
+                rows.stacked,
+                rows.offsets,
+                ptr,
+                idx,
+                val,
+                factor.inverse,
+                *common,
+                *old,
+                self._integral,
+                noise,
+                s0,
+                s1,
+                s2,
+                four_instant,
+                y_box,
+            )
+        else:
+            F, rhs, norm, gap = _fb_rhs(
+                rows.stacked, rows.offsets, ptr, idx, val, *common, *old, self._integral, noise, s0, y_box
+            )
+            size, k = rows.size, rows.k
+            h, r1v, Da, Db = np.empty(n), np.empty(n), np.empty(k), np.empty(k)
+            _eliminate(s0, rows.ht, rows.upper, rows.lower, eps, rhs, n, m, h, r1v, Da, Db)
+            s_, d_ = rows.offsets.size - 1, m // (rows.offsets.size - 1)
+            W = np.ascontiguousarray(factor.solve(rhs[n : n + m].reshape(s_, d_)))
+            rate, V = np.empty(state.size), np.empty((s_, d_))
+            ok = _weighted_arm_solves(rows.stacked, rows.offsets, h, r1v, W, rate[:n], V)
+            rate[n : n + m] = factor.solve(V, transpose=True).ravel()
+            _back_substitute(rhs, rows.upper, rows.lower, Da, Db, n, m, rate)
+            if self._integral:
+                rate[size:] = F
+            new = np.empty_like(state)
+            _advance(tau, rate, s0, s1, s2, four_instant, new)
+        if not ok:
+            return None
+        self._states = [new, *self._states[:2]]
+        self._previous = [rows, *previous[:1]]
+        return Solution(
+            state[:n].copy(),
+            y_eq=state[n : n + m].copy() if m else None,
+            y_box=y_box if rows.k else None,
+            iterations=1,
+            extras={"residual": float(norm), "complementarity_gap_max": float(gap)},
+        )
+
 
 class FischerBurmeisterZNN(_FischerBurmeisterDynamics):
     """``fb-znn``: the zeroing dynamics ``dF/dt = -gamma F`` on the perturbed Fischer-Burmeister
@@ -358,3 +475,358 @@ class FischerBurmeisterNTZNN(_FischerBurmeisterDynamics):
         gamma = float(self.settings["gamma"])
         lam = self.settings["integral_gain"]
         return gamma, gamma * gamma / 4.0 if lam is None else float(lam)
+
+
+class StructuredRows:
+    """The inequality rows of one QP of scheme (10) with bounds only (``P = I``, ``A = M Jb``,
+    no ``G``; :mod:`qpbench.core.structure`) as the compiled step takes them: the finite upper
+    bounds ``upper`` (joint indices), then the finite lower bounds ``lower``, with
+    ``ht = [ub_U; -lb_L]`` (rad/s^2), and the QP's ``q``, ``b`` and stacked Jacobians; the
+    products with ``A`` go through the structure (``consensus``: ``L + V`` as CSR rows, shared
+    by the run). Attributes as :class:`Rows` (``n``, ``m``, ``n_ineq = 0``, ``k``, ``size``,
+    ``key``)."""
+
+    def __init__(self, qp: QPSnapshot, consensus: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        st = qp.structure
+        n = qp.n
+        self.n, self.m, self.n_ineq = n, qp.n_eq, 0
+        self.q, self.b = qp.q, qp.b
+        self.stacked, self.offsets = st.stacked, np.asarray(st.offsets, dtype=np.int64)
+        self.consensus = consensus
+        self.upper = np.flatnonzero(np.isfinite(qp.ub)) if qp.ub is not None else np.zeros(0, dtype=np.int64)
+        self.lower = np.flatnonzero(np.isfinite(qp.lb)) if qp.lb is not None else np.zeros(0, dtype=np.int64)
+        self.ht = np.concatenate(
+            [qp.ub[self.upper] if qp.ub is not None else [], -qp.lb[self.lower] if qp.lb is not None else []]
+        )
+        self.k = self.ht.size
+        self.size = n + self.m + self.k
+        self.key = (n, self.m, 0, self.upper.tobytes(), self.lower.tobytes())
+
+    def residual(self, y: np.ndarray, eps: float) -> np.ndarray:
+        """``F(y)`` of the module docstring (:func:`_structured_residual`)."""
+        out = np.empty(self.size)
+        ptr, idx, val = self.consensus
+        _structured_residual(
+            self.stacked, self.offsets, ptr, idx, val, self.q, self.b, self.upper, self.lower, self.ht, y, eps, out
+        )
+        return out
+
+
+@kernel
+def _phi(a, b, eps):  # pragma: no cover
+    """:func:`fischer_burmeister` for one pair."""
+    r = np.sqrt(a * a + b * b + 2.0 * eps)
+    s = a + b
+    return 2.0 * (a * b - eps) / (s + r) if s > 0 else s - r
+
+
+@kernel
+def _phi_slopes(a, b, eps):  # pragma: no cover
+    """:func:`fischer_burmeister_slopes` for one pair: ``(1 - a/r, 1 - b/r)``."""
+    r = np.sqrt(a * a + b * b + 2.0 * eps)
+    ra = (b * b + 2.0 * eps) / (r + a) if a > 0 else r - a
+    rb = (a * a + 2.0 * eps) / (r + b) if b > 0 else r - b
+    return ra / r, rb / r
+
+
+@kernel
+def _structured_residual(
+    stacked, offsets, lv_ptr, lv_idx, lv_val, q, b, upper, lower, ht, y, eps, out
+):  # pragma: no cover
+    """``F(y)`` (module docstring) of a QP with ``P = I``, ``A = M Jb`` (``M = (L + V) kron
+    I_m``; ``L + V`` as CSR rows ``lv_ptr``, ``lv_idx``, ``lv_val``; ``J_i`` the ``m x n_i``
+    row-major block of ``stacked`` from ``m * offsets[i]``) and the rows ``[I_U; -I_L] x <= ht``,
+    into ``out``: ``[x + q + Jb'(L + V)' mu + Gt' lam;  (L + V)(Jb x) - b;  phi_eps(lam, ht - Gt x)]``."""
+    n, mt = q.size, b.size
+    s = offsets.size - 1
+    m = mt // s
+    nu, nl = upper.size, lower.size
+    T = np.zeros((s, m))  # (L + V)' mu
+    for i in range(s):
+        for j in range(lv_ptr[i], lv_ptr[i + 1]):
+            k, v = lv_idx[j], lv_val[j]
+            for d in range(m):
+                T[k, d] += v * y[n + m * i + d]
+    Z = np.empty((s, m))  # Jb x
+    for i in range(s):
+        lo, hi = offsets[i], offsets[i + 1]
+        ni, base = hi - lo, m * lo
+        for d in range(m):
+            acc = 0.0
+            for j in range(ni):
+                acc += stacked[base + d * ni + j] * y[lo + j]
+            Z[i, d] = acc
+        for j in range(ni):
+            acc = 0.0
+            for d in range(m):
+                acc += stacked[base + d * ni + j] * T[i, d]
+            out[lo + j] = y[lo + j] + q[lo + j] + acc
+    if nu + nl:
+        t = np.zeros(n)  # Gt' lam
+        for r in range(nu):
+            t[upper[r]] += y[n + mt + r]
+        for r in range(nl):
+            t[lower[r]] -= y[n + mt + nu + r]
+        for j in range(n):
+            out[j] += t[j]
+    for i in range(s):
+        for d in range(m):
+            acc = 0.0
+            for j in range(lv_ptr[i], lv_ptr[i + 1]):
+                acc += lv_val[j] * Z[lv_idx[j], d]
+            out[n + m * i + d] = acc - b[m * i + d]
+    for r in range(nu):
+        out[n + mt + r] = _phi(y[n + mt + r], ht[r] - y[upper[r]], eps)
+    for r in range(nl):
+        out[n + mt + nu + r] = _phi(y[n + mt + nu + r], ht[nu + r] + y[lower[r]], eps)
+
+
+@kernel
+def _fb_rhs(
+    stacked,
+    offsets,
+    lv_ptr,
+    lv_idx,
+    lv_val,
+    upper,
+    lower,
+    eps,
+    q,
+    b,
+    ht,
+    stacked1,
+    q1,
+    b1,
+    ht1,
+    stacked2,
+    q2,
+    b2,
+    ht2,
+    mode,
+    tau,
+    gamma,
+    lam_gain,
+    integral,
+    noise,
+    state,
+    y_box,
+):  # pragma: no cover
+    """At ``y = state[:size]``: ``F`` (:func:`_structured_residual`), the feed ``-dF/dt|_y`` by
+    ``mode`` (0 none; 1 first order ``(F_1 - F) / tau``; 2 second order ``(4 F_1 - 3 F - F_2) /
+    (2 tau)``, ``F_j`` the residual of ``y`` against the QP of step ``k - j``, given by its
+    ``stacked``, ``q``, ``b``, ``ht``) and the right-hand side of the Newton system ``feed - gamma
+    F - lambda I + n`` (``- lambda I`` when ``integral``, from ``state[size:]``; ``n`` the noise,
+    none when empty). Fills ``y_box`` (``lam`` of the upper minus that of the lower bounds, when
+    it is not empty). Returns ``(F, rhs, ||F||_2, max |lam (-g) - eps|)``."""
+    n, mt, nu = q.size, b.size, upper.size
+    size = n + mt + upper.size + lower.size
+    y = state[:size]
+    F = np.empty(size)
+    _structured_residual(stacked, offsets, lv_ptr, lv_idx, lv_val, q, b, upper, lower, ht, y, eps, F)
+    rhs = np.empty(size)
+    if mode == 0:
+        for i in range(size):
+            rhs[i] = 0.0
+    else:
+        F1 = np.empty(size)
+        _structured_residual(stacked1, offsets, lv_ptr, lv_idx, lv_val, q1, b1, upper, lower, ht1, y, eps, F1)
+        if mode == 1:
+            for i in range(size):
+                rhs[i] = (F1[i] - F[i]) / tau
+        else:
+            F2 = np.empty(size)
+            _structured_residual(stacked2, offsets, lv_ptr, lv_idx, lv_val, q2, b2, upper, lower, ht2, y, eps, F2)
+            for i in range(size):
+                rhs[i] = (4.0 * F1[i] - 3.0 * F[i] - F2[i]) / (2.0 * tau)
+    squares = 0.0
+    for i in range(size):
+        squares += F[i] * F[i]
+        rhs[i] = rhs[i] - gamma * F[i]
+        if integral:
+            rhs[i] -= lam_gain * state[size + i]
+        if noise.size:
+            rhs[i] += noise[i]
+    gap = 0.0
+    for r in range(nu + lower.size):
+        j = upper[r] if r < nu else lower[r - nu]
+        slack = ht[r] - y[j] if r < nu else ht[r] + y[j]
+        gap = max(gap, abs(y[n + mt + r] * slack - eps))
+    if y_box.size:
+        for j in range(n):
+            y_box[j] = 0.0
+        for r in range(nu):
+            y_box[upper[r]] += y[n + mt + r]
+        for r in range(lower.size):
+            y_box[lower[r]] -= y[n + mt + nu + r]
+    return F, rhs, np.sqrt(squares), gap
+
+
+@kernel
+def _eliminate(y, ht, upper, lower, eps, rhs, n, mt, h, r1, Da, Db):  # pragma: no cover
+    """The inequality rows of ``J dy = rhs`` eliminated (module docstring, ``J``): ``dlam =
+    (rhs3 + D_b Gt dx) / D_a`` leaves ``H dx + A' dmu = r1``, ``A dx = rhs2`` with ``H = I + Gt'
+    D_a^-1 D_b Gt`` diagonal (``h``) and ``r1 = rhs1 - Gt' D_a^-1 rhs3``; ``Da``, ``Db`` receive
+    the slopes of the rows (:func:`_phi_slopes` at ``(lam, ht - Gt x)``)."""
+    nu = upper.size
+    for j in range(n):
+        h[j] = 1.0
+        r1[j] = rhs[j]
+    for r in range(nu + lower.size):
+        j = upper[r] if r < nu else lower[r - nu]
+        slack = ht[r] - y[j] if r < nu else ht[r] + y[j]
+        da, db = _phi_slopes(y[n + mt + r], slack, eps)
+        Da[r], Db[r] = da, db
+        h[j] += db / da
+        if r < nu:
+            r1[j] -= rhs[n + mt + r] / da
+        else:
+            r1[j] += rhs[n + mt + r] / da
+
+
+@kernel
+def _weighted_arm_solves(stacked, offsets, h, r1, W, dx, V):  # pragma: no cover
+    """Per arm ``i``, with ``W = M^{-1} rhs2`` as ``(s, m)`` and ``H_i = diag(h_i)``:
+    ``V[i] = (J_i H_i^{-1} J_i')^{-1} (J_i H_i^{-1} r1_i - W[i])`` (a Cholesky of the ``m x m``
+    block) and ``dx_i = H_i^{-1} (r1_i - J_i' V[i])``: the solution of ``H dx + A' dmu = r1``,
+    ``A dx = rhs2`` is this ``dx`` with ``dmu = M'^{-1} V`` (``A = M Jb``, as in
+    :meth:`qpbench.backends.structured.ExactStructured.solve_kkt` with ``H = I``). False when a
+    block is not positive definite."""
+    s, m = W.shape
+    G = np.empty((m, m))
+    rhs = np.empty(m)
+    for i in range(s):
+        lo, ni = offsets[i], offsets[i + 1] - offsets[i]
+        base = m * lo
+        for a in range(m):
+            acc = 0.0
+            for j in range(ni):
+                acc += stacked[base + a * ni + j] * r1[lo + j] / h[lo + j]
+            rhs[a] = acc - W[i, a]
+            for c in range(a + 1):
+                acc = 0.0
+                for j in range(ni):
+                    acc += stacked[base + a * ni + j] * stacked[base + c * ni + j] / h[lo + j]
+                G[a, c] = acc
+        if not factor_in_place(G):
+            return False
+        substitute(G, rhs)
+        for a in range(m):
+            V[i, a] = rhs[a]
+        for j in range(ni):
+            acc = r1[lo + j]
+            for a in range(m):
+                acc -= stacked[base + a * ni + j] * rhs[a]
+            dx[lo + j] = acc / h[lo + j]
+    return True
+
+
+@kernel
+def _back_substitute(rhs, upper, lower, Da, Db, n, mt, rate):  # pragma: no cover
+    """``dlam = (rhs3 + D_b Gt dx) / D_a`` (:func:`_eliminate`) into ``rate[n + mt:]``, ``dx``
+    read from ``rate[:n]``."""
+    nu = upper.size
+    for r in range(nu + lower.size):
+        gx = rate[upper[r]] if r < nu else -rate[lower[r - nu]]
+        rate[n + mt + r] = (rhs[n + mt + r] + Db[r] * gx) / Da[r]
+
+
+@kernel
+def _fb_dense_step(
+    stacked,
+    offsets,
+    lv_ptr,
+    lv_idx,
+    lv_val,
+    inverse,
+    upper,
+    lower,
+    eps,
+    q,
+    b,
+    ht,
+    stacked1,
+    q1,
+    b1,
+    ht1,
+    stacked2,
+    q2,
+    b2,
+    ht2,
+    mode,
+    tau,
+    gamma,
+    lam_gain,
+    integral,
+    noise,
+    s0,
+    s1,
+    s2,
+    four_instant,
+    y_box,
+):  # pragma: no cover
+    """One whole step from the state ``s0`` (:func:`_fb_rhs`; ``y_dot = J^{-1} rhs`` by
+    :func:`_eliminate`, the products with ``(L + V)^{-1}`` as products with the explicit
+    ``inverse`` around :func:`_weighted_arm_solves`, :func:`_back_substitute`; ``dI/dt = F``
+    when ``integral``; then :func:`~qpbench.backends.neural._advance`). Returns ``(s_{k+1},
+    ||F||, gap, ok)``."""
+    F, rhs, norm, gap = _fb_rhs(
+        stacked,
+        offsets,
+        lv_ptr,
+        lv_idx,
+        lv_val,
+        upper,
+        lower,
+        eps,
+        q,
+        b,
+        ht,
+        stacked1,
+        q1,
+        b1,
+        ht1,
+        stacked2,
+        q2,
+        b2,
+        ht2,
+        mode,
+        tau,
+        gamma,
+        lam_gain,
+        integral,
+        noise,
+        s0,
+        y_box,
+    )
+    n, mt, size = q.size, b.size, F.size
+    s = offsets.size - 1
+    m = mt // s
+    k = size - n - mt
+    h, r1, Da, Db = np.empty(n), np.empty(n), np.empty(k), np.empty(k)
+    _eliminate(s0, ht, upper, lower, eps, rhs, n, mt, h, r1, Da, Db)
+    W = np.zeros((s, m))
+    for i in range(s):
+        for j in range(s):
+            a = inverse[i, j]
+            if a != 0.0:
+                for d in range(m):
+                    W[i, d] += a * rhs[n + m * j + d]
+    rate = np.empty(s0.size)
+    V = np.empty((s, m))
+    new = np.empty(s0.size)
+    if not _weighted_arm_solves(stacked, offsets, h, r1, W, rate[:n], V):
+        return new, norm, gap, False
+    for i in range(mt):
+        rate[n + i] = 0.0
+    for j in range(s):
+        for i in range(s):
+            a = inverse[j, i]  # (L + V)'_ij
+            if a != 0.0:
+                for d in range(m):
+                    rate[n + m * i + d] += a * V[j, d]
+    _back_substitute(rhs, upper, lower, Da, Db, n, mt, rate)
+    if integral:
+        for i in range(size):
+            rate[size + i] = F[i]
+    _advance(tau, rate, s0, s1, s2, four_instant, new)
+    return new, norm, gap, True

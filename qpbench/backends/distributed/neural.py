@@ -40,11 +40,12 @@ from typing import Any
 
 import numpy as np
 
-from qpbench.backends.base import Capabilities
+from qpbench.backends._cholesky import substitute
+from qpbench.backends.base import Capabilities, Solution
 from qpbench.backends.distributed.base import DistributedBackend
 from qpbench.backends.distributed.runtime import Agent
 from qpbench.core._jit import kernel
-from qpbench.core.activations import make_activation
+from qpbench.core.activations import activate, make_activation
 from qpbench.model.terms import AgentView
 
 POSITION, VELOCITY, ACTION, CHANGE = 0, 1, 2, 3
@@ -52,7 +53,10 @@ POSITION, VELOCITY, ACTION, CHANGE = 0, 1, 2, 3
 
 class NeuralAgent(Agent):
     """One arm's share of the dynamics: ``x_i`` (rad/s^2), ``p_i`` (its block of ``M theta``),
-    the integral ``I_i`` (``ntznn``) and the Jacobi iterate ``w_i``."""
+    the integral ``I_i`` (``ntznn``) and the Jacobi iterate ``w_i``. Its arithmetic is that of
+    the compiled per-arm kernels (:func:`_arm_terms`, :func:`_arm_bracket`,
+    :func:`_jacobi_round`, :func:`_arm_advance`), which the compiled team step
+    (:func:`_team_step`) runs for every arm from the same data."""
 
     phases = 2
 
@@ -70,12 +74,10 @@ class NeuralAgent(Agent):
         if self.x is None:
             self.x, self.p = np.zeros(n), np.zeros(m)
             self.integral, self.w = np.zeros(n + m), np.zeros(m)
-        self.a = view.jacobian @ self.x + view.drift
-        if self.previous is None:
-            self.da = np.zeros(m)
-        else:
-            J0, _, drift0, _ = self.previous
-            self.da = (view.jacobian - J0) @ self.x + (view.drift - drift0)
+        self.a, self.da = np.empty(m), np.empty(m)
+        J = np.ascontiguousarray(view.jacobian)
+        J0, drift0 = (J, view.drift) if self.previous is None else self.previous[0::2]
+        _arm_terms(J, view.drift, J0, drift0, self.previous is not None, self.x, self.a, self.da)
 
     def message(self, phase: int) -> np.ndarray:
         v = self.view
@@ -84,13 +86,12 @@ class NeuralAgent(Agent):
         return self.w[None, :]
 
     def _rows(self, own: np.ndarray) -> np.ndarray:
-        """``(F, deg, m)``: the neighbours' latest ``F``-row payloads (own values for a neighbour
+        """``(deg, F, m)``: the neighbours' latest ``F``-row payloads (own values for a neighbour
         not heard from)."""
         F, m = own.shape
         rows = self.inbox.rows(F, m)
         heard = self.inbox.heard(F)
-        out = np.where(heard[:, None, None], rows, own[None, :, :])
-        return out.transpose(1, 0, 2)
+        return np.where(heard[:, None, None], rows, own[None, :, :])
 
     def update(self, phase: int) -> None:
         v = self.view
@@ -99,40 +100,182 @@ class NeuralAgent(Agent):
             self.w = _jacobi_round(self.r2, v.weights, self.inbox.rows(1, m), self.inbox.heard(1), self.w, v.diagonal)
             return
         rows = self._rows(self.message(0))
-        eps, epsd = v.consensus_errors(rows[POSITION], rows[VELOCITY])
-        g = v.offset(eps, epsd)
-        J, x, p = v.jacobian, self.x, self.p
-        e = np.concatenate([x + J.T @ p + v.cost, v.diagonal * self.a - v.weights @ rows[ACTION] - g])
+        J, n, m = np.ascontiguousarray(v.jacobian), v.jacobian.shape[1], v.jacobian.shape[0]
         if self.previous is None:
-            difference = np.zeros_like(e)
+            J0, c0, g0 = J, v.cost, np.zeros(m)
         else:
             J0, c0, _, g0 = self.previous
-            old = np.concatenate(
-                [x + J0.T @ p + c0, v.diagonal * (self.a - self.da) - v.weights @ (rows[ACTION] - rows[CHANGE]) - g0]
-            )
-            difference = (old - e) / self.tau
-        Fe = self.F(e)
-        if self.model == "ntznn":
-            alpha, beta = self.gains
-            bracket = difference - alpha * Fe - beta * self.F(e + alpha * self.integral)
+        command = v.command
+        if command is None:
+            r = rd = rdd = np.zeros(m)
         else:
-            bracket = difference - self.gains[0] * Fe
-        if self.disturbance is not None:
-            bracket = bracket + self.disturbance
-        n = x.size
-        self.r1, self.r2, self.Fe, self.e = bracket[:n], bracket[n:], Fe, e
+            r, rd, rdd = command.desired, command.rate, command.acceleration
+        self.e, self.bracket, self.Fe, g = np.empty(n + m), np.empty(n + m), np.empty(n + m), np.empty(m)
+        code, a, b = self.F.code, *self.F.parameters
+        gains = (*self.gains, 0.0)[:2]
+        _arm_bracket(
+            v.position,
+            v.velocity,
+            J,
+            v.cost,
+            self.a,
+            self.da,
+            v.weights,
+            rows,
+            v.pinned,
+            r,
+            rd,
+            rdd,
+            v.diagonal,
+            v.damping,
+            v.stiffness,
+            self.x,
+            self.p,
+            self.integral,
+            J0,
+            c0,
+            g0,
+            self.previous is not None,
+            _NTZNN if self.model == "ntznn" else _ZNN,
+            gains[0],
+            gains[1],
+            code,
+            a,
+            b,
+            self.tau,
+            _NO_NOISE if self.disturbance is None else self.disturbance,
+            self.e,
+            self.bracket,
+            self.Fe,
+            g,
+        )
+        self.r1, self.r2 = self.bracket[:n], self.bracket[n:]
         self.previous = (J, v.cost, v.drift, g)
 
     def action(self) -> np.ndarray:
-        J, tau = self.view.jacobian, self.tau
-        p_dot = np.linalg.solve(J @ J.T, J @ self.r1 - self.w)
-        x_dot = self.r1 - J.T @ p_dot
-        out = self.x
-        self.x = self.x + tau * x_dot
-        self.p = self.p + tau * p_dot
-        if self.model == "ntznn":
-            self.integral = self.integral + tau * self.Fe
+        out = self.x.copy()
+        if not _arm_advance(
+            np.ascontiguousarray(self.view.jacobian),
+            self.r1,
+            self.w,
+            self.Fe,
+            self.tau,
+            self.model == "ntznn",
+            self.x,
+            self.p,
+            self.integral,
+        ):
+            raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
         return out
+
+
+_NTZNN, _ZNN = 0, 1  # the models of the compiled kernels
+_NO_NOISE = np.zeros(0)
+
+
+@kernel
+def _arm_terms(J, drift, J0, drift0, has_previous, x, a, da):  # pragma: no cover
+    """Arm ``i``'s task acceleration ``a_i = J_i x_i + Jd_i qd_i`` and its change since the last
+    step ``da_i = (J_i - J_i^prev) x_i + (Jd_i qd_i - Jd_i qd_i^prev)`` (0 at the first step),
+    into ``a`` and ``da`` (m/s^2)."""
+    m, n = J.shape
+    for d in range(m):
+        acc = drift[d]
+        change = drift[d] - drift0[d]
+        for j in range(n):
+            acc += J[d, j] * x[j]
+            change += (J[d, j] - J0[d, j]) * x[j]
+        a[d] = acc
+        da[d] = change if has_previous else 0.0
+
+
+@kernel
+def _arm_bracket(
+    position,
+    velocity,
+    J,
+    cost,
+    a,
+    da,
+    weights,
+    rows,
+    pinned,
+    r,
+    rd,
+    rdd,
+    diagonal,
+    damping,
+    stiffness,
+    x,
+    p,
+    integral,
+    J0,
+    c0,
+    g0,
+    has_previous,
+    model,
+    gain1,
+    gain2,
+    code,
+    act_a,
+    act_b,
+    tau,
+    noise,
+    e,
+    bracket,
+    Fe,
+    g,
+):  # pragma: no cover
+    """Arm ``i``'s error ``e_i`` and bracket (module docstring) from its own data and its
+    neighbours' rows ``rows[j] = [A_k; Ad_k; a_k; da_k]`` (weights ``W_ik``; ``r, rd, rdd`` read
+    only when ``pinned > 0``), into ``e``, ``bracket`` (``[r1_i; r2_i]``), ``Fe`` (``F(e_i)``)
+    and ``g`` (``g_i``, m/s^2):
+
+        eps_i = sum_k W_ik (A_i - A_k) + v_i (A_i - r_d),  epsd_i likewise with Ad,
+        g_i = v_i rdd_d - kappa_1 epsd_i - kappa_2 eps_i,
+        e_i = [x_i + J_i' p_i + c_i;  (d_i + v_i) a_i - sum_k W_ik a_k - g_i],
+        d_i = (e_i(QP_{k-1}) - e_i) / tau   (0 at the first step),
+        bracket = d_i - alpha F(e_i) - beta F(e_i + alpha I_i)  (ntznn)  or  d_i - gamma F(e_i)  (znn),
+
+    plus ``noise`` (error space, none when empty)."""
+    m, n = J.shape
+    degree = rows.shape[0]
+    for d in range(m):
+        eps = epsd = acc = old = 0.0
+        for j in range(degree):
+            w = weights[j]
+            eps += w * (position[d] - rows[j, 0, d])
+            epsd += w * (velocity[d] - rows[j, 1, d])
+            acc += w * rows[j, 2, d]
+            old += w * (rows[j, 2, d] - rows[j, 3, d])
+        offset = -damping * epsd - stiffness * eps
+        if pinned > 0:
+            eps += pinned * (position[d] - r[d])
+            epsd += pinned * (velocity[d] - rd[d])
+            offset = -damping * epsd - stiffness * eps + pinned * rdd[d]
+        g[d] = offset
+        e[n + d] = diagonal * a[d] - acc - offset
+        if has_previous:
+            bracket[n + d] = (diagonal * (a[d] - da[d]) - old - g0[d] - e[n + d]) / tau
+        else:
+            bracket[n + d] = 0.0
+    for j in range(n):
+        acc = old = 0.0
+        for d in range(m):
+            acc += J[d, j] * p[d]
+            old += J0[d, j] * p[d]
+        e[j] = x[j] + acc + cost[j]
+        bracket[j] = (x[j] + old + c0[j] - e[j]) / tau if has_previous else 0.0
+    for k in range(n + m):
+        v = e[k]
+        F = activate(code, act_a, act_b, v)
+        Fe[k] = F
+        if model == _NTZNN:
+            bracket[k] = bracket[k] - gain1 * F - gain2 * activate(code, act_a, act_b, v + gain1 * integral[k])
+        else:
+            bracket[k] = bracket[k] - gain1 * F
+        if noise.size:
+            bracket[k] += noise[k]
 
 
 @kernel
@@ -147,19 +290,237 @@ def _jacobi_round(r2, weights, rows, heard, w, diagonal):  # pragma: no cover
     return out
 
 
+@kernel
+def _arm_advance(J, r1, w, Fe, tau, integral_too, x, p, integral):  # pragma: no cover
+    """Arm ``i``'s Euler step in place: ``p_dot = (J_i J_i')^{-1} (J_i r1_i - w_i)`` (a
+    Cholesky of the ``m x m`` block), ``x_dot = r1_i - J_i' p_dot``, ``x += tau x_dot``,
+    ``p += tau p_dot`` and, for ``ntznn``, ``I += tau F(e_i)``. False when ``J_i J_i'`` is not
+    positive definite (a pivot not positive; NaN data goes through as NaN)."""
+    m, n = J.shape
+    G = np.empty((m, m))
+    rhs = np.empty(m)
+    for d in range(m):
+        acc = 0.0
+        for j in range(n):
+            acc += J[d, j] * r1[j]
+        rhs[d] = acc - w[d]
+        for c in range(d + 1):
+            acc = 0.0
+            for j in range(n):
+                acc += J[d, j] * J[c, j]
+            G[d, c] = acc
+    for d in range(m):  # G = L L', L in the lower triangle
+        for c in range(d + 1):
+            acc = G[d, c]
+            for k in range(c):
+                acc -= G[d, k] * G[c, k]
+            if d == c:
+                if acc <= 0.0:  # (NaN data gives NaN, as a dense solve would)
+                    return False
+                G[d, d] = np.sqrt(acc)
+            else:
+                G[d, c] = acc / G[c, c]
+    substitute(G, rhs)
+    for j in range(n):
+        acc = r1[j]
+        for d in range(m):
+            acc -= J[d, j] * rhs[d]
+        x[j] += tau * acc
+    for d in range(m):
+        p[d] += tau * rhs[d]
+    if integral_too:
+        for k in range(Fe.size):
+            integral[k] += tau * Fe[k]
+    return True
+
+
+@kernel
+def _team_step(
+    positions,
+    velocities,
+    drifts,
+    stacked,
+    offsets,
+    c,
+    indptr,
+    indices,
+    weights,
+    degrees,
+    pinning,
+    r,
+    rd,
+    rdd,
+    damping,
+    stiffness,
+    previous_stacked,
+    previous_c,
+    previous_drifts,
+    previous_g,
+    has_previous,
+    model,
+    gain1,
+    gain2,
+    code,
+    act_a,
+    act_b,
+    tau,
+    noise,
+    rounds,
+    X,
+    Pm,
+    integral,
+    W,
+    E,
+    A,
+    dA,
+    out,
+):  # pragma: no cover
+    """One control step of every arm with the perfect channel (Jacobi order, no delay, loss or
+    quantisation), as the agents take it (:class:`NeuralAgent`), the same per-arm kernels on the
+    same data: arm ``i`` reads its own row of the team's terms, its own ``J_i``, ``c_i`` and
+    state, its neighbours' ``[A_k; Ad_k; a_k; da_k]`` and, in each of the ``rounds`` Jacobi
+    rounds, their ``w_k`` (``indices[indptr[i]:indptr[i + 1]]``, weights ``W_ik``), and ``r_d``
+    only when pinned. State (updated in place): ``X`` (N), ``Pm`` and ``W`` (s, m), ``integral``
+    and ``E`` (the error, written) arm after arm (``n_i + m`` each, from ``offsets[i] + m i``);
+    ``previous_g`` receives this step's ``g``. ``noise``: the team's error-space noise (``N``
+    joint rows, then ``s m`` task rows; none when empty). ``out`` receives the actions (the
+    ``x`` before the step). False when a ``J_i J_i'`` is not positive definite."""
+    s, m = positions.shape
+    N = offsets[s]
+    for i in range(s):
+        lo, hi = offsets[i], offsets[i + 1]
+        n = hi - lo
+        J = stacked[m * lo : m * hi].reshape((m, n))
+        J0 = previous_stacked[m * lo : m * hi].reshape((m, n))
+        _arm_terms(J, drifts[i], J0, previous_drifts[i], has_previous, X[lo:hi], A[i], dA[i])
+    brackets = np.empty(N + s * m)
+    Fe = np.empty(N + s * m)
+    g = np.empty((s, m))
+    arm_noise = np.empty(0)
+    for i in range(s):
+        lo, hi = offsets[i], offsets[i + 1]
+        n = hi - lo
+        start, stop = indptr[i], indptr[i + 1]
+        rows = np.empty((stop - start, 4, m))
+        for j in range(start, stop):
+            k = indices[j]
+            for d in range(m):
+                rows[j - start, 0, d] = positions[k, d]
+                rows[j - start, 1, d] = velocities[k, d]
+                rows[j - start, 2, d] = A[k, d]
+                rows[j - start, 3, d] = dA[k, d]
+        if noise.size:
+            arm_noise = np.empty(n + m)
+            arm_noise[:n] = noise[lo:hi]
+            arm_noise[n:] = noise[N + m * i : N + m * (i + 1)]
+        J = stacked[m * lo : m * hi].reshape((m, n))
+        J0 = previous_stacked[m * lo : m * hi].reshape((m, n))
+        base = lo + m * i
+        _arm_bracket(
+            positions[i],
+            velocities[i],
+            J,
+            c[lo:hi],
+            A[i],
+            dA[i],
+            weights[start:stop],
+            rows,
+            pinning[i],
+            r,
+            rd,
+            rdd,
+            degrees[i] + pinning[i],
+            damping,
+            stiffness,
+            X[lo:hi],
+            Pm[i],
+            integral[base : base + n + m],
+            J0,
+            previous_c[lo:hi],
+            previous_g[i],
+            has_previous,
+            model,
+            gain1,
+            gain2,
+            code,
+            act_a,
+            act_b,
+            tau,
+            arm_noise,
+            E[base : base + n + m],
+            brackets[base : base + n + m],
+            Fe[base : base + n + m],
+            g[i],
+        )
+    previous_g[:, :] = g
+    heard = np.ones(indices.size, dtype=np.bool_)
+    for _ in range(rounds):
+        new = np.empty((s, m))
+        for i in range(s):
+            lo, hi = offsets[i], offsets[i + 1]
+            start, stop = indptr[i], indptr[i + 1]
+            rows = np.empty((stop - start, 1, m))
+            for j in range(start, stop):
+                for d in range(m):
+                    rows[j - start, 0, d] = W[indices[j], d]
+            base = lo + m * i
+            n = hi - lo
+            new[i] = _jacobi_round(
+                brackets[base + n : base + n + m],
+                weights[start:stop],
+                rows,
+                heard[start:stop],
+                W[i],
+                degrees[i] + pinning[i],
+            )
+        W[:, :] = new
+    for k in range(N):
+        out[k] = X[k]
+    for i in range(s):
+        lo, hi = offsets[i], offsets[i + 1]
+        n = hi - lo
+        base = lo + m * i
+        if not _arm_advance(
+            stacked[m * lo : m * hi].reshape((m, n)),
+            brackets[base : base + n],
+            W[i],
+            Fe[base : base + n + m],
+            tau,
+            model == _NTZNN,
+            X[lo:hi],
+            Pm[i],
+            integral[base : base + n + m],
+        ):
+            return False
+    return True
+
+
 class _DistributedNeural(DistributedBackend):
+    """Settings: ``activation``, ``noise``, ``period``, the model's gains, ``channel``, ``order``
+    and ``compiled``.
+
+    With ``compiled`` (the default) and a perfect channel (Jacobi order, no delay, loss or
+    quantisation), a step runs as one compiled call (:func:`_team_step`) that performs, arm after
+    arm, the arithmetic of :class:`NeuralAgent` (the same per-arm kernels) from the same data:
+    arm ``i`` reads its own row of the team's terms, its own ``J_i``, ``c_i`` and state, its
+    neighbours' rows of the round (the messages) and ``r_d`` only when ``v_i > 0``. The agents
+    then hold views of the team's state arrays (``x``, ``p``, ``integral``, ``w``, ``e``), so
+    that they read as after an object step. The tests check it bit for bit against the object
+    runtime; ``compiled = false`` runs the agents as objects always (as any other channel does).
+    """
+
     capabilities = Capabilities(inequalities=False, warm_start=False, dynamic=True, structure=True)
     _MODEL = ""
     _GAINS: tuple[str, ...] = ()
 
     def __init__(self, **settings: Any) -> None:
         super().__init__(**settings)
-        self.settings = {"activation": "linear", "noise": {}, "period": None, **self.settings}
+        self.settings = {"activation": "linear", "noise": {}, "period": None, "compiled": True, **self.settings}
         self.activation = make_activation(self.settings["activation"])
 
     @classmethod
     def known_settings(cls) -> set[str]:
-        return super().known_settings() | {"activation", "noise", "period"}
+        return super().known_settings() | {"activation", "noise", "period", "compiled"}
 
     def _phase_rounds(self, rounds: int) -> list[int]:
         return [1, rounds]
@@ -173,6 +534,37 @@ class _DistributedNeural(DistributedBackend):
             )
         self._tau = float(tau)
         super()._build(qp)
+        ch = self.channel_settings
+        self._fast = (
+            bool(self.settings["compiled"])
+            and self.settings["order"] == "jacobi"
+            and ch.delay == 0
+            and ch.loss == 0
+            and ch.quantisation == 0
+        )
+        if self._fast:
+            self._build_team(qp)
+
+    def _build_team(self, qp) -> None:
+        """The team's state arrays of the compiled step, and the agents' views of them."""
+        st = qp.structure
+        s, m, off = st.arms, st.task_dim, np.asarray(st.offsets, dtype=np.int64)
+        N = int(off[-1])
+        nbrs = [h[0] for h in self._hoods]
+        self._offsets = off
+        self._indptr = np.concatenate([[0], np.cumsum([len(n) for n in nbrs])]).astype(np.int64)
+        self._indices = np.array([k for n in nbrs for k in n], dtype=np.int64)
+        self._weights = np.array([w for h in self._hoods for w in h[1]], dtype=float)
+        self._degrees = np.array([float(h[1].sum()) for h in self._hoods])  # as AgentView.degree
+        self._edges = int(self._indices.size)
+        self._X, self._P, self._W = np.zeros(N), np.zeros((s, m)), np.zeros((s, m))
+        self._I, self._E = np.zeros(N + s * m), np.zeros(N + s * m)
+        self._A, self._dA, self._g = np.zeros((s, m)), np.zeros((s, m)), np.zeros((s, m))
+        self._last = None  # (stacked, c, drifts) of the previous step
+        for i, agent in enumerate(self.network.agents):
+            lo, hi, base = int(off[i]), int(off[i + 1]), int(off[i]) + m * i
+            agent.x, agent.p, agent.w = self._X[lo:hi], self._P[i], self._W[i]
+            agent.integral, agent.e = self._I[base : base + hi - lo + m], self._E[base : base + hi - lo + m]
 
     def _agent(self, index, neighbours, inbox):
         gains = tuple(float(self.settings[g]) for g in self._GAINS)
@@ -181,17 +573,82 @@ class _DistributedNeural(DistributedBackend):
         )
 
     def solve(self, qp, prepared=None):
-        if self.network is None and qp.structure is not None and qp.structure.local is not None:
+        local = qp.structure is not None and qp.structure.local is not None
+        if self.network is None and local:
             self._build(qp)
+        noise = None
         if self.noise is not None and self.network is not None:
             st = qp.structure
             N, m = int(st.offsets[-1]), st.task_dim
             noise = self.noise.sample(qp.t, qp.step, N + m * st.arms)
-            for i, agent in enumerate(self.network.agents):
-                agent.disturbance = np.concatenate(
-                    [noise[st.offsets[i] : st.offsets[i + 1]], noise[N + m * i : N + m * (i + 1)]]
-                )
-        return super().solve(qp, prepared)
+            if not self._fast:
+                for i, agent in enumerate(self.network.agents):
+                    agent.disturbance = np.concatenate(
+                        [noise[st.offsets[i] : st.offsets[i + 1]], noise[N + m * i : N + m * (i + 1)]]
+                    )
+        if not (self._fast and local) or qp.has_inequalities:
+            return super().solve(qp, prepared)
+        return self._team_solve(qp, noise)
+
+    _fast = False
+
+    def _team_solve(self, qp, noise) -> Solution:
+        """The compiled step (:func:`_team_step`)."""
+        st, terms = qp.structure, qp.structure.local
+        last = self._last
+        stacked, c, drifts = st.stacked, qp.q, terms.drifts
+        previous = (stacked, c, drifts) if last is None else last
+        gains = (*(float(self.settings[g]) for g in self._GAINS), 0.0)[:2]
+        code, a, b = self.activation.code, *self.activation.parameters
+        x = np.empty(qp.n)
+        rounds = self.channel_settings.rounds
+        ok = _team_step(
+            terms.translated,
+            terms.velocities,
+            drifts,
+            stacked,
+            self._offsets,
+            c,
+            self._indptr,
+            self._indices,
+            self._weights,
+            self._degrees,
+            terms.pinning,
+            terms.desired,
+            terms.rate,
+            terms.acceleration,
+            terms.damping,
+            terms.stiffness,
+            previous[0],
+            previous[1],
+            previous[2],
+            self._g,
+            last is not None,
+            _NTZNN if self._MODEL == "ntznn" else _ZNN,
+            gains[0],
+            gains[1],
+            code,
+            a,
+            b,
+            self._tau,
+            _NO_NOISE if noise is None else noise,
+            rounds,
+            self._X,
+            self._P,
+            self._I,
+            self._W,
+            self._E,
+            self._A,
+            self._dA,
+            x,
+        )
+        if not ok:
+            raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
+        self._last = (stacked, c, drifts)
+        messages = (1 + rounds) * self._edges
+        self.network.channel.posted += messages
+        self._step += 1
+        return Solution(x, iterations=1 + rounds, extras={"messages": messages, "lost": 0})
 
     def setup(self, dims, qp=None) -> None:
         self.dims = dims
