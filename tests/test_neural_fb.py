@@ -18,7 +18,13 @@ import pytest
 
 from qpbench.analysis.inequality_reference import inequality_reference
 from qpbench.backends import Dimensions, create_backend, guarded_setup, guarded_solve
-from qpbench.backends.neural_fb import Rows, fischer_burmeister, fischer_burmeister_slopes, smoothed_zero
+from qpbench.backends.neural_fb import (
+    Rows,
+    StructuredRows,
+    fischer_burmeister,
+    fischer_burmeister_slopes,
+    smoothed_zero,
+)
 from qpbench.core.qp import QPSnapshot
 from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import load_solver_config
@@ -253,6 +259,100 @@ def test_whole_closed_loop_on_pentagram_limited_keeps_the_limits(name):
     assert run.completed, (run.status, run.reason)
     _, elbow = closed_loop_checks(problem, run, qps)
     assert elbow > 2.0 - 1e-3  # it reaches the limit
+
+
+# ---------------------------------------------------------------- the compiled step
+
+#: How far the compiled step (the structured elimination of J) may be from the dense LU of J,
+#: relative to the largest value of the quantity along the sequence. Both solve the same linear
+#: system J y_dot = rhs by backward-stable eliminations (LU with partial pivoting against the
+#: Schur complement through (L + V)^-1 and the m x m blocks J_i H_i^-1 J_i'); J's conditioning
+#: (D_a ~ 1e-8 on an inactive bound, so H ~ 1e8 there) turns their different rounding into
+#: differences up to 1.3e-12 measured (pentagram-limited, four-instant), 1.7e-14 on pentagram,
+#: and the dynamics contract them (1 - gamma tau = 0.5 per step): the bound leaves ~100x.
+COMPILED_TOLERANCE = 1e-10
+#: The complementarity gap max |lam_i (-g_i) - eps| is a difference of products whose rounding is
+#: absolute (that of lam_i (-g_i) with lam_i carrying the 1e-12 relative difference above, against
+#: slacks up to ~30 rad/s^2), not relative to the gap: measured up to 1.7e-12 = 1.7e-8 eps; bound
+#: 1e-6 eps (at the default eps).
+GAP_TOLERANCE = 1e-6
+EPS = 1e-4  # the default epsilon of fb-znn and fb-ntznn
+
+
+@pytest.fixture(scope="module")
+def pentagram_sequence():
+    """Steps 0-299 of the pentagram (exact-structured closed loop): no bounds."""
+    problem = load_problem("pentagram", ["time.duration=0.3"])
+    qps: list[QPSnapshot] = []
+    rollout(problem, create_backend("exact-structured"), on_qp=qps.append)
+    return qps[:300]
+
+
+def both_paths(name: str, qps: list[QPSnapshot], **settings):
+    """The solutions of the compiled step (the default) and of the dense step (compiled=false)
+    along ``qps``, each backend checked to have taken its path at every step."""
+    out = {}
+    for compiled in (True, False):
+        backend = create_backend(name, compiled=compiled, **settings)
+        _, _, sols = drive(backend, qps)
+        assert {type(r) for r in backend._previous} == {StructuredRows if compiled else Rows}
+        out[compiled] = sols
+    return out[True], out[False], backend
+
+
+def assert_close_along(fast, dense, field):
+    """``field`` of the solutions agrees to COMPILED_TOLERANCE relative to its largest value."""
+    got = [getattr(s, field) if field != "extras" else None for s in fast]
+    if field in ("x", "y_eq", "y_box"):
+        want = [getattr(s, field) for s in dense]
+        assert all((a is None) == (b is None) for a, b in zip(got, want))
+        pairs = [(a, b) for a, b in zip(got, want) if b is not None]
+        if pairs:
+            scale = max(np.abs(b).max() for _, b in pairs)
+            worst = max(np.abs(a - b).max() for a, b in pairs)
+            assert worst <= COMPILED_TOLERANCE * scale, (field, worst, scale)
+        return
+    a = np.array([s.extras["residual"] for s in fast])
+    b = np.array([s.extras["residual"] for s in dense])
+    assert np.abs(a - b).max() <= COMPILED_TOLERANCE * np.abs(b).max()
+    a = np.array([s.extras["complementarity_gap_max"] for s in fast])
+    b = np.array([s.extras["complementarity_gap_max"] for s in dense])
+    assert np.abs(a - b).max() <= GAP_TOLERANCE * EPS
+
+
+@pytest.mark.parametrize("name", ["fb-znn", "fb-ntznn"])
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {},
+        {"discretisation": "four-instant", "difference_order": 2},
+        {"initial": "exact", "noise": {"kind": "uniform", "amplitude": 5.0, "seed": 4}},
+    ],
+)
+def test_compiled_step_equals_the_dense_step(window, pentagram_sequence, name, settings):
+    """On the real pentagram (no bounds) and pentagram-limited sequences (the window where the
+    elbows' bounds become active), the compiled step through the structure gives the dense LU
+    step's primals, duals, residuals and complementarity gaps to COMPILED_TOLERANCE."""
+    for qps in (pentagram_sequence, window[0]):
+        fast, dense, _ = both_paths(name, qps, **settings)
+        for field in ("x", "y_eq", "y_box", "extras"):
+            assert_close_along(fast, dense, field)
+    assert fast[-1].y_box is not None and np.abs(fast[-1].y_box).max() > 0  # the bounds took part
+
+
+def test_compiled_step_of_a_large_team_uses_the_sparse_factor():
+    """Above 64 arms L + V is factorised as a sparse (banded) matrix, and the compiled step runs
+    its kernels around that factor's solves: the same steps as the dense LU of J, on 70 arms of
+    the swarm family (a closed loop of exact-structured, 8 steps)."""
+    problem = load_problem("swarm", ["arms.count=70", "time.duration=0.008"])
+    qps: list[QPSnapshot] = []
+    rollout(problem, create_backend("exact-structured"), on_qp=qps.append)
+    fast, dense, _ = both_paths("fb-ntznn", qps[:8])
+    backend = create_backend("fb-ntznn")
+    drive(backend, qps[:2])
+    assert backend._consensus[1].kind != "dense"
+    for field in ("x", "y_eq", "extras"):
+        assert_close_along(fast, dense, field)
 
 
 # ---------------------------------------------------------------- settings and registry

@@ -12,6 +12,8 @@ from qpbench.report.markdown import growth_sentence, markdown_table
 
 #: The dynamic solvers, timed with the high-accuracy settings and with their defaults.
 DYNAMIC = ("ntznn", "znn", "gnn")
+#: The compiled dynamic and distributed solvers held to 3x the structured exact step at 8 arms.
+COMPILED_DYNAMIC = ("fb-znn", "fb-ntznn", "distributed-ntznn", "distributed-znn")
 
 
 def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -70,6 +72,20 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     for name, row in solves.items():
         if name.split(" ")[0] in DYNAMIC:
             rows.append((f"{name} per step against exact", "<= 1.5x", row["vs_exact"], "x", lambda v: v <= 1.5))
+    distributed = results.get("distributed", {})
+    if "contenders" in distributed:  # (results written before it timed the compiled paths have none)
+        at8 = {r["solver"]: r["vs_exact_structured"] for r in distributed["pentagram"]}
+        for name in COMPILED_DYNAMIC:
+            if name in at8:
+                rows.append(
+                    (
+                        f"{name} per step against exact-structured, 8-arm pentagram",
+                        "<= 3x",
+                        at8[name],
+                        "x",
+                        lambda v: v <= 3.0,
+                    )
+                )
     for name, row in solves.items():
         if row.get("ratio") is not None and np.isfinite(row["ratio"]):
             rows.append(
@@ -261,9 +277,41 @@ def _bare_loop_note(rows: list[dict]) -> str:
 
 
 def distributed_section(results: dict[str, Any]) -> list[str]:
-    """The section's lines of ``bench.md``."""
+    """The section's lines of ``bench.md`` (results of
+    :func:`qpbench.apps.bench.distributed.distributed_step`; those written before it timed the
+    compiled paths, without ``contenders``, render as they did)."""
     if not results:
         return []
+    if "contenders" not in results:
+        return _object_runtime_section(results)
+    names = results["contenders"]
+    return [
+        "## 6. The distributed step (one round, all agents) and the Fischer-Burmeister dynamics",
+        "",
+        "Per-step solve time (median, us; swarm family, grid graph), every contender taking turns with the "
+        "centralised `exact-structured` on the same snapshots. With the perfect channel (no delay, loss or "
+        "quantisation) `best-response`, `distributed-ntznn` and `distributed-znn` run each step (one round here) as "
+        "one compiled call doing every arm's update from its own and its neighbours' rows, bit for bit the agents' "
+        "arithmetic (any other channel runs the agents as Python objects); `fb-znn` and `fb-ntznn` (default settings) "
+        "take their step through the scheme's structure, compiled.",
+        "",
+        markdown_table(pd.DataFrame(results["table"]), ["arms", *names]),
+        "",
+        "The same, as the ratio to `exact-structured`:",
+        "",
+        markdown_table(pd.DataFrame(results["ratios"]), ["arms", *names[1:]]),
+        "",
+        growth_sentence(results["fit_from"], results["exponents"]),
+        "",
+        "At 8 arms, on the pentagram snapshots, against the centralised structured exact step:",
+        "",
+        markdown_table(pd.DataFrame(results["pentagram"]), ["solver", "median_us", "p95_us", "vs_exact_structured"]),
+        "",
+    ]
+
+
+def _object_runtime_section(results: dict[str, Any]) -> list[str]:
+    """Section 6 as it was rendered when only ``best-response`` had a compiled round."""
     return [
         "## 6. The distributed step (one round, all agents)",
         "",
