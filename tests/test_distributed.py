@@ -100,7 +100,14 @@ def test_agent_view_reads_only_its_own_data():
 
 
 @pytest.mark.parametrize(
-    "backend, compiled", [("best-response", False), ("best-response", True), ("distributed-ntznn", None)]
+    "backend, compiled",
+    [
+        ("best-response", False),
+        ("best-response", True),
+        ("distributed-ntznn", None),
+        ("distributed-ntznn", False),
+        ("distributed-znn", True),
+    ],
 )
 def test_runtime_step_is_local(backend, compiled):
     """In the runtime, one round: arm 3's action is unchanged when its non-neighbours' data and
@@ -365,3 +372,42 @@ def test_compiled_rounds_equal_the_agents(overrides, rounds):
     slow = rollout(problem, create_backend("best-response", channel={"rounds": rounds}, compiled=False))
     assert fast.status == slow.status and len(fast.t) == len(slow.t)
     np.testing.assert_array_equal(fast.qdd, slow.qdd)
+
+
+@pytest.mark.parametrize(
+    "model, overrides, rounds, settings",
+    [
+        ("ntznn", [], 1, {}),
+        ("znn", [], 3, {}),
+        ("ntznn", [], 2, {"activation": "power-sigmoid"}),
+        ("ntznn", ['topology.graph="complete"', "topology.pinned=[1]"], 2, {}),  # diverges after 5 steps
+        (
+            "znn",
+            ['topology.graph="random-geometric"', "topology.radius=0.65"],
+            1,
+            {"noise": {"kind": "uniform", "amplitude": 1.0, "seed": 5}},
+        ),
+    ],
+)
+def test_compiled_neural_steps_equal_the_agents(model, overrides, rounds, settings):
+    """With the perfect channel the compiled step of distributed-ntznn / -znn gives the object
+    runtime's accelerations bit for bit along a closed loop, diverging or not (tolerance 0: the same per-arm
+    kernels run on the same data in the same order), leaves every agent's state and error as the
+    agents' own step does, and counts the same messages; any other channel runs the agents."""
+    problem = load_problem("pentagram", ["time.duration=0.1", *overrides])
+    name = f"distributed-{model}"
+    fast_backend = create_backend(name, channel={"rounds": rounds}, **settings)
+    slow_backend = create_backend(name, channel={"rounds": rounds}, compiled=False, **settings)
+    fast, slow = rollout(problem, fast_backend), rollout(problem, slow_backend)
+    assert fast_backend._fast and not slow_backend._fast
+    assert fast.status == slow.status and len(fast.t) == len(slow.t) > 3
+    np.testing.assert_array_equal(fast.qdd, slow.qdd)
+    for a, b in zip(fast_backend.network.agents, slow_backend.network.agents):
+        for field in ("x", "p", "integral", "w", "e"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    assert fast_backend.network.channel.posted == slow_backend.network.channel.posted
+    lossy = create_backend(name, channel={"rounds": rounds, "loss": 0.2, "seed": 1}, **settings)
+    delayed = create_backend(name, channel={"rounds": rounds, "delay": 1}, **settings)
+    for backend in (lossy, delayed):
+        rollout(problem, backend, steps=3)
+        assert not backend._fast

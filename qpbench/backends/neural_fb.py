@@ -87,6 +87,7 @@ from qpbench.core.qp import QPSnapshot, dense
 from qpbench.core.version import __version__
 
 _NO_NOISE = np.zeros(0)  # the noise of the compiled step when none is injected
+_NO_ROWS = np.zeros(0, dtype=np.int64)  # no bound rows
 
 
 class Rows:
@@ -249,6 +250,7 @@ class _FischerBurmeisterDynamics(Backend):
         self._tau: float | None = None
         self._consensus = None  # (L + V as given, its ConsensusFactor, its CSR rows) of the compiled path
         self._identity_P = None  # the last P found to be the identity (the builder shares one object)
+        self._sizes, self._offsets = None, None  # the joints per arm of the compiled path, and their offsets
 
     def _structured_rows(self, qp: QPSnapshot) -> StructuredRows | None:
         """The QP's rows for the compiled step (:class:`StructuredRows`), when it applies: the
@@ -256,11 +258,16 @@ class _FischerBurmeisterDynamics(Backend):
         st = qp.structure
         if not self.settings["compiled"] or st is None or qp.G is not None or qp.A is None:
             return None
-        if not hasattr(st, "stacked") or qp.n_eq != st.arms * st.task_dim or qp.n != st.offsets[-1]:
+        sizes = getattr(st, "joints_per_arm", None)
+        if sizes is None or not hasattr(st, "stacked"):
+            return None
+        if sizes is not self._sizes and sizes != self._sizes:  # the arms' joint offsets, kept for the run
+            self._sizes, self._offsets = sizes, np.asarray(st.offsets, dtype=np.int64)
+        n = qp.n
+        if qp.A.shape[0] != len(sizes) * st.task_dim or n != self._offsets[-1]:
             return None
         P = qp.P
         if P is not self._identity_P:
-            n = qp.n
             if sp.issparse(P):
                 if P.shape != (n, n) or P.nnz != n or not np.all(P.diagonal() == 1.0):
                     return None
@@ -277,7 +284,7 @@ class _FischerBurmeisterDynamics(Backend):
                 factor,
                 (csr.indptr.astype(np.int64), csr.indices.astype(np.int64), csr.data.astype(float)),
             )
-        return StructuredRows(qp, cached[2])
+        return StructuredRows(qp, cached[2], self._offsets)
 
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         super().setup(dims, qp)
@@ -486,18 +493,22 @@ class StructuredRows:
     by the run). Attributes as :class:`Rows` (``n``, ``m``, ``n_ineq = 0``, ``k``, ``size``,
     ``key``)."""
 
-    def __init__(self, qp: QPSnapshot, consensus: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+    def __init__(
+        self, qp: QPSnapshot, consensus: tuple[np.ndarray, np.ndarray, np.ndarray], offsets: np.ndarray
+    ) -> None:
         st = qp.structure
         n = qp.n
-        self.n, self.m, self.n_ineq = n, qp.n_eq, 0
+        self.n, self.m, self.n_ineq = n, qp.A.shape[0], 0
         self.q, self.b = qp.q, qp.b
-        self.stacked, self.offsets = st.stacked, np.asarray(st.offsets, dtype=np.int64)
+        self.stacked, self.offsets = st.stacked, offsets
         self.consensus = consensus
-        self.upper = np.flatnonzero(np.isfinite(qp.ub)) if qp.ub is not None else np.zeros(0, dtype=np.int64)
-        self.lower = np.flatnonzero(np.isfinite(qp.lb)) if qp.lb is not None else np.zeros(0, dtype=np.int64)
-        self.ht = np.concatenate(
-            [qp.ub[self.upper] if qp.ub is not None else [], -qp.lb[self.lower] if qp.lb is not None else []]
-        )
+        if qp.lb is None and qp.ub is None:
+            self.upper = self.lower = _NO_ROWS
+            self.ht = _NO_NOISE
+        else:
+            self.upper, self.lower, self.ht = _bound_rows(
+                _NO_NOISE if qp.lb is None else qp.lb, _NO_NOISE if qp.ub is None else qp.ub
+            )
         self.k = self.ht.size
         self.size = n + self.m + self.k
         self.key = (n, self.m, 0, self.upper.tobytes(), self.lower.tobytes())
@@ -510,6 +521,29 @@ class StructuredRows:
             self.stacked, self.offsets, ptr, idx, val, self.q, self.b, self.upper, self.lower, self.ht, y, eps, out
         )
         return out
+
+
+@kernel
+def _bound_rows(lb, ub):  # pragma: no cover
+    """The rows of the finite bounds (either array empty when absent): ``upper`` (the joints
+    with a finite ``ub``, increasing), ``lower`` (those with a finite ``lb``) and ``ht = [ub_U;
+    -lb_L]``, as :class:`Rows` orders them."""
+    nu = nl = 0
+    for j in range(ub.size):
+        nu += np.isfinite(ub[j])
+    for j in range(lb.size):
+        nl += np.isfinite(lb[j])
+    upper, lower, ht = np.empty(nu, np.int64), np.empty(nl, np.int64), np.empty(nu + nl)
+    r = 0
+    for j in range(ub.size):
+        if np.isfinite(ub[j]):
+            upper[r], ht[r] = j, ub[j]
+            r += 1
+    for j in range(lb.size):
+        if np.isfinite(lb[j]):
+            lower[r - nu], ht[r] = j, -lb[j]
+            r += 1
+    return upper, lower, ht
 
 
 @kernel

@@ -396,12 +396,16 @@ def _team_step(
     brackets = np.empty(N + s * m)
     Fe = np.empty(N + s * m)
     g = np.empty((s, m))
-    arm_noise = np.empty(0)
+    widest = 0  # the largest degree and arm: the buffers of the neighbours' rows and the arm's noise
+    for i in range(s):
+        widest = max(widest, indptr[i + 1] - indptr[i], offsets[i + 1] - offsets[i] + m)
+    buffer, buffer1 = np.empty((widest, 4, m)), np.empty((widest, 1, m))
+    arm_noise = np.empty(widest if noise.size else 0)
     for i in range(s):
         lo, hi = offsets[i], offsets[i + 1]
         n = hi - lo
         start, stop = indptr[i], indptr[i + 1]
-        rows = np.empty((stop - start, 4, m))
+        rows = buffer[: stop - start]
         for j in range(start, stop):
             k = indices[j]
             for d in range(m):
@@ -409,10 +413,10 @@ def _team_step(
                 rows[j - start, 1, d] = velocities[k, d]
                 rows[j - start, 2, d] = A[k, d]
                 rows[j - start, 3, d] = dA[k, d]
+        own_noise = arm_noise[: n + m] if noise.size else arm_noise
         if noise.size:
-            arm_noise = np.empty(n + m)
-            arm_noise[:n] = noise[lo:hi]
-            arm_noise[n:] = noise[N + m * i : N + m * (i + 1)]
+            own_noise[:n] = noise[lo:hi]
+            own_noise[n:] = noise[N + m * i : N + m * (i + 1)]
         J = stacked[m * lo : m * hi].reshape((m, n))
         J0 = previous_stacked[m * lo : m * hi].reshape((m, n))
         base = lo + m * i
@@ -446,7 +450,7 @@ def _team_step(
             act_a,
             act_b,
             tau,
-            arm_noise,
+            own_noise,
             E[base : base + n + m],
             brackets[base : base + n + m],
             Fe[base : base + n + m],
@@ -459,7 +463,7 @@ def _team_step(
         for i in range(s):
             lo, hi = offsets[i], offsets[i + 1]
             start, stop = indptr[i], indptr[i + 1]
-            rows = np.empty((stop - start, 1, m))
+            rows = buffer1[: stop - start]
             for j in range(start, stop):
                 for d in range(m):
                     rows[j - start, 0, d] = W[indices[j], d]
