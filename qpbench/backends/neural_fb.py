@@ -62,9 +62,27 @@ over the control period ``tau``; ``dF/dt|_y`` is a backward difference of ``F`` 
 ``y`` against the QPs of steps ``k-1`` (first order, ``O(tau)``) and ``k-2`` (second order,
 ``O(tau^2)``), zero at the first step; ``s = (y, I)`` advances by Euler (``s_{k+1} = s_k +
 tau s_dot_k``) or the four-instant formula (``s_{k+1} = tau s_dot_k + 3/2 s_k - s_{k-1} + 1/2
-s_{k-2}``, truncation ``O(tau^3)``; Euler for the first two steps). Each step solves one dense
-LU of ``J`` (LAPACK); the QP's matrices are densified. When the set of rows changes (a bound
-appearing or disappearing), the differences and the formula's history restart.
+s_{k-2}``, truncation ``O(tau^3)``; Euler for the first two steps). When the set of rows changes
+(a bound appearing or disappearing), the differences and the formula's history restart.
+
+**The compiled step** (setting ``compiled``, default true). On a QP of scheme (10) with bounds
+only (``P = I``, ``A = M Jb`` with ``M = (L + V) kron I_m`` and ``Jb = blkdiag(J_i)`` from the
+snapshot's structure, no ``G``), the rows are ``Gt = [I_U; -I_L]`` and ``J y_dot = r`` is solved
+through the structure, in O(s) work: the last block row gives ``dlam = D_a^{-1} (r_3 + D_b Gt
+dx)``, which leaves ``H dx + A' dmu = r_1 - Gt' D_a^{-1} r_3``, ``A dx = r_2`` with ``H = I + Gt'
+D_a^{-1} D_b Gt`` *diagonal* (each bounded joint adds ``D_b/D_a > 0``); then, as in
+``exact-structured`` with ``H`` for ``I`` (``A H^{-1} A' = M (Jb H^{-1} Jb') M'``),
+``v_i = (J_i H_i^{-1} J_i')^{-1} (J_i H_i^{-1} r1_i - [M^{-1} r_2]_i)`` per arm,
+``dx_i = H_i^{-1} (r1_i - J_i' v_i)`` and ``dmu = M'^{-1} v``. The residuals use the same
+structure (``A x = M (Jb x)``, ``A' mu = Jb' (M' mu)``). Up to 64 arms the whole step
+(residuals, differences, bracket, solve, update) is one compiled call with the explicit
+``(L + V)^{-1}``; above, the same kernels run around the banded factor's solves
+(:class:`qpbench.backends.structured.ConsensusFactor`). The result is the dense step's to
+rounding (the tests hold them to 1e-10 relative on the pentagram and pentagram-limited
+sequences; measured up to 1.3e-12). Any other QP (rows ``G x <= h``, ``P != I``, no structure),
+and a step whose block ``J_i H_i^{-1} J_i'`` is not positive definite in floating point (a
+diverging state, ``H`` overflowing), takes the dense step: one LU of the densified ``J``
+(LAPACK).
 """
 
 from __future__ import annotations
@@ -206,7 +224,9 @@ class _FischerBurmeisterDynamics(Backend):
     ``discretisation`` (``euler``, ``four-instant``), ``difference_order`` (1 or 2),
     ``initial`` (``zero``: ``x = 0, mu = 0, lam = 0``; ``exact``: the zero of ``F`` of the first
     QP, by Newton's method from an exact solve), ``noise`` (a table ``{kind, amplitude, seed}``
-    added in error space), ``period`` (s; only when not run by qpbench's loops, which give it).
+    added in error space), ``period`` (s; only when not run by qpbench's loops, which give it),
+    ``compiled`` (default true: the compiled step through the scheme's structure where it applies,
+    module docstring; false: the dense step always).
     """
 
     capabilities = Capabilities(inequalities=True, dynamic=True, structure=True)

@@ -32,6 +32,14 @@ the step is the centralised one: the backend reproduces ``ntznn`` / ``znn`` (Eul
 differences, ``initial = zero``).
 
 Messages: phase 0 (one round) ``[A_i; Ad_i; a_i; da_i]``, phase 1 (``rounds`` rounds) ``w_i``.
+
+Each arm's arithmetic is a few compiled per-arm kernels (:func:`_arm_terms`, :func:`_arm_bracket`,
+:func:`_jacobi_round`, :func:`_arm_advance`: ``p_dot`` by a Cholesky of the ``m x m`` ``J_i J_i'``).
+The agents (:class:`NeuralAgent`) call them from their views and inboxes, for any channel; with
+the perfect channel (Jacobi order, no delay, loss or quantisation: every message arrives in its
+round, unchanged) the whole step of all arms is one compiled call (:func:`_team_step`) that runs
+the same kernels on the same data, the neighbours' rows read from the team's arrays instead of
+the inboxes: bit for bit the agents' step.
 """
 
 from __future__ import annotations
