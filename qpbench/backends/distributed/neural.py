@@ -47,12 +47,13 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numba.experimental import structref
 
 from qpbench.backends._cholesky import substitute
 from qpbench.backends.base import Capabilities, Solution
 from qpbench.backends.distributed.base import DistributedBackend
 from qpbench.backends.distributed.runtime import Agent
-from qpbench.core._jit import kernel
+from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, kernel
 from qpbench.core.activations import activate, make_activation
 from qpbench.model.terms import AgentView
 
@@ -290,6 +291,13 @@ def _arm_bracket(
 def _jacobi_round(r2, weights, rows, heard, w, diagonal):  # pragma: no cover
     """``(r2_i + sum_k W_ik w_k) / (d_i + v_i)`` (a neighbour not heard from counts as ``w_i``)."""
     out = np.empty(w.size)
+    _jacobi_round_into(r2, weights, rows, heard, w, diagonal, out)
+    return out
+
+
+@kernel
+def _jacobi_round_into(r2, weights, rows, heard, w, diagonal, out):  # pragma: no cover
+    """:func:`_jacobi_round` into ``out``."""
     for d in range(w.size):
         acc = r2[d]
         for j in range(weights.size):
@@ -300,13 +308,19 @@ def _jacobi_round(r2, weights, rows, heard, w, diagonal):  # pragma: no cover
 
 @kernel
 def _arm_advance(J, r1, w, Fe, tau, integral_too, x, p, integral):  # pragma: no cover
+    """:func:`_arm_advance_into` with its own scratch."""
+    m = J.shape[0]
+    return _arm_advance_into(J, r1, w, Fe, tau, integral_too, x, p, integral, np.empty((m, m)), np.empty(m))
+
+
+@kernel
+def _arm_advance_into(J, r1, w, Fe, tau, integral_too, x, p, integral, G, rhs):  # pragma: no cover
     """Arm ``i``'s Euler step in place: ``p_dot = (J_i J_i')^{-1} (J_i r1_i - w_i)`` (a
     Cholesky of the ``m x m`` block), ``x_dot = r1_i - J_i' p_dot``, ``x += tau x_dot``,
     ``p += tau p_dot`` and, for ``ntznn``, ``I += tau F(e_i)``. False when ``J_i J_i'`` is not
-    positive definite (a pivot not positive; NaN data goes through as NaN)."""
+    positive definite (a pivot not positive; NaN data goes through as NaN). ``G`` (m, m) and
+    ``rhs`` (m) are scratch."""
     m, n = J.shape
-    G = np.empty((m, m))
-    rhs = np.empty(m)
     for d in range(m):
         acc = 0.0
         for j in range(n):
@@ -342,18 +356,128 @@ def _arm_advance(J, r1, w, Fe, tau, integral_too, x, p, integral):  # pragma: no
     return True
 
 
+@structref.register
+class _TeamWorkspaceType(WorkspaceType):
+    pass
+
+
+class TeamWorkspace(Workspace):
+    """The constants, state and buffers of the compiled team step (numba structref,
+    :mod:`qpbench.core._jit`): the graph (``offsets`` where each arm's joints start, ``indptr``,
+    ``indices``, ``weights`` the neighbours and ``W_ik`` as CSR rows, ``degrees`` ``d_i``), the
+    model (``model`` 0 ``ntznn`` / 1 ``znn``, ``gain1``, ``gain2`` in 1/s, the activation's
+    ``code``, ``act_a``, ``act_b``), ``tau`` (s) and ``rounds``; the state ``X`` (N), ``Pm`` and
+    ``W`` (s, m), ``integral`` and ``E`` (``n_i + m`` per arm, arm after arm), ``A``, ``dA``
+    (this step's ``a_i``, ``da_i``) and ``g`` (the last step's ``g_i``); and the buffers of a step
+    (``brackets``, ``Fe`` like ``E``; ``rows`` and ``rows1`` of the neighbours' payloads,
+    ``arm_noise``, ``heard``, ``next_w`` (s, m))."""
+
+    FIELDS = (
+        "offsets",
+        "indptr",
+        "indices",
+        "weights",
+        "degrees",
+        "model",
+        "gain1",
+        "gain2",
+        "code",
+        "act_a",
+        "act_b",
+        "tau",
+        "rounds",
+        "X",
+        "Pm",
+        "W",
+        "integral",
+        "E",
+        "A",
+        "dA",
+        "g",
+        "brackets",
+        "Fe",
+        "rows",
+        "rows1",
+        "arm_noise",
+        "heard",
+        "next_w",
+    )
+
+
 @kernel
-def _team_step(
-    positions,
-    velocities,
-    drifts,
-    stacked,
+def _new_team_workspace(
     offsets,
-    c,
     indptr,
     indices,
     weights,
     degrees,
+    model,
+    gain1,
+    gain2,
+    code,
+    act_a,
+    act_b,
+    tau,
+    rounds,
+    X,
+    Pm,
+    W,
+    integral,
+    E,
+    A,
+    dA,
+    g,
+    brackets,
+    Fe,
+    rows,
+    rows1,
+    arm_noise,
+    heard,
+    next_w,
+):  # pragma: no cover
+    return TeamWorkspace(
+        offsets,
+        indptr,
+        indices,
+        weights,
+        degrees,
+        model,
+        gain1,
+        gain2,
+        code,
+        act_a,
+        act_b,
+        tau,
+        rounds,
+        X,
+        Pm,
+        W,
+        integral,
+        E,
+        A,
+        dA,
+        g,
+        brackets,
+        Fe,
+        rows,
+        rows1,
+        arm_noise,
+        heard,
+        next_w,
+    )
+
+
+define_workspace(TeamWorkspace, _TeamWorkspaceType, _new_team_workspace)
+
+
+@kernel
+def _team_step(
+    ws,
+    positions,
+    velocities,
+    drifts,
+    stacked,
+    c,
     pinning,
     r,
     rd,
@@ -363,36 +487,22 @@ def _team_step(
     previous_stacked,
     previous_c,
     previous_drifts,
-    previous_g,
     has_previous,
-    model,
-    gain1,
-    gain2,
-    code,
-    act_a,
-    act_b,
-    tau,
     noise,
-    rounds,
-    X,
-    Pm,
-    integral,
-    W,
-    E,
-    A,
-    dA,
     out,
 ):  # pragma: no cover
     """One control step of every arm with the perfect channel (Jacobi order, no delay, loss or
     quantisation), as the agents take it (:class:`NeuralAgent`), the same per-arm kernels on the
     same data: arm ``i`` reads its own row of the team's terms, its own ``J_i``, ``c_i`` and
-    state, its neighbours' ``[A_k; Ad_k; a_k; da_k]`` and, in each of the ``rounds`` Jacobi
-    rounds, their ``w_k`` (``indices[indptr[i]:indptr[i + 1]]``, weights ``W_ik``), and ``r_d``
-    only when pinned. State (updated in place): ``X`` (N), ``Pm`` and ``W`` (s, m), ``integral``
-    and ``E`` (the error, written) arm after arm (``n_i + m`` each, from ``offsets[i] + m i``);
-    ``previous_g`` receives this step's ``g``. ``noise``: the team's error-space noise (``N``
-    joint rows, then ``s m`` task rows; none when empty). ``out`` receives the actions (the
-    ``x`` before the step). False when a ``J_i J_i'`` is not positive definite."""
+    state, its neighbours' ``[A_k; Ad_k; a_k; da_k]`` and, in each of the ``ws.rounds`` Jacobi
+    rounds, their ``w_k`` (the CSR rows of ``ws``), and ``r_d`` only when pinned. The state of
+    ``ws`` (:class:`TeamWorkspace`) is updated in place, its ``E`` receives the error and its
+    ``g`` this step's ``g_i``. ``noise``: the team's error-space noise (``N`` joint rows, then
+    ``s m`` task rows; none when empty). ``out`` receives the actions (the ``x`` before the
+    step). False when a ``J_i J_i'`` is not positive definite."""
+    offsets, indptr, indices, weights, degrees = ws.offsets, ws.indptr, ws.indices, ws.weights, ws.degrees
+    X, Pm, W, integral, A, dA, g = ws.X, ws.Pm, ws.W, ws.integral, ws.A, ws.dA, ws.g
+    brackets, Fe, tau = ws.brackets, ws.Fe, ws.tau
     s, m = positions.shape
     N = offsets[s]
     for i in range(s):
@@ -401,19 +511,11 @@ def _team_step(
         J = stacked[m * lo : m * hi].reshape((m, n))
         J0 = previous_stacked[m * lo : m * hi].reshape((m, n))
         _arm_terms(J, drifts[i], J0, previous_drifts[i], has_previous, X[lo:hi], A[i], dA[i])
-    brackets = np.empty(N + s * m)
-    Fe = np.empty(N + s * m)
-    g = np.empty((s, m))
-    widest = 0  # the largest degree and arm: the buffers of the neighbours' rows and the arm's noise
-    for i in range(s):
-        widest = max(widest, indptr[i + 1] - indptr[i], offsets[i + 1] - offsets[i] + m)
-    buffer, buffer1 = np.empty((widest, 4, m)), np.empty((widest, 1, m))
-    arm_noise = np.empty(widest if noise.size else 0)
     for i in range(s):
         lo, hi = offsets[i], offsets[i + 1]
         n = hi - lo
         start, stop = indptr[i], indptr[i + 1]
-        rows = buffer[: stop - start]
+        rows = ws.rows[: stop - start]
         for j in range(start, stop):
             k = indices[j]
             for d in range(m):
@@ -421,13 +523,15 @@ def _team_step(
                 rows[j - start, 1, d] = velocities[k, d]
                 rows[j - start, 2, d] = A[k, d]
                 rows[j - start, 3, d] = dA[k, d]
-        own_noise = arm_noise[: n + m] if noise.size else arm_noise
+        own_noise = ws.arm_noise[: n + m] if noise.size else ws.arm_noise[:0]
         if noise.size:
             own_noise[:n] = noise[lo:hi]
             own_noise[n:] = noise[N + m * i : N + m * (i + 1)]
         J = stacked[m * lo : m * hi].reshape((m, n))
         J0 = previous_stacked[m * lo : m * hi].reshape((m, n))
         base = lo + m * i
+        g_old = ws.next_w[i]  # (free until the Jacobi rounds)
+        g_old[:] = g[i]
         _arm_bracket(
             positions[i],
             velocities[i],
@@ -449,59 +553,61 @@ def _team_step(
             integral[base : base + n + m],
             J0,
             previous_c[lo:hi],
-            previous_g[i],
+            g_old,
             has_previous,
-            model,
-            gain1,
-            gain2,
-            code,
-            act_a,
-            act_b,
+            ws.model,
+            ws.gain1,
+            ws.gain2,
+            ws.code,
+            ws.act_a,
+            ws.act_b,
             tau,
             own_noise,
-            E[base : base + n + m],
+            ws.E[base : base + n + m],
             brackets[base : base + n + m],
             Fe[base : base + n + m],
             g[i],
         )
-    previous_g[:, :] = g
-    heard = np.ones(indices.size, dtype=np.bool_)
-    for _ in range(rounds):
-        new = np.empty((s, m))
+    new, heard = ws.next_w, ws.heard
+    for _ in range(ws.rounds):
         for i in range(s):
             lo, hi = offsets[i], offsets[i + 1]
             start, stop = indptr[i], indptr[i + 1]
-            rows = buffer1[: stop - start]
+            rows = ws.rows1[: stop - start]
             for j in range(start, stop):
                 for d in range(m):
                     rows[j - start, 0, d] = W[indices[j], d]
             base = lo + m * i
             n = hi - lo
-            new[i] = _jacobi_round(
+            _jacobi_round_into(
                 brackets[base + n : base + n + m],
                 weights[start:stop],
                 rows,
                 heard[start:stop],
                 W[i],
                 degrees[i] + pinning[i],
+                new[i],
             )
         W[:, :] = new
     for k in range(N):
         out[k] = X[k]
+    G, rhs = np.empty((m, m)), np.empty(m)
     for i in range(s):
         lo, hi = offsets[i], offsets[i + 1]
         n = hi - lo
         base = lo + m * i
-        if not _arm_advance(
+        if not _arm_advance_into(
             stacked[m * lo : m * hi].reshape((m, n)),
             brackets[base : base + n],
             W[i],
             Fe[base : base + n + m],
             tau,
-            model == _NTZNN,
+            ws.model == _NTZNN,
             X[lo:hi],
             Pm[i],
             integral[base : base + n + m],
+            G,
+            rhs,
         ):
             return False
     return True
@@ -558,20 +664,53 @@ class _DistributedNeural(DistributedBackend):
             self._build_team(qp)
 
     def _build_team(self, qp) -> None:
-        """The team's state arrays of the compiled step, and the agents' views of them."""
+        """The team's workspace of the compiled step (:class:`TeamWorkspace`), and the agents'
+        views of its state arrays."""
         st = qp.structure
         s, m, off = st.arms, st.task_dim, np.asarray(st.offsets, dtype=np.int64)
         N = int(off[-1])
         nbrs = [h[0] for h in self._hoods]
-        self._offsets = off
-        self._indptr = np.concatenate([[0], np.cumsum([len(n) for n in nbrs])]).astype(np.int64)
-        self._indices = np.array([k for n in nbrs for k in n], dtype=np.int64)
-        self._weights = np.array([w for h in self._hoods for w in h[1]], dtype=float)
-        self._degrees = np.array([float(h[1].sum()) for h in self._hoods])  # as AgentView.degree
-        self._edges = int(self._indices.size)
+        indptr = np.concatenate([[0], np.cumsum([len(n) for n in nbrs])]).astype(np.int64)
+        indices = np.array([k for n in nbrs for k in n], dtype=np.int64)
+        weights = np.array([w for h in self._hoods for w in h[1]], dtype=float)
+        degrees = np.array([float(h[1].sum()) for h in self._hoods])  # as AgentView.degree
+        self._edges = int(indices.size)
+        widest = max(max(len(n) for n in nbrs), int(np.max(np.diff(off))) + m)
+        gains = (*(float(self.settings[g]) for g in self._GAINS), 0.0)[:2]
+        code, a, b = self.activation.code, *self.activation.parameters
         self._X, self._P, self._W = np.zeros(N), np.zeros((s, m)), np.zeros((s, m))
         self._I, self._E = np.zeros(N + s * m), np.zeros(N + s * m)
-        self._A, self._dA, self._g = np.zeros((s, m)), np.zeros((s, m)), np.zeros((s, m))
+        self._ws = TeamWorkspace(
+            off,
+            indptr,
+            indices,
+            weights,
+            degrees,
+            _NTZNN if self._MODEL == "ntznn" else _ZNN,
+            gains[0],
+            gains[1],
+            int(code),
+            float(a),
+            float(b),
+            self._tau,
+            int(self.channel_settings.rounds),
+            self._X,
+            self._P,
+            self._W,
+            self._I,
+            self._E,
+            np.zeros((s, m)),
+            np.zeros((s, m)),
+            np.zeros((s, m)),
+            np.zeros(N + s * m),
+            np.zeros(N + s * m),
+            np.zeros((widest, 4, m)),
+            np.zeros((widest, 1, m)),
+            np.zeros(widest),
+            np.ones(indices.size, dtype=np.bool_),
+            np.zeros((s, m)),
+        )
+        self._messages = (1 + int(self.channel_settings.rounds)) * self._edges
         self._last = None  # (stacked, c, drifts) of the previous step
         for i, agent in enumerate(self.network.agents):
             lo, hi, base = int(off[i]), int(off[i + 1]), int(off[i]) + m * i
@@ -606,25 +745,18 @@ class _DistributedNeural(DistributedBackend):
 
     def _team_solve(self, qp, noise) -> Solution:
         """The compiled step (:func:`_team_step`)."""
-        st, terms = qp.structure, qp.structure.local
+        terms = qp.structure.local
+        stacked, c, drifts = qp.structure.stacked, qp.q, terms.drifts
         last = self._last
-        stacked, c, drifts = st.stacked, qp.q, terms.drifts
         previous = (stacked, c, drifts) if last is None else last
-        gains = (*(float(self.settings[g]) for g in self._GAINS), 0.0)[:2]
-        code, a, b = self.activation.code, *self.activation.parameters
         x = np.empty(qp.n)
-        rounds = self.channel_settings.rounds
         ok = _team_step(
+            self._ws,
             terms.translated,
             terms.velocities,
             drifts,
             stacked,
-            self._offsets,
             c,
-            self._indptr,
-            self._indices,
-            self._weights,
-            self._degrees,
             terms.pinning,
             terms.desired,
             terms.rate,
@@ -634,33 +766,17 @@ class _DistributedNeural(DistributedBackend):
             previous[0],
             previous[1],
             previous[2],
-            self._g,
             last is not None,
-            _NTZNN if self._MODEL == "ntznn" else _ZNN,
-            gains[0],
-            gains[1],
-            code,
-            a,
-            b,
-            self._tau,
             _NO_NOISE if noise is None else noise,
-            rounds,
-            self._X,
-            self._P,
-            self._I,
-            self._W,
-            self._E,
-            self._A,
-            self._dA,
             x,
         )
         if not ok:
             raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
         self._last = (stacked, c, drifts)
-        messages = (1 + rounds) * self._edges
+        messages = self._messages
         self.network.channel.posted += messages
         self._step += 1
-        return Solution(x, iterations=1 + rounds, extras={"messages": messages, "lost": 0})
+        return Solution(x, iterations=1 + self._ws.rounds, extras={"messages": messages, "lost": 0})
 
     def setup(self, dims, qp=None) -> None:
         self.dims = dims
