@@ -2,11 +2,13 @@
 figures it measured (nothing here asserts a time)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from qpbench import create_backend, load_problem, rollout
+from qpbench.apps.bench.distributed import CONTENDERS, distributed_step
 from qpbench.apps.bench.suite import (
     BARE_LOOP,
     bare_loop,
@@ -17,6 +19,7 @@ from qpbench.apps.bench.suite import (
     team_by_reads,
 )
 from qpbench.model.instance import instantiate
+from qpbench.report.bench import COMPILED_DYNAMIC, distributed_section
 
 
 def _results(structured_us=9.0, rollout_s=0.4, at_1024_us=900.0, exponent=1.05, ntznn=1.2, ratio=0.98, overhead=1.15):
@@ -108,3 +111,35 @@ def test_the_bare_loop_is_the_rollout_with_exact():
     parts = row["kinematics_s"] + row["assembly_s"] + row["solving_s"] + row["loop_and_recording_s"]
     assert parts == pytest.approx(row["wall_s"], rel=1e-9)
     assert row["inside_s"] == pytest.approx(row["kinematics_s"] + row["solving_s"])
+
+
+def test_distributed_section_times_the_compiled_paths_beside_exact_structured():
+    """A small real run of section 6: every contender at each size with its ratio to
+    exact-structured, the 8-arm pentagram rows, their rendering, and the 3x targets judged from
+    those ratios."""
+    results = distributed_step(sizes=(8,), repeats=3, steps=40)
+    assert results["contenders"] == list(CONTENDERS)
+    (row,), (ratio,) = results["table"], results["ratios"]
+    for name in CONTENDERS[1:]:
+        assert ratio[name] == pytest.approx(row[name] / row["exact-structured"])
+    at8 = {r["solver"]: r["vs_exact_structured"] for r in results["pentagram"]}
+    assert set(at8) == set(CONTENDERS) and at8["exact-structured"] == 1.0
+    text = "\n".join(distributed_section(results))
+    assert (
+        "| arms | exact-structured | best-response | distributed-ntznn | distributed-znn | fb-znn | fb-ntznn |" in text
+    )
+    rows = {r["target"]: r for r in targets({**_results(), "distributed": results})}
+    for name in COMPILED_DYNAMIC:
+        judged = rows[f"{name} per step against exact-structured, 8-arm pentagram"]
+        assert judged["measured"] == f"{at8[name]:.3f} x"
+        assert judged["met"] == ("yes" if at8[name] <= 3.0 else "no")
+    assert not any("8-arm pentagram" in t and "against exact-structured" in t for t in map(str, targets(_results())))
+
+
+def test_committed_bench_results_render_as_committed():
+    """bench.json written before section 6 timed the compiled paths renders as the committed
+    bench.md, byte for byte (the section keeps its earlier form for such results)."""
+    reports = Path(__file__).resolve().parents[1] / "reports"
+    saved = json.loads((reports / "bench.json").read_text())
+    assert "contenders" not in saved["distributed"]
+    assert render_bench(saved) == (reports / "bench.md").read_text()
