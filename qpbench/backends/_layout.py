@@ -146,3 +146,203 @@ def split_duals(qp: QPSnapshot, y: np.ndarray):
     if qp.lb is not None or qp.ub is not None:
         y_box = y[k : k + qp.n]
     return y_eq, y_ineq, y_box
+
+
+def declared_fixed(qp: QPSnapshot) -> bool:
+    """True when the snapshot's builder declares its run's sparsity patterns fixed
+    (:attr:`qpbench.core.structure.SchemeStructure.fixed_pattern`): a backend then maps each
+    step's values through index arrays computed once and checks no pattern per step."""
+    return qp.structure is not None and bool(getattr(qp.structure, "fixed_pattern", False))
+
+
+def _block_pattern(qp: QPSnapshot, name: str) -> FixedPattern | None:
+    """The fixed pattern of the snapshot's matrix ``name`` (``"P"``, ``"A"`` or ``"G"``): its
+    nonzeros united with the structural pattern the snapshot's structure gives (None: absent)."""
+    M = getattr(qp, name)
+    if M is None:
+        return None
+    st = qp.structure
+    structural = None
+    if st is not None:
+        if name == "A":
+            structural = st.pattern()
+        elif name == "P":
+            structural = st.cost_pattern() + sp.eye(qp.n, format="csc")
+        elif name == "G" and hasattr(st, "row_pattern"):
+            structural = st.row_pattern()
+    if structural is not None and structural.shape != M.shape:
+        structural = None  # a structure that does not describe this matrix (a hand-made snapshot)
+    return FixedPattern.of(M, structural)
+
+
+class BlockValues:
+    """One matrix's values on its fixed pattern, step after step, into a buffer kept for the run.
+
+    ``values(M)`` is ``M``'s entries at the pattern's positions (CSC order): for a dense ``M``
+    one gather through the flat indices computed once; for a sparse ``M`` stored on exactly the
+    pattern (the builder's case), its ``data``. With ``trusted`` (the builder declared the
+    pattern fixed, :func:`declared_fixed`) nothing is checked; otherwise :meth:`fits` says
+    whether ``M`` lies on the pattern (the caller sets up again when it does not).
+    """
+
+    def __init__(self, pattern: FixedPattern, trusted: bool) -> None:
+        self.pattern = pattern
+        self.trusted = trusted
+        self.nnz = int(pattern.indices.size)
+        self.flat = (pattern.rows.astype(np.int64) * pattern.shape[1] + pattern.cols).astype(np.intp)
+
+    @classmethod
+    def of(cls, qp: QPSnapshot, name: str) -> BlockValues | None:
+        """The values of the snapshot's matrix ``name`` (``"P"``, ``"A"``, ``"G"``) on its fixed
+        pattern (:func:`_block_pattern`), trusted when the builder declares it (None: absent)."""
+        pattern = _block_pattern(qp, name)
+        return None if pattern is None else cls(pattern, declared_fixed(qp))
+
+    def fits(self, M) -> bool:
+        """Whether ``M`` lies on the pattern (True without a check when trusted)."""
+        return self.trusted or self.pattern.covers(M)
+
+    def values(self, M) -> np.ndarray:
+        """``M``'s values on the pattern (CSC order; a view of ``M``'s data for a sparse ``M`` on
+        exactly the pattern, a new array otherwise; read-only input is never written)."""
+        if type(M) is np.ndarray:
+            if M.flags.c_contiguous:
+                return M.reshape(-1).take(self.flat)
+            return np.asarray(M, dtype=float)[self.pattern.rows, self.pattern.cols]
+        if sp.issparse(M) and M.format == "csc" and M.nnz == self.nnz and M.has_sorted_indices:
+            if self.trusted or (
+                np.array_equal(M.indptr, self.pattern.indptr) and np.array_equal(M.indices, self.pattern.indices)
+            ):
+                return M.data
+        return self.pattern.values(M)
+
+
+class UpperValues:
+    """The values of ``triu(P)`` of a symmetric ``P``, step after step, on the upper triangle of
+    ``P``'s fixed pattern (what OSQP, QPALM and PIQP's sparse solver read): the entries of the full
+    pattern (:class:`BlockValues`) at the positions ``row <= column``, selected by an index array
+    computed once, so that no triangle is cut per step."""
+
+    def __init__(self, qp: QPSnapshot) -> None:
+        self.full = BlockValues.of(qp, "P")
+        keep = self.full.pattern.rows <= self.full.pattern.cols
+        self.keep = np.flatnonzero(keep).astype(np.intp)
+        self._flat_upper = self.full.flat[self.keep]
+        full = self.full.pattern
+        upper = sp.csc_matrix((np.ones(full.indices.size), full.indices, full.indptr), shape=full.shape)
+        self.pattern = FixedPattern(sp.triu(upper, format="csc"))
+        self.trusted = self.full.trusted
+
+    def fits(self, P) -> bool:
+        return self.full.fits(P)
+
+    def values(self, P) -> np.ndarray:
+        """``triu(P)``'s values in the CSC order of :attr:`pattern` (a new array)."""
+        if type(P) is np.ndarray and P.flags.c_contiguous:
+            return P.reshape(-1).take(self._flat_upper)
+        return self.full.values(P).take(self.keep)
+
+    def matrix(self, P) -> sp.csc_matrix:
+        """``triu(P)`` as a CSC matrix on :attr:`pattern` (its own arrays)."""
+        return sp.csc_matrix(
+            (self.values(P), self.pattern.indices.copy(), self.pattern.indptr.copy()), shape=self.pattern.shape
+        )
+
+
+class StackedRows:
+    """``C = [A; G; I]`` (each block present when the snapshot has it: equalities, inequality
+    rows, bounds) on one fixed CSC pattern for the run, with ``l = [b; -inf; lb]`` and
+    ``u = [b; h; ub]``: the form of OSQP and QPALM, ``l <= C x <= u``.
+
+    The pattern is that of each block (:func:`_block_pattern`) stacked; ``perm`` maps the
+    concatenated block values ``[A values; G values; ones]`` (each block in its own CSC order) to
+    ``C``'s CSC order, computed once, so that each step's ``C`` values are one gather
+    (:meth:`values`), written into a buffer of the run.
+
+    Args:
+        qp: the run's first snapshot.
+        bounds: whether the bounds are rows of ``C`` (False: the solver takes them apart).
+        infinity: the magnitude the solver reads as infinite (``inf`` bounds are clipped to it).
+    """
+
+    def __init__(self, qp: QPSnapshot, bounds: bool = True, infinity: float = np.inf) -> None:
+        self.trusted = declared_fixed(qp)
+        self.has_bounds = bounds and (qp.lb is not None or qp.ub is not None)
+        self.n, self.n_eq, self.n_ineq = qp.n, qp.n_eq, qp.n_ineq
+        self.infinity = float(infinity)
+        self.blocks: list[tuple[str, BlockValues]] = []
+        labelled = []
+        offset = 0
+        for name in ("A", "G"):
+            block = BlockValues.of(qp, name)
+            if block is None:
+                continue
+            pattern = block.pattern
+            self.blocks.append((name, block))
+            labelled.append(
+                sp.csc_matrix(
+                    (np.arange(offset, offset + block.nnz, dtype=float) + 1.0, pattern.indices, pattern.indptr),
+                    shape=pattern.shape,
+                )
+            )
+            offset += block.nnz
+        if self.has_bounds:
+            labels = np.arange(offset, offset + qp.n, dtype=float) + 1.0
+            labelled.append(sp.csc_matrix((labels, np.arange(qp.n), np.arange(qp.n + 1)), shape=(qp.n, qp.n)))
+            offset += qp.n
+        stacked = sp.vstack(labelled, format="csc") if labelled else sp.csc_matrix((0, qp.n))
+        stacked.sort_indices()
+        self.perm = (stacked.data.astype(np.int64) - 1).astype(np.intp)
+        self.pattern = FixedPattern(stacked)
+        self.m = stacked.shape[0]
+        self._concat = np.ones(offset)  # the bounds' ones stay in place at the end
+        self._values = np.empty(self.perm.size)
+        self._lower = np.empty(self.m)
+        self._upper = np.empty(self.m)
+        if self.n_ineq:
+            self._lower[self.n_eq : self.n_eq + self.n_ineq] = -self.infinity
+
+    def fits(self, qp: QPSnapshot) -> bool:
+        """Whether ``qp``'s blocks lie on the run's pattern, with the same rows (True without a
+        pattern check when trusted)."""
+        if qp.n != self.n or qp.n_eq != self.n_eq or qp.n_ineq != self.n_ineq:
+            return False
+        if self.has_bounds != (qp.lb is not None or qp.ub is not None):
+            return False
+        return all(block.fits(getattr(qp, name)) for name, block in self.blocks)
+
+    def matrix(self) -> sp.csc_matrix:
+        """The last :meth:`values` as a CSC matrix on the pattern (a new matrix, its own arrays)."""
+        return sp.csc_matrix(
+            (self._values.copy(), self.pattern.indices.copy(), self.pattern.indptr.copy()), shape=self.pattern.shape
+        )
+
+    def values(self, qp: QPSnapshot) -> np.ndarray:
+        """``C``'s values at this step in its CSC order (the run's buffer, overwritten each step)."""
+        offset = 0
+        concat = self._concat
+        for name, block in self.blocks:
+            concat[offset : offset + block.nnz] = block.values(getattr(qp, name))
+            offset += block.nnz
+        return concat.take(self.perm, out=self._values)
+
+    def bounds(self, qp: QPSnapshot) -> tuple[np.ndarray, np.ndarray]:
+        """``(l, u)`` at this step (the run's buffers), infinite entries clipped to ``infinity``."""
+        lower, upper, k = self._lower, self._upper, self.n_eq
+        if k:
+            lower[:k] = qp.b
+            upper[:k] = qp.b
+        if self.n_ineq:
+            upper[k : k + self.n_ineq] = qp.h
+        if self.has_bounds:
+            k += self.n_ineq
+            big = self.infinity
+            if qp.lb is not None:
+                np.clip(qp.lb, -big, big, out=lower[k:])
+            else:
+                lower[k:] = -big
+            if qp.ub is not None:
+                np.clip(qp.ub, -big, big, out=upper[k:])
+            else:
+                upper[k:] = big
+        return lower, upper

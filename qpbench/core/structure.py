@@ -44,6 +44,12 @@ class SchemeStructure:
     #: the per-arm terms of SCHEME.md "The per-arm (distributed) form" when the builder has them
     #: (:class:`qpbench.model.terms.LocalTerms`), for the distributed backends
     local: object | None = field(default=None, repr=False, compare=False)
+    #: The builder's declaration that the matrices of every snapshot of its run lie within fixed
+    #: sparsity patterns: ``A`` within :meth:`pattern`, ``P`` and ``G`` within :meth:`cost_pattern`
+    #: and :meth:`row_pattern` (a sparse ``A`` stored on exactly :meth:`pattern`, sorted).
+    #: A backend may then map each step's values through index arrays computed once, with no
+    #: check per step (:mod:`qpbench.backends._layout`); False: it checks (a hand-made structure).
+    fixed_pattern: bool = field(default=False, compare=False)
 
     @classmethod
     def from_jacobians(
@@ -85,6 +91,31 @@ class SchemeStructure:
     def pattern(self) -> sp.csc_matrix:
         """The structural pattern of ``A`` (:func:`equality_pattern`)."""
         return equality_pattern(self.consensus, self.joints_per_arm, self.task_dim)
+
+    def cost_pattern(self) -> sp.csc_matrix:
+        """The structural pattern of ``P``: the identity united with one dense block per arm
+        (the soft limited task adds ``w J_i' J_i`` to arm ``i``'s block, SCHEME.md; scheme (10)'s
+        ``P = I`` lies on it too)."""
+        blocks = [np.ones((n, n)) for n in self.joints_per_arm]
+        if not blocks:
+            return sp.csc_matrix((0, 0))
+        pattern = sp.block_diag(blocks, format="csc")
+        pattern.sort_indices()
+        return pattern
+
+    def row_pattern(self) -> sp.csc_matrix | None:
+        """The structural pattern of the torque rows ``G`` (:mod:`qpbench.model.torque_limits`):
+        each of arm ``i``'s rows spans arm ``i``'s columns; None without rows (``ineq_offsets``,
+        which a limited structure carries)."""
+        rows = getattr(self, "ineq_offsets", None)
+        if rows is None:
+            return None
+        offsets = self.offsets
+        pieces = [np.ones((int(rows[i + 1] - rows[i]), int(offsets[i + 1] - offsets[i]))) for i in range(len(rows) - 1)]
+        pattern = sp.block_diag(pieces, format="csc") if pieces else sp.csc_matrix((0, int(offsets[-1])))
+        pattern = sp.csc_matrix(pattern, shape=(int(rows[-1]), int(offsets[-1])))
+        pattern.sort_indices()
+        return pattern
 
 
 def arm_groups(joints_per_arm: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:

@@ -118,6 +118,7 @@ class LimitSet:
             fallbacks=fallbacks,
             cost=qp.q,
             local=st.local,  # the per-arm terms, for the distributed backends (qpbench.backends.distributed)
+            fixed_pattern=st.fixed_pattern,  # P per arm block, G per arm rows (torque_limits), as the builder's A
             **(
                 {}
                 if rows is None

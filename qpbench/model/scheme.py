@@ -193,6 +193,7 @@ class SchemeBuilder:
                 self._sizes,
                 self.m,
                 kin.stacked,
+                fixed_pattern=True,  # A on the run's pattern (_Assembly), P = I shared
             )
             structure.__dict__["_local_source"] = (self, cs)  # structure.local, made when first read
             snapshot = QPSnapshot(
