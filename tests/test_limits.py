@@ -222,16 +222,36 @@ TIGHT = {
     "proxsuite": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "proxsuite-sparse": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "qpsolvers:daqp": {"primal_tol": 1e-9, "dual_tol": 1e-9},
+    # the native backends: DAQP's active set is exact to its tolerances; PIQP with qpsolvers:piqp's;
+    # QPALM with a relative 1e-9 besides (solvers/high-accuracy.toml says why 0 cannot be met)
+    "daqp": {"primal_tol": 1e-9, "dual_tol": 1e-9},
+    "daqp-cold": {"primal_tol": 1e-9, "dual_tol": 1e-9, "warm_start": False},
+    "piqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
+    "piqp-sparse": {
+        "format": "sparse",
+        "eps_abs": 1e-9,
+        "eps_rel": 0.0,
+        "eps_duality_gap_abs": 1e-9,
+        "eps_duality_gap_rel": 0.0,
+    },
+    "qpalm": {"eps_abs": 1e-9, "eps_rel": 1e-9},
+    "qpalm-cold": {"eps_abs": 1e-9, "eps_rel": 1e-9, "warm_start": False},
     "qpsolvers:piqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "qpsolvers:quadprog": {},
     "cvxpy": {"solver": "CLARABEL", "solver_options": {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 0.0}},
 }
 
 
+def backend_name(key: str) -> str:
+    """The backend of a :data:`TIGHT` key (``daqp-cold`` is ``daqp`` cold, ``piqp-sparse`` its
+    sparse solver)."""
+    return key.removesuffix("-cold").removesuffix("-sparse") if key.split("-")[0] in ("daqp", "piqp", "qpalm") else key
+
+
 @pytest.mark.parametrize("backend", sorted(TIGHT))
 def test_every_inequality_backend_agrees_with_the_reference(backend, bounded_windows):
     for name, (qps, ref) in bounded_windows.items():
-        result = replay(create_backend(backend, **TIGHT[backend]), with_reference(load_problem(name), qps, ref))
+        result = replay(create_backend(backend_name(backend), **TIGHT[backend]), with_reference(load_problem(name), qps, ref))
         assert all(s == "solved" for s in result.status), (name, set(result.reasons))
         errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
         assert max(errors) <= 1e-6, (name, max(errors))

@@ -17,7 +17,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from shared import computation
-from test_limits import TIGHT, with_reference
+from test_limits import TIGHT, backend_name, with_reference
 
 from qpbench.analysis.inequality_reference import inequality_reference
 from qpbench.analysis.violations import check_bounded_sequence
@@ -242,7 +242,8 @@ ROWS = {"proxsuite": {"eps_primal_inf": 1e-12}, "proxsuite-sparse": {"eps_primal
 )
 def test_every_inequality_backend_takes_the_torque_rows(backend, torque_sequences):
     for name, (qps, ref) in torque_sequences.items():
-        result = replay_sequence(create_backend(backend, **TIGHT[backend], **ROWS.get(backend, {})), name, qps, ref)
+        backend_ = create_backend(backend_name(backend), **TIGHT[backend], **ROWS.get(backend, {}))
+        result = replay_sequence(backend_, name, qps, ref)
         assert all(s == "solved" for s in result.status), (name, set(result.reasons))
         errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
         assert max(errors) <= 1e-6, (name, max(errors))

@@ -155,6 +155,15 @@ def declared_fixed(qp: QPSnapshot) -> bool:
     return qp.structure is not None and bool(getattr(qp.structure, "fixed_pattern", False))
 
 
+def _diagonal(M) -> bool:
+    """Whether the square matrix ``M`` has no nonzero off its diagonal."""
+    if sp.issparse(M):
+        coo = sp.coo_matrix(M)
+        return bool(np.all((coo.row == coo.col) | (coo.data == 0)))
+    M = np.asarray(M)
+    return bool(np.count_nonzero(M) == np.count_nonzero(np.diagonal(M)))
+
+
 def _block_pattern(qp: QPSnapshot, name: str) -> FixedPattern | None:
     """The fixed pattern of the snapshot's matrix ``name`` (``"P"``, ``"A"`` or ``"G"``): its
     nonzeros united with the structural pattern the snapshot's structure gives (None: absent)."""
@@ -166,7 +175,7 @@ def _block_pattern(qp: QPSnapshot, name: str) -> FixedPattern | None:
     if st is not None:
         if name == "A":
             structural = st.pattern()
-        elif name == "P":
+        elif name == "P" and not _diagonal(M):  # (a diagonal P, the hard task's I, keeps its own pattern)
             structural = st.cost_pattern() + sp.eye(qp.n, format="csc")
         elif name == "G" and hasattr(st, "row_pattern"):
             structural = st.row_pattern()
@@ -252,28 +261,38 @@ class UpperValues:
 class StackedRows:
     """``C = [A; G; I]`` (each block present when the snapshot has it: equalities, inequality
     rows, bounds) on one fixed CSC pattern for the run, with ``l = [b; -inf; lb]`` and
-    ``u = [b; h; ub]``: the form of OSQP and QPALM, ``l <= C x <= u``.
+    ``u = [b; h; ub]``: the form of OSQP and QPALM, ``l <= C x <= u``; or, with
+    ``bounds = "split"``, ``C = [A; G; I_u; -I_l]`` with the rows of the finite upper and lower
+    bounds only and the right-hand side ``[b; h; ub_u; -lb_l]`` (Clarabel's conic form).
 
     The pattern is that of each block (:func:`_block_pattern`) stacked; ``perm`` maps the
-    concatenated block values ``[A values; G values; ones]`` (each block in its own CSC order) to
-    ``C``'s CSC order, computed once, so that each step's ``C`` values are one gather
-    (:meth:`values`), written into a buffer of the run.
+    concatenated block values ``[A values; G values; bound rows' +-1]`` (each block in its own
+    CSC order) to ``C``'s CSC order, computed once, so that each step's ``C`` values are one
+    gather (:meth:`values`), written into a buffer of the run.
 
     Args:
         qp: the run's first snapshot.
-        bounds: whether the bounds are rows of ``C`` (False: the solver takes them apart).
+        bounds: ``"rows"`` (the bounds as the rows ``I``), ``"split"`` (as ``I_u`` and ``-I_l``)
+            or ``"none"`` (the solver takes them apart).
         infinity: the magnitude the solver reads as infinite (``inf`` bounds are clipped to it).
+        include: the matrices stacked above the bounds (``("G",)``: the inequalities alone, for
+            a solver that takes the equalities apart).
     """
 
-    def __init__(self, qp: QPSnapshot, bounds: bool = True, infinity: float = np.inf) -> None:
+    def __init__(
+        self, qp: QPSnapshot, bounds: str = "rows", infinity: float = np.inf, include: tuple[str, ...] = ("A", "G")
+    ) -> None:
+        if bounds not in ("rows", "split", "none"):
+            raise ValueError(f"bounds must be rows, split or none, got {bounds!r}")
         self.trusted = declared_fixed(qp)
-        self.has_bounds = bounds and (qp.lb is not None or qp.ub is not None)
-        self.n, self.n_eq, self.n_ineq = qp.n, qp.n_eq, qp.n_ineq
+        self.mode = bounds
+        self.box = qp.lb is not None or qp.ub is not None
+        self.n, self.n_eq, self.n_ineq = qp.n, qp.n_eq if "A" in include else 0, qp.n_ineq
         self.infinity = float(infinity)
         self.blocks: list[tuple[str, BlockValues]] = []
         labelled = []
         offset = 0
-        for name in ("A", "G"):
+        for name in include:
             block = BlockValues.of(qp, name)
             if block is None:
                 continue
@@ -286,29 +305,61 @@ class StackedRows:
                 )
             )
             offset += block.nnz
-        if self.has_bounds:
-            labels = np.arange(offset, offset + qp.n, dtype=float) + 1.0
-            labelled.append(sp.csc_matrix((labels, np.arange(qp.n), np.arange(qp.n + 1)), shape=(qp.n, qp.n)))
-            offset += qp.n
+        self.values_of_blocks = offset
+        constants = []
+        self.upper_rows = self.lower_rows = np.zeros(0, dtype=np.intp)
+        if self.box and bounds == "rows":
+            pieces = [(np.arange(qp.n), 1.0)]
+        elif self.box and bounds == "split":
+            self.upper_rows = np.flatnonzero(np.isfinite(qp.ub)) if qp.ub is not None else self.upper_rows
+            self.lower_rows = np.flatnonzero(np.isfinite(qp.lb)) if qp.lb is not None else self.lower_rows
+            pieces = [(self.upper_rows, 1.0), (self.lower_rows, -1.0)]
+        else:
+            pieces = []
+        for columns, sign in pieces:
+            k = columns.size
+            labels = np.arange(offset, offset + k, dtype=float) + 1.0
+            labelled.append(sp.csc_matrix((labels, (np.arange(k), columns)), shape=(k, qp.n)))
+            constants.append(np.full(k, sign))
+            offset += k
         stacked = sp.vstack(labelled, format="csc") if labelled else sp.csc_matrix((0, qp.n))
         stacked.sort_indices()
         self.perm = (stacked.data.astype(np.int64) - 1).astype(np.intp)
         self.pattern = FixedPattern(stacked)
         self.m = stacked.shape[0]
-        self._concat = np.ones(offset)  # the bounds' ones stay in place at the end
+        self._concat = np.empty(offset)
+        self._concat[self.values_of_blocks :] = np.concatenate(constants) if constants else np.zeros(0)
         self._values = np.empty(self.perm.size)
         self._lower = np.empty(self.m)
         self._upper = np.empty(self.m)
         if self.n_ineq:
             self._lower[self.n_eq : self.n_eq + self.n_ineq] = -self.infinity
+        self._key = self._shape_key(qp)
+
+    def _shape_key(self, qp: QPSnapshot) -> tuple:
+        A, G = qp.A, qp.G
+        return (
+            qp.q.shape,
+            None if A is None else A.shape,
+            None if G is None else G.shape,
+            qp.lb is None,
+            qp.ub is None,
+        )
 
     def fits(self, qp: QPSnapshot) -> bool:
         """Whether ``qp``'s blocks lie on the run's pattern, with the same rows (True without a
-        pattern check when trusted)."""
-        if qp.n != self.n or qp.n_eq != self.n_eq or qp.n_ineq != self.n_ineq:
+        pattern check when trusted; with split bounds, the same finite bounds, which a builder that
+        declares its patterns fixed declares too)."""
+        if self._shape_key(qp) != self._key:
             return False
-        if self.has_bounds != (qp.lb is not None or qp.ub is not None):
-            return False
+        if self.mode == "split" and self.box and not self.trusted:
+            for bound, rows in ((qp.ub, self.upper_rows), (qp.lb, self.lower_rows)):
+                if bound is not None and np.count_nonzero(np.isfinite(bound)) != rows.size:
+                    return False
+                if bound is not None and rows.size and not np.all(np.isfinite(bound[rows])):
+                    return False
+        if self.trusted:
+            return True
         return all(block.fits(getattr(qp, name)) for name, block in self.blocks)
 
     def matrix(self) -> sp.csc_matrix:
@@ -327,22 +378,31 @@ class StackedRows:
         return concat.take(self.perm, out=self._values)
 
     def bounds(self, qp: QPSnapshot) -> tuple[np.ndarray, np.ndarray]:
-        """``(l, u)`` at this step (the run's buffers), infinite entries clipped to ``infinity``."""
+        """``(l, u)`` at this step (the run's buffers), infinite entries clipped to ``infinity``
+        (for ``bounds = "split"``, ``u`` is the conic right-hand side and ``l`` is not used)."""
         lower, upper, k = self._lower, self._upper, self.n_eq
         if k:
             lower[:k] = qp.b
             upper[:k] = qp.b
         if self.n_ineq:
             upper[k : k + self.n_ineq] = qp.h
-        if self.has_bounds:
-            k += self.n_ineq
-            big = self.infinity
-            if qp.lb is not None:
-                np.clip(qp.lb, -big, big, out=lower[k:])
-            else:
-                lower[k:] = -big
-            if qp.ub is not None:
-                np.clip(qp.ub, -big, big, out=upper[k:])
-            else:
-                upper[k:] = big
+        if not self.box or self.mode == "none":
+            return lower, upper
+        k += self.n_ineq
+        big = self.infinity
+        if self.mode == "split":
+            u = self.upper_rows.size
+            if u:
+                upper[k : k + u] = qp.ub[self.upper_rows]
+            if self.lower_rows.size:
+                np.negative(qp.lb[self.lower_rows], out=upper[k + u :])
+            return lower, upper
+        if qp.lb is not None:
+            np.maximum(qp.lb, -big, out=lower[k:])
+        else:
+            lower[k:] = -big
+        if qp.ub is not None:
+            np.minimum(qp.ub, big, out=upper[k:])
+        else:
+            upper[k:] = big
         return lower, upper

@@ -15,9 +15,8 @@ from typing import Any
 
 import clarabel
 import numpy as np
-import scipy.sparse as sp
 
-from qpbench.backends._layout import FixedPattern, equality_pattern, upper_triangle
+from qpbench.backends._layout import StackedRows, UpperValues
 from qpbench.backends.base import FAILED, ITERATION_LIMIT, SOLVED, Capabilities, SetupOnce, Solution
 from qpbench.core.qp import QPSnapshot
 
@@ -27,42 +26,6 @@ _FORCED = {"presolve_enable": False, "input_sparse_dropzeros": False}
 
 def _setting_names() -> set[str]:
     return {k for k in dir(clarabel.DefaultSettings()) if not k.startswith("_") and k != "default"}
-
-
-def conic_form(qp: QPSnapshot):
-    """``(A_c, b_c, cones, layout)`` of the module docstring; ``layout`` records which rows are
-    which so that duals can be split back. An equality-only QP gives ``A_c = A`` itself."""
-    n_eq = qp.n_eq
-    empty = np.zeros(0, dtype=int)
-    if qp.G is None and qp.lb is None and qp.ub is None and qp.A is not None:
-        return qp.A, qp.b, [clarabel.ZeroConeT(n_eq)], (n_eq, 0, empty, empty)
-    blocks, rhs = [], []
-    if qp.A is not None:
-        blocks.append(sp.csc_matrix(qp.A))
-        rhs.append(qp.b)
-    n_in = 0
-    if qp.G is not None:
-        blocks.append(sp.csc_matrix(qp.G))
-        rhs.append(qp.h)
-        n_in += qp.G.shape[0]
-    upper = np.flatnonzero(np.isfinite(qp.ub)) if qp.ub is not None else np.zeros(0, dtype=int)
-    lower = np.flatnonzero(np.isfinite(qp.lb)) if qp.lb is not None else np.zeros(0, dtype=int)
-    eye = sp.eye(qp.n, format="csr")
-    if upper.size:
-        blocks.append(eye[upper].tocsc())
-        rhs.append(qp.ub[upper])
-    if lower.size:
-        blocks.append(-eye[lower].tocsc())
-        rhs.append(-qp.lb[lower])
-    n_nonneg = n_in + upper.size + lower.size
-    A_c = sp.vstack(blocks, format="csc") if blocks else sp.csc_matrix((0, qp.n))
-    b_c = np.concatenate(rhs) if rhs else np.zeros(0)
-    cones = []
-    if n_eq:
-        cones.append(clarabel.ZeroConeT(n_eq))
-    if n_nonneg:
-        cones.append(clarabel.NonnegativeConeT(n_nonneg))
-    return A_c, b_c, cones, (n_eq, n_in, upper, lower)
 
 
 class ClarabelBackend(SetupOnce):
@@ -100,50 +63,53 @@ class ClarabelBackend(SetupOnce):
         return settings
 
     def _build(self, qp: QPSnapshot) -> None:
-        A_c, b_c, cones, layout = conic_form(qp)
-        P = upper_triangle(qp.P)
-        self._P = FixedPattern.of(P)
+        self._rows = rows = StackedRows(qp, "split")
+        self._P = UpperValues(qp)
         self._P_source = qp.P
-        self._A = equality_pattern(qp, A_c)
-        self._layout_key = (layout[0], layout[1], tuple(layout[2]), tuple(layout[3]))
+        rows.values(qp)
+        _, b_c = rows.bounds(qp)
+        n_nonneg = rows.m - qp.n_eq
+        cones = ([clarabel.ZeroConeT(qp.n_eq)] if qp.n_eq else []) + (
+            [clarabel.NonnegativeConeT(n_nonneg)] if n_nonneg else []
+        )
+        self._layout = (qp.n_eq, qp.n_ineq, rows.upper_rows, rows.lower_rows)
         self._solver = clarabel.DefaultSolver(
-            self._P.matrix(P), qp.q, self._A.matrix(A_c), b_c, cones, self._settings()
+            self._P.matrix(qp.P), qp.q, rows.matrix(), b_c.copy(), cones, self._settings()
         )
         self._fresh = qp
 
     def prepare(self, qp: QPSnapshot):
-        """The conic form and its new values on the fixed patterns (values None: set up again).
-        ``P`` is passed again only when it is another matrix than the previous step's."""
-        A_c, b_c, cones, layout = conic_form(qp)
-        key = (layout[0], layout[1], tuple(layout[2]), tuple(layout[3]))
-        if (
-            self._solver is None
-            or key != self._layout_key
-            or not self._A.covers(A_c)
-            or not self._solver.is_data_update_allowed()
-        ):
-            return layout, None
+        """The new values of ``A_c`` and ``b_c`` on the run's fixed pattern, gathered through index
+        arrays computed once (:class:`qpbench.backends._layout.StackedRows`; no pattern check when
+        the builder declares it fixed), ``triu(P)``'s only when ``P`` is another matrix than the
+        previous step's. None: set up again (another pattern, other finite bounds)."""
+        if self._solver is None or qp is self._fresh:
+            return None
+        rows = self._rows
+        if not rows.fits(qp) or not self._solver.is_data_update_allowed():
+            return None
         Px = None
         if qp.P is not self._P_source:
-            P = upper_triangle(qp.P)
-            if not self._P.covers(P):
-                return layout, None
-            Px = self._P.values(P)
-        return layout, (Px, self._A.values(A_c), b_c)
+            if not self._P.fits(qp.P):
+                return None
+            Px = self._P.values(qp.P)
+        _, b_c = rows.bounds(qp)
+        return Px, rows.values(qp) if rows.blocks else None, b_c
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
-        layout, values = prepared if prepared is not None else self.prepare(qp)
-        if values is None:
+        if prepared is None and qp is not self._fresh:
             if self._solver is not None:
                 self.resetups += 1
             self._build(qp)
-        elif qp is not self._fresh:
-            Px, Ax, b_c = values
-            if Px is None:
-                self._solver.update(q=qp.q, A=Ax, b=b_c)
-            else:
-                self._solver.update(P=Px, q=qp.q, A=Ax, b=b_c)
+        elif prepared is not None:
+            Px, Ax, b_c = prepared
+            update = {"q": qp.q, "b": b_c}
+            if Ax is not None:
+                update["A"] = Ax
+            if Px is not None:
+                update["P"] = Px
                 self._P_source = qp.P
+            self._solver.update(**update)
         self._fresh = None
         result = self._solver.solve()
         status = str(result.status).split(".")[-1]
@@ -151,7 +117,7 @@ class ClarabelBackend(SetupOnce):
         if status not in _SOLVED and not stopped:
             return Solution(None, FAILED, iterations=int(result.iterations), reason=f"Clarabel status: {status}")
         z = np.asarray(result.z)
-        n_eq, n_in, upper, lower = layout
+        n_eq, n_in, upper, lower = self._layout
         y_eq = z[:n_eq] if qp.A is not None else None
         y_ineq = z[n_eq : n_eq + n_in] if qp.G is not None else None
         y_box = None

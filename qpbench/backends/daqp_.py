@@ -61,10 +61,18 @@ def _daqp_defaults() -> dict[str, Any]:
 
 def _into(out: np.ndarray, M) -> None:
     """Write the matrix ``M`` (dense or sparse) into the dense buffer ``out``."""
-    if sp.issparse(M):
+    if type(M) is np.ndarray:
+        out[...] = M
+    elif sp.issparse(M):
         out[...] = M.toarray()
     else:
-        np.copyto(out, M)
+        out[...] = np.asarray(M, dtype=float)
+
+
+def _key(qp: QPSnapshot) -> tuple:
+    """What a run's workspace depends on: the sizes and which blocks are present."""
+    A, G = qp.A, qp.G
+    return (qp.q.shape, None if A is None else A.shape, None if G is None else G.shape, qp.lb is None, qp.ub is None)
 
 
 class DAQPBackend(SetupOnce):
@@ -96,9 +104,8 @@ class DAQPBackend(SetupOnce):
 
     def _build(self, qp: QPSnapshot) -> None:
         n, n_eq, n_ineq = qp.n, qp.n_eq, qp.n_ineq
-        self._box = n if (qp.lb is not None or qp.ub is not None) else 0
-        self._shape = (n, n_eq, n_ineq, self._box)
-        box = self._box
+        box = self._box = n if (qp.lb is not None or qp.ub is not None) else 0
+        self._key = _key(qp)
         self._H = np.empty((n, n))
         self._f = np.empty(n)
         self._A = np.empty((n_eq + n_ineq, n))
@@ -107,6 +114,16 @@ class DAQPBackend(SetupOnce):
         self._lower[box + n_eq :] = -INFINITY
         self._sense = np.full(box + n_eq + n_ineq, SENSE_INEQUALITY, dtype=np.int32)
         self._sense[box : box + n_eq] = SENSE_EQUALITY
+        # views of the buffers, made once: each step writes through them
+        self._views = (
+            self._A[:n_eq],
+            self._A[n_eq:],
+            self._upper[box : box + n_eq],
+            self._lower[box : box + n_eq],
+            self._upper[box + n_eq :],
+            self._upper[:box],
+            self._lower[:box],
+        )
         _into(self._H, qp.P)
         self._P_source = qp.P
         self._fill(qp)
@@ -120,32 +137,29 @@ class DAQPBackend(SetupOnce):
 
     def _fill(self, qp: QPSnapshot) -> None:
         """Write the step's ``f``, ``A_c`` and bounds into the run's buffers."""
-        box, n_eq = self._box, qp.n_eq
-        np.copyto(self._f, qp.q)
-        if n_eq:
-            _into(self._A[:n_eq], qp.A)
-            self._upper[box : box + n_eq] = qp.b
-            self._lower[box : box + n_eq] = qp.b
-        if qp.n_ineq:
-            _into(self._A[n_eq:], qp.G)
-            self._upper[box + n_eq :] = qp.h
-        if box:
+        A_eq, A_in, b_up, b_low, h_up, ub, lb = self._views
+        self._f[:] = qp.q
+        if qp.A is not None:
+            _into(A_eq, qp.A)
+            b_up[:] = qp.b
+            b_low[:] = qp.b
+        if qp.G is not None:
+            _into(A_in, qp.G)
+            h_up[:] = qp.h
+        if self._box:
             if qp.ub is not None:
-                np.clip(qp.ub, -INFINITY, INFINITY, out=self._upper[:box])
+                np.minimum(qp.ub, INFINITY, out=ub)
             else:
-                self._upper[:box] = INFINITY
+                ub[:] = INFINITY
             if qp.lb is not None:
-                np.clip(qp.lb, -INFINITY, INFINITY, out=self._lower[:box])
+                np.maximum(qp.lb, -INFINITY, out=lb)
             else:
-                self._lower[:box] = -INFINITY
+                lb[:] = -INFINITY
 
     def prepare(self, qp: QPSnapshot):
         """The step's data written into the run's buffers (True: ``H`` changed too); None: set up
         again (other dimensions)."""
-        if self._solver is None or qp is self._fresh:
-            return None
-        box = qp.n if (qp.lb is not None or qp.ub is not None) else 0
-        if (qp.n, qp.n_eq, qp.n_ineq, box) != self._shape:
+        if self._solver is None or qp is self._fresh or _key(qp) != self._key:
             return None
         new_H = qp.P is not self._P_source
         if new_H:
@@ -182,14 +196,14 @@ class DAQPBackend(SetupOnce):
                 iterations=iterations,
                 reason=f"DAQP exit flag {flag}: {REASONS.get(int(flag), 'unknown')}",
             )
-        lam = np.asarray(info["lam"])
+        lam = info["lam"]  # (x and lam are new arrays at each solve: no copy needed)
         box, n_eq = self._box, qp.n_eq
         return Solution(
-            np.array(x),
+            x,
             status,
-            y_eq=lam[box : box + n_eq].copy() if qp.A is not None else None,
-            y_ineq=lam[box + n_eq :].copy() if qp.G is not None else None,
-            y_box=lam[:box].copy() if box else None,
+            y_eq=lam[box : box + n_eq] if qp.A is not None else None,
+            y_ineq=lam[box + n_eq :] if qp.G is not None else None,
+            y_box=lam[:box] if box else None,
             iterations=iterations,
             reason="" if status == SOLVED else "DAQP exit flag -4: iteration limit",
             extras={"resetups": self.resetups},

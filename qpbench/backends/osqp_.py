@@ -14,7 +14,7 @@ from typing import Any
 
 import osqp
 
-from qpbench.backends._layout import FixedPattern, equality_pattern, split_duals, stacked_rows, upper_triangle
+from qpbench.backends._layout import StackedRows, UpperValues, split_duals
 from qpbench.backends.base import FAILED, ITERATION_LIMIT, SOLVED, Capabilities, SetupOnce, Solution
 from qpbench.core.qp import QPSnapshot
 
@@ -70,43 +70,49 @@ class OSQPBackend(SetupOnce):
         return settings
 
     def _build(self, qp: QPSnapshot) -> None:
-        C, l, u = stacked_rows(qp)
-        P = upper_triangle(qp.P)
-        self._P = FixedPattern.of(P)
+        self._rows = rows = StackedRows(qp, "rows")
+        self._P = UpperValues(qp)
         self._P_source = qp.P
-        self._C = equality_pattern(qp, C)
+        rows.values(qp)
+        l, u = rows.bounds(qp)
         self._solver = osqp.OSQP()
-        self._solver.setup(P=self._P.matrix(P), q=qp.q, A=self._C.matrix(C), l=l, u=u, **self._solver_settings())
+        self._solver.setup(
+            P=self._P.matrix(qp.P), q=qp.q, A=rows.matrix(), l=l.copy(), u=u.copy(), **self._solver_settings()
+        )
         self._fresh = qp
 
     def prepare(self, qp: QPSnapshot):
-        """Stacked rows and the new nonzero values on the fixed patterns (None: set up again).
-        ``P`` is passed again only when it is another matrix than the previous step's."""
-        if self._solver is None:
+        """The bounds and the new nonzero values of ``C`` on the run's fixed pattern, gathered
+        through index arrays computed once (:class:`qpbench.backends._layout.StackedRows`; no
+        pattern check when the builder declares it fixed); ``triu(P)``'s values only when ``P``
+        is another matrix than the previous step's. None: set up again (another pattern)."""
+        if self._solver is None or qp is self._fresh:
             return None
-        C, l, u = stacked_rows(qp)
-        if not self._C.covers(C):
+        rows = self._rows
+        if not rows.fits(qp):
             return None
         Px = None
         if qp.P is not self._P_source:
-            P = upper_triangle(qp.P)
-            if not self._P.covers(P):
+            if not self._P.fits(qp.P):
                 return None
-            Px = self._P.values(P)
-        return l, u, Px, self._C.values(C)
+            Px = self._P.values(qp.P)
+        l, u = rows.bounds(qp)
+        return l, u, Px, rows.values(qp) if rows.blocks else None
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
-        if prepared is None:
+        if prepared is None and qp is not self._fresh:
             if self._solver is not None:
                 self.resetups += 1
             self._build(qp)
-        elif qp is not self._fresh:
+        elif prepared is not None:
             l, u, Px, Ax = prepared
-            if Px is None:
-                self._solver.update(q=qp.q, l=l, u=u, Ax=Ax)
-            else:
-                self._solver.update(q=qp.q, l=l, u=u, Px=Px, Ax=Ax)
+            update = {"q": qp.q, "l": l, "u": u}
+            if Ax is not None:
+                update["Ax"] = Ax
+            if Px is not None:
+                update["Px"] = Px
                 self._P_source = qp.P
+            self._solver.update(**update)
         self._fresh = None
         result = self._solver.solve(raise_error=False)
         info = result.info

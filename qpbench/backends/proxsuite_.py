@@ -15,7 +15,7 @@ import numpy as np
 import proxsuite
 import scipy.sparse as sp
 
-from qpbench.backends._layout import FixedPattern, structural_pattern
+from qpbench.backends._layout import BlockValues, StackedRows
 from qpbench.backends.base import FAILED, ITERATION_LIMIT, SOLVED, Capabilities, SetupOnce, Solution
 from qpbench.core.qp import QPSnapshot, dense
 
@@ -29,20 +29,10 @@ def _setting_names() -> set[str]:
     return {k for k in dir(qp.settings) if not k.startswith("_")} - {"initial_guess"}
 
 
-def inequality_rows(qp: QPSnapshot):
-    """``(C, l, u)`` of the module docstring, or ``(None, None, None)`` without inequalities."""
-    blocks, lower, upper = [], [], []
-    if qp.G is not None:
-        blocks.append(sp.csc_matrix(qp.G))
-        lower.append(np.full(qp.n_ineq, -1e20))
-        upper.append(qp.h)
-    if qp.lb is not None or qp.ub is not None:
-        blocks.append(sp.eye(qp.n, format="csc"))
-        lower.append(np.maximum(qp.lb, -1e20) if qp.lb is not None else np.full(qp.n, -1e20))
-        upper.append(np.minimum(qp.ub, 1e20) if qp.ub is not None else np.full(qp.n, 1e20))
-    if not blocks:
-        return None, None, None
-    return sp.vstack(blocks, format="csc"), np.concatenate(lower), np.concatenate(upper)
+def _on(block: BlockValues, M) -> sp.csc_matrix:
+    """``M`` as a CSC matrix on ``block``'s fixed pattern (its own arrays)."""
+    pattern = block.pattern
+    return sp.csc_matrix((np.array(block.values(M)), pattern.indices, pattern.indptr), shape=pattern.shape)
 
 
 class _ProxQPBackend(SetupOnce):
@@ -66,17 +56,10 @@ class _ProxQPBackend(SetupOnce):
     def version(self) -> str:
         return f"proxsuite {proxsuite.__version__}"
 
-    def _matrix(self, M, pattern: FixedPattern | None):
-        if M is None:
-            return None
-        if self.sparse:
-            return pattern.matrix(M)
-        return dense(M)
-
     def _build(self, qp: QPSnapshot) -> None:
-        C, l, u = inequality_rows(qp)
         module = _proxqp.sparse if self.sparse else _proxqp.dense
-        solver = module.QP(qp.n, qp.n_eq, 0 if C is None else C.shape[0])
+        self._rows = rows = StackedRows(qp, "rows", infinity=1e20, include=("G",))
+        solver = module.QP(qp.n, qp.n_eq, rows.m)
         for key, value in self.settings.items():
             if key != "warm_start":
                 setattr(solver.settings, key, value)
@@ -85,53 +68,63 @@ class _ProxQPBackend(SetupOnce):
             if self.settings["warm_start"]
             else _proxqp.InitialGuess.NO_INITIAL_GUESS
         )
-        self._patterns = {}
+        self._P_source = qp.P
         if self.sparse:
-            self._patterns = {
-                "H": FixedPattern.of(qp.P),
-                "A": FixedPattern.of(qp.A, structural_pattern(qp)) if qp.A is not None else None,
-                "C": FixedPattern.of(C) if C is not None else None,
-            }
-        solver.init(
-            self._matrix(qp.P, self._patterns.get("H")),
-            qp.q,
-            self._matrix(qp.A, self._patterns.get("A")),
-            qp.b,
-            self._matrix(C, self._patterns.get("C")),
-            l,
-            u,
-        )
+            self._H = BlockValues.of(qp, "P")
+            self._A = BlockValues.of(qp, "A")
+        else:  # dense: C = [G; I] in a row-major buffer of the run, its identity written once
+            self._C = np.zeros((rows.m, qp.n))
+            if rows.box:
+                self._C[qp.n_ineq :] = np.eye(qp.n)
+        H, A, C = self._matrices(qp, True)
+        l, u = rows.bounds(qp)
+        solver.init(H, qp.q, A, qp.b, C, l if rows.m else None, u if rows.m else None)
         self._solver = solver
         self._fresh = qp
 
-    def _fits(self, qp: QPSnapshot, C) -> bool:
-        if not self.sparse:
-            return True
-        pats = self._patterns
-        return (
-            pats["H"].covers(qp.P) and (qp.A is None or pats["A"].covers(qp.A)) and (C is None or pats["C"].covers(C))
-        )
+    def _matrices(self, qp: QPSnapshot, new_H: bool):
+        """``(H, A, C)`` for ProxQP (``H`` None when unchanged): dense arrays, or CSC matrices on
+        the run's fixed patterns (values gathered through index arrays computed once)."""
+        rows = self._rows
+        if self.sparse:
+            H = _on(self._H, qp.P) if new_H else None
+            A = _on(self._A, qp.A) if self._A is not None else None
+            if rows.m:
+                rows.values(qp)
+                C = rows.matrix()
+            else:
+                C = None
+            return H, A, C
+        C = None
+        if rows.m:
+            C = self._C
+            if qp.G is not None:
+                self._C[: qp.n_ineq] = dense(qp.G)
+        return (dense(qp.P) if new_H else None), dense(qp.A), C
 
     def prepare(self, qp: QPSnapshot):
-        """ProxQP's matrices (dense arrays or CSC on the fixed patterns); None: initialise again."""
-        C, l, u = inequality_rows(qp)
-        if self._solver is None or not self._fits(qp, C):
+        """ProxQP's matrices (dense arrays or CSC on the fixed patterns; ``H`` only when ``P`` is
+        another matrix than the previous step's) and bounds; None: initialise again."""
+        if self._solver is None or qp is self._fresh:
             return None
-        pats = self._patterns
-        return (
-            self._matrix(qp.P, pats.get("H")),
-            self._matrix(qp.A, pats.get("A")),
-            self._matrix(C, pats.get("C")),
-            l,
-            u,
-        )
+        rows = self._rows
+        if not rows.fits(qp):
+            return None
+        new_H = qp.P is not self._P_source
+        if self.sparse and ((new_H and not self._H.fits(qp.P)) or (self._A is not None and not self._A.fits(qp.A))):
+            return None
+        H, A, C = self._matrices(qp, new_H)
+        l, u = rows.bounds(qp)
+        return H, A, C, (l if rows.m else None), (u if rows.m else None)
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
-        if prepared is None:
+        if prepared is None and qp is not self._fresh:
             self._build(qp)
-        elif qp is not self._fresh:
+        elif prepared is not None:
             H, A, C, l, u = prepared
             self._solver.update(H=H, g=qp.q, A=A, b=qp.b, C=C, l=l, u=u)
+            if H is not None:
+                self._P_source = qp.P
         self._fresh = None
         self._solver.solve()
         results = self._solver.results

@@ -82,7 +82,7 @@ class QPALMBackend(SetupOnce):
         return settings
 
     def _build(self, qp: QPSnapshot) -> None:
-        rows = StackedRows(qp, bounds=True, infinity=INFINITY)
+        rows = StackedRows(qp, "rows", infinity=INFINITY)
         self._Q = UpperValues(qp)
         self._P_source = qp.P
         self._rows = rows

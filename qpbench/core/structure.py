@@ -46,7 +46,8 @@ class SchemeStructure:
     local: object | None = field(default=None, repr=False, compare=False)
     #: The builder's declaration that the matrices of every snapshot of its run lie within fixed
     #: sparsity patterns: ``A`` within :meth:`pattern`, ``P`` and ``G`` within :meth:`cost_pattern`
-    #: and :meth:`row_pattern` (a sparse ``A`` stored on exactly :meth:`pattern`, sorted).
+    #: and :meth:`row_pattern` (a sparse ``A`` stored on exactly :meth:`pattern`, sorted), and
+    #: its bounds finite on the same joints at every step (those with a limit).
     #: A backend may then map each step's values through index arrays computed once, with no
     #: check per step (:mod:`qpbench.backends._layout`); False: it checks (a hand-made structure).
     fixed_pattern: bool = field(default=False, compare=False)

@@ -247,6 +247,7 @@ def render_bench(results: dict[str, Any]) -> str:
             "",
         ]
     lines += bounded_section(results)
+    lines += raw_api_section(results)
     return "\n".join(lines)
 
 
@@ -310,5 +311,51 @@ def bounded_section(results: dict[str, Any]) -> list[str]:
         ),
         "",
         growth_sentence(sc["fit_from"], {"": sc["exponent"]}, " of the bounded solve"),
+        "",
+    ]
+
+
+def raw_api_section(results: dict[str, Any]) -> list[str]:
+    """The bench report's section on the native backends against their solvers' own APIs
+    (:mod:`qpbench.apps.bench.raw_api`; Markdown lines, none when it was not measured)."""
+    rows = results.get("raw_api")
+    if not rows:
+        return []
+    frame = pd.DataFrame(rows)
+    frame["met"] = np.where(frame["ratio"] <= 1.1, "yes", "no")
+    missed = frame[frame["ratio"] > 1.1]
+    summary = (
+        "Every native backend is within 1.1x of its solver's own API."
+        if missed.empty
+        else "Above 1.1x: "
+        + ", ".join(f"{r.solver} on {r.sequence} ({r.ratio:.2f}x)" for r in missed.itertuples())
+        + "."
+    )
+    return [
+        "## 9. The native backends against their solvers' own APIs",
+        "",
+        "Each native backend's `prepare` and `solve` against a loop on the solver's own API as its authors "
+        "recommend for a sequence (set up once; each step the new values gathered from the snapshot through index "
+        "arrays computed once, the solver's update call and the solve, warm-started where the solver can), and the "
+        "qpsolvers wrapper of the same solver (`qpsolvers:<solver>`, conversion and call per step); high-accuracy "
+        "settings, the three taking turns on the same snapshots of the 8-arm pentagram: `equality` (scheme (10)), "
+        "`bounded` (pentagram-limited from step 1700) and `torque` (pentagram-torque from step 2840, rows G x <= h). "
+        "`ratio` = native / raw (target <= 1.1), `qpsolvers_ratio` = qpsolvers / raw.",
+        "",
+        markdown_table(
+            frame,
+            [
+                "sequence",
+                "solver",
+                "native_median_us",
+                "raw_median_us",
+                "qpsolvers_median_us",
+                "ratio",
+                "qpsolvers_ratio",
+                "met",
+            ],
+        ),
+        "",
+        summary,
         "",
     ]

@@ -16,7 +16,9 @@ contenders taking turns of 100 snapshots (a slow spell of the machine hits all o
 6. the distributed step (:mod:`qpbench.apps.bench.distributed`);
 7. the MuJoCo plant (:mod:`qpbench.model.plants`): the 20 s pentagram rollout with it against the
    kinematic plant, and its share of a closed-loop step at 8 arms (computed torque and MuJoCo's
-   integration, timed apart on the rollout's own states).
+   integration, timed apart on the rollout's own states);
+8. the bounded problems (:mod:`qpbench.apps.bench.bounded`);
+9. the native backends against their solvers' own APIs (:mod:`qpbench.apps.bench.raw_api`).
 
 BLAS and every solver run single-threaded (recorded in ``bench.json``).
 """
@@ -35,6 +37,7 @@ from threadpoolctl import threadpool_limits
 
 from qpbench.apps.bench.bounded import bounded_scaling, bounded_solvers
 from qpbench.apps.bench.distributed import distributed_step
+from qpbench.apps.bench.raw_api import raw_api_ratios
 from qpbench.apps.bench.timing import round_robin, stats
 from qpbench.backends import Backend, create_backend
 from qpbench.backends.exact import _SOLVED, _diagonal_schur_solve
@@ -63,6 +66,11 @@ QPSOLVERS_TWIN = {
     "proxsuite": "proxqp",
     "proxsuite-cold": "proxqp",
     "proxsuite-sparse": "proxqp",
+    "daqp": "daqp",
+    "daqp-cold": "daqp",
+    "piqp": "piqp",
+    "qpalm": "qpalm",
+    "qpalm-cold": "qpalm",
 }
 
 
@@ -464,6 +472,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "distributed": distributed_step(sizes=(8, 64) if quick else (8, 64, 256, 1024), steps=steps),
             "plant": plant_comparison(repeats=1, duration=0.5) if quick else plant_comparison(),
             "bounded": _bounded(quick),  # qpbench.apps.bench.bounded
+            "raw_api": raw_api_ratios(*((200, 20) if quick else (1000, 100))),  # qpbench.apps.bench.raw_api
             "threads": 1,
             "packages": package_versions(),
             "machine": machine(),

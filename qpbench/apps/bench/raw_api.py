@@ -1,0 +1,394 @@
+"""The bench of the native backends against their solvers' own APIs (``qpbench bench``, section 9).
+
+Each native backend (``osqp``, ``clarabel``, ``proxsuite``, ``daqp``, ``piqp``, ``qpalm``) is timed,
+its ``prepare`` and ``solve`` together, against a loop written here directly on the solver's own
+API as its authors recommend for a sequence of QPs: set up once on the first QP, then each step
+the new data gathered from the snapshot's arrays through index arrays computed once (the union of
+the sequence's nonzero patterns, which such a loop would know), the solver's update call, and the
+solve, warm-started where the solver can. The third contender is the qpsolvers wrapper of the
+same solver (the backend ``qpsolvers:<solver>``: conversion and ``solve_problem``'s call per
+step). All three take the ``high-accuracy`` settings of the native backend, round-robin on the
+same snapshots (:func:`qpbench.apps.bench.timing.round_robin`), on three sequences of the 8-arm
+pentagram: equality-only (scheme (10)), with joint bounds (pentagram-limited from step 1700, where
+the elbows reach their limit) and with torque rows ``G x <= h`` as well (pentagram-torque from
+step 2840). ``ratio = native / raw`` (target at most 1.1: the wrapper adds at most 10 %),
+``qpsolvers_ratio = qpsolvers / raw``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import clarabel
+import daqp
+import numpy as np
+import osqp
+import piqp
+import proxsuite
+import qpalm
+import scipy.sparse as sp
+
+from qpbench.apps.bench.bounded import _window
+from qpbench.apps.bench.timing import round_robin
+from qpbench.backends import Backend, Dimensions, create_backend
+from qpbench.core.qp import QPSnapshot
+from qpbench.engine.solver_config import load_solver_config
+
+#: name of the sequence -> (problem, first step)
+SEQUENCES = {"equality": ("pentagram", 0), "bounded": ("pentagram-limited", 1700), "torque": ("pentagram-torque", 2840)}
+#: native backend -> the qpsolvers name of its solver
+SOLVERS = {
+    "osqp": "osqp",
+    "clarabel": "clarabel",
+    "proxsuite": "proxqp",
+    "daqp": "daqp",
+    "piqp": "piqp",
+    "qpalm": "qpalm",
+}
+TARGET = 1.1
+
+
+class _Stack:
+    """The dense stack ``[A; G; I]`` of a dense sequence in one row-major buffer, and the flat
+    positions of the union of the sequence's nonzeros in it, in CSC order (computed once)."""
+
+    def __init__(self, qps: list[QPSnapshot], bounds: bool = True) -> None:
+        qp = qps[0]
+        self.n, self.n_eq, self.n_ineq = qp.n, qp.n_eq, qp.n_ineq
+        self.box = bounds and (qp.lb is not None or qp.ub is not None)
+        self.buffer = np.zeros((self.n_eq + self.n_ineq + (self.n if self.box else 0), self.n))
+        if self.box:
+            self.buffer[self.n_eq + self.n_ineq :] = np.eye(self.n)
+        mask = self.buffer != 0
+        for q in qps:
+            mask |= self.fill(q) != 0
+        mask[: self.n_eq + self.n_ineq] |= _structural(qp)
+        self.pattern = sp.csc_matrix(mask.astype(float))
+        self.pattern.sort_indices()
+        cols = np.repeat(np.arange(self.n), np.diff(self.pattern.indptr))
+        self.flat = self.pattern.indices.astype(np.intp) * self.n + cols
+        self.fill(qp)
+
+    def fill(self, qp: QPSnapshot) -> np.ndarray:
+        if self.n_eq:
+            self.buffer[: self.n_eq] = qp.A
+        if self.n_ineq:
+            self.buffer[self.n_eq : self.n_eq + self.n_ineq] = qp.G
+        return self.buffer
+
+    def values(self, qp: QPSnapshot) -> np.ndarray:
+        return self.fill(qp).reshape(-1).take(self.flat)
+
+    def matrix(self, qp: QPSnapshot) -> sp.csc_matrix:
+        return sp.csc_matrix((self.values(qp), self.pattern.indices, self.pattern.indptr), shape=self.pattern.shape)
+
+
+def _structural(qp: QPSnapshot) -> np.ndarray:
+    """The dense mask of the scheme's structural pattern of ``[A; G]`` (the equality pattern and
+    the torque rows' per-arm blocks, :class:`qpbench.core.structure.SchemeStructure`): the pattern
+    the native backends keep, so that both loops factorise the same matrices."""
+    st = qp.structure
+    parts = []
+    if qp.A is not None:
+        parts.append(st.pattern().toarray() != 0)
+    if qp.G is not None:
+        parts.append(st.row_pattern().toarray() != 0)
+    return np.vstack(parts) if parts else np.zeros((0, qp.n), dtype=bool)
+
+
+def _bounds(qp: QPSnapshot, infinity: float):
+    """``(l, u)`` of ``[A; G; I]``: ``[b; -inf; lb]``, ``[b; h; ub]`` (infinities clipped)."""
+    lower, upper = [], []
+    if qp.A is not None:
+        lower.append(qp.b)
+        upper.append(qp.b)
+    if qp.G is not None:
+        lower.append(np.full(qp.n_ineq, -infinity))
+        upper.append(qp.h)
+    if qp.lb is not None or qp.ub is not None:
+        lower.append(np.clip(qp.lb, -infinity, infinity))
+        upper.append(np.clip(qp.ub, -infinity, infinity))
+    return np.concatenate(lower), np.concatenate(upper)
+
+
+def _timed(step: Callable[[QPSnapshot], Any], qps: list[QPSnapshot]) -> Callable[[int], int]:
+    def timed(k: int) -> int:
+        start = time.perf_counter_ns()
+        step(qps[k])
+        return time.perf_counter_ns() - start
+
+    return timed
+
+
+def raw_osqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
+    """OSQP: ``setup`` once, then ``update(q, l, u, Ax)`` and ``solve`` (warm starting on)."""
+    qp = qps[0]
+    stack = _Stack(qps)
+    solver = osqp.OSQP()
+    options = {"verbose": False, **{k: v for k, v in settings.items() if k != "warm_start"}}
+    lower, upper = _bounds(qp, np.inf)
+    P = sp.triu(sp.csc_matrix(qp.P), format="csc")
+    solver.setup(P=P, q=qp.q, A=stack.matrix(qp), l=lower, u=upper, **options)
+
+    def step(qp: QPSnapshot) -> None:
+        lower, upper = _bounds(qp, np.inf)
+        solver.update(q=qp.q, l=lower, u=upper, Ax=stack.values(qp))
+        if solver.solve(raise_error=False).info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            raise RuntimeError(f"raw OSQP failed at step {qp.step}")
+
+    return _timed(step, qps)
+
+
+def raw_clarabel(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
+    """Clarabel: ``DefaultSolver`` once (presolve off, structural zeros kept: what ``update``
+    needs), then ``update(q, A, b)`` and ``solve`` (no warm start: interior point)."""
+    qp = qps[0]
+    stack = _Stack(qps, bounds=False)
+    n_eq, n_ineq = qp.n_eq, qp.n_ineq
+    upper = np.flatnonzero(np.isfinite(qp.ub)) if qp.ub is not None else np.zeros(0, dtype=int)
+    lower = np.flatnonzero(np.isfinite(qp.lb)) if qp.lb is not None else np.zeros(0, dtype=int)
+    eye = np.eye(qp.n)
+    box = np.vstack([eye[upper], -eye[lower]])
+    rows = n_eq + n_ineq
+
+    full = np.zeros((rows + box.shape[0], qp.n))
+    full[rows:] = box
+    mask = full != 0
+    for q in qps:
+        mask[:rows] |= stack.fill(q) != 0
+    mask[:rows] |= _structural(qp)
+    pattern = sp.csc_matrix(mask.astype(float))
+    pattern.sort_indices()
+    cols = np.repeat(np.arange(qp.n), np.diff(pattern.indptr))
+    flat = pattern.indices.astype(np.intp) * qp.n + cols
+
+    def values(qp: QPSnapshot) -> np.ndarray:
+        full[:rows] = stack.fill(qp)
+        return full.reshape(-1).take(flat)
+
+    def rhs(qp: QPSnapshot) -> np.ndarray:
+        parts = [v for v in (qp.b, qp.h) if v is not None]
+        return np.concatenate([*parts, qp.ub[upper] if upper.size else [], -qp.lb[lower] if lower.size else []])
+
+    cones = ([clarabel.ZeroConeT(n_eq)] if n_eq else []) + [clarabel.NonnegativeConeT(rows - n_eq + box.shape[0])]
+    options = clarabel.DefaultSettings()
+    forced = {"verbose": False, "max_threads": 1, "presolve_enable": False, "input_sparse_dropzeros": False}
+    for key, value in {**settings, **forced}.items():
+        setattr(options, key, value)
+    A0 = sp.csc_matrix((values(qp), pattern.indices, pattern.indptr), shape=pattern.shape)
+    solver = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(qp.P), format="csc"), qp.q, A0, rhs(qp), cones, options)
+
+    def step(qp: QPSnapshot) -> None:
+        solver.update(q=qp.q, A=values(qp), b=rhs(qp))
+        if str(solver.solve().status).split(".")[-1] != "Solved":
+            raise RuntimeError(f"raw Clarabel failed at step {qp.step}")
+
+    return _timed(step, qps)
+
+
+def raw_proxsuite(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
+    """ProxQP dense: ``QP.init`` once, then ``QP.update(g, A, b, C, l, u)`` and ``QP.solve``, warm
+    started from the previous result (``WARM_START_WITH_PREVIOUS_RESULT``)."""
+    qp = qps[0]
+    proxqp = proxsuite.proxqp
+    box = qp.lb is not None or qp.ub is not None
+    n_in = qp.n_ineq + (qp.n if box else 0)
+    C = np.zeros((n_in, qp.n))
+    if box:
+        C[qp.n_ineq :] = np.eye(qp.n)
+
+    def rows(qp: QPSnapshot):
+        if not n_in:
+            return None, None, None
+        lower, upper = [], []
+        if qp.n_ineq:
+            C[: qp.n_ineq] = qp.G
+            lower.append(np.full(qp.n_ineq, -1e20))
+            upper.append(qp.h)
+        if box:
+            lower.append(np.maximum(qp.lb, -1e20))
+            upper.append(np.minimum(qp.ub, 1e20))
+        return C, np.concatenate(lower), np.concatenate(upper)
+
+    solver = proxqp.dense.QP(qp.n, qp.n_eq, n_in)
+    for key, value in settings.items():
+        if key != "warm_start":
+            setattr(solver.settings, key, value)
+    solver.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+    solver.init(np.asarray(qp.P), qp.q, qp.A, qp.b, *rows(qp))
+
+    def step(qp: QPSnapshot) -> None:
+        C, lower, upper = rows(qp)
+        solver.update(g=qp.q, A=qp.A, b=qp.b, C=C, l=lower, u=upper)
+        solver.solve()
+        if solver.results.info.status != proxqp.QPSolverOutput.PROXQP_SOLVED:
+            raise RuntimeError(f"raw ProxQP failed at step {qp.step}")
+
+    return _timed(step, qps)
+
+
+def raw_daqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
+    """DAQP: ``daqp.Model.setup`` once (bounds first, equalities with sense 5), then the step's
+    data copied into the writable buffers the model was set up with, ``Model.update`` without
+    ``sense`` (the previous working set: the warm start) and ``Model.solve``."""
+    qp = qps[0]
+    n, n_eq, n_ineq = qp.n, qp.n_eq, qp.n_ineq
+    box = n if (qp.lb is not None or qp.ub is not None) else 0
+    H, f, A = np.array(qp.P), np.array(qp.q), np.zeros((n_eq + n_ineq, n))
+    upper, lower = np.empty(box + n_eq + n_ineq), np.full(box + n_eq + n_ineq, -1e30)
+    sense = np.zeros(box + n_eq + n_ineq, dtype=np.int32)
+    sense[box : box + n_eq] = 5
+
+    def fill(qp: QPSnapshot) -> None:
+        f[:] = qp.q
+        A[:n_eq] = qp.A
+        upper[box : box + n_eq] = lower[box : box + n_eq] = qp.b
+        if n_ineq:
+            A[n_eq:] = qp.G
+            upper[box + n_eq :] = qp.h
+        if box:
+            upper[:box] = np.minimum(qp.ub, 1e30)
+            lower[:box] = np.maximum(qp.lb, -1e30)
+
+    fill(qp)
+    model = daqp.Model()
+    model.settings = {k: v for k, v in settings.items() if k != "warm_start"}
+    model.setup(H, f, A, upper, lower, sense)
+
+    def step(qp: QPSnapshot) -> None:
+        fill(qp)
+        model.update(f=f, A=A, bupper=upper, blower=lower)
+        if model.solve()[2] <= 0:
+            raise RuntimeError(f"raw DAQP failed at step {qp.step}")
+
+    return _timed(step, qps)
+
+
+def raw_piqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
+    """PIQP dense: ``DenseSolver.setup`` once, then ``update(c, A, b, G, h_u, x_l, x_u)`` with
+    column-major copies of ``A`` and ``G``, and ``solve`` (no warm start: interior point)."""
+    qp = qps[0]
+    solver = piqp.DenseSolver()
+    solver.settings.verbose, solver.settings.num_threads = False, 1
+    for key, value in settings.items():
+        if key != "format":
+            setattr(solver.settings, key, value)
+    fortran = np.asfortranarray
+    G0 = None if qp.G is None else fortran(qp.G)
+    h_l = None if qp.G is None else np.full(qp.n_ineq, -np.inf)
+    solver.setup(fortran(qp.P), qp.q, fortran(qp.A), qp.b, G0, h_l, qp.h, qp.lb, qp.ub)
+
+    def step(qp: QPSnapshot) -> None:
+        G = None if qp.G is None else fortran(qp.G)
+        solver.update(c=qp.q, A=fortran(qp.A), b=qp.b, G=G, h_u=qp.h, x_l=qp.lb, x_u=qp.ub)
+        if solver.solve() != piqp.PIQP_SOLVED:
+            raise RuntimeError(f"raw PIQP failed at step {qp.step}")
+
+    return _timed(step, qps)
+
+
+def raw_qpalm(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
+    """QPALM: ``qpalm.Solver`` once (``Q = triu(P)``, ``A = [A; G; I]``), then ``update_q``,
+    ``update_bounds``, ``update_Q_A`` with the new values, ``warm_start`` from the previous
+    primal and dual, and ``solve``."""
+    qp = qps[0]
+    stack = _Stack(qps)
+    Q = sp.triu(sp.csc_matrix(qp.P), format="csc")
+    Qx = Q.data.copy()
+    data = qpalm.Data(qp.n, stack.buffer.shape[0])
+    data.Q, data.q, data.A = Q, qp.q, stack.matrix(qp)
+    data.bmin, data.bmax = _bounds(qp, 1e20)
+    options = qpalm.Settings()
+    options.verbose = 0
+    for key, value in settings.items():
+        if key != "warm_start":
+            setattr(options, key, value)
+    solver = qpalm.Solver(data, options)
+    previous: list = []
+
+    def step(qp: QPSnapshot) -> None:
+        solver.update_q(qp.q)
+        solver.update_bounds(*_bounds(qp, 1e20))
+        solver.update_Q_A(Qx, stack.values(qp))
+        if previous:
+            solver.warm_start(*previous)
+        solver.solve(asynchronous=False)
+        if solver.info.status_val != qpalm.Info.SOLVED:
+            raise RuntimeError(f"raw QPALM failed at step {qp.step}")
+        previous[:] = [np.array(solver.solution.x), np.array(solver.solution.y)]
+
+    return _timed(step, qps)
+
+
+RAW = {
+    "osqp": raw_osqp,
+    "clarabel": raw_clarabel,
+    "proxsuite": raw_proxsuite,
+    "daqp": raw_daqp,
+    "piqp": raw_piqp,
+    "qpalm": raw_qpalm,
+}
+
+
+def backend_step(backend: Backend, qps: list[QPSnapshot], period: float) -> Callable[[int], int]:
+    """``f(k)``: the time of ``backend.prepare`` and ``backend.solve`` on snapshot ``k`` (ns),
+    the backend set up on the first snapshot beforehand (as the harness does)."""
+    backend.setup(Dimensions.of(qps[0], period), qps[0])
+    uses_structure = backend.capabilities.structure
+    plain = qps if uses_structure else [qp.without_structure() for qp in qps]
+
+    def timed(k: int) -> int:
+        qp = plain[k]
+        start = time.perf_counter_ns()
+        prepared = backend.prepare(qp)
+        sol = backend.solve(qp) if prepared is None else backend.solve(qp, prepared)
+        elapsed = time.perf_counter_ns() - start
+        if not sol.ok:
+            raise RuntimeError(f"{backend.name} failed at step {qp.step}: {sol.reason}")
+        return elapsed
+
+    return timed
+
+
+def raw_api_ratios(
+    steps: int = 1000, warmup: int = 100, solvers: tuple[str, ...] = tuple(SOLVERS)
+) -> list[dict[str, Any]]:
+    """The section's rows: per sequence and solver, the medians (us) of the native backend, the
+    raw API loop and the qpsolvers wrapper, and their ratios to the raw loop."""
+    high = {entry.label: entry.settings for entry in load_solver_config("high-accuracy")}
+    rows = []
+    for sequence, (problem, start) in SEQUENCES.items():
+        qps, period = _window(problem, start, steps)
+        for name in solvers:
+            settings = dict(high.get(name, {}))
+            contenders = {
+                "native": backend_step(create_backend(name, **settings), qps, period),
+                "raw": RAW[name](qps, settings),
+                "qpsolvers": backend_step(
+                    create_backend(
+                        f"qpsolvers:{SOLVERS[name]}", **{k: v for k, v in settings.items() if k not in ("warm_start",)}
+                    ),
+                    qps,
+                    period,
+                ),
+            }
+            timed = round_robin(contenders, qps, period, warmup)
+            raw = timed["raw"]["median_us"]
+            rows.append(
+                {
+                    "sequence": sequence,
+                    "problem": problem,
+                    "solver": name,
+                    "native_median_us": timed["native"]["median_us"],
+                    "native_p95_us": timed["native"]["p95_us"],
+                    "raw_median_us": raw,
+                    "raw_p95_us": timed["raw"]["p95_us"],
+                    "qpsolvers_median_us": timed["qpsolvers"]["median_us"],
+                    "ratio": timed["native"]["median_us"] / raw,
+                    "qpsolvers_ratio": timed["qpsolvers"]["median_us"] / raw,
+                    "met": timed["native"]["median_us"] / raw <= TARGET,
+                }
+            )
+    return rows
