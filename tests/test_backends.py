@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
-from qpbench.apps.testing.conformance import recorded_sequence
+from qpbench.apps.testing.conformance import bounded_sequence, recorded_sequence
 from qpbench.backends import (
     FAILED,
+    INFEASIBLE,
+    ITERATION_LIMIT,
     SOLVED,
     Dimensions,
     available_backends,
@@ -13,9 +15,11 @@ from qpbench.backends import (
     guarded_setup,
     guarded_solve,
 )
-from qpbench.core.errors import UnknownBackendError
+from qpbench.core.errors import BackendSettingError, UnknownBackendError
 from qpbench.core.qp import QPSnapshot
+from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverConfigError, load_solver_config, resolve_solvers, shipped_configs
+from qpbench.spec.problem import load_problem
 
 BUILTIN = [
     "exact",
@@ -24,6 +28,9 @@ BUILTIN = [
     "clarabel",
     "proxsuite",
     "proxsuite-sparse",
+    "daqp",
+    "piqp",
+    "qpalm",
     "qpsolvers",
     "cvxpy",
     "ntznn",
@@ -46,7 +53,7 @@ def test_unknown_backend_lists_the_known():
         create_backend("qpsolvers:not-a-solver")
 
 
-@pytest.mark.parametrize("name", ["osqp", "clarabel", "proxsuite", "ntznn", "cvxpy", "exact"])
+@pytest.mark.parametrize("name", ["osqp", "clarabel", "proxsuite", "daqp", "piqp", "qpalm", "ntznn", "cvxpy", "exact"])
 def test_unknown_setting_lists_the_known(name):
     with pytest.raises(UnknownBackendError, match=rf"backend '{name}': unknown setting\(s\) \['bogus'\]"):
         create_backend(name, bogus=1)
@@ -83,6 +90,11 @@ HIGH = {e.label: e for e in load_solver_config("high-accuracy")}
         "clarabel",
         "proxsuite",
         "proxsuite-sparse",
+        "daqp",
+        "daqp-cold",
+        "piqp",
+        "qpalm",
+        "qpalm-cold",
         "qpsolvers:quadprog",
         "qpsolvers:daqp",
         "qpsolvers:piqp",
@@ -114,10 +126,11 @@ def test_setup_and_conversion_are_timed_apart_from_the_solve():
 
 
 def test_native_solvers_reuse_their_setup_along_a_sequence():
-    """OSQP and Clarabel are set up once and updated in place: no re-setup along 400 steps, even
-    where a Jacobian entry is numerically zero (the pattern comes from the scheme's structure)."""
+    """OSQP, Clarabel, DAQP, PIQP and QPALM are set up once and updated in place: no re-setup along
+    400 steps, even where a Jacobian entry is numerically zero (the pattern comes from the scheme's
+    structure)."""
     seq = recorded_sequence("pentagram")
-    for name in ("osqp", "clarabel"):
+    for name in ("osqp", "clarabel", "daqp", "piqp", "qpalm"):
         backend = create_backend(name)
         backend.setup(Dimensions.of(seq.qps[0], seq.period), seq.qps[0])
         for qp in seq.qps:
@@ -183,3 +196,106 @@ def test_bad_solver_configuration_names_file_and_field(tmp_path, text, message):
     with pytest.raises(SolverConfigError, match=message) as info:
         load_solver_config(str(path))
     assert str(info.value).startswith(str(path))
+
+
+NATIVE = ("daqp", "piqp", "qpalm")
+
+
+def test_native_backends_declare_their_iteration_setting_and_capabilities():
+    assert {name: create_backend(name).iteration_setting for name in NATIVE} == {
+        "daqp": "iter_limit",
+        "piqp": "max_iter",
+        "qpalm": "max_iter",
+    }
+    assert create_backend("daqp").capabilities.warm_start is True
+    assert create_backend("qpalm").capabilities.warm_start is True
+    assert create_backend("piqp").capabilities.warm_start is False  # interior point: no warm start
+    assert all(create_backend(name).capabilities.inequalities for name in NATIVE)
+    assert create_backend("piqp").settings["num_threads"] == 1
+    with pytest.raises(BackendSettingError, match=r"backend 'piqp': setting 'format' = 'csr' must be one of auto"):
+        create_backend("piqp", format="csr")
+
+
+@pytest.mark.parametrize("name", NATIVE)
+def test_a_solve_stopped_by_its_iteration_budget_returns_its_iterate(name):
+    """One iteration is not enough on the bounded window (several bounds enter the active set at
+    once from a cold start): the solve stops at its budget and returns its iterate, with status
+    iteration-limit, which the guard checks like a solution (Solution.has_iterate)."""
+    seq = bounded_sequence("pentagram-limited")
+    backend = create_backend(name, **{create_backend(name).iteration_setting: 1})
+    qp = seq.qps[40]
+    assert guarded_setup(backend, Dimensions.of(qp), qp) is None
+    sol = guarded_solve(backend, qp)
+    assert sol.status == ITERATION_LIMIT, (sol.status, sol.reason)
+    assert sol.has_iterate and sol.x.shape == (qp.n,) and sol.iterations <= 2
+    assert "iter" in sol.reason.lower()
+
+
+@pytest.mark.parametrize("name", NATIVE)
+def test_an_infeasible_qp_is_reported_infeasible(name):
+    """Two contradictory equalities: each solver's infeasibility status maps to qpbench's."""
+    qp = QPSnapshot(P=np.eye(3), q=np.ones(3), A=np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]]), b=np.array([0.0, 1.0]))
+    backend = create_backend(name)
+    guarded_setup(backend, Dimensions.of(qp), qp)
+    sol = guarded_solve(backend, qp)
+    assert sol.status in (INFEASIBLE, FAILED) and sol.x is None
+    if name != "daqp":  # DAQP finds the equalities' rank deficiency in its setup (a failure, not a certificate)
+        assert sol.status == INFEASIBLE, sol.reason
+
+
+@pytest.mark.parametrize("name", ["daqp", "qpalm"])
+def test_warm_start_pays_on_a_bounded_sequence(name):
+    """On the bounded window the warm start (DAQP's working set, QPALM's primal and dual) needs
+    fewer iterations than the cold start on the very same QPs, and both agree with the reference."""
+    seq = bounded_sequence("pentagram-limited")
+    settings = {e.label: e.settings for e in load_solver_config("high-accuracy")}[name]
+    iterations = {}
+    for warm in (True, False):
+        backend = create_backend(name, **{**settings, "warm_start": warm})
+        backend.setup(Dimensions.of(seq.qps[0]), seq.qps[0])
+        counts = []
+        for k, qp in enumerate(seq.qps):
+            sol = guarded_solve(backend, qp)
+            assert sol.ok, sol.reason
+            assert np.max(np.abs(sol.x - seq.x[k])) <= 1e-6 * max(1.0, np.max(np.abs(seq.x[k])))
+            counts.append(sol.iterations)
+        iterations[warm] = np.mean(counts)
+    assert iterations[True] < iterations[False], iterations
+
+
+@pytest.mark.parametrize("name", ["osqp", "clarabel", "proxsuite", "proxsuite-sparse", *NATIVE])
+def test_a_snapshot_without_a_declared_pattern_is_checked_and_set_up_again(name):
+    """Without the builder's declaration (a snapshot with no structure) the backends check each
+    step's matrices against their pattern: a new nonzero outside it sets the solver up again (the
+    dense ones refill their buffers) and the answer is still the KKT solution."""
+    qp = box_qp()
+    other = QPSnapshot(P=qp.P, q=qp.q, A=np.array([[1.0, 1.0, 1.0]]), b=qp.b, lb=qp.lb, ub=qp.ub)
+    backend = HIGH[name].create()
+    assert guarded_setup(backend, Dimensions.of(qp), qp) is None
+    for snapshot, expected in ((qp, [0.5, -0.5, 0.5]), (other, [0.5, 0.0, 0.5])):
+        sol = guarded_solve(backend, snapshot)
+        assert sol.status == SOLVED, sol.reason
+        np.testing.assert_allclose(sol.x, expected, atol=1e-6)
+    if name not in ("daqp", "proxsuite", "piqp"):  # (dense solvers: new values, nothing to set up)
+        assert backend.resetups == 1
+
+
+@pytest.mark.parametrize("name", ["osqp", "clarabel", "proxsuite-sparse", "piqp", "qpalm"])
+def test_dense_and_sparse_snapshots_give_the_same_solves(name):
+    """The pentagram-torque steps built dense and sparse (CSC): the same answers to the solver's
+    tolerance (1e-9 in its own terms; 1e-7 relative leaves the first-order methods their margin)."""
+    runs = {}
+    for fmt in ("dense", "sparse"):
+        problem = load_problem("pentagram-torque", [f'simulation.matrix_format="{fmt}"'])
+        qps: list[QPSnapshot] = []
+        rollout(problem, create_backend("exact-structured"), steps=30, on_qp=qps.append)
+        # (ProxQP's default infeasibility tolerance, 1e-4, certifies some of these QPs infeasible: test_torque.py)
+        extra = {"eps_primal_inf": 1e-12} if name.startswith("proxsuite") else {}
+        backend = create_backend(HIGH[name].backend, **HIGH[name].settings, **extra)
+        backend.setup(Dimensions.of(qps[0]), qps[0])
+        sols = [guarded_solve(backend, qp) for qp in qps]
+        assert all(s.ok for s in sols), {s.reason for s in sols}
+        assert getattr(backend, "resetups", 0) == 0
+        runs[fmt] = np.array([s.x for s in sols])
+    scale = max(1.0, np.max(np.abs(runs["dense"])))
+    assert np.max(np.abs(runs["sparse"] - runs["dense"])) <= 1e-7 * scale

@@ -251,7 +251,9 @@ def backend_name(key: str) -> str:
 @pytest.mark.parametrize("backend", sorted(TIGHT))
 def test_every_inequality_backend_agrees_with_the_reference(backend, bounded_windows):
     for name, (qps, ref) in bounded_windows.items():
-        result = replay(create_backend(backend_name(backend), **TIGHT[backend]), with_reference(load_problem(name), qps, ref))
+        result = replay(
+            create_backend(backend_name(backend), **TIGHT[backend]), with_reference(load_problem(name), qps, ref)
+        )
         assert all(s == "solved" for s in result.status), (name, set(result.reasons))
         errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
         assert max(errors) <= 1e-6, (name, max(errors))

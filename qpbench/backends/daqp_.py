@@ -134,6 +134,12 @@ class DAQPBackend(SetupOnce):
             raise RuntimeError(f"DAQP setup failed (exit flag {flag}: {REASONS.get(flag, 'unknown')})")
         self._solver = model
         self._fresh = qp
+        # the update's arguments, made once (an argument passed as None still costs DAQP's update)
+        self._update = {"f": self._f, "bupper": self._upper, "blower": self._lower}
+        if self._A.shape[0]:  # (no rows: DAQP's update takes no empty A)
+            self._update["A"] = self._A
+        if not self.settings["warm_start"]:
+            self._update["sense"] = self._sense
 
     def _fill(self, qp: QPSnapshot) -> None:
         """Write the step's ``f``, ``A_c`` and bounds into the run's buffers."""
@@ -175,10 +181,8 @@ class DAQPBackend(SetupOnce):
             self._build(qp)
             model = self._solver
         elif prepared is not None:
-            sense = None if self.settings["warm_start"] else self._sense.copy()
-            H = self._H if prepared else None
-            A = self._A if self._A.shape[0] else None  # (no rows: DAQP's update takes no empty A)
-            flag = model.update(H=H, f=self._f, A=A, bupper=self._upper, blower=self._lower, sense=sense)
+            # cold: the initial sense again resets the working set (DAQP reads it, never writes it)
+            flag = model.update(H=self._H, **self._update) if prepared else model.update(**self._update)
             if flag < 0:
                 return Solution(None, FAILED, reason=f"DAQP update failed (exit flag {flag})")
             if prepared:

@@ -160,7 +160,19 @@ class PIQPBackend(SetupOnce):
             solver = self._solver
         elif prepared is not None:
             P, A, G = prepared
-            solver.update(P=P, c=qp.q, A=A, b=qp.b, G=G, h_l=None, h_u=qp.h, x_l=qp.lb, x_u=qp.ub)
+            data = {"c": qp.q}  # (only what the QP has: every argument passed costs PIQP's update)
+            for key, value in (
+                ("P", P),
+                ("A", A),
+                ("b", qp.b),
+                ("G", G),
+                ("h_u", qp.h),
+                ("x_l", qp.lb),
+                ("x_u", qp.ub),
+            ):
+                if value is not None:
+                    data[key] = value
+            solver.update(**data)
             if P is not None:
                 self._P_source = qp.P
         self._fresh = None

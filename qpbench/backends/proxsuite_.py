@@ -119,6 +119,8 @@ class _ProxQPBackend(SetupOnce):
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         if prepared is None and qp is not self._fresh:
+            if self._solver is not None:
+                self.resetups += 1
             self._build(qp)
         elif prepared is not None:
             H, A, C, l, u = prepared

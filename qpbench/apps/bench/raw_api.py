@@ -7,7 +7,8 @@ the new data gathered from the snapshot's arrays through index arrays computed o
 the sequence's nonzero patterns, which such a loop would know), the solver's update call, and the
 solve, warm-started where the solver can. The third contender is the qpsolvers wrapper of the
 same solver (the backend ``qpsolvers:<solver>``: conversion and ``solve_problem``'s call per
-step). All three take the ``high-accuracy`` settings of the native backend, round-robin on the
+step). Each raw loop ends with the primal solution in hand (what a control loop applies); the
+backends return the duals as well. All three take the ``high-accuracy`` settings of the native backend, round-robin on the
 same snapshots (:func:`qpbench.apps.bench.timing.round_robin`), on three sequences of the 8-arm
 pentagram: equality-only (scheme (10)), with joint bounds (pentagram-limited from step 1700, where
 the elbows reach their limit) and with torque rows ``G x <= h`` as well (pentagram-torque from
@@ -132,11 +133,13 @@ def raw_osqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int],
     P = sp.triu(sp.csc_matrix(qp.P), format="csc")
     solver.setup(P=P, q=qp.q, A=stack.matrix(qp), l=lower, u=upper, **options)
 
-    def step(qp: QPSnapshot) -> None:
+    def step(qp: QPSnapshot) -> np.ndarray:
         lower, upper = _bounds(qp, np.inf)
         solver.update(q=qp.q, l=lower, u=upper, Ax=stack.values(qp))
-        if solver.solve(raise_error=False).info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+        result = solver.solve(raise_error=False)
+        if result.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
             raise RuntimeError(f"raw OSQP failed at step {qp.step}")
+        return result.x
 
     return _timed(step, qps)
 
@@ -180,10 +183,12 @@ def raw_clarabel(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[i
     A0 = sp.csc_matrix((values(qp), pattern.indices, pattern.indptr), shape=pattern.shape)
     solver = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(qp.P), format="csc"), qp.q, A0, rhs(qp), cones, options)
 
-    def step(qp: QPSnapshot) -> None:
+    def step(qp: QPSnapshot) -> np.ndarray:
         solver.update(q=qp.q, A=values(qp), b=rhs(qp))
-        if str(solver.solve().status).split(".")[-1] != "Solved":
+        solution = solver.solve()
+        if str(solution.status).split(".")[-1] != "Solved":
             raise RuntimeError(f"raw Clarabel failed at step {qp.step}")
+        return solution.x
 
     return _timed(step, qps)
 
@@ -219,12 +224,13 @@ def raw_proxsuite(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[
     solver.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
     solver.init(np.asarray(qp.P), qp.q, qp.A, qp.b, *rows(qp))
 
-    def step(qp: QPSnapshot) -> None:
+    def step(qp: QPSnapshot) -> np.ndarray:
         C, lower, upper = rows(qp)
         solver.update(g=qp.q, A=qp.A, b=qp.b, C=C, l=lower, u=upper)
         solver.solve()
         if solver.results.info.status != proxqp.QPSolverOutput.PROXQP_SOLVED:
             raise RuntimeError(f"raw ProxQP failed at step {qp.step}")
+        return solver.results.x
 
     return _timed(step, qps)
 
@@ -257,11 +263,13 @@ def raw_daqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int],
     model.settings = {k: v for k, v in settings.items() if k != "warm_start"}
     model.setup(H, f, A, upper, lower, sense)
 
-    def step(qp: QPSnapshot) -> None:
+    def step(qp: QPSnapshot) -> np.ndarray:
         fill(qp)
         model.update(f=f, A=A, bupper=upper, blower=lower)
-        if model.solve()[2] <= 0:
+        x, _, flag, _ = model.solve()
+        if flag <= 0:
             raise RuntimeError(f"raw DAQP failed at step {qp.step}")
+        return x
 
     return _timed(step, qps)
 
@@ -280,11 +288,12 @@ def raw_piqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int],
     h_l = None if qp.G is None else np.full(qp.n_ineq, -np.inf)
     solver.setup(fortran(qp.P), qp.q, fortran(qp.A), qp.b, G0, h_l, qp.h, qp.lb, qp.ub)
 
-    def step(qp: QPSnapshot) -> None:
+    def step(qp: QPSnapshot) -> np.ndarray:
         G = None if qp.G is None else fortran(qp.G)
         solver.update(c=qp.q, A=fortran(qp.A), b=qp.b, G=G, h_u=qp.h, x_l=qp.lb, x_u=qp.ub)
         if solver.solve() != piqp.PIQP_SOLVED:
             raise RuntimeError(f"raw PIQP failed at step {qp.step}")
+        return solver.result.x
 
     return _timed(step, qps)
 
@@ -308,7 +317,7 @@ def raw_qpalm(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int]
     solver = qpalm.Solver(data, options)
     previous: list = []
 
-    def step(qp: QPSnapshot) -> None:
+    def step(qp: QPSnapshot) -> np.ndarray:
         solver.update_q(qp.q)
         solver.update_bounds(*_bounds(qp, 1e20))
         solver.update_Q_A(Qx, stack.values(qp))
@@ -318,6 +327,7 @@ def raw_qpalm(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int]
         if solver.info.status_val != qpalm.Info.SOLVED:
             raise RuntimeError(f"raw QPALM failed at step {qp.step}")
         previous[:] = [np.array(solver.solution.x), np.array(solver.solution.y)]
+        return previous[0]
 
     return _timed(step, qps)
 
