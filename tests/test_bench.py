@@ -108,3 +108,27 @@ def test_the_bare_loop_is_the_rollout_with_exact():
     parts = row["kinematics_s"] + row["assembly_s"] + row["solving_s"] + row["loop_and_recording_s"]
     assert parts == pytest.approx(row["wall_s"], rel=1e-9)
     assert row["inside_s"] == pytest.approx(row["kinematics_s"] + row["solving_s"])
+
+
+def test_the_raw_api_loops_solve_the_same_qps_and_the_section_renders():
+    """Section 9 on short windows: every raw API loop returns the native backend's primal (to the
+    solvers' high-accuracy tolerances), the ratios are the medians' quotients, and bench.md
+    renders the rows and names every ratio above 1.1 (no wall-clock bound is asserted)."""
+    from qpbench.apps.bench.raw_api import SOLVERS, raw_api_ratios
+    from qpbench.report.bench import raw_api_section
+
+    rows = raw_api_ratios(steps=12, warmup=2, sequences=("equality", "bounded"))
+    assert [(r["sequence"], r["solver"]) for r in rows] == [(s, n) for s in ("equality", "bounded") for n in SOLVERS]
+    for row in rows:
+        assert row["raw_agreement"] <= 1e-6, row
+        assert row["ratio"] == pytest.approx(row["native_median_us"] / row["raw_median_us"])
+        assert row["qpsolvers_ratio"] == pytest.approx(row["qpsolvers_median_us"] / row["raw_median_us"])
+    lines = "\n".join(raw_api_section({"raw_api": rows}))
+    assert "## 9. The native backends against their solvers' own APIs" in lines
+    assert lines.count("\n| equality |") + lines.count("\n| bounded |") == len(rows)
+    missed = [r for r in rows if r["ratio"] > 1.1]
+    assert ("Every native backend is within 1.1x" in lines) == (not missed)
+    for r in missed:
+        assert f"{r['solver']} on {r['sequence']}" in lines
+    with pytest.raises(ValueError, match=r"unknown solver\(s\) or sequence\(s\) \['gurobi'\]"):
+        raw_api_ratios(steps=2, warmup=0, solvers=("gurobi",))

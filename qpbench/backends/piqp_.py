@@ -53,6 +53,12 @@ def _fortran(M) -> np.ndarray | None:
     return np.asfortranarray(M, dtype=float)
 
 
+def _key(qp: QPSnapshot) -> tuple:
+    """What a run's solver depends on: the sizes and which blocks are present."""
+    A, G = qp.A, qp.G
+    return (qp.q.shape, None if A is None else A.shape, None if G is None else G.shape, qp.lb is None, qp.ub is None)
+
+
 class PIQPBackend(SetupOnce):
     """PIQP, native interface, set up once per run and updated in place.
 
@@ -101,7 +107,7 @@ class PIQPBackend(SetupOnce):
             if key != "format":
                 setattr(solver.settings, key, value)
         self._sparse_run = sparse
-        self._shape = (qp.n, qp.n_eq, qp.n_ineq, qp.lb is not None, qp.ub is not None)
+        self._shape = _key(qp)
         self._P_source = qp.P
         h_l = None if qp.G is None else np.full(qp.n_ineq, -np.inf)
         self._h_l = h_l
@@ -114,6 +120,7 @@ class PIQPBackend(SetupOnce):
             P, A, G = self._dense_P(qp.P), _fortran(qp.A), _fortran(qp.G)
         solver.setup(P, qp.q, A, qp.b, G, h_l, qp.h, qp.lb, qp.ub)
         self._solver = solver
+        self._threads = int(solver.settings.num_threads)
         self._fresh = qp
 
     @staticmethod
@@ -136,9 +143,7 @@ class PIQPBackend(SetupOnce):
         dimensions, another format or, sparse, another pattern)."""
         if self._solver is None or qp is self._fresh:
             return None
-        if (qp.n, qp.n_eq, qp.n_ineq, qp.lb is not None, qp.ub is not None) != self._shape:
-            return None
-        if self._sparse(qp) != self._sparse_run:
+        if _key(qp) != self._shape or (self.settings["format"] == "auto" and qp.is_sparse != self._sparse_run):
             return None
         new_P = qp.P is not self._P_source
         if self._sparse_run:
@@ -194,5 +199,5 @@ class PIQPBackend(SetupOnce):
             y_box=(np.asarray(result.z_bu) - np.asarray(result.z_bl)) if has_box else None,
             iterations=iterations,
             reason="" if status == SOLVED else f"PIQP status: {name}",
-            extras={"resetups": self.resetups, "threads": int(solver.settings.num_threads)},
+            extras={"resetups": self.resetups, "threads": self._threads},
         )

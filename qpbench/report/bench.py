@@ -340,7 +340,8 @@ def raw_api_section(results: dict[str, Any]) -> list[str]:
         "qpsolvers wrapper of the same solver (`qpsolvers:<solver>`, conversion and call per step); high-accuracy "
         "settings, the three taking turns on the same snapshots of the 8-arm pentagram: `equality` (scheme (10)), "
         "`bounded` (pentagram-limited from step 1700) and `torque` (pentagram-torque from step 2840, rows G x <= h). "
-        "`ratio` = native / raw (target <= 1.1), `qpsolvers_ratio` = qpsolvers / raw.",
+        "`ratio` = native / raw (target <= 1.1), `qpsolvers_ratio` = qpsolvers / raw; `raw_agreement`: the "
+        "largest difference between the raw loop's primal and the backend's, relative to max(1, |x|).",
         "",
         markdown_table(
             frame,
@@ -353,6 +354,7 @@ def raw_api_section(results: dict[str, Any]) -> list[str]:
                 "ratio",
                 "qpsolvers_ratio",
                 "met",
+                "raw_agreement",
             ],
         ),
         "",

@@ -114,12 +114,18 @@ def _bounds(qp: QPSnapshot, infinity: float):
     return np.concatenate(lower), np.concatenate(upper)
 
 
-def _timed(step: Callable[[QPSnapshot], Any], qps: list[QPSnapshot]) -> Callable[[int], int]:
+def _timed(step: Callable[[QPSnapshot], np.ndarray], qps: list[QPSnapshot]) -> Callable[[int], int]:
+    """``f(k)``: the time of ``step(qps[k])`` (ns); the primal it returned is kept as
+    ``f.solutions[k]`` (after the timed call), so that the raw loops can be checked."""
+
     def timed(k: int) -> int:
         start = time.perf_counter_ns()
-        step(qps[k])
-        return time.perf_counter_ns() - start
+        x = step(qps[k])
+        elapsed = time.perf_counter_ns() - start
+        timed.solutions[k] = np.array(x)  # (a copy: some solvers return a view of their workspace)
+        return elapsed
 
+    timed.solutions = {}
     return timed
 
 
@@ -357,19 +363,32 @@ def backend_step(backend: Backend, qps: list[QPSnapshot], period: float) -> Call
         elapsed = time.perf_counter_ns() - start
         if not sol.ok:
             raise RuntimeError(f"{backend.name} failed at step {qp.step}: {sol.reason}")
+        timed.solutions[k] = sol.x
         return elapsed
 
+    timed.solutions = {}
     return timed
 
 
 def raw_api_ratios(
-    steps: int = 1000, warmup: int = 100, solvers: tuple[str, ...] = tuple(SOLVERS)
+    steps: int = 1000,
+    warmup: int = 100,
+    solvers: tuple[str, ...] = tuple(SOLVERS),
+    sequences: tuple[str, ...] = tuple(SEQUENCES),
 ) -> list[dict[str, Any]]:
     """The section's rows: per sequence and solver, the medians (us) of the native backend, the
-    raw API loop and the qpsolvers wrapper, and their ratios to the raw loop."""
+    raw API loop and the qpsolvers wrapper, and their ratios to the raw loop; ``raw_agreement``
+    is the largest difference between the raw loop's primal and the native backend's over the
+    sequence, relative to ``max(1, |x|)`` (the two solve the same QPs to the same tolerances)."""
+    unknown = sorted(set(solvers) - set(SOLVERS)) + sorted(set(sequences) - set(SEQUENCES))
+    if unknown:
+        raise ValueError(
+            f"raw_api_ratios: unknown solver(s) or sequence(s) {unknown}; known: {list(SOLVERS)}, {list(SEQUENCES)}"
+        )
     high = {entry.label: entry.settings for entry in load_solver_config("high-accuracy")}
     rows = []
-    for sequence, (problem, start) in SEQUENCES.items():
+    for sequence in sequences:
+        problem, start = SEQUENCES[sequence]
         qps, period = _window(problem, start, steps)
         for name in solvers:
             settings = dict(high.get(name, {}))
@@ -386,6 +405,10 @@ def raw_api_ratios(
             }
             timed = round_robin(contenders, qps, period, warmup)
             raw = timed["raw"]["median_us"]
+            native_x, raw_x = contenders["native"].solutions, contenders["raw"].solutions
+            agreement = max(
+                float(np.max(np.abs(raw_x[k] - native_x[k])) / max(1.0, np.max(np.abs(native_x[k])))) for k in native_x
+            )
             rows.append(
                 {
                     "sequence": sequence,
@@ -399,6 +422,7 @@ def raw_api_ratios(
                     "ratio": timed["native"]["median_us"] / raw,
                     "qpsolvers_ratio": timed["qpsolvers"]["median_us"] / raw,
                     "met": timed["native"]["median_us"] / raw <= TARGET,
+                    "raw_agreement": agreement,
                 }
             )
     return rows
