@@ -19,12 +19,14 @@ from qpbench.engine.replay import reference_sequence, replay
 from qpbench.spec.problem import load_problem
 
 TOLERANCE = 1e-6
-#: Solver-specific stopping tolerances, in each solver's own terms, for the two whose defaults
-#: stop short of the bound here (measured at their defaults: OSQP 1.4e-4, ProxQP 9e-5; the others,
-#: SCS included, are within 3e-7).
+#: Solver-specific stopping tolerances, in each solver's own terms, for those whose defaults stop
+#: short of the bound here (OSQP 1.4e-4 and ProxQP 9e-5 at their defaults; QPALM's defaults are
+#: 1e-4 absolute and relative, with qpalm a dependency since the native backend; the others, SCS
+#: included, are within 3e-7). QPALM's 1e-9 is relative as well (solvers/high-accuracy.toml says why).
 SETTINGS = {
     "osqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "polishing": True},
     "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
+    "qpalm": {"eps_abs": 1e-9, "eps_rel": 1e-9},
 }
 
 
