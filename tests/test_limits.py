@@ -223,9 +223,9 @@ TIGHT = {
     "proxsuite-sparse": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "qpsolvers:daqp": {"primal_tol": 1e-9, "dual_tol": 1e-9},
     # the native backends: DAQP's active set is exact to its tolerances; PIQP with qpsolvers:piqp's;
-    # QPALM with a relative 1e-9 besides (solvers/high-accuracy.toml says why 0 cannot be met)
+    # QPALM with a relative 1e-9 besides (solvers/high-accuracy.toml says why 0 cannot be met); their
+    # cold starts on these windows: test_backends.py::test_warm_start_pays_on_a_bounded_sequence
     "daqp": {"primal_tol": 1e-9, "dual_tol": 1e-9},
-    "daqp-cold": {"primal_tol": 1e-9, "dual_tol": 1e-9, "warm_start": False},
     "piqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "piqp-sparse": {
         "format": "sparse",
@@ -235,7 +235,6 @@ TIGHT = {
         "eps_duality_gap_rel": 0.0,
     },
     "qpalm": {"eps_abs": 1e-9, "eps_rel": 1e-9},
-    "qpalm-cold": {"eps_abs": 1e-9, "eps_rel": 1e-9, "warm_start": False},
     "qpsolvers:piqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "qpsolvers:quadprog": {},
     "cvxpy": {"solver": "CLARABEL", "solver_options": {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 0.0}},
@@ -243,9 +242,8 @@ TIGHT = {
 
 
 def backend_name(key: str) -> str:
-    """The backend of a :data:`TIGHT` key (``daqp-cold`` is ``daqp`` cold, ``piqp-sparse`` its
-    sparse solver)."""
-    return key.removesuffix("-cold").removesuffix("-sparse") if key.split("-")[0] in ("daqp", "piqp", "qpalm") else key
+    """The backend of a :data:`TIGHT` key (``piqp-sparse`` is ``piqp`` with its sparse solver)."""
+    return "piqp" if key == "piqp-sparse" else key
 
 
 @pytest.mark.parametrize("backend", sorted(TIGHT))
