@@ -222,16 +222,36 @@ TIGHT = {
     "proxsuite": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "proxsuite-sparse": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "qpsolvers:daqp": {"primal_tol": 1e-9, "dual_tol": 1e-9},
+    # the native backends: DAQP's active set is exact to its tolerances; PIQP with qpsolvers:piqp's;
+    # QPALM with a relative 1e-9 besides (solvers/high-accuracy.toml says why 0 cannot be met); their
+    # cold starts on these windows: test_backends.py::test_warm_start_pays_on_a_bounded_sequence
+    "daqp": {"primal_tol": 1e-9, "dual_tol": 1e-9},
+    "piqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
+    "piqp-sparse": {
+        "format": "sparse",
+        "eps_abs": 1e-9,
+        "eps_rel": 0.0,
+        "eps_duality_gap_abs": 1e-9,
+        "eps_duality_gap_rel": 0.0,
+    },
+    "qpalm": {"eps_abs": 1e-9, "eps_rel": 1e-9},
     "qpsolvers:piqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "eps_duality_gap_abs": 1e-9, "eps_duality_gap_rel": 0.0},
     "qpsolvers:quadprog": {},
     "cvxpy": {"solver": "CLARABEL", "solver_options": {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 0.0}},
 }
 
 
+def backend_name(key: str) -> str:
+    """The backend of a :data:`TIGHT` key (``piqp-sparse`` is ``piqp`` with its sparse solver)."""
+    return "piqp" if key == "piqp-sparse" else key
+
+
 @pytest.mark.parametrize("backend", sorted(TIGHT))
 def test_every_inequality_backend_agrees_with_the_reference(backend, bounded_windows):
     for name, (qps, ref) in bounded_windows.items():
-        result = replay(create_backend(backend, **TIGHT[backend]), with_reference(load_problem(name), qps, ref))
+        result = replay(
+            create_backend(backend_name(backend), **TIGHT[backend]), with_reference(load_problem(name), qps, ref)
+        )
         assert all(s == "solved" for s in result.status), (name, set(result.reasons))
         errors = [np.max(np.abs(sol.x - x)) / max(1.0, np.max(np.abs(x))) for sol, x in zip(result.solutions, ref.x)]
         assert max(errors) <= 1e-6, (name, max(errors))

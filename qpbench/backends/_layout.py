@@ -146,3 +146,263 @@ def split_duals(qp: QPSnapshot, y: np.ndarray):
     if qp.lb is not None or qp.ub is not None:
         y_box = y[k : k + qp.n]
     return y_eq, y_ineq, y_box
+
+
+def declared_fixed(qp: QPSnapshot) -> bool:
+    """True when the snapshot's builder declares its run's sparsity patterns fixed
+    (:attr:`qpbench.core.structure.SchemeStructure.fixed_pattern`): a backend then maps each
+    step's values through index arrays computed once and checks no pattern per step."""
+    return qp.structure is not None and bool(getattr(qp.structure, "fixed_pattern", False))
+
+
+def _diagonal(M) -> bool:
+    """Whether the square matrix ``M`` has no nonzero off its diagonal."""
+    if sp.issparse(M):
+        coo = sp.coo_matrix(M)
+        return bool(np.all((coo.row == coo.col) | (coo.data == 0)))
+    M = np.asarray(M)
+    return bool(np.count_nonzero(M) == np.count_nonzero(np.diagonal(M)))
+
+
+def _block_pattern(qp: QPSnapshot, name: str) -> FixedPattern | None:
+    """The fixed pattern of the snapshot's matrix ``name`` (``"P"``, ``"A"`` or ``"G"``): its
+    nonzeros united with the structural pattern the snapshot's structure gives (None: absent)."""
+    M = getattr(qp, name)
+    if M is None:
+        return None
+    st = qp.structure
+    structural = None
+    if st is not None:
+        if name == "A":
+            structural = st.pattern()
+        elif name == "P" and not _diagonal(M):  # (a diagonal P, the hard task's I, keeps its own pattern)
+            structural = st.cost_pattern() + sp.eye(qp.n, format="csc")
+        elif name == "G" and hasattr(st, "row_pattern"):
+            structural = st.row_pattern()
+    if structural is not None and structural.shape != M.shape:
+        structural = None  # a structure that does not describe this matrix (a hand-made snapshot)
+    return FixedPattern.of(M, structural)
+
+
+class BlockValues:
+    """One matrix's values on its fixed pattern, step after step, into a buffer kept for the run.
+
+    ``values(M)`` is ``M``'s entries at the pattern's positions (CSC order): for a dense ``M``
+    one gather through the flat indices computed once; for a sparse ``M`` stored on exactly the
+    pattern (the builder's case), its ``data``. With ``trusted`` (the builder declared the
+    pattern fixed, :func:`declared_fixed`) nothing is checked; otherwise :meth:`fits` says
+    whether ``M`` lies on the pattern (the caller sets up again when it does not).
+    """
+
+    def __init__(self, pattern: FixedPattern, trusted: bool) -> None:
+        self.pattern = pattern
+        self.trusted = trusted
+        self.nnz = int(pattern.indices.size)
+        self.flat = (pattern.rows.astype(np.int64) * pattern.shape[1] + pattern.cols).astype(np.intp)
+
+    @classmethod
+    def of(cls, qp: QPSnapshot, name: str) -> BlockValues | None:
+        """The values of the snapshot's matrix ``name`` (``"P"``, ``"A"``, ``"G"``) on its fixed
+        pattern (:func:`_block_pattern`), trusted when the builder declares it (None: absent)."""
+        pattern = _block_pattern(qp, name)
+        return None if pattern is None else cls(pattern, declared_fixed(qp))
+
+    def fits(self, M) -> bool:
+        """Whether ``M`` lies on the pattern (True without a check when trusted)."""
+        return self.trusted or self.pattern.covers(M)
+
+    def values(self, M) -> np.ndarray:
+        """``M``'s values on the pattern (CSC order; a view of ``M``'s data for a sparse ``M`` on
+        exactly the pattern, a new array otherwise; read-only input is never written)."""
+        if type(M) is np.ndarray:
+            if M.flags.c_contiguous:
+                return M.reshape(-1).take(self.flat)
+            return np.asarray(M, dtype=float)[self.pattern.rows, self.pattern.cols]
+        if sp.issparse(M) and M.format == "csc" and M.nnz == self.nnz and M.has_sorted_indices:
+            if self.trusted or (
+                np.array_equal(M.indptr, self.pattern.indptr) and np.array_equal(M.indices, self.pattern.indices)
+            ):
+                return M.data
+        return self.pattern.values(M)
+
+
+class UpperValues:
+    """The values of ``triu(P)`` of a symmetric ``P``, step after step, on the upper triangle of
+    ``P``'s fixed pattern (what OSQP, QPALM and PIQP's sparse solver read): the entries of the full
+    pattern (:class:`BlockValues`) at the positions ``row <= column``, selected by an index array
+    computed once, so that no triangle is cut per step."""
+
+    def __init__(self, qp: QPSnapshot) -> None:
+        self.full = BlockValues.of(qp, "P")
+        keep = self.full.pattern.rows <= self.full.pattern.cols
+        self.keep = np.flatnonzero(keep).astype(np.intp)
+        self._flat_upper = self.full.flat[self.keep]
+        full = self.full.pattern
+        upper = sp.csc_matrix((np.ones(full.indices.size), full.indices, full.indptr), shape=full.shape)
+        self.pattern = FixedPattern(sp.triu(upper, format="csc"))
+        self.trusted = self.full.trusted
+
+    def fits(self, P) -> bool:
+        return self.full.fits(P)
+
+    def values(self, P) -> np.ndarray:
+        """``triu(P)``'s values in the CSC order of :attr:`pattern` (a new array)."""
+        if type(P) is np.ndarray and P.flags.c_contiguous:
+            return P.reshape(-1).take(self._flat_upper)
+        return self.full.values(P).take(self.keep)
+
+    def matrix(self, P) -> sp.csc_matrix:
+        """``triu(P)`` as a CSC matrix on :attr:`pattern` (its own arrays)."""
+        return sp.csc_matrix(
+            (self.values(P), self.pattern.indices.copy(), self.pattern.indptr.copy()), shape=self.pattern.shape
+        )
+
+
+class StackedRows:
+    """``C = [A; G; I]`` (each block present when the snapshot has it: equalities, inequality
+    rows, bounds) on one fixed CSC pattern for the run, with ``l = [b; -inf; lb]`` and
+    ``u = [b; h; ub]``: the form of OSQP and QPALM, ``l <= C x <= u``; or, with
+    ``bounds = "split"``, ``C = [A; G; I_u; -I_l]`` with the rows of the finite upper and lower
+    bounds only and the right-hand side ``[b; h; ub_u; -lb_l]`` (Clarabel's conic form).
+
+    The pattern is that of each block (:func:`_block_pattern`) stacked; ``perm`` maps the
+    concatenated block values ``[A values; G values; bound rows' +-1]`` (each block in its own
+    CSC order) to ``C``'s CSC order, computed once, so that each step's ``C`` values are one
+    gather (:meth:`values`), written into a buffer of the run.
+
+    Args:
+        qp: the run's first snapshot.
+        bounds: ``"rows"`` (the bounds as the rows ``I``), ``"split"`` (as ``I_u`` and ``-I_l``)
+            or ``"none"`` (the solver takes them apart).
+        infinity: the magnitude the solver reads as infinite (``inf`` bounds are clipped to it).
+        include: the matrices stacked above the bounds (``("G",)``: the inequalities alone, for
+            a solver that takes the equalities apart).
+    """
+
+    def __init__(
+        self, qp: QPSnapshot, bounds: str = "rows", infinity: float = np.inf, include: tuple[str, ...] = ("A", "G")
+    ) -> None:
+        if bounds not in ("rows", "split", "none"):
+            raise ValueError(f"bounds must be rows, split or none, got {bounds!r}")
+        self.trusted = declared_fixed(qp)
+        self.mode = bounds
+        self.box = qp.lb is not None or qp.ub is not None
+        self.n, self.n_eq, self.n_ineq = qp.n, qp.n_eq if "A" in include else 0, qp.n_ineq
+        self.infinity = float(infinity)
+        self.blocks: list[tuple[str, BlockValues]] = []
+        labelled = []
+        offset = 0
+        for name in include:
+            block = BlockValues.of(qp, name)
+            if block is None:
+                continue
+            pattern = block.pattern
+            self.blocks.append((name, block))
+            labelled.append(
+                sp.csc_matrix(
+                    (np.arange(offset, offset + block.nnz, dtype=float) + 1.0, pattern.indices, pattern.indptr),
+                    shape=pattern.shape,
+                )
+            )
+            offset += block.nnz
+        self.values_of_blocks = offset
+        constants = []
+        self.upper_rows = self.lower_rows = np.zeros(0, dtype=np.intp)
+        if self.box and bounds == "rows":
+            pieces = [(np.arange(qp.n), 1.0)]
+        elif self.box and bounds == "split":
+            self.upper_rows = np.flatnonzero(np.isfinite(qp.ub)) if qp.ub is not None else self.upper_rows
+            self.lower_rows = np.flatnonzero(np.isfinite(qp.lb)) if qp.lb is not None else self.lower_rows
+            pieces = [(self.upper_rows, 1.0), (self.lower_rows, -1.0)]
+        else:
+            pieces = []
+        for columns, sign in pieces:
+            k = columns.size
+            labels = np.arange(offset, offset + k, dtype=float) + 1.0
+            labelled.append(sp.csc_matrix((labels, (np.arange(k), columns)), shape=(k, qp.n)))
+            constants.append(np.full(k, sign))
+            offset += k
+        stacked = sp.vstack(labelled, format="csc") if labelled else sp.csc_matrix((0, qp.n))
+        stacked.sort_indices()
+        self.perm = (stacked.data.astype(np.int64) - 1).astype(np.intp)
+        self.pattern = FixedPattern(stacked)
+        self.m = stacked.shape[0]
+        self._concat = np.empty(offset)
+        self._concat[self.values_of_blocks :] = np.concatenate(constants) if constants else np.zeros(0)
+        self._values = np.empty(self.perm.size)
+        self._lower = np.empty(self.m)
+        self._upper = np.empty(self.m)
+        if self.n_ineq:
+            self._lower[self.n_eq : self.n_eq + self.n_ineq] = -self.infinity
+        self._key = self._shape_key(qp)
+
+    def _shape_key(self, qp: QPSnapshot) -> tuple:
+        A, G = qp.A, qp.G
+        return (
+            qp.q.shape,
+            None if A is None else A.shape,
+            None if G is None else G.shape,
+            qp.lb is None,
+            qp.ub is None,
+        )
+
+    def fits(self, qp: QPSnapshot) -> bool:
+        """Whether ``qp``'s blocks lie on the run's pattern, with the same rows (True without a
+        pattern check when trusted; with split bounds, the same finite bounds, which a builder that
+        declares its patterns fixed declares too)."""
+        if self._shape_key(qp) != self._key:
+            return False
+        if self.mode == "split" and self.box and not self.trusted:
+            for bound, rows in ((qp.ub, self.upper_rows), (qp.lb, self.lower_rows)):
+                if bound is not None and np.count_nonzero(np.isfinite(bound)) != rows.size:
+                    return False
+                if bound is not None and rows.size and not np.all(np.isfinite(bound[rows])):
+                    return False
+        if self.trusted:
+            return True
+        return all(block.fits(getattr(qp, name)) for name, block in self.blocks)
+
+    def matrix(self) -> sp.csc_matrix:
+        """The last :meth:`values` as a CSC matrix on the pattern (a new matrix, its own arrays)."""
+        return sp.csc_matrix(
+            (self._values.copy(), self.pattern.indices.copy(), self.pattern.indptr.copy()), shape=self.pattern.shape
+        )
+
+    def values(self, qp: QPSnapshot) -> np.ndarray:
+        """``C``'s values at this step in its CSC order (the run's buffer, overwritten each step)."""
+        offset = 0
+        concat = self._concat
+        for name, block in self.blocks:
+            concat[offset : offset + block.nnz] = block.values(getattr(qp, name))
+            offset += block.nnz
+        return concat.take(self.perm, out=self._values)
+
+    def bounds(self, qp: QPSnapshot) -> tuple[np.ndarray, np.ndarray]:
+        """``(l, u)`` at this step (the run's buffers), infinite entries clipped to ``infinity``
+        (for ``bounds = "split"``, ``u`` is the conic right-hand side and ``l`` is not used)."""
+        lower, upper, k = self._lower, self._upper, self.n_eq
+        if k:
+            lower[:k] = qp.b
+            upper[:k] = qp.b
+        if self.n_ineq:
+            upper[k : k + self.n_ineq] = qp.h
+        if not self.box or self.mode == "none":
+            return lower, upper
+        k += self.n_ineq
+        big = self.infinity
+        if self.mode == "split":
+            u = self.upper_rows.size
+            if u:
+                upper[k : k + u] = qp.ub[self.upper_rows]
+            if self.lower_rows.size:
+                np.negative(qp.lb[self.lower_rows], out=upper[k + u :])
+            return lower, upper
+        if qp.lb is not None:
+            np.maximum(qp.lb, -big, out=lower[k:])
+        else:
+            lower[k:] = -big
+        if qp.ub is not None:
+            np.minimum(qp.ub, big, out=upper[k:])
+        else:
+            upper[k:] = big
+        return lower, upper
