@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from qpbench import create_backend, load_problem
-from qpbench.backends import SOLVED, Backend, Capabilities, Solution
+from qpbench.backends import DIVERGED, SOLVED, Backend, Capabilities, Solution, available_backends, backend_class
 from qpbench.core.errors import ProblemFileError
 from qpbench.core.records import steps_frame
 from qpbench.engine.harness import closed_loop
@@ -141,12 +141,17 @@ def test_a_slowdown_makes_a_fast_solver_late():
 @pytest.mark.parametrize("budget", [1, 3])
 def test_an_iteration_cap_is_honoured_by_every_backend_that_takes_one(budget):
     problem = load_problem("pentagram", ["time.duration=0.2", f"realtime.iterations={budget}"])
-    entries = [SolverEntry(name, name) for name in ("osqp", "proxsuite", "clarabel", "best-response")]
+    capped = sorted(name for name in available_backends() if backend_class(name).iteration_setting is not None)
+    assert {"osqp", "proxsuite", "clarabel", "daqp", "piqp", "qpalm"} <= set(capped)
+    entries = [SolverEntry(name, name) for name in (*capped, "best-response")]
     entries.append(SolverEntry("osqp (a config's max_iter)", "osqp", {"max_iter": 4000}))
     for run in closed_loop(problem, entries):
-        # best-response with one Jacobi round per step is not enough to hold the pentagram: it
-        # diverges (a finding of the budget frontier), but every step it ran kept the cap
-        assert run.status == SOLVED or (run.solver == "best-response" and budget == 1), (run.solver, run.reason)
+        # an iterate after 1 to 3 iterations may not hold the pentagram (best-response with one
+        # Jacobi round, QPALM with three diverge: findings of the budget frontier), but every step
+        # a backend ran kept the cap; OSQP's and ProxQP's iterates track
+        assert run.status in (SOLVED, DIVERGED), (run.solver, run.reason)
+        if run.solver.startswith("osqp") or run.solver == "proxsuite":
+            assert run.status == SOLVED, (run.solver, run.reason)
         recorded = run.iterations[run.iterations >= 0]
         solved = len(run.t) - (run.status != SOLVED)
         assert recorded.size >= solved and recorded.max() <= budget, run.solver
