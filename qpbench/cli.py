@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import threading
 from pathlib import Path
 
 from threadpoolctl import threadpool_limits
@@ -511,6 +513,43 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command of ``argv`` (default: the process's own command line) and return its exit
+    status. Called for the process's own command line (``argv`` None: the ``qpbench`` script,
+    ``python -m qpbench.cli``), it ends the process once the command has written everything, even
+    when a backend left a non-daemon thread running (:func:`_end_past_stray_threads`)."""
+    status = _main(argv)
+    if argv is None:
+        _end_past_stray_threads(status)
+    return status
+
+
+def stray_threads() -> list[threading.Thread]:
+    """The non-daemon threads still running besides the main thread: each would keep the process
+    alive after the command returns."""
+    main_thread = threading.main_thread()
+    return [t for t in threading.enumerate() if t is not main_thread and not t.daemon and t.is_alive()]
+
+
+def _end_past_stray_threads(status: int) -> None:
+    """When a non-daemon thread (a backend's, a plugin's) is still running after the command
+    returned, name it on stderr and end the process with ``status`` at once (``os._exit``, after
+    flushing stdout and stderr): the command has written and committed all its files by then, and
+    the interpreter's own exit would wait for the thread forever."""
+    stray = stray_threads()
+    if not stray:
+        return
+    names = ", ".join(repr(t.name) for t in stray)
+    print(
+        f"qpbench: warning: {len(stray)} non-daemon thread(s) left running (by a backend or a plugin): {names}; "
+        "everything is written, so qpbench exits without waiting for them",
+        file=sys.stderr,
+    )
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "scheduler", None):
         args.executor = "dask"

@@ -295,16 +295,45 @@ def load_states(export_dir: str | Path) -> dict[str, np.ndarray]:
 
 
 def rebuild_step(export_dir: str | Path, k: int) -> QPSnapshot:
-    """Rebuild step ``k``'s QP from the manifest and the recorded state, without the QP file."""
+    """Rebuild step ``k``'s QP from the manifest and the recorded state, without the QP file.
+
+    Raises ``TypeError`` for a ``k`` that is not an integer, and :class:`RecordFileError` naming
+    ``states.npz`` when it lacks step ``k`` (with the range it holds) or its arrays are not one
+    row per step (``step`` integers, ``t`` finite, ``q`` and ``qd`` of the problem's joint count)."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+        raise TypeError(f"rebuild_step(): argument 'k' must be an integer step number, got {type(k).__name__} {k!r}")
     manifest = load_manifest(export_dir)
     # one step needs no room for a whole run: the manifest's problem is not refused for it
     problem = Problem.from_resolved(manifest["problem"], f"{export_dir}/{MANIFEST}")
     states = load_states(export_dir)
+    builder = instantiate(problem).builder
+    _check_states(Path(export_dir) / STATES, states, builder.N)
     rows = np.flatnonzero(states["step"] == k)
     if not rows.size:
         held = f"steps {int(states['step'].min())}..{int(states['step'].max())}" if states["step"].size else "no steps"
-        raise RecordFileError(f"{export_dir}: step {k} is not in this export, which holds {held}")
+        raise RecordFileError(f"{Path(export_dir) / STATES}: step {k} is not in this export, which holds {held}")
     row = int(rows[0])
-    builder = instantiate(problem).builder
-    qp, _ = builder.build(float(states["t"][row]), states["q"][row], states["qd"][row], k)
+    qp, _ = builder.build(float(states["t"][row]), states["q"][row].copy(), states["qd"][row].copy(), int(k))
     return qp
+
+
+def _check_states(path: Path, states: dict[str, np.ndarray], joints: int) -> None:
+    """Refuse, naming ``path``, states that are not one row per step: ``step`` a vector of
+    integers, ``t`` (s) a finite vector as long, ``q`` (rad) and ``qd`` (rad/s) finite arrays of
+    that many rows and ``joints`` columns (the problem's total joint count)."""
+    step = states["step"]
+    if step.ndim != 1 or step.dtype.kind not in "iu":
+        raise RecordFileError(
+            f"{path}: array 'step' must be a vector of integers, got dtype {step.dtype} and shape {step.shape}; "
+            "export the sequence again"
+        )
+    expected = {"t": (len(step),), "q": (len(step), joints), "qd": (len(step), joints)}
+    for key, shape in expected.items():
+        value = states[key]
+        if value.shape != shape or value.dtype.kind not in "fiu":
+            raise RecordFileError(
+                f"{path}: array {key!r} has shape {value.shape} (dtype {value.dtype}), expected {shape} numbers "
+                f"(one row per step, {joints} joints in the manifest's problem); export the sequence again"
+            )
+        if not np.all(np.isfinite(value)):
+            raise RecordFileError(f"{path}: array {key!r} holds NaN or inf; export the sequence again")

@@ -416,8 +416,20 @@ def run(
     resolve ``solvers`` (a configuration name or file, comma-separated backend names, or
     entries), and :func:`execute` the :class:`RunSpec` made with the other keyword arguments
     (``mode``, ``guard``, ``threads``, ``steps``, ``record_every``, ``cache``, ``out``, ...).
-    Nothing is written unless ``out`` is given; nothing is printed unless ``say`` is given."""
-
+    Nothing is written unless ``out`` is given; nothing is printed unless ``say`` is given.
+    An argument of the wrong type is a ``TypeError`` naming it."""
+    if not isinstance(problem, (str, Path, Problem)):
+        raise TypeError(
+            f"run(): argument 'problem' must be a built-in problem name, a problem file or a Problem, "
+            f"got {type(problem).__name__} {problem!r:.60}"
+        )
+    if not isinstance(solvers, str) and (
+        not isinstance(solvers, Sequence) or not all(isinstance(entry, SolverEntry) for entry in solvers)
+    ):
+        raise TypeError(
+            "run(): argument 'solvers' must be a configuration name or file, comma-separated backend names "
+            f"(a string, 'exact,osqp'), or a list of SolverEntry, got {type(solvers).__name__} {solvers!r:.60}"
+        )
     if not isinstance(problem, Problem):
         problem = load_problem(str(problem), list(overrides))
     elif overrides:

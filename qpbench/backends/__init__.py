@@ -86,6 +86,11 @@ def create_backend(name: str, **settings: Any) -> Backend:
     setting is an error naming the known ones. A constructor that raises anything but a qpbench
     error (a plugin's own bug) is reported as a :class:`BackendCreationError` naming the backend,
     not a traceback."""
+    if not isinstance(name, str):
+        raise TypeError(
+            f"create_backend(): argument 'name' must be a registered backend name (a string; "
+            f"qpbench.available_backends() lists them), got {type(name).__name__} {name!r:.60}"
+        )
     family, _, member = name.partition(":")
     cls = backend_class(family if member else name)
     try:

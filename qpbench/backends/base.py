@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from qpbench.core.budget import BudgetExceeded, TimeBudget, Watchdog
+from qpbench.core.budget import BudgetExceeded, TimeBudget, Watchdog, backend_call_returned
 from qpbench.core.errors import BackendCreationError, BackendSettingError, UnknownBackendError
 from qpbench.core.noise import Noise, make_noise
 from qpbench.core.qp import QPSnapshot, all_finite
@@ -373,20 +373,32 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def guarded_setup(backend: Backend, dims: Dimensions, qp: QPSnapshot | None) -> str | None:
+def guarded_setup(
+    backend: Backend, dims: Dimensions, qp: QPSnapshot | None, watchdog: Watchdog | None = None
+) -> str | None:
     """Call ``backend.setup(dims, qp)`` without raising; return the reason it failed, or None.
 
     A malformed first QP is not shown to the backend (``setup(dims, None)``); its solve will be
-    refused by :func:`guarded_solve`. A setup that changes the QP it is shown fails.
+    refused by :func:`guarded_solve`. A setup that changes the QP it is shown fails. With a
+    ``watchdog``, the setup is held to the run budget (interrupted when it passes it and the
+    watchdog can reach it; not to the per-step budget, as a setup may rightly take longer).
     """
     if qp is not None and qp.problems() is not None:
         qp = None
+    if watchdog is not None:
+        watchdog.begin("the setup", per_step=False)
     try:
         backend.setup(dims, qp)
     except BaseException as exc:  # a backend must never take the run down
+        if isinstance(exc, BudgetExceeded):
+            return f"setup failed: {exc.message}"
         if not _caught(exc):
             raise
         return f"setup failed: {_describe(exc)}"
+    finally:
+        if watchdog is not None:
+            watchdog.end()
+        backend_call_returned()
     tampered = qp.tampered() if qp is not None else None
     if tampered is not None:
         return f"setup failed: the backend changed the QP it was shown: {tampered}"
@@ -457,6 +469,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
     finally:
         if watchdog is not None:
             watchdog.end()
+        backend_call_returned()
     solution = checked_solution(solution, qp)
     solution.solve_time_ns = elapsed
     solution.convert_time_ns = converted - start

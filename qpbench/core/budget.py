@@ -1,9 +1,10 @@
 """Time budgets of a backend's run: how long one solve, and one whole run, may take.
 
-A :class:`TimeBudget` has a per-step budget (s, the solve of one QP, conversion included) and a
-per-run budget (s, a whole rollout or replay, building the QPs included). Both are checked after
-each step. A solve that does not return is interrupted by a watchdog thread when the run is on
-the main thread: the thread sends ``SIGUSR1`` to the main thread, whose handler raises
+A :class:`TimeBudget` has a per-step budget (s, the solve of one QP, conversion included; the
+closed loop's plant step is held to it too) and a per-run budget (s, a whole rollout or replay,
+the backend's setup and the building of the QPs included). Both are checked after each step.
+A solve that does not return is interrupted by a watchdog thread when the run is on the main
+thread: the thread sends ``SIGUSR1`` to the main thread, whose handler raises
 :class:`BudgetExceeded` inside the solve, and :func:`qpbench.backends.guarded_solve` turns it
 into a failed step. That reaches Python code (a sleeping or looping solver); native code that
 never returns to the interpreter is out of its reach: run such a backend with process isolation
@@ -16,8 +17,32 @@ import math
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
+
+#: The progress listeners of this process (:func:`listening`): each is called after every
+#: guarded call of a backend (:func:`qpbench.backends.guarded_solve`, ``guarded_setup``) returns.
+_LISTENERS: list[Callable[[], None]] = []
+
+
+def backend_call_returned() -> None:
+    """Tell this process's progress listeners that a guarded call of a backend returned (an
+    isolated worker's parent counts them as progress, :mod:`qpbench.engine.isolation`)."""
+    for listener in _LISTENERS:
+        listener()
+
+
+@contextmanager
+def listening(listener: Callable[[], None]) -> Iterator[None]:
+    """Call ``listener`` after every guarded call of a backend while the block runs."""
+    _LISTENERS.append(listener)
+    try:
+        yield
+    finally:
+        _LISTENERS.remove(listener)
+
 
 #: Defaults (s): generous for the QPs qpbench builds (microseconds to milliseconds a step).
 DEFAULT_STEP_BUDGET = 60.0
@@ -55,8 +80,8 @@ class TimeBudget:
         """The budgets as recorded in ``run.json``."""
         return {"step_s": self.step, "run_s": self.run}
 
-    def step_message(self, seconds: float) -> str:
-        return f"the solve took {seconds:.3g} s, over the per-step time budget of {self.step:g} s (--step-budget)"
+    def step_message(self, seconds: float, what: str = "the solve") -> str:
+        return f"{what} took {seconds:.3g} s, over the per-step time budget of {self.step:g} s (--step-budget)"
 
     def run_message(self, step: int) -> str:
         return (
@@ -82,6 +107,8 @@ class Watchdog:
         self.run_start = time.perf_counter()
         self.run_deadline = math.inf if self.budget.run is None else self.run_start + self.budget.run
         self._solve_start: float | None = None
+        self._what = "the solve"
+        self._per_step = True
         self._armed = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -107,8 +134,12 @@ class Watchdog:
             signal.signal(signal.SIGUSR1, self._previous)
             self._armed = False
 
-    def begin(self) -> None:
-        """A solve starts."""
+    def begin(self, what: str = "the solve", per_step: bool = True) -> None:
+        """A solve starts (or, named by ``what``, another guarded part of a run: ``"the plant
+        step"``, held to the same budgets; ``"the setup"``, with ``per_step`` false, held to the
+        run budget alone, since a setup may rightly take longer than one solve)."""
+        self._what = what
+        self._per_step = per_step
         self._solve_start = time.perf_counter()
 
     def end(self) -> None:
@@ -124,10 +155,12 @@ class Watchdog:
         if start is None:
             return None
         now = time.perf_counter()
-        if self.budget.step is not None and now - start > self.budget.step:
-            return self.budget.step_message(now - start) + " and was interrupted"
+        if self._per_step and self.budget.step is not None and now - start > self.budget.step:
+            return self.budget.step_message(now - start, self._what) + " and was interrupted"
         if now > self.run_deadline:
-            return f"the solve was interrupted: the run passed its time budget of {self.budget.run:g} s (--run-budget)"
+            return (
+                f"{self._what} was interrupted: the run passed its time budget of {self.budget.run:g} s (--run-budget)"
+            )
         return None
 
     def _watch(self) -> None:

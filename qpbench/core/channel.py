@@ -25,6 +25,9 @@ import numpy as np
 
 #: the keys of a channel table, with defaults
 CHANNEL_DEFAULTS = {"delay": 0, "loss": 0.0, "quantisation": 0.0, "rounds": 1, "seed": 0}
+#: The most rounds of messages per control step: more would stall every control step (the
+#: built-in sweeps use up to 300).
+MAX_ROUNDS = 1000
 
 
 @dataclass(frozen=True)
@@ -61,8 +64,11 @@ class ChannelSettings:
                 raise ValueError(f"{where}.{key}: must be a finite number, got {value!r}")
         if merged["delay"] < 0:
             raise ValueError(f"{where}.delay: must be >= 0 control steps, got {merged['delay']!r}")
-        if merged["rounds"] < 1:
-            raise ValueError(f"{where}.rounds: must be >= 1, got {merged['rounds']!r}")
+        if not 1 <= merged["rounds"] <= MAX_ROUNDS:
+            raise ValueError(
+                f"{where}.rounds: must be >= 1 and at most {MAX_ROUNDS} (rounds of messages per control step), "
+                f"got {merged['rounds']!r}"
+            )
         if not 0.0 <= merged["loss"] < 1.0:
             raise ValueError(f"{where}.loss: must be a probability in [0, 1), got {merged['loss']!r}")
         if merged["quantisation"] < 0:

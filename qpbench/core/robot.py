@@ -23,6 +23,7 @@ from __future__ import annotations
 import importlib.resources
 import math
 import tomllib
+import xml.parsers.expat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -112,7 +113,10 @@ class RobotDescription:
         """The arm's pinocchio model in its own base frame, with the end-effector frame
         ``qpbench_ee`` added."""
         if self.is_urdf:
-            model = pin.buildModelFromXML(self.urdf_xml)
+            try:
+                model = pin.buildModelFromXML(self.urdf_xml)
+            except ValueError as exc:  # urdfdom's "does not contain a valid URDF model"
+                raise RobotDescriptionError(f"{self.source or self.name}: robot {self.name!r}: {exc}") from None
             if not model.existFrame(self.ee_frame):
                 known = sorted({f.name for f in model.frames})
                 raise RobotDescriptionError(
@@ -123,6 +127,11 @@ class RobotDescription:
             model.addFrame(pin.Frame(EE_FRAME, parent.parentJoint, parent.placement, pin.FrameType.OP_FRAME))
         else:
             model = _model_from_dh(self.name, self.convention, self.rows)
+        if model.nq == 0:
+            raise RobotDescriptionError(
+                f"{self.source or self.name}: robot {self.name!r} has no movable joint (its model has "
+                "nq = 0); an arm needs at least one revolute or prismatic joint"
+            )
         if model.nq != model.nv:
             raise RobotDescriptionError(
                 f"{self.source or self.name}: only revolute and prismatic joints are supported "
@@ -275,14 +284,20 @@ def description_from_table(
             raise RobotDescriptionError(f"{where}: a URDF robot needs 'ee_frame', the end-effector frame")
         if "urdf_xml" in table:
             xml = str(table["urdf_xml"])
+            what = "field 'urdf_xml'"
         else:
             path = Path(table["urdf"])
             if not path.is_absolute() and base_dir is not None:
                 path = base_dir / path
             if not path.is_file():
                 raise RobotDescriptionError(f"{where}: URDF file {str(path)!r} does not exist")
-            xml = path.read_text()
-        return RobotDescription(
+            what = f"field 'urdf' = {str(path)!r}"
+            try:
+                xml = path.read_text()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise RobotDescriptionError(f"{where}: {what}: cannot be read as a URDF text file ({exc})") from None
+        check_urdf_text(xml, f"{where}: {what}")
+        description = RobotDescription(
             name=name,
             urdf_xml=xml,
             ee_frame=str(table["ee_frame"]),
@@ -292,6 +307,8 @@ def description_from_table(
             torque=torque,
             limits=_limits_from_table(table.get("limits"), where, None),
         )
+        description.build_model()  # pinocchio reads it, and it has a joint: refused here, named, if not
+        return description
     convention = table.get("convention")
     if convention not in CONVENTIONS:
         raise RobotDescriptionError(
@@ -388,6 +405,32 @@ def _torque_limits(table: dict[str, Any], where: str) -> tuple[float, ...] | Non
     ):
         raise RobotDescriptionError(f"{where}: 'limits.torque' must be a list of positive numbers (N m), one per joint")
     return tuple(float(v) for v in torque)
+
+
+def check_urdf_text(xml_text: str, where: str) -> None:
+    """Refuse, naming ``where``, a URDF text that is not well-formed XML with a ``<robot>`` root,
+    or that declares entities (``<!ENTITY ...>`` in a DOCTYPE: the billion-laughs expansion and
+    external entities that read other files; a URDF needs none). It is read with expat, whose
+    handler stops at the first declaration, so that no entity is ever expanded; pinocchio's own
+    parser (urdfdom, on TinyXML2) does not expand them either, and is shown only a checked text."""
+
+    def refuse(name, *_args) -> None:
+        raise RobotDescriptionError(
+            f"{where}: declares the XML entity {name!r} (a DOCTYPE with <!ENTITY>); a URDF needs no "
+            "entities and qpbench expands none: remove the DOCTYPE"
+        )
+
+    root: list[str] = []
+    parser = xml.parsers.expat.ParserCreate()
+    parser.EntityDeclHandler = refuse
+    parser.StartElementHandler = lambda name, attributes: root.append(name) if not root else None
+    try:
+        parser.Parse(xml_text, True)
+    except xml.parsers.expat.ExpatError as exc:
+        raise RobotDescriptionError(f"{where}: is not a URDF: not well-formed XML ({exc})") from None
+    if root != ["robot"]:
+        found = f"<{root[0]}>" if root else "no element"
+        raise RobotDescriptionError(f"{where}: is not a URDF: its root element is {found}, not <robot>")
 
 
 def builtin_robot_names() -> list[str]:

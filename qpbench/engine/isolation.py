@@ -67,11 +67,15 @@ def _child(work: Callable[[Callable[[int], None]], Any], progress, connection) -
 
 
 def run_isolated(
-    work: Callable[[Callable[[int], None]], Any], budget: TimeBudget | None = None, poll: float = 0.05
+    work: Callable[[Callable[[int], None]], Any],
+    budget: TimeBudget | None = None,
+    poll: float = 0.05,
+    unit: str = "step",
 ) -> Any:
-    """``work(tick)`` in a worker process (``tick(k)`` reports that step ``k`` finished); its
-    return value, or a :class:`WorkerFailure` when the worker crashed, raised, or passed its
-    time budget (it is then killed). Ctrl-C kills the worker and propagates."""
+    """``work(tick)`` in a worker process (``tick(k)`` reports that ``unit`` ``k`` finished: a
+    step, or for the conformance suite a call of the backend); its return value, or a
+    :class:`WorkerFailure` when the worker crashed, raised, or passed its time budget (it is then
+    killed). Ctrl-C kills the worker and propagates."""
     budget = budget or TimeBudget(None, None)
     context = _context()
     progress = context.Value("q", -1, lock=False)
@@ -101,14 +105,14 @@ def run_isolated(
             if budget.step is not None and now - last_change > budget.step:
                 _kill(process)
                 return WorkerFailure(
-                    f"step {step + 1} made no progress for {budget.step:g} s (the per-step time "
+                    f"{unit} {step + 1} made no progress for {budget.step:g} s (the per-step time "
                     "budget, --step-budget); the worker process was killed",
                     step,
                 )
             if budget.run is not None and now - start > budget.run:
                 _kill(process)
                 return WorkerFailure(
-                    f"the run passed its time budget of {budget.run:g} s (--run-budget) at step "
+                    f"the run passed its time budget of {budget.run:g} s (--run-budget) at {unit} "
                     f"{step + 1}; the worker process was killed",
                     step,
                 )
@@ -119,7 +123,7 @@ def run_isolated(
         receiver.close()
     process.join()
     return WorkerFailure(
-        f"the worker process {_death(process.exitcode)} after step {int(progress.value)} "
+        f"the worker process {_death(process.exitcode)} after {unit} {int(progress.value)} "
         "(a crash in the solver's native code?)",
         int(progress.value),
     )

@@ -259,11 +259,29 @@ def replay(
     changed around them) is recorded as failed; the snapshots of a
     :class:`ReferenceSequence` are then rebuilt (:meth:`ReferenceSequence.restore`) so that no
     backend changes what the next one sees."""
+    if not isinstance(backend, Backend):
+        hint = f" (create it: qpbench.create_backend({backend!r}))" if isinstance(backend, str) else ""
+        raise TypeError(
+            f"replay(): argument 'backend' must be a qpbench Backend{hint}, got {type(backend).__name__} {backend!r:.60}"
+        )
     if isinstance(sequence, ReferenceSequence):
         qps, period, x_ref = sequence.qps, sequence.period, sequence.x
     else:
+        if isinstance(sequence, (str, bytes)) or not isinstance(sequence, Sequence):
+            raise TypeError(
+                "replay(): argument 'sequence' must be a ReferenceSequence or a list of QPSnapshot, "
+                f"got {type(sequence).__name__}"
+            )
         qps = list(sequence)
+        wrong = next((i for i, qp in enumerate(qps) if not isinstance(qp, QPSnapshot)), None)
+        if wrong is not None:
+            raise TypeError(
+                f"replay(): argument 'sequence' must hold QPSnapshot objects; item {wrong} is a "
+                f"{type(qps[wrong]).__name__} ({qps[wrong]!r:.60})"
+            )
         x_ref, _ = _exact_solutions(qps)
+    if not qps:
+        raise ValueError("replay(): argument 'sequence' is empty; a replay needs at least one QP")
     if qps and qps[0].has_inequalities and not backend.capabilities.inequalities:  # labelled, not run
         K = len(qps)
         return ReplayResult(
@@ -282,9 +300,6 @@ def replay(
         )
     structured = backend.capabilities.structure
     handed = qps if structured else [qp.without_structure() for qp in qps]  # (the arrays shared)
-    start = time.perf_counter_ns()
-    setup_error = guarded_setup(backend, Dimensions.of(handed[0], period), handed[0])
-    setup_time = time.perf_counter_ns() - start
     K = len(qps)
     metrics = {name: np.full(K, np.nan) for name in METRICS}
     solve_ns = np.zeros(K, dtype=np.int64)
@@ -295,7 +310,10 @@ def replay(
     if isinstance(sequence, ReferenceSequence):
         sequence.seal()
     stopped: str | None = None
-    with watchdog:
+    with watchdog:  # (the setup counts against the run budget)
+        start = time.perf_counter_ns()
+        setup_error = guarded_setup(backend, Dimensions.of(handed[0], period), handed[0], watchdog)
+        setup_time = time.perf_counter_ns() - start
         for k, qp in enumerate(qps):
             if stopped is None and k and watchdog.expired():
                 stopped = watchdog.budget.run_message(k)

@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
-from qpbench.core.budget import Watchdog
+from qpbench.core.budget import BudgetExceeded, Watchdog
 from qpbench.core.kkt import kkt_residual
 from qpbench.core.noise import NoiseSetting
 from qpbench.core.qp import QPSnapshot
@@ -59,7 +59,12 @@ def rollout(
             :meth:`qpbench.core.noise.NoiseSetting.backend_settings` gives), and a backend created with
             a ``noise`` is a run with that dynamics noise; a backend without that channel gives a
             rollout with status ``not-applicable`` and no steps.
+
+    Raises:
+        TypeError, ValueError: an argument of the wrong type or value (a backend's name instead
+            of a backend, a negative ``steps``), naming it.
     """
+    _check_arguments(problem, backend, steps)
     if noise == "problem":
         noise = problem.noise
     noise = _run_noise(backend, noise)
@@ -128,7 +133,7 @@ def rollout(
     clock = time.perf_counter_ns
     recorded = 0
     watchdog = Watchdog(backend.budget)
-    with watchdog:
+    with watchdog:  # (entered before the setup: the setup counts against the run budget)
         for k in range(n_rec):
             t = k * tau
             start = clock()
@@ -144,7 +149,7 @@ def rollout(
             setup_error = None
             if k == 0:
                 start = clock()
-                setup_error = guarded_setup(backend, Dimensions.of(handed, tau), handed)
+                setup_error = guarded_setup(backend, Dimensions.of(handed, tau), handed, watchdog)
                 setup_time = clock() - start
             r_t[k] = t
             r_translated[k] = cs.translated
@@ -196,7 +201,11 @@ def rollout(
                 r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
             if acceleration_noise is not None:
                 x = x + acceleration_noise.model.sample(t, k, N)
-            speed = plant.step(k, t, q, qd, x)
+            plant_error = _guarded_plant_step(plant, watchdog, k, t, q, qd, x)
+            if isinstance(plant_error, str):
+                status, failed_step, reason = FAILED, k, plant_error
+                break
+            speed = plant_error
             if on_step is not None:
                 on_step(k)
             if k + 1 < n_rec and watchdog.expired():
@@ -224,6 +233,46 @@ def rollout(
         saturated=plant_records.get("saturated"),
         **trimmed,
     )
+
+
+def _guarded_plant_step(plant, watchdog: Watchdog, k: int, t: float, q, qd, x) -> float | str:
+    """``plant.step(k, t, q, qd, x)`` (the largest joint speed after it, rad/s) under the step's
+    budgets: interrupted as a solve is when it passes the per-step or the run budget (where the
+    watchdog reaches it: between native calls, as MuJoCo's ``mj_step`` returns), or failed when it
+    returns over the per-step budget; the reason (a str) then."""
+    start = time.perf_counter()
+    watchdog.begin("the plant step")
+    try:
+        speed = plant.step(k, t, q, qd, x)
+    except BudgetExceeded as exc:
+        return exc.message
+    finally:
+        watchdog.end()
+    seconds = time.perf_counter() - start
+    if watchdog.budget.step is not None and seconds > watchdog.budget.step:
+        return watchdog.budget.step_message(seconds, "the plant step")
+    return speed
+
+
+def _check_arguments(problem: Problem, backend: Backend, steps: int | None) -> None:
+    """Refuse, naming the argument, a ``problem`` that is not a :class:`Problem`, a ``backend``
+    that is not a :class:`Backend` (its name, say) and a ``steps`` that is not a non-negative
+    integer."""
+    if not isinstance(problem, Problem):
+        raise TypeError(
+            f"rollout(): argument 'problem' must be a qpbench Problem (qpbench.load_problem(name)), "
+            f"got {type(problem).__name__} {problem!r:.60}"
+        )
+    if not isinstance(backend, Backend):
+        hint = f" (create it: qpbench.create_backend({backend!r}))" if isinstance(backend, str) else ""
+        raise TypeError(
+            f"rollout(): argument 'backend' must be a qpbench Backend{hint}, got {type(backend).__name__} {backend!r:.60}"
+        )
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
+        raise ValueError(
+            f"rollout(): argument 'steps' must be a non-negative integer (the run solves steps 0..steps) "
+            f"or None for the whole duration, got {steps!r}"
+        )
 
 
 def _run_noise(backend: Backend, noise: NoiseSetting | None) -> NoiseSetting | None:

@@ -17,6 +17,7 @@ import hashlib
 import importlib.resources
 import json
 import math
+import re
 import tomllib
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from functools import cached_property
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from qpbench.core.channel import ChannelSettings
+from qpbench.core.channel import MAX_ROUNDS, ChannelSettings
 from qpbench.core.errors import ProblemFileError, RobotDescriptionError, TopologyError
 from qpbench.core.kinematics import Arm, placement
 from qpbench.core.noise import NOISE_CHANNELS, NOISE_KINDS, NoiseSetting
@@ -53,6 +54,14 @@ SECTIONS: dict[str, set[str]] = {
     "limits": LIMITS_KEYS,  # qpbench.spec.limits
 }
 TOP_LEVEL = {"name", "description", "seed", "robots", *SECTIONS}
+#: How deep tables and lists may nest in a problem file. The deepest a valid file goes is four
+#: levels (``robots.NAME.rows`` of lists of numbers, ``path.terms`` of tables of lists); the limit
+#: leaves room for any such file and refuses one nested thousands deep, which would otherwise
+#: exhaust Python's recursion limit in the TOML parser, the overrides or the hash.
+MAX_NESTING = 32
+#: The most MuJoCo steps per control period (``simulation.mujoco.substeps``): a timestep of
+#: ``tau / 1000`` (1 us at the built-in 1 ms) is far below what the plant's accuracy needs.
+MAX_SUBSTEPS = 1000
 PATH_FIELDS = {
     "point": ({"point"}, set()),
     "pentagram": (set(), {"centre", "scale"}),
@@ -110,7 +119,18 @@ class _Checker:
             )
         return float(value)
 
-    def integer(self, section: str | None, key: str, default: int | None = None, *, minimum: int = 0) -> int:
+    def integer(
+        self,
+        section: str | None,
+        key: str,
+        default: int | None = None,
+        *,
+        minimum: int = 0,
+        maximum: int | None = None,
+        why: str = "",
+    ) -> int:
+        """An integer field in ``[minimum, maximum]``; ``why`` says in the error where the
+        maximum comes from."""
         where = self.data if section is None else self.data.get(section, {})
         field = key if section is None else f"{section}.{key}"
         value = where.get(key, default)
@@ -120,6 +140,8 @@ class _Checker:
             self.fail(field, f"must be an integer, got {value!r}")
         if value < minimum:
             self.fail(field, f"must be >= {minimum}, got {value!r}")
+        if maximum is not None and value > maximum:
+            self.fail(field, f"must be at most {maximum}{f' ({why})' if why else ''}, got {value!r}")
         return int(value)
 
     def choice(self, section: str, key: str, options: tuple[str, ...], default: str | None = None) -> str:
@@ -324,6 +346,18 @@ class ArmsSection(_Section):
                 local_robots[rname] = description_from_table(robot, rname, ck.source, base_dir)
             except RobotDescriptionError as exc:
                 ck.fail(f"robots.{rname}", str(exc).split(": ", 2)[-1])
+            # A file's robot may not take a built-in robot's name: a reader of the file (or of a
+            # report naming the robot) could not tell which one ran. The one exception is the
+            # built-in description itself, as a resolved table (run.json) writes every robot used.
+            if (
+                rname in builtin_robot_names()
+                and local_robots[rname].to_table() != load_builtin_robot(rname).to_table()
+            ):
+                ck.fail(
+                    f"robots.{rname}",
+                    f"{rname!r} is the name of a built-in robot; give this description another name "
+                    f'([robots.my-{rname}] and arms.robot = "my-{rname}"), or drop the table to use the built-in one',
+                )
         count = ck.integer("arms", "count", minimum=1)
         # A lower bound (one joint per arm, no edge) before any per-arm list is built; the whole
         # estimate follows once the robots are known (TopologySection.from_table).
@@ -550,7 +584,14 @@ def _plant_settings(ck: _Checker, sim: dict[str, Any]) -> tuple[str, MujocoSetti
         ck.fail("simulation.mujoco.saturation", f"must be true or false, got {saturation!r}")
     settings = MujocoSettings(
         integrator=sub.choice("simulation.mujoco", "integrator", MUJOCO_INTEGRATORS, defaults.integrator),
-        substeps=sub.integer("simulation.mujoco", "substeps", defaults.substeps, minimum=1),
+        substeps=sub.integer(
+            "simulation.mujoco",
+            "substeps",
+            defaults.substeps,
+            minimum=1,
+            maximum=MAX_SUBSTEPS,
+            why="MuJoCo steps per control period; more would stall every control step",
+        ),
         saturation=saturation,
         torque_scale=sub.number("simulation.mujoco", "torque_scale", defaults.torque_scale, positive=True),
         payload=sub.number("simulation.mujoco", "payload", defaults.payload),
@@ -624,12 +665,26 @@ class CommunicationSection(ChannelSettings, _Section):
     ``rounds`` per control step, losses drawn from ``seed``, by default the problem's)."""
 
     @classmethod
-    def from_table(cls, ck: _Checker, table: dict[str, Any], seed: int) -> CommunicationSection:
+    def from_table(cls, ck: _Checker, table: dict[str, Any], seed: int, steps: int) -> CommunicationSection:
+        """Validate ``[communication]``; ``steps`` (the run's) bounds the delay."""
         section = cls(
-            ck.integer("communication", "delay", 0),
+            ck.integer(
+                "communication",
+                "delay",
+                0,
+                maximum=steps,
+                why="the run's steps, time.duration / time.period: a longer delay never delivers a message",
+            ),
             ck.number("communication", "loss", 0.0),
             ck.number("communication", "quantisation", 0.0),
-            ck.integer("communication", "rounds", 1, minimum=1),
+            ck.integer(
+                "communication",
+                "rounds",
+                1,
+                minimum=1,
+                maximum=MAX_ROUNDS,
+                why="rounds of messages per control step; more would stall every control step",
+            ),
             ck.integer("communication", "seed", seed),
         )
         if section.loss >= 1.0:
@@ -723,7 +778,9 @@ class ProblemSpec(_Section):
         metrics = MetricsSection.from_table(ck, tables["metrics"])
         noise = NoiseSection.from_table(ck, tables["noise"], seed, simulation.plant) if tables["noise"] else None
         communication = (
-            CommunicationSection.from_table(ck, tables["communication"], seed) if tables["communication"] else None
+            CommunicationSection.from_table(ck, tables["communication"], seed, time.steps)
+            if tables["communication"]
+            else None
         )
         limits = None
         if "limits" in raw:  # joint limits (qpbench.spec.limits)
@@ -763,9 +820,38 @@ def _layout(layout: str, count: int, spacing: float) -> list[list[float]]:
     return [[spacing * (i // side), spacing * (i % side), 0.0] for i in range(count)]
 
 
+def check_nesting(raw: Any, source: str) -> None:
+    """Refuse a table nested deeper than :data:`MAX_NESTING` levels of tables and lists
+    (:class:`ProblemFileError` naming the file and the dotted path where it passes the limit).
+    The walk is iterative, so a table of any depth is measured without recursion."""
+    stack: list[tuple[Any, int, str]] = [(raw, 0, "")]
+    while stack:
+        value, depth, where = stack.pop()
+        if isinstance(value, dict):
+            children = [(v, f"{where}.{k}" if where else str(k)) for k, v in value.items()]
+        elif isinstance(value, list):
+            children = [(v, f"{where}[{i}]") for i, v in enumerate(value)]
+        else:
+            continue
+        if depth >= MAX_NESTING:
+            raise ProblemFileError(
+                source,
+                where.split(".")[0].split("[")[0] or None,
+                f"nests tables or lists deeper than {MAX_NESTING} levels (at {where[:80]}...); a problem "
+                "file needs at most four",
+            )
+        stack.extend((child, depth + 1, path) for child, path in children)
+
+
 def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
     """Apply ``key=value`` overrides (dotted keys, TOML values: ``arms.count=16``,
-    ``gains.omega=0``, ``path.kind="point"``; a bare word is taken as a string)."""
+    ``gains.omega=0``, ``path.kind="point"``; a bare word is taken as a string). Refuses a table
+    or an override nested deeper than :data:`MAX_NESTING` (:func:`check_nesting`)."""
+    if isinstance(overrides, (str, bytes)) or not all(isinstance(item, str) for item in overrides):
+        raise TypeError(
+            f"argument 'overrides' must be a list of 'key=value' strings (as --set takes), got {overrides!r}"
+        )
+    check_nesting(raw, source)
     raw = copy.deepcopy(raw)
     for item in overrides:
         if "=" not in item:
@@ -776,6 +862,9 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> d
             value = tomllib.loads(f"v = {text}")["v"]
         except tomllib.TOMLDecodeError:
             value = text
+        except RecursionError:
+            raise ProblemFileError(source, key, f"the override nests deeper than {MAX_NESTING} levels") from None
+        check_nesting({key: value}, f"{source} (override {key})")
         parts = key.split(".")
         node = raw
         for part in parts[:-1]:
@@ -794,7 +883,22 @@ def builtin_problem_names() -> list[str]:
 
 
 def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = None) -> Problem:
-    """Load and validate a problem by built-in name or file path, applying ``overrides``."""
+    """Load and validate a problem by built-in name or file path, applying ``overrides`` (a list
+    of ``key=value`` strings, as ``--set`` takes). A ``TypeError`` names the argument of the
+    wrong type; a file nested deeper than :data:`MAX_NESTING` is a :class:`ProblemFileError`."""
+    if not isinstance(name_or_path, (str, FilePath)):
+        raise TypeError(
+            f"argument 'name_or_path' must be a built-in problem name or a path, got {type(name_or_path).__name__} "
+            f"{name_or_path!r}"
+        )
+    if overrides is not None and (
+        isinstance(overrides, (str, bytes))
+        or not isinstance(overrides, (list, tuple))
+        or not all(isinstance(item, str) for item in overrides)
+    ):
+        raise TypeError(
+            f"argument 'overrides' must be a list of 'key=value' strings (as --set takes), got {overrides!r}"
+        )
     path = FilePath(name_or_path)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
@@ -809,11 +913,40 @@ def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = Non
             None,
             f"neither a problem file nor a built-in problem; built-in problems are {builtin_problem_names()}",
         )
+    _check_dotted_keys(text, source)
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemFileError(source, None, f"is not valid TOML: {exc}") from None
-    return problem_from_dict(raw, source, overrides or [], base_dir)
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise ProblemFileError(
+            source,
+            None,
+            f"nests arrays or inline tables deeper than the TOML parser can follow (the limit is {MAX_NESTING})",
+        ) from None
+    return problem_from_dict(raw, source, list(overrides or []), base_dir)
+
+
+#: A line that starts with a key (or a table header) of more than MAX_NESTING bare dotted parts.
+_DEEP_KEY = re.compile(rf"^[ \t]*\[*[ \t]*(?:[A-Za-z0-9_-]+[ \t]*\.[ \t]*){{{MAX_NESTING},}}", re.MULTILINE)
+
+
+def _check_dotted_keys(text: str, source: str) -> None:
+    """Refuse, before parsing, a key of more than :data:`MAX_NESTING` bare dotted parts: tomllib
+    takes time quadratic in their number (seconds for 20000), and :func:`check_nesting` would
+    refuse the table anyway. Only in a file without multi-line strings, where every line start
+    is a key, a header, a comment or a value (never a bare dotted word), so that no valid file is
+    refused by it."""
+    if '"""' in text or "'''" in text:
+        return
+    match = _DEEP_KEY.search(text)
+    if match is not None:
+        raise ProblemFileError(
+            source,
+            match.group(0).strip().lstrip("[").split(".")[0].strip() or None,
+            f"has a key of more than {MAX_NESTING} dotted parts, nesting tables deeper than {MAX_NESTING} levels; "
+            "a problem file needs at most four",
+        )
 
 
 def problem_from_dict(
@@ -838,6 +971,7 @@ class Problem:
         """The problem of a resolved table (``run.json``'s ``resolved_problem``, an export
         manifest's ``problem``): validated again, with the same hash, but not refused for the
         memory its run needs (it ran), so that a report renders on any machine."""
+        check_nesting(resolved, source)
         return cls(ProblemSpec.from_table(resolved, source, check_memory=False), source)
 
     def __init__(self, spec: ProblemSpec, source: str) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -112,4 +113,33 @@ class MostlyFails(_Hostile):
     def solve(self, qp, prepared=None):
         if qp.step % 17:
             return Solution(None, "failed", reason="gave up")
+        return self.honest(qp)
+
+
+class Segfaults(_Hostile):
+    """Reads address 0 through ctypes: a segmentation fault (SIGSEGV) in native code."""
+
+    name = "hostile-segfault"
+
+    def misbehave(self, qp):
+        ctypes.string_at(0)
+
+
+class OsExit(_Hostile):
+    """``os._exit(0)`` from inside a solve: the process ends at once, with status 0, running no
+    exit handler."""
+
+    name = "hostile-os-exit"
+
+    def misbehave(self, qp):
+        os._exit(0)
+
+
+class LeavesThread(_Hostile):
+    """Starts a non-daemon thread that never ends (a solver's pool left running), then solves."""
+
+    name = "hostile-thread"
+
+    def misbehave(self, qp):
+        threading.Thread(target=threading.Event().wait, name="hostile-pool", daemon=False).start()
         return self.honest(qp)

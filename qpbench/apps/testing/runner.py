@@ -7,7 +7,16 @@ that fails says ``N of K steps fail, worst at step k (error e)``, the error bein
 relative error of that step (primal ``||x - x*|| / max(1, ||x*||)``, the equality residual
 relative to ``max(1, ||b||)``, the dual error over the dual factor; for a dynamic backend the
 relative primal error). Exit status: 0 when every check passes (or does not apply), 1 when one
-fails, 2 on bad input (an unknown backend or setting).
+fails, 2 on bad input (an unknown backend or setting, a step count past the sequences' length).
+
+It runs under the same guard as ``qpbench run`` (:class:`qpbench.engine.harness.Guard`): the
+backends are created with the time budgets (``--step-budget``, ``--run-budget``: a Python-level
+hang is interrupted and fails its step), and with ``--isolate`` each check runs in a worker
+process of its own (:func:`qpbench.engine.isolation.run_isolated`), so that a crash (``abort``, a
+segmentation fault) or a native hang fails that check, with its reason, and the suite goes on to
+the next check and prints its summary. The worker counts each guarded call of the backend as
+progress (:func:`qpbench.core.budget.listening`): one that does not return within the per-step
+budget, or a check past the run budget, is killed.
 """
 
 from __future__ import annotations
@@ -30,7 +39,18 @@ from qpbench.apps.testing.conformance import (
     recorded_sequence,
 )
 from qpbench.backends import create_backend
+from qpbench.core.budget import (
+    DEFAULT_RUN_BUDGET,
+    DEFAULT_STEP_BUDGET,
+    BudgetExceeded,
+    TimeBudget,
+    Watchdog,
+    listening,
+)
 from qpbench.core.errors import QPBenchError
+from qpbench.engine.harness import Guard
+from qpbench.engine.isolation import WorkerFailure, run_isolated
+from qpbench.spec.problem import load_problem
 
 PASSED, FAILED, NOT_APPLICABLE = "passed", "FAILED", "does not apply"
 
@@ -66,15 +86,93 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
     return settings
 
 
+def sequence_limit(problems: tuple[str, ...] = BUILTIN_SEQUENCES) -> int:
+    """The most steps a conformance run can take: the shortest of the built-in problems' runs
+    (``time.duration / time.period`` steps; a sequence of ``steps`` holds ``steps + 1`` QPs)."""
+    return min(load_problem(problem).steps for problem in problems)
+
+
+def check_steps(steps: int, problems: tuple[str, ...] = BUILTIN_SEQUENCES) -> int:
+    """``steps`` if it is an integer from 1 to :func:`sequence_limit`; else a
+    :class:`QPBenchError` naming ``--steps`` and the limit."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise QPBenchError(f"--steps (steps) must be a positive integer, got {steps!r}")
+    limit = sequence_limit(problems)
+    if steps > limit:
+        raise QPBenchError(
+            f"--steps (steps) = {steps} is past the end of the recorded sequences: the shortest built-in "
+            f"problem ({', '.join(problems)}) runs {limit} steps; give at most {limit}"
+        )
+    return steps
+
+
+def _attempt(call: Callable[[], Any]) -> tuple[str, Any]:
+    """``call()`` as ``("ok", its value)``, or ``("n/a", reason)`` for :class:`NotApplicable`,
+    ``("assert", message)`` for an ``AssertionError``, ``("budget", message)`` for a check its time
+    budget interrupted outside a solve (a picklable outcome, for a worker)."""
+    try:
+        return "ok", call()
+    except NotApplicable as exc:
+        return "n/a", str(exc)
+    except AssertionError as exc:
+        return "assert", str(exc).split("\n")[0]
+    except BudgetExceeded as exc:
+        return "budget", exc.message
+
+
+def _watched(call: Callable[[], Any], budget: TimeBudget) -> tuple[str, Any]:
+    """:func:`_attempt` of ``call`` under a watchdog (:class:`qpbench.core.budget.Watchdog`) whose
+    clock restarts at every guarded call of the backend that returns: a call that does not
+    return within the per-step budget, or a check past the run budget, is interrupted where the
+    watchdog reaches it (Python code; a native hang needs ``--isolate``)."""
+    watchdog = Watchdog(budget)
+    with watchdog, listening(lambda: watchdog.begin("a call of the backend")):
+        watchdog.begin("a call of the backend")
+        try:
+            return _attempt(call)
+        finally:
+            watchdog.end()
+
+
+def _guarded(call: Callable[[], Any], guard: Guard) -> tuple[str, Any]:
+    """:func:`_watched` ``call``, in a worker process of its own under ``guard.isolate``
+    (``("worker", reason)`` when the worker crashed, raised or was killed at its budget)."""
+    if not guard.isolate:
+        return _watched(call, guard.budget)
+    calls = [0]
+
+    def work(tick: Callable[[int], None]) -> tuple[str, Any]:
+        def returned() -> None:
+            calls[0] += 1
+            tick(calls[0])  # (the number of calls that returned)
+
+        with listening(returned):
+            return _watched(call, guard.budget)
+
+    result = run_isolated(work, guard.budget, unit="backend call")
+    if isinstance(result, WorkerFailure):
+        return "worker", result.reason
+    return result
+
+
 def run_conformance(
     factory: Callable[[], Any],
     steps: int = 400,
     tolerance: float = 1e-6,
     problems: tuple[str, ...] = BUILTIN_SEQUENCES,
     report: Callable[[CheckOutcome], None] | None = None,
+    guard: Guard | None = None,
 ) -> list[CheckOutcome]:
     """Run every check of the suite on the backends ``factory`` makes; ``report`` is called with
-    each outcome as it is known. Returns the outcomes."""
+    each outcome as it is known. Returns the outcomes.
+
+    ``steps`` may not pass the shortest built-in problem (:func:`check_steps`). Under ``guard``
+    (default: no isolation) with ``isolate``, each check runs in a worker process held to
+    ``guard.budget``; a worker that crashes or is killed fails its check with the reason. The
+    budgets reach in-process solves through the backends ``factory`` creates (their ``budget``
+    setting, as ``qpbench conformance`` creates them)."""
+    check_steps(steps, problems)
+    guard = guard or Guard(TimeBudget(None, None))
     tol = Tolerances(primal=tolerance)
     outcomes: list[CheckOutcome] = []
 
@@ -83,33 +181,31 @@ def run_conformance(
         if report is not None:
             report(outcome)
 
+    def outcome(name: str, kind: str, payload: Any) -> CheckOutcome:
+        if kind == "n/a":
+            return CheckOutcome(name, NOT_APPLICABLE, payload)
+        if kind in ("assert", "worker", "budget"):
+            return CheckOutcome(name, FAILED, payload)
+        if payload is None:  # a check that asserts (infeasible, malformed, unmodified)
+            return CheckOutcome(name, PASSED)
+        if payload.passed:
+            return CheckOutcome(name, PASSED, f"{payload.checked} steps")
+        return CheckOutcome(name, FAILED, payload.summary())
+
     for problem in problems:
-        sequence = recorded_sequence(problem, steps)
+        sequence = recorded_sequence(problem, steps)  # (in this process: a worker inherits it)
         for label, check in (("cold solves", cold_solves), ("along the sequence", along_sequence)):
             name = f"{label}, {problem}"
-            try:
-                result = check(factory, sequence, tol)
-            except NotApplicable as exc:
-                record(CheckOutcome(name, NOT_APPLICABLE, str(exc)))
-                continue
-            if result.passed:
-                record(CheckOutcome(name, PASSED, f"{result.checked} steps"))
-            else:
-                record(CheckOutcome(name, FAILED, result.summary()))
+            record(
+                outcome(name, *_guarded(lambda check=check, sequence=sequence: check(factory, sequence, tol), guard))
+            )
     pentagram = recorded_sequence("pentagram", steps)
     for name, check, args in (
         ("infeasible QP reported as a failure", check_reports_infeasible, ()),
         ("malformed QP reported as a failure", check_reports_malformed, (pentagram,)),
         ("input QP left unmodified", check_does_not_modify_input, (pentagram,)),
     ):
-        try:
-            check(factory, *args)
-        except NotApplicable as exc:
-            record(CheckOutcome(name, NOT_APPLICABLE, str(exc)))
-        except AssertionError as exc:
-            record(CheckOutcome(name, FAILED, str(exc).split("\n")[0]))
-        else:
-            record(CheckOutcome(name, PASSED))
+        record(outcome(name, *_guarded(lambda check=check, args=args: check(factory, *args), guard)))
     return outcomes
 
 
@@ -128,7 +224,32 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="backend settings, values in TOML (eps_abs=1e-9 warm_start=false)",
     )
-    parser.add_argument("--steps", type=int, default=400, help="steps of each recorded sequence (default 400)")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=400,
+        help="steps of each recorded sequence (default 400; at most the shortest built-in problem's run)",
+    )
+    parser.add_argument(
+        "--isolate",
+        action="store_true",
+        help="run each check in its own worker process, so that a crash or hang in native code fails "
+        "that check with its reason (as qpbench run --isolate)",
+    )
+    parser.add_argument(
+        "--step-budget",
+        type=float,
+        default=DEFAULT_STEP_BUDGET,
+        metavar="SECONDS",
+        help=f"longest one solve may take (default {DEFAULT_STEP_BUDGET:g} s)",
+    )
+    parser.add_argument(
+        "--run-budget",
+        type=float,
+        default=DEFAULT_RUN_BUDGET,
+        metavar="SECONDS",
+        help=f"longest one check's replay (or, isolated, one check) may take (default {DEFAULT_RUN_BUDGET:g} s)",
+    )
     parser.add_argument(
         "--tolerance", type=float, default=1e-6, help="relative agreement required of static backends (1e-6)"
     )
@@ -139,8 +260,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def cmd_conformance(args) -> int:
 
     settings = parse_settings(args.settings)
-    if args.steps < 1:
-        raise QPBenchError(f"--steps must be a positive integer, got {args.steps}")
+    if "budget" in settings:
+        raise QPBenchError("--settings budget=...: give the time budgets with --step-budget and --run-budget")
+    check_steps(args.steps)
+    try:
+        budget = TimeBudget(args.step_budget, args.run_budget)
+    except ValueError as exc:
+        raise QPBenchError(f"--step-budget / --run-budget: {exc}") from None
+    guard = Guard(budget, bool(args.isolate))
     try:
         create_backend(args.backend, **settings)  # an unknown backend or setting fails here, clearly
     except QPBenchError:
@@ -149,14 +276,16 @@ def cmd_conformance(args) -> int:
         raise QPBenchError(f"backend {args.backend!r} cannot be created with {settings}: {exc}") from None
 
     def factory():
-        return create_backend(args.backend, **settings)
+        return create_backend(args.backend, budget=budget, **settings)
 
     shown = ", ".join(f"{k}={v!r}" for k, v in settings.items()) or "default settings"
     print(
         f"conformance of {args.backend} ({shown}) on {args.steps}-step sequences of "
         f"{', '.join(BUILTIN_SEQUENCES)}; tolerance {args.tolerance:g}"
     )
-    outcomes = run_conformance(factory, args.steps, args.tolerance, report=lambda o: print("  " + o.line(), flush=True))
+    outcomes = run_conformance(
+        factory, args.steps, args.tolerance, report=lambda o: print("  " + o.line(), flush=True), guard=guard
+    )
     failed = [o for o in outcomes if o.status == FAILED]
     ran = [o for o in outcomes if o.status != NOT_APPLICABLE]
     print(
