@@ -116,9 +116,8 @@ def test_urdf_robot(tmp_path):
     q = np.array([0.4, -1.1])
     expected = [0.3 * math.cos(0.4) + 0.2 * math.cos(0.4 - 1.1), 0.3 * math.sin(0.4) + 0.2 * math.sin(0.4 - 1.1), 0.1]
     np.testing.assert_allclose(arm.position(q), expected, atol=1e-12)
-    bad = description_from_table({"urdf": "planar2.urdf", "ee_frame": "nope"}, "planar2", "test", tmp_path)
-    with pytest.raises(RobotDescriptionError, match="ee_frame 'nope' is not a frame"):
-        bad.build_model()
+    with pytest.raises(RobotDescriptionError, match="ee_frame 'nope' is not a frame"):  # refused on load
+        description_from_table({"urdf": "planar2.urdf", "ee_frame": "nope"}, "planar2", "test", tmp_path)
 
 
 def test_inverse_kinematics_reaches_a_target():
