@@ -349,6 +349,7 @@ def test_conformance_isolated_kills_a_native_hang_at_the_step_budget(tmp_path):
     assert result.stdout.splitlines()[-1] == "hostile-native-hang: 5 of 9 checks pass, 4 fail"
 
 
+@pytest.mark.slow
 def test_conformance_interrupts_a_python_hang_in_process(tmp_path):
     result = cli(["conformance", "hostile-sleep", "--steps", "5", "--step-budget", "1"], tmp_path)
     assert result.returncode == 1, result.stderr
@@ -438,6 +439,7 @@ def test_a_thread_left_by_a_backend_does_not_keep_qpbench_alive(tmp_path):
 # --- 8. os._exit inside a solve ----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_os_exit_in_a_solve_is_a_failed_rollout_under_isolation(tmp_path):
     out = tmp_path / "out"
     args = ["run", "three-axis-circle", *SHORT, "--solvers", "hostile-os-exit,exact", "--mode", "closed-loop"]
