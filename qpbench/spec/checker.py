@@ -64,7 +64,18 @@ class Checker:
             )
         return float(value)
 
-    def integer(self, section: str | None, key: str, default: int | None = None, *, minimum: int = 0) -> int:
+    def integer(
+        self,
+        section: str | None,
+        key: str,
+        default: int | None = None,
+        *,
+        minimum: int = 0,
+        maximum: int | None = None,
+        why: str = "",
+    ) -> int:
+        """An integer field in ``[minimum, maximum]``; ``why`` says in the error where the
+        maximum comes from."""
         where = self.data if section is None else self.data.get(section, {})
         field = key if section is None else f"{section}.{key}"
         value = where.get(key, default)
@@ -74,6 +85,8 @@ class Checker:
             self.fail(field, f"must be an integer, got {value!r}")
         if value < minimum:
             self.fail(field, f"must be >= {minimum}, got {value!r}")
+        if maximum is not None and value > maximum:
+            self.fail(field, f"must be at most {maximum}{f' ({why})' if why else ''}, got {value!r}")
         return int(value)
 
     def choice(self, section: str, key: str, options: tuple[str, ...], default: str | None = None) -> str:
