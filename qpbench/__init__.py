@@ -7,7 +7,13 @@ control step from the arms' live kinematics (see ``SCHEME.md`` for the formulati
 
 from importlib import import_module
 
-from qpbench.core.errors import (
+# First, before anything imports numba: its compiled kernels go to the user's cache folder
+# (qpbench.core.cachedirs), not beside the sources.
+from qpbench.core.cachedirs import configure_numba_cache
+
+configure_numba_cache()
+
+from qpbench.core.errors import (  # noqa: E402 (after the cache folder is set)
     ProblemFileError,
     QPBenchError,
     RobotDescriptionError,
@@ -15,14 +21,13 @@ from qpbench.core.errors import (
     UnknownBackendError,
     UnreachableTargetError,
 )
-from qpbench.core.qp import QPSnapshot
-from qpbench.core.structure import SchemeStructure
-from qpbench.core.version import __version__
+from qpbench.core.version import __version__  # noqa: E402
 
-#: The library's public names, imported on first use (``import qpbench`` stays cheap): name ->
-#: the module that defines it. The replay function stays ``qpbench.engine.replay.replay``: ``qpbench.engine.replay``
-#: is its module, and importing a submodule sets the package's attribute of that name to it.
+#: The library's public names, imported on first use (``import qpbench`` stays cheap: it imports
+#: neither numpy nor numba): name -> the module that defines it.
 _LAZY = {
+    "QPSnapshot": "qpbench.core.qp",
+    "SchemeStructure": "qpbench.core.structure",
     "load_problem": "qpbench.spec.problem",
     "builtin_problem_names": "qpbench.spec.problem",
     "Problem": "qpbench.spec.problem",
@@ -42,6 +47,7 @@ _LAZY = {
     "RunResult": "qpbench.apps.orchestrate",
     "rollout": "qpbench.engine.simulate",
     "Rollout": "qpbench.engine.simulate",
+    "replay": "qpbench.engine.replay",
     "reference_sequence": "qpbench.engine.replay",
     "ReferenceSequence": "qpbench.engine.replay",
     "ReplayResult": "qpbench.engine.replay",
@@ -68,8 +74,6 @@ def __dir__() -> list[str]:
 
 __all__ = [
     "__version__",
-    "QPSnapshot",
-    "SchemeStructure",
     "QPBenchError",
     "ProblemFileError",
     "RobotDescriptionError",

@@ -1,5 +1,12 @@
 """The ``qpbench`` command line: ``run``, ``export``, ``robustness``, ``sweep``, ``report``, ``list``,
-``conformance`` (defined in :mod:`qpbench.apps.testing.runner`)."""
+``conformance`` (run by :mod:`qpbench.apps.testing.runner`).
+
+Parsing imports nothing heavy: the modules here import only the standard library and qpbench's
+light vocabulary (:mod:`qpbench.core.catalogue`, :mod:`qpbench.core.budget`,
+:mod:`qpbench.core.errors`), and each command imports what it runs once the arguments are parsed,
+so that ``qpbench --help``, ``qpbench list`` and an argument error import neither numpy nor
+numba, pinocchio, MuJoCo, pyarrow or matplotlib (a test holds this).
+"""
 
 from __future__ import annotations
 
@@ -7,18 +14,23 @@ import argparse
 import sys
 from pathlib import Path
 
-from threadpoolctl import threadpool_limits
-from tqdm import tqdm
-
-from qpbench.analysis.infeasibility import COLUMNS as INFEASIBLE_COLUMNS
-from qpbench.apps.export import export_sequence
-from qpbench.apps.orchestrate import MODES
-from qpbench.backends import available_backends
-from qpbench.core.budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET, TimeBudget
+from qpbench.core.budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET
+from qpbench.core.catalogue import (
+    MODES,
+    backend_entry_points,
+    builtin_problem_names,
+    config_description,
+    missing_module,
+    problem_description,
+    shipped_configs,
+)
 from qpbench.core.errors import QPBenchError
-from qpbench.engine.harness import Guard
-from qpbench.engine.solver_config import resolve_solvers, shipped_configs
-from qpbench.spec.problem import Problem, builtin_problem_names, load_problem
+
+#: Where a run, a robustness study or a sweep writes without ``--out``: ``qpbench-results/<name>``
+#: in the working directory (ignored by git; never the checkout's committed ``reports/``).
+RESULTS = Path("qpbench-results")
+#: The solver configuration of ``qpbench run`` without ``--solvers`` (``solvers/quick.toml``).
+DEFAULT_SOLVERS = "quick"
 
 SUMMARY_PRINT = [
     "solver",
@@ -33,8 +45,6 @@ SUMMARY_PRINT = [
 ]
 #: Columns of SUMMARY_PRINT printed only when a row has them (limited problems, qpbench.model.limits)
 OPTIONAL_PRINT = ("task_residual_max", "infeasibility")
-#: The open-loop infeasibility scores printed for a hard task (qpbench.analysis.infeasibility.COLUMNS)
-INFEASIBLE_PRINT = ["solver", *INFEASIBLE_COLUMNS]
 OPEN_PRINT = [
     "solver",
     "success_rate",
@@ -46,22 +56,45 @@ OPEN_PRINT = [
 ]
 
 
-def _bar(total: int, label: str, enabled: bool):
-    return tqdm(
-        total=total, desc=label, unit="step", file=sys.stderr, disable=not enabled, mininterval=0.5, leave=False
-    )
+def _shown(args) -> bool:
+    """Whether to draw progress bars: ``--progress``, else when stderr is a terminal, and never
+    with ``--quiet``."""
+    if getattr(args, "quiet", False):
+        return False
+    return bool(getattr(args, "progress", False)) or sys.stderr.isatty()
 
 
-def _load(args) -> Problem:
+def _bar(total: int, label: str, enabled: bool, unit: str = "step"):
+    """A progress bar on stderr (tqdm), or a disabled one."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=label, unit=unit, file=sys.stderr, disable=not enabled, mininterval=0.5, leave=False)
+
+
+def _load(args):
+    """The problem of ``args`` (:func:`qpbench.spec.problem.load_problem`) with its ``--set``."""
+    from qpbench.spec.problem import load_problem
+
     return load_problem(args.problem, args.set or [])
 
 
-def _guard(args) -> Guard:
+def _guard(args):
+    """The :class:`qpbench.engine.harness.Guard` of ``--step-budget``, ``--run-budget`` and ``--isolate``."""
+    from qpbench.core.budget import TimeBudget
+    from qpbench.engine.harness import Guard
+
     try:
         budget = TimeBudget(args.step_budget, args.run_budget)
     except ValueError as exc:
         raise QPBenchError(f"--step-budget / --run-budget: {exc}") from None
     return Guard(budget, bool(args.isolate))
+
+
+def _resolve(args, problem):
+    """``--solvers`` as solver entries (:func:`qpbench.engine.solver_config.resolve_solvers`)."""
+    from qpbench.engine.solver_config import resolve_solvers
+
+    return resolve_solvers(args.solvers, problem)
 
 
 def _cache(args) -> str | Path | None:
@@ -94,17 +127,17 @@ def cmd_run(args) -> int:
     problem = _load(args)
     spec = RunSpec(
         problem,
-        tuple(resolve_solvers(args.solvers, problem.name)),  # unknown names fail before any work
+        tuple(_resolve(args, problem)),  # unknown names fail before any work
         mode=args.mode,
         guard=_guard(args),
         threads=args.threads,
         steps=args.steps,
         record_every=args.record_every,
         cache=_cache(args),
-        out=Path(args.out) if args.out else Path("reports") / problem.name,
+        out=Path(args.out) if args.out else RESULTS / problem.name,
         force=args.force,
     )
-    result = execute(spec, progress=_progress(problem.name, not args.quiet), say=_say)
+    result = execute(spec, progress=_progress(problem.name, _shown(args)), say=_say)
     _print_run(result)
     return result.exit_status
 
@@ -130,6 +163,9 @@ def _print_run(result) -> None:
         table = result.open_loop_table
         print(table[OPEN_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
         if "infeasible_steps" in table.columns and (table["infeasible_steps"].fillna(0) > 0).any():
+            from qpbench.analysis.infeasibility import COLUMNS as INFEASIBLE_COLUMNS
+
+            INFEASIBLE_PRINT = ["solver", *INFEASIBLE_COLUMNS]  # the scores of a hard task
             print("open loop, steps the reference certifies infeasible:")
             scored = table[table["infeasible_steps"].notna()]
             print(scored[INFEASIBLE_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
@@ -147,6 +183,9 @@ def _filled(frame, column: str) -> bool:
 
 
 def cmd_export(args) -> int:
+    from threadpoolctl import threadpool_limits
+
+    from qpbench.apps.export import export_sequence
     from qpbench.engine.rundir import OutputDirectory
 
     problem = _load(args)
@@ -156,7 +195,7 @@ def cmd_export(args) -> int:
     if output.replaces:
         print(f"qpbench: note: {output.replaces}", file=sys.stderr)
     total = problem.steps if args.steps is None else min(args.steps, problem.steps)
-    bar = _bar(total + 1, f"export {problem.name}", not args.quiet)
+    bar = _bar(total + 1, f"export {problem.name}", _shown(args))
     try:
         with threadpool_limits(limits=args.threads):
             manifest = export_sequence(
@@ -198,13 +237,13 @@ def cmd_robustness(args) -> int:
     from qpbench.apps.robustness import run_robustness
 
     problem = _load(args)
-    entries = resolve_solvers(args.solvers, problem.name)
+    entries = _resolve(args, problem)
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     channels = [c.strip() for c in args.channels.split(",") if c.strip()]
     amplitudes = _floats(args.amplitudes, "amplitudes")
-    out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-robustness"
+    out = Path(args.out) if args.out else RESULTS / f"{problem.name}-robustness"
     total = len(models) * len(channels) * len(amplitudes) * len(entries)
-    bar = tqdm(total=total, desc=f"robustness {problem.name}", unit="run", file=sys.stderr, disable=args.quiet)
+    bar = _bar(total, f"robustness {problem.name}", _shown(args), unit="run")
     try:
         table, theory = run_robustness(
             problem,
@@ -243,6 +282,7 @@ def cmd_sweep(args) -> int:
     import signal
 
     from qpbench.apps.sweep import SweepInterrupted, count, load_sweep, pending_cells, run_sweep
+    from qpbench.engine.rundir import refuse_reference_report
 
     if args.workers is not None and args.workers < 1:
         raise QPBenchError(f"--workers must be a positive integer, got {args.workers}")
@@ -257,14 +297,15 @@ def cmd_sweep(args) -> int:
     previous = signal.signal(signal.SIGTERM, stop)
     try:
         sweep = load_sweep(args.sweep)
-        out = Path(args.out) if args.out else Path("reports") / f"sweep-{sweep.name}"
+        out = Path(args.out) if args.out else RESULTS / f"sweep-{sweep.name}"
+        refuse_reference_report(out, args.force)  # before the cells done are counted
         todo = pending_cells(sweep, out)
         print(
             f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.cells) - len(todo)} already done, "
             f"{len(todo)} to run ({args.executor})",
             file=sys.stderr,
         )
-        bar = tqdm(total=len(todo), desc=f"sweep {sweep.name}", unit="cell", file=sys.stderr, disable=args.quiet)
+        bar = _bar(len(todo), f"sweep {sweep.name}", _shown(args), unit="cell")
         interrupted = False
         try:
             results = run_sweep(
@@ -276,6 +317,7 @@ def cmd_sweep(args) -> int:
                 on_cell=lambda c: bar.update(1),
                 cells=todo,
                 connect_timeout=args.connect_timeout,
+                force=args.force,
             )
         except SweepInterrupted as exc:
             results, interrupted = exc.results, True
@@ -316,32 +358,57 @@ def cmd_bench(args) -> int:
 
 
 def cmd_list(args) -> int:
+    """The built-in problems, the registered backends and the shipped solver configurations,
+    from package resources and entry-point metadata: no backend is imported unless ``--load``
+    (which also lists the members of the qpsolvers family installed)."""
     print("built-in problems:")
     for name in builtin_problem_names():
-        problem = load_problem(name)
-        print(f"  {name:20s} {problem.description}")
+        print(f"  {name:24s} {problem_description(name)}")
     print("backends:")
-    from qpbench.backends import backend_class
-
     broken = 0
-    for name, target in sorted(available_backends().items()):
-        try:
-            backend_class(name)
-        except QPBenchError as exc:  # a plugin whose module does not import: say so, and which
+    for entry in backend_entry_points():
+        reason = missing_module(entry)
+        if reason is None and args.load:
+            from qpbench.backends import backend_class
+
+            try:
+                backend_class(entry.name)
+            except QPBenchError as exc:  # a plugin whose module does not import: say so, and which
+                reason = str(exc)
+        if reason is not None:
             broken += 1
-            print(f"  {name:20s} {target}  [does not load: {exc}]")
+            dist = f" of the distribution {entry.dist.name!r}" if entry.dist is not None else ""
+            print(f"  {entry.name:24s} {entry.value}  [does not load{dist}: {reason}]")
             continue
-        print(f"  {name:20s} {target}")
-        if name == "qpsolvers":
+        print(f"  {entry.name:24s} {entry.value}")
+        if entry.name == "qpsolvers" and args.load:
             from qpbench.backends.qpsolvers_ import installed_solvers
 
-            print(f"  {'':20s} installed: {', '.join(installed_solvers())}")
-    print("solver configurations (--solvers NAME):")
+            print(f"  {'':24s} installed: {', '.join(installed_solvers())}")
+    print(f"solver configurations (--solvers NAME; default: {DEFAULT_SOLVERS}):")
     for name in shipped_configs():
-        print(f"  {name}")
+        print(f"  {name:24s} {config_description(name)}")
     if broken:
         print(f"qpbench: warning: {broken} backend(s) do not load (see above)", file=sys.stderr)
     return 0
+
+
+def cmd_conformance(args) -> int:
+    """``qpbench conformance BACKEND`` (:func:`qpbench.apps.testing.runner.cmd_conformance`)."""
+    from qpbench.apps.testing.runner import cmd_conformance as conformance
+
+    return conformance(args)
+
+
+def progress_options(p: argparse.ArgumentParser) -> None:
+    """``--quiet`` and ``--progress``: progress bars go to stderr when it is a terminal."""
+    shown = p.add_mutually_exclusive_group()
+    shown.add_argument("--quiet", action="store_true", help="no progress bars")
+    shown.add_argument(
+        "--progress",
+        action="store_true",
+        help="progress bars on stderr even when it is not a terminal (by default only on a terminal)",
+    )
 
 
 def guard_options(p: argparse.ArgumentParser) -> None:
@@ -402,19 +469,26 @@ def build_parser() -> argparse.ArgumentParser:
             default=1,
             help="solver and BLAS threads (default 1; recorded)",
         )
-        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        progress_options(p)
 
     solvers_help = (
-        "a solver configuration (file or shipped name: default, high-accuracy, low-accuracy, paper) or "
+        f"a solver configuration (a file, or a shipped name: {', '.join(shipped_configs())}) or "
         "comma-separated backend names"
+    )
+    protected = (
+        "; a directory that holds a committed reference report (qpbench.report.reference) is replaced only with --force"
     )
     run = sub.add_parser(
         "run", help="compare solvers on a problem (closed loop and open-loop replay) and write a report"
     )
     common(run)
-    run.add_argument("--solvers", default="exact", help=solvers_help + " (default: exact)")
+    run.add_argument(
+        "--solvers",
+        default=DEFAULT_SOLVERS,
+        help=solvers_help + f" (default: {DEFAULT_SOLVERS}, a comparison in about a minute)",
+    )
     run.add_argument("--mode", choices=MODES, default="both", help="closed-loop, open-loop or both (default)")
-    run.add_argument("--out", help="output directory (default: reports/<problem>/)")
+    run.add_argument("--out", help=f"output directory (default: {RESULTS}/<problem>/)")
     run.add_argument(
         "--record-every",
         type=int,
@@ -438,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--force",
         action="store_true",
-        help="replace --out even when it holds another problem's output or files qpbench did not write",
+        help="replace --out even when it holds another problem's output or files qpbench did not write" + protected,
     )
     guard_options(run)
     run.set_defaults(func=cmd_run)
@@ -448,7 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--out", required=True, help="output directory")
     export.add_argument("--steps", type=_count(0, "a non-negative integer"), metavar="K", help="export steps 0..K only")
     export.add_argument(
-        "--force", action="store_true", help="replace --out even when it holds another problem's export or other files"
+        "--force",
+        action="store_true",
+        help="replace --out even when it holds another problem's export or other files" + protected,
     )
     export.add_argument(
         "--qp-format",
@@ -469,16 +545,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="dynamics, acceleration, measurement; actuator, sensor (mujoco plant)",
     )
     rob.add_argument("--amplitudes", default="0.1,1,10", help="comma-separated amplitudes")
-    rob.add_argument("--out", help="output directory (default: reports/<problem>-robustness/)")
+    rob.add_argument("--out", help=f"output directory (default: {RESULTS}/<problem>-robustness/)")
     rob.add_argument(
-        "--force", action="store_true", help="replace --out even when it holds another problem's output or other files"
+        "--force",
+        action="store_true",
+        help="replace --out even when it holds another problem's output or other files" + protected,
     )
     guard_options(rob)
     rob.set_defaults(func=cmd_robustness)
 
     sw = sub.add_parser("sweep", help="run the cross product of a sweep file; resumes where it stopped")
     sw.add_argument("sweep", help="the sweep file (.toml)")
-    sw.add_argument("--out", help="output directory (default: reports/sweep-<name>/)")
+    sw.add_argument("--out", help=f"output directory (default: {RESULTS}/sweep-<name>/)")
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
     sw.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT (implies dask)")
@@ -489,7 +567,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="seconds to wait for the --scheduler (default 10)",
     )
-    sw.add_argument("--quiet", action="store_true")
+    sw.add_argument(
+        "--force",
+        action="store_true",
+        help="write into --out even when it holds a committed reference report (qpbench.report.reference)",
+    )
+    progress_options(sw)
     sw.set_defaults(func=cmd_sweep)
 
     rep = sub.add_parser("report", help="re-render report.md and the figures from saved results")
@@ -502,11 +585,32 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(func=cmd_bench)
 
     lst = sub.add_parser("list", help="list the built-in problems, backends and solver configurations")
+    lst.add_argument(
+        "--load",
+        action="store_true",
+        help="import every backend to check that it loads (and list the qpsolvers family's members); "
+        "without it nothing is imported",
+    )
     lst.set_defaults(func=cmd_list)
 
-    from qpbench.apps.testing.runner import add_parser as add_conformance_parser  # qpbench conformance BACKEND
-
-    add_conformance_parser(sub)
+    conformance = sub.add_parser(
+        "conformance",
+        help="check a backend against the exact KKT solution on recorded sequences (no pytest needed)",
+    )
+    conformance.add_argument("backend", help="a registered backend name (qpbench list shows them)")
+    conformance.add_argument(
+        "--settings",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="KEY=VALUE",
+        help="backend settings, values in TOML (eps_abs=1e-9 warm_start=false)",
+    )
+    conformance.add_argument("--steps", type=int, default=400, help="steps of each recorded sequence (default 400)")
+    conformance.add_argument(
+        "--tolerance", type=float, default=1e-6, help="relative agreement required of static backends (1e-6)"
+    )
+    conformance.set_defaults(func=cmd_conformance)
     return parser
 
 

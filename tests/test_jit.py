@@ -1,6 +1,9 @@
 """The guard against numba's cache keeping a stale copy of a kernel called from another file."""
 
-from qpbench.core._jit import MARKER, drop_stale_cache, sources_fingerprint
+import numba
+from numba.core.caching import UserProvidedCacheLocator
+
+from qpbench.core._jit import MARKER, cache_folders, drop_stale_cache, sources_fingerprint
 
 
 def _cached(package, name):
@@ -10,7 +13,8 @@ def _cached(package, name):
     return path
 
 
-def test_the_cache_goes_when_any_source_changes_and_stays_otherwise(tmp_path):
+def test_the_cache_goes_when_any_source_changes_and_stays_otherwise(tmp_path, monkeypatch):
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "")  # numba's in-tree cache: each __pycache__
     package = tmp_path / "pkg"
     (package / "sub").mkdir(parents=True)
     caller, callee = package / "caller.py", package / "sub" / "callee.py"
@@ -31,3 +35,28 @@ def test_the_cache_goes_when_any_source_changes_and_stays_otherwise(tmp_path):
     callee.write_text("y = 4\n")
     drop_stale_cache(package)
     assert unrelated.exists()  # only numba's files go
+
+
+def test_with_a_cache_folder_the_stale_kernels_go_from_there(tmp_path, monkeypatch):
+    """With NUMBA_CACHE_DIR (qpbench.core.cachedirs sets it), numba keeps a directory's kernels in
+    CACHE_DIR/<name>_<sha1 of its path>: those are the files dropped, and the marker is there."""
+    cache = tmp_path / "cache"
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(cache))
+    package = tmp_path / "pkg"
+    (package / "sub").mkdir(parents=True)
+    (package / "a.py").write_text("x = 1\n")
+    (package / "sub" / "b.py").write_text("y = 1\n")
+    marker_folder, folders = cache_folders(package)
+    where = {f.name for f in folders}
+    subpath = UserProvidedCacheLocator.get_suitable_cache_subpath
+    assert where == {subpath(str(package / "a.py")), subpath(str(package / "sub" / "b.py"))}
+    assert marker_folder == cache / subpath(str(package / "a.py"))
+    kernels = [cache / subpath(str(package / "sub" / "b.py")) / "b.f-1.py311.nbi", marker_folder / "a.g-1.py311.1.nbc"]
+    for path in kernels:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"compiled")
+    assert drop_stale_cache(package) and not any(path.exists() for path in kernels)
+    assert (marker_folder / MARKER).read_text() == sources_fingerprint(package)
+    assert not (package / "__pycache__").exists()  # nothing written beside the sources
+    kernels[0].write_bytes(b"compiled again")
+    assert not drop_stale_cache(package) and kernels[0].exists()

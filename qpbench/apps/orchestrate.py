@@ -30,6 +30,7 @@ import pandas as pd
 from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.theory import theory_row
+from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import NOT_APPLICABLE, Rollout
 from qpbench.core.resources import check_run_memory
@@ -42,7 +43,6 @@ from qpbench.model.instance import instantiate
 from qpbench.report.run import open_loop_table, summary_frame, write_run
 from qpbench.spec.problem import Problem, load_problem
 
-MODES = ("closed-loop", "open-loop", "both")
 #: Status of a rollout an interrupt (Ctrl-C) stopped before it finished.
 INTERRUPTED = "interrupted"
 #: ``RunSpec.cache``: the reference-sequence cache of :func:`qpbench.engine.replay.default_cache_dir`.
@@ -360,6 +360,7 @@ def execute(
                         cache_dir=cache,
                         guard=spec.guard,
                         checkpoints=checkpoints,
+                        progress=progress,
                     )
                 except NoReferenceError as exc:
                     result.notes.append(f"no open loop: {exc}")
@@ -422,7 +423,7 @@ def run(
         problem = load_problem(str(problem), list(overrides))
     elif overrides:
         raise QPBenchError("overrides apply to a problem loaded by name or file, not to a loaded Problem")
-    entries = resolve_solvers(solvers, problem.name) if isinstance(solvers, str) else list(solvers)
+    entries = resolve_solvers(solvers, problem) if isinstance(solvers, str) else list(solvers)
     say = spec.pop("say", lambda message: None)
     progress = spec.pop("progress", None)
     return execute(RunSpec(problem, tuple(entries), **spec), progress=progress, say=say)

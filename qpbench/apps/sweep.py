@@ -69,11 +69,12 @@ from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.aggregate import CELL_FAILED, CELL_STATUSES, INTERRUPTED, PENDING, count
 from qpbench.apps.orchestrate import RunSpec, execute
-from qpbench.backends import ENTRY_POINT_GROUP
 from qpbench.core.atomic import write_text, write_with
+from qpbench.core.catalogue import ENTRY_POINT_GROUP
 from qpbench.core.environment import blas_threads, machine, package_versions
 from qpbench.core.errors import QPBenchError
 from qpbench.core.version import __version__
+from qpbench.engine.rundir import refuse_reference_report
 from qpbench.engine.solver_config import resolve_solvers
 from qpbench.engine.workers import WorkerCrash, WorkerPool
 from qpbench.report.sweep import render_sweep
@@ -152,7 +153,7 @@ def _resolve(cell: Cell):
     """The cell's problem and solver entries, with every backend created once."""
 
     problem = load_problem(cell.problem, _cell_overrides(cell))
-    entries = resolve_solvers(cell.solvers, problem.name)
+    entries = resolve_solvers(cell.solvers, problem)
     return problem, entries, [entry.create() for entry in entries]
 
 
@@ -463,14 +464,18 @@ def run_sweep(
     limit: int | None = None,
     cells: list[Cell] | None = None,
     connect_timeout: float = CONNECT_TIMEOUT,
+    force: bool = False,
 ) -> pd.DataFrame:
     """Run the pending cells of ``sweep`` (``cells`` when given, at most ``limit``), storing each
     as it finishes; then write the results, the manifest and the report. Returns ``results.csv``'s
     table. On ``KeyboardInterrupt`` the cells not finished are not started or are stopped, the
-    files are written with them marked ``interrupted``, and :class:`SweepInterrupted` is raised."""
+    files are written with them marked ``interrupted``, and :class:`SweepInterrupted` is raised.
+    An ``out`` that holds a committed reference report
+    (:func:`qpbench.engine.rundir.reference_report`) is refused unless ``force``."""
     if executor not in EXECUTORS:
         raise SweepFileError(f"unknown executor {executor!r}; known: {list(EXECUTORS)}")
     out = Path(out)
+    refuse_reference_report(out, force)
     try:
         _cells_dir(out).mkdir(parents=True, exist_ok=True)
         probe = _cells_dir(out) / ".qpbench-write-check"

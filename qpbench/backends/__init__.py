@@ -24,9 +24,8 @@ from qpbench.backends.base import (
     guarded_setup,
     guarded_solve,
 )
+from qpbench.core.catalogue import ENTRY_POINT_GROUP, available_backends
 from qpbench.core.errors import BackendCreationError, QPBenchError, UnknownBackendError
-
-ENTRY_POINT_GROUP = "qpbench.backends"
 
 __all__ = [
     "Backend",
@@ -45,11 +44,6 @@ __all__ = [
     "INFEASIBLE",
     "ITERATION_LIMIT",
 ]
-
-
-def available_backends() -> dict[str, str]:
-    """Map of backend name to the ``module:object`` that provides it, from the entry points."""
-    return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
 
 
 def backend_class(name: str) -> type[Backend]:

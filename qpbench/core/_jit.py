@@ -4,9 +4,12 @@ The closed loop solves tens of thousands of small QPs; at the paper's sizes (8 a
 every numpy call costs about as much as the arithmetic it does. The per-step loops over arms and
 joints (the team's Jacobian algebra, the QP assembly, the structured solve, the KKT products of
 the dynamic solvers) are therefore compiled with numba, each written as the plain loops of the
-formula its docstring gives. Compiled code is cached on disk beside the module (``cache=True``),
-so only the first run on a machine pays for the compilation; ``NUMBA_DISABLE_JIT=1`` runs the
-same functions as Python, for debugging.
+formula its docstring gives. Compiled code is cached on disk (``cache=True``) in the user's cache
+folder, ``$QPBENCH_CACHE/numba`` or the platform's (``~/.cache/qpbench/numba``;
+:mod:`qpbench.core.cachedirs`, which sets ``NUMBA_CACHE_DIR`` before numba is imported unless the
+user set it), never beside the sources in ``site-packages`` or a checkout, so only the first run
+on a machine pays for the compilation; ``NUMBA_DISABLE_JIT=1`` runs the same functions as Python,
+for debugging.
 
 numba invalidates a cached kernel when the file that defines it changes, but not when a kernel
 it calls from another file does (a documented limitation of its cache), which would leave a
@@ -35,6 +38,7 @@ from typing import TypeVar
 
 import numba
 from numba.core import types
+from numba.core.caching import UserProvidedCacheLocator
 from numba.experimental import structref
 
 F = TypeVar("F", bound=Callable)
@@ -115,12 +119,30 @@ def sources_fingerprint(package: Path) -> str:
     return digest.hexdigest()
 
 
+def cache_folders(package: Path) -> tuple[Path, list[Path]]:
+    """Where numba caches the kernels of ``package``: the folder of the marker
+    (:data:`MARKER`) and the folders of the cache files of each of its directories. With a
+    cache folder (``numba.config.CACHE_DIR``, set by :mod:`qpbench.core.cachedirs`), numba keeps a
+    directory's kernels in ``CACHE_DIR/<name>_<sha1 of its path>`` (its
+    ``UserProvidedCacheLocator``); without one, in each directory's ``__pycache__``."""
+    directories = sorted({path.parent for path in package.rglob("*.py")} | {package})
+    root = numba.config.CACHE_DIR
+    if not root:
+        return package / "__pycache__", [d / "__pycache__" for d in directories]
+    folder = Path(root)
+    subpath = UserProvidedCacheLocator.get_suitable_cache_subpath
+    return folder / subpath(str(package / "__init__.py")), [
+        folder / subpath(str(d / "__init__.py")) for d in directories
+    ]
+
+
 def drop_stale_cache(package: Path) -> bool:
-    """Delete numba's cache files (``*.nbi``, ``*.nbc``) under ``package`` unless they were
-    written for its current sources, and record the sources they will be written for. Returns
-    whether anything was dropped. An installation that cannot be written (numba then caches
-    elsewhere, and such a tree does not change file by file) is left alone."""
-    marker = package / "__pycache__" / MARKER
+    """Delete numba's cache files (``*.nbi``, ``*.nbc``) of ``package`` (in the folders of
+    :func:`cache_folders`) unless they were written for its current sources, and record the
+    sources they will be written for. Returns whether anything was dropped. A cache folder
+    that cannot be written (numba then does not cache there either) is left alone."""
+    marker_folder, folders = cache_folders(package)
+    marker = marker_folder / MARKER
     fingerprint = sources_fingerprint(package)
     try:
         if marker.read_text() == fingerprint:
@@ -128,10 +150,10 @@ def drop_stale_cache(package: Path) -> bool:
     except OSError:
         pass
     try:
-        stale = list(package.rglob("__pycache__/*.nbi")) + list(package.rglob("__pycache__/*.nbc"))
+        stale = [path for folder in folders for pattern in ("*.nbi", "*.nbc") for path in folder.glob(pattern)]
         for path in stale:
             path.unlink(missing_ok=True)
-        marker.parent.mkdir(exist_ok=True)
+        marker.parent.mkdir(parents=True, exist_ok=True)
         handle, temporary = tempfile.mkstemp(dir=marker.parent, prefix=MARKER, suffix=".tmp")
         with os.fdopen(handle, "w") as out:
             out.write(fingerprint)
@@ -141,4 +163,4 @@ def drop_stale_cache(package: Path) -> bool:
     return bool(stale)
 
 
-drop_stale_cache(Path(__file__).resolve().parent)
+drop_stale_cache(Path(__file__).resolve().parent.parent)

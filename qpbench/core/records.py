@@ -91,6 +91,15 @@ class Rollout:
         start = sum(self.joints_per_arm[:i])
         return slice(start, start + self.joints_per_arm[i])
 
+    def to_frame(self, every: int = 1) -> pd.DataFrame:
+        """The rollout as the long-format table of ``steps.parquet`` (:func:`steps_frame`): one
+        row per step and arm, the columns and units of this module's table (``tracking_error``
+        in m, ``solve_time_us`` in microseconds, ``q_j`` in rad, ...). ``every > 1`` keeps
+        steps ``0, every, 2 every, ...`` and the last; a positive integer."""
+        if isinstance(every, bool) or not isinstance(every, int | np.integer) or every < 1:
+            raise ValueError(f"Rollout.to_frame: every must be a positive integer, got {every!r}")
+        return steps_frame(self, int(every))
+
 
 def arm_norms(rollout: Rollout, joints: np.ndarray) -> np.ndarray:
     """Per-arm Euclidean norms of a stacked joint array ``(steps, N)`` -> ``(steps, s)``."""

@@ -116,6 +116,7 @@ def open_loop(
     cache_dir=None,
     guard: Guard | None = None,
     checkpoints: Checkpoints | None = None,
+    progress: Callable[[str, int], Callable[[int], None]] | None = None,
 ) -> list[OpenLoopRun]:
     """Replay the reference sequence through every solver (warm and cold where it applies).
 
@@ -123,6 +124,11 @@ def open_loop(
     ``checkpoints``, saved as it finishes and reused when the run is resumed. No backend can
     change what the next one sees: the snapshots are read-only, and any a backend changed anyway
     are rebuilt after its replay (:meth:`ReferenceSequence.restore`).
+
+    ``progress(label, total)`` -> ``tick`` (as :func:`closed_loop`'s) follows the computation of
+    the reference sequence (label ``reference``, or ``reference (cache)`` when it is read from
+    the cache and its QPs rebuilt) and each replay (label ``open loop / <label>``); a replay in
+    an isolated worker reports no steps.
     """
     guard = guard or Guard()
     runs = []
@@ -133,8 +139,9 @@ def open_loop(
                 runs.append(saved)
                 continue
             if sequence is None:
-                sequence = reference_sequence(problem, steps, cache_dir)
+                sequence = reference_sequence(problem, steps, cache_dir, progress=progress)
             backend = variant.create(**run_settings(variant, problem, guard))
+            tick = progress(f"open loop / {label}", len(sequence)) if progress else None
             if guard.isolate:
                 result = run_isolated(
                     lambda tick, backend=backend, sequence=sequence: replay(
@@ -146,7 +153,9 @@ def open_loop(
                     result = _failed_replay(label, sequence, result)
                 # (the worker's snapshots are its own: the parent's sequence is untouched)
             else:
-                result = replay(backend, sequence, keep_solutions=False)
+                result = replay(backend, sequence, keep_solutions=False, on_step=tick)
+            if tick is not None:
+                tick(-1)
             run = OpenLoopRun(label, variant.backend, mode, result, dict(backend.settings))
             if checkpoints is not None:
                 checkpoints.save(f"open-loop/{label}", run)

@@ -129,9 +129,15 @@ def reference_sequence(
     problem: Problem,
     steps: int | None = None,
     cache_dir: str | Path | None = None,
+    progress: Callable[[str, int], Callable[[int], None]] | None = None,
 ) -> ReferenceSequence:
     """The QPs of steps ``0..steps`` of ``problem`` in closed loop with the exact solution
-    (:func:`reference_backend`), with their exact solutions (``exact-lu``); read from / written to ``cache_dir`` when given."""
+    (:func:`reference_backend`), with their exact solutions (``exact-lu``); read from / written to ``cache_dir`` when given.
+
+    ``progress(label, total)`` -> ``tick(k)`` (``tick(-1)`` at the end) follows the closed loop
+    that records the sequence (label ``reference``) or the rebuilding of a cached one
+    (``reference (cache)``)."""
+    total = problem.steps + 1 if steps is None else min(steps, problem.steps) + 1
     cache_file = None
     if cache_dir is not None:
         cache_file = (
@@ -140,14 +146,23 @@ def reference_sequence(
             / f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz"
         )
         if cache_file.is_file():
+            tick = progress("reference (cache)", total) if progress else None
             try:
-                return _load_cached(problem, cache_file)
+                return _load_cached(problem, cache_file, tick)
             except (OSError, ValueError, KeyError):
                 pass  # a damaged cache entry is rebuilt below
+            finally:
+                if tick is not None:
+                    tick(-1)
     qps: list[QPSnapshot] = []
     instance = instantiate(problem)
     reference = reference_backend(instance.builder)
-    run = rollout(problem, create_backend(reference), instance=instance, steps=steps, on_qp=qps.append, noise=None)
+    tick = progress("reference", total) if progress else None
+    run = rollout(
+        problem, create_backend(reference), instance=instance, steps=steps, on_qp=qps.append, noise=None, on_step=tick
+    )
+    if tick is not None:
+        tick(-1)
     if run.status == INFEASIBLE and problem.limits is not None and problem.limits.task == "hard":
         # a hard limited task: its QPs along the soft form's states (qpbench.analysis.infeasibility)
         qps, run = hard_sequence(problem, steps, reference)
@@ -186,15 +201,16 @@ def reference_sequence(
     return sequence
 
 
-def _load_cached(problem: Problem, path: Path) -> ReferenceSequence:
+def _load_cached(problem: Problem, path: Path, tick: Callable[[int], None] | None = None) -> ReferenceSequence:
     with np.load(path) as data:
         if str(data["hash"]) != problem.hash:
             raise ValueError("hash mismatch")
         builder = instantiate(problem).builder
-        qps = [
-            builder.build(float(t), q, qd, int(k))[0]
-            for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"])
-        ]
+        qps = []
+        for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"]):
+            qps.append(builder.build(float(t), q, qd, int(k))[0])
+            if tick is not None:
+                tick(int(k))
         limits = None
         if qps and qps[0].has_inequalities:
             limits = InequalityReference.from_arrays(data)

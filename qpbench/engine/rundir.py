@@ -12,6 +12,10 @@ name; another hash, from other settings or another version of qpbench, is replac
 note): it is replaced as a whole. Anything else that is not empty (another problem's output,
 files qpbench did not write) is refused unless ``force``.
 
+A directory that holds a committed reference report (:func:`reference_report`: the form
+:mod:`qpbench.report.reference` prunes a report to, or a report whose files git tracks) is never
+replaced by accident: writing into it needs ``force`` too, even for its own problem.
+
 The finished rollouts and replays of a run are checkpointed one by one (:class:`Checkpoints`,
 in ``.<out>.partial-<key>/`` beside ``--out``, the key hashing everything that determines the
 results): after Ctrl-C, a crash or a kill, the same command resumes from them, and they are
@@ -25,6 +29,7 @@ import json
 import os
 import pickle
 import shutil
+import subprocess
 import uuid
 from pathlib import Path
 from typing import Any
@@ -34,6 +39,12 @@ from qpbench.core.errors import QPBenchError
 
 #: The file that identifies each kind of output directory.
 MANIFESTS = {"run": "run.json", "robustness": "run.json", "export": "manifest.json"}
+#: The files that make a directory a report (a run, robustness, sweep or export directory).
+REPORT_FILES = ("report.md", "run.json", "sweep.json", "manifest.json")
+#: The step records a run writes and a committed reference report leaves out.
+STEP_RECORDS = ("steps.parquet", "open_loop.parquet")
+#: The heading :func:`qpbench.report.reference.prune` adds to the ``report.md`` it prunes.
+REFERENCE_NOTE_HEADING = "## Not kept in the repository"
 
 
 class OutputDirectoryError(QPBenchError):
@@ -47,6 +58,68 @@ def _manifest(path: Path, kind: str) -> dict[str, Any] | None:
         return json.loads((path / MANIFESTS[kind]).read_text())
     except (OSError, ValueError):
         return None
+
+
+def reference_report(directory: str | os.PathLike) -> str | None:
+    """Why ``directory`` holds a committed reference report, or None when it does not.
+
+    The rule reads the directory's content, not its name. A directory holds a reference report
+    when it has a report file (:data:`REPORT_FILES`) and one of:
+
+    - its ``report.md`` has the note :func:`qpbench.report.reference.prune` writes
+      (:data:`REFERENCE_NOTE_HEADING`);
+    - its ``run.json`` records step records (:data:`STEP_RECORDS`) that are absent (pruned);
+    - git tracks one of its report files (a committed report, wherever it is in the checkout;
+      asked of ``git ls-files``; without git, or outside a repository, this test is false).
+    """
+    directory = Path(directory)
+    present = [name for name in REPORT_FILES if (directory / name).is_file()]
+    if not present:
+        return None
+    try:
+        if REFERENCE_NOTE_HEADING in (directory / "report.md").read_text(errors="replace"):
+            return f"its report.md says {REFERENCE_NOTE_HEADING[3:]!r} (qpbench.report.reference pruned it)"
+    except OSError:
+        pass
+    recorded = (_manifest(directory, "run") or {}).get("files")
+    if isinstance(recorded, dict):
+        pruned = [name for name in STEP_RECORDS if name in recorded and not (directory / name).exists()]
+        if pruned:
+            return f"its run.json records {', '.join(pruned)}, which it no longer holds (a pruned reference report)"
+    tracked = _git_tracked(directory, present)
+    if tracked:
+        return f"git tracks its {', '.join(tracked)} (a committed report)"
+    return None
+
+
+def _git_tracked(directory: Path, names: list[str]) -> list[str]:
+    """The files of ``names`` in ``directory`` that git tracks (none without git or a repository)."""
+    try:
+        listed = subprocess.run(
+            ["git", "-C", str(directory), "ls-files", "-z", "--", *names],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return []
+    if listed.returncode != 0:
+        return []
+    return sorted({Path(name).name for name in listed.stdout.split("\0") if name} & set(names))
+
+
+def refuse_reference_report(target: str | os.PathLike, force: bool) -> None:
+    """Raise :class:`OutputDirectoryError` when ``target`` holds a committed reference report
+    (:func:`reference_report`) and ``force`` is false: the message names the directory and
+    ``--force``."""
+    if force:
+        return
+    why = reference_report(target)
+    if why is not None:
+        raise OutputDirectoryError(
+            f"{target}: --out holds a committed reference report ({why}); writing there would replace it: "
+            "choose another --out (the default is qpbench-results/<problem>), or pass --force to replace it"
+        )
 
 
 class OutputDirectory:
@@ -87,6 +160,7 @@ class OutputDirectory:
             raise OutputDirectoryError(f"{target}: --out is a file, not a directory; choose another --out")
         if not os.access(target, os.W_OK) or not os.access(target.parent, os.W_OK):
             raise OutputDirectoryError(f"{target}: --out is not writable; choose a writable --out")
+        refuse_reference_report(target, force)
         if force or not any(target.iterdir()):
             return
         manifest = _manifest(target, self.kind)

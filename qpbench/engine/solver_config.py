@@ -9,13 +9,17 @@ A file is a TOML list of ``[[solver]]`` tables::
     label = "osqp-cold"           # optional; defaults to the backend name; unique in the file
     settings = { warm_start = false, eps_abs = 1e-9 }
 
+    applies = "limits"            # optional: run it only on problems with a [limits] section
+                                  # ("limits") or only on those without ("no-limits")
+
     [solver.problems.point-to-point]   # optional per-problem settings, merged over `settings`
     alpha = 25.0
 
 Validated on load: an unknown key, an unknown backend or an unknown setting is an error that
 names the file and lists what is known. ``qpbench run --solvers`` takes a file path, the name of a
-shipped file (``default``, ``high-accuracy``, ``low-accuracy``, ``paper``) or a comma-separated
-list of backend names.
+shipped file (``quick``, the default of ``qpbench run``; ``default``, ``high-accuracy``,
+``low-accuracy``, ``paper``, ...; :func:`qpbench.core.catalogue.shipped_configs`) or a
+comma-separated list of backend names.
 """
 
 from __future__ import annotations
@@ -27,8 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from qpbench.backends import Backend, Capabilities, available_backends, backend_capabilities, create_backend
+from qpbench.core.catalogue import shipped_configs
 from qpbench.core.errors import QPBenchError, UnknownBackendError
 from qpbench.core.noise import make_noise
+from qpbench.spec.problem import Problem
 
 
 class SolverConfigError(QPBenchError):
@@ -70,12 +76,6 @@ class SolverEntry:
         return create_backend(self.backend, **{**run, **self.settings, "label": self.label})
 
 
-def shipped_configs() -> list[str]:
-    """Names of the configuration files shipped with qpbench."""
-    files = importlib.resources.files("qpbench.solvers")
-    return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
-
-
 def _read(name_or_path: str) -> tuple[str, dict[str, Any]]:
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
@@ -90,6 +90,10 @@ def _read(name_or_path: str) -> tuple[str, dict[str, Any]]:
     except tomllib.TOMLDecodeError as exc:
         raise SolverConfigError(f"{source}: is not valid TOML: {exc}") from None
 
+
+#: The values of a solver table's ``applies`` field: problems with a ``[limits]`` section (bounds or
+#: inequalities in their QPs) or problems without.
+APPLIES = ("limits", "no-limits")
 
 #: Suffixes the open loop gives the warm- and cold-started runs of a solver.
 _MODE_SUFFIXES = (" (warm)", " (cold)")
@@ -121,11 +125,22 @@ def _check_label(label: str, labels: set[str], where: str) -> None:
             )
 
 
-def load_solver_config(name_or_path: str, problem: str | None = None) -> list[SolverEntry]:
+def _problem_name(problem) -> str | None:
+    """The name of ``problem``: a name, a :class:`qpbench.spec.problem.Problem` or None."""
+    return problem if problem is None or isinstance(problem, str) else problem.name
+
+
+def load_solver_config(name_or_path: str, problem: str | Problem | None = None) -> list[SolverEntry]:
     """The entries of a configuration file, with ``problem``'s per-problem settings applied.
 
-    Every entry is checked by creating its backend once, so unknown settings fail here.
+    ``problem`` is a problem name (its per-problem settings) or a loaded
+    :class:`qpbench.spec.problem.Problem`, which also keeps only the entries that apply to it
+    (their ``applies`` field: ``"limits"`` for a problem with a ``[limits]`` section,
+    ``"no-limits"`` for one without); with a name or None every entry is kept. Every entry is
+    checked by creating its backend once, so unknown settings fail here.
     """
+    name = _problem_name(problem)
+    limited = None if problem is None or isinstance(problem, str) else problem.limits is not None
     source, raw = _read(name_or_path)
     unknown = set(raw) - {"description", "solver"}
     if unknown:
@@ -139,11 +154,14 @@ def load_solver_config(name_or_path: str, problem: str | None = None) -> list[So
         where = f"{source}: solver[{k}]"
         if not isinstance(table, dict):
             raise SolverConfigError(f"{where}: must be a table")
-        extra = set(table) - {"backend", "label", "settings", "problems"}
+        extra = set(table) - {"backend", "label", "settings", "problems", "applies"}
         if extra:
             raise SolverConfigError(
-                f"{where}: unknown key(s) {sorted(extra)}; known: backend, label, settings, problems"
+                f"{where}: unknown key(s) {sorted(extra)}; known: backend, label, settings, problems, applies"
             )
+        applies = table.get("applies")
+        if applies is not None and applies not in APPLIES:
+            raise SolverConfigError(f"{where}: field 'applies' must be one of {list(APPLIES)}, got {applies!r}")
         backend = table.get("backend")
         if not isinstance(backend, str) or backend.partition(":")[0] not in known_backends:
             raise SolverConfigError(
@@ -155,8 +173,8 @@ def load_solver_config(name_or_path: str, problem: str | None = None) -> list[So
         per_problem = table.get("problems", {})
         if not isinstance(per_problem, dict) or not all(isinstance(v, dict) for v in per_problem.values()):
             raise SolverConfigError(f"{where}: field 'problems' must be a table of per-problem settings")
-        if problem is not None and problem in per_problem:
-            settings.update(per_problem[problem])
+        if name is not None and name in per_problem:
+            settings.update(per_problem[name])
         label = table.get("label", backend)
         # Labels name the solver in every table and figure file: strings only, so that 7 and "7"
         # cannot both be given and then collide once written out.
@@ -171,12 +189,19 @@ def load_solver_config(name_or_path: str, problem: str | None = None) -> list[So
             entry.create()
         except (UnknownBackendError, ValueError, TypeError) as exc:
             raise SolverConfigError(f"{where} ({label}): {exc}") from None
-        entries.append(entry)
+        if limited is None or applies is None or (applies == "limits") == limited:
+            entries.append(entry)
+    if not entries:
+        raise SolverConfigError(
+            f"{source}: no solver applies to {name} (each has applies = "
+            f"{'no-limits' if limited else 'limits'}); add one that applies to every problem"
+        )
     return entries
 
 
-def resolve_solvers(spec: str, problem: str | None = None) -> list[SolverEntry]:
-    """``--solvers``: a configuration file or shipped name, else comma-separated backend names."""
+def resolve_solvers(spec: str, problem: str | Problem | None = None) -> list[SolverEntry]:
+    """``--solvers``: a configuration file or shipped name (:func:`load_solver_config`, with
+    ``problem``), else comma-separated backend names (all of them, whatever the problem)."""
     if spec.endswith(".toml") or Path(spec).is_file() or spec in shipped_configs():
         return load_solver_config(spec, problem)
     names = [n.strip() for n in spec.split(",") if n.strip()]

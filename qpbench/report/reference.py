@@ -29,8 +29,9 @@ from pathlib import Path
 from PIL import Image
 
 from qpbench.core.atomic import write_with
+from qpbench.engine.rundir import REFERENCE_NOTE_HEADING, STEP_RECORDS
 
-RECORDS = ("steps.parquet", "open_loop.parquet")
+RECORDS = STEP_RECORDS
 HEADLINE_PATTERNS = (
     "runtime_*.png",
     "accuracy_runtime.png",
@@ -40,7 +41,7 @@ HEADLINE_PATTERNS = (
     "active_set_timeline.png",
 )
 PAPER_FIGURE = re.compile(r"fig\d_(?P<solver>.+)\.png$")
-NOTE_HEADING = "## Not kept in the repository"
+NOTE_HEADING = REFERENCE_NOTE_HEADING  # what qpbench.engine.rundir.reference_report recognises
 _IMAGE = re.compile(r"^!\[[^\]]*\]\(figures/(?P<name>[^)]+)\)\s*$")
 
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from qpbench.core.catalogue import builtin_problem_names
 from qpbench.core.channel import ChannelSettings
 from qpbench.core.errors import ProblemFileError, RobotDescriptionError, TopologyError
 from qpbench.core.kinematics import Arm, placement
@@ -785,12 +786,6 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> d
             node = child
         node[parts[-1]] = value
     return raw
-
-
-def builtin_problem_names() -> list[str]:
-    """Names of the problem files shipped with qpbench."""
-    files = importlib.resources.files("qpbench.problems")
-    return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
 
 
 def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = None) -> Problem:

@@ -397,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     problem = load_problem(args.problem, args.overrides)
-    entries = resolve_solvers(args.solvers, problem.name)
+    entries = resolve_solvers(args.solvers, problem)
     chosen = SETTINGS if args.settings == "all" else [SETTINGS[int(i)] for i in args.settings.split(",")]
     with threadpool_limits(limits=args.threads):
         table, traces = run_study(

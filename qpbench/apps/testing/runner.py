@@ -12,7 +12,6 @@ fails, 2 on bad input (an unknown backend or setting).
 
 from __future__ import annotations
 
-import argparse
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -113,31 +112,8 @@ def run_conformance(
     return outcomes
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """The ``conformance`` subcommand of ``qpbench`` (see :func:`cmd_conformance`)."""
-    parser = subparsers.add_parser(
-        "conformance",
-        help="check a backend against the exact KKT solution on recorded sequences (no pytest needed)",
-    )
-    parser.add_argument("backend", help="a registered backend name (qpbench list shows them)")
-    parser.add_argument(
-        "--settings",
-        nargs="+",
-        action="extend",
-        default=[],
-        metavar="KEY=VALUE",
-        help="backend settings, values in TOML (eps_abs=1e-9 warm_start=false)",
-    )
-    parser.add_argument("--steps", type=int, default=400, help="steps of each recorded sequence (default 400)")
-    parser.add_argument(
-        "--tolerance", type=float, default=1e-6, help="relative agreement required of static backends (1e-6)"
-    )
-    parser.set_defaults(func=cmd_conformance)
-    return parser
-
-
 def cmd_conformance(args) -> int:
-
+    """``qpbench conformance BACKEND`` (its arguments are parsed by :mod:`qpbench.cli`)."""
     settings = parse_settings(args.settings)
     if args.steps < 1:
         raise QPBenchError(f"--steps must be a positive integer, got {args.steps}")
