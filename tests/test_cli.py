@@ -65,7 +65,22 @@ def test_run_writes_every_output(run_dir):
 
 
 def test_point_to_point_draws_fig1(tmp_path):
-    assert main(["run", "point-to-point", "--out", str(tmp_path), "--quiet", "--set", "time.duration=0.2"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "point-to-point",
+                "--solvers",
+                "exact",
+                "--out",
+                str(tmp_path),
+                "--quiet",
+                "--set",
+                "time.duration=0.2",
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "figures" / "fig1_exact.png").exists()
     assert "figures/fig1_exact.png" in (tmp_path / "report.md").read_text()
 

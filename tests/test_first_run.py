@@ -296,3 +296,25 @@ def test_qpbench_replay_is_the_replay_function():
     result = qpbench.replay(create_backend("exact-lu"), sequence)
     assert result.status == ["solved"] * 4
     assert np.nanmax(result.metrics["primal_error_rel"]) < 1e-9
+
+
+# --- 6. the README's two commands, as .ci/run runs them -----------------------------------------
+
+
+def test_the_readme_opens_with_the_two_commands_ci_runs():
+    import re
+
+    blocks = re.findall(r"```bash\n(.*?)\n```", (REPO / "README.md").read_text(), re.S)
+    main_command, test_command = blocks[0], blocks[1]
+    assert main_command == "python3 -m venv .venv && . .venv/bin/activate && pip install . && qpbench run pentagram"
+    assert test_command == '. .venv/bin/activate && pip install -e ".[test]" && pytest'
+    ci = (REPO / ".ci" / "run").read_text()
+    steps = [
+        "python3 -m venv .venv && . .venv/bin/activate && pip install .",
+        "qpbench run pentagram --set time.duration=0.5",
+        'pip install -e ".[test]"',
+        "lint-imports",
+        "\npytest\n",
+    ]
+    where = [ci.index(step) for step in steps]
+    assert where == sorted(where)  # in the README's order, in one clone and one venv

@@ -172,12 +172,12 @@ def test_bad_counts_are_usage_errors(argv, message, capsys, tmp_path, monkeypatc
         main(argv)
     assert info.value.code == 2
     assert message in capsys.readouterr().err
-    assert not (tmp_path / "x").exists() and not (tmp_path / "reports").exists()
+    assert not (tmp_path / "x").exists() and not (tmp_path / "qpbench-results").exists()
 
 
 def test_run_prints_the_steps_it_ran(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["run", "three-axis-circle", "--steps", "20", "--out", str(out), *TINY]) == 0
+    assert main(["run", "three-axis-circle", "--solvers", "exact", "--steps", "20", "--out", str(out), *TINY]) == 0
     printed = capsys.readouterr().out
     assert "closed loop 51 steps, open loop 21 steps" in printed  # not 20001, not 51 for the replay
 
@@ -280,7 +280,7 @@ def test_rebuild_step_in_range_still_works(export_dir):
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    assert main(["run", "three-axis-circle", "--out", str(out), "--steps", "10", *TINY]) == 0
+    assert main(["run", "three-axis-circle", "--solvers", "exact", "--out", str(out), "--steps", "10", *TINY]) == 0
     return out
 
 
@@ -400,7 +400,20 @@ def test_a_warm_up_longer_than_the_run_is_clipped_with_a_warning(tmp_path):
 
     out = tmp_path / "run"
     assert (
-        main(["run", "three-axis-circle", "--set", "time.duration=0.005", "--out", str(out), "--quiet", "--no-cache"])
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--solvers",
+                "exact",
+                "--set",
+                "time.duration=0.005",
+                "--out",
+                str(out),
+                "--quiet",
+                "--no-cache",
+            ]
+        )
         == 0
     )
     for name in ("summary.csv", "open_loop.csv"):

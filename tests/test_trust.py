@@ -390,9 +390,23 @@ def test_in_process_sys_exit_and_python_hang_are_failed_rollouts(tmp_path):
 
 def test_out_of_another_problem_is_refused_and_force_leaves_no_stale_file(tmp_path):
     out = tmp_path / "out"
-    assert main(["run", "three-axis-circle", *SHORT, "--out", str(out), "--quiet", "--no-cache"]) == 0
+    assert (
+        main(["run", "three-axis-circle", "--solvers", "exact", *SHORT, "--out", str(out), "--quiet", "--no-cache"])
+        == 0
+    )
     assert (out / "open_loop.csv").is_file()
-    args = ["run", "point-to-point", *SHORT, "--mode", "closed-loop", "--out", str(out), "--quiet"]
+    args = [
+        "run",
+        "point-to-point",
+        "--solvers",
+        "exact",
+        *SHORT,
+        "--mode",
+        "closed-loop",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert main(args) == 2  # another problem's output: refused
     assert json.loads((out / "run.json").read_text())["problem"] == "three-axis-circle"
     assert main(args + ["--force"]) == 0
@@ -404,9 +418,25 @@ def test_out_of_another_problem_is_refused_and_force_leaves_no_stale_file(tmp_pa
 
 def test_an_earlier_output_of_the_same_problem_is_replaced_with_a_note(tmp_path, capsys):
     """Other settings of the same problem (another hash) replace its output whole, with a note:
-    the default --out reports/<problem> stays usable (the README's first command)."""
+    the default --out qpbench-results/<problem> stays usable (the README's first command)."""
     out = tmp_path / "out"
-    assert main(["run", "three-axis-circle", *SHORT, "--mode", "closed-loop", "--out", str(out), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--solvers",
+                "exact",
+                *SHORT,
+                "--mode",
+                "closed-loop",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     first = json.loads((out / "run.json").read_text())["problem_hash"]
     capsys.readouterr()
     assert (
@@ -414,6 +444,8 @@ def test_an_earlier_output_of_the_same_problem_is_replaced_with_a_note(tmp_path,
             [
                 "run",
                 "three-axis-circle",
+                "--solvers",
+                "exact",
                 "--set",
                 "time.duration=0.03",
                 "--set",
@@ -435,7 +467,7 @@ def test_a_foreign_non_empty_out_is_refused(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    assert main(["run", "three-axis-circle", *SHORT, "--out", str(out), "--quiet"]) == 2
+    assert main(["run", "three-axis-circle", "--solvers", "exact", *SHORT, "--out", str(out), "--quiet"]) == 2
     assert (out / "notes.txt").read_text() == "mine"
 
 
@@ -455,6 +487,8 @@ def test_an_unwritable_cache_is_a_warning(tmp_path, capsys):
         [
             "run",
             "three-axis-circle",
+            "--solvers",
+            "exact",
             *SHORT,
             "--out",
             str(tmp_path / "out"),
@@ -469,7 +503,23 @@ def test_an_unwritable_cache_is_a_warning(tmp_path, capsys):
 
 def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch):
     out = tmp_path / "out"
-    assert main(["run", "three-axis-circle", *SHORT, "--mode", "closed-loop", "--out", str(out), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--solvers",
+                "exact",
+                *SHORT,
+                "--mode",
+                "closed-loop",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     before = (out / "run.json").read_text()
     import qpbench.apps.orchestrate as orchestrate_module
 
@@ -478,19 +528,50 @@ def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch):
 
     monkeypatch.setattr(orchestrate_module, "write_run", broken)
     with pytest.raises(OSError):
-        main(["run", "three-axis-circle", *SHORT, "--mode", "closed-loop", "--out", str(out), "--quiet"])
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--solvers",
+                "exact",
+                *SHORT,
+                "--mode",
+                "closed-loop",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
     assert (out / "run.json").read_text() == before
     assert not [p for p in tmp_path.iterdir() if ".staging-" in p.name]
 
 
 def test_report_refuses_a_file_of_another_run(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
-    assert main(["run", "three-axis-circle", *SHORT, "--mode", "closed-loop", "--out", str(a), "--quiet"]) == 0
     assert (
         main(
             [
                 "run",
                 "three-axis-circle",
+                "--solvers",
+                "exact",
+                *SHORT,
+                "--mode",
+                "closed-loop",
+                "--out",
+                str(a),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--solvers",
+                "exact",
                 "--set",
                 "time.duration=0.08",
                 "--set",
@@ -565,6 +646,8 @@ def test_a_diverging_reference_keeps_the_closed_loop(tmp_path):
         [
             "run",
             "three-axis-circle",
+            "--solvers",
+            "exact",
             *SHORT,
             "--set",
             "simulation.divergence_error=1e-12",
