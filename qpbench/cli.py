@@ -580,7 +580,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=cmd_report)
 
     bench = sub.add_parser("bench", help="measure qpbench's own speed and its backends' (medians, ratios)")
-    bench.add_argument("--out", default="reports/bench", help="output stem: writes STEM.md and STEM.json")
+    bench.add_argument(
+        "--out",
+        default=str(RESULTS / "bench"),
+        help=f"output stem: writes STEM.md and STEM.json (default {RESULTS}/bench; the reference is reports/bench)",
+    )
     bench.add_argument("--quick", action="store_true", help="fewer steps and sizes (a smoke run)")
     bench.set_defaults(func=cmd_bench)
 

@@ -238,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m qpbench.apps.studies.distributed", description=__doc__.split("\n")[0]
     )
     parser.add_argument("study")
-    parser.add_argument("--out", default="reports/distributed")
+    parser.add_argument(
+        "--out", default="qpbench-results/distributed", help="output directory (the reference: reports/distributed)"
+    )
     parser.add_argument("--report-only", action="store_true", help="re-render the report from OUT/results.csv")
     args = parser.parse_args(argv)
     if args.report_only:

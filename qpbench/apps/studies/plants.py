@@ -388,12 +388,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--solvers", default="paper", help="a solver configuration or comma-separated backends")
     parser.add_argument("--settings", default="all", help="comma-separated setting numbers (0-based) or 'all'")
     parser.add_argument("--set", action="append", default=[], dest="overrides", help="key=value problem overrides")
-    parser.add_argument("--out", help="output directory (default: reports/<problem>-plants/)")
+    parser.add_argument("--out", help="output directory (default: qpbench-results/<problem>-plants/)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--render", action="store_true", help="only rewrite report.md of --out from its files")
     args = parser.parse_args(argv)
     if args.render:
-        print(f"wrote {render_study(Path(args.out) if args.out else Path('reports') / f'{args.problem}-plants')}")
+        print(
+            f"wrote {render_study(Path(args.out) if args.out else Path('qpbench-results') / f'{args.problem}-plants')}"
+        )
         return 0
 
     problem = load_problem(args.problem, args.overrides)
@@ -403,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         table, traces = run_study(
             problem, entries, chosen, progress=lambda s, e: print(f"  {s} / {e}", file=sys.stderr, flush=True)
         )
-    out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-plants"
+    out = Path(args.out) if args.out else Path("qpbench-results") / f"{problem.name}-plants"
     solvers = {
         e.label: {"backend": e.backend, "settings": e.create().settings, "threads": args.threads} for e in entries
     }
