@@ -27,6 +27,7 @@ from qpbench.spec.problem import load_problem
 
 REPO = Path(__file__).resolve().parent.parent
 TINY = ["--set", "time.duration=0.05", "--set", "metrics.transient=0", "--quiet", "--no-cache"]
+CLOSED = ["--solvers", "exact", "--mode", "closed-loop", *TINY]
 HEAVY = ("matplotlib", "pyarrow", "pinocchio", "mujoco", "numba")
 
 
@@ -63,14 +64,14 @@ def test_applies_is_checked(tmp_path):
 
 def test_the_default_output_is_qpbench_results(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert main(["run", "three-axis-circle", "--solvers", "exact", "--mode", "closed-loop", *TINY]) == 0
+    assert main(["run", "three-axis-circle", *CLOSED]) == 0
     assert (tmp_path / RESULTS / "three-axis-circle" / "report.md").is_file()
     assert not (tmp_path / "reports").exists()
     assert "qpbench-results/" in (REPO / ".gitignore").read_text().splitlines()
 
 
 def _run_dir(out: Path) -> Path:
-    assert main(["run", "three-axis-circle", "--solvers", "exact", "--out", str(out), *TINY]) == 0
+    assert main(["run", "three-axis-circle", "--out", str(out), *CLOSED]) == 0
     return out
 
 
@@ -95,11 +96,11 @@ def test_a_pruned_report_is_refused_without_force(tmp_path, capsys):
     prune(out)
     assert "qpbench.report.reference pruned it" in reference_report(out)
     capsys.readouterr()
-    assert main(["run", "three-axis-circle", "--solvers", "exact", "--out", str(out), *TINY]) == 2
+    assert main(["run", "three-axis-circle", "--out", str(out), *CLOSED]) == 2
     err = capsys.readouterr().err
     assert str(out) in err and "committed reference report" in err and "--force" in err
     assert not (out / "steps.parquet").exists()  # untouched
-    assert main(["run", "three-axis-circle", "--solvers", "exact", "--out", str(out), "--force", *TINY]) == 0
+    assert main(["run", "three-axis-circle", "--out", str(out), "--force", *CLOSED]) == 0
     assert (out / "steps.parquet").exists() and reference_report(out) is None
 
 
@@ -308,13 +309,13 @@ def test_the_readme_opens_with_the_two_commands_ci_runs():
     main_command, test_command = blocks[0], blocks[1]
     assert main_command == "python3 -m venv .venv && . .venv/bin/activate && pip install . && qpbench run pentagram"
     assert test_command == '. .venv/bin/activate && pip install -e ".[test]" && pytest'
-    ci = (REPO / ".ci" / "run").read_text()
+    commands = [line for line in (REPO / ".ci" / "run").read_text().splitlines() if not line.startswith("#")]
     steps = [
         "python3 -m venv .venv && . .venv/bin/activate && pip install .",
-        "qpbench run pentagram --set time.duration=0.5",
+        "qpbench run pentagram --set time.duration=0.5 || main=$?",
         'pip install -e ".[test]"',
-        "lint-imports",
-        "\npytest\n",
+        "lint-imports || lint=$?",
+        "pytest",
     ]
-    where = [ci.index(step) for step in steps]
+    where = [commands.index(step) for step in steps]
     assert where == sorted(where)  # in the README's order, in one clone and one venv
