@@ -485,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--solvers",
         default=DEFAULT_SOLVERS,
-        help=solvers_help + f" (default: {DEFAULT_SOLVERS}, a comparison in about a minute)",
+        help=solvers_help + f" (default: {DEFAULT_SOLVERS}: a solver of each kind, about 90 s on the pentagram)",
     )
     run.add_argument("--mode", choices=MODES, default="both", help="closed-loop, open-loop or both (default)")
     run.add_argument("--out", help=f"output directory (default: {RESULTS}/<problem>/)")
