@@ -152,7 +152,15 @@ def test_malformed_qps_never_reach_the_backend():
 
 
 def test_solver_configuration_files():
-    assert shipped_configs() == ["default", "distributed", "high-accuracy", "large-teams", "low-accuracy", "paper"]
+    assert shipped_configs() == [
+        "default",
+        "distributed",
+        "high-accuracy",
+        "large-teams",
+        "low-accuracy",
+        "paper",
+        "quick",
+    ]
     for name in shipped_configs():
         labels = [e.label for e in load_solver_config(name)]
         assert len(labels) == len(set(labels))
