@@ -21,7 +21,6 @@ budget, or a check past the run budget, is killed.
 
 from __future__ import annotations
 
-import argparse
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,8 +39,6 @@ from qpbench.apps.testing.conformance import (
 )
 from qpbench.backends import create_backend
 from qpbench.core.budget import (
-    DEFAULT_RUN_BUDGET,
-    DEFAULT_STEP_BUDGET,
     BudgetExceeded,
     TimeBudget,
     Watchdog,
@@ -209,56 +206,8 @@ def run_conformance(
     return outcomes
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """The ``conformance`` subcommand of ``qpbench`` (see :func:`cmd_conformance`)."""
-    parser = subparsers.add_parser(
-        "conformance",
-        help="check a backend against the exact KKT solution on recorded sequences (no pytest needed)",
-    )
-    parser.add_argument("backend", help="a registered backend name (qpbench list shows them)")
-    parser.add_argument(
-        "--settings",
-        nargs="+",
-        action="extend",
-        default=[],
-        metavar="KEY=VALUE",
-        help="backend settings, values in TOML (eps_abs=1e-9 warm_start=false)",
-    )
-    parser.add_argument(
-        "--steps",
-        type=int,
-        default=400,
-        help="steps of each recorded sequence (default 400; at most the shortest built-in problem's run)",
-    )
-    parser.add_argument(
-        "--isolate",
-        action="store_true",
-        help="run each check in its own worker process, so that a crash or hang in native code fails "
-        "that check with its reason (as qpbench run --isolate)",
-    )
-    parser.add_argument(
-        "--step-budget",
-        type=float,
-        default=DEFAULT_STEP_BUDGET,
-        metavar="SECONDS",
-        help=f"longest one solve may take (default {DEFAULT_STEP_BUDGET:g} s)",
-    )
-    parser.add_argument(
-        "--run-budget",
-        type=float,
-        default=DEFAULT_RUN_BUDGET,
-        metavar="SECONDS",
-        help=f"longest one check's replay (or, isolated, one check) may take (default {DEFAULT_RUN_BUDGET:g} s)",
-    )
-    parser.add_argument(
-        "--tolerance", type=float, default=1e-6, help="relative agreement required of static backends (1e-6)"
-    )
-    parser.set_defaults(func=cmd_conformance)
-    return parser
-
-
 def cmd_conformance(args) -> int:
-
+    """``qpbench conformance BACKEND`` (its arguments are parsed by :mod:`qpbench.cli`)."""
     settings = parse_settings(args.settings)
     if "budget" in settings:
         raise QPBenchError("--settings budget=...: give the time budgets with --step-budget and --run-budget")
