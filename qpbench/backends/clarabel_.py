@@ -113,7 +113,12 @@ class ClarabelBackend(SetupOnce):
         self._fresh = None
         result = self._solver.solve()
         status = str(result.status).split(".")[-1]
-        stopped = status == "MaxIterations"  # the current iterate, at max_iter
+        # at max_iter Clarabel returns its current iterate, as "MaxIterations" or, when it meets
+        # its reduced tolerances, "AlmostSolved": both are an iterate stopped by the budget
+        limit = self.settings.get("max_iter")
+        stopped = status == "MaxIterations" or (
+            status == "AlmostSolved" and limit is not None and int(result.iterations) >= limit
+        )
         if status not in _SOLVED and not stopped:
             return Solution(None, FAILED, iterations=int(result.iterations), reason=f"Clarabel status: {status}")
         z = np.asarray(result.z)

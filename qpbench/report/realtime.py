@@ -189,9 +189,17 @@ def _trigger_figure(frame: pd.DataFrame, target: Path) -> None:
     _save(fig, target)
 
 
-def _section(title: str, text: str, table: pd.DataFrame, columns: list[str], figure: str) -> list[str]:
-    """A report section: its heading, its text, its table and its figure (``figures/<figure>.png``)."""
-    return [f"## {title}", "", text, "", markdown_table(table, columns), "", f"![{title}](figures/{figure}.png)", ""]
+def _section(
+    title: str, text: str, table: pd.DataFrame, columns: list[str], figure: str, rows: pd.DataFrame | None = None
+) -> list[str]:
+    """A report section: its heading, its text, its table, the runs of ``rows`` that failed (a
+    solver's own failure, not a divergence, with its reason) and its figure (``figures/<figure>.png``)."""
+    lines = [f"## {title}", "", text, "", markdown_table(table, columns), ""]
+    failed = rows[rows["status"] == "failed"] if rows is not None else ()
+    if len(failed):
+        lines += ["Runs that failed (the solver's own failure, not a divergence):", ""]
+        lines += [f"- {r.problem}, {r.solver} at {r.value:g}: {r.reason}" for r in failed.itertuples()] + [""]
+    return lines + [f"![{title}](figures/{figure}.png)", ""]
 
 
 def _meta(out: Path) -> dict[str, Any]:
@@ -219,12 +227,20 @@ def render_study(out: str | Path) -> Path:
         "`python -m qpbench.apps.studies.realtime sweeps/realtime.toml --out reports/realtime`.",
         "",
     ]
+    problems = next((info.get("config", {}).get("problems") for info in meta.values()), None)
+    if problems:
+        lines.append(
+            "Problems and their overrides: "
+            + "; ".join(f"{name} ({', '.join(over) or 'as shipped'})" for name, over in problems.items())
+            + "."
+        )
+        lines.append("")
     for sweep, info in meta.items():
         m, loads = info.get("machine", {}), info.get("loads") or [math.nan]
         lines.append(
-            f"- {sweep}: finished {info.get('finished', 'not yet (interrupted)')} on {m.get('cpu', '?')}, "
-            f"{m.get('cpu_count', '?')} cores, load average {min(loads):.1f} to {max(loads):.1f} over its cells; "
-            f"qpbench {info.get('qpbench', '?')}; problems and overrides {info.get('config', {}).get('problems', {})}"
+            f"- {sweep}: finished {info.get('finished', 'not yet (interrupted: rerun to resume)')} on "
+            f"{m.get('cpu', '?')}, {m.get('cpu_count', '?')} cores, load average {min(loads):.1f} to "
+            f"{max(loads):.1f} over its cells; qpbench {info.get('qpbench', '?')}, one thread"
         )
     lines.append("")
     period = _read(out, "period")
@@ -242,6 +258,7 @@ def render_study(out: str | Path) -> Path:
             largest_stable_period(period),
             ["problem", "solver", "largest_completed_ms", "largest_tracking_ms", "diverged_from_ms"],
             "period_frontier",
+            period,
         )
     budget = _read(out, "budget")
     if budget is not None:
@@ -258,6 +275,7 @@ def render_study(out: str | Path) -> Path:
             smallest_budget(budget),
             ["problem", "solver", "smallest_tracking_budget", "budget_hit_rate_there", "tracking_error_at_1"],
             "budget_frontier",
+            budget,
         )
     speed = _read(out, "speed")
     if speed is not None:
@@ -284,6 +302,7 @@ def render_study(out: str | Path) -> Path:
                 "miss_rate_at_speed_1",
             ],
             "speed_frontier",
+            speed,
         )
     precision = _read(out, "precision")
     if precision is not None:
@@ -341,6 +360,7 @@ def render_study(out: str | Path) -> Path:
                 "tracking_error_final",
             ],
             "trigger_trade",
+            trigger,
         )
     path = out / "report.md"
     write_text(path, "\n".join(lines))
