@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from qpbench.core.status import NOT_APPLICABLE, SOLVED
+
 SHIFT_US = 10.0
 FAILURE_PENALTY = 10.0
 
@@ -60,7 +62,7 @@ def success_rates(success: pd.DataFrame) -> pd.Series:
 CELL_FAILED, INTERRUPTED, PENDING = "cell-failed", "interrupted", "pending"
 CELL_STATUSES = (CELL_FAILED, INTERRUPTED, PENDING)
 #: Solver-run statuses that are not failures (see ``qpbench run``'s exit code).
-RUN_OK = ("solved", "not-applicable")
+RUN_OK = (SOLVED, NOT_APPLICABLE)
 
 
 @dataclass(frozen=True)

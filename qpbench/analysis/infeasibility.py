@@ -37,6 +37,7 @@ from qpbench.analysis.inequality_reference import StepReference
 from qpbench.analysis.violations import describe_violation, violations
 from qpbench.backends import INFEASIBLE, SOLVED, Solution
 from qpbench.core.qp import QPSnapshot
+from qpbench.core.status import DIVERGED, NOT_APPLICABLE
 from qpbench.model.instance import instantiate
 
 OUTCOMES = ("detected", "wrong-point", "failed")
@@ -132,7 +133,7 @@ def closed_loop_stop(problem, run) -> str:
     ``failed-feasible`` (failed at a feasible step); ``""`` when not a hard limited task or the
     rollout stopped otherwise (diverged, not applicable, interrupted)."""
     limits = problem.limits
-    if limits is None or limits.task != "hard" or run.status in ("not-applicable", "diverged", "interrupted"):
+    if limits is None or limits.task != "hard" or run.status in (NOT_APPLICABLE, DIVERGED, "interrupted"):
         return ""
     if run.completed:
         return "completed"

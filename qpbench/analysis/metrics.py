@@ -43,7 +43,7 @@ import numpy as np
 from qpbench.analysis.accuracy import METRICS
 from qpbench.analysis.infeasibility import COLUMNS, score_steps, step_violation
 from qpbench.core.records import Rollout, arm_norms
-from qpbench.core.status import ITERATION_LIMIT
+from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE
 
 #: The accuracy metrics (:data:`qpbench.analysis.accuracy.METRICS`) an open-loop summary gives medians
 #: and maxima of: all but the absolute primal error and objective gap (their relative forms
@@ -272,9 +272,9 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
         "budget_hit_steps": int(sum(s == ITERATION_LIMIT for s in r.status)),
     }
     answered = solved | np.array([s == ITERATION_LIMIT for s in r.status], dtype=bool)
-    if r.status and all(s == "not-applicable" for s in r.status):  # e.g. no inequalities (qpbench.model.limits)
+    if r.status and all(s == NOT_APPLICABLE for s in r.status):  # e.g. no inequalities (qpbench.model.limits)
         row["success_rate"] = math.nan
-        row["status"] = "not-applicable"
+        row["status"] = NOT_APPLICABLE
         row["failed_steps"], row["failure_reason"] = 0, ""
     for name in SUMMARISED_METRICS:
         values = r.metrics[name][answered]
@@ -283,7 +283,7 @@ def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
         row[f"{name}_max"] = float(values.max()) if values.size else math.nan
     reference_status = getattr(r, "reference_status", None)
     if reference_status is not None and "infeasible" in reference_status:  # qpbench.analysis.infeasibility
-        if row.get("status") == "not-applicable":
+        if row.get("status") == NOT_APPLICABLE:
             row.update(dict.fromkeys(COLUMNS, math.nan))
         else:
             row.update(score_steps(r.status, r.reasons, reference_status, step_violation(r.metrics), r.step))

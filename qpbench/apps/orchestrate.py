@@ -32,9 +32,9 @@ from threadpoolctl import threadpool_limits
 from qpbench.analysis.theory import RANDOM_MODELS, theory_row
 from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
-from qpbench.core.records import NOT_APPLICABLE, Rollout
+from qpbench.core.records import Rollout
 from qpbench.core.resources import check_run_memory
-from qpbench.core.status import ITERATION_LIMIT
+from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
 from qpbench.engine.harness import Guard, OpenLoopRun, closed_loop, open_loop, timer_overhead_ns, warm_cold_variants
 from qpbench.engine.replay import NoReferenceError, default_cache_dir
 from qpbench.engine.rundir import Checkpoints, OutputDirectory
@@ -51,7 +51,7 @@ DEFAULT_CACHE = "default"
 #: The noise models with a theory row: the closed forms (Theorems 2-3) and the bound (Theorem 4).
 THEORY_MODELS = ("constant", "linear", *RANDOM_MODELS)
 #: Statuses of a closed-loop rollout that are not failures.
-CLOSED_OK = ("solved", "not-applicable")
+CLOSED_OK = (SOLVED, NOT_APPLICABLE)
 
 #: ``progress(label, total)`` -> ``tick(k)``: called once per rollout with its number of steps;
 #: ``tick(k)`` after each step, ``tick(-1)`` when the rollout ends.

@@ -24,6 +24,7 @@ import pandas as pd
 
 from qpbench.analysis.infeasibility import COLUMNS
 from qpbench.core.robot import description_from_table
+from qpbench.core.status import NOT_APPLICABLE
 from qpbench.report.figures import _save
 from qpbench.report.markdown import markdown_table
 from qpbench.spec.limits import team_limits
@@ -155,7 +156,7 @@ def limits_section(
             ]
     if table is not None and replays is not None and "active_bounds" in replays.columns:
         applicable = (
-            table[table.get("status", pd.Series(index=table.index, dtype=object)).fillna("") != "not-applicable"]
+            table[table.get("status", pd.Series(index=table.index, dtype=object)).fillna("") != NOT_APPLICABLE]
             if "status" in table.columns
             else table
         )

@@ -27,6 +27,8 @@ from qpbench.report.markdown import markdown_table
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from qpbench.core.status import NOT_APPLICABLE
+
 FILES = {
     "period": "period.csv",
     "budget": "budget.csv",
@@ -56,7 +58,7 @@ def _per_solver(frame: pd.DataFrame, summarise) -> pd.DataFrame:
     ``summarise(group)``'s columns after the problem and the solver."""
     rows = []
     for (problem, solver), group in frame.groupby(["problem", "solver"], sort=False):
-        if not (group["status"] == "not-applicable").all():
+        if not (group["status"] == NOT_APPLICABLE).all():
             rows.append({"problem": problem, "solver": solver, **summarise(group)})
     return pd.DataFrame(rows)
 
@@ -132,7 +134,7 @@ def _frontier_figure(frame: pd.DataFrame, x: str, xlabel: str, y: str, ylabel: s
     fig, axes = plt.subplots(1, len(problems), figsize=(4.2 * len(problems), 3.8), squeeze=False)
     drawn: dict[str, Any] = {}
     for ax, problem in zip(axes[0], problems):
-        sub = frame[(frame["problem"] == problem) & (frame["status"] != "not-applicable")]
+        sub = frame[(frame["problem"] == problem) & (frame["status"] != NOT_APPLICABLE)]
         for solver, group in sub.groupby("solver", sort=False):
             group = group.sort_values(x)
             values = group[y].where(group["status"] == "solved")  # nothing drawn for a run that stopped

@@ -10,6 +10,7 @@ from pathlib import Path
 import pandas as pd
 
 from qpbench.core.atomic import write_text, write_with
+from qpbench.core.status import NOT_APPLICABLE
 from qpbench.engine.rundir import check_files, file_digests
 from qpbench.report.figures import robustness_figure
 from qpbench.report.run import (  # named errors for a corrupt file (qpbench.report.run)
@@ -59,7 +60,7 @@ def render_robustness(out_dir: Path) -> Path:
     theory = _read(out_dir, "theory.csv")
     theory = pd.DataFrame() if theory is None else theory
     name, resolved, threads = meta["problem"], meta["resolved_problem"], meta["threads"]
-    applicable = table[table["status"] != "not-applicable"]
+    applicable = table[table["status"] != NOT_APPLICABLE]
     robustness_figure(
         applicable,
         "tracking_error_max",
@@ -67,7 +68,7 @@ def render_robustness(out_dir: Path) -> Path:
         out_dir / "figures" / "robustness_tracking.png",
         f"{name}: robustness to noise",
     )
-    labelled = table[table["status"] == "not-applicable"][["solver", "model", "channel"]].drop_duplicates()
+    labelled = table[table["status"] == NOT_APPLICABLE][["solver", "model", "channel"]].drop_duplicates()
     lines = [
         f"# qpbench robustness: {name}",
         "",

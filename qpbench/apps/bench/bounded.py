@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from qpbench.apps.bench.timing import round_robin
+from qpbench.apps.bench.timing import growth_exponents, random_snapshots, round_robin
 from qpbench.backends import create_backend
 from qpbench.core.qp import QPSnapshot
 from qpbench.engine.simulate import rollout
@@ -78,11 +78,7 @@ def bounded_scaling(
             ],
         )
         inst = instantiate(problem)
-        rng = np.random.default_rng(0)
-        qps = [
-            inst.builder.build(0.001 * k, inst.q0, rng.uniform(-2.0, 2.0, inst.q0.size), k)[0]
-            for k in range(repeats + 1)
-        ]
+        qps = random_snapshots(inst, repeats + 1, 2.0)
         plain = [
             QPSnapshot(
                 P=inst.builder._P,
@@ -108,8 +104,5 @@ def bounded_scaling(
                 "active_share": float(active),
             }
         )
-    pts = [(r["arms"], r["bounded_us"]) for r in table if r["arms"] >= fit_from]
-    exponent = (
-        float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]) if len(pts) >= 2 else None
-    )
+    exponent = growth_exponents(table, ["bounded_us"], fit_from).get("bounded_us")
     return {"table": table, "exponent": exponent, "fit_from": fit_from}

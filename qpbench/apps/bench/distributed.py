@@ -15,9 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
-from qpbench.apps.bench.timing import round_robin
+from qpbench.apps.bench.timing import growth_exponents, random_snapshots, round_robin
 from qpbench.backends import Backend, create_backend
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import load_problem
@@ -33,12 +31,7 @@ CONTENDERS = (BASELINE, *DISTRIBUTED, *FISCHER_BURMEISTER)
 def _snapshots(problem, count: int):
     """``count`` snapshots of ``problem`` at steps ``0..count-1``, from its initial joint
     positions and joint speeds drawn uniformly in ``[-0.1, 0.1]`` rad/s (seed 0)."""
-    inst = instantiate(problem)
-    rng = np.random.default_rng(0)
-    return [
-        inst.builder.build(problem.period * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0]
-        for k in range(count)
-    ]
+    return random_snapshots(instantiate(problem), count, 0.1, problem.period)
 
 
 def contenders() -> dict[str, Backend]:
@@ -65,11 +58,7 @@ def distributed_step(
         base = timed[BASELINE]["median_us"]
         table.append({"arms": s, **{name: timed[name]["median_us"] for name in CONTENDERS}})
         ratios.append({"arms": s, **{name: timed[name]["median_us"] / base for name in CONTENDERS[1:]}})
-    exponents = {}
-    for name in CONTENDERS:
-        pts = [(r["arms"], r[name]) for r in table if r["arms"] >= fit_from]
-        if len(pts) >= 2:
-            exponents[name] = float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0])
+    exponents = growth_exponents(table, CONTENDERS, fit_from)
     problem = load_problem("pentagram", [f"time.duration={steps * 0.001}"])
     qps = _snapshots(problem, steps)
     timed = round_robin(contenders(), qps, problem.period, min(100, steps // 10))

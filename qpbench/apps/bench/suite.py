@@ -38,7 +38,7 @@ from threadpoolctl import threadpool_limits
 from qpbench.apps.bench.bounded import bounded_scaling, bounded_solvers
 from qpbench.apps.bench.distributed import distributed_step
 from qpbench.apps.bench.raw_api import raw_api_ratios
-from qpbench.apps.bench.timing import round_robin, stats
+from qpbench.apps.bench.timing import growth_exponents, random_snapshots, round_robin, stats
 from qpbench.backends import Backend, create_backend
 from qpbench.backends.exact import _SOLVED, _diagonal_schur_solve
 from qpbench.backends.qpsolvers_ import solver_problem
@@ -373,11 +373,7 @@ def scaling(
     for s in sizes:
         problem = load_problem("swarm", [f"arms.count={s}", 'simulation.matrix_format="sparse"'])
         inst = instantiate(problem)
-        rng = np.random.default_rng(0)
-        qps = [
-            inst.builder.build(0.001 * k, inst.q0, rng.uniform(-0.1, 0.1, inst.q0.size), k)[0]
-            for k in range(repeats + 1)
-        ]
+        qps = random_snapshots(inst, repeats + 1, 0.1)
         row = {"arms": s, "joints": inst.builder.N, "equalities": 3 * s}
         for name in backends:
             settings = large_team_settings.get(name, {})
@@ -388,11 +384,7 @@ def scaling(
                 row[name] = float("nan")
                 failures.append(f"{name} at {s} arms: {exc}")
         table.append(row)
-    exponents = {}
-    for name in backends:
-        pts = [(r["arms"], r[name]) for r in table if r["arms"] >= fit_from and np.isfinite(r[name])]
-        if len(pts) >= 2:
-            exponents[name] = float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0])
+    exponents = growth_exponents(table, backends, fit_from)
     return {"table": table, "exponents": exponents, "fit_from": fit_from, "failures": failures}
 
 

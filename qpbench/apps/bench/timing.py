@@ -8,6 +8,7 @@ snapshot; baselines as callables timing their own call) and summarises with :fun
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -77,3 +78,24 @@ def time_one(
         solve[key].append(elapsed)
         if is_backend:
             total[key].append(converted)
+
+
+def growth_exponents(table: list[dict[str, Any]], columns: Sequence[str], fit_from: int) -> dict[str, float]:
+    """Per column, the exponent ``p`` of ``time ~ arms^p`` fitted by least squares in log-log over
+    the rows of ``table`` with ``arms >= fit_from`` and a finite time; a column with fewer than
+    two such rows has none."""
+    out = {}
+    for name in columns:
+        pts = [(r["arms"], r[name]) for r in table if r["arms"] >= fit_from and np.isfinite(r[name])]
+        if len(pts) >= 2:
+            out[name] = float(np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0])
+    return out
+
+
+def random_snapshots(instance: Any, count: int, speed: float, period: float = 0.001) -> list[QPSnapshot]:
+    """``count`` snapshots of ``instance`` at steps ``0..count-1`` (``t = k period``, s), at its
+    initial joint positions with joint speeds drawn uniformly in ``[-speed, speed]`` rad/s
+    (seed 0, one draw per snapshot): QPs of a team's real size, without running a loop."""
+    rng = np.random.default_rng(0)
+    q0 = instance.q0
+    return [instance.builder.build(period * k, q0, rng.uniform(-speed, speed, q0.size), k)[0] for k in range(count)]
