@@ -34,6 +34,7 @@ from qpbench.core.errors import QPBenchError
 from qpbench.core.records import NOT_APPLICABLE, Rollout
 from qpbench.core.resources import check_run_memory
 from qpbench.engine.harness import Guard, OpenLoopRun, closed_loop, open_loop, timer_overhead_ns, warm_cold_variants
+from qpbench.engine.limit_cost import COST_BACKEND, limit_costs
 from qpbench.engine.replay import NoReferenceError, default_cache_dir
 from qpbench.engine.rundir import Checkpoints, OutputDirectory
 from qpbench.engine.simulate import failed_rollout, rollout
@@ -79,6 +80,9 @@ class RunSpec:
             :class:`qpbench.core.noise.NoiseSetting` (a robustness cell), or None.
         theory: compute the theory-vs-measured rows (:mod:`qpbench.analysis.theory`) of the ``ntznn`` and
             ``znn`` solvers with linear activation when the noise is on the dynamics channel.
+        limit_costs: for a problem with joint limits and a closed loop, what each limit type costs
+            (:func:`qpbench.engine.limit_cost.limit_costs`: closed loops of ``exact-structured``
+            without each type, one per type), recorded as ``limit_costs.csv``.
 
     The seeds of every random draw are the problem's (``problem.seed``; the noise model's own
     ``seed``), recorded in the result's metadata.
@@ -96,6 +100,7 @@ class RunSpec:
     force: bool = False
     noise: Any = "problem"
     theory: bool = True
+    limit_costs: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "solvers", tuple(self.solvers))
@@ -144,6 +149,7 @@ class RunResult:
         replays: the open-loop runs (:class:`qpbench.engine.harness.OpenLoopRun`; warm and cold where
             a backend warm starts).
         theory: the theory-vs-measured table, or None.
+        limit_costs: what each limit type costs (:func:`qpbench.engine.limit_cost.limit_costs`), or None.
         timer_overhead_ns: the cost of one timer reading, included in every time.
         notes: what the report says about the run (no open loop, interrupted).
         resumed: the rollouts and replays kept from an interrupted earlier run.
@@ -155,6 +161,7 @@ class RunResult:
     rollouts: list[Rollout] = field(default_factory=list)
     replays: list[OpenLoopRun] = field(default_factory=list)
     theory: pd.DataFrame | None = None
+    limit_costs: pd.DataFrame | None = None
     timer_overhead_ns: float | None = None
     notes: list[str] = field(default_factory=list)
     resumed: int = 0
@@ -346,6 +353,16 @@ def execute(
                         say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
                 if spec.theory:
                     result.theory = _theory(spec, noise, result.rollouts, instance, twins)
+                if spec.limit_costs and problem.limits is not None:
+                    base = next(
+                        (
+                            run
+                            for entry, run in zip(spec.solvers, result.rollouts)
+                            if entry.backend == COST_BACKEND and not entry.settings
+                        ),
+                        None,
+                    )
+                    result.limit_costs = limit_costs(problem, base, noise=spec.noise)
             if spec.open:
                 if progress is not None:
                     say(
@@ -397,6 +414,7 @@ def _write(result: RunResult, output) -> None:
             result.timer_overhead_ns,
             run_id=output.run_id,
             extra={"guard": spec.guard.spec(), "notes": result.notes, "resumed": result.resumed},
+            limit_costs=result.limit_costs,
         )
         output.commit()
     except BaseException:

@@ -58,7 +58,7 @@ def sweep_noise(
         for channel in channels:
             for amplitude in amplitudes:
                 setting = NoiseSetting(channel, Noise(model, float(amplitude), seed))
-                spec = RunSpec(problem, tuple(entries), "closed-loop", guard, threads, noise=setting)
+                spec = RunSpec(problem, tuple(entries), "closed-loop", guard, threads, noise=setting, limit_costs=False)
                 result = execute(spec, progress=tick, say=lambda message: None, twins=twins, instance=instance)
                 table = result.summary
                 table.insert(1, "model", model)

@@ -291,7 +291,7 @@ def run_cell(cell: Cell) -> list[dict[str, Any]]:
                         "runs other versions of qpbench or a solver; load the sweep again",
                     )
                 ]
-            spec = RunSpec(problem, tuple(entries), "closed-loop", threads=1, theory=False)
+            spec = RunSpec(problem, tuple(entries), "closed-loop", threads=1, theory=False, limit_costs=False)
             table = execute(spec, say=lambda message: None).summary
         table.insert(0, "problem_hash", problem.hash)
         table.insert(1, "noise_seed", None if problem.spec.noise is None else problem.spec.noise.seed)

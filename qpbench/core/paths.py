@@ -126,15 +126,21 @@ def circle(centre: tuple[float, float, float], radius: float, omega: float, phas
     )
 
 
-def pentagram(centre: tuple[float, float, float] = (0.5, -0.2, 0.5), scale: float = 1.0) -> SumOfSines:
+def pentagram(
+    centre: tuple[float, float, float] = (0.5, -0.2, 0.5), scale: float = 1.0, speed: float = 1.0
+) -> SumOfSines:
     """The pentagram curve of the paper (Sec. V-B), SCHEME.md "The paper's tasks":
 
     ``r_d = [3cos(pi t/5)/20 + 3cos(3pi t/10)/50 + 1/2;
              3sin(3pi t/10)/50 - 3sin(pi t/5)/20 - 1/5;  1/2]``  (m), period 20 s.
 
-    ``scale`` multiplies the amplitudes (1 reproduces the paper).
+    ``scale`` multiplies the amplitudes (1 reproduces the paper); ``speed`` (dimensionless) runs
+    the same curve ``speed`` times as fast, ``r_d(speed t)``: period ``20 / speed`` s, path
+    velocities times ``speed`` and accelerations times ``speed^2``.
     """
-    w1, w2 = math.pi / 5, 3 * math.pi / 10
+    if not (speed > 0 and math.isfinite(speed)):
+        raise ValueError(f"the pentagram's speed must be a positive number, got {speed!r}")
+    w1, w2 = speed * math.pi / 5, speed * 3 * math.pi / 10
     half_pi = math.pi / 2
     return SumOfSines(
         centre=tuple(centre),
@@ -153,7 +159,9 @@ def path_from_spec(spec: dict[str, Any]) -> Path:
     if kind == "point":
         return FixedPoint(tuple(float(v) for v in spec["point"]))
     if kind == "pentagram":
-        return pentagram(tuple(spec.get("centre", (0.5, -0.2, 0.5))), float(spec.get("scale", 1.0)))
+        return pentagram(
+            tuple(spec.get("centre", (0.5, -0.2, 0.5))), float(spec.get("scale", 1.0)), float(spec.get("speed", 1.0))
+        )
     if kind == "circle":
         return circle(
             tuple(spec["centre"]),

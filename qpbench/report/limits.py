@@ -4,7 +4,12 @@ from the run's saved records alone:
 - the limited joints against their limits over time, per closed-loop solver: position as the
   fraction of the range used, ``(q - mid) / half-range`` (``±1`` on a limit), speed
   ``|qd_j| / v_j`` and acceleration ``|qdd_j| / a_j`` (1 on the limit), the largest over the
-  joints that carry that limit;
+  joints that carry that limit, with the share of steps each limit type binds
+  (``{type}_active`` of ``summary.csv``, :mod:`qpbench.analysis.binding`);
+- the limit types one by one (``limit_costs.csv``, :mod:`qpbench.engine.limit_cost`): position,
+  velocity, acceleration and torque, each with the share of steps it binds and the joint drift,
+  task residual and tracking error it costs (the ``exact-structured`` closed loop against the
+  same problem without that type);
 - the active-set timeline of the open loop: bounds and rows of ``G x <= h`` (the torque limits)
   active per step (``active_bounds``, ``active_rows``, within ``1e-9 max(1, |bound|)``), per
   solver, and the share of steps with any bound or row active;
@@ -22,6 +27,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
+from qpbench.analysis.binding import BOUND_TYPES, TOLERANCE
 from qpbench.analysis.infeasibility import COLUMNS
 from qpbench.core.robot import description_from_table
 from qpbench.report.figures import _save
@@ -89,8 +95,10 @@ def limits_section(
     table: pd.DataFrame | None,
     replays: pd.DataFrame | None,
     figures_dir: Path,
+    costs: pd.DataFrame | None = None,
 ) -> str:
-    """The Markdown of the section (figures written into ``figures_dir``)."""
+    """The Markdown of the section (figures written into ``figures_dir``); ``costs`` is the run's
+    ``limit_costs.csv`` (None when the run has none)."""
 
     resolved = meta["resolved_problem"]
     spec = resolved["limits"]
@@ -139,20 +147,35 @@ def limits_section(
             axes[-1].set_xlabel("t (s)")
             fig.suptitle(f"{meta['problem']}: limited joints against their limits (largest over joints; 1 = limit)")
             _save(fig, figures_dir / "limits_usage.png")
+            active = [f"{kind}_active" for kind in BOUND_TYPES if kind in _applied(spec)]
+            active = [c for c in active if c in summary.columns]
+            peaks_frame = pd.DataFrame(peaks)
+            if active:
+                shares = summary.set_index("solver")[active]
+                peaks_frame = peaks_frame.join(shares, on="solver")
             lines += [
                 "### The limited joints against their limits",
                 "",
                 "Largest normalised usage over the joints and the run (1: on the limit; the test suite holds "
-                "every joint to its limits to 1e-9):",
+                "every joint to its limits to 1e-9)"
+                + (
+                    ", and the share of the closed-loop steps each limit type binds (`*_active`: some joint's "
+                    f"acceleration on that type's bound, or its torque on its limit, within {TOLERANCE:g} "
+                    "max(1, |bound|); `qpbench.analysis.binding`)"
+                    if active
+                    else ""
+                )
+                + ":",
                 "",
                 markdown_table(
-                    pd.DataFrame(peaks),
-                    ["solver", "position_usage_max", "velocity_usage_max", "acceleration_usage_max"],
+                    peaks_frame,
+                    ["solver", "position_usage_max", "velocity_usage_max", "acceleration_usage_max", *active],
                 ),
                 "",
                 "![limits](figures/limits_usage.png)",
                 "",
             ]
+    lines += cost_lines(spec, costs)
     if table is not None and replays is not None and "active_bounds" in replays.columns:
         applicable = (
             table[table.get("status", pd.Series(index=table.index, dtype=object)).fillna("") != "not-applicable"]
@@ -236,6 +259,58 @@ def limits_section(
             ]
     lines += closed_loop_infeasibility_lines(summary)
     return "\n".join(lines)
+
+
+def _applied(spec: dict[str, Any]) -> list[str]:
+    """The limit types a resolved ``[limits]`` section applies, in the order of :data:`BOUND_TYPES`."""
+    return [kind for kind in BOUND_TYPES if kind in spec["apply"] or (kind == "torque" and spec.get("torque"))]
+
+
+def cost_lines(spec: dict[str, Any], costs: pd.DataFrame | None) -> list[str]:
+    """The table of the limit types one by one (``limit_costs.csv``): a row for each of position,
+    velocity, acceleration and torque, with the share of steps it binds and what it costs
+    (:mod:`qpbench.engine.limit_cost`); empty when the run recorded no costs."""
+    if costs is None or not len(costs):
+        return []
+    applied = _applied(spec)
+    by_kind = {row["limit"]: row for _, row in costs.iterrows()}
+    rows = []
+    for kind in BOUND_TYPES:
+        if kind in by_kind:
+            rows.append({**by_kind[kind].to_dict(), "applied": "yes"})
+        else:
+            rows.append({"limit": kind, "applied": "yes" if kind in applied else "no"})
+    frame = pd.DataFrame(rows)
+    first = costs.iloc[0]
+    return [
+        "### Each limit type: how often it binds and what it costs",
+        "",
+        "The share of the steps of the `exact-structured` closed loop at which each limit type binds "
+        "(`steps_active`; as above), and what it costs: the same closed loop on the problem without that "
+        "type (`without`: the types left), run with the report's run (`limit_costs.csv`, "
+        "`qpbench.engine.limit_cost`). `drift_cost` = joint drift `max_j |q_j(T) - q_d,j|` (rad) with every "
+        "limit minus without this one; `residual_cost` the same for the largest task residual "
+        "`||A_eq x - b_eq||` (m/s^2). With every limit: joint drift "
+        f"{first['joint_drift_max']:.3g} rad, task residual max {first['task_residual_max']:.3g} m/s^2 "
+        f"(median {first['task_residual_median']:.3g}), tracking error max {first['tracking_error_max']:.3g} m.",
+        "",
+        markdown_table(
+            frame,
+            [
+                "limit",
+                "applied",
+                "steps_active",
+                "without",
+                "joint_drift_max_without",
+                "drift_cost",
+                "task_residual_max_without",
+                "residual_cost",
+                "task_residual_median_without",
+                "tracking_error_max_without",
+            ],
+        ),
+        "",
+    ]
 
 
 def infeasibility_lines(table: pd.DataFrame) -> list[str]:

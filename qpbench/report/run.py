@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from qpbench.analysis.binding import active_shares, rollout_activity
 from qpbench.analysis.infeasibility import closed_loop_stop
 from qpbench.analysis.metrics import RANK_TOLERANCE, open_loop_summary, summarize
 from qpbench.core.atomic import write_text, write_with
@@ -75,6 +76,11 @@ SUMMARY_COLUMNS = [
     "saturated_steps",
     "torque_max",  # qpbench.analysis.metrics.plant_summary
     "infeasibility",  # hard limited tasks: qpbench.analysis.infeasibility.closed_loop_stop
+    # limited problems: the share of steps each limit type binds (qpbench.analysis.binding)
+    "position_active",
+    "velocity_active",
+    "acceleration_active",
+    "torque_active",
 ]
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 
@@ -86,6 +92,11 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
     if problem.limits is not None and problem.limits.task == "hard":  # qpbench.analysis.infeasibility
         for row, r in zip(rows, rollouts):
             row["infeasibility"] = closed_loop_stop(problem, r)
+    if problem.limits is not None and rollouts:  # qpbench.analysis.binding
+        arms = problem.build_arms()
+        for row, r in zip(rows, rollouts):
+            if r.qdd.size:
+                row.update(active_shares(rollout_activity(problem, r, arms=arms)))
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
 
 
@@ -143,7 +154,7 @@ def run_metadata(
 
 
 #: The data files of a run directory, checked against ``run.json`` before a report is rendered.
-DATA_FILES = ["summary.csv", "steps.parquet", "open_loop.csv", "open_loop.parquet", "theory.csv"]
+DATA_FILES = ["summary.csv", "steps.parquet", "open_loop.csv", "open_loop.parquet", "theory.csv", "limit_costs.csv"]
 
 
 def write_run(
@@ -158,12 +169,15 @@ def write_run(
     timer_overhead_ns: float | None = None,
     run_id: str | None = None,
     extra: dict[str, Any] | None = None,
+    limit_costs: pd.DataFrame | None = None,
 ) -> pd.DataFrame:
     """Write the records and tables of a run into ``out_dir``, then :func:`render` the report.
 
     ``record_every`` thins ``steps.parquet`` to every n-th step; the summaries use every step.
     ``run.json`` records ``run_id``, the SHA-256 of each data file (so that :func:`render`
-    refuses files of another run) and the entries of ``extra`` (the guard, notes). Returns the
+    refuses files of another run) and the entries of ``extra`` (the guard, notes);
+    ``limit_costs`` (:func:`qpbench.engine.limit_cost.limit_costs`) is written as
+    ``limit_costs.csv`` for the joint-limits section. Returns the
     closed-loop summary table. ``out_dir`` is meant to be a fresh staging directory
     (:class:`qpbench.engine.rundir.OutputDirectory`).
     """
@@ -186,6 +200,8 @@ def write_run(
         write_with(out_dir / "open_loop.parquet", lambda tmp: frame.to_parquet(tmp, index=False, compression="zstd"))
     if theory is not None and len(theory):
         write_with(out_dir / "theory.csv", lambda tmp: theory.to_csv(tmp, index=False, float_format="%.6g"))
+    if limit_costs is not None and len(limit_costs):
+        write_with(out_dir / "limit_costs.csv", lambda tmp: limit_costs.to_csv(tmp, index=False, float_format="%.6g"))
     meta = run_metadata(problem, solvers, threads, record_every, timer_overhead_ns, tuple(modes))
     ran = [r for r in rollouts if r.q_desired.size]
     meta["q_desired"] = ran[0].q_desired.tolist() if ran else None
@@ -206,6 +222,7 @@ REQUIRED_COLUMNS = {
     "open_loop.csv": ("solver", "solve_time_median_us", "primal_error_rel_median", "rank_accuracy", "rank_runtime"),
     "open_loop.parquet": ("solver", "step", "status", "solve_time_us"),
     "theory.csv": ("solver",),
+    "limit_costs.csv": ("limit", "steps_active", "drift_cost", "residual_cost"),
     "robustness.csv": ("solver", "model", "channel", "amplitude", "status", "tracking_error_max"),
     "run.json": ("problem", "problem_hash", "seed", "threads", "machine", "packages", "solvers", "resolved_problem"),
 }
@@ -268,6 +285,7 @@ def render(out_dir: str | Path) -> Path:
                 f"drawn from it; regenerate the run (the command is in {out_dir / 'report.md'})"
             )
     theory = _read(out_dir, "theory.csv")
+    costs = _read(out_dir, "limit_costs.csv")
     figures_dir = out_dir / f".figures-{os.getpid()}"
     shutil.rmtree(figures_dir, ignore_errors=True)
     figures_dir.mkdir()
@@ -282,7 +300,12 @@ def render(out_dir: str | Path) -> Path:
         stage = "run.json with the tables"
         text = render_markdown(meta, summary, table, theory, figures)
         if "limits" in meta["resolved_problem"]:  # joint limits: their section (qpbench.report.limits)
-            text = text.rstrip("\n") + "\n\n" + limits_section(meta, summary, steps, table, replays, figures_dir) + "\n"
+            text = (
+                text.rstrip("\n")
+                + "\n\n"
+                + limits_section(meta, summary, steps, table, replays, figures_dir, costs)
+                + "\n"
+            )
 
         text += run_section(out_dir, meta, summary)
         old = out_dir / f".figures-old-{os.getpid()}"

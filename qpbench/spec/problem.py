@@ -41,7 +41,7 @@ from qpbench.spec.simulation import KEYS, MUJOCO_INTEGRATORS, PLANT_CHANNELS, PL
 
 SECTIONS: dict[str, set[str]] = {
     "time": {"duration", "period"},
-    "path": {"kind", "point", "centre", "scale", "radius", "omega", "phase", "terms"},
+    "path": {"kind", "point", "centre", "scale", "speed", "radius", "omega", "phase", "terms"},
     "arms": {"count", "robot", "layout", "spacing", "base_rpy", "offset", "bases", "h"},
     "initial": {"mode", "q", "spread", "q_desired"},
     "topology": {"graph", "edges", "adjacency", "pinned", "radius"},
@@ -55,7 +55,7 @@ SECTIONS: dict[str, set[str]] = {
 TOP_LEVEL = {"name", "description", "seed", "robots", *SECTIONS}
 PATH_FIELDS = {
     "point": ({"point"}, set()),
-    "pentagram": (set(), {"centre", "scale"}),
+    "pentagram": (set(), {"centre", "scale", "speed"}),
     "circle": ({"centre", "radius", "omega"}, {"phase"}),
     "sum-of-sines": ({"centre", "terms"}, set()),
 }
@@ -245,6 +245,7 @@ class PathSection(_Section):
     point: tuple[float, float, float] | None = None
     centre: tuple[float, float, float] | None = None
     scale: float | None = None
+    speed: float | None = None  # pentagram: the curve run `speed` times as fast (period 20 / speed s)
     radius: float | None = None
     omega: float | None = None
     phase: float | None = None
@@ -269,7 +270,7 @@ class PathSection(_Section):
         for key in ("point", "centre"):
             if key in table:
                 values[key] = tuple(ck.vector(f"path.{key}", table[key], 3))
-        for key in ("scale", "radius"):
+        for key in ("scale", "speed", "radius"):
             if key in table:
                 values[key] = ck.number("path", key, positive=True)
         for key in ("omega", "phase"):
