@@ -48,11 +48,14 @@ def write(tmp_path, text, name="p.toml"):
 def test_builtin_problems_load():
     assert builtin_problem_names() == [
         "pentagram",
+        "pentagram-fast",
         "pentagram-limited",
         "pentagram-mujoco",
         "pentagram-noisy",
+        "pentagram-payload",
         "pentagram-torque",
         "point-to-point",
+        "point-to-point-cell",
         "point-to-point-limited",
         "swarm",
         "three-axis-circle",

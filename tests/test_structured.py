@@ -11,8 +11,15 @@ from qpbench.backends import Dimensions, create_backend
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import builtin_problem_names, load_problem
 
-# (the limited problems have bounds: their per-arm solve is checked in test_limits.py)
-PROBLEMS = [name for name in builtin_problem_names() if name != "pentagram-noisy" and not name.endswith("-limited")]
+# (the limited problems have bounds: their per-arm solve is checked in test_limits.py; a soft task
+# has no equality, so no y to compare)
+PROBLEMS = [
+    name
+    for name in builtin_problem_names()
+    if name != "pentagram-noisy"
+    and not name.endswith("-limited")
+    and getattr(load_problem(name).limits, "task", "hard") == "hard"
+]
 
 
 @pytest.mark.parametrize("name", PROBLEMS)
