@@ -110,7 +110,7 @@ def test_pentagram_fast_binds_speed_and_acceleration(fast_run):
 def test_point_to_point_cell_binds_speed_and_arrives(cell_run):
     run_, shares = cell_run
     _check_binds_and_keeps("point-to-point-cell", run_, shares)
-    assert np.all(run_.tracking_error[-1] < 0.01)  # every arm within 1 cm of the point at the end
+    assert np.all(run_.tracking_error[run_.t >= 5.5] < 0.01)  # every arm within 1 cm over the last 0.5 s
     assert np.max(np.abs(run_.qd)) == pytest.approx(0.294, abs=KEEP)  # the speed limit is reached
 
 
