@@ -46,7 +46,7 @@ from qpbench.spec.simulation import KEYS, MUJOCO_INTEGRATORS, PLANT_CHANNELS, PL
 
 SECTIONS: dict[str, set[str]] = {
     "time": {"duration", "period"},
-    "path": {"kind", "point", "centre", "scale", "radius", "omega", "phase", "terms"},
+    "path": {"kind", "point", "centre", "scale", "speed", "radius", "omega", "phase", "terms"},
     "arms": {"count", "robot", "layout", "spacing", "base_rpy", "offset", "bases", "h"},
     "initial": {"mode", "q", "spread", "q_desired"},
     "topology": {"graph", "edges", "adjacency", "pinned", "radius"},
@@ -69,7 +69,7 @@ MAX_NESTING = 32
 MAX_SUBSTEPS = 1000
 PATH_FIELDS = {
     "point": ({"point"}, set()),
-    "pentagram": (set(), {"centre", "scale"}),
+    "pentagram": (set(), {"centre", "scale", "speed"}),
     "circle": ({"centre", "radius", "omega"}, {"phase"}),
     "sum-of-sines": ({"centre", "terms"}, set()),
 }
@@ -177,6 +177,7 @@ class PathSection(_Section):
     point: tuple[float, float, float] | None = None
     centre: tuple[float, float, float] | None = None
     scale: float | None = None
+    speed: float | None = None  # pentagram: the curve run `speed` times as fast (period 20 / speed s)
     radius: float | None = None
     omega: float | None = None
     phase: float | None = None
@@ -201,7 +202,7 @@ class PathSection(_Section):
         for key in ("point", "centre"):
             if key in table:
                 values[key] = tuple(ck.vector(f"path.{key}", table[key], 3))
-        for key in ("scale", "radius"):
+        for key in ("scale", "speed", "radius"):
             if key in table:
                 values[key] = ck.number("path", key, positive=True)
         for key in ("omega", "phase"):
