@@ -16,6 +16,7 @@ from qpbench.apps.orchestrate import MODES
 from qpbench.backends import available_backends
 from qpbench.core.budget import DEFAULT_RUN_BUDGET, DEFAULT_STEP_BUDGET, TimeBudget
 from qpbench.core.errors import QPBenchError
+from qpbench.core.names import path_under
 from qpbench.engine.harness import Guard
 from qpbench.engine.solver_config import resolve_solvers, shipped_configs
 from qpbench.spec.problem import Problem, builtin_problem_names, load_problem
@@ -50,6 +51,14 @@ def _bar(total: int, label: str, enabled: bool):
     return tqdm(
         total=total, desc=label, unit="step", file=sys.stderr, disable=not enabled, mininterval=0.5, leave=False
     )
+
+
+def default_out(name: str) -> Path:
+    """``reports/<name>``, the default output of a command, after checking that it stays inside
+    ``reports/`` (:func:`qpbench.core.names.path_under`; names are checked where they are read,
+    this is the last guard)."""
+    path_under("reports", name)
+    return Path("reports") / name
 
 
 def _load(args) -> Problem:
@@ -101,7 +110,7 @@ def cmd_run(args) -> int:
         steps=args.steps,
         record_every=args.record_every,
         cache=_cache(args),
-        out=Path(args.out) if args.out else Path("reports") / problem.name,
+        out=Path(args.out) if args.out else default_out(problem.name),
         force=args.force,
     )
     result = execute(spec, progress=_progress(problem.name, not args.quiet), say=_say)
@@ -202,7 +211,7 @@ def cmd_robustness(args) -> int:
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     channels = [c.strip() for c in args.channels.split(",") if c.strip()]
     amplitudes = _floats(args.amplitudes, "amplitudes")
-    out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-robustness"
+    out = Path(args.out) if args.out else default_out(f"{problem.name}-robustness")
     total = len(models) * len(channels) * len(amplitudes) * len(entries)
     bar = tqdm(total=total, desc=f"robustness {problem.name}", unit="run", file=sys.stderr, disable=args.quiet)
     try:
@@ -257,7 +266,7 @@ def cmd_sweep(args) -> int:
     previous = signal.signal(signal.SIGTERM, stop)
     try:
         sweep = load_sweep(args.sweep)
-        out = Path(args.out) if args.out else Path("reports") / f"sweep-{sweep.name}"
+        out = Path(args.out) if args.out else default_out(f"sweep-{sweep.name}")
         todo = pending_cells(sweep, out)
         print(
             f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.cells) - len(todo)} already done, "
@@ -481,7 +490,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", help="output directory (default: reports/sweep-<name>/)")
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
-    sw.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT (implies dask)")
+    sw.add_argument(
+        "--scheduler",
+        default=None,
+        help="a Dask scheduler address tcp://HOST:PORT (implies dask); it must be trusted: its results come "
+        "back as pickles, which run code when loaded (the rows are checked after)",
+    )
     sw.add_argument(
         "--connect-timeout",
         type=float,

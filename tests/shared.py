@@ -6,7 +6,9 @@ here with :func:`computation` under the name of the fixture that uses it is comp
 process that asks, under an exclusive lock (``fcntl.flock``) on a file in the directory every
 worker of the session shares (the parent of each worker's ``basetemp``, as pytest-xdist documents
 for session data shared between workers), and pickled there; the other workers wait for the lock
-and load the pickle. Without xdist the function is simply called.
+and load the pickle. Without xdist the function is simply called. A pickle runs code when it is
+loaded: one is loaded only from a directory and a file that are this user's and writable by no
+one else (the session's own, :func:`_private`); otherwise the result is computed here.
 
 The first worker (``gw0``) computes every registered result its session's selected tests use
 before its first test (``tests/conftest.py``), while the other worker runs tests: by the time the
@@ -58,13 +60,28 @@ class SharedResults:
             self._compute_or_load(fixture, load=False)
 
     def _compute_or_load(self, fixture: str, load: bool) -> Any:
+        if not _private(self.root):  # a pickle is code: load only what this user's session wrote
+            return COMPUTATIONS[fixture]() if load else None
         path = self.root / f"{fixture}.pickle"
         with open(self.root / f"{fixture}.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or the process dies
             if path.exists():
+                if not _private(path):
+                    return COMPUTATIONS[fixture]() if load else None
                 return pickle.loads(path.read_bytes()) if load else None
             value = COMPUTATIONS[fixture]()
             temporary = path.with_suffix(f".{os.getpid()}.tmp")
             temporary.write_bytes(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
             os.replace(temporary, path)
             return value
+
+
+def _private(path: Path) -> bool:
+    """Whether ``path`` is this user's and writable by no one else (pytest makes its temporary
+    root ``/tmp/pytest-of-<user>`` so, mode 0700): only then is a pickle in it one this session
+    wrote."""
+    try:
+        status = path.stat()
+    except OSError:
+        return False
+    return status.st_uid == os.getuid() and not status.st_mode & 0o022

@@ -647,7 +647,7 @@ def test_ctrl_c_keeps_finished_rollouts_and_the_run_resumes(tmp_path):
     process = _start_cli(args, tmp_path)
     partial = list(tmp_path.glob(".out.partial-*"))
     deadline = time.time() + 120
-    while time.time() < deadline and not any(list(d.glob("*.pickle")) for d in partial):
+    while time.time() < deadline and not any(list(d.glob("*.npz")) for d in partial):
         time.sleep(0.2)  # until exact has finished and hostile-sleep sleeps
         partial = list(tmp_path.glob(".out.partial-*"))
     time.sleep(1.0)
@@ -657,7 +657,7 @@ def test_ctrl_c_keeps_finished_rollouts_and_the_run_resumes(tmp_path):
     summary = pd.read_csv(out / "summary.csv").set_index("solver")
     assert summary.loc["exact", "status"] == "solved"
     assert summary.loc["hostile-sleep", "status"] == "interrupted"
-    assert partial and any(partial[0].glob("*.pickle"))
+    assert partial and any(partial[0].glob("*.npz"))
     # the same command resumes: exact is not run again (its checkpoint is reused), and the
     # sleeper, now with a step budget (budgets do not change finished results, so they are not
     # part of the resume key), fails at its step; the checkpoints go once the run is committed

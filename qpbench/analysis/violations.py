@@ -14,6 +14,7 @@ import numpy as np
 
 from qpbench.backends import Dimensions, guarded_setup, guarded_solve
 from qpbench.core.qp import QPSnapshot
+from qpbench.model.joint_limits import AccelerationLimit, PositionLimit, VelocityLimit
 from qpbench.model.torque_limits import describe_row
 
 
@@ -139,3 +140,81 @@ def active_bounds(qp: QPSnapshot, x: np.ndarray) -> int:
                 np.count_nonzero(np.abs(x[finite] - bound[finite]) <= 1e-9 * np.maximum(1.0, np.abs(bound[finite])))
             )
     return count
+
+
+#: Relative tolerance of :func:`limit_violation`: a state or an acceleration may pass its limit by
+#: ``LIMIT_TOLERANCE max(1, |limit|)`` (rad, rad/s, rad/s^2, N m). The honest backends of the
+#: committed reports meet their bounds to at most 2.6e-3 rad/s^2 (osqp cold at its default
+#: ``eps_abs = 1e-3``; a first-order dynamic backend 6.5e-3), on limits of tens of rad/s^2, i.e.
+#: below 1e-3 of the limit, and a bound met to ``delta`` moves the position by ``O(delta / kp)``
+#: (qpbench.model.joint_limits); a backend that ignores the limits passes them by far more (the
+#: elbow of pentagram-limited at 2.0065 rad against 2.0, 3.3e-3 of the limit).
+LIMIT_TOLERANCE = 1e-3
+
+
+def limit_violation(
+    limits,
+    q: np.ndarray,
+    qd: np.ndarray,
+    qdd: np.ndarray,
+    qp: QPSnapshot | None = None,
+    tolerance: float = LIMIT_TOLERANCE,
+) -> str | None:
+    """The worst joint limit the state ``(q, qd)`` (rad, rad/s) or the acceleration ``qdd``
+    (rad/s^2) of a step passes by more than ``tolerance max(1, |limit|)``, or None.
+
+    ``limits`` is the builder's :class:`qpbench.model.limits.LimitSet`: its position limits
+    ``q_min <= q <= q_max``, velocity limits ``|qd| <= v`` and acceleration limits ``|qdd| <= a``,
+    and, with torque limits, the step's rows ``G qdd <= h`` of ``qp`` (each row scaled by its
+    joint's ``tau_max``, N m). The message names the step, the joint (arm and joint, 1-based) and
+    the amount; computed from the limits alone, independently of what a backend reports."""
+    worst, message = tolerance, None
+    names = _joint_names(qp) if qp is not None else (lambda j: "")
+    step = qp.step if qp is not None else "?"
+
+    def joint(j: int) -> str:
+        return f"x[{j}]{names(j)}"
+
+    def consider(value: np.ndarray, limit: np.ndarray, upper: bool, what: str, unit: str) -> None:
+        nonlocal worst, message
+        finite = np.isfinite(limit)
+        if not finite.any():
+            return
+        excess = np.where(finite, (value - limit) if upper else (limit - value), -np.inf)
+        excess = np.where(np.isnan(excess), np.inf, excess)  # a NaN state passes every limit
+        relative = excess / np.maximum(1.0, np.abs(np.where(finite, limit, 1.0)))
+        j = int(np.argmax(relative))
+        if relative[j] > worst:
+            worst = float(relative[j])
+            side = "above its upper" if upper else "below its lower"
+            message = (
+                f"step {step}: {what} of {joint(j)} = {value[j]:.6g} {unit} is {side} limit {limit[j]:.6g} {unit} "
+                f"by {abs(value[j] - limit[j]):.3g} {unit} (tolerance {tolerance:g} x max(1, |limit|))"
+            )
+
+    for limit in limits.limits.limits:
+        if isinstance(limit, PositionLimit):
+            consider(q, limit.upper, True, "the position", "rad")
+            consider(q, limit.lower, False, "the position", "rad")
+        elif isinstance(limit, VelocityLimit):
+            consider(qd, limit.limit, True, "the velocity", "rad/s")
+            consider(qd, -limit.limit, False, "the velocity", "rad/s")
+        elif isinstance(limit, AccelerationLimit):
+            consider(qdd, limit.limit, True, "the acceleration", "rad/s^2")
+            consider(qdd, -limit.limit, False, "the acceleration", "rad/s^2")
+    if qp is not None and qp.G is not None:
+        st = qp.structure
+        scale = getattr(st, "torque_limit", None)
+        if scale is None or len(scale) != qp.n_ineq:
+            scale = np.asarray(qp.h)
+        Gx = qp.G @ qdd
+        excess = (Gx - qp.h) / np.maximum(1.0, np.abs(scale))
+        excess = np.where(np.isnan(excess), np.inf, excess)
+        if excess.size and float(np.max(excess)) > worst:
+            r = int(np.argmax(excess))
+            rows = _row_names(qp)
+            message = (
+                f"step {step}: torque row {r}{rows(r)}: G qdd = {Gx[r]:.6g} N m passes h = {qp.h[r]:.6g} N m by "
+                f"{Gx[r] - qp.h[r]:.3g} N m (tolerance {tolerance:g} x max(1, tau_max))"
+            )
+    return message

@@ -33,7 +33,16 @@ from qpbench.analysis.theory import theory_row
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import NOT_APPLICABLE, Rollout
 from qpbench.core.resources import check_run_memory
-from qpbench.engine.harness import Guard, OpenLoopRun, closed_loop, open_loop, timer_overhead_ns, warm_cold_variants
+from qpbench.engine.harness import (
+    Guard,
+    OpenLoopRun,
+    closed_loop,
+    load_replay,
+    load_rollout,
+    open_loop,
+    timer_overhead_ns,
+    warm_cold_variants,
+)
 from qpbench.engine.replay import NoReferenceError, default_cache_dir
 from qpbench.engine.rundir import Checkpoints, OutputDirectory
 from qpbench.engine.simulate import failed_rollout, rollout
@@ -280,7 +289,7 @@ def _finished(spec: RunSpec, checkpoints) -> tuple[list[Rollout], list[OpenLoopR
 
     rollouts, replays = [], []
     for entry in spec.solvers if spec.closed else ():
-        run = checkpoints.load(f"closed-loop/{entry.label}") if checkpoints is not None else None
+        run = load_rollout(checkpoints, entry.label, spec.problem) if checkpoints is not None else None
         if run is None:
             run = failed_rollout(
                 spec.problem, entry.create(), "interrupted before it finished (Ctrl-C)", status=INTERRUPTED
@@ -288,7 +297,7 @@ def _finished(spec: RunSpec, checkpoints) -> tuple[list[Rollout], list[OpenLoopR
         rollouts.append(run)
     for entry in spec.solvers if spec.open else ():
         for label, _, _ in warm_cold_variants(entry):
-            run = checkpoints.load(f"open-loop/{label}") if checkpoints is not None else None
+            run = load_replay(checkpoints, label, spec.problem, spec.steps) if checkpoints is not None else None
             if run is not None:
                 replays.append(run)
     return rollouts, replays

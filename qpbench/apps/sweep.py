@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 import dask
+import numpy as np
 import pandas as pd
 from distributed import Client, LocalCluster, as_completed
 from threadpoolctl import threadpool_limits
@@ -73,6 +74,7 @@ from qpbench.backends import ENTRY_POINT_GROUP
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import blas_threads, machine, package_versions
 from qpbench.core.errors import QPBenchError
+from qpbench.core.names import name_problem
 from qpbench.core.version import __version__
 from qpbench.engine.solver_config import resolve_solvers
 from qpbench.engine.workers import WorkerCrash, WorkerPool
@@ -238,8 +240,13 @@ def load_sweep(path: str | Path) -> Sweep:
             f"{path}: {duplicates} cell(s) repeat another cell exactly (same problem, "
             "solvers, seed and noise); list each problem, configuration, seed and noise once"
         )
+    name = raw.get("name", path.stem)
+    unsafe = name_problem(name)  # the name is a folder of reports/ (reports/sweep-<name>)
+    if unsafe is not None:
+        where = "field 'name'" if "name" in raw else "its file name (the default of field 'name')"
+        raise SweepFileError(f"{path}: {where}: {unsafe}")
     return Sweep(
-        str(raw.get("name", path.stem)),
+        name,
         cells,
         str(path.resolve()),
         raw,
@@ -384,6 +391,44 @@ def _crash_rows(cell: Cell, reason: str) -> list[dict[str, Any]]:
     return [_cell_row(cell, CELL_FAILED, reason)]
 
 
+#: The types a value of a result row may have (what a summary table and its CSV hold).
+ROW_VALUES = (str, int, float, bool, type(None), np.integer, np.floating, np.bool_)
+
+
+def checked_rows(cell: Cell, rows: Any) -> list[dict[str, Any]]:
+    """``rows`` if they are a well-formed result of ``cell``, else its ``cell-failed`` row saying
+    what is wrong. Well-formed: a non-empty list of dicts with text keys and plain values
+    (:data:`ROW_VALUES`), each of this cell (``cell`` is its id), either its one ``cell-failed``
+    row with a text ``reason`` or rows each with a text ``solver`` and ``status``. Rows from a
+    Dask cluster are unpickled from the network: this is what is believed of them."""
+
+    def wrong(reason: str) -> list[dict[str, Any]]:
+        return _crash_rows(cell, f"the cell's result is malformed ({reason}); it is not recorded")
+
+    if not isinstance(rows, list) or not rows:
+        return wrong(f"a {type(rows).__name__}{' (empty)' if isinstance(rows, list) else ''}, not a list of rows")
+    for i, row in enumerate(rows):
+        if not isinstance(row, dict):
+            return wrong(f"row {i} is a {type(row).__name__}, not a dict")
+        for key, value in row.items():
+            if not isinstance(key, str):
+                return wrong(f"row {i} has the key {key!r}, not a column name")
+            if not isinstance(value, ROW_VALUES):
+                return wrong(f"row {i} column {key!r} is a {type(value).__name__}, not a plain value")
+        if row.get("cell") != cell.id:
+            return wrong(f"row {i} is of cell {row.get('cell')!r}, not {cell.id!r}")
+        if not isinstance(row.get("status"), str):
+            return wrong(f"row {i} has no status")
+    if rows[0]["status"] == CELL_FAILED:
+        if len(rows) != 1 or not isinstance(rows[0].get("reason"), str):
+            return wrong("a cell-failed result is one row with its reason")
+        return rows
+    for i, row in enumerate(rows):
+        if row["status"] in CELL_STATUSES or not isinstance(row.get("solver"), str):
+            return wrong(f"row {i} has the status {row['status']!r} or no solver")
+    return rows
+
+
 def _dask_client(workers: int | None, scheduler: str | None, connect_timeout: float):
 
     if scheduler:
@@ -414,13 +459,13 @@ def _execute(
 ) -> Iterable[tuple[Cell, list]]:
     if executor == "inprocess":
         for cell in cells:
-            yield cell, run_cell(cell)
+            yield cell, checked_rows(cell, run_cell(cell))
         return
     if executor == "processes":
         for cell, rows in WorkerPool(run_cell, workers).imap_unordered(cells):
             if isinstance(rows, WorkerCrash):
                 rows = _crash_rows(cell, f"{rows.reason} while running the cell (a crash in native code?)")
-            yield cell, rows
+            yield cell, checked_rows(cell, rows)
         return
 
     client, cluster = _dask_client(workers, scheduler, connect_timeout)
@@ -442,7 +487,7 @@ def _execute(
                 rows = future.result()
             except Exception as exc:  # noqa: BLE001 - KilledWorker, a lost worker, a deserialisation error
                 rows = _crash_rows(cell, f"{type(exc).__name__}: {exc}")
-            yield cell, rows
+            yield cell, checked_rows(cell, rows)
     finally:
         try:
             client.cancel(list(running))

@@ -472,8 +472,14 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
 
 def checked_solution(solution: Any, qp: QPSnapshot) -> Solution:
     """``solution`` if it is a well-formed answer to ``qp``, else a ``failed`` (or, for a
-    non-finite primal, ``diverged``) :class:`Solution` saying what is wrong with it. A primal
-    given as a sequence of numbers is taken as a float vector."""
+    non-finite primal, ``diverged``) :class:`Solution` saying what is wrong with it.
+
+    Every vector of the answer (the primal ``x`` and the duals ``y_eq``, ``y_ineq``, ``y_box``
+    that are given) must be real floating point of single or double precision
+    (:data:`ANSWER_DTYPES`; converted to float64) and of its size (``n``, ``p``, ``r``, ``n``);
+    a dual with NaN or inf fails the step (its KKT residual, its ranking would be void), a primal
+    with them is ``diverged``. A vector given as a sequence of numbers is taken as a float
+    vector."""
     if solution is None:
         return Solution(None, FAILED, reason="the backend returned None")
     if not isinstance(solution, Solution):
@@ -502,35 +508,48 @@ def checked_solution(solution: Any, qp: QPSnapshot) -> Solution:
     x = solution.x
     if x is None:
         return _failed(solution, "the backend returned no primal solution")
-    if not isinstance(x, np.ndarray):
-        try:
-            x = np.asarray(x, dtype=float)
-        except (TypeError, ValueError):
-            return _failed(solution, f"the primal is a {type(solution.x).__name__}, not an array of numbers")
-        solution.x = x
-    if x.dtype.kind not in "fiu":
-        return _failed(solution, f"the primal has dtype {x.dtype}, not a real number type")
-    if x.shape != qp.q.shape:
-        return _failed(solution, f"the primal has shape {x.shape}, expected ({qp.n},)")
-    if x.dtype != np.float64:
-        solution.x = x = x.astype(np.float64)
+    x, wrong = _real_vector(x, "the primal", qp.n)
+    if wrong:
+        return _failed(solution, wrong)
+    solution.x = x
     for name, size in (("y_eq", qp.n_eq), ("y_ineq", qp.n_ineq), ("y_box", qp.n)):
         y = getattr(solution, name)
         if y is None:
             continue
-        if not isinstance(y, np.ndarray):
-            try:
-                y = np.asarray(y, dtype=float)
-            except (TypeError, ValueError):
-                return _failed(solution, f"{name} is a {type(y).__name__}, not an array of numbers")
-            setattr(solution, name, y)
-        if y.shape != (size,):
-            return _failed(solution, f"{name} has shape {y.shape}, expected ({size},)")
+        y, wrong = _real_vector(y, name, size)
+        if wrong:
+            return _failed(solution, wrong)
+        if not all_finite(y):
+            bad = int(np.count_nonzero(~np.isfinite(y)))
+            return _failed(solution, f"{name} has {bad} NaN or inf entr{'y' if bad == 1 else 'ies'}")
+        setattr(solution, name, y)
     if not all_finite(x):
         solution.status = DIVERGED
         bad = int(np.count_nonzero(~np.isfinite(x)))
         solution.reason = f"the primal has {bad} NaN or inf entr{'y' if bad == 1 else 'ies'}"
     return solution
+
+
+#: The dtypes an answer's vectors may have (converted to float64): single and double precision.
+#: Half precision (about 3 significant digits) cannot meet any accuracy the bench measures, and
+#: integers, complex numbers, text or objects are not an answer.
+ANSWER_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def _real_vector(value: Any, what: str, size: int) -> tuple[np.ndarray | None, str]:
+    """``value`` as a float64 vector of ``size`` entries, or ``(None, what is wrong)``. A
+    sequence of numbers is taken as a vector; an array keeps its dtype, which must be one of
+    :data:`ANSWER_DTYPES`."""
+    if not isinstance(value, np.ndarray):
+        try:
+            value = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            return None, f"{what} is a {type(value).__name__}, not an array of numbers"
+    if value.dtype not in ANSWER_DTYPES:
+        return None, f"{what} has dtype {value.dtype}, not a real number type (float32 or float64)"
+    if value.shape != (size,):
+        return None, f"{what} has shape {value.shape}, expected ({size},)"
+    return value.astype(np.float64, copy=False), ""
 
 
 def _failed(solution: Solution, reason: str) -> Solution:

@@ -28,9 +28,19 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pandas as pd
 
-from qpbench.core.status import NOT_APPLICABLE, SOLVED
+from qpbench.core.datafile import DataFileError, NpzData, Schema, json_field, text_array
+from qpbench.core.status import NOT_APPLICABLE, SOLVED, STATUSES
 
-__all__ = ["NOT_APPLICABLE", "Rollout", "arm_norms", "steps_frame", "open_loop_frame", "rollout_from_frame"]
+__all__ = [
+    "NOT_APPLICABLE",
+    "Rollout",
+    "arm_norms",
+    "steps_frame",
+    "open_loop_frame",
+    "rollout_from_frame",
+    "rollout_arrays",
+    "rollout_from_arrays",
+]
 
 
 @dataclass
@@ -271,3 +281,94 @@ def rollout_from_frame(
         failed_step=None if int(summary_row.get("failed_step", -1)) < 0 else int(summary_row["failed_step"]),
         reason=str(summary_row.get("reason", "")),
     )
+
+
+#: The arrays of a :class:`Rollout` as a data file stores them (:mod:`qpbench.core.datafile`):
+#: ``K`` recorded steps, ``s`` arms, ``m`` task-space dimensions, ``N`` joints, ``E = m s``.
+ROLLOUT_SCHEMA: Schema = {
+    "step": ("i", ("K",)),
+    "t": ("f", ("K",)),
+    "position": ("f", ("K", "s", "m")),
+    "translated": ("f", ("K", "s", "m")),
+    "desired": ("f", ("K", "m")),
+    "ee_velocity": ("f", ("K", "s", "m")),
+    "tracking_error": ("f", ("K", "s")),
+    "q": ("f", ("K", "N")),
+    "qd": ("f", ("K", "N")),
+    "qdd": ("f", ("K", "N")),
+    "eps": ("f", ("K", "E")),
+    "epsd": ("f", ("K", "E")),
+    "solve_time_ns": ("i", ("K",)),
+    "build_time_ns": ("i", ("K",)),
+    "iterations": ("i", ("K",)),
+    "kkt_residual": ("f", ("K",)),
+    "kkt_residual_mean": ("f", ("K",)),
+    "q_desired": ("f", ("N",)),
+    "fields": ("U", ()),
+}
+#: The optional arrays (MuJoCo plant: torques and saturation; joint limits: the task residual).
+ROLLOUT_OPTIONAL: Schema = {
+    "torque": ("f", ("K", "N")),
+    "saturated": ("b", ("K", "N")),
+    "task_residual": ("f", ("K",)),
+}
+#: The plain fields of a :class:`Rollout` and the JSON types each must have.
+_ROLLOUT_FIELDS = {
+    "solver": str,
+    "problem": str,
+    "problem_hash": str,
+    "status": str,
+    "steps_planned": int,
+    "joints_per_arm": list,
+    "setup_time_ns": int,
+    "failed_step": (int, type(None)),
+    "reason": str,
+    "noise": dict,
+    "info": dict,
+    "plant": dict,
+}
+
+
+def rollout_arrays(rollout: Rollout) -> dict[str, np.ndarray]:
+    """``rollout`` as arrays for a data file (no pickles): its per-step arrays, and its plain
+    fields as a JSON text array ``fields`` (:func:`rollout_from_arrays` is the inverse)."""
+    arrays = {name: np.asarray(getattr(rollout, name)) for name in ROLLOUT_SCHEMA if name != "fields"}
+    for name in ROLLOUT_OPTIONAL:
+        if getattr(rollout, name) is not None:
+            arrays[name] = np.asarray(getattr(rollout, name))
+    fields = {name: getattr(rollout, name) for name in _ROLLOUT_FIELDS}
+    fields["joints_per_arm"] = [int(n) for n in rollout.joints_per_arm]
+    arrays["fields"] = text_array(fields)
+    return arrays
+
+
+def rollout_from_arrays(data: NpzData) -> Rollout:
+    """The :class:`Rollout` of a data file written from :func:`rollout_arrays` and read against
+    :data:`ROLLOUT_SCHEMA` (:func:`qpbench.core.datafile.read_npz`); raises
+    :class:`~qpbench.core.datafile.DataFileError` when its fields do not fit together (types, a
+    status, joint counts, or more recorded steps than planned)."""
+    fields = json_field(data)
+    if not isinstance(fields, dict) or set(fields) != set(_ROLLOUT_FIELDS):
+        raise DataFileError(f"the rollout's fields are not {sorted(_ROLLOUT_FIELDS)}")
+    for name, kind in _ROLLOUT_FIELDS.items():
+        value = fields[name]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise DataFileError(f"the rollout's field {name!r} is {value!r}")
+    joints = fields["joints_per_arm"]
+    if not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in joints):
+        raise DataFileError(f"the rollout's joints_per_arm {joints!r} are not positive integers")
+    sizes = data.sizes
+    if fields["status"] not in (*STATUSES, NOT_APPLICABLE):
+        raise DataFileError(f"the rollout's status {fields['status']!r} is not a known status")
+    if sum(joints) != sizes["N"] or (joints and len(joints) != sizes["s"]):
+        raise DataFileError(f"the rollout's joints_per_arm {joints} do not fit its {sizes['N']} joint columns")
+    if sizes["E"] != sizes["m"] * sizes["s"]:
+        raise DataFileError(
+            f"the rollout's consensus error has {sizes['E']} columns, not m s = {sizes['m'] * sizes['s']}"
+        )
+    if sizes["K"] > fields["steps_planned"] + 1 or fields["steps_planned"] < 0:
+        raise DataFileError(f"the rollout records {sizes['K']} steps of {fields['steps_planned']} + 1 planned")
+    if sizes["K"] and not np.array_equal(data["step"], np.arange(sizes["K"])):
+        raise DataFileError("the rollout's step indices are not 0, 1, ..., K")
+    arrays = {name: data[name] for name in (*ROLLOUT_SCHEMA, *ROLLOUT_OPTIONAL) if name in data and name != "fields"}
+    return Rollout(**fields, **arrays)

@@ -20,9 +20,18 @@ import numpy as np
 from qpbench.analysis.accuracy import METRICS
 from qpbench.backends import FAILED
 from qpbench.core.budget import TimeBudget
-from qpbench.core.records import Rollout
+from qpbench.core.datafile import DataFileError, NpzData, json_field, text_array
+from qpbench.core.records import ROLLOUT_OPTIONAL, ROLLOUT_SCHEMA, Rollout, rollout_arrays, rollout_from_arrays
 from qpbench.engine.isolation import WorkerFailure, run_isolated
-from qpbench.engine.replay import ReferenceSequence, ReplayResult, reference_sequence, replay
+from qpbench.engine.replay import (
+    REPLAY_SCHEMA,
+    ReferenceSequence,
+    ReplayResult,
+    reference_sequence,
+    replay,
+    replay_arrays,
+    replay_from_arrays,
+)
 from qpbench.engine.rundir import Checkpoints
 from qpbench.engine.simulate import failed_rollout, rollout
 from qpbench.engine.solver_config import SolverEntry
@@ -108,6 +117,59 @@ def _failed_replay(label: str, sequence: ReferenceSequence, failure: WorkerFailu
     )
 
 
+def save_rollout(checkpoints: Checkpoints, run: Rollout) -> None:
+    """Checkpoint the finished rollout ``run`` under ``closed-loop/<solver>`` (a data file)."""
+    checkpoints.save(f"closed-loop/{run.solver}", rollout_arrays(run))
+
+
+def load_rollout(checkpoints: Checkpoints, label: str, problem: Problem) -> Rollout | None:
+    """The checkpointed rollout of ``label`` on ``problem``, or None. One that is not this
+    label's, of this problem (hash, arm count, planned steps) is discarded with a warning
+    (:meth:`Checkpoints.load`)."""
+
+    def decode(data: NpzData) -> Rollout:
+        run = rollout_from_arrays(data)
+        if run.solver != label or run.problem_hash != problem.hash or run.problem != problem.name:
+            raise DataFileError(
+                f"it is the rollout of {run.solver!r} on {run.problem!r} (hash {run.problem_hash[:12]}), not of "
+                f"{label!r} on {problem.name!r} (hash {problem.hash[:12]})"
+            )
+        if run.steps_planned != problem.steps or data.sizes["s"] != problem.arms.count:
+            raise DataFileError(
+                f"it plans {run.steps_planned} steps of {data.sizes['s']} arms, the problem "
+                f"{problem.steps} steps of {problem.arms.count}"
+            )
+        return run
+
+    return checkpoints.load(f"closed-loop/{label}", ROLLOUT_SCHEMA, decode, optional=ROLLOUT_OPTIONAL)
+
+
+def save_replay(checkpoints: Checkpoints, run: OpenLoopRun) -> None:
+    """Checkpoint the finished replay ``run`` under ``open-loop/<label>`` (a data file)."""
+    arrays, fields = replay_arrays(run.result)
+    extra = {"label": run.label, "backend": run.backend, "mode": run.mode, "settings": run.settings}
+    checkpoints.save(f"open-loop/{run.label}", {**arrays, "fields": text_array({"result": fields, **extra})})
+
+
+def load_replay(checkpoints: Checkpoints, label: str, problem: Problem, steps: int | None = None) -> OpenLoopRun | None:
+    """The checkpointed replay of ``label`` on ``problem``'s first ``steps`` steps, or None; one
+    of another label or another step count is discarded with a warning."""
+    expected = (problem.steps if steps is None else min(int(steps), problem.steps)) + 1
+
+    def decode(data: NpzData) -> OpenLoopRun:
+        fields = json_field(data)
+        if not isinstance(fields, dict) or set(fields) != {"result", "label", "backend", "mode", "settings"}:
+            raise DataFileError("its fields are not result, label, backend, mode, settings")
+        if fields["label"] != label or not isinstance(fields["settings"], dict):
+            raise DataFileError(f"it is the replay of {fields['label']!r}, not of {label!r}")
+        if not isinstance(fields["backend"], str) or fields["mode"] not in ("warm", "cold", "dynamic", "-"):
+            raise DataFileError(f"its backend {fields['backend']!r} or mode {fields['mode']!r} is not valid")
+        result = replay_from_arrays(data, fields["result"])
+        return OpenLoopRun(label, fields["backend"], fields["mode"], result, fields["settings"])
+
+    return checkpoints.load(f"open-loop/{label}", {**REPLAY_SCHEMA, "fields": ("U", ())}, decode, sizes={"K": expected})
+
+
 def open_loop(
     problem: Problem,
     entries: list[SolverEntry],
@@ -128,7 +190,7 @@ def open_loop(
     runs = []
     for entry in entries:
         for label, mode, variant in warm_cold_variants(entry):
-            saved = checkpoints.load(f"open-loop/{label}") if checkpoints is not None else None
+            saved = load_replay(checkpoints, label, problem, steps) if checkpoints is not None else None
             if saved is not None:
                 runs.append(saved)
                 continue
@@ -149,7 +211,7 @@ def open_loop(
                 result = replay(backend, sequence, keep_solutions=False)
             run = OpenLoopRun(label, variant.backend, mode, result, dict(backend.settings))
             if checkpoints is not None:
-                checkpoints.save(f"open-loop/{label}", run)
+                save_replay(checkpoints, run)
             runs.append(run)
     return runs
 
@@ -177,7 +239,7 @@ def closed_loop(
     instance = instance or instantiate(problem)
     runs = []
     for entry in entries:
-        saved = checkpoints.load(f"closed-loop/{entry.label}") if checkpoints is not None else None
+        saved = load_rollout(checkpoints, entry.label, problem) if checkpoints is not None else None
         if saved is not None:
             runs.append(saved)
             continue
@@ -205,6 +267,6 @@ def closed_loop(
         if progress:
             tick(-1)
         if checkpoints is not None:
-            checkpoints.save(f"closed-loop/{entry.label}", run)
+            save_rollout(checkpoints, run)
         runs.append(run)
     return runs

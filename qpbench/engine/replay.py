@@ -22,6 +22,7 @@ import numpy as np
 from qpbench.analysis.accuracy import METRICS, accuracy
 from qpbench.analysis.inequality_reference import InequalityReference, inequality_reference
 from qpbench.analysis.infeasibility import DRIVER_WEIGHT
+from qpbench.analysis.violations import describe_violation
 from qpbench.backends import (
     FAILED,
     INFEASIBLE,
@@ -34,8 +35,11 @@ from qpbench.backends import (
 )
 from qpbench.core.atomic import write_with
 from qpbench.core.budget import Watchdog
+from qpbench.core.datafile import DataFileError, read_npz
 from qpbench.core.errors import QPBenchError
-from qpbench.core.qp import QPSnapshot
+from qpbench.core.names import path_under
+from qpbench.core.qp import QPSnapshot, all_finite
+from qpbench.core.status import SOLVED, STATUSES
 from qpbench.engine.simulate import NOT_APPLICABLE, rollout
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import Problem
@@ -134,16 +138,15 @@ def reference_sequence(
     (:func:`reference_backend`), with their exact solutions (``exact-lu``); read from / written to ``cache_dir`` when given."""
     cache_file = None
     if cache_dir is not None:
-        cache_file = (
-            Path(cache_dir)
-            / "sequences"
-            / f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz"
+        cache_file = path_under(
+            Path(cache_dir) / "sequences",
+            f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz",
         )
         if cache_file.is_file():
             try:
-                return _load_cached(problem, cache_file)
-            except (OSError, ValueError, KeyError):
-                pass  # a damaged cache entry is rebuilt below
+                return _load_cached(problem, cache_file, steps)
+            except DataFileError as exc:  # a damaged entry is rebuilt below (and rewritten)
+                warnings.warn(f"a damaged reference-sequence cache entry, rebuilt: {exc}", stacklevel=2)
     qps: list[QPSnapshot] = []
     instance = instantiate(problem)
     reference = reference_backend(instance.builder)
@@ -186,28 +189,115 @@ def reference_sequence(
     return sequence
 
 
-def _load_cached(problem: Problem, path: Path) -> ReferenceSequence:
-    with np.load(path) as data:
-        if str(data["hash"]) != problem.hash:
-            raise ValueError("hash mismatch")
-        builder = instantiate(problem).builder
-        qps = [
-            builder.build(float(t), q, qd, int(k))[0]
-            for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"])
-        ]
-        limits = None
-        if qps and qps[0].has_inequalities:
-            limits = InequalityReference.from_arrays(data)
-        return ReferenceSequence(
-            problem.name,
-            problem.hash,
-            problem.period,
-            qps,
-            data["x"].copy(),
-            data["y"].copy(),
-            source=problem,
-            limits=limits,
+#: Steps of a cache entry whose KKT conditions are checked against the rebuilt QPs (evenly spread,
+#: first and last included), and the relative tolerance they must meet: the reference solutions
+#: are exact (an LU of the KKT matrix, about 1e-12) or an interior point at 1e-12 cross-checked by
+#: an active set (:mod:`qpbench.analysis.inequality_reference`), so 1e-6 is met by any true
+#: reference by orders of magnitude and missed by any other answer.
+CACHE_SAMPLE = 8
+CACHE_TOLERANCE = 1e-6
+
+
+def _cache_schema(limited: bool) -> dict:
+    """The arrays of a cache entry: ``K`` steps of ``N`` joints, ``n`` unknowns, ``p`` equality
+    duals, and, with bounds, the reference of :class:`InequalityReference` (``r`` rows of ``G``)."""
+    schema = {
+        "hash": ("U", ()),
+        "step": ("i", ("K",)),
+        "t": ("f", ("K",)),
+        "q": ("f", ("K", "N")),
+        "qd": ("f", ("K", "N")),
+        "x": ("f", ("K", "n")),
+        "y": ("f", ("K", "p")),
+    }
+    if limited:
+        schema.update(
+            {
+                "ref_x": ("f", ("K", "n")),
+                "ref_y_eq": ("f", ("K", "p")),
+                "ref_y_box": ("f", ("K", "n")),
+                "ref_y_ineq": ("f", ("K", "r")),
+                "ref_active_box": ("i", ("K", "n")),
+                "ref_active_ineq": ("b", ("K", "r")),
+                "ref_disagreement": ("f", ("K",)),
+                "ref_status": ("U", ("K",)),
+                "ref_chosen": ("U", ("K",)),
+            }
         )
+    return schema
+
+
+def _load_cached(problem: Problem, path: Path, steps: int | None = None) -> ReferenceSequence:
+    """The cached reference sequence of ``problem`` at ``path``, checked before it is believed:
+    the arrays against :func:`_cache_schema` with the problem's step count (so a header claiming
+    millions of steps is refused before anything is read or built), the hash, the step indices,
+    times and initial state, the shapes against the rebuilt QPs, and the KKT conditions of
+    :data:`CACHE_SAMPLE` steps (:func:`_check_reference`). Raises
+    :class:`~qpbench.core.datafile.DataFileError` when any of them fails."""
+    instance = instantiate(problem)
+    builder = instance.builder
+    K = (instance.steps if steps is None else min(int(steps), instance.steps)) + 1
+    limited = getattr(builder, "limits", None) is not None
+    data = read_npz(path, _cache_schema(limited), sizes={"K": K, "N": len(instance.q0)})
+    if str(data["hash"][()]) != problem.hash:
+        raise DataFileError(f"{path}: holds the sequence of another problem hash")
+    if not np.array_equal(data["step"], np.arange(K)) or not np.allclose(data["t"], np.arange(K) * problem.period):
+        raise DataFileError(f"{path}: its steps and times are not 0..{K - 1} at the period {problem.period:g} s")
+    if not np.array_equal(data["q"][0], instance.q0) or not np.array_equal(data["qd"][0], instance.qd0):
+        raise DataFileError(f"{path}: its initial state is not the problem's")
+    if not (all_finite(data["q"]) and all_finite(data["qd"])):
+        raise DataFileError(f"{path}: its states hold NaN or inf")
+    qps = [
+        builder.build(float(t), q, qd, int(k))[0] for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"])
+    ]
+    if data.sizes["n"] != qps[0].n or data.sizes["p"] != qps[0].n_eq or (limited and data.sizes["r"] != qps[0].n_ineq):
+        raise DataFileError(f"{path}: its solutions do not have the sizes of the problem's QPs")
+    limits = InequalityReference.from_arrays(data) if limited else None
+    sequence = ReferenceSequence(
+        problem.name,
+        problem.hash,
+        problem.period,
+        qps,
+        data["x"].copy(),
+        data["y"].copy(),
+        source=problem,
+        limits=limits,
+    )
+    wrong = _check_reference(sequence)
+    if wrong is not None:
+        raise DataFileError(f"{path}: {wrong}")
+    return sequence
+
+
+def _check_reference(sequence: ReferenceSequence) -> str | None:
+    """What is wrong with the reference solutions of ``sequence`` at :data:`CACHE_SAMPLE` evenly
+    spread steps, or None: the KKT conditions of each (with the bound and row duals of an
+    :class:`InequalityReference`, at the steps it solved), stationarity
+    ``||P x + q + A'y + G'y_ineq + y_box|| <= tol max(1, ||q||)``, ``||A x - b|| <= tol max(1, ||b||)``
+    and the bounds and rows met to ``tol`` (:data:`CACHE_TOLERANCE`, relative)."""
+    K = len(sequence)
+    limits = sequence.limits
+    for k in np.unique(np.linspace(0, K - 1, min(K, CACHE_SAMPLE)).round().astype(int)):
+        qp, x, y = sequence.qps[k], sequence.x[k], sequence.y[k]
+        if limits is not None and limits.status[k] != SOLVED:
+            continue  # (an infeasible or disputed step has no solution to check)
+        if not (all_finite(x) and all_finite(y)):
+            return f"the reference of step {k} holds NaN or inf"
+        gradient = qp.P @ x + qp.q
+        if qp.A is not None:
+            gradient = gradient + qp.A.T @ y
+            if not qp.equality_residual(x) <= CACHE_TOLERANCE * max(1.0, float(np.max(np.abs(qp.b)))):
+                return f"the reference of step {k} does not meet A x = b"
+        if limits is not None:
+            if qp.G is not None:
+                gradient = gradient + qp.G.T @ limits.y_ineq[k]
+            if qp.lb is not None or qp.ub is not None:
+                gradient = gradient + limits.y_box[k]
+            if describe_violation(qp, x, CACHE_TOLERANCE) is not None:
+                return f"the reference of step {k} breaks its bounds"
+        if not float(np.max(np.abs(gradient))) <= CACHE_TOLERANCE * max(1.0, float(np.max(np.abs(qp.q)))):
+            return f"the reference of step {k} is not stationary (KKT residual {float(np.max(np.abs(gradient))):.3g})"
+    return None
 
 
 @dataclass
@@ -239,6 +329,75 @@ class ReplayResult:
     @property
     def equality_residual(self) -> np.ndarray:
         return self.metrics["primal_residual"]
+
+
+#: The arrays of a :class:`ReplayResult` in a data file (``K`` steps; each accuracy metric as
+#: ``metric_<name>``); its texts (statuses, reasons) are JSON (:func:`replay_arrays`).
+REPLAY_SCHEMA = {
+    "solve_time_ns": ("i", ("K",)),
+    "convert_time_ns": ("i", ("K",)),
+    "iterations": ("i", ("K",)),
+    "step": ("i", ("K",)),
+    "t": ("f", ("K",)),
+    **{f"metric_{name}": ("f", ("K",)) for name in METRICS},
+}
+
+
+def replay_arrays(result: ReplayResult) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """``result`` as arrays (:data:`REPLAY_SCHEMA`) and JSON fields, for a data file; the
+    solutions it kept are not saved (:func:`replay_from_arrays` is the inverse)."""
+    arrays = {name: np.asarray(getattr(result, name)) for name in REPLAY_SCHEMA if not name.startswith("metric_")}
+    arrays.update({f"metric_{name}": np.asarray(result.metrics[name], dtype=float) for name in METRICS})
+    fields = {
+        "solver": result.solver,
+        "status": [str(v) for v in result.status],
+        "reasons": [str(v) for v in result.reasons],
+        "setup_time_ns": int(result.setup_time_ns),
+        "reference_status": None if result.reference_status is None else [str(v) for v in result.reference_status],
+    }
+    return arrays, fields
+
+
+def replay_from_arrays(data, fields: Any) -> ReplayResult:
+    """The :class:`ReplayResult` of arrays read against :data:`REPLAY_SCHEMA` and the JSON
+    ``fields`` of :func:`replay_arrays`; raises :class:`~qpbench.core.datafile.DataFileError` when
+    they do not fit (a field missing or of the wrong type, a status list of another length, an
+    unknown status)."""
+    K = data.sizes["K"]
+    if not isinstance(fields, dict) or set(fields) != {
+        "solver",
+        "status",
+        "reasons",
+        "setup_time_ns",
+        "reference_status",
+    }:
+        raise DataFileError("the replay's fields are not solver, status, reasons, setup_time_ns, reference_status")
+    lists = [fields["status"], fields["reasons"]]
+    if fields["reference_status"] is not None:
+        lists.append(fields["reference_status"])
+    if not isinstance(fields["solver"], str) or not all(
+        isinstance(v, list) and len(v) == K and all(isinstance(e, str) for e in v) for v in lists
+    ):
+        raise DataFileError(f"the replay's statuses and reasons are not {K} strings each")
+    if not set(fields["status"]) <= {*STATUSES, NOT_APPLICABLE}:
+        raise DataFileError(f"the replay has unknown statuses {sorted(set(fields['status']) - set(STATUSES))}")
+    setup = fields["setup_time_ns"]
+    if not isinstance(setup, int) or isinstance(setup, bool):
+        raise DataFileError(f"the replay's setup_time_ns is {setup!r}")
+    return ReplayResult(
+        fields["solver"],
+        fields["status"],
+        fields["reasons"],
+        {name: data[f"metric_{name}"] for name in METRICS},
+        data["solve_time_ns"],
+        data["convert_time_ns"],
+        data["iterations"],
+        setup,
+        [],
+        data["step"],
+        data["t"],
+        fields["reference_status"],
+    )
 
 
 def replay(

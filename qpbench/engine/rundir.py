@@ -15,7 +15,8 @@ files qpbench did not write) is refused unless ``force``.
 The finished rollouts and replays of a run are checkpointed one by one (:class:`Checkpoints`,
 in ``.<out>.partial-<key>/`` beside ``--out``, the key hashing everything that determines the
 results): after Ctrl-C, a crash or a kill, the same command resumes from them, and they are
-removed once the run is committed.
+removed once the run is committed. Checkpoints are data files (``.npz`` without pickles), checked
+before use: a file planted there can at worst be discarded, never run.
 """
 
 from __future__ import annotations
@@ -23,14 +24,20 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import pickle
 import shutil
 import uuid
+import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+import numpy as np
 
 from qpbench.core.atomic import write_with
+from qpbench.core.datafile import DataFileError, NpzData, Schema, read_npz
 from qpbench.core.errors import QPBenchError
+
+T = TypeVar("T")
 
 #: The file that identifies each kind of output directory.
 MANIFESTS = {"run": "run.json", "robustness": "run.json", "export": "manifest.json"}
@@ -169,9 +176,19 @@ def check_files(directory: Path, manifest: dict[str, Any], names: list[str]) -> 
 
 
 class Checkpoints:
-    """The finished pieces of a run, each pickled atomically under a name, in a work directory
-    keyed by everything that determines the results (``key``): a later run with the same key
-    resumes from them."""
+    """The finished pieces of a run, each saved atomically under a name as a data file (``.npz``,
+    read with ``allow_pickle=False``: numbers and text, never code), in a work directory keyed by
+    everything that determines the results (``key``): a later run with the same key resumes from
+    them.
+
+    The directory sits beside ``--out``, where others may write: nothing in it is trusted. A
+    checkpoint is checked against the schema of its piece before any array is read
+    (:func:`qpbench.core.datafile.read_npz`) and then by the caller's ``decode`` (that it is the
+    piece asked for, of this problem, with the expected step count); one that does not parse or
+    does not fit is discarded with a warning and recomputed.
+    """
+
+    SUFFIX = ".npz"
 
     def __init__(self, target: Path, key: dict[str, Any]) -> None:
         digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -184,29 +201,45 @@ class Checkpoints:
             ) from None
 
     def _path(self, name: str) -> Path:
-        return self.directory / (hashlib.sha256(name.encode()).hexdigest()[:20] + ".pickle")
+        return self.directory / (hashlib.sha256(name.encode()).hexdigest()[:20] + self.SUFFIX)
 
-    def load(self, name: str) -> Any | None:
-        """The piece saved under ``name``, or None (also for an unreadable file, recomputed)."""
+    def load(
+        self,
+        name: str,
+        schema: Schema,
+        decode: Callable[[NpzData], T],
+        optional: Schema | None = None,
+        sizes: dict[str, int] | None = None,
+    ) -> T | None:
+        """The piece saved under ``name``: its file read against ``schema`` (and ``optional``,
+        ``sizes``), then turned into the piece by ``decode``, which raises
+        :class:`~qpbench.core.datafile.DataFileError` when it does not fit. None when there is no
+        such file, or (with a warning, the file removed) when it does not parse or fit."""
         path = self._path(name)
         if not path.is_file():
             return None
         try:
-            with open(path, "rb") as handle:
-                saved_name, value = pickle.load(handle)
-        except Exception:  # a damaged checkpoint is recomputed
+            data = read_npz(path, {**schema, "checkpoint": ("U", ())}, optional, sizes)
+            saved = str(data["checkpoint"][()])
+            if saved != name:
+                raise DataFileError(f"{path}: holds the checkpoint of {saved!r}, not of {name!r}")
+            return decode(data)
+        except DataFileError as exc:
+            warnings.warn(f"discarding the checkpoint of {name} ({exc}); it is computed again", stacklevel=2)
+            path.unlink(missing_ok=True)
             return None
-        return value if saved_name == name else None
 
-    def save(self, name: str, value: Any) -> None:
+    def save(self, name: str, arrays: dict[str, np.ndarray]) -> None:
+        """Save the piece ``name`` given as ``arrays`` (numbers, booleans or text; no objects)."""
+
         def writer(tmp: Path) -> None:
             with open(tmp, "wb") as handle:
-                pickle.dump((name, value), handle, protocol=pickle.HIGHEST_PROTOCOL)
+                np.savez(handle, checkpoint=np.array(name), **arrays)
 
         write_with(self._path(name), writer)
 
     def count(self) -> int:
-        return len(list(self.directory.glob("*.pickle")))
+        return len(list(self.directory.glob("*" + self.SUFFIX)))
 
     def clear(self) -> None:
         shutil.rmtree(self.directory, ignore_errors=True)

@@ -7,7 +7,11 @@ semi-implicit Euler, ``qd <- qd + tau qdd; q <- q + tau qd`` (the default plant 
 The run solves the ``K + 1`` QPs at ``t = 0, tau, ..., T``. A backend that fails or returns
 NaN/inf, or a state whose tracking error passes ``simulation.divergence_error`` (m) or whose
 joint speed passes ``simulation.divergence_velocity`` (rad/s), stops the rollout with a recorded
-status and step.
+status and step. With joint limits, every step's state ``(q, qd)`` and answer ``qdd`` (and the
+torque rows ``G qdd <= h``) are checked against the limits by the loop itself
+(:func:`qpbench.analysis.violations.limit_violation`, tolerance
+:data:`~qpbench.analysis.violations.LIMIT_TOLERANCE` of the limit): a backend that reports
+``solved`` while ignoring a bound fails its rollout at that step, with the joint and the amount.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from qpbench.analysis.violations import limit_violation
 from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
 from qpbench.core.budget import Watchdog
 from qpbench.core.kkt import kkt_residual
@@ -192,6 +197,12 @@ def rollout(
             r_qdd[k] = x
             if limited:
                 rec["task_residual"][k] = task_residual(qp, x)
+                # the limits checked from the state and the answer, whatever the backend reports
+                violated = limit_violation(builder.limits, q, qd, x, qp)
+                if violated is not None:
+                    status, failed_step = FAILED, k
+                    reason = f"the answer breaks the joint limits (checked by the closed loop): {violated}"
+                    break
             if solution.y_eq is not None and qp.A is not None:
                 r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
             if acceleration_noise is not None:

@@ -29,6 +29,7 @@ import scipy.sparse as sp
 from qpbench.core.channel import ChannelSettings
 from qpbench.core.errors import ProblemFileError, RobotDescriptionError, TopologyError
 from qpbench.core.kinematics import Arm, placement
+from qpbench.core.names import name_problem
 from qpbench.core.noise import NOISE_CHANNELS, NOISE_KINDS, NoiseSetting
 from qpbench.core.paths import PATH_KINDS, Path, path_from_spec
 from qpbench.core.resources import RunSize, check_problem_memory, graph_edges
@@ -710,6 +711,9 @@ class ProblemSpec(_Section):
         name = raw.get("name")
         if not isinstance(name, str) or not name:
             ck.fail("name", "is required and must be a non-empty string")
+        unsafe = name_problem(name)  # the name is a folder of reports/ and a file of the cache
+        if unsafe is not None:
+            ck.fail("name", unsafe)
         tables = {section: ck.table(section) for section in SECTIONS}
         seed = ck.integer(None, "seed", 0)
         time = TimeSection.from_table(ck, tables["time"])

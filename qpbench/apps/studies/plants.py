@@ -403,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
         table, traces = run_study(
             problem, entries, chosen, progress=lambda s, e: print(f"  {s} / {e}", file=sys.stderr, flush=True)
         )
-    out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-plants"
+    out = Path(args.out) if args.out else Path("reports") / f"{problem.name}-plants"  # (a safe name: spec.problem)
     solvers = {
         e.label: {"backend": e.backend, "settings": e.create().settings, "threads": args.threads} for e in entries
     }

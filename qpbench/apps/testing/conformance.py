@@ -54,9 +54,19 @@ class NotApplicable(Exception):
 
 @dataclass(frozen=True)
 class Tolerances:
+    """The suite's tolerances: ``primal`` (relative, see the module docstring), the factor the
+    duals get over it, and the transient of a dynamic backend (steps). A tolerance that is not a
+    positive finite number would pass anything (``nan``: every comparison false) or nothing."""
+
     primal: float = 1e-6
     dual_factor: float = 10.0
     transient_steps: int = 300
+
+    def __post_init__(self) -> None:
+        for name in ("primal", "dual_factor"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"the {name} tolerance must be a positive finite number, got {value!r}")
 
 
 @functools.cache
@@ -109,6 +119,20 @@ def check_respects_bounds(factory: BackendFactory, sequence: ReferenceSequence, 
             f"{where} step {qp.step}: primal error {err:.3g} against the reference > {tol.primal:g} x "
             f"{_scale(sequence.x[k]):.3g}"
         )
+        missed = _dual_miss(sol, sequence.y[k], tol)
+        assert missed is None, f"{where} step {qp.step}: {missed}"
+
+
+def _dual_miss(sol: Solution, y_ref: np.ndarray, tol: Tolerances) -> str | None:
+    """What is wrong with the equality duals of ``sol`` against ``y_ref`` (checked like the
+    primal: finite, within ``dual_factor tol max(1, ||y*||)``), or None (also when it returns none)."""
+    if sol.y_eq is None or y_ref is None or not np.size(y_ref):
+        return None
+    derr = float(np.max(np.abs(sol.y_eq - y_ref)))
+    bound = tol.dual_factor * tol.primal * _scale(y_ref)
+    if not derr <= bound:  # (NaN misses too)
+        return f"dual error {derr:.3g} > {bound:.3g}"
+    return None
 
 
 def _scale(v: np.ndarray) -> float:
@@ -156,20 +180,24 @@ def _step_failure(sol, qp: QPSnapshot, x_ref, y_ref, tol: float, dual_factor: fl
     if sol.status != SOLVED:
         return StepFailure(qp.step, math.inf, f"{where}: status {sol.status}: {sol.reason}")
     misses, worst = [], 0.0
+
+    def relative(error: float, scale: float) -> float:
+        return error / scale if math.isfinite(error) else math.inf  # NaN is the worst error
+
     err = float(np.max(np.abs(sol.x - x_ref)))
-    worst = max(worst, err / _scale(x_ref))
-    if err > tol * _scale(x_ref):
+    worst = max(worst, relative(err, _scale(x_ref)))
+    if not err <= tol * _scale(x_ref):  # (NaN misses too)
         misses.append(f"primal error {err:.3g} > {tol:g} x {_scale(x_ref):.3g}")
     if qp.A is not None:
         res = qp.equality_residual(sol.x)
-        worst = max(worst, res / _scale(qp.b))
-        if res > tol * _scale(qp.b):
+        worst = max(worst, relative(res, _scale(qp.b)))
+        if not res <= tol * _scale(qp.b):
             misses.append(f"equality residual {res:.3g} > {tol:g} x {_scale(qp.b):.3g}")
         if sol.y_eq is not None:
             derr = float(np.max(np.abs(sol.y_eq - y_ref)))
             bound = dual_factor * tol * _scale(y_ref)
-            worst = max(worst, derr / (dual_factor * _scale(y_ref)))
-            if derr > bound:
+            worst = max(worst, relative(derr, dual_factor * _scale(y_ref)))
+            if not derr <= bound:
                 misses.append(f"dual error {derr:.3g} > {bound:.3g}")
     return StepFailure(qp.step, worst, f"{where}: " + "; ".join(misses)) if misses else None
 
@@ -296,6 +324,66 @@ def check_does_not_modify_input(factory: BackendFactory, sequence: ReferenceSequ
             a = value.toarray() if hasattr(value, "toarray") else value
             b = now.toarray() if hasattr(now, "toarray") else now
             assert np.array_equal(a, b, equal_nan=True), f"{backend.name} modified {name} of step {qp.step}"
+
+
+@dataclass(frozen=True)
+class Check:
+    """One check of the suite, as both ``qpbench conformance`` and the pytest plugin run it:
+    ``run(factory, steps, tol)`` returns a :class:`SequenceCheck` (a check over a recorded
+    sequence) or None, raises ``AssertionError`` when the backend fails it and
+    :class:`NotApplicable` when it does not apply."""
+
+    name: str
+    run: Callable[[BackendFactory, int, Tolerances], SequenceCheck | None]
+
+
+def standard_checks(
+    problems: tuple[str, ...] = BUILTIN_SEQUENCES, bounded: tuple[str, ...] = tuple(sorted(BOUNDED_SEQUENCES))
+) -> list[Check]:
+    """The one list of checks of the suite: agreement with the exact solution over the recorded
+    sequences of ``problems`` (cold solves and along the sequence), the infeasible and malformed
+    QPs, the input left unmodified, and the bounds and rows respected on the bounded sequences
+    ``bounded`` (:data:`BOUNDED_SEQUENCES`)."""
+    checks = []
+    for problem in problems:
+        checks.append(
+            Check(
+                f"cold solves, {problem}",
+                lambda f, steps, tol, p=problem: cold_solves(f, recorded_sequence(p, steps), tol),
+            )
+        )
+        checks.append(
+            Check(
+                f"along the sequence, {problem}",
+                lambda f, steps, tol, p=problem: along_sequence(f, recorded_sequence(p, steps), tol),
+            )
+        )
+    checks += [
+        Check("infeasible QP reported as a failure", lambda f, steps, tol: check_reports_infeasible(f)),
+        Check(
+            "malformed QP reported as a failure",
+            lambda f, steps, tol: check_reports_malformed(f, recorded_sequence("pentagram", steps)),
+        ),
+        Check(
+            "input QP left unmodified",
+            lambda f, steps, tol: check_does_not_modify_input(f, recorded_sequence("pentagram", steps)),
+        ),
+    ]
+    for problem in bounded:
+        checks.append(
+            Check(
+                f"bounds respected, {problem}",
+                lambda f, steps, tol, p=problem: check_respects_bounds(f, bounded_sequence(p), tol),
+            )
+        )
+    return checks
+
+
+def check_passes(check: Check, factory: BackendFactory, steps: int, tol: Tolerances) -> None:
+    """Run ``check``, raising ``AssertionError`` (with its first failing step) when it fails."""
+    outcome = check.run(factory, steps, tol)
+    if outcome is not None:
+        assert outcome.passed, outcome.failures[0].message
 
 
 def run_or_skip(check, *args) -> None:

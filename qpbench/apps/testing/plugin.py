@@ -76,7 +76,13 @@ def pytest_generate_tests(metafunc) -> None:
 @pytest.fixture
 def qpbench_tolerances(request):
 
-    return Tolerances(primal=request.config.getoption("qpbench_tolerance"))
+    tolerance = request.config.getoption("qpbench_tolerance")
+    try:
+        return Tolerances(primal=tolerance)
+    except ValueError:
+        raise pytest.UsageError(
+            f"--qpbench-tolerance must be a positive finite number (a relative error, such as 1e-6), got {tolerance}"
+        ) from None
 
 
 @pytest.fixture

@@ -1,6 +1,7 @@
 """``qpbench conformance BACKEND``: the conformance suite without pytest.
 
-The same checks as ``pytest --qpbench-backend NAME`` (:mod:`qpbench.apps.testing.conformance`), called
+The same checks as ``pytest --qpbench-backend NAME`` (the one list
+:func:`qpbench.apps.testing.conformance.standard_checks`), called
 directly from the interpreter qpbench runs in, so that a plugin author needs neither pytest's
 flags nor a pytest of the same environment. Each check prints one line; a check over a sequence
 that fails says ``N of K steps fail, worst at step k (error e)``, the error being the largest
@@ -13,21 +14,18 @@ fails, 2 on bad input (an unknown backend or setting).
 from __future__ import annotations
 
 import argparse
+import math
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from qpbench.apps.testing.conformance import (
+    BOUNDED_SEQUENCES,
     BUILTIN_SEQUENCES,
     NotApplicable,
     Tolerances,
-    along_sequence,
-    check_does_not_modify_input,
-    check_reports_infeasible,
-    check_reports_malformed,
-    cold_solves,
-    recorded_sequence,
+    standard_checks,
 )
 from qpbench.backends import create_backend
 from qpbench.core.errors import QPBenchError
@@ -83,33 +81,20 @@ def run_conformance(
         if report is not None:
             report(outcome)
 
-    for problem in problems:
-        sequence = recorded_sequence(problem, steps)
-        for label, check in (("cold solves", cold_solves), ("along the sequence", along_sequence)):
-            name = f"{label}, {problem}"
-            try:
-                result = check(factory, sequence, tol)
-            except NotApplicable as exc:
-                record(CheckOutcome(name, NOT_APPLICABLE, str(exc)))
-                continue
-            if result.passed:
-                record(CheckOutcome(name, PASSED, f"{result.checked} steps"))
-            else:
-                record(CheckOutcome(name, FAILED, result.summary()))
-    pentagram = recorded_sequence("pentagram", steps)
-    for name, check, args in (
-        ("infeasible QP reported as a failure", check_reports_infeasible, ()),
-        ("malformed QP reported as a failure", check_reports_malformed, (pentagram,)),
-        ("input QP left unmodified", check_does_not_modify_input, (pentagram,)),
-    ):
+    for check in standard_checks(problems):
         try:
-            check(factory, *args)
+            result = check.run(factory, steps, tol)
         except NotApplicable as exc:
-            record(CheckOutcome(name, NOT_APPLICABLE, str(exc)))
+            record(CheckOutcome(check.name, NOT_APPLICABLE, str(exc)))
         except AssertionError as exc:
-            record(CheckOutcome(name, FAILED, str(exc).split("\n")[0]))
+            record(CheckOutcome(check.name, FAILED, str(exc).split("\n")[0]))
         else:
-            record(CheckOutcome(name, PASSED))
+            if result is None:
+                record(CheckOutcome(check.name, PASSED))
+            elif result.passed:
+                record(CheckOutcome(check.name, PASSED, f"{result.checked} steps"))
+            else:
+                record(CheckOutcome(check.name, FAILED, result.summary()))
     return outcomes
 
 
@@ -139,6 +124,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def cmd_conformance(args) -> int:
 
     settings = parse_settings(args.settings)
+    if not math.isfinite(args.tolerance) or args.tolerance <= 0:
+        raise QPBenchError(
+            f"--tolerance must be a positive finite number (a relative error, such as 1e-6), got {args.tolerance}"
+        )
     if args.steps < 1:
         raise QPBenchError(f"--steps must be a positive integer, got {args.steps}")
     try:
@@ -154,7 +143,8 @@ def cmd_conformance(args) -> int:
     shown = ", ".join(f"{k}={v!r}" for k, v in settings.items()) or "default settings"
     print(
         f"conformance of {args.backend} ({shown}) on {args.steps}-step sequences of "
-        f"{', '.join(BUILTIN_SEQUENCES)}; tolerance {args.tolerance:g}"
+        f"{', '.join(BUILTIN_SEQUENCES)} and the bounded windows of {', '.join(sorted(BOUNDED_SEQUENCES))}; "
+        f"tolerance {args.tolerance:g}"
     )
     outcomes = run_conformance(factory, args.steps, args.tolerance, report=lambda o: print("  " + o.line(), flush=True))
     failed = [o for o in outcomes if o.status == FAILED]
