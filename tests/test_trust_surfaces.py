@@ -8,7 +8,8 @@ Each test fails on the code before the fix and passes after.
 
 from __future__ import annotations
 
-import math
+import dataclasses
+import importlib.resources
 import os
 import pickle
 import subprocess
@@ -24,9 +25,9 @@ from shared import _private
 from qpbench.apps.sweep import Cell, SweepFileError, checked_rows, load_sweep, run_cell
 from qpbench.apps.testing.conformance import Tolerances, standard_checks
 from qpbench.apps.testing.runner import run_conformance
-from qpbench.backends import FAILED, SOLVED, Backend, Capabilities, Solution, create_backend, guarded_solve
+from qpbench.backends import FAILED, SOLVED, Backend, Capabilities, create_backend, guarded_solve
 from qpbench.cli import main
-from qpbench.core.errors import ProblemFileError, QPBenchError
+from qpbench.core.errors import ProblemFileError
 from qpbench.core.names import UnsafePathError, path_under
 from qpbench.core.qp import QPSnapshot
 from qpbench.core.records import open_loop_frame, rollout_arrays
@@ -218,3 +219,375 @@ def test_no_pickle_is_loaded_from_a_path_others_can_write():
     ).stdout
     assert found == "", found
     assert not _private(Path("/tmp")) and not _private(Path("/no/such/dir"))
+
+
+# --- 2. names used as paths -------------------------------------------------------------------
+
+
+def _problem_file(tmp_path: Path, name: str) -> Path:
+    text = (importlib.resources.files("qpbench.problems") / "three-axis-circle.toml").read_text()
+    assert 'name = "three-axis-circle"' in text
+    path = tmp_path / "climbs.toml"
+    path.write_text(text.replace('name = "three-axis-circle"', f"name = {name!r}".replace("'", '"')))
+    return path
+
+
+@pytest.mark.parametrize("name", ["../../escaped-run", "/../../../x", "..", ".", "a/b", "two words", "x\\y"])
+def test_a_problem_name_that_is_not_one_folder_name_is_refused(tmp_path, name):
+    path = _problem_file(tmp_path, name)
+    with pytest.raises(ProblemFileError, match=r"climbs\.toml: field 'name': .* is not a safe name"):
+        load_problem(str(path))
+
+
+def test_run_refuses_a_climbing_name_before_writing_anything(tmp_path, monkeypatch, capsys):
+    """``name = "../../escaped-run"`` put the default output two folders above ``reports/``."""
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    path = _problem_file(tmp_path, "../../escaped-run")
+    code = main(["run", str(path), "--set", "time.duration=0.02", "--solvers", "exact", "--quiet"])
+    assert code == 2
+    assert "field 'name'" in capsys.readouterr().err
+    assert not (tmp_path / "escaped-run").exists() and not list(tmp_path.rglob("escaped-run"))
+
+
+@pytest.mark.parametrize(
+    "line, where",
+    [('name = "/../../../x"', "field 'name'"), ('name = "../up"', "field 'name'"), ("", "its file name")],
+)
+def test_a_sweep_name_that_climbs_out_is_refused(tmp_path, line, where):
+    path = tmp_path / ".." / tmp_path.name / "...toml" if not line else tmp_path / "s.toml"
+    path.write_text(f'{line}\nproblems = ["three-axis-circle"]\nsolvers = ["exact"]\n')
+    with pytest.raises(SweepFileError, match=rf"toml: {where}.* is not a safe name"):
+        load_sweep(path)
+
+
+def test_paths_from_names_stay_inside_their_folder(tmp_path):
+    assert path_under(tmp_path, "run-1") == (tmp_path / "run-1").resolve()
+    for parts in (("..", "x"), ("/etc",), ("a", "..", "..", "x"), ("",)):
+        with pytest.raises(UnsafePathError, match="outside"):
+            path_under(tmp_path, *parts)
+    (tmp_path / "link").symlink_to(tmp_path.parent)
+    with pytest.raises(UnsafePathError):
+        path_under(tmp_path, "link", "escaped")
+
+
+# --- 3. rows from a Dask scheduler are checked ------------------------------------------------
+
+
+def _short_cell(folder: Path) -> Cell:
+    path = folder / "short.toml"
+    path.write_text('problems = ["three-axis-circle"]\nsolvers = ["exact"]\noverrides = ["time.duration=0.02"]\n')
+    (cell,) = load_sweep(path).cells
+    return cell
+
+
+@pytest.fixture(scope="module")
+def cell_rows(tmp_path_factory):
+    cell = _short_cell(tmp_path_factory.mktemp("sweep"))
+    return cell, run_cell(cell)
+
+
+class _Object:
+    pass
+
+
+@pytest.mark.parametrize(
+    "damage, reason",
+    [
+        (lambda rows: None, "a NoneType"),
+        (lambda rows: [], "empty"),
+        (lambda rows: {"rows": rows}, "a dict, not a list of rows"),
+        (lambda rows: ["solved"], "row 0 is a str"),
+        (lambda rows: [{**rows[0], "solve_time_median_us": _Object()}], "not a plain value"),
+        (lambda rows: [{**rows[0], "solve_time_median_us": np.zeros(3)}], "not a plain value"),
+        (lambda rows: [{**rows[0], 3: 1.0}], "the key 3"),
+        (lambda rows: [{**rows[0], "cell": "another"}], "of cell 'another'"),
+        (lambda rows: [{k: v for k, v in rows[0].items() if k != "solver"}], "no solver"),
+        (lambda rows: [{k: v for k, v in rows[0].items() if k != "status"}], "no status"),
+        (lambda rows: [{**rows[0], "status": "cell-failed", "reason": 3}], "one row with its reason"),
+    ],
+)
+def test_a_malformed_result_is_a_failed_cell_with_its_reason(cell_rows, damage, reason):
+    cell, rows = cell_rows
+    assert checked_rows(cell, rows) is rows  # a real result passes
+    (row,) = checked_rows(cell, damage(rows))
+    assert row["status"] == "cell-failed" and row["cell"] == cell.id
+    assert "malformed" in row["reason"] and reason in row["reason"]
+
+
+def test_every_executor_checks_what_comes_back(tmp_path, monkeypatch):
+    """The rows each executor yields go through the check (a sweep then records the failure)."""
+    from qpbench.apps import sweep as sweep_module  # noqa: PLC0415 (the module, to replace its run_cell)
+
+    cell = _short_cell(tmp_path)
+    monkeypatch.setattr(sweep_module, "run_cell", lambda c: [{"cell": c.id, "status": "solved", "solver": object()}])
+    ((got, rows),) = list(sweep_module._execute([cell], "inprocess", None, None))
+    assert got == cell and rows[0]["status"] == "cell-failed" and "not a plain value" in rows[0]["reason"]
+
+
+def test_the_scheduler_must_be_trusted_says_the_help_and_the_readme(capsys):
+    with pytest.raises(SystemExit):
+        main(["sweep", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "it must be trusted" in help_text and "pickles" in help_text
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert "**The scheduler must be trusted.**" in readme and "unpickling runs code" in readme
+
+
+# --- 4. the closed loop checks the limits itself ----------------------------------------------
+
+
+class DropsBounds(Backend):
+    """Declares inequalities and reports solved, but solves without the bounds and rows."""
+
+    name = "drops-bounds"
+    capabilities = Capabilities(inequalities=True)
+
+    def solve(self, qp, prepared=None):
+        return create_backend("exact").solve(QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b))
+
+
+def test_a_backend_that_ignores_bounds_fails_its_rollout():
+    """point-to-point-limited starts on its acceleration limits: the bound-ignoring answer passes
+    them at once (it was reported solved, success, with every step)."""
+    problem = load_problem("point-to-point-limited", SHORT)
+    run = rollout(problem, DropsBounds())
+    assert run.status == FAILED and run.failed_step is not None and run.failed_step < problem.steps
+    assert "breaks the joint limits (checked by the closed loop)" in run.reason
+    assert f"step {run.failed_step}:" in run.reason and "(arm " in run.reason and ", joint " in run.reason
+    assert " by " in run.reason and "tolerance 0.001" in run.reason
+    honest = rollout(problem, create_backend("exact-structured"))
+    assert honest.status == SOLVED, honest.reason
+
+
+def test_torque_rows_are_checked_independently_of_the_backend():
+    from qpbench.analysis.violations import LIMIT_TOLERANCE, limit_violation  # noqa: PLC0415
+
+    problem = load_problem("pentagram-torque", SHORT)
+    inst = instantiate(problem)
+    qp = inst.builder.build(0.0, inst.q0, inst.qd0)[0]
+    assert qp.G is not None
+    x = create_backend("exact-structured").solve(qp).x
+    assert limit_violation(inst.builder.limits, inst.q0, inst.qd0, x, qp) is None
+    row = qp.n_ineq // 2
+    h = np.array(qp.h)
+    h[row] = float(np.asarray(qp.G[row] @ x).ravel()[0]) - 1.0  # the answer passes this row by 1 N m
+    tight = dataclasses.replace(qp, h=h)
+    pushed = x
+    message = limit_violation(inst.builder.limits, inst.q0, inst.qd0, pushed, tight, tolerance=LIMIT_TOLERANCE)
+    assert message is not None and message.startswith("step 0: torque row ") and "by 1 N m" in message, message
+
+
+@pytest.mark.slow
+def test_the_elbow_past_its_limit_on_pentagram_limited_fails_the_rollout():
+    """The issue's case: the bound-ignoring elbow reaches 2.0065 rad against its 2.0 limit."""
+    problem = load_problem("pentagram-limited")
+    run = rollout(problem, DropsBounds())
+    assert run.status == FAILED and "the position of x[" in run.reason and "upper limit 2 rad" in run.reason
+
+
+# --- 5 and 6. conformance: one list of checks, tolerances refused, duals checked -------------
+
+
+def test_the_command_and_the_pytest_plugin_run_the_same_twelve_checks(tmp_path):
+    names = [check.name for check in standard_checks()]
+    assert len(names) == len(set(names)) == 12
+    assert sum(name.startswith("bounds respected, ") for name in names) == 3
+    collected = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "--collect-only",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "--qpbench-backend",
+            "exact",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
+    ids = [line.split("[exact-", 1)[1].rstrip("]") for line in collected.stdout.splitlines() if "[exact-" in line]
+    assert ids == names, collected.stdout + collected.stderr
+
+
+class IgnoresBounds(Backend):
+    """Exact on the equality-only QP, bounds dropped: passed the 9 checks of the command."""
+
+    name = "ignores-bounds"
+    capabilities = Capabilities(inequalities=True)
+
+    def solve(self, qp, prepared=None):
+        return create_backend("exact-lu").solve(QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b))
+
+
+def test_conformance_fails_a_backend_that_ignores_bounds():
+    outcomes = run_conformance(IgnoresBounds, steps=30, problems=(), bounded=("point-to-point-limited",))
+    status = {o.check: o for o in outcomes}
+    bounds = status["bounds respected, point-to-point-limited"]
+    assert bounds.status == "FAILED" and "bound" in bounds.detail, bounds.line()
+
+
+@pytest.mark.parametrize("tolerance", ["nan", "-1", "0", "inf", "-inf"])
+def test_a_tolerance_that_passes_anything_is_refused(tolerance, capsys):
+    assert main(["conformance", "exact", f"--tolerance={tolerance}"]) == 2
+    err = capsys.readouterr().err
+    assert "--tolerance must be a positive finite number" in err and "Traceback" not in err
+    with pytest.raises(ValueError, match="positive finite"):
+        Tolerances(primal=float(tolerance))
+
+
+class Answers(Backend):
+    """The exact answer, changed by ``change(solution)``."""
+
+    name = "answers"
+
+    def __init__(self, change=None, **settings):
+        super().__init__(**settings)
+        self.change = change
+
+    def solve(self, qp, prepared=None):
+        sol = create_backend("exact-lu").solve(qp)
+        return self.change(sol) if self.change else sol
+
+
+def _nan_duals(sol):
+    sol.y_eq = np.full_like(sol.y_eq, np.nan)
+    return sol
+
+
+def _half(sol):
+    sol.x = sol.x.astype(np.float16)
+    return sol
+
+
+@pytest.mark.parametrize("change, why", [(_nan_duals, "y_eq has"), (_half, "dtype float16")])
+def test_conformance_fails_nan_duals_and_half_precision(change, why):
+    outcomes = run_conformance(lambda: Answers(change), steps=30, problems=("three-axis-circle",), bounded=())
+    along = {o.check: o for o in outcomes}["along the sequence, three-axis-circle"]
+    assert along.status == "FAILED" and why in along.detail, along.line()
+    assert {o.check: o for o in run_conformance(Answers, steps=30, problems=("three-axis-circle",), bounded=())}[
+        "along the sequence, three-axis-circle"
+    ].status == "passed"
+
+
+# --- 7. every field of a Solution is checked ---------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "field, value, expected",
+    [
+        ("y_eq", lambda n: np.full(n, np.nan), "y_eq has"),
+        ("y_eq", lambda n: np.zeros(n, dtype=complex), "y_eq has dtype complex128"),
+        ("y_eq", lambda n: np.array([object()] * n, dtype=object), "y_eq has dtype object"),
+        ("y_eq", lambda n: np.array(["1.0"] * n), "y_eq has dtype <U3"),
+        ("y_eq", lambda n: np.zeros(n, dtype=np.float16), "y_eq has dtype float16"),
+        ("y_eq", lambda n: np.zeros((n, 1)), "y_eq has shape"),
+        ("x", lambda n: np.zeros(n, dtype=np.float16), "the primal has dtype float16"),
+        ("x", lambda n: np.zeros(n, dtype=np.int64), "the primal has dtype int64"),
+        ("x", lambda n: np.zeros(n, dtype=bool), "the primal has dtype bool"),
+    ],
+)
+def test_every_field_of_an_answer_is_checked(qp, field, value, expected):
+    def change(sol):
+        size = qp.n_eq if field == "y_eq" else qp.n
+        setattr(sol, field, value(size))
+        return sol
+
+    sol = guarded_solve(Answers(change), qp)
+    assert sol.status == FAILED and expected in sol.reason, sol.reason
+
+
+def test_open_loop_does_not_rank_nan_or_complex_duals_first(problem):
+    """NaN or complex y_eq were solved steps (complex ranked first); object dtype killed the run."""
+
+    def complex_duals(sol):
+        sol.y_eq = sol.y_eq.astype(complex)
+        return sol
+
+    def object_duals(sol):
+        sol.y_eq = sol.y_eq.astype(object)
+        return sol
+
+    entries = [EXACT]
+    runs = open_loop(problem, entries)
+    for change in (_nan_duals, complex_duals, object_duals):
+        from qpbench.engine.replay import replay  # noqa: PLC0415
+
+        result = replay(Answers(change), reference_sequence(problem))
+        assert set(result.status) == {FAILED}, result.reasons[0]
+    assert runs[0].result.status[0] == SOLVED
+
+
+# --- 8. cache entries are checked before they are believed ------------------------------------
+
+
+def _write_member(path: Path, member: str, header: dict | None = None, array: np.ndarray | None = None) -> None:
+    """Rewrite one ``.npy`` member of the zip ``path``: a bare header (no data) or an array."""
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    import io  # noqa: PLC0415
+
+    buffer = io.BytesIO()
+    if header is not None:
+        np.lib.format.write_array_header_1_0(buffer, header)
+    else:
+        np.lib.format.write_array(buffer, array)
+    members[member] = buffer.getvalue()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+
+
+def _entry_damage(path: Path, damage: str) -> None:
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    K = len(arrays["step"])
+    if damage == "truncated":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    elif damage == "huge header":
+        _write_member(path, "x.npy", header={"descr": "<f8", "fortran_order": False, "shape": (4_800_000_000_000,)})
+    elif damage == "two million steps":
+        _write_member(path, "step.npy", header={"descr": "<i8", "fortran_order": False, "shape": (2_000_000,)})
+    elif damage == "too few rows":
+        np.savez(path, **{k: (v[: K - 5] if v.ndim and len(v) == K else v) for k, v in arrays.items()})
+    elif damage == "wrong reference":
+        np.savez(path, **{**arrays, "x": arrays["x"] * 1.001})
+    elif damage == "wrong duals":
+        np.savez(path, **{**arrays, "y": arrays["y"] + 1e-3})
+    elif damage == "another start":
+        q = arrays["q"].copy()
+        q[0] += 1e-9
+        np.savez(path, **{**arrays, "q": q})
+    elif damage == "object array":
+        _write_member(path, "y.npy", array=np.array([_Planted(path.parent / "code-ran")], dtype=object))
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        "truncated",
+        "huge header",
+        "two million steps",
+        "too few rows",
+        "wrong reference",
+        "wrong duals",
+        "another start",
+        "object array",
+    ],
+)
+def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, problem, damage):
+    truth = reference_sequence(problem, None, tmp_path)
+    (path,) = (tmp_path / "sequences").glob("*.npz")
+    _entry_damage(path, damage)
+    with pytest.warns(UserWarning, match="damaged reference-sequence cache entry, rebuilt"):
+        rebuilt = reference_sequence(problem, None, tmp_path)
+    assert np.array_equal(rebuilt.x, truth.x) and np.array_equal(rebuilt.y, truth.y) and len(rebuilt) == len(truth)
+    assert not (tmp_path / "code-ran").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the entry was rewritten: read back without a warning
+        again = reference_sequence(problem, None, tmp_path)
+    assert np.array_equal(again.x, truth.x)

@@ -159,6 +159,7 @@ def limit_violation(
     qdd: np.ndarray,
     qp: QPSnapshot | None = None,
     tolerance: float = LIMIT_TOLERANCE,
+    joints_per_arm: Sequence[int] | None = None,
 ) -> str | None:
     """The worst joint limit the state ``(q, qd)`` (rad, rad/s) or the acceleration ``qdd``
     (rad/s^2) of a step passes by more than ``tolerance max(1, |limit|)``, or None.
@@ -167,9 +168,17 @@ def limit_violation(
     ``q_min <= q <= q_max``, velocity limits ``|qd| <= v`` and acceleration limits ``|qdd| <= a``,
     and, with torque limits, the step's rows ``G qdd <= h`` of ``qp`` (each row scaled by its
     joint's ``tau_max``, N m). The message names the step, the joint (arm and joint, 1-based) and
-    the amount; computed from the limits alone, independently of what a backend reports."""
+    the amount (``joints_per_arm`` names the arms when ``qp`` carries no structure); computed
+    from the limits alone, independently of what a backend reports."""
     worst, message = tolerance, None
     names = _joint_names(qp) if qp is not None else (lambda j: "")
+    if joints_per_arm is not None:
+        offsets = np.concatenate([[0], np.cumsum(joints_per_arm)])
+
+        def names(j: int) -> str:
+            arm = int(np.searchsorted(offsets, j, side="right")) - 1
+            return f" (arm {arm + 1}, joint {j - int(offsets[arm]) + 1})"
+
     step = qp.step if qp is not None else "?"
 
     def joint(j: int) -> str:

@@ -198,7 +198,7 @@ def rollout(
             if limited:
                 rec["task_residual"][k] = task_residual(qp, x)
                 # the limits checked from the state and the answer, whatever the backend reports
-                violated = limit_violation(builder.limits, q, qd, x, qp)
+                violated = limit_violation(builder.limits, q, qd, x, qp, joints_per_arm=builder.sizes)
                 if violated is not None:
                     status, failed_step = FAILED, k
                     reason = f"the answer breaks the joint limits (checked by the closed loop): {violated}"

@@ -70,9 +70,11 @@ def run_conformance(
     tolerance: float = 1e-6,
     problems: tuple[str, ...] = BUILTIN_SEQUENCES,
     report: Callable[[CheckOutcome], None] | None = None,
+    bounded: tuple[str, ...] = tuple(sorted(BOUNDED_SEQUENCES)),
 ) -> list[CheckOutcome]:
-    """Run every check of the suite on the backends ``factory`` makes; ``report`` is called with
-    each outcome as it is known. Returns the outcomes."""
+    """Run every check of the suite (:func:`~qpbench.apps.testing.conformance.standard_checks`
+    over ``problems`` and the bounded windows ``bounded``) on the backends ``factory`` makes;
+    ``report`` is called with each outcome as it is known. Returns the outcomes."""
     tol = Tolerances(primal=tolerance)
     outcomes: list[CheckOutcome] = []
 
@@ -81,7 +83,7 @@ def run_conformance(
         if report is not None:
             report(outcome)
 
-    for check in standard_checks(problems):
+    for check in standard_checks(problems, bounded):
         try:
             result = check.run(factory, steps, tol)
         except NotApplicable as exc:
