@@ -50,7 +50,8 @@ def test_a_correct_backend_passes_with_its_settings(capsys):
     assert "conformance of osqp (eps_abs=1e-09, eps_rel=0.0, check_dualgap=False, max_iter=100000)" in out
     assert "along the sequence, pentagram: passed (61 steps)" in out
     assert "cold solves, three-axis-circle: passed (3 steps)" in out
-    assert "osqp: 9 of 9 checks pass" in out
+    assert "bounds respected, pentagram-limited: passed" in out
+    assert "osqp: 12 of 12 checks pass" in out  # the 3 bound checks as well (one list, issue 23)
 
 
 def test_bad_settings_are_a_clear_error(capsys):

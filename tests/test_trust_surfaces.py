@@ -591,3 +591,40 @@ def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, problem, dama
         warnings.simplefilter("error")  # the entry was rewritten: read back without a warning
         again = reference_sequence(problem, None, tmp_path)
     assert np.array_equal(again.x, truth.x)
+
+
+# --- and: a backend's os.chdir does not move the output ----------------------------------------
+
+
+def test_a_backend_that_changes_directory_does_not_move_the_output(tmp_path):
+    """``hostile-chdir`` (tests/hostile_plugin) calls ``os.chdir`` in its solve at step 3; the
+    relative ``--out`` and ``--cache`` were resolved afterwards, in the other folder."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests" / "hostile_plugin"), env.get("PYTHONPATH", "")])
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "qpbench.cli",
+            "run",
+            "three-axis-circle",
+            "--set",
+            "time.duration=0.02",
+            "--solvers",
+            "hostile-chdir,exact",
+            "--out",
+            "out",
+            "--cache",
+            "cache",
+            "--quiet",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "out" / "report.md").is_file() and (tmp_path / "out" / "summary.csv").is_file()
+    assert list((tmp_path / "cache" / "sequences").glob("*.npz"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "out"]  # no staging or checkpoint left

@@ -268,7 +268,7 @@ def _cache(spec: RunSpec, say: Callable[[str], None]) -> Path | None:
 
     if spec.cache is None or not spec.open:
         return None
-    cache = default_cache_dir() if spec.cache == DEFAULT_CACHE else Path(spec.cache)
+    cache = (default_cache_dir() if spec.cache == DEFAULT_CACHE else Path(spec.cache)).absolute()  # (os.chdir)
     try:
         (cache / "sequences").mkdir(parents=True, exist_ok=True)
         probe = cache / "sequences" / f".probe-{os.getpid()}"

@@ -71,7 +71,9 @@ class OutputDirectory:
         force: bool = False,
         problem_name: str | None = None,
     ) -> None:
-        self.target = Path(target)
+        # absolute from the start: a backend that changes the working directory (os.chdir) in a
+        # solve must not move the output
+        self.target = Path(target).absolute()
         self.kind = kind
         self.run_id = uuid.uuid4().hex
         self.replaces: str | None = None  # a note when an earlier output of the problem is replaced
@@ -192,6 +194,7 @@ class Checkpoints:
 
     def __init__(self, target: Path, key: dict[str, Any]) -> None:
         digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        target = Path(target).absolute()  # (not moved by a backend's os.chdir)
         self.directory = target.parent / f".{target.name}.partial-{digest}"
         try:
             self.directory.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
+import tempfile
 import time
 
 import numpy as np
@@ -112,4 +113,15 @@ class MostlyFails(_Hostile):
     def solve(self, qp, prepared=None):
         if qp.step % 17:
             return Solution(None, "failed", reason="gave up")
+        return self.honest(qp)
+
+
+class ChangesDirectory(_Hostile):
+    """Changes the process's working directory (to a fresh temporary folder) in a solve, as a
+    solver that runs in its own scratch folder might: relative output paths must not follow."""
+
+    name = "hostile-chdir"
+
+    def misbehave(self, qp):
+        os.chdir(tempfile.mkdtemp(prefix="hostile-chdir-"))
         return self.honest(qp)
