@@ -19,6 +19,7 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from shared import _private
 
@@ -361,6 +362,40 @@ def test_a_backend_that_ignores_bounds_fails_its_rollout():
     assert honest.status == SOLVED, honest.reason
 
 
+def _hostile_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """``qpbench ARGS`` in a subprocess that finds the hostile plugins (tests/hostile_plugin)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests" / "hostile_plugin"), env.get("PYTHONPATH", "")])
+    return subprocess.run(
+        [sys.executable, "-m", "qpbench.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600
+    )
+
+
+def test_the_hostile_bound_ignoring_plugin_fails_its_run(tmp_path):
+    """From the command line: exit 3, the rollout failed (not solved, not success) with the reason."""
+    result = _hostile_cli(
+        [
+            "run",
+            "point-to-point-limited",
+            "--set",
+            "time.duration=0.02",
+            "--solvers",
+            "hostile-drops-bounds,exact-structured",
+            "--mode",
+            "closed-loop",
+            "--out",
+            "out",
+            "--quiet",
+        ],
+        tmp_path,
+    )
+    assert result.returncode == 3, result.stderr
+    summary = pd.read_csv(tmp_path / "out" / "summary.csv").set_index("solver")
+    row = summary.loc["hostile-drops-bounds"]
+    assert row["status"] == "failed" and not row["success"] and "breaks the joint limits" in row["reason"]
+    assert summary.loc["exact-structured", "status"] == "solved"
+
+
 def test_torque_rows_are_checked_independently_of_the_backend():
     from qpbench.analysis.violations import LIMIT_TOLERANCE, limit_violation  # noqa: PLC0415
 
@@ -599,31 +634,8 @@ def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, problem, dama
 def test_a_backend_that_changes_directory_does_not_move_the_output(tmp_path):
     """``hostile-chdir`` (tests/hostile_plugin) calls ``os.chdir`` in its solve at step 3; the
     relative ``--out`` and ``--cache`` were resolved afterwards, in the other folder."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests" / "hostile_plugin"), env.get("PYTHONPATH", "")])
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "qpbench.cli",
-            "run",
-            "three-axis-circle",
-            "--set",
-            "time.duration=0.02",
-            "--solvers",
-            "hostile-chdir,exact",
-            "--out",
-            "out",
-            "--cache",
-            "cache",
-            "--quiet",
-        ],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    args = ["run", "three-axis-circle", "--set", "time.duration=0.02", "--solvers", "hostile-chdir,exact"]
+    result = _hostile_cli([*args, "--out", "out", "--cache", "cache", "--quiet"], tmp_path)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "out" / "report.md").is_file() and (tmp_path / "out" / "summary.csv").is_file()
     assert list((tmp_path / "cache" / "sequences").glob("*.npz"))

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from qpbench.backends import Backend, Capabilities, Solution, create_backend
+from qpbench.core.qp import QPSnapshot
 
 
 class _Hostile(Backend):
@@ -125,3 +126,14 @@ class ChangesDirectory(_Hostile):
     def misbehave(self, qp):
         os.chdir(tempfile.mkdtemp(prefix="hostile-chdir-"))
         return self.honest(qp)
+
+
+class DropsBounds(_Hostile):
+    """Declares inequalities and reports ``solved``, but solves the QP without its bounds and
+    rows (the exact equality-constrained solution): a backend that ignores the joint limits."""
+
+    name = "hostile-drops-bounds"
+    capabilities = Capabilities(inequalities=True)
+
+    def solve(self, qp, prepared=None):
+        return self.honest(QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b))
