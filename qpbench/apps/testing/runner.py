@@ -8,7 +8,8 @@ that fails says ``N of K steps fail, worst at step k (error e)``, the error bein
 relative error of that step (primal ``||x - x*|| / max(1, ||x*||)``, the equality residual
 relative to ``max(1, ||b||)``, the dual error over the dual factor; for a dynamic backend the
 relative primal error). Exit status: 0 when every check passes (or does not apply), 1 when one
-fails, 2 on bad input (an unknown backend or setting).
+fails, 2 on bad input (an unknown backend or setting, a ``--tolerance`` that is not a positive
+finite number).
 """
 
 from __future__ import annotations
