@@ -227,7 +227,7 @@ class Checkpoints:
             if saved != name:
                 raise DataFileError(f"{path}: holds the checkpoint of {saved!r}, not of {name!r}")
             return decode(data)
-        except DataFileError as exc:
+        except (DataFileError, TypeError, KeyError, IndexError) as exc:  # (decode's checks miss none, to be sure)
             warnings.warn(f"discarding the checkpoint of {name} ({exc}); it is computed again", stacklevel=2)
             path.unlink(missing_ok=True)
             return None
