@@ -27,12 +27,22 @@ from qpbench.core.catalogue import (
     shipped_configs,
 )
 from qpbench.core.errors import QPBenchError
+from qpbench.core.names import path_under
 
 #: Where a run, a robustness study or a sweep writes without ``--out``: ``qpbench-results/<name>``
 #: in the working directory (ignored by git; never the checkout's committed ``reports/``).
 RESULTS = Path("qpbench-results")
 #: The solver configuration of ``qpbench run`` without ``--solvers`` (``solvers/quick.toml``).
 DEFAULT_SOLVERS = "quick"
+
+
+def default_out(name: str) -> Path:
+    """``qpbench-results/<name>``, the default output of a command, after checking that it stays
+    inside ``qpbench-results/`` (:func:`qpbench.core.names.path_under`; names are checked where
+    they are read, this is the last guard)."""
+    path_under(RESULTS, name)
+    return RESULTS / name
+
 
 SUMMARY_PRINT = [
     "solver",
@@ -139,7 +149,7 @@ def cmd_run(args) -> int:
         steps=args.steps,
         record_every=args.record_every,
         cache=_cache(args),
-        out=Path(args.out) if args.out else RESULTS / problem.name,
+        out=Path(args.out) if args.out else default_out(problem.name),
         force=args.force,
     )
     result = execute(spec, progress=_progress(problem.name, _shown(args)), say=_say)
@@ -248,7 +258,7 @@ def cmd_robustness(args) -> int:
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     channels = [c.strip() for c in args.channels.split(",") if c.strip()]
     amplitudes = _floats(args.amplitudes, "amplitudes")
-    out = Path(args.out) if args.out else RESULTS / f"{problem.name}-robustness"
+    out = Path(args.out) if args.out else default_out(f"{problem.name}-robustness")
     total = len(models) * len(channels) * len(amplitudes) * len(entries)
     bar = _bar(total, f"robustness {problem.name}", _shown(args), unit="run")
     try:
@@ -304,7 +314,7 @@ def cmd_sweep(args) -> int:
     previous = signal.signal(signal.SIGTERM, stop)
     try:
         sweep = load_sweep(args.sweep)
-        out = Path(args.out) if args.out else RESULTS / f"sweep-{sweep.name}"
+        out = Path(args.out) if args.out else default_out(f"sweep-{sweep.name}")
         refuse_reference_report(out, args.force)  # before the cells done are counted
         todo = pending_cells(sweep, out)
         print(
@@ -566,7 +576,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", help=f"output directory (default: {RESULTS}/sweep-<name>/)")
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
-    sw.add_argument("--scheduler", default=None, help="a Dask scheduler address tcp://HOST:PORT (implies dask)")
+    sw.add_argument(
+        "--scheduler",
+        default=None,
+        help="a Dask scheduler address tcp://HOST:PORT (implies dask); it must be trusted: its results come "
+        "back as pickles, which run code when loaded (the rows are checked after)",
+    )
     sw.add_argument(
         "--connect-timeout",
         type=float,

@@ -28,7 +28,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pandas as pd
 
-from qpbench.core.status import NOT_APPLICABLE, SOLVED
+from qpbench.core.datafile import DataFileError, NpzData, Schema, json_field, text_array
+from qpbench.core.status import NOT_APPLICABLE, SOLVED, STATUSES
 
 __all__ = [
     "NOT_APPLICABLE",
@@ -38,6 +39,8 @@ __all__ = [
     "steps_frame",
     "open_loop_frame",
     "rollout_from_frame",
+    "rollout_arrays",
+    "rollout_from_arrays",
 ]
 
 
@@ -345,3 +348,124 @@ def rollout_from_frame(
         reason=str(summary_row.get("reason", "")),
         realtime=trace,
     )
+
+
+#: The arrays of a :class:`Rollout` as a data file stores them (:mod:`qpbench.core.datafile`):
+#: ``K`` recorded steps, ``s`` arms, ``m`` task-space dimensions, ``N`` joints, ``E = m s``.
+ROLLOUT_SCHEMA: Schema = {
+    "step": ("i", ("K",)),
+    "t": ("f", ("K",)),
+    "position": ("f", ("K", "s", "m")),
+    "translated": ("f", ("K", "s", "m")),
+    "desired": ("f", ("K", "m")),
+    "ee_velocity": ("f", ("K", "s", "m")),
+    "tracking_error": ("f", ("K", "s")),
+    "q": ("f", ("K", "N")),
+    "qd": ("f", ("K", "N")),
+    "qdd": ("f", ("K", "N")),
+    "eps": ("f", ("K", "E")),
+    "epsd": ("f", ("K", "E")),
+    "solve_time_ns": ("i", ("K",)),
+    "build_time_ns": ("i", ("K",)),
+    "iterations": ("i", ("K",)),
+    "kkt_residual": ("f", ("K",)),
+    "kkt_residual_mean": ("f", ("K",)),
+    "q_desired": ("f", ("N",)),
+    "fields": ("U", ()),
+}
+#: The optional arrays (MuJoCo plant: torques and saturation; joint limits: the task residual).
+ROLLOUT_OPTIONAL: Schema = {
+    "torque": ("f", ("K", "N")),
+    "saturated": ("b", ("K", "N")),
+    "task_residual": ("f", ("K",)),
+    # the real-time trace (RealtimeTrace.ARRAYS), prefixed rt_
+    "rt_solved": ("b", ("K",)),
+    "rt_skip": ("i", ("K",)),
+    "rt_latency": ("f", ("K",)),
+    "rt_delay": ("i", ("K",)),
+    "rt_miss": ("b", ("K",)),
+    "rt_budget_hit": ("b", ("K",)),
+    "rt_applied_from": ("i", ("K",)),
+}
+_TRACE_DTYPES = {"solved": bool, "skip": np.int8, "latency": float, "delay": np.int64, "miss": bool}
+_TRACE_DTYPES.update(budget_hit=bool, applied_from=np.int64)
+#: The plain fields of a :class:`Rollout` and the JSON types each must have.
+_ROLLOUT_FIELDS = {
+    "solver": str,
+    "problem": str,
+    "problem_hash": str,
+    "status": str,
+    "steps_planned": int,
+    "joints_per_arm": list,
+    "setup_time_ns": int,
+    "failed_step": (int, type(None)),
+    "reason": str,
+    "noise": dict,
+    "info": dict,
+    "plant": dict,
+    "realtime": (dict, type(None)),  # the real-time trace's settings, None for the ideal loop
+}
+
+
+def rollout_arrays(rollout: Rollout) -> dict[str, np.ndarray]:
+    """``rollout`` as arrays for a data file (no pickles): its per-step arrays, and its plain
+    fields as a JSON text array ``fields`` (:func:`rollout_from_arrays` is the inverse)."""
+    arrays = {name: np.asarray(getattr(rollout, name)) for name in ROLLOUT_SCHEMA if name != "fields"}
+    for name in ROLLOUT_OPTIONAL:
+        if not name.startswith("rt_") and getattr(rollout, name) is not None:
+            arrays[name] = np.asarray(getattr(rollout, name))
+    trace = rollout.realtime
+    if trace is not None:
+        arrays.update({f"rt_{name}": np.asarray(getattr(trace, name)) for name in RealtimeTrace.ARRAYS})
+    fields = {name: getattr(rollout, name) for name in _ROLLOUT_FIELDS if name != "realtime"}
+    fields["realtime"] = None if trace is None else dict(trace.settings)
+    fields["joints_per_arm"] = [int(n) for n in rollout.joints_per_arm]
+    arrays["fields"] = text_array(fields)
+    return arrays
+
+
+def rollout_from_arrays(data: NpzData) -> Rollout:
+    """The :class:`Rollout` of a data file written from :func:`rollout_arrays` and read against
+    :data:`ROLLOUT_SCHEMA` (:func:`qpbench.core.datafile.read_npz`); raises
+    :class:`~qpbench.core.datafile.DataFileError` when its fields do not fit together (types, a
+    status, joint counts, or more recorded steps than planned)."""
+    fields = json_field(data)
+    if not isinstance(fields, dict) or set(fields) != set(_ROLLOUT_FIELDS):
+        raise DataFileError(f"the rollout's fields are not {sorted(_ROLLOUT_FIELDS)}")
+    for name, kind in _ROLLOUT_FIELDS.items():
+        value = fields[name]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise DataFileError(f"the rollout's field {name!r} is {value!r}")
+    joints = fields["joints_per_arm"]
+    if not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in joints):
+        raise DataFileError(f"the rollout's joints_per_arm {joints!r} are not positive integers")
+    sizes = data.sizes
+    if fields["status"] not in (*STATUSES, NOT_APPLICABLE):
+        raise DataFileError(f"the rollout's status {fields['status']!r} is not a known status")
+    if sum(joints) != sizes["N"] or (joints and len(joints) != sizes["s"]):
+        raise DataFileError(f"the rollout's joints_per_arm {joints} do not fit its {sizes['N']} joint columns")
+    if sizes["E"] != sizes["m"] * sizes["s"]:
+        raise DataFileError(
+            f"the rollout's consensus error has {sizes['E']} columns, not m s = {sizes['m'] * sizes['s']}"
+        )
+    if sizes["K"] > fields["steps_planned"] + 1 or fields["steps_planned"] < 0:
+        raise DataFileError(f"the rollout records {sizes['K']} steps of {fields['steps_planned']} + 1 planned")
+    if sizes["K"] and not np.array_equal(data["step"], np.arange(sizes["K"])):
+        raise DataFileError("the rollout's step indices are not 0, 1, ..., K")
+    arrays = {
+        name: data[name]
+        for name in (*ROLLOUT_SCHEMA, *ROLLOUT_OPTIONAL)
+        if name in data and name != "fields" and not name.startswith("rt_")
+    }
+    settings = fields.pop("realtime")
+    present = [f"rt_{name}" in data for name in RealtimeTrace.ARRAYS]
+    if any(present) and not (all(present) and settings is not None):
+        raise DataFileError("the rollout's real-time trace is incomplete (rt_* arrays and settings go together)")
+    trace = None
+    if settings is not None:
+        if not all(present):
+            raise DataFileError("the rollout's real-time settings come without its rt_* arrays")
+        trace = RealtimeTrace(
+            settings, *(data[f"rt_{name}"].astype(_TRACE_DTYPES[name]) for name in RealtimeTrace.ARRAYS)
+        )
+    return Rollout(**fields, **arrays, realtime=trace)

@@ -10,12 +10,14 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
+import tempfile
 import threading
 import time
 
 import numpy as np
 
 from qpbench.backends import Backend, Capabilities, Solution, create_backend
+from qpbench.core.qp import QPSnapshot
 
 
 class _Hostile(Backend):
@@ -143,3 +145,25 @@ class LeavesThread(_Hostile):
     def misbehave(self, qp):
         threading.Thread(target=threading.Event().wait, name="hostile-pool", daemon=False).start()
         return self.honest(qp)
+
+
+class ChangesDirectory(_Hostile):
+    """Changes the process's working directory (to a fresh temporary folder) in a solve, as a
+    solver that runs in its own scratch folder might: relative output paths must not follow."""
+
+    name = "hostile-chdir"
+
+    def misbehave(self, qp):
+        os.chdir(tempfile.mkdtemp(prefix="hostile-chdir-"))
+        return self.honest(qp)
+
+
+class DropsBounds(_Hostile):
+    """Declares inequalities and reports ``solved``, but solves the QP without its bounds and
+    rows (the exact equality-constrained solution): a backend that ignores the joint limits."""
+
+    name = "hostile-drops-bounds"
+    capabilities = Capabilities(inequalities=True)
+
+    def solve(self, qp, prepared=None):
+        return self.honest(QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b))

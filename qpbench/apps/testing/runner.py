@@ -1,13 +1,15 @@
 """``qpbench conformance BACKEND``: the conformance suite without pytest.
 
-The same checks as ``pytest --qpbench-backend NAME`` (:mod:`qpbench.apps.testing.conformance`), called
+The same checks as ``pytest --qpbench-backend NAME`` (the one list
+:func:`qpbench.apps.testing.conformance.standard_checks`), called
 directly from the interpreter qpbench runs in, so that a plugin author needs neither pytest's
 flags nor a pytest of the same environment. Each check prints one line; a check over a sequence
 that fails says ``N of K steps fail, worst at step k (error e)``, the error being the largest
 relative error of that step (primal ``||x - x*|| / max(1, ||x*||)``, the equality residual
 relative to ``max(1, ||b||)``, the dual error over the dual factor; for a dynamic backend the
 relative primal error). Exit status: 0 when every check passes (or does not apply), 1 when one
-fails, 2 on bad input (an unknown backend or setting, a step count past the sequences' length).
+fails, 2 on bad input (an unknown backend or setting, a step count past the sequences' length, a
+``--tolerance`` that is not a positive finite number).
 
 It runs under the same guard as ``qpbench run`` (:class:`qpbench.engine.harness.Guard`): the
 backends are created with the time budgets (``--step-budget``, ``--run-budget``: a Python-level
@@ -21,21 +23,18 @@ budget, or a check past the run budget, is killed.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from qpbench.apps.testing.conformance import (
+    BOUNDED_SEQUENCES,
     BUILTIN_SEQUENCES,
     NotApplicable,
     Tolerances,
-    along_sequence,
-    check_does_not_modify_input,
-    check_reports_infeasible,
-    check_reports_malformed,
-    cold_solves,
-    recorded_sequence,
+    standard_checks,
 )
 from qpbench.backends import create_backend
 from qpbench.core.budget import (
@@ -159,9 +158,11 @@ def run_conformance(
     problems: tuple[str, ...] = BUILTIN_SEQUENCES,
     report: Callable[[CheckOutcome], None] | None = None,
     guard: Guard | None = None,
+    bounded: tuple[str, ...] = tuple(sorted(BOUNDED_SEQUENCES)),
 ) -> list[CheckOutcome]:
-    """Run every check of the suite on the backends ``factory`` makes; ``report`` is called with
-    each outcome as it is known. Returns the outcomes.
+    """Run every check of the suite (:func:`~qpbench.apps.testing.conformance.standard_checks`
+    over ``problems`` and the bounded windows ``bounded``) on the backends ``factory`` makes;
+    ``report`` is called with each outcome as it is known. Returns the outcomes.
 
     ``steps`` may not pass the shortest built-in problem (:func:`check_steps`). Under ``guard``
     (default: no isolation) with ``isolate``, each check runs in a worker process held to
@@ -189,20 +190,8 @@ def run_conformance(
             return CheckOutcome(name, PASSED, f"{payload.checked} steps")
         return CheckOutcome(name, FAILED, payload.summary())
 
-    for problem in problems:
-        sequence = recorded_sequence(problem, steps)  # (in this process: a worker inherits it)
-        for label, check in (("cold solves", cold_solves), ("along the sequence", along_sequence)):
-            name = f"{label}, {problem}"
-            record(
-                outcome(name, *_guarded(lambda check=check, sequence=sequence: check(factory, sequence, tol), guard))
-            )
-    pentagram = recorded_sequence("pentagram", steps)
-    for name, check, args in (
-        ("infeasible QP reported as a failure", check_reports_infeasible, ()),
-        ("malformed QP reported as a failure", check_reports_malformed, (pentagram,)),
-        ("input QP left unmodified", check_does_not_modify_input, (pentagram,)),
-    ):
-        record(outcome(name, *_guarded(lambda check=check, args=args: check(factory, *args), guard)))
+    for check in standard_checks(problems, bounded):
+        record(outcome(check.name, *_guarded(lambda check=check: check.run(factory, steps, tol), guard)))
     return outcomes
 
 
@@ -211,6 +200,10 @@ def cmd_conformance(args) -> int:
     settings = parse_settings(args.settings)
     if "budget" in settings:
         raise QPBenchError("--settings budget=...: give the time budgets with --step-budget and --run-budget")
+    if not math.isfinite(args.tolerance) or args.tolerance <= 0:
+        raise QPBenchError(
+            f"--tolerance must be a positive finite number (a relative error, such as 1e-6), got {args.tolerance}"
+        )
     check_steps(args.steps)
     try:
         budget = TimeBudget(args.step_budget, args.run_budget)
@@ -230,7 +223,8 @@ def cmd_conformance(args) -> int:
     shown = ", ".join(f"{k}={v!r}" for k, v in settings.items()) or "default settings"
     print(
         f"conformance of {args.backend} ({shown}) on {args.steps}-step sequences of "
-        f"{', '.join(BUILTIN_SEQUENCES)}; tolerance {args.tolerance:g}"
+        f"{', '.join(BUILTIN_SEQUENCES)} and the bounded windows of {', '.join(sorted(BOUNDED_SEQUENCES))}; "
+        f"tolerance {args.tolerance:g}"
     )
     outcomes = run_conformance(
         factory, args.steps, args.tolerance, report=lambda o: print("  " + o.line(), flush=True), guard=guard
