@@ -337,7 +337,7 @@ def test_conformance_isolated_survives_a_segfault_and_prints_its_summary(tmp_pat
     failed = [line for line in lines if "FAILED" in line]
     # along each sequence (step 3 is met) and the unmodified-input check (steps 0..4)
     assert len(failed) == 4 and all("died of SIGSEGV" in line for line in failed), result.stdout
-    assert lines[-1] == "hostile-segfault: 5 of 9 checks pass, 4 fail"
+    assert lines[-1] == "hostile-segfault: 5 of 9 checks pass, 4 fail (3 do not apply)"  # the bounded checks
 
 
 @pytest.mark.slow

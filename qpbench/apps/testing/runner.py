@@ -84,8 +84,9 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
 
 def sequence_limit(problems: tuple[str, ...] = BUILTIN_SEQUENCES) -> int:
     """The most steps a conformance run can take: the shortest of the built-in problems' runs
-    (``time.duration / time.period`` steps; a sequence of ``steps`` holds ``steps + 1`` QPs)."""
-    return min(load_problem(problem).steps for problem in problems)
+    (``time.duration / time.period`` steps; a sequence of ``steps`` holds ``steps + 1`` QPs); with
+    no problem named (the bounded windows alone), that of the built-in sequences."""
+    return min(load_problem(problem).steps for problem in problems or BUILTIN_SEQUENCES)
 
 
 def check_steps(steps: int, problems: tuple[str, ...] = BUILTIN_SEQUENCES) -> int:
