@@ -23,6 +23,7 @@ import pandas as pd
 from qpbench.core.atomic import write_text
 from qpbench.report.figures import _save
 from qpbench.report.markdown import markdown_table
+from qpbench.report.reference import compact_png
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -256,7 +257,9 @@ def render_study(out: str | Path) -> Path:
             "The ideal loop (every answer acting at once) at each control period; `largest_completed_ms`: the "
             "largest period whose run completed (no divergence), `largest_tracking_ms`: the largest whose run also "
             f"tracked within {TRACKS:g} m with no step past a joint limit, `diverged_from_ms`: the smallest period "
-            "at which it diverged.",
+            "at which it diverged. A point-to-point task starts away from its point, so its tracking error after "
+            "the transient includes the approach: read its `largest_completed_ms` (and its final error in the "
+            "sweep's CSV).",
             largest_stable_period(period),
             ["problem", "solver", "largest_completed_ms", "largest_tracking_ms", "diverged_from_ms"],
             "period_frontier",
@@ -364,6 +367,8 @@ def render_study(out: str | Path) -> Path:
             "trigger_trade",
             trigger,
         )
+    for figure in figures.glob("*.png"):  # committed as palette PNGs where that is smaller
+        compact_png(figure)
     path = out / "report.md"
     write_text(path, "\n".join(lines))
     return path
