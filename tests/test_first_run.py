@@ -177,6 +177,7 @@ def test_numba_caches_in_qpbench_cache(tmp_path):
     assert not list(src.rglob("*.nbi")) and not list(src.rglob("*.nbc"))  # and not beside its source
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_numba_caches_in_the_platform_cache_folder(tmp_path):
     if sys.platform in ("win32", "darwin"):
         pytest.skip("the XDG cache folder is the rule on Linux and other Unixes")
@@ -190,6 +191,7 @@ def test_numba_caches_in_the_platform_cache_folder(tmp_path):
     assert home.stdout.strip() == str(Path.home() / ".cache" / "qpbench" / "numba")
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_numba_cache_dir_the_user_set_is_kept(tmp_path):
     src = _kernel_module(tmp_path)
     mine = tmp_path / "mine"
@@ -203,6 +205,7 @@ def test_a_numba_cache_dir_the_user_set_is_kept(tmp_path):
     assert list(mine.rglob("kernels.twice-*.nbi")) and not (tmp_path / "cache").exists()
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_numba_imported_first_still_caches_in_the_user_folder(tmp_path):
     src = _kernel_module(tmp_path)
     cache = tmp_path / "cache"
@@ -249,6 +252,7 @@ def test_list_reads_metadata_and_load_imports(capsys):
     assert "installed:" in capsys.readouterr().out  # the qpsolvers family, with the backends imported
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_progress_bars_only_when_asked_off_a_terminal(tmp_path, capsys):
     args = ["run", "three-axis-circle", "--solvers", "exact", "--set", "time.duration=0.05", "--no-cache"]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0

@@ -154,6 +154,7 @@ def _strip_timings(frame: pd.DataFrame) -> pd.DataFrame:
     return frame.drop(columns=[c for c in frame.columns if "time" in c and c != "t"])
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_same_problem_settings_and_seed_give_identical_results(tmp_path):
     """Bit for bit, apart from timings: the random initial configurations, a random noise model
     and every solver's output are reproducible from the recorded seed."""
@@ -186,10 +187,15 @@ def test_same_problem_settings_and_seed_give_identical_results(tmp_path):
     assert meta["seed"] == 7 and meta["resolved_problem"]["noise"]["seed"] == 7
 
 
+DEFAULT_REPORTS = ("pentagram", "pentagram-limited", "pentagram-torque", "point-to-point")
+
+
 @pytest.mark.parametrize(
     "name",
-    # the 1000-arm swarm (15 s) runs with -m slow; every other built-in problem by default
-    [pytest.param(n, marks=pytest.mark.slow) if n == "swarm" else n for n in builtin_problem_names()],
+    # one built-in problem of each kind by default (equality, bounds, torque rows, a point path);
+    # the others (the 1000-arm swarm 15 s, the MuJoCo plant, the binding and noisy variants) with
+    # -m slow, so that the default run stays under four minutes
+    [n if n in DEFAULT_REPORTS else pytest.param(n, marks=pytest.mark.slow) for n in builtin_problem_names()],
 )
 def test_report_renders_completely_for_every_builtin_problem(tmp_path, name):
     """Every figure the report links exists and is a real picture; no table is empty."""

@@ -329,6 +329,7 @@ def test_conformance_refuses_more_steps_than_the_sequences_have(capsys):
     assert "--steps" in one_line_error(capsys)
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_conformance_isolated_survives_a_segfault_and_prints_its_summary(tmp_path):
     result = cli(["conformance", "hostile-segfault", "--steps", "5", "--isolate"], tmp_path)
     assert result.returncode == 1, result.stderr
@@ -425,6 +426,7 @@ def test_the_mujoco_plant_step_is_held_to_the_step_budget(monkeypatch):
     assert "the plant step took" in run.reason and "per-step time budget of 1 s" in run.reason
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_thread_left_by_a_backend_does_not_keep_qpbench_alive(tmp_path):
     out = tmp_path / "out"
     args = ["run", "three-axis-circle", *SHORT, "--solvers", "hostile-thread,exact", "--mode", "closed-loop"]

@@ -160,6 +160,7 @@ def test_open_loop_error_within_the_bound_from_eps_and_the_step(window, name):
     assert np.median(error) <= 1e-3  # away from the switch, the lag of a smooth path (measured 3e-4 and 4e-5)
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_lag_follows_the_linearised_recursion_when_the_smoothing_resolves_the_switch(window):
     """With eps = 1e-2 the smoothed path bends over several steps at the switch, and the lag of
     fb-znn behind the smoothed zeros y_e follows e_{k+1} = (1 - gamma tau) e_k - D2 y_e,k."""

@@ -96,6 +96,7 @@ def test_conformance_plugin_checks_it(plugin_env):
     assert "9 passed" in result.stdout.splitlines()[-1]
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_conformance_plugin_fails_a_wrong_backend(plugin_env, tmp_path):
     """The plugin's checks can fail: a backend that solves a slightly different QP is caught."""
     work, env = plugin_env

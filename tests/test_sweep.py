@@ -319,6 +319,7 @@ def test_crashing_cells_fail_alone_with_local_processes(hostile, tmp_path):
     assert "6 cells: 4 done, 2 failed; 4 solver runs in the done cells: 2 solved, 2 failed" in stdout
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_killed_dask_worker_fails_its_cell(with_hostile, tmp_path):
     sweep_path = tmp_path / "s.toml"
     sweep_path.write_text(TINY.format(solvers='["sweep-abort", "exact"]', seeds="[0]"))

@@ -183,6 +183,7 @@ def test_theorem4_bound_holds_on_real_runs(pentagram_second, name, settings, mod
     assert row["ratio"] == pytest.approx(row["measured"] / row["predicted"])
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_run_and_robustness_reports_carry_theorem4(tmp_path):
     """``qpbench run`` with uniform noise on the dynamics channel and ``qpbench robustness`` with
     Gaussian noise write Theorem 4's rows (``holds`` true) into theory.csv and report.md, and

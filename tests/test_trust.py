@@ -331,6 +331,7 @@ def test_isolation_turns_a_native_abort_into_a_failed_rollout(tmp_path):
     assert meta["guard"]["isolate"] is True
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_isolation_kills_a_native_hang_at_the_step_budget(tmp_path):
     out = tmp_path / "out"
     start = time.perf_counter()

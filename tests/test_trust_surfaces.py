@@ -631,6 +631,7 @@ def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, problem, dama
 # --- and: a backend's os.chdir does not move the output ----------------------------------------
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_backend_that_changes_directory_does_not_move_the_output(tmp_path):
     """``hostile-chdir`` (tests/hostile_plugin) calls ``os.chdir`` in its solve at step 3; the
     relative ``--out`` and ``--cache`` were resolved afterwards, in the other folder."""
