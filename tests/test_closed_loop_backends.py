@@ -21,6 +21,9 @@ ENTRY_PARAMS = [
         ),
     )
     if e.backend == "gnn"
+    # cvxpy (its modelling layer, 6 s here) with -m slow, so that the default run stays under four minutes
+    else pytest.param(e, marks=pytest.mark.slow)
+    if e.backend == "cvxpy"
     else e
     for e in ENTRIES
 ]

@@ -62,6 +62,7 @@ def test_bad_settings_are_a_clear_error(capsys):
     assert "unknown solver 'no-such-solver'" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_wrong_plugin_fails_with_the_steps_it_gets_wrong(tmp_path):
     (tmp_path / "flaky_solver.py").write_text(WRONG_PLUGIN)
     dist = tmp_path / "flaky_solver-0.1.dist-info"

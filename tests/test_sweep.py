@@ -266,6 +266,7 @@ def test_cell_id_hashes_what_determines_the_result_not_paths(tmp_path, monkeypat
     assert "inputs changed since the sweep was loaded" in stale["reason"].iloc[0]
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_failed_and_diverged_solver_runs_count(hostile, tmp_path):
     """Failed and diverged solver runs inside cells give exit 3 and are counted and listed; every
     random draw's seed is recorded with the results, the versions of every solver and the machine
@@ -338,6 +339,7 @@ def _slow_sweep(tmp_path, cells: int, delay: float) -> Path:
     return path
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_ctrl_c_keeps_finished_cells_and_stops_the_rest(hostile, tmp_path):
     """SIGINT to `qpbench sweep` (local processes): finished cells are kept, no cell starts after
     it, the workers are terminated, results.csv and report.md are written with the rest marked
@@ -370,6 +372,7 @@ def test_ctrl_c_keeps_finished_cells_and_stops_the_rest(hostile, tmp_path):
     assert started <= done + 2  # at most the two cells running at the interrupt were started and not finished
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_killed_sweep_leaves_no_orphan_workers(hostile, tmp_path):
     """SIGKILL to `qpbench sweep` (local processes): its workers die with it."""
     _, env = hostile

@@ -360,6 +360,7 @@ def test_isolation_kills_a_native_hang_at_the_step_budget(tmp_path):
     assert summary.loc["exact", "status"] == "solved"
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_in_process_sys_exit_and_python_hang_are_failed_rollouts(tmp_path):
     out = tmp_path / "out"
     result = cli(
@@ -389,6 +390,7 @@ def test_in_process_sys_exit_and_python_hang_are_failed_rollouts(tmp_path):
 # --- output directories ----------------------------------------------------------------------
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_out_of_another_problem_is_refused_and_force_leaves_no_stale_file(tmp_path):
     out = tmp_path / "out"
     assert (
@@ -547,6 +549,7 @@ def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch):
     assert not [p for p in tmp_path.iterdir() if ".staging-" in p.name]
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_report_refuses_a_file_of_another_run(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     assert (
@@ -665,6 +668,7 @@ def test_a_diverging_reference_keeps_the_closed_loop(tmp_path):
     assert "no open loop" in (out / "report.md").read_text()
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_robustness_failures_give_exit_3(tmp_path):
     result = cli(
         [
@@ -725,6 +729,7 @@ def _start_cli(args: list[str], cwd) -> subprocess.Popen:
     )
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_ctrl_c_keeps_finished_rollouts_and_the_run_resumes(tmp_path):
     out = tmp_path / "out"
     args = _sleeper_run(out, "exact,hostile-sleep", "--set", "metrics.transient=0")
