@@ -16,6 +16,7 @@ STEPS = 60  # recorded steps per problem: steps 0..60, 61 QPs; cold solves at st
 
 WRONG_PLUGIN = """
 from qpbench.backends.exact import ExactLU
+import pytest
 
 
 class Flaky(ExactLU):
