@@ -10,13 +10,14 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 from qpbench.cli import main
 
 STEPS = 60  # recorded steps per problem: steps 0..60, 61 QPs; cold solves at steps 0, 25 and 50
 
 WRONG_PLUGIN = """
 from qpbench.backends.exact import ExactLU
-import pytest
 
 
 class Flaky(ExactLU):

@@ -187,13 +187,12 @@ def test_same_problem_settings_and_seed_give_identical_results(tmp_path):
     assert meta["seed"] == 7 and meta["resolved_problem"]["noise"]["seed"] == 7
 
 
-DEFAULT_REPORTS = ("pentagram", "pentagram-limited", "pentagram-torque", "point-to-point")
+DEFAULT_REPORTS = ("pentagram", "pentagram-torque")
 
 
 @pytest.mark.parametrize(
     "name",
-    # one built-in problem of each kind by default (equality, bounds, torque rows, a point path);
-    # the others (the 1000-arm swarm 15 s, the MuJoCo plant, the binding and noisy variants) with
+    # the equality-only pentagram and the one with bounds and torque rows by default; the others (the 1000-arm swarm 15 s, the MuJoCo plant, the binding and noisy variants) with
     # -m slow, so that the default run stays under four minutes
     [n if n in DEFAULT_REPORTS else pytest.param(n, marks=pytest.mark.slow) for n in builtin_problem_names()],
 )
@@ -228,6 +227,7 @@ def test_report_renders_completely_for_every_builtin_problem(tmp_path, name):
         assert "## Noise: theory against measurement" in report and "not-applicable" in report
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_report_rerenders_from_saved_records(tmp_path):
     out = tmp_path / "run"
     assert (

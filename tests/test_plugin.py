@@ -73,6 +73,7 @@ def test_listed_and_usable_by_name(plugin_env):
     assert "example-nullspace,solved" in summary
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_conformance_plugin_checks_it(plugin_env):
     work, env = plugin_env
     result = run(
