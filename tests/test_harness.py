@@ -192,8 +192,9 @@ DEFAULT_REPORTS = ("pentagram", "pentagram-torque")
 
 @pytest.mark.parametrize(
     "name",
-    # the equality-only pentagram and the one with bounds and torque rows by default; the others (the 1000-arm swarm 15 s, the MuJoCo plant, the binding and noisy variants) with
-    # -m slow, so that the default run stays under four minutes
+    # the equality-only pentagram and the one with bounds and torque rows by default; the others
+    # (the 1000-arm swarm 15 s, the MuJoCo plant, the binding and noisy variants) with -m slow, so
+    # that the default run stays under four minutes
     [n if n in DEFAULT_REPORTS else pytest.param(n, marks=pytest.mark.slow) for n in builtin_problem_names()],
 )
 def test_report_renders_completely_for_every_builtin_problem(tmp_path, name):
