@@ -113,6 +113,7 @@ def test_the_bare_loop_is_the_rollout_with_exact():
     assert row["inside_s"] == pytest.approx(row["kinematics_s"] + row["solving_s"])
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_distributed_section_times_the_compiled_paths_beside_exact_structured():
     """A small real run of section 6: every contender at each size with its ratio to
     exact-structured, the 8-arm pentagram rows, their rendering, and the 3x targets judged from

@@ -222,6 +222,7 @@ def test_limit_costs_against_the_runs_without_each_type():
     assert limit_costs(load_problem("pentagram")).empty
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_report_has_a_row_per_limit_type(tmp_path):
     """A run of a limited problem records limit_costs.csv and the report's limits section lists
     position, velocity, acceleration and torque, each with its share of steps active and its

@@ -71,6 +71,7 @@ def test_cross_product(sweep_file, inprocess):
     assert p2p["tracking_error_final"].nunique() == 2
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_dask_local_cluster_matches_inprocess(sweep_file, inprocess, tmp_path):
     results, _ = inprocess
     distributed = run_sweep(load_sweep(sweep_file), tmp_path / "dask", executor="dask", workers=2)
@@ -297,6 +298,7 @@ def test_failed_and_diverged_solver_runs_count(hostile, tmp_path):
     assert manifest["threads"] == 1 and isinstance(manifest["blas"], list)
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_crashing_cells_fail_alone_with_local_processes(hostile, tmp_path):
     """A native abort and a SystemExit in a backend fail their cells only: the pool survives
     (no BrokenProcessPool), every other cell runs, and the exit status is 3."""

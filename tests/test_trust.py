@@ -301,6 +301,7 @@ def test_budgets_are_validated():
 # --- process isolation (command line, plugins) -----------------------------------------------
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_isolation_turns_a_native_abort_into_a_failed_rollout(tmp_path):
     out = tmp_path / "out"
     result = cli(
