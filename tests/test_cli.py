@@ -64,6 +64,7 @@ def test_run_writes_every_output(run_dir):
     assert meta["problem_hash"] in report
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_point_to_point_draws_fig1(tmp_path):
     assert (
         main(
@@ -107,6 +108,7 @@ def test_export_command(tmp_path):
     assert len(list(tmp_path.glob("step_*.npz"))) == 4 and (tmp_path / "manifest.json").exists()
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_record_every_thins_the_records_not_the_summary(tmp_path, run_dir):
     assert (
         main(

@@ -371,6 +371,7 @@ def test_closed_loop_on_the_tasks(name, overrides):
         assert deviation[len(deviation) // 2 :].max() < 1e-3, (backend.name, deviation.max())
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_run_report_has_the_distributed_table(tmp_path):
     """`qpbench run` with a distributed solver writes distributed.csv and its report section,
     with the effective channel (the problem's [communication] under the solver's setting)."""

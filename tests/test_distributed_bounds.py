@@ -32,6 +32,7 @@ CONVERGED = (
 
 
 @pytest.mark.parametrize("problem", ["pentagram-limited", "point-to-point-limited"])
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_bounded_best_response_agrees_with_the_reference(problem):
     """pentagram-limited (hard task, the elbows on their limit) and point-to-point-limited (soft
     task, the acceleration limits active from the start), 60 steps each, fed in order."""

@@ -78,6 +78,7 @@ def test_runaway_state_is_recorded_as_diverged(short_problem):
     assert run.failed_step is not None and run.failed_step < short_problem.steps
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_report_keeps_every_solver_when_one_fails(short_problem, tmp_path):
     runs = [rollout(short_problem, Raising()), rollout(short_problem, create_backend("exact"))]
     summary = write_run(tmp_path, short_problem, runs, {"raising": {}, "exact": {}}, threads=1)

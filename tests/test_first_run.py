@@ -89,6 +89,7 @@ def test_the_committed_reports_are_reference_reports():
         assert reference_report(REPO / "reports" / name) is not None, name
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_pruned_report_is_refused_without_force(tmp_path, capsys):
     from qpbench.report.reference import prune
 
@@ -104,6 +105,7 @@ def test_a_pruned_report_is_refused_without_force(tmp_path, capsys):
     assert (out / "steps.parquet").exists() and reference_report(out) is None
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_records_recorded_but_absent_mark_a_reference_report(tmp_path):
     out = _run_dir(tmp_path / "run")
     assert "steps.parquet" in json.loads((out / "run.json").read_text())["files"]
@@ -123,6 +125,7 @@ def test_a_report_git_tracks_is_a_reference_report_wherever_it_is(tmp_path):
     assert "git tracks its report.md" in reference_report(out)
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_sweep_into_a_reference_report_is_refused(tmp_path, capsys):
     out = _run_dir(tmp_path / "run")
     (out / "steps.parquet").unlink()

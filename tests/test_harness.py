@@ -20,6 +20,7 @@ from qpbench.report.run import open_loop_table
 from qpbench.spec.problem import builtin_problem_names, load_problem
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_open_loop_ranks_consistently_with_the_conformance_suite():
     """On the pentagram replay the exact backends are at round-off, every static backend with
     high-accuracy settings is within the conformance tolerance (1e-6 relative) and so ranks above
@@ -261,6 +262,7 @@ def test_report_of_a_directory_without_results_is_a_clear_error(tmp_path, capsys
     assert "no run.json here" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_robustness_command(tmp_path):
     out = tmp_path / "rob"
     assert (

@@ -175,6 +175,7 @@ def test_bad_counts_are_usage_errors(argv, message, capsys, tmp_path, monkeypatc
     assert not (tmp_path / "x").exists() and not (tmp_path / "qpbench-results").exists()
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_run_prints_the_steps_it_ran(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", "three-axis-circle", "--solvers", "exact", "--steps", "20", "--out", str(out), *TINY]) == 0

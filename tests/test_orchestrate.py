@@ -43,6 +43,7 @@ def test_readme_run_example_runs(tmp_path, monkeypatch):
     assert not list(tmp_path.iterdir())  # no out: nothing written
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_the_command_line_writes_what_the_library_returns(tmp_path, capsys):
     """``qpbench run`` and ``qpbench.run`` are one path: the summary the command writes holds the
     numbers the library's result holds (the CSV keeps 6 significant digits: rtol 1e-5)."""

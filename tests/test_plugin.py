@@ -45,6 +45,7 @@ def run(args, env, cwd):
     return subprocess.run([sys.executable, *args], env=env, cwd=cwd, capture_output=True, text=True)
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_listed_and_usable_by_name(plugin_env):
     work, env = plugin_env
     listed = run(["-m", "qpbench.cli", "list"], env, work)

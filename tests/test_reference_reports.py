@@ -54,6 +54,7 @@ def test_sweep_file_lives_in_sweeps():
     assert len(sweep.cells) == 3 * 2 * 2
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_prune_keeps_the_headline_and_report_says_what_is_missing(tmp_path, capsys):
     out = tmp_path / "run"
     assert (

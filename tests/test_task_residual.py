@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from qpbench.backends import create_backend
 from qpbench.core.qp import QPSnapshot
@@ -25,6 +26,7 @@ def _run(name: str, overrides: list[str]):
     return problem, run, recomputed
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_soft_task_residual_in_the_summary_and_the_report(tmp_path):
     problem, run, recomputed = _run("point-to-point-limited", ["time.duration=0.3"])
     assert run.completed and problem.resolved["limits"]["task"] == "soft"

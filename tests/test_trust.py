@@ -420,6 +420,7 @@ def test_out_of_another_problem_is_refused_and_force_leaves_no_stale_file(tmp_pa
     assert not any(name.startswith("runtime_open_loop") for name in os.listdir(out / "figures"))
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_an_earlier_output_of_the_same_problem_is_replaced_with_a_note(tmp_path, capsys):
     """Other settings of the same problem (another hash) replace its output whole, with a note:
     the default --out qpbench-results/<problem> stays usable (the README's first command)."""
@@ -484,6 +485,7 @@ def test_an_unwritable_out_fails_before_any_work(tmp_path, capsys):
     assert "cannot write the output" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_an_unwritable_cache_is_a_warning(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("")
@@ -505,6 +507,7 @@ def test_an_unwritable_cache_is_a_warning(tmp_path, capsys):
     assert "warning: the cache" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch):
     out = tmp_path / "out"
     assert (
@@ -623,6 +626,7 @@ def test_export_refuses_another_problems_directory(tmp_path):
 # --- exit codes and the open loop's reference ------------------------------------------------
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_open_loop_failures_give_exit_3(tmp_path):
     result = cli(
         [
@@ -759,6 +763,7 @@ def test_ctrl_c_keeps_finished_rollouts_and_the_run_resumes(tmp_path):
     assert not list(tmp_path.glob(".out.partial-*"))
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_ctrl_c_before_any_rollout_finished_keeps_a_readable_run(tmp_path):
     """Ctrl-C while the first rollout still runs: exit 130 and a report whose every row is marked
     interrupted (the steps table of rollouts without a step had lacked the columns the report

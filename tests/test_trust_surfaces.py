@@ -371,6 +371,7 @@ def _hostile_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_the_hostile_bound_ignoring_plugin_fails_its_run(tmp_path):
     """From the command line: exit 3, the rollout failed (not solved, not success) with the reason."""
     result = _hostile_cli(
