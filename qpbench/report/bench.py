@@ -302,6 +302,12 @@ def distributed_section(results: dict[str, Any]) -> list[str]:
         "",
         markdown_table(pd.DataFrame(results["ratios"]), ["arms", *names[1:]]),
         "",
+    ] + _distributed_tail(results)
+
+
+def _distributed_tail(results: dict[str, Any]) -> list[str]:
+    """The end of section 6 in both its forms: the growth sentence and the 8-arm pentagram rows."""
+    return [
         growth_sentence(results["fit_from"], results["exponents"]),
         "",
         "At 8 arms, on the pentagram snapshots, against the centralised structured exact step:",
@@ -323,13 +329,7 @@ def _object_runtime_section(results: dict[str, Any]) -> list[str]:
         "",
         markdown_table(pd.DataFrame(results["table"]), list(results["table"][0].keys())),
         "",
-        growth_sentence(results["fit_from"], results["exponents"]),
-        "",
-        "At 8 arms, on the pentagram snapshots, against the centralised structured exact step:",
-        "",
-        markdown_table(pd.DataFrame(results["pentagram"]), ["solver", "median_us", "p95_us", "vs_exact_structured"]),
-        "",
-    ]
+    ] + _distributed_tail(results)
 
 
 def bounded_section(results: dict[str, Any]) -> list[str]:
