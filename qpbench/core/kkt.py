@@ -153,3 +153,25 @@ def dense_kkt_error(P, A, q, b, x, theta, identity_P, rhs, e):  # pragma: no cov
         squares += v * v
         total += v
     return squares, total
+
+
+@kernel
+def guard_pass(P, block, private, layout, x, y, with_residual, e):  # pragma: no cover
+    """The closed loop's check of a step after its solve, in one pass: whether the snapshot's
+    block (:attr:`qpbench.core.qp.QPSnapshot.block`) still holds, bit for bit, the copy
+    ``private`` the loop made of it before the solve (the tamper check: a backend that wrote into
+    its QP around numpy's read-only flags); and, when ``with_residual``, the KKT error ``e =
+    Gamma zeta - Upsilon`` at ``zeta = [x; y]`` of the QP as built (``q``, ``A``, ``b`` read from
+    ``private`` at the offsets ``layout[0..2]``, ``A`` of ``layout[7] x layout[8]``; the shared
+    ``P``), as :func:`dense_kkt_error` computes it. Returns ``(changed, sum e_i^2, sum e_i)``
+    (zeros without the residual)."""
+    changed = False
+    now, then = block.view(np.int64), private.view(np.int64)
+    for i in range(now.size):
+        changed |= now[i] != then[i]
+    squares = total = 0.0
+    if with_residual:
+        oc, oA, ob, rows, n = layout[0], layout[1], layout[2], layout[7], layout[8]
+        A = private[oA : oA + rows * n].reshape(rows, n)
+        squares, total = dense_kkt_error(P, A, private[oc : oc + n], private[ob : ob + rows], x, y, False, 1.0, e)
+    return changed, squares, total

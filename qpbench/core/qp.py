@@ -245,6 +245,7 @@ class QPSnapshot:
         that the copy is frozen again when it is loaded (:meth:`__setstate__`)."""
         state = dict(self.__dict__)
         state["_frozen"] = state.get("_frozen") is not None
+        state.pop("_block", None)  # (the builder's memory, not the copy's)
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -253,6 +254,16 @@ class QPSnapshot:
         self.__dict__.update(state)
         if frozen:
             self.freeze()
+
+    @property
+    def block(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(view, layout)`` when every array of the snapshot but those its builder shares is a
+        view of one read-only block (:class:`qpbench.model.scheme.SchemeBuilder`'s dense
+        snapshots): ``view`` the whole block and ``layout`` the int64 offsets of ``q``, ``A``,
+        ``b`` (then the state and the Jacobians, the block's size, ``A``'s rows and columns), so
+        that the closed loop checks the whole step's data in one compiled pass
+        (:func:`qpbench.core.kkt.guard_pass`); None otherwise (then :meth:`content`)."""
+        return self.__dict__.get("_block")
 
     @property
     def frozen(self) -> bool:

@@ -25,7 +25,7 @@ import numpy as np
 from qpbench.analysis.violations import limit_violation
 from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
 from qpbench.core.budget import BudgetExceeded, Watchdog
-from qpbench.core.kkt import kkt_residual
+from qpbench.core.kkt import guard_pass, kkt_residual
 from qpbench.core.noise import NoiseSetting
 from qpbench.core.qp import QPSnapshot
 from qpbench.core.records import NOT_APPLICABLE, Rollout
@@ -149,6 +149,7 @@ def rollout(
     scheduler = Scheduler(realtime, tau, N, n_rec) if realtime_active(realtime) else None
     budgeted = scheduler is not None and realtime.iterations > 0
     count_build = scheduler is not None and realtime.count_build
+    private = kkt_error = None  # the guard's copy of a snapshot block and the KKT error (guard_pass)
     watchdog = Watchdog(backend.budget)
     with watchdog:  # (entered before the setup: the setup counts against the run budget)
         for k in range(n_rec):
@@ -197,14 +198,42 @@ def rollout(
             if scheduler is None or scheduler.wants_solve(k, cs.worst_error, cs.translated):
                 if on_qp is not None:
                     on_qp(qp)
-                before = handed.content()  # the step's own arrays, compared after the solve (outside its timing)
+                block = handed.block  # the step's own arrays in one block (the dense builder's), or None
+                if block is None:
+                    before = handed.content()  # the step's own arrays, compared after the solve (outside its timing)
+                else:
+                    view = block[0]
+                    if private is None or private.size != view.size:
+                        private = np.empty(view.size)  # the loop's own copy, which no backend sees
+                    private[:] = view
                 solution = guarded_solve(backend, handed, watchdog)
-                if solution.has_iterate and handed.content() != before:
-                    solution.status = FAILED
-                    solution.reason = (
-                        "the backend changed the QP it was given in place, around numpy's read-only "
-                        "flags (q, A, b or the state): its answer is to another QP"
-                    )
+                residual = None
+                if solution.has_iterate:
+                    if block is None:
+                        changed = handed.content() != before
+                    else:  # the tamper check and the KKT residual in one compiled pass
+                        y = solution.y_eq
+                        with_residual = y is not None and qp.A is not None
+                        if with_residual and (kkt_error is None or kkt_error.size != N + y.size):
+                            kkt_error = np.empty(N + y.size)
+                        changed, squares, total = guard_pass(
+                            qp.P,
+                            view,
+                            private,
+                            block[1],
+                            solution.x,
+                            y if with_residual else _NO_DUALS,
+                            with_residual,
+                            kkt_error if with_residual else _NO_DUALS,
+                        )
+                        if with_residual:
+                            residual = math.sqrt(squares), total / (N + y.size)
+                    if changed:
+                        solution.status = FAILED
+                        solution.reason = (
+                            "the backend changed the QP it was given in place, around numpy's read-only "
+                            "flags (q, A, b or the state): its answer is to another QP"
+                        )
                 r_solve[k] = solution.solve_time_ns
                 if solution.iterations is not None:
                     r_iterations[k] = solution.iterations
@@ -226,7 +255,9 @@ def rollout(
                         status, failed_step = FAILED, k
                         reason = f"the answer breaks the joint limits (checked by the closed loop): {violated}"
                         break
-                if solution.y_eq is not None and qp.A is not None:
+                if residual is not None:
+                    r_residual[k], r_residual_mean[k] = residual
+                elif solution.y_eq is not None and qp.A is not None:
                     r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
                 if scheduler is not None:
                     latency = solution.convert_time_ns + solution.solve_time_ns + (r_build[k] if count_build else 0)
@@ -269,6 +300,10 @@ def rollout(
         realtime=None if scheduler is None else scheduler.trimmed(recorded),
         **trimmed,
     )
+
+
+#: the empty duals and KKT error of a guard pass without the residual
+_NO_DUALS = np.zeros(0)
 
 
 def _guarded_plant_step(plant, watchdog: Watchdog, k: int, t: float, q, qd, x) -> float | str:

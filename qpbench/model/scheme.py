@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import copy
 import math
+import operator
+import sys
 import time
 import zlib
 from dataclasses import dataclass, replace
@@ -155,6 +157,9 @@ class SchemeBuilder:
         self._shared_arrays = shared  # P's arrays: those of a snapshot without structure it shares
         self._shared_structured = [*shared, self.consensus, *(m for _, m in self._members)]  # with structure
         self._dense = not self.sparse
+        # dense and of one arm type: each snapshot's own arrays are views of a block the builder
+        # owns, made read-only once and reused once nothing holds them (_SnapshotBuffers)
+        self._buffers = _SnapshotBuffers(self) if self._dense and self.team.uniform and limits is None else None
 
     def shared_digest(self) -> int:
         """CRC-32 of the arrays every snapshot of this builder shares (``P``, ``L + V``, the arm
@@ -183,6 +188,12 @@ class SchemeBuilder:
         start = time.perf_counter_ns()
         kin = self.team.evaluate(q, qd)
         kinematics_done = time.perf_counter_ns()
+        if self._buffers is not None:
+            snapshot, cs = self._buffers.fill(t, q, qd, step, kin, structured)
+            end = time.perf_counter_ns()
+            self.kinematics_ns += kinematics_done - start
+            self.assembly_ns += end - kinematics_done
+            return snapshot, cs
         A, b, c, cs = self._terms(t, q, qd, kin)
         q_state, qd_state = q.copy(), qd.copy()
         if structured or self.limits is not None:
@@ -284,6 +295,211 @@ class SchemeBuilder:
         """``gamma varrho^2 qd'qd / 2``: the constant of the paper's cost left out of the QP
         (SCHEME.md, "The objective"); add it to reported objective values."""
         return 0.5 * self.gains.gamma * self.gains.varrho**2 * float(qd @ qd)
+
+
+class _BufferSet:
+    """One block of snapshot memory (:class:`_SnapshotBuffers`): ``base`` (writable, the kernel's),
+    its read-only views, the two snapshots over them (with and without structure) and the
+    structure, each made once; and the reference counts of those objects when only the pool
+    holds them (:meth:`free`)."""
+
+    def __init__(self, builder: SchemeBuilder, layout: np.ndarray) -> None:
+        N, rows = builder.N, builder.m * builder.s
+        oc, oA, ob, oq, oqd, ost, size = (int(v) for v in layout[:7])
+        self.base = base = np.zeros(size)
+        view = base.view()
+        view.flags.writeable = False  # once: every array below is a view of this read-only one
+        c, A, b = view[oc : oc + N], view[oA : oA + rows * N].reshape(rows, N), view[ob : ob + rows]
+        q_state, qd_state, flat = view[oq : oq + N], view[oqd : oqd + N], view[ost : ost + builder.m * N]
+        ((n, members),) = builder._members
+        stack = flat.reshape(builder.s, builder.m, n)
+        self.structure = structure = _BuiltStructure(
+            builder.consensus, {n: (members, stack)}, builder._sizes, builder.m, flat, fixed_pattern=True
+        )
+        self.cached = (structure.jacobians, structure.stacked, structure.offsets)  # made now: held for good
+        P = builder._P
+        self.structured = QPSnapshot(P=P, q=c, A=A, b=b, q_state=q_state, qd_state=qd_state, structure=structure)
+        self.structured._frozen = (
+            self.structured._identity(),
+            [*builder._shared_structured, c, A, b, q_state, qd_state, flat, stack],
+            [c, A, b, q_state, qd_state, flat, stack],
+        )
+        self.plain = QPSnapshot(P=P, q=c, A=A, b=b, q_state=q_state, qd_state=qd_state)
+        self.plain._frozen = (
+            self.plain._identity(),
+            [*builder._shared_arrays, c, A, b, q_state, qd_state],
+            [c, A, b, q_state, qd_state],
+        )
+        for snapshot in (self.structured, self.plain):
+            snapshot._block = (view, layout)  # the compiled tamper check's block (QPSnapshot.block)
+        self.views = [view, c, A, b, q_state, qd_state, flat, stack]
+        self.tracked = [base, *self.views, structure, self.structured, self.plain]
+        self.baseline: list[int] = []  # set by the pool once this constructor's names are gone
+
+    def free(self) -> bool:
+        """Nothing but the pool holds the block, its views, its snapshots or its structure (no
+        snapshot of an earlier step is alive, no backend kept one or a view of its arrays), and
+        every view is still read-only."""
+        return list(map(sys.getrefcount, self.tracked)) == self.baseline and not any(map(_writeable, self.views))
+
+
+class _SnapshotBuffers:
+    """The memory of a dense builder's snapshots (one arm type, no limits): each step's ``c``,
+    ``A_eq``, ``b_eq``, the state ``(q, qd)`` and the stacked Jacobians are written by one
+    compiled call (:func:`_fill_snapshot`) into one block, whose read-only views (made so once,
+    no ``setflags`` per step) are the snapshot's arrays; the snapshot objects themselves are made
+    once per block too.
+
+    A block is reused only when it is free (:meth:`_BufferSet.free`): nothing outside the pool
+    refers to it, its views, its snapshots or its structure. A snapshot or an array a caller or a
+    backend keeps (a reference sequence, a backend's warm start from the QP it was set up with,
+    ``qp.A[:]``) keeps its block out of reuse, so it reads its own step's values for as long as it
+    lives; another block serves the next steps (at most :data:`POOL` pooled; past them each step
+    gets a new one, as without the pool). In the closed loop two blocks alternate. A view made
+    writable again (a tampering backend) retires its block."""
+
+    #: the most blocks kept for reuse
+    POOL = 4
+
+    def __init__(self, builder: SchemeBuilder) -> None:
+        self.builder = builder
+        N, rows = builder.N, builder.m * builder.s
+        sizes = [N, rows * N, rows, N, N, builder.m * N]  # c, A, b, q, qd, the Jacobians
+        starts = np.concatenate([[0], np.cumsum(sizes)])
+        # [c, A, b, q_state, qd_state, stacked, size, rows, N]: offsets into the block
+        self.layout = np.array([*starts[:6], starts[6], rows, N], dtype=np.int64)
+        self.layout.flags.writeable = False
+        self.sets: list[_BufferSet] = []
+        self.shared = builder._shared_structured  # P, L + V, the arm groups: read-only, as the blocks
+        for array in self.shared:
+            array.flags.writeable = False
+
+    def acquire(self) -> _BufferSet:
+        """A free block, or a new one (pooled while the pool has room)."""
+        sets = self.sets
+        for index, candidate in enumerate(sets):
+            if candidate.free():
+                return candidate
+            if any(map(_writeable, candidate.views)):  # tampered with: never handed out again
+                del sets[index]
+                break
+        made = _BufferSet(self.builder, self.layout)
+        if len(sets) < self.POOL:
+            sets.append(made)
+            made.baseline = list(map(sys.getrefcount, made.tracked))
+        return made
+
+    def fill(
+        self, t: float, q: np.ndarray, qd: np.ndarray, step: int, kin: TeamKinematicsState, structured: bool
+    ) -> tuple[QPSnapshot, ConsensusState]:
+        """The step's snapshot (with its structure when ``structured``) and consensus state, the
+        terms of :meth:`SchemeBuilder._terms` written into a free block."""
+        builder = self.builder
+        block = self.acquire()
+        if any(map(_writeable, self.shared)):  # made writable by a backend (its step failed): again read-only
+            for array in self.shared:
+                array.flags.writeable = False
+        r, rd, rdd = builder.path.evaluate(t)
+        weight = builder.gains.omega * psi(t, builder.duration)
+        s, m = builder.s, builder.m
+        errors = np.empty((3, m * s))
+        translated = np.empty((s, m))
+        worst = _fill_snapshot(
+            builder._workspace,
+            kin.positions,
+            kin.velocities,
+            kin.drifts,
+            r,
+            rd,
+            rdd,
+            q,
+            qd,
+            weight * builder._jdf_sum,
+            weight * builder._jdf_product,
+            kin.stacked,
+            translated,
+            errors,
+            block.base,
+            self.layout,
+        )
+        cs = ConsensusState(errors[0], errors[1], translated, kin.velocities, r, worst, kin.drifts, (rd, rdd))
+        if structured:
+            snapshot = block.structured
+            state = block.structure.__dict__
+            state.pop("local", None)
+            state["_local_source"] = (builder, cs)  # structure.local, made when first read
+        else:
+            snapshot = block.plain
+        snapshot.t, snapshot.step = t, step
+        return snapshot, cs
+
+
+_writeable = operator.attrgetter("flags.writeable")
+
+
+@kernel
+def _fill_snapshot(
+    ws,
+    positions,
+    velocities,
+    drifts,
+    r,
+    rd,
+    rdd,
+    q,
+    qd,
+    jdf_velocity,
+    jdf_position,
+    stacked,
+    translated,
+    errors,
+    block,
+    layout,
+):  # pragma: no cover
+    """:func:`_scheme_terms` into a snapshot block (:class:`_SnapshotBuffers`, offsets ``layout``):
+    every entry of the block is written (``A_eq`` zeros off its pattern; ``c``, ``b_eq``, the
+    state ``(q, qd)`` and the stacked Jacobians), so no value of an earlier step survives.
+    ``errors`` gets ``eps`` and ``epsd`` (and ``b_eq``, copied into the block). Returns the
+    largest tracking error (m), NaN when any is NaN."""
+    oc, oA, ob, oq, oqd, ost, rows, N = (
+        layout[0],
+        layout[1],
+        layout[2],
+        layout[3],
+        layout[4],
+        layout[5],
+        layout[7],
+        layout[8],
+    )
+    values = block[oA : oA + rows * N]
+    for e in range(values.size):
+        values[e] = 0.0
+    worst = _scheme_terms(
+        ws,
+        positions,
+        velocities,
+        drifts,
+        r,
+        rd,
+        rdd,
+        q,
+        qd,
+        jdf_velocity,
+        jdf_position,
+        stacked,
+        values,
+        translated,
+        errors,
+        block[oc : oc + N],
+    )
+    for i in range(rows):
+        block[ob + i] = errors[2, i]
+    for j in range(N):
+        block[oq + j] = q[j]
+        block[oqd + j] = qd[j]
+    for e in range(stacked.size):
+        block[ost + e] = stacked[e]
+    return worst
 
 
 class _DeferredLocal:

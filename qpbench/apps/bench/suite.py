@@ -36,11 +36,11 @@ import qpsolvers
 from threadpoolctl import threadpool_limits
 
 from qpbench.apps.bench.bounded import bounded_scaling, bounded_solvers
+from qpbench.apps.bench.closed_loop import BARE_LOOP, bare_loop, closed_loop_cost, split_row
 from qpbench.apps.bench.distributed import distributed_step
 from qpbench.apps.bench.raw_api import raw_api_ratios
 from qpbench.apps.bench.timing import growth_exponents, random_snapshots, round_robin, stats
 from qpbench.backends import Backend, create_backend
-from qpbench.backends.exact import _SOLVED, _diagonal_schur_solve
 from qpbench.backends.qpsolvers_ import solver_problem
 from qpbench.core.atomic import write_text
 from qpbench.core.environment import machine, package_versions
@@ -54,7 +54,6 @@ from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import load_solver_config
 from qpbench.model.instance import instantiate
 from qpbench.model.plants import make_plant
-from qpbench.model.plants.kinematic import semi_implicit_euler
 from qpbench.report.bench import DYNAMIC, render_bench, targets  # noqa: F401 - qpbench.apps.bench.suite's names too
 from qpbench.spec.problem import load_problem
 
@@ -190,73 +189,12 @@ def rollout_split(backends: tuple[str, ...] = ("exact", "exact-structured"), rep
             if name == "exact" and run.completed:
                 exact_final = run.q[-1]
             solving = int(run.solve_time_ns.sum())
-            split = _split(name, len(run.t), wall, builder.kinematics_ns, builder.assembly_ns, solving)
+            split = split_row(name, len(run.t), wall, builder.kinematics_ns, builder.assembly_ns, solving)
             runs[name].append({**split, "repeats": repeats})
         if exact_final is None:
             exact_final = rollout(problem, create_backend("exact")).q[-1]
         row["same_final_state"] = bool(np.array_equal(exact_final, bare_final))
     return [sorted(rows, key=lambda r: r["wall_s"])[len(rows) // 2] for rows in runs.values()]
-
-
-#: the label of :func:`bare_loop`'s row in the rollout split
-BARE_LOOP = "exact, bare loop"
-
-
-def bare_loop(problem, steps: int | None = None) -> tuple[dict[str, Any], np.ndarray]:
-    """The floor of measurement 3: the same closed loop with nothing but what a step needs,
-    written out here: the team's kinematics (pinocchio and its compiled algebra), the assembly
-    kernel of the QP, ``exact``'s compiled KKT solve (``_diagonal_schur_solve`` of
-    :mod:`qpbench.backends.exact`, timed alone) and the semi-implicit Euler step; no snapshot, no
-    guard or tamper check, no records. ``steps``: the first ``steps + 1`` only (default: all).
-    Returns the row of the split and the joint angles of the last step (rad), which are those of
-    the rollout with ``exact`` bit for bit (the same kernels on the same inputs). Its
-    ``overhead_ratio`` is the least any loop around these calls can reach from Python."""
-
-    instance = instantiate(problem)
-    builder = instance.builder
-    team, P, tau, N = builder.team, builder._P, instance.period, builder.N
-    q, qd = instance.q0.copy(), instance.qd0.copy()
-    clock = time.perf_counter_ns
-    kin_ns = asm_ns = solve_ns = 0
-    steps = (instance.steps if steps is None else min(int(steps), instance.steps)) + 1
-    start = clock()
-    for k in range(steps):
-        t = k * tau
-        a = clock()
-        kin = team.evaluate(q, qd)
-        b = clock()
-        A, rhs, c, _ = builder._terms(t, q, qd, kin)
-        x, y = np.empty(N), np.empty(A.shape[0])
-        s0 = clock()
-        outcome = _diagonal_schur_solve(P, A, c, rhs, x, y)
-        s1 = clock()
-        if outcome != _SOLVED:
-            raise RuntimeError(f"the bare loop's solve failed at step {k} (outcome {outcome})")
-        if k == steps - 1:
-            final = q.copy()  # the state of the last step, as the rollout records it
-        semi_implicit_euler(q, qd, x, tau)
-        kin_ns += b - a
-        asm_ns += s0 - b
-        solve_ns += s1 - s0
-    wall = clock() - start
-    return _split(BARE_LOOP, steps, wall, kin_ns, asm_ns, solve_ns), final
-
-
-def _split(solver: str, steps: int, wall: int, kinematics: int, assembly: int, solving: int) -> dict[str, Any]:
-    """A row of the rollout split from its times (ns): seconds, the rest of the loop, the time
-    inside pinocchio and the solver, and the wall time over it."""
-    return {
-        "solver": solver,
-        "steps": steps,
-        "wall_s": wall / 1e9,
-        "kinematics_s": kinematics / 1e9,
-        "assembly_s": assembly / 1e9,
-        "solving_s": solving / 1e9,
-        "loop_and_recording_s": (wall - kinematics - assembly - solving) / 1e9,
-        "inside_s": (kinematics + solving) / 1e9,
-        "overhead_ratio": wall / (kinematics + solving),
-        "per_step_us": wall / steps / 1e3,
-    }
 
 
 def isolation_overhead(duration: float = 2.0, repeats: int = 3) -> list[dict[str, Any]]:
@@ -458,6 +396,7 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "solver_ratios": solver_ratios(steps, warm),
             "exact_vs_numpy": exact_vs_numpy(steps, warm),
             "rollout": rollout_split(repeats=1 if quick else 3),
+            "closed_loop_cost": closed_loop_cost(repeats=1 if quick else 3),  # qpbench.apps.bench.closed_loop
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "isolation": isolation_overhead(duration=0.5 if quick else 2.0, repeats=1 if quick else 3),
             "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
