@@ -69,6 +69,28 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             lambda v: v <= 1.1,
         ),
     ]
+    cost = results.get("closed_loop_cost")
+    if cost:  # (results written before the naive loop was timed have none)
+        loops = {r["loop"]: r for r in cost["rows"]}
+        for name in cost["backends"]:
+            rows.append(
+                (
+                    f"closed-loop 20 s pentagram, {name}, against a naive pinocchio + numpy loop",
+                    "<= 0.15x",
+                    loops[name]["vs_naive"],
+                    "x",
+                    lambda v: v <= 0.15,
+                )
+            )
+            rows.append(
+                (
+                    f"closed-loop 20 s pentagram, {name}, against the bare loop",
+                    "<= 2x",
+                    loops[name]["vs_bare"],
+                    "x",
+                    lambda v: v <= 2.0,
+                )
+            )
     for name, row in solves.items():
         if name.split(" ")[0] in DYNAMIC:
             rows.append((f"{name} per step against exact", "<= 1.5x", row["vs_exact"], "x", lambda v: v <= 1.5))
@@ -184,6 +206,7 @@ def render_bench(results: dict[str, Any]) -> str:
             ],
         ),
         "",
+        *closed_loop_cost_lines(results),
         "Kinematics of one step (positions, Jacobians, drifts of every arm): the team evaluation the builder "
         "uses (`appendModel`, a few arms per pinocchio model, one compiled loop for the algebra) against a loop over each arm's "
         "own model, alternating on the same states (swarm family, grid); `team_by_reads` is the same team reading "
@@ -265,6 +288,38 @@ def render_bench(results: dict[str, Any]) -> str:
     lines += bounded_section(results)
     lines += raw_api_section(results)
     return "\n".join(lines)
+
+
+def closed_loop_cost_lines(results: dict[str, Any]) -> list[str]:
+    """Section 3's table of the closed loop against the naive and the bare loop
+    (:func:`qpbench.apps.bench.closed_loop.closed_loop_cost`; no lines when it was not measured)."""
+    cost = results.get("closed_loop_cost")
+    if not cost:
+        return []
+    loops = {r["loop"]: r for r in cost["rows"]}
+    worst = max(loops[name]["vs_naive"] for name in cost["backends"])
+    floor = min(r["vs_naive"] for name, r in loops.items() if name not in cost["backends"] and r["vs_naive"] < 1)
+    note = (
+        f" The bare loop itself takes {floor:.3f}x the naive loop: no loop around the same kernels can reach "
+        "0.15x this naive loop."
+        if floor > 0.15 and worst > 0.15
+        else ""
+    )
+    return [
+        "What the guarded closed loop costs: the closed loop (snapshots, the guard's checks of shapes, finiteness, "
+        "tampering and budgets, the recorded KKT residual, the divergence checks, the records) against a naive loop "
+        "a user writes by hand from SCHEME.md (each arm's kinematics with pinocchio, the KKT system assembled with "
+        "numpy, `numpy.linalg.solve`, the Euler step) and the bare loop, the three taking turns, "
+        f"{cost['repeats']} rounds, the medians of the thread's CPU time (s), which a busy machine distorts less "
+        "than the wall time; `vs_naive` (target <= 0.15) and `vs_bare` (target <= 2) the ratios of the medians, "
+        "`final_agreement` the largest difference of the last joint angles from the naive loop's (rad)." + note,
+        "",
+        markdown_table(
+            pd.DataFrame(cost["rows"]),
+            ["loop", "steps", "cpu_s", "wall_s", "per_step_us", "vs_naive", "vs_bare", "final_agreement"],
+        ),
+        "",
+    ]
 
 
 def _bare_loop_note(rows: list[dict]) -> str:

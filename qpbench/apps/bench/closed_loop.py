@@ -1,7 +1,8 @@
 """Part of measurement 3: what the guarded closed loop costs, against a user's own loop and the floor.
 
 Three loops drive the 8-arm pentagram for its whole duration (20 s at 1 ms), taking turns
-(``repeats`` rounds, the order reversed every other round), each timed as wall time:
+(``repeats`` rounds, the order reversed every other round), each timed by the thread's CPU time
+and its wall time:
 
 - the closed loop (:func:`qpbench.engine.simulate.rollout`) with ``exact`` and
   ``exact-structured``: snapshots, the guard (finiteness and shapes, the tamper check, budgets),
@@ -11,7 +12,7 @@ Three loops drive the 8-arm pentagram for its whole duration (20 s at 1 ms), tak
   ``numpy.linalg.solve``, the semi-implicit Euler step;
 - :func:`bare_loop`, the floor: the project's kernels with nothing around them.
 
-``vs_naive`` is the closed loop's median wall time over the naive loop's (target <= 0.15) and
+``vs_naive`` is the closed loop's median CPU time over the naive loop's (target <= 0.15) and
 ``vs_bare`` over the bare loop's (target <= 2).
 """
 
@@ -26,8 +27,9 @@ import pinocchio as pin
 
 from qpbench.backends import create_backend
 from qpbench.backends.exact import _SOLVED, _diagonal_schur_solve
+from qpbench.core.robot import EE_FRAME
 from qpbench.engine.simulate import rollout
-from qpbench.model.instance import instantiate
+from qpbench.model.instance import Instance, instantiate
 from qpbench.model.plants.kinematic import semi_implicit_euler
 from qpbench.model.scheme import psi
 from qpbench.spec.problem import Problem, load_problem
@@ -38,7 +40,9 @@ NAIVE_LOOP = "naive loop (pinocchio + numpy)"
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
-def naive_loop(problem: Problem, steps: int | None = None) -> tuple[float, np.ndarray]:
+def naive_loop(
+    problem: Problem, steps: int | None = None, instance: Instance | None = None
+) -> tuple[float, np.ndarray]:
     """Scheme (10) in closed loop as a user writes it with pinocchio and numpy (SCHEME.md), the
     baseline of :func:`closed_loop_cost`. The constants are set up once: ``M = (L + V) kron I_3``,
     the offsets ``h_i``, the gains. Each step ``k`` (``t = k tau``, s):
@@ -53,16 +57,17 @@ def naive_loop(problem: Problem, steps: int | None = None) -> tuple[float, np.nd
       ``numpy.linalg.solve``;
     - ``qd <- qd + tau x; q <- q + tau qd``.
 
-    ``steps``: the first ``steps + 1`` QPs only (default: the whole duration). Returns the wall
+    ``steps``: the first ``steps + 1`` QPs only (default: the whole duration); ``instance``: a
+    prebuilt instance of ``problem`` (default: built here). Returns the wall
     time of the loop (s; the setup above it not included, as for :func:`bare_loop`) and the joint
     angles of the last step (rad), as the closed loop records them (before its update)."""
     if problem.limits is not None:
         raise ValueError(
             f"naive_loop(): problem {problem.name!r} has joint limits; the naive loop is scheme (10) alone"
         )
-    instance = instantiate(problem)
+    instance = instance or instantiate(problem)
     builder = instance.builder
-    arms, path, gains = instance.arms, builder.path, builder.gains
+    arms, path, gains = instance.arms, builder.path, builder.gains  # (the problem's data, nothing else)
     s, N, tau, duration = len(arms), builder.N, instance.period, builder.duration
     offsets = builder.offsets
     M = np.kron(np.asarray(builder.consensus, dtype=float), np.eye(3))
@@ -71,7 +76,10 @@ def naive_loop(problem: Problem, steps: int | None = None) -> tuple[float, np.nd
     jdf_rho, jdf_mu = gains.jdf_gains
     q_desired = builder.q_desired
     q, qd = instance.q0.copy(), instance.qd0.copy()
-    zero = [np.zeros(arm.nq) for arm in arms]
+    models = []  # each arm's own pinocchio model, placed at its base, with its data and end-effector frame
+    for arm in arms:
+        model = pin.appendModel(pin.Model(), arm.robot.build_model(), 0, arm.base)
+        models.append((model, model.createData(), model.getFrameId(EE_FRAME), np.zeros(model.nq)))
     n_steps = (instance.steps if steps is None else min(int(steps), instance.steps)) + 1
     final = q.copy()
     start = time.perf_counter_ns()
@@ -80,17 +88,13 @@ def naive_loop(problem: Problem, steps: int | None = None) -> tuple[float, np.nd
         positions = np.empty(3 * s)
         drifts = np.empty(3 * s)
         Jb = np.zeros((3 * s, N))
-        for i, arm in enumerate(arms):
+        for i, (model, data, frame, zero) in enumerate(models):
             qi, qdi = q[offsets[i] : offsets[i + 1]], qd[offsets[i] : offsets[i + 1]]
-            pin.forwardKinematics(arm.model, arm.data, qi, qdi, zero[i])
-            pin.computeJointJacobians(arm.model, arm.data)
-            positions[3 * i : 3 * i + 3] = pin.updateFramePlacement(arm.model, arm.data, arm.ee_frame).translation
-            Jb[3 * i : 3 * i + 3, offsets[i] : offsets[i + 1]] = pin.getFrameJacobian(
-                arm.model, arm.data, arm.ee_frame, _LWA
-            )[:3]
-            drifts[3 * i : 3 * i + 3] = pin.getFrameClassicalAcceleration(
-                arm.model, arm.data, arm.ee_frame, _LWA
-            ).linear
+            pin.forwardKinematics(model, data, qi, qdi, zero)
+            pin.computeJointJacobians(model, data)
+            positions[3 * i : 3 * i + 3] = pin.updateFramePlacement(model, data, frame).translation
+            Jb[3 * i : 3 * i + 3, offsets[i] : offsets[i + 1]] = pin.getFrameJacobian(model, data, frame, _LWA)[:3]
+            drifts[3 * i : 3 * i + 3] = pin.getFrameClassicalAcceleration(model, data, frame, _LWA).linear
         r, rd, rdd = path.evaluate(t)
         eps = M @ (positions - h - np.tile(r, s))
         epsd = M @ (Jb @ qd - np.tile(rd, s))
@@ -110,16 +114,20 @@ def naive_loop(problem: Problem, steps: int | None = None) -> tuple[float, np.nd
 def closed_loop_cost(
     backends: tuple[str, ...] = ("exact", "exact-structured"), repeats: int = 3, problem: Problem | None = None
 ) -> dict[str, Any]:
-    """The closed loop's wall time against :func:`naive_loop` and :func:`bare_loop`, on the 20 s
-    pentagram by default: every contender once per round, ``repeats`` rounds, the order reversed
-    every other round, each on an instance built before its timing; the median wall time of each
-    (s) and the ratios ``vs_naive`` and ``vs_bare`` of the medians. ``final_agreement``: the
-    largest difference (rad) between each loop's last joint angles and the naive loop's (the same
-    scheme, computed in another order: rounding only)."""
+    """The closed loop's cost against :func:`naive_loop` and :func:`bare_loop`, on the 20 s
+    pentagram by default: every contender once per round on an instance built before its timing,
+    ``repeats`` rounds, the order reversed every other round. Each run is timed by the thread's
+    CPU time (``cpu_s``, s: what the ratios use, since a machine shared with other work stretches
+    the wall time of whichever contender it hits) and the wall time (``wall_s``). Returns the
+    rows (medians; ``vs_naive`` and ``vs_bare`` the ratios of the CPU-time medians;
+    ``final_agreement`` the largest difference (rad) between a loop's last joint angles and the
+    naive loop's: the same scheme, computed in another order), the backends and ``repeats``."""
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"closed_loop_cost(): argument 'repeats' must be a positive integer, got {repeats!r}")
     problem = problem or load_problem("pentagram")
-    contenders: dict[str, Callable[[], tuple[float, np.ndarray]]] = {
-        NAIVE_LOOP: lambda: naive_loop(problem),
-        BARE_LOOP: lambda: _timed_bare_loop(problem),
+    contenders: dict[str, Callable[[Instance], np.ndarray]] = {
+        NAIVE_LOOP: lambda instance: naive_loop(problem, instance=instance)[1],
+        BARE_LOOP: lambda instance: bare_loop(problem, instance=instance)[1],
     }
     for name in backends:
         contenders[name] = _closed_loop(problem, name)
@@ -127,21 +135,26 @@ def closed_loop_cost(
     bare_loop(problem, steps=20)
     for name in backends:
         rollout(problem, create_backend(name), steps=20)
-    walls: dict[str, list[float]] = {name: [] for name in contenders}
+    cpu: dict[str, list[float]] = {name: [] for name in contenders}
+    wall: dict[str, list[float]] = {name: [] for name in contenders}
     finals: dict[str, np.ndarray] = {}
     names = list(contenders)
     for turn in range(repeats):
         for name in names if turn % 2 == 0 else names[::-1]:
-            wall, finals[name] = contenders[name]()
-            walls[name].append(wall)
-    median = {name: float(np.median(values)) for name, values in walls.items()}
+            instance = instantiate(problem)
+            start_cpu, start_wall = time.thread_time_ns(), time.perf_counter_ns()
+            finals[name] = contenders[name](instance)
+            wall[name].append((time.perf_counter_ns() - start_wall) / 1e9)
+            cpu[name].append((time.thread_time_ns() - start_cpu) / 1e9)
+    median = {name: float(np.median(values)) for name, values in cpu.items()}
     naive, bare = median[NAIVE_LOOP], median[BARE_LOOP]
     steps = problem.steps + 1
     rows = [
         {
             "loop": name,
             "steps": steps,
-            "wall_s": median[name],
+            "cpu_s": median[name],
+            "wall_s": float(np.median(wall[name])),
             "per_step_us": median[name] / steps * 1e6,
             "vs_naive": median[name] / naive,
             "vs_bare": median[name] / bare,
@@ -153,25 +166,15 @@ def closed_loop_cost(
     return {"rows": rows, "backends": list(backends), "repeats": repeats}
 
 
-def _timed_bare_loop(problem: Problem) -> tuple[float, np.ndarray]:
-    """:func:`bare_loop`'s wall time (s) and last joint angles."""
-    row, final = bare_loop(problem)
-    return row["wall_s"], final
+def _closed_loop(problem: Problem, name: str) -> Callable[[Instance], np.ndarray]:
+    """The closed loop of ``name`` on ``instance`` with a new backend: its last joint angles; a
+    rollout that does not complete raises (its reason)."""
 
-
-def _closed_loop(problem: Problem, name: str) -> Callable[[], tuple[float, np.ndarray]]:
-    """The closed loop of ``name`` on a fresh instance each time (built outside the timing): its
-    wall time (s) and last joint angles; a rollout that does not complete raises (its reason)."""
-
-    def run() -> tuple[float, np.ndarray]:
-        instance = instantiate(problem)
-        backend = create_backend(name)
-        start = time.perf_counter_ns()
-        result = rollout(problem, backend, instance=instance)
-        wall = (time.perf_counter_ns() - start) / 1e9
+    def run(instance: Instance) -> np.ndarray:
+        result = rollout(problem, create_backend(name), instance=instance)
         if not result.completed:
             raise RuntimeError(f"the closed loop of {name} did not complete: {result.status} ({result.reason})")
-        return wall, result.q[-1]
+        return result.q[-1]
 
     return run
 
@@ -180,7 +183,9 @@ def _closed_loop(problem: Problem, name: str) -> Callable[[], tuple[float, np.nd
 BARE_LOOP = "exact, bare loop"
 
 
-def bare_loop(problem, steps: int | None = None) -> tuple[dict[str, Any], np.ndarray]:
+def bare_loop(
+    problem: Problem, steps: int | None = None, instance: Instance | None = None
+) -> tuple[dict[str, Any], np.ndarray]:
     """The floor of measurement 3: the same closed loop with nothing but what a step needs,
     written out here: the team's kinematics (pinocchio and its compiled algebra), the assembly
     kernel of the QP, ``exact``'s compiled KKT solve (``_diagonal_schur_solve`` of
@@ -188,9 +193,10 @@ def bare_loop(problem, steps: int | None = None) -> tuple[dict[str, Any], np.nda
     guard or tamper check, no records. ``steps``: the first ``steps + 1`` only (default: all).
     Returns the row of the split and the joint angles of the last step (rad), which are those of
     the rollout with ``exact`` bit for bit (the same kernels on the same inputs). Its
-    ``overhead_ratio`` is the least any loop around these calls can reach from Python."""
+    ``overhead_ratio`` is the least any loop around these calls can reach from Python.
+    ``instance``: a prebuilt instance of ``problem`` (default: built here)."""
 
-    instance = instantiate(problem)
+    instance = instance or instantiate(problem)
     builder = instance.builder
     team, P, tau, N = builder.team, builder._P, instance.period, builder.N
     q, qd = instance.q0.copy(), instance.qd0.copy()
