@@ -26,7 +26,7 @@ import numpy as np
 from qpbench.core.budget import BudgetExceeded, TimeBudget, Watchdog, backend_call_returned
 from qpbench.core.errors import BackendCreationError, BackendSettingError, UnknownBackendError
 from qpbench.core.noise import Noise, make_noise
-from qpbench.core.qp import QPSnapshot, all_finite
+from qpbench.core.qp import QPSnapshot, all_finite, finite_vectors
 from qpbench.core.status import (  # noqa: F401 (re-exported by qpbench.backends)
     DIVERGED,
     FAILED,
@@ -518,7 +518,17 @@ def checked_solution(solution: Any, qp: QPSnapshot) -> Solution:
         solution.iterations = int(iterations)
     if solution.status not in (SOLVED, ITERATION_LIMIT):  # an iterate stopped by its budget is checked too
         return solution
-    x = solution.x
+    x, y_eq = solution.x, solution.y_eq
+    if (  # the common answer, float64 primal and equality duals of their sizes, checked in one compiled call
+        type(x) is np.ndarray
+        and x.dtype is _FLOAT64
+        and x.shape == (qp.n,)
+        and solution.y_ineq is None
+        and solution.y_box is None
+        and (y_eq is None or type(y_eq) is np.ndarray and y_eq.dtype is _FLOAT64 and y_eq.shape == (qp.n_eq,))
+        and finite_vectors(x, _NO_VALUES if y_eq is None else y_eq)
+    ):
+        return solution  # (else the checks below say what is wrong)
     if x is None:
         return _failed(solution, "the backend returned no primal solution")
     x, wrong = _real_vector(x, "the primal", qp.n)
@@ -542,6 +552,9 @@ def checked_solution(solution: Any, qp: QPSnapshot) -> Solution:
         solution.reason = f"the primal has {bad} NaN or inf entr{'y' if bad == 1 else 'ies'}"
     return solution
 
+
+_FLOAT64 = np.dtype(np.float64)  # (the builtin dtype object)
+_NO_VALUES = np.zeros(0)
 
 #: The dtypes an answer's vectors may have (converted to float64): single and double precision.
 #: Half precision (about 3 significant digits) cannot meet any accuracy the bench measures, and

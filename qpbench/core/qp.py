@@ -381,6 +381,13 @@ def _finite_qp(P, q, A, b):  # pragma: no cover
     return _finite(P.ravel()) and _finite(q) and _finite(A.ravel()) and _finite(b)
 
 
+@kernel
+def finite_vectors(x, y):  # pragma: no cover
+    """True when no entry of the float64 vectors ``x`` and ``y`` is NaN or inf (:func:`_finite`
+    of each, in one call: a solution's primal and duals)."""
+    return _finite(x) and _finite(y)
+
+
 @reduction_kernel
 def _finite(flat):  # pragma: no cover
     """``sum(v * 0) == 0``: ``v * 0`` is 0 for a finite ``v`` and NaN for NaN or inf, in any

@@ -370,6 +370,7 @@ class _SnapshotBuffers:
         self.layout = np.array([*starts[:6], starts[6], rows, N], dtype=np.int64)
         self.layout.flags.writeable = False
         self.sets: list[_BufferSet] = []
+        self.next = 0  # where acquire() starts looking
         self.shared = builder._shared_structured  # P, L + V, the arm groups: read-only, as the blocks
         for array in self.shared:
             array.flags.writeable = False
@@ -377,8 +378,12 @@ class _SnapshotBuffers:
     def acquire(self) -> _BufferSet:
         """A free block, or a new one (pooled while the pool has room)."""
         sets = self.sets
-        for index, candidate in enumerate(sets):
+        count = len(sets)
+        for turn in range(count):  # from the block after the last one handed out (they alternate)
+            index = (self.next + turn) % count
+            candidate = sets[index]
             if candidate.free():
+                self.next = index + 1
                 return candidate
             if any(map(_writeable, candidate.views)):  # tampered with: never handed out again
                 del sets[index]
