@@ -282,3 +282,31 @@ def test_the_closed_loop_cost_rows_and_their_targets():
         assert bare["met"] == ("yes" if rows[name]["vs_bare"] <= 2.0 else "no")
     with pytest.raises(ValueError, match="repeats"):
         closed_loop_cost(repeats=0, problem=problem)
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_copied_snapshot_buffers_make_their_own_blocks(pentagram, how):
+    """The blocks are not copied with their pool (a copy's views would no longer be views of its
+    block): a pool pickled or deep-copied after some steps starts empty and builds, for the same
+    builder, the snapshots the original does, on blocks of its own."""
+    import copy
+    import pickle
+
+    _, inst = pentagram
+    builder = instantiate(pentagram[0]).builder
+    kept = [builder.build(0.001 * k, *_state(inst, k), k)[0] for k in range(3)]
+    assert len(builder._buffers.sets) == 3
+    pool = pickle.loads(pickle.dumps(builder._buffers)) if how == "pickle" else copy.deepcopy(builder._buffers)
+    assert pool.sets == [] and pool.next == 0
+    reference = instantiate(pentagram[0]).builder
+    reference._buffers = None
+    pool.builder = builder  # (the copy's own builder copy is not one that builds: its pinocchio views are copies)
+    builder._buffers = pool
+    for k in (3, 4, 5):
+        ours, _ = builder.build(0.001 * k, *_state(inst, k), k)
+        theirs, _ = reference.build(0.001 * k, *_state(inst, k), k)
+        assert ours.content() == theirs.content() and ours.tampered() is None
+        view = ours.block[0]
+        assert all(np.shares_memory(a, view) for a in ours._own_arrays())
+        assert not any(np.shares_memory(view, old.q) for old in kept)
+        del ours, theirs, view

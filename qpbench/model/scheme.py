@@ -375,6 +375,11 @@ class _SnapshotBuffers:
         for array in self.shared:
             array.flags.writeable = False
 
+    def __getstate__(self) -> dict:
+        """Pickled (and copied) without its blocks: a copy's views would no longer be views of
+        its block; the copy makes its own."""
+        return {**self.__dict__, "sets": [], "next": 0}
+
     def acquire(self) -> _BufferSet:
         """A free block, or a new one (pooled while the pool has room)."""
         sets = self.sets
