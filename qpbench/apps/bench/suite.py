@@ -8,8 +8,9 @@ contenders taking turns of 100 snapshots (a slow spell of the machine hits all o
    through ``qpsolvers.solve_problem`` (ratio at most 1.0 means the harness adds no overhead);
 2. the exact backends against ``numpy.linalg.solve`` on the assembled KKT matrix;
 3. the wall time of a full closed-loop pentagram rollout, split into kinematics (pinocchio),
-   QP assembly, solving and the rest of the loop (integration and recording); and one step's
-   kinematics by the team model against a loop over the arms;
+   QP assembly, solving and the rest of the loop (integration and recording); the closed loop
+   against a naive pinocchio + numpy loop and the bare loop (:mod:`qpbench.apps.bench.closed_loop`);
+   and one step's kinematics by the team model against a loop over the arms;
 4. per-step time against the number of arms on the grid ``swarm`` family, with the fitted growth
    exponent ``d log(time) / d log(arms)``;
 5. the cost of process isolation (``--isolate``): a rollout in a forked worker against in-process;
