@@ -61,16 +61,25 @@ def test_snapshots_are_views_of_read_only_blocks_reused_when_free(pentagram, str
         np.testing.assert_array_equal(third.structure.stacked, expected.structure.stacked)
 
 
-@pytest.mark.parametrize("kept", ["snapshot", "A", "view of b", "structure"])
+@pytest.mark.parametrize("kept", ["snapshot", "A", "view of b", "structure", "groups", "jacobians", "block"])
 def test_what_a_caller_keeps_keeps_its_own_values(pentagram, kept):
-    """A snapshot, one of its arrays, a view made from one, or its structure, kept while the
-    builder goes on, keeps its step's values: its block is not reused while it is held."""
+    """A snapshot, one of its arrays, a view made from one, its structure, the structure's groups or
+    Jacobians, or its block, kept while the builder goes on, keeps its step's values: its block is
+    not reused while it is held."""
     _, inst = pentagram
     builder = instantiate(pentagram[0]).builder
     qp, _ = builder.build(0.0, *_state(inst, 0), 0)
     copies = {name: getattr(qp, name).copy() for name in ("q", "A", "b")}
     stacked = qp.structure.stacked.copy()
-    held = {"snapshot": qp, "A": qp.A, "view of b": qp.b[2:], "structure": qp.structure}[kept]
+    held = {
+        "snapshot": qp,
+        "A": qp.A,
+        "view of b": qp.b[2:],
+        "structure": qp.structure,
+        "groups": qp.structure.groups,
+        "jacobians": qp.structure.jacobians,
+        "block": qp.block,
+    }[kept]
     del qp
     for k in range(1, 12):
         builder.build(0.001 * k, *_state(inst, k), k)
@@ -81,8 +90,16 @@ def test_what_a_caller_keeps_keeps_its_own_values(pentagram, kept):
         np.testing.assert_array_equal(held, copies["A"])
     elif kept == "view of b":
         np.testing.assert_array_equal(held, copies["b"][2:])
-    else:
+    elif kept == "structure":
         np.testing.assert_array_equal(held.stacked, stacked)
+    elif kept == "groups":
+        ((_, stack),) = held.values()
+        np.testing.assert_array_equal(stack.reshape(-1), stacked)
+    elif kept == "jacobians":
+        np.testing.assert_array_equal(np.concatenate([J.reshape(-1) for J in held]), stacked)
+    else:
+        view, layout = held
+        np.testing.assert_array_equal(view[layout[0] : layout[0] + copies["q"].size], copies["q"])
 
 
 class KeepsLast(Backend):

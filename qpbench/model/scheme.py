@@ -330,10 +330,13 @@ class _BufferSet:
             [*builder._shared_arrays, c, A, b, q_state, qd_state],
             [c, A, b, q_state, qd_state],
         )
+        block = (view, layout)
         for snapshot in (self.structured, self.plain):
-            snapshot._block = (view, layout)  # the compiled tamper check's block (QPSnapshot.block)
+            snapshot._block = block  # the compiled tamper check's block (QPSnapshot.block)
         self.views = [view, c, A, b, q_state, qd_state, flat, stack]
-        self.tracked = [base, *self.views, structure, self.structured, self.plain]
+        # every object a caller can reach from a snapshot that leads to the block's memory
+        containers = [block, structure.groups, structure.groups[n], structure.jacobians]
+        self.tracked = [base, *self.views, structure, self.structured, self.plain, *containers]
         self.baseline: list[int] = []  # set by the pool once this constructor's names are gone
 
     def free(self) -> bool:
