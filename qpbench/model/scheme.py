@@ -359,7 +359,8 @@ class _SnapshotBuffers:
     ``qp.A[:]``) keeps its block out of reuse, so it reads its own step's values for as long as it
     lives; another block serves the next steps (at most :data:`POOL` pooled; past them each step
     gets a new one, as without the pool). In the closed loop two blocks alternate. A view made
-    writable again (a tampering backend) retires its block."""
+    writable again (a tampering backend) retires its block. (Whether anything refers to a block
+    is read from CPython's reference counts, ``sys.getrefcount``.)"""
 
     #: the most blocks kept for reuse
     POOL = 4
