@@ -52,7 +52,11 @@ class Capabilities:
     - ``structure``: it reads :attr:`qpbench.core.qp.QPSnapshot.structure` (the scheme's structure:
       arm groups, Jacobians, the equality pattern, per-arm terms); without it, the harness hands
       it each QP without the structure (:meth:`qpbench.core.qp.QPSnapshot.without_structure`), so a
-      backend that says it does not use the structure cannot.
+      backend that says it does not use the structure cannot;
+    - ``coupled_rows``: it takes rows of ``G x <= h`` that couple two arms (the collision rows of
+      :mod:`qpbench.model.collision`); a backend that splits the QP into one QP per arm and does
+      not negotiate such rows sets it false, and a problem with ``[collision]`` gives it a
+      ``not-applicable`` run. A general QP solver takes any ``G``: true by default.
 
     Capabilities are known from the class before a backend is created (a family of backends
     such as ``qpsolvers:<solver>`` gives them per member, :meth:`Backend.member_capabilities`),
@@ -63,6 +67,7 @@ class Capabilities:
     warm_start: bool = False
     dynamic: bool = False
     structure: bool = False
+    coupled_rows: bool = True
 
 
 @dataclass(frozen=True)

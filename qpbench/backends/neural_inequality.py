@@ -69,7 +69,8 @@ class ProjectionNetwork(Backend):
     """
 
     name = "pdnn"
-    capabilities = Capabilities(inequalities=True, dynamic=True, structure=True)  # its exact initial state
+    # its exact initial state; no G x <= h at all, so no collision rows (coupled_rows false)
+    capabilities = Capabilities(inequalities=True, dynamic=True, structure=True, coupled_rows=False)
     DEFAULTS = {"gamma": 1.0e4, "substeps": 100, "initial": "zero"}
 
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:

@@ -125,8 +125,10 @@ class ExactStructured(Backend):
 
     name = "exact-structured"
     # inequalities: the bounds and per-arm rows (torque limits) of limited steps (LimitedStructure);
-    # a G x <= h that couples arms is refused
-    capabilities = Capabilities(inequalities=True, structure=True)
+    # a G x <= h that couples arms (collision rows, qpbench.model.collision) is not applicable: its
+    # per-arm split would need a coupled system for the active rows and an active set over them,
+    # which is not implemented (coupled_rows false)
+    capabilities = Capabilities(inequalities=True, structure=True, coupled_rows=False)
     _factor: ConsensusFactor | None = None
 
     def version(self) -> str:

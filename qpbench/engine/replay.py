@@ -41,6 +41,7 @@ from qpbench.core.names import path_under
 from qpbench.core.qp import QPSnapshot, all_finite
 from qpbench.core.status import SOLVED, STATUSES
 from qpbench.engine.simulate import NOT_APPLICABLE, rollout
+from qpbench.model.collision import coupled_rows_reason, couples_arms
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import Problem
 
@@ -460,12 +461,17 @@ def replay(
         x_ref, _ = _exact_solutions(qps)
     if not qps:
         raise ValueError("replay(): argument 'sequence' is empty; a replay needs at least one QP")
-    if qps and qps[0].has_inequalities and not backend.capabilities.inequalities:  # labelled, not run
+    refused = None  # labelled, not run
+    if qps and qps[0].has_inequalities and not backend.capabilities.inequalities:
+        refused = f"{backend.label} cannot take bounds or inequalities"
+    elif qps and couples_arms(qps[0]) and not backend.capabilities.coupled_rows:  # qpbench.model.collision
+        refused = coupled_rows_reason(backend)
+    if refused is not None:
         K = len(qps)
         return ReplayResult(
             backend.label,
             [NOT_APPLICABLE] * K,
-            [f"{backend.label} cannot take bounds or inequalities"] * K,
+            [refused] * K,
             {name: np.full(K, np.nan) for name in METRICS},
             np.zeros(K, dtype=np.int64),
             np.zeros(K, dtype=np.int64),

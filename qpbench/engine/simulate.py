@@ -22,6 +22,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from qpbench.analysis.collision import state_violation
 from qpbench.analysis.violations import limit_violation
 from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
 from qpbench.core.budget import BudgetExceeded, Watchdog
@@ -31,6 +32,7 @@ from qpbench.core.qp import QPSnapshot
 from qpbench.core.records import NOT_APPLICABLE, Rollout
 from qpbench.core.status import ITERATION_LIMIT
 from qpbench.engine.realtime import Scheduler, budget_applies, check_budget, realtime_active
+from qpbench.model.collision import coupled_rows_reason
 from qpbench.model.instance import Instance, instantiate
 from qpbench.model.limits import task_residual
 from qpbench.model.plants import channel_applies, make_plant
@@ -92,6 +94,8 @@ def rollout(
             f"{backend.label} cannot take bounds or inequalities "
             "(capabilities.inequalities is false); the problem has joint limits",
         )
+    if problem.collision is not None and not backend.capabilities.coupled_rows:  # qpbench.model.collision
+        return _not_applicable(problem, backend, noise, coupled_rows_reason(backend))
     why = budget_applies(backend.name, problem.realtime)
     if why is not None:
         return _not_applicable(problem, backend, noise, why)
@@ -122,6 +126,7 @@ def rollout(
         "kkt_residual_mean": np.full(n_rec, np.nan),
     }
     limited = getattr(builder, "limits", None) is not None  # joint limits: the task residual per step
+    collision = getattr(builder.limits, "collision", None) if limited else None  # qpbench.model.collision
     if limited:
         rec["task_residual"] = np.full(n_rec, np.nan)
     acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
@@ -226,6 +231,12 @@ def rollout(
                         status, failed_step = FAILED, k
                         reason = f"the answer breaks the joint limits (checked by the closed loop): {violated}"
                         break
+                    if collision is not None and scheduler is None:  # the state against the margin
+                        violated = state_violation(collision, q, problem.collision.tolerance, k)
+                        if violated is not None:
+                            status, failed_step = FAILED, k
+                            reason = f"the arms pass the collision margin (checked by the closed loop): {violated}"
+                            break
                 if solution.y_eq is not None and qp.A is not None:
                     r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
                 if scheduler is not None:

@@ -12,7 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qpbench.core.errors import ProblemFileError
 from qpbench.core.kinematics import Arm
+from qpbench.model.collision import CollidingLimitSet, CollisionAvoidance
 from qpbench.model.limits import build_limit_set
 from qpbench.model.scheme import SchemeBuilder
 from qpbench.spec.problem import Problem
@@ -46,6 +48,15 @@ def instantiate(problem: Problem) -> Instance:
         limits = build_limit_set(
             problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms], topology.consensus, arms
         )
+    if problem.collision is not None and limits is not None:  # collision rows (qpbench.model.collision)
+        col = problem.collision
+        avoidance = CollisionAvoidance(
+            arms, col.links, col.radius, col.margin, col.stiffness, col.damping, problem.period, col.pairs
+        )
+        why = avoidance.check_initial(q0)
+        if why is not None:
+            raise ProblemFileError(problem.source, "collision", f"the arms cannot start there: {why}")
+        limits = CollidingLimitSet(limits, avoidance)
     builder = SchemeBuilder(
         arms,
         topology,

@@ -38,6 +38,8 @@ from qpbench.core.resources import RunSize, check_problem_memory, graph_edges
 from qpbench.core.robot import RobotDescription, builtin_robot_names, description_from_table, load_builtin_robot
 from qpbench.core.topology import GRAPHS, SPARSE_GRAPHS, Topology, sparse_from_edges, sparse_random_geometric
 from qpbench.spec.checker import Checker
+from qpbench.spec.collision import KEYS as COLLISION_KEYS
+from qpbench.spec.collision import CollisionSection
 from qpbench.spec.gains import Gains
 from qpbench.spec.limits import KEYS as LIMITS_KEYS
 from qpbench.spec.limits import validate_limits
@@ -58,6 +60,7 @@ SECTIONS: dict[str, set[str]] = {
     "communication": {"delay", "loss", "quantisation", "rounds", "seed"},
     "limits": LIMITS_KEYS,  # qpbench.spec.limits
     "realtime": REALTIME_KEYS,  # qpbench.spec.realtime
+    "collision": COLLISION_KEYS,  # qpbench.spec.collision
 }
 TOP_LEVEL = {"name", "description", "seed", "robots", *SECTIONS}
 #: How deep tables and lists may nest in a problem file. The deepest a valid file goes is four
@@ -659,6 +662,7 @@ class ProblemSpec(_Section):
     communication: CommunicationSection | None = None
     limits: LimitsSection | None = None
     realtime: RealtimeSection | None = None
+    collision: CollisionSection | None = None  # qpbench.spec.collision
 
     def to_table(self) -> dict[str, Any]:
         """The resolved table: every section's table, and ``robots``, each robot used as a table."""
@@ -704,6 +708,7 @@ class ProblemSpec(_Section):
             robots = [arms.descriptions[r] for r in arms.robot]
             limits = LimitsSection.from_table(ck, raw, robot_limits, time.period, robots)
         realtime = RealtimeSection.from_table(ck, tables["realtime"], time.period) if "realtime" in raw else None
+        collision = CollisionSection.from_table(ck, raw, arms.joints, time.period) if "collision" in raw else None
         return cls(
             name,
             str(raw.get("description", "")),
@@ -720,6 +725,7 @@ class ProblemSpec(_Section):
             communication,
             limits,
             realtime,
+            collision,
         )
 
 
@@ -947,6 +953,11 @@ class Problem:
     def limits(self) -> LimitsSection | None:
         """The ``[limits]`` section, or None (no joint limits)."""
         return self.spec.limits
+
+    @property
+    def collision(self) -> CollisionSection | None:
+        """The ``[collision]`` section, or None (no collision rows; :mod:`qpbench.spec.collision`)."""
+        return self.spec.collision
 
     @property
     def realtime(self) -> RealtimeSection | None:

@@ -45,6 +45,27 @@ the one it achieves (they differ by the residual the limits force): ``d`` depend
 states, so that is what the arms must agree on. General inequalities (torque rows ``G x <= h``)
 are not handled (their per-arm active set is not in :mod:`qpbench.backends._bounded`): such a step
 fails with that reason.
+
+**Rows shared by two arms** (collision rows ``G x <= h``, :mod:`qpbench.model.collision`; each row
+has nonzeros in the columns of its two arms only). The arms negotiate them by dual decomposition
+(:func:`negotiate`). With multipliers ``lambda >= 0`` (one per row, kept by both of its arms), the
+Lagrangian of the centralised limited QP (``t = d``) is separable: arm ``i``'s part is its bounded
+QP above with the cost ``c_i + G_i' lambda``, whose minimiser ``x_i(lambda)`` it computes alone. The
+dual function ``q(lambda) = min_x L(x, lambda)`` is concave with gradient ``G x(lambda) - h``, and
+since every arm's Hessian is at least ``I`` (``I``, or ``I + w J_i'J_i``, on the arm's feasible set)
+that gradient is Lipschitz with ``||G x(l1) - G x(l2)|| <= ||G G'|| ||l1 - l2||`` in the metric of
+``D = diag(sum_s |G_r . G_s|)`` (``D - G G'`` is diagonally dominant, so ``D >= G G'``): the
+projected gradient step ``lambda <- max(0, lambda + D^{-1} (G x - h))`` with Nesterov's
+extrapolation converges to a maximiser ``lambda*`` at the rate ``O(1/k^2)`` in the dual value, and
+``x(lambda*)`` is the centralised minimiser (strong duality holds for a feasible convex QP with linear
+constraints; ``x(lambda)`` is unique and continuous in ``lambda``). Each ``D_rr`` needs only the
+rows that share an arm with row ``r``, and each round the two arms of a row exchange ``G_ri x_i``
+(two messages per row). The multipliers are warm from the previous step; the negotiation stops at
+``dual_tolerance`` (feasibility and complementarity, relative to ``max(1, |h|)``) or after
+``dual_rounds`` rounds. The rows are negotiated after the consensus rounds, on their targets: at
+convergence of both, the answer is the centralised one, and it depends on the neighbours through the
+rows (unlike the equality-only scheme, whose equilibrium is per arm). Torque rows together with
+collision rows are not handled (the step fails with the reason).
 """
 
 from __future__ import annotations
@@ -58,6 +79,7 @@ from qpbench.backends.base import FAILED, INFEASIBLE, Capabilities, Solution
 from qpbench.backends.distributed.base import DistributedBackend
 from qpbench.backends.distributed.runtime import Agent
 from qpbench.core._jit import kernel
+from qpbench.model.collision import couples_arms
 from qpbench.model.terms import AgentView
 
 POSITION, VELOCITY, ACTION = 0, 1, 2
@@ -284,7 +306,7 @@ class BestResponse(DistributedBackend):
     name = "best-response"
     #: per-arm bounds (joint limits) yes; general inequalities G x <= h fail the step with the reason
     capabilities = Capabilities(inequalities=True, warm_start=False, dynamic=False, structure=True)
-    DEFAULTS: dict = {"compiled": True}
+    DEFAULTS: dict = {"compiled": True, "dual_rounds": 5000, "dual_tolerance": 1e-10}
 
     def _agent(self, index, neighbours, inbox):
         return BestResponseAgent(index, neighbours, inbox)
@@ -326,6 +348,8 @@ class BestResponse(DistributedBackend):
         ]
 
     def solve(self, qp, prepared=None):
+        if qp.has_inequalities and qp.G is not None and couples_arms(qp) and qp.structure.collision_start == 0:
+            return self._solve_collision(qp, prepared)
         if qp.has_inequalities and qp.G is not None:
             return Solution(
                 None,
@@ -402,6 +426,96 @@ class BestResponse(DistributedBackend):
         return sol
 
     _active = None  # the per-joint active set of the last bounded step (compiled path)
+    _multipliers = None  # the collision rows' multipliers of the last step (the negotiation's warm start)
+
+    def _targets(self, qp, prepared=None) -> tuple[np.ndarray, int, int] | Solution:
+        """The per-arm targets ``t_i = a_i - Jd_i qd_i`` (s x m, m/s^2) after this step's consensus
+        rounds (compiled or by the agents), the rounds and the messages they took; a failed
+        :class:`Solution` when the agents' step fails."""
+        st, terms = qp.structure, qp.structure.local
+        if self.network is None:
+            self._build(qp)
+        if getattr(self, "_fast", False):
+            if self._a is None:
+                self._a = np.array(terms.drifts, dtype=float)
+            x = np.empty(qp.n)
+            ok = _jacobi_rounds(
+                terms.translated,
+                terms.velocities,
+                terms.drifts,
+                st.stacked,
+                st.offsets,
+                qp.q if st.task == "hard" else st.cost,
+                self._indptr,
+                self._indices,
+                self._weights,
+                terms.pinning,
+                terms.desired,
+                terms.rate,
+                terms.acceleration,
+                terms.damping,
+                terms.stiffness,
+                self._a,
+                self.channel_settings.rounds,
+                x,
+            )
+            if not ok:
+                raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
+            messages = self.channel_settings.rounds * self._edges
+            self.network.channel.posted += messages
+            self._step += 1
+            return np.ascontiguousarray(self._a - terms.drifts), self.channel_settings.rounds, messages
+        sol = DistributedBackend.solve(self, qp, prepared)
+        if not sol.ok:
+            return sol
+        actions = np.array([agent.a for agent in self.network.agents])
+        return np.ascontiguousarray(actions - terms.drifts), sol.iterations, sol.extras["messages"]
+
+    def _solve_collision(self, qp, prepared=None) -> Solution:
+        """A step with collision rows (:mod:`qpbench.model.collision`): the consensus rounds give
+        the targets, then the two arms of each row negotiate it by dual decomposition (module
+        docstring, "Rows shared by two arms")."""
+        found = self._targets(qp, prepared)
+        if isinstance(found, Solution):
+            return found
+        targets, rounds, messages = found
+        st = qp.structure
+        lb, ub, c, eps = _bounds(qp)
+        G = qp.G.toarray() if hasattr(qp.G, "toarray") else np.asarray(qp.G)
+        h = np.asarray(qp.h)
+        if self._multipliers is None or self._multipliers.size != h.size:
+            self._multipliers = np.zeros(h.size)
+        if self._active is None or self._active.size != qp.n:
+            self._active = np.zeros(qp.n, dtype=np.int8)
+        x, lam, dual_rounds, worst = negotiate(
+            G,
+            h,
+            st.stacked,
+            st.offsets,
+            c,
+            targets,
+            lb,
+            ub,
+            eps,
+            self._multipliers,
+            self._active,
+            int(self.settings["dual_rounds"]),
+            float(self.settings["dual_tolerance"]),
+        )
+        self._multipliers = lam
+        messages += 2 * h.size * dual_rounds  # per round, each arm of a row sends the other its G_ri x_i
+        self.network.channel.posted += 2 * h.size * dual_rounds
+        extras = {"messages": messages, "lost": 0, "dual_rounds": dual_rounds, "kkt_violation": worst}
+        if x is None:
+            return Solution(
+                None,
+                INFEASIBLE,
+                reason=f"step {qp.step}: {self.name}: an arm's bounded QP is infeasible at its target while the "
+                "collision rows are negotiated",
+                iterations=rounds + dual_rounds,
+                extras=extras,
+            )
+        return Solution(x, y_ineq=lam.copy(), iterations=rounds + dual_rounds, extras=extras)
 
 
 def _bounds(qp) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -487,3 +601,98 @@ def _jacobi_rounds(
                 new[i, d] = target[d] + drifts[i, d]
         a[:, :] = new
     return True
+
+
+def negotiate(
+    G: np.ndarray,
+    h: np.ndarray,
+    stacked: np.ndarray,
+    offsets: np.ndarray,
+    cost: np.ndarray,
+    targets: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    eps: float,
+    multipliers: np.ndarray,
+    active: np.ndarray,
+    rounds: int,
+    tolerance: float,
+) -> tuple[np.ndarray | None, np.ndarray, int, float]:
+    """The dual decomposition of the rows ``G x <= h`` shared by two arms (module docstring, "Rows
+    shared by two arms"): ``(x, lambda, rounds used, largest KKT violation)``; ``x`` None when an
+    arm's bounded QP is infeasible at its target.
+
+    Each round every arm ``i`` solves its own bounded QP with the cost ``c_i + G_i' mu``
+    (:func:`qpbench.backends._bounded.bounded_arm_solves`; ``G_i`` the arm's columns of the rows),
+    the two arms of each row exchange ``G_ri x_i``, and both update ``lambda_r <- max(0, mu_r +
+    theta_r (G_r x - h_r) / kappa_r)``: ``kappa_r`` is the row's curvature of the dual, ``G_r dx /
+    dlambda_r`` measured by each of its two arms on its own QP (one more solve with ``lambda_r +
+    delta``; where it vanishes, the Gershgorin bound ``sum_s |G_r . G_s|``), ``theta_r = 1 / k_r``
+    with ``k_r`` the rows of the candidate set (``mu > 0`` or violated) sharing an arm with row ``r``
+    (for a PSD dual Hessian ``H``, ``H <= k diag(H)``, so the step is within ``1 / L`` in the metric
+    of ``diag(H)``), and ``mu`` the Nesterov extrapolation, restarted when the dual residual grows.
+    Stops when the rows are met to ``tolerance max(1, |h|)`` (m/s^2), the multipliers are
+    complementary to that accuracy and a round changes them by at most ``tolerance``, or after
+    ``rounds`` rounds."""
+    s, m = targets.shape
+    n = cost.size
+    R = h.size
+    gershgorin = np.maximum(np.abs(G @ G.T).sum(axis=1), 1e-300)
+    scale = np.maximum(1.0, np.abs(h))
+    arms_of = [np.flatnonzero([np.any(G[r, offsets[i] : offsets[i + 1]] != 0) for i in range(s)]) for r in range(R)]
+    lam = np.maximum(np.asarray(multipliers, dtype=float), 0.0)
+    mu = lam.copy()
+    momentum = 1.0
+    x, trial = np.empty(n), np.empty(n)
+    violation = np.empty(s)
+    Lam, zbox = np.empty((s, m)), np.empty(n)
+
+    def responses(y: np.ndarray, out: np.ndarray) -> bool:
+        return (
+            bounded_arm_solves(
+                stacked, offsets, cost + G.T @ y, targets, lower, upper, eps, active, out, Lam, zbox, violation
+            )
+            == 0
+        )
+
+    def kkt(residual: np.ndarray, y: np.ndarray) -> float:
+        feasibility = float(np.max(residual / scale, initial=0.0))
+        slack = float(np.max(np.abs(y * np.minimum(residual, 0.0)) / scale, initial=0.0))
+        return max(feasibility, slack)
+
+    used, worst = 0, np.inf
+    for used in range(1, rounds + 1):
+        if not responses(mu, x):
+            return None, lam, used, float(np.max(violation))
+        residual = G @ x - h
+        candidates = np.flatnonzero((mu > 0) | (residual > 0))
+        new = np.zeros(R)
+        if candidates.size:
+            shared = np.zeros(s)
+            for r in candidates:
+                shared[arms_of[r]] += 1
+            for r in candidates:
+                delta = 1e-3 * max(1.0, mu[r])
+                probe = mu.copy()
+                probe[r] += delta
+                if not responses(probe, trial):
+                    return None, lam, used, float(np.max(violation))
+                kappa = float(G[r] @ (x - trial)) / delta
+                kappa = kappa if kappa > 1e-12 * gershgorin[r] else gershgorin[r]
+                k = float(np.max(shared[arms_of[r]]))
+                new[r] = max(0.0, mu[r] + residual[r] / (kappa * k))
+        change = float(np.max(np.abs(new - lam), initial=0.0))
+        following = (1.0 + np.sqrt(1.0 + 4.0 * momentum**2)) / 2.0
+        mu = new + ((momentum - 1.0) / following) * (new - lam)
+        momentum = following
+        lam = new
+        if change <= tolerance:
+            responses(lam, x)
+            worst = kkt(G @ x - h, lam)
+            if worst <= tolerance:
+                break
+            mu, momentum = lam.copy(), 1.0  # restart the extrapolation
+    else:
+        responses(lam, x)
+        worst = kkt(G @ x - h, lam)
+    return x.copy(), lam, used, worst
