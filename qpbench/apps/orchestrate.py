@@ -367,7 +367,9 @@ def execute(
                         say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
                 if spec.theory:
                     result.theory = _theory(spec, noise, result.rollouts, instance, twins)
-                if spec.limit_costs and problem.limits is not None:
+                if (
+                    spec.limit_costs and problem.limits is not None and problem.collision is None
+                ):  # (cost loops: exact-structured)
                     base = next(
                         (
                             run

@@ -106,7 +106,11 @@ class ReferenceSequence:
 def reference_backend(builder) -> str:
     """The backend that drives reference runs: ``exact``, or ``exact-structured`` when the
     builder makes sparse snapshots (``exact`` densifies its matrices) or bounded ones (joint
-    limits: its exact per-arm solve)."""
+    limits: its exact per-arm solve); with collision rows, which couple arms and which
+    ``exact-structured`` does not take (:mod:`qpbench.model.collision`), DAQP's active set (exact to
+    round-off on a feasible QP; the sequence's reference is then the inequality reference)."""
+    if getattr(getattr(builder, "limits", None), "collision", None) is not None:
+        return "qpsolvers:daqp"
     return "exact-structured" if builder.sparse or getattr(builder, "limits", None) is not None else "exact"
 
 

@@ -137,6 +137,11 @@ class ArmGeometry:
         """Compute the joint Jacobians at ``q`` (then :meth:`point_jacobian`)."""
         pin.computeJointJacobians(self.model, self.data, q)
 
+    def body_jacobian(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """``body``'s joint Jacobian (6 x n, linear rows first, ``LOCAL_WORLD_ALIGNED``) and its
+        origin (m), after :meth:`point_jacobians`."""
+        return pin.getJointJacobian(self.model, self.data, body, _LWA), np.array(self.data.oMi[body].translation)
+
     def point_jacobian(self, body: int, point: np.ndarray) -> np.ndarray:
         """``J(p)`` (3 x n, m/rad) of the world point ``point`` held fixed in ``body`` (after
         :meth:`point_jacobians`)."""
@@ -246,17 +251,18 @@ class CollisionAvoidance:
     def _split(self, q: np.ndarray) -> list[np.ndarray]:
         return [q[self.offsets[i] : self.offsets[i + 1]] for i in range(len(self.geometry))]
 
-    def _poses(self, q: np.ndarray) -> dict[int, list[pin.SE3]]:
+    def _poses(self, q: np.ndarray) -> dict[int, list[coal.Transform3s]]:
+        """Each involved arm's capsule poses at ``q``, as coal transforms (one per capsule)."""
         parts = self._split(q)
-        return {i: self.geometry[i].poses(parts[i]) for i in self.involved}
+        return {i: [_transform(pose) for pose in self.geometry[i].poses(parts[i])] for i in self.involved}
 
     def _distance(self, poses, a, b, u, v) -> tuple[float, coal.DistanceResult]:
         result = coal.DistanceResult()
         d = coal.distance(
             self.geometry[a].capsules[u].shape,
-            _transform(poses[a][u]),
+            poses[a][u],
             self.geometry[b].capsules[v].shape,
-            _transform(poses[b][v]),
+            poses[b][v],
             self._request,
             result,
         )
@@ -277,17 +283,30 @@ class CollisionAvoidance:
         parts = self._split(q)
         for i in self.involved:
             self.geometry[i].point_jacobians(parts[i])
-        D = np.zeros((self.count, self.N))
-        dist = np.empty(self.count)
+        # each capsule body's joint Jacobian (6 x n, LOCAL_WORLD_ALIGNED) and origin, once per call
+        frames = {
+            (i, c): self.geometry[i].body_jacobian(capsule.body)
+            for i in self.involved
+            for c, capsule in enumerate(self.geometry[i].capsules)
+        }
+        R = self.count
+        D = np.zeros((R, self.N))
+        dist = np.empty(R)
+        points = np.empty((2, R, 3))  # the nearest points on a's and b's capsules, and the origins
+        origins = np.empty((2, R, 3))
+        normals = np.empty((R, 3))  # from a's capsule to b's
         for r, (a, b, u, v) in enumerate(self._rows):
             d, result = self._distance(poses, a, b, u, v)
             dist[r] = d
-            pa, pb = np.array(result.getNearestPoint1()), np.array(result.getNearestPoint2())
-            n = np.array(result.normal, dtype=float)  # from a's capsule to b's
-            Ja = self.geometry[a].point_jacobian(self.geometry[a].capsules[u].body, pa)
-            Jb = self.geometry[b].point_jacobian(self.geometry[b].capsules[v].body, pb)
-            D[r, self.offsets[a] : self.offsets[a + 1]] = -n @ Ja
-            D[r, self.offsets[b] : self.offsets[b + 1]] = n @ Jb
+            points[0, r], points[1, r] = result.getNearestPoint1(), result.getNearestPoint2()
+            normals[r] = result.normal
+            origins[0, r], origins[1, r] = frames[(a, u)][1], frames[(b, v)][1]
+        # n' (J_lin - [p - o]_x J_ang) = n' J_lin + ((p - o) x n)' J_ang
+        moments = np.cross(points - origins, normals[None])
+        for r, (a, b, u, v) in enumerate(self._rows):
+            Ja, Jb = frames[(a, u)][0], frames[(b, v)][0]
+            D[r, self.offsets[a] : self.offsets[a + 1]] = -(normals[r] @ Ja[:3] + moments[0, r] @ Ja[3:])
+            D[r, self.offsets[b] : self.offsets[b + 1]] = normals[r] @ Jb[:3] + moments[1, r] @ Jb[3:]
         return D, dist
 
     def rows(self, q: np.ndarray, qd: np.ndarray, sparse: bool = False) -> CollisionRows:

@@ -35,6 +35,7 @@ from qpbench.core.records import Rollout, open_loop_frame, rollout_from_frame, s
 from qpbench.core.version import __version__
 from qpbench.engine.rundir import check_files, file_digests
 from qpbench.model.limits import stacked_limits
+from qpbench.report.collision import collision_section
 from qpbench.report.distributed import run_section  # the distributed solvers' theory table, when any ran
 from qpbench.report.figures import (
     accuracy_runtime_figure,
@@ -320,6 +321,8 @@ def render(out_dir: str | Path) -> Path:
                 + limits_section(meta, summary, steps, table, replays, figures_dir, costs)
                 + "\n"
             )
+        if "collision" in meta["resolved_problem"]:  # collision rows: their section (qpbench.report.collision)
+            text = text.rstrip("\n") + "\n\n" + collision_section(meta, summary, steps) + "\n"
 
         text += run_section(out_dir, meta, summary)
         old = out_dir / f".figures-old-{os.getpid()}"
