@@ -231,7 +231,7 @@ def test_every_qp_backend_solves_the_closed_loops_coupled_sequence_like_the_refe
 def test_exact_structured_is_not_applicable_with_the_reason():
     run = rollout(load_problem("handover"), create_backend("exact-structured"), steps=5)
     assert run.status == "not-applicable"
-    assert "couple two arms" in run.reason and "coupled_rows" in run.reason
+    assert "couple two arms" in run.reason and "coupled_rows is false" in run.reason
 
 
 @pytest.mark.slow

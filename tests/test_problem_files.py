@@ -47,6 +47,7 @@ def write(tmp_path, text, name="p.toml"):
 
 def test_builtin_problems_load():
     assert builtin_problem_names() == [
+        "handover",
         "pentagram",
         "pentagram-fast",
         "pentagram-limited",
@@ -163,7 +164,7 @@ def test_bad_override_names_the_field(tmp_path):
 
 
 def test_unknown_problem_name_lists_the_builtin_ones():
-    with pytest.raises(ProblemFileError, match=r"built-in problems are \['pentagram'"):
+    with pytest.raises(ProblemFileError, match=r"built-in problems are \['handover', 'pentagram'"):
         load_problem("pentagon")
 
 

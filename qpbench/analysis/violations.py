@@ -14,6 +14,7 @@ import numpy as np
 
 from qpbench.backends import Dimensions, guarded_setup, guarded_solve
 from qpbench.core.qp import QPSnapshot
+from qpbench.model.collision import describe_pair
 from qpbench.model.joint_limits import AccelerationLimit, PositionLimit, VelocityLimit
 from qpbench.model.torque_limits import describe_row
 
@@ -252,6 +253,13 @@ def limit_violation(
         if excess.size and float(np.max(excess)) > worst:
             r = int(np.argmax(excess))
             rows = _row_names(qp)
+            start = getattr(st, "collision_start", None)
+            if start is not None and r >= start:  # a collision row (qpbench.model.collision), m/s^2
+                pair = describe_pair(st.collision_pairs, r - start)
+                return (
+                    f"step {step}: collision row {r} ({pair}): G qdd = {Gx[r]:.6g} m/s^2 passes h = {qp.h[r]:.6g} "
+                    f"m/s^2 by {Gx[r] - qp.h[r]:.3g} m/s^2 (tolerance {tolerance:g} x max(1, |h|))"
+                )
             message = (
                 f"step {step}: torque row {r}{rows(r)}: G qdd = {Gx[r]:.6g} N m passes h = {qp.h[r]:.6g} N m by "
                 f"{Gx[r] - qp.h[r]:.3g} N m (tolerance {tolerance:g} x max(1, tau_max))"

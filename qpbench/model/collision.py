@@ -390,8 +390,8 @@ def couples_arms(qp: QPSnapshot) -> bool:
 def coupled_rows_reason(backend) -> str:
     """Why ``backend`` (``capabilities.coupled_rows`` false) is not applicable to collision rows."""
     return (
-        f"{backend.label} splits the QP into one QP per arm and cannot take rows of G x <= h that couple two "
-        "arms (capabilities.coupled_rows is false); the problem has collision rows ([collision])"
+        f"{backend.label} cannot take rows of G x <= h that couple two arms (capabilities.coupled_rows is "
+        "false: it splits the QP per arm, or takes no G); the problem has collision rows ([collision])"
     )
 
 

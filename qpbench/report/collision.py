@@ -52,7 +52,20 @@ def collision_rows(meta: dict[str, Any], summary: pd.DataFrame, steps: pd.DataFr
     out = []
     for _, row in summary.iterrows():
         rows = steps[steps["solver"] == row["solver"]]
-        if rows.empty:
+        if rows.empty:  # not applicable (coupled_rows false), or failed before its first step
+            reason = row.get("reason", "")
+            out.append(
+                {
+                    "solver": row["solver"],
+                    "status": row.get("status", ""),
+                    "steps": 0,
+                    "binding_share": np.nan,
+                    "distance_min": np.nan,
+                    "at_step": "",
+                    "pair": "",
+                    "margin_check": str(reason) if isinstance(reason, str) else "",
+                }
+            )
             continue
         q, qd, qdd = trajectory(rows, avoidance.sizes)
         check = check_trajectory(avoidance, q, tolerance)
@@ -83,7 +96,8 @@ def collision_section(meta: dict[str, Any], summary: pd.DataFrame | None, steps:
         f"{spec['stiffness']:g} 1/s^2, kd = {spec['damping']:g} 1/s), arm pairs: {spec['pairs']}. "
         "Recomputed from the recorded states with coal: `binding_share`, the share of recorded steps on "
         "which the applied qdd meets a collision row with equality (within 1e-6 max(1, |h|) m/s^2); "
-        "`distance_min`, the least distance between two capsules of different arms over the run (m); "
+        "`distance_min`, the least distance between two capsules of different arms over the run (m), and "
+        "where; "
         f"`margin_check`, the recorded run against d_s - {spec['tolerance']:g} m.",
         "",
     ]
@@ -93,8 +107,8 @@ def collision_section(meta: dict[str, Any], summary: pd.DataFrame | None, steps:
     if table.empty:
         return "\n".join([*lines, "No solver recorded steps.", ""])
     table = table.assign(
-        binding_share=table["binding_share"].map(lambda v: f"{100 * v:.1f} %"),
-        distance_min=table["distance_min"].map(lambda v: f"{v:.5f}"),
+        binding_share=table["binding_share"].map(lambda v: f"{100 * v:.1f} %" if np.isfinite(v) else "-"),
+        distance_min=table["distance_min"].map(lambda v: f"{v:.5f}" if np.isfinite(v) else "-"),
     )
     lines += [markdown_table(table, list(table.columns)), ""]
     return "\n".join(lines)
