@@ -5,6 +5,10 @@ limit, in :mod:`qpbench.model.joint_limits`), assembled into the builder's :clas
   ``qdd`` (the acceleration-level conversion, with its discrete-time proof);
 - :mod:`qpbench.model.torque_limits`: torque limits ``-tau_max <= M(q) qdd + n(q, qd) <= tau_max``
   as rows ``G x <= h``;
+- :mod:`qpbench.model.collision`: collision avoidance between arms, rows ``G x <= h`` that couple two
+  arms (capsule distances by coal, a discrete second-order damper with its invariance proof), added
+  to the limited QP by :class:`~qpbench.model.collision.CollidingLimitSet` (``[collision]``,
+  :mod:`qpbench.spec.collision`);
 - :mod:`qpbench.spec.limits`: the validated ``[limits]`` section of a problem file;
 - :mod:`qpbench.model.limited_task`: the limited QP of a step, hard or soft task (:class:`LimitSet`);
 - :mod:`qpbench.analysis.inequality_reference`: the reference solution of an inequality-constrained

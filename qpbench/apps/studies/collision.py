@@ -20,7 +20,7 @@ measures, from runs made here:
    instead of the chain; best-response's converged answers on the two graphs, and their answers
    after 2 consensus rounds from a cold start (the transient, where the graph shows).
 
-Everything written (``README.md``, ``results.csv``) is computed here from these runs.
+Everything written (``report.md``, ``results.csv``) is computed here from these runs.
 """
 
 from __future__ import annotations
@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m qpbench.apps.studies.collision", description=__doc__.split("\n\n")[0]
     )
-    parser.add_argument("--out", required=True, help="output directory (README.md, results.csv)")
+    parser.add_argument("--out", required=True, help="output directory (report.md, results.csv)")
     parser.add_argument("--problem", default="handover", help="a problem with a [collision] section")
     parser.add_argument("--rounds", type=int, default=50, help="consensus rounds a step in the closed loops")
     parser.add_argument("--every", type=int, default=10, help="every how many steps a QP is kept for part 2")
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     text = render(result)
-    write_with(out / "README.md", lambda tmp: Path(tmp).write_text(text))
+    write_with(out / "report.md", lambda tmp: Path(tmp).write_text(text))
     frame = pd.concat(
         [result["closed"].assign(part="closed loop"), result["per_step"].assign(part="per step")], ignore_index=True
     )
