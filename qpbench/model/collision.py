@@ -78,10 +78,6 @@ from qpbench.model.limited_task import LimitedStructure, LimitSet
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 @dataclass(frozen=True)
 class Capsule:
     """Body ``body`` (1-based joint number) of an arm: its segment's far end ``end`` (m, in the
@@ -134,20 +130,13 @@ class ArmGeometry:
         return [self.data.oMi[c.body] * c.local for c in self.capsules]
 
     def point_jacobians(self, q: np.ndarray) -> None:
-        """Compute the joint Jacobians at ``q`` (then :meth:`point_jacobian`)."""
+        """Compute the joint Jacobians at ``q`` (then :meth:`body_jacobian`)."""
         pin.computeJointJacobians(self.model, self.data, q)
 
     def body_jacobian(self, body: int) -> tuple[np.ndarray, np.ndarray]:
         """``body``'s joint Jacobian (6 x n, linear rows first, ``LOCAL_WORLD_ALIGNED``) and its
         origin (m), after :meth:`point_jacobians`."""
         return pin.getJointJacobian(self.model, self.data, body, _LWA), np.array(self.data.oMi[body].translation)
-
-    def point_jacobian(self, body: int, point: np.ndarray) -> np.ndarray:
-        """``J(p)`` (3 x n, m/rad) of the world point ``point`` held fixed in ``body`` (after
-        :meth:`point_jacobians`)."""
-        J = pin.getJointJacobian(self.model, self.data, body, _LWA)
-        origin = self.data.oMi[body].translation
-        return J[:3] - _skew(point - origin) @ J[3:]
 
 
 def _transform(pose: pin.SE3) -> coal.Transform3s:
