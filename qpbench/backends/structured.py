@@ -69,10 +69,12 @@ class ConsensusFactor:
     practice; a general sparse LU is the fallback for an unsymmetric or wide-band matrix.
     """
 
-    def __init__(self, consensus: np.ndarray) -> None:
+    def __init__(self, consensus: np.ndarray | sp.spmatrix) -> None:
         self._source = consensus
-        self.matrix = np.array(consensus, dtype=float)
-        s = self.matrix.shape[0]
+        s = consensus.shape[0]
+        sparse = sp.issparse(consensus) and s > DENSE_LIMIT
+        #: ``L + V``: dense, or CSR when given sparse for a large team (no ``s x s`` array formed)
+        self.matrix = sp.csr_matrix(consensus, dtype=float) if sparse else _dense(consensus)
         self.kind = "dense"
         if s <= DENSE_LIMIT:
             # The explicit inverse, from LAPACK's LU once per run: each solve is then one small
@@ -85,16 +87,17 @@ class ConsensusFactor:
             inverse, info = lapack.dgetri(lu, piv)
             self.inverse = inverse
             return
-        csr = sp.csr_matrix(self.matrix)
+        csr = self.matrix if sparse else sp.csr_matrix(self.matrix)
         if (abs(csr - csr.T) > 0).nnz == 0:
             perm = reverse_cuthill_mckee(csr, symmetric_mode=True)
-            permuted = self.matrix[np.ix_(perm, perm)]
-            rows, cols = np.nonzero(permuted)
+            # the same entries, permuted, whether L + V came dense or sparse
+            permuted = csr[perm][:, perm] if sparse else self.matrix[np.ix_(perm, perm)]
+            rows, cols = permuted.nonzero() if sparse else np.nonzero(permuted)
             bandwidth = int(np.max(np.abs(rows - cols)))
             if bandwidth < s // 4:
                 banded = np.zeros((bandwidth + 1, s))
                 for k in range(bandwidth + 1):  # upper form: banded[bw - k, j] = M[j - k, j]
-                    banded[bandwidth - k, k:] = np.diagonal(permuted, k)
+                    banded[bandwidth - k, k:] = permuted.diagonal(k) if sparse else np.diagonal(permuted, k)
                 self._chol = cholesky_banded(banded, lower=False, check_finite=False)
                 self._perm = perm
                 self._inverse = np.argsort(perm)
@@ -111,8 +114,20 @@ class ConsensusFactor:
             return cho_solve_banded((self._chol, False), rhs[self._perm], check_finite=False)[self._inverse]
         return self._splu.solve(rhs, trans="T" if transpose else "N")
 
-    def matches(self, consensus: np.ndarray) -> bool:
-        return consensus is self._source or np.array_equal(consensus, self.matrix)
+    def matches(self, consensus: np.ndarray | sp.spmatrix) -> bool:
+        """``consensus`` is the factorised ``L + V`` (the same object, or equal entries)."""
+        if consensus is self._source:
+            return True
+        if consensus.shape != self.matrix.shape:
+            return False
+        if sp.issparse(consensus) or sp.issparse(self.matrix):
+            return (sp.csr_matrix(consensus) != sp.csr_matrix(self.matrix)).nnz == 0
+        return np.array_equal(consensus, self.matrix)
+
+
+def _dense(matrix: np.ndarray | sp.spmatrix) -> np.ndarray:
+    """``matrix`` as a dense float array (a copy)."""
+    return matrix.toarray().astype(float) if sp.issparse(matrix) else np.array(matrix, dtype=float)
 
 
 class ExactStructured(Backend):

@@ -10,7 +10,9 @@ frame (SCHEME.md, notation):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pinocchio as pin
@@ -37,28 +39,84 @@ class ArmKinematics:
     drift: np.ndarray  # (3,) m/s^2, Jd_i qd_i
 
 
+class ArmModel:
+    """One robot description's pinocchio model and ``Data``, shared by every arm of that robot for
+    its one-arm computations (position, Jacobian, inverse kinematics).
+
+    The model is the robot's, appended to an empty world at the identity
+    (``pin.appendModel(pin.Model(), robot.build_model(), 0, SE3.Identity())``, the form
+    :class:`Arm` had per arm). :meth:`placed` puts it at one arm's base ``B`` before that arm's
+    computation: each joint ``j`` whose parent is the world gets the placement ``B M_j`` (``M_j``
+    its placement in the robot's own base frame), exactly what ``appendModel`` at ``B`` gives
+    (its product ``(I B) M_j``, with ``I B = B`` exactly), so every result is the one of a model
+    of its own, and the world's gravity acts in each base's frame as it would there. Memory: one
+    model and one ``Data`` per robot instead of per arm (about 0.09 MiB an arm, measured).
+    """
+
+    def __init__(self, robot: RobotDescription) -> None:
+        self.robot = robot
+        #: the robot's model in its own base frame (what :func:`_prefixed_model` copies)
+        self.robot_model = robot.build_model()
+        self.model = pin.appendModel(pin.Model(), self.robot_model, 0, pin.SE3.Identity())
+        self.data = self.model.createData()
+        #: the joints attached to the world, and their placements in the robot's base frame
+        self._roots = [j for j in range(1, self.model.njoints) if self.model.parents[j] == 0]
+        self._local = [pin.SE3(self.model.jointPlacements[j]) for j in self._roots]
+        self._base: pin.SE3 | None = None
+        self.ee_frame = self.model.getFrameId(EE_FRAME)
+        self.nq = self.model.nq
+
+    def placed(self, base: pin.SE3) -> tuple[pin.Model, pin.Data]:
+        """The model placed at ``base`` (the world placement of an arm's base) and its ``Data``."""
+        if base is not self._base:
+            for j, local in zip(self._roots, self._local):
+                self.model.jointPlacements[j] = base * local
+            self._base = base
+        return self.model, self.data
+
+
 class Arm:
-    """One manipulator of the team: its pinocchio model placed at its base, and its offset ``h_i``.
+    """One manipulator of the team: its robot placed at its base, and its offset ``h_i``.
 
     Args:
         index: the arm's number, 1-based as in the paper.
         robot: its description.
         base: the placement of its base in the world frame.
         h: the constant offset ``h_i`` (m) of SCHEME.md: ``A_i = f_i(q_i) - h_i``.
+        shared: the robot's :class:`ArmModel`, shared with the other arms of the same robot
+            (made for this arm when not given).
+
+    The one-arm computations run on the shared model placed at this arm's base
+    (:meth:`ArmModel.placed`); :attr:`model` and :attr:`data`, a model of the arm's own at its
+    base (what the dynamics and the MuJoCo plant read), are made when first read.
     """
 
-    def __init__(self, index: int, robot: RobotDescription, base: pin.SE3, h: np.ndarray) -> None:
+    def __init__(
+        self, index: int, robot: RobotDescription, base: pin.SE3, h: np.ndarray, shared: ArmModel | None = None
+    ) -> None:
         self.index = index
         self.robot = robot
         self.base = base
         self.h = np.asarray(h, dtype=float)
-        arm_model = robot.build_model()
-        # Attach the arm to the world at its base placement (frame 0 is the universe).
-        self.model = pin.appendModel(pin.Model(), arm_model, 0, base)
-        self.data = self.model.createData()
-        self.ee_frame = self.model.getFrameId(EE_FRAME)
-        self.nq = self.model.nq
+        if shared is None:
+            shared = ArmModel(robot)
+        elif shared.robot is not robot and shared.robot != robot:
+            raise ValueError(f"arm {index}: the shared model is of robot {shared.robot.name!r}, not {robot.name!r}")
+        self.shared = shared
+        self.ee_frame = shared.ee_frame
+        self.nq = shared.nq
         self._zero = np.zeros(self.nq)
+
+    @cached_property
+    def model(self) -> pin.Model:
+        """The arm's own pinocchio model, attached to the world at its base placement (frame 0 is
+        the universe); made when first read."""
+        return pin.appendModel(pin.Model(), self.robot.build_model(), 0, self.base)
+
+    @cached_property
+    def data(self) -> pin.Data:
+        """``model.createData()``, made when first read."""
+        return self.model.createData()
 
     @property
     def home(self) -> np.ndarray:
@@ -69,12 +127,13 @@ class Arm:
 
     def position(self, q: np.ndarray) -> np.ndarray:
         """End-effector position ``f_i(q_i)`` (m) in the world frame."""
-        pin.forwardKinematics(self.model, self.data, q)
-        return pin.updateFramePlacement(self.model, self.data, self.ee_frame).translation.copy()
+        model, data = self.shared.placed(self.base)
+        pin.forwardKinematics(model, data, q)
+        return pin.updateFramePlacement(model, data, self.ee_frame).translation.copy()
 
     def evaluate(self, q: np.ndarray, qd: np.ndarray) -> ArmKinematics:
         """Position, positional Jacobian and drift ``Jd_i qd_i`` at ``(q_i, qd_i)``."""
-        model, data, frame = self.model, self.data, self.ee_frame
+        (model, data), frame = self.shared.placed(self.base), self.ee_frame
         pin.forwardKinematics(model, data, q, qd, self._zero)
         pin.computeJointJacobians(model, data)
         position = pin.updateFramePlacement(model, data, frame).translation.copy()
@@ -101,9 +160,10 @@ class Arm:
         target = np.asarray(target, dtype=float)
         q = (self.home if q0 is None else np.asarray(q0, dtype=float)).copy()
         best_q, best_miss = q.copy(), np.inf
-        model, data, frame = self.model, self.data, self.ee_frame
+        frame = self.ee_frame
         for _ in range(max_iterations):
             error = target - self.position(q)
+            model, data = self.shared.placed(self.base)
             miss = float(np.linalg.norm(error))
             if miss < best_miss:
                 best_q, best_miss = q.copy(), miss
@@ -159,22 +219,29 @@ class TeamKinematics:
     algebra above is one compiled loop over the arms (:func:`_team_terms`).
     """
 
-    #: joints per pinocchio model: ``pin.Data`` holds several dense ``nv x nv`` matrices (the
-    #: mass matrix and its relatives), so a team of thousands of joints is split into models of
-    #: at most this many joints (a few arms each), evaluated one after the other.
+    #: joints per pinocchio model at most: ``pin.Data`` holds several dense ``nv x nv`` matrices
+    #: (the mass matrix and its relatives) and four ``nv x nv x nv`` tensors (the second-order
+    #: derivatives of the dynamics, ``32 nv^3`` bytes: 27 MiB at 96 joints, measured 33 MiB a
+    #: model in all), so a team of thousands of joints is split into models of a few arms each,
+    #: evaluated one after the other.
     CHUNK_JOINTS = 96
+    #: bytes the chunks' cubic tensors may take in all (``32 N c^2`` for ``N`` joints in models
+    #: of ``c`` joints): the models are made smaller (down to one arm) for large teams, so the
+    #: kinematics' memory grows linearly with the arms (:func:`chunk_joints`).
+    CHUNK_TENSOR_BYTES = 128 * 1024**2
 
     def __init__(self, arms: list[Arm]) -> None:
         self.s = len(arms)
         sizes = np.array([arm.nq for arm in arms])
         self.offsets = joint_offsets(sizes)
         self.N = int(self.offsets[-1])
+        self.chunk_joints = chunk_joints(self.N, self.CHUNK_JOINTS, self.CHUNK_TENSOR_BYTES)
         #: the pinocchio models, each with its arms: see :class:`_Chunk`
         self.chunks: list[_Chunk] = []
         first = 0
         while first < self.s:
             last = first + 1
-            while last < self.s and self.offsets[last + 1] - self.offsets[first] <= self.CHUNK_JOINTS:
+            while last < self.s and self.offsets[last + 1] - self.offsets[first] <= self.chunk_joints:
                 last += 1
             self.chunks.append(_Chunk(arms[first:last], first, self.offsets))
             first = last
@@ -214,6 +281,17 @@ class TeamKinematics:
         else:
             jacobians = {n: stacked[entries] for n, entries in self._group_entries.items()}
         return TeamKinematicsState(positions, velocities, drifts, jacobians, stacked)
+
+
+def chunk_joints(
+    joints: int, most: int = TeamKinematics.CHUNK_JOINTS, budget: float = TeamKinematics.CHUNK_TENSOR_BYTES
+) -> int:
+    """Joints per pinocchio model of a team of ``joints`` joints: the largest ``c <= most`` with
+    ``32 joints c^2 <= budget`` (bytes; the chunks' ``nv^3`` tensors, :class:`TeamKinematics`),
+    at least 1 (a model then holds one arm)."""
+    if joints <= 0:
+        return most
+    return int(max(1, min(most, math.isqrt(int(budget // (32 * joints))))))
 
 
 class _Chunk:
@@ -316,7 +394,7 @@ def _team_terms(J, dJ, qd, offsets, first, last, positions, stacked, velocities,
 def _prefixed_model(arm: Arm) -> pin.Model:
     """The arm's model with its joint and frame names prefixed by ``arm<i>/`` (appendModel needs
     unique names)."""
-    model = arm.robot.build_model()
+    model = pin.Model(arm.shared.robot_model)  # a copy: the description is parsed once per robot
     prefix = f"arm{arm.index}/"
     for j in range(1, model.njoints):
         model.names[j] = prefix + model.names[j]

@@ -21,7 +21,12 @@ import qpsolvers
 import scipy.sparse as sp
 
 from qpbench.core._jit import kernel, reduction_kernel
-from qpbench.core.structure import SchemeStructure, arm_groups, equality_pattern  # noqa: F401 (their old import path)
+from qpbench.core.structure import (  # noqa: F401 (their old import path)
+    SchemeStructure,
+    arm_groups,
+    consensus_arrays,
+    equality_pattern,
+)
 
 Matrix = np.ndarray | sp.spmatrix | sp.sparray
 
@@ -205,7 +210,7 @@ class QPSnapshot:
                 out += [value.data, value.indices, value.indptr]
         structure = self.structure
         if structure is not None:
-            out.append(structure.consensus)
+            out += consensus_arrays(structure.consensus)
             if structure.flat is not None:
                 out.append(structure.flat)
             for members, stack in structure.groups.values():
@@ -293,6 +298,7 @@ class QPSnapshot:
             ids |= {id(self.P.data), id(self.P.indices), id(self.P.indptr)}
         if self.structure is not None:
             ids.add(id(self.structure.consensus))
+            ids |= {id(a) for a in consensus_arrays(self.structure.consensus)}
             ids |= {id(members) for members, _ in self.structure.groups.values()}
         return ids
 
@@ -329,6 +335,7 @@ class QPSnapshot:
         if frozen is not None:
             if isinstance(frozen, tuple) and len(frozen) == 3:  # freeze's record, less the structure's arrays
                 skip = {id(structure.consensus), id(structure.flat)}
+                skip.update(id(a) for a in consensus_arrays(structure.consensus))
                 skip.update(id(a) for pair in structure.groups.values() for a in pair)
                 fields["_frozen"] = (
                     plain._identity(),

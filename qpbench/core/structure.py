@@ -30,13 +30,14 @@ class SchemeStructure:
     """Structure of the equality constraint of scheme (10), SCHEME.md "The equality constraint".
 
     ``A = ((L + V) kron I_m) blkdiag(J_1, ..., J_s)``, with ``consensus`` the ``s x s`` matrix
-    ``L + V`` (dimensionless) and the positional Jacobians ``J_i`` (``m x n_i``, m/rad) kept by
+    ``L + V`` (dimensionless; dense, or sparse CSR for a large team, :func:`consensus_arrays`)
+    and the positional Jacobians ``J_i`` (``m x n_i``, m/rad) kept by
     joint count: ``groups[n] = (arm indices, (g, m, n) array of their Jacobians)``, and, when the
     builder has them so, ``flat``: the same Jacobians arm after arm, each ``m x n_i`` row-major
     (:attr:`stacked` derives it from ``groups`` otherwise).
     """
 
-    consensus: np.ndarray
+    consensus: np.ndarray | sp.csr_matrix
     groups: dict[int, tuple[np.ndarray, np.ndarray]]
     joints_per_arm: tuple[int, ...]
     task_dim: int = 3
@@ -62,6 +63,8 @@ class SchemeStructure:
         for n in sorted(set(sizes)):
             members = np.array([i for i, size in enumerate(sizes) if size == n])
             groups[n] = (members, np.stack([np.asarray(jacobians[i], dtype=float) for i in members]))
+        if sp.issparse(consensus):
+            return cls(sp.csr_matrix(consensus, dtype=float), groups, sizes, task_dim)
         return cls(np.asarray(consensus, dtype=float), groups, sizes, task_dim)
 
     @cached_property
@@ -119,6 +122,14 @@ class SchemeStructure:
         return pattern
 
 
+def consensus_arrays(consensus: np.ndarray | sp.spmatrix) -> list[np.ndarray]:
+    """The arrays holding ``L + V``: the matrix itself when dense, its ``data``, ``indices`` and
+    ``indptr`` when sparse (what the read-only flags and the content digests cover)."""
+    if sp.issparse(consensus):
+        return [consensus.data, consensus.indices, consensus.indptr]
+    return [consensus]
+
+
 def arm_groups(joints_per_arm: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """The arms grouped by joint count: ``{n: (indices of the arms with n joints, (g, n) array
     of their columns in the stacked joint vector)}``, in increasing ``n``."""
@@ -136,7 +147,8 @@ def equality_pattern(consensus: np.ndarray, joints_per_arm: Sequence[int], m: in
     block ``(i, k)`` (``m x n_k``) is stored where ``(L + V)_ik != 0``. CSC with sorted indices and
     every stored value 1: ``((L + V != 0) kron 1_m) E``, with ``E`` (``s x N``) the arms' columns."""
     sizes = np.asarray(joints_per_arm, dtype=int)
-    talks = sp.kron(sp.csr_matrix(np.asarray(consensus) != 0, dtype=float), np.ones((m, 1)), format="csr")
+    nonzero = consensus != 0 if sp.issparse(consensus) else np.asarray(consensus) != 0
+    talks = sp.kron(sp.csr_matrix(nonzero, dtype=float), np.ones((m, 1)), format="csr")
     owner = np.repeat(np.arange(len(sizes)), sizes)
     columns = sp.csr_matrix((np.ones(owner.size), (owner, np.arange(owner.size))), shape=(len(sizes), owner.size))
     pattern = (talks @ columns).tocsc()

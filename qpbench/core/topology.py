@@ -20,9 +20,10 @@ from qpbench.core.errors import TopologyError
 
 @dataclass(frozen=True)
 class Topology:
-    """Adjacency ``W`` (symmetric, zero diagonal, entries >= 0) and pinning vector ``v``."""
+    """Adjacency ``W`` (symmetric, zero diagonal, entries >= 0; a dense array or a scipy sparse
+    matrix) and pinning vector ``v``."""
 
-    adjacency: np.ndarray
+    adjacency: np.ndarray | sp.csr_matrix
     pinning: np.ndarray
 
     @property
@@ -38,10 +39,12 @@ class Topology:
         return np.diag(W.sum(axis=1)) - W
 
     @property
-    def consensus(self) -> np.ndarray:
-        """``L + V`` (s x s; sparse CSR when ``W`` is sparse)."""
+    def consensus(self) -> np.ndarray | sp.csr_matrix:
+        """``L + V`` (s x s; sparse CSR with sorted indices when ``W`` is sparse)."""
         if sp.issparse(self.adjacency):
-            return (self.laplacian + sp.diags(np.asarray(self.pinning, dtype=float))).tocsr()
+            LV = (self.laplacian + sp.diags(np.asarray(self.pinning, dtype=float))).tocsr()
+            LV.sort_indices()
+            return LV
         return self.laplacian + np.diag(self.pinning)
 
     def unreachable_arms(self) -> list[int]:

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from qpbench.core.qp import Matrix, QPSnapshot
 from qpbench.core.structure import SchemeStructure
@@ -72,7 +73,8 @@ class LimitSet:
         limits: the team's joint limits (bounds on ``qdd`` per step).
         task: ``"hard"`` or ``"soft"``.
         weight: ``w`` of the soft task (rad^2/m^2).
-        consensus: ``L + V`` (s x s), for ``d = M^{-1} b_eq``.
+        consensus: ``L + V`` (s x s), for ``d = M^{-1} b_eq``: its inverse when dense, a sparse LU
+            (``scipy.sparse.linalg.splu``) when sparse (a large team).
         torque: the torque limits as rows ``G x <= h`` (:class:`~qpbench.model.torque_limits.TorqueLimit`),
             or None.
     """
@@ -90,7 +92,11 @@ class LimitSet:
         self.limits = limits
         self.task = task
         self.weight = float(weight) if task == "soft" else math.inf
-        self._inverse = np.linalg.inv(np.asarray(consensus, dtype=float))
+        if sp.issparse(consensus):  # a large team: a sparse LU of L + V, no s x s array
+            self._inverse = None
+            self._lu = spla.splu(sp.csc_matrix(consensus, dtype=float))
+        else:
+            self._inverse = np.linalg.inv(np.asarray(consensus, dtype=float))
         self.torque = torque
 
     def constrain(self, qp: QPSnapshot) -> QPSnapshot:
@@ -98,7 +104,8 @@ class LimitSet:
         lb, ub, fallbacks = self.limits.bounds(qp.q_state, qp.qd_state)
         st = qp.structure
         s, m = st.arms, st.task_dim
-        d = (self._inverse @ qp.b.reshape(s, m)).ravel()
+        B = qp.b.reshape(s, m)
+        d = (self._inverse @ B if self._inverse is not None else self._lu.solve(np.ascontiguousarray(B))).ravel()
         rows = None
         if self.torque is not None:
             rows = self.torque.rows(qp.q_state, qp.qd_state, sparse=sp.issparse(qp.P))

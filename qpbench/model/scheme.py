@@ -37,7 +37,7 @@ from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, kernel
 from qpbench.core.kinematics import Arm, TeamKinematics, TeamKinematicsState
 from qpbench.core.paths import Path
 from qpbench.core.qp import QPSnapshot
-from qpbench.core.structure import SchemeStructure, equality_pattern, joint_offsets
+from qpbench.core.structure import SchemeStructure, consensus_arrays, equality_pattern, joint_offsets
 from qpbench.core.topology import Topology
 from qpbench.model.limited_task import LimitSet
 from qpbench.model.terms import LocalTerms
@@ -140,9 +140,10 @@ class SchemeBuilder:
             assembly.flat,
         )
         self._members = [(n, members) for n, (members, _) in self.team.groups.items()]
-        for array in (topology.adjacency, topology.pinning):  # seen by the agents (structure.local)
-            if isinstance(array, np.ndarray):
-                array.flags.writeable = False
+        for array in (topology.adjacency, topology.pinning, self.consensus):  # seen by the agents (structure.local)
+            for part in consensus_arrays(array) if sp.issparse(array) else [array]:
+                if isinstance(part, np.ndarray):
+                    part.flags.writeable = False
         self.communication = communication  # the problem's [communication] table, for the local terms
         self.limits = limits  # joint limits as bounds and rows, or None
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
@@ -151,9 +152,12 @@ class SchemeBuilder:
         # per-step content checks; shared_digest checks them once per rollout)
         P = self._P
         shared = [P, P.data, P.indices, P.indptr] if sp.issparse(P) else [P]
-        self._shared_ids = frozenset(id(a) for a in [*shared, self.consensus, *(m for _, m in self._members)])
+        consensus = consensus_arrays(self.consensus)
+        self._shared_ids = frozenset(
+            id(a) for a in [*shared, self.consensus, *consensus, *(m for _, m in self._members)]
+        )
         self._shared_arrays = shared  # P's arrays: those of a snapshot without structure it shares
-        self._shared_structured = [*shared, self.consensus, *(m for _, m in self._members)]  # with structure
+        self._shared_structured = [*shared, *consensus, *(m for _, m in self._members)]  # with structure
         self._dense = not self.sparse
 
     def shared_digest(self) -> int:
@@ -163,7 +167,7 @@ class SchemeBuilder:
         crc = 0
         P = self._P
         shared = [P.data, P.indices, P.indptr] if sp.issparse(P) else [P]
-        for array in shared + [self.consensus] + [members for _, members in self._members]:
+        for array in shared + consensus_arrays(self.consensus) + [members for _, members in self._members]:
             crc = zlib.crc32(np.ascontiguousarray(array), crc)
         return crc
 
@@ -335,7 +339,8 @@ class _Assembly:
         columns = np.repeat(np.arange(N), np.diff(pattern.indptr))
         arm = np.repeat(np.arange(builder.s), sizes)[columns]  # k, the arm owning the column
         joint = columns - builder.offsets[arm]  # j
-        self.coefficient = np.ascontiguousarray(LV[rows // m, arm], dtype=float)  # (L + V)_ik
+        entries = LV[rows // m, arm]  # (L + V)_ik (a 1 x nnz matrix when L + V is sparse)
+        self.coefficient = np.ascontiguousarray(np.asarray(entries, dtype=float).ravel())
         self.source = (m * builder.offsets[arm] + (rows % m) * sizes[arm] + joint).astype(np.int64)  # [J_k]_rj
         self._shape = (m * builder.s, N)
         self.sparse = sparse

@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -115,8 +116,18 @@ class AgentView:
 
 
 def neighbourhoods(adjacency: np.ndarray) -> list[tuple[tuple[int, ...], np.ndarray]]:
-    """Per arm, its neighbours (0-based, increasing) and the weights ``W_ik`` to them."""
+    """Per arm, its neighbours (0-based, increasing) and the weights ``W_ik`` to them
+    (``adjacency`` dense, or sparse: read row by row from its CSR form, no ``s x s`` array)."""
     out = []
+    if sp.issparse(adjacency):
+        W = sp.csr_matrix(adjacency)
+        W.sort_indices()
+        for i in range(W.shape[0]):
+            cols = W.indices[W.indptr[i] : W.indptr[i + 1]]
+            vals = W.data[W.indptr[i] : W.indptr[i + 1]]
+            keep = (vals != 0) & (cols != i)
+            out.append((tuple(int(k) for k in cols[keep]), np.array(vals[keep], dtype=float)))
+        return out
     for i in range(adjacency.shape[0]):
         nbrs = tuple(int(k) for k in np.flatnonzero(adjacency[i] != 0) if k != i)
         out.append((nbrs, np.array([adjacency[i, k] for k in nbrs], dtype=float)))
@@ -134,7 +145,12 @@ def agent_view(
     row of ``W`` (neighbours only) and the command only when it is pinned. Nothing of another
     arm is read (``neighbourhood`` may be given precomputed from :func:`neighbourhoods`)."""
     i = index
-    if neighbourhood is None:
+    if neighbourhood is None and sp.issparse(terms.adjacency):
+        row = sp.csr_matrix(terms.adjacency[[i]])
+        row.sort_indices()
+        keep = (row.data != 0) & (row.indices != i)
+        nbrs, weights = tuple(int(k) for k in row.indices[keep]), np.array(row.data[keep], dtype=float)
+    elif neighbourhood is None:
         row = terms.adjacency[i]
         nbrs = tuple(int(k) for k in np.flatnonzero(row != 0) if k != i)
         weights = np.array([row[k] for k in nbrs], dtype=float)

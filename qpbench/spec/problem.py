@@ -30,7 +30,7 @@ import scipy.sparse as sp
 from qpbench.core.catalogue import builtin_problem_names
 from qpbench.core.channel import MAX_ROUNDS, ChannelSettings
 from qpbench.core.errors import ProblemFileError, RobotDescriptionError, TopologyError
-from qpbench.core.kinematics import Arm, placement
+from qpbench.core.kinematics import Arm, ArmModel, placement
 from qpbench.core.names import name_problem
 from qpbench.core.noise import NOISE_CHANNELS, NOISE_KINDS, NoiseSetting
 from qpbench.core.paths import PATH_KINDS, Path, path_from_spec
@@ -76,6 +76,8 @@ PATH_FIELDS = {
 }
 LAYOUTS = ("line", "ring", "grid")
 INITIAL_MODES = ("ik", "random", "given")
+#: Arms up to which :meth:`Problem.topology` gives the graph as dense arrays (above: sparse CSR).
+DENSE_TOPOLOGY_ARMS = 1024
 INTEGRATORS = ("semi-implicit-euler",)
 
 
@@ -986,21 +988,39 @@ class Problem:
         return None if self.spec.noise is None else self.spec.noise.setting()
 
     def topology(self) -> Topology:
-        """The graph of the ``[topology]`` section (``spec.topology``), dense: the graph validation
-        built (sparse), made dense on first use and kept (read-only, shared by every instance)."""
+        """The graph of the ``[topology]`` section (``spec.topology``): the graph validation built
+        (sparse), made dense on first use for a team of at most :data:`DENSE_TOPOLOGY_ARMS` arms
+        and kept sparse (CSR) above (an ``s x s`` array is 800 MB at 10000 arms); kept, read-only,
+        shared by every instance."""
         if self._topology is None:
             built = self.spec.topology.graph_built
-            W = built.adjacency.toarray() if sp.issparse(built.adjacency) else np.array(built.adjacency, dtype=float)
+            W = built.adjacency
+            if sp.issparse(W) and W.shape[0] > DENSE_TOPOLOGY_ARMS:
+                W = sp.csr_matrix(W, dtype=float)
+                W.sort_indices()
+                arrays = [W.data, W.indices, W.indptr]
+            else:
+                W = W.toarray() if sp.issparse(W) else np.array(W, dtype=float)
+                arrays = [W]
             v = np.array(built.pinning, dtype=float)
-            for array in (W, v):
+            for array in (*arrays, v):
                 array.flags.writeable = False
             self._topology = Topology(W, v)
         return self._topology
 
     def build_arms(self) -> list[Arm]:
+        """The arms of ``[arms]``, each at its base; the arms of one robot share one pinocchio model
+        for their one-arm computations (:class:`qpbench.core.kinematics.ArmModel`)."""
         a = self.spec.arms
+        shared = {name: ArmModel(self.robots[name]) for name in dict.fromkeys(a.robot)}
         return [
-            Arm(i + 1, self.robots[a.robot[i]], placement(list(a.bases[i]), list(a.base_rpy)), np.array(a.h[i]))
+            Arm(
+                i + 1,
+                self.robots[a.robot[i]],
+                placement(list(a.bases[i]), list(a.base_rpy)),
+                np.array(a.h[i]),
+                shared[a.robot[i]],
+            )
             for i in range(a.count)
         ]
 
