@@ -36,8 +36,11 @@ def test_two_hundred_thousand_arms_are_refused_before_any_graph_is_built(monkeyp
     with pytest.raises(MemoryBudgetError) as info:
         load_problem("swarm", ["arms.count=200000"])
     message = str(info.value)
+    # above 1024 arms the graph stays sparse (qpbench.core.topology.DENSE_TOPOLOGY_ARMS): the
+    # records of 200000 arms and the team's pinocchio models are what does not fit
     assert message.startswith("built-in problem swarm: field 'arms.count': the run needs at least")
-    assert "graph matrices 1.19e+03 GiB" in message and "nothing was run" in message and "fewer arms" in message
+    assert "x 200000 arms" in message and "kinematics" in message and "for 200000 arms (arms.count)" in message
+    assert "nothing was run" in message and "fewer arms" in message
     assert "needs at least" in message  # refused before the per-arm tables are built
 
 

@@ -30,6 +30,8 @@ With ``D = diag(W 1)``, ``V = diag(v)`` and ``S = (D + V)^{-1} W``:
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from qpbench.backends.distributed.runtime import greedy_colouring
 from qpbench.core.topology import Topology
@@ -48,8 +50,21 @@ def graph_eigenvalues(topology: Topology) -> np.ndarray:
 
 
 def jacobi_factor(topology: Topology) -> float:
-    """``rho((D + V)^{-1} W)``, the Jacobi iteration factor per round."""
-    return float(np.max(np.abs(graph_eigenvalues(topology)))) if topology.size else 0.0
+    """``rho((D + V)^{-1} W)``, the Jacobi iteration factor per round: from every eigenvalue for
+    a dense graph; for a sparse one (a large team, :meth:`qpbench.spec.problem.Problem.topology`)
+    from the two extreme eigenvalues of the scaled ``W`` alone (ARPACK's Lanczos,
+    ``scipy.sparse.linalg.eigsh``, to a relative ``1e-10``), the spectrum being real."""
+    if not topology.size:
+        return 0.0
+    if not sp.issparse(topology.adjacency):
+        return float(np.max(np.abs(graph_eigenvalues(topology))))
+    W = sp.csr_matrix(topology.adjacency, dtype=float)
+    root = 1.0 / np.sqrt(np.asarray(W.sum(axis=1)).ravel() + np.asarray(topology.pinning, dtype=float))
+    scaled = sp.diags(root) @ W @ sp.diags(root)
+    if topology.size <= 2:
+        return float(np.max(np.abs(np.linalg.eigvalsh(scaled.toarray()))))
+    extremes = spla.eigsh(scaled, k=2, which="BE", tol=1e-10, return_eigenvectors=False)
+    return float(np.max(np.abs(extremes)))
 
 
 def gauss_seidel_factor(topology: Topology) -> float:

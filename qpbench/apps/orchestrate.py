@@ -33,7 +33,7 @@ from qpbench.analysis.theory import RANDOM_MODELS, theory_row
 from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import Rollout
-from qpbench.core.resources import check_run_memory
+from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, peak_rss
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
 from qpbench.engine.harness import (
     Guard,
@@ -167,6 +167,7 @@ class RunResult:
         resumed: the rollouts and replays kept from an interrupted earlier run.
         interrupted: whether Ctrl-C stopped the run.
         out: the output directory written, or None.
+        memory_estimate: the estimate the run was admitted with (with an output directory).
     """
 
     spec: RunSpec
@@ -179,6 +180,9 @@ class RunResult:
     resumed: int = 0
     interrupted: bool = False
     out: Path | None = None
+    #: the memory estimate the run was admitted with (a run with an output directory)
+    memory_estimate: MemoryEstimate | None = None
+    rss_at_check: int | None = None  # bytes: this process's resident memory when it was admitted
     _summary: pd.DataFrame | None = field(default=None, repr=False)
     _solvers: dict[str, dict[str, Any]] | None = field(default=None, repr=False)
 
@@ -342,7 +346,11 @@ def execute(
     result = RunResult(spec)
     if spec.out is not None:
         # refuses, with the way out, a run that would not fit in memory
-        check_run_memory(problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps)
+        dense = sum(1 for entry in spec.solvers if getattr(entry.create(), "densifies", False))
+        result.memory_estimate = check_run_memory(
+            problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps, dense
+        )
+        result.rss_at_check = current_rss()
         output = OutputDirectory(spec.out, "run", problem.hash, force=spec.force, problem_name=problem.name)
         if output.replaces:
             say(f"qpbench: note: {output.replaces}")
@@ -412,6 +420,24 @@ def execute(
     return result
 
 
+def _memory_record(result: RunResult) -> dict[str, Any]:
+    """``run.json``'s ``memory``: the peak resident memory (MiB) of the run's process and of its
+    largest worker process, measured before the report is written, the resident memory when the
+    run was admitted, and the estimate it was admitted with (MiB, by part; what the run adds to
+    the resident memory it had then, :func:`qpbench.core.resources.check_run_memory`)."""
+    peak = peak_rss()
+    estimate = result.memory_estimate
+    return {
+        "peak_rss_mib": round(peak["self"] / 2**20, 1),
+        "rss_at_check_mib": None if result.rss_at_check is None else round(result.rss_at_check / 2**20, 1),
+        "peak_rss_children_mib": round(peak["children"] / 2**20, 1),
+        "estimate_mib": None if estimate is None else round(estimate.total / 2**20, 1),
+        "estimate_parts_mib": None
+        if estimate is None
+        else {part: round(nbytes / 2**20, 1) for part, nbytes in estimate.parts.items()},
+    }
+
+
 def _write(result: RunResult, output) -> None:
     """The run's records, tables, ``run.json`` and ``report.md`` in ``output``'s staging
     directory, then the staging directory in place of the output (discarded on any error)."""
@@ -428,7 +454,12 @@ def _write(result: RunResult, output) -> None:
             result.theory,
             result.timer_overhead_ns,
             run_id=output.run_id,
-            extra={"guard": spec.guard.spec(), "notes": result.notes, "resumed": result.resumed},
+            extra={
+                "guard": spec.guard.spec(),
+                "notes": result.notes,
+                "resumed": result.resumed,
+                "memory": _memory_record(result),
+            },
             limit_costs=result.limit_costs,
         )
         output.commit()

@@ -188,6 +188,9 @@ class Backend(metaclass=BackendType):
 
     name: ClassVar[str] = ""
     capabilities: ClassVar[Capabilities] = Capabilities()
+    #: it forms the QP's matrices as dense arrays (``P``, ``A``: ``8 (n^2 + m n)`` bytes a copy),
+    #: which the run's memory estimate counts (:func:`qpbench.core.resources.run_estimate`)
+    densifies: ClassVar[bool] = False
     DEFAULTS: ClassVar[dict[str, Any]] = {}
     #: The backend's own setting that caps the iterations of one solve (``"max_iter"`` for OSQP,
     #: ProxQP and Clarabel), or None when it has none. The real-time loop's per-step budget

@@ -86,6 +86,7 @@ class DAQPBackend(SetupOnce):
 
     _P_source = None
     name = "daqp"
+    densifies = True
     capabilities = Capabilities(inequalities=True, warm_start=True)
     DEFAULTS: dict[str, Any] = {"warm_start": True}
     iteration_setting = "iter_limit"

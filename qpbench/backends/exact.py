@@ -69,6 +69,7 @@ class ExactCholesky(_ExactBase):
     """Schur complement with two Cholesky factorisations (the ``exact`` backend)."""
 
     name = "exact"
+    densifies = True
 
     def version(self) -> str:
         return f"scipy {scipy.__version__}, {compiler_version()}"
@@ -178,6 +179,7 @@ class ExactLU(_ExactBase):
     """Dense LU of the full KKT matrix (the ``exact-lu`` backend), independent of the Schur route."""
 
     name = "exact-lu"
+    densifies = True
 
     def _solve_kkt(self, P, q, A, b) -> Solution:
         n = P.shape[0]

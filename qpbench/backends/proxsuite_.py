@@ -156,6 +156,7 @@ class ProxQPDense(_ProxQPBackend):
     """
 
     name = "proxsuite"
+    densifies = True
 
 
 class ProxQPSparse(_ProxQPBackend):

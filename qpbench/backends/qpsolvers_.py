@@ -71,6 +71,7 @@ class QPSolversBackend(Backend):
         self.solver = solver
         self.name = f"qpsolvers:{solver}"
         self.capabilities = self.member_capabilities(solver)  # the warm start is real for some members only
+        self.densifies = solver in qpsolvers.dense_solvers and solver not in qpsolvers.sparse_solvers
         self._solver_options = {k: v for k, v in settings.items() if k != "warm_start"}
         self._verbose = bool(self._solver_options.get("verbose", False))
         self._call_options = {k: v for k, v in self._solver_options.items() if k != "verbose"}

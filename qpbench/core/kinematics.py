@@ -10,7 +10,6 @@ frame (SCHEME.md, notation):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -19,6 +18,7 @@ import pinocchio as pin
 
 from qpbench.core._jit import kernel
 from qpbench.core.errors import UnreachableTargetError
+from qpbench.core.resources import CHUNK_JOINTS, CHUNK_TENSOR_BYTES, chunk_joints
 from qpbench.core.robot import EE_FRAME, RobotDescription
 from qpbench.core.structure import arm_groups, joint_offsets
 
@@ -224,11 +224,11 @@ class TeamKinematics:
     #: derivatives of the dynamics, ``32 nv^3`` bytes: 27 MiB at 96 joints, measured 33 MiB a
     #: model in all), so a team of thousands of joints is split into models of a few arms each,
     #: evaluated one after the other.
-    CHUNK_JOINTS = 96
+    CHUNK_JOINTS = CHUNK_JOINTS
     #: bytes the chunks' cubic tensors may take in all (``32 N c^2`` for ``N`` joints in models
     #: of ``c`` joints): the models are made smaller (down to one arm) for large teams, so the
-    #: kinematics' memory grows linearly with the arms (:func:`chunk_joints`).
-    CHUNK_TENSOR_BYTES = 128 * 1024**2
+    #: kinematics' memory grows linearly with the arms (:func:`qpbench.core.resources.chunk_joints`).
+    CHUNK_TENSOR_BYTES = CHUNK_TENSOR_BYTES
 
     def __init__(self, arms: list[Arm]) -> None:
         self.s = len(arms)
@@ -281,17 +281,6 @@ class TeamKinematics:
         else:
             jacobians = {n: stacked[entries] for n, entries in self._group_entries.items()}
         return TeamKinematicsState(positions, velocities, drifts, jacobians, stacked)
-
-
-def chunk_joints(
-    joints: int, most: int = TeamKinematics.CHUNK_JOINTS, budget: float = TeamKinematics.CHUNK_TENSOR_BYTES
-) -> int:
-    """Joints per pinocchio model of a team of ``joints`` joints: the largest ``c <= most`` with
-    ``32 joints c^2 <= budget`` (bytes; the chunks' ``nv^3`` tensors, :class:`TeamKinematics`),
-    at least 1 (a model then holds one arm)."""
-    if joints <= 0:
-        return most
-    return int(max(1, min(most, math.isqrt(int(budget // (32 * joints))))))
 
 
 class _Chunk:

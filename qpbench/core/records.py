@@ -23,6 +23,7 @@ One row per solver, step and arm. Columns and units:
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -139,9 +140,16 @@ class Rollout:
         return len(self.joints_per_arm)
 
     def arm_slice(self, i: int) -> slice:
-        """Columns of arm ``i`` (0-based) in the stacked joint arrays."""
-        start = sum(self.joints_per_arm[:i])
-        return slice(start, start + self.joints_per_arm[i])
+        """Columns of arm ``i`` (0-based) in the stacked joint arrays (from the joints' offsets,
+        computed once per ``joints_per_arm``: O(1) an arm)."""
+        cached = self.__dict__.get("_arm_offsets")
+        if cached is None or cached[0] is not self.joints_per_arm:
+            cached = (self.joints_per_arm, [0, *itertools.accumulate(self.joints_per_arm)])
+            self.__dict__["_arm_offsets"] = cached
+        offsets = cached[1]
+        if i < 0:  # counted from the last arm, as a sequence index
+            i += len(self.joints_per_arm)
+        return slice(offsets[i], offsets[i + 1])
 
     def to_frame(self, every: int = 1) -> pd.DataFrame:
         """The rollout as the long-format table of ``steps.parquet`` (:func:`steps_frame`): one

@@ -33,14 +33,23 @@ from __future__ import annotations
 
 import math
 import os
+import resource
 from dataclasses import dataclass, field
 from typing import Any
 
 from qpbench.core.errors import ProblemFileError
+from qpbench.core.topology import DENSE_TOPOLOGY_ARMS
 
 GIB = 1024**3
 #: The report's fixed share (figures, table readers), measured on the pentagram's report.
 REPORT_BYTES = 128 * 1024**2
+#: Joints per pinocchio model of the team's kinematics at most, and the bytes their ``nv^3``
+#: tensors may take in all (:func:`chunk_joints`; :class:`qpbench.core.kinematics.TeamKinematics`).
+CHUNK_JOINTS = 96
+CHUNK_TENSOR_BYTES = 128 * 1024**2
+#: Bytes an arm takes besides its share of the pinocchio models (the Arm and its placement, the
+#: problem's per-arm rows, the builder's and the backends' per-arm Python objects), measured.
+ARM_BYTES = 16 * 1024
 #: Environment variable: a memory budget in GiB below what the machine has (shared machines, tests).
 BUDGET_VARIABLE = "QPBENCH_MEMORY_GIB"
 
@@ -134,9 +143,54 @@ def graph_edges(kind: str, arms: int, topology: dict[str, Any]) -> int:
     return 0
 
 
+def chunk_joints(joints: int, most: int = CHUNK_JOINTS, budget: float = CHUNK_TENSOR_BYTES) -> int:
+    """Joints per pinocchio model of a team of ``joints`` joints
+    (:class:`qpbench.core.kinematics.TeamKinematics`): the largest ``c <= most`` with
+    ``32 joints c^2 <= budget`` (bytes: the models' ``nv^3`` tensors in all), at least 1 (a model
+    then holds one arm)."""
+    if joints <= 0:
+        return most
+    return int(max(1, min(most, math.isqrt(int(budget // (32 * joints))))))
+
+
+def pinocchio_data_bytes(nv: int) -> int:
+    """The memory (bytes) of one pinocchio model of ``nv`` joints and its ``Data``, fitted to
+    peak resident memory measured on UR5 chunks of 1, 2, 4 and 16 arms (0.10, 0.16, 0.68 and
+    33 MiB): a fixed 90 KiB, 2 KiB a joint, the ``nv x nv`` matrices (200 bytes each entry in
+    all) and the four ``nv^3`` tensors of second derivatives (32 bytes each entry in all)."""
+    return int(90 * 1024 + 2048 * nv + 200 * nv**2 + 32 * nv**3)
+
+
+def kinematics_bytes(size: RunSize) -> int:
+    """The team's pinocchio models (:class:`qpbench.core.kinematics.TeamKinematics`: models of
+    :func:`chunk_joints` joints, ``n_max`` a chunk at least) and the per-arm objects
+    (:data:`ARM_BYTES` an arm: the arm, its placement, its offset, its rows of the problem's
+    tables)."""
+    s, N, nmax = size.arms, size.joints, max(size.max_arm_joints, 1)
+    if s <= 0:
+        return 0
+    per_chunk = max(1, chunk_joints(N) // nmax)  # arms of a model
+    chunks = math.ceil(s / per_chunk)
+    return chunks * pinocchio_data_bytes(min(per_chunk, s) * nmax) + ARM_BYTES * s
+
+
+def graph_bytes(size: RunSize) -> int:
+    """The graph's matrices: the validation's sparse graph (16 bytes per stored entry, ``2 E``
+    for ``E`` edges), then dense ``s x s`` arrays (``W``, the degree diagonal, ``L``, ``L + V``
+    at once: ``4 x 8 s^2``) up to :data:`qpbench.core.topology.DENSE_TOPOLOGY_ARMS` arms, or
+    sparse above (``W``, ``L``, ``L + V`` and the builder's and backends' copies: six CSR
+    matrices of ``2 E + s`` entries, 12 bytes each, and the per-arm neighbour lists of the
+    distributed solvers, 300 bytes an edge end)."""
+    s, E = size.arms, size.edges
+    validation = 16 * 2 * E
+    if s <= DENSE_TOPOLOGY_ARMS:
+        return validation + 4 * 8 * s * s
+    return validation + 6 * 12 * (2 * E + s) + 300 * 2 * E
+
+
 def problem_estimate(size: RunSize) -> MemoryEstimate:
     """What every command that runs the problem allocates: one rollout's records, the graph
-    matrices and the builder's QP matrices."""
+    matrices, the team's pinocchio models and the builder's QP matrices."""
     n, s, N, m = size.steps, size.arms, size.joints, size.m
     estimate = MemoryEstimate()
     estimate.add(
@@ -144,15 +198,25 @@ def problem_estimate(size: RunSize) -> MemoryEstimate:
         8 * n * (6 + m + 6 * s * m + 3 * N + s),
         f"{n} steps (time.duration / time.period) x {s} arms, {N} joints",
     )
+    dense_graph = s <= DENSE_TOPOLOGY_ARMS
     estimate.add(
         "graph matrices",
-        16 * 2 * size.edges + 4 * 8 * s * s,
-        f"dense s x s matrices of the consensus operator, s = arms.count = {s}; {size.edges} edges",
+        graph_bytes(size),
+        f"{'dense' if dense_graph else 'sparse'} s x s matrices of the consensus operator, s = arms.count = {s}; "
+        f"{size.edges} edges",
+    )
+    estimate.add(
+        "kinematics",
+        kinematics_bytes(size),
+        f"pinocchio models of {chunk_joints(N)} joints at most for {s} arms (arms.count), {N} joints",
     )
     dense_p = 0 if size.sparse else 8 * N * N
+    # one A_eq for the step built and one for the step before (still held), and the builder's
+    # pattern (16 bytes an entry: coefficient and source, _Assembly)
+    entries = size.a_eq_bytes / 12 if size.sparse else m * s * N
     estimate.add(
         "QP matrices",
-        dense_p + size.a_eq_bytes,
+        dense_p + 2 * size.a_eq_bytes + 16 * entries,
         f"dense P and A_eq of {N} variables (simulation.matrix_format)"
         if not size.sparse
         else f"sparse A_eq of {N} variables on a graph of {size.edges} edges (topology.graph)",
@@ -162,13 +226,26 @@ def problem_estimate(size: RunSize) -> MemoryEstimate:
 
 
 def run_estimate(
-    size: RunSize, solvers: int = 1, record_every: int = 1, closed_loop: bool = True, open_loop: bool = False
+    size: RunSize,
+    solvers: int = 1,
+    record_every: int = 1,
+    closed_loop: bool = True,
+    open_loop: bool = False,
+    dense_solvers: int = 0,
 ) -> MemoryEstimate:
     """What ``qpbench run`` allocates: :func:`problem_estimate` with the records of every
-    solver's rollout (closed loop), the steps tables written at ``record_every``, and the open
-    loop's reference sequence."""
+    solver's rollout (closed loop), the steps tables written at ``record_every``, the open
+    loop's reference sequence, and the dense matrices of the ``dense_solvers`` solvers that
+    densify the QP (``P`` and ``A``, twice: the dense copy handed over and the solver's own,
+    ``2 x 8 (N^2 + m s N)`` each; one solver at a time)."""
     estimate = problem_estimate(size)
     n, s, N, m = size.steps, size.arms, size.joints, size.m
+    if dense_solvers > 0:
+        estimate.add(
+            "solver workspaces",
+            2 * 8 * (N * N + m * s * N),
+            f"{dense_solvers} solver(s) that densify the QP (--solvers): dense P and A of {N} variables",
+        )
     if closed_loop:
         per_rollout = estimate.parts["records"]
         estimate.add(
@@ -198,6 +275,28 @@ def run_estimate(
             f"every one of the {n} QPs of the open loop kept with its exact solution",
         )
     return estimate
+
+
+def peak_rss() -> dict[str, int]:
+    """The peak resident memory (bytes) so far of this process (``self``) and of its waited-for
+    child processes (``children``, the largest of them: worker processes of ``--isolate``), from
+    ``getrusage`` (``ru_maxrss``, KiB on Linux); C++ allocations (pinocchio, the solvers) count."""
+    self_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return {"self": int(self_kib) * 1024, "children": int(children_kib) * 1024}
+
+
+def current_rss() -> int | None:
+    """The resident memory (bytes) of this process now (``VmRSS`` of ``/proc/self/status``), or
+    None where that file is not."""
+    try:
+        with open("/proc/self/status") as handle:
+            for line in handle:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
 
 
 def available_memory() -> int | None:
@@ -231,11 +330,14 @@ def available_memory() -> int | None:
 WAYS_OUT = {
     "records": "fewer steps (a shorter time.duration or a longer time.period, --set time.duration=...), "
     "fewer arms, or fewer solvers per run",
-    "graph matrices": "fewer arms (the builder forms dense s x s matrices of L + V)",
+    "graph matrices": "fewer arms, or a sparser graph (topology.graph)",
+    "kinematics": "fewer arms (arms.count)",
     "QP matrices": "sparse QP matrices (--set simulation.matrix_format='\"sparse\"')",
     "steps tables": "--record-every N (keep every N-th step in steps.parquet; the summary uses every step)",
     "reference sequence": "--mode closed-loop, or --steps K to replay steps 0..K only, or sparse QP matrices",
     "report": "--record-every N (the figures are drawn from the thinned records)",
+    "solver workspaces": "--solvers without the solvers that densify the QP (exact, exact-lu, proxsuite, daqp, "
+    "the dense qpsolvers members; --solvers large-teams keeps large teams sparse end to end)",
 }
 
 
@@ -266,9 +368,18 @@ def check_memory(estimate: MemoryEstimate, source: str, field: str | None = None
 def _field_of(estimate: MemoryEstimate) -> str:
     """The problem field that sets the estimate's largest part."""
     largest = max(estimate.parts, key=estimate.parts.get)
+    per_arm = estimate.parts.get("kinematics", 0) + estimate.parts.get("graph matrices", 0)
+    if largest == "records" and per_arm >= 0.1 * estimate.total:
+        return "arms.count"  # records that many arms make, with their models and graph
     if largest == "QP matrices":
         return "topology.graph" if estimate.sparse else "simulation.matrix_format"
-    return {"records": "time.period", "graph matrices": "arms.count"}.get(largest, "time.period")
+    by_part = {
+        "records": "time.period",
+        "graph matrices": "arms.count",
+        "kinematics": "arms.count",
+        "solver workspaces": "arms.count",
+    }
+    return by_part.get(largest, "time.period")
 
 
 def check_problem_memory(size: RunSize, source: str, lower_bound: bool = False) -> None:
@@ -303,11 +414,13 @@ def check_run_memory(
     closed_loop: bool = True,
     open_loop: bool = False,
     steps: int | None = None,
+    dense_solvers: int = 0,
 ) -> MemoryEstimate:
     """The hook of ``qpbench run``: refuse a run whose :func:`run_estimate` does not fit (the
-    open loop's sequence counted over steps ``0..steps`` when given); returns the estimate."""
+    open loop's sequence counted over steps ``0..steps`` when given; ``dense_solvers`` of the
+    solvers densify the QP); returns the estimate."""
     size = size_of(problem)
-    estimate = run_estimate(size, solvers, record_every, closed_loop, False)
+    estimate = run_estimate(size, solvers, record_every, closed_loop, False, dense_solvers)
     if open_loop:
         replayed = size.steps if steps is None else min(size.steps, steps + 1)
         short = RunSize(replayed, size.arms, size.joints, size.max_arm_joints, size.edges, size.sparse, size.m)

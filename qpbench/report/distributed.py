@@ -13,6 +13,7 @@ import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+import scipy.sparse as sp
 
 from qpbench.analysis import graph_theory as theory
 from qpbench.core.atomic import write_with
@@ -367,6 +368,9 @@ def run_rows(meta: dict[str, Any], summary: pd.DataFrame | None) -> pd.DataFrame
         topology, gains, tau = problem.topology(), problem.gains, problem.period
         R = channel.rounds
         rho = theory.jacobi_factor(topology)
+        # a sparse graph is a team above qpbench.core.topology.DENSE_TOPOLOGY_ARMS: only the Jacobi
+        # factor is computed (two eigenvalues); the others need the whole dense spectrum, O(s^3)
+        large = sp.issparse(topology.adjacency)
         row = {
             "solver": label,
             "rounds": R,
@@ -374,9 +378,13 @@ def run_rows(meta: dict[str, Any], summary: pd.DataFrame | None) -> pd.DataFrame
             "loss": channel.loss,
             "quantisation": channel.quantisation,
             "jacobi_factor": rho,
-            "gauss_seidel_factor": theory.gauss_seidel_factor(topology),
+            "gauss_seidel_factor": math.nan if large else theory.gauss_seidel_factor(topology),
         }
-        if backend == "best-response":
+        if large:
+            jacobi = backend == "best-response" and settings.get("order") != "gauss-seidel"
+            row["predicted_contraction"] = rho**R if jacobi else math.nan
+            row["predicted_closed_loop"] = math.nan
+        elif backend == "best-response":
             gs = settings.get("order") == "gauss-seidel"
             row["predicted_contraction"] = (row["gauss_seidel_factor"] if gs else rho) ** R
             row["predicted_closed_loop"] = (
@@ -413,7 +421,9 @@ def run_section(out_dir: Path, meta: dict[str, Any], summary: pd.DataFrame | Non
             "Gauss-Seidel factor for that order) and the neural dynamics' per-step spectral radius for "
             "the neural ones (below 1: they converge on a frozen QP); `predicted_closed_loop` is the "
             "closed loop's factor for Jacobi best responses (above 1: predicted to diverge); next to "
-            "the run's closed-loop errors (m). `distributed.csv` holds the table.",
+            "the run's closed-loop errors (m). `distributed.csv` holds the table. Above 1024 arms (a "
+            "sparse graph) only the Jacobi factor is computed, from the two extreme eigenvalues; the "
+            "other columns need the whole spectrum (dense, O(s^3)) and are left empty.",
             "",
             _table(table, list(table.columns)),
             "",

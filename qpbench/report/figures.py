@@ -25,15 +25,41 @@ from qpbench.core.atomic import write_with  # noqa: E402
 from qpbench.core.records import Rollout  # noqa: E402
 
 MAX_POINTS = 2000
+#: Arms drawn per panel at most: a larger team is drawn by this many arms evenly spread over it
+#: (the first and the last among them), and the panel's title says how many of how many.
+MAX_ARMS_DRAWN = 64
 
 
 def _stride(n: int) -> int:
     return max(1, n // MAX_POINTS)
 
 
+def shown_arms(s: int) -> np.ndarray:
+    """The arms (0-based) a figure draws of a team of ``s``: all of them up to
+    :data:`MAX_ARMS_DRAWN`, else that many evenly spread (``round(linspace(0, s - 1, k))``)."""
+    if s <= MAX_ARMS_DRAWN:
+        return np.arange(s)
+    return np.unique(np.round(np.linspace(0, s - 1, MAX_ARMS_DRAWN)).astype(int))
+
+
+def _shown_note(s: int) -> str:
+    """`` (k of s arms shown)`` when a figure draws a sample of the team, else nothing."""
+    k = shown_arms(s).size
+    return "" if k == s else f" ({k} of {s} arms shown)"
+
+
 def _colours(s: int):
     cmap = plt.get_cmap("tab10" if s <= 10 else "viridis")
     return [cmap(i % 10) if s <= 10 else cmap(i / max(1, s - 1)) for i in range(s)]
+
+
+def _arm_colours(s: int) -> list[tuple[int, tuple]]:
+    """``(arm, colour)`` for each arm drawn (:func:`shown_arms`), coloured along the team."""
+    shown = shown_arms(s)
+    if shown.size == s:
+        return list(enumerate(_colours(s)))
+    cmap = plt.get_cmap("viridis")
+    return [(int(i), cmap(i / max(1, s - 1))) for i in shown]
 
 
 def _save(fig, target: Path) -> None:
@@ -54,17 +80,16 @@ def equal_axes_3d(ax) -> None:
 
 def _joint_panel(ax, rollout: Rollout, data: np.ndarray, ylabel: str, title: str) -> None:
     k = _stride(len(rollout.t))
-    colours = _colours(rollout.arms)
-    for i in range(rollout.arms):
-        ax.plot(rollout.t[::k], data[::k, rollout.arm_slice(i)], color=colours[i], lw=0.7)
+    for i, colour in _arm_colours(rollout.arms):
+        ax.plot(rollout.t[::k], data[::k, rollout.arm_slice(i)], color=colour, lw=0.7)
     ax.set_xlabel("t (s)")
     ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
+    ax.set_title(title + _shown_note(rollout.arms), fontsize=10)
 
 
 def _per_arm_panel(ax, rollout: Rollout, data: np.ndarray, ylabel: str, title: str, log: bool = False) -> None:
     k = _stride(len(rollout.t))
-    for i, colour in enumerate(_colours(rollout.arms)):
+    for i, colour in _arm_colours(rollout.arms):
         values = data[::k, i]
         if log:
             values = np.maximum(values, 1e-16)
@@ -73,7 +98,7 @@ def _per_arm_panel(ax, rollout: Rollout, data: np.ndarray, ylabel: str, title: s
         ax.set_yscale("log")
     ax.set_xlabel("t (s)")
     ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
+    ax.set_title(title + _shown_note(rollout.arms), fontsize=10)
 
 
 def point_to_point_figure(rollout: Rollout, target: Path) -> None:
@@ -81,7 +106,7 @@ def point_to_point_figure(rollout: Rollout, target: Path) -> None:
     fig = plt.figure(figsize=(14, 4.2))
     ax = fig.add_subplot(1, 3, 1, projection="3d")
     k = _stride(len(rollout.t))
-    for i, colour in enumerate(_colours(rollout.arms)):
+    for i, colour in _arm_colours(rollout.arms):
         path = rollout.translated[::k, i]
         ax.plot(path[:, 0], path[:, 1], path[:, 2], color=colour, lw=1.0)
         ax.scatter(*rollout.translated[0, i], color=colour, marker="o", s=18)
@@ -106,7 +131,7 @@ def tracking_figure(rollout: Rollout, target: Path) -> None:
     fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
     ax = axes[0, 0]
     k = _stride(len(rollout.t))
-    for i, colour in enumerate(_colours(rollout.arms)):
+    for i, colour in _arm_colours(rollout.arms):
         ax.plot(
             rollout.translated[::k, i, 0], rollout.translated[::k, i, 1], color=colour, lw=1.6, label=f"arm {i + 1}"
         )
@@ -121,7 +146,7 @@ def tracking_figure(rollout: Rollout, target: Path) -> None:
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title("(a) X-Y paths A_i = f_i - h_i", fontsize=10)
+    ax.set_title("(a) X-Y paths A_i = f_i - h_i" + _shown_note(rollout.arms), fontsize=10)
     ax.legend(fontsize=6, ncol=3)
     _per_arm_panel(
         axes[0, 1], rollout, rollout.tracking_error, "error (m)", "(b) tracking error ||A_i - r_d||", log=True
@@ -149,20 +174,23 @@ def performance_figure(rollout: Rollout, target: Path) -> None:
     drift = joint_drift(rollout)
     nmax = max(rollout.joints_per_arm)
     width = 0.8 / nmax
+    shown = shown_arms(rollout.arms)
     for j in range(nmax):
-        values = [
-            drift[rollout.arm_slice(i)][j] if j < rollout.joints_per_arm[i] else np.nan for i in range(rollout.arms)
-        ]
+        values = [drift[rollout.arm_slice(i)][j] if j < rollout.joints_per_arm[i] else np.nan for i in shown]
         ax.bar(
-            np.arange(1, rollout.arms + 1) + (j - (nmax - 1) / 2) * width,
+            np.arange(1, shown.size + 1) + (j - (nmax - 1) / 2) * width,
             np.maximum(values, 1e-16),
             width=width,
             label=f"joint {j + 1}",
         )
     ax.set_yscale("log")
+    if shown.size < rollout.arms:  # a sample: each bar named by its arm's number
+        ticks = np.arange(0, shown.size, max(1, shown.size // 8))
+        ax.set_xticks(ticks + 1, [str(int(shown[t]) + 1) for t in ticks])
     ax.set_xlabel("arm")
     ax.set_ylabel("|q_i(T) - q_d| (rad)")
     title = "(c) joint drift" if rollout.completed else "(c) joint drift (run stopped early: none)"
+    title += _shown_note(rollout.arms)
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=6, ncol=2)
     fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)

@@ -468,6 +468,17 @@ def render_markdown(
         + ("every step" if every == 1 else f"every {every}th step (and the last)")
         + "; the tables use every step",
     ]
+    memory = meta.get("memory")
+    if memory:
+        lines.append(
+            f"- memory: peak resident memory {memory['peak_rss_mib']:.0f} MiB before the report was written"
+            + (
+                f" (worker processes: {memory['peak_rss_children_mib']:.0f} MiB at most)"
+                if memory.get("peak_rss_children_mib")
+                else ""
+            )
+            + (f"; estimated {memory['estimate_mib']:.0f} MiB" if memory.get("estimate_mib") is not None else "")
+        )
     guard = meta.get("guard")
     if guard:
         lines.append(

@@ -36,7 +36,14 @@ from qpbench.core.noise import NOISE_CHANNELS, NOISE_KINDS, NoiseSetting
 from qpbench.core.paths import PATH_KINDS, Path, path_from_spec
 from qpbench.core.resources import RunSize, check_problem_memory, graph_edges
 from qpbench.core.robot import RobotDescription, builtin_robot_names, description_from_table, load_builtin_robot
-from qpbench.core.topology import GRAPHS, SPARSE_GRAPHS, Topology, sparse_from_edges, sparse_random_geometric
+from qpbench.core.topology import (
+    DENSE_TOPOLOGY_ARMS,
+    GRAPHS,
+    SPARSE_GRAPHS,
+    Topology,
+    sparse_from_edges,
+    sparse_random_geometric,
+)
 from qpbench.spec.checker import Checker
 from qpbench.spec.gains import Gains
 from qpbench.spec.limits import KEYS as LIMITS_KEYS
@@ -76,8 +83,6 @@ PATH_FIELDS = {
 }
 LAYOUTS = ("line", "ring", "grid")
 INITIAL_MODES = ("ik", "random", "given")
-#: Arms up to which :meth:`Problem.topology` gives the graph as dense arrays (above: sparse CSR).
-DENSE_TOPOLOGY_ARMS = 1024
 INTEGRATORS = ("semi-implicit-euler",)
 
 
