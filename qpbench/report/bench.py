@@ -205,11 +205,25 @@ def render_bench(results: dict[str, Any]) -> str:
         "",
         "## 4. Per-step time against the number of arms (grid graph)",
         "",
+        "Per-step solve times (us) of the swarm's QPs (sparse matrices) at each size"
+        + (
+            "; `build_s` and `build_peak_mib`: the instance (validation, arms, inverse kinematics, graph, "
+            "builder) built in a fresh process, its wall time and what it added to the peak resident memory "
+            "(`build_mib_per_arm` per arm); `bounded_us` and `bounded_ratio`: exact-structured on the bounded "
+            "snapshots (soft task, velocity and acceleration limits) and its ratio to the same snapshots' "
+            "unconstrained QPs (target <= 2)"
+            if "build_s" in sc["table"][0]
+            else ""
+        )
+        + ".",
+        "",
         markdown_table(pd.DataFrame(sc["table"]), list(sc["table"][0].keys())),
         "",
         growth_sentence(sc["fit_from"], sc["exponents"]),
         "",
     ]
+    if sc.get("stopped"):
+        lines += ["Stopped (– in the table):", ""] + [f"- {f}" for f in sc["stopped"]] + [""]
     if sc.get("failures"):
         lines += ["Failures (– in the table):", ""] + [f"- {f}" for f in sc["failures"]] + [""]
     if results.get("isolation"):

@@ -473,7 +473,7 @@ def render_markdown(
         lines.append(
             f"- memory: peak resident memory {memory['peak_rss_mib']:.0f} MiB before the report was written"
             + (
-                f" (worker processes: {memory['peak_rss_children_mib']:.0f} MiB at most)"
+                f" (child processes: {memory['peak_rss_children_mib']:.0f} MiB at most)"
                 if memory.get("peak_rss_children_mib")
                 else ""
             )

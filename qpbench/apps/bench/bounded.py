@@ -62,47 +62,51 @@ def bounded_solvers(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]
     return rows
 
 
+def bounded_row(s: int, repeats: int = 5) -> dict[str, Any]:
+    """exact-structured on ``repeats`` bounded snapshots of the ``s``-arm swarm (soft task,
+    velocity and acceleration limits) against the same snapshots' unconstrained QPs (the task's
+    ``A``, ``b`` and cost without the bounds): medians (us), their ratio, the active share."""
+    problem = load_problem(
+        "swarm",
+        [
+            f"arms.count={s}",
+            'limits.apply=["velocity", "acceleration"]',
+            "limits.velocity_gain=100.0",
+            'limits.task="soft"',
+            "limits.weight=1000.0",
+        ],
+    )
+    inst = instantiate(problem)
+    qps = random_snapshots(inst, repeats + 1, 2.0)
+    plain = [
+        QPSnapshot(
+            P=inst.builder._P,
+            q=qp.structure.cost,
+            A=qp.structure.task_A,
+            b=qp.structure.task_b,
+            t=qp.t,
+            step=qp.step,
+            structure=qp.structure,
+        )
+        for qp in qps
+    ]
+    bounded = round_robin({"bounded": create_backend("exact-structured")}, qps, problem.period, 1)["bounded"]
+    unconstrained = round_robin({"plain": create_backend("exact-structured")}, plain, problem.period, 1)["plain"]
+    active = np.mean([create_backend("exact-structured").solve(qp).extras["active_set_size"] / qp.n for qp in qps])
+    return {
+        "arms": s,
+        "joints": inst.builder.N,
+        "bounded_us": bounded["median_us"],
+        "unconstrained_us": unconstrained["median_us"],
+        "ratio": bounded["median_us"] / unconstrained["median_us"],
+        "active_share": float(active),
+    }
+
+
 def bounded_scaling(
     sizes: tuple[int, ...] = (8, 64, 256, 1024), repeats: int = 5, fit_from: int = 64
 ) -> dict[str, Any]:
-    table = []
-    for s in sizes:
-        problem = load_problem(
-            "swarm",
-            [
-                f"arms.count={s}",
-                'limits.apply=["velocity", "acceleration"]',
-                "limits.velocity_gain=100.0",
-                'limits.task="soft"',
-                "limits.weight=1000.0",
-            ],
-        )
-        inst = instantiate(problem)
-        qps = random_snapshots(inst, repeats + 1, 2.0)
-        plain = [
-            QPSnapshot(
-                P=inst.builder._P,
-                q=qp.structure.cost,
-                A=qp.structure.task_A,
-                b=qp.structure.task_b,
-                t=qp.t,
-                step=qp.step,
-                structure=qp.structure,
-            )
-            for qp in qps
-        ]
-        bounded = round_robin({"bounded": create_backend("exact-structured")}, qps, problem.period, 1)["bounded"]
-        unconstrained = round_robin({"plain": create_backend("exact-structured")}, plain, problem.period, 1)["plain"]
-        active = np.mean([create_backend("exact-structured").solve(qp).extras["active_set_size"] / qp.n for qp in qps])
-        table.append(
-            {
-                "arms": s,
-                "joints": inst.builder.N,
-                "bounded_us": bounded["median_us"],
-                "unconstrained_us": unconstrained["median_us"],
-                "ratio": bounded["median_us"] / unconstrained["median_us"],
-                "active_share": float(active),
-            }
-        )
+    """:func:`bounded_row` at each size, and the bounded solve's growth exponent."""
+    table = [bounded_row(s, repeats) for s in sizes]
     exponent = growth_exponents(table, ["bounded_us"], fit_from).get("bounded_us")
     return {"table": table, "exponent": exponent, "fit_from": fit_from}

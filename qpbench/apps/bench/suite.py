@@ -26,6 +26,8 @@ BLAS and every solver run single-threaded (recorded in ``bench.json``).
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -35,7 +37,7 @@ import pinocchio as pin
 import qpsolvers
 from threadpoolctl import threadpool_limits
 
-from qpbench.apps.bench.bounded import bounded_scaling, bounded_solvers
+from qpbench.apps.bench.bounded import bounded_row, bounded_scaling, bounded_solvers
 from qpbench.apps.bench.distributed import distributed_step
 from qpbench.apps.bench.raw_api import raw_api_ratios
 from qpbench.apps.bench.timing import growth_exponents, random_snapshots, round_robin, stats
@@ -358,24 +360,69 @@ def team_by_reads(team, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.n
     return positions, velocities, drifts, stacked
 
 
+#: Section 4's slow solvers run up to this many arms (above, a row says so): at 2048 arms
+#: exact-sparse, OSQP and ProxQP's sparse solver take 0.1-1 s a step, and grow faster than linearly.
+SLOW_SOLVER_ARMS = {"exact-sparse": 2048, "osqp": 2048, "proxsuite-sparse": 2048}
+
+_FOOTPRINT = """
+import json, resource, sys, time
+import qpbench
+from qpbench.core.resources import current_rss
+from qpbench.model.instance import instantiate
+arms = int(sys.argv[1])
+before = current_rss()
+start = time.perf_counter()
+instance = instantiate(qpbench.load_problem("swarm", [f"arms.count={arms}", 'simulation.matrix_format="sparse"']))
+build = time.perf_counter() - start
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+print(json.dumps({"build_s": build, "before": before, "peak": peak}))
+"""
+
+
+def instance_footprint(arms: int, timeout: float = 1800.0) -> dict[str, float]:
+    """The ``arms``-arm swarm's instance built in a fresh process (:func:`load_problem` and
+    :func:`instantiate`: validation, arms, inverse kinematics, graph, builder): its wall time (s)
+    and what it added to the process's peak resident memory (MiB, ``getrusage``, C++ allocations
+    included), also per arm."""
+    done = subprocess.run(
+        [sys.executable, "-c", _FOOTPRINT, str(arms)], capture_output=True, text=True, timeout=timeout, check=False
+    )
+    if done.returncode != 0:
+        raise RuntimeError(f"building the {arms}-arm swarm failed: {done.stderr.strip()[-500:]}")
+    measured = json.loads(done.stdout.strip().splitlines()[-1])
+    grown = (measured["peak"] - measured["before"]) / 2**20
+    return {"build_s": measured["build_s"], "build_peak_mib": grown, "build_mib_per_arm": grown / arms}
+
+
 def scaling(
-    sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048),
+    sizes: tuple[int, ...] = (8, 64, 256, 1024, 2048, 4096, 10000),
     repeats: int = 5,
     backends: tuple[str, ...] = ("exact-structured", "exact-sparse", "osqp", "proxsuite-sparse"),
     fit_from: int = 64,
+    slow_limits: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """Measurement 4: per-step time against the number of arms (grid graph), fitted exponents.
+    """Measurement 4: per-step time against the number of arms (grid graph), with the instance's
+    build time and peak memory (:func:`instance_footprint`, a fresh process per size) and the
+    bounded solve against the unconstrained one (:func:`qpbench.apps.bench.bounded.bounded_row`);
+    fitted exponents of each.
 
     The backends take the settings of the shipped ``large-teams`` configuration (OSQP and ProxQP
-    with the infeasibility tolerances these sizes need)."""
+    with the infeasibility tolerances these sizes need); each backend of ``slow_limits``
+    (:data:`SLOW_SOLVER_ARMS` by default) stops above its size, said in ``stopped``."""
+    limits = SLOW_SOLVER_ARMS if slow_limits is None else slow_limits
     large_team_settings = {entry.backend: entry.settings for entry in load_solver_config("large-teams")}
-    table, failures = [], []
+    table, failures, stopped = [], [], {}
     for s in sizes:
+        footprint = instance_footprint(s)
         problem = load_problem("swarm", [f"arms.count={s}", 'simulation.matrix_format="sparse"'])
         inst = instantiate(problem)
         qps = random_snapshots(inst, repeats + 1, 0.1)
         row = {"arms": s, "joints": inst.builder.N, "equalities": 3 * s}
         for name in backends:
+            if name in limits and s > limits[name]:
+                row[name] = float("nan")
+                stopped[name] = f"{name}: not run above {limits[name]} arms (slow: see the last size it ran)"
+                continue
             settings = large_team_settings.get(name, {})
             try:
                 timed = round_robin({name: create_backend(name, **settings)}, qps, problem.period, 1)
@@ -383,9 +430,19 @@ def scaling(
             except RuntimeError as exc:  # a solver that fails at a size is recorded, not fatal
                 row[name] = float("nan")
                 failures.append(f"{name} at {s} arms: {exc}")
+        del inst, qps
+        bounded = bounded_row(s, repeats)
+        row.update(footprint)
+        row["bounded_us"], row["bounded_ratio"] = bounded["bounded_us"], bounded["ratio"]
         table.append(row)
-    exponents = growth_exponents(table, backends, fit_from)
-    return {"table": table, "exponents": exponents, "fit_from": fit_from, "failures": failures}
+    exponents = growth_exponents(table, [*backends, "build_s", "build_peak_mib", "bounded_us"], fit_from)
+    return {
+        "table": table,
+        "exponents": exponents,
+        "fit_from": fit_from,
+        "failures": failures,
+        "stopped": sorted(stopped.values()),
+    }
 
 
 def plant_comparison(
@@ -460,7 +517,9 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "rollout": rollout_split(repeats=1 if quick else 3),
             "kinematics": kinematics_comparison(repeats=50 if quick else 200),
             "isolation": isolation_overhead(duration=0.5 if quick else 2.0, repeats=1 if quick else 3),
-            "scaling": scaling(sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048), repeats=3 if quick else 5),
+            "scaling": scaling(
+                sizes=(8, 64, 256) if quick else (8, 64, 256, 1024, 2048, 4096, 10000), repeats=3 if quick else 5
+            ),
             "distributed": distributed_step(sizes=(8, 64) if quick else (8, 64, 256, 1024), steps=steps),
             "plant": plant_comparison(repeats=1, duration=0.5) if quick else plant_comparison(),
             "bounded": _bounded(quick),  # qpbench.apps.bench.bounded
