@@ -26,6 +26,7 @@ import numpy as np
 
 from qpbench.core.dynamics import TeamDynamics
 from qpbench.core.records import Rollout
+from qpbench.core.robot import team_joint_limits
 from qpbench.model.joint_limits import AccelerationLimit, PositionLimit, VelocityLimit
 from qpbench.model.limits import build_limit_set
 
@@ -100,7 +101,7 @@ def rollout_activity(
         arms = instance.arms if instance is not None else problem.build_arms()
     return active_by_type(
         problem.limits.to_table(),
-        [arm.robot.joint_limits() for arm in arms],
+        team_joint_limits([arm.robot for arm in arms]),
         problem.topology().consensus,
         arms,
         rollout.q[solved],

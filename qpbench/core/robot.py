@@ -24,6 +24,7 @@ import importlib.resources
 import math
 import tomllib
 import xml.parsers.expat
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -167,6 +168,20 @@ class RobotDescription:
                 out[key] = np.array(values, dtype=float)
         out["torque"] = self.torque_limits()
         return out
+
+
+def team_joint_limits(robots: Sequence[RobotDescription]) -> list[dict[str, np.ndarray]]:
+    """:meth:`RobotDescription.joint_limits` of each robot of a team (one per arm), computed once
+    per description object (a model is built for each: once per robot, not once per arm), each
+    arm given its own copies of the arrays."""
+    computed: dict[int, dict[str, np.ndarray]] = {}
+    out = []
+    for robot in robots:
+        limits = computed.get(id(robot))
+        if limits is None:
+            limits = computed[id(robot)] = robot.joint_limits()
+        out.append({key: values.copy() for key, values in limits.items()})
+    return out
 
 
 #: The keys of a robot's ``[limits]`` table (one list per key, one value per joint).

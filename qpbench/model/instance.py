@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from qpbench.core.kinematics import Arm
+from qpbench.core.robot import team_joint_limits
 from qpbench.model.limits import build_limit_set
 from qpbench.model.scheme import SchemeBuilder
 from qpbench.spec.problem import Problem
@@ -44,7 +45,7 @@ def instantiate(problem: Problem) -> Instance:
     limits = None
     if problem.limits is not None:
         limits = build_limit_set(
-            problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms], topology.consensus, arms
+            problem.limits.to_table(), team_joint_limits([arm.robot for arm in arms]), topology.consensus, arms
         )
     builder = SchemeBuilder(
         arms,

@@ -29,7 +29,7 @@ import pandas as pd
 
 from qpbench.analysis.binding import BOUND_TYPES, TOLERANCE
 from qpbench.analysis.infeasibility import COLUMNS
-from qpbench.core.robot import description_from_table
+from qpbench.core.robot import description_from_table, team_joint_limits
 from qpbench.core.status import NOT_APPLICABLE
 from qpbench.report.figures import _save
 from qpbench.report.markdown import markdown_table
@@ -42,7 +42,7 @@ def _team(resolved: dict[str, Any]) -> list[dict[str, np.ndarray]]:
         name: description_from_table({k: v for k, v in table.items() if k != "name"}, name, "run.json")
         for name, table in resolved["robots"].items()
     }
-    arms = team_limits(resolved["limits"], [robots[name].joint_limits() for name in resolved["arms"]["robot"]])
+    arms = team_limits(resolved["limits"], team_joint_limits([robots[name] for name in resolved["arms"]["robot"]]))
     applied = resolved["limits"]["apply"]
     for arm in arms:
         if "position" not in applied:
@@ -70,10 +70,12 @@ def usage(rows: pd.DataFrame, arms: list[dict[str, np.ndarray]]) -> dict[str, np
     (module docstring), NaN where no joint carries that limit."""
     steps = np.sort(rows["step"].unique())
     out = {key: np.full(steps.size, np.nan) for key in ("position", "velocity", "acceleration")}
+    by_arm = {int(arm): frame for arm, frame in rows.groupby("arm", sort=False)}  # one pass, not one per arm
     for arm_no, limits in enumerate(arms, start=1):
-        frame = rows[rows["arm"] == arm_no].sort_values("step")
-        if frame.empty:
+        frame = by_arm.get(arm_no)
+        if frame is None or frame.empty:
             continue
+        frame = frame.sort_values("step")
         for j in range(limits["velocity"].size):
             lo, hi = limits["position_lower"][j], limits["position_upper"][j]
             series = {}

@@ -32,6 +32,7 @@ from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import machine, package_versions
 from qpbench.core.errors import RecordFileError
 from qpbench.core.records import Rollout, open_loop_frame, rollout_from_frame, steps_frame
+from qpbench.core.robot import team_joint_limits
 from qpbench.core.version import __version__
 from qpbench.engine.rundir import check_files, file_digests
 from qpbench.model.limits import stacked_limits
@@ -101,7 +102,7 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
             row["infeasibility"] = closed_loop_stop(problem, r)
     if problem.limits is not None:  # the recorded trajectory against the joint limits, whatever drove it
         team = stacked_limits(
-            problem.limits.to_table(), [problem.robots[name].joint_limits() for name in problem.arms.robot]
+            problem.limits.to_table(), team_joint_limits([problem.robots[name] for name in problem.arms.robot])
         )
         for row, r in zip(rows, rollouts):
             over = trajectory_violations(r.q, r.qd, r.qdd, team) if r.q.size else {"any": np.zeros(0, bool)}

@@ -35,7 +35,13 @@ from qpbench.core.names import name_problem
 from qpbench.core.noise import NOISE_CHANNELS, NOISE_KINDS, NoiseSetting
 from qpbench.core.paths import PATH_KINDS, Path, path_from_spec
 from qpbench.core.resources import RunSize, check_problem_memory, graph_edges
-from qpbench.core.robot import RobotDescription, builtin_robot_names, description_from_table, load_builtin_robot
+from qpbench.core.robot import (
+    RobotDescription,
+    builtin_robot_names,
+    description_from_table,
+    load_builtin_robot,
+    team_joint_limits,
+)
 from qpbench.core.topology import (
     DENSE_TOPOLOGY_ARMS,
     GRAPHS,
@@ -707,7 +713,7 @@ class ProblemSpec(_Section):
         )
         limits = None
         if "limits" in raw:  # joint limits (qpbench.spec.limits)
-            robot_limits = [arms.descriptions[r].joint_limits() for r in arms.robot]
+            robot_limits = team_joint_limits([arms.descriptions[r] for r in arms.robot])
             robots = [arms.descriptions[r] for r in arms.robot]
             limits = LimitsSection.from_table(ck, raw, robot_limits, time.period, robots)
         realtime = RealtimeSection.from_table(ck, tables["realtime"], time.period) if "realtime" in raw else None
