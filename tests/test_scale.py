@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -16,6 +17,8 @@ import pytest
 import scipy.sparse as sp
 
 import qpbench.spec.problem as problem_module
+from qpbench.apps.bench.suite import scaling
+from qpbench.apps.sweep import load_sweep
 from qpbench.backends import create_backend
 from qpbench.cli import main
 from qpbench.core.kinematics import Arm, ArmModel, TeamKinematics, placement
@@ -32,6 +35,7 @@ from qpbench.core.resources import (
 from qpbench.core.robot import EE_FRAME, load_builtin_robot
 from qpbench.engine.simulate import rollout
 from qpbench.model.instance import instantiate
+from qpbench.report.bench import targets
 from qpbench.report.figures import MAX_ARMS_DRAWN, shown_arms
 from qpbench.spec.problem import load_problem
 
@@ -218,3 +222,50 @@ def test_the_memory_estimate_follows_real_runs(tmp_path, arms):
     assert grown > 0
     assert 1 / 1.5 <= memory["estimate_mib"] / grown <= 1.5, (memory, grown)
     assert "- memory: peak resident memory" in (out / "report.md").read_text()
+
+
+@pytest.mark.slow  # two instance builds in fresh processes and two bounded rows, about a minute
+def test_the_scaling_section_measures_build_memory_and_the_bounded_ratio():
+    """Bench section 4 at 8 and 16 arms: each size's instance build time and peak memory from a
+    fresh process, the bounded/unbounded ratio, a slow solver stopped above its size (said in the
+    section), and the targets judged from the largest size."""
+    result = scaling(
+        sizes=(8, 16), repeats=2, backends=("exact-structured", "osqp"), fit_from=8, slow_limits={"osqp": 8}
+    )
+    small, large = result["table"]
+    assert np.isfinite(small["osqp"]) and np.isnan(large["osqp"])
+    assert result["stopped"] == ["osqp: not run above 8 arms (slow: see the last size it ran)"]
+    for row in result["table"]:
+        assert row["build_s"] > 0 and row["build_peak_mib"] > 0 and row["bounded_ratio"] > 0
+        assert row["build_mib_per_arm"] == pytest.approx(row["build_peak_mib"] / row["arms"])
+    assert {"build_s", "build_peak_mib", "bounded_us"} <= set(result["exponents"])
+    placeholders = {  # the rows the other targets read, measured nowhere here
+        "solver_ratios": [{"solver": "exact-structured", "ours_median_us": float("nan")}],
+        "exact_vs_numpy": [{"solver": "exact-structured", "speedup": float("nan")}],
+        "rollout": [{"solver": "exact", "wall_s": float("nan")}],
+    }
+    judged = {row["target"]: row for row in targets({"scaling": result, **placeholders})}
+    assert judged["instance build at 16 arms"]["measured"] == f"{large['build_s']:.3g} s"
+    worst = max(small["bounded_ratio"], large["bounded_ratio"])
+    assert judged["bounded solve over the unconstrained one, largest over the sizes"]["measured"] == f"{worst:.3f} x"
+    assert judged["bounded solve over the unconstrained one, largest over the sizes"]["met"] == (
+        "yes" if worst <= 2 else "no"
+    )
+
+
+def test_the_swarm_sweep_and_its_committed_report():
+    """``sweeps/swarm-scaling.toml``: the swarm at 64, 256 and 1024 arms (the built-in problem but
+    for its name and count), two backends; its committed report ran on a Dask cluster of two
+    workers with every solver run solved."""
+    root = Path(__file__).resolve().parents[1]
+    sweep = load_sweep(root / "sweeps" / "swarm-scaling.toml")
+    counts = [load_problem(cell.problem).arms.count for cell in sweep.cells]
+    assert counts == [64, 256, 1024] and {cell.solvers for cell in sweep.cells} == {"exact-structured,best-response"}
+    base = load_problem("swarm").resolved
+    for cell in sweep.cells:
+        resolved = load_problem(cell.problem).resolved
+        differ = {key for key in base if base[key] != resolved[key]}
+        assert differ <= {"name", "description", "arms"}, differ
+    manifest = json.loads((root / "reports" / "sweep-swarm-scaling" / "sweep.json").read_text())
+    assert manifest["executor"] == "dask" and manifest["workers"] >= 2
+    assert manifest["counts"]["solved"] == 6 and manifest["state"] == "complete"

@@ -532,6 +532,8 @@ def run_sweep(
     if limit is not None:
         todo = todo[:limit]
     running = _execute(todo, executor, workers, scheduler, connect_timeout)
+    # what the cells ran on (sweep.json): one process, the worker count, or the scheduler
+    where = 1 if executor == "inprocess" else (scheduler if scheduler is not None else (workers or os.cpu_count()))
     try:
         for cell, rows in running:
             _store(out, cell, rows)
@@ -539,8 +541,8 @@ def run_sweep(
                 on_cell(cell)
     except KeyboardInterrupt:
         running.close()  # stops the workers and cancels the cells not finished
-        raise SweepInterrupted(finish(sweep, out, executor, interrupted=True)) from None
-    return finish(sweep, out, executor)
+        raise SweepInterrupted(finish(sweep, out, executor, interrupted=True, workers=where)) from None
+    return finish(sweep, out, executor, workers=where)
 
 
 def collect(sweep: Sweep, out: Path, strict: bool = False, missing: str = PENDING) -> pd.DataFrame:
@@ -583,8 +585,11 @@ def finish(
     interrupted: bool = False,
     strict: bool = False,
     environment: dict[str, Any] | None = None,
+    workers: int | str | None = None,
 ) -> pd.DataFrame:
-    """Write ``results.csv``, ``sweep.json`` and ``report.md`` from the stored cells.
+    """Write ``results.csv``, ``sweep.json`` and ``report.md`` from the stored cells
+    (``workers``: the processes or Dask workers the cells ran on, or the scheduler's address;
+    recorded in ``sweep.json``).
 
     ``environment``: the :data:`ENVIRONMENT_FIELDS` of the run the cells came from, which a
     re-render (:func:`rerender`) keeps; by default those of this process (a sweep being run)."""
@@ -608,6 +613,7 @@ def finish(
         "source": sweep.source,
         "spec": sweep.spec,
         "executor": executor,
+        "workers": workers,
         "state": "interrupted" if interrupted else ("complete" if counts.pending == 0 else "partial"),
         "counts": asdict(counts),
         "qpbench": environment["qpbench"],
@@ -675,5 +681,6 @@ def rerender(path: str | Path) -> Path:
         interrupted=manifest.get("state") == "interrupted",
         strict=True,
         environment={name: manifest[name] for name in ENVIRONMENT_FIELDS} if recorded else None,
+        workers=manifest.get("workers"),
     )
     return Path(path) / "report.md"

@@ -86,6 +86,27 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                         lambda v: v <= 3.0,
                     )
                 )
+    largest = max(table, key=lambda r: r["arms"])
+    if "build_s" in largest:  # (results written before section 4 measured the instance have none)
+        s = largest["arms"]
+        ratios = [r["bounded_ratio"] for r in table if np.isfinite(r.get("bounded_ratio", np.nan))]
+        rows += [
+            (f"instance build at {s} arms", "<= 30 s", largest["build_s"], "s", lambda v: v <= 30.0),
+            (
+                f"instance peak memory per arm at {s} arms",
+                "<= 0.25 MiB",
+                largest["build_mib_per_arm"],
+                "MiB",
+                lambda v: v <= 0.25,
+            ),
+            (
+                "bounded solve over the unconstrained one, largest over the sizes",
+                "<= 2",
+                max(ratios) if ratios else None,
+                "x",
+                lambda v: v <= 2.0,
+            ),
+        ]
     for name, row in solves.items():
         if row.get("ratio") is not None and np.isfinite(row["ratio"]):
             rows.append(
@@ -205,18 +226,19 @@ def render_bench(results: dict[str, Any]) -> str:
         "",
         "## 4. Per-step time against the number of arms (grid graph)",
         "",
-        "Per-step solve times (us) of the swarm's QPs (sparse matrices) at each size"
-        + (
-            "; `build_s` and `build_peak_mib`: the instance (validation, arms, inverse kinematics, graph, "
-            "builder) built in a fresh process, its wall time and what it added to the peak resident memory "
-            "(`build_mib_per_arm` per arm); `bounded_us` and `bounded_ratio`: exact-structured on the bounded "
-            "snapshots (soft task, velocity and acceleration limits) and its ratio to the same snapshots' "
-            "unconstrained QPs (target <= 2)"
+        *(
+            [
+                "Per-step solve times (us) of the swarm's QPs (sparse matrices) at each size; `build_s` and "
+                "`build_peak_mib`: the instance (validation, arms, inverse kinematics, graph, builder) built in a "
+                "fresh process, its wall time and what it added to the peak resident memory (`build_mib_per_arm` "
+                "per arm); `bounded_us` and `bounded_ratio`: exact-structured on the bounded snapshots (soft task, "
+                "velocity and acceleration limits) and its ratio to the same snapshots' unconstrained QPs "
+                "(target <= 2).",
+                "",
+            ]
             if "build_s" in sc["table"][0]
-            else ""
-        )
-        + ".",
-        "",
+            else []
+        ),
         markdown_table(pd.DataFrame(sc["table"]), list(sc["table"][0].keys())),
         "",
         growth_sentence(sc["fit_from"], sc["exponents"]),
