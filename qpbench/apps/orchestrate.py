@@ -347,8 +347,9 @@ def execute(
     if spec.out is not None:
         # refuses, with the way out, a run that would not fit in memory
         dense = sum(1 for entry in spec.solvers if getattr(entry.create(), "densifies", False))
+        costs = spec.closed and spec.limit_costs and problem.limits is not None
         result.memory_estimate = check_run_memory(
-            problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps, dense
+            problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps, dense, costs
         )
         result.rss_at_check = current_rss()
         output = OutputDirectory(spec.out, "run", problem.hash, force=spec.force, problem_name=problem.name)
@@ -384,7 +385,7 @@ def execute(
                         ),
                         None,
                     )
-                    result.limit_costs = limit_costs(problem, base, noise=spec.noise)
+                    result.limit_costs = limit_costs(problem, base, noise=spec.noise, instance=instance)
             if spec.open:
                 if progress is not None:
                     say(

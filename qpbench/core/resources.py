@@ -332,6 +332,7 @@ WAYS_OUT = {
     "fewer arms, or fewer solvers per run",
     "graph matrices": "fewer arms, or a sparser graph (topology.graph)",
     "kinematics": "fewer arms (arms.count)",
+    "limit costs": "fewer arms (arms.count)",
     "QP matrices": "sparse QP matrices (--set simulation.matrix_format='\"sparse\"')",
     "steps tables": "--record-every N (keep every N-th step in steps.parquet; the summary uses every step)",
     "reference sequence": "--mode closed-loop, or --steps K to replay steps 0..K only, or sparse QP matrices",
@@ -378,6 +379,7 @@ def _field_of(estimate: MemoryEstimate) -> str:
         "graph matrices": "arms.count",
         "kinematics": "arms.count",
         "solver workspaces": "arms.count",
+        "limit costs": "arms.count",
     }
     return by_part.get(largest, "time.period")
 
@@ -415,12 +417,22 @@ def check_run_memory(
     open_loop: bool = False,
     steps: int | None = None,
     dense_solvers: int = 0,
+    limit_costs: bool = False,
 ) -> MemoryEstimate:
     """The hook of ``qpbench run``: refuse a run whose :func:`run_estimate` does not fit (the
     open loop's sequence counted over steps ``0..steps`` when given; ``dense_solvers`` of the
-    solvers densify the QP); returns the estimate."""
+    solvers densify the QP; ``limit_costs``: the closed loops without each limit type run too,
+    :func:`qpbench.engine.limit_cost.limit_costs`, each with an instance of its own beside the
+    run's: one more instance's graph, models, QP matrices and records); returns the estimate."""
     size = size_of(problem)
     estimate = run_estimate(size, solvers, record_every, closed_loop, False, dense_solvers)
+    if limit_costs:
+        instance = problem_estimate(size)
+        estimate.add(
+            "limit costs",
+            sum(instance.parts.values()),
+            "the closed loops without each limit type (one instance of the problem beside the run's)",
+        )
     if open_loop:
         replayed = size.steps if steps is None else min(size.steps, steps + 1)
         short = RunSize(replayed, size.arms, size.joints, size.max_arm_joints, size.edges, size.sparse, size.m)

@@ -31,7 +31,7 @@ from qpbench.analysis.metrics import summarize
 from qpbench.backends import create_backend
 from qpbench.core.records import Rollout
 from qpbench.engine.simulate import rollout
-from qpbench.model.instance import instantiate
+from qpbench.model.instance import Instance, instantiate
 from qpbench.spec.problem import Problem, problem_from_dict
 
 #: The backend whose closed loop the costs are measured with.
@@ -109,20 +109,25 @@ def _measures(problem: Problem, run: Rollout) -> dict[str, float]:
     }
 
 
-def limit_costs(problem: Problem, base: Rollout | None = None, noise: Any = "problem") -> pd.DataFrame:
+def limit_costs(
+    problem: Problem, base: Rollout | None = None, noise: Any = "problem", instance: Instance | None = None
+) -> pd.DataFrame:
     """One row per limit type ``problem`` applies (columns :data:`COLUMNS`; module docstring):
     the share of steps it binds (``steps_active``, :mod:`qpbench.analysis.binding`) and the
     drift, task residual and tracking error with and without it, from closed loops of
     :data:`COST_BACKEND`. ``base`` is that backend's rollout of ``problem`` when the run has one
     (else it is rolled out here); ``noise`` as :func:`qpbench.engine.simulate.rollout` takes it.
-    Empty for a problem without limits."""
+    Empty for a problem without limits. ``instance``: the run's instance of ``problem`` to reuse
+    (built here when None); each problem without a limit type gets its own, one at a time."""
     kinds = applied_types(problem)
     if not kinds:
         return pd.DataFrame(columns=COLUMNS)
-    instance = instantiate(problem)
+    if instance is None:
+        instance = instantiate(problem)
     if base is None:
         base = rollout(problem, create_backend(COST_BACKEND), instance=instance, noise=noise)
     shares = active_shares(rollout_activity(problem, base, instance))
+    del instance  # (the caller's stays; one built here is freed before the loops below)
     with_limits = _measures(problem, base)
     rows = []
     for kind in kinds:
