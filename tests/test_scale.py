@@ -224,7 +224,7 @@ def test_the_memory_estimate_follows_real_runs(tmp_path, arms):
     assert "- memory: peak resident memory" in (out / "report.md").read_text()
 
 
-@pytest.mark.slow  # two instance builds in fresh processes and two bounded rows, about a minute
+@pytest.mark.slow  # two instance builds in fresh processes (each importing qpbench) and two bounded rows
 def test_the_scaling_section_measures_build_memory_and_the_bounded_ratio():
     """Bench section 4 at 8 and 16 arms: each size's instance build time and peak memory from a
     fresh process, the bounded/unbounded ratio, a slow solver stopped above its size (said in the
