@@ -17,12 +17,18 @@ from scipy.spatial import cKDTree
 
 from qpbench.core.errors import TopologyError
 
+#: Arms up to which a problem's graph is handed on as dense arrays
+#: (:meth:`qpbench.spec.problem.Problem.topology`); above, as sparse CSR matrices (an ``s x s``
+#: array of 8-byte numbers is 800 MB at 10000 arms).
+DENSE_TOPOLOGY_ARMS = 1024
+
 
 @dataclass(frozen=True)
 class Topology:
-    """Adjacency ``W`` (symmetric, zero diagonal, entries >= 0) and pinning vector ``v``."""
+    """Adjacency ``W`` (symmetric, zero diagonal, entries >= 0; a dense array or a scipy sparse
+    matrix) and pinning vector ``v``."""
 
-    adjacency: np.ndarray
+    adjacency: np.ndarray | sp.csr_matrix
     pinning: np.ndarray
 
     @property
@@ -38,10 +44,12 @@ class Topology:
         return np.diag(W.sum(axis=1)) - W
 
     @property
-    def consensus(self) -> np.ndarray:
-        """``L + V`` (s x s; sparse CSR when ``W`` is sparse)."""
+    def consensus(self) -> np.ndarray | sp.csr_matrix:
+        """``L + V`` (s x s; sparse CSR with sorted indices when ``W`` is sparse)."""
         if sp.issparse(self.adjacency):
-            return (self.laplacian + sp.diags(np.asarray(self.pinning, dtype=float))).tocsr()
+            LV = (self.laplacian + sp.diags(np.asarray(self.pinning, dtype=float))).tocsr()
+            LV.sort_indices()
+            return LV
         return self.laplacian + np.diag(self.pinning)
 
     def unreachable_arms(self) -> list[int]:

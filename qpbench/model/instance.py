@@ -14,6 +14,7 @@ import numpy as np
 
 from qpbench.core.errors import ProblemFileError
 from qpbench.core.kinematics import Arm
+from qpbench.core.robot import team_joint_limits
 from qpbench.model.collision import CollidingLimitSet, CollisionAvoidance
 from qpbench.model.limits import build_limit_set
 from qpbench.model.scheme import SchemeBuilder
@@ -46,7 +47,7 @@ def instantiate(problem: Problem) -> Instance:
     limits = None
     if problem.limits is not None:
         limits = build_limit_set(
-            problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms], topology.consensus, arms
+            problem.limits.to_table(), team_joint_limits([arm.robot for arm in arms]), topology.consensus, arms
         )
     if problem.collision is not None and limits is not None:  # collision rows (qpbench.model.collision)
         col = problem.collision

@@ -30,13 +30,26 @@ import scipy.sparse as sp
 from qpbench.core.catalogue import builtin_problem_names
 from qpbench.core.channel import MAX_ROUNDS, ChannelSettings
 from qpbench.core.errors import ProblemFileError, RobotDescriptionError, TopologyError
-from qpbench.core.kinematics import Arm, placement
+from qpbench.core.kinematics import Arm, ArmModel, placement
 from qpbench.core.names import name_problem
 from qpbench.core.noise import NOISE_CHANNELS, NOISE_KINDS, NoiseSetting
 from qpbench.core.paths import PATH_KINDS, Path, path_from_spec
 from qpbench.core.resources import RunSize, check_problem_memory, graph_edges
-from qpbench.core.robot import RobotDescription, builtin_robot_names, description_from_table, load_builtin_robot
-from qpbench.core.topology import GRAPHS, SPARSE_GRAPHS, Topology, sparse_from_edges, sparse_random_geometric
+from qpbench.core.robot import (
+    RobotDescription,
+    builtin_robot_names,
+    description_from_table,
+    load_builtin_robot,
+    team_joint_limits,
+)
+from qpbench.core.topology import (
+    DENSE_TOPOLOGY_ARMS,
+    GRAPHS,
+    SPARSE_GRAPHS,
+    Topology,
+    sparse_from_edges,
+    sparse_random_geometric,
+)
 from qpbench.spec.checker import Checker
 from qpbench.spec.collision import KEYS as COLLISION_KEYS
 from qpbench.spec.collision import CollisionSection
@@ -704,7 +717,7 @@ class ProblemSpec(_Section):
         )
         limits = None
         if "limits" in raw:  # joint limits (qpbench.spec.limits)
-            robot_limits = [arms.descriptions[r].joint_limits() for r in arms.robot]
+            robot_limits = team_joint_limits([arms.descriptions[r] for r in arms.robot])
             robots = [arms.descriptions[r] for r in arms.robot]
             limits = LimitsSection.from_table(ck, raw, robot_limits, time.period, robots)
         realtime = RealtimeSection.from_table(ck, tables["realtime"], time.period) if "realtime" in raw else None
@@ -997,21 +1010,39 @@ class Problem:
         return None if self.spec.noise is None else self.spec.noise.setting()
 
     def topology(self) -> Topology:
-        """The graph of the ``[topology]`` section (``spec.topology``), dense: the graph validation
-        built (sparse), made dense on first use and kept (read-only, shared by every instance)."""
+        """The graph of the ``[topology]`` section (``spec.topology``): the graph validation built
+        (sparse), made dense on first use for a team of at most :data:`DENSE_TOPOLOGY_ARMS` arms
+        and kept sparse (CSR) above (an ``s x s`` array is 800 MB at 10000 arms); kept, read-only,
+        shared by every instance."""
         if self._topology is None:
             built = self.spec.topology.graph_built
-            W = built.adjacency.toarray() if sp.issparse(built.adjacency) else np.array(built.adjacency, dtype=float)
+            W = built.adjacency
+            if sp.issparse(W) and W.shape[0] > DENSE_TOPOLOGY_ARMS:
+                W = sp.csr_matrix(W, dtype=float)
+                W.sort_indices()
+                arrays = [W.data, W.indices, W.indptr]
+            else:
+                W = W.toarray() if sp.issparse(W) else np.array(W, dtype=float)
+                arrays = [W]
             v = np.array(built.pinning, dtype=float)
-            for array in (W, v):
+            for array in (*arrays, v):
                 array.flags.writeable = False
             self._topology = Topology(W, v)
         return self._topology
 
     def build_arms(self) -> list[Arm]:
+        """The arms of ``[arms]``, each at its base; the arms of one robot share one pinocchio model
+        for their one-arm computations (:class:`qpbench.core.kinematics.ArmModel`)."""
         a = self.spec.arms
+        shared = {name: ArmModel(self.robots[name]) for name in dict.fromkeys(a.robot)}
         return [
-            Arm(i + 1, self.robots[a.robot[i]], placement(list(a.bases[i]), list(a.base_rpy)), np.array(a.h[i]))
+            Arm(
+                i + 1,
+                self.robots[a.robot[i]],
+                placement(list(a.bases[i]), list(a.base_rpy)),
+                np.array(a.h[i]),
+                shared[a.robot[i]],
+            )
             for i in range(a.count)
         ]
 
