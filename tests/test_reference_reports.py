@@ -46,7 +46,14 @@ def test_committed_reports_link_only_committed_files():
     assert not [p for p in tracked if p.suffix == ".parquet"], "step records are not committed"
     assert not [p for p in tracked if p.suffix == ".toml"], "inputs (sweep files) live outside reports/"
     size = sum(p.stat().st_size for p in tracked)
-    assert size < 3_000_000, f"reports/ holds {size / 1e6:.1f} MB; keep it under 3 MB"
+    # small: Markdown, small CSVs and headline figures, about 300 kB a report at most
+    assert size < 3_500_000, f"reports/ holds {size / 1e6:.2f} MB; keep it under 3.5 MB"
+    per_report: dict[str, int] = {}
+    for p in tracked:
+        top = p.relative_to(REPORTS).parts[0]
+        per_report[top] = per_report.get(top, 0) + p.stat().st_size
+    large = {name: n for name, n in per_report.items() if n > 300_000}
+    assert not large, f"reports over 300 kB (prune them: python -m qpbench.report.reference DIR): {large}"
 
 
 def test_sweep_file_lives_in_sweeps():

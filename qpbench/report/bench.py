@@ -108,7 +108,7 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                         lambda v: v <= 3.0,
                     )
                 )
-    largest = max(table, key=lambda r: r["arms"])
+    largest = max(table, key=lambda r: r["arms"], default={})
     if "build_s" in largest:  # (results written before section 4 measured the instance have none)
         s = largest["arms"]
         ratios = [r["bounded_ratio"] for r in table if np.isfinite(r.get("bounded_ratio", np.nan))]
