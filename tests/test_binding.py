@@ -38,6 +38,7 @@ BINDING = {
     "pentagram-fast": ("velocity", "acceleration"),
     "point-to-point-cell": ("velocity",),
     "pentagram-payload": ("torque",),
+    "pentagram-payload-mujoco": ("torque",),
 }
 
 
@@ -267,3 +268,43 @@ def test_pentagram_speed_runs_the_same_curve_faster():
         load_problem("pentagram", ["path.speed=-1.0"])
     with pytest.raises(ProblemFileError, match="path.speed"):
         load_problem("point-to-point", ["path.speed=2.0"])
+
+
+def _check_motors_at_their_ratings(problem, run_, share: float) -> None:
+    """The MuJoCo plant's applied torques (``Rollout.torque``, N m) reach the ratings of the robot
+    file on at least ``share`` of the steps and never pass them; where the plant clipped a
+    command (``Rollout.saturated``: ``|tau_c| > tau_max``), the computed torque
+    ``tau_c = M(q) qdd + n(q, qd)`` passed the rating by round-off only (1e-9 relative)."""
+    arms = problem.build_arms()
+    limit = stacked_limits(problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms])["torque"]
+    torque = run_.torque
+    assert torque is not None and torque.shape == (len(run_.step), limit.size)
+    assert np.all(np.abs(torque) <= limit * (1 + KEEP))
+    at_rating = np.any(np.abs(torque) >= limit * (1 - TOLERANCE), axis=1)
+    assert at_rating.mean() >= share, f"the motors are at their ratings on {at_rating.mean():.3%} of the steps"
+    clipped = np.flatnonzero(run_.saturated.any(axis=1))
+    dynamics = TeamDynamics(arms)
+    for k in clipped[:: max(1, clipped.size // 50)]:
+        tau_c = dynamics.inverse_dynamics(run_.q[k], run_.qd[k], run_.qdd[k])
+        assert np.all(np.abs(tau_c) <= limit * (1 + KEEP)), f"step {k}: the plant clipped more than round-off"
+
+
+def test_pentagram_payload_mujoco_drives_the_motors_into_their_ratings():
+    """The first 500 steps of pentagram-payload-mujoco (the slow test below runs it whole): the
+    torque rows bind from the first step in MuJoCo as on the kinematic plant, and the motors the
+    plant drives work at their ratings."""
+    problem = load_problem("pentagram-payload-mujoco")
+    assert problem.simulation.plant == "mujoco"
+    instance = instantiate(problem)
+    run_ = rollout(problem, create_backend("exact-structured"), instance=instance, steps=500)
+    assert run_.completed, run_.reason
+    shares = active_shares(rollout_activity(problem, run_, instance))
+    assert shares["torque_active"] >= 0.05
+    _check_motors_at_their_ratings(problem, run_, 0.05)
+
+
+@pytest.mark.slow
+def test_pentagram_payload_mujoco_binds_the_torque_ratings_over_the_whole_run():
+    run_, shares = _full_run("pentagram-payload-mujoco")
+    _check_binds_and_keeps("pentagram-payload-mujoco", run_, shares)
+    _check_motors_at_their_ratings(load_problem("pentagram-payload-mujoco"), run_, 0.05)

@@ -54,6 +54,7 @@ def test_builtin_problems_load():
         "pentagram-mujoco",
         "pentagram-noisy",
         "pentagram-payload",
+        "pentagram-payload-mujoco",
         "pentagram-torque",
         "point-to-point",
         "point-to-point-cell",
