@@ -366,8 +366,19 @@ def cmd_report(args) -> int:
 
 def cmd_bench(args) -> int:
     from qpbench.apps.bench.suite import run_bench
+    from qpbench.engine.rundir import OutputDirectoryError, refuse_own_files
 
-    out = Path(args.out)
+    out = Path(args.out).absolute()
+    for path in (out.with_suffix(".md"), out.with_suffix(".json")):  # before minutes of timing, not after
+        refuse_own_files(path)
+        if path.is_dir():
+            raise OutputDirectoryError(f"{path}: --out {args.out} would write this file, which is a directory")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputDirectoryError(f"{out.parent}: --out cannot be written here ({exc.strerror or exc})") from None
+    if not os.access(out.parent, os.W_OK):
+        raise OutputDirectoryError(f"{out.parent}: --out is not writable; choose a writable --out")
     results = run_bench(out, quick=args.quick)
     print((out.with_suffix(".md")).read_text())
     print(f"wrote {out.with_suffix('.md')} and {out.with_suffix('.json')}")

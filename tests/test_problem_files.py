@@ -162,6 +162,15 @@ def test_bad_override_names_the_field(tmp_path):
         load_problem(path, ["gains.rho"])
 
 
+@pytest.mark.parametrize("override", ["=5", " =5", "gains.=1", ".rho=1", "gains..rho=1"])
+def test_an_override_without_a_key_is_refused_as_one(tmp_path, override):
+    """An empty key or an empty part of a dotted key is refused as a malformed override (the
+    hostile sweep's ``--set =5`` said "unknown key" with no key named, or set a key '')."""
+    path = write(tmp_path, GOOD)
+    with pytest.raises(ProblemFileError, match=rf"override {re.escape(repr(override))} must have the form key=value"):
+        load_problem(path, [override])
+
+
 def test_unknown_problem_name_lists_the_builtin_ones():
     with pytest.raises(ProblemFileError, match=r"built-in problems are \['pentagram'"):
         load_problem("pentagon")

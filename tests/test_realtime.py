@@ -127,6 +127,23 @@ def test_a_solve_slower_than_the_deadline_misses_every_step_under_measured_laten
     assert row["latency_p50"] >= 3 and row["busy_steps"] == int((~trace.solved).sum())
 
 
+@pytest.mark.parametrize("speed", ["1e-300", "5e-324"])
+def test_a_slowdown_past_the_run_holds_every_answer_back(speed):
+    """A ``speed`` so small that the latency in periods overflows an integer (1e-300) or the
+    floats (5e-324: an infinite latency) was an ``OverflowError`` traceback; such an answer would
+    arrive after the run: its delay is the run's length, every step after the start-up misses,
+    and no later answer acts."""
+    problem = load_problem(
+        "point-to-point", ["time.duration=0.02", 'realtime.latency="measured"', f"realtime.speed={speed}"]
+    )
+    run = rollout(problem, create_backend("exact"))
+    trace = run.realtime
+    later = np.flatnonzero(trace.solved)[1:]
+    assert later.size >= 1
+    assert (trace.delay[later] == len(trace.delay)).all() and trace.miss[later].all()
+    assert (trace.applied_from == 0).all()
+
+
 def test_a_slowdown_makes_a_fast_solver_late():
     """``speed`` scales the measured latency: at 1e-6 every solve (more than 1 ns here) is later
     than the 1 ms deadline, whatever the machine's load."""

@@ -235,6 +235,8 @@ def load_manifest(export_dir: str | Path) -> dict[str, Any]:
         ) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RecordFileError(f"{path}: cannot be read as JSON ({exc}); export the sequence again") from None
+    except RecursionError:
+        raise RecordFileError(f"{path}: cannot be read as JSON (nested too deep); export the sequence again") from None
     if not isinstance(manifest, dict) or not {"problem", "steps"} <= set(manifest):
         raise RecordFileError(
             f"{path}: is not a qpbench export manifest (no 'problem' and 'steps'); export the sequence again"

@@ -30,6 +30,7 @@ import pandas as pd
 from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.theory import RANDOM_MODELS, theory_row
+from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import Rollout
@@ -47,7 +48,7 @@ from qpbench.engine.harness import (
 )
 from qpbench.engine.limit_cost import COST_BACKEND, limit_costs
 from qpbench.engine.replay import NoReferenceError, default_cache_dir
-from qpbench.engine.rundir import Checkpoints, OutputDirectory
+from qpbench.engine.rundir import Checkpoints, OutputDirectory, OutputDirectoryError
 from qpbench.engine.simulate import failed_rollout, rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
 from qpbench.model.instance import instantiate
@@ -234,7 +235,7 @@ def solver_metadata(entries: Sequence[SolverEntry], threads: int) -> dict[str, d
         backend = entry.create()
         solvers[entry.label] = {
             "backend": entry.backend,
-            "version": backend.version(),
+            "version": backend_version(backend),
             "settings": backend.settings,
             "threads": threads,
         }
@@ -346,69 +347,76 @@ def execute(
         output = OutputDirectory(spec.out, "run", problem.hash, force=spec.force, problem_name=problem.name)
         if output.replaces:
             say(f"qpbench: note: {output.replaces}")
-    cache = _cache(spec, say)
-    if output is not None:
-        checkpoints = Checkpoints(spec.out, spec.resume_key())
-        result.resumed = checkpoints.count()
-        if result.resumed:
-            say(f"qpbench: resuming: {result.resumed} finished rollout(s) or replay(s) kept from an interrupted run")
-    noise = problem.noise if spec.noise == "problem" else spec.noise
-    with threadpool_limits(limits=spec.threads):
-        result.timer_overhead_ns = timer_overhead_ns()
-        try:
-            if spec.closed:
-                instance = instance or instantiate(problem)
-                result.rollouts = closed_loop(
-                    problem, list(spec.solvers), instance, progress, spec.guard, checkpoints, noise=spec.noise
+    try:  # the staging folder goes with any error (and Ctrl-C with no checkpoint to keep)
+        cache = _cache(spec, say)
+        if output is not None:
+            checkpoints = Checkpoints(spec.out, spec.resume_key())
+            result.resumed = checkpoints.count()
+            if result.resumed:
+                say(
+                    f"qpbench: resuming: {result.resumed} finished rollout(s) or replay(s) kept from an interrupted run"
                 )
-                for run in result.rollouts:
-                    if not run.completed:
-                        where = f" at step {run.failed_step}" if run.failed_step is not None else ""
-                        say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
-                if spec.theory:
-                    result.theory = _theory(spec, noise, result.rollouts, instance, twins)
-                if spec.limit_costs and problem.limits is not None:
-                    base = next(
-                        (
-                            run
-                            for entry, run in zip(spec.solvers, result.rollouts)
-                            if entry.backend == COST_BACKEND and not entry.settings
-                        ),
-                        None,
+        noise = problem.noise if spec.noise == "problem" else spec.noise
+        with threadpool_limits(limits=spec.threads):
+            result.timer_overhead_ns = timer_overhead_ns()
+            try:
+                if spec.closed:
+                    instance = instance or instantiate(problem)
+                    result.rollouts = closed_loop(
+                        problem, list(spec.solvers), instance, progress, spec.guard, checkpoints, noise=spec.noise
                     )
-                    result.limit_costs = limit_costs(problem, base, noise=spec.noise)
-            if spec.open:
-                if progress is not None:
-                    say(
-                        f"open loop: replaying the reference sequence of {problem.name} through "
-                        f"{len(spec.solvers)} solver(s)"
-                    )
-                try:
-                    result.replays = open_loop(
-                        problem,
-                        list(spec.solvers),
-                        steps=spec.steps,
-                        cache_dir=cache,
-                        guard=spec.guard,
-                        checkpoints=checkpoints,
-                        progress=progress,
-                    )
-                except NoReferenceError as exc:
-                    result.notes.append(f"no open loop: {exc}")
-                    say(f"qpbench: {exc}")
-        except KeyboardInterrupt:
-            if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
-                raise
-            result.interrupted = True
-            result.rollouts, result.replays = _finished(spec, checkpoints)
-            result.notes.append(
-                "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
-                "again to resume from the finished ones"
-            )
-    if output is not None:
-        _write(result, output)
-        if not result.interrupted:
-            checkpoints.clear()
+                    for run in result.rollouts:
+                        if not run.completed:
+                            where = f" at step {run.failed_step}" if run.failed_step is not None else ""
+                            say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
+                    if spec.theory:
+                        result.theory = _theory(spec, noise, result.rollouts, instance, twins)
+                    if spec.limit_costs and problem.limits is not None:
+                        base = next(
+                            (
+                                run
+                                for entry, run in zip(spec.solvers, result.rollouts)
+                                if entry.backend == COST_BACKEND and not entry.settings
+                            ),
+                            None,
+                        )
+                        result.limit_costs = limit_costs(problem, base, noise=spec.noise)
+                if spec.open:
+                    if progress is not None:
+                        say(
+                            f"open loop: replaying the reference sequence of {problem.name} through "
+                            f"{len(spec.solvers)} solver(s)"
+                        )
+                    try:
+                        result.replays = open_loop(
+                            problem,
+                            list(spec.solvers),
+                            steps=spec.steps,
+                            cache_dir=cache,
+                            guard=spec.guard,
+                            checkpoints=checkpoints,
+                            progress=progress,
+                        )
+                    except NoReferenceError as exc:
+                        result.notes.append(f"no open loop: {exc}")
+                        say(f"qpbench: {exc}")
+            except KeyboardInterrupt:
+                if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
+                    raise
+                result.interrupted = True
+                result.rollouts, result.replays = _finished(spec, checkpoints)
+                result.notes.append(
+                    "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
+                    "again to resume from the finished ones"
+                )
+        if output is not None:
+            _write(result, output)
+            if not result.interrupted:
+                checkpoints.clear()
+    except BaseException:
+        if output is not None:
+            output.discard()
+        raise
     return result
 
 
@@ -432,6 +440,14 @@ def _write(result: RunResult, output) -> None:
             limit_costs=result.limit_costs,
         )
         output.commit()
+    except OSError as exc:  # a full disk, a folder gone read-only: the finished pieces stay checkpointed
+        output.discard()
+        raise OutputDirectoryError(
+            f"{output.target}: cannot write the run's output ({exc.strerror or exc}"
+            + (f": {exc.filename}" if exc.filename else "")
+            + "); the rollouts and replays checkpointed are kept: run the same command again, once there is "
+            "room, to resume from them"
+        ) from None
     except BaseException:
         output.discard()
         raise

@@ -70,6 +70,7 @@ from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.aggregate import CELL_FAILED, CELL_STATUSES, INTERRUPTED, PENDING, count
 from qpbench.apps.orchestrate import RunSpec, execute
+from qpbench.backends import backend_version
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.catalogue import ENTRY_POINT_GROUP
 from qpbench.core.environment import blas_threads, machine, package_versions
@@ -168,7 +169,7 @@ def fingerprint(problem, entries, backends, noise: dict[str, Any] | None) -> str
         "qpbench": __version__,
         "problem_hash": problem.hash,
         "solvers": [
-            {"label": e.label, "backend": e.backend, "settings": b.settings, "version": b.version()}
+            {"label": e.label, "backend": e.backend, "settings": b.settings, "version": backend_version(b)}
             for e, b in zip(entries, backends)
         ],
         "noise": noise,
@@ -229,7 +230,7 @@ def load_sweep(path: str | Path) -> Sweep:
         problem, entries, backends = _resolve(cell)
         cells.append(Cell(p, s, seed, n, overrides, fingerprint(problem, entries, backends, n)))
         for entry, backend in zip(entries, backends):
-            versions[entry.backend] = backend.version()
+            versions[entry.backend] = backend_version(backend)
             if entry.backend not in seen:
                 seen.add(entry.backend)
                 dist = _distribution(entry.backend)
@@ -332,7 +333,7 @@ def _read_cell(path: Path, cell: Cell) -> pd.DataFrame:
 def _read_failed(path: Path, cell: Cell) -> dict[str, Any]:
     try:
         row = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError, RecursionError) as exc:
         raise SweepFileError(f"{path}: is not a readable failed-cell record ({type(exc).__name__}: {exc})") from None
     if not isinstance(row, dict) or row.get("status") != CELL_FAILED or row.get("cell") != cell.id:
         raise SweepFileError(f"{path}: is not the failed-cell record of cell {cell.id}")
@@ -639,7 +640,7 @@ def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
         manifest = json.loads(target.read_text())
     except FileNotFoundError:
         raise SweepFileError(f"{target}: no such file; is {path} the output directory of a qpbench sweep?") from None
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError, RecursionError) as exc:
         raise SweepFileError(
             f"{target}: is not a readable sweep manifest ({type(exc).__name__}: {exc}); "
             "run `qpbench sweep` on the sweep file again to rewrite it"

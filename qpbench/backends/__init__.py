@@ -21,6 +21,7 @@ from qpbench.backends.base import (
     Dimensions,
     RunSettings,
     Solution,
+    backend_version,
     guarded_setup,
     guarded_solve,
 )
@@ -33,6 +34,7 @@ __all__ = [
     "Dimensions",
     "RunSettings",
     "Solution",
+    "backend_version",
     "guarded_setup",
     "guarded_solve",
     "available_backends",

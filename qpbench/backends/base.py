@@ -15,6 +15,7 @@ noise of its dynamics, :mod:`qpbench.core.noise`). Nothing outside a backend ass
 
 from __future__ import annotations
 
+import os
 import time
 from abc import ABCMeta, abstractmethod
 from collections.abc import Mapping
@@ -436,6 +437,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
         )
     if watchdog is not None:
         watchdog.begin()
+    pid = os.getpid()
     try:
         try:
             prepared = backend.prepare(qp)
@@ -467,6 +469,8 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
             )
         elapsed = time.perf_counter_ns() - converted
     finally:
+        if os.getpid() != pid:
+            end_forked_child(backend)
         if watchdog is not None:
             watchdog.end()
         backend_call_returned()
@@ -481,6 +485,35 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
         if seconds > watchdog.budget.step:
             solution.status, solution.reason = FAILED, watchdog.budget.step_message(seconds)
     return solution
+
+
+def backend_version(backend: Backend) -> str:
+    """``backend.version()`` as recorded in ``run.json`` and a sweep's fingerprint: a plugin's
+    ``version()`` that raises or returns no string is recorded as ``unknown (...)`` with what it
+    did (the run's results are not lost to it at write time)."""
+    try:
+        version = backend.version()
+    except Exception as exc:  # a plugin's own code
+        return f"unknown (version() raised {type(exc).__name__}: {str(exc)[:120]})"
+    if not isinstance(version, str):
+        return f"unknown (version() returned a {type(version).__name__}, not a string)"
+    return version
+
+
+def end_forked_child(backend: Backend) -> None:
+    """End, at once, a process that a backend forked inside a call and that returned into
+    qpbench (``os.fork()`` in a solve: both processes come back from it). The child must not go
+    on with the run: it would write the same staging folder, the same worker pipe, the same
+    report as its parent. It says so on stderr and leaves with ``os._exit(0)`` (no exit handler,
+    no buffered file of the parent's flushed a second time); the parent goes on alone."""
+    try:
+        os.write(
+            2,
+            f"qpbench: a process forked by backend {getattr(backend, 'name', '?')!r} in a call returned into "
+            f"qpbench (pid {os.getpid()}); it ends here, the run goes on in its parent\n".encode(),
+        )
+    finally:
+        os._exit(0)
 
 
 def checked_solution(solution: Any, qp: QPSnapshot) -> Solution:

@@ -130,7 +130,7 @@ def json_field(data: NpzData, name: str = "fields") -> Any:
     """The JSON document stored as the 0-d text array ``name`` of ``data``."""
     try:
         return json.loads(str(data[name][()]))
-    except (ValueError, KeyError) as exc:
+    except (ValueError, KeyError, RecursionError) as exc:
         raise DataFileError(f"field {name!r} is not JSON ({exc})") from None
 
 

@@ -92,6 +92,13 @@ def run_isolated(
                     kind, payload = receiver.recv()
                 except (EOFError, OSError):
                     break  # the worker died while sending: reported below
+                except Exception as exc:  # not the worker's message: another process wrote the pipe
+                    _kill(process)
+                    return WorkerFailure(
+                        f"the worker process's answer could not be read ({type(exc).__name__}: {str(exc)[:120]}): "
+                        "something else wrote into its pipe (a process the backend forked?)",
+                        int(progress.value),
+                    )
                 process.join()
                 if kind == "ok":
                     return payload

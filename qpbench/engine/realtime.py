@@ -148,13 +148,19 @@ class Scheduler:
         """The answer ``x`` of step ``k``, whose solve took ``latency_ns`` (conversion, solve and,
         when ``count_build``, the build; ns, as measured on this machine)."""
         section, tau, trace = self.section, self.period, self.trace
+        with np.errstate(over="ignore"):  # (inf for a tiny speed: an answer past the run, below)
+            measured = float(np.float64(latency_ns) * 1e-9 / section.speed)
         if section.latency == "measured" and k == 0:  # the start-up (module docstring)
-            seconds, periods, delay = 0.0, latency_ns * 1e-9 / section.speed / tau, 0
+            seconds, periods, delay = 0.0, measured / tau, 0
             self._free_at = 1
         elif section.latency == "measured":
-            seconds = latency_ns * 1e-9 / section.speed
+            seconds = measured
             periods = seconds / tau
-            delay = math.ceil(periods - 1e-12) if periods > 0 else 0
+            horizon = len(trace.delay)  # an answer due past the run's last step never acts
+            if not periods <= horizon:  # (a tiny speed: past the run, or past the float range)
+                delay = horizon
+            else:
+                delay = math.ceil(periods - 1e-12) if periods > 0 else 0
             self._free_at = k + max(delay, 1)
         elif section.latency == "fixed":
             delay = section.delay_steps

@@ -26,6 +26,7 @@ before use: a file planted there can at worst be discarded, never run.
 from __future__ import annotations
 
 import hashlib
+import importlib.resources
 import json
 import os
 import shutil
@@ -63,7 +64,7 @@ def _manifest(path: Path, kind: str) -> dict[str, Any] | None:
     unreadable one)."""
     try:
         return json.loads((path / MANIFESTS[kind]).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # (RecursionError: JSON nested too deep)
         return None
 
 
@@ -115,10 +116,54 @@ def _git_tracked(directory: Path, names: list[str]) -> list[str]:
     return sorted({Path(name).name for name in listed.stdout.split("\0") if name} & set(names))
 
 
+#: The data packages qpbench reads its built-in problems, solver configurations and robots from.
+DATA_PACKAGES = ("qpbench.problems", "qpbench.solvers", "qpbench.robots")
+
+
+def own_folders() -> list[Path]:
+    """qpbench's own folders (resolved): the package's and those of its data packages
+    (:data:`DATA_PACKAGES`; in an editable install, ``problems/`` and ``solvers/`` of the
+    checkout)."""
+    folders = [Path(__file__).resolve().parents[1]]
+    for package in DATA_PACKAGES:
+        try:
+            folders.append(Path(str(importlib.resources.files(package))).resolve())
+        except (ModuleNotFoundError, TypeError):  # (not installed as a folder)
+            continue
+    return folders
+
+
+def refuse_own_files(target: str | os.PathLike, what: str = "--out") -> None:
+    """Raise :class:`OutputDirectoryError` when the output path ``target`` (symlinks resolved) is
+    inside one of qpbench's own folders (:func:`own_folders`: a report there would mix with the
+    installed code and data), is one of them or a folder that holds one (replacing it, as
+    ``--force`` does, would delete qpbench itself), or is the user's home folder or the
+    filesystem's root: refused whatever ``--force`` says."""
+    resolved = Path(target).resolve()
+    if resolved == Path(resolved.anchor) or resolved == Path.home().resolve():
+        raise OutputDirectoryError(
+            f"{target}: {what} is {'the filesystem root' if resolved == Path(resolved.anchor) else 'your home folder'}; "
+            "an output replaces its folder: choose a folder of its own (the default is qpbench-results/<problem>)"
+        )
+    for folder in own_folders():
+        if resolved == folder or folder in resolved.parents:
+            raise OutputDirectoryError(
+                f"{target}: {what} is inside qpbench's own files ({folder}); choose a folder outside the package "
+                "(the default is qpbench-results/<problem>)"
+            )
+        if resolved in folder.parents:
+            raise OutputDirectoryError(
+                f"{target}: {what} holds qpbench's own files ({folder}); an output replaces its folder: choose "
+                "a folder of its own (the default is qpbench-results/<problem>)"
+            )
+
+
 def refuse_reference_report(target: str | os.PathLike, force: bool) -> None:
-    """Raise :class:`OutputDirectoryError` when ``target`` holds a committed reference report
-    (:func:`reference_report`) and ``force`` is false: the message names the directory and
-    ``--force``."""
+    """Raise :class:`OutputDirectoryError` when ``target`` is qpbench's own folder, inside it or
+    one that holds it (:func:`refuse_own_files`, whatever ``force`` says), or when it holds a
+    committed reference report (:func:`reference_report`) and ``force`` is false: the message
+    names the directory and ``--force``."""
+    refuse_own_files(target)
     if force:
         return
     why = reference_report(target)
@@ -127,6 +172,11 @@ def refuse_reference_report(target: str | os.PathLike, force: bool) -> None:
             f"{target}: --out holds a committed reference report ({why}); writing there would replace it: "
             "choose another --out (the default is qpbench-results/<problem>), or pass --force to replace it"
         )
+
+
+#: The longest last part of an output path (bytes): the staging and old folders beside it,
+#: ``.<name>.staging-<12 hex>``, must fit the 255 bytes of a file name.
+MAX_NAME_BYTES = 255 - len(".") - len(".staging-") - 12
 
 
 class OutputDirectory:
@@ -147,10 +197,23 @@ class OutputDirectory:
         # absolute from the start: a backend that changes the working directory (os.chdir) in a
         # solve must not move the output
         self.target = Path(target).absolute()
+        if len(os.fsencode(self.target.name)) > MAX_NAME_BYTES:
+            raise OutputDirectoryError(
+                f"{target}: the last part of --out is {len(os.fsencode(self.target.name))} bytes long; at most "
+                f"{MAX_NAME_BYTES} (the staging folder beside it adds {255 - MAX_NAME_BYTES} to the 255 a name may have)"
+            )
         self.kind = kind
         self.run_id = uuid.uuid4().hex
         self.replaces: str | None = None  # a note when an earlier output of the problem is replaced
-        self._check(problem_hash, problem_name, force)
+        try:
+            if self.target.is_symlink():  # write where the link points (committing would replace the link)
+                self.target = self.target.resolve()
+            refuse_own_files(self.target)
+            self._check(problem_hash, problem_name, force)
+        except OSError as exc:
+            raise OutputDirectoryError(
+                f"{self.target}: --out cannot be read ({exc.strerror or exc}); choose another --out"
+            ) from None
         parent = self.target.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
@@ -307,13 +370,22 @@ class Checkpoints:
             return None
 
     def save(self, name: str, arrays: dict[str, np.ndarray]) -> None:
-        """Save the piece ``name`` given as ``arrays`` (numbers, booleans or text; no objects)."""
+        """Save the piece ``name`` given as ``arrays`` (numbers, booleans or text; no objects).
+        A checkpoint only lets an interrupted run resume: one that cannot be written (a full disk,
+        a folder made read-only) is a warning, and the run goes on with the piece in memory."""
 
         def writer(tmp: Path) -> None:
             with open(tmp, "wb") as handle:
                 np.savez(handle, checkpoint=np.array(name), **arrays)
 
-        write_with(self._path(name), writer)
+        try:
+            write_with(self._path(name), writer)
+        except OSError as exc:
+            warnings.warn(
+                f"cannot save the checkpoint of {name} in {self.directory} ({exc.strerror or exc}); the run goes "
+                "on, but an interrupted run would compute it again",
+                stacklevel=2,
+            )
 
     def count(self) -> int:
         return len(list(self.directory.glob("*" + self.SUFFIX)))

@@ -123,31 +123,32 @@ def limits_section(
                 for k in ("position", "velocity", "acceleration")
                 if any(np.isfinite(u[k]).any() for u in usages.values())
             ]
-            fig, axes = plt.subplots(len(kinds), 1, figsize=(9, 2.7 * len(kinds)), sharex=True, squeeze=False)
-            axes = axes[:, 0]
-            peaks = []
-            for label, u in usages.items():
-                peaks.append(
-                    {
-                        "solver": label,
-                        **{
-                            f"{k}_usage_max": float(np.nanmax(u[k])) if np.isfinite(u[k]).any() else np.nan
-                            for k in ("position", "velocity", "acceleration")
-                        },
-                    }
-                )
+            peaks = [
+                {
+                    "solver": label,
+                    **{
+                        f"{k}_usage_max": float(np.nanmax(u[k])) if np.isfinite(u[k]).any() else np.nan
+                        for k in ("position", "velocity", "acceleration")
+                    },
+                }
+                for label, u in usages.items()
+            ]
+            if kinds:  # (none when every rollout stopped before a step's joints were recorded)
+                fig, axes = plt.subplots(len(kinds), 1, figsize=(9, 2.7 * len(kinds)), sharex=True, squeeze=False)
+                axes = axes[:, 0]
+                for label, u in usages.items():
+                    for ax, key in zip(axes, kinds):
+                        ax.plot(u["t"], u[key], label=label, lw=1)
                 for ax, key in zip(axes, kinds):
-                    ax.plot(u["t"], u[key], label=label, lw=1)
-            for ax, key in zip(axes, kinds):
-                ax.axhline(1.0, color="k", ls="--", lw=0.8)
-                ax.set_ylabel(f"{key} / limit")
-            for ax in axes:
-                if any(not line.get_label().startswith("_") for line in ax.lines):
-                    ax.legend(fontsize=7, ncol=2)
-                    break
-            axes[-1].set_xlabel("t (s)")
-            fig.suptitle(f"{meta['problem']}: limited joints against their limits (largest over joints; 1 = limit)")
-            _save(fig, figures_dir / "limits_usage.png")
+                    ax.axhline(1.0, color="k", ls="--", lw=0.8)
+                    ax.set_ylabel(f"{key} / limit")
+                for ax in axes:
+                    if any(not line.get_label().startswith("_") for line in ax.lines):
+                        ax.legend(fontsize=7, ncol=2)
+                        break
+                axes[-1].set_xlabel("t (s)")
+                fig.suptitle(f"{meta['problem']}: limited joints against their limits (largest over joints; 1 = limit)")
+                _save(fig, figures_dir / "limits_usage.png")
             active = [f"{kind}_active" for kind in BOUND_TYPES if kind in _applied(spec)]
             active = [c for c in active if c in summary.columns]
             peaks_frame = pd.DataFrame(peaks)
@@ -173,8 +174,7 @@ def limits_section(
                     ["solver", "position_usage_max", "velocity_usage_max", "acceleration_usage_max", *active],
                 ),
                 "",
-                "![limits](figures/limits_usage.png)",
-                "",
+                *(["![limits](figures/limits_usage.png)", ""] if kinds else []),
             ]
     lines += cost_lines(spec, costs)
     if table is not None and replays is not None and "active_bounds" in replays.columns:

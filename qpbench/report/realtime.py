@@ -21,6 +21,7 @@ import matplotlib
 import pandas as pd
 
 from qpbench.core.atomic import write_text
+from qpbench.core.errors import RecordFileError
 from qpbench.report.figures import _save
 from qpbench.report.markdown import markdown_table
 from qpbench.report.reference import compact_png
@@ -211,16 +212,28 @@ def _meta(out: Path) -> dict[str, Any]:
     for sweep in FILES:
         path = out / f"{sweep}.json"
         if path.is_file():
-            sweeps[sweep] = json.loads(path.read_text())
+            try:
+                sweeps[sweep] = json.loads(path.read_text())
+            except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+                raise RecordFileError(
+                    f"{path}: cannot be read as JSON ({type(exc).__name__}); run the study's {sweep} sweep again"
+                ) from None
+            if not isinstance(sweeps[sweep], dict):
+                raise RecordFileError(f"{path}: is not the record of a real-time sweep; run the {sweep} sweep again")
     return sweeps
 
 
 def render_study(out: str | Path) -> Path:
     """``report.md`` and the figures of a real-time study directory, from its files."""
     out = Path(out)
+    if not any((out / name).is_file() for name in (*FILES.values(), *(f"{sweep}.json" for sweep in FILES))):
+        raise RecordFileError(
+            f"{out}: holds no file of a real-time study ({', '.join(FILES.values())}); run the study with "
+            f"--out {out} first"
+        )
+    meta = _meta(out)
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
-    meta = _meta(out)
     lines = [
         "# qpbench real-time study",
         "",

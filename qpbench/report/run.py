@@ -272,6 +272,8 @@ def _read_meta(out_dir: Path) -> dict[str, Any]:
         meta = json.loads(meta_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RecordFileError(f"{meta_path}: cannot be read as JSON ({exc}); {_REDO}") from None
+    except RecursionError:
+        raise RecordFileError(f"{meta_path}: cannot be read as JSON (nested too deep); {_REDO}") from None
     missing = [k for k in REQUIRED_COLUMNS["run.json"] if not isinstance(meta, dict) or k not in meta]
     if missing:
         raise RecordFileError(f"{meta_path}: lacks the key(s) {missing}; is it the run.json of a qpbench run? {_REDO}")

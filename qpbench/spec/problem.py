@@ -776,6 +776,10 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> d
             raise ProblemFileError(source, None, f"override {item!r} must have the form key=value")
         key, text = item.split("=", 1)
         key = key.strip()
+        if not all(part.strip() for part in key.split(".")):  # '=5', 'time.=1', 'a..b=1'
+            raise ProblemFileError(
+                source, None, f"override {item!r} must have the form key=value with a dotted key (arms.count=16)"
+            )
         try:
             value = tomllib.loads(f"v = {text}")["v"]
         except tomllib.TOMLDecodeError:

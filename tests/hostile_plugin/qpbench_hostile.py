@@ -167,3 +167,26 @@ class DropsBounds(_Hostile):
 
     def solve(self, qp, prepared=None):
         return self.honest(QPSnapshot(P=qp.P, q=qp.q, A=qp.A, b=qp.b))
+
+
+class Forks(_Hostile):
+    """``os.fork()`` inside a solve, both processes returning from it (a solver that forks a
+    helper and forgets to ``exec`` or ``_exit`` it)."""
+
+    name = "hostile-fork"
+
+    def misbehave(self, qp):
+        os.fork()
+        return self.honest(qp)
+
+
+class VersionRaises(_Hostile):
+    """``version()`` raises (a plugin that reads its version from metadata it does not have)."""
+
+    name = "hostile-version"
+
+    def version(self):
+        raise RuntimeError("no metadata")
+
+    def misbehave(self, qp):
+        return self.honest(qp)

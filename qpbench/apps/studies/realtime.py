@@ -52,6 +52,7 @@ from qpbench.core.errors import QPBenchError
 from qpbench.core.version import __version__
 from qpbench.engine.harness import closed_loop
 from qpbench.engine.replay import reference_sequence, replay
+from qpbench.engine.rundir import refuse_own_files
 from qpbench.engine.solver_config import SolverEntry
 from qpbench.report.realtime import FILES, render_study
 from qpbench.report.run import summary_frame
@@ -254,9 +255,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--threads", type=int, default=1, help="BLAS and solver threads (recorded)")
     args = parser.parse_args(argv)
-    out = Path(args.out)
+    out = Path(args.out).absolute()
+    try:
+        refuse_own_files(out)
+    except QPBenchError as exc:
+        print(f"qpbench: error: {exc}", file=sys.stderr)
+        return 2
     if args.render:
-        print(f"wrote {render_study(out)}")
+        try:
+            print(f"wrote {render_study(out)}")
+        except QPBenchError as exc:
+            print(f"qpbench: error: {exc}", file=sys.stderr)
+            return 2
         return 0
     try:
         study = load_study(args.study)

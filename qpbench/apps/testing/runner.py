@@ -89,15 +89,16 @@ def sequence_limit(problems: tuple[str, ...] = BUILTIN_SEQUENCES) -> int:
     return min(load_problem(problem).steps for problem in problems or BUILTIN_SEQUENCES)
 
 
-def check_steps(steps: int, problems: tuple[str, ...] = BUILTIN_SEQUENCES) -> int:
+def check_steps(steps: int, problems: tuple[str, ...] = BUILTIN_SEQUENCES, option: str = "--steps (steps)") -> int:
     """``steps`` if it is an integer from 1 to :func:`sequence_limit`; else a
-    :class:`QPBenchError` naming ``--steps`` and the limit."""
+    :class:`QPBenchError` naming ``option`` (``--steps`` of ``qpbench conformance``, the pytest
+    plugin's ``--qpbench-steps``: one limit for both) and the limit."""
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise QPBenchError(f"--steps (steps) must be a positive integer, got {steps!r}")
+        raise QPBenchError(f"{option} must be a positive integer, got {steps!r}")
     limit = sequence_limit(problems)
     if steps > limit:
         raise QPBenchError(
-            f"--steps (steps) = {steps} is past the end of the recorded sequences: the shortest built-in "
+            f"{option} = {steps} is past the end of the recorded sequences: the shortest built-in "
             f"problem ({', '.join(problems)}) runs {limit} steps; give at most {limit}"
         )
     return steps
