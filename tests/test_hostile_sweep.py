@@ -14,9 +14,11 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+import qpbench
 from qpbench.apps import orchestrate
 from qpbench.apps.export import load_manifest
 from qpbench.apps.studies.realtime import main as study
+from qpbench.backends import FAILED, create_backend, guarded_solve
 from qpbench.cli import main
 from qpbench.core.errors import RecordFileError
 from qpbench.engine import rundir
@@ -320,3 +322,48 @@ def test_the_realtime_study_render_of_a_folder_without_its_files_is_a_clear_erro
     (tmp_path / "period.json").write_text(DEEP_JSON)
     assert study([str(REPO / "sweeps" / "realtime.toml"), "--out", str(tmp_path), "--render"]) == 2
     assert "period.json: cannot be read as JSON" in capsys.readouterr().err
+
+
+# --- the real-time study's --render -----------------------------------------------------------
+
+
+def test_the_realtime_study_render_of_a_folder_without_its_files_is_a_clear_error(tmp_path, capsys):
+    """``--render`` on a folder that does not exist (a typo) or holds no study file: a
+    ``FileNotFoundError`` traceback from making ``figures/``; a clear error, nothing created."""
+    for out in (tmp_path / "nowhere", tmp_path):
+        assert study([str(REPO / "sweeps" / "realtime.toml"), "--out", str(out), "--render"]) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err and "holds no file of a real-time study" in err and str(out) in err
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "period.json").write_text(DEEP_JSON)
+    assert study([str(REPO / "sweeps" / "realtime.toml"), "--out", str(tmp_path), "--render"]) == 2
+    assert "period.json: cannot be read as JSON" in capsys.readouterr().err
+
+
+# --- the library API --------------------------------------------------------------------------
+
+
+def test_run_names_overrides_given_as_one_string():
+    """``qpbench.run(p, "exact", overrides="time.duration=0.05")``: the string was split into
+    characters ("override 't' must have the form key=value"); a TypeError naming the argument."""
+    with pytest.raises(TypeError, match="argument 'overrides' must be a list of 'key=value' strings"):
+        qpbench.run("three-axis-circle", "exact", overrides="time.duration=0.05")
+
+
+def test_export_sequence_names_a_wrong_argument(tmp_path):
+    """``export_sequence(problem, 5)``: "expected str, bytes or os.PathLike object, not int"."""
+    problem = qpbench.load_problem("three-axis-circle", ["time.duration=0.01"])
+    with pytest.raises(TypeError, match="argument 'out_dir' must be a folder path, got int 5"):
+        qpbench.export_sequence(problem, 5)
+    with pytest.raises(TypeError, match="argument 'problem' must be a Problem"):
+        qpbench.export_sequence("three-axis-circle", tmp_path / "exp")
+    assert not (tmp_path / "exp").exists()
+
+
+def test_a_snapshot_made_of_lists_is_a_malformed_qp_not_a_traceback():
+    """``QPSnapshot(P=[[1.0]], q=[0.0, 1.0])`` solved through the guard: ``AttributeError: 'list'
+    object has no attribute 'ndim'`` from the snapshot's own check; a failed step naming the
+    field."""
+    sol = guarded_solve(create_backend("exact"), qpbench.QPSnapshot(P=[[1.0]], q=[0.0, 1.0]))
+    assert sol.status == FAILED
+    assert sol.reason == "malformed QP at step 0: P is a list, not a numpy array or a scipy sparse matrix"

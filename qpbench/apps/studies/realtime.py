@@ -101,7 +101,45 @@ def load_study(path: str | Path) -> dict[str, Any]:
         for name in table.get("problems", []):
             if name not in study["problems"]:
                 raise StudyFileError(f"{path}: [{sweep}] names the problem {name!r}, not in [problems]")
+        for value in table[key]:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise StudyFileError(f"{path}: [{sweep}] {key}: {value!r} is not a finite number")
+            if sweep == "period" and value <= 0:
+                raise StudyFileError(f"{path}: [period] periods_ms: {value!r} is not a positive period (ms)")
+    _check_cells(path, study, values)
     return study
+
+
+def _check_cells(path: Path, study: dict[str, Any], values: dict[str, str]) -> None:
+    """Every solver the study names can be created, and every problem loads with its overrides
+    and with each value of each sweep (so that a bad name or value is an error naming the file,
+    before hours of runs, not a traceback in the middle of them)."""
+    solvers = {*study["solvers"]}
+    for sweep in values:
+        if isinstance(study.get(sweep), dict):
+            solvers |= set(study[sweep].get("solvers", []))
+    for solver in sorted(solvers, key=str):
+        try:
+            create_backend(solver)
+        except (QPBenchError, TypeError) as exc:
+            raise StudyFileError(f"{path}: solver {solver!r}: {exc}") from None
+    for name, overrides in study["problems"].items():
+        if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
+            raise StudyFileError(f"{path}: [problems] {name}: the overrides must be a list of 'key=value' strings")
+        try:
+            load_problem(name, overrides)
+        except (QPBenchError, TypeError) as exc:
+            raise StudyFileError(f"{path}: [problems] {name}: {exc}") from None
+        for sweep in values:
+            if not isinstance(study.get(sweep), dict) or name not in study[sweep].get(
+                "problems", list(study["problems"])
+            ):
+                continue
+            for value in study[sweep][values[sweep]]:
+                try:
+                    load_problem(name, cell_overrides(study, sweep, name, value))
+                except (QPBenchError, TypeError) as exc:
+                    raise StudyFileError(f"{path}: [{sweep}] {values[sweep]} = {value!r} on {name}: {exc}") from None
 
 
 def _override(sweep: str, value: float) -> list[str]:
@@ -122,16 +160,23 @@ def _cells(study: dict[str, Any], sweep: str) -> list[tuple[str, Any]]:
     return [(name, value) for name in table.get("problems", list(study["problems"])) for value in table[key]]
 
 
+def cell_overrides(study: dict[str, Any], sweep: str, name: str, value: Any) -> list[str]:
+    """The overrides of problem ``name`` in the cell of ``sweep`` at ``value``: the problem's,
+    the sweep's, the value's (:func:`_override`); for the period sweep, the horizon rounded down
+    to whole periods of the value (ms)."""
+    overrides = [*study["problems"][name], *study[sweep].get("overrides", [])]
+    if sweep == "period":
+        duration = load_problem(name, overrides).duration
+        steps = max(1, math.floor(duration / (value / 1000.0) + 1e-9))
+        overrides.append(f"time.duration={steps * value / 1000.0!r}")
+    return [*overrides, *_override(sweep, value)]
+
+
 def closed_loop_cell(study: dict[str, Any], sweep: str, name: str, value: Any) -> pd.DataFrame:
     """Every solver of ``sweep`` in closed loop on problem ``name`` at ``value``: one row per
     solver with ``value``, ``period_ms`` and :data:`CLOSED_COLUMNS`."""
     table = study[sweep]
-    overrides = [*study["problems"][name], *table.get("overrides", [])]
-    if sweep == "period":  # the horizon rounded down to whole periods of this value
-        duration = load_problem(name, overrides).duration
-        steps = max(1, math.floor(duration / (value / 1000.0) + 1e-9))
-        overrides.append(f"time.duration={steps * value / 1000.0!r}")
-    problem = load_problem(name, [*overrides, *_override(sweep, value)])
+    problem = load_problem(name, cell_overrides(study, sweep, name, value))
     runs = closed_loop(problem, [SolverEntry(s, s) for s in table.get("solvers", study["solvers"])])
     frame = summary_frame(problem, runs)
     frame["value"] = value
@@ -241,6 +286,17 @@ def run_study(study: dict[str, Any], out: Path, say: Callable[[str], None] | Non
     render_study(out)
 
 
+def _positive(text: str) -> int:
+    """An argument that is a positive integer (``--threads``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m qpbench.apps.studies.realtime", description=__doc__.split("\n\n")[0]
@@ -253,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--render", action="store_true", help="only rewrite report.md and the figures from --out's files"
     )
-    parser.add_argument("--threads", type=int, default=1, help="BLAS and solver threads (recorded)")
+    parser.add_argument("--threads", type=_positive, default=1, help="BLAS and solver threads (recorded)")
     args = parser.parse_args(argv)
     out = Path(args.out).absolute()
     try:
