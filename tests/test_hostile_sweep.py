@@ -324,22 +324,6 @@ def test_the_realtime_study_render_of_a_folder_without_its_files_is_a_clear_erro
     assert "period.json: cannot be read as JSON" in capsys.readouterr().err
 
 
-# --- the real-time study's --render -----------------------------------------------------------
-
-
-def test_the_realtime_study_render_of_a_folder_without_its_files_is_a_clear_error(tmp_path, capsys):
-    """``--render`` on a folder that does not exist (a typo) or holds no study file: a
-    ``FileNotFoundError`` traceback from making ``figures/``; a clear error, nothing created."""
-    for out in (tmp_path / "nowhere", tmp_path):
-        assert study([str(REPO / "sweeps" / "realtime.toml"), "--out", str(out), "--render"]) == 2
-        err = capsys.readouterr().err
-        assert "Traceback" not in err and "holds no file of a real-time study" in err and str(out) in err
-    assert list(tmp_path.iterdir()) == []
-    (tmp_path / "period.json").write_text(DEEP_JSON)
-    assert study([str(REPO / "sweeps" / "realtime.toml"), "--out", str(tmp_path), "--render"]) == 2
-    assert "period.json: cannot be read as JSON" in capsys.readouterr().err
-
-
 # --- the library API --------------------------------------------------------------------------
 
 

@@ -114,6 +114,16 @@ def test_the_frontiers_are_read_from_the_rows():
         ('solvers = ["exact"]\n[problems]\npentagram = []\n[period]\nperiods_ms = []', "periods_ms"),
         ('solvers = ["exact"]\n[problems]\npentagram = []\n[budget]\niterations = [1]\nproblems = ["nope"]', "nope"),
         ("solvers = [", "TOML"),
+        # found by the second hostile sweep: each a traceback in the middle of the study
+        ('solvers = ["nosuch"]\n[problems]\npentagram = []', "solver 'nosuch': unknown solver"),
+        ('solvers = ["exact"]\n[problems]\npentagram = ["time.duration=-1"]', "pentagram: .*time.duration"),
+        ('solvers = ["exact"]\n[problems]\npentagram = []\n[period]\nperiods_ms = [-1]', "not a positive period"),
+        ('solvers = ["exact"]\n[problems]\npentagram = []\n[period]\nperiods_ms = ["fast"]', "not a finite number"),
+        (
+            'solvers = ["exact"]\n[problems]\npentagram = []\n[budget]\niterations = [-2]',
+            "iterations = -2 on pentagram",
+        ),
+        ('solvers = ["exact"]\n[problems]\npentagram = []\n[speed]\nspeeds = [0]', "speeds = 0 on pentagram"),
     ],
 )
 def test_a_bad_study_file_is_named(tmp_path, text, message):
@@ -122,3 +132,11 @@ def test_a_bad_study_file_is_named(tmp_path, text, message):
     with pytest.raises(StudyFileError, match=message):
         load_study(path)
     assert main([str(path), "--out", str(tmp_path / "out")]) == 2
+
+
+def test_the_study_refuses_a_thread_count_below_one(tmp_path, capsys):
+    """``--threads 0`` ran the whole study (threadpool limits of 0 mean no limit)."""
+    with pytest.raises(SystemExit) as raised:
+        main([str(tmp_path / "s.toml"), "--out", str(tmp_path / "out"), "--threads", "0"])
+    assert raised.value.code == 2
+    assert "--threads: must be a positive integer, got 0" in capsys.readouterr().err

@@ -1506,9 +1506,21 @@ def cases() -> list[Case]:
             "lib-reference-steps",
         )
     )
-    add(lib("qpbench.QPSnapshot(P=[[1.0]], q=[0.0, 1.0])", ("q",), "lib-snapshot-shapes"))
+    # a snapshot is checked before a backend sees it (QPSnapshot.problems, in guarded_solve)
+    solved = "\nsol = qpbench.backends.guarded_solve(qpbench.create_backend('exact'), qp)\nraise ValueError(sol.reason)"
     add(
-        lib("import numpy as np\nqpbench.QPSnapshot(P=np.array([[np.nan]]), q=np.zeros(1))", ("P",), "lib-snapshot-nan")
+        lib(
+            "qp = qpbench.QPSnapshot(P=[[1.0]], q=[0.0, 1.0])" + solved,
+            ("malformed", "P is a list"),
+            "lib-snapshot-lists",
+        )
+    )
+    add(
+        lib(
+            "import numpy as np\nqp = qpbench.QPSnapshot(P=np.array([[np.nan]]), q=np.zeros(1))" + solved,
+            ("malformed", "P"),
+            "lib-snapshot-nan",
+        )
     )
     add(
         lib("qpbench.export_sequence(qpbench.load_problem('three-axis-circle'), 5)", ("out_dir",), "lib-export-int-out")
@@ -1521,7 +1533,6 @@ def cases() -> list[Case]:
         "sweep-nan",
         "sweep-inf",
         "sweep-complex",
-        "sweep-list",
         "sweep-none",
         "sweep-status",
         "sweep-xnone",
@@ -1533,10 +1544,11 @@ def cases() -> list[Case]:
         "sweep-object",
     ):
         add(plugin_run(backend, check=summary_says(backend, *failed)))
+    add(plugin_run("sweep-list", check=summary_says("sweep-list", "solved")))  # a list of numbers is a vector
     add(plugin_run("sweep-sleep", check=summary_says("sweep-sleep", *failed)))
     add(plugin_run("sweep-f16", check=summary_says("sweep-f16", *failed)))
     add(plugin_run("sweep-mutate", check=summary_says("sweep-mutate", *failed)))
-    add(plugin_run("sweep-bounds", check=summary_says("sweep-bounds", *failed), extra=()))
+    add(plugin_run("sweep-bounds"))  # three-axis-circle has no bounds: the equality-constrained answer is right
     add(
         Case(
             "plugin-sweep-bounds-limited",
@@ -1613,11 +1625,8 @@ def repo_state() -> str:
         capture_output=True,
         text=True,
     )
-    lines = [
-        line
-        for line in result.stdout.splitlines()
-        if not any(part in line for part in ("__pycache__", ".venv/", ".egg-info", ".ruff_cache", ".pytest_cache"))
-    ]
+    caches = ("__pycache__", ".venv/", ".egg-info", ".ruff_cache", ".pytest_cache", ".import_linter_cache")
+    lines = [line for line in result.stdout.splitlines() if not any(part in line for part in caches)]
     return "\n".join(sorted(lines))
 
 
@@ -1781,12 +1790,15 @@ def main(argv: list[str] | None = None) -> int:
             )
     escaped_repo = sorted(set(repo_state().splitlines()) - set(before_repo.splitlines()))
     escaped_root = sorted(snapshot(root, root / "cases") - before_root - {"sweep.json"})
-    for line in escaped_repo:  # undo what a case wrote into the repository tree, and report it
+    for line in escaped_repo:  # remove the new files a case wrote into the repository tree (reported below)
         path = REPO / line[3:].strip()
-        if path.is_dir():
-            shutil.rmtree(path, ignore_errors=True)
-        elif path.exists():
-            path.unlink()
+        # only the untracked paths the cases name (sweep-*): never a tracked file, never one of the
+        # user's own (edits made in the checkout while the sweep ran are reported, and kept)
+        if line[:2] in ("??", "!!") and any(part.startswith("sweep-") for part in path.relative_to(REPO).parts):
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
     if escaped_repo or escaped_root:
         results.append(
             {

@@ -26,6 +26,7 @@ Layout of the export directory:
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -132,6 +133,14 @@ def export_sequence(
     """
     if qp_format not in QP_FILE_FORMATS:
         raise ValueError(f"qp_format must be one of {list(QP_FILE_FORMATS)}, got {qp_format!r}")
+    if not isinstance(problem, Problem):
+        raise TypeError(
+            f"export_sequence(): argument 'problem' must be a Problem (qpbench.load_problem), got {problem!r:.60}"
+        )
+    if not isinstance(out_dir, (str, os.PathLike)):
+        raise TypeError(
+            f"export_sequence(): argument 'out_dir' must be a folder path, got {type(out_dir).__name__} {out_dir!r:.60}"
+        )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     states: dict[str, list] = {"step": [], "t": [], "q": [], "qd": []}

@@ -472,6 +472,10 @@ def run(
             f"run(): argument 'problem' must be a built-in problem name, a problem file or a Problem, "
             f"got {type(problem).__name__} {problem!r:.60}"
         )
+    if isinstance(overrides, (str, bytes)) or not all(isinstance(item, str) for item in overrides):
+        raise TypeError(
+            f"run(): argument 'overrides' must be a list of 'key=value' strings (as --set takes), got {overrides!r:.60}"
+        )
     if not isinstance(solvers, str) and (
         not isinstance(solvers, Sequence) or not all(isinstance(entry, SolverEntry) for entry in solvers)
     ):

@@ -166,6 +166,10 @@ class QPSnapshot:
                 and _finite_qp(P, q, A, b)
             ):
                 return None
+        for name in ("P", "q", "A", "b", "G", "h", "lb", "ub"):  # (a snapshot made by hand, from lists)
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, np.ndarray) or sp.issparse(value)):
+                return f"{name} is a {type(value).__name__}, not a numpy array or a scipy sparse matrix"
         n = q.shape[0] if q.ndim == 1 else -1
         if n < 0:
             return f"q must be a vector, got shape {q.shape}"
