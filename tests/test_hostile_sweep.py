@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -18,10 +19,14 @@ import qpbench
 from qpbench.apps import orchestrate
 from qpbench.apps.export import load_manifest
 from qpbench.apps.studies.realtime import main as study
+from qpbench.apps.testing import conformance
+from qpbench.apps.testing.runner import run_conformance
 from qpbench.backends import FAILED, create_backend, guarded_solve
 from qpbench.cli import main
+from qpbench.core.budget import TimeBudget
 from qpbench.core.errors import RecordFileError
 from qpbench.engine import rundir
+from qpbench.engine.harness import Guard
 
 REPO = Path(__file__).resolve().parents[1]
 #: A short pentagram-torque of two arms (one pinned), as the sweep runs it.
@@ -351,3 +356,29 @@ def test_a_snapshot_made_of_lists_is_a_malformed_qp_not_a_traceback():
     sol = guarded_solve(create_backend("exact"), qpbench.QPSnapshot(P=[[1.0]], q=[0.0, 1.0]))
     assert sol.status == FAILED
     assert sol.reason == "malformed QP at step 0: P is a list, not a numpy array or a scipy sparse matrix"
+
+
+# --- conformance: qpbench's own work is not held to the backend's budget ----------------------
+
+
+def test_conformance_records_its_sequences_outside_the_step_budget(monkeypatch):
+    """The sweep's ``qpbench conformance sweep-nan --step-budget 5`` on a loaded machine: the
+    exact backend's recording of the sequences (problem, kinematics, the first solve) ran under
+    the checked backend's watchdog, passed the 5 s and ended the suite with "the open loop has
+    no reference sequence" (exit 2). The sequences are recorded before the budgets apply."""
+    real = conformance.reference_sequence
+
+    def slow_recording(*args, **kwargs):
+        time.sleep(1.5)  # (a loaded machine: longer than the step budget below)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(conformance, "reference_sequence", slow_recording)
+    budget = TimeBudget(1.0, None)
+    outcomes = run_conformance(
+        lambda: create_backend("exact", budget=budget),
+        steps=7,  # (a step count no other test records: the cached sequences are not reused)
+        problems=("three-axis-circle",),
+        guard=Guard(budget),
+        bounded=(),
+    )
+    assert [o.status for o in outcomes if o.check.endswith("three-axis-circle")] == ["passed", "passed"]

@@ -417,8 +417,9 @@ def summary_says(solver: str, *statuses: str) -> Callable[[Path, subprocess.Comp
     return check
 
 
-def open_loop_says(solver: str, *statuses: str):
-    """A check: the open loop's row of ``solver`` is not ranked as solved when it misbehaves."""
+def open_loop_says(solver: str):
+    """A check: the open loop's row of ``solver`` (which misbehaves from step 2 on) has a
+    success rate below 1 and is not ranked first for accuracy."""
 
     def check(work: Path, proc) -> tuple[str, str] | None:
         path = work / "out" / "open_loop.csv"
@@ -430,9 +431,12 @@ def open_loop_says(solver: str, *statuses: str):
             rows = [row for row in csv.DictReader(fh) if row.get("solver", "").startswith(solver)]
         if not rows:
             return "lost", f"no open-loop row of {solver}"
-        bad = [r for r in rows if r.get("status") not in statuses]
-        if bad:
-            return "silent wrong", f"open loop {solver}: status {bad[0].get('status')!r}, expected one of {statuses}"
+        for row in rows:
+            if float(row.get("success_rate") or "nan") >= 1.0 or row.get("rank_accuracy") == "1":
+                return (
+                    "silent wrong",
+                    f"open loop {solver}: success {row.get('success_rate')}, rank {row.get('rank_accuracy')}",
+                )
         return None
 
     return check
@@ -1583,7 +1587,7 @@ def cases() -> list[Case]:
             qp_run("three-axis-circle", "--mode", "open-loop", solvers="exact,sweep-ynan"),
             expect="run",
             outputs=("out/report.md",),
-            check=open_loop_says("sweep-ynan", *failed),
+            check=open_loop_says("sweep-ynan"),
         )
     )
     add(
@@ -1593,7 +1597,7 @@ def cases() -> list[Case]:
             qp_run("three-axis-circle", "--mode", "open-loop", solvers="exact,sweep-complex"),
             expect="run",
             outputs=("out/report.md",),
-            check=open_loop_says("sweep-complex", *failed),
+            check=open_loop_says("sweep-complex"),
         )
     )
     for case in c:

@@ -34,6 +34,8 @@ from qpbench.apps.testing.conformance import (
     BUILTIN_SEQUENCES,
     NotApplicable,
     Tolerances,
+    bounded_sequence,
+    recorded_sequence,
     standard_checks,
 )
 from qpbench.backends import create_backend
@@ -192,6 +194,13 @@ def run_conformance(
             return CheckOutcome(name, PASSED, f"{payload.checked} steps")
         return CheckOutcome(name, FAILED, payload.summary())
 
+    # qpbench's own work first, outside the budgets: the recorded sequences (the exact backend's
+    # closed loops, cached) are not the checked backend's calls, and an isolated check's worker
+    # inherits them
+    for problem in dict.fromkeys((*problems, "pentagram")):
+        recorded_sequence(problem, steps)
+    for problem in bounded:
+        bounded_sequence(problem)
     for check in standard_checks(problems, bounded):
         record(outcome(check.name, *_guarded(lambda check=check: check.run(factory, steps, tol), guard)))
     return outcomes
