@@ -442,6 +442,33 @@ def open_loop_says(solver: str):
     return check
 
 
+def bounds_check(work: Path, proc) -> tuple[str, str] | None:
+    """sweep-bounds (which ignores the bounds) must fail its rollout when a bound binds for
+    exact-structured (some ``*_active`` share above 0); when none binds its answer is right."""
+    import csv  # noqa: PLC0415 (a tool)
+
+    path = work / "out" / "summary.csv"
+    if not path.is_file():
+        return "lost", "no out/summary.csv"
+    with open(path) as fh:
+        rows = {row["solver"]: row for row in csv.DictReader(fh)}
+    honest, hostile = rows.get("exact-structured", {}), rows.get("sweep-bounds", {})
+    binds = any(float(v or 0) > 0 for k, v in honest.items() if k.endswith("_active"))
+    if binds and hostile.get("status") == "solved":
+        return "silent wrong", "sweep-bounds reported solved while a bound binds"
+    return None
+
+
+def conformance_fails(*checks: str):
+    """A check: each of ``checks`` (names of the suite's checks) is FAILED in the output."""
+
+    def check(work: Path, proc) -> tuple[str, str] | None:
+        missing = [c for c in checks if not any(c in line and "FAILED" in line for line in proc.stdout.splitlines())]
+        return ("silent wrong", f"not failed: {missing}") if missing else None
+
+    return check
+
+
 def not_in_stdout(*words: str):
     def check(work: Path, proc) -> tuple[str, str] | None:
         said = [w for w in words if w in proc.stdout]
@@ -1408,6 +1435,7 @@ def cases() -> list[Case]:
             [*conf, "sweep-bounds", "--steps", "30", "--step-budget", "30"],
             expect="run",
             codes=(1,),
+            check=conformance_fails("bounds respected, pentagram-limited"),
             timeout=400,
         )
     )
@@ -1511,7 +1539,7 @@ def cases() -> list[Case]:
         )
     )
     # a snapshot is checked before a backend sees it (QPSnapshot.problems, in guarded_solve)
-    solved = "\nsol = qpbench.backends.guarded_solve(qpbench.create_backend('exact'), qp)\nraise ValueError(sol.reason)"
+    solved = "\nimport qpbench.backends\nsol = qpbench.backends.guarded_solve(qpbench.create_backend('exact'), qp)\nraise ValueError(sol.reason)"
     add(
         lib(
             "qp = qpbench.QPSnapshot(P=[[1.0]], q=[0.0, 1.0])" + solved,
@@ -1549,7 +1577,7 @@ def cases() -> list[Case]:
     ):
         add(plugin_run(backend, check=summary_says(backend, *failed)))
     add(plugin_run("sweep-list", check=summary_says("sweep-list", "solved")))  # a list of numbers is a vector
-    add(plugin_run("sweep-sleep", check=summary_says("sweep-sleep", *failed)))
+    add(plugin_run("sweep-sleep", check=summary_says("sweep-sleep", *failed), extra=("--mode", "closed-loop")))
     add(plugin_run("sweep-f16", check=summary_says("sweep-f16", *failed)))
     add(plugin_run("sweep-mutate", check=summary_says("sweep-mutate", *failed)))
     add(plugin_run("sweep-bounds"))  # three-axis-circle has no bounds: the equality-constrained answer is right
@@ -1560,7 +1588,7 @@ def cases() -> list[Case]:
             qp_run(limited, *short, "--step-budget", "30", solvers="exact-structured,sweep-bounds"),
             expect="run",
             outputs=("out/report.md",),
-            check=summary_says("sweep-bounds", *failed),
+            check=bounds_check,
         )
     )
     for backend in (
@@ -1576,7 +1604,11 @@ def cases() -> list[Case]:
     ):
         add(plugin_run(backend))
     add(plugin_run("sweep-init", expect="either", extra=()))
-    add(plugin_run("sweep-sleep", extra=("--isolate",), check=summary_says("sweep-sleep", *failed)))
+    add(
+        plugin_run(
+            "sweep-sleep", extra=("--isolate", "--mode", "closed-loop"), check=summary_says("sweep-sleep", *failed)
+        )
+    )
     add(plugin_run("sweep-fork", extra=("--isolate",)))
     for case in c[-2:]:
         case.name += "-isolated"
