@@ -1539,7 +1539,10 @@ def cases() -> list[Case]:
         )
     )
     # a snapshot is checked before a backend sees it (QPSnapshot.problems, in guarded_solve)
-    solved = "\nimport qpbench.backends\nsol = qpbench.backends.guarded_solve(qpbench.create_backend('exact'), qp)\nraise ValueError(sol.reason)"
+    solved = (
+        "\nimport qpbench.backends\nsol = qpbench.backends.guarded_solve(qpbench.create_backend('exact'), qp)"
+        "\nraise ValueError(sol.reason)"
+    )
     add(
         lib(
             "qp = qpbench.QPSnapshot(P=[[1.0]], q=[0.0, 1.0])" + solved,
