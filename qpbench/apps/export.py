@@ -26,6 +26,7 @@ Layout of the export directory:
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -132,6 +133,14 @@ def export_sequence(
     """
     if qp_format not in QP_FILE_FORMATS:
         raise ValueError(f"qp_format must be one of {list(QP_FILE_FORMATS)}, got {qp_format!r}")
+    if not isinstance(problem, Problem):
+        raise TypeError(
+            f"export_sequence(): argument 'problem' must be a Problem (qpbench.load_problem), got {problem!r:.60}"
+        )
+    if not isinstance(out_dir, (str, os.PathLike)):
+        raise TypeError(
+            f"export_sequence(): argument 'out_dir' must be a folder path, got {type(out_dir).__name__} {out_dir!r:.60}"
+        )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     states: dict[str, list] = {"step": [], "t": [], "q": [], "qd": []}
@@ -235,6 +244,8 @@ def load_manifest(export_dir: str | Path) -> dict[str, Any]:
         ) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RecordFileError(f"{path}: cannot be read as JSON ({exc}); export the sequence again") from None
+    except RecursionError:
+        raise RecordFileError(f"{path}: cannot be read as JSON (nested too deep); export the sequence again") from None
     if not isinstance(manifest, dict) or not {"problem", "steps"} <= set(manifest):
         raise RecordFileError(
             f"{path}: is not a qpbench export manifest (no 'problem' and 'steps'); export the sequence again"

@@ -34,6 +34,8 @@ from qpbench.apps.testing.conformance import (
     BUILTIN_SEQUENCES,
     NotApplicable,
     Tolerances,
+    bounded_sequence,
+    recorded_sequence,
     standard_checks,
 )
 from qpbench.backends import create_backend
@@ -89,15 +91,16 @@ def sequence_limit(problems: tuple[str, ...] = BUILTIN_SEQUENCES) -> int:
     return min(load_problem(problem).steps for problem in problems or BUILTIN_SEQUENCES)
 
 
-def check_steps(steps: int, problems: tuple[str, ...] = BUILTIN_SEQUENCES) -> int:
+def check_steps(steps: int, problems: tuple[str, ...] = BUILTIN_SEQUENCES, option: str = "--steps (steps)") -> int:
     """``steps`` if it is an integer from 1 to :func:`sequence_limit`; else a
-    :class:`QPBenchError` naming ``--steps`` and the limit."""
+    :class:`QPBenchError` naming ``option`` (``--steps`` of ``qpbench conformance``, the pytest
+    plugin's ``--qpbench-steps``: one limit for both) and the limit."""
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise QPBenchError(f"--steps (steps) must be a positive integer, got {steps!r}")
+        raise QPBenchError(f"{option} must be a positive integer, got {steps!r}")
     limit = sequence_limit(problems)
     if steps > limit:
         raise QPBenchError(
-            f"--steps (steps) = {steps} is past the end of the recorded sequences: the shortest built-in "
+            f"{option} = {steps} is past the end of the recorded sequences: the shortest built-in "
             f"problem ({', '.join(problems)}) runs {limit} steps; give at most {limit}"
         )
     return steps
@@ -191,6 +194,13 @@ def run_conformance(
             return CheckOutcome(name, PASSED, f"{payload.checked} steps")
         return CheckOutcome(name, FAILED, payload.summary())
 
+    # qpbench's own work first, outside the budgets: the recorded sequences (the exact backend's
+    # closed loops, cached) are not the checked backend's calls, and an isolated check's worker
+    # inherits them
+    for problem in dict.fromkeys((*problems, "pentagram")):
+        recorded_sequence(problem, steps)
+    for problem in bounded:
+        bounded_sequence(problem)
     for check in standard_checks(problems, bounded):
         record(outcome(check.name, *_guarded(lambda check=check: check.run(factory, steps, tol), guard)))
     return outcomes
