@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pinocchio as pin
 import pytest
 import scipy.sparse as sp
@@ -28,7 +29,10 @@ from qpbench.core.resources import (
     MemoryBudgetError,
     check_memory,
     chunk_joints,
+    dense_solver_reason,
+    dense_workspace,
     kinematics_bytes,
+    problem_estimate,
     run_estimate,
     size_of,
 )
@@ -191,6 +195,32 @@ def test_ten_thousand_arms_fit_and_ten_million_are_refused_before_any_allocation
     assert main(["run", "swarm", "--set", f"arms.count={10**7}", "--out", str(out), "--quiet"]) == 2
     assert "10000000 arms" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_dense_solver_that_does_not_fit_is_labelled_and_the_others_run(monkeypatch, tmp_path):
+    """A solver that densifies the QP beyond the memory (``QPBENCH_MEMORY_GIB`` caps it) is
+    recorded ``not-applicable`` with the reason, closed and open loop, and allocates nothing;
+    the run goes on with the solvers that fit and writes its report (exit 0). At 1024 arms the
+    dense copies are 0.84 GiB, one rollout 0.22 GiB, the run without them 0.36 GiB."""
+    overrides = ["arms.count=1024", "time.duration=0.005"]
+    problem = load_problem("swarm", overrides)
+    size = size_of(problem)
+    assert dense_workspace(size) == 2 * 8 * (size.joints**2 + 3 * size.arms * size.joints)
+    room = problem_estimate(size).total + dense_workspace(size)
+    assert dense_solver_reason(problem, "exact", available=room) is None
+    why = dense_solver_reason(problem, "exact", available=room - 1)
+    assert why is not None and "exact densifies the QP" in why and f"{size.joints} variables" in why
+    budget = run_estimate(size, 2, 1, True, False).total + dense_workspace(size) // 4
+    assert budget < room  # the run without the dense copies fits, with them it does not
+    monkeypatch.setenv("QPBENCH_MEMORY_GIB", f"{budget / GIB:.6f}")
+    labelled = rollout(problem, create_backend("exact"))
+    assert labelled.status == "not-applicable" and "densifies the QP" in labelled.reason
+    out = tmp_path / "run"
+    command = ["run", "swarm", *(a for o in overrides for a in ("--set", o)), "--solvers", "exact-structured,exact"]
+    code = main([*command, "--mode", "closed-loop", "--out", str(out), "--quiet", "--no-cache"])
+    assert code == 0
+    status = pd.read_csv(out / "summary.csv").set_index("solver")["status"]
+    assert status.to_dict() == {"exact-structured": "solved", "exact": "not-applicable"}
 
 
 _MEASURE = """

@@ -34,7 +34,7 @@ from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import Rollout
-from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, peak_rss
+from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
 from qpbench.engine.harness import (
     Guard,
@@ -347,7 +347,13 @@ def execute(
     result = RunResult(spec)
     if spec.out is not None:
         # refuses, with the way out, a run that would not fit in memory
-        dense = sum(1 for entry in spec.solvers if getattr(entry.create(), "densifies", False))
+        # a solver that densifies the QP beyond the memory is recorded not-applicable (its rollout
+        # allocates nothing: qpbench.core.resources.dense_solver_reason); the others are counted
+        dense = sum(
+            1
+            for entry in spec.solvers
+            if (backend := entry.create()).densifies and dense_solver_reason(problem, backend.label) is None
+        )
         costs = spec.closed and spec.limit_costs and problem.limits is not None
         result.memory_estimate = check_run_memory(
             problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps, dense, costs

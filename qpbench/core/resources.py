@@ -225,6 +225,34 @@ def problem_estimate(size: RunSize) -> MemoryEstimate:
     return estimate
 
 
+def dense_workspace(size: RunSize) -> int:
+    """Bytes a solver that densifies the QP allocates: dense ``P`` (``N x N``) and ``A``
+    (``m s x N``) of float64, twice (the dense copy handed over and the solver's own),
+    ``2 x 8 (N^2 + m s N)``."""
+    N, s, m = size.joints, size.arms, size.m
+    return 2 * 8 * (N * N + m * s * N)
+
+
+def dense_solver_reason(problem, label: str, available: int | None = None) -> str | None:
+    """Why the solver ``label``, which densifies the QP, cannot run ``problem`` here: its dense
+    matrices (:func:`dense_workspace`) with one rollout of the problem (:func:`problem_estimate`)
+    need more than the memory available (:func:`available_memory` unless given); None when
+    they fit or the memory is not known. The run records such a solver ``not-applicable`` with
+    this reason instead of refusing every solver."""
+    available = available_memory() if available is None else available
+    if available is None:
+        return None
+    size = size_of(problem)
+    needed = dense_workspace(size) + problem_estimate(size).total
+    if needed <= available:
+        return None
+    return (
+        f"{label} densifies the QP: its dense P and A of {size.joints} variables with one rollout need "
+        f"{gib(needed)}, more than the {gib(available)} available (a solver that keeps the QP sparse or "
+        "structured runs it: exact-structured, osqp, clarabel, proxsuite-sparse, best-response)"
+    )
+
+
 def run_estimate(
     size: RunSize,
     solvers: int = 1,
@@ -243,7 +271,7 @@ def run_estimate(
     if dense_solvers > 0:
         estimate.add(
             "solver workspaces",
-            2 * 8 * (N * N + m * s * N),
+            dense_workspace(size),
             f"{dense_solvers} solver(s) that densify the QP (--solvers): dense P and A of {N} variables",
         )
     if closed_loop:

@@ -39,6 +39,7 @@ from qpbench.core.datafile import DataFileError, read_npz
 from qpbench.core.errors import QPBenchError
 from qpbench.core.names import path_under
 from qpbench.core.qp import QPSnapshot, all_finite
+from qpbench.core.resources import dense_solver_reason
 from qpbench.core.status import SOLVED, STATUSES
 from qpbench.engine.simulate import NOT_APPLICABLE, rollout
 from qpbench.model.collision import coupled_rows_reason, couples_arms
@@ -470,6 +471,8 @@ def replay(
         refused = f"{backend.label} cannot take bounds or inequalities"
     elif qps and couples_arms(qps[0]) and not backend.capabilities.coupled_rows:  # qpbench.model.collision
         refused = coupled_rows_reason(backend)
+    elif backend.densifies and isinstance(sequence, ReferenceSequence) and sequence.source is not None:
+        refused = dense_solver_reason(sequence.source, backend.label)  # (qpbench.core.resources)
     if refused is not None:
         K = len(qps)
         return ReplayResult(

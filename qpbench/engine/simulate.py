@@ -30,6 +30,7 @@ from qpbench.core.kkt import guard_pass, kkt_residual
 from qpbench.core.noise import NoiseSetting
 from qpbench.core.qp import QPSnapshot
 from qpbench.core.records import NOT_APPLICABLE, Rollout
+from qpbench.core.resources import dense_solver_reason
 from qpbench.core.status import ITERATION_LIMIT
 from qpbench.engine.realtime import Scheduler, budget_applies, check_budget, realtime_active
 from qpbench.model.collision import coupled_rows_reason
@@ -96,6 +97,9 @@ def rollout(
         )
     if problem.collision is not None and not backend.capabilities.coupled_rows:  # qpbench.model.collision
         return _not_applicable(problem, backend, noise, coupled_rows_reason(backend))
+    too_large = dense_solver_reason(problem, backend.label) if backend.densifies else None
+    if too_large is not None:  # (qpbench.core.resources: the other solvers of the run go on)
+        return _not_applicable(problem, backend, noise, too_large)
     why = budget_applies(backend.name, problem.realtime)
     if why is not None:
         return _not_applicable(problem, backend, noise, why)
