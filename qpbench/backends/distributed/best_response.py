@@ -370,34 +370,7 @@ class BestResponse(DistributedBackend):
                     return _infeasible(self.name, qp, arms, sol)
             return sol
         st, terms = qp.structure, qp.structure.local
-        if self._a is None:
-            self._a = np.array(terms.drifts, dtype=float)  # x_i = 0 before the first response
-        x = np.empty(qp.n)
-        ok = _jacobi_rounds(
-            terms.translated,
-            terms.velocities,
-            terms.drifts,
-            st.stacked,
-            st.offsets,
-            qp.q,
-            self._indptr,
-            self._indices,
-            self._weights,
-            terms.pinning,
-            terms.desired,
-            terms.rate,
-            terms.acceleration,
-            terms.damping,
-            terms.stiffness,
-            self._a,
-            self.channel_settings.rounds,
-            x,
-        )
-        if not ok:
-            raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
-        messages = self.channel_settings.rounds * self._edges
-        self.network.channel.posted += messages
-        self._step += 1
+        x, messages = self._compiled_rounds(qp, qp.q)
         sol = Solution(x, iterations=self.channel_settings.rounds, extras={"messages": messages, "lost": 0})
         if qp.has_inequalities:  # the last round's responses with the arms' bounds (module docstring)
             lb, ub, c, eps = _bounds(qp)
@@ -425,6 +398,42 @@ class BestResponse(DistributedBackend):
                 return _infeasible(self.name, qp, arms, sol)
         return sol
 
+    def _compiled_rounds(self, qp, cost: np.ndarray) -> tuple[np.ndarray, int]:
+        """This step's consensus rounds on a perfect channel in one compiled call
+        (:func:`_jacobi_rounds`, the responses to ``cost``'s linear term): the last round's
+        answer ``x`` (rad/s^2) and the messages the rounds took; the actions ``a_i`` stay in
+        ``self._a`` for the next step's warm start."""
+        st, terms = qp.structure, qp.structure.local
+        if self._a is None:
+            self._a = np.array(terms.drifts, dtype=float)  # x_i = 0 before the first response
+        x = np.empty(qp.n)
+        ok = _jacobi_rounds(
+            terms.translated,
+            terms.velocities,
+            terms.drifts,
+            st.stacked,
+            st.offsets,
+            cost,
+            self._indptr,
+            self._indices,
+            self._weights,
+            terms.pinning,
+            terms.desired,
+            terms.rate,
+            terms.acceleration,
+            terms.damping,
+            terms.stiffness,
+            self._a,
+            self.channel_settings.rounds,
+            x,
+        )
+        if not ok:
+            raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
+        messages = self.channel_settings.rounds * self._edges
+        self.network.channel.posted += messages
+        self._step += 1
+        return x, messages
+
     _active = None  # the per-joint active set of the last bounded step (compiled path)
     _multipliers = None  # the collision rows' multipliers of the last step (the negotiation's warm start)
 
@@ -436,34 +445,7 @@ class BestResponse(DistributedBackend):
         if self.network is None:
             self._build(qp)
         if getattr(self, "_fast", False):
-            if self._a is None:
-                self._a = np.array(terms.drifts, dtype=float)
-            x = np.empty(qp.n)
-            ok = _jacobi_rounds(
-                terms.translated,
-                terms.velocities,
-                terms.drifts,
-                st.stacked,
-                st.offsets,
-                qp.q if st.task == "hard" else st.cost,
-                self._indptr,
-                self._indices,
-                self._weights,
-                terms.pinning,
-                terms.desired,
-                terms.rate,
-                terms.acceleration,
-                terms.damping,
-                terms.stiffness,
-                self._a,
-                self.channel_settings.rounds,
-                x,
-            )
-            if not ok:
-                raise np.linalg.LinAlgError("J_i J_i' is not positive definite (a singular arm, against Assumption 1)")
-            messages = self.channel_settings.rounds * self._edges
-            self.network.channel.posted += messages
-            self._step += 1
+            _, messages = self._compiled_rounds(qp, qp.q if st.task == "hard" else st.cost)
             return np.ascontiguousarray(self._a - terms.drifts), self.channel_settings.rounds, messages
         sol = DistributedBackend.solve(self, qp, prepared)
         if not sol.ok:
