@@ -138,11 +138,13 @@ def test_distributed_section_times_the_compiled_paths_beside_exact_structured():
 
 
 def test_committed_bench_results_render_as_committed():
-    """bench.json written before section 6 timed the compiled paths renders as the committed
-    bench.md, byte for byte (the section keeps its earlier form for such results)."""
+    """The committed bench.json renders as the committed bench.md, byte for byte, with every
+    section the bench now measures (the closed-loop cost, the compiled distributed and
+    Fischer-Burmeister steps, the scaling table to 10000 arms, the raw APIs)."""
     reports = Path(__file__).resolve().parents[1] / "reports"
     saved = json.loads((reports / "bench.json").read_text())
-    assert "contenders" not in saved["distributed"]
+    assert {"closed_loop_cost", "raw_api"} <= set(saved) and "contenders" in saved["distributed"]
+    assert max(row["arms"] for row in saved["scaling"]["table"]) == 10000
     assert render_bench(saved) == (reports / "bench.md").read_text()
 
 
