@@ -370,6 +370,15 @@ class SetupOnce(Backend):
     def _build(self, qp: QPSnapshot) -> None:
         raise NotImplementedError
 
+    def _build_unless_fresh(self, qp: QPSnapshot) -> None:
+        """Build the solver on ``qp`` (its :meth:`prepare` found it cannot be updated to it),
+        unless it was just built on that QP; a build after the first counts in :attr:`resetups`."""
+        if qp is self._fresh:
+            return
+        if self._solver is not None:
+            self.resetups += 1
+        self._build(qp)
+
 
 def _caught(exc: BaseException) -> bool:
     """Whether the guard turns ``exc`` into a failed step: everything a backend may raise

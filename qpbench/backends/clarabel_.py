@@ -97,11 +97,9 @@ class ClarabelBackend(SetupOnce):
         return Px, rows.values(qp) if rows.blocks else None, b_c
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
-        if prepared is None and qp is not self._fresh:
-            if self._solver is not None:
-                self.resetups += 1
-            self._build(qp)
-        elif prepared is not None:
+        if prepared is None:
+            self._build_unless_fresh(qp)
+        else:
             Px, Ax, b_c = prepared
             update = {"q": qp.q, "b": b_c}
             if Ax is not None:

@@ -176,12 +176,10 @@ class DAQPBackend(SetupOnce):
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         model = self._solver
-        if prepared is None and qp is not self._fresh:
-            if model is not None:
-                self.resetups += 1
-            self._build(qp)
+        if prepared is None:
+            self._build_unless_fresh(qp)
             model = self._solver
-        elif prepared is not None:
+        else:
             # cold: the initial sense again resets the working set (DAQP reads it, never writes it)
             flag = model.update(H=self._H, **self._update) if prepared else model.update(**self._update)
             if flag < 0:

@@ -100,11 +100,9 @@ class OSQPBackend(SetupOnce):
         return l, u, Px, rows.values(qp) if rows.blocks else None
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
-        if prepared is None and qp is not self._fresh:
-            if self._solver is not None:
-                self.resetups += 1
-            self._build(qp)
-        elif prepared is not None:
+        if prepared is None:
+            self._build_unless_fresh(qp)
+        else:
             l, u, Px, Ax = prepared
             update = {"q": qp.q, "l": l, "u": u}
             if Ax is not None:

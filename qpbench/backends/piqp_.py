@@ -158,12 +158,10 @@ class PIQPBackend(SetupOnce):
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         solver = self._solver
-        if prepared is None and qp is not self._fresh:
-            if solver is not None:
-                self.resetups += 1
-            self._build(qp)
+        if prepared is None:
+            self._build_unless_fresh(qp)
             solver = self._solver
-        elif prepared is not None:
+        else:
             P, A, G = prepared
             data = {"c": qp.q}  # (only what the QP has: every argument passed costs PIQP's update)
             for key, value in (

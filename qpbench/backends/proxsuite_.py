@@ -118,11 +118,9 @@ class _ProxQPBackend(SetupOnce):
         return H, A, C, (l if rows.m else None), (u if rows.m else None)
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
-        if prepared is None and qp is not self._fresh:
-            if self._solver is not None:
-                self.resetups += 1
-            self._build(qp)
-        elif prepared is not None:
+        if prepared is None:
+            self._build_unless_fresh(qp)
+        else:
             H, A, C, l, u = prepared
             self._solver.update(H=H, g=qp.q, A=A, b=qp.b, C=C, l=l, u=u)
             if H is not None:

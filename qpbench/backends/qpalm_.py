@@ -117,12 +117,10 @@ class QPALMBackend(SetupOnce):
 
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         solver = self._solver
-        if prepared is None and qp is not self._fresh:
-            if solver is not None:
-                self.resetups += 1
-            self._build(qp)
+        if prepared is None:
+            self._build_unless_fresh(qp)
             solver = self._solver
-        elif prepared is not None:
+        else:
             Qx, Ax, lower, upper = prepared
             solver.update_q(qp.q)
             solver.update_bounds(lower, upper)
