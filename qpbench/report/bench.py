@@ -72,25 +72,18 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     cost = results.get("closed_loop_cost")
     if cost:  # (results written before the naive loop was timed have none)
         loops = {r["loop"]: r for r in cost["rows"]}
+        baselines = (("a naive pinocchio + numpy loop", "vs_naive", 0.15), ("the bare loop", "vs_bare", 2.0))
         for name in cost["backends"]:
-            rows.append(
-                (
-                    f"closed-loop 20 s pentagram, {name}, against a naive pinocchio + numpy loop",
-                    "<= 0.15x",
-                    loops[name]["vs_naive"],
-                    "x",
-                    lambda v: v <= 0.15,
+            for against, key, limit in baselines:
+                rows.append(
+                    (
+                        f"closed-loop 20 s pentagram, {name}, against {against}",
+                        f"<= {limit:g}x",
+                        loops[name][key],
+                        "x",
+                        lambda v, limit=limit: v <= limit,
+                    )
                 )
-            )
-            rows.append(
-                (
-                    f"closed-loop 20 s pentagram, {name}, against the bare loop",
-                    "<= 2x",
-                    loops[name]["vs_bare"],
-                    "x",
-                    lambda v: v <= 2.0,
-                )
-            )
     for name, row in solves.items():
         if name.split(" ")[0] in DYNAMIC:
             rows.append((f"{name} per step against exact", "<= 1.5x", row["vs_exact"], "x", lambda v: v <= 1.5))
