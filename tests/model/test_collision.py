@@ -318,7 +318,7 @@ def test_bad_collision_settings_name_the_field(override, field, words):
 
 
 def test_collision_needs_limits_and_a_start_outside_the_margin(tmp_path):
-    raw = tomllib.loads((Path(__file__).parents[1] / "problems" / "handover.toml").read_text())
+    raw = tomllib.loads((Path(__file__).parents[2] / "problems" / "handover.toml").read_text())
     raw.pop("limits")
     with pytest.raises(ProblemFileError, match="needs a \\[limits\\] section"):
         problem_from_dict(raw, "handover without limits")

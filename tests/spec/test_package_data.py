@@ -7,7 +7,7 @@ import qpbench
 from qpbench.engine.solver_config import shipped_configs
 from qpbench.spec.problem import builtin_problem_names
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _stems(folder: Path) -> list[str]:

@@ -171,7 +171,7 @@ def test_a_built_snapshot_is_frozen_as_freeze_would_freeze_it(variant, structure
     is the structured one's QP (without_structure)."""
     overrides = {
         "pentagram": [],
-        "mixed-team": MIXED,  # (tests/test_team_kinematics.py: UR5 and three-axis arms)
+        "mixed-team": MIXED,  # (tests/core/test_team_kinematics.py: UR5 and three-axis arms)
         "sparse": ['simulation.matrix_format="sparse"'],
     }[variant]
     problem = load_problem("swarm" if variant == "mixed-team" else "pentagram", overrides)

@@ -25,7 +25,7 @@ from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverConfigError, load_solver_config
 from qpbench.spec.problem import load_problem
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 TINY = ["--set", "time.duration=0.05", "--set", "metrics.transient=0", "--quiet", "--no-cache"]
 CLOSED = ["--solvers", "exact", "--mode", "closed-loop", *TINY]
 HEAVY = ("matplotlib", "pyarrow", "pinocchio", "mujoco", "numba")

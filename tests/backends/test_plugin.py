@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-PLUGIN = Path(__file__).with_name("example_plugin")
+PLUGIN = Path(__file__).resolve().parents[1] / "fixtures" / "example_plugin"
 
 
 @pytest.fixture(scope="module")

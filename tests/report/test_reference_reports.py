@@ -13,7 +13,7 @@ from qpbench.apps.sweep import load_sweep
 from qpbench.cli import main
 from qpbench.report.reference import NOTE_HEADING, headline_figures, prune
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 REPORTS = ROOT / "reports"
 LINK = re.compile(r"\]\((?P<target>[^)#\s]+)\)")
 

@@ -287,7 +287,7 @@ def test_the_swarm_sweep_and_its_committed_report():
     """``sweeps/swarm-scaling.toml``: the swarm at 64, 256 and 1024 arms (the built-in problem but
     for its name and count), two backends; its committed report ran on a Dask cluster of two
     workers with every solver run solved."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     sweep = load_sweep(root / "sweeps" / "swarm-scaling.toml")
     counts = [load_problem(cell.problem).arms.count for cell in sweep.cells]
     assert counts == [64, 256, 1024] and {cell.solvers for cell in sweep.cells} == {"exact-structured,best-response"}

@@ -41,7 +41,7 @@ from qpbench.model.instance import instantiate
 from qpbench.spec.problem import load_problem
 
 SHORT = ["time.duration=0.02", "metrics.transient=0"]
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -363,9 +363,9 @@ def test_a_backend_that_ignores_bounds_fails_its_rollout():
 
 
 def _hostile_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    """``qpbench ARGS`` in a subprocess that finds the hostile plugins (tests/hostile_plugin)."""
+    """``qpbench ARGS`` in a subprocess that finds the hostile plugins (tests/fixtures/hostile_plugin)."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests" / "hostile_plugin"), env.get("PYTHONPATH", "")])
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests" / "fixtures" / "hostile_plugin"), env.get("PYTHONPATH", "")])
     return subprocess.run(
         [sys.executable, "-m", "qpbench.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600
     )
@@ -634,7 +634,7 @@ def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, problem, dama
 
 @pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_a_backend_that_changes_directory_does_not_move_the_output(tmp_path):
-    """``hostile-chdir`` (tests/hostile_plugin) calls ``os.chdir`` in its solve at step 3; the
+    """``hostile-chdir`` (tests/fixtures/hostile_plugin) calls ``os.chdir`` in its solve at step 3; the
     relative ``--out`` and ``--cache`` were resolved afterwards, in the other folder."""
     args = ["run", "three-axis-circle", "--set", "time.duration=0.02", "--solvers", "hostile-chdir,exact"]
     result = _hostile_cli([*args, "--out", "out", "--cache", "cache", "--quiet"], tmp_path)

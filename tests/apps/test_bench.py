@@ -141,7 +141,7 @@ def test_committed_bench_results_render_as_committed():
     """The committed bench.json renders as the committed bench.md, byte for byte, with every
     section the bench now measures (the closed-loop cost, the compiled distributed and
     Fischer-Burmeister steps, the scaling table to 10000 arms, the raw APIs)."""
-    reports = Path(__file__).resolve().parents[1] / "reports"
+    reports = Path(__file__).resolve().parents[2] / "reports"
     saved = json.loads((reports / "bench.json").read_text())
     assert {"closed_loop_cost", "raw_api"} <= set(saved) and "contenders" in saved["distributed"]
     assert max(row["arms"] for row in saved["scaling"]["table"]) == 10000

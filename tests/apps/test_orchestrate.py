@@ -20,7 +20,7 @@ from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import resolve_solvers
 from qpbench.report.run import summary_frame
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 SHORT = ["time.duration=0.2", "metrics.transient=0"]
 #: Columns that are computed from the states alone (the solve times differ run to run).
 PHYSICAL = ["status", "steps_solved", "tracking_error_max", "tracking_error_final", "joint_drift_max", "qdd_norm_max"]

@@ -74,7 +74,7 @@ def test_infeasible_steps_and_general_inequalities_are_named():
     )
     qps: list[QPSnapshot] = []
     rollout(problem, create_backend("exact-structured"), on_qp=qps.append)
-    step = qps[0]  # infeasible (tests/test_infeasibility.py: the reference certifies it)
+    step = qps[0]  # infeasible (tests/analysis/test_infeasibility.py: the reference certifies it)
     for settings in CONVERGED:
         backend = create_backend("best-response", **settings)
         sol = replay(backend, [step]).solutions[0]

@@ -2,7 +2,7 @@
 the run; output directories are consistent units; finished work survives Ctrl-C; exit codes and
 rankings tell the truth.
 
-The hostile backends are plugins (``tests/hostile_plugin``, on ``PYTHONPATH`` for the command-line
+The hostile backends are plugins (``tests/fixtures/hostile_plugin``, on ``PYTHONPATH`` for the command-line
 tests) or small classes here for the in-process ones.
 """
 
@@ -32,7 +32,7 @@ from qpbench.model.instance import instantiate
 from qpbench.report.run import open_loop_table
 from qpbench.spec.problem import load_problem
 
-HOSTILE = Path(__file__).with_name("hostile_plugin")
+HOSTILE = Path(__file__).resolve().parents[1] / "fixtures" / "hostile_plugin"
 SHORT = ["--set", "time.duration=0.05", "--set", "metrics.transient=0"]
 
 

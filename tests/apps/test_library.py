@@ -11,7 +11,7 @@ from pathlib import Path
 
 import qpbench
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 
 
 def test_public_names_are_the_defining_modules_objects():

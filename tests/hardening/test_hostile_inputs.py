@@ -2,7 +2,7 @@
 naming the argument, file or field and what to do (on the command line: exit 2 and one line, no
 traceback), or the misbehaviour is a recorded failure.
 
-The misbehaving backends are the plugins of ``tests/hostile_plugin`` (on ``PYTHONPATH`` for the
+The misbehaving backends are the plugins of ``tests/fixtures/hostile_plugin`` (on ``PYTHONPATH`` for the
 command-line tests) or small classes here for the in-process ones.
 """
 
@@ -32,7 +32,7 @@ from qpbench.engine.replay import reference_sequence, replay
 from qpbench.engine.simulate import rollout
 from qpbench.spec.problem import load_problem, problem_from_dict
 
-HOSTILE = Path(__file__).with_name("hostile_plugin")
+HOSTILE = Path(__file__).resolve().parents[1] / "fixtures" / "hostile_plugin"
 SHORT = ["--set", "time.duration=0.05", "--set", "metrics.transient=0"]
 
 

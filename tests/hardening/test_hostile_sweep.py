@@ -28,7 +28,7 @@ from qpbench.core.errors import RecordFileError
 from qpbench.engine import rundir
 from qpbench.engine.harness import Guard
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 #: A short pentagram-torque of two arms (one pinned), as the sweep runs it.
 SHORT_TORQUE = [
     "pentagram-torque",
@@ -228,11 +228,11 @@ def test_an_error_during_the_run_removes_the_staging_folder(tmp_path, monkeypatc
 
 # --- backends that fork, or whose version() raises --------------------------------------------
 
-HOSTILE = Path(__file__).with_name("hostile_plugin")
+HOSTILE = Path(__file__).resolve().parents[1] / "fixtures" / "hostile_plugin"
 
 
 def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    """``qpbench ARGS`` in a subprocess that finds the hostile plugins (tests/hostile_plugin)."""
+    """``qpbench ARGS`` in a subprocess that finds the hostile plugins (tests/fixtures/hostile_plugin)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(HOSTILE), env.get("PYTHONPATH", "")])
     return subprocess.run(

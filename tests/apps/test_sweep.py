@@ -158,9 +158,9 @@ def test_bad_sweep_file_is_a_clear_error(tmp_path):
         load_sweep(path)
 
 
-# --- Results you can trust: hostile backends (tests/sweep_plugin) and hostile files ---------
+# --- Results you can trust: hostile backends (tests/fixtures/sweep_plugin) and hostile files ---------
 
-HOSTILE = Path(__file__).with_name("sweep_plugin")
+HOSTILE = Path(__file__).resolve().parents[1] / "fixtures" / "sweep_plugin"
 TINY = textwrap.dedent("""
     name = "hostile"
     problems = ["pentagram"]
