@@ -365,7 +365,9 @@ def test_a_backend_that_ignores_bounds_fails_its_rollout():
 def _hostile_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     """``qpbench ARGS`` in a subprocess that finds the hostile plugins (tests/fixtures/hostile_plugin)."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests" / "fixtures" / "hostile_plugin"), env.get("PYTHONPATH", "")])
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(ROOT / "tests" / "fixtures" / "hostile_plugin"), env.get("PYTHONPATH", "")]
+    )
     return subprocess.run(
         [sys.executable, "-m", "qpbench.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600
     )
