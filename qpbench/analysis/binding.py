@@ -27,6 +27,7 @@ import numpy as np
 from qpbench.core.dynamics import TeamDynamics
 from qpbench.core.records import Rollout
 from qpbench.core.robot import team_joint_limits
+from qpbench.model.arms import build_arms, problem_topology
 from qpbench.model.joint_limits import AccelerationLimit, PositionLimit, VelocityLimit
 from qpbench.model.limits import build_limit_set
 
@@ -98,11 +99,11 @@ def rollout_activity(
         return {}
     solved = np.all(np.isfinite(rollout.qdd), axis=1)
     if arms is None:
-        arms = instance.arms if instance is not None else problem.build_arms()
+        arms = instance.arms if instance is not None else build_arms(problem)
     return active_by_type(
         problem.limits.to_table(),
         team_joint_limits([arm.robot for arm in arms]),
-        problem.topology().consensus,
+        problem_topology(problem).consensus,
         arms,
         rollout.q[solved],
         rollout.qd[solved],

@@ -51,7 +51,7 @@ def graph_eigenvalues(topology: Topology) -> np.ndarray:
 
 def jacobi_factor(topology: Topology) -> float:
     """``rho((D + V)^{-1} W)``, the Jacobi iteration factor per round: from every eigenvalue for
-    a dense graph; for a sparse one (a large team, :meth:`qpbench.spec.problem.Problem.topology`)
+    a dense graph; for a sparse one (a large team, :func:`qpbench.model.arms.problem_topology`)
     from the two extreme eigenvalues of the scaled ``W`` alone (ARPACK's Lanczos,
     ``scipy.sparse.linalg.eigsh``, to a relative ``1e-10``), the spectrum being real."""
     if not topology.size:

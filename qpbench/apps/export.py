@@ -42,6 +42,7 @@ from qpbench.core.qp import QPSnapshot
 from qpbench.core.version import __version__
 from qpbench.engine.replay import reference_backend
 from qpbench.engine.simulate import rollout
+from qpbench.model.arms import problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import Problem
 
@@ -217,8 +218,8 @@ def export_sequence(
         "problem_hash": problem.hash,
         "seed": problem.seed,
         "topology": {
-            "adjacency": problem.topology().adjacency.tolist(),
-            "pinning": problem.topology().pinning.tolist(),
+            "adjacency": problem_topology(problem).adjacency.tolist(),
+            "pinning": problem_topology(problem).pinning.tolist(),
         },
         "steps": len(states["step"]),
         "period": problem.period,

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 from qpbench.core.errors import TopologyError
 
 #: Arms up to which a problem's graph is handed on as dense arrays
-#: (:meth:`qpbench.spec.problem.Problem.topology`); above, as sparse CSR matrices (an ``s x s``
+#: (:func:`qpbench.model.arms.problem_topology`); above, as sparse CSR matrices (an ``s x s``
 #: array of 8-byte numbers is 800 MB at 10000 arms).
 DENSE_TOPOLOGY_ARMS = 1024
 

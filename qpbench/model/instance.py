@@ -15,6 +15,7 @@ import numpy as np
 from qpbench.core.errors import ProblemFileError
 from qpbench.core.kinematics import Arm
 from qpbench.core.robot import team_joint_limits
+from qpbench.model.arms import build_arms, initial_configuration, problem_topology
 from qpbench.model.collision import CollidingLimitSet, CollisionAvoidance
 from qpbench.model.limits import build_limit_set
 from qpbench.model.scheme import SchemeBuilder
@@ -36,14 +37,14 @@ class Instance:
 def instantiate(problem: Problem) -> Instance:
     """The arms, the builder (with the problem's limits and channel) and ``(q(0), qd(0) = 0)`` of
     ``problem``; ``q_d`` is the problem's ``initial.q_desired`` or ``q(0)``."""
-    arms = problem.build_arms()
-    q0 = problem.initial_configuration(arms)
+    arms = build_arms(problem)
+    q0 = initial_configuration(problem, arms)
     init = problem.spec.initial
     if init.q_desired is not None:
         q_desired = np.concatenate([np.array(q, dtype=float) for q in init.q_desired])
     else:
         q_desired = q0.copy()
-    topology = problem.topology()
+    topology = problem_topology(problem)
     limits = None
     if problem.limits is not None:
         limits = build_limit_set(

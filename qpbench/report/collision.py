@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 
 from qpbench.analysis.collision import binding_steps, check_trajectory
+from qpbench.model.arms import build_arms
 from qpbench.model.collision import CollisionAvoidance
 from qpbench.report.markdown import markdown_table
 from qpbench.spec.problem import Problem
@@ -22,7 +23,7 @@ def avoidance_of(meta: dict[str, Any]) -> tuple[Problem, CollisionAvoidance]:
     """The problem of ``run.json`` and its collision rows (:class:`CollisionAvoidance`)."""
     problem = Problem.from_resolved(meta["resolved_problem"])
     col = problem.collision
-    arms = problem.build_arms()
+    arms = build_arms(problem)
     avoidance = CollisionAvoidance(
         arms, col.links, col.radius, col.margin, col.stiffness, col.damping, problem.period, col.pairs
     )

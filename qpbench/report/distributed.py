@@ -18,6 +18,7 @@ import scipy.sparse as sp
 from qpbench.analysis import graph_theory as theory
 from qpbench.core.atomic import write_with
 from qpbench.core.channel import ChannelSettings
+from qpbench.model.arms import problem_topology
 from qpbench.spec.problem import Problem, load_problem
 
 
@@ -48,7 +49,7 @@ def theory_table(study: dict[str, Any], frame: pd.DataFrame) -> pd.DataFrame:
             problem = load_problem(
                 task.get("problem", r.task), [*task.get("overrides", []), *topology_overrides(tops[r.topology])]
             )
-            topology = problem.topology()
+            topology = problem_topology(problem)
             graphs[key] = (
                 theory.jacobi_factor(topology),
                 theory.gauss_seidel_factor(topology),
@@ -365,7 +366,7 @@ def run_rows(meta: dict[str, Any], summary: pd.DataFrame | None) -> pd.DataFrame
         settings = entry.get("settings", {})
         channel = ChannelSettings.from_tables(resolved.get("communication"), settings.get("channel") or {})
         problem = Problem.from_resolved(resolved)
-        topology, gains, tau = problem.topology(), problem.gains, problem.period
+        topology, gains, tau = problem_topology(problem), problem.gains, problem.period
         R = channel.rounds
         rho = theory.jacobi_factor(topology)
         # a sparse graph is a team above qpbench.core.topology.DENSE_TOPOLOGY_ARMS: only the Jacobi

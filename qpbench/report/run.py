@@ -35,6 +35,7 @@ from qpbench.core.records import Rollout, open_loop_frame, rollout_from_frame, s
 from qpbench.core.robot import team_joint_limits
 from qpbench.core.version import __version__
 from qpbench.engine.rundir import check_files, file_digests
+from qpbench.model.arms import build_arms
 from qpbench.model.limits import stacked_limits
 from qpbench.report.collision import collision_section
 from qpbench.report.distributed import run_section  # the distributed solvers' theory table, when any ran
@@ -109,7 +110,7 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
             over = trajectory_violations(r.q, r.qd, r.qdd, team) if r.q.size else {"any": np.zeros(0, bool)}
             row["limit_violation_steps"] = int(over["any"].sum())
     if problem.limits is not None and rollouts:  # qpbench.analysis.binding
-        arms = problem.build_arms()
+        arms = build_arms(problem)
         for row, r in zip(rows, rollouts):
             if r.qdd.size:
                 row.update(active_shares(rollout_activity(problem, r, arms=arms)))

@@ -1,8 +1,12 @@
-"""The gains of scheme (10), as the ``[gains]`` section of a problem file gives them."""
+"""The gains of scheme (10), as the ``[gains]`` section of a problem file gives them (:class:`GainsSection`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
+
+from qpbench.spec.checker import Checker
+from qpbench.spec.section import Section
 
 
 @dataclass(frozen=True)
@@ -39,3 +43,17 @@ class Gains:
         rho = self.rho if self.jdf_rho is None else self.jdf_rho
         mu = self.mu if self.jdf_mu is None else self.jdf_mu
         return rho, mu
+
+
+@dataclass(frozen=True)
+class GainsSection(Gains, Section):
+    """``[gains]``: the gains of scheme (10) (:class:`qpbench.model.scheme.Gains`, whose docstring gives
+    their meaning and units); ``jdf_rho`` and ``jdf_mu`` only when the file sets them."""
+
+    @classmethod
+    def from_table(cls, ck: Checker, table: dict[str, Any]) -> GainsSection:
+        values = {key: ck.number("gains", key) for key in ("gamma", "varrho", "vs", "rho", "mu", "omega")}
+        for key in ("jdf_rho", "jdf_mu"):
+            if key in table:
+                values[key] = ck.number("gains", key)
+        return cls(**values)

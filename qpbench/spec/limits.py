@@ -1,5 +1,5 @@
 """The ``[limits]`` section of a problem file: which joint limits apply, per-joint overrides, the
-gains of the conversion and the task form. Validated in the style of :mod:`qpbench.spec.problem`
+gains of the conversion and the task form. Validated here (:class:`LimitsSection`), in the style of every section
 (every error names the file and the field).
 
 ```toml
@@ -24,12 +24,15 @@ URDF's `effort`) and inertial parameters (a positive definite `M(q)`).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
-from qpbench.core.robot import LIMIT_KEYS
+from qpbench.core.robot import LIMIT_KEYS, RobotDescription
+from qpbench.spec.checker import Checker
+from qpbench.spec.section import Section
 
 KINDS = ("position", "velocity", "acceleration")
 TASKS = ("hard", "soft")
@@ -225,3 +228,36 @@ def _check_torque(ck, out: dict[str, Any], robot_limits: list[dict[str, np.ndarr
                 "home configuration): give every row its `mass`, `com` and `inertia`, or use a URDF with "
                 "<inertial> elements",
             )
+
+
+@dataclass(frozen=True, kw_only=True)
+class LimitsSection(Section):
+    """``[limits]``: the joint limits that bind and the task's form (:mod:`qpbench.spec.limits`,
+    whose docstring gives every key and unit; validated there); ``weight`` only for the soft
+    task; ``overrides`` as the file gives them (each narrows a robot's limit)."""
+
+    apply: tuple[str, ...]
+    task: str
+    weight: float | None = None
+    position_stiffness: float
+    position_damping: float
+    velocity_gain: float
+    overrides: tuple[dict[str, Any], ...] = ()
+    torque: bool | None = None  # True: torque limits as rows G x <= h (qpbench.model.torque_limits)
+    torque_scale: float | None = None  # with torque only: factor on every torque limit
+
+    @classmethod
+    def from_table(
+        cls,
+        ck: Checker,
+        raw: dict[str, Any],
+        robot_limits: list[dict[str, np.ndarray]],
+        period: float,
+        robots: list[RobotDescription] | None = None,
+    ) -> LimitsSection:
+        """Validate ``[limits]`` of ``raw`` against each arm's robot limits and the period (and,
+        for torque limits, each arm's robot description)."""
+        table = validate_limits(ck, raw, robot_limits, period, robots)
+        table["apply"] = tuple(table["apply"])
+        table["overrides"] = tuple(table["overrides"])
+        return cls(**table)

@@ -27,6 +27,7 @@ from qpbench.core.errors import ProblemFileError
 from qpbench.core.paths import pentagram
 from qpbench.engine.limit_cost import applied_types, limit_costs, without_limit
 from qpbench.engine.simulate import rollout
+from qpbench.model.arms import build_arms, problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.model.limits import stacked_limits
 from qpbench.report.run import render
@@ -84,7 +85,7 @@ def _check_binds_and_keeps(name: str, run_, shares) -> None:
     assert len(run_.step) == problem.steps + 1
     for kind in BINDING[name]:
         assert shares[f"{kind}_active"] >= 0.05, f"{name}: {kind} binds on {shares[f'{kind}_active']:.3%} of the steps"
-    arms = problem.build_arms()
+    arms = build_arms(problem)
     team = stacked_limits(problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms])
     applied = applied_types(problem)
     if "velocity" in applied:
@@ -159,7 +160,7 @@ def test_active_by_type_finds_each_bound_where_it_is_met():
     limits = problem.limits.to_table()
     limits["torque"], limits["torque_scale"] = True, scale
     robot_limits = [arm.robot.joint_limits() for arm in instance.arms]
-    consensus = problem.topology().consensus
+    consensus = problem_topology(problem).consensus
     activity = active_by_type(limits, robot_limits, consensus, instance.arms, q, qd, qdd)
     assert list(activity) == ["velocity", "acceleration", "torque"]
     assert np.argwhere(activity["acceleration"]).tolist() == [[0, 0]]
@@ -275,7 +276,7 @@ def _check_motors_at_their_ratings(problem, run_, share: float) -> None:
     file on at least ``share`` of the steps and never pass them; where the plant clipped a
     command (``Rollout.saturated``: ``|tau_c| > tau_max``), the computed torque
     ``tau_c = M(q) qdd + n(q, qd)`` passed the rating by round-off only (1e-9 relative)."""
-    arms = problem.build_arms()
+    arms = build_arms(problem)
     limit = stacked_limits(problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms])["torque"]
     torque = run_.torque
     assert torque is not None and torque.shape == (len(run_.step), limit.size)

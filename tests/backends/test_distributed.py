@@ -13,6 +13,7 @@ from qpbench.backends.distributed.best_response import BestResponseAgent
 from qpbench.core.channel import Inbox
 from qpbench.core.qp import QPSnapshot, SchemeStructure
 from qpbench.engine.simulate import rollout
+from qpbench.model.arms import problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.model.terms import agent_view, neighbourhoods
 from qpbench.spec.problem import load_problem
@@ -293,7 +294,7 @@ def test_neural_convergence_condition_matches_the_measured_rate(graph, pinned, m
 
     problem, qp = first_qp([f'topology.graph="{graph}"', f"topology.pinned={pinned}"])
     gains = (70.0, 70.0) if model == "ntznn" else (70.0,)
-    predicted = theory.neural_factor(problem.topology(), rounds, problem.period, model, gains)
+    predicted = theory.neural_factor(problem_topology(problem), rounds, problem.period, model, gains)
     backend = create_backend(f"distributed-{model}", channel={"rounds": rounds})
     backend.setup(Dimensions.of(qp, problem.period), qp)
     norms = []
@@ -337,7 +338,7 @@ def test_closed_loop_factor_predicts_divergence():
     from qpbench.analysis import graph_theory as theory
 
     problem = load_problem("pentagram", ["time.duration=0.3"])
-    g, top = problem.gains, problem.topology()
+    g, top = problem.gains, problem_topology(problem)
     factors = {R: theory.closed_loop_factor(top, R, problem.period, g.damping, g.stiffness) for R in (1, 2)}
     assert factors[1] > 1 > factors[2]
     one = rollout(problem, create_backend("best-response", channel={"rounds": 1}))

@@ -8,6 +8,7 @@ import pytest
 
 from qpbench.apps.testing.conformance import recorded_sequence
 from qpbench.backends import Dimensions, create_backend
+from qpbench.model.arms import problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import builtin_problem_names, load_problem
 
@@ -69,7 +70,7 @@ def test_matches_on_large_and_mixed_teams(overrides):
     # ~cond x 1e-16 per unit is all any direct method can promise: agreement to
     # 1e-12 cond(L+V). The structured solve never forms A A' (whose condition is the square),
     # so its residual is the smallest: below 1e-11 relative, against ~1e-10 for the others.
-    cond = np.linalg.cond(problem.topology().consensus)
+    cond = np.linalg.cond(problem_topology(problem).consensus)
     assert np.abs(sol.x - ref.x).max() <= 1e-12 * cond * max(1.0, np.abs(ref.x).max())
     assert qp.equality_residual(sol.x) <= 1e-11 * max(1.0, np.abs(qp.b).max())
 

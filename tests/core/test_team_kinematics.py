@@ -7,6 +7,7 @@ import pytest
 import scipy.sparse as sp
 
 from qpbench.core.kinematics import TeamKinematics
+from qpbench.model.arms import problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import builtin_problem_names, load_problem
 
@@ -129,5 +130,5 @@ def test_sparse_assembly_equals_the_dense_one(overrides):
     np.testing.assert_array_equal(qp_s.b, qp_d.b)
     np.testing.assert_array_equal(qp_s.q, qp_d.q)
     # the stored pattern is the structural one: blocks (i, k) with (L + V)_ik != 0
-    LV = problem_sparse.topology().consensus
+    LV = problem_topology(problem_sparse).consensus
     assert qp_s.A.nnz == sum(3 * sparse_inst.builder.sizes[k] for i, k in zip(*np.nonzero(LV)))

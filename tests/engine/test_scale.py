@@ -17,7 +17,9 @@ import pinocchio as pin
 import pytest
 import scipy.sparse as sp
 
-import qpbench.spec.problem as problem_module
+import qpbench.model.arms as model_arms
+import qpbench.spec.arms as spec_arms
+import qpbench.spec.topology as spec_topology
 from qpbench.apps.bench.suite import scaling
 from qpbench.apps.sweep import load_sweep
 from qpbench.backends import create_backend
@@ -38,6 +40,7 @@ from qpbench.core.resources import (
 )
 from qpbench.core.robot import EE_FRAME, load_builtin_robot
 from qpbench.engine.simulate import rollout
+from qpbench.model.arms import build_arms, problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.report.bench import targets
 from qpbench.report.figures import MAX_ARMS_DRAWN, shown_arms
@@ -85,7 +88,7 @@ def test_a_problem_builds_one_model_per_robot_for_its_arms():
     problem = load_problem(
         "swarm", ["arms.count=4", "arms.robot=['ur5', 'three-axis', 'ur5', 'three-axis']", "initial.mode='random'"]
     )
-    arms = problem.build_arms()
+    arms = build_arms(problem)
     assert arms[0].shared is arms[2].shared and arms[1].shared is arms[3].shared
     assert arms[0].shared is not arms[1].shared
     assert "model" not in vars(arms[0])  # an arm's own model is made only when read
@@ -96,7 +99,7 @@ def test_team_kinematics_in_small_models_equal_the_large_ones(monkeypatch, budge
     """The team's kinematics of 70 arms in one-arm models (budget 1 byte) or a few arms a model,
     against the 96-joint models of before: the same numbers, bit for bit."""
     problem = load_problem("swarm", ["arms.count=70"])
-    arms = problem.build_arms()
+    arms = build_arms(problem)
     rng = np.random.default_rng(3)
     q, qd = rng.uniform(-2, 2, 6 * 70), rng.uniform(-1, 1, 6 * 70)
     large = TeamKinematics(arms).evaluate(q, qd)
@@ -117,9 +120,9 @@ def test_chunk_sizes_keep_the_models_memory_linear_in_the_arms():
 
 
 def _rollouts(monkeypatch, dense_up_to: int, backend: str, overrides: list[str]) -> Rollout:
-    monkeypatch.setattr(problem_module, "DENSE_TOPOLOGY_ARMS", dense_up_to)
+    monkeypatch.setattr(model_arms, "DENSE_TOPOLOGY_ARMS", dense_up_to)
     problem = load_problem("swarm", ["arms.count=70", "time.duration=0.02", *overrides])
-    topology = problem.topology()
+    topology = problem_topology(problem)
     assert sp.issparse(topology.adjacency) == (dense_up_to < 70)
     return rollout(problem, create_backend(backend))
 
@@ -140,7 +143,7 @@ def test_a_sparse_graph_gives_the_dense_graphs_closed_loop(monkeypatch, backend,
 
 def test_a_large_problem_keeps_its_graph_sparse_through_the_builder():
     problem = load_problem("swarm", ["arms.count=1100", "time.duration=0.002"])
-    topology = problem.topology()
+    topology = problem_topology(problem)
     assert sp.issparse(topology.adjacency) and not topology.adjacency.data.flags.writeable
     builder = instantiate(problem).builder
     assert sp.issparse(builder.consensus)
@@ -180,11 +183,11 @@ def test_ten_thousand_arms_fit_and_ten_million_are_refused_before_any_allocation
     def never(*args, **kwargs):
         raise AssertionError("allocated before the refusal")
 
-    monkeypatch.setattr(problem_module, "ArmModel", never)
-    monkeypatch.setattr(problem_module.RobotDescription, "build_model", never)
-    monkeypatch.setattr(problem_module, "_layout", never)
-    for name in list(problem_module.SPARSE_GRAPHS):
-        monkeypatch.setitem(problem_module.SPARSE_GRAPHS, name, never)
+    monkeypatch.setattr(model_arms, "ArmModel", never)
+    monkeypatch.setattr(spec_arms.RobotDescription, "build_model", never)
+    monkeypatch.setattr(spec_arms, "_layout", never)
+    for name in list(spec_topology.SPARSE_GRAPHS):
+        monkeypatch.setitem(spec_topology.SPARSE_GRAPHS, name, never)
     monkeypatch.setenv("QPBENCH_MEMORY_GIB", "20")
     with pytest.raises(MemoryBudgetError) as info:
         load_problem("swarm", [f"arms.count={10**7}"])

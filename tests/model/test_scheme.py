@@ -11,6 +11,7 @@ import scipy.linalg as la
 from test_team_kinematics import MIXED
 
 from qpbench.backends import create_backend
+from qpbench.model.arms import problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.model.scheme import psi
 from qpbench.spec.problem import load_problem
@@ -43,7 +44,7 @@ def test_snapshot_matches_scheme_formulas(pentagram, t):
     g = problem.gains
     q, qd = random_state(inst, int(t * 10))
     qp, cs = b.build(t, q, qd, 3)
-    LV = problem.topology().consensus
+    LV = problem_topology(problem).consensus
     M = np.kron(LV, np.eye(3))
     kins = [arm.evaluate(qi, qdi) for arm, qi, qdi in zip(inst.arms, b.split(q), b.split(qd))]
     Jb = la.block_diag(*[k.jacobian for k in kins])

@@ -8,25 +8,20 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-import qpbench.spec.problem as problem_module
+import qpbench.spec.topology as topology_module
 from qpbench.core.resources import MemoryBudgetError
 from qpbench.core.topology import GRAPHS, from_edges, random_geometric
+from qpbench.model.arms import problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.model.scheme import Gains
-from qpbench.spec.problem import (
-    ArmsSection,
-    GainsSection,
-    LimitsSection,
-    MetricsSection,
-    Problem,
-    ProblemSpec,
-    SimulationSection,
-    TimeSection,
-    TopologySection,
-    builtin_problem_names,
-    load_problem,
-    problem_from_dict,
-)
+from qpbench.spec.arms import ArmsSection
+from qpbench.spec.gains import GainsSection
+from qpbench.spec.limits import LimitsSection
+from qpbench.spec.metrics import MetricsSection
+from qpbench.spec.problem import Problem, ProblemSpec, builtin_problem_names, load_problem, problem_from_dict
+from qpbench.spec.simulation import SimulationSection
+from qpbench.spec.time import TimeSection
+from qpbench.spec.topology import TopologySection
 
 #: Problem hashes computed on main before the sections existed (commit 22af494), for the
 #: built-in problems and variants that reach every optional field (random-geometric, edges and
@@ -203,7 +198,7 @@ def _old_topology(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
 def test_kept_topology_is_the_graph_the_table_describes(name, overrides):
     problem = load_problem(name, overrides)
     W, v = _old_topology(problem)
-    topology = problem.topology()
+    topology = problem_topology(problem)
     assert type(topology.adjacency) is np.ndarray and topology.adjacency.dtype == np.float64
     assert np.array_equal(topology.adjacency, W) and np.array_equal(topology.pinning, v)
     assert not topology.adjacency.flags.writeable and not topology.pinning.flags.writeable
@@ -211,17 +206,17 @@ def test_kept_topology_is_the_graph_the_table_describes(name, overrides):
 
 def test_topology_is_built_once(monkeypatch):
     calls = []
-    real = problem_module.sparse_random_geometric
+    real = topology_module.sparse_random_geometric
 
     def counting(*args):
         calls.append(args)
         return real(*args)
 
-    monkeypatch.setattr(problem_module, "sparse_random_geometric", counting)
+    monkeypatch.setattr(topology_module, "sparse_random_geometric", counting)
     problem = load_problem("swarm", ['topology.graph="random-geometric"', "topology.radius=0.3"])
     assert len(calls) == 1  # validation's
-    first = problem.topology()
-    assert problem.topology() is first
+    first = problem_topology(problem)
+    assert problem_topology(problem) is first
     inst = instantiate(problem)
     assert inst.builder.topology is first and instantiate(problem).builder.topology is first
     assert len(calls) == 1

@@ -49,6 +49,7 @@ from qpbench.analysis import graph_theory as theory
 from qpbench.analysis.metrics import summarize
 from qpbench.backends import create_backend
 from qpbench.engine.simulate import rollout
+from qpbench.model.arms import problem_topology
 from qpbench.report.distributed import topology_overrides, write_report
 from qpbench.spec.problem import load_problem
 
@@ -153,7 +154,7 @@ def run_cell(study: dict[str, Any], cell: dict[str, Any]) -> dict[str, Any]:
     top = next(t for t in study["topology"] if t["name"] == cell["topology"])
     task = study["tasks"][cell["task"]]
     problem = load_problem(task.get("problem", cell["task"]), [*task.get("overrides", []), *topology_overrides(top)])
-    topology = problem.topology()
+    topology = problem_topology(problem)
     rho = theory.jacobi_factor(topology)
     settings: dict[str, Any] = {}
     backend_name = cell["backend"]

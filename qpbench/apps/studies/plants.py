@@ -42,6 +42,7 @@ from qpbench.core.atomic import write_text, write_with
 from qpbench.core.records import Rollout
 from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
+from qpbench.model.arms import build_arms
 from qpbench.model.instance import instantiate
 from qpbench.report.figures import equal_axes_3d
 from qpbench.report.markdown import markdown_table
@@ -149,7 +150,7 @@ def link_points(problem: Problem, q: np.ndarray) -> list[np.ndarray]:
     """Each arm's base, joint origins and end effector (m, world frame) at ``q``, from its
     pinocchio model's link frames: one ``(n + 2, 3)`` polyline per arm."""
     lines, start = [], 0
-    for arm in problem.build_arms():
+    for arm in build_arms(problem):
         model, data = arm.model, arm.model.createData()
         qi = q[start : start + model.nq]
         start += model.nq
