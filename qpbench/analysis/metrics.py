@@ -42,6 +42,7 @@ import numpy as np
 
 from qpbench.analysis.accuracy import METRICS
 from qpbench.analysis.infeasibility import COLUMNS, score_steps, step_violation
+from qpbench.analysis.timing import timing_summary
 from qpbench.core.records import Rollout, arm_norms
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE
 
@@ -160,6 +161,7 @@ def summarize(
     row["warnings"] = warning
     row.update(plant_summary(rollout))
     row.update(realtime_summary(rollout))
+    row.update(timing_summary(rollout))  # qpbench.analysis.timing: worst cases on both clocks
     return row
 
 

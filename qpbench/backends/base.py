@@ -153,7 +153,9 @@ class Solution:
     ``x`` is the primal solution (rad/s^2 for scheme (10)); ``y_eq``, ``y_ineq``, ``y_box`` the
     duals with the signs of qpsolvers (``P x + q + A' y_eq + G' y_ineq + y_box = 0``);
     ``solve_time_ns`` and ``convert_time_ns`` are set by :func:`guarded_solve` around
-    :meth:`Backend.solve` and :meth:`Backend.prepare`.
+    :meth:`Backend.solve` and :meth:`Backend.prepare` (wall clock, ``time.perf_counter_ns``);
+    ``solve_cpu_ns`` and ``convert_cpu_ns`` are the calling thread's CPU time over the same spans
+    (``time.thread_time_ns``: what the solve cost this thread, whatever else the machine ran).
     """
 
     x: np.ndarray | None
@@ -165,6 +167,8 @@ class Solution:
     solve_time_ns: int = 0
     convert_time_ns: int = 0
     reason: str = ""
+    solve_cpu_ns: int = 0
+    convert_cpu_ns: int = 0
     extras: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -441,9 +445,10 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
       (interrupted, when the watchdog can reach it).
 
     ``solve_time_ns`` covers the backend's solve alone; the check and the conversion are
-    ``convert_time_ns``.
+    ``convert_time_ns``; ``solve_cpu_ns`` and ``convert_cpu_ns`` the same spans on the calling
+    thread's CPU clock (``time.thread_time_ns``; a backend's own worker threads are not counted).
     """
-    start = time.perf_counter_ns()
+    start, cpu_start = time.perf_counter_ns(), time.thread_time_ns()
     malformed = qp.problems()
     if malformed is not None:
         return Solution(
@@ -469,7 +474,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
                 convert_time_ns=time.perf_counter_ns() - start,
                 reason=f"while converting the QP: {_describe(exc)}",
             )
-        converted = time.perf_counter_ns()
+        converted, cpu_converted = time.perf_counter_ns(), time.thread_time_ns()
         try:
             # A backend without a prepare step may define solve(qp) alone.
             solution = backend.solve(qp) if prepared is None else backend.solve(qp, prepared)
@@ -484,7 +489,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
             return Solution(
                 None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start, reason=_describe(exc)
             )
-        elapsed = time.perf_counter_ns() - converted
+        elapsed, cpu_elapsed = time.perf_counter_ns() - converted, time.thread_time_ns() - cpu_converted
     finally:
         if os.getpid() != pid:
             end_forked_child(backend)
@@ -494,6 +499,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
     solution = checked_solution(solution, qp)
     solution.solve_time_ns = elapsed
     solution.convert_time_ns = converted - start
+    solution.solve_cpu_ns, solution.convert_cpu_ns = cpu_elapsed, cpu_converted - cpu_start
     tampered = qp.tampered()
     if tampered is not None:
         solution.status, solution.reason = FAILED, f"the backend changed the QP it was given: {tampered}"

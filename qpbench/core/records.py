@@ -45,6 +45,11 @@ __all__ = [
 ]
 
 
+_TRACE_DTYPES = {"solved": bool, "skip": np.int8, "latency": float, "delay": np.int64, "miss": bool}
+_TRACE_DTYPES.update(budget_hit=bool, applied_from=np.int64, latency_wall=float, latency_cpu=float)
+_TRACE_DTYPES.update(fallback=np.int8, active_changes=np.int64)
+
+
 @dataclass
 class RealtimeTrace:
     """The real-time records of a closed loop under ``[realtime]`` (arrays indexed by step ``k``).
@@ -61,7 +66,17 @@ class RealtimeTrace:
     - ``budget_hit``: it stopped at its iteration budget (status ``iteration-limit``) and its
       iterate was applied;
     - ``applied_from``: the step whose answer drives the arms at step ``k`` (-1 before the first
-      arrives: zero acceleration).
+      arrives: zero acceleration);
+    - ``latency_wall``, ``latency_cpu``: the solve's latency in periods on each clock (wall:
+      ``time.perf_counter_ns``; CPU: the loop thread's ``time.thread_time_ns``), whichever
+      ``clock`` counted toward misses (``latency`` is the one that counted, plus a platform
+      profile's extra delay);
+    - ``fallback``: what drives the arms at step ``k`` when an answer due by ``t_k`` missed its
+      deadline and no newer one has arrived: 0 none (the newest answer), 1 the last command held
+      (``on_miss = "hold"``, or ``"late"`` while the late answer is on its way), 2 zero
+      acceleration (``on_miss = "zero"``: the velocity held);
+    - ``active_changes``: the inequality rows (bounds included) whose activity (a nonzero dual)
+      changed since the previous solve (-1 where the solve returned no inequality duals).
 
     ``settings`` is the resolved ``[realtime]`` table the run used.
     """
@@ -74,13 +89,48 @@ class RealtimeTrace:
     miss: np.ndarray  # (K+1,) bool
     budget_hit: np.ndarray  # (K+1,) bool
     applied_from: np.ndarray  # (K+1,) int64
+    latency_wall: np.ndarray | None = None  # (K+1,) float, periods
+    latency_cpu: np.ndarray | None = None  # (K+1,) float, periods
+    fallback: np.ndarray | None = None  # (K+1,) int8: 0 none, 1 held, 2 zeroed
+    active_changes: np.ndarray | None = None  # (K+1,) int64
 
     #: The per-step arrays, in the order of :func:`steps_frame`'s ``rt_*`` columns.
-    ARRAYS = ("solved", "skip", "latency", "delay", "miss", "budget_hit", "applied_from")
+    ARRAYS = (
+        "solved",
+        "skip",
+        "latency",
+        "delay",
+        "miss",
+        "budget_hit",
+        "applied_from",
+        "latency_wall",
+        "latency_cpu",
+        "fallback",
+        "active_changes",
+    )
+    #: The arrays a trace written before they existed lacks, and what they read as then.
+    LATER = {"latency_wall": np.nan, "latency_cpu": np.nan, "fallback": 0, "active_changes": -1}
+
+    def __post_init__(self) -> None:
+        for name, value in self.LATER.items():
+            if getattr(self, name) is None:
+                setattr(self, name, np.full(self.solved.shape, value, dtype=_TRACE_DTYPES[name]))
 
     def sliced(self, keep: np.ndarray | slice) -> RealtimeTrace:
         """The trace at the steps ``keep`` (an index array or a slice)."""
         return RealtimeTrace(self.settings, *(getattr(self, name)[keep] for name in self.ARRAYS))
+
+    @classmethod
+    def from_columns(cls, settings: dict, column) -> RealtimeTrace:
+        """The trace from ``column(name)`` (the array of ``rt_<name>``, or None where a file lacks
+        it: allowed for the :data:`LATER` arrays only, which then take their defaults)."""
+        arrays = []
+        for name in cls.ARRAYS:
+            values = column(name)
+            if values is None and name not in cls.LATER:
+                raise ValueError(f"the real-time trace lacks its rt_{name} array")
+            arrays.append(None if values is None else np.asarray(values).astype(_TRACE_DTYPES[name]))
+        return cls(settings, *arrays)
 
 
 @dataclass
@@ -130,6 +180,12 @@ class Rollout:
     #: the real-time records (:class:`RealtimeTrace`) of a run under ``[realtime]``; None for the
     #: ideal loop (every answer acting at once)
     realtime: RealtimeTrace | None = None
+    #: (K+1,) the conversion's wall time and the build's, the conversion's and the solve's CPU time
+    #: on the loop thread (``time.thread_time_ns``), ns; None in records written before them
+    convert_time_ns: np.ndarray | None = None
+    build_cpu_ns: np.ndarray | None = None
+    convert_cpu_ns: np.ndarray | None = None
+    solve_cpu_ns: np.ndarray | None = None
 
     @property
     def completed(self) -> bool:
@@ -206,6 +262,10 @@ def steps_frame(rollout: Rollout, every: int = 1) -> pd.DataFrame:
     columns["qd_norm"] = arm_norms(rollout, rollout.qd).ravel()
     columns["qdd_norm"] = arm_norms(rollout, rollout.qdd).ravel()
     columns["solve_time_us"] = np.repeat(rollout.solve_time_ns / 1e3, s)
+    columns["build_time_us"] = np.repeat(rollout.build_time_ns / 1e3, s)
+    for name in CLOCK_ARRAYS:  # convert_time_us, build_cpu_us, convert_cpu_us, solve_cpu_us
+        if getattr(rollout, name) is not None:
+            columns[name.replace("_ns", "_us")] = np.repeat(getattr(rollout, name) / 1e3, s)
     columns["kkt_residual"] = np.repeat(rollout.kkt_residual, s)
     if rollout.realtime is not None:  # the real-time trace: rt_solved, rt_skip, rt_latency, ...
         for name in RealtimeTrace.ARRAYS:
@@ -250,6 +310,7 @@ def _every(rollout: Rollout, every: int) -> Rollout:
         per_step += ("torque", "saturated")
     if getattr(rollout, "task_residual", None) is not None:
         per_step += ("task_residual",)
+    per_step += tuple(name for name in CLOCK_ARRAYS if getattr(rollout, name) is not None)
     thinned = {name: getattr(rollout, name)[keep] for name in per_step}
     if rollout.realtime is not None:
         thinned["realtime"] = rollout.realtime.sliced(keep)
@@ -323,10 +384,15 @@ def rollout_from_frame(
     nan_steps = np.full(K, np.nan)
     trace = None
     if "rt_solved" in frame.columns:
-        dtypes = {"solved": bool, "skip": np.int8, "latency": float, "delay": np.int64, "miss": bool}
-        dtypes.update(budget_hit=bool, applied_from=np.int64)
-        arrays = [grid(f"rt_{name}")[:, 0].astype(dtypes[name]) for name in RealtimeTrace.ARRAYS]
-        trace = RealtimeTrace(dict(realtime_settings or {}), *arrays)
+        trace = RealtimeTrace.from_columns(
+            dict(realtime_settings or {}),
+            lambda name: grid(f"rt_{name}")[:, 0] if f"rt_{name}" in frame.columns else None,
+        )
+    clocks = {
+        name: (grid(name.replace("_ns", "_us"))[:, 0] * 1e3).astype(np.int64)
+        for name in CLOCK_ARRAYS
+        if name.replace("_ns", "_us") in frame.columns
+    }
     return Rollout(
         solver=str(frame["solver"].iloc[0]),
         problem=problem,
@@ -355,8 +421,12 @@ def rollout_from_frame(
         failed_step=None if int(summary_row.get("failed_step", -1)) < 0 else int(summary_row["failed_step"]),
         reason=str(summary_row.get("reason", "")),
         realtime=trace,
+        **clocks,
     )
 
+
+#: The per-step clock arrays of a :class:`Rollout` beside ``solve_time_ns`` and ``build_time_ns``.
+CLOCK_ARRAYS = ("convert_time_ns", "build_cpu_ns", "convert_cpu_ns", "solve_cpu_ns")
 
 #: The arrays of a :class:`Rollout` as a data file stores them (:mod:`qpbench.core.datafile`):
 #: ``K`` recorded steps, ``s`` arms, ``m`` task-space dimensions, ``N`` joints, ``E = m s``.
@@ -394,9 +464,16 @@ ROLLOUT_OPTIONAL: Schema = {
     "rt_miss": ("b", ("K",)),
     "rt_budget_hit": ("b", ("K",)),
     "rt_applied_from": ("i", ("K",)),
+    "rt_latency_wall": ("f", ("K",)),
+    "rt_latency_cpu": ("f", ("K",)),
+    "rt_fallback": ("i", ("K",)),
+    "rt_active_changes": ("i", ("K",)),
+    # the CPU clocks beside the wall clocks (time.thread_time_ns), and the conversion's wall time
+    "convert_time_ns": ("i", ("K",)),
+    "build_cpu_ns": ("i", ("K",)),
+    "convert_cpu_ns": ("i", ("K",)),
+    "solve_cpu_ns": ("i", ("K",)),
 }
-_TRACE_DTYPES = {"solved": bool, "skip": np.int8, "latency": float, "delay": np.int64, "miss": bool}
-_TRACE_DTYPES.update(budget_hit=bool, applied_from=np.int64)
 #: The plain fields of a :class:`Rollout` and the JSON types each must have.
 _ROLLOUT_FIELDS = {
     "solver": str,
@@ -420,7 +497,7 @@ def rollout_arrays(rollout: Rollout) -> dict[str, np.ndarray]:
     fields as a JSON text array ``fields`` (:func:`rollout_from_arrays` is the inverse)."""
     arrays = {name: np.asarray(getattr(rollout, name)) for name in ROLLOUT_SCHEMA if name != "fields"}
     for name in ROLLOUT_OPTIONAL:
-        if not name.startswith("rt_") and getattr(rollout, name) is not None:
+        if not name.startswith("rt_") and getattr(rollout, name, None) is not None:
             arrays[name] = np.asarray(getattr(rollout, name))
     trace = rollout.realtime
     if trace is not None:
@@ -466,14 +543,12 @@ def rollout_from_arrays(data: NpzData) -> Rollout:
         if name in data and name != "fields" and not name.startswith("rt_")
     }
     settings = fields.pop("realtime")
-    present = [f"rt_{name}" in data for name in RealtimeTrace.ARRAYS]
+    present = [f"rt_{name}" in data for name in RealtimeTrace.ARRAYS if name not in RealtimeTrace.LATER]
     if any(present) and not (all(present) and settings is not None):
         raise DataFileError("the rollout's real-time trace is incomplete (rt_* arrays and settings go together)")
     trace = None
     if settings is not None:
         if not all(present):
             raise DataFileError("the rollout's real-time settings come without its rt_* arrays")
-        trace = RealtimeTrace(
-            settings, *(data[f"rt_{name}"].astype(_TRACE_DTYPES[name]) for name in RealtimeTrace.ARRAYS)
-        )
+        trace = RealtimeTrace.from_columns(settings, lambda name: data[f"rt_{name}"] if f"rt_{name}" in data else None)
     return Rollout(**fields, **arrays, realtime=trace)

@@ -45,7 +45,9 @@ from typing import Any
 import numpy as np
 
 from qpbench.backends import Backend, backend_class
+from qpbench.core.latency_trace import read_latencies
 from qpbench.core.records import RealtimeTrace
+from qpbench.model.plants.kinematic import semi_implicit_euler
 from qpbench.spec.realtime import RealtimeSection
 
 SOLVED_HERE, SKIPPED_TRIGGER, SKIPPED_BUSY = 0, 1, 2
@@ -107,9 +109,10 @@ class Scheduler:
         period: the control period ``tau`` (s).
         joints: ``N``, the length of a command.
         steps: ``K + 1``, the number of steps the loop may record.
+        solver: the label of the solver that runs (whose latencies a ``trace`` file gives).
     """
 
-    def __init__(self, section: RealtimeSection, period: float, joints: int, steps: int) -> None:
+    def __init__(self, section: RealtimeSection, period: float, joints: int, steps: int, solver: str = "") -> None:
         self.section = section
         self.period = float(period)
         self.trace = RealtimeTrace(
@@ -123,16 +126,68 @@ class Scheduler:
             np.full(steps, -1, dtype=np.int64),
         )
         self._command = np.zeros(joints)
+        self._zero = np.zeros(joints)
         self._applied_from = -1
-        self._pending: list[tuple[int, int, np.ndarray]] = []  # (arrival step, source step, answer)
+        self._applied_fallback = False  # the command is on_miss = "zero"'s zero acceleration
+        self._missed_due = -1  # the newest source step whose missed answer was due by now
+        self._misses: list[tuple[int, int]] = []  # (due step, source step) of missed answers
+        # (arrival step, source step, answer, is the zero fallback)
+        self._pending: list[tuple[int, int, np.ndarray, bool]] = []
         self._free_at = 0  # measured latency: the first step the solver is free again
         self._last_positions: np.ndarray | None = None  # end effectors at the last solve (s, 3), m
+        self._active: np.ndarray | None = None  # the inequality rows active at the last solve
+        self.deadline_steps = max(1, math.ceil(section.deadline / self.period - 1e-12))
+        self._replayed = _replayed(section, solver, steps)
+        self._profile = read_latencies(section.profile, solver, finite=True) if section.profile else None
+
+    @property
+    def compensates(self) -> bool:
+        """Whether the QP of each step is built for the predicted state (``compensate``)."""
+        return self.section.compensate == "predict"
+
+    def horizon(self, k: int) -> int:
+        """The steps after ``t_k`` at which the answer of step ``k`` acts when it is on time: the
+        fixed delay, or (measured, trace) the deadline in whole periods plus the transport delay;
+        0 for the start-up of a timed loop (step 0 acts at once)."""
+        section = self.section
+        if section.latency == "fixed":
+            return section.delay_steps
+        if section.timed:
+            return 0 if k == 0 else self.deadline_steps + section.delay_steps
+        return 0
+
+    def pipeline(self, k: int, horizon: int) -> np.ndarray:
+        """The commands that act during steps ``k, ..., k + horizon - 1`` as far as the loop knows
+        at ``t_k`` (before step ``k``'s own solve): the answers already pending by their arrival,
+        else the command held, ``(horizon, N)`` rad/s^2 (the rule of :meth:`command`, without
+        changing the state)."""
+        command, source = self._command, self._applied_from
+        out = np.empty((horizon, command.size))
+        for j in range(horizon):
+            arrived = [p for p in self._pending if p[0] <= k + j and p[1] > source]
+            if arrived:
+                _, source, command, _ = max(arrived, key=lambda p: p[1])
+            out[j] = command
+        return out
+
+    def build_point(self, k: int, q: np.ndarray, qd: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, int]:
+        """Where the QP of step ``k`` is built from: ``(t_k, q, qd, k)`` itself, or, with
+        ``compensate = "predict"``, the time ``t_{k+h}`` its answer will act (``h``:
+        :meth:`horizon`) and the state predicted there from ``(q, qd)`` and the commands already
+        in the pipeline (:meth:`pipeline`, :func:`predict_state`)."""
+        if not self.compensates:
+            return k * self.period, q, qd, k
+        h = self.horizon(k)
+        if h == 0:
+            return k * self.period, q, qd, k
+        q_h, qd_h = predict_state(q, qd, self.pipeline(k, h), self.period)
+        return (k + h) * self.period, q_h, qd_h, k + h
 
     def wants_solve(self, k: int, worst_error: float, positions: np.ndarray) -> bool:
         """Whether to solve the QP of step ``k`` (``worst_error``: the largest tracking error at
         ``t_k``, m; ``positions``: the end effectors ``f_i(q_k)``, ``(s, 3)``, m)."""
         section = self.section
-        if section.latency == "measured" and k < self._free_at:
+        if section.timed and k < self._free_at:
             self.trace.skip[k] = SKIPPED_BUSY
             return False
         if section.trigger == "error" and self._last_positions is not None:
@@ -144,50 +199,156 @@ class Scheduler:
         self.trace.solved[k] = True
         return True
 
-    def submit(self, k: int, x: np.ndarray, latency_ns: int, budget_hit: bool) -> None:
-        """The answer ``x`` of step ``k``, whose solve took ``latency_ns`` (conversion, solve and,
-        when ``count_build``, the build; ns, as measured on this machine)."""
-        section, tau, trace = self.section, self.period, self.trace
-        with np.errstate(over="ignore"):  # (inf for a tiny speed: an answer past the run, below)
-            measured = float(np.float64(latency_ns) * 1e-9 / section.speed)
-        if section.latency == "measured" and k == 0:  # the start-up (module docstring)
-            seconds, periods, delay = 0.0, measured / tau, 0
-            self._free_at = 1
-        elif section.latency == "measured":
-            seconds = measured
-            periods = seconds / tau
-            horizon = len(trace.delay)  # an answer due past the run's last step never acts
-            if not periods <= horizon:  # (a tiny speed: past the run, or past the float range)
-                delay = horizon
+    def _periods(self, k: int, latency_ns: int, cpu_ns: int | None) -> float:
+        """The latency of step ``k``'s solve in periods: measured (``clock``'s, over ``speed``,
+        plus the profile's), or the trace's."""
+        section, trace = self.section, self.trace
+        if section.latency == "trace":
+            periods = float(self._replayed[k])
+            if not np.isfinite(periods):
+                raise ValueError(
+                    f"realtime.trace {section.trace}: step {k} solves in this run but started no solve in the "
+                    "trace (NaN rt_latency): the trace is of another run (solver, trigger, deadline, speed)"
+                )
+            return periods
+        with np.errstate(over="ignore", invalid="ignore"):  # (inf for a tiny speed: an answer past the run)
+            wall = float(np.float64(latency_ns) * 1e-9 / section.speed / self.period)
+            cpu = math.nan if cpu_ns is None else float(np.float64(cpu_ns) * 1e-9 / section.speed / self.period)
+        trace.latency_wall[k], trace.latency_cpu[k] = wall, cpu
+        periods = cpu if section.clock == "cpu" else wall
+        if self._profile is not None:
+            periods += float(self._profile[k % self._profile.size])
+        return periods
+
+    def submit(
+        self,
+        k: int,
+        x: np.ndarray,
+        latency_ns: int,
+        budget_hit: bool,
+        *,
+        cpu_ns: int | None = None,
+        duals: tuple[np.ndarray | None, ...] = (),
+    ) -> None:
+        """The answer ``x`` of step ``k``, whose solve took ``latency_ns`` on the wall clock and
+        ``cpu_ns`` on the thread's CPU clock (conversion, solve and, when ``count_build``, the
+        build; ns, as measured on this machine); ``duals``: its inequality and bound duals (the
+        active-set changes, :func:`active_rows`)."""
+        section, trace = self.section, self.trace
+        self._record_active(k, duals)
+        transport = section.delay_steps if section.timed else 0
+        if section.timed:
+            periods = self._periods(k, latency_ns, cpu_ns)
+            if k == 0:  # the start-up (module docstring)
+                delay = 0
+                self._free_at = 1
             else:
-                delay = math.ceil(periods - 1e-12) if periods > 0 else 0
-            self._free_at = k + max(delay, 1)
+                horizon = len(trace.delay)  # an answer due past the run's last step never acts
+                if not periods <= horizon:  # (a tiny speed: past the run, or past the float range)
+                    delay = horizon
+                else:
+                    delay = math.ceil(periods - 1e-12) if periods > 0 else 0
+                self._free_at = k + max(delay, 1)
+            late = k > 0 and periods > section.deadline / self.period * (1 + 1e-12)
         elif section.latency == "fixed":
             delay = section.delay_steps
-            periods, seconds = float(delay), delay * tau
+            periods = float(delay)
+            late = delay * self.period > section.deadline * (1 + 1e-12)
         else:
-            delay, periods, seconds = 0, 0.0, 0.0
-        miss = seconds > section.deadline * (1 + 1e-12)
-        trace.latency[k], trace.delay[k], trace.miss[k], trace.budget_hit[k] = periods, delay, miss, budget_hit
-        if miss and section.on_miss == "hold":
+            delay, periods, late = 0, 0.0, False
+        trace.latency[k], trace.delay[k], trace.miss[k], trace.budget_hit[k] = periods, delay, late, budget_hit
+        arrival = k + delay + transport
+        if self.compensates and not late:  # built for t_{k + horizon}: it acts exactly then
+            arrival = max(arrival, k + self.horizon(k))
+        if late:
+            due = k + (self.deadline_steps + transport if section.timed else self.deadline_steps)
+            self._misses.append((due, k))
+            if section.on_miss == "zero":
+                self._pending.append((due, k, self._zero, True))
+            if section.on_miss != "late":
+                return
+        self._pending.append((arrival, k, np.array(x, dtype=float), False))
+
+    def _record_active(self, k: int, duals: tuple[np.ndarray | None, ...]) -> None:
+        """``active_changes[k]``: the rows whose activity changed since the previous solve."""
+        active = active_rows(duals)
+        if active is None:
             return
-        self._pending.append((k + delay, k, np.array(x, dtype=float)))
+        previous = self._active
+        if previous is not None and previous.size == active.size:
+            self.trace.active_changes[k] = int(np.count_nonzero(previous != active))
+        else:
+            self.trace.active_changes[k] = int(np.count_nonzero(active))
+        self._active = active
 
     def command(self, k: int) -> np.ndarray:
-        """The command that acts during step ``k``: the newest arrived answer, else the last one."""
+        """The command that acts during step ``k``: the newest arrived answer, else the last one
+        (``fallback[k]`` says whether it stands in for a missed answer)."""
         if self._pending:
             arrived = [p for p in self._pending if p[0] <= k]
             if arrived:
-                _, source, x = max(arrived, key=lambda p: p[1])
+                _, source, x, zero = max(arrived, key=lambda p: p[1])
                 if source > self._applied_from:
-                    self._command, self._applied_from = x, source
+                    self._command, self._applied_from, self._applied_fallback = x, source, zero
                 self._pending = [p for p in self._pending if p[0] > k]
-        self.trace.applied_from[k] = self._applied_from
+        if self._misses:
+            self._missed_due = max([self._missed_due, *(s for due, s in self._misses if due <= k)])
+            self._misses = [m for m in self._misses if m[0] > k]
+        trace = self.trace
+        trace.applied_from[k] = self._applied_from
+        if self._applied_fallback:
+            trace.fallback[k] = FALLBACK_ZERO
+        elif self._missed_due > self._applied_from:
+            trace.fallback[k] = FALLBACK_HELD
         return self._command
 
     def trimmed(self, steps: int) -> RealtimeTrace:
         """The trace of the first ``steps`` recorded steps."""
         return self.trace.sliced(slice(0, steps))
+
+
+#: ``fallback`` of the trace: the last command held, zero acceleration commanded (on_miss = "zero")
+FALLBACK_HELD, FALLBACK_ZERO = 1, 2
+#: A dual counts as active when its magnitude passes this share of the largest one (and 1e-12):
+#: interior-point solvers leave inactive duals small but nonzero.
+ACTIVE_SHARE = 1e-6
+
+
+def active_rows(duals: tuple[np.ndarray | None, ...]) -> np.ndarray | None:
+    """Which inequality and bound rows are active in an answer, from its duals ``(y_ineq, y_box)``:
+    ``|y_j| > max(1e-12, ACTIVE_SHARE max_j |y_j|)`` (bool, the rows of all given duals in order);
+    None when it gives none."""
+    given = [np.abs(np.asarray(y, dtype=float)).ravel() for y in duals if y is not None]
+    if not given:
+        return None
+    values = np.concatenate(given)
+    largest = float(np.max(values, initial=0.0)) if np.isfinite(values).all() else math.inf
+    return values > max(1e-12, ACTIVE_SHARE * largest)
+
+
+def _replayed(section: RealtimeSection, solver: str, steps: int) -> np.ndarray | None:
+    """The latencies (periods) of ``trace`` for ``solver``, covering the run's ``steps``."""
+    if section.latency != "trace":
+        return None
+    values = read_latencies(section.trace, solver or None)
+    if values.size < steps:
+        raise ValueError(
+            f"realtime.trace {section.trace}: holds {values.size} steps of {solver or 'its solver'}, the run needs "
+            f"{steps}: replay a run at least as long (or shorten this one, time.duration)"
+        )
+    return values
+
+
+def predict_state(q: np.ndarray, qd: np.ndarray, commands: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """The state after the ``commands`` (``(d, N)`` joint accelerations, rad/s^2, one per step),
+    from ``(q, qd)``, by the loop's semi-implicit Euler step (``qd <- qd + tau a``, then
+    ``q <- q + tau qd``; :func:`qpbench.model.plants.kinematic.semi_implicit_euler`, so that the
+    prediction is the kinematic plant's own arithmetic, exact for it; the controller's model of
+    the MuJoCo plant)."""
+    q, qd = np.array(q, dtype=float), np.array(qd, dtype=float)
+    for a in commands:
+        semi_implicit_euler(q, qd, np.ascontiguousarray(a, dtype=float), period)
+    return q, qd
 
 
 def realtime_active(section: RealtimeSection | None) -> bool:

@@ -29,7 +29,7 @@ from qpbench.core.budget import BudgetExceeded, Watchdog
 from qpbench.core.kkt import guard_pass, kkt_residual
 from qpbench.core.noise import NoiseSetting
 from qpbench.core.qp import QPSnapshot
-from qpbench.core.records import NOT_APPLICABLE, Rollout
+from qpbench.core.records import CLOCK_ARRAYS, NOT_APPLICABLE, Rollout
 from qpbench.core.resources import dense_solver_reason
 from qpbench.core.status import ITERATION_LIMIT
 from qpbench.engine.realtime import Scheduler, budget_applies, check_budget, realtime_active
@@ -125,6 +125,7 @@ def rollout(
         "epsd": np.full((n_rec, m * s), np.nan),
         "solve_time_ns": np.zeros(n_rec, dtype=np.int64),
         "build_time_ns": np.zeros(n_rec, dtype=np.int64),
+        **{name: np.zeros(n_rec, dtype=np.int64) for name in CLOCK_ARRAYS},  # CPU clocks (thread_time_ns)
         "iterations": np.full(n_rec, -1, dtype=np.int64),
         "kkt_residual": np.full(n_rec, np.nan),
         "kkt_residual_mean": np.full(n_rec, np.nan),
@@ -150,12 +151,13 @@ def rollout(
     r_q, r_qd, r_qdd, r_eps, r_epsd = rec["q"], rec["qd"], rec["qdd"], rec["eps"], rec["epsd"]
     r_solve, r_build, r_iterations = rec["solve_time_ns"], rec["build_time_ns"], rec["iterations"]
     r_residual, r_residual_mean = rec["kkt_residual"], rec["kkt_residual_mean"]
-    clock = time.perf_counter_ns
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
+    r_build_cpu = rec["build_cpu_ns"]
     recorded = 0
     # The real-time loop (qpbench.engine.realtime): which steps are solved, when each answer acts.
     # Without it (the ideal loop) every step is solved and its answer acts at once.
     realtime = problem.realtime
-    scheduler = Scheduler(realtime, tau, N, n_rec) if realtime_active(realtime) else None
+    scheduler = Scheduler(realtime, tau, N, n_rec, backend.label) if realtime_active(realtime) else None
     budgeted = scheduler is not None and realtime.iterations > 0
     count_build = scheduler is not None and realtime.count_build
     private = kkt_error = None  # the guard's copy of a snapshot block and the KKT error (guard_pass)
@@ -163,14 +165,16 @@ def rollout(
     with watchdog:  # (entered before the setup: the setup counts against the run budget)
         for k in range(n_rec):
             t = k * tau
-            start = clock()
+            start, cpu_start = clock(), cpu_clock()
+            # (compensate = "predict": built for the time and the predicted state its answer acts at)
+            tb, qb, qdb, kb = (t, q, qd, k) if scheduler is None else scheduler.build_point(k, q, qd)
             if measurement_noise is None:
-                qp, cs = builder.build(t, q, qd, k, structured=build_structured)
+                qp, cs = builder.build(tb, qb, qdb, kb, structured=build_structured)
             else:
                 n = measurement_noise.model.sample(t, k, 2 * N)
-                qp, _ = builder.build(t, q + n[:N], qd + n[N:], k, structured=build_structured)
-            r_build[k] = clock() - start
-            if measurement_noise is not None:
+                qp, _ = builder.build(tb, qb + n[:N], qdb + n[N:], kb, structured=build_structured)
+            r_build[k], r_build_cpu[k] = clock() - start, cpu_clock() - cpu_start
+            if measurement_noise is not None or kb != k:
                 cs = builder.consensus_state(t, q, qd)  # the true state, for the records
             handed = qp if structured else qp.without_structure()
             setup_error = None
@@ -244,6 +248,8 @@ def rollout(
                             "flags (q, A, b or the state): its answer is to another QP"
                         )
                 r_solve[k] = solution.solve_time_ns
+                rec["convert_time_ns"][k] = solution.convert_time_ns
+                rec["convert_cpu_ns"][k], rec["solve_cpu_ns"][k] = solution.convert_cpu_ns, solution.solve_cpu_ns
                 if solution.iterations is not None:
                     r_iterations[k] = solution.iterations
                 if not (solution.ok or budgeted and solution.has_iterate):
@@ -276,7 +282,9 @@ def rollout(
                     r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
                 if scheduler is not None:
                     latency = solution.convert_time_ns + solution.solve_time_ns + (r_build[k] if count_build else 0)
-                    scheduler.submit(k, x, latency, solution.status == ITERATION_LIMIT)
+                    cpu = solution.convert_cpu_ns + solution.solve_cpu_ns + (r_build_cpu[k] if count_build else 0)
+                    duals = (solution.y_ineq, solution.y_box)
+                    scheduler.submit(k, x, latency, solution.status == ITERATION_LIMIT, cpu_ns=cpu, duals=duals)
             if scheduler is not None:
                 x = scheduler.command(k)  # the newest answer that has arrived, else the last one
             r_qdd[k] = x

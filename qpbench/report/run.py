@@ -27,9 +27,10 @@ from qpbench.analysis.binding import active_shares, rollout_activity
 from qpbench.analysis.infeasibility import closed_loop_stop
 from qpbench.analysis.metrics import RANK_TOLERANCE, REALTIME_COLUMNS, open_loop_summary, summarize
 from qpbench.analysis.theory import GAUSSIAN_CONFIDENCE
+from qpbench.analysis.timing import TIMING_COLUMNS
 from qpbench.analysis.violations import trajectory_violations
 from qpbench.core.atomic import write_text, write_with
-from qpbench.core.environment import machine, package_versions
+from qpbench.core.environment import machine, machine_load, package_versions
 from qpbench.core.errors import RecordFileError
 from qpbench.core.records import Rollout, open_loop_frame, rollout_from_frame, steps_frame
 from qpbench.core.robot import team_joint_limits
@@ -47,6 +48,7 @@ from qpbench.report.figures import (
 )
 from qpbench.report.limits import limits_section
 from qpbench.report.markdown import markdown_table
+from qpbench.report.timing import timing_lines
 from qpbench.spec.problem import Problem
 
 SUMMARY_COLUMNS = [
@@ -84,6 +86,7 @@ SUMMARY_COLUMNS = [
     "torque_rms",
     "infeasibility",  # hard limited tasks: qpbench.analysis.infeasibility.closed_loop_stop
     *REALTIME_COLUMNS,  # qpbench.analysis.metrics.realtime_summary
+    *TIMING_COLUMNS,  # qpbench.analysis.timing.timing_summary
     "limit_violation_steps",  # problems with limits: qpbench.analysis.violations.trajectory_violations
     # limited problems: the share of steps each limit type binds (qpbench.analysis.binding)
     "position_active",
@@ -149,8 +152,11 @@ def run_metadata(
     record_every: int = 1,
     timer_overhead_ns: float | None = None,
     modes: tuple[str, ...] = ("closed-loop",),
+    load_start: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """The content of ``run.json``: what ran, with which versions, where, from which seed."""
+    """The content of ``run.json``: what ran, with which versions, where, from which seed, and
+    the machine's load (``load_start``: :func:`qpbench.core.environment.cpu_counters` when the
+    run started, for the steal share over the run; else since boot)."""
     return {
         "qpbench": __version__,
         "problem": problem.name,
@@ -165,6 +171,7 @@ def run_metadata(
         "solvers": solvers,
         "packages": package_versions(),
         "machine": machine(),
+        "load": machine_load(load_start),  # load average and CPU steal (qpbench.core.environment)
         "resolved_problem": problem.resolved,
     }
 
@@ -547,6 +554,7 @@ def render_markdown(
             "",
         ]
         lines += _realtime_lines(resolved, summary)
+        lines += timing_lines(meta, summary)  # qpbench.report.timing: load, worst cases
         lines += _warnings(summary)
         failures = summary[summary["status"] != "solved"]
         if len(failures):
@@ -631,14 +639,26 @@ def _realtime_lines(resolved: dict[str, Any], summary: pd.DataFrame) -> list[str
         "fixed": f"a fixed transport delay of {rt['delay_steps']} periods ({rt['delay_steps'] * period:g} s)",
         "measured": (
             f"the measured latency of each solve (conversion and solve{', and the QP build' if rt['count_build'] else ''})"
-            f" divided by speed = {rt['speed']:g}, rounded up to whole periods; one solver, busy until it answers"
+            f" divided by speed = {rt['speed']:g}, on the {rt.get('clock', 'wall')} clock, rounded up to whole "
+            "periods; one solver, busy until it answers"
+            + (f"; plus the platform profile {rt['profile']}" if rt.get("profile") else "")
         ),
+        "trace": f"the latencies of the recorded run {rt.get('trace')} replayed step by step (every step re-solved)",
     }[rt["latency"]]
+    if rt["latency"] in ("measured", "trace") and rt["delay_steps"]:
+        model += f", then a transport delay of {rt['delay_steps']} periods"
+    if rt.get("compensate") == "predict":
+        model += "; each QP built for the state predicted at the time its answer acts (compensate = predict)"
+    on_miss = {
+        "hold": "dropped (the arms keep the last command)",
+        "late": "applied when it arrives",
+        "zero": "dropped, and zero acceleration commanded (the velocity held) until a newer answer arrives",
+    }[rt["on_miss"]]
     lines = [
         "## Closed loop in real time",
         "",
         f"Latency model: {model}. Deadline {rt['deadline']:g} s ({rt['deadline'] / period:g} periods); a late answer is "
-        + ("dropped (the arms keep the last command)" if rt["on_miss"] == "hold" else "applied when it arrives")
+        + on_miss
         + (f"; per-step iteration budget {rt['iterations']}" if rt["iterations"] else "; no iteration budget")
         + (
             f"; event-triggered solves (threshold {rt['threshold']:g} m on the tracking error and the end-effector "
@@ -651,7 +671,7 @@ def _realtime_lines(resolved: dict[str, Any], summary: pd.DataFrame) -> list[str
         "solver was still busy; `limit_violation_steps`: steps whose recorded trajectory passed a joint limit.",
         "",
     ]
-    if rt["latency"] == "measured":
+    if rt["latency"] == "measured":  # (a trace replay is reproducible: the latencies are a file's)
         lines += [
             "**A measured run is not bit-reproducible**: its latencies are this machine's timings during the run "
             "(recorded per step in `steps.parquet`, columns `rt_*`), so the same command gives another trajectory "

@@ -14,7 +14,20 @@ budgets act on the arms (the loop's model is in :mod:`qpbench.engine.realtime`):
   the first arrives).
 - ``deadline`` (s, default the period) and ``on_miss``: a step whose latency exceeds the deadline
   is a miss; ``"hold"`` drops the late answer and keeps the last command, ``"late"`` applies it
-  when it arrives.
+  when it arrives, ``"zero"`` drops it and commands zero acceleration (the velocity held) from
+  the step its answer was due until a newer answer arrives.
+- ``clock``: ``"wall"`` (``time.perf_counter_ns``) or ``"cpu"`` (the loop thread's CPU time,
+  ``time.thread_time_ns``: what the solve cost, not what else the machine ran meanwhile) counts
+  toward a measured latency; both are recorded.
+- ``delay_steps`` under ``latency = "measured"`` or ``"trace"``: a fixed transport delay after
+  the compute (the answer of step ``k`` acts ``ceil(L_k / tau) + delay_steps`` steps later); the
+  deadline applies to the compute ``L_k``.
+- ``latency = "trace"`` with ``trace`` (a file, :mod:`qpbench.core.latency_trace`): the latencies of
+  a recorded run of the same solver (its ``steps.parquet``) replayed step by step; the backend
+  re-solves every step. ``profile`` (a file of the same form) under ``latency = "measured"``:
+  a platform profile, its latency of step ``k`` (periods, cycled) added to each measured one.
+- ``compensate``: ``"none"`` or ``"predict"`` (the QP of step ``k`` built for the state predicted,
+  from the commands already in the pipeline, at the time its answer will act).
 - ``iterations`` (0 = no cap): a per-step iteration budget, passed to every backend that iterates
   through its own setting (``Backend.iteration_setting``: OSQP's, ProxQP's and Clarabel's
   ``max_iter``, ...; the rounds of the distributed solvers); the dynamic solvers make one update
@@ -30,14 +43,19 @@ budgets act on the arms (the loop's model is in :mod:`qpbench.engine.realtime`):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+from qpbench.core.latency_trace import LatencyFileError, read_latencies, solvers_in
 from qpbench.spec.checker import Checker
 
 #: The keys of ``[realtime]``.
 KEYS = {"latency", "delay_steps", "speed", "count_build", "deadline", "on_miss", "iterations", "trigger", "threshold"}
-LATENCIES = ("none", "fixed", "measured")
-ON_MISS = ("hold", "late")
+KEYS |= {"clock", "trace", "profile", "compensate"}
+LATENCIES = ("none", "fixed", "measured", "trace")
+ON_MISS = ("hold", "late", "zero")
+CLOCKS = ("wall", "cpu")
+COMPENSATE = ("none", "predict")
 TRIGGERS = ("always", "error")
 #: Hard ceilings that keep a typo from asking for a run that cannot mean anything.
 MAX_DELAY_STEPS = 100_000
@@ -60,6 +78,10 @@ class RealtimeSection:
     iterations: int = 0
     trigger: str = "always"
     threshold: float = 0.0
+    clock: str = "wall"
+    trace: str = ""  # a latency file (latency = "trace"), resolved to an absolute path
+    profile: str = ""  # a latency file added to each measured latency (latency = "measured")
+    compensate: str = "none"
 
     @property
     def ideal(self) -> bool:
@@ -79,7 +101,17 @@ class RealtimeSection:
             "iterations": self.iterations,
             "trigger": self.trigger,
             "threshold": self.threshold,
+            "clock": self.clock,
+            "trace": self.trace,
+            "profile": self.profile,
+            "compensate": self.compensate,
         }
+
+    @property
+    def timed(self) -> bool:
+        """Whether each solve's latency comes from a clock or a file (measured or trace), with one
+        solver busy until it answers."""
+        return self.latency in ("measured", "trace")
 
     @classmethod
     def from_table(cls, ck: Checker, table: dict[str, Any], period: float) -> RealtimeSection:
@@ -88,8 +120,8 @@ class RealtimeSection:
         delay = ck.integer("realtime", "delay_steps", 0)
         if delay > MAX_DELAY_STEPS:
             ck.fail("realtime.delay_steps", f"must be at most {MAX_DELAY_STEPS}, got {delay}")
-        if delay and latency != "fixed":
-            ck.fail("realtime.delay_steps", f'applies to latency = "fixed" only (latency is "{latency}")')
+        if delay and latency == "none":
+            ck.fail("realtime.delay_steps", 'applies to latency = "fixed", "measured" or "trace" (latency is "none")')
         speed = ck.number("realtime", "speed", 1.0, positive=True)
         if speed != 1.0 and latency != "measured":
             ck.fail("realtime.speed", f'applies to latency = "measured" only (latency is "{latency}")')
@@ -104,6 +136,14 @@ class RealtimeSection:
         threshold = ck.number("realtime", "threshold", 0.0)
         if threshold and trigger != "error":
             ck.fail("realtime.threshold", f'applies to trigger = "error" only (trigger is "{trigger}")')
+        clock = ck.choice("realtime", "clock", CLOCKS, "wall")
+        if clock != "wall" and latency != "measured":
+            ck.fail("realtime.clock", f'applies to latency = "measured" only (latency is "{latency}")')
+        trace = _latency_file(ck, table, "trace", latency, "trace", finite=False)
+        profile = _latency_file(ck, table, "profile", latency, "measured", finite=True)
+        compensate = ck.choice("realtime", "compensate", COMPENSATE, "none")
+        if compensate != "none" and latency == "none":
+            ck.fail("realtime.compensate", 'needs a latency to compensate (latency is "none")')
         return cls(
             latency,
             delay,
@@ -114,4 +154,34 @@ class RealtimeSection:
             iterations,
             trigger,
             threshold,
+            clock,
+            trace,
+            profile,
+            compensate,
         )
+
+
+def _latency_file(ck: Checker, table: dict[str, Any], key: str, latency: str, needs: str, finite: bool) -> str:
+    """The absolute path of ``[realtime]``'s latency file ``key`` (a path relative to the current
+    folder, or absolute), checked to hold a latency sequence
+    (:func:`qpbench.core.latency_trace.read_latencies`); "" when not given. It is required with
+    ``latency = needs`` (for ``trace``) and refused with any other latency."""
+    value = table.get(key, "")
+    field = f"realtime.{key}"
+    if not isinstance(value, str):
+        ck.fail(field, f"must be the path of a latency file (.parquet or .csv), got {value!r}")
+    if not value:
+        if key == "trace" and latency == "trace":
+            ck.fail(field, 'is required with latency = "trace" (a run\'s steps.parquet, or a .csv of step, rt_latency)')
+        return ""
+    if latency != needs:
+        ck.fail(field, f'applies to latency = "{needs}" only (latency is "{latency}")')
+    path = Path(value).expanduser().resolve()
+    if not path.is_file():
+        ck.fail(field, f"{value!r} is not a file")
+    try:
+        for solver in solvers_in(path) or [None]:
+            read_latencies(path, solver, finite=finite)
+    except LatencyFileError as exc:
+        ck.fail(field, str(exc))
+    return str(path)
