@@ -186,6 +186,10 @@ class Rollout:
     build_cpu_ns: np.ndarray | None = None
     convert_cpu_ns: np.ndarray | None = None
     solve_cpu_ns: np.ndarray | None = None
+    #: (K+1,) the CPU time of the records' own kinematics and the trigger's decision where the loop
+    #: computes them apart from the QP (event triggering: a step that does not solve builds no
+    #: QP), else 0; ns
+    record_cpu_ns: np.ndarray | None = None
 
     @property
     def completed(self) -> bool:
@@ -426,7 +430,7 @@ def rollout_from_frame(
 
 
 #: The per-step clock arrays of a :class:`Rollout` beside ``solve_time_ns`` and ``build_time_ns``.
-CLOCK_ARRAYS = ("convert_time_ns", "build_cpu_ns", "convert_cpu_ns", "solve_cpu_ns")
+CLOCK_ARRAYS = ("convert_time_ns", "build_cpu_ns", "convert_cpu_ns", "solve_cpu_ns", "record_cpu_ns")
 
 #: The arrays of a :class:`Rollout` as a data file stores them (:mod:`qpbench.core.datafile`):
 #: ``K`` recorded steps, ``s`` arms, ``m`` task-space dimensions, ``N`` joints, ``E = m s``.
@@ -473,6 +477,7 @@ ROLLOUT_OPTIONAL: Schema = {
     "build_cpu_ns": ("i", ("K",)),
     "convert_cpu_ns": ("i", ("K",)),
     "solve_cpu_ns": ("i", ("K",)),
+    "record_cpu_ns": ("i", ("K",)),
 }
 #: The plain fields of a :class:`Rollout` and the JSON types each must have.
 _ROLLOUT_FIELDS = {

@@ -183,6 +183,23 @@ class Scheduler:
         q_h, qd_h = predict_state(q, qd, self.pipeline(k, h), self.period)
         return (k + h) * self.period, q_h, qd_h, k + h
 
+    @property
+    def lazy_build(self) -> bool:
+        """Whether the loop asks :meth:`would_solve` before it builds a step's QP, and builds none
+        for a step that does not solve (event triggering with the true state measured: the
+        decision needs only the consensus state, :meth:`qpbench.model.scheme.SchemeBuilder.consensus_state`)."""
+        return self.section.trigger == "error"
+
+    def would_solve(self, k: int, worst_error: float, positions: np.ndarray) -> bool:
+        """What :meth:`wants_solve` will answer for step ``k`` (the same rule, without recording)."""
+        section = self.section
+        if section.timed and k < self._free_at:
+            return False
+        if section.trigger == "error" and self._last_positions is not None:
+            moved = float(np.max(np.linalg.norm(positions - self._last_positions, axis=1), initial=0.0))
+            return max(worst_error, moved) >= section.threshold
+        return True
+
     def wants_solve(self, k: int, worst_error: float, positions: np.ndarray) -> bool:
         """Whether to solve the QP of step ``k`` (``worst_error``: the largest tracking error at
         ``t_k``, m; ``positions``: the end effectors ``f_i(q_k)``, ``(s, 3)``, m)."""

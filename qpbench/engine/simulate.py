@@ -152,7 +152,7 @@ def rollout(
     r_solve, r_build, r_iterations = rec["solve_time_ns"], rec["build_time_ns"], rec["iterations"]
     r_residual, r_residual_mean = rec["kkt_residual"], rec["kkt_residual_mean"]
     clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
-    r_build_cpu = rec["build_cpu_ns"]
+    r_build_cpu, r_record_cpu = rec["build_cpu_ns"], rec["record_cpu_ns"]
     recorded = 0
     # The real-time loop (qpbench.engine.realtime): which steps are solved, when each answer acts.
     # Without it (the ideal loop) every step is solved and its answer acts at once.
@@ -160,6 +160,7 @@ def rollout(
     scheduler = Scheduler(realtime, tau, N, n_rec, backend.label) if realtime_active(realtime) else None
     budgeted = scheduler is not None and realtime.iterations > 0
     count_build = scheduler is not None and realtime.count_build
+    lazy = scheduler is not None and scheduler.lazy_build  # (qpbench.engine.realtime.Scheduler.lazy_build)
     private = kkt_error = None  # the guard's copy of a snapshot block and the KKT error (guard_pass)
     watchdog = Watchdog(backend.budget)
     with watchdog:  # (entered before the setup: the setup counts against the run budget)
@@ -168,15 +169,25 @@ def rollout(
             start, cpu_start = clock(), cpu_clock()
             # (compensate = "predict": built for the time and the predicted state its answer acts at)
             tb, qb, qdb, kb = (t, q, qd, k) if scheduler is None else scheduler.build_point(k, q, qd)
-            if measurement_noise is None:
-                qp, cs = builder.build(tb, qb, qdb, kb, structured=build_structured)
+            qp = cs = None
+            solves = True
+            if lazy:  # (event triggering: the records' kinematics and the trigger first, counted apart)
+                cs = builder.consensus_state(t, q, qd)
+                solves = scheduler.would_solve(k, cs.worst_error, cs.translated)
+                r_record_cpu[k] = cpu_clock() - cpu_start
+                start, cpu_start = clock(), cpu_clock()
+            if not solves:
+                pass  # (no QP: the step keeps the last command)
+            elif measurement_noise is None:
+                qp, built = builder.build(tb, qb, qdb, kb, structured=build_structured)
+                cs = built if cs is None else cs
             else:
                 n = measurement_noise.model.sample(t, k, 2 * N)
                 qp, _ = builder.build(tb, qb + n[:N], qdb + n[N:], kb, structured=build_structured)
             r_build[k], r_build_cpu[k] = clock() - start, cpu_clock() - cpu_start
-            if measurement_noise is not None or kb != k:
+            if (measurement_noise is not None or kb != k) and not lazy:
                 cs = builder.consensus_state(t, q, qd)  # the true state, for the records
-            handed = qp if structured else qp.without_structure()
+            handed = qp if structured or qp is None else qp.without_structure()
             setup_error = None
             if k == 0:
                 start = clock()

@@ -197,9 +197,14 @@ def performance_figure(rollout: Rollout, target: Path) -> None:
     _save(fig, target)
 
 
-def runtime_ecdf_figure(times: dict[str, np.ndarray], target: Path, title: str) -> None:
-    """Empirical CDF of per-step solve times (microseconds, log axis), one line per solver."""
+def runtime_ecdf_figure(
+    times: dict[str, np.ndarray], target: Path, title: str, deadline_us: float | None = None
+) -> None:
+    """Empirical CDF of per-step solve times (microseconds, log axis), one line per solver; with
+    ``deadline_us``, the real-time deadline as a vertical line."""
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    if deadline_us is not None:
+        ax.axvline(deadline_us, color="black", ls="--", lw=1, label=f"deadline {deadline_us:g} µs")
     for (label, values), colour in zip(sorted(times.items()), _colours(len(times))):
         values = np.sort(np.asarray(values, dtype=float))
         values = values[np.isfinite(values) & (values > 0)]

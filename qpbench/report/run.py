@@ -48,7 +48,7 @@ from qpbench.report.figures import (
 )
 from qpbench.report.limits import limits_section
 from qpbench.report.markdown import markdown_table
-from qpbench.report.timing import timing_lines
+from qpbench.report.timing import latency_timeline_figure, timing_lines
 from qpbench.spec.problem import Problem
 
 SUMMARY_COLUMNS = [
@@ -374,11 +374,17 @@ def _closed_loop_figures(meta, summary, steps, figures_dir: Path) -> list[tuple[
         made.append((f"Fig. 4 ({label}): ||qd_i||, ||qdd_i||, joint drift", f"fig4_{safe}.png"))
         per_step = rows.drop_duplicates("step")
         times[label] = per_step["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0) :]
+    realtime = meta["resolved_problem"].get("realtime")
     if times:
         runtime_ecdf_figure(
-            times, figures_dir / "runtime_closed_loop.png", f"{meta['problem']}, closed loop: per-step solve time"
+            times,
+            figures_dir / "runtime_closed_loop.png",
+            f"{meta['problem']}, closed loop: per-step solve time",
+            deadline_us=None if realtime is None else realtime["deadline"] * 1e6,
         )
         made.append(("Closed-loop runtime distribution (ECDF)", "runtime_closed_loop.png"))
+    if realtime is not None and latency_timeline_figure(steps, figures_dir / "latency_over_time.png", meta):
+        made.append(("Latency and deadline misses over time, per solver", "latency_over_time.png"))
     return made
 
 

@@ -11,11 +11,18 @@ pinned (docs/realtime.md).
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
+import matplotlib
+import numpy as np
 import pandas as pd
 
+from qpbench.core.atomic import write_with
 from qpbench.report.markdown import fmt, markdown_table
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
 
 #: The worst-case columns of the report's table (those a summary has).
 WORST_COLUMNS = [
@@ -95,3 +102,40 @@ def timing_lines(meta: dict[str, Any], summary: pd.DataFrame) -> list[str]:
     if shown.drop(columns="solver").isna().all().all():
         return []
     return [*lines, markdown_table(shown, list(shown.columns)), ""]
+
+
+def latency_timeline_figure(steps: pd.DataFrame, target: Path, meta: dict[str, Any]) -> bool:
+    """Each solver's latency (periods, log axis) at each step whose solve started, the deadline as
+    a line, its misses marked and the steps driven by a fallback shaded below; one panel per
+    solver. False (no figure) when the steps have no latency."""
+    if "rt_latency" not in steps or not steps["rt_latency"].notna().any():
+        return False
+    rt = meta["resolved_problem"]["realtime"]
+    deadline = rt["deadline"] / meta["resolved_problem"]["time"]["period"]
+    solvers = list(dict.fromkeys(steps["solver"]))
+    fig, axes = plt.subplots(len(solvers), 1, figsize=(8, 1.8 + 1.4 * len(solvers)), sharex=True, squeeze=False)
+    for ax, solver in zip(axes[:, 0], solvers, strict=True):
+        rows = steps[steps["solver"] == solver].drop_duplicates("step").sort_values("step")
+        t, latency = rows["t"].to_numpy(), rows["rt_latency"].to_numpy(dtype=float)
+        shown = np.isfinite(latency) & (latency > 0)
+        ax.plot(t[shown], latency[shown], ".", ms=2, color="tab:blue", label="latency")
+        miss = rows["rt_miss"].to_numpy(dtype=bool) & shown
+        ax.plot(t[miss], latency[miss], "x", ms=4, color="tab:red", label=f"miss ({int(miss.sum())})")
+        ax.axhline(deadline, color="black", ls="--", lw=1, label="deadline")
+        if "rt_fallback" in rows:
+            fallback = rows["rt_fallback"].to_numpy() > 0
+            if fallback.any():
+                ax.fill_between(t, 0, 1, where=fallback, transform=ax.get_xaxis_transform(), color="tab:orange",
+                                alpha=0.25, step="post", label=f"fallback ({int(fallback.sum())} steps)")  # fmt: skip
+        if shown.any():
+            ax.set_yscale("log")
+        ax.set_ylabel("periods")
+        ax.set_title(solver, fontsize=9)
+        ax.legend(fontsize=6, loc="upper right", ncol=4)
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.suptitle(f"{meta['problem']}: latency and deadline misses over time", fontsize=10)
+    fig.tight_layout()
+    write_with(target, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return True

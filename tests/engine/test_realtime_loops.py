@@ -172,3 +172,28 @@ def test_compensation_makes_a_fixed_delay_the_ideal_loop_shifted_by_d_steps(d):
     np.testing.assert_allclose(run.q[d:], expected, rtol=0, atol=1e-10)
     uncompensated = rollout(load_problem("point-to-point", overrides), create_backend("exact"))
     assert np.abs(uncompensated.q[d:] - expected).max() > 1e-6  # without it the loop is another one
+
+
+def test_a_triggered_step_that_does_not_solve_builds_no_qp_and_its_records_are_counted_apart():
+    problem = load_problem("pentagram", ["time.duration=0.5", 'realtime.trigger="error"', "realtime.threshold=3e-4"])
+    inst = instantiate(problem)
+    builds = []
+    build = inst.builder.build
+
+    def counted(t, q, qd, step=0, **kwargs):
+        builds.append(step)
+        return build(t, q, qd, step, **kwargs)
+
+    inst.builder.build = counted
+    run = rollout(problem, create_backend("exact-structured"), instance=inst)
+    trace = run.realtime
+    assert run.status == "solved" and (trace.skip == 1).sum() > 100
+    assert builds == np.flatnonzero(trace.solved).tolist()  # one build per solve, none elsewhere
+    assert (run.record_cpu_ns >= 0).all() and run.record_cpu_ns.sum() > 0
+    # the same decisions as a loop that builds every step: the trigger reads the same consensus state
+    moved = [0.0]
+    for k in range(1, len(run.t)):
+        last = trace.applied_from[k - 1]
+        moved.append(float(np.linalg.norm(run.translated[k] - run.translated[last], axis=1).max()))
+    measure = np.maximum(run.tracking_error.max(axis=1), moved)
+    np.testing.assert_array_equal(trace.solved[1:], measure[1:] >= 3e-4)
