@@ -37,6 +37,8 @@ FILES = {
     "speed": "speed.csv",
     "trigger": "trigger.csv",
     "precision": "precision.csv",
+    "timing": "timing.csv",
+    "compensation": "compensation.csv",
 }
 #: The tracking error (m) a run must stay within to "track" (the problems' metrics.success_error).
 TRACKS = 1e-3
@@ -127,6 +129,118 @@ def accuracy_classes(frame: pd.DataFrame) -> pd.DataFrame:
     frame["class_order"] = frame["accuracy_class"].map(order)
     frame["rank_in_class"] = frame.groupby("accuracy_class")["solve_time_median_us"].rank(method="min")
     return frame.sort_values(["class_order", "rank_in_class", "solver"]).drop(columns="class_order")
+
+
+def best_class(precision: pd.DataFrame) -> pd.DataFrame:
+    """Per solver, the tightest accuracy class any of its tolerance settings reached in the open
+    loop (:func:`accuracy_classes`) with every step solved, and that setting."""
+    ranked = accuracy_classes(precision)
+    order = {label: i for i, (_, label) in enumerate(CLASSES)}
+    ranked = ranked[ranked["solved_share"] >= 1.0].assign(order=lambda f: f["accuracy_class"].map(order))
+    best = ranked.sort_values(["order", "solve_time_median_us"]).drop_duplicates("solver")
+    return best[["solver", "accuracy_class", "settings"]].rename(columns={"settings": "class_settings"})
+
+
+#: The columns of the real-time table (:func:`realtime_table`).
+TABLE_COLUMNS = [
+    "problem",
+    "solver",
+    "status",
+    "cpu_time_max_us",
+    "cpu_time_p999_us",
+    "cpu_time_max_step",
+    "iterations_at_cpu_max",
+    "miss_rate_1khz",
+    "deadline_miss_rate",
+    "accuracy_class",
+    "smallest_tracking_budget",
+    "infeasible_hold",
+    "infeasible_zero",
+]
+
+
+def realtime_table(out: Path) -> pd.DataFrame | None:
+    """The real-time table, per problem and solver: from the timing sweep's ``hold`` runs (measured
+    latency at 1 kHz, wall clock), the worst-case and p99.9 CPU time of conversion + solve (µs),
+    its step and the iterations there, ``miss_rate_1khz`` (build + conversion + solve CPU time
+    past 1 ms) and the wall-clock ``deadline_miss_rate``; the tightest accuracy class of the open
+    loop (``precision``); the budget-frontier point (``smallest_tracking_budget``, ``budget``);
+    and, per ``on_miss`` of the sweep, whether a QP became infeasible (``infeasible_<on_miss>``:
+    the rollout failed with an infeasibility status, with its step) or "no". None without a
+    timing sweep."""
+    timing = _read(out, "timing")
+    if timing is None:
+        return None
+    table = timing[timing["value"] == "hold"].drop(columns="value")
+    for mode, group in timing.groupby("value"):
+        infeasible = group.assign(
+            flag=[
+                f"step {int(r.failed_step)}" if "infeasible" in str(r.reason) or "infeasible" in str(r.status) else "no"
+                for r in group.itertuples()
+            ]
+        )[["problem", "solver", "flag"]]
+        table = table.merge(
+            infeasible.rename(columns={"flag": f"infeasible_{mode}"}), on=["problem", "solver"], how="left"
+        )
+    precision = _read(out, "precision")
+    if precision is not None:
+        table = table.merge(best_class(precision), on="solver", how="left")
+    budget = _read(out, "budget")
+    if budget is not None:
+        table = table.merge(
+            smallest_budget(budget)[["problem", "solver", "smallest_tracking_budget"]],
+            on=["problem", "solver"],
+            how="left",
+        )
+    return table
+
+
+def _compensation_lines(out: Path, figures: Path) -> list[str]:
+    """The compensation sweep's section: the tracking error against the fixed delay, with and
+    without prediction, and the largest delay each tracks within :data:`TRACKS`."""
+    frame = _read(out, "compensation")
+    if frame is None:
+        return []
+    parts = frame["value"].astype(str).str.split(":", expand=True)
+    frame = frame.assign(delay_steps=parts[0].astype(int), compensate=parts[1])
+    rows = []
+    for (problem, solver, mode), group in frame.groupby(["problem", "solver", "compensate"], sort=False):
+        good = group[_tracks(group)]
+        bad = group[~_tracks(group)]
+        rows.append(
+            {
+                "problem": problem,
+                "solver": solver,
+                "compensate": mode,
+                "largest_tracking_delay": good["delay_steps"].max() if len(good) else math.nan,
+                "first_failing_delay": bad["delay_steps"].min() if len(bad) else math.nan,
+            }
+        )
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for (solver, mode), group in frame.groupby(["solver", "compensate"], sort=False):
+        group = group.sort_values("delay_steps")
+        ax.plot(group["delay_steps"], group["tracking_error_max"].clip(upper=1.0), "o-" if mode == "predict" else "s--",
+                ms=3, label=f"{solver}, {mode}")  # fmt: skip
+    ax.set_yscale("log")
+    ax.set_xlabel("fixed delay (steps of the period)")
+    ax.set_ylabel("tracking error max (m, clipped at 1)")
+    ax.axhline(TRACKS, color="black", ls=":", lw=1)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    _save(fig, figures / "compensation.png")
+    return _section(
+        "Delay compensation",
+        "A fixed transport delay of d steps (the answer of step k acts at t_{k+d}; deadline 1 s, so no miss), "
+        'without compensation and with `compensate = "predict"`: the QP of step k built for t_{k+d} and the state '
+        "predicted there from the commands already in the pipeline (the controller's kinematic model: exact for "
+        "the kinematic plant, which a test checks to 1e-10 rad; here the plant and its overrides are those of the "
+        f"sweep). `largest_tracking_delay`: the largest delay whose run tracked within {TRACKS:g} m; "
+        "`first_failing_delay`: the smallest that did not (diverged or off the task).",
+        pd.DataFrame(rows),
+        ["problem", "solver", "compensate", "largest_tracking_delay", "first_failing_delay"],
+        "compensation",
+        frame.assign(value=frame["delay_steps"]),
+    )
 
 
 def _frontier_figure(frame: pd.DataFrame, x: str, xlabel: str, y: str, ylabel: str, target: Path, title: str) -> None:
@@ -259,6 +373,24 @@ def render_study(out: str | Path) -> Path:
             f"{max(loads):.1f} over its cells; qpbench {info.get('qpbench', '?')}, one thread"
         )
     lines.append("")
+    table = realtime_table(out)
+    if table is not None:
+        lines += [
+            "## The real-time table",
+            "",
+            "Per problem and solver, from the timing sweep (measured latency at 1 kHz, the wall clock counting, "
+            '`on_miss = "hold"`): the worst case and p99.9 of conversion + solve on the loop thread\'s CPU clock '
+            "(µs; solves after step 0), its step and the iterations there, `miss_rate_1khz` (the share whose "
+            "build + conversion + solve CPU time passes 1 ms: what this core would miss unloaded), the wall-clock "
+            "`deadline_miss_rate` of the same run (the machine's load included), the tightest accuracy class of the "
+            "open loop (work-precision diagram below), the budget frontier's `smallest_tracking_budget` (iterations "
+            f"per step to track within {TRACKS:g} m; – without a budget sweep), and per `on_miss` whether a QP became "
+            "infeasible (the step) or `no`.",
+            "",
+            markdown_table(table, TABLE_COLUMNS),
+            "",
+        ]
+    lines += _compensation_lines(out, figures)
     period = _read(out, "period")
     if period is not None:
         _frontier_figure(

@@ -140,3 +140,45 @@ def test_the_study_refuses_a_thread_count_below_one(tmp_path, capsys):
         main([str(tmp_path / "s.toml"), "--out", str(tmp_path / "out"), "--threads", "0"])
     assert raised.value.code == 2
     assert "--threads: must be a positive integer, got 0" in capsys.readouterr().err
+
+
+TIMING_STUDY = """
+name = "timing"
+solvers = ["exact-structured", "osqp"]
+[problems]
+pentagram = ["time.duration=0.08"]
+[budget]
+iterations = [1, 50]
+[timing]
+on_miss = ["hold", "zero"]
+[compensation]
+delays = [0, 3]
+[precision]
+problem = "pentagram"
+steps = 20
+[precision.settings]
+osqp = [{ eps_abs = 1e-3, eps_rel = 1e-3 }]
+exact-structured = [{}]
+"""
+
+
+def test_the_real_time_table_leads_the_study_and_the_compensation_sweep_pairs_each_delay(tmp_path):
+    path = tmp_path / "study.toml"
+    path.write_text(TIMING_STUDY)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out)]) == 0
+    timing = pd.read_csv(out / "timing.csv")
+    assert set(timing["value"]) == {"hold", "zero"} and timing["cpu_time_max_us"].notna().all()
+    compensation = pd.read_csv(out / "compensation.csv")
+    assert set(compensation["value"]) == {"0:none", "0:predict", "3:none", "3:predict"}
+    # a delay of 0 is the ideal loop whichever the compensation: the same tracking error
+    zero = compensation[compensation["value"].str.startswith("0:")]
+    assert zero.groupby("solver")["tracking_error_max"].nunique().eq(1).all()
+    report = (out / "report.md").read_text()
+    sections = [line for line in report.splitlines() if line.startswith("## ")]
+    assert sections[0] == "## The real-time table" and "## Delay compensation" in sections
+    table = report.split("## The real-time table")[1].split("## ")[0]
+    for column in ("cpu_time_max_us", "cpu_time_p999_us", "iterations_at_cpu_max", "miss_rate_1khz",
+                   "accuracy_class", "smallest_tracking_budget", "infeasible_hold", "infeasible_zero"):  # fmt: skip
+        assert column in table
+    assert "| pentagram | exact-structured |" in table and "<= 1e-9" in table

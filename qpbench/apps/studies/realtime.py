@@ -12,6 +12,13 @@ each sweep varies one field of the problem (``time.period``, or one of ``[realti
   deadline, one period);
 - ``[trigger]``: event-triggered solving at each ``realtime.threshold`` (solves saved against
   tracking error);
+- ``[timing]``: measured latency at 1 kHz (``speed = 1``) under each ``realtime.on_miss``
+  (``hold``, ``zero``): the worst-case CPU times, iterations at the worst step and misses of the
+  real-time table (:func:`qpbench.report.realtime.realtime_table`), and whether a fallback made a
+  QP infeasible;
+- ``[compensation]``: a fixed transport delay of each of ``delays`` steps (no deadline miss: the
+  deadline is 1 s), with ``compensate = "none"`` and ``"predict"`` (the tracking error against the
+  delay, the delay boundary with and without prediction);
 - ``[precision]``: the **work-precision diagram**, the open loop replayed by each solver at each of
   its tolerance settings (median solve time against median relative primal error).
 
@@ -45,6 +52,7 @@ import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.metrics import REALTIME_COLUMNS
+from qpbench.analysis.timing import TIMING_COLUMNS
 from qpbench.backends import create_backend
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import machine, package_versions
@@ -72,8 +80,20 @@ CLOSED_COLUMNS = [
     *REALTIME_COLUMNS[1:],
     "solve_time_median_us",
     "iterations_mean",
+    *TIMING_COLUMNS,
 ]
-SWEEPS = ("period", "budget", "speed", "trigger")
+SWEEPS = ("period", "budget", "speed", "trigger", "timing", "compensation")
+#: Each sweep's list of values in the study file.
+VALUES = {
+    "period": "periods_ms",
+    "budget": "iterations",
+    "speed": "speeds",
+    "trigger": "thresholds",
+    "timing": "on_miss",
+    "compensation": "delays",
+}
+#: The compensation sweep's two loops at each delay.
+COMPENSATIONS = ("none", "predict")
 
 
 class StudyFileError(QPBenchError):
@@ -91,7 +111,7 @@ def load_study(path: str | Path) -> dict[str, Any]:
     for key, kind in (("solvers", list), ("problems", dict)):
         if not isinstance(study.get(key), kind) or not study[key]:
             raise StudyFileError(f"{path}: '{key}' must be a non-empty {kind.__name__}")
-    values = {"period": "periods_ms", "budget": "iterations", "speed": "speeds", "trigger": "thresholds"}
+    values = VALUES
     for sweep, key in values.items():
         table = study.get(sweep)
         if table is None:
@@ -102,6 +122,12 @@ def load_study(path: str | Path) -> dict[str, Any]:
             if name not in study["problems"]:
                 raise StudyFileError(f"{path}: [{sweep}] names the problem {name!r}, not in [problems]")
         for value in table[key]:
+            if sweep == "timing":
+                if value not in ("hold", "late", "zero"):
+                    raise StudyFileError(f"{path}: [timing] on_miss: {value!r} is not hold, late or zero")
+                continue
+            if sweep == "compensation" and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+                raise StudyFileError(f"{path}: [compensation] delays: {value!r} is not a whole number of steps")
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise StudyFileError(f"{path}: [{sweep}] {key}: {value!r} is not a finite number")
             if sweep == "period" and value <= 0:
@@ -135,7 +161,7 @@ def _check_cells(path: Path, study: dict[str, Any], values: dict[str, str]) -> N
                 "problems", list(study["problems"])
             ):
                 continue
-            for value in study[sweep][values[sweep]]:
+            for value in [v for n, v in _cells(study, sweep) if n == name]:
                 try:
                     load_problem(name, cell_overrides(study, sweep, name, value))
                 except (QPBenchError, TypeError) as exc:
@@ -150,14 +176,23 @@ def _override(sweep: str, value: float) -> list[str]:
         return [f"realtime.iterations={int(value)}"]
     if sweep == "speed":
         return ['realtime.latency="measured"', f"realtime.speed={float(value)!r}"]
+    if sweep == "timing":
+        return ['realtime.latency="measured"', f'realtime.on_miss="{value}"']
+    if sweep == "compensation":  # value: "<delay>:<compensate>"
+        delay, mode = str(value).split(":")
+        return ['realtime.latency="fixed"', f"realtime.delay_steps={int(delay)}", "realtime.deadline=1.0"] + (
+            [f'realtime.compensate="{mode}"'] if int(delay) > 0 else []
+        )
     return ['realtime.trigger="error"', f"realtime.threshold={float(value)!r}"]
 
 
 def _cells(study: dict[str, Any], sweep: str) -> list[tuple[str, Any]]:
     """The (problem, value) cells of a closed-loop sweep, in order."""
     table = study[sweep]
-    key = {"period": "periods_ms", "budget": "iterations", "speed": "speeds", "trigger": "thresholds"}[sweep]
-    return [(name, value) for name in table.get("problems", list(study["problems"])) for value in table[key]]
+    values = table[VALUES[sweep]]
+    if sweep == "compensation":
+        values = [f"{int(d)}:{mode}" for d in values for mode in COMPENSATIONS]
+    return [(name, value) for name in table.get("problems", list(study["problems"])) for value in values]
 
 
 def cell_overrides(study: dict[str, Any], sweep: str, name: str, value: Any) -> list[str]:
@@ -264,9 +299,9 @@ def run_sweep(study: dict[str, Any], sweep: str, out: Path, say: Callable[[str],
         write_with(csv, lambda p, f=frame: f.to_csv(p, index=False))
         record["loads"] = [round(os.getloadavg()[0], 2)]
     else:
-        done = set(zip(frame["problem"], frame["value"])) if len(frame) else set()
+        done = set(zip(frame["problem"], frame["value"].astype(str))) if len(frame) else set()
         for name, value in _cells(study, sweep):
-            if (name, value) in done:
+            if (name, str(value)) in done:
                 continue
             if say:
                 say(f"{sweep} {value} on {name}")
@@ -304,7 +339,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("study", help="the study file (sweeps/realtime.toml)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument(
-        "--only", default="", help="comma-separated sweeps to run (period, budget, speed, trigger, precision)"
+        "--only",
+        default="",
+        help="comma-separated sweeps to run (period, budget, speed, trigger, timing, compensation, precision)",
     )
     parser.add_argument(
         "--render", action="store_true", help="only rewrite report.md and the figures from --out's files"
