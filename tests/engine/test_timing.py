@@ -3,10 +3,14 @@ CPU time beside wall time, the clock that counts toward misses, the machine's lo
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from qpbench import create_backend, load_problem
 from qpbench.backends import Backend, Capabilities, Solution, guarded_solve
@@ -114,3 +118,30 @@ def test_the_steal_share_is_read_from_proc_stat(tmp_path):
     load = machine_load()
     if cpu_counters() is not None:  # Linux
         assert 0 <= load["steal"] <= 1 and 0 <= load["busy"] <= 1 and load["window"] == "boot"
+
+
+@pytest.mark.slow
+def test_the_cpu_clock_sees_no_miss_where_a_busy_sibling_on_the_same_core_makes_the_wall_clock_miss():
+    """The loop and a busy sibling process pinned to one core: the scheduler shares the core
+    between them in slices of milliseconds, so the wall clock shows 1 ms misses; the loop
+    thread's CPU time of an exact-structured step of the pentagram (build + solve, tens of µs)
+    stays far under 1 ms, so the CPU clock shows none."""
+    if not hasattr(os, "sched_setaffinity"):
+        pytest.skip("no CPU affinity on this platform")
+    before = os.sched_getaffinity(0)
+    core = min(before)
+    sibling = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        os.sched_setaffinity(sibling.pid, {core})
+        os.sched_setaffinity(0, {core})
+        base = ["time.duration=1", 'realtime.latency="measured"']
+        wall = rollout(load_problem("pentagram", base), create_backend("exact-structured"))
+        cpu = rollout(load_problem("pentagram", [*base, 'realtime.clock="cpu"']), create_backend("exact-structured"))
+    finally:
+        os.sched_setaffinity(0, before)
+        sibling.kill()
+        sibling.wait()
+    wall_misses = int(wall.realtime.miss.sum())
+    assert wall_misses > 0, "the sibling on the same core made no wall-clock miss"
+    assert wall.status == cpu.status == "solved"
+    assert not cpu.realtime.miss.any(), f"CPU-clock misses {int(cpu.realtime.miss.sum())} (wall: {wall_misses})"
