@@ -154,9 +154,21 @@ TABLE_COLUMNS = [
     "deadline_miss_rate",
     "accuracy_class",
     "smallest_tracking_budget",
+    "status_hold",
     "infeasible_hold",
+    "status_zero",
     "infeasible_zero",
 ]
+
+
+def _infeasible(row) -> str:
+    """``yes (step k)`` when a run stopped at a QP its solver found infeasible (the status, or the
+    reason, says infeasible), else ``no``."""
+    text = f"{row.status} {row.reason}"
+    if "infeasible" not in text.lower():
+        return "no"
+    step = getattr(row, "failed_step", None)
+    return f"yes (step {int(step)})" if step is not None and step == step and step >= 0 else "yes"
 
 
 def realtime_table(out: Path) -> pd.DataFrame | None:
@@ -165,23 +177,19 @@ def realtime_table(out: Path) -> pd.DataFrame | None:
     its step and the iterations there, ``miss_rate_1khz`` (build + conversion + solve CPU time
     past 1 ms) and the wall-clock ``deadline_miss_rate``; the tightest accuracy class of the open
     loop (``precision``); the budget-frontier point (``smallest_tracking_budget``, ``budget``);
-    and, per ``on_miss`` of the sweep, whether a QP became infeasible (``infeasible_<on_miss>``:
-    the rollout failed with an infeasibility status, with its step) or "no". None without a
-    timing sweep."""
+    and, per ``on_miss`` of the sweep, the run's status and whether it stopped at a QP found
+    infeasible (``infeasible_<on_miss>``: ``yes`` with its step, or ``no``). None without a timing
+    sweep."""
     timing = _read(out, "timing")
     if timing is None:
         return None
     table = timing[timing["value"] == "hold"].drop(columns="value")
     for mode, group in timing.groupby("value"):
         infeasible = group.assign(
-            flag=[
-                f"step {int(r.failed_step)}" if "infeasible" in str(r.reason) or "infeasible" in str(r.status) else "no"
-                for r in group.itertuples()
-            ]
-        )[["problem", "solver", "flag"]]
-        table = table.merge(
-            infeasible.rename(columns={"flag": f"infeasible_{mode}"}), on=["problem", "solver"], how="left"
-        )
+            flag=[_infeasible(r) for r in group.itertuples()], outcome=group["status"].astype(str)
+        )[["problem", "solver", "flag", "outcome"]]
+        infeasible = infeasible.rename(columns={"flag": f"infeasible_{mode}", "outcome": f"status_{mode}"})
+        table = table.merge(infeasible, on=["problem", "solver"], how="left")
     precision = _read(out, "precision")
     if precision is not None:
         table = table.merge(best_class(precision), on="solver", how="left")
@@ -195,27 +203,27 @@ def realtime_table(out: Path) -> pd.DataFrame | None:
     return table
 
 
+def _whole(frame: pd.DataFrame, columns: list[str]) -> pd.DataFrame:
+    """``frame`` with ``columns`` shown as whole numbers ("–" where missing)."""
+    shown = frame.copy()
+    for column in columns:
+        if column in shown:
+            shown[column] = [str(int(v)) if v == v else "–" for v in shown[column]]
+    return shown
+
+
 def _compensation_lines(out: Path, figures: Path) -> list[str]:
-    """The compensation sweep's section: the tracking error against the fixed delay, with and
-    without prediction, and the largest delay each tracks within :data:`TRACKS`."""
+    """The compensation sweep's section: the tracking error and the status against the fixed
+    delay, with and without prediction."""
     frame = _read(out, "compensation")
     if frame is None:
         return []
     parts = frame["value"].astype(str).str.split(":", expand=True)
     frame = frame.assign(delay_steps=parts[0].astype(int), compensate=parts[1])
-    rows = []
-    for (problem, solver, mode), group in frame.groupby(["problem", "solver", "compensate"], sort=False):
-        good = group[_tracks(group)]
-        bad = group[~_tracks(group)]
-        rows.append(
-            {
-                "problem": problem,
-                "solver": solver,
-                "compensate": mode,
-                "largest_tracking_delay": good["delay_steps"].max() if len(good) else math.nan,
-                "first_failing_delay": bad["delay_steps"].min() if len(bad) else math.nan,
-            }
-        )
+    keys = ["problem", "solver", "delay_steps"]
+    wide = frame.pivot_table(index=keys, columns="compensate", values="tracking_error_max", aggfunc="first")
+    status = frame.pivot_table(index=keys, columns="compensate", values="status", aggfunc="first")
+    table = pd.concat([wide.add_prefix("tracking_error_max_"), status.add_prefix("status_")], axis=1).reset_index()
     fig, ax = plt.subplots(figsize=(7, 4))
     for (solver, mode), group in frame.groupby(["solver", "compensate"], sort=False):
         group = group.sort_values("delay_steps")
@@ -234,10 +242,17 @@ def _compensation_lines(out: Path, figures: Path) -> list[str]:
         'without compensation and with `compensate = "predict"`: the QP of step k built for t_{k+d} and the state '
         "predicted there from the commands already in the pipeline (the controller's kinematic model: exact for "
         "the kinematic plant, which a test checks to 1e-10 rad; here the plant and its overrides are those of the "
-        f"sweep). `largest_tracking_delay`: the largest delay whose run tracked within {TRACKS:g} m; "
-        "`first_failing_delay`: the smallest that did not (diverged or off the task).",
-        pd.DataFrame(rows),
-        ["problem", "solver", "compensate", "largest_tracking_delay", "first_failing_delay"],
+        "sweep). The tracking error (m, after the transient) and the status at each delay, per compensation.",
+        table,
+        [
+            "problem",
+            "solver",
+            "delay_steps",
+            "tracking_error_max_none",
+            "tracking_error_max_predict",
+            "status_none",
+            "status_predict",
+        ],
         "compensation",
         frame.assign(value=frame["delay_steps"]),
     )
@@ -385,9 +400,9 @@ def render_study(out: str | Path) -> Path:
             "`deadline_miss_rate` of the same run (the machine's load included), the tightest accuracy class of the "
             "open loop (work-precision diagram below), the budget frontier's `smallest_tracking_budget` (iterations "
             f"per step to track within {TRACKS:g} m; – without a budget sweep), and per `on_miss` whether a QP became "
-            "infeasible (the step) or `no`.",
+            "infeasible (`yes`, with the step where recorded) or `no`, beside the run's status.",
             "",
-            markdown_table(table, TABLE_COLUMNS),
+            markdown_table(_whole(table, ["cpu_time_max_step", "iterations_at_cpu_max"]), TABLE_COLUMNS),
             "",
         ]
     lines += _compensation_lines(out, figures)

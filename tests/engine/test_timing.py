@@ -93,11 +93,13 @@ def test_the_worst_case_columns_name_the_step_and_its_iterations(tmp_path):
     problem = load_problem("pentagram-limited", ["time.duration=0.1", 'realtime.latency="measured"'])
     run = rollout(problem, create_backend("osqp"))
     row = summary_frame(problem, [run]).iloc[0]
-    later = np.flatnonzero(run.realtime.solved)[1:]
+    # the solves after the start-up that answered (a loop that fails stops at a solve without one)
+    later = np.flatnonzero(run.realtime.solved & np.isfinite(run.realtime.latency))[1:]
     latencies = run.realtime.latency[later]
     assert row["latency_max"] == latencies.max() and row["latency_max_step"] == later[np.argmax(latencies)]
     assert row["iterations_at_max"] == run.iterations[int(row["latency_max_step"])] >= 1
     assert row["latency_p99"] <= row["latency_p999"] <= row["latency_max"]
+    later = later[np.isfinite(run.qdd[later]).all(axis=1)]
     cpu = (run.solve_cpu_ns + run.convert_cpu_ns)[later] / 1e3
     assert row["cpu_time_max_us"] == cpu.max() and row["cpu_time_max_step"] == later[np.argmax(cpu)]
     assert row["active_changes_at_max"] >= 0  # OSQP returns the bound duals

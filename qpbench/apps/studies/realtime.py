@@ -72,6 +72,7 @@ CLOSED_COLUMNS = [
     "solver",
     "status",
     "reason",
+    "failed_step",
     "success",
     "steps_solved",
     "tracking_error_max",
