@@ -14,8 +14,17 @@ import pytest
 
 from qpbench import create_backend, load_problem
 from qpbench.backends import Backend, Capabilities, Solution, guarded_solve
+from qpbench.core.datafile import read_npz
 from qpbench.core.environment import cpu_counters, machine_load
-from qpbench.core.records import RealtimeTrace, rollout_from_frame, steps_frame
+from qpbench.core.records import (
+    ROLLOUT_OPTIONAL,
+    ROLLOUT_SCHEMA,
+    RealtimeTrace,
+    rollout_arrays,
+    rollout_from_arrays,
+    rollout_from_frame,
+    steps_frame,
+)
 from qpbench.engine.simulate import rollout
 from qpbench.report.run import render, summary_frame, write_run
 
@@ -147,3 +156,17 @@ def test_the_cpu_clock_sees_no_miss_where_a_busy_sibling_on_the_same_core_makes_
     assert wall_misses > 0, "the sibling on the same core made no wall-clock miss"
     assert wall.status == cpu.status == "solved"
     assert not cpu.realtime.miss.any(), f"CPU-clock misses {int(cpu.realtime.miss.sum())} (wall: {wall_misses})"
+
+
+def test_cpu_clocks_and_the_fallback_round_trip_through_a_checked_npz(tmp_path):
+    problem = load_problem(
+        "point-to-point", ["time.duration=0.02", 'realtime.latency="measured"', 'realtime.on_miss="zero"']
+    )
+    run = rollout(problem, create_backend("exact"))
+    path = tmp_path / "rollout.npz"
+    np.savez(path, **rollout_arrays(run))
+    back = rollout_from_arrays(read_npz(path, ROLLOUT_SCHEMA, ROLLOUT_OPTIONAL))
+    for name in ("solve_cpu_ns", "build_cpu_ns", "convert_cpu_ns", "record_cpu_ns", "convert_time_ns"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(run, name), err_msg=name)
+    for name in RealtimeTrace.ARRAYS:
+        np.testing.assert_array_equal(getattr(back.realtime, name), getattr(run.realtime, name), err_msg=name)
