@@ -219,19 +219,20 @@ def _compensation_lines(out: Path, figures: Path) -> list[str]:
     if frame is None:
         return []
     parts = frame["value"].astype(str).str.split(":", expand=True)
-    frame = frame.assign(delay_steps=parts[0].astype(int), compensate=parts[1])
-    keys = ["problem", "solver", "delay_steps"]
+    frame = frame.assign(delay_steps=parts[0].astype(int), compensate=parts[1], plant=parts[2])
+    keys = ["problem", "plant", "solver", "delay_steps"]
     wide = frame.pivot_table(index=keys, columns="compensate", values="tracking_error_max", aggfunc="first")
     status = frame.pivot_table(index=keys, columns="compensate", values="status", aggfunc="first")
     table = pd.concat([wide.add_prefix("tracking_error_max_"), status.add_prefix("status_")], axis=1).reset_index()
     fig, ax = plt.subplots(figsize=(7, 4))
-    for (solver, mode), group in frame.groupby(["solver", "compensate"], sort=False):
+    for (solver, plant, mode), group in frame.groupby(["solver", "plant", "compensate"], sort=False):
         group = group.sort_values("delay_steps")
-        ax.plot(group["delay_steps"], group["tracking_error_max"].clip(upper=1.0), "o-" if mode == "predict" else "s--",
-                ms=3, label=f"{solver}, {mode}")  # fmt: skip
+        error = group["tracking_error_max"].where(group["status"] != "diverged", 1.0).clip(upper=1.0)
+        ax.plot(group["delay_steps"], error, "o-" if mode == "predict" else "s--",
+                ms=3, label=f"{solver}, {plant}, {mode}")  # fmt: skip
     ax.set_yscale("log")
     ax.set_xlabel("fixed delay (steps of the period)")
-    ax.set_ylabel("tracking error max (m, clipped at 1)")
+    ax.set_ylabel("tracking error max (m; 1: diverged)")
     ax.axhline(TRACKS, color="black", ls=":", lw=1)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
@@ -241,11 +242,13 @@ def _compensation_lines(out: Path, figures: Path) -> list[str]:
         "A fixed transport delay of d steps (the answer of step k acts at t_{k+d}; deadline 1 s, so no miss), "
         'without compensation and with `compensate = "predict"`: the QP of step k built for t_{k+d} and the state '
         "predicted there from the commands already in the pipeline (the controller's kinematic model: exact for "
-        "the kinematic plant, which a test checks to 1e-10 rad; here the plant and its overrides are those of the "
-        "sweep). The tracking error (m, after the transient) and the status at each delay, per compensation.",
+        "the kinematic plant, which a test checks to 1e-10 rad; for MuJoCo the commanded accelerations taken as "
+        "realised, whatever the plant's payload). The tracking error (m, after the transient) and the status at "
+        "each delay, per plant and compensation.",
         table,
         [
             "problem",
+            "plant",
             "solver",
             "delay_steps",
             "tracking_error_max_none",

@@ -10,7 +10,14 @@ import pandas as pd
 import pytest
 
 from qpbench.apps.studies.realtime import StudyFileError, load_study, main
-from qpbench.report.realtime import accuracy_classes, largest_slowdown, largest_stable_period, smallest_budget
+from qpbench.report.realtime import (
+    accuracy_classes,
+    largest_slowdown,
+    largest_stable_period,
+    realtime_table,
+    render_study,
+    smallest_budget,
+)
 
 STUDY = """
 name = "small"
@@ -162,6 +169,7 @@ exact-structured = [{}]
 """
 
 
+@pytest.mark.slow
 def test_the_real_time_table_leads_the_study_and_the_compensation_sweep_pairs_each_delay(tmp_path):
     path = tmp_path / "study.toml"
     path.write_text(TIMING_STUDY)
@@ -170,7 +178,12 @@ def test_the_real_time_table_leads_the_study_and_the_compensation_sweep_pairs_ea
     timing = pd.read_csv(out / "timing.csv")
     assert set(timing["value"]) == {"hold", "zero"} and timing["cpu_time_max_us"].notna().all()
     compensation = pd.read_csv(out / "compensation.csv")
-    assert set(compensation["value"]) == {"0:none", "0:predict", "3:none", "3:predict"}
+    assert set(compensation["value"]) == {
+        "0:none:kinematic",
+        "0:predict:kinematic",
+        "3:none:kinematic",
+        "3:predict:kinematic",
+    }
     # a delay of 0 is the ideal loop whichever the compensation: the same tracking error
     zero = compensation[compensation["value"].str.startswith("0:")]
     assert zero.groupby("solver")["tracking_error_max"].nunique().eq(1).all()
@@ -182,3 +195,41 @@ def test_the_real_time_table_leads_the_study_and_the_compensation_sweep_pairs_ea
                    "accuracy_class", "smallest_tracking_budget", "infeasible_hold", "infeasible_zero"):  # fmt: skip
         assert column in table
     assert "| pentagram | exact-structured |" in table and "<= 1e-9" in table
+
+
+def test_the_real_time_table_is_read_from_the_sweeps_rows(tmp_path):
+    """The table from hand-made rows: the hold run's worst cases, the tightest class the open loop
+    reached with every step solved, the budget point, and per on_miss the status and whether the
+    run stopped at an infeasible QP."""
+    base = {"problem": "p", "period_ms": 1.0, "tracking_error_max": 1e-4, "limit_violation_steps": 0}
+    timing = pd.DataFrame(
+        [
+            {**base, "value": "hold", "solver": "a", "status": "infeasible", "reason": "x", "failed_step": 7,
+             "cpu_time_max_us": 50.0, "cpu_time_p999_us": 40.0, "cpu_time_max_step": 3, "iterations_at_cpu_max": 9},
+            {**base, "value": "zero", "solver": "a", "status": "solved", "reason": "", "failed_step": -1,
+             "cpu_time_max_us": 60.0, "cpu_time_p999_us": 45.0, "cpu_time_max_step": 4, "iterations_at_cpu_max": 8},
+        ]
+    )  # fmt: skip
+    timing.to_csv(tmp_path / "timing.csv", index=False)
+    pd.DataFrame(
+        [
+            {"solver": "a", "settings": "loose", "solved_share": 1.0, "solve_time_median_us": 1.0,
+             "primal_error_rel_median": 1e-4},
+            {"solver": "a", "settings": "tight", "solved_share": 1.0, "solve_time_median_us": 2.0,
+             "primal_error_rel_median": 1e-10},
+            {"solver": "a", "settings": "tighter", "solved_share": 0.5, "solve_time_median_us": 3.0,
+             "primal_error_rel_median": 1e-12},
+        ]
+    ).to_csv(tmp_path / "precision.csv", index=False)  # fmt: skip
+    budget = pd.DataFrame(
+        [{**base, "solver": "a", "status": "solved", "value": v, "budget_hit_rate": 0.5} for v in (3, 10)]
+    )
+    budget.to_csv(tmp_path / "budget.csv", index=False)
+    table = realtime_table(tmp_path).iloc[0]
+    assert table["cpu_time_max_us"] == 50.0 and table["iterations_at_cpu_max"] == 9  # the hold run's
+    assert table["accuracy_class"] == "<= 1e-9" and table["class_settings"] == "tight"
+    assert table["smallest_tracking_budget"] == 3
+    assert table["infeasible_hold"] == "yes (step 7)" and table["infeasible_zero"] == "no"
+    assert table["status_hold"] == "infeasible" and table["status_zero"] == "solved"
+    report = render_study(tmp_path).read_text()
+    assert [line for line in report.splitlines() if line.startswith("## ")][0] == "## The real-time table"

@@ -17,8 +17,9 @@ each sweep varies one field of the problem (``time.period``, or one of ``[realti
   real-time table (:func:`qpbench.report.realtime.realtime_table`), and whether a fallback made a
   QP infeasible;
 - ``[compensation]``: a fixed transport delay of each of ``delays`` steps (no deadline miss: the
-  deadline is 1 s), with ``compensate = "none"`` and ``"predict"`` (the tracking error against the
-  delay, the delay boundary with and without prediction);
+  deadline is 1 s), with ``compensate = "none"`` and ``"predict"``, on each of ``plants``
+  (``kinematic``, ``mujoco`` with the overrides ``mujoco``): the tracking error against the
+  delay, the delay boundary with and without prediction;
 - ``[precision]``: the **work-precision diagram**, the open loop replayed by each solver at each of
   its tolerance settings (median solve time against median relative primal error).
 
@@ -179,11 +180,14 @@ def _override(sweep: str, value: float) -> list[str]:
         return ['realtime.latency="measured"', f"realtime.speed={float(value)!r}"]
     if sweep == "timing":
         return ['realtime.latency="measured"', f'realtime.on_miss="{value}"']
-    if sweep == "compensation":  # value: "<delay>:<compensate>"
-        delay, mode = str(value).split(":")
-        return ['realtime.latency="fixed"', f"realtime.delay_steps={int(delay)}", "realtime.deadline=1.0"] + (
-            [f'realtime.compensate="{mode}"'] if int(delay) > 0 else []
-        )
+    if sweep == "compensation":  # value: "<delay>:<compensate>:<plant>"
+        delay, mode, plant = str(value).split(":")
+        return [
+            f'simulation.plant="{plant}"',
+            'realtime.latency="fixed"',
+            f"realtime.delay_steps={int(delay)}",
+            "realtime.deadline=1.0",
+        ] + ([f'realtime.compensate="{mode}"'] if int(delay) > 0 else [])
     return ['realtime.trigger="error"', f"realtime.threshold={float(value)!r}"]
 
 
@@ -192,7 +196,8 @@ def _cells(study: dict[str, Any], sweep: str) -> list[tuple[str, Any]]:
     table = study[sweep]
     values = table[VALUES[sweep]]
     if sweep == "compensation":
-        values = [f"{int(d)}:{mode}" for d in values for mode in COMPENSATIONS]
+        plants = table.get("plants", ["kinematic"])
+        values = [f"{int(d)}:{mode}:{plant}" for plant in plants for d in values for mode in COMPENSATIONS]
     return [(name, value) for name in table.get("problems", list(study["problems"])) for value in values]
 
 
@@ -205,6 +210,8 @@ def cell_overrides(study: dict[str, Any], sweep: str, name: str, value: Any) -> 
         duration = load_problem(name, overrides).duration
         steps = max(1, math.floor(duration / (value / 1000.0) + 1e-9))
         overrides.append(f"time.duration={steps * value / 1000.0!r}")
+    if sweep == "compensation" and str(value).endswith(":mujoco"):  # the MuJoCo plant's own settings
+        overrides += study[sweep].get("mujoco", [])
     return [*overrides, *_override(sweep, value)]
 
 
