@@ -212,6 +212,28 @@ def _whole(frame: pd.DataFrame, columns: list[str]) -> pd.DataFrame:
     return shown
 
 
+def _table_lines(out: Path) -> list[str]:
+    """The real-time table's section (:func:`realtime_table`), or nothing without a timing sweep."""
+    table = realtime_table(out)
+    if table is None:
+        return []
+    return [
+        "## The real-time table",
+        "",
+        "Per problem and solver, from the timing sweep (measured latency at 1 kHz, the wall clock counting, "
+        '`on_miss = "hold"`): the worst case and p99.9 of conversion + solve on the loop thread\'s CPU clock '
+        "(µs; solves after step 0), its step and the iterations there, `miss_rate_1khz` (the share whose "
+        "build + conversion + solve CPU time passes 1 ms: what this core would miss unloaded), the wall-clock "
+        "`deadline_miss_rate` of the same run (the machine's load included), the tightest accuracy class of the "
+        "open loop (work-precision diagram below), the budget frontier's `smallest_tracking_budget` (iterations "
+        f"per step to track within {TRACKS:g} m; – without a budget sweep), and per `on_miss` whether a QP became "
+        "infeasible (`yes`, with the step where recorded) or `no`, beside the run's status.",
+        "",
+        markdown_table(_whole(table, ["cpu_time_max_step", "iterations_at_cpu_max"]), TABLE_COLUMNS),
+        "",
+    ]
+
+
 def _compensation_lines(out: Path, figures: Path) -> list[str]:
     """The compensation sweep's section: the tracking error and the status against the fixed
     delay, with and without prediction."""
@@ -391,23 +413,7 @@ def render_study(out: str | Path) -> Path:
             f"{max(loads):.1f} over its cells; qpbench {info.get('qpbench', '?')}, one thread"
         )
     lines.append("")
-    table = realtime_table(out)
-    if table is not None:
-        lines += [
-            "## The real-time table",
-            "",
-            "Per problem and solver, from the timing sweep (measured latency at 1 kHz, the wall clock counting, "
-            '`on_miss = "hold"`): the worst case and p99.9 of conversion + solve on the loop thread\'s CPU clock '
-            "(µs; solves after step 0), its step and the iterations there, `miss_rate_1khz` (the share whose "
-            "build + conversion + solve CPU time passes 1 ms: what this core would miss unloaded), the wall-clock "
-            "`deadline_miss_rate` of the same run (the machine's load included), the tightest accuracy class of the "
-            "open loop (work-precision diagram below), the budget frontier's `smallest_tracking_budget` (iterations "
-            f"per step to track within {TRACKS:g} m; – without a budget sweep), and per `on_miss` whether a QP became "
-            "infeasible (`yes`, with the step where recorded) or `no`, beside the run's status.",
-            "",
-            markdown_table(_whole(table, ["cpu_time_max_step", "iterations_at_cpu_max"]), TABLE_COLUMNS),
-            "",
-        ]
+    lines += _table_lines(out)
     lines += _compensation_lines(out, figures)
     period = _read(out, "period")
     if period is not None:
