@@ -85,3 +85,16 @@ def _private(path: Path) -> bool:
     except OSError:
         return False
     return status.st_uid == os.getuid() and not status.st_mode & 0o022
+
+
+#: A swarm of six arms of two robots (tests/core/test_team_kinematics.py, tests/model/test_scheme.py).
+MIXED = [
+    "arms.count=6",
+    'arms.robot=["ur5", "three-axis", "ur5", "three-axis", "three-axis", "ur5"]',
+    'path.kind="circle"',
+    "path.centre=[0.1, -0.1, 0.08]",
+    "path.radius=0.05",
+    "path.omega=0.6",
+    "arms.base_rpy=[0, 0, 0]",
+    "arms.offset=[0.05, 0.1, 0.0]",
+]

@@ -5,22 +5,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import scipy.sparse as sp
+from shared import MIXED
 
 from qpbench.core.kinematics import TeamKinematics
 from qpbench.model.arms import problem_topology
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import builtin_problem_names, load_problem
 
-MIXED = [
-    "arms.count=6",
-    'arms.robot=["ur5", "three-axis", "ur5", "three-axis", "three-axis", "ur5"]',
-    'path.kind="circle"',
-    "path.centre=[0.1, -0.1, 0.08]",
-    "path.radius=0.05",
-    "path.omega=0.6",
-    "arms.base_rpy=[0, 0, 0]",
-    "arms.offset=[0.05, 0.1, 0.0]",
-]
 CASES = [(name, []) for name in builtin_problem_names()] + [("swarm", MIXED)]
 IDS = [name for name in builtin_problem_names()] + ["swarm-mixed"]
 

@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 import scipy.linalg as la
-from test_team_kinematics import MIXED
+from shared import MIXED
 
 from qpbench.backends import create_backend
 from qpbench.model.arms import problem_topology
