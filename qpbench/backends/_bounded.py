@@ -63,11 +63,17 @@ CERTIFY, ACCEPT = 1e-11, 1e-7
 
 
 @kernel
-def _candidate(stacked, base, start, n, m, c, d, lb, ub, eps, state, x, lam, z, S, rhs):  # pragma: no cover
+def _candidate(arm, c, d, box, eps, state, out, scratch):  # pragma: no cover
     """The stationary point of the arm's reduced problem for the active set ``state`` (0 free,
-    1 lower, 2 upper) into ``x``, ``lam``, ``z`` (arm-local arrays); returns its KKT violation
-    (inf when ``J_F J_F' + eps I`` is singular); for the hard task (``eps = 0``) the violation
-    includes the equality residual ``|J x - d|``."""
+    1 lower, 2 upper) into ``out = (x, lam, z)`` (arm-local arrays), the arm being ``arm =
+    (stacked, base, start, n, m)`` (its ``J`` the ``m x n`` row-major block of ``stacked`` from
+    ``base``, its joints from ``start``) with ``box = (lb, ub)``; ``scratch = (S, rhs)``. Returns
+    its KKT violation (inf when ``J_F J_F' + eps I`` is singular); for the hard task (``eps = 0``)
+    the violation includes the equality residual ``|J x - d|``."""
+    stacked, base, start, n, m = arm
+    lb, ub = box
+    x, lam, z = out
+    S, rhs = scratch
     for j in range(n):
         if state[j] == 1:
             x[j] = lb[start + j]
@@ -138,15 +144,18 @@ def _arm_scale(c, lb, ub, d, start, n):  # pragma: no cover
 
 
 @kernel
-def bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox, violation):  # pragma: no cover
+def bounded_arm_solves(stacked, offsets, c, D, box, eps, active, outputs):  # pragma: no cover
     """Solve every arm's QP of the module docstring.
 
     ``stacked``: the Jacobians arm after arm (row-major ``m x n_i``); ``c`` (N): the linear
-    term; ``D`` (s, m): the targets ``d_i`` (zeros for the soft task); ``lb``, ``ub`` (N);
-    ``eps``: ``1/w``, 0 for the hard task; ``active`` (N, int8, in/out): the active set (0 free, 1
-    lower, 2 upper), read as the warm start; outputs ``x`` (N), ``Lam`` (s, m) the per-arm
-    multipliers, ``zbox`` (N) and ``violation`` (s) each arm's KKT violation relative to its
-    scale (inf: infeasible). Returns the number of arms declared infeasible."""
+    term; ``D`` (s, m): the targets ``d_i`` (zeros for the soft task); ``box = (lb, ub)`` (N
+    each); ``eps``: ``1/w``, 0 for the hard task; ``active`` (N, int8, in/out): the active set (0
+    free, 1 lower, 2 upper), read as the warm start; ``outputs = (x, Lam, zbox, violation)``:
+    ``x`` (N), ``Lam`` (s, m) the per-arm multipliers, ``zbox`` (N) and ``violation`` (s) each
+    arm's KKT violation relative to its scale (inf: infeasible). Returns the number of arms
+    declared infeasible."""
+    lb, ub = box
+    x, Lam, zbox, violation = outputs
     s, m = D.shape
     infeasible = 0
     nmax = 0
@@ -168,7 +177,7 @@ def bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox
         done = False
         # warm start and primal-dual active-set updates
         for _ in range(2 * n + 2):
-            v = _candidate(stacked, base, start, n, m, c, d, lb, ub, eps, state, xa, la, za, S, rhs)
+            v = _candidate((stacked, base, start, n, m), c, d, box, eps, state, (xa, la, za), (S, rhs))
             if v < best_v:
                 best_v = v
                 for j in range(n):
@@ -217,7 +226,7 @@ def bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox
                         skip = True
                 if skip or (eps == 0.0 and free < m):
                     continue
-                v = _candidate(stacked, base, start, n, m, c, d, lb, ub, eps, state, xa, la, za, S, rhs)
+                v = _candidate((stacked, base, start, n, m), c, d, box, eps, state, (xa, la, za), (S, rhs))
                 if v < best_v:
                     best_v = v
                     for j in range(n):
@@ -239,12 +248,14 @@ def bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox
 
 
 @kernel
-def solve_limited(inverse, stacked, offsets, c, B, lb, ub, eps, active, x, Lam, zbox, violation, y):  # pragma: no cover
+def solve_limited(inverse, stacked, offsets, c, B, box, eps, active, outputs):  # pragma: no cover
     """A whole limited step for a small team (``inverse`` = ``(L + V)^{-1}``, explicit): the
     targets ``D = (L + V)^{-1} B`` (hard task; ``B`` = ``b`` as ``(s, m)``, ignored for the soft
-    task, ``eps > 0``), :func:`bounded_arm_solves`, and the equality duals ``y = (L + V)'^{-1}
-    Lam`` (as ``(s, m)``; zeros for the soft task). Returns ``(arms infeasible, active bounds,
-    largest relative KKT violation)``."""
+    task, ``eps > 0``), :func:`bounded_arm_solves` (its arguments as there, ``outputs = (x, Lam,
+    zbox, violation, y)``), and the equality duals ``y = (L + V)'^{-1} Lam`` (as ``(s, m)``; zeros
+    for the soft task). Returns ``(arms infeasible, active bounds, largest relative KKT
+    violation)``."""
+    x, Lam, zbox, violation, y = outputs
     s, m = B.shape
     D = np.zeros((s, m))
     if eps == 0.0:
@@ -254,7 +265,7 @@ def solve_limited(inverse, stacked, offsets, c, B, lb, ub, eps, active, x, Lam, 
                 if a != 0.0:
                     for d in range(m):
                         D[i, d] += a * B[k, d]
-    bad = bounded_arm_solves(stacked, offsets, c, D, lb, ub, eps, active, x, Lam, zbox, violation)
+    bad = bounded_arm_solves(stacked, offsets, c, D, box, eps, active, (x, Lam, zbox, violation))
     for i in range(s):
         for d in range(m):
             y[i, d] = 0.0
@@ -321,10 +332,13 @@ def _active_point(Pinv, C, e, W, k, n, x0, Y, S, x, u):  # pragma: no cover
 
 
 @kernel
-def _dual_active_set(Pinv, C, e, meq, nc, n, x0, W, k, inW, Y, S, x, u, q, r, z, tol):  # pragma: no cover
+def _dual_active_set(problem, working, factors, iterate, scratch, tol):  # pragma: no cover
     """Goldfarb and Idnani's dual active-set method for ``minimise 1/2 x'Px + c'x`` subject to
-    ``C[:meq] x = e[:meq]`` and ``C[meq:nc] x <= e[meq:nc]`` (``P`` positive definite), started
-    from the active set ``W[:k]`` (the equalities first; see :func:`bounded_torque_arm_solves`).
+    ``C[:meq] x = e[:meq]`` and ``C[meq:nc] x <= e[meq:nc]`` (``P`` positive definite; ``problem =
+    (P^{-1}, C, e, meq, nc, n, x0)``, ``x0 = -P^{-1} c``), started from the active set ``W[:k]``
+    of ``working = (W, k, inW)`` (the equalities first; see :func:`bounded_torque_arm_solves`),
+    with ``factors = (Y, S)`` of :func:`_factor_active`, ``iterate = (x, u)`` and ``scratch =
+    (q, r, z)``.
 
     The invariant: ``x`` minimises the cost with the rows of ``W`` held as equalities and their
     multipliers ``u`` (qpsolvers' sign, ``P x + c + C_W' u = 0``) are ``>= 0`` for the
@@ -336,6 +350,11 @@ def _dual_active_set(Pinv, C, e, meq, nc, n, x0, W, k, inW, Y, S, x, u, q, r, z,
     no row is violated, or with the proof of infeasibility when a violated row admits neither step
     (``a_p`` in the span of the active rows with ``r <= 0``). Returns ``(k, status)``: status 0
     optimal, 1 infeasible, 2 iteration limit, 3 dependent equalities."""
+    Pinv, C, e, meq, nc, n, x0 = problem
+    W, k, inW = working
+    Y, S = factors
+    x, u = iterate
+    q, r, z = scratch
     if not _factor_active(Pinv, C, W, k, n, Y, S):
         return k, 3
     _active_point(Pinv, C, e, W, k, n, x0, Y, S, x, u)
@@ -418,15 +437,14 @@ def _dual_active_set(Pinv, C, e, meq, nc, n, x0, W, k, inW, Y, S, x, u, q, r, z,
 
 
 @kernel
-def bounded_torque_arm_solves(
-    stacked, offsets, c, D, lb, ub, eps, Gflat, goff, h, active, active_rows, x, Lam, zbox, zrows, violation
-):  # pragma: no cover
+def bounded_torque_arm_solves(stacked, offsets, c, D, box, eps, rows, warm, outputs):  # pragma: no cover
     """Every arm's QP with its bounds and its rows ``G_i x_i <= h_i`` (torque limits), exactly.
 
-    Arguments as :func:`bounded_arm_solves`, and ``Gflat``: each arm's block of ``G`` (its rows
-    ``goff[i]:goff[i + 1]``, its own joints' columns), row-major, arm after arm; ``h`` (R);
-    ``active_rows`` (R, int8, in/out: 1 active) with ``active`` the warm start; outputs also
-    ``zrows`` (R), the multipliers of the rows (``>= 0``).
+    Arguments as :func:`bounded_arm_solves`, and ``rows = (Gflat, goff, h)``: ``Gflat`` each
+    arm's block of ``G`` (its rows ``goff[i]:goff[i + 1]``, its own joints' columns), row-major,
+    arm after arm, ``h`` (R); ``warm = (active, active_rows)`` with ``active_rows`` (R, int8,
+    in/out: 1 active); ``outputs = (x, Lam, zbox, zrows, violation)``, with ``zrows`` (R) the
+    multipliers of the rows (``>= 0``).
 
     Each arm: ``minimise 1/2 x'P x + c'x`` with ``P = I`` and ``J x = d`` (hard, ``eps = 0``) or
     ``P = I + J'J / eps`` (soft), ``lb <= x <= ub``, ``G_i x <= h_i``, by the dual active-set
@@ -434,6 +452,10 @@ def bounded_torque_arm_solves(
     point of the final active set recomputed from scratch and certified by its KKT conditions
     (primal feasibility, the multipliers' signs, stationarity), as the bounds-only solve does.
     Returns the number of arms declared infeasible (violation inf) or not certified."""
+    lb, ub = box
+    Gflat, goff, h = rows
+    active, active_rows = warm
+    x, Lam, zbox, zrows, violation = outputs
     s, m = D.shape
     nmax, rmax = 0, 0
     for i in range(s):
@@ -533,7 +555,7 @@ def bounded_torque_arm_solves(
                 inW[t] = False
             k = meq
         tol = CERTIFY * scale
-        k, status = _dual_active_set(Pinv, C, e, meq, nc, n, x0, W, k, inW, Y, S, xa, u, q, r, z, tol)
+        k, status = _dual_active_set((Pinv, C, e, meq, nc, n, x0), (W, k, inW), (Y, S), (xa, u), (q, r, z), tol)
         v = np.inf
         if status == 0 or status == 2:
             # the point of the final active set, from scratch, and its KKT violation

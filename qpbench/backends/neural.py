@@ -323,26 +323,13 @@ class _Dynamic(Backend):
             q1 = q2 = qp  # unread
         new, bracket, e, squares, ok = _compiled_step(
             ws,
-            qp.P,
-            qp.A,
-            qp.q,
-            qp.b,
+            (qp.P, qp.A, qp.q, qp.b),
             qp.structure.stacked,
-            q1.A,
-            q1.q,
-            q1.b,
-            q2.A,
-            q2.q,
-            q2.b,
+            ((q1.A, q1.q, q1.b), (q2.A, q2.q, q2.b)),
             from_old,
-            e1,
-            image,
-            e2,
-            mode,
-            s1,
-            s2,
+            (e1, image, e2, mode),
+            (s0, s1, s2),
             four_instant,
-            s0,
             _NO_NOISE if self.noise is None else self._noise(qp.t, qp.step, size),
         )
         if not ok:
@@ -527,19 +514,23 @@ def _dense_error_and_bracket(ws, P, A, q, b, identity_P, state, e1, image, e2, m
 
 
 @kernel
-def _compiled_step(
-    ws, P, A, q, b, stacked, A1, q1, b1, A2, q2, b2, from_old, e1, image, e2, mode, s1, s2, four_instant, s0, noise
-):  # pragma: no cover
+def _compiled_step(ws, qp, stacked, old, from_old, differences, states, four_instant, noise):  # pragma: no cover
     """One whole step of ``ntznn`` or ``znn`` (``ws``, :class:`DynamicWorkspace`) on a dense QP
-    ``(P, A, q, b)`` with ``P = I`` and the scheme's structure (the Jacobians ``stacked``), from
-    the state ``s0``: when ``from_old``, first ``e1`` (and ``e2`` for a second-order
-    difference), the errors of the current ``zeta`` against the QPs ``(P, A1, q1, b1)`` of step
-    ``k-1`` and ``(P, A2, q2, b2)`` of step ``k-2`` (else ``e1``, ``image``, ``e2`` are given); then
+    ``qp = (P, A, q, b)`` with ``P = I`` and the scheme's structure (the Jacobians ``stacked``),
+    from the state ``s0`` of ``states = (s0, s1, s2)``: when ``from_old``, first ``e1`` (and
+    ``e2`` for a second-order difference), the errors of the current ``zeta`` against the QPs
+    ``(P, A1, q1, b1)`` of step ``k-1`` and ``(P, A2, q2, b2)`` of step ``k-2`` (``old = ((A1, q1,
+    b1), (A2, q2, b2))``; else ``e1``, ``image``, ``e2`` of ``differences = (e1, image, e2, mode)``
+    are given); then
     :func:`_dense_error_and_bracket` and the injected ``noise`` added to the bracket (none when
     it is empty), ``zeta_dot = Gamma^{-1} bracket`` by
     :func:`~qpbench.backends.structured.solve_structured_dense` into the head of the rate (with
     ``dI/dt = F(e)`` in its tail for ``ntznn``), then :func:`_advance`. Returns ``(s_{k+1},
     bracket, e, e'e, ok)``, ``ok`` false when a ``J_i J_i'`` block is not positive definite."""
+    P, A, q, b = qp
+    (A1, q1, b1), (A2, q2, b2) = old
+    e1, image, e2, mode = differences
+    s0, s1, s2 = states
     n, size = q.size, q.size + b.size
     x, theta = s0[:n], s0[n:size]
     if from_old:

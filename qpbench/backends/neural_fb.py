@@ -428,32 +428,16 @@ class _FischerBurmeisterDynamics(Backend):
         noise = self.noise.sample(qp.t, qp.step, rows.size) if self.noise is not None else _NO_NOISE
         n, m = rows.n, rows.m
         y_box = np.empty(n if rows.k else 0)
-        ptr, idx, val = rows.consensus
         factor = self._consensus[1]
-        common = (rows.upper, rows.lower, eps, rows.q, rows.b, rows.ht)
-        old = (r1.stacked, r1.q, r1.b, r1.ht, r2.stacked, r2.q, r2.b, r2.ht, mode, tau, gamma, lam_gain)
+        graph, bounds = (rows.offsets, *rows.consensus), (rows.upper, rows.lower)
+        data = tuple((r.stacked, r.q, r.b, r.ht) for r in (rows, r1, r2))
+        dynamics = (mode, tau, gamma, lam_gain, self._integral)
         if factor.kind == "dense":
             new, norm, gap, ok = _fb_dense_step(
-                rows.stacked,
-                rows.offsets,
-                ptr,
-                idx,
-                val,
-                factor.inverse,
-                *common,
-                *old,
-                self._integral,
-                noise,
-                s0,
-                s1,
-                s2,
-                four_instant,
-                y_box,
+                graph, factor.inverse, bounds, eps, data, dynamics, noise, (s0, s1, s2), four_instant, y_box
             )
         else:
-            F, rhs, norm, gap = _fb_rhs(
-                rows.stacked, rows.offsets, ptr, idx, val, *common, *old, self._integral, noise, s0, y_box
-            )
+            F, rhs, norm, gap = _fb_rhs(graph, bounds, eps, data, dynamics, noise, s0, y_box)
             size, k = rows.size, rows.k
             h, r1v, Da, Db = np.empty(n), np.empty(n), np.empty(k), np.empty(k)
             _eliminate(s0, rows.ht, rows.upper, rows.lower, eps, rhs, n, m, h, r1v, Da, Db)
@@ -536,9 +520,13 @@ class StructuredRows:
     def residual(self, y: np.ndarray, eps: float) -> np.ndarray:
         """``F(y)`` of the module docstring (:func:`_structured_residual`)."""
         out = np.empty(self.size)
-        ptr, idx, val = self.consensus
         _structured_residual(
-            self.stacked, self.offsets, ptr, idx, val, self.q, self.b, self.upper, self.lower, self.ht, y, eps, out
+            (self.offsets, *self.consensus),
+            (self.upper, self.lower),
+            (self.stacked, self.q, self.b, self.ht),
+            y,
+            eps,
+            out,
         )
         return out
 
@@ -584,13 +572,15 @@ def _phi_slopes(a, b, eps):  # pragma: no cover
 
 
 @kernel
-def _structured_residual(
-    stacked, offsets, lv_ptr, lv_idx, lv_val, q, b, upper, lower, ht, y, eps, out
-):  # pragma: no cover
+def _structured_residual(graph, bounds, data, y, eps, out):  # pragma: no cover
     """``F(y)`` (module docstring) of a QP with ``P = I``, ``A = M Jb`` (``M = (L + V) kron
-    I_m``; ``L + V`` as CSR rows ``lv_ptr``, ``lv_idx``, ``lv_val``; ``J_i`` the ``m x n_i``
-    row-major block of ``stacked`` from ``m * offsets[i]``) and the rows ``[I_U; -I_L] x <= ht``,
-    into ``out``: ``[x + q + Jb'(L + V)' mu + Gt' lam;  (L + V)(Jb x) - b;  phi_eps(lam, ht - Gt x)]``."""
+    I_m``; ``graph = (offsets, lv_ptr, lv_idx, lv_val)``: ``L + V`` as CSR rows, ``J_i`` the
+    ``m x n_i`` row-major block of ``stacked`` from ``m * offsets[i]``) and the rows ``[I_U; -I_L]
+    x <= ht`` (``bounds = (upper, lower)``), the step's ``data = (stacked, q, b, ht)``, into
+    ``out``: ``[x + q + Jb'(L + V)' mu + Gt' lam;  (L + V)(Jb x) - b;  phi_eps(lam, ht - Gt x)]``."""
+    offsets, lv_ptr, lv_idx, lv_val = graph
+    upper, lower = bounds
+    stacked, q, b, ht = data
     n, mt = q.size, b.size
     s = offsets.size - 1
     m = mt // s
@@ -636,60 +626,37 @@ def _structured_residual(
 
 
 @kernel
-def _fb_rhs(
-    stacked,
-    offsets,
-    lv_ptr,
-    lv_idx,
-    lv_val,
-    upper,
-    lower,
-    eps,
-    q,
-    b,
-    ht,
-    stacked1,
-    q1,
-    b1,
-    ht1,
-    stacked2,
-    q2,
-    b2,
-    ht2,
-    mode,
-    tau,
-    gamma,
-    lam_gain,
-    integral,
-    noise,
-    state,
-    y_box,
-):  # pragma: no cover
-    """At ``y = state[:size]``: ``F`` (:func:`_structured_residual`), the feed ``-dF/dt|_y`` by
-    ``mode`` (0 none; 1 first order ``(F_1 - F) / tau``; 2 second order ``(4 F_1 - 3 F - F_2) /
-    (2 tau)``, ``F_j`` the residual of ``y`` against the QP of step ``k - j``, given by its
-    ``stacked``, ``q``, ``b``, ``ht``) and the right-hand side of the Newton system ``feed - gamma
-    F - lambda I + n`` (``- lambda I`` when ``integral``, from ``state[size:]``; ``n`` the noise,
-    none when empty). Fills ``y_box`` (``lam`` of the upper minus that of the lower bounds, when
+def _fb_rhs(graph, bounds, eps, data, dynamics, noise, state, y_box):  # pragma: no cover
+    """At ``y = state[:size]``: ``F`` (:func:`_structured_residual`; ``graph``, ``bounds`` as
+    there, ``data = (QP_k, QP_{k-1}, QP_{k-2})`` each ``(stacked, q, b, ht)``), the feed
+    ``-dF/dt|_y`` by ``mode`` (0 none; 1 first order ``(F_1 - F) / tau``; 2 second order ``(4 F_1 -
+    3 F - F_2) / (2 tau)``, ``F_j`` the residual of ``y`` against the QP of step ``k - j``) and the
+    right-hand side of the Newton system ``feed - gamma F - lambda I + n`` (``dynamics = (mode,
+    tau, gamma, lambda, integral)``; ``- lambda I`` when ``integral``, from ``state[size:]``; ``n``
+    the noise, none when empty). Fills ``y_box`` (``lam`` of the upper minus that of the lower bounds, when
     it is not empty). Returns ``(F, rhs, ||F||_2, max |lam (-g) - eps|)``."""
+    upper, lower = bounds
+    current, first, second = data
+    q, b, ht = current[1], current[2], current[3]
+    mode, tau, gamma, lam_gain, integral = dynamics
     n, mt, nu = q.size, b.size, upper.size
     size = n + mt + upper.size + lower.size
     y = state[:size]
     F = np.empty(size)
-    _structured_residual(stacked, offsets, lv_ptr, lv_idx, lv_val, q, b, upper, lower, ht, y, eps, F)
+    _structured_residual(graph, bounds, current, y, eps, F)
     rhs = np.empty(size)
     if mode == 0:
         for i in range(size):
             rhs[i] = 0.0
     else:
         F1 = np.empty(size)
-        _structured_residual(stacked1, offsets, lv_ptr, lv_idx, lv_val, q1, b1, upper, lower, ht1, y, eps, F1)
+        _structured_residual(graph, bounds, first, y, eps, F1)
         if mode == 1:
             for i in range(size):
                 rhs[i] = (F1[i] - F[i]) / tau
         else:
             F2 = np.empty(size)
-            _structured_residual(stacked2, offsets, lv_ptr, lv_idx, lv_val, q2, b2, upper, lower, ht2, y, eps, F2)
+            _structured_residual(graph, bounds, second, y, eps, F2)
             for i in range(size):
                 rhs[i] = (4.0 * F1[i] - 3.0 * F[i] - F2[i]) / (2.0 * tau)
     squares = 0.0
@@ -785,73 +752,19 @@ def _back_substitute(rhs, upper, lower, Da, Db, n, mt, rate):  # pragma: no cove
 
 
 @kernel
-def _fb_dense_step(
-    stacked,
-    offsets,
-    lv_ptr,
-    lv_idx,
-    lv_val,
-    inverse,
-    upper,
-    lower,
-    eps,
-    q,
-    b,
-    ht,
-    stacked1,
-    q1,
-    b1,
-    ht1,
-    stacked2,
-    q2,
-    b2,
-    ht2,
-    mode,
-    tau,
-    gamma,
-    lam_gain,
-    integral,
-    noise,
-    s0,
-    s1,
-    s2,
-    four_instant,
-    y_box,
-):  # pragma: no cover
-    """One whole step from the state ``s0`` (:func:`_fb_rhs`; ``y_dot = J^{-1} rhs`` by
+def _fb_dense_step(graph, inverse, bounds, eps, data, dynamics, noise, states, four_instant, y_box):  # pragma: no cover
+    """One whole step from the state ``s0`` of ``states = (s0, s1, s2)`` (:func:`_fb_rhs`, its
+    arguments as there; ``y_dot = J^{-1} rhs`` by
     :func:`_eliminate`, the products with ``(L + V)^{-1}`` as products with the explicit
     ``inverse`` around :func:`_weighted_arm_solves`, :func:`_back_substitute`; ``dI/dt = F``
     when ``integral``; then :func:`~qpbench.backends.neural._advance`). Returns ``(s_{k+1},
     ||F||, gap, ok)``."""
-    F, rhs, norm, gap = _fb_rhs(
-        stacked,
-        offsets,
-        lv_ptr,
-        lv_idx,
-        lv_val,
-        upper,
-        lower,
-        eps,
-        q,
-        b,
-        ht,
-        stacked1,
-        q1,
-        b1,
-        ht1,
-        stacked2,
-        q2,
-        b2,
-        ht2,
-        mode,
-        tau,
-        gamma,
-        lam_gain,
-        integral,
-        noise,
-        s0,
-        y_box,
-    )
+    s0, s1, s2 = states
+    offsets = graph[0]
+    upper, lower = bounds
+    stacked, q, b, ht = data[0]
+    tau, integral = dynamics[1], dynamics[4]
+    F, rhs, norm, gap = _fb_rhs(graph, bounds, eps, data, dynamics, noise, s0, y_box)
     n, mt, size = q.size, b.size, F.size
     s = offsets.size - 1
     m = mt // s

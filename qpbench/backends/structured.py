@@ -229,15 +229,10 @@ class ExactStructured(Backend):
                 self._offsets,
                 qp.q,
                 qp.b.reshape(s, m) if hard else np.zeros((s, m)),
-                lb,
-                ub,
+                (lb, ub),
                 0.0 if hard else 1.0 / st.weight,
                 self._active,
-                x,
-                Lam,
-                z,
-                violation,
-                y.reshape(s, m),
+                (x, Lam, z, violation, y.reshape(s, m)),
             )
             extras = {"active_set_size": active, "kkt_violation": worst}
             if bad:
@@ -250,14 +245,10 @@ class ExactStructured(Backend):
                 self._offsets,
                 qp.q,
                 np.ascontiguousarray(D),
-                lb,
-                ub,
+                (lb, ub),
                 0.0,
                 self._active,
-                x,
-                Lam,
-                z,
-                violation,
+                (x, Lam, z, violation),
             )
         else:
             bad = bounded_arm_solves(
@@ -265,14 +256,10 @@ class ExactStructured(Backend):
                 self._offsets,
                 qp.q,
                 np.zeros((s, m)),
-                lb,
-                ub,
+                (lb, ub),
                 1.0 / st.weight,
                 self._active,
-                x,
-                Lam,
-                z,
-                violation,
+                (x, Lam, z, violation),
             )
         active = int(np.count_nonzero(self._active))
         extras = {"active_set_size": active, "kkt_violation": float(np.max(violation, initial=0.0))}
@@ -313,19 +300,11 @@ class ExactStructured(Backend):
             self._offsets,
             qp.q,
             D,
-            lb,
-            ub,
+            (lb, ub),
             0.0 if hard else 1.0 / st.weight,
-            blocks,
-            np.asarray(st.ineq_offsets, dtype=np.int64),
-            qp.h,
-            self._active,
-            self._active_rows,
-            x,
-            Lam,
-            z,
-            zr,
-            violation,
+            (blocks, np.asarray(st.ineq_offsets, dtype=np.int64), qp.h),
+            (self._active, self._active_rows),
+            (x, Lam, z, zr, violation),
         )
         active = int(np.count_nonzero(self._active) + np.count_nonzero(self._active_rows))
         extras = {"active_set_size": active, "kkt_violation": float(np.max(violation, initial=0.0))}

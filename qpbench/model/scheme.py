@@ -257,21 +257,11 @@ class SchemeBuilder:
         A, values = assembly.new_matrix()
         worst = _scheme_terms(
             self._workspace,
-            kin.positions,
-            kin.velocities,
-            kin.drifts,
-            r,
-            rd,
-            rdd,
-            q,
-            qd,
-            weight * self._jdf_sum,
-            weight * self._jdf_product,
-            kin.stacked,
-            values,
-            translated,
-            errors,
-            c,
+            (kin.positions, kin.velocities, kin.drifts, kin.stacked),
+            (r, rd, rdd),
+            (q, qd),
+            (weight * self._jdf_sum, weight * self._jdf_product),
+            (values, translated, errors, c),
         )
         return A, b, c, ConsensusState(eps, epsd, translated, kin.velocities, r, worst, kin.drifts, (rd, rdd))
 
@@ -424,19 +414,11 @@ class _SnapshotBuffers:
         translated = np.empty((s, m))
         worst = _fill_snapshot(
             builder._workspace,
-            kin.positions,
-            kin.velocities,
-            kin.drifts,
-            r,
-            rd,
-            rdd,
-            q,
-            qd,
-            weight * builder._jdf_sum,
-            weight * builder._jdf_product,
-            kin.stacked,
-            translated,
-            errors,
+            (kin.positions, kin.velocities, kin.drifts, kin.stacked),
+            (r, rd, rdd),
+            (q, qd),
+            (weight * builder._jdf_sum, weight * builder._jdf_product),
+            (translated, errors),
             block.base,
             self.layout,
         )
@@ -456,25 +438,9 @@ _writeable = operator.attrgetter("flags.writeable")
 
 
 @kernel
-def _fill_snapshot(
-    ws,
-    positions,
-    velocities,
-    drifts,
-    r,
-    rd,
-    rdd,
-    q,
-    qd,
-    jdf_velocity,
-    jdf_position,
-    stacked,
-    translated,
-    errors,
-    block,
-    layout,
-):  # pragma: no cover
-    """:func:`_scheme_terms` into a snapshot block (:class:`_SnapshotBuffers`, offsets ``layout``):
+def _fill_snapshot(ws, kinematics, reference, state, jdf, outputs, block, layout):  # pragma: no cover
+    """:func:`_scheme_terms` into a snapshot block (:class:`_SnapshotBuffers`, offsets ``layout``),
+    its arguments as there but for ``outputs = (translated, errors)``:
     every entry of the block is written (``A_eq`` zeros off its pattern; ``c``, ``b_eq``, the
     state ``(q, qd)`` and the stacked Jacobians), so no value of an earlier step survives.
     ``errors`` gets ``eps`` and ``epsd`` (and ``b_eq``, copied into the block). Returns the
@@ -489,27 +455,13 @@ def _fill_snapshot(
         layout[7],
         layout[8],
     )
+    translated, errors = outputs
+    q, qd = state
+    stacked = kinematics[3]
     values = block[oA : oA + rows * N]
     for e in range(values.size):
         values[e] = 0.0
-    worst = _scheme_terms(
-        ws,
-        positions,
-        velocities,
-        drifts,
-        r,
-        rd,
-        rdd,
-        q,
-        qd,
-        jdf_velocity,
-        jdf_position,
-        stacked,
-        values,
-        translated,
-        errors,
-        block[oc : oc + N],
-    )
+    worst = _scheme_terms(ws, kinematics, reference, state, jdf, (values, translated, errors, block[oc : oc + N]))
     for i in range(rows):
         block[ob + i] = errors[2, i]
     for j in range(N):
@@ -641,32 +593,23 @@ define_workspace(SchemeWorkspace, _SchemeWorkspaceType, _new_scheme_workspace)
 
 
 @kernel
-def _scheme_terms(
-    ws,
-    positions,
-    velocities,
-    drifts,
-    r,
-    rd,
-    rdd,
-    q,
-    qd,
-    jdf_velocity,
-    jdf_position,
-    stacked,
-    values,
-    translated,
-    errors,
-    c,
-):  # pragma: no cover
+def _scheme_terms(ws, kinematics, reference, state, jdf, outputs):  # pragma: no cover
     """The step's terms of scheme (10) (the module docstring's formulas) with the constants of
-    the run in ``ws`` (:class:`SchemeWorkspace`), written into the output arrays: ``translated =
+    the run in ``ws`` (:class:`SchemeWorkspace`), from the team's ``kinematics = (positions,
+    velocities, drifts, stacked)`` (:class:`~qpbench.core.kinematics.TeamKinematicsState`), the
+    ``reference = (r, rd, rdd)`` of the path, the ``state = (q, qd)`` and ``jdf = (jdf_velocity,
+    jdf_position)``, written into ``outputs = (values, translated, errors, c)``: ``translated =
     f - h`` (s, m); ``eps``, ``epsd`` and ``b`` (m s; the rows of ``errors``) from one sweep over
     the rows of ``L + V`` (CSR); ``c = gamma varrho qd + omega psi hjd`` with ``jdf_velocity =
     omega psi (rho_j + mu_j)`` and ``jdf_position = omega psi rho_j mu_j``; the values of
     ``A_eq`` (:class:`_Assembly`), at ``values[flat[e]]`` if ``flat`` is given, else at
     ``values[e]``. Returns the largest tracking error ``max_i ||f_i - h_i - r_d||`` (m), NaN
     when any of them is NaN."""
+    positions, velocities, drifts, stacked = kinematics
+    r, rd, rdd = reference
+    q, qd = state
+    jdf_velocity, jdf_position = jdf
+    values, translated, errors, c = outputs
     h, lv_indptr, lv_indices, lv_data = ws.h, ws.lv_indptr, ws.lv_indices, ws.lv_data
     damping, stiffness, q_desired, mvn = ws.damping, ws.stiffness, ws.q_desired, ws.mvn
     coefficient, source, flat = ws.coefficient, ws.source, ws.flat

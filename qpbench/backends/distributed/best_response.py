@@ -126,14 +126,10 @@ class ArmQP:
             np.array([0, n], dtype=np.int64),
             np.ascontiguousarray(self.cost, dtype=float),
             np.ascontiguousarray(self.target, dtype=float).reshape(1, m),
-            np.ascontiguousarray(self.lower, dtype=float),
-            np.ascontiguousarray(self.upper, dtype=float),
+            (np.ascontiguousarray(self.lower, dtype=float), np.ascontiguousarray(self.upper, dtype=float)),
             float(self.eps),
             self.active,
-            out,
-            np.empty((1, m)),
-            np.empty(n),
-            np.empty(1),
+            (out, np.empty((1, m)), np.empty(n), np.empty(1)),
         )
         return bad == 0
 
@@ -190,20 +186,10 @@ class BestResponseAgent(Agent):
         rows = self.inbox.rows(3, m)
         target = np.empty(m)
         _target(
-            v.position,
-            v.velocity,
-            v.drift,
-            self.a,
-            v.weights,
-            rows,
-            self.inbox.heard(3),
-            v.pinned,
-            r,
-            rd,
-            rdd,
-            v.diagonal,
-            v.damping,
-            v.stiffness,
+            (v.position, v.velocity, v.drift, self.a),
+            (v.weights, rows, self.inbox.heard(3), v.pinned, v.diagonal),
+            (r, rd, rdd),
+            (v.damping, v.stiffness),
             target,
         )
         if isinstance(v, BoundedView) and v.lower is not None:  # per-arm bounds (module docstring)
@@ -220,11 +206,15 @@ class BestResponseAgent(Agent):
 
 
 @kernel
-def _target(
-    position, velocity, drift, a_own, weights, rows, heard, pinned, r, rd, rdd, diagonal, damping, stiffness, out
-):  # pragma: no cover
-    """``a_i^target - Jd_i qd_i`` (module docstring) into ``out``, from the neighbours' rows
-    ``[A_k; Ad_k; a_k]`` (a neighbour not heard from counts as equal to arm ``i``)."""
+def _target(own, neighbours, reference, gains, out):  # pragma: no cover
+    """``a_i^target - Jd_i qd_i`` (module docstring) into ``out``, from the arm's ``own = (A_i,
+    Ad_i, Jd_i qd_i, a_i)``, ``neighbours = (W_ik, rows, heard, v_i, d_i + v_i)`` with the rows
+    ``[A_k; Ad_k; a_k]`` (a neighbour not heard from counts as equal to arm ``i``), ``reference
+    = (r, rd, rdd)`` (read only when ``v_i > 0``) and ``gains = (kappa_1, kappa_2)``."""
+    position, velocity, drift, a_own = own
+    weights, rows, heard, pinned, diagonal = neighbours
+    r, rd, rdd = reference
+    damping, stiffness = gains
     m = position.size
     for d in range(m):
         e = ed = acc = 0.0
@@ -383,14 +373,10 @@ class BestResponse(DistributedBackend):
                 st.offsets,
                 c,
                 np.ascontiguousarray(self._a - terms.drifts),  # the targets t_i of the last round
-                lb,
-                ub,
+                (lb, ub),
                 eps,
                 self._active,
-                x,
-                np.empty((s, m)),
-                np.empty(qp.n),
-                violation,
+                (x, np.empty((s, m)), np.empty(qp.n), violation),
             )
             arms = [int(i) + 1 for i in np.flatnonzero(~(violation <= 1e-7))]  # _bounded's ACCEPT
             if arms:
@@ -408,21 +394,10 @@ class BestResponse(DistributedBackend):
             self._a = np.array(terms.drifts, dtype=float)  # x_i = 0 before the first response
         x = np.empty(qp.n)
         ok = _jacobi_rounds(
-            terms.translated,
-            terms.velocities,
-            terms.drifts,
-            st.stacked,
-            st.offsets,
-            cost,
-            self._indptr,
-            self._indices,
-            self._weights,
-            terms.pinning,
-            terms.desired,
-            terms.rate,
-            terms.acceleration,
-            terms.damping,
-            terms.stiffness,
+            (terms.translated, terms.velocities, terms.drifts, st.stacked, st.offsets, cost),
+            (self._indptr, self._indices, self._weights, terms.pinning),
+            (terms.desired, terms.rate, terms.acceleration),
+            (terms.damping, terms.stiffness),
             self._a,
             self.channel_settings.rounds,
             x,
@@ -525,31 +500,18 @@ def _infeasible(name: str, qp, arms: list[int], sol: Solution) -> Solution:
 
 
 @kernel
-def _jacobi_rounds(
-    positions,
-    velocities,
-    drifts,
-    stacked,
-    offsets,
-    c,
-    indptr,
-    indices,
-    weights,
-    pinning,
-    r,
-    rd,
-    rdd,
-    damping,
-    stiffness,
-    a,
-    rounds,
-    x,
-):  # pragma: no cover
+def _jacobi_rounds(team, graph, reference, gains, a, rounds, x):  # pragma: no cover
     """``rounds`` synchronous Jacobi rounds of every arm's best response (the arithmetic of
     :class:`BestResponseAgent`: :func:`_target`, then :func:`_arm_qp`), with the perfect
-    channel: in each round arm ``i`` reads its own rows, its neighbours' ``[A_k; Ad_k; a_k]``
-    (``indices[indptr[i]:indptr[i + 1]]``, weights ``W_ik``) and ``r_d`` only when pinned.
-    ``a`` (s, m) is updated in place; ``x`` receives the last round's accelerations."""
+    channel, from the ``team = (A, Ad, drifts, stacked, offsets, c)`` (the rows of every arm),
+    the ``graph = (indptr, indices, W_ik, pinning)``, ``reference = (r, rd, rdd)`` and ``gains =
+    (kappa_1, kappa_2)``: in each round arm ``i`` reads its own rows, its neighbours' ``[A_k;
+    Ad_k; a_k]`` (``indices[indptr[i]:indptr[i + 1]]``, weights ``W_ik``) and ``r_d`` only when
+    pinned. ``a`` (s, m) is updated in place; ``x`` receives the last round's accelerations."""
+    positions, velocities, drifts, stacked, offsets, c = team
+    indptr, indices, weights, pinning = graph
+    r, rd, rdd = reference
+    damping, stiffness = gains
     s, m = positions.shape
     new = np.empty_like(a)
     target = np.empty(m)
@@ -632,7 +594,7 @@ def negotiate(
     def responses(y: np.ndarray, out: np.ndarray) -> bool:
         return (
             bounded_arm_solves(
-                stacked, offsets, cost + G.T @ y, targets, lower, upper, eps, active, out, Lam, zbox, violation
+                stacked, offsets, cost + G.T @ y, targets, (lower, upper), eps, active, (out, Lam, zbox, violation)
             )
             == 0
         )

@@ -123,40 +123,15 @@ class NeuralAgent(Agent):
         code, a, b = self.F.code, *self.F.parameters
         gains = (*self.gains, 0.0)[:2]
         _arm_bracket(
-            v.position,
-            v.velocity,
-            J,
-            v.cost,
-            self.a,
-            self.da,
-            v.weights,
-            rows,
-            v.pinned,
-            r,
-            rd,
-            rdd,
-            v.diagonal,
-            v.damping,
-            v.stiffness,
-            self.x,
-            self.p,
-            self.integral,
-            J0,
-            c0,
-            g0,
-            self.previous is not None,
-            _NTZNN if self.model == "ntznn" else _ZNN,
-            gains[0],
-            gains[1],
-            code,
-            a,
-            b,
-            self.tau,
+            (v.position, v.velocity, J, v.cost, self.a, self.da),
+            (v.weights, rows, v.pinned, v.diagonal),
+            (r, rd, rdd),
+            (v.damping, v.stiffness),
+            (self.x, self.p, self.integral),
+            (J0, c0, g0, self.previous is not None),
+            (_NTZNN if self.model == "ntznn" else _ZNN, gains[0], gains[1], code, a, b, self.tau),
             _NO_NOISE if self.disturbance is None else self.disturbance,
-            self.e,
-            self.bracket,
-            self.Fe,
-            g,
+            (self.e, self.bracket, self.Fe, g),
         )
         self.r1, self.r2 = self.bracket[:n], self.bracket[n:]
         self.previous = (J, v.cost, v.drift, g)
@@ -199,46 +174,15 @@ def _arm_terms(J, drift, J0, drift0, has_previous, x, a, da):  # pragma: no cove
 
 
 @kernel
-def _arm_bracket(
-    position,
-    velocity,
-    J,
-    cost,
-    a,
-    da,
-    weights,
-    rows,
-    pinned,
-    r,
-    rd,
-    rdd,
-    diagonal,
-    damping,
-    stiffness,
-    x,
-    p,
-    integral,
-    J0,
-    c0,
-    g0,
-    has_previous,
-    model,
-    gain1,
-    gain2,
-    code,
-    act_a,
-    act_b,
-    tau,
-    noise,
-    e,
-    bracket,
-    Fe,
-    g,
-):  # pragma: no cover
-    """Arm ``i``'s error ``e_i`` and bracket (module docstring) from its own data and its
-    neighbours' rows ``rows[j] = [A_k; Ad_k; a_k; da_k]`` (weights ``W_ik``; ``r, rd, rdd`` read
-    only when ``pinned > 0``), into ``e``, ``bracket`` (``[r1_i; r2_i]``), ``Fe`` (``F(e_i)``)
-    and ``g`` (``g_i``, m/s^2):
+def _arm_bracket(own, neighbours, reference, gains, state, previous, dynamics, noise, out):  # pragma: no cover
+    """Arm ``i``'s error ``e_i`` and bracket (module docstring) from its own data ``own =
+    (A_i, Ad_i, J_i, c_i, a_i, da_i)`` and state ``state = (x_i, p_i, I_i)``, its neighbours'
+    rows ``neighbours = (W_ik, rows, v_i, d_i + v_i)`` with ``rows[j] = [A_k; Ad_k; a_k; da_k]``
+    (``reference = (r, rd, rdd)`` read only when ``v_i > 0``), ``gains = (kappa_1, kappa_2)``, the
+    last step's ``previous = (J_i, c_i, g_i, whether there is one)`` and ``dynamics = (model,
+    gain1, gain2, code, act_a, act_b, tau)`` (:class:`TeamWorkspace`), into ``out = (e, bracket,
+    Fe, g)``: ``e``, ``bracket`` (``[r1_i; r2_i]``), ``Fe`` (``F(e_i)``) and ``g`` (``g_i``,
+    m/s^2):
 
         eps_i = sum_k W_ik (A_i - A_k) + v_i (A_i - r_d),  epsd_i likewise with Ad,
         g_i = v_i rdd_d - kappa_1 epsd_i - kappa_2 eps_i,
@@ -247,6 +191,14 @@ def _arm_bracket(
         bracket = d_i - alpha F(e_i) - beta F(e_i + alpha I_i)  (ntznn)  or  d_i - gamma F(e_i)  (znn),
 
     plus ``noise`` (error space, none when empty)."""
+    position, velocity, J, cost, a, da = own
+    weights, rows, pinned, diagonal = neighbours
+    r, rd, rdd = reference
+    damping, stiffness = gains
+    x, p, integral = state
+    J0, c0, g0, has_previous = previous
+    model, gain1, gain2, code, act_a, act_b, tau = dynamics
+    e, bracket, Fe, g = out
     m, n = J.shape
     degree = rows.shape[0]
     for d in range(m):
@@ -363,146 +315,48 @@ class _TeamWorkspaceType(WorkspaceType):
 
 class TeamWorkspace(Workspace):
     """The constants, state and buffers of the compiled team step (numba structref,
-    :mod:`qpbench.core._jit`): the graph (``offsets`` where each arm's joints start, ``indptr``,
-    ``indices``, ``weights`` the neighbours and ``W_ik`` as CSR rows, ``degrees`` ``d_i``), the
-    model (``model`` 0 ``ntznn`` / 1 ``znn``, ``gain1``, ``gain2`` in 1/s, the activation's
-    ``code``, ``act_a``, ``act_b``), ``tau`` (s) and ``rounds``; the state ``X`` (N), ``Pm`` and
-    ``W`` (s, m), ``integral`` and ``E`` (``n_i + m`` per arm, arm after arm), ``A``, ``dA``
-    (this step's ``a_i``, ``da_i``) and ``g`` (the last step's ``g_i``); and the buffers of a step
-    (``brackets``, ``Fe`` like ``E``; ``rows`` and ``rows1`` of the neighbours' payloads,
-    ``arm_noise``, ``heard``, ``next_w`` (s, m))."""
+    :mod:`qpbench.core._jit`), five fields: ``graph = (offsets, indptr, indices, weights,
+    degrees)`` (``offsets`` where each arm's joints start, the neighbours and ``W_ik`` as CSR rows,
+    ``degrees`` ``d_i``); ``dynamics = (model, gain1, gain2, code, act_a, act_b, tau)`` (``model``
+    0 ``ntznn`` / 1 ``znn``, the gains in 1/s, the activation's ``code`` and parameters, ``tau`` in
+    s); ``rounds``; ``state = (X, Pm, W, integral, E, A, dA, g)`` (``X`` (N), ``Pm`` and ``W`` (s,
+    m), ``integral`` and ``E`` (``n_i + m`` per arm, arm after arm), ``A``, ``dA`` (this step's
+    ``a_i``, ``da_i``) and ``g`` (the last step's ``g_i``)); and ``buffers = (brackets, Fe, rows,
+    rows1, arm_noise, heard, next_w)``, the buffers of a step (``brackets``, ``Fe`` like ``E``;
+    ``rows`` and ``rows1`` of the neighbours' payloads, ``arm_noise``, ``heard``, ``next_w`` (s,
+    m))."""
 
-    FIELDS = (
-        "offsets",
-        "indptr",
-        "indices",
-        "weights",
-        "degrees",
-        "model",
-        "gain1",
-        "gain2",
-        "code",
-        "act_a",
-        "act_b",
-        "tau",
-        "rounds",
-        "X",
-        "Pm",
-        "W",
-        "integral",
-        "E",
-        "A",
-        "dA",
-        "g",
-        "brackets",
-        "Fe",
-        "rows",
-        "rows1",
-        "arm_noise",
-        "heard",
-        "next_w",
-    )
+    FIELDS = ("graph", "dynamics", "rounds", "state", "buffers")
 
 
 @kernel
-def _new_team_workspace(
-    offsets,
-    indptr,
-    indices,
-    weights,
-    degrees,
-    model,
-    gain1,
-    gain2,
-    code,
-    act_a,
-    act_b,
-    tau,
-    rounds,
-    X,
-    Pm,
-    W,
-    integral,
-    E,
-    A,
-    dA,
-    g,
-    brackets,
-    Fe,
-    rows,
-    rows1,
-    arm_noise,
-    heard,
-    next_w,
-):  # pragma: no cover
-    return TeamWorkspace(
-        offsets,
-        indptr,
-        indices,
-        weights,
-        degrees,
-        model,
-        gain1,
-        gain2,
-        code,
-        act_a,
-        act_b,
-        tau,
-        rounds,
-        X,
-        Pm,
-        W,
-        integral,
-        E,
-        A,
-        dA,
-        g,
-        brackets,
-        Fe,
-        rows,
-        rows1,
-        arm_noise,
-        heard,
-        next_w,
-    )
+def _new_team_workspace(graph, dynamics, rounds, state, buffers):  # pragma: no cover
+    return TeamWorkspace(graph, dynamics, rounds, state, buffers)
 
 
 define_workspace(TeamWorkspace, _TeamWorkspaceType, _new_team_workspace)
 
 
 @kernel
-def _team_step(
-    ws,
-    positions,
-    velocities,
-    drifts,
-    stacked,
-    c,
-    pinning,
-    r,
-    rd,
-    rdd,
-    damping,
-    stiffness,
-    previous_stacked,
-    previous_c,
-    previous_drifts,
-    has_previous,
-    noise,
-    out,
-):  # pragma: no cover
+def _team_step(ws, kinematics, c, pinning, reference, gains, previous, noise, out):  # pragma: no cover
     """One control step of every arm with the perfect channel (Jacobi order, no delay, loss or
     quantisation), as the agents take it (:class:`NeuralAgent`), the same per-arm kernels on the
-    same data: arm ``i`` reads its own row of the team's terms, its own ``J_i``, ``c_i`` and
-    state, its neighbours' ``[A_k; Ad_k; a_k; da_k]`` and, in each of the ``ws.rounds`` Jacobi
+    same data (``kinematics = (A, Ad, drifts, stacked)`` of the team, ``c``, ``pinning`` ``v_i``,
+    ``reference = (r, rd, rdd)``, ``gains = (kappa_1, kappa_2)``, ``previous = (stacked, c,
+    drifts, whether there is one)`` of the last step): arm ``i`` reads its own row of the team's
+    terms, its own ``J_i``, ``c_i`` and state, its neighbours' ``[A_k; Ad_k; a_k; da_k]`` and, in each of the ``ws.rounds`` Jacobi
     rounds, their ``w_k`` (the CSR rows of ``ws``), and ``r_d`` only when pinned. The state of
     ``ws`` (:class:`TeamWorkspace`) is updated in place, its ``E`` receives the error and its
     ``g`` this step's ``g_i``. ``noise``: the team's error-space noise (``N`` joint rows, then
     ``s m`` task rows; none when empty). ``out`` receives the actions (the ``x`` before the
     step). False when a ``J_i J_i'`` is not positive definite."""
-    offsets, indptr, indices, weights, degrees = ws.offsets, ws.indptr, ws.indices, ws.weights, ws.degrees
-    X, Pm, W, integral, A, dA, g = ws.X, ws.Pm, ws.W, ws.integral, ws.A, ws.dA, ws.g
-    brackets, Fe, tau = ws.brackets, ws.Fe, ws.tau
+    offsets, indptr, indices, weights, degrees = ws.graph
+    X, Pm, W, integral, E, A, dA, g = ws.state
+    brackets, Fe, rows_buffer, rows1_buffer, arm_noise, heard, new = ws.buffers
+    dynamics = ws.dynamics
+    tau = dynamics[6]
+    positions, velocities, drifts, stacked = kinematics
+    previous_stacked, previous_c, previous_drifts, has_previous = previous
     s, m = positions.shape
     N = offsets[s]
     for i in range(s):
@@ -515,7 +369,7 @@ def _team_step(
         lo, hi = offsets[i], offsets[i + 1]
         n = hi - lo
         start, stop = indptr[i], indptr[i + 1]
-        rows = ws.rows[: stop - start]
+        rows = rows_buffer[: stop - start]
         for j in range(start, stop):
             k = indices[j]
             for d in range(m):
@@ -523,57 +377,31 @@ def _team_step(
                 rows[j - start, 1, d] = velocities[k, d]
                 rows[j - start, 2, d] = A[k, d]
                 rows[j - start, 3, d] = dA[k, d]
-        own_noise = ws.arm_noise[: n + m] if noise.size else ws.arm_noise[:0]
+        own_noise = arm_noise[: n + m] if noise.size else arm_noise[:0]
         if noise.size:
             own_noise[:n] = noise[lo:hi]
             own_noise[n:] = noise[N + m * i : N + m * (i + 1)]
         J = stacked[m * lo : m * hi].reshape((m, n))
         J0 = previous_stacked[m * lo : m * hi].reshape((m, n))
         base = lo + m * i
-        g_old = ws.next_w[i]  # (free until the Jacobi rounds)
+        g_old = new[i]  # (free until the Jacobi rounds)
         g_old[:] = g[i]
         _arm_bracket(
-            positions[i],
-            velocities[i],
-            J,
-            c[lo:hi],
-            A[i],
-            dA[i],
-            weights[start:stop],
-            rows,
-            pinning[i],
-            r,
-            rd,
-            rdd,
-            degrees[i] + pinning[i],
-            damping,
-            stiffness,
-            X[lo:hi],
-            Pm[i],
-            integral[base : base + n + m],
-            J0,
-            previous_c[lo:hi],
-            g_old,
-            has_previous,
-            ws.model,
-            ws.gain1,
-            ws.gain2,
-            ws.code,
-            ws.act_a,
-            ws.act_b,
-            tau,
+            (positions[i], velocities[i], J, c[lo:hi], A[i], dA[i]),
+            (weights[start:stop], rows, pinning[i], degrees[i] + pinning[i]),
+            reference,
+            gains,
+            (X[lo:hi], Pm[i], integral[base : base + n + m]),
+            (J0, previous_c[lo:hi], g_old, has_previous),
+            dynamics,
             own_noise,
-            ws.E[base : base + n + m],
-            brackets[base : base + n + m],
-            Fe[base : base + n + m],
-            g[i],
+            (E[base : base + n + m], brackets[base : base + n + m], Fe[base : base + n + m], g[i]),
         )
-    new, heard = ws.next_w, ws.heard
     for _ in range(ws.rounds):
         for i in range(s):
             lo, hi = offsets[i], offsets[i + 1]
             start, stop = indptr[i], indptr[i + 1]
-            rows = ws.rows1[: stop - start]
+            rows = rows1_buffer[: stop - start]
             for j in range(start, stop):
                 for d in range(m):
                     rows[j - start, 0, d] = W[indices[j], d]
@@ -602,7 +430,7 @@ def _team_step(
             W[i],
             Fe[base : base + n + m],
             tau,
-            ws.model == _NTZNN,
+            dynamics[0] == _NTZNN,
             X[lo:hi],
             Pm[i],
             integral[base : base + n + m],
@@ -681,34 +509,19 @@ class _DistributedNeural(DistributedBackend):
         self._X, self._P, self._W = np.zeros(N), np.zeros((s, m)), np.zeros((s, m))
         self._I, self._E = np.zeros(N + s * m), np.zeros(N + s * m)
         self._ws = TeamWorkspace(
-            off,
-            indptr,
-            indices,
-            weights,
-            degrees,
-            _NTZNN if self._MODEL == "ntznn" else _ZNN,
-            gains[0],
-            gains[1],
-            int(code),
-            float(a),
-            float(b),
-            self._tau,
+            (off, indptr, indices, weights, degrees),
+            (_NTZNN if self._MODEL == "ntznn" else _ZNN, gains[0], gains[1], int(code), float(a), float(b), self._tau),
             int(self.channel_settings.rounds),
-            self._X,
-            self._P,
-            self._W,
-            self._I,
-            self._E,
-            np.zeros((s, m)),
-            np.zeros((s, m)),
-            np.zeros((s, m)),
-            np.zeros(N + s * m),
-            np.zeros(N + s * m),
-            np.zeros((widest, 4, m)),
-            np.zeros((widest, 1, m)),
-            np.zeros(widest),
-            np.ones(indices.size, dtype=np.bool_),
-            np.zeros((s, m)),
+            (self._X, self._P, self._W, self._I, self._E, np.zeros((s, m)), np.zeros((s, m)), np.zeros((s, m))),
+            (
+                np.zeros(N + s * m),
+                np.zeros(N + s * m),
+                np.zeros((widest, 4, m)),
+                np.zeros((widest, 1, m)),
+                np.zeros(widest),
+                np.ones(indices.size, dtype=np.bool_),
+                np.zeros((s, m)),
+            ),
         )
         self._messages = (1 + int(self.channel_settings.rounds)) * self._edges
         self._last = None  # (stacked, c, drifts) of the previous step
@@ -752,21 +565,12 @@ class _DistributedNeural(DistributedBackend):
         x = np.empty(qp.n)
         ok = _team_step(
             self._ws,
-            terms.translated,
-            terms.velocities,
-            drifts,
-            stacked,
+            (terms.translated, terms.velocities, drifts, stacked),
             c,
             terms.pinning,
-            terms.desired,
-            terms.rate,
-            terms.acceleration,
-            terms.damping,
-            terms.stiffness,
-            previous[0],
-            previous[1],
-            previous[2],
-            last is not None,
+            (terms.desired, terms.rate, terms.acceleration),
+            (terms.damping, terms.stiffness),
+            (*previous, last is not None),
             _NO_NOISE if noise is None else noise,
             x,
         )
