@@ -22,6 +22,10 @@ A kernel that runs every step takes the constants and buffers of its run as one 
 when the workspace is made), and the arrays of the step as the others: numba's dispatch costs
 about 0.07 us per argument on each call, and a record of named fields reads as the formula.
 
+Kernels compile lazily, on their first call (no signatures are given), so a run compiles only
+the kernels it calls; each compilation is counted (:class:`CompileClock`, reported by
+:func:`qpbench.core.compile_clock.compile_record` into a run's ``run.json``).
+
 Division follows numpy (``error_model="numpy"``: ``x / 0`` is ``inf`` or ``nan``, not an
 exception), so the kernels report a singular block through their return value, as the numpy
 code they replace did.
@@ -32,14 +36,17 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
 import numba
-from numba.core import types
+from numba.core import event, types
 from numba.core.caching import UserProvidedCacheLocator
 from numba.experimental import structref
+
+from qpbench.core.compile_clock import TOTALS
 
 F = TypeVar("F", bound=Callable)
 
@@ -102,6 +109,30 @@ def define_workspace(proxy: type[Workspace], type_class: type[WorkspaceType], co
     so cached on disk like every kernel)."""
     structref.define_proxy(proxy, type_class, list(proxy.FIELDS))
     proxy._construct = staticmethod(construct)
+
+
+class CompileClock(event.Listener):
+    """Counts numba's compilations (its ``numba:compile`` events) into
+    :data:`qpbench.core.compile_clock.TOTALS`: the wall time of the outermost ones (a callee
+    compiled inside its caller's compilation is part of it) and the number of all. numba
+    compiles under its global compiler lock, so the events of one process never interleave."""
+
+    def __init__(self) -> None:
+        self._start = 0.0
+
+    def on_start(self, event) -> None:
+        if TOTALS["depth"] == 0:
+            self._start = time.perf_counter()
+        TOTALS["depth"] += 1
+
+    def on_end(self, event) -> None:
+        TOTALS["depth"] -= 1
+        TOTALS["kernels"] += 1
+        if TOTALS["depth"] == 0:
+            TOTALS["seconds"] += time.perf_counter() - self._start
+
+
+event.register("numba:compile", CompileClock())
 
 
 def compiler_version() -> str:

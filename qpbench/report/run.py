@@ -29,6 +29,7 @@ from qpbench.analysis.metrics import RANK_TOLERANCE, REALTIME_COLUMNS, open_loop
 from qpbench.analysis.theory import GAUSSIAN_CONFIDENCE
 from qpbench.analysis.violations import trajectory_violations
 from qpbench.core.atomic import write_text, write_with
+from qpbench.core.compile_clock import compile_record
 from qpbench.core.environment import machine, package_versions
 from qpbench.core.errors import RecordFileError
 from qpbench.core.records import Rollout, open_loop_frame, rollout_from_frame, steps_frame
@@ -224,6 +225,7 @@ def write_run(
     meta["joints_per_arm"] = ran[0].joints_per_arm if ran else None
     meta["kind"] = "run"
     meta["run_id"] = run_id
+    meta["kernel_compilation"] = compile_record()  # what this process paid for compiling kernels
     meta.update(extra or {})
     meta["files"] = file_digests(out_dir, DATA_FILES)
     write_text(out_dir / "run.json", json.dumps(meta, indent=2, default=str) + "\n")

@@ -1,0 +1,23 @@
+"""What a process has paid for compiling qpbench's kernels, for a run's record.
+
+numba compiles a kernel the first time it is called with new argument types, unless its cache
+(:mod:`qpbench.core._jit`) holds it; a first run with an empty cache pays for every kernel it
+calls. :mod:`qpbench.core._jit` (imported by every module that defines a kernel) counts each of
+numba's compilations here (its ``numba:compile`` events), and :func:`compile_record` reports the
+total. This module imports nothing, so that what reads the record (the run's ``run.json``) does
+not import numba.
+"""
+
+from __future__ import annotations
+
+#: ``seconds``: wall seconds spent in numba's outermost compilations (a kernel compiled while
+#: compiling its caller counts once, inside the caller's); ``kernels``: every compilation, nested
+#: ones included (one per kernel and argument types); ``depth``: the compilations under way
+TOTALS: dict[str, float] = {"seconds": 0.0, "kernels": 0, "depth": 0}
+
+
+def compile_record() -> dict[str, float | int]:
+    """``{"compile_s": s, "kernels_compiled": k}``: the wall seconds this process has spent
+    compiling kernels so far and how many it compiled (0 and 0 when every kernel it called came
+    from the cache, or numba's JIT is disabled)."""
+    return {"compile_s": round(float(TOTALS["seconds"]), 3), "kernels_compiled": int(TOTALS["kernels"])}
