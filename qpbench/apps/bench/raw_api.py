@@ -5,14 +5,22 @@ its ``prepare`` and ``solve`` together, against a loop written here directly on 
 API as its authors recommend for a sequence of QPs: set up once on the first QP, then each step
 the new data gathered from the snapshot's arrays through index arrays computed once (the union of
 the sequence's nonzero patterns, which such a loop would know), the solver's update call, and the
-solve, warm-started where the solver can. The third contender is the qpsolvers wrapper of the
-same solver (the backend ``qpsolvers:<solver>``: conversion and ``solve_problem``'s call per
-step). Each raw loop ends with the primal solution in hand (what a control loop applies); the
-backends return the duals as well. All three take the ``high-accuracy`` settings of the native backend, round-robin on the
-same snapshots (:func:`qpbench.apps.bench.timing.round_robin`), on three sequences of the 8-arm
-pentagram: equality-only (scheme (10)), with joint bounds (pentagram-limited from step 1700, where
-the elbows reach their limit) and with torque rows ``G x <= h`` as well (pentagram-torque from
-step 2840). ``ratio = native / raw`` (target at most 1.1: the wrapper adds at most 10 %),
+solve, warm-started where the solver can. The raw loop converts every step's data into the arrays
+the solver's call takes before its timer starts (:func:`_timed`), so its time is the solver's
+update and solve alone: the stricter floor, against which the native backend's conversion counts.
+For each kind of step the floor is the solver's fastest API: for DAQP on an equality-only step
+both ``Model.update`` and the one-shot ``daqp.solve`` are timed (every row is active there, so
+there is no working set to keep) and the faster is the floor (``raw_api`` names it). (QPALM's own
+``Settings.warm_start`` does not carry the last solve's iterate to the next one in qpalm 1.3: the
+same iterations as a cold start on the bounded window, so both loops call ``Solver.warm_start``.)
+The third contender is the qpsolvers wrapper of the same solver (the backend ``qpsolvers:<solver>``:
+conversion and ``solve_problem``'s call per step). Each raw loop ends with the primal solution in
+hand (what a control loop applies); the backends return the duals as well. All three take the
+``high-accuracy`` settings of the native backend, round-robin on the same snapshots
+(:func:`qpbench.apps.bench.timing.round_robin`), on three sequences of the 8-arm pentagram:
+equality-only (scheme (10)), with joint bounds (pentagram-limited from step 1700, where the
+elbows reach their limit) and with torque rows ``G x <= h`` as well (pentagram-torque from step
+2840). ``ratio = native / raw`` (target at most 1.1: the wrapper adds at most 10 %),
 ``qpsolvers_ratio = qpsolvers / raw``.
 """
 
@@ -114,13 +122,18 @@ def _bounds(qp: QPSnapshot, infinity: float):
     return np.concatenate(lower), np.concatenate(upper)
 
 
-def _timed(step: Callable[[QPSnapshot], np.ndarray], qps: list[QPSnapshot]) -> Callable[[int], int]:
-    """``f(k)``: the time of ``step(qps[k])`` (ns); the primal it returned is kept as
-    ``f.solutions[k]`` (after the timed call), so that the raw loops can be checked."""
+def _timed(
+    step: Callable[..., np.ndarray], qps: list[QPSnapshot], convert: Callable[[QPSnapshot], tuple]
+) -> Callable[[int], int]:
+    """``f(k)``: the time of ``step(*inputs[k])`` (ns), ``inputs[k] = convert(qps[k])`` made for
+    every step beforehand (the conversion is outside the timer); the primal it returned is kept
+    as ``f.solutions[k]``."""
+    inputs = [convert(qp) for qp in qps]
 
     def timed(k: int) -> int:
+        args = inputs[k]
         start = time.perf_counter_ns()
-        x = step(qps[k])
+        x = step(*args)
         elapsed = time.perf_counter_ns() - start
         timed.solutions[k] = np.array(x)  # (a copy: some solvers return a view of their workspace)
         return elapsed
@@ -139,15 +152,17 @@ def raw_osqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int],
     P = sp.triu(sp.csc_matrix(qp.P), format="csc")
     solver.setup(P=P, q=qp.q, A=stack.matrix(qp), l=lower, u=upper, **options)
 
-    def step(qp: QPSnapshot) -> np.ndarray:
-        lower, upper = _bounds(qp, np.inf)
-        solver.update(q=qp.q, l=lower, u=upper, Ax=stack.values(qp))
+    def convert(qp: QPSnapshot) -> tuple:
+        return (qp.step, qp.q, *_bounds(qp, np.inf), stack.values(qp))
+
+    def step(k: int, q: np.ndarray, lower: np.ndarray, upper: np.ndarray, Ax: np.ndarray) -> np.ndarray:
+        solver.update(q=q, l=lower, u=upper, Ax=Ax)
         result = solver.solve(raise_error=False)
         if result.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            raise RuntimeError(f"raw OSQP failed at step {qp.step}")
+            raise RuntimeError(f"raw OSQP failed at step {k}")
         return result.x
 
-    return _timed(step, qps)
+    return _timed(step, qps, convert)
 
 
 def raw_clarabel(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
@@ -189,14 +204,17 @@ def raw_clarabel(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[i
     A0 = sp.csc_matrix((values(qp), pattern.indices, pattern.indptr), shape=pattern.shape)
     solver = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(qp.P), format="csc"), qp.q, A0, rhs(qp), cones, options)
 
-    def step(qp: QPSnapshot) -> np.ndarray:
-        solver.update(q=qp.q, A=values(qp), b=rhs(qp))
+    def convert(qp: QPSnapshot) -> tuple:
+        return qp.step, qp.q, values(qp), rhs(qp)
+
+    def step(k: int, q: np.ndarray, Ax: np.ndarray, b: np.ndarray) -> np.ndarray:
+        solver.update(q=q, A=Ax, b=b)
         solution = solver.solve()
         if str(solution.status).split(".")[-1] != "Solved":
-            raise RuntimeError(f"raw Clarabel failed at step {qp.step}")
+            raise RuntimeError(f"raw Clarabel failed at step {k}")
         return solution.x
 
-    return _timed(step, qps)
+    return _timed(step, qps, convert)
 
 
 def raw_proxsuite(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
@@ -230,21 +248,25 @@ def raw_proxsuite(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[
     solver.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
     solver.init(np.asarray(qp.P), qp.q, qp.A, qp.b, *rows(qp))
 
-    def step(qp: QPSnapshot) -> np.ndarray:
+    def convert(qp: QPSnapshot) -> tuple:
         C, lower, upper = rows(qp)
-        solver.update(g=qp.q, A=qp.A, b=qp.b, C=C, l=lower, u=upper)
+        return qp.step, qp.q, np.asarray(qp.A), qp.b, None if C is None else C.copy(), lower, upper
+
+    def step(k: int, g, A, b, C, lower, upper) -> np.ndarray:
+        solver.update(g=g, A=A, b=b, C=C, l=lower, u=upper)
         solver.solve()
         if solver.results.info.status != proxqp.QPSolverOutput.PROXQP_SOLVED:
-            raise RuntimeError(f"raw ProxQP failed at step {qp.step}")
+            raise RuntimeError(f"raw ProxQP failed at step {k}")
         return solver.results.x
 
-    return _timed(step, qps)
+    return _timed(step, qps, convert)
 
 
-def raw_daqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
-    """DAQP: ``daqp.Model.setup`` once (bounds first, equalities with sense 5), then the step's
-    data copied into the writable buffers the model was set up with, ``Model.update`` without
-    ``sense`` (the previous working set: the warm start) and ``Model.solve``."""
+def raw_daqp(qps: list[QPSnapshot], settings: dict[str, Any], one_shot: bool = False) -> Callable[[int], int]:
+    """DAQP: ``daqp.Model.setup`` once (bounds first, equalities with sense 5), then each step's
+    data in writable buffers of its own, ``Model.update`` without ``sense`` (the previous working
+    set: the warm start) and ``Model.solve``; with ``one_shot`` (equality-only steps) the one-shot
+    ``daqp.solve(H, f, A, b, b, sense)`` on the same data instead."""
     qp = qps[0]
     n, n_eq, n_ineq = qp.n, qp.n_eq, qp.n_ineq
     box = n if (qp.lb is not None or qp.ub is not None) else 0
@@ -264,20 +286,35 @@ def raw_daqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int],
             upper[:box] = np.minimum(qp.ub, 1e30)
             lower[:box] = np.maximum(qp.lb, -1e30)
 
+    def convert(qp: QPSnapshot) -> tuple:
+        fill(qp)
+        return qp.step, f.copy(), A.copy(), upper.copy(), lower.copy()
+
+    options = {k: v for k, v in settings.items() if k != "warm_start"}
+    if one_shot:
+        if n_ineq or box:
+            raise ValueError("raw_daqp: the one-shot loop is for equality-only steps")
+
+        def solve(k: int, f: np.ndarray, A: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
+            x, _, flag, _ = daqp.solve(H, f, A, upper, lower, sense, **options)
+            if flag <= 0:
+                raise RuntimeError(f"raw DAQP failed at step {k}")
+            return x
+
+        return _timed(solve, qps, convert)
     fill(qp)
     model = daqp.Model()
-    model.settings = {k: v for k, v in settings.items() if k != "warm_start"}
-    model.setup(H, f, A, upper, lower, sense)
+    model.settings = options
+    model.setup(H, f.copy(), A.copy(), upper.copy(), lower.copy(), sense)
 
-    def step(qp: QPSnapshot) -> np.ndarray:
-        fill(qp)
+    def step(k: int, f: np.ndarray, A: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
         model.update(f=f, A=A, bupper=upper, blower=lower)
         x, _, flag, _ = model.solve()
         if flag <= 0:
-            raise RuntimeError(f"raw DAQP failed at step {qp.step}")
+            raise RuntimeError(f"raw DAQP failed at step {k}")
         return x
 
-    return _timed(step, qps)
+    return _timed(step, qps, convert)
 
 
 def raw_piqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
@@ -294,20 +331,23 @@ def raw_piqp(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int],
     h_l = None if qp.G is None else np.full(qp.n_ineq, -np.inf)
     solver.setup(fortran(qp.P), qp.q, fortran(qp.A), qp.b, G0, h_l, qp.h, qp.lb, qp.ub)
 
-    def step(qp: QPSnapshot) -> np.ndarray:
+    def convert(qp: QPSnapshot) -> tuple:
         G = None if qp.G is None else fortran(qp.G)
-        solver.update(c=qp.q, A=fortran(qp.A), b=qp.b, G=G, h_u=qp.h, x_l=qp.lb, x_u=qp.ub)
+        return qp.step, qp.q, fortran(qp.A), qp.b, G, qp.h, qp.lb, qp.ub
+
+    def step(k: int, c, A, b, G, h, lb, ub) -> np.ndarray:
+        solver.update(c=c, A=A, b=b, G=G, h_u=h, x_l=lb, x_u=ub)
         if solver.solve() != piqp.PIQP_SOLVED:
-            raise RuntimeError(f"raw PIQP failed at step {qp.step}")
+            raise RuntimeError(f"raw PIQP failed at step {k}")
         return solver.result.x
 
-    return _timed(step, qps)
+    return _timed(step, qps, convert)
 
 
 def raw_qpalm(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int], int]:
     """QPALM: ``qpalm.Solver`` once (``Q = triu(P)``, ``A = [A; G; I]``), then ``update_q``,
     ``update_bounds``, ``update_Q_A`` with the new values, ``warm_start`` from the previous
-    primal and dual, and ``solve``."""
+    primal and dual (with the native backend's ``warm_start``), and ``solve``."""
     qp = qps[0]
     stack = _Stack(qps)
     Q = sp.triu(sp.csc_matrix(qp.P), format="csc")
@@ -321,21 +361,27 @@ def raw_qpalm(qps: list[QPSnapshot], settings: dict[str, Any]) -> Callable[[int]
         if key != "warm_start":
             setattr(options, key, value)
     solver = qpalm.Solver(data, options)
+    warm = bool(settings.get("warm_start", True))
     previous: list = []
 
-    def step(qp: QPSnapshot) -> np.ndarray:
-        solver.update_q(qp.q)
-        solver.update_bounds(*_bounds(qp, 1e20))
-        solver.update_Q_A(Qx, stack.values(qp))
+    def convert(qp: QPSnapshot) -> tuple:
+        return qp.step, qp.q, *_bounds(qp, 1e20), stack.values(qp)
+
+    def step(k: int, q: np.ndarray, lower: np.ndarray, upper: np.ndarray, Ax: np.ndarray) -> np.ndarray:
+        solver.update_q(q)
+        solver.update_bounds(lower, upper)
+        solver.update_Q_A(Qx, Ax)
         if previous:
             solver.warm_start(*previous)
         solver.solve(asynchronous=False)
         if solver.info.status_val != qpalm.Info.SOLVED:
-            raise RuntimeError(f"raw QPALM failed at step {qp.step}")
-        previous[:] = [np.array(solver.solution.x), np.array(solver.solution.y)]
-        return previous[0]
+            raise RuntimeError(f"raw QPALM failed at step {k}")
+        x = np.array(solver.solution.x)
+        if warm:
+            previous[:] = [x, np.array(solver.solution.y)]
+        return x
 
-    return _timed(step, qps)
+    return _timed(step, qps, convert)
 
 
 RAW = {
@@ -346,6 +392,17 @@ RAW = {
     "piqp": raw_piqp,
     "qpalm": raw_qpalm,
 }
+
+
+def raw_variants(name: str, qps: list[QPSnapshot], settings: dict[str, Any]) -> dict[str, Callable[[int], int]]:
+    """The raw loops of solver ``name`` on ``qps``, one per API of the solver that suits the
+    sequence's kind of step (the section's floor is the fastest): DAQP's model and, on
+    equality-only steps, its one-shot ``daqp.solve``; one loop for the others."""
+    qp = qps[0]
+    loops = {"raw": RAW[name](qps, settings)}
+    if name == "daqp" and qp.G is None and qp.lb is None and qp.ub is None:
+        loops["raw-one-shot"] = raw_daqp(qps, settings, one_shot=True)
+    return loops
 
 
 def backend_step(backend: Backend, qps: list[QPSnapshot], period: float) -> Callable[[int], int]:
@@ -392,9 +449,10 @@ def raw_api_ratios(
         qps, period = _window(problem, start, steps)
         for name in solvers:
             settings = dict(high.get(name, {}))
+            raws = raw_variants(name, qps, settings)
             contenders = {
                 "native": backend_step(create_backend(name, **settings), qps, period),
-                "raw": RAW[name](qps, settings),
+                **raws,
                 "qpsolvers": backend_step(
                     create_backend(
                         f"qpsolvers:{SOLVERS[name]}", **{k: v for k, v in settings.items() if k not in ("warm_start",)}
@@ -404,8 +462,9 @@ def raw_api_ratios(
                 ),
             }
             timed = round_robin(contenders, qps, period, warmup)
-            raw = timed["raw"]["median_us"]
-            native_x, raw_x = contenders["native"].solutions, contenders["raw"].solutions
+            fastest = min(raws, key=lambda key: timed[key]["median_us"])
+            raw = timed[fastest]["median_us"]
+            native_x, raw_x = contenders["native"].solutions, contenders[fastest].solutions
             agreement = max(
                 float(np.max(np.abs(raw_x[k] - native_x[k])) / max(1.0, np.max(np.abs(native_x[k])))) for k in native_x
             )
@@ -417,7 +476,8 @@ def raw_api_ratios(
                     "native_median_us": timed["native"]["median_us"],
                     "native_p95_us": timed["native"]["p95_us"],
                     "raw_median_us": raw,
-                    "raw_p95_us": timed["raw"]["p95_us"],
+                    "raw_p95_us": timed[fastest]["p95_us"],
+                    "raw_api": fastest,
                     "qpsolvers_median_us": timed["qpsolvers"]["median_us"],
                     "ratio": timed["native"]["median_us"] / raw,
                     "qpsolvers_ratio": timed["qpsolvers"]["median_us"] / raw,
