@@ -330,6 +330,14 @@ class StackedRows:
         self._concat = np.empty(offset)
         self._concat[self.values_of_blocks :] = np.concatenate(constants) if constants else np.zeros(0)
         self._values = np.empty(self.perm.size)
+        # one block in its own CSC order (an equality-only C = A): its values are C's, one gather
+        self._single = (
+            self.blocks[0][1]
+            if len(self.blocks) == 1
+            and offset == self.perm.size
+            and np.array_equal(self.perm, np.arange(self.perm.size))
+            else None
+        )
         self._lower = np.empty(self.m)
         self._upper = np.empty(self.m)
         if self.n_ineq:
@@ -370,6 +378,11 @@ class StackedRows:
 
     def values(self, qp: QPSnapshot) -> np.ndarray:
         """``C``'s values at this step in its CSC order (the run's buffer, overwritten each step)."""
+        single = self._single
+        if single is not None:
+            M = getattr(qp, self.blocks[0][0])
+            if type(M) is np.ndarray and M.flags.c_contiguous:
+                return M.reshape(-1).take(single.flat, out=self._values)
         offset = 0
         concat = self._concat
         for name, block in self.blocks:

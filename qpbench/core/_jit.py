@@ -113,16 +113,16 @@ def define_workspace(proxy: type[Workspace], type_class: type[WorkspaceType], co
 
 class CompileClock(event.Listener):
     """Counts numba's compilations (its ``numba:compile`` events) into
-    :data:`qpbench.core.compile_clock.TOTALS`: the wall time of the outermost ones (a callee
+    :data:`qpbench.core.compile_clock.TOTALS`: the wall and CPU time of the outermost ones (a callee
     compiled inside its caller's compilation is part of it) and the number of all. numba
     compiles under its global compiler lock, so the events of one process never interleave."""
 
     def __init__(self) -> None:
-        self._start = 0.0
+        self._start = self._cpu = 0.0
 
     def on_start(self, event) -> None:
         if TOTALS["depth"] == 0:
-            self._start = time.perf_counter()
+            self._start, self._cpu = time.perf_counter(), time.thread_time()
         TOTALS["depth"] += 1
 
     def on_end(self, event) -> None:
@@ -130,6 +130,7 @@ class CompileClock(event.Listener):
         TOTALS["kernels"] += 1
         if TOTALS["depth"] == 0:
             TOTALS["seconds"] += time.perf_counter() - self._start
+            TOTALS["cpu_seconds"] += time.thread_time() - self._cpu
 
 
 event.register("numba:compile", CompileClock())

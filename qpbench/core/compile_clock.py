@@ -11,13 +11,18 @@ not import numba.
 from __future__ import annotations
 
 #: ``seconds``: wall seconds spent in numba's outermost compilations (a kernel compiled while
-#: compiling its caller counts once, inside the caller's); ``kernels``: every compilation, nested
-#: ones included (one per kernel and argument types); ``depth``: the compilations under way
-TOTALS: dict[str, float] = {"seconds": 0.0, "kernels": 0, "depth": 0}
+#: compiling its caller counts once, inside the caller's); ``cpu_seconds``: the compiling thread's
+#: CPU seconds in them (what a loaded machine does not inflate); ``kernels``: every compilation,
+#: nested ones included (one per kernel and argument types); ``depth``: the compilations under way
+TOTALS: dict[str, float] = {"seconds": 0.0, "cpu_seconds": 0.0, "kernels": 0, "depth": 0}
 
 
 def compile_record() -> dict[str, float | int]:
-    """``{"compile_s": s, "kernels_compiled": k}``: the wall seconds this process has spent
-    compiling kernels so far and how many it compiled (0 and 0 when every kernel it called came
-    from the cache, or numba's JIT is disabled)."""
-    return {"compile_s": round(float(TOTALS["seconds"]), 3), "kernels_compiled": int(TOTALS["kernels"])}
+    """``{"compile_s": s, "compile_cpu_s": c, "kernels_compiled": k}``: the wall seconds and the
+    CPU seconds this process has spent compiling kernels so far and how many it compiled (zeros
+    when every kernel it called came from the cache, or numba's JIT is disabled)."""
+    return {
+        "compile_s": round(float(TOTALS["seconds"]), 3),
+        "compile_cpu_s": round(float(TOTALS["cpu_seconds"]), 3),
+        "kernels_compiled": int(TOTALS["kernels"]),
+    }

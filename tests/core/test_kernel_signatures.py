@@ -73,5 +73,5 @@ def test_a_compilation_is_counted():
     assert doubled(np.ones(3)).sum() == 6.0
     after = compile_record()
     assert after["kernels_compiled"] >= before["kernels_compiled"] + 1
-    assert after["compile_s"] > before["compile_s"]
+    assert after["compile_s"] > before["compile_s"] and after["compile_cpu_s"] > before["compile_cpu_s"]
     assert _jit.TOTALS["depth"] == 0  # every compilation that started has ended
