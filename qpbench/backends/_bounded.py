@@ -57,12 +57,12 @@ from __future__ import annotations
 import numpy as np
 
 from qpbench.backends._cholesky import factor_in_place, substitute
-from qpbench.core._jit import kernel
+from qpbench.core._jit import inline_kernel, kernel
 
 CERTIFY, ACCEPT = 1e-11, 1e-7
 
 
-@kernel
+@inline_kernel
 def _candidate(arm, c, d, box, eps, state, out, scratch):  # pragma: no cover
     """The stationary point of the arm's reduced problem for the active set ``state`` (0 free,
     1 lower, 2 upper) into ``out = (x, lam, z)`` (arm-local arrays), the arm being ``arm =
@@ -331,7 +331,7 @@ def _active_point(Pinv, C, e, W, k, n, x0, Y, S, x, u):  # pragma: no cover
         x[a] = acc
 
 
-@kernel
+@inline_kernel
 def _dual_active_set(problem, working, factors, iterate, scratch, tol):  # pragma: no cover
     """Goldfarb and Idnani's dual active-set method for ``minimise 1/2 x'Px + c'x`` subject to
     ``C[:meq] x = e[:meq]`` and ``C[meq:nc] x <= e[meq:nc]`` (``P`` positive definite; ``problem =

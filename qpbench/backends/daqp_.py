@@ -3,10 +3,9 @@
 DAQP takes ``minimise 1/2 x'Hx + f'x  s.t.  blower <= [I; A_c] x <= bupper`` with simple bounds
 first: here ``H = P``, ``f = q``, ``A_c = [A; G]`` (the equalities with sense 5, the rows
 ``G x <= h`` with sense 0), ``bupper = [ub; b; h]``, ``blower = [lb; b; -inf]`` (the bounds
-block only when the QP has bounds; DAQP reads a bound at or beyond its infinity, ``1e30``, as
-absent, ``inf`` included). DAQP is dense: ``H`` and ``A_c`` are row-major arrays, kept for the run
-and written in place each step, each buffer in one call (the snapshot's arrays are read-only and
-``daqp.Model`` takes writable buffers).
+block only when the QP has bounds; infinite entries clipped to DAQP's infinity, ``1e30``). DAQP is
+dense: ``H`` and ``A_c`` are row-major arrays, kept for the run and written in place each step (the
+snapshot's arrays are read-only and ``daqp.Model`` takes writable buffers).
 
 :meth:`DAQPBackend.setup` calls ``Model.setup`` on the first QP of the run (the workspace is
 allocated once: the recommended interface for sequences of similar QPs, its docstring says);
@@ -120,9 +119,11 @@ class DAQPBackend(SetupOnce):
         self._views = (
             self._A[:n_eq],
             self._A[n_eq:],
-            self._lower[: box + n_eq],  # [lb; b]: the rows of blower that change
-            np.full(n, INFINITY),
-            np.full(n, -INFINITY),
+            self._upper[box : box + n_eq],
+            self._lower[box : box + n_eq],
+            self._upper[box + n_eq :],
+            self._upper[:box],
+            self._lower[:box],
         )
         _into(self._H, qp.P)
         self._P_source = qp.P
@@ -142,33 +143,25 @@ class DAQPBackend(SetupOnce):
             self._update["sense"] = self._sense
 
     def _fill(self, qp: QPSnapshot) -> None:
-        """Write the step's ``f``, ``A_c`` and bounds into the run's buffers (each buffer in one
-        numpy call: the copies are a fifth of DAQP's solve at the scheme's sizes)."""
-        A_eq, A_in, lower, no_ub, no_lb = self._views
-        A, G = qp.A, qp.G
-        np.copyto(self._f, qp.q)
-        if type(A) is np.ndarray and type(G) is np.ndarray:
-            np.concatenate((A, G), out=self._A)
-        elif G is None and type(A) is np.ndarray:
-            np.copyto(self._A, A)
-        else:  # sparse blocks (densified) or no equalities
-            if A is not None:
-                _into(A_eq, A)
-            if G is not None:
-                _into(A_in, G)
-        upper, low = [], []
+        """Write the step's ``f``, ``A_c`` and bounds into the run's buffers."""
+        A_eq, A_in, b_up, b_low, h_up, ub, lb = self._views
+        self._f[:] = qp.q
+        if qp.A is not None:
+            _into(A_eq, qp.A)
+            b_up[:] = qp.b
+            b_low[:] = qp.b
+        if qp.G is not None:
+            _into(A_in, qp.G)
+            h_up[:] = qp.h
         if self._box:
-            upper.append(no_ub if qp.ub is None else qp.ub)
-            low.append(no_lb if qp.lb is None else qp.lb)
-        if A is not None:
-            upper.append(qp.b)
-            low.append(qp.b)
-        if G is not None:
-            upper.append(qp.h)
-        if upper:
-            np.concatenate(upper, out=self._upper)
-        if low:
-            np.concatenate(low, out=lower)
+            if qp.ub is not None:
+                np.minimum(qp.ub, INFINITY, out=ub)
+            else:
+                ub[:] = INFINITY
+            if qp.lb is not None:
+                np.maximum(qp.lb, -INFINITY, out=lb)
+            else:
+                lb[:] = -INFINITY
 
     def prepare(self, qp: QPSnapshot):
         """The step's data written into the run's buffers (True: ``H`` changed too); None: set up

@@ -59,6 +59,13 @@ def kernel(function: F) -> F:
     return numba.njit(cache=True, nogil=True, error_model="numpy")(function)
 
 
+def inline_kernel(function: F) -> F:
+    """:func:`kernel` inlined into its compiled callers (numba's ``inline="always"``): for a
+    helper called in a caller's inner loop with its arguments grouped in tuples, whose packing and
+    unpacking (and the references it takes) the inlining removes."""
+    return numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")(function)
+
+
 def reduction_kernel(function: F) -> F:
     """:func:`kernel` allowed to reassociate floating-point sums (LLVM's ``reassoc`` flag alone,
     so that a reduction loop is vectorised): for sums whose value does not depend on the order,

@@ -14,7 +14,7 @@ from qpbench.core.compile_clock import compile_record
 
 LIMIT = 12
 #: the decorators that compile a function: numba's own and the package's wrappers (core/_jit.py)
-COMPILERS = {"njit", "jit", "kernel", "reduction_kernel", "generated_jit", "vectorize", "guvectorize"}
+COMPILERS = {"njit", "jit", "kernel", "reduction_kernel", "inline_kernel", "generated_jit", "vectorize", "guvectorize"}
 
 
 def _name(decorator: ast.expr) -> str | None:
