@@ -23,8 +23,11 @@ from qpbench.core.catalogue import (
     builtin_problem_names,
     config_description,
     missing_module,
+    override_key_error,
     problem_description,
+    problem_name_error,
     shipped_configs,
+    solver_name_error,
 )
 from qpbench.core.errors import QPBenchError
 from qpbench.core.names import path_under
@@ -109,7 +112,7 @@ def _resolve(args, problem):
     """``--solvers`` as solver entries (:func:`qpbench.engine.solver_config.resolve_solvers`)."""
     from qpbench.engine.solver_config import resolve_solvers
 
-    return resolve_solvers(args.solvers, problem)
+    return resolve_solvers(args.solvers, problem, command_line=True)
 
 
 def _cache(args) -> str | Path | None:
@@ -501,7 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     solvers_help = (
         f"a solver configuration (a file, or a shipped name: {', '.join(shipped_configs())}) or "
-        "comma-separated backend names"
+        "comma-separated backend names; a plugin as path/to/file.py:Name or package.module:Name (a Backend "
+        "class or a function solve(problem, initvals=None, **settings), docs/plugins.md)"
     )
     protected = (
         "; a directory that holds a committed reference report (qpbench.report.reference) is replaced only with --force"
@@ -634,7 +638,10 @@ def build_parser() -> argparse.ArgumentParser:
         "conformance",
         help="check a backend against the exact KKT solution on recorded sequences (no pytest needed)",
     )
-    conformance.add_argument("backend", help="a registered backend name (qpbench list shows them)")
+    conformance.add_argument(
+        "backend",
+        help="a registered backend name (qpbench list shows them), or a plugin file.py:Name or package.module:Name",
+    )
     conformance.add_argument(
         "--settings",
         nargs="+",
@@ -713,11 +720,27 @@ def _end_past_stray_threads(status: int) -> None:
     os._exit(status)
 
 
+def check_names(args) -> None:
+    """The names of ``args`` checked against the catalogue before any command imports its
+    modules (numpy, pinocchio, the solvers): the problem, each ``--set`` key, the ``--solvers``
+    (or conformance's backend); a :class:`QPBenchError` naming the closest valid choice
+    (:func:`qpbench.core.catalogue.did_you_mean`) for the first unknown one."""
+    problem = getattr(args, "problem", None)
+    errors = [problem_name_error(problem) if isinstance(problem, str) else None]
+    errors += [override_key_error(item) for item in getattr(args, "set", None) or []]
+    for spec in (getattr(args, "solvers", None), getattr(args, "backend", None)):
+        errors.append(solver_name_error(spec) if isinstance(spec, str) else None)
+    for error in errors:
+        if error is not None:
+            raise QPBenchError(error)
+
+
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "scheduler", None):
         args.executor = "dask"
     try:
+        check_names(args)
         return args.func(args)
     except QPBenchError as exc:
         print(f"qpbench: error: {exc}", file=sys.stderr)

@@ -71,6 +71,7 @@ from threadpoolctl import threadpool_limits
 from qpbench.analysis.aggregate import CELL_FAILED, CELL_STATUSES, INTERRUPTED, PENDING, count
 from qpbench.apps.orchestrate import RunSpec, execute
 from qpbench.backends import backend_version
+from qpbench.backends.plugins import refuse_code
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.catalogue import ENTRY_POINT_GROUP
 from qpbench.core.environment import blas_threads, machine, package_versions
@@ -210,6 +211,9 @@ def load_sweep(path: str | Path) -> Sweep:
         return value
 
     problems, solvers = strings("problems"), strings("solvers")
+    for spec in solvers:  # no code from a data file (qpbench.backends.plugins)
+        for name in spec.split(","):
+            refuse_code(name.strip(), f"{path}: field 'solvers'")
     overrides = tuple(strings("overrides", required=False))
     seeds = raw.get("seeds", [0])
     if (

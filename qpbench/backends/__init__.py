@@ -25,6 +25,7 @@ from qpbench.backends.base import (
     guarded_setup,
     guarded_solve,
 )
+from qpbench.backends.plugins import loaded_plugin
 from qpbench.core.catalogue import ENTRY_POINT_GROUP, available_backends
 from qpbench.core.errors import BackendCreationError, QPBenchError, UnknownBackendError
 
@@ -49,7 +50,11 @@ __all__ = [
 
 
 def backend_class(name: str) -> type[Backend]:
-    """The class registered under ``name``; raises :class:`UnknownBackendError` listing the known."""
+    """The class registered under ``name`` (or the plugin loaded under it from the command line,
+    :mod:`qpbench.backends.plugins`); raises :class:`UnknownBackendError` listing the known."""
+    plugin = loaded_plugin(name)
+    if plugin is not None:
+        return plugin
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         if ep.name == name:
             try:
@@ -68,9 +73,15 @@ def backend_class(name: str) -> type[Backend]:
 def backend_capabilities(name: str) -> Capabilities:
     """The capabilities of the backend registered under ``name`` (``family:member`` for a member
     of a family), known before it is created (:class:`Capabilities`)."""
-    family, _, member = name.partition(":")
+    family, _, member = _family(name)
     cls = backend_class(family if member else name)
     return cls.member_capabilities(member) if member else cls.capabilities
+
+
+def _family(name: str) -> tuple[str, str, str]:
+    """``family:member`` split at its colon, or ``(name, "", "")`` for a plugin loaded under a
+    name with a colon (``file.py:solve``)."""
+    return (name, "", "") if loaded_plugin(name) is not None else name.partition(":")
 
 
 def create_backend(name: str, **settings: Any) -> Backend:
@@ -87,7 +98,7 @@ def create_backend(name: str, **settings: Any) -> Backend:
             f"create_backend(): argument 'name' must be a registered backend name (a string; "
             f"qpbench.available_backends() lists them), got {type(name).__name__} {name!r:.60}"
         )
-    family, _, member = name.partition(":")
+    family, _, member = _family(name)
     cls = backend_class(family if member else name)
     try:
         return cls(member, **settings) if member else cls(**settings)

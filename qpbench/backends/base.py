@@ -190,6 +190,14 @@ class Backend(metaclass=BackendType):
     and, for a dynamic backend, the noise of its dynamics (:attr:`noise`, the setting ``noise``,
     a table ``{kind, amplitude, seed}`` of :func:`qpbench.core.noise.make_noise`). The harness never
     assigns a backend's attributes.
+
+    The contract (docs/plugins.md): :meth:`setup` is untimed and :meth:`prepare` is timed apart
+    as the conversion, and may only reformat the snapshot; :meth:`solve` is the timed solve and
+    includes all the solver's work for the step. ``infeasible`` is for a QP the solver certified
+    infeasible, ``failed`` for any other stop without an answer. :meth:`version` names the solver
+    as its distribution does (``"osqp 1.1.3"``, parts joined by ``", "``). ``iterations`` is the
+    solver's own main-loop count (an active-set solver's passes, each changing the working set by
+    one constraint). Duals have qpsolvers' signs (:class:`Solution`; conformance fails wrong ones).
     """
 
     name: ClassVar[str] = ""

@@ -132,7 +132,7 @@ class _ProxQPBackend(SetupOnce):
         stopped = info.status == _MAX_ITER  # the current iterate, at max_iter
         if info.status not in _SOLVED and not stopped:
             return Solution(None, FAILED, iterations=int(info.iter), reason=f"ProxQP status: {info.status.name}")
-        z = np.asarray(results.z)
+        z = np.array(results.z)  # a copy: results.z is the solver's buffer, overwritten by the next solve
         y_ineq = z[: qp.n_ineq] if qp.G is not None else None
         y_box = z[qp.n_ineq :] if (qp.lb is not None or qp.ub is not None) else None
         return Solution(

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from qpbench.backends import Backend, Capabilities, available_backends, backend_capabilities, create_backend
+from qpbench.backends.plugins import is_code, load_plugin, refuse_code
 from qpbench.core.catalogue import shipped_configs
 from qpbench.core.errors import QPBenchError, UnknownBackendError
 from qpbench.core.noise import make_noise
@@ -165,6 +166,8 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
         if applies is not None and applies not in APPLIES:
             raise SolverConfigError(f"{where}: field 'applies' must be one of {list(APPLIES)}, got {applies!r}")
         backend = table.get("backend")
+        if isinstance(backend, str):
+            refuse_code(backend, f"{where}: field 'backend'")
         if not isinstance(backend, str) or backend.partition(":")[0] not in known_backends:
             raise SolverConfigError(
                 f"{where}: field 'backend': unknown backend {backend!r}; available: {sorted(known_backends)}"
@@ -201,9 +204,16 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
     return entries
 
 
-def resolve_solvers(spec: str, problem: str | Problem | None = None) -> list[SolverEntry]:
+def resolve_solvers(
+    spec: str, problem: str | Problem | None = None, *, command_line: bool = False
+) -> list[SolverEntry]:
     """``--solvers``: a configuration file or shipped name (:func:`load_solver_config`, with
-    ``problem``), else comma-separated backend names (all of them, whatever the problem)."""
+    ``problem``), else comma-separated backend names (all of them, whatever the problem).
+
+    A name of code (``path/to/file.py:Name``, ``package.module:Name``;
+    :mod:`qpbench.backends.plugins`) is loaded only when ``spec`` comes from the command line
+    (``command_line``: ``qpbench run --solvers``), and refused otherwise (a sweep file's
+    ``solvers``, a library call with a string)."""
     if spec.endswith(".toml") or Path(spec).is_file() or spec in shipped_configs():
         return load_solver_config(spec, problem)
     names = [n.strip() for n in spec.split(",") if n.strip()]
@@ -218,6 +228,10 @@ def resolve_solvers(spec: str, problem: str | Problem | None = None) -> list[Sol
         )
     entries = []
     for name in names:
+        if is_code(name):
+            if not command_line:
+                refuse_code(name, "solvers")
+            name = load_plugin(name)
         entry = SolverEntry(name, name, {})
         entry.create()  # unknown names fail here, before any work
         entries.append(entry)

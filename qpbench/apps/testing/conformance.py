@@ -119,7 +119,7 @@ def check_respects_bounds(factory: BackendFactory, sequence: ReferenceSequence, 
             f"{where} step {qp.step}: primal error {err:.3g} against the reference > {tol.primal:g} x "
             f"{_scale(sequence.x[k]):.3g}"
         )
-        missed = _dual_miss(sol, sequence.y[k], tol)
+        missed = _dual_miss(sol, sequence.y[k], tol) or dual_sign_miss(sol, qp, tol)
         assert missed is None, f"{where} step {qp.step}: {missed}"
 
 
@@ -131,7 +131,54 @@ def _dual_miss(sol: Solution, y_ref: np.ndarray, tol: Tolerances) -> str | None:
     derr = float(np.max(np.abs(sol.y_eq - y_ref)))
     bound = tol.dual_factor * tol.primal * _scale(y_ref)
     if not derr <= bound:  # (NaN misses too)
-        return f"dual error {derr:.3g} > {bound:.3g}"
+        return f"dual error {derr:.3g} > {bound:.3g}" + _opposite(sol.y_eq, y_ref, bound)
+    return None
+
+
+#: The sign convention every backend's duals follow (qpsolvers'), quoted by the sign checks.
+SIGNS = "qpsolvers' signs: P x + q + A'y + G'z + z_box = 0, z >= 0, z_box > 0 at an upper bound, < 0 at a lower"
+
+
+def _opposite(y: np.ndarray, y_ref: np.ndarray, bound: float) -> str:
+    """A note when ``y`` is ``-y_ref`` within ``bound`` (and ``y_ref`` is not zero): the duals
+    have the opposite sign."""
+    if float(np.max(np.abs(y_ref))) > bound and float(np.max(np.abs(y + y_ref))) <= bound:
+        return f" (the equality duals have the opposite sign; {SIGNS})"
+    return ""
+
+
+def dual_sign_miss(sol: Solution, qp: QPSnapshot, tol: Tolerances) -> str | None:
+    """What is wrong with the signs of the inequality and bound duals of ``sol``, or None.
+
+    With qpsolvers' convention (:data:`SIGNS`), complementarity says that a row's dual ``z_i`` is
+    not negative, and a bound's dual ``z_box_i`` is positive only where ``x_i`` is at its upper
+    bound and negative only where it is at its lower. A dual counts as nonzero past
+    ``dual_factor tol max(1, ||z||)``; ``x_i`` is at a bound within ``dual_factor tol max(1, |bound|)``
+    (the slack the primal check allows, times the duals' factor). A backend that returns the
+    duals with the opposite sign fails wherever a row or bound is active."""
+    eps = tol.dual_factor * tol.primal
+    if sol.y_ineq is not None and qp.G is not None:
+        z = sol.y_ineq
+        negative = np.flatnonzero(z < -eps * _scale(z))
+        if negative.size:
+            i = int(negative[np.argmin(z[negative])])
+            return f"inequality dual z[{i}] = {z[i]:.3g} < 0 ({SIGNS})"
+    if sol.y_box is not None and sol.x is not None:
+        z, x, floor = sol.y_box, sol.x, eps * _scale(sol.y_box)
+        for side, lit, bound, at in (
+            ("upper", z > floor, qp.ub, lambda v: v - x),
+            ("lower", z < -floor, qp.lb, lambda v: x - v),
+        ):
+            if not lit.any():
+                continue
+            slack = at(bound) if bound is not None else np.full(x.shape, np.inf)
+            off = np.flatnonzero(lit & ~(slack <= eps * np.maximum(1.0, np.abs(bound if bound is not None else 0.0))))
+            if off.size:
+                i = int(off[0])
+                return (
+                    f"bound dual z_box[{i}] = {z[i]:.3g} is {'positive' if side == 'upper' else 'negative'} but x[{i}] "
+                    f"is not at its {side} bound (slack {slack[i]:.3g}; {SIGNS})"
+                )
     return None
 
 
@@ -198,7 +245,7 @@ def _step_failure(sol, qp: QPSnapshot, x_ref, y_ref, tol: float, dual_factor: fl
             bound = dual_factor * tol * _scale(y_ref)
             worst = max(worst, relative(derr, dual_factor * _scale(y_ref)))
             if not derr <= bound:
-                misses.append(f"dual error {derr:.3g} > {bound:.3g}")
+                misses.append(f"dual error {derr:.3g} > {bound:.3g}" + _opposite(sol.y_eq, y_ref, bound))
     return StepFailure(qp.step, worst, f"{where}: " + "; ".join(misses)) if misses else None
 
 

@@ -39,6 +39,7 @@ from qpbench.apps.testing.conformance import (
     standard_checks,
 )
 from qpbench.backends import create_backend
+from qpbench.backends.plugins import is_code, load_plugin
 from qpbench.core.budget import (
     BudgetExceeded,
     TimeBudget,
@@ -221,6 +222,8 @@ def cmd_conformance(args) -> int:
     except ValueError as exc:
         raise QPBenchError(f"--step-budget / --run-budget: {exc}") from None
     guard = Guard(budget, bool(args.isolate))
+    if is_code(args.backend):  # file.py:Name or package.module:Name, from this command line
+        args.backend = load_plugin(args.backend)
     try:
         create_backend(args.backend, **settings)  # an unknown backend or setting fails here, clearly
     except QPBenchError:
