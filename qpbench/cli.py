@@ -141,6 +141,7 @@ def _say(message: str) -> None:
 
 def cmd_run(args) -> int:
     from qpbench.apps.orchestrate import RunSpec, execute
+    from qpbench.apps.settings_groups import parse_groups
 
     problem = _load(args)
     spec = RunSpec(
@@ -154,6 +155,7 @@ def cmd_run(args) -> int:
         cache=_cache(args),
         out=Path(args.out) if args.out else default_out(problem.name),
         force=args.force,
+        settings_groups=parse_groups(args.settings_groups),
     )
     result = execute(spec, progress=_progress(problem.name, _shown(args)), say=_say)
     _print_run(result)
@@ -189,6 +191,11 @@ def _print_run(result) -> None:
             print("open loop, steps the reference certifies infeasible:")
             scored = table[table["infeasible_steps"].notna()]
             print(scored[INFEASIBLE_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+        if result.settings_groups:
+            from qpbench.report.open_loop import settings_groups_text
+
+            print("open loop, qpbenchmark's success rate (%) and shifted geometric mean of time (to the best):")
+            print(settings_groups_text(result.settings_groups))
     for note in result.notes:
         print(f"qpbench: note: {note}", file=sys.stderr)
     print(f"wrote {result.out}/report.md with its tables, records and figures")
@@ -541,6 +548,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: $QPBENCH_CACHE or ~/.cache/qpbench)",
     )
     run.add_argument("--no-cache", action="store_true", help="rebuild the reference sequence, read and write no cache")
+    run.add_argument(
+        "--settings-groups",
+        default="default",
+        metavar="GROUPS",
+        help="open loop: qpbenchmark's settings groups to report success rates and shifted geometric means for, "
+        "comma-separated from default, high-accuracy, low-accuracy (default: default; each other group replays "
+        "the sequence again with the solvers at that group's settings)",
+    )
     run.add_argument(
         "--force",
         action="store_true",

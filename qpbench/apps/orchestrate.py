@@ -30,6 +30,7 @@ import pandas as pd
 from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.theory import RANDOM_MODELS, theory_row
+from qpbench.apps.settings_groups import settings_group_rows
 from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
@@ -96,6 +97,9 @@ class RunSpec:
         limit_costs: for a problem with joint limits and a closed loop, what each limit type costs
             (:func:`qpbench.engine.limit_cost.limit_costs`: closed loops of ``exact-structured``
             without each type, one per type), recorded as ``limit_costs.csv``.
+        settings_groups: open loop: qpbenchmark's settings groups whose success rates and
+            shifted geometric means are reported (:mod:`qpbench.apps.settings_groups`; ``default``
+            judges the run's replays, each other group replays the sequence again at its settings).
 
     The seeds of every random draw are the problem's (``problem.seed``; the noise model's own
     ``seed``), recorded in the result's metadata.
@@ -114,6 +118,7 @@ class RunSpec:
     noise: Any = "problem"
     theory: bool = True
     limit_costs: bool = True
+    settings_groups: tuple[str, ...] = ("default",)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "solvers", tuple(self.solvers))
@@ -178,6 +183,8 @@ class RunResult:
     limit_costs: pd.DataFrame | None = None
     timer_overhead_ns: float | None = None
     notes: list[str] = field(default_factory=list)
+    #: qpbenchmark's metrics per settings group of the open loop (:mod:`qpbench.apps.settings_groups`)
+    settings_groups: list[dict[str, Any]] = field(default_factory=list)
     resumed: int = 0
     interrupted: bool = False
     out: Path | None = None
@@ -417,6 +424,16 @@ def execute(
                     except NoReferenceError as exc:
                         result.notes.append(f"no open loop: {exc}")
                         say(f"qpbench: {exc}")
+                    else:
+                        result.settings_groups = settings_group_rows(
+                            problem,
+                            list(spec.solvers),
+                            spec.settings_groups,
+                            result.replays,
+                            spec.steps,
+                            cache,
+                            spec.guard,
+                        )
             except KeyboardInterrupt:
                 if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
                     raise
@@ -476,6 +493,7 @@ def _write(result: RunResult, output) -> None:
                 "notes": result.notes,
                 "resumed": result.resumed,
                 "memory": _memory_record(result),
+                "settings_groups": result.settings_groups,
             },
             limit_costs=result.limit_costs,
         )

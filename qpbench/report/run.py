@@ -47,6 +47,7 @@ from qpbench.report.figures import (
 )
 from qpbench.report.limits import limits_section
 from qpbench.report.markdown import markdown_table
+from qpbench.report.open_loop import settings_groups_section
 from qpbench.spec.problem import Problem
 
 SUMMARY_COLUMNS = [
@@ -602,6 +603,7 @@ def render_markdown(
             ),
             "",
         ]
+        lines += settings_groups_section(meta)  # qpbench.report.open_loop
         if "failure_reason" in table.columns:
             reasons = table["failure_reason"]
             failing = table[reasons.notna() & (reasons.astype(str) != "")]
