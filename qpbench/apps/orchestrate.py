@@ -30,6 +30,7 @@ import pandas as pd
 from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.theory import RANDOM_MODELS, theory_row
+from qpbench.analysis.warm_start import active_set_changes
 from qpbench.apps.settings_groups import settings_group_rows
 from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
@@ -48,7 +49,7 @@ from qpbench.engine.harness import (
     warm_cold_variants,
 )
 from qpbench.engine.limit_cost import COST_BACKEND, limit_costs
-from qpbench.engine.replay import NoReferenceError, default_cache_dir
+from qpbench.engine.replay import NoReferenceError, default_cache_dir, reference_sequence
 from qpbench.engine.rundir import Checkpoints, OutputDirectory, OutputDirectoryError
 from qpbench.engine.simulate import failed_rollout, rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
@@ -185,6 +186,8 @@ class RunResult:
     notes: list[str] = field(default_factory=list)
     #: qpbenchmark's metrics per settings group of the open loop (:mod:`qpbench.apps.settings_groups`)
     settings_groups: list[dict[str, Any]] = field(default_factory=list)
+    #: the reference's bounds and rows entering and leaving its active set per step (open loop with limits)
+    active_set_changes: dict[str, list[int]] | None = None
     resumed: int = 0
     interrupted: bool = False
     out: Path | None = None
@@ -412,9 +415,11 @@ def execute(
                             f"{len(spec.solvers)} solver(s)"
                         )
                     try:
+                        sequence = reference_sequence(problem, spec.steps, cache, progress=progress)
                         result.replays = open_loop(
                             problem,
                             list(spec.solvers),
+                            sequence=sequence,
                             steps=spec.steps,
                             cache_dir=cache,
                             guard=spec.guard,
@@ -426,14 +431,14 @@ def execute(
                         say(f"qpbench: {exc}")
                     else:
                         result.settings_groups = settings_group_rows(
-                            problem,
-                            list(spec.solvers),
-                            spec.settings_groups,
-                            result.replays,
-                            spec.steps,
-                            cache,
-                            spec.guard,
+                            problem, list(spec.solvers), spec.settings_groups, result.replays, sequence, spec.guard
                         )
+                        if sequence.limits is not None:  # the reference's active set (qpbench.analysis.warm_start)
+                            changes = active_set_changes(sequence.limits)
+                            result.active_set_changes = {
+                                "step": [int(qp.step) for qp in sequence.qps],
+                                **{k: v.tolist() for k, v in changes.items()},
+                            }
             except KeyboardInterrupt:
                 if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
                     raise
@@ -494,6 +499,7 @@ def _write(result: RunResult, output) -> None:
                 "resumed": result.resumed,
                 "memory": _memory_record(result),
                 "settings_groups": result.settings_groups,
+                "active_set_changes": result.active_set_changes,
             },
             limit_costs=result.limit_costs,
         )

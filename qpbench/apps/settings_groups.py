@@ -20,6 +20,7 @@ from qpbench.analysis.settings_groups import GROUPS, group_row, relative_to_best
 from qpbench.core.errors import QPBenchError
 from qpbench.core.status import NOT_APPLICABLE
 from qpbench.engine.harness import Guard, OpenLoopRun, open_loop
+from qpbench.engine.replay import ReferenceSequence
 from qpbench.engine.solver_config import SolverEntry, load_solver_config
 from qpbench.spec.problem import Problem
 
@@ -58,8 +59,7 @@ def group_runs(
     entries: Sequence[SolverEntry],
     groups: Sequence[str],
     replays: Sequence[OpenLoopRun],
-    steps: int | None = None,
-    cache_dir=None,
+    sequence: ReferenceSequence,
     guard: Guard | None = None,
 ) -> dict[str, tuple[list[OpenLoopRun], dict[str, str]]]:
     """Per group, its replays and where each solver's settings came from: the default group's
@@ -71,7 +71,7 @@ def group_runs(
             out[group] = (list(replays), {e.label: "run" for e in entries})
             continue
         variants = group_entries(entries, group, problem)
-        runs = open_loop(problem, [e for e, _ in variants], steps=steps, cache_dir=cache_dir, guard=guard)
+        runs = open_loop(problem, [e for e, _ in variants], sequence=sequence, guard=guard)
         out[group] = (runs, {e.label: source for e, source in variants})
     return out
 
@@ -105,9 +105,8 @@ def settings_group_rows(
     entries: Sequence[SolverEntry],
     groups: Sequence[str],
     replays: Sequence[OpenLoopRun],
-    steps: int | None = None,
-    cache_dir=None,
+    sequence: ReferenceSequence,
     guard: Guard | None = None,
 ) -> list[dict[str, Any]]:
-    """The rows (:func:`rows_of`) of the groups' replays (:func:`group_runs`)."""
-    return rows_of(group_runs(problem, entries, groups, replays, steps, cache_dir, guard))
+    """The rows (:func:`rows_of`) of the groups' replays (:func:`group_runs`) on ``sequence``."""
+    return rows_of(group_runs(problem, entries, groups, replays, sequence, guard))

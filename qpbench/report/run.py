@@ -48,6 +48,7 @@ from qpbench.report.figures import (
 from qpbench.report.limits import limits_section
 from qpbench.report.markdown import markdown_table
 from qpbench.report.open_loop import settings_groups_section
+from qpbench.report.warm_start import warm_start_section
 from qpbench.spec.problem import Problem
 
 SUMMARY_COLUMNS = [
@@ -329,6 +330,7 @@ def render(out_dir: str | Path) -> Path:
             text = text.rstrip("\n") + "\n\n" + collision_section(meta, summary, steps) + "\n"
 
         text += run_section(out_dir, meta, summary)
+        text += warm_start_section(meta, replays, figures_dir)  # qpbench.report.warm_start
         old = out_dir / f".figures-old-{os.getpid()}"
         if (out_dir / "figures").exists():
             os.replace(out_dir / "figures", old)

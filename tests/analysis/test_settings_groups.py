@@ -12,6 +12,7 @@ from qpbench.analysis import settings_groups as sg
 from qpbench.apps.settings_groups import group_entries, group_runs, parse_groups, rows_of
 from qpbench.core.errors import QPBenchError
 from qpbench.engine.harness import open_loop
+from qpbench.engine.replay import reference_sequence
 from qpbench.engine.solver_config import resolve_solvers
 from qpbench.spec.problem import load_problem
 
@@ -26,8 +27,9 @@ STEPS = 25
 def groups():
     problem = load_problem("point-to-point-limited", ["time.duration=0.05"])
     entries = resolve_solvers("osqp,qpsolvers:quadprog,clarabel", problem)
-    replays = open_loop(problem, entries, steps=STEPS, cache_dir=None)
-    return group_runs(problem, entries, list(sg.GROUPS), replays, steps=STEPS)
+    sequence = reference_sequence(problem, STEPS)
+    replays = open_loop(problem, entries, sequence=sequence)
+    return group_runs(problem, entries, list(sg.GROUPS), replays, sequence)
 
 
 def _qpbenchmark(runs_by_group):
