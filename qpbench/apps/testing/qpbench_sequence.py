@@ -5,10 +5,13 @@ against every solver it knows, with its own settings, tolerances and reports.
 One documented command (the directory is named by ``QPBENCH_EXPORT``)::
 
     qpbench export pentagram-limited --out seq --steps 200
-    QPBENCH_EXPORT=seq qpbenchmark "$(python -m qpbench.apps.testing.qpbench_sequence)" run --author NAME
+    QPBENCH_EXPORT=seq qpbenchmark "$(python -m qpbench.apps.testing.qpbench_sequence)" \
+        --results-path seq/results.csv run --author NAME
 
-(``--solver daqp`` restricts it to one solver; qpbenchmark 2.7 writes its report only when every
-settings group has run, so do not restrict ``--settings``.) qpbenchmark loads this file by path
+(``--results-path`` is required: qpbenchmark's command has no default results file and stops with
+``no path to save results to``; ``--solver daqp`` restricts it to one solver; qpbenchmark 2.7
+writes its report only when every settings group has run, so do not restrict ``--settings``;
+docs/qpbenchmark.md.) qpbenchmark loads this file by path
 and instantiates the class named after it (``QpbenchSequence``). Problems are named
 ``<problem>_step_<k>``.
 """
