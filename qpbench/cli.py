@@ -323,7 +323,9 @@ def cmd_sweep(args) -> int:
 
     previous = signal.signal(signal.SIGTERM, stop)
     try:
-        sweep = load_sweep(args.sweep)
+        sweep = load_sweep(args.sweep, args.set or [])
+        for warning in sweep.warnings:
+            print(f"qpbench: warning: {warning}", file=sys.stderr)
         out = Path(args.out) if args.out else default_out(f"sweep-{sweep.name}")
         refuse_reference_report(out, args.force)  # before the cells done are counted
         todo = pending_cells(sweep, out)
@@ -345,6 +347,7 @@ def cmd_sweep(args) -> int:
                 cells=todo,
                 connect_timeout=args.connect_timeout,
                 force=args.force,
+                say=_say,
             )
         except SweepInterrupted as exc:
             results, interrupted = exc.results, True
@@ -604,6 +607,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="run the cross product of a sweep file; resumes where it stopped")
     sw.add_argument("sweep", help="the sweep file (.toml)")
     sw.add_argument("--out", help=f"output directory (default: {RESULTS}/sweep-<name>/)")
+    sw.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a problem field in every cell, after the sweep file's overrides (repeatable)",
+    )
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
     sw.add_argument(

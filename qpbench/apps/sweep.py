@@ -58,7 +58,8 @@ import traceback
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
-from importlib.metadata import entry_points
+from importlib.metadata import PackageNotFoundError, entry_points
+from importlib.metadata import version as distribution_version
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +152,29 @@ class Sweep:
     source: str
     spec: dict[str, Any] = field(default_factory=dict)
     versions: dict[str, Any] = field(default_factory=dict)
+    #: what loading found to say (seeds that cannot change a deterministic cell)
+    warnings: list[str] = field(default_factory=list)
+
+
+def seed_draws(problem) -> list[str]:
+    """What draws from the problem's seed (empty: the seed cannot change a cell's result): a
+    random initial configuration, a random-geometric graph, noise of a random kind (``uniform``,
+    ``gaussian``) whose seed is the problem's (its default), a lossy channel likewise. Read from
+    the resolved problem (:attr:`qpbench.spec.problem.Problem.resolved`); the dynamic backends'
+    noise is the problem's noise on the dynamics channel, so it is covered."""
+    resolved, draws = problem.resolved, []
+    if resolved.get("initial", {}).get("mode") == "random":
+        draws.append("initial.mode = random")
+    if resolved.get("topology", {}).get("graph") == "random-geometric":
+        draws.append("topology.graph = random-geometric")
+    noise = resolved.get("noise")
+    seed = problem.seed
+    if noise and noise.get("kind") in ("uniform", "gaussian") and noise.get("amplitude") and noise.get("seed") == seed:
+        draws.append(f"noise.kind = {noise['kind']}")
+    channel = resolved.get("communication")
+    if channel and channel.get("loss") and channel.get("seed", seed) == seed:
+        draws.append("communication.loss > 0")
+    return draws
 
 
 def _resolve(cell: Cell):
@@ -189,9 +213,13 @@ def _distribution(backend: str) -> tuple[str, str | None] | None:
     return None
 
 
-def load_sweep(path: str | Path) -> Sweep:
+def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Sweep:
     """Read and validate a sweep file; resolve every cell's problem and solvers (so a bad one
-    fails here, before any work) and compute its fingerprint."""
+    fails here, before any work) and compute its fingerprint. ``overrides`` (``qpbench sweep
+    --set``) apply to every cell after the file's own ``overrides``.
+
+    Where the seeds of the file cannot change a cell (its problem draws nothing from the seed,
+    :func:`seed_draws`), :attr:`Sweep.warnings` says so."""
     path = Path(path)
     if not path.is_file():
         raise SweepFileError(f"{path}: no such sweep file")
@@ -214,7 +242,7 @@ def load_sweep(path: str | Path) -> Sweep:
     for spec in solvers:  # no code from a data file (qpbench.backends.plugins)
         for name in spec.split(","):
             refuse_code(name.strip(), f"{path}: field 'solvers'")
-    overrides = tuple(strings("overrides", required=False))
+    overrides = tuple(strings("overrides", required=False)) + tuple(overrides)
     seeds = raw.get("seeds", [0])
     if (
         not isinstance(seeds, list)
@@ -228,10 +256,19 @@ def load_sweep(path: str | Path) -> Sweep:
     base = path.parent.resolve()
     problems = [str(base / p) if p.endswith(".toml") and not Path(p).is_absolute() else p for p in problems]
     solvers = [str(base / s) if s.endswith(".toml") and not Path(s).is_absolute() else s for s in solvers]
-    cells, versions, distributions, seen = [], {}, {}, set()
+    cells, versions, distributions, seen, warnings, warned = [], {}, {}, set(), [], set()
     for p, s, n, seed in itertools.product(problems, solvers, noises, seeds):
         cell = Cell(p, s, seed, n, overrides)
         problem, entries, backends = _resolve(cell)
+        key = (p, s, json.dumps(n, sort_keys=True))
+        if len(seeds) > 1 and key not in warned and not seed_draws(problem):
+            warned.add(key)
+            warnings.append(
+                f"{path}: seeds {seeds} cannot change the cells of {problem.name} x {s}"
+                + (f" with noise {n}" if n else "")
+                + " (the problem draws nothing from its seed: no random initial configuration, graph, noise or "
+                "loss); they repeat one result"
+            )
         cells.append(Cell(p, s, seed, n, overrides, fingerprint(problem, entries, backends, n)))
         for entry, backend in zip(entries, backends):
             versions[entry.backend] = backend_version(backend)
@@ -257,6 +294,7 @@ def load_sweep(path: str | Path) -> Sweep:
         str(path.resolve()),
         raw,
         {"solvers": versions, "distributions": distributions},
+        warnings=warnings,
     )
 
 
@@ -456,12 +494,52 @@ def _dask_client(workers: int | None, scheduler: str | None, connect_timeout: fl
     return Client(cluster), cluster
 
 
+def installed_versions(distributions: list[str]) -> dict[str, str | None]:
+    """qpbench's version and each of ``distributions``' as installed where this runs (a Dask
+    worker's, through ``Client.run``); None for one that is not installed."""
+    found: dict[str, str | None] = {"qpbench": __version__}
+    for dist in distributions:
+        try:
+            found[dist] = distribution_version(dist)
+        except PackageNotFoundError:
+            found[dist] = None
+    return found
+
+
+def check_worker_versions(client, distributions: list[str]) -> None:
+    """Refuse a Dask cluster whose workers run another qpbench, or another version of a
+    distribution that provides the sweep's backends (the plugins), than this client: each cell's
+    fingerprint names the client's versions. A :class:`SweepError` names the worker, the
+    distribution and both versions."""
+    mine = installed_versions(distributions)
+    try:
+        theirs = client.run(installed_versions, distributions)
+    except Exception as exc:  # noqa: BLE001 - a worker without qpbench cannot unpickle the call
+        raise SweepError(
+            f"the Dask workers cannot report their versions ({type(exc).__name__}: {exc}); install qpbench "
+            f"{__version__} and the plugins of the sweep on every worker (docs/clusters.md)"
+        ) from None
+    for address, found in sorted(theirs.items()):
+        differ = [
+            f"{dist} {found.get(dist) or 'not installed'} on the worker, {want or 'not installed'} here"
+            for dist, want in mine.items()
+            if found.get(dist) != want
+        ]
+        if differ:
+            raise SweepError(
+                f"the Dask worker {address} runs other versions than this client: {'; '.join(differ)}; install the "
+                "same qpbench and plugins on every worker (docs/clusters.md)"
+            )
+
+
 def _execute(
     cells: list[Cell],
     executor: str,
     workers: int | None,
     scheduler: str | None,
     connect_timeout: float = CONNECT_TIMEOUT,
+    distributions: list[str] | None = None,
+    say: Callable[[str], None] = lambda message: None,
 ) -> Iterable[tuple[Cell, list]]:
     if executor == "inprocess":
         for cell in cells:
@@ -478,6 +556,11 @@ def _execute(
     queue, running = deque(cells), {}
     finished = as_completed()
     try:
+        check_worker_versions(client, sorted(distributions or []))
+        if scheduler:
+            say(
+                f"qpbench: connected to {scheduler}: {len(client.nthreads())} worker(s); dashboard {client.dashboard_link}"
+            )
         while queue or running:
             # No more cells in flight than the cluster has threads: a worker that dies then takes
             # no queued cell with it.
@@ -515,6 +598,7 @@ def run_sweep(
     cells: list[Cell] | None = None,
     connect_timeout: float = CONNECT_TIMEOUT,
     force: bool = False,
+    say: Callable[[str], None] = lambda message: None,
 ) -> pd.DataFrame:
     """Run the pending cells of ``sweep`` (``cells`` when given, at most ``limit``), storing each
     as it finishes; then write the results, the manifest and the report. Returns ``results.csv``'s
@@ -536,7 +620,8 @@ def run_sweep(
     todo = pending_cells(sweep, out) if cells is None else cells
     if limit is not None:
         todo = todo[:limit]
-    running = _execute(todo, executor, workers, scheduler, connect_timeout)
+    dists = sorted(d for d in sweep.versions.get("distributions", {}) if d != "qpbench")
+    running = _execute(todo, executor, workers, scheduler, connect_timeout, dists, say)
     # what the cells ran on (sweep.json): one process, the worker count, or the scheduler
     where = 1 if executor == "inprocess" else (scheduler if scheduler is not None else (workers or os.cpu_count()))
     try:

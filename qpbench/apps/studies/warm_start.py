@@ -14,6 +14,7 @@ QPs (:func:`qpbench.engine.harness.open_loop`); the ratios and the changes are
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -130,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: done", flush=True)
     summary_frame, binned_frame = pd.DataFrame(summary), pd.DataFrame(by_changes)
     out.mkdir(parents=True, exist_ok=True)
-    command = "python -m qpbench.apps.studies.warm_start --out " + str(args.out)
+    command = " ".join(["python -m qpbench.apps.studies.warm_start", *(argv if argv is not None else sys.argv[1:])])
     both = pd.concat(
         [summary_frame.assign(table="percentiles"), binned_frame.assign(table="by changes")], ignore_index=True
     )
