@@ -38,6 +38,7 @@ from qpbench.engine.rundir import check_files, file_digests
 from qpbench.model.limits import stacked_limits
 from qpbench.report.collision import collision_section
 from qpbench.report.distributed import run_section  # the distributed solvers' theory table, when any ran
+from qpbench.report.explanations import explanation_lines
 from qpbench.report.figures import (
     accuracy_runtime_figure,
     performance_figure,
@@ -558,6 +559,7 @@ def render_markdown(
                 where = f" at step {row['failed_step']}" if row["failed_step"] >= 0 else ""
                 lines.append(f"- {row['solver']}: {row['status']}{where}: {row['reason']}")
             lines.append("")
+        lines += explanation_lines(meta, summary)  # qpbench.report.explanations
     if table is not None:
         lines += [
             "## Open loop: every solver on the same QPs",
