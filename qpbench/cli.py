@@ -23,8 +23,11 @@ from qpbench.core.catalogue import (
     builtin_problem_names,
     config_description,
     missing_module,
+    override_key_error,
     problem_description,
+    problem_name_error,
     shipped_configs,
+    solver_name_error,
 )
 from qpbench.core.errors import QPBenchError
 from qpbench.core.names import path_under
@@ -109,7 +112,7 @@ def _resolve(args, problem):
     """``--solvers`` as solver entries (:func:`qpbench.engine.solver_config.resolve_solvers`)."""
     from qpbench.engine.solver_config import resolve_solvers
 
-    return resolve_solvers(args.solvers, problem)
+    return resolve_solvers(args.solvers, problem, command_line=True)
 
 
 def _cache(args) -> str | Path | None:
@@ -138,6 +141,7 @@ def _say(message: str) -> None:
 
 def cmd_run(args) -> int:
     from qpbench.apps.orchestrate import RunSpec, execute
+    from qpbench.apps.settings_groups import parse_groups
 
     problem = _load(args)
     spec = RunSpec(
@@ -151,6 +155,7 @@ def cmd_run(args) -> int:
         cache=_cache(args),
         out=Path(args.out) if args.out else default_out(problem.name),
         force=args.force,
+        settings_groups=parse_groups(args.settings_groups),
     )
     result = execute(spec, progress=_progress(problem.name, _shown(args)), say=_say)
     _print_run(result)
@@ -186,6 +191,11 @@ def _print_run(result) -> None:
             print("open loop, steps the reference certifies infeasible:")
             scored = table[table["infeasible_steps"].notna()]
             print(scored[INFEASIBLE_PRINT].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+        if result.settings_groups:
+            from qpbench.report.open_loop import settings_groups_text
+
+            print("open loop, qpbenchmark's success rate (%) and shifted geometric mean of time (to the best):")
+            print(settings_groups_text(result.settings_groups))
     for note in result.notes:
         print(f"qpbench: note: {note}", file=sys.stderr)
     print(f"wrote {result.out}/report.md with its tables, records and figures")
@@ -313,7 +323,9 @@ def cmd_sweep(args) -> int:
 
     previous = signal.signal(signal.SIGTERM, stop)
     try:
-        sweep = load_sweep(args.sweep)
+        sweep = load_sweep(args.sweep, args.set or [])
+        for warning in sweep.warnings:
+            print(f"qpbench: warning: {warning}", file=sys.stderr)
         out = Path(args.out) if args.out else default_out(f"sweep-{sweep.name}")
         refuse_reference_report(out, args.force)  # before the cells done are counted
         todo = pending_cells(sweep, out)
@@ -335,6 +347,7 @@ def cmd_sweep(args) -> int:
                 cells=todo,
                 connect_timeout=args.connect_timeout,
                 force=args.force,
+                say=_say,
             )
         except SweepInterrupted as exc:
             results, interrupted = exc.results, True
@@ -501,7 +514,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     solvers_help = (
         f"a solver configuration (a file, or a shipped name: {', '.join(shipped_configs())}) or "
-        "comma-separated backend names"
+        "comma-separated backend names; a plugin as path/to/file.py:Name or package.module:Name (a Backend "
+        "class or a function solve(problem, initvals=None, **settings), docs/plugins.md)"
     )
     protected = (
         "; a directory that holds a committed reference report (qpbench.report.reference) is replaced only with --force"
@@ -537,6 +551,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: $QPBENCH_CACHE or ~/.cache/qpbench)",
     )
     run.add_argument("--no-cache", action="store_true", help="rebuild the reference sequence, read and write no cache")
+    run.add_argument(
+        "--settings-groups",
+        default="default",
+        metavar="GROUPS",
+        help="open loop: qpbenchmark's settings groups to report success rates and shifted geometric means for, "
+        "comma-separated from default, high-accuracy, low-accuracy (default: default; each other group replays "
+        "the sequence again with the solvers at that group's settings)",
+    )
     run.add_argument(
         "--force",
         action="store_true",
@@ -585,6 +607,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="run the cross product of a sweep file; resumes where it stopped")
     sw.add_argument("sweep", help="the sweep file (.toml)")
     sw.add_argument("--out", help=f"output directory (default: {RESULTS}/sweep-<name>/)")
+    sw.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a problem field in every cell, after the sweep file's overrides (repeatable)",
+    )
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
     sw.add_argument(
@@ -634,7 +662,10 @@ def build_parser() -> argparse.ArgumentParser:
         "conformance",
         help="check a backend against the exact KKT solution on recorded sequences (no pytest needed)",
     )
-    conformance.add_argument("backend", help="a registered backend name (qpbench list shows them)")
+    conformance.add_argument(
+        "backend",
+        help="a registered backend name (qpbench list shows them), or a plugin file.py:Name or package.module:Name",
+    )
     conformance.add_argument(
         "--settings",
         nargs="+",
@@ -713,11 +744,27 @@ def _end_past_stray_threads(status: int) -> None:
     os._exit(status)
 
 
+def check_names(args) -> None:
+    """The names of ``args`` checked against the catalogue before any command imports its
+    modules (numpy, pinocchio, the solvers): the problem, each ``--set`` key, the ``--solvers``
+    (or conformance's backend); a :class:`QPBenchError` naming the closest valid choice
+    (:func:`qpbench.core.catalogue.did_you_mean`) for the first unknown one."""
+    problem = getattr(args, "problem", None)
+    errors = [problem_name_error(problem) if isinstance(problem, str) else None]
+    errors += [override_key_error(item) for item in getattr(args, "set", None) or []]
+    for spec in (getattr(args, "solvers", None), getattr(args, "backend", None)):
+        errors.append(solver_name_error(spec) if isinstance(spec, str) else None)
+    for error in errors:
+        if error is not None:
+            raise QPBenchError(error)
+
+
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "scheduler", None):
         args.executor = "dask"
     try:
+        check_names(args)
         return args.func(args)
     except QPBenchError as exc:
         print(f"qpbench: error: {exc}", file=sys.stderr)

@@ -30,6 +30,8 @@ import pandas as pd
 from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.theory import RANDOM_MODELS, theory_row
+from qpbench.analysis.warm_start import active_set_changes
+from qpbench.apps.settings_groups import settings_group_rows
 from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
@@ -47,7 +49,7 @@ from qpbench.engine.harness import (
     warm_cold_variants,
 )
 from qpbench.engine.limit_cost import COST_BACKEND, limit_costs
-from qpbench.engine.replay import NoReferenceError, default_cache_dir
+from qpbench.engine.replay import NoReferenceError, default_cache_dir, reference_sequence
 from qpbench.engine.rundir import Checkpoints, OutputDirectory, OutputDirectoryError
 from qpbench.engine.simulate import failed_rollout, rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
@@ -96,6 +98,9 @@ class RunSpec:
         limit_costs: for a problem with joint limits and a closed loop, what each limit type costs
             (:func:`qpbench.engine.limit_cost.limit_costs`: closed loops of ``exact-structured``
             without each type, one per type), recorded as ``limit_costs.csv``.
+        settings_groups: open loop: qpbenchmark's settings groups whose success rates and
+            shifted geometric means are reported (:mod:`qpbench.apps.settings_groups`; ``default``
+            judges the run's replays, each other group replays the sequence again at its settings).
 
     The seeds of every random draw are the problem's (``problem.seed``; the noise model's own
     ``seed``), recorded in the result's metadata.
@@ -114,6 +119,7 @@ class RunSpec:
     noise: Any = "problem"
     theory: bool = True
     limit_costs: bool = True
+    settings_groups: tuple[str, ...] = ("default",)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "solvers", tuple(self.solvers))
@@ -178,6 +184,10 @@ class RunResult:
     limit_costs: pd.DataFrame | None = None
     timer_overhead_ns: float | None = None
     notes: list[str] = field(default_factory=list)
+    #: qpbenchmark's metrics per settings group of the open loop (:mod:`qpbench.apps.settings_groups`)
+    settings_groups: list[dict[str, Any]] = field(default_factory=list)
+    #: the reference's bounds and rows entering and leaving its active set per step (open loop with limits)
+    active_set_changes: dict[str, list[int]] | None = None
     resumed: int = 0
     interrupted: bool = False
     out: Path | None = None
@@ -405,9 +415,11 @@ def execute(
                             f"{len(spec.solvers)} solver(s)"
                         )
                     try:
+                        sequence = reference_sequence(problem, spec.steps, cache, progress=progress)
                         result.replays = open_loop(
                             problem,
                             list(spec.solvers),
+                            sequence=sequence,
                             steps=spec.steps,
                             cache_dir=cache,
                             guard=spec.guard,
@@ -417,6 +429,16 @@ def execute(
                     except NoReferenceError as exc:
                         result.notes.append(f"no open loop: {exc}")
                         say(f"qpbench: {exc}")
+                    else:
+                        result.settings_groups = settings_group_rows(
+                            problem, list(spec.solvers), spec.settings_groups, result.replays, sequence, spec.guard
+                        )
+                        if sequence.limits is not None:  # the reference's active set (qpbench.analysis.warm_start)
+                            changes = active_set_changes(sequence.limits)
+                            result.active_set_changes = {
+                                "step": [int(qp.step) for qp in sequence.qps],
+                                **{k: v.tolist() for k, v in changes.items()},
+                            }
             except KeyboardInterrupt:
                 if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
                     raise
@@ -476,6 +498,8 @@ def _write(result: RunResult, output) -> None:
                 "notes": result.notes,
                 "resumed": result.resumed,
                 "memory": _memory_record(result),
+                "settings_groups": result.settings_groups,
+                "active_set_changes": result.active_set_changes,
             },
             limit_costs=result.limit_costs,
         )

@@ -41,6 +41,7 @@ from qpbench.model.arms import build_arms
 from qpbench.model.limits import stacked_limits
 from qpbench.report.collision import collision_section
 from qpbench.report.distributed import run_section  # the distributed solvers' theory table, when any ran
+from qpbench.report.explanations import explanation_lines
 from qpbench.report.figures import (
     accuracy_runtime_figure,
     performance_figure,
@@ -50,7 +51,9 @@ from qpbench.report.figures import (
 )
 from qpbench.report.limits import limits_section
 from qpbench.report.markdown import markdown_table
+from qpbench.report.open_loop import settings_groups_section
 from qpbench.report.timing import latency_timeline_figure, timing_lines
+from qpbench.report.warm_start import warm_start_section
 from qpbench.spec.problem import Problem
 
 SUMMARY_COLUMNS = [
@@ -338,6 +341,7 @@ def render(out_dir: str | Path) -> Path:
             text = text.rstrip("\n") + "\n\n" + collision_section(meta, summary, steps) + "\n"
 
         text += run_section(out_dir, meta, summary)
+        text += warm_start_section(meta, replays, figures_dir)  # qpbench.report.warm_start
         old = out_dir / f".figures-old-{os.getpid()}"
         if (out_dir / "figures").exists():
             os.replace(out_dir / "figures", old)
@@ -572,6 +576,7 @@ def render_markdown(
                 where = f" at step {row['failed_step']}" if row["failed_step"] >= 0 else ""
                 lines.append(f"- {row['solver']}: {row['status']}{where}: {row['reason']}")
             lines.append("")
+        lines += explanation_lines(meta, summary)  # qpbench.report.explanations
     if table is not None:
         lines += [
             "## Open loop: every solver on the same QPs",
@@ -619,6 +624,7 @@ def render_markdown(
             ),
             "",
         ]
+        lines += settings_groups_section(meta)  # qpbench.report.open_loop
         if "failure_reason" in table.columns:
             reasons = table["failure_reason"]
             failing = table[reasons.notna() & (reasons.astype(str) != "")]
