@@ -14,7 +14,8 @@ Layout of the export directory:
     format. (qpsolvers' own ``save`` densifies, hence this format.)
   Both formats also hold the step's reference solution (``ref_x``, the duals ``ref_y_eq``,
   ``ref_y_box``, ``ref_y_ineq``, the active set ``ref_active_box``/``ref_active_ineq``, the
-  cross-check ``ref_disagreement``, ``ref_status`` and ``ref_solver``; :func:`load_reference`;
+  cross-check ``ref_disagreement``, the certificate ``ref_kkt_error`` and ``ref_kkt_bound``, ``ref_status``
+  and ``ref_solver``; :func:`load_reference`;
   :mod:`qpbench.analysis.inequality_reference`), for equality-only steps (the exact KKT solution) and for steps
   with bounds alike.
 - ``states.npz``: arrays ``step``, ``t`` (s), ``q`` (rad) and ``qd`` (rad/s), one row per step, the
@@ -284,7 +285,7 @@ def load_step(export_dir: str | Path, k: int) -> qpsolvers.Problem:
 
 def load_reference(export_dir: str | Path, k: int) -> dict[str, np.ndarray]:
     """Step ``k``'s reference solution from its step file: ``x``, ``y_eq``, ``y_box``,
-    ``y_ineq``, ``active_box``, ``active_ineq``, ``disagreement``, ``status``, ``solver``
+    ``y_ineq``, ``active_box``, ``active_ineq``, ``disagreement``, ``kkt_error``, ``kkt_bound``, ``status``, ``solver``
     (:func:`qpbench.analysis.inequality_reference.step_arrays`)."""
     with np.load(Path(export_dir) / step_file(k), allow_pickle=False) as data:
         return {key[4:]: data[key].copy() for key in data.files if key.startswith("ref_")}

@@ -212,8 +212,8 @@ def reference_sequence(
 
 #: Steps of a cache entry whose KKT conditions are checked against the rebuilt QPs (evenly spread,
 #: first and last included), and the relative tolerance they must meet: the reference solutions
-#: are exact (an LU of the KKT matrix, about 1e-12) or an interior point at 1e-12 cross-checked by
-#: an active set (:mod:`qpbench.analysis.inequality_reference`), so 1e-6 is met by any true
+#: are exact (an LU of the KKT matrix, about 1e-12) or certified by their own KKT error
+#: (:mod:`qpbench.analysis.inequality_reference`), so 1e-6 is met by any true
 #: reference by orders of magnitude and missed by any other answer.
 CACHE_SAMPLE = 8
 CACHE_TOLERANCE = 1e-6
@@ -241,6 +241,8 @@ def _cache_schema(limited: bool) -> dict:
                 "ref_active_box": ("i", ("K", "n")),
                 "ref_active_ineq": ("b", ("K", "r")),
                 "ref_disagreement": ("f", ("K",)),
+                "ref_kkt_error": ("f", ("K",)),
+                "ref_kkt_bound": ("f", ("K",)),
                 "ref_status": ("U", ("K",)),
                 "ref_chosen": ("U", ("K",)),
             }

@@ -66,8 +66,8 @@ def approaching():
         g = avoidance.gradient(q)[int(np.argmin(avoidance.distances(q)))]
         qps.append(inst.builder.build(0.0, q, -0.95 * g / (g @ g), k)[0])  # closing at 0.95 m/s
     ref = inequality_reference(qps)
-    # the steps that the reference's two solvers both solve (at 0.95 m/s the acceleration limits
-    # can just stop the approach: a faster one is infeasible)
+    # the steps whose reference is certified (at 0.95 m/s the acceleration limits can just stop
+    # the approach: a faster one is infeasible)
     kept = [k for k, status in enumerate(ref.status) if status == "solved"]
     assert len(kept) >= 4, ref.status
     qps = [qps[k] for k in kept]

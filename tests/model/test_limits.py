@@ -14,9 +14,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qpbench.analysis.inequality_reference import inequality_reference
+from qpbench.analysis.inequality_reference import (
+    ACTIVE_SET,
+    INTERIOR_POINT_LADDER,
+    KKT_TOLERANCE,
+    POLISHED,
+    inequality_reference,
+    kkt_error,
+    kkt_scale,
+)
 from qpbench.analysis.violations import check_bounded_sequence
-from qpbench.backends import Backend, Capabilities, create_backend
+from qpbench.backends import Backend, Capabilities, Solution, create_backend
 from qpbench.core.errors import ProblemFileError
 from qpbench.core.qp import QPSnapshot
 from qpbench.core.robot import description_from_table, load_builtin_robot
@@ -28,6 +36,8 @@ from qpbench.spec.limits import position_gains_problem
 from qpbench.spec.problem import load_problem
 
 LIMIT_TOL = 1e-9
+#: the names a step file's reference may come from (qpbench.analysis.inequality_reference)
+SOLVES = {f"{name} ({settings['tol_feas']:g})" for name, settings in INTERIOR_POINT_LADDER} | {ACTIVE_SET[0], POLISHED}
 TAU = 0.001
 
 
@@ -386,7 +396,11 @@ def test_step_files_carry_bounds_and_the_reference(tmp_path):
         problem = qpsolvers.Problem.load(str(tmp_path / "limited" / step_file(k)))  # still qpsolvers' format
         assert problem.lb is not None and problem.ub is not None and problem.A is None
         ref = load_reference(tmp_path / "limited", k)
+        # solved means certified: the step's own KKT error, recomputed here from the file, meets the bound
         assert str(ref["status"]) == "solved" and ref["active_box"].shape == problem.lb.shape
+        assert str(ref["solver"]) in SOLVES and float(ref["kkt_error"]) <= float(ref["kkt_bound"])
+        qp = QPSnapshot.from_qpsolvers(problem)
+        assert kkt_error(qp, Solution(ref["x"], y_box=ref["y_box"])) <= KKT_TOLERANCE * kkt_scale(qp)
         assert np.count_nonzero(ref["active_box"]) > 0  # the acceleration limit binds at the start
         sol = qpsolvers.solve_problem(problem, solver="daqp")
         assert np.max(np.abs(sol.x - ref["x"])) <= 1e-9 * max(1, np.max(np.abs(ref["x"])))
