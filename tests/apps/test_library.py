@@ -1,5 +1,5 @@
 """The library's public names at the top level of ``qpbench`` (imported on first use), and the
-README's library example, run as it is written."""
+library example of docs/library.md, run as it is written."""
 
 import contextlib
 import importlib
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import qpbench
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+LIBRARY_PAGE = Path(__file__).resolve().parents[2] / "docs" / "library.md"  # the library page
 
 
 def test_public_names_are_the_defining_modules_objects():
@@ -32,15 +32,15 @@ def test_import_stays_cheap():
 
 
 def test_readme_library_example_runs(tmp_path, monkeypatch):
-    text = README.read_text()
+    text = LIBRARY_PAGE.read_text()
     section = text[text.index("## Using it as a library") :]
     code = re.search(r"```python\n(.*?)```", section, re.S)[1]
     monkeypatch.chdir(tmp_path)
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        exec(compile(code, "README.md (library example)", "exec"), {})
+        exec(compile(code, "docs/library.md (library example)", "exec"), {})
     lines = printed.getvalue().splitlines()
-    # what the README's comments say each print shows
+    # what the page's comments say each print shows
     expected = [m[1] for m in re.finditer(r"print\(.*\)  # (.*?)(?: \(m\))?$", code, re.M)]
     assert lines == expected
     assert (tmp_path / "pentagram-qps" / "manifest.json").is_file()

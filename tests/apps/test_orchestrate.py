@@ -20,7 +20,7 @@ from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import resolve_solvers
 from qpbench.report.run import summary_frame
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+LIBRARY_PAGE = Path(__file__).resolve().parents[2] / "docs" / "library.md"  # the library page
 SHORT = ["time.duration=0.2", "metrics.transient=0"]
 #: Columns that are computed from the states alone (the solve times differ run to run).
 PHYSICAL = ["status", "steps_solved", "tracking_error_max", "tracking_error_final", "joint_drift_max", "qdd_norm_max"]
@@ -31,13 +31,13 @@ def _physical(frame: pd.DataFrame) -> pd.DataFrame:
 
 
 def test_readme_run_example_runs(tmp_path, monkeypatch):
-    text = README.read_text()
+    text = LIBRARY_PAGE.read_text()
     section = text[text.index("### One run as data") :]
     code = re.search(r"```python\n(.*?)```", section, re.S)[1]
     monkeypatch.chdir(tmp_path)
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        exec(compile(code, "README.md (run example)", "exec"), {})
+        exec(compile(code, "docs/library.md (run example)", "exec"), {})
     expected = [m[1] for m in re.finditer(r"print\(.*\)  # (.*?)$", code, re.M)]
     assert printed.getvalue().splitlines() == expected
     assert not list(tmp_path.iterdir())  # no out: nothing written

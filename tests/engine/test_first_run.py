@@ -322,7 +322,9 @@ def test_the_readme_opens_with_the_two_commands_ci_runs():
         "qpbench run pentagram --set time.duration=0.5 || main=$?",
         'python3 -m venv .venv && . .venv/bin/activate && pip install -e ".[test]"',
         "lint-imports || lint=$?",
-        "pytest",
+        "pytest || newest=$?",
+        'python3 -m venv .venv-lock && . .venv-lock/bin/activate && pip install -c constraints/tested.txt -e ".[test]"',
+        "pytest || locked=$?",
     ]
     where = [commands.index(step) for step in steps]
-    assert where == sorted(where)  # in the README's order, in one clone and one venv
+    assert where == sorted(where)  # in the README's order, in one clone and one venv; then under the lock

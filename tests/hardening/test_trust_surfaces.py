@@ -327,12 +327,12 @@ def test_every_executor_checks_what_comes_back(tmp_path, monkeypatch):
     assert got == cell and rows[0]["status"] == "cell-failed" and "not a plain value" in rows[0]["reason"]
 
 
-def test_the_scheduler_must_be_trusted_says_the_help_and_the_readme(capsys):
+def test_the_scheduler_must_be_trusted_says_the_help_and_the_cluster_page(capsys):
     with pytest.raises(SystemExit):
         main(["sweep", "--help"])
     help_text = " ".join(capsys.readouterr().out.split())
     assert "it must be trusted" in help_text and "pickles" in help_text
-    readme = " ".join((ROOT / "README.md").read_text().split())
+    readme = " ".join((ROOT / "docs" / "clusters.md").read_text().split())
     assert "**The scheduler must be trusted.**" in readme and "unpickling runs code" in readme
 
 
