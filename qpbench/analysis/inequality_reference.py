@@ -52,7 +52,6 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from qpbench.analysis.accuracy import accuracy
 from qpbench.backends import Dimensions, Solution, create_backend
 from qpbench.backends.base import FAILED, SOLVED
 from qpbench.core.qp import QPSnapshot
@@ -150,6 +149,12 @@ def _inf(v) -> float:
     return float(np.max(np.abs(v), initial=0.0))
 
 
+def _norm(v) -> float:
+    """``||v||_inf``, infinite when ``v`` holds NaN or inf (a residual is never cleaned)."""
+    v = np.asarray(v, dtype=float)
+    return float(np.max(np.abs(v), initial=0.0)) if np.all(np.isfinite(v)) else np.inf
+
+
 def kkt_scale(qp: QPSnapshot) -> float:
     """``s = max(1, |q|, |b|, |h|, |lb|, |ub|)`` (infinity norms over the finite entries)."""
     return max(1.0, *(_inf(v) for v in (qp.q, qp.b, qp.h, qp.lb, qp.ub) if v is not None))
@@ -157,26 +162,44 @@ def kkt_scale(qp: QPSnapshot) -> float:
 
 def kkt_parts(qp: QPSnapshot, sol) -> tuple[float, float, float]:
     """The primal residual, the dual residual (stationarity, and the multipliers' sign) and the
-    complementarity of ``sol`` (module docstring); infinities where it has no primal or duals."""
-    if sol.x is None or not np.all(np.isfinite(sol.x)):
+    complementarity of ``sol`` (module docstring; infinity norms, duals in qpbench's signs
+    ``P x + q + A'y_eq + G'y_ineq + y_box = 0``); infinities where it has no primal or lacks duals."""
+    x = sol.x
+    if x is None or np.shape(x) != (qp.n,) or not np.all(np.isfinite(x)):
         return np.inf, np.inf, np.inf
-    metrics = accuracy(qp, Solution(sol.x, SOLVED, y_eq=sol.y_eq, y_ineq=sol.y_ineq, y_box=sol.y_box), sol.x)
-    primal, dual = metrics["primal_residual"], metrics["dual_residual"]
-    if not dual == dual:  # no duals
-        return primal, np.inf, np.inf
-    x, comp = sol.x, 0.0
-    if sol.y_box is not None:
+    primal, comp = 0.0, 0.0
+    stationarity = qp.P @ x + qp.q
+    missing = False
+    if qp.A is not None:
+        primal = _norm(qp.A @ x - qp.b)
+        missing |= sol.y_eq is None
+        if sol.y_eq is not None:
+            stationarity = stationarity + qp.A.T @ sol.y_eq
+    dual = 0.0
+    if qp.G is not None:
+        slack = qp.h - qp.G @ x
+        primal = max(primal, float(np.max(np.maximum(-slack, 0.0), initial=0.0)))
+        missing |= sol.y_ineq is None
+        if sol.y_ineq is not None:
+            stationarity = stationarity + qp.G.T @ sol.y_ineq
+            dual = float(np.max(np.maximum(-sol.y_ineq, 0.0), initial=0.0))
+            comp = float(np.max(np.abs(sol.y_ineq * slack), initial=0.0))
+    if qp.lb is not None or qp.ub is not None:
         lb = qp.lb if qp.lb is not None else np.full(qp.n, -np.inf)
         ub = qp.ub if qp.ub is not None else np.full(qp.n, np.inf)
-        gap = np.where(sol.y_box > 0, ub - x, np.where(sol.y_box < 0, x - lb, 0.0))
-        if np.any(~np.isfinite(gap) & (sol.y_box != 0)):
-            dual = np.inf  # a multiplier on a bound that does not exist
-        else:
-            comp = float(np.max(np.abs(sol.y_box * gap), initial=0.0))
-    if qp.G is not None and sol.y_ineq is not None:
-        dual = max(dual, float(np.max(np.maximum(-sol.y_ineq, 0.0), initial=0.0)))
-        comp = max(comp, float(np.max(np.abs(sol.y_ineq * (qp.h - qp.G @ x)), initial=0.0)))
-    return float(primal), float(dual), comp
+        primal = max(primal, float(np.max(np.maximum(lb - x, 0.0), initial=0.0)))
+        primal = max(primal, float(np.max(np.maximum(x - ub, 0.0), initial=0.0)))
+        missing |= sol.y_box is None
+        if sol.y_box is not None:
+            stationarity = stationarity + sol.y_box
+            gap = np.where(sol.y_box > 0, ub - x, np.where(sol.y_box < 0, x - lb, 0.0))
+            if np.any(~np.isfinite(gap) & (sol.y_box != 0)):
+                dual = np.inf  # a multiplier on a bound that does not exist
+            else:
+                comp = max(comp, float(np.max(np.abs(sol.y_box * gap), initial=0.0)))
+    if missing:
+        return primal, np.inf, np.inf
+    return primal, max(dual, _norm(stationarity)), comp if comp == comp else np.inf
 
 
 def kkt_error(qp: QPSnapshot, sol) -> float:
@@ -199,25 +222,24 @@ def polish(qp: QPSnapshot, active_box: np.ndarray, active_ineq: np.ndarray) -> S
     n = qp.n
     box = np.flatnonzero(active_box)
     rows = np.flatnonzero(active_ineq) if qp.G is not None else np.zeros(0, dtype=int)
-    blocks, rhs = [sp.csc_matrix(qp.P)], [-np.asarray(qp.q, dtype=float)]
+    rhs = [-np.asarray(qp.q, dtype=float)]
+    blocks = []
     if qp.A is not None:
-        blocks.append(sp.csc_matrix(qp.A))
+        blocks.append(sp.csr_matrix(qp.A))
         rhs.append(np.asarray(qp.b, dtype=float))
     if box.size:
-        blocks.append(sp.csc_matrix((np.ones(box.size), (np.arange(box.size), box)), shape=(box.size, n)))
+        blocks.append(sp.csr_matrix((np.ones(box.size), (np.arange(box.size), box)), shape=(box.size, n)))
         rhs.append(np.where(np.asarray(active_box)[box] > 0, _at(qp.ub, box), _at(qp.lb, box)))
     if rows.size:
-        blocks.append(sp.csc_matrix(qp.G)[rows])
+        blocks.append(sp.csr_matrix(qp.G)[rows])
         rhs.append(np.asarray(qp.h, dtype=float)[rows])
-    if len(blocks) > 1:
-        C = sp.vstack(blocks[1:], format="csc")
-        K = sp.bmat([[blocks[0], C.T], [C, None]], format="csc")
-    else:
-        K = blocks[0]
+    C = sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((0, n))
     try:
-        z = spla.splu(K).solve(np.concatenate(rhs))
-    except (RuntimeError, ValueError) as exc:  # "Factor is exactly singular"
+        z = _kkt_solve(qp.P, C, np.concatenate(rhs))
+    except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # a singular KKT matrix
         return Solution(None, FAILED, reason=f"polish: {exc}")
+    if not np.all(np.isfinite(z)):
+        return Solution(None, FAILED, reason="polish: the KKT solve is not finite")
     x, y = z[:n], z[n:]
     p = qp.n_eq
     y_box = np.zeros(n) if qp.lb is not None or qp.ub is not None else None
@@ -228,6 +250,23 @@ def polish(qp: QPSnapshot, active_box: np.ndarray, active_ineq: np.ndarray) -> S
         y_ineq = np.zeros(qp.n_ineq)
         y_ineq[rows] = y[p + box.size :]
     return Solution(x, SOLVED, y_eq=y[:p] if qp.A is not None else None, y_box=y_box, y_ineq=y_ineq)
+
+
+#: below this many unknowns and constraints with a dense ``P``, the KKT matrix is solved dense
+DENSE_KKT = 2000
+
+
+def _kkt_solve(P, C, rhs: np.ndarray) -> np.ndarray:
+    """``[P C'; C 0] z = rhs``: dense LU for a small dense ``P``, else a sparse LU (SuperLU)."""
+    n, m = P.shape[0], C.shape[0]
+    if not sp.issparse(P) and n + m <= DENSE_KKT:
+        K = np.zeros((n + m, n + m))
+        K[:n, :n] = P
+        K[n:, :n] = C.toarray()
+        K[:n, n:] = K[n:, :n].T
+        return np.linalg.solve(K, rhs)
+    K = sp.bmat([[sp.csc_matrix(P), C.T], [C, None]], format="csc") if m else sp.csc_matrix(P)
+    return spla.splu(K).solve(rhs)
 
 
 def _at(v: np.ndarray | None, index: np.ndarray) -> np.ndarray:

@@ -104,3 +104,11 @@ def test_the_sequence_records_the_certificate_per_step():
     again = type(ref).from_arrays(ref.arrays())
     np.testing.assert_array_equal(again.kkt_error, ref.kkt_error)
     assert again.chosen == ref.chosen
+
+
+def test_a_multiplier_that_is_not_finite_is_never_certified():
+    qp = _box()
+    exact = polish(qp, np.array([1, 0, -1, 0], dtype=np.int8), np.zeros(1, dtype=bool))
+    nan = Solution(exact.x, y_box=np.where(exact.y_box != 0, np.nan, 0.0), y_ineq=exact.y_ineq)
+    assert kkt_parts(qp, nan)[1] == np.inf and not certified(qp, nan)
+    assert kkt_parts(qp, Solution(exact.x, y_box=exact.y_box)) == (0.0, np.inf, np.inf)  # the row's dual missing
