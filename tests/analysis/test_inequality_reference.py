@@ -112,3 +112,19 @@ def test_a_multiplier_that_is_not_finite_is_never_certified():
     nan = Solution(exact.x, y_box=np.where(exact.y_box != 0, np.nan, 0.0), y_ineq=exact.y_ineq)
     assert kkt_parts(qp, nan)[1] == np.inf and not certified(qp, nan)
     assert kkt_parts(qp, Solution(exact.x, y_box=exact.y_box)) == (0.0, np.inf, np.inf)  # the row's dual missing
+
+
+@pytest.mark.slow  # whole sequences: 5001, 2001 and 2001 steps (minutes)
+@pytest.mark.parametrize(
+    ("name", "steps"), [("point-to-point-limited", None), ("handover", None), ("pentagram-torque", 2000)]
+)
+def test_every_step_of_the_limited_problems_is_certified(name, steps):
+    """The sequences whose reference a solver's status used to dispute (point-to-point-limited step
+    20: Clarabel's AlmostSolved at 1e-12) are certified at every step, on any machine whose
+    solvers reach the KKT bound (1e-9 relative) at one of their tolerances."""
+    from qpbench.engine.replay import reference_sequence
+    from qpbench.spec.problem import load_problem
+
+    ref = reference_sequence(load_problem(name), steps=steps).limits
+    assert ref.status == ["solved"] * len(ref.status), {k: s for k, s in enumerate(ref.status) if s != "solved"}
+    assert ref.certified.all() and np.nanmax(ref.disagreement) <= reference.AGREEMENT
