@@ -520,9 +520,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--record-every",
         type=int,
-        default=1,
+        default=None,
         metavar="N",
-        help="keep every N-th step in the .parquet records (default 1: all; summaries use all)",
+        help="keep every N-th step of the per-arm and per-joint records (arms.parquet) and of the open loop's "
+        "accuracy metrics, and each joint's extremes (default: about 1000 steps a rollout; 1: every step); "
+        "steps.parquet and the summaries use every step",
     )
     run.add_argument(
         "--steps",

@@ -33,7 +33,7 @@ from qpbench.analysis.theory import RANDOM_MODELS, theory_row
 from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
-from qpbench.core.records import Rollout
+from qpbench.core.records import Rollout, auto_record_every
 from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
 from qpbench.engine.harness import (
@@ -84,7 +84,12 @@ class RunSpec:
         guard: time budgets and process isolation of every rollout and replay.
         threads: BLAS/OpenMP threads (threadpoolctl) and the thread count recorded per solver.
         steps: open loop only: replay steps ``0..steps`` of the reference sequence (None: all).
-        record_every: keep every n-th step in ``steps.parquet`` (the summaries use every step).
+        record_every: keep every n-th step of the per-arm and per-joint records (``arms.parquet``,
+            with each joint's extremes) and of the open loop's accuracy metrics; None (the default):
+            :func:`qpbench.core.records.auto_record_every`, about
+            :data:`qpbench.core.records.RECORD_STEPS` steps a rollout; 1: every step. The team's
+            per-step scalars (``steps.parquet``) and the summaries keep every step. The value used
+            is recorded in ``run.json``.
         cache: the open loop's reference-sequence cache directory, :data:`DEFAULT_CACHE`
             (``$QPBENCH_CACHE`` or ``~/.cache/qpbench``), or None for none.
         out: the output directory (records, tables, ``report.md``), or None to write nothing.
@@ -107,7 +112,7 @@ class RunSpec:
     guard: Guard = field(default_factory=Guard)
     threads: int = 1
     steps: int | None = None
-    record_every: int = 1
+    record_every: int | None = None
     cache: str | Path | None = DEFAULT_CACHE
     out: Path | None = None
     force: bool = False
@@ -121,7 +126,9 @@ class RunSpec:
             object.__setattr__(self, "out", Path(self.out))
         if self.mode not in MODES:
             raise QPBenchError(f"mode must be one of {list(MODES)}, got {self.mode!r}")
-        if not isinstance(self.record_every, int) or self.record_every < 1:
+        if self.record_every is None:
+            object.__setattr__(self, "record_every", auto_record_every(self.problem.steps))
+        if isinstance(self.record_every, bool) or not isinstance(self.record_every, int) or self.record_every < 1:
             raise QPBenchError(f"--record-every must be a positive integer, got {self.record_every}")
         if not isinstance(self.threads, int) or self.threads < 1:
             raise QPBenchError(f"--threads must be a positive integer, got {self.threads}")

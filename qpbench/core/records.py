@@ -24,10 +24,15 @@ One row per solver, step and arm. Columns and units:
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field, replace
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from qpbench.core.datafile import DataFileError, NpzData, Schema, json_field, text_array
 from qpbench.core.status import NOT_APPLICABLE, SOLVED, STATUSES
@@ -42,6 +47,15 @@ __all__ = [
     "rollout_from_frame",
     "rollout_arrays",
     "rollout_from_arrays",
+    "RECORD_STEPS",
+    "auto_record_every",
+    "kept_steps",
+    "team_table",
+    "arms_table",
+    "replay_table",
+    "write_tables",
+    "rollout_schemas",
+    "THINNED_METRICS",
 ]
 
 
@@ -227,33 +241,265 @@ def _every(rollout: Rollout, every: int) -> Rollout:
     """A view of ``rollout`` with only every ``every``-th step (and the last)."""
     n = len(rollout.t)
     keep = np.unique(np.r_[np.arange(0, n, every), n - 1]) if n else np.arange(0)
-    per_step = (
-        "step",
-        "t",
-        "position",
-        "translated",
-        "desired",
-        "ee_velocity",
-        "tracking_error",
-        "q",
-        "qd",
-        "qdd",
-        "eps",
-        "epsd",
-        "solve_time_ns",
-        "build_time_ns",
-        "iterations",
-        "kkt_residual",
-        "kkt_residual_mean",
-    )
-    if rollout.torque is not None:
-        per_step += ("torque", "saturated")
-    if getattr(rollout, "task_residual", None) is not None:
-        per_step += ("task_residual",)
-    thinned = {name: getattr(rollout, name)[keep] for name in per_step}
+    return _sliced(rollout, keep)
+
+
+#: The per-step arrays of a :class:`Rollout` (first axis: the step).
+_PER_STEP = (
+    "step",
+    "t",
+    "position",
+    "translated",
+    "desired",
+    "ee_velocity",
+    "tracking_error",
+    "q",
+    "qd",
+    "qdd",
+    "eps",
+    "epsd",
+    "solve_time_ns",
+    "build_time_ns",
+    "iterations",
+    "kkt_residual",
+    "kkt_residual_mean",
+)
+
+
+def _sliced(rollout: Rollout, keep: np.ndarray) -> Rollout:
+    """``rollout`` at the steps ``keep`` (indices into its arrays), every per-step array sliced:
+    those of :data:`_PER_STEP`, the optional ones and any other array whose first axis is the
+    step (an array a newer loop records beside them)."""
+    n = len(rollout.t)
+    thinned = {}
+    for spec in fields(rollout):
+        value = getattr(rollout, spec.name)
+        if spec.name in _PER_STEP or (
+            isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == n and spec.name != "q_desired"
+        ):
+            thinned[spec.name] = value[keep]
     if rollout.realtime is not None:
         thinned["realtime"] = rollout.realtime.sliced(keep)
     return replace(rollout, **thinned)
+
+
+#: Recorded steps per rollout at most (about) that ``--record-every auto`` aims at for the per-arm
+#: records: a figure draws no more points than this per line.
+RECORD_STEPS = 1000
+
+
+def auto_record_every(steps: int) -> int:
+    """The default ``record_every`` of a run of ``steps`` steps: ``ceil((steps + 1) /``
+    :data:`RECORD_STEPS` ``)``, so that the per-arm records keep about :data:`RECORD_STEPS` steps
+    (every step of a run that short)."""
+    return max(1, math.ceil((int(steps) + 1) / RECORD_STEPS))
+
+
+def _extreme_steps(data: np.ndarray | None) -> list[np.ndarray]:
+    """The steps (row indices) of each column's largest and smallest value (NaN ignored)."""
+    if data is None or data.ndim != 2 or not data.size:
+        return []
+    values = np.asarray(data, dtype=float)
+    nan = np.isnan(values)
+    return [np.argmax(np.where(nan, -np.inf, values), axis=0), np.argmin(np.where(nan, np.inf, values), axis=0)]
+
+
+def kept_steps(rollout: Rollout, every: int) -> np.ndarray:
+    """The steps (indices into the rollout's arrays, sorted) the per-arm records keep at
+    ``record_every = every``: ``0, every, 2 every, ...``, the last, and, when thinned, the step of
+    each joint's largest and smallest ``q`` and largest ``|qd|``, ``|qdd|`` (and ``|torque|``),
+    and of each arm's largest tracking and consensus error: so that every limit's extreme usage,
+    which is at one of them, is in the records (at most ``5 N + 2 s`` steps more)."""
+    n = len(rollout.t)
+    if n == 0:
+        return np.arange(0)
+    keep = [np.arange(0, n, every), np.array([n - 1])]
+    if every > 1:
+        keep += _extreme_steps(rollout.q)  # (a position's usage |q - centre| peaks at q's max or min)
+        for data in (rollout.qd, rollout.qdd, rollout.torque):  # (a rate's usage |qd| / limit at |qd|'s max)
+            keep += _extreme_steps(None if data is None else np.abs(data))[:1]
+        keep += _extreme_steps(rollout.tracking_error)[:1]
+        if rollout.arms and rollout.eps.size:
+            keep += _extreme_steps(np.linalg.norm(rollout.eps.reshape(n, rollout.arms, -1), axis=2))[:1]
+    return np.unique(np.concatenate(keep).astype(np.int64))
+
+
+def _labels(label: str, n: int) -> pa.DictionaryArray:
+    """A column of ``n`` copies of ``label``, dictionary-encoded (one string, ``n`` indices)."""
+    return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([str(label)]))
+
+
+def _arm_max(values: np.ndarray, n: int) -> np.ndarray:
+    """The largest of each step's per-arm values ``(n, s)`` (NaN where a value is NaN or s = 0)."""
+    return np.max(values, axis=1) if values.ndim == 2 and values.shape[1] else np.full(n, np.nan)
+
+
+#: The columns of the team table written under these names (the other 1-D per-step arrays of a
+#: :class:`Rollout` are written under their own names).
+_TEAM_OWN = ("step", "t", "solve_time_ns", "build_time_ns", "iterations", "kkt_residual", "kkt_residual_mean")
+
+
+def team_table(rollout: Rollout) -> pa.Table:
+    """The per-step team table of one rollout (``steps.parquet``'s rows of it), every step: ``solver``
+    (dictionary-encoded), ``step``, ``t`` (s), ``rd_x/y/z`` (m), ``tracking_error_max`` and
+    ``consensus_error_max`` (m, the largest over the arms), ``solve_time_ns``, ``build_time_ns``,
+    ``iterations``, ``kkt_residual``, ``kkt_residual_mean``, the real-time trace (``rt_*``) and
+    every other 1-D per-step array of the rollout under its own name (``task_residual``, ...)."""
+    n = len(rollout.t)
+    columns: dict[str, pa.Array | np.ndarray] = {
+        "solver": _labels(rollout.solver, n),
+        "step": np.asarray(rollout.step, dtype=np.int32),
+        "t": np.asarray(rollout.t, dtype=float),
+    }
+    desired = np.asarray(rollout.desired, dtype=float).reshape(n, -1)
+    for axis, label in enumerate(("rd_x", "rd_y", "rd_z")[: desired.shape[1]]):
+        columns[label] = desired[:, axis]
+    columns["tracking_error_max"] = _arm_max(rollout.tracking_error, n)
+    eps = rollout.eps.reshape(n, rollout.arms, -1) if rollout.arms and rollout.eps.size else np.zeros((n, 0, 0))
+    columns["consensus_error_max"] = _arm_max(np.linalg.norm(eps, axis=2), n)
+    for name in ("solve_time_ns", "build_time_ns", "iterations"):
+        columns[name] = np.asarray(getattr(rollout, name), dtype=np.int64)
+    columns["kkt_residual"] = np.asarray(rollout.kkt_residual, dtype=float)
+    columns["kkt_residual_mean"] = np.asarray(rollout.kkt_residual_mean, dtype=float)
+    if rollout.realtime is not None:
+        for name in RealtimeTrace.ARRAYS:
+            columns[f"rt_{name}"] = np.asarray(getattr(rollout.realtime, name))
+    for spec in fields(rollout):  # any other per-step scalar array (the task residual, a violation, ...)
+        value = getattr(rollout, spec.name)
+        if spec.name in (*_TEAM_OWN, "q_desired"):  # (q_desired: a joint vector, not per step)
+            continue
+        if isinstance(value, np.ndarray) and value.ndim == 1 and value.shape == (n,):
+            columns.setdefault(spec.name, value)
+    return pa.table(columns)
+
+
+def arms_table(rollout: Rollout, keep: np.ndarray | None = None) -> pa.Table:
+    """The per-arm table of one rollout (``arms.parquet``'s rows of it) at the steps ``keep``
+    (:func:`kept_steps`; None: every step): one row per kept step and arm, the columns of this
+    module's table but for the team's (``rd_*``, ``solve_time_us``, ``kkt_residual``, ``rt_*``,
+    in ``steps.parquet``); ``solver`` dictionary-encoded, ``step`` int32, ``arm`` int16."""
+    r = rollout if keep is None else _sliced(rollout, keep)
+    K = len(r.t)
+    s = r.tracking_error.shape[1] if r.tracking_error.ndim == 2 else 0
+    columns: dict[str, pa.Array | np.ndarray] = {
+        "solver": _labels(r.solver, K * s),
+        "step": np.repeat(np.asarray(r.step, dtype=np.int32), s),
+        "t": np.repeat(np.asarray(r.t, dtype=float), s),
+        "arm": np.tile(np.arange(1, s + 1, dtype=np.int16), K),
+    }
+    if not (K and s and r.joints_per_arm):
+        return pa.table(columns)
+    for axis, label in enumerate("xyz"):
+        columns[label] = r.position[:, :, axis].ravel()
+    for axis, label in enumerate(("ax", "ay", "az")):
+        columns[label] = r.translated[:, :, axis].ravel()
+    columns["tracking_error"] = r.tracking_error.ravel()
+    columns["ee_speed"] = np.linalg.norm(r.ee_velocity, axis=2).ravel()
+    columns["consensus_error"] = np.linalg.norm(r.eps.reshape(K, s, -1), axis=2).ravel()
+    columns["qd_norm"] = arm_norms(r, r.qd).ravel()
+    columns["qdd_norm"] = arm_norms(r, r.qdd).ravel()
+    nmax = max(r.joints_per_arm)
+    joint_data = [("q", r.q), ("qd", r.qd), ("qdd", r.qdd)]
+    if r.torque is not None:
+        joint_data += [("tau", r.torque), ("sat", r.saturated.astype(float))]
+    for name, data in joint_data:
+        padded = np.full((K, s, nmax), np.nan)
+        for i in range(s):
+            sl = r.arm_slice(i)
+            padded[:, i, : sl.stop - sl.start] = data[:, sl]
+        for j in range(nmax):
+            columns[f"{name}_{j}"] = padded[:, :, j].ravel()
+    return pa.table(columns)
+
+
+#: The open loop's per-step accuracy metrics that ``record_every`` thins (kept at the kept steps,
+#: null at the others); the counts and violations (``active_*``, ``*_violation`` of bounds and
+#: rows) are kept at every step.
+THINNED_METRICS = (
+    "primal_error",
+    "primal_error_rel",
+    "primal_residual",
+    "dual_residual",
+    "duality_gap",
+    "objective_gap",
+    "objective_gap_rel",
+    "kkt_residual",
+    "equality_violation",
+    "task_residual",
+)
+
+
+def replay_table(run, every: int = 1) -> pa.Table:
+    """One open-loop replay's rows of ``open_loop.parquet`` (the columns of :func:`open_loop_frame`,
+    texts dictionary-encoded): every step, but for the accuracy metrics of :data:`THINNED_METRICS`,
+    which ``every > 1`` keeps at steps ``0, every, 2 every, ...``, the last and each metric's
+    largest (null at the others; the tables are computed from every step before)."""
+    r = run.result
+    K = len(r.status)
+    columns: dict[str, pa.Array | np.ndarray] = {
+        "solver": _labels(run.label, K),
+        "backend": _labels(run.backend, K),
+        "warm_start": _labels(run.mode, K),
+        "step": np.asarray(r.step, dtype=np.int32),
+        "t": np.asarray(r.t, dtype=float),
+        "status": pa.array([str(v) for v in r.status], pa.string()).dictionary_encode(),
+        "reason": pa.array([str(v) for v in r.reasons], pa.string()).dictionary_encode(),
+        "solve_time_us": np.asarray(r.solve_time_ns) / 1e3,
+        "convert_time_us": np.asarray(r.convert_time_ns) / 1e3,
+        "iterations": np.asarray(r.iterations, dtype=np.int64),
+    }
+    keep = None
+    if every > 1 and K:
+        keep = np.zeros(K, dtype=bool)
+        keep[::every] = True
+        keep[-1] = True
+        for name in THINNED_METRICS:
+            values = np.asarray(r.metrics.get(name, np.zeros(0)), dtype=float)
+            if values.shape == (K,) and not np.isnan(values).all():
+                keep[np.nanargmax(values)] = True
+    for name, values in r.metrics.items():
+        values = np.asarray(values, dtype=float)
+        columns[name] = pa.array(values, mask=~keep) if keep is not None and name in THINNED_METRICS else values
+    if getattr(r, "reference_status", None) is not None:  # bounded steps (qpbench.analysis.infeasibility)
+        columns["reference_status"] = pa.array([str(v) for v in r.reference_status], pa.string()).dictionary_encode()
+    return pa.table(columns)
+
+
+def write_tables(path: str | Path, tables: Iterable[pa.Table], schemas: Iterable[pa.Schema]) -> int:
+    """Write ``tables`` one after the other into one Parquet file at ``path`` (a row group or more
+    each, zstd over byte-stream-split numbers, labels dictionary-encoded): never more than one of
+    them in memory. ``schemas`` are theirs, known beforehand
+    (from their zero-row forms): the file's schema is their union, and a table without a column
+    of it gets nulls there. Returns the number of rows written."""
+    schema = pa.unify_schemas(list(schemas))
+    rows = 0
+    labels = [f.name for f in schema if pa.types.is_dictionary(f.type)]
+    numbers = [f.name for f in schema if pa.types.is_floating(f.type) or pa.types.is_integer(f.type)]
+    # (the bytes of each number split into streams before zstd: about half the size of plain floats)
+    options = {"compression": "zstd", "use_dictionary": labels, "use_byte_stream_split": numbers}
+    with pq.ParquetWriter(str(path), schema, **options) as writer:
+        for table in tables:
+            rows += table.num_rows
+            if not table.num_rows:
+                continue
+            table = pa.table(
+                {
+                    name: table[name]
+                    if name in table.column_names
+                    else pa.nulls(table.num_rows, schema.field(name).type)
+                    for name in schema.names
+                }
+            )
+            writer.write_table(table.cast(schema))
+    return rows
+
+
+def rollout_schemas(rollouts: list[Rollout]) -> Iterator[tuple[pa.Schema, pa.Schema]]:
+    """The schemas of :func:`team_table` and :func:`arms_table` of each rollout, from its first
+    step alone (cheap: nothing of its other steps is converted)."""
+    for rollout in rollouts:
+        first = _sliced(rollout, np.arange(min(1, len(rollout.t))))
+        yield team_table(first).schema, arms_table(first).schema
 
 
 def open_loop_frame(runs) -> pd.DataFrame:
@@ -293,9 +539,11 @@ def rollout_from_frame(
     joints_per_arm: list[int] | None = None,
     realtime_settings: dict | None = None,
 ) -> Rollout:
-    """Rebuild the arrays of a rollout from its rows of ``steps.parquet`` (for re-rendering); the
-    real-time trace from its ``rt_*`` columns when it has them, with ``realtime_settings`` (the
-    run's resolved ``[realtime]`` table)."""
+    """Rebuild the arrays of a rollout from its per-arm rows (``arms.parquet``, or the long
+    ``steps.parquet`` of :func:`steps_frame`) for re-rendering, at the steps they hold; the desired
+    path from ``rd_*`` columns and the solve times from ``solve_time_us`` when the rows have them
+    (NaN and 0 otherwise); the real-time trace from its ``rt_*`` columns when it has them, with
+    ``realtime_settings`` (the run's resolved ``[realtime]`` table)."""
     frame = frame.sort_values(["step", "arm"])
     steps = np.sort(frame["step"].unique())
     s = int(frame["arm"].max())
@@ -318,7 +566,8 @@ def rollout_from_frame(
         joints_per_arm = [int(np.isfinite(first[q_cols].to_numpy(dtype=float)[i]).sum()) for i in range(s)]
     position = np.stack([grid(c) for c in ("x", "y", "z")], axis=2)
     translated = np.stack([grid(c) for c in ("ax", "ay", "az")], axis=2)
-    desired = np.stack([grid(c)[:, 0] for c in ("rd_x", "rd_y", "rd_z")], axis=1)
+    rd = ("rd_x", "rd_y", "rd_z")
+    desired = np.stack([grid(c)[:, 0] if c in frame.columns else np.full(K, np.nan) for c in rd], axis=1)
     speed = grid("ee_speed")
     nan_steps = np.full(K, np.nan)
     trace = None
@@ -345,7 +594,9 @@ def rollout_from_frame(
         qdd=joints("qdd"),
         eps=np.repeat(grid("consensus_error"), 3, axis=1) / np.sqrt(3),
         epsd=np.zeros((K, 3 * s)),
-        solve_time_ns=(grid("solve_time_us")[:, 0] * 1e3).astype(np.int64),
+        solve_time_ns=(grid("solve_time_us")[:, 0] * 1e3).astype(np.int64)
+        if "solve_time_us" in frame.columns
+        else np.zeros(K, dtype=np.int64),
         build_time_ns=np.zeros(K, dtype=np.int64),
         iterations=np.full(K, -1, dtype=np.int64),
         kkt_residual=nan_steps,

@@ -50,7 +50,7 @@ MANIFESTS = {"run": "run.json", "robustness": "run.json", "export": "manifest.js
 #: The files that make a directory a report (a run, robustness, sweep or export directory).
 REPORT_FILES = ("report.md", "run.json", "sweep.json", "manifest.json")
 #: The step records a run writes and a committed reference report leaves out.
-STEP_RECORDS = ("steps.parquet", "open_loop.parquet")
+STEP_RECORDS = ("steps.parquet", "arms.parquet", "open_loop.parquet")
 #: The heading :func:`qpbench.report.reference.prune` adds to the ``report.md`` it prunes.
 REFERENCE_NOTE_HEADING = "## Not kept in the repository"
 

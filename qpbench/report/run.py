@@ -3,8 +3,11 @@
 A run directory holds the raw records and the tables (written atomically, each file whole or
 absent):
 
-- ``summary.csv`` (closed loop, one row per solver) and ``steps.parquet`` (per step and arm);
+- ``summary.csv`` (closed loop, one row per solver, from every step), ``steps.parquet`` (the
+  team's per-step scalars, every step) and ``arms.parquet`` (per step and arm, at the kept steps:
+  :func:`qpbench.core.records.kept_steps`);
 - ``open_loop.csv`` (one row per solver and warm/cold mode) and ``open_loop.parquet`` (per step);
+  docs/outputs.md says what each holds and how big it is;
 - ``theory.csv`` (noisy problems: predicted against measured residuals);
 - ``run.json`` (problem, hash, seed, versions, machine, threads, timer overhead, warm-up).
 
@@ -31,7 +34,16 @@ from qpbench.analysis.violations import trajectory_violations
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import machine, package_versions
 from qpbench.core.errors import RecordFileError
-from qpbench.core.records import Rollout, open_loop_frame, rollout_from_frame, steps_frame
+from qpbench.core.records import (
+    Rollout,
+    arms_table,
+    kept_steps,
+    replay_table,
+    rollout_from_frame,
+    rollout_schemas,
+    team_table,
+    write_tables,
+)
 from qpbench.core.robot import team_joint_limits
 from qpbench.core.version import __version__
 from qpbench.engine.rundir import check_files, file_digests
@@ -170,7 +182,15 @@ def run_metadata(
 
 
 #: The data files of a run directory, checked against ``run.json`` before a report is rendered.
-DATA_FILES = ["summary.csv", "steps.parquet", "open_loop.csv", "open_loop.parquet", "theory.csv", "limit_costs.csv"]
+DATA_FILES = [
+    "summary.csv",
+    "steps.parquet",
+    "arms.parquet",
+    "open_loop.csv",
+    "open_loop.parquet",
+    "theory.csv",
+    "limit_costs.csv",
+]
 
 
 def write_run(
@@ -189,7 +209,9 @@ def write_run(
 ) -> pd.DataFrame:
     """Write the records and tables of a run into ``out_dir``, then :func:`render` the report.
 
-    ``record_every`` thins ``steps.parquet`` to every n-th step; the summaries use every step.
+    ``record_every`` thins the per-arm records (``arms.parquet``, :func:`kept_steps`) and the open
+    loop's accuracy metrics; ``steps.parquet`` keeps the team's scalars of every step, and the
+    summaries use every step. Each file is written one rollout (or replay) at a time.
     ``run.json`` records ``run_id``, the SHA-256 of each data file (so that :func:`render`
     refuses files of another run) and the entries of ``extra`` (the guard, notes);
     ``limit_costs`` (:func:`qpbench.engine.limit_cost.limit_costs`) is written as
@@ -204,16 +226,16 @@ def write_run(
     if rollouts:
         modes.append("closed-loop")
         write_with(out_dir / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False, float_format="%.6g"))
-        steps = pd.concat([steps_frame(r, record_every) for r in rollouts], ignore_index=True)
-        write_with(out_dir / "steps.parquet", lambda tmp: steps.to_parquet(tmp, index=False, compression="zstd"))
+        _write_rollouts(out_dir, rollouts, record_every)
     if open_runs:
         modes.append("open-loop")
         table = open_loop_table(problem, open_runs)
         write_with(out_dir / "open_loop.csv", lambda tmp: table.to_csv(tmp, index=False, float_format="%.6g"))
-        frame = open_loop_frame(open_runs)
-        if record_every > 1:
-            frame = frame[(frame["step"] % record_every == 0) | (frame["step"] == frame["step"].max())]
-        write_with(out_dir / "open_loop.parquet", lambda tmp: frame.to_parquet(tmp, index=False, compression="zstd"))
+        schemas = [replay_table(run).schema for run in open_runs]
+        write_with(
+            out_dir / "open_loop.parquet",
+            lambda tmp: write_tables(tmp, (replay_table(run, record_every) for run in open_runs), schemas),
+        )
     if theory is not None and len(theory):
         write_with(out_dir / "theory.csv", lambda tmp: theory.to_csv(tmp, index=False, float_format="%.6g"))
     if limit_costs is not None and len(limit_costs):
@@ -231,10 +253,28 @@ def write_run(
     return summary
 
 
+def _write_rollouts(out_dir: Path, rollouts: list[Rollout], record_every: int) -> None:
+    """``steps.parquet`` (:func:`qpbench.core.records.team_table`, every step) and ``arms.parquet``
+    (:func:`qpbench.core.records.arms_table` at :func:`qpbench.core.records.kept_steps`), one
+    rollout at a time."""
+    schemas = list(rollout_schemas(rollouts))
+    write_with(
+        out_dir / "steps.parquet",
+        lambda tmp: write_tables(tmp, (team_table(r) for r in rollouts), [team for team, _ in schemas]),
+    )
+    write_with(
+        out_dir / "arms.parquet",
+        lambda tmp: write_tables(
+            tmp, (arms_table(r, kept_steps(r, record_every)) for r in rollouts), [arms for _, arms in schemas]
+        ),
+    )
+
+
 #: The columns (and ``run.json`` keys) :func:`render` reads from each file of a run directory.
 REQUIRED_COLUMNS = {
     "summary.csv": ("solver", "status", "failed_step", "reason"),
-    "steps.parquet": ("solver", "step", "arm", "t"),
+    "steps.parquet": ("solver", "step", "t"),
+    "arms.parquet": ("solver", "step", "arm", "t"),
     "open_loop.csv": ("solver", "solve_time_median_us", "primal_error_rel_median", "rank_accuracy", "rank_runtime"),
     "open_loop.parquet": ("solver", "step", "status", "solve_time_us"),
     "theory.csv": ("solver",),
@@ -263,7 +303,21 @@ def _read(out_dir: Path, name: str):
     missing = [c for c in REQUIRED_COLUMNS.get(name, ()) if c not in frame.columns]
     if missing:
         raise RecordFileError(f"{path}: lacks the column(s) {missing}; is it a file of a qpbench run? {_REDO}")
+    for column in frame.columns:  # (dictionary-encoded labels and statuses: plain strings for the readers)
+        if isinstance(frame[column].dtype, pd.CategoricalDtype):
+            frame[column] = frame[column].astype(str)
     return frame
+
+
+def _records(out_dir: Path) -> tuple[pd.DataFrame | None, pd.DataFrame | None]:
+    """The closed loop's team table (``steps.parquet``, every step) and per-arm table
+    (``arms.parquet``, the kept steps); a directory written before the two were split has one
+    long ``steps.parquet`` (every recorded step and arm), read as both."""
+    team, arms = _read(out_dir, "steps.parquet"), _read(out_dir, "arms.parquet")
+    if arms is None and team is not None and "arm" in team.columns:
+        arms = team
+        team = team.drop_duplicates(["solver", "step"])
+    return team, arms
 
 
 def _read_meta(out_dir: Path) -> dict[str, Any]:
@@ -293,9 +347,9 @@ def render(out_dir: str | Path) -> Path:
     out_dir = Path(out_dir)
     meta = _read_meta(out_dir)
     check_files(out_dir, meta, DATA_FILES)
-    summary, steps = _read(out_dir, "summary.csv"), _read(out_dir, "steps.parquet")
+    summary, (team, steps) = _read(out_dir, "summary.csv"), _records(out_dir)
     table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
-    pairs = (("summary.csv", "steps.parquet", steps), ("open_loop.csv", "open_loop.parquet", replays))
+    pairs = (("summary.csv", "steps.parquet", team), ("open_loop.csv", "open_loop.parquet", replays))
     for table_name, records, got in pairs:
         if got is None and (out_dir / table_name).is_file():  # a pruned reference report (qpbench.report.reference)
             raise FileNotFoundError(
@@ -308,10 +362,10 @@ def render(out_dir: str | Path) -> Path:
     shutil.rmtree(figures_dir, ignore_errors=True)
     figures_dir.mkdir()
     figures: list[tuple[str, str]] = []
-    stage = "summary.csv with steps.parquet and run.json"
+    stage = "summary.csv with steps.parquet, arms.parquet and run.json"
     try:
-        if summary is not None and steps is not None:
-            figures += _closed_loop_figures(meta, summary, steps, figures_dir)
+        if summary is not None and steps is not None and team is not None:
+            figures += _closed_loop_figures(meta, summary, steps, team, figures_dir)
         stage = "open_loop.csv with open_loop.parquet and run.json"
         if table is not None and replays is not None:
             figures += _open_loop_figures(meta, table, replays, figures_dir)
@@ -343,16 +397,31 @@ def render(out_dir: str | Path) -> Path:
     return out_dir / "report.md"
 
 
-def _closed_loop_figures(meta, summary, steps, figures_dir: Path) -> list[tuple[str, str]]:
+def _solve_times_us(team: pd.DataFrame) -> np.ndarray:
+    """The per-step solve times (microseconds) of a solver's team rows, in step order."""
+    team = team.sort_values("step")
+    if "solve_time_ns" in team.columns:
+        return team["solve_time_ns"].to_numpy(dtype=float) / 1e3
+    return team["solve_time_us"].to_numpy(dtype=float)  # (a directory of the long format)
+
+
+def _closed_loop_figures(meta, summary, steps, team, figures_dir: Path) -> list[tuple[str, str]]:
+    """The closed-loop figures: per solver from its per-arm rows (the kept steps), the runtime
+    ECDF from the team table's solve times (every step)."""
     made = []
     point_task = meta["resolved_problem"]["path"]["kind"] == "point"
     q_desired = np.array(meta.get("q_desired") or [])
     times = {}
+    by_solver = dict(tuple(steps.groupby("solver", sort=False)))
+    team_by_solver = dict(tuple(team.groupby("solver", sort=False)))
     for _, row in summary.iterrows():
         label = row["solver"]
-        rows = steps[steps["solver"] == label]
-        if rows.empty or rows["step"].nunique() < 2:
+        rows = by_solver.get(label)
+        if rows is None or rows.empty or rows["step"].nunique() < 2:
             continue
+        own = team_by_solver.get(label)
+        if own is not None and "rd_x" not in rows.columns and "rd_x" in own.columns:  # (the desired path)
+            rows = rows.merge(own[["step", "rd_x", "rd_y", "rd_z"]], on="step", how="left")
         r = rollout_from_frame(rows, row.to_dict(), q_desired, meta["problem"], meta.get("joints_per_arm"))
         safe = label.replace(":", "-").replace(" ", "_").replace("(", "").replace(")", "")
         if point_task:
@@ -365,8 +434,8 @@ def _closed_loop_figures(meta, summary, steps, figures_dir: Path) -> list[tuple[
             )
         performance_figure(r, figures_dir / f"fig4_{safe}.png")
         made.append((f"Fig. 4 ({label}): ||qd_i||, ||qdd_i||, joint drift", f"fig4_{safe}.png"))
-        per_step = rows.drop_duplicates("step")
-        times[label] = per_step["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0) :]
+        if label in team_by_solver:
+            times[label] = _solve_times_us(team_by_solver[label])[meta.get("warmup_steps", 0) :]
     if times:
         runtime_ecdf_figure(
             times, figures_dir / "runtime_closed_loop.png", f"{meta['problem']}, closed loop: per-step solve time"
@@ -470,8 +539,9 @@ def render_markdown(
         f"- runtime: per-step solve times, timed with `time.perf_counter_ns` around the solve alone; the "
         f"first {meta.get('warmup_steps', 0)} steps of each run are warm-up and left out"
         + (f"; one timer reading costs {overhead:.0f} ns (included in every time)" if overhead else ""),
-        "- records: `steps.parquet` holds "
-        + ("every step" if every == 1 else f"every {every}th step (and the last)")
+        "- records: `steps.parquet` holds the team's per-step scalars at every step; `arms.parquet` the per-arm "
+        + "and per-joint records at "
+        + ("every step" if every == 1 else f"every {every}th step (the last, and each joint's extremes)")
         + "; the tables use every step",
     ]
     memory = meta.get("memory")
