@@ -152,7 +152,7 @@ class RunSpec:
         isolation do not change a result that finished)."""
         return {
             "problem": self.problem.hash,
-            "entries": [(e.label, e.backend, e.settings) for e in self.solvers],
+            "entries": [(e.label, e.backend, e.settings, e.cold) for e in self.solvers],
             "steps": self.steps,
             "threads": self.threads,
         }

@@ -351,9 +351,9 @@ def team_table(rollout: Rollout) -> pa.Table:
         "step": np.asarray(rollout.step, dtype=np.int32),
         "t": np.asarray(rollout.t, dtype=float),
     }
-    desired = np.asarray(rollout.desired, dtype=float).reshape(n, -1)
-    for axis, label in enumerate(("rd_x", "rd_y", "rd_z")[: desired.shape[1]]):
-        columns[label] = desired[:, axis]
+    desired = np.asarray(rollout.desired, dtype=float)
+    for axis, label in enumerate(("rd_x", "rd_y", "rd_z")):
+        columns[label] = desired[:, axis] if desired.ndim == 2 and desired.shape[1] > axis else np.full(n, np.nan)
     columns["tracking_error_max"] = _arm_max(rollout.tracking_error, n)
     eps = rollout.eps.reshape(n, rollout.arms, -1) if rollout.arms and rollout.eps.size else np.zeros((n, 0, 0))
     columns["consensus_error_max"] = _arm_max(np.linalg.norm(eps, axis=2), n)

@@ -32,6 +32,7 @@ from qpbench.engine.replay import (
     replay,
     replay_arrays,
     replay_from_arrays,
+    steps_and_times,
 )
 from qpbench.engine.rundir import Checkpoints
 from qpbench.engine.simulate import failed_rollout, rollout
@@ -64,14 +65,15 @@ class OpenLoopRun:
 def warm_cold_variants(entry: SolverEntry) -> list[tuple[str, str, SolverEntry]]:
     """``(label, mode, entry)`` pairs from the backend's capabilities: a dynamic backend once
     (``dynamic``), a warm-startable one (``capabilities.warm_start``, which promises a
-    ``warm_start`` setting) warm and cold, any other once (``-``)."""
+    ``warm_start`` setting) warm and, where its entry asks (:attr:`SolverEntry.cold`, the
+    configuration's ``cold`` key), cold, any other once (``-``)."""
     caps = entry.capabilities
     if caps.dynamic:
         return [(entry.label, "dynamic", entry)]
     if caps.warm_start:
         warm = SolverEntry(f"{entry.label} (warm)", entry.backend, {**entry.settings, "warm_start": True})
         cold = SolverEntry(f"{entry.label} (cold)", entry.backend, {**entry.settings, "warm_start": False})
-        return [(warm.label, "warm", warm), (cold.label, "cold", cold)]
+        return [(warm.label, "warm", warm), (cold.label, "cold", cold)] if entry.cold else [(warm.label, "warm", warm)]
     return [(entry.label, "-", entry)]
 
 
@@ -118,8 +120,7 @@ def _failed_replay(label: str, sequence: ReferenceSequence, failure: WorkerFailu
         np.full(K, -1, dtype=np.int64),
         0,
         [],
-        np.array([qp.step for qp in sequence.qps]),
-        np.array([qp.t for qp in sequence.qps]),
+        *steps_and_times(sequence.qps),
         list(sequence.limits.status) if sequence.limits is not None else None,
     )
 

@@ -1,14 +1,17 @@
 """Open-loop replay: every backend fed the same QP sequence in order, each step compared with the
 exact solution.
 
-The reference sequence is the QPs the exact backend met in closed loop. It is cached on disk,
-keyed by the resolved problem's hash: the cache holds the states ``(t, q, qd)`` and the exact
-solutions, and the QPs are rebuilt from the states (building is deterministic, so they are the
-same to the bit). Each backend is set up once, on the first QP, as in a rollout.
+The reference sequence is the QPs the exact backend met in closed loop. It holds what rebuilds
+each step, its state ``(t, q, qd)``, and the exact solutions, not the snapshots
+(:class:`RebuiltQPs`: a step's QP is built from its state when a replay reaches it, building is
+deterministic, so it is the same to the bit; 0.8 kB a step instead of 22 kB on the pentagram).
+It is cached on disk, keyed by the resolved problem's hash, with the same content. Each backend
+is set up once, on the first QP, as in a rollout.
 """
 
 from __future__ import annotations
 
+import operator
 import os
 import time
 import warnings
@@ -56,6 +59,79 @@ class NoReferenceError(QPBenchError):
     """The open loop has no reference sequence: the exact backend's closed-loop run stopped."""
 
 
+class RebuiltQPs(Sequence):
+    """The QPs of a sequence as what rebuilds them: each step's time ``t`` (s), index ``step`` and
+    state ``q`` (rad), ``qd`` (rad/s), built by ``problem``'s builder when asked for (the last one
+    kept, so that a replay's setup and its first step, or a step read twice in a row, share it).
+
+    Nothing a backend does to a snapshot it is handed reaches another step's: each is built
+    anew; :meth:`renew` gives the builder up for a fresh one, whose shared arrays (``P``, the arm
+    groups) are as built (after a backend changed them)."""
+
+    def __init__(self, problem: Problem, t: np.ndarray, step: np.ndarray, q: np.ndarray, qd: np.ndarray) -> None:
+        self.problem = problem
+        self.t, self.step = np.asarray(t, dtype=float), np.asarray(step, dtype=np.int64)
+        self.q, self.qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+        for array in (self.t, self.step, self.q, self.qd):
+            array.setflags(write=False)
+        self._builder = None
+        self._last: tuple[int, QPSnapshot] | None = None
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        k = operator.index(k)
+        if k < 0:
+            k += len(self)
+        if not 0 <= k < len(self):
+            raise IndexError(f"step {k} is not in this sequence of {len(self)} steps")
+        if self._last is not None and self._last[0] == k:
+            return self._last[1]
+        if self._builder is None:
+            self._builder = instantiate(self.problem).builder
+        qp = self._builder.build(float(self.t[k]), self.q[k], self.qd[k], int(self.step[k]))[0]
+        self._last = (k, qp)
+        return qp
+
+    def renew(self) -> None:
+        """Build the next QPs with a fresh builder (of a fresh instance of the problem)."""
+        self._builder, self._last = None, None
+
+
+class _States:
+    """``on_qp`` of the reference loop: the state of each QP (copied: the snapshot itself is not
+    held) and, for QPs of equalities only, its exact solution, solved as it comes
+    (:func:`_exact_solutions`' rule)."""
+
+    def __init__(self) -> None:
+        self.t, self.step, self.q, self.qd, self.x, self.y = [], [], [], [], [], []
+        self.inequalities: bool | None = None
+        self.checker = None
+
+    def __call__(self, qp: QPSnapshot) -> None:
+        self.t.append(qp.t)
+        self.step.append(qp.step)
+        self.q.append(np.array(qp.q_state))
+        self.qd.append(np.array(qp.qd_state))
+        if self.inequalities is None:
+            self.inequalities = qp.has_inequalities
+            self.checker = None if self.inequalities else create_backend("exact-sparse" if qp.is_sparse else "exact-lu")
+        if not self.inequalities:
+            sol = self.checker.solve(qp, self.checker.prepare(qp))
+            self.x.append(sol.x)
+            self.y.append(sol.y_eq if sol.y_eq is not None else np.zeros(0))
+
+    def sequence(self, problem: Problem) -> RebuiltQPs:
+        """The QPs recorded, as :class:`RebuiltQPs` of ``problem``."""
+        n = len(self.q[0]) if self.q else 0
+        q = np.array(self.q).reshape(len(self.q), n)
+        qd = np.array(self.qd).reshape(len(self.qd), n)
+        return RebuiltQPs(problem, np.array(self.t, dtype=float), np.array(self.step, dtype=np.int64), q, qd)
+
+
 @dataclass
 class ReferenceSequence:
     """QP snapshots of a closed-loop run with the exact backend, and their exact solutions.
@@ -68,7 +144,7 @@ class ReferenceSequence:
     problem: str
     problem_hash: str
     period: float
-    qps: list[QPSnapshot]
+    qps: Sequence[QPSnapshot]  # a list, or RebuiltQPs (what reference_sequence makes)
     x: np.ndarray  # (K, n) exact primal
     y: np.ndarray  # (K, p) exact equality duals
     source: Problem | None = None  # the problem, to rebuild a snapshot from its state
@@ -78,15 +154,23 @@ class ReferenceSequence:
     def __len__(self) -> int:
         return len(self.qps)
 
+    @property
+    def rebuilt(self) -> bool:
+        """Whether the QPs are built as they are read (:class:`RebuiltQPs`): nothing held to seal,
+        :func:`replay` checks each step as it goes."""
+        return isinstance(self.qps, RebuiltQPs)
+
     def seal(self) -> None:
-        """Record the content digest of every snapshot (:meth:`QPSnapshot.digest`)."""
+        """Record the content digest of every snapshot held (:meth:`QPSnapshot.digest`)."""
         if self.digests is None:
-            self.digests = [qp.digest() for qp in self.qps]
+            self.digests = [] if self.rebuilt else [qp.digest() for qp in self.qps]
 
     def verify(self) -> list[int]:
-        """Indices of the snapshots whose content changed since :meth:`seal`, or whose arrays
-        were made writable again."""
+        """Indices of the snapshots held whose content changed since :meth:`seal`, or whose
+        arrays were made writable again (none for QPs built as they are read)."""
         self.seal()
+        if self.rebuilt:
+            return []
         return [k for k, qp in enumerate(self.qps) if qp.tampered() is not None or qp.digest() != self.digests[k]]
 
     def restore(self, indices: list[int]) -> None:
@@ -94,6 +178,9 @@ class ReferenceSequence:
         is deterministic: the same QP to the bit), with the builder of a fresh instance of the
         problem: the arrays the old builder shares between snapshots may be what was changed."""
         if not indices:
+            return
+        if self.rebuilt:
+            self.qps.renew()
             return
         if self.source is None:
             raise RuntimeError("this reference sequence has no problem to rebuild its snapshots from")
@@ -115,13 +202,13 @@ def reference_backend(builder) -> str:
     return "exact-structured" if builder.sparse or getattr(builder, "limits", None) is not None else "exact"
 
 
-def _exact_solutions(qps: list[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
+def _exact_solutions(qps: Sequence[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
     """The exact solutions by an LU of the KKT matrix, independent of the rollout's Schur route:
     dense (``exact-lu``) for dense snapshots, SuperLU (``exact-sparse``) for sparse ones."""
-    if qps and qps[0].has_inequalities:  # no closed form: qpbench.analysis.inequality_reference
+    if len(qps) and qps[0].has_inequalities:  # no closed form: qpbench.analysis.inequality_reference
         reference = _inequality_reference(qps)
         return reference.x, reference.y_eq
-    checker = create_backend("exact-sparse" if qps and qps[0].is_sparse else "exact-lu")
+    checker = create_backend("exact-sparse" if len(qps) and qps[0].is_sparse else "exact-lu")
     xs, ys = [], []
     for qp in qps:
         sol = checker.solve(qp, checker.prepare(qp))
@@ -130,7 +217,7 @@ def _exact_solutions(qps: list[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
     return np.array(xs), np.array(ys)
 
 
-def _inequality_reference(qps: list[QPSnapshot]):
+def _inequality_reference(qps: Sequence[QPSnapshot]):
 
     return inequality_reference(qps)
 
@@ -163,15 +250,16 @@ def reference_sequence(
             finally:
                 if tick is not None:
                     tick(-1)
-    qps: list[QPSnapshot] = []
     instance = instantiate(problem)
     reference = reference_backend(instance.builder)
     tick = progress("reference", total) if progress else None
+    states = _States()  # (the states and exact solutions only: no snapshot is held)
     run = rollout(
-        problem, create_backend(reference), instance=instance, steps=steps, on_qp=qps.append, noise=None, on_step=tick
+        problem, create_backend(reference), instance=instance, steps=steps, on_qp=states, noise=None, on_step=tick
     )
     if tick is not None:
         tick(-1)
+    qps = states.sequence(problem)
     if run.status == INFEASIBLE and problem.limits is not None and problem.limits.task == "hard":
         # a hard limited task: its QPs along the soft form's states (qpbench.analysis.infeasibility)
         qps, run = hard_sequence(problem, steps, reference)
@@ -180,8 +268,13 @@ def reference_sequence(
             f"{problem.name}: the open loop has no reference sequence: the {reference} backend's closed-loop run "
             f"stopped at step {run.failed_step} ({run.status}: {run.reason}); the QPs after it do not exist"
         )
-    limits = _inequality_reference(qps) if qps and qps[0].has_inequalities else None
-    x, y = (limits.x, limits.y_eq) if limits is not None else _exact_solutions(qps)
+    limits = _inequality_reference(qps) if len(qps) and qps[0].has_inequalities else None
+    if limits is not None:
+        x, y = limits.x, limits.y_eq
+    elif states.inequalities is False and len(states.x) == len(qps):  # (solved as they came)
+        x, y = np.array(states.x), np.array(states.y)
+    else:
+        x, y = _exact_solutions(qps)
     sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y, source=problem, limits=limits)
     if cache_file is not None:
 
@@ -190,10 +283,10 @@ def reference_sequence(
                 np.savez(
                     handle,
                     hash=np.array(problem.hash),
-                    step=np.array([qp.step for qp in qps]),
-                    t=np.array([qp.t for qp in qps]),
-                    q=np.array([qp.q_state for qp in qps]),
-                    qd=np.array([qp.qd_state for qp in qps]),
+                    step=qps.step,
+                    t=qps.t,
+                    q=qps.q,
+                    qd=qps.qd,
                     x=x,
                     y=y,
                     **({} if limits is None else limits.arrays()),
@@ -270,12 +363,11 @@ def _load_cached(
         raise DataFileError(f"{path}: its initial state is not the problem's")
     if not (all_finite(data["q"]) and all_finite(data["qd"])):
         raise DataFileError(f"{path}: its states hold NaN or inf")
-    qps = []
-    for k, t, q, qd in zip(data["step"], data["t"], data["q"], data["qd"]):
-        qps.append(builder.build(float(t), q, qd, int(k))[0])
-        if tick is not None:
-            tick(int(k))
-    if data.sizes["n"] != qps[0].n or data.sizes["p"] != qps[0].n_eq or (limited and data.sizes["r"] != qps[0].n_ineq):
+    qps = RebuiltQPs(problem, data["t"].copy(), data["step"].copy(), data["q"].copy(), data["qd"].copy())
+    first = builder.build(float(data["t"][0]), data["q"][0], data["qd"][0], 0)[0]
+    if tick is not None:
+        tick(K - 1)
+    if data.sizes["n"] != first.n or data.sizes["p"] != first.n_eq or (limited and data.sizes["r"] != first.n_ineq):
         raise DataFileError(f"{path}: its solutions do not have the sizes of the problem's QPs")
     limits = InequalityReference.from_arrays(data) if limited else None
     sequence = ReferenceSequence(
@@ -485,12 +577,10 @@ def replay(
             np.full(K, -1, dtype=np.int64),
             0,
             [],
-            np.array([qp.step for qp in qps]),
-            np.array([qp.t for qp in qps]),
+            *steps_and_times(qps),
             _reference_status(sequence),
         )
     structured = backend.capabilities.structure
-    handed = qps if structured else [qp.without_structure() for qp in qps]  # (the arrays shared)
     K = len(qps)
     metrics = {name: np.full(K, np.nan) for name in METRICS}
     solve_ns = np.zeros(K, dtype=np.int64)
@@ -498,14 +588,21 @@ def replay(
     iterations = np.full(K, -1, dtype=np.int64)
     status, reasons, solutions = [], [], []
     watchdog = Watchdog(backend.budget)
+    rebuilt = isinstance(sequence, ReferenceSequence) and sequence.rebuilt
     if isinstance(sequence, ReferenceSequence):
         sequence.seal()
+    first = qps[0] if structured else qps[0].without_structure()  # (the arrays shared)
+    sealed = qps[0].digest() if rebuilt else None  # (with the arrays the builder shares)
+    changed: list[int] = []
     stopped: str | None = None
     with watchdog:  # (the setup counts against the run budget)
         start = time.perf_counter_ns()
-        setup_error = guarded_setup(backend, Dimensions.of(handed[0], period), handed[0], watchdog)
+        setup_error = guarded_setup(backend, Dimensions.of(first, period), first, watchdog)
         setup_time = time.perf_counter_ns() - start
-        for k, qp in enumerate(qps):
+        for k in range(K):
+            qp = qps[k]
+            handed = qp if structured else qp.without_structure()
+            before = qp.content() if rebuilt else None
             if stopped is None and k and watchdog.expired():
                 stopped = watchdog.budget.run_message(k)
             if stopped is not None:
@@ -513,7 +610,7 @@ def replay(
             elif setup_error is not None:
                 sol = Solution(None, FAILED, reason=setup_error)
             else:
-                sol = guarded_solve(backend, handed[k], watchdog)
+                sol = guarded_solve(backend, handed, watchdog)
             if keep_solutions:
                 solutions.append(sol)
             status.append(sol.status)
@@ -523,10 +620,14 @@ def replay(
                 iterations[k] = sol.iterations
             for name, value in accuracy(qp, sol, x_ref[k]).items():
                 metrics[name][k] = value
+            if rebuilt and (qp.tampered() is not None or handed.tampered() is not None or qp.content() != before):
+                changed.append(k)  # (the step's own arrays: the next steps are built afresh)
             if on_step is not None:
                 on_step(k)
+    if rebuilt and qps[0].digest() != sealed:  # the arrays every step shares (P, the groups) changed
+        changed = list(range(K))
     if isinstance(sequence, ReferenceSequence):
-        changed = sequence.verify()
+        changed = sorted({*changed, *sequence.verify()})
         for k in changed:
             status[k] = FAILED
             reasons[k] = "the backend changed this step's QP in place (found after the replay; the QP was rebuilt)"
@@ -543,10 +644,17 @@ def replay(
         iterations,
         setup_time,
         solutions,
-        np.array([qp.step for qp in qps]),
-        np.array([qp.t for qp in qps]),
+        *steps_and_times(qps),
         _reference_status(sequence),
     )
+
+
+def steps_and_times(qps: Sequence[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:
+    """The step indices and times (s) of a sequence's QPs (read from the states of
+    :class:`RebuiltQPs`, without building them)."""
+    if isinstance(qps, RebuiltQPs):
+        return np.array(qps.step), np.array(qps.t)
+    return np.array([qp.step for qp in qps]), np.array([qp.t for qp in qps])
 
 
 def _reference_status(sequence) -> list[str] | None:
@@ -566,14 +674,14 @@ def driving_problem(problem):
     return Problem(spec, f"{problem.source} (soft form, w = {DRIVER_WEIGHT:g}, driving the states)")
 
 
-def hard_sequence(problem, steps: int | None, backend: str) -> tuple[list[QPSnapshot], object]:
+def hard_sequence(problem, steps: int | None, backend: str) -> tuple[RebuiltQPs, object]:
     """The hard QPs of ``problem`` at the states of its soft form's closed loop (module
-    docstring), driven by ``backend``; returns the snapshots and the driving rollout."""
+    docstring), driven by ``backend``; returns the QPs (:class:`RebuiltQPs` of ``problem``) and
+    the driving rollout."""
     driver = driving_problem(problem)
     if driver is None:
         raise ValueError(f"{problem.name}: not a hard limited task; no soft form drives it")
-    states: list[QPSnapshot] = []
-    run = rollout(driver, create_backend(backend), steps=steps, on_qp=states.append, noise=None)
-    builder = instantiate(problem).builder
-    qps = [builder.build(qp.t, qp.q_state, qp.qd_state, qp.step)[0] for qp in states]
-    return qps, run
+    states = _States()
+    states.inequalities = True  # (its own QPs are not the sequence's: nothing to solve as they come)
+    run = rollout(driver, create_backend(backend), steps=steps, on_qp=states, noise=None)
+    return states.sequence(problem), run

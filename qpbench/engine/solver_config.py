@@ -11,6 +11,9 @@ A file is a TOML list of ``[[solver]]`` tables::
 
     applies = "limits"            # optional: run it only on problems with a [limits] section
                                   # ("limits") or only on those without ("no-limits")
+    cold = false                  # optional: the open loop replays a warm-starting solver warm
+                                  # only (default true: warm and cold); also a top-level key,
+                                  # for every table of the file (quick.toml: false)
 
     [solver.problems.point-to-point]   # optional per-problem settings, merged over `settings`
     alpha = 25.0
@@ -48,6 +51,9 @@ class SolverEntry:
     label: str
     backend: str
     settings: dict[str, Any] = field(default_factory=dict)
+    #: whether the open loop replays it cold too when it warm starts (its ``warm_start`` setting
+    #: off): the configuration file's ``cold`` key (per solver table, or for the whole file)
+    cold: bool = True
 
     @property
     def capabilities(self) -> Capabilities:
@@ -144,9 +150,14 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
     name = _problem_name(problem)
     limited = None if problem is None or isinstance(problem, str) else problem.limits is not None
     source, raw = _read(name_or_path)
-    unknown = set(raw) - {"description", "solver"}
+    unknown = set(raw) - {"description", "solver", "cold"}
     if unknown:
-        raise SolverConfigError(f"{source}: unknown key(s) {sorted(unknown)}; a file has description and [[solver]]")
+        raise SolverConfigError(
+            f"{source}: unknown key(s) {sorted(unknown)}; a file has description, cold and [[solver]]"
+        )
+    cold_default = raw.get("cold", True)
+    if not isinstance(cold_default, bool):
+        raise SolverConfigError(f"{source}: field 'cold' must be true or false, got {cold_default!r}")
     tables = raw.get("solver")
     if not isinstance(tables, list) or not tables:
         raise SolverConfigError(f"{source}: needs at least one [[solver]] table")
@@ -156,11 +167,14 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
         where = f"{source}: solver[{k}]"
         if not isinstance(table, dict):
             raise SolverConfigError(f"{where}: must be a table")
-        extra = set(table) - {"backend", "label", "settings", "problems", "applies"}
+        extra = set(table) - {"backend", "label", "settings", "problems", "applies", "cold"}
         if extra:
             raise SolverConfigError(
-                f"{where}: unknown key(s) {sorted(extra)}; known: backend, label, settings, problems, applies"
+                f"{where}: unknown key(s) {sorted(extra)}; known: backend, label, settings, problems, applies, cold"
             )
+        cold = table.get("cold", cold_default)
+        if not isinstance(cold, bool):
+            raise SolverConfigError(f"{where}: field 'cold' must be true or false, got {cold!r}")
         applies = table.get("applies")
         if applies is not None and applies not in APPLIES:
             raise SolverConfigError(f"{where}: field 'applies' must be one of {list(APPLIES)}, got {applies!r}")
@@ -186,7 +200,7 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
             raise SolverConfigError(f"{where}: label {label!r} is used twice; give each solver its own label")
         _check_label(label, labels, where)
         labels.add(label)
-        entry = SolverEntry(label, backend, settings)
+        entry = SolverEntry(label, backend, settings, cold)
         try:
             entry.create()
         except (UnknownBackendError, ValueError, TypeError) as exc:

@@ -630,7 +630,8 @@ def render_markdown(
             "## Open loop: every solver on the same QPs",
             "",
             "The QP sequence of the exact backend's closed-loop run, fed to every solver in order; solvers that "
-            "warm start run warm and cold. Accuracy against the exact KKT solution (see `qpbench.analysis.accuracy`): "
+            "warm start run warm, and cold too where the solver configuration asks (its `cold` key). Accuracy "
+            "against the exact KKT solution (see `qpbench.analysis.accuracy`): "
             "relative primal error `||x - x*|| / max(1, ||x*||)`, primal and dual residuals and duality gap as "
             "qpbenchmark defines them, medians over the steps.",
             "",

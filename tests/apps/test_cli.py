@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -18,7 +19,8 @@ REQUIRED_SUMMARY = [
     "solve_time_median_us",
     "solve_time_p95_us",
 ]
-REQUIRED_STEPS = ["solver", "step", "t", "arm", "tracking_error"]
+REQUIRED_STEPS = ["solver", "step", "t", "tracking_error_max", "consensus_error_max", "solve_time_ns", "iterations"]
+REQUIRED_ARMS = ["solver", "step", "t", "arm", "tracking_error", "q_0", "qdd_5"]
 
 
 @pytest.fixture(scope="module")
@@ -45,12 +47,20 @@ def test_run_writes_every_output(run_dir):
     summary = pd.read_csv(run_dir / "summary.csv")
     assert set(REQUIRED_SUMMARY) <= set(summary.columns)
     assert summary["solver"].tolist() == ["exact", "exact-lu"] and (summary["status"] == "solved").all()
-    steps = pd.read_parquet(run_dir / "steps.parquet")
+    steps = pd.read_parquet(run_dir / "steps.parquet")  # the team's scalars: every step
     assert set(REQUIRED_STEPS) <= set(steps.columns)
-    assert len(steps) == 2 * 2501 * 4  # solvers x steps x arms
-    assert steps["tracking_error"].max() < 1e-3
+    assert len(steps) == 2 * 2501  # solvers x steps
+    assert steps["tracking_error_max"].max() < 1e-3
+    arms = pd.read_parquet(run_dir / "arms.parquet")  # per arm: every 3rd step (auto), the last, the extremes
+    assert set(REQUIRED_ARMS) <= set(arms.columns)
+    kept = set(arms["step"])
+    assert set(range(0, 2501, 3)) | {2500} <= kept and len(kept) < 2501 and len(arms) == 2 * 4 * len(kept)
+    full = steps[steps.solver == "exact"].set_index("step")
+    # the per-arm records' worst arm is the team table's scalar at every kept step
+    worst = arms[arms.solver == "exact"].groupby("step")["tracking_error"].max()
+    assert np.array_equal(worst.to_numpy(), full.loc[worst.index, "tracking_error_max"].to_numpy())
     # the two exact variants drive the arms along the same trajectory
-    a, b = (steps[steps.solver == s].reset_index(drop=True) for s in ("exact", "exact-lu"))
+    a, b = (arms[arms.solver == s].reset_index(drop=True) for s in ("exact", "exact-lu"))
     assert (a["q_0"] - b["q_0"]).abs().max() < 1e-9
     meta = json.loads((run_dir / "run.json").read_text())
     for key in ("numpy", "pin", "qpsolvers", "osqp", "clarabel", "proxsuite"):
@@ -128,8 +138,9 @@ def test_record_every_thins_the_records_not_the_summary(tmp_path, run_dir):
         )
         == 0
     )
-    steps = pd.read_parquet(tmp_path / "steps.parquet")
-    assert sorted(steps["step"].unique()) == list(range(0, 2501, 10))
+    assert len(pd.read_parquet(tmp_path / "steps.parquet")) == 2501  # the team's scalars: every step
+    kept = set(pd.read_parquet(tmp_path / "arms.parquet")["step"])
+    assert set(range(0, 2501, 10)) | {2500} <= kept < set(range(2501))
     thin = pd.read_csv(tmp_path / "summary.csv").iloc[0]
     full = pd.read_csv(run_dir / "summary.csv").iloc[0]
     assert thin["tracking_error_max"] == full["tracking_error_max"]

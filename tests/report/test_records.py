@@ -1,0 +1,96 @@
+"""The run directory's records: thinned per-arm records give the same tables as every step, the
+team's per-step scalars are kept at every step, and the extremes of each joint are in the kept
+steps."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from qpbench.apps.orchestrate import RunSpec, execute
+from qpbench.core import records
+from qpbench.core.records import auto_record_every, kept_steps
+from qpbench.engine.solver_config import resolve_solvers
+from qpbench.report.run import render, write_run
+from qpbench.spec.problem import load_problem
+
+#: A short horizon of a limited problem (the limits section reads the per-arm records) with a
+#: warm-starting solver (the open loop's thinned metrics).
+PROBLEM, DURATION = "pentagram-limited", "0.3"
+
+
+@pytest.fixture(scope="module")
+def result():
+    problem = load_problem(PROBLEM, [f"time.duration={DURATION}"])
+    spec = RunSpec(problem, tuple(resolve_solvers("exact-structured,osqp", problem)), cache=None, limit_costs=False)
+    return execute(spec, say=lambda message: None)
+
+
+def _write(result, out, every):
+    spec = result.spec
+    write_run(
+        out, spec.problem, result.rollouts, result.solvers, 1, every, result.replays, None, result.timer_overhead_ns
+    )
+    return out
+
+
+def _tables(report: str) -> list[str]:
+    """The report's lines but the one that says how the records were thinned."""
+    return [line for line in report.splitlines() if not line.startswith("- records:")]
+
+
+def test_thinned_records_give_the_tables_of_every_step(result, tmp_path):
+    full = _write(result, tmp_path / "full", 1)
+    thin = _write(result, tmp_path / "thin", 7)
+    assert json.loads((thin / "run.json").read_text())["record_every"] == 7
+    # (the same rollouts written twice: every table of report.md, the limits section's included, to the
+    # digit; summary.csv and open_loop.csv byte for byte)
+    assert _tables((thin / "report.md").read_text()) == _tables((full / "report.md").read_text())
+    for name in ("summary.csv", "open_loop.csv"):
+        assert (thin / name).read_bytes() == (full / name).read_bytes()
+    # the team's scalars at every step, identical; the per-arm records thinned
+    team_full, team_thin = (pd.read_parquet(d / "steps.parquet") for d in (full, thin))
+    pd.testing.assert_frame_equal(team_thin, team_full)
+    assert len(team_full) == 2 * (result.spec.problem.steps + 1)
+    arms_full, arms_thin = (pd.read_parquet(d / "arms.parquet") for d in (full, thin))
+    assert len(arms_thin) < len(arms_full) / 3
+    # a re-rendering from the stored files gives the same report
+    before = (thin / "report.md").read_text()
+    render(thin)
+    assert (thin / "report.md").read_text() == before
+
+
+def test_kept_steps_hold_every_joint_extreme(result):
+    run = result.rollouts[0]
+    keep = kept_steps(run, 50)
+    assert keep[0] == 0 and keep[-1] == len(run.t) - 1 and np.all(np.diff(keep) > 0)
+    for data, both in ((run.q, True), (run.qd, False), (run.qdd, False)):
+        values = data if both else np.abs(data)
+        for j in range(values.shape[1]):
+            assert np.nanmax(values[keep, j]) == np.nanmax(values[:, j])
+            if both:
+                assert np.nanmin(values[keep, j]) == np.nanmin(values[:, j])
+    assert np.array_equal(kept_steps(run, 1), np.arange(len(run.t)))
+
+
+def test_auto_record_every_keeps_about_record_steps(monkeypatch):
+    assert auto_record_every(300) == 1
+    assert auto_record_every(20000) == 21  # the pentagram: 20 001 steps, 953 kept and the extremes
+    monkeypatch.setattr(records, "RECORD_STEPS", 10)
+    assert auto_record_every(99) == 10
+
+
+def test_files_are_typed_and_written_per_rollout(result, tmp_path):
+    out = _write(result, tmp_path / "run", 5)
+    team = pq.ParquetFile(out / "steps.parquet")
+    schema = team.schema_arrow
+    assert str(schema.field("solver").type).startswith("dictionary")
+    assert str(schema.field("step").type) == "int32" and str(schema.field("solve_time_ns").type) == "int64"
+    assert team.metadata.num_row_groups == len(result.rollouts)  # one rollout at a time
+    replays = pd.read_parquet(out / "open_loop.parquet")
+    # the open loop's thinned metrics: null off the kept steps, the timings at every step
+    assert replays["solve_time_us"].notna().all()
+    kept = replays["primal_error"].notna() | (replays["status"] != "solved")
+    assert kept.sum() < len(replays) / 3
