@@ -55,7 +55,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtri  # (the normal quantile; scipy.stats, 0.4 s to import, is not needed)
 
 from qpbench.core.records import Rollout
 
@@ -123,7 +123,7 @@ def noise_level(model: str, amplitude: float, draws: int, confidence: float = GA
         raise ValueError(f"noise_level: draws must be a positive integer, got {draws!r}")
     if not 0 < confidence < 1:
         raise ValueError(f"noise_level: confidence must be in (0, 1), got {confidence!r}")
-    return float(amplitude * norm.isf((1.0 - confidence) / (2.0 * draws)))
+    return float(amplitude * -ndtri((1.0 - confidence) / (2.0 * draws)))  # (the normal's isf, scipy.stats.norm.isf)
 
 
 def residual_bound(

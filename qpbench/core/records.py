@@ -1,6 +1,13 @@
-"""The per-step records of rollouts as a long-format table (``steps.parquet``).
+"""The per-step records of rollouts, and the tables a run directory stores them in.
 
-One row per solver, step and arm. Columns and units:
+A run directory (docs/outputs.md) holds them in two files, written one rollout at a time
+(:func:`write_tables`): ``steps.parquet``, the team's per-step scalars at every step
+(:func:`team_table`), and ``arms.parquet``, the per-arm and per-joint records at the kept steps
+(:func:`arms_table`, :func:`kept_steps`); the open loop's per-step records are
+``open_loop.parquet`` (:func:`replay_table`). The long format of :func:`steps_frame`
+(:meth:`Rollout.to_frame`), one row per solver, step and arm with the team's columns repeated on
+each arm's row, is the library's table of one rollout. Its columns and units (``arms.parquet``
+has those of an arm, ``steps.parquet`` the team's, with times in ns):
 
 ========================  =====================================================================
 ``solver``, ``step``,     backend name, step index ``k``, time ``t = k tau`` (s), arm number

@@ -20,7 +20,7 @@ REQUIRED_SUMMARY = [
     "solve_time_p95_us",
 ]
 REQUIRED_STEPS = ["solver", "step", "t", "tracking_error_max", "consensus_error_max", "solve_time_ns", "iterations"]
-REQUIRED_ARMS = ["solver", "step", "t", "arm", "tracking_error", "q_0", "qdd_5"]
+REQUIRED_ARMS = ["solver", "step", "t", "arm", "tracking_error", "q_0", "qdd_0"]
 
 
 @pytest.fixture(scope="module")

@@ -57,11 +57,13 @@ def test_a_microsecond_period_is_refused_naming_the_period(monkeypatch):
 
 
 def test_run_refuses_with_the_record_every_way_out(monkeypatch, tmp_path, capsys):
-    """Two solvers on the 10 s three-axis task: about 240 MiB (19 MiB of records, 62 MiB of steps
-    tables, the report's share) against a 200 MiB budget; 156 MiB at --record-every 10."""
+    """Two solvers on the 10 s three-axis task at --record-every 1: about 240 MiB (19 MiB of
+    records, 62 MiB of steps tables, the report's share) against a 200 MiB budget; 156 MiB at
+    --record-every 10 (the default keeps about 1000 steps: every 11th)."""
     monkeypatch.setenv(BUDGET_VARIABLE, str(200 / 1024))
     out = tmp_path / "out"
-    assert main(["run", "three-axis-circle", "--solvers", "exact,exact-lu", "--out", str(out), "--quiet"]) == 2
+    command = ["run", "three-axis-circle", "--solvers", "exact,exact-lu", "--out", str(out), "--quiet"]
+    assert main([*command, "--record-every", "1"]) == 2
     err = capsys.readouterr().err
     assert "steps tables" in err and "--record-every N" in err and "more than the 0.195 GiB available" in err
     assert not out.exists()  # refused before any work
