@@ -53,8 +53,9 @@ def test_run_writes_every_output(run_dir):
     assert steps["tracking_error_max"].max() < 1e-3
     arms = pd.read_parquet(run_dir / "arms.parquet")  # per arm: every 3rd step (auto), the last, the extremes
     assert set(REQUIRED_ARMS) <= set(arms.columns)
-    kept = set(arms["step"])
-    assert set(range(0, 2501, 3)) | {2500} <= kept and len(kept) < 2501 and len(arms) == 2 * 4 * len(kept)
+    for _, rows in arms.groupby("solver"):  # (each solver's extremes are its own)
+        kept = set(rows["step"])
+        assert set(range(0, 2501, 3)) | {2500} <= kept and len(kept) < 2501 and len(rows) == 4 * len(kept)
     full = steps[steps.solver == "exact"].set_index("step")
     # the per-arm records' worst arm is the team table's scalar at every kept step
     worst = arms[arms.solver == "exact"].groupby("step")["tracking_error"].max()
