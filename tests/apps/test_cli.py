@@ -61,8 +61,9 @@ def test_run_writes_every_output(run_dir):
     worst = arms[arms.solver == "exact"].groupby("step")["tracking_error"].max()
     assert np.array_equal(worst.to_numpy(), full.loc[worst.index, "tracking_error_max"].to_numpy())
     # the two exact variants drive the arms along the same trajectory
-    a, b = (arms[arms.solver == s].reset_index(drop=True) for s in ("exact", "exact-lu"))
-    assert (a["q_0"] - b["q_0"]).abs().max() < 1e-9
+    a, b = (arms[arms.solver == s].set_index(["step", "arm"]) for s in ("exact", "exact-lu"))
+    both = a.index.intersection(b.index)  # (the steps both kept)
+    assert len(both) > 4 * 800 and (a.loc[both, "q_0"] - b.loc[both, "q_0"]).abs().max() < 1e-9
     meta = json.loads((run_dir / "run.json").read_text())
     for key in ("numpy", "pin", "qpsolvers", "osqp", "clarabel", "proxsuite"):
         assert meta["packages"][key], key
