@@ -1,60 +1,127 @@
-"""The tracebacks and hangs a hostile sweep found (issue 23): each input is refused with an error
-naming the argument, file or field and what to do (on the command line: exit 2 and one line, no
-traceback), or the misbehaviour is a recorded failure.
-
-The misbehaving backends are the plugins of ``tests/fixtures/hostile_plugin`` (on ``PYTHONPATH`` for the
-command-line tests) or small classes here for the in-process ones.
-"""
+"""Hostile inputs: problem, robot, solver and plugin files, command-line arguments and library
+arguments are refused with an error naming the file, field or argument."""
 
 from __future__ import annotations
 
+import importlib.resources
+import math
 import os
-import shutil
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
-import mujoco
-import numpy as np
 import pandas as pd
 import pinocchio as pin
 import pytest
+from hostile_support import SHORT, TINY, one_line_error
 
 import qpbench
-from qpbench.apps.export import export_sequence, rebuild_step
-from qpbench.backends import FAILED, Backend, create_backend
+from qpbench.backends import Backend, create_backend
 from qpbench.cli import main
-from qpbench.core.budget import TimeBudget
-from qpbench.core.errors import ProblemFileError, RecordFileError
+from qpbench.core.errors import BackendSettingError, ProblemFileError, UnknownBackendError
+from qpbench.core.names import UnsafePathError, path_under
 from qpbench.engine.replay import reference_sequence, replay
 from qpbench.engine.simulate import rollout
+from qpbench.engine.solver_config import SolverConfigError, load_solver_config, resolve_solvers
 from qpbench.spec.problem import load_problem, problem_from_dict
 
-HOSTILE = Path(__file__).resolve().parents[1] / "fixtures" / "hostile_plugin"
-SHORT = ["--set", "time.duration=0.05", "--set", "metrics.transient=0"]
 
+def test_a_plugin_constructor_that_raises_is_a_clear_error(tmp_path, capsys):
+    import qpbench.backends as backends
 
-def cli(args, cwd, timeout=240):
-    """``qpbench ARGS`` in a subprocess (its own command line, as a user runs it) that finds the
-    hostile plugins."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(HOSTILE), env.get("PYTHONPATH", "")])
-    return subprocess.run(
-        [sys.executable, "-m", "qpbench.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
-    )
+    class Refuses(Backend):
+        name = "refuses"
 
+        def __init__(self, **settings):
+            raise RuntimeError("constructor refuses")
 
-def one_line_error(capsys) -> str:
-    """The command's stderr, checked to be one ``qpbench: error:`` line and no traceback."""
+        def solve(self, qp, prepared=None):
+            return None
+
+    real = backends.backend_class
+    try:
+        backends.backend_class = lambda name: Refuses if name == "refuses" else real(name)
+        code = main(
+            [
+                "run",
+                "three-axis-circle",
+                *SHORT,
+                "--solvers",
+                "exact,refuses",
+                "--mode",
+                "closed-loop",
+                "--out",
+                str(tmp_path / "out"),
+                "--quiet",
+            ]
+        )
+    finally:
+        backends.backend_class = real
+    assert code == 2
     err = capsys.readouterr().err
-    assert "Traceback" not in err
-    assert err.startswith("qpbench: error: ") and err.count("\n") == 1, err
-    return err
+    assert "backend 'refuses'" in err and "constructor raised RuntimeError: constructor refuses" in err
 
 
-# --- 1. a problem file nested 20000 deep ----------------------------------------------------
+def test_list_names_a_backend_that_does_not_load(tmp_path):
+    broken = tmp_path / "broken"
+    dist = broken / "qpbench_broken-0.1.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: qpbench-broken\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[qpbench.backends]\nbroken-one = qpbench_no_such_module:Nothing\n")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(broken), env.get("PYTHONPATH", "")])
+    result = subprocess.run(
+        [sys.executable, "-m", "qpbench.cli", "list"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    line = next(line for line in result.stdout.splitlines() if "broken-one" in line)
+    assert "does not load" in line and "qpbench-broken" in line
+    assert "1 backend(s) do not load" in result.stderr
+    assert "exact " in result.stdout  # the others are still listed
+
+
+def _problem_file(tmp_path: Path, name: str) -> Path:
+    text = (importlib.resources.files("qpbench.problems") / "three-axis-circle.toml").read_text()
+    assert 'name = "three-axis-circle"' in text
+    path = tmp_path / "climbs.toml"
+    path.write_text(text.replace('name = "three-axis-circle"', f"name = {name!r}".replace("'", '"')))
+    return path
+
+
+@pytest.mark.parametrize("name", ["../../escaped-run", "/../../../x", "..", ".", "a/b", "two words", "x\\y"])
+def test_a_problem_name_that_is_not_one_folder_name_is_refused(tmp_path, name):
+    path = _problem_file(tmp_path, name)
+    with pytest.raises(ProblemFileError, match=r"climbs\.toml: field 'name': .* is not a safe name"):
+        load_problem(str(path))
+
+
+def test_run_refuses_a_climbing_name_before_writing_anything(tmp_path, monkeypatch, capsys):
+    """``name = "../../escaped-run"`` put the default output two folders above ``reports/``."""
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    path = _problem_file(tmp_path, "../../escaped-run")
+    code = main(["run", str(path), "--set", "time.duration=0.02", "--solvers", "exact", "--quiet"])
+    assert code == 2
+    assert "field 'name'" in capsys.readouterr().err
+    assert not (tmp_path / "escaped-run").exists() and not list(tmp_path.rglob("escaped-run"))
+
+
+def test_paths_from_names_stay_inside_their_folder(tmp_path):
+    assert path_under(tmp_path, "run-1") == (tmp_path / "run-1").resolve()
+    for parts in (("..", "x"), ("/etc",), ("a", "..", "..", "x"), ("",)):
+        with pytest.raises(UnsafePathError, match="outside"):
+            path_under(tmp_path, *parts)
+    (tmp_path / "link").symlink_to(tmp_path.parent)
+    with pytest.raises(UnsafePathError):
+        path_under(tmp_path, "link", "escaped")
+
 
 DEEP = 20000
 
@@ -96,8 +163,6 @@ def test_a_resolved_table_nested_too_deep_is_refused():
         problem_from_dict({"name": "x", "extra": table}, "run.json")
 
 
-# --- 2. URDF robots ---------------------------------------------------------------------------
-
 GOOD = textwrap.dedent("""
     name = "tiny"
     [time]
@@ -122,6 +187,7 @@ GOOD = textwrap.dedent("""
     omega = 0.2
 """)
 
+
 ONE_JOINT = """<robot name="r">
   <link name="base"/>
   <link name="tool"/>
@@ -131,6 +197,7 @@ ONE_JOINT = """<robot name="r">
   </joint>
 </robot>
 """
+
 
 ENTITIES = """<?xml version="1.0"?>
 <!DOCTYPE robot [
@@ -148,6 +215,7 @@ ENTITIES = """<?xml version="1.0"?>
   </joint>
 </robot>
 """
+
 
 EXTERNAL = """<?xml version="1.0"?>
 <!DOCTYPE robot [<!ENTITY secret SYSTEM "file:///etc/hostname">]>
@@ -222,70 +290,6 @@ def test_a_robot_table_may_not_shadow_a_built_in_robot(tmp_path):
     assert problem_from_dict(builtin.resolved, "run.json").hash == builtin.hash
 
 
-# --- 3. rebuild_step with a bad states.npz ---------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    out = tmp_path_factory.mktemp("export")
-    export_sequence(load_problem("three-axis-circle", ["time.duration=0.01"]), out, steps=2)
-    return out
-
-
-def spoiled(exported, tmp_path, change) -> Path:
-    """A copy of the export whose states.npz is changed by ``change(states)``."""
-    copy = tmp_path / "export"
-    shutil.copytree(exported, copy)
-    with np.load(copy / "states.npz") as data:
-        states = {key: data[key] for key in data.files}
-    change(states)
-    np.savez(copy / "states.npz", **states)
-    return copy
-
-
-def test_rebuild_step_of_a_good_export(exported):
-    assert rebuild_step(exported, 1).step == 1
-
-
-@pytest.mark.parametrize(
-    "change, message",
-    [
-        (lambda s: s.update(q=np.zeros((3, 5))), r"array 'q' has shape \(3, 5\).*expected \(3, 12\)"),
-        (lambda s: s.update(qd=s["qd"][:1]), r"array 'qd' has shape \(1, 12\)"),
-        (lambda s: s.update(t=np.zeros((3, 2))), r"array 't' has shape \(3, 2\)"),
-        (lambda s: s.update(step=np.array(["a", "b", "c"])), r"'step' must be a vector of integers"),
-        (lambda s: s["q"].__setitem__((1, 0), np.nan), r"array 'q' holds NaN"),
-        (lambda s: s.pop("qd"), r"lacks the array\(s\) \['qd'\]"),
-    ],
-    ids=["wide-q", "short-qd", "t-2d", "step-strings", "nan", "missing-key"],
-)
-def test_rebuild_step_names_a_bad_states_file(exported, tmp_path, change, message):
-    copy = spoiled(exported, tmp_path, change)
-    with pytest.raises(RecordFileError, match=message) as raised:
-        rebuild_step(copy, 1)
-    assert str(copy / "states.npz") in str(raised.value)
-
-
-@pytest.mark.parametrize("k", [3, -1, 10**9])
-def test_rebuild_step_out_of_range_names_the_file(exported, k):
-    with pytest.raises(RecordFileError, match=rf"states.npz: step {k} is not in this export, which holds steps 0\.\.2"):
-        rebuild_step(exported, k)
-
-
-@pytest.mark.parametrize("k", ["1", 1.0, True, None])
-def test_rebuild_step_of_a_step_that_is_no_integer(exported, k):
-    with pytest.raises(TypeError, match="argument 'k' must be an integer"):
-        rebuild_step(exported, k)
-
-
-# --- 4. the library API -----------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def short():
-    return load_problem("three-axis-circle", ["time.duration=0.01"])
-
-
 def test_the_library_names_a_wrong_argument(short):
     exact = create_backend("exact")
     with pytest.raises(TypeError, match=r"argument 'backend' must be a qpbench Backend.*create_backend\('exact'\)"):
@@ -318,50 +322,6 @@ def test_the_library_names_a_wrong_argument(short):
     assert rollout(short, exact, steps=0).steps_planned == 0
 
 
-# --- 5. conformance under the guard -------------------------------------------------------------
-
-
-def test_conformance_refuses_more_steps_than_the_sequences_have(capsys):
-    assert main(["conformance", "exact", "--steps", "100000000"]) == 2
-    err = one_line_error(capsys)
-    assert "--steps" in err and "5000" in err  # the limit: pentagram, 5 s at 1 ms
-    assert main(["conformance", "exact", "--steps", "0"]) == 2
-    assert "--steps" in one_line_error(capsys)
-
-
-@pytest.mark.slow  # the default run stays under four minutes; run with -m slow
-def test_conformance_isolated_survives_a_segfault_and_prints_its_summary(tmp_path):
-    result = cli(["conformance", "hostile-segfault", "--steps", "5", "--isolate"], tmp_path)
-    assert result.returncode == 1, result.stderr
-    assert "Traceback" not in result.stderr
-    lines = result.stdout.splitlines()
-    failed = [line for line in lines if "FAILED" in line]
-    # along each sequence (step 3 is met) and the unmodified-input check (steps 0..4)
-    assert len(failed) == 4 and all("died of SIGSEGV" in line for line in failed), result.stdout
-    assert lines[-1] == "hostile-segfault: 5 of 9 checks pass, 4 fail (3 do not apply)"  # the bounded checks
-
-
-@pytest.mark.slow
-def test_conformance_isolated_kills_a_native_hang_at_the_step_budget(tmp_path):
-    result = cli(["conformance", "hostile-native-hang", "--steps", "5", "--isolate", "--step-budget", "2"], tmp_path)
-    assert result.returncode == 1, result.stderr
-    failed = [line for line in result.stdout.splitlines() if "FAILED" in line]
-    assert len(failed) == 4 and all("made no progress for 2 s" in line for line in failed), result.stdout
-    assert result.stdout.splitlines()[-1] == "hostile-native-hang: 5 of 9 checks pass, 4 fail"
-
-
-@pytest.mark.slow
-def test_conformance_interrupts_a_python_hang_in_process(tmp_path):
-    result = cli(["conformance", "hostile-sleep", "--steps", "5", "--step-budget", "1"], tmp_path)
-    assert result.returncode == 1, result.stderr
-    failed = [line for line in result.stdout.splitlines() if "FAILED" in line]
-    assert len(failed) == 3 and all("over the per-step time budget of 1 s" in line for line in failed), result.stdout
-    assert result.stdout.splitlines()[-1] == "hostile-sleep: 6 of 9 checks pass, 3 fail"
-
-
-# --- 6. unreasonable counts in problem files ----------------------------------------------------
-
-
 @pytest.mark.parametrize(
     "overrides, field, limit",
     [
@@ -382,83 +342,332 @@ def test_a_reasonable_count_is_accepted():
     assert problem.simulation.mujoco.substeps == 1000
 
 
-# --- 7. budgets over setup and the plant step; a thread left running ---------------------------
+def install_plugin(root, monkeypatch, module: str, source: str, entry_points: dict[str, str]) -> None:
+    """A plugin distribution ``module`` (its code and dist-info with ``qpbench.backends`` entry
+    points) on ``sys.path``."""
+    (root / f"{module}.py").write_text(textwrap.dedent(source))
+    dist = root / f"{module}-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module}\nVersion: 0.1\n")
+    lines = "".join(f"{name} = {target}\n" for name, target in entry_points.items())
+    (dist / "entry_points.txt").write_text(f"[qpbench.backends]\n{lines}")
+    monkeypatch.syspath_prepend(str(root))
 
 
-class SlowSetup(Backend):
-    """Solves exactly, after a setup that sleeps for an hour."""
+# -- backend settings: checked against the type of their default -------------------------------
 
-    name = "slow-setup"
+SETTINGS_PLUGIN = """
+    import numpy as np
+    from qpbench.backends import Backend, Solution
+    from qpbench.backends.exact import ExactCholesky
 
-    def __init__(self, **settings):
-        super().__init__(**settings)
-        self.exact = create_backend("exact")
-
-    def setup(self, dims, qp=None):
-        time.sleep(3600)
-
-    def solve(self, qp, prepared=None):
-        return self.exact.solve(qp, self.exact.prepare(qp))
+    class Typed(ExactCholesky):
+        name = "typed"
+        DEFAULTS = {"flag": False, "count": 3, "scale": 1.0, "mode": "fast", "table": {}, "seed": None}
+"""
 
 
-def test_a_setup_past_the_run_budget_is_interrupted(short):
-    run = rollout(short, SlowSetup(budget=TimeBudget(None, 1.0)))
-    assert run.status == FAILED and run.failed_step == 0
-    assert "setup failed: the setup was interrupted: the run passed its time budget of 1 s" in run.reason
-    result = replay(SlowSetup(budget=TimeBudget(None, 1.0)), reference_sequence(short, 2))
-    assert result.status == [FAILED] * 3 and "the setup was interrupted" in result.reasons[0]
+@pytest.fixture
+def typed_plugin(tmp_path, monkeypatch):
+    install_plugin(
+        tmp_path, monkeypatch, "qpbench_typed_plugin", SETTINGS_PLUGIN, {"typed": "qpbench_typed_plugin:Typed"}
+    )
 
 
-def test_the_mujoco_plant_step_is_held_to_the_step_budget(monkeypatch):
-    problem = load_problem("three-axis-circle", ["time.duration=0.01", 'simulation.plant="mujoco"'])
-    calls = []
-    step = mujoco.mj_step
+@pytest.mark.parametrize(
+    "settings,expected",
+    [
+        ({"flag": "no"}, "a boolean"),  # bool("no") is True: it used to run with the flag on
+        ({"flag": 0}, "a boolean"),
+        ({"count": 2.5}, "an integer"),
+        ({"count": True}, "an integer"),
+        ({"scale": "1.0"}, "a number"),
+        ({"scale": False}, "a number"),
+        ({"mode": 1}, "a string"),
+        ({"table": [1, 2]}, "a table"),
+    ],
+)
+def test_plugin_setting_of_the_wrong_type_is_named(typed_plugin, settings, expected):
+    ((key, value),) = settings.items()
+    with pytest.raises(BackendSettingError) as info:
+        create_backend("typed", **settings)
+    message = str(info.value)
+    assert "backend 'typed'" in message and f"setting {key!r}" in message and repr(value) in message
+    assert f"must be {expected}" in message
 
-    def hangs_on_the_third_call(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 3:
-            time.sleep(3600)
-        return step(*args, **kwargs)
 
-    monkeypatch.setattr(mujoco, "mj_step", hangs_on_the_third_call)
-    run = rollout(problem, create_backend("exact", budget=TimeBudget(1.0, None)))
-    assert run.status == FAILED and run.failed_step == 2
-    assert "the plant step took" in run.reason and "per-step time budget of 1 s" in run.reason
+def test_plugin_settings_of_the_right_type_are_kept(typed_plugin):
+    backend = create_backend("typed", flag=True, count=4, scale=2, mode="slow", table={"a": 1}, seed=7)
+    assert backend.settings == {"flag": True, "count": 4, "scale": 2, "mode": "slow", "table": {"a": 1}, "seed": 7}
+
+
+@pytest.mark.parametrize(
+    "name,settings",
+    [
+        ("osqp", {"warm_start": "no"}),
+        ("osqp", {"eps_abs": "1e-6"}),  # OSQP's own setting, against OSQP's default
+        ("osqp", {"polishing": 1}),
+        ("clarabel", {"max_iter": 2.5}),
+        ("proxsuite", {"eps_abs": True}),
+        ("qpsolvers:daqp", {"warm_start": "yes"}),
+        ("ntznn", {"alpha": "70"}),
+        ("ntznn", {"activation": 3}),
+        ("cvxpy", {"solver_options": []}),
+    ],
+)
+def test_builtin_backend_setting_of_the_wrong_type(name, settings):
+    with pytest.raises(BackendSettingError, match=rf"backend '{name}': setting '{next(iter(settings))}'"):
+        create_backend(name, **settings)
+
+
+def test_warm_start_no_in_a_solver_file_names_the_file(tmp_path):
+    path = tmp_path / "solvers.toml"
+    path.write_text('[[solver]]\nbackend = "osqp"\nsettings = { warm_start = "no" }\n')
+    with pytest.raises(SolverConfigError, match=rf"{path}: solver\[1\] \(osqp\): .*'warm_start' = 'no' .*a boolean"):
+        load_solver_config(str(path))
+
+
+# -- labels --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        # 7 and "7" were two labels that became one in every table and figure file
+        (
+            '[[solver]]\nbackend = "exact"\nlabel = 7\n[[solver]]\nbackend = "exact-lu"\nlabel = "7"\n',
+            r"solver\[1\]: field 'label' must be a non-empty string, got 7",
+        ),
+        ('[[solver]]\nbackend = "exact"\nlabel = ""\n', r"field 'label' must be a non-empty string"),
+        (
+            '[[solver]]\nbackend = "exact"\nlabel = "a"\n[[solver]]\nbackend = "exact-lu"\nlabel = "a"\n',
+            r"solver\[2\]: label 'a' is used twice",
+        ),
+        ('[[solver]]\nbackend = "exact"\nsettings = "fast"\n', r"field 'settings' must be a table"),
+        ('[[solver]]\nbackend = "ntznn"\n[solver.problems]\npentagram = 3\n', r"field 'problems' must be a table"),
+    ],
+)
+def test_bad_labels_and_tables_name_the_file(tmp_path, text, message):
+    path = tmp_path / "solvers.toml"
+    path.write_text(text)
+    with pytest.raises(SolverConfigError, match=message):
+        load_solver_config(str(path))
+
+
+def test_a_solver_named_twice_is_rejected(capsys):
+    with pytest.raises(SolverConfigError, match=r"--solvers lists 'exact' more than once"):
+        resolve_solvers("exact,osqp,exact")
+    assert main(["run", "three-axis-circle", "--solvers", "exact,exact", *TINY]) == 2
+    assert "lists 'exact' more than once" in capsys.readouterr().err
+
+
+def test_unknown_solver_lists_the_known(capsys):
+    assert main(["run", "three-axis-circle", "--solvers", "exact,gurobi", *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "unknown solver 'gurobi'; available backends:" in err and "osqp" in err and "exact-lu" in err
+    with pytest.raises(UnknownBackendError, match=r"qpsolvers has \[.*'daqp'.*\] installed"):
+        create_backend("qpsolvers:gurobi")
+
+
+# -- command-line numbers ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["run", "three-axis-circle", "--threads", "0"], "--threads: must be a positive integer (>= 1), got 0"),
+        (["run", "three-axis-circle", "--threads", "-2"], "--threads: must be a positive integer (>= 1), got -2"),
+        (["export", "three-axis-circle", "--out", "x", "--threads", "0"], "--threads: must be a positive integer"),
+        (["run", "three-axis-circle", "--steps", "-3"], "--steps: must be a non-negative integer (>= 0), got -3"),
+        (
+            ["export", "three-axis-circle", "--out", "x", "--steps", "-1"],
+            "--steps: must be a non-negative integer (>= 0), got -1",
+        ),
+        (["run", "three-axis-circle", "--steps", "ten"], "--steps: must be an integer, got 'ten'"),
+    ],
+)
+def test_bad_counts_are_usage_errors(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "qpbench-results").exists()
 
 
 @pytest.mark.slow  # the default run stays under four minutes; run with -m slow
-def test_a_thread_left_by_a_backend_does_not_keep_qpbench_alive(tmp_path):
-    out = tmp_path / "out"
-    args = ["run", "three-axis-circle", *SHORT, "--solvers", "hostile-thread,exact", "--mode", "closed-loop"]
-    result = cli([*args, "--out", str(out), "--quiet", "--no-cache"], tmp_path, timeout=400)
-    assert result.returncode == 0, result.stderr
-    assert "non-daemon thread(s) left running" in result.stderr and "'hostile-pool'" in result.stderr
-    summary = pd.read_csv(out / "summary.csv").set_index("solver")
-    assert summary.loc["hostile-thread", "status"] == "solved"
-    assert (out / "report.md").is_file()
+def test_run_prints_the_steps_it_ran(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "three-axis-circle", "--solvers", "exact", "--steps", "20", "--out", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "closed loop 51 steps, open loop 21 steps" in printed  # not 20001, not 51 for the replay
 
 
-# --- 8. os._exit inside a solve ----------------------------------------------------------------
+# -- robot descriptions ------------------------------------------------------------------------
+
+ROBOT_PROBLEM = """
+name = "custom"
+[time]
+duration = 0.01
+[path]
+kind = "point"
+point = [0.3, 0.0, 0.2]
+[arms]
+count = 1
+robot = "two"
+[initial]
+mode = "given"
+q = [[0.1, 0.2]]
+[gains]
+gamma = 1.0
+varrho = 1.0
+vs = 1.0
+rho = 1.0
+mu = 1.0
+omega = 0.0
+[robots.two]
+convention = "standard"
+{extra}
+rows = [{{ a = {a}, alpha = 0.0 }}, {{ a = 0.2, alpha = 0.0 }}]
+"""
 
 
-@pytest.mark.slow
-def test_os_exit_in_a_solve_is_a_failed_rollout_under_isolation(tmp_path):
-    out = tmp_path / "out"
-    args = ["run", "three-axis-circle", *SHORT, "--solvers", "hostile-os-exit,exact", "--mode", "closed-loop"]
-    result = cli([*args, "--isolate", "--out", str(out), "--quiet", "--no-cache"], tmp_path)
-    assert result.returncode == 3, result.stderr
-    summary = pd.read_csv(out / "summary.csv").set_index("solver")
-    assert summary.loc["hostile-os-exit", "status"] == "failed"
-    assert "exited with status 0 without a result after step 2" in summary.loc["hostile-os-exit", "reason"]
-    assert summary.loc["exact", "status"] == "solved"
+@pytest.mark.parametrize(
+    "a,extra,field",
+    [
+        ("0.3", 'home = "up"', "field 'home' must be a list of finite joint values"),
+        ("0.3", "home = [0.0, nan]", "field 'home' must be a list of finite joint values"),
+        ("nan", "", "rows[1].a must be a finite number (m or rad), got nan"),
+        ("inf", "", "rows[1].a must be a finite number"),
+        ('"x"', "", "rows[1].a must be a finite number"),
+    ],
+)
+def test_bad_dh_values_name_the_file_and_field(tmp_path, a, extra, field):
+    path = tmp_path / "custom.toml"
+    path.write_text(ROBOT_PROBLEM.format(a=a, extra=extra))
+    with pytest.raises(ProblemFileError) as info:
+        load_problem(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: field 'robots.two'") and field in message
 
 
-@pytest.mark.slow
-def test_os_exit_without_isolation_leaves_no_half_written_output(tmp_path):
-    """What the README documents: in-process, nothing can record an ``os._exit``; the run ends
-    with the backend's status and ``--out`` is left as it was (here: absent)."""
-    out = tmp_path / "out"
-    args = ["run", "three-axis-circle", *SHORT, "--solvers", "hostile-os-exit", "--mode", "closed-loop"]
-    result = cli([*args, "--out", str(out), "--quiet", "--no-cache"], tmp_path)
-    assert result.returncode == 0
-    assert not out.exists()
+# -- plugins that fail to import ----------------------------------------------------------------
+
+
+def test_entry_point_that_fails_to_import_names_the_distribution(tmp_path, monkeypatch, capsys):
+    install_plugin(
+        tmp_path,
+        monkeypatch,
+        "qpbench_broken_plugin",
+        "import qpbench_no_such_dependency\n",
+        {"broken": "qpbench_broken_plugin:Solver", "missing": "qpbench_broken_plugin_nowhere:Solver"},
+    )
+    with pytest.raises(UnknownBackendError) as info:
+        create_backend("broken")
+    message = str(info.value)
+    assert "'qpbench_broken_plugin'" in message and "qpbench_broken_plugin:Solver" in message
+    assert "ModuleNotFoundError" in message and "qpbench_no_such_dependency" in message
+    assert main(["run", "three-axis-circle", "--solvers", "exact,missing", *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "backend 'missing' (entry point missing = 'qpbench_broken_plugin_nowhere:Solver'" in err
+    assert "distribution 'qpbench_broken_plugin'" in err
+    assert main(["list"]) == 0  # listing reads the names only, and still works
+
+
+# -- a transient not shorter than the run --------------------------------------------------------
+
+
+def test_a_transient_longer_than_the_run_is_clipped_with_a_warning(run_dir):
+    """three-axis-circle sets metrics.transient = 2 s; the run is shortened to 0.05 s. The
+    after-transient metrics used to be NaN (blank in the report) with nothing said."""
+
+    summary = pd.read_csv(run_dir / "summary.csv", keep_default_na=False)
+    row = summary.iloc[0]
+    assert math.isfinite(float(row["tracking_error_max"])) and math.isfinite(float(row["tracking_error_rms"]))
+    assert float(row["tracking_error_max"]) < 1e-3  # the exact backend tracks the circle
+    assert "metrics.transient = 2 s is not shorter than the run (0.05 s)" in row["warnings"]
+    assert "t >= 0.025 s" in row["warnings"]
+    report = (run_dir / "report.md").read_text()
+    assert "### Warnings" in report and "metrics.transient = 2 s is not shorter" in report
+
+
+def test_the_clipped_window_is_the_second_half_of_the_run():
+    from qpbench.analysis.metrics import summarize
+    from qpbench.backends import create_backend
+    from qpbench.engine.simulate import rollout
+
+    problem = load_problem("three-axis-circle", ["time.duration=0.05"])
+    run = rollout(problem, create_backend("exact"))
+    clipped = summarize(run, 2.0, duration=problem.duration)
+    explicit = summarize(run, 0.025, duration=problem.duration)
+    assert clipped["tracking_error_max"] == explicit["tracking_error_max"] and explicit["warnings"] == ""
+    assert clipped["tracking_error_max"] == run.tracking_error[run.t >= 0.025].max()
+
+
+def test_a_warm_up_longer_than_the_run_is_clipped_with_a_warning(tmp_path):
+    """metrics.warmup_steps = 10 on a 6-step run used to blank every solve time."""
+
+    out = tmp_path / "run"
+    assert (
+        main(
+            [
+                "run",
+                "three-axis-circle",
+                "--solvers",
+                "exact",
+                "--set",
+                "time.duration=0.005",
+                "--out",
+                str(out),
+                "--quiet",
+                "--no-cache",
+            ]
+        )
+        == 0
+    )
+    for name in ("summary.csv", "open_loop.csv"):
+        row = pd.read_csv(out / name, keep_default_na=False).iloc[0]
+        assert math.isfinite(float(row["solve_time_median_us"])), name
+        assert "metrics.warmup_steps = 10 would leave out all 6 solved step(s)" in row["warnings"], name
+    report = (out / "report.md").read_text()
+    assert report.count("metrics.warmup_steps = 10 would leave out all 6") == 2
+
+
+@pytest.mark.parametrize(
+    "labels,message",
+    [
+        (["osqp:1", "osqp-1"], "would write the same figure files"),
+        (["Exact", "exact"], "would write the same figure files"),
+        (["a/b"], "path separator"),
+        (["osqp (warm)"], "ends like the open loop's warm/cold runs"),
+    ],
+)
+def test_labels_that_would_share_figure_files_are_rejected(tmp_path, labels, message):
+    path = tmp_path / "solvers.toml"
+    path.write_text("".join(f'[[solver]]\nbackend = "exact"\nlabel = "{label}"\n' for label in labels))
+    with pytest.raises(SolverConfigError, match=message):
+        load_solver_config(str(path))
+
+
+@pytest.mark.parametrize("period", ["1e-320", "1e-300"])
+def test_a_vanishing_period_is_a_field_error(period):
+    """duration / period overflowed to inf and round(inf) raised OverflowError."""
+    with pytest.raises(ProblemFileError, match=r"field 'time.period': .* steps of the duration"):
+        load_problem("pentagram", [f"time.period={period}"])
+
+
+def test_run_names_overrides_given_as_one_string():
+    """``qpbench.run(p, "exact", overrides="time.duration=0.05")``: the string was split into
+    characters ("override 't' must have the form key=value"); a TypeError naming the argument."""
+    with pytest.raises(TypeError, match="argument 'overrides' must be a list of 'key=value' strings"):
+        qpbench.run("three-axis-circle", "exact", overrides="time.duration=0.05")
+
+
+def test_export_sequence_names_a_wrong_argument(tmp_path):
+    """``export_sequence(problem, 5)``: "expected str, bytes or os.PathLike object, not int"."""
+    problem = qpbench.load_problem("three-axis-circle", ["time.duration=0.01"])
+    with pytest.raises(TypeError, match="argument 'out_dir' must be a folder path, got int 5"):
+        qpbench.export_sequence(problem, 5)
+    with pytest.raises(TypeError, match="argument 'problem' must be a Problem"):
+        qpbench.export_sequence("three-axis-circle", tmp_path / "exp")
+    assert not (tmp_path / "exp").exists()
