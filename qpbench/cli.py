@@ -211,6 +211,8 @@ def cmd_export(args) -> int:
     )  # checked before any work
     if output.replaces:
         print(f"qpbench: note: {output.replaces}", file=sys.stderr)
+    for stale in output.removed:
+        print(f"qpbench: note: removed {stale.name}, left beside --out by a run that was killed", file=sys.stderr)
     total = problem.steps if args.steps is None else min(args.steps, problem.steps)
     bar = _bar(total + 1, f"export {problem.name}", _shown(args))
     try:

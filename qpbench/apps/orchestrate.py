@@ -362,15 +362,12 @@ def execute(
         output = OutputDirectory(spec.out, "run", problem.hash, force=spec.force, problem_name=problem.name)
         if output.replaces:
             say(f"qpbench: note: {output.replaces}")
+        for stale in output.removed:
+            say(f"qpbench: note: removed {stale.name}, left beside --out by a run that was killed")
     try:  # the staging folder goes with any error (and Ctrl-C with no checkpoint to keep)
         cache = _cache(spec, say)
         if output is not None:
             checkpoints = Checkpoints(spec.out, spec.resume_key())
-            result.resumed = checkpoints.count()
-            if result.resumed:
-                say(
-                    f"qpbench: resuming: {result.resumed} finished rollout(s) or replay(s) kept from an interrupted run"
-                )
         noise = problem.noise if spec.noise == "problem" else spec.noise
         with threadpool_limits(limits=spec.threads):
             result.timer_overhead_ns = timer_overhead_ns()
@@ -417,9 +414,11 @@ def execute(
                     except NoReferenceError as exc:
                         result.notes.append(f"no open loop: {exc}")
                         say(f"qpbench: {exc}")
+                _say_resumed(result, checkpoints, say)
             except KeyboardInterrupt:
                 if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
                     raise
+                _say_resumed(result, checkpoints, say)
                 result.interrupted = True
                 result.rollouts, result.replays = _finished(spec, checkpoints)
                 result.notes.append(
@@ -435,6 +434,14 @@ def execute(
             output.discard()
         raise
     return result
+
+
+def _say_resumed(result: RunResult, checkpoints: Checkpoints | None, say: Callable[[str], None]) -> None:
+    """Record and say how many finished rollouts and replays came from an interrupted run's
+    checkpoints: those that passed their checks (a discarded one is computed again, not counted)."""
+    result.resumed = 0 if checkpoints is None else checkpoints.loaded
+    if result.resumed:
+        say(f"qpbench: resuming: {result.resumed} finished rollout(s) or replay(s) kept from an interrupted run")
 
 
 def _memory_record(result: RunResult) -> dict[str, Any]:

@@ -100,6 +100,8 @@ def run_robustness(
     output = OutputDirectory(Path(out), "robustness", problem.hash, force=force, problem_name=problem.name)
     if output.replaces:
         say(f"qpbench: note: {output.replaces}")
+    for stale in output.removed:
+        say(f"qpbench: note: removed {stale.name}, left beside --out by a run that was killed")
     try:
         with threadpool_limits(limits=threads):
             table, theory = sweep_noise(

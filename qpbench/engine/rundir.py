@@ -25,6 +25,7 @@ before use: a file planted there can at worst be discarded, never run.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.resources
 import json
@@ -38,6 +39,11 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+
+try:
+    import fcntl
+except ImportError:  # (not on Windows: stale staging folders are then left in place)
+    fcntl = None
 
 from qpbench.core.atomic import write_with
 from qpbench.core.datafile import DataFileError, NpzData, Schema, read_npz
@@ -140,6 +146,12 @@ def refuse_own_files(target: str | os.PathLike, what: str = "--out") -> None:
     ``--force`` does, would delete qpbench itself), or is the user's home folder or the
     filesystem's root: refused whatever ``--force`` says."""
     resolved = Path(target).resolve()
+    cwd = Path.cwd().resolve()
+    if resolved == cwd or resolved in cwd.parents:
+        raise OutputDirectoryError(
+            f"{target}: {what} is the working directory{'' if resolved == cwd else ' or a folder holding it'}; an "
+            "output replaces its folder: choose a folder of its own (the default is qpbench-results/<problem>)"
+        )
     if resolved == Path(resolved.anchor) or resolved == Path.home().resolve():
         raise OutputDirectoryError(
             f"{target}: {what} is {'the filesystem root' if resolved == Path(resolved.anchor) else 'your home folder'}; "
@@ -177,6 +189,86 @@ def refuse_reference_report(target: str | os.PathLike, force: bool) -> None:
 #: The longest last part of an output path (bytes): the staging and old folders beside it,
 #: ``.<name>.staging-<12 hex>``, must fit the 255 bytes of a file name.
 MAX_NAME_BYTES = 255 - len(".") - len(".staging-") - 12
+#: The file in every committed output that lists the files qpbench wrote there (one relative
+#: path a line): any other file in ``--out`` is the user's, and is never replaced.
+INVENTORY = ".qpbench-files"
+#: Where a foreign file is named, at most this many are listed.
+NAMED = 5
+
+
+def _files_under(directory: Path) -> list[str]:
+    """Every file and symlink under ``directory`` (relative POSIX paths, sorted); empty folders too."""
+    found = []
+    for root, dirs, files in os.walk(directory):
+        here = Path(root)
+        for name in files:
+            found.append((here / name).relative_to(directory).as_posix())
+        for name in dirs:
+            path = here / name
+            if path.is_symlink() or not any(path.iterdir()):
+                found.append(path.relative_to(directory).as_posix() + "/")
+    return sorted(found)
+
+
+def _written_by_qpbench(directory: Path, kind: str) -> set[str]:
+    """The files of ``directory`` qpbench wrote: those its :data:`INVENTORY` lists, or (an output
+    committed before the inventory existed) its manifest, the data files the manifest records,
+    ``report.md`` and the PNG figures under ``figures/``."""
+    try:
+        return set((directory / INVENTORY).read_text(encoding="utf-8").splitlines()) | {INVENTORY}
+    except (OSError, UnicodeDecodeError):
+        pass
+    manifest = _manifest(directory, kind) or {}
+    recorded = manifest.get("files")
+    written = {MANIFESTS[kind], "report.md"} | (set(recorded) if isinstance(recorded, dict) else set())
+    figures = directory / "figures"
+    if figures.is_dir() and not figures.is_symlink():
+        written |= {f"figures/{path.name}" for path in figures.glob("*.png") if path.is_file()}
+    return written
+
+
+def foreign_files(directory: Path, kind: str) -> list[str]:
+    """The files under ``directory`` that qpbench did not write there (:func:`_written_by_qpbench`)."""
+    written = _written_by_qpbench(directory, kind)
+    return [name for name in _files_under(directory) if name not in written]
+
+
+def _try_lock(path: Path) -> int | None:
+    """An open descriptor of the folder ``path`` holding an exclusive ``flock`` (released when the
+    process ends, however it ends), or None when another process holds it (or it cannot be opened)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def remove_stale_staging(target: Path) -> list[Path]:
+    """Remove the staging and old folders beside ``target`` (``.<name>.staging-<id>``,
+    ``.<name>.old-<id>``) that no running qpbench holds: a running run holds a ``flock`` on its
+    staging folder until it ends, so a folder nobody holds was left by a killed run. Returns the
+    folders removed (none without ``fcntl``)."""
+    if fcntl is None or not target.parent.is_dir():
+        return []
+    removed = []
+    for pattern in (f".{target.name}.staging-*", f".{target.name}.old-*"):
+        for path in sorted(target.parent.glob(pattern)):
+            if path.is_symlink() or not path.is_dir():
+                continue
+            fd = _try_lock(path)
+            if fd is None:
+                continue
+            try:
+                shutil.rmtree(path, ignore_errors=True)
+            finally:
+                os.close(fd)
+            removed.append(path)
+    return removed
 
 
 class OutputDirectory:
@@ -205,6 +297,8 @@ class OutputDirectory:
         self.kind = kind
         self.run_id = uuid.uuid4().hex
         self.replaces: str | None = None  # a note when an earlier output of the problem is replaced
+        self.removed: list[Path] = []  # staging folders of killed runs removed (said by the caller)
+        self._lock: int | None = None
         try:
             if self.target.is_symlink():  # write where the link points (committing would replace the link)
                 self.target = self.target.resolve()
@@ -217,8 +311,11 @@ class OutputDirectory:
         parent = self.target.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
+            self.removed = remove_stale_staging(self.target)
             self.staging = parent / f".{self.target.name}.staging-{self.run_id[:12]}"
             self.staging.mkdir()
+            if fcntl is not None:
+                self._lock = _try_lock(self.staging)  # held until the run ends: not stale
         except OSError as exc:
             raise OutputDirectoryError(
                 f"{self.target}: cannot write the output here ({exc.strerror or exc}); choose a writable --out"
@@ -233,7 +330,17 @@ class OutputDirectory:
         if not os.access(target, os.W_OK) or not os.access(target.parent, os.W_OK):
             raise OutputDirectoryError(f"{target}: --out is not writable; choose a writable --out")
         refuse_reference_report(target, force)
-        if force or not any(target.iterdir()):
+        if not any(target.iterdir()):
+            return
+        foreign = foreign_files(target, self.kind)
+        if foreign:
+            shown = ", ".join(foreign[:NAMED]) + (f" and {len(foreign) - NAMED} more" if len(foreign) > NAMED else "")
+            raise OutputDirectoryError(
+                f"{target}: --out holds {len(foreign)} file(s) qpbench did not write there ({shown}); an output "
+                "replaces its folder, so they would be deleted: move them, or choose another --out "
+                "(--force does not replace files qpbench did not write)"
+            )
+        if force:
             return
         manifest = _manifest(target, self.kind)
         if manifest is None:
@@ -257,7 +364,18 @@ class OutputDirectory:
             )
 
     def commit(self) -> Path:
-        """Move the complete staging directory into place (the old output, if any, goes)."""
+        """Move the complete staging directory into place (the old output, if any, goes), with its
+        :data:`INVENTORY`; the old output is checked again for files qpbench did not write (one
+        added while the run ran stops the commit, the new output left in the staging folder)."""
+        inventory = [name for name in _files_under(self.staging) if name != INVENTORY]
+        (self.staging / INVENTORY).write_text("".join(f"{name}\n" for name in inventory), encoding="utf-8")
+        if self.target.is_dir() and not self.target.is_symlink():
+            foreign = foreign_files(self.target, self.kind)
+            if foreign:
+                raise OutputDirectoryError(
+                    f"{self.target}: --out now holds file(s) qpbench did not write there ({', '.join(foreign[:NAMED])}), "
+                    "added while the run ran; the output is not replaced: move them and run again"
+                )
         old = None
         if self.target.exists():
             old = self.target.parent / f".{self.target.name}.old-{self.run_id[:12]}"
@@ -265,11 +383,19 @@ class OutputDirectory:
         os.replace(self.staging, self.target)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+        self._unlock()
         return self.target
 
     def discard(self) -> None:
         """Remove the staging directory (the run wrote nothing to keep)."""
         shutil.rmtree(self.staging, ignore_errors=True)
+        self._unlock()
+
+    def _unlock(self) -> None:
+        if self._lock is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._lock)
+            self._lock = None
 
 
 def file_digests(directory: Path, names: list[str]) -> dict[str, str]:
@@ -331,6 +457,7 @@ class Checkpoints:
 
     def __init__(self, target: Path, key: dict[str, Any]) -> None:
         digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        self.loaded = 0  # the checkpoints that passed their checks and were used
         target = Path(target).absolute()  # (not moved by a backend's os.chdir)
         self.directory = target.parent / f".{target.name}.partial-{digest}"
         try:
@@ -363,7 +490,9 @@ class Checkpoints:
             saved = str(data["checkpoint"][()])
             if saved != name:
                 raise DataFileError(f"{path}: holds the checkpoint of {saved!r}, not of {name!r}")
-            return decode(data)
+            piece = decode(data)
+            self.loaded += 1
+            return piece
         except (DataFileError, TypeError, KeyError, IndexError) as exc:  # (decode's checks miss none, to be sure)
             warnings.warn(f"discarding the checkpoint of {name} ({exc}); it is computed again", stacklevel=2)
             path.unlink(missing_ok=True)

@@ -920,3 +920,117 @@ def test_the_realtime_study_render_of_a_folder_without_its_files_is_a_clear_erro
     (tmp_path / "period.json").write_text(DEEP_JSON)
     assert study([str(REPO / "sweeps" / "realtime.toml"), "--out", str(tmp_path), "--render"]) == 2
     assert "period.json: cannot be read as JSON" in capsys.readouterr().err
+
+
+# Nothing lost (issue 33): files qpbench did not write are never replaced, with or without --force
+
+
+def _committed(out: Path, name: str = "three-axis-circle", problem_hash: str = "h1") -> None:
+    """A committed run output of ``name`` in ``out``, as ``qpbench run`` leaves one."""
+    output = rundir.OutputDirectory(out, "run", problem_hash, problem_name=name)
+    (output.staging / "run.json").write_text(json.dumps({"problem_name": name, "problem_hash": problem_hash}))
+    (output.staging / "report.md").write_text("# report\n")
+    (output.staging / "figures").mkdir()
+    (output.staging / "figures" / "fig3_exact.png").write_bytes(b"png")
+    output.commit()
+
+
+@pytest.mark.parametrize("force", [False, True], ids=["plain", "force"])
+def test_a_rerun_into_an_output_with_a_file_added_refuses_and_names_it(tmp_path, force):
+    out = tmp_path / "real"
+    _committed(out)
+    (out / "precious.txt").write_text("mine")
+    with pytest.raises(rundir.OutputDirectoryError, match=r"precious\.txt"):
+        rundir.OutputDirectory(out, "run", "h1", force=force, problem_name="three-axis-circle")
+    assert (out / "precious.txt").read_text() == "mine"
+    assert not list(tmp_path.glob(".real.staging-*"))
+
+
+def test_a_rerun_into_its_own_output_still_replaces_it(tmp_path):
+    out = tmp_path / "real"
+    _committed(out)
+    _committed(out, problem_hash="h2")
+    assert json.loads((out / "run.json").read_text())["problem_hash"] == "h2"
+    assert (out / rundir.INVENTORY).read_text().splitlines() == ["figures/fig3_exact.png", "report.md", "run.json"]
+
+
+def test_force_over_a_folder_of_the_users_files_refuses(tmp_path):
+    out = tmp_path / "mine"
+    (out / "deep").mkdir(parents=True)
+    (out / "deep" / "keep.txt").write_text("mine")
+    with pytest.raises(rundir.OutputDirectoryError, match=r"deep/keep\.txt"):
+        rundir.OutputDirectory(out, "run", "h1", force=True, problem_name="three-axis-circle")
+    assert (out / "deep" / "keep.txt").read_text() == "mine"
+
+
+def test_a_file_added_while_the_run_ran_stops_the_commit(tmp_path):
+    out = tmp_path / "real"
+    _committed(out)
+    output = rundir.OutputDirectory(out, "run", "h1", problem_name="three-axis-circle")
+    (out / "late.txt").write_text("mine")
+    with pytest.raises(rundir.OutputDirectoryError, match=r"late\.txt"):
+        output.commit()
+    assert (out / "late.txt").read_text() == "mine" and (out / "run.json").is_file()
+
+
+@pytest.mark.parametrize("where", [".", "..", "../.."], ids=["cwd", "parent", "grandparent"])
+def test_an_output_that_is_or_holds_the_working_directory_is_refused(tmp_path, monkeypatch, where):
+    work = tmp_path / "a" / "b" / "work"
+    work.mkdir(parents=True)
+    (work / "keep.txt").write_text("mine")
+    monkeypatch.chdir(work)
+    with pytest.raises(rundir.OutputDirectoryError, match="working directory"):
+        rundir.OutputDirectory(where, "run", "h1", force=True, problem_name="three-axis-circle")
+    assert (work / "keep.txt").read_text() == "mine"
+
+
+def test_out_dot_force_from_the_command_line_is_refused_and_keeps_the_folder(tmp_path, monkeypatch, capsys):
+    (tmp_path / "keep.txt").write_text("mine")
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "three-axis-circle", "--solvers", "exact", *SHORT, "--out", ".", "--force", "--quiet"]) == 2
+    assert "working directory" in capsys.readouterr().err
+    assert (tmp_path / "keep.txt").read_text() == "mine"
+
+
+def test_the_staging_folder_of_a_killed_run_is_removed_by_the_next_run(tmp_path):
+    out = tmp_path / "out"
+    stale = tmp_path / ".out.staging-0123456789ab"
+    stale.mkdir()
+    (stale / "steps.parquet").write_bytes(b"half")
+    old = tmp_path / ".out.old-0123456789ab"
+    old.mkdir()
+    output = rundir.OutputDirectory(out, "run", "h1", problem_name="three-axis-circle")
+    assert sorted(p.name for p in output.removed) == [old.name, stale.name]
+    assert not stale.exists() and not old.exists()
+    assert [p.name for p in tmp_path.glob(".out.staging-*")] == [output.staging.name]
+    output.discard()
+
+
+def test_the_staging_folder_of_a_running_run_is_left_alone(tmp_path):
+    out = tmp_path / "out"
+    running = rundir.OutputDirectory(out, "run", "h1", problem_name="three-axis-circle")
+    second = rundir.OutputDirectory(out, "run", "h1", problem_name="three-axis-circle")  # (its flock is held)
+    assert second.removed == [] and running.staging.is_dir()
+    second.discard()
+    running.discard()
+
+
+def test_the_command_says_it_removed_a_killed_runs_staging_folder(tmp_path, capsys):
+    stale = tmp_path / ".out.staging-0123456789ab"
+    stale.mkdir()
+    assert main(["export", "three-axis-circle", "--steps", "1", "--out", str(tmp_path / "out")]) == 0
+    assert f"removed {stale.name}, left beside --out by a run that was killed" in capsys.readouterr().err
+    assert not stale.exists()
+
+
+def test_resuming_counts_only_the_checkpoints_that_pass_their_checks(tmp_path, brief_problem, finished, capsys):
+    """A planted checkpoint that does not fit is discarded: "resuming" is said of none."""
+    checkpoints = Checkpoints(tmp_path / "out", {"problem": brief_problem.hash})
+    save_rollout(checkpoints, finished)
+    path = checkpoints._path("closed-loop/exact")
+    path.write_bytes(b"\x00" * 100)
+    with pytest.warns(UserWarning, match="discarding the checkpoint"):
+        closed_loop(brief_problem, [EXACT], checkpoints=checkpoints)
+    assert checkpoints.count() == 1 and checkpoints.loaded == 0
+    closed_loop(brief_problem, [EXACT], checkpoints=checkpoints)
+    assert checkpoints.loaded == 1
