@@ -15,7 +15,9 @@ noise of its dynamics, :mod:`qpbench.core.noise`). Nothing outside a backend ass
 
 from __future__ import annotations
 
+import hashlib
 import os
+import threading
 import time
 from abc import ABCMeta, abstractmethod
 from collections.abc import Mapping
@@ -403,6 +405,7 @@ def guarded_setup(
     """
     if qp is not None and qp.problems() is not None:
         qp = None
+    before = content_hash(qp) if qp is not None else None  # (a write around numpy's flags shows here)
     if watchdog is not None:
         watchdog.begin("the setup", per_step=False)
     try:
@@ -418,9 +421,22 @@ def guarded_setup(
             watchdog.end()
         backend_call_returned()
     tampered = qp.tampered() if qp is not None else None
+    if tampered is None and qp is not None and content_hash(qp) != before:
+        tampered = "the values of its arrays changed (written around the read-only flags)"
     if tampered is not None:
         return f"setup failed: the backend changed the QP it was shown: {tampered}"
     return None
+
+
+def content_hash(qp: QPSnapshot) -> bytes:
+    """BLAKE2b (16 bytes) of the bytes and sizes of every array of the snapshot (the shared ones,
+    ``P`` included): :func:`guarded_setup` compares it before and after the setup, once a run, so
+    a setup that writes into the first QP through native memory is found like a solve that does."""
+    digest = hashlib.blake2b(digest_size=16)
+    for array in qp.arrays():
+        digest.update(np.int64(array.size).tobytes())
+        digest.update(array if array.flags.c_contiguous else np.ascontiguousarray(array))
+    return digest.digest()
 
 
 def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = None) -> Solution:
@@ -504,17 +520,37 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
     return solution
 
 
-def backend_version(backend: Backend) -> str:
+#: The seconds a backend's ``version()`` may take before it is recorded as unknown (a version is
+#: a string the backend has at hand: one that takes longer is taken to hang).
+VERSION_SECONDS = 10.0
+
+
+def backend_version(backend: Backend, seconds: float | None = None) -> str:
     """``backend.version()`` as recorded in ``run.json`` and a sweep's fingerprint: a plugin's
-    ``version()`` that raises or returns no string is recorded as ``unknown (...)`` with what it
-    did (the run's results are not lost to it at write time)."""
-    try:
-        version = backend.version()
-    except Exception as exc:  # a plugin's own code
-        return f"unknown (version() raised {type(exc).__name__}: {str(exc)[:120]})"
-    if not isinstance(version, str):
-        return f"unknown (version() returned a {type(version).__name__}, not a string)"
-    return version
+    ``version()`` that raises, returns no string or does not return within ``seconds``
+    (:data:`VERSION_SECONDS` by default) is recorded as ``unknown (...)`` with what it did (the
+    run's results are not lost to it at write time). The call runs in a daemon thread, which a
+    hung ``version()`` keeps until the process ends; it never holds up the run."""
+    limit = VERSION_SECONDS if seconds is None else seconds
+    outcome: list[Any] = []
+
+    def call() -> None:
+        try:
+            outcome.append(("returned", backend.version()))
+        except BaseException as exc:  # a plugin's own code (SystemExit in a thread ends only it)
+            outcome.append(("raised", exc))
+
+    worker = threading.Thread(target=call, name="qpbench-version", daemon=True)
+    worker.start()
+    worker.join(limit)
+    if not outcome:
+        return f"unknown (version() did not return within {limit:g} s)"
+    kind, value = outcome[0]
+    if kind == "raised":
+        return f"unknown (version() raised {type(value).__name__}: {str(value)[:120]})"
+    if not isinstance(value, str):
+        return f"unknown (version() returned a {type(value).__name__}, not a string)"
+    return value
 
 
 def end_forked_child(backend: Backend) -> None:

@@ -18,7 +18,18 @@ import pytest
 from hostile_support import BRIEF, EXACT, HOSTILE, ROOT, SHORT, Answers, cli, nan_duals
 
 import qpbench
-from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Capabilities, Solution, create_backend, guarded_solve
+from qpbench.backends import (
+    DIVERGED,
+    FAILED,
+    SOLVED,
+    Backend,
+    Capabilities,
+    Solution,
+    backend_version,
+    base,
+    create_backend,
+    guarded_solve,
+)
 from qpbench.cli import main
 from qpbench.core.budget import TimeBudget
 from qpbench.core.qp import QPSnapshot
@@ -857,3 +868,69 @@ def test_a_snapshot_made_of_lists_is_a_malformed_qp_not_a_traceback():
     sol = guarded_solve(create_backend("exact"), qpbench.QPSnapshot(P=[[1.0]], q=[0.0, 1.0]))
     assert sol.status == FAILED
     assert sol.reason == "malformed QP at step 0: P is a list, not a numpy array or a scipy sparse matrix"
+
+
+# Every call into a backend under the guard (issue 33): version(), setup()
+
+
+class SetupWritesQ(Backend):
+    """Shifts the first QP's q by 5 through ctypes in its setup, around the read-only flags (as native
+    code can), then solves exactly: step 0 would be solved on the tampered QP."""
+
+    name = "setup-writes-q"
+
+    def setup(self, dims, qp=None):
+        import ctypes
+
+        if qp is not None:
+            scaled = np.ascontiguousarray(qp.q) + 5.0
+            ctypes.memmove(qp.q.ctypes.data, scaled.ctypes.data, scaled.nbytes)
+
+    def solve(self, qp, prepared=None):
+        return create_backend("exact").solve(qp)
+
+
+def test_a_setup_that_writes_into_the_first_qp_natively_fails_the_rollout(problem):
+    run = rollout(problem, SetupWritesQ())
+    assert run.status == FAILED and run.failed_step == 0
+    assert "changed the QP it was shown" in run.reason
+    honest = rollout(problem, create_backend("exact"))  # the builder's QPs are intact for the next backend
+    assert honest.status == SOLVED
+
+
+def test_a_setup_that_writes_natively_fails_its_replay(problem):
+    result = replay(SetupWritesQ(), reference_sequence(problem))
+    assert result.solutions[0].status == FAILED and "changed the QP it was shown" in result.solutions[0].reason
+
+
+class HangingVersion(Backend):
+    name = "hanging-version"
+
+    def solve(self, qp, prepared=None):
+        return create_backend("exact").solve(qp)
+
+    def version(self):
+        time.sleep(3600)
+        return "never"
+
+
+class ExitingVersion(HangingVersion):
+    def version(self):
+        raise SystemExit(3)
+
+
+def test_a_version_that_never_returns_is_recorded_as_unknown_after_its_limit():
+    start = time.perf_counter()
+    assert backend_version(HangingVersion(), seconds=0.2) == "unknown (version() did not return within 0.2 s)"
+    assert time.perf_counter() - start < 60  # (not the hour the backend asks for)
+    assert backend_version(ExitingVersion(), seconds=5).startswith("unknown (version() raised SystemExit")
+
+
+def test_a_run_whose_backend_version_hangs_writes_its_output(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(base, "VERSION_SECONDS", 0.5)
+    monkeypatch.setattr(type(create_backend("exact")), "version", HangingVersion.version)
+    out = tmp_path / "out"
+    args = ["run", "three-axis-circle", "--solvers", "exact", *SHORT, "--mode", "closed-loop", "--quiet"]
+    assert main([*args, "--no-cache", "--out", str(out)]) == 0
+    recorded = json.loads((out / "run.json").read_text())
+    assert "did not return within 0.5 s" in json.dumps(recorded)

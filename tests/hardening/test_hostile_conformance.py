@@ -172,3 +172,47 @@ def test_conformance_records_its_sequences_outside_the_step_budget(monkeypatch):
         bounded=(),
     )
     assert [o.status for o in outcomes if o.check.endswith("three-axis-circle")] == ["passed", "passed"]
+
+
+# Conformance's own calls into the backend under the guard (issue 33)
+
+
+class SetupRaises(Backend):
+    name = "setup-raises"
+
+    def setup(self, dims, qp=None):
+        raise ValueError("max_iter must be positive")
+
+    def solve(self, qp, prepared=None):
+        return create_backend("exact").solve(qp)
+
+
+def test_the_unmodified_input_check_fails_a_setup_that_raises_with_its_reason():
+    sequence = conformance.recorded_sequence("three-axis-circle", 5)
+    with pytest.raises(AssertionError, match="setup failed: ValueError: max_iter must be positive"):
+        conformance.check_does_not_modify_input(SetupRaises, sequence, 5)
+
+
+class ToleranceRaises(SetupRaises):
+    name = "tolerance-raises"
+    capabilities = Capabilities(dynamic=True)
+
+    def setup(self, dims, qp=None):
+        pass
+
+    def conformance_tolerance(self):
+        raise ValueError("no tolerance today")
+
+
+def test_a_backend_that_raises_in_any_call_a_check_makes_fails_that_check_not_the_run():
+    outcomes = run_conformance(ToleranceRaises, steps=5)
+    failed = [o for o in outcomes if "the check raised ValueError: no tolerance today" in str(o)]
+    assert failed, outcomes
+
+
+@pytest.mark.slow  # the twelve checks of a native backend
+def test_qpalm_with_max_iter_0_gives_a_summary_not_a_traceback(capsys):
+    code = main(["conformance", "qpalm", "--steps", "5", "--settings", "max_iter=0"])
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err and code != 0
+    assert "max_iter" in out + err

@@ -312,7 +312,8 @@ def check_does_not_modify_input(factory: BackendFactory, sequence: ReferenceSequ
     """Solving leaves every array of the snapshots as it was."""
     backend = factory()
     qps = sequence.qps[:steps]
-    backend.setup(Dimensions.of(qps[0], sequence.period), qps[0])
+    error = guarded_setup(backend, Dimensions.of(qps[0], sequence.period), qps[0])
+    assert error is None, f"{backend.name}: {error}"
     for qp in qps:
         before = {name: copy.deepcopy(getattr(qp, name)) for name in ("P", "q", "A", "b", "G", "h", "lb", "ub")}
         guarded_solve(backend, qp)

@@ -109,7 +109,10 @@ def check_steps(steps: int, problems: tuple[str, ...] = BUILTIN_SEQUENCES, optio
 def _attempt(call: Callable[[], Any]) -> tuple[str, Any]:
     """``call()`` as ``("ok", its value)``, or ``("n/a", reason)`` for :class:`NotApplicable`,
     ``("assert", message)`` for an ``AssertionError``, ``("budget", message)`` for a check its time
-    budget interrupted outside a solve (a picklable outcome, for a worker)."""
+    budget interrupted outside a solve (a picklable outcome, for a worker). Any other exception
+    (one the backend raised in a call a check makes itself: its construction, its declared
+    tolerance, a setup) fails the check as ``("assert", message)`` naming the exception: a check
+    of a backend never takes the run down."""
     try:
         return "ok", call()
     except NotApplicable as exc:
@@ -118,6 +121,8 @@ def _attempt(call: Callable[[], Any]) -> tuple[str, Any]:
         return "assert", str(exc).split("\n")[0]
     except BudgetExceeded as exc:
         return "budget", exc.message
+    except Exception as exc:  # a backend's own code, reached outside the guard
+        return "assert", f"the check raised {type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:200]}"
 
 
 def _watched(call: Callable[[], Any], budget: TimeBudget) -> tuple[str, Any]:
