@@ -36,6 +36,7 @@ import scipy.sparse as sp
 
 from qpbench.analysis.inequality_reference import StepReference, step_arrays
 from qpbench.backends import create_backend
+from qpbench.core.arguments import check_steps
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.errors import RecordFileError
 from qpbench.core.qp import QPSnapshot
@@ -142,6 +143,7 @@ def export_sequence(
         raise TypeError(
             f"export_sequence(): argument 'out_dir' must be a folder path, got {type(out_dir).__name__} {out_dir!r:.60}"
         )
+    check_steps("export_sequence", steps)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     states: dict[str, list] = {"step": [], "t": [], "q": [], "qd": []}
@@ -238,7 +240,7 @@ def load_manifest(export_dir: str | Path) -> dict[str, Any]:
     not a manifest."""
     path = Path(export_dir) / MANIFEST
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise RecordFileError(
             f"{path}: no manifest here; is {export_dir} a directory written by qpbench export?"

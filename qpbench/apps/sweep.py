@@ -76,6 +76,7 @@ from qpbench.core.catalogue import ENTRY_POINT_GROUP
 from qpbench.core.environment import blas_threads, machine, package_versions
 from qpbench.core.errors import QPBenchError
 from qpbench.core.names import name_problem
+from qpbench.core.textfile import NotUTF8Error, read_utf8
 from qpbench.core.version import __version__
 from qpbench.engine.rundir import refuse_reference_report
 from qpbench.engine.solver_config import resolve_solvers
@@ -195,8 +196,10 @@ def load_sweep(path: str | Path) -> Sweep:
     if not path.is_file():
         raise SweepFileError(f"{path}: no such sweep file")
     try:
-        raw = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raw = tomllib.loads(read_utf8(path))
+    except NotUTF8Error as exc:
+        raise SweepFileError(str(exc)) from None
+    except tomllib.TOMLDecodeError as exc:
         raise SweepFileError(f"{path}: is not valid TOML: {exc}") from None
     known = {"name", "problems", "solvers", "seeds", "overrides", "noise", "description"}
     unknown = set(raw) - known
@@ -332,7 +335,7 @@ def _read_cell(path: Path, cell: Cell) -> pd.DataFrame:
 
 def _read_failed(path: Path, cell: Cell) -> dict[str, Any]:
     try:
-        row = json.loads(path.read_text())
+        row = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError, OSError, RecursionError) as exc:
         raise SweepFileError(f"{path}: is not a readable failed-cell record ({type(exc).__name__}: {exc})") from None
     if not isinstance(row, dict) or row.get("status") != CELL_FAILED or row.get("cell") != cell.id:
@@ -643,7 +646,7 @@ def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
     raises :class:`SweepFileError` naming the file when it is missing or malformed."""
     target = manifest_path(path)
     try:
-        manifest = json.loads(target.read_text())
+        manifest = json.loads(target.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SweepFileError(f"{target}: no such file; is {path} the output directory of a qpbench sweep?") from None
     except (json.JSONDecodeError, UnicodeDecodeError, OSError, RecursionError) as exc:

@@ -308,7 +308,7 @@ def description_from_table(
                 raise RobotDescriptionError(f"{where}: URDF file {str(path)!r} does not exist")
             what = f"field 'urdf' = {str(path)!r}"
             try:
-                xml = path.read_text()
+                xml = path.read_text(encoding="utf-8")
             except (OSError, UnicodeDecodeError) as exc:
                 raise RobotDescriptionError(f"{where}: {what}: cannot be read as a URDF text file ({exc})") from None
         check_urdf_text(xml, f"{where}: {what}")
@@ -462,6 +462,6 @@ def load_builtin_robot(name: str) -> RobotDescription:
             f"under [robots.{name}] in the problem file"
         )
     resource = importlib.resources.files("qpbench.robots") / f"{name}.toml"
-    table = tomllib.loads(resource.read_text())
+    table = tomllib.loads(resource.read_text(encoding="utf-8"))
     table.pop("name", None)
     return description_from_table(table, name, f"built-in robot {name}.toml")

@@ -19,6 +19,7 @@ import numpy as np
 
 from qpbench.analysis.accuracy import METRICS
 from qpbench.backends import FAILED
+from qpbench.core.arguments import check_steps
 from qpbench.core.budget import TimeBudget
 from qpbench.core.datafile import DataFileError, NpzData, json_field, text_array
 from qpbench.core.records import ROLLOUT_OPTIONAL, ROLLOUT_SCHEMA, Rollout, rollout_arrays, rollout_from_arrays
@@ -199,6 +200,7 @@ def open_loop(
     the cache and its QPs rebuilt) and each replay (label ``open loop / <label>``); a replay in
     an isolated worker reports no steps.
     """
+    check_steps("open_loop", steps)
     guard = guard or Guard()
     runs = []
     for entry in entries:

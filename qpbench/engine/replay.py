@@ -33,6 +33,7 @@ from qpbench.backends import (
     guarded_setup,
     guarded_solve,
 )
+from qpbench.core.arguments import check_folder, check_steps
 from qpbench.core.atomic import write_with
 from qpbench.core.budget import Watchdog
 from qpbench.core.datafile import DataFileError, read_npz
@@ -147,6 +148,13 @@ def reference_sequence(
     ``progress(label, total)`` -> ``tick(k)`` (``tick(-1)`` at the end) follows the closed loop
     that records the sequence (label ``reference``) or the rebuilding of a cached one
     (``reference (cache)``)."""
+    if not isinstance(problem, Problem):
+        raise TypeError(
+            "reference_sequence(): argument 'problem' must be a qpbench Problem (qpbench.load_problem(name)), "
+            f"got {type(problem).__name__} {problem!r:.60}"
+        )
+    check_steps("reference_sequence", steps)
+    check_folder("reference_sequence", "cache_dir", cache_dir)
     total = problem.steps + 1 if steps is None else min(steps, problem.steps) + 1
     cache_file = None
     if cache_dir is not None:

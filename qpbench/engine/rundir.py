@@ -69,7 +69,7 @@ def _manifest(path: Path, kind: str) -> dict[str, Any] | None:
     """The manifest of an output directory of ``kind``, or None when it has none (or an
     unreadable one)."""
     try:
-        return json.loads((path / MANIFESTS[kind]).read_text())
+        return json.loads((path / MANIFESTS[kind]).read_text(encoding="utf-8"))
     except (OSError, ValueError, RecursionError):  # (RecursionError: JSON nested too deep)
         return None
 

@@ -25,6 +25,7 @@ import numpy as np
 from qpbench.analysis.collision import state_violation
 from qpbench.analysis.violations import limit_violation
 from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
+from qpbench.core.arguments import check_steps
 from qpbench.core.budget import BudgetExceeded, Watchdog
 from qpbench.core.kkt import guard_pass, kkt_residual
 from qpbench.core.noise import NoiseSetting
@@ -354,11 +355,7 @@ def _check_arguments(problem: Problem, backend: Backend, steps: int | None) -> N
         raise TypeError(
             f"rollout(): argument 'backend' must be a qpbench Backend{hint}, got {type(backend).__name__} {backend!r:.60}"
         )
-    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
-        raise ValueError(
-            f"rollout(): argument 'steps' must be a non-negative integer (the run solves steps 0..steps) "
-            f"or None for the whole duration, got {steps!r}"
-        )
+    check_steps("rollout", steps)
 
 
 def _run_noise(backend: Backend, noise: NoiseSetting | None) -> NoiseSetting | None:

@@ -34,6 +34,7 @@ from qpbench.backends import Backend, Capabilities, available_backends, backend_
 from qpbench.core.catalogue import shipped_configs
 from qpbench.core.errors import QPBenchError, UnknownBackendError
 from qpbench.core.noise import make_noise
+from qpbench.core.textfile import NotUTF8Error, read_utf8
 from qpbench.spec.problem import Problem
 
 
@@ -83,7 +84,10 @@ def _read(name_or_path: str) -> tuple[str, dict[str, Any]]:
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise SolverConfigError(f"{path}: no such solver configuration file")
-        source, text = str(path), path.read_text()
+        try:
+            source, text = str(path), read_utf8(path)
+        except NotUTF8Error as exc:
+            raise SolverConfigError(str(exc)) from None
     else:
         resource = importlib.resources.files("qpbench.solvers") / f"{name_or_path}.toml"
         source, text = f"solver configuration {name_or_path}.toml", resource.read_text()

@@ -213,7 +213,7 @@ def _meta(out: Path) -> dict[str, Any]:
         path = out / f"{sweep}.json"
         if path.is_file():
             try:
-                sweeps[sweep] = json.loads(path.read_text())
+                sweeps[sweep] = json.loads(path.read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
                 raise RecordFileError(
                     f"{path}: cannot be read as JSON ({type(exc).__name__}); run the study's {sweep} sweep again"

@@ -272,7 +272,7 @@ def _read_meta(out_dir: Path) -> dict[str, Any]:
     if not meta_path.is_file():
         raise FileNotFoundError(f"{out_dir}: no run.json here; is this the output directory of a qpbench run?")
     try:
-        meta = json.loads(meta_path.read_text())
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RecordFileError(f"{meta_path}: cannot be read as JSON ({exc}); {_REDO}") from None
     except RecursionError:

@@ -29,6 +29,7 @@ from qpbench.core.errors import ProblemFileError
 from qpbench.core.names import name_problem
 from qpbench.core.paths import Path
 from qpbench.core.robot import RobotDescription, team_joint_limits
+from qpbench.core.textfile import NotUTF8Error, read_utf8
 from qpbench.spec.arms import ArmsSection
 from qpbench.spec.checker import Checker
 from qpbench.spec.collision import KEYS as COLLISION_KEYS
@@ -241,7 +242,10 @@ def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = Non
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise ProblemFileError(str(path), None, "no such problem file")
-        source, text, base_dir = str(path), path.read_text(), path.parent
+        try:
+            source, text, base_dir = str(path), read_utf8(path), path.parent
+        except NotUTF8Error as exc:
+            raise ProblemFileError(str(path), None, exc.reason) from None
     elif str(name_or_path) in builtin_problem_names():
         resource = importlib.resources.files("qpbench.problems") / f"{name_or_path}.toml"
         source, text, base_dir = f"built-in problem {name_or_path}", resource.read_text(), None

@@ -17,10 +17,12 @@ import pytest
 from hostile_support import SHORT, TINY, one_line_error
 
 import qpbench
+from qpbench.apps.export import export_sequence
 from qpbench.backends import Backend, create_backend
 from qpbench.cli import main
 from qpbench.core.errors import BackendSettingError, ProblemFileError, UnknownBackendError
 from qpbench.core.names import UnsafePathError, path_under
+from qpbench.engine.harness import open_loop
 from qpbench.engine.replay import reference_sequence, replay
 from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverConfigError, load_solver_config, resolve_solvers
@@ -671,3 +673,51 @@ def test_export_sequence_names_a_wrong_argument(tmp_path):
     with pytest.raises(TypeError, match="argument 'problem' must be a Problem"):
         qpbench.export_sequence("three-axis-circle", tmp_path / "exp")
     assert not (tmp_path / "exp").exists()
+
+
+# Every input read as text checked for its encoding, every library argument for its type (issue 33)
+
+LATIN1 = 'name = "caf\xe9"\n[time]\nduration = 0.01\n'.encode("latin-1")
+
+
+@pytest.mark.parametrize("kind", ["problem", "solvers", "sweep"])
+def test_a_file_that_is_not_utf8_is_refused_naming_it(tmp_path, capsys, kind):
+    path = tmp_path / f"{kind}.toml"
+    path.write_bytes(LATIN1)
+    argv = {
+        "problem": ["run", str(path), "--solvers", "exact"],
+        "solvers": ["run", "three-axis-circle", "--solvers", str(path)],
+        "sweep": ["sweep", str(path), "--out", str(tmp_path / "out")],
+    }[kind]
+    assert main([*argv, "--quiet"]) == 2
+    err = one_line_error(capsys)
+    assert str(path) in err and "UTF-8" in err, err
+
+
+def test_the_library_refuses_a_non_utf8_problem_with_a_problem_file_error(tmp_path):
+    path = tmp_path / "latin.toml"
+    path.write_bytes(LATIN1)
+    with pytest.raises(ProblemFileError, match=r"latin\.toml: is not UTF-8 text \(byte 0xe9 at offset 11\)"):
+        load_problem(str(path))
+    with pytest.raises(SolverConfigError, match=r"latin\.toml: is not UTF-8 text"):
+        load_solver_config(str(path))
+
+
+@pytest.mark.parametrize("steps, error", [("10", TypeError), (2.5, ValueError), (-1, ValueError), (True, TypeError)])
+def test_reference_sequence_names_a_wrong_steps(short, steps, error):
+    with pytest.raises(error, match=r"reference_sequence\(\): argument 'steps' must be a non-negative integer"):
+        reference_sequence(short, steps=steps)
+
+
+def test_the_library_names_wrong_argument_types_at_every_entry(short, tmp_path):
+    with pytest.raises(TypeError, match=r"reference_sequence\(\): argument 'problem'"):
+        reference_sequence("three-axis-circle", 2)
+    with pytest.raises(TypeError, match=r"reference_sequence\(\): argument 'cache_dir'"):
+        reference_sequence(short, 2, cache_dir=3)
+    with pytest.raises(TypeError, match=r"rollout\(\): argument 'steps'.*str '10'"):
+        rollout(short, create_backend("exact"), steps="10")
+    with pytest.raises(TypeError, match=r"open_loop\(\): argument 'steps'"):
+        open_loop(short, [], steps="10")
+    with pytest.raises(TypeError, match=r"export_sequence\(\): argument 'steps'"):
+        export_sequence(short, tmp_path / "e", steps="10")
+    assert len(reference_sequence(short, 2)) == 3  # the right ones still work

@@ -48,6 +48,7 @@ import pandas as pd
 from qpbench.analysis import graph_theory as theory
 from qpbench.analysis.metrics import summarize
 from qpbench.backends import create_backend
+from qpbench.core.textfile import read_utf8
 from qpbench.engine.simulate import rollout
 from qpbench.model.arms import problem_topology
 from qpbench.report.distributed import topology_overrides, write_report
@@ -81,7 +82,7 @@ GAINS = {"best-response": None, "distributed-ntznn": ("alpha", "beta"), "distrib
 
 def load_study(path: str | Path) -> dict[str, Any]:
     path = Path(path)
-    raw = tomllib.loads(path.read_text())
+    raw = tomllib.loads(read_utf8(path))
     for key in ("tasks", "topology", "series"):
         if key not in raw:
             raise ValueError(f"{path}: field '{key}' is required")

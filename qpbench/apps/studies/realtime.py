@@ -85,7 +85,7 @@ def load_study(path: str | Path) -> dict[str, Any]:
     overrides) and the sweep tables, each with its values."""
     path = Path(path)
     try:
-        study = tomllib.loads(path.read_text())
+        study = tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise StudyFileError(f"{path}: cannot be read as TOML: {exc}") from None
     for key, kind in (("solvers", list), ("problems", dict)):
@@ -245,7 +245,7 @@ def run_sweep(study: dict[str, Any], sweep: str, out: Path, say: Callable[[str],
     out.mkdir(parents=True, exist_ok=True)
     csv, record_path = out / FILES[sweep], out / f"{sweep}.json"
     config = _config(study, sweep)
-    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    record = json.loads(record_path.read_text(encoding="utf-8")) if record_path.is_file() else {}
     resumed = record.get("config") == json.loads(json.dumps(config)) and csv.is_file()
     frame = pd.read_csv(csv) if resumed else pd.DataFrame()
     record = {
