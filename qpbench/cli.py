@@ -88,8 +88,9 @@ def _bar(total: int, label: str, enabled: bool, unit: str = "step"):
 
 def _load(args):
     """The problem of ``args`` (:func:`qpbench.spec.problem.load_problem`) with its ``--set``."""
-    from qpbench.spec.problem import load_problem
+    from qpbench.spec.problem import check_unique_overrides, load_problem
 
+    check_unique_overrides(args.set or [], "--set")
     return load_problem(args.problem, args.set or [])
 
 

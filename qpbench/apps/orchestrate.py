@@ -53,7 +53,7 @@ from qpbench.engine.simulate import failed_rollout, rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
 from qpbench.model.instance import instantiate
 from qpbench.report.run import open_loop_table, summary_frame, write_run
-from qpbench.spec.problem import Problem, load_problem
+from qpbench.spec.problem import Problem, check_unique_overrides, load_problem
 
 #: Status of a rollout an interrupt (Ctrl-C) stopped before it finished.
 INTERRUPTED = "interrupted"
@@ -531,6 +531,7 @@ def run(
             f"(a string, 'exact,osqp'), or a list of SolverEntry, got {type(solvers).__name__} {solvers!r:.60}"
         )
     if not isinstance(problem, Problem):
+        check_unique_overrides(list(overrides), "run(): argument 'overrides'")
         problem = load_problem(str(problem), list(overrides))
     elif overrides:
         raise QPBenchError("overrides apply to a problem loaded by name or file, not to a loaded Problem")

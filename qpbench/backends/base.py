@@ -16,7 +16,9 @@ noise of its dynamics, :mod:`qpbench.core.noise`). Nothing outside a backend ass
 from __future__ import annotations
 
 import hashlib
+import math
 import os
+import re
 import threading
 import time
 from abc import ABCMeta, abstractmethod
@@ -248,6 +250,11 @@ class Backend(metaclass=BackendType):
                     f"backend {self.name!r}: setting {key!r} = {value!r} ({type(value).__name__}) must be "
                     f"{_type_names(expected)} (its default is {defaults.get(key)!r})"
                 )
+            wrong = number_problem(key, value, defaults.get(key))
+            if wrong is not None:
+                raise BackendSettingError(
+                    f"backend {self.name!r}: setting {key!r} = {value!r} {wrong} (its default is {defaults.get(key)!r})"
+                )
         self.settings: dict[str, Any] = {**self.DEFAULTS, **settings}
         self.dims: Dimensions | None = None
 
@@ -328,6 +335,37 @@ def setting_types(default: Any) -> tuple[type, ...] | None:
     if isinstance(default, (list, tuple)):
         return (list, tuple)
     return (type(default),)
+
+
+#: A setting named as a tolerance (``eps_abs``, ``tol_feas``, ``epsilon``, ``dual_tolerance``, ...).
+TOLERANCE_NAME = re.compile(r"(^|_)(eps|epsilon|tol|tolerance)($|_)")
+
+
+def number_problem(key: str, value: Any, default: Any) -> str | None:
+    """What is wrong with the number ``value`` of setting ``key`` (default ``default``), or None.
+
+    The rule: NaN is never a setting (``x < nan`` is false for every x: a solver compares its
+    residuals with it and never stops, or stops at once); an infinity only where the default is
+    one (``time_limit = inf``); a tolerance (:data:`TOLERANCE_NAME`) whose default is positive
+    must be positive, or zero when it is relative (``rel`` in its name: zero leaves the absolute
+    tolerance alone), as a negative one can never be met."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    if math.isnan(value):
+        return "is NaN; give a number"
+    if math.isinf(value) and not (isinstance(default, float) and math.isinf(default)):
+        return "is infinite; give a finite number"
+    if (
+        isinstance(default, (int, float))
+        and not isinstance(default, bool)
+        and default > 0
+        and TOLERANCE_NAME.search(key)
+    ):
+        relative = "rel" in key.split("_")
+        if value < 0 or (value == 0 and not relative):
+            need = "non-negative (a relative tolerance)" if relative else "positive"
+            return f"is a tolerance and must be {need}"
+    return None
 
 
 def _has_type(value: Any, expected: tuple[type, ...]) -> bool:

@@ -184,6 +184,23 @@ def check_nesting(raw: Any, source: str) -> None:
         stack.extend((child, depth + 1, path) for child, path in children)
 
 
+def check_unique_overrides(overrides: list[str], source: str) -> None:
+    """Refuse, naming ``source`` (``--set``, a sweep file) and the key, overrides that give one key
+    more than once (the last would win unseen; a million of them made the load slow): one pass
+    over the list, a set of the keys seen."""
+    seen: dict[str, str] = {}
+    for item in overrides:
+        if not isinstance(item, str) or "=" not in item:
+            continue  # (malformed: apply_overrides names it)
+        key = ".".join(part.strip() for part in item.split("=", 1)[0].split("."))
+        if key in seen:
+            count = sum(1 for other in overrides if isinstance(other, str) and other.split("=", 1)[0].strip() == key)
+            raise ProblemFileError(
+                source, key, f"given {count} times ({seen[key]!r}, then {item!r}); give each key once"
+            )
+        seen[key] = item
+
+
 def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
     """Apply ``key=value`` overrides (dotted keys, TOML values: ``arms.count=16``,
     ``gains.omega=0``, ``path.kind="point"``; a bare word is taken as a string). Refuses a table

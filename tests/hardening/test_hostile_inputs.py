@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.resources
 import math
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -26,7 +27,7 @@ from qpbench.engine.harness import open_loop
 from qpbench.engine.replay import reference_sequence, replay
 from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverConfigError, load_solver_config, resolve_solvers
-from qpbench.spec.problem import load_problem, problem_from_dict
+from qpbench.spec.problem import check_unique_overrides, load_problem, problem_from_dict
 
 
 def test_a_plugin_constructor_that_raises_is_a_clear_error(tmp_path, capsys):
@@ -721,3 +722,46 @@ def test_the_library_names_wrong_argument_types_at_every_entry(short, tmp_path):
     with pytest.raises(TypeError, match=r"export_sequence\(\): argument 'steps'"):
         export_sequence(short, tmp_path / "e", steps="10")
     assert len(reference_sequence(short, 2)) == 3  # the right ones still work
+
+
+# NaN and non-positive tolerances, duplicate overrides (issue 33)
+
+
+@pytest.mark.parametrize(
+    "backend, settings, says",
+    [
+        ("qpalm", {"eps_abs": math.nan}, "'eps_abs' = nan is NaN"),
+        ("osqp", {"eps_abs": 0.0}, "'eps_abs' = 0.0 is a tolerance and must be positive"),
+        ("piqp", {"eps_abs": -1e-3}, "must be positive"),
+        ("clarabel", {"tol_feas": math.inf}, "is infinite"),
+        ("osqp", {"eps_rel": -1.0}, "must be non-negative"),
+        ("fb-znn", {"epsilon": math.nan}, "is NaN"),
+    ],
+)
+def test_a_nan_or_non_positive_tolerance_is_refused_with_the_setting_named(backend, settings, says):
+    with pytest.raises(BackendSettingError, match=re.escape(says)):
+        create_backend(backend, **settings)
+
+
+def test_a_zero_relative_tolerance_and_an_infinite_time_limit_stay_accepted():
+    assert create_backend("osqp", eps_rel=0.0).settings["eps_rel"] == 0.0
+    assert math.isinf(create_backend("clarabel", time_limit=math.inf).settings["time_limit"])
+
+
+def test_conformance_refuses_a_nan_tolerance_setting_before_any_check(capsys):
+    assert main(["conformance", "qpalm", "--steps", "5", "--settings", "eps_abs=nan"]) == 2
+    assert "'eps_abs' = nan is NaN" in one_line_error(capsys)
+
+
+def test_a_key_given_twice_with_set_is_refused(capsys):
+    argv = ["run", "three-axis-circle", "--solvers", "exact", "--set", "limits.weight=1.0"]
+    assert main([*argv, "--set", "limits.weight=2.0", "--quiet"]) == 2
+    assert "field 'limits.weight': given 2 times" in one_line_error(capsys)
+    with pytest.raises(ProblemFileError, match="given 3 times"):
+        qpbench.run("three-axis-circle", "exact", overrides=["time.duration=0.01"] * 3)
+
+
+def test_a_million_duplicate_overrides_are_refused_in_linear_time():
+    with pytest.raises(ProblemFileError, match="given 1000000 times"):
+        check_unique_overrides(["limits.weight=1.0"] * 1_000_000, "--set")
+    check_unique_overrides([f"a{k}.b=1" for k in range(100_000)], "--set")  # distinct keys pass
