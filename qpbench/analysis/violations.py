@@ -91,6 +91,23 @@ def _joint_names(qp: QPSnapshot):
     return name
 
 
+def _collision_rows(limits, qp: QPSnapshot) -> tuple[int | None, np.ndarray | None]:
+    """Where the collision rows of ``qp``'s ``G`` start and their pair table, labelled by the
+    builder: from the step's structure when it carries one, else from the builder's limit set
+    (``limits.collision``, :class:`qpbench.model.collision.CollidingLimitSet`: its rows come last,
+    one per row of its pair table), so a QP handed to a backend without the structure is
+    labelled as the builder built it. ``(None, None)`` without collision rows."""
+    st = qp.structure
+    start = getattr(st, "collision_start", None)
+    if start is not None:
+        return start, st.collision_pairs
+    collision = getattr(limits, "collision", None)
+    pairs = getattr(collision, "pairs", None)
+    if pairs is None or len(pairs) == 0 or len(pairs) > qp.n_ineq:
+        return None, None
+    return qp.n_ineq - len(pairs), pairs
+
+
 def _row_names(qp: QPSnapshot):
     """`` (torque upper limit of arm i, joint j)`` for a torque row of ``G`` (the structure of a
     limited step says which rows are torque rows, :mod:`qpbench.model.torque_limits`), else ``""``."""
@@ -253,12 +270,17 @@ def limit_violation(
         if excess.size and float(np.max(excess)) > worst:
             r = int(np.argmax(excess))
             rows = _row_names(qp)
-            start = getattr(st, "collision_start", None)
+            start, pairs = _collision_rows(limits, qp)
             if start is not None and r >= start:  # a collision row (qpbench.model.collision), m/s^2
-                pair = describe_pair(st.collision_pairs, r - start)
+                pair = describe_pair(pairs, r - start)
                 return (
                     f"step {step}: collision row {r} ({pair}): G qdd = {Gx[r]:.6g} m/s^2 passes h = {qp.h[r]:.6g} "
                     f"m/s^2 by {Gx[r] - qp.h[r]:.3g} m/s^2 (tolerance {tolerance:g} x max(1, |h|))"
+                )
+            if getattr(limits, "torque", None) is None:  # no torque rows: a row the builder did not label
+                return (
+                    f"step {step}: row {r} of G: G qdd = {Gx[r]:.6g} passes h = {qp.h[r]:.6g} by {Gx[r] - qp.h[r]:.3g} "
+                    f"(tolerance {tolerance:g} x max(1, |h|))"
                 )
             message = (
                 f"step {step}: torque row {r}{rows(r)}: G qdd = {Gx[r]:.6g} N m passes h = {qp.h[r]:.6g} N m by "

@@ -365,9 +365,37 @@ WAYS_OUT = {
     "steps tables": "--record-every N (keep every N-th step in steps.parquet; the summary uses every step)",
     "reference sequence": "--mode closed-loop, or --steps K to replay steps 0..K only, or sparse QP matrices",
     "report": "--record-every N (the figures are drawn from the thinned records)",
+    "collision rows": "fewer arms in reach of each other (fewer arms, a smaller collision.margin), or no "
+    "[collision] table",
     "solver workspaces": "--solvers without the solvers that densify the QP (exact, exact-lu, proxsuite, daqp, "
     "the dense qpsolvers members; --solvers large-teams keeps large teams sparse end to end)",
 }
+
+
+def collision_estimate(rows: int, entries: int, joints: int) -> MemoryEstimate:
+    """The **collision rows** of :mod:`qpbench.model.collision`, from the candidate pairs its broad
+    phase found, before any is built: ``R = rows`` rows of ``G x <= h`` with ``entries`` stored
+    entries in all (the joints of both arms of each row), over ``N = joints`` joints. Per step the
+    rows' gradient is formed as a dense ``R x N`` array (``8 R N``; the leading term), and the
+    builder holds the CSR rows of the step built and of the step before (12 bytes an entry, 8 a
+    row pointer), ``h``, the distances, the nearest points and normals (8 + 8 + 48 + 24 bytes a
+    row) and the pair table (32 bytes a row)."""
+    estimate = MemoryEstimate()
+    estimate.add(
+        "collision rows",
+        8 * rows * joints + 2 * (12 * entries + 8 * (rows + 1)) + (88 + 32) * rows,
+        f"{rows} collision rows ({entries} entries; a dense {rows} x {joints} gradient) between the arms in "
+        "reach of each other (collision.margin, arms.count)",
+    )
+    return estimate
+
+
+def check_collision_memory(rows: int, entries: int, joints: int, source: str = "[collision]") -> MemoryEstimate:
+    """Refuse (:func:`check_memory`, field ``collision.margin``) collision rows that do not fit in
+    the memory available now; returns their estimate."""
+    estimate = collision_estimate(rows, entries, joints)
+    check_memory(estimate, source, "collision.margin")
+    return estimate
 
 
 SPARSE_QP_WAY_OUT = "fewer arms or a sparser graph (topology.graph; A_eq has a dense block per edge)"

@@ -62,16 +62,17 @@ with a tolerance (:mod:`qpbench.analysis.collision`).
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field, fields, replace
 
 import coal
 import numpy as np
 import pinocchio as pin
 import scipy.sparse as sp
+from scipy.spatial import cKDTree
 
 from qpbench.core.kinematics import Arm
 from qpbench.core.qp import QPSnapshot
+from qpbench.core.resources import check_collision_memory
 from qpbench.core.robot import EE_FRAME
 from qpbench.model.limited_task import LimitedStructure, LimitSet
 
@@ -143,6 +144,31 @@ def _transform(pose: pin.SE3) -> coal.Transform3s:
     return coal.Transform3s(pose.rotation, pose.translation)
 
 
+def neighbour_pairs(bases: np.ndarray, reaches: np.ndarray, margin: float) -> list[tuple[int, int]]:
+    """The pairs ``(a, b)``, ``a < b``, in lexicographic order, of arms whose bases are closer than
+    ``reach_a + reach_b + margin`` (m): no point of two arms farther apart can come within the
+    margin.
+
+    A broad phase finds them in near-linear time: a k-d tree of the bases
+    (:meth:`scipy.spatial.cKDTree.query_pairs`) gives every pair closer than the largest bound
+    ``2 max(reach) + margin``, O(n log n + candidates), and the exact bound of each pair keeps or
+    drops it (checking every pair was O(n^2) in Python: 5e7 pairs at 10000 arms)."""
+    n = len(bases)
+    if n < 2:
+        return []
+    reach = np.asarray(reaches, dtype=float)
+    candidates = cKDTree(np.asarray(bases, dtype=float)).query_pairs(
+        float(2 * reach.max() + margin), output_type="ndarray"
+    )
+    if len(candidates) == 0:
+        return []
+    a, b = candidates[:, 0], candidates[:, 1]
+    near = np.linalg.norm(bases[a] - bases[b], axis=1) < reach[a] + reach[b] + margin
+    kept = candidates[near]
+    kept = kept[np.lexsort((kept[:, 1], kept[:, 0]))]
+    return [(int(i), int(j)) for i, j in kept]
+
+
 @dataclass(frozen=True)
 class CollisionRows:
     """The collision rows of one step: ``G`` (R x N, dense or CSC), ``h`` (R,) m/s^2; ``pairs``
@@ -193,15 +219,16 @@ class CollisionAvoidance:
         self.damping = float(damping)
         self.period = float(period)
         if isinstance(pairs, str):
-            chosen = [
-                (a, b)
-                for a, b in itertools.combinations(range(len(arms)), 2)
-                if np.linalg.norm(self.geometry[a].base - self.geometry[b].base)
-                < self.geometry[a].reach + self.geometry[b].reach + self.margin
-            ]
+            chosen = neighbour_pairs(
+                np.array([g.base for g in self.geometry]), np.array([g.reach for g in self.geometry]), self.margin
+            )
         else:
             chosen = [(int(a) - 1, int(b) - 1) for a, b in pairs]
         self.arm_pairs = tuple(chosen)
+        capsules = [len(g.capsules) for g in self.geometry]
+        count = sum(capsules[a] * capsules[b] for a, b in chosen)
+        entries = sum(capsules[a] * capsules[b] * (self.sizes[a] + self.sizes[b]) for a, b in chosen)
+        check_collision_memory(count, entries, self.N)  # before any row is built
         rows = []
         for a, b in self.arm_pairs:
             for u in range(len(self.geometry[a].capsules)):

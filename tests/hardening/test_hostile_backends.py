@@ -18,6 +18,7 @@ import pytest
 from hostile_support import BRIEF, EXACT, HOSTILE, ROOT, SHORT, Answers, cli, nan_duals
 
 import qpbench
+from qpbench.analysis.violations import limit_violation
 from qpbench.backends import (
     DIVERGED,
     FAILED,
@@ -934,3 +935,26 @@ def test_a_run_whose_backend_version_hangs_writes_its_output(tmp_path, monkeypat
     assert main([*args, "--no-cache", "--out", str(out)]) == 0
     recorded = json.loads((out / "run.json").read_text())
     assert "did not return within 0.5 s" in json.dumps(recorded)
+
+
+# Row labels come from the builder (issue 33)
+
+
+def test_a_broken_collision_row_is_named_a_collision_row_without_the_structure():
+    """handover has collision rows and no torque limits: for a backend without the ``structure``
+    capability (handed the QP without it) a broken collision row was reported as "torque row 35
+    ... N m". The answer here is zero acceleration moved along the last row's normal until that
+    row is passed by 5 m/s^2; labelled from the builder, both QPs name the same (worst) row."""
+    problem = load_problem("handover", ["time.duration=0.01"])
+    inst = instantiate(problem)
+    qp, _ = inst.builder.build(0.0, inst.q0, inst.qd0, 0, structured=True)
+    G = qp.G.toarray() if hasattr(qp.G, "toarray") else np.asarray(qp.G)
+    r = qp.n_ineq - 1
+    x = (qp.h[r] + 5.0) / float(G[r] @ G[r]) * G[r]  # G[r] x = h[r] + 5
+    plain, structured = (
+        limit_violation(inst.builder.limits, inst.q0, inst.qd0, x, handed, joints_per_arm=inst.builder.sizes)
+        for handed in (qp.without_structure(), qp)
+    )
+    assert plain == structured
+    assert "collision row " in plain and " (arm " in plain and "m/s^2" in plain, plain
+    assert "torque" not in plain and "N m" not in plain, plain

@@ -10,8 +10,10 @@ import re
 import subprocess
 import sys
 import textwrap
+from itertools import combinations
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pinocchio as pin
 import pytest
@@ -23,10 +25,13 @@ from qpbench.backends import Backend, create_backend
 from qpbench.cli import main
 from qpbench.core.errors import BackendSettingError, ProblemFileError, UnknownBackendError
 from qpbench.core.names import UnsafePathError, path_under
+from qpbench.core.resources import MemoryBudgetError
 from qpbench.engine.harness import open_loop
 from qpbench.engine.replay import reference_sequence, replay
 from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverConfigError, load_solver_config, resolve_solvers
+from qpbench.model.collision import neighbour_pairs
+from qpbench.model.instance import instantiate
 from qpbench.spec.problem import check_unique_overrides, load_problem, problem_from_dict
 
 
@@ -765,3 +770,27 @@ def test_a_million_duplicate_overrides_are_refused_in_linear_time():
     with pytest.raises(ProblemFileError, match="given 1000000 times"):
         check_unique_overrides(["limits.weight=1.0"] * 1_000_000, "--set")
     check_unique_overrides([f"a{k}.b=1" for k in range(100_000)], "--set")  # distinct keys pass
+
+
+# What grows with the arms is near-linear and estimated before it is allocated (issue 33)
+
+
+def test_the_broad_phase_finds_the_pairs_every_pair_check_finds():
+    rng = np.random.default_rng(7)
+    for n in (2, 40, 300):
+        bases, reach = rng.uniform(0.0, 3.0, (n, 3)), rng.uniform(0.2, 0.6, n)
+        every = [
+            (a, b)
+            for a, b in combinations(range(n), 2)
+            if np.linalg.norm(bases[a] - bases[b]) < reach[a] + reach[b] + 0.05
+        ]
+        assert neighbour_pairs(bases, reach, 0.05) == every
+    line = np.column_stack([np.arange(10000) * 0.5, np.zeros(10000), np.zeros(10000)])
+    assert neighbour_pairs(line, np.full(10000, 0.4), 0.05) == [(k, k + 1) for k in range(9999)]
+
+
+def test_collision_rows_that_do_not_fit_are_refused_before_they_are_built(monkeypatch):
+    problem = load_problem("handover", ["time.duration=0.01"])
+    monkeypatch.setenv("QPBENCH_MEMORY_GIB", "1e-6")
+    with pytest.raises(MemoryBudgetError, match=r"collision rows.*collision\.margin|collision\.margin.*collision rows"):
+        instantiate(problem)
