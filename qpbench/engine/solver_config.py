@@ -111,9 +111,10 @@ def _file_stem(label: str) -> str:
     return label.replace(":", "-").replace(" ", "_").replace("(", "").replace(")", "").lower()
 
 
-def _check_label(label: str, labels: set[str], where: str) -> None:
+def _check_label(label: str, stems: dict[str, str], where: str) -> None:
     """A label must name one solver in every table and figure file: no path separator, no
-    open-loop suffix, no figure file name shared with another label."""
+    open-loop suffix, no figure file name shared with another label (``stems``: the figure file
+    stem of each label so far, so the check is one look-up, linear in the file)."""
     if any(c in label for c in "/\\") or any(ord(c) < 32 for c in label):
         raise SolverConfigError(
             f"{where}: field 'label' {label!r} has a path separator or control character; labels name figure files"
@@ -122,13 +123,13 @@ def _check_label(label: str, labels: set[str], where: str) -> None:
         raise SolverConfigError(
             f"{where}: field 'label' {label!r} ends like the open loop's warm/cold runs; choose another label"
         )
-    for other in labels:
-        if _file_stem(other) == _file_stem(label):
-            raise SolverConfigError(
-                f"{where}: label {label!r} and label {other!r} would write the same figure "
-                f"files ({_file_stem(label)}); give them labels that differ in more than "
-                "case, ':', ' ' or parentheses"
-            )
+    other = stems.get(_file_stem(label))
+    if other is not None:
+        raise SolverConfigError(
+            f"{where}: label {label!r} and label {other!r} would write the same figure "
+            f"files ({_file_stem(label)}); give them labels that differ in more than "
+            "case, ':', ' ' or parentheses"
+        )
 
 
 def _problem_name(problem) -> str | None:
@@ -154,7 +155,7 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
     tables = raw.get("solver")
     if not isinstance(tables, list) or not tables:
         raise SolverConfigError(f"{source}: needs at least one [[solver]] table")
-    entries, labels = [], set()
+    entries, labels, stems = [], set(), {}
     known_backends = available_backends()
     for k, table in enumerate(tables, start=1):
         where = f"{source}: solver[{k}]"
@@ -188,8 +189,9 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
             raise SolverConfigError(f"{where}: field 'label' must be a non-empty string, got {label!r}")
         if label in labels:
             raise SolverConfigError(f"{where}: label {label!r} is used twice; give each solver its own label")
-        _check_label(label, labels, where)
+        _check_label(label, stems, where)
         labels.add(label)
+        stems[_file_stem(label)] = label
         entry = SolverEntry(label, backend, settings)
         try:
             entry.create()

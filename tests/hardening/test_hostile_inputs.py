@@ -794,3 +794,14 @@ def test_collision_rows_that_do_not_fit_are_refused_before_they_are_built(monkey
     monkeypatch.setenv("QPBENCH_MEMORY_GIB", "1e-6")
     with pytest.raises(MemoryBudgetError, match=r"collision rows.*collision\.margin|collision\.margin.*collision rows"):
         instantiate(problem)
+
+
+def test_a_solver_file_of_many_entries_is_checked_in_one_pass(tmp_path):
+    """The figure-file clash check compared each label with every earlier one (quadratic: a file
+    of 10^5 [[solver]] entries hung); a clash is still found, the last entry against the first."""
+    count = 300
+    lines = [f'[[solver]]\nbackend = "exact"\nlabel = "exact {k}"\n' for k in range(count)]
+    path = tmp_path / "many.toml"
+    path.write_text("".join(lines) + '[[solver]]\nbackend = "exact"\nlabel = "Exact_0"\n')
+    with pytest.raises(SolverConfigError, match=r"solver\[301\]: label 'Exact_0' and label 'exact 0' would write"):
+        load_solver_config(str(path))
