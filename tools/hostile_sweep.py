@@ -1642,6 +1642,404 @@ def cases() -> list[Case]:
 
 
 # --------------------------------------------------------------------------------------------
+# Issue 33: nothing lost, nothing hung, nothing tampered (``--cases issue33``)
+
+
+def script(code: str, name: str, surface: str, **kw) -> Case:
+    """A short program that checks a contract itself: exit 0 when it holds, ``WRONG ...`` on
+    stderr and exit 1 when it does not (any traceback shows)."""
+    program = "import sys\ndef wrong(why):\n    print('WRONG', why, file=sys.stderr); sys.exit(1)\n" + textwrap.dedent(
+        code
+    )
+    return Case(name, surface, ["python", "-c", program], expect="run", codes=(0,), **kw)
+
+
+OUT_SETUP = """
+import json, os
+from pathlib import Path
+from qpbench.engine import rundir
+def committed(out, name="three-axis-circle", h="h1"):
+    o = rundir.OutputDirectory(out, "run", h, problem_name=name)
+    (o.staging / "run.json").write_text(json.dumps({"problem_name": name, "problem_hash": h}))
+    (o.staging / "report.md").write_text("r")
+    (o.staging / "figures").mkdir(); (o.staging / "figures" / "fig3_exact.png").write_bytes(b"p")
+    o.commit()
+"""
+
+FOREIGN = {
+    "file": "(out / 'precious.txt').write_text('mine'); keep = out / 'precious.txt'",
+    "deep": "(out / 'a' / 'b').mkdir(parents=True); (out / 'a' / 'b' / 'c.txt').write_text('m'); keep = out / 'a/b/c.txt'",
+    "hidden": "(out / '.notes').write_text('m'); keep = out / '.notes'",
+    "figure": "(out / 'figures' / 'mine.png').write_bytes(b'm'); keep = out / 'figures' / 'mine.png'",
+    "backup": "(out / 'report.md.bak').write_text('m'); keep = out / 'report.md.bak'",
+    "symlink": "os.symlink('/etc/hostname', out / 'link'); keep = out / 'link'",
+    "empty-dir": "(out / 'mine').mkdir(); keep = out / 'mine'",
+}
+
+
+def _output_cases() -> list[Case]:
+    c = []
+    for label, plant in FOREIGN.items():
+        for force in (False, True):
+            code = (
+                OUT_SETUP
+                + f"out = Path('out'); committed(out)\n{plant}\n"
+                + "try:\n"
+                + f"    rundir.OutputDirectory(out, 'run', 'h2', force={force}, problem_name='three-axis-circle')\n"
+                + "    wrong('accepted')\n"
+                + "except rundir.OutputDirectoryError as exc:\n"
+                + "    if 'did not write' not in str(exc): wrong(exc)\n"
+                + "if not (keep.exists() or keep.is_symlink()): wrong('deleted')\n"
+            )
+            c.append(script(code, f"h33-out-foreign-{label}{'-force' if force else ''}", "h33-outputs"))
+    export = ["qpbench", "export", "three-axis-circle", "--steps", "1", "--force", "--out"]
+    for where, tag in ((".", "cwd"), ("..", "parent"), ("../..", "grandparent")):
+        c.append(
+            Case(
+                f"h33-out-{tag}",
+                "h33-outputs",
+                [*export, where],
+                names=("working directory",),
+                prepare=lambda work: (work / "keep.txt").write_text("mine"),
+            )
+        )
+    c.append(Case("h33-out-home", "h33-outputs", [*export, "{case}"], names=("home folder",)))
+    c.append(Case("h33-out-root", "h33-outputs", [*export, "/"], names=("root",)))
+    stale = (
+        OUT_SETUP
+        + "stale = Path('.out.staging-0123456789ab'); stale.mkdir(); (stale / 'x').write_text('half')\n"
+        + "old = Path('.out.old-0123456789ab'); old.mkdir()\n"
+        + "o = rundir.OutputDirectory(Path('out'), 'run', 'h', problem_name='p')\n"
+        + "if stale.exists() or old.exists() or len(o.removed) != 2: wrong(o.removed)\n"
+    )
+    c.append(script(stale, "h33-out-stale-staging", "h33-outputs"))
+    live = (
+        OUT_SETUP
+        + "a = rundir.OutputDirectory(Path('out'), 'run', 'h', problem_name='p')\n"
+        + "b = rundir.OutputDirectory(Path('out'), 'run', 'h', problem_name='p')\n"
+        + "if b.removed or not a.staging.is_dir(): wrong('a running run staging folder was removed')\n"
+    )
+    c.append(script(live, "h33-out-live-staging", "h33-outputs"))
+    late = (
+        OUT_SETUP
+        + "committed(Path('out'))\n"
+        + "o = rundir.OutputDirectory(Path('out'), 'run', 'h1', problem_name='three-axis-circle')\n"
+        + "Path('out/late.txt').write_text('m')\n"
+        + "try:\n    o.commit(); wrong('committed over late.txt')\nexcept rundir.OutputDirectoryError:\n    pass\n"
+        + "if not Path('out/late.txt').exists(): wrong('deleted')\n"
+    )
+    c.append(script(late, "h33-out-added-during-run", "h33-outputs"))
+    return c
+
+
+BROAD = """
+import itertools, numpy as np
+from qpbench.model.collision import neighbour_pairs
+rng = np.random.default_rng({seed}); n = {n}
+b = rng.uniform(0, 4, (n, 3)); r = rng.uniform(0.1, 0.7, n)
+brute = [(i, j) for i, j in itertools.combinations(range(n), 2) if np.linalg.norm(b[i] - b[j]) < r[i] + r[j] + 0.05]
+if neighbour_pairs(b, r, 0.05) != brute: wrong('pairs differ')
+"""
+
+LINE = """
+import time, numpy as np
+from qpbench.model.collision import neighbour_pairs
+b = np.column_stack([np.arange(100000) * 0.5, np.zeros(100000), np.zeros(100000)])
+t = time.perf_counter(); p = neighbour_pairs(b, np.full(100000, 0.4), 0.05)
+if len(p) != 99999: wrong(len(p))
+print(f'{time.perf_counter() - t:.2f} s for 1e5 arms')
+"""
+
+BUDGET = """
+import os, sys
+os.environ['QPBENCH_MEMORY_GIB'] = '{gib}'
+from qpbench.spec.problem import load_problem
+from qpbench.model.instance import instantiate
+from qpbench.core.resources import MemoryBudgetError
+try:
+    instantiate(load_problem('handover', ['time.duration=0.01']))
+except MemoryBudgetError as exc:
+    print('REFUSED', exc, file=sys.stderr); sys.exit(2)
+"""
+
+CLASH = """
+import sys
+from pathlib import Path
+body = ''.join(f'[[solver]]\\nbackend = "exact"\\nlabel = "e {{k}}"\\n' for k in range({count}))
+Path('s.toml').write_text(body + '[[solver]]\\nbackend = "exact"\\nlabel = "E_0"\\n')
+from qpbench.engine.solver_config import load_solver_config, SolverConfigError
+try:
+    load_solver_config('s.toml')
+except SolverConfigError as exc:
+    print('REFUSED', exc, file=sys.stderr); sys.exit(2)
+"""
+
+
+def _scale_cases() -> list[Case]:
+    c = []
+    for n, seed in ((2, 0), (10, 1), (60, 2), (200, 3), (400, 4), (800, 5)):
+        c.append(script(BROAD.format(seed=seed, n=n), f"h33-scale-broad-phase-{n}", "h33-scale"))
+    c.append(script(LINE, "h33-scale-broad-phase-1e5-arms", "h33-scale"))
+    collision = ["--set", 'limits.apply=["acceleration"]', "--set", 'limits.task="soft"', "--set"]
+    collision += ["collision.margin=0.05", "--mode", "closed-loop", "--set", "time.duration=0.002"]
+    for count in (100, 1000, 10000):
+        c.append(
+            Case(
+                f"h33-scale-swarm-collision-{count}",
+                "h33-scale",
+                qp_run("swarm", "--set", f"arms.count={count}", *collision, solvers="clarabel"),
+                expect="either",
+                names=("collision rows",),
+                outputs=("out/report.md",),
+                timeout=300,
+            )
+        )
+    for gib in ("1e-6", "1e-3"):
+        c.append(
+            Case(
+                f"h33-scale-collision-budget-{gib}",
+                "h33-scale",
+                ["python", "-c", BUDGET.format(gib=gib)],
+                names=("collision rows", "collision.margin"),
+            )
+        )
+    for count in (1000, 20000):
+        c.append(
+            Case(
+                f"h33-scale-label-clash-after-{count}",
+                "h33-scale",
+                ["python", "-c", CLASH.format(count=count)],
+                names=("would write the same figure",),
+                timeout=600,
+            )
+        )
+    for count in (1000, 1_000_000):
+        code = f"from qpbench.spec.problem import check_unique_overrides\ncheck_unique_overrides(['a.b=1'] * {count}, '--set')"
+        c.append(lib(code, (f"given {count} times",), f"h33-scale-duplicate-overrides-{count}", "h33-scale"))
+    return c
+
+
+VERSION = """
+import time
+from qpbench.backends import Backend, backend_version
+class B(Backend):
+    name = 'b'
+    def solve(self, qp, prepared=None): return None
+    def version(self):
+        {body}
+t = time.perf_counter(); v = backend_version(B(), seconds=1.0)
+if not v.startswith('unknown ('): wrong(v)
+if time.perf_counter() - t > 30: wrong('took too long')
+"""
+
+SETUP_WRITES = """
+import ctypes, numpy as np
+from qpbench.backends import Backend, Dimensions, guarded_setup
+from qpbench.spec.problem import load_problem
+from qpbench.model.instance import instantiate
+inst = instantiate(load_problem('three-axis-circle', ['time.duration=0.01']))
+qp = inst.builder.build(0.0, inst.q0, inst.qd0)[0]
+target = np.asarray(getattr(qp, '{field}'))
+class W(Backend):
+    name = 'w'
+    def setup(self, dims, qp=None):
+        shifted = np.ascontiguousarray(target) + 1.0
+        ctypes.memmove(target.ctypes.data, shifted.ctypes.data, shifted.nbytes)
+    def solve(self, qp, prepared=None): return None
+why = guarded_setup(W(), Dimensions.of(qp), qp)
+if why is None or 'changed the QP' not in why: wrong(why)
+"""
+
+SETUP_RAISES = """
+from qpbench.apps.testing import conformance
+from qpbench.backends import Backend, create_backend
+class S(Backend):
+    name = 's'
+    def setup(self, dims, qp=None): raise {exc}
+    def solve(self, qp, prepared=None): return create_backend('exact').solve(qp)
+seq = conformance.recorded_sequence('three-axis-circle', 3)
+try:
+    conformance.check_does_not_modify_input(S, seq, 3)
+    wrong('passed')
+except AssertionError as e:
+    print(e)
+"""
+
+
+def _guard_cases() -> list[Case]:
+    c = []
+    versions = {
+        "hang": "time.sleep(3600)",
+        "raise": "raise RuntimeError('no version')",
+        "exit": "raise SystemExit(3)",
+        "int": "return 7",
+        "none": "return None",
+        "busy-loop": "while True: time.sleep(0.01)",
+    }
+    for label, body in versions.items():
+        c.append(script(VERSION.format(body=body), f"h33-guard-version-{label}", "h33-guard"))
+    for name in ("q", "b", "P", "A"):
+        c.append(script(SETUP_WRITES.format(field=name), f"h33-guard-setup-writes-{name}", "h33-guard"))
+    for exc in ("ValueError('bad')", "RuntimeError('bad')", "ZeroDivisionError('bad')", "SystemExit(4)"):
+        c.append(script(SETUP_RAISES.format(exc=exc), f"h33-guard-conformance-setup-{exc.split('(')[0]}", "h33-guard"))
+    c.append(
+        Case(
+            "h33-guard-conformance-qpalm-max-iter-0",
+            "h33-guard",
+            ["qpbench", "conformance", "qpalm", "--steps", "5", "--settings", "max_iter=0"],
+            expect="run",
+            codes=(0, 1, 3),
+            timeout=600,
+        )
+    )
+    return c
+
+
+ENCODINGS = {
+    "latin1": 'name = "caf\xe9"\n'.encode("latin-1"),
+    "utf16": 'name = "x"\n'.encode("utf-16"),
+    "ff-start": b"\xff" + b'name = "x"\n',
+    "cut-utf8": b'name = "\xc3"\n',
+    "cp1252": 'name = "\u201cq\u201d"\n'.encode("cp1252"),
+}
+SHORT_PROBLEM = "p = qpbench.load_problem('three-axis-circle', ['time.duration=0.01'])\n"
+
+
+def _encoding_cases() -> list[Case]:
+    c = []
+    argvs = {
+        "problem": ["qpbench", "run", "{work}/f.toml", "--solvers", "exact", "--quiet"],
+        "solvers": ["qpbench", "run", "three-axis-circle", "--solvers", "{work}/f.toml", "--quiet"],
+        "sweep": ["qpbench", "sweep", "{work}/f.toml", "--out", "{work}/s"],
+    }
+    for label, data in ENCODINGS.items():
+        for kind, argv in argvs.items():
+            c.append(
+                Case(
+                    f"h33-encoding-{kind}-{label}",
+                    "h33-encoding",
+                    argv,
+                    names=("f.toml", "UTF-8"),
+                    prepare=lambda work, data=data: (work / "f.toml").write_bytes(data),
+                )
+            )
+    for value, tag in (("'10'", "str"), ("2.5", "float"), ("-1", "negative"), ("True", "bool"), ("[3]", "list")):
+        code = SHORT_PROBLEM + f"qpbench.reference_sequence(p, steps={value})"
+        c.append(lib(code, ("reference_sequence", "'steps'"), f"h33-types-reference-steps-{tag}", "h33-types"))
+    more = [
+        ("qpbench.reference_sequence(p, 2, cache_dir=3)", ("'cache_dir'",), "cache-dir"),
+        ("qpbench.reference_sequence('three-axis-circle', 2)", ("'problem'",), "reference-problem"),
+        (
+            "from qpbench.engine.harness import open_loop\nopen_loop(p, [], steps='3')",
+            ("open_loop",),
+            "open-loop-steps",
+        ),
+        (
+            "from qpbench.apps.export import export_sequence\nexport_sequence(p, 'e', steps='3')",
+            ("export_sequence",),
+            "export-steps",
+        ),
+        (
+            "from qpbench.engine.simulate import rollout\nrollout(p, qpbench.create_backend('exact'), steps='3')",
+            ("rollout",),
+            "rollout-steps",
+        ),
+    ]
+    for code, names, tag in more:
+        c.append(lib(SHORT_PROBLEM + code, names, f"h33-types-{tag}", "h33-types"))
+    return c
+
+
+LABEL = """
+import numpy as np
+from qpbench.spec.problem import load_problem
+from qpbench.model.instance import instantiate
+from qpbench.analysis.violations import limit_violation
+inst = instantiate(load_problem('handover', ['time.duration=0.01']))
+qp = inst.builder.build(0.0, inst.q0, inst.qd0, 0, structured=True)[0]
+handed = qp if {structured} else qp.without_structure()
+G = qp.G.toarray() if hasattr(qp.G, 'toarray') else np.asarray(qp.G); r = qp.n_ineq - 1
+x = (qp.h[r] + {shift}) / float(G[r] @ G[r]) * G[r]
+m = limit_violation(inst.builder.limits, inst.q0, inst.qd0, x, handed, joints_per_arm=inst.builder.sizes)
+if m is None or 'collision row' not in m or 'torque' in m: wrong(m)
+"""
+
+RESUME = """
+import warnings
+from pathlib import Path
+from qpbench.spec.problem import load_problem
+from qpbench.backends import create_backend
+from qpbench.engine.simulate import rollout
+from qpbench.engine.harness import closed_loop, save_rollout
+from qpbench.engine.rundir import Checkpoints
+from qpbench.engine.solver_config import SolverEntry
+p = load_problem('three-axis-circle', ['time.duration=0.02', 'metrics.transient=0'])
+c = Checkpoints(Path('out'), {{'problem': p.hash}}); save_rollout(c, rollout(p, create_backend('exact')))
+f = next(c.directory.glob('*.npz')); raw = f.read_bytes()
+f.write_bytes({{'zeros': bytes(100), 'truncated': raw[: len(raw) // 2], 'not-npz': b'PK junk'}}['{damage}'])
+with warnings.catch_warnings():
+    warnings.simplefilter('ignore')
+    closed_loop(p, [SolverEntry('exact', 'exact', {{}})], checkpoints=c)
+if c.loaded != 0: wrong(f'counted {{c.loaded}} discarded checkpoint(s) as resumed')
+"""
+
+TOLERANCES = [
+    ("qpalm", "eps_abs"),
+    ("osqp", "eps_abs"),
+    ("piqp", "eps_abs"),
+    ("clarabel", "tol_feas"),
+    ("daqp", "primal_tol"),
+    ("fb-znn", "epsilon"),
+    ("best-response", "dual_tolerance"),
+]
+
+
+def _setting_cases() -> list[Case]:
+    c = []
+    for structured in (False, True):
+        for shift in (2.0, 50.0):
+            tag = f"{'structured' if structured else 'plain'}-{shift:g}"
+            c.append(
+                script(LABEL.format(structured=structured, shift=shift), f"h33-labels-handover-{tag}", "h33-labels")
+            )
+    for backend, key in TOLERANCES:
+        for value, says, tag in (
+            ("float('nan')", "NaN", "nan"),
+            ("-1.0", "must be", "negative"),
+            ("float('inf')", "infinite", "inf"),
+            ("0.0", "positive", "zero"),
+        ):
+            code = f"qpbench.create_backend('{backend}', {key}={value})"
+            c.append(lib(code, (key, says), f"h33-tolerance-{backend}-{key}-{tag}", "h33-tolerance"))
+    c.append(
+        lib(
+            "qpbench.create_backend('osqp', eps_rel=-1.0)",
+            ("eps_rel", "non-negative"),
+            "h33-tolerance-osqp-eps_rel-negative",
+            "h33-tolerance",
+        )
+    )
+    accepted = "import math, qpbench\nqpbench.create_backend('osqp', eps_rel=0.0)\n"
+    accepted += "qpbench.create_backend('clarabel', time_limit=math.inf)\n"
+    c.append(script(accepted, "h33-tolerance-still-accepted", "h33-tolerance"))
+    twice = qp_run("three-axis-circle", "--set", "time.duration=0.01", "--set", "time.duration=0.02")
+    c.append(Case("h33-overrides-set-twice", "h33-tolerance", twice, names=("time.duration", "given 2 times")))
+    thrice = "qpbench.run('three-axis-circle', 'exact', overrides=['time.duration=0.01'] * 3)"
+    c.append(lib(thrice, ("given 3 times",), "h33-overrides-library-thrice", "h33-tolerance"))
+    nan = ["qpbench", "conformance", "qpalm", "--steps", "5", "--settings", "eps_abs=nan"]
+    c.append(Case("h33-conformance-nan-setting", "h33-tolerance", nan, names=("eps_abs", "NaN")))
+    for damage in ("zeros", "truncated", "not-npz"):
+        c.append(script(RESUME.format(damage=damage), f"h33-resume-{damage}", "h33-resume"))
+    return c
+
+
+def issue33_cases() -> list[Case]:
+    """The cases of issue 33's sweep (``--cases issue33``): outputs, scale, backends under the
+    guard, encodings and argument types, labels, tolerances and overrides, resume."""
+    return [*_output_cases(), *_scale_cases(), *_guard_cases(), *_encoding_cases(), *_setting_cases()]
+
+
+# --------------------------------------------------------------------------------------------
 def snapshot(root: Path, cases_dir: Path) -> set[str]:
     """The files under ``root`` outside the case folders (``cases_dir/NNN-name``; relative paths)."""
     found = set()
@@ -1792,11 +2190,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=2, help="cases run at once (default 2)")
     parser.add_argument("--only", default="", help="comma-separated surfaces or case-name prefixes to run")
     parser.add_argument("--list", action="store_true", help="list the cases and exit")
+    parser.add_argument(
+        "--cases", choices=("issue23", "issue33"), default="issue23", help="the set of cases (default: issue 23's)"
+    )
+    parser.add_argument("--timeout", type=float, default=None, help="a per-case time limit (s) below each case's own")
     args = parser.parse_args(argv)
     root = Path(args.out).resolve()
     if root == REPO or REPO in root.parents:
         parser.error(f"--out {root} is inside the repository; give a folder outside it (such as /tmp/sweep)")
-    selected = cases()
+    selected = cases() if args.cases == "issue23" else issue33_cases()
+    if args.timeout is not None:
+        for case in selected:
+            case.timeout = min(case.timeout, args.timeout)
     if args.only:
         wanted = [w.strip() for w in args.only.split(",") if w.strip()]
         selected = [c for c in selected if c.surface in wanted or any(c.name.startswith(w) for w in wanted)]
