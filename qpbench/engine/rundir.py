@@ -192,6 +192,9 @@ MAX_NAME_BYTES = 255 - len(".") - len(".staging-") - 12
 #: The file in every committed output that lists the files qpbench wrote there (one relative
 #: path a line): any other file in ``--out`` is the user's, and is never replaced.
 INVENTORY = ".qpbench-files"
+#: The kinds of file an output written before :data:`INVENTORY` existed holds at its top level
+#: (tables, records, manifests, reports, exported steps): taken as qpbench's.
+LEGACY_SUFFIXES = (".csv", ".parquet", ".json", ".md", ".npz")
 #: Where a foreign file is named, at most this many are listed.
 NAMED = 5
 
@@ -213,7 +216,8 @@ def _files_under(directory: Path) -> list[str]:
 def _written_by_qpbench(directory: Path, kind: str) -> set[str]:
     """The files of ``directory`` qpbench wrote: those its :data:`INVENTORY` lists, or (an output
     committed before the inventory existed) its manifest, the data files the manifest records,
-    ``report.md`` and the PNG figures under ``figures/``."""
+    the top-level files of the kinds qpbench writes (:data:`LEGACY_SUFFIXES`) and the PNG and SVG
+    figures under ``figures/``."""
     try:
         return set((directory / INVENTORY).read_text(encoding="utf-8").splitlines()) | {INVENTORY}
     except (OSError, UnicodeDecodeError):
@@ -221,9 +225,16 @@ def _written_by_qpbench(directory: Path, kind: str) -> set[str]:
     manifest = _manifest(directory, kind) or {}
     recorded = manifest.get("files")
     written = {MANIFESTS[kind], "report.md"} | (set(recorded) if isinstance(recorded, dict) else set())
+    written |= {
+        path.name
+        for path in directory.iterdir()
+        if path.is_file() and not path.is_symlink() and path.suffix in LEGACY_SUFFIXES
+    }
     figures = directory / "figures"
     if figures.is_dir() and not figures.is_symlink():
-        written |= {f"figures/{path.name}" for path in figures.glob("*.png") if path.is_file()}
+        written |= {
+            f"figures/{path.name}" for path in figures.iterdir() if path.is_file() and path.suffix in (".png", ".svg")
+        }
     return written
 
 
