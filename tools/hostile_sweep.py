@@ -1703,7 +1703,7 @@ def _output_cases() -> list[Case]:
                 prepare=lambda work: (work / "keep.txt").write_text("mine"),
             )
         )
-    c.append(Case("h33-out-home", "h33-outputs", [*export, "{case}"], names=("home folder",)))
+    c.append(Case("h33-out-home", "h33-outputs", [*export, "{case}/home"], names=("home folder",)))
     c.append(Case("h33-out-root", "h33-outputs", [*export, "/"], names=("root",)))
     stale = (
         OUT_SETUP
@@ -1750,18 +1750,6 @@ if len(p) != 99999: wrong(len(p))
 print(f'{time.perf_counter() - t:.2f} s for 1e5 arms')
 """
 
-BUDGET = """
-import os, sys
-os.environ['QPBENCH_MEMORY_GIB'] = '{gib}'
-from qpbench.spec.problem import load_problem
-from qpbench.model.instance import instantiate
-from qpbench.core.resources import MemoryBudgetError
-try:
-    instantiate(load_problem('handover', ['time.duration=0.01']))
-except MemoryBudgetError as exc:
-    print('REFUSED', exc, file=sys.stderr); sys.exit(2)
-"""
-
 CLASH = """
 import sys
 from pathlib import Path
@@ -1780,7 +1768,15 @@ def _scale_cases() -> list[Case]:
     for n, seed in ((2, 0), (10, 1), (60, 2), (200, 3), (400, 4), (800, 5)):
         c.append(script(BROAD.format(seed=seed, n=n), f"h33-scale-broad-phase-{n}", "h33-scale"))
     c.append(script(LINE, "h33-scale-broad-phase-1e5-arms", "h33-scale"))
-    collision = ["--set", 'limits.apply=["acceleration"]', "--set", 'limits.task="soft"', "--set"]
+    collision = [
+        "--set",
+        'limits.apply=["acceleration"]',
+        "--set",
+        'limits.task="soft"',
+        "--set",
+        "limits.weight=1000.0",
+    ]
+    collision += ["--set"]
     collision += ["collision.margin=0.05", "--mode", "closed-loop", "--set", "time.duration=0.002"]
     for count in (100, 1000, 10000):
         c.append(
@@ -1794,15 +1790,9 @@ def _scale_cases() -> list[Case]:
                 timeout=300,
             )
         )
-    for gib in ("1e-6", "1e-3"):
-        c.append(
-            Case(
-                f"h33-scale-collision-budget-{gib}",
-                "h33-scale",
-                ["python", "-c", BUDGET.format(gib=gib)],
-                names=("collision rows", "collision.margin"),
-            )
-        )
+    for rows, joints in ((985050, 60000), (10**7, 6000)):
+        code = f"from qpbench.core.resources import check_collision_memory\ncheck_collision_memory({rows}, {rows * 12}, {joints})"
+        c.append(lib(code, ("collision rows", "collision.margin"), f"h33-scale-collision-estimate-{rows}", "h33-scale"))
     for count in (1000, 20000):
         c.append(
             Case(

@@ -146,16 +146,16 @@ def refuse_own_files(target: str | os.PathLike, what: str = "--out") -> None:
     ``--force`` does, would delete qpbench itself), or is the user's home folder or the
     filesystem's root: refused whatever ``--force`` says."""
     resolved = Path(target).resolve()
+    if resolved == Path(resolved.anchor) or resolved == Path.home().resolve():
+        raise OutputDirectoryError(
+            f"{target}: {what} is {'the filesystem root' if resolved == Path(resolved.anchor) else 'your home folder'}; "
+            "an output replaces its folder: choose a folder of its own (the default is qpbench-results/<problem>)"
+        )
     cwd = Path.cwd().resolve()
     if resolved == cwd or resolved in cwd.parents:
         raise OutputDirectoryError(
             f"{target}: {what} is the working directory{'' if resolved == cwd else ' or a folder holding it'}; an "
             "output replaces its folder: choose a folder of its own (the default is qpbench-results/<problem>)"
-        )
-    if resolved == Path(resolved.anchor) or resolved == Path.home().resolve():
-        raise OutputDirectoryError(
-            f"{target}: {what} is {'the filesystem root' if resolved == Path(resolved.anchor) else 'your home folder'}; "
-            "an output replaces its folder: choose a folder of its own (the default is qpbench-results/<problem>)"
         )
     for folder in own_folders():
         if resolved == folder or folder in resolved.parents:
