@@ -1777,7 +1777,7 @@ def _scale_cases() -> list[Case]:
         "limits.weight=1000.0",
     ]
     collision += ["--set"]
-    collision += ["collision.margin=0.05", "--mode", "closed-loop", "--set", "time.duration=0.002"]
+    collision += ["collision.margin=0.05", "--mode", "closed-loop"]  # (FAST: time.duration = 0.05 s)
     for count in (100, 1000, 10000):
         c.append(
             Case(
@@ -2012,8 +2012,8 @@ def _setting_cases() -> list[Case]:
     accepted = "import math, qpbench\nqpbench.create_backend('osqp', eps_rel=0.0)\n"
     accepted += "qpbench.create_backend('clarabel', time_limit=math.inf)\n"
     c.append(script(accepted, "h33-tolerance-still-accepted", "h33-tolerance"))
-    twice = qp_run("three-axis-circle", "--set", "time.duration=0.01", "--set", "time.duration=0.02")
-    c.append(Case("h33-overrides-set-twice", "h33-tolerance", twice, names=("time.duration", "given 2 times")))
+    twice = qp_run("three-axis-circle", "--set", "gains.omega=0.1", "--set", "gains.omega=0.2")
+    c.append(Case("h33-overrides-set-twice", "h33-tolerance", twice, names=("gains.omega", "given 2 times")))
     thrice = "qpbench.run('three-axis-circle', 'exact', overrides=['time.duration=0.01'] * 3)"
     c.append(lib(thrice, ("given 3 times",), "h33-overrides-library-thrice", "h33-tolerance"))
     nan = ["qpbench", "conformance", "qpalm", "--steps", "5", "--settings", "eps_abs=nan"]
