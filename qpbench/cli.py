@@ -91,8 +91,9 @@ def _bar(total: int, label: str, enabled: bool, unit: str = "step"):
 
 def _load(args):
     """The problem of ``args`` (:func:`qpbench.spec.problem.load_problem`) with its ``--set``."""
-    from qpbench.spec.problem import load_problem
+    from qpbench.spec.problem import check_unique_overrides, load_problem
 
+    check_unique_overrides(args.set or [], "--set")
     return load_problem(args.problem, args.set or [])
 
 
@@ -221,6 +222,8 @@ def cmd_export(args) -> int:
     )  # checked before any work
     if output.replaces:
         print(f"qpbench: note: {output.replaces}", file=sys.stderr)
+    for stale in output.removed:
+        print(f"qpbench: note: removed {stale.name}, left beside --out by a run that was killed", file=sys.stderr)
     total = problem.steps if args.steps is None else min(args.steps, problem.steps)
     bar = _bar(total + 1, f"export {problem.name}", _shown(args))
     try:
