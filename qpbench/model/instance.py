@@ -15,9 +15,9 @@ import numpy as np
 from qpbench.core.errors import ProblemFileError
 from qpbench.core.kinematics import Arm
 from qpbench.core.robot import team_joint_limits
-from qpbench.model.arms import build_arms, initial_configuration, problem_topology
+from qpbench.model.arms import build_arms, check_start, initial_configuration, problem_topology
 from qpbench.model.collision import CollidingLimitSet, CollisionAvoidance
-from qpbench.model.limits import build_limit_set
+from qpbench.model.limits import build_limit_set, stacked_limits
 from qpbench.model.scheme import SchemeBuilder
 from qpbench.spec.problem import Problem
 
@@ -36,9 +36,18 @@ class Instance:
 
 def instantiate(problem: Problem) -> Instance:
     """The arms, the builder (with the problem's limits and channel) and ``(q(0), qd(0) = 0)`` of
-    ``problem``; ``q_d`` is the problem's ``initial.q_desired`` or ``q(0)``."""
+    ``problem``; ``q_d`` is the problem's ``initial.q_desired`` or ``q(0)``. With ``[limits]`` the start is
+    solved within the position limits and refused when it passes a limit
+    (:func:`qpbench.model.arms.check_start`)."""
     arms = build_arms(problem)
-    q0 = initial_configuration(problem, arms)
+    team = None
+    if problem.limits is not None:  # the start is solved within, and checked against, the limits
+        team = stacked_limits(problem.limits.to_table(), team_joint_limits([arm.robot for arm in arms]))
+    q0 = initial_configuration(
+        problem, arms, None if team is None else (team["position_lower"], team["position_upper"])
+    )
+    if team is not None:
+        check_start(problem, q0, np.zeros_like(q0), team, [arm.nq for arm in arms])
     init = problem.spec.initial
     if init.q_desired is not None:
         q_desired = np.concatenate([np.array(q, dtype=float) for q in init.q_desired])
