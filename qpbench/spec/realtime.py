@@ -12,9 +12,10 @@ budgets act on the arms (the loop's model is in :mod:`qpbench.engine.realtime`):
   solver, busy until its answer arrives). ``speed = 0.1`` emulates a controller ten times slower
   than this machine. The arms keep the last applied command meanwhile (zero acceleration before
   the first arrives).
-- ``deadline`` (s, default the period) and ``on_miss``: a step whose latency exceeds the deadline
-  is a miss; ``"hold"`` drops the late answer and keeps the last command, ``"late"`` applies it
-  when it arrives.
+- ``deadline`` (s; default the period, and under ``latency = "fixed"`` the delay itself,
+  ``max(delay_steps, 1)`` periods, so that a known pipeline delay is on time) and ``on_miss``: a
+  step whose latency exceeds the deadline is a miss; ``"hold"`` drops the late answer and keeps the
+  last command, ``"late"`` applies it when it arrives.
 - ``iterations`` (0 = no cap): a per-step iteration budget, passed to every backend that iterates
   through its own setting (``Backend.iteration_setting``: OSQP's, ProxQP's and Clarabel's
   ``max_iter``, ...; the rounds of the distributed solvers); the dynamic solvers make one update
@@ -47,7 +48,8 @@ MAX_ITERATIONS = 1_000_000
 @dataclass(frozen=True)
 class RealtimeSection:
     """``[realtime]``: latency (``none``, ``fixed`` with ``delay_steps``, ``measured`` with ``speed``
-    and ``count_build``), ``deadline`` (s; None in the file means the period) and ``on_miss``, the
+    and ``count_build``), ``deadline`` (s; None in the file means the period, or ``max(delay_steps, 1)`` periods under a fixed
+    latency) and ``on_miss``, the
     per-step ``iterations`` budget, and the ``trigger`` with its ``threshold`` (m). The module
     docstring gives the model."""
 
@@ -83,7 +85,8 @@ class RealtimeSection:
 
     @classmethod
     def from_table(cls, ck: Checker, table: dict[str, Any], period: float) -> RealtimeSection:
-        """Validate ``[realtime]`` (``period``: the control period, s, the default deadline)."""
+        """Validate ``[realtime]`` (``period``: the control period, s, from which the default deadline
+        is made)."""
         latency = ck.choice("realtime", "latency", LATENCIES, "none")
         delay = ck.integer("realtime", "delay_steps", 0)
         if delay > MAX_DELAY_STEPS:
@@ -96,7 +99,9 @@ class RealtimeSection:
         count_build = table.get("count_build", True)
         if not isinstance(count_build, bool):
             ck.fail("realtime.count_build", f"must be true or false, got {count_build!r}")
-        deadline = ck.number("realtime", "deadline", period, positive=True)
+        # a fixed delay is a pipeline: its answers are due when they act (docs/verdicts.md)
+        default_deadline = max(delay, 1) * period if latency == "fixed" else period
+        deadline = ck.number("realtime", "deadline", default_deadline, positive=True)
         iterations = ck.integer("realtime", "iterations", 0)
         if iterations > MAX_ITERATIONS:
             ck.fail("realtime.iterations", f"must be at most {MAX_ITERATIONS} (0 for no cap), got {iterations}")

@@ -82,7 +82,7 @@ def test_a_fixed_delay_matches_an_independent_delayed_loop(d):
 
 
 def test_a_delay_past_the_deadline_is_a_miss_held_or_applied_late():
-    fixed = ['realtime.latency="fixed"', "realtime.delay_steps=2"]  # 2 ms against the 1 ms default deadline
+    fixed = ['realtime.latency="fixed"', "realtime.delay_steps=2", "realtime.deadline=0.001"]  # 2 ms against 1 ms
     _, held = _run("point-to-point", fixed)
     assert held.realtime.miss.all() and (held.realtime.applied_from == -1).all()
     np.testing.assert_array_equal(held.qdd, 0.0)  # every answer dropped: the arms never get a command
@@ -211,7 +211,9 @@ def test_event_triggering_saves_solves_at_a_tracking_cost():
 
 
 def test_the_trace_round_trips_through_the_records_and_the_report(tmp_path):
-    problem = load_problem("point-to-point", [*SHORT, 'realtime.latency="fixed"', "realtime.delay_steps=2"])
+    problem = load_problem(
+        "point-to-point", [*SHORT, 'realtime.latency="fixed"', "realtime.delay_steps=2", "realtime.deadline=0.001"]
+    )
     runs = [rollout(problem, create_backend("exact"))]
     frame = steps_frame(runs[0])
     assert {"rt_solved", "rt_latency", "rt_miss", "rt_applied_from"} <= set(frame.columns)
