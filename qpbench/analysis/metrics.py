@@ -20,7 +20,9 @@ Definitions (``e_i(t) = ||f_i(q_i) - h_i - r_d(t)||`` in m, ``t_0`` the problem'
   step, joint) pair, ``sqrt(mean_{k, j} tau_j(k)^2)`` (N m); ``torque_max``, the largest
   ``|tau_j(k)|`` (N m); ``saturation_fraction`` and ``saturated_steps``
   (:func:`plant_summary`). NaN for the kinematic plant.
-- ``success``: the run completed and ``tracking_error_max <= metrics.success_error`` (m).
+- ``verdict``, ``verdict_reason``, ``success`` (``verdict == "solved"``: completed, every checked limit
+  held, tracking within ``metrics.success_error`` m or the reference loop's error) and
+  ``worst_violation`` (:func:`verdict_columns`, :mod:`qpbench.analysis.verdict`).
 - ``solve_time_*_us``: median, 95th and 99th percentiles and maximum of the per-step solve time
   (microseconds), timed around the backend's solve alone, leaving out the first
   ``metrics.warmup_steps`` steps; ``setup_time_us`` apart from it.
@@ -42,6 +44,7 @@ import numpy as np
 
 from qpbench.analysis.accuracy import METRICS
 from qpbench.analysis.infeasibility import COLUMNS, score_steps, step_violation
+from qpbench.analysis.verdict import judge
 from qpbench.core.records import Rollout, arm_norms
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE
 
@@ -150,7 +153,7 @@ def summarize(
         finite = norms[np.isfinite(norms)]
         row[f"{name}_norm_rms"] = float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan
     row["qdd_rms"] = joint_rms(rollout.qdd) if len(rollout.t) else math.nan
-    row["success"] = bool(rollout.completed and row["tracking_error_max"] <= success_error)
+    row.update(verdict_columns(rollout, row["tracking_error_max"], success_error))
     warmup, warmup_warning = clipped_warmup(warmup, int(solved_steps.sum()))
     warning = "; ".join(w for w in (warning, warmup_warning) if w)
     row.update(runtime_stats(rollout.solve_time_ns[solved_steps], warmup))
@@ -161,6 +164,22 @@ def summarize(
     row.update(plant_summary(rollout))
     row.update(realtime_summary(rollout))
     return row
+
+
+def verdict_columns(
+    rollout: Rollout, tracking_error_max: float, success_error: float, reference_error: float | None = None
+) -> dict[str, Any]:
+    """``verdict``, ``verdict_reason`` and ``success`` (``verdict == "solved"``) of
+    :func:`qpbench.analysis.verdict.judge`, and ``worst_violation``: the largest recorded limit
+    violation relative to its limit (0 when every limit held, NaN without limits)."""
+    verdict = judge(rollout, tracking_error_max, success_error, reference_error)
+    worst = verdict.worst
+    return {
+        "verdict": verdict.verdict,
+        "verdict_reason": verdict.reason,
+        "success": verdict.success,
+        "worst_violation": math.nan if worst is None else max(worst.relative, 0.0),
+    }
 
 
 #: The real-time columns of a summary row (:func:`realtime_summary`).

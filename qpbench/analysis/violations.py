@@ -183,6 +183,22 @@ def trajectory_violations(
 LIMIT_TOLERANCE = 1e-3
 
 
+#: What each limit kind of :func:`limit_violation` is of (the state or the QP's variable ``x = qdd``, an
+#: acceleration in rad/s^2) and the rows of the QP it maps to (qpbench.model.joint_limits).
+MEANING = {
+    "position": (
+        "q",
+        "the state's joint angle; its limit maps to a bound on x = qdd (rad/s^2) through "
+        "limits.position_stiffness and position_damping",
+    ),
+    "velocity": (
+        "qd",
+        "the state's joint speed; its limit maps to a bound on x = qdd (rad/s^2) through limits.velocity_gain",
+    ),
+    "acceleration": ("qdd", "the applied joint acceleration, x of the QP (rad/s^2), against its own bound"),
+}
+
+
 def limit_violation(
     limits,
     q: np.ndarray,
@@ -212,9 +228,6 @@ def limit_violation(
 
     step = qp.step if qp is not None else "?"
 
-    def joint(j: int) -> str:
-        return f"x[{j}]{names(j)}"
-
     def consider(value: np.ndarray, limit: np.ndarray, upper: bool, what: str, unit: str) -> None:
         nonlocal worst, message
         finite = np.isfinite(limit)
@@ -227,21 +240,23 @@ def limit_violation(
         if relative[j] > worst:
             worst = float(relative[j])
             side = "above its upper" if upper else "below its lower"
+            symbol, maps = MEANING[what]
             message = (
-                f"step {step}: {what} of {joint(j)} = {value[j]:.6g} {unit} is {side} limit {limit[j]:.6g} {unit} "
-                f"by {abs(value[j] - limit[j]):.3g} {unit} (tolerance {tolerance:g} x max(1, |limit|))"
+                f"step {step}: the {what} {symbol}[{j}]{names(j)} = {value[j]:.6g} {unit} is {side} {what} limit "
+                f"{limit[j]:.6g} {unit} by {abs(value[j] - limit[j]):.3g} {unit} (tolerance {tolerance:g} x "
+                f"max(1, |limit|)); {maps}"
             )
 
     for limit in limits.limits.limits:
         if isinstance(limit, PositionLimit):
-            consider(q, limit.upper, True, "the position", "rad")
-            consider(q, limit.lower, False, "the position", "rad")
+            consider(q, limit.upper, True, "position", "rad")
+            consider(q, limit.lower, False, "position", "rad")
         elif isinstance(limit, VelocityLimit):
-            consider(qd, limit.limit, True, "the velocity", "rad/s")
-            consider(qd, -limit.limit, False, "the velocity", "rad/s")
+            consider(qd, limit.limit, True, "velocity", "rad/s")
+            consider(qd, -limit.limit, False, "velocity", "rad/s")
         elif isinstance(limit, AccelerationLimit):
-            consider(qdd, limit.limit, True, "the acceleration", "rad/s^2")
-            consider(qdd, -limit.limit, False, "the acceleration", "rad/s^2")
+            consider(qdd, limit.limit, True, "acceleration", "rad/s^2")
+            consider(qdd, -limit.limit, False, "acceleration", "rad/s^2")
     if qp is not None and qp.G is not None:
         st = qp.structure
         scale = getattr(st, "torque_limit", None)
@@ -265,3 +280,52 @@ def limit_violation(
                 f"{Gx[r] - qp.h[r]:.3g} N m (tolerance {tolerance:g} x max(1, tau_max))"
             )
     return message
+
+
+#: The kinds of :func:`worst_violation` (``violation_kind`` in the records), code -> name and unit.
+VIOLATION_KINDS = {0: ("none", ""), 1: ("position", "rad"), 2: ("velocity", "rad/s"), 3: ("acceleration", "rad/s^2")}
+VIOLATION_KINDS[4] = ("torque", "N m")
+
+
+def worst_violation(limits, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, qp: QPSnapshot | None = None):
+    """The worst limit of ``limits`` (the builder's :class:`qpbench.model.limits.LimitSet`) that the
+    state ``(q, qd)`` (rad, rad/s) or the applied acceleration ``qdd`` (rad/s^2) of a step passes, as
+    ``(relative, absolute, kind, index)``: ``absolute`` the excess in the limit's unit, ``relative``
+    ``absolute / max(1, |limit|)`` (the measure :data:`LIMIT_TOLERANCE` bounds), ``kind`` a code of
+    :data:`VIOLATION_KINDS` and ``index`` the joint (0-based, stacked over the arms) or, for a torque
+    row ``G qdd <= h`` of ``qp`` (each row scaled by its joint's ``tau_max``, N m), the row.
+    ``(-inf, 0, 0, -1)`` when nothing is limited; a negative ``relative`` is a margin (every limit
+    held); a NaN value passes every limit (``inf``)."""
+    best = (-np.inf, 0.0, 0, -1)
+
+    def consider(excess: np.ndarray, limit: np.ndarray, kind: int) -> None:
+        nonlocal best
+        finite = np.isfinite(limit)
+        if not finite.any():
+            return
+        excess = np.where(finite, excess, -np.inf)
+        excess = np.where(np.isnan(excess), np.inf, excess)
+        relative = excess / np.maximum(1.0, np.abs(np.where(finite, limit, 1.0)))
+        j = int(np.argmax(relative))
+        if relative[j] > best[0]:
+            best = (float(relative[j]), float(excess[j]), kind, j)
+
+    for limit in limits.limits.limits:
+        if isinstance(limit, PositionLimit):
+            consider(q - limit.upper, limit.upper, 1)
+            consider(limit.lower - q, limit.lower, 1)
+        elif isinstance(limit, VelocityLimit):
+            consider(np.abs(qd) - limit.limit, limit.limit, 2)
+        elif isinstance(limit, AccelerationLimit):
+            consider(np.abs(qdd) - limit.limit, limit.limit, 3)
+    torque = getattr(limits, "torque", None) if qp is not None and qp.G is not None else None
+    if torque is not None:
+        st = qp.structure
+        scale = getattr(st, "torque_limit", None)
+        if scale is None or len(scale) != qp.n_ineq:
+            scale = np.asarray(qp.h)
+        start = getattr(st, "collision_start", None)
+        rows = qp.n_ineq if start is None else start  # the torque rows (the collision rows follow, m/s^2)
+        excess = (qp.G @ qdd - qp.h)[:rows]
+        consider(excess, np.asarray(scale, dtype=float)[:rows], 4)
+    return best

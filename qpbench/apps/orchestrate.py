@@ -30,6 +30,7 @@ import pandas as pd
 from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.theory import RANDOM_MODELS, theory_row
+from qpbench.analysis.verdict import NOT_TRACKED
 from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
 from qpbench.core.errors import QPBenchError
@@ -214,10 +215,18 @@ class RunResult:
 
     @property
     def ok(self) -> bool:
-        """Every rollout completed (or was not applicable), every open-loop step was solved (or
-        the backend was not applicable to the sequence, or, under a real-time iteration budget,
-        stopped at it with its iterate), and the open loop had its reference."""
+        """Every rollout's verdict (:mod:`qpbench.analysis.verdict`) is ``solved``, ``not-applicable``
+        or ``degraded`` only by its tracking (no limit broken, commands received; docs/verdicts.md),
+        every open-loop step was solved (or the backend was not applicable to the sequence, or,
+        under a real-time iteration budget, stopped at it with its iterate), and the open loop had
+        its reference."""
         closed = all(r.completed or r.status == NOT_APPLICABLE for r in self.rollouts)
+        if closed and self.rollouts:
+            summary = self.summary
+            closed = all(
+                verdict in (SOLVED, NOT_APPLICABLE) or str(reason).startswith(NOT_TRACKED)
+                for verdict, reason in zip(summary["verdict"], summary["verdict_reason"])
+            )
         realtime = self.spec.problem.realtime
         answered = ("solved", NOT_APPLICABLE, *((ITERATION_LIMIT,) if realtime and realtime.iterations else ()))
         replayed = all(all(status in answered for status in run.result.status) for run in self.replays)

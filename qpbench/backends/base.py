@@ -204,6 +204,18 @@ class Backend(metaclass=BackendType):
     #: iterate with status ``iteration-limit``.
     iteration_setting: ClassVar[str | None] = None
 
+    @classmethod
+    def iteration_budget(cls, n: int, settings: Mapping[str, Any]) -> dict[str, Any] | None:
+        """The settings (merged over ``settings``) that cap one solve at ``n`` iterations: its
+        :attr:`iteration_setting` set to ``n``; nothing for a dynamic backend (one update per step
+        by construction); None when it cannot honour a budget (overridden where a backend applies
+        one otherwise: the rounds of a distributed solver, nothing for a direct solve)."""
+        if cls.iteration_setting is not None:
+            return {cls.iteration_setting: n}
+        if cls.capabilities.dynamic:
+            return {}
+        return None
+
     #: The noise of a dynamic backend's dynamics (None: none), from its ``noise`` setting.
     noise: Noise | None = None
 

@@ -44,6 +44,11 @@ class _ExactBase(Backend):
     def version(self) -> str:
         return f"scipy {scipy.__version__}"
 
+    @classmethod
+    def iteration_budget(cls, n: int, settings) -> dict:
+        """A direct (KKT) solve has no iterations to cap: it runs under any budget as it is."""
+        return {}
+
     def prepare(self, qp: QPSnapshot):
         """``P`` and ``A`` as dense arrays (the conversion, timed apart)."""
         return dense(qp.P), dense(qp.A)

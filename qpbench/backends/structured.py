@@ -146,6 +146,11 @@ class ExactStructured(Backend):
     capabilities = Capabilities(inequalities=True, structure=True, coupled_rows=False)
     _factor: ConsensusFactor | None = None
 
+    @classmethod
+    def iteration_budget(cls, n: int, settings) -> dict:
+        """A direct (KKT) solve has no iterations to cap: it runs under any budget as it is."""
+        return {}
+
     def version(self) -> str:
 
         return f"scipy {scipy.__version__}, {compiler_version()}"

@@ -83,6 +83,10 @@ class RealtimeTrace:
         return RealtimeTrace(self.settings, *(getattr(self, name)[keep] for name in self.ARRAYS))
 
 
+#: The per-step worst-violation arrays of a :class:`Rollout` (problems with joint limits).
+VIOLATION_ARRAYS = ("violation", "violation_abs", "violation_kind", "violation_index")
+
+
 @dataclass
 class Rollout:
     """The records of one closed-loop run (arrays indexed by step ``k = 0..K``).
@@ -127,6 +131,16 @@ class Rollout:
     #: (K+1,) ``||A_eq x - b_eq||_inf`` (m/s^2) of each step's task, hard or soft, for problems with
     #: joint limits (:func:`qpbench.model.limits.task_residual`; NaN where the solve failed), else None
     task_residual: np.ndarray | None = None
+    #: (K+1,) each step's worst limit violation for problems with joint limits, else None
+    #: (:func:`qpbench.analysis.violations.worst_violation` of the recorded state and the applied
+    #: acceleration): ``violation`` relative to its limit (excess / max(1, |limit|); negative: a
+    #: margin), ``violation_abs`` in the limit's unit, ``violation_kind`` its code (1 position rad,
+    #: 2 velocity rad/s, 3 acceleration rad/s^2, 4 torque row N m), ``violation_index`` the joint
+    #: (stacked over the arms) or the torque row
+    violation: np.ndarray | None = None
+    violation_abs: np.ndarray | None = None
+    violation_kind: np.ndarray | None = None
+    violation_index: np.ndarray | None = None
     #: the real-time records (:class:`RealtimeTrace`) of a run under ``[realtime]``; None for the
     #: ideal loop (every answer acting at once)
     realtime: RealtimeTrace | None = None
@@ -207,6 +221,8 @@ def steps_frame(rollout: Rollout, every: int = 1) -> pd.DataFrame:
     columns["qdd_norm"] = arm_norms(rollout, rollout.qdd).ravel()
     columns["solve_time_us"] = np.repeat(rollout.solve_time_ns / 1e3, s)
     columns["kkt_residual"] = np.repeat(rollout.kkt_residual, s)
+    if getattr(rollout, "violation", None) is not None:  # the step's worst limit violation, relative
+        columns["limit_violation"] = np.repeat(rollout.violation, s)
     if rollout.realtime is not None:  # the real-time trace: rt_solved, rt_skip, rt_latency, ...
         for name in RealtimeTrace.ARRAYS:
             columns[f"rt_{name}"] = np.repeat(getattr(rollout.realtime, name), s)
@@ -250,6 +266,8 @@ def _every(rollout: Rollout, every: int) -> Rollout:
         per_step += ("torque", "saturated")
     if getattr(rollout, "task_residual", None) is not None:
         per_step += ("task_residual",)
+    if getattr(rollout, "violation", None) is not None:
+        per_step += VIOLATION_ARRAYS
     thinned = {name: getattr(rollout, name)[keep] for name in per_step}
     if rollout.realtime is not None:
         thinned["realtime"] = rollout.realtime.sliced(keep)
@@ -386,6 +404,10 @@ ROLLOUT_OPTIONAL: Schema = {
     "torque": ("f", ("K", "N")),
     "saturated": ("b", ("K", "N")),
     "task_residual": ("f", ("K",)),
+    "violation": ("f", ("K",)),
+    "violation_abs": ("f", ("K",)),
+    "violation_kind": ("i", ("K",)),
+    "violation_index": ("i", ("K",)),
     # the real-time trace (RealtimeTrace.ARRAYS), prefixed rt_
     "rt_solved": ("b", ("K",)),
     "rt_skip": ("i", ("K",)),

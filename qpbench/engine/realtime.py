@@ -50,39 +50,34 @@ from qpbench.spec.realtime import RealtimeSection
 
 SOLVED_HERE, SKIPPED_TRIGGER, SKIPPED_BUSY = 0, 1, 2
 
-#: Backends that solve each QP by a direct factorisation (no iterations for a budget to cap).
-DIRECT = ("exact", "exact-lu", "exact-sparse", "exact-structured")
+
+def _backend_type(backend: str | type[Backend]) -> type[Backend]:
+    return backend if isinstance(backend, type) else backend_class(backend.split(":", 1)[0])
 
 
-def budget_applies(backend_name: str, section: RealtimeSection | None) -> str | None:
-    """Why ``backend_name`` cannot run under ``section``'s iteration budget, or None when it can
-    (no budget; a backend with an iteration setting; a distributed solver, whose rounds are the
-    budget; a dynamic solver, one update per step by construction; a direct solve)."""
+def budget_applies(backend: str | type[Backend], section: RealtimeSection | None) -> str | None:
+    """Why ``backend`` (a registered name or a backend class) cannot run under ``section``'s
+    iteration budget, or None when it can (no budget, or :meth:`Backend.iteration_budget` gives
+    its settings)."""
     if section is None or section.iterations == 0:
         return None
-    cls = backend_class(backend_name.split(":", 1)[0])
-    if cls.iteration_setting is not None or "channel" in getattr(cls, "COMMON", {}):
-        return None
-    if backend_name in DIRECT or cls.capabilities.dynamic:
+    cls = _backend_type(backend)
+    if cls.iteration_budget(section.iterations, {}) is not None:
         return None
     return (
-        f"{backend_name} has no setting that caps its iterations per solve (Backend.iteration_setting), "
+        f"{cls.name} has no setting that caps its iterations per solve (Backend.iteration_budget), "
         f"so it cannot honour realtime.iterations = {section.iterations}"
     )
 
 
-def budget_settings(backend_name: str, settings: dict[str, Any], section: RealtimeSection | None) -> dict[str, Any]:
-    """The settings that give ``backend_name`` the per-step iteration budget of ``section``
-    (merged over its own ``settings``): its ``iteration_setting`` set to the budget, or, for a
-    distributed solver, its channel's ``rounds``; none for the others (see :func:`budget_applies`)."""
+def budget_settings(
+    backend: str | type[Backend], settings: dict[str, Any], section: RealtimeSection | None
+) -> dict[str, Any]:
+    """The settings that give ``backend`` the per-step iteration budget of ``section`` (merged over
+    its own ``settings``, :meth:`Backend.iteration_budget`); none without a budget."""
     if section is None or section.iterations == 0:
         return {}
-    cls = backend_class(backend_name.split(":", 1)[0])
-    if cls.iteration_setting is not None:
-        return {cls.iteration_setting: section.iterations}
-    if "channel" in getattr(cls, "COMMON", {}):
-        return {"channel": {**(settings.get("channel") or {}), "rounds": section.iterations}}
-    return {}
+    return _backend_type(backend).iteration_budget(section.iterations, settings) or {}
 
 
 def check_budget(backend: Backend, section: RealtimeSection | None) -> None:

@@ -23,7 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from qpbench.analysis.collision import state_violation
-from qpbench.analysis.violations import limit_violation
+from qpbench.analysis.violations import LIMIT_TOLERANCE, limit_violation, worst_violation
 from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
 from qpbench.core.budget import BudgetExceeded, Watchdog
 from qpbench.core.kkt import guard_pass, kkt_residual
@@ -100,7 +100,7 @@ def rollout(
     too_large = dense_solver_reason(problem, backend.label) if backend.densifies else None
     if too_large is not None:  # (qpbench.core.resources: the other solvers of the run go on)
         return _not_applicable(problem, backend, noise, too_large)
-    why = budget_applies(backend.name, problem.realtime)
+    why = budget_applies(type(backend), problem.realtime)
     if why is not None:
         return _not_applicable(problem, backend, noise, why)
     check_budget(backend, problem.realtime)
@@ -133,6 +133,8 @@ def rollout(
     collision = getattr(builder.limits, "collision", None) if limited else None  # qpbench.model.collision
     if limited:
         rec["task_residual"] = np.full(n_rec, np.nan)
+        rec["violation"], rec["violation_abs"] = np.full(n_rec, np.nan), np.full(n_rec, np.nan)
+        rec["violation_kind"], rec["violation_index"] = np.zeros(n_rec, np.int64), np.full(n_rec, -1, np.int64)
     acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
     measurement_noise = noise if noise is not None and noise.channel in ("measurement", "sensor") else None
     q, qd = inst.q0.copy(), inst.qd0.copy()  # advanced in place
@@ -252,24 +254,14 @@ def rollout(
                 x = solution.x
                 if limited:
                     rec["task_residual"][k] = task_residual(qp, x)
-                    # the limits checked from the state and the answer, whatever the backend reports;
-                    # under [realtime] a state may pass a limit through a late or held command (the
-                    # loop's doing, not the backend's): counted in the summary (limit_violation_steps)
-                    violated = (
-                        limit_violation(builder.limits, q, qd, x, qp, joints_per_arm=builder.sizes)
-                        if scheduler is None
-                        else None
-                    )
-                    if violated is not None:
-                        status, failed_step = FAILED, k
-                        reason = f"the answer breaks the joint limits (checked by the closed loop): {violated}"
+                if limited and scheduler is None:  # the answer acts at once: checked before it acts
+                    why = _checked_answer(rec, k, builder, q, qd, x, qp)
+                    if why is None and collision is not None:  # the state against the margin
+                        why = state_violation(collision, q, problem.collision.tolerance, k)
+                        why = why and f"the arms pass the collision margin (checked by the closed loop): {why}"
+                    if why is not None:
+                        status, failed_step, reason = FAILED, k, why
                         break
-                    if collision is not None and scheduler is None:  # the state against the margin
-                        violated = state_violation(collision, q, problem.collision.tolerance, k)
-                        if violated is not None:
-                            status, failed_step = FAILED, k
-                            reason = f"the arms pass the collision margin (checked by the closed loop): {violated}"
-                            break
                 if residual is not None:
                     r_residual[k], r_residual_mean[k] = residual
                 elif solution.y_eq is not None and qp.A is not None:
@@ -279,6 +271,8 @@ def rollout(
                     scheduler.submit(k, x, latency, solution.status == ITERATION_LIMIT)
             if scheduler is not None:
                 x = scheduler.command(k)  # the newest answer that has arrived, else the last one
+                if limited:  # the state and the applied command, recorded: the verdict judges them
+                    _record_violation(rec, k, worst_violation(builder.limits, q, qd, x, qp))
             r_qdd[k] = x
             if acceleration_noise is not None:
                 x = x + acceleration_noise.model.sample(t, k, N)
@@ -315,6 +309,23 @@ def rollout(
         realtime=None if scheduler is None else scheduler.trimmed(recorded),
         **trimmed,
     )
+
+
+def _record_violation(rec: dict, k: int, worst: tuple[float, float, int, int]) -> None:
+    """Write step ``k``'s worst violation (:func:`qpbench.analysis.violations.worst_violation`)."""
+    rec["violation"][k], rec["violation_abs"][k], rec["violation_kind"][k], rec["violation_index"][k] = worst
+
+
+def _checked_answer(rec: dict, k: int, builder, q, qd, x, qp) -> str | None:
+    """The ideal loop's check of step ``k``'s state ``(q, qd)`` and answer ``x`` against the joint
+    limits (recorded), and why it fails the rollout (the worst limit passed by more than
+    :data:`~qpbench.analysis.violations.LIMIT_TOLERANCE` of it), or None."""
+    worst = worst_violation(builder.limits, q, qd, x, qp)
+    _record_violation(rec, k, worst)
+    if not worst[0] > LIMIT_TOLERANCE:
+        return None
+    message = limit_violation(builder.limits, q, qd, x, qp, joints_per_arm=builder.sizes)
+    return f"the answer breaks the joint limits (checked by the closed loop): {message or worst}"
 
 
 #: the empty duals and KKT error of a guard pass without the residual

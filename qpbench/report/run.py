@@ -15,6 +15,7 @@ absent):
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -25,8 +26,9 @@ import pandas as pd
 
 from qpbench.analysis.binding import active_shares, rollout_activity
 from qpbench.analysis.infeasibility import closed_loop_stop
-from qpbench.analysis.metrics import RANK_TOLERANCE, REALTIME_COLUMNS, open_loop_summary, summarize
+from qpbench.analysis.metrics import RANK_TOLERANCE, REALTIME_COLUMNS, open_loop_summary, summarize, verdict_columns
 from qpbench.analysis.theory import GAUSSIAN_CONFIDENCE
+from qpbench.analysis.verdict import REFERENCE_SOLVERS
 from qpbench.analysis.violations import trajectory_violations
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import machine, package_versions
@@ -49,6 +51,10 @@ from qpbench.report.figures import (
 from qpbench.report.limits import limits_section
 from qpbench.report.markdown import markdown_table
 from qpbench.spec.problem import Problem
+
+#: The limit types of the summary's ``<type>_violation_max`` (in the limit's unit) and ``_rel`` columns.
+VIOLATION_TYPES = ("position", "velocity", "acceleration", "torque")
+
 
 SUMMARY_COLUMNS = [
     "problem",
@@ -86,6 +92,11 @@ SUMMARY_COLUMNS = [
     "infeasibility",  # hard limited tasks: qpbench.analysis.infeasibility.closed_loop_stop
     *REALTIME_COLUMNS,  # qpbench.analysis.metrics.realtime_summary
     "limit_violation_steps",  # problems with limits: qpbench.analysis.violations.trajectory_violations
+    # the verdict (qpbench.analysis.verdict) and the worst violation per limit type (absolute, relative)
+    "verdict",
+    "verdict_reason",
+    "worst_violation",
+    *(f"{kind}_violation_{measure}" for kind in VIOLATION_TYPES for measure in ("max", "rel")),
     # limited problems: the share of steps each limit type binds (qpbench.analysis.binding)
     "position_active",
     "velocity_active",
@@ -109,12 +120,60 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
         for row, r in zip(rows, rollouts):
             over = trajectory_violations(r.q, r.qd, r.qdd, team) if r.q.size else {"any": np.zeros(0, bool)}
             row["limit_violation_steps"] = int(over["any"].sum())
+            row.update(violation_columns(r, team))
+    reference = reference_error(rollouts, rows)
+    if reference is not None:  # the reference loop does not track: tracking judged against it
+        for row, r in zip(rows, rollouts):
+            row.update(verdict_columns(r, row["tracking_error_max"], m.success_error, reference))
     if problem.limits is not None and rollouts:  # qpbench.analysis.binding
         arms = build_arms(problem)
         for row, r in zip(rows, rollouts):
             if r.qdd.size:
                 row.update(active_shares(rollout_activity(problem, r, arms=arms)))
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
+
+
+def violation_columns(rollout: Rollout, team: dict[str, np.ndarray]) -> dict[str, float]:
+    """The worst excess over each limit type of ``team`` (:func:`qpbench.model.limits.stacked_limits`)
+    in the recorded trajectory (``q`` rad, ``qd`` rad/s, the applied ``qdd`` rad/s^2) and, for the
+    torque rows, in the loop's per-step records (N m): ``<type>_violation_max`` (0 when the limit
+    held, NaN when the type is not limited) and ``<type>_violation_rel`` (over ``max(1, |limit|)``)."""
+    out: dict[str, float] = {}
+    with np.errstate(invalid="ignore"):
+        excess = {
+            "position": (
+                np.concatenate([rollout.q - team["position_upper"], team["position_lower"] - rollout.q], axis=1),
+                np.concatenate([team["position_upper"], team["position_lower"]]),
+            ),
+            "velocity": (np.abs(rollout.qd) - team["velocity"], team["velocity"]),
+            "acceleration": (np.abs(rollout.qdd) - team["acceleration"], team["acceleration"]),
+        }
+    for kind, (over, limit) in excess.items():
+        finite = np.isfinite(limit)
+        if not finite.any() or not over.size:
+            out[f"{kind}_violation_max"] = out[f"{kind}_violation_rel"] = math.nan
+            continue
+        over = np.nan_to_num(over[:, finite], nan=-np.inf)
+        relative = over / np.maximum(1.0, np.abs(limit[finite]))
+        out[f"{kind}_violation_max"] = max(float(over.max()), 0.0)
+        out[f"{kind}_violation_rel"] = max(float(relative.max()), 0.0)
+    kinds = getattr(rollout, "violation_kind", None)
+    torque = kinds == 4 if kinds is not None else np.zeros(0, bool)
+    out["torque_violation_max"] = float(rollout.violation_abs[torque].max()) if torque.any() else math.nan
+    out["torque_violation_rel"] = float(rollout.violation[torque].max()) if torque.any() else math.nan
+    return out
+
+
+def reference_error(rollouts: list[Rollout], rows: list[dict]) -> float | None:
+    """The reference closed loop's ``tracking_error_max`` (m): the smallest of the completed ideal-loop
+    rollouts of the exact solves (:data:`qpbench.analysis.verdict.REFERENCE_SOLVERS`), or None."""
+    errors = [
+        row["tracking_error_max"]
+        for row, r in zip(rows, rollouts)
+        if r.completed and r.realtime is None and r.solver in REFERENCE_SOLVERS
+    ]
+    errors = [e for e in errors if np.isfinite(e)]
+    return min(errors) if errors else None
 
 
 def open_loop_table(problem: Problem, runs) -> pd.DataFrame:

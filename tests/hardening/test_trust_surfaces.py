@@ -422,7 +422,7 @@ def test_the_elbow_past_its_limit_on_pentagram_limited_fails_the_rollout():
     """The issue's case: the bound-ignoring elbow reaches 2.0065 rad against its 2.0 limit."""
     problem = load_problem("pentagram-limited")
     run = rollout(problem, DropsBounds())
-    assert run.status == FAILED and "the position of x[" in run.reason and "upper limit 2 rad" in run.reason
+    assert run.status == FAILED and "the position q[" in run.reason and "upper position limit 2 rad" in run.reason
 
 
 # --- 5 and 6. conformance: one list of checks, tolerances refused, duals checked -------------

@@ -26,6 +26,11 @@ class DistributedBackend(Backend):
 
     COMMON: dict[str, Any] = {"channel": {}, "order": JACOBI}
 
+    @classmethod
+    def iteration_budget(cls, n: int, settings) -> dict[str, Any]:
+        """The budget is the channel's consensus ``rounds`` per step."""
+        return {"channel": {**(settings.get("channel") or {}), "rounds": n}}
+
     def __init__(self, **settings: Any) -> None:
         super().__init__(**settings)
         self.settings = {**self.COMMON, **self.settings}
