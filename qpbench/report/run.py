@@ -138,7 +138,9 @@ def violation_columns(rollout: Rollout, team: dict[str, np.ndarray]) -> dict[str
     in the recorded trajectory (``q`` rad, ``qd`` rad/s, the applied ``qdd`` rad/s^2) and, for the
     torque rows, in the loop's per-step records (N m): ``<type>_violation_max`` (0 when the limit
     held, NaN when the type is not limited) and ``<type>_violation_rel`` (over ``max(1, |limit|)``)."""
-    out: dict[str, float] = {}
+    out: dict[str, float] = {f"{kind}_violation_{m}": math.nan for kind in VIOLATION_TYPES for m in ("max", "rel")}
+    if not rollout.q.size:  # nothing recorded (not applicable, a crash)
+        return out
     with np.errstate(invalid="ignore"):
         excess = {
             "position": (
@@ -559,8 +561,11 @@ def render_markdown(
             "## Closed loop: task metrics",
             "",
             "Each solver drives the arms itself. Tracking error `||f_i(q_i) - h_i - r_d(t)||` in m, maximum and "
-            f"RMS over every arm for `t >= {resolved['metrics']['transient']}` s; `success`: completed with "
-            f"`tracking_error_max <= {resolved['metrics']['success_error']}` m; joint drift `max |q(T) - q_d|` in rad."
+            f"RMS over every arm for `t >= {resolved['metrics']['transient']}` s; `verdict` (docs/verdicts.md): "
+            "`solved` when completed with every checked limit held and "
+            f"`tracking_error_max <= {resolved['metrics']['success_error']}` m (or the reference loop's error when "
+            "it does not track), `degraded`, `failed`, `diverged`, `not-applicable`; `success`: `solved`; joint "
+            "drift `max |q(T) - q_d|` in rad."
             + (
                 " Task residual `||A_eq x - b_eq||` of scheme (10) in m/s^2, median and maximum over the solved "
                 "steps (joint limits: what the task gives up for them)."
@@ -573,6 +578,7 @@ def render_markdown(
                 [
                     "solver",
                     "status",
+                    "verdict",
                     "success",
                     "tracking_error_max",
                     "tracking_error_rms",
