@@ -443,52 +443,10 @@ def replay(
     changed around them) is recorded as failed; the snapshots of a
     :class:`ReferenceSequence` are then rebuilt (:meth:`ReferenceSequence.restore`) so that no
     backend changes what the next one sees."""
-    if not isinstance(backend, Backend):
-        hint = f" (create it: qpbench.create_backend({backend!r}))" if isinstance(backend, str) else ""
-        raise TypeError(
-            f"replay(): argument 'backend' must be a qpbench Backend{hint}, got {type(backend).__name__} {backend!r:.60}"
-        )
-    if isinstance(sequence, ReferenceSequence):
-        qps, period, x_ref = sequence.qps, sequence.period, sequence.x
-    else:
-        if isinstance(sequence, (str, bytes)) or not isinstance(sequence, Sequence):
-            raise TypeError(
-                "replay(): argument 'sequence' must be a ReferenceSequence or a list of QPSnapshot, "
-                f"got {type(sequence).__name__}"
-            )
-        qps = list(sequence)
-        wrong = next((i for i, qp in enumerate(qps) if not isinstance(qp, QPSnapshot)), None)
-        if wrong is not None:
-            raise TypeError(
-                f"replay(): argument 'sequence' must hold QPSnapshot objects; item {wrong} is a "
-                f"{type(qps[wrong]).__name__} ({qps[wrong]!r:.60})"
-            )
-        x_ref, _ = _exact_solutions(qps)
-    if not qps:
-        raise ValueError("replay(): argument 'sequence' is empty; a replay needs at least one QP")
-    refused = None  # labelled, not run
-    if qps and qps[0].has_inequalities and not backend.capabilities.inequalities:
-        refused = f"{backend.label} cannot take bounds or inequalities"
-    elif qps and couples_arms(qps[0]) and not backend.capabilities.coupled_rows:  # qpbench.model.collision
-        refused = coupled_rows_reason(backend)
-    elif backend.densifies and isinstance(sequence, ReferenceSequence) and sequence.source is not None:
-        refused = dense_solver_reason(sequence.source, backend.label)  # (qpbench.core.resources)
+    qps, period, x_ref = _replay_inputs(backend, sequence, period)
+    refused = _replay_refusal(backend, qps, sequence)  # labelled, not run
     if refused is not None:
-        K = len(qps)
-        return ReplayResult(
-            backend.label,
-            [NOT_APPLICABLE] * K,
-            [refused] * K,
-            {name: np.full(K, np.nan) for name in METRICS},
-            np.zeros(K, dtype=np.int64),
-            np.zeros(K, dtype=np.int64),
-            np.full(K, -1, dtype=np.int64),
-            0,
-            [],
-            np.array([qp.step for qp in qps]),
-            np.array([qp.t for qp in qps]),
-            _reference_status(sequence),
-        )
+        return _refused_replay(backend, qps, sequence, refused)
     structured = backend.capabilities.structure
     handed = qps if structured else [qp.without_structure() for qp in qps]  # (the arrays shared)
     K = len(qps)
@@ -543,6 +501,66 @@ def replay(
         iterations,
         setup_time,
         solutions,
+        np.array([qp.step for qp in qps]),
+        np.array([qp.t for qp in qps]),
+        _reference_status(sequence),
+    )
+
+
+def _replay_inputs(backend, sequence, period):
+    """``(qps, period, x_ref)`` of a replay's arguments, checked (a Backend, a non-empty
+    ReferenceSequence or list of QPSnapshot; the exact solutions computed for a plain list)."""
+    if not isinstance(backend, Backend):
+        hint = f" (create it: qpbench.create_backend({backend!r}))" if isinstance(backend, str) else ""
+        raise TypeError(
+            f"replay(): argument 'backend' must be a qpbench Backend{hint}, got {type(backend).__name__} {backend!r:.60}"
+        )
+    if isinstance(sequence, ReferenceSequence):
+        qps, period, x_ref = sequence.qps, sequence.period, sequence.x
+    else:
+        if isinstance(sequence, (str, bytes)) or not isinstance(sequence, Sequence):
+            raise TypeError(
+                "replay(): argument 'sequence' must be a ReferenceSequence or a list of QPSnapshot, "
+                f"got {type(sequence).__name__}"
+            )
+        qps = list(sequence)
+        wrong = next((i for i, qp in enumerate(qps) if not isinstance(qp, QPSnapshot)), None)
+        if wrong is not None:
+            raise TypeError(
+                f"replay(): argument 'sequence' must hold QPSnapshot objects; item {wrong} is a "
+                f"{type(qps[wrong]).__name__} ({qps[wrong]!r:.60})"
+            )
+        x_ref, _ = _exact_solutions(qps)
+    if not qps:
+        raise ValueError("replay(): argument 'sequence' is empty; a replay needs at least one QP")
+    return qps, period, x_ref
+
+
+def _replay_refusal(backend: Backend, qps: list[QPSnapshot], sequence) -> str | None:
+    """Why ``backend`` cannot take the sequence (inequalities, coupled rows, a dense solve's memory), or None."""
+    refused = None
+    if qps and qps[0].has_inequalities and not backend.capabilities.inequalities:
+        refused = f"{backend.label} cannot take bounds or inequalities"
+    elif qps and couples_arms(qps[0]) and not backend.capabilities.coupled_rows:  # qpbench.model.collision
+        refused = coupled_rows_reason(backend)
+    elif backend.densifies and isinstance(sequence, ReferenceSequence) and sequence.source is not None:
+        refused = dense_solver_reason(sequence.source, backend.label)  # (qpbench.core.resources)
+    return refused
+
+
+def _refused_replay(backend: Backend, qps: list[QPSnapshot], sequence, refused: str) -> ReplayResult:
+    """The labelled not-applicable replay (every step ``not-applicable`` with the reason)."""
+    K = len(qps)
+    return ReplayResult(
+        backend.label,
+        [NOT_APPLICABLE] * K,
+        [refused] * K,
+        {name: np.full(K, np.nan) for name in METRICS},
+        np.zeros(K, dtype=np.int64),
+        np.zeros(K, dtype=np.int64),
+        np.full(K, -1, dtype=np.int64),
+        0,
+        [],
         np.array([qp.step for qp in qps]),
         np.array([qp.t for qp in qps]),
         _reference_status(sequence),

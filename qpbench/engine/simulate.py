@@ -30,13 +30,12 @@ from qpbench.core.kkt import guard_pass, kkt_residual
 from qpbench.core.noise import NoiseSetting
 from qpbench.core.qp import QPSnapshot
 from qpbench.core.records import NOT_APPLICABLE, Rollout
-from qpbench.core.resources import dense_solver_reason
 from qpbench.core.status import ITERATION_LIMIT
-from qpbench.engine.realtime import Scheduler, budget_applies, check_budget, realtime_active
-from qpbench.model.collision import coupled_rows_reason
+from qpbench.engine.admission import admit
+from qpbench.engine.realtime import Scheduler, realtime_active
 from qpbench.model.instance import Instance, instantiate
 from qpbench.model.limits import task_residual
-from qpbench.model.plants import channel_applies, make_plant
+from qpbench.model.plants import make_plant
 from qpbench.spec.problem import Problem
 
 
@@ -67,265 +66,334 @@ def rollout(
             On the ``dynamics`` channel it is the (dynamic) backend's own: it must have been
             created with it (``create_backend(name, noise=setting.model.spec())``, which
             :meth:`qpbench.core.noise.NoiseSetting.backend_settings` gives), and a backend created with
-            a ``noise`` is a run with that dynamics noise; a backend without that channel gives a
-            rollout with status ``not-applicable`` and no steps.
+            a ``noise`` is a run with that dynamics noise.
+
+    A backend that lacks what the problem needs (:func:`qpbench.engine.admission.admit`, decided
+    once here) gives a rollout with status ``not-applicable``, its reason and no steps.
 
     Raises:
         TypeError, ValueError: an argument of the wrong type or value (a backend's name instead
             of a backend, a negative ``steps``), naming it.
     """
     _check_arguments(problem, backend, steps)
-    if noise == "problem":
-        noise = problem.noise
-    noise = _run_noise(backend, noise)
-    if noise is not None and not noise.applies_to(backend.capabilities):
-        return _not_applicable(problem, backend, noise)
-    if noise is not None and not channel_applies(problem.simulation.plant, noise.channel):
-        return _not_applicable(
-            problem,
-            backend,
-            noise,
-            f"the {noise.channel} noise channel exists only in the mujoco plant (simulation.plant)",
-        )
-    if problem.limits is not None and not backend.capabilities.inequalities:  # qpbench.model.limits
-        return _not_applicable(
-            problem,
-            backend,
-            noise,
-            f"{backend.label} cannot take bounds or inequalities "
-            "(capabilities.inequalities is false); the problem has joint limits",
-        )
-    if problem.collision is not None and not backend.capabilities.coupled_rows:  # qpbench.model.collision
-        return _not_applicable(problem, backend, noise, coupled_rows_reason(backend))
-    too_large = dense_solver_reason(problem, backend.label) if backend.densifies else None
-    if too_large is not None:  # (qpbench.core.resources: the other solvers of the run go on)
-        return _not_applicable(problem, backend, noise, too_large)
-    why = budget_applies(type(backend), problem.realtime)
-    if why is not None:
-        return _not_applicable(problem, backend, noise, why)
-    check_budget(backend, problem.realtime)
-    structured = backend.capabilities.structure  # else each QP is handed without its structure
-    build_structured = structured or on_qp is not None  # (on_qp sees the structured QP)
-    inst = instance or instantiate(problem)
-    builder = inst.builder
-    K = inst.steps if steps is None else min(int(steps), inst.steps)
-    tau = inst.period
-    s, m, N = builder.s, builder.m, builder.N
-    n_rec = K + 1
-    rec = {
-        "step": np.arange(n_rec, dtype=np.int64),
-        "t": np.full(n_rec, np.nan),
-        "translated": np.full((n_rec, s, m), np.nan),
-        "desired": np.full((n_rec, m), np.nan),
-        "ee_velocity": np.full((n_rec, s, m), np.nan),
-        "q": np.full((n_rec, N), np.nan),
-        "qd": np.full((n_rec, N), np.nan),
-        "qdd": np.full((n_rec, N), np.nan),
-        "eps": np.full((n_rec, m * s), np.nan),
-        "epsd": np.full((n_rec, m * s), np.nan),
-        "solve_time_ns": np.zeros(n_rec, dtype=np.int64),
-        "build_time_ns": np.zeros(n_rec, dtype=np.int64),
-        "iterations": np.full(n_rec, -1, dtype=np.int64),
-        "kkt_residual": np.full(n_rec, np.nan),
-        "kkt_residual_mean": np.full(n_rec, np.nan),
-    }
-    limited = getattr(builder, "limits", None) is not None  # joint limits: the task residual per step
-    collision = getattr(builder.limits, "collision", None) if limited else None  # qpbench.model.collision
-    if limited:
-        rec["task_residual"] = np.full(n_rec, np.nan)
-        rec["violation"], rec["violation_abs"] = np.full(n_rec, np.nan), np.full(n_rec, np.nan)
-        rec["violation_kind"], rec["violation_index"] = np.zeros(n_rec, np.int64), np.full(n_rec, -1, np.int64)
-    acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
-    measurement_noise = noise if noise is not None and noise.channel in ("measurement", "sensor") else None
-    q, qd = inst.q0.copy(), inst.qd0.copy()  # advanced in place
-    plant = make_plant(problem, inst, n_rec, noise)
-    plant.reset(q, qd)
-    speed = _largest_magnitude(qd)
-    status, failed_step, reason = SOLVED, None, ""
-    setup_time = 0
-    threshold = problem.simulation.divergence_error
-    speed_limit = problem.simulation.divergence_velocity
-    # The hot loop writes each step's values into the preallocated records (bound to locals) and
-    # derives positions and tracking errors once at the end; q and qd are advanced in place (the
-    # records and the snapshots keep copies).
-    r_t, r_translated, r_desired, r_velocity = rec["t"], rec["translated"], rec["desired"], rec["ee_velocity"]
-    r_q, r_qd, r_qdd, r_eps, r_epsd = rec["q"], rec["qd"], rec["qdd"], rec["eps"], rec["epsd"]
-    r_solve, r_build, r_iterations = rec["solve_time_ns"], rec["build_time_ns"], rec["iterations"]
-    r_residual, r_residual_mean = rec["kkt_residual"], rec["kkt_residual_mean"]
-    clock = time.perf_counter_ns
-    recorded = 0
-    # The real-time loop (qpbench.engine.realtime): which steps are solved, when each answer acts.
-    # Without it (the ideal loop) every step is solved and its answer acts at once.
-    realtime = problem.realtime
-    scheduler = Scheduler(realtime, tau, N, n_rec) if realtime_active(realtime) else None
-    budgeted = scheduler is not None and realtime.iterations > 0
-    count_build = scheduler is not None and realtime.count_build
-    private = kkt_error = None  # the guard's copy of a snapshot block and the KKT error (guard_pass)
-    watchdog = Watchdog(backend.budget)
-    with watchdog:  # (entered before the setup: the setup counts against the run budget)
-        for k in range(n_rec):
-            t = k * tau
-            start = clock()
-            if measurement_noise is None:
-                qp, cs = builder.build(t, q, qd, k, structured=build_structured)
-            else:
-                n = measurement_noise.model.sample(t, k, 2 * N)
-                qp, _ = builder.build(t, q + n[:N], qd + n[N:], k, structured=build_structured)
-            r_build[k] = clock() - start
-            if measurement_noise is not None:
-                cs = builder.consensus_state(t, q, qd)  # the true state, for the records
-            handed = qp if structured else qp.without_structure()
-            setup_error = None
-            if k == 0:
-                start = clock()
-                setup_error = guarded_setup(backend, Dimensions.of(handed, tau), handed, watchdog)
-                setup_time = clock() - start
-            r_t[k] = t
-            r_translated[k] = cs.translated
-            r_desired[k] = cs.desired
-            r_velocity[k] = cs.velocities
-            r_q[k] = q
-            r_qd[k] = qd
-            r_eps[k] = cs.eps
-            r_epsd[k] = cs.epsd
-            recorded = k + 1
-            if not cs.worst_error <= threshold:  # also NaN
-                status, failed_step = DIVERGED, k
-                reason = (
-                    f"tracking error {cs.worst_error:.3g} m passed simulation.divergence_error "
-                    f"= {threshold} m at t = {t:.4g} s"
+    admission = admit(problem, backend, noise)
+    if not admission.admitted:
+        return failed_rollout(problem, backend, admission.reason, status=NOT_APPLICABLE, noise=admission.noise)
+    loop = ClosedLoop(problem, backend, admission.noise, instance or instantiate(problem), steps, on_qp)
+    return loop.run(on_step)
+
+
+class Recorder:
+    """The preallocated per-step records of a rollout (:class:`qpbench.core.records.Rollout`'s arrays,
+    ``n`` steps for ``s`` arms, ``m``-dimensional tasks and ``N`` joints; NaN until written), and the
+    number of steps written."""
+
+    def __init__(self, n: int, s: int, m: int, N: int, limited: bool) -> None:
+        self.arrays = {
+            "step": np.arange(n, dtype=np.int64),
+            "t": np.full(n, np.nan),
+            "translated": np.full((n, s, m), np.nan),
+            "desired": np.full((n, m), np.nan),
+            "ee_velocity": np.full((n, s, m), np.nan),
+            "q": np.full((n, N), np.nan),
+            "qd": np.full((n, N), np.nan),
+            "qdd": np.full((n, N), np.nan),
+            "eps": np.full((n, m * s), np.nan),
+            "epsd": np.full((n, m * s), np.nan),
+            "solve_time_ns": np.zeros(n, dtype=np.int64),
+            "build_time_ns": np.zeros(n, dtype=np.int64),
+            "iterations": np.full(n, -1, dtype=np.int64),
+            "kkt_residual": np.full(n, np.nan),
+            "kkt_residual_mean": np.full(n, np.nan),
+        }
+        if limited:  # joint limits: the task residual and the worst violation per step
+            self.arrays["task_residual"] = np.full(n, np.nan)
+            self.arrays["violation"], self.arrays["violation_abs"] = np.full(n, np.nan), np.full(n, np.nan)
+            self.arrays["violation_kind"] = np.zeros(n, np.int64)
+            self.arrays["violation_index"] = np.full(n, -1, np.int64)
+        for name, array in self.arrays.items():  # bound as attributes for the hot loop
+            setattr(self, name, array)
+        self.recorded = 0
+
+    def state(self, k: int, t: float, cs, q: np.ndarray, qd: np.ndarray) -> None:
+        """Step ``k``'s time (s), consensus state ``cs`` (positions m, velocities m/s, errors) and
+        joint state ``(q, qd)`` (rad, rad/s; copied)."""
+        self.t[k] = t
+        self.translated[k] = cs.translated
+        self.desired[k] = cs.desired
+        self.ee_velocity[k] = cs.velocities
+        self.q[k] = q
+        self.qd[k] = qd
+        self.eps[k] = cs.eps
+        self.epsd[k] = cs.epsd
+        self.recorded = k + 1
+
+    def record_violation(self, k: int, worst: tuple[float, float, int, int]) -> None:
+        """Step ``k``'s worst violation (:func:`qpbench.analysis.violations.worst_violation`)."""
+        self.violation[k], self.violation_abs[k], self.violation_kind[k], self.violation_index[k] = worst
+
+    def finish(self, offsets: np.ndarray) -> dict[str, np.ndarray]:
+        """The recorded steps, with the end-effector positions (``translated + h_i``, ``offsets``
+        the ``(s, 3)`` offsets ``h_i``, m) and the tracking errors ``||A_i - r_d||`` (m)."""
+        rec = self.arrays
+        rec["position"] = rec["translated"] + offsets
+        rec["tracking_error"] = np.linalg.norm(rec["translated"] - rec["desired"][:, None, :], axis=2)
+        return {key: value[: self.recorded] for key, value in rec.items()}
+
+
+class StepGuard:
+    """Each solve under the loop's guard: the backend's answer to the QP it was handed, checked for
+    in-place changes of that QP (against the loop's own copy, which no backend sees), with the KKT
+    residual of the answer computed in the same compiled pass where the QP is one block."""
+
+    def __init__(self) -> None:
+        self.private: np.ndarray | None = None  # the guard's copy of a snapshot block
+        self.kkt_error: np.ndarray | None = None  # (guard_pass's work array)
+
+    def solve(self, backend: Backend, handed: QPSnapshot, qp: QPSnapshot, watchdog: Watchdog):
+        """The solution of ``handed`` (``qp``: the same step's QP with its structure) and its KKT
+        residual ``(||r||_2, mean r)``, or None where the guard pass did not compute it; the
+        solution's status is ``failed`` when the backend changed what it was handed."""
+        block = handed.block  # the step's own arrays in one block (the dense builder's), or None
+        if block is None:
+            before = handed.content()  # compared after the solve (outside its timing)
+        else:
+            view = block[0]
+            if self.private is None or self.private.size != view.size:
+                self.private = np.empty(view.size)
+            self.private[:] = view
+        solution = guarded_solve(backend, handed, watchdog)
+        residual = None
+        if solution.has_iterate:
+            if block is None:
+                changed = handed.content() != before
+            else:  # the tamper check and the KKT residual in one compiled pass
+                changed, residual = self._pass(qp, view, block[1], solution)
+            if changed:
+                solution.status = FAILED
+                solution.reason = (
+                    "the backend changed the QP it was given in place, around numpy's read-only "
+                    "flags (q, A, b or the state): its answer is to another QP"
                 )
-                break
-            if not speed <= speed_limit:  # also NaN
-                status, failed_step = DIVERGED, k
-                reason = (
-                    f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity "
-                    f"= {speed_limit} rad/s at t = {t:.4g} s"
-                )
-                break
-            if setup_error is not None:
-                status, failed_step, reason = FAILED, k, setup_error
-                break
-            if scheduler is None or scheduler.wants_solve(k, cs.worst_error, cs.translated):
-                if on_qp is not None:
-                    on_qp(qp)
-                block = handed.block  # the step's own arrays in one block (the dense builder's), or None
-                if block is None:
-                    before = handed.content()  # the step's own arrays, compared after the solve (outside its timing)
-                else:
-                    view = block[0]
-                    if private is None or private.size != view.size:
-                        private = np.empty(view.size)  # the loop's own copy, which no backend sees
-                    private[:] = view
-                solution = guarded_solve(backend, handed, watchdog)
-                residual = None
-                if solution.has_iterate:
-                    if block is None:
-                        changed = handed.content() != before
-                    else:  # the tamper check and the KKT residual in one compiled pass
-                        y = solution.y_eq
-                        with_residual = y is not None and qp.A is not None
-                        if with_residual and (kkt_error is None or kkt_error.size != N + y.size):
-                            kkt_error = np.empty(N + y.size)
-                        changed, squares, total = guard_pass(
-                            qp.P,
-                            view,
-                            private,
-                            block[1],
-                            solution.x,
-                            y if with_residual else _NO_DUALS,
-                            with_residual,
-                            kkt_error if with_residual else _NO_DUALS,
-                        )
-                        if with_residual:
-                            residual = math.sqrt(squares), total / (N + y.size)
-                    if changed:
-                        solution.status = FAILED
-                        solution.reason = (
-                            "the backend changed the QP it was given in place, around numpy's read-only "
-                            "flags (q, A, b or the state): its answer is to another QP"
-                        )
-                r_solve[k] = solution.solve_time_ns
-                if solution.iterations is not None:
-                    r_iterations[k] = solution.iterations
-                if not (solution.ok or budgeted and solution.has_iterate):
-                    status, failed_step, reason = solution.status, k, solution.reason
-                    break
-                x = solution.x
-                if limited:
-                    rec["task_residual"][k] = task_residual(qp, x)
-                if limited and scheduler is None:  # the answer acts at once: checked before it acts
-                    why = _checked_answer(rec, k, builder, q, qd, x, qp)
-                    if why is None and collision is not None:  # the state against the margin
-                        why = state_violation(collision, q, problem.collision.tolerance, k)
-                        why = why and f"the arms pass the collision margin (checked by the closed loop): {why}"
-                    if why is not None:
-                        status, failed_step, reason = FAILED, k, why
-                        break
-                if residual is not None:
-                    r_residual[k], r_residual_mean[k] = residual
-                elif solution.y_eq is not None and qp.A is not None:
-                    r_residual[k], r_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
-                if scheduler is not None:
-                    latency = solution.convert_time_ns + solution.solve_time_ns + (r_build[k] if count_build else 0)
-                    scheduler.submit(k, x, latency, solution.status == ITERATION_LIMIT)
-            if scheduler is not None:
-                x = scheduler.command(k)  # the newest answer that has arrived, else the last one
-                if limited:  # the state and the applied command, recorded: the verdict judges them
-                    _record_violation(rec, k, worst_violation(builder.limits, q, qd, x, qp))
-            r_qdd[k] = x
-            if acceleration_noise is not None:
-                x = x + acceleration_noise.model.sample(t, k, N)
-            plant_error = _guarded_plant_step(plant, watchdog, k, t, q, qd, x)
-            if isinstance(plant_error, str):
-                status, failed_step, reason = FAILED, k, plant_error
-                break
-            speed = plant_error
-            if on_step is not None:
-                on_step(k)
-            if k + 1 < n_rec and watchdog.expired():
-                status, failed_step, reason = FAILED, k + 1, watchdog.budget.run_message(k + 1)
-                break
-    h = np.array([arm.h for arm in inst.arms])
-    rec["position"] = rec["translated"] + h
-    rec["tracking_error"] = np.linalg.norm(rec["translated"] - rec["desired"][:, None, :], axis=2)
-    trimmed = {key: value[:recorded] for key, value in rec.items()}
-    plant_records = plant.records(recorded)
-    return Rollout(
-        solver=backend.label,
-        problem=problem.name,
-        problem_hash=problem.hash,
-        status=status,
-        steps_planned=K,
-        joints_per_arm=list(builder.sizes),
-        q_desired=builder.q_desired.copy(),
-        setup_time_ns=setup_time,
-        failed_step=failed_step,
-        reason=reason,
-        noise={} if noise is None else noise.spec(),
-        plant=plant.spec(),
-        torque=plant_records.get("torque"),
-        saturated=plant_records.get("saturated"),
-        realtime=None if scheduler is None else scheduler.trimmed(recorded),
-        **trimmed,
-    )
+        return solution, residual
+
+    def _pass(self, qp: QPSnapshot, view: np.ndarray, layout, solution):
+        """:func:`qpbench.core.kkt.guard_pass` over the block ``view``: (changed, residual or None)."""
+        y = solution.y_eq
+        with_residual = y is not None and qp.A is not None
+        n = qp.P.shape[0]
+        if with_residual and (self.kkt_error is None or self.kkt_error.size != n + y.size):
+            self.kkt_error = np.empty(n + y.size)
+        changed, squares, total = guard_pass(
+            qp.P,
+            view,
+            self.private,
+            layout,
+            solution.x,
+            y if with_residual else _NO_DUALS,
+            with_residual,
+            self.kkt_error if with_residual else _NO_DUALS,
+        )
+        residual = (math.sqrt(squares), total / (n + y.size)) if with_residual else None
+        return changed, residual
 
 
-def _record_violation(rec: dict, k: int, worst: tuple[float, float, int, int]) -> None:
-    """Write step ``k``'s worst violation (:func:`qpbench.analysis.violations.worst_violation`)."""
-    rec["violation"][k], rec["violation_abs"][k], rec["violation_kind"][k], rec["violation_index"][k] = worst
+def divergence(cs, speed: float, threshold: float, speed_limit: float, t: float) -> str | None:
+    """Why the state has diverged (the worst tracking error of ``cs`` past ``threshold``, m, or the
+    largest joint ``speed`` past ``speed_limit``, rad/s; NaN counts as past), or None."""
+    if not cs.worst_error <= threshold:
+        return (
+            f"tracking error {cs.worst_error:.3g} m passed simulation.divergence_error = {threshold} m at t = {t:.4g} s"
+        )
+    if not speed <= speed_limit:
+        return f"joint speed {speed:.3g} rad/s passed simulation.divergence_velocity = {speed_limit} rad/s at t = {t:.4g} s"
+    return None
 
 
-def _checked_answer(rec: dict, k: int, builder, q, qd, x, qp) -> str | None:
-    """The ideal loop's check of step ``k``'s state ``(q, qd)`` and answer ``x`` against the joint
-    limits (recorded), and why it fails the rollout (the worst limit passed by more than
-    :data:`~qpbench.analysis.violations.LIMIT_TOLERANCE` of it), or None."""
-    worst = worst_violation(builder.limits, q, qd, x, qp)
-    _record_violation(rec, k, worst)
-    if not worst[0] > LIMIT_TOLERANCE:
+class StateChecks:
+    """The limit checks of each step from the recorded state ``(q, qd)`` and the command that acts:
+    the joint limits, the torque rows and (ideal loop) the collision margin. In the ideal loop the
+    step's answer acts at once and a broken limit stops the rollout; under ``[realtime]`` every
+    step's worst violation is recorded for the verdict (qpbench.analysis.verdict)."""
+
+    def __init__(self, problem: Problem, builder, recorder: Recorder) -> None:
+        self.builder = builder
+        self.recorder = recorder
+        self.limited = getattr(builder, "limits", None) is not None
+        self.collision = getattr(builder.limits, "collision", None) if self.limited else None
+        self.collision_tolerance = problem.collision.tolerance if self.collision is not None else 0.0
+
+    def answer(self, k: int, q, qd, x, qp) -> str | None:
+        """The ideal loop's check of step ``k``'s state and answer ``x`` (recorded), and why it fails
+        the rollout (a limit passed by more than
+        :data:`~qpbench.analysis.violations.LIMIT_TOLERANCE` of it, or the collision margin), or None."""
+        builder = self.builder
+        worst = worst_violation(builder.limits, q, qd, x, qp)
+        self.recorder.record_violation(k, worst)
+        if worst[0] > LIMIT_TOLERANCE:
+            message = limit_violation(builder.limits, q, qd, x, qp, joints_per_arm=builder.sizes)
+            return f"the answer breaks the joint limits (checked by the closed loop): {message or worst}"
+        if self.collision is not None:  # the state against the margin
+            why = state_violation(self.collision, q, self.collision_tolerance, k)
+            if why is not None:
+                return f"the arms pass the collision margin (checked by the closed loop): {why}"
         return None
-    message = limit_violation(builder.limits, q, qd, x, qp, joints_per_arm=builder.sizes)
-    return f"the answer breaks the joint limits (checked by the closed loop): {message or worst}"
+
+    def applied(self, k: int, q, qd, x, qp) -> None:
+        """Record step ``k``'s worst violation by the state and the applied command ``x``."""
+        self.recorder.record_violation(k, worst_violation(self.builder.limits, q, qd, x, qp))
+
+
+class ClosedLoop:
+    """One closed-loop rollout (module docstring), composed of its parts: the :class:`Recorder`, the
+    :class:`StepGuard`, the :class:`StateChecks`, the plant and, under ``[realtime]``, the
+    :class:`~qpbench.engine.realtime.Scheduler`. Built for an admitted backend
+    (:func:`qpbench.engine.admission.admit`): it checks nothing the admission decided."""
+
+    def __init__(self, problem: Problem, backend: Backend, noise, inst: Instance, steps, on_qp) -> None:
+        self.problem, self.backend, self.noise, self.inst, self.on_qp = problem, backend, noise, inst, on_qp
+        builder = self.builder = inst.builder
+        self.K = inst.steps if steps is None else min(int(steps), inst.steps)
+        self.n_rec = self.K + 1
+        self.structured = backend.capabilities.structure  # else each QP is handed without its structure
+        self.build_structured = self.structured or on_qp is not None  # (on_qp sees the structured QP)
+        self.recorder = Recorder(self.n_rec, builder.s, builder.m, builder.N, builder.limits is not None)
+        self.guard = StepGuard()
+        self.checks = StateChecks(problem, builder, self.recorder)
+        self.acceleration_noise = noise if noise is not None and noise.channel == "acceleration" else None
+        measured = noise is not None and noise.channel in ("measurement", "sensor")
+        self.measurement_noise = noise if measured else None
+        realtime = problem.realtime
+        self.scheduler = Scheduler(realtime, inst.period, builder.N, self.n_rec) if realtime_active(realtime) else None
+        self.budgeted = self.scheduler is not None and realtime.iterations > 0
+        self.count_build = self.scheduler is not None and realtime.count_build
+        self.plant = make_plant(problem, inst, self.n_rec, noise)
+        self.setup_time = 0
+        simulation = problem.simulation
+        self.thresholds = simulation.divergence_error, simulation.divergence_velocity
+        self.period = inst.period
+
+    def run(self, on_step: Callable[[int], None] | None) -> Rollout:
+        """Every step until the end or the first stop; the rollout of what was recorded."""
+        q, qd = self.inst.q0.copy(), self.inst.qd0.copy()  # advanced in place
+        self.plant.reset(q, qd)
+        speed = _largest_magnitude(qd)
+        status, failed_step, reason = SOLVED, None, ""
+        watchdog = Watchdog(self.backend.budget)
+        with watchdog:  # (entered before the setup: the setup counts against the run budget)
+            for k in range(self.n_rec):
+                stop = self.step(k, q, qd, speed, watchdog)
+                if isinstance(stop, tuple):
+                    status, failed_step, reason = stop
+                    break
+                speed = stop
+                if on_step is not None:
+                    on_step(k)
+                if k + 1 < self.n_rec and watchdog.expired():
+                    status, failed_step, reason = FAILED, k + 1, watchdog.budget.run_message(k + 1)
+                    break
+        return self.rollout(status, failed_step, reason)
+
+    def step(self, k: int, q, qd, speed: float, watchdog: Watchdog):
+        """Step ``k``: build, (maybe) solve, act, integrate ``(q, qd)`` in place. Returns the largest
+        joint speed after it (rad/s), or ``(status, step, reason)`` when the rollout stops."""
+        rec, scheduler, clock = self.recorder, self.scheduler, time.perf_counter_ns
+        t = k * self.period
+        start = clock()
+        qp, cs = self.build(k, t, q, qd)
+        rec.build_time_ns[k] = clock() - start
+        handed = qp if self.structured else qp.without_structure()
+        setup_error = self.setup(handed, watchdog) if k == 0 else None
+        rec.state(k, t, cs, q, qd)
+        diverged = divergence(cs, speed, *self.thresholds, t)
+        if diverged is not None:
+            return DIVERGED, k, diverged
+        if setup_error is not None:
+            return FAILED, k, setup_error
+        if scheduler is None or scheduler.wants_solve(k, cs.worst_error, cs.translated):
+            answer = self.solve(k, qp, handed, q, qd, watchdog)
+            if isinstance(answer, tuple):
+                return answer
+            x = answer
+        if scheduler is not None:
+            x = scheduler.command(k)  # the newest answer that has arrived, else the last one
+            if self.checks.limited:  # the state and the applied command, recorded for the verdict
+                self.checks.applied(k, q, qd, x, qp)
+        rec.qdd[k] = x
+        if self.acceleration_noise is not None:
+            x = x + self.acceleration_noise.model.sample(t, k, len(x))
+        return _guarded_plant_step(self.plant, watchdog, k, t, q, qd, x)
+
+    def build(self, k: int, t: float, q, qd):
+        """Step ``k``'s QP from the (measured) state and the true consensus state for the records."""
+        builder, noise = self.builder, self.measurement_noise
+        if noise is None:
+            return builder.build(t, q, qd, k, structured=self.build_structured)
+        N = builder.N
+        n = noise.model.sample(t, k, 2 * N)
+        qp, _ = builder.build(t, q + n[:N], qd + n[N:], k, structured=self.build_structured)
+        return qp, builder.consensus_state(t, q, qd)  # the true state, for the records
+
+    def setup(self, handed: QPSnapshot, watchdog: Watchdog) -> str | None:
+        """The backend's setup on the first QP (timed), and why it failed, or None."""
+        start = time.perf_counter_ns()
+        error = guarded_setup(self.backend, Dimensions.of(handed, self.inst.period), handed, watchdog)
+        self.setup_time = time.perf_counter_ns() - start
+        return error
+
+    def solve(self, k: int, qp, handed, q, qd, watchdog: Watchdog):
+        """Solve step ``k`` under the guard, record it, check it (ideal loop) and hand it to the
+        scheduler. Returns the answer ``x`` (rad/s^2), or ``(status, step, reason)`` to stop."""
+        rec, scheduler = self.recorder, self.scheduler
+        if self.on_qp is not None:
+            self.on_qp(qp)
+        solution, residual = self.guard.solve(self.backend, handed, qp, watchdog)
+        rec.solve_time_ns[k] = solution.solve_time_ns
+        if solution.iterations is not None:
+            rec.iterations[k] = solution.iterations
+        if not (solution.ok or self.budgeted and solution.has_iterate):
+            return solution.status, k, solution.reason
+        x = solution.x
+        if self.checks.limited:
+            rec.task_residual[k] = task_residual(qp, x)
+            if scheduler is None:  # the answer acts at once: checked before it acts
+                why = self.checks.answer(k, q, qd, x, qp)
+                if why is not None:
+                    return FAILED, k, why
+        if residual is not None:
+            rec.kkt_residual[k], rec.kkt_residual_mean[k] = residual
+        elif solution.y_eq is not None and qp.A is not None:
+            rec.kkt_residual[k], rec.kkt_residual_mean[k] = kkt_residual(qp, x, solution.y_eq)
+        if scheduler is not None:
+            build = rec.build_time_ns[k] if self.count_build else 0
+            latency = solution.convert_time_ns + solution.solve_time_ns + build
+            scheduler.submit(k, x, latency, solution.status == ITERATION_LIMIT)
+        return x
+
+    def rollout(self, status: str, failed_step: int | None, reason: str) -> Rollout:
+        """The :class:`Rollout` of the recorded steps."""
+        problem, backend, builder, noise, plant = self.problem, self.backend, self.builder, self.noise, self.plant
+        recorded = self.recorder.recorded
+        trimmed = self.recorder.finish(np.array([arm.h for arm in self.inst.arms]))
+        plant_records = plant.records(recorded)
+        return Rollout(
+            solver=backend.label,
+            problem=problem.name,
+            problem_hash=problem.hash,
+            status=status,
+            steps_planned=self.K,
+            joints_per_arm=list(builder.sizes),
+            q_desired=builder.q_desired.copy(),
+            setup_time_ns=self.setup_time,
+            failed_step=failed_step,
+            reason=reason,
+            noise={} if noise is None else noise.spec(),
+            plant=plant.spec(),
+            torque=plant_records.get("torque"),
+            saturated=plant_records.get("saturated"),
+            realtime=None if self.scheduler is None else self.scheduler.trimmed(recorded),
+            **trimmed,
+        )
 
 
 #: the empty duals and KKT error of a guard pass without the residual
@@ -370,30 +438,6 @@ def _check_arguments(problem: Problem, backend: Backend, steps: int | None) -> N
             f"rollout(): argument 'steps' must be a non-negative integer (the run solves steps 0..steps) "
             f"or None for the whole duration, got {steps!r}"
         )
-
-
-def _run_noise(backend: Backend, noise: NoiseSetting | None) -> NoiseSetting | None:
-    """The noise of a rollout of ``backend`` asked to run under ``noise``: on the dynamics channel
-    of a dynamic backend, the noise it was created with (its ``noise`` setting), which must be
-    ``noise`` when one is asked for; a clear error when they differ (the harness gives a backend
-    no setting after it is created)."""
-    own = backend.noise if backend.capabilities.dynamic else None
-    if own is None:
-        if noise is not None and noise.channel == "dynamics" and backend.capabilities.dynamic:
-            raise ValueError(
-                f"{backend.label}: the run's noise is on the dynamics channel ({noise.label}), which is the "
-                f"backend's own: create it with that noise, create_backend({backend.name!r}, "
-                f"noise={noise.model.spec()!r}) (NoiseSetting.backend_settings), or run with noise=None"
-            )
-        return noise
-    if noise is None:
-        return NoiseSetting("dynamics", own)
-    if noise.channel != "dynamics" or noise.model != own:
-        raise ValueError(
-            f"{backend.label}: it was created with the dynamics noise {own.spec()} but the run asks for "
-            f"{noise.label}; a rollout has one noise: create the backend with the run's noise or without one"
-        )
-    return noise
 
 
 def _largest_magnitude(v: np.ndarray) -> float:
@@ -442,10 +486,3 @@ def failed_rollout(
         reason=reason,
         noise={} if noise is None else noise.spec(),
     )
-
-
-def _not_applicable(problem: Problem, backend: Backend, noise: NoiseSetting | None, reason: str = "") -> Rollout:
-    """The labelled empty rollout of a backend that lacks what the problem needs (a noise channel,
-    or, with ``reason``, another capability such as inequalities)."""
-    reason = reason or f"the {noise.channel} noise channel exists only in dynamic solvers; {backend.label} has none"
-    return failed_rollout(problem, backend, reason, status=NOT_APPLICABLE, noise=noise)
