@@ -13,6 +13,7 @@ from qpbench.analysis.violations import LIMIT_TOLERANCE
 from qpbench.apps.orchestrate import RunResult, RunSpec
 from qpbench.backends import Backend, Capabilities
 from qpbench.core.qp import QPSnapshot
+from qpbench.core.records import rollout_arrays, steps_frame
 from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverEntry
 from qpbench.report.run import summary_frame
@@ -116,3 +117,13 @@ def test_tracking_is_judged_against_the_reference_when_it_does_not_track():
     assert row["verdict"] == "solved" and "reference loop" in row["verdict_reason"]
     assert judge(run, row["tracking_error_max"], 1e-3).verdict == "degraded"  # without the reference
     np.testing.assert_equal(row["success"], True)
+
+
+def test_the_worst_violation_is_a_per_step_record():
+    problem = load_problem("pentagram-limited", ["time.duration=0.01"])
+    run = rollout(problem, create_backend("exact-structured"))
+    arrays = rollout_arrays(run)
+    assert {"violation", "violation_abs", "violation_kind", "violation_index"} <= set(arrays)
+    frame = steps_frame(run)
+    # every limit held: the largest relative excess is a margin (negative)
+    assert frame["limit_violation"].max() < 0 and len(run.violation) == len(run.t)
