@@ -243,21 +243,10 @@ def reference_sequence(
     check_steps("reference_sequence", steps)
     check_folder("reference_sequence", "cache_dir", cache_dir)
     total = problem.steps + 1 if steps is None else min(steps, problem.steps) + 1
-    cache_file = None
-    if cache_dir is not None:
-        cache_file = path_under(
-            Path(cache_dir) / "sequences",
-            f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz",
-        )
-        if cache_file.is_file():
-            tick = progress("reference (cache)", total) if progress else None
-            try:
-                return _load_cached(problem, cache_file, steps, tick)
-            except DataFileError as exc:  # a damaged entry is rebuilt below (and rewritten)
-                warnings.warn(f"a damaged reference-sequence cache entry, rebuilt: {exc}", stacklevel=2)
-            finally:
-                if tick is not None:
-                    tick(-1)
+    cache_file = _cache_file(problem, steps, cache_dir)
+    cached = _cached_sequence(problem, cache_file, steps, progress, total)
+    if cached is not None:
+        return cached
     instance = instantiate(problem)
     reference = reference_backend(instance.builder)
     tick = progress("reference", total) if progress else None
@@ -285,30 +274,52 @@ def reference_sequence(
         x, y = _exact_solutions(qps)
     sequence = ReferenceSequence(problem.name, problem.hash, problem.period, qps, x, y, source=problem, limits=limits)
     if cache_file is not None:
-
-        def writer(tmp: Path) -> None:
-            with open(tmp, "wb") as handle:
-                np.savez(
-                    handle,
-                    hash=np.array(problem.hash),
-                    step=qps.step,
-                    t=qps.t,
-                    q=qps.q,
-                    qd=qps.qd,
-                    x=x,
-                    y=y,
-                    **({} if limits is None else limits.arrays()),
-                )
-
-        try:
-            write_with(cache_file, writer)
-        except OSError as exc:
-            warnings.warn(
-                f"could not write the reference-sequence cache {cache_file} ({exc.strerror or exc}); "
-                "the run goes on without it (--cache DIR or --no-cache)",
-                stacklevel=2,
-            )
+        _write_cache(cache_file, problem, qps, x, y, limits)
     return sequence
+
+
+def _cache_file(problem: Problem, steps: int | None, cache_dir: str | Path | None) -> Path | None:
+    """The cache entry of ``problem``'s reference sequence of ``steps`` under ``cache_dir`` (None
+    without a cache)."""
+    if cache_dir is None:
+        return None
+    name = f"{problem.name}-{problem.hash[:16]}-{steps if steps is not None else 'all'}.npz"
+    return path_under(Path(cache_dir) / "sequences", name)
+
+
+def _cached_sequence(problem: Problem, cache_file: Path | None, steps, progress, total: int):
+    """The cached reference sequence, checked (:func:`_load_cached`), or None when there is none or
+    it is damaged (a warning: it is rebuilt and rewritten)."""
+    if cache_file is None or not cache_file.is_file():
+        return None
+    tick = progress("reference (cache)", total) if progress else None
+    try:
+        return _load_cached(problem, cache_file, steps, tick)
+    except DataFileError as exc:  # a damaged entry is rebuilt (and rewritten)
+        warnings.warn(f"a damaged reference-sequence cache entry, rebuilt: {exc}", stacklevel=3)
+        return None
+    finally:
+        if tick is not None:
+            tick(-1)
+
+
+def _write_cache(cache_file: Path, problem: Problem, qps, x, y, limits) -> None:
+    """Write the sequence's states and solutions to ``cache_file`` (atomically); a warning when it
+    cannot be written (the run goes on)."""
+
+    def writer(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            extra = {} if limits is None else limits.arrays()
+            np.savez(handle, hash=np.array(problem.hash), step=qps.step, t=qps.t, q=qps.q, qd=qps.qd, x=x, y=y, **extra)
+
+    try:
+        write_with(cache_file, writer)
+    except OSError as exc:
+        warnings.warn(
+            f"could not write the reference-sequence cache {cache_file} ({exc.strerror or exc}); "
+            "the run goes on without it (--cache DIR or --no-cache)",
+            stacklevel=3,
+        )
 
 
 #: Steps of a cache entry whose KKT conditions are checked against the rebuilt QPs (evenly spread,
@@ -552,9 +563,7 @@ def replay(
     structured = backend.capabilities.structure
     K = len(qps)
     metrics = {name: np.full(K, np.nan) for name in METRICS}
-    solve_ns = np.zeros(K, dtype=np.int64)
-    convert_ns = np.zeros(K, dtype=np.int64)
-    iterations = np.full(K, -1, dtype=np.int64)
+    solve_ns, convert_ns, iterations = np.zeros(K, np.int64), np.zeros(K, np.int64), np.full(K, -1, np.int64)
     status, reasons, solutions = [], [], []
     watchdog = Watchdog(backend.budget)
     rebuilt = isinstance(sequence, ReferenceSequence) and sequence.rebuilt
@@ -563,7 +572,7 @@ def replay(
     first = qps[0] if structured else qps[0].without_structure()  # (the arrays shared)
     sealed = qps[0].digest() if rebuilt else None  # (with the arrays the builder shares)
     changed: list[int] = []
-    stopped: str | None = None
+    stopped: str | None = None  # (why the run budget stopped the replay)
     with watchdog:  # (the setup counts against the run budget)
         start = time.perf_counter_ns()
         setup_error = guarded_setup(backend, Dimensions.of(first, period), first, watchdog)
@@ -595,14 +604,7 @@ def replay(
                 on_step(k)
     if rebuilt and qps[0].digest() != sealed:  # the arrays every step shares (P, the groups) changed
         changed = list(range(K))
-    if isinstance(sequence, ReferenceSequence):
-        changed = sorted({*changed, *sequence.verify()})
-        for k in changed:
-            status[k] = FAILED
-            reasons[k] = "the backend changed this step's QP in place (found after the replay; the QP was rebuilt)"
-            for name in metrics:
-                metrics[name][k] = np.nan
-        sequence.restore(changed)
+    _fail_changed(sequence, changed, status, reasons, metrics)
     return ReplayResult(
         backend.label,
         status,
@@ -616,6 +618,20 @@ def replay(
         *steps_and_times(qps),
         _reference_status(sequence),
     )
+
+
+def _fail_changed(sequence, changed: list[int], status: list, reasons: list, metrics: dict) -> None:
+    """Fail the steps whose QP the backend changed in place (``changed``, and those a
+    :class:`ReferenceSequence` finds by its own check), and rebuild them for the next backend."""
+    if not isinstance(sequence, ReferenceSequence):
+        return
+    changed = sorted({*changed, *sequence.verify()})
+    for k in changed:
+        status[k] = FAILED
+        reasons[k] = "the backend changed this step's QP in place (found after the replay; the QP was rebuilt)"
+        for name in metrics:
+            metrics[name][k] = np.nan
+    sequence.restore(changed)
 
 
 def steps_and_times(qps: Sequence[QPSnapshot]) -> tuple[np.ndarray, np.ndarray]:

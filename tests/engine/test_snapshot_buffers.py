@@ -249,7 +249,7 @@ def test_the_closed_loop_on_blocks_is_the_closed_loop_without_them(pentagram, na
     assert on_blocks.status == without.status and on_blocks.completed
     for field in dataclasses.fields(on_blocks):
         value = getattr(on_blocks, field.name)
-        if isinstance(value, np.ndarray) and not field.name.endswith("time_ns"):
+        if isinstance(value, np.ndarray) and not field.name.endswith(("time_ns", "cpu_ns")):  # (clocks)
             np.testing.assert_array_equal(value, getattr(without, field.name), err_msg=field.name)
 
 
