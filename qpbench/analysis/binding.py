@@ -20,8 +20,6 @@ rollout's solved steps (``qdd`` recorded) with that type active.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from qpbench.core.dynamics import TeamDynamics
@@ -30,6 +28,7 @@ from qpbench.core.robot import team_joint_limits
 from qpbench.model.arms import build_arms, problem_topology
 from qpbench.model.joint_limits import AccelerationLimit, PositionLimit, VelocityLimit
 from qpbench.model.limits import build_limit_set
+from qpbench.spec.limits import LimitsSection
 
 #: The limit types, in the order the reports list them.
 BOUND_TYPES = ("position", "velocity", "acceleration", "torque")
@@ -47,7 +46,7 @@ def _on_bound(x: np.ndarray, lb: np.ndarray, ub: np.ndarray, tolerance: float) -
 
 
 def active_by_type(
-    limits: dict[str, Any],
+    limits: LimitsSection,
     robot_limits: list[dict[str, np.ndarray]],
     consensus: np.ndarray,
     arms: list,
@@ -60,7 +59,7 @@ def active_by_type(
     at step ``k`` (module docstring).
 
     Args:
-        limits: a resolved ``[limits]`` section (:func:`qpbench.spec.limits.validate_limits`).
+        limits: a problem's ``[limits]`` section (:class:`qpbench.spec.limits.LimitsSection`).
         robot_limits: each arm's robot limits (:meth:`RobotDescription.joint_limits`).
         consensus: ``L + V`` (s x s) of the problem's topology.
         arms: the team's arms (their dynamics, for torque limits).
@@ -101,7 +100,7 @@ def rollout_activity(
     if arms is None:
         arms = instance.arms if instance is not None else build_arms(problem)
     return active_by_type(
-        problem.limits.to_table(),
+        problem.limits,
         team_joint_limits([arm.robot for arm in arms]),
         problem_topology(problem).consensus,
         arms,

@@ -32,6 +32,7 @@ from threadpoolctl import threadpool_limits
 from qpbench.analysis.theory import RANDOM_MODELS, theory_row
 from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
+from qpbench.core.channel import ChannelSettings
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import Rollout
 from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
@@ -192,7 +193,7 @@ class RunResult:
         """Per label, as recorded in ``run.json``: backend, version, settings, threads
         (:func:`solver_metadata`, made on first use: a robustness cell never needs it)."""
         if self._solvers is None:
-            self._solvers = solver_metadata(self.spec.solvers, self.spec.threads)
+            self._solvers = solver_metadata(self.spec.solvers, self.spec.threads, self.spec.problem.communication)
         return self._solvers
 
     @property
@@ -231,12 +232,15 @@ class RunResult:
         return 0 if self.ok else 3
 
 
-def solver_metadata(entries: Sequence[SolverEntry], threads: int) -> dict[str, dict[str, Any]]:
-    """Per label: backend, version, full settings (defaults filled in) and threads, from one
-    fresh backend per entry (``run.json``'s ``solvers``)."""
+def solver_metadata(
+    entries: Sequence[SolverEntry], threads: int, communication: ChannelSettings | None = None
+) -> dict[str, dict[str, Any]]:
+    """Per label: backend, version, full settings (defaults filled in; a distributed backend's
+    channel resolved over the problem's ``communication``) and threads, from one fresh backend per
+    entry (``run.json``'s ``solvers``)."""
     solvers = {}
     for entry in entries:
-        backend = entry.create()
+        backend = entry.create(communication=communication)
         solvers[entry.label] = {
             "backend": entry.backend,
             "version": backend_version(backend),

@@ -110,7 +110,7 @@ def run_robustness(
             problem,
             table,
             theory,
-            solver_metadata(entries, threads),
+            solver_metadata(entries, threads, problem.communication),
             threads,
             run_id=output.run_id,
             extra={"guard": guard.spec()},

@@ -6,11 +6,15 @@ solver's own setup belong; timed apart from the solves), then asked for one :cla
 QP snapshot (:meth:`Backend.solve`). It may keep state between steps: a warm start, reused
 factorisations, or the dynamic state of a neural-dynamics solver.
 
-Settings are the only way into a backend: besides its own, every backend is created with the run
-settings ``label`` (the name its results are reported under) and ``budget`` (its time budgets,
-:class:`qpbench.core.budget.TimeBudget`), which :class:`BackendType` takes before the backend's own
-``__init__`` sees its settings (:class:`RunSettings`), and a dynamic backend with ``noise`` (the
-noise of its dynamics, :mod:`qpbench.core.noise`). Nothing outside a backend assigns its attributes.
+Settings are the only way into a backend: besides its own, every backend is created with one
+:class:`RunSettings` object, the settings of the run it is part of: ``label`` (the name its results
+are reported under), ``budget`` (its time budgets, :class:`qpbench.core.budget.TimeBudget`) and
+``communication`` (the problem's ``[communication]`` channel, which the distributed backends read).
+:class:`BackendType` builds it from the keyword arguments of those names and hands it to
+:meth:`Backend.__new__` before the backend's own ``__init__`` sees the rest of its settings, so a
+subclass with its own ``__init__`` (or none) never passes it on. A dynamic backend also takes
+``noise`` (the noise of its dynamics, :mod:`qpbench.core.noise`). Nothing outside a backend assigns
+its attributes, and nothing reconfigures it after it is created.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from qpbench.core.budget import BudgetExceeded, TimeBudget, Watchdog, backend_call_returned
+from qpbench.core.channel import ChannelSettings
 from qpbench.core.errors import BackendCreationError, BackendSettingError, UnknownBackendError
 from qpbench.core.noise import Noise, make_noise
 from qpbench.core.qp import QPSnapshot, all_finite, finite_vectors
@@ -73,57 +78,91 @@ class Capabilities:
 
 @dataclass(frozen=True)
 class RunSettings:
-    """The settings every backend takes besides its own, held apart from :attr:`Backend.settings`
-    (they do not change its answers, so they are not part of what a result is keyed by).
+    """The settings every backend takes besides its own, given to its constructor in this one
+    object and held apart from :attr:`Backend.settings` (they do not change what a result is keyed
+    by: the channel a distributed backend runs is recorded in its own ``channel`` setting).
 
     Attributes:
         label: the name the backend's results are reported under (default: its registered name).
         budget: its time budgets (s per solve, s per run; None: unbounded), enforced by the
             harness's watchdog around each solve (:mod:`qpbench.core.budget`).
+        communication: the problem's ``[communication]`` channel (delay in control steps, loss
+            probability, quantisation step, rounds per control step, seed;
+            :class:`qpbench.core.channel.ChannelSettings`), or None when the problem has none; the
+            distributed backends run it under their own ``channel`` setting.
     """
 
     label: str | None = None
     budget: TimeBudget = TimeBudget(None, None)
+    communication: ChannelSettings | None = None
 
     @classmethod
-    def checked(cls, backend: str, label: Any, budget: Any) -> RunSettings:
+    def checked(cls, backend: str, label: Any, budget: Any, communication: Any = None) -> RunSettings:
         """The run settings from what a backend was created with; a clear error for a label that is
-        not a non-empty string, or a budget that is not a :class:`TimeBudget` or a table of
-        ``step`` and ``run`` (s; a missing key is unbounded)."""
+        not a non-empty string, a budget that is not a :class:`TimeBudget` or a table of
+        ``step`` and ``run`` (s; a missing key is unbounded), or a communication that is not a
+        :class:`ChannelSettings` (a problem's ``[communication]`` section is one)."""
         if label is not None and (not isinstance(label, str) or not label.strip()):
             raise BackendSettingError(
                 f"backend {backend!r}: setting 'label' = {label!r} must be a non-empty string (the name it is reported under)"
             )
-        if budget is None:
-            budget = TimeBudget(None, None)
-        elif isinstance(budget, Mapping):
-            unknown = sorted(set(budget) - {"step", "run"})
-            if unknown:
-                raise BackendSettingError(
-                    f"backend {backend!r}: setting 'budget' has unknown key(s) {unknown}; a budget has step and run (s)"
-                )
-            try:
-                budget = TimeBudget(budget.get("step"), budget.get("run"))
-            except ValueError as exc:
-                raise BackendSettingError(f"backend {backend!r}: setting 'budget': {exc}") from None
-        elif not isinstance(budget, TimeBudget):
+        if communication is not None and not isinstance(communication, ChannelSettings):
             raise BackendSettingError(
-                f"backend {backend!r}: setting 'budget' = {budget!r} must be a table of step and run (s) "
-                "or a qpbench.core.budget.TimeBudget"
+                f"backend {backend!r}: setting 'communication' = {communication!r:.80} must be the problem's "
+                "[communication] section (a qpbench.core.channel.ChannelSettings) or None"
             )
-        return cls(label, budget)
+        return cls(label, _checked_budget(backend, budget), communication)
+
+
+def _checked_budget(backend: str, budget: Any) -> TimeBudget:
+    """A :class:`TimeBudget` from a backend's ``budget`` setting (None: unbounded; a table of
+    ``step`` and ``run`` in s), or a clear error naming the backend."""
+    if budget is None:
+        return TimeBudget(None, None)
+    if isinstance(budget, Mapping):
+        unknown = sorted(set(budget) - {"step", "run"})
+        if unknown:
+            raise BackendSettingError(
+                f"backend {backend!r}: setting 'budget' has unknown key(s) {unknown}; a budget has step and run (s)"
+            )
+        try:
+            return TimeBudget(budget.get("step"), budget.get("run"))
+        except ValueError as exc:
+            raise BackendSettingError(f"backend {backend!r}: setting 'budget': {exc}") from None
+    if not isinstance(budget, TimeBudget):
+        raise BackendSettingError(
+            f"backend {backend!r}: setting 'budget' = {budget!r} must be a table of step and run (s) "
+            "or a qpbench.core.budget.TimeBudget"
+        )
+    return budget
 
 
 class BackendType(ABCMeta):
     """The type of every backend: creating one (``Backend(**settings)``, which
-    :func:`qpbench.backends.create_backend` does) takes the run settings ``label`` and ``budget``
-    (:class:`RunSettings`) out of the settings before the backend's own ``__init__`` sees the
-    rest, so that no backend has to pass them on and none receives them as a solver option."""
+    :func:`qpbench.backends.create_backend` does) takes the run settings ``label``, ``budget`` and
+    ``communication`` out of the settings into one :class:`RunSettings` (or takes one given as
+    ``run``), passes it to the constructor :meth:`Backend.__new__`, then the rest to the backend's
+    own ``__init__``, so that no backend has to pass them on and none receives them as a solver
+    option."""
 
-    def __call__(cls, *args: Any, label: str | None = None, budget: Any = None, **settings: Any) -> Backend:
-        run = RunSettings.checked(getattr(cls, "name", cls.__name__), label, budget)
-        backend = cls.__new__(cls)
-        object.__setattr__(backend, "_run", run)  # (a backend may refuse assignments from outside)
+    def __call__(
+        cls,
+        *args: Any,
+        run: RunSettings | None = None,
+        label: str | None = None,
+        budget: Any = None,
+        communication: ChannelSettings | None = None,
+        **settings: Any,
+    ) -> Backend:
+        name = getattr(cls, "name", cls.__name__)
+        if run is None:
+            run = RunSettings.checked(name, label, budget, communication)
+        elif not isinstance(run, RunSettings) or (label, budget, communication) != (None, None, None):
+            raise BackendSettingError(
+                f"backend {name!r}: give the run settings either as run (a RunSettings) or as label, budget "
+                "and communication, not both"
+            )
+        backend = cls.__new__(cls, run)
         backend.__init__(*args, **settings)
         return backend
 
@@ -207,6 +246,13 @@ class Backend(metaclass=BackendType):
     #: The noise of a dynamic backend's dynamics (None: none), from its ``noise`` setting.
     noise: Noise | None = None
 
+    def __new__(cls, run: RunSettings | None = None, *args: Any, **settings: Any) -> Backend:
+        """A backend of this class with its run settings ``run`` (:class:`RunSettings`; default:
+        reported under its name, unbounded, no channel); its own settings go to ``__init__``."""
+        self = super().__new__(cls)
+        self._run = RunSettings() if run is None else run
+        return self
+
     def __init__(self, **settings: Any) -> None:
         known = set(self.known_settings())
         dynamic = self.capabilities.dynamic
@@ -256,15 +302,19 @@ class Backend(metaclass=BackendType):
     @property
     def label(self) -> str:
         """The name this backend's results are reported under (its ``label`` setting, else its name)."""
-        run = getattr(self, "_run", None)
-        return run.label if run is not None and run.label is not None else self.name
+        return self._run.label if self._run.label is not None else self.name
 
     @property
     def budget(self) -> TimeBudget:
         """Its time budgets (its ``budget`` setting; unbounded by default), enforced around each
         solve by the harness (:class:`qpbench.core.budget.Watchdog`)."""
-        run = getattr(self, "_run", None)
-        return run.budget if run is not None else RunSettings().budget
+        return self._run.budget
+
+    @property
+    def run_settings(self) -> RunSettings:
+        """The settings of the run it was created for (:class:`RunSettings`: label, budget,
+        the problem's channel)."""
+        return self._run
 
     @classmethod
     def member_capabilities(cls, member: str) -> Capabilities:
@@ -274,8 +324,9 @@ class Backend(metaclass=BackendType):
 
     @classmethod
     def known_settings(cls) -> set[str]:
-        """Names of the settings this backend accepts (besides the run settings ``label`` and
-        ``budget``, and ``noise`` for a dynamic backend, which every backend takes)."""
+        """Names of the settings this backend accepts (besides the run settings ``label``,
+        ``budget`` and ``communication``, and ``noise`` for a dynamic backend, which every backend
+        takes)."""
         return set(cls.DEFAULTS)
 
     @classmethod

@@ -90,7 +90,7 @@ class Guard:
 
 def run_settings(entry: SolverEntry, problem: Problem, guard: Guard, noise="problem") -> dict:
     """The run settings ``entry``'s backend is created with for ``problem`` under ``guard``: its
-    time budget, and the noise (the problem's own for ``"problem"``, else the
+    time budget, the problem's ``[communication]`` channel, and the noise (the problem's own for ``"problem"``, else the
     :class:`qpbench.core.noise.NoiseSetting` given, or None) where its channel is the backend's own
     (:meth:`qpbench.core.noise.NoiseSetting.backend_settings`: the dynamics of a dynamic backend),
     and the problem's per-step iteration budget (``[realtime] iterations``) through the backend's
@@ -101,7 +101,7 @@ def run_settings(entry: SolverEntry, problem: Problem, guard: Guard, noise="prob
         overrides = budget_settings(entry.backend, entry.settings, problem.realtime)
         if overrides:
             extra["overrides"] = overrides
-    return {"budget": guard.budget, **extra}
+    return {"budget": guard.budget, "communication": problem.communication, **extra}
 
 
 def _failed_replay(label: str, sequence: ReferenceSequence, failure: WorkerFailure) -> ReplayResult:

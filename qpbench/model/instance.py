@@ -48,7 +48,7 @@ def instantiate(problem: Problem) -> Instance:
     limits = None
     if problem.limits is not None:
         limits = build_limit_set(
-            problem.limits.to_table(), team_joint_limits([arm.robot for arm in arms]), topology.consensus, arms
+            problem.limits, team_joint_limits([arm.robot for arm in arms]), topology.consensus, arms
         )
     if problem.collision is not None and limits is not None:  # collision rows (qpbench.model.collision)
         col = problem.collision
@@ -68,6 +68,6 @@ def instantiate(problem: Problem) -> Instance:
         q_desired,
         problem.simulation.matrix_format,
         limits=limits,
-        communication=None if problem.communication is None else problem.communication.to_table(),
+        communication=problem.communication,
     )
     return Instance(arms, builder, q0, np.zeros_like(q0), problem.steps, problem.period)

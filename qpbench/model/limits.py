@@ -19,15 +19,13 @@ limit, in :mod:`qpbench.model.joint_limits`), assembled into the builder's :clas
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from qpbench.core.dynamics import TeamDynamics
 from qpbench.model.joint_limits import AccelerationLimit, JointLimits, PositionLimit, VelocityLimit
 from qpbench.model.limited_task import LimitedStructure, LimitSet, task_residual
 from qpbench.model.torque_limits import TorqueLimit, TorqueRows
-from qpbench.spec.limits import team_limits, torque_limits, validate_limits
+from qpbench.spec.limits import LimitsSection, team_limits, torque_limits, validate_limits
 
 __all__ = [
     "AccelerationLimit",
@@ -45,53 +43,59 @@ __all__ = [
 ]
 
 
-def stacked_limits(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """The team's limits after the overrides, stacked over the arms (length ``N`` each), with
-    the kinds not in ``apply`` left out (infinite)."""
-    arms = team_limits(resolved, robot_limits)
+def stacked_limits(section: LimitsSection, robot_limits: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The team's limits (rad, rad/s, rad/s^2, N m) after the section's overrides, stacked over the
+    arms (length ``N`` each), with the kinds not in ``section.apply`` left out (infinite)."""
+    arms = team_limits(section.overrides, robot_limits)
     out = {key: np.concatenate([arm[key] for arm in arms]) for key in arms[0]}
-    if "position" not in resolved["apply"]:
+    if "position" not in section.apply:
         out["position_lower"], out["position_upper"] = (
             -np.inf * np.ones_like(out["velocity"]),
             np.inf * np.ones_like(out["velocity"]),
         )
     for kind in ("velocity", "acceleration"):
-        if kind not in resolved["apply"]:
+        if kind not in section.apply:
             out[kind] = np.full_like(out[kind], np.inf)
     if "torque" in out:
         out["torque"] = (
-            torque_limits(resolved, robot_limits) if resolved.get("torque") else np.full_like(out["torque"], np.inf)
+            torque_limits(section.overrides, section.torque_scale, robot_limits)
+            if section.torque
+            else np.full_like(out["torque"], np.inf)
         )
     return out
 
 
 def build_limit_set(
-    resolved: dict[str, Any],
+    section: LimitsSection,
     robot_limits: list[dict[str, np.ndarray]],
     consensus: np.ndarray,
     arms: list | None = None,
 ) -> LimitSet:
-    """The builder's :class:`LimitSet` from a resolved ``[limits]`` section and each arm's robot
-    limits; ``arms`` (the team's :class:`~qpbench.core.kinematics.Arm`, for their dynamics) when the
-    section has ``torque = true``."""
-    team = stacked_limits(resolved, robot_limits)
+    """The builder's :class:`LimitSet` from a problem's ``[limits]`` section and each arm's robot
+    limits: the position, velocity and acceleration limits as bounds on ``qdd``
+    (:mod:`qpbench.model.joint_limits`), the torque limits as rows ``G x <= h``
+    (:mod:`qpbench.model.torque_limits`); ``arms`` (the team's
+    :class:`~qpbench.core.kinematics.Arm`, for their dynamics) when the section has
+    ``torque = true``; a soft task without a ``weight`` has an infinite one."""
+    team = stacked_limits(section, robot_limits)
     limits = []
-    if "acceleration" in resolved["apply"]:
+    if "acceleration" in section.apply:
         limits.append(AccelerationLimit(team["acceleration"]))
-    if "velocity" in resolved["apply"]:
-        limits.append(VelocityLimit(team["velocity"], resolved["velocity_gain"]))
-    if "position" in resolved["apply"]:
+    if "velocity" in section.apply:
+        limits.append(VelocityLimit(team["velocity"], section.velocity_gain))
+    if "position" in section.apply:
         limits.append(
             PositionLimit(
                 team["position_lower"],
                 team["position_upper"],
-                resolved["position_stiffness"],
-                resolved["position_damping"],
+                section.position_stiffness,
+                section.position_damping,
             )
         )
     torque = None
-    if resolved.get("torque"):
+    if section.torque:
         if arms is None:
             raise ValueError("torque limits need the team's arms (their dynamics)")
         torque = TorqueLimit(TeamDynamics(arms), team["torque"])
-    return LimitSet(JointLimits(tuple(limits)), resolved["task"], resolved.get("weight", np.inf), consensus, torque)
+    weight = np.inf if section.weight is None else section.weight
+    return LimitSet(JointLimits(tuple(limits)), section.task, weight, consensus, torque)

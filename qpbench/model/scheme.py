@@ -36,6 +36,7 @@ import scipy.sparse as sp
 from numba.experimental import structref
 
 from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, kernel
+from qpbench.core.channel import ChannelSettings
 from qpbench.core.kinematics import Arm, TeamKinematics, TeamKinematicsState
 from qpbench.core.paths import Path
 from qpbench.core.qp import QPSnapshot
@@ -81,8 +82,8 @@ class SchemeBuilder:
         matrix_format: ``"dense"``, ``"sparse"`` (CSC), or ``"auto"`` (sparse above 200 joints).
         limits: the joint limits as bounds and rows (:class:`qpbench.model.limits.LimitSet`), or
             None for the unconstrained scheme.
-        communication: the problem's resolved ``[communication]`` table (the agents' channel,
-            read by the per-arm terms), or None.
+        communication: the problem's ``[communication]`` channel (a
+            :class:`qpbench.core.channel.ChannelSettings`, carried by the per-arm terms), or None.
     """
 
     def __init__(
@@ -96,7 +97,7 @@ class SchemeBuilder:
         matrix_format: str = "auto",
         *,
         limits: LimitSet | None = None,
-        communication: dict | None = None,
+        communication: ChannelSettings | None = None,
     ) -> None:
         topology.validate()
         self.arms = arms
@@ -146,7 +147,7 @@ class SchemeBuilder:
             for part in consensus_arrays(array) if sp.issparse(array) else [array]:
                 if isinstance(part, np.ndarray):
                     part.flags.writeable = False
-        self.communication = communication  # the problem's [communication] table, for the local terms
+        self.communication = communication  # the problem's [communication], for the local terms
         self.limits = limits  # joint limits as bounds and rows, or None
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from qpbench.core.channel import ChannelSettings
+
 
 @dataclass(frozen=True)
 class LocalTerms:
@@ -39,7 +41,8 @@ class LocalTerms:
     ``Jd_i qd_i`` (m/s^2), each ``(s, m)``; the command centre's ``desired`` ``r_d`` (m),
     ``rate`` ``rd_d`` (m/s), ``acceleration`` ``rdd_d`` (m/s^2); ``adjacency`` ``W`` and
     ``pinning`` ``v``; ``damping`` ``kappa_1`` (1/s) and ``stiffness`` ``kappa_2`` (1/s^2); the
-    problem's ``[communication]`` table (or None).
+    problem's ``[communication]`` channel (:class:`qpbench.core.channel.ChannelSettings`, or None),
+    by which a distributed backend checks it was created for this problem.
     """
 
     translated: np.ndarray
@@ -52,7 +55,7 @@ class LocalTerms:
     pinning: np.ndarray
     damping: float
     stiffness: float
-    communication: dict | None = None
+    communication: ChannelSettings | None = None
 
 
 @dataclass(frozen=True)

@@ -353,8 +353,9 @@ DISTRIBUTED_BACKENDS = ("best-response", *_NEURAL)
 
 
 def run_rows(meta: dict[str, Any], summary: pd.DataFrame | None) -> pd.DataFrame:
-    """For a ``qpbench run``: one row per distributed solver, with the effective channel (the
-    problem's ``[communication]`` under the solver's ``channel``), the graph's factors and what
+    """For a ``qpbench run``: one row per distributed solver, with the effective channel (its
+    recorded ``channel`` setting: the problem's ``[communication]`` under the solver's own, resolved
+    when it was created), the graph's factors and what
     they predict for its rounds, next to the measured errors of its closed loop."""
 
     resolved = meta.get("resolved_problem") or {}
@@ -364,7 +365,7 @@ def run_rows(meta: dict[str, Any], summary: pd.DataFrame | None) -> pd.DataFrame
         if backend not in DISTRIBUTED_BACKENDS or "topology" not in resolved:
             continue
         settings = entry.get("settings", {})
-        channel = ChannelSettings.from_tables(resolved.get("communication"), settings.get("channel") or {})
+        channel = ChannelSettings.from_tables(settings.get("channel") or {})  # resolved at its creation
         problem = Problem.from_resolved(resolved)
         topology, gains, tau = problem_topology(problem), problem.gains, problem.period
         R = channel.rounds

@@ -103,9 +103,7 @@ def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
         for row, r in zip(rows, rollouts):
             row["infeasibility"] = closed_loop_stop(problem, r)
     if problem.limits is not None:  # the recorded trajectory against the joint limits, whatever drove it
-        team = stacked_limits(
-            problem.limits.to_table(), team_joint_limits([problem.robots[name] for name in problem.arms.robot])
-        )
+        team = stacked_limits(problem.limits, team_joint_limits([problem.robots[name] for name in problem.arms.robot]))
         for row, r in zip(rows, rollouts):
             over = trajectory_violations(r.q, r.qd, r.qdd, team) if r.q.size else {"any": np.zeros(0, bool)}
             row["limit_violation_steps"] = int(over["any"].sum())

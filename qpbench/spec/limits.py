@@ -24,6 +24,7 @@ URDF's `effort`) and inertial parameters (a positive definite `M(q)`).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -171,7 +172,7 @@ def validate_limits(
     elif "torque_scale" in table:
         ck.fail("limits.torque_scale", "applies with `torque = true` only")
     # the resulting ranges must stay non-empty
-    for arm, limits in enumerate(team_limits(out, robot_limits), start=1):
+    for arm, limits in enumerate(team_limits(out["overrides"], robot_limits), start=1):
         bad = np.flatnonzero(limits["position_lower"] >= limits["position_upper"])
         if bad.size:
             ck.fail(
@@ -181,10 +182,13 @@ def validate_limits(
     return out
 
 
-def team_limits(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
-    """Each arm's limits after the overrides (copies; the kinds not in ``apply`` stay as given)."""
+def team_limits(
+    overrides: Sequence[Mapping[str, Any]], robot_limits: list[dict[str, np.ndarray]]
+) -> list[dict[str, np.ndarray]]:
+    """Each arm's limits after the ``[[limits.override]]`` items ``overrides`` (copies; the kinds
+    not in ``apply`` stay as given)."""
     out = [{key: np.array(values, dtype=float) for key, values in limits.items()} for limits in robot_limits]
-    for item in resolved["overrides"]:
+    for item in overrides:
         arms = [item["arm"]] if "arm" in item else range(1, len(out) + 1)
         for arm in arms:
             for key in NARROWED:
@@ -193,11 +197,13 @@ def team_limits(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarra
     return out
 
 
-def torque_limits(resolved: dict[str, Any], robot_limits: list[dict[str, np.ndarray]]) -> np.ndarray:
+def torque_limits(
+    overrides: Sequence[Mapping[str, Any]], scale: float | None, robot_limits: list[dict[str, np.ndarray]]
+) -> np.ndarray:
     """``tau_max`` (N m) per stacked joint: each robot's torque limit after the overrides, times
-    ``torque_scale``."""
-    arms = team_limits(resolved, robot_limits)
-    return resolved.get("torque_scale", 1.0) * np.concatenate([arm["torque"] for arm in arms])
+    ``torque_scale`` (``scale``; None: 1)."""
+    arms = team_limits(overrides, robot_limits)
+    return (1.0 if scale is None else scale) * np.concatenate([arm["torque"] for arm in arms])
 
 
 def _check_torque(ck, out: dict[str, Any], robot_limits: list[dict[str, np.ndarray]], robots: list | None) -> None:
@@ -205,7 +211,7 @@ def _check_torque(ck, out: dict[str, Any], robot_limits: list[dict[str, np.ndarr
     definite at the robot's home configuration)."""
 
     checked = set()
-    for arm, limits in enumerate(team_limits(out, robot_limits), start=1):
+    for arm, limits in enumerate(team_limits(out["overrides"], robot_limits), start=1):
         robot = robots[arm - 1] if robots is not None else None
         name = robot.name if robot is not None else f"of arm {arm}"
         if "torque" not in limits or not np.any(np.isfinite(limits["torque"])):

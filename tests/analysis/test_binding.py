@@ -12,6 +12,7 @@ and the torques to 1e-9 relative (N m): the conversions are exact for the integr
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -86,7 +87,7 @@ def _check_binds_and_keeps(name: str, run_, shares) -> None:
     for kind in BINDING[name]:
         assert shares[f"{kind}_active"] >= 0.05, f"{name}: {kind} binds on {shares[f'{kind}_active']:.3%} of the steps"
     arms = build_arms(problem)
-    team = stacked_limits(problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms])
+    team = stacked_limits(problem.limits, [arm.robot.joint_limits() for arm in arms])
     applied = applied_types(problem)
     if "velocity" in applied:
         assert np.all(np.abs(run_.qd) <= team["velocity"] + KEEP)
@@ -157,8 +158,7 @@ def test_active_by_type_finds_each_bound_where_it_is_met():
     scale = (abs(tau[13]) + 0.5) / 150.0  # torque limits scaled so that the shoulders' is 0.5 N m above
     tau[13] = -150.0 * scale  # arm 3's shoulder on its limit (a small acceleration)
     qdd[3] = dynamics.forward_dynamics(q[3], qd[3], tau)
-    limits = problem.limits.to_table()
-    limits["torque"], limits["torque_scale"] = True, scale
+    limits = dataclasses.replace(problem.limits, torque=True, torque_scale=scale)
     robot_limits = [arm.robot.joint_limits() for arm in instance.arms]
     consensus = problem_topology(problem).consensus
     activity = active_by_type(limits, robot_limits, consensus, instance.arms, q, qd, qdd)
@@ -277,7 +277,7 @@ def _check_motors_at_their_ratings(problem, run_, share: float) -> None:
     command (``Rollout.saturated``: ``|tau_c| > tau_max``), the computed torque
     ``tau_c = M(q) qdd + n(q, qd)`` passed the rating by round-off only (1e-9 relative)."""
     arms = build_arms(problem)
-    limit = stacked_limits(problem.limits.to_table(), [arm.robot.joint_limits() for arm in arms])["torque"]
+    limit = stacked_limits(problem.limits, [arm.robot.joint_limits() for arm in arms])["torque"]
     torque = run_.torque
     assert torque is not None and torque.shape == (len(run_.step), limit.size)
     assert np.all(np.abs(torque) <= limit * (1 + KEEP))

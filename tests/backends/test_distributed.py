@@ -239,25 +239,33 @@ def test_communication_section_is_validated():
 
 
 def test_channel_settings_reach_the_agents_and_are_recorded():
-    """The problem's [communication] table, under the solver's channel setting; delay and loss
-    change the run, a loss run is reproducible from its seed, quantisation rounds messages."""
+    """The problem's [communication] table, given at creation, under the solver's channel setting
+    (resolved in its settings from its creation); delay and loss change the run, a loss run is
+    reproducible from its seed, quantisation rounds messages; a backend created without the
+    problem's [communication] fails its solves naming both channels."""
     base = ["time.duration=0.1", "topology.pinned=[1,2,3,4,5,6,7,8]"]
     problem = load_problem("pentagram", [*base, "communication.rounds=2", "communication.delay=1"])
-    backend = create_backend("best-response", channel={"loss": 0.2, "seed": 5})
+    lossy = {"channel": {"loss": 0.2, "seed": 5}, "communication": problem.communication}
+    backend = create_backend("best-response", **lossy)
+    assert backend.settings["channel"] == {"delay": 1, "loss": 0.2, "quantisation": 0.0, "rounds": 2, "seed": 5}
     run = rollout(problem, backend)
     assert run.completed
-    assert backend.settings["channel"] == {"delay": 1, "loss": 0.2, "quantisation": 0.0, "rounds": 2, "seed": 5}
     channel = backend.network.channel
     assert channel.posted == 2 * 14 * 101  # 2 rounds x 14 directed edges x 101 steps
     assert 0.15 < channel.lost / channel.posted < 0.25
-    again = rollout(problem, create_backend("best-response", channel={"loss": 0.2, "seed": 5}))
+    again = rollout(problem, create_backend("best-response", **lossy))
     np.testing.assert_array_equal(run.q, again.q)
-    other = rollout(problem, create_backend("best-response", channel={"loss": 0.2, "seed": 6}))
+    unaware = rollout(problem, create_backend("best-response", channel={"loss": 0.2, "seed": 5}), steps=2)
+    assert not unaware.completed and "create it with communication=problem.communication" in unaware.reason
+    other = rollout(
+        problem, create_backend("best-response", channel={"loss": 0.2, "seed": 6}, communication=problem.communication)
+    )
     assert np.abs(other.q - run.q).max() > 0
     plain = load_problem("pentagram", [*base, "communication.rounds=2"])
-    no_delay = rollout(plain, create_backend("best-response"))
+    no_delay = rollout(plain, create_backend("best-response", communication=plain.communication))
+    assert no_delay.completed
     assert np.abs(no_delay.q - run.q).max() > 1e-9
-    coarse = create_backend("best-response", channel={"quantisation": 0.01})
+    coarse = create_backend("best-response", channel={"quantisation": 0.01}, communication=plain.communication)
     rollout(plain, coarse, steps=3)
     payload = coarse.network.channel.inboxes[0].get(1, 3)
     np.testing.assert_allclose(payload / 0.01, np.round(payload / 0.01), atol=1e-9)

@@ -1,6 +1,6 @@
 """What the distributed backends share: the agents built from the first QP's per-arm terms, the
-channel settings (the problem's ``[communication]`` table, then the solver's ``channel``
-setting), and one runtime step per solve."""
+channel (the problem's ``[communication]``, given at construction in the run settings, under the
+solver's ``channel`` setting), and one runtime step per solve."""
 
 from __future__ import annotations
 
@@ -19,18 +19,25 @@ class DistributedBackend(Backend):
     """A backend whose solve is one step of a :class:`~.runtime.Network` of agents.
 
     Settings: ``channel`` (a table of :data:`~.channel.CHANNEL_DEFAULTS` keys, over the
-    problem's ``[communication]``), ``order`` (``jacobi`` or ``gauss-seidel``). After setup,
-    ``settings["channel"]`` holds the resolved channel (so the results record what ran), and
-    each solution's ``extras`` the messages posted and lost that step.
+    problem's ``[communication]``, which it is created with: the run setting ``communication``,
+    :class:`~qpbench.backends.base.RunSettings`), ``order`` (``jacobi`` or ``gauss-seidel``). From
+    its creation, ``settings["channel"]`` holds the resolved channel (so the results record what
+    ran), and each solution's ``extras`` the messages posted and lost that step. A QP whose
+    problem has another ``[communication]`` than the one it was created with is a failed solve
+    naming both (create it with ``communication=problem.communication``, as the harness does).
     """
 
     COMMON: dict[str, Any] = {"channel": {}, "order": JACOBI}
 
     def __init__(self, **settings: Any) -> None:
         super().__init__(**settings)
-        self.settings = {**self.COMMON, **self.settings}
-        self._given_channel = dict(self.settings["channel"] or {})
-        ChannelSettings.from_tables(self._given_channel, where=f"{self.name}: setting channel")
+        given = dict({**self.COMMON, **self.settings}["channel"] or {})
+        ChannelSettings.from_tables(given, where=f"{self.name}: setting channel")
+        problem = self.run_settings.communication
+        self.channel_settings = ChannelSettings.from_tables(
+            None if problem is None else problem.spec(), given, where=f"{self.name}: channel"
+        )
+        self.settings = {**self.COMMON, **self.settings, "channel": self.channel_settings.spec()}
         self.network: Network | None = None
 
     @classmethod
@@ -40,19 +47,29 @@ class DistributedBackend(Backend):
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         super().setup(dims, qp)
         self.network = None
-        if qp is not None:
-            self._build(qp)
+        if qp is not None and qp.structure is not None and qp.structure.local is not None:
+            if not self.channel_mismatch(qp):
+                self._build(qp)
+
+    def channel_mismatch(self, qp: QPSnapshot) -> str:
+        """Why the problem behind ``qp`` (its ``[communication]``, carried in the per-arm terms)
+        is not the one this backend was created with, or "" when it is (or ``qp`` has no terms)."""
+        if qp.structure is None or qp.structure.local is None:
+            return ""
+        theirs, ours = qp.structure.local.communication, self.run_settings.communication
+        if (None if theirs is None else theirs.spec()) == (None if ours is None else ours.spec()):
+            return ""
+        return (
+            f"{self.label}: the problem's [communication] is {None if theirs is None else theirs.spec()} but the "
+            f"backend was created with {None if ours is None else ours.spec()}; create it with "
+            "communication=problem.communication"
+        )
 
     def _phase_rounds(self, rounds: int) -> list[int]:
         return [rounds]
 
     def _build(self, qp: QPSnapshot) -> None:
         terms = qp.structure.local
-        problem_table = terms.communication
-        self.channel_settings = ChannelSettings.from_tables(
-            problem_table, self._given_channel, where=f"{self.name}: channel"
-        )
-        self.settings["channel"] = self.channel_settings.spec()
         self._hoods = neighbourhoods(terms.adjacency)
         neighbours = [h[0] for h in self._hoods]
         channel, inboxes = make_channel(neighbours, self.channel_settings)
@@ -85,6 +102,9 @@ class DistributedBackend(Backend):
                 reason=f"{self.name} needs the per-arm terms of the scheme's builder "
                 "(QPSnapshot.structure.local); a QP without them cannot be distributed",
             )
+        mismatch = self.channel_mismatch(qp)
+        if mismatch:
+            return Solution(None, FAILED, reason=mismatch)
         if self.network is None:
             self._build(qp)
         channel = self.network.channel

@@ -348,6 +348,9 @@ class BestResponse(DistributedBackend):
         ]
 
     def solve(self, qp, prepared=None):
+        mismatch = self.channel_mismatch(qp)  # (created for another problem's [communication])
+        if mismatch:
+            return Solution(None, FAILED, reason=mismatch)
         if qp.has_inequalities and qp.G is not None and couples_arms(qp) and qp.structure.collision_start == 0:
             return self._solve_collision(qp, prepared)
         if qp.has_inequalities and qp.G is not None:

@@ -50,7 +50,7 @@ import numpy as np
 from numba.experimental import structref
 
 from qpbench.backends._cholesky import substitute
-from qpbench.backends.base import Capabilities, Solution
+from qpbench.backends.base import FAILED, Capabilities, Solution
 from qpbench.backends.distributed.base import DistributedBackend
 from qpbench.backends.distributed.runtime import Agent
 from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, kernel
@@ -724,6 +724,9 @@ class _DistributedNeural(DistributedBackend):
         )
 
     def solve(self, qp, prepared=None):
+        mismatch = self.channel_mismatch(qp)  # (created for another problem's [communication])
+        if mismatch:
+            return Solution(None, FAILED, reason=mismatch)
         local = qp.structure is not None and qp.structure.local is not None
         if self.network is None and local:
             self._build(qp)

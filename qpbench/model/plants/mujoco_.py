@@ -23,6 +23,7 @@ torque held over the period.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import asdict
 from time import perf_counter_ns
 from typing import Any
 
@@ -126,4 +127,4 @@ class MujocoPlant(Plant):
         }
 
     def spec(self) -> dict[str, Any]:
-        return {"plant": self.name, **self.settings.to_table(), "timestep": self.model.opt.timestep}
+        return {"plant": self.name, **asdict(self.settings), "timestep": self.model.opt.timestep}
