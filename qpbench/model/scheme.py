@@ -177,6 +177,22 @@ class SchemeBuilder:
             crc = zlib.crc32(np.ascontiguousarray(array), crc)
         return crc
 
+    @property
+    def P(self) -> np.ndarray | sp.csc_matrix:
+        """The Hessian ``P = I_N`` of scheme (10) (dimensionless, N x N; dense or CSC as the
+        snapshots), shared read-only by every snapshot of this builder."""
+        return self._P
+
+    def terms(
+        self, t: float, q: np.ndarray, qd: np.ndarray, kin: TeamKinematicsState
+    ) -> tuple[np.ndarray | sp.csc_matrix, np.ndarray, np.ndarray, ConsensusState]:
+        """The equality ``A_eq x = b_eq`` (``A_eq = M Jb`` in m/rad, ``b_eq`` in m/s^2, module
+        docstring) and the cost's linear term ``c`` (rad/s^2) of scheme (10) at time ``t`` (s) and
+        ``(q, qd)`` (rad, rad/s), with the consensus state, from the team's kinematics ``kin`` at
+        ``(q, qd)``: what :meth:`build` puts in a snapshot, without the snapshot (for a loop that
+        calls a solver's kernel directly, as ``qpbench bench`` does)."""
+        return self._terms(t, q, qd, kin)
+
     def split(self, v: np.ndarray) -> list[np.ndarray]:
         """Split a stacked joint vector into per-arm pieces."""
         return [v[self.offsets[i] : self.offsets[i + 1]] for i in range(self.s)]

@@ -80,7 +80,7 @@ def bounded_row(s: int, repeats: int = 5) -> dict[str, Any]:
     qps = random_snapshots(inst, repeats + 1, 2.0)
     plain = [
         QPSnapshot(
-            P=inst.builder._P,
+            P=inst.builder.P,
             q=qp.structure.cost,
             A=qp.structure.task_A,
             b=qp.structure.task_b,

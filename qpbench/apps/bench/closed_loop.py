@@ -198,7 +198,7 @@ def bare_loop(
 
     instance = instance or instantiate(problem)
     builder = instance.builder
-    team, P, tau, N = builder.team, builder._P, instance.period, builder.N
+    team, P, tau, N = builder.team, builder.P, instance.period, builder.N
     q, qd = instance.q0.copy(), instance.qd0.copy()
     clock = time.perf_counter_ns
     kin_ns = asm_ns = solve_ns = 0
@@ -209,7 +209,7 @@ def bare_loop(
         a = clock()
         kin = team.evaluate(q, qd)
         b = clock()
-        A, rhs, c, _ = builder._terms(t, q, qd, kin)
+        A, rhs, c, _ = builder.terms(t, q, qd, kin)
         x, y = np.empty(N), np.empty(A.shape[0])
         s0 = clock()
         outcome = _diagonal_schur_solve(P, A, c, rhs, x, y)
