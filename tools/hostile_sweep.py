@@ -1514,26 +1514,40 @@ def cases() -> list[Case]:
     add(lib("qpbench.create_backend(None)", ("None",), "lib-create-backend-none"))
     add(lib("qpbench.create_backend('exact', nosuch=1)", ("nosuch",), "lib-create-backend-setting"))
     add(lib("qpbench.create_backend('osqp', eps_abs='tiny')", ("eps_abs",), "lib-create-backend-type"))
-    add(lib("qpbench.replay(qpbench.create_backend('exact'), [1, 2, 3])", ("sequence",), "lib-replay-ints"))
-    add(lib("qpbench.replay('exact', [])", ("backend",), "lib-replay-string-backend"))
-    add(lib("qpbench.rollout(qpbench.load_problem('three-axis-circle'), 'exact')", ("backend",), "lib-rollout-string"))
     add(
         lib(
-            "qpbench.rollout(qpbench.load_problem('three-axis-circle'), qpbench.create_backend('exact'), steps=-5)",
+            "from qpbench.engine.replay import replay\nreplay(qpbench.create_backend('exact'), [1, 2, 3])",
+            ("sequence",),
+            "lib-replay-ints",
+        )
+    )
+    add(lib("from qpbench.engine.replay import replay\nreplay('exact', [])", ("backend",), "lib-replay-string-backend"))
+    add(
+        lib(
+            "from qpbench.engine.simulate import rollout\nrollout(qpbench.load_problem('three-axis-circle'), 'exact')",
+            ("backend",),
+            "lib-rollout-string",
+        )
+    )
+    add(
+        lib(
+            "from qpbench.engine.simulate import rollout\n"
+            "rollout(qpbench.load_problem('three-axis-circle'), qpbench.create_backend('exact'), steps=-5)",
             ("steps",),
             "lib-rollout-steps",
         )
     )
     add(
         lib(
-            "qpbench.rollout('three-axis-circle', qpbench.create_backend('exact'))",
+            "from qpbench.engine.simulate import rollout\nrollout('three-axis-circle', qpbench.create_backend('exact'))",
             ("problem",),
             "lib-rollout-problem-str",
         )
     )
     add(
         lib(
-            "qpbench.reference_sequence(qpbench.load_problem('three-axis-circle'), -3)",
+            "from qpbench.engine.replay import reference_sequence\n"
+            "reference_sequence(qpbench.load_problem('three-axis-circle'), -3)",
             ("steps",),
             "lib-reference-steps",
         )

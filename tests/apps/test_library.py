@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import qpbench
 
 README = Path(__file__).resolve().parents[2] / "README.md"
@@ -20,7 +22,11 @@ def test_public_names_are_the_defining_modules_objects():
         assert getattr(qpbench, name) is getattr(importlib.import_module(module), name), name
     for name in qpbench.__all__:
         assert hasattr(qpbench, name), name
-    assert callable(qpbench.rollout) and callable(qpbench.create_backend) and callable(qpbench.load_problem)
+    assert callable(qpbench.run) and callable(qpbench.create_backend) and callable(qpbench.load_problem)
+    for internal, module in qpbench._MOVED.items():  # under their layer's name, the old name warns
+        assert internal not in qpbench.__all__ and internal not in dir(qpbench), internal
+        with pytest.warns(DeprecationWarning, match=f"use {module}.{internal}"):
+            assert getattr(qpbench, internal) is getattr(importlib.import_module(module), internal)
 
 
 def test_import_stays_cheap():

@@ -1,6 +1,6 @@
 """The first run (issue 19): the default comparison, the default output folder and the guard of the
 committed reference reports, numba's cache in the user's cache folder, a CLI that parses without
-heavy imports, and the library surface (Rollout.to_frame, qpbench.replay)."""
+heavy imports, and the library surface (Rollout.to_frame, qpbench.engine.replay.replay)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from qpbench.backends import create_backend
 from qpbench.cli import DEFAULT_SOLVERS, RESULTS, build_parser, main
 from qpbench.core.cachedirs import cache_root, numba_cache_dir
 from qpbench.core.records import steps_frame
-from qpbench.engine.replay import ReferenceSequence, reference_sequence
+from qpbench.engine.replay import ReferenceSequence, reference_sequence, replay
 from qpbench.engine.rundir import OutputDirectory, OutputDirectoryError, reference_report
 from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverConfigError, load_solver_config
@@ -293,15 +293,13 @@ def test_rollout_to_frame_is_the_steps_table(short_rollout):
             run.to_frame(every=bad)
 
 
-def test_qpbench_replay_is_the_replay_function():
-    from qpbench.engine import replay as module
-
-    assert qpbench.replay is module.replay and callable(qpbench.replay)
-    assert "replay" in dir(qpbench)
+def test_replay_lives_under_the_engine():
+    """The open-loop replay is the engine's (qpbench.engine.replay), not the top-level API."""
+    assert "replay" not in dir(qpbench) and "replay" not in qpbench.__all__
     problem = load_problem("three-axis-circle")
     sequence = reference_sequence(problem, steps=3)
     assert isinstance(sequence, ReferenceSequence) and len(sequence) == 4
-    result = qpbench.replay(create_backend("exact-lu"), sequence)
+    result = replay(create_backend("exact-lu"), sequence)
     assert result.status == ["solved"] * 4
     assert np.nanmax(result.metrics["primal_error_rel"]) < 1e-9
 
