@@ -1,4 +1,5 @@
-"""Shared fixtures: closed-loop rollouts of the built-in problems, run once per test session."""
+"""Shared fixtures: closed-loop rollouts of the built-in problems, run once per test session, and
+the built pentagram problem (``pentagram``: the problem and its instance, once per module)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,20 @@ from threadpoolctl import threadpool_limits
 
 from qpbench.backends import create_backend
 from qpbench.engine.simulate import rollout
+from qpbench.model.instance import instantiate
 from qpbench.spec.problem import load_problem
 
 # One BLAS thread per test process: the QPs here are small, and with two pytest-xdist workers on
 # two cores a multi-threaded BLAS only oversubscribes them (the CLI does the same with --threads).
 _LIMITS = threadpool_limits(limits=1)
+
+
+@pytest.fixture(scope="module")
+def pentagram():
+    """The built-in pentagram problem and its instance (arms, builder, start), built once per
+    module (a module that needs another duration defines its own)."""
+    problem = load_problem("pentagram")
+    return problem, instantiate(problem)
 
 
 @pytest.fixture(autouse=True, scope="session")

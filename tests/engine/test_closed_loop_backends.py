@@ -30,12 +30,6 @@ ENTRY_PARAMS = [
 
 
 @pytest.fixture(scope="module")
-def pentagram():
-    problem = load_problem("pentagram")
-    return problem, instantiate(problem)
-
-
-@pytest.fixture(scope="module")
 def pentagram_short():
     problem = load_problem("pentagram", [f"time.duration={SHORT}"])
     return problem, instantiate(problem)

@@ -17,12 +17,6 @@ from qpbench.model.scheme import psi
 from qpbench.spec.problem import load_problem
 
 
-@pytest.fixture(scope="module")
-def pentagram():
-    problem = load_problem("pentagram")
-    return problem, instantiate(problem)
-
-
 def random_state(inst, seed):
     rng = np.random.default_rng(seed)
     return inst.q0 + rng.uniform(-0.2, 0.2, inst.q0.size), rng.uniform(-0.5, 0.5, inst.q0.size)
