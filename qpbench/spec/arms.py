@@ -45,54 +45,13 @@ class ArmsSection(Section):
     ) -> ArmsSection:
         """Validate ``[arms]`` with the file's own ``[robots]``; ``steps`` (the run's, from
         ``[time]``) bounds the memory a run needs before any per-arm list is built."""
-        if not isinstance(robots_table, dict):
-            ck.fail("robots", "must be a table of robot descriptions ([robots.NAME])")
-        local_robots: dict[str, RobotDescription] = {}
-        for rname, robot in robots_table.items():
-            if not isinstance(robot, dict):
-                ck.fail(f"robots.{rname}", "must be a table (a DH table or a URDF)")
-            try:
-                local_robots[rname] = description_from_table(robot, rname, ck.source, base_dir)
-            except RobotDescriptionError as exc:
-                ck.fail(f"robots.{rname}", str(exc).split(": ", 2)[-1])
-            # A file's robot may not take a built-in robot's name: a reader of the file (or of a
-            # report naming the robot) could not tell which one ran. The one exception is the
-            # built-in description itself, as a resolved table (run.json) writes every robot used.
-            if (
-                rname in builtin_robot_names()
-                and local_robots[rname].to_table() != load_builtin_robot(rname).to_table()
-            ):
-                ck.fail(
-                    f"robots.{rname}",
-                    f"{rname!r} is the name of a built-in robot; give this description another name "
-                    f'([robots.my-{rname}] and arms.robot = "my-{rname}"), or drop the table to use the built-in one',
-                )
+        local_robots = _local_robots(ck, robots_table, base_dir)
         count = ck.integer("arms", "count", minimum=1)
         # A lower bound (one joint per arm, no edge) before any per-arm list is built; the whole
         # estimate follows once the robots are known (TopologySection.from_table).
         if ck.check_memory:
             check_problem_memory(RunSize(steps + 1, count, count, 1, 0, True), ck.source, lower_bound=True)
-        robot_field = table.get("robot")
-        if isinstance(robot_field, str):
-            robot_names = [robot_field] * count
-        elif isinstance(robot_field, list) and all(isinstance(r, str) for r in robot_field):
-            if len(robot_field) != count:
-                ck.fail("arms.robot", f"lists {len(robot_field)} robots but arms.count is {count}")
-            robot_names = list(robot_field)
-        else:
-            ck.fail("arms.robot", "is required: a robot name or a list of names, one per arm")
-        robots: dict[str, RobotDescription] = {}
-        for rname in dict.fromkeys(robot_names):  # each robot once, not once per arm
-            if rname in local_robots:
-                robots[rname] = local_robots[rname]
-            elif rname in builtin_robot_names():
-                robots[rname] = load_builtin_robot(rname)
-            else:
-                ck.fail(
-                    "arms.robot",
-                    f"unknown robot {rname!r}; built-in robots are {builtin_robot_names()}, "
-                    f"or define [robots.{rname}] in this file",
-                )
+        robot_names, robots = _team_robots(ck, table, count, local_robots)
         model_joints = {r: robots[r].build_model().nq for r in robots}  # one model per robot, not per arm
         layout = ck.choice("arms", "layout", LAYOUTS, "line")
         spacing = ck.number("arms", "spacing", 1.0, positive=True)
@@ -137,3 +96,57 @@ def _layout(layout: str, count: int, spacing: float) -> list[list[float]]:
         ]
     side = math.ceil(math.sqrt(count))
     return [[spacing * (i // side), spacing * (i % side), 0.0] for i in range(count)]
+
+
+def _local_robots(ck: Checker, robots_table: Any, base_dir: FilePath | None) -> dict[str, RobotDescription]:
+    """The file's own ``[robots]``, validated: each a DH table or a URDF, none under a built-in
+    robot's name unless it is that robot's description (as ``run.json`` writes it)."""
+    if not isinstance(robots_table, dict):
+        ck.fail("robots", "must be a table of robot descriptions ([robots.NAME])")
+    local_robots: dict[str, RobotDescription] = {}
+    for rname, robot in robots_table.items():
+        if not isinstance(robot, dict):
+            ck.fail(f"robots.{rname}", "must be a table (a DH table or a URDF)")
+        try:
+            local_robots[rname] = description_from_table(robot, rname, ck.source, base_dir)
+        except RobotDescriptionError as exc:
+            ck.fail(f"robots.{rname}", str(exc).split(": ", 2)[-1])
+        # A file's robot may not take a built-in robot's name: a reader of the file (or of a
+        # report naming the robot) could not tell which one ran. The one exception is the
+        # built-in description itself, as a resolved table (run.json) writes every robot used.
+        if rname in builtin_robot_names() and local_robots[rname].to_table() != load_builtin_robot(rname).to_table():
+            ck.fail(
+                f"robots.{rname}",
+                f"{rname!r} is the name of a built-in robot; give this description another name "
+                f'([robots.my-{rname}] and arms.robot = "my-{rname}"), or drop the table to use the built-in one',
+            )
+    return local_robots
+
+
+def _team_robots(
+    ck: Checker, table: dict[str, Any], count: int, local_robots: dict[str, RobotDescription]
+) -> tuple[list[str], dict[str, RobotDescription]]:
+    """Each arm's robot name (``arms.robot``: one name, or one per arm) and each robot used,
+    once: the file's own, else a built-in one."""
+    robot_field = table.get("robot")
+    if isinstance(robot_field, str):
+        robot_names = [robot_field] * count
+    elif isinstance(robot_field, list) and all(isinstance(r, str) for r in robot_field):
+        if len(robot_field) != count:
+            ck.fail("arms.robot", f"lists {len(robot_field)} robots but arms.count is {count}")
+        robot_names = list(robot_field)
+    else:
+        ck.fail("arms.robot", "is required: a robot name or a list of names, one per arm")
+    robots: dict[str, RobotDescription] = {}
+    for rname in dict.fromkeys(robot_names):  # each robot once, not once per arm
+        if rname in local_robots:
+            robots[rname] = local_robots[rname]
+        elif rname in builtin_robot_names():
+            robots[rname] = load_builtin_robot(rname)
+        else:
+            ck.fail(
+                "arms.robot",
+                f"unknown robot {rname!r}; built-in robots are {builtin_robot_names()}, "
+                f"or define [robots.{rname}] in this file",
+            )
+    return robot_names, robots
