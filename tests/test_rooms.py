@@ -44,7 +44,6 @@ LONG_FUNCTIONS = {
     "qpbench.report.limits": {"limits_section": 171},
     "qpbench.report.realtime": {"render_study": 162},  # issue 29
     "qpbench.report.run": {"render_markdown": 177},  # issue 28
-    "qpbench.report.sweep": {"render_sweep": 85},
     "qpbench.spec.limits": {"validate_limits": 108},
 }
 

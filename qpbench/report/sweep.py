@@ -24,11 +24,29 @@ from qpbench.report.markdown import markdown_table
 
 def render_sweep(name: str, results: pd.DataFrame, out: Path) -> str:
     """The report of the sweep ``name``: counts, failed cells and solver runs, success rates, shifted geometric
-    means, performance profiles."""
+    means, performance profiles (the figure written under ``out / "figures"``)."""
 
     status = results["status"].astype(str) if len(results) else pd.Series(dtype=str)
     counts = count(results)
     lines = [f"# qpbench sweep: {name}", "", counts.describe() + ".", ""]
+    lines += _missing_cells(results, status, counts)
+    done = results[~status.isin(CELL_STATUSES)] if len(results) else results
+    bad_runs = done[~done["status"].astype(str).isin(RUN_OK)] if len(done) else done
+    if len(bad_runs):
+        lines += [
+            "## Failed or diverged solver runs",
+            "",
+            markdown_table(bad_runs, ["cell", "solver", "status", "failed_step", "reason"]),
+            "",
+        ]
+    if len(done):
+        lines += _across_cells(name, done.copy(), out)
+    return "\n".join(lines)
+
+
+def _missing_cells(results: pd.DataFrame, status: pd.Series, counts) -> list[str]:
+    """The sections of the cells without a result: failed (with the reason), interrupted or not run."""
+    lines: list[str] = []
     failed = results[status == CELL_FAILED] if len(results) else results
     if len(failed):
         lines += ["## Failed cells", ""] + [f"- {r.cell}: {r.reason}" for r in failed.itertuples()] + [""]
@@ -42,68 +60,62 @@ def render_sweep(name: str, results: pd.DataFrame, out: Path) -> str:
             "",
         ]
         lines += [f"- {r.cell}: {r.status}" for r in not_run.itertuples()] + [""]
-    done = results[~status.isin(CELL_STATUSES)] if len(results) else results
-    bad_runs = done[~done["status"].astype(str).isin(RUN_OK)] if len(done) else done
-    if len(bad_runs):
-        lines += [
-            "## Failed or diverged solver runs",
-            "",
-            markdown_table(bad_runs, ["cell", "solver", "status", "failed_step", "reason"]),
-            "",
-        ]
-    if len(done):
-        done = done.copy()
-        done["instance"] = (
-            done["problem"].astype(str)
-            + " / seed "
-            + done["seed"].astype(str)
-            + done["noise"].astype("string").fillna("").map(lambda n: f" / {n}" if n else "")
-        )
-        success = done.pivot_table(index="instance", columns="solver", values="success", aggfunc="first")
-        cost = done.assign(cost=done["solve_time_median_us"].where(done["success"].astype(bool))).pivot_table(
-            index="instance", columns="solver", values="cost", aggfunc="first", dropna=False
-        )
-        table = pd.DataFrame(
-            {
-                "success_rate": success_rates(success.fillna(False)),
-                "shifted_geomean_time": shifted_geometric_means(cost),
-            }
-        ).reset_index(names="solver")
-        lines += [
-            "## Across cells",
-            "",
-            "`success_rate`: fraction of instances (problem, seed, noise) solved; `shifted_geomean_time`: "
-            "shifted geometric mean of the median solve time (shift 10 µs, failures at 10 times the worst), "
-            "relative to the best solver (see `qpbench.analysis.aggregate`).",
-            "",
-            markdown_table(table, ["solver", "success_rate", "shifted_geomean_time"]),
-            "",
-        ]
-        performance_profile_figure(
-            performance_profiles(cost),
-            out / "figures" / "performance_profile.png",
-            f"{name}: performance profiles (median solve time)",
-        )
-        lines += [
-            "![performance profiles](figures/performance_profile.png)",
-            "",
-            "## Every cell",
-            "",
-            markdown_table(
-                done,
-                [
-                    "problem",
-                    "seed",
-                    "noise_seed",
-                    "noise",
-                    "solver",
-                    "status",
-                    "success",
-                    "tracking_error_max",
-                    "joint_drift_max",
-                    "solve_time_median_us",
-                ],
-            ),
-            "",
-        ]
-    return "\n".join(lines)
+    return lines
+
+
+#: The columns of the report's table of every cell.
+CELL_COLUMNS = [
+    "problem",
+    "seed",
+    "noise_seed",
+    "noise",
+    "solver",
+    "status",
+    "success",
+    "tracking_error_max",
+    "joint_drift_max",
+    "solve_time_median_us",
+]
+
+
+def _across_cells(name: str, done: pd.DataFrame, out: Path) -> list[str]:
+    """The sections of the solver runs that finished: success rate and shifted geometric mean of
+    the median solve time (us) per solver across instances, the performance profiles' figure, and
+    every cell."""
+    done["instance"] = (
+        done["problem"].astype(str)
+        + " / seed "
+        + done["seed"].astype(str)
+        + done["noise"].astype("string").fillna("").map(lambda n: f" / {n}" if n else "")
+    )
+    success = done.pivot_table(index="instance", columns="solver", values="success", aggfunc="first")
+    cost = done.assign(cost=done["solve_time_median_us"].where(done["success"].astype(bool))).pivot_table(
+        index="instance", columns="solver", values="cost", aggfunc="first", dropna=False
+    )
+    table = pd.DataFrame(
+        {
+            "success_rate": success_rates(success.fillna(False)),
+            "shifted_geomean_time": shifted_geometric_means(cost),
+        }
+    ).reset_index(names="solver")
+    performance_profile_figure(
+        performance_profiles(cost),
+        out / "figures" / "performance_profile.png",
+        f"{name}: performance profiles (median solve time)",
+    )
+    return [
+        "## Across cells",
+        "",
+        "`success_rate`: fraction of instances (problem, seed, noise) solved; `shifted_geomean_time`: "
+        "shifted geometric mean of the median solve time (shift 10 µs, failures at 10 times the worst), "
+        "relative to the best solver (see `qpbench.analysis.aggregate`).",
+        "",
+        markdown_table(table, ["solver", "success_rate", "shifted_geomean_time"]),
+        "",
+        "![performance profiles](figures/performance_profile.png)",
+        "",
+        "## Every cell",
+        "",
+        markdown_table(done, CELL_COLUMNS),
+        "",
+    ]
