@@ -36,7 +36,6 @@ LONG_FUNCTIONS = {
     "qpbench.backends.distributed.neural": {"_arm_bracket": 86, "_team_step": 140},  # issue 30
     "qpbench.backends.neural_fb": {"_fb_dense_step": 99},  # issue 30
     "qpbench.cli": {"build_parser": 195},  # to be split by subcommand
-    "qpbench.core.robot": {"description_from_table": 104},
     "qpbench.engine.replay": {"replay": 122},  # issue 28
     "qpbench.engine.simulate": {"rollout": 275},  # issue 28
     "qpbench.report.bench": {"targets": 132, "render_bench": 167},

@@ -295,35 +295,7 @@ def description_from_table(
         home = tuple(float(v) for v in home)
     torque = _torque_limits(table, where)
     if "urdf" in table or "urdf_xml" in table:
-        if "ee_frame" not in table:
-            raise RobotDescriptionError(f"{where}: a URDF robot needs 'ee_frame', the end-effector frame")
-        if "urdf_xml" in table:
-            xml = str(table["urdf_xml"])
-            what = "field 'urdf_xml'"
-        else:
-            path = Path(table["urdf"])
-            if not path.is_absolute() and base_dir is not None:
-                path = base_dir / path
-            if not path.is_file():
-                raise RobotDescriptionError(f"{where}: URDF file {str(path)!r} does not exist")
-            what = f"field 'urdf' = {str(path)!r}"
-            try:
-                xml = path.read_text()
-            except (OSError, UnicodeDecodeError) as exc:
-                raise RobotDescriptionError(f"{where}: {what}: cannot be read as a URDF text file ({exc})") from None
-        check_urdf_text(xml, f"{where}: {what}")
-        description = RobotDescription(
-            name=name,
-            urdf_xml=xml,
-            ee_frame=str(table["ee_frame"]),
-            home=home,
-            description=str(table.get("description", "")),
-            source=source,
-            torque=torque,
-            limits=_limits_from_table(table.get("limits"), where, None),
-        )
-        description.build_model()  # pinocchio reads it, and it has a joint: refused here, named, if not
-        return description
+        return _urdf_description(table, name, source, base_dir, home, torque)
     convention = table.get("convention")
     if convention not in CONVENTIONS:
         raise RobotDescriptionError(
@@ -332,34 +304,7 @@ def description_from_table(
     raw_rows = table.get("rows")
     if not isinstance(raw_rows, list) or not raw_rows:
         raise RobotDescriptionError(f"{where}: field 'rows' must be a non-empty list of DH rows")
-    rows = []
-    for k, raw in enumerate(raw_rows, start=1):
-        if not isinstance(raw, dict):
-            raise RobotDescriptionError(f"{where}: rows[{k}] must be a table with a, alpha, d, theta, joint")
-        extra = set(raw) - {"a", "alpha", "d", "theta", "joint", "mass", "com", "inertia"}
-        if extra:
-            raise RobotDescriptionError(f"{where}: rows[{k}] has unknown key(s) {sorted(extra)}")
-        joint = raw.get("joint", "revolute")
-        if joint not in JOINT_TYPES:
-            raise RobotDescriptionError(f"{where}: rows[{k}].joint must be one of {list(JOINT_TYPES)}, got {joint!r}")
-        bad = [key for key in ("a", "alpha", "d", "theta") if key in raw and not _finite_number(raw[key])]
-        if bad:
-            raise RobotDescriptionError(
-                f"{where}: rows[{k}].{bad[0]} must be a finite number (m or rad), got {raw[bad[0]]!r}"
-            )
-        try:
-            rows.append(
-                DHRow(
-                    a=float(raw.get("a", 0.0)),
-                    alpha=float(raw.get("alpha", 0.0)),
-                    d=float(raw.get("d", 0.0)),
-                    theta=float(raw.get("theta", 0.0)),
-                    joint=joint,
-                    **_row_inertial(raw, f"{where}: rows[{k}]"),
-                )
-            )
-        except (TypeError, ValueError) as exc:
-            raise RobotDescriptionError(f"{where}: rows[{k}] has a non-numeric value ({exc})") from None
+    rows = [_dh_row(raw, f"{where}: rows[{k}]") for k, raw in enumerate(raw_rows, start=1)]
     n_joints = sum(r.joint != "fixed" for r in rows)
     description = RobotDescription(
         name=name,
@@ -378,6 +323,75 @@ def description_from_table(
             f"{where}: field 'limits.torque' has {len(torque)} values but the arm has {n_joints} joints"
         )
     return description
+
+
+def _urdf_description(
+    table: dict[str, Any],
+    name: str,
+    source: str,
+    base_dir: Path | None,
+    home: tuple[float, ...] | None,
+    torque: tuple[float, ...] | None,
+) -> RobotDescription:
+    """The description of a URDF robot (``urdf``, a file relative to ``base_dir``, or
+    ``urdf_xml``, the text), checked as text and read by pinocchio (with at least one joint)."""
+    where = f"{source}: robot '{name}'"
+    if "ee_frame" not in table:
+        raise RobotDescriptionError(f"{where}: a URDF robot needs 'ee_frame', the end-effector frame")
+    if "urdf_xml" in table:
+        xml = str(table["urdf_xml"])
+        what = "field 'urdf_xml'"
+    else:
+        path = Path(table["urdf"])
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        if not path.is_file():
+            raise RobotDescriptionError(f"{where}: URDF file {str(path)!r} does not exist")
+        what = f"field 'urdf' = {str(path)!r}"
+        try:
+            xml = path.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise RobotDescriptionError(f"{where}: {what}: cannot be read as a URDF text file ({exc})") from None
+    check_urdf_text(xml, f"{where}: {what}")
+    description = RobotDescription(
+        name=name,
+        urdf_xml=xml,
+        ee_frame=str(table["ee_frame"]),
+        home=home,
+        description=str(table.get("description", "")),
+        source=source,
+        torque=torque,
+        limits=_limits_from_table(table.get("limits"), where, None),
+    )
+    description.build_model()  # pinocchio reads it, and it has a joint: refused here, named, if not
+    return description
+
+
+def _dh_row(raw: Any, where: str) -> DHRow:
+    """One DH row (``a`` m, ``alpha`` rad, ``d`` m, ``theta`` rad, the joint type, and the
+    optional inertial ``mass``, ``com``, ``inertia``) from its table; ``where`` names it."""
+    if not isinstance(raw, dict):
+        raise RobotDescriptionError(f"{where} must be a table with a, alpha, d, theta, joint")
+    extra = set(raw) - {"a", "alpha", "d", "theta", "joint", "mass", "com", "inertia"}
+    if extra:
+        raise RobotDescriptionError(f"{where} has unknown key(s) {sorted(extra)}")
+    joint = raw.get("joint", "revolute")
+    if joint not in JOINT_TYPES:
+        raise RobotDescriptionError(f"{where}.joint must be one of {list(JOINT_TYPES)}, got {joint!r}")
+    bad = [key for key in ("a", "alpha", "d", "theta") if key in raw and not _finite_number(raw[key])]
+    if bad:
+        raise RobotDescriptionError(f"{where}.{bad[0]} must be a finite number (m or rad), got {raw[bad[0]]!r}")
+    try:
+        return DHRow(
+            a=float(raw.get("a", 0.0)),
+            alpha=float(raw.get("alpha", 0.0)),
+            d=float(raw.get("d", 0.0)),
+            theta=float(raw.get("theta", 0.0)),
+            joint=joint,
+            **_row_inertial(raw, where),
+        )
+    except (TypeError, ValueError) as exc:
+        raise RobotDescriptionError(f"{where} has a non-numeric value ({exc})") from None
 
 
 def _finite_number(value: Any) -> bool:
