@@ -169,7 +169,7 @@ def run_cell(study: dict[str, Any], cell: dict[str, Any]) -> dict[str, Any]:
         settings["order"] = cell["order"]
     for key, value in task.get("settings", {}).get(backend_name, {}).items():
         settings[key] = value
-    backend = create_backend(backend_name, **settings)
+    backend = create_backend(backend_name, **settings, communication=problem.communication)
     start = time.perf_counter()
     run = rollout(problem, backend, noise=None)
     wall = time.perf_counter() - start
