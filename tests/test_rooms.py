@@ -30,7 +30,7 @@ LONG_FUNCTIONS = {
     "qpbench.analysis.violations": {"limit_violation": 82},  # issue 28
     "qpbench.apps.export": {"export_sequence": 120},
     "qpbench.apps.orchestrate": {"execute": 115},  # issue 28
-    "qpbench.apps.studies.plants": {"_figures": 92, "render_study": 88},
+    "qpbench.apps.studies.plants": {"render_study": 88},
     "qpbench.backends._bounded": {"bounded_arm_solves": 98, "_dual_active_set": 94, "bounded_torque_arm_solves": 174},
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
     "qpbench.backends.distributed.neural": {"_arm_bracket": 86, "_team_step": 140},  # issue 30

@@ -79,13 +79,11 @@ def run_study(problem_name: str = "handover", rounds: int = 50, every: int = 10)
     qps: list = []
     coupled = rollout(
         problem,
-        create_backend("best-response", channel={"rounds": rounds}, communication=problem.communication),
+        create_backend("best-response", channel={"rounds": rounds}),
         instance=inst,
         on_qp=lambda qp: qps.append(qp) if qp.step % every == 0 else None,
     )
-    uncoupled = rollout(
-        free, create_backend("best-response", channel={"rounds": rounds}, communication=free.communication)
-    )
+    uncoupled = rollout(free, create_backend("best-response", channel={"rounds": rounds}))
     if not (coupled.completed and uncoupled.completed):
         raise RuntimeError(f"a closed loop failed: {coupled.status} {coupled.reason} / {uncoupled.status}")
     binds = np.zeros((coupled.q.shape[0], s), dtype=bool)

@@ -163,7 +163,8 @@ def link_points(problem: Problem, q: np.ndarray) -> list[np.ndarray]:
 
 
 def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> None:
-
+    """The study's figures under ``out / "figures"``: the focus solver's X-Y paths, the tracking
+    error against time, the joint drift at T and 3-D snapshots of the team."""
     matplotlib.use("Agg")
 
     figs = out / "figures"
@@ -171,10 +172,22 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
     settings = list(dict.fromkeys(t.setting for t in traces))
     solvers = list(dict.fromkeys(t.solver for t in traces))
     by = {(t.setting, t.solver): t for t in traces}
+    _xy_paths(figs, problem, settings, by, focus)
+    _tracking_errors(figs, problem, settings, solvers, by)
+    _joint_drifts(figs, problem, settings, solvers, by)
+    _snapshots(figs, problem, settings, by, focus)
 
-    # X-Y paths of the focus solver, one panel per setting
+
+def _grid(settings: list[str]) -> tuple[int, int]:
+    """Rows and columns of one panel per setting (at most 3 columns)."""
     cols = min(3, len(settings))
-    rows = -(-len(settings) // cols)
+    return -(-len(settings) // cols), cols
+
+
+def _xy_paths(figs: Path, problem: Problem, settings: list[str], by: dict, focus: str) -> None:
+    """``xy_paths.png``: the X-Y paths ``A_i = f_i - h_i`` (m) of every arm under the focus
+    solver against ``r_d``, one panel per setting."""
+    rows, cols = _grid(settings)
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.6 * rows), squeeze=False)
     for ax, setting in zip(axes.ravel(), settings):
         tr = by.get((setting, focus))
@@ -194,7 +207,11 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
     fig.savefig(figs / "xy_paths.png", dpi=80)
     plt.close(fig)
 
-    # tracking error against time, one panel per setting, one line per solver
+
+def _tracking_errors(figs: Path, problem: Problem, settings: list[str], solvers: list[str], by: dict) -> None:
+    """``tracking_error.png``: the worst arm's tracking error (m) against time (s), one panel per
+    setting, one line per solver."""
+    rows, cols = _grid(settings)
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.2 * rows), squeeze=False, sharey=True)
     for ax, setting in zip(axes.ravel(), settings):
         for solver in solvers:
@@ -212,8 +229,11 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
     fig.savefig(figs / "tracking_error.png", dpi=80)
     plt.close(fig)
 
-    # joint drift per setting and solver (worst arm), grouped bars; a run that stopped early has
-    # no drift (the table says "not measured"): no bar, a marker saying so
+
+def _joint_drifts(figs: Path, problem: Problem, settings: list[str], solvers: list[str], by: dict) -> None:
+    """``joint_drift.png``: the worst arm's joint drift at T (rad) per setting and solver, grouped
+    bars; a run that stopped early has no drift (the table says "not measured"): no bar, a marker
+    saying so."""
     fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(settings)), 3.6))
     width = 0.8 / max(1, len(solvers))
     missing = []
@@ -235,7 +255,10 @@ def _figures(out: Path, problem: Problem, traces: list[Trace], focus: str) -> No
     fig.savefig(figs / "joint_drift.png", dpi=80)
     plt.close(fig)
 
-    # 3-D snapshots of the team (focus solver, perfect-model MuJoCo plant when it ran)
+
+def _snapshots(figs: Path, problem: Problem, settings: list[str], by: dict, focus: str) -> None:
+    """``snapshots_3d.png``: 3-D snapshots of the team from its link frames (m), under the focus
+    solver on the perfect-model MuJoCo plant when it ran (else the first setting)."""
     setting = next((s for s in settings if s.startswith("mujoco")), settings[0])
     tr = by.get((setting, focus))
     if tr is not None and tr.snapshots:
