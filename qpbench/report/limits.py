@@ -42,7 +42,9 @@ def _team(resolved: dict[str, Any]) -> list[dict[str, np.ndarray]]:
         name: description_from_table({k: v for k, v in table.items() if k != "name"}, name, "run.json")
         for name, table in resolved["robots"].items()
     }
-    arms = team_limits(resolved["limits"], team_joint_limits([robots[name] for name in resolved["arms"]["robot"]]))
+    arms = team_limits(
+        resolved["limits"]["overrides"], team_joint_limits([robots[name] for name in resolved["arms"]["robot"]])
+    )
     applied = resolved["limits"]["apply"]
     for arm in arms:
         if "position" not in applied:
