@@ -36,6 +36,7 @@ import scipy.sparse as sp
 from numba.experimental import structref
 
 from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, kernel
+from qpbench.core.channel import ChannelSettings
 from qpbench.core.kinematics import Arm, TeamKinematics, TeamKinematicsState
 from qpbench.core.paths import Path
 from qpbench.core.qp import QPSnapshot
@@ -81,8 +82,8 @@ class SchemeBuilder:
         matrix_format: ``"dense"``, ``"sparse"`` (CSC), or ``"auto"`` (sparse above 200 joints).
         limits: the joint limits as bounds and rows (:class:`qpbench.model.limits.LimitSet`), or
             None for the unconstrained scheme.
-        communication: the problem's resolved ``[communication]`` table (the agents' channel,
-            read by the per-arm terms), or None.
+        communication: the problem's ``[communication]`` channel (a
+            :class:`qpbench.core.channel.ChannelSettings`, carried by the per-arm terms), or None.
     """
 
     def __init__(
@@ -96,7 +97,7 @@ class SchemeBuilder:
         matrix_format: str = "auto",
         *,
         limits: LimitSet | None = None,
-        communication: dict | None = None,
+        communication: ChannelSettings | None = None,
     ) -> None:
         topology.validate()
         self.arms = arms
@@ -146,7 +147,7 @@ class SchemeBuilder:
             for part in consensus_arrays(array) if sp.issparse(array) else [array]:
                 if isinstance(part, np.ndarray):
                     part.flags.writeable = False
-        self.communication = communication  # the problem's [communication] table, for the local terms
+        self.communication = communication  # the problem's [communication], for the local terms
         self.limits = limits  # joint limits as bounds and rows, or None
         self.kinematics_ns = 0  # time spent in pinocchio, summed over build() calls
         self.assembly_ns = 0  # time spent assembling the QP from the kinematics
@@ -175,6 +176,22 @@ class SchemeBuilder:
         for array in shared + consensus_arrays(self.consensus) + [members for _, members in self._members]:
             crc = zlib.crc32(np.ascontiguousarray(array), crc)
         return crc
+
+    @property
+    def P(self) -> np.ndarray | sp.csc_matrix:
+        """The Hessian ``P = I_N`` of scheme (10) (dimensionless, N x N; dense or CSC as the
+        snapshots), shared read-only by every snapshot of this builder."""
+        return self._P
+
+    def terms(
+        self, t: float, q: np.ndarray, qd: np.ndarray, kin: TeamKinematicsState
+    ) -> tuple[np.ndarray | sp.csc_matrix, np.ndarray, np.ndarray, ConsensusState]:
+        """The equality ``A_eq x = b_eq`` (``A_eq = M Jb`` in m/rad, ``b_eq`` in m/s^2, module
+        docstring) and the cost's linear term ``c`` (rad/s^2) of scheme (10) at time ``t`` (s) and
+        ``(q, qd)`` (rad, rad/s), with the consensus state, from the team's kinematics ``kin`` at
+        ``(q, qd)``: what :meth:`build` puts in a snapshot, without the snapshot (for a loop that
+        calls a solver's kernel directly, as ``qpbench bench`` does)."""
+        return self._terms(t, q, qd, kin)
 
     def split(self, v: np.ndarray) -> list[np.ndarray]:
         """Split a stacked joint vector into per-arm pieces."""
