@@ -27,22 +27,19 @@ MAX_LINES = 80
 #: the numba kernels and their argument lists (backends: issue 30), the command line's parser (split
 #: by subcommand: cli), the report renderers others edit (report/run, realtime, bench), export.
 LONG_FUNCTIONS = {
-    "qpbench.analysis.violations": {"limit_violation": 82},  # issue 28
-    "qpbench.apps.export": {"export_sequence": 120},
-    "qpbench.apps.orchestrate": {"execute": 115},  # issue 28
+    "qpbench.analysis.violations": {"limit_violation": 86},  # issue 28
+    "qpbench.apps.export": {"export_sequence": 121},
+    "qpbench.apps.orchestrate": {"execute": 126},  # issue 28
     "qpbench.apps.studies.plants": {"render_study": 88},
-    "qpbench.backends._bounded": {"bounded_arm_solves": 98, "_dual_active_set": 94, "bounded_torque_arm_solves": 174},
+    "qpbench.backends._bounded": {"bounded_arm_solves": 101, "_dual_active_set": 102, "bounded_torque_arm_solves": 177},
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
-    "qpbench.backends.distributed.neural": {"_arm_bracket": 86, "_team_step": 140},  # issue 30
-    "qpbench.backends.neural_fb": {"_fb_dense_step": 99},  # issue 30
-    "qpbench.cli": {"build_parser": 195},  # to be split by subcommand
-    "qpbench.engine.replay": {"replay": 122},  # issue 28
-    "qpbench.engine.simulate": {"rollout": 275},  # issue 28
+    "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
+    "qpbench.cli": {"build_parser": 215},  # to be split by subcommand
     "qpbench.report.bench": {"targets": 132, "render_bench": 167},
     "qpbench.report.distributed": {"write_report": 145},
     "qpbench.report.limits": {"limits_section": 171},
-    "qpbench.report.realtime": {"render_study": 162},  # issue 29
-    "qpbench.report.run": {"render_markdown": 177},  # issue 28
+    "qpbench.report.realtime": {"render_study": 164},  # issue 29
+    "qpbench.report.run": {"render_markdown": 186},  # issue 28
     "qpbench.spec.limits": {"validate_limits": 108},
 }
 

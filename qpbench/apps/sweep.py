@@ -214,14 +214,9 @@ def _distribution(backend: str) -> tuple[str, str | None] | None:
     return None
 
 
-def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Sweep:
-    """Read and validate a sweep file; resolve every cell's problem and solvers (so a bad one
-    fails here, before any work) and compute its fingerprint. ``overrides`` (``qpbench sweep
-    --set``) apply to every cell after the file's own ``overrides``.
-
-    Where the seeds of the file cannot change a cell (its problem draws nothing from the seed,
-    :func:`seed_draws`), :attr:`Sweep.warnings` says so."""
-    path = Path(path)
+def _read_sweep_file(path: Path) -> dict[str, Any]:
+    """The TOML table of the sweep file ``path`` (UTF-8), with only the keys a sweep has; a
+    :class:`SweepFileError` naming the file otherwise."""
     if not path.is_file():
         raise SweepFileError(f"{path}: no such sweep file")
     try:
@@ -234,6 +229,18 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     unknown = set(raw) - known
     if unknown:
         raise SweepFileError(f"{path}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    return raw
+
+
+def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Sweep:
+    """Read and validate a sweep file; resolve every cell's problem and solvers (so a bad one
+    fails here, before any work) and compute its fingerprint. ``overrides`` (``qpbench sweep
+    --set``) apply to every cell after the file's own ``overrides``.
+
+    Where the seeds of the file cannot change a cell (its problem draws nothing from the seed,
+    :func:`seed_draws`), :attr:`Sweep.warnings` says so."""
+    path = Path(path)
+    raw = _read_sweep_file(path)
 
     def strings(key: str, required: bool = True) -> list[str]:
         value = raw.get(key, [] if not required else None)

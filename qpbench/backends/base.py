@@ -576,12 +576,8 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
     start, cpu_start = time.perf_counter_ns(), time.thread_time_ns()
     malformed = qp.problems()
     if malformed is not None:
-        return Solution(
-            None,
-            FAILED,
-            convert_time_ns=time.perf_counter_ns() - start,
-            reason=f"malformed QP at step {qp.step}: {malformed}",
-        )
+        reason = f"malformed QP at step {qp.step}: {malformed}"
+        return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start, reason=reason)
     if watchdog is not None:
         watchdog.begin()
     pid = os.getpid()

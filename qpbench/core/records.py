@@ -657,17 +657,6 @@ def rollout_from_frame(
     desired = np.stack([grid(c)[:, 0] if c in frame.columns else np.full(K, np.nan) for c in rd], axis=1)
     speed = grid("ee_speed")
     nan_steps = np.full(K, np.nan)
-    trace = None
-    if "rt_solved" in frame.columns:
-        trace = RealtimeTrace.from_columns(
-            dict(realtime_settings or {}),
-            lambda name: grid(f"rt_{name}")[:, 0] if f"rt_{name}" in frame.columns else None,
-        )
-    clocks = {
-        name: (grid(name.replace("_ns", "_us"))[:, 0] * 1e3).astype(np.int64)
-        for name in CLOCK_ARRAYS
-        if name.replace("_ns", "_us") in frame.columns
-    }
     return Rollout(
         solver=str(frame["solver"].iloc[0]),
         problem=problem,
@@ -697,9 +686,26 @@ def rollout_from_frame(
         q_desired=np.asarray(q_desired, dtype=float),
         failed_step=None if int(summary_row.get("failed_step", -1)) < 0 else int(summary_row["failed_step"]),
         reason=str(summary_row.get("reason", "")),
-        realtime=trace,
-        **clocks,
+        **_timing_from_frame(frame, lambda column: grid(column)[:, 0], realtime_settings),
     )
+
+
+def _timing_from_frame(frame: pd.DataFrame, per_step, realtime_settings: dict | None) -> dict:
+    """The real-time trace (``realtime``, from the ``rt_*`` columns, with the run's resolved
+    ``[realtime]`` table) and the clock arrays (ns, from their ``*_us`` columns) a frame holds;
+    ``per_step(column)`` is the column's value at each of the frame's steps."""
+    columns = frame.columns
+    trace = None
+    if "rt_solved" in columns:
+        trace = RealtimeTrace.from_columns(
+            dict(realtime_settings or {}), lambda name: per_step(f"rt_{name}") if f"rt_{name}" in columns else None
+        )
+    clocks = {
+        name: (per_step(name.replace("_ns", "_us")) * 1e3).astype(np.int64)
+        for name in CLOCK_ARRAYS
+        if name.replace("_ns", "_us") in columns
+    }
+    return {"realtime": trace, **clocks}
 
 
 #: The per-step clock arrays of a :class:`Rollout` beside ``solve_time_ns`` and ``build_time_ns``.

@@ -42,7 +42,7 @@ def instantiate(problem: Problem) -> Instance:
     arms = build_arms(problem)
     team = None
     if problem.limits is not None:  # the start is solved within, and checked against, the limits
-        team = stacked_limits(problem.limits.to_table(), team_joint_limits([arm.robot for arm in arms]))
+        team = stacked_limits(problem.limits, team_joint_limits([arm.robot for arm in arms]))
     q0 = initial_configuration(
         problem, arms, None if team is None else (team["position_lower"], team["position_upper"])
     )
