@@ -11,7 +11,7 @@ With ``f(x) = 1/2 x'Px + q'x``, the solution ``(x, y, z, z_box)`` and the exact 
   numbers compare with its reports (NaN when the backend returns no duals);
 - ``objective_gap`` ``f(x) - f(x*)`` and ``objective_gap_rel`` ``|f(x) - f(x*)| / max(1, |f(x*)|)``;
 - ``kkt_residual`` ``||Gamma zeta - Upsilon||_2`` for an equality-constrained QP, with
-  ``zeta = [x; y]`` (SCHEME.md, "The equilibrium"); NaN without duals;
+  ``zeta = [x; y]`` (docs/scheme.md, "The equilibrium"); NaN without duals;
 - ``bound_violation``, ``inequality_violation``, ``equality_violation``: each constraint family's
   largest violation (:mod:`qpbench.analysis.violations`), and ``task_residual``
   ``||A_eq x - b_eq||`` of scheme (10) for limited steps, hard or soft (m/s^2;

@@ -1,4 +1,4 @@
-"""What each graph predicts for the distributed solvers (SCHEME.md, "The per-arm (distributed)
+"""What each graph predicts for the distributed solvers (docs/scheme.md, "The per-arm (distributed)
 form").
 
 With ``D = diag(W 1)``, ``V = diag(v)`` and ``S = (D + V)^{-1} W``:

@@ -1,7 +1,7 @@
 """The exact reference: the KKT system of an equality-constrained QP, solved directly.
 
 For ``minimise 1/2 x'Px + q'x  s.t.  A x = b`` with ``P`` positive definite, the KKT conditions
-``P x + q + A' y = 0``, ``A x = b`` (SCHEME.md, "The equilibrium": ``Gamma zeta = Upsilon``) give
+``P x + q + A' y = 0``, ``A x = b`` (docs/scheme.md, "The equilibrium": ``Gamma zeta = Upsilon``) give
 
     y = -(A P^{-1} A')^{-1} (b + A P^{-1} q),     x = -P^{-1} (q + A' y).
 

@@ -1,13 +1,13 @@
 """The neural-dynamics solvers, in discrete time at the control period ``tau``.
 
-They solve the equilibrium ``Gamma zeta = Upsilon`` of SCHEME.md ("The equilibrium"), with
+They solve the equilibrium ``Gamma zeta = Upsilon`` of docs/scheme.md ("The equilibrium"), with
 ``Gamma = [[P, A'], [A, 0]]``, ``zeta = [x; theta]``, ``Upsilon = [-q; b]`` and the error
 ``e = Gamma zeta - Upsilon``, as *dynamic* solvers: their state is carried from step to step,
 and the ``x`` they return at step ``k`` is the current estimate ``zeta_k[:n]``, not a converged
 solve. At step ``k`` a solver returns ``zeta_k`` and then advances its state to ``zeta_{k+1}``
 with the derivative ``zeta_dot_k`` of its model:
 
-- ``ntznn``, the noise-tolerant model (14) (SCHEME.md, "The neural-dynamics solver")::
+- ``ntznn``, the noise-tolerant model (14) (docs/scheme.md, "The neural-dynamics solver")::
 
       zeta_dot = Gamma^{-1} (-Gamma_dot zeta + Upsilon_dot - alpha F(e) - beta F(e + alpha I) + n(t)),
       dI/dt = F(e)

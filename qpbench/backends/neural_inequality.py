@@ -11,7 +11,7 @@ The QP's KKT conditions are the linear variational inequality "find ``u* in Omeg
     du/dt = gamma (I + H') (P_Omega(u - (H u + p)) - u)
 
 is globally convergent to ``u*`` for a positive semidefinite ``P`` (the cited papers' theorem),
-at a rate set by the design gain ``gamma`` (1/s). It is a dynamic solver (SCHEME.md, "The
+at a rate set by the design gain ``gamma`` (1/s). It is a dynamic solver (docs/scheme.md, "The
 neural-dynamics solver"): its state ``u`` is carried from one control step to the next, the QP of
 the step held constant over the step, and the network is integrated over the control period
 ``tau`` by ``substeps`` Euler steps of ``tau / substeps`` (compiled); the ``x`` returned is the

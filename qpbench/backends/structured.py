@@ -2,7 +2,7 @@
 
 With ``M = (L + V) kron I_m`` (``L + V`` nonsingular: every arm hears the command centre, which
 the problem loader guarantees), ``Jb = blkdiag(J_1..J_s)`` of full row rank (Assumption 1) and
-``P = I``, the QP ``minimise 1/2 x'x + c'x  s.t.  M Jb x = b`` has (SCHEME.md, "The
+``P = I``, the QP ``minimise 1/2 x'x + c'x  s.t.  M Jb x = b`` has (docs/scheme.md, "The
 equilibrium")
 
     x* = -c + A'(A A')^{-1}(b + A c),   A = M Jb.

@@ -1,7 +1,7 @@
 """Per-arm kinematics from pinocchio: end-effector position, positional Jacobian, drift term.
 
 For arm ``i`` with joint angles ``q_i`` (rad) and velocities ``qd_i`` (rad/s), all in the world
-frame (SCHEME.md, notation):
+frame (docs/scheme.md, notation):
 
 - ``f_i(q_i)`` (m): position of the end-effector frame,
 - ``J_i`` (m/rad): the linear rows of the frame Jacobian in ``LOCAL_WORLD_ALIGNED``,
@@ -82,7 +82,7 @@ class Arm:
         index: the arm's number, 1-based as in the paper.
         robot: its description.
         base: the placement of its base in the world frame.
-        h: the constant offset ``h_i`` (m) of SCHEME.md: ``A_i = f_i(q_i) - h_i``.
+        h: the constant offset ``h_i`` (m) of docs/scheme.md: ``A_i = f_i(q_i) - h_i``.
         shared: the robot's :class:`ArmModel`, shared with the other arms of the same robot
             (made for this arm when not given).
 
@@ -201,11 +201,11 @@ class TeamKinematics:
 
     Each arm's model is appended to the world at its base placement with its joint and frame
     names prefixed by ``arm<i>/``, a few arms per model (:attr:`CHUNK_JOINTS`), so that the
-    models' joints in order are the stacked ``q`` of SCHEME.md. Per model, one
+    models' joints in order are the stacked ``q`` of docs/scheme.md. Per model, one
     ``pin.computeJointJacobiansTimeVariation(q, qd)`` gives the world-frame joint Jacobian
     ``J^W = [J_v; J_w]`` (``6 x N``, the spatial velocity at the world origin) and its time
     derivative ``dJ^W``; ``pin.updateFramePlacements`` gives the end-effector positions ``p_i``.
-    The positional Jacobian and the drift of SCHEME.md follow, with ``x`` the cross product and
+    The positional Jacobian and the drift of docs/scheme.md follow, with ``x`` the cross product and
     the columns of arm ``i``:
 
         J_i       = J_v - [p_i]x J_w                           (m/rad)

@@ -1,4 +1,4 @@
-"""The equilibrium of an equality-constrained QP (SCHEME.md, "The equilibrium").
+"""The equilibrium of an equality-constrained QP (docs/scheme.md, "The equilibrium").
 
 For ``minimise 1/2 x'Px + q'x  s.t.  A x = b``::
 

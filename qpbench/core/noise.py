@@ -1,7 +1,7 @@
 """Additive noise models ``n(t)``, deterministic given their seed.
 
 - ``constant``: ``n(t) = p`` (Theorem 2);
-- ``linear``: ``n(t) = iota t`` (Theorem 3; SCHEME.md's fourth choice reads the paper's noisy
+- ``linear``: ``n(t) = iota t`` (Theorem 3; docs/scheme.md's fourth choice reads the paper's noisy
   pentagram as ``iota = 1`` in every component);
 - ``uniform``: independent draws from ``U(-bound, bound)`` at every step (bounded noise);
 - ``gaussian``: independent ``N(0, sigma^2)`` draws at every step.

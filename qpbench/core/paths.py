@@ -1,7 +1,7 @@
 """Desired paths ``r_d(t)`` of the command centre, with analytic first and second derivatives.
 
 Every path returns positions in metres, velocities in m/s and accelerations in m/s^2, as
-``(3,)`` arrays. Derivatives are analytic (SCHEME.md, notation: "not finite-differenced").
+``(3,)`` arrays. Derivatives are analytic (docs/scheme.md, notation: "not finite-differenced").
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ def circle(centre: tuple[float, float, float], radius: float, omega: float, phas
 def pentagram(
     centre: tuple[float, float, float] = (0.5, -0.2, 0.5), scale: float = 1.0, speed: float = 1.0
 ) -> SumOfSines:
-    """The pentagram curve of the paper (Sec. V-B), SCHEME.md "The paper's tasks":
+    """The pentagram curve of the paper (Sec. V-B), docs/scheme.md "The paper's tasks":
 
     ``r_d = [3cos(pi t/5)/20 + 3cos(3pi t/10)/50 + 1/2;
              3sin(3pi t/10)/50 - 3sin(pi t/5)/20 - 1/5;  1/2]``  (m), period 20 s.

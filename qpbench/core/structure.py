@@ -1,7 +1,7 @@
 """The structure of scheme (10)'s QPs that backends and the builder share: the equality
 constraint's factors (:class:`SchemeStructure`), its sparsity pattern (:func:`equality_pattern`),
 the arms grouped by joint count (:func:`arm_groups`) and where each arm's joints start in the
-stacked joint vector (:func:`joint_offsets`). SCHEME.md, "The equality constraint"::
+stacked joint vector (:func:`joint_offsets`). docs/scheme.md, "The equality constraint"::
 
     A_eq = ((L + V) kron I_m) blkdiag(J_1, ..., J_s)
 
@@ -27,7 +27,7 @@ def joint_offsets(joints_per_arm: Sequence[int]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SchemeStructure:
-    """Structure of the equality constraint of scheme (10), SCHEME.md "The equality constraint".
+    """Structure of the equality constraint of scheme (10), docs/scheme.md "The equality constraint".
 
     ``A = ((L + V) kron I_m) blkdiag(J_1, ..., J_s)``, with ``consensus`` the ``s x s`` matrix
     ``L + V`` (dimensionless; dense, or sparse CSR for a large team, :func:`consensus_arrays`)
@@ -42,7 +42,7 @@ class SchemeStructure:
     joints_per_arm: tuple[int, ...]
     task_dim: int = 3
     flat: np.ndarray | None = field(default=None, repr=False, compare=False)
-    #: the per-arm terms of SCHEME.md "The per-arm (distributed) form" when the builder has them
+    #: the per-arm terms of docs/scheme.md "The per-arm (distributed) form" when the builder has them
     #: (:class:`qpbench.model.terms.LocalTerms`), for the distributed backends
     local: object | None = field(default=None, repr=False, compare=False)
     #: The builder's declaration that the matrices of every snapshot of its run lie within fixed
@@ -98,7 +98,7 @@ class SchemeStructure:
 
     def cost_pattern(self) -> sp.csc_matrix:
         """The structural pattern of ``P``: the identity united with one dense block per arm
-        (the soft limited task adds ``w J_i' J_i`` to arm ``i``'s block, SCHEME.md; scheme (10)'s
+        (the soft limited task adds ``w J_i' J_i`` to arm ``i``'s block, docs/scheme.md; scheme (10)'s
         ``P = I`` lies on it too)."""
         blocks = [np.ones((n, n)) for n in self.joints_per_arm]
         if not blocks:

@@ -1,8 +1,8 @@
 """The communication graph of the team and the consensus operator ``M = (L + V) kron I_m``.
 
-SCHEME.md, notation: ``W`` is the ``s x s`` adjacency between arms, ``v`` the pinning vector
+docs/scheme.md, notation: ``W`` is the ``s x s`` adjacency between arms, ``v`` the pinning vector
 (``v_i = 1`` when arm ``i`` hears the command centre), ``L = diag(W 1) - W`` the graph Laplacian
-(the paper's eq. (8b)-(9), read as in SCHEME.md's first choice) and ``V = diag(v)``.
+(the paper's eq. (8b)-(9), read as in docs/scheme.md's first choice) and ``V = diag(v)``.
 ``L + V`` is nonsingular exactly when every arm is reachable from a pinned arm.
 """
 

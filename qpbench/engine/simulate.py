@@ -1,4 +1,4 @@
-"""The closed loop of SCHEME.md ("The robot update"): build the QP, solve it, integrate, record.
+"""The closed loop of docs/scheme.md ("The robot update"): build the QP, solve it, integrate, record.
 
 Each control step ``k`` (time ``t = k tau``): build the QP of scheme (10) from ``(t, q, qd)``,
 solve it for ``x = qdd`` with the backend (timed around the solve alone), then integrate with

@@ -18,7 +18,7 @@ points of the two segments (minus ``2 r``), and where the minimiser is unique it
 that of the distance between the minimising points, held fixed on their bodies.
 
 **The damper, in the closed loop's discrete time.** The loop integrates by semi-implicit Euler
-with period ``tau`` (SCHEME.md, "The robot update"): ``qd_{k+1} = qd_k + tau qdd_k``, ``q_{k+1} =
+with period ``tau`` (docs/scheme.md, "The robot update"): ``qd_{k+1} = qd_k + tau qdd_k``, ``q_{k+1} =
 q_k + tau qd_{k+1}``; so ``q_{k-1} = q_k - tau qd_k`` and ``q_{k+1} = qbar_k + tau^2 qdd_k`` with
 ``qbar_k = q_k + tau qd_k`` (where the arms coast to with ``qdd = 0``): both follow from the state
 ``(q_k, qd_k)`` of the step alone. With the margin ``d_s`` (m), let::

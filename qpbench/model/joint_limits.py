@@ -2,7 +2,7 @@
 
 Each limit is a small class whose :meth:`bounds` maps the state ``(q, qd)`` (rad, rad/s; stacked
 over the team) to an interval ``lb <= qdd <= ub`` (rad/s^2, per joint). The robot is integrated by
-semi-implicit Euler with period ``tau`` (SCHEME.md, "The robot update"):
+semi-implicit Euler with period ``tau`` (docs/scheme.md, "The robot update"):
 ``qd_{k+1} = qd_k + tau qdd_k``, ``q_{k+1} = q_k + tau qd_{k+1}``. The conversions are chosen so
 that, in exact arithmetic, a sequence of accelerations that satisfies its bounds at every step
 keeps every joint within its limits at every step of that integrator (no discretisation error):

@@ -1,6 +1,6 @@
 """The limited QP of one step: scheme (10) with the joint limits as bounds, hard or soft task.
 
-With ``M = (L + V) kron I_m`` nonsingular (SCHEME.md, "Notation"), ``A_eq x = b_eq`` is
+With ``M = (L + V) kron I_m`` nonsingular (docs/scheme.md, "Notation"), ``A_eq x = b_eq`` is
 ``M (Jb x - d) = 0`` with the per-arm targets ``d = M^{-1} b_eq`` (m/s^2), i.e.
 ``J_i x_i = d_i`` for every arm ``i``: the residual ``A_eq x - b_eq = M r`` of the task is ``M``
 times the per-arm residual ``r_i = J_i x_i - d_i``.

@@ -1,6 +1,6 @@
 """Scheme (10) of the paper as a time-varying QP in the joint accelerations ``x = qdd``.
 
-Everything here follows ``SCHEME.md`` (cited by section). With ``M = (L + V) kron I_m``:
+Everything here follows ``docs/scheme.md`` (cited by section). With ``M = (L + V) kron I_m``:
 
 Consensus error ("The consensus error")::
 
@@ -283,7 +283,7 @@ class SchemeBuilder:
         return A, b, c, ConsensusState(eps, epsd, translated, kin.velocities, r, worst, kin.drifts, (rd, rdd))
 
     def _local_terms(self, cs: ConsensusState):
-        """The per-arm terms of SCHEME.md "The per-arm (distributed) form", from this step's pass
+        """The per-arm terms of docs/scheme.md "The per-arm (distributed) form", from this step's pass
         (:class:`qpbench.model.terms.LocalTerms`; no copies)."""
 
         rd, rdd = cs.desired_rates
@@ -304,7 +304,7 @@ class SchemeBuilder:
 
     def cost_constant(self, qd: np.ndarray) -> float:
         """``gamma varrho^2 qd'qd / 2``: the constant of the paper's cost left out of the QP
-        (SCHEME.md, "The objective"); add it to reported objective values."""
+        (docs/scheme.md, "The objective"); add it to reported objective values."""
         return 0.5 * self.gains.gamma * self.gains.varrho**2 * float(qd @ qd)
 
 

@@ -1,4 +1,4 @@
-"""The per-arm terms of scheme (10) and the agent view (SCHEME.md, "The per-arm (distributed) form").
+"""The per-arm terms of scheme (10) and the agent view (docs/scheme.md, "The per-arm (distributed) form").
 
 Row block ``i`` of ``A_eq x = b_eq`` with ``M = (L + V) kron I_m`` reads, with
 ``(L + V)_ii = d_i + v_i`` (``d_i = sum_k W_ik``) and ``(L + V)_ik = -W_ik``::
@@ -9,7 +9,7 @@ Row block ``i`` of ``A_eq x = b_eq`` with ``M = (L + V) kron I_m`` reads, with
     epsd_i = sum_k W_ik (Ad_i - Ad_k) + v_i (Ad_i - rd_d)  (m/s; Ad_i = J_i qd_i)
 
 with ``kappa_1 = 1 + vs + rho + mu`` (1/s) and ``kappa_2 = vs + rho mu`` (1/s^2). It follows from
-SCHEME.md "The equality constraint": block ``i`` of ``M (1_s kron rdd_d - Jd qd)`` is
+docs/scheme.md "The equality constraint": block ``i`` of ``M (1_s kron rdd_d - Jd qd)`` is
 ``v_i rdd_d - (d_i + v_i) Jd_i qd_i + sum_k W_ik Jd_k qd_k`` (because
 ``(d_i + v_i) - sum_k W_ik = v_i``), block ``i`` of ``M Jb x`` is
 ``(d_i + v_i) J_i x_i - sum_k W_ik J_k x_k``, and moving the drifts to the left gives the

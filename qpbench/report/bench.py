@@ -337,7 +337,7 @@ def closed_loop_cost_lines(results: dict[str, Any]) -> list[str]:
     return [
         "What the guarded closed loop costs: the closed loop (snapshots, the guard's checks of shapes, finiteness, "
         "tampering and budgets, the recorded KKT residual, the divergence checks, the records) against a naive loop "
-        "a user writes by hand from SCHEME.md (each arm's kinematics with pinocchio, the KKT system assembled with "
+        "a user writes by hand from docs/scheme.md (each arm's kinematics with pinocchio, the KKT system assembled with "
         "numpy, `numpy.linalg.solve`, the Euler step) and the bare loop, the three taking turns, "
         f"{cost['repeats']} rounds, the medians of the thread's CPU time (s), which a busy machine distorts less "
         "than the wall time; `vs_naive` (target <= 0.15) and `vs_bare` (target <= 2) the ratios of the medians, "

@@ -20,7 +20,7 @@ LAYOUTS = ("line", "ring", "grid")
 class ArmsSection(Section):
     """``[arms]`` (and the ``[robots.NAME]`` tables it uses): the team. ``robot[i]`` is arm
     ``i + 1``'s robot, ``bases[i]`` its base position (m) with orientation ``base_rpy`` (rad,
-    every arm), ``h[i]`` its offset ``h_i`` (m; SCHEME.md, "The objective"). Kept from validation:
+    every arm), ``h[i]`` its offset ``h_i`` (m; docs/scheme.md, "The objective"). Kept from validation:
     ``joints[i]``, the arm's joint count, and ``descriptions``, each robot used (once)."""
 
     count: int

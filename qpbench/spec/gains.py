@@ -16,7 +16,7 @@ class Gains:
     gamma: MVN weight (dimensionless); varrho: the paper's varrho in ``qdd = -varrho qd`` (1/s);
     vs: the paper's varsigma, closed-loop gain of eq. (9) (1/s); rho, mu: deviation-feedback gains
     of eq. (7) (1/s); omega: JDF weight; jdf_rho, jdf_mu: the JDF gains of ``hjd`` (default: rho,
-    mu; SCHEME.md's third choice).
+    mu; docs/scheme.md's third choice).
     """
 
     gamma: float

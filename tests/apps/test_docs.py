@@ -115,8 +115,15 @@ def test_every_committed_report_is_in_the_gallery():
 
 
 def test_no_page_cites_a_file_outside_the_repository():
-    for path in [README, *DOCS.glob("**/*.md")]:
-        assert "SCHEME.md" not in path.read_text(), path
+    """No page, docstring, problem file or test cites the formulation page kept outside the
+    repository (its derivation is docs/scheme.md); the CHANGELOG's history keeps its wording."""
+    outside = "SCHEME" + ".md"  # (spelled so that this file does not cite it either)
+    folders = ("qpbench", "docs", "problems", "solvers", "sweeps", "tests", "tools", "reports")
+    paths = [README, ROOT / "ARCHITECTURE.md"]
+    for folder in folders:
+        paths += [p for p in (ROOT / folder).rglob("*") if p.suffix in {".py", ".md", ".toml", ".txt"}]
+    citing = [str(p.relative_to(ROOT)) for p in paths if outside in p.read_text(errors="replace")]
+    assert not citing, citing
 
 
 def test_one_version_everywhere():

@@ -151,7 +151,7 @@ def test_jacobi_rounds_have_a_light_cone(compiled):
     within R hops of it; at the edge of that cone (k = 3 +- R) it does change (by more than 1e-6
     rad/s^2), so that neither a leak nor a message lost goes unseen. Solved to convergence (300
     rounds) locality cannot be tested: every arm's equilibrium is independent of the others (M
-    cancels, SCHEME.md), and a move of any other arm leaves arm 3's x unchanged to 1e-8."""
+    cancels, docs/scheme.md), and a move of any other arm leaves arm 3's x unchanged to 1e-8."""
     problem = load_problem("pentagram", ["time.duration=0.2"])
     inst = instantiate(problem)
     rng = np.random.default_rng(3)

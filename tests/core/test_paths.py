@@ -9,7 +9,7 @@ from qpbench.core.paths import FixedPoint, SineTerm, SumOfSines, circle, path_fr
 
 
 def paper_pentagram(t):
-    """Sec. V-B, as printed (SCHEME.md, "The paper's tasks")."""
+    """Sec. V-B, as printed (docs/scheme.md, "The paper's tasks")."""
     return np.array(
         [
             3 * math.cos(math.pi * t / 5) / 20 + 3 * math.cos(3 * math.pi * t / 10) / 50 + 1 / 2,

@@ -1,4 +1,4 @@
-"""Scheme (10) as built by SchemeBuilder, checked against SCHEME.md's formulas computed afresh."""
+"""Scheme (10) as built by SchemeBuilder, checked against docs/scheme.md's formulas computed afresh."""
 
 import ctypes
 import dataclasses
@@ -64,7 +64,7 @@ def test_snapshot_matches_scheme_formulas(pentagram, t):
     # The structure carried for backends reproduces A.
     st = qp.structure
     np.testing.assert_allclose(np.kron(st.consensus, np.eye(3)) @ la.block_diag(*st.jacobians), qp.A, atol=1e-14)
-    # The exact solution puts the consensus error on the closed loop of SCHEME.md:
+    # The exact solution puts the consensus error on the closed loop of docs/scheme.md:
     # epsdd = M (Jb x + Jd qd - 1 kron rdd) = -(1 + vs + rho + mu) epsd - (vs + rho mu) eps.
     x = create_backend("exact").solve(qp).x
     epsdd = M @ (Jb @ x + Jd_qd - np.kron(ones, rdd))
@@ -72,7 +72,7 @@ def test_snapshot_matches_scheme_formulas(pentagram, t):
 
 
 def test_exact_solution_is_the_equilibrium_of_eq_12(pentagram):
-    """x* = -c + A'(AA')^{-1}(b + A c) solves Gamma zeta = Upsilon (SCHEME.md, "The equilibrium")."""
+    """x* = -c + A'(AA')^{-1}(b + A c) solves Gamma zeta = Upsilon (docs/scheme.md, "The equilibrium")."""
     _, inst = pentagram
     q, qd = random_state(inst, 5)
     qp, _ = inst.builder.build(2.0, q, qd)

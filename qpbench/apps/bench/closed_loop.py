@@ -7,7 +7,7 @@ and its wall time:
 - the closed loop (:func:`qpbench.engine.simulate.rollout`) with ``exact`` and
   ``exact-structured``: snapshots, the guard (finiteness and shapes, the tamper check, budgets),
   the recorded KKT residual, the divergence checks, the records;
-- :func:`naive_loop`, what a user writes by hand with pinocchio and numpy from SCHEME.md: each
+- :func:`naive_loop`, what a user writes by hand with pinocchio and numpy from docs/scheme.md: each
   arm's kinematics with pinocchio, the KKT system of scheme (10) assembled with numpy,
   ``numpy.linalg.solve``, the semi-implicit Euler step;
 - :func:`bare_loop`, the floor: the project's kernels with nothing around them.
@@ -43,7 +43,7 @@ _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 def naive_loop(
     problem: Problem, steps: int | None = None, instance: Instance | None = None
 ) -> tuple[float, np.ndarray]:
-    """Scheme (10) in closed loop as a user writes it with pinocchio and numpy (SCHEME.md), the
+    """Scheme (10) in closed loop as a user writes it with pinocchio and numpy (docs/scheme.md), the
     baseline of :func:`closed_loop_cost`. The constants are set up once: ``M = (L + V) kron I_3``,
     the offsets ``h_i``, the gains. Each step ``k`` (``t = k tau``, s):
 

@@ -3,7 +3,7 @@ answer once arms share inequality rows (``[collision]``, :mod:`qpbench.model.col
 
     python -m qpbench.apps.studies.collision --out reports/collision-graph
 
-Without shared rows scheme (10)'s equilibrium is per arm (``M`` cancels, SCHEME.md), so the graph
+Without shared rows scheme (10)'s equilibrium is per arm (``M`` cancels, docs/scheme.md), so the graph
 matters only in the transient of a distributed solver. On the ``handover`` problem, the study
 measures, from runs made here:
 

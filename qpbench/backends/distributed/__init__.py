@@ -1,5 +1,5 @@
 """Distributed solvers of scheme (10): each arm computes from its own state and its neighbours'
-messages (SCHEME.md, "The per-arm (distributed) form").
+messages (docs/scheme.md, "The per-arm (distributed) form").
 
 - :mod:`.terms`: the agent view, arm ``i``'s local data, cut out of the builder's per-arm terms;
 - :mod:`.channel`: the communication channel (delay, loss, quantisation, rounds per step);

@@ -1,5 +1,5 @@
 """``best-response``: each arm answers its neighbours' latest actions with its own small QP
-(SCHEME.md, "The per-arm (distributed) form").
+(docs/scheme.md, "The per-arm (distributed) form").
 
 Arm ``i``'s best response to its neighbours' task-space accelerations ``a_k`` is
 
@@ -28,7 +28,7 @@ step is feasible.* Proof. (1) The iteration does not involve the ``x_i``: the ac
 announces is ``a_i = t_i + Jd_i qd_i``, computed from the neighbours' actions before its QP is
 solved, so ``a <- (D + V)^{-1} (W a + g)`` is the same linear iteration with or without bounds,
 converges at the same rate ``rho((D + V)^{-1} W)``, and its fixed point solves ``(L + V) a = g``,
-i.e. ``t = d = M^{-1} b_eq`` (per arm; SCHEME.md, :mod:`qpbench.model.limited_task`). (2) At ``t = d``,
+i.e. ``t = d = M^{-1} b_eq`` (per arm; docs/scheme.md, :mod:`qpbench.model.limited_task`). (2) At ``t = d``,
 arm ``i``'s QP above is exactly factor ``i`` of the split of the centralised bounded QP (hard and
 soft; proof in :mod:`qpbench.backends._bounded`: separable cost, feasible set a product over the
 arms, ``Jb'Jb`` block diagonal), so the arms' responses together are its unique minimiser ``x*``.

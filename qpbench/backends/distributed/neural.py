@@ -4,7 +4,7 @@ neighbours' messages in place of the global ``Gamma^{-1}`` (a block-Jacobi form)
 The centralised models (``qpbench.backends.neural``) advance ``zeta = [x; theta]`` by
 ``zeta_dot = Gamma^{-1} bracket`` with ``bracket = -Gamma_dot zeta + Upsilon_dot - alpha F(e) -
 beta F(e + alpha I)`` (``ntznn``) or ``... - gamma F(e)`` (``znn``), ``e = Gamma zeta - Upsilon``
-(SCHEME.md, "The neural-dynamics solver"). Write ``p = M theta`` (``M = (L + V) kron I_m`` is
+(docs/scheme.md, "The neural-dynamics solver"). Write ``p = M theta`` (``M = (L + V) kron I_m`` is
 symmetric). Then block ``i`` of ``e`` is local:
 
     e1_i = x_i + J_i' p_i + c_i                                   (rad/s^2)

@@ -1,6 +1,6 @@
 """The kinematic plant: the QP's accelerations integrated exactly as commanded.
 
-Semi-implicit Euler over the control period ``tau`` (SCHEME.md, "The robot update"):
+Semi-implicit Euler over the control period ``tau`` (docs/scheme.md, "The robot update"):
 ``qd <- qd + tau qdd; q <- q + tau qd``. The arms have no inertia, no torque limit and no
 model error: they do whatever the solver says.
 """
