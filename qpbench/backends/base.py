@@ -34,7 +34,7 @@ import numpy as np
 
 from qpbench.core.budget import BudgetExceeded, TimeBudget, Watchdog, backend_call_returned
 from qpbench.core.channel import ChannelSettings
-from qpbench.core.errors import BackendCreationError, BackendSettingError, UnknownBackendError
+from qpbench.core.errors import BackendCreationError, BackendSettingError, BackendSettingValueError, UnknownBackendError
 from qpbench.core.noise import Noise, make_noise
 from qpbench.core.qp import QPSnapshot, all_finite, finite_vectors
 from qpbench.core.status import (  # noqa: F401 (re-exported by qpbench.backends)
@@ -322,7 +322,7 @@ class Backend(metaclass=BackendType):
                 )
             wrong = number_problem(key, value, defaults.get(key))
             if wrong is not None:
-                raise BackendSettingError(
+                raise BackendSettingValueError(
                     f"backend {self.name!r}: setting {key!r} = {value!r} {wrong} (its default is {defaults.get(key)!r})"
                 )
         self.settings: dict[str, Any] = {**self.DEFAULTS, **settings}

@@ -134,7 +134,21 @@ PROBLEM_SECTIONS: dict[str, frozenset[str]] = {
         }
     ),
     "realtime": frozenset(
-        {"latency", "delay_steps", "speed", "count_build", "deadline", "on_miss", "iterations", "trigger", "threshold"}
+        {
+            "latency",
+            "delay_steps",
+            "speed",
+            "count_build",
+            "deadline",
+            "on_miss",
+            "iterations",
+            "trigger",
+            "threshold",
+            "clock",
+            "trace",
+            "profile",
+            "compensate",
+        }
     ),
     "collision": frozenset({"margin", "radius", "links", "stiffness", "damping", "pairs", "tolerance"}),
 }

@@ -54,6 +54,12 @@ class BackendSettingError(QPBenchError, TypeError):
     setting, the value and the type expected."""
 
 
+class BackendSettingValueError(BackendSettingError, ValueError):
+    """A backend setting of the right type but a value it cannot take (a NaN, an infinity where
+    the default is finite, a tolerance that is not positive): names the backend, the setting, the
+    value and why."""
+
+
 class RecordFileError(QPBenchError, ValueError):
     """A file qpbench wrote earlier (a run directory's tables, an export's QP files) is missing,
     truncated or not what it should be: the message names the file and what to do."""

@@ -35,8 +35,12 @@ from qpbench.model.instance import instantiate
 from qpbench.spec.problem import check_unique_overrides, load_problem, problem_from_dict
 
 
-def test_a_plugin_constructor_that_raises_is_a_clear_error(tmp_path, capsys):
+def test_a_plugin_constructor_that_raises_is_a_clear_error(tmp_path, capsys, monkeypatch):
     import qpbench.backends as backends
+    import qpbench.core.catalogue as catalogue
+
+    registered = catalogue.available_backends()  # (the name is registered, as a plugin's would be)
+    monkeypatch.setattr(catalogue, "available_backends", lambda: {**registered, "refuses": "tests:Refuses"})
 
     class Refuses(Backend):
         name = "refuses"
