@@ -17,6 +17,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from qpbench.analysis.timing import TIMING_COLUMNS
 from qpbench.apps.sweep import SweepFileError, load_sweep, pending_cells, run_sweep
 
 SWEEP = textwrap.dedent("""
@@ -33,6 +34,7 @@ TIMINGS = [
     "solve_time_max_us",
     "setup_time_us",
     "build_time_median_us",
+    *TIMING_COLUMNS,  # the CPU clocks and the worst cases (qpbench.analysis.timing), measured too
 ]
 
 
