@@ -50,6 +50,7 @@ def default_out(name: str) -> Path:
 SUMMARY_PRINT = [
     "solver",
     "status",
+    "verdict",  # qpbench.analysis.verdict: the claim on the row (docs/verdicts.md)
     "tracking_error_max",
     "tracking_error_final",
     "task_residual_max",
@@ -62,7 +63,7 @@ SUMMARY_PRINT = [
 #: The real-time columns printed for a problem with a [realtime] section (qpbench.engine.realtime)
 REALTIME_PRINT = ["deadline_miss_rate", "latency_p50", "latency_p99", "budget_hit_rate", "solves", "solves_skipped"]
 #: Columns of SUMMARY_PRINT printed only when a row has them (limited problems, qpbench.model.limits)
-OPTIONAL_PRINT = ("task_residual_max", "infeasibility", "limit_violation_steps")
+OPTIONAL_PRINT = ("verdict", "task_residual_max", "infeasibility", "limit_violation_steps")
 OPEN_PRINT = [
     "solver",
     "success_rate",
@@ -179,6 +180,9 @@ def _print_run(result) -> None:
         if problem.realtime is not None:
             shown += REALTIME_PRINT
         print(summary[shown].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+        if "verdict_reason" in summary.columns:  # why a row is not solved, with its worst violation
+            for _, row in summary[summary["verdict"].fillna("solved") != "solved"].iterrows():
+                print(f"  {row['solver']}: {row['verdict']}: {row['verdict_reason']}")
         for warning in dict.fromkeys(w for w in summary["warnings"] if w):
             print(f"qpbench: warning: {warning}", file=sys.stderr)
     if result.replays:
