@@ -12,7 +12,7 @@ the report), and the timer's own overhead is measured and reported with them.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,8 +23,10 @@ from qpbench.core.arguments import check_steps
 from qpbench.core.budget import TimeBudget
 from qpbench.core.datafile import DataFileError, NpzData, json_field, text_array
 from qpbench.core.records import ROLLOUT_OPTIONAL, ROLLOUT_SCHEMA, Rollout, rollout_arrays, rollout_from_arrays
+from qpbench.engine.admission import AdmittedEntry, admit_entries
+from qpbench.engine.admission import run_settings as run_settings  # (re-exported: imported from here too)
+from qpbench.engine.admission import warm_cold_variants as warm_cold_variants
 from qpbench.engine.isolation import WorkerFailure, run_isolated
-from qpbench.engine.realtime import budget_applies, budget_settings
 from qpbench.engine.replay import (
     REPLAY_SCHEMA,
     ReferenceSequence,
@@ -63,21 +65,6 @@ class OpenLoopRun:
     settings: dict
 
 
-def warm_cold_variants(entry: SolverEntry) -> list[tuple[str, str, SolverEntry]]:
-    """``(label, mode, entry)`` pairs from the backend's capabilities: a dynamic backend once
-    (``dynamic``), a warm-startable one (``capabilities.warm_start``, which promises a
-    ``warm_start`` setting) warm and, where its entry asks (:attr:`SolverEntry.cold`, the
-    configuration's ``cold`` key), cold, any other once (``-``)."""
-    caps = entry.capabilities
-    if caps.dynamic:
-        return [(entry.label, "dynamic", entry)]
-    if caps.warm_start:
-        warm = SolverEntry(f"{entry.label} (warm)", entry.backend, {**entry.settings, "warm_start": True})
-        cold = SolverEntry(f"{entry.label} (cold)", entry.backend, {**entry.settings, "warm_start": False})
-        return [(warm.label, "warm", warm), (cold.label, "cold", cold)] if entry.cold else [(warm.label, "warm", warm)]
-    return [(entry.label, "-", entry)]
-
-
 @dataclass(frozen=True)
 class Guard:
     """How the harness protects a run from its backends: time budgets (:mod:`qpbench.core.budget`)
@@ -91,20 +78,19 @@ class Guard:
         return {**self.budget.spec(), "isolate": self.isolate}
 
 
-def run_settings(entry: SolverEntry, problem: Problem, guard: Guard, noise="problem") -> dict:
-    """The run settings ``entry``'s backend is created with for ``problem`` under ``guard``: its
-    time budget, and the noise (the problem's own for ``"problem"``, else the
-    :class:`qpbench.core.noise.NoiseSetting` given, or None) where its channel is the backend's own
-    (:meth:`qpbench.core.noise.NoiseSetting.backend_settings`: the dynamics of a dynamic backend),
-    and the problem's per-step iteration budget (``[realtime] iterations``) through the backend's
-    own setting (:func:`qpbench.engine.realtime.budget_settings`)."""
-    setting = problem.noise if noise == "problem" else noise
-    extra = {} if setting is None else setting.backend_settings(entry.capabilities)
-    if budget_applies(entry.backend, problem.realtime) is None:  # else the rollout is labelled not applicable
-        overrides = budget_settings(entry.backend, entry.settings, problem.realtime)
-        if overrides:
-            extra["overrides"] = overrides
-    return {"budget": guard.budget, **extra}
+def admitted(
+    problem: Problem, entries: Sequence[SolverEntry | AdmittedEntry], role: str, guard: Guard, noise="problem"
+) -> list[AdmittedEntry]:
+    """``entries`` as admitted entries of the loop ``role``: those already admitted as they are,
+    the others admitted here (:func:`qpbench.engine.admission.admit_entries`, under ``guard``'s
+    budget), in their order."""
+    out: list[AdmittedEntry] = []
+    for entry in entries:
+        if isinstance(entry, AdmittedEntry):
+            out.append(entry)
+        else:
+            out.extend(admit_entries(problem, [entry], role, guard.budget, noise))
+    return out
 
 
 def _failed_replay(label: str, sequence: ReferenceSequence, failure: WorkerFailure) -> ReplayResult:
@@ -181,7 +167,7 @@ def load_replay(checkpoints: Checkpoints, label: str, problem: Problem, steps: i
 
 def open_loop(
     problem: Problem,
-    entries: list[SolverEntry],
+    entries: Sequence[SolverEntry | AdmittedEntry],
     sequence: ReferenceSequence | None = None,
     steps: int | None = None,
     cache_dir=None,
@@ -190,6 +176,10 @@ def open_loop(
     progress: Callable[[str, int], Callable[[int], None]] | None = None,
 ) -> list[OpenLoopRun]:
     """Replay the reference sequence through every solver (warm and cold where it applies).
+
+    ``entries`` are the open loop's admitted entries (:func:`qpbench.engine.admission.admit_entries`,
+    role ``open``: one per warm/cold variant, each backend created once), or solver entries, which
+    are admitted here. The replays take each admission as it is and check nothing again.
 
     Each replay is guarded (``guard``: time budgets, optional process isolation) and, with
     ``checkpoints``, saved as it finishes and reused when the run is resumed. No backend can
@@ -204,40 +194,43 @@ def open_loop(
     check_steps("open_loop", steps)
     guard = guard or Guard()
     runs = []
-    for entry in entries:
-        for label, mode, variant in warm_cold_variants(entry):
-            saved = load_replay(checkpoints, label, problem, steps) if checkpoints is not None else None
-            if saved is not None:
-                runs.append(saved)
-                continue
-            if sequence is None:
-                sequence = reference_sequence(problem, steps, cache_dir, progress=progress)
-            backend = variant.create(**run_settings(variant, problem, guard))
-            tick = progress(f"open loop / {label}", len(sequence)) if progress else None
-            if guard.isolate:
-                result = run_isolated(
-                    lambda tick, backend=backend, sequence=sequence: replay(
-                        backend, sequence, keep_solutions=False, on_step=tick
-                    ),
-                    backend.budget,
-                )
-                if isinstance(result, WorkerFailure):
-                    result = _failed_replay(label, sequence, result)
-                # (the worker's snapshots are its own: the parent's sequence is untouched)
-            else:
-                result = replay(backend, sequence, keep_solutions=False, on_step=tick)
-            if tick is not None:
-                tick(-1)
-            run = OpenLoopRun(label, variant.backend, mode, result, dict(backend.settings))
-            if checkpoints is not None:
-                save_replay(checkpoints, run)
-            runs.append(run)
+    for item in admitted(problem, entries, "open", guard):
+        saved = load_replay(checkpoints, item.label, problem, steps) if checkpoints is not None else None
+        if saved is not None:
+            runs.append(saved)
+            continue
+        if sequence is None:
+            sequence = reference_sequence(problem, steps, cache_dir, progress=progress)
+        result = _replay_guarded(item, sequence, guard, progress)
+        run = OpenLoopRun(item.label, item.entry.backend, item.mode, result, dict(item.backend.settings))
+        if checkpoints is not None:
+            save_replay(checkpoints, run)
+        runs.append(run)
     return runs
+
+
+def _replay_guarded(item: AdmittedEntry, sequence: ReferenceSequence, guard: Guard, progress) -> ReplayResult:
+    """The replay of the admitted ``item`` under ``guard`` (in a worker process when it isolates)."""
+    backend, admission = item.backend, item.admission
+    tick = progress(f"open loop / {item.label}", len(sequence)) if progress else None
+    if guard.isolate:
+        result = run_isolated(
+            lambda tick: replay(backend, sequence, keep_solutions=False, on_step=tick, admission=admission),
+            backend.budget,
+        )
+        if isinstance(result, WorkerFailure):
+            result = _failed_replay(item.label, sequence, result)
+        # (the worker's snapshots are its own: the parent's sequence is untouched)
+    else:
+        result = replay(backend, sequence, keep_solutions=False, on_step=tick, admission=admission)
+    if tick is not None:
+        tick(-1)
+    return result
 
 
 def closed_loop(
     problem: Problem,
-    entries: list[SolverEntry],
+    entries: Sequence[SolverEntry | AdmittedEntry],
     instance=None,
     progress: Callable[[str, int], Callable[[int], None]] | None = None,
     guard: Guard | None = None,
@@ -246,8 +239,11 @@ def closed_loop(
 ) -> list[Rollout]:
     """One rollout per solver, every solver from the same initial state.
 
-    ``noise`` is handed to :func:`qpbench.engine.simulate.rollout`: the problem's own ``[noise]``
-    (``"problem"``), a :class:`qpbench.core.noise.NoiseSetting`, or None.
+    ``entries`` are the closed loop's admitted entries (:func:`qpbench.engine.admission.admit_entries`,
+    role ``closed``: each backend created once with the run's settings and admitted under
+    ``noise``), or solver entries, which are admitted here under ``noise`` (the problem's own
+    ``[noise]`` for ``"problem"``, a :class:`qpbench.core.noise.NoiseSetting`, or None). Each
+    rollout takes its admission as it is and checks nothing again.
 
     Each rollout is guarded (``guard``) and, with ``checkpoints``, saved as it finishes and
     reused when the run is resumed. A backend that wrote into the data every snapshot shares
@@ -257,25 +253,25 @@ def closed_loop(
     guard = guard or Guard()
     instance = instance or instantiate(problem)
     runs = []
-    for entry in entries:
-        saved = load_rollout(checkpoints, entry.label, problem) if checkpoints is not None else None
+    for item in admitted(problem, entries, "closed", guard, noise):
+        saved = load_rollout(checkpoints, item.label, problem) if checkpoints is not None else None
         if saved is not None:
             runs.append(saved)
             continue
-        backend = entry.create(**run_settings(entry, problem, guard, noise))
-        tick = progress(entry.label, problem.steps + 1) if progress else None
+        backend, admission = item.backend, item.admission
+        tick = progress(item.label, problem.steps + 1) if progress else None
         shared = instance.builder.shared_digest()
         if guard.isolate:
             run = run_isolated(
-                lambda report, backend=backend, instance=instance: rollout(
-                    problem, backend, instance=instance, on_step=report, noise=noise
+                lambda report, backend=backend, instance=instance, admission=admission: rollout(
+                    problem, backend, instance=instance, on_step=report, admission=admission
                 ),
                 backend.budget,
             )
             if isinstance(run, WorkerFailure):
                 run = failed_rollout(problem, backend, run.reason, run.step + 1)
         else:
-            run = rollout(problem, backend, instance=instance, on_step=tick, noise=noise)
+            run = rollout(problem, backend, instance=instance, on_step=tick, admission=admission)
         if instance.builder.shared_digest() != shared:
             run.status, run.failed_step = FAILED, run.failed_step if run.failed_step is not None else 0
             run.reason = (

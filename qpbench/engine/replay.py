@@ -45,6 +45,7 @@ from qpbench.core.names import path_under
 from qpbench.core.qp import QPSnapshot, all_finite
 from qpbench.core.resources import dense_solver_reason
 from qpbench.core.status import SOLVED, STATUSES
+from qpbench.engine.admission import Admission
 from qpbench.engine.simulate import NOT_APPLICABLE, rollout
 from qpbench.model.collision import coupled_rows_reason, couples_arms
 from qpbench.model.instance import instantiate
@@ -544,20 +545,20 @@ def replay(
     period: float | None = None,
     keep_solutions: bool = True,
     on_step: Callable[[int], None] | None = None,
+    admission: Admission | None = None,
 ) -> ReplayResult:
     """Feed ``sequence`` to ``backend`` in order (set up on the first QP) and measure each step
     against the exact solution; the result is labelled with the backend's ``label``.
 
-    With the backend's ``budget`` setting (:mod:`qpbench.core.budget`), a solve over the step budget
-    fails that step and a replay over the run budget stops, its remaining steps recorded as
-    failed. A backend without ``capabilities.structure`` is handed each QP without the scheme's
-    structure (:meth:`~qpbench.core.qp.QPSnapshot.without_structure`). After the
-    replay, a step whose snapshot the backend changed (read-only arrays made writable, or data
-    changed around them) is recorded as failed; the snapshots of a
-    :class:`ReferenceSequence` are then rebuilt (:meth:`ReferenceSequence.restore`) so that no
-    backend changes what the next one sees."""
+    ``admission`` (the harness's, made once before any loop: :func:`qpbench.engine.admission.admit_replay`)
+    is taken as it is; None: the QPs decide it here (inequalities, coupled rows, a dense solve's
+    memory); one not admitted gets every step ``not-applicable`` with the reason. With a ``budget``
+    (:mod:`qpbench.core.budget`), a solve over the step budget fails that step and a replay over the
+    run budget stops, its remaining steps failed. A backend without ``capabilities.structure`` is
+    handed each QP without the scheme's structure. A step whose snapshot the backend changed is
+    recorded failed; a :class:`ReferenceSequence`'s are rebuilt (:meth:`ReferenceSequence.restore`)."""
     qps, period, x_ref = _replay_inputs(backend, sequence, period)
-    refused = _replay_refusal(backend, qps, sequence)  # labelled, not run
+    refused = _replay_refusal(backend, qps, sequence) if admission is None else admission.reason  # labelled, not run
     if refused is not None:
         return _refused_replay(backend, qps, sequence, refused)
     structured = backend.capabilities.structure

@@ -32,7 +32,7 @@ from qpbench.core.noise import NoiseSetting
 from qpbench.core.qp import QPSnapshot
 from qpbench.core.records import CLOCK_ARRAYS, NOT_APPLICABLE, Rollout
 from qpbench.core.status import ITERATION_LIMIT
-from qpbench.engine.admission import admit
+from qpbench.engine.admission import Admission, admit
 from qpbench.engine.realtime import Scheduler, realtime_active
 from qpbench.model.instance import Instance, instantiate
 from qpbench.model.limits import task_residual
@@ -49,6 +49,7 @@ def rollout(
     on_step: Callable[[int], None] | None = None,
     on_qp: Callable[[QPSnapshot], None] | None = None,
     noise: NoiseSetting | None | str = "problem",
+    admission: Admission | None = None,
 ) -> Rollout:
     """Run ``problem`` in closed loop with ``backend`` driving the arms.
 
@@ -69,15 +70,21 @@ def rollout(
             :meth:`qpbench.core.noise.NoiseSetting.backend_settings` gives), and a backend created with
             a ``noise`` is a run with that dynamics noise.
 
-    A backend that lacks what the problem needs (:func:`qpbench.engine.admission.admit`, decided
-    once here) gives a rollout with status ``not-applicable``, its reason and no steps.
+        admission: the backend's admission on ``problem`` (:func:`qpbench.engine.admission.admit`,
+            which the harness decides once before any loop, :func:`~qpbench.engine.admission.admit_entries`):
+            taken as it is (its noise is the rollout's; ``noise`` is then not read). None: admitted
+            here, once, under ``noise``.
+
+    A backend that lacks what the problem needs gives a rollout with status ``not-applicable``,
+    its reason and no steps.
 
     Raises:
         TypeError, ValueError: an argument of the wrong type or value (a backend's name instead
             of a backend, a negative ``steps``), naming it.
     """
     _check_arguments(problem, backend, steps)
-    admission = admit(problem, backend, noise)
+    if admission is None:
+        admission = admit(problem, backend, noise)
     if not admission.admitted:
         return failed_rollout(problem, backend, admission.reason, status=NOT_APPLICABLE, noise=admission.noise)
     loop = ClosedLoop(problem, backend, admission.noise, instance or instantiate(problem), steps, on_qp)
