@@ -39,6 +39,7 @@ from qpbench.core.errors import QPBenchError
 from qpbench.core.records import Rollout, auto_record_every
 from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
+from qpbench.engine.admission import AdmittedEntry, admit_entries, resolve_noise
 from qpbench.engine.harness import (
     Guard,
     OpenLoopRun,
@@ -47,7 +48,6 @@ from qpbench.engine.harness import (
     load_rollout,
     open_loop,
     timer_overhead_ns,
-    warm_cold_variants,
 )
 from qpbench.engine.limit_cost import COST_BACKEND, limit_costs
 from qpbench.engine.replay import NoReferenceError, default_cache_dir, reference_sequence
@@ -183,6 +183,9 @@ class RunResult:
         interrupted: whether Ctrl-C stopped the run.
         out: the output directory written, or None.
         memory_estimate: the estimate the run was admitted with (with an output directory).
+        admitted: the admitted entries of the closed loop, then of the open loop
+            (:func:`qpbench.engine.admission.admit_entries`, decided before any loop starts): the
+            backends the loops ran, which the metadata, the memory count and the theory rows read.
     """
 
     spec: RunSpec
@@ -202,6 +205,7 @@ class RunResult:
     #: the memory estimate the run was admitted with (a run with an output directory)
     memory_estimate: MemoryEstimate | None = None
     rss_at_check: int | None = None  # bytes: this process's resident memory when it was admitted
+    admitted: list[AdmittedEntry] = field(default_factory=list)
     _summary: pd.DataFrame | None = field(default=None, repr=False)
     _solvers: dict[str, dict[str, Any]] | None = field(default=None, repr=False)
 
@@ -210,7 +214,7 @@ class RunResult:
         """Per label, as recorded in ``run.json``: backend, version, settings, threads
         (:func:`solver_metadata`, made on first use: a robustness cell never needs it)."""
         if self._solvers is None:
-            self._solvers = solver_metadata(self.spec.solvers, self.spec.threads)
+            self._solvers = solver_metadata(self.spec.solvers, self.spec.threads, self.admitted)
         return self._solvers
 
     @property
@@ -244,10 +248,20 @@ class RunResult:
                 verdict in (SOLVED, NOT_APPLICABLE) or str(reason).startswith(NOT_TRACKED)
                 for verdict, reason in zip(summary["verdict"], summary["verdict_reason"])
             )
-        realtime = self.spec.problem.realtime
-        answered = ("solved", NOT_APPLICABLE, *((ITERATION_LIMIT,) if realtime and realtime.iterations else ()))
-        replayed = all(all(status in answered for status in run.result.status) for run in self.replays)
+        replayed = all(all(status in self._answered(run.label) for status in run.result.status) for run in self.replays)
         return closed and replayed and not self.reference_missing
+
+    def _answered(self, label: str) -> tuple[str, ...]:
+        """The step statuses that answer in the replay ``label``: solved, not applicable and, when its
+        admission runs it under a per-step iteration budget (:attr:`AdmittedEntry.iterations`), the
+        iterate a budget stopped (``iteration-limit``)."""
+        item = next((a for a in self.admitted if a.mode != "closed" and a.label == label), None)
+        if item is None:  # (a result not made by execute: the problem's budget decides)
+            realtime = self.spec.problem.realtime
+            capped = bool(realtime and realtime.iterations)
+        else:
+            capped = item.iterations is not None
+        return ("solved", NOT_APPLICABLE, *((ITERATION_LIMIT,) if capped else ()))
 
     @property
     def exit_status(self) -> int:
@@ -257,12 +271,16 @@ class RunResult:
         return 0 if self.ok else 3
 
 
-def solver_metadata(entries: Sequence[SolverEntry], threads: int) -> dict[str, dict[str, Any]]:
-    """Per label: backend, version, full settings (defaults filled in) and threads, from one
-    fresh backend per entry (``run.json``'s ``solvers``)."""
+def solver_metadata(
+    entries: Sequence[SolverEntry], threads: int, admitted: Sequence[AdmittedEntry] = ()
+) -> dict[str, dict[str, Any]]:
+    """Per label: backend, version, full settings (defaults filled in) and threads
+    (``run.json``'s ``solvers``), read from the backend the run admitted for it (its closed loop's,
+    else its first open-loop variant's: the settings it ran with), or from one created here for an
+    entry ``admitted`` does not hold (a library call)."""
     solvers = {}
     for entry in entries:
-        backend = entry.create()
+        backend = next((a.backend for a in admitted if a.solver == entry.label), None) or entry.create()
         solvers[entry.label] = {
             "backend": entry.backend,
             "version": backend_version(backend),
@@ -281,27 +299,28 @@ def linear_activation(entry: SolverEntry, backend) -> bool:
 
 
 def _theory(
-    spec: RunSpec, noise, rollouts: list[Rollout], instance, twins: dict[str, Rollout] | None
+    spec: RunSpec, noise, admitted: list[AdmittedEntry], rollouts: list[Rollout], instance, twins
 ) -> pd.DataFrame | None:
     """Theory-vs-measured rows when the noise is on the dynamics channel (constant and linear: the
     closed forms of Theorems 2-3; uniform and Gaussian: the bound of Theorem 4): each
-    linear-activation ``ntznn``/``znn`` rollout against its noise-free twin, rolled out here or
-    taken from ``twins`` (the cache a robustness sweep shares across its cells)."""
+    linear-activation ``ntznn``/``znn`` rollout (its settings read from its admitted closed-loop
+    backend, ``admitted``) against its noise-free twin, rolled out here (with a backend created
+    without the noise: the twin is its own run) or taken from ``twins`` (the cache a robustness
+    sweep shares across its cells)."""
 
     if noise is None or noise.channel != "dynamics" or noise.model.kind not in THEORY_MODELS:
         return None
     twins = {} if twins is None else twins
     rows = []
-    for entry, run in zip(spec.solvers, rollouts):
-        backend = entry.create(budget=spec.guard.budget)
-        if not linear_activation(entry, backend):
+    for item, run in zip(admitted, rollouts):
+        entry, settings = item.entry, item.backend.settings
+        if not linear_activation(entry, item.backend):
             continue
         if entry.label not in twins:
-            twins[entry.label] = rollout(spec.problem, backend, instance=instance, noise=None)
+            twin = entry.create(budget=spec.guard.budget)
+            twins[entry.label] = rollout(spec.problem, twin, instance=instance, noise=None)
         rows.append(
-            theory_row(
-                entry.backend, backend.settings, noise.model.kind, noise.model.amplitude, run, twins[entry.label]
-            )
+            theory_row(entry.backend, settings, noise.model.kind, noise.model.amplitude, run, twins[entry.label])
         )
     return pd.DataFrame(rows) if rows else None
 
@@ -326,23 +345,23 @@ def _cache(spec: RunSpec, say: Callable[[str], None]) -> Path | None:
     return cache
 
 
-def _finished(spec: RunSpec, checkpoints) -> tuple[list[Rollout], list[OpenLoopRun]]:
+def _finished(spec: RunSpec, admitted: list[AdmittedEntry], checkpoints) -> tuple[list[Rollout], list[OpenLoopRun]]:
     """The rollouts and replays an interrupted run finished (from its checkpoints), the others
-    recorded as ``interrupted``."""
+    recorded as ``interrupted`` (under their admitted backend's label)."""
 
     rollouts, replays = [], []
-    for entry in spec.solvers if spec.closed else ():
-        run = load_rollout(checkpoints, entry.label, spec.problem) if checkpoints is not None else None
-        if run is None:
-            run = failed_rollout(
-                spec.problem, entry.create(), "interrupted before it finished (Ctrl-C)", status=INTERRUPTED
-            )
-        rollouts.append(run)
-    for entry in spec.solvers if spec.open else ():
-        for label, _, _ in warm_cold_variants(entry):
-            run = load_replay(checkpoints, label, spec.problem, spec.steps) if checkpoints is not None else None
-            if run is not None:
-                replays.append(run)
+    for item in admitted:
+        if item.mode == "closed":
+            run = load_rollout(checkpoints, item.label, spec.problem) if checkpoints is not None else None
+            if run is None:
+                run = failed_rollout(
+                    spec.problem, item.backend, "interrupted before it finished (Ctrl-C)", status=INTERRUPTED
+                )
+            rollouts.append(run)
+        else:
+            replay = load_replay(checkpoints, item.label, spec.problem, spec.steps) if checkpoints is not None else None
+            if replay is not None:
+                replays.append(replay)
     return rollouts, replays
 
 
@@ -371,14 +390,20 @@ def execute(
     problem = spec.problem
     output = checkpoints = None
     result = RunResult(spec)
+    # what runs in each loop, with which settings, or why not: decided once, before any loop
+    closed = admit_entries(problem, spec.solvers, "closed", spec.guard.budget, spec.noise) if spec.closed else []
+    result.admitted = closed + (admit_entries(problem, spec.solvers, "open", spec.guard.budget) if spec.open else [])
     if spec.out is not None:
         # refuses, with the way out, a run that would not fit in memory
         # a solver that densifies the QP beyond the memory is recorded not-applicable (its rollout
         # allocates nothing: qpbench.core.resources.dense_solver_reason); the others are counted
+        backends = {}
+        for item in result.admitted:  # (one per configured solver: its closed loop's, else its first variant's)
+            backends.setdefault(item.solver, item.backend)
         dense = sum(
             1
-            for entry in spec.solvers
-            if (backend := entry.create()).densifies and dense_solver_reason(problem, backend.label) is None
+            for backend in backends.values()
+            if backend.densifies and dense_solver_reason(problem, backend.label) is None
         )
         costs = spec.closed and spec.limit_costs and problem.limits is not None
         result.memory_estimate = check_run_memory(
@@ -394,21 +419,19 @@ def execute(
         cache = _cache(spec, say)
         if output is not None:
             checkpoints = Checkpoints(spec.out, spec.resume_key())
-        noise = problem.noise if spec.noise == "problem" else spec.noise
+        noise = resolve_noise(problem, spec.noise)
         with threadpool_limits(limits=spec.threads):
             result.timer_overhead_ns = timer_overhead_ns()
             try:
                 if spec.closed:
                     instance = instance or instantiate(problem)
-                    result.rollouts = closed_loop(
-                        problem, list(spec.solvers), instance, progress, spec.guard, checkpoints, noise=spec.noise
-                    )
+                    result.rollouts = closed_loop(problem, closed, instance, progress, spec.guard, checkpoints)
                     for run in result.rollouts:
                         if not run.completed:
                             where = f" at step {run.failed_step}" if run.failed_step is not None else ""
                             say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
                     if spec.theory:
-                        result.theory = _theory(spec, noise, result.rollouts, instance, twins)
+                        result.theory = _theory(spec, noise, closed, result.rollouts, instance, twins)
                     if (
                         spec.limit_costs and problem.limits is not None and problem.collision is None
                     ):  # (cost loops: exact-structured)
@@ -431,7 +454,7 @@ def execute(
                         sequence = reference_sequence(problem, spec.steps, cache, progress=progress)
                         result.replays = open_loop(
                             problem,
-                            list(spec.solvers),
+                            [item for item in result.admitted if item.mode != "closed"],
                             sequence=sequence,
                             steps=spec.steps,
                             cache_dir=cache,
@@ -458,7 +481,7 @@ def execute(
                     raise
                 _say_resumed(result, checkpoints, say)
                 result.interrupted = True
-                result.rollouts, result.replays = _finished(spec, checkpoints)
+                result.rollouts, result.replays = _finished(spec, result.admitted, checkpoints)
                 result.notes.append(
                     "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
                     "again to resume from the finished ones"

@@ -148,13 +148,18 @@ class AdmittedEntry:
     """A solver of one loop role, decided before the loop: its ``label`` (an open-loop variant's
     ``<label> (warm)``), ``mode`` (``closed``; in the open loop ``warm``, ``cold``, ``dynamic`` or
     ``-``), the configured ``entry`` (the variant's, with its ``warm_start``), the ``backend``
-    created once with the run settings, and its ``admission`` (noise, or why it does not run)."""
+    created once with the run settings, its ``admission`` (noise, or why it does not run), the
+    configured solver's label ``solver`` (the entry's of the configuration, whose variant it is)
+    and ``iterations``, the per-step iteration budget it runs under (``[realtime] iterations``
+    passed through its own setting, :func:`run_settings`; None: none, its solves run to the end)."""
 
     label: str
     mode: str
     entry: SolverEntry
     backend: Backend
     admission: Admission
+    solver: str
+    iterations: int | None = None
 
 
 def admit_entries(
@@ -172,15 +177,20 @@ def admit_entries(
     if role not in ("closed", "open"):
         raise ValueError(f"admit_entries(): role must be 'closed' or 'open', got {role!r}")
     budget = TimeBudget() if budget is None else budget
+    section = problem.realtime
     admitted = []
     for entry in entries:
+        capped = section.iterations if section is not None and section.iterations else None
+        iterations = capped if budget_applies(entry.backend, section) is None else None
         if role == "closed":
             backend = entry.create(**run_settings(entry, problem, budget, noise))
-            admitted.append(AdmittedEntry(entry.label, "closed", entry, backend, admit(problem, backend, noise)))
+            admission = admit(problem, backend, noise)
+            admitted.append(AdmittedEntry(entry.label, "closed", entry, backend, admission, entry.label, iterations))
             continue
         for label, mode, variant in warm_cold_variants(entry):
             backend = variant.create(**run_settings(variant, problem, budget))
-            admitted.append(AdmittedEntry(label, mode, variant, backend, admit_replay(problem, backend)))
+            admission = admit_replay(problem, backend)
+            admitted.append(AdmittedEntry(label, mode, variant, backend, admission, entry.label, iterations))
     return admitted
 
 
