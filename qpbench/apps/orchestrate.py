@@ -365,6 +365,23 @@ def _finished(spec: RunSpec, admitted: list[AdmittedEntry], checkpoints) -> tupl
     return rollouts, replays
 
 
+def _check_memory(spec: RunSpec, result: RunResult) -> None:
+    """The run's memory estimate, checked (:func:`qpbench.core.resources.check_run_memory`, which
+    refuses a run that would not fit, with the way out), into ``result``. A solver that densifies
+    the QP beyond the memory is recorded not-applicable (its rollout allocates nothing:
+    :func:`qpbench.core.resources.dense_solver_reason`); the others are counted, read from the
+    admitted backends (one per configured solver: its closed loop's, else its first variant's)."""
+    problem, backends = spec.problem, {}
+    for item in result.admitted:
+        backends.setdefault(item.solver, item.backend)
+    dense = sum(1 for b in backends.values() if b.densifies and dense_solver_reason(problem, b.label) is None)
+    costs = spec.closed and spec.limit_costs and problem.limits is not None
+    result.memory_estimate = check_run_memory(
+        problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps, dense, costs
+    )
+    result.rss_at_check = current_rss()
+
+
 def execute(
     spec: RunSpec,
     progress: Progress | None = None,
@@ -394,22 +411,7 @@ def execute(
     closed = admit_entries(problem, spec.solvers, "closed", spec.guard.budget, spec.noise) if spec.closed else []
     result.admitted = closed + (admit_entries(problem, spec.solvers, "open", spec.guard.budget) if spec.open else [])
     if spec.out is not None:
-        # refuses, with the way out, a run that would not fit in memory
-        # a solver that densifies the QP beyond the memory is recorded not-applicable (its rollout
-        # allocates nothing: qpbench.core.resources.dense_solver_reason); the others are counted
-        backends = {}
-        for item in result.admitted:  # (one per configured solver: its closed loop's, else its first variant's)
-            backends.setdefault(item.solver, item.backend)
-        dense = sum(
-            1
-            for backend in backends.values()
-            if backend.densifies and dense_solver_reason(problem, backend.label) is None
-        )
-        costs = spec.closed and spec.limit_costs and problem.limits is not None
-        result.memory_estimate = check_run_memory(
-            problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps, dense, costs
-        )
-        result.rss_at_check = current_rss()
+        _check_memory(spec, result)  # refuses, with the way out, a run that would not fit in memory
         output = OutputDirectory(spec.out, "run", problem.hash, force=spec.force, problem_name=problem.name)
         if output.replaces:
             say(f"qpbench: note: {output.replaces}")
