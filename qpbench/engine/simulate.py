@@ -331,7 +331,8 @@ class ClosedLoop:
         rec.qdd[k] = x
         if self.acceleration_noise is not None:
             x = x + self.acceleration_noise.model.sample(t, k, len(x))
-        return _guarded_plant_step(self.plant, watchdog, k, t, q, qd, x)
+        speed = _guarded_plant_step(self.plant, watchdog, k, t, q, qd, x)
+        return (FAILED, k, speed) if isinstance(speed, str) else speed  # (a str: the plant step's budget)
 
     def build(self, k: int, t: float, q, qd):
         """Step ``k``'s QP (None where event triggering skips the step: no QP is built) from the
