@@ -91,3 +91,15 @@ def test_an_entry_not_applicable_says_why_before_any_loop():
         assert reasons["exact-structured"] is None
     with pytest.raises(ValueError, match="role"):
         admission_module.admit_entries(problem, entries, "both")
+
+
+def test_the_iteration_budget_is_decided_with_the_admission_in_both_roles():
+    """Under ``realtime.iterations = 3`` osqp is created, once per role and variant, with its own
+    cap ``max_iter = 3`` and admitted with that budget (:attr:`AdmittedEntry.iterations`, which
+    :attr:`RunResult.ok` reads to accept an ``iteration-limit`` step as an answer)."""
+    problem = load_problem("pentagram", ["time.duration=0.05", "realtime.iterations=3"])
+    entries = resolve_solvers("osqp", problem)
+    items = admit_entries(problem, entries, "closed") + admit_entries(problem, entries, "open")
+    assert [(a.label, a.mode) for a in items] == [("osqp", "closed"), ("osqp (warm)", "warm"), ("osqp (cold)", "cold")]
+    assert all(a.admission.admitted and a.iterations == 3 and a.backend.settings["max_iter"] == 3 for a in items)
+    assert [a.backend.settings["warm_start"] for a in items[1:]] == [True, False]
