@@ -18,3 +18,11 @@ pytest_collect_file = Sybil(
     patterns=["*.md"],
     fixtures=["_in_tmp_path"],
 ).pytest()
+
+
+def pytest_collection_modifyitems(items):
+    """The blocks of a page run in its order and share its names: one xdist group per page, so
+    that ``--dist loadgroup`` (pyproject.toml) keeps a page on one worker."""
+    for item in items:
+        if item.nodeid.startswith("docs/") and "::line:" in item.nodeid:  # (sybil's examples)
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
