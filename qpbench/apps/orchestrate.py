@@ -51,7 +51,7 @@ from qpbench.engine.harness import (
     timer_overhead_ns,
 )
 from qpbench.engine.limit_cost import COST_BACKEND, limit_costs
-from qpbench.engine.replay import NoReferenceError, default_cache_dir, reference_sequence
+from qpbench.engine.replay import NoReferenceError, default_cache_dir, reference_sequence, steps_and_times
 from qpbench.engine.rundir import Checkpoints, OutputDirectory, OutputDirectoryError
 from qpbench.engine.simulate import failed_rollout, rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
@@ -482,7 +482,7 @@ def execute(
                         if sequence.limits is not None:  # the reference's active set (qpbench.analysis.warm_start)
                             changes = active_set_changes(sequence.limits)
                             result.active_set_changes = {
-                                "step": [int(qp.step) for qp in sequence.qps],
+                                "step": steps_and_times(sequence.qps)[0].tolist(),  # (no QP rebuilt)
                                 **{k: v.tolist() for k, v in changes.items()},
                             }
                 _say_resumed(result, checkpoints, say)
