@@ -702,12 +702,18 @@ def render_markdown(
         lines += _realtime_lines(resolved, summary)
         lines += timing_lines(meta, summary)  # qpbench.report.timing: load, worst cases
         lines += _warnings(summary)
-        failures = summary[summary["status"] != "solved"]
+        verdicts = summary["verdict"].fillna("solved") if "verdict" in summary else summary["status"]
+        failures = summary[(summary["status"] != "solved") | (verdicts != "solved")]
         if len(failures):
             lines += ["### Failures and labels", ""]
             for _, row in failures.iterrows():
                 where = f" at step {row['failed_step']}" if row["failed_step"] >= 0 else ""
-                lines.append(f"- {row['solver']}: {row['status']}{where}: {row['reason']}")
+                reason = row["reason"] if isinstance(row["reason"], str) and row["reason"] else ""
+                line = f"- {row['solver']}: {row['status']}{where}" + (f": {reason}" if reason else "")
+                why = row.get("verdict_reason")
+                if isinstance(why, str) and why:  # the verdict's rule and the cause it names
+                    line += f"; verdict {row['verdict']}: {why}"
+                lines.append(line)
             lines.append("")
         lines += explanation_lines(meta, summary)  # qpbench.report.explanations
     if table is not None:
