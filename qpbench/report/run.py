@@ -702,19 +702,7 @@ def render_markdown(
         lines += _realtime_lines(resolved, summary)
         lines += timing_lines(meta, summary)  # qpbench.report.timing: load, worst cases
         lines += _warnings(summary)
-        verdicts = summary["verdict"].fillna("solved") if "verdict" in summary else summary["status"]
-        failures = summary[(summary["status"] != "solved") | (verdicts != "solved")]
-        if len(failures):
-            lines += ["### Failures and labels", ""]
-            for _, row in failures.iterrows():
-                where = f" at step {row['failed_step']}" if row["failed_step"] >= 0 else ""
-                reason = row["reason"] if isinstance(row["reason"], str) and row["reason"] else ""
-                line = f"- {row['solver']}: {row['status']}{where}" + (f": {reason}" if reason else "")
-                why = row.get("verdict_reason")
-                if isinstance(why, str) and why:  # the verdict's rule and the cause it names
-                    line += f"; verdict {row['verdict']}: {why}"
-                lines.append(line)
-            lines.append("")
+        lines += _failure_lines(summary)
         lines += explanation_lines(meta, summary)  # qpbench.report.explanations
     if table is not None:
         lines += [
@@ -837,3 +825,23 @@ def _realtime_lines(resolved: dict[str, Any], summary: pd.DataFrame) -> list[str
     if "limit_violation_steps" in summary and summary["limit_violation_steps"].notna().any():
         columns.append("limit_violation_steps")
     return lines + [markdown_table(summary, columns), ""]
+
+
+def _failure_lines(summary: pd.DataFrame) -> list[str]:
+    """The "Failures and labels" subsection: each row that the loop did not complete as solved or
+    whose verdict is not ``solved``, with the loop's reason and the verdict's (its cause)."""
+    lines: list[str] = []
+    verdicts = summary["verdict"].fillna("solved") if "verdict" in summary else summary["status"]
+    failures = summary[(summary["status"] != "solved") | (verdicts != "solved")]
+    if len(failures):
+        lines += ["### Failures and labels", ""]
+        for _, row in failures.iterrows():
+            where = f" at step {row['failed_step']}" if row["failed_step"] >= 0 else ""
+            reason = row["reason"] if isinstance(row["reason"], str) and row["reason"] else ""
+            line = f"- {row['solver']}: {row['status']}{where}" + (f": {reason}" if reason else "")
+            why = row.get("verdict_reason")
+            if isinstance(why, str) and why:  # the verdict's rule and the cause it names
+                line += f"; verdict {row['verdict']}: {why}"
+            lines.append(line)
+        lines.append("")
+    return lines
