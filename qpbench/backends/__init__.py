@@ -7,6 +7,7 @@ builds one by name.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any
 
@@ -98,14 +99,26 @@ def create_backend(name: str, **settings: Any) -> Backend:
             f"create_backend(): argument 'name' must be a registered backend name (a string; "
             f"qpbench.available_backends() lists them), got {type(name).__name__} {name!r:.60}"
         )
+    return backend_factory(name)(**settings)
+
+
+def backend_factory(name: str) -> Callable[..., Backend]:
+    """What :func:`create_backend` calls with the settings: the backend's class, looked up once
+    among the entry points (a scan of every installed distribution, milliseconds), wrapped with
+    the same errors. A caller that creates many backends of one name (checking each entry of a
+    solver file) looks the class up once with it, so that the checks cost the constructors."""
     family, _, member = _family(name)
     cls = backend_class(family if member else name)
-    try:
-        return cls(member, **settings) if member else cls(**settings)
-    except QPBenchError:
-        raise
-    except Exception as exc:
-        raise BackendCreationError(
-            f"backend {name!r} ({cls.__module__}:{cls.__qualname__}) could not be created with the settings "
-            f"{settings}: its constructor raised {type(exc).__name__}: {exc}"
-        ) from exc
+
+    def create(**settings: Any) -> Backend:
+        try:
+            return cls(member, **settings) if member else cls(**settings)
+        except QPBenchError:
+            raise
+        except Exception as exc:
+            raise BackendCreationError(
+                f"backend {name!r} ({cls.__module__}:{cls.__qualname__}) could not be created with the settings "
+                f"{settings}: its constructor raised {type(exc).__name__}: {exc}"
+            ) from exc
+
+    return create

@@ -29,11 +29,19 @@ from __future__ import annotations
 
 import importlib.resources
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from qpbench.backends import Backend, Capabilities, available_backends, backend_capabilities, create_backend
+from qpbench.backends import (
+    Backend,
+    Capabilities,
+    available_backends,
+    backend_capabilities,
+    backend_factory,
+    create_backend,
+)
 from qpbench.backends.plugins import is_code, load_plugin, refuse_code
 from qpbench.core.catalogue import shipped_configs
 from qpbench.core.errors import QPBenchError, UnknownBackendError
@@ -62,14 +70,18 @@ class SolverEntry:
         """The capabilities of its backend, known before it is created."""
         return backend_capabilities(self.backend)
 
-    def create(self, *, overrides: dict[str, Any] | None = None, **run: Any) -> Backend:
+    def create(
+        self, *, overrides: dict[str, Any] | None = None, factory: Callable[..., Backend] | None = None, **run: Any
+    ) -> Backend:
         """A fresh backend with these settings, reporting under :attr:`label`, created once through
         :func:`qpbench.backends.create_backend` with the run settings ``run`` the harness gives
         (``budget``, and ``noise`` for a dynamic backend under dynamics noise). The entry's own
         ``budget`` setting, if any, is kept over the run's; a ``noise`` given both by the entry and
         by the run must be the same noise. ``overrides`` take precedence over the entry's own
         settings: the real-time loop's per-step iteration budget
-        (:func:`qpbench.engine.realtime.budget_settings`) caps a configuration's ``max_iter``."""
+        (:func:`qpbench.engine.realtime.budget_settings`) caps a configuration's ``max_iter``.
+        ``factory``: :func:`qpbench.backends.backend_factory` of :attr:`backend`, when the caller
+        has looked its class up once for many entries."""
         if "label" in self.settings:
             raise SolverConfigError(
                 f"solver {self.label!r}: 'label' is not a setting; give it as the solver table's label field"
@@ -83,7 +95,8 @@ class SolverEntry:
                 f"solver {self.label!r}: its setting noise = {self.settings['noise']!r} and the run's noise on the "
                 f"dynamics channel {run['noise']!r} differ; give the dynamics noise in one place"
             )
-        return create_backend(self.backend, **{**run, **self.settings, **(overrides or {}), "label": self.label})
+        settings = {**run, **self.settings, **(overrides or {}), "label": self.label}
+        return create_backend(self.backend, **settings) if factory is None else factory(**settings)
 
 
 def _read(name_or_path: str) -> tuple[str, dict[str, Any]]:
@@ -151,7 +164,9 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
     :class:`qpbench.spec.problem.Problem`, which also keeps only the entries that apply to it
     (their ``applies`` field: ``"limits"`` for a problem with a ``[limits]`` section,
     ``"no-limits"`` for one without); with a name or None every entry is kept. Every entry is
-    checked by creating its backend once, so unknown settings fail here.
+    checked by creating its backend once, so unknown settings fail here: each backend's class is
+    looked up once per file (:func:`qpbench.backends.backend_factory`), so that a file of 10^4
+    entries costs their constructors (microseconds each), not 10^4 scans of the entry points.
     """
     name = _problem_name(problem)
     limited = None if problem is None or isinstance(problem, str) else problem.limits is not None
@@ -167,7 +182,7 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
     tables = raw.get("solver")
     if not isinstance(tables, list) or not tables:
         raise SolverConfigError(f"{source}: needs at least one [[solver]] table")
-    entries, labels, stems = [], set(), {}
+    entries, labels, stems, factories = [], set(), {}, {}
     known_backends = available_backends()
     for k, table in enumerate(tables, start=1):
         where = f"{source}: solver[{k}]"
@@ -211,7 +226,9 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
         stems[_file_stem(label)] = label
         entry = SolverEntry(label, backend, settings, cold)
         try:
-            entry.create()
+            if backend not in factories:
+                factories[backend] = backend_factory(backend)
+            entry.create(factory=factories[backend])
         except (UnknownBackendError, ValueError, TypeError) as exc:
             raise SolverConfigError(f"{where} ({label}): {exc}") from None
         if limited is None or applies is None or (applies == "limits") == limited:

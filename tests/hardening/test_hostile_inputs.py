@@ -809,3 +809,41 @@ def test_a_solver_file_of_many_entries_is_checked_in_one_pass(tmp_path):
     path.write_text("".join(lines) + '[[solver]]\nbackend = "exact"\nlabel = "Exact_0"\n')
     with pytest.raises(SolverConfigError, match=r"solver\[301\]: label 'Exact_0' and label 'exact 0' would write"):
         load_solver_config(str(path))
+
+
+def test_a_solver_file_looks_each_backend_up_once(tmp_path, monkeypatch):
+    """Each entry's check created its backend through the entry points (a scan of every installed
+    distribution, about 30 ms: 10 minutes for 20 000 entries). The scans are counted: a file of
+    200 entries of two backends scans as often as one of 20, and every entry is still checked
+    (a bad setting in the last entry is found)."""
+    import qpbench.backends as backends
+
+    scans = []
+    real = backends.entry_points
+
+    def counting(**kwargs):
+        scans.append(kwargs)
+        return real(**kwargs)
+
+    monkeypatch.setattr(backends, "entry_points", counting)
+
+    def entries(count: int) -> Path:
+        path = tmp_path / f"many{count}.toml"
+        body = "".join(
+            f'[[solver]]\nbackend = "{("osqp", "exact")[k % 2]}"\nlabel = "s{k}"\n'
+            + ("settings = { eps_abs = 1e-5 }\n" if k % 2 == 0 else "")
+            for k in range(count)
+        )
+        path.write_text(body)
+        return path
+
+    counts = []
+    for count in (20, 200):
+        scans.clear()
+        assert len(load_solver_config(str(entries(count)))) == count
+        counts.append(len(scans))
+    assert counts[0] == counts[1] <= 2, counts
+    bad = entries(200)
+    bad.write_text(bad.read_text() + '[[solver]]\nbackend = "osqp"\nlabel = "last"\nsettings = { eps_abs = "x" }\n')
+    with pytest.raises(SolverConfigError, match=r"solver\[201\] \(last\).*eps_abs"):
+        load_solver_config(str(bad))
