@@ -84,7 +84,7 @@ from qpbench.engine.rundir import refuse_reference_report
 from qpbench.engine.solver_config import resolve_solvers
 from qpbench.engine.workers import WorkerCrash, WorkerPool
 from qpbench.report.sweep import render_sweep
-from qpbench.spec.problem import load_problem
+from qpbench.spec.problem import load_problem, problem_from_dict, read_problem_table
 
 EXECUTORS = ("inprocess", "processes", "dask")
 TIMING = (
@@ -186,22 +186,59 @@ def _resolve(cell: Cell):
     return problem, entries, [entry.create() for entry in entries]
 
 
+def solver_content(entries, backends) -> list[dict[str, Any]]:
+    """What a cell's fingerprint records of its solvers: each entry's label, backend, full
+    settings (defaults filled in) and version (:func:`qpbench.backends.backend_version`)."""
+    return [
+        {"label": e.label, "backend": e.backend, "settings": b.settings, "version": backend_version(b)}
+        for e, b in zip(entries, backends)
+    ]
+
+
+def fingerprint_of(problem_hash: str, solvers: list[dict[str, Any]], noise: dict[str, Any] | None) -> str:
+    """SHA-256 of the canonical JSON of qpbench's version, the resolved problem's hash, the
+    solvers' :func:`solver_content` and the noise setting."""
+    content = {"qpbench": __version__, "problem_hash": problem_hash, "solvers": solvers, "noise": noise}
+    text = json.dumps(content, sort_keys=True, separators=(",", ":"), default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def fingerprint(problem, entries, backends, noise: dict[str, Any] | None) -> str:
     """SHA-256 of what determines a cell's result: the resolved problem's hash, each solver's
     label, backend, full settings (defaults filled in) and version, the noise setting and
     qpbench's version. File paths are not part of it."""
+    return fingerprint_of(problem.hash, solver_content(entries, backends), noise)
 
-    content = {
-        "qpbench": __version__,
-        "problem_hash": problem.hash,
-        "solvers": [
-            {"label": e.label, "backend": e.backend, "settings": b.settings, "version": backend_version(b)}
-            for e, b in zip(entries, backends)
-        ],
-        "noise": noise,
-    }
-    text = json.dumps(content, sort_keys=True, separators=(",", ":"), default=repr)
-    return hashlib.sha256(text.encode()).hexdigest()
+
+class Planner:
+    """What planning a sweep reads once, however many cells share it: each problem file's table
+    (:func:`qpbench.spec.problem.read_problem_table`), and each solver configuration's entries
+    per problem name and limits, with every backend created and versioned once
+    (:func:`solver_content`). A cell then costs the validation of its problem under its overrides;
+    planning is linear in the cells with no backend created per cell."""
+
+    def __init__(self) -> None:
+        self.tables: dict[str, tuple[dict[str, Any], str, Path | None]] = {}
+        self.solvers: dict[tuple[str, str, bool], tuple[list, list[dict[str, Any]]]] = {}
+        #: backends created (one per solver entry and problem its settings differ for)
+        self.created = 0
+
+    def problem(self, cell: Cell):
+        """The cell's problem, validated under its overrides, seed and noise."""
+        if cell.problem not in self.tables:
+            self.tables[cell.problem] = read_problem_table(cell.problem)
+        raw, source, base_dir = self.tables[cell.problem]
+        return problem_from_dict(raw, source, _cell_overrides(cell), base_dir)
+
+    def entries(self, spec: str, problem) -> tuple[list, list[dict[str, Any]]]:
+        """The solver entries of ``spec`` for ``problem`` and their :func:`solver_content`."""
+        key = (spec, problem.name, problem.limits is not None)
+        if key not in self.solvers:
+            entries = resolve_solvers(spec, problem)
+            backends = [entry.create() for entry in entries]
+            self.created += len(backends)
+            self.solvers[key] = (entries, solver_content(entries, backends))
+        return self.solvers[key]
 
 
 def _distribution(backend: str) -> tuple[str, str | None] | None:
@@ -266,10 +303,11 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     base = path.parent.resolve()
     problems = [str(base / p) if p.endswith(".toml") and not Path(p).is_absolute() else p for p in problems]
     solvers = [str(base / s) if s.endswith(".toml") and not Path(s).is_absolute() else s for s in solvers]
-    cells, versions, distributions, seen, warnings, warned = [], {}, {}, set(), [], set()
+    cells, versions, distributions, warnings, warned, planner = [], {}, {}, [], set(), Planner()
     for p, s, n, seed in itertools.product(problems, solvers, noises, seeds):
         cell = Cell(p, s, seed, n, overrides)
-        problem, entries, backends = _resolve(cell)
+        problem = planner.problem(cell)
+        entries, content = planner.entries(s, problem)
         key = (p, s, json.dumps(n, sort_keys=True))
         if len(seeds) > 1 and key not in warned and not seed_draws(problem):
             warned.add(key)
@@ -279,14 +317,13 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
                 + " (the problem draws nothing from its seed: no random initial configuration, graph, noise or "
                 "loss); they repeat one result"
             )
-        cells.append(Cell(p, s, seed, n, overrides, fingerprint(problem, entries, backends, n)))
-        for entry, backend in zip(entries, backends):
-            versions[entry.backend] = backend_version(backend)
-            if entry.backend not in seen:
-                seen.add(entry.backend)
+        cells.append(Cell(p, s, seed, n, overrides, fingerprint_of(problem.hash, content, n)))
+        for entry, solver in zip(entries, content):
+            if entry.backend not in versions:
                 dist = _distribution(entry.backend)
                 if dist:
                     distributions[dist[0]] = dist[1]
+            versions[entry.backend] = solver["version"]
     duplicates = len(cells) - len({c.id for c in cells})
     if duplicates:
         raise SweepFileError(

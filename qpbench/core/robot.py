@@ -20,6 +20,7 @@ a URDF robot without it takes its ``<limit effort>`` (pinocchio's ``effortLimit`
 
 from __future__ import annotations
 
+import functools
 import importlib.resources
 import math
 import tomllib
@@ -475,6 +476,14 @@ def load_builtin_robot(name: str) -> RobotDescription:
             f"unknown robot {name!r}; built-in robots are {builtin_robot_names()}, or define one "
             f"under [robots.{name}] in the problem file"
         )
+    return _builtin_robot(name)
+
+
+@functools.cache
+def _builtin_robot(name: str) -> RobotDescription:
+    """A shipped robot's description, read and validated once per process (the package's own
+    data, which a run does not change; the description is frozen; a sweep's planning validates
+    one problem per cell)."""
     resource = importlib.resources.files("qpbench.robots") / f"{name}.toml"
     table = tomllib.loads(resource.read_text(encoding="utf-8"))
     table.pop("name", None)

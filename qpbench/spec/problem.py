@@ -242,11 +242,6 @@ def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = Non
     """Load and validate a problem by built-in name or file path, applying ``overrides`` (a list
     of ``key=value`` strings, as ``--set`` takes). A ``TypeError`` names the argument of the
     wrong type; a file nested deeper than :data:`MAX_NESTING` is a :class:`ProblemFileError`."""
-    if not isinstance(name_or_path, (str, FilePath)):
-        raise TypeError(
-            f"argument 'name_or_path' must be a built-in problem name or a path, got {type(name_or_path).__name__} "
-            f"{name_or_path!r}"
-        )
     if overrides is not None and (
         isinstance(overrides, (str, bytes))
         or not isinstance(overrides, (list, tuple))
@@ -254,6 +249,20 @@ def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = Non
     ):
         raise TypeError(
             f"argument 'overrides' must be a list of 'key=value' strings (as --set takes), got {overrides!r}"
+        )
+    raw, source, base_dir = read_problem_table(name_or_path)
+    return problem_from_dict(raw, source, list(overrides or []), base_dir)
+
+
+def read_problem_table(name_or_path: str | FilePath) -> tuple[dict[str, Any], str, FilePath | None]:
+    """The raw table of a problem by built-in name or file path (UTF-8 TOML, not yet validated),
+    with the source its errors name and the folder its relative robot files are read from: what
+    :func:`load_problem` validates, read once by a caller that loads one file under many
+    overrides (a sweep's cells, :func:`problem_from_dict` on each)."""
+    if not isinstance(name_or_path, (str, FilePath)):
+        raise TypeError(
+            f"argument 'name_or_path' must be a built-in problem name or a path, got {type(name_or_path).__name__} "
+            f"{name_or_path!r}"
         )
     path = FilePath(name_or_path)
     if path.suffix == ".toml" or path.exists():
@@ -283,7 +292,7 @@ def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = Non
             None,
             f"nests arrays or inline tables deeper than the TOML parser can follow (the limit is {MAX_NESTING})",
         ) from None
-    return problem_from_dict(raw, source, list(overrides or []), base_dir)
+    return raw, source, base_dir
 
 
 #: A line that starts with a key (or a table header) of more than MAX_NESTING bare dotted parts.

@@ -52,6 +52,52 @@ def test_seeds_that_cannot_change_a_cell_are_warned_about(tmp_path):
     assert seed_draws(own) == []  # the noise has a seed of its own
 
 
+def test_planning_creates_and_versions_each_solver_once_however_many_cells(tmp_path, monkeypatch):
+    """Planning created every backend of a cell's configuration (twice) and asked each its version
+    (twice) per cell: 10^4 cells took more than 100 s before any ran. Now each solver is created
+    and versioned once per problem it applies to: 10 times the cells, the same backends."""
+    import qpbench.apps.sweep as sweep_module
+    import qpbench.engine.solver_config as solver_config
+
+    calls = {"created": 0, "versioned": 0}
+    real_create, real_version = solver_config.create_backend, sweep_module.backend_version
+    real_factory = solver_config.backend_factory
+
+    def create(name, **settings):
+        calls["created"] += 1
+        return real_create(name, **settings)
+
+    def factory(name):
+        made = real_factory(name)
+
+        def counted(**settings):
+            calls["created"] += 1
+            return made(**settings)
+
+        return counted
+
+    def version(backend, seconds=None):
+        calls["versioned"] += 1
+        return real_version(backend, seconds)
+
+    monkeypatch.setattr(solver_config, "create_backend", create)
+    monkeypatch.setattr(solver_config, "backend_factory", factory)
+    monkeypatch.setattr(sweep_module, "backend_version", version)
+    counts = []
+    for seeds in (list(range(4)), list(range(40))):
+        path = tmp_path / f"s{len(seeds)}.toml"
+        path.write_text(
+            f'name = "s{len(seeds)}"\nproblems = ["pentagram", "point-to-point"]\nsolvers = ["quick", "exact,osqp"]\n'
+            f"seeds = {seeds}\n"
+        )
+        calls.update(created=0, versioned=0)
+        sweep = load_sweep(path)
+        assert len(sweep.cells) == 2 * 2 * len(seeds) and len({c.key for c in sweep.cells}) == len(sweep.cells)
+        counts.append(dict(calls))
+    assert counts[0] == counts[1], counts
+    assert counts[0]["versioned"] > 0
+
+
 class Workers:
     """A client whose workers report the versions given (``Client.run``'s answer)."""
 
