@@ -207,8 +207,16 @@ def write_plugin(folder: Path) -> None:
 
 # --------------------------------------------------------------------------------------------
 # Helpers of the cases.
+def set_keys(argv: list[str] | tuple[str, ...]) -> list[str]:
+    """The keys the ``--set KEY=VALUE`` items of ``argv`` give, in order."""
+    return [value.split("=", 1)[0].strip() for flag, value in zip(argv, argv[1:]) if flag == "--set" and "=" in value]
+
+
 def qp_run(problem: str, *extra: str, out: str = "{work}/out", solvers: str = "exact") -> list[str]:
-    return ["qpbench", "run", problem, "--solvers", solvers, "--out", out, *FAST, *extra]
+    """``qpbench run`` with :data:`FAST`'s short duration unless the case gives ``time.duration``
+    itself (a key given twice is refused as such, which would not test the case's value)."""
+    fast = ["--quiet"] if "time.duration" in set_keys(extra) else FAST
+    return ["qpbench", "run", problem, "--solvers", solvers, "--out", out, *fast, *extra]
 
 
 def file_run(*extra: str, solvers: str = "exact") -> list[str]:
