@@ -372,28 +372,31 @@ WAYS_OUT = {
 }
 
 
-def collision_estimate(rows: int, entries: int, joints: int) -> MemoryEstimate:
+def collision_estimate(rows: int, entries: int, joints: int, dense: bool = False) -> MemoryEstimate:
     """The **collision rows** of :mod:`qpbench.model.collision`, from the candidate pairs its broad
     phase found, before any is built: ``R = rows`` rows of ``G x <= h`` with ``entries`` stored
     entries in all (the joints of both arms of each row), over ``N = joints`` joints. Per step the
-    rows' gradient is formed as a dense ``R x N`` array (``8 R N``; the leading term), and the
-    builder holds the CSR rows of the step built and of the step before (12 bytes an entry, 8 a
-    row pointer), ``h``, the distances, the nearest points and normals (8 + 8 + 48 + 24 bytes a
-    row) and the pair table (32 bytes a row)."""
+    rows' gradient is formed as its stored entries and their CSR and CSC forms (8 + 12 + 12 bytes
+    an entry), and the builder holds the rows of the step built and of the step before (12 bytes
+    an entry, 8 a row pointer), ``h``, the distances, the nearest points and normals (8 + 8 + 48 +
+    24 bytes a row) and the pair table (32 bytes a row); in a ``dense`` QP, ``G`` is a dense
+    ``R x N`` array as well (``8 R N``)."""
     estimate = MemoryEstimate()
     estimate.add(
         "collision rows",
-        8 * rows * joints + 2 * (12 * entries + 8 * (rows + 1)) + (88 + 32) * rows,
-        f"{rows} collision rows ({entries} entries; a dense {rows} x {joints} gradient) between the arms in "
-        "reach of each other (collision.margin, arms.count)",
+        (8 * rows * joints if dense else 0) + 32 * entries + 2 * (12 * entries + 8 * (rows + 1)) + (88 + 32) * rows,
+        f"{rows} collision rows ({entries} entries{f'; a dense {rows} x {joints} G' if dense else ''}) between "
+        "the arms in reach of each other (collision.margin, arms.count)",
     )
     return estimate
 
 
-def check_collision_memory(rows: int, entries: int, joints: int, source: str = "[collision]") -> MemoryEstimate:
+def check_collision_memory(
+    rows: int, entries: int, joints: int, source: str = "[collision]", dense: bool = False
+) -> MemoryEstimate:
     """Refuse (:func:`check_memory`, field ``collision.margin``) collision rows that do not fit in
-    the memory available now; returns their estimate."""
-    estimate = collision_estimate(rows, entries, joints)
+    the memory available now; returns their estimate (:func:`collision_estimate`)."""
+    estimate = collision_estimate(rows, entries, joints, dense)
     check_memory(estimate, source, "collision.margin")
     return estimate
 

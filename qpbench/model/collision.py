@@ -197,6 +197,8 @@ class CollisionAvoidance:
         pairs: the 1-based arm pairs, or ``"neighbours"``: every pair whose bases are closer
             than the sum of their reaches plus ``margin`` (:attr:`ArmGeometry.reach`: no point of
             two arms farther apart can come within the margin).
+        dense: whether the QP's ``G`` is dense (``simulation.matrix_format``): its R x N rows are
+            then counted in the memory estimate (:func:`qpbench.core.resources.collision_estimate`).
     """
 
     def __init__(
@@ -209,6 +211,7 @@ class CollisionAvoidance:
         damping: float,
         period: float,
         pairs: str | tuple[tuple[int, int], ...] = "neighbours",
+        dense: bool = False,
     ) -> None:
         self.geometry = [ArmGeometry(arm, tuple(bodies), radius) for arm in arms]
         self.sizes = [g.nq for g in self.geometry]
@@ -228,7 +231,7 @@ class CollisionAvoidance:
         capsules = [len(g.capsules) for g in self.geometry]
         count = sum(capsules[a] * capsules[b] for a, b in chosen)
         entries = sum(capsules[a] * capsules[b] * (self.sizes[a] + self.sizes[b]) for a, b in chosen)
-        check_collision_memory(count, entries, self.N)  # before any row is built
+        check_collision_memory(count, entries, self.N, dense=dense)  # before any row is built
         rows = []
         for a, b in self.arm_pairs:
             for u in range(len(self.geometry[a].capsules)):
@@ -290,11 +293,20 @@ class CollisionAvoidance:
         poses = self._poses(q)
         return np.array([self._distance(poses, a, b, u, v)[0] for a, b, u, v in self._rows])
 
-    def gradient(self, q: np.ndarray) -> np.ndarray:
-        """``dd/dq`` (R x N, m/rad) of every row at ``q`` (module docstring), and the distances."""
-        return self._gradient(q)[0]
+    def gradient(self, q: np.ndarray, sparse: bool = False) -> np.ndarray | sp.csc_matrix:
+        """``dd/dq`` (R x N, m/rad) of every row at ``q`` (module docstring): a dense array, or
+        CSC with ``sparse`` (each row's entries in its two arms' columns, :meth:`pattern`)."""
+        matrix = self._matrix(self._gradient(q)[0])
+        return matrix.tocsc() if sparse else matrix.toarray()
+
+    def _matrix(self, data: np.ndarray) -> sp.csr_matrix:
+        """The R x N CSR matrix of the rows' pattern holding ``data`` (in the pattern's order)."""
+        return sp.csr_matrix((data, self._indices.copy(), self._indptr.copy()), shape=(self.count, self.N))
 
     def _gradient(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The gradient's stored entries (in the CSR order of :meth:`pattern`: each row's arm ``a``
+        columns, then arm ``b``'s) and the distances. Linear in the rows: ``R (n_a + n_b)``
+        entries, never an R x N array (at 1000 arms that was gigabytes and minutes a step)."""
         poses = self._poses(q)
         parts = self._split(q)
         for i in self.involved:
@@ -306,7 +318,6 @@ class CollisionAvoidance:
             for c, capsule in enumerate(self.geometry[i].capsules)
         }
         R = self.count
-        D = np.zeros((R, self.N))
         dist = np.empty(R)
         points = np.empty((2, R, 3))  # the nearest points on a's and b's capsules, and the origins
         origins = np.empty((2, R, 3))
@@ -319,14 +330,18 @@ class CollisionAvoidance:
             origins[0, r], origins[1, r] = frames[(a, u)][1], frames[(b, v)][1]
         # n' (J_lin - [p - o]_x J_ang) = n' J_lin + ((p - o) x n)' J_ang
         moments = np.cross(points - origins, normals[None])
+        data = np.empty(self._indices.size)
+        ptr = self._indptr
         for r, (a, b, u, v) in enumerate(self._rows):
             Ja, Jb = frames[(a, u)][0], frames[(b, v)][0]
-            D[r, self.offsets[a] : self.offsets[a + 1]] = -(normals[r] @ Ja[:3] + moments[0, r] @ Ja[3:])
-            D[r, self.offsets[b] : self.offsets[b + 1]] = normals[r] @ Jb[:3] + moments[1, r] @ Jb[3:]
-        return D, dist
+            mid = ptr[r] + self.sizes[a]
+            data[ptr[r] : mid] = -(normals[r] @ Ja[:3] + moments[0, r] @ Ja[3:])
+            data[mid : ptr[r + 1]] = normals[r] @ Jb[:3] + moments[1, r] @ Jb[3:]
+        return data, dist
 
     def rows(self, q: np.ndarray, qd: np.ndarray, sparse: bool = False) -> CollisionRows:
-        """``G``, ``h`` of the step at the state ``(q, qd)`` (rad, rad/s; module docstring)."""
+        """``G``, ``h`` of the step at the state ``(q, qd)`` (rad, rad/s; module docstring); ``G``
+        CSC with ``sparse``, else dense (a dense QP's)."""
         tau, kp, kd, ds = self.period, self.stiffness, self.damping, self.margin
         e = self.distances(q) - ds
         e_prev = self.distances(q - tau * qd) - ds
@@ -334,25 +349,8 @@ class CollisionAvoidance:
         ebar = dbar - ds
         u = (e - e_prev) / tau
         h = kp * e + kd * u + (ebar - 2.0 * e + e_prev) / tau**2
-        G = -gbar
-        if sparse:
-            data = (
-                np.concatenate(
-                    [
-                        np.concatenate(
-                            [
-                                G[r, self.offsets[a] : self.offsets[a + 1]],
-                                G[r, self.offsets[b] : self.offsets[b + 1]],
-                            ]
-                        )
-                        for r, (a, b, _, _) in enumerate(self._rows)
-                    ]
-                )
-                if self.count
-                else np.zeros(0)
-            )
-            G = sp.csr_matrix((data, self._indices.copy(), self._indptr.copy()), shape=(self.count, self.N)).tocsc()
-        return CollisionRows(G, h, self.pairs, e + ds, u)
+        G = self._matrix(-gbar)
+        return CollisionRows(G.tocsc() if sparse else G.toarray(), h, self.pairs, e + ds, u)
 
     def check_initial(self, q0: np.ndarray) -> str | None:
         """Why the team cannot start at ``q0`` (a capsule pair within the margin, where the

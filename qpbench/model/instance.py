@@ -61,8 +61,10 @@ def instantiate(problem: Problem) -> Instance:
         )
     if problem.collision is not None and limits is not None:  # collision rows (qpbench.model.collision)
         col = problem.collision
+        fmt = problem.simulation.matrix_format  # (auto: dense up to 200 joints, qpbench.model.scheme)
+        dense = fmt == "dense" or (fmt == "auto" and sum(arm.nq for arm in arms) <= 200)
         avoidance = CollisionAvoidance(
-            arms, col.links, col.radius, col.margin, col.stiffness, col.damping, problem.period, col.pairs
+            arms, col.links, col.radius, col.margin, col.stiffness, col.damping, problem.period, col.pairs, dense
         )
         why = avoidance.check_initial(q0)
         if why is not None:

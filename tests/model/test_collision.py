@@ -6,6 +6,7 @@ against the reference, the neighbours' effect on the converged answer, and the s
 from __future__ import annotations
 
 import tomllib
+import tracemalloc
 from dataclasses import replace
 from pathlib import Path
 
@@ -114,6 +115,39 @@ def test_h_is_the_discrete_damper_of_the_distance():
     nxt = avoidance.distances(run.q[k + 1])
     predicted = ebar + ds - tau**2 * (rows.G @ run.qdd[k])
     assert np.max(np.abs(nxt - predicted)) < 1e-9
+
+
+def test_the_rows_of_many_arms_are_built_sparse_never_dense():
+    """The rows' gradient was formed as a dense R x N array (twice: D and -D), ``8 R N`` bytes:
+    at 1000 arms 95 275 x 6000, 4.6 GB and minutes a step. Now only its ``R (n_a + n_b)``
+    entries: the memory traced while a step's sparse rows are built stays below one dense
+    R x N array by far (a 40-arm swarm: R x N = 8 R N bytes against 12 R (n_a + n_b) bytes a
+    copy), and the rows are the dense form's (the pattern of each row, its two arms)."""
+    swarm = [
+        "arms.count=40",
+        'limits.apply=["acceleration"]',
+        'limits.task="soft"',
+        "limits.weight=1000.0",
+        "collision.margin=0.05",
+        "time.duration=0.01",
+    ]
+    problem = load_problem("swarm", swarm)
+    inst = instantiate(problem)
+    avoidance = inst.builder.limits.collision
+    q, qd = inst.q0, np.full_like(inst.q0, 0.01)
+    rows = avoidance.rows(q, qd, sparse=True)
+    R, N = avoidance.count, avoidance.N
+    assert R > 100 and rows.G.shape == (R, N)
+    assert rows.G.nnz == avoidance.pattern().nnz
+    np.testing.assert_array_equal(rows.G.toarray(), avoidance.rows(q, qd).G)
+    np.testing.assert_array_equal(-rows.G.toarray(), avoidance.gradient(q + avoidance.period * qd))
+    tracemalloc.start()
+    try:
+        avoidance.rows(q, qd, sparse=True)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 * R * N / 4, (peak, 8 * R * N)
 
 
 @pytest.mark.slow
