@@ -337,7 +337,8 @@ def cmd_sweep(args) -> int:
         refuse_reference_report(out, args.force)  # before the cells done are counted
         todo = pending_cells(sweep, out)
         print(
-            f"sweep {sweep.name}: {len(sweep.cells)} cells, {len(sweep.cells) - len(todo)} already done, "
+            f"sweep {sweep.name}: {len(sweep.cells)} cells ({sum(bool(c.same_as) for c in sweep.cells)} repeat "
+            f"another's result), {len(sweep.cells) - len(todo)} already done or repeated, "
             f"{len(todo)} to run ({args.executor})",
             file=sys.stderr,
         )

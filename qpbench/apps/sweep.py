@@ -131,6 +131,9 @@ class Cell:
     noise: dict[str, Any] | None = None
     overrides: tuple[str, ...] = ()
     key: str = ""
+    #: the id of the cell whose result this one repeats (a seed that cannot change a
+    #: deterministic cell, :func:`seed_draws`): it is not run, its rows are that cell's
+    same_as: str = ""
 
     @property
     def id(self) -> str:
@@ -275,7 +278,8 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     --set``) apply to every cell after the file's own ``overrides``.
 
     Where the seeds of the file cannot change a cell (its problem draws nothing from the seed,
-    :func:`seed_draws`), :attr:`Sweep.warnings` says so."""
+    :func:`seed_draws`), the cell of the first seed runs and the others repeat its result
+    (:attr:`Cell.same_as`), and :attr:`Sweep.warnings` says so."""
     path = Path(path)
     raw = _read_sweep_file(path)
 
@@ -303,21 +307,19 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     base = path.parent.resolve()
     problems = [str(base / p) if p.endswith(".toml") and not Path(p).is_absolute() else p for p in problems]
     solvers = [str(base / s) if s.endswith(".toml") and not Path(s).is_absolute() else s for s in solvers]
-    cells, versions, distributions, warnings, warned, planner = [], {}, {}, [], set(), Planner()
+    cells, versions, distributions, warnings, warned, planner = [], {}, {}, [], {}, Planner()
     for p, s, n, seed in itertools.product(problems, solvers, noises, seeds):
         cell = Cell(p, s, seed, n, overrides)
         problem = planner.problem(cell)
         entries, content = planner.entries(s, problem)
-        key = (p, s, json.dumps(n, sort_keys=True))
-        if len(seeds) > 1 and key not in warned and not seed_draws(problem):
-            warned.add(key)
-            warnings.append(
-                f"{path}: seeds {seeds} cannot change the cells of {problem.name} x {s}"
-                + (f" with noise {n}" if n else "")
-                + " (the problem draws nothing from its seed: no random initial configuration, graph, noise or "
-                "loss); they repeat one result"
-            )
-        cells.append(Cell(p, s, seed, n, overrides, fingerprint_of(problem.hash, content, n)))
+        key, same_as = (p, s, json.dumps(n, sort_keys=True)), ""
+        if len(seeds) > 1 and not seed_draws(problem):
+            if key not in warned:
+                warned[key] = Cell(p, s, seed, n, overrides, fingerprint_of(problem.hash, content, n)).id
+                warnings.append(_repeat_warning(path, seeds, problem.name, s, n))
+            else:
+                same_as = warned[key]
+        cells.append(Cell(p, s, seed, n, overrides, fingerprint_of(problem.hash, content, n), same_as))
         for entry, solver in zip(entries, content):
             if entry.backend not in versions:
                 dist = _distribution(entry.backend)
@@ -342,6 +344,16 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
         raw,
         {"solvers": versions, "distributions": distributions},
         warnings=warnings,
+    )
+
+
+def _repeat_warning(path: Path, seeds: list[int], problem: str, solvers: str, noise) -> str:
+    return (
+        f"{path}: seeds {seeds} cannot change the cells of {problem} x {solvers}"
+        + (f" with noise {noise}" if noise else "")
+        + " (the problem draws nothing from its seed: no random initial configuration, graph, noise or "
+        f"loss); the cell of seed {seeds[0]} runs once and the other seeds' cells record its result "
+        "(results.csv's same_as names the cell run)"
     )
 
 
@@ -464,8 +476,9 @@ def _done(out: Path, cell: Cell, warn: bool = True) -> bool:
 
 def pending_cells(sweep: Sweep, out: Path) -> list[Cell]:
     """The cells with no valid result file yet (failed cells and corrupt files count as
-    pending; each corrupt file is reported on stderr)."""
-    return [c for c in sweep.cells if not _done(Path(out), c)]
+    pending; each corrupt file is reported on stderr), but those that repeat another cell's
+    result (:attr:`Cell.same_as`: they are never run)."""
+    return [c for c in sweep.cells if not c.same_as and not _done(Path(out), c)]
 
 
 def _store(out: Path, cell: Cell, rows: list[dict[str, Any]]) -> None:
@@ -664,7 +677,7 @@ def run_sweep(
         probe.unlink()
     except OSError as exc:
         raise SweepError(f"{out}: cannot write the sweep's results there ({exc}); choose another --out") from None
-    todo = pending_cells(sweep, out) if cells is None else cells
+    todo = pending_cells(sweep, out) if cells is None else [c for c in cells if not c.same_as]
     if limit is not None:
         todo = todo[:limit]
     dists = sorted(d for d in sweep.versions.get("distributions", {}) if d != "qpbench")
@@ -686,9 +699,9 @@ def collect(sweep: Sweep, out: Path, strict: bool = False, missing: str = PENDIN
     """Every cell's rows in the sweep's cell order: its results, its failure, or one row with
     status ``missing`` (``pending`` or ``interrupted``) when it has neither. A corrupt cell file
     raises :class:`SweepFileError` when ``strict``, else is reported and counts as missing."""
-    frames = []
+    frames, by_id = [], {c.id: c for c in sweep.cells}
     for cell in sweep.cells:
-        stored = _stored(Path(out), cell, strict)
+        stored = _stored(Path(out), cell, strict) if not cell.same_as else _repeated(out, cell, by_id, strict)
         frames.append(
             stored
             if stored is not None
@@ -705,6 +718,20 @@ def collect(sweep: Sweep, out: Path, strict: bool = False, missing: str = PENDIN
             )
         )
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def _repeated(out: Path, cell: Cell, by_id: dict[str, Cell], strict: bool) -> pd.DataFrame | None:
+    """The rows of the cell ``cell`` repeats (:attr:`Cell.same_as`), as this cell's (its id,
+    seed), with ``same_as`` naming the cell that ran; None while that cell has none."""
+    source = by_id.get(cell.same_as)
+    stored = None if source is None else _stored(Path(out), source, strict)
+    if stored is None:
+        return None
+    stored = stored.copy()
+    for column, value in _base_row(cell).items():
+        stored[column] = value
+    stored["same_as"] = cell.same_as
+    return stored
 
 
 def manifest_path(out: str | Path) -> Path:
@@ -789,7 +816,15 @@ def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
         ) from None
     try:
         cells = [
-            Cell(c["problem"], c["solvers"], int(c["seed"]), c["noise"], tuple(c["overrides"]), c["key"])
+            Cell(
+                c["problem"],
+                c["solvers"],
+                int(c["seed"]),
+                c["noise"],
+                tuple(c["overrides"]),
+                c["key"],
+                c.get("same_as", ""),
+            )
             for c in manifest["cells"]
         ]
         versions = {"solvers": manifest.get("solvers", {}), "distributions": manifest.get("distributions", {})}

@@ -29,7 +29,7 @@ def render_sweep(name: str, results: pd.DataFrame, out: Path) -> str:
     status = results["status"].astype(str) if len(results) else pd.Series(dtype=str)
     counts = count(results)
     lines = [f"# qpbench sweep: {name}", "", counts.describe() + ".", ""]
-    lines += _missing_cells(results, status, counts)
+    lines += _missing_cells(results, status, counts) + _repeats(results)
     done = results[~status.isin(CELL_STATUSES)] if len(results) else results
     bad_runs = done[~done["status"].astype(str).isin(RUN_OK)] if len(done) else done
     if len(bad_runs):
@@ -61,6 +61,30 @@ def _missing_cells(results: pd.DataFrame, status: pd.Series, counts) -> list[str
         ]
         lines += [f"- {r.cell}: {r.status}" for r in not_run.itertuples()] + [""]
     return lines
+
+
+def _repeats(results: pd.DataFrame) -> list[str]:
+    """The section of the cells that repeat another's result (``same_as``: seeds that cannot
+    change a deterministic cell; :func:`qpbench.apps.sweep.seed_draws`)."""
+    if "same_as" not in results.columns:
+        return []
+    repeated = results[results["same_as"].notna() & (results["same_as"].astype(str) != "")]
+    first = repeated.groupby("cell", sort=False)["same_as"].first()
+    if not len(first):
+        return []
+    return (
+        [
+            "## Cells that repeat another's result",
+            "",
+            f"{len(first)} cell(s) were not run: their seed cannot change the cell (the problem draws nothing from it: "
+            "no random initial configuration, graph, noise or loss), so each records the result of the cell run with "
+            "the first seed (its rows in results.csv are that cell's, column same_as names it); they count as cells "
+            "below.",
+            "",
+        ]
+        + [f"- {cell}: same as {source}" for cell, source in first.items()]
+        + [""]
+    )
 
 
 #: The columns of the report's table of every cell.

@@ -114,13 +114,15 @@ def test_killed_sweep_resumes_where_it_stopped(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = len(list((out / "cells").glob("*.csv")))
-    assert 3 <= done < 12, f"{done} cells done when killed"
-    assert not (out / "results.csv").exists()
     sweep = load_sweep(path)
-    assert len(pending_cells(sweep, out)) == 12 - done
+    runs = sum(not c.same_as for c in sweep.cells)  # 8: the second seed of pentagram, three-axis-circle repeats
+    assert runs == 8
+    assert 3 <= done < runs, f"{done} cells done when killed"
+    assert not (out / "results.csv").exists()
+    assert len(pending_cells(sweep, out)) == runs - done
     ran = []
     resumed = run_sweep(sweep, out, executor="inprocess", on_cell=ran.append)
-    assert len(ran) == 12 - done
+    assert len(ran) == runs - done
     assert resumed["cell"].nunique() == 12 and not resumed.duplicated(["cell", "solver"]).any()
     fresh = run_sweep(load_sweep(path), tmp_path / "fresh", executor="inprocess")
     pd.testing.assert_frame_equal(comparable(resumed), comparable(fresh), check_exact=True)
@@ -146,7 +148,9 @@ def test_a_failing_cell_is_recorded_not_fatal(tmp_path):
     assert len(failed) == 2  # both seeds of the unreachable problem
     assert failed["reason"].str.contains("UnreachableTargetError: arm 1").all()
     assert (results[results["status"] != "cell-failed"]["status"] == "solved").all()
-    assert len(list((tmp_path / "out" / "cells").glob("*.failed.json"))) == 2
+    # the problem draws nothing from its seed: seed 0's cell ran (and failed), seed 1's repeats it
+    assert len(list((tmp_path / "out" / "cells").glob("*.failed.json"))) == 1
+    assert failed["same_as"].fillna("").tolist() == ["", failed["cell"].iloc[0]]
     assert "## Failed cells" in (tmp_path / "out" / "report.md").read_text()
 
 
@@ -168,8 +172,8 @@ TINY = textwrap.dedent("""
     problems = ["pentagram"]
     solvers = {solvers}
     seeds = {seeds}
-    overrides = ["time.duration=0.05", "metrics.transient=0"]
-""")
+    overrides = ["time.duration=0.05", "metrics.transient=0", "initial.mode='random'"]
+""")  # a random start: each seed is a cell of its own (a seed that cannot change a cell runs once)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from qpbench.apps.sweep import SweepError, check_worker_versions, installed_versions, load_sweep, seed_draws
+from qpbench.apps.sweep import (
+    SweepError,
+    check_worker_versions,
+    installed_versions,
+    load_sweep,
+    load_sweep_dir,
+    run_sweep,
+    seed_draws,
+)
 from qpbench.cli import main
 from qpbench.core.version import __version__
 from qpbench.spec.problem import load_problem
@@ -37,11 +45,31 @@ def test_set_is_checked_before_anything_runs(tmp_path, capsys):
     assert "did you mean 'time.duration'?" in capsys.readouterr().err
 
 
-def test_seeds_that_cannot_change_a_cell_are_warned_about(tmp_path):
+def test_seeds_that_cannot_change_a_cell_run_it_once(tmp_path):
+    """pentagram draws nothing from its seed: its cell runs once (seed 0) and seed 1's records that
+    result, said so in the warning, results.csv (same_as) and report.md; point-to-point's random
+    start makes its two seeds two runs."""
     path = tmp_path / "s.toml"
     path.write_text(TINY.format(problems='["pentagram", "point-to-point"]'))
-    warnings = load_sweep(path).warnings
+    sweep = load_sweep(path)
+    warnings = sweep.warnings
     assert len(warnings) == 1 and "cannot change the cells of pentagram x exact" in warnings[0]
+    assert "seed 0 runs once" in warnings[0]
+    first, second = (c for c in sweep.cells if c.problem == "pentagram")
+    assert first.same_as == "" and second.same_as == first.id
+    assert all(not c.same_as for c in sweep.cells if c.problem == "point-to-point")
+    ran = []
+    results = run_sweep(sweep, tmp_path / "out", executor="inprocess", on_cell=ran.append)
+    assert sorted(c.id for c in ran) == sorted(c.id for c in sweep.cells if c is not second)
+    assert results["cell"].nunique() == 4
+    rows = results.set_index("cell")
+    assert rows.loc[second.id, "seed"] == 1 and rows.loc[second.id, "same_as"] == first.id
+    assert rows.loc[second.id, "tracking_error_max"] == rows.loc[first.id, "tracking_error_max"]
+    assert not (tmp_path / "out" / "cells" / f"{second.id}.csv").exists()  # it was never run
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert f"- {second.id}: same as {first.id}" in report
+    reloaded, _ = load_sweep_dir(tmp_path / "out")
+    assert [c.same_as for c in reloaded.cells] == [c.same_as for c in sweep.cells]
     assert seed_draws(load_problem("point-to-point")) == ["initial.mode = random"]
     assert seed_draws(load_problem("pentagram")) == []
     noisy = load_problem("pentagram", ["noise.channel='acceleration'", "noise.kind='gaussian'", "noise.amplitude=0.1"])
