@@ -70,7 +70,7 @@ def binding_steps(
     for k in range(q.shape[0]):
         if not (np.all(np.isfinite(q[k])) and np.all(np.isfinite(qd[k])) and np.all(np.isfinite(qdd[k]))):
             continue
-        rows = avoidance.rows(q[k], qd[k])
+        rows = avoidance.rows(q[k], qd[k], sparse=True)  # (a dense R x N G is gigabytes at 1000 arms)
         out[k] = bool(np.any(rows.G @ qdd[k] >= rows.h - tolerance * np.maximum(1.0, np.abs(rows.h))))
     return out
 

@@ -330,14 +330,28 @@ class CollisionAvoidance:
             origins[0, r], origins[1, r] = frames[(a, u)][1], frames[(b, v)][1]
         # n' (J_lin - [p - o]_x J_ang) = n' J_lin + ((p - o) x n)' J_ang
         moments = np.cross(points - origins, normals[None])
+        return self._entries(frames, normals, moments), dist
+
+    def _entries(self, frames: dict, normals: np.ndarray, moments: np.ndarray) -> np.ndarray:
+        """The gradient's entries in the rows' CSR order: row ``r``'s ``-(n' J_lin + m_a' J_ang)``
+        in arm ``a``'s columns, then ``n' J_lin + m_b' J_ang`` in arm ``b``'s (``m``: the moments
+        ``(p - o) x n``). Arms of one size (a swarm of one robot) in one batched product."""
         data = np.empty(self._indices.size)
+        if self.count and len(set(self.sizes)) == 1:
+            keys = {key: k for k, key in enumerate(frames)}
+            J = np.stack([frames[key][0] for key in frames])  # (capsules, 6, n)
+            ia = np.array([keys[(a, u)] for a, _, u, _ in self._rows])
+            ib = np.array([keys[(b, v)] for _, b, _, v in self._rows])
+            ga = -(np.einsum("rk,rkj->rj", normals, J[ia, :3]) + np.einsum("rk,rkj->rj", moments[0], J[ia, 3:]))
+            gb = np.einsum("rk,rkj->rj", normals, J[ib, :3]) + np.einsum("rk,rkj->rj", moments[1], J[ib, 3:])
+            return np.hstack([ga, gb]).ravel()
         ptr = self._indptr
         for r, (a, b, u, v) in enumerate(self._rows):
             Ja, Jb = frames[(a, u)][0], frames[(b, v)][0]
             mid = ptr[r] + self.sizes[a]
             data[ptr[r] : mid] = -(normals[r] @ Ja[:3] + moments[0, r] @ Ja[3:])
             data[mid : ptr[r + 1]] = normals[r] @ Jb[:3] + moments[1, r] @ Jb[3:]
-        return data, dist
+        return data
 
     def rows(self, q: np.ndarray, qd: np.ndarray, sparse: bool = False) -> CollisionRows:
         """``G``, ``h`` of the step at the state ``(q, qd)`` (rad, rad/s; module docstring); ``G``
