@@ -330,7 +330,7 @@ def cmd_sweep(args) -> int:
 
     previous = signal.signal(signal.SIGTERM, stop)
     try:
-        sweep = load_sweep(args.sweep, args.set or [])
+        sweep = load_sweep(args.sweep, args.set or [], args.settings_groups)
         for warning in sweep.warnings:
             print(f"qpbench: warning: {warning}", file=sys.stderr)
         out = Path(args.out) if args.out else default_out(f"sweep-{sweep.name}")
@@ -622,6 +622,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="KEY=VALUE",
         help="override a problem field in every cell, after the sweep file's overrides (repeatable)",
+    )
+    sw.add_argument(
+        "--settings-groups",
+        default=None,
+        metavar="GROUPS",
+        help="qpbenchmark's settings groups each cell also replays its open loop for (as qpbench run's; default: "
+        "the sweep file's settings_groups, else none)",
     )
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")

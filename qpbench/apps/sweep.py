@@ -71,6 +71,7 @@ from threadpoolctl import threadpool_limits
 
 from qpbench.analysis.aggregate import CELL_FAILED, CELL_STATUSES, INTERRUPTED, PENDING, count
 from qpbench.apps.orchestrate import RunSpec, execute
+from qpbench.apps.settings_groups import parse_groups
 from qpbench.backends import backend_version
 from qpbench.backends.plugins import refuse_code
 from qpbench.core.atomic import write_text, write_with
@@ -134,6 +135,9 @@ class Cell:
     #: the id of the cell whose result this one repeats (a seed that cannot change a
     #: deterministic cell, :func:`seed_draws`): it is not run, its rows are that cell's
     same_as: str = ""
+    #: qpbenchmark's settings groups reported for the cell (:mod:`qpbench.apps.settings_groups`;
+    #: empty: none, the cell runs its closed loop only)
+    groups: tuple[str, ...] = ()
 
     @property
     def id(self) -> str:
@@ -198,19 +202,23 @@ def solver_content(entries, backends) -> list[dict[str, Any]]:
     ]
 
 
-def fingerprint_of(problem_hash: str, solvers: list[dict[str, Any]], noise: dict[str, Any] | None) -> str:
+def fingerprint_of(
+    problem_hash: str, solvers: list[dict[str, Any]], noise: dict[str, Any] | None, groups: tuple[str, ...] = ()
+) -> str:
     """SHA-256 of the canonical JSON of qpbench's version, the resolved problem's hash, the
-    solvers' :func:`solver_content` and the noise setting."""
+    solvers' :func:`solver_content`, the noise setting and the settings groups (when any)."""
     content = {"qpbench": __version__, "problem_hash": problem_hash, "solvers": solvers, "noise": noise}
+    if groups:
+        content["settings_groups"] = list(groups)
     text = json.dumps(content, sort_keys=True, separators=(",", ":"), default=repr)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def fingerprint(problem, entries, backends, noise: dict[str, Any] | None) -> str:
+def fingerprint(problem, entries, backends, noise: dict[str, Any] | None, groups: tuple[str, ...] = ()) -> str:
     """SHA-256 of what determines a cell's result: the resolved problem's hash, each solver's
-    label, backend, full settings (defaults filled in) and version, the noise setting and
-    qpbench's version. File paths are not part of it."""
-    return fingerprint_of(problem.hash, solver_content(entries, backends), noise)
+    label, backend, full settings (defaults filled in) and version, the noise setting, the
+    settings groups and qpbench's version. File paths are not part of it."""
+    return fingerprint_of(problem.hash, solver_content(entries, backends), noise, groups)
 
 
 class Planner:
@@ -265,17 +273,22 @@ def _read_sweep_file(path: Path) -> dict[str, Any]:
         raise SweepFileError(str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise SweepFileError(f"{path}: is not valid TOML: {exc}") from None
-    known = {"name", "problems", "solvers", "seeds", "overrides", "noise", "description"}
+    known = {"name", "problems", "solvers", "seeds", "overrides", "noise", "description", "settings_groups"}
     unknown = set(raw) - known
     if unknown:
         raise SweepFileError(f"{path}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
     return raw
 
 
-def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Sweep:
+def load_sweep(
+    path: str | Path, overrides: list[str] | tuple[str, ...] = (), settings_groups: str | None = None
+) -> Sweep:
     """Read and validate a sweep file; resolve every cell's problem and solvers (so a bad one
     fails here, before any work) and compute its fingerprint. ``overrides`` (``qpbench sweep
-    --set``) apply to every cell after the file's own ``overrides``.
+    --set``) apply to every cell after the file's own ``overrides``; ``settings_groups``
+    (``qpbench sweep --settings-groups``, comma-separated) replaces the file's ``settings_groups``
+    (a list of names): each cell then runs its open loop too and reports qpbenchmark's metrics
+    per group (:func:`cell_groups`).
 
     Where the seeds of the file cannot change a cell (its problem draws nothing from the seed,
     :func:`seed_draws`), the cell of the first seed runs and the others repeat its result
@@ -294,6 +307,7 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
         for name in spec.split(","):
             refuse_code(name.strip(), f"{path}: field 'solvers'")
     overrides = tuple(strings("overrides", required=False)) + tuple(overrides)
+    groups = _groups(path, raw, settings_groups)
     seeds = raw.get("seeds", [0])
     if (
         not isinstance(seeds, list)
@@ -312,14 +326,18 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
         cell = Cell(p, s, seed, n, overrides)
         problem = planner.problem(cell)
         entries, content = planner.entries(s, problem)
-        key, same_as = (p, s, json.dumps(n, sort_keys=True)), ""
+        key, same_as, found = (
+            (p, s, json.dumps(n, sort_keys=True)),
+            "",
+            fingerprint_of(problem.hash, content, n, groups),
+        )
         if len(seeds) > 1 and not seed_draws(problem):
             if key not in warned:
-                warned[key] = Cell(p, s, seed, n, overrides, fingerprint_of(problem.hash, content, n)).id
+                warned[key] = Cell(p, s, seed, n, overrides, found, groups=groups).id
                 warnings.append(_repeat_warning(path, seeds, problem.name, s, n))
             else:
                 same_as = warned[key]
-        cells.append(Cell(p, s, seed, n, overrides, fingerprint_of(problem.hash, content, n), same_as))
+        cells.append(Cell(p, s, seed, n, overrides, found, same_as, groups))
         for entry, solver in zip(entries, content):
             if entry.backend not in versions:
                 dist = _distribution(entry.backend)
@@ -345,6 +363,39 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
         {"solvers": versions, "distributions": distributions},
         warnings=warnings,
     )
+
+
+def _groups(path: Path, raw: dict[str, Any], given: str | None) -> tuple[str, ...]:
+    """The settings groups of a sweep: ``given`` (``--settings-groups``) or the file's
+    ``settings_groups``, with ``default`` first (:func:`qpbench.apps.settings_groups.parse_groups`);
+    empty when neither names any."""
+    listed = raw.get("settings_groups", [])
+    if not isinstance(listed, list) or not all(isinstance(g, str) for g in listed):
+        raise SweepFileError(f"{path}: field 'settings_groups' must be a list of group names, got {listed!r}")
+    text = given if given is not None else ",".join(listed)
+    if not text.strip():
+        return ()
+    try:
+        return parse_groups(text)
+    except QPBenchError as exc:
+        where = "--settings-groups" if given is not None else f"{path}: field 'settings_groups'"
+        raise SweepFileError(f"{where}: {str(exc).split(': ', 1)[-1]}") from None
+
+
+def cell_groups(table: pd.DataFrame, rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """The closed-loop ``table`` with, per settings group ``g`` of ``rows``
+    (:func:`qpbench.apps.settings_groups.rows_of`), the columns ``g_success_rate`` (%),
+    ``g_shgeom_time_s`` and ``g_steps`` of each solver's open-loop replay: its warm replay where
+    it warm starts (each solver at its best), else its only one."""
+    table = table.copy()
+    for group in dict.fromkeys(r["group"] for r in rows):
+        found = {}
+        for row in rows:
+            if row["group"] == group and not row["solver"].endswith(" (cold)"):
+                found[row["solver"].removesuffix(" (warm)")] = row
+        for figure in ("success_rate", "shgeom_time_s", "steps"):
+            table[f"{group}_{figure}"] = [found.get(label, {}).get(figure, np.nan) for label in table["solver"]]
+    return table
 
 
 def _repeat_warning(path: Path, seeds: list[int], problem: str, solvers: str, noise) -> str:
@@ -390,7 +441,7 @@ def run_cell(cell: Cell) -> list[dict[str, Any]]:
     try:
         with threadpool_limits(limits=1):
             problem, entries, backends = _resolve(cell)
-            found = fingerprint(problem, entries, backends, cell.noise)
+            found = fingerprint(problem, entries, backends, cell.noise, cell.groups)
             if cell.key and found != cell.key:
                 return [
                     _cell_row(
@@ -401,8 +452,12 @@ def run_cell(cell: Cell) -> list[dict[str, Any]]:
                         "runs other versions of qpbench or a solver; load the sweep again",
                     )
                 ]
-            spec = RunSpec(problem, tuple(entries), "closed-loop", threads=1, theory=False, limit_costs=False)
-            table = execute(spec, say=lambda message: None).summary
+            mode, groups = ("both", cell.groups) if cell.groups else ("closed-loop", ("default",))
+            spec = RunSpec(
+                problem, tuple(entries), mode, threads=1, theory=False, limit_costs=False, settings_groups=groups
+            )
+            result = execute(spec, say=lambda message: None)
+            table = cell_groups(result.summary, result.settings_groups) if cell.groups else result.summary
         table.insert(0, "problem_hash", problem.hash)
         table.insert(1, "noise_seed", None if problem.spec.noise is None else problem.spec.noise.seed)
         return [{**base, **row} for row in table.to_dict("records")]
@@ -824,6 +879,7 @@ def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
                 tuple(c["overrides"]),
                 c["key"],
                 c.get("same_as", ""),
+                tuple(c.get("groups", ())),
             )
             for c in manifest["cells"]
         ]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from qpbench.analysis.aggregate import (
@@ -18,6 +19,7 @@ from qpbench.analysis.aggregate import (
     shifted_geometric_means,
     success_rates,
 )
+from qpbench.analysis.settings_groups import GROUPS, relative_to_best
 from qpbench.report.figures import performance_profile_figure
 from qpbench.report.markdown import markdown_table
 
@@ -40,7 +42,7 @@ def render_sweep(name: str, results: pd.DataFrame, out: Path) -> str:
             "",
         ]
     if len(done):
-        lines += _across_cells(name, done.copy(), out)
+        lines += _settings_groups(done) + _across_cells(name, done.copy(), out)
     return "\n".join(lines)
 
 
@@ -85,6 +87,59 @@ def _repeats(results: pd.DataFrame) -> list[str]:
         + [f"- {cell}: same as {source}" for cell, source in first.items()]
         + [""]
     )
+
+
+def settings_groups_across_cells(done: pd.DataFrame) -> pd.DataFrame:
+    """Per settings group (qpbenchmark's order) and solver, across the cells that report it
+    (``qpbench sweep --settings-groups``; columns ``g_success_rate``, ``g_shgeom_time_s``,
+    ``g_steps`` of :func:`qpbench.apps.sweep.cell_groups`): ``success_rate`` (%), the steps found
+    over every cell's steps (each cell weighted by its steps); ``shgeom_time_s``, the geometric
+    mean over the cells of each cell's shifted geometric mean of the runtimes (each cell weighs
+    the same), and its ratio to the group's best; ``cells``, the cells it was replayed in."""
+    rows = []
+    for group in GROUPS:
+        if f"{group}_success_rate" not in done.columns:
+            continue
+        part = done[["solver", f"{group}_success_rate", f"{group}_shgeom_time_s", f"{group}_steps"]].dropna()
+        part.columns = ["solver", "rate", "time", "steps"]
+        group_rows = []
+        for solver, cells in part.groupby("solver", sort=False):
+            steps = cells["steps"].astype(float)
+            times = cells["time"][cells["time"] > 0]
+            group_rows.append(
+                {
+                    "group": group,
+                    "solver": solver,
+                    "success_rate": float((cells["rate"] * steps).sum() / steps.sum()) if steps.sum() else np.nan,
+                    "shgeom_time_s": float(np.exp(np.log(times).mean())) if len(times) else np.nan,
+                    "cells": len(cells),
+                }
+            )
+        for row, ratio in zip(group_rows, relative_to_best([r["shgeom_time_s"] for r in group_rows])):
+            row["shgeom_time_ratio"] = ratio
+        rows += group_rows
+    return pd.DataFrame(
+        rows, columns=["group", "solver", "success_rate", "shgeom_time_ratio", "shgeom_time_s", "cells"]
+    )
+
+
+def _settings_groups(done: pd.DataFrame) -> list[str]:
+    """The section of qpbenchmark's metrics per settings group across cells, when the sweep has them."""
+    table = settings_groups_across_cells(done)
+    if not len(table):
+        return []
+    return [
+        "## qpbenchmark's metrics per settings group",
+        "",
+        "Each cell replays its reference sequence in open loop with every solver (warm where it warm starts) at "
+        "each group's settings, judged as qpbenchmark does (the run report's section of the same name). Across "
+        "cells: `success_rate` is the percentage of all the cells' steps found within the group's tolerances; "
+        "`shgeom_time_s` the geometric mean over the cells of each cell's shifted geometric mean of the runtimes "
+        "(each cell weighs the same), `shgeom_time_ratio` that divided by the group's best.",
+        "",
+        markdown_table(table, list(table.columns)),
+        "",
+    ]
 
 
 #: The columns of the report's table of every cell.

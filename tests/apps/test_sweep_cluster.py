@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from qpbench.apps.orchestrate import RunSpec, execute
 from qpbench.apps.sweep import (
     SweepError,
     check_worker_versions,
@@ -23,6 +24,7 @@ from qpbench.apps.sweep import (
 )
 from qpbench.cli import main
 from qpbench.core.version import __version__
+from qpbench.engine.solver_config import resolve_solvers
 from qpbench.spec.problem import load_problem
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "clusters.md"
@@ -196,3 +198,37 @@ def test_the_guides_commands_on_a_local_scheduler_and_two_workers(tmp_path):
     assert "cannot change the cells of pentagram x exact" in result.stderr
     rows = (tmp_path / "out" / "results.csv").read_text().splitlines()
     assert len(rows) == 1 + 4 and all(",solved," in row or ",failed," in row for row in rows[1:])
+
+
+def test_settings_groups_in_a_sweep(tmp_path, capsys):
+    """`settings_groups` (the file) or `--settings-groups`: each cell replays its open loop and
+    reports qpbenchmark's metrics per group, the same figures as `qpbench run` on that cell's
+    problem; report.md has them across cells; the groups are part of each cell's key; an unknown
+    group is an error naming the field."""
+    path = tmp_path / "g.toml"
+    path.write_text(
+        'name = "g"\nproblems = ["three-axis-circle"]\nsolvers = ["exact,osqp"]\n'
+        'overrides = ["time.duration=0.05", "metrics.transient=0"]\nsettings_groups = ["high-accuracy"]\n'
+    )
+    sweep = load_sweep(path)
+    (cell,) = sweep.cells
+    assert cell.groups == ("default", "high-accuracy")
+    assert load_sweep(path, settings_groups="").cells[0].key != cell.key  # none: another cell
+    results = run_sweep(sweep, tmp_path / "out", executor="inprocess")
+    osqp = results.set_index("solver").loc["osqp"]
+    spec = RunSpec(
+        load_problem("three-axis-circle", ["time.duration=0.05", "metrics.transient=0", "seed=0"]),
+        tuple(resolve_solvers("exact,osqp")),
+        "both",
+        theory=False,
+        limit_costs=False,
+        settings_groups=("default", "high-accuracy"),
+    )
+    rows = {(r["group"], r["solver"]): r for r in execute(spec).settings_groups}
+    for group in ("default", "high-accuracy"):
+        assert osqp[f"{group}_success_rate"] == rows[(group, "osqp (warm)")]["success_rate"]
+        assert osqp[f"{group}_steps"] == rows[(group, "osqp (warm)")]["steps"] > 0
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "## qpbenchmark's metrics per settings group" in report and "| high-accuracy | osqp |" in report
+    assert main(["sweep", str(path), "--settings-groups", "default,hi", "--out", str(tmp_path / "o2")]) == 2
+    assert "--settings-groups: unknown group 'hi'" in capsys.readouterr().err
