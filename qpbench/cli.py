@@ -623,18 +623,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a problem field in every cell, after the sweep file's overrides (repeatable)",
     )
-    sw.add_argument(
-        "--settings-groups",
-        default=None,
-        metavar="GROUPS",
-        help="qpbenchmark's settings groups each cell also replays its open loop for (as qpbench run's; default: "
-        "the sweep file's settings_groups, else none)",
-    )
+    sw.add_argument("--settings-groups", metavar="GROUPS", help="settings groups each cell also replays in open loop")
     sw.add_argument("--executor", choices=("inprocess", "processes", "dask"), default="processes")
     sw.add_argument("--workers", type=int, default=None, help="processes or Dask workers (default: cores)")
     sw.add_argument(
         "--scheduler",
-        default=None,
         help="a Dask scheduler address tcp://HOST:PORT (implies dask); it must be trusted: its results come "
         "back as pickles, which run code when loaded (the rows are checked after)",
     )

@@ -280,6 +280,36 @@ def _read_sweep_file(path: Path) -> dict[str, Any]:
     return raw
 
 
+def _plan(path: Path, problems, solvers, noises, seeds, overrides, groups) -> tuple[list[Cell], dict, dict, list[str]]:
+    """The cells of the cross product (each with its fingerprint; a seed that cannot change its
+    cell repeats the first seed's, :attr:`Cell.same_as`), the solvers' versions, the
+    distributions that provide them and the warnings (:class:`Planner`: linear in the cells)."""
+    cells, versions, distributions, warnings, warned, planner = [], {}, {}, [], {}, Planner()
+    for p, s, n, seed in itertools.product(problems, solvers, noises, seeds):
+        cell = Cell(p, s, seed, n, overrides)
+        problem = planner.problem(cell)
+        entries, content = planner.entries(s, problem)
+        key, same_as, found = (
+            (p, s, json.dumps(n, sort_keys=True)),
+            "",
+            fingerprint_of(problem.hash, content, n, groups),
+        )
+        if len(seeds) > 1 and not seed_draws(problem):
+            if key not in warned:
+                warned[key] = Cell(p, s, seed, n, overrides, found, groups=groups).id
+                warnings.append(_repeat_warning(path, seeds, problem.name, s, n))
+            else:
+                same_as = warned[key]
+        cells.append(Cell(p, s, seed, n, overrides, found, same_as, groups))
+        for entry, solver in zip(entries, content):
+            if entry.backend not in versions:
+                dist = _distribution(entry.backend)
+                if dist:
+                    distributions[dist[0]] = dist[1]
+            versions[entry.backend] = solver["version"]
+    return cells, versions, distributions, warnings
+
+
 def load_sweep(
     path: str | Path, overrides: list[str] | tuple[str, ...] = (), settings_groups: str | None = None
 ) -> Sweep:
@@ -321,29 +351,7 @@ def load_sweep(
     base = path.parent.resolve()
     problems = [str(base / p) if p.endswith(".toml") and not Path(p).is_absolute() else p for p in problems]
     solvers = [str(base / s) if s.endswith(".toml") and not Path(s).is_absolute() else s for s in solvers]
-    cells, versions, distributions, warnings, warned, planner = [], {}, {}, [], {}, Planner()
-    for p, s, n, seed in itertools.product(problems, solvers, noises, seeds):
-        cell = Cell(p, s, seed, n, overrides)
-        problem = planner.problem(cell)
-        entries, content = planner.entries(s, problem)
-        key, same_as, found = (
-            (p, s, json.dumps(n, sort_keys=True)),
-            "",
-            fingerprint_of(problem.hash, content, n, groups),
-        )
-        if len(seeds) > 1 and not seed_draws(problem):
-            if key not in warned:
-                warned[key] = Cell(p, s, seed, n, overrides, found, groups=groups).id
-                warnings.append(_repeat_warning(path, seeds, problem.name, s, n))
-            else:
-                same_as = warned[key]
-        cells.append(Cell(p, s, seed, n, overrides, found, same_as, groups))
-        for entry, solver in zip(entries, content):
-            if entry.backend not in versions:
-                dist = _distribution(entry.backend)
-                if dist:
-                    distributions[dist[0]] = dist[1]
-            versions[entry.backend] = solver["version"]
+    cells, versions, distributions, warnings = _plan(path, problems, solvers, noises, seeds, overrides, groups)
     duplicates = len(cells) - len({c.id for c in cells})
     if duplicates:
         raise SweepFileError(

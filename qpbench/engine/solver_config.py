@@ -164,9 +164,7 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
     :class:`qpbench.spec.problem.Problem`, which also keeps only the entries that apply to it
     (their ``applies`` field: ``"limits"`` for a problem with a ``[limits]`` section,
     ``"no-limits"`` for one without); with a name or None every entry is kept. Every entry is
-    checked by creating its backend once, so unknown settings fail here: each backend's class is
-    looked up once per file (:func:`qpbench.backends.backend_factory`), so that a file of 10^4
-    entries costs their constructors (microseconds each), not 10^4 scans of the entry points.
+    checked by creating its backend once (its class looked up once per file), so unknown settings fail here.
     """
     name = _problem_name(problem)
     limited = None if problem is None or isinstance(problem, str) else problem.limits is not None
@@ -226,9 +224,7 @@ def load_solver_config(name_or_path: str, problem: str | Problem | None = None) 
         stems[_file_stem(label)] = label
         entry = SolverEntry(label, backend, settings, cold)
         try:
-            if backend not in factories:
-                factories[backend] = backend_factory(backend)
-            entry.create(factory=factories[backend])
+            entry.create(factory=factories.get(backend) or factories.setdefault(backend, backend_factory(backend)))
         except (UnknownBackendError, ValueError, TypeError) as exc:
             raise SolverConfigError(f"{where} ({label}): {exc}") from None
         if limited is None or applies is None or (applies == "limits") == limited:
