@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from qpbench.report.bench_warm_start import warm_start_bench_section
 from qpbench.report.markdown import growth_sentence, markdown_table
 
 #: The dynamic solvers, timed with the high-accuracy settings and with their defaults.
@@ -315,7 +316,7 @@ def render_bench(results: dict[str, Any]) -> str:
             "",
         ]
     lines += bounded_section(results)
-    lines += raw_api_section(results)
+    lines += raw_api_section(results) + warm_start_bench_section(results)  # (qpbench.report.bench_warm_start)
     return "\n".join(lines)
 
 

@@ -19,7 +19,8 @@ contenders taking turns of 100 snapshots (a slow spell of the machine hits all o
    kinematic plant, and its share of a closed-loop step at 8 arms (computed torque and MuJoCo's
    integration, timed apart on the rollout's own states);
 8. the bounded problems (:mod:`qpbench.apps.bench.bounded`);
-9. the native backends against their solvers' own APIs (:mod:`qpbench.apps.bench.raw_api`).
+9. the native backends against their solvers' own APIs (:mod:`qpbench.apps.bench.raw_api`);
+10. warm start against cold on the time-varying sequences (:mod:`qpbench.apps.bench.warm_start`).
 
 BLAS and every solver run single-threaded (recorded in ``bench.json``).
 """
@@ -43,6 +44,7 @@ from qpbench.apps.bench.closed_loop import BARE_LOOP, bare_loop, closed_loop_cos
 from qpbench.apps.bench.distributed import distributed_step
 from qpbench.apps.bench.raw_api import raw_api_ratios
 from qpbench.apps.bench.timing import growth_exponents, random_snapshots, round_robin, stats
+from qpbench.apps.bench.warm_start import warm_start_gains
 from qpbench.backends import Backend, create_backend
 from qpbench.backends.qpsolvers_ import solver_problem
 from qpbench.core.atomic import write_text
@@ -464,6 +466,8 @@ def run_bench(out: str | Path, quick: bool = False) -> dict[str, Any]:
             "plant": plant_comparison(repeats=1, duration=0.5) if quick else plant_comparison(),
             "bounded": _bounded(quick),  # qpbench.apps.bench.bounded
             "raw_api": raw_api_ratios(*((200, 20) if quick else (1000, 100))),  # qpbench.apps.bench.raw_api
+            # qpbench.apps.bench.warm_start
+            "warm_start": warm_start_gains(("pentagram-limited",), 100) if quick else warm_start_gains(),
             "threads": 1,
             "packages": package_versions(),
             "machine": machine(),
