@@ -24,8 +24,8 @@ MAX_LINES = 80
 
 #: Functions over 80 lines, ``module: {function: lines}``, each owned by work in progress: the
 #: engine's loop and admission (engine/*, apps/orchestrate.execute, analysis/violations: issue 28),
-#: the numba kernels and their argument lists (backends: issue 30), the command line's parser (split
-#: by subcommand: cli), the report renderers others edit (report/run, realtime, bench), export.
+#: the numba kernels and their argument lists (backends: issue 30), the report renderers others edit
+#: (report/run, realtime, bench), export.
 LONG_FUNCTIONS = {
     "qpbench.analysis.violations": {"limit_violation": 86},  # issue 28
     "qpbench.apps.export": {"export_sequence": 121},
@@ -34,7 +34,6 @@ LONG_FUNCTIONS = {
     "qpbench.backends._bounded": {"bounded_arm_solves": 101, "_dual_active_set": 102, "bounded_torque_arm_solves": 177},
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
     "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
-    "qpbench.cli": {"build_parser": 215},  # to be split by subcommand
     "qpbench.report.bench": {"targets": 132, "render_bench": 167},
     "qpbench.report.distributed": {"write_report": 145},
     "qpbench.report.limits": {"limits_section": 171},
