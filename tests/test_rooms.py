@@ -27,7 +27,6 @@ MAX_LINES = 80
 #: the numba kernels and their argument lists (backends: issue 30), the report renderers others edit
 #: (report/run, realtime, bench), export.
 LONG_FUNCTIONS = {
-    "qpbench.analysis.violations": {"limit_violation": 86},  # issue 28
     "qpbench.apps.export": {"export_sequence": 121},
     "qpbench.apps.orchestrate": {"execute": 126},  # issue 28
     "qpbench.apps.studies.plants": {"render_study": 88},

@@ -235,14 +235,10 @@ def limit_violation(
     the amount (``joints_per_arm`` names the arms when ``qp`` carries no structure); computed
     from the limits alone, independently of what a backend reports."""
     worst, message = tolerance, None
-    names = _joint_names(qp) if qp is not None else (lambda j: "")
     if joints_per_arm is not None:
-        offsets = np.concatenate([[0], np.cumsum(joints_per_arm)])
-
-        def names(j: int) -> str:
-            arm = int(np.searchsorted(offsets, j, side="right")) - 1
-            return f" (arm {arm + 1}, joint {j - int(offsets[arm]) + 1})"
-
+        names = _arm_joint_names(joints_per_arm)
+    else:
+        names = _joint_names(qp) if qp is not None else (lambda j: "")
     step = qp.step if qp is not None else "?"
 
     def consider(value: np.ndarray, limit: np.ndarray, upper: bool, what: str, unit: str) -> None:
@@ -275,33 +271,51 @@ def limit_violation(
             consider(qdd, limit.limit, True, "acceleration", "rad/s^2")
             consider(qdd, -limit.limit, False, "acceleration", "rad/s^2")
     if qp is not None and qp.G is not None:
-        st = qp.structure
-        scale = getattr(st, "torque_limit", None)
-        if scale is None or len(scale) != qp.n_ineq:
-            scale = np.asarray(qp.h)
-        Gx = qp.G @ qdd
-        excess = (Gx - qp.h) / np.maximum(1.0, np.abs(scale))
-        excess = np.where(np.isnan(excess), np.inf, excess)
-        if excess.size and float(np.max(excess)) > worst:
-            r = int(np.argmax(excess))
-            rows = _row_names(qp)
-            start, pairs = _collision_rows(limits, qp)
-            if start is not None and r >= start:  # a collision row (qpbench.model.collision), m/s^2
-                pair = describe_pair(pairs, r - start)
-                return (
-                    f"step {step}: collision row {r} ({pair}): G qdd = {Gx[r]:.6g} m/s^2 passes h = {qp.h[r]:.6g} "
-                    f"m/s^2 by {Gx[r] - qp.h[r]:.3g} m/s^2 (tolerance {tolerance:g} x max(1, |h|))"
-                )
-            if getattr(limits, "torque", None) is None:  # no torque rows: a row the builder did not label
-                return (
-                    f"step {step}: row {r} of G: G qdd = {Gx[r]:.6g} passes h = {qp.h[r]:.6g} by {Gx[r] - qp.h[r]:.3g} "
-                    f"(tolerance {tolerance:g} x max(1, |h|))"
-                )
-            message = (
-                f"step {step}: torque row {r}{rows(r)}: G qdd = {Gx[r]:.6g} N m passes h = {qp.h[r]:.6g} N m by "
-                f"{Gx[r] - qp.h[r]:.3g} N m (tolerance {tolerance:g} x max(1, tau_max))"
-            )
+        return _row_violation(limits, qp, qdd, worst, tolerance) or message
     return message
+
+
+def _arm_joint_names(joints_per_arm: Sequence[int]):
+    """A joint's name, `` (arm a, joint i)`` (1-based), from the joint count of each arm."""
+    offsets = np.concatenate([[0], np.cumsum(joints_per_arm)])
+
+    def names(j: int) -> str:
+        arm = int(np.searchsorted(offsets, j, side="right")) - 1
+        return f" (arm {arm + 1}, joint {j - int(offsets[arm]) + 1})"
+
+    return names
+
+
+def _row_violation(limits, qp: QPSnapshot, qdd: np.ndarray, worst: float, tolerance: float) -> str | None:
+    """The worst row of ``G qdd <= h`` when it passes ``h`` by more than ``worst`` (relative to
+    ``max(1, tau_max)`` for a torque row, to ``max(1, |h|)`` otherwise), or None: a collision row
+    (m/s^2) names its pair, a torque row (N m) its arm and joint, any other row its index."""
+    step = qp.step
+    scale = getattr(qp.structure, "torque_limit", None)
+    if scale is None or len(scale) != qp.n_ineq:
+        scale = np.asarray(qp.h)
+    Gx = qp.G @ qdd
+    excess = (Gx - qp.h) / np.maximum(1.0, np.abs(scale))
+    excess = np.where(np.isnan(excess), np.inf, excess)
+    if not (excess.size and float(np.max(excess)) > worst):
+        return None
+    r = int(np.argmax(excess))
+    start, pairs = _collision_rows(limits, qp)
+    if start is not None and r >= start:  # a collision row (qpbench.model.collision), m/s^2
+        pair = describe_pair(pairs, r - start)
+        return (
+            f"step {step}: collision row {r} ({pair}): G qdd = {Gx[r]:.6g} m/s^2 passes h = {qp.h[r]:.6g} "
+            f"m/s^2 by {Gx[r] - qp.h[r]:.3g} m/s^2 (tolerance {tolerance:g} x max(1, |h|))"
+        )
+    if getattr(limits, "torque", None) is None:  # no torque rows: a row the builder did not label
+        return (
+            f"step {step}: row {r} of G: G qdd = {Gx[r]:.6g} passes h = {qp.h[r]:.6g} by {Gx[r] - qp.h[r]:.3g} "
+            f"(tolerance {tolerance:g} x max(1, |h|))"
+        )
+    return (
+        f"step {step}: torque row {r}{_row_names(qp)(r)}: G qdd = {Gx[r]:.6g} N m passes h = {qp.h[r]:.6g} N m by "
+        f"{Gx[r] - qp.h[r]:.3g} N m (tolerance {tolerance:g} x max(1, tau_max))"
+    )
 
 
 #: The kinds of :func:`worst_violation` (``violation_kind`` in the records), code -> name and unit.
