@@ -25,6 +25,7 @@ import argparse
 import copy
 import json
 import math
+import string
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -388,76 +389,50 @@ def write_study(
     return render_study(out)
 
 
+#: The study's opening paragraph (what it is an analogue of).
+INTRODUCTION = (
+    "An analogue of the paper's Fig. 5, not a reproduction: the paper runs UR5 arms on the pentagram (Sec. V-B "
+    "parameters) in CoppeliaSim (Sec. V-C); here the same task and gains drive the arms through their dynamics "
+    "in MuJoCo by computed torque, against the kinematic plant, and the same task under model mismatch and weak "
+    "motors."
+)
+#: What the table's columns mean; ``$transient`` (s) and ``$effort`` (the effort columns, or why absent).
+COLUMNS_TEXT = string.Template(
+    "`tracking_error_max` (m) after $transient s, `tracking_error_final` (m, worst arm at T), $effort"
+    "`joint_drift_max` = max |q(T) - q_d| (rad; – where not measured), `saturation_fraction`: the share of "
+    "(step, joint) pairs whose commanded torque passed its limit, `torque_max` (N m): the largest applied joint "
+    "torque."
+)
+EFFORT_TEXT = (
+    "`qdd_rms` (rad/s^2): the RMS of the commanded joint accelerations over every step and joint, "
+    "`torque_rms` (N m): the RMS of the applied joint torques over every step and joint, "
+)
+NO_EFFORT_TEXT = "(this study predates the `qdd_rms` and `torque_rms` columns) "
+
+
 def render_study(out: Path) -> Path:
     """Write ``report.md`` of a study directory from its ``study.csv``, ``run.json`` and figures."""
     out = Path(out)
     meta = json.loads((out / "run.json").read_text())
     table = pd.read_csv(out / "study.csv", converters={"reason": str})
-    resolved = meta["resolved_problem"]
-    metrics, mujoco = resolved["metrics"], resolved["simulation"].get("mujoco", {})
+    metrics = meta["resolved_problem"]["metrics"]
+    effort = EFFORT_TEXT if {"qdd_rms", "torque_rms"} <= set(table.columns) else NO_EFFORT_TEXT
     lines = [
-        f"# qpbench plant study: {meta['problem']}",
-        "",
-        "An analogue of the paper's Fig. 5, not a reproduction: the paper runs UR5 arms on the pentagram (Sec. V-B "
-        "parameters) in CoppeliaSim (Sec. V-C); here the same task and gains drive the arms through their dynamics "
-        "in MuJoCo by computed torque, against the kinematic plant, and the same task under model mismatch and weak "
-        "motors.",
-        "",
-        f"`{meta.get('command', 'python -m qpbench.apps.studies.plants')}`",
-        "",
-        f"- problem hash: `{meta['problem_hash']}`; seed {meta['seed']}; {resolved['arms']['count']} arms, "
-        f"{resolved['time']['duration']:g} s at tau = {resolved['time']['period']:g} s",
-        f"- MuJoCo plant: integrator {mujoco.get('integrator', 'RK4')}, {mujoco.get('substeps', 4)} substeps per "
-        "control period, computed torque `tau = M(q) qdd + n(q, qd)` from the controller's pinocchio model, "
-        "torque limits from the robot files",
-        f"- machine: {meta['machine']['cpu']}, {meta['machine']['cpu_count']} cores; threads {meta['threads']}",
-        "",
+        *_header(meta),
         "## Settings",
         "",
         "Each setting changes only the plant; the controller (the QP and its computed torque) is the same.",
         "",
-    ]
-    lines += [
-        f"- **{s['setting']}**: "
-        + (
-            "the accelerations integrated exactly (semi-implicit Euler)"
-            if s["mujoco"] is None
-            else (
-                "MuJoCo, " + (", ".join(f"`{k} = {v}`" for k, v in s["mujoco"].items()) or "the controller's own model")
-            )
-        )
-        for s in meta["settings"]
-    ]
-    lines += [
+        *(f"- **{s['setting']}**: {_setting_text(s['mujoco'])}" for s in meta["settings"]),
         "",
         "## Tracking and drift per setting and solver",
         "",
-        f"`tracking_error_max` (m) after {metrics['transient']:g} s, `tracking_error_final` (m, worst arm at T), "
-        + (
-            "`qdd_rms` (rad/s^2): the RMS of the commanded joint accelerations over every step and joint, "
-            "`torque_rms` (N m): the RMS of the applied joint torques over every step and joint, "
-            if {"qdd_rms", "torque_rms"} <= set(table.columns)
-            else "(this study predates the `qdd_rms` and `torque_rms` columns) "
-        )
-        + "`joint_drift_max` = max |q(T) - q_d| (rad; – where not measured), `saturation_fraction`: the share of "
-        "(step, joint) pairs whose commanded torque passed its limit, `torque_max` (N m): the largest applied joint "
-        "torque.",
+        COLUMNS_TEXT.substitute(transient=f"{metrics['transient']:g}", effort=effort),
         "",
         markdown_table(table, COLUMNS),
         "",
         *_effort(table),
-    ]
-    stopped = table[table["status"] != "solved"]
-    if len(stopped):
-        lines += [
-            "Runs that stopped early (the metrics of a stopped run cover the steps it ran; its drift is not measured):",
-            "",
-        ]
-        lines += [
-            f"- {r.setting} / {r.solver}: {r.status} at step {r.failed_step}: {r.reason}" for r in stopped.itertuples()
-        ]
-        lines.append("")
-    lines += [
+        *_stopped(table),
         "## Which solvers keep tracking",
         "",
         *_verdict(table, metrics["success_error"]),
@@ -476,6 +451,47 @@ def render_study(out: Path) -> Path:
             lines += [f"### {title}", "", f"![{title}]({path})", ""]
     write_text(out / "report.md", "\n".join(lines))
     return out / "report.md"
+
+
+def _header(meta: dict) -> list[str]:
+    """The title, the introduction, the command and the run's problem, plant and machine."""
+    resolved = meta["resolved_problem"]
+    mujoco = resolved["simulation"].get("mujoco", {})
+    return [
+        f"# qpbench plant study: {meta['problem']}",
+        "",
+        INTRODUCTION,
+        "",
+        f"`{meta.get('command', 'python -m qpbench.apps.studies.plants')}`",
+        "",
+        f"- problem hash: `{meta['problem_hash']}`; seed {meta['seed']}; {resolved['arms']['count']} arms, "
+        f"{resolved['time']['duration']:g} s at tau = {resolved['time']['period']:g} s",
+        f"- MuJoCo plant: integrator {mujoco.get('integrator', 'RK4')}, {mujoco.get('substeps', 4)} substeps per "
+        "control period, computed torque `tau = M(q) qdd + n(q, qd)` from the controller's pinocchio model, "
+        "torque limits from the robot files",
+        f"- machine: {meta['machine']['cpu']}, {meta['machine']['cpu_count']} cores; threads {meta['threads']}",
+        "",
+    ]
+
+
+def _setting_text(mujoco: dict | None) -> str:
+    """A setting's plant: the kinematic one (``mujoco`` None), or MuJoCo with its changes."""
+    if mujoco is None:
+        return "the accelerations integrated exactly (semi-implicit Euler)"
+    return "MuJoCo, " + (", ".join(f"`{k} = {v}`" for k, v in mujoco.items()) or "the controller's own model")
+
+
+def _stopped(table: pd.DataFrame) -> list[str]:
+    """The runs that stopped early, each with its step and reason (nothing when none did)."""
+    stopped = table[table["status"] != "solved"]
+    if not len(stopped):
+        return []
+    return [
+        "Runs that stopped early (the metrics of a stopped run cover the steps it ran; its drift is not measured):",
+        "",
+        *(f"- {r.setting} / {r.solver}: {r.status} at step {r.failed_step}: {r.reason}" for r in stopped.itertuples()),
+        "",
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
