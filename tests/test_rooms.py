@@ -37,7 +37,6 @@ LONG_FUNCTIONS = {
     "qpbench.report.limits": {"limits_section": 171},
     "qpbench.report.realtime": {"render_study": 164},  # issue 29
     "qpbench.report.run": {"render_markdown": 186},  # issue 28
-    "qpbench.spec.limits": {"validate_limits": 108},
 }
 
 #: Reach-ins into another module's private names, ``module: {the access}``, owned by work in

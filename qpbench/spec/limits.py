@@ -93,78 +93,14 @@ def validate_limits(
     torque = table.get("torque", False)
     if not isinstance(torque, bool):
         ck.fail("limits.torque", f"must be true or false, got {torque!r}")
-    apply = table.get("apply", list(KINDS))
-    if (
-        not isinstance(apply, list)
-        or (not apply and not torque)
-        or any(k not in KINDS for k in apply)
-        or len(set(apply)) != len(apply)
-    ):
-        what = "a list" if torque else "a non-empty list"
-        ck.fail("limits.apply", f"must be {what} of distinct names from {list(KINDS)}, got {apply!r}")
-    out: dict[str, Any] = {"apply": [k for k in KINDS if k in apply]}
+    out: dict[str, Any] = {"apply": _apply(ck, table, torque)}
     out["task"] = ck.choice("limits", "task", TASKS, "hard")
     if out["task"] == "soft":
         out["weight"] = ck.number("limits", "weight", positive=True)
     elif "weight" in table:
         ck.fail("limits.weight", 'applies to task = "soft" only')
-    out["position_stiffness"] = ck.number("limits", "position_stiffness", DEFAULTS["position_stiffness"], positive=True)
-    out["position_damping"] = ck.number("limits", "position_damping", DEFAULTS["position_damping"], positive=True)
-    out["velocity_gain"] = ck.number("limits", "velocity_gain", 1.0 / period, positive=True)
-    if "position" in out["apply"]:
-        why = position_gains_problem(out["position_stiffness"], out["position_damping"], period)
-        if why is not None:
-            ck.fail("limits.position_damping", f"{why} (time.period = {period} s)")
-    if "velocity" in out["apply"] and out["velocity_gain"] * period > 1 + 1e-12:
-        ck.fail(
-            "limits.velocity_gain",
-            f"velocity_gain * period = {out['velocity_gain'] * period:.4g} must be at "
-            "most 1 (the bound is exact for the integrator only then)",
-        )
-    overrides = table.get("overrides", [])
-    if not isinstance(overrides, list):
-        ck.fail(
-            "limits.overrides",
-            "must be a list of tables {arm?, joint, position_lower?, position_upper?, velocity?, acceleration?}",
-        )
-    count = len(robot_limits)
-    resolved_overrides = []
-    for k, item in enumerate(overrides, start=1):
-        field = f"limits.overrides[{k}]"
-        if not isinstance(item, dict) or "joint" not in item:
-            ck.fail(field, "must be a table with `joint` (1-based) and the limits it narrows")
-        extra = set(item) - OVERRIDE_KEYS
-        if extra:
-            ck.fail(f"{field}.{sorted(extra)[0]}", f"unknown key; an override takes {sorted(OVERRIDE_KEYS)}")
-        if "torque" in item and not torque:
-            ck.fail(f"{field}.torque", "narrows a torque limit, which applies with `torque = true` only")
-        arms = [item["arm"]] if "arm" in item else list(range(1, count + 1))
-        for arm in arms:
-            if isinstance(arm, bool) or not isinstance(arm, int) or not 1 <= arm <= count:
-                ck.fail(f"{field}.arm", f"must be an arm number in 1..{count}, got {arm!r}")
-            joint = item["joint"]
-            n = robot_limits[arm - 1]["velocity"].size
-            if isinstance(joint, bool) or not isinstance(joint, int) or not 1 <= joint <= n:
-                ck.fail(f"{field}.joint", f"must be a joint number in 1..{n} (arm {arm}), got {joint!r}")
-            for key in NARROWED:
-                if key not in item:
-                    continue
-                value = item[key]
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                    ck.fail(f"{field}.{key}", f"must be a finite number, got {value!r}")
-                current = robot_limits[arm - 1][key][joint - 1]
-                narrower = value >= current if key == "position_lower" else value <= current
-                if not narrower:
-                    ck.fail(
-                        f"{field}.{key}",
-                        f"{value} is not narrower than the robot's limit {current} "
-                        f"(arm {arm}, joint {joint}); an override may only narrow a limit",
-                    )
-                if key in ("velocity", "acceleration", "torque") and value <= 0:
-                    ck.fail(f"{field}.{key}", f"must be positive, got {value}")
-        entry = {key: item[key] for key in item}
-        resolved_overrides.append(entry)
-    out["overrides"] = resolved_overrides
+    _gains(ck, out, period)
+    out["overrides"] = _overrides(ck, table.get("overrides", []), torque, robot_limits)
     if torque:
         out["torque"] = True
         out["torque_scale"] = ck.number("limits", "torque_scale", 1.0, positive=True)
@@ -180,6 +116,93 @@ def validate_limits(
                 f"arm {arm}, joint {int(bad[0]) + 1}: position_lower is not below position_upper after the overrides",
             )
     return out
+
+
+def _apply(ck, table: dict[str, Any], torque: bool) -> list[str]:
+    """``apply``: distinct names from :data:`KINDS`, in that order; non-empty unless ``torque``."""
+    apply = table.get("apply", list(KINDS))
+    if (
+        not isinstance(apply, list)
+        or (not apply and not torque)
+        or any(k not in KINDS for k in apply)
+        or len(set(apply)) != len(apply)
+    ):
+        what = "a list" if torque else "a non-empty list"
+        ck.fail("limits.apply", f"must be {what} of distinct names from {list(KINDS)}, got {apply!r}")
+    return [k for k in KINDS if k in apply]
+
+
+def _gains(ck, out: dict[str, Any], period: float) -> None:
+    """The position stiffness and damping (1/s^2, 1/s) and the velocity gain (1/s, default
+    ``1/period``) into ``out``, checked against the control period ``period`` (s): the position
+    gains by :func:`position_gains_problem`, ``velocity_gain * period <= 1``."""
+    out["position_stiffness"] = ck.number("limits", "position_stiffness", DEFAULTS["position_stiffness"], positive=True)
+    out["position_damping"] = ck.number("limits", "position_damping", DEFAULTS["position_damping"], positive=True)
+    out["velocity_gain"] = ck.number("limits", "velocity_gain", 1.0 / period, positive=True)
+    if "position" in out["apply"]:
+        why = position_gains_problem(out["position_stiffness"], out["position_damping"], period)
+        if why is not None:
+            ck.fail("limits.position_damping", f"{why} (time.period = {period} s)")
+    if "velocity" in out["apply"] and out["velocity_gain"] * period > 1 + 1e-12:
+        ck.fail(
+            "limits.velocity_gain",
+            f"velocity_gain * period = {out['velocity_gain'] * period:.4g} must be at "
+            "most 1 (the bound is exact for the integrator only then)",
+        )
+
+
+def _overrides(ck, overrides: Any, torque: bool, robot_limits: list[dict[str, np.ndarray]]) -> list[dict[str, Any]]:
+    """The ``[[limits.overrides]]`` items, each checked (its keys, its arm, its joint, each limit
+    it narrows: finite, narrower than the robot's, positive where a magnitude)."""
+    if not isinstance(overrides, list):
+        ck.fail(
+            "limits.overrides",
+            "must be a list of tables {arm?, joint, position_lower?, position_upper?, velocity?, acceleration?}",
+        )
+    count = len(robot_limits)
+    resolved = []
+    for k, item in enumerate(overrides, start=1):
+        field = f"limits.overrides[{k}]"
+        if not isinstance(item, dict) or "joint" not in item:
+            ck.fail(field, "must be a table with `joint` (1-based) and the limits it narrows")
+        extra = set(item) - OVERRIDE_KEYS
+        if extra:
+            ck.fail(f"{field}.{sorted(extra)[0]}", f"unknown key; an override takes {sorted(OVERRIDE_KEYS)}")
+        if "torque" in item and not torque:
+            ck.fail(f"{field}.torque", "narrows a torque limit, which applies with `torque = true` only")
+        arms = [item["arm"]] if "arm" in item else list(range(1, count + 1))
+        for arm in arms:
+            if isinstance(arm, bool) or not isinstance(arm, int) or not 1 <= arm <= count:
+                ck.fail(f"{field}.arm", f"must be an arm number in 1..{count}, got {arm!r}")
+            _check_override(ck, field, item, arm, robot_limits[arm - 1])
+        resolved.append({key: item[key] for key in item})
+    return resolved
+
+
+def _check_override(ck, field: str, item: dict[str, Any], arm: int, robot: dict[str, np.ndarray]) -> None:
+    """One override ``item`` on arm ``arm`` (1-based) against that arm's robot limits ``robot``:
+    its joint in range, each value it narrows finite, narrower than the robot's (a lower bound
+    higher, an upper bound or a magnitude lower) and, for a magnitude, positive."""
+    joint = item["joint"]
+    n = robot["velocity"].size
+    if isinstance(joint, bool) or not isinstance(joint, int) or not 1 <= joint <= n:
+        ck.fail(f"{field}.joint", f"must be a joint number in 1..{n} (arm {arm}), got {joint!r}")
+    for key in NARROWED:
+        if key not in item:
+            continue
+        value = item[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            ck.fail(f"{field}.{key}", f"must be a finite number, got {value!r}")
+        current = robot[key][joint - 1]
+        narrower = value >= current if key == "position_lower" else value <= current
+        if not narrower:
+            ck.fail(
+                f"{field}.{key}",
+                f"{value} is not narrower than the robot's limit {current} "
+                f"(arm {arm}, joint {joint}); an override may only narrow a limit",
+            )
+        if key in ("velocity", "acceleration", "torque") and value <= 0:
+            ck.fail(f"{field}.{key}", f"must be positive, got {value}")
 
 
 def team_limits(
