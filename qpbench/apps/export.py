@@ -134,6 +134,27 @@ def export_sequence(
     Returns:
         the manifest written.
     """
+    _check_arguments(problem, out_dir, steps, qp_format)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    writer = SequenceWriter(out_dir, qp_format)
+    instance = instantiate(problem)
+    result = rollout(
+        problem,
+        create_backend(reference_backend(instance.builder)),
+        instance=instance,
+        steps=steps,
+        on_qp=writer.save,
+        on_step=on_step,
+    )
+    writer.write_states()
+    manifest = _manifest(problem, result, writer, run_id)
+    write_text(out_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def _check_arguments(problem: Problem, out_dir: str | Path, steps: int | None, qp_format: str) -> None:
+    """:func:`export_sequence`'s arguments, each refused with an error naming it."""
     if qp_format not in QP_FILE_FORMATS:
         raise ValueError(f"qp_format must be one of {list(QP_FILE_FORMATS)}, got {qp_format!r}")
     if not isinstance(problem, Problem):
@@ -145,68 +166,83 @@ def export_sequence(
             f"export_sequence(): argument 'out_dir' must be a folder path, got {type(out_dir).__name__} {out_dir!r:.60}"
         )
     check_steps("export_sequence", steps)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    states: dict[str, list] = {"step": [], "t": [], "q": [], "qd": []}
-    chosen: list[str] = []
 
-    reference = StepReference()
 
-    def save(qp: QPSnapshot) -> None:
-        if not chosen:
-            chosen.append(("sparse" if qp.is_sparse else "dense") if qp_format == "auto" else qp_format)
-        solution = step_arrays(reference.solve(qp))  # the step's reference: primal, duals, active set
-        if chosen[0] == "sparse":
+class SequenceWriter:
+    """Writes each QP of an export with its reference (:class:`StepReference`: primal, duals,
+    active set) into ``out_dir``, one file a step (:func:`step_file`) in the format ``qp_format``
+    (``auto``: the first snapshot's, sparse or dense), and keeps each step's state ``(t, q, qd)``
+    for :data:`STATES`."""
 
-            def writer(tmp: Path) -> None:
-                with open(tmp, "wb") as handle:
-                    save_qp_sparse(qp, handle, solution)
-        else:
-            exported = qp.dense().to_qpsolvers()
+    def __init__(self, out_dir: Path, qp_format: str) -> None:
+        self.out_dir = out_dir
+        self.qp_format = qp_format
+        self.chosen: str | None = None  # the format of the files, decided on the first QP
+        self.states: dict[str, list] = {"step": [], "t": [], "q": [], "qd": []}
+        self.reference = StepReference()
 
-            def writer(tmp: Path) -> None:
-                with open(tmp, "wb") as handle:  # the keys of qpsolvers.Problem.save, and the reference
-                    np.savez(
-                        handle,
-                        P=exported.P,
-                        q=exported.q,
-                        G=np.array(exported.G),
-                        h=np.array(exported.h),
-                        A=np.array(exported.A),
-                        b=np.array(exported.b),
-                        lb=np.array(exported.lb),
-                        ub=np.array(exported.ub),
-                        **solution,
-                    )
+    def save(self, qp: QPSnapshot) -> None:
+        """Write ``qp`` and its reference solution, and keep its state (the rollout's ``on_qp``)."""
+        if self.chosen is None:
+            self.chosen = ("sparse" if qp.is_sparse else "dense") if self.qp_format == "auto" else self.qp_format
+        solution = step_arrays(self.reference.solve(qp))  # the step's reference: primal, duals, active set
+        write_with(self.out_dir / step_file(qp.step), _qp_writer(qp, self.chosen, solution))
+        self.states["step"].append(qp.step)
+        self.states["t"].append(qp.t)
+        self.states["q"].append(qp.q_state.copy())
+        self.states["qd"].append(qp.qd_state.copy())
 
-        write_with(out_dir / step_file(qp.step), writer)
-        states["step"].append(qp.step)
-        states["t"].append(qp.t)
-        states["q"].append(qp.q_state.copy())
-        states["qd"].append(qp.qd_state.copy())
+    def write_states(self) -> None:
+        """The states of every step written, as :data:`STATES` (``step``, ``t`` s, ``q`` rad, ``qd`` rad/s)."""
+        states = self.states
 
-    instance = instantiate(problem)
-    result = rollout(
-        problem,
-        create_backend(reference_backend(instance.builder)),
-        instance=instance,
-        steps=steps,
-        on_qp=save,
-        on_step=on_step,
-    )
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as handle:
+                np.savez(
+                    handle,
+                    step=np.array(states["step"], dtype=np.int64),
+                    t=np.array(states["t"]),
+                    q=np.array(states["q"]),
+                    qd=np.array(states["qd"]),
+                )
 
-    def write_states(tmp: Path) -> None:
-        with open(tmp, "wb") as handle:
+        write_with(self.out_dir / STATES, write)
+
+
+def _qp_writer(qp: QPSnapshot, chosen: str, solution: dict[str, np.ndarray]):
+    """A writer of ``qp`` and ``solution`` to a temporary path (for :func:`write_with`): CSC arrays
+    (:func:`save_qp_sparse`) for ``sparse``, else the keys of ``qpsolvers.Problem.save``."""
+    if chosen == "sparse":
+
+        def writer(tmp: Path) -> None:
+            with open(tmp, "wb") as handle:
+                save_qp_sparse(qp, handle, solution)
+
+        return writer
+    exported = qp.dense().to_qpsolvers()
+
+    def writer(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:  # the keys of qpsolvers.Problem.save, and the reference
             np.savez(
                 handle,
-                step=np.array(states["step"], dtype=np.int64),
-                t=np.array(states["t"]),
-                q=np.array(states["q"]),
-                qd=np.array(states["qd"]),
+                P=exported.P,
+                q=exported.q,
+                G=np.array(exported.G),
+                h=np.array(exported.h),
+                A=np.array(exported.A),
+                b=np.array(exported.b),
+                lb=np.array(exported.lb),
+                ub=np.array(exported.ub),
+                **solution,
             )
 
-    write_with(out_dir / STATES, write_states)
-    manifest = {
+    return writer
+
+
+def _manifest(problem: Problem, result, writer: SequenceWriter, run_id: str | None) -> dict[str, Any]:
+    """The export's ``manifest.json``: the format, the problem (resolved, hash, seed, graph), the
+    steps written and how the rollout ended."""
+    return {
         "format": "qpbench-qp-sequence/1",
         "kind": "export",
         "run_id": run_id,
@@ -214,7 +250,7 @@ def export_sequence(
         "qpbench": __version__,
         "qp_file_format": (
             f"sparse: {SPARSE_FORMAT} (CSC arrays, numpy .npz)"
-            if chosen and chosen[0] == "sparse"
+            if writer.chosen == "sparse"
             else "dense: qpsolvers.Problem.save (numpy .npz)"
         ),
         "problem": problem.resolved,
@@ -224,7 +260,7 @@ def export_sequence(
             "adjacency": problem_topology(problem).adjacency.tolist(),
             "pinning": problem_topology(problem).pinning.tolist(),
         },
-        "steps": len(states["step"]),
+        "steps": len(writer.states["step"]),
         "period": problem.period,
         "status": result.status,
         "failed_step": result.failed_step,
@@ -232,8 +268,6 @@ def export_sequence(
         "variables": int(sum(result.joints_per_arm)),
         "equalities": 3 * len(result.joints_per_arm),
     }
-    write_text(out_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n")
-    return manifest
 
 
 def load_manifest(export_dir: str | Path) -> dict[str, Any]:
