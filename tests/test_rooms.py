@@ -27,7 +27,6 @@ MAX_LINES = 80
 #: the numba kernels and their argument lists (backends: issue 30), the report renderers others edit
 #: (report/run, realtime, bench), export.
 LONG_FUNCTIONS = {
-    "qpbench.apps.orchestrate": {"execute": 126},  # issue 28
     "qpbench.backends._bounded": {"bounded_arm_solves": 101, "_dual_active_set": 102, "bounded_torque_arm_solves": 177},
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
     "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30

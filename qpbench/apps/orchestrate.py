@@ -420,11 +420,7 @@ def execute(
     result.admitted = closed + (admit_entries(problem, spec.solvers, "open", spec.guard.budget) if spec.open else [])
     if spec.out is not None:
         _check_memory(spec, result)  # refuses, with the way out, a run that would not fit in memory
-        output = OutputDirectory(spec.out, "run", problem.hash, force=spec.force, problem_name=problem.name)
-        if output.replaces:
-            say(f"qpbench: note: {output.replaces}")
-        for stale in output.removed:
-            say(f"qpbench: note: removed {stale.name}, left beside --out by a run that was killed")
+        output = _output(spec, say)
     try:  # the staging folder goes with any error (and Ctrl-C with no checkpoint to keep)
         cache = _cache(spec, say)
         if output is not None:
@@ -434,57 +430,10 @@ def execute(
             result.timer_overhead_ns = timer_overhead_ns()
             try:
                 if spec.closed:
-                    instance = instance or instantiate(problem)
-                    result.rollouts = closed_loop(problem, closed, instance, progress, spec.guard, checkpoints)
-                    for run in result.rollouts:
-                        if not run.completed:
-                            where = f" at step {run.failed_step}" if run.failed_step is not None else ""
-                            say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
-                    if spec.theory:
-                        result.theory = _theory(spec, noise, closed, result.rollouts, instance, twins)
-                    if (
-                        spec.limit_costs and problem.limits is not None and problem.collision is None
-                    ):  # (cost loops: exact-structured)
-                        base = next(
-                            (
-                                run
-                                for entry, run in zip(spec.solvers, result.rollouts)
-                                if entry.backend == COST_BACKEND and not entry.settings
-                            ),
-                            None,
-                        )
-                        result.limit_costs = limit_costs(problem, base, noise=spec.noise, instance=instance)
+                    loop = ClosedLoopRun(spec, closed, progress, checkpoints, say)
+                    loop.run(result, instance or instantiate(problem), noise, twins)
                 if spec.open:
-                    if progress is not None:
-                        say(
-                            f"open loop: replaying the reference sequence of {problem.name} through "
-                            f"{len(spec.solvers)} solver(s)"
-                        )
-                    try:
-                        sequence = reference_sequence(problem, spec.steps, cache, progress=progress)
-                        result.replays = open_loop(
-                            problem,
-                            [item for item in result.admitted if item.mode != "closed"],
-                            sequence=sequence,
-                            steps=spec.steps,
-                            cache_dir=cache,
-                            guard=spec.guard,
-                            checkpoints=checkpoints,
-                            progress=progress,
-                        )
-                    except NoReferenceError as exc:
-                        result.notes.append(f"no open loop: {exc}")
-                        say(f"qpbench: {exc}")
-                    else:
-                        result.settings_groups = settings_group_rows(
-                            problem, list(spec.solvers), spec.settings_groups, result.replays, sequence, spec.guard
-                        )
-                        if sequence.limits is not None:  # the reference's active set (qpbench.analysis.warm_start)
-                            changes = active_set_changes(sequence.limits)
-                            result.active_set_changes = {
-                                "step": steps_and_times(sequence.qps)[0].tolist(),  # (no QP rebuilt)
-                                **{k: v.tolist() for k, v in changes.items()},
-                            }
+                    _open_loop(spec, result, cache, progress, checkpoints, say)
                 _say_resumed(result, checkpoints, say)
             except KeyboardInterrupt:
                 if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
@@ -505,6 +454,96 @@ def execute(
             output.discard()
         raise
     return result
+
+
+def _output(spec: RunSpec, say: Callable[[str], None]) -> OutputDirectory:
+    """``spec.out`` as an :class:`OutputDirectory` (checked before any work), saying what it
+    replaces and which stale staging folders it removed."""
+    problem = spec.problem
+    output = OutputDirectory(spec.out, "run", problem.hash, force=spec.force, problem_name=problem.name)
+    if output.replaces:
+        say(f"qpbench: note: {output.replaces}")
+    for stale in output.removed:
+        say(f"qpbench: note: removed {stale.name}, left beside --out by a run that was killed")
+    return output
+
+
+@dataclass
+class ClosedLoopRun:
+    """The closed loop of a run: its admitted entries' rollouts, then the theory rows and the
+    limits' costs the spec asks for, into a :class:`RunResult`."""
+
+    spec: RunSpec
+    admitted: list
+    progress: Progress | None
+    checkpoints: Checkpoints | None
+    say: Callable[[str], None]
+
+    def run(self, result: RunResult, instance, noise, twins: dict[str, Rollout] | None) -> None:
+        """Run every admitted entry from ``instance``, say each rollout that did not complete, and
+        add the theory rows (of the resolved ``noise``; ``twins``: the noise-free twins' cache)
+        and the limits' costs."""
+        spec, problem = self.spec, self.spec.problem
+        result.rollouts = closed_loop(problem, self.admitted, instance, self.progress, spec.guard, self.checkpoints)
+        for run in result.rollouts:
+            if not run.completed:
+                where = f" at step {run.failed_step}" if run.failed_step is not None else ""
+                self.say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
+        if spec.theory:
+            result.theory = _theory(spec, noise, self.admitted, result.rollouts, instance, twins)
+        if (
+            spec.limit_costs and problem.limits is not None and problem.collision is None
+        ):  # (cost loops: exact-structured)
+            base = next(
+                (
+                    run
+                    for entry, run in zip(spec.solvers, result.rollouts)
+                    if entry.backend == COST_BACKEND and not entry.settings
+                ),
+                None,
+            )
+            result.limit_costs = limit_costs(problem, base, noise=spec.noise, instance=instance)
+
+
+def _open_loop(
+    spec: RunSpec,
+    result: RunResult,
+    cache,
+    progress: Progress | None,
+    checkpoints: Checkpoints | None,
+    say: Callable[[str], None],
+) -> None:
+    """The open loop of a run: the reference sequence (from ``cache`` when it holds it) replayed
+    through the admitted entries, the settings groups' rows and the reference's active-set
+    changes, into ``result``; a sequence without a reference is a note, not an error."""
+    problem = spec.problem
+    if progress is not None:
+        say(f"open loop: replaying the reference sequence of {problem.name} through {len(spec.solvers)} solver(s)")
+    try:
+        sequence = reference_sequence(problem, spec.steps, cache, progress=progress)
+        result.replays = open_loop(
+            problem,
+            [item for item in result.admitted if item.mode != "closed"],
+            sequence=sequence,
+            steps=spec.steps,
+            cache_dir=cache,
+            guard=spec.guard,
+            checkpoints=checkpoints,
+            progress=progress,
+        )
+    except NoReferenceError as exc:
+        result.notes.append(f"no open loop: {exc}")
+        say(f"qpbench: {exc}")
+        return
+    result.settings_groups = settings_group_rows(
+        problem, list(spec.solvers), spec.settings_groups, result.replays, sequence, spec.guard
+    )
+    if sequence.limits is not None:  # the reference's active set (qpbench.analysis.warm_start)
+        changes = active_set_changes(sequence.limits)
+        result.active_set_changes = {
+            "step": steps_and_times(sequence.qps)[0].tolist(),  # (no QP rebuilt)
+            **{k: v.tolist() for k, v in changes.items()},
+        }
 
 
 def _say_resumed(result: RunResult, checkpoints: Checkpoints | None, say: Callable[[str], None]) -> None:
