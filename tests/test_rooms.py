@@ -34,7 +34,6 @@ LONG_FUNCTIONS = {
     "qpbench.report.distributed": {"write_report": 145},
     "qpbench.report.limits": {"limits_section": 171},
     "qpbench.report.realtime": {"render_study": 164},  # issue 29
-    "qpbench.report.run": {"render_markdown": 186},  # issue 28
 }
 
 #: Reach-ins into another module's private names, ``module: {the access}``, owned by work in

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import shutil
+import string
 from pathlib import Path
 from typing import Any
 
@@ -587,6 +588,79 @@ def theory_section(theory: pd.DataFrame) -> list[str]:
     return [" ".join(text), "", markdown_table(theory, [c for c in THEORY_COLUMNS if c in theory.columns]), ""]
 
 
+#: The closed loop's task-metric columns; the task residual's go after ``tracking_error_final``.
+CLOSED_TASK_COLUMNS = [
+    "solver",
+    "status",
+    "verdict",
+    "success",
+    "tracking_error_max",
+    "tracking_error_rms",
+    "tracking_error_final",
+]
+CLOSED_MOTION_COLUMNS = ["consensus_error_max", "joint_drift_max", "qd_norm_max", "qdd_norm_max", "qdd_norm_rms"]
+#: The closed loop's runtime columns.
+CLOSED_RUNTIME_COLUMNS = [
+    "solver",
+    "steps_solved",
+    "solve_time_median_us",
+    "solve_time_p95_us",
+    "solve_time_p99_us",
+    "solve_time_max_us",
+    "iterations_mean",
+    "setup_time_us",
+    "build_time_median_us",
+]
+#: The open loop's table ranked by accuracy.
+OPEN_ACCURACY_COLUMNS = [
+    "rank_accuracy",
+    "solver",
+    "success_rate",
+    "primal_error_rel_median",
+    "primal_error_rel_max",
+    "primal_residual_median",
+    "dual_residual_median",
+    "duality_gap_median",
+    "objective_gap_rel_median",
+    "kkt_residual_median",
+]
+#: The open loop's table ranked by runtime.
+OPEN_RUNTIME_COLUMNS = [
+    "rank_runtime",
+    "solver",
+    "warm_start",
+    "solve_time_median_us",
+    "solve_time_p95_us",
+    "solve_time_p99_us",
+    "solve_time_max_us",
+    "iterations_mean",
+    "setup_time_us",
+    "convert_time_median_us",
+]
+#: What the closed loop's task table shows; ``$transient`` (s), ``$success_error`` (m).
+CLOSED_TASK_TEXT = string.Template(
+    "Each solver drives the arms itself. Tracking error `||f_i(q_i) - h_i - r_d(t)||` in m, maximum and "
+    "RMS over every arm for `t >= $transient` s; `verdict` (docs/verdicts.md): "
+    "`solved` when completed with every checked limit held and "
+    "`tracking_error_max <= $success_error` m (or the reference loop's error when "
+    "it does not track), `degraded`, `failed`, `diverged`, `not-applicable`; `success`: `solved`; joint "
+    "drift `max |q(T) - q_d|` in rad."
+)
+#: Added to :data:`CLOSED_TASK_TEXT` when the summary has the task residual's columns.
+TASK_RESIDUAL_TEXT = (
+    " Task residual `||A_eq x - b_eq||` of scheme (10) in m/s^2, median and maximum over the solved "
+    "steps (joint limits: what the task gives up for them)."
+)
+#: What the open loop is and how its accuracy is measured.
+OPEN_LOOP_TEXT = (
+    "The QP sequence of the exact backend's closed-loop run, fed to every solver in order; solvers that "
+    "warm start run warm, and cold too where the solver configuration asks (its `cold` key). Accuracy "
+    "against the exact KKT solution (see `qpbench.analysis.accuracy`): "
+    "relative primal error `||x - x*|| / max(1, ||x*||)`, primal and dual residuals and duality gap as "
+    "qpbenchmark defines them, medians over the steps."
+)
+
+
 def render_markdown(
     meta: dict[str, Any],
     summary: pd.DataFrame | None,
@@ -595,6 +669,22 @@ def render_markdown(
     figures: list[tuple[str, str]],
 ) -> str:
     """``report.md``: header, comparison tables, figures."""
+    lines = _header_lines(meta)
+    if summary is not None:
+        lines += _closed_loop_lines(meta, summary)
+    if table is not None:
+        lines += _open_loop_lines(meta, table)
+    if theory is not None:
+        lines += ["## Noise: theory against measurement", "", *theory_section(theory)]
+    lines += ["## Figures", ""]
+    for caption, name in figures:
+        lines += [f"### {caption}", "", f"![{caption}](figures/{name})", ""]
+    return "\n".join(lines)
+
+
+def _header_lines(meta: dict[str, Any]) -> list[str]:
+    """The report's title and its list of what ran where: the problem, the machine, the solvers
+    and versions, how times and records were taken, the memory, the guard and the run's notes."""
     m = meta["machine"]
     versions = ", ".join(f"{k} {v}" for k, v in meta["packages"].items() if v)
     solvers = ", ".join(f"{name} ({info.get('version', '?')})" for name, info in meta["solvers"].items())
@@ -623,6 +713,16 @@ def render_markdown(
         + ("every step" if every == 1 else f"every {every}th step (the last, and each joint's extremes)")
         + "; the tables use every step",
     ]
+    lines += _memory_and_guard_lines(meta)
+    lines += [f"- **note:** {note}" for note in meta.get("notes", [])]
+    lines.append("")
+    return lines
+
+
+def _memory_and_guard_lines(meta: dict[str, Any]) -> list[str]:
+    """The header's memory line (peak resident memory, MiB, and the estimate) and guard line
+    (the time budgets, s, and whether each backend ran in its own process), when recorded."""
+    lines = []
     memory = meta.get("memory")
     if memory:
         lines.append(
@@ -640,133 +740,66 @@ def render_markdown(
             f"- guard: per-step time budget {guard.get('step_s')} s, per-run {guard.get('run_s')} s; "
             + ("each backend in its own worker process" if guard.get("isolate") else "in-process")
         )
-    for note in meta.get("notes", []):
-        lines.append(f"- **note:** {note}")
-    lines.append("")
-    if summary is not None:
-        lines += [
-            "## Closed loop: task metrics",
-            "",
-            "Each solver drives the arms itself. Tracking error `||f_i(q_i) - h_i - r_d(t)||` in m, maximum and "
-            f"RMS over every arm for `t >= {resolved['metrics']['transient']}` s; `verdict` (docs/verdicts.md): "
-            "`solved` when completed with every checked limit held and "
-            f"`tracking_error_max <= {resolved['metrics']['success_error']}` m (or the reference loop's error when "
-            "it does not track), `degraded`, `failed`, `diverged`, `not-applicable`; `success`: `solved`; joint "
-            "drift `max |q(T) - q_d|` in rad."
-            + (
-                " Task residual `||A_eq x - b_eq||` of scheme (10) in m/s^2, median and maximum over the solved "
-                "steps (joint limits: what the task gives up for them)."
-                if _task_residual_columns(summary)
-                else ""
-            ),
-            "",
-            markdown_table(
-                summary,
-                [
-                    "solver",
-                    "status",
-                    "verdict",
-                    "success",
-                    "tracking_error_max",
-                    "tracking_error_rms",
-                    "tracking_error_final",
-                    *_task_residual_columns(summary),
-                    "consensus_error_max",
-                    "joint_drift_max",
-                    "qd_norm_max",
-                    "qdd_norm_max",
-                    "qdd_norm_rms",
-                ],
-            ),
-            "",
-            "## Closed loop: runtime",
-            "",
-            "Per-step solve time in microseconds; setup once per run.",
-            "",
-            markdown_table(
-                summary,
-                [
-                    "solver",
-                    "steps_solved",
-                    "solve_time_median_us",
-                    "solve_time_p95_us",
-                    "solve_time_p99_us",
-                    "solve_time_max_us",
-                    "iterations_mean",
-                    "setup_time_us",
-                    "build_time_median_us",
-                ],
-            ),
-            "",
-        ]
-        lines += _realtime_lines(resolved, summary)
-        lines += timing_lines(meta, summary)  # qpbench.report.timing: load, worst cases
-        lines += _warnings(summary)
-        lines += _failure_lines(summary)
-        lines += explanation_lines(meta, summary)  # qpbench.report.explanations
-    if table is not None:
-        lines += [
-            "## Open loop: every solver on the same QPs",
-            "",
-            "The QP sequence of the exact backend's closed-loop run, fed to every solver in order; solvers that "
-            "warm start run warm, and cold too where the solver configuration asks (its `cold` key). Accuracy "
-            "against the exact KKT solution (see `qpbench.analysis.accuracy`): "
-            "relative primal error `||x - x*|| / max(1, ||x*||)`, primal and dual residuals and duality gap as "
-            "qpbenchmark defines them, medians over the steps.",
-            "",
-            "### Ranked by accuracy",
-            "",
-            markdown_table(
-                table.sort_values(["rank_accuracy", "solver"]),
-                [
-                    "rank_accuracy",
-                    "solver",
-                    "success_rate",
-                    "primal_error_rel_median",
-                    "primal_error_rel_max",
-                    "primal_residual_median",
-                    "dual_residual_median",
-                    "duality_gap_median",
-                    "objective_gap_rel_median",
-                    "kkt_residual_median",
-                ],
-            ),
-            "",
-            *_warnings(table),
-            "### Ranked by runtime",
-            "",
-            markdown_table(
-                table.sort_values(["rank_runtime", "solver"]),
-                [
-                    "rank_runtime",
-                    "solver",
-                    "warm_start",
-                    "solve_time_median_us",
-                    "solve_time_p95_us",
-                    "solve_time_p99_us",
-                    "solve_time_max_us",
-                    "iterations_mean",
-                    "setup_time_us",
-                    "convert_time_median_us",
-                ],
-            ),
-            "",
-        ]
-        lines += settings_groups_section(meta)  # qpbench.report.open_loop
-        if "failure_reason" in table.columns:
-            reasons = table["failure_reason"]
-            failing = table[reasons.notna() & (reasons.astype(str) != "")]
-            if len(failing):
-                lines += ["### Open-loop failures", ""]
-                for _, row in failing.iterrows():
-                    lines.append(f"- {row['solver']}: {row['failure_reason']}")
-                lines.append("")
-    if theory is not None:
-        lines += ["## Noise: theory against measurement", "", *theory_section(theory)]
-    lines += ["## Figures", ""]
-    for caption, name in figures:
-        lines += [f"### {caption}", "", f"![{caption}](figures/{name})", ""]
-    return "\n".join(lines)
+    return lines
+
+
+def _closed_loop_lines(meta: dict[str, Any], summary: pd.DataFrame) -> list[str]:
+    """The closed loop's sections: task metrics, runtime, real time, the CPU clocks, warnings,
+    failures and the explanations of what the rows show."""
+    resolved = meta["resolved_problem"]
+    residual = _task_residual_columns(summary)
+    text = CLOSED_TASK_TEXT.substitute(
+        transient=resolved["metrics"]["transient"], success_error=resolved["metrics"]["success_error"]
+    )
+    lines = [
+        "## Closed loop: task metrics",
+        "",
+        text + (TASK_RESIDUAL_TEXT if residual else ""),
+        "",
+        markdown_table(summary, [*CLOSED_TASK_COLUMNS, *residual, *CLOSED_MOTION_COLUMNS]),
+        "",
+        "## Closed loop: runtime",
+        "",
+        "Per-step solve time in microseconds; setup once per run.",
+        "",
+        markdown_table(summary, CLOSED_RUNTIME_COLUMNS),
+        "",
+    ]
+    lines += _realtime_lines(resolved, summary)
+    lines += timing_lines(meta, summary)  # qpbench.report.timing: load, worst cases
+    lines += _warnings(summary)
+    lines += _failure_lines(summary)
+    lines += explanation_lines(meta, summary)  # qpbench.report.explanations
+    return lines
+
+
+def _open_loop_lines(meta: dict[str, Any], table: pd.DataFrame) -> list[str]:
+    """The open loop's sections: ranked by accuracy and by runtime, the settings groups, and the
+    failures with their reasons."""
+    lines = [
+        "## Open loop: every solver on the same QPs",
+        "",
+        OPEN_LOOP_TEXT,
+        "",
+        "### Ranked by accuracy",
+        "",
+        markdown_table(table.sort_values(["rank_accuracy", "solver"]), OPEN_ACCURACY_COLUMNS),
+        "",
+        *_warnings(table),
+        "### Ranked by runtime",
+        "",
+        markdown_table(table.sort_values(["rank_runtime", "solver"]), OPEN_RUNTIME_COLUMNS),
+        "",
+    ]
+    lines += settings_groups_section(meta)  # qpbench.report.open_loop
+    if "failure_reason" in table.columns:
+        reasons = table["failure_reason"]
+        failing = table[reasons.notna() & (reasons.astype(str) != "")]
+        if len(failing):
+            lines += ["### Open-loop failures", ""]
+            lines += [f"- {row['solver']}: {row['failure_reason']}" for _, row in failing.iterrows()]
+            lines.append("")
+    return lines
 
 
 def _realtime_lines(resolved: dict[str, Any], summary: pd.DataFrame) -> list[str]:
