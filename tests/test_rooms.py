@@ -32,7 +32,6 @@ LONG_FUNCTIONS = {
     "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
     "qpbench.report.bench": {"targets": 132, "render_bench": 167},
     "qpbench.report.distributed": {"write_report": 145},
-    "qpbench.report.limits": {"limits_section": 171},
     "qpbench.report.realtime": {"render_study": 164},  # issue 29
 }
 
@@ -56,8 +55,6 @@ PRIVATE_ACCESS = {
     "qpbench.backends.neural_fb": {"qpbench.backends.neural._advance", "qpbench.backends.neural._Dynamic"},  # issue 30
     "qpbench.backends.qpalm_": {"self._rows._values"},  # issue 30
     "qpbench.model.scheme": {"self.structured._identity", "self.plain._identity"},  # issue 30 (kernels)
-    "qpbench.report.limits": {"qpbench.report.figures._save"},
-    "qpbench.report.realtime": {"qpbench.report.figures._save"},  # issue 29
     "qpbench.report.robustness": {"qpbench.report.run._read", "qpbench.report.run._read_meta"},
 }
 

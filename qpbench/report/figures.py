@@ -62,7 +62,8 @@ def _arm_colours(s: int) -> list[tuple[int, tuple]]:
     return [(int(i), cmap(i / max(1, s - 1))) for i in shown]
 
 
-def _save(fig, target: Path) -> None:
+def save_figure(fig, target: Path) -> None:
+    """Write ``fig`` to ``target`` as a PNG (110 dpi, laid out tight) atomically, and close it."""
     fig.tight_layout()
     write_with(target, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
@@ -123,7 +124,7 @@ def point_to_point_figure(rollout: Rollout, target: Path) -> None:
     fig.axes[-1].legend(fontsize=7, ncol=2)
     _joint_panel(fig.add_subplot(1, 3, 3), rollout, rollout.qdd, "qdd (rad/s²)", "(c) joint accelerations")
     fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def tracking_figure(rollout: Rollout, target: Path) -> None:
@@ -162,7 +163,7 @@ def tracking_figure(rollout: Rollout, target: Path) -> None:
     _joint_panel(axes[1, 1], rollout, rollout.qd, "qd (rad/s)", "(e) joint velocities")
     _joint_panel(axes[1, 2], rollout, rollout.qdd, "qdd (rad/s²)", "(f) joint accelerations")
     fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def performance_figure(rollout: Rollout, target: Path) -> None:
@@ -194,7 +195,7 @@ def performance_figure(rollout: Rollout, target: Path) -> None:
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=6, ncol=2)
     fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def runtime_ecdf_figure(
@@ -212,7 +213,7 @@ def runtime_ecdf_figure(
             continue
         ax.step(values, np.arange(1, values.size + 1) / values.size, where="post", label=label, color=colour, lw=1.2)
     _fraction_axes(ax, "solve time per step (µs)", "fraction of steps", title)
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def _fraction_axes(ax, xlabel: str, ylabel: str, title: str) -> None:
@@ -240,7 +241,7 @@ def accuracy_runtime_figure(points: list[tuple[str, float, float]], target: Path
     ax.grid(True, which="both", alpha=0.3)
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, loc="best")
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def performance_profile_figure(profile: dict[str, tuple[np.ndarray, np.ndarray]], target: Path, title: str) -> None:
@@ -252,7 +253,7 @@ def performance_profile_figure(profile: dict[str, tuple[np.ndarray, np.ndarray]]
     _fraction_axes(
         ax, "performance ratio tau (time / best time on the problem)", "fraction of problems within tau", title
     )
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def robustness_figure(frame, metric: str, ylabel: str, target: Path, title: str) -> None:
@@ -283,4 +284,4 @@ def robustness_figure(frame, metric: str, ylabel: str, target: Path, title: str)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=11)
-    _save(fig, target)
+    save_figure(fig, target)

@@ -20,6 +20,7 @@ from the run's saved records alone:
 
 from __future__ import annotations
 
+import string
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,7 @@ from qpbench.analysis.binding import BOUND_TYPES, TOLERANCE
 from qpbench.analysis.infeasibility import COLUMNS
 from qpbench.core.robot import description_from_table, team_joint_limits
 from qpbench.core.status import NOT_APPLICABLE
-from qpbench.report.figures import _save
+from qpbench.report.figures import save_figure
 from qpbench.report.markdown import markdown_table
 from qpbench.spec.limits import team_limits
 
@@ -93,6 +94,28 @@ def usage(rows: pd.DataFrame, arms: list[dict[str, np.ndarray]]) -> dict[str, np
     return out
 
 
+#: How the usage table is read; the binding shares' columns add :data:`ACTIVE_TEXT`.
+USAGE_TEXT = (
+    "Largest normalised usage over the joints and the run (1: on the limit; the test suite holds "
+    "every joint to its limits to 1e-9)"
+)
+ACTIVE_TEXT = string.Template(
+    ", and the share of the closed-loop steps each limit type binds (`*_active`: some joint's "
+    "acceleration on that type's bound, or its torque on its limit, within $tolerance "
+    "max(1, |bound|); `qpbench.analysis.binding`)"
+)
+ACTIVE_SET_TEXT = (
+    "Share of the steps with a bound (or a row of `G x <= h`, the torque limits) active at the "
+    "solver's point, and the most active at once."
+)
+VIOLATIONS_TEXT = (
+    "Largest violation over the steps of each constraint family and the task residual `||A_eq x - b_eq||` (m/s^2)."
+)
+#: The limit types of the usage figure and table, in order.
+USAGE_KINDS = ("position", "velocity", "acceleration")
+WARM_COLUMNS = ["solver", "warm_start", "iterations_mean", "solve_time_median_us", "solve_time_p95_us"]
+
+
 def limits_section(
     meta: dict[str, Any],
     summary: pd.DataFrame | None,
@@ -105,8 +128,7 @@ def limits_section(
     """The Markdown of the section (figures written into ``figures_dir``); ``costs`` is the run's
     ``limit_costs.csv`` (None when the run has none)."""
 
-    resolved = meta["resolved_problem"]
-    spec = resolved["limits"]
+    spec = meta["resolved_problem"]["limits"]
     lines = [
         "## Joint limits",
         "",
@@ -118,152 +140,146 @@ def limits_section(
         "",
     ]
     if summary is not None and steps is not None and len(steps):
-        arms = _team(resolved)
-        solvers = [row["solver"] for _, row in summary.iterrows() if (steps["solver"] == row["solver"]).any()]
-        if solvers:
-            usages = {label: usage(steps[steps["solver"] == label], arms) for label in solvers}
-            kinds = [
-                k
-                for k in ("position", "velocity", "acceleration")
-                if any(np.isfinite(u[k]).any() for u in usages.values())
-            ]
-            peaks = [
-                {
-                    "solver": label,
-                    **{
-                        f"{k}_usage_max": float(np.nanmax(u[k])) if np.isfinite(u[k]).any() else np.nan
-                        for k in ("position", "velocity", "acceleration")
-                    },
-                }
-                for label, u in usages.items()
-            ]
-            if kinds:  # (none when every rollout stopped before a step's joints were recorded)
-                fig, axes = plt.subplots(len(kinds), 1, figsize=(9, 2.7 * len(kinds)), sharex=True, squeeze=False)
-                axes = axes[:, 0]
-                for label, u in usages.items():
-                    for ax, key in zip(axes, kinds):
-                        ax.plot(u["t"], u[key], label=label, lw=1)
-                for ax, key in zip(axes, kinds):
-                    ax.axhline(1.0, color="k", ls="--", lw=0.8)
-                    ax.set_ylabel(f"{key} / limit")
-                for ax in axes:
-                    if any(not line.get_label().startswith("_") for line in ax.lines):
-                        ax.legend(fontsize=7, ncol=2)
-                        break
-                axes[-1].set_xlabel("t (s)")
-                fig.suptitle(f"{meta['problem']}: limited joints against their limits (largest over joints; 1 = limit)")
-                _save(fig, figures_dir / "limits_usage.png")
-            active = [f"{kind}_active" for kind in BOUND_TYPES if kind in _applied(spec)]
-            active = [c for c in active if c in summary.columns]
-            peaks_frame = pd.DataFrame(peaks)
-            if active:
-                shares = summary.set_index("solver")[active]
-                peaks_frame = peaks_frame.join(shares, on="solver")
-            lines += [
-                "### The limited joints against their limits",
-                "",
-                "Largest normalised usage over the joints and the run (1: on the limit; the test suite holds "
-                "every joint to its limits to 1e-9)"
-                + (
-                    ", and the share of the closed-loop steps each limit type binds (`*_active`: some joint's "
-                    f"acceleration on that type's bound, or its torque on its limit, within {TOLERANCE:g} "
-                    "max(1, |bound|); `qpbench.analysis.binding`)"
-                    if active
-                    else ""
-                )
-                + ":",
-                "",
-                markdown_table(
-                    peaks_frame,
-                    ["solver", "position_usage_max", "velocity_usage_max", "acceleration_usage_max", *active],
-                ),
-                "",
-                *(["![limits](figures/limits_usage.png)", ""] if kinds else []),
-            ]
+        lines += _usage_lines(meta, summary, steps, figures_dir)
     lines += cost_lines(spec, costs)
     if table is not None and replays is not None and "active_bounds" in replays.columns:
-        applicable = (
-            table[table.get("status", pd.Series(index=table.index, dtype=object)).fillna("") != NOT_APPLICABLE]
-            if "status" in table.columns
-            else table
-        )
-        has_rows = "active_rows" in replays.columns and bool((replays["active_rows"].fillna(0) > 0).any())
-        fig, ax = plt.subplots(figsize=(9, 3.5))
-        shares = []
-        for label, rows in replays.groupby("solver"):
-            rows = rows.sort_values("step")
-            if (rows["status"] != "solved").all():
-                continue
-            rows_on = rows["active_rows"] if "active_rows" in rows.columns else pd.Series(0.0, index=rows.index)
-            ax.plot(rows["t"], rows["active_bounds"] + rows_on, lw=1, label=label)
-            shares.append(
-                {
-                    "solver": label,
-                    "steps_with_active_bounds": float((rows["active_bounds"] > 0).mean()),
-                    "active_bounds_max": float(rows["active_bounds"].max()),
-                    "steps_with_active_rows": float((rows_on > 0).mean()),
-                    "active_rows_max": float(rows_on.max()),
-                }
-            )
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel("active bounds and rows")
-        ax.legend(fontsize=7, ncol=2)
-        ax.set_title(f"{meta['problem']}, open loop: active-set timeline")
-        _save(fig, figures_dir / "active_set_timeline.png")
-        lines += [
-            "### Active set (open loop)",
-            "",
-            "Share of the steps with a bound (or a row of `G x <= h`, the torque limits) active at the "
-            "solver's point, and the most active at once.",
-            "",
-            markdown_table(
-                pd.DataFrame(shares),
-                ["solver", "steps_with_active_bounds", "active_bounds_max"]
-                + (["steps_with_active_rows", "active_rows_max"] if has_rows else []),
-            ),
-            "",
-            "![active set](figures/active_set_timeline.png)",
-            "",
-            "### Violations (open loop)",
-            "",
-            "Largest violation over the steps of each constraint family and the task residual "
-            "`||A_eq x - b_eq||` (m/s^2).",
-            "",
-            markdown_table(
-                applicable,
-                [
-                    "solver",
-                    "bound_violation_max",
-                    *(["inequality_violation_max"] if has_rows else []),
-                    "equality_violation_max",
-                    "task_residual_median",
-                    "task_residual_max",
-                    "primal_error_rel_max",
-                ],
-            ),
-            "",
-        ]
-        lines += infeasibility_lines(applicable)
-        warm = table[table["warm_start"].isin(["warm", "cold"])]
-        if len(warm):
-            lines += [
-                "### Warm against cold (solvers that use a warm start)",
-                "",
-                markdown_table(
-                    warm,
-                    [
-                        "solver",
-                        "warm_start",
-                        "iterations_mean",
-                        "solve_time_median_us",
-                        "solve_time_p95_us",
-                        "primal_error_rel_max",
-                    ],
-                ),
-                "",
-            ]
+        lines += _open_loop_lines(meta, table, replays, figures_dir)
     lines += closed_loop_infeasibility_lines(summary)
     return "\n".join(lines)
+
+
+def _usage_lines(meta: dict[str, Any], summary: pd.DataFrame, steps: pd.DataFrame, figures_dir: Path) -> list[str]:
+    """The limited joints against their limits: each solver's largest normalised usage per limit
+    type (:func:`usage`, 1 on the limit), the share of the steps each type binds, and the usage
+    figure (nothing when no solver of the summary has records)."""
+    resolved = meta["resolved_problem"]
+    spec, arms = resolved["limits"], _team(resolved)
+    solvers = [row["solver"] for _, row in summary.iterrows() if (steps["solver"] == row["solver"]).any()]
+    if not solvers:
+        return []
+    usages = {label: usage(steps[steps["solver"] == label], arms) for label in solvers}
+    kinds = [k for k in USAGE_KINDS if any(np.isfinite(u[k]).any() for u in usages.values())]
+    peaks = [
+        {
+            "solver": label,
+            **{f"{k}_usage_max": float(np.nanmax(u[k])) if np.isfinite(u[k]).any() else np.nan for k in USAGE_KINDS},
+        }
+        for label, u in usages.items()
+    ]
+    if kinds:  # (none when every rollout stopped before a step's joints were recorded)
+        _usage_figure(meta["problem"], usages, kinds, figures_dir / "limits_usage.png")
+    active = [f"{kind}_active" for kind in BOUND_TYPES if kind in _applied(spec)]
+    active = [c for c in active if c in summary.columns]
+    peaks_frame = pd.DataFrame(peaks)
+    if active:
+        peaks_frame = peaks_frame.join(summary.set_index("solver")[active], on="solver")
+    return [
+        "### The limited joints against their limits",
+        "",
+        USAGE_TEXT + (ACTIVE_TEXT.substitute(tolerance=f"{TOLERANCE:g}") if active else "") + ":",
+        "",
+        markdown_table(peaks_frame, ["solver", *(f"{k}_usage_max" for k in USAGE_KINDS), *active]),
+        "",
+        *(["![limits](figures/limits_usage.png)", ""] if kinds else []),
+    ]
+
+
+def _usage_figure(problem: str, usages: dict[str, dict[str, np.ndarray]], kinds: list[str], target: Path) -> None:
+    """One panel per limit type in ``kinds``: each solver's usage against time (s), the limit at 1."""
+    fig, axes = plt.subplots(len(kinds), 1, figsize=(9, 2.7 * len(kinds)), sharex=True, squeeze=False)
+    axes = axes[:, 0]
+    for label, u in usages.items():
+        for ax, key in zip(axes, kinds):
+            ax.plot(u["t"], u[key], label=label, lw=1)
+    for ax, key in zip(axes, kinds):
+        ax.axhline(1.0, color="k", ls="--", lw=0.8)
+        ax.set_ylabel(f"{key} / limit")
+    for ax in axes:
+        if any(not line.get_label().startswith("_") for line in ax.lines):
+            ax.legend(fontsize=7, ncol=2)
+            break
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle(f"{problem}: limited joints against their limits (largest over joints; 1 = limit)")
+    save_figure(fig, target)
+
+
+def _open_loop_lines(meta: dict[str, Any], table: pd.DataFrame, replays: pd.DataFrame, figures_dir: Path) -> list[str]:
+    """The open loop's active set (shares of the steps, the timeline figure), its violations per
+    constraint family, the infeasibility scores and warm against cold."""
+    applicable = (
+        table[table.get("status", pd.Series(index=table.index, dtype=object)).fillna("") != NOT_APPLICABLE]
+        if "status" in table.columns
+        else table
+    )
+    has_rows = "active_rows" in replays.columns and bool((replays["active_rows"].fillna(0) > 0).any())
+    shares = _active_set_figure(meta["problem"], replays, figures_dir / "active_set_timeline.png")
+    rows = ["steps_with_active_rows", "active_rows_max"] if has_rows else []
+    lines = [
+        "### Active set (open loop)",
+        "",
+        ACTIVE_SET_TEXT,
+        "",
+        markdown_table(pd.DataFrame(shares), ["solver", "steps_with_active_bounds", "active_bounds_max", *rows]),
+        "",
+        "![active set](figures/active_set_timeline.png)",
+        "",
+        "### Violations (open loop)",
+        "",
+        VIOLATIONS_TEXT,
+        "",
+        markdown_table(
+            applicable,
+            [
+                "solver",
+                "bound_violation_max",
+                *(["inequality_violation_max"] if has_rows else []),
+                "equality_violation_max",
+                "task_residual_median",
+                "task_residual_max",
+                "primal_error_rel_max",
+            ],
+        ),
+        "",
+    ]
+    lines += infeasibility_lines(applicable)
+    warm = table[table["warm_start"].isin(["warm", "cold"])]
+    if len(warm):
+        lines += [
+            "### Warm against cold (solvers that use a warm start)",
+            "",
+            markdown_table(warm, [*WARM_COLUMNS, "primal_error_rel_max"]),
+            "",
+        ]
+    return lines
+
+
+def _active_set_figure(problem: str, replays: pd.DataFrame, target: Path) -> list[dict[str, Any]]:
+    """The open loop's active bounds and rows against time (s), one line per solver with a solved
+    step, drawn to ``target``; each such solver's share of the steps with an active bound (row)
+    and the most active at once."""
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    shares = []
+    for label, rows in replays.groupby("solver"):
+        rows = rows.sort_values("step")
+        if (rows["status"] != "solved").all():
+            continue
+        rows_on = rows["active_rows"] if "active_rows" in rows.columns else pd.Series(0.0, index=rows.index)
+        ax.plot(rows["t"], rows["active_bounds"] + rows_on, lw=1, label=label)
+        shares.append(
+            {
+                "solver": label,
+                "steps_with_active_bounds": float((rows["active_bounds"] > 0).mean()),
+                "active_bounds_max": float(rows["active_bounds"].max()),
+                "steps_with_active_rows": float((rows_on > 0).mean()),
+                "active_rows_max": float(rows_on.max()),
+            }
+        )
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("active bounds and rows")
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(f"{problem}, open loop: active-set timeline")
+    save_figure(fig, target)
+    return shares
 
 
 def _applied(spec: dict[str, Any]) -> list[str]:

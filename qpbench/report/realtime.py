@@ -22,7 +22,7 @@ import pandas as pd
 
 from qpbench.core.atomic import write_text
 from qpbench.core.errors import RecordFileError
-from qpbench.report.figures import _save
+from qpbench.report.figures import save_figure
 from qpbench.report.markdown import markdown_table
 from qpbench.report.reference import compact_png
 
@@ -258,7 +258,7 @@ def _compensation_lines(out: Path, figures: Path) -> list[str]:
     ax.axhline(TRACKS, color="black", ls=":", lw=1)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    _save(fig, figures / "compensation.png")
+    save_figure(fig, figures / "compensation.png")
     return _section(
         "Delay compensation",
         "A fixed transport delay of d steps (the answer of step k acts at t_{k+d}; deadline 1 s, so no miss), "
@@ -310,7 +310,7 @@ def _frontier_figure(frame: pd.DataFrame, x: str, xlabel: str, y: str, ylabel: s
                loc="lower center", ncol=min(len(drawn), 8), frameon=False)  # fmt: skip
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.1, 1, 1))
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def _precision_figure(frame: pd.DataFrame, target: Path) -> None:
@@ -328,7 +328,7 @@ def _precision_figure(frame: pd.DataFrame, target: Path) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def _trigger_figure(frame: pd.DataFrame, target: Path) -> None:
@@ -344,7 +344,7 @@ def _trigger_figure(frame: pd.DataFrame, target: Path) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    _save(fig, target)
+    save_figure(fig, target)
 
 
 def _section(
