@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import string
 from pathlib import Path
 from typing import Any
 
@@ -377,6 +378,82 @@ def _meta(out: Path) -> dict[str, Any]:
     return sweeps
 
 
+#: The study's opening paragraph.
+INTRODUCTION = (
+    "Time, latency and compute budgets acting on the arms (`[realtime]`, `qpbench.engine.realtime`). "
+    "Each sweep changes one field of the problem and runs every solver in closed loop; the work-precision "
+    "diagram replays the open loop. Regenerate with "
+    "`python -m qpbench.apps.studies.realtime sweeps/realtime.toml --out reports/realtime`."
+)
+#: What each section's table says; ``$tracks`` (m), ``$meets`` (a share), ``$defaults`` (the
+#: solvers' own tolerances) are filled in.
+PERIOD_TEXT = string.Template(
+    "The ideal loop (every answer acting at once) at each control period; `largest_completed_ms`: the "
+    "largest period whose run completed (no divergence), `largest_tracking_ms`: the largest whose run also "
+    "tracked within $tracks m with no step past a joint limit, `diverged_from_ms`: the smallest period "
+    "at which it diverged. A point-to-point task starts away from its point, so its tracking error after "
+    "the transient includes the approach: read its `largest_completed_ms` (and its final error in the "
+    "sweep's CSV)."
+)
+BUDGET_TEXT = string.Template(
+    "Each step's solve capped at `realtime.iterations` through the solver's own setting (OSQP, ProxQP, "
+    "Clarabel `max_iter`; best-response's rounds), its iterate applied when the cap stops it; the dynamic "
+    "solvers make one update per step and the direct solves have no iterations (their rows are the "
+    "reference). `smallest_tracking_budget`: the smallest budget that tracked within $tracks m."
+)
+SPEED_TEXT = string.Template(
+    "Each solve's measured time (conversion, solve and the QP's build) divided by `speed` is its latency, "
+    "rounded up to whole periods; one solver, busy until it answers; a late answer is dropped. "
+    "`largest_slowdown`: the largest `1 / speed` at which it still met $meets of its 1 ms deadlines. "
+    "**Not bit-reproducible**: the latencies are this machine's timings under its load at the time (above)."
+)
+PRECISION_TEXT = string.Template(
+    "The exact backend's closed-loop QPs of the pentagram, replayed by each solver at each of its tolerance "
+    "settings: median solve time against median relative primal error. Speed compares within an accuracy "
+    "class only (`rank_in_class`, 1 = fastest). The runs and reference reports that give a solver no "
+    "tolerance (`solvers/default.toml`, the default of `qpbench run`) use its own defaults: "
+    "$defaults, so their runtime tables mix these classes; each report's `run.json` records every setting."
+)
+TRIGGER_TEXT = (
+    'With `realtime.trigger = "error"` a step is solved only when the worst tracking error or the worst '
+    "end-effector displacement since the last solve reaches `threshold` (m); otherwise the last command is "
+    "kept. Threshold 0 solves every step (the ideal loop, bit for bit)."
+)
+#: Each section's table columns.
+PERIOD_COLUMNS = ["problem", "solver", "largest_completed_ms", "largest_tracking_ms", "diverged_from_ms"]
+BUDGET_COLUMNS = ["problem", "solver", "smallest_tracking_budget", "budget_hit_rate_there", "tracking_error_at_1"]
+SPEED_COLUMNS = [
+    "problem",
+    "solver",
+    "largest_slowdown",
+    "miss_rate_there",
+    "latency_p99_there",
+    "tracking_error_there",
+    "miss_rate_at_speed_1",
+]
+PRECISION_COLUMNS = [
+    "accuracy_class",
+    "rank_in_class",
+    "solver",
+    "settings",
+    "solve_time_median_us",
+    "solve_time_p95_us",
+    "primal_error_rel_median",
+    "primal_error_rel_max",
+    "solved_share",
+]
+TRIGGER_COLUMNS = [
+    "problem",
+    "solver",
+    "threshold_m",
+    "status",
+    "solves",
+    "solves_saved",
+    "tracking_error_max",
+    "tracking_error_final",
+]
+
+
 def render_study(out: str | Path) -> Path:
     """``report.md`` and the figures of a real-time study directory, from its files."""
     out = Path(out)
@@ -388,15 +465,25 @@ def render_study(out: str | Path) -> Path:
     meta = _meta(out)
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
-    lines = [
-        "# qpbench real-time study",
-        "",
-        "Time, latency and compute budgets acting on the arms (`[realtime]`, `qpbench.engine.realtime`). "
-        "Each sweep changes one field of the problem and runs every solver in closed loop; the work-precision "
-        "diagram replays the open loop. Regenerate with "
-        "`python -m qpbench.apps.studies.realtime sweeps/realtime.toml --out reports/realtime`.",
-        "",
-    ]
+    lines = _intro_lines(meta)
+    lines += _table_lines(out)
+    lines += _compensation_lines(out, figures)
+    lines += _period_lines(out, figures)
+    lines += _budget_lines(out, figures)
+    lines += _speed_lines(out, figures)
+    lines += _precision_lines(out, figures, meta)
+    lines += _trigger_lines(out, figures)
+    for figure in figures.glob("*.png"):  # committed as palette PNGs where that is smaller
+        compact_png(figure)
+    path = out / "report.md"
+    write_text(path, "\n".join(lines))
+    return path
+
+
+def _intro_lines(meta: dict[str, Any]) -> list[str]:
+    """The title, the introduction, the problems and their overrides, and each sweep's machine,
+    load and version."""
+    lines = ["# qpbench real-time study", "", INTRODUCTION, ""]
     problems = next((info.get("config", {}).get("problems") for info in meta.values()), None)
     if problems:
         lines.append(
@@ -413,131 +500,87 @@ def render_study(out: str | Path) -> Path:
             f"{max(loads):.1f} over its cells; qpbench {info.get('qpbench', '?')}, one thread"
         )
     lines.append("")
-    lines += _table_lines(out)
-    lines += _compensation_lines(out, figures)
+    return lines
+
+
+def _period_lines(out: Path, figures: Path) -> list[str]:
+    """The control-rate frontier (the period sweep), with its figure; nothing without the sweep."""
     period = _read(out, "period")
-    if period is not None:
-        _frontier_figure(
-            period, "period_ms", "control period (ms)", "tracking_error_max", "tracking error max (m)",
-            figures / "period_frontier.png", "Control-rate frontier (ideal loop, no latency)",
-        )  # fmt: skip
-        lines += _section(
-            "The control-rate frontier",
-            "The ideal loop (every answer acting at once) at each control period; `largest_completed_ms`: the "
-            "largest period whose run completed (no divergence), `largest_tracking_ms`: the largest whose run also "
-            f"tracked within {TRACKS:g} m with no step past a joint limit, `diverged_from_ms`: the smallest period "
-            "at which it diverged. A point-to-point task starts away from its point, so its tracking error after "
-            "the transient includes the approach: read its `largest_completed_ms` (and its final error in the "
-            "sweep's CSV).",
-            largest_stable_period(period),
-            ["problem", "solver", "largest_completed_ms", "largest_tracking_ms", "diverged_from_ms"],
-            "period_frontier",
-            period,
-        )
+    if period is None:
+        return []
+    _frontier_figure(
+        period, "period_ms", "control period (ms)", "tracking_error_max", "tracking error max (m)",
+        figures / "period_frontier.png", "Control-rate frontier (ideal loop, no latency)",
+    )  # fmt: skip
+    text = PERIOD_TEXT.substitute(tracks=f"{TRACKS:g}")
+    frontier = largest_stable_period(period)
+    return _section("The control-rate frontier", text, frontier, PERIOD_COLUMNS, "period_frontier", period)
+
+
+def _budget_lines(out: Path, figures: Path) -> list[str]:
+    """The budget frontier (the iteration-budget sweep), with its figure; nothing without the sweep."""
     budget = _read(out, "budget")
-    if budget is not None:
-        _frontier_figure(
-            budget, "value", "iterations per step (realtime.iterations)", "tracking_error_max",
-            "tracking error max (m)", figures / "budget_frontier.png", "Budget frontier (1 kHz, no latency)",
-        )  # fmt: skip
-        lines += _section(
-            "The budget frontier",
-            "Each step's solve capped at `realtime.iterations` through the solver's own setting (OSQP, ProxQP, "
-            "Clarabel `max_iter`; best-response's rounds), its iterate applied when the cap stops it; the dynamic "
-            "solvers make one update per step and the direct solves have no iterations (their rows are the "
-            f"reference). `smallest_tracking_budget`: the smallest budget that tracked within {TRACKS:g} m.",
-            smallest_budget(budget),
-            ["problem", "solver", "smallest_tracking_budget", "budget_hit_rate_there", "tracking_error_at_1"],
-            "budget_frontier",
-            budget,
-        )
+    if budget is None:
+        return []
+    _frontier_figure(
+        budget, "value", "iterations per step (realtime.iterations)", "tracking_error_max",
+        "tracking error max (m)", figures / "budget_frontier.png", "Budget frontier (1 kHz, no latency)",
+    )  # fmt: skip
+    text = BUDGET_TEXT.substitute(tracks=f"{TRACKS:g}")
+    return _section("The budget frontier", text, smallest_budget(budget), BUDGET_COLUMNS, "budget_frontier", budget)
+
+
+def _speed_lines(out: Path, figures: Path) -> list[str]:
+    """Where each solver stops meeting 1 kHz (the speed sweep, slowdown = 1 / speed), with its
+    figure; nothing without the sweep."""
     speed = _read(out, "speed")
-    if speed is not None:
-        speed = speed.assign(slowdown=1.0 / speed["value"])
-        _frontier_figure(
-            speed.assign(deadline_miss_rate=speed["deadline_miss_rate"].clip(lower=1e-4)), "slowdown",
-            "slowdown 1 / speed", "deadline_miss_rate", "deadline miss rate (clipped at 1e-4)",
-            figures / "speed_frontier.png", "Measured latency at 1 kHz against the controller's slowdown",
-        )  # fmt: skip
-        lines += _section(
-            "Measured latency: where each solver stops meeting 1 kHz",
-            "Each solve's measured time (conversion, solve and the QP's build) divided by `speed` is its latency, "
-            "rounded up to whole periods; one solver, busy until it answers; a late answer is dropped. "
-            f"`largest_slowdown`: the largest `1 / speed` at which it still met {MEETS:.0%} of its 1 ms deadlines. "
-            "**Not bit-reproducible**: the latencies are this machine's timings under its load at the time (above).",
-            largest_slowdown(speed),
-            [
-                "problem",
-                "solver",
-                "largest_slowdown",
-                "miss_rate_there",
-                "latency_p99_there",
-                "tracking_error_there",
-                "miss_rate_at_speed_1",
-            ],
-            "speed_frontier",
-            speed,
-        )
+    if speed is None:
+        return []
+    speed = speed.assign(slowdown=1.0 / speed["value"])
+    _frontier_figure(
+        speed.assign(deadline_miss_rate=speed["deadline_miss_rate"].clip(lower=1e-4)), "slowdown",
+        "slowdown 1 / speed", "deadline_miss_rate", "deadline miss rate (clipped at 1e-4)",
+        figures / "speed_frontier.png", "Measured latency at 1 kHz against the controller's slowdown",
+    )  # fmt: skip
+    return _section(
+        "Measured latency: where each solver stops meeting 1 kHz",
+        SPEED_TEXT.substitute(meets=f"{MEETS:.0%}"),
+        largest_slowdown(speed),
+        SPEED_COLUMNS,
+        "speed_frontier",
+        speed,
+    )
+
+
+def _precision_lines(out: Path, figures: Path, meta: dict[str, Any]) -> list[str]:
+    """The work-precision diagram (the open-loop precision sweep) ranked within accuracy classes,
+    with the solvers' own default tolerances; nothing without the sweep."""
     precision = _read(out, "precision")
-    if precision is not None:
-        _precision_figure(precision, figures / "work_precision.png")
-        ranked = accuracy_classes(precision)
-        lines += _section(
-            "Work-precision diagram (open loop)",
-            "The exact backend's closed-loop QPs of the pentagram, replayed by each solver at each of its tolerance "
-            "settings: median solve time against median relative primal error. Speed compares within an accuracy "
-            "class only (`rank_in_class`, 1 = fastest). The runs and reference reports that give a solver no "
-            "tolerance (`solvers/default.toml`, the default of `qpbench run`) use its own defaults: "
-            + (
-                "; ".join(
-                    f"{name} " + ", ".join(f"{k} = {v:g}" for k, v in values.items())
-                    for name, values in meta.get("precision", {}).get("default_tolerances", {}).items()
-                )
-                or "(not recorded)"
-            )
-            + ", so their runtime tables mix these classes; each report's `run.json` records every setting.",
-            ranked,
-            [
-                "accuracy_class",
-                "rank_in_class",
-                "solver",
-                "settings",
-                "solve_time_median_us",
-                "solve_time_p95_us",
-                "primal_error_rel_median",
-                "primal_error_rel_max",
-                "solved_share",
-            ],
-            "work_precision",
-        )
+    if precision is None:
+        return []
+    _precision_figure(precision, figures / "work_precision.png")
+    defaults = meta.get("precision", {}).get("default_tolerances", {})
+    listed = "; ".join(
+        f"{name} " + ", ".join(f"{k} = {v:g}" for k, v in values.items()) for name, values in defaults.items()
+    )
+    return _section(
+        "Work-precision diagram (open loop)",
+        PRECISION_TEXT.substitute(defaults=listed or "(not recorded)"),
+        accuracy_classes(precision),
+        PRECISION_COLUMNS,
+        "work_precision",
+    )
+
+
+def _trigger_lines(out: Path, figures: Path) -> list[str]:
+    """Event-triggered solving (the trigger sweep: solves saved against tracking), with its figure;
+    nothing without the sweep."""
     trigger = _read(out, "trigger")
-    if trigger is not None:
-        _trigger_figure(trigger, figures / "trigger_trade.png")
-        table = trigger.assign(
-            solves_saved=trigger["solves_skipped"] / (trigger["solves"] + trigger["solves_skipped"]),
-            threshold_m=trigger["value"],
-        )
-        lines += _section(
-            "Event-triggered solving",
-            'With `realtime.trigger = "error"` a step is solved only when the worst tracking error or the worst '
-            "end-effector displacement since the last solve reaches `threshold` (m); otherwise the last command is "
-            "kept. Threshold 0 solves every step (the ideal loop, bit for bit).",
-            table,
-            [
-                "problem",
-                "solver",
-                "threshold_m",
-                "status",
-                "solves",
-                "solves_saved",
-                "tracking_error_max",
-                "tracking_error_final",
-            ],
-            "trigger_trade",
-            trigger,
-        )
-    for figure in figures.glob("*.png"):  # committed as palette PNGs where that is smaller
-        compact_png(figure)
-    path = out / "report.md"
-    write_text(path, "\n".join(lines))
-    return path
+    if trigger is None:
+        return []
+    _trigger_figure(trigger, figures / "trigger_trade.png")
+    table = trigger.assign(
+        solves_saved=trigger["solves_skipped"] / (trigger["solves"] + trigger["solves_skipped"]),
+        threshold_m=trigger["value"],
+    )
+    return _section("Event-triggered solving", TRIGGER_TEXT, table, TRIGGER_COLUMNS, "trigger_trade", trigger)
