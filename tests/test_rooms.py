@@ -31,7 +31,6 @@ LONG_FUNCTIONS = {
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
     "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
     "qpbench.report.bench": {"targets": 132, "render_bench": 167},
-    "qpbench.report.distributed": {"write_report": 145},
 }
 
 #: Reach-ins into another module's private names, ``module: {the access}``, owned by work in

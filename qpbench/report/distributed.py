@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import string
 from pathlib import Path
 from typing import Any
 
@@ -200,26 +201,114 @@ def _delay_table(frame: pd.DataFrame, table: pd.DataFrame) -> str:
     return _table(pd.DataFrame(rows), columns)
 
 
+#: The study's opening paragraph; ``$source`` (the study file) and ``$runs`` (how many) filled in.
+INTRODUCTION = string.Template(
+    "`python -m qpbench.apps.studies.distributed $source`: $runs closed-loop runs of 8 UR5 arms "
+    "(short durations; the tasks' overrides are in the study file). Every random draw (point-to-point's "
+    "initial configurations, message losses) comes from the recorded seeds."
+)
+#: What the distributed solvers show, after the findings.
+LOCAL_TEXT = (
+    "Each arm computes only from its own state and its neighbours' messages "
+    "(`qpbench.backends.distributed`): with enough rounds the team reproduces the centralised solution "
+    "(tested to 1e-9), and with the real-time budget of a few rounds per step the graph's Jacobi "
+    "factor, the pinned set and the channel decide whether and how well the team tracks."
+)
+THEORY_TEXT = (
+    "Per topology, the Jacobi factor `rho((D + V)^-1 W)` (Gauss-Seidel's in its colour order), the "
+    "contraction per control step it predicts for the rounds used (`rho^R` for best responses on a "
+    "frozen QP; for `distributed-ntznn`, the spectral radius of the per-mode map of "
+    "`qpbench.analysis.graph_theory.neural_factor`, below 1 is its convergence condition), next to "
+    "the measured errors (delay 0, no loss). `theory.csv` holds every column."
+)
+DELAY_TEXT = (
+    "Per topology of the delay series, at the same rounds per step: the Jacobi factor, the predicted "
+    "closed-loop factor without delay (the model has no delay), and the measured max tracking error "
+    "(m) with no delay and with each delay (`diverged`: the run passed the divergence bound)."
+)
+THEORY_COLUMNS = [
+    "task",
+    "topology",
+    "backend",
+    "order",
+    "rounds",
+    "jacobi_factor",
+    "predicted_contraction",
+    "predicted_closed_loop",
+    "status",
+    "tracking_error_max",
+    "consensus_error_max",
+    "deviation_from_centralised_max",
+    "exact_tracking_error_max",
+    "messages_per_step",
+]
+LOSS_COLUMNS = [
+    "task",
+    "topology",
+    "jacobi_factor",
+    "rounds",
+    "delay",
+    "loss",
+    "status",
+    "tracking_error_max",
+    "consensus_error_max",
+    "deviation_from_centralised_max",
+    "lost_fraction",
+]
+
+
 def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: str = "") -> None:
+    """Write ``theory.csv``, the headline figure and ``report.md`` of a distributed study into
+    ``out``, from its runs ``frame`` (``results.csv``) and the ``study`` file (read from ``source``)."""
     table = theory_table(study, frame)
     table.to_csv(out / "theory.csv", index=False, float_format="%.6g")
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
     headline_figure(frame, table, figures / "error-vs-jacobi-factor.png")
-    exact = frame[frame.backend == "exact"]
     lines = [
         f"# Distributed study: {study.get('name', '')}",
         "",
-        f"`python -m qpbench.apps.studies.distributed {source}`: {len(frame)} closed-loop runs of 8 UR5 arms "
-        "(short durations; the tasks' overrides are in the study file). Every random draw (point-to-point's "
-        "initial configurations, message losses) comes from the recorded seeds.",
+        INTRODUCTION.substitute(source=source, runs=len(frame)),
         "",
         "![error against the Jacobi factor](figures/error-vs-jacobi-factor.png)",
         "",
         "## What the centralised solvers cannot show",
         "",
+        *_centralised_lines(frame),
+        *_best_response_lines(frame),
+        *_prediction_lines(table),
+        "",
+        LOCAL_TEXT,
+        "",
+        "## Theory against measurement",
+        "",
+        THEORY_TEXT,
+        "",
+        _table(table, THEORY_COLUMNS),
+        "",
+        "## Delays and losses",
+        "",
+        _table(frame[(frame.delay > 0) | (frame.loss > 0)], LOSS_COLUMNS),
+        "",
+        "## Closing note: topology and delay against the predicted factors",
+        "",
+        DELAY_TEXT,
+        "",
+        _delay_table(frame, table),
+        "",
+        "## Every run",
+        "",
+        "`results.csv`; the status of a run that stopped says why (`failed_step`).",
+        "",
     ]
-    for task, group in exact.groupby("task"):
+    (out / "report.md").write_text("\n".join(lines))
+
+
+def _centralised_lines(frame: pd.DataFrame) -> list[str]:
+    """Per task, the spread (m) of the centralised ``exact`` backend's max tracking error over the
+    graphs: none to speak of, since ``M = (L + V) kron I_m`` cancels."""
+    lines = []
+    for task, group in frame[frame.backend == "exact"].groupby("task"):
         spread = group.tracking_error_max.max() - group.tracking_error_max.min()
         lines.append(
             f"- {task}: the centralised `exact` backend gives a max tracking error of "
@@ -227,6 +316,14 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
             f"{len(group)} graphs (spread {spread:.2g} m): `M = (L + V) kron I_m` cancels, so the graph, "
             "the pinned set and the communication budget have no effect on it."
         )
+    return lines
+
+
+def _best_response_lines(frame: pd.DataFrame) -> list[str]:
+    """Per task and rounds per step, the best responses' (Jacobi, no delay or loss) max tracking
+    error and distance from the centralised run (m) over the graphs that completed, and the
+    graphs on which they diverged."""
+    lines = []
     br = frame[(frame.backend == "best-response") & (frame.delay == 0) & (frame.loss == 0) & (frame.order == "jacobi")]
     for task, group in br.groupby("task"):
         for R, g in group.groupby("rounds"):
@@ -247,6 +344,14 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
             if len(diverged):
                 text += f"; diverged on {', '.join(diverged.topology)}"
             lines.append(text + ".")
+    return lines
+
+
+def _prediction_lines(table: pd.DataFrame) -> list[str]:
+    """How the predicted closed-loop factor (stable below 1) matched the runs' completion, and the
+    graphs on which 2 rounds per step are predicted stable and 5 unstable (``lambda^R < 0`` for odd
+    R), with whether the runs followed."""
+    lines = []
     judged = table[np.isfinite(table.predicted_closed_loop)]
     if len(judged):
         stable = judged.predicted_closed_loop < 1
@@ -277,74 +382,7 @@ def write_report(study: dict[str, Any], frame: pd.DataFrame, out: Path, source: 
                 else "the runs do not all follow it: " + ", ".join(n for n, ok in flips if not ok) + "."
             )
         )
-    lines += [
-        "",
-        "Each arm computes only from its own state and its neighbours' messages "
-        "(`qpbench.backends.distributed`): with enough rounds the team reproduces the centralised solution "
-        "(tested to 1e-9), and with the real-time budget of a few rounds per step the graph's Jacobi "
-        "factor, the pinned set and the channel decide whether and how well the team tracks.",
-        "",
-        "## Theory against measurement",
-        "",
-        "Per topology, the Jacobi factor `rho((D + V)^-1 W)` (Gauss-Seidel's in its colour order), the "
-        "contraction per control step it predicts for the rounds used (`rho^R` for best responses on a "
-        "frozen QP; for `distributed-ntznn`, the spectral radius of the per-mode map of "
-        "`qpbench.analysis.graph_theory.neural_factor`, below 1 is its convergence condition), next to "
-        "the measured errors (delay 0, no loss). `theory.csv` holds every column.",
-        "",
-        _table(
-            table,
-            [
-                "task",
-                "topology",
-                "backend",
-                "order",
-                "rounds",
-                "jacobi_factor",
-                "predicted_contraction",
-                "predicted_closed_loop",
-                "status",
-                "tracking_error_max",
-                "consensus_error_max",
-                "deviation_from_centralised_max",
-                "exact_tracking_error_max",
-                "messages_per_step",
-            ],
-        ),
-        "",
-        "## Delays and losses",
-        "",
-        _table(
-            frame[(frame.delay > 0) | (frame.loss > 0)],
-            [
-                "task",
-                "topology",
-                "jacobi_factor",
-                "rounds",
-                "delay",
-                "loss",
-                "status",
-                "tracking_error_max",
-                "consensus_error_max",
-                "deviation_from_centralised_max",
-                "lost_fraction",
-            ],
-        ),
-        "",
-        "## Closing note: topology and delay against the predicted factors",
-        "",
-        "Per topology of the delay series, at the same rounds per step: the Jacobi factor, the predicted "
-        "closed-loop factor without delay (the model has no delay), and the measured max tracking error "
-        "(m) with no delay and with each delay (`diverged`: the run passed the divergence bound).",
-        "",
-        _delay_table(frame, table),
-        "",
-        "## Every run",
-        "",
-        "`results.csv`; the status of a run that stopped says why (`failed_step`).",
-        "",
-    ]
-    (out / "report.md").write_text("\n".join(lines))
+    return lines
 
 
 #: the distributed backends, and the model and gains of the neural ones
