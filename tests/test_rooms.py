@@ -30,7 +30,6 @@ LONG_FUNCTIONS = {
     "qpbench.backends._bounded": {"bounded_arm_solves": 101, "_dual_active_set": 102, "bounded_torque_arm_solves": 177},
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
     "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
-    "qpbench.report.bench": {"targets": 132, "render_bench": 167},
 }
 
 #: Reach-ins into another module's private names, ``module: {the access}``, owned by work in

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import string
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -16,16 +18,62 @@ DYNAMIC = ("ntznn", "znn", "gnn")
 COMPILED_DYNAMIC = ("fb-znn", "fb-ntznn", "distributed-ntznn", "distributed-znn")
 
 
+#: A speed target: what is measured, the target as written, the figure (None: not measured), its
+#: unit ("x" for a ratio) and whether the figure meets the target.
+Target = tuple[str, str, Any, str, Callable[[float], bool]]
+
+
 def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     """The speed targets of qpbench's own machinery, each with the figure measured and whether it
     is met (from the results, so that a re-run updates them)."""
     solves = {r["solver"]: r for r in results["solver_ratios"]}
+    rows = _machinery_targets(results, solves)
+    rows += _loop_cost_targets(results)
+    rows += [
+        (f"{name} per step against exact", "<= 1.5x", row["vs_exact"], "x", lambda v: v <= 1.5)
+        for name, row in solves.items()
+        if name.split(" ")[0] in DYNAMIC
+    ]
+    rows += _compiled_dynamic_targets(results)
+    rows += _instance_targets(results)
+    rows += [
+        (
+            f"{name} against qpsolvers.solve_problem ({row['qpsolvers']})",
+            "<= 1.0",
+            row["ratio"],
+            "x",
+            lambda v: v <= 1.0,
+        )
+        for name, row in solves.items()
+        if row.get("ratio") is not None and np.isfinite(row["ratio"])
+    ]
+    return [_target_row(*row) for row in rows]
+
+
+def _target_row(what: str, target: str, value: Any, unit: str, check: Callable[[float], bool]) -> dict[str, Any]:
+    """A target's row of ``bench.md``: the figure to 3 decimals for a ratio (near its bound they
+    count), else to 3 significant digits; ``met`` yes, no, or – when not measured."""
+    if value is None:
+        measured = "not measured"
+    else:  # ratios near their bound need the third decimal
+        measured = f"{value:.3f} x" if unit == "x" else f"{value:.3g} {unit}".strip()
+    return {
+        "target": what,
+        "wanted": target,
+        "measured": measured,
+        "met": "–" if value is None else ("yes" if check(value) else "no"),
+    }
+
+
+def _machinery_targets(results: dict[str, Any], solves: dict[str, dict]) -> list[Target]:
+    """The structured exact step (us), its speed-up over numpy, the exact rollout's wall time (s)
+    and overhead, the step at 1024 arms (ms) and the growth exponent."""
     numpy_rows = {r["solver"]: r for r in results["exact_vs_numpy"]}
     rollout_exact = next(r for r in results["rollout"] if r["solver"] == "exact")
     table = results["scaling"]["table"]
     at_1024 = next((r.get("exact-structured") for r in table if r["arms"] == 1024), None)
     exponent = results["scaling"]["exponents"].get("exact-structured")
-    rows = [
+    return [
         (
             "exact-structured per step, 8-arm pentagram",
             "<= 10 us",
@@ -69,99 +117,189 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             lambda v: v <= 1.1,
         ),
     ]
+
+
+def _loop_cost_targets(results: dict[str, Any]) -> list[Target]:
+    """Each timed backend's closed loop against a naive pinocchio + numpy loop and the bare loop
+    (nothing for results written before the naive loop was timed)."""
     cost = results.get("closed_loop_cost")
-    if cost:  # (results written before the naive loop was timed have none)
-        loops = {r["loop"]: r for r in cost["rows"]}
-        baselines = (("a naive pinocchio + numpy loop", "vs_naive", 0.15), ("the bare loop", "vs_bare", 2.0))
-        for name in cost["backends"]:
-            for against, key, limit in baselines:
-                rows.append(
-                    (
-                        f"closed-loop 20 s pentagram, {name}, against {against}",
-                        f"<= {limit:g}x",
-                        loops[name][key],
-                        "x",
-                        lambda v, limit=limit: v <= limit,
-                    )
-                )
-    for name, row in solves.items():
-        if name.split(" ")[0] in DYNAMIC:
-            rows.append((f"{name} per step against exact", "<= 1.5x", row["vs_exact"], "x", lambda v: v <= 1.5))
-    distributed = results.get("distributed", {})
-    if "contenders" in distributed:  # (results written before it timed the compiled paths have none)
-        at8 = {r["solver"]: r["vs_exact_structured"] for r in distributed["pentagram"]}
-        for name in COMPILED_DYNAMIC:
-            if name in at8:
-                rows.append(
-                    (
-                        f"{name} per step against exact-structured, 8-arm pentagram",
-                        "<= 3x",
-                        at8[name],
-                        "x",
-                        lambda v: v <= 3.0,
-                    )
-                )
-    largest = max(table, key=lambda r: r["arms"], default={})
-    if "build_s" in largest:  # (results written before section 4 measured the instance have none)
-        s = largest["arms"]
-        ratios = [r["bounded_ratio"] for r in table if np.isfinite(r.get("bounded_ratio", np.nan))]
-        rows += [
-            (f"instance build at {s} arms", "<= 30 s", largest["build_s"], "s", lambda v: v <= 30.0),
-            (
-                f"instance peak memory per arm at {s} arms",
-                "<= 0.25 MiB",
-                largest["build_mib_per_arm"],
-                "MiB",
-                lambda v: v <= 0.25,
-            ),
-            (
-                "bounded solve over the unconstrained one, largest over the sizes",
-                "<= 2",
-                max(ratios) if ratios else None,
-                "x",
-                lambda v: v <= 2.0,
-            ),
-        ]
-    for name, row in solves.items():
-        if row.get("ratio") is not None and np.isfinite(row["ratio"]):
-            rows.append(
-                (
-                    f"{name} against qpsolvers.solve_problem ({row['qpsolvers']})",
-                    "<= 1.0",
-                    row["ratio"],
-                    "x",
-                    lambda v: v <= 1.0,
-                )
-            )
-    out = []
-    for what, target, value, unit, check in rows:
-        if value is None:
-            measured = "not measured"
-        else:  # ratios near their bound need the third decimal
-            measured = f"{value:.3f} x" if unit == "x" else f"{value:.3g} {unit}".strip()
-        out.append(
-            {
-                "target": what,
-                "wanted": target,
-                "measured": measured,
-                "met": "–" if value is None else ("yes" if check(value) else "no"),
-            }
+    if not cost:
+        return []
+    loops = {r["loop"]: r for r in cost["rows"]}
+    baselines = (("a naive pinocchio + numpy loop", "vs_naive", 0.15), ("the bare loop", "vs_bare", 2.0))
+    return [
+        (
+            f"closed-loop 20 s pentagram, {name}, against {against}",
+            f"<= {limit:g}x",
+            loops[name][key],
+            "x",
+            lambda v, limit=limit: v <= limit,
         )
-    return out
+        for name in cost["backends"]
+        for against, key, limit in baselines
+    ]
+
+
+def _compiled_dynamic_targets(results: dict[str, Any]) -> list[Target]:
+    """The compiled dynamic and distributed solvers against the structured exact step at 8 arms
+    (nothing for results written before the compiled paths were timed)."""
+    distributed = results.get("distributed", {})
+    if "contenders" not in distributed:
+        return []
+    at8 = {r["solver"]: r["vs_exact_structured"] for r in distributed["pentagram"]}
+    return [
+        (f"{name} per step against exact-structured, 8-arm pentagram", "<= 3x", at8[name], "x", lambda v: v <= 3.0)
+        for name in COMPILED_DYNAMIC
+        if name in at8
+    ]
+
+
+def _instance_targets(results: dict[str, Any]) -> list[Target]:
+    """The instance's build time (s) and peak memory per arm (MiB) at the largest size, and the
+    bounded solve over the unconstrained one (nothing before section 4 measured the instance)."""
+    table = results["scaling"]["table"]
+    largest = max(table, key=lambda r: r["arms"], default={})
+    if "build_s" not in largest:
+        return []
+    s = largest["arms"]
+    ratios = [r["bounded_ratio"] for r in table if np.isfinite(r.get("bounded_ratio", np.nan))]
+    return [
+        (f"instance build at {s} arms", "<= 30 s", largest["build_s"], "s", lambda v: v <= 30.0),
+        (
+            f"instance peak memory per arm at {s} arms",
+            "<= 0.25 MiB",
+            largest["build_mib_per_arm"],
+            "MiB",
+            lambda v: v <= 0.25,
+        ),
+        (
+            "bounded solve over the unconstrained one, largest over the sizes",
+            "<= 2",
+            max(ratios) if ratios else None,
+            "x",
+            lambda v: v <= 2.0,
+        ),
+    ]
+
+
+#: The opening paragraph; the machine's figures are filled in (``$cpu``, ``$cores``, ...).
+INTRODUCTION = string.Template(
+    "Machine: $cpu, $cores cores, $memory GiB; Python $python; one thread for "
+    "BLAS and every solver; timer overhead $overhead ns per reading. Medians and "
+    "95th percentiles in microseconds over warmed-up repeats; ratios against baselines timed in the same process, "
+    "the contenders of a table taking turns of 100 snapshots."
+)
+SOLVERS_TEXT = (
+    "`ratio` = our median solve / the median of `qpsolvers.solve_problem` with the same solver and settings on "
+    "the same snapshots (at most 1.0: the harness adds no overhead; native setup reuse and warm starts make it "
+    "smaller). `with_conversion` adds our QP conversion, timed apart. `vs_exact`, `vs_exact_structured`: "
+    "ratio to those backends' medians. Every backend runs with the high-accuracy configuration (for the "
+    "dynamic solvers: the four-instant formula with second-order differences); the `(defaults)` rows are "
+    "the dynamic solvers with their defaults (Euler, first-order differences: the paper's model)."
+)
+SOLVERS_COLUMNS = [
+    "solver",
+    "ours_median_us",
+    "ours_p95_us",
+    "ours_with_conversion_median_us",
+    "qpsolvers",
+    "qpsolvers_median_us",
+    "ratio",
+    "vs_exact",
+    "vs_exact_structured",
+]
+#: Section 3's text; ``$repeats`` (the runs the median is of) and ``$bare`` (the bare loop's note).
+ROLLOUT_TEXT = string.Template(
+    "The run with the median wall time of $repeats, the backends taking turns. "
+    "`inside_s` is the time inside pinocchio and the solver (kinematics and solving), `overhead_ratio` the wall "
+    "time over it. The row `exact, bare loop` is the floor: the same steps with nothing but the kinematics, the "
+    "assembly kernel, exact's compiled solve and the Euler step (no snapshot, guard, tamper check or record)"
+    "$bare."
+)
+ROLLOUT_COLUMNS = [
+    "solver",
+    "steps",
+    "wall_s",
+    "kinematics_s",
+    "assembly_s",
+    "solving_s",
+    "loop_and_recording_s",
+    "inside_s",
+    "overhead_ratio",
+    "per_step_us",
+]
+KINEMATICS_TEXT = (
+    "Kinematics of one step (positions, Jacobians, drifts of every arm): the team evaluation the builder "
+    "uses (`appendModel`, a few arms per pinocchio model, one compiled loop for the algebra) against a loop over each arm's "
+    "own model, alternating on the same states (swarm family, grid); `team_by_reads` is the same team reading "
+    "pinocchio's `Data` through its accessors each step instead of the views over its memory the team keeps "
+    "(`views_speedup`: what the views save)."
+)
+KINEMATICS_COLUMNS = [
+    "arms",
+    "team_median_us",
+    "team_p95_us",
+    "per_arm_loop_median_us",
+    "per_arm_loop_p95_us",
+    "speedup",
+]
+SCALING_TEXT = (
+    "Per-step solve times (us) of the swarm's QPs (sparse matrices) at each size; `build_s` and "
+    "`build_peak_mib`: the instance (validation, arms, inverse kinematics, graph, builder) built in a "
+    "fresh process, its wall time and what it added to the peak resident memory (`build_mib_per_arm` "
+    "per arm); `bounded_us` and `bounded_ratio`: exact-structured on the bounded snapshots (soft task, "
+    "velocity and acceleration limits) and its ratio to the same snapshots' unconstrained QPs "
+    "(target <= 2)."
+)
+ISOLATION_TEXT = (
+    "The same closed-loop pentagram rollout (exact backend) in-process and in a forked worker process "
+    "(start, run, result pickled back through a pipe), alternating; `ratio` against in-process."
+)
+#: Section 7's text; the plant's settings are filled in.
+PLANT_TEXT = string.Template(
+    "The $arms-arm pentagram ($steps steps) closed loop with `$backend`, the two plants "
+    "taking turns, the median of $repeats runs each; then the MuJoCo plant ($integrator, "
+    "$substeps substeps per control period) stepped alone on its rollout's own states, per step: the "
+    "computed torque (pinocchio RNEA, one call per arm) and MuJoCo's `mj_step`."
+)
+PLANT_WALL_COLUMNS = [
+    "kinematic_wall_s",
+    "mujoco_wall_s",
+    "mujoco_over_kinematic",
+    "kinematic_step_mean_us",
+    "mujoco_step_mean_us",
+]
+PLANT_STEP_COLUMNS = [
+    "plant_step_median_us",
+    "plant_step_mean_us",
+    "computed_torque_median_us",
+    "mj_step_median_us",
+    "mj_step_mean_us",
+    "mj_step_per_substep_us",
+    "plant_share_of_step",
+]
+PLANT_SHARE_TEXT = (
+    "`plant_share_of_step`: the plant's mean step over the mean closed-loop step with it (wall time / steps). "
+    "What bounds it: MuJoCo's integration, linear in the substeps (RK4 evaluates the dynamics four times per "
+    "substep); the computed torque is one RNEA per arm. Means above medians are the machine's slow spells."
+)
 
 
 def render_bench(results: dict[str, Any]) -> str:
-
+    """``bench.md`` of the bench's ``results`` (``bench.json``): the machine, the targets and each
+    section the results hold."""
     m = results["machine"]
-    sc = results["scaling"]
-    ratios = pd.DataFrame(results["solver_ratios"])
+    intro = INTRODUCTION.substitute(
+        cpu=m["cpu"],
+        cores=m["cpu_count"],
+        memory=m["memory_gib"],
+        python=m["python"],
+        overhead=f"{results['timer_overhead_ns']:.0f}",
+    )
     lines = [
         "# qpbench bench",
         "",
-        f"Machine: {m['cpu']}, {m['cpu_count']} cores, {m['memory_gib']} GiB; Python {m['python']}; one thread for "
-        f"BLAS and every solver; timer overhead {results['timer_overhead_ns']:.0f} ns per reading. Medians and "
-        "95th percentiles in microseconds over warmed-up repeats; ratios against baselines timed in the same process, "
-        "the contenders of a table taking turns of 100 snapshots.",
+        intro,
         "",
         "## Targets",
         "",
@@ -169,92 +307,54 @@ def render_bench(results: dict[str, Any]) -> str:
         "",
         "## 1. Per-step solve time on the pentagram sequence, against qpsolvers",
         "",
-        "`ratio` = our median solve / the median of `qpsolvers.solve_problem` with the same solver and settings on "
-        "the same snapshots (at most 1.0: the harness adds no overhead; native setup reuse and warm starts make it "
-        "smaller). `with_conversion` adds our QP conversion, timed apart. `vs_exact`, `vs_exact_structured`: "
-        "ratio to those backends' medians. Every backend runs with the high-accuracy configuration (for the "
-        "dynamic solvers: the four-instant formula with second-order differences); the `(defaults)` rows are "
-        "the dynamic solvers with their defaults (Euler, first-order differences: the paper's model).",
+        SOLVERS_TEXT,
         "",
-        markdown_table(
-            ratios,
-            [
-                "solver",
-                "ours_median_us",
-                "ours_p95_us",
-                "ours_with_conversion_median_us",
-                "qpsolvers",
-                "qpsolvers_median_us",
-                "ratio",
-                "vs_exact",
-                "vs_exact_structured",
-            ],
-        ),
+        markdown_table(pd.DataFrame(results["solver_ratios"]), SOLVERS_COLUMNS),
         "",
         "## 2. Exact backends against numpy.linalg.solve on the assembled KKT matrix",
         "",
         markdown_table(pd.DataFrame(results["exact_vs_numpy"]), ["solver", "median_us", "p95_us", "speedup"]),
         "",
+        *_rollout_section(results),
+        *_scaling_section(results["scaling"]),
+        *_isolation_section(results.get("isolation")),
+    ]
+    lines += distributed_section(results.get("distributed", {}))
+    lines += _plant_section(results.get("plant"))
+    lines += bounded_section(results)
+    lines += raw_api_section(results)
+    return "\n".join(lines)
+
+
+def _rollout_section(results: dict[str, Any]) -> list[str]:
+    """Section 3: the full closed-loop rollout against its bare loop, the closed loop's cost
+    against the naive and bare loops, and the team kinematics against a loop over the arms."""
+    rollout = results["rollout"]
+    text = ROLLOUT_TEXT.substitute(repeats=rollout[0].get("repeats", 1), bare=_bare_loop_note(rollout))
+    kinematics = results["kinematics"]
+    reads = ["team_by_reads_median_us", "views_speedup"] if "views_speedup" in kinematics[0] else []
+    return [
         "## 3. A full closed-loop pentagram rollout (20 s at 1 ms, 8 arms)",
         "",
-        f"The run with the median wall time of {results['rollout'][0].get('repeats', 1)}, the backends taking turns. "
-        "`inside_s` is the time inside pinocchio and the solver (kinematics and solving), `overhead_ratio` the wall "
-        "time over it. The row `exact, bare loop` is the floor: the same steps with nothing but the kinematics, the "
-        "assembly kernel, exact's compiled solve and the Euler step (no snapshot, guard, tamper check or record)"
-        + _bare_loop_note(results["rollout"])
-        + ".",
+        text,
         "",
-        markdown_table(
-            pd.DataFrame(results["rollout"]),
-            [
-                "solver",
-                "steps",
-                "wall_s",
-                "kinematics_s",
-                "assembly_s",
-                "solving_s",
-                "loop_and_recording_s",
-                "inside_s",
-                "overhead_ratio",
-                "per_step_us",
-            ],
-        ),
+        markdown_table(pd.DataFrame(rollout), ROLLOUT_COLUMNS),
         "",
         *closed_loop_cost_lines(results),
-        "Kinematics of one step (positions, Jacobians, drifts of every arm): the team evaluation the builder "
-        "uses (`appendModel`, a few arms per pinocchio model, one compiled loop for the algebra) against a loop over each arm's "
-        "own model, alternating on the same states (swarm family, grid); `team_by_reads` is the same team reading "
-        "pinocchio's `Data` through its accessors each step instead of the views over its memory the team keeps "
-        "(`views_speedup`: what the views save).",
+        KINEMATICS_TEXT,
         "",
-        markdown_table(
-            pd.DataFrame(results["kinematics"]),
-            [
-                "arms",
-                "team_median_us",
-                "team_p95_us",
-                "per_arm_loop_median_us",
-                "per_arm_loop_p95_us",
-                "speedup",
-                *(["team_by_reads_median_us", "views_speedup"] if "views_speedup" in results["kinematics"][0] else []),
-            ],
-        ),
+        markdown_table(pd.DataFrame(kinematics), [*KINEMATICS_COLUMNS, *reads]),
         "",
+    ]
+
+
+def _scaling_section(sc: dict[str, Any]) -> list[str]:
+    """Section 4: the per-step time against the number of arms, its growth exponent, and the sizes
+    that stopped or failed."""
+    lines = [
         "## 4. Per-step time against the number of arms (grid graph)",
         "",
-        *(
-            [
-                "Per-step solve times (us) of the swarm's QPs (sparse matrices) at each size; `build_s` and "
-                "`build_peak_mib`: the instance (validation, arms, inverse kinematics, graph, builder) built in a "
-                "fresh process, its wall time and what it added to the peak resident memory (`build_mib_per_arm` "
-                "per arm); `bounded_us` and `bounded_ratio`: exact-structured on the bounded snapshots (soft task, "
-                "velocity and acceleration limits) and its ratio to the same snapshots' unconstrained QPs "
-                "(target <= 2).",
-                "",
-            ]
-            if "build_s" in sc["table"][0]
-            else []
-        ),
+        *([SCALING_TEXT, ""] if "build_s" in sc["table"][0] else []),
         markdown_table(pd.DataFrame(sc["table"]), list(sc["table"][0].keys())),
         "",
         growth_sentence(sc["fit_from"], sc["exponents"]),
@@ -264,59 +364,47 @@ def render_bench(results: dict[str, Any]) -> str:
         lines += ["Stopped (– in the table):", ""] + [f"- {f}" for f in sc["stopped"]] + [""]
     if sc.get("failures"):
         lines += ["Failures (– in the table):", ""] + [f"- {f}" for f in sc["failures"]] + [""]
-    if results.get("isolation"):
-        lines += [
-            "## 5. Process isolation (`--isolate`)",
-            "",
-            "The same closed-loop pentagram rollout (exact backend) in-process and in a forked worker process "
-            "(start, run, result pickled back through a pipe), alternating; `ratio` against in-process.",
-            "",
-            markdown_table(pd.DataFrame(results["isolation"]), ["mode", "steps", "wall_s", "per_step_us", "ratio"]),
-            "",
-        ]
-    lines += distributed_section(results.get("distributed", {}))
-    if "plant" in results:
-        pl = results["plant"]
-        lines += [
-            "## 7. The MuJoCo plant against the kinematic plant",
-            "",
-            f"The {pl['arms']}-arm pentagram ({pl['steps']} steps) closed loop with `{pl['backend']}`, the two plants "
-            f"taking turns, the median of {pl['repeats']} runs each; then the MuJoCo plant ({pl['integrator']}, "
-            f"{pl['substeps']} substeps per control period) stepped alone on its rollout's own states, per step: the "
-            "computed torque (pinocchio RNEA, one call per arm) and MuJoCo's `mj_step`.",
-            "",
-            markdown_table(
-                pd.DataFrame([pl]),
-                [
-                    "kinematic_wall_s",
-                    "mujoco_wall_s",
-                    "mujoco_over_kinematic",
-                    "kinematic_step_mean_us",
-                    "mujoco_step_mean_us",
-                ],
-            ),
-            "",
-            markdown_table(
-                pd.DataFrame([pl]),
-                [
-                    "plant_step_median_us",
-                    "plant_step_mean_us",
-                    "computed_torque_median_us",
-                    "mj_step_median_us",
-                    "mj_step_mean_us",
-                    "mj_step_per_substep_us",
-                    "plant_share_of_step",
-                ],
-            ),
-            "",
-            "`plant_share_of_step`: the plant's mean step over the mean closed-loop step with it (wall time / steps). "
-            "What bounds it: MuJoCo's integration, linear in the substeps (RK4 evaluates the dynamics four times per "
-            "substep); the computed torque is one RNEA per arm. Means above medians are the machine's slow spells.",
-            "",
-        ]
-    lines += bounded_section(results)
-    lines += raw_api_section(results)
-    return "\n".join(lines)
+    return lines
+
+
+def _isolation_section(rows: list[dict] | None) -> list[str]:
+    """Section 5: in-process against a worker process (nothing when not measured)."""
+    if not rows:
+        return []
+    return [
+        "## 5. Process isolation (`--isolate`)",
+        "",
+        ISOLATION_TEXT,
+        "",
+        markdown_table(pd.DataFrame(rows), ["mode", "steps", "wall_s", "per_step_us", "ratio"]),
+        "",
+    ]
+
+
+def _plant_section(pl: dict[str, Any] | None) -> list[str]:
+    """Section 7: the MuJoCo plant against the kinematic plant (nothing when not measured)."""
+    if pl is None:
+        return []
+    text = PLANT_TEXT.substitute(
+        arms=pl["arms"],
+        steps=pl["steps"],
+        backend=pl["backend"],
+        repeats=pl["repeats"],
+        integrator=pl["integrator"],
+        substeps=pl["substeps"],
+    )
+    return [
+        "## 7. The MuJoCo plant against the kinematic plant",
+        "",
+        text,
+        "",
+        markdown_table(pd.DataFrame([pl]), PLANT_WALL_COLUMNS),
+        "",
+        markdown_table(pd.DataFrame([pl]), PLANT_STEP_COLUMNS),
+        "",
+        PLANT_SHARE_TEXT,
+        "",
+    ]
 
 
 def closed_loop_cost_lines(results: dict[str, Any]) -> list[str]:
