@@ -23,9 +23,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "qpbench"
 MAX_LINES = 80
 
 #: Functions over 80 lines, ``module: {function: lines}``, each owned by work in progress: the
-#: engine's loop and admission (engine/*, apps/orchestrate.execute, analysis/violations: issue 28),
-#: the numba kernels and their argument lists (backends: issue 30), the report renderers others edit
-#: (report/run, realtime, bench), export.
+#: numba kernels and their argument lists (backends: issue 30).
 LONG_FUNCTIONS = {
     "qpbench.backends._bounded": {"bounded_arm_solves": 101, "_dual_active_set": 102, "bounded_torque_arm_solves": 177},
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
@@ -33,15 +31,9 @@ LONG_FUNCTIONS = {
 }
 
 #: Reach-ins into another module's private names, ``module: {the access}``, owned by work in
-#: progress: the compiled backends share their private kernels and workspaces (issue 30), the
-#: report renderers their private helpers (report/figures, report/run are being edited).
+#: progress: the compiled backends share their private kernels and workspaces (issue 30).
 PRIVATE_ACCESS = {
-    "qpbench.apps.bench.closed_loop": {
-        "qpbench.backends.exact._SOLVED",
-        "qpbench.backends.exact._diagonal_schur_solve",
-    },
     "qpbench.apps.bench.raw_api": {"qpbench.apps.bench.bounded._window"},  # issue 30
-    "qpbench.apps.bench.suite": {"qpbench.core.kinematics._team_terms"},
     "qpbench.backends.neural": {  # issue 30
         "structured._factor",
         "structured._applies",
@@ -52,7 +44,6 @@ PRIVATE_ACCESS = {
     "qpbench.backends.neural_fb": {"qpbench.backends.neural._advance", "qpbench.backends.neural._Dynamic"},  # issue 30
     "qpbench.backends.qpalm_": {"self._rows._values"},  # issue 30
     "qpbench.model.scheme": {"self.structured._identity", "self.plain._identity"},  # issue 30 (kernels)
-    "qpbench.report.robustness": {"qpbench.report.run._read", "qpbench.report.run._read_meta"},
 }
 
 #: Leading-underscore names that are public API of the standard library.

@@ -10,7 +10,7 @@ For scheme (10), ``P = I``, which is ``x* = -c + A'(A A')^{-1}(b + A c)``.
 Two independent variants:
 
 - :class:`ExactCholesky` (``exact``): Cholesky of ``P`` (a division when ``P`` is diagonal, as
-  in scheme (10): then the whole solve is one compiled function, :func:`_diagonal_schur_solve`),
+  in scheme (10): then the whole solve is one compiled function, :func:`diagonal_schur_solve`),
   then Cholesky of the Schur complement ``S = A P^{-1} A'`` (positive definite when ``A`` has
   full row rank, Assumption 1).
 - :class:`ExactLU` (``exact-lu``): a dense LU factorisation with partial pivoting of the whole
@@ -83,14 +83,14 @@ class ExactCholesky(_ExactBase):
         if P.flags.c_contiguous and A.flags.c_contiguous:
             x, y = np.empty(P.shape[0]), np.empty(A.shape[0])
             try:
-                outcome = _diagonal_schur_solve(P, A, q, b, x, y)
+                outcome = diagonal_schur_solve(P, A, q, b, x, y)
             except np.linalg.LinAlgError:  # numpy's Cholesky, compiled: S not positive definite
                 return _rank_deficient()
-            if outcome == _SOLVED:
+            if outcome == SCHUR_SOLVED:
                 return Solution(x, y_eq=y)
-            if outcome == _NOT_POSITIVE:
+            if outcome == SCHUR_NOT_POSITIVE:
                 return Solution(None, FAILED, reason="P is not positive definite")
-            if outcome == _RANK_DEFICIENT:
+            if outcome == SCHUR_RANK_DEFICIENT:
                 return _rank_deficient()
         # A P that is not diagonal: LAPACK's potrf/potrs directly (scipy.linalg.cho_factor and
         # cho_solve check and copy their arguments, which costs more than the factorisations at
@@ -127,17 +127,18 @@ def _rank_deficient() -> Solution:
 #: does not satisfy them, so a pivot ratio below this is reported as rank deficiency.
 PIVOT_RATIO = 1e-7
 
-_SOLVED, _NOT_DIAGONAL, _NOT_POSITIVE, _RANK_DEFICIENT = 0, 1, 2, 3
+#: The outcomes of :func:`diagonal_schur_solve` (its return codes).
+SCHUR_SOLVED, SCHUR_NOT_DIAGONAL, SCHUR_NOT_POSITIVE, SCHUR_RANK_DEFICIENT = 0, 1, 2, 3
 
 
 @kernel
-def _diagonal_schur_solve(P, A, q, b, x, y):  # pragma: no cover
+def diagonal_schur_solve(P, A, q, b, x, y):  # pragma: no cover
     """The module docstring's formulas for a diagonal ``P = D``, into ``x`` and ``y``:
     ``S = A D^{-1} A'`` (a BLAS product), ``S = L L'`` (numpy's Cholesky, LAPACK), then
     ``L L' y = -(b + A D^{-1} q)`` by two triangular substitutions (:func:`substitute`) and
     ``x = -D^{-1}(q + A'y)``.
-    Returns ``_SOLVED``, ``_NOT_DIAGONAL`` (``P`` has an off-diagonal entry: nothing written),
-    ``_NOT_POSITIVE`` (a diagonal entry is not positive) or ``_RANK_DEFICIENT`` (a pivot of
+    Returns ``SCHUR_SOLVED``, ``SCHUR_NOT_DIAGONAL`` (``P`` has an off-diagonal entry: nothing written),
+    ``SCHUR_NOT_POSITIVE`` (a diagonal entry is not positive) or ``SCHUR_RANK_DEFICIENT`` (a pivot of
     ``L`` below :data:`PIVOT_RATIO` times the largest); a Schur complement that is not positive
     definite raises ``LinAlgError`` from the Cholesky."""
     n, k = P.shape[0], A.shape[0]
@@ -148,13 +149,13 @@ def _diagonal_schur_solve(P, A, q, b, x, y):  # pragma: no cover
         for j in range(i + 1, n):
             off_diagonal += abs(P[i, j])
     if off_diagonal != 0.0:
-        return _NOT_DIAGONAL
+        return SCHUR_NOT_DIAGONAL
     d = np.empty(n)
     for i in range(n):
         d[i] = P[i, i]
     for i in range(n):
         if not d[i] > 0.0:
-            return _NOT_POSITIVE
+            return SCHUR_NOT_POSITIVE
     scaled = np.empty((k, n))  # A D^{-1}
     for r in range(k):
         for j in range(n):
@@ -165,7 +166,7 @@ def _diagonal_schur_solve(P, A, q, b, x, y):  # pragma: no cover
         pivot = abs(L[r, r])
         largest, smallest = max(largest, pivot), min(smallest, pivot)
     if not smallest > PIVOT_RATIO * largest:
-        return _RANK_DEFICIENT
+        return SCHUR_RANK_DEFICIENT
     for r in range(k):  # y = -(L L')^{-1} (b + A D^{-1} q)
         acc = b[r]
         for j in range(n):
@@ -177,7 +178,7 @@ def _diagonal_schur_solve(P, A, q, b, x, y):  # pragma: no cover
         for r in range(k):
             acc += A[r, j] * y[r]
         x[j] = -acc / d[j]
-    return _SOLVED
+    return SCHUR_SOLVED
 
 
 class ExactLU(_ExactBase):

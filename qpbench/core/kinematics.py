@@ -216,7 +216,7 @@ class TeamKinematics:
     pinocchio's classical acceleration of the frame with ``qdd = 0``, which the tests check
     against :meth:`Arm.evaluate`). ``J^W``, ``dJ^W`` and the frame translations are read through
     the arrays pinocchio exposes on its ``Data`` (views that follow each evaluation), and the
-    algebra above is one compiled loop over the arms (:func:`_team_terms`).
+    algebra above is one compiled loop over the arms (:func:`team_terms`).
     """
 
     #: joints per pinocchio model at most: ``pin.Data`` holds several dense ``nv x nv`` matrices
@@ -272,7 +272,7 @@ class TeamKinematics:
             else:
                 for i, translation in enumerate(chunk.translations, chunk.first):
                     positions[i] = translation
-            _team_terms(
+            team_terms(
                 chunk.J, chunk.dJ, qd, self.offsets, chunk.first, chunk.last, positions, stacked, velocities, drifts
             )
         if self.uniform:
@@ -338,7 +338,7 @@ def _gather_rows(source, rows, out):  # pragma: no cover
 
 
 @kernel
-def _team_terms(J, dJ, qd, offsets, first, last, positions, stacked, velocities, drifts):  # pragma: no cover
+def team_terms(J, dJ, qd, offsets, first, last, positions, stacked, velocities, drifts):  # pragma: no cover
     """The formulas of :class:`TeamKinematics` for the arms ``first .. last - 1``, whose joints
     are the columns of ``J`` and ``dJ`` (``6 x n``, world frame, the chunk's model) from column
     0: writes ``J_i`` (row-major, from ``stacked[3 * offsets[i]]``), ``J_i qd_i`` into

@@ -14,9 +14,9 @@ from qpbench.core.status import NOT_APPLICABLE
 from qpbench.engine.rundir import check_files, file_digests
 from qpbench.report.figures import robustness_figure
 from qpbench.report.run import (  # named errors for a corrupt file (qpbench.report.run)
-    _read,
-    _read_meta,
     markdown_table,
+    read_meta,
+    read_table,
     run_metadata,
     theory_section,
 )
@@ -54,10 +54,10 @@ def render_robustness(out_dir: Path) -> Path:
     """Draw the figure and write ``report.md`` of a robustness directory from its files."""
     out_dir = Path(out_dir)
 
-    meta = _read_meta(out_dir)
+    meta = read_meta(out_dir)
     check_files(out_dir, meta, DATA_FILES)
-    table = _read(out_dir, "robustness.csv")
-    theory = _read(out_dir, "theory.csv")
+    table = read_table(out_dir, "robustness.csv")
+    theory = read_table(out_dir, "theory.csv")
     theory = pd.DataFrame() if theory is None else theory
     name, resolved, threads = meta["problem"], meta["resolved_problem"], meta["threads"]
     applicable = table[table["status"] != NOT_APPLICABLE]

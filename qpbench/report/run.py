@@ -358,7 +358,7 @@ REQUIRED_COLUMNS = {
 _REDO = "run the command that wrote this directory again (or delete the file to leave its part out)"
 
 
-def _read(out_dir: Path, name: str):
+def read_table(out_dir: Path, name: str):
     """A table of the run directory (None when absent); :class:`RecordFileError` naming the file
     when it cannot be read or lacks a column the report needs."""
     path = out_dir / name
@@ -386,14 +386,16 @@ def _records(out_dir: Path) -> tuple[pd.DataFrame | None, pd.DataFrame | None]:
     """The closed loop's team table (``steps.parquet``, every step) and per-arm table
     (``arms.parquet``, the kept steps); a directory written before the two were split has one
     long ``steps.parquet`` (every recorded step and arm), read as both."""
-    team, arms = _read(out_dir, "steps.parquet"), _read(out_dir, "arms.parquet")
+    team, arms = read_table(out_dir, "steps.parquet"), read_table(out_dir, "arms.parquet")
     if arms is None and team is not None and "arm" in team.columns:
         arms = team
         team = team.drop_duplicates(["solver", "step"])
     return team, arms
 
 
-def _read_meta(out_dir: Path) -> dict[str, Any]:
+def read_meta(out_dir: Path) -> dict[str, Any]:
+    """The ``run.json`` of ``out_dir``: :class:`FileNotFoundError` when absent, :class:`RecordFileError`
+    naming it when it is not JSON or lacks a key the report needs."""
     meta_path = out_dir / "run.json"
     if not meta_path.is_file():
         raise FileNotFoundError(f"{out_dir}: no run.json here; is this the output directory of a qpbench run?")
@@ -418,10 +420,10 @@ def render(out_dir: str | Path) -> Path:
     directory and the file. The figures are drawn into a fresh folder that replaces the old one
     whole: no figure of an earlier rendering (another solver set, another problem) survives."""
     out_dir = Path(out_dir)
-    meta = _read_meta(out_dir)
+    meta = read_meta(out_dir)
     check_files(out_dir, meta, DATA_FILES)
-    summary, (team, steps) = _read(out_dir, "summary.csv"), _records(out_dir)
-    table, replays = _read(out_dir, "open_loop.csv"), _read(out_dir, "open_loop.parquet")
+    summary, (team, steps) = read_table(out_dir, "summary.csv"), _records(out_dir)
+    table, replays = read_table(out_dir, "open_loop.csv"), read_table(out_dir, "open_loop.parquet")
     pairs = (("summary.csv", "steps.parquet", team), ("open_loop.csv", "open_loop.parquet", replays))
     for table_name, records, got in pairs:
         if got is None and (out_dir / table_name).is_file():  # a pruned reference report (qpbench.report.reference)
@@ -429,8 +431,8 @@ def render(out_dir: str | Path) -> Path:
                 f"{out_dir}: {records} is not here ({table_name} is), and the figures are "
                 f"drawn from it; regenerate the run (the command is in {out_dir / 'report.md'})"
             )
-    theory = _read(out_dir, "theory.csv")
-    costs = _read(out_dir, "limit_costs.csv")
+    theory = read_table(out_dir, "theory.csv")
+    costs = read_table(out_dir, "limit_costs.csv")
     figures_dir = out_dir / f".figures-{os.getpid()}"
     shutil.rmtree(figures_dir, ignore_errors=True)
     figures_dir.mkdir()

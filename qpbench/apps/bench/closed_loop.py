@@ -26,7 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 from qpbench.backends import create_backend
-from qpbench.backends.exact import _SOLVED, _diagonal_schur_solve
+from qpbench.backends.exact import SCHUR_SOLVED, diagonal_schur_solve
 from qpbench.core.robot import EE_FRAME
 from qpbench.engine.simulate import rollout
 from qpbench.model.instance import Instance, instantiate
@@ -188,7 +188,7 @@ def bare_loop(
 ) -> tuple[dict[str, Any], np.ndarray]:
     """The floor of measurement 3: the same closed loop with nothing but what a step needs,
     written out here: the team's kinematics (pinocchio and its compiled algebra), the assembly
-    kernel of the QP, ``exact``'s compiled KKT solve (``_diagonal_schur_solve`` of
+    kernel of the QP, ``exact``'s compiled KKT solve (``diagonal_schur_solve`` of
     :mod:`qpbench.backends.exact`, timed alone) and the semi-implicit Euler step; no snapshot, no
     guard or tamper check, no records. ``steps``: the first ``steps + 1`` only (default: all).
     Returns the row of the split and the joint angles of the last step (rad), which are those of
@@ -212,9 +212,9 @@ def bare_loop(
         A, rhs, c, _ = builder.terms(t, q, qd, kin)
         x, y = np.empty(N), np.empty(A.shape[0])
         s0 = clock()
-        outcome = _diagonal_schur_solve(P, A, c, rhs, x, y)
+        outcome = diagonal_schur_solve(P, A, c, rhs, x, y)
         s1 = clock()
-        if outcome != _SOLVED:
+        if outcome != SCHUR_SOLVED:
             raise RuntimeError(f"the bare loop's solve failed at step {k} (outcome {outcome})")
         if k == steps - 1:
             final = q.copy()  # the state of the last step, as the rollout records it

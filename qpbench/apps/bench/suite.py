@@ -47,7 +47,7 @@ from qpbench.backends import Backend, create_backend
 from qpbench.backends.qpsolvers_ import solver_problem
 from qpbench.core.atomic import write_text
 from qpbench.core.environment import machine, package_versions
-from qpbench.core.kinematics import _team_terms
+from qpbench.core.kinematics import team_terms
 from qpbench.core.kkt import kkt_matrix, kkt_rhs
 from qpbench.core.qp import QPSnapshot
 from qpbench.engine.harness import timer_overhead_ns
@@ -295,7 +295,7 @@ def team_by_reads(team, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.n
         frames = data.oMf
         for i, frame in enumerate(chunk.frames, chunk.first):
             positions[i] = frames[frame].translation
-        _team_terms(data.J, data.dJ, qd, team.offsets, chunk.first, chunk.last, positions, stacked, velocities, drifts)
+        team_terms(data.J, data.dJ, qd, team.offsets, chunk.first, chunk.last, positions, stacked, velocities, drifts)
     return positions, velocities, drifts, stacked
 
 
