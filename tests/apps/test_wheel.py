@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import sysconfig
+import tomllib
 import venv
 import zipfile
 from pathlib import Path
@@ -67,3 +68,16 @@ def test_the_wheel_runs_the_pentagram_outside_the_checkout(tmp_path):
     )
     assert run.returncode == 0, run.stderr[-2000:]
     assert (tmp_path / "out" / "report.md").is_file()
+
+
+def test_every_package_of_the_checkout_is_shipped():
+    """``[tool.setuptools] packages`` lists every folder of ``qpbench/`` with an ``__init__.py``
+    (the list is explicit: a package left out would be missing from the wheel, and the installed
+    ``qpbench`` command with it)."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {
+        ".".join(path.parent.relative_to(ROOT).parts)
+        for path in (ROOT / "qpbench").rglob("__init__.py")
+        if "__pycache__" not in path.parts
+    }
+    assert found - listed == set(), f"packages not shipped in the wheel: {sorted(found - listed)}"
