@@ -113,6 +113,11 @@ def test_bad_problem_is_a_clear_error(capsys):
 def test_list_and_console_script():
     out = subprocess.run([sys.executable, "-m", "qpbench.cli", "list"], capture_output=True, text=True, check=True)
     assert "pentagram" in out.stdout and "exact-lu" in out.stdout
+    # python -m qpbench is the same command: the same listing, the same one-line error and exit 2
+    same = subprocess.run([sys.executable, "-m", "qpbench", "list"], capture_output=True, text=True, check=True)
+    assert same.stdout == out.stdout
+    typo = subprocess.run([sys.executable, "-m", "qpbench", "run", "pentagramm"], capture_output=True, text=True)
+    assert typo.returncode == 2 and typo.stderr.startswith("qpbench: error: unknown problem 'pentagramm'")
 
 
 def test_export_command(tmp_path):
