@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the command of ``argv`` (default: the process's own command line) and return its exit
     status. Called for the process's own command line (``argv`` None: the ``qpbench`` script,
-    ``python -m qpbench.cli``), it ends the process once the command has written everything, even
+    ``python -m qpbench``, ``python -m qpbench.cli``), it ends the process once the command has written everything, even
     when a backend left a non-daemon thread running (:func:`_end_past_stray_threads`)."""
     status = _main(argv)
     if argv is None:
