@@ -23,36 +23,17 @@ PACKAGE = Path(__file__).resolve().parents[1] / "qpbench"
 MAX_LINES = 80
 
 #: Functions over 80 lines, ``module: {function: lines}``, each owned by work in progress: the
-#: engine's loop and admission (engine/*, apps/orchestrate.execute, analysis/violations: issue 28),
-#: the numba kernels and their argument lists (backends: issue 30), the command line's parser (split
-#: by subcommand: cli), the report renderers others edit (report/run, realtime, bench), export.
+#: numba kernels and their argument lists (backends: issue 30).
 LONG_FUNCTIONS = {
-    "qpbench.analysis.violations": {"limit_violation": 86},  # issue 28
-    "qpbench.apps.export": {"export_sequence": 121},
-    "qpbench.apps.orchestrate": {"execute": 126},  # issue 28
-    "qpbench.apps.studies.plants": {"render_study": 88},
     "qpbench.backends._bounded": {"bounded_arm_solves": 101, "_dual_active_set": 102, "bounded_torque_arm_solves": 177},
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
     "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
-    "qpbench.cli": {"build_parser": 215},  # to be split by subcommand
-    "qpbench.report.bench": {"targets": 132, "render_bench": 167},
-    "qpbench.report.distributed": {"write_report": 145},
-    "qpbench.report.limits": {"limits_section": 171},
-    "qpbench.report.realtime": {"render_study": 164},  # issue 29
-    "qpbench.report.run": {"render_markdown": 186},  # issue 28
-    "qpbench.spec.limits": {"validate_limits": 108},
 }
 
 #: Reach-ins into another module's private names, ``module: {the access}``, owned by work in
-#: progress: the compiled backends share their private kernels and workspaces (issue 30), the
-#: report renderers their private helpers (report/figures, report/run are being edited).
+#: progress: the compiled backends share their private kernels and workspaces (issue 30).
 PRIVATE_ACCESS = {
-    "qpbench.apps.bench.closed_loop": {
-        "qpbench.backends.exact._SOLVED",
-        "qpbench.backends.exact._diagonal_schur_solve",
-    },
     "qpbench.apps.bench.raw_api": {"qpbench.apps.bench.bounded._window"},  # issue 30
-    "qpbench.apps.bench.suite": {"qpbench.core.kinematics._team_terms"},
     "qpbench.backends.neural": {  # issue 30
         "structured._factor",
         "structured._applies",
@@ -63,9 +44,6 @@ PRIVATE_ACCESS = {
     "qpbench.backends.neural_fb": {"qpbench.backends.neural._advance", "qpbench.backends.neural._Dynamic"},  # issue 30
     "qpbench.backends.qpalm_": {"self._rows._values"},  # issue 30
     "qpbench.model.scheme": {"self.structured._identity", "self.plain._identity"},  # issue 30 (kernels)
-    "qpbench.report.limits": {"qpbench.report.figures._save"},
-    "qpbench.report.realtime": {"qpbench.report.figures._save"},  # issue 29
-    "qpbench.report.robustness": {"qpbench.report.run._read", "qpbench.report.run._read_meta"},
 }
 
 #: Leading-underscore names that are public API of the standard library.
