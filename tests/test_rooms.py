@@ -31,7 +31,7 @@ LONG_FUNCTIONS = {
     "qpbench.apps.export": {"export_sequence": 121},
     "qpbench.apps.orchestrate": {"execute": 126},  # issue 28
     "qpbench.apps.studies.plants": {"render_study": 88},
-    "qpbench.backends._bounded": {"bounded_arm_solves": 101, "_dual_active_set": 102, "bounded_torque_arm_solves": 177},
+    "qpbench.backends._bounded": {"_dual_active_set": 102, "bounded_torque_arm_solves": 177},  # issue 30
     "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
     "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
     "qpbench.cli": {"build_parser": 215},  # to be split by subcommand

@@ -143,6 +143,82 @@ def _arm_scale(c, lb, ub, d, start, n):  # pragma: no cover
     return scale
 
 
+@inline_kernel
+def _keep_best(v, best_v, candidate, kept, n, m):  # pragma: no cover
+    """``kept = (x, lam, z, state)`` becomes ``candidate`` (the same four, arm-local) when its
+    violation ``v`` is below ``best_v``. Returns the lesser of the two."""
+    if not v < best_v:
+        return best_v
+    xa, la, za, state = candidate
+    xb, lb_, zb, best = kept
+    for j in range(n):
+        xb[j], zb[j], best[j] = xa[j], za[j], state[j]
+    for a in range(m):
+        lb_[a] = la[a]
+    return v
+
+
+@inline_kernel
+def _updated_set(start, n, box, candidate, v, tol):  # pragma: no cover
+    """One primal-dual active-set update of ``state`` (``candidate = (x, lam, z, state)``, the
+    arm's joints from ``start``): a free joint past a bound by more than ``tol`` is fixed there,
+    a fixed joint whose multiplier has the wrong sign by more than ``tol`` is freed; a singular
+    reduced problem (``v`` inf) that changes nothing frees every joint. Returns whether the set
+    changed."""
+    lb, ub = box
+    xa, _, za, state = candidate
+    changed = False
+    for j in range(n):
+        if state[j] == 0:
+            if xa[j] > ub[start + j] + tol:
+                state[j] = 2
+                changed = True
+            elif xa[j] < lb[start + j] - tol:
+                state[j] = 1
+                changed = True
+        elif (state[j] == 2 and za[j] < -tol) or (state[j] == 1 and za[j] > tol):
+            state[j] = 0
+            changed = True
+    if v == np.inf and not changed:  # singular reduced problem: free everything
+        for j in range(n):
+            state[j] = 0
+        changed = True
+    return changed
+
+
+@kernel
+def _enumeration(arm, c, d, box, eps, scale, candidate, kept, scratch, best_v):  # pragma: no cover
+    """Every one of the arm's ``3^n`` active sets (those fixing a joint at an infinite bound
+    skipped, and for the hard task those with fewer than ``m`` free joints) until one certifies,
+    the least violation kept in ``kept`` (:func:`_keep_best`) from ``best_v`` on. Arguments as
+    :func:`_candidate`, ``candidate = (x, lam, z, state)``, ``scale`` the arm's
+    (:func:`_arm_scale`). Returns the least violation."""
+    _, _, start, n, m = arm
+    lb, ub = box
+    xa, la, za, state = candidate
+    total = 1
+    for _ in range(n):
+        total *= 3
+    for code in range(total):
+        rest, free = code, 0
+        skip = False
+        for j in range(n):
+            digit = rest % 3
+            rest //= 3
+            state[j] = digit
+            if digit == 0:
+                free += 1
+            elif (digit == 1 and not abs(lb[start + j]) < np.inf) or (digit == 2 and not abs(ub[start + j]) < np.inf):
+                skip = True
+        if skip or (eps == 0.0 and free < m):
+            continue
+        v = _candidate(arm, c, d, box, eps, state, (xa, la, za), scratch)
+        best_v = _keep_best(v, best_v, candidate, kept, n, m)
+        if v <= CERTIFY * scale:
+            break
+    return best_v
+
+
 @kernel
 def bounded_arm_solves(stacked, offsets, c, D, box, eps, active, outputs):  # pragma: no cover
     """Solve every arm's QP of the module docstring.
@@ -152,8 +228,9 @@ def bounded_arm_solves(stacked, offsets, c, D, box, eps, active, outputs):  # pr
     each); ``eps``: ``1/w``, 0 for the hard task; ``active`` (N, int8, in/out): the active set (0
     free, 1 lower, 2 upper), read as the warm start; ``outputs = (x, Lam, zbox, violation)``:
     ``x`` (N), ``Lam`` (s, m) the per-arm multipliers, ``zbox`` (N) and ``violation`` (s) each
-    arm's KKT violation relative to its scale (inf: infeasible). Returns the number of arms
-    declared infeasible."""
+    arm's KKT violation relative to its scale (inf: infeasible). Each arm: its warm start and
+    primal-dual active-set updates from it (:func:`_updated_set`), then, if none certifies, the
+    enumeration (:func:`_enumeration`). Returns the number of arms declared infeasible."""
     lb, ub = box
     x, Lam, zbox, violation = outputs
     s, m = D.shape
@@ -175,7 +252,6 @@ def bounded_arm_solves(stacked, offsets, c, D, box, eps, active, outputs):  # pr
             state[j] = active[start + j]
         best_v = np.inf
         done = False
-        # warm start and primal-dual active-set updates
         for _ in range(2 * n + 2):
             v = _candidate((stacked, base, start, n, m), c, d, box, eps, state, (xa, la, za), (S, rhs))
             if v < best_v:
@@ -187,54 +263,11 @@ def bounded_arm_solves(stacked, offsets, c, D, box, eps, active, outputs):  # pr
             if v <= CERTIFY * scale:
                 done = True
                 break
-            changed = False
-            freed = 0
-            for j in range(n):
-                if state[j] == 0:
-                    if xa[j] > ub[start + j] + CERTIFY * scale:
-                        state[j] = 2
-                        changed = True
-                    elif xa[j] < lb[start + j] - CERTIFY * scale:
-                        state[j] = 1
-                        changed = True
-                elif (state[j] == 2 and za[j] < -CERTIFY * scale) or (state[j] == 1 and za[j] > CERTIFY * scale):
-                    state[j] = 0
-                    freed += 1
-                    changed = True
-            if v == np.inf and not changed:  # singular reduced problem: free everything
-                for j in range(n):
-                    state[j] = 0
-                changed = True
-            if not changed:
+            if not _updated_set(start, n, box, (xa, la, za, state), v, CERTIFY * scale):
                 break
         if not done:
-            total = 1
-            for _ in range(n):
-                total *= 3
-            for code in range(total):
-                rest, free = code, 0
-                skip = False
-                for j in range(n):
-                    digit = rest % 3
-                    rest //= 3
-                    state[j] = digit
-                    if digit == 0:
-                        free += 1
-                    elif (digit == 1 and not abs(lb[start + j]) < np.inf) or (
-                        digit == 2 and not abs(ub[start + j]) < np.inf
-                    ):
-                        skip = True
-                if skip or (eps == 0.0 and free < m):
-                    continue
-                v = _candidate((stacked, base, start, n, m), c, d, box, eps, state, (xa, la, za), (S, rhs))
-                if v < best_v:
-                    best_v = v
-                    for j in range(n):
-                        xb[j], zb[j], best[j] = xa[j], za[j], state[j]
-                    for a in range(m):
-                        lb_[a] = la[a]
-                if v <= CERTIFY * scale:
-                    break
+            arm, candidate, kept = (stacked, base, start, n, m), (xa, la, za, state), (xb, lb_, zb, best)
+            best_v = _enumeration(arm, c, d, box, eps, scale, candidate, kept, (S, rhs), best_v)
         for j in range(n):
             x[start + j] = xb[j]
             zbox[start + j] = zb[j]
