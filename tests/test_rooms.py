@@ -53,16 +53,6 @@ PRIVATE_ACCESS = {
     },
     "qpbench.apps.bench.raw_api": {"qpbench.apps.bench.bounded._window"},  # issue 30
     "qpbench.apps.bench.suite": {"qpbench.core.kinematics._team_terms"},
-    "qpbench.backends.neural": {  # issue 30
-        "structured._factor",
-        "structured._applies",
-        "structured._ready_for",
-        "structured._prepare_structure",
-        "structured._offsets",
-    },
-    "qpbench.backends.neural_fb": {"qpbench.backends.neural._advance", "qpbench.backends.neural._Dynamic"},  # issue 30
-    "qpbench.backends.qpalm_": {"self._rows._values"},  # issue 30
-    "qpbench.model.scheme": {"self.structured._identity", "self.plain._identity"},  # issue 30 (kernels)
     "qpbench.report.limits": {"qpbench.report.figures._save"},
     "qpbench.report.realtime": {"qpbench.report.figures._save"},  # issue 29
     "qpbench.report.robustness": {"qpbench.report.run._read", "qpbench.report.run._read_meta"},

@@ -376,6 +376,12 @@ class StackedRows:
             (self._values.copy(), self.pattern.indices.copy(), self.pattern.indptr.copy()), shape=self.pattern.shape
         )
 
+    @property
+    def last_values(self) -> np.ndarray:
+        """The values the last :meth:`values` call gave (the run's buffer, not a copy): what a
+        solver's matrix update passes again when only another block (``P``) changed."""
+        return self._values
+
     def values(self, qp: QPSnapshot) -> np.ndarray:
         """``C``'s values at this step in its CSC order (the run's buffer, overwritten each step)."""
         single = self._single

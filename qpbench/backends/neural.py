@@ -85,7 +85,7 @@ def missing_period(name: str, tau: float | None) -> Solution | None:
     return None
 
 
-class _Dynamic(Backend):
+class DynamicBackend(Backend):
     """Shared machinery: history, backward differences, the discretisation, noise."""
 
     capabilities = Capabilities(inequalities=False, warm_start=False, dynamic=True, structure=True)
@@ -220,10 +220,10 @@ class _Dynamic(Backend):
         structured = self._structured
         if structured is None:
             structured = self._structured = ExactStructured()
-        if not structured._applies(qp):
+        if not structured.applies(qp):
             return None
-        if not structured._ready_for(qp.structure):
-            structured._prepare_structure(qp)
+        if not structured.ready_for(qp.structure):
+            structured.prepare_structure(qp)
         return structured
 
     def _noise(self, t: float, step: int, size: int) -> np.ndarray | None:
@@ -256,7 +256,7 @@ class _Dynamic(Backend):
         else:
             rate, image, e, squares = self._rate(qp, state, size, tau)
             new = np.empty_like(state)
-            _advance(tau, rate, s0, s1, s2, four_instant, new)
+            advance(tau, rate, s0, s1, s2, four_instant, new)
         # After an Euler step, Gamma_k (zeta_{k+1} - zeta_k) / tau is the bracket, for the next step.
         self._last_error, self._last_image = e, None if four_instant else image
         self._states = [new, *self._states[:2]]
@@ -275,12 +275,12 @@ class _Dynamic(Backend):
         code, a, b = self.activation.code, *self.activation.parameters
         gain1, gain2 = self._gains
         model = _ZNN if self._MODEL is None else self._MODEL
-        factor = None if structured is None else structured._factor
+        factor = None if structured is None else structured.factor
         self._workspace_tau, self._workspace_factor = tau, factor
         if factor is None:
             inverse, offsets = np.zeros((0, 0)), np.zeros(1, np.int64)
         else:
-            inverse, offsets = np.ascontiguousarray(factor.inverse), np.array(structured._offsets, dtype=np.int64)
+            inverse, offsets = np.ascontiguousarray(factor.inverse), np.array(structured.offsets, dtype=np.int64)
         return DynamicWorkspace(
             int(model), gain1, gain2, int(code), float(a), float(b), float(tau), inverse, offsets, int(m)
         )
@@ -305,9 +305,9 @@ class _Dynamic(Backend):
         if model is None or not has_dense_operands(qp):
             return None
         structured = self._structure_for(qp)
-        if structured is None or structured._factor.kind != "dense":
+        if structured is None or structured.factor.kind != "dense":
             return None
-        factor = structured._factor
+        factor = structured.factor
         if self._workspace_factor is not factor:
             self._workspace = self._make_workspace(tau, structured, qp.structure.task_dim)
         ws = self._workspace
@@ -375,7 +375,7 @@ class _Dynamic(Backend):
         return 1e-3
 
 
-class NTZNN(_Dynamic):
+class NTZNN(DynamicBackend):
     """The noise-tolerant model (14) of the paper (``ntznn``).
 
     Settings: ``alpha``, ``beta`` (1/s; default 70, the paper's pentagram gains), ``activation``
@@ -395,7 +395,7 @@ class NTZNN(_Dynamic):
         return 2 * size  # zeta and the integral I
 
 
-class ZNN(_Dynamic):
+class ZNN(DynamicBackend):
     """The original zeroing neural network ``de/dt = -gamma F(e)`` (``znn``).
 
     Settings: ``gamma`` (1/s, default 70) and the settings shared with ``ntznn``.
@@ -407,7 +407,7 @@ class ZNN(_Dynamic):
     _GAINS = ("gamma",)
 
 
-class GNN(_Dynamic):
+class GNN(DynamicBackend):
     """The gradient neural network ``dzeta/dt = -gamma Gamma' F(e)`` (``gnn``): no inverse and
     no time derivatives, so it lags a time-varying solution (the classical baseline).
 
@@ -476,7 +476,7 @@ def _bracket(ws, e, e1, image, e2, mode, integral, out, integral_rate):  # pragm
     - ``znn`` (``gain1 = gamma``): ``d - gamma F(e)``;
 
     with ``F`` the activation (:func:`~qpbench.core.activations.activate`) and ``d = -Gamma_dot zeta
-    + Upsilon_dot`` by ``mode`` (:meth:`_Dynamic._differences`): 0 at the first step; ``(e1 +
+    + Upsilon_dot`` by ``mode`` (:meth:`DynamicBackend._differences`): 0 at the first step; ``(e1 +
     tau image - e) / tau`` (first order after an Euler step, with ``e1`` the last step's error);
     ``(e1 - e) / tau`` (first order); ``(4 e1 - 3 e - e2) / (2 tau)`` (second order)."""
     tau, model, gain1, gain2, code, a, b = ws.tau, ws.model, ws.gain1, ws.gain2, ws.code, ws.a, ws.b
@@ -525,7 +525,7 @@ def _compiled_step(ws, qp, stacked, old, from_old, differences, states, four_ins
     :func:`_dense_error_and_bracket` and the injected ``noise`` added to the bracket (none when
     it is empty), ``zeta_dot = Gamma^{-1} bracket`` by
     :func:`~qpbench.backends.structured.solve_structured_dense` into the head of the rate (with
-    ``dI/dt = F(e)`` in its tail for ``ntznn``), then :func:`_advance`. Returns ``(s_{k+1},
+    ``dI/dt = F(e)`` in its tail for ``ntznn``), then :func:`advance`. Returns ``(s_{k+1},
     bracket, e, e'e, ok)``, ``ok`` false when a ``J_i J_i'`` block is not positive definite."""
     P, A, q, b = qp
     (A1, q1, b1), (A2, q2, b2) = old
@@ -560,7 +560,7 @@ def _compiled_step(ws, qp, stacked, old, from_old, differences, states, four_ins
         rate[n:size].reshape((s, m)),
     )
     if ok:
-        _advance(ws.tau, rate, s0, s1, s2, four_instant, new)
+        advance(ws.tau, rate, s0, s1, s2, four_instant, new)
     return new, bracket, e, squares, ok
 
 
@@ -568,7 +568,7 @@ def _compiled_step(ws, qp, stacked, old, from_old, differences, states, four_ins
 def _compiled_gradient_step(ws, P, A, q, b, identity_P, s0, s1, s2, four_instant):  # pragma: no cover
     """One whole step of ``gnn`` (gain ``gamma = ws.gain1``, :class:`DynamicWorkspace`) on a
     dense QP from the state ``s0``: ``e = Gamma zeta - Upsilon``, ``rate = -gamma Gamma F(e)``
-    (``Gamma' = Gamma``), then :func:`_advance`; returns ``(s_{k+1}, e, e'e)``."""
+    (``Gamma' = Gamma``), then :func:`advance`; returns ``(s_{k+1}, e, e'e)``."""
     n, size = q.size, s0.size
     e, Fe, rate, new = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
     squares, _ = dense_kkt_error(P, A, q, b, s0[:n], s0[n:], identity_P, 1.0, e)
@@ -579,12 +579,12 @@ def _compiled_gradient_step(ws, P, A, q, b, identity_P, s0, s1, s2, four_instant
     gamma = ws.gain1
     for i in range(size):
         rate[i] *= -gamma
-    _advance(ws.tau, rate, s0, s1, s2, four_instant, new)
+    advance(ws.tau, rate, s0, s1, s2, four_instant, new)
     return new, e, squares
 
 
 @kernel
-def _advance(tau, rate, s0, s1, s2, four_instant, out):  # pragma: no cover
+def advance(tau, rate, s0, s1, s2, four_instant, out):  # pragma: no cover
     """The discretisations of the module docstring: ``out = s0 + tau rate`` (Euler) or
     ``out = tau rate + 3/2 s0 - s1 + 1/2 s2`` (four-instant)."""
     for i in range(out.size):

@@ -98,7 +98,7 @@ import scipy.sparse as sp
 from qpbench.backends import create_backend
 from qpbench.backends._cholesky import factor_in_place, substitute
 from qpbench.backends.base import Backend, Capabilities, Dimensions, Solution
-from qpbench.backends.neural import _advance, _Dynamic, check_common_settings, missing_period
+from qpbench.backends.neural import DynamicBackend, advance, check_common_settings, missing_period
 from qpbench.backends.structured import ConsensusFactor
 from qpbench.core._jit import compiler_version, kernel
 from qpbench.core.qp import QPSnapshot, dense
@@ -255,8 +255,8 @@ class _FischerBurmeisterDynamics(Backend):
         self._reset()
 
     # the settings are DEFAULTS and COMMON, as for the equality-only neural solvers
-    known_settings = _Dynamic.__dict__["known_settings"]
-    setting_defaults = _Dynamic.__dict__["setting_defaults"]
+    known_settings = DynamicBackend.__dict__["known_settings"]
+    setting_defaults = DynamicBackend.__dict__["setting_defaults"]
 
     def version(self) -> str:
         return (
@@ -388,7 +388,7 @@ class _FischerBurmeisterDynamics(Backend):
         four_instant = self.settings["discretisation"] == "four-instant" and len(self._states) >= 3
         s0, s1, s2 = self._states[:3] if four_instant else (state, state, state)
         new = np.empty_like(state)
-        _advance(tau, rate, s0, s1, s2, four_instant, new)
+        advance(tau, rate, s0, s1, s2, four_instant, new)
         self._states = [new, *self._states[:2]]
         self._previous = [rows, *previous[:1]]
         y_eq, y_ineq, y_box = rows.duals(y)
@@ -450,7 +450,7 @@ class _FischerBurmeisterDynamics(Backend):
             if self._integral:
                 rate[size:] = F
             new = np.empty_like(state)
-            _advance(tau, rate, s0, s1, s2, four_instant, new)
+            advance(tau, rate, s0, s1, s2, four_instant, new)
         if not ok:
             return None
         self._states = [new, *self._states[:2]]
@@ -757,7 +757,7 @@ def _fb_dense_step(graph, inverse, bounds, eps, data, dynamics, noise, states, f
     arguments as there; ``y_dot = J^{-1} rhs`` by
     :func:`_eliminate`, the products with ``(L + V)^{-1}`` as products with the explicit
     ``inverse`` around :func:`_weighted_arm_solves`, :func:`_back_substitute`; ``dI/dt = F``
-    when ``integral``; then :func:`~qpbench.backends.neural._advance`). Returns ``(s_{k+1},
+    when ``integral``; then :func:`~qpbench.backends.neural.advance`). Returns ``(s_{k+1},
     ||F||, gap, ok)``."""
     s0, s1, s2 = states
     offsets = graph[0]
@@ -795,5 +795,5 @@ def _fb_dense_step(graph, inverse, bounds, eps, data, dynamics, noise, states, f
     if integral:
         for i in range(size):
             rate[size + i] = F[i]
-    _advance(tau, rate, s0, s1, s2, four_instant, new)
+    advance(tau, rate, s0, s1, s2, four_instant, new)
     return new, norm, gap, True

@@ -127,7 +127,7 @@ class QPALMBackend(SetupOnce):
             if Qx is not None or Ax is not None:
                 if Qx is not None:
                     self._Qx, self._P_source = Qx, qp.P
-                solver.update_Q_A(self._Qx, self._rows._values if Ax is None else Ax)
+                solver.update_Q_A(self._Qx, self._rows.last_values if Ax is None else Ax)
         self._fresh = None
         if self.settings["warm_start"] and self._previous is not None:
             solver.warm_start(*self._previous)

@@ -144,7 +144,10 @@ class ExactStructured(Backend):
     # per-arm split would need a coupled system for the active rows and an active set over them,
     # which is not implemented (coupled_rows false)
     capabilities = Capabilities(inequalities=True, structure=True, coupled_rows=False)
-    _factor: ConsensusFactor | None = None
+    #: the factorisation of the consensus matrix ``L + V`` of the last structure
+    #: (:meth:`prepare_structure`); the dynamic solvers of :mod:`qpbench.backends.neural` that
+    #: share this backend's structured solve read it too
+    factor: ConsensusFactor | None = None
 
     @classmethod
     def iteration_budget(cls, n: int, settings) -> dict:
@@ -158,26 +161,31 @@ class ExactStructured(Backend):
     def setup(self, dims: Dimensions, qp: QPSnapshot | None = None) -> None:
         super().setup(dims, qp)
         self._active = None
-        self._factor = None
+        self.factor = None
         self._groups = None
         if qp is not None and qp.structure is not None:
-            self._prepare_structure(qp)
+            self.prepare_structure(qp)
 
-    def _prepare_structure(self, qp: QPSnapshot) -> None:
+    def prepare_structure(self, qp: QPSnapshot) -> None:
+        """Factorise ``L + V`` of ``qp``'s structure (:attr:`factor`) and keep its arms'
+        sizes and joint offsets (:attr:`offsets`, ``N_i`` joints of arm ``i`` from
+        ``offsets[i]``): done once per structure, when :meth:`ready_for` says it does not fit."""
         st = qp.structure
-        self._factor = ConsensusFactor(st.consensus)
+        self.factor = ConsensusFactor(st.consensus)
         self._sizes = st.joints_per_arm
-        self._offsets = st.offsets
+        self.offsets = st.offsets
 
-    def _ready_for(self, st) -> bool:
+    def ready_for(self, st) -> bool:
         """The factorisation and the arm groups fit this structure (same L + V, same arms)."""
-        if self._factor is None or not self._factor.matches(st.consensus):
+        if self.factor is None or not self.factor.matches(st.consensus):
             return False
         return st.joints_per_arm is self._sizes or st.joints_per_arm == self._sizes
 
     _identity_P = None  # the last P found to be the identity (the builder shares one object)
 
-    def _applies(self, qp: QPSnapshot) -> bool:
+    def applies(self, qp: QPSnapshot) -> bool:
+        """Whether the structured equality solve applies to ``qp``: a structure, equalities, no
+        inequalities and ``P = I`` (the identity found once is recognised by identity)."""
         if qp.structure is None or qp.has_inequalities or qp.A is None:
             return False
         P = qp.P
@@ -195,13 +203,13 @@ class ExactStructured(Backend):
     def solve(self, qp: QPSnapshot, prepared=None) -> Solution:
         if isinstance(qp.structure, LimitedStructure) and qp.has_inequalities:
             return self._solve_limited(qp)
-        if not self._applies(qp):
+        if not self.applies(qp):
             fallback = ExactCholesky()
             sol = fallback.solve(qp, fallback.prepare(qp))
             sol.extras["fallback"] = "exact (no structure, P != I or inequalities)"
             return sol
-        if not self._ready_for(qp.structure):
-            self._prepare_structure(qp)
+        if not self.ready_for(qp.structure):
+            self.prepare_structure(qp)
         try:
             x, theta = self.solve_kkt(qp, -qp.q, qp.b)
         except np.linalg.LinAlgError:
@@ -217,21 +225,21 @@ class ExactStructured(Backend):
         st = qp.structure
         if qp.G is not None:
             return self._solve_rows(qp)
-        if not self._ready_for(st):
-            self._prepare_structure(qp)
+        if not self.ready_for(st):
+            self.prepare_structure(qp)
         s, m, n = st.arms, st.task_dim, qp.n
         lb = qp.lb if qp.lb is not None else np.full(n, -np.inf)
         ub = qp.ub if qp.ub is not None else np.full(n, np.inf)
         if self._active is None or self._active.size != n:
             self._active = np.zeros(n, dtype=np.int8)
         x, Lam, z, violation = np.empty(n), np.empty((s, m)), np.empty(n), np.empty(s)
-        if self._factor.kind == "dense":  # small teams: the whole step in one compiled call
+        if self.factor.kind == "dense":  # small teams: the whole step in one compiled call
             y = np.empty(s * m)
             hard = st.task == "hard"
             bad, active, worst = solve_limited(
-                self._factor.inverse,
+                self.factor.inverse,
                 st.stacked,
-                self._offsets,
+                self.offsets,
                 qp.q,
                 qp.b.reshape(s, m) if hard else np.zeros((s, m)),
                 (lb, ub),
@@ -244,10 +252,10 @@ class ExactStructured(Backend):
                 return self._infeasible(qp, violation, extras)
             return Solution(x, y_eq=y if hard else None, y_box=z, extras=extras)
         if st.task == "hard":
-            D = self._factor.solve(qp.b.reshape(s, m))
+            D = self.factor.solve(qp.b.reshape(s, m))
             bad = bounded_arm_solves(
                 st.stacked,
-                self._offsets,
+                self.offsets,
                 qp.q,
                 np.ascontiguousarray(D),
                 (lb, ub),
@@ -258,7 +266,7 @@ class ExactStructured(Backend):
         else:
             bad = bounded_arm_solves(
                 st.stacked,
-                self._offsets,
+                self.offsets,
                 qp.q,
                 np.zeros((s, m)),
                 (lb, ub),
@@ -270,7 +278,7 @@ class ExactStructured(Backend):
         extras = {"active_set_size": active, "kkt_violation": float(np.max(violation, initial=0.0))}
         if bad:
             return self._infeasible(qp, violation, extras)
-        y = self._factor.solve(Lam, transpose=True).ravel() if st.task == "hard" else None
+        y = self.factor.solve(Lam, transpose=True).ravel() if st.task == "hard" else None
         return Solution(x, y_eq=y, y_box=z, extras=extras)
 
     _active_rows = None  # the rows of G active at the previous limited step (1 active)
@@ -288,8 +296,8 @@ class ExactStructured(Backend):
                 reason=f"{self.name}: G x <= h is not block diagonal per arm (rows ineq_offsets of the "
                 "structure); only per-arm rows keep the QP split",
             )
-        if not self._ready_for(st):
-            self._prepare_structure(qp)
+        if not self.ready_for(st):
+            self.prepare_structure(qp)
         s, m, n, R = st.arms, st.task_dim, qp.n, qp.n_ineq
         lb = qp.lb if qp.lb is not None else np.full(n, -np.inf)
         ub = qp.ub if qp.ub is not None else np.full(n, np.inf)
@@ -298,11 +306,11 @@ class ExactStructured(Backend):
         if self._active_rows is None or self._active_rows.size != R:
             self._active_rows = np.zeros(R, dtype=np.int8)
         hard = st.task == "hard"
-        D = np.ascontiguousarray(self._factor.solve(qp.b.reshape(s, m))) if hard else np.zeros((s, m))
+        D = np.ascontiguousarray(self.factor.solve(qp.b.reshape(s, m))) if hard else np.zeros((s, m))
         x, Lam, z, zr, violation = np.empty(n), np.empty((s, m)), np.empty(n), np.empty(R), np.empty(s)
         bad = bounded_torque_arm_solves(
             st.stacked,
-            self._offsets,
+            self.offsets,
             qp.q,
             D,
             (lb, ub),
@@ -316,7 +324,7 @@ class ExactStructured(Backend):
         if bad:
             self._active_rows[:] = 0
             return self._infeasible(qp, violation, extras)
-        y = self._factor.solve(Lam, transpose=True).ravel() if hard else None
+        y = self.factor.solve(Lam, transpose=True).ravel() if hard else None
         return Solution(
             x, y_eq=y, y_box=z if qp.lb is not None or qp.ub is not None else None, y_ineq=zr, extras=extras
         )
@@ -349,13 +357,13 @@ class ExactStructured(Backend):
         u = u if u is not None and u.flags.c_contiguous else np.empty_like(r1)
         w = w if w is not None and w.flags.c_contiguous else np.empty(s * m)
         V = np.empty((s, m))
-        factor = self._factor
+        factor = self.factor
         if factor.kind == "dense":
             ok = solve_structured_dense(
-                factor.inverse, st.stacked, self._offsets, r1, r2.reshape(s, m), u, V, w.reshape(s, m)
+                factor.inverse, st.stacked, self.offsets, r1, r2.reshape(s, m), u, V, w.reshape(s, m)
             )
         else:
-            ok = _arm_solves(st.stacked, self._offsets, r1, factor.solve(r2.reshape(s, m)), u, V)
+            ok = _arm_solves(st.stacked, self.offsets, r1, factor.solve(r2.reshape(s, m)), u, V)
             w[:] = factor.solve(V, transpose=True).ravel()
         if not ok:
             raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")

@@ -233,7 +233,7 @@ class QPSnapshot:
         for array in arrays:
             array.setflags(write=False)
         skip = self._shared_ids() if shared_ids is None else shared_ids
-        self._frozen = (self._identity(), arrays, [array for array in arrays if id(array) not in skip])
+        self._frozen = (self.identity(), arrays, [array for array in arrays if id(array) not in skip])
         return self
 
     def freeze_known(self, shared: list[np.ndarray], own: list[np.ndarray]) -> QPSnapshot:
@@ -245,7 +245,7 @@ class QPSnapshot:
             array.setflags(write=False)
         for array in own:
             array.setflags(write=False)
-        self._frozen = (self._identity(), [*shared, *own], own)
+        self._frozen = (self.identity(), [*shared, *own], own)
         return self
 
     def __getstate__(self) -> dict:
@@ -325,13 +325,13 @@ class QPSnapshot:
         if frozen is None:
             return None
         identity, arrays = frozen[0], frozen[1]
-        if self._identity() != identity:
+        if self.identity() != identity:
             return "a field of the QP snapshot was replaced"
         if any(map(_writeable, arrays)):
             return "an array of the QP snapshot was made writable again (the QP's arrays are read-only)"
         return None
 
-    def _identity(self) -> tuple[int, ...]:
+    def identity(self) -> tuple[int, ...]:
         """The ids of the objects in the snapshot's fields (the QP, the state, the structure)."""
         return tuple(map(id, _FIELDS(self)))
 
@@ -353,7 +353,7 @@ class QPSnapshot:
                 skip.update(id(a) for a in consensus_arrays(structure.consensus))
                 skip.update(id(a) for pair in structure.groups.values() for a in pair)
                 fields["_frozen"] = (
-                    plain._identity(),
+                    plain.identity(),
                     [a for a in frozen[1] if id(a) not in skip],
                     [a for a in frozen[2] if id(a) not in skip],
                 )

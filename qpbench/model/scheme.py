@@ -331,13 +331,13 @@ class _BufferSet:
         P = builder._P
         self.structured = QPSnapshot(P=P, q=c, A=A, b=b, q_state=q_state, qd_state=qd_state, structure=structure)
         self.structured._frozen = (
-            self.structured._identity(),
+            self.structured.identity(),
             [*builder._shared_structured, c, A, b, q_state, qd_state, flat, stack],
             [c, A, b, q_state, qd_state, flat, stack],
         )
         self.plain = QPSnapshot(P=P, q=c, A=A, b=b, q_state=q_state, qd_state=qd_state)
         self.plain._frozen = (
-            self.plain._identity(),
+            self.plain.identity(),
             [*builder._shared_arrays, c, A, b, q_state, qd_state],
             [c, A, b, q_state, qd_state],
         )

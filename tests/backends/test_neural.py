@@ -249,7 +249,7 @@ def test_the_kernels_run_as_python_give_the_same_iterates(
         (neural, "_dense_error_and_bracket"),
         (neural, "_compiled_step"),
         (neural, "_compiled_gradient_step"),
-        (neural, "_advance"),
+        (neural, "advance"),
         (neural, "activate"),
         (neural, "dense_kkt_error"),
         (neural, "solve_structured_dense"),
