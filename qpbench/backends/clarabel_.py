@@ -130,7 +130,7 @@ class ClarabelBackend(SetupOnce):
             y_box[upper] += z[k : k + upper.size]
             y_box[lower] -= z[k + upper.size : k + upper.size + lower.size]
         return Solution(
-            np.asarray(result.x).copy(),
+            np.fromiter(result.x, float, qp.n),  # (a new array: Clarabel returns lists)
             ITERATION_LIMIT if stopped else SOLVED,
             reason=f"Clarabel status: {status}" if stopped else "",
             y_eq=y_eq,

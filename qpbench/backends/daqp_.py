@@ -146,12 +146,18 @@ class DAQPBackend(SetupOnce):
         """Write the step's ``f``, ``A_c`` and bounds into the run's buffers."""
         A_eq, A_in, b_up, b_low, h_up, ub, lb = self._views
         self._f[:] = qp.q
-        if qp.A is not None:
-            _into(A_eq, qp.A)
-            b_up[:] = qp.b
-            b_low[:] = qp.b
-        if qp.G is not None:
-            _into(A_in, qp.G)
+        A, G = qp.A, qp.G
+        if A is not None:
+            if type(A) is np.ndarray:
+                A_eq[...] = A
+            else:
+                _into(A_eq, A)
+            b_up[:] = b_low[:] = qp.b
+        if G is not None:
+            if type(G) is np.ndarray:
+                A_in[...] = G
+            else:
+                _into(A_in, G)
             h_up[:] = qp.h
         if self._box:
             if qp.ub is not None:
