@@ -581,53 +581,23 @@ def negotiate(
     Stops when the rows are met to ``tolerance max(1, |h|)`` (m/s^2), the multipliers are
     complementary to that accuracy and a round changes them by at most ``tolerance``, or after
     ``rounds`` rounds."""
-    s, m = targets.shape
-    n = cost.size
     R = h.size
     gershgorin = np.maximum(np.abs(G @ G.T).sum(axis=1), 1e-300)
     scale = np.maximum(1.0, np.abs(h))
+    s = targets.shape[0]
     arms_of = [np.flatnonzero([np.any(G[r, offsets[i] : offsets[i + 1]] != 0) for i in range(s)]) for r in range(R)]
+    responses = _BestResponses(G, stacked, offsets, cost, targets, (lower, upper), eps, active)
     lam = np.maximum(np.asarray(multipliers, dtype=float), 0.0)
     mu = lam.copy()
     momentum = 1.0
-    x, trial = np.empty(n), np.empty(n)
-    violation = np.empty(s)
-    Lam, zbox = np.empty((s, m)), np.empty(n)
-
-    def responses(y: np.ndarray, out: np.ndarray) -> bool:
-        return (
-            bounded_arm_solves(
-                stacked, offsets, cost + G.T @ y, targets, (lower, upper), eps, active, (out, Lam, zbox, violation)
-            )
-            == 0
-        )
-
-    def kkt(residual: np.ndarray, y: np.ndarray) -> float:
-        feasibility = float(np.max(residual / scale, initial=0.0))
-        slack = float(np.max(np.abs(y * np.minimum(residual, 0.0)) / scale, initial=0.0))
-        return max(feasibility, slack)
-
+    x, trial = np.empty(cost.size), np.empty(cost.size)
     used, worst = 0, np.inf
     for used in range(1, rounds + 1):
         if not responses(mu, x):
-            return None, lam, used, float(np.max(violation))
-        residual = G @ x - h
-        candidates = np.flatnonzero((mu > 0) | (residual > 0))
-        new = np.zeros(R)
-        if candidates.size:
-            shared = np.zeros(s)
-            for r in candidates:
-                shared[arms_of[r]] += 1
-            for r in candidates:
-                delta = 1e-3 * max(1.0, mu[r])
-                probe = mu.copy()
-                probe[r] += delta
-                if not responses(probe, trial):
-                    return None, lam, used, float(np.max(violation))
-                kappa = float(G[r] @ (x - trial)) / delta
-                kappa = kappa if kappa > 1e-12 * gershgorin[r] else gershgorin[r]
-                k = float(np.max(shared[arms_of[r]]))
-                new[r] = max(0.0, mu[r] + residual[r] / (kappa * k))
+            return None, lam, used, float(np.max(responses.violation))
+        new = _row_steps(G @ x - h, mu, (x, trial), responses, arms_of, gershgorin)
+        if new is None:
+            return None, lam, used, float(np.max(responses.violation))
         change = float(np.max(np.abs(new - lam), initial=0.0))
         following = (1.0 + np.sqrt(1.0 + 4.0 * momentum**2)) / 2.0
         mu = new + ((momentum - 1.0) / following) * (new - lam)
@@ -635,11 +605,68 @@ def negotiate(
         lam = new
         if change <= tolerance:
             responses(lam, x)
-            worst = kkt(G @ x - h, lam)
+            worst = _kkt_violation(G @ x - h, lam, scale)
             if worst <= tolerance:
                 break
             mu, momentum = lam.copy(), 1.0  # restart the extrapolation
     else:
         responses(lam, x)
-        worst = kkt(G @ x - h, lam)
+        worst = _kkt_violation(G @ x - h, lam, scale)
     return x.copy(), lam, used, worst
+
+
+class _BestResponses:
+    """Every arm's bounded QP at the cost ``c + G' y`` for the multipliers ``y`` of the shared
+    rows (:func:`qpbench.backends._bounded.bounded_arm_solves`, warm-started from ``active``, which
+    it updates): ``responses(y, out)`` writes the arms' solutions into ``out`` and says whether
+    every arm's QP was feasible; :attr:`violation` holds each arm's KKT violation."""
+
+    def __init__(self, G, stacked, offsets, cost, targets, box, eps: float, active) -> None:
+        s, m = targets.shape
+        self.G, self.stacked, self.offsets, self.cost, self.targets = G, stacked, offsets, cost, targets
+        self.box, self.eps, self.active = box, eps, active
+        self.Lam, self.zbox, self.violation = np.empty((s, m)), np.empty(cost.size), np.empty(s)
+
+    def __call__(self, y: np.ndarray, out: np.ndarray) -> bool:
+        outputs = (out, self.Lam, self.zbox, self.violation)
+        cost = self.cost + self.G.T @ y
+        return (
+            bounded_arm_solves(self.stacked, self.offsets, cost, self.targets, self.box, self.eps, self.active, outputs)
+            == 0
+        )
+
+
+def _row_steps(residual, mu, points, responses: _BestResponses, arms_of, gershgorin) -> np.ndarray | None:
+    """One projected step of the shared rows' multipliers from ``mu`` (:func:`negotiate`'s
+    rule): ``lambda_r = max(0, mu_r + residual_r / (kappa_r k_r))`` for the candidate rows (``mu
+    > 0`` or violated: ``residual = G x - h > 0``, m/s^2), zero for the others, ``kappa_r`` measured by
+    one more best response at ``mu_r + delta`` (``points = (x, trial)``: the arms' responses at
+    ``mu`` and the scratch of the probe). None when a probe's QP is infeasible."""
+    G = responses.G
+    x, trial = points
+    candidates = np.flatnonzero((mu > 0) | (residual > 0))
+    new = np.zeros(residual.size)
+    if not candidates.size:
+        return new
+    shared = np.zeros(len(responses.targets))
+    for r in candidates:
+        shared[arms_of[r]] += 1
+    for r in candidates:
+        delta = 1e-3 * max(1.0, mu[r])
+        probe = mu.copy()
+        probe[r] += delta
+        if not responses(probe, trial):
+            return None
+        kappa = float(G[r] @ (x - trial)) / delta
+        kappa = kappa if kappa > 1e-12 * gershgorin[r] else gershgorin[r]
+        k = float(np.max(shared[arms_of[r]]))
+        new[r] = max(0.0, mu[r] + residual[r] / (kappa * k))
+    return new
+
+
+def _kkt_violation(residual: np.ndarray, y: np.ndarray, scale: np.ndarray) -> float:
+    """The largest of the rows' violation ``max(G x - h) / scale`` and of the complementarity
+    ``|y min(G x - h, 0)| / scale`` (``scale = max(1, |h|)``)."""
+    feasibility = float(np.max(residual / scale, initial=0.0))
+    slack = float(np.max(np.abs(y * np.minimum(residual, 0.0)) / scale, initial=0.0))
+    return max(feasibility, slack)
