@@ -32,7 +32,6 @@ LONG_FUNCTIONS = {
     "qpbench.apps.orchestrate": {"execute": 126},  # issue 28
     "qpbench.apps.studies.plants": {"render_study": 88},
     "qpbench.backends._bounded": {"_dual_active_set": 102, "bounded_torque_arm_solves": 177},  # issue 30
-    "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
     "qpbench.cli": {"build_parser": 215},  # to be split by subcommand
     "qpbench.report.bench": {"targets": 132, "render_bench": 167},
     "qpbench.report.distributed": {"write_report": 145},

@@ -53,7 +53,7 @@ from qpbench.backends._cholesky import substitute
 from qpbench.backends.base import FAILED, Capabilities, Solution
 from qpbench.backends.distributed.base import DistributedBackend
 from qpbench.backends.distributed.runtime import Agent
-from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, kernel
+from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, inline_kernel, kernel
 from qpbench.core.activations import activate, make_activation
 from qpbench.model.terms import AgentView
 
@@ -337,34 +337,36 @@ def _new_team_workspace(graph, dynamics, rounds, state, buffers):  # pragma: no 
 define_workspace(TeamWorkspace, _TeamWorkspaceType, _new_team_workspace)
 
 
-@kernel
-def _team_step(ws, kinematics, c, pinning, reference, gains, previous, noise, out):  # pragma: no cover
-    """One control step of every arm with the perfect channel (Jacobi order, no delay, loss or
-    quantisation), as the agents take it (:class:`NeuralAgent`), the same per-arm kernels on the
-    same data (``kinematics = (A, Ad, drifts, stacked)`` of the team, ``c``, ``pinning`` ``v_i``,
-    ``reference = (r, rd, rdd)``, ``gains = (kappa_1, kappa_2)``, ``previous = (stacked, c,
-    drifts, whether there is one)`` of the last step): arm ``i`` reads its own row of the team's
-    terms, its own ``J_i``, ``c_i`` and state, its neighbours' ``[A_k; Ad_k; a_k; da_k]`` and, in each of the ``ws.rounds`` Jacobi
-    rounds, their ``w_k`` (the CSR rows of ``ws``), and ``r_d`` only when pinned. The state of
-    ``ws`` (:class:`TeamWorkspace`) is updated in place, its ``E`` receives the error and its
-    ``g`` this step's ``g_i``. ``noise``: the team's error-space noise (``N`` joint rows, then
-    ``s m`` task rows; none when empty). ``out`` receives the actions (the ``x`` before the
-    step). False when a ``J_i J_i'`` is not positive definite."""
-    offsets, indptr, indices, weights, degrees = ws.graph
-    X, Pm, W, integral, E, A, dA, g = ws.state
-    brackets, Fe, rows_buffer, rows1_buffer, arm_noise, heard, new = ws.buffers
-    dynamics = ws.dynamics
-    tau = dynamics[6]
-    positions, velocities, drifts, stacked = kinematics
-    previous_stacked, previous_c, previous_drifts, has_previous = previous
-    s, m = positions.shape
-    N = offsets[s]
+@inline_kernel
+def _team_terms(ws, kinematics, previous):  # pragma: no cover
+    """Each arm's rows ``A_i``, ``Ad_i`` of the team's terms into ``ws.state`` from its own
+    ``J_i``, drift and state (:func:`_arm_terms`; arguments as :func:`_team_step`)."""
+    offsets = ws.graph[0]
+    X, A, dA = ws.state[0], ws.state[5], ws.state[6]
+    _, _, drifts, stacked = kinematics
+    previous_stacked, _, previous_drifts, has_previous = previous
+    s, m = A.shape
     for i in range(s):
         lo, hi = offsets[i], offsets[i + 1]
         n = hi - lo
         J = stacked[m * lo : m * hi].reshape((m, n))
         J0 = previous_stacked[m * lo : m * hi].reshape((m, n))
         _arm_terms(J, drifts[i], J0, previous_drifts[i], has_previous, X[lo:hi], A[i], dA[i])
+
+
+@inline_kernel
+def _team_brackets(ws, kinematics, c, pinning, reference, gains, previous, noise):  # pragma: no cover
+    """Each arm's error and bracket (:func:`_arm_bracket`) from its neighbours' ``[A_k; Ad_k;
+    a_k; da_k]`` (the CSR rows of ``ws.graph``), its own terms and ``r_d`` when pinned; its
+    ``g_i`` of the last step kept in ``ws.buffers``' ``new`` (free until the Jacobi rounds)
+    (arguments as :func:`_team_step`)."""
+    offsets, indptr, indices, weights, degrees = ws.graph
+    X, Pm, W, integral, E, A, dA, g = ws.state
+    brackets, Fe, rows_buffer, _, arm_noise, _, new = ws.buffers
+    positions, velocities, _, stacked = kinematics
+    previous_stacked, previous_c, _, has_previous = previous
+    s, m = positions.shape
+    N = offsets[s]
     for i in range(s):
         lo, hi = offsets[i], offsets[i + 1]
         n = hi - lo
@@ -384,7 +386,7 @@ def _team_step(ws, kinematics, c, pinning, reference, gains, previous, noise, ou
         J = stacked[m * lo : m * hi].reshape((m, n))
         J0 = previous_stacked[m * lo : m * hi].reshape((m, n))
         base = lo + m * i
-        g_old = new[i]  # (free until the Jacobi rounds)
+        g_old = new[i]
         g_old[:] = g[i]
         _arm_bracket(
             (positions[i], velocities[i], J, c[lo:hi], A[i], dA[i]),
@@ -393,10 +395,21 @@ def _team_step(ws, kinematics, c, pinning, reference, gains, previous, noise, ou
             gains,
             (X[lo:hi], Pm[i], integral[base : base + n + m]),
             (J0, previous_c[lo:hi], g_old, has_previous),
-            dynamics,
+            ws.dynamics,
             own_noise,
             (E[base : base + n + m], brackets[base : base + n + m], Fe[base : base + n + m], g[i]),
         )
+
+
+@inline_kernel
+def _team_rounds(ws, pinning):  # pragma: no cover
+    """The ``ws.rounds`` Jacobi rounds of every arm's ``w_i`` (:func:`_jacobi_round_into`), each
+    reading its neighbours' ``w_k`` of the round before (the CSR rows of ``ws.graph``)."""
+    offsets, indptr, indices, weights, degrees = ws.graph
+    W = ws.state[2]
+    brackets, heard, new = ws.buffers[0], ws.buffers[5], ws.buffers[6]
+    rows1_buffer = ws.buffers[3]
+    s, m = W.shape
     for _ in range(ws.rounds):
         for i in range(s):
             lo, hi = offsets[i], offsets[i + 1]
@@ -417,7 +430,18 @@ def _team_step(ws, kinematics, c, pinning, reference, gains, previous, noise, ou
                 new[i],
             )
         W[:, :] = new
-    for k in range(N):
+
+
+@inline_kernel
+def _team_advance(ws, stacked, out):  # pragma: no cover
+    """The actions (``out``: the ``x`` before the step) and every arm's state advanced over the
+    period (:func:`_arm_advance_into`). False when a ``J_i J_i'`` is not positive definite."""
+    offsets = ws.graph[0]
+    X, Pm, W, integral = ws.state[0], ws.state[1], ws.state[2], ws.state[3]
+    brackets, Fe = ws.buffers[0], ws.buffers[1]
+    dynamics = ws.dynamics
+    s, m = W.shape
+    for k in range(offsets[s]):
         out[k] = X[k]
     G, rhs = np.empty((m, m)), np.empty(m)
     for i in range(s):
@@ -429,7 +453,7 @@ def _team_step(ws, kinematics, c, pinning, reference, gains, previous, noise, ou
             brackets[base : base + n],
             W[i],
             Fe[base : base + n + m],
-            tau,
+            dynamics[6],
             dynamics[0] == _NTZNN,
             X[lo:hi],
             Pm[i],
@@ -439,6 +463,26 @@ def _team_step(ws, kinematics, c, pinning, reference, gains, previous, noise, ou
         ):
             return False
     return True
+
+
+@kernel
+def _team_step(ws, kinematics, c, pinning, reference, gains, previous, noise, out):  # pragma: no cover
+    """One control step of every arm with the perfect channel (Jacobi order, no delay, loss or
+    quantisation), as the agents take it (:class:`NeuralAgent`), the same per-arm kernels on the
+    same data (``kinematics = (A, Ad, drifts, stacked)`` of the team, ``c``, ``pinning`` ``v_i``,
+    ``reference = (r, rd, rdd)``, ``gains = (kappa_1, kappa_2)``, ``previous = (stacked, c,
+    drifts, whether there is one)`` of the last step): arm ``i`` reads its own row of the team's
+    terms, its own ``J_i``, ``c_i`` and state, its neighbours' ``[A_k; Ad_k; a_k; da_k]`` and, in each of the ``ws.rounds`` Jacobi
+    rounds, their ``w_k`` (the CSR rows of ``ws``), and ``r_d`` only when pinned. The state of
+    ``ws`` (:class:`TeamWorkspace`) is updated in place, its ``E`` receives the error and its
+    ``g`` this step's ``g_i``. ``noise``: the team's error-space noise (``N`` joint rows, then
+    ``s m`` task rows; none when empty). ``out`` receives the actions (the ``x`` before the
+    step). False when a ``J_i J_i'`` is not positive definite. The phases, arm after arm each:
+    :func:`_team_terms`, :func:`_team_brackets`, :func:`_team_rounds`, :func:`_team_advance`."""
+    _team_terms(ws, kinematics, previous)
+    _team_brackets(ws, kinematics, c, pinning, reference, gains, previous, noise)
+    _team_rounds(ws, pinning)
+    return _team_advance(ws, kinematics[3], out)
 
 
 class _DistributedNeural(DistributedBackend):
