@@ -161,6 +161,9 @@ def test_the_raw_api_loops_solve_the_same_qps_and_the_section_renders():
         assert row["raw_agreement"] <= 1e-6, row
         assert row["ratio"] == pytest.approx(row["native_median_us"] / row["raw_median_us"])
         assert row["qpsolvers_ratio"] == pytest.approx(row["qpsolvers_median_us"] / row["raw_median_us"])
+        # the cause columns: the prepare is part of each timed step, so its median is at most the step's
+        assert 0 < row["native_prepare_median_us"] <= row["native_median_us"], row
+        assert row["native_overhead_us"] == pytest.approx(row["native_median_us"] - row["raw_median_us"])
         # the floor is the fastest raw API for the kind of step: DAQP's one-shot call only on equality steps
         allowed = ("raw", "raw-one-shot") if (row["solver"], row["sequence"]) == ("daqp", "equality") else ("raw",)
         assert row["raw_api"] in allowed, row

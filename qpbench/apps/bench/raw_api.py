@@ -21,7 +21,11 @@ hand (what a control loop applies); the backends return the duals as well. All t
 equality-only (scheme (10)), with joint bounds (pentagram-limited from step 1700, where the
 elbows reach their limit) and with torque rows ``G x <= h`` as well (pentagram-torque from step
 2840). ``ratio = native / raw`` (target at most 1.1: the wrapper adds at most 10 %),
-``qpsolvers_ratio = qpsolvers / raw``.
+``qpsolvers_ratio = qpsolvers / raw``; ``native_overhead_us`` (native minus raw medians) and
+``native_prepare_median_us`` (the native's ``prepare``: the step's data gathered into the
+solver's arrays, which the raw loop does before its timer) give each row's cause: the rest of
+the overhead is the wrapper's update call and its reading of the result into a
+:class:`~qpbench.backends.base.Solution` (the primal and the duals as arrays of their own).
 """
 
 from __future__ import annotations
@@ -407,7 +411,9 @@ def raw_variants(name: str, qps: list[QPSnapshot], settings: dict[str, Any]) -> 
 
 def backend_step(backend: Backend, qps: list[QPSnapshot], period: float) -> Callable[[int], int]:
     """``f(k)``: the time of ``backend.prepare`` and ``backend.solve`` on snapshot ``k`` (ns),
-    the backend set up on the first snapshot beforehand (as the harness does)."""
+    the backend set up on the first snapshot beforehand (as the harness does); the time of the
+    ``prepare`` alone (the conversion, which the raw loop does before its timer) is kept as
+    ``f.prepare_ns[k]``."""
     backend.setup(Dimensions.of(qps[0], period), qps[0])
     uses_structure = backend.capabilities.structure
     plain = qps if uses_structure else [qp.without_structure() for qp in qps]
@@ -416,14 +422,16 @@ def backend_step(backend: Backend, qps: list[QPSnapshot], period: float) -> Call
         qp = plain[k]
         start = time.perf_counter_ns()
         prepared = backend.prepare(qp)
+        converted = time.perf_counter_ns()
         sol = backend.solve(qp) if prepared is None else backend.solve(qp, prepared)
         elapsed = time.perf_counter_ns() - start
         if not sol.ok:
             raise RuntimeError(f"{backend.name} failed at step {qp.step}: {sol.reason}")
         timed.solutions[k] = sol.x
+        timed.prepare_ns[k] = converted - start
         return elapsed
 
-    timed.solutions = {}
+    timed.solutions, timed.prepare_ns = {}, {}
     return timed
 
 
@@ -480,6 +488,12 @@ def raw_api_ratios(
                     "raw_api": fastest,
                     "qpsolvers_median_us": timed["qpsolvers"]["median_us"],
                     "ratio": timed["native"]["median_us"] / raw,
+                    # the measured cause of a ratio above 1: the native's conversion (its prepare,
+                    # which the raw loop does before its timer) and the rest of its overhead
+                    "native_prepare_median_us": float(
+                        np.median([ns for k, ns in contenders["native"].prepare_ns.items() if k >= warmup]) / 1e3
+                    ),
+                    "native_overhead_us": timed["native"]["median_us"] - raw,
                     "qpsolvers_ratio": timed["qpsolvers"]["median_us"] / raw,
                     "met": timed["native"]["median_us"] / raw <= TARGET,
                     "raw_agreement": agreement,
