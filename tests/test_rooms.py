@@ -25,26 +25,12 @@ MAX_LINES = 80
 #: Functions over 80 lines, ``module: {function: lines}``, each owned by work in progress: the
 #: numba kernels and their argument lists (backends: issue 30).
 LONG_FUNCTIONS = {
-    "qpbench.backends._bounded": {"bounded_arm_solves": 101, "_dual_active_set": 102, "bounded_torque_arm_solves": 177},
-    "qpbench.backends.distributed.best_response": {"negotiate": 93},  # issue 30
-    "qpbench.backends.distributed.neural": {"_team_step": 140},  # issue 30
+    "qpbench.backends._bounded": {"_dual_active_set": 102, "bounded_torque_arm_solves": 177},  # issue 30
 }
 
-#: Reach-ins into another module's private names, ``module: {the access}``, owned by work in
-#: progress: the compiled backends share their private kernels and workspaces (issue 30).
-PRIVATE_ACCESS = {
-    "qpbench.apps.bench.raw_api": {"qpbench.apps.bench.bounded._window"},  # issue 30
-    "qpbench.backends.neural": {  # issue 30
-        "structured._factor",
-        "structured._applies",
-        "structured._ready_for",
-        "structured._prepare_structure",
-        "structured._offsets",
-    },
-    "qpbench.backends.neural_fb": {"qpbench.backends.neural._advance", "qpbench.backends.neural._Dynamic"},  # issue 30
-    "qpbench.backends.qpalm_": {"self._rows._values"},  # issue 30
-    "qpbench.model.scheme": {"self.structured._identity", "self.plain._identity"},  # issue 30 (kernels)
-}
+#: Reach-ins into another module's private names, ``module: {the access}``: none is left, and none
+#: may be added (a name another module needs is public, with its docstring, in its home module).
+PRIVATE_ACCESS: dict[str, set[str]] = {}
 
 #: Leading-underscore names that are public API of the standard library.
 STDLIB_PUBLIC = {"os._exit", "sys._getframe"}

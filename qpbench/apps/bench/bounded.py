@@ -31,7 +31,9 @@ from qpbench.spec.problem import load_problem
 WINDOWS = {"pentagram-limited": (1700, None), "point-to-point-limited": (0, None), "pentagram-torque": (2840, None)}
 
 
-def _window(problem: str, start: int, steps: int) -> tuple[list[QPSnapshot], float]:
+def window(problem: str, start: int, steps: int) -> tuple[list[QPSnapshot], float]:
+    """The QPs of steps ``start .. start + steps - 1`` of ``problem``'s closed loop with
+    ``exact-structured`` (the sequences the bench times: :data:`WINDOWS`), and its control period (s)."""
     resolved = load_problem(problem)
     qps: list[QPSnapshot] = []
     rollout(resolved, create_backend("exact-structured"), steps=start + steps - 1, on_qp=qps.append, noise=None)
@@ -41,7 +43,7 @@ def _window(problem: str, start: int, steps: int) -> tuple[list[QPSnapshot], flo
 def bounded_solvers(steps: int = 1000, warmup: int = 100) -> list[dict[str, Any]]:
     rows = []
     for problem, (start, _) in WINDOWS.items():
-        qps, period = _window(problem, start, steps)
+        qps, period = window(problem, start, steps)
         contenders = {}
         for entry in load_solver_config("high-accuracy", problem):
             backend = entry.create()
