@@ -6,16 +6,18 @@
   computed torque ``tau = M(q) qdd + n(q, qd)`` through torque-limited motors, with optional model
   mismatch and actuator and sensor noise (:mod:`qpbench.spec.simulation`).
 
-:func:`make_plant` builds the plant a problem asks for.
+:func:`make_plant` builds the plant a problem asks for. The MuJoCo plant's module (and MuJoCo)
+is imported only then (:data:`PLANT_MODULES`, ARCHITECTURE.md's deferred imports): a run on the
+kinematic plant never loads MuJoCo.
 """
 
 from __future__ import annotations
 
+from importlib import import_module
 from typing import Any
 
 from qpbench.model.plants.base import Plant
 from qpbench.model.plants.kinematic import KinematicPlant
-from qpbench.model.plants.mujoco_ import MujocoPlant
 from qpbench.spec.simulation import MUJOCO_INTEGRATORS, PLANT_CHANNELS, PLANTS, MujocoSettings
 
 __all__ = [
@@ -29,6 +31,11 @@ __all__ = [
     "plant_settings",
     "channel_applies",
 ]
+
+
+#: ``simulation.plant`` -> the module and class of a plant other than the kinematic one, imported
+#: by :func:`make_plant` when a rollout asks for it.
+PLANT_MODULES = {"mujoco": ("qpbench.model.plants.mujoco_", "MujocoPlant")}
 
 
 def plant_settings(resolved: dict[str, Any]) -> tuple[str, MujocoSettings]:
@@ -48,4 +55,6 @@ def make_plant(problem, instance, steps: int, noise=None) -> Plant:
     if simulation.plant == "kinematic":
         return KinematicPlant(instance.period)
 
-    return MujocoPlant(instance.arms, instance.period, simulation.mujoco or MujocoSettings(), steps, noise)
+    module, name = PLANT_MODULES[simulation.plant]
+    plant_class = getattr(import_module(module), name)
+    return plant_class(instance.arms, instance.period, simulation.mujoco or MujocoSettings(), steps, noise)
