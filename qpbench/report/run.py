@@ -634,6 +634,8 @@ def render_markdown(
             )
             + (f"; estimated {memory['estimate_mib']:.0f} MiB" if memory.get("estimate_mib") is not None else "")
         )
+    if (meta.get("kernel_compilation") or {}).get("kernels_compiled"):  # a first run: numba's cache was empty
+        lines.append(compilation_line(meta["kernel_compilation"]))
     guard = meta.get("guard")
     if guard:
         lines.append(
@@ -767,6 +769,17 @@ def render_markdown(
     for caption, name in figures:
         lines += [f"### {caption}", "", f"![{caption}](figures/{name})", ""]
     return "\n".join(lines)
+
+
+def compilation_line(record: dict[str, Any]) -> str:
+    """The report's line on what the run paid for compiling kernels (``run.json``'s
+    ``kernel_compilation``, :func:`qpbench.core.compile_clock.compile_record`): the CPU and wall
+    seconds and the number of kernels numba compiled because its cache did not hold them."""
+    return (
+        f"- kernel compilation: {record['kernels_compiled']} kernels compiled in {record['compile_cpu_s']:.1f} s of "
+        f"CPU ({record['compile_s']:.1f} s wall), included in this run's time: numba's cache did not hold them "
+        "(a first run, or a changed qpbench); a run from a warm cache compiles none"
+    )
 
 
 def _realtime_lines(resolved: dict[str, Any], summary: pd.DataFrame) -> list[str]:
