@@ -62,8 +62,19 @@ def _arm_colours(s: int) -> list[tuple[int, tuple]]:
     return [(int(i), cmap(i / max(1, s - 1))) for i in shown]
 
 
-def _save(fig, target: Path) -> None:
-    fig.tight_layout()
+#: The margins and gaps of the per-solver figures (Fig. 3, Fig. 4: fixed sizes, fonts and panels),
+#: in figure fractions: set once rather than by ``tight_layout``, which measures every text and
+#: draws the figure once more (a third of a figure's time, drawn six times a run).
+PANEL_LAYOUT = {"left": 0.055, "right": 0.99, "bottom": 0.075, "top": 0.9, "wspace": 0.28, "hspace": 0.36}
+
+
+def _save(fig, target: Path, layout: dict | None = None) -> None:
+    """Write ``fig`` to ``target`` (PNG, 110 dpi) and close it: laid out by ``layout``
+    (``subplots_adjust``'s fractions) when given, else by ``tight_layout``."""
+    if layout is None:
+        fig.tight_layout()
+    else:
+        fig.subplots_adjust(**layout)
     write_with(target, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
 
@@ -162,7 +173,7 @@ def tracking_figure(rollout: Rollout, target: Path) -> None:
     _joint_panel(axes[1, 1], rollout, rollout.qd, "qd (rad/s)", "(e) joint velocities")
     _joint_panel(axes[1, 2], rollout, rollout.qdd, "qdd (rad/s²)", "(f) joint accelerations")
     fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
-    _save(fig, target)
+    _save(fig, target, PANEL_LAYOUT)
 
 
 def performance_figure(rollout: Rollout, target: Path) -> None:
@@ -194,7 +205,7 @@ def performance_figure(rollout: Rollout, target: Path) -> None:
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=6, ncol=2)
     fig.suptitle(f"{rollout.problem}: {rollout.solver}", fontsize=11)
-    _save(fig, target)
+    _save(fig, target, {**PANEL_LAYOUT, "bottom": 0.13, "top": 0.84})
 
 
 def runtime_ecdf_figure(
