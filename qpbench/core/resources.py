@@ -11,22 +11,35 @@ With ``n = K + 1`` steps (``K = time.duration / time.period``), ``s`` arms, ``N`
   ``L`` and ``L + V`` at once: ``4 x 8 s^2``);
 - **QP matrices** of the builder: the identity ``P`` (``8 N^2`` when dense) and one ``A_eq``
   (dense ``8 m s N``, or CSC: 12 bytes per entry, ``m N (1 + 2 E / s)`` entries);
-- with ``--record-every`` ``e`` for ``qpbench run``: the **steps table** (``steps.parquet``) of
-  each rollout, ``ceil(n / e) s`` rows of ``17 + 3 n_max`` numbers and the solver's name (64
-  bytes), three times at its peak (the frames, their concatenation, the Arrow table written);
-- for the open loop: the **reference sequence**, every QP of the run kept with its exact
-  solution: per step one ``A_eq``, the vectors ``c``, ``b``, ``q``, ``qd``, the stacked Jacobians
-  (``m N``) and ``x*``, ``y*``;
-- the **report**: the steps table read back and one rollout rebuilt from it at ``record_every``
-  for the figures, and a fixed :data:`REPORT_BYTES` for matplotlib's figures and the readers'
-  buffers (measured: the peak resident memory of ``qpbench run pentagram --solvers exact,exact-lu
-  --mode closed-loop`` grows by 595 MiB against an estimate of 687 MiB, 235 against 244 MiB at
-  ``--record-every 20``; ``--solvers exact,osqp --mode open-loop``: 376 against 409 MiB).
+- with ``--record-every`` ``e`` for ``qpbench run``: the **steps tables** of one rollout at a
+  time, twice at their peak (the columns and the Arrow table written): ``steps.parquet``'s team
+  table, ``n`` rows of :data:`TEAM_COLUMNS` numbers, and ``arms.parquet``'s per-arm table,
+  ``k s`` rows of ``15 + 3 n_max`` numbers at the ``k = ceil(n / e) + 5 N + 2 s`` kept steps
+  (:func:`qpbench.core.records.kept_steps`: every ``e``-th step and the extremes);
+- for the open loop: the **reference sequence** as what rebuilds each step
+  (:class:`qpbench.engine.replay.RebuiltQPs`: ``t``, the step, ``q``, ``qd`` and the exact
+  ``x*``, ``y*``, ``8 (2 + 3 N + m s)`` bytes a step, 1.4 kB on the pentagram; the dense
+  snapshots it replaced took 22 kB), one QP built at a time, and each replay's per-step
+  metrics and times (:data:`REPLAY_COLUMNS` numbers a step, one replay per solver);
+- the **report**: the tables read back for the figures (the team and per-arm tables of every
+  solver, the open loop's per-step table; twice: Arrow and pandas) and a fixed
+  :data:`REPORT_BYTES` for matplotlib's figures and the readers' machinery (measured on the
+  pentagram's report, ``qpbench report DIR``: 260 MiB over the imports for the default run's
+  six solvers, of which the tables 150 MiB).
 
-It is an estimate (Python objects, pinocchio's data and the solvers' own workspaces are left
-out), accurate to the leading terms; :func:`check_memory` refuses a run whose estimate exceeds the
-memory available (``MemAvailable`` of ``/proc/meminfo``; ``$QPBENCH_MEMORY_GIB`` sets a lower
-budget), with the estimate by part and the way out.
+The **output** (:func:`output_estimate`) is the same tables' values at the bytes a value that
+Parquet's encoding gave on the default run's files (:data:`FILE_BYTES_PER_VALUE`) and the
+figures (:data:`FIGURE_BYTES` a solver, :data:`FIGURE_BYTES_FIXED` a run): 14.8 MB measured
+against 16.2 MB estimated for ``qpbench run pentagram`` (``tests/core/test_resources.py`` checks
+a short run within a factor of 2).
+
+It is an estimate (Python objects, pinocchio's data, the loaded kernels and the solvers' own
+libraries and workspaces are left out), accurate to the leading terms: on ``qpbench run
+pentagram`` 576 MiB estimated against 691 MiB measured over the resident memory at the check
+(the solvers' libraries and workspaces, made when they are admitted, about 60 MiB of it);
+:func:`check_memory` refuses a run whose estimate exceeds the memory available
+(``MemAvailable`` of ``/proc/meminfo``; ``$QPBENCH_MEMORY_GIB`` sets a lower budget), with the
+estimate by part and the way out.
 """
 
 from __future__ import annotations
@@ -43,6 +56,21 @@ from qpbench.core.topology import DENSE_TOPOLOGY_ARMS
 GIB = 1024**3
 #: The report's fixed share (figures, table readers), measured on the pentagram's report.
 REPORT_BYTES = 128 * 1024**2
+#: Numbers a step of a rollout's team table (``steps.parquet``: solver, step, time, the desired
+#: point, the worst tracking and consensus errors, the times and CPU times, iterations, the KKT
+#: residuals; the real-time ``rt_*`` columns and a limit's worst violation come on top).
+TEAM_COLUMNS = 18
+#: Numbers a step of a replay (``open_loop.parquet``: labels, status and reason, times,
+#: iterations and the accuracy metrics, :data:`qpbench.analysis.accuracy.METRICS`).
+REPLAY_COLUMNS = 24
+#: Bytes a value in each file, as Parquet encodes the default run's records (measured on
+#: ``qpbench run pentagram``: 5.71 MB for 120 006 x 18 values, 5.18 MB for 48 136 x 33 and 2.03 MB
+#: for 120 006 x 24; smooth states compress less than statuses and repeated metrics).
+FILE_BYTES_PER_VALUE = {"steps.parquet": 2.7, "arms.parquet": 3.3, "open_loop.parquet": 0.75}
+#: The PNG figures of each closed-loop solver (Fig. 3 or Fig. 1, and Fig. 4) and those of a run
+#: (the runtime distributions, accuracy against runtime), measured on the pentagram.
+FIGURE_BYTES = 285 * 1000
+FIGURE_BYTES_FIXED = 180 * 1000
 #: Joints per pinocchio model of the team's kinematics at most, and the bytes their ``nv^3``
 #: tensors may take in all (:func:`chunk_joints`; :class:`qpbench.core.kinematics.TeamKinematics`).
 CHUNK_JOINTS = 96
@@ -253,6 +281,23 @@ def dense_solver_reason(problem, label: str, available: int | None = None) -> st
     )
 
 
+def kept_rows(size: RunSize, record_every: int) -> int:
+    """Rows of a rollout's per-arm table (``arms.parquet``) at ``record_every``: ``s`` arms at the
+    ``ceil(n / e) + 5 N + 2 s`` kept steps at most (every step when that is more than ``n``)."""
+    n, s, N = size.steps, size.arms, size.joints
+    return s * min(n, math.ceil(n / max(record_every, 1)) + 5 * N + 2 * s)
+
+
+def table_values(size: RunSize, record_every: int) -> dict[str, int]:
+    """Numbers one rollout writes per file: ``steps.parquet`` (the team's scalars, every step),
+    ``arms.parquet`` (:func:`kept_rows` of ``15 + 3 n_max``), and one replay ``open_loop.parquet``."""
+    return {
+        "steps.parquet": size.steps * TEAM_COLUMNS,
+        "arms.parquet": kept_rows(size, record_every) * (15 + 3 * size.max_arm_joints),
+        "open_loop.parquet": size.steps * REPLAY_COLUMNS,
+    }
+
+
 def run_estimate(
     size: RunSize,
     solvers: int = 1,
@@ -262,12 +307,14 @@ def run_estimate(
     dense_solvers: int = 0,
 ) -> MemoryEstimate:
     """What ``qpbench run`` allocates: :func:`problem_estimate` with the records of every
-    solver's rollout (closed loop), the steps tables written at ``record_every``, the open
-    loop's reference sequence, and the dense matrices of the ``dense_solvers`` solvers that
-    densify the QP (``P`` and ``A``, twice: the dense copy handed over and the solver's own,
-    ``2 x 8 (N^2 + m s N)`` each; one solver at a time)."""
+    solver's rollout (closed loop), the steps tables written at ``record_every`` and read back by
+    the report, the open loop's reference sequence and replays, and the dense matrices of the
+    ``dense_solvers`` solvers that densify the QP (``P`` and ``A``, twice: the dense copy handed
+    over and the solver's own, ``2 x 8 (N^2 + m s N)`` each; one solver at a time)."""
     estimate = problem_estimate(size)
     n, s, N, m = size.steps, size.arms, size.joints, size.m
+    count = max(solvers, 1)
+    values = table_values(size, record_every)
     if dense_solvers > 0:
         estimate.add(
             "solver workspaces",
@@ -278,31 +325,53 @@ def run_estimate(
         per_rollout = estimate.parts["records"]
         estimate.add(
             "records",
-            per_rollout * (max(solvers, 1) - 1),
+            per_rollout * (count - 1),
             f"{n} steps x {s} arms, {N} joints, for each of {solvers} solver(s)",
         )
-        rows = math.ceil(n / max(record_every, 1)) * s
-        table = rows * (8 * (17 + 3 * size.max_arm_joints) + 64)
+        tables = 8 * (values["steps.parquet"] + values["arms.parquet"])
         estimate.add(
             "steps tables",
-            3 * max(solvers, 1) * table,
-            f"steps.parquet: {rows} rows per solver at --record-every {record_every}",
+            2 * tables,
+            f"steps.parquet and arms.parquet, one rollout at a time: {kept_rows(size, record_every)} per-arm "
+            f"rows at --record-every {record_every}",
         )
         estimate.add(
-            "report",
-            max(solvers, 1) * table + per_rollout / max(record_every, 1),
-            f"the steps tables read back for the figures, at --record-every {record_every}",
+            "report", 2 * count * tables, f"the tables read back for the figures, at --record-every {record_every}"
         )
     if closed_loop or open_loop:
         estimate.add("report", REPORT_BYTES, estimate.causes.get("report", "figures and table readers"))
     if open_loop:
-        vectors = 8 * (N + m * s + 2 * N + m * N + N + m * s)
         estimate.add(
             "reference sequence",
-            n * (size.a_eq_bytes + vectors),
-            f"every one of the {n} QPs of the open loop kept with its exact solution",
+            8 * n * (2 + 3 * N + m * s) + count * 8 * values["open_loop.parquet"],
+            f"the states and exact solutions of the {n} QPs of the open loop, and {solvers} replay(s) of them",
         )
+        estimate.add("report", 2 * count * 8 * values["open_loop.parquet"], estimate.causes["report"])
     return estimate
+
+
+def output_estimate(
+    size: RunSize,
+    solvers: int = 1,
+    record_every: int = 1,
+    closed_loop: bool = True,
+    open_loop: bool = False,
+    replays: int | None = None,
+) -> dict[str, int]:
+    """The bytes ``qpbench run`` writes, by file: each Parquet file's values (:func:`table_values`
+    of ``solvers`` rollouts and ``replays`` replays, one per solver unless given: a warm-starting
+    solver replayed cold too is two) at :data:`FILE_BYTES_PER_VALUE`, and the figures
+    (:data:`FIGURE_BYTES` per closed-loop solver, :data:`FIGURE_BYTES_FIXED` a run); the CSV
+    tables, ``run.json`` and ``report.md`` (tens of kB) are left out."""
+    count = max(solvers, 1)
+    runs = {"steps.parquet": count, "arms.parquet": count, "open_loop.parquet": count if replays is None else replays}
+    values = table_values(size, record_every)
+    files = ["steps.parquet", "arms.parquet"] if closed_loop else []
+    files += ["open_loop.parquet"] if open_loop else []
+    out = {name: int(runs[name] * values[name] * FILE_BYTES_PER_VALUE[name]) for name in files}
+    if closed_loop or open_loop:
+        out["figures"] = (count * FIGURE_BYTES if closed_loop else 0) + FIGURE_BYTES_FIXED
+    return out
 
 
 def peak_rss() -> dict[str, int]:
@@ -492,7 +561,12 @@ def check_run_memory(
     if open_loop:
         replayed = size.steps if steps is None else min(size.steps, steps + 1)
         short = RunSize(replayed, size.arms, size.joints, size.max_arm_joints, size.edges, size.sparse, size.m)
-        sequence = run_estimate(short, 1, record_every, False, True)
-        estimate.add("reference sequence", sequence.parts["reference sequence"], sequence.causes["reference sequence"])
+        sequence = run_estimate(short, solvers, record_every, False, True)
+        for part in ("reference sequence", "report"):
+            estimate.add(
+                part,
+                sequence.parts[part] - (REPORT_BYTES if part == "report" and closed_loop else 0),
+                sequence.causes[part],
+            )
     check_memory(estimate, problem.source, _field_of(estimate))
     return estimate

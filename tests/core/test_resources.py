@@ -5,15 +5,19 @@ model per robot kind."""
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 import scipy.sparse as sp
 
 from qpbench.backends import create_backend
 from qpbench.cli import main
+from qpbench.core.records import auto_record_every
 from qpbench.core.resources import (
     BUDGET_VARIABLE,
+    TEAM_COLUMNS,
     MemoryBudgetError,
     check_run_memory,
+    output_estimate,
     problem_estimate,
     run_estimate,
     size_of,
@@ -57,21 +61,22 @@ def test_a_microsecond_period_is_refused_naming_the_period(monkeypatch):
 
 
 def test_run_refuses_with_the_record_every_way_out(monkeypatch, tmp_path, capsys):
-    """Two solvers on the 10 s three-axis task at --record-every 1: about 240 MiB (19 MiB of
-    records, 62 MiB of steps tables, the report's share) against a 200 MiB budget; 156 MiB at
-    --record-every 10 (the default keeps about 1000 steps: every 11th)."""
+    """Two solvers on the 10 s three-axis task at --record-every 1: about 214 MiB (19 MiB of
+    records, 17 MiB of steps tables written one rollout at a time, 170 MiB of the report's share:
+    every step's per-arm rows read back) against a 200 MiB budget; 175 MiB at --record-every 10
+    (the default keeps about 1000 steps: every 11th)."""
     monkeypatch.setenv(BUDGET_VARIABLE, str(200 / 1024))
     out = tmp_path / "out"
     command = ["run", "three-axis-circle", "--solvers", "exact,exact-lu", "--out", str(out), "--quiet"]
     assert main([*command, "--record-every", "1"]) == 2
     err = capsys.readouterr().err
-    assert "steps tables" in err and "--record-every N" in err and "more than the 0.195 GiB available" in err
+    assert "report" in err and "--record-every N" in err and "more than the 0.195 GiB available" in err
     assert not out.exists()  # refused before any work
     problem = load_problem("three-axis-circle")
     with pytest.raises(MemoryBudgetError):
-        check_run_memory(problem, 2, record_every=1)
+        check_run_memory(problem, 2, record_every=1, open_loop=True)
     # the way out the message gives fits
-    estimate = check_run_memory(problem, 2, record_every=10)
+    estimate = check_run_memory(problem, 2, record_every=10, open_loop=True)
     assert estimate.total < 200 * 1024**2
 
 
@@ -136,7 +141,8 @@ def test_estimate_parts_follow_the_options():
     size = size_of(load_problem("pentagram"))
     one = run_estimate(size, 1, 1)
     thin = run_estimate(size, 1, 50)
-    assert thin.parts["steps tables"] < one.parts["steps tables"] / 40
+    # the per-arm table thinned, the team's (every step, 8 bytes x TEAM_COLUMNS a step, twice) kept
+    assert 2 * 8 * size.steps * TEAM_COLUMNS < thin.parts["steps tables"] < one.parts["steps tables"] / 10
     assert run_estimate(size, 3, 1).parts["records"] == 3 * one.parts["records"]
     assert "reference sequence" not in one.parts and "reference sequence" in run_estimate(size, 1, 1, True, True).parts
 
@@ -144,3 +150,22 @@ def test_estimate_parts_follow_the_options():
 def test_a_billion_arms_are_refused_before_any_per_arm_list():
     with pytest.raises(MemoryBudgetError, match=r"field 'arms.count'.*s = arms.count = 1000000000"):
         load_problem("swarm", ["arms.count=1000000000"])
+
+
+def test_the_output_estimate_is_within_a_factor_of_two_of_a_short_run(tmp_path):
+    """The files a short run writes (three-axis circle, 2 s, two solvers, both loops, at the
+    default --record-every) against :func:`output_estimate`: each Parquet file and the figures
+    within a factor of 2 (the bytes a value were measured on the pentagram's default run; a short
+    run's files carry their footers, its figures fewer points)."""
+    out = tmp_path / "run"
+    args = ["run", "three-axis-circle", "--solvers", "exact,osqp", "--set", "time.duration=2", "--no-cache"]
+    assert main([*args, "--out", str(out), "--quiet"]) == 0
+    problem = load_problem("three-axis-circle", ["time.duration=2"])
+    replays = len(pd.read_csv(out / "open_loop.csv"))  # (osqp warm and cold)
+    estimate = output_estimate(size_of(problem), 2, auto_record_every(problem.steps), True, True, replays)
+    measured = {name: (out / name).stat().st_size for name in estimate if name != "figures"}
+    measured["figures"] = sum(f.stat().st_size for f in (out / "figures").iterdir())
+    for name, nbytes in estimate.items():
+        assert measured[name] / 2 <= nbytes <= 2 * measured[name], (name, nbytes, measured[name])
+    total = sum(measured.values())
+    assert total / 2 <= sum(estimate.values()) <= 2 * total
