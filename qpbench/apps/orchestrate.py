@@ -37,7 +37,7 @@ from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
 from qpbench.core.channel import ChannelSettings
 from qpbench.core.errors import QPBenchError
-from qpbench.core.records import Rollout, auto_record_every
+from qpbench.core.records import Rollout, auto_record_every, kept_rollout
 from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
 from qpbench.engine.admission import AdmittedEntry, admit_entries, resolve_noise
@@ -56,7 +56,7 @@ from qpbench.engine.rundir import Checkpoints, OutputDirectory, OutputDirectoryE
 from qpbench.engine.simulate import failed_rollout, rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
 from qpbench.model.instance import instantiate
-from qpbench.report.run import open_loop_table, summary_frame, write_run
+from qpbench.report.run import open_loop_table, render, summary_frame, write_run
 from qpbench.spec.problem import Problem, check_unique_overrides, load_problem
 
 #: Status of a rollout an interrupt (Ctrl-C) stopped before it finished.
@@ -174,6 +174,9 @@ class RunResult:
         spec: the run's :class:`RunSpec`.
         rollouts: one closed-loop :class:`qpbench.engine.simulate.Rollout` per solver (empty without a
             closed loop); an interrupted run has the unfinished ones with status ``interrupted``.
+            With an output directory, once it is written, each at the steps its records keep
+            (:func:`qpbench.core.records.kept_rollout`, ``record_every``; every step at 1): the
+            summary (:attr:`summary`) was computed from every step before.
         replays: the open-loop runs (:class:`qpbench.engine.harness.OpenLoopRun`; warm and cold where
             a backend warm starts).
         theory: the theory-vs-measured table, or None.
@@ -558,7 +561,11 @@ def _write(result: RunResult, output) -> None:
                 "active_set_changes": result.active_set_changes,
             },
             limit_costs=result.limit_costs,
+            draw=False,
         )
+        # written, with the summary of every step: each rollout kept at its recorded steps only
+        result.rollouts = [kept_rollout(run, spec.record_every) for run in result.rollouts]
+        render(output.staging)  # (from the files, as qpbench report DIR)
         output.commit()
     except OSError as exc:  # a full disk, a folder gone read-only: the finished pieces stay checkpointed
         output.discard()

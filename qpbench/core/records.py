@@ -57,6 +57,7 @@ __all__ = [
     "RECORD_STEPS",
     "auto_record_every",
     "kept_steps",
+    "kept_rollout",
     "team_table",
     "arms_table",
     "replay_table",
@@ -409,6 +410,16 @@ def kept_steps(rollout: Rollout, every: int) -> np.ndarray:
         if rollout.arms and rollout.eps.size:
             keep += _extreme_steps(np.linalg.norm(rollout.eps.reshape(n, rollout.arms, -1), axis=2))[:1]
     return np.unique(np.concatenate(keep).astype(np.int64))
+
+
+def kept_rollout(rollout: Rollout, every: int) -> Rollout:
+    """``rollout`` at its :func:`kept_steps` (every per-step array sliced: what ``arms.parquet``
+    holds of it): what a run keeps in memory of a rollout once its records are written and its
+    summary computed from every step, so that the report is drawn without six full rollouts
+    held (44 MB each on the pentagram). ``every = 1`` gives ``rollout`` itself."""
+    if every <= 1 or len(rollout.t) == 0:
+        return rollout
+    return _sliced(rollout, kept_steps(rollout, every))
 
 
 def _labels(label: str, n: int) -> pa.DictionaryArray:

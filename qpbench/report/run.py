@@ -277,8 +277,10 @@ def write_run(
     run_id: str | None = None,
     extra: dict[str, Any] | None = None,
     limit_costs: pd.DataFrame | None = None,
+    draw: bool = True,
 ) -> pd.DataFrame:
-    """Write the records and tables of a run into ``out_dir``, then :func:`render` the report.
+    """Write the records and tables of a run into ``out_dir``, then :func:`render` the report
+    (``draw = False``: the caller renders it, once it has let go of what the report does not read).
 
     ``record_every`` thins the per-arm records (``arms.parquet``, :func:`kept_steps`) and the open
     loop's accuracy metrics; ``steps.parquet`` keeps the team's scalars of every step, and the
@@ -321,7 +323,8 @@ def write_run(
     meta.update(extra or {})
     meta["files"] = file_digests(out_dir, DATA_FILES)
     write_text(out_dir / "run.json", json.dumps(meta, indent=2, default=str) + "\n")
-    render(out_dir)
+    if draw:
+        render(out_dir)
     return summary
 
 

@@ -94,3 +94,24 @@ def test_files_are_typed_and_written_per_rollout(result, tmp_path):
     assert replays["solve_time_us"].notna().all()
     kept = replays["primal_error"].notna() | (replays["status"] != "solved")
     assert kept.sum() < len(replays) / 3
+
+
+def test_a_written_run_keeps_its_rollouts_at_the_recorded_steps(tmp_path):
+    """Once the output is written, a run holds each rollout at the steps ``arms.parquet`` keeps
+    (the report is drawn from the files, without every step of every rollout in memory); its
+    summary was computed from every step, as ``summary.csv`` has it."""
+    problem = load_problem("three-axis-circle", ["time.duration=2"])
+    entries = tuple(resolve_solvers("exact", problem))
+    spec = RunSpec(problem, entries, mode="closed-loop", record_every=50, cache=None, out=tmp_path / "run")
+    result = execute(spec, say=lambda message: None)
+    (run,) = result.rollouts
+    arms = pd.read_parquet(tmp_path / "run" / "arms.parquet")
+    assert np.array_equal(run.step, np.sort(arms["step"].unique())) and len(run.step) < problem.steps / 20
+    assert len(pd.read_parquet(tmp_path / "run" / "steps.parquet")) == problem.steps + 1
+    written = pd.read_csv(tmp_path / "run" / "summary.csv")
+    assert result.summary["tracking_error_max"].tolist() == pytest.approx(
+        written["tracking_error_max"].tolist(), rel=1e-5
+    )
+    assert result.summary["tracking_error_max"].iloc[0] >= np.nanmax(
+        run.tracking_error[run.t >= problem.spec.metrics.transient]
+    )
