@@ -37,8 +37,9 @@ def _write(result, out, every):
 
 
 def _tables(report: str) -> list[str]:
-    """The report's lines but the one that says how the records were thinned."""
-    return [line for line in report.splitlines() if not line.startswith("- records:")]
+    """The report's lines but the one that says how the records were thinned (and the one on
+    what this process compiled so far, which a first write may add to)."""
+    return [line for line in report.splitlines() if not line.startswith(("- records:", "- kernel compilation:"))]
 
 
 def test_thinned_records_give_the_tables_of_every_step(result, tmp_path):
