@@ -29,6 +29,7 @@ import numpy as np
 
 from qpbench.analysis.violations import active_bounds, active_rows, violations
 from qpbench.backends import Solution
+from qpbench.core._jit import kernel
 from qpbench.core.qp import QPSnapshot
 from qpbench.model.limits import task_residual
 
@@ -59,11 +60,97 @@ def _inf(v: np.ndarray) -> float:
     return float(np.max(np.abs(v))) if v.size else 0.0
 
 
+#: The metrics :func:`_dense_equality_metrics` computes, in the order of its ``out``.
+DENSE_EQUALITY_METRICS = (
+    "primal_error",
+    "primal_error_rel",
+    "primal_residual",
+    "objective_gap",
+    "objective_gap_rel",
+    "dual_residual",
+    "duality_gap",
+    "kkt_residual",
+)
+_NO_DUALS = np.zeros(0)
+
+
+@kernel
+def _dense_equality_metrics(P, q, A, b, x, x_ref, y, out):  # pragma: no cover (compiled)
+    """The metrics of :data:`DENSE_EQUALITY_METRICS` of a step with dense ``P`` and ``A`` and no
+    inequalities, into ``out``, by the formulas of the module docstring in one pass (what
+    :func:`accuracy` computes with numpy for other QPs): ``||x - x*||``, its relative form,
+    ``||Ax - b||``, ``f(x) - f(x*)`` and its relative form, and, when the duals ``y`` are given
+    (``y.size == b.size``; else NaN), ``||Px + q + A'y||``, ``|x'Px + q'x + b'y|`` and
+    ``||[Px + q + A'y; Ax - b]||_2``."""
+    n, p = x.size, b.size
+    err, ref = 0.0, 0.0
+    f, f_ref, xpx = 0.0, 0.0, 0.0
+    stationarity = np.empty(n)
+    for i in range(n):
+        err = max(err, abs(x[i] - x_ref[i]))
+        ref = max(ref, abs(x_ref[i]))
+        px, px_ref = 0.0, 0.0
+        for j in range(n):
+            px += P[i, j] * x[j]
+            px_ref += P[i, j] * x_ref[j]
+        xpx += x[i] * px
+        f += 0.5 * x[i] * px + q[i] * x[i]
+        f_ref += 0.5 * x_ref[i] * px_ref + q[i] * x_ref[i]
+        stationarity[i] = px + q[i]
+    residual, squares, gap = 0.0, 0.0, xpx
+    for r in range(p):
+        ax = 0.0
+        for j in range(n):
+            ax += A[r, j] * x[j]
+        residual = max(residual, abs(ax - b[r]))
+        squares += (ax - b[r]) ** 2
+    out[0], out[1], out[2] = err, err / max(1.0, ref), residual
+    out[3], out[4] = f - f_ref, abs(f - f_ref) / max(1.0, abs(f_ref))
+    if y.size != p:
+        out[5] = out[6] = out[7] = np.nan
+        return
+    for r in range(p):
+        gap += b[r] * y[r]
+        for j in range(n):
+            stationarity[j] += A[r, j] * y[r]
+    for i in range(n):
+        gap += q[i] * x[i]
+    dual = 0.0
+    for i in range(n):
+        dual = max(dual, abs(stationarity[i]))
+        squares += stationarity[i] ** 2
+    out[5], out[6], out[7] = dual, abs(gap), np.sqrt(squares)
+
+
+def _dense_equality(qp: QPSnapshot, sol: Solution) -> bool:
+    """Whether the step is :func:`_dense_equality_metrics`' kind: dense float ``P`` and ``A``, no
+    inequalities or bounds, and the duals (if any) of the equalities only."""
+    return (
+        type(qp.P) is np.ndarray
+        and type(qp.A) is np.ndarray
+        and qp.G is None
+        and qp.lb is None
+        and qp.ub is None
+        and sol.y_ineq is None
+        and sol.y_box is None
+        and qp.P.dtype == qp.A.dtype == np.float64
+    )
+
+
 def accuracy(qp: QPSnapshot, sol: Solution, x_ref: np.ndarray) -> dict[str, float]:
-    """The metrics of the module docstring for one step (all NaN when there is no primal)."""
+    """The metrics of the module docstring for one step (all NaN when there is no primal); a
+    step with dense matrices and equalities only in one compiled pass (:func:`_dense_equality_metrics`)."""
     out = dict.fromkeys(METRICS, math.nan)
     x = sol.x
     if x is None or not sol.ok:
+        return out
+    if _dense_equality(qp, sol):
+        y = sol.y_eq if sol.y_eq is not None and np.shape(sol.y_eq) == (qp.n_eq,) else _NO_DUALS
+        values = np.empty(len(DENSE_EQUALITY_METRICS))
+        _dense_equality_metrics(qp.P, qp.q, qp.A, qp.b, x, np.asarray(x_ref, dtype=float), y, values)
+        out.update(zip(DENSE_EQUALITY_METRICS, values.tolist()))
+        out["bound_violation"] = out["inequality_violation"] = out["active_bounds"] = out["active_rows"] = 0.0
+        out["equality_violation"] = out["task_residual"] = out["primal_residual"]
         return out
     err = _inf(x - x_ref)
     out["primal_error"] = err
