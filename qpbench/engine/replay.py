@@ -94,7 +94,9 @@ class RebuiltQPs(Sequence):
             return self._last[1]
         if self._builder is None:
             self._builder = instantiate(self.problem).builder
-        qp = self._builder.build(float(self.t[k]), self.q[k], self.qd[k], int(self.step[k]))[0]
+        # (writable copies, as the closed loop's state is: the kernels compiled for the closed loop
+        # build it, not a second compilation of each for read-only arrays on a first run)
+        qp = self._builder.build(float(self.t[k]), self.q[k].copy(), self.qd[k].copy(), int(self.step[k]))[0]
         self._last = (k, qp)
         return qp
 
