@@ -35,8 +35,8 @@ a short run within a factor of 2).
 
 It is an estimate (Python objects, pinocchio's data, the loaded kernels and the solvers' own
 libraries and workspaces are left out), accurate to the leading terms: on ``qpbench run
-pentagram`` 576 MiB estimated against 691 MiB measured over the resident memory at the check
-(the solvers' libraries and workspaces, made when they are admitted, about 60 MiB of it);
+pentagram`` 576 MiB estimated against 542 MiB measured over the 309 MiB resident at the check
+(a peak of 851 MiB; before the rollouts were released for the report, 667 MiB);
 :func:`check_memory` refuses a run whose estimate exceeds the memory available
 (``MemAvailable`` of ``/proc/meminfo``; ``$QPBENCH_MEMORY_GIB`` sets a lower budget), with the
 estimate by part and the way out.
