@@ -278,8 +278,10 @@ def write_run(
     run_id: str | None = None,
     extra: dict[str, Any] | None = None,
     limit_costs: pd.DataFrame | None = None,
+    draw: bool = True,
 ) -> pd.DataFrame:
-    """Write the records and tables of a run into ``out_dir``, then :func:`render` the report.
+    """Write the records and tables of a run into ``out_dir``, then :func:`render` the report
+    (``draw = False``: the caller renders it, once it has let go of what the report does not read).
 
     ``record_every`` thins the per-arm records (``arms.parquet``, :func:`kept_steps`) and the open
     loop's accuracy metrics; ``steps.parquet`` keeps the team's scalars of every step, and the
@@ -322,7 +324,8 @@ def write_run(
     meta.update(extra or {})
     meta["files"] = file_digests(out_dir, DATA_FILES)
     write_text(out_dir / "run.json", json.dumps(meta, indent=2, default=str) + "\n")
-    render(out_dir)
+    if draw:
+        render(out_dir)
     return summary
 
 
@@ -736,6 +739,8 @@ def _memory_and_guard_lines(meta: dict[str, Any]) -> list[str]:
             )
             + (f"; estimated {memory['estimate_mib']:.0f} MiB" if memory.get("estimate_mib") is not None else "")
         )
+    if (meta.get("kernel_compilation") or {}).get("kernels_compiled"):  # a first run: numba's cache was empty
+        lines.append(compilation_line(meta["kernel_compilation"]))
     guard = meta.get("guard")
     if guard:
         lines.append(
@@ -802,6 +807,17 @@ def _open_loop_lines(meta: dict[str, Any], table: pd.DataFrame) -> list[str]:
             lines += [f"- {row['solver']}: {row['failure_reason']}" for _, row in failing.iterrows()]
             lines.append("")
     return lines
+
+
+def compilation_line(record: dict[str, Any]) -> str:
+    """The report's line on what the run paid for compiling kernels (``run.json``'s
+    ``kernel_compilation``, :func:`qpbench.core.compile_clock.compile_record`): the CPU and wall
+    seconds and the number of kernels numba compiled because its cache did not hold them."""
+    return (
+        f"- kernel compilation: {record['kernels_compiled']} kernels compiled in {record['compile_cpu_s']:.1f} s of "
+        f"CPU ({record['compile_s']:.1f} s wall), included in this run's time: numba's cache did not hold them "
+        "(a first run, or a changed qpbench); a run from a warm cache compiles none"
+    )
 
 
 def _realtime_lines(resolved: dict[str, Any], summary: pd.DataFrame) -> list[str]:
