@@ -17,6 +17,29 @@ from qpbench.spec.problem import load_problem
 _LIMITS = threadpool_limits(limits=1)
 
 
+#: Test files whose first tests compile the same family of numba kernels (tens of seconds from an
+#: empty cache), or build the same module-scoped runs: each family on one xdist worker
+#: (``--dist loadgroup``, pyproject.toml), so that a fresh clone compiles it once, not once per
+#: worker. A group is a small share of the suite, so the workers stay balanced.
+COMPILE_GROUPS = {
+    "tests/backends/test_distributed.py": "distributed",
+    "tests/backends/test_distributed_bounds.py": "distributed",
+    "tests/model/test_collision.py": "distributed",
+    "tests/backends/test_neural.py": "neural",
+    "tests/backends/test_neural_fb.py": "neural",
+    "tests/model/test_limits.py": "bounded",
+    "tests/model/test_torque.py": "bounded",
+}
+
+
+def pytest_collection_modifyitems(items):
+    """Each test of a :data:`COMPILE_GROUPS` file in its family's xdist group."""
+    for item in items:
+        group = COMPILE_GROUPS.get(item.nodeid.split("::", 1)[0])
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
 @pytest.fixture(scope="module")
 def pentagram():
     """The built-in pentagram problem and its instance (arms, builder, start), built once per
