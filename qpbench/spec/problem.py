@@ -238,10 +238,21 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> d
     return raw
 
 
+def _check_name(name_or_path: object) -> None:
+    """A ``TypeError`` naming the argument ``name_or_path`` unless it is a string or a path."""
+    if not isinstance(name_or_path, (str, FilePath)):
+        raise TypeError(
+            f"argument 'name_or_path' must be a built-in problem name or a path, got {type(name_or_path).__name__} "
+            f"{name_or_path!r}"
+        )
+
+
 def load_problem(name_or_path: str | FilePath, overrides: list[str] | None = None) -> Problem:
     """Load and validate a problem by built-in name or file path, applying ``overrides`` (a list
     of ``key=value`` strings, as ``--set`` takes). A ``TypeError`` names the argument of the
-    wrong type; a file nested deeper than :data:`MAX_NESTING` is a :class:`ProblemFileError`."""
+    wrong type (``name_or_path`` checked first); a file nested deeper than :data:`MAX_NESTING` is a
+    :class:`ProblemFileError`."""
+    _check_name(name_or_path)
     if overrides is not None and (
         isinstance(overrides, (str, bytes))
         or not isinstance(overrides, (list, tuple))
@@ -259,11 +270,7 @@ def read_problem_table(name_or_path: str | FilePath) -> tuple[dict[str, Any], st
     with the source its errors name and the folder its relative robot files are read from: what
     :func:`load_problem` validates, read once by a caller that loads one file under many
     overrides (a sweep's cells, :func:`problem_from_dict` on each)."""
-    if not isinstance(name_or_path, (str, FilePath)):
-        raise TypeError(
-            f"argument 'name_or_path' must be a built-in problem name or a path, got {type(name_or_path).__name__} "
-            f"{name_or_path!r}"
-        )
+    _check_name(name_or_path)
     path = FilePath(name_or_path)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():

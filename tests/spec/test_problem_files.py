@@ -178,6 +178,16 @@ def test_unknown_problem_name_lists_the_builtin_ones():
         load_problem("pentagon")
 
 
+def test_a_wrong_name_is_named_before_wrong_overrides():
+    """Both arguments of the wrong type: the TypeError names the first, ``name_or_path``."""
+    with pytest.raises(
+        TypeError, match=r"argument 'name_or_path' must be a built-in problem name or a path, got int 123"
+    ):
+        load_problem(123, "x")
+    with pytest.raises(TypeError, match="argument 'name_or_path'"):
+        load_problem(None, [42])
+
+
 def test_unreachable_initial_target_names_the_arm(tmp_path):
     # Move the path 1 m up: out of the three-axis arm's 0.30 m reach.
     path = write(tmp_path, GOOD.replace("centre = [0.1, -0.1, 0.08]", "centre = [0.1, -0.1, 1.08]"))
