@@ -164,12 +164,15 @@ class Sweep:
     warnings: list[str] = field(default_factory=list)
 
 
-def seed_draws(problem) -> list[str]:
-    """What draws from the problem's seed (empty: the seed cannot change a cell's result): a
+def seed_draws(problem, entries: Iterable = ()) -> list[str]:
+    """What makes a cell's seeds different runs (empty: the seed cannot change its result): a
     random initial configuration, a random-geometric graph, noise of a random kind (``uniform``,
-    ``gaussian``) whose seed is the problem's (its default), a lossy channel likewise. Read from
-    the resolved problem (:attr:`qpbench.spec.problem.Problem.resolved`); the dynamic backends'
-    noise is the problem's noise on the dynamics channel, so it is covered."""
+    ``gaussian``) whose seed is the problem's (its default), a lossy channel likewise, or a
+    measured latency (``realtime.latency = "measured"``: this machine's timings, so no run is
+    bit-reproducible and each seed is a run of its own). Read from the resolved problem
+    (:attr:`qpbench.spec.problem.Problem.resolved`) and the solver ``entries``' ``channel``
+    settings (:func:`channel_draws`); the dynamic backends' noise is the problem's noise on the
+    dynamics channel, so it is covered."""
     resolved, draws = problem.resolved, []
     if resolved.get("initial", {}).get("mode") == "random":
         draws.append("initial.mode = random")
@@ -182,6 +185,28 @@ def seed_draws(problem) -> list[str]:
     channel = resolved.get("communication")
     if channel and channel.get("loss") and channel.get("seed", seed) == seed:
         draws.append("communication.loss > 0")
+    if problem.realtime is not None and problem.realtime.latency == "measured":
+        draws.append("realtime.latency = measured")
+    return draws + [d for d in channel_draws(problem, entries) if d not in draws]
+
+
+def channel_draws(problem, entries: Iterable) -> list[str]:
+    """The solver entries whose channel loses messages with draws from the problem's seed: a
+    distributed backend's channel is the problem's ``[communication]`` under its ``channel``
+    setting (:class:`qpbench.core.channel.ChannelSettings` merged left to right, the solver's
+    keys win), so a setting with ``loss > 0`` and no ``seed`` of its own draws its losses from
+    ``communication.seed``, the problem's seed by default; without the section the seed is
+    :data:`qpbench.core.channel.CHANNEL_DEFAULTS`' (0), which no problem seed changes."""
+    section = problem.communication
+    if section is None:
+        return []
+    draws = []
+    for entry in entries:
+        given = entry.settings.get("channel")
+        if not isinstance(given, dict) or "seed" in given or not given.get("loss"):
+            continue  # (a loss of the problem's own is the problem's draw, seed_draws)
+        if section.seed == problem.seed:
+            draws.append(f"{entry.label}: channel.loss > 0")
     return draws
 
 
@@ -294,7 +319,7 @@ def _plan(path: Path, problems, solvers, noises, seeds, overrides, groups) -> tu
             "",
             fingerprint_of(problem.hash, content, n, groups),
         )
-        if len(seeds) > 1 and not seed_draws(problem):
+        if len(seeds) > 1 and not seed_draws(problem, entries):
             if key not in warned:
                 warned[key] = Cell(p, s, seed, n, overrides, found, groups=groups).id
                 warnings.append(_repeat_warning(path, seeds, problem.name, s, n))
@@ -411,7 +436,7 @@ def _repeat_warning(path: Path, seeds: list[int], problem: str, solvers: str, no
         f"{path}: seeds {seeds} cannot change the cells of {problem} x {solvers}"
         + (f" with noise {noise}" if noise else "")
         + " (the problem draws nothing from its seed: no random initial configuration, graph, noise or "
-        f"loss); the cell of seed {seeds[0]} runs once and the other seeds' cells record its result "
+        f"loss, nor a measured latency); the cell of seed {seeds[0]} runs once and the other seeds' cells record its result "
         "(results.csv's same_as names the cell run)"
     )
 

@@ -499,3 +499,41 @@ def test_report_keeps_the_environment_the_sweep_recorded(tmp_path, capsys):
     capsys.readouterr()
     assert main(["report", str(tmp_path / "nowhere")]) == 2
     assert "nowhere: no such directory" in capsys.readouterr().err
+
+
+CHANNEL_SOLVERS = textwrap.dedent("""
+    [[solver]]
+    backend = "best-response"
+    label = "lossy"
+    settings = {{ channel = {{ {channel} }} }}
+""")
+
+
+@pytest.mark.parametrize(
+    ("overrides", "channel", "repeats"),
+    [
+        # measured latency: this machine's timings, no run bit-reproducible; each seed runs
+        (['realtime.latency="measured"'], "rounds = 1", False),
+        # the solver's loss draws from communication.seed, the problem's seed by default
+        (["communication.rounds=1"], "loss = 0.1", False),
+        # the solver's loss has a seed of its own: the problem's seed changes nothing
+        (["communication.rounds=1"], "loss = 0.1, seed = 3", True),
+        # no [communication]: the channel's seed is the default's (0), whatever the problem's
+        ([], "loss = 0.1", True),
+        (["communication.rounds=1"], "rounds = 2", True),
+    ],
+)
+def test_seeds_run_where_a_cell_is_not_deterministic(tmp_path, overrides, channel, repeats):
+    """A measured latency, or a solver's lossy channel drawing from the problem's seed, makes each
+    seed a run of its own; where nothing draws from the seed, the second seed repeats the first."""
+    (tmp_path / "lossy.toml").write_text(CHANNEL_SOLVERS.format(channel=channel))
+    path = tmp_path / "s.toml"
+    path.write_text(
+        f'name = "s"\nproblems = ["pentagram"]\nsolvers = ["{tmp_path / "lossy.toml"}"]\nseeds = [0, 1]\n'
+        f"overrides = {json.dumps(['time.duration=0.02', *overrides])}\n"
+    )
+    sweep = load_sweep(path)
+    first, second = sweep.cells
+    assert first.same_as == ""
+    assert second.same_as == (first.id if repeats else "")
+    assert len(sweep.warnings) == int(repeats)
