@@ -138,6 +138,10 @@ class Cell:
     #: qpbenchmark's settings groups reported for the cell (:mod:`qpbench.apps.settings_groups`;
     #: empty: none, the cell runs its closed loop only)
     groups: tuple[str, ...] = ()
+    #: its resolved problem's hash and noise seed at planning (None: no noise): what a cell that
+    #: repeats another's result records of its own (the rest of its rows are that cell's)
+    problem_hash: str = ""
+    noise_seed: int | None = None
 
     @property
     def id(self) -> str:
@@ -325,7 +329,8 @@ def _plan(path: Path, problems, solvers, noises, seeds, overrides, groups) -> tu
                 warnings.append(_repeat_warning(path, seeds, problem.name, s, n))
             else:
                 same_as = warned[key]
-        cells.append(Cell(p, s, seed, n, overrides, found, same_as, groups))
+        noise_seed = None if problem.spec.noise is None else problem.spec.noise.seed
+        cells.append(Cell(p, s, seed, n, overrides, found, same_as, groups, problem.hash, noise_seed))
         for entry, solver in zip(entries, content):
             if entry.backend not in versions:
                 dist = _distribution(entry.backend)
@@ -809,15 +814,21 @@ def collect(sweep: Sweep, out: Path, strict: bool = False, missing: str = PENDIN
 
 
 def _repeated(out: Path, cell: Cell, by_id: dict[str, Cell], strict: bool) -> pd.DataFrame | None:
-    """The rows of the cell ``cell`` repeats (:attr:`Cell.same_as`), as this cell's (its id,
-    seed), with ``same_as`` naming the cell that ran; None while that cell has none."""
+    """The rows of the cell ``cell`` repeats (:attr:`Cell.same_as`), as read back (the same
+    values and types: its problem, solvers and noise are that cell's), with this cell's own
+    ``cell``, ``seed``, ``problem_hash`` and ``noise_seed`` (:attr:`Cell.problem_hash`, where the
+    rows have them; a manifest from before keeps the source's) and ``same_as`` naming the cell
+    that ran; None while that cell has none."""
     source = by_id.get(cell.same_as)
     stored = None if source is None else _stored(Path(out), source, strict)
     if stored is None:
         return None
     stored = stored.copy()
-    for column, value in _base_row(cell).items():
-        stored[column] = value
+    stored["cell"], stored["seed"] = cell.id, cell.seed
+    if cell.problem_hash and "problem_hash" in stored.columns:
+        stored["problem_hash"] = cell.problem_hash
+    if cell.noise_seed is not None and "noise_seed" in stored.columns:
+        stored["noise_seed"] = cell.noise_seed
     stored["same_as"] = cell.same_as
     return stored
 
@@ -913,6 +924,8 @@ def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
                 c["key"],
                 c.get("same_as", ""),
                 tuple(c.get("groups", ())),
+                str(c.get("problem_hash", "")),
+                None if c.get("noise_seed") is None else int(c["noise_seed"]),
             )
             for c in manifest["cells"]
         ]

@@ -79,8 +79,10 @@ def _repeats(results: pd.DataFrame) -> list[str]:
             "## Cells that repeat another's result",
             "",
             f"{len(first)} cell(s) were not run: their seed cannot change the cell (the problem draws nothing from it: "
-            "no random initial configuration, graph, noise or loss), so each records the result of the cell run with "
-            "the first seed (its rows in results.csv are that cell's, column same_as names it); they count as cells "
+            "no random initial configuration, graph, noise or loss, nor a measured latency), so each records "
+            "the result of the cell run with "
+            "the first seed (its rows in results.csv are that cell's, but for its own cell, seed, problem_hash and "
+            "noise_seed; column same_as names it); they count as cells "
             "below.",
             "",
         ]

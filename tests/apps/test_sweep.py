@@ -19,6 +19,7 @@ import pytest
 
 from qpbench.analysis.timing import TIMING_COLUMNS
 from qpbench.apps.sweep import SweepFileError, load_sweep, pending_cells, run_sweep
+from qpbench.spec.problem import load_problem
 
 SWEEP = textwrap.dedent("""
     name = "small"
@@ -537,3 +538,33 @@ def test_seeds_run_where_a_cell_is_not_deterministic(tmp_path, overrides, channe
     assert first.same_as == ""
     assert second.same_as == (first.id if repeats else "")
     assert len(sweep.warnings) == int(repeats)
+
+
+def test_a_repeated_cell_reads_as_the_cell_it_repeats(tmp_path):
+    """A seed that cannot change a cell (constant noise draws nothing) repeats its result: its rows
+    in results.csv and report.md's "Every cell" are the cell's that ran, value for value and type
+    for type (the noise column read back empty, not a string), but for its own cell, seed, problem
+    hash and noise seed (those of its own resolved problem)."""
+    overrides = ["time.duration=0.02", "noise.channel='acceleration'", "noise.kind='constant'", "noise.amplitude=0.001"]
+    path = tmp_path / "s.toml"
+    path.write_text(
+        f'name = "s"\nproblems = ["pentagram"]\nsolvers = ["exact"]\nseeds = [0, 1]\noverrides = {overrides!r}\n'
+    )
+    sweep = load_sweep(path)
+    first, second = sweep.cells
+    assert second.same_as == first.id
+    results = run_sweep(sweep, tmp_path / "out", executor="inprocess")
+    ran, repeat = (results[results["cell"] == c.id].reset_index(drop=True) for c in (first, second))
+    own = load_problem("pentagram", [*overrides, "seed=1"])
+    assert repeat["problem_hash"].tolist() == [own.hash] != ran["problem_hash"].tolist()
+    assert repeat["seed"].tolist() == [1] and repeat["noise_seed"].tolist() == [own.spec.noise.seed] == [1]
+    assert ran["noise"].isna().all() and repeat["noise"].isna().all()
+    same = [c for c in results.columns if c not in ("cell", "seed", "problem_hash", "noise_seed", "same_as")]
+    pd.testing.assert_frame_equal(repeat[same], ran[same])
+    table = (tmp_path / "out" / "report.md").read_text().split("## Every cell")[1].split("\n\n")[1].splitlines()
+    header = [h.strip() for h in table[0].strip("|").split("|")]
+    rows = [dict(zip(header, (v.strip() for v in line.strip("|").split("|")))) for line in table[2:]]
+    assert [(r["seed"], r["noise_seed"]) for r in rows] == [("0", "0"), ("1", "1")]
+    assert [{k: v for k, v in r.items() if k not in ("seed", "noise_seed")} for r in rows] == [
+        {k: v for k, v in rows[0].items() if k not in ("seed", "noise_seed")}
+    ] * 2
