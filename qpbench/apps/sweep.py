@@ -138,6 +138,10 @@ class Cell:
     #: qpbenchmark's settings groups reported for the cell (:mod:`qpbench.apps.settings_groups`;
     #: empty: none, the cell runs its closed loop only)
     groups: tuple[str, ...] = ()
+    #: its resolved problem's hash and noise seed at planning (None: no noise): what a cell that
+    #: repeats another's result records of its own (the rest of its rows are that cell's)
+    problem_hash: str = ""
+    noise_seed: int | None = None
 
     @property
     def id(self) -> str:
@@ -164,12 +168,15 @@ class Sweep:
     warnings: list[str] = field(default_factory=list)
 
 
-def seed_draws(problem) -> list[str]:
-    """What draws from the problem's seed (empty: the seed cannot change a cell's result): a
+def seed_draws(problem, entries: Iterable = ()) -> list[str]:
+    """What makes a cell's seeds different runs (empty: the seed cannot change its result): a
     random initial configuration, a random-geometric graph, noise of a random kind (``uniform``,
-    ``gaussian``) whose seed is the problem's (its default), a lossy channel likewise. Read from
-    the resolved problem (:attr:`qpbench.spec.problem.Problem.resolved`); the dynamic backends'
-    noise is the problem's noise on the dynamics channel, so it is covered."""
+    ``gaussian``) whose seed is the problem's (its default), a lossy channel likewise, or a
+    measured latency (``realtime.latency = "measured"``: this machine's timings, so no run is
+    bit-reproducible and each seed is a run of its own). Read from the resolved problem
+    (:attr:`qpbench.spec.problem.Problem.resolved`) and the solver ``entries``' ``channel``
+    settings (:func:`channel_draws`); the dynamic backends' noise is the problem's noise on the
+    dynamics channel, so it is covered."""
     resolved, draws = problem.resolved, []
     if resolved.get("initial", {}).get("mode") == "random":
         draws.append("initial.mode = random")
@@ -182,6 +189,28 @@ def seed_draws(problem) -> list[str]:
     channel = resolved.get("communication")
     if channel and channel.get("loss") and channel.get("seed", seed) == seed:
         draws.append("communication.loss > 0")
+    if problem.realtime is not None and problem.realtime.latency == "measured":
+        draws.append("realtime.latency = measured")
+    return draws + [d for d in channel_draws(problem, entries) if d not in draws]
+
+
+def channel_draws(problem, entries: Iterable) -> list[str]:
+    """The solver entries whose channel loses messages with draws from the problem's seed: a
+    distributed backend's channel is the problem's ``[communication]`` under its ``channel``
+    setting (:class:`qpbench.core.channel.ChannelSettings` merged left to right, the solver's
+    keys win), so a setting with ``loss > 0`` and no ``seed`` of its own draws its losses from
+    ``communication.seed``, the problem's seed by default; without the section the seed is
+    :data:`qpbench.core.channel.CHANNEL_DEFAULTS`' (0), which no problem seed changes."""
+    section = problem.communication
+    if section is None:
+        return []
+    draws = []
+    for entry in entries:
+        given = entry.settings.get("channel")
+        if not isinstance(given, dict) or "seed" in given or not given.get("loss"):
+            continue  # (a loss of the problem's own is the problem's draw, seed_draws)
+        if section.seed == problem.seed:
+            draws.append(f"{entry.label}: channel.loss > 0")
     return draws
 
 
@@ -294,13 +323,14 @@ def _plan(path: Path, problems, solvers, noises, seeds, overrides, groups) -> tu
             "",
             fingerprint_of(problem.hash, content, n, groups),
         )
-        if len(seeds) > 1 and not seed_draws(problem):
+        if len(seeds) > 1 and not seed_draws(problem, entries):
             if key not in warned:
                 warned[key] = Cell(p, s, seed, n, overrides, found, groups=groups).id
                 warnings.append(_repeat_warning(path, seeds, problem.name, s, n))
             else:
                 same_as = warned[key]
-        cells.append(Cell(p, s, seed, n, overrides, found, same_as, groups))
+        noise_seed = None if problem.spec.noise is None else problem.spec.noise.seed
+        cells.append(Cell(p, s, seed, n, overrides, found, same_as, groups, problem.hash, noise_seed))
         for entry, solver in zip(entries, content):
             if entry.backend not in versions:
                 dist = _distribution(entry.backend)
@@ -411,7 +441,7 @@ def _repeat_warning(path: Path, seeds: list[int], problem: str, solvers: str, no
         f"{path}: seeds {seeds} cannot change the cells of {problem} x {solvers}"
         + (f" with noise {noise}" if noise else "")
         + " (the problem draws nothing from its seed: no random initial configuration, graph, noise or "
-        f"loss); the cell of seed {seeds[0]} runs once and the other seeds' cells record its result "
+        f"loss, nor a measured latency); the cell of seed {seeds[0]} runs once and the other seeds' cells record its result "
         "(results.csv's same_as names the cell run)"
     )
 
@@ -784,15 +814,21 @@ def collect(sweep: Sweep, out: Path, strict: bool = False, missing: str = PENDIN
 
 
 def _repeated(out: Path, cell: Cell, by_id: dict[str, Cell], strict: bool) -> pd.DataFrame | None:
-    """The rows of the cell ``cell`` repeats (:attr:`Cell.same_as`), as this cell's (its id,
-    seed), with ``same_as`` naming the cell that ran; None while that cell has none."""
+    """The rows of the cell ``cell`` repeats (:attr:`Cell.same_as`), as read back (the same
+    values and types: its problem, solvers and noise are that cell's), with this cell's own
+    ``cell``, ``seed``, ``problem_hash`` and ``noise_seed`` (:attr:`Cell.problem_hash`, where the
+    rows have them; a manifest from before keeps the source's) and ``same_as`` naming the cell
+    that ran; None while that cell has none."""
     source = by_id.get(cell.same_as)
     stored = None if source is None else _stored(Path(out), source, strict)
     if stored is None:
         return None
     stored = stored.copy()
-    for column, value in _base_row(cell).items():
-        stored[column] = value
+    stored["cell"], stored["seed"] = cell.id, cell.seed
+    if cell.problem_hash and "problem_hash" in stored.columns:
+        stored["problem_hash"] = cell.problem_hash
+    if cell.noise_seed is not None and "noise_seed" in stored.columns:
+        stored["noise_seed"] = cell.noise_seed
     stored["same_as"] = cell.same_as
     return stored
 
@@ -888,6 +924,8 @@ def load_sweep_dir(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
                 c["key"],
                 c.get("same_as", ""),
                 tuple(c.get("groups", ())),
+                str(c.get("problem_hash", "")),
+                None if c.get("noise_seed") is None else int(c["noise_seed"]),
             )
             for c in manifest["cells"]
         ]
