@@ -64,8 +64,18 @@ def _arm_colours(s: int) -> list[tuple[int, tuple]]:
 
 #: The margins and gaps of the per-solver figures (Fig. 3, Fig. 4: fixed sizes, fonts and panels),
 #: in figure fractions: set once rather than by ``tight_layout``, which measures every text and
-#: draws the figure once more (a third of a figure's time, drawn six times a run).
-PANEL_LAYOUT = {"left": 0.055, "right": 0.99, "bottom": 0.075, "top": 0.9, "wspace": 0.28, "hspace": 0.36}
+#: draws the figure once more (a third of a figure's time, drawn six times a run). They hold what
+#: :data:`SHORT_TICKS` lets a linear axis write: tick labels of at most seven characters
+#: (``−0.0375``, 68 px at 110 dpi), with the axis label beside them (``left`` is 108 px of the
+#: 14-inch figure; ``wspace`` leaves 117 px between panels).
+PANEL_LAYOUT = {"left": 0.07, "right": 0.985, "bottom": 0.075, "top": 0.9, "wspace": 0.3, "hspace": 0.36}
+
+#: matplotlib's ScalarFormatter settings under which the per-solver figures are built: an offset
+#: as soon as it saves two digits (``offset_threshold``: -0.2 + 1e-3 x [0, -0.25, ..., -1.75]
+#: rather than -0.20000, -0.20025, ...) and a power-of-ten factor outside 1e-3 <= |tick| < 1e4
+#: (``limits``), so a tick label keeps to seven characters whatever the data's span and centre
+#: and fits :data:`PANEL_LAYOUT`'s fixed margins.
+SHORT_TICKS = {"axes.formatter.offset_threshold": 2, "axes.formatter.limits": (-3, 4)}
 
 
 def save_figure(fig, target: Path, layout: dict | None = None) -> None:
@@ -139,7 +149,8 @@ def point_to_point_figure(rollout: Rollout, target: Path) -> None:
 
 def tracking_figure(rollout: Rollout, target: Path) -> None:
     """Fig. 3 of the paper for one rollout."""
-    fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
+    with plt.rc_context(SHORT_TICKS):
+        fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
     ax = axes[0, 0]
     k = _stride(len(rollout.t))
     for i, colour in _arm_colours(rollout.arms):
@@ -178,7 +189,8 @@ def tracking_figure(rollout: Rollout, target: Path) -> None:
 
 def performance_figure(rollout: Rollout, target: Path) -> None:
     """Fig. 4 of the paper for one rollout."""
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.0))
+    with plt.rc_context(SHORT_TICKS):
+        fig, axes = plt.subplots(1, 3, figsize=(14, 4.0))
     _per_arm_panel(axes[0], rollout, arm_norms(rollout, rollout.qd), "||qd_i|| (rad/s)", "(a) ||qd_i||")
     _per_arm_panel(axes[1], rollout, arm_norms(rollout, rollout.qdd), "||qdd_i|| (rad/s²)", "(b) ||qdd_i||")
     ax = axes[2]

@@ -1,4 +1,5 @@
-"""The paper's figures redrawn (:mod:`qpbench.report.figures`): every 3-D panel has equal axes."""
+"""The paper's figures redrawn (:mod:`qpbench.report.figures`): every 3-D panel has equal axes;
+the per-solver figures laid out by fixed margins draw every label and tick label whole."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import pytest
 
 from qpbench.backends import create_backend
 from qpbench.engine.simulate import rollout
-from qpbench.report.figures import equal_axes_3d, point_to_point_figure
+from qpbench.report.figures import equal_axes_3d, performance_figure, point_to_point_figure, tracking_figure
 from qpbench.spec.problem import load_problem
 
 
@@ -43,3 +44,56 @@ def test_equal_axes_needs_a_3d_axes():
     with pytest.raises(TypeError, match="equal_axes_3d: needs a 3-D axes"):
         equal_axes_3d(ax)
     plt.close(fig)
+
+
+def _axis_boxes(ax, renderer) -> list[tuple[str, object]]:
+    """The extent (px) of what each axis of ``ax`` draws: its label, the tick labels in view and
+    its offset text (matplotlib's ``Axis.get_tightbbox``), named ``x`` or ``y``."""
+    boxes = []
+    for name, axis in (("x", ax.xaxis), ("y", ax.yaxis)):
+        assert axis.label.get_text() and len(axis.get_ticklocs()) >= 2  # (nothing drawn would pass vacuously)
+        boxes.append((name, axis.get_tightbbox(renderer)))
+    return boxes
+
+
+def _inside(inner, outer, tol: float = 0.5) -> bool:
+    return (
+        inner.x0 >= outer.x0 - tol
+        and inner.y0 >= outer.y0 - tol
+        and inner.x1 <= outer.x1 + tol
+        and inner.y1 <= outer.y1 + tol
+    )
+
+
+@pytest.mark.parametrize(
+    ("name", "duration"), [("pentagram-limited", 0.05), ("three-axis-circle", 0.05), ("point-to-point", 0.05)]
+)
+def test_fixed_margin_figures_draw_every_label_whole(name, duration, tmp_path, monkeypatch):
+    """Fig. 3 and Fig. 4 (fixed margins, PANEL_LAYOUT) from a short run of shipped problems, whose
+    X-Y path spans a few millimetres around -0.2 m: once drawn at the saved 110 dpi, every axis
+    label, tick label and offset text lies inside the figure (none clipped) and off every other
+    panel's frame (none drawn over a neighbour), and each panel's title clears its offset text.
+    Tolerance half a pixel (the extents' rounding)."""
+    problem = load_problem(name, [f"time.duration={duration}"])
+    run = rollout(problem, create_backend("exact-structured"))  # (the limited problem's hard rows)
+    assert run.completed
+    figures = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", figures.append)
+    tracking_figure(run, tmp_path / "fig3.png")
+    performance_figure(run, tmp_path / "fig4.png")
+    monkeypatch.setattr(plt, "close", close)
+    for fig in figures:
+        fig.set_dpi(110)
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        for ax in fig.axes:
+            for axis, box in _axis_boxes(ax, renderer):
+                assert _inside(box, fig.bbox), (ax.get_title(), axis, box.bounds, fig.bbox.bounds)
+                for other in fig.axes:
+                    if other is not ax:
+                        assert not box.overlaps(other.bbox), (ax.get_title(), axis, other.get_title())
+            offset = ax.yaxis.get_offset_text()
+            if offset.get_text():
+                assert not offset.get_window_extent(renderer).overlaps(ax.title.get_window_extent(renderer))
+        close(fig)
