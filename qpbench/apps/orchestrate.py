@@ -36,6 +36,7 @@ from qpbench.apps.settings_groups import settings_group_rows
 from qpbench.backends import backend_version
 from qpbench.core.catalogue import MODES
 from qpbench.core.channel import ChannelSettings
+from qpbench.core.compile_clock import compile_record, compile_since
 from qpbench.core.errors import QPBenchError
 from qpbench.core.records import Rollout, auto_record_every, kept_rollout
 from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
@@ -190,6 +191,10 @@ class RunResult:
         admitted: the admitted entries of the closed loop, then of the open loop
             (:func:`qpbench.engine.admission.admit_entries`, decided before any loop starts): the
             backends the loops ran, which the metadata, the memory count and the theory rows read.
+        kernel_compilation: what this run paid for compiling kernels, its loops done
+            (:func:`qpbench.core.compile_clock.compile_since` the process's totals when
+            :func:`execute` started: wall and CPU seconds, kernels; a later run in the same process
+            counts only what it compiled itself); ``run.json``'s ``kernel_compilation``.
     """
 
     spec: RunSpec
@@ -210,6 +215,7 @@ class RunResult:
     memory_estimate: MemoryEstimate | None = None
     rss_at_check: int | None = None  # bytes: this process's resident memory when it was admitted
     admitted: list[AdmittedEntry] = field(default_factory=list)
+    kernel_compilation: dict[str, float | int] | None = None
     _summary: pd.DataFrame | None = field(default=None, repr=False)
     _solvers: dict[str, dict[str, Any]] | None = field(default=None, repr=False)
 
@@ -415,6 +421,7 @@ def execute(
     :class:`qpbench.core.errors.QPBenchError` before any work.
     """
 
+    compiled = compile_record()  # the process's totals so far: this run reports what it adds
     problem = spec.problem
     output = checkpoints = None
     result = RunResult(spec)
@@ -448,6 +455,7 @@ def execute(
                     "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
                     "again to resume from the finished ones"
                 )
+        result.kernel_compilation = compile_since(compiled)
         if output is not None:
             _write(result, output)
             if not result.interrupted:
@@ -596,6 +604,7 @@ def _write(result: RunResult, output) -> None:
                 "notes": result.notes,
                 "resumed": result.resumed,
                 "memory": _memory_record(result),
+                "kernel_compilation": result.kernel_compilation,
                 "settings_groups": result.settings_groups,
                 "active_set_changes": result.active_set_changes,
             },

@@ -36,7 +36,6 @@ from qpbench.analysis.timing import TIMING_COLUMNS
 from qpbench.analysis.verdict import REFERENCE_SOLVERS
 from qpbench.analysis.violations import trajectory_violations
 from qpbench.core.atomic import write_text, write_with
-from qpbench.core.compile_clock import compile_record
 from qpbench.core.environment import machine, machine_load, package_versions
 from qpbench.core.errors import RecordFileError
 from qpbench.core.records import (
@@ -287,7 +286,8 @@ def write_run(
     loop's accuracy metrics; ``steps.parquet`` keeps the team's scalars of every step, and the
     summaries use every step. Each file is written one rollout (or replay) at a time.
     ``run.json`` records ``run_id``, the SHA-256 of each data file (so that :func:`render`
-    refuses files of another run) and the entries of ``extra`` (the guard, notes);
+    refuses files of another run) and the entries of ``extra`` (the guard, notes, the run's
+    ``kernel_compilation``);
     ``limit_costs`` (:func:`qpbench.engine.limit_cost.limit_costs`) is written as
     ``limit_costs.csv`` for the joint-limits section. Returns the
     closed-loop summary table. ``out_dir`` is meant to be a fresh staging directory
@@ -320,7 +320,6 @@ def write_run(
     meta["joints_per_arm"] = ran[0].joints_per_arm if ran else None
     meta["kind"] = "run"
     meta["run_id"] = run_id
-    meta["kernel_compilation"] = compile_record()  # what this process paid for compiling kernels
     meta.update(extra or {})
     meta["files"] = file_digests(out_dir, DATA_FILES)
     write_text(out_dir / "run.json", json.dumps(meta, indent=2, default=str) + "\n")
@@ -811,8 +810,9 @@ def _open_loop_lines(meta: dict[str, Any], table: pd.DataFrame) -> list[str]:
 
 def compilation_line(record: dict[str, Any]) -> str:
     """The report's line on what the run paid for compiling kernels (``run.json``'s
-    ``kernel_compilation``, :func:`qpbench.core.compile_clock.compile_record`): the CPU and wall
-    seconds and the number of kernels numba compiled because its cache did not hold them."""
+    ``kernel_compilation``, what :func:`qpbench.apps.orchestrate.execute` records:
+    :func:`qpbench.core.compile_clock.compile_since` the totals when the run started): the CPU and
+    wall seconds and the number of kernels numba compiled because its cache did not hold them."""
     return (
         f"- kernel compilation: {record['kernels_compiled']} kernels compiled in {record['compile_cpu_s']:.1f} s of "
         f"CPU ({record['compile_s']:.1f} s wall), included in this run's time: numba's cache did not hold them "
