@@ -29,14 +29,15 @@ With ``n = K + 1`` steps (``K = time.duration / time.period``), ``s`` arms, ``N`
 
 The **output** (:func:`output_estimate`) is the same tables' values at the bytes a value that
 Parquet's encoding gave on the default run's files (:data:`FILE_BYTES_PER_VALUE`) and the
-figures (:data:`FIGURE_BYTES` a solver, :data:`FIGURE_BYTES_FIXED` a run): 14.8 MB measured
+figures (:data:`FIGURE_BYTES` a solver, :data:`FIGURE_BYTES_FIXED` a run): 14.6-15.0 MB measured
 against 16.2 MB estimated for ``qpbench run pentagram`` (``tests/core/test_resources.py`` checks
 a short run within a factor of 2).
 
 It is an estimate (Python objects, pinocchio's data, the loaded kernels and the solvers' own
 libraries and workspaces are left out), accurate to the leading terms: on ``qpbench run
-pentagram`` 576 MiB estimated against 542 MiB measured over the 309 MiB resident at the check
-(a peak of 851 MiB; before the rollouts were released for the report, 667 MiB);
+pentagram`` 576 MiB estimated against 542-551 MiB measured over the 309 MiB resident at the check
+(a peak of 851-861 MiB; 697 MiB before the records are written, ``run.json``'s ``peak_rss_mib``,
+and 727 MiB once they are, with the rollouts still held);
 :func:`check_memory` refuses a run whose estimate exceeds the memory available
 (``MemAvailable`` of ``/proc/meminfo``; ``$QPBENCH_MEMORY_GIB`` sets a lower budget), with the
 estimate by part and the way out.
