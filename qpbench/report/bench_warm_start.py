@@ -30,6 +30,8 @@ def warm_start_bench_section(results: dict[str, Any]) -> list[str]:
         markdown_table(pd.DataFrame(gains["summary"]), ["problem", *SUMMARY_COLUMNS]),
         "",
     ]
+    if gains.get("measured"):  # a section measured apart from the others (when, and on what load)
+        lines[2:2] = [f"Measured {gains['measured']}.", ""]
     if gains.get("by_changes"):
         lines += [markdown_table(pd.DataFrame(gains["by_changes"]), ["problem", *BY_CHANGES_COLUMNS]), ""]
     return lines

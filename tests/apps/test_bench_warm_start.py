@@ -4,7 +4,9 @@ active-set changes per step, on a short window of a limited sequence."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 from qpbench.apps.bench.warm_start import warm_start_gains
 from qpbench.report.bench import render_bench
@@ -43,3 +45,14 @@ def test_the_section_is_part_of_bench_md(monkeypatch):
         "\n".join(warm_start_bench_section({"warm_start": {"problems": ["p"], "steps": None, "summary": [row]}}))
     )
     assert "replays every step of the reference sequence of p" in text
+
+
+def test_the_committed_section_says_when_it_was_measured():
+    """reports/bench.json's section 10 was measured apart from the other sections: bench.md says
+    when, from the ``measured`` field, and a section without it says nothing of the kind."""
+    results = json.loads((Path(__file__).resolve().parents[2] / "reports" / "bench.json").read_text())
+    gains = results["warm_start"]
+    lines = warm_start_bench_section({"warm_start": gains})
+    assert lines[2] == f"Measured {gains['measured']}."
+    unstamped = {k: v for k, v in gains.items() if k != "measured"}
+    assert not any(line.startswith("Measured ") for line in warm_start_bench_section({"warm_start": unstamped}))
