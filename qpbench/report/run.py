@@ -73,6 +73,17 @@ from qpbench.spec.problem import Problem
 #: The limit types of the summary's ``<type>_violation_max`` (in the limit's unit) and ``_rel`` columns.
 VIOLATION_TYPES = ("position", "velocity", "acceleration", "torque")
 
+#: A rollout's runtime columns (microseconds; iterations per step): the closed loop's runtime
+#: table and :data:`SUMMARY_COLUMNS` share them.
+RUNTIME_COLUMNS = [
+    "solve_time_median_us",
+    "solve_time_p95_us",
+    "solve_time_p99_us",
+    "solve_time_max_us",
+    "iterations_mean",
+    "setup_time_us",
+    "build_time_median_us",
+]
 
 SUMMARY_COLUMNS = [
     "problem",
@@ -93,13 +104,7 @@ SUMMARY_COLUMNS = [
     "qdd_norm_max",
     "qdd_norm_rms",
     "qdd_rms",
-    "solve_time_median_us",
-    "solve_time_p95_us",
-    "solve_time_p99_us",
-    "solve_time_max_us",
-    "iterations_mean",
-    "setup_time_us",
-    "build_time_median_us",
+    *RUNTIME_COLUMNS,
     "reason",
     "warnings",
     "plant",
@@ -604,17 +609,7 @@ CLOSED_TASK_COLUMNS = [
 ]
 CLOSED_MOTION_COLUMNS = ["consensus_error_max", "joint_drift_max", "qd_norm_max", "qdd_norm_max", "qdd_norm_rms"]
 #: The closed loop's runtime columns.
-CLOSED_RUNTIME_COLUMNS = [
-    "solver",
-    "steps_solved",
-    "solve_time_median_us",
-    "solve_time_p95_us",
-    "solve_time_p99_us",
-    "solve_time_max_us",
-    "iterations_mean",
-    "setup_time_us",
-    "build_time_median_us",
-]
+CLOSED_RUNTIME_COLUMNS = ["solver", "steps_solved", *RUNTIME_COLUMNS]
 #: The open loop's table ranked by accuracy.
 OPEN_ACCURACY_COLUMNS = [
     "rank_accuracy",
