@@ -188,14 +188,16 @@ def test_same_problem_settings_and_seed_give_identical_results(tmp_path):
     assert meta["seed"] == 7 and meta["resolved_problem"]["noise"]["seed"] == 7
 
 
-DEFAULT_REPORTS = ("pentagram", "pentagram-torque")
+DEFAULT_REPORTS = ("pentagram-torque",)
 
 
 @pytest.mark.parametrize(
     "name",
-    # the equality-only pentagram and the one with bounds and torque rows by default; the others
-    # (the 1000-arm swarm 15 s, the MuJoCo plant, the binding and noisy variants) with -m slow, so
-    # that the default run stays under four minutes
+    # the pentagram with bounds and torque rows by default (every section the equality-only
+    # pentagram's report has, and the limits'; the pentagram's own report is drawn by the README's
+    # main command, which CI runs); the others (the equality-only pentagram, the 1000-arm swarm
+    # 15 s, the MuJoCo plant, the binding and noisy variants) with -m slow, so that the default
+    # run stays under four minutes
     [n if n in DEFAULT_REPORTS else pytest.param(n, marks=pytest.mark.slow) for n in builtin_problem_names()],
 )
 def test_report_renders_completely_for_every_builtin_problem(tmp_path, name):
