@@ -16,6 +16,9 @@ HOSTILE = Path(__file__).resolve().parents[1] / "fixtures" / "hostile_plugin"
 
 
 SHORT = ["--set", "time.duration=0.05", "--set", "metrics.transient=0"]
+#: ``qpbench run`` of the exact backend on a short three-axis circle (both loops unless a test adds
+#: ``--mode``): the run the output tests write, rewrite and break.
+EXACT_RUN = ["run", "three-axis-circle", "--solvers", "exact", *SHORT]
 
 
 def cli(args, cwd, timeout=240):

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 import pandas as pd
 import pytest
-from hostile_support import BRIEF, EXACT, HOSTILE, ROOT, SHORT, Answers, cli, nan_duals
+from hostile_support import BRIEF, EXACT, EXACT_RUN, HOSTILE, ROOT, SHORT, Answers, cli, nan_duals
 
 import qpbench
 from qpbench.analysis.violations import limit_violation
@@ -465,11 +465,7 @@ def test_a_diverging_reference_keeps_the_closed_loop(tmp_path):
     out = tmp_path / "out"
     code = main(
         [
-            "run",
-            "three-axis-circle",
-            "--solvers",
-            "exact",
-            *SHORT,
+            *EXACT_RUN,
             "--set",
             "simulation.divergence_error=1e-12",
             "--out",
@@ -801,6 +797,19 @@ def test_a_limited_run_whose_rollouts_all_stop_at_step_0_exits_3_with_its_report
     assert list(summary["status"]) == ["failed"]
 
 
+#: The subprocess runs' closed loop: 0.02 s of it, no transient, no checkpoint cache.
+CLOSED_SHORT = [
+    "--set",
+    "time.duration=0.02",
+    "--set",
+    "metrics.transient=0",
+    "--mode",
+    "closed-loop",
+    "--quiet",
+    "--no-cache",
+]
+
+
 def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     """``qpbench ARGS`` in a subprocess that finds the hostile plugins (tests/fixtures/hostile_plugin)."""
     env = dict(os.environ)
@@ -818,17 +827,7 @@ def test_a_solve_that_forks_leaves_one_process_to_write_the_run(tmp_path, isolat
     stderr; the parent writes the run alone."""
     out = tmp_path / "out"
     result = _cli(
-        ["run", "three-axis-circle", "--solvers", "exact,hostile-fork", "--out", str(out), *isolate]
-        + [
-            "--set",
-            "time.duration=0.02",
-            "--set",
-            "metrics.transient=0",
-            "--mode",
-            "closed-loop",
-            "--quiet",
-            "--no-cache",
-        ],
+        ["run", "three-axis-circle", "--solvers", "exact,hostile-fork", "--out", str(out), *isolate] + CLOSED_SHORT,
         tmp_path,
     )
     assert result.returncode == 0, result.stderr[-3000:]
@@ -844,17 +843,7 @@ def test_a_version_that_raises_is_recorded_as_unknown(tmp_path):
     the results lost); it is recorded as unknown, with what it raised."""
     out = tmp_path / "out"
     result = _cli(
-        ["run", "three-axis-circle", "--solvers", "exact,hostile-version", "--out", str(out)]
-        + [
-            "--set",
-            "time.duration=0.02",
-            "--set",
-            "metrics.transient=0",
-            "--mode",
-            "closed-loop",
-            "--quiet",
-            "--no-cache",
-        ],
+        ["run", "three-axis-circle", "--solvers", "exact,hostile-version", "--out", str(out)] + CLOSED_SHORT,
         tmp_path,
     )
     assert result.returncode == 0, result.stderr[-3000:]
@@ -931,7 +920,7 @@ def test_a_run_whose_backend_version_hangs_writes_its_output(tmp_path, monkeypat
     monkeypatch.setattr(base, "VERSION_SECONDS", 0.5)
     monkeypatch.setattr(type(create_backend("exact")), "version", HangingVersion.version)
     out = tmp_path / "out"
-    args = ["run", "three-axis-circle", "--solvers", "exact", *SHORT, "--mode", "closed-loop", "--quiet"]
+    args = [*EXACT_RUN, "--mode", "closed-loop", "--quiet"]
     assert main([*args, "--no-cache", "--out", str(out)]) == 0
     recorded = json.loads((out / "run.json").read_text())
     assert "did not return within 0.5 s" in json.dumps(recorded)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from hostile_support import EXACT, HOSTILE, ROOT, SHORT, cli
+from hostile_support import EXACT, EXACT_RUN, HOSTILE, ROOT, SHORT, cli
 from shared import _private
 
 from qpbench.apps import orchestrate
@@ -41,10 +41,7 @@ from qpbench.spec.problem import load_problem
 @pytest.mark.slow  # the default run stays under four minutes; run with -m slow
 def test_out_of_another_problem_is_refused_and_force_leaves_no_stale_file(tmp_path):
     out = tmp_path / "out"
-    assert (
-        main(["run", "three-axis-circle", "--solvers", "exact", *SHORT, "--out", str(out), "--quiet", "--no-cache"])
-        == 0
-    )
+    assert main([*EXACT_RUN, "--out", str(out), "--quiet", "--no-cache"]) == 0
     assert (out / "open_loop.csv").is_file()
     args = [
         "run",
@@ -75,11 +72,7 @@ def test_an_earlier_output_of_the_same_problem_is_replaced_with_a_note(tmp_path,
     assert (
         main(
             [
-                "run",
-                "three-axis-circle",
-                "--solvers",
-                "exact",
-                *SHORT,
+                *EXACT_RUN,
                 "--mode",
                 "closed-loop",
                 "--out",
@@ -119,7 +112,7 @@ def test_a_foreign_non_empty_out_is_refused(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    assert main(["run", "three-axis-circle", "--solvers", "exact", *SHORT, "--out", str(out), "--quiet"]) == 2
+    assert main([*EXACT_RUN, "--out", str(out), "--quiet"]) == 2
     assert (out / "notes.txt").read_text() == "mine"
 
 
@@ -138,11 +131,7 @@ def test_an_unwritable_cache_is_a_warning(tmp_path, capsys):
     blocker.write_text("")
     code = main(
         [
-            "run",
-            "three-axis-circle",
-            "--solvers",
-            "exact",
-            *SHORT,
+            *EXACT_RUN,
             "--out",
             str(tmp_path / "out"),
             "--quiet",
@@ -155,16 +144,12 @@ def test_an_unwritable_cache_is_a_warning(tmp_path, capsys):
 
 
 @pytest.mark.slow  # the default run stays under four minutes; run with -m slow
-def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch):
+def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch, capsys):
     out = tmp_path / "out"
     assert (
         main(
             [
-                "run",
-                "three-axis-circle",
-                "--solvers",
-                "exact",
-                *SHORT,
+                *EXACT_RUN,
                 "--mode",
                 "closed-loop",
                 "--out",
@@ -181,21 +166,10 @@ def test_a_failed_write_keeps_the_previous_output(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(orchestrate_module, "write_run", broken)
-    with pytest.raises(OSError):
-        main(
-            [
-                "run",
-                "three-axis-circle",
-                "--solvers",
-                "exact",
-                *SHORT,
-                "--mode",
-                "closed-loop",
-                "--out",
-                str(out),
-                "--quiet",
-            ]
-        )
+    capsys.readouterr()
+    # the failed write is an error naming the output and its cause (exit 2), not a traceback
+    assert main([*EXACT_RUN, "--mode", "closed-loop", "--out", str(out), "--quiet"]) == 2
+    assert f"{out}: cannot write the run's output (disk full)" in capsys.readouterr().err
     assert (out / "run.json").read_text() == before
     assert not [p for p in tmp_path.iterdir() if ".staging-" in p.name]
 
@@ -206,11 +180,7 @@ def test_report_refuses_a_file_of_another_run(tmp_path):
     assert (
         main(
             [
-                "run",
-                "three-axis-circle",
-                "--solvers",
-                "exact",
-                *SHORT,
+                *EXACT_RUN,
                 "--mode",
                 "closed-loop",
                 "--out",
@@ -987,7 +957,7 @@ def test_an_output_that_is_or_holds_the_working_directory_is_refused(tmp_path, m
 def test_out_dot_force_from_the_command_line_is_refused_and_keeps_the_folder(tmp_path, monkeypatch, capsys):
     (tmp_path / "keep.txt").write_text("mine")
     monkeypatch.chdir(tmp_path)
-    assert main(["run", "three-axis-circle", "--solvers", "exact", *SHORT, "--out", ".", "--force", "--quiet"]) == 2
+    assert main([*EXACT_RUN, "--out", ".", "--force", "--quiet"]) == 2
     assert "working directory" in capsys.readouterr().err
     assert (tmp_path / "keep.txt").read_text() == "mine"
 
