@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from qpbench.analysis.accuracy import METRICS
-from qpbench.analysis.infeasibility import COLUMNS, score_steps, step_violation
+from qpbench.analysis.infeasibility import COLUMNS, outcome_of, score_steps, step_violation
 from qpbench.analysis.timing import timing_summary
 from qpbench.analysis.verdict import judge
 from qpbench.core.records import Rollout, arm_norms
@@ -256,45 +256,105 @@ def _iterations_mean(iterations: np.ndarray) -> float:
     return float(reported.mean()) if reported.size else math.nan
 
 
-def _commonest_reason(result, solved: np.ndarray) -> str:
-    """The most frequent reason among the failed steps of a replay, with its first step and
-    count (``""`` when every step was solved)."""
-    failed = np.flatnonzero(~solved)
+#: An open-loop step's answer succeeds within this relative primal error of the exact solution,
+#: ``||x - x*||_inf / max(1, ||x*||_inf)`` (dimensionless; :func:`step_success`): the accuracy the
+#: default settings of the iterative solvers reach on scheme (10) (OSQP and ProxQP within 2e-4 on the
+#: pentagram), qpbenchmark's low-accuracy tolerance (1e-3) put on the distance to the exact solution,
+#: and a distance at which a controller's command is the scheme's command to three digits.
+SOLUTION_TOLERANCE = 1e-3
+#: The reason recorded for an answered step whose answer is off the exact solution (:func:`step_success`).
+OFF_SOLUTION = "answer off the exact solution"
+
+
+def answered_steps(result) -> np.ndarray:
+    """The steps with an answer: solved, or stopped at the real-time iteration budget with its
+    iterate (``iteration-limit``)."""
+    return np.array([s in ("solved", ITERATION_LIMIT) for s in result.status], dtype=bool)
+
+
+def step_success(result, tolerance: float = SOLUTION_TOLERANCE) -> tuple[np.ndarray, list[str]]:
+    """Which steps of an open-loop replay succeeded, checked by qpbench, and why each other failed.
+
+    The rule (``tolerance`` dimensionless, :data:`SOLUTION_TOLERANCE` by default): on a step the
+    reference certifies infeasible (:mod:`qpbench.analysis.infeasibility`), success is reporting it
+    infeasible (``detected``); on any other step, success is an answer (solved, or the iterate a
+    real-time iteration budget stopped) whose relative primal error against the exact KKT solution
+    ``||x - x*||_inf / max(1, ||x*||_inf)`` is at most ``tolerance``. A backend's own ``solved`` is
+    never enough: an answer off the exact solution fails with the reason :data:`OFF_SOLUTION`, and
+    a step without a finite error (no exact solution to check against) is not a success."""
+    error = np.asarray(result.metrics["primal_error_rel"], dtype=float)
+    answered = answered_steps(result)
+    reference = getattr(result, "reference_status", None)
+    infeasible = (
+        np.array([s == "infeasible" for s in reference], dtype=bool) if reference else np.zeros(len(error), bool)
+    )
+    ok = answered & ~infeasible & np.isfinite(error) & (error <= tolerance)
+    reasons = []
+    for k, (status, reason) in enumerate(zip(result.status, result.reasons)):
+        if infeasible[k]:
+            detected = outcome_of(status, reason) == "detected"
+            ok[k] = detected
+            reasons.append("" if detected else f"{status} at a step the reference certifies infeasible")
+        elif ok[k]:
+            reasons.append("")
+        elif answered[k]:
+            reasons.append(f"{OFF_SOLUTION} (primal_error_rel > {tolerance:g})")
+        else:
+            reasons.append(reason or status)
+    return ok, reasons
+
+
+def _commonest_reason(result, success: np.ndarray, reasons: list[str]) -> str:
+    """The most frequent reason among the failed steps of a replay, with its count and first step,
+    and for answers off the exact solution the largest error and its step (``""`` when every
+    step succeeded)."""
+    failed = np.flatnonzero(~success)
     if not failed.size:
         return ""
-    reasons = [result.reasons[k] or result.status[k] for k in failed]
-    values, counts = np.unique(reasons, return_counts=True)
+    chosen = [reasons[k] for k in failed]
+    values, counts = np.unique(chosen, return_counts=True)
     best = values[int(np.argmax(counts))]
-    first = int(result.step[failed[reasons.index(best)]])
-    return f"{best} ({int(counts.max())} of {len(solved)} steps, first at step {first})"
+    first = int(result.step[failed[chosen.index(best)]])
+    text = f"{best} ({int(counts.max())} of {len(success)} steps, first at step {first}"
+    if best.startswith(OFF_SOLUTION):  # (an answered step off the solution has a finite error or NaN)
+        off = np.array([k for k in failed if reasons[k] == best])
+        errors = np.nan_to_num(np.asarray(result.metrics["primal_error_rel"], dtype=float)[off], nan=-np.inf)
+        worst = int(off[int(np.argmax(errors))])
+        text += f"; largest primal_error_rel {float(errors.max()):.3g} at step {int(result.step[worst])}"
+    return text + ")"
 
 
-def open_loop_summary(run, warmup: int = 0) -> dict[str, Any]:
+def open_loop_summary(run, warmup: int = 0, tolerance: float = SOLUTION_TOLERANCE) -> dict[str, Any]:
     """The summary row of an open-loop replay (:class:`qpbench.engine.harness.OpenLoopRun`).
 
-    Accuracy columns are medians and maxima over the steps with an answer (solved, or stopped at
-    the real-time iteration budget with its iterate, ``iteration-limit``) of the metrics of
-    :mod:`qpbench.analysis.accuracy`; ``success_rate`` is the fraction of steps solved,
-    ``budget_hit_steps`` the number stopped at the budget. When the
-    reference certifies steps infeasible, the row has the scores of
-    :data:`qpbench.analysis.infeasibility.COLUMNS` (steps, detected, wrong point with the largest
-    violation and its step, failed).
+    ``success_rate`` is the fraction of steps that succeeded by the rule of :func:`step_success`
+    (answers checked against the exact solution at ``tolerance``, :data:`SOLUTION_TOLERANCE`),
+    ``failed_steps`` the others and ``failure_reason`` their commonest reason, with its size;
+    ``reported_solved_rate`` is the fraction the backend itself reported solved (its claim,
+    unchecked). Accuracy columns are medians and maxima over the answered steps (solved, or
+    stopped at the real-time iteration budget with its iterate, ``iteration-limit``) of the
+    metrics of :mod:`qpbench.analysis.accuracy`; ``budget_hit_steps`` the number stopped at the
+    budget; runtimes cover the steps the backend solved. When the reference certifies steps
+    infeasible, the row has the scores of :data:`qpbench.analysis.infeasibility.COLUMNS` (steps,
+    detected, wrong point with the largest violation and its step, failed).
     """
     r = run.result
-    solved = np.array([s == "solved" for s in r.status])
+    solved = np.array([s == "solved" for s in r.status], dtype=bool)
+    success, reasons = step_success(r, tolerance)
     row: dict[str, Any] = {
         "solver": run.label,
         "backend": run.backend,
         "warm_start": run.mode,
         "steps": len(r.status),
-        "success_rate": float(solved.mean()) if solved.size else math.nan,
-        "failed_steps": int((~solved).sum()),
-        "failure_reason": _commonest_reason(r, solved),
+        "success_rate": float(success.mean()) if success.size else math.nan,
+        "reported_solved_rate": float(solved.mean()) if solved.size else math.nan,
+        "failed_steps": int((~success).sum()),
+        "failure_reason": _commonest_reason(r, success, reasons),
         "budget_hit_steps": int(sum(s == ITERATION_LIMIT for s in r.status)),
     }
-    answered = solved | np.array([s == ITERATION_LIMIT for s in r.status], dtype=bool)
+    answered = answered_steps(r)
     if r.status and all(s == NOT_APPLICABLE for s in r.status):  # e.g. no inequalities (qpbench.model.limits)
-        row["success_rate"] = math.nan
+        row["success_rate"] = row["reported_solved_rate"] = math.nan
         row["status"] = NOT_APPLICABLE
         row["failed_steps"], row["failure_reason"] = 0, ""
     for name in SUMMARISED_METRICS:

@@ -38,6 +38,7 @@ OPEN_PRINT = [
     "solver",
     "success_rate",
     "primal_error_rel_median",
+    "primal_error_rel_max",
     "solve_time_median_us",
     "iterations_mean",
     "rank_accuracy",

@@ -30,7 +30,14 @@ import pandas as pd
 
 from qpbench.analysis.binding import active_shares, rollout_activity
 from qpbench.analysis.infeasibility import closed_loop_stop
-from qpbench.analysis.metrics import RANK_TOLERANCE, REALTIME_COLUMNS, open_loop_summary, summarize, verdict_columns
+from qpbench.analysis.metrics import (
+    RANK_TOLERANCE,
+    REALTIME_COLUMNS,
+    SOLUTION_TOLERANCE,
+    open_loop_summary,
+    summarize,
+    verdict_columns,
+)
 from qpbench.analysis.theory import GAUSSIAN_CONFIDENCE
 from qpbench.analysis.timing import TIMING_COLUMNS
 from qpbench.analysis.verdict import REFERENCE_SOLVERS
@@ -203,10 +210,12 @@ def reference_error(rollouts: list[Rollout], rows: list[dict]) -> float | None:
 def open_loop_table(problem: Problem, runs) -> pd.DataFrame:
     """One row per open-loop run, ranked by accuracy and by runtime.
 
-    A ranking counts the failures first: solvers are ordered by success rate (more solved steps
-    first), and only among equal success rates by the median relative primal error
-    (``rank_accuracy``) or the median solve time (``rank_runtime``); the medians cover the solved
-    steps only, so a solver that fails most steps cannot rank first on the few it solved.
+    A ranking counts the failures first: solvers are ordered by success rate (more steps
+    succeeding by the rule of :func:`qpbench.analysis.metrics.step_success` first: answers within
+    :data:`~qpbench.analysis.metrics.SOLUTION_TOLERANCE` of the exact solution), and only among equal success rates by
+    the median relative primal error (``rank_accuracy``) or the median solve time
+    (``rank_runtime``); the medians cover the answered steps only, so a solver that fails most
+    steps cannot rank first on the few it solved.
     """
     frame = pd.DataFrame([open_loop_summary(run, problem.metrics.warmup_steps) for run in runs])
     if len(frame):
@@ -615,6 +624,7 @@ OPEN_ACCURACY_COLUMNS = [
     "rank_accuracy",
     "solver",
     "success_rate",
+    "reported_solved_rate",
     "primal_error_rel_median",
     "primal_error_rel_max",
     "primal_residual_median",
@@ -650,13 +660,17 @@ TASK_RESIDUAL_TEXT = (
     " Task residual `||A_eq x - b_eq||` of scheme (10) in m/s^2, median and maximum over the solved "
     "steps (joint limits: what the task gives up for them)."
 )
-#: What the open loop is and how its accuracy is measured.
-OPEN_LOOP_TEXT = (
+#: What the open loop is, how its accuracy is measured and when a step succeeds; ``$tolerance``
+#: is :data:`qpbench.analysis.metrics.SOLUTION_TOLERANCE`.
+OPEN_LOOP_TEXT = string.Template(
     "The QP sequence of the exact backend's closed-loop run, fed to every solver in order; solvers that "
     "warm start run warm, and cold too where the solver configuration asks (its `cold` key). Accuracy "
     "against the exact KKT solution (see `qpbench.analysis.accuracy`): "
     "relative primal error `||x - x*|| / max(1, ||x*||)`, primal and dual residuals and duality gap as "
-    "qpbenchmark defines them, medians over the steps."
+    "qpbenchmark defines them, medians over the answered steps. `success_rate`: the share of steps whose "
+    "answer qpbench checked within `$tolerance` of the exact solution in relative primal error "
+    "(`qpbench.analysis.metrics.SOLUTION_TOLERANCE`; on a step the reference certifies infeasible, reporting it "
+    "infeasible); `reported_solved_rate`: the share the backend itself called solved, unchecked."
 )
 
 
@@ -780,7 +794,7 @@ def _open_loop_lines(meta: dict[str, Any], table: pd.DataFrame) -> list[str]:
     lines = [
         "## Open loop: every solver on the same QPs",
         "",
-        OPEN_LOOP_TEXT,
+        OPEN_LOOP_TEXT.substitute(tolerance=f"{SOLUTION_TOLERANCE:g}"),
         "",
         "### Ranked by accuracy",
         "",

@@ -49,7 +49,9 @@ def test_open_loop_ranks_consistently_with_the_conformance_suite():
     static = [s for s in table.index if s != "ntznn"]
     assert (table.loc[static, "primal_error_rel_max"] <= 1e-6).all()
     assert table.loc["ntznn", "primal_error_rel_max"] > table.loc[static, "primal_error_rel_max"].max()
-    assert (table["success_rate"] == 1.0).all()
+    assert (table.loc[static, "success_rate"] == 1.0).all()
+    # ntznn calls every step solved, but its start-up transient is off the exact solution: checked
+    assert table.loc["ntznn", "reported_solved_rate"] == 1.0 > table.loc["ntznn", "success_rate"]
     assert table.loc["osqp (warm)", "iterations_mean"] < table.loc["osqp (cold)", "iterations_mean"]
     ranks = table["rank_runtime"].to_numpy()
     assert sorted(ranks) == sorted(table["solve_time_median_us"].rank(method="min").astype(int))
