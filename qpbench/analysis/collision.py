@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qpbench.analysis.violations import COLLISION, LIMIT_TOLERANCE
 from qpbench.model.collision import CollisionAvoidance, describe_pair
 
 #: a row binds at a step when ``G_r qdd >= h_r - BINDING_TOLERANCE max(1, |h_r|)`` (m/s^2)
@@ -75,16 +76,36 @@ def binding_steps(
     return out
 
 
+def margin_violation(avoidance: CollisionAvoidance, q: np.ndarray, tolerance: float) -> tuple[float, float, int, int]:
+    """The state ``q`` (rad) against the collision margin ``d_s`` (m), as a recorded violation
+    ``(relative, absolute, kind, index)`` (:func:`qpbench.analysis.violations.worst_violation`'s
+    form): ``absolute = d_s - min_r d_r(q)`` (m, negative while every pair is outside the margin),
+    ``index`` the closest pair's row, ``kind`` :data:`~qpbench.analysis.violations.COLLISION`, and
+    ``relative = LIMIT_TOLERANCE absolute / tolerance``, so that the one rule of the verdict,
+    ``relative > LIMIT_TOLERANCE``, reads ``absolute > tolerance``: the closed loop's own test of
+    the margin (``[collision] tolerance``, m) in every loop mode. ``(-inf, 0, 0, -1)`` without pairs."""
+    d = avoidance.distances(q)
+    if not d.size:
+        return (-np.inf, 0.0, 0, -1)
+    d = np.where(np.isnan(d), -np.inf, d)  # (a NaN distance passes the margin)
+    r = int(np.argmin(d))
+    inside = float(avoidance.margin - d[r])
+    return (LIMIT_TOLERANCE * inside / tolerance, inside, COLLISION, r)
+
+
 def state_violation(avoidance: CollisionAvoidance, q: np.ndarray, tolerance: float, step: int) -> str | None:
     """The closed loop's check of one state ``q`` (rad): the pair of capsules closest below the
     margin minus ``tolerance`` (m), with the step and the amount, or None."""
-    d = avoidance.distances(q)
-    if not d.size:
+    return describe_margin(avoidance, margin_violation(avoidance, q, tolerance), tolerance, step)
+
+
+def describe_margin(avoidance: CollisionAvoidance, worst: tuple[float, float, int, int], tolerance: float, step: int):
+    """The message of a :func:`margin_violation` ``worst`` past ``tolerance`` (m) at ``step``, or None."""
+    _, inside, _, r = worst
+    if r < 0 or not inside > tolerance:
         return None
-    r = int(np.argmin(d))
-    if not d[r] < avoidance.margin - tolerance:
-        return None
+    margin = avoidance.margin
     return (
-        f"step {step}: {describe_pair(avoidance.pairs, r)} are {d[r]:.6g} m apart, {avoidance.margin - d[r]:.3g} m "
-        f"inside the margin {avoidance.margin} m (tolerance {tolerance:g} m, [collision] tolerance)"
+        f"step {step}: {describe_pair(avoidance.pairs, r)} are {margin - inside:.6g} m apart, {inside:.3g} m "
+        f"inside the margin {margin} m (tolerance {tolerance:g} m, [collision] tolerance)"
     )

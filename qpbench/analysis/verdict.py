@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qpbench.analysis.violations import LIMIT_TOLERANCE, VIOLATION_KINDS
+from qpbench.analysis.violations import COLLISION, LIMIT_TOLERANCE, VIOLATION_KINDS
 from qpbench.core.records import Rollout
 from qpbench.core.status import DIVERGED, INFEASIBLE, NOT_APPLICABLE, SOLVED
 
@@ -47,8 +47,11 @@ REFERENCE_MARGIN = 1.1
 @dataclass(frozen=True)
 class Violation:
     """The worst recorded limit violation of a rollout: ``kind`` (position, velocity, acceleration,
-    torque), ``size`` (in ``unit``) and ``relative`` (``size / max(1, |limit|)``), the ``arm`` and
-    ``joint`` (1-based; for a torque row, the row and joint -1), the ``step`` and its ``cause``."""
+    torque, collision), ``size`` (in ``unit``) and ``relative`` (``size / max(1, |limit|)``; for
+    the collision margin ``LIMIT_TOLERANCE size / [collision] tolerance``,
+    :func:`qpbench.analysis.collision.margin_violation`), the ``arm`` and ``joint`` (1-based; for
+    a torque row, the row and joint -1; for the margin, the candidate pair and -1), the ``step``
+    and its ``cause``."""
 
     kind: str
     unit: str
@@ -61,6 +64,12 @@ class Violation:
 
     def describe(self) -> str:
         """One line: what, where, how much, why."""
+        if self.kind == VIOLATION_KINDS[COLLISION][0]:  # (relative: LIMIT_TOLERANCE x size / the margin's tolerance)
+            return (
+                f"collision margin passed: two arms' capsules {self.size:.3g} {self.unit} inside it "
+                f"({self.relative / LIMIT_TOLERANCE:.3g} x [collision] tolerance) at candidate pair {self.arm}, "
+                f"step {self.step}; cause: {self.cause}"
+            )
         where = f"arm {self.arm}, joint {self.joint}" if self.joint > 0 else f"row {self.arm}"
         return (
             f"{self.kind} limit broken by {self.size:.3g} {self.unit} ({self.relative:.3g} of the limit) at {where}, "
@@ -91,9 +100,10 @@ class Verdict:
 
 
 def cause(rollout: Rollout, step: int, kind: int) -> str:
-    """What put the limit of ``kind`` out at ``step``: a state limit (position, velocity) by the
-    command applied during the step before, an acceleration or torque limit by the step's own."""
-    j = step - 1 if kind in (1, 2) and step > 0 else step
+    """What put the limit of ``kind`` out at ``step``: a state limit (position, velocity, the
+    collision margin) by the command applied during the step before, an acceleration or torque
+    limit by the step's own."""
+    j = step - 1 if kind in (1, 2, COLLISION) and step > 0 else step
     trace = rollout.realtime
     if trace is None:
         return "the backend's answer"
@@ -141,6 +151,8 @@ def worst_recorded(rollout: Rollout) -> Violation | None:
     name, unit = VIOLATION_KINDS[kind]
     if kind == 4:
         arm, joint = index, -1
+    elif kind == COLLISION:  # (the candidate pair's row, 1-based)
+        arm, joint = index + 1, -1
     else:
         offsets = np.concatenate([[0], np.cumsum(rollout.joints_per_arm)])
         a = int(np.searchsorted(offsets, index, side="right")) - 1

@@ -321,6 +321,10 @@ def _row_violation(limits, qp: QPSnapshot, qdd: np.ndarray, worst: float, tolera
 #: The kinds of :func:`worst_violation` (``violation_kind`` in the records), code -> name and unit.
 VIOLATION_KINDS = {0: ("none", ""), 1: ("position", "rad"), 2: ("velocity", "rad/s"), 3: ("acceleration", "rad/s^2")}
 VIOLATION_KINDS[4] = ("torque", "N m")
+#: The collision margin between two arms' capsules (:func:`qpbench.analysis.collision.margin_violation`):
+#: ``absolute`` how far inside the margin (m), the index the candidate pair's row.
+COLLISION = 5
+VIOLATION_KINDS[COLLISION] = ("collision", "m")
 
 
 def worst_violation(limits, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, qp: QPSnapshot | None = None):

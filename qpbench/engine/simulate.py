@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from qpbench.analysis.collision import state_violation
+from qpbench.analysis.collision import describe_margin, margin_violation
 from qpbench.analysis.violations import LIMIT_TOLERANCE, limit_violation, worst_violation
 from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
 from qpbench.core.arguments import check_steps
@@ -221,9 +221,11 @@ def divergence(cs, speed: float, threshold: float, speed_limit: float, t: float)
 
 class StateChecks:
     """The limit checks of each step from the recorded state ``(q, qd)`` and the command that acts:
-    the joint limits, the torque rows and (ideal loop) the collision margin. In the ideal loop the
-    step's answer acts at once and a broken limit stops the rollout; under ``[realtime]`` every
-    step's worst violation is recorded for the verdict (qpbench.analysis.verdict)."""
+    the joint limits, the torque rows and the collision margin, the same in every loop mode. In the
+    ideal loop the step's answer acts at once and a broken limit stops the rollout; under
+    ``[realtime]`` every step's worst violation is recorded for the verdict
+    (qpbench.analysis.verdict), the collision margin's among them
+    (:func:`qpbench.analysis.collision.margin_violation`)."""
 
     def __init__(self, problem: Problem, builder, recorder: Recorder) -> None:
         self.builder = builder
@@ -232,25 +234,36 @@ class StateChecks:
         self.collision = getattr(builder.limits, "collision", None) if self.limited else None
         self.collision_tolerance = problem.collision.tolerance if self.collision is not None else 0.0
 
+    def _violations(self, q, qd, x, qp) -> tuple[tuple[float, float, int, int], tuple[float, float, int, int] | None]:
+        """The step's worst violation of the joint limits and torque rows, and of the collision
+        margin (None without collision rows)."""
+        joints = worst_violation(self.builder.limits, q, qd, x, qp)
+        margin = None if self.collision is None else margin_violation(self.collision, q, self.collision_tolerance)
+        return joints, margin
+
+    def _record(self, k: int, joints, margin) -> None:
+        """Record the worse of the two (their ``relative`` measures compare: each is past its
+        tolerance above :data:`~qpbench.analysis.violations.LIMIT_TOLERANCE`)."""
+        self.recorder.record_violation(k, joints if margin is None or joints[0] >= margin[0] else margin)
+
     def answer(self, k: int, q, qd, x, qp) -> str | None:
         """The ideal loop's check of step ``k``'s state and answer ``x`` (recorded), and why it fails
         the rollout (a limit passed by more than
         :data:`~qpbench.analysis.violations.LIMIT_TOLERANCE` of it, or the collision margin), or None."""
         builder = self.builder
-        worst = worst_violation(builder.limits, q, qd, x, qp)
-        self.recorder.record_violation(k, worst)
-        if worst[0] > LIMIT_TOLERANCE:
+        joints, margin = self._violations(q, qd, x, qp)
+        self._record(k, joints, margin)
+        if joints[0] > LIMIT_TOLERANCE:
             message = limit_violation(builder.limits, q, qd, x, qp, joints_per_arm=builder.sizes)
-            return f"the answer breaks the joint limits (checked by the closed loop): {message or worst}"
-        if self.collision is not None:  # the state against the margin
-            why = state_violation(self.collision, q, self.collision_tolerance, k)
-            if why is not None:
-                return f"the arms pass the collision margin (checked by the closed loop): {why}"
+            return f"the answer breaks the joint limits (checked by the closed loop): {message or joints}"
+        why = None if margin is None else describe_margin(self.collision, margin, self.collision_tolerance, k)
+        if why is not None:
+            return f"the arms pass the collision margin (checked by the closed loop): {why}"
         return None
 
     def applied(self, k: int, q, qd, x, qp) -> None:
         """Record step ``k``'s worst violation by the state and the applied command ``x``."""
-        self.recorder.record_violation(k, worst_violation(self.builder.limits, q, qd, x, qp))
+        self._record(k, *self._violations(q, qd, x, qp))
 
 
 class ClosedLoop:

@@ -16,6 +16,8 @@ import pytest
 from qpbench import load_problem
 from qpbench.analysis.collision import binding_steps, check_trajectory, state_violation
 from qpbench.analysis.inequality_reference import inequality_reference
+from qpbench.analysis.metrics import verdict_columns
+from qpbench.analysis.violations import COLLISION
 from qpbench.apps.export import export_sequence, load_step
 from qpbench.backends import Dimensions, create_backend
 from qpbench.core.errors import ProblemFileError
@@ -181,17 +183,18 @@ def test_without_the_rows_the_check_fails_with_step_pair_and_amount(handover):
     assert state_violation(avoidance, run.q[0], problem.collision.tolerance, 0) is None
 
 
+class Dropping(type(create_backend("daqp"))):
+    """DAQP handed each step without its collision rows."""
+
+    def prepare(self, qp):
+        return super().prepare(replace(qp, G=None, h=None))
+
+    def solve(self, qp, prepared=None):
+        return super().solve(replace(qp, G=None, h=None), prepared)
+
+
 @pytest.mark.slow
 def test_the_closed_loop_fails_a_backend_that_drops_the_rows():
-    class Dropping(type(create_backend("daqp"))):
-        """DAQP handed each step without its rows."""
-
-        def prepare(self, qp):
-            return super().prepare(replace(qp, G=None, h=None))
-
-        def solve(self, qp, prepared=None):
-            return super().solve(replace(qp, G=None, h=None), prepared)
-
     problem = load_problem("handover")
     run = rollout(problem, Dropping(), steps=STEPS)
     assert run.status == "failed"
@@ -359,3 +362,33 @@ def test_collision_needs_limits_and_a_start_outside_the_margin(tmp_path):
         problem_from_dict(raw, "handover without limits")
     with pytest.raises(ProblemFileError, match="cannot start there: arm 2 body .* within the margin 0.2 m"):
         instantiate(load_problem("handover", ["collision.margin=0.2"]))
+
+
+#: the handover with its margin just inside the start's closest pair (0.09947 m): the arms approach
+#: from the start, so a backend that drops the rows passes the margin within 300 steps
+NEAR = ["collision.margin=0.0994"]
+
+
+@pytest.mark.parametrize("latency", ["none", "fixed"])
+def test_the_margin_is_checked_in_every_loop_mode_and_named_by_the_verdict(latency):
+    """The collision margin is one of the loop's checks in the ideal loop (a pass stops the
+    rollout) and under ``[realtime]`` (recorded every step; the verdict names it with its size,
+    pair, step and cause), and the recorded amount is the margin minus the least capsule distance
+    recomputed here from the recorded state."""
+    realtime = [] if latency == "none" else ['realtime.latency="fixed"', "realtime.delay_steps=1"]
+    problem = load_problem("handover", NEAR + realtime)
+    run = rollout(problem, Dropping(), steps=300)
+    row = verdict_columns(run, 0.0, problem.metrics.success_error)
+    tolerance = problem.collision.tolerance
+    if latency == "none":
+        assert run.status == "failed" and "collision margin" in run.reason and "inside the margin" in run.reason
+    else:
+        assert run.status == "solved"  # the real-time loop records, the verdict judges
+        assert row["verdict"] == "degraded", row["verdict_reason"]
+        assert row["verdict_reason"].startswith("collision margin passed")
+        assert "cause: the pipeline's delayed command" in row["verdict_reason"]
+    k = int(np.argmax(np.where(run.violation_kind == COLLISION, run.violation_abs, -np.inf)))
+    avoidance = instantiate(problem).builder.limits.collision
+    least = float(avoidance.distances(run.q[k]).min())
+    assert run.violation_abs[k] == pytest.approx(avoidance.margin - least, abs=1e-12)
+    assert avoidance.margin - least > tolerance
