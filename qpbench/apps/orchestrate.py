@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 from threadpoolctl import threadpool_limits
 
@@ -550,11 +551,16 @@ def _open_loop(
         problem, list(spec.solvers), spec.settings_groups, result.replays, sequence, spec.guard
     )
     if sequence.limits is not None:  # the reference's active set (qpbench.analysis.warm_start)
-        changes = active_set_changes(sequence.limits)
-        result.active_set_changes = {
-            "step": steps_and_times(sequence.qps)[0].tolist(),  # (no QP rebuilt)
-            **{k: v.tolist() for k, v in changes.items()},
-        }
+        result.active_set_changes = changed_steps(steps_and_times(sequence.qps)[0], active_set_changes(sequence.limits))
+
+
+def changed_steps(steps: np.ndarray, changes: dict[str, np.ndarray]) -> dict[str, list[int]]:
+    """``run.json``'s ``active_set_changes``: the steps at which the reference's active set changed
+    and each kind's count there (a step not listed had none, as
+    :func:`qpbench.analysis.warm_start.paired_steps` reads it), so that the record grows with the
+    changes (38 of a 4001-step pentagram-fast), not with the steps (20 000 lines of JSON)."""
+    moved = np.flatnonzero(np.any([changes[key] != 0 for key in changes], axis=0)) if changes else np.zeros(0, int)
+    return {"step": steps[moved].tolist(), **{key: value[moved].tolist() for key, value in changes.items()}}
 
 
 def _say_resumed(result: RunResult, checkpoints: Checkpoints | None, say: Callable[[str], None]) -> None:

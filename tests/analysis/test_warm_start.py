@@ -71,7 +71,9 @@ def test_a_run_reports_the_section_with_its_active_set_changes(tmp_path):
     assert code == 0
     meta = json.loads((out / "run.json").read_text())
     changes = meta["active_set_changes"]
-    assert len(changes["step"]) == 31 and changes["bounds_in"][0] == 0
+    listed = np.array([changes[k] for k in ("bounds_in", "bounds_out", "rows_in", "rows_out")])
+    assert set(changes["step"]) <= set(range(31)) and 0 not in changes["step"]  # (step 0 has no step before)
+    assert listed.shape[1] == len(changes["step"]) and (listed.sum(axis=0) > 0).all()  # only steps that changed
     report = (out / "report.md").read_text()
     assert "## Warm start against cold, step by step" in report
     row = next(line for line in report.splitlines() if line.startswith("| osqp | 31 |"))
@@ -87,3 +89,19 @@ def test_no_section_without_a_warm_and_cold_pair(label):
 
     frame = _frame()
     assert warm_start_section({"problem": "p"}, frame[frame["solver"] == label], None) == ""
+
+
+def test_run_json_keeps_the_changed_steps_only_and_pairs_read_them_alike():
+    """``run.json`` lists the steps whose active set changed (a step not listed had none): the paired
+    steps read from it are those read from every step's counts."""
+    from qpbench.apps.orchestrate import changed_steps
+
+    frame = _frame()
+    steps = np.arange(int(frame["step"].max()) + 1)
+    dense = {key: np.zeros(steps.size, dtype=np.int64) for key in ("bounds_in", "bounds_out", "rows_in", "rows_out")}
+    dense["bounds_in"][1], dense["rows_out"][2] = 2, 1
+    sparse = changed_steps(steps, dense)
+    assert sparse == {"step": [1, 2], "bounds_in": [2, 0], "bounds_out": [0, 0], "rows_in": [0, 0], "rows_out": [0, 1]}
+    every = {"step": steps.tolist(), **{k: v.tolist() for k, v in dense.items()}}
+    base = warm_cold_pairs(frame)[0]
+    pd.testing.assert_frame_equal(paired_steps(frame, base, sparse), paired_steps(frame, base, every))
