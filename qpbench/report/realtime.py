@@ -41,7 +41,8 @@ FILES = {
     "timing": "timing.csv",
     "compensation": "compensation.csv",
 }
-#: The tracking error (m) a run must stay within to "track" (the problems' metrics.success_error).
+#: The problems' ``metrics.success_error`` (m), drawn as the figures' reference line; whether a run
+#: "tracks" is its verdict (:func:`_tracks`).
 TRACKS = 1e-3
 #: The share of deadlines a solver must meet at a slowdown to "meet 1 kHz".
 MEETS = 0.99
@@ -55,7 +56,10 @@ def _read(out: Path, sweep: str) -> pd.DataFrame | None:
 
 
 def _tracks(frame: pd.DataFrame) -> pd.Series:
-    return (frame["status"] == "solved") & (frame["tracking_error_max"] <= TRACKS)
+    """The runs whose verdict is ``solved`` (the ``success`` column of :func:`qpbench.analysis.verdict.judge`:
+    completed, every checked limit held, commands received, tracking within ``metrics.success_error``
+    or the reference loop's error): the one rule of every loop mode, never a rule of the study's own."""
+    return frame["success"].fillna(False).astype(bool)
 
 
 def _per_solver(frame: pd.DataFrame, summarise) -> pd.DataFrame:
@@ -74,11 +78,11 @@ def _first(group: pd.DataFrame, column: str) -> float:
 
 def largest_stable_period(frame: pd.DataFrame) -> pd.DataFrame:
     """Per problem and solver, the largest period (ms) whose run completed, and the largest whose
-    run tracked within :data:`TRACKS` with no step over a joint limit ("–": none)."""
+    verdict is ``solved`` (:func:`_tracks`: tracked, no limit broken; "–": none)."""
 
     def summarise(group: pd.DataFrame) -> dict[str, float]:
         done = group[group["status"] == "solved"]
-        good = group[_tracks(group) & (group["limit_violation_steps"].fillna(0) == 0)]
+        good = group[_tracks(group)]  # (a broken limit is not solved: docs/verdicts.md)
         return {
             "largest_completed_ms": done["period_ms"].max() if len(done) else math.nan,
             "largest_tracking_ms": good["period_ms"].max() if len(good) else math.nan,
@@ -89,8 +93,8 @@ def largest_stable_period(frame: pd.DataFrame) -> pd.DataFrame:
 
 
 def smallest_budget(frame: pd.DataFrame) -> pd.DataFrame:
-    """Per problem and solver, the smallest iteration budget whose run tracked within
-    :data:`TRACKS`, and the budget-hit rate there."""
+    """Per problem and solver, the smallest iteration budget whose verdict is ``solved``
+    (:func:`_tracks`: tracked with no limit broken), and the budget-hit rate there."""
 
     def summarise(group: pd.DataFrame) -> dict[str, float]:
         good = group[_tracks(group)].sort_values("value")
@@ -227,7 +231,7 @@ def _table_lines(out: Path) -> list[str]:
         "build + conversion + solve CPU time passes 1 ms: what this core would miss unloaded), the wall-clock "
         "`deadline_miss_rate` of the same run (the machine's load included), the tightest accuracy class of the "
         "open loop (work-precision diagram below), the budget frontier's `smallest_tracking_budget` (iterations "
-        f"per step to track within {TRACKS:g} m; – without a budget sweep), and per `on_miss` whether a QP became "
+        "per step whose run was `solved`; – without a budget sweep), and per `on_miss` whether a QP became "
         "infeasible (`yes`, with the step where recorded) or `no`, beside the run's status.",
         "",
         markdown_table(_whole(table, ["cpu_time_max_step", "iterations_at_cpu_max"]), TABLE_COLUMNS),
@@ -390,7 +394,8 @@ INTRODUCTION = (
 PERIOD_TEXT = string.Template(
     "The ideal loop (every answer acting at once) at each control period; `largest_completed_ms`: the "
     "largest period whose run completed (no divergence), `largest_tracking_ms`: the largest whose run also "
-    "tracked within $tracks m with no step past a joint limit, `diverged_from_ms`: the smallest period "
+    "was `solved` (docs/verdicts.md: it tracked within its problem's `metrics.success_error`, $tracks m for "
+    "the pentagram's, and no checked limit broke), `diverged_from_ms`: the smallest period "
     "at which it diverged. A point-to-point task starts away from its point, so its tracking error after "
     "the transient includes the approach: read its `largest_completed_ms` (and its final error in the "
     "sweep's CSV)."
@@ -399,7 +404,9 @@ BUDGET_TEXT = string.Template(
     "Each step's solve capped at `realtime.iterations` through the solver's own setting (OSQP, ProxQP, "
     "Clarabel `max_iter`; best-response's rounds), its iterate applied when the cap stops it; the dynamic "
     "solvers make one update per step and the direct solves have no iterations (their rows are the "
-    "reference). `smallest_tracking_budget`: the smallest budget that tracked within $tracks m."
+    "reference). `smallest_tracking_budget`: the smallest budget whose run was `solved` (docs/verdicts.md: "
+    "tracked within its problem's `metrics.success_error`, $tracks m for the pentagram's, no checked limit "
+    "broken: a budget whose iterates break a joint limit does not count)."
 )
 SPEED_TEXT = string.Template(
     "Each solve's measured time (conversion, solve and the QP's build) divided by `speed` is its latency, "

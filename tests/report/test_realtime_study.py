@@ -97,6 +97,9 @@ def test_the_frontiers_are_read_from_the_rows():
             "status": ["solved", "solved", "diverged", "solved", "diverged", "diverged"],
             "tracking_error_max": [1e-6, 2e-3, 1.0, 1e-5, 1.0, 1.0],
             "limit_violation_steps": [0, 0, 0, 3, 0, 0],
+            # the verdicts (qpbench.analysis.verdict) of these rows: a's 4 ms run does not track
+            # within 1e-3 m, b's completed run broke a limit
+            "success": [True, False, False, False, False, False],
             "budget_hit_rate": [1.0, 0.5, 0.0, 0.0, 0.0, 0.0],
             "deadline_miss_rate": [0.0, 0.005, 0.5, 0.2, 0.9, 1.0],
             "latency_p99": [0.5, 0.9, 3.0, 2.0, 5.0, 9.0],
@@ -112,6 +115,16 @@ def test_the_frontiers_are_read_from_the_rows():
     # speeds 1, 4, 16 read as values: a meets 99 % of its deadlines at 1 and 4 (0.5 % missed)
     assert slowdown.loc["a", "largest_slowdown"] == pytest.approx(1.0)
     assert np.isnan(slowdown.loc["b", "largest_slowdown"])
+    # the frontiers read the verdict, the one rule: a problem whose tracking bound is wider (its own
+    # metrics.success_error, or the reference loop's error) tracks at 2e-3 m when its verdict says so
+    wider = rows.assign(success=[True, True, False, False, False, False])
+    assert largest_stable_period(wider).set_index("solver").loc["a", "largest_tracking_ms"] == 4
+    assert (
+        smallest_budget(rows.assign(success=[False, True, False, False, False, False]))
+        .set_index("solver")
+        .loc["a", "smallest_tracking_budget"]
+        == 4
+    )
 
 
 @pytest.mark.parametrize(
@@ -222,7 +235,10 @@ def test_the_real_time_table_is_read_from_the_sweeps_rows(tmp_path):
         ]
     ).to_csv(tmp_path / "precision.csv", index=False)  # fmt: skip
     budget = pd.DataFrame(
-        [{**base, "solver": "a", "status": "solved", "value": v, "budget_hit_rate": 0.5} for v in (3, 10)]
+        [
+            {**base, "solver": "a", "status": "solved", "success": True, "value": v, "budget_hit_rate": 0.5}
+            for v in (3, 10)
+        ]
     )
     budget.to_csv(tmp_path / "budget.csv", index=False)
     table = realtime_table(tmp_path).iloc[0]
