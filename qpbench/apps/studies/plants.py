@@ -326,11 +326,12 @@ def _effort(table: pd.DataFrame) -> list[str]:
 
 
 def _verdict(table: pd.DataFrame, success_error: float) -> list[str]:
-    """Per mismatch setting, the solvers that kept tracking (``tracking_error_max`` at most
-    ``success_error`` m, rollout completed) and those that did not."""
+    """Per mismatch setting, the solvers whose run was ``solved`` by the verdict (the ``success``
+    column, :mod:`qpbench.analysis.verdict`: completed, every checked limit held, ``tracking_error_max``
+    at most ``success_error`` m) and those whose run was not."""
     lines = []
     for setting, group in table.groupby("setting", sort=False):
-        ok = group[(group["status"] == "solved") & (group["tracking_error_max"] <= success_error)]
+        ok = group[group["success"].fillna(False).astype(bool)]
         bad = group[~group.index.isin(ok.index)]
         best = group.loc[group["tracking_error_max"].idxmin()] if group["tracking_error_max"].notna().any() else None
         text = f"- **{setting}**: keep tracking within {success_error:g} m: {', '.join(ok['solver']) or 'none'}"
