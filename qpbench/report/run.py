@@ -788,13 +788,30 @@ def _closed_loop_lines(meta: dict[str, Any], summary: pd.DataFrame) -> list[str]
     return lines
 
 
+#: Said instead of the success rule of :data:`OPEN_LOOP_TEXT` for a table recorded without it.
+UNCHECKED_TEXT = (
+    " This table was recorded before qpbench checked the open loop's answers: its `success_rate` is the "
+    "share of steps the backend itself reported solved, unchecked against the exact solution; run it again "
+    "for the checked rate."
+)
+
+
+def open_loop_text(table: pd.DataFrame) -> str:
+    """The open loop's text: its success rule, or, for a table recorded before the rule (without
+    ``reported_solved_rate``: ``qpbench report`` on an older directory), what its column counts."""
+    text = OPEN_LOOP_TEXT.substitute(tolerance=f"{SOLUTION_TOLERANCE:g}")
+    if "reported_solved_rate" in table.columns:
+        return text
+    return text.split(" `success_rate`:")[0] + UNCHECKED_TEXT
+
+
 def _open_loop_lines(meta: dict[str, Any], table: pd.DataFrame) -> list[str]:
     """The open loop's sections: ranked by accuracy and by runtime, the settings groups, and the
     failures with their reasons."""
     lines = [
         "## Open loop: every solver on the same QPs",
         "",
-        OPEN_LOOP_TEXT.substitute(tolerance=f"{SOLUTION_TOLERANCE:g}"),
+        open_loop_text(table),
         "",
         "### Ranked by accuracy",
         "",

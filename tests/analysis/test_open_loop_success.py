@@ -14,7 +14,7 @@ from qpbench.core.status import ITERATION_LIMIT
 from qpbench.engine.harness import OpenLoopRun, open_loop
 from qpbench.engine.replay import ReplayResult
 from qpbench.engine.solver_config import SolverEntry
-from qpbench.report.run import open_loop_table
+from qpbench.report.run import open_loop_table, open_loop_text
 from qpbench.spec.problem import load_problem
 
 
@@ -86,3 +86,12 @@ def test_a_dynamic_solvers_transient_counts_against_it_on_a_real_replay():
         isinstance(table.loc["ntznn", "failure_reason"], str) and OFF_SOLUTION in table.loc["ntznn", "failure_reason"]
     )
     assert pd.notna(table.loc["ntznn", "primal_error_rel_max"])
+
+
+def test_a_table_recorded_before_the_rule_says_what_its_column_counts():
+    """``qpbench report`` on a directory whose ``open_loop.csv`` predates the rule (no
+    ``reported_solved_rate``) does not describe its ``success_rate`` as checked."""
+    old = open_loop_text(pd.DataFrame({"solver": ["a"], "success_rate": [1.0]}))
+    new = open_loop_text(pd.DataFrame({"solver": ["a"], "success_rate": [1.0], "reported_solved_rate": [1.0]}))
+    assert "unchecked against the exact solution" in old and "within" not in old.split("medians")[-1]
+    assert f"within `{SOLUTION_TOLERANCE:g}` of the exact solution" in new
