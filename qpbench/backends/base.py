@@ -573,7 +573,10 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
     ``convert_time_ns``; ``solve_cpu_ns`` and ``convert_cpu_ns`` the same spans on the calling
     thread's CPU clock (``time.thread_time_ns``; a backend's own worker threads are not counted).
     """
-    start, cpu_start = time.perf_counter_ns(), time.thread_time_ns()
+    # Each wall span holds nothing of the harness's: the CPU clock (a system call, 1.8 us on some
+    # virtual machines) is read before a span opens and after it closes, never inside it.
+    cpu_start = time.thread_time_ns()
+    start = time.perf_counter_ns()
     malformed = qp.problems()
     if malformed is not None:
         reason = f"malformed QP at step {qp.step}: {malformed}"
@@ -595,7 +598,9 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
                 convert_time_ns=time.perf_counter_ns() - start,
                 reason=f"while converting the QP: {_describe(exc)}",
             )
-        converted, cpu_converted = time.perf_counter_ns(), time.thread_time_ns()
+        converted_wall = time.perf_counter_ns()
+        cpu_converted = time.thread_time_ns()
+        converted = time.perf_counter_ns()  # (the solve's span opens after the CPU clock's read)
         try:
             # A backend without a prepare step may define solve(qp) alone.
             solution = backend.solve(qp) if prepared is None else backend.solve(qp, prepared)
@@ -603,14 +608,15 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
             elapsed = time.perf_counter_ns() - converted
             if isinstance(exc, BudgetExceeded):
                 return Solution(
-                    None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start, reason=exc.message
+                    None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted_wall - start, reason=exc.message
                 )
             if not _caught(exc):
                 raise
             return Solution(
-                None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted - start, reason=_describe(exc)
+                None, FAILED, solve_time_ns=elapsed, convert_time_ns=converted_wall - start, reason=_describe(exc)
             )
-        elapsed, cpu_elapsed = time.perf_counter_ns() - converted, time.thread_time_ns() - cpu_converted
+        elapsed = time.perf_counter_ns() - converted
+        cpu_elapsed = time.thread_time_ns() - cpu_converted
     finally:
         if os.getpid() != pid:
             end_forked_child(backend)
@@ -619,7 +625,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
         backend_call_returned()
     solution = checked_solution(solution, qp)
     solution.solve_time_ns = elapsed
-    solution.convert_time_ns = converted - start
+    solution.convert_time_ns = converted_wall - start
     solution.solve_cpu_ns, solution.convert_cpu_ns = cpu_elapsed, cpu_converted - cpu_start
     tampered = qp.tampered()
     if tampered is not None:

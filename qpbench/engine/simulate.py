@@ -355,15 +355,17 @@ class ClosedLoop:
         ``record_cpu_ns``)."""
         builder, noise, scheduler, rec = self.builder, self.measurement_noise, self.scheduler, self.recorder
         clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
-        start, cpu_start = clock(), cpu_clock()
+        cpu_start = cpu_clock()  # (read before the wall span opens: qpbench.backends.base.guarded_solve)
+        start = clock()
         tb, qb, qdb, kb = (t, q, qd, k) if scheduler is None else scheduler.build_point(k, q, qd)
         qp = cs = None
         solves = True
         if self.lazy:  # (event triggering: the records' kinematics and the trigger first, counted apart)
             cs = builder.consensus_state(t, q, qd)
             solves = scheduler.would_solve(k, cs.worst_error, cs.translated)
-            rec.record_cpu_ns[k] = cpu_clock() - cpu_start
-            start, cpu_start = clock(), cpu_clock()
+            now = cpu_clock()
+            rec.record_cpu_ns[k], cpu_start = now - cpu_start, now
+            start = clock()
         if not solves:
             pass  # (no QP: the step keeps the last command)
         elif noise is None:

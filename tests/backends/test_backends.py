@@ -125,6 +125,36 @@ def test_setup_and_conversion_are_timed_apart_from_the_solve():
     assert sol.status == SOLVED and sol.solve_time_ns > 0 and sol.convert_time_ns > 0
 
 
+def test_no_read_of_the_cpu_clock_lands_in_the_wall_spans(monkeypatch):
+    """The solve's wall span (``solve_time_ns``) and the conversion's hold nothing of the harness's
+    own clocks: with a fake wall clock that only the CPU clock's read advances (by 10^6 ns, as a
+    slow system call), a solve and a conversion that take no time are timed at 0 ns, while the
+    CPU spans see the reads (``time.thread_time_ns`` costs 1.8 us on some virtual machines, a
+    quarter of a structured exact solve)."""
+    import qpbench.backends.base as base_module
+
+    clock = {"wall": 0, "cpu": 0}
+
+    def thread_time_ns():
+        clock["wall"] += 10**6
+        clock["cpu"] += 1
+        return clock["cpu"]
+
+    fake = type(
+        "FakeTime",
+        (),
+        {"perf_counter_ns": staticmethod(lambda: clock["wall"]), "thread_time_ns": staticmethod(thread_time_ns)},
+    )
+    backend = create_backend("exact")
+    qp = QPSnapshot(P=np.eye(3), q=np.array([-2.0, 1.0, 0.0]), A=np.array([[1.0, 0.0, 1.0]]), b=np.array([1.0]))
+    assert guarded_setup(backend, Dimensions.of(qp), qp) is None
+    monkeypatch.setattr(base_module, "time", fake)
+    sol = guarded_solve(backend, qp)
+    assert sol.status == SOLVED
+    assert sol.solve_time_ns == 0 and sol.convert_time_ns == 0
+    assert sol.solve_cpu_ns == 1 and sol.convert_cpu_ns == 1
+
+
 def test_native_solvers_reuse_their_setup_along_a_sequence():
     """OSQP, Clarabel, DAQP, PIQP and QPALM are set up once and updated in place: no re-setup along
     400 steps, even where a Jacobian entry is numerically zero (the pattern comes from the scheme's
