@@ -84,7 +84,7 @@ class Capsule:
     """Body ``body`` (1-based joint number) of an arm: its segment's far end ``end`` (m, in the
     body's joint frame; the near end is the origin), the capsule's pose ``local`` in that frame
     (centre, axis along z, as coal's ``Capsule`` has it), ``length`` (m), ``radius`` (m) and the
-    coal shape."""
+    coal shape (the reference the batched distances are checked against)."""
 
     body: int
     end: np.ndarray
@@ -94,25 +94,31 @@ class Capsule:
     shape: coal.Capsule = field(repr=False, compare=False)
 
 
-class ArmGeometry:
-    """One arm's capsules and its own pinocchio model and data (the model placed at the arm's
-    base, built from its robot description, so that it does not share data with the builder's
-    kinematics)."""
+class RobotGeometry:
+    """One robot's capsules on its own pinocchio model (in the robot's base frame; every arm of
+    that robot shares it, placed at its base by :class:`CollisionAvoidance`), with a ``Data`` of
+    its own (the builder's kinematics keep theirs).
 
-    def __init__(self, arm: Arm, bodies: tuple[int, ...], radius: float) -> None:
-        robot_model = arm.robot.build_model()
-        self.model = pin.appendModel(pin.Model(), robot_model, 0, arm.base)
-        self.data = self.model.createData()
-        self.base = np.array(arm.base.translation, dtype=float)
-        self.nq = self.model.nq
-        ee = self.model.frames[self.model.getFrameId(EE_FRAME)]
+    Args:
+        robot_model: the robot's pinocchio model in its own base frame, with the end-effector
+            frame (:attr:`qpbench.core.kinematics.ArmModel.robot_model`).
+        bodies: the 1-based bodies that carry a capsule.
+        radius: the capsules' radius ``r`` (m).
+        label: the robot, for the error of a body without a segment.
+    """
+
+    def __init__(self, robot_model: pin.Model, bodies: tuple[int, ...], radius: float, label: str) -> None:
+        self.model = robot_model
+        self.data = robot_model.createData()
+        self.nq = robot_model.nq
+        ee = robot_model.frames[robot_model.getFrameId(EE_FRAME)]
         capsules = []
         for body in bodies:
-            if body < self.model.njoints - 1:
-                end = np.array(self.model.jointPlacements[body + 1].translation, dtype=float)
+            if body < robot_model.njoints - 1:
+                end = np.array(robot_model.jointPlacements[body + 1].translation, dtype=float)
             else:
                 if ee.parentJoint != body:
-                    raise ValueError(f"arm {arm.index}: the end-effector frame is not on body {body}")
+                    raise ValueError(f"{label}: the end-effector frame is not on body {body}")
                 end = np.array(ee.placement.translation, dtype=float)
             length = float(np.linalg.norm(end))
             axis = end / length if length > 0 else np.array([0.0, 0.0, 1.0])
@@ -120,28 +126,100 @@ class ArmGeometry:
             local = pin.SE3(rotation, end / 2.0)
             capsules.append(Capsule(body, end, local, length, radius, coal.Capsule(radius, length)))
         self.capsules = tuple(capsules)
+        self.bodies = tuple(c.body for c in capsules)
+        #: (c, 3) each capsule's far end in its body's frame (m)
+        self.ends = np.array([c.end for c in capsules], dtype=float).reshape(-1, 3)
         # the farthest any joint origin or the end effector gets from the base origin: the sum of the offsets
         offsets = [np.linalg.norm(robot_model.jointPlacements[j].translation) for j in range(1, robot_model.njoints)]
-        ee_robot = robot_model.frames[robot_model.getFrameId(EE_FRAME)]
-        self.reach = float(sum(offsets) + np.linalg.norm(ee_robot.placement.translation) + radius)
+        self.reach = float(sum(offsets) + np.linalg.norm(ee.placement.translation) + radius)
 
-    def poses(self, q: np.ndarray) -> list[pin.SE3]:
-        """Each capsule's world pose at ``q`` (rad)."""
-        pin.forwardKinematics(self.model, self.data, q)
-        return [self.data.oMi[c.body] * c.local for c in self.capsules]
+    def frames(self, q: np.ndarray, jacobians: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Each capsule body's origin (c, 3; m) and rotation (c, 3, 3) in the robot's base frame
+        at ``q`` (rad); with ``jacobians`` (c, 6, >= n), their joint Jacobians (linear rows first,
+        ``LOCAL_WORLD_ALIGNED`` in the base frame, m/rad and 1) written into its first n columns."""
+        if jacobians is None:
+            pin.forwardKinematics(self.model, self.data, q)
+        else:
+            pin.computeJointJacobians(self.model, self.data, q)  # (its forward pass places oMi too)
+        origins = np.empty((len(self.bodies), 3))
+        rotations = np.empty((len(self.bodies), 3, 3))
+        for k, body in enumerate(self.bodies):
+            placement = self.data.oMi[body]
+            origins[k] = placement.translation
+            rotations[k] = placement.rotation
+            if jacobians is not None:
+                jacobians[k, :, : self.nq] = pin.getJointJacobian(self.model, self.data, body, _LWA)
+        return origins, rotations
 
-    def point_jacobians(self, q: np.ndarray) -> None:
-        """Compute the joint Jacobians at ``q`` (then :meth:`body_jacobian`)."""
-        pin.computeJointJacobians(self.model, self.data, q)
 
-    def body_jacobian(self, body: int) -> tuple[np.ndarray, np.ndarray]:
-        """``body``'s joint Jacobian (6 x n, linear rows first, ``LOCAL_WORLD_ALIGNED``) and its
-        origin (m), after :meth:`point_jacobians`."""
-        return pin.getJointJacobian(self.model, self.data, body, _LWA), np.array(self.data.oMi[body].translation)
+def segment_closest_points(
+    p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The closest points of the segments ``[p0, p1]`` and ``[q0, q1]`` (each (R, 3), m), all
+    rows at once: ``c1 = p0 + s d1``, ``c2 = q0 + t d2`` (``d1 = p1 - p0``, ``d2 = q1 - q0``)
+    with ``(s, t)`` in ``[0, 1]^2`` minimising ``||c2 - c1||``.
+
+    With ``r = p0 - q0``, ``a = d1'd1``, ``e = d2'd2``, ``b = d1'd2``, ``c = d1'r``, ``f = d2'r``:
+    the unconstrained minimiser along the first segment is ``s = (b f - c e) / (a e - b^2)``
+    clamped to ``[0, 1]`` (``s = 0`` for parallel segments, ``a e - b^2 <= 1e-12 a e``), then ``t
+    = (b s + f) / e``; a ``t`` outside ``[0, 1]`` is clamped and ``s`` recomputed for it, ``s =
+    (b t - c) / a`` clamped (the convex problem's minimiser lies on that edge). A degenerate
+    segment (``a`` or ``e`` below 1e-24 m^2, a point) takes ``s = 0`` or ``t = 0``. (Ericson,
+    *Real-Time Collision Detection*, 5.1.9.) Where the minimiser is not unique (parallel
+    overlapping segments) one of the minimisers is returned; the distance is the same."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.einsum("ij,ij->i", d1, d1)
+    e = np.einsum("ij,ij->i", d2, d2)
+    b = np.einsum("ij,ij->i", d1, d2)
+    c = np.einsum("ij,ij->i", d1, r)
+    f = np.einsum("ij,ij->i", d2, r)
+    tiny = 1e-24
+    point1, point2 = a <= tiny, e <= tiny
+    safe_a, safe_e = np.where(point1, 1.0, a), np.where(point2, 1.0, e)
+    denom = a * e - b * b
+    general = denom > 1e-12 * a * e
+    s = np.where(general, np.clip((b * f - c * e) / np.where(general, denom, 1.0), 0.0, 1.0), 0.0)
+    t = (b * s + f) / safe_e
+    low, high = t < 0.0, t > 1.0
+    t = np.clip(t, 0.0, 1.0)
+    s = np.where(low, np.clip(-c / safe_a, 0.0, 1.0), np.where(high, np.clip((b - c) / safe_a, 0.0, 1.0), s))
+    # a point on either side: the other segment's closest point to it
+    s = np.where(point1, 0.0, np.where(point2, np.clip(-c / safe_a, 0.0, 1.0), s))
+    t = np.where(point2, 0.0, np.where(point1, np.clip(f / safe_e, 0.0, 1.0), t))
+    return p0 + s[:, None] * d1, q0 + t[:, None] * d2
 
 
-def _transform(pose: pin.SE3) -> coal.Transform3s:
-    return coal.Transform3s(pose.rotation, pose.translation)
+@dataclass(frozen=True)
+class CapsuleContact:
+    """Per row, the distance ``d`` (R,; m, negative when the capsules overlap) between two
+    capsules' surfaces, their nearest surface points ``first``, ``second`` (R, 3; m, world) and
+    the unit normal ``normal`` (R, 3) from the first to the second."""
+
+    distance: np.ndarray
+    first: np.ndarray
+    second: np.ndarray
+    normal: np.ndarray
+
+
+def capsule_contacts(p0, p1, q0, q1, radius: float) -> CapsuleContact:
+    """The contact of the capsules of radius ``radius`` (m) around the segments ``[p0, p1]`` and
+    ``[q0, q1]`` (each (R, 3), m) of every row at once: with the closest points ``c1``, ``c2`` of
+    the segments (:func:`segment_closest_points`), ``d = ||c2 - c1|| - 2 r``, ``n = (c2 - c1) /
+    ||c2 - c1||`` and the surface points ``c1 + r n``, ``c2 - r n``; where the segments meet
+    (``||c2 - c1|| <= 1e-12`` m) ``n`` is the unit z axis (the gradient is not defined there).
+
+    This is what ``coal.distance`` gives for two ``coal.Capsule`` shapes (the tests check it
+    against coal), written in numpy because coal computes one pair a call: a 10 000-arm swarm has
+    985 050 capsule pairs, 3 s of Python calls for each of the three configurations of a step
+    (:meth:`CollisionAvoidance.rows`), and coal's broad-phase managers report per pair only
+    through a Python callback (``DistanceCallBackBase``) or keep only the least distance
+    (``DistanceCallBackDefault``), not the per-pair distances and points the rows need."""
+    c1, c2 = segment_closest_points(p0, p1, q0, q1)
+    gap = c2 - c1
+    length = np.sqrt(np.einsum("ij,ij->i", gap, gap))
+    apart = length > 1e-12
+    normal = np.where(apart[:, None], gap / np.where(apart, length, 1.0)[:, None], np.array([0.0, 0.0, 1.0]))
+    return CapsuleContact(length - 2.0 * radius, c1 + radius * normal, c2 - radius * normal, normal)
 
 
 def neighbour_pairs(bases: np.ndarray, reaches: np.ndarray, margin: float) -> list[tuple[int, int]]:
@@ -182,10 +260,30 @@ class CollisionRows:
     rate: np.ndarray
 
 
+#: Rows whose contacts and gradient entries are computed at once (:meth:`CollisionAvoidance.rows`):
+#: the batched temporaries, about 2 kB a row, stay bounded (64 MiB) however many rows there are.
+CHUNK_ROWS = 1 << 15
+
+
+def concatenated_ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """``concatenate([arange(s, s + n) for s, n in zip(starts, lengths)])`` in one pass (int64)."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    ends = np.cumsum(lengths)
+    shift = np.repeat(np.asarray(starts, dtype=np.int64) - (ends - lengths), lengths)
+    return np.arange(total, dtype=np.int64) + shift
+
+
 class CollisionAvoidance:
     """Distances between the capsules of neighbouring arms kept above ``margin`` by the discrete
     second-order damper of the module docstring (a limit class in the style of
     :mod:`qpbench.model.joint_limits`: :meth:`rows` gives its ``G``, ``h``).
+
+    Every capsule pair of the step is computed at once (:func:`capsule_contacts`, in chunks of
+    :data:`CHUNK_ROWS` rows): a step costs one pinocchio pass per arm and configuration, and
+    numpy work linear in the rows.
 
     Args:
         arms: the team.
@@ -195,7 +293,7 @@ class CollisionAvoidance:
         stiffness, damping: ``kp`` (1/s^2), ``kd`` (1/s).
         period: the control period ``tau`` (s).
         pairs: the 1-based arm pairs, or ``"neighbours"``: every pair whose bases are closer
-            than the sum of their reaches plus ``margin`` (:attr:`ArmGeometry.reach`: no point of
+            than the sum of their reaches plus ``margin`` (:attr:`RobotGeometry.reach`: no point of
             two arms farther apart can come within the margin).
         dense: whether the QP's ``G`` is dense (``simulation.matrix_format``): its R x N rows are
             then counted in the memory estimate (:func:`qpbench.core.resources.collision_estimate`).
@@ -213,51 +311,63 @@ class CollisionAvoidance:
         pairs: str | tuple[tuple[int, int], ...] = "neighbours",
         dense: bool = False,
     ) -> None:
-        self.geometry = [ArmGeometry(arm, tuple(bodies), radius) for arm in arms]
-        self.sizes = [g.nq for g in self.geometry]
+        robots: dict[int, int] = {}
+        self.robots: list[RobotGeometry] = []
+        for arm in arms:  # one geometry per robot, shared by its arms
+            if id(arm.shared) not in robots:
+                robots[id(arm.shared)] = len(self.robots)
+                label = f"arm {arm.index} (robot {arm.robot.name!r})"
+                self.robots.append(RobotGeometry(arm.shared.robot_model, tuple(bodies), radius, label))
+        self.kind = np.array([robots[id(arm.shared)] for arm in arms], dtype=np.int64)
+        self.radius = float(radius)
+        self.sizes = [arm.nq for arm in arms]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(np.int64)
         self.N = int(self.offsets[-1])
         self.margin = float(margin)
         self.stiffness = float(stiffness)
         self.damping = float(damping)
         self.period = float(period)
+        self._base_rotation = np.array([arm.base.rotation for arm in arms], dtype=float).reshape(-1, 3, 3)
+        self._base = np.array([arm.base.translation for arm in arms], dtype=float).reshape(-1, 3)
+        self._ends = np.stack([self.robots[k].ends for k in self.kind]) if arms else np.zeros((0, 0, 3))
         if isinstance(pairs, str):
-            chosen = neighbour_pairs(
-                np.array([g.base for g in self.geometry]), np.array([g.reach for g in self.geometry]), self.margin
-            )
+            reach = np.array([self.robots[k].reach for k in self.kind])
+            chosen = neighbour_pairs(self._base, reach, self.margin)
         else:
             chosen = [(int(a) - 1, int(b) - 1) for a, b in pairs]
         self.arm_pairs = tuple(chosen)
-        capsules = [len(g.capsules) for g in self.geometry]
-        count = sum(capsules[a] * capsules[b] for a, b in chosen)
-        entries = sum(capsules[a] * capsules[b] * (self.sizes[a] + self.sizes[b]) for a, b in chosen)
-        check_collision_memory(count, entries, self.N, dense=dense)  # before any row is built
-        rows = []
-        for a, b in self.arm_pairs:
-            for u in range(len(self.geometry[a].capsules)):
-                for v in range(len(self.geometry[b].capsules)):
-                    rows.append((a, b, u, v))
-        self._rows = np.array(rows, dtype=np.int64).reshape(-1, 4)
-        self.pairs = np.array(
-            [(a, b, self.geometry[a].capsules[u].body, self.geometry[b].capsules[v].body) for a, b, u, v in rows],
-            dtype=np.int64,
-        ).reshape(-1, 4)
+        self._build_rows(np.array(chosen, dtype=np.int64).reshape(-1, 2), tuple(bodies), dense)
+
+    def _build_rows(self, arm_pairs: np.ndarray, bodies: tuple[int, ...], dense: bool) -> None:
+        """The rows' table (per row ``a``, ``b`` and the capsules ``u``, ``v``: every capsule of
+        ``a`` against every capsule of ``b``, pair by pair) and their pattern, checked against the
+        memory first (:func:`qpbench.core.resources.check_collision_memory`)."""
+        c = len(bodies)
+        sizes = np.array(self.sizes, dtype=np.int64)
+        a, b = np.repeat(arm_pairs[:, 0], c * c), np.repeat(arm_pairs[:, 1], c * c)
+        lengths = sizes[a] + sizes[b]
+        check_collision_memory(int(a.size), int(lengths.sum()), self.N, dense=dense)  # before any row is built
+        u = np.tile(np.repeat(np.arange(c), c), len(arm_pairs))
+        v = np.tile(np.tile(np.arange(c), c), len(arm_pairs))
+        self._rows = np.stack([a, b, u, v], axis=1).astype(np.int64).reshape(-1, 4)
+        body = np.array(bodies, dtype=np.int64)
+        self.pairs = np.stack([a, b, body[u], body[v]], axis=1).reshape(-1, 4) if c else np.zeros((0, 4), np.int64)
         self.pairs.flags.writeable = False
-        self.involved = sorted({a for a, _ in self.arm_pairs} | {b for _, b in self.arm_pairs})
-        # the row pattern: each row spans its two arms' columns (fixed for the run)
-        cols, ptr = [], [0]
-        for a, b, _, _ in rows:
-            cols.append(np.arange(self.offsets[a], self.offsets[a + 1]))
-            cols.append(np.arange(self.offsets[b], self.offsets[b + 1]))
-            ptr.append(ptr[-1] + self.sizes[a] + self.sizes[b])
-        self._indices = np.concatenate(cols).astype(np.int32) if cols else np.zeros(0, dtype=np.int32)
-        self._indptr = np.array(ptr, dtype=np.int32)
-        self._request = coal.DistanceRequest()
+        self.involved = np.unique(arm_pairs).astype(np.int64)
+        # the row pattern: each row spans its two arms' columns (fixed for the run), a's then b's
+        starts = np.stack([self.offsets[a], self.offsets[b]], axis=1).ravel()
+        self._indices = concatenated_ranges(starts, np.stack([sizes[a], sizes[b]], axis=1).ravel()).astype(np.int32)
+        self._indptr = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
 
     @property
     def count(self) -> int:
         """Number of rows ``R`` (one per capsule pair of every arm pair)."""
         return int(self._rows.shape[0])
+
+    @property
+    def entries(self) -> int:
+        """Stored entries of the rows' gradient, ``sum over rows of n_a + n_b``."""
+        return int(self._indices.size)
 
     def pattern(self) -> sp.csc_matrix:
         """The structural pattern of the rows (R x N; each row spans its two arms' columns)."""
@@ -267,31 +377,35 @@ class CollisionAvoidance:
         P.sort_indices()
         return P
 
-    def _split(self, q: np.ndarray) -> list[np.ndarray]:
-        return [q[self.offsets[i] : self.offsets[i + 1]] for i in range(len(self.geometry))]
+    def _capsules(self, q: np.ndarray, jacobians: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Every involved arm's capsule segments at ``q`` (rad): their near ends (the body
+        origins) and far ends (s, c, 3; m, world): ``B (o + R_j end)`` with the arm's base ``B``;
+        with ``jacobians`` (s, c, 6, n_max), the bodies' joint Jacobians in each arm's base frame
+        (:meth:`RobotGeometry.frames`)."""
+        s, c = self._ends.shape[:2]
+        origins, rotations = np.zeros((s, c, 3)), np.zeros((s, c, 3, 3))
+        for i in self.involved:
+            q_i = q[self.offsets[i] : self.offsets[i + 1]]
+            origins[i], rotations[i] = self.robots[self.kind[i]].frames(
+                q_i, None if jacobians is None else jacobians[i]
+            )
+        far = origins + np.einsum("skij,skj->ski", rotations, self._ends)
+        R, t = self._base_rotation, self._base[:, None, :]
+        return t + np.einsum("sij,skj->ski", R, origins), t + np.einsum("sij,skj->ski", R, far)
 
-    def _poses(self, q: np.ndarray) -> dict[int, list[coal.Transform3s]]:
-        """Each involved arm's capsule poses at ``q``, as coal transforms (one per capsule)."""
-        parts = self._split(q)
-        return {i: [_transform(pose) for pose in self.geometry[i].poses(parts[i])] for i in self.involved}
-
-    def _distance(self, poses, a, b, u, v) -> tuple[float, coal.DistanceResult]:
-        result = coal.DistanceResult()
-        d = coal.distance(
-            self.geometry[a].capsules[u].shape,
-            poses[a][u],
-            self.geometry[b].capsules[v].shape,
-            poses[b][v],
-            self._request,
-            result,
-        )
-        return float(d), result
+    def _contacts(self, near: np.ndarray, far: np.ndarray, r0: int, r1: int) -> CapsuleContact:
+        a, b, u, v = self._rows[r0:r1].T
+        return capsule_contacts(near[a, u], far[a, u], near[b, v], far[b, v], self.radius)
 
     def distances(self, q: np.ndarray) -> np.ndarray:
         """``d(q)`` (m) of every row, the distance between the two capsules' surfaces (negative
         when they overlap)."""
-        poses = self._poses(q)
-        return np.array([self._distance(poses, a, b, u, v)[0] for a, b, u, v in self._rows])
+        near, far = self._capsules(q)
+        out = np.empty(self.count)
+        for r0 in range(0, self.count, CHUNK_ROWS):
+            r1 = min(r0 + CHUNK_ROWS, self.count)
+            out[r0:r1] = self._contacts(near, far, r0, r1).distance
+        return out
 
     def gradient(self, q: np.ndarray, sparse: bool = False) -> np.ndarray | sp.csc_matrix:
         """``dd/dq`` (R x N, m/rad) of every row at ``q`` (module docstring): a dense array, or
@@ -306,52 +420,34 @@ class CollisionAvoidance:
     def _gradient(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The gradient's stored entries (in the CSR order of :meth:`pattern`: each row's arm ``a``
         columns, then arm ``b``'s) and the distances. Linear in the rows: ``R (n_a + n_b)``
-        entries, never an R x N array (at 1000 arms that was gigabytes and minutes a step)."""
-        poses = self._poses(q)
-        parts = self._split(q)
-        for i in self.involved:
-            self.geometry[i].point_jacobians(parts[i])
-        # each capsule body's joint Jacobian (6 x n, LOCAL_WORLD_ALIGNED) and origin, once per call
-        frames = {
-            (i, c): self.geometry[i].body_jacobian(capsule.body)
-            for i in self.involved
-            for c, capsule in enumerate(self.geometry[i].capsules)
-        }
-        R = self.count
-        dist = np.empty(R)
-        points = np.empty((2, R, 3))  # the nearest points on a's and b's capsules, and the origins
-        origins = np.empty((2, R, 3))
-        normals = np.empty((R, 3))  # from a's capsule to b's
-        for r, (a, b, u, v) in enumerate(self._rows):
-            d, result = self._distance(poses, a, b, u, v)
-            dist[r] = d
-            points[0, r], points[1, r] = result.getNearestPoint1(), result.getNearestPoint2()
-            normals[r] = result.normal
-            origins[0, r], origins[1, r] = frames[(a, u)][1], frames[(b, v)][1]
-        # n' (J_lin - [p - o]_x J_ang) = n' J_lin + ((p - o) x n)' J_ang
-        moments = np.cross(points - origins, normals[None])
-        return self._entries(frames, normals, moments), dist
+        entries, never an R x N array (at 1000 arms that was gigabytes and minutes a step).
 
-    def _entries(self, frames: dict, normals: np.ndarray, moments: np.ndarray) -> np.ndarray:
-        """The gradient's entries in the rows' CSR order: row ``r``'s ``-(n' J_lin + m_a' J_ang)``
-        in arm ``a``'s columns, then ``n' J_lin + m_b' J_ang`` in arm ``b``'s (``m``: the moments
-        ``(p - o) x n``). Arms of one size (a swarm of one robot) in one batched product."""
-        data = np.empty(self._indices.size)
-        if self.count and len(set(self.sizes)) == 1:
-            keys = {key: k for k, key in enumerate(frames)}
-            J = np.stack([frames[key][0] for key in frames])  # (capsules, 6, n)
-            ia = np.array([keys[(a, u)] for a, _, u, _ in self._rows])
-            ib = np.array([keys[(b, v)] for _, b, _, v in self._rows])
-            ga = -(np.einsum("rk,rkj->rj", normals, J[ia, :3]) + np.einsum("rk,rkj->rj", moments[0], J[ia, 3:]))
-            gb = np.einsum("rk,rkj->rj", normals, J[ib, :3]) + np.einsum("rk,rkj->rj", moments[1], J[ib, 3:])
-            return np.hstack([ga, gb]).ravel()
-        ptr = self._indptr
-        for r, (a, b, u, v) in enumerate(self._rows):
-            Ja, Jb = frames[(a, u)][0], frames[(b, v)][0]
-            mid = ptr[r] + self.sizes[a]
-            data[ptr[r] : mid] = -(normals[r] @ Ja[:3] + moments[0, r] @ Ja[3:])
-            data[mid : ptr[r + 1]] = normals[r] @ Jb[:3] + moments[1, r] @ Jb[3:]
-        return data
+        Row ``r``'s entries are ``-(n' J_lin + m_a' J_ang)`` in arm ``a``'s columns and ``n' J_lin
+        + m_b' J_ang`` in arm ``b``'s, with ``m = (p - o) x n`` the moment of the nearest point
+        ``p`` about its body's origin ``o`` (``n' (J_lin - [p - o]_x J_ang)``), ``n`` and ``m``
+        taken into each arm's base frame (``B_R' n``), where its Jacobians are."""
+        s, c = self._ends.shape[:2]
+        width = max(self.sizes, default=0)
+        jac = np.zeros((s, c, 6, width))
+        near, far = self._capsules(q, jac)
+        sizes, R = np.array(self.sizes, dtype=np.int64), self._base_rotation
+        data, dist, columns = np.empty(self._indices.size), np.empty(self.count), np.arange(width)
+        for r0 in range(0, self.count, CHUNK_ROWS):
+            r1 = min(r0 + CHUNK_ROWS, self.count)
+            a, b, u, v = self._rows[r0:r1].T
+            hit = self._contacts(near, far, r0, r1)
+            dist[r0:r1] = hit.distance
+            local = [np.einsum("rji,rj->ri", R[k], x) for k, x in ((a, hit.normal), (b, hit.normal))]
+            moments = [
+                np.einsum("rji,rj->ri", R[a], np.cross(hit.first - near[a, u], hit.normal)),
+                np.einsum("rji,rj->ri", R[b], np.cross(hit.second - near[b, v], hit.normal)),
+            ]
+            Ja, Jb = jac[a, u], jac[b, v]
+            ga = -(np.einsum("rk,rkj->rj", local[0], Ja[:, :3]) + np.einsum("rk,rkj->rj", moments[0], Ja[:, 3:]))
+            gb = np.einsum("rk,rkj->rj", local[1], Jb[:, :3]) + np.einsum("rk,rkj->rj", moments[1], Jb[:, 3:])
+            mask = np.hstack([columns < sizes[a][:, None], columns < sizes[b][:, None]])
+            data[self._indptr[r0] : self._indptr[r1]] = np.hstack([ga, gb])[mask]
+        return data, dist
 
     def rows(self, q: np.ndarray, qd: np.ndarray, sparse: bool = False) -> CollisionRows:
         """``G``, ``h`` of the step at the state ``(q, qd)`` (rad, rad/s; module docstring); ``G``
