@@ -52,6 +52,7 @@ from qpbench.engine.harness import (
     timer_overhead_ns,
 )
 from qpbench.engine.limit_cost import COST_BACKEND, limit_costs
+from qpbench.engine.preflight import check_collision_work
 from qpbench.engine.replay import NoReferenceError, default_cache_dir, reference_sequence, steps_and_times
 from qpbench.engine.rundir import Checkpoints, OutputDirectory, OutputDirectoryError
 from qpbench.engine.simulate import failed_rollout, rollout
@@ -399,6 +400,20 @@ def _check_memory(spec: RunSpec, result: RunResult) -> None:
     result.rss_at_check = current_rss()
 
 
+def _preflight(spec: RunSpec, result: RunResult, instance, say: Callable[[str], None]):
+    """With collision rows, the run's work estimated on its instance (built here, and returned
+    for the closed loop) and the run refused before any rollout when it would not finish in its
+    time budgets (:func:`qpbench.engine.preflight.check_collision_work`); the estimate said."""
+    if spec.problem.collision is None:
+        return instance
+    instance = instance or instantiate(spec.problem)
+    backends = {item.label: item.backend.name for item in result.admitted if item.admission.admitted}
+    work = check_collision_work(spec.problem, instance, backends, spec.guard.budget)
+    if work is not None:
+        say(f"pre-flight: {work.describe()}")
+    return instance if spec.closed else None
+
+
 def execute(
     spec: RunSpec,
     progress: Progress | None = None,
@@ -430,6 +445,8 @@ def execute(
     result.admitted = closed + (admit_entries(problem, spec.solvers, "open", spec.guard.budget) if spec.open else [])
     if spec.out is not None:
         _check_memory(spec, result)  # refuses, with the way out, a run that would not fit in memory
+    instance = _preflight(spec, result, instance, say)  # refuses a run with collision rows past its budgets
+    if spec.out is not None:
         output = _output(spec, say)
     try:  # the staging folder goes with any error (and Ctrl-C with no checkpoint to keep)
         cache = _cache(spec, say)

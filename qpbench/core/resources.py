@@ -88,6 +88,11 @@ class MemoryBudgetError(ProblemFileError):
     part and the way out."""
 
 
+class WorkBudgetError(ProblemFileError):
+    """A run would not finish in its time budgets (:func:`work_refusal`); the message gives the
+    estimate of its work and the way out."""
+
+
 @dataclass(frozen=True)
 class RunSize:
     """The sizes that decide a run's memory: steps ``n = K + 1``, arms ``s``, joints ``N`` (and
@@ -574,3 +579,118 @@ def check_run_memory(
             )
     check_memory(estimate, problem.source, _field_of(estimate))
     return estimate
+
+
+# --- the work of a run with collision rows, before it is done -----------------------------------
+
+
+@dataclass(frozen=True)
+class SolveCost:
+    """A backend's cost on the QPs of a step with collision rows, as a power law in the QP's
+    stored nonzeros ``z`` (``P``'s upper triangle, ``A``, ``G`` and the finite bounds):
+    ``setup_s (z / 1e6)^setup_exponent`` for its set-up on the first QP and ``solve_s (z /
+    1e6)^solve_exponent`` for its first solve (``prepare`` and ``solve``), seconds, both fitted
+    by least squares in logarithms to the measurements ``measured`` describes."""
+
+    setup_s: float
+    setup_exponent: float
+    solve_s: float
+    solve_exponent: float
+    measured: str
+
+    def setup(self, nonzeros: int) -> float:
+        return self.setup_s * (nonzeros / 1e6) ** self.setup_exponent
+
+    def solve(self, nonzeros: int) -> float:
+        return self.solve_s * (nonzeros / 1e6) ** self.solve_exponent
+
+
+#: The measured solve costs (:class:`SolveCost`) of the backends calibrated so far, by backend
+#: name, at their default settings. Clarabel: step 0 of ``qpbench run swarm`` with
+#: ``limits.apply=["acceleration"]``, ``limits.task="soft"``, ``collision.margin=0.05`` at 50, 100,
+#: 200, 400, 1000, 2000 and 4000 arms (47 000 to 4.9 million nonzeros; 14 iterations each; set-up
+#: 0.026 to 4.4 s, first solve 0.07 to 42 s), one process on a 2-core machine shared with three
+#: other jobs: the measured times lie within 0.68-1.41 of the fit (:data:`COST_SCATTER`). At 10 000
+#: arms (12.2 million nonzeros) it gives 156 s for the first solve, against 118 s measured.
+SOLVE_COSTS: dict[str, SolveCost] = {
+    "clarabel": SolveCost(
+        setup_s=0.713,
+        setup_exponent=1.127,
+        solve_s=4.14,
+        solve_exponent=1.450,
+        measured="swarm with collision rows, 50-4000 arms, 2-core shared machine",
+    ),
+}
+#: How far a measured time lay from its fit at most (a factor): a run is refused only when its
+#: estimate divided by it still passes the budget, so that a run the fit overestimates is not
+#: refused.
+COST_SCATTER = 1.5
+
+
+@dataclass(frozen=True)
+class WorkEstimate:
+    """The work of a run with collision rows, before any rollout: the candidate arm pairs of the
+    broad phase, the collision rows and their stored entries, the QP of the first step
+    (variables, inequality and equality rows, stored nonzeros ``z`` as :class:`SolveCost` counts
+    them), the steps, and the first step's QP build as measured (s); ``solves`` the estimated
+    set-up and first solve (s) of each solver with a :data:`SOLVE_COSTS` entry, by label."""
+
+    pairs: int
+    rows: int
+    entries: int
+    variables: int
+    constraints: int
+    nonzeros: int
+    steps: int
+    build_s: float
+    solves: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+    def describe(self) -> str:
+        """One line: the sizes, the measured build and each solver's estimate."""
+        solves = "".join(
+            f"; {label}'s set-up about {setup:.3g} s and first solve about {solve:.3g} s"
+            for label, (setup, solve) in self.solves.items()
+        )
+        return (
+            f"{self.pairs} candidate arm pairs, {self.rows} collision rows ({self.entries} entries), a QP of "
+            f"{self.variables} variables, {self.constraints} rows and {self.nonzeros} nonzeros; the first step's QP "
+            f"built in {self.build_s:.3g} s (measured), {self.steps} steps{solves}"
+        )
+
+
+def solve_estimates(nonzeros: int, backends: dict[str, str]) -> dict[str, tuple[float, float]]:
+    """The estimated set-up and first solve (s) of each backend (label to backend name) with a
+    :data:`SOLVE_COSTS` entry, on a QP of ``nonzeros`` stored nonzeros."""
+    out = {}
+    for label, name in backends.items():
+        cost = SOLVE_COSTS.get(name)
+        if cost is not None:
+            out[label] = (cost.setup(nonzeros), cost.solve(nonzeros))
+    return out
+
+
+def work_refusal(work: WorkEstimate, step_budget: float | None, run_budget: float | None) -> str | None:
+    """Why the run cannot finish in its budgets (s; None: unbounded), or None. Refused, each
+    estimate divided by :data:`COST_SCATTER` first: a solver whose first solve passes the per-step
+    budget (a solve in native code that the watchdog cannot interrupt); a solver whose set-up, or
+    whose steps (the measured build and the first solve, every step), pass the run budget; the
+    steps' builds alone passing the run budget."""
+    why = []
+    rows = work.steps * work.build_s
+    for label, (setup, solve) in work.solves.items():
+        if step_budget is not None and solve / COST_SCATTER > step_budget:
+            why.append(f"{label}'s first solve (about {solve:.3g} s) passes the per-step budget of {step_budget:g} s")
+        elif run_budget is not None and (setup + work.steps * (solve + work.build_s)) / COST_SCATTER > run_budget:
+            total = setup + work.steps * (solve + work.build_s)
+            why.append(f"{label}'s run (about {total:.3g} s) passes the run budget of {run_budget:g} s")
+    if not why and run_budget is not None and rows / COST_SCATTER > run_budget:
+        why.append(
+            f"building the {work.steps} steps' QPs (about {rows:.3g} s) passes the run budget of {run_budget:g} s"
+        )
+    if not why:
+        return None
+    return (
+        f"the run would not finish in its time budget: {'; '.join(why)} ({work.describe()}); nothing was run. "
+        f"To fit: fewer arms (arms.count) or fewer collision links (collision.links), fewer steps (time.duration), "
+        "--solvers without the solvers named, or a larger --step-budget / --run-budget"
+    )
