@@ -85,7 +85,7 @@ from qpbench.engine.rundir import refuse_reference_report
 from qpbench.engine.solver_config import resolve_solvers
 from qpbench.engine.workers import WorkerCrash, WorkerPool
 from qpbench.report.sweep import render_sweep
-from qpbench.spec.problem import load_problem, problem_from_dict, read_problem_table
+from qpbench.spec.problem import SectionCache, load_problem, problem_from_dict, read_problem_table
 
 EXECUTORS = ("inprocess", "processes", "dask")
 TIMING = (
@@ -259,6 +259,9 @@ class Planner:
 
     def __init__(self) -> None:
         self.tables: dict[str, tuple[dict[str, Any], str, Path | None]] = {}
+        #: each problem file's validated sections, shared by its cells (a section validated once
+        #: for each distinct input: :class:`qpbench.spec.problem.SectionCache`)
+        self.sections: dict[str, SectionCache] = {}
         self.solvers: dict[tuple[str, str, bool], tuple[list, list[dict[str, Any]]]] = {}
         #: backends created (one per solver entry and problem its settings differ for)
         self.created = 0
@@ -267,8 +270,9 @@ class Planner:
         """The cell's problem, validated under its overrides, seed and noise."""
         if cell.problem not in self.tables:
             self.tables[cell.problem] = read_problem_table(cell.problem)
+            self.sections[cell.problem] = SectionCache()
         raw, source, base_dir = self.tables[cell.problem]
-        return problem_from_dict(raw, source, _cell_overrides(cell), base_dir)
+        return problem_from_dict(raw, source, _cell_overrides(cell), base_dir, self.sections[cell.problem])
 
     def entries(self, spec: str, problem) -> tuple[list, list[dict[str, Any]]]:
         """The solver entries of ``spec`` for ``problem`` and their :func:`solver_content`."""

@@ -13,13 +13,12 @@ and the QP builder from it (:mod:`qpbench.model.arms`: the arms, the graph, ``q(
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import importlib.resources
 import json
 import re
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path as FilePath
 from typing import Any
@@ -102,11 +101,17 @@ class ProblemSpec(Section):
 
     @classmethod
     def from_table(
-        cls, raw: dict[str, Any], source: str, base_dir: FilePath | None = None, check_memory: bool = True
+        cls,
+        raw: dict[str, Any],
+        source: str,
+        base_dir: FilePath | None = None,
+        check_memory: bool = True,
+        cache: SectionCache | None = None,
     ) -> ProblemSpec:
         """Validate a raw problem table (as parsed from TOML), section by section: each error
         names the file and the field (:class:`~qpbench.core.errors.ProblemFileError`); with
-        ``check_memory``, a problem whose run would not fit in memory is refused."""
+        ``check_memory``, a problem whose run would not fit in memory is refused. ``cache``
+        (:class:`SectionCache`) gives back a section already validated from the same inputs."""
         ck = Checker(source, raw, check_memory, SECTIONS)
         unknown = set(raw) - TOP_LEVEL
         if unknown:
@@ -119,46 +124,170 @@ class ProblemSpec(Section):
             ck.fail("name", unsafe)
         tables = {section: ck.table(section) for section in SECTIONS}
         seed = ck.integer(None, "seed", 0)
-        time = TimeSection.from_table(ck, tables["time"])
-        path = PathSection.from_table(ck, tables["path"])
-        arms = ArmsSection.from_table(ck, tables["arms"], raw.get("robots", {}), base_dir, time.steps)
-        initial = InitialSection.from_table(ck, tables["initial"], arms)
-        matrix_format = tables["simulation"].get("matrix_format", "auto")
-        topology = TopologySection.from_table(ck, tables["topology"], arms, seed, time.steps, matrix_format)
-        gains = GainsSection.from_table(ck, tables["gains"])
-        simulation = SimulationSection.from_table(ck, tables["simulation"])
-        metrics = MetricsSection.from_table(ck, tables["metrics"])
-        noise = NoiseSection.from_table(ck, tables["noise"], seed, simulation.plant) if tables["noise"] else None
-        communication = (
-            CommunicationSection.from_table(ck, tables["communication"], seed, time.steps)
-            if tables["communication"]
-            else None
+        memo = (cache or SectionCache()).bind(ck)
+        return cls(name, str(raw.get("description", "")), seed, *_sections(memo, ck, raw, tables, seed, base_dir))
+
+
+def _sections(memo, ck: Checker, raw: dict[str, Any], tables: dict[str, Any], seed: int, base_dir) -> tuple:
+    """The sections of :class:`ProblemSpec` in its order, each validated by its module (``memo``:
+    :meth:`SectionCache.bind`'s, keyed by what each validation reads: its table, the sections it
+    depends on, and the seed only where it draws from it)."""
+    time = memo("time", (tables["time"],), lambda: TimeSection.from_table(ck, tables["time"]))
+    path = memo("path", (tables["path"],), lambda: PathSection.from_table(ck, tables["path"]))
+    robots_table = raw.get("robots", {})
+    arms = memo(
+        "arms",
+        (tables["arms"], robots_table, str(base_dir), time.steps),
+        lambda: ArmsSection.from_table(ck, tables["arms"], robots_table, base_dir, time.steps),
+    )
+    initial = memo("initial", (tables["initial"], arms), lambda: InitialSection.from_table(ck, tables["initial"], arms))
+    matrix_format = tables["simulation"].get("matrix_format", "auto")
+    drawn = seed if tables["topology"].get("graph") == "random-geometric" else None  # (its graph draws)
+    topology = memo(
+        "topology",
+        (tables["topology"], arms, drawn, time.steps, matrix_format),
+        lambda: TopologySection.from_table(ck, tables["topology"], arms, seed, time.steps, matrix_format),
+    )
+    gains = memo("gains", (tables["gains"],), lambda: GainsSection.from_table(ck, tables["gains"]))
+    simulation = memo(
+        "simulation", (tables["simulation"],), lambda: SimulationSection.from_table(ck, tables["simulation"])
+    )
+    metrics = memo("metrics", (tables["metrics"],), lambda: MetricsSection.from_table(ck, tables["metrics"]))
+    noise = NoiseSection.from_table(ck, tables["noise"], seed, simulation.plant) if tables["noise"] else None
+    communication = (
+        CommunicationSection.from_table(ck, tables["communication"], seed, time.steps)
+        if tables["communication"]
+        else None
+    )
+    limits = realtime = collision = None
+    if "limits" in raw:  # joint limits (qpbench.spec.limits)
+        robots = [arms.descriptions[r] for r in arms.robot]
+        limits = memo(
+            "limits",
+            (raw["limits"], arms, time.period),
+            lambda: LimitsSection.from_table(ck, raw, team_joint_limits(robots), time.period, robots),
         )
-        limits = None
-        if "limits" in raw:  # joint limits (qpbench.spec.limits)
-            robot_limits = team_joint_limits([arms.descriptions[r] for r in arms.robot])
-            robots = [arms.descriptions[r] for r in arms.robot]
-            limits = LimitsSection.from_table(ck, raw, robot_limits, time.period, robots)
-        realtime = RealtimeSection.from_table(ck, tables["realtime"], time.period) if "realtime" in raw else None
-        collision = CollisionSection.from_table(ck, raw, arms.joints, time.period) if "collision" in raw else None
-        return cls(
-            name,
-            str(raw.get("description", "")),
-            seed,
-            time,
-            path,
-            arms,
-            initial,
-            topology,
-            gains,
-            simulation,
-            metrics,
-            noise,
-            communication,
-            limits,
-            realtime,
-            collision,
+    if "realtime" in raw:
+        realtime = memo(
+            "realtime",
+            (tables["realtime"], time.period),
+            lambda: RealtimeSection.from_table(ck, tables["realtime"], time.period),
         )
+    if "collision" in raw:
+        collision = memo(
+            "collision",
+            (raw["collision"], "limits" in raw, arms, time.period),
+            lambda: CollisionSection.from_table(ck, raw, arms.joints, time.period),
+        )
+    return (
+        time,
+        path,
+        arms,
+        initial,
+        topology,
+        gains,
+        simulation,
+        metrics,
+        noise,
+        communication,
+        limits,
+        realtime,
+        collision,
+    )
+
+
+class SectionCache:
+    """Validated sections by the inputs their validation reads, for many validations of one
+    problem file under different overrides (a sweep's cells, :func:`problem_from_dict`): a section
+    whose table, dependencies (the sections it is given, by identity: the cache holds them) and
+    file (its errors name the file; the memory check on or off) are those of a section validated
+    before is that section again, since each validator is a function of its inputs; every check
+    still runs once for each distinct input. ``validated`` counts the validations run, ``reused``
+    the sections given back."""
+
+    def __init__(self) -> None:
+        self._sections: dict[str, Any] = {}
+        self._checked: dict[int, dict[str, Any]] = {}
+        self._values: dict[str, Any] = {}
+        self._held: set[int] = set()  # the ids of the sections held in _sections
+        self._tables: dict[int, tuple[dict[str, Any], str]] = {}  # a held section's table and its JSON
+        self._robots: dict[int, tuple[dict[str, Any], str]] = {}
+        self.validated = 0
+        self.reused = 0
+
+    def check_nesting(self, raw: dict[str, Any], source: str) -> None:
+        """:func:`check_nesting` of ``raw`` unless this very table (held here) passed it before."""
+        if id(raw) not in self._checked:
+            check_nesting(raw, source)
+            self._checked[id(raw)] = raw
+
+    def value(self, text: str, key: str, source: str) -> Any:
+        """:func:`_override_value` of ``text``, parsed once when it is a number, a boolean or a
+        string (a table or list is parsed again each time: the caller's table holds it)."""
+        if text in self._values:
+            return self._values[text]
+        value = _override_value(text, key, source)
+        if isinstance(value, (bool, int, float, str)):
+            self._values[text] = value
+        return value
+
+    def resolved(self, spec: ProblemSpec) -> tuple[dict[str, Any], str]:
+        """``spec.to_table()`` and its canonical JSON (what :attr:`Problem.hash` digests), with the
+        table and JSON of each section held here made once: the resolved tables of the problems
+        validated through one cache share their sections' tables (read only, as every reader of
+        :attr:`Problem.resolved` treats it: one that changes a table copies it first). The JSON of
+        a table is its items' JSON in the order of their keys, so it is made of its parts'."""
+        out: dict[str, Any] = {}
+        parts: dict[str, str] = {}
+        for f in fields(spec):
+            value = getattr(spec, f.name)
+            if value is None or not f.metadata.get("table", True):
+                continue
+            if not hasattr(value, "to_table"):  # (the name, description and seed)
+                out[f.name] = value
+            elif id(value) in self._held:
+                if id(value) not in self._tables:
+                    table = value.to_table()
+                    self._tables[id(value)] = (table, _canonical(table))
+                out[f.name], parts[f.name] = self._tables[id(value)]
+            else:
+                out[f.name] = value.to_table()
+        if id(spec.arms) not in self._robots:
+            robots = spec.arms.robot_tables()
+            self._robots[id(spec.arms)] = (robots, _canonical(robots))
+        out["robots"], parts["robots"] = self._robots[id(spec.arms)]
+        items = (f"{json.dumps(k)}:{parts[k] if k in parts else _canonical(out[k])}" for k in sorted(out))
+        return out, "{" + ",".join(items) + "}"
+
+    def bind(self, ck: Checker):
+        """``memo(name, inputs, make)`` for the validation of ``ck``'s table."""
+        prefix = (ck.source, ck.check_memory)
+
+        def memo(name: str, inputs: tuple, make):
+            key = json.dumps([name, prefix, inputs], sort_keys=True, default=_identity)
+            if key in self._sections:
+                self.reused += 1
+                return self._sections[key]
+            section = make()
+            self.validated += 1
+            self._sections[key] = section
+            self._held.add(id(section))
+            return section
+
+        return memo
+
+
+def _canonical(value: Any) -> str:
+    """The canonical JSON of a resolved table (keys sorted, no spaces): what the hash digests."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"))
+
+
+def _identity(value: Any) -> str:
+    """A key for an input JSON does not serialise: a section by identity (held by the cache), the
+    rest (TOML's dates and times) by their repr."""
+    if isinstance(value, Section):
+        return f"{type(value).__name__}@{id(value)}"
+    return f"{type(value).__name__}:{value!r}"
 
 
 def check_nesting(raw: Any, source: str) -> None:
@@ -201,16 +330,26 @@ def check_unique_overrides(overrides: list[str], source: str) -> None:
         seen[key] = item
 
 
-def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
+def apply_overrides(
+    raw: dict[str, Any], overrides: list[str], source: str, cache: SectionCache | None = None
+) -> dict[str, Any]:
     """Apply ``key=value`` overrides (dotted keys, TOML values: ``arms.count=16``,
     ``gains.omega=0``, ``path.kind="point"``; a bare word is taken as a string). Refuses a table
-    or an override nested deeper than :data:`MAX_NESTING` (:func:`check_nesting`)."""
+    or an override nested deeper than :data:`MAX_NESTING` (:func:`check_nesting`). ``raw`` is not
+    changed: the result copies the tables an override enters (copy on write, not the whole table:
+    a sweep applies its cells' overrides to one file's table) and shares the rest, which
+    validation only reads. ``cache`` (:class:`SectionCache`) remembers a table already checked for
+    its nesting and the scalar values of override texts already parsed."""
     if isinstance(overrides, (str, bytes)) or not all(isinstance(item, str) for item in overrides):
         raise TypeError(
             f"argument 'overrides' must be a list of 'key=value' strings (as --set takes), got {overrides!r}"
         )
-    check_nesting(raw, source)
-    raw = copy.deepcopy(raw)
+    if cache is None:
+        check_nesting(raw, source)
+    else:
+        cache.check_nesting(raw, source)
+    raw = dict(raw)  # the caller's table is left as it was: each table an override enters is copied first
+    copied = {id(raw)}
     for item in overrides:
         if "=" not in item:
             raise ProblemFileError(source, None, f"override {item!r} must have the form key=value")
@@ -220,12 +359,7 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> d
             raise ProblemFileError(
                 source, None, f"override {item!r} must have the form key=value with a dotted key (arms.count=16)"
             )
-        try:
-            value = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text
-        except RecursionError:
-            raise ProblemFileError(source, key, f"the override nests deeper than {MAX_NESTING} levels") from None
+        value = _override_value(text, key, source) if cache is None else cache.value(text, key, source)
         check_nesting({key: value}, f"{source} (override {key})")
         parts = key.split(".")
         node = raw
@@ -233,9 +367,22 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str], source: str) -> d
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
                 raise ProblemFileError(source, key, f"cannot override inside {part!r}, which is not a table")
+            if id(child) not in copied:
+                child = node[part] = dict(child)
+                copied.add(id(child))
             node = child
         node[parts[-1]] = value
     return raw
+
+
+def _override_value(text: str, key: str, source: str) -> Any:
+    """The TOML value of an override's text (a bare word: the text, a string)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+    except RecursionError:
+        raise ProblemFileError(source, key, f"the override nests deeper than {MAX_NESTING} levels") from None
 
 
 def _check_name(name_or_path: object) -> None:
@@ -325,12 +472,19 @@ def _check_dotted_keys(text: str, source: str) -> None:
 
 
 def problem_from_dict(
-    raw: dict[str, Any], source: str = "<problem>", overrides: list[str] | None = None, base_dir: FilePath | None = None
+    raw: dict[str, Any],
+    source: str = "<problem>",
+    overrides: list[str] | None = None,
+    base_dir: FilePath | None = None,
+    cache: SectionCache | None = None,
 ) -> Problem:
     """Validate a raw problem table (as parsed from TOML, or a resolved table such as
-    ``run.json``'s ``resolved_problem``, which gives the same problem and hash back)."""
-    raw = apply_overrides(raw, overrides or [], source)
-    return Problem(ProblemSpec.from_table(raw, source, base_dir), source)
+    ``run.json``'s ``resolved_problem``, which gives the same problem and hash back); ``cache``
+    (:class:`SectionCache`, one per file) shares the sections validated from the same inputs
+    across calls (a sweep's cells)."""
+    raw = apply_overrides(raw, overrides or [], source, cache)
+    spec = ProblemSpec.from_table(raw, source, base_dir, cache=cache)
+    return Problem(spec, source, *(() if cache is None else cache.resolved(spec)))
 
 
 class Problem:
@@ -349,11 +503,16 @@ class Problem:
         check_nesting(resolved, source)
         return cls(ProblemSpec.from_table(resolved, source, check_memory=False), source)
 
-    def __init__(self, spec: ProblemSpec, source: str) -> None:
+    def __init__(
+        self, spec: ProblemSpec, source: str, resolved: dict[str, Any] | None = None, canonical: str | None = None
+    ) -> None:
+        """``resolved`` and ``canonical``: ``spec.to_table()`` and its canonical JSON when already
+        made (:meth:`SectionCache.resolved`)."""
         self.spec = spec
         self.source = source
         self.robots: dict[str, RobotDescription] = spec.arms.descriptions
-        self.resolved: dict[str, Any] = spec.to_table()
+        self.resolved: dict[str, Any] = spec.to_table() if resolved is None else resolved
+        self._canonical = canonical
 
     @property
     def name(self) -> str:
@@ -438,7 +597,7 @@ class Problem:
     @property
     def hash(self) -> str:
         """SHA-256 of the resolved problem (canonical JSON): equal hashes mean equal runs."""
-        text = json.dumps(self.resolved, sort_keys=True, separators=(",", ":"))
+        text = _canonical(self.resolved) if self._canonical is None else self._canonical
         return hashlib.sha256(text.encode()).hexdigest()
 
     @cached_property
