@@ -447,6 +447,13 @@ WAYS_OUT = {
 }
 
 
+#: Rows whose contacts and gradient entries :mod:`qpbench.model.collision` computes at once
+#: (its ``CHUNK_ROWS``), and the bytes of their temporaries a row (gathered Jacobians, points,
+#: normals, moments: about 2 kB with six joints an arm).
+COLLISION_CHUNK_ROWS = 1 << 15
+COLLISION_ROW_TEMPORARY = 2048
+
+
 def collision_estimate(rows: int, entries: int, joints: int, dense: bool = False) -> MemoryEstimate:
     """The **collision rows** of :mod:`qpbench.model.collision`, from the candidate pairs its broad
     phase found, before any is built: ``R = rows`` rows of ``G x <= h`` with ``entries`` stored
@@ -454,12 +461,18 @@ def collision_estimate(rows: int, entries: int, joints: int, dense: bool = False
     rows' gradient is formed as its stored entries and their CSR and CSC forms (8 + 12 + 12 bytes
     an entry), and the builder holds the rows of the step built and of the step before (12 bytes
     an entry, 8 a row pointer), ``h``, the distances, the nearest points and normals (8 + 8 + 48 +
-    24 bytes a row) and the pair table (32 bytes a row); in a ``dense`` QP, ``G`` is a dense
-    ``R x N`` array as well (``8 R N``)."""
+    24 bytes a row), the pair table (32 bytes a row) and the batched temporaries of the rows
+    computed at once (:data:`COLLISION_CHUNK_ROWS` at most, :data:`COLLISION_ROW_TEMPORARY` bytes
+    a row); in a ``dense`` QP, ``G`` is a dense ``R x N`` array as well (``8 R N``)."""
     estimate = MemoryEstimate()
+    chunk = COLLISION_ROW_TEMPORARY * min(rows, COLLISION_CHUNK_ROWS)
     estimate.add(
         "collision rows",
-        (8 * rows * joints if dense else 0) + 32 * entries + 2 * (12 * entries + 8 * (rows + 1)) + (88 + 32) * rows,
+        (8 * rows * joints if dense else 0)
+        + 32 * entries
+        + 2 * (12 * entries + 8 * (rows + 1))
+        + (88 + 32) * rows
+        + chunk,
         f"{rows} collision rows ({entries} entries{f'; a dense {rows} x {joints} G' if dense else ''}) between "
         "the arms in reach of each other (collision.margin, arms.count)",
     )

@@ -72,7 +72,7 @@ from scipy.spatial import cKDTree
 
 from qpbench.core.kinematics import Arm
 from qpbench.core.qp import QPSnapshot
-from qpbench.core.resources import check_collision_memory
+from qpbench.core.resources import COLLISION_CHUNK_ROWS, check_collision_memory
 from qpbench.core.robot import EE_FRAME
 from qpbench.model.limited_task import LimitedStructure, LimitSet
 
@@ -261,8 +261,9 @@ class CollisionRows:
 
 
 #: Rows whose contacts and gradient entries are computed at once (:meth:`CollisionAvoidance.rows`):
-#: the batched temporaries, about 2 kB a row, stay bounded (64 MiB) however many rows there are.
-CHUNK_ROWS = 1 << 15
+#: the batched temporaries, about 2 kB a row, stay bounded (64 MiB) however many rows there are
+#: (counted in :func:`qpbench.core.resources.collision_estimate`).
+CHUNK_ROWS = COLLISION_CHUNK_ROWS
 
 
 def concatenated_ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
