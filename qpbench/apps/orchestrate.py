@@ -403,11 +403,16 @@ def _check_memory(spec: RunSpec, result: RunResult) -> None:
 def _preflight(spec: RunSpec, result: RunResult, instance, say: Callable[[str], None]):
     """With collision rows, the run's work estimated on its instance (built here, and returned
     for the closed loop) and the run refused before any rollout when it would not finish in its
-    time budgets (:func:`qpbench.engine.preflight.check_collision_work`); the estimate said."""
+    time budgets (:func:`qpbench.engine.preflight.check_collision_work`; a solver's cost model
+    only for an entry at its backend's default settings); the estimate said."""
     if spec.problem.collision is None:
         return instance
     instance = instance or instantiate(spec.problem)
-    backends = {item.label: item.backend.name for item in result.admitted if item.admission.admitted}
+    backends = {  # (the cost models are measured at the backends' default settings)
+        item.label: item.backend.name
+        for item in result.admitted
+        if item.admission.admitted and not item.entry.settings and item.iterations is None
+    }
     work = check_collision_work(spec.problem, instance, backends, spec.guard.budget)
     if work is not None:
         say(f"pre-flight: {work.describe()}")

@@ -16,7 +16,7 @@ from qpbench.core.budget import TimeBudget
 from qpbench.core.resources import COST_SCATTER, SOLVE_COSTS, WorkBudgetError, WorkEstimate, work_refusal
 from qpbench.engine.harness import Guard
 from qpbench.engine.preflight import collision_work, qp_nonzeros
-from qpbench.engine.solver_config import resolve_solvers
+from qpbench.engine.solver_config import SolverEntry, resolve_solvers
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import load_problem
 
@@ -118,3 +118,17 @@ def test_the_10000_arm_swarm_with_collision_rows_answers_with_its_estimate(tmp_p
     for words in ("39402 candidate arm pairs", "985050 collision rows", "clarabel's first solve", "60 s"):
         assert words in result.stderr, result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_a_solver_off_its_default_settings_is_held_by_its_budget_alone():
+    """The cost model is Clarabel's at its defaults: an entry with its own settings is not
+    estimated (not refused before the run), and the watchdog's budget judges it: its first step
+    fails over the per-step budget, a recorded failure that names it."""
+    problem = load_problem("swarm", ["arms.count=12", *SWARM])
+    entry = SolverEntry("clarabel-50", "clarabel", {"max_iter": 50})
+    said = []
+    spec = RunSpec(problem, [entry], "closed-loop", guard=Guard(TimeBudget(step=1e-6)), theory=False, limit_costs=False)
+    result = execute(spec, say=said.append)
+    assert not any(line.startswith("pre-flight: ") and "clarabel-50's" in line for line in said), said
+    run = result.rollouts[0]
+    assert run.status != "solved" and "per-step time budget" in run.reason, (run.status, run.reason)
