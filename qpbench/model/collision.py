@@ -4,10 +4,11 @@
 :mod:`qpbench.spec.collision`): body ``j``'s capsule is the segment from joint ``j``'s origin to
 joint ``j + 1``'s (the last body's, to the end-effector frame), both fixed in body ``j``, inflated
 by the radius ``r`` (m). For a pair of arms ``(a, b)`` and a capsule ``u`` of ``a`` and ``v`` of
-``b``, ``d(q)`` (m) is the distance between the two capsules' surfaces, computed by coal
-(``coal.distance`` on ``coal.Capsule`` shapes placed by pinocchio's forward kinematics). Its
-gradient is, with ``p_a``, ``p_b`` coal's nearest points (world frame) and ``n = (p_b - p_a) /
-||p_b - p_a||`` (coal's normal)::
+``b``, ``d(q)`` (m) is the distance between the two capsules' surfaces: the distance between
+their segments (placed by pinocchio's forward kinematics) less ``2 r``, computed for every pair
+of the step at once (:func:`capsule_contacts`; what ``coal.distance`` gives on ``coal.Capsule``
+shapes, against which the tests check it). Its gradient is, with ``p_a``, ``p_b`` the nearest
+points (world frame) and ``n = (p_b - p_a) / ||p_b - p_a||`` the normal::
 
     dd/dq_a = -n' J_a(p_a),    dd/dq_b = n' J_b(p_b),    dd/dq_k = 0 for every other arm k,
 
