@@ -552,6 +552,17 @@ def content_hash(qp: QPSnapshot) -> bytes:
     return digest.digest()
 
 
+def _failed_prepare(exc: BaseException, start: int) -> Solution:
+    """The failed solution of a ``prepare`` that raised ``exc`` (re-raised when it is not a
+    backend's failure: Ctrl-C), its conversion timed from ``start`` (ns)."""
+    if isinstance(exc, BudgetExceeded):
+        return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start, reason=exc.message)
+    if not _caught(exc):
+        raise exc
+    reason = f"while converting the QP: {_describe(exc)}"
+    return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start, reason=reason)
+
+
 def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = None) -> Solution:
     """Call ``backend.prepare(qp)`` then ``backend.solve(qp, prepared)``, timing each with
     ``time.perf_counter_ns``, and never raise (but on Ctrl-C).
@@ -588,16 +599,7 @@ def guarded_solve(backend: Backend, qp: QPSnapshot, watchdog: Watchdog | None = 
         try:
             prepared = backend.prepare(qp)
         except BaseException as exc:  # a backend must never take the run down
-            if isinstance(exc, BudgetExceeded):
-                return Solution(None, FAILED, convert_time_ns=time.perf_counter_ns() - start, reason=exc.message)
-            if not _caught(exc):
-                raise
-            return Solution(
-                None,
-                FAILED,
-                convert_time_ns=time.perf_counter_ns() - start,
-                reason=f"while converting the QP: {_describe(exc)}",
-            )
+            return _failed_prepare(exc, start)
         converted_wall = time.perf_counter_ns()
         cpu_converted = time.thread_time_ns()
         converted = time.perf_counter_ns()  # (the solve's span opens after the CPU clock's read)
