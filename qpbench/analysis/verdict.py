@@ -159,26 +159,49 @@ def tracking_bound(success_error: float, reference_error: float | None) -> tuple
     return success_error, f"metrics.success_error = {success_error:g} m"
 
 
+@dataclass(frozen=True)
+class Evidence:
+    """What a verdict reads of a rollout's steps, gathered once from every step (:meth:`of`): its
+    ``status`` and ``reason``, its worst recorded violation (:func:`worst_recorded`), why a stop
+    was the loop's doing (:func:`loop_infeasibility`) and whether the arms never received a command
+    (every step's applied answer ``-1``). A run keeps it for a rollout whose per-step arrays it lets
+    go before the reference loop, which the verdict also reads, has run."""
+
+    status: str
+    reason: str
+    worst: Violation | None
+    infeasibility: str | None
+    never_commanded: bool
+
+    @classmethod
+    def of(cls, rollout: Rollout) -> Evidence:
+        """The evidence of ``rollout``'s records (every step it holds)."""
+        trace = rollout.realtime
+        never = trace is not None and len(trace.applied_from) and bool((trace.applied_from < 0).all())
+        return cls(rollout.status, rollout.reason, worst_recorded(rollout), loop_infeasibility(rollout), bool(never))
+
+
 def judge(
-    rollout: Rollout, tracking_error_max: float, success_error: float, reference_error: float | None = None
+    rollout: Rollout | Evidence, tracking_error_max: float, success_error: float, reference_error: float | None = None
 ) -> Verdict:
-    """The verdict of ``rollout`` (module docstring); ``tracking_error_max`` its after-transient
-    maximum (m, :func:`qpbench.analysis.metrics.summarize`), ``reference_error`` the reference closed
-    loop's (None when the run has none)."""
+    """The verdict of ``rollout`` (module docstring; a rollout or its :class:`Evidence`);
+    ``tracking_error_max`` its after-transient maximum (m,
+    :func:`qpbench.analysis.metrics.summarize`), ``reference_error`` the reference closed loop's
+    (None when the run has none)."""
     bound, basis = tracking_bound(success_error, reference_error)
-    worst = worst_recorded(rollout)
+    evidence = rollout if isinstance(rollout, Evidence) else Evidence.of(rollout)
+    worst = evidence.worst
     broken = worst is not None and worst.relative > LIMIT_TOLERANCE
     named = f"; worst violation: {worst.describe()}" if broken else ""
-    if rollout.status == NOT_APPLICABLE:
-        return Verdict(NOT_APPLICABLE, rollout.reason, None, bound, basis)
-    if rollout.status == DIVERGED:
-        return Verdict(DIVERGED, rollout.reason + named, worst, bound, basis)
-    if rollout.status != SOLVED:
-        why = loop_infeasibility(rollout)
-        reason = f"{why}; {rollout.reason}" if why else rollout.reason
+    if evidence.status == NOT_APPLICABLE:
+        return Verdict(NOT_APPLICABLE, evidence.reason, None, bound, basis)
+    if evidence.status == DIVERGED:
+        return Verdict(DIVERGED, evidence.reason + named, worst, bound, basis)
+    if evidence.status != SOLVED:
+        why = evidence.infeasibility
+        reason = f"{why}; {evidence.reason}" if why else evidence.reason
         return Verdict("failed", reason + named, worst, bound, basis)
-    trace = rollout.realtime
-    if trace is not None and len(trace.applied_from) and (trace.applied_from < 0).all():
+    if evidence.never_commanded:
         return Verdict(
             "degraded", "the arms never received a command (every answer dropped)" + named, worst, bound, basis
         )

@@ -38,7 +38,8 @@ from qpbench.core.catalogue import MODES
 from qpbench.core.channel import ChannelSettings
 from qpbench.core.compile_clock import compile_record, compile_since
 from qpbench.core.errors import QPBenchError
-from qpbench.core.records import Rollout, auto_record_every, kept_rollout
+from qpbench.core.heap import release
+from qpbench.core.records import Rollout, auto_record_every
 from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
 from qpbench.engine.admission import AdmittedEntry, admit_entries, resolve_noise
@@ -56,8 +57,9 @@ from qpbench.engine.replay import NoReferenceError, default_cache_dir, reference
 from qpbench.engine.rundir import Checkpoints, OutputDirectory, OutputDirectoryError
 from qpbench.engine.simulate import failed_rollout, rollout
 from qpbench.engine.solver_config import SolverEntry, resolve_solvers
+from qpbench.model.arms import build_arms
 from qpbench.model.instance import instantiate
-from qpbench.report.run import open_loop_table, render, summary_frame, write_run
+from qpbench.report.run import RolloutRecord, as_records, open_loop_table, render, summary_frame, write_run
 from qpbench.spec.problem import Problem, check_unique_overrides, load_problem
 
 #: Status of a rollout an interrupt (Ctrl-C) stopped before it finished.
@@ -175,9 +177,10 @@ class RunResult:
         spec: the run's :class:`RunSpec`.
         rollouts: one closed-loop :class:`qpbench.engine.simulate.Rollout` per solver (empty without a
             closed loop); an interrupted run has the unfinished ones with status ``interrupted``.
-            With an output directory, once it is written, each at the steps its records keep
-            (:func:`qpbench.core.records.kept_rollout`, ``record_every``; every step at 1): the
-            summary (:attr:`summary`) was computed from every step before.
+            With an output directory, each at the steps its records keep
+            (:func:`qpbench.core.records.kept_rollout`, ``record_every``; every step at 1) from
+            when it finished (:attr:`records`): the summary (:attr:`summary`) and the team's
+            records of every step were made from every step before.
         replays: the open-loop runs (:class:`qpbench.engine.harness.OpenLoopRun`; warm and cold where
             a backend warm starts).
         theory: the theory-vs-measured table, or None.
@@ -216,6 +219,10 @@ class RunResult:
     rss_at_check: int | None = None  # bytes: this process's resident memory when it was admitted
     admitted: list[AdmittedEntry] = field(default_factory=list)
     kernel_compilation: dict[str, float | int] | None = None
+    #: with an output directory, each rollout's record (:class:`qpbench.report.run.RolloutRecord`:
+    #: its summary row, its team table of every step and its kept steps, made from every step as it
+    #: finished), else None
+    records: list[RolloutRecord] | None = field(default=None, repr=False)
     _summary: pd.DataFrame | None = field(default=None, repr=False)
     _solvers: dict[str, dict[str, Any]] | None = field(default=None, repr=False)
 
@@ -233,7 +240,8 @@ class RunResult:
     def summary(self) -> pd.DataFrame:
         """The closed-loop summary, one row per rollout (:func:`qpbench.report.summary_frame`)."""
         if self._summary is None:
-            self._summary = summary_frame(self.spec.problem, self.rollouts)
+            records = self.records if self.records is not None else self.rollouts
+            self._summary = summary_frame(self.spec.problem, records)
         return self._summary
 
     @property
@@ -451,6 +459,7 @@ def execute(
                 _say_resumed(result, checkpoints, say)
                 result.interrupted = True
                 result.rollouts, result.replays = _finished(spec, result.admitted, checkpoints)
+                result.records = None  # (made from the finished rollouts when written)
                 result.notes.append(
                     "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
                     "again to resume from the finished ones"
@@ -493,27 +502,58 @@ class ClosedLoopRun:
     def run(self, result: RunResult, instance, noise, twins: dict[str, Rollout] | None) -> None:
         """Run every admitted entry from ``instance``, say each rollout that did not complete, and
         add the theory rows (of the resolved ``noise``; ``twins``: the noise-free twins' cache)
-        and the limits' costs."""
+        and the limits' costs. With an output directory, each rollout is kept as its
+        :class:`~qpbench.report.run.RolloutRecord` once it finishes (those the theory rows or the
+        limits' costs read whole, once they are made)."""
         spec, problem = self.spec, self.spec.problem
-        result.rollouts = closed_loop(problem, self.admitted, instance, self.progress, spec.guard, self.checkpoints)
-        for run in result.rollouts:
+        whole = self.read_whole(noise)
+        finished = None
+        if spec.out is not None:
+            arms = build_arms(problem) if problem.limits is not None else None
+
+            def finished(run: Rollout):
+                return run if run.solver in whole else RolloutRecord.of(problem, run, spec.record_every, arms)
+
+        kept = closed_loop(
+            problem, self.admitted, instance, self.progress, spec.guard, self.checkpoints, finished=finished
+        )
+        rollouts = [item.rollout if isinstance(item, RolloutRecord) else item for item in kept]
+        for run in rollouts:
             if not run.completed:
                 where = f" at step {run.failed_step}" if run.failed_step is not None else ""
                 self.say(f"qpbench: {run.solver}: {run.status}{where}: {run.reason}")
         if spec.theory:
-            result.theory = _theory(spec, noise, self.admitted, result.rollouts, instance, twins)
-        if (
-            spec.limit_costs and problem.limits is not None and problem.collision is None
-        ):  # (cost loops: exact-structured)
-            base = next(
-                (
-                    run
-                    for entry, run in zip(spec.solvers, result.rollouts)
-                    if entry.backend == COST_BACKEND and not entry.settings
-                ),
-                None,
-            )
+            result.theory = _theory(spec, noise, self.admitted, rollouts, instance, twins)
+        if self.costs:
+            base = next((run for item, run in zip(self.admitted, rollouts) if _cost_base(item)), None)
             result.limit_costs = limit_costs(problem, base, noise=spec.noise, instance=instance)
+        result.rollouts = rollouts
+        if spec.out is not None:  # (the ones read whole, recorded now)
+            result.records = as_records(problem, kept, spec.record_every)
+            result.rollouts = [record.rollout for record in result.records]
+
+    @property
+    def costs(self) -> bool:
+        """Whether the run measures what each limit type costs (cost loops: exact-structured)."""
+        problem = self.spec.problem
+        return self.spec.limit_costs and problem.limits is not None and problem.collision is None
+
+    def read_whole(self, noise) -> set[str]:
+        """The labels of the rollouts the theory rows (:func:`_theory`: linear-activation ``ntznn``
+        and ``znn`` under dynamics noise) or the limits' costs (their base) read at every step."""
+        theory = (
+            self.spec.theory and noise is not None and noise.channel == "dynamics" and noise.model.kind in THEORY_MODELS
+        )
+        return {
+            item.backend.label
+            for item in self.admitted
+            if (theory and linear_activation(item.entry, item.backend)) or (self.costs and _cost_base(item))
+        }
+
+
+def _cost_base(item: AdmittedEntry) -> bool:
+    """Whether ``item`` is the limits' costs' base rollout (:data:`COST_BACKEND`, its defaults)."""
+    return item.entry.backend == COST_BACKEND and not item.entry.settings
 
 
 def _open_loop(
@@ -587,11 +627,13 @@ def _write(result: RunResult, output) -> None:
     """The run's records, tables, ``run.json`` and ``report.md`` in ``output``'s staging
     directory, then the staging directory in place of the output (discarded on any error)."""
     spec = result.spec
+    if result.records is None:
+        result.records = as_records(spec.problem, result.rollouts, spec.record_every)
     try:
         result._summary = write_run(
             output.staging,
             spec.problem,
-            result.rollouts,
+            result.records,
             result.solvers,
             spec.threads,
             spec.record_every,
@@ -611,8 +653,8 @@ def _write(result: RunResult, output) -> None:
             limit_costs=result.limit_costs,
             draw=False,
         )
-        # written, with the summary of every step: each rollout kept at its recorded steps only
-        result.rollouts = [kept_rollout(run, spec.record_every) for run in result.rollouts]
+        result.rollouts = [record.rollout for record in result.records]  # (at their kept steps)
+        release(collect=True)  # (the loops' garbage, the reference sequence's among it, before the report)
         render(output.staging)  # (from the files, as qpbench report DIR)
         output.commit()
     except OSError as exc:  # a full disk, a folder gone read-only: the finished pieces stay checkpointed

@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -22,6 +23,7 @@ from qpbench.backends import FAILED
 from qpbench.core.arguments import check_steps
 from qpbench.core.budget import TimeBudget
 from qpbench.core.datafile import DataFileError, NpzData, json_field, text_array
+from qpbench.core.heap import release
 from qpbench.core.records import ROLLOUT_OPTIONAL, ROLLOUT_SCHEMA, Rollout, rollout_arrays, rollout_from_arrays
 from qpbench.engine.admission import AdmittedEntry, admit_entries
 from qpbench.engine.admission import run_settings as run_settings  # (re-exported: imported from here too)
@@ -236,7 +238,8 @@ def closed_loop(
     guard: Guard | None = None,
     checkpoints: Checkpoints | None = None,
     noise="problem",
-) -> list[Rollout]:
+    finished: Callable[[Rollout], Any] | None = None,
+) -> list:
     """One rollout per solver, every solver from the same initial state.
 
     ``entries`` are the closed loop's admitted entries (:func:`qpbench.engine.admission.admit_entries`,
@@ -249,6 +252,10 @@ def closed_loop(
     reused when the run is resumed. A backend that wrote into the data every snapshot shares
     (around numpy's read-only flags) fails its rollout, and the next solver gets a fresh
     instance.
+
+    ``finished(run)`` is what the list keeps of each finished (or resumed) rollout, made before the
+    next one starts (a run with an output directory keeps its records and lets go of the rollout's
+    arrays of every step: :class:`qpbench.report.run.RolloutRecord`); None keeps the rollout.
     """
     guard = guard or Guard()
     instance = instance or instantiate(problem)
@@ -256,7 +263,7 @@ def closed_loop(
     for item in admitted(problem, entries, "closed", guard, noise):
         saved = load_rollout(checkpoints, item.label, problem) if checkpoints is not None else None
         if saved is not None:
-            runs.append(saved)
+            runs.append(saved if finished is None else finished(saved))
             continue
         backend, admission = item.backend, item.admission
         tick = progress(item.label, problem.steps + 1) if progress else None
@@ -283,5 +290,10 @@ def closed_loop(
             tick(-1)
         if checkpoints is not None:
             save_rollout(checkpoints, run)
-        runs.append(run)
+        if finished is not None:  # (the rollout of every step goes before the next one is recorded)
+            runs.append(finished(run))
+            del run
+            release(collect=True)  # (a loop's recorder is freed with the cycles it sits in)
+        else:
+            runs.append(run)
     return runs

@@ -22,26 +22,29 @@ import math
 import os
 import shutil
 import string
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 
 from qpbench.analysis.binding import active_shares, rollout_activity
 from qpbench.analysis.infeasibility import closed_loop_stop
 from qpbench.analysis.metrics import RANK_TOLERANCE, REALTIME_COLUMNS, open_loop_summary, summarize, verdict_columns
 from qpbench.analysis.theory import GAUSSIAN_CONFIDENCE
 from qpbench.analysis.timing import TIMING_COLUMNS
-from qpbench.analysis.verdict import REFERENCE_SOLVERS
+from qpbench.analysis.verdict import REFERENCE_SOLVERS, Evidence
 from qpbench.analysis.violations import trajectory_violations
 from qpbench.core.atomic import write_text, write_with
 from qpbench.core.environment import machine, machine_load, package_versions
 from qpbench.core.errors import RecordFileError
+from qpbench.core.heap import frozen, release
 from qpbench.core.records import (
     Rollout,
     arms_table,
-    kept_steps,
+    kept_rollout,
     replay_table,
     rollout_from_frame,
     rollout_schemas,
@@ -130,28 +133,79 @@ SUMMARY_COLUMNS = [
 TIMING_COLUMNS = ("solve_time_us", "convert_time_us", "build_time_us")
 
 
-def summary_frame(problem: Problem, rollouts: list[Rollout]) -> pd.DataFrame:
-    """One row per rollout, with the columns of :data:`SUMMARY_COLUMNS`."""
+@dataclass
+class RolloutRecord:
+    """A finished closed-loop rollout as a run with an output directory keeps it (docs/outputs.md),
+    made from every step when it finishes (:meth:`of`), so that the run lets go of its arrays of
+    every step (44 MB a rollout on the pentagram) before the next rollout starts.
+
+    Attributes:
+        rollout: the rollout at its kept steps (:func:`qpbench.core.records.kept_rollout`: what
+            ``arms.parquet`` holds of it; every step at ``record_every = 1``).
+        team: its team table at every step (:func:`qpbench.core.records.team_table`: its rows of
+            ``steps.parquet``).
+        row: its summary row from every step (:func:`summary_row`: the verdict judged without the
+            reference loop).
+        evidence: what its verdict reads of every step (:class:`qpbench.analysis.verdict.Evidence`),
+            judged again by :func:`summary_frame` once the run's reference loop is known.
+    """
+
+    rollout: Rollout
+    team: pa.Table
+    row: dict[str, Any]
+    evidence: Evidence
+
+    @classmethod
+    def of(cls, problem: Problem, rollout: Rollout, record_every: int, arms=None) -> RolloutRecord:
+        """The record of ``rollout`` (every step) on ``problem`` at ``record_every`` (``arms``: the
+        problem's :func:`qpbench.model.arms.build_arms`, built here when None and needed)."""
+        row = summary_row(problem, rollout, arms)
+        return cls(kept_rollout(rollout, record_every), team_table(rollout), row, Evidence.of(rollout))
+
+
+def as_records(problem: Problem, rollouts: list, record_every: int) -> list[RolloutRecord]:
+    """``rollouts`` (rollouts of every step, or :class:`RolloutRecord`) as records, in order."""
+    arms = build_arms(problem) if problem.limits is not None else None
+    return [r if isinstance(r, RolloutRecord) else RolloutRecord.of(problem, r, record_every, arms) for r in rollouts]
+
+
+def summary_row(problem: Problem, r: Rollout, arms=None) -> dict[str, Any]:
+    """The summary row of one rollout of every step (:data:`SUMMARY_COLUMNS`), judged without the
+    reference loop (:func:`summary_frame` judges it against the run's): the metrics of
+    :func:`qpbench.analysis.metrics.summarize` and, with joint limits, the infeasibility of a hard
+    task's stop, the violations of the recorded trajectory whatever drove it and the share of steps
+    each limit type binds (``arms``: the problem's, built when None)."""
     m = problem.metrics
-    rows = [summarize(r, m.transient, m.warmup_steps, m.success_error, problem.duration) for r in rollouts]
-    if problem.limits is not None and problem.limits.task == "hard":  # qpbench.analysis.infeasibility
-        for row, r in zip(rows, rollouts):
-            row["infeasibility"] = closed_loop_stop(problem, r)
-    if problem.limits is not None:  # the recorded trajectory against the joint limits, whatever drove it
-        team = stacked_limits(problem.limits, team_joint_limits([problem.robots[name] for name in problem.arms.robot]))
-        for row, r in zip(rows, rollouts):
-            over = trajectory_violations(r.q, r.qd, r.qdd, team) if r.q.size else {"any": np.zeros(0, bool)}
-            row["limit_violation_steps"] = int(over["any"].sum())
-            row.update(violation_columns(r, team))
-    reference = reference_error(rollouts, rows)
+    row = summarize(r, m.transient, m.warmup_steps, m.success_error, problem.duration)
+    if problem.limits is None:
+        return row
+    if problem.limits.task == "hard":  # qpbench.analysis.infeasibility
+        row["infeasibility"] = closed_loop_stop(problem, r)
+    team = stacked_limits(problem.limits, team_joint_limits([problem.robots[name] for name in problem.arms.robot]))
+    over = trajectory_violations(r.q, r.qd, r.qdd, team) if r.q.size else {"any": np.zeros(0, bool)}
+    row["limit_violation_steps"] = int(over["any"].sum())
+    row.update(violation_columns(r, team))
+    if r.qdd.size:  # qpbench.analysis.binding
+        row.update(active_shares(rollout_activity(problem, r, arms=arms if arms is not None else build_arms(problem))))
+    return row
+
+
+def summary_frame(problem: Problem, rollouts: list) -> pd.DataFrame:
+    """One row per rollout (of every step, or its :class:`RolloutRecord`), with the columns of
+    :data:`SUMMARY_COLUMNS`: each rollout's :func:`summary_row`, judged against the run's
+    reference loop when it has one (:func:`reference_error`)."""
+    arms = build_arms(problem) if problem.limits is not None and any(isinstance(r, Rollout) for r in rollouts) else None
+    rows, evidence, kept = [], [], []
+    for r in rollouts:
+        record = r if isinstance(r, RolloutRecord) else None
+        rows.append(dict(record.row) if record else summary_row(problem, r, arms))
+        evidence.append(record.evidence if record else Evidence.of(r))
+        kept.append(record.rollout if record else r)
+    reference = reference_error(kept, rows)
     if reference is not None:  # the reference loop does not track: tracking judged against it
-        for row, r in zip(rows, rollouts):
-            row.update(verdict_columns(r, row["tracking_error_max"], m.success_error, reference))
-    if problem.limits is not None and rollouts:  # qpbench.analysis.binding
-        arms = build_arms(problem)
-        for row, r in zip(rows, rollouts):
-            if r.qdd.size:
-                row.update(active_shares(rollout_activity(problem, r, arms=arms)))
+        success_error = problem.metrics.success_error
+        for row, seen in zip(rows, evidence):
+            row.update(verdict_columns(seen, row["tracking_error_max"], success_error, reference))
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
 
 
@@ -272,7 +326,7 @@ DATA_FILES = [
 def write_run(
     out_dir: Path,
     problem: Problem,
-    rollouts: list[Rollout],
+    rollouts: list,
     solvers: dict[str, dict[str, Any]],
     threads: int,
     record_every: int = 1,
@@ -287,9 +341,11 @@ def write_run(
     """Write the records and tables of a run into ``out_dir``, then :func:`render` the report
     (``draw = False``: the caller renders it, once it has let go of what the report does not read).
 
-    ``record_every`` thins the per-arm records (``arms.parquet``, :func:`kept_steps`) and the open
-    loop's accuracy metrics; ``steps.parquet`` keeps the team's scalars of every step, and the
-    summaries use every step. Each file is written one rollout (or replay) at a time.
+    ``rollouts`` are the closed loop's rollouts of every step, or their :class:`RolloutRecord`
+    (made at this ``record_every``, as each finished). ``record_every`` thins the per-arm records
+    (``arms.parquet``, :func:`qpbench.core.records.kept_steps`) and the open loop's accuracy
+    metrics; ``steps.parquet`` keeps the team's scalars of every step, and the summaries use every
+    step. Each file is written one rollout (or replay) at a time.
     ``run.json`` records ``run_id``, the SHA-256 of each data file (so that :func:`render`
     refuses files of another run) and the entries of ``extra`` (the guard, notes, the run's
     ``kernel_compilation``);
@@ -301,11 +357,12 @@ def write_run(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     modes = []
-    summary = summary_frame(problem, rollouts)
-    if rollouts:
+    records = as_records(problem, rollouts, record_every)
+    summary = summary_frame(problem, records)
+    if records:
         modes.append("closed-loop")
         write_with(out_dir / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False, float_format="%.6g"))
-        _write_rollouts(out_dir, rollouts, record_every)
+        _write_rollouts(out_dir, records)
     if open_runs:
         modes.append("open-loop")
         table = open_loop_table(problem, open_runs)
@@ -320,7 +377,7 @@ def write_run(
     if limit_costs is not None and len(limit_costs):
         write_with(out_dir / "limit_costs.csv", lambda tmp: limit_costs.to_csv(tmp, index=False, float_format="%.6g"))
     meta = run_metadata(problem, solvers, threads, record_every, timer_overhead_ns, tuple(modes))
-    ran = [r for r in rollouts if r.q_desired.size]
+    ran = [record.rollout for record in records if record.rollout.q_desired.size]
     meta["q_desired"] = ran[0].q_desired.tolist() if ran else None
     meta["joints_per_arm"] = ran[0].joints_per_arm if ran else None
     meta["kind"] = "run"
@@ -333,19 +390,19 @@ def write_run(
     return summary
 
 
-def _write_rollouts(out_dir: Path, rollouts: list[Rollout], record_every: int) -> None:
-    """``steps.parquet`` (:func:`qpbench.core.records.team_table`, every step) and ``arms.parquet``
-    (:func:`qpbench.core.records.arms_table` at :func:`qpbench.core.records.kept_steps`), one
+def _write_rollouts(out_dir: Path, records: list[RolloutRecord]) -> None:
+    """``steps.parquet`` (each record's team table, every step) and ``arms.parquet``
+    (:func:`qpbench.core.records.arms_table` of each record's rollout, at its kept steps), one
     rollout at a time."""
-    schemas = list(rollout_schemas(rollouts))
+    schemas = list(rollout_schemas([record.rollout for record in records]))
     write_with(
         out_dir / "steps.parquet",
-        lambda tmp: write_tables(tmp, (team_table(r) for r in rollouts), [team for team, _ in schemas]),
+        lambda tmp: write_tables(tmp, (record.team for record in records), [team for team, _ in schemas]),
     )
     write_with(
         out_dir / "arms.parquet",
         lambda tmp: write_tables(
-            tmp, (arms_table(r, kept_steps(r, record_every)) for r in rollouts), [arms for _, arms in schemas]
+            tmp, (arms_table(record.rollout) for record in records), [arms for _, arms in schemas]
         ),
     )
 
@@ -429,12 +486,10 @@ def render(out_dir: str | Path) -> Path:
     out_dir = Path(out_dir)
     meta = read_meta(out_dir)
     check_files(out_dir, meta, DATA_FILES)
-    summary, (team, steps) = read_table(out_dir, "summary.csv"), _records(out_dir)
-    table, replays = read_table(out_dir, "open_loop.csv"), read_table(out_dir, "open_loop.parquet")
-    pairs = (("summary.csv", "steps.parquet", team), ("open_loop.csv", "open_loop.parquet", replays))
-    for table_name, records, got in pairs:
-        if got is None and (out_dir / table_name).is_file():  # a pruned reference report (qpbench.report.reference)
-            raise FileNotFoundError(
+    summary, table = read_table(out_dir, "summary.csv"), read_table(out_dir, "open_loop.csv")
+    for table_name, records in (("summary.csv", "steps.parquet"), ("open_loop.csv", "open_loop.parquet")):
+        if (out_dir / table_name).is_file() and not (out_dir / records).is_file():  # a pruned reference report
+            raise FileNotFoundError(  # (qpbench.report.reference)
                 f"{out_dir}: {records} is not here ({table_name} is), and the figures are "
                 f"drawn from it; regenerate the run (the command is in {out_dir / 'report.md'})"
             )
@@ -445,37 +500,47 @@ def render(out_dir: str | Path) -> Path:
     figures_dir.mkdir()
     figures: list[tuple[str, str]] = []
     stage = "summary.csv with steps.parquet, arms.parquet and run.json"
-    try:
-        if summary is not None and steps is not None and team is not None:
-            figures += _closed_loop_figures(meta, summary, steps, team, figures_dir)
-        stage = "open_loop.csv with open_loop.parquet and run.json"
-        if table is not None and replays is not None:
-            figures += _open_loop_figures(meta, table, replays, figures_dir)
-        stage = "run.json with the tables"
-        text = render_markdown(meta, summary, table, theory, figures)
-        if "limits" in meta["resolved_problem"]:  # joint limits: their section (qpbench.report.limits)
-            text = (
-                text.rstrip("\n")
-                + "\n\n"
-                + limits_section(meta, summary, steps, table, replays, figures_dir, costs)
-                + "\n"
-            )
-        if "collision" in meta["resolved_problem"]:  # collision rows: their section (qpbench.report.collision)
-            text = text.rstrip("\n") + "\n\n" + collision_section(meta, summary, steps) + "\n"
+    with frozen():  # (what is alive now left out of the collections of what the figures leave)
+        try:  # (each Parquet file read when its part is drawn, let go when no later part reads it)
+            team, steps = _records(out_dir)
+            release()  # (the Arrow buffers the tables were read through)
+            if summary is not None and steps is not None and team is not None:
+                figures += _closed_loop_figures(meta, summary, steps, team, figures_dir)
+            if "limits" not in meta["resolved_problem"] and "collision" not in meta["resolved_problem"]:
+                team = steps = None  # (only the limits' and the collision's sections read them again)
+                release(collect=True)
+            replays = read_table(out_dir, "open_loop.parquet")
+            release()
+            stage = "open_loop.csv with open_loop.parquet and run.json"
+            if table is not None and replays is not None:
+                figures += _open_loop_figures(meta, table, replays, figures_dir)
+            stage = "run.json with the tables"
+            text = render_markdown(meta, summary, table, theory, figures)
+            if "limits" in meta["resolved_problem"]:  # joint limits: their section (qpbench.report.limits)
+                text = (
+                    text.rstrip("\n")
+                    + "\n\n"
+                    + limits_section(meta, summary, steps, table, replays, figures_dir, costs)
+                    + "\n"
+                )
+            if "collision" in meta["resolved_problem"]:  # collision rows: their section (qpbench.report.collision)
+                text = text.rstrip("\n") + "\n\n" + collision_section(meta, summary, steps) + "\n"
 
-        text += run_section(out_dir, meta, summary)
-        text += warm_start_section(meta, replays, figures_dir)  # qpbench.report.warm_start
-        old = out_dir / f".figures-old-{os.getpid()}"
-        if (out_dir / "figures").exists():
-            os.replace(out_dir / "figures", old)
-        os.replace(figures_dir, out_dir / "figures")
-        shutil.rmtree(old, ignore_errors=True)
-    except (KeyError, ValueError, TypeError, IndexError, AttributeError) as exc:
-        raise RecordFileError(
-            f"{out_dir}: the records do not fit together ({stage}: {type(exc).__name__}: {str(exc)[:200]}); {_REDO}"
-        ) from None
-    finally:
-        shutil.rmtree(figures_dir, ignore_errors=True)
+            text += run_section(out_dir, meta, summary)
+            text += warm_start_section(meta, replays, figures_dir)  # qpbench.report.warm_start
+            old = out_dir / f".figures-old-{os.getpid()}"
+            if (out_dir / "figures").exists():
+                os.replace(out_dir / "figures", old)
+            os.replace(figures_dir, out_dir / "figures")
+            shutil.rmtree(old, ignore_errors=True)
+        except RecordFileError:  # (a file that cannot be read names itself)
+            raise
+        except (KeyError, ValueError, TypeError, IndexError, AttributeError) as exc:
+            raise RecordFileError(
+                f"{out_dir}: the records do not fit together ({stage}: {type(exc).__name__}: {str(exc)[:200]}); {_REDO}"
+            ) from None
+        finally:
+            shutil.rmtree(figures_dir, ignore_errors=True)
     write_text(out_dir / "report.md", text)
     return out_dir / "report.md"
 
@@ -488,6 +553,20 @@ def _solve_times_us(team: pd.DataFrame) -> np.ndarray:
     return team["solve_time_us"].to_numpy(dtype=float)  # (a directory of the long format)
 
 
+def _solver_figures(label: str, r: Rollout, point_task: bool, figures_dir: Path) -> list[tuple[str, str]]:
+    """One solver's figures from its rollout ``r`` (the kept steps): Fig. 1 (a point task) or Fig. 3,
+    and Fig. 4; their captions and file names."""
+    safe = label.replace(":", "-").replace(" ", "_").replace("(", "").replace(")", "")
+    if point_task:
+        point_to_point_figure(r, figures_dir / f"fig1_{safe}.png")
+        made = [(f"Fig. 1 ({label}): paths, distance to the point, joint accelerations", f"fig1_{safe}.png")]
+    else:
+        tracking_figure(r, figures_dir / f"fig3_{safe}.png")
+        made = [(f"Fig. 3 ({label}): X-Y paths, tracking errors, end-effector speed, joints", f"fig3_{safe}.png")]
+    performance_figure(r, figures_dir / f"fig4_{safe}.png")
+    return [*made, (f"Fig. 4 ({label}): ||qd_i||, ||qdd_i||, joint drift", f"fig4_{safe}.png")]
+
+
 def _closed_loop_figures(meta, summary, steps, team, figures_dir: Path) -> list[tuple[str, str]]:
     """The closed-loop figures: per solver from its per-arm rows (the kept steps), the runtime
     ECDF from the team table's solve times (every step)."""
@@ -495,30 +574,22 @@ def _closed_loop_figures(meta, summary, steps, team, figures_dir: Path) -> list[
     point_task = meta["resolved_problem"]["path"]["kind"] == "point"
     q_desired = np.array(meta.get("q_desired") or [])
     times = {}
-    by_solver = dict(tuple(steps.groupby("solver", sort=False)))
-    team_by_solver = dict(tuple(team.groupby("solver", sort=False)))
+    by_solver, team_by_solver = steps.groupby("solver", sort=False), team.groupby("solver", sort=False)
+    drawn, timed = set(by_solver.groups), set(team_by_solver.groups)  # (each solver's rows taken in turn)
     for _, row in summary.iterrows():
         label = row["solver"]
-        rows = by_solver.get(label)
+        rows = by_solver.get_group(label) if label in drawn else None
         if rows is None or rows.empty or rows["step"].nunique() < 2:
             continue
-        own = team_by_solver.get(label)
+        own = team_by_solver.get_group(label) if label in timed else None
         if own is not None and "rd_x" not in rows.columns and "rd_x" in own.columns:  # (the desired path)
             rows = rows.merge(own[["step", "rd_x", "rd_y", "rd_z"]], on="step", how="left")
         r = rollout_from_frame(rows, row.to_dict(), q_desired, meta["problem"], meta.get("joints_per_arm"))
-        safe = label.replace(":", "-").replace(" ", "_").replace("(", "").replace(")", "")
-        if point_task:
-            point_to_point_figure(r, figures_dir / f"fig1_{safe}.png")
-            made.append((f"Fig. 1 ({label}): paths, distance to the point, joint accelerations", f"fig1_{safe}.png"))
-        else:
-            tracking_figure(r, figures_dir / f"fig3_{safe}.png")
-            made.append(
-                (f"Fig. 3 ({label}): X-Y paths, tracking errors, end-effector speed, joints", f"fig3_{safe}.png")
-            )
-        performance_figure(r, figures_dir / f"fig4_{safe}.png")
-        made.append((f"Fig. 4 ({label}): ||qd_i||, ||qdd_i||, joint drift", f"fig4_{safe}.png"))
-        if label in team_by_solver:
-            times[label] = _solve_times_us(team_by_solver[label])[meta.get("warmup_steps", 0) :]
+        made += _solver_figures(label, r, point_task, figures_dir)
+        del r, rows
+        release(collect=True)  # (the closed figures' memory, before the next solver's)
+        if own is not None:
+            times[label] = _solve_times_us(own)[meta.get("warmup_steps", 0) :]
     realtime = meta["resolved_problem"].get("realtime")
     if times:
         runtime_ecdf_figure(
@@ -535,14 +606,16 @@ def _closed_loop_figures(meta, summary, steps, team, figures_dir: Path) -> list[
 
 def _open_loop_figures(meta, table, replays, figures_dir: Path) -> list[tuple[str, str]]:
     times = {}
-    for label, rows in replays.groupby("solver"):
+    for label, rows in replays[["solver", "step", "status", "solve_time_us"]].groupby("solver"):
         solved = rows[rows["status"] == "solved"].sort_values("step")
         times[label] = solved["solve_time_us"].to_numpy()[meta.get("warmup_steps", 0) :]
+    release()
     runtime_ecdf_figure(
         times,
         figures_dir / "runtime_open_loop.png",
         f"{meta['problem']}, open loop (same QPs for every solver): per-step solve time",
     )
+    release(collect=True)
     points = [
         (row["solver"], row["solve_time_median_us"], row["primal_error_rel_median"]) for _, row in table.iterrows()
     ]
