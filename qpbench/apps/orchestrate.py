@@ -654,6 +654,8 @@ def _write(result: RunResult, output) -> None:
             draw=False,
         )
         result.rollouts = [record.rollout for record in result.records]  # (at their kept steps)
+        for record in result.records:  # (written: steps.parquet holds the team tables)
+            record.team = None
         release(collect=True)  # (the loops' garbage, the reference sequence's among it, before the report)
         render(output.staging)  # (from the files, as qpbench report DIR)
         output.commit()

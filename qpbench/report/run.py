@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from qpbench.analysis.binding import active_shares, rollout_activity
 from qpbench.analysis.infeasibility import closed_loop_stop
@@ -143,7 +144,7 @@ class RolloutRecord:
         rollout: the rollout at its kept steps (:func:`qpbench.core.records.kept_rollout`: what
             ``arms.parquet`` holds of it; every step at ``record_every = 1``).
         team: its team table at every step (:func:`qpbench.core.records.team_table`: its rows of
-            ``steps.parquet``).
+            ``steps.parquet``), until it is written (None after: the run lets go of it).
         row: its summary row from every step (:func:`summary_row`: the verdict judged without the
             reference loop).
         evidence: what its verdict reads of every step (:class:`qpbench.analysis.verdict.Evidence`),
@@ -151,7 +152,7 @@ class RolloutRecord:
     """
 
     rollout: Rollout
-    team: pa.Table
+    team: pa.Table | None
     row: dict[str, Any]
     evidence: Evidence
 
@@ -422,15 +423,17 @@ REQUIRED_COLUMNS = {
 _REDO = "run the command that wrote this directory again (or delete the file to leave its part out)"
 
 
-def read_table(out_dir: Path, name: str):
+def read_table(out_dir: Path, name: str, keep=None):
     """A table of the run directory (None when absent); :class:`RecordFileError` naming the file
-    when it cannot be read or lacks a column the report needs."""
+    when it cannot be read or lacks a column the report needs. ``keep(column)``: a Parquet file's
+    columns read (None: all)."""
     path = out_dir / name
     if not path.exists():
         return None
     try:
         if name.endswith(".parquet"):
-            frame = pd.read_parquet(path)
+            columns = None if keep is None else [c for c in pq.read_schema(path).names if keep(c)]
+            frame = pd.read_parquet(path, columns=columns)
         elif name == "theory.csv":
             frame = pd.read_csv(path, converters={"note": str})
         else:
@@ -446,14 +449,24 @@ def read_table(out_dir: Path, name: str):
     return frame
 
 
+#: The columns of the team table (``steps.parquet``) the report reads: the closed loop's figures'
+#: (the desired path, the solve times, the real-time trace), and ``arm`` (a long-format file's).
+TEAM_READ = ("solver", "step", "t", "arm", "rd_x", "rd_y", "rd_z", "solve_time_ns", "solve_time_us")
+
+
+def _team_column(name: str) -> bool:
+    """Whether the report reads the column ``name`` of ``steps.parquet`` (:data:`TEAM_READ`, ``rt_*``)."""
+    return name in TEAM_READ or name.startswith("rt_")
+
+
 def _records(out_dir: Path) -> tuple[pd.DataFrame | None, pd.DataFrame | None]:
-    """The closed loop's team table (``steps.parquet``, every step) and per-arm table
-    (``arms.parquet``, the kept steps); a directory written before the two were split has one
-    long ``steps.parquet`` (every recorded step and arm), read as both."""
-    team, arms = read_table(out_dir, "steps.parquet"), read_table(out_dir, "arms.parquet")
+    """The closed loop's team table (``steps.parquet``, every step, the columns the report reads)
+    and per-arm table (``arms.parquet``, the kept steps); a directory written before the two were
+    split has one long ``steps.parquet`` (every recorded step and arm), read whole as both."""
+    team, arms = read_table(out_dir, "steps.parquet", keep=_team_column), read_table(out_dir, "arms.parquet")
     if arms is None and team is not None and "arm" in team.columns:
-        arms = team
-        team = team.drop_duplicates(["solver", "step"])
+        arms = read_table(out_dir, "steps.parquet")
+        team = arms.drop_duplicates(["solver", "step"])
     return team, arms
 
 
