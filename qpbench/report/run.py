@@ -459,6 +459,16 @@ def _team_column(name: str) -> bool:
     return name in TEAM_READ or name.startswith("rt_")
 
 
+#: The columns of ``open_loop.parquet`` the report reads of a problem without limits (the runtime
+#: distributions and the warm start's section; the limits' section reads every column).
+REPLAY_READ = ("solver", "backend", "warm_start", "step", "t", "status", "reason", "solve_time_us", "iterations")
+
+
+def _replay_column(meta: dict[str, Any]):
+    """Which columns of ``open_loop.parquet`` the report reads (None: all, with joint limits)."""
+    return None if "limits" in meta["resolved_problem"] else REPLAY_READ.__contains__
+
+
 def _records(out_dir: Path) -> tuple[pd.DataFrame | None, pd.DataFrame | None]:
     """The closed loop's team table (``steps.parquet``, every step, the columns the report reads)
     and per-arm table (``arms.parquet``, the kept steps); a directory written before the two were

@@ -9,11 +9,12 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
+from qpbench.analysis.timing import TIMING_COLUMNS
 from qpbench.apps.orchestrate import RunSpec, execute
 from qpbench.core import records
 from qpbench.core.records import auto_record_every, kept_steps
 from qpbench.engine.solver_config import resolve_solvers
-from qpbench.report.run import render, write_run
+from qpbench.report.run import RUNTIME_COLUMNS, RolloutRecord, render, write_run
 from qpbench.spec.problem import load_problem
 
 #: A short horizon of a limited problem (the limits section reads the per-arm records) with a
@@ -116,3 +117,43 @@ def test_a_written_run_keeps_its_rollouts_at_the_recorded_steps(tmp_path):
     assert result.summary["tracking_error_max"].iloc[0] >= np.nanmax(
         run.tracking_error[run.t >= problem.spec.metrics.transient]
     )
+
+
+def test_records_made_as_each_rollout_finishes_give_the_tables_of_every_step(result, tmp_path):
+    """A run with an output directory keeps each rollout as its :class:`RolloutRecord`, made when
+    it finishes (its summary row and verdict evidence from every step, its team table, its kept
+    steps), and lets go of its arrays of every step: the files and tables written from those
+    records are those of the rollouts of every step at ``record_every = 1``, to the digit."""
+    spec = result.spec
+    full = _write(result, tmp_path / "full", 1)
+    kept = [RolloutRecord.of(spec.problem, run, 7) for run in result.rollouts]
+    assert all(len(record.rollout.t) < len(run.t) / 3 for record, run in zip(kept, result.rollouts))
+    thin = tmp_path / "thin"
+    write_run(thin, spec.problem, kept, result.solvers, 1, 7, result.replays, None, result.timer_overhead_ns)
+    assert _tables((thin / "report.md").read_text()) == _tables((full / "report.md").read_text())
+    for name in ("summary.csv", "open_loop.csv"):
+        assert (thin / name).read_bytes() == (full / name).read_bytes()
+    pd.testing.assert_frame_equal(*(pd.read_parquet(d / "steps.parquet") for d in (thin, full)))
+    # the kept steps' rows of every arm, as the rows of every step have them
+    arms_full, arms_thin = (pd.read_parquet(d / "arms.parquet") for d in (full, thin))
+    rows = arms_full.merge(arms_thin[["solver", "step", "arm"]], on=["solver", "step", "arm"])
+    pd.testing.assert_frame_equal(arms_thin.reset_index(drop=True), rows[arms_thin.columns].reset_index(drop=True))
+
+
+def test_a_run_with_an_output_directory_gives_the_tables_of_record_every_one(tmp_path, monkeypatch):
+    """The same run through :func:`execute` with its output directory at the default
+    ``record_every`` and at 1: every closed-loop figure of the summary that does not measure time
+    (errors, drifts, norms, verdicts, limit usage) is the same to the printed digit; the records
+    of the default run are kept rollout by rollout as they finished."""
+    monkeypatch.setattr(records, "RECORD_STEPS", 40)  # (the default thins a short horizon: every 8th step)
+    problem = load_problem(PROBLEM, [f"time.duration={DURATION}"])
+    entries = tuple(resolve_solvers("exact-structured,osqp", problem))
+    tables = {}
+    for every in (None, 1):
+        spec = RunSpec(problem, entries, mode="closed-loop", record_every=every, cache=None, out=tmp_path / f"{every}")
+        run = execute(spec, say=lambda message: None)
+        assert [record.rollout for record in run.records] == run.rollouts and all(r.team is None for r in run.records)
+        tables[every] = pd.read_csv(tmp_path / f"{every}" / "summary.csv")
+    assert auto_record_every(problem.steps) > 1
+    timed = [*RUNTIME_COLUMNS, *TIMING_COLUMNS]  # (measured: no two runs time alike)
+    pd.testing.assert_frame_equal(tables[None].drop(columns=timed), tables[1].drop(columns=timed))
