@@ -404,7 +404,15 @@ def _check_memory(spec: RunSpec, result: RunResult) -> None:
     dense = sum(1 for b in backends.values() if b.densifies and dense_solver_reason(problem, b.label) is None)
     costs = spec.closed and spec.limit_costs and problem.limits is not None
     result.memory_estimate = check_run_memory(
-        problem, len(spec.solvers), spec.record_every, spec.closed, spec.open, spec.steps, dense, costs
+        problem,
+        len(spec.solvers),
+        spec.record_every,
+        spec.closed,
+        spec.open,
+        spec.steps,
+        dense,
+        costs,
+        recorded=spec.out is not None,  # (each rollout recorded as it finishes: RolloutRecord)
     )
     result.rss_at_check = current_rss()
 

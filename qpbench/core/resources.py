@@ -34,10 +34,10 @@ against 16.2 MB estimated for ``qpbench run pentagram`` (``tests/core/test_resou
 a short run within a factor of 2).
 
 It is an estimate (Python objects, pinocchio's data, the loaded kernels and the solvers' own
-libraries and workspaces are left out), accurate to the leading terms: on ``qpbench run
-pentagram`` 576 MiB estimated against 542-551 MiB measured over the 309 MiB resident at the check
-(a peak of 851-861 MiB; 697 MiB before the records are written, ``run.json``'s ``peak_rss_mib``,
-and 727 MiB once they are, with the rollouts still held);
+libraries and workspaces are left out), accurate to the leading terms and above the measure: on
+``qpbench run pentagram``, whose rollouts are recorded as each finishes, 354 MiB estimated against
+a peak of 531-552 MiB over the about 300 MiB resident at the check (the records of six whole
+rollouts, 576 MiB estimated, before they were recorded as each finished: a peak of 816-838 MiB);
 :func:`check_memory` refuses a run whose estimate exceeds the memory available
 (``MemAvailable`` of ``/proc/meminfo``; ``$QPBENCH_MEMORY_GIB`` sets a lower budget), with the
 estimate by part and the way out.
@@ -311,9 +311,12 @@ def run_estimate(
     closed_loop: bool = True,
     open_loop: bool = False,
     dense_solvers: int = 0,
+    recorded: bool = False,
 ) -> MemoryEstimate:
     """What ``qpbench run`` allocates: :func:`problem_estimate` with the records of every
-    solver's rollout (closed loop), the steps tables written at ``record_every`` and read back by
+    solver's rollout (closed loop; ``recorded``, a run with an output directory, whose rollouts are
+    recorded as each finishes: the rollout in progress whole and each finished one at its kept
+    steps, ``1 / record_every`` of its arrays), the steps tables written at ``record_every`` and read back by
     the report, the open loop's reference sequence and replays, and the dense matrices of the
     ``dense_solvers`` solvers that densify the QP (``P`` and ``A``, twice: the dense copy handed
     over and the solver's own, ``2 x 8 (N^2 + m s N)`` each; one solver at a time)."""
@@ -329,11 +332,9 @@ def run_estimate(
         )
     if closed_loop:
         per_rollout = estimate.parts["records"]
-        estimate.add(
-            "records",
-            per_rollout * (count - 1),
-            f"{n} steps x {s} arms, {N} joints, for each of {solvers} solver(s)",
-        )
+        held = per_rollout * (count - 1) // (record_every if recorded else 1)
+        kept = f", the finished ones at every {record_every}-th step" if recorded else ""
+        estimate.add("records", held, f"{n} steps x {s} arms, {N} joints, for each of {solvers} solver(s){kept}")
         tables = 8 * (values["steps.parquet"] + values["arms.parquet"])
         estimate.add(
             "steps tables",
@@ -565,14 +566,16 @@ def check_run_memory(
     steps: int | None = None,
     dense_solvers: int = 0,
     limit_costs: bool = False,
+    recorded: bool = False,
 ) -> MemoryEstimate:
     """The hook of ``qpbench run``: refuse a run whose :func:`run_estimate` does not fit (the
     open loop's sequence counted over steps ``0..steps`` when given; ``dense_solvers`` of the
     solvers densify the QP; ``limit_costs``: the closed loops without each limit type run too,
     :func:`qpbench.engine.limit_cost.limit_costs`, each with an instance of its own beside the
-    run's: one more instance's graph, models, QP matrices and records); returns the estimate."""
+    run's: one more instance's graph, models, QP matrices and records; ``recorded``: the rollouts
+    recorded as each finishes, :func:`run_estimate`); returns the estimate."""
     size = size_of(problem)
-    estimate = run_estimate(size, solvers, record_every, closed_loop, False, dense_solvers)
+    estimate = run_estimate(size, solvers, record_every, closed_loop, False, dense_solvers, recorded)
     if limit_costs:
         instance = problem_estimate(size)
         estimate.add(

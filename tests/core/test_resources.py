@@ -144,6 +144,9 @@ def test_estimate_parts_follow_the_options():
     # the per-arm table thinned, the team's (every step, 8 bytes x TEAM_COLUMNS a step, twice) kept
     assert 2 * 8 * size.steps * TEAM_COLUMNS < thin.parts["steps tables"] < one.parts["steps tables"] / 10
     assert run_estimate(size, 3, 1).parts["records"] == 3 * one.parts["records"]
+    # rollouts recorded as each finishes (an output directory): one whole, the others at their kept steps
+    recorded = run_estimate(size, 3, 20, recorded=True).parts["records"]
+    assert recorded == one.parts["records"] + 2 * one.parts["records"] // 20
     assert "reference sequence" not in one.parts and "reference sequence" in run_estimate(size, 1, 1, True, True).parts
 
 
