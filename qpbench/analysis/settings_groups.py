@@ -87,10 +87,14 @@ def runtimes(status: Sequence[str], solve_time_ns: np.ndarray, convert_time_ns: 
     return np.where(found, seconds, TIME_LIMIT)
 
 
-def group_row(replay, group: str) -> dict[str, float]:
+def group_row(replay, group: str, warmup: int = 0) -> dict[str, float]:
     """The group's figures of one replay (:class:`qpbench.engine.replay.ReplayResult`):
-    ``success_rate`` (%), ``shgeom_time_s`` (the shifted geometric mean of its runtimes) and the
-    number of steps."""
+    ``success_rate`` (%) over every step, ``shgeom_time_s`` (the shifted geometric mean of its
+    runtimes after the first ``warmup`` steps, ``metrics.warmup_steps``, at most half of them) and
+    the number of steps. The warm-up is left out as in every runtime statistic of qpbench: with
+    qpbenchmark's shift of 10 s the mean is nearly the arithmetic mean, and a first solve that
+    loads or compiles a kernel (2 s for a structured exact solve, 3 s for NTZNN, against about
+    10 us a step after it) would decide the ratio of a 3000-step sequence alone."""
     tol = GROUPS[group]
     ok = successes(
         replay.status,
@@ -100,6 +104,7 @@ def group_row(replay, group: str) -> dict[str, float]:
         tol,
     )
     times = runtimes(replay.status, replay.solve_time_ns, replay.convert_time_ns)
+    times = times[min(max(int(warmup), 0), times.size // 2) :]
     return {
         "success_rate": 100.0 * float(ok.mean()) if ok.size else math.nan,
         "shgeom_time_s": shifted_geometric_mean(times),

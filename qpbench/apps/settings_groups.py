@@ -76,9 +76,12 @@ def group_runs(
     return out
 
 
-def rows_of(runs_by_group: dict[str, tuple[list[OpenLoopRun], dict[str, str]]]) -> list[dict[str, Any]]:
+def rows_of(
+    runs_by_group: dict[str, tuple[list[OpenLoopRun], dict[str, str]]], warmup: int = 0
+) -> list[dict[str, Any]]:
     """One row per (group, replay): ``group``, ``solver``, ``settings``, ``success_rate`` (%),
-    ``shgeom_time_s`` and ``shgeom_time_ratio`` (to the group's best) and ``steps``."""
+    ``shgeom_time_s`` (after the first ``warmup`` steps: :func:`qpbench.analysis.settings_groups.group_row`)
+    and ``shgeom_time_ratio`` (to the group's best) and ``steps``."""
     rows: list[dict[str, Any]] = []
     for group, (runs, origin) in runs_by_group.items():
         group_rows = []
@@ -91,7 +94,7 @@ def rows_of(runs_by_group: dict[str, tuple[list[OpenLoopRun], dict[str, str]]]) 
                     "group": group,
                     "solver": run.label,
                     "settings": origin.get(base, "run"),
-                    **group_row(run.result, group),
+                    **group_row(run.result, group, warmup),
                 }
             )
         for row, ratio in zip(group_rows, relative_to_best([r["shgeom_time_s"] for r in group_rows])):
@@ -108,5 +111,6 @@ def settings_group_rows(
     sequence: ReferenceSequence,
     guard: Guard | None = None,
 ) -> list[dict[str, Any]]:
-    """The rows (:func:`rows_of`) of the groups' replays (:func:`group_runs`) on ``sequence``."""
-    return rows_of(group_runs(problem, entries, groups, replays, sequence, guard))
+    """The rows (:func:`rows_of`) of the groups' replays (:func:`group_runs`) on ``sequence``, their
+    runtimes after the problem's ``metrics.warmup_steps``."""
+    return rows_of(group_runs(problem, entries, groups, replays, sequence, guard), problem.metrics.warmup_steps)

@@ -31,7 +31,8 @@ def settings_groups_section(meta: dict[str, Any]) -> list[str]:
         "As qpbenchmark computes them (`qpbench.analysis.settings_groups`): `success_rate` is the percentage of "
         "steps found (`solved`) with the primal residual, the dual residual and the duality gap all below the "
         f"group's tolerance ({tolerances}); `shgeom_time_ratio` is the shifted geometric mean of the runtimes "
-        f"(solve plus conversion, s; shift {SHIFT:g} s, a step not found counted at the time limit {TIME_LIMIT:g} s) "
+        f"(solve plus conversion, s, after the warm-up steps; shift {SHIFT:g} s, a step not found counted at the "
+        f"time limit {TIME_LIMIT:g} s) "
         "divided by the group's best. With that shift, runtimes of microseconds average almost arithmetically "
         "and a failed step weighs as much as a million solves. `settings`: `run` (the run's own), the group's "
         "configuration file whose entry the solver took, or `own` (not listed there).",

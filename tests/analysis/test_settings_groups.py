@@ -32,14 +32,14 @@ def groups():
     return group_runs(problem, entries, list(sg.GROUPS), replays, sequence)
 
 
-def _qpbenchmark(runs_by_group):
-    """qpbenchmark's Results over the same steps: one row per (step, solver, settings)."""
+def _qpbenchmark(runs_by_group, first: int = 0):
+    """qpbenchmark's Results over the same steps from ``first`` on: one row per (step, solver, settings)."""
     records = []
     for group, (runs, _) in runs_by_group.items():
         for run in runs:
             r = run.result
             times = (r.solve_time_ns + r.convert_time_ns) / 1e9
-            for k in range(len(r.status)):
+            for k in range(first, len(r.status)):
                 records.append(
                     {
                         "problem": f"step_{k}",
@@ -68,6 +68,18 @@ def test_the_figures_are_qpbenchmarks(groups):
         name = NAMES[row["group"]]
         assert row["success_rate"] == pytest.approx(success.loc[row["solver"], name], abs=1e-12)
         assert row["shgeom_time_ratio"] == pytest.approx(runtime.loc[row["solver"], name], rel=1e-12)
+
+
+def test_the_runtimes_leave_out_the_warm_up_steps(groups):
+    """With ``warmup`` steps left out (``metrics.warmup_steps``: the first solves load or compile
+    kernels), the time ratios are qpbenchmark's over the steps after them; the success rates still
+    count every step."""
+    success, _ = _qpbenchmark(groups)
+    _, runtime = _qpbenchmark(groups, first=5)
+    for row in rows_of(groups, warmup=5):
+        name = NAMES[row["group"]]
+        assert row["shgeom_time_ratio"] == pytest.approx(runtime.loc[row["solver"], name], rel=1e-12)
+        assert row["success_rate"] == pytest.approx(success.loc[row["solver"], name], abs=1e-12)
 
 
 def test_each_group_runs_the_solvers_at_its_settings():
