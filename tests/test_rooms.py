@@ -22,11 +22,9 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "qpbench"
 MAX_LINES = 80
 
-#: Functions over 80 lines, ``module: {function: lines}``, each owned by work in progress: the
-#: numba kernels and their argument lists (backends: issue 30).
-LONG_FUNCTIONS = {
-    "qpbench.backends._bounded": {"_dual_active_set": 102, "bounded_torque_arm_solves": 177},  # issue 30
-}
+#: Functions over 80 lines, ``module: {function: lines}``: none is left, and none may be added
+#: (split a long kernel into phases inlined into it, ``core._jit.inline_kernel``).
+LONG_FUNCTIONS: dict[str, dict[str, int]] = {}
 
 #: Reach-ins into another module's private names, ``module: {the access}``: none is left, and none
 #: may be added (a name another module needs is public, with its docstring, in its home module).

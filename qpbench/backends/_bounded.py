@@ -365,6 +365,71 @@ def _active_point(Pinv, C, e, W, k, n, x0, Y, S, x, u):  # pragma: no cover
 
 
 @inline_kernel
+def _most_violated(C, e, meq, nc, n, inW, x, tol):  # pragma: no cover
+    """The inequality row ``p`` of ``C[meq:nc] x <= e[meq:nc]`` outside the working set (``inW``)
+    with the largest violation ``a_p x - e_p`` above ``tol`` (rows with an infinite ``e_p``
+    skipped); -1 when none is (:func:`_dual_active_set`)."""
+    p, worst = -1, tol
+    for row in range(meq, nc):
+        if inW[row] or not abs(e[row]) < np.inf:
+            continue
+        v = -e[row]
+        for a in range(n):
+            v += C[row, a] * x[a]
+        if v > worst:
+            worst, p = v, row
+    return p
+
+
+@inline_kernel
+def _projections(Pinv, Y, C, p, k, n, q, r):  # pragma: no cover
+    """The first directions of :func:`_dual_active_set` for adding row ``p`` of ``C`` (``a_p``) to
+    the working set ``W[:k]``: ``q = P^{-1} a_p`` and ``r = Y' a_p`` (``Y = P^{-1} C_W'``, of
+    :func:`_factor_active`; the caller then solves ``S r <- r``)."""
+    for a in range(n):
+        acc = 0.0
+        for b in range(n):
+            acc += Pinv[a, b] * C[p, b]
+        q[a] = acc
+    for t in range(k):
+        acc = 0.0
+        for a in range(n):
+            acc += Y[a, t] * C[p, a]
+        r[t] = acc
+
+
+@inline_kernel
+def _direction(Y, C, e, p, k, n, x, q, r, z):  # pragma: no cover
+    """The primal direction of :func:`_dual_active_set`, ``z = q - Y r = P^{-1}(a_p - C_W' r)``
+    (so ``C_W z = 0``, with ``r = S^{-1} C_W P^{-1} a_p``). Returns ``(a_p'q, a_p'z, a_p x -
+    e_p)``: the curvatures of the step and the row's violation at ``x``."""
+    apq, apz, slack = 0.0, 0.0, -e[p]
+    for a in range(n):
+        acc = q[a]
+        for t in range(k):
+            acc -= Y[a, t] * r[t]
+        z[a] = acc
+        apq += C[p, a] * q[a]
+        apz += C[p, a] * acc
+        slack += C[p, a] * x[a]
+    return apq, apz, slack
+
+
+@inline_kernel
+def _ratio_test(W, k, meq, u, r):  # pragma: no cover
+    """The partial step of :func:`_dual_active_set`: ``t1 = min u_j / r_j`` over the inequality
+    rows of ``W[:k]`` with ``r_j > 1e-14`` (the first to reach a zero multiplier), and that row's
+    position in ``W``; inf and -1 when there is none."""
+    t1, block = np.inf, -1
+    for t in range(k):
+        if W[t] >= meq and r[t] > 1e-14:
+            ratio = u[t] / r[t]
+            if ratio < t1:
+                t1, block = ratio, t
+    return t1, block
+
+
+@inline_kernel
 def _dual_active_set(problem, working, factors, iterate, scratch, tol):  # pragma: no cover
     """Goldfarb and Idnani's dual active-set method for ``minimise 1/2 x'Px + c'x`` subject to
     ``C[:meq] x = e[:meq]`` and ``C[meq:nc] x <= e[meq:nc]`` (``P`` positive definite; ``problem =
@@ -375,10 +440,11 @@ def _dual_active_set(problem, working, factors, iterate, scratch, tol):  # pragm
 
     The invariant: ``x`` minimises the cost with the rows of ``W`` held as equalities and their
     multipliers ``u`` (qpsolvers' sign, ``P x + c + C_W' u = 0``) are ``>= 0`` for the
-    inequalities. Each pass adds the most violated row ``p``: along ``z = P^{-1}(a_p - C_W' r)``,
-    ``r = S^{-1} C_W P^{-1} a_p`` (``C_W z = 0``), ``x <- x - t z``, ``u <- u - t r``, ``u_p <- t``
-    keeps the stationarity; the full step ``t2 = (a_p x - e_p) / a_p'z`` makes ``p`` active, the
-    partial step ``t1 = min u_j / r_j`` (``r_j > 0``) drops the blocking row ``j`` first. The dual
+    inequalities. Each pass adds the most violated row ``p`` (:func:`_most_violated`): along ``z =
+    P^{-1}(a_p - C_W' r)``, ``r = S^{-1} C_W P^{-1} a_p`` (``C_W z = 0``; :func:`_projections`,
+    :func:`_direction`), ``x <- x - t z``, ``u <- u - t r``, ``u_p <- t`` keeps the stationarity;
+    the full step ``t2 = (a_p x - e_p) / a_p'z`` makes ``p`` active, the partial step ``t1 = min
+    u_j / r_j`` (``r_j > 0``; :func:`_ratio_test`) drops the blocking row ``j`` first. The dual
     objective rises at every step, so the method ends in finitely many steps: at the optimum when
     no row is violated, or with the proof of infeasibility when a violated row admits neither step
     (``a_p`` in the span of the active rows with ``r <= 0``). Returns ``(k, status)``: status 0
@@ -406,46 +472,16 @@ def _dual_active_set(problem, working, factors, iterate, scratch, tol):  # pragm
         _factor_active(Pinv, C, W, k, n, Y, S)
         _active_point(Pinv, C, e, W, k, n, x0, Y, S, x, u)
     for _ in range(10 * (nc + 1)):
-        p, worst = -1, tol
-        for row in range(meq, nc):
-            if inW[row] or not abs(e[row]) < np.inf:
-                continue
-            v = -e[row]
-            for a in range(n):
-                v += C[row, a] * x[a]
-            if v > worst:
-                worst, p = v, row
+        p = _most_violated(C, e, meq, nc, n, inW, x, tol)
         if p < 0:
             return k, 0
         up = 0.0
         while True:
-            for a in range(n):
-                acc = 0.0
-                for b in range(n):
-                    acc += Pinv[a, b] * C[p, b]
-                q[a] = acc
-            for t in range(k):
-                acc = 0.0
-                for a in range(n):
-                    acc += Y[a, t] * C[p, a]
-                r[t] = acc
+            _projections(Pinv, Y, C, p, k, n, q, r)
             if k:
                 substitute(S[:k, :k], r[:k])
-            apq, apz, slack = 0.0, 0.0, -e[p]
-            for a in range(n):
-                acc = q[a]
-                for t in range(k):
-                    acc -= Y[a, t] * r[t]
-                z[a] = acc
-                apq += C[p, a] * q[a]
-                apz += C[p, a] * acc
-                slack += C[p, a] * x[a]
-            t1, block = np.inf, -1
-            for t in range(k):
-                if W[t] >= meq and r[t] > 1e-14:
-                    ratio = u[t] / r[t]
-                    if ratio < t1:
-                        t1, block = ratio, t
+            apq, apz, slack = _direction(Y, C, e, p, k, n, x, q, r, z)
+            t1, block = _ratio_test(W, k, meq, u, r)
             t2 = slack / apz if apz > 1e-13 * apq else np.inf
             if t1 == np.inf and t2 == np.inf:
                 return k, 1
@@ -470,6 +506,167 @@ def _dual_active_set(problem, working, factors, iterate, scratch, tol):  # pragm
 
 
 @kernel
+def _arm_rows(stacked, D, lb, ub, Gflat, h, C, e, dims, scale):  # pragma: no cover
+    """Arm ``i``'s rows of :func:`_dual_active_set` into ``C`` and ``e``: the equalities ``J_i x =
+    d_i`` (``meq`` rows, none for the soft task; ``J_i`` from ``stacked[base]``, ``d_i = D[i]``),
+    then ``x_j <= ub_j``, then ``-x_j <= -lb_j``, then its ``ri`` rows ``G_i x <= h_i`` (from
+    ``Gflat[gbase]`` and ``h[r0]``); ``dims = (i, base, start, n, meq, gbase, r0, ri)`` (the arm's
+    joints from ``start``). Returns ``scale`` (:func:`_arm_scale`) raised by the finite ``|h|``."""
+    i, base, start, n, meq, gbase, r0, ri = dims
+    for a in range(meq):
+        for j in range(n):
+            C[a, j] = stacked[base + a * n + j]
+        e[a] = D[i, a]
+    for j in range(n):
+        for b in range(n):
+            C[meq + j, b] = 0.0
+            C[meq + n + j, b] = 0.0
+        C[meq + j, j] = 1.0
+        C[meq + n + j, j] = -1.0
+        e[meq + j] = ub[start + j]
+        e[meq + n + j] = -lb[start + j]
+    for t in range(ri):
+        for b in range(n):
+            C[meq + 2 * n + t, b] = Gflat[gbase + t * n + b]
+        e[meq + 2 * n + t] = h[r0 + t]
+        if abs(h[r0 + t]) < np.inf:
+            scale = max(scale, 1.0 + abs(h[r0 + t]))
+    return scale
+
+
+@kernel
+def _arm_cost(stacked, c, eps, Pm, Pinv, x0, col, dims):  # pragma: no cover
+    """The arm's ``P`` into ``Pm`` (``I`` for the hard task, ``I + J_i'J_i / eps`` for the soft
+    one), its inverse into ``Pinv`` (a Cholesky factor and ``n`` substitutions through ``col``)
+    and ``x0 = -P^{-1} c_i``; ``dims = (base, start, n, m, hard)`` (``J_i`` from
+    ``stacked[base]``, the arm's joints from ``start``)."""
+    base, start, n, m, hard = dims
+    for a in range(n):
+        for b in range(n):
+            acc = 1.0 if a == b else 0.0
+            if not hard:
+                for d in range(m):
+                    acc += stacked[base + d * n + a] * stacked[base + d * n + b] / eps
+            Pm[a, b] = acc
+    if hard:
+        for a in range(n):
+            for b in range(n):
+                Pinv[a, b] = 1.0 if a == b else 0.0
+    else:
+        factor_in_place(Pm[:n, :n])
+        for b in range(n):
+            for a in range(n):
+                col[a] = 1.0 if a == b else 0.0
+            substitute(Pm[:n, :n], col[:n])
+            for a in range(n):
+                Pinv[a, b] = col[a]
+    for a in range(n):
+        acc = 0.0
+        for b in range(n):
+            acc -= Pinv[a, b] * c[start + b]
+        x0[a] = acc
+
+
+@kernel
+def _warm_set(lb, ub, h, active, active_rows, W, inW, dims):  # pragma: no cover
+    """The warm start of the arm's working set ``W`` (``inW`` its indicator over the ``nc``
+    rows): the ``meq`` equalities, then the bounds and rows active at the previous step
+    (``active``, ``active_rows``; a bound or row at infinity is never active); ``dims = (start,
+    n, meq, nc, r0, ri)``. Returns its size ``k``."""
+    start, n, meq, nc, r0, ri = dims
+    for t in range(nc):
+        inW[t] = False
+    k = 0
+    for a in range(meq):
+        W[k] = a
+        inW[a] = True
+        k += 1
+    for j in range(n):
+        if active[start + j] == 2 and abs(ub[start + j]) < np.inf:
+            W[k] = meq + j
+            inW[meq + j] = True
+            k += 1
+        elif active[start + j] == 1 and abs(lb[start + j]) < np.inf:
+            W[k] = meq + n + j
+            inW[meq + n + j] = True
+            k += 1
+    for t in range(ri):
+        if active_rows[r0 + t] == 1 and abs(h[r0 + t]) < np.inf:
+            W[k] = meq + 2 * n + t
+            inW[meq + 2 * n + t] = True
+            k += 1
+    return k
+
+
+@inline_kernel
+def _kkt_violation(stacked, c, eps, Pm, C, e, W, u, xa, dims):  # pragma: no cover
+    """The KKT violation of the arm's point ``xa`` with the active rows ``W[:k]`` and their
+    multipliers ``u``: the largest of the rows' excess ``a_row x - e_row`` (finite ``e_row``), the
+    negative parts of the inequality multipliers and the stationarity residual ``|P x + c_i + C_W'
+    u|`` (``P x = x`` + ``J_i'(J_i x) / eps`` for the soft task, ``Pm x`` with ``Pm = I`` for the
+    hard one); inf when it is NaN. ``dims = (base, start, n, m, meq, nc, k, hard)``."""
+    base, start, n, m, meq, nc, k, hard = dims
+    v = 0.0
+    for row in range(meq, nc):
+        if abs(e[row]) < np.inf:
+            g = -e[row]
+            for a in range(n):
+                g += C[row, a] * xa[a]
+            v = max(v, g)
+    for t in range(k):
+        if W[t] >= meq:
+            v = max(v, -u[t])
+    for a in range(n):  # stationarity P x + c + C_W' u
+        g = c[start + a]
+        for b in range(n):
+            g += Pm[a, b] * xa[b] if hard else 0.0
+        if not hard:
+            g += xa[a]
+            for d in range(m):
+                acc = 0.0
+                for b in range(n):
+                    acc += stacked[base + d * n + b] * xa[b]
+                g += stacked[base + d * n + a] * acc / eps
+        for t in range(k):
+            g += C[W[t], a] * u[t]
+        v = max(v, abs(g))
+    if v != v:
+        v = np.inf
+    return v
+
+
+@inline_kernel
+def _store_arm(xa, u, W, x, Lam, zbox, zrows, active, active_rows, dims):  # pragma: no cover
+    """Arm ``i``'s point ``xa`` into ``x`` and the multipliers ``u`` of its final working set
+    ``W[:k]`` into the outputs: an equality row's into ``Lam[i]``, an upper bound's ``+u`` and a
+    lower bound's ``-u`` into ``zbox`` (``active`` 2 and 1), a row's into ``zrows``
+    (``active_rows`` 1), the others 0; ``dims = (i, start, n, m, meq, k, r0, ri)``."""
+    i, start, n, m, meq, k, r0, ri = dims
+    for j in range(n):
+        x[start + j] = xa[j]
+        zbox[start + j] = 0.0
+        active[start + j] = 0
+    for t in range(ri):
+        zrows[r0 + t] = 0.0
+        active_rows[r0 + t] = 0
+    for a in range(m):
+        Lam[i, a] = 0.0
+    for t in range(k):
+        row = W[t]
+        if row < meq:
+            Lam[i, row] = u[t]
+        elif row < meq + n:
+            zbox[start + row - meq] += u[t]
+            active[start + row - meq] = 2
+        elif row < meq + 2 * n:
+            zbox[start + row - meq - n] -= u[t]
+            active[start + row - meq - n] = 1
+        else:
+            zrows[r0 + row - meq - 2 * n] = u[t]
+            active_rows[r0 + row - meq - 2 * n] = 1
+
+
+@kernel
 def bounded_torque_arm_solves(stacked, offsets, c, D, box, eps, rows, warm, outputs):  # pragma: no cover
     """Every arm's QP with its bounds and its rows ``G_i x_i <= h_i`` (torque limits), exactly.
 
@@ -480,11 +677,13 @@ def bounded_torque_arm_solves(stacked, offsets, c, D, box, eps, rows, warm, outp
     multipliers of the rows (``>= 0``).
 
     Each arm: ``minimise 1/2 x'P x + c'x`` with ``P = I`` and ``J x = d`` (hard, ``eps = 0``) or
-    ``P = I + J'J / eps`` (soft), ``lb <= x <= ub``, ``G_i x <= h_i``, by the dual active-set
-    method of :func:`_dual_active_set` warm-started from the previous step's active set, then the
-    point of the final active set recomputed from scratch and certified by its KKT conditions
-    (primal feasibility, the multipliers' signs, stationarity), as the bounds-only solve does.
-    Returns the number of arms declared infeasible (violation inf) or not certified."""
+    ``P = I + J'J / eps`` (soft), ``lb <= x <= ub``, ``G_i x <= h_i`` (the rows by
+    :func:`_arm_rows`, ``P`` by :func:`_arm_cost`), by the dual active-set method of
+    :func:`_dual_active_set` warm-started from the previous step's active set
+    (:func:`_warm_set`), then the point of the final active set recomputed from scratch and
+    certified by its KKT conditions (:func:`_kkt_violation`: primal feasibility, the multipliers'
+    signs, stationarity), as the bounds-only solve does. Returns the number of arms declared
+    infeasible (violation inf) or not certified."""
     lb, ub = box
     Gflat, goff, h = rows
     active, active_rows = warm
@@ -494,8 +693,7 @@ def bounded_torque_arm_solves(stacked, offsets, c, D, box, eps, rows, warm, outp
     for i in range(s):
         nmax = max(nmax, offsets[i + 1] - offsets[i])
         rmax = max(rmax, goff[i + 1] - goff[i])
-    meq_max = m
-    ncmax = meq_max + 2 * nmax + rmax
+    ncmax = m + 2 * nmax + rmax
     C = np.zeros((ncmax, nmax))
     e = np.empty(ncmax)
     W = np.empty(ncmax, dtype=np.int64)
@@ -516,73 +714,10 @@ def bounded_torque_arm_solves(stacked, offsets, c, D, box, eps, rows, warm, outp
         hard = eps == 0.0
         meq = m if hard else 0
         nc = meq + 2 * n + ri
-        # the rows: equalities J x = d, then x_j <= ub_j, then -x_j <= -lb_j, then G_i x <= h_i
         scale = _arm_scale(c, lb, ub, D[i], start, n)
-        for a in range(meq):
-            for j in range(n):
-                C[a, j] = stacked[base + a * n + j]
-            e[a] = D[i, a]
-        for j in range(n):
-            for b in range(n):
-                C[meq + j, b] = 0.0
-                C[meq + n + j, b] = 0.0
-            C[meq + j, j] = 1.0
-            C[meq + n + j, j] = -1.0
-            e[meq + j] = ub[start + j]
-            e[meq + n + j] = -lb[start + j]
-        for t in range(ri):
-            for b in range(n):
-                C[meq + 2 * n + t, b] = Gflat[gbase + t * n + b]
-            e[meq + 2 * n + t] = h[r0 + t]
-            if abs(h[r0 + t]) < np.inf:
-                scale = max(scale, 1.0 + abs(h[r0 + t]))
-        # P and its inverse (P = I for the hard task)
-        for a in range(n):
-            for b in range(n):
-                acc = 1.0 if a == b else 0.0
-                if not hard:
-                    for d in range(m):
-                        acc += stacked[base + d * n + a] * stacked[base + d * n + b] / eps
-                Pm[a, b] = acc
-        if hard:
-            for a in range(n):
-                for b in range(n):
-                    Pinv[a, b] = 1.0 if a == b else 0.0
-        else:
-            factor_in_place(Pm[:n, :n])
-            for b in range(n):
-                for a in range(n):
-                    col[a] = 1.0 if a == b else 0.0
-                substitute(Pm[:n, :n], col[:n])
-                for a in range(n):
-                    Pinv[a, b] = col[a]
-        for a in range(n):
-            acc = 0.0
-            for b in range(n):
-                acc -= Pinv[a, b] * c[start + b]
-            x0[a] = acc
-        # the warm start: the equalities and the previous step's active rows
-        for t in range(nc):
-            inW[t] = False
-        k = 0
-        for a in range(meq):
-            W[k] = a
-            inW[a] = True
-            k += 1
-        for j in range(n):
-            if active[start + j] == 2 and abs(ub[start + j]) < np.inf:
-                W[k] = meq + j
-                inW[meq + j] = True
-                k += 1
-            elif active[start + j] == 1 and abs(lb[start + j]) < np.inf:
-                W[k] = meq + n + j
-                inW[meq + n + j] = True
-                k += 1
-        for t in range(ri):
-            if active_rows[r0 + t] == 1 and abs(h[r0 + t]) < np.inf:
-                W[k] = meq + 2 * n + t
-                inW[meq + 2 * n + t] = True
-                k += 1
+        scale = _arm_rows(stacked, D, lb, ub, Gflat, h, C, e, (i, base, start, n, meq, gbase, r0, ri), scale)
+        _arm_cost(stacked, c, eps, Pm, Pinv, x0, col, (base, start, n, m, hard))
+        k = _warm_set(lb, ub, h, active, active_rows, W, inW, (start, n, meq, nc, r0, ri))
         if not _factor_active(Pinv, C, W, k, n, Y, S):  # dependent warm start: the equalities only
             for t in range(meq, nc):
                 inW[t] = False
@@ -590,58 +725,11 @@ def bounded_torque_arm_solves(stacked, offsets, c, D, box, eps, rows, warm, outp
         tol = CERTIFY * scale
         k, status = _dual_active_set((Pinv, C, e, meq, nc, n, x0), (W, k, inW), (Y, S), (xa, u), (q, r, z), tol)
         v = np.inf
-        if status == 0 or status == 2:
+        if (status == 0 or status == 2) and _factor_active(Pinv, C, W, k, n, Y, S):
             # the point of the final active set, from scratch, and its KKT violation
-            if _factor_active(Pinv, C, W, k, n, Y, S):
-                _active_point(Pinv, C, e, W, k, n, x0, Y, S, xa, u)
-                v = 0.0
-                for row in range(meq, nc):
-                    if abs(e[row]) < np.inf:
-                        g = -e[row]
-                        for a in range(n):
-                            g += C[row, a] * xa[a]
-                        v = max(v, g)
-                for t in range(k):
-                    if W[t] >= meq:
-                        v = max(v, -u[t])
-                for a in range(n):  # stationarity P x + c + C_W' u
-                    g = c[start + a]
-                    for b in range(n):
-                        g += Pm[a, b] * xa[b] if hard else 0.0
-                    if not hard:
-                        g += xa[a]
-                        for d in range(m):
-                            acc = 0.0
-                            for b in range(n):
-                                acc += stacked[base + d * n + b] * xa[b]
-                            g += stacked[base + d * n + a] * acc / eps
-                    for t in range(k):
-                        g += C[W[t], a] * u[t]
-                    v = max(v, abs(g))
-                if v != v:
-                    v = np.inf
-        for j in range(n):
-            x[start + j] = xa[j]
-            zbox[start + j] = 0.0
-            active[start + j] = 0
-        for t in range(ri):
-            zrows[r0 + t] = 0.0
-            active_rows[r0 + t] = 0
-        for a in range(m):
-            Lam[i, a] = 0.0
-        for t in range(k):
-            row = W[t]
-            if row < meq:
-                Lam[i, row] = u[t]
-            elif row < meq + n:
-                zbox[start + row - meq] += u[t]
-                active[start + row - meq] = 2
-            elif row < meq + 2 * n:
-                zbox[start + row - meq - n] -= u[t]
-                active[start + row - meq - n] = 1
-            else:
-                zrows[r0 + row - meq - 2 * n] = u[t]
-                active_rows[r0 + row - meq - 2 * n] = 1
+            _active_point(Pinv, C, e, W, k, n, x0, Y, S, xa, u)
+            v = _kkt_violation(stacked, c, eps, Pm, C, e, W, u, xa, (base, start, n, m, meq, nc, k, hard))
+        _store_arm(xa, u, W, x, Lam, zbox, zrows, active, active_rows, (i, start, n, m, meq, k, r0, ri))
         violation[i] = v / scale
         if not v <= ACCEPT * scale:
             bad += 1
