@@ -1936,11 +1936,22 @@ def _encoding_cases() -> list[Case]:
                 )
             )
     for value, tag in (("'10'", "str"), ("2.5", "float"), ("-1", "negative"), ("True", "bool"), ("[3]", "list")):
-        code = SHORT_PROBLEM + f"qpbench.reference_sequence(p, steps={value})"
+        code = (
+            SHORT_PROBLEM
+            + f"from qpbench.engine.replay import reference_sequence\nreference_sequence(p, steps={value})"
+        )
         c.append(lib(code, ("reference_sequence", "'steps'"), f"h33-types-reference-steps-{tag}", "h33-types"))
     more = [
-        ("qpbench.reference_sequence(p, 2, cache_dir=3)", ("'cache_dir'",), "cache-dir"),
-        ("qpbench.reference_sequence('three-axis-circle', 2)", ("'problem'",), "reference-problem"),
+        (
+            "from qpbench.engine.replay import reference_sequence\nreference_sequence(p, 2, cache_dir=3)",
+            ("'cache_dir'",),
+            "cache-dir",
+        ),
+        (
+            "from qpbench.engine.replay import reference_sequence\nreference_sequence('three-axis-circle', 2)",
+            ("'problem'",),
+            "reference-problem",
+        ),
         (
             "from qpbench.engine.harness import open_loop\nopen_loop(p, [], steps='3')",
             ("open_loop",),

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from qpbench import create_backend, load_problem, rollout
+from qpbench import create_backend, load_problem
 from qpbench.apps.bench.distributed import CONTENDERS, distributed_step
 from qpbench.apps.bench.suite import (
     BARE_LOOP,
@@ -18,6 +18,7 @@ from qpbench.apps.bench.suite import (
     targets,
     team_by_reads,
 )
+from qpbench.engine.simulate import rollout
 from qpbench.model.instance import instantiate
 from qpbench.report.bench import COMPILED_DYNAMIC, distributed_section
 

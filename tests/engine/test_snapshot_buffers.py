@@ -9,12 +9,13 @@ import gc
 import numpy as np
 import pytest
 
-from qpbench import create_backend, load_problem, rollout
+from qpbench import create_backend, load_problem
 from qpbench.apps.bench.closed_loop import BARE_LOOP, NAIVE_LOOP, closed_loop_cost, naive_loop
 from qpbench.backends import FAILED, Backend
 from qpbench.core.kkt import guard_pass, kkt_residual
 from qpbench.engine.harness import closed_loop
 from qpbench.engine.replay import reference_sequence
+from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverEntry
 from qpbench.model.instance import instantiate
 from qpbench.report.bench import closed_loop_cost_lines, targets
