@@ -42,7 +42,16 @@ def _modules() -> list[tuple[str, ast.Module]]:
     return out
 
 
-MODULES = _modules()
+#: the package's syntax trees, parsed on first use (:func:`modules`): not at import, so that a
+#: test process that collects this file without running it (an xdist worker) does not parse them
+MODULES: list[tuple[str, ast.Module]] | None = None
+
+
+def modules() -> list[tuple[str, ast.Module]]:
+    global MODULES
+    if MODULES is None:
+        MODULES = _modules()
+    return MODULES
 
 
 def _functions(tree: ast.Module):
@@ -51,7 +60,7 @@ def _functions(tree: ast.Module):
 
 def _long_functions() -> dict[str, dict[str, int]]:
     found: dict[str, dict[str, int]] = {}
-    for module, tree in MODULES:
+    for module, tree in modules():
         for node in _functions(tree):
             lines = node.end_lineno - node.lineno + 1
             if lines > MAX_LINES:
@@ -81,7 +90,7 @@ def _private(name: str) -> bool:
 
 def _private_access() -> dict[str, set[str]]:
     found: dict[str, set[str]] = {}
-    for module, tree in MODULES:
+    for module, tree in modules():
         defined = _defined(tree)
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom):
@@ -113,7 +122,7 @@ def test_no_function_over_80_lines_outside_the_allowlist():
 def test_the_model_receives_typed_sections():
     calls = [
         f"{module}:{node.lineno}"
-        for module, tree in MODULES
+        for module, tree in modules()
         if module.startswith("qpbench.model.")
         for node in ast.walk(tree)
         if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "to_table"
@@ -124,7 +133,7 @@ def test_the_model_receives_typed_sections():
 def test_no_backend_sets_attributes_around_its_class():
     calls = [
         f"{module}:{node.lineno}"
-        for module, tree in MODULES
+        for module, tree in modules()
         if module.startswith("qpbench.backends")
         for node in ast.walk(tree)
         if isinstance(node, ast.Attribute)
@@ -153,7 +162,7 @@ def test_no_reach_into_another_modules_private_names():
 )
 def test_the_checks_catch_what_they_forbid(source, rule, monkeypatch):
     """Each check fails on a module that breaks its rule (so none of them cannot fail)."""
-    monkeypatch.setitem(globals(), "MODULES", [*MODULES, ("qpbench.model.example", ast.parse(source))])
+    monkeypatch.setitem(globals(), "MODULES", [*modules(), ("qpbench.model.example", ast.parse(source))])
     check = test_no_function_over_80_lines_outside_the_allowlist if rule == "long" else None
     check = check or test_no_reach_into_another_modules_private_names
     with pytest.raises(AssertionError):
@@ -165,7 +174,7 @@ def test_the_typed_section_and_setattr_checks_catch_what_they_forbid(monkeypatch
         ("qpbench.model.example", ast.parse("table = limits.to_table()\n")),
         ("qpbench.backends.example", ast.parse("object.__setattr__(backend, 'x', 1)\n")),
     ]
-    monkeypatch.setitem(globals(), "MODULES", [*MODULES, *bad])
+    monkeypatch.setitem(globals(), "MODULES", [*modules(), *bad])
     for check in (test_the_model_receives_typed_sections, test_no_backend_sets_attributes_around_its_class):
         with pytest.raises(AssertionError):
             check()
