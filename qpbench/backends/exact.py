@@ -33,7 +33,7 @@ from scipy.linalg import lapack
 
 from qpbench.backends._cholesky import substitute
 from qpbench.backends.base import FAILED, Backend, Capabilities, Solution
-from qpbench.core._jit import compiler_version, kernel
+from qpbench.core._jit import compiler_version, kernel, read_only
 from qpbench.core.kkt import kkt_matrix
 from qpbench.core.qp import QPSnapshot, dense
 
@@ -83,7 +83,8 @@ class ExactCholesky(_ExactBase):
         if P.flags.c_contiguous and A.flags.c_contiguous:
             x, y = np.empty(P.shape[0]), np.empty(A.shape[0])
             try:
-                outcome = diagonal_schur_solve(P, A, q, b, x, y)
+                # (the inputs read-only, as a frozen snapshot's are: one compilation for every caller)
+                outcome = diagonal_schur_solve(read_only(P), read_only(A), read_only(q), read_only(b), x, y)
             except np.linalg.LinAlgError:  # numpy's Cholesky, compiled: S not positive definite
                 return _rank_deficient()
             if outcome == SCHUR_SOLVED:

@@ -52,7 +52,7 @@ from qpbench.backends._bounded import bounded_arm_solves, bounded_torque_arm_sol
 from qpbench.backends._cholesky import factor_in_place, substitute
 from qpbench.backends.base import FAILED, INFEASIBLE, Backend, Capabilities, Dimensions, Solution
 from qpbench.backends.exact import ExactCholesky
-from qpbench.core._jit import compiler_version, kernel
+from qpbench.core._jit import compiler_version, kernel, read_only
 from qpbench.core.qp import QPSnapshot
 from qpbench.model.limited_task import LimitedStructure
 
@@ -86,6 +86,9 @@ class ConsensusFactor:
                 raise np.linalg.LinAlgError("L + V is singular")
             inverse, info = lapack.dgetri(lu, piv)
             self.inverse = inverse
+            #: the same, row-major, for the compiled solves (every caller hands them one layout,
+            #: so that each compiles once; LAPACK returns column-major)
+            self.row_inverse = np.ascontiguousarray(inverse)
             return
         csr = self.matrix if sparse else sp.csr_matrix(self.matrix)
         if (abs(csr - csr.T) > 0).nnz == 0:
@@ -228,8 +231,7 @@ class ExactStructured(Backend):
         if not self.ready_for(st):
             self.prepare_structure(qp)
         s, m, n = st.arms, st.task_dim, qp.n
-        lb = qp.lb if qp.lb is not None else np.full(n, -np.inf)
-        ub = qp.ub if qp.ub is not None else np.full(n, np.inf)
+        lb, ub = _box(qp)
         if self._active is None or self._active.size != n:
             self._active = np.zeros(n, dtype=np.int8)
         x, Lam, z, violation = np.empty(n), np.empty((s, m)), np.empty(n), np.empty(s)
@@ -237,11 +239,11 @@ class ExactStructured(Backend):
             y = np.empty(s * m)
             hard = st.task == "hard"
             bad, active, worst = solve_limited(
-                self.factor.inverse,
-                st.stacked,
+                self.factor.row_inverse,
+                read_only(st.stacked),
                 self.offsets,
-                qp.q,
-                qp.b.reshape(s, m) if hard else np.zeros((s, m)),
+                read_only(qp.q),
+                read_only(qp.b.reshape(s, m) if hard else np.zeros((s, m))),
                 (lb, ub),
                 0.0 if hard else 1.0 / st.weight,
                 self._active,
@@ -254,9 +256,9 @@ class ExactStructured(Backend):
         if st.task == "hard":
             D = self.factor.solve(qp.b.reshape(s, m))
             bad = bounded_arm_solves(
-                st.stacked,
+                read_only(st.stacked),
                 self.offsets,
-                qp.q,
+                read_only(qp.q),
                 np.ascontiguousarray(D),
                 (lb, ub),
                 0.0,
@@ -265,9 +267,9 @@ class ExactStructured(Backend):
             )
         else:
             bad = bounded_arm_solves(
-                st.stacked,
+                read_only(st.stacked),
                 self.offsets,
-                qp.q,
+                read_only(qp.q),
                 np.zeros((s, m)),
                 (lb, ub),
                 1.0 / st.weight,
@@ -299,8 +301,7 @@ class ExactStructured(Backend):
         if not self.ready_for(st):
             self.prepare_structure(qp)
         s, m, n, R = st.arms, st.task_dim, qp.n, qp.n_ineq
-        lb = qp.lb if qp.lb is not None else np.full(n, -np.inf)
-        ub = qp.ub if qp.ub is not None else np.full(n, np.inf)
+        lb, ub = _box(qp)
         if self._active is None or self._active.size != n:
             self._active = np.zeros(n, dtype=np.int8)
         if self._active_rows is None or self._active_rows.size != R:
@@ -309,13 +310,13 @@ class ExactStructured(Backend):
         D = np.ascontiguousarray(self.factor.solve(qp.b.reshape(s, m))) if hard else np.zeros((s, m))
         x, Lam, z, zr, violation = np.empty(n), np.empty((s, m)), np.empty(n), np.empty(R), np.empty(s)
         bad = bounded_torque_arm_solves(
-            st.stacked,
+            read_only(st.stacked),
             self.offsets,
-            qp.q,
+            read_only(qp.q),
             D,
             (lb, ub),
             0.0 if hard else 1.0 / st.weight,
-            (blocks, np.asarray(st.ineq_offsets, dtype=np.int64), qp.h),
+            (blocks, read_only(np.asarray(st.ineq_offsets, dtype=np.int64)), read_only(qp.h)),
             (self._active, self._active_rows),
             (x, Lam, z, zr, violation),
         )
@@ -360,10 +361,12 @@ class ExactStructured(Backend):
         factor = self.factor
         if factor.kind == "dense":
             ok = solve_structured_dense(
-                factor.inverse, st.stacked, self.offsets, r1, r2.reshape(s, m), u, V, w.reshape(s, m)
+                factor.row_inverse, read_only(st.stacked), self.offsets, r1, r2.reshape(s, m), u, V, w.reshape(s, m)
             )
         else:
-            ok = _arm_solves(st.stacked, self.offsets, r1, factor.solve(r2.reshape(s, m)), u, V)
+            ok = _arm_solves(
+                read_only(st.stacked), self.offsets, r1, np.ascontiguousarray(factor.solve(r2.reshape(s, m))), u, V
+            )
             w[:] = factor.solve(V, transpose=True).ravel()
         if not ok:
             raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")
@@ -434,6 +437,15 @@ def solve_structured_dense(inverse, stacked, offsets, r1, R2, u, V, w):  # pragm
                 for d in range(m):
                     w[i, d] += a * V[k, d]
     return True
+
+
+def _box(qp: QPSnapshot) -> tuple[np.ndarray, np.ndarray]:
+    """The snapshot's bounds ``(lb, ub)`` as the compiled solves take them: read-only (as a frozen
+    snapshot's are, :func:`~qpbench.core._jit.read_only`), -inf and inf where it has none."""
+    n = qp.n
+    lb = qp.lb if qp.lb is not None else np.full(n, -np.inf)
+    ub = qp.ub if qp.ub is not None else np.full(n, np.inf)
+    return read_only(lb), read_only(ub)
 
 
 def _row_blocks(G, row_offsets: np.ndarray, col_offsets: np.ndarray) -> np.ndarray | None:

@@ -73,6 +73,27 @@ def reduction_kernel(function: F) -> F:
     return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})(function)
 
 
+def read_only(array):
+    """``array`` itself when it is read-only, else a read-only view of it (no copy). numba types an
+    array's writability as part of its type and compiles a kernel once per type, so a kernel
+    whose input is read-only from one caller (a frozen :class:`~qpbench.core.qp.QPSnapshot`'s
+    array) and writable from another (a snapshot made by hand, a fallback array) compiles twice,
+    seconds for the larger kernels: such inputs are passed through this, so that they reach the
+    kernel as the frozen snapshot's do."""
+    if not array.flags.writeable:
+        return array
+    view = array.view()
+    view.flags.writeable = False
+    return view
+
+
+def writable(array):
+    """``array`` itself when it is writable, else a copy: :func:`read_only`'s counterpart, for a
+    kernel's input that is writable in the closed loop (the state it advances) and read-only
+    only where a caller hands it a frozen record."""
+    return array if array.flags.writeable else array.copy()
+
+
 class WorkspaceType(types.StructRef):
     """The numba type of a workspace: a record whose fields are typed by the values it is made
     with (literal values as their plain type). Each workspace subclasses it (registered with

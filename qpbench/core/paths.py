@@ -100,6 +100,7 @@ class SumOfSines(Path):
 
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         values = _sum_of_sines(self._omega, self._phase, self._coefficients, self._offset, t)
+        values.flags.writeable = False  # read-only like a fixed point's: the kernels that read them compile once
         return values[:3], values[3:6], values[6:]
 
     def spec(self) -> dict[str, Any]:

@@ -20,7 +20,7 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as sp
 
-from qpbench.core._jit import kernel, reduction_kernel
+from qpbench.core._jit import kernel, read_only, reduction_kernel
 from qpbench.core.structure import (  # noqa: F401 (their old import path)
     SchemeStructure,
     arm_groups,
@@ -168,7 +168,7 @@ class QPSnapshot:
                 and A.shape[1] == n
                 and b.shape == (A.shape[0],)
                 and P.dtype == q.dtype == A.dtype == b.dtype == np.float64
-                and _finite_qp(P, q, A, b)
+                and _finite_qp(read_only(P), read_only(q), read_only(A), read_only(b))  # (one compilation)
             ):
                 return None
         for name in ("P", "q", "A", "b", "G", "h", "lb", "ub"):  # (a snapshot made by hand, from lists)
@@ -380,7 +380,7 @@ def all_finite(values: np.ndarray) -> bool:
     values = np.asarray(values)
     if values.dtype is not _FLOAT64 and values.dtype is not _FLOAT32:  # (the builtin dtype objects)
         return bool(np.all(np.isfinite(values)))
-    return bool(_finite(values.reshape(-1)))
+    return bool(_finite(read_only(values.reshape(-1))))  # (read-only: one compilation for every caller)
 
 
 _FLOAT64, _FLOAT32 = np.dtype(np.float64), np.dtype(np.float32)

@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba.experimental import structref
 
-from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, kernel
+from qpbench.core._jit import Workspace, WorkspaceType, define_workspace, kernel, read_only, writable
 from qpbench.core.channel import ChannelSettings
 from qpbench.core.kinematics import Arm, TeamKinematics, TeamKinematicsState
 from qpbench.core.paths import Path
@@ -207,6 +207,7 @@ class SchemeBuilder:
         :meth:`~qpbench.core.qp.QPSnapshot.without_structure` of the structured one, made without
         it). A problem with limits always builds it: its limited QP is made from it."""
         start = time.perf_counter_ns()
+        q, qd = writable(q), writable(qd)  # (the loop's own state; a frozen record's copied: one compilation)
         kin = self.team.evaluate(q, qd)
         kinematics_done = time.perf_counter_ns()
         if self._buffers is not None:
@@ -394,6 +395,12 @@ class _SnapshotBuffers:
         """Pickled (and copied) without its blocks: a copy's views would no longer be views of
         its block; the copy makes its own."""
         return {**self.__dict__, "sets": [], "next": 0}
+
+    def __setstate__(self, state: dict) -> None:
+        """The copy's layout read-only again, as made (a pickled array comes back writable, and
+        :func:`_fill_snapshot` would compile a second time for it)."""
+        self.__dict__.update(state)
+        self.layout = read_only(self.layout)
 
     def acquire(self) -> _BufferSet:
         """A free block, or a new one (pooled while the pool has room)."""

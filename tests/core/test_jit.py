@@ -1,9 +1,11 @@
-"""The guard against numba's cache keeping a stale copy of a kernel called from another file."""
+"""The guard against numba's cache keeping a stale copy of a kernel called from another file;
+the array helpers that keep a kernel to one compilation for its callers."""
 
 import numba
+import numpy as np
 from numba.core.caching import UserProvidedCacheLocator
 
-from qpbench.core._jit import MARKER, cache_folders, drop_stale_cache, sources_fingerprint
+from qpbench.core._jit import MARKER, cache_folders, drop_stale_cache, read_only, sources_fingerprint, writable
 
 
 def _cached(package, name):
@@ -60,3 +62,26 @@ def test_with_a_cache_folder_the_stale_kernels_go_from_there(tmp_path, monkeypat
     assert not (package / "__pycache__").exists()  # nothing written beside the sources
     kernels[0].write_bytes(b"compiled again")
     assert not drop_stale_cache(package) and kernels[0].exists()
+
+
+def test_read_only_and_writable_hand_kernels_one_type():
+    """read_only gives a frozen array itself and a writable one as a read-only view of the same
+    memory (the caller's array stays writable); writable gives a writable array itself and a
+    frozen one as a copy. A kernel called through read_only with both compiles once."""
+    frozen, free = np.arange(3.0), np.arange(3.0)
+    frozen.flags.writeable = False
+    assert read_only(frozen) is frozen
+    view = read_only(free)
+    assert not view.flags.writeable and np.shares_memory(view, free) and free.flags.writeable
+    assert writable(free) is free
+    copy = writable(frozen)
+    assert copy.flags.writeable and not np.shares_memory(copy, frozen) and np.array_equal(copy, frozen)
+
+    @numba.njit
+    def total(x):
+        return x.sum()
+
+    assert total(read_only(free)) == total(read_only(frozen)) == 3.0
+    assert len(total.signatures) == 1
+    total(free)  # without it: a second compilation for the writable type
+    assert len(total.signatures) == 2

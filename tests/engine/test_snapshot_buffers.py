@@ -229,6 +229,7 @@ def test_the_guard_pass_gives_the_numpy_residual_and_sees_every_changed_bit():
             assert guard_pass(live.P, view, flipped, layout, x, y, False, e)[0]
         nan = view.copy()
         nan[0] = np.nan
+        nan.flags.writeable = False  # (read-only, as the loop's block is)
         assert not guard_pass(live.P, nan, nan.copy(), layout, x, y, False, e)[0]
         checked += 1
     assert checked >= 10
