@@ -26,6 +26,13 @@ Kernels compile lazily, on their first call (no signatures are given), so a run 
 the kernels it calls; each compilation is counted (:class:`CompileClock`, reported by
 :func:`qpbench.core.compile_clock.compile_record` into a run's ``run.json``).
 
+numba compiles a kernel once per type of its arguments, and an array's type includes its layout
+and whether it is read-only: a kernel handed a frozen snapshot's (read-only) array by one caller
+and a writable one by another compiles twice, seconds for the larger ones. So every caller hands
+a kernel's input arrays in one form: what a frozen snapshot gives read-only stays read-only
+(:func:`read_only`, a view, no copy, where a caller holds a writable array), what the closed loop
+keeps writable (its state) stays writable (:func:`writable`), and row-major throughout.
+
 Division follows numpy (``error_model="numpy"``: ``x / 0`` is ``inf`` or ``nan``, not an
 exception), so the kernels report a singular block through their return value, as the numpy
 code they replace did.
