@@ -41,6 +41,8 @@ warm-started dual active set certified by its KKT conditions (:mod:`qpbench.back
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import scipy
 import scipy.sparse as sp
@@ -240,10 +242,10 @@ class ExactStructured(Backend):
             hard = st.task == "hard"
             bad, active, worst = solve_limited(
                 self.factor.row_inverse,
-                read_only(st.stacked),
+                st.stacked,
                 self.offsets,
                 read_only(qp.q),
-                read_only(qp.b.reshape(s, m) if hard else np.zeros((s, m))),
+                read_only(qp.b.reshape(s, m)) if hard else _frozen(0.0, (s, m)),
                 (lb, ub),
                 0.0 if hard else 1.0 / st.weight,
                 self._active,
@@ -256,7 +258,7 @@ class ExactStructured(Backend):
         if st.task == "hard":
             D = self.factor.solve(qp.b.reshape(s, m))
             bad = bounded_arm_solves(
-                read_only(st.stacked),
+                st.stacked,
                 self.offsets,
                 read_only(qp.q),
                 np.ascontiguousarray(D),
@@ -267,7 +269,7 @@ class ExactStructured(Backend):
             )
         else:
             bad = bounded_arm_solves(
-                read_only(st.stacked),
+                st.stacked,
                 self.offsets,
                 read_only(qp.q),
                 np.zeros((s, m)),
@@ -310,7 +312,7 @@ class ExactStructured(Backend):
         D = np.ascontiguousarray(self.factor.solve(qp.b.reshape(s, m))) if hard else np.zeros((s, m))
         x, Lam, z, zr, violation = np.empty(n), np.empty((s, m)), np.empty(n), np.empty(R), np.empty(s)
         bad = bounded_torque_arm_solves(
-            read_only(st.stacked),
+            st.stacked,
             self.offsets,
             read_only(qp.q),
             D,
@@ -361,12 +363,10 @@ class ExactStructured(Backend):
         factor = self.factor
         if factor.kind == "dense":
             ok = solve_structured_dense(
-                factor.row_inverse, read_only(st.stacked), self.offsets, r1, r2.reshape(s, m), u, V, w.reshape(s, m)
+                factor.row_inverse, st.stacked, self.offsets, r1, r2.reshape(s, m), u, V, w.reshape(s, m)
             )
         else:
-            ok = _arm_solves(
-                read_only(st.stacked), self.offsets, r1, np.ascontiguousarray(factor.solve(r2.reshape(s, m))), u, V
-            )
+            ok = _arm_solves(st.stacked, self.offsets, r1, np.ascontiguousarray(factor.solve(r2.reshape(s, m))), u, V)
             w[:] = factor.solve(V, transpose=True).ravel()
         if not ok:
             raise np.linalg.LinAlgError("a J_i J_i' block is not positive definite")
@@ -442,10 +442,18 @@ def solve_structured_dense(inverse, stacked, offsets, r1, R2, u, V, w):  # pragm
 def _box(qp: QPSnapshot) -> tuple[np.ndarray, np.ndarray]:
     """The snapshot's bounds ``(lb, ub)`` as the compiled solves take them: read-only (as a frozen
     snapshot's are, :func:`~qpbench.core._jit.read_only`), -inf and inf where it has none."""
-    n = qp.n
-    lb = qp.lb if qp.lb is not None else np.full(n, -np.inf)
-    ub = qp.ub if qp.ub is not None else np.full(n, np.inf)
-    return read_only(lb), read_only(ub)
+    lb = read_only(qp.lb) if qp.lb is not None else _frozen(-np.inf, (qp.n,))
+    ub = read_only(qp.ub) if qp.ub is not None else _frozen(np.inf, (qp.n,))
+    return lb, ub
+
+
+@functools.cache
+def _frozen(value: float, shape: tuple[int, ...]) -> np.ndarray:
+    """A read-only array of ``shape`` filled with ``value``, made once (what the compiled solves
+    take in place of a field the snapshot does not have)."""
+    out = np.full(shape, value)
+    out.flags.writeable = False
+    return out
 
 
 def _row_blocks(G, row_offsets: np.ndarray, col_offsets: np.ndarray) -> np.ndarray | None:
