@@ -25,6 +25,7 @@ import numpy as np
 from qpbench.analysis.collision import state_violation
 from qpbench.analysis.violations import LIMIT_TOLERANCE, limit_violation, worst_violation
 from qpbench.backends import DIVERGED, FAILED, SOLVED, Backend, Dimensions, guarded_setup, guarded_solve
+from qpbench.core._jit import writable
 from qpbench.core.arguments import check_steps
 from qpbench.core.budget import BudgetExceeded, Watchdog
 from qpbench.core.kkt import guard_pass, kkt_residual
@@ -198,8 +199,8 @@ class StepGuard:
             view,
             self.private,
             layout,
-            solution.x,
-            y if with_residual else _NO_DUALS,
+            writable(solution.x),  # (a solver's read-only answer copied: guard_pass compiles once)
+            writable(y) if with_residual else _NO_DUALS,
             with_residual,
             self.kkt_error if with_residual else _NO_DUALS,
         )

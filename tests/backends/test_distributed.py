@@ -55,6 +55,8 @@ def poisoned(qp: QPSnapshot, arm: int, rd_poison) -> QPSnapshot:
     for k in others:
         c[st.offsets[k] : st.offsets[k + 1]] = np.nan
     structure = dataclasses.replace(SchemeStructure.from_jacobians(jac, st.consensus), local=bad)
+    for array in (c, *rows.values(), *([rd_poison] if isinstance(rd_poison, np.ndarray) else [])):
+        array.flags.writeable = False  # (read-only as qp's: the compiled steps compile once for both)
     return dataclasses.replace(qp, q=c, structure=structure)
 
 
