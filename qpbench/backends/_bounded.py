@@ -706,7 +706,7 @@ def bounded_torque_arm_solves(stacked, offsets, c, D, box, eps, rows, warm, outp
     Pinv = np.empty((nmax, nmax))
     col = np.empty(nmax)
     bad = 0
-    gbase = 0
+    gbase = np.int64(0)  # (typed: a literal 0 would compile _arm_rows once more for it)
     for i in range(s):
         start, n = offsets[i], offsets[i + 1] - offsets[i]
         base = m * start
