@@ -26,6 +26,13 @@ Kernels compile lazily, on their first call (no signatures are given), so a run 
 the kernels it calls; each compilation is counted (:class:`CompileClock`, reported by
 :func:`qpbench.core.compile_clock.compile_record` into a run's ``run.json``).
 
+numba compiles a kernel once per type of its arguments, and an array's type includes its layout
+and whether it is read-only: a kernel handed a frozen snapshot's (read-only) array by one caller
+and a writable one by another compiles twice, seconds for the larger ones. So every caller hands
+a kernel's input arrays in one form: what a frozen snapshot gives read-only stays read-only
+(:func:`read_only`, a view, no copy, where a caller holds a writable array), what the closed loop
+keeps writable (its state) stays writable (:func:`writable`), and row-major throughout.
+
 Division follows numpy (``error_model="numpy"``: ``x / 0`` is ``inf`` or ``nan``, not an
 exception), so the kernels report a singular block through their return value, as the numpy
 code they replace did.
@@ -71,6 +78,27 @@ def reduction_kernel(function: F) -> F:
     so that a reduction loop is vectorised): for sums whose value does not depend on the order,
     such as a sum of zeros and NaNs. NaN and inf keep their IEEE meaning (no ``nnan``/``ninf``)."""
     return numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})(function)
+
+
+def read_only(array):
+    """``array`` itself when it is read-only, else a read-only view of it (no copy). numba types an
+    array's writability as part of its type and compiles a kernel once per type, so a kernel
+    whose input is read-only from one caller (a frozen :class:`~qpbench.core.qp.QPSnapshot`'s
+    array) and writable from another (a snapshot made by hand, a fallback array) compiles twice,
+    seconds for the larger kernels: such inputs are passed through this, so that they reach the
+    kernel as the frozen snapshot's do."""
+    if not array.flags.writeable:
+        return array
+    view = array.view()
+    view.flags.writeable = False
+    return view
+
+
+def writable(array):
+    """``array`` itself when it is writable, else a copy: :func:`read_only`'s counterpart, for a
+    kernel's input that is writable in the closed loop (the state it advances) and read-only
+    only where a caller hands it a frozen record."""
+    return array if array.flags.writeable else array.copy()
 
 
 class WorkspaceType(types.StructRef):

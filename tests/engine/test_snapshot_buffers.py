@@ -9,12 +9,13 @@ import gc
 import numpy as np
 import pytest
 
-from qpbench import create_backend, load_problem, rollout
+from qpbench import create_backend, load_problem
 from qpbench.apps.bench.closed_loop import BARE_LOOP, NAIVE_LOOP, closed_loop_cost, naive_loop
 from qpbench.backends import FAILED, Backend
 from qpbench.core.kkt import guard_pass, kkt_residual
 from qpbench.engine.harness import closed_loop
 from qpbench.engine.replay import reference_sequence
+from qpbench.engine.simulate import rollout
 from qpbench.engine.solver_config import SolverEntry
 from qpbench.model.instance import instantiate
 from qpbench.report.bench import closed_loop_cost_lines, targets
@@ -228,6 +229,7 @@ def test_the_guard_pass_gives_the_numpy_residual_and_sees_every_changed_bit():
             assert guard_pass(live.P, view, flipped, layout, x, y, False, e)[0]
         nan = view.copy()
         nan[0] = np.nan
+        nan.flags.writeable = False  # (read-only, as the loop's block is)
         assert not guard_pass(live.P, nan, nan.copy(), layout, x, y, False, e)[0]
         checked += 1
     assert checked >= 10
