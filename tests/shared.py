@@ -98,3 +98,14 @@ MIXED = [
     "arms.base_rpy=[0, 0, 0]",
     "arms.offset=[0.05, 0.1, 0.0]",
 ]
+
+
+#: The swarm with acceleration limits, a soft task and collision rows at a 5 cm margin, 10 steps
+#: (tests/hardening/test_work_budget.py, tests/model/test_collision_batch.py; the arm count apart).
+SWARM_COLLISION = [
+    'limits.apply=["acceleration"]',
+    'limits.task="soft"',
+    "limits.weight=1000.0",
+    "collision.margin=0.05",
+    "time.duration=0.01",
+]

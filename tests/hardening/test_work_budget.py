@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from hostile_support import cli, one_line_error
+from shared import SWARM_COLLISION
 
 from qpbench.apps.orchestrate import RunSpec, execute
 from qpbench.cli import main
@@ -20,13 +21,7 @@ from qpbench.engine.solver_config import SolverEntry, resolve_solvers
 from qpbench.model.instance import instantiate
 from qpbench.spec.problem import load_problem
 
-SWARM = [
-    'limits.apply=["acceleration"]',
-    'limits.task="soft"',
-    "limits.weight=1000.0",
-    "collision.margin=0.05",
-    "time.duration=0.01",
-]
+SWARM = SWARM_COLLISION
 
 
 def swarm_args(arms: int) -> list[str]:

@@ -9,6 +9,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 import pytest
+from shared import SWARM_COLLISION
 
 from qpbench import load_problem
 from qpbench.model import collision
@@ -16,13 +17,7 @@ from qpbench.model.arms import build_arms
 from qpbench.model.collision import CollisionAvoidance, capsule_contacts, concatenated_ranges, segment_closest_points
 from qpbench.model.instance import instantiate
 
-SWARM = [
-    'limits.apply=["acceleration"]',
-    'limits.task="soft"',
-    "limits.weight=1000.0",
-    "collision.margin=0.05",
-    "time.duration=0.01",
-]
+SWARM = SWARM_COLLISION
 
 
 def coal_contact(p0, p1, q0, q1, radius):
