@@ -552,9 +552,11 @@ def raw_api_section(results: dict[str, Any]) -> list[str]:
         + ", ".join(f"{r.solver} on {r.sequence} ({r.ratio:.2f}x)" for r in missed.itertuples())
         + "."
     )
+    measured = results.get("raw_api_measured")
     return [
         "## 9. The native backends against their solvers' own APIs",
         "",
+        *([f"Measured {measured}.", ""] if measured else []),
         "Each native backend's `prepare` and `solve` against a loop on the solver's own API as its authors "
         "recommend for a sequence (set up once; each step the new values gathered from the snapshot through index "
         "arrays computed once, the solver's update call and the solve, warm-started where the solver can), and the "
@@ -562,7 +564,10 @@ def raw_api_section(results: dict[str, Any]) -> list[str]:
         "settings, the three taking turns on the same snapshots of the 8-arm pentagram: `equality` (scheme (10)), "
         "`bounded` (pentagram-limited from step 1700) and `torque` (pentagram-torque from step 2840, rows G x <= h). "
         "`ratio` = native / raw (target <= 1.1), `qpsolvers_ratio` = qpsolvers / raw; `raw_agreement`: the "
-        "largest difference between the raw loop's primal and the backend's, relative to max(1, |x|).",
+        "largest difference between the raw loop's primal and the backend's, relative to max(1, |x|). The measured "
+        "cause of a ratio above 1: `native_prepare_median_us`, the backend's conversion of the snapshot (its "
+        "`prepare`: gathering the new values, a copy DAQP needs of read-only arrays, PIQP's column-major copies), "
+        "which the raw loop does before its timer, and `native_overhead_us`, the whole difference of the medians.",
         "",
         markdown_table(
             frame,
@@ -575,6 +580,8 @@ def raw_api_section(results: dict[str, Any]) -> list[str]:
                 "ratio",
                 "qpsolvers_ratio",
                 "met",
+                "native_prepare_median_us",
+                "native_overhead_us",
                 "raw_agreement",
             ],
         ),
