@@ -46,8 +46,8 @@ def test_committed_reports_link_only_committed_files():
     assert not [p for p in tracked if p.suffix == ".parquet"], "step records are not committed"
     assert not [p for p in tracked if p.suffix == ".toml"], "inputs (sweep files) live outside reports/"
     size = sum(p.stat().st_size for p in tracked)
-    # small: Markdown, small CSVs and headline figures, about 300 kB a report at most (23 reports:
-    # about 155 kB each on average; the bulk records a run writes are tens of MB)
+    # small: Markdown, small CSVs and headline figures, about 300 kB a report at most (21 reports and
+    # the bench: about 165 kB each on average; the bulk records a run writes are tens of MB)
     assert size < 4_000_000, f"reports/ holds {size / 1e6:.2f} MB; keep it under 4 MB"
     per_report: dict[str, int] = {}
     for p in tracked:
