@@ -7,8 +7,11 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 
+from qpbench.analysis.metrics import SOLUTION_TOLERANCE
 from qpbench.apps.sweep import load_sweep
 from qpbench.cli import main
 from qpbench.report.reference import NOTE_HEADING, headline_figures, prune
@@ -173,3 +176,18 @@ def test_committed_reports_are_of_the_shipped_problems(run_json):
         f"{run_json.parent} is of problem hash {recorded[:12]}, the shipped {meta['problem']} is {shipped[:12]}: "
         "regenerate it with the command its report.md names"
     )
+
+
+@pytest.mark.parametrize("table", sorted(REPORTS.glob("*/open_loop.csv")), ids=lambda path: path.parent.name)
+def test_committed_open_loop_tables_follow_the_success_rule(table):
+    """Each committed open-loop table was judged by qpbench's check of the answers
+    (:func:`qpbench.analysis.metrics.step_success`), not by the backends' word: it has the
+    backend's claim beside it (``reported_solved_rate``), a row whose largest answered error is
+    past the tolerance has failed steps, and ``failed_steps`` counts what ``success_rate`` misses."""
+    frame = pd.read_csv(table)
+    assert "reported_solved_rate" in frame.columns, f"{table.parent}: judged by an older rule; regenerate it"
+    judged = frame[frame["success_rate"].notna()]
+    off = judged[judged["primal_error_rel_max"] > SOLUTION_TOLERANCE]
+    assert (off["success_rate"] < 1).all(), f"{table.parent}: {list(off['solver'])} off the solution but 'successful'"
+    missed = np.rint(judged["steps"] * (1 - judged["success_rate"])).astype(int)
+    assert (missed == judged["failed_steps"]).all(), f"{table.parent}: failed_steps and success_rate disagree"
