@@ -43,6 +43,7 @@ def _tables(report: str) -> list[str]:
     return [line for line in report.splitlines() if not line.startswith(("- records:", "- kernel compilation:"))]
 
 
+@pytest.mark.slow  # (10 s: its contract also held by the records-as-each-rollout-finishes test)
 def test_thinned_records_give_the_tables_of_every_step(result, tmp_path):
     full = _write(result, tmp_path / "full", 1)
     thin = _write(result, tmp_path / "thin", 7)
