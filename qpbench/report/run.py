@@ -734,12 +734,7 @@ OPEN_RUNTIME_COLUMNS = [
     "rank_runtime",
     "solver",
     "warm_start",
-    "solve_time_median_us",
-    "solve_time_p95_us",
-    "solve_time_p99_us",
-    "solve_time_max_us",
-    "iterations_mean",
-    "setup_time_us",
+    *RUNTIME_COLUMNS[: RUNTIME_COLUMNS.index("build_time_median_us")],  # (an open loop builds no QP)
     "convert_time_median_us",
 ]
 #: What the closed loop's task table shows; ``$transient`` (s), ``$success_error`` (m).
