@@ -10,13 +10,20 @@ import pandas as pd
 
 
 def fmt(value: Any) -> str:
-    """A table cell: ``yes``/``no`` for booleans, three significant digits for floats, ``–`` for NaN."""
+    """A table cell: ``yes``/``no`` for booleans, three significant digits for floats, ``–`` for NaN.
+    A share below 1 never prints as ``1`` (a success rate of 0.9996 beside an error past its
+    tolerance): it gets the digits that tell it from 1."""
     if isinstance(value, (bool, np.bool_)):
         return "yes" if value else "no"
     if isinstance(value, (float, np.floating)):
         if math.isnan(value):
             return "–"
-        return f"{value:.3g}"
+        text = f"{value:.3g}"
+        digits = 3
+        while text == "1" and 0 < value < 1:  # (0.9996 -> "0.9996", never "1")
+            digits += 1
+            text = f"{value:.{digits}g}"
+        return text
     return str(value)
 
 
