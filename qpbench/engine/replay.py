@@ -333,6 +333,13 @@ def _write_cache(cache_file: Path, problem: Problem, qps, x, y, limits) -> None:
 CACHE_SAMPLE = 8
 CACHE_TOLERANCE = 1e-6
 
+#: How far (rad, rad/s) a cache entry's initial state may lie from the problem's and still be its
+#: sequence. The start is computed (inverse kinematics for ``initial.mode = "ik"``) and its last bits
+#: depend on the process's floating-point path (import order, BLAS kernels): a CLI run and a library
+#: process were measured 1.0e-17 rad apart. 1e-12 is four orders above that round-off and far below
+#: any start a user would call another one (the smallest change the tests make is 1e-9 rad).
+CACHE_START_TOLERANCE = 1e-12
+
 
 def _cache_schema(limited: bool) -> dict:
     """The arrays of a cache entry: ``K`` steps of ``N`` joints, ``n`` unknowns, ``p`` equality
@@ -365,6 +372,12 @@ def _cache_schema(limited: bool) -> dict:
     return schema
 
 
+def _largest_difference(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest absolute difference of two equally shaped arrays (inf when a value is not finite)."""
+    difference = np.abs(np.asarray(a, dtype=float) - np.asarray(b, dtype=float))
+    return float(difference.max(initial=0.0)) if all_finite(difference) else float("inf")
+
+
 def _load_cached(
     problem: Problem, path: Path, steps: int | None = None, tick: Callable[[int], None] | None = None
 ) -> ReferenceSequence:
@@ -383,8 +396,12 @@ def _load_cached(
         raise DataFileError(f"{path}: holds the sequence of another problem hash")
     if not np.array_equal(data["step"], np.arange(K)) or not np.allclose(data["t"], np.arange(K) * problem.period):
         raise DataFileError(f"{path}: its steps and times are not 0..{K - 1} at the period {problem.period:g} s")
-    if not np.array_equal(data["q"][0], instance.q0) or not np.array_equal(data["qd"][0], instance.qd0):
-        raise DataFileError(f"{path}: its initial state is not the problem's")
+    off = max(_largest_difference(data["q"][0], instance.q0), _largest_difference(data["qd"][0], instance.qd0))
+    if not off <= CACHE_START_TOLERANCE:
+        raise DataFileError(
+            f"{path}: its initial state is not the problem's (off by {off:.3g}, "
+            f"more than {CACHE_START_TOLERANCE:g} rad or rad/s)"
+        )
     if not (all_finite(data["q"]) and all_finite(data["qd"])):
         raise DataFileError(f"{path}: its states hold NaN or inf")
     qps = RebuiltQPs(problem, data["t"].copy(), data["step"].copy(), data["q"].copy(), data["qd"].copy())

@@ -551,6 +551,23 @@ def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path, brief_problem
     assert np.array_equal(again.x, truth.x)
 
 
+def test_a_cache_entry_whose_start_differs_by_round_off_is_read_not_rebuilt(tmp_path, brief_problem):
+    """A start computed in another process differs in its last bits (1e-17 rad was measured between
+    a CLI run and a library process): the entry is the problem's and is read, not rebuilt."""
+    truth = reference_sequence(brief_problem, None, tmp_path)
+    (path,) = (tmp_path / "sequences").glob("*.npz")
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["q"][0] = np.nextafter(arrays["q"][0], np.inf)  # one unit in the last place
+    np.savez(path, **arrays)
+    written = path.stat().st_mtime_ns
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = reference_sequence(brief_problem, None, tmp_path)
+    assert path.stat().st_mtime_ns == written  # not rewritten
+    assert np.array_equal(again.x, truth.x) and len(again) == len(truth)
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("export")
