@@ -39,7 +39,7 @@ from qpbench.core.catalogue import MODES
 from qpbench.core.channel import ChannelSettings
 from qpbench.core.compile_clock import compile_record, compile_since
 from qpbench.core.errors import QPBenchError
-from qpbench.core.heap import release
+from qpbench.core.heap import arrow_pool, release
 from qpbench.core.records import Rollout, auto_record_every
 from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
@@ -656,6 +656,7 @@ def _memory_record(result: RunResult) -> dict[str, Any]:
         "estimate_parts_mib": None
         if estimate is None
         else {part: round(nbytes / 2**20, 1) for part, nbytes in estimate.parts.items()},
+        "arrow_pool": arrow_pool(),
     }
 
 

@@ -92,7 +92,18 @@ def check_names(args) -> None:
             raise QPBenchError(error)
 
 
+#: The environment variable that chooses pyarrow's default memory pool, and the pool a qpbench
+#: command uses unless it is set: the C library's ``malloc``. pyarrow's own default, mimalloc,
+#: keeps what a run's Parquet reads and writes freed (``release_unused`` returns little of it):
+#: reading back the default run's records held 48 MiB after the read under mimalloc and 17 MiB
+#: under ``system``, whose pages :func:`qpbench.core.heap.release` hands back (``malloc_trim``);
+#: the peak resident memory of ``qpbench run pentagram`` fell 541 -> 505 MiB. A library user's
+#: process keeps its own choice: only the command sets it, before pyarrow is imported.
+ARROW_POOL_VARIABLE, ARROW_POOL = "ARROW_DEFAULT_MEMORY_POOL", "system"
+
+
 def _main(argv: list[str] | None) -> int:
+    os.environ.setdefault(ARROW_POOL_VARIABLE, ARROW_POOL)
     args = build_parser().parse_args(argv)
     if getattr(args, "scheduler", None):
         args.executor = "dask"

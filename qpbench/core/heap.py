@@ -45,6 +45,12 @@ def release(collect: bool = False) -> None:
         _TRIM(0)
 
 
+def arrow_pool() -> str:
+    """The name of pyarrow's default memory pool in this process (``system``, ``mimalloc`` or
+    ``jemalloc``: what its Parquet reads and writes allocate from, recorded in ``run.json``)."""
+    return pa.default_memory_pool().backend_name
+
+
 @contextmanager
 def frozen() -> Iterator[None]:
     """Inside, the objects alive on entry are left out of the garbage collector's scans

@@ -16,8 +16,9 @@ import pytest
 
 import qpbench
 from qpbench.backends import create_backend
-from qpbench.cli import DEFAULT_SOLVERS, RESULTS, build_parser, main
+from qpbench.cli import ARROW_POOL, ARROW_POOL_VARIABLE, DEFAULT_SOLVERS, RESULTS, build_parser, main
 from qpbench.core.cachedirs import cache_root, numba_cache_dir
+from qpbench.core.heap import arrow_pool
 from qpbench.core.records import steps_frame
 from qpbench.engine.replay import ReferenceSequence, reference_sequence, replay
 from qpbench.engine.rundir import OutputDirectory, OutputDirectoryError, reference_report
@@ -78,6 +79,7 @@ def _run_dir(out: Path) -> Path:
 def test_a_run_directory_is_not_a_reference_report(tmp_path):
     out = _run_dir(tmp_path / "run")
     assert reference_report(out) is None
+    assert json.loads((out / "run.json").read_text())["memory"]["arrow_pool"] == arrow_pool()  # (recorded)
     assert reference_report(tmp_path / "absent") is None
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "a.txt").write_text("x")
@@ -245,6 +247,26 @@ def test_parsing_imports_nothing_heavy(argv, tmp_path):
     done = _python(IMPORTS.format(argv=argv, heavy=HEAVY), dict(os.environ), tmp_path)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout.strip().splitlines()[-1]) == []
+
+
+POOL = """
+from qpbench.cli import main
+main(["list"])
+import pyarrow
+print(pyarrow.default_memory_pool().backend_name)
+"""
+
+
+@pytest.mark.parametrize("chosen", [None, "mimalloc"])
+def test_a_command_allocates_arrow_memory_from_malloc_unless_the_user_chose(tmp_path, chosen):
+    """A qpbench command's Parquet reads and writes use the C library's pool (whose freed pages
+    the run hands back between its phases); a pool the user chose with pyarrow's own variable is kept."""
+    env = {k: v for k, v in os.environ.items() if k != ARROW_POOL_VARIABLE}
+    if chosen is not None:
+        env[ARROW_POOL_VARIABLE] = chosen
+    done = _python(POOL, env, tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == (chosen or ARROW_POOL)
 
 
 def test_list_reads_metadata_and_load_imports(capsys):
