@@ -39,7 +39,7 @@ from qpbench.core.catalogue import MODES
 from qpbench.core.channel import ChannelSettings
 from qpbench.core.compile_clock import compile_record, compile_since
 from qpbench.core.errors import QPBenchError
-from qpbench.core.heap import arrow_pool, release
+from qpbench.core.heap import arrow_pool, frozen, release
 from qpbench.core.records import Rollout, auto_record_every
 from qpbench.core.resources import MemoryEstimate, check_run_memory, current_rss, dense_solver_reason, peak_rss
 from qpbench.core.status import ITERATION_LIMIT, NOT_APPLICABLE, SOLVED
@@ -471,35 +471,36 @@ def execute(
     if spec.out is not None:
         output = _output(spec, say)
     try:  # the staging folder goes with any error (and Ctrl-C with no checkpoint to keep)
-        cache = _cache(spec, say)
-        if output is not None:
-            checkpoints = Checkpoints(spec.out, spec.resume_key())
-        noise = resolve_noise(problem, spec.noise)
-        with threadpool_limits(limits=spec.threads):
-            result.timer_overhead_ns = timer_overhead_ns()
-            try:
-                if spec.closed:
-                    loop = ClosedLoopRun(spec, closed, progress, checkpoints, say)
-                    loop.run(result, instance or instantiate(problem), noise, twins)
-                if spec.open:
-                    _open_loop(spec, result, cache, progress, checkpoints, say)
-                _say_resumed(result, checkpoints, say)
-            except KeyboardInterrupt:
-                if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
-                    raise
-                _say_resumed(result, checkpoints, say)
-                result.interrupted = True
-                result.rollouts, result.replays = _finished(spec, result.admitted, checkpoints)
-                result.records = None  # (made from the finished rollouts when written)
-                result.notes.append(
-                    "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
-                    "again to resume from the finished ones"
-                )
-        result.kernel_compilation = compile_since(compiled)
-        if output is not None:
-            _write(result, output)
-            if not result.interrupted:
-                checkpoints.clear()
+        with frozen():  # (what is alive now is left out of the collector's scans: qpbench.core.heap.frozen)
+            cache = _cache(spec, say)
+            if output is not None:
+                checkpoints = Checkpoints(spec.out, spec.resume_key())
+            noise = resolve_noise(problem, spec.noise)
+            with threadpool_limits(limits=spec.threads):
+                result.timer_overhead_ns = timer_overhead_ns()
+                try:
+                    if spec.closed:
+                        loop = ClosedLoopRun(spec, closed, progress, checkpoints, say)
+                        loop.run(result, instance or instantiate(problem), noise, twins)
+                    if spec.open:
+                        _open_loop(spec, result, cache, progress, checkpoints, say)
+                    _say_resumed(result, checkpoints, say)
+                except KeyboardInterrupt:
+                    if checkpoints is None:  # nowhere to keep what finished: the caller's Ctrl-C
+                        raise
+                    _say_resumed(result, checkpoints, say)
+                    result.interrupted = True
+                    result.rollouts, result.replays = _finished(spec, result.admitted, checkpoints)
+                    result.records = None  # (made from the finished rollouts when written)
+                    result.notes.append(
+                        "interrupted (Ctrl-C): the rows marked interrupted were not run; run the same command "
+                        "again to resume from the finished ones"
+                    )
+            result.kernel_compilation = compile_since(compiled)
+            if output is not None:
+                _write(result, output)
+                if not result.interrupted:
+                    checkpoints.clear()
     except BaseException:
         if output is not None:
             output.discard()

@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
     run.add_argument(
         "--solvers",
         default=DEFAULT_SOLVERS,
-        help=solvers_help() + f" (default: {DEFAULT_SOLVERS}: a solver of each kind, about 90 s on the pentagram)",
+        help=solvers_help() + f" (default: {DEFAULT_SOLVERS}: a solver of each kind, about a minute on the pentagram)",
     )
     run.add_argument("--mode", choices=MODES, default="both", help="closed-loop, open-loop or both (default)")
     run.add_argument("--out", help=f"output directory (default: {RESULTS}/<problem>/)")

@@ -54,10 +54,15 @@ def arrow_pool() -> str:
 @contextmanager
 def frozen() -> Iterator[None]:
     """Inside, the objects alive on entry are left out of the garbage collector's scans
-    (``gc.freeze``), so that :func:`release` with ``collect`` scans only what was made since (the
-    objects of a figure, not the run's); on exit they are scanned again (``gc.unfreeze``)."""
+    (``gc.freeze``), so that :func:`release` with ``collect`` and the collector's own full
+    collections scan only what was made since (a rollout's, a figure's objects, not the modules',
+    pandas' and numba's): on the default run the collections fell from 1.5-1.7 s to 0.7-0.8 s of
+    CPU. On exit they are scanned again (``gc.unfreeze``), unless objects were frozen already on
+    entry (an enclosing :func:`frozen`, or the caller's own ``gc.freeze``): those stay as they were."""
+    enclosed = gc.get_freeze_count() > 0
     gc.freeze()
     try:
         yield
     finally:
-        gc.unfreeze()
+        if not enclosed:
+            gc.unfreeze()
