@@ -55,8 +55,15 @@ def poisoned(qp: QPSnapshot, arm: int, rd_poison) -> QPSnapshot:
     for k in others:
         c[st.offsets[k] : st.offsets[k + 1]] = np.nan
     structure = dataclasses.replace(SchemeStructure.from_jacobians(jac, st.consensus), local=bad)
-    for array in (c, *rows.values(), *([rd_poison] if isinstance(rd_poison, np.ndarray) else [])):
-        array.flags.writeable = False  # (read-only as qp's: the compiled steps compile once for both)
+    # each array read-only or writable as the one of qp it replaces (the builder's translated rows,
+    # velocities and drifts are writable, c and the stacked Jacobians read-only): numba types an
+    # array's writability, so the compiled steps see one type for both snapshots and compile once
+    replaced = [(c, qp.q), (structure.stacked, st.stacked), *((rows[name], getattr(terms, name)) for name in rows)]
+    replaced += list(zip(structure.jacobians, st.jacobians))
+    if isinstance(rd_poison, np.ndarray):
+        replaced.append((rd_poison, terms.desired))
+    for array, original in replaced:
+        array.flags.writeable = original.flags.writeable
     return dataclasses.replace(qp, q=c, structure=structure)
 
 
