@@ -4,7 +4,7 @@ the built pentagram problem (``pentagram``: the problem and its instance, once p
 from __future__ import annotations
 
 import pytest
-from shared import COMPUTATIONS, SharedResults
+from shared import SharedResults
 from threadpoolctl import threadpool_limits
 
 from qpbench.backends import create_backend
@@ -29,6 +29,9 @@ COMPILE_GROUPS = {
     "tests/backends/test_neural_fb.py": "neural",
     "tests/model/test_limits.py": "bounded",
     "tests/model/test_torque.py": "bounded",
+    # the shared closed loops of pentagram-fast, point-to-point-cell, pentagram-payload and
+    # pentagram-torque (tests/shared.py) run the bounded kernels too: made on the same worker
+    "tests/analysis/test_binding.py": "bounded",
 }
 
 
@@ -65,17 +68,6 @@ def shared_results(request, tmp_path_factory) -> SharedResults:
     root = tmp_path_factory.getbasetemp().parent / "shared-results"
     root.mkdir(exist_ok=True)
     return SharedResults(root)
-
-
-@pytest.fixture(scope="session", autouse=True)
-def _prepare_shared_results(request, shared_results):
-    """The first xdist worker computes, before its first test, every shared result a selected
-    test uses, while the other worker runs tests; the others load them when they need them."""
-    if getattr(request.config, "workerinput", {}).get("workerid") != "gw0":
-        return
-    wanted = {name for item in request.session.items for name in item.fixturenames if name in COMPUTATIONS}
-    for name in sorted(wanted):
-        shared_results.prepare(name)
 
 
 @pytest.fixture(scope="session")

@@ -10,9 +10,12 @@ and load the pickle. Without xdist the function is simply called. A pickle runs 
 loaded: one is loaded only from a directory and a file that are this user's and writable by no
 one else (the session's own, :func:`_private`); otherwise the result is computed here.
 
-The first worker (``gw0``) computes every registered result its session's selected tests use
-before its first test (``tests/conftest.py``), while the other worker runs tests: by the time the
-other worker reaches those tests the result is on disk.
+The modules that use the registered results run on one worker (their ``xdist_group``, the
+bounded family's in ``tests/conftest.py``), the one that compiles the bounded kernels their runs
+call: a result is computed there when its first test asks for it (a worker that computed it
+before that test, while the other worker compiled the same kernels for its own first tests, made
+the other worker compile them a second time, 17 s from an empty cache). The lock still keeps a
+result computed once when a selection spreads its tests over the workers.
 
 Cache results (records, arrays, snapshots), not objects holding pinocchio data.
 """
@@ -52,23 +55,18 @@ class SharedResults:
         of the session computed it, else computed (and saved for the others)."""
         if self.root is None:
             return COMPUTATIONS[fixture]()
-        return self._compute_or_load(fixture, load=True)
+        return self._compute_or_load(fixture)
 
-    def prepare(self, fixture: str) -> None:
-        """Compute and save the result for ``fixture`` unless it is on disk already."""
-        if self.root is not None:
-            self._compute_or_load(fixture, load=False)
-
-    def _compute_or_load(self, fixture: str, load: bool) -> Any:
+    def _compute_or_load(self, fixture: str) -> Any:
         if not _private(self.root):  # a pickle is code: load only what this user's session wrote
-            return COMPUTATIONS[fixture]() if load else None
+            return COMPUTATIONS[fixture]()
         path = self.root / f"{fixture}.pickle"
         with open(self.root / f"{fixture}.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or the process dies
             if path.exists():
                 if not _private(path):
-                    return COMPUTATIONS[fixture]() if load else None
-                return pickle.loads(path.read_bytes()) if load else None
+                    return COMPUTATIONS[fixture]()
+                return pickle.loads(path.read_bytes())
             value = COMPUTATIONS[fixture]()
             temporary = path.with_suffix(f".{os.getpid()}.tmp")
             temporary.write_bytes(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
