@@ -29,7 +29,7 @@ import numpy as np
 
 from qpbench.analysis.violations import active_bounds, active_rows, violations
 from qpbench.backends import Solution
-from qpbench.core._jit import kernel
+from qpbench.core._jit import kernel, read_only
 from qpbench.core.qp import QPSnapshot
 from qpbench.model.limits import task_residual
 
@@ -147,7 +147,8 @@ def accuracy(qp: QPSnapshot, sol: Solution, x_ref: np.ndarray) -> dict[str, floa
     if _dense_equality(qp, sol):
         y = sol.y_eq if sol.y_eq is not None and np.shape(sol.y_eq) == (qp.n_eq,) else _NO_DUALS
         values = np.empty(len(DENSE_EQUALITY_METRICS))
-        _dense_equality_metrics(qp.P, qp.q, qp.A, qp.b, x, np.asarray(x_ref, dtype=float), y, values)
+        inputs = map(read_only, (qp.P, qp.q, qp.A, qp.b, x, np.asarray(x_ref, dtype=float), y))  # (one compilation)
+        _dense_equality_metrics(*inputs, values)
         out.update(zip(DENSE_EQUALITY_METRICS, values.tolist()))
         out["bound_violation"] = out["inequality_violation"] = out["active_bounds"] = out["active_rows"] = 0.0
         out["equality_violation"] = out["task_residual"] = out["primal_residual"]

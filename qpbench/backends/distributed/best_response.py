@@ -78,7 +78,7 @@ from qpbench.backends._bounded import bounded_arm_solves
 from qpbench.backends.base import FAILED, INFEASIBLE, Capabilities, Solution
 from qpbench.backends.distributed.base import DistributedBackend
 from qpbench.backends.distributed.runtime import Agent
-from qpbench.core._jit import kernel
+from qpbench.core._jit import kernel, read_only
 from qpbench.model.collision import couples_arms
 from qpbench.model.terms import AgentView
 
@@ -395,7 +395,7 @@ class BestResponse(DistributedBackend):
         st, terms = qp.structure, qp.structure.local
         if self._a is None:
             self._a = np.array(terms.drifts, dtype=float)  # x_i = 0 before the first response
-        x = np.empty(qp.n)
+        x, cost = np.empty(qp.n), read_only(cost)  # (read-only as qp.q: one compilation for every cost)
         ok = _jacobi_rounds(
             (terms.translated, terms.velocities, terms.drifts, st.stacked, st.offsets, cost),
             (self._indptr, self._indices, self._weights, terms.pinning),
