@@ -97,7 +97,7 @@ def check_names(args) -> None:
 #: keeps what a run's Parquet reads and writes freed (``release_unused`` returns little of it):
 #: reading back the default run's records held 48 MiB after the read under mimalloc and 17 MiB
 #: under ``system``, whose pages :func:`qpbench.core.heap.release` hands back (``malloc_trim``);
-#: the peak resident memory of ``qpbench run pentagram`` fell 541 -> 505 MiB. A library user's
+#: the peak resident memory of ``qpbench run pentagram`` fell from 531-606 to 504-506 MiB. A library user's
 #: process keeps its own choice: only the command sets it, before pyarrow is imported.
 ARROW_POOL_VARIABLE, ARROW_POOL = "ARROW_DEFAULT_MEMORY_POOL", "system"
 
