@@ -372,12 +372,6 @@ def _cache_schema(limited: bool) -> dict:
     return schema
 
 
-def _largest_difference(a: np.ndarray, b: np.ndarray) -> float:
-    """The largest absolute difference of two equally shaped arrays (inf when a value is not finite)."""
-    difference = np.abs(np.asarray(a, dtype=float) - np.asarray(b, dtype=float))
-    return float(difference.max(initial=0.0)) if all_finite(difference) else float("inf")
-
-
 def _load_cached(
     problem: Problem, path: Path, steps: int | None = None, tick: Callable[[int], None] | None = None
 ) -> ReferenceSequence:
@@ -396,8 +390,8 @@ def _load_cached(
         raise DataFileError(f"{path}: holds the sequence of another problem hash")
     if not np.array_equal(data["step"], np.arange(K)) or not np.allclose(data["t"], np.arange(K) * problem.period):
         raise DataFileError(f"{path}: its steps and times are not 0..{K - 1} at the period {problem.period:g} s")
-    off = max(_largest_difference(data["q"][0], instance.q0), _largest_difference(data["qd"][0], instance.qd0))
-    if not off <= CACHE_START_TOLERANCE:
+    off = float(np.abs(np.concatenate([data["q"][0] - instance.q0, data["qd"][0] - instance.qd0])).max())
+    if not off <= CACHE_START_TOLERANCE:  # (NaN is never within it)
         raise DataFileError(
             f"{path}: its initial state is not the problem's (off by {off:.3g}, "
             f"more than {CACHE_START_TOLERANCE:g} rad or rad/s)"
