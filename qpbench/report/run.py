@@ -887,13 +887,22 @@ UNCHECKED_TEXT = (
 )
 
 
+#: How the open loop's two rankings order the solvers (:func:`open_loop_table`), said under its success rule.
+RANK_TEXT = string.Template(
+    " `rank_accuracy` and `rank_runtime`: by `success_rate` first, then by the median relative primal error "
+    "(errors at or below `$rank` tie) or the median solve time, so that a solver whose answers are off on more "
+    "steps ranks after every solver off on fewer, however fast."
+)
+
+
 def open_loop_text(table: pd.DataFrame) -> str:
     """The open loop's text: its success rule, or, for a table recorded before the rule (without
-    ``reported_solved_rate``: ``qpbench report`` on an older directory), what its column counts."""
+    ``reported_solved_rate``: ``qpbench report`` on an older directory), what its column counts;
+    then the rankings' rule (:data:`RANK_TEXT`)."""
     text = OPEN_LOOP_TEXT.substitute(tolerance=f"{SOLUTION_TOLERANCE:g}")
-    if "reported_solved_rate" in table.columns:
-        return text
-    return text.split(" `success_rate`:")[0] + UNCHECKED_TEXT
+    if "reported_solved_rate" not in table.columns:
+        text = text.split(" `success_rate`:")[0] + UNCHECKED_TEXT
+    return text + RANK_TEXT.substitute(rank=f"{RANK_TOLERANCE:g}")
 
 
 def _open_loop_lines(meta: dict[str, Any], table: pd.DataFrame) -> list[str]:

@@ -95,3 +95,5 @@ def test_a_table_recorded_before_the_rule_says_what_its_column_counts():
     new = open_loop_text(pd.DataFrame({"solver": ["a"], "success_rate": [1.0], "reported_solved_rate": [1.0]}))
     assert "unchecked against the exact solution" in old and "within" not in old.split("medians")[-1]
     assert f"within `{SOLUTION_TOLERANCE:g}` of the exact solution" in new
+    # both say how the rankings order the solvers: success first, as open_loop_table ranks them
+    assert all("`rank_runtime`: by `success_rate` first" in text for text in (old, new))
