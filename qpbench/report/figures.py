@@ -24,6 +24,8 @@ from qpbench.analysis.metrics import arm_norms, joint_drift  # noqa: E402
 from qpbench.core.atomic import write_with  # noqa: E402
 from qpbench.core.records import Rollout  # noqa: E402
 
+#: Points a figure's line is drawn with at most: a longer series is drawn every ``n // MAX_POINTS``
+#: points (:func:`_stride`), an ECDF by as many order statistics (:func:`ecdf_steps`).
 MAX_POINTS = 2000
 #: Arms drawn per panel at most: a larger team is drawn by this many arms evenly spread over it
 #: (the first and the last among them), and the panel's title says how many of how many.
@@ -220,20 +222,40 @@ def performance_figure(rollout: Rollout, target: Path) -> None:
     save_figure(fig, target, {**PANEL_LAYOUT, "bottom": 0.13, "top": 0.84})
 
 
+def ecdf_steps(values, limit: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """The corners ``(x, F)`` of the empirical CDF of the finite, positive ``values``, drawn as
+    post steps, at most ``limit + 2`` of them (``limit >= 1``): the order statistics ``x_(r)`` of
+    the ranks ``r = 1, k, 2k, ..., n`` (``k = ceil(n / limit)``; the smallest and the largest
+    value always among them) with ``F = r / n``.
+
+    Between two kept ranks the true ``F(x) = #{values <= x} / n`` rises by less than ``k / n``,
+    so the drawn curve is below the true one by less than ``k / n < 1 / limit + 1 / n`` and never
+    above it: at ``limit = 2000`` less than 0.05 % of the steps plus one, under a pixel of the
+    figure's axis, whatever the run's length (a 20 001-step run: 2001 corners, not 20 001)."""
+    values = np.sort(np.asarray(values, dtype=float))
+    values = values[np.isfinite(values) & (values > 0)]
+    n = values.size
+    if n == 0:
+        return values, values
+    k = -(-n // limit)
+    ranks = np.unique(np.concatenate(([1], np.arange(k, n + 1, k), [n])))
+    return values[ranks - 1], ranks / n
+
+
 def runtime_ecdf_figure(
     times: dict[str, np.ndarray], target: Path, title: str, deadline_us: float | None = None
 ) -> None:
-    """Empirical CDF of per-step solve times (microseconds, log axis), one line per solver; with
-    ``deadline_us``, the real-time deadline as a vertical line."""
+    """Empirical CDF of per-step solve times (microseconds, log axis), one line per solver
+    (:func:`ecdf_steps`: at most :data:`MAX_POINTS` corners a line); with ``deadline_us``, the
+    real-time deadline as a vertical line."""
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     if deadline_us is not None:
         ax.axvline(deadline_us, color="black", ls="--", lw=1, label=f"deadline {deadline_us:g} µs")
     for (label, values), colour in zip(sorted(times.items()), _colours(len(times))):
-        values = np.sort(np.asarray(values, dtype=float))
-        values = values[np.isfinite(values) & (values > 0)]
-        if not values.size:
+        x, fraction = ecdf_steps(values)
+        if not x.size:
             continue
-        ax.step(values, np.arange(1, values.size + 1) / values.size, where="post", label=label, color=colour, lw=1.2)
+        ax.step(x, fraction, where="post", label=label, color=colour, lw=1.2)
     _fraction_axes(ax, "solve time per step (µs)", "fraction of steps", title)
     save_figure(fig, target)
 

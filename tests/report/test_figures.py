@@ -1,5 +1,7 @@
 """The paper's figures redrawn (:mod:`qpbench.report.figures`): every 3-D panel has equal axes;
-the per-solver figures laid out by fixed margins draw every label and tick label whole."""
+the per-solver figures laid out by fixed margins draw every label and tick label whole; a
+runtime ECDF is drawn from a bounded number of its corners, within a stated distance of the
+whole curve."""
 
 from __future__ import annotations
 
@@ -9,7 +11,15 @@ import pytest
 
 from qpbench.backends import create_backend
 from qpbench.engine.simulate import rollout
-from qpbench.report.figures import equal_axes_3d, performance_figure, point_to_point_figure, tracking_figure
+from qpbench.report.figures import (
+    MAX_POINTS,
+    ecdf_steps,
+    equal_axes_3d,
+    performance_figure,
+    point_to_point_figure,
+    runtime_ecdf_figure,
+    tracking_figure,
+)
 from qpbench.spec.problem import load_problem
 
 
@@ -97,3 +107,52 @@ def test_fixed_margin_figures_draw_every_label_whole(name, duration, tmp_path, m
             if offset.get_text():
                 assert not offset.get_window_extent(renderer).overlaps(ax.title.get_window_extent(renderer))
         close(fig)
+
+
+def _drawn_fraction(x: np.ndarray, fraction: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The height at ``at`` of the post-step curve through the corners ``(x, fraction)`` (0 left of
+    the first corner)."""
+    i = np.searchsorted(x, at, side="right") - 1
+    return np.where(i >= 0, fraction[np.maximum(i, 0)], 0.0)
+
+
+@pytest.mark.parametrize("n", [1, 7, 2000, 2001, 20001])
+def test_an_ecdf_is_drawn_from_at_most_max_points_corners_within_k_over_n(n):
+    """Solve times with ties, NaN, inf and zeros among them (a seeded draw): the curve keeps the
+    smallest and the largest finite positive time, has at most MAX_POINTS + 2 corners, and at
+    every time lies below the whole ECDF by less than k / n (k = ceil(n / MAX_POINTS)), never
+    above it; a series of at most MAX_POINTS is drawn whole."""
+    rng = np.random.default_rng(n)
+    times = np.round(rng.lognormal(3.0, 0.8, n), 1)  # (rounded: ties)
+    messy = np.concatenate([times, [np.nan, np.inf, 0.0, -1.0]])
+    x, fraction = ecdf_steps(rng.permutation(messy))
+    assert x.size <= MAX_POINTS + 2
+    assert x[0] == times.min() and x[-1] == times.max() and fraction[-1] == 1.0
+    assert np.all(np.diff(x) >= 0) and np.all(np.diff(fraction) > 0)
+    probes = np.unique(np.concatenate([times, times * (1 + 1e-9), [times.min() / 2, times.max() * 2]]))
+    whole = np.searchsorted(np.sort(times), probes, side="right") / n
+    gap = whole - _drawn_fraction(x, fraction, probes)
+    k = -(-n // MAX_POINTS)
+    assert gap.min() >= 0.0 and gap.max() < k / n
+    if n <= MAX_POINTS:  # every corner kept: the whole ECDF
+        assert gap.max() == 0.0
+
+
+def test_the_runtime_ecdf_figure_draws_each_solver_from_at_most_max_points_corners(tmp_path, monkeypatch):
+    """A 20 001-step run's solve times: each line of the figure holds at most 2 (MAX_POINTS + 2)
+    vertices (a post step doubles them), not 40 002; a solver without a finite time draws none."""
+    rng = np.random.default_rng(0)
+    times = {"a": rng.lognormal(3.0, 0.5, 20001), "b": rng.lognormal(4.0, 0.5, 20001), "none": np.full(5, np.nan)}
+    figures = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", figures.append)
+    runtime_ecdf_figure(times, tmp_path / "ecdf.png", "per-step solve time")
+    monkeypatch.setattr(plt, "close", close)
+    assert (tmp_path / "ecdf.png").is_file()
+    (fig,) = figures
+    lines = {line.get_label(): line for line in fig.axes[0].get_lines()}
+    assert set(lines) == {"a", "b"}
+    for label, line in lines.items():
+        assert line.get_xdata().max() == times[label].max()
+        assert len(line.get_path().vertices) <= 2 * (MAX_POINTS + 2)
+    close(fig)
