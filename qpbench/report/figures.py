@@ -24,8 +24,9 @@ from qpbench.analysis.metrics import arm_norms, joint_drift  # noqa: E402
 from qpbench.core.atomic import write_with  # noqa: E402
 from qpbench.core.records import Rollout  # noqa: E402
 
-#: Points a figure's line is drawn with at most: a longer series is drawn every ``n // MAX_POINTS``
-#: points (:func:`_stride`), an ECDF by as many order statistics (:func:`ecdf_steps`).
+#: The points of a figure's line, about: a series of ``n`` is drawn every ``max(1, n // MAX_POINTS)``-th
+#: point (:func:`_stride`: fewer than ``2 MAX_POINTS``), an ECDF by at most ``MAX_POINTS + 2`` of its
+#: order statistics (:func:`ecdf_steps`).
 MAX_POINTS = 2000
 #: Arms drawn per panel at most: a larger team is drawn by this many arms evenly spread over it
 #: (the first and the last among them), and the panel's title says how many of how many.
