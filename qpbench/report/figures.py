@@ -223,6 +223,28 @@ def performance_figure(rollout: Rollout, target: Path) -> None:
     save_figure(fig, target, {**PANEL_LAYOUT, "bottom": 0.13, "top": 0.84})
 
 
+def envelope(values, limit: int = MAX_POINTS) -> np.ndarray:
+    """The indices, in order, of the points of the series ``values`` a figure draws: all of them
+    up to ``limit`` (``limit >= 2``), else in each run of ``k = ceil(2 n / limit)`` consecutive
+    points the smallest and the largest finite value (NaN and inf left out), at most ``limit``
+    indices. Unlike a stride it keeps every extreme: a one-step spike, an activation of a single
+    step, is drawn wherever it falls, and the line between a run's two kept points spans the run's
+    whole range (its envelope)."""
+    values = np.asarray(values, dtype=float)
+    n = values.size
+    if n <= limit:
+        return np.arange(n)
+    k = -(-2 * n // limit)
+    runs = np.full(-(-n // k) * k, np.nan)
+    runs[:n] = np.where(np.isfinite(values), values, np.nan)
+    runs = runs.reshape(-1, k)
+    finite = ~np.all(np.isnan(runs), axis=1)
+    low = np.nanargmin(np.where(finite[:, None], runs, 0.0), axis=1)
+    high = np.nanargmax(np.where(finite[:, None], runs, 0.0), axis=1)
+    base = np.arange(runs.shape[0]) * k
+    return np.unique(np.concatenate([(base + low)[finite], (base + high)[finite]]))
+
+
 def ecdf_steps(values, limit: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
     """The corners ``(x, F)`` of the empirical CDF of the finite, positive ``values``, drawn as
     post steps, at most ``limit + 2`` of them (``limit >= 1``): the order statistics ``x_(r)`` of

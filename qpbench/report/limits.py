@@ -32,7 +32,7 @@ from qpbench.analysis.binding import BOUND_TYPES, TOLERANCE
 from qpbench.analysis.infeasibility import COLUMNS
 from qpbench.core.robot import description_from_table, team_joint_limits
 from qpbench.core.status import NOT_APPLICABLE
-from qpbench.report.figures import save_figure
+from qpbench.report.figures import envelope, save_figure
 from qpbench.report.markdown import markdown_table
 from qpbench.spec.limits import team_limits
 
@@ -255,8 +255,9 @@ def _open_loop_lines(meta: dict[str, Any], table: pd.DataFrame, replays: pd.Data
 
 def _active_set_figure(problem: str, replays: pd.DataFrame, target: Path) -> list[dict[str, Any]]:
     """The open loop's active bounds and rows against time (s), one line per solver with a solved
-    step, drawn to ``target``; each such solver's share of the steps with an active bound (row)
-    and the most active at once."""
+    step (its envelope past :data:`~qpbench.report.figures.MAX_POINTS` steps:
+    :func:`~qpbench.report.figures.envelope`), drawn to ``target``; each such solver's share of
+    the steps with an active bound (row) and the most active at once, from every step."""
     fig, ax = plt.subplots(figsize=(9, 3.5))
     shares = []
     for label, rows in replays.groupby("solver"):
@@ -264,7 +265,9 @@ def _active_set_figure(problem: str, replays: pd.DataFrame, target: Path) -> lis
         if (rows["status"] != "solved").all():
             continue
         rows_on = rows["active_rows"] if "active_rows" in rows.columns else pd.Series(0.0, index=rows.index)
-        ax.plot(rows["t"], rows["active_bounds"] + rows_on, lw=1, label=label)
+        active = (rows["active_bounds"] + rows_on).to_numpy(dtype=float)
+        drawn = envelope(active)  # (every step's count in the shares below; each run's extremes drawn)
+        ax.plot(rows["t"].to_numpy()[drawn], active[drawn], lw=1, label=label)
         shares.append(
             {
                 "solver": label,

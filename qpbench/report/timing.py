@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from qpbench.core.atomic import write_with
+from qpbench.report.figures import envelope
 from qpbench.report.markdown import fmt, markdown_table
 
 matplotlib.use("Agg")
@@ -105,9 +106,11 @@ def timing_lines(meta: dict[str, Any], summary: pd.DataFrame) -> list[str]:
 
 
 def latency_timeline_figure(steps: pd.DataFrame, target: Path, meta: dict[str, Any]) -> bool:
-    """Each solver's latency (periods, log axis) at each step whose solve started, the deadline as
-    a line, its misses marked and the steps driven by a fallback shaded below; one panel per
-    solver. False (no figure) when the steps have no latency."""
+    """Each solver's latency (periods, log axis) at each step whose solve started (up to
+    :data:`~qpbench.report.figures.MAX_POINTS` steps; past it each run of steps' fastest and
+    slowest, :func:`~qpbench.report.figures.envelope`), the deadline as a line, every miss marked
+    and the steps driven by a fallback shaded below; one panel per solver. False (no figure) when
+    the steps have no latency."""
     if "rt_latency" not in steps or not steps["rt_latency"].notna().any():
         return False
     rt = meta["resolved_problem"]["realtime"]
@@ -118,8 +121,9 @@ def latency_timeline_figure(steps: pd.DataFrame, target: Path, meta: dict[str, A
         rows = steps[steps["solver"] == solver].drop_duplicates("step").sort_values("step")
         t, latency = rows["t"].to_numpy(), rows["rt_latency"].to_numpy(dtype=float)
         shown = np.isfinite(latency) & (latency > 0)
-        ax.plot(t[shown], latency[shown], ".", ms=2, color="tab:blue", label="latency")
-        miss = rows["rt_miss"].to_numpy(dtype=bool) & shown
+        drawn = np.flatnonzero(shown)[envelope(latency[shown])]  # (each run of steps' fastest and slowest)
+        ax.plot(t[drawn], latency[drawn], ".", ms=2, color="tab:blue", label="latency")
+        miss = rows["rt_miss"].to_numpy(dtype=bool) & shown  # (every miss marked)
         ax.plot(t[miss], latency[miss], "x", ms=4, color="tab:red", label=f"miss ({int(miss.sum())})")
         ax.axhline(deadline, color="black", ls="--", lw=1, label="deadline")
         if "rt_fallback" in rows:

@@ -1,7 +1,7 @@
 """The paper's figures redrawn (:mod:`qpbench.report.figures`): every 3-D panel has equal axes;
 the per-solver figures laid out by fixed margins draw every label and tick label whole; a
 runtime ECDF is drawn from a bounded number of its corners, within a stated distance of the
-whole curve."""
+whole curve; a long series by its envelope, every extreme kept."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from qpbench.engine.simulate import rollout
 from qpbench.report.figures import (
     MAX_POINTS,
     ecdf_steps,
+    envelope,
     equal_axes_3d,
     performance_figure,
     point_to_point_figure,
@@ -156,3 +157,34 @@ def test_the_runtime_ecdf_figure_draws_each_solver_from_at_most_max_points_corne
         assert line.get_xdata().max() == times[label].max()
         assert len(line.get_path().vertices) <= 2 * (MAX_POINTS + 2)
     close(fig)
+
+
+@pytest.mark.parametrize("n", [5, 2000, 2001, 20001])
+def test_an_envelope_keeps_every_runs_extremes_within_max_points(n):
+    """A seeded series with a one-step spike and a one-step dip at random steps, NaN and inf
+    among its values: at most MAX_POINTS indices, increasing; the spike and the dip among them;
+    over each run of k = ceil(2 n / MAX_POINTS) steps the kept points reach the run's finite
+    minimum and maximum; no NaN or inf kept; a series of at most MAX_POINTS kept whole."""
+    rng = np.random.default_rng(n)
+    values = rng.integers(0, 4, n).astype(float)
+    spike, dip, bad = rng.choice(n, 3, replace=False)
+    values[spike], values[dip] = 50.0, -50.0
+    if n > MAX_POINTS:
+        values[bad] = np.nan if n % 2 else np.inf
+    kept = envelope(values)
+    if n <= MAX_POINTS:
+        np.testing.assert_array_equal(kept, np.arange(n))
+        return
+    assert kept.size <= MAX_POINTS and np.all(np.diff(kept) > 0)
+    assert {spike, dip} <= set(kept.tolist()) and bad not in kept
+    k = -(-2 * n // MAX_POINTS)
+    for start in range(0, n, k):
+        run = values[start : start + k]
+        finite = run[np.isfinite(run)]
+        mine = values[kept[(kept >= start) & (kept < start + k)]]
+        assert mine.min() == finite.min() and mine.max() == finite.max()
+
+
+def test_an_envelope_of_no_finite_value_draws_nothing():
+    """A long series without a finite value keeps no index (nothing to draw, no error)."""
+    assert envelope(np.full(5000, np.nan)).size == 0
