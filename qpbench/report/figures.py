@@ -254,7 +254,7 @@ def ecdf_steps(values, limit: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]
     Between two kept ranks the true ``F(x) = #{values <= x} / n`` rises by less than ``k / n``,
     so the drawn curve is below the true one by less than ``k / n < 1 / limit + 1 / n`` and never
     above it: at ``limit = 2000`` less than 0.05 % of the steps plus one, under a pixel of the
-    figure's axis, whatever the run's length (a 20 001-step run: 2001 corners, not 20 001)."""
+    figure's axis, whatever the run's length (a 20 001-step run: 1820 corners, not 20 001)."""
     values = np.sort(np.asarray(values, dtype=float))
     values = values[np.isfinite(values) & (values > 0)]
     n = values.size
@@ -269,7 +269,7 @@ def runtime_ecdf_figure(
     times: dict[str, np.ndarray], target: Path, title: str, deadline_us: float | None = None
 ) -> None:
     """Empirical CDF of per-step solve times (microseconds, log axis), one line per solver
-    (:func:`ecdf_steps`: at most :data:`MAX_POINTS` corners a line); with ``deadline_us``, the
+    (:func:`ecdf_steps`: at most ``MAX_POINTS + 2`` corners a line); with ``deadline_us``, the
     real-time deadline as a vertical line."""
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     if deadline_us is not None:
