@@ -40,7 +40,7 @@ def test_soft_task_residual_in_the_summary_and_the_report(tmp_path):
     on_disk = pd.read_csv(tmp_path / "summary.csv").iloc[0]
     assert np.isclose(on_disk["task_residual_max"], recomputed.max(), rtol=1e-5)
     text = (tmp_path / "report.md").read_text()
-    header = next(line for line in text.splitlines() if line.startswith("| solver | status | success"))
+    header = next(line for line in text.splitlines() if line.startswith("| solver | status | verdict | success"))
     assert "| tracking_error_final | task_residual_median | task_residual_max |" in header
 
 

@@ -89,7 +89,13 @@ def test_prune_keeps_the_headline_and_report_says_what_is_missing(tmp_path, caps
     assert {"fig3_osqp.png", "fig4_osqp.png", "fig3_exact.png"} <= figures
     before = set(_links(out / "report.md"))
     removed = prune(out, command="qpbench run pentagram --solvers exact,osqp")
-    assert {p.name for p in removed} == {"steps.parquet", "open_loop.parquet", "fig3_osqp.png", "fig4_osqp.png"}
+    assert {p.name for p in removed} == {
+        "steps.parquet",
+        "arms.parquet",
+        "open_loop.parquet",
+        "fig3_osqp.png",
+        "fig4_osqp.png",
+    }
     kept = headline_figures(out)
     assert kept == {
         "fig3_exact.png",
