@@ -154,7 +154,11 @@ def test_every_backend_has_the_other_channels(channel):
 
 
 def _strip_timings(frame: pd.DataFrame) -> pd.DataFrame:
-    return frame.drop(columns=[c for c in frame.columns if "time" in c and c != "t"])
+    """``frame`` without what a clock measured: the wall times (``*time*``, not ``t``), the thread's
+    CPU times (``*cpu*``: the steps' clocks and the timing summary's worst cases, with the step and
+    iterations where they fell) and the 1 kHz miss rate computed from them."""
+    clocked = [c for c in frame.columns if ("time" in c and c != "t") or "cpu" in c or c == "miss_rate_1khz"]
+    return frame.drop(columns=clocked)
 
 
 @pytest.mark.slow  # the default run stays under four minutes; run with -m slow

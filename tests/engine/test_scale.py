@@ -234,7 +234,7 @@ print(json.dumps({"code": code, "peak_kib": resource.getrusage(resource.RUSAGE_S
 """
 
 
-@pytest.mark.slow  # three closed loops of 64 to 1024 arms in subprocesses, about 2 minutes
+@pytest.mark.slow  # three closed loops of 64 to 1024 arms in subprocesses, twice each, about 3 minutes
 @pytest.mark.parametrize("arms", [64, 256, 1024])
 def test_the_memory_estimate_follows_real_runs(tmp_path, arms):
     """``qpbench run swarm`` at 64, 256 and 1024 arms (exact-structured, 11 steps) in a fresh
@@ -244,7 +244,13 @@ def test_the_memory_estimate_follows_real_runs(tmp_path, arms):
     out = tmp_path / "run"
     command = ["run", "swarm", "--set", f"arms.count={arms}", "--set", "time.duration=0.01"]
     command += ["--set", "metrics.transient=0.0", "--mode", "closed-loop", "--solvers", "exact-structured"]
-    command += ["--out", str(out), "--quiet", "--no-cache"]
+    command += ["--quiet", "--no-cache"]
+    # the same run once before, so that the measured one loads its kernels from numba's cache: the
+    # estimate is of the run's data, not of a first run's compilation (913 MiB of peak at 64 arms)
+    warming = [sys.executable, "-c", _MEASURE, *command, "--out", str(tmp_path / "warm")]
+    warm = subprocess.run(warming, capture_output=True, text=True, timeout=900)
+    assert warm.returncode == 0, warm.stderr
+    command += ["--out", str(out)]
     done = subprocess.run([sys.executable, "-c", _MEASURE, *command], capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr
     measured = json.loads(done.stdout.strip().splitlines()[-1])

@@ -113,7 +113,7 @@ def test_conformance_isolated_kills_a_native_hang_at_the_step_budget(tmp_path):
     assert result.returncode == 1, result.stderr
     failed = [line for line in result.stdout.splitlines() if "FAILED" in line]
     assert len(failed) == 4 and all("made no progress for 2 s" in line for line in failed), result.stdout
-    assert result.stdout.splitlines()[-1] == "hostile-native-hang: 5 of 9 checks pass, 4 fail"
+    assert result.stdout.splitlines()[-1] == "hostile-native-hang: 5 of 9 checks pass, 4 fail (3 do not apply)"
 
 
 @pytest.mark.slow
@@ -122,7 +122,7 @@ def test_conformance_interrupts_a_python_hang_in_process(tmp_path):
     assert result.returncode == 1, result.stderr
     failed = [line for line in result.stdout.splitlines() if "FAILED" in line]
     assert len(failed) == 3 and all("over the per-step time budget of 1 s" in line for line in failed), result.stdout
-    assert result.stdout.splitlines()[-1] == "hostile-sleep: 6 of 9 checks pass, 3 fail"
+    assert result.stdout.splitlines()[-1] == "hostile-sleep: 6 of 9 checks pass, 3 fail (3 do not apply)"
 
 
 def _pytest(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
