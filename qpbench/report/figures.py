@@ -235,14 +235,14 @@ def envelope(values, limit: int = MAX_POINTS) -> np.ndarray:
     if n <= limit:
         return np.arange(n)
     k = -(-2 * n // limit)
-    runs = np.full(-(-n // k) * k, np.nan)
+    runs = np.full(-(-n // k) * k, np.nan)  # (the last run padded with NaN)
     runs[:n] = np.where(np.isfinite(values), values, np.nan)
     runs = runs.reshape(-1, k)
     finite = ~np.all(np.isnan(runs), axis=1)
-    low = np.nanargmin(np.where(finite[:, None], runs, 0.0), axis=1)
-    high = np.nanargmax(np.where(finite[:, None], runs, 0.0), axis=1)
+    runs[~finite] = 0.0  # (a run without a finite value: nanargmin would raise; none of it is kept)
     base = np.arange(runs.shape[0]) * k
-    return np.unique(np.concatenate([(base + low)[finite], (base + high)[finite]]))
+    kept = [(base + np.nanargmin(runs, axis=1))[finite], (base + np.nanargmax(runs, axis=1))[finite]]
+    return np.unique(np.concatenate(kept))
 
 
 def ecdf_steps(values, limit: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
